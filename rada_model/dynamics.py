@@ -1,0 +1,465 @@
+r"""The nonlinear RADA model of thesis chapter 3: state derivative as a pure function.
+
+``derivative(t, s, a, params) -> sdot`` is python-control's ``updfcn`` order. ``s`` is the
+simulator state of ``rada_model.names.S`` (18), ``a`` the actuator input of ``names.A`` (12): the
+eight raw motor commands (after mixing), both battery voltages and two external torques.
+
+Body dynamics (eq. 3.14-3.23). The generalised coordinates are ``q = (phi, theta, psi, x, y)``
+(z held at 0). The Lagrangian of eq. 3.17 gives ``M(q) qdd + b(q, qd) = Q_g(q) + Q`` with
+
+* ``M = M_p Jv^T Jv + Jw^T J Jw + diag(0, 0, J_zz_R, M_c, M_c)``, where ``Jv`` is the Jacobian of
+  the pendulum centre of mass ``L_EP [x_cm, y_cm, -l_p] + X`` (eq. 3.2) and ``Jw = A_PE`` (eq. 2.5)
+  maps Euler rates to body rates; this is the mass matrix of eq. 3.23;
+* ``b`` the velocity-product terms (eq. 3.19-3.21), written in the equivalent projected
+  Newton-Euler form ``Jv^T M_p (Jdot_v qd) + Jw^T (J Jdot_w qd + omega x J omega)``;
+* ``Q_g = Jv^T [0, 0, M_p g]`` the gravity of eq. 3.16;
+* ``Q`` the generalised forces: the propeller forces f_x, f_y (eq. 3.32-3.33) at the mast top
+  plus l_mot, mapped by the transpose of that point's Jacobian (ERRATA eq. 3.18); the wheel forces
+  (eq. 3.25, ERRATA) and rolling resistance (eq. 3.26-3.27) in the robot frame, rotated by L_ER;
+  the yaw torques ``-R_r sum F_wi + T_f_psi``; and external pushes on roll and pitch.
+
+Actuators: saturation (eq. 3.34-3.35) and dead zone (eq. 3.36) of the commands, propeller motor
+speeds (eq. 3.28, four states), thrust and drag torque with the delta_T term (eq. 3.30-3.33),
+wheel forces with the yaw term in every rim speed, and a wheel-ovality force at twice each wheel's
+angle (chapter 8), for which four wheel angles are integrated.
+
+The kernels are compiled with numba: one derivative costs a few hundred nanoseconds instead of
+the ~100 us of a straightforward numpy version, which is what lets a 20 s closed loop run at
+thousands of times real time and a batch of rollouts run on both cores (``prange``). The physics
+stays in this one readable Python file; ``tests/test_dynamics.py`` holds it against an
+independent Lagrangian built from the energies of eq. 3.14 and 3.16.
+
+Motor-speed note: eq. 3.28 assumes omega >= 0. The ESCs cannot reverse, so the friction current
+acts against the motion through the smooth sign of eq. 3.27 and the drag as ``K_d omega |omega|``;
+for any positive speed this is eq. 3.28 exactly.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+import numpy as np
+from numba import njit
+
+from rada_model.names import N_ACT, N_STATE, A, S
+from rada_model.parameters import Params
+
+
+class K(IntEnum):
+    """Layout of the packed parameter vector the compiled kernels read (internal)."""
+
+    M_P = 0
+    M_C = 1
+    J_ZZ_R = 2
+    J_XX = 3
+    J_YY = 4
+    J_ZZ = 5
+    X_CM = 6
+    Y_CM = 7
+    L_P = 8
+    G = 9
+    H_TOP = 10
+    K_T = 11
+    K_D = 12
+    DELTA_T = 13
+    TAU = 14
+    J_R = 15
+    K_Q = 16
+    R_M = 17
+    I_F = 18
+    U_MAX = 19
+    W_GAIN = 20
+    R_W = 21
+    A_H = 22
+    U_WG = 23
+    K_G = 24
+    K_VW = 25
+    R_R = 26
+    MU_RX = 27
+    MU_RY = 28
+    MU_RPSI = 29
+    M_TOT = 30
+    C_T = 31
+    U_W_MAX = 32
+    U_DEAD = 33
+    OVALITY = 34
+    K_V = 35
+
+
+N_PACKED = len(K)
+
+
+def pack(p: Params) -> np.ndarray:
+    """The packed float64 parameter vector of ``p`` (derived quantities computed once)."""
+    v = np.empty(N_PACKED)
+    v[K.M_P], v[K.M_C], v[K.J_ZZ_R] = p.M_p, p.M_c, p.J_zz_R
+    v[K.J_XX], v[K.J_YY], v[K.J_ZZ] = p.J_xx, p.J_yy, p.J_zz
+    v[K.X_CM], v[K.Y_CM], v[K.L_P], v[K.G], v[K.H_TOP] = p.x_cm, p.y_cm, p.l_p, p.g, p.h_top
+    v[K.K_T], v[K.K_D], v[K.DELTA_T] = p.K_T, p.K_d, p.delta_T
+    v[K.TAU], v[K.J_R], v[K.K_Q], v[K.R_M], v[K.I_F], v[K.U_MAX] = (
+        p.tau, p.J_r, p.K_Q, p.R_m, p.i_f, p.u_max)
+    v[K.W_GAIN], v[K.R_W], v[K.A_H], v[K.U_WG], v[K.K_G], v[K.K_VW] = (
+        p.wheel_force_gain, p.r_w, p.a_H, p.u_wg, p.K_g, p.K_Vw)
+    v[K.R_R], v[K.MU_RX], v[K.MU_RY], v[K.MU_RPSI], v[K.M_TOT] = (
+        p.R_r, p.mu_rx, p.mu_ry, p.mu_rpsi, p.M_tot)
+    v[K.C_T], v[K.U_W_MAX], v[K.U_DEAD], v[K.OVALITY], v[K.K_V] = (
+        p.C_t, p.u_w_max, p.u_dead, p.wheel_ovality, p.K_V)
+    return v
+
+
+# ---------------------------------------------------------------------------- actuators
+@njit(cache=True, inline="always")
+def smooth_sign(v: float, c_t: float) -> float:
+    """Eq. 3.27: ``sign(v) (1 - exp(-C_t |v|))``."""
+    if v > 0.0:
+        return 1.0 - np.exp(-c_t * v)
+    if v < 0.0:
+        return -(1.0 - np.exp(c_t * v))
+    return 0.0
+
+
+@njit(cache=True, inline="always")
+def saturate(u: float, lo: float, hi: float) -> float:
+    """Eq. 3.34-3.35."""
+    if u < lo:
+        return lo
+    if u > hi:
+        return hi
+    return u
+
+
+@njit(cache=True, inline="always")
+def dead_zone(u: float, u_dead: float) -> float:
+    """Eq. 3.36: the H-bridge does not switch on within +-u_dead."""
+    if u > u_dead:
+        return u - u_dead
+    if u < -u_dead:
+        return u + u_dead
+    return 0.0
+
+
+@njit(cache=True)
+def omega_steady(u: float, v_quad: float, pk: np.ndarray) -> float:
+    """Eq. 3.29: the propeller speed at which eq. 3.28 is at rest (0 if the command cannot
+    overcome the friction current)."""
+    k_v = pk[K.K_V]
+    a = 1.0 / (pk[K.R_M] * k_v * pk[K.K_Q])
+    c = pk[K.I_F] / pk[K.K_Q] - v_quad * u / (pk[K.U_MAX] * pk[K.R_M] * k_v)
+    if c >= 0.0:
+        return 0.0
+    return (-a + np.sqrt(a * a - 4.0 * pk[K.K_D] * c)) / (2.0 * pk[K.K_D])
+
+
+# ---------------------------------------------------------------------------- body dynamics
+@njit(cache=True)
+def body_accel(s, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi, tau_phi, tau_theta,
+               pk, out):
+    """Generalised accelerations (phidd, thetadd, psidd, xdd, ydd) into ``out[0:5]``.
+
+    ``w1..w4`` are the propeller speeds, ``fw1..fw4`` the wheel forces of eq. 3.25, ``s_x, s_y,
+    s_psi`` the (smooth or disturbance-input) signs of the rolling-resistance velocities.
+    """
+    phi, th, psi = s[S.PHI], s[S.THETA], s[S.PSI]
+    phd, thd, psd = s[S.PHIDOT], s[S.THETADOT], s[S.PSIDOT]
+    xd, yd = s[S.XDOT], s[S.YDOT]
+    mp, jxx, jyy, jzz = pk[K.M_P], pk[K.J_XX], pk[K.J_YY], pk[K.J_ZZ]
+    cx, cy, cz = pk[K.X_CM], pk[K.Y_CM], -pk[K.L_P]
+    h = pk[K.H_TOP]
+
+    cf, sf = np.cos(phi), np.sin(phi)
+    ct, st = np.cos(th), np.sin(th)
+    cp, sp = np.cos(psi), np.sin(psi)
+
+    # Rows 0 and 1 of L_EP (eq. 2.1): earth x and y axes seen in the body frame.
+    ex0, ex1, ex2 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
+    ey0, ey1, ey2 = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
+    # Columns of A_PE (eq. 2.5); the psi column is also earth z (gravity) in the body frame.
+    a_th1, a_th2 = cf, -sf
+    ap0, ap1, ap2 = -st, sf * ct, cf * ct
+
+    # Body-frame centre-of-mass velocity per unit rate: u_j = A_j x c (columns of R^T Jv).
+    uf0, uf1, uf2 = 0.0, -cz, cy
+    ut0, ut1, ut2 = a_th1 * cz - a_th2 * cy, a_th2 * cx, -a_th1 * cx
+    up0, up1, up2 = ap1 * cz - ap2 * cy, ap2 * cx - ap0 * cz, ap0 * cy - ap1 * cx
+
+    # Body angular velocity and d/dt(A_PE) Theta_dot.
+    p = phd - st * psd
+    q = cf * thd + sf * ct * psd
+    r = -sf * thd + cf * ct * psd
+    al0 = -ct * thd * psd
+    al1 = -sf * phd * thd + cf * ct * phd * psd - sf * st * thd * psd
+    al2 = -cf * phd * thd - sf * ct * phd * psd - cf * st * thd * psd
+    # beta = alpha x c + omega x (omega x c): centre-of-mass acceleration bias, body frame.
+    wc0, wc1, wc2 = q * cz - r * cy, r * cx - p * cz, p * cy - q * cx
+    be0 = al1 * cz - al2 * cy + q * wc2 - r * wc1
+    be1 = al2 * cx - al0 * cz + r * wc0 - p * wc2
+    be2 = al0 * cy - al1 * cx + p * wc1 - q * wc0
+    # rho = J alpha + omega x (J omega): rotational bias, body frame.
+    jw0, jw1, jw2 = jxx * p, jyy * q, jzz * r
+    rh0 = jxx * al0 + q * jw2 - r * jw1
+    rh1 = jyy * al1 + r * jw0 - p * jw2
+    rh2 = jzz * al2 + p * jw1 - q * jw0
+
+    # Mass matrix (eq. 3.23), Theta block and Theta-X coupling.
+    m00 = mp * (uf0 * uf0 + uf1 * uf1 + uf2 * uf2) + jxx
+    m01 = mp * (uf0 * ut0 + uf1 * ut1 + uf2 * ut2)
+    m02 = mp * (uf0 * up0 + uf1 * up1 + uf2 * up2) + jxx * ap0
+    m11 = mp * (ut0 * ut0 + ut1 * ut1 + ut2 * ut2) + jyy * a_th1 * a_th1 + jzz * a_th2 * a_th2
+    m12 = mp * (ut0 * up0 + ut1 * up1 + ut2 * up2) + jyy * a_th1 * ap1 + jzz * a_th2 * ap2
+    m22 = (mp * (up0 * up0 + up1 * up1 + up2 * up2) + jxx * ap0 * ap0 + jyy * ap1 * ap1
+           + jzz * ap2 * ap2 + pk[K.J_ZZ_R])
+    c0x = mp * (uf0 * ex0 + uf1 * ex1 + uf2 * ex2)
+    c1x = mp * (ut0 * ex0 + ut1 * ex1 + ut2 * ex2)
+    c2x = mp * (up0 * ex0 + up1 * ex1 + up2 * ex2)
+    c0y = mp * (uf0 * ey0 + uf1 * ey1 + uf2 * ey2)
+    c1y = mp * (ut0 * ey0 + ut1 * ey1 + ut2 * ey2)
+    c2y = mp * (up0 * ey0 + up1 * ey1 + up2 * ey2)
+    mt = pk[K.M_TOT]
+
+    # Right-hand side: gravity - bias + generalised forces.
+    mpg = mp * pk[K.G]
+    f0 = mpg * (uf0 * ap0 + uf1 * ap1 + uf2 * ap2) - mp * (uf0 * be0 + uf1 * be1 + uf2 * be2) - rh0
+    f1 = (mpg * (ut0 * ap0 + ut1 * ap1 + ut2 * ap2) - mp * (ut0 * be0 + ut1 * be1 + ut2 * be2)
+          - (a_th1 * rh1 + a_th2 * rh2))
+    f2 = (mpg * (up0 * ap0 + up1 * ap1 + up2 * ap2) - mp * (up0 * be0 + up1 * be1 + up2 * be2)
+          - (ap0 * rh0 + ap1 * rh1 + ap2 * rh2))
+    fx = -mp * (ex0 * be0 + ex1 * be1 + ex2 * be2)
+    fy = -mp * (ey0 * be0 + ey1 * be1 + ey2 * be2)
+
+    # Propeller forces (eq. 3.32-3.33), body frame, at h = l + l_mot along body -z.
+    rxd = cp * xd + sp * yd  # robot-frame velocity, L_RE X_dot
+    ryd = -sp * xd + cp * yd
+    kt, kd, dt_ = pk[K.K_T], pk[K.K_D], pk[K.DELTA_T]
+    w1s, w2s, w3s, w4s = w1 * abs(w1), w2 * abs(w2), w3 * abs(w3), w4 * abs(w4)
+    fpx = kt * (w3s - w1s) + dt_ * (h * q - rxd) * (w3 - w1) + kd / h * (w4s - w2s)
+    fpy = kt * (w4s - w2s) + dt_ * (h * p + ryd) * (w4 - w2) - kd / h * (w3s - w1s)
+    # Q = Jtop^T (L_EP f): torque e_top x f = (h f_y, -h f_x, 0) projected on A_PE's columns.
+    tq0, tq1 = h * fpy, -h * fpx
+    f0 += tq0 + tau_phi
+    f1 += a_th1 * tq1 + tau_theta
+    f2 += ap0 * tq0 + ap1 * tq1
+    # Earth-frame force: L_EP [f_x, f_y, 0]; row 0 of L_EP is (ex0, ex1, ex2) etc.
+    fx += ex0 * fpx + ex1 * fpy
+    fy += ey0 * fpx + ey1 * fpy
+
+    # Wheels and rolling resistance (eq. 3.18 second row, eq. 3.25-3.26), robot frame.
+    g_tot = pk[K.M_TOT] * pk[K.G]
+    frx = -fw1 + fw3 - pk[K.MU_RX] * g_tot * s_x
+    fry = fw2 - fw4 - pk[K.MU_RY] * g_tot * s_y
+    fx += cp * frx - sp * fry
+    fy += sp * frx + cp * fry
+    f2 += -pk[K.R_R] * (fw1 + fw2 + fw3 + fw4) - pk[K.MU_RPSI] * pk[K.R_R] * g_tot / 4.0 * s_psi
+
+    # Solve [[Mtt, C], [C^T, mt I]] qdd = f by the Schur complement on the 3x3 angle block.
+    ix = 1.0 / mt
+    s00 = m00 - (c0x * c0x + c0y * c0y) * ix
+    s01 = m01 - (c0x * c1x + c0y * c1y) * ix
+    s02 = m02 - (c0x * c2x + c0y * c2y) * ix
+    s11 = m11 - (c1x * c1x + c1y * c1y) * ix
+    s12 = m12 - (c1x * c2x + c1y * c2y) * ix
+    s22 = m22 - (c2x * c2x + c2y * c2y) * ix
+    g0 = f0 - (c0x * fx + c0y * fy) * ix
+    g1 = f1 - (c1x * fx + c1y * fy) * ix
+    g2 = f2 - (c2x * fx + c2y * fy) * ix
+    # 3x3 symmetric solve by cofactors.
+    k00 = s11 * s22 - s12 * s12
+    k01 = s02 * s12 - s01 * s22
+    k02 = s01 * s12 - s02 * s11
+    k11 = s00 * s22 - s02 * s02
+    k12 = s01 * s02 - s00 * s12
+    k22 = s00 * s11 - s01 * s01
+    det = s00 * k00 + s01 * k01 + s02 * k02
+    idet = 1.0 / det
+    a0 = (k00 * g0 + k01 * g1 + k02 * g2) * idet
+    a1 = (k01 * g0 + k11 * g1 + k12 * g2) * idet
+    a2 = (k02 * g0 + k12 * g1 + k22 * g2) * idet
+    out[0] = a0
+    out[1] = a1
+    out[2] = a2
+    out[3] = (fx - c0x * a0 - c1x * a1 - c2x * a2) * ix
+    out[4] = (fy - c0y * a0 - c1y * a1 - c2y * a2) * ix
+
+
+@njit(cache=True, inline="always")
+def _rim_speeds(s, pk):
+    """Rim speeds of the four wheels (ERRATA eq. 3.25), from the robot-frame velocity and yaw rate."""
+    psi = s[S.PSI]
+    cp, sp = np.cos(psi), np.sin(psi)
+    rxd = cp * s[S.XDOT] + sp * s[S.YDOT]
+    ryd = -sp * s[S.XDOT] + cp * s[S.YDOT]
+    rp = pk[K.R_R] * s[S.PSIDOT]
+    return -rxd - rp, ryd - rp, rxd - rp, -ryd - rp
+
+
+@njit(cache=True, inline="always")
+def _wheel_force(u_out, v, v_bat, pk):
+    """Eq. 3.25 (ERRATA): force of one wheel from its effective command and rim speed."""
+    return pk[K.W_GAIN] * (v_bat * pk[K.R_W] * pk[K.A_H] * u_out / pk[K.U_WG]
+                           - pk[K.K_G] * v / pk[K.K_VW])
+
+
+@njit(cache=True)
+def deriv(t, s, a, pk, ds):
+    """Full-model state derivative into ``ds`` (see module docstring)."""
+    c_t = pk[K.C_T]
+    u_max = pk[K.U_MAX]
+    uwm, udz = pk[K.U_W_MAX], pk[K.U_DEAD]
+    v_bat = a[A.V_BAT]
+    v1, v2, v3, v4 = _rim_speeds(s, pk)
+    ov = pk[K.OVALITY]
+    half_pi = 0.5 * np.pi
+    fw1 = _wheel_force(dead_zone(saturate(a[A.UW1], -uwm, uwm), udz), v1, v_bat, pk)
+    fw2 = _wheel_force(dead_zone(saturate(a[A.UW2], -uwm, uwm), udz), v2, v_bat, pk)
+    fw3 = _wheel_force(dead_zone(saturate(a[A.UW3], -uwm, uwm), udz), v3, v_bat, pk)
+    fw4 = _wheel_force(dead_zone(saturate(a[A.UW4], -uwm, uwm), udz), v4, v_bat, pk)
+    if ov != 0.0:
+        fw1 += ov * np.sin(2.0 * s[S.ALPHA1])
+        fw2 += ov * np.sin(2.0 * s[S.ALPHA2] + half_pi)
+        fw3 += ov * np.sin(2.0 * s[S.ALPHA3] + 2.0 * half_pi)
+        fw4 += ov * np.sin(2.0 * s[S.ALPHA4] + 3.0 * half_pi)
+    psi = s[S.PSI]
+    rxd = np.cos(psi) * s[S.XDOT] + np.sin(psi) * s[S.YDOT]
+    ryd = -np.sin(psi) * s[S.XDOT] + np.cos(psi) * s[S.YDOT]
+    body_accel(s, s[S.OMEGA1], s[S.OMEGA2], s[S.OMEGA3], s[S.OMEGA4], fw1, fw2, fw3, fw4,
+               smooth_sign(rxd, c_t), smooth_sign(ryd, c_t), smooth_sign(s[S.PSIDOT], c_t),
+               a[A.TAU_PHI], a[A.TAU_THETA], pk, ds[5:10])
+    for i in range(5):
+        ds[i] = s[5 + i]
+    # Propeller motors, eq. 3.28 with J_r = tau / (K_V K_Q R_m) (eq. 4.7).
+    jr = pk[K.J_R]
+    k_fric = pk[K.I_F] / (pk[K.K_Q] * jr)
+    k_drag = pk[K.K_D] / jr
+    k_in = a[A.V_QUAD] / (u_max * jr * pk[K.R_M] * pk[K.K_Q])
+    inv_tau = 1.0 / pk[K.TAU]
+    for i in range(4):
+        w = s[S.OMEGA1 + i]
+        u = saturate(a[A.U1 + i], 0.0, u_max)
+        ds[S.OMEGA1 + i] = (-inv_tau * w - k_drag * w * abs(w) - k_fric * smooth_sign(w, c_t)
+                            + k_in * u)
+    inv_rw = 1.0 / pk[K.R_W]
+    ds[S.ALPHA1] = v1 * inv_rw
+    ds[S.ALPHA2] = v2 * inv_rw
+    ds[S.ALPHA3] = v3 * inv_rw
+    ds[S.ALPHA4] = v4 * inv_rw
+
+
+# ---------------------------------------------------------------------------- integrators
+INTEGRATORS = ("rk4", "rk2", "euler")
+_METHOD = {"rk4": 0, "rk2": 1, "euler": 2}
+
+
+@njit(cache=True)
+def advance(s, a, pk, t, dt, nsub, method, work):
+    """Integrate ``s`` in place over ``dt`` with ``nsub`` fixed steps, input ``a`` held (ZOH).
+
+    ``method``: 0 classical RK4, 1 explicit midpoint, 2 forward Euler. ``work`` is a (5, N_STATE)
+    scratch array.
+    """
+    n = s.shape[0]
+    h = dt / nsub
+    k1, k2, k3, k4, tmp = work[0], work[1], work[2], work[3], work[4]
+    for j in range(nsub):
+        tj = t + j * h
+        deriv(tj, s, a, pk, k1)
+        if method == 2:
+            for i in range(n):
+                s[i] += h * k1[i]
+            continue
+        for i in range(n):
+            tmp[i] = s[i] + 0.5 * h * k1[i]
+        deriv(tj + 0.5 * h, tmp, a, pk, k2)
+        if method == 1:
+            for i in range(n):
+                s[i] += h * k2[i]
+            continue
+        for i in range(n):
+            tmp[i] = s[i] + 0.5 * h * k2[i]
+        deriv(tj + 0.5 * h, tmp, a, pk, k3)
+        for i in range(n):
+            tmp[i] = s[i] + h * k3[i]
+        deriv(tj + h, tmp, a, pk, k4)
+        for i in range(n):
+            s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+def method_code(name: str) -> int:
+    """The kernel code of a named integrator; ``ValueError`` for an unknown name."""
+    try:
+        return _METHOD[name]
+    except KeyError:
+        raise ValueError(f"unknown integrator {name!r}; choose one of {', '.join(INTEGRATORS)}")\
+            from None
+
+
+# ---------------------------------------------------------------------------- python API
+def check_state(s: np.ndarray, what: str = "state") -> np.ndarray:
+    """``s`` as a float array of the simulator's shape, or a ``ValueError`` naming what is wrong."""
+    arr = np.asarray(s, dtype=float)
+    if arr.shape != (N_STATE,):
+        raise ValueError(f"{what} must have {N_STATE} entries, got shape {arr.shape}")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        from rada_model.names import STATE_NAMES
+        names = ", ".join(STATE_NAMES[i] for i in np.flatnonzero(bad))
+        raise ValueError(f"{what} is not finite in: {names}")
+    return arr
+
+
+def check_input(a: np.ndarray) -> np.ndarray:
+    """``a`` as a float array of the actuator-input shape, or a ``ValueError`` naming the entry."""
+    arr = np.asarray(a, dtype=float)
+    if arr.shape != (N_ACT,):
+        raise ValueError(f"input must have {N_ACT} entries, got shape {arr.shape}")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        from rada_model.names import ACT_NAMES
+        names = ", ".join(ACT_NAMES[i] for i in np.flatnonzero(bad))
+        raise ValueError(f"input is not finite in: {names}")
+    return arr
+
+
+def derivative(t: float, s, a, params: Params) -> np.ndarray:
+    """The full nonlinear state derivative (python-control ``updfcn`` order).
+
+    Parameters
+    ----------
+    t : float
+        Time [s] (the model is time-invariant; kept for the standard signature).
+    s : array_like, shape (18,)
+        Simulator state, ``rada_model.names.S``.
+    a : array_like, shape (12,)
+        Actuator input, ``rada_model.names.A``.
+    params : Params
+        Model parameters (validated).
+
+    Returns
+    -------
+    ndarray, shape (18,)
+    """
+    s = check_state(s)
+    a = check_input(a)
+    ds = np.empty(N_STATE)
+    deriv(float(t), s, a, pack(params.validate()), ds)
+    return ds
+
+
+def nominal_input(params: Params, motor_commands=None) -> np.ndarray:
+    """Actuator input with the given eight motor commands (default: the hover-like nominal:
+    propellers at u_nom, wheels 0) and the nominal battery voltages, no pushes."""
+    a = np.zeros(N_ACT)
+    if motor_commands is None:
+        a[A.U1:A.U4 + 1] = params.u_nom
+    else:
+        a[:8] = motor_commands
+    a[A.V_QUAD] = params.V_quad
+    a[A.V_BAT] = params.V_bat
+    return a
+
+
+def equilibrium_state(params: Params, psi: float = 0.0) -> np.ndarray:
+    """Upright at rest with every propeller at its steady speed for u_nom (eq. 3.29)."""
+    s = np.zeros(N_STATE)
+    s[S.PSI] = psi
+    w = omega_steady(params.u_nom, params.V_quad, pack(params))
+    s[S.OMEGA1:S.OMEGA4 + 1] = w
+    return s

@@ -1,0 +1,275 @@
+"""The RADA parameters: thesis Tables 4.1-4.6, each field with its unit and source.
+
+Derived quantities (M_c, M_p, l_p, the inertia tensor, J_zz_R, J_r, ...) are properties computed
+from the fields, never typed in twice. Two named wheel sets exist: ``table-4.5`` (the values the
+thesis's linearisation and controllers were computed with, the default) and ``table-4.6`` (a later
+re-identification of the wheel motors and rolling resistance). A slider edit makes a new object with
+``dataclasses.replace``; ``Params.validate`` refuses non-physical values with a ``ValueError`` that
+names the field.
+
+Two values are not printed precisely in the thesis and are derived here (ERRATA "Parameters"):
+
+* ``a_H``, the H-bridge slope, printed rounded as 0.0040: the published ``B_bot[xdot, u_x]``
+  (eq. 7.12) is linear in ``a_H``, so ``a_H = published / B_bot(a_H = 1)``.
+* ``u_nom``, the nominal propeller command of eq. 3.37, not stated: the published
+  ``B_pen[phidot, u_phi]`` (eq. 7.5) is a monotonic function of it through eq. 3.29; it is found by
+  root finding on the model's own linearisation.
+
+Both use ``rada_model.linearize`` on the model itself, so the derivation cannot drift from the
+dynamics (see ``derive_a_H`` and ``derive_u_nom``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+# Published numbers that two parameters are derived from (ERRATA "Parameters").
+PUBLISHED_B_BOT_XDOT_UX = 1.2402e-4  # eq. 7.12, B_bot[1, 1] (row xdot, column u_x)
+PUBLISHED_B_PEN_PHIDOT_UPHI = 3.8356e-4  # eq. 7.5, B_pen[2, 0] (row phidot, column u_phi)
+
+PARAM_SETS = ("table-4.5", "table-4.6")
+RodInertia = Literal["printed", "physical"]
+
+
+def _p(value: float, unit: str, source: str, doc: str):
+    return field(default=value, metadata={"unit": unit, "source": source, "doc": doc})
+
+
+@dataclass(frozen=True)
+class Params:
+    """All model parameters (SI units). Field metadata holds unit, thesis source and meaning."""
+
+    # Table 4.1, masses
+    M: float = _p(2.761, "kg", "Table 4.1", "mass of the cart")
+    m_w: float = _p(0.034, "kg", "Table 4.1", "mass of one wheel")
+    m_quad: float = _p(0.588, "kg", "Table 4.1", "mass of the quadrotor system")
+    m_rod: float = _p(0.548, "kg", "Table 4.1", "mass of the pendulum rod")
+    g: float = _p(9.81, "m/s^2", "Table 4.1", "gravity")
+    # Table 4.2, lengths
+    l_quad: float = _p(0.0508, "m", "Table 4.2", "height of the quadrotor system")
+    l: float = _p(1.8288, "m", "Table 4.2", "length of the pendulum")
+    l_mot: float = _p(0.0413, "m", "Table 4.2", "top of the pendulum to the propeller centre")
+    r_w: float = _p(0.03, "m", "Table 4.2", "wheel radius")
+    r_rod: float = _p(0.0095, "m", "Table 4.2", "rod radius")
+    R_r: float = _p(0.1143, "m", "Table 4.2", "cart radius (centre to wheel)")
+    # Table 4.3, inertias
+    J_mbody: float = _p(0.00449, "kg m^2", "Table 4.3", "quad system inertia about roll/pitch")
+    J_quad_zz: float = _p(0.00878, "kg m^2", "Table 4.3", "quad system inertia about yaw")
+    # Table 4.4, propeller motors
+    tau: float = _p(0.06, "s", "Table 4.4", "time rise of motor and propeller")
+    K_V: float = _p(96.3422, "rad/(V s)", "Table 4.4", "propeller motor velocity constant")
+    K_Q: float = _p(96.3422, "A/(N m)", "Table 4.4",
+                    "propeller motor inverse torque constant (ERRATA eq. 3.28)")
+    R_m: float = _p(0.2340, "ohm", "Table 4.4", "propeller motor resistance")
+    i_f: float = _p(0.422, "A", "Table 4.4", "propeller motor friction current")
+    V_quad: float = _p(14.8, "V", "Table 4.4", "nominal propeller battery voltage")
+    u_max: float = _p(30000.0, "1", "Table 4.4", "maximum propeller command")
+    K_T: float = _p(7.9e-6, "N/(rad/s)^2", "Table 4.4", "propeller thrust constant")
+    K_d: float = _p(2.3765e-7, "N m/(rad/s)^2", "Table 4.4", "propeller drag constant")
+    delta_T: float = _p(2.8194e-4, "N/((m/s)(rad/s))", "Table 4.4",
+                        "propeller thrust velocity adjustment (eq. 3.30)")
+    # Table 4.5 (default) / 4.6, wheels
+    K_Vw: float = _p(127.6347, "rad/(V s)", "Table 4.5", "wheel motor velocity constant")
+    K_Qw: float = _p(127.6347, "A/(N m)", "Table 4.5", "wheel motor inverse torque constant")
+    R_mw: float = _p(1.4075, "ohm", "Table 4.5", "wheel motor + H-bridge resistance")
+    V_bat: float = _p(7.4, "V", "Table 4.5", "nominal wheel battery voltage")
+    u_w_max: float = _p(65535.0, "1", "Table 4.5", "maximum wheel command (ERRATA)")
+    mu_rx: float = _p(0.1014, "1", "Table 4.5", "rolling resistance coefficient, x")
+    mu_ry: float = _p(0.1014, "1", "Table 4.5", "rolling resistance coefficient, y")
+    mu_rpsi: float = _p(0.1014, "1", "Table 4.5", "rolling resistance coefficient, yaw")
+    K_g: float = _p(14.0, "1", "Table 4.5", "wheel gearbox ratio")
+    eta_m: float = _p(0.87, "1", "Table 4.5", "wheel motor efficiency")
+    eta_g: float = _p(0.80, "1", "Table 4.5", "wheel gearbox efficiency")
+    a_H: float = _p(0.0040, "1", "Table 4.5 (printed rounded); derived from eq. 7.12",
+                    "H-bridge slope")
+    u_wg: float = _p(256.0, "1", "Table 4.5", "H-bridge command gain adjustment")
+    u_dead: float = _p(5632.0, "1", "Table 4.5", "H-bridge dead zone (eq. 3.36)")
+    J_m: float = _p(4.8e-7, "kg m^2", "Table 4.5", "wheel motor rotor inertia")
+    # Not in the tables
+    u_nom: float = _p(15000.0, "1", "derived from eq. 7.5 via eq. 3.29 (ERRATA)",
+                      "nominal propeller command of eq. 3.37")
+    u_sign_offset: float = _p(6656.0, "1", "eq. 3.37", "wheel command offset times sign(ref)")
+    C_t: float = _p(100.0, "s/m", "eq. 3.27", "steepness of the smooth sign")
+    x_cm: float = _p(0.0, "m", "eq. 3.2", "pendulum centre-of-mass offset, body x")
+    y_cm: float = _p(0.0, "m", "eq. 3.2", "pendulum centre-of-mass offset, body y")
+    wheel_ovality: float = _p(0.0, "N", "chapter 8",
+                              "amplitude of the sinusoidal wheel force at twice the wheel speed")
+    rod_inertia: RodInertia = field(default="printed", metadata={
+        "unit": "", "source": "eq. 4.4 / ERRATA",
+        "doc": "'printed': eq. 4.4 as printed (the thesis model); 'physical': uniform-rod "
+               "parallel-axis term m_rod (l/2 - l_p)^2"})
+    name: str = field(default="table-4.5", metadata={"unit": "", "source": "", "doc": "set name"})
+
+    # ------------------------------------------------------------------ derived quantities
+    @property
+    def M_c(self) -> float:
+        """Lumped cart mass [kg], eq. 3.24 (as printed, including its ``2 m_w r_w^2`` term)."""
+        return self.M + 4.0 * self.J_m * self.K_g**2 / self.r_w**2 + 2.0 * self.m_w * self.r_w**2
+
+    @property
+    def M_p(self) -> float:
+        """Pendulum mass [kg], eq. 4.1."""
+        return self.m_quad + self.m_rod
+
+    @property
+    def M_tot(self) -> float:
+        """Cart plus pendulum [kg]."""
+        return self.M_c + self.M_p
+
+    @property
+    def l_p(self) -> float:
+        """Pivot to pendulum centre of mass [m], eq. 4.2."""
+        return (self.m_rod * self.l / (2.0 * self.M_p)
+                + self.m_quad * (self.l + self.l_quad / 2.0) / self.M_p)
+
+    @property
+    def h_top(self) -> float:
+        """Pivot to the propeller centre, where f_x and f_y act [m] (l + l_mot, eq. 3.18)."""
+        return self.l + self.l_mot
+
+    @property
+    def J_zz_R(self) -> float:
+        """Cart yaw inertia [kg m^2], eq. 4.3."""
+        return 0.5 * self.M_c * self.R_r**2
+
+    @property
+    def J_xx(self) -> float:
+        """Pendulum roll inertia about its centre of mass [kg m^2], eq. 4.4 (= J_yy).
+
+        ``rod_inertia='printed'`` uses the rod term ``m_rod (l - l_p)^2`` as printed, which the
+        published A needs (ERRATA); ``'physical'`` uses ``m_rod (l/2 - l_p)^2``.
+        """
+        rod_arm = self.l - self.l_p if self.rod_inertia == "printed" else self.l / 2.0 - self.l_p
+        return (self.J_mbody + self.m_quad * (self.l + self.l_quad / 2.0 - self.l_p) ** 2
+                + self.m_rod * self.l**2 / 12.0 + self.m_rod * rod_arm**2)
+
+    @property
+    def J_yy(self) -> float:
+        """Pendulum pitch inertia [kg m^2], eq. 4.4."""
+        return self.J_xx
+
+    @property
+    def J_zz(self) -> float:
+        """Pendulum yaw inertia [kg m^2], eq. 4.5."""
+        return 0.5 * self.m_rod * self.r_rod**2 + self.J_quad_zz
+
+    @property
+    def J_tensor(self) -> tuple[tuple[float, float, float], ...]:
+        """Pendulum inertia tensor about its centre of mass, body frame, eq. 4.6."""
+        return ((self.J_xx, 0.0, 0.0), (0.0, self.J_yy, 0.0), (0.0, 0.0, self.J_zz))
+
+    @property
+    def J_r(self) -> float:
+        """Effective rotor + propeller inertia [kg m^2], eq. 4.7."""
+        return self.tau / (self.K_V * self.K_Q * self.R_m)
+
+    @property
+    def wheel_force_gain(self) -> float:
+        """Prefactor of eq. 3.25, ``eta_g K_g eta_m / (K_Qw R_mw r_w^2)`` (ERRATA) [1/(m ohm)]."""
+        return self.eta_g * self.K_g * self.eta_m / (self.K_Qw * self.R_mw * self.r_w**2)
+
+    # ------------------------------------------------------------------ checks
+    def validate(self) -> "Params":
+        """Refuse non-physical values: ``ValueError`` naming the field. Returns self."""
+        positive = ("M", "m_quad", "m_rod", "g", "l", "r_w", "R_r", "tau", "K_V", "K_Q", "R_m",
+                    "V_quad", "u_max", "K_T", "K_Vw", "K_Qw", "R_mw", "V_bat", "u_w_max", "K_g",
+                    "eta_m", "eta_g", "a_H", "u_wg", "C_t", "u_nom")
+        nonneg = ("m_w", "l_quad", "l_mot", "r_rod", "J_mbody", "J_quad_zz", "i_f", "K_d",
+                  "delta_T", "mu_rx", "mu_ry", "mu_rpsi", "u_dead", "J_m", "u_sign_offset",
+                  "wheel_ovality")
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("rod_inertia", "name"):
+                continue
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise ValueError(f"parameter {f.name} must be a finite number, got {v!r}")
+            if f.name in positive and not v > 0.0:
+                raise ValueError(f"parameter {f.name} must be positive, got {v!r}"
+                                 f" [{f.metadata['unit']}]")
+            if f.name in nonneg and v < 0.0:
+                raise ValueError(f"parameter {f.name} must not be negative, got {v!r}"
+                                 f" [{f.metadata['unit']}]")
+        if self.rod_inertia not in ("printed", "physical"):
+            raise ValueError(f"parameter rod_inertia must be 'printed' or 'physical', got "
+                             f"{self.rod_inertia!r}")
+        if self.eta_m > 1.0 or self.eta_g > 1.0:
+            raise ValueError("parameters eta_m and eta_g are efficiencies and must not exceed 1")
+        if not 0.0 < self.u_nom < self.u_max:
+            raise ValueError(f"parameter u_nom must lie in (0, u_max), got {self.u_nom!r}")
+        if self.u_dead >= self.u_w_max:
+            raise ValueError("parameter u_dead must be below u_w_max")
+        return self
+
+    def replace(self, **changes) -> "Params":
+        """A validated copy with some fields changed."""
+        return dataclasses.replace(self, **changes).validate()
+
+    def table(self) -> list[tuple[str, float | str, str, str]]:
+        """(name, value, unit, source) rows for every field, then the derived quantities."""
+        rows = [(f.name, getattr(self, f.name), f.metadata["unit"], f.metadata["source"])
+                for f in dataclasses.fields(self)]
+        derived = (("M_c", "kg", "eq. 3.24"), ("M_p", "kg", "eq. 4.1"), ("l_p", "m", "eq. 4.2"),
+                   ("J_zz_R", "kg m^2", "eq. 4.3"), ("J_xx", "kg m^2", "eq. 4.4"),
+                   ("J_zz", "kg m^2", "eq. 4.5"), ("J_r", "kg m^2", "eq. 4.7"))
+        rows += [(n, getattr(self, n), u, s + " (derived)") for n, u, s in derived]
+        return rows
+
+
+# Table 4.6's re-identified wheel values.
+_TABLE_4_6 = dict(K_Vw=124.6165, K_Qw=124.6165, mu_rx=0.1562, mu_ry=0.1765, mu_rpsi=0.1663)
+
+
+def derive_a_H(p: Params) -> float:
+    """a_H such that the model's ``B_bot[xdot, u_x]`` equals the published eq. 7.12 value.
+
+    The wheel force (eq. 3.25) is linear in ``a_H`` and nothing else in ``B[xdot, u_x]`` depends
+    on it, so one linearisation at ``a_H = 1`` gives it exactly.
+    """
+    from rada_model.linearize import linearize  # the model depends on Params, not the reverse
+
+    from rada_model.names import L, U
+    unit = dataclasses.replace(p, a_H=1.0)
+    return PUBLISHED_B_BOT_XDOT_UX / linearize(unit).B[L.XDOT, U.X]
+
+
+def derive_u_nom(p: Params) -> float:
+    """u_nom such that the model's ``B_pen[phidot, u_phi]`` equals the published eq. 7.5 value.
+
+    ``B[phidot, u_phi]`` is proportional to ``omega(u_nom) * d omega / du (u_nom)`` (eq. 3.29),
+    which grows monotonically with the command; Brent's method finds the root in (0, u_max).
+    """
+    from scipy.optimize import brentq
+
+    from rada_model.linearize import linearize
+    from rada_model.names import L, U
+
+    def residual(u_nom: float) -> float:
+        q = dataclasses.replace(p, u_nom=u_nom)
+        return linearize(q).B[L.PHIDOT, U.PHI] - PUBLISHED_B_PEN_PHIDOT_UPHI
+
+    return brentq(residual, 0.05 * p.u_max, 0.95 * p.u_max, xtol=1e-9, rtol=1e-13)
+
+
+@functools.lru_cache(maxsize=None)
+def parameter_set(name: str = "table-4.5", rod_inertia: RodInertia = "printed") -> Params:
+    """The named parameter set with ``a_H`` and ``u_nom`` derived from the published B matrices.
+
+    Both sets use the values derived with Table 4.5, which the published matrices were computed
+    with: ``a_H`` is the H-bridge's and ``u_nom`` the propellers', neither depends on the wheel
+    motor re-identification of Table 4.6.
+    """
+    if name not in PARAM_SETS:
+        raise ValueError(f"unknown parameter set {name!r}; choose one of {', '.join(PARAM_SETS)}")
+    if rod_inertia not in ("printed", "physical"):
+        raise ValueError(f"unknown rod inertia {rod_inertia!r}; choose 'printed' or 'physical'")
+    base = Params()  # Table 4.5, printed rod inertia: the thesis's design model
+    a_H = derive_a_H(base)
+    u_nom = derive_u_nom(dataclasses.replace(base, a_H=a_H))
+    p = dataclasses.replace(base, a_H=a_H, u_nom=u_nom, rod_inertia=rod_inertia, name=name)
+    if name == "table-4.6":
+        p = dataclasses.replace(p, **_TABLE_4_6)
+    return p.validate()
