@@ -95,7 +95,11 @@ class ScenarioResult:
 def run_step_test(controller: str, axis: str, params: Params,
                   config: SimConfig = SimConfig(), camera: CameraConfig = CameraConfig(),
                   seed: int = 0, weights: dict | None = None, on_step=None) -> ScenarioResult:
-    """Run the step test and compute its metrics (``on_step(k, t, sim, U, motors)`` per period)."""
+    """Run the step test and compute its metrics.
+
+    ``on_step(t, y, positions, U, motors, state, refs)``, if given, is called once per period
+    with plain arrays (how a recorder sees the run).
+    """
     ctrl = build_controller(controller, params, weights)
     refs = thesis_references(axis, config.dt)
     uff = (open_loop_feedforward(refs, params) if controller == "lqg-pendulum-openloop"
@@ -114,7 +118,7 @@ def run_step_test(controller: str, axis: str, params: Params,
         motors = mixer(Uc, y, refs[k])
         ys[k], us[k], ms[k], ss[k] = y, Uc, motors, sim.state
         if on_step is not None:
-            on_step(k, sim.t, sim, Uc, motors)
+            on_step(sim.t, y, sim.positions, Uc, motors, sim.state.copy(), refs[k])
         if sim.step(motors).status != "ok":
             k_done = k + 1
             break
