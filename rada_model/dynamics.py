@@ -141,10 +141,14 @@ def dead_zone(u: float, u_dead: float) -> float:
 @njit(cache=True)
 def omega_steady(u: float, v_quad: float, pk: np.ndarray) -> float:
     """Eq. 3.29: the propeller speed at which eq. 3.28 is at rest (0 if the command cannot
-    overcome the friction current)."""
+    overcome the friction current).
+
+    Solved from eq. 3.28 itself: its input term divides by K_Q where the printed eq. 3.29 has
+    K_V; the thesis's K_V and K_Q are the same number (Table 4.4), so the two agree there.
+    """
     k_v = pk[K.K_V]
     a = 1.0 / (pk[K.R_M] * k_v * pk[K.K_Q])
-    c = pk[K.I_F] / pk[K.K_Q] - v_quad * u / (pk[K.U_MAX] * pk[K.R_M] * k_v)
+    c = pk[K.I_F] / pk[K.K_Q] - v_quad * u / (pk[K.U_MAX] * pk[K.R_M] * pk[K.K_Q])
     if c >= 0.0:
         return 0.0
     return (-a + np.sqrt(a * a - 4.0 * pk[K.K_D] * c)) / (2.0 * pk[K.K_D])
