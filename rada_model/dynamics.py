@@ -88,6 +88,10 @@ class K(IntEnum):
 
 N_PACKED = len(K)
 
+# Floating-point licence for the hot kernels: fused multiply-add and friends, but never the
+# no-NaN/no-inf assumptions (a diverging state must stay visible to the simulator's check).
+FAST = {"contract", "arcp", "nsz", "afn"}
+
 
 def pack(p: Params) -> np.ndarray:
     """The packed float64 parameter vector of ``p`` (derived quantities computed once)."""
@@ -110,11 +114,17 @@ def pack(p: Params) -> np.ndarray:
 # ---------------------------------------------------------------------------- actuators
 @njit(cache=True, inline="always")
 def smooth_sign(v: float, c_t: float) -> float:
-    """Eq. 3.27: ``sign(v) (1 - exp(-C_t |v|))``."""
+    """Eq. 3.27: ``sign(v) (1 - exp(-C_t |v|))``. Past ``C_t |v| = 40`` the exponential is
+    below half an ulp of 1, so the result is exactly +-1 and the exp is skipped."""
+    x = c_t * v
+    if x > 40.0:
+        return 1.0
+    if x < -40.0:
+        return -1.0
     if v > 0.0:
-        return 1.0 - np.exp(-c_t * v)
+        return 1.0 - np.exp(-x)
     if v < 0.0:
-        return -(1.0 - np.exp(c_t * v))
+        return -(1.0 - np.exp(x))
     return 0.0
 
 
@@ -164,15 +174,19 @@ def body_accel(s, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi, tau_phi, 
     s_psi`` the (smooth or disturbance-input) signs of the rolling-resistance velocities.
     """
     phi, th, psi = s[S.PHI], s[S.THETA], s[S.PSI]
+    _body_accel(s, np.cos(phi), np.sin(phi), np.cos(th), np.sin(th), np.cos(psi), np.sin(psi),
+                w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi, tau_phi, tau_theta, pk, out)
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi,
+                tau_phi, tau_theta, pk, out):
+    """``body_accel`` with the sines and cosines of phi, theta, psi given."""
     phd, thd, psd = s[S.PHIDOT], s[S.THETADOT], s[S.PSIDOT]
     xd, yd = s[S.XDOT], s[S.YDOT]
     mp, jxx, jyy, jzz = pk[K.M_P], pk[K.J_XX], pk[K.J_YY], pk[K.J_ZZ]
     cx, cy, cz = pk[K.X_CM], pk[K.Y_CM], -pk[K.L_P]
     h = pk[K.H_TOP]
-
-    cf, sf = np.cos(phi), np.sin(phi)
-    ct, st = np.cos(th), np.sin(th)
-    cp, sp = np.cos(psi), np.sin(psi)
 
     # Rows 0 and 1 of L_EP (eq. 2.1): earth x and y axes seen in the body frame.
     ex0, ex1, ex2 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
@@ -285,13 +299,9 @@ def body_accel(s, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi, tau_phi, 
 
 
 @njit(cache=True, inline="always")
-def _rim_speeds(s, pk):
-    """Rim speeds of the four wheels (ERRATA eq. 3.25), from the robot-frame velocity and yaw rate."""
-    psi = s[S.PSI]
-    cp, sp = np.cos(psi), np.sin(psi)
-    rxd = cp * s[S.XDOT] + sp * s[S.YDOT]
-    ryd = -sp * s[S.XDOT] + cp * s[S.YDOT]
-    rp = pk[K.R_R] * s[S.PSIDOT]
+def _rim_speeds(rxd, ryd, psidot, pk):
+    """Rim speeds of the four wheels (ERRATA eq. 3.25) from the robot-frame velocity and yaw rate."""
+    rp = pk[K.R_R] * psidot
     return -rxd - rp, ryd - rp, rxd - rp, -ryd - rp
 
 
@@ -302,14 +312,18 @@ def _wheel_force(u_out, v, v_bat, pk):
                            - pk[K.K_G] * v / pk[K.K_VW])
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def deriv(t, s, a, pk, ds):
     """Full-model state derivative into ``ds`` (see module docstring)."""
     c_t = pk[K.C_T]
     u_max = pk[K.U_MAX]
     uwm, udz = pk[K.U_W_MAX], pk[K.U_DEAD]
     v_bat = a[A.V_BAT]
-    v1, v2, v3, v4 = _rim_speeds(s, pk)
+    phi, th, psi = s[S.PHI], s[S.THETA], s[S.PSI]
+    cp, sp = np.cos(psi), np.sin(psi)
+    rxd = cp * s[S.XDOT] + sp * s[S.YDOT]  # robot-frame velocity, L_RE X_dot
+    ryd = -sp * s[S.XDOT] + cp * s[S.YDOT]
+    v1, v2, v3, v4 = _rim_speeds(rxd, ryd, s[S.PSIDOT], pk)
     ov = pk[K.OVALITY]
     half_pi = 0.5 * np.pi
     fw1 = _wheel_force(dead_zone(saturate(a[A.UW1], -uwm, uwm), udz), v1, v_bat, pk)
@@ -321,12 +335,10 @@ def deriv(t, s, a, pk, ds):
         fw2 += ov * np.sin(2.0 * s[S.ALPHA2] + half_pi)
         fw3 += ov * np.sin(2.0 * s[S.ALPHA3] + 2.0 * half_pi)
         fw4 += ov * np.sin(2.0 * s[S.ALPHA4] + 3.0 * half_pi)
-    psi = s[S.PSI]
-    rxd = np.cos(psi) * s[S.XDOT] + np.sin(psi) * s[S.YDOT]
-    ryd = -np.sin(psi) * s[S.XDOT] + np.cos(psi) * s[S.YDOT]
-    body_accel(s, s[S.OMEGA1], s[S.OMEGA2], s[S.OMEGA3], s[S.OMEGA4], fw1, fw2, fw3, fw4,
-               smooth_sign(rxd, c_t), smooth_sign(ryd, c_t), smooth_sign(s[S.PSIDOT], c_t),
-               a[A.TAU_PHI], a[A.TAU_THETA], pk, ds[5:10])
+    _body_accel(s, np.cos(phi), np.sin(phi), np.cos(th), np.sin(th), cp, sp,
+                s[S.OMEGA1], s[S.OMEGA2], s[S.OMEGA3], s[S.OMEGA4], fw1, fw2, fw3, fw4,
+                smooth_sign(rxd, c_t), smooth_sign(ryd, c_t), smooth_sign(s[S.PSIDOT], c_t),
+                a[A.TAU_PHI], a[A.TAU_THETA], pk, ds[5:10])
     for i in range(5):
         ds[i] = s[5 + i]
     # Propeller motors, eq. 3.28 with J_r = tau / (K_V K_Q R_m) (eq. 4.7).
@@ -352,7 +364,7 @@ INTEGRATORS = ("rk4", "rk2", "euler")
 _METHOD = {"rk4": 0, "rk2": 1, "euler": 2}
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def advance(s, a, pk, t, dt, nsub, method, work):
     """Integrate ``s`` in place over ``dt`` with ``nsub`` fixed steps, input ``a`` held (ZOH).
 

@@ -24,7 +24,7 @@ from rada_model import dynamics as dyn
 from rada_model.mixing import mix
 from rada_model.names import (BOT_INPUTS, BOT_OUTPUTS, BOT_STATES, DIST_NAMES, INPUT_NAMES,
                               LIN_FROM_SIM, LIN_STATE_NAMES, OUTPUT_NAMES, PEN_INPUTS,
-                              PEN_OUTPUTS, PEN_STATES, N_STATE, L, W)
+                              PEN_OUTPUTS, PEN_STATES, N_STATE, L, S, W)
 from rada_model.parameters import Params
 
 SUBSYSTEMS = ("full", "pendulum", "bot")
@@ -49,7 +49,9 @@ def design_derivative(lam, u, w, params: Params, pk: np.ndarray | None = None) -
         s[j] = lam[i]
     motors = mix(u, lam[L.PSI], params.u_nom)
     om = [dyn.omega_steady(m, params.V_quad, pk) for m in motors[:4]]
-    v = dyn._rim_speeds(s, pk)
+    cp, sp = np.cos(s[S.PSI]), np.sin(s[S.PSI])
+    v = dyn._rim_speeds(cp * s[S.XDOT] + sp * s[S.YDOT], -sp * s[S.XDOT] + cp * s[S.YDOT],
+                        s[S.PSIDOT], pk)
     fw = [dyn._wheel_force(motors[4 + i], v[i], params.V_bat, pk) for i in range(4)]
     qdd = np.empty(5)
     dyn.body_accel(s, om[0], om[1], om[2], om[3], fw[0], fw[1], fw[2], fw[3],

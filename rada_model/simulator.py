@@ -40,8 +40,10 @@ class SimConfig:
 
     dt: float = 0.01
     """Controller period [s] (100 Hz, chapter 5)."""
-    substeps: int = 4
-    """Integrator steps per controller period (4 with RK4: 2.5 ms, see ``docs/simulator.md``)."""
+    substeps: int = 2
+    """Integrator steps per controller period. RK4 at 2 x 5 ms keeps a 20 s closed-loop step
+    test within 5e-6 rad of a DOP853 reference at rtol 1e-10 (1 x 10 ms is 100 times worse: the
+    yaw rolling resistance's smooth sign is stiff near zero yaw rate), see ``bench/sim_speed.py``."""
     integrator: str = "rk4"
     fall_limit: float = math.radians(30.0)
     """|roll| or |pitch| beyond which the mast has fallen [rad]."""
@@ -483,3 +485,49 @@ def rollout_batch(params: list[Params] | Params, controller: LinearController, r
                        out_y, out_u, done, status)
     return BatchRollout(t=np.arange(n_steps) * config.dt, y=out_y, u=out_u, final_states=S0,
                         periods=done, status=[STATUS[c] for c in status])
+
+
+def reference_rollout(params: Params, controller: LinearController, refs: np.ndarray,
+                      uff: np.ndarray | None = None, state0: np.ndarray | None = None,
+                      config: SimConfig = SimConfig(), camera: CameraConfig = CameraConfig(),
+                      seed: int = 0, rtol: float = 1e-10, atol: float = 1e-12) -> Rollout:
+    """The same closed loop as ``rollout`` with each period integrated by scipy's DOP853 at a
+    tight tolerance: the reference the fixed-step integrator is measured against (slow)."""
+    from scipy.integrate import solve_ivp
+    params, config, camera = params.validate(), config.validate(), camera.validate()
+    refs, uff = _check_refs(refs, uff, None)
+    Ac, Bc, Cc, Dc = controller.arrays()
+    pk = dyn.pack(params)
+    n = refs.shape[0]
+    s = (dyn.equilibrium_state(params) if state0 is None else dyn.check_state(state0)).copy()
+    xc = np.zeros(Ac.shape[0])
+    noise = _noise(camera, 1, n, seed)[0]
+    cam = new_camera_state(config.dt)
+    buf = np.zeros((camera.delay + 1, N_CAM))
+    m = np.zeros(N_MEAS)
+    a = np.zeros(N_ACT)
+    a[A.V_QUAD], a[A.V_BAT] = params.V_quad, params.V_bat
+    out_y, out_u, out_s = np.zeros((n, 5)), np.zeros((n, 5)), np.zeros((n, N_STATE))
+    camera_sample(s, noise[0 % noise.shape[0]], cam, buf, m)
+    ds = np.empty(N_STATE)
+
+    def f(t, x):
+        dyn.deriv(t, x, a, pk, ds)
+        return ds.copy()
+
+    for k in range(n):
+        v = np.concatenate([refs[k], m[:5]])
+        Uc = Cc @ xc + Dc @ v + uff[k]
+        xc = Ac @ xc + Bc @ v
+        out_y[k], out_u[k], out_s[k] = m[:5], Uc, s
+        _mix_into(Uc, m[Yo.PSI], controller.mixing, params.u_nom, params.u_sign_offset,
+                  refs[k, Yo.XDOT], refs[k, Yo.YDOT], a)
+        sol = solve_ivp(f, (k * config.dt, (k + 1) * config.dt), s, method="DOP853",
+                        rtol=rtol, atol=atol)
+        s = sol.y[:, -1].copy()
+        code = _status(s, config.fall_limit)
+        if code != OK:
+            return Rollout(np.arange(k + 1) * config.dt, out_y[:k + 1], out_u[:k + 1],
+                           out_s[:k + 1], STATUS[code], k + 1)
+        camera_sample(s, noise[(k + 1) % noise.shape[0]], cam, buf, m)
+    return Rollout(np.arange(n) * config.dt, out_y, out_u, out_s, "ok", n)

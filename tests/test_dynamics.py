@@ -278,8 +278,8 @@ def test_saturation_and_dead_zone_edges(params):
         a = dyn.nominal_input(params, [params.u_nom] * 4 + [-uw, 0.0, uw, 0.0])
         return dyn.derivative(0.0, s, a, params)[S.XDOT]
 
-    assert xdd(pd) == 0.0  # inside the dead zone: no force at all
-    assert xdd(pd + 100.0) > 0.0
+    assert abs(xdd(pd)) < 1e-12  # inside the dead zone: no force (rounding aside)
+    assert xdd(pd + 100.0) > 1e-4
     assert xdd(65535.0) == xdd(90000.0)  # saturated
     assert xdd(65535.0) > xdd(60000.0)
 

@@ -1,0 +1,131 @@
+"""Simulator speed: a 20 s closed-loop rollout of the full model against python-control.
+
+The rollout: the thesis's step test on the x axis (0 -> 0.35 -> 0 m/s) plus a yaw step, the full
+nonlinear model (motor dynamics, friction, saturation, dead zone) under the full LQG at 100 Hz,
+camera noise on. Three timings in the same run:
+
+* ``single_rtf``: one compiled rollout (``rada_model.simulator.rollout``), real-time factor;
+* ``anchor_rtf``: python-control's ``input_output_response`` on the same model
+  (``control.nlsys`` around ``rada_model.dynamics.derivative``) and the same controller, one call
+  per 10 ms zero-order-hold period (python-control cannot mix the continuous plant with the
+  discrete controller in one interconnection);
+* ``batch_rtf``: 1000 rollouts at once (``rollout_batch``, all cores), aggregate simulated
+  seconds per wall second, each with its own centre-of-mass offset (a Monte Carlo sweep).
+
+Accuracy: the fixed-step trajectory against a DOP853 integration at rtol 1e-10
+(``reference_rollout``): largest roll/pitch/yaw difference in rad.
+
+    python bench/sim_speed.py [--json] [--batch N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--batch", type=int, default=1000)
+    ap.add_argument("--anchor-seconds", type=float, default=2.0,
+                    help="simulated seconds for the (slow) python-control anchor")
+    args = ap.parse_args()
+
+    import control
+
+    from controllers import lqg
+    from controllers.steptest import thesis_references
+    from rada_model import dynamics as dyn
+    from rada_model import simulator as sim
+    from rada_model.names import A, N_ACT, N_STATE, S, Yo
+    from rada_model.parameters import parameter_set
+
+    p = parameter_set()
+    ctrl = lqg.runtime(lqg.design(p, "lqg")).as_linear_controller()
+    refs = thesis_references("x")
+    refs[300:, Yo.PSI] = 0.3
+    cam = sim.CameraConfig(noise_std=sim.CAMERA_NOISE_TYPICAL)
+    cfg = sim.SimConfig()
+    t_sim = refs.shape[0] * cfg.dt
+
+    t0 = time.perf_counter()
+    sim.rollout(p, ctrl, refs[:10], camera=cam)  # compile (cached after the first run)
+    compile_s = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        r = sim.rollout(p, ctrl, refs, camera=cam, seed=1)
+        best = min(best, time.perf_counter() - t0)
+    single_rtf = t_sim / best
+
+    ref = sim.reference_rollout(p, ctrl, refs, camera=cam, seed=1)
+    idx = [S.PHI, S.THETA, S.PSI]
+    accuracy = float(np.abs(r.states[:, idx] - ref.states[:, idx]).max())
+
+    # Anchor: python-control on the same model and controller.
+    plant = control.nlsys(lambda t, x, u, prm: dyn.derivative(t, x, u, p), None,
+                          states=N_STATE, inputs=N_ACT, outputs=N_STATE, name="rada")
+    n_anchor = round(args.anchor_seconds / cfg.dt)
+    Ac, Bc, Cc, Dc = ctrl.arrays()
+    s = dyn.equilibrium_state(p)
+    xc = np.zeros(Ac.shape[0])
+    a = dyn.nominal_input(p)
+    cam_state, buf, m = sim.new_camera_state(cfg.dt), np.zeros((1, 5)), np.zeros(sim.N_MEAS)
+    noise = np.random.default_rng(1).standard_normal((n_anchor + 1, 5)) * cam.noise_std
+    sim.camera_sample(s, noise[0], cam_state, buf, m)
+    t0 = time.perf_counter()
+    for k in range(n_anchor):
+        v = np.concatenate([refs[k], m[:5]])
+        Uc = Cc @ xc + Dc @ v
+        xc = Ac @ xc + Bc @ v
+        sim._mix_into(Uc, m[Yo.PSI], ctrl.mixing, p.u_nom, p.u_sign_offset, refs[k, Yo.XDOT],
+                      refs[k, Yo.YDOT], a)
+        resp = control.input_output_response(plant, [k * cfg.dt, (k + 1) * cfg.dt],
+                                             np.tile(a[:, None], (1, 2)), s)
+        s = resp.states[:, -1].copy()
+        sim.camera_sample(s, noise[k + 1], cam_state, buf, m)
+    anchor_rtf = n_anchor * cfg.dt / (time.perf_counter() - t0)
+
+    # Batch: N rollouts with different centre-of-mass offsets.
+    rng = np.random.default_rng(0)
+    plist = [p.replace(x_cm=float(dx), y_cm=float(dy))
+             for dx, dy in rng.uniform(-0.01, 0.01, (args.batch, 2))]
+    sim.rollout_batch(plist[:4], ctrl, refs[:10], camera=cam)  # compile
+    t0 = time.perf_counter()
+    b = sim.rollout_batch(plist, ctrl, refs, camera=cam, seed=2)
+    batch_s = time.perf_counter() - t0
+    batch_rtf = args.batch * t_sim / batch_s
+    fallen = sum(st != "ok" for st in b.status)
+
+    out = {"single_rtf": single_rtf, "anchor_rtf": anchor_rtf, "batch_rtf": batch_rtf,
+           "single_vs_anchor": single_rtf / anchor_rtf, "batch_n": args.batch,
+           "batch_not_ok": fallen, "accuracy_rad": accuracy,
+           "integrator": f"{cfg.integrator} x{cfg.substeps} per {cfg.dt * 1e3:g} ms",
+           "compile_s": compile_s, "cores": os.cpu_count()}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"single rollout : {single_rtf:10.0f} x real time  (20 s in {best * 1e3:.1f} ms)")
+        print(f"python-control : {anchor_rtf:10.2f} x real time  (anchor, same model and "
+              f"controller, {args.anchor_seconds:g} s)")
+        print(f"ratio          : {single_rtf / anchor_rtf:10.0f}")
+        print(f"batch of {args.batch:<5} : {batch_rtf:10.0f} x real time aggregate "
+              f"({batch_s:.2f} s wall, {fallen} not ok)")
+        print(f"accuracy       : {accuracy:.2e} rad against DOP853 rtol 1e-10 "
+              f"({out['integrator']})")
+        print(f"first-call JIT : {compile_s:.2f} s (cached on disk afterwards)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
