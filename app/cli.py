@@ -258,7 +258,51 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--json", action="store_true")
     sp.set_defaults(func=cmd_scenario)
 
+    sp = sub.add_parser("sim", help="the simulator in real time with the browser console "
+                        "(the default)")
+    params_flags(sp, rod=False)
+    sp.add_argument("--host", default="127.0.0.1",
+                    help="interface to listen on (default 127.0.0.1; others print a warning)")
+    sp.add_argument("--port", type=_port, default=8080)
+    sp.add_argument("--controller", choices=("lqg", "pid", "lqg-split"), default="lqg")
+    sp.add_argument("--light", action="store_true",
+                    help="no environment map, no shadows: fast on software rendering")
+    sp.add_argument("--rate", type=_positive_float, default=1.0, help="real-time factor")
+    sp.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
+    sp.add_argument("--noise", action="store_true", help="camera noise on at start")
+    sp.add_argument("--deadman", action="store_true",
+                    help="require the hold-to-drive deadman in simulation too")
+    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--duration", type=_positive_float, metavar="S",
+                    help="run S seconds, then exit 0")
+    sp.set_defaults(func=_run_sim)
+
     return ap
+
+
+def _run_sim(args) -> int:
+    from app.console import run_sim
+    return run_sim(args)
+
+
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0..65535, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (v > 0 and v == v and v != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return v
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -266,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         ap = build_parser()
         if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
-            argv = ["scenario", *argv]
+            argv = ["sim", *argv]  # plain `rada` is `rada sim`
         args = ap.parse_args(argv)
         if args.command is None:
             ap.print_help()

@@ -80,3 +80,20 @@ class Snapshot:
     max_pole: float = float("nan")
     message: str = ""
     robot_time: float | None = None
+    targets: np.ndarray | None = None
+    """Teleop targets (xdot, ydot [m/s], psi [rad]) the references are moving toward."""
+    driver: int | None = None
+    """The client id holding the driver role, if any."""
+    deadman_required: bool = False
+    metrics: dict | None = None
+    """Metrics of the last finished thesis step test (controllers.metrics)."""
+    metrics_axis: str | None = None
+    resets: int = 0
+    """Counts resets (the dashboard clears its trail and plots when it changes)."""
+    rate: float = 1.0
+    noise: bool = False
+    ovality: bool = False
+    design_errors: dict | None = None
+    """Reason of the last refused design per controller ('lqg', 'pid'), if any."""
+    design_info: dict | None = None
+    """Largest |z| and design time per controller."""

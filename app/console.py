@@ -1,0 +1,131 @@
+"""Starting and stopping the console: viser server, session, dashboard, recorder.
+
+``rada sim`` (and plain ``rada``) runs the simulator in real time under the LQG with the browser
+console on 127.0.0.1:8080. Ctrl-C or SIGTERM stops the session, flushes the recording and frees
+the port. Binding anything but loopback prints a warning: viser has no authentication, so anyone
+who can reach the port can drive the robot.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import signal
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+LOOPBACK = "127.0.0.1"
+
+
+def is_loopback(host: str) -> bool:
+    if host in ("localhost",):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def host_warning(host: str) -> str | None:
+    if is_loopback(host):
+        return None
+    return (f"WARNING: the console is listening on {host}: anyone on that network can open it "
+            f"and drive the robot (viser has no authentication). Use --host {LOOPBACK} unless "
+            f"you mean it.")
+
+
+@contextmanager
+def stop_on_signals():
+    """An Event set by SIGINT or SIGTERM (restores the previous handlers afterwards)."""
+    stop = threading.Event()
+    previous = {}
+
+    def handler(signum, frame):
+        stop.set()
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, handler)
+    try:
+        yield stop
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
+@dataclass
+class Console:
+    server: object
+    session: object
+    dashboard: object
+    recorder: object | None
+    url: str
+
+    def close(self) -> None:
+        self.dashboard.stop()
+        self.session.stop()
+        if self.recorder is not None:
+            self.recorder.close()
+        self.server.stop()
+
+
+def start_sim_console(params, host: str = LOOPBACK, port: int = 8080, controller: str = "lqg",
+                      light: bool = False, rate: float = 1.0, record: str | None = None,
+                      noise: bool = False, deadman: bool = False, seed: int = 0) -> Console:
+    """Everything of ``rada sim`` started; ``close()`` stops it."""
+    import viser
+
+    from app.dashboard import Dashboard
+    # The session loop must get the GIL back quickly from the render and network threads:
+    # Python's default 5 ms switch interval alone can make a 10 ms period late.
+    sys.setswitchinterval(0.001)
+    from app.session import Session, SessionConfig
+
+    config = SessionConfig(controller=controller, rate=rate, deadman_required=deadman,
+                           noise=noise, seed=seed).validate()
+    recorder = None
+    if record:
+        from app.recorder import open_recorder
+        recorder = open_recorder(record, mode="sim", params=params)
+    session = Session(params, config)
+    try:
+        server = viser.ViserServer(host=host, port=port, verbose=False)
+    except OSError as e:
+        session.stop()
+        if recorder is not None:
+            recorder.close()
+        raise ValueError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
+    dashboard = Dashboard(server, session, params, light=light)
+    if recorder is not None:
+        session.add_sink(recorder.log_snapshot)
+    session.start()
+    dashboard.start()
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    return Console(server, session, dashboard, recorder, f"http://{shown}:{server.get_port()}")
+
+
+def run_sim(args) -> int:
+    """The ``rada sim`` command."""
+    from rada_model.parameters import parameter_set
+    warning = host_warning(args.host)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
+    params = parameter_set(args.params)
+    with stop_on_signals() as stop:
+        console = start_sim_console(params, args.host, args.port, args.controller, args.light,
+                                    args.rate, args.record, args.noise, args.deadman, args.seed)
+        try:
+            print(f"RADA console (simulator, {args.controller}): {console.url}", flush=True)
+            if console.recorder is not None:
+                print(f"recording to {args.record}", flush=True)
+            deadline = None if args.duration is None else time.monotonic() + args.duration
+            while not stop.is_set():
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                stop.wait(0.2)
+        finally:
+            console.close()
+    print("RADA console stopped", flush=True)
+    return 0

@@ -1,0 +1,478 @@
+"""The browser console (viser): the robot in 3D, tuning sliders, teleop, plots, status.
+
+No physics here and no direct access to the running system: every callback turns the user's
+action into a session command (``Session.submit``) or a design request, and a render thread
+draws the latest snapshot inside ``server.atomic()`` at up to 60 Hz. Slider values the session
+changes (hotkeys, Stop, the deadman, clamping) are written back to the GUI; such programmatic
+updates arrive at callbacks without a client and are ignored there.
+
+GUI labels are a contract (tests and users rely on them): folders "Run", "Controller",
+"LQG weights", "PID gains", "Teleop", "Disturbances"; see ``build_gui``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from app import session as ss
+from app.scene import RobotScene, add_environment, follow_camera, initial_camera_pose
+from app.snapshot import Snapshot
+from controllers.metrics import METRIC_KEYS
+from controllers.pid import GAIN_KEYS, LOOPS
+from controllers.weights import WEIGHT_KEYS, preset_data
+from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES, Yo
+
+RENDER_HZ = 60.0
+GUI_HZ = 10.0
+PLOT_WINDOW_S = 10.0
+PLOT_HZ = 50.0  # plot sample rate (decimated from 100 Hz)
+LOG_RANGE = {"Q": (-3.0, 6.0), "R": (-4.0, 4.0), "gain": (-1.0, 7.0), "N": (0.0, 2.0)}
+WEIGHT_NAMES = {"Q_x": LIN_STATE_NAMES, "Q_u": INPUT_NAMES, "Q_I": OUTPUT_NAMES,
+                "Q_w": LIN_STATE_NAMES, "Q_v": OUTPUT_NAMES}
+HOTKEYS = (("W", "x", +0.05), ("S", "x", -0.05), ("A", "y", -0.05), ("D", "y", +0.05),
+           ("Q", "yaw", math.radians(5.0)), ("E", "yaw", -math.radians(5.0)))
+DEADMAN_HOLD_HZ = 20.0
+
+
+class LogSlider:
+    """A slider over log10 of a non-negative value; its leftmost position is 0 where allowed."""
+
+    def __init__(self, gui, label: str, value: float, lo: float, hi: float, zero_ok: bool):
+        self.lo, self.hi, self.zero_ok = lo, hi, zero_ok
+        marks = tuple((e, _fmt_pow(e)) for e in range(int(math.ceil(lo)), int(hi) + 1, 3))
+        hint = "log scale" + ("; leftmost = 0" if zero_ok else "")
+        self.handle = gui.add_slider(label, min=lo, max=hi, step=0.05,
+                                     initial_value=self.to_slider(value), marks=marks, hint=hint)
+
+    def to_slider(self, value: float) -> float:
+        if value <= 0.0:
+            return self.lo
+        return float(np.clip(round(math.log10(value) / 0.05) * 0.05, self.lo, self.hi))
+
+    def to_value(self, pos: float) -> float:
+        if self.zero_ok and pos <= self.lo + 1e-9:
+            return 0.0
+        return 10.0 ** float(pos)
+
+    @property
+    def value(self) -> float:
+        return self.to_value(self.handle.value)
+
+    def set(self, value: float) -> None:
+        self.handle.value = self.to_slider(value)
+
+
+def _fmt_pow(e: int) -> str:
+    return {-3: "0.001", 0: "1", 3: "1e3", 6: "1e6", -1: "0.1", 2: "100", 5: "1e5",
+            -4: "1e-4", 4: "1e4", 1: "10", 7: "1e7"}.get(e, f"1e{e}")
+
+
+class Dashboard:
+    """Builds the GUI and the 3D scene on ``server`` for ``session`` and draws its snapshots."""
+
+    def __init__(self, server, session, params, light: bool = False, hardware: bool = False):
+        self.server = server
+        self.session = session
+        self.params = params
+        self.hardware = hardware
+        self.light = light
+        self.frames = 0
+        self._lock = threading.Lock()
+        self._plot_buf: deque = deque(maxlen=int(PLOT_WINDOW_S * PLOT_HZ))
+        self._last_plot_t = -math.inf
+        self._seen_targets = None
+        self._seen_resets = -1
+        self._running = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.weights = {k: list(map(float, v)) for k, v in preset_data("lqg").items()
+                        if k in WEIGHT_KEYS}
+        self.gains = {n: dict(g) for n, g in session.weights["pid"].items()}
+        self.follow = True
+        add_environment(server.scene, params, light)
+        self.robot = RobotScene(server.scene, params, "/robot", light=light)
+        self.ghost = (RobotScene(server.scene, params, "/shadow", opacity=0.35,
+                                 color=(90, 140, 255), light=light) if hardware else None)
+        pos, look = initial_camera_pose(params)
+        server.initial_camera.position = tuple(pos)
+        server.initial_camera.look_at = tuple(look)
+        if light:
+            server.scene.configure_environment_map(None)
+        self.build_gui()
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(self._on_disconnect)
+        session.add_sink(self._sink)
+
+    # ---------------------------------------------------------------- GUI
+    def build_gui(self) -> None:
+        gui = self.server.gui
+        sub = self.session.submit
+        with gui.add_folder("Run"):
+            self.pause = gui.add_button("Pause", icon=None)
+            self.pause.on_click(self._on_pause)
+            gui.add_button("Reset").on_click(lambda e: e.client and sub(ss.Reset(e.client_id)))
+            self.rate = gui.add_slider("real-time rate", min=0.1, max=4.0, step=0.1,
+                                       initial_value=self.session.rate)
+            self.rate.on_update(lambda e: e.client and sub(ss.SetRate(e.client_id,
+                                                                      float(e.target.value))))
+            self.follow_box = gui.add_checkbox("Follow robot", True)
+            self.follow_box.on_update(self._on_follow)
+            self.status = gui.add_markdown("starting...")
+        with gui.add_folder("Controller"):
+            labels = list(ss.CONTROLLER_LABELS)
+            initial = next(k for k, v in ss.CONTROLLER_LABELS.items()
+                           if v == self.session.controller_name)
+            self.ctrl = gui.add_dropdown("Controller", labels, initial_value=initial)
+            self.ctrl.on_update(lambda e: e.client and sub(ss.SelectController(
+                e.client_id, ss.CONTROLLER_LABELS[e.target.value])))
+            self.ctrl_info = gui.add_markdown("")
+        with gui.add_folder("LQG weights", expand_by_default=False):
+            self.lqg_info = gui.add_markdown("")
+            self.weight_sliders: dict[tuple[str, int], LogSlider] = {}
+            for key in WEIGHT_KEYS:
+                kind = "R" if key in ("Q_u", "Q_v") else "Q"
+                lo, hi = LOG_RANGE[kind]
+                for i, name in enumerate(WEIGHT_NAMES[key]):
+                    sl = LogSlider(gui, f"{key} {name}", self.weights[key][i], lo, hi,
+                                   zero_ok=kind == "Q")
+                    sl.handle.on_update(self._weight_cb(key, i, sl))
+                    self.weight_sliders[(key, i)] = sl
+            self.lqg_values = gui.add_markdown(_values_text(self.weights))
+            gui.add_button("Reset to thesis weights").on_click(self._reset_weights)
+        with gui.add_folder("PID gains", expand_by_default=False):
+            self.pid_info = gui.add_markdown("")
+            self.gain_sliders: dict[tuple[str, str], LogSlider] = {}
+            for loop in LOOPS:
+                for k in GAIN_KEYS:
+                    lo, hi = LOG_RANGE["N" if k == "N" else "gain"]
+                    sl = LogSlider(gui, f"{loop} {k}", self.gains[loop][k], lo, hi,
+                                   zero_ok=k != "N")
+                    sl.handle.on_update(self._gain_cb(loop, k, sl))
+                    self.gain_sliders[(loop, k)] = sl
+            self.pid_values = gui.add_markdown(_gains_text(self.gains))
+            gui.add_button("Reset to thesis gains").on_click(self._reset_gains)
+        with gui.add_folder("Teleop"):
+            self.ref_x = gui.add_slider("x velocity ref [m/s]", min=-ss.V_MAX, max=ss.V_MAX,
+                                        step=0.01, initial_value=0.0)
+            self.ref_y = gui.add_slider("y velocity ref [m/s]", min=-ss.V_MAX, max=ss.V_MAX,
+                                        step=0.01, initial_value=0.0)
+            self.ref_yaw = gui.add_slider("yaw ref [deg]", min=-180.0, max=180.0, step=1.0,
+                                          initial_value=0.0)
+            self.ref_x.on_update(self._ref_cb("x", 1.0))
+            self.ref_y.on_update(self._ref_cb("y", 1.0))
+            self.ref_yaw.on_update(self._ref_cb("yaw", math.pi / 180.0))
+            gui.add_button("Stop", color="red").on_click(
+                lambda e: e.client and sub(ss.Stop(e.client_id)))
+            self.hold = gui.add_button("Hold to drive", color="green",
+                                       hint="deadman: references apply only while held")
+            self.hold.on_hold(lambda e: e.client and sub(ss.Hold(e.client_id)),
+                              callback_hz=DEADMAN_HOLD_HZ)
+            self.deadman_box = gui.add_checkbox("Require deadman", self.session.deadman_required,
+                                                disabled=self.hardware)
+            self.deadman_box.on_update(lambda e: e.client and sub(ss.RequireDeadman(
+                e.client_id, bool(e.target.value))))
+            gui.add_button("Release control").on_click(
+                lambda e: e.client and sub(ss.ReleaseDriver(e.client_id)))
+            gui.add_button("Thesis step x").on_click(
+                lambda e: e.client and sub(ss.ThesisStep(e.client_id, "x")))
+            gui.add_button("Thesis step y").on_click(
+                lambda e: e.client and sub(ss.ThesisStep(e.client_id, "y")))
+            self.read = {name: gui.add_number(name, 0.0, disabled=True, step=0.001)
+                         for name in ("x velocity [m/s]", "y velocity [m/s]", "yaw [deg]",
+                                      "pitch [deg]", "roll [deg]")}
+            self.teleop_info = gui.add_markdown("")
+        for key, axis, delta in HOTKEYS:
+            cmd = gui.add_command(f"{axis} reference {'+' if delta > 0 else '-'}", hotkey=key,
+                                  description=f"nudge the {axis} reference")
+            cmd.on_trigger(self._nudge_cb(axis, delta))
+        gui.add_command("stop", hotkey="space", description="all velocity references to zero") \
+            .on_trigger(lambda e: e.client and sub(ss.Stop(e.client_id)))
+        with gui.add_folder("Disturbances", expand_by_default=False):
+            gui.add_button("Push pitch").on_click(
+                lambda e: e.client and sub(ss.PushMast(e.client_id, "pitch")))
+            gui.add_button("Push roll").on_click(
+                lambda e: e.client and sub(ss.PushMast(e.client_id, "roll")))
+            self.ovality = gui.add_checkbox("Wheel ovality", False, disabled=self.hardware)
+            self.ovality.on_update(lambda e: e.client and sub(ss.SetOvality(
+                e.client_id, bool(e.target.value))))
+            self.noise = gui.add_checkbox("Sensor noise", self.session.noise_on,
+                                          disabled=self.hardware)
+            self.noise.on_update(lambda e: e.client and sub(ss.SetNoise(
+                e.client_id, bool(e.target.value))))
+        with gui.add_folder("Plots"):
+            self._make_plots(gui)
+        with gui.add_folder("Step test"):
+            self.metrics_md = gui.add_markdown("Press **Thesis step x** or **Thesis step y**.")
+
+    def _make_plots(self, gui) -> None:
+        from viser import uplot
+        empty = np.zeros(1)
+
+        def series(label, color, dash=None):
+            s = {"label": label, "stroke": color, "width": 1.5}
+            if dash:
+                s["dash"] = dash
+            return uplot.Series(**s)
+
+        t = uplot.Series(label="t [s]")
+        self.plot_angles = gui.add_uplot(
+            (empty, empty, empty), (t, series("pitch [deg]", "#d62728"),
+                                    series("roll [deg]", "#1f77b4")),
+            title="pitch and roll [deg]", aspect=2.0)
+        self.plot_vel = gui.add_uplot(
+            (empty,) * 5, (t, series("x velocity", "#d62728"), series("x ref", "#ff9896"),
+                           series("y velocity", "#1f77b4"), series("y ref", "#aec7e8")),
+            title="x and y velocity [m/s]", aspect=2.0)
+        self.plot_yaw = gui.add_uplot(
+            (empty,) * 3, (t, series("yaw [deg]", "#2ca02c"), series("yaw ref", "#98df8a")),
+            title="yaw [deg]", aspect=2.0)
+
+    # ---------------------------------------------------------------- callbacks (enqueue only)
+    def _on_pause(self, e) -> None:
+        if e.client is None:
+            return
+        snap = self.session.latest
+        self.session.submit(ss.Pause(e.client_id, not (snap and snap.paused)))
+
+    def _on_follow(self, e) -> None:
+        self.follow = bool(e.target.value)
+
+    def _ref_cb(self, axis: str, scale: float):
+        def cb(e):
+            if e.client is not None:
+                self.session.submit(ss.SetReference(e.client_id, axis,
+                                                    float(e.target.value) * scale))
+        return cb
+
+    def _nudge_cb(self, axis: str, delta: float):
+        def cb(e):
+            if e.client is not None:
+                self.session.submit(ss.NudgeReference(e.client_id, axis, delta))
+        return cb
+
+    def _weight_cb(self, key: str, i: int, slider: LogSlider):
+        def cb(e):
+            if e.client is None:
+                return
+            with self._lock:
+                self.weights[key][i] = slider.value
+                data = {k: list(v) for k, v in self.weights.items()}
+            self.session.request_design("lqg", data)
+        return cb
+
+    def _gain_cb(self, loop: str, k: str, slider: LogSlider):
+        def cb(e):
+            if e.client is None:
+                return
+            with self._lock:
+                self.gains[loop][k] = slider.value
+                data = {n: dict(g) for n, g in self.gains.items()}
+            self.session.request_design("pid", data)
+        return cb
+
+    def _reset_weights(self, e) -> None:
+        if e.client is None:
+            return
+        thesis = {k: list(map(float, v)) for k, v in preset_data("lqg").items()
+                  if k in WEIGHT_KEYS}
+        with self._lock:
+            self.weights = thesis
+            for (key, i), sl in self.weight_sliders.items():
+                sl.set(thesis[key][i])
+        self.session.request_design("lqg", {k: list(v) for k, v in thesis.items()})
+
+    def _reset_gains(self, e) -> None:
+        if e.client is None:
+            return
+        thesis = {n: {k: float(v) for k, v in g.items()} for n, g in preset_data("pid").items()
+                  if n in LOOPS}
+        with self._lock:
+            self.gains = thesis
+            for (loop, k), sl in self.gain_sliders.items():
+                sl.set(thesis[loop][k])
+        self.session.request_design("pid", {n: dict(g) for n, g in thesis.items()})
+
+    def _on_connect(self, client) -> None:
+        self.session.clients = len(self.server.get_clients())
+        client.gui.add_markdown(f"You are **client {client.client_id}**.")
+
+    def _on_disconnect(self, client) -> None:
+        self.session.clients = len(self.server.get_clients())
+        self.session.submit(ss.ClientGone(client.client_id))
+
+    def _sink(self, snap: Snapshot) -> None:
+        """Loop thread: keep a decimated history for the plots (cheap)."""
+        if snap.t - self._last_plot_t < 1.0 / PLOT_HZ - 1e-9 and snap.t >= self._last_plot_t:
+            return
+        self._last_plot_t = snap.t
+        y = snap.main.y
+        with self._lock:
+            if snap.resets != self._seen_resets:
+                self._plot_buf.clear()
+            self._plot_buf.append((snap.t, y[Yo.THETA], y[Yo.PHI], y[Yo.XDOT], y[Yo.YDOT],
+                                   y[Yo.PSI], snap.refs[Yo.XDOT], snap.refs[Yo.YDOT],
+                                   snap.refs[Yo.PSI]))
+
+    # ---------------------------------------------------------------- render loop
+    def start(self) -> None:
+        self._running.set()
+        self._thread = threading.Thread(target=self._render_loop, name="rada-render",
+                                        daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._running.clear()
+        if self._thread is not None:
+            self._thread.join(timeout=3.0)
+            self._thread = None
+
+    def _render_loop(self) -> None:
+        period = 1.0 / RENDER_HZ
+        next_gui = 0.0
+        last_k = None
+        next_t = time.perf_counter()
+        while self._running.is_set():
+            snap = self.session.latest
+            if snap is not None and (snap.k, snap.resets) != last_k:
+                last_k = (snap.k, snap.resets)
+                try:
+                    self.draw(snap)
+                except Exception as e:  # a disappearing client must not stop the drawing
+                    self.status.content = f"render error: {e}"
+            now = time.perf_counter()
+            if snap is not None and now >= next_gui:
+                next_gui = now + 1.0 / GUI_HZ
+                try:
+                    self.update_gui(snap)
+                except Exception as e:
+                    self.status.content = f"gui error: {e}"
+            next_t += period
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                next_t = time.perf_counter()
+
+    def draw(self, snap: Snapshot) -> None:
+        """The 3D scene from one snapshot."""
+        if snap.resets != self._seen_resets:
+            self.robot.clear_trail()
+        with self.server.atomic():
+            if snap.mode == "sim":
+                self.robot.update(snap.main.state, snap.refs, snap.t)
+            else:
+                self.robot.update_measured(snap.main.y, snap.main.positions, snap.main.motors,
+                                           snap.refs, snap.t)
+                if self.ghost is not None and snap.shadow is not None:
+                    self.ghost.update(snap.shadow.state, snap.refs, snap.t)
+        self.frames += 1
+
+    def update_gui(self, snap: Snapshot) -> None:
+        """Readouts, status, plots and the values the session changed (10 Hz)."""
+        y = snap.main.y
+        h = snap.health
+        read = self.read
+        read["x velocity [m/s]"].value = round(float(y[Yo.XDOT]), 3)
+        read["y velocity [m/s]"].value = round(float(y[Yo.YDOT]), 3)
+        read["yaw [deg]"].value = round(math.degrees(y[Yo.PSI]), 2)
+        read["pitch [deg]"].value = round(math.degrees(y[Yo.THETA]), 3)
+        read["roll [deg]"].value = round(math.degrees(y[Yo.PHI]), 3)
+        driver = "nobody" if snap.driver is None else f"client {snap.driver}"
+        link = ""
+        if snap.mode == "hardware":
+            link = (f" · link {h.packet_rate:.0f} pkt/s, loss {100 * h.packet_loss:.1f} %, "
+                    f"latency {h.latency_ms:.1f} ms{' · **STALE**' if h.stale else ''}")
+        self.status.content = (
+            f"t = {snap.t:.2f} s · RTF {h.rtf:.2f} · missed {h.missed} · clients {h.clients} · "
+            f"design {snap.design_time_ms:.1f} ms · {'paused' if snap.paused else 'running'}"
+            f"{link}{' · ' + h.recorder if h.recorder else ''}\n\n{snap.message}")
+        want = "Resume" if snap.paused else "Pause"
+        if self.pause.label != want:
+            self.pause.label = want
+        info = snap.design_info or {}
+        errs = snap.design_errors or {}
+        self.ctrl_info.content = (f"running **{snap.controller}**, largest |z| = "
+                                  f"{snap.max_pole:.5f}")
+        self.lqg_info.content = _design_text("lqg", info, errs)
+        self.pid_info.content = _design_text("pid", info, errs)
+        with self._lock:
+            lqg_values, pid_values = _values_text(self.weights), _gains_text(self.gains)
+        lqg_values += "\n\n" + self.lqg_info.content
+        pid_values += "\n\n" + self.pid_info.content
+        if self.lqg_values.content != lqg_values:
+            self.lqg_values.content = lqg_values
+        if self.pid_values.content != pid_values:
+            self.pid_values.content = pid_values
+        self.teleop_info.content = (f"driver: {driver}"
+                                    + (" · deadman required" if snap.deadman_required else ""))
+        if snap.targets is not None:
+            t = np.asarray(snap.targets)
+            if self._seen_targets is None or not np.array_equal(t, self._seen_targets):
+                self._seen_targets = t.copy()
+                self._sync(self.ref_x, float(t[0]))
+                self._sync(self.ref_y, float(t[1]))
+                self._sync(self.ref_yaw, math.degrees(float(t[2])))
+        if snap.metrics is not None:
+            self.metrics_md.content = metrics_table(snap.metrics_axis, snap.controller,
+                                                    snap.metrics)
+        self._seen_resets = snap.resets
+        self._update_plots()
+        if self.follow:
+            for client in list(self.server.get_clients().values()):
+                follow_camera(client, np.asarray(snap.main.positions))
+
+    @staticmethod
+    def _sync(handle, value: float) -> None:
+        value = round(value, 6)  # 0.1 + 0.05 shows as 0.15, not 0.15000000000000002
+        if abs(handle.value - value) > 1e-9:
+            handle.value = value
+
+    def _update_plots(self) -> None:
+        with self._lock:
+            rows = np.array(self._plot_buf) if self._plot_buf else None
+        if rows is None or rows.shape[0] < 2:
+            return
+        t = rows[:, 0]
+        deg = 180.0 / math.pi
+        self.plot_angles.data = (t, rows[:, 1] * deg, rows[:, 2] * deg)
+        self.plot_vel.data = (t, rows[:, 3], rows[:, 6], rows[:, 4], rows[:, 7])
+        self.plot_yaw.data = (t, rows[:, 5] * deg, rows[:, 8] * deg)
+
+
+def _design_text(name: str, info: dict, errs: dict) -> str:
+    i = info.get(name) or {}
+    text = ""
+    if i.get("max_pole") is not None:
+        text = (f"closed loop: largest |z| = **{i['max_pole']:.5f}** · designed in "
+                f"{i['design_ms']:.1f} ms")
+    if name in errs:
+        text += f"\n\n**refused** (running controller kept): {errs[name]}"
+    return text
+
+
+def _num(v: float) -> str:
+    return "0" if v == 0 else f"{v:.4g}"
+
+
+def _values_text(weights: dict) -> str:
+    """The diagonals in force (the sliders show log10 of each weight)."""
+    return "  \n".join(f"{k} = diag({', '.join(_num(v) for v in weights[k])})"
+                       for k in WEIGHT_KEYS)
+
+
+def _gains_text(gains: dict) -> str:
+    return "  \n".join(f"{n}: " + ", ".join(f"{k} {_num(gains[n][k])}" for k in GAIN_KEYS)
+                       for n in LOOPS)
+
+
+def metrics_table(axis: str | None, controller: str, m: dict) -> str:
+    units = {"rise_s": "s", "stop_s": "s", "overshoot_mps": "m/s", "peak_accel_deg": "deg",
+             "peak_stop_deg": "deg", "reject_accel_s": "s", "reject_stop_s": "s"}
+    rows = "\n".join(f"| {k} | {'never' if m[k] is None else f'{m[k]:.3f}'} | {units[k]} |"
+                     for k in METRIC_KEYS)
+    return (f"Step test on **{axis}** with **{controller}**\n\n| metric | value | unit |\n"
+            f"|---|---|---|\n{rows}")

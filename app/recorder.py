@@ -1,0 +1,1029 @@
+"""Rerun recording of a session: simulator, robot and references in one ``.rrd`` file.
+
+One :class:`Recorder` per session writes one explicit ``rr.RecordingStream`` (never the global
+one) to a file. Samples are buffered and written with ``send_columns`` about every 0.25 s of data,
+not one ``rr.log`` per signal per tick.
+
+Entity paths
+------------
+One name scheme for every signal, with the names of :mod:`rada_model.names`:
+
+==============================  =====================================================  ========
+path                            what                                                   unit
+==============================  =====================================================  ========
+``/<src>/phi`` ... ``ydot``     measured outputs y (``OUTPUT_NAMES``), eq. 6.10        rad, m/s
+``/<src>/x``, ``/<src>/y``      measured positions                                     m
+``/<src>/u_phi`` ... ``u_y``    commands U (``INPUT_NAMES``), eq. 6.2                  PWM
+``/<src>/motors/u1`` ... uw4    motor commands after mixing (``MOTOR_NAMES``)          PWM
+``/<src>/V_quad``, ``V_bat``    battery voltages (when the sample has them)            V
+``/<src>/state/<name>``         full simulator state (``STATE_NAMES``), simulations    SI
+``/ref/phi_ref`` ... ydot_ref   references in force (``REF_NAMES``)                    rad, m/s
+``/<src>/robot``                cart position (``Transform3D`` translation, per tick)
+``/<src>/robot/cart``           cart yaw (``Transform3D`` quaternion) + static geometry
+``/<src>/robot/mast``           mast attitude (``Transform3D`` quaternion) + geometry
+``/params``                     parameter table (static markdown ``TextDocument``)
+``/metrics/<name>``             step-test metrics (static markdown ``TextDocument``)
+``/events``                     controller changes and session messages (``TextLog``)
+==============================  =====================================================  ========
+
+``<src>`` is ``sim`` for the simulator (in hardware mode: the shadow simulation) and ``real``
+for the robot. The data are **SI** (radians, m/s, m, V; commands in the robot's PWM units, see
+``docs/conventions.md``); each series' display name carries its unit, e.g. ``theta [rad] (sim)``.
+Degrees never enter the recording.
+
+Timelines: ``sim_time`` (a duration in seconds, the session clock ``Snapshot.t``) on every row;
+in hardware mode the ``/real/...`` rows additionally carry ``robot_time`` (``Snapshot.robot_time``,
+the robot's own clock) when the robot reports it.
+
+3D scene: the model's earth frame is z-down; the scene is drawn z-up with the mapping
+``(x, y, z) -> (x, -y, -z)`` (a rotation of pi about x; rotations ``F R F`` with
+``F = diag(1, -1, -1)``) and ``ViewCoordinates.RIGHT_HAND_Z_UP`` on ``/``, as
+``docs/conventions.md`` prescribes. Quaternions come from ``rada_model.kinematics``
+(``quat_wxyz_from_matrix`` then ``wxyz_to_xyzw``: Rerun is xyzw). The simulator is posed from its
+true state, the robot from its measured y and positions.
+
+Disk full and write errors
+--------------------------
+Rerun 0.41 writes the file from a background thread. Measured on this machine (tmpfs of 256 kB
+and ``RLIMIT_FSIZE``): when a write fails the thread logs ``Failed to write log stream ...: No
+space left on device`` on stderr and dies; ``rec.log``/``send_columns`` keep returning normally;
+``rec.flush(timeout_sec=0)`` reports nothing; a blocking ``rec.flush(timeout_sec=T)`` raises
+``RuntimeError("File-writer thread shut down prematurely")`` or, racily, ``"Flush timed out"``;
+and in the second case ``rec.disconnect()`` and the interpreter's exit hook can then block forever.
+The truncated file has no footer, so ``rerun rrd verify`` rejects it. So the recorder:
+
+1. checks the free space (``shutil.disk_usage``) before every batch and stops cleanly below a
+   margin (``min_free_mb``, default 50 MB): the stream is flushed and closed normally, the file
+   keeps its footer and verifies. This is the path a slowly filling disk takes.
+2. as a backstop for a sudden failure, does a *blocking* ``rec.flush(timeout_sec=flush_timeout)``
+   after every batch (about 0.5 ms for a 0.25 s batch) and records the file size each time it
+   succeeds (a message boundary). If the flush raises, the recorder marks itself failed,
+   disconnects in a daemon thread with a bounded wait (if that thread stays blocked, Rerun's
+   at-exit hook is swapped for a bounded one so the process can still exit), and truncates the
+   file to the last confirmed size: everything confirmed stays readable and
+   ``rerun rrd verify --check-footers false`` passes (``rerun rrd optimize`` adds a footer later).
+
+Nothing raises into the caller after :func:`open_recorder` returned: a failure sets
+:attr:`Recorder.failed`, :attr:`Recorder.status` (``"recording stopped: disk full (...)"``) and
+logs one warning; later calls are no-ops.
+
+Signals
+-------
+:func:`install_signal_flush` makes SIGTERM and SIGINT (Ctrl-C) flush and close the file before the
+process exits, so an interrupted session leaves a file for which ``rerun rrd verify FILE`` exits 0
+(``.venv/bin/rerun``); ``tests/test_recorder.py`` checks it with a real SIGTERM.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.blueprint as rrb
+
+from app.snapshot import Sample, Snapshot
+from rada_model.kinematics import quat_wxyz_from_matrix, rot_ep, rot_er, wxyz_to_xyzw
+from rada_model.names import (
+    ACT_NAMES,
+    INPUT_NAMES,
+    MOTOR_NAMES,
+    N_STATE,
+    OUTPUT_NAMES,
+    REF_NAMES,
+    STATE_NAMES,
+    S,
+    Yo,
+)
+from rada_model.parameters import Params
+
+log = logging.getLogger(__name__)
+
+MODES = ("sim", "scenario", "hardware")
+SOURCES = ("sim", "real")
+APP_ID = "rada_console"
+SIM_TIME = "sim_time"
+ROBOT_TIME = "robot_time"
+
+FLUSH_PERIOD_S = 0.25
+MAX_BUFFER_ROWS = 1000
+MIN_FREE_MB = 50.0
+FLUSH_TIMEOUT_S = 2.0
+DISCONNECT_TIMEOUT_S = 5.0
+
+OUTPUT_UNITS = ("rad", "rad", "rad", "m/s", "m/s")
+POSITION_NAMES = ("x", "y")
+BATTERY_NAMES = ACT_NAMES[8:10]  # ("V_quad", "V_bat")
+CMD_UNIT = "PWM"
+
+
+def _state_unit(s: S) -> str:
+    if s in (S.X, S.Y):
+        return "m"
+    if s in (S.XDOT, S.YDOT):
+        return "m/s"
+    if s in (S.PHIDOT, S.THETADOT, S.PSIDOT, S.OMEGA1, S.OMEGA2, S.OMEGA3, S.OMEGA4):
+        return "rad/s"
+    return "rad"
+
+
+STATE_UNITS = tuple(_state_unit(s) for s in S)
+
+# Sample groups: (group, entity sub-paths, units). The one table of what a source logs.
+GROUPS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
+    ("y", OUTPUT_NAMES, OUTPUT_UNITS),
+    ("positions", POSITION_NAMES, ("m", "m")),
+    ("U", INPUT_NAMES, (CMD_UNIT,) * len(INPUT_NAMES)),
+    ("motors", tuple("motors/" + n for n in MOTOR_NAMES), (CMD_UNIT,) * len(MOTOR_NAMES)),
+    ("batteries", BATTERY_NAMES, ("V", "V")),
+    ("state", tuple("state/" + n for n in STATE_NAMES), STATE_UNITS),
+)
+GROUP_SIZES = {"y": len(OUTPUT_NAMES), "positions": 2, "U": len(INPUT_NAMES),
+               "motors": len(MOTOR_NAMES), "batteries": 2, "state": N_STATE}
+
+COLORS = {"sim": (31, 119, 180), "real": (255, 127, 14), "ref": (110, 110, 110)}
+_F = np.diag([1.0, -1.0, -1.0])  # model (z down) -> drawing (z up): a rotation of pi about x
+
+
+# ---------------------------------------------------------------------------- paths, blueprint
+def entity(source: str, name: str) -> str:
+    """The entity path of signal ``name`` of ``source`` ('sim', 'real' or 'ref')."""
+    return f"/{source}/{name}"
+
+
+def _sources_of(mode: str) -> tuple[str, ...]:
+    return ("real", "sim") if mode == "hardware" else ("sim",)
+
+
+def blueprint(mode: str) -> rrb.Blueprint:
+    """The default layout for a recording of ``mode`` ('sim', 'scenario' or 'hardware').
+
+    Per axis pair, real against simulation against reference side by side: (x velocity, pitch),
+    (y velocity, roll), (yaw, commands U); on the right the 3D scene and tabs with the motor
+    commands, batteries, parameters and metrics.
+
+    Parameters
+    ----------
+    mode : str
+        'sim', 'scenario' or 'hardware' (only hardware recordings have ``/real``).
+
+    Returns
+    -------
+    rerun.blueprint.Blueprint
+    """
+    if mode not in MODES:
+        raise ValueError(f"unknown recorder mode {mode!r}; choose one of {', '.join(MODES)}")
+    srcs = _sources_of(mode)
+
+    def series(name: str, label: str) -> rrb.TimeSeriesView:
+        col = OUTPUT_NAMES.index(name)
+        contents = [entity(s, name) for s in srcs] + [entity("ref", REF_NAMES[col])]
+        return rrb.TimeSeriesView(name=f"{label} [{OUTPUT_UNITS[col]}]", origin="/",
+                                  contents=contents)
+
+    x_pair = rrb.Horizontal(series("xdot", "x velocity"), series("theta", "pitch theta"))
+    y_pair = rrb.Horizontal(series("ydot", "y velocity"), series("phi", "roll phi"))
+    commands = rrb.TimeSeriesView(name=f"commands U [{CMD_UNIT}]", origin="/",
+                                  contents=[entity(s, n) for s in srcs for n in INPUT_NAMES])
+    yaw_pair = rrb.Horizontal(series("psi", "yaw psi"), commands)
+    scene = rrb.Spatial3DView(name="robots", origin="/",
+                              contents=[entity(s, "robot/**") for s in srcs],
+                              line_grid=rrb.LineGrid3D(visible=True, spacing=0.5))
+    motors = rrb.TimeSeriesView(name=f"motors [{CMD_UNIT}]", origin="/",
+                                contents=[entity(s, "motors/**") for s in srcs])
+    batteries = rrb.TimeSeriesView(name="batteries [V]", origin="/",
+                                   contents=[entity(s, n) for s in srcs for n in BATTERY_NAMES])
+    tabs = rrb.Tabs(motors, batteries,
+                    rrb.TextDocumentView(name="parameters", origin="/params"),
+                    rrb.TextDocumentView(name="metrics", origin="/metrics"),
+                    rrb.TextLogView(name="events", origin="/events"))
+    root = rrb.Horizontal(rrb.Vertical(x_pair, y_pair, yaw_pair),
+                          rrb.Vertical(scene, tabs, row_shares=[3, 2]),
+                          column_shares=[3, 2])
+    return rrb.Blueprint(root, rrb.TimePanel(timeline=SIM_TIME), collapse_panels=False)
+
+
+# ---------------------------------------------------------------------------- poses
+def _draw_rot(R: np.ndarray) -> np.ndarray:
+    return _F @ R @ _F
+
+
+def _quat_xyzw(R: np.ndarray) -> np.ndarray:
+    return wxyz_to_xyzw(quat_wxyz_from_matrix(R))
+
+
+def poses(angles: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Drawing-frame (z-up) poses of the cart and mast for rows of (phi, theta, psi) and (x, y).
+
+    Parameters
+    ----------
+    angles : (n, 3) array
+        Roll, pitch, yaw [rad] per row.
+    xy : (n, 2) array
+        Earth-frame cart position [m] per row.
+
+    Returns
+    -------
+    translation : (n, 3) array
+        Cart position in the drawing frame ``(x, -y, 0)``.
+    cart_q, mast_q : (n, 4) arrays
+        xyzw quaternions of the cart (yaw) and of the mast (``L_EP``), in the drawing frame.
+    """
+    n = angles.shape[0]
+    translation = np.column_stack([xy[:, 0], -xy[:, 1], np.zeros(n)])
+    cart_q = np.empty((n, 4))
+    mast_q = np.empty((n, 4))
+    for i, (phi, theta, psi) in enumerate(angles):
+        cart_q[i] = _quat_xyzw(_draw_rot(rot_er(psi)))
+        mast_q[i] = _quat_xyzw(_draw_rot(rot_ep(phi, theta, psi)))
+    return translation, cart_q, mast_q
+
+
+def _params_markdown(params: Params) -> str:
+    lines = [f"# RADA parameters: set `{params.name}` (rod inertia: {params.rod_inertia})", "",
+             "| name | value | unit | source |", "|---|---:|---|---|"]
+    for name, value, unit, source in params.table():
+        val = f"{value:.6g}" if isinstance(value, float) else str(value)
+        lines.append(f"| {name} | {val} | {unit} | {source} |")
+    return "\n".join(lines)
+
+
+def _metrics_markdown(name: str, metrics: dict) -> str:
+    lines = [f"# {name}", "", "| metric | value |", "|---|---:|"]
+    for key, value in metrics.items():
+        if isinstance(value, float):
+            val = f"{value:.6g}"
+        elif isinstance(value, (list, tuple, np.ndarray)):
+            val = ", ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in value)
+        else:
+            val = str(value)
+        lines.append(f"| {key} | {val} |")
+    return "\n".join(lines)
+
+
+def _as_row(a: Any, n: int, what: str) -> np.ndarray:
+    arr = np.asarray(a, dtype=float)
+    if arr.flags.writeable:  # not a published (frozen) snapshot array: the caller may reuse it
+        arr = arr.copy()
+    if arr.shape != (n,):
+        raise ValueError(f"{what} must have shape ({n},), got {arr.shape}")
+    return arr
+
+
+# ---------------------------------------------------------------------------- recorder
+_SCALARS = rr.Scalars.descriptor_scalars()
+
+
+class _ArrowBatch:
+    """A ready arrow array as a ``rerun.ComponentBatchLike``."""
+
+    __slots__ = ("array",)
+
+    def __init__(self, array: pa.Array) -> None:
+        self.array = array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+class Recorder:
+    """Writes one session into one ``.rrd`` file. Create with :func:`open_recorder`.
+
+    Thread-safe: every public method takes one lock, so the session loop may log from its thread
+    while a signal handler in the main thread closes the file.
+
+    Attributes
+    ----------
+    path : str
+        The file being written.
+    mode : str
+        'sim', 'scenario' or 'hardware'.
+    rows_logged : dict[str, int]
+        Rows handed to Rerun per source ('sim', 'real', 'ref'): one row is one tick of a source.
+    rows_dropped : int
+        Ticks discarded because the recorder had failed or closed (including those still
+        buffered when it failed).
+    rows_skipped : int
+        Rows not logged because their ``sim_time`` repeated the source's previous row (a paused
+        session republishing the same instant).
+    failed : bool
+        True once the recording stopped on a write problem (see :attr:`status`).
+    message : str
+        Why it stopped (empty while healthy).
+    """
+
+    def __init__(self, rec: rr.RecordingStream, path: str, mode: str, params: Params, *,
+                 flush_period: float = FLUSH_PERIOD_S, min_free_mb: float = MIN_FREE_MB,
+                 flush_timeout: float = FLUSH_TIMEOUT_S) -> None:
+        """Use :func:`open_recorder`, which checks the path and starts the file sink."""
+        self._rec = rec
+        self.path = path
+        self.mode = mode
+        self.params = params
+        self.flush_period = float(flush_period)
+        self.min_free_bytes = int(min_free_mb * 1e6)
+        self.flush_timeout = float(flush_timeout)
+        self.rows_logged: dict[str, int] = {"sim": 0, "real": 0, "ref": 0}
+        self.rows_dropped = 0
+        self.rows_skipped = 0
+        self.failed = False
+        self.message = ""
+        self.closed = False
+        self._lock = threading.Lock()
+        self._owner: int | None = None
+        self._deferred_signal: tuple[int, Any] | None = None
+        self._on_deferred_signal: Callable[[int, Any], None] | None = None
+        self._buf: dict[str, list[tuple]] = {"sim": [], "real": [], "ref": []}
+        self._t0: float | None = None
+        self._last_t: dict[str, float] = {}
+        self._good_size = 0
+        self._controller = ""
+        self._last_message = ""
+
+    # ------------------------------------------------------------------ context / locking
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        with self._lock:
+            self._owner = threading.get_ident()
+            try:
+                yield
+            finally:
+                self._owner = None
+        pending, self._deferred_signal = self._deferred_signal, None
+        if pending is not None and self._on_deferred_signal is not None:
+            self._on_deferred_signal(*pending)
+
+    # ------------------------------------------------------------------ status
+    @property
+    def size_bytes(self) -> int:
+        """Current size of the file [bytes] (0 if it cannot be read)."""
+        try:
+            return os.path.getsize(self.path)
+        except OSError:
+            return 0
+
+    @property
+    def status(self) -> str:
+        """One line for the health bar, e.g. ``recording: 12.3 MB``."""
+        size = f"{self.size_bytes / 1e6:.1f} MB"
+        if self.failed:
+            return f"recording stopped: {self.message} ({size} kept)"
+        if self.closed:
+            return f"recording closed: {size}"
+        return f"recording: {size}"
+
+    # ------------------------------------------------------------------ logging API
+    def log_snapshot(self, snapshot: Snapshot) -> None:
+        """Log one published snapshot.
+
+        Mode 'sim'/'scenario': ``snapshot.main`` is the simulator (``/sim``). Mode 'hardware':
+        ``snapshot.main`` is the robot (``/real``, with ``robot_time`` when set) and
+        ``snapshot.shadow`` the shadow simulation (``/sim``). ``snapshot.refs`` goes to ``/ref``.
+        All rows are indexed by ``sim_time = snapshot.t``.
+
+        Parameters
+        ----------
+        snapshot : Snapshot
+        """
+        with self._locked():
+            if not self._accepting():
+                return
+            t = float(snapshot.t)
+            if self.mode == "hardware":
+                self._append("real", t, snapshot.main, snapshot.robot_time)
+                if snapshot.shadow is not None:
+                    self._append("sim", t, snapshot.shadow, None)
+            else:
+                self._append("sim", t, snapshot.main, None)
+            self._append_refs(t, snapshot.refs)
+            self._events(t, snapshot.controller, snapshot.message)
+            self._maybe_flush(t)
+
+    def log_sample(self, source: str, sample: Sample, t: float, refs: Any = None,
+                   robot_time: float | None = None) -> None:
+        """Log one sample of ``source`` at ``sim_time = t``.
+
+        Parameters
+        ----------
+        source : {'sim', 'real'}
+        sample : Sample
+        t : float
+            Session time [s].
+        refs : array of 5, optional
+            References in force, logged to ``/ref``.
+        robot_time : float, optional
+            The robot's clock [s] (only for 'real').
+        """
+        if source not in SOURCES:
+            raise ValueError(f"unknown source {source!r}; choose 'sim' or 'real'")
+        with self._locked():
+            if not self._accepting():
+                return
+            t = float(t)
+            self._append(source, t, sample, robot_time if source == "real" else None)
+            if refs is not None:
+                self._append_refs(t, refs)
+            self._maybe_flush(t)
+
+    def scenario_hook(self) -> Callable[..., None]:
+        """A callback for ``controllers.steptest.run_step_test(on_step=...)``.
+
+        Returns
+        -------
+        callable
+            ``on_step(t, y, positions, U, motors, state, refs)``, logging to ``/sim`` and
+            ``/ref`` at ``sim_time = t``.
+        """
+        def on_step(t, y, positions, U, motors, state, refs) -> None:
+            with self._locked():
+                if not self._accepting():
+                    return
+                t = float(t)
+                self._append_arrays("sim", t, None, y, positions, U, motors, state, None)
+                self._append_refs(t, refs)
+                self._maybe_flush(t)
+        return on_step
+
+    def log_metrics(self, name: str, metrics: dict) -> None:
+        """Log a step test's metrics as a small markdown table at ``/metrics/<name>`` (static).
+
+        Parameters
+        ----------
+        name : str
+            E.g. ``"lqg x"``; slashes and spaces become ``_`` in the entity path.
+        metrics : dict
+            Metric name -> value.
+        """
+        with self._locked():
+            if not self._accepting():
+                return
+            safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in name) or "metrics"
+            self._guard(lambda: self._rec.log(
+                f"/metrics/{safe}",
+                rr.TextDocument(_metrics_markdown(name, metrics), media_type=rr.MediaType.MARKDOWN),
+                static=True))
+
+    def flush(self) -> None:
+        """Write the buffered rows now and wait until Rerun has written them to the file."""
+        with self._locked():
+            if self._accepting():
+                self._flush_buffers()
+
+    def close(self) -> None:
+        """Flush buffered rows, finish the file (footer) and detach. Idempotent, never raises."""
+        with self._locked():
+            self._close()
+
+    # ------------------------------------------------------------------ internals
+    def _accepting(self) -> bool:
+        if self.failed or self.closed:
+            self.rows_dropped += 1
+            return False
+        return True
+
+    def _append(self, source: str, t: float, sample: Sample, robot_time: float | None) -> None:
+        self._append_arrays(source, t, robot_time, sample.y, sample.positions, sample.U,
+                            sample.motors, sample.state, sample.batteries)
+
+    def _append_arrays(self, source, t, robot_time, y, positions, U, motors, state,
+                       batteries) -> None:
+        if self._last_t.get(source) == t:
+            self.rows_skipped += 1
+            return
+        row = (t, None if robot_time is None else float(robot_time),
+               _as_row(y, GROUP_SIZES["y"], "y"),
+               _as_row(positions, 2, "positions"),
+               _as_row(U, GROUP_SIZES["U"], "U"),
+               _as_row(motors, GROUP_SIZES["motors"], "motors"),
+               None if batteries is None else _as_row(batteries, 2, "batteries"),
+               None if state is None else _as_row(state, N_STATE, "state"))
+        self._buf[source].append(row)  # one append: a signal handler never sees half a row
+        self._last_t[source] = t
+
+    def _append_refs(self, t: float, refs: Any) -> None:
+        if self._last_t.get("ref") == t:
+            return
+        self._buf["ref"].append((t, _as_row(refs, len(REF_NAMES), "refs")))
+        self._last_t["ref"] = t
+
+    def _events(self, t: float, controller: str, message: str) -> None:
+        lines = []
+        if controller and controller != self._controller:
+            lines.append(f"controller: {controller}")
+            self._controller = controller
+        if message and message != self._last_message:
+            lines.append(message)
+        self._last_message = message
+        if lines:
+            def emit():
+                self._rec.set_time(SIM_TIME, duration=t)
+                for line in lines:
+                    self._rec.log("/events", rr.TextLog(line))
+            self._guard(emit)
+
+    def _maybe_flush(self, t: float) -> None:
+        if self._t0 is None:
+            self._t0 = t
+        n = max(len(b) for b in self._buf.values())
+        if t - self._t0 >= self.flush_period - 1e-9 or t < self._t0 or n >= MAX_BUFFER_ROWS:
+            self._flush_buffers()
+
+    def _guard(self, fn: Callable[[], None]) -> None:
+        """Run a write; any exception marks the recorder failed instead of reaching the caller."""
+        try:
+            fn()
+        except Exception as exc:  # noqa: BLE001 - a recorder must not take the session down
+            self._fail(f"write error: {exc}", hard=True)
+
+    def _free_bytes(self) -> int:
+        return shutil.disk_usage(os.path.dirname(os.path.abspath(self.path))).free
+
+    def _flush_buffers(self) -> None:
+        self._t0 = None
+        try:
+            free = self._free_bytes()
+        except OSError as exc:
+            self._fail(f"cannot check free space: {exc}", hard=False)
+            return
+        if free < self.min_free_bytes:
+            self._fail(f"disk full ({free / 1e6:.0f} MB free, margin "
+                       f"{self.min_free_bytes / 1e6:.0f} MB)", hard=False)
+            return
+        bufs = {k: v for k, v in self._buf.items() if v}
+        self._buf = {"sim": [], "real": [], "ref": []}
+        try:
+            for source, rows in bufs.items():
+                if source == "ref":
+                    self._send_refs(rows)
+                else:
+                    self._send_source(source, rows)
+            self._rec.flush(timeout_sec=self.flush_timeout)
+        except Exception as exc:  # noqa: BLE001 - see the module docstring
+            self.rows_dropped += sum(len(r) for r in bufs.values())
+            self._fail(f"write error: {exc}", hard=True)
+            return
+        for source, rows in bufs.items():
+            self.rows_logged[source] += len(rows)
+        self._good_size = self.size_bytes
+
+    def _send_scalars(self, path: str, indexes: list, values: np.ndarray) -> None:
+        """``send_columns`` of one scalar per row: the same arrow data ``rr.Scalars.columns``
+        makes (a list<float64> column of unit-length rows), built without its per-call overhead,
+        which dominated the recorder's cost (about 3x)."""
+        column = rr.ComponentColumn(_SCALARS, _ArrowBatch(pa.array(values, type=pa.float64())),
+                                    offsets=np.arange(values.shape[0] + 1, dtype=np.int32))
+        self._rec.send_columns(path, indexes=indexes, columns=[column])
+
+    def _send_refs(self, rows: list[tuple]) -> None:
+        t = np.array([r[0] for r in rows])
+        vals = np.stack([r[1] for r in rows]).T.copy()
+        idx = [rr.TimeColumn(SIM_TIME, duration=t)]
+        for j, name in enumerate(REF_NAMES):
+            self._send_scalars(entity("ref", name), idx, vals[j])
+
+    def _send_source(self, source: str, rows: list[tuple]) -> None:
+        with_rt = [r for r in rows if r[1] is not None]
+        without = [r for r in rows if r[1] is None]
+        for part in (with_rt, without):
+            if part:
+                self._send_part(source, part)
+
+    def _send_part(self, source: str, rows: list[tuple]) -> None:
+        t = np.array([r[0] for r in rows])
+        idx = [rr.TimeColumn(SIM_TIME, duration=t)]
+        if rows[0][1] is not None:
+            idx.append(rr.TimeColumn(ROBOT_TIME, duration=np.array([r[1] for r in rows])))
+        fields = {"y": 2, "positions": 3, "U": 4, "motors": 5, "batteries": 6, "state": 7}
+        stacked: dict[str, np.ndarray] = {}
+        for group, names, _units in GROUPS:
+            k = fields[group]
+            present = [i for i, r in enumerate(rows) if r[k] is not None]
+            if not present:
+                continue
+            vals = np.stack([rows[i][k] for i in present])
+            stacked[group] = vals
+            cols = vals.T.copy()  # contiguous per signal
+            gidx = idx if len(present) == len(rows) else [
+                rr.TimeColumn(SIM_TIME, duration=t[present])] + (
+                [rr.TimeColumn(ROBOT_TIME, duration=np.array([rows[i][1] for i in present]))]
+                if rows[0][1] is not None else [])
+            for j, name in enumerate(names):
+                self._send_scalars(entity(source, name), gidx, cols[j])
+        # 3D pose: a simulation from its true state, the robot from its measurements.
+        if "state" in stacked and len(stacked["state"]) == len(rows):
+            st = stacked["state"]
+            angles, xy = st[:, [S.PHI, S.THETA, S.PSI]], st[:, [S.X, S.Y]]
+        else:
+            angles = stacked["y"][:, [Yo.PHI, Yo.THETA, Yo.PSI]]
+            xy = stacked["positions"]
+        translation, cart_q, mast_q = poses(angles, xy)
+        self._rec.send_columns(entity(source, "robot"), indexes=idx,
+                               columns=rr.Transform3D.columns(translation=translation))
+        self._rec.send_columns(entity(source, "robot/cart"), indexes=idx,
+                               columns=rr.Transform3D.columns(quaternion=cart_q))
+        self._rec.send_columns(entity(source, "robot/mast"), indexes=idx,
+                               columns=rr.Transform3D.columns(quaternion=mast_q))
+
+    def _fail(self, message: str, *, hard: bool) -> None:
+        if self.failed:
+            return
+        self.failed = True
+        self.message = message
+        self.rows_dropped += sum(len(b) for b in self._buf.values())
+        self._buf = {"sim": [], "real": [], "ref": []}
+        log.warning("recorder %s: recording stopped: %s", self.path, message)
+        if hard:
+            self._detach(flush_first=False)
+            # The writer died mid-message: cut the file back to the last confirmed boundary.
+            with contextlib.suppress(OSError):
+                if self.size_bytes > self._good_size:
+                    os.truncate(self.path, self._good_size)
+        else:
+            self._detach(flush_first=True)  # a clean stop: the footer is written
+        self.closed = True
+
+    def _detach(self, *, flush_first: bool) -> None:
+        """Disconnect the file sink without ever blocking the caller for long."""
+        rec = self._rec
+
+        def finish() -> None:
+            with contextlib.suppress(Exception):
+                if flush_first:
+                    rec.flush(timeout_sec=self.flush_timeout)
+                rec.disconnect()
+
+        worker = threading.Thread(target=finish, name="rada-recorder-close", daemon=True)
+        worker.start()
+        worker.join(DISCONNECT_TIMEOUT_S)
+        if worker.is_alive():
+            # Rerun is wedged on a dead writer: its at-exit hook would block the process forever.
+            log.warning("recorder %s: rerun did not close the file in %.0f s", self.path,
+                        DISCONNECT_TIMEOUT_S)
+            rr.unregister_shutdown()
+            atexit.register(_bounded_rerun_shutdown)
+
+    def _close(self) -> None:
+        if self.closed:
+            return
+        if not self.failed:
+            self._flush_buffers()
+        if not self.failed:
+            self._detach(flush_first=True)
+            self._good_size = self.size_bytes
+        self.closed = True
+
+
+def _bounded_rerun_shutdown() -> None:
+    worker = threading.Thread(target=rr.rerun_shutdown, daemon=True)
+    worker.start()
+    worker.join(DISCONNECT_TIMEOUT_S)
+
+
+# ---------------------------------------------------------------------------- opening
+def _static_scene(rec: rr.RecordingStream, source: str, params: Params) -> None:
+    color = COLORS[source]
+    cart_h = 0.02
+    rec.log(entity(source, "robot/cart"),
+            rr.Cylinders3D(lengths=[cart_h], radii=[params.R_r], centers=[[0.0, 0.0, -params.r_w]],
+                           colors=[color], fill_mode="solid"), static=True)
+    # Wheels (conventions.md): robot-frame (0, -R_r), (-R_r, 0), (0, R_r), (R_r, 0), drawn y-flipped.
+    wheel_xy = [(0.0, params.R_r), (-params.R_r, 0.0), (0.0, -params.R_r), (params.R_r, 0.0)]
+    axes = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+    rec.log(entity(source, "robot/cart/wheels"),
+            rr.Cylinders3D(lengths=[0.02] * 4, radii=[params.r_w] * 4,
+                           centers=[[x, y, -params.r_w] for x, y in wheel_xy],
+                           rotation_axis_angles=[rr.RotationAxisAngle(axis=a, degrees=90.0)
+                                                 for a in axes],
+                           colors=[(60, 60, 60)] * 4), static=True)
+    rec.log(entity(source, "robot/mast"),
+            rr.LineStrips3D([[[0.0, 0.0, 0.0], [0.0, 0.0, params.l]]], radii=[params.r_rod],
+                            colors=[color], labels=[source], show_labels=False), static=True)
+    half = 0.12
+    rec.log(entity(source, "robot/mast/quad"),
+            rr.Boxes3D(centers=[[0.0, 0.0, params.l + params.l_quad / 2.0]],
+                       half_sizes=[[half, half, params.l_quad / 2.0]], colors=[color],
+                       fill_mode="solid"), static=True)
+    rec.log(entity(source, "robot/mast/propellers"),
+            rr.Points3D([[half, 0, params.h_top], [0, -half, params.h_top],
+                         [-half, 0, params.h_top], [0, half, params.h_top]],
+                        radii=[0.02], labels=["1", "2", "3", "4"], colors=[color]), static=True)
+
+
+def _static_styling(rec: rr.RecordingStream, mode: str) -> None:
+    for source in _sources_of(mode):
+        for group, names, units in GROUPS:
+            if source == "real" and group == "state":
+                continue
+            for name, unit in zip(names, units):
+                label = name.split("/")[-1]
+                rec.log(entity(source, name),
+                        rr.SeriesLines(names=f"{label} [{unit}] ({source})",
+                                       colors=[COLORS[source]]), static=True)
+    for name, unit in zip(REF_NAMES, OUTPUT_UNITS):
+        rec.log(entity("ref", name), rr.SeriesLines(names=f"{name} [{unit}]",
+                                                    colors=[COLORS["ref"]], widths=[1.0]),
+                static=True)
+
+
+def _check_path(path: str, min_free_mb: float) -> str:
+    if not isinstance(path, (str, os.PathLike)) or not str(path):
+        raise ValueError("recording path must be a non-empty file name")
+    p = os.path.abspath(os.fspath(path))
+    d = os.path.dirname(p)
+    if not os.path.isdir(d):
+        raise ValueError(f"cannot record to {path}: directory {d} does not exist")
+    if os.path.isdir(p):
+        raise ValueError(f"cannot record to {path}: it is a directory")
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot record to {path}: directory {d} is not writable")
+    if os.path.exists(p) and not os.access(p, os.W_OK):
+        raise ValueError(f"cannot record to {path}: the file is not writable")
+    free = shutil.disk_usage(d).free
+    if free < min_free_mb * 1e6:
+        raise ValueError(f"cannot record to {path}: only {free / 1e6:.0f} MB free "
+                         f"(need {min_free_mb:.0f} MB)")
+    return p
+
+
+def open_recorder(path: str, mode: str, params: Params, *, flush_period: float = FLUSH_PERIOD_S,
+                  min_free_mb: float = MIN_FREE_MB, flush_timeout: float = FLUSH_TIMEOUT_S,
+                  recording_name: str | None = None) -> Recorder:
+    """Start recording a session to ``path``.
+
+    Parameters
+    ----------
+    path : str
+        The ``.rrd`` file to write (overwritten). Its directory must exist and be writable.
+    mode : {'sim', 'scenario', 'hardware'}
+        What ``Snapshot.main`` is; hardware recordings have ``/real`` and the shadow ``/sim``.
+    params : Params
+        Logged once as the static parameter table and used for the 3D geometry.
+    flush_period : float
+        Seconds of data buffered before a batch is written.
+    min_free_mb : float
+        Stop recording cleanly when the disk has less than this much free space.
+    flush_timeout : float
+        Bound on the blocking flush after each batch; exceeding it counts as a write failure.
+    recording_name : str, optional
+        Name shown in the viewer's recording list (default: the file name).
+
+    Returns
+    -------
+    Recorder
+
+    Raises
+    ------
+    ValueError
+        Unknown mode, a path whose directory is missing or not writable, too little free space, or
+        a file Rerun cannot create.
+    """
+    if mode not in MODES:
+        raise ValueError(f"unknown recorder mode {mode!r}; choose one of {', '.join(MODES)}")
+    p = _check_path(path, min_free_mb)
+    rec = rr.RecordingStream(APP_ID, recording_id=uuid.uuid4())
+    try:
+        rec.save(p, default_blueprint=blueprint(mode))
+    except Exception as exc:  # rerun raises RuntimeError on a file it cannot write
+        raise ValueError(f"cannot record to {path}: {exc}") from exc
+    recorder = Recorder(rec, p, mode, params, flush_period=flush_period,
+                        min_free_mb=min_free_mb, flush_timeout=flush_timeout)
+    with recorder._locked():
+        def statics() -> None:
+            rec.send_recording_name(recording_name or os.path.basename(p))
+            rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            rec.log("/params", rr.TextDocument(_params_markdown(params),
+                                               media_type=rr.MediaType.MARKDOWN), static=True)
+            rec.log("/mode", rr.TextDocument(f"mode: {mode}"), static=True)
+            for source in _sources_of(mode):
+                _static_scene(rec, source, params)
+            _static_styling(rec, mode)
+            rec.flush(timeout_sec=flush_timeout)
+        recorder._guard(statics)
+        recorder._good_size = recorder.size_bytes
+    if recorder.failed:
+        raise ValueError(f"cannot record to {path}: {recorder.message}")
+    return recorder
+
+
+# ---------------------------------------------------------------------------- signals
+def install_signal_flush(recorder: Recorder,
+                         signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)
+                         ) -> Callable[[], None]:
+    """Make SIGTERM and SIGINT close ``recorder`` (flush + footer) before the process exits.
+
+    The handler closes the file and then does what the previous handler would have done: calls
+    it if it was a Python function (SIGINT's default raises ``KeyboardInterrupt``), does nothing
+    if it was ``SIG_IGN``, and otherwise raises ``SystemExit(128 + signum)``. If the signal
+    interrupts a recorder method on the main thread, the close runs as that method returns. The
+    resulting file passes ``rerun rrd verify FILE``.
+
+    Must be called from the main thread (Python delivers signals there).
+
+    Parameters
+    ----------
+    recorder : Recorder
+    signals : sequence of int
+        The signals to handle.
+
+    Returns
+    -------
+    callable
+        Restores the previous handlers.
+    """
+    previous = {s: signal.getsignal(s) for s in signals}
+
+    def chain(signum: int, frame: Any) -> None:
+        prev = previous.get(signum)
+        if callable(prev):
+            prev(signum, frame)
+        elif prev == signal.SIG_IGN:
+            return
+        else:
+            raise SystemExit(128 + signum)
+
+    def handler(signum: int, frame: Any) -> None:
+        if recorder._owner == threading.get_ident():
+            # Interrupted inside a recorder method on this thread: finish it first.
+            recorder._deferred_signal = (signum, frame)
+            return
+        if recorder._lock.acquire(timeout=DISCONNECT_TIMEOUT_S):
+            try:
+                recorder._close()
+            finally:
+                recorder._lock.release()
+        chain(signum, frame)
+
+    def deferred(signum: int, frame: Any) -> None:
+        recorder.close()
+        chain(signum, frame)
+
+    recorder._on_deferred_signal = deferred
+    for s in signals:
+        signal.signal(s, handler)
+
+    def restore() -> None:
+        recorder._on_deferred_signal = None
+        for s, h in previous.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
+
+    return restore
+
+
+# ---------------------------------------------------------------------------- review
+def rerun_executable() -> str:
+    """Path of the ``rerun`` viewer binary shipped in the wheel (not the Python wrapper).
+
+    The ``.venv/bin/rerun`` entry point is a Python wrapper that runs this binary as a child;
+    killing the wrapper leaves the child running, so :func:`review` starts the binary directly.
+    """
+    try:
+        import rerun_cli
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.exists():
+            return str(exe)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
+    if found is None:
+        raise FileNotFoundError("the rerun viewer binary was not found (pip install rerun-sdk)")
+    return found
+
+
+def review_command(path: str, web: bool = False, port: int | None = None,
+                   grpc_port: int | None = None) -> list[str]:
+    """The viewer command line for :func:`review` (checks the file).
+
+    Parameters
+    ----------
+    path : str
+        An ``.rrd`` file.
+    web : bool
+        Serve the web viewer (HTTP on 127.0.0.1 only) instead of a native window.
+    port : int, optional
+        The web viewer's HTTP port (default 9090; 0 picks a free one).
+    grpc_port : int, optional
+        The port of the gRPC server the web viewer reads the file from (default 9876; 0 picks a
+        free one). Tunnel both ports to reach them from another machine.
+
+    Returns
+    -------
+    list of str
+
+    Raises
+    ------
+    ValueError
+        Missing, unreadable or non-file path, or a bad port.
+    """
+    p = os.path.abspath(os.fspath(path))
+    if not os.path.isfile(p):
+        raise ValueError(f"no recording at {path}")
+    try:
+        with open(p, "rb") as f:
+            f.read(4)
+    except OSError as exc:
+        raise ValueError(f"cannot read {path}: {exc}") from exc
+    cmd = [rerun_executable(), p]
+    if web:
+        for name, value in (("port", port), ("grpc_port", grpc_port)):
+            if value is not None and not (0 <= int(value) <= 65535):
+                raise ValueError(f"{name} must be in 0..65535, got {value}")
+        cmd += ["--web-viewer", "--bind", "127.0.0.1",
+                "--web-viewer-port", str(9090 if port is None else int(port)),
+                "--port", str(9876 if grpc_port is None else int(grpc_port))]
+    return cmd
+
+
+def _end_process_group(proc: subprocess.Popen) -> None:
+    for sig, wait in ((signal.SIGINT, 3.0), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
+        if proc.poll() is not None:
+            break
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, sig)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(wait)
+    with contextlib.suppress(ProcessLookupError):  # anything it left in its group
+        os.killpg(proc.pid, signal.SIGKILL)
+
+
+def review(path: str, web: bool = False, port: int | None = None, *,
+           grpc_port: int | None = None, open_browser: bool = True) -> int:
+    """Open the Rerun viewer on a recording and wait until it ends.
+
+    The native viewer runs in a window; ``web=True`` serves the web viewer on 127.0.0.1 only
+    (rerun prints the URL). The viewer runs in its own process group: Ctrl-C or SIGTERM here ends
+    it and everything it started (``rerun --web-viewer`` may start a browser, which is then ended
+    too).
+
+    Parameters
+    ----------
+    path : str
+        The ``.rrd`` file.
+    web : bool
+        Serve the web viewer instead of opening a window.
+    port : int, optional
+        Web viewer HTTP port (default 9090, 0 = any free port).
+    grpc_port : int, optional
+        Web mode: the gRPC port the viewer loads the data from (default 9876, 0 = any).
+    open_browser : bool
+        Web mode: let rerun open a browser on the page (False sets ``BROWSER=true``).
+
+    Returns
+    -------
+    int
+        The viewer's exit code (130 after Ctrl-C).
+
+    Raises
+    ------
+    ValueError
+        Missing or unreadable file.
+    """
+    cmd = review_command(path, web, port, grpc_port)
+    env = dict(os.environ)
+    if web and not open_browser:
+        env["BROWSER"] = "true"
+    proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+    restore = None
+    if threading.current_thread() is threading.main_thread():
+        prev = signal.getsignal(signal.SIGTERM)
+
+        def on_term(signum: int, frame: Any) -> None:
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGTERM, on_term)
+        restore = lambda: signal.signal(signal.SIGTERM, prev if prev is not None else signal.SIG_DFL)  # noqa: E731
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        _end_process_group(proc)
+        return 130
+    finally:
+        if proc.poll() is None:
+            _end_process_group(proc)
+        if restore is not None:
+            restore()
+
+
+__all__ = ["MODES", "Recorder", "blueprint", "entity", "install_signal_flush", "open_recorder",
+           "poses", "rerun_executable", "review", "review_command"]
+
+if __name__ == "__main__":  # pragma: no cover - `python -m app.recorder FILE [--web]`
+    sys.exit(review(sys.argv[1], web="--web" in sys.argv[2:]))

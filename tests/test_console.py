@@ -1,0 +1,221 @@
+"""The console: lifecycle (start, stop, port freed, Ctrl-C, host warning) and, in a real
+headless Chromium, what the user sees and changes."""
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from app import session as ss
+from app.console import host_warning, start_sim_console
+from tests import browser as br
+
+ROOT = Path(__file__).resolve().parent.parent
+RADA = [sys.executable, "-m", "app.cli"]
+
+
+def port_is_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_server_starts_and_stops_and_frees_its_port(params):
+    c = start_sim_console(params, port=0, light=True)
+    port = int(c.url.rsplit(":", 1)[1])
+    try:
+        assert c.url.startswith("http://127.0.0.1:")
+        assert not port_is_free(port)
+        time.sleep(0.3)
+        assert c.session.latest.t > 0.1  # running
+    finally:
+        c.close()
+    assert port_is_free(port)
+    assert c.session._thread is None and not c.dashboard._thread
+
+
+def test_ctrl_c_stops_the_console_cleanly_and_frees_the_port():
+    port = free_port()
+    proc = subprocess.Popen([*RADA, "sim", "--light", "--port", str(port)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        line = ""
+        end = time.monotonic() + 60
+        while "RADA console" not in line and time.monotonic() < end:
+            line = proc.stdout.readline()
+        assert f"http://127.0.0.1:{port}" in line
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
+    assert "stopped" in out
+    assert port_is_free(port)
+
+
+def test_anything_but_loopback_warns():
+    assert host_warning("127.0.0.1") is None and host_warning("localhost") is None
+    assert "anyone on that network can" in host_warning("0.0.0.0")
+    port = free_port()
+    r = subprocess.run([*RADA, "sim", "--light", "--host", "0.0.0.0", "--port", str(port),
+                        "--duration", "1"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0
+    assert "WARNING" in r.stderr and "drive the robot" in r.stderr
+
+
+def test_bad_flags_are_one_line_errors():
+    r = subprocess.run([*RADA, "sim", "--port", "99999"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert "port must be 0..65535" in r.stderr
+
+
+# ------------------------------------------------------------------ in a real browser
+@pytest.fixture(scope="module")
+def console():
+    from rada_model.parameters import parameter_set
+    c = start_sim_console(parameter_set(), port=0, light=True)
+    yield c
+    c.close()
+
+
+@pytest.fixture(scope="module")
+def chromium():
+    pw_mod = pytest.importorskip("playwright.sync_api")
+    if not Path(br.CHROMIUM).exists():
+        pytest.fail("Debian's chromium is not installed (./dev test installs it)")
+    with pw_mod.sync_playwright() as pw:
+        b = br.launch(pw)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(console, chromium):
+    console.session.submit(ss.Reset())
+    p = br.open_console(chromium, console.url)
+    yield p
+    p.close()
+    time.sleep(0.3)
+
+
+FOLDERS = ("Run", "Controller", "LQG weights", "PID gains", "Teleop", "Disturbances")
+
+
+@pytest.mark.browser
+def test_the_page_shows_the_robot_and_every_folder(page, artifacts):
+    box = page.evaluate("""() => Math.max(...[...document.querySelectorAll('canvas')]
+                                  .map(c => c.width * c.height))""")
+    assert box > 200 * 200
+    for f in FOLDERS:
+        assert page.get_by_text(f, exact=True).first.is_visible(), f
+    for name in ("x velocity [m/s]", "y velocity [m/s]", "yaw [deg]", "pitch [deg]",
+                 "roll [deg]"):
+        assert br.number(page, name) == pytest.approx(0.0, abs=0.01)
+    assert br.label(page, "x velocity ref [m/s]").is_visible()
+    time.sleep(1.5)
+    page.screenshot(path=str(artifacts / "console.png"))
+
+
+@pytest.mark.browser
+def test_x_velocity_follows_its_slider_and_stop_brings_it_back(page, artifacts):
+    br.press_slider(page, "x velocity ref [m/s]", "ArrowRight", 30)
+    assert br.slider(page, "x velocity ref [m/s]").get_attribute("aria-valuenow") == "0.3"
+    br.wait_until(lambda: abs(br.number(page, "x velocity [m/s]") - 0.3) < 0.02, timeout=8)
+    page.screenshot(path=str(artifacts / "console-driving.png"))
+    page.get_by_role("button", name="Stop").click()
+    br.wait_until(lambda: abs(br.number(page, "x velocity [m/s]")) < 0.01, timeout=8)
+    br.wait_until(lambda: br.slider(page, "x velocity ref [m/s]")
+                  .get_attribute("aria-valuenow") == "0")
+
+
+@pytest.mark.browser
+def test_a_q_slider_changes_the_poles_readout(page, console):
+    br.expand_folder(page, "LQG weights")
+    readout = page.get_by_text("closed loop: largest |z|").first
+
+    def pole():
+        return float(re.search(r"largest \|z\| = ([0-9.]+)", readout.inner_text()).group(1))
+
+    before = pole()
+    assert before == pytest.approx(console.session.bank["lqg"].designs[0].max_pole, abs=1e-5)
+    br.press_slider(page, "Q_x phi", "End")
+    br.wait_until(lambda: pole() != before, timeout=8)
+    assert pole() > before  # a heavy roll weight makes the slowest pole slower here
+    page.get_by_role("button", name="Reset to thesis weights").click()
+    br.wait_until(lambda: pole() == before, timeout=8)
+
+
+@pytest.mark.browser
+def test_a_refused_design_shows_its_reason_and_keeps_the_controller(page, console, artifacts):
+    running = console.session.controller
+    br.expand_folder(page, "LQG weights")
+    br.press_slider(page, "Q_I psi", "Home")  # leftmost: a weight of 0 on the yaw integrator
+    reason = br.wait_until(lambda: page.get_by_text("refused").count() > 0, timeout=8)
+    assert reason
+    assert page.get_by_text("not detectable").first.is_visible()
+    page.screenshot(path=str(artifacts / "console-refused.png"))
+    assert console.session.controller is running
+    page.get_by_role("button", name="Reset to thesis weights").click()
+    br.wait_until(lambda: page.get_by_text("refused").count() == 0, timeout=8)
+
+
+@pytest.mark.browser
+def test_keyboard_hotkeys_move_the_references(page):
+    page.mouse.click(400, 450)  # focus the 3D view
+    for _ in range(3):
+        page.keyboard.press("w")
+        time.sleep(0.1)
+    def shown(name):
+        return float(br.slider(page, name).get_attribute("aria-valuenow"))
+
+    br.wait_until(lambda: shown("x velocity ref [m/s]") == pytest.approx(0.15), timeout=5)
+    page.keyboard.press("d")
+    br.wait_until(lambda: shown("y velocity ref [m/s]") == pytest.approx(0.05), timeout=5)
+    page.keyboard.press("q")
+    br.wait_until(lambda: shown("yaw ref [deg]") == pytest.approx(5.0), timeout=5)
+    br.wait_until(lambda: br.number(page, "x velocity [m/s]") > 0.1, timeout=8)
+    page.keyboard.press(" ")
+    br.wait_until(lambda: abs(br.number(page, "x velocity [m/s]")) < 0.01, timeout=8)
+
+
+@pytest.mark.browser
+def test_a_closed_browser_stops_the_robot_it_was_driving(console, chromium):
+    console.session.submit(ss.Reset())
+    driver = br.open_console(chromium, console.url)
+    watcher = br.open_console(chromium, console.url)
+    try:
+        br.press_slider(driver, "x velocity ref [m/s]", "ArrowRight", 20)
+        br.wait_until(lambda: console.session.latest.refs[3] > 0.15, timeout=8)
+        assert console.session.latest.driver is not None
+        br.press_slider(watcher, "y velocity ref [m/s]", "ArrowRight", 10)
+        br.wait_until(lambda: "is watching" in console.session.latest.message, timeout=5)
+        assert console.session.latest.targets[1] == 0.0
+        driver.close()
+        t0 = console.session.latest.t
+        br.wait_until(lambda: console.session.latest.refs[3] == 0.0, timeout=5)
+        assert console.session.latest.t - t0 < 1.5  # sim time incl. the websocket's notice
+        br.wait_until(lambda: abs(br.number(watcher, "x velocity [m/s]")) < 0.01, timeout=8)
+    finally:
+        if not driver.is_closed():
+            driver.close()
+        watcher.close()
