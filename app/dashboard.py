@@ -28,7 +28,10 @@ from controllers.weights import WEIGHT_KEYS, preset_data
 from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES, Yo
 
 RENDER_HZ = 60.0
+RENDER_HZ_MANY = 30.0  # with more than MANY_CLIENTS browsers: every client costs the server
 GUI_HZ = 10.0
+GUI_HZ_MANY = 4.0
+MANY_CLIENTS = 2
 PLOT_WINDOW_S = 10.0
 PLOT_HZ = 50.0  # plot sample rate (decimated from 100 Hz)
 LOG_RANGE = {"Q": (-3.0, 6.0), "R": (-4.0, 4.0), "gain": (-1.0, 7.0), "N": (0.0, 2.0)}
@@ -331,7 +334,6 @@ class Dashboard:
             self._thread = None
 
     def _render_loop(self) -> None:
-        period = 1.0 / RENDER_HZ
         next_gui = 0.0
         last_k = None
         next_t = time.perf_counter()
@@ -343,9 +345,11 @@ class Dashboard:
                     self.draw(snap)
                 except Exception as e:  # a disappearing client must not stop the drawing
                     self.status.content = f"render error: {e}"
+            many = len(self.server.get_clients()) > MANY_CLIENTS
+            period = 1.0 / (RENDER_HZ_MANY if many else RENDER_HZ)
             now = time.perf_counter()
             if snap is not None and now >= next_gui:
-                next_gui = now + 1.0 / GUI_HZ
+                next_gui = now + 1.0 / (GUI_HZ_MANY if many else GUI_HZ)
                 try:
                     self.update_gui(snap)
                 except Exception as e:

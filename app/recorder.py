@@ -1,8 +1,15 @@
 """Rerun recording of a session: simulator, robot and references in one ``.rrd`` file.
 
 One :class:`Recorder` per session writes one explicit ``rr.RecordingStream`` (never the global
-one) to a file. Samples are buffered and written with ``send_columns`` about every 0.25 s of data,
-not one ``rr.log`` per signal per tick.
+one) to a file. Samples are buffered and written with ``send_columns`` (one chunk per signal)
+about every 0.25 s of data, not one ``rr.log`` per signal per tick.
+
+Cost (``bench/recorder_log.py``, hardware mode: 67 scalars + 6 transforms per tick): logging
+calls never wait for the disk. A batch is about 80 ``send_columns`` calls, spread over the
+following logging calls, a few per call; the blocking flush that confirms a batch runs in a
+helper thread. The file grows by about 0.5 MB per second of hardware data (about 2 GB an hour:
+one small chunk per signal and batch; ``flush_period=1.0`` roughly halves it, and
+``rerun rrd optimize`` compacts a finished file by about half again).
 
 Entity paths
 ------------
@@ -53,15 +60,18 @@ and in the second case ``rec.disconnect()`` and the interpreter's exit hook can 
 The truncated file has no footer, so ``rerun rrd verify`` rejects it. So the recorder:
 
 1. checks the free space (``shutil.disk_usage``) before every batch and stops cleanly below a
-   margin (``min_free_mb``, default 50 MB): the stream is flushed and closed normally, the file
-   keeps its footer and verifies. This is the path a slowly filling disk takes.
+   margin (``min_free_mb``, default 50 MB, plus a reserve for the footer, which grows by about
+   25-40 bytes per chunk written): the stream is flushed and closed normally, the file keeps
+   its footer and verifies. This is the path a slowly filling disk takes.
 2. as a backstop for a sudden failure, does a *blocking* ``rec.flush(timeout_sec=flush_timeout)``
-   after every batch (about 0.5 ms for a 0.25 s batch) and records the file size each time it
-   succeeds (a message boundary). If the flush raises, the recorder marks itself failed,
-   disconnects in a daemon thread with a bounded wait (if that thread stays blocked, Rerun's
-   at-exit hook is swapped for a bounded one so the process can still exit), and truncates the
-   file to the last confirmed size: everything confirmed stays readable and
-   ``rerun rrd verify --check-footers false`` passes (``rerun rrd optimize`` adds a footer later).
+   after every batch, in a helper thread (typically 0.5 ms), and records the file size each
+   time it succeeds; nothing is sent while a flush is being confirmed, so that size is a message
+   boundary. If the flush raises, the next logging call marks the recorder failed, disconnects in
+   a daemon thread with a bounded wait (if that thread stays blocked, Rerun's at-exit hook is
+   swapped for a bounded one so the process can still exit), and truncates the file to the last
+   confirmed size: everything confirmed stays readable and ``rerun rrd verify --check-footers
+   false`` passes (``rerun rrd optimize`` adds a footer later). Rows counted in
+   :attr:`Recorder.rows_logged` are exactly the rows in the kept file.
 
 Nothing raises into the caller after :func:`open_recorder` returned: a failure sets
 :attr:`Recorder.failed`, :attr:`Recorder.status` (``"recording stopped: disk full (...)"``) and
@@ -71,7 +81,16 @@ Signals
 -------
 :func:`install_signal_flush` makes SIGTERM and SIGINT (Ctrl-C) flush and close the file before the
 process exits, so an interrupted session leaves a file for which ``rerun rrd verify FILE`` exits 0
-(``.venv/bin/rerun``); ``tests/test_recorder.py`` checks it with a real SIGTERM.
+(``.venv/bin/rerun``); ``tests/test_recorder.py`` checks it with real SIGTERM and SIGINT.
+A SIGKILL or power cut loses the footer and the last batch; such a file still loads
+(``rerun rrd verify --check-footers false``).
+
+Reviewing
+---------
+:func:`review` opens the viewer on a file: the native viewer, or the web viewer served on
+127.0.0.1 only. It runs the ``rerun`` binary itself in its own process group (the
+``.venv/bin/rerun`` entry point is a Python wrapper whose child survives killing it), so Ctrl-C or
+SIGTERM ends the viewer and anything it started.
 """
 
 from __future__ import annotations
@@ -79,12 +98,15 @@ from __future__ import annotations
 import atexit
 import contextlib
 import logging
+import math
 import os
+import queue
 import shutil
 import signal
 import subprocess
 import sys
 import threading
+import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -119,10 +141,16 @@ SIM_TIME = "sim_time"
 ROBOT_TIME = "robot_time"
 
 FLUSH_PERIOD_S = 0.25
+STEP_BUDGET_S = 0.0004  # time a logging call may spend writing the batch in flight
+MIN_STEPS_PER_CALL = 4  # sends per logging call at least (a hardware batch is about 80)
 MAX_BUFFER_ROWS = 1000
 MIN_FREE_MB = 50.0
 FLUSH_TIMEOUT_S = 2.0
-DISCONNECT_TIMEOUT_S = 5.0
+CLOSE_TIMEOUT_S = 5.0
+# The footer (a manifest of every chunk) is written at close: measured about 150 kB plus 25-40
+# bytes per chunk; the free-space check reserves this much on top of the margin.
+FOOTER_BASE_BYTES = 1_000_000
+FOOTER_BYTES_PER_CHUNK = 64
 
 OUTPUT_UNITS = ("rad", "rad", "rad", "m/s", "m/s")
 POSITION_NAMES = ("x", "y")
@@ -285,6 +313,7 @@ def _as_row(a: Any, n: int, what: str) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- recorder
 _SCALARS = rr.Scalars.descriptor_scalars()
+_WAIT = object()  # yielded by a batch that waits for the previous one's confirmation
 
 
 class _ArrowBatch:
@@ -303,7 +332,9 @@ class Recorder:
     """Writes one session into one ``.rrd`` file. Create with :func:`open_recorder`.
 
     Thread-safe: every public method takes one lock, so the session loop may log from its thread
-    while a signal handler in the main thread closes the file.
+    while a signal handler in the main thread closes the file. Logging calls do not wait for the
+    disk: a batch is sent a few ``send_columns`` per call, and the blocking flush that confirms it
+    runs in a helper thread (see :meth:`_batch_steps`).
 
     Attributes
     ----------
@@ -312,22 +343,28 @@ class Recorder:
     mode : str
         'sim', 'scenario' or 'hardware'.
     rows_logged : dict[str, int]
-        Rows handed to Rerun per source ('sim', 'real', 'ref'): one row is one tick of a source.
+        Rows confirmed written per source ('sim', 'real', 'ref'); one row is one tick of a
+        source. After :meth:`flush` or :meth:`close` every accepted row is counted (or dropped).
     rows_dropped : int
-        Ticks discarded because the recorder had failed or closed (including those still
-        buffered when it failed).
+        Ticks discarded because the recorder had failed or closed (including those buffered or
+        in flight when it failed).
     rows_skipped : int
         Rows not logged because their ``sim_time`` repeated the source's previous row (a paused
         session republishing the same instant).
+    chunks_sent : int
+        ``send_columns`` calls so far (each is one chunk in the file).
     failed : bool
         True once the recording stopped on a write problem (see :attr:`status`).
+    closed : bool
+        True once the file is finished (or abandoned after a failure).
     message : str
         Why it stopped (empty while healthy).
     """
 
     def __init__(self, rec: rr.RecordingStream, path: str, mode: str, params: Params, *,
                  flush_period: float = FLUSH_PERIOD_S, min_free_mb: float = MIN_FREE_MB,
-                 flush_timeout: float = FLUSH_TIMEOUT_S) -> None:
+                 flush_timeout: float = FLUSH_TIMEOUT_S,
+                 close_timeout: float = CLOSE_TIMEOUT_S) -> None:
         """Use :func:`open_recorder`, which checks the path and starts the file sink."""
         self._rec = rec
         self.path = path
@@ -336,22 +373,37 @@ class Recorder:
         self.flush_period = float(flush_period)
         self.min_free_bytes = int(min_free_mb * 1e6)
         self.flush_timeout = float(flush_timeout)
+        self.close_timeout = float(close_timeout)
+        self.chunks_sent = 0
         self.rows_logged: dict[str, int] = {"sim": 0, "real": 0, "ref": 0}
         self.rows_dropped = 0
         self.rows_skipped = 0
         self.failed = False
-        self.message = ""
         self.closed = False
+        self.message = ""
         self._lock = threading.Lock()
         self._owner: int | None = None
         self._deferred_signal: tuple[int, Any] | None = None
         self._on_deferred_signal: Callable[[int, Any], None] | None = None
         self._buf: dict[str, list[tuple]] = {"sim": [], "real": [], "ref": []}
+        self._logs: list[Callable[[], None]] = []  # rr.log calls, sent within the next batch
         self._t0: float | None = None
         self._last_t: dict[str, float] = {}
-        self._good_size = 0
         self._controller = ""
         self._last_message = ""
+        self._batch: Iterator[object] | None = None
+        self._blocking = False
+        self._inflight_rows = 0
+        # The confirmer thread: blocking flushes, off the caller's thread.
+        self._good_size = 0  # file size at the last confirmed flush: a message boundary
+        self._stats_lock = threading.Lock()
+        self._confirm_q: queue.SimpleQueue = queue.SimpleQueue()
+        self._confirm_idle = threading.Event()
+        self._confirm_idle.set()
+        self._write_error: str | None = None
+        self._confirmer = threading.Thread(target=self._confirm_loop, daemon=True,
+                                           name="rada-recorder-confirm")
+        self._confirmer.start()
 
     # ------------------------------------------------------------------ context / locking
     def __enter__(self) -> Recorder:
@@ -387,6 +439,8 @@ class Recorder:
         size = f"{self.size_bytes / 1e6:.1f} MB"
         if self.failed:
             return f"recording stopped: {self.message} ({size} kept)"
+        if self._write_error is not None:
+            return f"recording stopped: {self._write_error}"
         if self.closed:
             return f"recording closed: {size}"
         return f"recording: {size}"
@@ -398,11 +452,18 @@ class Recorder:
         Mode 'sim'/'scenario': ``snapshot.main`` is the simulator (``/sim``). Mode 'hardware':
         ``snapshot.main`` is the robot (``/real``, with ``robot_time`` when set) and
         ``snapshot.shadow`` the shadow simulation (``/sim``). ``snapshot.refs`` goes to ``/ref``.
-        All rows are indexed by ``sim_time = snapshot.t``.
+        All rows are indexed by ``sim_time = snapshot.t``. Controller changes and new
+        ``snapshot.message`` texts go to ``/events``. Write problems never raise (see
+        :attr:`status`).
 
         Parameters
         ----------
         snapshot : Snapshot
+
+        Raises
+        ------
+        ValueError
+            An array of the wrong shape (a caller bug, not a write problem).
         """
         with self._locked():
             if not self._accepting():
@@ -466,10 +527,13 @@ class Recorder:
     def log_metrics(self, name: str, metrics: dict) -> None:
         """Log a step test's metrics as a small markdown table at ``/metrics/<name>`` (static).
 
+        Written with the next batch (at the latest by :meth:`flush` or :meth:`close`).
+
         Parameters
         ----------
         name : str
-            E.g. ``"lqg x"``; slashes and spaces become ``_`` in the entity path.
+            E.g. ``"lqg x"``; characters other than letters, digits, ``-_.`` become ``_`` in
+            the entity path.
         metrics : dict
             Metric name -> value.
         """
@@ -477,24 +541,25 @@ class Recorder:
             if not self._accepting():
                 return
             safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in name) or "metrics"
-            self._guard(lambda: self._rec.log(
-                f"/metrics/{safe}",
-                rr.TextDocument(_metrics_markdown(name, metrics), media_type=rr.MediaType.MARKDOWN),
-                static=True))
+            doc = rr.TextDocument(_metrics_markdown(name, metrics),
+                                  media_type=rr.MediaType.MARKDOWN)
+            self._logs.append(lambda: self._rec.log(f"/metrics/{safe}", doc, static=True))
 
     def flush(self) -> None:
-        """Write the buffered rows now and wait until Rerun has written them to the file."""
+        """Write everything buffered now and wait until Rerun has written it to the file."""
         with self._locked():
             if self._accepting():
-                self._flush_buffers()
+                self._flush_all()
 
     def close(self) -> None:
         """Flush buffered rows, finish the file (footer) and detach. Idempotent, never raises."""
         with self._locked():
             self._close()
 
-    # ------------------------------------------------------------------ internals
+    # ------------------------------------------------------------------ buffering
     def _accepting(self) -> bool:
+        if self._write_error is not None and not self.failed:
+            self._fail(self._write_error, hard=True)
         if self.failed or self.closed:
             self.rows_dropped += 1
             return False
@@ -534,56 +599,139 @@ class Recorder:
             lines.append(message)
         self._last_message = message
         if lines:
-            def emit():
+            def emit() -> None:
                 self._rec.set_time(SIM_TIME, duration=t)
                 for line in lines:
                     self._rec.log("/events", rr.TextLog(line))
-            self._guard(emit)
+            self._logs.append(emit)
 
     def _maybe_flush(self, t: float) -> None:
         if self._t0 is None:
             self._t0 = t
-        n = max(len(b) for b in self._buf.values())
-        if t - self._t0 >= self.flush_period - 1e-9 or t < self._t0 or n >= MAX_BUFFER_ROWS:
-            self._flush_buffers()
+        due = t - self._t0 >= self.flush_period - 1e-9 or t < self._t0
+        if due and self._batch is None:
+            self._start_batch()
+        elif max(len(b) for b in self._buf.values()) >= MAX_BUFFER_ROWS:
+            self._drain()  # the disk cannot keep up: wait rather than grow without bound
+            self._start_batch()
+        self._advance(STEP_BUDGET_S, MIN_STEPS_PER_CALL)
 
-    def _guard(self, fn: Callable[[], None]) -> None:
-        """Run a write; any exception marks the recorder failed instead of reaching the caller."""
+    # ------------------------------------------------------------------ writing
+    # A batch is written by a generator that yields after every ``send_columns``: each logging
+    # call advances it by a few sends (``_advance``), so no single call carries a whole batch
+    # (about 80 sends in hardware mode, 3-14 ms in one go on this machine). ``flush``/``close``
+    # drain it at once.
+    def _start_batch(self) -> None:
+        self._t0 = None
+        bufs = {k: v for k, v in self._buf.items() if v}
+        logs, self._logs = self._logs, []
+        self._buf = {"sim": [], "real": [], "ref": []}
+        if bufs or logs:
+            self._batch = self._batch_steps(bufs, logs)
+
+    def _advance(self, budget_s: float, min_steps: int) -> None:
+        gen = self._batch
+        if gen is None:
+            return
+        end = time.perf_counter() + budget_s
+        steps = 0
         try:
-            fn()
+            while steps < min_steps or time.perf_counter() < end:
+                if next(gen) is _WAIT:  # the previous batch is still being confirmed
+                    break
+                steps += 1
+        except StopIteration:
+            if self._batch is gen:
+                self._batch = None
         except Exception as exc:  # noqa: BLE001 - a recorder must not take the session down
+            self._batch = None
             self._fail(f"write error: {exc}", hard=True)
 
-    def _free_bytes(self) -> int:
-        return shutil.disk_usage(os.path.dirname(os.path.abspath(self.path))).free
+    def _drain(self) -> None:
+        self._blocking = True
+        try:
+            while self._batch is not None:
+                self._advance(math.inf, 1)
+        finally:
+            self._blocking = False
 
-    def _flush_buffers(self) -> None:
-        self._t0 = None
+    def _wait_confirmed(self) -> None:
+        """Block until the batch handed to the confirmer is on disk (or failed)."""
+        if not self._confirm_idle.wait(self.flush_timeout + self.close_timeout):
+            self._write_error = self._write_error or "write error: flush did not return"
+        if self._write_error is not None and not self.failed:
+            self._fail(self._write_error, hard=True)
+
+    def _flush_all(self) -> None:
+        self._drain()
+        self._start_batch()
+        self._drain()
+        self._wait_confirmed()
+
+    def _batch_steps(self, bufs: dict[str, list[tuple]],
+                     logs: list[Callable[[], None]]) -> Iterator[object]:
+        """Send one batch, a step at a time, then hand its confirmation to the confirmer.
+
+        Nothing is sent while the previous batch's flush is being confirmed, so the size the
+        confirmer records after its flush is a message boundary (the file can be cut back to it).
+        """
+        self._inflight_rows = sum(len(r) for r in bufs.values())
+        while not self._confirm_idle.is_set():
+            if self._blocking:
+                self._wait_confirmed()
+            else:
+                yield _WAIT
+        if self._write_error is not None:
+            self._fail(self._write_error, hard=True)
+            return
         try:
             free = self._free_bytes()
         except OSError as exc:
             self._fail(f"cannot check free space: {exc}", hard=False)
             return
-        if free < self.min_free_bytes:
-            self._fail(f"disk full ({free / 1e6:.0f} MB free, margin "
-                       f"{self.min_free_bytes / 1e6:.0f} MB)", hard=False)
+        need = self.min_free_bytes + FOOTER_BASE_BYTES + FOOTER_BYTES_PER_CHUNK * self.chunks_sent
+        if free < need:
+            self._fail(f"disk full ({free / 1e6:.0f} MB free, margin {need / 1e6:.0f} MB)",
+                       hard=False)
             return
-        bufs = {k: v for k, v in self._buf.items() if v}
-        self._buf = {"sim": [], "real": [], "ref": []}
-        try:
-            for source, rows in bufs.items():
-                if source == "ref":
-                    self._send_refs(rows)
-                else:
-                    self._send_source(source, rows)
-            self._rec.flush(timeout_sec=self.flush_timeout)
-        except Exception as exc:  # noqa: BLE001 - see the module docstring
-            self.rows_dropped += sum(len(r) for r in bufs.values())
-            self._fail(f"write error: {exc}", hard=True)
-            return
+        for emit in logs:
+            emit()
+        yield
         for source, rows in bufs.items():
-            self.rows_logged[source] += len(rows)
-        self._good_size = self.size_bytes
+            if source == "ref":
+                yield from self._send_refs(rows)
+            else:
+                for part in ([r for r in rows if r[1] is not None],
+                             [r for r in rows if r[1] is None]):
+                    if part:
+                        yield from self._send_part(source, part)
+        self._inflight_rows = 0
+        self._confirm_idle.clear()
+        self._confirm_q.put({source: len(rows) for source, rows in bufs.items()})
+
+    def _confirm_loop(self) -> None:
+        """Confirmer thread: a blocking flush per batch, the only way Rerun 0.41 reports that its
+        writer thread failed; then count the rows and note the file size."""
+        while True:
+            counts = self._confirm_q.get()
+            if counts is None:
+                return
+            try:
+                if self._write_error is None:
+                    self._rec.flush(timeout_sec=self.flush_timeout)
+                    size = self.size_bytes
+                    with self._stats_lock:
+                        for source, n in counts.items():
+                            self.rows_logged[source] += n
+                        self._good_size = size
+            except Exception as exc:  # noqa: BLE001 - reported through status
+                self._write_error = f"write error: {exc}"
+                log.warning("recorder %s: %s", self.path, self._write_error)
+            finally:
+                self._confirm_idle.set()
+
+    def _free_bytes(self) -> int:
+        return shutil.disk_usage(os.path.dirname(os.path.abspath(self.path))).free
 
     def _send_scalars(self, path: str, indexes: list, values: np.ndarray) -> None:
         """``send_columns`` of one scalar per row: the same arrow data ``rr.Scalars.columns``
@@ -592,25 +740,22 @@ class Recorder:
         column = rr.ComponentColumn(_SCALARS, _ArrowBatch(pa.array(values, type=pa.float64())),
                                     offsets=np.arange(values.shape[0] + 1, dtype=np.int32))
         self._rec.send_columns(path, indexes=indexes, columns=[column])
+        self.chunks_sent += 1
 
-    def _send_refs(self, rows: list[tuple]) -> None:
+    def _send_refs(self, rows: list[tuple]) -> Iterator[None]:
         t = np.array([r[0] for r in rows])
         vals = np.stack([r[1] for r in rows]).T.copy()
         idx = [rr.TimeColumn(SIM_TIME, duration=t)]
         for j, name in enumerate(REF_NAMES):
             self._send_scalars(entity("ref", name), idx, vals[j])
+            yield
 
-    def _send_source(self, source: str, rows: list[tuple]) -> None:
-        with_rt = [r for r in rows if r[1] is not None]
-        without = [r for r in rows if r[1] is None]
-        for part in (with_rt, without):
-            if part:
-                self._send_part(source, part)
-
-    def _send_part(self, source: str, rows: list[tuple]) -> None:
+    def _send_part(self, source: str, rows: list[tuple]) -> Iterator[None]:
+        """Rows of one source that all have (or all lack) ``robot_time``."""
         t = np.array([r[0] for r in rows])
+        has_rt = rows[0][1] is not None
         idx = [rr.TimeColumn(SIM_TIME, duration=t)]
-        if rows[0][1] is not None:
+        if has_rt:
             idx.append(rr.TimeColumn(ROBOT_TIME, duration=np.array([r[1] for r in rows])))
         fields = {"y": 2, "positions": 3, "U": 4, "motors": 5, "batteries": 6, "state": 7}
         stacked: dict[str, np.ndarray] = {}
@@ -622,12 +767,16 @@ class Recorder:
             vals = np.stack([rows[i][k] for i in present])
             stacked[group] = vals
             cols = vals.T.copy()  # contiguous per signal
-            gidx = idx if len(present) == len(rows) else [
-                rr.TimeColumn(SIM_TIME, duration=t[present])] + (
-                [rr.TimeColumn(ROBOT_TIME, duration=np.array([rows[i][1] for i in present]))]
-                if rows[0][1] is not None else [])
+            if len(present) == len(rows):
+                gidx = idx
+            else:  # e.g. batteries reported on some ticks only
+                gidx = [rr.TimeColumn(SIM_TIME, duration=t[present])]
+                if has_rt:
+                    gidx.append(rr.TimeColumn(ROBOT_TIME,
+                                              duration=np.array([rows[i][1] for i in present])))
             for j, name in enumerate(names):
                 self._send_scalars(entity(source, name), gidx, cols[j])
+                yield
         # 3D pose: a simulation from its true state, the robot from its measurements.
         if "state" in stacked and len(stacked["state"]) == len(rows):
             st = stacked["state"]
@@ -636,25 +785,37 @@ class Recorder:
             angles = stacked["y"][:, [Yo.PHI, Yo.THETA, Yo.PSI]]
             xy = stacked["positions"]
         translation, cart_q, mast_q = poses(angles, xy)
-        self._rec.send_columns(entity(source, "robot"), indexes=idx,
-                               columns=rr.Transform3D.columns(translation=translation))
-        self._rec.send_columns(entity(source, "robot/cart"), indexes=idx,
-                               columns=rr.Transform3D.columns(quaternion=cart_q))
-        self._rec.send_columns(entity(source, "robot/mast"), indexes=idx,
-                               columns=rr.Transform3D.columns(quaternion=mast_q))
+        yield
+        for sub, columns in (("robot", rr.Transform3D.columns(translation=translation)),
+                             ("robot/cart", rr.Transform3D.columns(quaternion=cart_q)),
+                             ("robot/mast", rr.Transform3D.columns(quaternion=mast_q))):
+            self._rec.send_columns(entity(source, sub), indexes=idx, columns=columns)
+            self.chunks_sent += 1
+            yield
+
+    # ------------------------------------------------------------------ stopping
+    def _guard(self, fn: Callable[[], None]) -> None:
+        """Run a write; any exception marks the recorder failed instead of reaching the caller."""
+        try:
+            fn()
+        except Exception as exc:  # noqa: BLE001 - a recorder must not take the session down
+            self._fail(f"write error: {exc}", hard=True)
 
     def _fail(self, message: str, *, hard: bool) -> None:
         if self.failed:
             return
         self.failed = True
         self.message = message
-        self.rows_dropped += sum(len(b) for b in self._buf.values())
+        self.rows_dropped += sum(len(b) for b in self._buf.values()) + self._inflight_rows
         self._buf = {"sim": [], "real": [], "ref": []}
+        self._logs = []
+        self._batch = None
+        self._inflight_rows = 0
         log.warning("recorder %s: recording stopped: %s", self.path, message)
         if hard:
             self._detach(flush_first=False)
             # The writer died mid-message: cut the file back to the last confirmed boundary.
-            with contextlib.suppress(OSError):
+            with self._stats_lock, contextlib.suppress(OSError):
                 if self.size_bytes > self._good_size:
                     os.truncate(self.path, self._good_size)
         else:
@@ -662,7 +823,8 @@ class Recorder:
         self.closed = True
 
     def _detach(self, *, flush_first: bool) -> None:
-        """Disconnect the file sink without ever blocking the caller for long."""
+        """Disconnect the file sink (writes the footer) without blocking the caller for long."""
+        self._confirm_q.put(None)  # the confirmer ends after the batch it is on
         rec = self._rec
 
         def finish() -> None:
@@ -673,29 +835,31 @@ class Recorder:
 
         worker = threading.Thread(target=finish, name="rada-recorder-close", daemon=True)
         worker.start()
-        worker.join(DISCONNECT_TIMEOUT_S)
+        worker.join(self.close_timeout)
         if worker.is_alive():
             # Rerun is wedged on a dead writer: its at-exit hook would block the process forever.
             log.warning("recorder %s: rerun did not close the file in %.0f s", self.path,
-                        DISCONNECT_TIMEOUT_S)
+                        self.close_timeout)
             rr.unregister_shutdown()
-            atexit.register(_bounded_rerun_shutdown)
+            atexit.register(_bounded_rerun_shutdown, self.close_timeout)
 
     def _close(self) -> None:
         if self.closed:
             return
         if not self.failed:
-            self._flush_buffers()
+            self._flush_all()
         if not self.failed:
             self._detach(flush_first=True)
             self._good_size = self.size_bytes
         self.closed = True
 
 
-def _bounded_rerun_shutdown() -> None:
+def _bounded_rerun_shutdown(timeout: float) -> None:
+    """Rerun's at-exit shutdown, abandoned after ``timeout`` seconds (installed only when Rerun
+    is wedged on a dead file writer)."""
     worker = threading.Thread(target=rr.rerun_shutdown, daemon=True)
     worker.start()
-    worker.join(DISCONNECT_TIMEOUT_S)
+    worker.join(timeout)
 
 
 # ---------------------------------------------------------------------------- opening
@@ -705,7 +869,7 @@ def _static_scene(rec: rr.RecordingStream, source: str, params: Params) -> None:
     rec.log(entity(source, "robot/cart"),
             rr.Cylinders3D(lengths=[cart_h], radii=[params.R_r], centers=[[0.0, 0.0, -params.r_w]],
                            colors=[color], fill_mode="solid"), static=True)
-    # Wheels (conventions.md): robot-frame (0, -R_r), (-R_r, 0), (0, R_r), (R_r, 0), drawn y-flipped.
+    # Wheels (conventions.md): robot frame (0, -R_r), (-R_r, 0), (0, R_r), (R_r, 0); y flipped.
     wheel_xy = [(0.0, params.R_r), (-params.R_r, 0.0), (0.0, -params.R_r), (params.R_r, 0.0)]
     axes = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
     rec.log(entity(source, "robot/cart/wheels"),
@@ -766,6 +930,7 @@ def _check_path(path: str, min_free_mb: float) -> str:
 
 def open_recorder(path: str, mode: str, params: Params, *, flush_period: float = FLUSH_PERIOD_S,
                   min_free_mb: float = MIN_FREE_MB, flush_timeout: float = FLUSH_TIMEOUT_S,
+                  close_timeout: float = CLOSE_TIMEOUT_S,
                   recording_name: str | None = None) -> Recorder:
     """Start recording a session to ``path``.
 
@@ -783,6 +948,8 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
         Stop recording cleanly when the disk has less than this much free space.
     flush_timeout : float
         Bound on the blocking flush after each batch; exceeding it counts as a write failure.
+    close_timeout : float
+        Bound on closing the file sink (Rerun can block forever on a dead writer).
     recording_name : str, optional
         Name shown in the viewer's recording list (default: the file name).
 
@@ -805,7 +972,8 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
     except Exception as exc:  # rerun raises RuntimeError on a file it cannot write
         raise ValueError(f"cannot record to {path}: {exc}") from exc
     recorder = Recorder(rec, p, mode, params, flush_period=flush_period,
-                        min_free_mb=min_free_mb, flush_timeout=flush_timeout)
+                        min_free_mb=min_free_mb, flush_timeout=flush_timeout,
+                        close_timeout=close_timeout)
     with recorder._locked():
         def statics() -> None:
             rec.send_recording_name(recording_name or os.path.basename(p))
@@ -865,7 +1033,7 @@ def install_signal_flush(recorder: Recorder,
             # Interrupted inside a recorder method on this thread: finish it first.
             recorder._deferred_signal = (signum, frame)
             return
-        if recorder._lock.acquire(timeout=DISCONNECT_TIMEOUT_S):
+        if recorder._lock.acquire(timeout=recorder.close_timeout):
             try:
                 recorder._close()
             finally:
@@ -1000,26 +1168,27 @@ def review(path: str, web: bool = False, port: int | None = None, *,
     env = dict(os.environ)
     if web and not open_browser:
         env["BROWSER"] = "true"
-    proc = subprocess.Popen(cmd, env=env, start_new_session=True)
-    restore = None
-    if threading.current_thread() is threading.main_thread():
-        prev = signal.getsignal(signal.SIGTERM)
+    on_main = threading.current_thread() is threading.main_thread()
+    prev = signal.getsignal(signal.SIGTERM) if on_main else None
 
-        def on_term(signum: int, frame: Any) -> None:
-            raise KeyboardInterrupt
+    def on_term(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
 
+    if on_main:  # SIGTERM here ends the viewer too, like Ctrl-C
         signal.signal(signal.SIGTERM, on_term)
-        restore = lambda: signal.signal(signal.SIGTERM, prev if prev is not None else signal.SIG_DFL)  # noqa: E731
+    proc: subprocess.Popen | None = None
     try:
+        proc = subprocess.Popen(cmd, env=env, start_new_session=True)
         return proc.wait()
     except KeyboardInterrupt:
-        _end_process_group(proc)
+        if proc is not None:
+            _end_process_group(proc)
         return 130
     finally:
-        if proc.poll() is None:
+        if proc is not None and proc.poll() is None:
             _end_process_group(proc)
-        if restore is not None:
-            restore()
+        if on_main:
+            signal.signal(signal.SIGTERM, prev if prev is not None else signal.SIG_DFL)
 
 
 __all__ = ["MODES", "Recorder", "blueprint", "entity", "install_signal_flush", "open_recorder",

@@ -268,6 +268,18 @@ class Designer:
         self._thread.join(timeout=2.0)
 
 
+_MODELS: dict = {}
+
+
+def _model(params: Params):
+    """The linearisation of ``params`` (weights change at slider speed, the model does not)."""
+    key = params
+    if key not in _MODELS:
+        _MODELS.clear()
+        _MODELS[key] = linearize(params)
+    return _MODELS[key]
+
+
 def design_runtime(params: Params, name: str, data=None):
     """(runtime controller, info) for a console controller, with optional weights/gains."""
     t0 = time.perf_counter()
@@ -275,7 +287,7 @@ def design_runtime(params: Params, name: str, data=None):
         gains = PIDGains.from_mapping(data) if data is not None else None
         rt = PIDSet.for_params(params, gains)
         A, B, C, D = rt.state_space()
-        lm = linearize(params)
+        lm = _model(params)
         A_d, B_d = lqg.c2d_zoh(lm.A, lm.B, rt.Ts)
         poles = lqg.closed_loop_poles(A_d, B_d, lm.C, A, B, C, D)
         max_pole = float(np.max(np.abs(poles)))
@@ -284,13 +296,25 @@ def design_runtime(params: Params, name: str, data=None):
                              f"(largest |z| = {max_pole:.4f})")
         return rt, {"max_pole": max_pole, "design_ms": (time.perf_counter() - t0) * 1e3}
     if name == "lqg":
-        d = lqg.design(params, "lqg", data)
+        lm = _model(params)
+        d = lqg.design_lqg(lm, lqg.weights_for(lm, data, "lqg"), name="lqg")
         return lqg.runtime(d), {"max_pole": d.max_pole, "design_ms": d.design_time_s * 1e3}
     if name == "lqg-split":
         rt = build_controller("lqg-split", params)
         return rt, {"max_pole": max(d.max_pole for d in rt.designs),
                     "design_ms": (time.perf_counter() - t0) * 1e3}
     raise ValueError(f"unknown controller {name!r}")
+
+
+def _raise_thread_priority(nice: int = -10) -> bool:
+    """Ask the OS to prefer the control loop's thread (Linux: nice is per thread). Allowed for
+    root or with CAP_SYS_NICE; otherwise the loop runs at normal priority (and says nothing)."""
+    import os
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+        return True
+    except (OSError, AttributeError):
+        return False
 
 
 # ---------------------------------------------------------------------------- session
@@ -598,6 +622,7 @@ class Session:
         self._publish(health)
 
     def _loop(self) -> None:
+        _raise_thread_priority()
         clock = self._clock
         next_t = clock()
         window = deque(maxlen=200)

@@ -15,11 +15,14 @@ def launch(pw):
     return pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
 
 
-def open_console(browser, url: str, width: int = 1400, height: int = 900):
+def open_console(browser, url: str, width: int = 1400, height: int = 900,
+                 timeout_s: float = 30.0):
     page = browser.new_page(viewport={"width": width, "height": height})
-    page.goto(url)
-    page.wait_for_selector("canvas", timeout=30000)
-    page.get_by_text("Teleop", exact=True).first.wait_for(timeout=30000)
+    page.goto(url, timeout=timeout_s * 1000)
+    page.wait_for_function("""() => [...document.querySelectorAll('canvas')]
+                                     .some(c => c.width * c.height > 0)""",
+                           timeout=timeout_s * 1000)
+    page.get_by_text("Teleop", exact=True).first.wait_for(timeout=timeout_s * 1000)
     time.sleep(1.0)
     return page
 
