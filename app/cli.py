@@ -277,7 +277,37 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run S seconds, then exit 0")
     sp.set_defaults(func=_run_sim)
 
+    sp = sub.add_parser("hardware", help="the console for the real robot (or its emulator)")
+    params_flags(sp, rod=False)
+    sp.add_argument("--telemetry-port", type=_port, required=True,
+                    help="UDP port the robot sends telemetry to")
+    sp.add_argument("--robot", required=True, metavar="HOST:PORT",
+                    help="the robot's command port")
+    sp.add_argument("--host", default="127.0.0.1", help="interface for the browser console")
+    sp.add_argument("--port", type=_port, default=8080, help="browser console port")
+    sp.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
+    sp.add_argument("--light", action="store_true")
+    sp.add_argument("--duration", type=_positive_float, metavar="S",
+                    help="run S seconds, then exit 0")
+    sp.set_defaults(func=_run_hardware)
+
+    sp = sub.add_parser("review", help="open the Rerun viewer on a recording")
+    sp.add_argument("file", metavar="FILE.rrd")
+    sp.add_argument("--web", action="store_true", help="the web viewer on localhost")
+    sp.add_argument("--port", type=_port, default=None, help="web viewer port")
+    sp.set_defaults(func=_run_review)
+
     return ap
+
+
+def _run_hardware(args) -> int:
+    from app.console import run_hardware
+    return run_hardware(args)
+
+
+def _run_review(args) -> int:
+    from app.recorder import review
+    return int(review(args.file, web=args.web, port=args.port) or 0)
 
 
 def _run_sim(args) -> int:

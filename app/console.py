@@ -106,6 +106,69 @@ def start_sim_console(params, host: str = LOOPBACK, port: int = 8080, controller
     return Console(server, session, dashboard, recorder, f"http://{shown}:{server.get_port()}")
 
 
+def start_hardware_console(params, telemetry_port: int, robot: tuple[str, int],
+                           host: str = LOOPBACK, port: int = 8080, record: str | None = None,
+                           light: bool = False, telemetry_host: str = LOOPBACK) -> Console:
+    """Everything of ``rada hardware`` started; ``close()`` stops it."""
+    import viser
+
+    from app.dashboard import Dashboard
+    from app.hardware import HardwareSession
+    sys.setswitchinterval(0.001)
+    recorder = None
+    if record:
+        from app.recorder import open_recorder
+        recorder = open_recorder(record, mode="hardware", params=params)
+    try:
+        session = HardwareSession(params, telemetry_port, robot, telemetry_host, recorder)
+    except OSError as e:
+        if recorder is not None:
+            recorder.close()
+        raise ValueError(f"cannot listen for telemetry on {telemetry_host}:{telemetry_port}: "
+                         f"{e.strerror or e}") from None
+    try:
+        server = viser.ViserServer(host=host, port=port, verbose=False)
+    except OSError as e:
+        session.stop()
+        if recorder is not None:
+            recorder.close()
+        raise ValueError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
+    dashboard = Dashboard(server, session, params, light=light, hardware=True)
+    session.start()
+    dashboard.start()
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    return Console(server, session, dashboard, recorder, f"http://{shown}:{server.get_port()}")
+
+
+def run_hardware(args) -> int:
+    """The ``rada hardware`` command."""
+    from app.telemetry import parse_hostport
+    from rada_model.parameters import parameter_set
+    robot = parse_hostport(args.robot)
+    warning = host_warning(args.host)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
+    params = parameter_set(args.params)
+    with stop_on_signals() as stop:
+        console = start_hardware_console(params, args.telemetry_port, robot, args.host,
+                                         args.port, args.record, args.light)
+        try:
+            print(f"RADA console (hardware: telemetry on 127.0.0.1:"
+                  f"{console.session.telemetry_port}, robot {robot[0]}:{robot[1]}): "
+                  f"{console.url}", flush=True)
+            deadline = None if args.duration is None else time.monotonic() + args.duration
+            while not stop.is_set():
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                stop.wait(0.1)
+        finally:
+            console.close()
+        s = console.session.receiver.stats
+        print(f"RADA console stopped: {s.accepted} telemetry packets accepted, "
+              f"{s.dropped_total} dropped, {console.session.packets_logged} logged", flush=True)
+    return 0
+
+
 def run_sim(args) -> int:
     """The ``rada sim`` command."""
     from rada_model.parameters import parameter_set

@@ -114,12 +114,14 @@ class Dashboard:
     def build_gui(self) -> None:
         gui = self.server.gui
         sub = self.session.submit
+        hw = self.hardware  # with the real robot nothing of the simulation's tuning is offered
         with gui.add_folder("Run"):
-            self.pause = gui.add_button("Pause", icon=None)
+            self.pause = gui.add_button("Pause", icon=None, visible=not hw)
             self.pause.on_click(self._on_pause)
-            gui.add_button("Reset").on_click(lambda e: e.client and sub(ss.Reset(e.client_id)))
+            gui.add_button("Reset shadow" if hw else "Reset").on_click(
+                lambda e: e.client and sub(ss.Reset(e.client_id)))
             self.rate = gui.add_slider("real-time rate", min=0.1, max=4.0, step=0.1,
-                                       initial_value=self.session.rate)
+                                       initial_value=self.session.rate, visible=not hw)
             self.rate.on_update(lambda e: e.client and sub(ss.SetRate(e.client_id,
                                                                       float(e.target.value))))
             self.follow_box = gui.add_checkbox("Follow robot", True)
@@ -129,10 +131,17 @@ class Dashboard:
             labels = list(ss.CONTROLLER_LABELS)
             initial = next(k for k, v in ss.CONTROLLER_LABELS.items()
                            if v == self.session.controller_name)
-            self.ctrl = gui.add_dropdown("Controller", labels, initial_value=initial)
+            self.ctrl = gui.add_dropdown("Controller", labels, initial_value=initial,
+                                         disabled=hw,
+                                         hint="the robot's own controller" if hw else None)
             self.ctrl.on_update(lambda e: e.client and sub(ss.SelectController(
                 e.client_id, ss.CONTROLLER_LABELS[e.target.value])))
             self.ctrl_info = gui.add_markdown("")
+        if not hw:
+            self._tuning_folders(gui)
+        self._teleop_folder(gui, sub)
+
+    def _tuning_folders(self, gui) -> None:
         with gui.add_folder("LQG weights", expand_by_default=False):
             self.lqg_info = gui.add_markdown("")
             self.weight_sliders: dict[tuple[str, int], LogSlider] = {}
@@ -158,6 +167,9 @@ class Dashboard:
                     self.gain_sliders[(loop, k)] = sl
             self.pid_values = gui.add_markdown(_gains_text(self.gains))
             gui.add_button("Reset to thesis gains").on_click(self._reset_gains)
+
+    def _teleop_folder(self, gui, sub) -> None:
+        hw = self.hardware
         with gui.add_folder("Teleop"):
             self.ref_x = gui.add_slider("x velocity ref [m/s]", min=-ss.V_MAX, max=ss.V_MAX,
                                         step=0.01, initial_value=0.0)
@@ -194,6 +206,17 @@ class Dashboard:
             cmd.on_trigger(self._nudge_cb(axis, delta))
         gui.add_command("stop", hotkey="space", description="all velocity references to zero") \
             .on_trigger(lambda e: e.client and sub(ss.Stop(e.client_id)))
+        if hw:
+            self.ovality = self.noise = None
+        else:
+            self._disturbance_folder(gui, sub)
+        with gui.add_folder("Plots"):
+            self._make_plots(gui)
+        with gui.add_folder("Step test"):
+            self.metrics_md = gui.add_markdown("Press **Thesis step x** or **Thesis step y**.")
+
+    def _disturbance_folder(self, gui, sub) -> None:
+        hw = self.hardware
         with gui.add_folder("Disturbances", expand_by_default=False):
             gui.add_button("Push pitch").on_click(
                 lambda e: e.client and sub(ss.PushMast(e.client_id, "pitch")))
@@ -206,10 +229,6 @@ class Dashboard:
                                           disabled=self.hardware)
             self.noise.on_update(lambda e: e.client and sub(ss.SetNoise(
                 e.client_id, bool(e.target.value))))
-        with gui.add_folder("Plots"):
-            self._make_plots(gui)
-        with gui.add_folder("Step test"):
-            self.metrics_md = gui.add_markdown("Press **Thesis step x** or **Thesis step y**.")
 
     def _make_plots(self, gui) -> None:
         from viser import uplot
@@ -401,6 +420,22 @@ class Dashboard:
         errs = snap.design_errors or {}
         self.ctrl_info.content = (f"running **{snap.controller}**, largest |z| = "
                                   f"{snap.max_pole:.5f}")
+        if self.hardware:
+            label = next((k for k, v in ss.CONTROLLER_LABELS.items() if v == snap.controller),
+                         None)
+            if label and self.ctrl.value != label:
+                self.ctrl.value = label
+            self.ctrl_info.content = f"the robot runs **{snap.controller}**"
+            for handle in (self.ref_x, self.ref_y, self.ref_yaw, self.hold):
+                if handle.disabled != h.stale:
+                    handle.disabled = h.stale  # teleop disabled while telemetry is stale
+        else:
+            self._tuning_readouts(snap, info, errs)
+        self.teleop_info.content = (f"driver: {driver}"
+                                    + (" · deadman required" if snap.deadman_required else ""))
+        self._sync_and_plot(snap)
+
+    def _tuning_readouts(self, snap, info, errs) -> None:
         self.lqg_info.content = _design_text("lqg", info, errs)
         self.pid_info.content = _design_text("pid", info, errs)
         with self._lock:
@@ -411,8 +446,9 @@ class Dashboard:
             self.lqg_values.content = lqg_values
         if self.pid_values.content != pid_values:
             self.pid_values.content = pid_values
-        self.teleop_info.content = (f"driver: {driver}"
-                                    + (" · deadman required" if snap.deadman_required else ""))
+
+    def _sync_and_plot(self, snap) -> None:
+        """Slider values the session changed, the metrics table, plots, camera follow."""
         if snap.targets is not None:
             t = np.asarray(snap.targets)
             if self._seen_targets is None or not np.array_equal(t, self._seen_targets):

@@ -444,7 +444,7 @@ class Session:
             self._stop_refs("stop: velocity references to zero")
         elif isinstance(cmd, Hold):
             if self._may_drive(cmd):
-                self.last_hold = self.sim.t
+                self.last_hold = self._sim_t()
         elif isinstance(cmd, ReleaseDriver):
             if cmd.client_id == self.driver:
                 self.driver = None
@@ -458,7 +458,7 @@ class Session:
                 self._say(f"unknown step-test axis {cmd.axis!r}")
             elif self._may_drive(cmd):
                 self.refs.target[:] = self.refs.value[:] = 0.0
-                self.script = (cmd.axis, self.sim.t)
+                self.script = (cmd.axis, self._sim_t())
                 self.metrics = None
                 self._say(f"thesis step test on {cmd.axis}: 0 -> 0.35 -> 0 m/s, 20 s")
         elif isinstance(cmd, SelectController):
@@ -503,6 +503,10 @@ class Session:
             self.set_noise(cmd.on)
         elif isinstance(cmd, RequireDeadman):
             self.deadman_required = bool(cmd.on)
+
+    def _sim_t(self) -> float:
+        """The session's time base: simulated time (hardware mode: the console's clock)."""
+        return self.sim.t
 
     def set_noise(self, on: bool) -> None:
         self.noise_on = bool(on)
@@ -629,7 +633,7 @@ class Session:
         while self._running.is_set():
             period = self.dt / self.rate
             now = clock()
-            window.append((now, self.sim.t))
+            window.append((now, self._sim_t()))
             rtf = 0.0
             if len(window) > 1 and window[-1][0] > window[0][0]:
                 rtf = (window[-1][1] - window[0][1]) / (window[-1][0] - window[0][0])
