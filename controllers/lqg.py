@@ -163,17 +163,8 @@ def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
     A_aug = np.block([[A_d, np.zeros((n, p))], [-Ts * C, np.eye(p)]])
     B_aug = np.vstack([B_ds, np.zeros((p, m))])
     Q_aug = scipy.linalg.block_diag(weights.Q_x, weights.Q_I)
-    if bad := _uncontrollable_modes(A_aug, B_aug):
-        raise ValueError(f"the plant augmented with integrators is not stabilisable "
-                         f"(modes {_fmt(bad)} cannot be reached by U)")
-    if bad := _uncontrollable_modes(A_aug.T, _psd_sqrt(Q_aug).T):
-        raise ValueError(f"Q_x and Q_I leave modes {_fmt(bad)} on or outside the unit circle "
-                         f"unweighted: (A, Q^1/2) is not detectable")
-    if bad := _uncontrollable_modes(A_d.T, C.T):
-        raise ValueError(f"the outputs cannot see modes {_fmt(bad)}: (A, C) is not detectable")
-    if bad := _uncontrollable_modes(A_d, _psd_sqrt(weights.Q_w)):
-        raise ValueError(f"Q_w puts no noise on modes {_fmt(bad)}: the estimator's "
-                         f"(A, Q_w^1/2) is not stabilisable")
+    if reason := _why_not(A_aug, B_aug, Q_aug, A_d, C, weights):
+        raise ValueError(reason)  # before solving: a marginal mode can "solve" numerically
     try:
         K, P_reg, poles_reg = control.dlqr(A_aug, B_aug, Q_aug, weights.Q_u, method="scipy")
         L, P_est, poles_est = control.dlqe(A_d, np.eye(n), C, weights.Q_w, weights.Q_v,
@@ -199,6 +190,22 @@ def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
                      poles_cl=poles_cl, G_B=G_B, Ts=Ts,
                      design_time_s=time.perf_counter() - t0, model=model, weights=weights,
                      A_d=A_d, B_d=B_d)
+
+
+def _why_not(A_aug, B_aug, Q_aug, A_d, C, weights) -> str | None:
+    """The reason a design failed, from PBH tests of the four pairs (None if they all pass)."""
+    if bad := _uncontrollable_modes(A_aug, B_aug):
+        return (f"the plant augmented with integrators is not stabilisable "
+                f"(modes {_fmt(bad)} cannot be reached by U)")
+    if bad := _uncontrollable_modes(A_aug.T, _psd_sqrt(Q_aug).T):
+        return (f"Q_x and Q_I leave modes {_fmt(bad)} on or outside the unit circle "
+                f"unweighted: (A, Q^1/2) is not detectable")
+    if bad := _uncontrollable_modes(A_d.T, C.T):
+        return f"the outputs cannot see modes {_fmt(bad)}: (A, C) is not detectable"
+    if bad := _uncontrollable_modes(A_d, _psd_sqrt(weights.Q_w)):
+        return (f"Q_w puts no noise on modes {_fmt(bad)}: the estimator's "
+                f"(A, Q_w^1/2) is not stabilisable")
+    return None
 
 
 def closed_loop_poles(A_d, B_d, C, A_c, B_c, C_c, D_c) -> np.ndarray:
