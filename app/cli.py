@@ -191,6 +191,8 @@ def cmd_scenario(args) -> int:
         r = run_step_test(args.controller, args.axis, p, SimConfig(), camera, args.seed,
                           _load_weights(args.weights),
                           on_step=recorder.scenario_hook() if recorder else None)
+        if recorder is not None:
+            recorder.log_metrics(f"{args.controller} {args.axis}", r.metrics)
     finally:
         if recorder is not None:
             recorder.close()

@@ -30,7 +30,7 @@ def _settle_time(t: np.ndarray, inside: np.ndarray, t0: float) -> float | None:
         return None
     outside = np.flatnonzero(~inside)
     first = 0 if outside.size == 0 else outside[-1] + 1
-    return float(t[first] - t0)
+    return round(float(t[first] - t0), 9)  # times are whole samples: 0.17, not 0.16999999999999993
 
 
 def step_metrics(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,

@@ -1,0 +1,102 @@
+"""The command line: the JSON contracts of the issues, readable output, one-line errors."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def rada(*args, check=True):
+    r = subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
+    if check:
+        assert r.returncode == 0, r.stderr
+    return r
+
+
+def test_linearize_json_has_the_contract_keys():
+    obj = json.loads(rada("linearize", "--json").stdout)
+    for k in ("A", "B", "W", "C", "D_U", "D_w", "states", "inputs", "disturbances", "outputs",
+              "u_nom", "G_B"):
+        assert k in obj, k
+    assert obj["states"] == ["phi", "theta", "psi", "xdot", "ydot", "phidot", "thetadot",
+                             "psidot"]
+    assert len(obj["A"]) == 8 and len(obj["B"][0]) == 5 and len(obj["W"][0]) == 3
+    assert obj["A"][5][0] == pytest.approx(7.7252, abs=5e-5) and round(obj["G_B"]) == 8063
+    bot = json.loads(rada("linearize", "--subsystem", "bot", "--params", "table-4.6",
+                          "--json").stdout)
+    assert bot["states"] == ["psi", "xdot", "ydot", "psidot"]
+
+
+def test_linearize_is_readable_by_default():
+    out = rada("linearize", "--subsystem", "pendulum").stdout
+    assert "A (4x4)" in out and "thetadot" in out and "G_B" in out
+
+
+@pytest.mark.parametrize("controller,n_states,n_in,n_out", [
+    ("lqg", 13, 10, 5), ("lqg-pendulum", 6, 4, 2), ("lqg-bot", 7, 6, 3), ("pid", 10, 10, 5)])
+def test_design_json_has_the_contract_keys(controller, n_states, n_in, n_out):
+    obj = json.loads(rada("design", "--controller", controller, "--json").stdout)
+    for k in ("Ts", "G_B", "A", "B", "C", "D", "states", "inputs", "outputs", "poles"):
+        assert k in obj, k
+    assert obj["Ts"] == 0.01
+    assert len(obj["A"]) == n_states and len(obj["B"][0]) == n_in and len(obj["C"]) == n_out
+    assert len(obj["states"]) == n_states and len(obj["inputs"]) == n_in
+    assert max(abs(complex(*z)) for z in obj["poles"]) < 1.0
+    if controller == "lqg":
+        assert obj["states"][:8] == [s + "_hat" for s in ("phi", "theta", "psi", "xdot", "ydot",
+                                                          "phidot", "thetadot", "psidot")]
+        assert obj["states"][8:] == ["int_phi", "int_theta", "int_psi", "int_xdot", "int_ydot"]
+        assert obj["inputs"][:5] == ["phi_ref", "theta_ref", "psi_ref", "xdot_ref", "ydot_ref"]
+        assert obj["outputs"] == ["u_phi", "u_theta", "u_psi", "u_x", "u_y"]
+
+
+def test_design_writes_a_cpp_header():
+    out = rada("design", "--controller", "lqg-bot", "--format", "cpp").stdout
+    assert "namespace rada::lqg_bot" in out and "inline void step(" in out
+
+
+def test_scenario_json_has_the_contract_keys():
+    obj = json.loads(rada("scenario", "--controller", "lqg", "--axis", "y", "--json").stdout)
+    assert obj["controller"] == "lqg" and obj["axis"] == "y"
+    assert set(obj["metrics"]) == {"rise_s", "stop_s", "overshoot_mps", "peak_accel_deg",
+                                   "peak_stop_deg", "reject_accel_s", "reject_stop_s"}
+    text = rada("scenario", "--controller", "lqg-pendulum-openloop", "--axis", "x").stdout
+    assert "rise_s" in text and "thesis:" in text
+
+
+def test_weights_file_is_used_and_bad_ones_are_one_line_errors(tmp_path):
+    good = tmp_path / "w.toml"
+    good.write_text((ROOT / "static/weights/thesis-lqg.toml").read_text()
+                    .replace("Q_v = [10.0, 10.0,", "Q_v = [20.0, 20.0,"))
+    a = json.loads(rada("design", "--json").stdout)
+    b = json.loads(rada("design", "--weights", str(good), "--json").stdout)
+    assert a["B"] != b["B"] and a["C"] == b["C"]  # Q_v changes the estimator only
+    for text, words in (("Q_x = [1, 2,", "not valid TOML"),
+                        ((ROOT / "static/weights/thesis-lqg.toml").read_text()
+                         .replace("Q_u = [1.0,", "Q_u = [-1.0,"), "Q_u must be positive definite")):
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text)
+        r = rada("design", "--weights", str(bad), check=False)
+        assert r.returncode != 0
+        assert len(r.stderr.strip().splitlines()) == 1 and words in r.stderr
+        assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("args,words", [
+    (("linearize", "--params", "table-9"), "invalid choice"),
+    (("linearize", "--subsystem", "wheels"), "invalid choice"),
+    (("scenario", "--axis", "z"), "invalid choice"),
+    (("sim", "--rate", "nan"), "positive number"),
+    (("design", "--weights", "/nonexistent.toml"), "cannot read weights file"),
+    (("nonsense",), "invalid choice"),
+])
+def test_bad_input_is_one_line_and_non_zero(args, words):
+    r = rada(*args, check=False)
+    assert r.returncode != 0
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert words in r.stderr and "Traceback" not in r.stderr
