@@ -299,6 +299,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--port", type=_port, default=None, help="web viewer port")
     sp.set_defaults(func=_run_review)
 
+    from app import compare
+    sp = sub.add_parser("compare", help="a recorded run of the robot against the shadow "
+                        "simulation (thesis 5.5.1)")
+    compare.add_arguments(sp)
+    sp.set_defaults(func=compare.run_from_args)
+
     return ap
 
 

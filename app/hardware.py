@@ -160,14 +160,15 @@ class HardwareSession(ss.Session):
         t_rel = pkt.timestamp - self.t0_robot
         # One shadow period per 10 ms of robot time (packets lost on the way still advance it).
         periods = 1 if prev is None else max(0, round((pkt.timestamp - prev.timestamp) / self.dt))
+        shadow = self.shadow.sample()
         for _ in range(min(periods, 100)):
-            self.shadow.step(pkt.refs, pkt.batteries)
-        real = pkt.to_sample()
+            shadow = self.shadow.step(pkt.refs, pkt.batteries)
         self.history.append((t_rel, pkt.y, pkt.refs))
-        if self.recorder is not None:
-            self.recorder.log_sample("real", real, t=t_rel, refs=pkt.refs,
-                                     robot_time=pkt.timestamp)
-            self.recorder.log_sample("sim", self.shadow.sample(), t=self.shadow.t)
+        if self.recorder is not None:  # every accepted packet, with the shadow's period
+            self.recorder.log_snapshot(Snapshot(
+                k=self.packets_logged, t=t_rel, mode="hardware", controller=self.controller_name,
+                refs=pkt.refs, main=pkt.to_sample(), shadow=shadow, message=self.message,
+                robot_time=pkt.timestamp))
             self.packets_logged += 1
         if Flag.FALLEN in pkt.flags and "fell" not in self.message:
             self._say("the robot reports the mast fell: motors stopped")

@@ -40,7 +40,12 @@ class ShadowSim:
         return self.sim.t
 
     def step(self, refs, batteries=None) -> Sample:
-        """One controller period with references ``refs`` (5) and ``batteries`` (V_quad, V_bat)."""
+        """One controller period with references ``refs`` (5) and ``batteries`` (V_quad, V_bat).
+
+        Returns the period's sample: the measurement and state at its start with the commands
+        computed from them and held during it (the pairing the step tests and the robot's
+        telemetry use).
+        """
         refs = np.asarray(refs, dtype=float)
         if batteries is not None:
             b = np.asarray(batteries, dtype=float)
@@ -52,8 +57,9 @@ class ShadowSim:
             U = U + open_loop_feedforward(refs[None, :], self.params)[0]
         self.U = U
         self.motors = self.mixer(U, y, refs)
+        period = self.sample()
         self.sim.step(self.motors, V_quad=self.batteries[0], V_bat=self.batteries[1])
-        return self.sample()
+        return period
 
     def sample(self) -> Sample:
         s = self.sim
