@@ -299,6 +299,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--port", type=_port, default=None, help="web viewer port")
     sp.set_defaults(func=_run_review)
 
+    from app import emulator
+    sp = sub.add_parser("robot-emulator", help="a separate process that behaves like the robot "
+                        "over the wire protocol")
+    emulator.add_arguments(sp)
+    sp.set_defaults(func=emulator.run_from_args)
+
     from app import compare
     sp = sub.add_parser("compare", help="a recorded run of the robot against the shadow "
                         "simulation (thesis 5.5.1)")

@@ -11,7 +11,7 @@ Safety, where the robot is real:
   sent ramp to zero within 0.3 s (and if the console dies, the robot's own heartbeat timeout
   zeroes them);
 * stale telemetry (no packet for 100 ms) is shown and disables teleop until packets return:
-  stop commands are sent meanwhile;
+  zero-velocity commands (heading held) are sent meanwhile;
 * nothing of the simulation's tuning (weights, gains, pushes, noise) reaches the robot: those
   controls are not offered in hardware mode.
 """
@@ -66,7 +66,7 @@ class HardwareSession(ss.Session):
         self._latest = None
         self.receiver = TelemetryReceiver(telemetry_port, host=telemetry_host,
                                           on_packet=self._on_packet)
-        self.sender = CommandSender(*robot)
+        self.sender = CommandSender(*robot, first_seq=1)  # 0 reads as 'no command yet'
         self._reset_state()
 
     @property
@@ -132,9 +132,9 @@ class HardwareSession(ss.Session):
         self._script_refs_hw()
         gated = self.t_console - self.last_hold > ss.DEADMAN_TIMEOUT or stale
         self.refs.step(self.dt, gated)
-        r = self.refs.value
-        try:
-            self.sender.send(r[2], r[0], r[1], stop=stale)
+        r = self.refs.value  # gated: ramping to zero velocity, heading held (never stop=1,
+        try:                 # which on the robot also sends the yaw reference to 0)
+            self.sender.send(r[2], r[0], r[1])
         except ValueError as e:
             self._say(f"command not sent: {e}")
 
@@ -210,9 +210,10 @@ class HardwareSession(ss.Session):
 
     def stop(self) -> None:
         super().stop()
-        # A last stop command, then silence: the robot's heartbeat rule takes over.
+        # A last zero-velocity command (heading held), then silence: the robot's heartbeat rule
+        # takes over.
         try:
-            self.sender.send(self.refs.value[2], 0.0, 0.0, stop=True)
+            self.sender.send(self.refs.value[2], 0.0, 0.0)
         except ValueError:
             pass
         self.receiver.close()

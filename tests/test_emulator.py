@@ -1,0 +1,442 @@
+"""The robot emulator (app/emulator.py): the model part without sockets, then the real thing on
+loopback (in a thread and as a subprocess) with a real TelemetryReceiver and CommandSender."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.emulator import (BATTERY_NOISE_STD, VELOCITY_LIMIT, EmulatedRobot, EmulatorConfig,
+                          add_arguments, config_from_args, make_profile, run_emulator,
+                          run_from_args)
+from app.telemetry import (HEARTBEAT_DEADLINE_S, HEARTBEAT_TIMEOUT_S, Command, CommandSender,
+                           Controller, Flag, Telemetry, TelemetryReceiver, encode_telemetry)
+from rada_model.names import S, Yo
+
+ROOT = Path(__file__).resolve().parent.parent
+READY = re.compile(r"^RADA robot emulator \((ideal|reality), (lqg|pid|lqg-split)\): "
+                   r"telemetry to 127\.0\.0\.1:(\d+), commands on 127\.0\.0\.1:(\d+)$")
+BASE_FLAGS = Flag.ARMED | Flag.SIMULATED
+
+
+# ---------------------------------------------------------------------------- helpers
+class Rig:
+    """An emulator in a thread, the console's receiver and sender on loopback."""
+
+    def __init__(self, emulator, receiver, packets, lock):
+        self.emulator = emulator
+        self.receiver = receiver
+        self.sender = CommandSender("127.0.0.1", emulator.listen_port, first_seq=1)  # 0: none yet
+        self._packets, self._lock = packets, lock
+
+    def packets(self) -> list[tuple[Telemetry, float]]:
+        """(telemetry, local receive time) so far."""
+        with self._lock:
+            return list(self._packets)
+
+    def wait_for(self, pred, timeout: float = 3.0) -> Telemetry:
+        """The first packet (from now on) satisfying ``pred``."""
+        start = len(self.packets())
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for p, _ in self.packets()[start:]:
+                if pred(p):
+                    return p
+            time.sleep(0.01)
+        raise AssertionError("no telemetry packet satisfied the condition in time")
+
+    def drive(self, seconds: float, psi=0.0, xdot=0.0, ydot=0.0, stop=False,
+              rate_hz: float = 50.0) -> list[int]:
+        """Send commands at ``rate_hz`` for ``seconds``; their sequence numbers."""
+        seqs = []
+        period = 1.0 / rate_hz
+        t_next = time.monotonic()
+        end = t_next + seconds
+        while time.monotonic() < end:
+            cmd = self.sender.send(psi, xdot, ydot, stop=stop)
+            assert cmd is not None, self.sender.last_error
+            seqs.append(cmd.seq)
+            t_next += period
+            time.sleep(max(0.0, t_next - time.monotonic()))
+        return seqs
+
+
+@contextmanager
+def emulator_rig(**kw):
+    packets: list = []
+    lock = threading.Lock()
+
+    def on_packet(p, t):
+        with lock:
+            packets.append((p, t))
+
+    receiver = TelemetryReceiver(0, on_packet=on_packet)
+    stop = threading.Event()
+    ready = threading.Event()
+    box: dict = {}
+
+    def on_ready(em):
+        box["emulator"] = em
+        ready.set()
+
+    def target():
+        try:
+            box["rc"] = run_emulator(("127.0.0.1", receiver.port), 0, stop_event=stop,
+                                     on_ready=on_ready, quiet=True, **kw)
+        except BaseException as e:  # surfaced below
+            box["error"] = e
+            ready.set()
+
+    thread = threading.Thread(target=target, name="emulator", daemon=True)
+    thread.start()
+    try:
+        assert ready.wait(20.0), "the emulator did not get ready"
+        if "error" in box:
+            raise box["error"]
+        rig = Rig(box["emulator"], receiver, packets, lock)
+        rig.wait_for(lambda p: True)
+        yield rig
+    finally:
+        stop.set()
+        thread.join(5.0)
+        receiver.close()
+    assert not thread.is_alive()
+    assert "error" not in box, box.get("error")
+    assert box["rc"] == 0
+    rig.sender.close()
+
+
+def _command_env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _spawn(*args):
+    return subprocess.Popen([sys.executable, "-m", "app.emulator", *args], cwd=ROOT,
+                            env=_command_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _parse(argv):
+    return add_arguments(argparse.ArgumentParser()).parse_args(argv)
+
+
+# ---------------------------------------------------------------------------- model, no sockets
+def test_profiles():
+    ideal, real = make_profile("ideal"), make_profile("reality")
+    assert ideal.params.name == "table-4.5" and real.params.name == "table-4.6"
+    assert (ideal.params.x_cm, ideal.params.y_cm, ideal.params.wheel_ovality) == (0, 0, 0)
+    assert (real.params.x_cm, real.params.y_cm) == (0.004, -0.003)
+    assert real.params.wheel_ovality == 0.3
+    assert real.params.K_Vw == 124.6165 and real.params.mu_ry == 0.1765
+    assert ideal.camera.delay == 0 and not any(ideal.camera.noise_std)
+    assert real.camera.delay == 1 and all(s > 0 for s in real.camera.noise_std)
+    np.testing.assert_allclose(real.batteries(0.0), [14.8, 7.4])
+    np.testing.assert_allclose(real.batteries(60.0), [14.7, 7.35])
+    np.testing.assert_allclose(real.batteries(600.0), [13.8, 6.9])
+    np.testing.assert_allclose(ideal.batteries(600.0), [14.8, 7.4])
+    with pytest.raises(ValueError, match="unknown profile"):
+        make_profile("realistic")
+
+
+def test_deterministic_for_a_seed():
+    cmd = Command(0.1, 0.3, -0.2, seq=5)
+
+    def run(seed):
+        robot = EmulatedRobot("reality", "lqg", seed)
+        return [robot.period(cmd, 0.01 * k, 0.01 * k) for k in range(150)]
+
+    a, b, c = run(3), run(3), run(4)
+    assert all(p == q for p, q in zip(a, b))
+    assert not all(np.array_equal(p.y, q.y) for p, q in zip(a, c))
+    assert a[-1].last_command_seq == 5 and a[-1].controller is Controller.LQG
+
+
+def test_ideal_profile_is_noise_free_and_reality_is_not():
+    ideal, real = EmulatedRobot("ideal"), EmulatedRobot("reality", seed=1)
+    pi = [ideal.period(None, None, 0.01 * k) for k in range(200)]
+    pr = [real.period(None, None, 0.01 * k) for k in range(200)]
+    assert max(np.abs(p.y).max() for p in pi) < 1e-12
+    assert all(np.array_equal(p.batteries, [14.8, 7.4]) for p in pi)
+    vel = np.array([p.y[Yo.XDOT] for p in pr[50:]])
+    assert 0.005 < vel.std() < 0.1  # differenced camera noise
+    bat = np.array([p.batteries for p in pr], dtype=float)
+    assert 0.3 * BATTERY_NOISE_STD < bat[:, 0].std() < 3 * BATTERY_NOISE_STD
+    assert abs(bat[:, 0].mean() - 14.8) < 0.01 and abs(bat[:, 1].mean() - 7.4) < 0.01
+    # the onboard controller flies the real plant at rest: mast upright
+    assert max(abs(p.y[Yo.PHI]) + abs(p.y[Yo.THETA]) for p in pr) < math.radians(2)
+
+
+def test_reference_rules_without_sockets():
+    robot = EmulatedRobot("ideal")
+    cmd = Command(0.4, 0.2, -0.1, seq=7)
+    refs, flags = robot.references(cmd, 1.0, 1.0 + HEARTBEAT_TIMEOUT_S)
+    np.testing.assert_array_equal(refs, [0, 0, 0.4, 0.2, -0.1])
+    assert flags == Flag(0)
+    refs, flags = robot.references(cmd, 1.0, 1.0 + HEARTBEAT_TIMEOUT_S + 0.01)
+    np.testing.assert_array_equal(refs, [0, 0, 0.4, 0, 0])  # heading held, velocities zero
+    assert flags == Flag.HEARTBEAT_LOST
+    refs, flags = robot.references(Command(0.1, 0.9, -0.6), 2.0, 2.0)
+    np.testing.assert_array_equal(refs, [0, 0, 0.1, VELOCITY_LIMIT, -VELOCITY_LIMIT])
+    assert flags == Flag.REFS_CLAMPED
+    refs, flags = robot.references(Command(0.3, 0.4, 0.1, stop=True), 3.0, 3.0)
+    np.testing.assert_array_equal(refs, np.zeros(5))  # stop: everything zero, yaw included
+    assert flags == Flag(0)
+    refs, flags = robot.references(None, None, 4.0)
+    np.testing.assert_array_equal(refs, np.zeros(5))  # held heading is the stop's 0
+    assert flags == Flag.HEARTBEAT_LOST
+
+
+# ---------------------------------------------------------------------------- live, in a thread
+def test_telemetry_rate_flags_and_values():
+    with emulator_rig() as rig:
+        time.sleep(0.3)
+        t_a = time.monotonic()
+        time.sleep(2.0)
+        t_b = t_a + 2.0
+        window = [p for p, t in rig.packets() if t_a <= t < t_b]
+        stats = rig.receiver.stats
+        missed, periods = rig.emulator.missed, rig.emulator.periods
+    rate = len(window) / 2.0
+    assert 80.0 <= rate <= 110.0, rate
+    assert stats.gaps == 0 and stats.dropped_total == 0
+    assert missed <= 0.05 * periods, (missed, periods)
+    ts = np.array([p.timestamp for p in window])
+    assert np.all(np.diff(ts) > 0)
+    assert abs(np.median(np.diff(ts)) - 0.01) < 0.002
+    for p in window:
+        assert p.flags & BASE_FLAGS == BASE_FLAGS
+        assert Flag.HEARTBEAT_LOST in p.flags  # no command yet
+        assert Flag.FALLEN not in p.flags and Flag.REFS_CLAMPED not in p.flags
+        assert p.controller is Controller.LQG and p.last_command_seq == 0
+        np.testing.assert_array_equal(p.refs, np.zeros(5))
+        assert abs(p.y[Yo.PHI]) < 0.03 and abs(p.y[Yo.THETA]) < 0.03
+        assert abs(p.y[Yo.XDOT]) < 0.2 and abs(p.y[Yo.YDOT]) < 0.2
+        assert np.all(np.abs(p.positions) < 0.2)
+        assert np.all((p.motors[:4] > 5000) & (p.motors[:4] < 25000))  # near u_nom
+        assert abs(p.batteries[0] - 14.8) < 0.1 and abs(p.batteries[1] - 7.4) < 0.1
+        assert all(math.isfinite(v) for v in p.as_dict().values())
+
+
+def test_velocity_tracking_then_heartbeat_loss_holds_heading():
+    with emulator_rig(profile="reality") as rig:
+        seqs = rig.drive(4.0, psi=0.2, xdot=0.3)
+        time.sleep(0.6)
+        pk = [p for p, _ in rig.packets()]
+    # tracking: the reported xdot approaches 0.3 within ~4 s (noisy: averaged)
+    i0 = next(i for i, p in enumerate(pk) if p.refs[Yo.XDOT] == 0.3)
+    t_on = pk[i0].timestamp
+    driving = [p for p in pk if p.last_command_seq in set(seqs[:-1])]  # the last one expires
+    assert all(Flag.HEARTBEAT_LOST not in p.flags for p in driving)
+    assert all(np.array_equal(p.refs, [0, 0, 0.2, 0.3, 0]) for p in driving)
+    late = [p for p in driving if t_on + 2.5 <= p.timestamp < t_on + 3.9]
+    assert len(late) > 100
+    assert abs(np.mean([p.y[Yo.XDOT] for p in late]) - 0.3) < 0.03
+    assert abs(np.mean([p.y[Yo.YDOT] for p in late])) < 0.03
+    # the yaw loop is slow and overshoots while the cart moves (ideal profile too)
+    assert abs(np.mean([p.y[Yo.PSI] for p in late]) - 0.2) < 0.08
+    # heartbeat loss, on the emulator's clock: the last command arrived after pk[i - 1]
+    last = seqs[-1]
+    i = next(k for k, p in enumerate(pk) if p.last_command_seq == last)
+    t_before = pk[i - 1].timestamp
+    j = next(k for k in range(i, len(pk)) if Flag.HEARTBEAT_LOST in pk[k].flags)
+    lost = pk[j:]
+    assert HEARTBEAT_TIMEOUT_S < lost[0].timestamp - t_before <= HEARTBEAT_DEADLINE_S
+    assert len(lost) > 20
+    for p in lost:
+        assert Flag.HEARTBEAT_LOST in p.flags
+        np.testing.assert_array_equal(p.refs, [0, 0, 0.2, 0, 0])  # heading held at 0.2
+    assert abs(lost[-1].y[Yo.PSI] - 0.2) < 0.08  # the robot keeps its heading
+
+
+def test_clamping_and_stop():
+    with emulator_rig() as rig:
+        s_clamp_x = set(rig.drive(0.3, xdot=0.8))
+        s_clamp_y = set(rig.drive(0.3, psi=0.1, xdot=0.1, ydot=-0.9))
+        s_free = set(rig.drive(0.3, xdot=0.2, ydot=0.1))
+        s_stop = set(rig.drive(0.3, psi=0.3, xdot=0.4, ydot=0.4, stop=True))
+        time.sleep(0.05)
+        pk = [p for p, _ in rig.packets()]
+
+    def phase(seqs):
+        out = [p for p in pk if p.last_command_seq in seqs]
+        assert len(out) >= 15
+        return out
+
+    for p in phase(s_clamp_x):
+        assert Flag.REFS_CLAMPED in p.flags
+        np.testing.assert_array_equal(p.refs, [0, 0, 0, VELOCITY_LIMIT, 0])
+    for p in phase(s_clamp_y):
+        assert Flag.REFS_CLAMPED in p.flags
+        np.testing.assert_array_equal(p.refs, [0, 0, 0.1, 0.1, -VELOCITY_LIMIT])
+    for p in phase(s_free):
+        assert Flag.REFS_CLAMPED not in p.flags
+        np.testing.assert_array_equal(p.refs, [0, 0, 0, 0.2, 0.1])
+    for p in phase(s_stop):
+        assert p.flags & (Flag.REFS_CLAMPED | Flag.HEARTBEAT_LOST) == Flag(0)
+        np.testing.assert_array_equal(p.refs, np.zeros(5))
+
+
+def test_mast_started_tilted_far_falls_and_motors_stop():
+    from rada_model import dynamics
+    from rada_model.parameters import parameter_set
+    s0 = dynamics.equilibrium_state(parameter_set("table-4.5"))
+    s0[S.PHI], s0[S.PHIDOT] = 0.45, 1.0  # 26 deg and falling: beyond recovery
+    with emulator_rig(profile="ideal", initial_state=s0) as rig:
+        rig.wait_for(lambda p: Flag.FALLEN in p.flags)
+        time.sleep(0.3)
+        pk = [p for p, _ in rig.packets()]
+        assert rig.emulator.robot.fallen
+    k = next(i for i, p in enumerate(pk) if Flag.FALLEN in p.flags)
+    assert k >= 1 and np.any(pk[k - 1].motors != 0)  # was flying, then fell
+    fallen = pk[k:]
+    assert len(fallen) >= 20  # telemetry goes on
+    for p in fallen:
+        assert p.flags & (BASE_FLAGS | Flag.FALLEN) == BASE_FLAGS | Flag.FALLEN
+        np.testing.assert_array_equal(p.motors, np.zeros(8))
+        np.testing.assert_array_equal(p.U, np.zeros(5))
+        np.testing.assert_array_equal(p.y, fallen[0].y)  # the last measured state
+        np.testing.assert_array_equal(p.positions, fallen[0].positions)
+    assert 0.45 < abs(fallen[0].y[Yo.PHI]) < math.radians(30)
+    assert Telemetry.to_sample(fallen[-1]).status == "fallen"
+
+
+def test_garbage_on_the_command_port_is_survived():
+    with emulator_rig(controller="pid") as rig:
+        port = rig.emulator.listen_port
+        tele = encode_telemetry(rig.packets()[0][0])
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            rng = np.random.default_rng(0)
+            for n in (0, 1, 19, 20, 53, 54, 207, 1000):
+                s.sendto(rng.bytes(n), ("127.0.0.1", port))
+            s.sendto(b"RADA" + bytes(49), ("127.0.0.1", port))
+            s.sendto(tele, ("127.0.0.1", port))  # a valid packet of the other type
+        seqs = rig.drive(0.2, xdot=0.1)
+        p = rig.wait_for(lambda p: p.last_command_seq == seqs[-1])
+        stats = rig.emulator.receiver.stats
+        assert rig.emulator.receiver.alive
+    assert p.controller is Controller.PID and p.refs[Yo.XDOT] == 0.1
+    assert stats.dropped_total == 10 and stats.dropped["unexpected_type"] == 1
+    assert stats.accepted == len(seqs) and stats.dropped["internal"] == 0
+
+
+# ---------------------------------------------------------------------------- subprocess
+def test_subprocess_duration_exits_zero_by_itself():
+    with TelemetryReceiver(0) as rx:
+        t0 = time.monotonic()
+        proc = _spawn("--telemetry-to", f"127.0.0.1:{rx.port}", "--listen", "0",
+                      "--duration", "1.5", "--profile", "ideal", "--seed", "2")
+        try:
+            out, err = proc.communicate(timeout=30)
+        finally:
+            proc.kill()
+        elapsed = time.monotonic() - t0
+        stats = rx.stats
+    assert proc.returncode == 0, err
+    lines = out.splitlines()
+    m = READY.match(lines[0])
+    assert m and m.group(1, 2, 3) == ("ideal", "lqg", str(rx.port)), lines[0]
+    assert int(m.group(4)) > 0  # the picked command port is named
+    assert lines[-1].startswith("RADA robot emulator stopped after 1.5 s")
+    assert 1.5 < elapsed < 20
+    assert 130 <= stats.accepted <= 160, stats.accepted
+    assert err == ""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_subprocess_signal_exits_zero_quickly(sig):
+    with TelemetryReceiver(0) as rx:
+        proc = _spawn("--telemetry-to", f"127.0.0.1:{rx.port}", "--listen", "0")
+        try:
+            watchdog = threading.Timer(30.0, proc.kill)
+            watchdog.start()
+            ready = proc.stdout.readline().rstrip("\n")
+            watchdog.cancel()
+            assert READY.match(ready), ready
+            time.sleep(0.3)
+            assert proc.poll() is None  # runs until told
+            got = rx.stats.accepted
+            t0 = time.monotonic()
+            proc.send_signal(sig)
+            rc = proc.wait(timeout=5)
+            took = time.monotonic() - t0
+            out, err = proc.communicate(timeout=5)
+        finally:
+            proc.kill()
+    assert rc == 0, err
+    # the loop stops within a period; most of this is the interpreter's teardown of scipy,
+    # control and numba (some 0.3-0.5 s on a shared core)
+    assert took < 2.0, took
+    assert got >= 15
+    assert out.startswith("RADA robot emulator stopped")
+    assert "Traceback" not in err
+
+
+# ---------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("argv, match", [
+    (["--telemetry-to", "nohost", "--listen", "9101"], "--telemetry-to: bad address 'nohost'"),
+    (["--telemetry-to", "1.2.3.4:99999", "--listen", "9101"], "port 99999 outside"),
+    (["--telemetry-to", "1.2.3.4:0", "--listen", "9101"], "port 0 outside"),
+    (["--telemetry-to", "host:abc", "--listen", "9101"], "not a number"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "70000"], "--listen: port 70000"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "x"], "--listen"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--duration", "-1"], "--duration"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--duration", "nan"], "--duration"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--seed", "1.5"], "--seed"),
+])
+def test_bad_flags_raise_value_error(argv, match):
+    args = _parse(argv)
+    with pytest.raises(ValueError, match=re.escape(match)):
+        config_from_args(args)
+    with pytest.raises(ValueError):
+        run_from_args(args)
+
+
+def test_good_flags_and_config():
+    c = config_from_args(_parse(["--telemetry-to", "[::1]:9100", "--listen", "9101",
+                                 "--profile", "ideal", "--seed", "3", "--duration", "2.5",
+                                 "--controller", "lqg-split"]))
+    assert c == EmulatorConfig(("::1", 9100), 9101, "ideal", 3, 2.5, "127.0.0.1", "lqg-split")
+    c = config_from_args(_parse(["--telemetry-to", "h:1", "--listen", "0.0.0.0:9101"]))
+    assert (c.listen_host, c.listen_port, c.profile, c.controller, c.duration) == (
+        "0.0.0.0", 9101, "reality", "lqg", None)
+    for bad in (dict(profile="real"), dict(controller="lqr"), dict(listen_port=-1),
+                dict(telemetry_to=("h", 0)), dict(telemetry_to="h:1"), dict(duration=0.0),
+                dict(seed=-1)):
+        kw = dict(telemetry_to=("127.0.0.1", 9100), listen_port=0) | bad
+        with pytest.raises(ValueError):
+            EmulatorConfig(**kw).validate()
+        with pytest.raises(ValueError):
+            run_emulator(**kw, quiet=True)
+
+
+def test_busy_command_port_is_a_value_error():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        with pytest.raises(ValueError, match="cannot listen on 127.0.0.1"):
+            run_emulator(("127.0.0.1", 9), s.getsockname()[1], duration=0.1, quiet=True)
+
+
+def test_subprocess_bad_address_is_one_line():
+    for argv in (["--telemetry-to", "nohost", "--listen", "0"],
+                 ["--telemetry-to", "1.2.3.4:99999", "--listen", "0"],
+                 ["--telemetry-to", "1.2.3.4:9", "--listen", "0", "--profile", "real"]):
+        proc = _spawn(*argv)
+        out, err = proc.communicate(timeout=30)
+        assert proc.returncode == 2, (argv, err)
+        assert out == "" and len(err.strip().splitlines()) == 1, err
+        assert err.startswith("rada robot-emulator: error:"), err
