@@ -40,6 +40,7 @@ WEIGHT_NAMES = {"Q_x": LIN_STATE_NAMES, "Q_u": INPUT_NAMES, "Q_I": OUTPUT_NAMES,
 HOTKEYS = (("W", "x", +0.05), ("S", "x", -0.05), ("A", "y", -0.05), ("D", "y", +0.05),
            ("Q", "yaw", math.radians(5.0)), ("E", "yaw", -math.radians(5.0)))
 DEADMAN_HOLD_HZ = 20.0
+GHOST_OFFSET_M = 1.0  # the shadow simulation is drawn this far to the robot's side (viewer y)
 
 
 class LogSlider:
@@ -100,6 +101,8 @@ class Dashboard:
         self.robot = RobotScene(server.scene, params, "/robot", light=light)
         self.ghost = (RobotScene(server.scene, params, "/shadow", opacity=0.35,
                                  color=(90, 140, 255), light=light) if hardware else None)
+        if self.ghost is not None:  # beside the robot, not on it: both stay visible
+            self.ghost.root.position = (0.0, GHOST_OFFSET_M, 0.0)
         pos, look = initial_camera_pose(params)
         server.initial_camera.position = tuple(pos)
         server.initial_camera.look_at = tuple(look)
@@ -409,9 +412,10 @@ class Dashboard:
         if snap.mode == "hardware":
             link = (f" · link {h.packet_rate:.0f} pkt/s, loss {100 * h.packet_loss:.1f} %, "
                     f"latency {h.latency_ms:.1f} ms{' · **STALE**' if h.stale else ''}")
+        design = "" if self.hardware else f"design {snap.design_time_ms:.1f} ms · "
         self.status.content = (
             f"t = {snap.t:.2f} s · RTF {h.rtf:.2f} · missed {h.missed} · clients {h.clients} · "
-            f"design {snap.design_time_ms:.1f} ms · {'paused' if snap.paused else 'running'}"
+            f"{design}{'paused' if snap.paused else 'running'}"
             f"{link}{' · ' + h.recorder if h.recorder else ''}\n\n{snap.message}")
         want = "Resume" if snap.paused else "Pause"
         if self.pause.label != want:

@@ -153,6 +153,7 @@ class HardwareSession(ss.Session):
         """One accepted telemetry packet: the real sample, the shadow's matching periods, logs."""
         if self.t0_robot is None:
             self.t0_robot = pkt.timestamp
+            self._say(f"telemetry from the robot ({pkt.controller.label})")
         prev = self.real
         self.real = pkt
         self.controller_name = pkt.controller.label if pkt.controller.label in (

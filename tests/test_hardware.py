@@ -144,3 +144,33 @@ def test_simulation_only_controls_are_refused_with_the_robot(live):
         time.sleep(0.05)
         assert "real robot" in s.latest.message
     assert s.latest.deadman_required and not s.latest.paused
+
+
+@pytest.mark.browser
+def test_the_hardware_console_shows_robot_ghost_and_link_health(params, artifacts):
+    pw_mod = pytest.importorskip("playwright.sync_api")
+    from app.console import start_hardware_console
+    from tests import browser as br
+    tport, cport = free_udp_port(), free_udp_port()
+    emu = start_emulator(tport, cport, duration=40.0)
+    console = start_hardware_console(params, tport, ("127.0.0.1", cport), port=0, light=True)
+    try:
+        assert wait_for_telemetry(console.session, 10.0)
+        with pw_mod.sync_playwright() as pw:
+            b = br.launch(pw)
+            page = br.open_console(b, console.url)
+            br.wait_until(lambda: page.get_by_text("pkt/s").count() > 0, timeout=10)
+            assert page.get_by_text("Teleop", exact=True).first.is_visible()
+            for hidden in ("LQG weights", "PID gains", "Disturbances"):
+                assert page.get_by_text(hidden, exact=True).count() == 0  # not offered
+            status = page.get_by_text("pkt/s").first.inner_text()
+            rate = float(re.search(r"link (\d+) pkt/s", status).group(1))
+            assert 80 <= rate <= 110
+            assert page.get_by_text("deadman required").first.is_visible()
+            time.sleep(1.0)
+            page.screenshot(path=str(artifacts / "hardware.png"))
+            b.close()
+    finally:
+        console.close()
+        emu.terminate()
+        emu.wait(timeout=20)
