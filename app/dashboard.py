@@ -28,7 +28,7 @@ from controllers.weights import WEIGHT_KEYS, preset_data
 from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES, Yo
 
 RENDER_HZ = 60.0
-RENDER_HZ_MANY = 30.0  # with more than MANY_CLIENTS browsers: every client costs the server
+RENDER_HZ_MANY = 40.0  # with more than MANY_CLIENTS browsers: every client costs the server
 GUI_HZ = 10.0
 GUI_HZ_MANY = 4.0
 MANY_CLIENTS = 2
