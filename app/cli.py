@@ -364,7 +364,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{e}", file=sys.stderr)
         return 2
     except ValueError as e:
-        print(f"rada: error: {e}", file=sys.stderr)
+        print(f"rada: error: {' '.join(str(e).split())}", file=sys.stderr)  # always one line
         return 2
     except KeyboardInterrupt:
         return 130

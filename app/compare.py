@@ -897,20 +897,13 @@ def run_from_args(args: argparse.Namespace) -> int:
     int
         0 on success, 1 if the recording failed, 2 on bad input (one line on stderr).
     """
-    try:
-        from rada_model.parameters import parameter_set
-        out = args.out or default_out(args.log)
-        if os.path.exists(args.log) and _same_file(out, args.log):
-            raise ValueError(f"--out {out} is the log itself; choose another file")
-        params = parameter_set(args.params)
-        log = load_log(args.log)
-        res = compare(log, params, args.controller, out)
-    except ValueError as e:
-        print(f"rada: error: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-    except OSError as e:
-        print(f"rada: error: {e.strerror or e}", file=sys.stderr)
-        return 1
+    from rada_model.parameters import parameter_set
+    out = args.out or default_out(args.log)  # errors: app.cli.main makes them one line
+    if os.path.exists(args.log) and _same_file(out, args.log):
+        raise ValueError(f"--out {out} is the log itself; choose another file")
+    params = parameter_set(args.params)
+    log = load_log(args.log)
+    res = compare(log, params, args.controller, out)
     if args.json:
         print(json.dumps(res.to_json(), allow_nan=False))
     else:
@@ -921,17 +914,10 @@ def run_from_args(args: argparse.Namespace) -> int:
     return 0
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, as app.cli
-        print(f"{self.prog}: {message}", file=sys.stderr)
-        raise SystemExit(2)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m app.compare LOG [...]``: the sub-command on its own."""
-    ap = _Parser(prog="rada compare", description=__doc__.splitlines()[0])
-    add_arguments(ap)
-    return run_from_args(ap.parse_args(argv))
+    """``python -m app.compare LOG [...]``: ``rada compare`` through the one CLI."""
+    from app.cli import main as rada_main
+    return rada_main(["compare", *(sys.argv[1:] if argv is None else list(argv))])
 
 
 if __name__ == "__main__":

@@ -75,9 +75,6 @@ def start_sim_console(params, host: str = LOOPBACK, port: int = 8080, controller
                       light: bool = False, rate: float = 1.0, record: str | None = None,
                       noise: bool = False, deadman: bool = False, seed: int = 0) -> Console:
     """Everything of ``rada sim`` started; ``close()`` stops it."""
-    import viser
-
-    from app.dashboard import Dashboard
     # The session loop must get the GIL back quickly from the render and network threads:
     # Python's default 5 ms switch interval alone can make a 10 ms period late.
     sys.setswitchinterval(0.001)
@@ -90,6 +87,17 @@ def start_sim_console(params, host: str = LOOPBACK, port: int = 8080, controller
         from app.recorder import open_recorder
         recorder = open_recorder(record, mode="sim", params=params)
     session = Session(params, config)
+    if recorder is not None:
+        session.add_sink(recorder.log_snapshot)
+    return _serve(session, recorder, params, host, port, light, hardware=False)
+
+
+def _serve(session, recorder, params, host: str, port: int, light: bool,
+           hardware: bool) -> Console:
+    """The viser server and dashboard for a session; everything started, or all undone."""
+    import viser
+
+    from app.dashboard import Dashboard
     try:
         server = viser.ViserServer(host=host, port=port, verbose=False)
     except OSError as e:
@@ -97,9 +105,7 @@ def start_sim_console(params, host: str = LOOPBACK, port: int = 8080, controller
         if recorder is not None:
             recorder.close()
         raise ValueError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
-    dashboard = Dashboard(server, session, params, light=light)
-    if recorder is not None:
-        session.add_sink(recorder.log_snapshot)
+    dashboard = Dashboard(server, session, params, light=light, hardware=hardware)
     session.start()
     dashboard.start()
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
@@ -110,9 +116,6 @@ def start_hardware_console(params, telemetry_port: int, robot: tuple[str, int],
                            host: str = LOOPBACK, port: int = 8080, record: str | None = None,
                            light: bool = False, telemetry_host: str = LOOPBACK) -> Console:
     """Everything of ``rada hardware`` started; ``close()`` stops it."""
-    import viser
-
-    from app.dashboard import Dashboard
     from app.hardware import HardwareSession
     sys.setswitchinterval(0.001)
     recorder = None
@@ -126,18 +129,7 @@ def start_hardware_console(params, telemetry_port: int, robot: tuple[str, int],
             recorder.close()
         raise ValueError(f"cannot listen for telemetry on {telemetry_host}:{telemetry_port}: "
                          f"{e.strerror or e}") from None
-    try:
-        server = viser.ViserServer(host=host, port=port, verbose=False)
-    except OSError as e:
-        session.stop()
-        if recorder is not None:
-            recorder.close()
-        raise ValueError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
-    dashboard = Dashboard(server, session, params, light=light, hardware=True)
-    session.start()
-    dashboard.start()
-    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-    return Console(server, session, dashboard, recorder, f"http://{shown}:{server.get_port()}")
+    return _serve(session, recorder, params, host, port, light, hardware=True)
 
 
 def run_hardware(args) -> int:

@@ -638,29 +638,11 @@ def run_from_args(args: argparse.Namespace) -> int:
                         duration=c.duration, listen_host=c.listen_host, controller=c.controller)
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    def error(self, message):  # one line on stderr, not argparse's usage dump
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
-
-
 def main(argv: list[str] | None = None) -> int:
-    """``python -m app.emulator ...``: the same flags as ``rada robot-emulator``.
-
-    Returns 0 after a clean run, 2 for bad input (one line on stderr), 1 for a system error.
-    """
-    parser = add_arguments(_OneLineParser(
-        prog="rada robot-emulator",
-        description="A stand-in for the RADA robot on the UDP wire protocol."))
-    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        return run_from_args(args)
-    except ValueError as e:
-        print(f"rada robot-emulator: error: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:
-        print(f"rada robot-emulator: error: {e.strerror or e}", file=sys.stderr)
-        return 1
+    """``python -m app.emulator ...``: ``rada robot-emulator`` (the one CLI's error handling:
+    0 after a clean run, 2 for bad input on one stderr line, 1 for a system error)."""
+    from app.cli import main as rada_main
+    return rada_main(["robot-emulator", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -19,8 +19,6 @@ Safety, where the robot is real:
 from __future__ import annotations
 
 import math
-import queue
-import threading
 import time
 from collections import deque
 
@@ -43,23 +41,7 @@ class HardwareSession(ss.Session):
                  telemetry_host: str = "127.0.0.1", recorder=None,
                  config: ss.SessionConfig = ss.SessionConfig(deadman_required=True),
                  clock=time.perf_counter):
-        self.params = params.validate()
-        self.config = config.validate()
-        self.sim_config = ss.SimConfig()
-        self.dt = self.sim_config.dt
-        self._clock = clock
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._sinks: list = []
-        self._thread: threading.Thread | None = None
-        self._running = threading.Event()
-        self.rate = 1.0
-        self.designer = ss.Designer(self.params, self.submit)  # idle: nothing is tuned here
-        self.bank, self.design_info = {}, {}
-        self.weights = {"lqg": {}, "pid": ss.PIDSet.for_params(self.params).gains.as_mapping()}
-        self.swap_latencies_ms: deque = deque(maxlen=10)
-        self.missed = 0
-        self.k_total = 0
-        self.clients = 0
+        self._init_loop(params, config, ss.SimConfig(), clock)  # nothing is designed here
         self.recorder = recorder
         self._packets: deque = deque()
         self.packets_logged = 0

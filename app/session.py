@@ -323,6 +323,15 @@ class Session:
 
     def __init__(self, params: Params, config: SessionConfig = SessionConfig(),
                  sim_config: SimConfig = SimConfig(), clock=time.perf_counter):
+        self._init_loop(params, config, sim_config, clock)
+        for name in CONSOLE_CONTROLLERS:
+            rt, info = design_runtime(self.params, name)
+            self.bank[name], self.design_info[name] = rt, info
+        self._reset_state()
+
+    def _init_loop(self, params: Params, config: SessionConfig, sim_config: SimConfig,
+                   clock) -> None:
+        """What every session has: the queue, the loop thread, the designer, counters."""
         self.params = params.validate()
         self.config = config.validate()
         self.sim_config = sim_config.validate()
@@ -336,17 +345,14 @@ class Session:
         self.designer = Designer(self.params, self.submit)
         self.bank: dict[str, object] = {}
         self.design_info: dict[str, dict] = {}
-        for name in CONSOLE_CONTROLLERS:
-            rt, info = design_runtime(self.params, name)
-            self.bank[name], self.design_info[name] = rt, info
         self.weights = {"lqg": {k: v for k, v in preset_data("lqg").items()
                                 if k != "controller"},
                         "pid": PIDSet.for_params(self.params).gains.as_mapping()}
         self.swap_latencies_ms: deque = deque(maxlen=1000)
         self.missed = 0
         self.k_total = 0
+        self.clients = 0
         self._latest: Snapshot | None = None
-        self._reset_state()
 
     # ---------------------------------------------------------------- public, thread-safe
     def submit(self, command: Command) -> None:
@@ -637,7 +643,7 @@ class Session:
             rtf = 0.0
             if len(window) > 1 and window[-1][0] > window[0][0]:
                 rtf = (window[-1][1] - window[0][1]) / (window[-1][0] - window[0][0])
-            health = Health(rtf=rtf, missed=self.missed, clients=getattr(self, "clients", 0))
+            health = Health(rtf=rtf, missed=self.missed, clients=self.clients)
             self.tick(health)
             next_t += period
             now = clock()
