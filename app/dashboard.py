@@ -219,17 +219,15 @@ class Dashboard:
             self.metrics_md = gui.add_markdown("Press **Thesis step x** or **Thesis step y**.")
 
     def _disturbance_folder(self, gui, sub) -> None:
-        hw = self.hardware
         with gui.add_folder("Disturbances", expand_by_default=False):
             gui.add_button("Push pitch").on_click(
                 lambda e: e.client and sub(ss.PushMast(e.client_id, "pitch")))
             gui.add_button("Push roll").on_click(
                 lambda e: e.client and sub(ss.PushMast(e.client_id, "roll")))
-            self.ovality = gui.add_checkbox("Wheel ovality", False, disabled=self.hardware)
+            self.ovality = gui.add_checkbox("Wheel ovality", False)
             self.ovality.on_update(lambda e: e.client and sub(ss.SetOvality(
                 e.client_id, bool(e.target.value))))
-            self.noise = gui.add_checkbox("Sensor noise", self.session.noise_on,
-                                          disabled=self.hardware)
+            self.noise = gui.add_checkbox("Sensor noise", self.session.noise_on)
             self.noise.on_update(lambda e: e.client and sub(ss.SetNoise(
                 e.client_id, bool(e.target.value))))
 

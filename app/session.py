@@ -40,7 +40,7 @@ from controllers.pid import PIDGains, PIDSet
 from controllers.steptest import T_END, T_STEP, T_STOP, V_STEP, build_controller
 from controllers.weights import preset_data
 from rada_model.linearize import linearize
-from rada_model.names import L, S, Yo
+from rada_model.names import L, Yo
 from rada_model.parameters import Params
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig, Simulator
 

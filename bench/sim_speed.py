@@ -47,7 +47,7 @@ def main() -> int:
     from controllers.steptest import thesis_references
     from rada_model import dynamics as dyn
     from rada_model import simulator as sim
-    from rada_model.names import A, N_ACT, N_STATE, S, Yo
+    from rada_model.names import N_ACT, N_STATE, S, Yo
     from rada_model.parameters import parameter_set
 
     p = parameter_set()

@@ -17,7 +17,7 @@ from controllers.pid import LOOPS, PIDGains, PIDSet, thesis_gains
 from controllers.steptest import run_step_test
 from controllers.weights import LQGWeights, preset_data, read_toml
 from rada_model.linearize import linearize
-from rada_model.names import L, U, Yo
+from rada_model.names import U, Yo
 from rada_model.simulator import Simulator
 
 
