@@ -320,11 +320,11 @@ class Dashboard:
         self.session.request_design("pid", {n: dict(g) for n, g in thesis.items()})
 
     def _on_connect(self, client) -> None:
-        self.session.clients = len(self.server.get_clients())
+        self.session.submit(ss.ClientsChanged(count=len(self.server.get_clients())))
         client.gui.add_markdown(f"You are **client {client.client_id}**.")
 
     def _on_disconnect(self, client) -> None:
-        self.session.clients = len(self.server.get_clients())
+        self.session.submit(ss.ClientsChanged(count=len(self.server.get_clients())))
         self.session.submit(ss.ClientGone(client.client_id))
 
     def _sink(self, snap: Snapshot) -> None:

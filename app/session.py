@@ -97,6 +97,12 @@ class ClientGone(Command):
 
 
 @dataclass(frozen=True)
+class ClientsChanged(Command):
+    """The number of connected browsers (for the status line)."""
+    count: int = 0
+
+
+@dataclass(frozen=True)
 class ThesisStep(Command):
     axis: str = "x"
 
@@ -455,6 +461,8 @@ class Session:
             if cmd.client_id == self.driver:
                 self.driver = None
                 self._stop_refs("driver released control: references to zero")
+        elif isinstance(cmd, ClientsChanged):
+            self.clients = int(cmd.count)
         elif isinstance(cmd, ClientGone):
             if cmd.client_id == self.driver:
                 self.driver = None
