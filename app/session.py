@@ -347,6 +347,7 @@ class Session:
         self._sinks: list = []
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
+        self._wake = threading.Event()
         self.rate = check_rate(config.rate)
         self.designer = Designer(self.params, self.submit)
         self.bank: dict[str, object] = {}
@@ -362,8 +363,13 @@ class Session:
 
     # ---------------------------------------------------------------- public, thread-safe
     def submit(self, command: Command) -> None:
-        """Queue a command for the loop (the only way anything changes the running state)."""
+        """Queue a command for the loop (the only way anything changes the running state).
+
+        A sleeping loop wakes up and applies it at once: the loop sleeps between steps, so a
+        redesigned controller is swapped in as soon as it is ready, still between two steps.
+        """
         self._queue.put(command)
+        self._wake.set()
 
     @property
     def latest(self) -> Snapshot | None:
@@ -659,5 +665,9 @@ class Session:
                 self.missed += 1
                 if now - next_t > 0.25:  # far behind (debugger, suspend): resynchronise
                     next_t = now
-            else:
-                time.sleep(next_t - now)
+                continue
+            while now < next_t and self._running.is_set():  # sleep between steps...
+                if self._wake.wait(next_t - now):
+                    self._wake.clear()
+                    self.drain()  # ...applying commands as they come
+                now = clock()
