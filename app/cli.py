@@ -183,10 +183,11 @@ def cmd_scenario(args) -> int:
     from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig
     p = parameter_set(args.params)
     camera = CameraConfig(noise_std=CAMERA_NOISE_TYPICAL if args.noise else (0.0,) * 5)
-    recorder = None
+    recorder, restore = None, None
     if args.record:
-        from app.recorder import open_recorder
+        from app.recorder import install_signal_flush, open_recorder
         recorder = open_recorder(args.record, mode="scenario", params=p)
+        restore = install_signal_flush(recorder)  # Ctrl-C / SIGTERM still leave a valid file
     try:
         r = run_step_test(args.controller, args.axis, p, SimConfig(), camera, args.seed,
                           _load_weights(args.weights),
@@ -196,6 +197,7 @@ def cmd_scenario(args) -> int:
     finally:
         if recorder is not None:
             recorder.close()
+            restore()
     if args.json:
         print(json.dumps(r.to_json(), allow_nan=False))
         return 0 if r.status == "ok" else 1
