@@ -242,17 +242,21 @@ class Dashboard:
             return uplot.Series(**s)
 
         t = uplot.Series(label="t [s]")
+        # Seconds of simulated time, not dates; y ranges follow the data.
+        scales = {"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=True)}
+        axes = (uplot.Axis(label="t [s]"), uplot.Axis(size=55))
+        common = dict(scales=scales, axes=axes, aspect=2.0)
         self.plot_angles = gui.add_uplot(
             (empty, empty, empty), (t, series("pitch [deg]", "#d62728"),
                                     series("roll [deg]", "#1f77b4")),
-            title="pitch and roll [deg]", aspect=2.0)
+            title="pitch and roll [deg]", **common)
         self.plot_vel = gui.add_uplot(
             (empty,) * 5, (t, series("x velocity", "#d62728"), series("x ref", "#ff9896"),
                            series("y velocity", "#1f77b4"), series("y ref", "#aec7e8")),
-            title="x and y velocity [m/s]", aspect=2.0)
+            title="x and y velocity [m/s]", **common)
         self.plot_yaw = gui.add_uplot(
             (empty,) * 3, (t, series("yaw [deg]", "#2ca02c"), series("yaw ref", "#98df8a")),
-            title="yaw [deg]", aspect=2.0)
+            title="yaw [deg]", **common)
 
     # ---------------------------------------------------------------- callbacks (enqueue only)
     def _on_pause(self, e) -> None:
