@@ -108,10 +108,7 @@ def design_object(controller: str, params, weights_data=None) -> tuple[dict, str
         gains = PIDGains.from_mapping(weights_data) if weights_data is not None else None
         pid = PIDSet.for_params(params, gains)
         A, B, C, D = pid.state_space()
-        model = linearize(params)
-        from controllers.lqg import c2d_zoh, closed_loop_poles
-        A_d, B_d = c2d_zoh(model.A, model.B, pid.Ts)
-        poles = closed_loop_poles(A_d, B_d, model.C, A, B, C, D)
+        poles = lqg.plant_loop_poles(linearize(params), A, B, C, D, pid.Ts)
         from rada_model.names import INPUT_NAMES, OUTPUT_NAMES, REF_NAMES
         states = tuple(f"{k}_{n}" for n in LOOPS for k in ("int", "filt"))
         inputs = REF_NAMES + OUTPUT_NAMES

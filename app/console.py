@@ -12,7 +12,6 @@ import ipaddress
 import signal
 import sys
 import threading
-import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -148,11 +147,7 @@ def run_hardware(args) -> int:
             print(f"RADA console (hardware: telemetry on 127.0.0.1:"
                   f"{console.session.telemetry_port}, robot {robot[0]}:{robot[1]}): "
                   f"{console.url}", flush=True)
-            deadline = None if args.duration is None else time.monotonic() + args.duration
-            while not stop.is_set():
-                if deadline is not None and time.monotonic() >= deadline:
-                    break
-                stop.wait(0.1)
+            stop.wait(args.duration)  # until a signal, or the end of --duration
         finally:
             console.close()
         s = console.session.receiver.stats
@@ -175,11 +170,7 @@ def run_sim(args) -> int:
             print(f"RADA console (simulator, {args.controller}): {console.url}", flush=True)
             if console.recorder is not None:
                 print(f"recording to {args.record}", flush=True)
-            deadline = None if args.duration is None else time.monotonic() + args.duration
-            while not stop.is_set():
-                if deadline is not None and time.monotonic() >= deadline:
-                    break
-                stop.wait(0.2)
+            stop.wait(args.duration)  # until a signal, or the end of --duration
         finally:
             console.close()
     print("RADA console stopped", flush=True)

@@ -23,7 +23,7 @@ from app import session as ss
 from app.scene import RobotScene, add_environment, follow_camera, initial_camera_pose
 from app.snapshot import Snapshot
 from controllers.metrics import METRIC_KEYS
-from controllers.pid import GAIN_KEYS, LOOPS
+from controllers.pid import GAIN_KEYS, LOOPS, thesis_gains
 from controllers.weights import WEIGHT_KEYS, preset_data
 from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES, Yo
 
@@ -71,6 +71,11 @@ class LogSlider:
         self.handle.value = self.to_slider(value)
 
 
+def thesis_weights() -> dict[str, list[float]]:
+    """The diagonals of the thesis's full-LQG weights (eq. 6.16-6.20), from the preset."""
+    return {k: [float(v) for v in preset_data("lqg")[k]] for k in WEIGHT_KEYS}
+
+
 def _fmt_pow(e: int) -> str:
     return {-3: "0.001", 0: "1", 3: "1e3", 6: "1e6", -1: "0.1", 2: "100", 5: "1e5",
             -4: "1e-4", 4: "1e4", 1: "10", 7: "1e7"}.get(e, f"1e{e}")
@@ -93,9 +98,8 @@ class Dashboard:
         self._seen_resets = -1
         self._running = threading.Event()
         self._thread: threading.Thread | None = None
-        self.weights = {k: list(map(float, v)) for k, v in preset_data("lqg").items()
-                        if k in WEIGHT_KEYS}
-        self.gains = {n: dict(g) for n, g in session.weights["pid"].items()}
+        self.weights = thesis_weights()
+        self.gains = thesis_gains().as_mapping()
         self.follow = True
         add_environment(server.scene, params, light)
         self.robot = RobotScene(server.scene, params, "/robot", light=light)
@@ -123,7 +127,8 @@ class Dashboard:
             self.pause.on_click(self._on_pause)
             gui.add_button("Reset shadow" if hw else "Reset").on_click(
                 lambda e: e.client and sub(ss.Reset(e.client_id)))
-            self.rate = gui.add_slider("real-time rate", min=0.1, max=4.0, step=0.1,
+            self.rate = gui.add_slider("real-time rate", min=0.1,
+                                       max=max(4.0, self.session.rate), step=0.1,
                                        initial_value=self.session.rate, visible=not hw)
             self.rate.on_update(lambda e: e.client and sub(ss.SetRate(e.client_id,
                                                                       float(e.target.value))))
@@ -304,8 +309,7 @@ class Dashboard:
     def _reset_weights(self, e) -> None:
         if e.client is None:
             return
-        thesis = {k: list(map(float, v)) for k, v in preset_data("lqg").items()
-                  if k in WEIGHT_KEYS}
+        thesis = thesis_weights()
         with self._lock:
             self.weights = thesis
             for (key, i), sl in self.weight_sliders.items():
@@ -315,8 +319,7 @@ class Dashboard:
     def _reset_gains(self, e) -> None:
         if e.client is None:
             return
-        thesis = {n: {k: float(v) for k, v in g.items()} for n, g in preset_data("pid").items()
-                  if n in LOOPS}
+        thesis = thesis_gains().as_mapping()
         with self._lock:
             self.gains = thesis
             for (loop, k), sl in self.gain_sliders.items():

@@ -18,16 +18,17 @@ Safety, where the robot is real:
 
 from __future__ import annotations
 
-import math
 import time
 from collections import deque
 
 import numpy as np
 
 from app import session as ss
-from app.shadow import ShadowSim
+from app.shadow import SHADOW_CONTROLLERS, ShadowSim
 from app.snapshot import Health, Sample, Snapshot, frozen
 from app.telemetry import CommandSender, Flag, Telemetry, TelemetryReceiver
+from rada_model.dynamics import equilibrium_state
+from rada_model.names import S, Yo
 from rada_model.parameters import Params
 
 REFUSED_IN_HARDWARE = (ss.SelectController, ss.PushMast, ss.SetOvality, ss.SetNoise,
@@ -61,25 +62,22 @@ class HardwareSession(ss.Session):
 
     # ---------------------------------------------------------------- state (loop thread)
     def _reset_state(self) -> None:
-        self.shadow = ShadowSim(self.params, "lqg")
-        self.controller_name = "lqg"
+        self.controller_name = "lqg"  # until the robot says which it runs
+        self.shadow = ShadowSim(self.params, self.controller_name)
         self.real: Telemetry | None = None
         self.t0_robot: float | None = None
-        self.refs = ss.References()
-        self.driver = None
-        self.deadman_required = True
-        self.last_hold = -math.inf
-        self.script = None
-        self.metrics = None
-        self.metrics_axis = None
+        self._reset_teleop(deadman_required=True)
         self.message = "waiting for telemetry"
-        self.paused = False
-        self.history: deque = deque(maxlen=int(self.config.history_s / self.dt))
-        self.resets = getattr(self, "resets", -1) + 1
         self.t_console = 0.0
-        self.noise_on = self.ovality_on = False
-        self.U = np.zeros(5)
         self._publish()
+
+    def _restart_shadow(self, pkt: Telemetry, why: str) -> None:
+        """A fresh shadow simulation running the robot's controller, upright at rest at the
+        robot's measured position and heading (so the ghost stays beside the robot)."""
+        state0 = equilibrium_state(self.params, psi=float(pkt.y[Yo.PSI]))
+        state0[S.X], state0[S.Y] = pkt.positions
+        self.shadow = ShadowSim(self.params, self.controller_name, state0=state0)
+        self._say(why)
 
     def _apply(self, cmd: ss.Command) -> None:
         if isinstance(cmd, REFUSED_IN_HARDWARE):
@@ -87,8 +85,9 @@ class HardwareSession(ss.Session):
         elif isinstance(cmd, ss.RequireDeadman):
             self._say("the deadman is always required with the real robot")
         elif isinstance(cmd, ss.Reset):
-            self.shadow = ShadowSim(self.params, self.controller_name)
-            self._stop_refs("shadow simulation reset; references to zero")
+            self._stop_refs("references to zero")
+            if self.real is not None:
+                self._restart_shadow(self.real, "shadow simulation restarted at the robot")
         elif isinstance(cmd, ss.ThesisStep):
             if cmd.axis in ("x", "y") and self._may_drive(cmd):
                 self.refs.target[:2] = 0.0
@@ -133,13 +132,19 @@ class HardwareSession(ss.Session):
 
     def _take(self, pkt: Telemetry) -> None:
         """One accepted telemetry packet: the real sample, the shadow's matching periods, logs."""
-        if self.t0_robot is None:
-            self.t0_robot = pkt.timestamp
-            self._say(f"telemetry from the robot ({pkt.controller.label})")
         prev = self.real
         self.real = pkt
-        self.controller_name = pkt.controller.label if pkt.controller.label in (
-            "pid", "lqg", "lqg-split", "lqg-pendulum-openloop") else self.controller_name
+        label = pkt.controller.label
+        if self.t0_robot is None or (label != self.controller_name
+                                     and label in SHADOW_CONTROLLERS):
+            first = self.t0_robot is None
+            if first:
+                self.t0_robot = pkt.timestamp
+            if label in SHADOW_CONTROLLERS:
+                self.controller_name = label
+            self._restart_shadow(pkt, f"telemetry from the robot ({label})" if first else
+                                 f"the robot switched to {label}: shadow restarted with it")
+            prev = None
         t_rel = pkt.timestamp - self.t0_robot
         # One shadow period per 10 ms of robot time (packets lost on the way still advance it).
         periods = 1 if prev is None else max(0, round((pkt.timestamp - prev.timestamp) / self.dt))
@@ -161,8 +166,7 @@ class HardwareSession(ss.Session):
         super()._finish_script(axis, self._script_robot_t0)
 
     def _publish(self, health: Health | None = None) -> None:
-        stats = self.receiver.stats if hasattr(self, "receiver") else None
-        link = dict(stats.health_fields()) if stats is not None else {}
+        link = dict(self.receiver.stats.health_fields())
         h = health or Health()
         health = Health(rtf=h.rtf, missed=self.missed, clients=self.clients,
                         packet_rate=link.get("packet_rate", 0.0),

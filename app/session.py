@@ -38,7 +38,6 @@ from controllers.metrics import step_metrics
 from controllers.mixing import Mixer
 from controllers.pid import PIDGains, PIDSet
 from controllers.steptest import T_END, T_STEP, T_STOP, V_STEP, build_controller
-from controllers.weights import preset_data
 from rada_model.linearize import linearize
 from rada_model.names import L, Yo
 from rada_model.parameters import Params
@@ -238,6 +237,7 @@ class Designer:
 
     def __init__(self, params: Params, submit):
         self.params = params
+        self.model = linearize(params)
         self._submit = submit
         self._pending: dict[str, tuple[object, float]] = {}
         self._cv = threading.Condition()
@@ -260,7 +260,7 @@ class Designer:
                     return
                 name, (data, t_req) = self._pending.popitem()
             try:
-                rt, info = design_runtime(self.params, name, data)
+                rt, info = design_runtime(self.params, self.model, name, data)
                 self._submit(SwapDesign(name=name, runtime=rt, info=info, requested_at=t_req))
             except ValueError as e:
                 self._submit(DesignFailed(name=name, reason=str(e)))
@@ -274,42 +274,28 @@ class Designer:
         self._thread.join(timeout=2.0)
 
 
-_MODELS: dict = {}
+def design_runtime(params: Params, model, name: str, data=None):
+    """(runtime controller, info) for a console controller, with optional weights/gains.
 
-
-def _model(params: Params):
-    """The linearisation of ``params`` (weights change at slider speed, the model does not)."""
-    key = params
-    if key not in _MODELS:
-        _MODELS.clear()
-        _MODELS[key] = linearize(params)
-    return _MODELS[key]
-
-
-def design_runtime(params: Params, name: str, data=None):
-    """(runtime controller, info) for a console controller, with optional weights/gains."""
+    ``model`` is the full linearisation of ``params`` (weights change at slider speed, the model
+    does not). ``info`` has the largest |z| of the linear closed loop on the full plant and the
+    design time; a PID set that does not stabilise it is refused like a failed LQG design.
+    """
     t0 = time.perf_counter()
     if name == "pid":
-        gains = PIDGains.from_mapping(data) if data is not None else None
-        rt = PIDSet.for_params(params, gains)
-        A, B, C, D = rt.state_space()
-        lm = _model(params)
-        A_d, B_d = lqg.c2d_zoh(lm.A, lm.B, rt.Ts)
-        poles = lqg.closed_loop_poles(A_d, B_d, lm.C, A, B, C, D)
-        max_pole = float(np.max(np.abs(poles)))
-        if not max_pole < 1.0:
-            raise ValueError(f"these PID gains do not stabilise the linear model "
-                             f"(largest |z| = {max_pole:.4f})")
-        return rt, {"max_pole": max_pole, "design_ms": (time.perf_counter() - t0) * 1e3}
-    if name == "lqg":
-        lm = _model(params)
-        d = lqg.design_lqg(lm, lqg.weights_for(lm, data, "lqg"), name="lqg")
-        return lqg.runtime(d), {"max_pole": d.max_pole, "design_ms": d.design_time_s * 1e3}
-    if name == "lqg-split":
+        rt = PIDSet.for_params(params, PIDGains.from_mapping(data) if data is not None else None)
+    elif name == "lqg":
+        rt = lqg.runtime(lqg.design_lqg(model, lqg.weights_for(model, data, "lqg"), name="lqg"))
+    elif name == "lqg-split":
         rt = build_controller("lqg-split", params)
-        return rt, {"max_pole": max(d.max_pole for d in rt.designs),
-                    "design_ms": (time.perf_counter() - t0) * 1e3}
-    raise ValueError(f"unknown controller {name!r}")
+    else:
+        raise ValueError(f"unknown controller {name!r}")
+    A, B, C, D = rt.state_space()
+    max_pole = float(np.max(np.abs(lqg.plant_loop_poles(model, A, B, C, D, rt.Ts))))
+    if not max_pole < 1.0:
+        raise ValueError(f"this {name} controller does not stabilise the linear model "
+                         f"(largest |z| = {max_pole:.4f})")
+    return rt, {"max_pole": max_pole, "design_ms": (time.perf_counter() - t0) * 1e3}
 
 
 def _raise_thread_priority(nice: int = -10) -> bool:
@@ -331,7 +317,7 @@ class Session:
                  sim_config: SimConfig = SimConfig(), clock=time.perf_counter):
         self._init_loop(params, config, sim_config, clock)
         for name in CONSOLE_CONTROLLERS:
-            rt, info = design_runtime(self.params, name)
+            rt, info = design_runtime(self.params, self.designer.model, name)
             self.bank[name], self.design_info[name] = rt, info
         self._reset_state()
 
@@ -352,9 +338,6 @@ class Session:
         self.designer = Designer(self.params, self.submit)
         self.bank: dict[str, object] = {}
         self.design_info: dict[str, dict] = {}
-        self.weights = {"lqg": {k: v for k, v in preset_data("lqg").items()
-                                if k != "controller"},
-                        "pid": PIDSet.for_params(self.params).gains.as_mapping()}
         self.swap_latencies_ms: deque = deque(maxlen=1000)
         self.missed = 0
         self.k_total = 0
@@ -404,25 +387,33 @@ class Session:
         self.noise_on = self.config.noise
         self.ovality_on = False
         self.sim = Simulator(self.params, self.sim_config, cam, self.config.seed)
-        self.controller_name = self.config.controller
-        self.controller = self.bank[self.controller_name]
+        self._use(self.config.controller)
+        self._reset_teleop(self.config.deadman_required)
+        self.message = ""
+        self.prev_y = self.sim.y
+        self._publish()
+
+    def _use(self, name: str) -> None:
+        """Run controller ``name`` from its initial state (a reset, not a bumpless switch)."""
+        self.controller_name = name
+        self.controller = self.bank[name]
         self.z = self.controller.initial_state()
         self.mixer = Mixer.for_params(self.params, self.controller.mixing)
+        self.U = np.zeros(5)
+        self.motors = self.mixer(self.U, self.sim.y, np.zeros(5))
+
+    def _reset_teleop(self, deadman_required: bool) -> None:
+        """References, driver, deadman, step-test script and history: what both modes reset."""
         self.refs = References()
         self.driver: int | None = None
-        self.deadman_required = self.config.deadman_required
+        self.deadman_required = deadman_required
         self.last_hold = -math.inf
         self.script: tuple[str, float] | None = None
         self.metrics: dict | None = None
         self.metrics_axis: str | None = None
-        self.message = ""
         self.paused = False
-        self.U = np.zeros(5)
-        self.motors = self.mixer(self.U, self.sim.y, np.zeros(5))
-        self.prev_y = self.sim.y
         self.history: deque = deque(maxlen=int(self.config.history_s / self.dt))
         self.resets = getattr(self, "resets", -1) + 1
-        self._publish()
 
     def _say(self, text: str) -> None:
         self.message = text
@@ -496,14 +487,14 @@ class Session:
             self._say(f"{cmd.name} design refused, running controller kept: {cmd.reason}")
         elif isinstance(cmd, Pause):
             self.paused = cmd.paused
-        elif isinstance(cmd, Reset):
-            keep = (self.noise_on, self.ovality_on, self.deadman_required, self.controller_name)
+        elif isinstance(cmd, Reset):  # the switches and the controller in use stay as they are
+            noise, ovality, deadman, name = (self.noise_on, self.ovality_on,
+                                             self.deadman_required, self.controller_name)
             self._reset_state()
-            self.set_noise(keep[0])
-            self.set_ovality(keep[1])
-            self.deadman_required = keep[2]
-            self._switch(keep[3], self.bank[keep[3]], announce=False)
-            self.z = self.controller.initial_state()
+            self.set_noise(noise)
+            self.set_ovality(ovality)
+            self.deadman_required = deadman
+            self._use(name)
             self._say("reset")
         elif isinstance(cmd, SetRate):
             try:

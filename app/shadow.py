@@ -22,14 +22,15 @@ class ShadowSim:
     """One simulated robot driven by another's references and batteries."""
 
     def __init__(self, params: Params, controller: str = "lqg",
-                 config: SimConfig = SimConfig(), camera: CameraConfig = CameraConfig()):
+                 config: SimConfig = SimConfig(), camera: CameraConfig = CameraConfig(),
+                 state0=None):
         if controller not in SHADOW_CONTROLLERS:
             raise ValueError(f"unknown controller {controller!r} for the shadow simulation")
         self.params = params
         self.controller_name = controller
         self.ctrl = build_controller(controller, params)
         self.mixer = Mixer.for_params(params, self.ctrl.mixing)
-        self.sim = Simulator(params, config, camera)
+        self.sim = Simulator(params, config, camera, state0=state0)
         self.z = self.ctrl.initial_state()
         self.U = np.zeros(5)
         self.motors = self.mixer(self.U, self.sim.y, np.zeros(5))

@@ -192,6 +192,13 @@ def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
                      A_d=A_d, B_d=B_d)
 
 
+def plant_loop_poles(model: LinearModel, A_c, B_c, C_c, D_c, Ts: float = T_S) -> np.ndarray:
+    """Poles of ``model``, discretised by ZOH at ``Ts``, in feedback with a discrete controller
+    on ``[r; y] -> U`` (any runtime controller's state space: PID, LQG, split)."""
+    A_d, B_d = c2d_zoh(model.A, model.B, Ts)
+    return closed_loop_poles(A_d, B_d, model.C, A_c, B_c, C_c, D_c)
+
+
 def _why_not(A_aug, B_aug, Q_aug, A_d, C, weights) -> str | None:
     """The reason a design failed, from PBH tests of the four pairs (None if they all pass)."""
     if bad := _uncontrollable_modes(A_aug, B_aug):
@@ -283,6 +290,14 @@ class LinearRuntime:
     @property
     def n_states(self) -> int:
         return self.A.shape[0]
+
+    @property
+    def Ts(self) -> float:
+        return self.designs[0].Ts
+
+    def state_space(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B, C, D) on ``[Y_ref; Y] -> U`` (the same interface as ``PIDSet.state_space``)."""
+        return self.A, self.B, self.C, self.D
 
     def initial_state(self) -> np.ndarray:
         return np.zeros(self.n_states)

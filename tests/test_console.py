@@ -59,7 +59,8 @@ def test_ctrl_c_stops_the_console_cleanly_and_frees_the_port():
         end = time.monotonic() + 60
         while "RADA console" not in line and time.monotonic() < end:
             line = proc.stdout.readline()
-        assert f"http://127.0.0.1:{port}" in line
+        # viser moves to the next port if another process took this one meanwhile
+        port = int(re.search(r"http://127\.0\.0\.1:(\d+)", line).group(1))
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=20)
     finally:

@@ -104,12 +104,6 @@ def test_split_controller_is_stable_on_the_full_plant(params, designs):
     assert np.max(np.abs(poles)) < 1.0
 
 
-def test_design_is_fast(params):
-    lqg.design(params, "lqg")
-    times = [lqg.design(params, "lqg").design_time_s for _ in range(5)]
-    assert min(times) < 0.05  # generous here; bench/design_speed.py measures it properly
-
-
 def test_runtime_controller_equals_the_state_space_form_step_by_step(designs):
     """Our pure step() against python-control simulating (A_lqg, B_lqg, C_lqg, D_lqg)."""
     d = designs["lqg"]

@@ -29,10 +29,11 @@ def free_udp_port() -> int:
 
 
 def start_emulator(telemetry_port: int, listen_port: int, duration: float,
-                   profile: str = "reality"):
+                   profile: str = "reality", controller: str = "lqg"):
     p = subprocess.Popen([*RADA, "robot-emulator", "--telemetry-to",
                           f"127.0.0.1:{telemetry_port}", "--listen", str(listen_port),
-                          "--profile", profile, "--duration", str(duration)], cwd=ROOT,
+                          "--profile", profile, "--duration", str(duration),
+                          "--controller", controller], cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
     line = p.stdout.readline()
@@ -134,6 +135,23 @@ def test_stale_telemetry_is_shown_and_disables_teleop(live):
     assert "stale" in s.latest.message
     assert s.latest.targets[1] == 0.0
     assert s.latest.health.packet_rate < 50
+
+
+def test_the_shadow_runs_the_robots_controller(params):
+    tport, cport = free_udp_port(), free_udp_port()
+    emu = start_emulator(tport, cport, duration=20.0, controller="pid")
+    s = HardwareSession(params, tport, ("127.0.0.1", cport))
+    s.start()
+    try:
+        assert wait_for_telemetry(s, 10.0)
+        time.sleep(0.3)
+        assert s.latest.controller == "pid" and s.shadow.controller_name == "pid"
+        assert s.shadow.mixer.mode == s.shadow.ctrl.mixing  # eq. 5.1 for the PID set
+        assert np.allclose(s.latest.shadow.positions, s.latest.main.positions, atol=0.05)
+    finally:
+        s.stop()
+        emu.terminate()
+        emu.wait(timeout=20)
 
 
 def test_simulation_only_controls_are_refused_with_the_robot(live):

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from app import session as ss
+from controllers.weights import preset_data
 from rada_model.names import Yo
 
 
@@ -151,7 +152,7 @@ def test_deadman_brings_the_references_to_zero_within_0_3_s(params):
 def test_a_refused_design_leaves_the_controller_untouched(session):
     run(session, 20)
     before = session.controller
-    bad = {k: v for k, v in ss.preset_data("lqg").items() if k != "controller"}
+    bad = {k: v for k, v in preset_data("lqg").items() if k != "controller"}
     bad["Q_I"] = [800, 800, 0, 60000, 60000]
     session.request_design("lqg", bad)
     snap = wait_for(session, lambda sn: "lqg" in (sn.design_errors or {}))
@@ -167,7 +168,7 @@ def test_a_refused_design_leaves_the_controller_untouched(session):
 def test_a_weight_change_is_swapped_in_bumplessly(session):
     session.submit(ss.SetReference(1, "x", 0.3))
     run(session, 100)
-    w = {k: v for k, v in ss.preset_data("lqg").items() if k != "controller"}
+    w = {k: v for k, v in preset_data("lqg").items() if k != "controller"}
     w["Q_x"] = [1200.0] + w["Q_x"][1:]
     before, u_before = session.controller, np.array(session.latest.main.U)
     session.request_design("lqg", w)
