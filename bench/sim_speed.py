@@ -10,12 +10,16 @@ camera noise on. Three timings in the same run:
   per 10 ms zero-order-hold period (python-control cannot mix the continuous plant with the
   discrete controller in one interconnection);
 * ``batch_rtf``: 1000 rollouts at once (``rollout_batch``, all cores), aggregate simulated
-  seconds per wall second, each with its own centre-of-mass offset (a Monte Carlo sweep).
+  seconds per wall second, each with its own centre-of-mass offset (a Monte Carlo sweep) and its
+  own camera-noise stream, drawn inside the compiled loop. The batch integrates with SSPRK(4,3),
+  one 10 ms step per period (four derivatives, against RK4's eight at 2 x 5 ms): the step that
+  keeps the trajectory within 1e-4 rad. The best of ``--repeat`` runs counts (the machine is
+  shared and noisy); the median is printed too.
 
-Accuracy: the fixed-step trajectory against a DOP853 integration at rtol 1e-10
+Accuracy: each fixed-step setting's trajectory against a DOP853 integration at rtol 1e-10
 (``reference_rollout``): largest roll/pitch/yaw difference in rad.
 
-    python bench/sim_speed.py [--json] [--batch N]
+    python bench/sim_speed.py [--json] [--batch N] [--repeat K]
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--batch", type=int, default=1000)
+    ap.add_argument("--repeat", type=int, default=3, help="batch runs; the best counts")
     ap.add_argument("--anchor-seconds", type=float, default=2.0,
                     help="simulated seconds for the (slow) python-control anchor")
     args = ap.parse_args()
@@ -56,6 +61,7 @@ def main() -> int:
     refs[300:, Yo.PSI] = 0.3
     cam = sim.CameraConfig(noise_std=sim.CAMERA_NOISE_TYPICAL)
     cfg = sim.SimConfig()
+    batch_cfg = sim.SimConfig(integrator="ssprk43", substeps=1)
     t_sim = refs.shape[0] * cfg.dt
 
     t0 = time.perf_counter()
@@ -71,6 +77,8 @@ def main() -> int:
     ref = sim.reference_rollout(p, ctrl, refs, camera=cam, seed=1)
     idx = [S.PHI, S.THETA, S.PSI]
     accuracy = float(np.abs(r.states[:, idx] - ref.states[:, idx]).max())
+    rb = sim.rollout(p, ctrl, refs, camera=cam, seed=1, config=batch_cfg)
+    batch_accuracy = float(np.abs(rb.states[:, idx] - ref.states[:, idx]).max())
 
     # Anchor: python-control on the same model and controller.
     plant = control.nlsys(lambda t, x, u, prm: dyn.derivative(t, x, u, p), None,
@@ -100,17 +108,26 @@ def main() -> int:
     rng = np.random.default_rng(0)
     plist = [p.replace(x_cm=float(dx), y_cm=float(dy))
              for dx, dy in rng.uniform(-0.01, 0.01, (args.batch, 2))]
-    sim.rollout_batch(plist[:4], ctrl, refs[:10], camera=cam)  # compile
-    t0 = time.perf_counter()
-    b = sim.rollout_batch(plist, ctrl, refs, camera=cam, seed=2)
-    batch_s = time.perf_counter() - t0
+    sim.rollout_batch(plist[:4], ctrl, refs[:10], camera=cam, config=batch_cfg)  # compile
+    runs = []
+    for _ in range(max(1, args.repeat)):
+        t0 = time.perf_counter()
+        b = sim.rollout_batch(plist, ctrl, refs, camera=cam, seed=2, config=batch_cfg)
+        runs.append(time.perf_counter() - t0)
+        fallen = sum(st != "ok" for st in b.status)
+        del b  # free the outputs before the next run
+    batch_s = min(runs)
     batch_rtf = args.batch * t_sim / batch_s
-    fallen = sum(st != "ok" for st in b.status)
+    batch_median_rtf = args.batch * t_sim / float(np.median(runs))
 
     out = {"single_rtf": single_rtf, "anchor_rtf": anchor_rtf, "batch_rtf": batch_rtf,
            "single_vs_anchor": single_rtf / anchor_rtf, "batch_n": args.batch,
+           "batch_median_rtf": batch_median_rtf, "batch_runs_s": runs,
            "batch_not_ok": fallen, "accuracy_rad": accuracy,
+           "batch_accuracy_rad": batch_accuracy,
            "integrator": f"{cfg.integrator} x{cfg.substeps} per {cfg.dt * 1e3:g} ms",
+           "batch_integrator": (f"{batch_cfg.integrator} x{batch_cfg.substeps} per "
+                                f"{batch_cfg.dt * 1e3:g} ms"),
            "compile_s": compile_s, "cores": os.cpu_count()}
     if args.json:
         print(json.dumps(out))
@@ -120,9 +137,11 @@ def main() -> int:
               f"controller, {args.anchor_seconds:g} s)")
         print(f"ratio          : {single_rtf / anchor_rtf:10.0f}")
         print(f"batch of {args.batch:<5} : {batch_rtf:10.0f} x real time aggregate "
-              f"({batch_s:.2f} s wall, {fallen} not ok)")
+              f"(best of {len(runs)}: {batch_s:.2f} s wall; median {batch_median_rtf:.0f} x; "
+              f"{fallen} not ok)")
         print(f"accuracy       : {accuracy:.2e} rad against DOP853 rtol 1e-10 "
-              f"({out['integrator']})")
+              f"(single: {out['integrator']})")
+        print(f"                 {batch_accuracy:.2e} rad (batch: {out['batch_integrator']})")
         print(f"first-call JIT : {compile_s:.2f} s (cached on disk afterwards)")
     return 0
 

@@ -84,6 +84,18 @@ class K(IntEnum):
     U_DEAD = 33
     OVALITY = 34
     K_V = 35
+    # Coefficients derived from the above once per parameter set, so that the derivative does
+    # no divisions by parameters (a third of its time otherwise).
+    C_WU = 36  # wheel force per (V_bat x effective command): gain r_w a_H / u_wg (eq. 3.25)
+    C_WV = 37  # wheel force per rim speed: gain K_g / K_Vw (eq. 3.25)
+    C_FRIC = 38  # i_f / (K_Q J_r) (eq. 3.28)
+    C_DRAG = 39  # K_d / J_r
+    C_IN = 40  # 1 / (u_max J_r R_m K_Q): input term per V_quad x command
+    INV_TAU = 41
+    INV_RW = 42
+    INV_MT = 43  # 1 / M_tot
+    KD_H = 44  # K_d / h_top (drag torque as a force at the mast top, eq. 3.32-3.33)
+    G_TOT = 45  # M_tot g (normal force of the rolling resistance, eq. 3.26)
 
 
 N_PACKED = len(K)
@@ -108,6 +120,22 @@ def pack(p: Params) -> np.ndarray:
         p.R_r, p.mu_rx, p.mu_ry, p.mu_rpsi, p.M_tot)
     v[K.C_T], v[K.U_W_MAX], v[K.U_DEAD], v[K.OVALITY], v[K.K_V] = (
         p.C_t, p.u_w_max, p.u_dead, p.wheel_ovality, p.K_V)
+    return derive_packed(v)
+
+
+def derive_packed(v: np.ndarray) -> np.ndarray:
+    """Fill the derived coefficients of a packed vector from its base entries (in place; call
+    it again after changing a base entry)."""
+    v[K.C_WU] = v[K.W_GAIN] * v[K.R_W] * v[K.A_H] / v[K.U_WG]
+    v[K.C_WV] = v[K.W_GAIN] * v[K.K_G] / v[K.K_VW]
+    v[K.C_FRIC] = v[K.I_F] / (v[K.K_Q] * v[K.J_R])
+    v[K.C_DRAG] = v[K.K_D] / v[K.J_R]
+    v[K.C_IN] = 1.0 / (v[K.U_MAX] * v[K.J_R] * v[K.R_M] * v[K.K_Q])
+    v[K.INV_TAU] = 1.0 / v[K.TAU]
+    v[K.INV_RW] = 1.0 / v[K.R_W]
+    v[K.INV_MT] = 1.0 / v[K.M_TOT]
+    v[K.KD_H] = v[K.K_D] / v[K.H_TOP]
+    v[K.G_TOT] = v[K.M_TOT] * v[K.G]
     return v
 
 
@@ -232,7 +260,6 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     c0y = mp * (uf0 * ey0 + uf1 * ey1 + uf2 * ey2)
     c1y = mp * (ut0 * ey0 + ut1 * ey1 + ut2 * ey2)
     c2y = mp * (up0 * ey0 + up1 * ey1 + up2 * ey2)
-    mt = pk[K.M_TOT]
 
     # Right-hand side: gravity - bias + generalised forces.
     mpg = mp * pk[K.G]
@@ -247,10 +274,11 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     # Propeller forces (eq. 3.32-3.33), body frame, at h = l + l_mot along body -z.
     rxd = cp * xd + sp * yd  # robot-frame velocity, L_RE X_dot
     ryd = -sp * xd + cp * yd
-    kt, kd, dt_ = pk[K.K_T], pk[K.K_D], pk[K.DELTA_T]
+    kt, dt_ = pk[K.K_T], pk[K.DELTA_T]
     w1s, w2s, w3s, w4s = w1 * abs(w1), w2 * abs(w2), w3 * abs(w3), w4 * abs(w4)
-    fpx = kt * (w3s - w1s) + dt_ * (h * q - rxd) * (w3 - w1) + kd / h * (w4s - w2s)
-    fpy = kt * (w4s - w2s) + dt_ * (h * p + ryd) * (w4 - w2) - kd / h * (w3s - w1s)
+    kdh = pk[K.KD_H]
+    fpx = kt * (w3s - w1s) + dt_ * (h * q - rxd) * (w3 - w1) + kdh * (w4s - w2s)
+    fpy = kt * (w4s - w2s) + dt_ * (h * p + ryd) * (w4 - w2) - kdh * (w3s - w1s)
     # Q = Jtop^T (L_EP f): torque e_top x f = (h f_y, -h f_x, 0) projected on A_PE's columns.
     tq0, tq1 = h * fpy, -h * fpx
     f0 += tq0 + tau_phi
@@ -261,7 +289,7 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     fy += ey0 * fpx + ey1 * fpy
 
     # Wheels and rolling resistance (eq. 3.18 second row, eq. 3.25-3.26), robot frame.
-    g_tot = pk[K.M_TOT] * pk[K.G]
+    g_tot = pk[K.G_TOT]
     frx = -fw1 + fw3 - pk[K.MU_RX] * g_tot * s_x
     fry = fw2 - fw4 - pk[K.MU_RY] * g_tot * s_y
     fx += cp * frx - sp * fry
@@ -269,7 +297,7 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     f2 += -pk[K.R_R] * (fw1 + fw2 + fw3 + fw4) - pk[K.MU_RPSI] * pk[K.R_R] * g_tot / 4.0 * s_psi
 
     # Solve [[Mtt, C], [C^T, mt I]] qdd = f by the Schur complement on the 3x3 angle block.
-    ix = 1.0 / mt
+    ix = pk[K.INV_MT]
     s00 = m00 - (c0x * c0x + c0y * c0y) * ix
     s01 = m01 - (c0x * c1x + c0y * c1y) * ix
     s02 = m02 - (c0x * c2x + c0y * c2y) * ix
@@ -308,8 +336,7 @@ def _rim_speeds(rxd, ryd, psidot, pk):
 @njit(cache=True, inline="always")
 def _wheel_force(u_out, v, v_bat, pk):
     """Eq. 3.25 (ERRATA): force of one wheel from its effective command and rim speed."""
-    return pk[K.W_GAIN] * (v_bat * pk[K.R_W] * pk[K.A_H] * u_out / pk[K.U_WG]
-                           - pk[K.K_G] * v / pk[K.K_VW])
+    return pk[K.C_WU] * v_bat * u_out - pk[K.C_WV] * v
 
 
 @njit(cache=True, fastmath=FAST)
@@ -342,17 +369,16 @@ def deriv(t, s, a, pk, ds):
     for i in range(5):
         ds[i] = s[5 + i]
     # Propeller motors, eq. 3.28 with J_r = tau / (K_V K_Q R_m) (eq. 4.7).
-    jr = pk[K.J_R]
-    k_fric = pk[K.I_F] / (pk[K.K_Q] * jr)
-    k_drag = pk[K.K_D] / jr
-    k_in = a[A.V_QUAD] / (u_max * jr * pk[K.R_M] * pk[K.K_Q])
-    inv_tau = 1.0 / pk[K.TAU]
+    k_fric = pk[K.C_FRIC]
+    k_drag = pk[K.C_DRAG]
+    k_in = a[A.V_QUAD] * pk[K.C_IN]
+    inv_tau = pk[K.INV_TAU]
     for i in range(4):
         w = s[S.OMEGA1 + i]
         u = saturate(a[A.U1 + i], 0.0, u_max)
         ds[S.OMEGA1 + i] = (-inv_tau * w - k_drag * w * abs(w) - k_fric * smooth_sign(w, c_t)
                             + k_in * u)
-    inv_rw = 1.0 / pk[K.R_W]
+    inv_rw = pk[K.INV_RW]
     ds[S.ALPHA1] = v1 * inv_rw
     ds[S.ALPHA2] = v2 * inv_rw
     ds[S.ALPHA3] = v3 * inv_rw
@@ -360,16 +386,20 @@ def deriv(t, s, a, pk, ds):
 
 
 # ---------------------------------------------------------------------------- integrators
-INTEGRATORS = ("rk4", "rk2", "euler")
-_METHOD = {"rk4": 0, "rk2": 1, "euler": 2}
+INTEGRATORS = ("rk4", "ssprk43", "rk2", "euler")
+_METHOD = {"rk4": 0, "rk2": 1, "euler": 2, "ssprk43": 3}
 
 
 @njit(cache=True, fastmath=FAST)
 def advance(s, a, pk, t, dt, nsub, method, work):
     """Integrate ``s`` in place over ``dt`` with ``nsub`` fixed steps, input ``a`` held (ZOH).
 
-    ``method``: 0 classical RK4, 1 explicit midpoint, 2 forward Euler. ``work`` is a (5, N_STATE)
-    scratch array.
+    ``method``: 0 classical RK4, 1 explicit midpoint, 2 forward Euler, 3 the four-stage
+    third-order strong-stability-preserving Runge-Kutta method SSPRK(4,3) (Kraaijevanger 1991;
+    Spiteri & Ruuth 2002): as many derivatives as RK4 but a real stability interval of 5.15
+    against RK4's 2.79, so one 10 ms step stays stable on the stiff yaw rolling resistance
+    (eigenvalue -426 1/s at rest, ``bench/sim_speed.py``). ``work`` is a (5, N_STATE) scratch
+    array.
     """
     n = s.shape[0]
     h = dt / nsub
@@ -377,6 +407,21 @@ def advance(s, a, pk, t, dt, nsub, method, work):
     for j in range(nsub):
         tj = t + j * h
         deriv(tj, s, a, pk, k1)
+        if method == 3:
+            # y1 = u + h/2 f(u); y2 = y1 + h/2 f(y1); y3 = 2/3 u + 1/3 (y2 + h/2 f(y2));
+            # u+ = y3 + h/2 f(y3)
+            for i in range(n):
+                tmp[i] = s[i] + 0.5 * h * k1[i]
+            deriv(tj + 0.5 * h, tmp, a, pk, k2)
+            for i in range(n):
+                tmp[i] += 0.5 * h * k2[i]
+            deriv(tj + h, tmp, a, pk, k3)
+            for i in range(n):
+                tmp[i] = (2.0 * s[i] + tmp[i] + 0.5 * h * k3[i]) / 3.0
+            deriv(tj + 0.5 * h, tmp, a, pk, k4)
+            for i in range(n):
+                s[i] = tmp[i] + 0.5 * h * k4[i]
+            continue
         if method == 2:
             for i in range(n):
                 s[i] += h * k1[i]
@@ -472,10 +517,11 @@ def nominal_input(params: Params, motor_commands=None) -> np.ndarray:
     return a
 
 
-def equilibrium_state(params: Params, psi: float = 0.0) -> np.ndarray:
-    """Upright at rest with every propeller at its steady speed for u_nom (eq. 3.29)."""
+def equilibrium_state(params: Params, psi: float = 0.0, pk: np.ndarray | None = None) -> np.ndarray:
+    """Upright at rest with every propeller at its steady speed for u_nom (eq. 3.29); ``pk``
+    is ``pack(params)`` if the caller has it."""
     s = np.zeros(N_STATE)
     s[S.PSI] = psi
-    w = omega_steady(params.u_nom, params.V_quad, pack(params))
+    w = omega_steady(params.u_nom, params.V_quad, pack(params) if pk is None else pk)
     s[S.OMEGA1:S.OMEGA4 + 1] = w
     return s

@@ -175,22 +175,14 @@ class Params:
     # ------------------------------------------------------------------ checks
     def validate(self) -> "Params":
         """Refuse non-physical values: ``ValueError`` naming the field. Returns self."""
-        positive = ("M", "m_quad", "m_rod", "g", "l", "r_w", "R_r", "tau", "K_V", "K_Q", "R_m",
-                    "V_quad", "u_max", "K_T", "K_Vw", "K_Qw", "R_mw", "V_bat", "u_w_max", "K_g",
-                    "eta_m", "eta_g", "a_H", "u_wg", "C_t", "u_nom")
-        nonneg = ("m_w", "l_quad", "l_mot", "r_rod", "J_mbody", "J_quad_zz", "i_f", "K_d",
-                  "delta_T", "mu_rx", "mu_ry", "mu_rpsi", "u_dead", "J_m", "u_sign_offset",
-                  "wheel_ovality")
-        for f in dataclasses.fields(self):
+        for f in _numeric_fields():
             v = getattr(self, f.name)
-            if f.name in ("rod_inertia", "name"):
-                continue
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
                 raise ValueError(f"parameter {f.name} must be a finite number, got {v!r}")
-            if f.name in positive and not v > 0.0:
+            if f.name in _POSITIVE and not v > 0.0:
                 raise ValueError(f"parameter {f.name} must be positive, got {v!r}"
                                  f" [{f.metadata['unit']}]")
-            if f.name in nonneg and v < 0.0:
+            if f.name in _NONNEG and v < 0.0:
                 raise ValueError(f"parameter {f.name} must not be negative, got {v!r}"
                                  f" [{f.metadata['unit']}]")
         if self.rod_inertia not in ("printed", "physical"):
@@ -221,6 +213,20 @@ class Params:
 
 # Table 4.6's re-identified wheel values.
 _TABLE_4_6 = dict(K_Vw=124.6165, K_Qw=124.6165, mu_rx=0.1562, mu_ry=0.1765, mu_rpsi=0.1663)
+
+
+_POSITIVE = frozenset((
+    "M", "m_quad", "m_rod", "g", "l", "r_w", "R_r", "tau", "K_V", "K_Q", "R_m", "V_quad", "u_max",
+    "K_T", "K_Vw", "K_Qw", "R_mw", "V_bat", "u_w_max", "K_g", "eta_m", "eta_g", "a_H", "u_wg",
+    "C_t", "u_nom"))
+_NONNEG = frozenset((
+    "m_w", "l_quad", "l_mot", "r_rod", "J_mbody", "J_quad_zz", "i_f", "K_d", "delta_T", "mu_rx",
+    "mu_ry", "mu_rpsi", "u_dead", "J_m", "u_sign_offset", "wheel_ovality"))
+
+
+@functools.cache
+def _numeric_fields() -> tuple[dataclasses.Field, ...]:
+    return tuple(f for f in dataclasses.fields(Params) if f.name not in ("rod_inertia", "name"))
 
 
 def derive_a_H(p: Params) -> float:

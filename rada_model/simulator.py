@@ -25,6 +25,7 @@ import numpy as np
 from numba import njit, prange
 
 from rada_model import dynamics as dyn
+from rada_model import noise as nz
 from rada_model.names import N_ACT, N_STATE, A, S, U, Yo
 from rada_model.parameters import Params
 
@@ -45,6 +46,8 @@ class SimConfig:
     test within 5e-6 rad of a DOP853 reference at rtol 1e-10 (1 x 10 ms is 100 times worse: the
     yaw rolling resistance's smooth sign is stiff near zero yaw rate), see ``bench/sim_speed.py``."""
     integrator: str = "rk4"
+    """``rk4`` (default), ``ssprk43`` (same cost per step, stable at one 10 ms step: within
+    3e-5 rad at ``substeps=1``, the batch benchmark's setting), ``rk2``, ``euler``."""
     fall_limit: float = math.radians(30.0)
     """|roll| or |pitch| beyond which the mast has fallen [rad]."""
 
@@ -86,7 +89,7 @@ CAMERA_NOISE_TYPICAL = (math.radians(0.05), math.radians(0.05), math.radians(0.0
 N_MEAS = 7  # camera output: phi, theta, psi, xdot, ydot (the outputs Y), then x, y
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def camera_sample(s, noise, cam, buf, m):
     """One 100 Hz camera sample of state ``s`` into ``m`` (phi, theta, psi, xdot, ydot, x, y).
 
@@ -182,7 +185,7 @@ class Simulator:
         self.params = params.validate()
         self.config = config.validate()
         self.camera = camera.validate()
-        self.seed = int(seed)
+        self.seed = int(nz.check_seed(seed))
         self._pk = dyn.pack(self.params)
         self._method = dyn.method_code(self.config.integrator)
         self._work = np.zeros((5, N_STATE))
@@ -196,7 +199,7 @@ class Simulator:
         self.k = 0
         self.status = "ok"
         self.fall_time: float | None = None
-        self._rng = np.random.default_rng(self.seed)
+        self._rng = nz.stream_state(self.seed)
         self._cam = new_camera_state(self.config.dt)
         self._buf = np.zeros((self.camera.delay + 1, N_CAM))
         self._pushes: list[Push] = []
@@ -220,8 +223,8 @@ class Simulator:
         self._pushes.append(Push(axis, float(torque), float(duration)))
 
     def _sample(self) -> None:
-        std = np.asarray(self.camera.noise_std)
-        noise = self._rng.standard_normal(N_CAM) * std if np.any(std > 0) else np.zeros(N_CAM)
+        noise = np.zeros(N_CAM)
+        self._rng = np.uint64(nz.scaled_normals(self._rng, _std(self.camera), noise))
         camera_sample(self.state, noise, self._cam, self._buf, self._m)
 
     @property
@@ -289,11 +292,20 @@ def _mix_into(Uc, psi, mode, u_nom, offset, rx, ry, a):
 
 
 @njit(cache=True)
-def _closed_loop(s, pk, Ac, Bc, Cc, Dc, xc, refs, uff, mode, u_nom, offset, v_quad, v_bat,
-                 dt, nsub, method, noise, delay, fall_limit, out_y, out_u, out_s):
-    """Run ``refs.shape[0]`` controller periods in place; returns (periods done, status)."""
+def _closed_loop(s, pk, MT, xc, refs, uff, mode, u_nom, offset, v_quad, v_bat,
+                 dt, nsub, method, noise_std, rng, delay, fall_limit, out_y, out_u, out_s):
+    """Run ``refs.shape[0]`` controller periods in place; returns (periods done, status).
+
+    ``MT`` is the controller ``[[A, B], [C, D]]`` transposed (``LinearController.stacked_T``),
+    so that one pass over its rows, each a contiguous vector of x_c+ and U coefficients, does
+    the whole update (and vectorises). The camera noise (standard deviations ``noise_std``) is
+    drawn from the stream state ``rng`` (``rada_model.noise``) as the periods go."""
     n_steps = refs.shape[0]
     nc = xc.shape[0]
+    nz_ = MT.shape[0]  # nc + 10 inputs (r, y)
+    no = MT.shape[1]  # nc + 5 outputs (x_c+, U)
+    z = np.zeros(nz_)
+    acc = np.zeros(no)
     work = np.zeros((5, s.shape[0]))
     a = np.zeros(N_ACT)
     a[A.V_QUAD] = v_quad
@@ -301,33 +313,28 @@ def _closed_loop(s, pk, Ac, Bc, Cc, Dc, xc, refs, uff, mode, u_nom, offset, v_qu
     cam = new_camera_state(dt)
     buf = np.zeros((delay + 1, N_CAM))
     y = np.zeros(N_MEAS)
-    v = np.zeros(10)
     Uc = np.zeros(5)
-    xn = np.zeros(nc)
     rec_s = out_s.shape[0] == n_steps
-    nz = noise.shape[0]
-    camera_sample(s, noise[0 % nz], cam, buf, y)
+    noise = np.zeros(N_CAM)
+    rng = nz.scaled_normals(rng, noise_std, noise)
+    camera_sample(s, noise, cam, buf, y)
     for k in range(n_steps):
-        for i in range(5):
-            v[i] = refs[k, i]
-            v[5 + i] = y[i]
-        # U = C x_c + D v + feedforward; x_c+ = A x_c + B v (eq. 6.21)
-        for i in range(5):
-            acc = uff[k, i]
-            for j in range(nc):
-                acc += Cc[i, j] * xc[j]
-            for j in range(10):
-                acc += Dc[i, j] * v[j]
-            Uc[i] = acc
+        # [x_c+; U] = [[A, B], [C, D]] [x_c; r; y] (eq. 6.21), plus the feedforward on U
         for i in range(nc):
-            acc = 0.0
-            for j in range(nc):
-                acc += Ac[i, j] * xc[j]
-            for j in range(10):
-                acc += Bc[i, j] * v[j]
-            xn[i] = acc
+            z[i] = xc[i]
+        for i in range(5):
+            z[nc + i] = refs[k, i]
+            z[nc + 5 + i] = y[i]
+        for i in range(no):
+            acc[i] = 0.0
+        for j in range(nz_):
+            zj = z[j]
+            for i in range(no):
+                acc[i] += MT[j, i] * zj
         for i in range(nc):
-            xc[i] = xn[i]
+            xc[i] = acc[i]
+        for i in range(5):
+            Uc[i] = acc[nc + i] + uff[k, i]
         out_y[k, :] = y[:5]
         out_u[k, :] = Uc
         if rec_s:
@@ -337,23 +344,24 @@ def _closed_loop(s, pk, Ac, Bc, Cc, Dc, xc, refs, uff, mode, u_nom, offset, v_qu
         code = _status(s, fall_limit)
         if code != OK:
             return k + 1, code
-        camera_sample(s, noise[(k + 1) % nz], cam, buf, y)
+        rng = nz.scaled_normals(rng, noise_std, noise)
+        camera_sample(s, noise, cam, buf, y)
     return n_steps, OK
 
 
 @njit(cache=True, parallel=True)
-def _closed_loop_batch(S0, PK, Ac, Bc, Cc, Dc, XC0, refs, uff, mode, u_nom, offset, v_quad,
-                       v_bat, dt, nsub, method, noise, delay, fall_limit, out_y, out_u, done,
-                       status):
+def _closed_loop_batch(S0, PK, MT, XC0, refs, uff, mode, u_nom, offset, v_quad,
+                       v_bat, dt, nsub, method, noise_std, seed, delay, fall_limit, out_y, out_u,
+                       done, status):
     n = S0.shape[0]
     dummy = np.zeros((0, S0.shape[1]))
     for r in prange(n):
         xc = XC0[r].copy()
         s = S0[r].copy()
-        nr = noise[r % noise.shape[0]]
-        k, code = _closed_loop(s, PK[r], Ac, Bc, Cc, Dc, xc, refs, uff, mode, u_nom[r], offset,
-                               v_quad, v_bat, dt, nsub, method, nr, delay, fall_limit, out_y[r],
-                               out_u[r], dummy)
+        rng = nz.stream_seed(seed, np.uint64(r))
+        k, code = _closed_loop(s, PK[r], MT, xc, refs, uff, mode, u_nom[r], offset,
+                               v_quad, v_bat, dt, nsub, method, noise_std, rng, delay,
+                               fall_limit, out_y[r], out_u[r], dummy)
         S0[r, :] = s
         done[r] = k
         status[r] = code
@@ -373,6 +381,11 @@ class LinearController:
         f = lambda m: np.ascontiguousarray(m, dtype=float)  # noqa: E731
         return f(self.A), f(self.B), f(self.C), f(self.D)
 
+    def stacked_T(self) -> np.ndarray:
+        """``[[A, B], [C, D]]`` transposed, contiguous: the compiled loop's form."""
+        return np.ascontiguousarray(np.block([[self.A, self.B], [self.C, self.D]]).T,
+                                    dtype=float)
+
 
 @dataclass
 class Rollout:
@@ -386,12 +399,8 @@ class Rollout:
     periods: int
 
 
-def _noise(camera: CameraConfig, n_rollouts: int, n_steps: int, seed: int) -> np.ndarray:
-    std = np.asarray(camera.noise_std, dtype=float)
-    if not np.any(std > 0):
-        return np.zeros((1, 1, N_CAM))
-    rng = np.random.default_rng(seed)
-    return rng.standard_normal((n_rollouts, n_steps + 1, N_CAM)) * std
+def _std(camera: CameraConfig) -> np.ndarray:
+    return np.asarray(camera.noise_std, dtype=float)
 
 
 def _check_refs(refs, uff, n_steps):
@@ -409,8 +418,11 @@ def rollout(params: Params, controller: LinearController, refs: np.ndarray,
             uff: np.ndarray | None = None, state0: np.ndarray | None = None,
             xc0: np.ndarray | None = None, config: SimConfig = SimConfig(),
             camera: CameraConfig = CameraConfig(), seed: int = 0,
-            record_states: bool = True) -> Rollout:
+            record_states: bool = True, stream: int = 0) -> Rollout:
     """One compiled closed-loop run over ``len(refs)`` controller periods.
+
+    The camera noise is stream ``stream`` of ``seed`` (``rada_model.noise``): stream 0 is what a
+    ``Simulator`` with that seed draws, stream ``r`` what rollout ``r`` of a batch draws.
 
     ``refs`` is (periods, 5): the references of (phi, theta, psi, xdot, ydot) per period;
     ``uff`` an optional (periods, 5) feedforward added to U (the open-loop wheel command of
@@ -418,17 +430,16 @@ def rollout(params: Params, controller: LinearController, refs: np.ndarray,
     """
     params, config, camera = params.validate(), config.validate(), camera.validate()
     refs, uff = _check_refs(refs, uff, None)
-    Ac, Bc, Cc, Dc = controller.arrays()
     n = refs.shape[0]
     s = (dyn.equilibrium_state(params) if state0 is None else dyn.check_state(state0)).copy()
-    xc = np.zeros(Ac.shape[0]) if xc0 is None else np.array(xc0, dtype=float)
+    xc = np.zeros(controller.A.shape[0]) if xc0 is None else np.array(xc0, dtype=float)
     out_y, out_u = np.zeros((n, 5)), np.zeros((n, 5))
     out_s = np.zeros((n if record_states else 0, N_STATE))
-    noise = _noise(camera, 1, n, seed)[0]
-    k, code = _closed_loop(s, dyn.pack(params), Ac, Bc, Cc, Dc, xc, refs, uff,
+    rng = nz.stream_state(seed, stream)
+    k, code = _closed_loop(s, dyn.pack(params), controller.stacked_T(), xc, refs, uff,
                            controller.mixing, params.u_nom, params.u_sign_offset, params.V_quad,
                            params.V_bat, config.dt, config.substeps,
-                           dyn.method_code(config.integrator), noise, camera.delay,
+                           dyn.method_code(config.integrator), _std(camera), rng, camera.delay,
                            config.fall_limit, out_y, out_u, out_s)
     return Rollout(t=np.arange(k) * config.dt, y=out_y[:k], u=out_u[:k],
                    states=out_s[:k] if record_states else None, status=STATUS[code], periods=k)
@@ -453,8 +464,9 @@ def rollout_batch(params: list[Params] | Params, controller: LinearController, r
     """N compiled closed-loop runs at once, in parallel over the machine's cores.
 
     ``params`` is one parameter set for all or a list of N (Monte Carlo over parameters);
-    ``states0`` an optional (N, 18) array of initial states. Each rollout's camera noise is drawn
-    from ``seed`` so the batch is deterministic whatever the thread count.
+    ``states0`` an optional (N, 18) array of initial states. Rollout ``r`` draws its camera noise
+    from stream ``r`` of ``seed``, inside the compiled loop, so the batch is deterministic
+    whatever the thread count and equals ``rollout(..., seed=seed, stream=r)``.
     """
     plist = [params] * (n or 1) if isinstance(params, Params) else list(params)
     if n is not None and len(plist) != n:
@@ -466,9 +478,9 @@ def rollout_batch(params: list[Params] | Params, controller: LinearController, r
     N = len(plist)
     config, camera = config.validate(), camera.validate()
     refs, uff = _check_refs(refs, uff, None)
-    Ac, Bc, Cc, Dc = controller.arrays()
     PK = np.stack([dyn.pack(p.validate()) for p in plist])
-    S0 = (np.stack([dyn.equilibrium_state(p) for p in plist]) if states0 is None else states0)
+    S0 = (np.stack([dyn.equilibrium_state(p, pk=pk) for p, pk in zip(plist, PK)])
+          if states0 is None else states0)
     if S0.shape != (N, N_STATE) or not np.all(np.isfinite(S0)):
         raise ValueError(f"initial states must be a finite ({N}, {N_STATE}) array")
     n_steps = refs.shape[0]
@@ -478,10 +490,12 @@ def rollout_batch(params: list[Params] | Params, controller: LinearController, r
     status = np.zeros(N, dtype=np.int64)
     u_nom = np.array([p.u_nom for p in plist])
     p0 = plist[0]
-    _closed_loop_batch(S0, PK, Ac, Bc, Cc, Dc, np.zeros((N, Ac.shape[0])), refs, uff,
+    _closed_loop_batch(S0, PK, controller.stacked_T(), np.zeros((N, controller.A.shape[0])), refs,
+                       uff,
                        controller.mixing, u_nom, p0.u_sign_offset, p0.V_quad, p0.V_bat,
                        config.dt, config.substeps, dyn.method_code(config.integrator),
-                       _noise(camera, N, n_steps, seed), camera.delay, config.fall_limit,
+                       _std(camera), nz.check_seed(seed),
+                       camera.delay, config.fall_limit,
                        out_y, out_u, done, status)
     return BatchRollout(t=np.arange(n_steps) * config.dt, y=out_y, u=out_u, final_states=S0,
                         periods=done, status=[STATUS[c] for c in status])
@@ -490,7 +504,8 @@ def rollout_batch(params: list[Params] | Params, controller: LinearController, r
 def reference_rollout(params: Params, controller: LinearController, refs: np.ndarray,
                       uff: np.ndarray | None = None, state0: np.ndarray | None = None,
                       config: SimConfig = SimConfig(), camera: CameraConfig = CameraConfig(),
-                      seed: int = 0, rtol: float = 1e-10, atol: float = 1e-12) -> Rollout:
+                      seed: int = 0, rtol: float = 1e-10, atol: float = 1e-12,
+                      stream: int = 0) -> Rollout:
     """The same closed loop as ``rollout`` with each period integrated by scipy's DOP853 at a
     tight tolerance: the reference the fixed-step integrator is measured against (slow)."""
     from scipy.integrate import solve_ivp
@@ -501,14 +516,17 @@ def reference_rollout(params: Params, controller: LinearController, refs: np.nda
     n = refs.shape[0]
     s = (dyn.equilibrium_state(params) if state0 is None else dyn.check_state(state0)).copy()
     xc = np.zeros(Ac.shape[0])
-    noise = _noise(camera, 1, n, seed)[0]
+    rng = nz.stream_state(seed, stream)
+    std = _std(camera)
+    noise = np.zeros(N_CAM)
     cam = new_camera_state(config.dt)
     buf = np.zeros((camera.delay + 1, N_CAM))
     m = np.zeros(N_MEAS)
     a = np.zeros(N_ACT)
     a[A.V_QUAD], a[A.V_BAT] = params.V_quad, params.V_bat
     out_y, out_u, out_s = np.zeros((n, 5)), np.zeros((n, 5)), np.zeros((n, N_STATE))
-    camera_sample(s, noise[0 % noise.shape[0]], cam, buf, m)
+    rng = np.uint64(nz.scaled_normals(rng, std, noise))
+    camera_sample(s, noise, cam, buf, m)
     ds = np.empty(N_STATE)
 
     def f(t, x):
@@ -529,5 +547,6 @@ def reference_rollout(params: Params, controller: LinearController, refs: np.nda
         if code != OK:
             return Rollout(np.arange(k + 1) * config.dt, out_y[:k + 1], out_u[:k + 1],
                            out_s[:k + 1], STATUS[code], k + 1)
-        camera_sample(s, noise[(k + 1) % noise.shape[0]], cam, buf, m)
+        rng = np.uint64(nz.scaled_normals(rng, std, noise))
+        camera_sample(s, noise, cam, buf, m)
     return Rollout(np.arange(n) * config.dt, out_y, out_u, out_s, "ok", n)

@@ -21,7 +21,7 @@ def free_motion_pack(p):
     for k in (dyn.K.W_GAIN, dyn.K.K_T, dyn.K.K_D, dyn.K.DELTA_T, dyn.K.MU_RX, dyn.K.MU_RY,
               dyn.K.MU_RPSI, dyn.K.OVALITY):
         pk[k] = 0.0
-    return pk
+    return dyn.derive_packed(pk)
 
 
 def integrate(s, a, pk, t_end, h):
@@ -323,3 +323,21 @@ def test_plugs_into_python_control_nlsys(params):
                                          solve_ivp_kwargs={"rtol": 1e-10, "atol": 1e-12})
     ours = integrate(s0, a, dyn.pack(params), 0.1, 1e-4)
     assert np.allclose(resp.states[:, -1], ours, rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("method, order", [("rk4", 4), ("ssprk43", 3), ("rk2", 2), ("euler", 1)])
+def test_each_integrator_converges_at_its_order(params, method, order):
+    """Halving the step divides the error by 2^order (0.3 s of the swinging free motion against
+    RK4 at 1e-5 s): catches a wrong stage coefficient, which drops the order."""
+    pk, a = free_motion_pack(params), np.zeros(N_ACT)
+    s0 = swinging_state()
+    exact = integrate(s0, a, pk, 0.3, 1e-5)
+    code = dyn.method_code(method)
+
+    def err(h):
+        s, work = s0.copy(), np.zeros((5, N_STATE))
+        dyn.advance(s, a, pk, 0.0, 0.3, round(0.3 / h), code, work)
+        return np.abs(s - exact).max()
+
+    ratio = err(0.01) / err(0.005)
+    assert 2 ** order * 0.8 < ratio < 2 ** order * 1.25

@@ -68,6 +68,17 @@ def test_batch_equals_single_rollouts(params, lqg_runtime):
     assert not np.array_equal(b.y[0], b.y[4])  # the offsets did change the runs
 
 
+def test_batch_rollout_r_draws_noise_stream_r(params, lqg_runtime):
+    refs = thesis_references("y")[:300]
+    c = lqg_runtime.as_linear_controller()
+    b = sim.rollout_batch(params, c, refs, n=3, camera=NOISY, seed=5)
+    for r in range(3):
+        one = sim.rollout(params, c, refs, camera=NOISY, seed=5, stream=r)
+        assert np.array_equal(b.y[r], one.y)
+    assert not np.array_equal(b.y[0], b.y[1])
+    assert np.array_equal(b.y[0], sim.rollout(params, c, refs, camera=NOISY, seed=5).y)
+
+
 def test_fixed_step_is_within_1e_4_rad_of_a_tight_reference(params, lqg_runtime):
     """RK4 at 2 x 5 ms against DOP853 at rtol 1e-10 over the 20 s step test with camera noise
     (which keeps the stiff yaw friction busy) and a yaw step."""
@@ -85,6 +96,13 @@ def test_fixed_step_is_within_1e_4_rad_of_a_tight_reference(params, lqg_runtime)
     err1 = np.abs(r1.states[:, [S.PHI, S.THETA, S.PSI]]
                   - ref.states[:, [S.PHI, S.THETA, S.PSI]]).max()
     assert err1 > err
+    # SSPRK(4,3) with one 10 ms step: as many derivatives per period as RK4 at one step, but
+    # stable on the stiff friction, and still within the bound (the batch benchmark's setting)
+    r3 = sim.rollout(params, c, refs, camera=cam, seed=1,
+                     config=sim.SimConfig(integrator="ssprk43", substeps=1))
+    err3 = np.abs(r3.states[:, [S.PHI, S.THETA, S.PSI]]
+                  - ref.states[:, [S.PHI, S.THETA, S.PSI]]).max()
+    assert err3 < 1e-4 < err1
 
 
 def test_camera_differences_positions_and_delays_samples(params):
