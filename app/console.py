@@ -73,22 +73,22 @@ class Console:
 def start_sim_console(params, host: str = LOOPBACK, port: int = 8080, controller: str = "lqg",
                       light: bool = False, rate: float = 1.0, record: str | None = None,
                       noise: bool = False, deadman: bool = False, seed: int = 0) -> Console:
-    """Everything of ``rada sim`` started; ``close()`` stops it."""
-    # The session loop must get the GIL back quickly from the render and network threads:
-    # Python's default 5 ms switch interval alone can make a 10 ms period late.
-    sys.setswitchinterval(0.001)
-    from app.session import Session, SessionConfig
+    """Everything of ``rada sim`` started; ``close()`` stops it.
+
+    The session loop (simulator, controller, designer, recorder) runs in a process of its own
+    (``app.session_process``): its deadlines and redesigns do not wait for the GIL of the viser
+    server and render loop, whose work grows with every browser. A recording is opened there,
+    so an unwritable path is reported when the console starts."""
+    from app.session import SessionConfig
+    from app.session_process import SessionProcess
 
     config = SessionConfig(controller=controller, rate=rate, deadman_required=deadman,
                            noise=noise, seed=seed).validate()
-    recorder = None
     if record:
-        from app.recorder import open_recorder
-        recorder = open_recorder(record, mode="sim", params=params)
-    session = Session(params, config)
-    if recorder is not None:
-        session.add_sink(recorder.log_snapshot)
-    return _serve(session, recorder, params, host, port, light, hardware=False)
+        from app.recorder import check_recording_path
+        check_recording_path(record)
+    session = SessionProcess(params, config, record=record)
+    return _serve(session, None, params, host, port, light, hardware=False)
 
 
 def _serve(session, recorder, params, host: str, port: int, light: bool,
@@ -105,7 +105,11 @@ def _serve(session, recorder, params, host: str, port: int, light: bool,
             recorder.close()
         raise ValueError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
     dashboard = Dashboard(server, session, params, light=light, hardware=hardware)
-    session.start()
+    try:
+        session.start()
+    except (ValueError, RuntimeError):
+        server.stop()
+        raise
     dashboard.start()
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     return Console(server, session, dashboard, recorder, f"http://{shown}:{server.get_port()}")
@@ -168,7 +172,7 @@ def run_sim(args) -> int:
                                     args.rate, args.record, args.noise, args.deadman, args.seed)
         try:
             print(f"RADA console (simulator, {args.controller}): {console.url}", flush=True)
-            if console.recorder is not None:
+            if args.record:
                 print(f"recording to {args.record}", flush=True)
             stop.wait(args.duration)  # until a signal, or the end of --duration
         finally:

@@ -928,6 +928,11 @@ def _check_path(path: str, min_free_mb: float) -> str:
     return p
 
 
+def check_recording_path(path: str, min_free_mb: float = MIN_FREE_MB) -> str:
+    """The absolute path if a recording can be written there, else ``ValueError`` saying why."""
+    return _check_path(path, min_free_mb)
+
+
 def open_recorder(path: str, mode: str, params: Params, *, flush_period: float = FLUSH_PERIOD_S,
                   min_free_mb: float = MIN_FREE_MB, flush_timeout: float = FLUSH_TIMEOUT_S,
                   close_timeout: float = CLOSE_TIMEOUT_S,

@@ -238,6 +238,7 @@ class Designer:
     def __init__(self, params: Params, submit):
         self.params = params
         self.model = linearize(params)
+        self.plant = lqg.prepare(self.model)  # shared by every redesign on this model
         self._submit = submit
         self._pending: dict[str, tuple[object, float]] = {}
         self._cv = threading.Condition()
@@ -245,10 +246,12 @@ class Designer:
         self._thread = threading.Thread(target=self._run, name="rada-designer", daemon=True)
         self._thread.start()
 
-    def request(self, name: str, data) -> None:
-        """Design ``name`` ('lqg' with a weights mapping, 'pid' with a gains mapping)."""
+    def request(self, name: str, data, requested_at: float | None = None) -> None:
+        """Design ``name`` ('lqg' with a weights mapping, 'pid' with a gains mapping);
+        ``requested_at`` (``time.perf_counter()``, default now) starts the swap latency."""
         with self._cv:
-            self._pending[name] = (data, time.perf_counter())
+            self._pending[name] = (data, time.perf_counter() if requested_at is None
+                                   else requested_at)
             self._cv.notify()
 
     def _run(self) -> None:
@@ -260,7 +263,7 @@ class Designer:
                     return
                 name, (data, t_req) = self._pending.popitem()
             try:
-                rt, info = design_runtime(self.params, self.model, name, data)
+                rt, info = design_runtime(self.params, self.model, name, data, self.plant)
                 self._submit(SwapDesign(name=name, runtime=rt, info=info, requested_at=t_req))
             except ValueError as e:
                 self._submit(DesignFailed(name=name, reason=str(e)))
@@ -274,24 +277,26 @@ class Designer:
         self._thread.join(timeout=2.0)
 
 
-def design_runtime(params: Params, model, name: str, data=None):
+def design_runtime(params: Params, model, name: str, data=None, plant=None):
     """(runtime controller, info) for a console controller, with optional weights/gains.
 
     ``model`` is the full linearisation of ``params`` (weights change at slider speed, the model
-    does not). ``info`` has the largest |z| of the linear closed loop on the full plant and the
-    design time; a PID set that does not stabilise it is refused like a failed LQG design.
+    does not; ``plant`` is ``lqg.prepare(model)``, what every design on it shares). ``info``
+    has the largest |z| of the linear closed loop on the full plant and the design time; a PID
+    set that does not stabilise it is refused like a failed LQG design.
     """
     t0 = time.perf_counter()
     if name == "pid":
         rt = PIDSet.for_params(params, PIDGains.from_mapping(data) if data is not None else None)
     elif name == "lqg":
-        rt = lqg.runtime(lqg.design_lqg(model, lqg.weights_for(model, data, "lqg"), name="lqg"))
+        rt = lqg.runtime(lqg.design_lqg(model, lqg.weights_for(model, data, "lqg"), name="lqg",
+                                        plant=plant))
     elif name == "lqg-split":
         rt = build_controller("lqg-split", params)
     else:
         raise ValueError(f"unknown controller {name!r}")
     A, B, C, D = rt.state_space()
-    max_pole = float(np.max(np.abs(lqg.plant_loop_poles(model, A, B, C, D, rt.Ts))))
+    max_pole = float(np.max(np.abs(lqg.plant_loop_poles(model, A, B, C, D, rt.Ts, plant))))
     if not max_pole < 1.0:
         raise ValueError(f"this {name} controller does not stabilise the linear model "
                          f"(largest |z| = {max_pole:.4f})")
@@ -317,7 +322,8 @@ class Session:
                  sim_config: SimConfig = SimConfig(), clock=time.perf_counter):
         self._init_loop(params, config, sim_config, clock)
         for name in CONSOLE_CONTROLLERS:
-            rt, info = design_runtime(self.params, self.designer.model, name)
+            rt, info = design_runtime(self.params, self.designer.model, name,
+                                      plant=self.designer.plant)
             self.bank[name], self.design_info[name] = rt, info
         self._reset_state()
 
@@ -339,6 +345,7 @@ class Session:
         self.bank: dict[str, object] = {}
         self.design_info: dict[str, dict] = {}
         self.swap_latencies_ms: deque = deque(maxlen=1000)
+        self.swaps = 0
         self.missed = 0
         self.k_total = 0
         self.clients = 0
@@ -480,6 +487,7 @@ class Session:
             if cmd.name == self.controller_name:
                 self._switch(cmd.name, cmd.runtime, announce=False)
             self.swap_latencies_ms.append((time.perf_counter() - cmd.requested_at) * 1e3)
+            self.swaps += 1
             self._say(f"{cmd.name} redesigned: largest |z| = {cmd.info['max_pole']:.5f}")
         elif isinstance(cmd, DesignFailed):
             self.design_info.setdefault(cmd.name, {})
@@ -612,7 +620,9 @@ class Session:
             noise=self.noise_on, ovality=self.ovality_on,
             design_errors={k: v["error"] for k, v in self.design_info.items() if "error" in v},
             design_info={k: {"max_pole": v.get("max_pole"), "design_ms": v.get("design_ms")}
-                         for k, v in self.design_info.items()})
+                         for k, v in self.design_info.items()},
+            swaps=self.swaps,
+            last_swap_ms=self.swap_latencies_ms[-1] if self.swap_latencies_ms else math.nan)
         for sink in self._sinks:
             try:
                 sink(self._latest)

@@ -97,3 +97,7 @@ class Snapshot:
     """Reason of the last refused design per controller ('lqg', 'pid'), if any."""
     design_info: dict | None = None
     """Largest |z| and design time per controller."""
+    swaps: int = 0
+    """Redesigns swapped in so far (sim mode)."""
+    last_swap_ms: float = float("nan")
+    """Latency of the latest one: from the weight change to the controller running [ms]."""

@@ -5,8 +5,11 @@ pages of Debian's headless Chromium (separate processes, small viewports, light 
 For each client count, over a window of ``--seconds``:
 
 * ``rtf``: simulated seconds per wall second (goal 1.0);
-* ``missed_pct``: controller periods finished after their deadline (goal < 0.1 %);
-* ``server_cpu``: CPU seconds of this process per wall second (session + render + viser);
+* ``missed_pct``: controller periods finished after their deadline (goal < 0.1 %), and
+  ``missed``, their number;
+* ``server_cpu``: CPU seconds per wall second of the console: this process (viser server, render
+  loop) and the session process (loop, designer), also given apart as ``viser_cpu`` and
+  ``session_cpu``;
 * ``scene_hz``: 3D scene updates sent per second (goal >= 30);
 * ``swap_ms_median`` / ``swap_ms_p95``: from a weight change (a design request, as a slider
   makes) to the redesigned controller running in the loop (goal < 10 ms median).
@@ -15,7 +18,7 @@ Anchor, measured in the same run: the same window with no client connected. The 
 at the lowest CPU priority (``nice 19``): on this 2-core machine ten software-rendering WebGL
 clients would otherwise take the server's cores, which in use they would not share.
 
-    python bench/console.py [--json] [--seconds 8] [--clients 1,5,10]
+    python bench/console.py [--json] [--seconds 20] [--clients 1,5,10]
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ def measure(console, seconds: float, design_every: float = 0.25) -> dict:
     s.swap_latencies_ms.clear()
     k0, m0, f0 = s.k_total, s.missed, console.dashboard.frames
     t0, c0, sim0 = time.perf_counter(), time.process_time(), s.latest.t
+    cs0 = s.cpu_seconds()
     next_design = t0
     i = 0
     while time.perf_counter() - t0 < seconds:
@@ -53,8 +57,12 @@ def measure(console, seconds: float, design_every: float = 0.25) -> dict:
     wall = time.perf_counter() - t0
     lat = np.array(s.swap_latencies_ms) if s.swap_latencies_ms else np.array([np.nan])
     ticks = max(1, s.k_total - k0)
+    viser_cpu = (time.process_time() - c0) / wall
+    session_cpu = (s.cpu_seconds() - cs0) / wall
     return {"rtf": (s.latest.t - sim0) / wall, "missed_pct": 100.0 * (s.missed - m0) / ticks,
-            "server_cpu": (time.process_time() - c0) / wall,
+            "missed": s.missed - m0, "periods": ticks,
+            "server_cpu": viser_cpu + session_cpu, "viser_cpu": viser_cpu,
+            "session_cpu": session_cpu,
             "scene_hz": (console.dashboard.frames - f0) / wall,
             "swap_ms_median": float(np.median(lat)), "swap_ms_p95": float(np.percentile(lat, 95)),
             "swaps": int(np.isfinite(lat).sum())}
@@ -62,7 +70,12 @@ def measure(console, seconds: float, design_every: float = 0.25) -> dict:
 
 def renice_browsers() -> None:
     """Lowest CPU priority for every chromium process: on this 2-core machine the clients'
-    software WebGL would otherwise starve the server, which in use runs on its own machine."""
+    software WebGL would otherwise starve the server, which in use runs on its own machine.
+
+    Two settings, because Playwright starts Chromium in a session of its own: with the
+    kernel's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``) a thread's
+    nice only ranks it within its session's group, and the groups share the CPU as equals. So
+    the browsers' group gets nice 19 too (``/proc/<pid>/autogroup``), not only their threads."""
     for pid in os.listdir("/proc"):
         if not pid.isdigit():
             continue
@@ -72,6 +85,8 @@ def renice_browsers() -> None:
                     continue
             for tid in os.listdir(f"/proc/{pid}/task"):  # nice is per thread on Linux
                 os.setpriority(os.PRIO_PROCESS, int(tid), 19)
+            with open(f"/proc/{pid}/autogroup", "w") as f:
+                f.write("19")
         except OSError:
             pass
 
@@ -115,7 +130,8 @@ def control_experiment(console, n: int, seconds: float) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--seconds", type=float, default=20.0,
+                    help="window per client count (2000 periods at 20 s: one miss is 0.05 %%)")
     ap.add_argument("--clients", default="1,5,10")
     args = ap.parse_args()
     counts = [int(c) for c in args.clients.split(",")]
@@ -150,10 +166,11 @@ def main() -> int:
     if args.json:
         print(json.dumps(results))
         return 0
-    print(f"{'clients':>7} {'rtf':>6} {'missed %':>9} {'cpu':>6} {'scene Hz':>9} "
-          f"{'swap ms med':>12} {'p95':>7}")
+    print(f"{'clients':>7} {'rtf':>6} {'missed %':>9} {'missed':>11} {'cpu':>6} "
+          f"{'scene Hz':>9} {'swap ms med':>12} {'p95':>7}")
     for n, r in results.items():
-        print(f"{n:>7} {r['rtf']:6.3f} {r['missed_pct']:9.3f} {r['server_cpu']:6.2f} "
+        print(f"{n:>7} {r['rtf']:6.3f} {r['missed_pct']:9.3f} "
+              f"{r['missed']:>5}/{r['periods']:<5} {r['server_cpu']:6.2f} "
               f"{r['scene_hz']:9.1f} {r['swap_ms_median']:12.2f} {r['swap_ms_p95']:7.2f}")
     print("(clients 0 is the anchor: the same window with no browser connected; 'machine' has "
           "the browsers on another console process, so it shows what they alone cost this one)")

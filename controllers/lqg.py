@@ -68,12 +68,13 @@ def _psd_sqrt(Q: np.ndarray) -> np.ndarray:
     return (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
 
 
-def _uncontrollable_modes(A, B, tol=1e-9) -> list[complex]:
-    """Eigenvalues z of A with |z| >= 1 that B cannot reach (PBH test)."""
+def _uncontrollable_modes(A, B, tol=1e-9, eigs=None) -> list[complex]:
+    """Eigenvalues z of A with |z| >= 1 that B cannot reach (PBH test); ``eigs``: A's
+    eigenvalues if the caller has them."""
     bad = []
     n = A.shape[0]
     scale = max(1.0, np.abs(A).max(), np.abs(B).max())
-    for z in np.linalg.eigvals(A):
+    for z in (np.linalg.eigvals(A) if eigs is None else eigs):
         if abs(z) < 1.0 - 1e-9:
             continue
         M = np.hstack([z * np.eye(n) - A, B])
@@ -149,21 +150,57 @@ def _pole_list(p: np.ndarray) -> list[list[float]]:
     return [[float(z.real), float(z.imag)] for z in p]
 
 
-def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
-               name: str = "lqg") -> LQGDesign:
-    """Design the LQG with integral tracking of eq. 6.21 for ``model`` (full or a subsystem)."""
-    t0 = time.perf_counter()
+@dataclass(frozen=True)
+class DesignPlant:
+    """What every design on one model shares, whatever the weights: the discrete plant, the
+    augmented plant, their eigenvalues and the weight-independent PBH checks. The console's
+    designer prepares it once (``prepare``); a slider redesign then only solves."""
+
+    model: LinearModel
+    Ts: float
+    A_d: np.ndarray
+    B_d: np.ndarray
+    A_aug: np.ndarray
+    B_aug: np.ndarray
+    eig_aug: np.ndarray
+    eig_d: np.ndarray
+    reason: str | None
+    """Why no weights can work on this plant (stabilisability, detectability by C), or None."""
+
+
+def prepare(model: LinearModel, Ts: float = T_S) -> DesignPlant:
     A, B, C = model.A, model.B, model.C
     n, m = B.shape
     p = C.shape[0]
-    G_B = model.G_B
     A_d, B_d = c2d_zoh(A, B, Ts)
+    A_aug = np.block([[A_d, np.zeros((n, p))], [-Ts * C, np.eye(p)]])
+    B_aug = np.vstack([model.G_B * B_d, np.zeros((p, m))])
+    eig_aug, eig_d = np.linalg.eigvals(A_aug), np.linalg.eigvals(A_d)
+    reason = None
+    if bad := _uncontrollable_modes(A_aug, B_aug, eigs=eig_aug):
+        reason = (f"the plant augmented with integrators is not stabilisable "
+                  f"(modes {_fmt(bad)} cannot be reached by U)")
+    elif bad := _uncontrollable_modes(A_d.T, C.T, eigs=eig_d):
+        reason = f"the outputs cannot see modes {_fmt(bad)}: (A, C) is not detectable"
+    return DesignPlant(model, Ts, A_d, B_d, A_aug, B_aug, eig_aug, eig_d, reason)
+
+
+def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
+               name: str = "lqg", plant: DesignPlant | None = None) -> LQGDesign:
+    """Design the LQG with integral tracking of eq. 6.21 for ``model`` (full or a subsystem);
+    ``plant`` is ``prepare(model, Ts)`` when designs are repeated on one model."""
+    t0 = time.perf_counter()
+    if plant is None or plant.model is not model or plant.Ts != Ts:
+        plant = prepare(model, Ts)
+    C = model.C
+    n, m = model.B.shape
+    p = C.shape[0]
+    G_B = model.G_B
+    A_d, B_d, A_aug, B_aug = plant.A_d, plant.B_d, plant.A_aug, plant.B_aug
     B_ds = G_B * B_d
     # Regulator on the augmented plant.
-    A_aug = np.block([[A_d, np.zeros((n, p))], [-Ts * C, np.eye(p)]])
-    B_aug = np.vstack([B_ds, np.zeros((p, m))])
     Q_aug = scipy.linalg.block_diag(weights.Q_x, weights.Q_I)
-    if reason := _why_not(A_aug, B_aug, Q_aug, A_d, C, weights):
+    if reason := plant.reason or _why_not(plant, Q_aug, weights):
         raise ValueError(reason)  # before solving: a marginal mode can "solve" numerically
     try:
         K, P_reg, poles_reg = control.dlqr(A_aug, B_aug, Q_aug, weights.Q_u, method="scipy")
@@ -192,24 +229,24 @@ def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
                      A_d=A_d, B_d=B_d)
 
 
-def plant_loop_poles(model: LinearModel, A_c, B_c, C_c, D_c, Ts: float = T_S) -> np.ndarray:
+def plant_loop_poles(model: LinearModel, A_c, B_c, C_c, D_c, Ts: float = T_S,
+                     plant: DesignPlant | None = None) -> np.ndarray:
     """Poles of ``model``, discretised by ZOH at ``Ts``, in feedback with a discrete controller
     on ``[r; y] -> U`` (any runtime controller's state space: PID, LQG, split)."""
-    A_d, B_d = c2d_zoh(model.A, model.B, Ts)
+    if plant is not None and plant.model is model and plant.Ts == Ts:
+        A_d, B_d = plant.A_d, plant.B_d
+    else:
+        A_d, B_d = c2d_zoh(model.A, model.B, Ts)
     return closed_loop_poles(A_d, B_d, model.C, A_c, B_c, C_c, D_c)
 
 
-def _why_not(A_aug, B_aug, Q_aug, A_d, C, weights) -> str | None:
-    """The reason a design failed, from PBH tests of the four pairs (None if they all pass)."""
-    if bad := _uncontrollable_modes(A_aug, B_aug):
-        return (f"the plant augmented with integrators is not stabilisable "
-                f"(modes {_fmt(bad)} cannot be reached by U)")
-    if bad := _uncontrollable_modes(A_aug.T, _psd_sqrt(Q_aug).T):
+def _why_not(plant: DesignPlant, Q_aug, weights) -> str | None:
+    """The reason the weights cannot give a design, from PBH tests of their two pairs (the
+    plant's own two are ``plant.reason``); None if they pass."""
+    if bad := _uncontrollable_modes(plant.A_aug.T, _psd_sqrt(Q_aug).T, eigs=plant.eig_aug):
         return (f"Q_x and Q_I leave modes {_fmt(bad)} on or outside the unit circle "
                 f"unweighted: (A, Q^1/2) is not detectable")
-    if bad := _uncontrollable_modes(A_d.T, C.T):
-        return f"the outputs cannot see modes {_fmt(bad)}: (A, C) is not detectable"
-    if bad := _uncontrollable_modes(A_d, _psd_sqrt(weights.Q_w)):
+    if bad := _uncontrollable_modes(plant.A_d, _psd_sqrt(weights.Q_w), eigs=plant.eig_d):
         return (f"Q_w puts no noise on modes {_fmt(bad)}: the estimator's "
                 f"(A, Q_w^1/2) is not stabilisable")
     return None

@@ -14,6 +14,8 @@ import pytest
 
 from app import session as ss
 from app.console import host_warning, start_sim_console
+from controllers import lqg
+from rada_model.parameters import parameter_set
 from tests import browser as br
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -46,7 +48,7 @@ def test_server_starts_and_stops_and_frees_its_port(params):
     finally:
         c.close()
     assert port_is_free(port)
-    assert c.session._thread is None and not c.dashboard._thread
+    assert not c.session.alive and not c.dashboard._thread
 
 
 def test_ctrl_c_stops_the_console_cleanly_and_frees_the_port():
@@ -61,6 +63,8 @@ def test_ctrl_c_stops_the_console_cleanly_and_frees_the_port():
             line = proc.stdout.readline()
         # viser moves to the next port if another process took this one meanwhile
         port = int(re.search(r"http://127\.0\.0\.1:(\d+)", line).group(1))
+        kids = children(proc.pid)
+        assert kids  # the session process
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=20)
     finally:
@@ -70,6 +74,19 @@ def test_ctrl_c_stops_the_console_cleanly_and_frees_the_port():
     assert "Traceback" not in err
     assert "stopped" in out
     assert port_is_free(port)
+    assert not [k for k in kids if Path(f"/proc/{k}").exists()]  # stopped with it
+
+
+def children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(d.name))
+            except (OSError, ValueError):
+                pass
+    return out
 
 
 def test_anything_but_loopback_warns():
@@ -158,7 +175,7 @@ def test_a_q_slider_changes_the_poles_readout(page, console):
         return float(re.search(r"largest \|z\| = ([0-9.]+)", readout.inner_text()).group(1))
 
     before = pole()
-    assert before == pytest.approx(console.session.bank["lqg"].designs[0].max_pole, abs=1e-5)
+    assert before == pytest.approx(lqg.design(parameter_set(), "lqg").max_pole, abs=1e-5)
     br.press_slider(page, "Q_x phi", "End")
     br.wait_until(lambda: pole() != before, timeout=8)
     assert pole() > before  # a heavy roll weight makes the slowest pole slower here
@@ -168,14 +185,15 @@ def test_a_q_slider_changes_the_poles_readout(page, console):
 
 @pytest.mark.browser
 def test_a_refused_design_shows_its_reason_and_keeps_the_controller(page, console, artifacts):
-    running = console.session.controller
+    running = console.session.latest.design_info["lqg"]
     br.expand_folder(page, "LQG weights")
     br.press_slider(page, "Q_I psi", "Home")  # leftmost: a weight of 0 on the yaw integrator
     reason = br.wait_until(lambda: page.get_by_text("refused").count() > 0, timeout=8)
     assert reason
     assert page.get_by_text("not detectable").first.is_visible()
     page.screenshot(path=str(artifacts / "console-refused.png"))
-    assert console.session.controller is running
+    assert console.session.latest.design_info["lqg"] == running  # the same design runs
+    assert console.session.latest.controller == "lqg"
     page.get_by_role("button", name="Reset to thesis weights").click()
     br.wait_until(lambda: page.get_by_text("refused").count() == 0, timeout=8)
 
