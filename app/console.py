@@ -8,6 +8,7 @@ who can reach the port can drive the robot.
 
 from __future__ import annotations
 
+import gc
 import ipaddress
 import signal
 import sys
@@ -111,6 +112,11 @@ def _serve(session, recorder, params, host: str, port: int, light: bool,
         server.stop()
         raise
     dashboard.start()
+    # Everything imported and built so far lives as long as the console: out of the cyclic
+    # garbage collector's sight, its full collections take microseconds instead of ~80 ms
+    # (192,000 objects after numpy, scipy, control, viser), which otherwise stall the loop
+    # (hardware mode runs it in this process) and the render loop several periods at a time.
+    gc.freeze()
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     return Console(server, session, dashboard, recorder, f"http://{shown}:{server.get_port()}")
 

@@ -18,6 +18,7 @@ parent disappears (its pipe closes).
 
 from __future__ import annotations
 
+import gc
 import os
 import queue
 import signal
@@ -199,6 +200,7 @@ def _child_main(conn: Connection) -> None:
     sender = threading.Thread(target=_send_snapshots, args=(session, out, conn),
                               name="rada-session-tx", daemon=True)
     sender.start()
+    gc.freeze()  # see app.console._serve: no full collection walks the start-up objects
     session.start()
     try:
         while True:
