@@ -64,6 +64,7 @@ timing (which command is seen in which period).
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import os
 import signal
@@ -539,8 +540,10 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
 
                 for sig in (signal.SIGINT, signal.SIGTERM):
                     previous[sig] = signal.signal(sig, handler)
-                # The loop must get the GIL back quickly from the receiving thread.
+                # The loop must get the GIL back quickly from the receiving thread, and no
+                # full garbage collection over the start-up objects may stall it (~80 ms).
                 sys.setswitchinterval(0.001)
+                gc.freeze()
             if not quiet:
                 print(emulator.ready_line(), flush=True)
             if on_ready is not None:
@@ -551,6 +554,7 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
                 signal.signal(sig, h)
             if main_thread:
                 sys.setswitchinterval(switch)
+                gc.unfreeze()
     if not quiet:
         print(emulator.summary_line(), flush=True)
     return code
