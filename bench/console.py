@@ -1,7 +1,8 @@
 """Console load: the simulator at real time with 1, 5 and 10 browser clients.
 
-The console runs in this process (session loop, render loop, viser server); the clients are
-pages of Debian's headless Chromium (separate processes, small viewports, light rendering).
+The console is started as ``rada sim`` starts it: the viser server and render loop in this
+process, the session loop (simulator, controller, designer) in a process of its own; the clients
+are pages of Debian's headless Chromium (separate processes, small viewports, light rendering).
 For each client count, over a window of ``--seconds``:
 
 * ``rtf``: simulated seconds per wall second (goal 1.0);
@@ -15,8 +16,10 @@ For each client count, over a window of ``--seconds``:
   makes) to the redesigned controller running in the loop (goal < 10 ms median).
 
 Anchor, measured in the same run: the same window with no client connected. The browsers run
-at the lowest CPU priority (``nice 19``): on this 2-core machine ten software-rendering WebGL
-clients would otherwise take the server's cores, which in use they would not share.
+at the lowest CPU priority (``nice 19``, their threads and their scheduling group): on this
+2-core machine ten software-rendering WebGL clients would otherwise take the server's cores,
+which in use they would not share. ``machine``: the browsers on another console process, so
+that row shows what their load on the machine alone does to this console.
 
     python bench/console.py [--json] [--seconds 20] [--clients 1,5,10]
 """

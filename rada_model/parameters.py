@@ -174,7 +174,12 @@ class Params:
 
     # ------------------------------------------------------------------ checks
     def validate(self) -> "Params":
-        """Refuse non-physical values: ``ValueError`` naming the field. Returns self."""
+        """Refuse non-physical values: ``ValueError`` naming the field. Returns self.
+
+        The instance is immutable, so a passed check is remembered (batches of thousands of
+        parameter sets are validated by ``replace`` and again by the simulator)."""
+        if self.__dict__.get("_valid"):
+            return self
         for f in _numeric_fields():
             v = getattr(self, f.name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
@@ -194,6 +199,7 @@ class Params:
             raise ValueError(f"parameter u_nom must lie in (0, u_max), got {self.u_nom!r}")
         if self.u_dead >= self.u_w_max:
             raise ValueError("parameter u_dead must be below u_w_max")
+        object.__setattr__(self, "_valid", True)  # not a field: no effect on ==, hash, repr
         return self
 
     def replace(self, **changes) -> "Params":
