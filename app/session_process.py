@@ -49,7 +49,6 @@ class SessionProcess:
         self.noise_on = config.noise
         self.deadman_required = config.deadman_required
         self.controller_name = config.controller
-        self.record = record
         self.k_total = 0
         self.missed = 0
         self.swap_latencies_ms: deque = deque(maxlen=1000)
