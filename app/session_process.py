@@ -3,8 +3,8 @@
 Why a process: the session loop must finish a step every 10 ms and a redesign should be swapped
 in within a few milliseconds, but in one Python process the loop and the designer share the GIL
 with the viser server and the render loop, whose work grows with every connected browser. With
-ten browsers that sharing alone made 0.6 % of the periods late and doubled the swap latency
-(``bench/console.py``). In a process of its own the loop shares its GIL only with the designer,
+ten browsers 0.6 % of the periods were late and the swap latency doubled; with the session in
+its own process, 0.1 % (and none to 0.1 % once ``gc.freeze`` was added, ``bench/console.py``). In a process of its own the loop shares its GIL only with the designer,
 and the console process keeps serving the browsers.
 
 Parent side (``SessionProcess``): ``submit``, ``request_design``, ``latest``, ``add_sink``,

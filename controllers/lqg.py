@@ -167,8 +167,12 @@ class DesignPlant:
     reason: str | None
     """Why no weights can work on this plant (stabilisability, detectability by C), or None."""
 
+    def fits(self, model: LinearModel, Ts: float) -> bool:
+        return self.model is model and self.Ts == Ts
+
 
 def prepare(model: LinearModel, Ts: float = T_S) -> DesignPlant:
+    """The ``DesignPlant`` of ``model`` at ``Ts``."""
     A, B, C = model.A, model.B, model.C
     n, m = B.shape
     p = C.shape[0]
@@ -190,7 +194,7 @@ def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
     """Design the LQG with integral tracking of eq. 6.21 for ``model`` (full or a subsystem);
     ``plant`` is ``prepare(model, Ts)`` when designs are repeated on one model."""
     t0 = time.perf_counter()
-    if plant is None or plant.model is not model or plant.Ts != Ts:
+    if plant is None or not plant.fits(model, Ts):
         plant = prepare(model, Ts)
     C = model.C
     n, m = model.B.shape
@@ -233,10 +237,8 @@ def plant_loop_poles(model: LinearModel, A_c, B_c, C_c, D_c, Ts: float = T_S,
                      plant: DesignPlant | None = None) -> np.ndarray:
     """Poles of ``model``, discretised by ZOH at ``Ts``, in feedback with a discrete controller
     on ``[r; y] -> U`` (any runtime controller's state space: PID, LQG, split)."""
-    if plant is not None and plant.model is model and plant.Ts == Ts:
-        A_d, B_d = plant.A_d, plant.B_d
-    else:
-        A_d, B_d = c2d_zoh(model.A, model.B, Ts)
+    A_d, B_d = ((plant.A_d, plant.B_d) if plant is not None and plant.fits(model, Ts)
+                else c2d_zoh(model.A, model.B, Ts))
     return closed_loop_poles(A_d, B_d, model.C, A_c, B_c, C_c, D_c)
 
 

@@ -84,8 +84,8 @@ class K(IntEnum):
     U_DEAD = 33
     OVALITY = 34
     K_V = 35
-    # Coefficients derived from the above once per parameter set, so that the derivative does
-    # no divisions by parameters (a third of its time otherwise).
+    # Coefficients derived from the above once per parameter set (``derive_packed``), so that
+    # the derivative does no divisions by parameters (about 9 % of a rollout's time).
     C_WU = 36  # wheel force per (V_bat x effective command): gain r_w a_H / u_wg (eq. 3.25)
     C_WV = 37  # wheel force per rim speed: gain K_g / K_Vw (eq. 3.25)
     C_FRIC = 38  # i_f / (K_Q J_r) (eq. 3.28)
@@ -517,7 +517,8 @@ def nominal_input(params: Params, motor_commands=None) -> np.ndarray:
     return a
 
 
-def equilibrium_state(params: Params, psi: float = 0.0, pk: np.ndarray | None = None) -> np.ndarray:
+def equilibrium_state(params: Params, psi: float = 0.0,
+                      pk: np.ndarray | None = None) -> np.ndarray:
     """Upright at rest with every propeller at its steady speed for u_nom (eq. 3.29); ``pk``
     is ``pack(params)`` if the caller has it."""
     s = np.zeros(N_STATE)

@@ -43,8 +43,9 @@ class SimConfig:
     """Controller period [s] (100 Hz, chapter 5)."""
     substeps: int = 2
     """Integrator steps per controller period. RK4 at 2 x 5 ms keeps a 20 s closed-loop step
-    test within 5e-6 rad of a DOP853 reference at rtol 1e-10 (1 x 10 ms is 100 times worse: the
-    yaw rolling resistance's smooth sign is stiff near zero yaw rate), see ``bench/sim_speed.py``."""
+    test within 7e-6 rad of a DOP853 reference at rtol 1e-10 (1 x 10 ms is 600 times worse:
+    the yaw rolling resistance's smooth sign is stiff near zero yaw rate), see
+    ``bench/sim_speed.py``."""
     integrator: str = "rk4"
     """``rk4`` (default), ``ssprk43`` (same cost per step, stable at one 10 ms step: within
     3e-5 rad at ``substeps=1``, the batch benchmark's setting), ``rk2``, ``euler``."""
@@ -89,7 +90,7 @@ CAMERA_NOISE_TYPICAL = (math.radians(0.05), math.radians(0.05), math.radians(0.0
 N_MEAS = 7  # camera output: phi, theta, psi, xdot, ydot (the outputs Y), then x, y
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def camera_sample(s, noise, cam, buf, m):
     """One 100 Hz camera sample of state ``s`` into ``m`` (phi, theta, psi, xdot, ydot, x, y).
 
