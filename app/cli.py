@@ -60,7 +60,7 @@ def _emit(args, obj, text: str) -> None:
 
 # ---------------------------------------------------------------------------- commands
 def cmd_params(args) -> int:
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     p = parameter_set(args.params, args.rod_inertia)
     rows = p.table()
     if args.json:
@@ -76,7 +76,7 @@ def cmd_params(args) -> int:
 
 def cmd_linearize(args) -> int:
     from rada_model.linearize import linearize
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     p = parameter_set(args.params, args.rod_inertia)
     lm = linearize(p, args.subsystem)
     if args.json:
@@ -147,7 +147,7 @@ def design_object(controller: str, params, weights_data=None) -> tuple[dict, str
 
 
 def cmd_design(args) -> int:
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     p = parameter_set(args.params)
     data = _load_weights(args.weights)
     obj, text, exp = design_object(args.controller, p, data)
@@ -176,7 +176,7 @@ THESIS_SAYS = {
 def cmd_scenario(args) -> int:
     from controllers.metrics import METRIC_KEYS
     from controllers.steptest import run_step_test
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig
     p = parameter_set(args.params)
     camera = CameraConfig(noise_std=CAMERA_NOISE_TYPICAL if args.noise else (0.0,) * 5)
@@ -215,7 +215,7 @@ def cmd_scenario(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from controllers.steptest import AXES, SCENARIO_CONTROLLERS
     from rada_model.linearize import SUBSYSTEMS
-    from rada_model.parameters import PARAM_SETS
+    from rada_model.parameter_sets import PARAM_SETS
     ap = _Parser(prog="rada", description="RADA console: simulate, tune, drive and review the "
                  "2-DOF pendulum on an omnidirectional robot.")
     sub = ap.add_subparsers(dest="command", parser_class=_Parser)

@@ -44,7 +44,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy, as app.cli
 
 import numpy as np  # noqa: E402
 
-from rada_model.names import INPUT_NAMES, MOTOR_NAMES, OUTPUT_NAMES, REF_NAMES, Yo  # noqa: E402
+from rada_model.names import INPUT_NAMES, MOTOR_NAMES, OUTPUT_NAMES, REF_NAMES, Output# noqa: E402
 
 DT = 0.01
 """The controller period and the grid every log is put on [s]."""
@@ -70,9 +70,9 @@ CSV_OPTIONAL = INPUT_NAMES + MOTOR_NAMES + ("controller",)
 """CSV columns a log may have; absent commands are NaN (``not logged``)."""
 CSV_NONE_LABELS = ("", "none")
 """``controller`` cells that say nothing about the controller."""
-RMS_KEYS = tuple(n + ("_deg" if i <= Yo.PSI else "_mps") for i, n in enumerate(OUTPUT_NAMES))
+RMS_KEYS = tuple(n + ("_deg" if i <= Output.PSI else "_mps") for i, n in enumerate(OUTPUT_NAMES))
 """Keys of :attr:`CompareResult.rms`: angles in degrees, velocities in m/s (as the metrics)."""
-AXIS_COLUMNS = {"x": (Yo.XDOT, Yo.THETA), "y": (Yo.YDOT, Yo.PHI)}
+AXIS_COLUMNS = {"x": (Output.XDOT, Output.THETA), "y": (Output.YDOT, Output.PHI)}
 """Per axis: the velocity output and the mast angle of its metrics (pitch for x, roll for y)."""
 
 
@@ -376,7 +376,7 @@ def _read_rrd(name: str) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
         key = f"{path}:Scalars:scalars"
         return table.column(key) if key in table.column_names else None
 
-    anchor = column(groups["y"][Yo.XDOT])
+    anchor = column(groups["y"][Output.XDOT])
     if anchor is None or table.num_rows == 0:
         raise ValueError(f"{name}: no /real data: not a hardware recording of the robot "
                          "(rada hardware --record FILE.rrd)")
@@ -393,7 +393,7 @@ def _read_rrd(name: str) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
         ok = pc.is_valid(col).to_numpy(zero_copy_only=False).astype(bool)
         return v[order], ok[order]
 
-    _, real = values(groups["y"][Yo.XDOT])
+    _, real = values(groups["y"][Output.XDOT])
     if not real.any():
         raise ValueError(f"{name}: empty log: the recording has no /real rows")
     t_rows = sim_t[real]
@@ -584,7 +584,7 @@ def find_step(refs: np.ndarray, sim_time: np.ndarray) -> tuple[StepTest | None, 
     """
     refs = np.asarray(refs, dtype=float)
     n = refs.shape[0]
-    moving = np.abs(refs[:, [Yo.XDOT, Yo.YDOT]]) > ZERO_REF
+    moving = np.abs(refs[:, [Output.XDOT, Output.YDOT]]) > ZERO_REF
     found: list[StepTest] = []
     reasons: list[str] = []
     for axis, (vcol, _) in AXIS_COLUMNS.items():
@@ -643,7 +643,7 @@ def rms_difference(real_y: np.ndarray, sim_y: np.ndarray) -> dict[str, float]:
     rms = np.sqrt(np.mean(d * d, axis=0))
     out = {}
     for i, key in enumerate(RMS_KEYS):
-        out[key] = float(math.degrees(rms[i]) if i <= Yo.PSI else rms[i])
+        out[key] = float(math.degrees(rms[i]) if i <= Output.PSI else rms[i])
     return out
 
 
@@ -831,7 +831,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     ``LOG``, ``--out FILE.rrd``, ``--controller``, ``--params``, ``--json``.
     """
-    from rada_model.parameters import PARAM_SETS
+    from rada_model.parameter_sets import PARAM_SETS
     parser.add_argument("log", metavar="LOG",
                         help="the robot's run: FILE.rrd (rada hardware --record) or FILE.csv "
                              "(columns in docs/compare.md)")
@@ -897,7 +897,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     int
         0 on success, 1 if the recording failed, 2 on bad input (one line on stderr).
     """
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     out = args.out or default_out(args.log)  # errors: app.cli.main makes them one line
     if os.path.exists(args.log) and _same_file(out, args.log):
         raise ValueError(f"--out {out} is the log itself; choose another file")

@@ -144,7 +144,7 @@ def start_hardware_console(params, telemetry_port: int, robot: tuple[str, int],
 def run_hardware(args) -> int:
     """The ``rada hardware`` command."""
     from app.telemetry import parse_hostport
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     robot = parse_hostport(args.robot)
     warning = host_warning(args.host)
     if warning:
@@ -168,7 +168,7 @@ def run_hardware(args) -> int:
 
 def run_sim(args) -> int:
     """The ``rada sim`` command."""
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     warning = host_warning(args.host)
     if warning:
         print(warning, file=sys.stderr, flush=True)

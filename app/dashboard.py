@@ -25,7 +25,7 @@ from app.snapshot import Snapshot
 from controllers.metrics import METRIC_KEYS
 from controllers.pid import GAIN_KEYS, LOOPS, thesis_gains
 from controllers.weights import WEIGHT_KEYS, preset_data
-from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES, Yo
+from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES, Output
 
 RENDER_HZ = 60.0
 RENDER_HZ_MANY = 40.0  # with more than MANY_CLIENTS browsers: every client costs the server
@@ -343,9 +343,9 @@ class Dashboard:
         with self._lock:
             if snap.resets != self._seen_resets:
                 self._plot_buf.clear()
-            self._plot_buf.append((snap.t, y[Yo.THETA], y[Yo.PHI], y[Yo.XDOT], y[Yo.YDOT],
-                                   y[Yo.PSI], snap.refs[Yo.XDOT], snap.refs[Yo.YDOT],
-                                   snap.refs[Yo.PSI]))
+            self._plot_buf.append((snap.t, y[Output.THETA], y[Output.PHI], y[Output.XDOT], y[Output.YDOT],
+                                   y[Output.PSI], snap.refs[Output.XDOT], snap.refs[Output.YDOT],
+                                   snap.refs[Output.PSI]))
 
     # ---------------------------------------------------------------- render loop
     def start(self) -> None:
@@ -407,11 +407,11 @@ class Dashboard:
         y = snap.main.y
         h = snap.health
         read = self.read
-        read["x velocity [m/s]"].value = round(float(y[Yo.XDOT]), 3)
-        read["y velocity [m/s]"].value = round(float(y[Yo.YDOT]), 3)
-        read["yaw [deg]"].value = round(math.degrees(y[Yo.PSI]), 2)
-        read["pitch [deg]"].value = round(math.degrees(y[Yo.THETA]), 3)
-        read["roll [deg]"].value = round(math.degrees(y[Yo.PHI]), 3)
+        read["x velocity [m/s]"].value = round(float(y[Output.XDOT]), 3)
+        read["y velocity [m/s]"].value = round(float(y[Output.YDOT]), 3)
+        read["yaw [deg]"].value = round(math.degrees(y[Output.PSI]), 2)
+        read["pitch [deg]"].value = round(math.degrees(y[Output.THETA]), 3)
+        read["roll [deg]"].value = round(math.degrees(y[Output.PHI]), 3)
         driver = "nobody" if snap.driver is None else f"client {snap.driver}"
         link = ""
         if snap.mode == "hardware":

@@ -81,7 +81,7 @@ import numpy as np  # noqa: E402
 from app.telemetry import (HEARTBEAT_TIMEOUT_S, TELEMETRY_RATE_HZ, Command,  # noqa: E402
                            CommandReceiver, Controller, Flag, Telemetry, TelemetrySender,
                            commanded_refs, parse_hostport)
-from rada_model.names import Yo  # noqa: E402
+from rada_model.names import Output# noqa: E402
 
 if TYPE_CHECKING:  # the model and controllers load lazily: bad flags fail fast
     from rada_model.parameters import Params
@@ -153,7 +153,7 @@ def make_profile(name: str) -> Profile:
     ValueError
         For an unknown name.
     """
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig
 
     if name == "ideal":
@@ -185,7 +185,7 @@ class EmulatedRobot:
     seed
         Seeds the camera noise and the battery readings.
     initial_state
-        The plant's 18-state at t = 0 (``rada_model.names.S``); default upright at rest.
+        The plant's 18-state at t = 0 (``rada_model.names.State``); default upright at rest.
         Meant for tests (e.g. a mast started tilted far, to see it fall).
     heartbeat_timeout
         Heartbeat timeout [s].
@@ -195,7 +195,7 @@ class EmulatedRobot:
                  initial_state=None, heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S) -> None:
         from controllers.mixing import Mixer
         from controllers.steptest import build_controller
-        from rada_model.parameters import parameter_set
+        from rada_model.parameter_sets import parameter_set
         from rada_model.simulator import SimConfig, Simulator
 
         if controller not in EMULATOR_CONTROLLERS:
@@ -242,14 +242,14 @@ class EmulatedRobot:
         flags = Flag(0)
         if lost:
             flags |= Flag.HEARTBEAT_LOST
-            refs[Yo.PSI] = self._psi_held  # hold the heading, zero the velocities
+            refs[Output.PSI] = self._psi_held  # hold the heading, zero the velocities
         else:
             psi, xd, yd = (float(v) for v in cmd)
             xc = min(max(xd, -VELOCITY_LIMIT), VELOCITY_LIMIT)
             yc = min(max(yd, -VELOCITY_LIMIT), VELOCITY_LIMIT)
             if xc != xd or yc != yd:
                 flags |= Flag.REFS_CLAMPED
-            refs[Yo.PSI], refs[Yo.XDOT], refs[Yo.YDOT] = psi, xc, yc
+            refs[Output.PSI], refs[Output.XDOT], refs[Output.YDOT] = psi, xc, yc
             self._psi_held = psi
         return refs, flags
 

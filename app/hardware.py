@@ -28,7 +28,7 @@ from app.shadow import SHADOW_CONTROLLERS, ShadowSim
 from app.snapshot import Health, Sample, Snapshot, frozen
 from app.telemetry import CommandSender, Flag, Telemetry, TelemetryReceiver
 from rada_model.dynamics import equilibrium_state
-from rada_model.names import S, Yo
+from rada_model.names import State, Output
 from rada_model.parameters import Params
 
 REFUSED_IN_HARDWARE = (ss.SelectController, ss.PushMast, ss.SetOvality, ss.SetNoise,
@@ -74,8 +74,8 @@ class HardwareSession(ss.Session):
     def _restart_shadow(self, pkt: Telemetry, why: str) -> None:
         """A fresh shadow simulation running the robot's controller, upright at rest at the
         robot's measured position and heading (so the ghost stays beside the robot)."""
-        state0 = equilibrium_state(self.params, psi=float(pkt.y[Yo.PSI]))
-        state0[S.X], state0[S.Y] = pkt.positions
+        state0 = equilibrium_state(self.params, psi=float(pkt.y[Output.PSI]))
+        state0[State.X], state0[State.Y] = pkt.positions
         self.shadow = ShadowSim(self.params, self.controller_name, state0=state0)
         self._say(why)
 

@@ -119,17 +119,7 @@ import rerun.blueprint as rrb
 
 from app.snapshot import Sample, Snapshot
 from rada_model.kinematics import quat_wxyz_from_matrix, rot_ep, rot_er, wxyz_to_xyzw
-from rada_model.names import (
-    ACT_NAMES,
-    INPUT_NAMES,
-    MOTOR_NAMES,
-    N_STATE,
-    OUTPUT_NAMES,
-    REF_NAMES,
-    STATE_NAMES,
-    S,
-    Yo,
-)
+from rada_model.names import (ACT_NAMES, INPUT_NAMES, MOTOR_NAMES, N_STATE, OUTPUT_NAMES, REF_NAMES, STATE_NAMES, State, Output)
 from rada_model.parameters import Params
 
 log = logging.getLogger(__name__)
@@ -158,17 +148,17 @@ BATTERY_NAMES = ACT_NAMES[8:10]  # ("V_quad", "V_bat")
 CMD_UNIT = "PWM"
 
 
-def _state_unit(s: S) -> str:
-    if s in (S.X, S.Y):
+def _state_unit(s: State) -> str:
+    if s in (State.X, State.Y):
         return "m"
-    if s in (S.XDOT, S.YDOT):
+    if s in (State.XDOT, State.YDOT):
         return "m/s"
-    if s in (S.PHIDOT, S.THETADOT, S.PSIDOT, S.OMEGA1, S.OMEGA2, S.OMEGA3, S.OMEGA4):
+    if s in (State.PHIDOT, State.THETADOT, State.PSIDOT, State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4):
         return "rad/s"
     return "rad"
 
 
-STATE_UNITS = tuple(_state_unit(s) for s in S)
+STATE_UNITS = tuple(_state_unit(s) for s in State)
 
 # Sample groups: (group, entity sub-paths, units). The one table of what a source logs.
 GROUPS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
@@ -780,9 +770,9 @@ class Recorder:
         # 3D pose: a simulation from its true state, the robot from its measurements.
         if "state" in stacked and len(stacked["state"]) == len(rows):
             st = stacked["state"]
-            angles, xy = st[:, [S.PHI, S.THETA, S.PSI]], st[:, [S.X, S.Y]]
+            angles, xy = st[:, [State.PHI, State.THETA, State.PSI]], st[:, [State.X, State.Y]]
         else:
-            angles = stacked["y"][:, [Yo.PHI, Yo.THETA, Yo.PSI]]
+            angles = stacked["y"][:, [Output.PHI, Output.THETA, Output.PSI]]
             xy = stacked["positions"]
         translation, cart_q, mast_q = poses(angles, xy)
         yield

@@ -57,7 +57,7 @@ import numpy as np
 
 from rada_model.dynamics import omega_steady, pack
 from rada_model.kinematics import quat_wxyz_from_matrix, rot_ep, rot_er
-from rada_model.names import A, N_STATE, S, Yo
+from rada_model.names import Actuator, N_STATE, State, Output
 from rada_model.parameters import Params
 
 # ----------------------------------------------------------------------------- display constants
@@ -468,7 +468,7 @@ class RobotScene:
         Parameters
         ----------
         state : numpy.ndarray, shape (18,)
-            The state of ``rada_model.names.S`` (angles [rad], positions [m], earth-frame
+            The state of ``rada_model.names.State`` (angles [rad], positions [m], earth-frame
             velocities [m/s], propeller speeds [rad/s], wheel angles [rad]).
         refs : numpy.ndarray, shape (5,), optional
             References (phi, theta, psi [rad], xdot, ydot [m/s]); draws the commanded velocity
@@ -505,16 +505,16 @@ class RobotScene:
         yv = np.asarray(y, dtype=float)
         pos = np.asarray(positions, dtype=float)
         s = self.state.copy()
-        s[[S.PHI, S.THETA, S.PSI]] = yv[[Yo.PHI, Yo.THETA, Yo.PSI]]
-        s[[S.XDOT, S.YDOT]] = yv[[Yo.XDOT, Yo.YDOT]]
-        s[[S.X, S.Y]] = pos[:2]
-        s[[S.PHIDOT, S.THETADOT, S.PSIDOT]] = 0.0
+        s[[State.PHI, State.THETA, State.PSI]] = yv[[Output.PHI, Output.THETA, Output.PSI]]
+        s[[State.XDOT, State.YDOT]] = yv[[Output.XDOT, Output.YDOT]]
+        s[[State.X, State.Y]] = pos[:2]
+        s[[State.PHIDOT, State.THETADOT, State.PSIDOT]] = 0.0
         if motors is None:
-            s[S.OMEGA1:S.OMEGA4 + 1] = 0.0
+            s[State.OMEGA1:State.OMEGA4 + 1] = 0.0
         else:
             m = np.asarray(motors, dtype=float)
             pk = pack(self.params)
-            for si, ai in zip(range(S.OMEGA1, S.OMEGA4 + 1), range(A.U1, A.U4 + 1)):
+            for si, ai in zip(range(State.OMEGA1, State.OMEGA4 + 1), range(Actuator.U1, Actuator.U4 + 1)):
                 u = min(max(float(m[ai]), 0.0), self.params.u_max)
                 s[si] = omega_steady(u, self.params.V_quad, pk)
         self._draw(s, refs, t, spin_known=motors is not None)
@@ -525,15 +525,15 @@ class RobotScene:
         now = time.monotonic() if t is None else float(t)
         dt = 0.0 if self._t_prev is None else max(0.0, now - self._t_prev)
         self._t_prev = now
-        phi, theta, psi, x, y = (float(s[S.PHI]), float(s[S.THETA]), float(s[S.PSI]),
-                                 float(s[S.X]), float(s[S.Y]))
+        phi, theta, psi, x, y = (float(s[State.PHI]), float(s[State.THETA]), float(s[State.PSI]),
+                                 float(s[State.X]), float(s[State.Y]))
         pivot = model_to_viewer((x, y, 0.0))
 
         # cart and wheels
         self.cart.position = pivot
         self.cart.wxyz = quat_wxyz_from_matrix(rot_to_viewer(rot_er(psi)))
         for i, wheel in enumerate(self.wheels):
-            alpha = float(s[S.ALPHA1 + i])
+            alpha = float(s[State.ALPHA1 + i])
             wheel.wxyz = quat_wxyz_from_matrix(self._wheel_base[i] @ _rz(alpha))
 
         # mast and quadrotor cross
@@ -546,7 +546,7 @@ class RobotScene:
 
         # propellers
         for i in range(4):
-            w = float(s[S.OMEGA1 + i])
+            w = float(s[State.OMEGA1 + i])
             if spin_known:
                 step = min(SPIN_DISPLAY_FACTOR * max(w, 0.0) * dt, MAX_SPIN_STEP)
                 self.prop_angle[i] = (self.prop_angle[i] + PROP_SPIN_SIGN[i] * step) % (2 * math.pi)
@@ -559,12 +559,12 @@ class RobotScene:
                 self._prop_colors[i] = rgb
 
         # arrows on the floor
-        self._set_arrow(self.vel, x, y, float(s[S.XDOT]), float(s[S.YDOT]))
+        self._set_arrow(self.vel, x, y, float(s[State.XDOT]), float(s[State.YDOT]))
         if refs is None:
             self.vel_ref.visible = False
         else:
             r = np.asarray(refs, dtype=float)
-            self._set_arrow(self.vel_ref, x, y, float(r[Yo.XDOT]), float(r[Yo.YDOT]))
+            self._set_arrow(self.vel_ref, x, y, float(r[Output.XDOT]), float(r[Output.YDOT]))
 
         self._update_trail(now, x, y)
         self.state = s.copy()
@@ -630,10 +630,10 @@ def follow_camera(client: Any, state: np.ndarray) -> None:
     client : viser.ClientHandle
         The client whose camera follows.
     state : numpy.ndarray, shape (18,) or (2,)
-        The robot's state (``rada_model.names.S``), or just its (x, y) position [m].
+        The robot's state (``rada_model.names.State``), or just its (x, y) position [m].
     """
     s = np.asarray(state, dtype=float)
-    x, y = (s[0], s[1]) if s.shape == (2,) else (s[S.X], s[S.Y])
+    x, y = (s[0], s[1]) if s.shape == (2,) else (s[State.X], s[State.Y])
     cam = client.camera
     look = np.array(cam.look_at, dtype=float)
     target = model_to_viewer((x, y, 0.0))

@@ -39,7 +39,7 @@ from controllers.mixing import Mixer
 from controllers.pid import PIDGains, PIDSet
 from controllers.steptest import T_END, T_STEP, T_STOP, V_STEP, build_controller
 from rada_model.linearize import linearize
-from rada_model.names import L, Yo
+from rada_model.names import LinState, Output
 from rada_model.parameters import Params
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig, Simulator
 
@@ -208,7 +208,7 @@ class References:
 
     def as_y_ref(self) -> np.ndarray:
         r = np.zeros(5)
-        r[Yo.XDOT], r[Yo.YDOT], r[Yo.PSI] = self.value
+        r[Output.XDOT], r[Output.YDOT], r[Output.PSI] = self.value
         return r
 
 
@@ -542,8 +542,8 @@ class Session:
         ctrl = self.controller
         x_hat = np.zeros(8)
         y, y0 = self.sim.y, self.prev_y
-        x_hat[[L.PHI, L.THETA, L.PSI, L.XDOT, L.YDOT]] = y
-        x_hat[[L.PHIDOT, L.THETADOT, L.PSIDOT]] = (y[:3] - y0[:3]) / self.dt
+        x_hat[[LinState.PHI, LinState.THETA, LinState.PSI, LinState.XDOT, LinState.YDOT]] = y
+        x_hat[[LinState.PHIDOT, LinState.THETADOT, LinState.PSIDOT]] = (y[:3] - y0[:3]) / self.dt
         for zi, xi in getattr(ctrl, "estimate_index", ()):
             x_hat[xi] = self.z[zi]
         return x_hat
@@ -575,7 +575,7 @@ class Session:
         rows = [h for h in self.history if h[0] >= t0 - 1e-9]
         t = np.array([r[0] for r in rows]) - t0
         y = np.array([r[1] for r in rows])
-        vel, ang = (Yo.XDOT, Yo.THETA) if axis == "x" else (Yo.YDOT, Yo.PHI)
+        vel, ang = (Output.XDOT, Output.THETA) if axis == "x" else (Output.YDOT, Output.PHI)
         self.metrics = step_metrics(t, y[:, vel], y[:, ang], T_STEP, T_STOP, V_STEP)
         self.metrics_axis = axis
         self.script = None

@@ -1,7 +1,8 @@
 """The immutable snapshot the session loop publishes each controller period.
 
 The session loop is the only writer of the running state; after every period it publishes one
-``Snapshot``. The dashboard draws the latest one, the recorder logs every one. Nothing in a
+``Snapshot``: the period's :class:`controllers.closed_loop.Sample` of each source, the references,
+health and the console's state. The dashboard draws the latest one, the recorder logs every one. Nothing in a
 snapshot is mutated after publication (arrays are copies, flagged read-only).
 """
 
@@ -11,35 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-
-def frozen(a) -> np.ndarray:
-    """A read-only float copy."""
-    arr = np.array(a, dtype=float)
-    arr.setflags(write=False)
-    return arr
-
-
-@dataclass(frozen=True)
-class Sample:
-    """One source's view of the robot at one instant (simulator, shadow simulation or robot).
-
-    ``state`` is the full 18-state of ``rada_model.names.S`` for a simulation, ``None`` for the
-    real robot (which reports only what it measures).
-    """
-
-    t: float
-    y: np.ndarray
-    """Measured outputs (phi, theta, psi [rad], xdot, ydot [m/s]), eq. 6.10."""
-    positions: np.ndarray
-    """Measured x, y [m]."""
-    U: np.ndarray
-    """Commands U (u_phi, u_theta, u_psi, u_x, u_y), eq. 6.2."""
-    motors: np.ndarray
-    """Eight motor commands (u1..u4, uw1..uw4) after mixing, eq. 3.37."""
-    state: np.ndarray | None = None
-    batteries: np.ndarray | None = None
-    """(V_quad, V_bat) [V]."""
-    status: str = "ok"
+from controllers.closed_loop import Sample
 
 
 @dataclass(frozen=True)

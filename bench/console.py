@@ -142,7 +142,7 @@ def main() -> int:
     from playwright.sync_api import sync_playwright
 
     from app.console import start_sim_console
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     from tests import browser as br
 
     console = start_sim_console(parameter_set(), port=0, light=True)

@@ -43,7 +43,7 @@ def main() -> int:
 
     from controllers import lqg
     from rada_model.linearize import linearize
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     p = parameter_set()
     out = {}
     for name, sub in (("lqg", "full"), ("lqg-pendulum", "pendulum"), ("lqg-bot", "bot")):

@@ -31,8 +31,8 @@ import rerun as rr  # noqa: E402
 from app.recorder import (  # noqa: E402
     GROUPS, ROBOT_TIME, SIM_TIME, entity, open_recorder, poses)
 from app.snapshot import Sample, Snapshot, frozen  # noqa: E402
-from rada_model.names import N_STATE, REF_NAMES, S  # noqa: E402
-from rada_model.parameters import parameter_set  # noqa: E402
+from rada_model.names import N_STATE, REF_NAMES, State# noqa: E402
+from rada_model.parameter_sets import parameter_set  # noqa: E402
 
 DT = 0.01
 
@@ -102,7 +102,7 @@ def run_anchor(path: str, snaps: list[Snapshot]) -> tuple[float, float]:
             for name, v in _signals(sample):
                 rec.log(entity(source, name), rr.Scalars(float(v)))
             if sample.state is not None:
-                ang, xy = sample.state[[S.PHI, S.THETA, S.PSI]], sample.state[[S.X, S.Y]]
+                ang, xy = sample.state[[State.PHI, State.THETA, State.PSI]], sample.state[[State.X, State.Y]]
             else:
                 ang, xy = sample.y[:3], sample.positions
             tr, cq, mq = poses(ang[None, :], xy[None, :])

@@ -52,13 +52,13 @@ def main() -> int:
     from controllers.steptest import thesis_references
     from rada_model import dynamics as dyn
     from rada_model import simulator as sim
-    from rada_model.names import N_ACT, N_STATE, S, Yo
-    from rada_model.parameters import parameter_set
+    from rada_model.names import N_ACT, N_STATE, State, Output
+    from rada_model.parameter_sets import parameter_set
 
     p = parameter_set()
     ctrl = lqg.runtime(lqg.design(p, "lqg")).as_linear_controller()
     refs = thesis_references("x")
-    refs[300:, Yo.PSI] = 0.3
+    refs[300:, Output.PSI] = 0.3
     cam = sim.CameraConfig(noise_std=sim.CAMERA_NOISE_TYPICAL)
     cfg = sim.SimConfig()
     batch_cfg = sim.SimConfig(integrator="ssprk43", substeps=1)
@@ -75,7 +75,7 @@ def main() -> int:
     single_rtf = t_sim / best
 
     ref = sim.reference_rollout(p, ctrl, refs, camera=cam, seed=1)
-    idx = [S.PHI, S.THETA, S.PSI]
+    idx = [State.PHI, State.THETA, State.PSI]
     accuracy = float(np.abs(r.states[:, idx] - ref.states[:, idx]).max())
     rb = sim.rollout(p, ctrl, refs, camera=cam, seed=1, config=batch_cfg)
     batch_accuracy = float(np.abs(rb.states[:, idx] - ref.states[:, idx]).max())
@@ -96,8 +96,8 @@ def main() -> int:
         v = np.concatenate([refs[k], m[:5]])
         Uc = Cc @ xc + Dc @ v
         xc = Ac @ xc + Bc @ v
-        sim._mix_into(Uc, m[Yo.PSI], ctrl.mixing, p.u_nom, p.u_sign_offset, refs[k, Yo.XDOT],
-                      refs[k, Yo.YDOT], a)
+        sim._mix_into(Uc, m[Output.PSI], ctrl.mixing, p.u_nom, p.u_sign_offset, refs[k, Output.XDOT],
+                      refs[k, Output.YDOT], a)
         resp = control.input_output_response(plant, [k * cfg.dt, (k + 1) * cfg.dt],
                                              np.tile(a[:, None], (1, 2)), s)
         s = resp.states[:, -1].copy()

@@ -38,10 +38,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 from app.recorder import SIM_TIME, open_recorder  # noqa: E402
-from app.telemetry import (  # noqa: E402
-    Controller, Flag, LinkMonitor, Telemetry, Verdict, decode, encode_telemetry)
-from rada_model.names import S  # noqa: E402
-from rada_model.parameters import parameter_set  # noqa: E402
+from app.link.protocol import Flag, Telemetry, decode, encode_telemetry  # noqa: E402
+from app.link.stats import LinkMonitor, Verdict  # noqa: E402
+from rada_model.names import State  # noqa: E402
+from rada_model.parameter_sets import parameter_set  # noqa: E402
 
 REQUIRED_PER_S = 1000.0
 RATE_HZ = 100.0
@@ -68,9 +68,9 @@ def make_datagrams(n: int) -> list[bytes]:
     for k in range(n):
         j = k % m
         out.append(encode_telemetry(Telemetry(
-            y=r.y[j], positions=r.states[j, [S.X, S.Y]], U=r.u[j], motors=r.motors[j],
+            y=r.y[j], positions=r.states[j, [State.X, State.Y]], U=r.u[j], motors=r.motors[j],
             refs=r.refs[j], batteries=[p.V_quad - 2e-5 * k, p.V_bat - 1e-5 * k],
-            controller=Controller.LQG, flags=Flag.ARMED, last_command_seq=k // 5, seq=k,
+            controller="lqg", flags=Flag.ARMED, last_command_seq=k // 5, seq=k,
             timestamp=1000.0 + k / RATE_HZ)))
     return out
 

@@ -33,22 +33,19 @@ the unit circle. Any failure is a ``ValueError`` naming the matrix and the reaso
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass, field
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # 20x faster small designs (STACK.md)
+import control
+import numpy as np
+import scipy.linalg
 
-import control  # noqa: E402
-import numpy as np  # noqa: E402
-import scipy.linalg  # noqa: E402
-
-from controllers.weights import LQGWeights, preset_data  # noqa: E402
-from rada_model.linearize import LinearModel, linearize  # noqa: E402
-from rada_model.names import (BOT_INPUTS, BOT_OUTPUTS, INPUT_NAMES, OUTPUT_NAMES,  # noqa: E402
+from controllers.mixing import Mixer, OpenLoopWheel
+from controllers.weights import LQGWeights, preset_data
+from rada_model.linearize import LinearModel, linearize
+from rada_model.names import (BOT_INPUTS, BOT_OUTPUTS, INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES,
                               PEN_INPUTS, PEN_OUTPUTS, REF_NAMES)
-from rada_model.parameters import Params  # noqa: E402
-from rada_model.simulator import MIX_FULL, LinearController  # noqa: E402
+from rada_model.parameters import Params
 
 T_S = 0.01  # controller period [s], 100 Hz
 DESIGNS = {"lqg": "full", "lqg-pendulum": "pendulum", "lqg-bot": "bot"}
@@ -324,7 +321,10 @@ class LinearRuntime:
     """(controller-state index, eq. 6.1 state index) of every model-state estimate."""
     integrator_index: tuple[tuple[int, int], ...]
     """(controller-state index, output index) of every integrator."""
-    mixing: int = MIX_FULL
+    mixer: Mixer
+    """Eq. 3.37 with the design model's ``u_nom`` and sign offset."""
+    feedforward: OpenLoopWheel | None = None
+    """A feedforward on U from the references (chapter 7.2.1's open-loop cart), or None."""
 
     @property
     def n_states(self) -> int:
@@ -365,16 +365,26 @@ class LinearRuntime:
         z[ii] = np.linalg.lstsq(Ci, rhs, rcond=None)[0]
         return z
 
-    def as_linear_controller(self) -> LinearController:
-        return LinearController(self.A, self.B, self.C, self.D, self.mixing)
 
 
-def runtime(*designs: LQGDesign, name: str | None = None) -> LinearRuntime:
-    """The runtime controller for one full design, or for pendulum + bot designs together."""
+def runtime(*designs: LQGDesign, mixer: Mixer, name: str | None = None,
+            feedforward: OpenLoopWheel | None = None) -> LinearRuntime:
+    """The runtime controller for one full design, or for pendulum + bot designs together.
+
+    Parameters
+    ----------
+    *designs : LQGDesign
+        One full design, or a pendulum and a bot design (side by side, chapter 7.4).
+    mixer : Mixer
+        The mixing of the design model (``Mixer.for_params(params)``).
+    name : str, optional
+        Default: the design names joined by ``+``.
+    feedforward : OpenLoopWheel, optional
+        A feedforward on U.
+    """
     blocks = []
     est, integ = [], []
     offset = 0
-    from rada_model.names import LIN_STATE_NAMES
     for d in designs:
         sub = d.model.subsystem
         outs = {"full": tuple(range(5)), "pendulum": PEN_INPUTS, "bot": BOT_INPUTS}[sub]
@@ -390,7 +400,7 @@ def runtime(*designs: LQGDesign, name: str | None = None) -> LinearRuntime:
     D = sum(b[3] for b in blocks)
     return LinearRuntime(name=name or "+".join(d.name for d in designs), A=A, B=B, C=C, D=D,
                          designs=tuple(designs), estimate_index=tuple(est),
-                         integrator_index=tuple(integ))
+                         integrator_index=tuple(integ), mixer=mixer, feedforward=feedforward)
 
 
 INTERFACE_INPUTS = REF_NAMES + OUTPUT_NAMES

@@ -31,13 +31,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rada_model.names import U, Yo
+from controllers.mixing import Mixer, Mixing
+from rada_model.names import Input, LinState, Output
 from rada_model.parameters import Params
-from rada_model.simulator import MIX_PID
 
 LOOPS = ("roll", "pitch", "yaw", "x", "y")
-LOOP_COMMAND = {"roll": U.PHI, "pitch": U.THETA, "yaw": U.PSI, "x": U.X, "y": U.Y}
-_LOOP_OUTPUT = {"roll": Yo.PHI, "pitch": Yo.THETA, "yaw": Yo.PSI, "x": Yo.XDOT, "y": Yo.YDOT}
+LOOP_COMMAND = {"roll": Input.PHI, "pitch": Input.THETA, "yaw": Input.PSI, "x": Input.X, "y": Input.Y}
+_LOOP_OUTPUT = {"roll": Output.PHI, "pitch": Output.THETA, "yaw": Output.PSI, "x": Output.XDOT, "y": Output.YDOT}
 GAIN_KEYS = ("P", "I", "D", "N")
 DISCRETIZATIONS = {"forward-euler": 0.0, "backward-euler": 1.0, "tustin": 0.5}
 ANTI_WINDUP = ("none", "clamp")
@@ -114,7 +114,10 @@ class PIDSet:
     limits: tuple[float, ...] = (math.inf,) * 5
     """Command limit per loop (roll, pitch, yaw, x, y) for the anti-windup clamp."""
     name: str = "pid"
-    mixing: int = MIX_PID
+    mixer: Mixer | None = None
+    """The mixing of eq. 5.1 with the design model's ``u_nom`` (set by ``for_params``)."""
+    feedforward = None
+    """No feedforward on U."""
 
     def __post_init__(self):
         if self.discretization not in DISCRETIZATIONS:
@@ -130,6 +133,7 @@ class PIDSet:
     def for_params(cls, params: Params, gains: PIDGains | None = None, **kw) -> "PIDSet":
         lim_prop = min(params.u_nom, params.u_max - params.u_nom)
         limits = (lim_prop, lim_prop, params.u_w_max, params.u_w_max, params.u_w_max)
+        kw.setdefault("mixer", Mixer.for_params(params, Mixing.ROBOT_FRAME))
         return cls(gains or thesis_gains(), limits=limits, **kw)
 
     @property
@@ -143,11 +147,11 @@ class PIDSet:
         """Loop errors: angles directly, velocities in the robot frame (measured yaw)."""
         y_ref = np.asarray(y_ref, dtype=float)
         y = np.asarray(y, dtype=float)
-        c, s = math.cos(y[Yo.PSI]), math.sin(y[Yo.PSI])
-        ex = y_ref[Yo.XDOT] - y[Yo.XDOT]
-        ey = y_ref[Yo.YDOT] - y[Yo.YDOT]
-        return np.array([y_ref[Yo.PHI] - y[Yo.PHI], y_ref[Yo.THETA] - y[Yo.THETA],
-                         y_ref[Yo.PSI] - y[Yo.PSI], c * ex + s * ey, -s * ex + c * ey])
+        c, s = math.cos(y[Output.PSI]), math.sin(y[Output.PSI])
+        ex = y_ref[Output.XDOT] - y[Output.XDOT]
+        ey = y_ref[Output.YDOT] - y[Output.YDOT]
+        return np.array([y_ref[Output.PHI] - y[Output.PHI], y_ref[Output.THETA] - y[Output.THETA],
+                         y_ref[Output.PSI] - y[Output.PSI], c * ex + s * ey, -s * ex + c * ey])
 
     def step(self, state: np.ndarray, y_ref, y) -> tuple[np.ndarray, np.ndarray]:
         e = self.errors(y_ref, y)
@@ -198,10 +202,9 @@ class PIDSet:
                        y=None) -> np.ndarray:
         """A start state whose first command equals ``u_now``: each loop's derivative filter is
         set so the derivative term starts at zero, its integrator takes up the rest."""
-        from rada_model.names import L
         if y is None:
-            y = np.array([x_hat[L.PHI], x_hat[L.THETA], x_hat[L.PSI], x_hat[L.XDOT],
-                          x_hat[L.YDOT]])
+            y = np.array([x_hat[i] for i in (LinState.PHI, LinState.THETA, LinState.PSI,
+                                             LinState.XDOT, LinState.YDOT)])
         y_ref = np.zeros(5) if y_ref is None else y_ref
         e = self.errors(y_ref, y)
         c = DISCRETIZATIONS[self.discretization]

@@ -5,13 +5,11 @@ the run ends at t = 20 s; the other references are zero. The controllers run at 
 camera-like measurements (velocities by differencing), with motor dynamics, saturation, dead
 zone, the sign offset and C_t = 100 in the plant.
 
-Controllers:
-
-* ``pid``: the PID set of chapter 5 with the mixing of eq. 5.1;
-* ``lqg``: the full-system LQG of chapter 6 (eq. 3.37 mixing);
-* ``lqg-split``: the pendulum and ground-robot LQGs together (chapter 7.4);
-* ``lqg-pendulum-openloop``: the pendulum LQG with the open-loop wheel command 26880 while the
-  reference is non-zero (chapter 7.2.1): the wheels of the axis get +-26880 after mixing.
+:class:`StepScript` is the one definition of that reference sequence: ``rada scenario`` runs it
+here, the console's "Thesis step" buttons (``app.console.teleop``) and scripted runs on the robot
+play it period by period. The controllers are those of ``controllers.registry`` (role
+``scenario``): ``pid``, ``lqg``, ``lqg-split``, ``lqg-pendulum-openloop`` (the pendulum LQG with the
+open-loop wheel command 26880 while the reference is non-zero, chapter 7.2.1).
 """
 
 from __future__ import annotations
@@ -20,55 +18,72 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers import lqg
+from controllers import registry
+from controllers.closed_loop import ClosedLoop
 from controllers.metrics import step_metrics
-from controllers.mixing import Mixer
-from controllers.pid import PIDSet
-from rada_model.names import N_STATE, U, Yo
+from rada_model.names import N_STATE, Output
 from rada_model.parameters import Params
 from rada_model.simulator import CameraConfig, SimConfig, Simulator
 
-SCENARIO_CONTROLLERS = ("pid", "lqg", "lqg-split", "lqg-pendulum-openloop")
 AXES = ("x", "y")
 V_STEP = 0.35  # m/s
 T_STEP, T_STOP, T_END = 1.0, 11.0, 20.0
-OPEN_LOOP_WHEEL = 26880.0  # chapter 7.2.1
+AXIS_COLUMNS = {"x": (Output.XDOT, Output.THETA), "y": (Output.YDOT, Output.PHI)}
+"""Per axis: the velocity output and the mast angle of its metrics (pitch for x, roll for y)."""
 
 
-def build_controller(name: str, params: Params, weights: dict | None = None,
-                     pid_gains=None, anti_windup: str = "none"):
-    """The runtime controller ``name`` ('pid', 'lqg', 'lqg-split', 'lqg-pendulum-openloop')."""
-    if name == "pid":
-        return PIDSet.for_params(params, pid_gains, anti_windup=anti_windup)
-    if name == "lqg":
-        return lqg.runtime(lqg.design(params, "lqg", weights))
-    if name in ("lqg-split", "lqg-pendulum-openloop"):
-        pen = lqg.design(params, "lqg-pendulum")
-        if name == "lqg-pendulum-openloop":
-            return lqg.runtime(pen, name=name)
-        return lqg.runtime(pen, lqg.design(params, "lqg-bot"), name=name)
-    raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(SCENARIO_CONTROLLERS)}")
+@dataclass(frozen=True)
+class StepScript:
+    """The thesis's step test on one axis, by controller period.
+
+    Attributes
+    ----------
+    axis : str
+        ``'x'`` or ``'y'``.
+    dt : float
+        The controller period [s].
+    """
+
+    axis: str
+    dt: float = 0.01
+
+    def __post_init__(self):
+        if self.axis not in AXES:
+            raise ValueError(f"unknown axis {self.axis!r}; choose x or y")
+
+    @property
+    def periods(self) -> int:
+        """Periods in the whole test (20 s)."""
+        return round(T_END / self.dt)
+
+    @property
+    def column(self) -> int:
+        """The reference's column (``Output.XDOT`` or ``Output.YDOT``)."""
+        return AXIS_COLUMNS[self.axis][0]
+
+    def velocity(self, k: int) -> float:
+        """The velocity reference of period ``k`` (0 before the start) [m/s]."""
+        return V_STEP if round(T_STEP / self.dt) <= k < round(T_STOP / self.dt) else 0.0
+
+    def done(self, k: int) -> bool:
+        """Period ``k`` is past the end of the test."""
+        return k >= self.periods
+
+    def references(self) -> np.ndarray:
+        """(periods, 5) references of the whole test."""
+        refs = np.zeros((self.periods, 5))
+        refs[:, self.column] = [self.velocity(k) for k in range(self.periods)]
+        return refs
+
+    def metrics(self, t: np.ndarray, y: np.ndarray) -> dict:
+        """The step metrics of a run: ``t`` [s] from the test's start, ``y`` (n, 5) outputs."""
+        vel, ang = AXIS_COLUMNS[self.axis]
+        return step_metrics(t, y[:, vel], y[:, ang], T_STEP, T_STOP, V_STEP)
 
 
 def thesis_references(axis: str, dt: float = 0.01) -> np.ndarray:
     """(periods, 5) references of the step test on ``axis``."""
-    if axis not in AXES:
-        raise ValueError(f"unknown axis {axis!r}; choose x or y")
-    t = np.arange(round(T_END / dt)) * dt
-    refs = np.zeros((t.size, 5))
-    col = Yo.XDOT if axis == "x" else Yo.YDOT
-    refs[(t >= T_STEP - 1e-9) & (t < T_STOP - 1e-9), col] = V_STEP
-    return refs
-
-
-def open_loop_feedforward(refs: np.ndarray, params: Params) -> np.ndarray:
-    """U feedforward giving each wheel of the moving axis +-26880 after the eq. 3.37 mixing
-    (whose sign offset adds ``6656 sign(ref)``)."""
-    uff = np.zeros_like(refs)
-    for col, ucol in ((Yo.XDOT, U.X), (Yo.YDOT, U.Y)):
-        sgn = np.sign(refs[:, col])
-        uff[:, ucol] = sgn * (OPEN_LOOP_WHEEL - params.u_sign_offset)
-    return uff
+    return StepScript(axis, dt).references()
 
 
 @dataclass
@@ -94,36 +109,48 @@ class ScenarioResult:
 
 def run_step_test(controller: str, axis: str, params: Params,
                   config: SimConfig = SimConfig(), camera: CameraConfig = CameraConfig(),
-                  seed: int = 0, weights: dict | None = None, on_step=None) -> ScenarioResult:
+                  seed: int = 0, weights: dict | None = None, on_step=None,
+                  plant: Params | None = None) -> ScenarioResult:
     """Run the step test and compute its metrics.
 
-    ``on_step(t, y, positions, U, motors, state, refs)``, if given, is called once per period
-    with plain arrays (how a recorder sees the run).
+    Parameters
+    ----------
+    controller : str or runtime controller
+        A registry name with the ``scenario`` role, or a runtime controller built already.
+    axis : str
+        ``'x'`` or ``'y'``.
+    params : Params
+        The design model of the controller (the thesis's Table 4.5).
+    config, camera, seed
+        The plant's integration, camera and noise seed.
+    weights : dict, optional
+        LQG weights (``lqg``) or PID gains (``pid``).
+    on_step : callable, optional
+        ``on_step(sample, refs)`` once per period with the period's
+        :class:`controllers.closed_loop.Sample` (how a recorder sees the run).
+    plant : Params, optional
+        The simulated robot, if it differs from the design model (a profile).
     """
-    ctrl = build_controller(controller, params, weights)
-    refs = thesis_references(axis, config.dt)
-    uff = (open_loop_feedforward(refs, params) if controller == "lqg-pendulum-openloop"
-           else np.zeros_like(refs))
-    mixer = Mixer.for_params(params, ctrl.mixing)
-    sim = Simulator(params, config, camera, seed)
+    script = StepScript(axis, config.dt)
+    if isinstance(controller, str):
+        ctrl = registry.build(controller, params, weights, role="scenario")
+    else:
+        ctrl, controller = controller, controller.name
+    loop = ClosedLoop(ctrl, Simulator(plant or params, config, camera, seed))
+    refs = script.references()
     n = refs.shape[0]
     ys, us, ms, ss = (np.zeros((n, 5)), np.zeros((n, 5)), np.zeros((n, 8)),
                       np.zeros((n, N_STATE)))
-    z = ctrl.initial_state()
     k_done = n
     for k in range(n):
-        y = sim.y
-        z, Uc = ctrl.step(z, refs[k], y)
-        Uc = Uc + uff[k]
-        motors = mixer(Uc, y, refs[k])
-        ys[k], us[k], ms[k], ss[k] = y, Uc, motors, sim.state
+        s = loop.step(refs[k])
+        ys[k], us[k], ms[k], ss[k] = s.y, s.U, s.motors, s.state
         if on_step is not None:
-            on_step(sim.t, y, sim.positions, Uc, motors, sim.state.copy(), refs[k])
-        if sim.step(motors).status != "ok":
+            on_step(s, refs[k])
+        if not loop.ok:
             k_done = k + 1
             break
     t = np.arange(k_done) * config.dt
-    vel_col, ang_col = (Yo.XDOT, Yo.THETA) if axis == "x" else (Yo.YDOT, Yo.PHI)
-    metrics = step_metrics(t, ys[:k_done, vel_col], ys[:k_done, ang_col], T_STEP, T_STOP, V_STEP)
     return ScenarioResult(controller, axis, t, ys[:k_done], us[:k_done], ms[:k_done],
-                          ss[:k_done], refs[:k_done], sim.status, metrics)
+                          ss[:k_done], refs[:k_done], loop.plant.status,
+                          script.metrics(t, ys[:k_done]))

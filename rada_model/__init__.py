@@ -1,10 +1,11 @@
 """The RADA model: parameters, dynamics, linearisation, simulator (see the modules).
 
 Compiled-code cache: numba's ``cache=True`` checks only the source file of the function it
-loads, so after an edit to ``dynamics.py`` the cached closed loop of ``simulator.py`` (which
-inlines the derivative) would still run the old physics. The cache therefore lives in a
-directory named by a hash of this package's sources: any edit here starts a fresh cache. A
-``NUMBA_CACHE_DIR`` set by the user is respected.
+loads, so after an edit to ``dynamics.py`` the cached closed loop (which inlines the derivative,
+``controllers/closed_loop.py``) would still run the old physics. The cache therefore lives in a
+directory named by a hash of the sources of the two packages with compiled code, this one and
+``controllers`` beside it: any edit there starts a fresh cache. (The other package is only
+read, never imported.) A ``NUMBA_CACHE_DIR`` set by the user is respected.
 """
 
 import hashlib
@@ -16,9 +17,10 @@ from pathlib import Path
 def _numba_cache_dir() -> str:
     here = Path(__file__).resolve().parent
     digest = hashlib.sha256()
-    for p in sorted(here.glob("*.py")):
-        digest.update(p.name.encode())
-        digest.update(p.read_bytes())
+    for package in (here, here.parent / "controllers"):
+        for p in sorted(package.glob("*.py")):
+            digest.update(f"{package.name}/{p.name}".encode())
+            digest.update(p.read_bytes())
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     return str(base / "rada" / "numba" / digest.hexdigest()[:16])
 

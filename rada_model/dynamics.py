@@ -1,7 +1,7 @@
 r"""The nonlinear RADA model of thesis chapter 3: state derivative as a pure function.
 
 ``derivative(t, s, a, params) -> sdot`` is python-control's ``updfcn`` order. ``s`` is the
-simulator state of ``rada_model.names.S`` (18), ``a`` the actuator input of ``names.A`` (12): the
+simulator state of ``rada_model.names.State`` (18), ``a`` the actuator input of ``names.Actuator`` (12): the
 eight raw motor commands (after mixing), both battery voltages and two external torques.
 
 Body dynamics (eq. 3.14-3.23). The generalised coordinates are ``q = (phi, theta, psi, x, y)``
@@ -41,11 +41,11 @@ from enum import IntEnum
 import numpy as np
 from numba import njit
 
-from rada_model.names import N_ACT, N_STATE, A, S
+from rada_model.names import N_ACT, N_STATE, Actuator, State
 from rada_model.parameters import Params
 
 
-class K(IntEnum):
+class Packed(IntEnum):
     """Layout of the packed parameter vector the compiled kernels read (internal)."""
 
     M_P = 0
@@ -98,7 +98,7 @@ class K(IntEnum):
     G_TOT = 45  # M_tot g (normal force of the rolling resistance, eq. 3.26)
 
 
-N_PACKED = len(K)
+N_PACKED = len(Packed)
 
 # Floating-point licence for the hot kernels: fused multiply-add and friends, but never the
 # no-NaN/no-inf assumptions (a diverging state must stay visible to the simulator's check).
@@ -108,17 +108,17 @@ FAST = {"contract", "arcp", "nsz", "afn"}
 def pack(p: Params) -> np.ndarray:
     """The packed float64 parameter vector of ``p`` (derived quantities computed once)."""
     v = np.empty(N_PACKED)
-    v[K.M_P], v[K.M_C], v[K.J_ZZ_R] = p.M_p, p.M_c, p.J_zz_R
-    v[K.J_XX], v[K.J_YY], v[K.J_ZZ] = p.J_xx, p.J_yy, p.J_zz
-    v[K.X_CM], v[K.Y_CM], v[K.L_P], v[K.G], v[K.H_TOP] = p.x_cm, p.y_cm, p.l_p, p.g, p.h_top
-    v[K.K_T], v[K.K_D], v[K.DELTA_T] = p.K_T, p.K_d, p.delta_T
-    v[K.TAU], v[K.J_R], v[K.K_Q], v[K.R_M], v[K.I_F], v[K.U_MAX] = (
+    v[Packed.M_P], v[Packed.M_C], v[Packed.J_ZZ_R] = p.M_p, p.M_c, p.J_zz_R
+    v[Packed.J_XX], v[Packed.J_YY], v[Packed.J_ZZ] = p.J_xx, p.J_yy, p.J_zz
+    v[Packed.X_CM], v[Packed.Y_CM], v[Packed.L_P], v[Packed.G], v[Packed.H_TOP] = p.x_cm, p.y_cm, p.l_p, p.g, p.h_top
+    v[Packed.K_T], v[Packed.K_D], v[Packed.DELTA_T] = p.K_T, p.K_d, p.delta_T
+    v[Packed.TAU], v[Packed.J_R], v[Packed.K_Q], v[Packed.R_M], v[Packed.I_F], v[Packed.U_MAX] = (
         p.tau, p.J_r, p.K_Q, p.R_m, p.i_f, p.u_max)
-    v[K.W_GAIN], v[K.R_W], v[K.A_H], v[K.U_WG], v[K.K_G], v[K.K_VW] = (
+    v[Packed.W_GAIN], v[Packed.R_W], v[Packed.A_H], v[Packed.U_WG], v[Packed.K_G], v[Packed.K_VW] = (
         p.wheel_force_gain, p.r_w, p.a_H, p.u_wg, p.K_g, p.K_Vw)
-    v[K.R_R], v[K.MU_RX], v[K.MU_RY], v[K.MU_RPSI], v[K.M_TOT] = (
+    v[Packed.R_R], v[Packed.MU_RX], v[Packed.MU_RY], v[Packed.MU_RPSI], v[Packed.M_TOT] = (
         p.R_r, p.mu_rx, p.mu_ry, p.mu_rpsi, p.M_tot)
-    v[K.C_T], v[K.U_W_MAX], v[K.U_DEAD], v[K.OVALITY], v[K.K_V] = (
+    v[Packed.C_T], v[Packed.U_W_MAX], v[Packed.U_DEAD], v[Packed.OVALITY], v[Packed.K_V] = (
         p.C_t, p.u_w_max, p.u_dead, p.wheel_ovality, p.K_V)
     return derive_packed(v)
 
@@ -126,16 +126,16 @@ def pack(p: Params) -> np.ndarray:
 def derive_packed(v: np.ndarray) -> np.ndarray:
     """Fill the derived coefficients of a packed vector from its base entries (in place; call
     it again after changing a base entry)."""
-    v[K.C_WU] = v[K.W_GAIN] * v[K.R_W] * v[K.A_H] / v[K.U_WG]
-    v[K.C_WV] = v[K.W_GAIN] * v[K.K_G] / v[K.K_VW]
-    v[K.C_FRIC] = v[K.I_F] / (v[K.K_Q] * v[K.J_R])
-    v[K.C_DRAG] = v[K.K_D] / v[K.J_R]
-    v[K.C_IN] = 1.0 / (v[K.U_MAX] * v[K.J_R] * v[K.R_M] * v[K.K_Q])
-    v[K.INV_TAU] = 1.0 / v[K.TAU]
-    v[K.INV_RW] = 1.0 / v[K.R_W]
-    v[K.INV_MT] = 1.0 / v[K.M_TOT]
-    v[K.KD_H] = v[K.K_D] / v[K.H_TOP]
-    v[K.G_TOT] = v[K.M_TOT] * v[K.G]
+    v[Packed.C_WU] = v[Packed.W_GAIN] * v[Packed.R_W] * v[Packed.A_H] / v[Packed.U_WG]
+    v[Packed.C_WV] = v[Packed.W_GAIN] * v[Packed.K_G] / v[Packed.K_VW]
+    v[Packed.C_FRIC] = v[Packed.I_F] / (v[Packed.K_Q] * v[Packed.J_R])
+    v[Packed.C_DRAG] = v[Packed.K_D] / v[Packed.J_R]
+    v[Packed.C_IN] = 1.0 / (v[Packed.U_MAX] * v[Packed.J_R] * v[Packed.R_M] * v[Packed.K_Q])
+    v[Packed.INV_TAU] = 1.0 / v[Packed.TAU]
+    v[Packed.INV_RW] = 1.0 / v[Packed.R_W]
+    v[Packed.INV_MT] = 1.0 / v[Packed.M_TOT]
+    v[Packed.KD_H] = v[Packed.K_D] / v[Packed.H_TOP]
+    v[Packed.G_TOT] = v[Packed.M_TOT] * v[Packed.G]
     return v
 
 
@@ -184,12 +184,12 @@ def omega_steady(u: float, v_quad: float, pk: np.ndarray) -> float:
     Solved from eq. 3.28 itself: its input term divides by K_Q where the printed eq. 3.29 has
     K_V; the thesis's K_V and K_Q are the same number (Table 4.4), so the two agree there.
     """
-    k_v = pk[K.K_V]
-    a = 1.0 / (pk[K.R_M] * k_v * pk[K.K_Q])
-    c = pk[K.I_F] / pk[K.K_Q] - v_quad * u / (pk[K.U_MAX] * pk[K.R_M] * pk[K.K_Q])
+    k_v = pk[Packed.K_V]
+    a = 1.0 / (pk[Packed.R_M] * k_v * pk[Packed.K_Q])
+    c = pk[Packed.I_F] / pk[Packed.K_Q] - v_quad * u / (pk[Packed.U_MAX] * pk[Packed.R_M] * pk[Packed.K_Q])
     if c >= 0.0:
         return 0.0
-    return (-a + np.sqrt(a * a - 4.0 * pk[K.K_D] * c)) / (2.0 * pk[K.K_D])
+    return (-a + np.sqrt(a * a - 4.0 * pk[Packed.K_D] * c)) / (2.0 * pk[Packed.K_D])
 
 
 # ---------------------------------------------------------------------------- body dynamics
@@ -201,7 +201,7 @@ def body_accel(s, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi, tau_phi, 
     ``w1..w4`` are the propeller speeds, ``fw1..fw4`` the wheel forces of eq. 3.25, ``s_x, s_y,
     s_psi`` the (smooth or disturbance-input) signs of the rolling-resistance velocities.
     """
-    phi, th, psi = s[S.PHI], s[S.THETA], s[S.PSI]
+    phi, th, psi = s[State.PHI], s[State.THETA], s[State.PSI]
     _body_accel(s, np.cos(phi), np.sin(phi), np.cos(th), np.sin(th), np.cos(psi), np.sin(psi),
                 w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi, tau_phi, tau_theta, pk, out)
 
@@ -210,11 +210,11 @@ def body_accel(s, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi, tau_phi, 
 def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi,
                 tau_phi, tau_theta, pk, out):
     """``body_accel`` with the sines and cosines of phi, theta, psi given."""
-    phd, thd, psd = s[S.PHIDOT], s[S.THETADOT], s[S.PSIDOT]
-    xd, yd = s[S.XDOT], s[S.YDOT]
-    mp, jxx, jyy, jzz = pk[K.M_P], pk[K.J_XX], pk[K.J_YY], pk[K.J_ZZ]
-    cx, cy, cz = pk[K.X_CM], pk[K.Y_CM], -pk[K.L_P]
-    h = pk[K.H_TOP]
+    phd, thd, psd = s[State.PHIDOT], s[State.THETADOT], s[State.PSIDOT]
+    xd, yd = s[State.XDOT], s[State.YDOT]
+    mp, jxx, jyy, jzz = pk[Packed.M_P], pk[Packed.J_XX], pk[Packed.J_YY], pk[Packed.J_ZZ]
+    cx, cy, cz = pk[Packed.X_CM], pk[Packed.Y_CM], -pk[Packed.L_P]
+    h = pk[Packed.H_TOP]
 
     # Rows 0 and 1 of L_EP (eq. 2.1): earth x and y axes seen in the body frame.
     ex0, ex1, ex2 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
@@ -253,7 +253,7 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     m11 = mp * (ut0 * ut0 + ut1 * ut1 + ut2 * ut2) + jyy * a_th1 * a_th1 + jzz * a_th2 * a_th2
     m12 = mp * (ut0 * up0 + ut1 * up1 + ut2 * up2) + jyy * a_th1 * ap1 + jzz * a_th2 * ap2
     m22 = (mp * (up0 * up0 + up1 * up1 + up2 * up2) + jxx * ap0 * ap0 + jyy * ap1 * ap1
-           + jzz * ap2 * ap2 + pk[K.J_ZZ_R])
+           + jzz * ap2 * ap2 + pk[Packed.J_ZZ_R])
     c0x = mp * (uf0 * ex0 + uf1 * ex1 + uf2 * ex2)
     c1x = mp * (ut0 * ex0 + ut1 * ex1 + ut2 * ex2)
     c2x = mp * (up0 * ex0 + up1 * ex1 + up2 * ex2)
@@ -262,7 +262,7 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     c2y = mp * (up0 * ey0 + up1 * ey1 + up2 * ey2)
 
     # Right-hand side: gravity - bias + generalised forces.
-    mpg = mp * pk[K.G]
+    mpg = mp * pk[Packed.G]
     f0 = mpg * (uf0 * ap0 + uf1 * ap1 + uf2 * ap2) - mp * (uf0 * be0 + uf1 * be1 + uf2 * be2) - rh0
     f1 = (mpg * (ut0 * ap0 + ut1 * ap1 + ut2 * ap2) - mp * (ut0 * be0 + ut1 * be1 + ut2 * be2)
           - (a_th1 * rh1 + a_th2 * rh2))
@@ -274,9 +274,9 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     # Propeller forces (eq. 3.32-3.33), body frame, at h = l + l_mot along body -z.
     rxd = cp * xd + sp * yd  # robot-frame velocity, L_RE X_dot
     ryd = -sp * xd + cp * yd
-    kt, dt_ = pk[K.K_T], pk[K.DELTA_T]
+    kt, dt_ = pk[Packed.K_T], pk[Packed.DELTA_T]
     w1s, w2s, w3s, w4s = w1 * abs(w1), w2 * abs(w2), w3 * abs(w3), w4 * abs(w4)
-    kdh = pk[K.KD_H]
+    kdh = pk[Packed.KD_H]
     fpx = kt * (w3s - w1s) + dt_ * (h * q - rxd) * (w3 - w1) + kdh * (w4s - w2s)
     fpy = kt * (w4s - w2s) + dt_ * (h * p + ryd) * (w4 - w2) - kdh * (w3s - w1s)
     # Q = Jtop^T (L_EP f): torque e_top x f = (h f_y, -h f_x, 0) projected on A_PE's columns.
@@ -289,15 +289,15 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     fy += ey0 * fpx + ey1 * fpy
 
     # Wheels and rolling resistance (eq. 3.18 second row, eq. 3.25-3.26), robot frame.
-    g_tot = pk[K.G_TOT]
-    frx = -fw1 + fw3 - pk[K.MU_RX] * g_tot * s_x
-    fry = fw2 - fw4 - pk[K.MU_RY] * g_tot * s_y
+    g_tot = pk[Packed.G_TOT]
+    frx = -fw1 + fw3 - pk[Packed.MU_RX] * g_tot * s_x
+    fry = fw2 - fw4 - pk[Packed.MU_RY] * g_tot * s_y
     fx += cp * frx - sp * fry
     fy += sp * frx + cp * fry
-    f2 += -pk[K.R_R] * (fw1 + fw2 + fw3 + fw4) - pk[K.MU_RPSI] * pk[K.R_R] * g_tot / 4.0 * s_psi
+    f2 += -pk[Packed.R_R] * (fw1 + fw2 + fw3 + fw4) - pk[Packed.MU_RPSI] * pk[Packed.R_R] * g_tot / 4.0 * s_psi
 
     # Solve [[Mtt, C], [C^T, mt I]] qdd = f by the Schur complement on the 3x3 angle block.
-    ix = pk[K.INV_MT]
+    ix = pk[Packed.INV_MT]
     s00 = m00 - (c0x * c0x + c0y * c0y) * ix
     s01 = m01 - (c0x * c1x + c0y * c1y) * ix
     s02 = m02 - (c0x * c2x + c0y * c2y) * ix
@@ -329,72 +329,85 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
 @njit(cache=True, inline="always")
 def _rim_speeds(rxd, ryd, psidot, pk):
     """Rim speeds of the four wheels (ERRATA eq. 3.25) from the robot-frame velocity and yaw rate."""
-    rp = pk[K.R_R] * psidot
+    rp = pk[Packed.R_R] * psidot
     return -rxd - rp, ryd - rp, rxd - rp, -ryd - rp
 
 
 @njit(cache=True, inline="always")
 def _wheel_force(u_out, v, v_bat, pk):
     """Eq. 3.25 (ERRATA): force of one wheel from its effective command and rim speed."""
-    return pk[K.C_WU] * v_bat * u_out - pk[K.C_WV] * v
+    return pk[Packed.C_WU] * v_bat * u_out - pk[Packed.C_WV] * v
 
 
 @njit(cache=True, fastmath=FAST)
 def deriv(t, s, a, pk, ds):
     """Full-model state derivative into ``ds`` (see module docstring)."""
-    c_t = pk[K.C_T]
-    u_max = pk[K.U_MAX]
-    uwm, udz = pk[K.U_W_MAX], pk[K.U_DEAD]
-    v_bat = a[A.V_BAT]
-    phi, th, psi = s[S.PHI], s[S.THETA], s[S.PSI]
+    c_t = pk[Packed.C_T]
+    u_max = pk[Packed.U_MAX]
+    uwm, udz = pk[Packed.U_W_MAX], pk[Packed.U_DEAD]
+    v_bat = a[Actuator.V_BAT]
+    phi, th, psi = s[State.PHI], s[State.THETA], s[State.PSI]
     cp, sp = np.cos(psi), np.sin(psi)
-    rxd = cp * s[S.XDOT] + sp * s[S.YDOT]  # robot-frame velocity, L_RE X_dot
-    ryd = -sp * s[S.XDOT] + cp * s[S.YDOT]
-    v1, v2, v3, v4 = _rim_speeds(rxd, ryd, s[S.PSIDOT], pk)
-    ov = pk[K.OVALITY]
+    rxd = cp * s[State.XDOT] + sp * s[State.YDOT]  # robot-frame velocity, L_RE X_dot
+    ryd = -sp * s[State.XDOT] + cp * s[State.YDOT]
+    v1, v2, v3, v4 = _rim_speeds(rxd, ryd, s[State.PSIDOT], pk)
+    ov = pk[Packed.OVALITY]
     half_pi = 0.5 * np.pi
-    fw1 = _wheel_force(dead_zone(saturate(a[A.UW1], -uwm, uwm), udz), v1, v_bat, pk)
-    fw2 = _wheel_force(dead_zone(saturate(a[A.UW2], -uwm, uwm), udz), v2, v_bat, pk)
-    fw3 = _wheel_force(dead_zone(saturate(a[A.UW3], -uwm, uwm), udz), v3, v_bat, pk)
-    fw4 = _wheel_force(dead_zone(saturate(a[A.UW4], -uwm, uwm), udz), v4, v_bat, pk)
+    fw1 = _wheel_force(dead_zone(saturate(a[Actuator.UW1], -uwm, uwm), udz), v1, v_bat, pk)
+    fw2 = _wheel_force(dead_zone(saturate(a[Actuator.UW2], -uwm, uwm), udz), v2, v_bat, pk)
+    fw3 = _wheel_force(dead_zone(saturate(a[Actuator.UW3], -uwm, uwm), udz), v3, v_bat, pk)
+    fw4 = _wheel_force(dead_zone(saturate(a[Actuator.UW4], -uwm, uwm), udz), v4, v_bat, pk)
     if ov != 0.0:
-        fw1 += ov * np.sin(2.0 * s[S.ALPHA1])
-        fw2 += ov * np.sin(2.0 * s[S.ALPHA2] + half_pi)
-        fw3 += ov * np.sin(2.0 * s[S.ALPHA3] + 2.0 * half_pi)
-        fw4 += ov * np.sin(2.0 * s[S.ALPHA4] + 3.0 * half_pi)
+        fw1 += ov * np.sin(2.0 * s[State.ALPHA1])
+        fw2 += ov * np.sin(2.0 * s[State.ALPHA2] + half_pi)
+        fw3 += ov * np.sin(2.0 * s[State.ALPHA3] + 2.0 * half_pi)
+        fw4 += ov * np.sin(2.0 * s[State.ALPHA4] + 3.0 * half_pi)
     _body_accel(s, np.cos(phi), np.sin(phi), np.cos(th), np.sin(th), cp, sp,
-                s[S.OMEGA1], s[S.OMEGA2], s[S.OMEGA3], s[S.OMEGA4], fw1, fw2, fw3, fw4,
-                smooth_sign(rxd, c_t), smooth_sign(ryd, c_t), smooth_sign(s[S.PSIDOT], c_t),
-                a[A.TAU_PHI], a[A.TAU_THETA], pk, ds[5:10])
+                s[State.OMEGA1], s[State.OMEGA2], s[State.OMEGA3], s[State.OMEGA4], fw1, fw2, fw3, fw4,
+                smooth_sign(rxd, c_t), smooth_sign(ryd, c_t), smooth_sign(s[State.PSIDOT], c_t),
+                a[Actuator.TAU_PHI], a[Actuator.TAU_THETA], pk, ds[5:10])
     for i in range(5):
         ds[i] = s[5 + i]
     # Propeller motors, eq. 3.28 with J_r = tau / (K_V K_Q R_m) (eq. 4.7).
-    k_fric = pk[K.C_FRIC]
-    k_drag = pk[K.C_DRAG]
-    k_in = a[A.V_QUAD] * pk[K.C_IN]
-    inv_tau = pk[K.INV_TAU]
+    k_fric = pk[Packed.C_FRIC]
+    k_drag = pk[Packed.C_DRAG]
+    k_in = a[Actuator.V_QUAD] * pk[Packed.C_IN]
+    inv_tau = pk[Packed.INV_TAU]
     for i in range(4):
-        w = s[S.OMEGA1 + i]
-        u = saturate(a[A.U1 + i], 0.0, u_max)
-        ds[S.OMEGA1 + i] = (-inv_tau * w - k_drag * w * abs(w) - k_fric * smooth_sign(w, c_t)
+        w = s[State.OMEGA1 + i]
+        u = saturate(a[Actuator.U1 + i], 0.0, u_max)
+        ds[State.OMEGA1 + i] = (-inv_tau * w - k_drag * w * abs(w) - k_fric * smooth_sign(w, c_t)
                             + k_in * u)
-    inv_rw = pk[K.INV_RW]
-    ds[S.ALPHA1] = v1 * inv_rw
-    ds[S.ALPHA2] = v2 * inv_rw
-    ds[S.ALPHA3] = v3 * inv_rw
-    ds[S.ALPHA4] = v4 * inv_rw
+    inv_rw = pk[Packed.INV_RW]
+    ds[State.ALPHA1] = v1 * inv_rw
+    ds[State.ALPHA2] = v2 * inv_rw
+    ds[State.ALPHA3] = v3 * inv_rw
+    ds[State.ALPHA4] = v4 * inv_rw
 
 
 # ---------------------------------------------------------------------------- integrators
+class Integrator(IntEnum):
+    """The fixed-step integrators of :func:`advance` (``SimConfig.integrator`` names them)."""
+
+    RK4 = 0
+    """Classical fourth-order Runge-Kutta."""
+    RK2 = 1
+    """Explicit midpoint rule."""
+    EULER = 2
+    """Forward Euler."""
+    SSPRK43 = 3
+    """Four-stage third-order strong-stability-preserving Runge-Kutta, SSPRK(4,3)."""
+
+
 INTEGRATORS = ("rk4", "ssprk43", "rk2", "euler")
-_METHOD = {"rk4": 0, "rk2": 1, "euler": 2, "ssprk43": 3}
+"""The integrator names a ``SimConfig`` accepts (``Integrator`` members, lower case)."""
 
 
 @njit(cache=True, fastmath=FAST)
 def advance(s, a, pk, t, dt, nsub, method, work):
     """Integrate ``s`` in place over ``dt`` with ``nsub`` fixed steps, input ``a`` held (ZOH).
 
-    ``method``: 0 classical RK4, 1 explicit midpoint, 2 forward Euler, 3 the four-stage
+    ``method`` is an :class:`Integrator`; ``SSPRK43`` is the four-stage
     third-order strong-stability-preserving Runge-Kutta method SSPRK(4,3) (Kraaijevanger 1991;
     Spiteri & Ruuth 2002): as many derivatives as RK4 but a real stability interval of 5.15
     against RK4's 2.79, so one 10 ms step stays stable on the stiff yaw rolling resistance
@@ -407,7 +420,7 @@ def advance(s, a, pk, t, dt, nsub, method, work):
     for j in range(nsub):
         tj = t + j * h
         deriv(tj, s, a, pk, k1)
-        if method == 3:
+        if method == Integrator.SSPRK43:
             # y1 = u + h/2 f(u); y2 = y1 + h/2 f(y1); y3 = 2/3 u + 1/3 (y2 + h/2 f(y2));
             # u+ = y3 + h/2 f(y3)
             for i in range(n):
@@ -422,14 +435,14 @@ def advance(s, a, pk, t, dt, nsub, method, work):
             for i in range(n):
                 s[i] = tmp[i] + 0.5 * h * k4[i]
             continue
-        if method == 2:
+        if method == Integrator.EULER:
             for i in range(n):
                 s[i] += h * k1[i]
             continue
         for i in range(n):
             tmp[i] = s[i] + 0.5 * h * k1[i]
         deriv(tj + 0.5 * h, tmp, a, pk, k2)
-        if method == 1:
+        if method == Integrator.RK2:
             for i in range(n):
                 s[i] += h * k2[i]
             continue
@@ -443,13 +456,17 @@ def advance(s, a, pk, t, dt, nsub, method, work):
             s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
-def method_code(name: str) -> int:
-    """The kernel code of a named integrator; ``ValueError`` for an unknown name."""
-    try:
-        return _METHOD[name]
-    except KeyError:
-        raise ValueError(f"unknown integrator {name!r}; choose one of {', '.join(INTEGRATORS)}")\
-            from None
+def method_code(name: str) -> Integrator:
+    """The :class:`Integrator` called ``name`` (``"rk4"``, ...).
+
+    Raises
+    ------
+    ValueError
+        For an unknown name.
+    """
+    if name not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {name!r}; choose one of {', '.join(INTEGRATORS)}")
+    return Integrator[name.upper()]
 
 
 # ---------------------------------------------------------------------------- python API
@@ -487,9 +504,9 @@ def derivative(t: float, s, a, params: Params) -> np.ndarray:
     t : float
         Time [s] (the model is time-invariant; kept for the standard signature).
     s : array_like, shape (18,)
-        Simulator state, ``rada_model.names.S``.
+        Simulator state, ``rada_model.names.State``.
     a : array_like, shape (12,)
-        Actuator input, ``rada_model.names.A``.
+        Actuator input, ``rada_model.names.Actuator``.
     params : Params
         Model parameters (validated).
 
@@ -509,11 +526,11 @@ def nominal_input(params: Params, motor_commands=None) -> np.ndarray:
     propellers at u_nom, wheels 0) and the nominal battery voltages, no pushes."""
     a = np.zeros(N_ACT)
     if motor_commands is None:
-        a[A.U1:A.U4 + 1] = params.u_nom
+        a[Actuator.U1:Actuator.U4 + 1] = params.u_nom
     else:
         a[:8] = motor_commands
-    a[A.V_QUAD] = params.V_quad
-    a[A.V_BAT] = params.V_bat
+    a[Actuator.V_QUAD] = params.V_quad
+    a[Actuator.V_BAT] = params.V_bat
     return a
 
 
@@ -522,7 +539,7 @@ def equilibrium_state(params: Params, psi: float = 0.0,
     """Upright at rest with every propeller at its steady speed for u_nom (eq. 3.29); ``pk``
     is ``pack(params)`` if the caller has it."""
     s = np.zeros(N_STATE)
-    s[S.PSI] = psi
+    s[State.PSI] = psi
     w = omega_steady(params.u_nom, params.V_quad, pack(params) if pk is None else pk)
-    s[S.OMEGA1:S.OMEGA4 + 1] = w
+    s[State.OMEGA1:State.OMEGA4 + 1] = w
     return s

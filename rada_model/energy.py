@@ -11,15 +11,15 @@ from __future__ import annotations
 import numpy as np
 
 from rada_model.kinematics import a_pe, p_ep
-from rada_model.names import S
+from rada_model.names import State
 from rada_model.parameters import Params
 
 
 def _split(s):
     s = np.asarray(s, dtype=float)
-    theta = s[[S.PHI, S.THETA, S.PSI]]
-    theta_dot = s[[S.PHIDOT, S.THETADOT, S.PSIDOT]]
-    x_dot = np.array([s[S.XDOT], s[S.YDOT], 0.0])
+    theta = s[[State.PHI, State.THETA, State.PSI]]
+    theta_dot = s[[State.PHIDOT, State.THETADOT, State.PSIDOT]]
+    x_dot = np.array([s[State.XDOT], s[State.YDOT], 0.0])
     return theta, theta_dot, x_dot
 
 
@@ -49,7 +49,7 @@ def kinetic(s, p: Params) -> float:
 
 def potential(s, p: Params) -> float:
     """PE of eq. 3.16 [J] (zero with the mast horizontal; M_p g l_p upright)."""
-    phi, theta = s[S.PHI], s[S.THETA]
+    phi, theta = s[State.PHI], s[State.THETA]
     row = np.array([np.sin(theta), -np.sin(phi) * np.cos(theta), -np.cos(phi) * np.cos(theta)])
     return p.M_p * p.g * row @ np.array([p.x_cm, p.y_cm, -p.l_p])
 

@@ -22,9 +22,7 @@ import numpy as np
 
 from rada_model import dynamics as dyn
 from rada_model.mixing import mix
-from rada_model.names import (BOT_INPUTS, BOT_OUTPUTS, BOT_STATES, DIST_NAMES, INPUT_NAMES,
-                              LIN_FROM_SIM, LIN_STATE_NAMES, OUTPUT_NAMES, PEN_INPUTS,
-                              PEN_OUTPUTS, PEN_STATES, N_STATE, L, S, W)
+from rada_model.names import (BOT_INPUTS, BOT_OUTPUTS, BOT_STATES, DIST_NAMES, INPUT_NAMES, LIN_FROM_SIM, LIN_STATE_NAMES, OUTPUT_NAMES, PEN_INPUTS, PEN_OUTPUTS, PEN_STATES, N_STATE, LinState, State, Disturbance)
 from rada_model.parameters import Params
 
 SUBSYSTEMS = ("full", "pendulum", "bot")
@@ -47,19 +45,19 @@ def design_derivative(lam, u, w, params: Params, pk: np.ndarray | None = None) -
     s = np.zeros(N_STATE)
     for i, j in enumerate(LIN_FROM_SIM):
         s[j] = lam[i]
-    motors = mix(u, lam[L.PSI], params.u_nom)
+    motors = mix(u, lam[LinState.PSI], params.u_nom)
     om = [dyn.omega_steady(m, params.V_quad, pk) for m in motors[:4]]
-    cp, sp = np.cos(s[S.PSI]), np.sin(s[S.PSI])
-    v = dyn._rim_speeds(cp * s[S.XDOT] + sp * s[S.YDOT], -sp * s[S.XDOT] + cp * s[S.YDOT],
-                        s[S.PSIDOT], pk)
+    cp, sp = np.cos(s[State.PSI]), np.sin(s[State.PSI])
+    v = dyn._rim_speeds(cp * s[State.XDOT] + sp * s[State.YDOT], -sp * s[State.XDOT] + cp * s[State.YDOT],
+                        s[State.PSIDOT], pk)
     fw = [dyn._wheel_force(motors[4 + i], v[i], params.V_bat, pk) for i in range(4)]
     qdd = np.empty(5)
     dyn.body_accel(s, om[0], om[1], om[2], om[3], fw[0], fw[1], fw[2], fw[3],
-                   float(w[W.X]), float(w[W.Y]), float(w[W.PSI]), 0.0, 0.0, pk, qdd)
+                   float(w[Disturbance.X]), float(w[Disturbance.Y]), float(w[Disturbance.PSI]), 0.0, 0.0, pk, qdd)
     out = np.empty(8)
-    out[L.PHI], out[L.THETA], out[L.PSI] = lam[L.PHIDOT], lam[L.THETADOT], lam[L.PSIDOT]
-    out[L.XDOT], out[L.YDOT] = qdd[3], qdd[4]
-    out[L.PHIDOT], out[L.THETADOT], out[L.PSIDOT] = qdd[0], qdd[1], qdd[2]
+    out[LinState.PHI], out[LinState.THETA], out[LinState.PSI] = lam[LinState.PHIDOT], lam[LinState.THETADOT], lam[LinState.PSIDOT]
+    out[LinState.XDOT], out[LinState.YDOT] = qdd[3], qdd[4]
+    out[LinState.PHIDOT], out[LinState.THETADOT], out[LinState.PSIDOT] = qdd[0], qdd[1], qdd[2]
     return out
 
 

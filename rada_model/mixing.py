@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rada_model.names import U
+from rada_model.names import Input
 
 
 def mixing_matrix(psi: float) -> np.ndarray:
@@ -38,8 +38,8 @@ def mix(u, psi: float, u_nom: float, sign_offset: float = 0.0, ref_xdot: float =
     references; pass ``psi = 0`` for eq. 5.1.
     """
     v = np.array(u, dtype=float)
-    v[U.X] += sign_offset * np.sign(ref_xdot)
-    v[U.Y] += sign_offset * np.sign(ref_ydot)
+    v[Input.X] += sign_offset * np.sign(ref_xdot)
+    v[Input.Y] += sign_offset * np.sign(ref_ydot)
     out = mixing_matrix(psi) @ v
     out[:4] += u_nom
     return out

@@ -12,7 +12,7 @@ from __future__ import annotations
 from enum import IntEnum
 
 
-class S(IntEnum):
+class State(IntEnum):
     """Simulator state vector (18): generalised coordinates, their rates, motor speeds, wheel angles."""
 
     PHI = 0  # roll [rad]
@@ -35,11 +35,13 @@ class S(IntEnum):
     ALPHA4 = 17
 
 
-N_STATE = len(S)
-STATE_NAMES = tuple(s.name.lower() for s in S)
+N_STATE = len(State)
+STATE_NAMES = tuple(s.name.lower() for s in State)
+POSITION_NAMES = (STATE_NAMES[State.X], STATE_NAMES[State.Y])
+"""The measured earth-frame cart position (x, y) [m]."""
 
 
-class A(IntEnum):
+class Actuator(IntEnum):
     """Plant (actuator) input vector (12): raw motor commands after mixing, batteries, pushes."""
 
     U1 = 0  # propeller commands, 0..u_max after saturation (eq. 3.34)
@@ -56,13 +58,15 @@ class A(IntEnum):
     TAU_THETA = 11  # external torque pushing the mast in pitch [N m]
 
 
-N_ACT = len(A)
+N_ACT = len(Actuator)
 ACT_NAMES = ("u1", "u2", "u3", "u4", "uw1", "uw2", "uw3", "uw4", "V_quad", "V_bat",
              "tau_phi", "tau_theta")
 MOTOR_NAMES = ACT_NAMES[:8]
+BATTERY_NAMES = (ACT_NAMES[Actuator.V_QUAD], ACT_NAMES[Actuator.V_BAT])
+"""The two battery voltages, propellers then wheels [V]."""
 
 
-class L(IntEnum):
+class LinState(IntEnum):
     """Linear design-model state Lambda of eq. 6.1 (8)."""
 
     PHI = 0
@@ -77,11 +81,11 @@ class L(IntEnum):
 
 LIN_STATE_NAMES = ("phi", "theta", "psi", "xdot", "ydot", "phidot", "thetadot", "psidot")
 # The simulator-state index of each linear state, in eq. 6.1's order.
-LIN_FROM_SIM = (S.PHI, S.THETA, S.PSI, S.XDOT, S.YDOT, S.PHIDOT, S.THETADOT, S.PSIDOT)
+LIN_FROM_SIM = (State.PHI, State.THETA, State.PSI, State.XDOT, State.YDOT, State.PHIDOT, State.THETADOT, State.PSIDOT)
 
 
-class U(IntEnum):
-    """Controller command U of eq. 6.2 (5), the inputs of the mixing of eq. 3.37."""
+class Input(IntEnum):
+    """Controller command U of eq. 6.2 (5): the linear model's inputs, mixed by eq. 3.37."""
 
     PHI = 0
     THETA = 1
@@ -93,7 +97,7 @@ class U(IntEnum):
 INPUT_NAMES = ("u_phi", "u_theta", "u_psi", "u_x", "u_y")
 
 
-class W(IntEnum):
+class Disturbance(IntEnum):
     """Disturbance inputs w of eq. 6.3-6.4: the signs of the rolling-resistance velocities."""
 
     PSI = 0
@@ -104,7 +108,7 @@ class W(IntEnum):
 DIST_NAMES = ("w_psi", "w_x", "w_y")
 
 
-class Yo(IntEnum):
+class Output(IntEnum):
     """Measured outputs Y of eq. 6.10 (5)."""
 
     PHI = 0
@@ -118,9 +122,9 @@ OUTPUT_NAMES = ("phi", "theta", "psi", "xdot", "ydot")
 REF_NAMES = tuple(n + "_ref" for n in OUTPUT_NAMES)
 
 # Subsystems of chapter 7.1: indices into the full linear state / input / output.
-PEN_STATES = (L.PHI, L.THETA, L.PHIDOT, L.THETADOT)  # eq. 7.2
-PEN_INPUTS = (U.PHI, U.THETA)  # eq. 7.3
-PEN_OUTPUTS = (Yo.PHI, Yo.THETA)  # eq. 7.6 (ERRATA)
-BOT_STATES = (L.PSI, L.XDOT, L.YDOT, L.PSIDOT)  # eq. 7.9
-BOT_INPUTS = (U.PSI, U.X, U.Y)  # eq. 7.10
-BOT_OUTPUTS = (Yo.PSI, Yo.XDOT, Yo.YDOT)  # eq. 7.14
+PEN_STATES = (LinState.PHI, LinState.THETA, LinState.PHIDOT, LinState.THETADOT)  # eq. 7.2
+PEN_INPUTS = (Input.PHI, Input.THETA)  # eq. 7.3
+PEN_OUTPUTS = (Output.PHI, Output.THETA)  # eq. 7.6 (ERRATA)
+BOT_STATES = (LinState.PSI, LinState.XDOT, LinState.YDOT, LinState.PSIDOT)  # eq. 7.9
+BOT_INPUTS = (Input.PSI, Input.X, Input.Y)  # eq. 7.10
+BOT_OUTPUTS = (Output.PSI, Output.XDOT, Output.YDOT)  # eq. 7.14

@@ -7,16 +7,8 @@ re-identification of the wheel motors and rolling resistance). A slider edit mak
 ``dataclasses.replace``; ``Params.validate`` refuses non-physical values with a ``ValueError`` that
 names the field.
 
-Two values are not printed precisely in the thesis and are derived here (ERRATA "Parameters"):
-
-* ``a_H``, the H-bridge slope, printed rounded as 0.0040: the published ``B_bot[xdot, u_x]``
-  (eq. 7.12) is linear in ``a_H``, so ``a_H = published / B_bot(a_H = 1)``.
-* ``u_nom``, the nominal propeller command of eq. 3.37, not stated: the published
-  ``B_pen[phidot, u_phi]`` (eq. 7.5) is a monotonic function of it through eq. 3.29; it is found by
-  root finding on the model's own linearisation.
-
-Both use ``rada_model.linearize`` on the model itself, so the derivation cannot drift from the
-dynamics (see ``derive_a_H`` and ``derive_u_nom``).
+Two values the thesis does not print precisely (``a_H`` and ``u_nom``) are derived from the
+published matrices by ``rada_model.parameter_sets``, which builds the named sets.
 """
 
 from __future__ import annotations
@@ -27,11 +19,6 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-# Published numbers that two parameters are derived from (ERRATA "Parameters").
-PUBLISHED_B_BOT_XDOT_UX = 1.2402e-4  # eq. 7.12, B_bot[1, 1] (row xdot, column u_x)
-PUBLISHED_B_PEN_PHIDOT_UPHI = 3.8356e-4  # eq. 7.5, B_pen[2, 0] (row phidot, column u_phi)
-
-PARAM_SETS = ("table-4.5", "table-4.6")
 RodInertia = Literal["printed", "physical"]
 
 
@@ -63,7 +50,7 @@ class Params:
     tau: float = _p(0.06, "s", "Table 4.4", "time rise of motor and propeller")
     K_V: float = _p(96.3422, "rad/(V s)", "Table 4.4", "propeller motor velocity constant")
     K_Q: float = _p(96.3422, "A/(N m)", "Table 4.4",
-                    "propeller motor inverse torque constant (ERRATA eq. 3.28)")
+                    "propeller motor inverse torque constant (model notes, eq. 3.28)")
     R_m: float = _p(0.2340, "ohm", "Table 4.4", "propeller motor resistance")
     i_f: float = _p(0.422, "A", "Table 4.4", "propeller motor friction current")
     V_quad: float = _p(14.8, "V", "Table 4.4", "nominal propeller battery voltage")
@@ -77,7 +64,7 @@ class Params:
     K_Qw: float = _p(127.6347, "A/(N m)", "Table 4.5", "wheel motor inverse torque constant")
     R_mw: float = _p(1.4075, "ohm", "Table 4.5", "wheel motor + H-bridge resistance")
     V_bat: float = _p(7.4, "V", "Table 4.5", "nominal wheel battery voltage")
-    u_w_max: float = _p(65535.0, "1", "Table 4.5", "maximum wheel command (ERRATA)")
+    u_w_max: float = _p(65535.0, "1", "Table 4.5", "maximum wheel command (model notes)")
     mu_rx: float = _p(0.1014, "1", "Table 4.5", "rolling resistance coefficient, x")
     mu_ry: float = _p(0.1014, "1", "Table 4.5", "rolling resistance coefficient, y")
     mu_rpsi: float = _p(0.1014, "1", "Table 4.5", "rolling resistance coefficient, yaw")
@@ -90,7 +77,7 @@ class Params:
     u_dead: float = _p(5632.0, "1", "Table 4.5", "H-bridge dead zone (eq. 3.36)")
     J_m: float = _p(4.8e-7, "kg m^2", "Table 4.5", "wheel motor rotor inertia")
     # Not in the tables
-    u_nom: float = _p(15000.0, "1", "derived from eq. 7.5 via eq. 3.29 (ERRATA)",
+    u_nom: float = _p(15000.0, "1", "derived from eq. 7.5 via eq. 3.29 (model notes)",
                       "nominal propeller command of eq. 3.37")
     u_sign_offset: float = _p(6656.0, "1", "eq. 3.37", "wheel command offset times sign(ref)")
     C_t: float = _p(100.0, "s/m", "eq. 3.27", "steepness of the smooth sign")
@@ -99,7 +86,7 @@ class Params:
     wheel_ovality: float = _p(0.0, "N", "chapter 8",
                               "amplitude of the sinusoidal wheel force at twice the wheel speed")
     rod_inertia: RodInertia = field(default="printed", metadata={
-        "unit": "", "source": "eq. 4.4 / ERRATA",
+        "unit": "", "source": "eq. 4.4 / model notes",
         "doc": "'printed': eq. 4.4 as printed (the thesis model); 'physical': uniform-rod "
                "parallel-axis term m_rod (l/2 - l_p)^2"})
     name: str = field(default="table-4.5", metadata={"unit": "", "source": "", "doc": "set name"})
@@ -217,10 +204,6 @@ class Params:
         return rows
 
 
-# Table 4.6's re-identified wheel values.
-_TABLE_4_6 = dict(K_Vw=124.6165, K_Qw=124.6165, mu_rx=0.1562, mu_ry=0.1765, mu_rpsi=0.1663)
-
-
 _POSITIVE = frozenset((
     "M", "m_quad", "m_rod", "g", "l", "r_w", "R_r", "tau", "K_V", "K_Q", "R_m", "V_quad", "u_max",
     "K_T", "K_Vw", "K_Qw", "R_mw", "V_bat", "u_w_max", "K_g", "eta_m", "eta_g", "a_H", "u_wg",
@@ -233,55 +216,3 @@ _NONNEG = frozenset((
 @functools.cache
 def _numeric_fields() -> tuple[dataclasses.Field, ...]:
     return tuple(f for f in dataclasses.fields(Params) if f.name not in ("rod_inertia", "name"))
-
-
-def derive_a_H(p: Params) -> float:
-    """a_H such that the model's ``B_bot[xdot, u_x]`` equals the published eq. 7.12 value.
-
-    The wheel force (eq. 3.25) is linear in ``a_H`` and nothing else in ``B[xdot, u_x]`` depends
-    on it, so one linearisation at ``a_H = 1`` gives it exactly.
-    """
-    from rada_model.linearize import linearize  # the model depends on Params, not the reverse
-
-    from rada_model.names import L, U
-    unit = dataclasses.replace(p, a_H=1.0)
-    return PUBLISHED_B_BOT_XDOT_UX / linearize(unit).B[L.XDOT, U.X]
-
-
-def derive_u_nom(p: Params) -> float:
-    """u_nom such that the model's ``B_pen[phidot, u_phi]`` equals the published eq. 7.5 value.
-
-    ``B[phidot, u_phi]`` is proportional to ``omega(u_nom) * d omega / du (u_nom)`` (eq. 3.29),
-    which grows monotonically with the command; Brent's method finds the root in (0, u_max).
-    """
-    from scipy.optimize import brentq
-
-    from rada_model.linearize import linearize
-    from rada_model.names import L, U
-
-    def residual(u_nom: float) -> float:
-        q = dataclasses.replace(p, u_nom=u_nom)
-        return linearize(q).B[L.PHIDOT, U.PHI] - PUBLISHED_B_PEN_PHIDOT_UPHI
-
-    return brentq(residual, 0.05 * p.u_max, 0.95 * p.u_max, xtol=1e-9, rtol=1e-13)
-
-
-@functools.lru_cache(maxsize=None)
-def parameter_set(name: str = "table-4.5", rod_inertia: RodInertia = "printed") -> Params:
-    """The named parameter set with ``a_H`` and ``u_nom`` derived from the published B matrices.
-
-    Both sets use the values derived with Table 4.5, which the published matrices were computed
-    with: ``a_H`` is the H-bridge's and ``u_nom`` the propellers', neither depends on the wheel
-    motor re-identification of Table 4.6.
-    """
-    if name not in PARAM_SETS:
-        raise ValueError(f"unknown parameter set {name!r}; choose one of {', '.join(PARAM_SETS)}")
-    if rod_inertia not in ("printed", "physical"):
-        raise ValueError(f"unknown rod inertia {rod_inertia!r}; choose 'printed' or 'physical'")
-    base = Params()  # Table 4.5, printed rod inertia: the thesis's design model
-    a_H = derive_a_H(base)
-    u_nom = derive_u_nom(dataclasses.replace(base, a_H=a_H))
-    p = dataclasses.replace(base, a_H=a_H, u_nom=u_nom, rod_inertia=rod_inertia, name=name)
-    if name == "table-4.6":
-        p = dataclasses.replace(p, **_TABLE_4_6)
-    return p.validate()

@@ -9,7 +9,7 @@ import pytest  # noqa: E402
 
 @pytest.fixture(scope="session")
 def params():
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     return parameter_set("table-4.5")
 
 

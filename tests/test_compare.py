@@ -23,7 +23,7 @@ from app.telemetry import Telemetry, decode, encode_telemetry
 from controllers.metrics import METRIC_KEYS
 from controllers.steptest import run_step_test
 from rada_model.names import INPUT_NAMES, MOTOR_NAMES, N_STATE, OUTPUT_NAMES, REF_NAMES
-from rada_model.parameters import parameter_set
+from rada_model.parameter_sets import parameter_set
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = str(Path(sys.executable).parent / "rerun")

@@ -15,7 +15,7 @@ import pytest
 from app import session as ss
 from app.console import host_warning, start_sim_console
 from controllers import lqg
-from rada_model.parameters import parameter_set
+from rada_model.parameter_sets import parameter_set
 from tests import browser as br
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -110,7 +110,7 @@ def test_bad_flags_are_one_line_errors():
 # ------------------------------------------------------------------ in a real browser
 @pytest.fixture(scope="module")
 def console():
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     c = start_sim_console(parameter_set(), port=0, light=True)
     yield c
     c.close()

@@ -10,14 +10,15 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from controllers import lqg
+from controllers import lqg, registry
+from controllers.closed_loop import ClosedLoop
 from controllers.export import cpp_header
 from controllers.mixing import Mixer
 from controllers.pid import LOOPS, PIDGains, PIDSet, thesis_gains
 from controllers.steptest import run_step_test
 from controllers.weights import LQGWeights, preset_data, read_toml
 from rada_model.linearize import linearize
-from rada_model.names import U, Yo
+from rada_model.names import Input, Output
 from rada_model.simulator import Simulator
 
 
@@ -97,7 +98,7 @@ def test_pid_closed_loop_is_stable(params):
 
 
 def test_split_controller_is_stable_on_the_full_plant(params, designs):
-    rt = lqg.runtime(designs["lqg-pendulum"], designs["lqg-bot"])
+    rt = registry.build("lqg-split", params)
     lm = linearize(params)
     A_d, B_d = lqg.c2d_zoh(lm.A, lm.B, 0.01)
     poles = lqg.closed_loop_poles(A_d, B_d, lm.C, rt.A, rt.B, rt.C, rt.D)
@@ -107,7 +108,7 @@ def test_split_controller_is_stable_on_the_full_plant(params, designs):
 def test_runtime_controller_equals_the_state_space_form_step_by_step(designs):
     """Our pure step() against python-control simulating (A_lqg, B_lqg, C_lqg, D_lqg)."""
     d = designs["lqg"]
-    rt = lqg.runtime(d)
+    rt = lqg.runtime(d, mixer=Mixer(0.0, 0.0))
     rng = np.random.default_rng(0)
     v = rng.normal(size=(300, 10)) * np.r_[0, 0, 0.1, 0.3, 0.3, 0.02, 0.02, 0.1, 0.3, 0.3]
     z = rt.initial_state()
@@ -125,7 +126,7 @@ def test_pid_runtime_equals_its_state_space_at_zero_yaw(params):
     A, B, C, D = pid.state_space()
     rng = np.random.default_rng(1)
     v = rng.normal(size=(200, 10)) * 0.05
-    v[:, 5 + Yo.PSI] = 0.0  # yaw 0: robot frame = earth frame
+    v[:, 5 + Output.PSI] = 0.0  # yaw 0: robot frame = earth frame
     z = pid.initial_state()
     ours = []
     for k in range(v.shape[0]):
@@ -149,9 +150,9 @@ def test_pid_discretisation_matches_the_continuous_pid_at_low_frequency(method, 
     u = np.empty(n)
     for k in range(n):
         y = np.zeros(5)
-        y[Yo.THETA] = -e[k]  # error = ref - y = e
+        y[Output.THETA] = -e[k]  # error = ref - y = e
         z, U_cmd = pid.step(z, np.zeros(5), y)
-        u[k] = U_cmd[U.THETA]
+        u[k] = U_cmd[Input.THETA]
     g = thesis_gains().pitch
     s = 1j * omega
     Cs = g.P + g.I / s + g.D * g.N * s / (s + g.N)
@@ -168,7 +169,7 @@ def test_pid_anti_windup_clamps_the_integrator(params):
     wind = PIDSet.for_params(params, anti_windup="clamp")
     free = PIDSet.for_params(params)
     y = np.zeros(5)
-    y[Yo.THETA] = -0.5  # a huge pitch error: the loop saturates
+    y[Output.THETA] = -0.5  # a huge pitch error: the loop saturates
     zw, zf = wind.initial_state(), free.initial_state()
     for _ in range(200):
         zw, _ = wind.step(zw, np.zeros(5), y)
@@ -261,14 +262,14 @@ def test_step_tests_keep_the_mast_up_and_track(step_results, controller, axis):
     r = step_results[(controller, axis)]
     m = r.metrics
     assert r.status == "ok"
-    vel = r.y[:, Yo.XDOT if axis == "x" else Yo.YDOT]
+    vel = r.y[:, Output.XDOT if axis == "x" else Output.YDOT]
     assert abs(vel[r.t.searchsorted(10.5)] - 0.35) < 0.05 * 0.35  # tracking before the stop
     assert abs(vel[-1]) < 0.05 * 0.35  # stopped at the end
     assert m["rise_s"] is not None and 0.1 < m["rise_s"] < 3.0
     assert m["stop_s"] is not None and m["stop_s"] < 3.0
     assert 0.1 < m["peak_accel_deg"] < 5.0 and 0.1 < m["peak_stop_deg"] < 5.0
     assert m["reject_accel_s"] is not None and m["reject_accel_s"] < 9.0
-    other = r.y[:, Yo.YDOT if axis == "x" else Yo.XDOT]
+    other = r.y[:, Output.YDOT if axis == "x" else Output.XDOT]
     assert np.abs(other).max() < 0.02  # the other axis stays (almost) still
 
 
@@ -293,16 +294,9 @@ def test_split_design_is_asymmetric_only_through_its_printed_q_v(params, step_re
     bot = preset_data("lqg-bot")
     bot["Q_v"] = [10.0, 100.0, 100.0]
     pen = lqg.design(params, "lqg-pendulum")
-    rt = lqg.runtime(pen, lqg.design(params, "lqg-bot", bot), name="lqg-split")
-    from controllers import steptest
-    res = {}
-    for ax in ("x", "y"):
-        orig = steptest.build_controller
-        steptest.build_controller = lambda *a, **k: rt
-        try:
-            res[ax] = run_step_test("lqg-split", ax, params).metrics
-        finally:
-            steptest.build_controller = orig
+    rt = lqg.runtime(pen, lqg.design(params, "lqg-bot", bot), name="lqg-split",
+                     mixer=Mixer.for_params(params))
+    res = {ax: run_step_test(rt, ax, params).metrics for ax in ("x", "y")}
     assert res["x"]["rise_s"] == pytest.approx(res["y"]["rise_s"], rel=0.02, abs=0.02)
     assert res["x"]["peak_accel_deg"] == pytest.approx(res["y"]["peak_accel_deg"], rel=0.02)
 
@@ -318,23 +312,17 @@ def test_lqg_rejects_faster_and_smaller_than_pid_when_accelerating(step_results)
 # ------------------------------------------------------------------ bumpless switching
 @pytest.mark.parametrize("first,second", [("lqg", "pid"), ("pid", "lqg"), ("lqg", "lqg-split")])
 def test_switching_controllers_is_bumpless(params, first, second):
-    from controllers.steptest import build_controller
-    from rada_model.names import S
-    c1, c2 = build_controller(first, params), build_controller(second, params)
-    sim = Simulator(params)
+    from rada_model.names import State
+    c1, c2 = registry.build(first, params), registry.build(second, params)
+    loop = ClosedLoop(c1, Simulator(params))
+    sim = loop.plant
     refs = np.zeros(5)
-    refs[Yo.XDOT] = 0.2
-    z = c1.initial_state()
-    mixer = Mixer.for_params(params, c1.mixing)
-    prev_u = None
+    refs[Output.XDOT] = 0.2
     for k in range(300):
-        y = sim.y
-        z, u = c1.step(z, refs, y)
-        sim.step(mixer(u, y, refs))
-        prev_u = u
-    x_hat = np.array([sim.state[S.PHI], sim.state[S.THETA], sim.state[S.PSI],
-                      sim.state[S.XDOT], sim.state[S.YDOT], sim.state[S.PHIDOT],
-                      sim.state[S.THETADOT], sim.state[S.PSIDOT]])
+        prev_u = loop.step(refs).U
+    x_hat = np.array([sim.state[State.PHI], sim.state[State.THETA], sim.state[State.PSI],
+                      sim.state[State.XDOT], sim.state[State.YDOT], sim.state[State.PHIDOT],
+                      sim.state[State.THETADOT], sim.state[State.PSIDOT]])
     y = sim.y
     z2 = c2.bumpless_state(x_hat, prev_u, refs, y)
     _, u_new = c2.step(z2, refs, y)
@@ -349,7 +337,7 @@ def test_switching_controllers_is_bumpless(params, first, second):
 @pytest.mark.skipif(shutil.which("g++") is None, reason="needs g++")
 def test_cpp_header_compiles_and_matches_python(tmp_path, designs):
     d = designs["lqg"]
-    rt = lqg.runtime(d)
+    rt = lqg.runtime(d, mixer=Mixer(0.0, 0.0))
     hdr = cpp_header("lqg", d.A_lqg, d.B_lqg, d.C_lqg, d.D_lqg, d.Ts, d.states, d.inputs,
                      d.outputs)
     (tmp_path / "lqg.hpp").write_text(hdr)

@@ -9,17 +9,17 @@ import pytest
 from rada_model import dynamics as dyn
 from rada_model import energy
 from rada_model.kinematics import a_pe, mast_top, rot_ep
-from rada_model.names import N_ACT, N_STATE, A, S
+from rada_model.names import N_ACT, N_STATE, Actuator, State
 
-Q_IDX = [S.PHI, S.THETA, S.PSI, S.X, S.Y]
-QD_IDX = [S.PHIDOT, S.THETADOT, S.PSIDOT, S.XDOT, S.YDOT]
+Q_IDX = [State.PHI, State.THETA, State.PSI, State.X, State.Y]
+QD_IDX = [State.PHIDOT, State.THETADOT, State.PSIDOT, State.XDOT, State.YDOT]
 
 
 def free_motion_pack(p):
     """Packed parameters with wheel forces, propeller forces and friction removed."""
     pk = dyn.pack(p)
-    for k in (dyn.K.W_GAIN, dyn.K.K_T, dyn.K.K_D, dyn.K.DELTA_T, dyn.K.MU_RX, dyn.K.MU_RY,
-              dyn.K.MU_RPSI, dyn.K.OVALITY):
+    for k in (dyn.Packed.W_GAIN, dyn.Packed.K_T, dyn.Packed.K_D, dyn.Packed.DELTA_T, dyn.Packed.MU_RX, dyn.Packed.MU_RY,
+              dyn.Packed.MU_RPSI, dyn.Packed.OVALITY):
         pk[k] = 0.0
     return dyn.derive_packed(pk)
 
@@ -35,9 +35,9 @@ def integrate(s, a, pk, t_end, h):
 def swinging_state():
     """All five degrees of freedom moving, the mast hanging (so 10 s of motion stays regular)."""
     s = np.zeros(N_STATE)
-    s[S.PHI], s[S.THETA], s[S.PSI] = math.pi - 0.35, 0.25, 0.3
-    s[S.PHIDOT], s[S.THETADOT], s[S.PSIDOT] = 0.4, -0.3, 0.8
-    s[S.XDOT], s[S.YDOT] = 0.3, -0.2
+    s[State.PHI], s[State.THETA], s[State.PSI] = math.pi - 0.35, 0.25, 0.3
+    s[State.PHIDOT], s[State.THETADOT], s[State.PSIDOT] = 0.4, -0.3, 0.8
+    s[State.XDOT], s[State.YDOT] = 0.3, -0.2
     return s
 
 
@@ -54,7 +54,7 @@ def test_energy_is_conserved_in_free_motion(params, offsets):
     for _ in range(10):  # 10 s in 1 s pieces, checking along the way
         s = integrate(s, a, pk, 1.0, 1e-4)
         drift = max(drift, abs(energy.total(s, p) - e0) / scale)
-        assert abs(s[S.THETA]) < 1.2  # regular motion, away from the Euler singularity
+        assert abs(s[State.THETA]) < 1.2  # regular motion, away from the Euler singularity
     assert drift < 1e-6
     # The motion was not trivial: energy moved between kinetic and potential.
     assert abs(energy.kinetic(s, p) - energy.kinetic(s0, p)) > 1e-3 * scale
@@ -63,7 +63,7 @@ def test_energy_is_conserved_in_free_motion(params, offsets):
 def test_energy_is_not_conserved_when_friction_is_on(params):
     """The same check catches dissipation: with rolling resistance on, energy must fall."""
     pk = free_motion_pack(params)
-    pk[dyn.K.MU_RX] = pk[dyn.K.MU_RY] = 0.1014
+    pk[dyn.Packed.MU_RX] = pk[dyn.Packed.MU_RY] = 0.1014
     s0 = swinging_state()
     s = integrate(s0, np.zeros(N_ACT), pk, 1.0, 1e-4)
     assert energy.total(s, params) < energy.total(s0, params) - 1e-2
@@ -111,19 +111,19 @@ def test_propeller_forces_do_the_virtual_work_of_the_mast_top(params):
     rng = np.random.default_rng(5)
     pk_free = free_motion_pack(p)
     pk_prop = pk_free.copy()
-    pk_prop[dyn.K.K_T] = p.K_T
+    pk_prop[dyn.Packed.K_T] = p.K_T
     for _ in range(10):
         s = np.zeros(N_STATE)
         s[Q_IDX] = rng.uniform(-0.5, 0.5, 5)
-        s[[S.OMEGA1, S.OMEGA2, S.OMEGA3, S.OMEGA4]] = rng.uniform(300, 900, 4)
+        s[[State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4]] = rng.uniform(300, 900, 4)
         d_free, d_prop = np.empty(N_STATE), np.empty(N_STATE)
         dyn.deriv(0.0, s, np.zeros(N_ACT), pk_free, d_free)
         dyn.deriv(0.0, s, np.zeros(N_ACT), pk_prop, d_prop)
         M = energy.mass_matrix(s[Q_IDX], p)
         Q = M @ (d_prop[QD_IDX] - d_free[QD_IDX])
-        w1, w2, w3, w4 = s[[S.OMEGA1, S.OMEGA2, S.OMEGA3, S.OMEGA4]]
+        w1, w2, w3, w4 = s[[State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4]]
         f_body = np.array([p.K_T * (w3**2 - w1**2), p.K_T * (w4**2 - w2**2), 0.0])
-        F = rot_ep(*s[[S.PHI, S.THETA, S.PSI]]) @ f_body
+        F = rot_ep(*s[[State.PHI, State.THETA, State.PSI]]) @ f_body
         J = np.zeros((3, 5))
         for k in range(5):
             e = np.zeros(5)
@@ -135,11 +135,11 @@ def test_propeller_forces_do_the_virtual_work_of_the_mast_top(params):
 
 def test_positive_pitch_tilts_the_top_toward_minus_x_and_gravity_pulls_it_further(params):
     s = dyn.equilibrium_state(params)
-    s[S.THETA] = 0.05
+    s[State.THETA] = 0.05
     top = mast_top(0.0, 0.05, 0.0, 0.0, 0.0, params.l)
     assert top[0] < 0 and top[2] < 0  # toward -x, and up (z is down)
     ds = dyn.derivative(0.0, s, dyn.nominal_input(params), params)
-    assert ds[S.THETADOT] > 0  # the inverted pendulum falls further
+    assert ds[State.THETADOT] > 0  # the inverted pendulum falls further
 
 
 # ------------------------------------------------------------------ 4-fold symmetry
@@ -157,46 +157,46 @@ def rotate_quarter(s):
     vectors rotate x -> y, the mast's attitude is conjugated, propellers and wheels shift by one
     label (1 -> 2 -> 3 -> 4 -> 1 for propellers; wheel 1 -> 4 -> 3 -> 2 -> 1)."""
     out = s.copy()
-    R = rot_ep(s[S.PHI], s[S.THETA], s[S.PSI])
+    R = rot_ep(s[State.PHI], s[State.THETA], s[State.PSI])
     Rn = RZ90 @ R @ RZ90.T
     phi, th, psi = euler_zyx(Rn)
-    out[S.PHI], out[S.THETA], out[S.PSI] = phi, th, s[S.PSI] + (psi - s[S.PSI])
+    out[State.PHI], out[State.THETA], out[State.PSI] = phi, th, s[State.PSI] + (psi - s[State.PSI])
     # Angular velocity: body rates rotate with the relabelled body frame.
-    w_body = a_pe(s[S.PHI], s[S.THETA]) @ s[[S.PHIDOT, S.THETADOT, S.PSIDOT]]
+    w_body = a_pe(s[State.PHI], s[State.THETA]) @ s[[State.PHIDOT, State.THETADOT, State.PSIDOT]]
     w_new = RZ90 @ w_body
-    out[[S.PHIDOT, S.THETADOT, S.PSIDOT]] = np.linalg.solve(a_pe(phi, th), w_new)
-    out[[S.X, S.Y]] = RZ90[:2, :2] @ s[[S.X, S.Y]]
-    out[[S.XDOT, S.YDOT]] = RZ90[:2, :2] @ s[[S.XDOT, S.YDOT]]
-    w = s[[S.OMEGA1, S.OMEGA2, S.OMEGA3, S.OMEGA4]]
-    out[[S.OMEGA1, S.OMEGA2, S.OMEGA3, S.OMEGA4]] = [w[3], w[0], w[1], w[2]]
-    al = s[[S.ALPHA1, S.ALPHA2, S.ALPHA3, S.ALPHA4]]
-    out[[S.ALPHA1, S.ALPHA2, S.ALPHA3, S.ALPHA4]] = [al[1], al[2], al[3], al[0]]
+    out[[State.PHIDOT, State.THETADOT, State.PSIDOT]] = np.linalg.solve(a_pe(phi, th), w_new)
+    out[[State.X, State.Y]] = RZ90[:2, :2] @ s[[State.X, State.Y]]
+    out[[State.XDOT, State.YDOT]] = RZ90[:2, :2] @ s[[State.XDOT, State.YDOT]]
+    w = s[[State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4]]
+    out[[State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4]] = [w[3], w[0], w[1], w[2]]
+    al = s[[State.ALPHA1, State.ALPHA2, State.ALPHA3, State.ALPHA4]]
+    out[[State.ALPHA1, State.ALPHA2, State.ALPHA3, State.ALPHA4]] = [al[1], al[2], al[3], al[0]]
     return out
 
 
 def rotate_quarter_input(a):
     out = a.copy()
-    u = a[[A.U1, A.U2, A.U3, A.U4]]
-    out[[A.U1, A.U2, A.U3, A.U4]] = [u[3], u[0], u[1], u[2]]
-    uw = a[[A.UW1, A.UW2, A.UW3, A.UW4]]
-    out[[A.UW1, A.UW2, A.UW3, A.UW4]] = [uw[1], uw[2], uw[3], uw[0]]
+    u = a[[Actuator.U1, Actuator.U2, Actuator.U3, Actuator.U4]]
+    out[[Actuator.U1, Actuator.U2, Actuator.U3, Actuator.U4]] = [u[3], u[0], u[1], u[2]]
+    uw = a[[Actuator.UW1, Actuator.UW2, Actuator.UW3, Actuator.UW4]]
+    out[[Actuator.UW1, Actuator.UW2, Actuator.UW3, Actuator.UW4]] = [uw[1], uw[2], uw[3], uw[0]]
     return out
 
 
 def random_motion(rng, p, scale=1.0):
     s = dyn.equilibrium_state(p)
-    s[[S.PHI, S.THETA]] = scale * rng.uniform(-0.1, 0.1, 2)
-    s[[S.PHIDOT, S.THETADOT, S.PSIDOT]] = scale * rng.uniform(-0.3, 0.3, 3)
-    s[[S.XDOT, S.YDOT]] = scale * rng.uniform(-0.3, 0.3, 2)
-    s[[S.OMEGA1, S.OMEGA2, S.OMEGA3, S.OMEGA4]] *= 1.0 + scale * rng.uniform(-0.1, 0.1, 4)
+    s[[State.PHI, State.THETA]] = scale * rng.uniform(-0.1, 0.1, 2)
+    s[[State.PHIDOT, State.THETADOT, State.PSIDOT]] = scale * rng.uniform(-0.3, 0.3, 3)
+    s[[State.XDOT, State.YDOT]] = scale * rng.uniform(-0.3, 0.3, 2)
+    s[[State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4]] *= 1.0 + scale * rng.uniform(-0.1, 0.1, 4)
     a = dyn.nominal_input(p)
-    a[[A.U1, A.U2, A.U3, A.U4]] += scale * rng.uniform(-2000, 2000, 4)
+    a[[Actuator.U1, Actuator.U2, Actuator.U3, Actuator.U4]] += scale * rng.uniform(-2000, 2000, 4)
     # Wheels well outside the dead zone (so a flipped command shows), not scaled.
-    a[[A.UW1, A.UW2, A.UW3, A.UW4]] = [-15000.0, 12000.0, 9000.0, -11000.0]
+    a[[Actuator.UW1, Actuator.UW2, Actuator.UW3, Actuator.UW4]] = [-15000.0, 12000.0, 9000.0, -11000.0]
     return s, a
 
 
-OBSERVED = [S.PHI, S.THETA, S.X, S.Y, S.XDOT, S.YDOT]
+OBSERVED = [State.PHI, State.THETA, State.X, State.Y, State.XDOT, State.YDOT]
 
 
 def quarter_turn_mismatch(p, scale, seed=2, t_end=0.3, flip_wheel=False):
@@ -206,7 +206,7 @@ def quarter_turn_mismatch(p, scale, seed=2, t_end=0.3, flip_wheel=False):
     pk = dyn.pack(p)
     a2 = rotate_quarter_input(a)
     if flip_wheel:
-        a2[A.UW2] *= -1.0
+        a2[Actuator.UW2] *= -1.0
     s1 = integrate(s, a, pk, t_end, 1e-3)
     s2 = integrate(rotate_quarter(s), a2, pk, t_end, 1e-3)
     return (np.abs(rotate_quarter(s1)[OBSERVED] - s2[OBSERVED]).max(),
@@ -247,15 +247,15 @@ def test_eq_3_29_is_the_fixed_point_of_eq_3_28(params, u):
     w = dyn.omega_steady(u, params.V_quad, pk)
     assert w > 0
     s = np.zeros(N_STATE)
-    s[[S.OMEGA1, S.OMEGA2, S.OMEGA3, S.OMEGA4]] = w
+    s[[State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4]] = w
     a = dyn.nominal_input(params, [u, u, u, u, 0, 0, 0, 0])
     ds = np.empty(N_STATE)
     dyn.deriv(0.0, s, a, pk, ds)
-    assert np.all(np.abs(ds[[S.OMEGA1, S.OMEGA2, S.OMEGA3, S.OMEGA4]]) < 1e-9 * w / params.tau)
+    assert np.all(np.abs(ds[[State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4]]) < 1e-9 * w / params.tau)
     # And it attracts: slightly off, the speed returns with time constant about tau.
-    s[S.OMEGA1] = 1.1 * w
+    s[State.OMEGA1] = 1.1 * w
     dyn.deriv(0.0, s, a, pk, ds)
-    assert ds[S.OMEGA1] < 0
+    assert ds[State.OMEGA1] < 0
 
 
 def test_a_command_below_the_friction_current_gives_no_speed(params):
@@ -276,7 +276,7 @@ def test_saturation_and_dead_zone_edges(params):
     def xdd(uw):
         s = dyn.equilibrium_state(params)
         a = dyn.nominal_input(params, [params.u_nom] * 4 + [-uw, 0.0, uw, 0.0])
-        return dyn.derivative(0.0, s, a, params)[S.XDOT]
+        return dyn.derivative(0.0, s, a, params)[State.XDOT]
 
     assert abs(xdd(pd)) < 1e-12  # inside the dead zone: no force (rounding aside)
     assert xdd(pd + 100.0) > 1e-4
@@ -285,9 +285,9 @@ def test_saturation_and_dead_zone_edges(params):
 
     def thdd(u1):
         s = dyn.equilibrium_state(params)
-        s[[S.OMEGA1, S.OMEGA2, S.OMEGA3, S.OMEGA4]] = 0.0
+        s[[State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4]] = 0.0
         a = dyn.nominal_input(params, [u1, 0, 0, 0, 0, 0, 0, 0])
-        return dyn.derivative(0.0, s, a, params)[S.OMEGA1]
+        return dyn.derivative(0.0, s, a, params)[State.OMEGA1]
 
     assert thdd(30000.0) == thdd(45000.0) and thdd(-100.0) == thdd(0.0)
 
@@ -300,11 +300,11 @@ def test_smooth_sign_is_eq_3_27(params):
 
 def test_nan_state_and_input_are_refused_by_name(params):
     s = dyn.equilibrium_state(params)
-    s[S.THETADOT] = math.nan
+    s[State.THETADOT] = math.nan
     with pytest.raises(ValueError, match="thetadot"):
         dyn.derivative(0.0, s, dyn.nominal_input(params), params)
     a = dyn.nominal_input(params)
-    a[A.V_BAT] = math.inf
+    a[Actuator.V_BAT] = math.inf
     with pytest.raises(ValueError, match="V_bat"):
         dyn.derivative(0.0, dyn.equilibrium_state(params), a, params)
     with pytest.raises(ValueError, match="18 entries"):
@@ -317,7 +317,7 @@ def test_plugs_into_python_control_nlsys(params):
     sys = control.nlsys(lambda t, x, u, prm: dyn.derivative(t, x, u, params), None,
                         states=N_STATE, inputs=N_ACT, outputs=N_STATE)
     s0 = dyn.equilibrium_state(params)
-    s0[S.THETA] = 0.01
+    s0[State.THETA] = 0.01
     a = dyn.nominal_input(params)
     resp = control.input_output_response(sys, [0.0, 0.1], np.tile(a[:, None], (1, 2)), s0,
                                          solve_ivp_kwargs={"rtol": 1e-10, "atol": 1e-12})

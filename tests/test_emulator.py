@@ -24,7 +24,7 @@ from app.emulator import (BATTERY_NOISE_STD, VELOCITY_LIMIT, EmulatedRobot, Emul
                           run_from_args)
 from app.telemetry import (HEARTBEAT_DEADLINE_S, HEARTBEAT_TIMEOUT_S, Command, CommandSender,
                            Controller, Flag, Telemetry, TelemetryReceiver, encode_telemetry)
-from rada_model.names import S, Yo
+from rada_model.names import State, Output
 
 ROOT = Path(__file__).resolve().parent.parent
 READY = re.compile(r"^RADA robot emulator \((ideal|reality), (lqg|pid|lqg-split)\): "
@@ -172,13 +172,13 @@ def test_ideal_profile_is_noise_free_and_reality_is_not():
     pr = [real.period(None, None, 0.01 * k) for k in range(200)]
     assert max(np.abs(p.y).max() for p in pi) < 1e-12
     assert all(np.array_equal(p.batteries, [14.8, 7.4]) for p in pi)
-    vel = np.array([p.y[Yo.XDOT] for p in pr[50:]])
+    vel = np.array([p.y[Output.XDOT] for p in pr[50:]])
     assert 0.005 < vel.std() < 0.1  # differenced camera noise
     bat = np.array([p.batteries for p in pr], dtype=float)
     assert 0.3 * BATTERY_NOISE_STD < bat[:, 0].std() < 3 * BATTERY_NOISE_STD
     assert abs(bat[:, 0].mean() - 14.8) < 0.01 and abs(bat[:, 1].mean() - 7.4) < 0.01
     # the onboard controller flies the real plant at rest: mast upright
-    assert max(abs(p.y[Yo.PHI]) + abs(p.y[Yo.THETA]) for p in pr) < math.radians(2)
+    assert max(abs(p.y[Output.PHI]) + abs(p.y[Output.THETA]) for p in pr) < math.radians(2)
 
 
 def test_reference_rules_without_sockets():
@@ -224,8 +224,8 @@ def test_telemetry_rate_flags_and_values():
         assert Flag.FALLEN not in p.flags and Flag.REFS_CLAMPED not in p.flags
         assert p.controller is Controller.LQG and p.last_command_seq == 0
         np.testing.assert_array_equal(p.refs, np.zeros(5))
-        assert abs(p.y[Yo.PHI]) < 0.03 and abs(p.y[Yo.THETA]) < 0.03
-        assert abs(p.y[Yo.XDOT]) < 0.2 and abs(p.y[Yo.YDOT]) < 0.2
+        assert abs(p.y[Output.PHI]) < 0.03 and abs(p.y[Output.THETA]) < 0.03
+        assert abs(p.y[Output.XDOT]) < 0.2 and abs(p.y[Output.YDOT]) < 0.2
         assert np.all(np.abs(p.positions) < 0.2)
         assert np.all((p.motors[:4] > 5000) & (p.motors[:4] < 25000))  # near u_nom
         assert abs(p.batteries[0] - 14.8) < 0.1 and abs(p.batteries[1] - 7.4) < 0.1
@@ -238,17 +238,17 @@ def test_velocity_tracking_then_heartbeat_loss_holds_heading():
         time.sleep(0.6)
         pk = [p for p, _ in rig.packets()]
     # tracking: the reported xdot approaches 0.3 within ~4 s (noisy: averaged)
-    i0 = next(i for i, p in enumerate(pk) if p.refs[Yo.XDOT] == 0.3)
+    i0 = next(i for i, p in enumerate(pk) if p.refs[Output.XDOT] == 0.3)
     t_on = pk[i0].timestamp
     driving = [p for p in pk if p.last_command_seq in set(seqs[:-1])]  # the last one expires
     assert all(Flag.HEARTBEAT_LOST not in p.flags for p in driving)
     assert all(np.array_equal(p.refs, [0, 0, 0.2, 0.3, 0]) for p in driving)
     late = [p for p in driving if t_on + 2.5 <= p.timestamp < t_on + 3.9]
     assert len(late) > 100
-    assert abs(np.mean([p.y[Yo.XDOT] for p in late]) - 0.3) < 0.03
-    assert abs(np.mean([p.y[Yo.YDOT] for p in late])) < 0.03
+    assert abs(np.mean([p.y[Output.XDOT] for p in late]) - 0.3) < 0.03
+    assert abs(np.mean([p.y[Output.YDOT] for p in late])) < 0.03
     # the yaw loop is slow and overshoots while the cart moves (ideal profile too)
-    assert abs(np.mean([p.y[Yo.PSI] for p in late]) - 0.2) < 0.08
+    assert abs(np.mean([p.y[Output.PSI] for p in late]) - 0.2) < 0.08
     # heartbeat loss, on the emulator's clock: the last command arrived after pk[i - 1]
     last = seqs[-1]
     i = next(k for k, p in enumerate(pk) if p.last_command_seq == last)
@@ -260,7 +260,7 @@ def test_velocity_tracking_then_heartbeat_loss_holds_heading():
     for p in lost:
         assert Flag.HEARTBEAT_LOST in p.flags
         np.testing.assert_array_equal(p.refs, [0, 0, 0.2, 0, 0])  # heading held at 0.2
-    assert abs(lost[-1].y[Yo.PSI] - 0.2) < 0.08  # the robot keeps its heading
+    assert abs(lost[-1].y[Output.PSI] - 0.2) < 0.08  # the robot keeps its heading
 
 
 def test_clamping_and_stop():
@@ -293,9 +293,9 @@ def test_clamping_and_stop():
 
 def test_mast_started_tilted_far_falls_and_motors_stop():
     from rada_model import dynamics
-    from rada_model.parameters import parameter_set
+    from rada_model.parameter_sets import parameter_set
     s0 = dynamics.equilibrium_state(parameter_set("table-4.5"))
-    s0[S.PHI], s0[S.PHIDOT] = 0.45, 1.0  # 26 deg and falling: beyond recovery
+    s0[State.PHI], s0[State.PHIDOT] = 0.45, 1.0  # 26 deg and falling: beyond recovery
     with emulator_rig(profile="ideal", initial_state=s0) as rig:
         rig.wait_for(lambda p: Flag.FALLEN in p.flags)
         time.sleep(0.3)
@@ -311,7 +311,7 @@ def test_mast_started_tilted_far_falls_and_motors_stop():
         np.testing.assert_array_equal(p.U, np.zeros(5))
         np.testing.assert_array_equal(p.y, fallen[0].y)  # the last measured state
         np.testing.assert_array_equal(p.positions, fallen[0].positions)
-    assert 0.45 < abs(fallen[0].y[Yo.PHI]) < math.radians(30)
+    assert 0.45 < abs(fallen[0].y[Output.PHI]) < math.radians(30)
     assert Telemetry.to_sample(fallen[-1]).status == "fallen"
 
 
@@ -329,7 +329,7 @@ def test_garbage_on_the_command_port_is_survived():
         p = rig.wait_for(lambda p: p.last_command_seq == seqs[-1])
         stats = rig.emulator.receiver.stats
         assert rig.emulator.receiver.alive
-    assert p.controller is Controller.PID and p.refs[Yo.XDOT] == 0.1
+    assert p.controller is Controller.PID and p.refs[Output.XDOT] == 0.1
     assert stats.dropped_total == 10 and stats.dropped["unexpected_type"] == 1
     assert stats.accepted == len(seqs) and stats.dropped["internal"] == 0
 

@@ -15,7 +15,7 @@ from rerun.chunk import RrdReader
 
 from app import session as ss
 from app.hardware import HardwareSession, wait_for_telemetry
-from rada_model.names import Yo
+from rada_model.names import Output
 
 ROOT = Path(__file__).resolve().parent.parent
 RADA = [sys.executable, "-m", "app.cli"]
@@ -104,19 +104,19 @@ def test_teleop_drives_the_robot_only_while_the_deadman_is_held(live):
     s, _ = live
     s.submit(ss.SetReference(1, "x", 0.3))
     time.sleep(1.0)  # target set, deadman not held: nothing may move
-    assert s.latest.refs[Yo.XDOT] == 0.0  # the robot reports no reference in force
-    assert abs(s.latest.main.y[Yo.XDOT]) < 0.05
+    assert s.latest.refs[Output.XDOT] == 0.0  # the robot reports no reference in force
+    assert abs(s.latest.main.y[Output.XDOT]) < 0.05
     hold_for(s, 4.0)
-    assert s.latest.refs[Yo.XDOT] == pytest.approx(0.3, abs=1e-6)
+    assert s.latest.refs[Output.XDOT] == pytest.approx(0.3, abs=1e-6)
     vel = []
     for _ in range(10):
         s.submit(ss.Hold(1))
-        vel.append(s.latest.main.y[Yo.XDOT])
+        vel.append(s.latest.main.y[Output.XDOT])
         time.sleep(0.05)
     assert np.mean(vel) == pytest.approx(0.3, abs=0.05)  # the (noisy) robot follows
-    assert s.latest.shadow.y[Yo.XDOT] == pytest.approx(0.3, abs=0.03)  # and the shadow too
+    assert s.latest.shadow.y[Output.XDOT] == pytest.approx(0.3, abs=0.03)  # and the shadow too
     released = time.monotonic()
-    while s.latest.refs[Yo.XDOT] != 0.0:
+    while s.latest.refs[Output.XDOT] != 0.0:
         assert time.monotonic() - released < 2.0
         time.sleep(0.01)
     # The console ramps within 0.3 s of its deadman timeout; add the link's own latency.

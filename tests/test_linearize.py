@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from rada_model.linearize import design_derivative, linearize
+from rada_model.parameter_sets import parameter_set
 from tests.data import published as pub
 
 
@@ -61,8 +62,8 @@ def test_tolerance_rule_would_catch_a_wrong_entry(params):
 
 
 def test_table_4_6_changes_what_it_should():
-    a = linearize(__import__("rada_model.parameters", fromlist=["x"]).parameter_set("table-4.6"))
-    b = linearize(__import__("rada_model.parameters", fromlist=["x"]).parameter_set("table-4.5"))
+    a = linearize(parameter_set("table-4.6"))
+    b = linearize(parameter_set("table-4.5"))
     assert np.allclose(a.A[5:7, :3], b.A[5:7, :3])  # gravity terms: the pendulum is the same
     assert a.A[3, 3] != pytest.approx(b.A[3, 3], rel=1e-3)  # back-EMF damping: the wheels differ
     assert a.W[3, 1] / b.W[3, 1] == pytest.approx(0.1562 / 0.1014, rel=1e-9)

@@ -6,9 +6,10 @@ import math
 import pytest
 
 from rada_model.linearize import linearize
-from rada_model.names import L, U
-from rada_model.parameters import (PUBLISHED_B_BOT_XDOT_UX, PUBLISHED_B_PEN_PHIDOT_UPHI, Params,
-                                   parameter_set)
+from rada_model.names import LinState, Input
+from rada_model.parameter_sets import (PUBLISHED_B_BOT_XDOT_UX, PUBLISHED_B_PEN_PHIDOT_UPHI,
+                                       parameter_set)
+from rada_model.parameters import Params
 
 
 def test_every_field_has_unit_and_source():
@@ -48,11 +49,11 @@ def test_a_h_and_u_nom_are_derived_from_the_published_B(params):
     assert round(params.a_H, 4) == 0.0040
     assert 0.45 * params.u_max < params.u_nom < 0.5 * params.u_max
     lm = linearize(params)
-    assert lm.B[L.XDOT, U.X] == pytest.approx(PUBLISHED_B_BOT_XDOT_UX, rel=1e-9)
-    assert lm.B[L.PHIDOT, U.PHI] == pytest.approx(PUBLISHED_B_PEN_PHIDOT_UPHI, rel=1e-9)
+    assert lm.B[LinState.XDOT, Input.X] == pytest.approx(PUBLISHED_B_BOT_XDOT_UX, rel=1e-9)
+    assert lm.B[LinState.PHIDOT, Input.PHI] == pytest.approx(PUBLISHED_B_PEN_PHIDOT_UPHI, rel=1e-9)
     # Nudging either away from the derived value breaks the match.
     off = linearize(params.replace(a_H=0.0040))
-    assert abs(off.B[L.XDOT, U.X] / PUBLISHED_B_BOT_XDOT_UX - 1) > 5e-3
+    assert abs(off.B[LinState.XDOT, Input.X] / PUBLISHED_B_BOT_XDOT_UX - 1) > 5e-3
 
 
 def test_table_4_6_is_the_reidentified_wheel_set():

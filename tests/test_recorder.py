@@ -25,7 +25,8 @@ from app.recorder import (blueprint, install_signal_flush, open_recorder, poses,
 from app.snapshot import Sample, Snapshot, frozen
 from rada_model.kinematics import mast_top
 from rada_model.names import INPUT_NAMES, MOTOR_NAMES, N_STATE, OUTPUT_NAMES, REF_NAMES, STATE_NAMES
-from rada_model.parameters import Params, parameter_set
+from rada_model.parameter_sets import parameter_set
+from rada_model.parameters import Params
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = str(Path(sys.executable).parent / "rerun")

@@ -22,7 +22,7 @@ from app.scene import (RobotScene, add_environment, follow_camera, model_to_view
                        rot_to_viewer)
 from rada_model.dynamics import equilibrium_state  # noqa: E402
 from rada_model.kinematics import mast_top, rot_ep, rot_er  # noqa: E402
-from rada_model.names import N_STATE, S  # noqa: E402
+from rada_model.names import N_STATE, State# noqa: E402
 from viser import transforms as vtf  # noqa: E402
 
 TOL = 1e-9
@@ -50,7 +50,7 @@ def _mat(wxyz) -> np.ndarray:
 
 def _tilted(params, phi=0.1, theta=-0.2, psi=0.7, x=0.4, y=-0.3) -> np.ndarray:
     s = equilibrium_state(params, psi=psi)
-    s[[S.PHI, S.THETA, S.X, S.Y]] = phi, theta, x, y
+    s[[State.PHI, State.THETA, State.X, State.Y]] = phi, theta, x, y
     return s
 
 
@@ -75,10 +75,10 @@ def test_mast_top_matches_kinematics(server, params):
     r = _robot(server, params)
     s = _tilted(params)
     r.update(s, t=0.0)
-    want = model_to_viewer(mast_top(s[S.PHI], s[S.THETA], s[S.PSI], s[S.X], s[S.Y], params.l))
+    want = model_to_viewer(mast_top(s[State.PHI], s[State.THETA], s[State.PSI], s[State.X], s[State.Y], params.l))
     assert np.all(np.isfinite(r.top.position))
     assert np.max(np.abs(r.top.position - want)) < TOL
-    Rv = rot_to_viewer(rot_ep(s[S.PHI], s[S.THETA], s[S.PSI]))
+    Rv = rot_to_viewer(rot_ep(s[State.PHI], s[State.THETA], s[State.PSI]))
     assert np.allclose(_mat(r.mast.wxyz), Rv, atol=1e-9)
     assert np.allclose(_mat(r.top.wxyz), Rv, atol=1e-9)
     # the rod is drawn from the pivot to the top: its centre halfway, along the mast's axis
@@ -90,10 +90,10 @@ def test_tilt_signs_follow_conventions(server, params):
     """Positive pitch moves the top toward -x, positive roll toward +y (model), z-up drawing."""
     r = _robot(server, params)
     s = equilibrium_state(params)
-    s[S.THETA] = 0.2
+    s[State.THETA] = 0.2
     r.update(s, t=0.0)
     assert r.top.position[0] < -0.3 and abs(r.top.position[1]) < TOL and r.top.position[2] > 1.7
-    s[S.THETA], s[S.PHI] = 0.0, 0.2
+    s[State.THETA], s[State.PHI] = 0.0, 0.2
     r.update(s, t=0.1)
     assert r.top.position[1] < -0.3  # model +y is viewer -y
     assert abs(r.top.position[0]) < TOL
@@ -106,7 +106,7 @@ def test_wheels_sit_at_R_r_and_turn_with_yaw(server, params):
     r.update(s, t=0.0)
     Rc = _mat(r.cart.wxyz)
     assert np.allclose(Rc, rot_to_viewer(rot_er(psi)), atol=1e-9)
-    centre = model_to_viewer((s[S.X], s[S.Y], 0.0))
+    centre = model_to_viewer((s[State.X], s[State.Y], 0.0))
     robot_xy = ((0.0, -1.0), (-1.0, 0.0), (0.0, 1.0), (1.0, 0.0))  # wheels 1..4 / R_r
     for i, wheel in enumerate(r.wheels):
         world = r.cart.position + Rc @ wheel.position
@@ -131,10 +131,10 @@ def test_wheel_angle_spins_about_the_axle(server, params):
     s = equilibrium_state(params)
     r.update(s, t=0.0)
     R0 = [_mat(w.wxyz) for w in r.wheels]
-    s[S.ALPHA1:S.ALPHA4 + 1] = (0.3, -0.5, 1.0, 2.0)
+    s[State.ALPHA1:State.ALPHA4 + 1] = (0.3, -0.5, 1.0, 2.0)
     r.update(s, t=0.1)
     for i, w in enumerate(r.wheels):
-        a = s[S.ALPHA1 + i]
+        a = s[State.ALPHA1 + i]
         rel = R0[i].T @ _mat(w.wxyz)
         assert np.allclose(rel, sc._rz(a), atol=1e-9)
     # rolling: a positive angle moves the wheel's bottom point backwards against the drive
@@ -148,7 +148,7 @@ def test_propellers_advance_with_omega(server, params):
     r = _robot(server, params)
     s = equilibrium_state(params)
     omega = np.array([100.0, 300.0, 500.0, 0.0])
-    s[S.OMEGA1:S.OMEGA4 + 1] = omega
+    s[State.OMEGA1:State.OMEGA4 + 1] = omega
     r.update(s, t=1.0)
     a0 = r.prop_angle.copy()
     r.update(s, t=1.02)
@@ -175,8 +175,8 @@ def test_propeller_positions_and_disk_normals(server, params):
     r = _robot(server, params)
     s = _tilted(params)
     r.update(s, t=0.0)
-    L = rot_ep(s[S.PHI], s[S.THETA], s[S.PSI])
-    X = np.array([s[S.X], s[S.Y], 0.0])
+    L = rot_ep(s[State.PHI], s[State.THETA], s[State.PSI])
+    X = np.array([s[State.X], s[State.Y], 0.0])
     arm = sc.ARM_LENGTH_LMOT * params.l_mot
     Rt = _mat(r.top.wxyz)
     for i, prop in enumerate(r.props):
@@ -191,14 +191,14 @@ def test_propeller_positions_and_disk_normals(server, params):
 def test_arrows_and_trail(server, params):
     r = _robot(server, params)
     s = equilibrium_state(params)
-    s[[S.XDOT, S.YDOT]] = 0.3, -0.2
+    s[[State.XDOT, State.YDOT]] = 0.3, -0.2
     refs = np.array([0.0, 0.0, 0.0, 0.5, 0.1])
     for k in range(201):  # 2 s at 100 Hz
-        s[S.X], s[S.Y] = 0.3 * k * 0.01, -0.2 * k * 0.01
+        s[State.X], s[State.Y] = 0.3 * k * 0.01, -0.2 * k * 0.01
         r.update(s, refs, t=k * 0.01)
     start, end = r.vel.points[0]
     assert np.allclose(end - start, model_to_viewer((0.3, -0.2, 0.0)) * sc.ARROW_SECONDS, atol=1e-6)
-    assert np.allclose(start[:2], model_to_viewer((s[S.X], s[S.Y], 0.0))[:2], atol=1e-6)
+    assert np.allclose(start[:2], model_to_viewer((s[State.X], s[State.Y], 0.0))[:2], atol=1e-6)
     assert start[2] > sc.floor_z(params)
     rs, re = r.vel_ref.points[0]
     assert np.allclose(re - rs, model_to_viewer((0.5, 0.1, 0.0)) * sc.ARROW_SECONDS, atol=1e-6)
@@ -257,7 +257,7 @@ def test_update_measured(server, params):
     motors = np.array([params.u_nom] * 4 + [0.0] * 4)
     r.update_measured(y, pos, motors, t=0.2)
     assert np.all(r.prop_angle != a0)
-    assert math.isclose(r.state[S.OMEGA1], r.omega_nom, rel_tol=1e-12)
+    assert math.isclose(r.state[State.OMEGA1], r.omega_nom, rel_tol=1e-12)
     with pytest.raises(ValueError):
         r.update(np.zeros(N_STATE - 1))
 
@@ -318,17 +318,17 @@ def test_scene_screenshot(params, artifacts):
         add_environment(server.scene, params, light=True)
         robot = RobotScene(server.scene, params, light=True)
         s = equilibrium_state(params, psi=math.radians(30.0))
-        s[S.PHI], s[S.THETA] = math.radians(8.0), math.radians(-5.0)
-        s[S.OMEGA1:S.OMEGA4 + 1] = (0.0, 0.6, 1.0, 1.6)
-        s[S.OMEGA1:S.OMEGA4 + 1] *= robot.omega_nom
-        s[S.ALPHA1:S.ALPHA4 + 1] = (0.0, 0.4, 0.8, 1.2)
-        s[[S.XDOT, S.YDOT]] = 0.45, 0.2
+        s[State.PHI], s[State.THETA] = math.radians(8.0), math.radians(-5.0)
+        s[State.OMEGA1:State.OMEGA4 + 1] = (0.0, 0.6, 1.0, 1.6)
+        s[State.OMEGA1:State.OMEGA4 + 1] *= robot.omega_nom
+        s[State.ALPHA1:State.ALPHA4 + 1] = (0.0, 0.4, 0.8, 1.2)
+        s[[State.XDOT, State.YDOT]] = 0.45, 0.2
         refs = np.array([0.0, 0.0, math.radians(30.0), 0.6, -0.1])
         with server.atomic():
             for k in range(41):  # a curved path for the trail, ending at the origin
                 tk = -4.0 + 0.1 * k
                 tr = s.copy()
-                tr[S.X], tr[S.Y] = 0.45 * tk, 0.3 * math.sin(0.8 * tk)
+                tr[State.X], tr[State.Y] = 0.45 * tk, 0.3 * math.sin(0.8 * tk)
                 robot.update(tr, refs, t=tk)
         args = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                 "--disable-component-update", "--disable-sync", "--no-first-run",
@@ -368,7 +368,7 @@ def test_scene_screenshot(params, artifacts):
                 # follow_camera keeps the offset and moves the look-at to the cart
                 offset = np.array(cam.position) - np.array(cam.look_at)
                 s2 = s.copy()
-                s2[S.X], s2[S.Y] = 1.0, 2.0
+                s2[State.X], s2[State.Y] = 1.0, 2.0
                 follow_camera(clients[0], s2)
                 assert np.allclose(np.array(cam.look_at)[:2], (1.0, -2.0))
                 assert np.allclose(np.array(cam.position) - np.array(cam.look_at), offset)

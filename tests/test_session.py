@@ -9,7 +9,7 @@ import pytest
 
 from app import session as ss
 from controllers.weights import preset_data
-from rada_model.names import Yo
+from rada_model.names import Output
 
 
 @pytest.fixture
@@ -81,7 +81,7 @@ def test_references_follow_rate_limited_and_are_clamped_and_said_so(session):
     refs = []
     for _ in range(80):
         session.tick()
-        refs.append(session.latest.refs[Yo.XDOT])
+        refs.append(session.latest.refs[Output.XDOT])
     steps = np.diff(refs)
     assert steps.max() <= ss.ACCEL_LIMIT * 0.01 + 1e-12  # rate-limited
     assert refs[-1] == pytest.approx(0.5)
@@ -108,15 +108,15 @@ def test_a_browser_that_disappears_stops_the_robot_it_was_driving(session):
     session.submit(ss.SetReference(3, "x", 0.4))
     session.submit(ss.SetReference(3, "yaw", 0.3))
     run(session, 150)
-    assert session.latest.refs[Yo.XDOT] == pytest.approx(0.4)
-    yaw_before = session.latest.refs[Yo.PSI]
+    assert session.latest.refs[Output.XDOT] == pytest.approx(0.4)
+    yaw_before = session.latest.refs[Output.PSI]
     session.submit(ss.ClientGone(3))
     t0 = session.latest.t
-    while session.latest.refs[Yo.XDOT] != 0.0:
+    while session.latest.refs[Output.XDOT] != 0.0:
         session.tick()
     assert session.latest.t - t0 <= 0.3
     assert session.latest.driver is None and "disconnected" in session.latest.message
-    assert session.latest.refs[Yo.PSI] == pytest.approx(yaw_before)  # heading held, no turn
+    assert session.latest.refs[Output.PSI] == pytest.approx(yaw_before)  # heading held, no turn
     session.submit(ss.ClientGone(99))  # someone else leaving changes nothing
     session.tick()
 
@@ -130,21 +130,21 @@ def test_deadman_brings_the_references_to_zero_within_0_3_s(params):
             if s.sim.k % 5 == 0:
                 s.submit(ss.Hold(1))
             s.tick()
-        assert s.latest.refs[Yo.YDOT] == pytest.approx(0.5)
+        assert s.latest.refs[Output.YDOT] == pytest.approx(0.5)
         t_release = s.latest.t
-        while s.latest.refs[Yo.YDOT] != 0.0:
+        while s.latest.refs[Output.YDOT] != 0.0:
             s.tick()
             assert s.latest.t - t_release < 1.0
         assert s.latest.t - t_release <= 0.3
         assert s.latest.targets[1] == 0.5  # the slider keeps the driver's target
         # without a hold nothing moves at all; holding again resumes
         run(s, 50)
-        assert s.latest.refs[Yo.YDOT] == 0.0
+        assert s.latest.refs[Output.YDOT] == 0.0
         for _ in range(20):
             if s.sim.k % 5 == 0:
                 s.submit(ss.Hold(1))
             s.tick()
-        assert s.latest.refs[Yo.YDOT] > 0.1
+        assert s.latest.refs[Output.YDOT] > 0.1
     finally:
         s.stop()
 
@@ -185,14 +185,14 @@ def test_switching_controllers_while_running_is_bumpless(params, target):
         s.submit(ss.SetReference(1, "x", 0.25))
         run(s, 300)
         u_before = np.array(s.latest.main.U)
-        th_before = s.latest.main.y[Yo.THETA]
+        th_before = s.latest.main.y[Output.THETA]
         s.submit(ss.SelectController(1, target))
         s.tick()
         u_after = np.array(s.latest.main.U)
         assert s.latest.controller == target
         assert np.abs(u_after - u_before).max() < 0.05 * np.abs(u_before).max() + 300
         run(s, 100)
-        assert abs(s.latest.main.y[Yo.THETA] - th_before) < math.radians(1.0)
+        assert abs(s.latest.main.y[Output.THETA] - th_before) < math.radians(1.0)
     finally:
         s.stop()
 

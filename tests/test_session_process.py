@@ -88,7 +88,7 @@ PARENT = """
 import sys, time
 from app import session as ss
 from app.session_process import SessionProcess
-from rada_model.parameters import parameter_set
+from rada_model.parameter_sets import parameter_set
 p = SessionProcess(parameter_set(), ss.SessionConfig())
 p.start()
 print(p._proc.pid, flush=True)

@@ -1,4 +1,4 @@
-"""The UDP wire protocol (app/telemetry.py): layout, round trips, a decoder that trusts nothing,
+"""The UDP wire protocol (app/link): layout, round trips, a decoder that trusts nothing,
 sequencing, link statistics, and the receivers and senders on real loopback sockets."""
 
 from __future__ import annotations
@@ -17,14 +17,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.snapshot import Health, Sample
-from app.telemetry import (COMMAND_SIZE, DECODE_REASONS, DROP_REASONS, HEADER_SIZE, MAGIC,
-                           PROTOCOL_VERSION, SEQ_MAX, SEQ_MOD, TELEMETRY_SIZE, Command,
-                           CommandReceiver, CommandSender, Controller, DecodeError, Flag,
-                           LinkMonitor, PacketType, Sequencer, Telemetry, TelemetryReceiver,
-                           TelemetrySender, Verdict, commanded_refs, decode, encode_command,
-                           encode_telemetry, field_offsets, layout_table, packet_fields,
-                           parse_hostport)
+from app.link.protocol import (COMMAND_SIZE, DECODE_REASONS, DROP_REASONS, HEADER_SIZE, MAGIC,
+                               PROTOCOL_VERSION, SEQ_MAX, SEQ_MOD, TELEMETRY_SIZE, CommandPacket,
+                               DecodeError, Flag, PacketType, Telemetry, commanded_refs, decode,
+                               encode_command, encode_telemetry, field_offsets, layout_table,
+                               packet_fields)
+from app.link.sockets import (CommandReceiver, CommandSender, TelemetryReceiver, TelemetrySender,
+                              parse_hostport)
+from app.link.stats import LinkMonitor, Sequencer, Verdict
+from app.snapshot import Health
+from controllers import registry
+from controllers.closed_loop import Sample
 from rada_model.names import INPUT_NAMES, MOTOR_NAMES, OUTPUT_NAMES, REF_NAMES
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -39,17 +42,17 @@ def make_telemetry(i: int = 0, **kw) -> Telemetry:
                 U=[10.5, -20.25, 3.0, 100.0 * i, -7.0],
                 motors=[15000.0, 15000.5, 14999.25, 16000.0, 6656.0, -6656.0, 0.0, 65535.0],
                 refs=[0.0, 0.0, 0.25, 0.35, 0.0], batteries=[11.5, 12.25],
-                controller=Controller.LQG, flags=Flag.ARMED | Flag.SIMULATED,
+                controller="lqg", flags=Flag.ARMED | Flag.SIMULATED,
                 last_command_seq=3 * i, seq=i, timestamp=100.0 + 0.01 * i)
     base.update(kw)
     return Telemetry(**base)
 
 
-def make_command(i: int = 0, **kw) -> Command:
+def make_command(i: int = 0, **kw) -> CommandPacket:
     base = dict(psi_ref=0.1 * i, xdot_ref=0.35, ydot_ref=-0.2, stop=False, heartbeat=i, seq=i,
                 timestamp=50.0 + 0.05 * i)
     base.update(kw)
-    return Command(**base)
+    return CommandPacket(**base)
 
 
 def reseal(data: bytes) -> bytes:
@@ -98,9 +101,9 @@ telemetry_st = st.builds(
     Telemetry,
     y=st.tuples(angle, angle, angle, finite, finite), positions=vec(finite, 2),
     U=vec(finite, 5), motors=vec(f32, 8), refs=st.tuples(angle, angle, angle, finite, finite),
-    batteries=vec(volt, 2), controller=st.sampled_from(list(Controller)),
+    batteries=vec(volt, 2), controller=st.sampled_from((registry.NO_CONTROLLER,) + registry.names()),
     flags=st.integers(0, 0xFFFF), last_command_seq=uint32, seq=uint32, timestamp=finite)
-command_st = st.builds(Command, psi_ref=angle, xdot_ref=finite, ydot_ref=finite,
+command_st = st.builds(CommandPacket, psi_ref=angle, xdot_ref=finite, ydot_ref=finite,
                        stop=st.booleans(), heartbeat=uint32, seq=uint32, timestamp=finite)
 datagram_st = st.one_of(telemetry_st.map(encode_telemetry), command_st.map(encode_command))
 
@@ -136,7 +139,7 @@ def test_field_offsets_are_the_documented_ones():
     b = encode_telemetry(t)
     assert struct.unpack_from("<d", b, tel["psi"][0])[0] == t.y[2]
     assert struct.unpack_from("<f", b, tel["uw4"][0])[0] == t.motors[7]
-    assert b[tel["controller"][0]] == Controller.LQG == 2
+    assert b[tel["controller"][0]] == registry.code_of("lqg") == 2
     assert struct.unpack_from("<H", b, tel["flags"][0])[0] == 0b10001
 
 
@@ -179,7 +182,7 @@ def test_sample_conversions():
     assert isinstance(s, Sample) and s.status == "fallen" and s.t == t.timestamp
     np.testing.assert_array_equal(s.motors, t.motors)
     back = Telemetry.from_sample(s, refs=t.refs, controller="lqg", last_command_seq=12)
-    assert back.controller is Controller.LQG and Flag.FALLEN in back.flags
+    assert back.controller == "lqg" and Flag.FALLEN in back.flags
     np.testing.assert_array_equal(back.y, t.y)
     assert back.last_command_seq == 12
 
@@ -215,7 +218,7 @@ def test_float32_fields_round_to_float32():
 @given(command_st)
 def test_command_round_trip_is_exact(c):
     d = decode(encode_command(c))
-    assert isinstance(d, Command) and d == c
+    assert isinstance(d, CommandPacket) and d == c
 
 
 # ---------------------------------------------------------------------------- decoder fuzzing
@@ -246,7 +249,7 @@ def test_sealed_random_payloads_decode_or_fail_on_values(ptype, junk):
     except DecodeError as e:
         assert e.reason in ("nonfinite", "range")
     else:
-        assert isinstance(p, Telemetry if ptype is PacketType.TELEMETRY else Command)
+        assert isinstance(p, Telemetry if ptype is PacketType.TELEMETRY else CommandPacket)
 
 
 def test_truncated_at_every_length():

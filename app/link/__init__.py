@@ -1,0 +1,1 @@
+"""The robot link: wire protocol, link statistics, sockets."""

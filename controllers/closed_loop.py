@@ -1,0 +1,543 @@
+r"""The closed loop: controller, feedforward, mixing and plant for one period, wired here only.
+
+Every user of a simulated robot goes through this module: the step test, the console's session,
+the shadow simulation beside the real robot, the robot emulator's onboard loop, ``rada
+compare``, sweeps and calibration. One period ``k`` is
+
+.. math::
+
+   (z_{k+1}, U_k) = \mathrm{controller}(z_k, r_k, y_k), \quad
+   U_k \mathrel{+}= \mathrm{ff}(r_k), \quad
+   m_k = \mathrm{mixer}(U_k, y_k, r_k), \quad
+   x_{k+1} = \mathrm{plant}(x_k, m_k, V_k)
+
+where ``y_k`` is the camera measurement at the period's start, ``r_k`` the references in force,
+``m_k`` the eight motor commands held during the period (zero-order hold) and ``V_k`` the two
+battery voltages. The :class:`Sample` of period ``k`` pairs ``y_k`` (and the plant's state at
+the period's start) with the commands computed from it, as the robot's telemetry does.
+
+Two forms of the same loop:
+
+* :class:`ClosedLoop`, stepped from Python: any controller (PID set, LQGs, a swapped-in
+  redesign), one period per :meth:`ClosedLoop.step`;
+* :func:`rollout` / :func:`rollout_batch`, compiled with numba for linear state-space
+  controllers (``x_c+ = A_c x_c + B_c [r; y]``, ``U = C_c x_c + D_c [r; y]``, eq. 6.21): a
+  20 s run in a few milliseconds, and N rollouts at once over all cores with a plant, camera
+  delay and batteries per rollout (Monte Carlo, tuning generations, calibration Jacobians).
+  ``tests/test_closed_loop.py`` holds the two forms equal to 1e-11.
+
+A mast that falls (or a state that diverges) stops the motors: from then on the commands are
+zero, as on the robot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from controllers.mixing import Mixer, Mixing
+from rada_model import dynamics as dyn
+from rada_model import noise as nz
+from rada_model.names import N_ACT, N_STATE, Actuator, Input, LinState, Output
+from rada_model.parameters import Params
+from rada_model.simulator import (DIVERGED, N_CAM, N_MEAS, OK, STATUS, CameraConfig, SimConfig,
+                                  Simulator, camera_sample, new_camera_state, plant_status)
+
+
+# ---------------------------------------------------------------------------- one period
+@dataclass(frozen=True)
+class Sample:
+    """One source's view of the robot over one period (a simulation, the shadow simulation or
+    the robot's telemetry).
+
+    Attributes
+    ----------
+    t : float
+        The period's start [s].
+    y : ndarray, shape (5,)
+        Measured outputs (phi, theta, psi [rad], xdot, ydot [m/s]), eq. 6.10.
+    positions : ndarray, shape (2,)
+        Measured x, y [m].
+    U : ndarray, shape (5,)
+        Commands U (u_phi, u_theta, u_psi, u_x, u_y), eq. 6.2 [PWM].
+    motors : ndarray, shape (8,)
+        Motor commands after mixing (u1..u4, uw1..uw4), eq. 3.37 [PWM].
+    state : ndarray, shape (18,) or None
+        The plant's full state (``rada_model.names.State``) for a simulation; ``None`` for the
+        real robot, which reports only what it measures.
+    batteries : ndarray, shape (2,) or None
+        (V_quad, V_bat) [V].
+    status : str
+        ``'ok'``, ``'fallen'`` or ``'diverged'`` (the robot: ``'ok'`` or ``'fallen'``).
+    """
+
+    t: float
+    y: np.ndarray
+    positions: np.ndarray
+    U: np.ndarray
+    motors: np.ndarray
+    state: np.ndarray | None = None
+    batteries: np.ndarray | None = None
+    status: str = "ok"
+
+
+def frozen(a) -> np.ndarray:
+    """A read-only float copy (what a published sample holds)."""
+    arr = np.array(a, dtype=float)
+    arr.setflags(write=False)
+    return arr
+
+
+class ClosedLoop:
+    """One controller flying one simulated plant, a period per :meth:`step`.
+
+    Parameters
+    ----------
+    controller
+        A runtime controller of ``controllers.registry.build`` (its ``step``, ``mixer``,
+        ``feedforward``, ``initial_state``, ``bumpless_state``).
+    plant : Simulator
+        The simulated robot (``rada_model.simulator.Simulator``); its parameters may differ
+        from the controller's design model (the shadow simulation, the emulator's reality).
+    """
+
+    def __init__(self, controller, plant: Simulator):
+        self.controller = controller
+        self.plant = plant
+        self.z = controller.initial_state()
+        self.U = np.zeros(5)
+        self.motors = controller.mixer(self.U, plant.y, np.zeros(5))
+        self.batteries = np.array([plant.params.V_quad, plant.params.V_bat])
+        self.prev_y = plant.y
+
+    @property
+    def t(self) -> float:
+        """The plant's time [s] (the start of the next period)."""
+        return self.plant.t
+
+    @property
+    def ok(self) -> bool:
+        """The mast is up and the state finite."""
+        return self.plant.status == "ok"
+
+    def step(self, refs, batteries=None) -> Sample:
+        """Run one period with references ``refs`` (5) and ``batteries`` (V_quad, V_bat).
+
+        Battery voltages that are missing, not finite or not positive keep the previous ones
+        (the plant's nominal voltages at first).
+
+        Returns
+        -------
+        Sample
+            The period: the measurement and state at its start, the commands computed from
+            them and held during it, the batteries it ran on.
+        """
+        refs = np.asarray(refs, dtype=float)
+        if batteries is not None:
+            b = np.asarray(batteries, dtype=float)
+            if b.shape == (2,) and np.all(np.isfinite(b)) and np.all(b > 0):
+                self.batteries = b.copy()
+        plant = self.plant
+        y = plant.y
+        if self.ok:
+            ctrl = self.controller
+            self.z, U = ctrl.step(self.z, refs, y)
+            if ctrl.feedforward is not None:
+                U = U + ctrl.feedforward(refs)
+            self.U = U
+            self.motors = ctrl.mixer(U, y, refs)
+        else:  # the mast fell: motors stopped
+            self.U = np.zeros(5)
+            self.motors = np.zeros(8)
+        period = Sample(t=plant.t, y=frozen(y), positions=frozen(plant.positions),
+                        U=frozen(self.U), motors=frozen(self.motors), state=frozen(plant.state),
+                        batteries=frozen(self.batteries), status=plant.status)
+        self.prev_y = y
+        plant.step(self.motors, V_quad=self.batteries[0], V_bat=self.batteries[1])
+        return period
+
+    def sample(self) -> Sample:
+        """The current instant: the latest measurement with the commands now held."""
+        p = self.plant
+        return Sample(t=p.t, y=frozen(p.y), positions=frozen(p.positions), U=frozen(self.U),
+                      motors=frozen(self.motors), state=frozen(p.state),
+                      batteries=frozen(self.batteries), status=p.status)
+
+    def state_estimate(self) -> np.ndarray:
+        """Eq. 6.1's state for a bumpless switch: the running LQG's estimates where it has them,
+        else the measurements, with the angle rates from the last two samples."""
+        x_hat = np.zeros(8)
+        y, y0 = self.plant.y, self.prev_y
+        dt = self.plant.config.dt
+        x_hat[[LinState.PHI, LinState.THETA, LinState.PSI, LinState.XDOT, LinState.YDOT]] = y
+        x_hat[[LinState.PHIDOT, LinState.THETADOT, LinState.PSIDOT]] = (y[:3] - y0[:3]) / dt
+        for zi, xi in getattr(self.controller, "estimate_index", ()):
+            x_hat[xi] = self.z[zi]
+        return x_hat
+
+    def switch(self, controller, refs) -> None:
+        """Continue with ``controller``, its state set so its first command equals the running
+        one's (bumpless transfer)."""
+        self.z = controller.bumpless_state(self.state_estimate(), self.U,
+                                           np.asarray(refs, dtype=float), self.plant.y)
+        self.controller = controller
+
+
+# ---------------------------------------------------------------------------- compiled form
+@dataclass(frozen=True)
+class LinearController:
+    """A discrete linear controller ``x+ = A x + B [r; y]``, ``U = C x + D [r; y]`` (eq. 6.21)
+    with its mixing and feedforward: what the compiled loop runs.
+
+    Build it from a runtime controller with :meth:`of`.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    mixer: Mixer
+    feedforward: object = None
+
+    @classmethod
+    def of(cls, controller) -> LinearController:
+        """The state-space form of a runtime controller (exact for the LQGs; for the PID set
+        exact at yaw 0, where its robot-frame velocity loops need no rotation)."""
+        if isinstance(controller, cls):
+            return controller
+        A, B, C, D = controller.state_space()
+        return cls(A, B, C, D, controller.mixer, controller.feedforward)
+
+    def arrays(self):
+        f = lambda m: np.ascontiguousarray(m, dtype=float)  # noqa: E731
+        return f(self.A), f(self.B), f(self.C), f(self.D)
+
+    def stacked_T(self) -> np.ndarray:
+        """``[[A, B], [C, D]]`` transposed, contiguous: the compiled loop's form."""
+        return np.ascontiguousarray(np.block([[self.A, self.B], [self.C, self.D]]).T,
+                                    dtype=float)
+
+    def feedforward_of(self, refs: np.ndarray) -> np.ndarray:
+        """The (periods, 5) feedforward on U for (periods, 5) references."""
+        if self.feedforward is None:
+            return np.zeros_like(refs)
+        return np.ascontiguousarray(self.feedforward.batch(refs), dtype=float)
+
+
+@njit(cache=True)
+def _mix_into(Uc, psi, yaw_mixing, u_nom, offset, rx, ry, a):
+    """Eq. 3.37 at yaw ``psi`` (``yaw_mixing``) or eq. 5.1 into ``a[0:8]``."""
+    ux = Uc[Input.X] + offset * np.sign(rx)
+    uy = Uc[Input.Y] + offset * np.sign(ry)
+    c, s = (np.cos(psi), np.sin(psi)) if yaw_mixing else (1.0, 0.0)
+    a[Actuator.U1] = u_nom + Uc[Input.THETA]
+    a[Actuator.U2] = u_nom - Uc[Input.PHI]
+    a[Actuator.U3] = u_nom - Uc[Input.THETA]
+    a[Actuator.U4] = u_nom + Uc[Input.PHI]
+    a[Actuator.UW1] = -Uc[Input.PSI] - c * ux - s * uy
+    a[Actuator.UW2] = -Uc[Input.PSI] - s * ux + c * uy
+    a[Actuator.UW3] = -Uc[Input.PSI] + c * ux + s * uy
+    a[Actuator.UW4] = -Uc[Input.PSI] + s * ux - c * uy
+
+
+@njit(cache=True)
+def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, nsub, method,
+                 noise_std, rng, delay, fall_limit, out_y, out_u, out_s):
+    """Run ``refs.shape[0]`` periods in place; returns (periods done, status code).
+
+    ``MT`` is the controller ``[[A, B], [C, D]]`` transposed (``LinearController.stacked_T``):
+    one pass over its rows, each a contiguous vector of x_c+ and U coefficients, does the whole
+    update (and vectorises). ``bat`` is (1 or periods, 2): the batteries of every period. The
+    camera noise (standard deviations ``noise_std``) is drawn from the stream state ``rng``
+    (``rada_model.noise``) as the periods go. After a fall the motors stop (zero commands)."""
+    n_steps = refs.shape[0]
+    nc = xc.shape[0]
+    nz_ = MT.shape[0]  # nc + 10 inputs (r, y)
+    no = MT.shape[1]  # nc + 5 outputs (x_c+, U)
+    z = np.zeros(nz_)
+    acc = np.zeros(no)
+    work = np.zeros((5, s.shape[0]))
+    a = np.zeros(N_ACT)
+    cam = new_camera_state(dt)
+    buf = np.zeros((delay + 1, N_CAM))
+    y = np.zeros(N_MEAS)
+    Uc = np.zeros(5)
+    rec_s = out_s.shape[0] == n_steps
+    per_period_bat = bat.shape[0] > 1
+    noise = np.zeros(N_CAM)
+    rng = nz.scaled_normals(rng, noise_std, noise)
+    camera_sample(s, noise, cam, buf, y)
+    for k in range(n_steps):
+        # [x_c+; U] = [[A, B], [C, D]] [x_c; r; y] (eq. 6.21), plus the feedforward on U
+        for i in range(nc):
+            z[i] = xc[i]
+        for i in range(5):
+            z[nc + i] = refs[k, i]
+            z[nc + 5 + i] = y[i]
+        for i in range(no):
+            acc[i] = 0.0
+        for j in range(nz_):
+            zj = z[j]
+            for i in range(no):
+                acc[i] += MT[j, i] * zj
+        for i in range(nc):
+            xc[i] = acc[i]
+        for i in range(5):
+            Uc[i] = acc[nc + i] + uff[k, i]
+        out_y[k, :] = y[:5]
+        out_u[k, :] = Uc
+        if rec_s:
+            out_s[k, :] = s
+        kb = k if per_period_bat else 0
+        a[Actuator.V_QUAD] = bat[kb, 0]
+        a[Actuator.V_BAT] = bat[kb, 1]
+        _mix_into(Uc, y[Output.PSI], yaw_mixing, u_nom, offset, refs[k, Output.XDOT],
+                  refs[k, Output.YDOT], a)
+        dyn.advance(s, a, pk, k * dt, dt, nsub, method, work)
+        code = plant_status(s, fall_limit)
+        if code != OK:
+            return k + 1, code
+        rng = nz.scaled_normals(rng, noise_std, noise)
+        camera_sample(s, noise, cam, buf, y)
+    return n_steps, OK
+
+
+@njit(cache=True, parallel=True)
+def _closed_loop_batch(S0, PK, MT, XC0, refs, uff, yaw_mixing, u_nom, offset, BAT, dt, nsub,
+                       method, NOISE, seed, DELAY, fall_limit, out_y, out_u, done, status):
+    """Rollout ``r`` runs plant ``PK[r]`` from ``S0[r]`` with batteries ``BAT[r]``, camera
+    noise ``NOISE[r]`` (stream ``r`` of ``seed``) and camera delay ``DELAY[r]``."""
+    n = S0.shape[0]
+    dummy = np.zeros((0, S0.shape[1]))
+    for r in prange(n):
+        xc = XC0[r].copy()
+        s = S0[r].copy()
+        rng = nz.stream_seed(seed, np.uint64(r))
+        k, code = _closed_loop(s, PK[r], MT, xc, refs, uff, yaw_mixing, u_nom, offset, BAT[r],
+                               dt, nsub, method, NOISE[r], rng, DELAY[r], fall_limit, out_y[r],
+                               out_u[r], dummy)
+        S0[r, :] = s
+        done[r] = k
+        status[r] = code
+
+
+@dataclass
+class Rollout:
+    """A closed-loop run: time, camera measurements, commands, states (if recorded), status."""
+
+    t: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    states: np.ndarray | None
+    status: str
+    periods: int
+
+
+@dataclass
+class BatchRollout:
+    """N closed-loop runs: measurements (N, periods, 5), commands, final states, status."""
+
+    t: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    final_states: np.ndarray
+    periods: np.ndarray
+    status: list[str]
+
+
+def _check_refs(refs) -> np.ndarray:
+    refs = np.ascontiguousarray(refs, dtype=float)
+    if refs.ndim != 2 or refs.shape[1] != 5 or not np.all(np.isfinite(refs)):
+        raise ValueError("references must be a finite (periods, 5) array")
+    return refs
+
+
+def _batteries(batteries, plist: list[Params], n_steps: int) -> np.ndarray:
+    """(N, 1 or periods, 2) battery voltages: per rollout from each plant's nominal voltages,
+    or ``batteries`` given as (2,), (periods, 2) or (N, periods, 2)."""
+    N = len(plist)
+    if batteries is None:
+        return np.array([[[p.V_quad, p.V_bat]] for p in plist])
+    b = np.asarray(batteries, dtype=float)
+    if b.shape == (2,):
+        b = np.broadcast_to(b, (N, 1, 2))
+    elif b.shape == (n_steps, 2):
+        b = np.broadcast_to(b, (N, n_steps, 2))
+    elif b.shape not in ((N, n_steps, 2), (N, 1, 2)):
+        raise ValueError(f"batteries must be (2,), ({n_steps}, 2) or ({N}, {n_steps}, 2), got "
+                         f"{b.shape}")
+    if not (np.all(np.isfinite(b)) and np.all(b >= 0.0)):
+        raise ValueError("battery voltages must be finite and non-negative")
+    return np.ascontiguousarray(b)
+
+
+def _per_rollout_cameras(camera, N: int) -> tuple[np.ndarray, np.ndarray]:
+    cams = [camera] * N if isinstance(camera, CameraConfig) else list(camera)
+    if len(cams) != N:
+        raise ValueError(f"got {len(cams)} cameras for {N} rollouts")
+    cams = [c.validate() for c in cams]
+    return (np.array([c.noise_std for c in cams], dtype=float),
+            np.array([c.delay for c in cams], dtype=np.int64))
+
+
+def rollout(params: Params, controller, refs: np.ndarray, state0: np.ndarray | None = None,
+            xc0: np.ndarray | None = None, config: SimConfig = SimConfig(),
+            camera: CameraConfig = CameraConfig(), seed: int = 0, record_states: bool = True,
+            stream: int = 0, batteries=None) -> Rollout:
+    """One compiled closed-loop run over ``len(refs)`` periods.
+
+    Parameters
+    ----------
+    params : Params
+        The plant.
+    controller : LinearController or runtime controller
+        Converted with :meth:`LinearController.of`.
+    refs : ndarray, shape (periods, 5)
+        References of (phi, theta, psi, xdot, ydot) per period.
+    state0, xc0 : ndarray, optional
+        Initial plant state (default upright at rest) and controller state (default 0).
+    config, camera : SimConfig, CameraConfig
+    seed, stream : int
+        The camera noise is stream ``stream`` of ``seed`` (``rada_model.noise``): stream 0 is
+        what a ``Simulator`` with that seed draws, stream ``r`` what rollout ``r`` of a batch
+        draws.
+    record_states : bool
+        Keep the plant's state of every period.
+    batteries : array_like, optional
+        (V_quad, V_bat), constant (2,) or per period (periods, 2); default the plant's nominal.
+    """
+    lc = LinearController.of(controller)
+    params, config, camera = params.validate(), config.validate(), camera.validate()
+    refs = _check_refs(refs)
+    n = refs.shape[0]
+    s = (dyn.equilibrium_state(params) if state0 is None else dyn.check_state(state0)).copy()
+    xc = np.zeros(lc.A.shape[0]) if xc0 is None else np.array(xc0, dtype=float)
+    out_y, out_u = np.zeros((n, 5)), np.zeros((n, 5))
+    out_s = np.zeros((n if record_states else 0, N_STATE))
+    bat = _batteries(batteries, [params], n)[0]
+    rng = nz.stream_state(seed, stream)
+    k, code = _closed_loop(s, dyn.pack(params), lc.stacked_T(), xc, refs, lc.feedforward_of(refs),
+                           lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset,
+                           bat, config.dt, config.substeps, dyn.method_code(config.integrator),
+                           np.asarray(camera.noise_std, dtype=float), rng, camera.delay,
+                           config.fall_limit, out_y, out_u, out_s)
+    return Rollout(t=np.arange(k) * config.dt, y=out_y[:k], u=out_u[:k],
+                   states=out_s[:k] if record_states else None, status=STATUS[code], periods=k)
+
+
+def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
+                  states0: np.ndarray | None = None, n: int | None = None,
+                  config: SimConfig = SimConfig(),
+                  camera: CameraConfig | list[CameraConfig] = CameraConfig(), seed: int = 0,
+                  batteries=None) -> BatchRollout:
+    """N compiled closed-loop runs at once, in parallel over the machine's cores.
+
+    Parameters
+    ----------
+    params : Params or list of Params
+        One plant for all ``n`` rollouts, or one per rollout (Monte Carlo over the robot).
+    controller : LinearController or runtime controller
+        The same controller (designed on the nominal model) flies every plant.
+    refs : ndarray, shape (periods, 5)
+    states0 : ndarray, shape (N, 18), optional
+        Initial states (default each plant upright at rest).
+    n : int, optional
+        The number of rollouts when ``params`` is one plant.
+    config : SimConfig
+    camera : CameraConfig or list of CameraConfig
+        One camera for all, or one per rollout (noise and delay per rollout).
+    seed : int
+        Rollout ``r`` draws its camera noise from stream ``r`` of ``seed``, inside the compiled
+        loop, so the batch is deterministic whatever the thread count and rollout ``r`` equals
+        ``rollout(..., seed=seed, stream=r)``.
+    batteries : array_like, optional
+        (2,), (periods, 2) or (N, periods, 2); default each plant's nominal voltages.
+    """
+    lc = LinearController.of(controller)
+    plist = [params] * (n or 1) if isinstance(params, Params) else list(params)
+    if n is not None and len(plist) != n:
+        raise ValueError(f"got {len(plist)} parameter sets for {n} rollouts")
+    if states0 is not None:
+        states0 = np.array(states0, dtype=float)
+        if len(plist) == 1 and states0.shape[0] > 1:
+            plist = plist * states0.shape[0]
+    N = len(plist)
+    config = config.validate()
+    refs = _check_refs(refs)
+    n_steps = refs.shape[0]
+    PK = np.stack([dyn.pack(p.validate()) for p in plist])
+    S0 = (np.stack([dyn.equilibrium_state(p, pk=pk) for p, pk in zip(plist, PK)])
+          if states0 is None else states0)
+    if S0.shape != (N, N_STATE) or not np.all(np.isfinite(S0)):
+        raise ValueError(f"initial states must be a finite ({N}, {N_STATE}) array")
+    noise, delay = _per_rollout_cameras(camera, N)
+    bat = _batteries(batteries, plist, n_steps)
+    out_y = np.zeros((N, n_steps, 5))
+    out_u = np.zeros((N, n_steps, 5))
+    done = np.zeros(N, dtype=np.int64)
+    status = np.zeros(N, dtype=np.int64)
+    _closed_loop_batch(S0, PK, lc.stacked_T(), np.zeros((N, lc.A.shape[0])), refs,
+                       lc.feedforward_of(refs), lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom,
+                       lc.mixer.sign_offset, bat, config.dt, config.substeps,
+                       dyn.method_code(config.integrator), noise, nz.check_seed(seed), delay,
+                       config.fall_limit, out_y, out_u, done, status)
+    return BatchRollout(t=np.arange(n_steps) * config.dt, y=out_y, u=out_u, final_states=S0,
+                        periods=done, status=[STATUS[c] for c in status])
+
+
+def reference_rollout(params: Params, controller, refs: np.ndarray,
+                      state0: np.ndarray | None = None, config: SimConfig = SimConfig(),
+                      camera: CameraConfig = CameraConfig(), seed: int = 0, rtol: float = 1e-10,
+                      atol: float = 1e-12, stream: int = 0) -> Rollout:
+    """The same closed loop as :func:`rollout` with each period integrated by scipy's DOP853 at
+    a tight tolerance: the reference the fixed-step integrator is measured against (slow)."""
+    from scipy.integrate import solve_ivp
+    lc = LinearController.of(controller)
+    params, config, camera = params.validate(), config.validate(), camera.validate()
+    refs = _check_refs(refs)
+    uff = lc.feedforward_of(refs)
+    Ac, Bc, Cc, Dc = lc.arrays()
+    pk = dyn.pack(params)
+    n = refs.shape[0]
+    s = (dyn.equilibrium_state(params) if state0 is None else dyn.check_state(state0)).copy()
+    xc = np.zeros(Ac.shape[0])
+    rng = nz.stream_state(seed, stream)
+    std = np.asarray(camera.noise_std, dtype=float)
+    noise = np.zeros(N_CAM)
+    cam = new_camera_state(config.dt)
+    buf = np.zeros((camera.delay + 1, N_CAM))
+    m = np.zeros(N_MEAS)
+    a = np.zeros(N_ACT)
+    a[Actuator.V_QUAD], a[Actuator.V_BAT] = params.V_quad, params.V_bat
+    out_y, out_u, out_s = np.zeros((n, 5)), np.zeros((n, 5)), np.zeros((n, N_STATE))
+    rng = np.uint64(nz.scaled_normals(rng, std, noise))
+    camera_sample(s, noise, cam, buf, m)
+    ds = np.empty(N_STATE)
+
+    def f(t, x):
+        dyn.deriv(t, x, a, pk, ds)
+        return ds.copy()
+
+    for k in range(n):
+        v = np.concatenate([refs[k], m[:5]])
+        Uc = Cc @ xc + Dc @ v + uff[k]
+        xc = Ac @ xc + Bc @ v
+        out_y[k], out_u[k], out_s[k] = m[:5], Uc, s
+        _mix_into(Uc, m[Output.PSI], lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom,
+                  lc.mixer.sign_offset, refs[k, Output.XDOT], refs[k, Output.YDOT], a)
+        sol = solve_ivp(f, (k * config.dt, (k + 1) * config.dt), s, method="DOP853",
+                        rtol=rtol, atol=atol)
+        s = sol.y[:, -1].copy()
+        code = plant_status(s, config.fall_limit)
+        if code != OK:
+            return Rollout(np.arange(k + 1) * config.dt, out_y[:k + 1], out_u[:k + 1],
+                           out_s[:k + 1], STATUS[code], k + 1)
+        rng = np.uint64(nz.scaled_normals(rng, std, noise))
+        camera_sample(s, noise, cam, buf, m)
+    return Rollout(np.arange(n) * config.dt, out_y, out_u, out_s, "ok", n)
+
+
+__all__ = ["BatchRollout", "ClosedLoop", "DIVERGED", "LinearController", "Rollout", "Sample",
+           "frozen", "reference_rollout", "rollout", "rollout_batch"]

@@ -1,0 +1,83 @@
+"""The named parameter sets of the thesis, with the two values it does not print precisely.
+
+``table-4.5`` is the set the thesis's linearisation and controllers were computed with (the
+default); ``table-4.6`` is its later re-identification of the wheel motors and rolling resistance
+(``docs/model-notes.md``, "Parameters").
+
+Two values are derived here from the published matrices, with the model's own linearisation:
+
+* ``a_H``, the H-bridge slope, printed rounded as 0.0040: the published ``B_bot[xdot, u_x]``
+  (eq. 7.12) is linear in ``a_H``, so ``a_H = published / B_bot(a_H = 1)``;
+* ``u_nom``, the nominal propeller command of eq. 3.37, not stated: the published
+  ``B_pen[phidot, u_phi]`` (eq. 7.5) is a monotonic function of it through eq. 3.29, found by
+  root finding.
+
+This module sits above both ``parameters`` and ``linearize`` (it needs the model to derive the
+values), so neither of them imports the other's user.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+from rada_model.linearize import linearize
+from rada_model.names import Input, LinState
+from rada_model.parameters import Params, RodInertia
+
+PUBLISHED_B_BOT_XDOT_UX = 1.2402e-4
+"""Eq. 7.12, ``B_bot[1, 1]`` (row xdot, column u_x)."""
+PUBLISHED_B_PEN_PHIDOT_UPHI = 3.8356e-4
+"""Eq. 7.5, ``B_pen[2, 0]`` (row phidot, column u_phi)."""
+
+PARAM_SETS = ("table-4.5", "table-4.6")
+"""The parameter sets ``parameter_set`` knows."""
+
+TABLE_4_6 = dict(K_Vw=124.6165, K_Qw=124.6165, mu_rx=0.1562, mu_ry=0.1765, mu_rpsi=0.1663)
+"""Table 4.6's re-identified wheel values (the rest is Table 4.5's)."""
+
+
+def derive_a_H(p: Params) -> float:
+    """a_H such that the model's ``B_bot[xdot, u_x]`` equals the published eq. 7.12 value.
+
+    The wheel force (eq. 3.25) is linear in ``a_H`` and nothing else in ``B[xdot, u_x]`` depends
+    on it, so one linearisation at ``a_H = 1`` gives it exactly.
+    """
+    unit = dataclasses.replace(p, a_H=1.0)
+    return PUBLISHED_B_BOT_XDOT_UX / linearize(unit).B[LinState.XDOT, Input.X]
+
+
+def derive_u_nom(p: Params) -> float:
+    """u_nom such that the model's ``B_pen[phidot, u_phi]`` equals the published eq. 7.5 value.
+
+    ``B[phidot, u_phi]`` is proportional to ``omega(u_nom) * d omega / du (u_nom)`` (eq. 3.29),
+    which grows monotonically with the command; Brent's method finds the root in (0, u_max).
+    """
+    from scipy.optimize import brentq
+
+    def residual(u_nom: float) -> float:
+        q = dataclasses.replace(p, u_nom=u_nom)
+        return linearize(q).B[LinState.PHIDOT, Input.PHI] - PUBLISHED_B_PEN_PHIDOT_UPHI
+
+    return brentq(residual, 0.05 * p.u_max, 0.95 * p.u_max, xtol=1e-9, rtol=1e-13)
+
+
+@functools.lru_cache(maxsize=None)
+def parameter_set(name: str = "table-4.5", rod_inertia: RodInertia = "printed") -> Params:
+    """The named parameter set with ``a_H`` and ``u_nom`` derived from the published B matrices.
+
+    Both sets use the values derived with Table 4.5, which the published matrices were computed
+    with: ``a_H`` is the H-bridge's and ``u_nom`` the propellers', neither depends on the wheel
+    motor re-identification of Table 4.6.
+    """
+    if name not in PARAM_SETS:
+        raise ValueError(f"unknown parameter set {name!r}; choose one of {', '.join(PARAM_SETS)}")
+    if rod_inertia not in ("printed", "physical"):
+        raise ValueError(f"unknown rod inertia {rod_inertia!r}; choose 'printed' or 'physical'")
+    base = Params()  # Table 4.5, printed rod inertia: the thesis's design model
+    a_H = derive_a_H(base)
+    u_nom = derive_u_nom(dataclasses.replace(base, a_H=a_H))
+    p = dataclasses.replace(base, a_H=a_H, u_nom=u_nom, rod_inertia=rod_inertia, name=name)
+    if name == "table-4.6":
+        p = dataclasses.replace(p, **TABLE_4_6)
+    return p.validate()
