@@ -38,6 +38,8 @@ class Snapshot:
 
     k: int
     t: float
+    """The period's start [s] (session time: simulated time, or the robot's run in hardware
+    mode)."""
     mode: str
     """'sim' or 'hardware'."""
     controller: str
@@ -58,6 +60,13 @@ class Snapshot:
     driver: int | None = None
     """The client id holding the driver role, if any."""
     deadman_required: bool = False
+    deadman_held: bool = False
+    """The driver holds "Hold to drive"."""
+    deadman_max_gap_s: float = 0.0
+    """The largest gap between two deadman heartbeats of the current (or last) hold [s]."""
+    gate: str = ""
+    """Why the velocity references are gated ('deadman released', 'deadman heartbeat lost',
+    'deadman not held', 'link stale'), '' while they apply."""
     metrics: dict | None = None
     """Metrics of the last finished thesis step test (controllers.metrics)."""
     metrics_axis: str | None = None

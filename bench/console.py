@@ -1,4 +1,4 @@
-"""Console load: the simulator at real time with 1, 5 and 10 browser clients.
+"""Console load: the simulator at real time, and the robot link, with 1, 5 and 10 browser clients.
 
 The console is started as ``rada sim`` starts it: the viser server and render loop in this
 process, the session loop (simulator, controller, designer) in a process of its own; the clients
@@ -15,13 +15,21 @@ For each client count, over a window of ``--seconds``:
 * ``swap_ms_median`` / ``swap_ms_p95``: from a weight change (a design request, as a slider
   makes) to the redesigned controller running in the loop (goal < 10 ms median).
 
+``--mode hardware`` runs ``rada hardware`` against the robot emulator, started as its own
+process (``rada robot-emulator``, ideal profile): the session process receives the emulator's
+100 Hz telemetry, runs the shadow simulation, records nothing and sends commands back. Its rows
+give ``missed`` periods, ``pkt_rate``, ``pkt_loss_pct`` (telemetry lost on the way, from the
+sequence numbers), ``dropped`` (malformed or out-of-order packets) and ``latency_ms`` (the link's
+one-way latency estimate); there are no swaps (the robot's controller is not redesigned from the
+console). ``--mode both`` runs one after the other.
+
 Anchor, measured in the same run: the same window with no client connected. The browsers run
 at the lowest CPU priority (``nice 19``, their threads and their scheduling group): on this
 2-core machine ten software-rendering WebGL clients would otherwise take the server's cores,
 which in use they would not share. ``machine``: the browsers on another console process, so
 that row shows what their load on the machine alone does to this console.
 
-    python bench/console.py [--json] [--seconds 20] [--clients 1,5,10]
+    python bench/console.py [--json] [--seconds 20] [--clients 1,5,10] [--mode sim|hardware|both]
 """
 
 from __future__ import annotations
@@ -42,15 +50,23 @@ import numpy as np  # noqa: E402
 def measure(console, seconds: float, design_every: float = 0.25) -> dict:
     from controllers.weights import preset_data
     s = console.session
+    hardware = s.spec.mode == "hardware"
     base = {k: v for k, v in preset_data("lqg").items() if k != "controller"}
     s.swap_latencies_ms.clear()
     k0, m0, f0 = s.k_total, s.missed, console.dashboard.frames
     t0, c0, sim0 = time.perf_counter(), time.process_time(), s.latest.t
     cs0 = s.cpu_seconds()
+    h0 = s.latest.health
     next_design = t0
     i = 0
+    rates, losses, latencies = [], [], []
     while time.perf_counter() - t0 < seconds:
-        if time.perf_counter() >= next_design:
+        if hardware:
+            h = s.latest.health
+            rates.append(h.packet_rate)
+            losses.append(h.packet_loss)
+            latencies.append(h.latency_ms)
+        elif time.perf_counter() >= next_design:
             w = dict(base)
             w["Q_x"] = [120.0 * (1.0 + 0.01 * (i % 7))] + base["Q_x"][1:]
             s.request_design("lqg", w)
@@ -62,36 +78,18 @@ def measure(console, seconds: float, design_every: float = 0.25) -> dict:
     ticks = max(1, s.k_total - k0)
     viser_cpu = (time.process_time() - c0) / wall
     session_cpu = (s.cpu_seconds() - cs0) / wall
-    return {"rtf": (s.latest.t - sim0) / wall, "missed_pct": 100.0 * (s.missed - m0) / ticks,
-            "missed": s.missed - m0, "periods": ticks,
-            "server_cpu": viser_cpu + session_cpu, "viser_cpu": viser_cpu,
-            "session_cpu": session_cpu,
-            "scene_hz": (console.dashboard.frames - f0) / wall,
-            "swap_ms_median": float(np.median(lat)), "swap_ms_p95": float(np.percentile(lat, 95)),
-            "swaps": int(np.isfinite(lat).sum())}
-
-
-def renice_browsers() -> None:
-    """Lowest CPU priority for every chromium process: on this 2-core machine the clients'
-    software WebGL would otherwise starve the server, which in use runs on its own machine.
-
-    Two settings, because Playwright starts Chromium in a session of its own: with the
-    kernel's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``) a thread's
-    nice only ranks it within its session's group, and the groups share the CPU as equals. So
-    the browsers' group gets nice 19 too (``/proc/<pid>/autogroup``), not only their threads."""
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            with open(f"/proc/{pid}/comm") as f:
-                if "chrom" not in f.read():
-                    continue
-            for tid in os.listdir(f"/proc/{pid}/task"):  # nice is per thread on Linux
-                os.setpriority(os.PRIO_PROCESS, int(tid), 19)
-            with open(f"/proc/{pid}/autogroup", "w") as f:
-                f.write("19")
-        except OSError:
-            pass
+    out = {"rtf": (s.latest.t - sim0) / wall, "missed_pct": 100.0 * (s.missed - m0) / ticks,
+           "missed": s.missed - m0, "periods": ticks,
+           "server_cpu": viser_cpu + session_cpu, "viser_cpu": viser_cpu,
+           "session_cpu": session_cpu,
+           "scene_hz": (console.dashboard.frames - f0) / wall,
+           "swap_ms_median": float(np.median(lat)), "swap_ms_p95": float(np.percentile(lat, 95)),
+           "swaps": int(np.isfinite(lat).sum())}
+    if hardware:
+        h = s.latest.health
+        out.update(pkt_rate=float(np.median(rates)), pkt_loss_pct=100.0 * float(np.max(losses)),
+                   dropped=h.dropped - h0.dropped, latency_ms=float(np.median(latencies)))
+    return out
 
 
 def control_experiment(console, n: int, seconds: float) -> dict:
@@ -117,7 +115,7 @@ def control_experiment(console, n: int, seconds: float) -> dict:
             browser = br.launch(pw)
             pages = [br.open_console(browser, f"http://127.0.0.1:{port}", 480, 360,
                                      timeout_s=120) for _ in range(n)]
-            renice_browsers()
+            br.renice_browsers()
             time.sleep(2.0)
             out = measure(console, seconds)
             for p in pages:
@@ -130,51 +128,108 @@ def control_experiment(console, n: int, seconds: float) -> dict:
     return out
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", action="store_true")
-    ap.add_argument("--seconds", type=float, default=20.0,
-                    help="window per client count (2000 periods at 20 s: one miss is 0.05 %%)")
-    ap.add_argument("--clients", default="1,5,10")
-    args = ap.parse_args()
-    counts = [int(c) for c in args.clients.split(",")]
+def free_udp_port() -> int:
+    import socket
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
+
+def start_emulator(telemetry_port: int, listen_port: int, seconds: float):
+    """``rada robot-emulator`` as its own process, sending telemetry to ``telemetry_port``."""
+    import subprocess
+    root = Path(__file__).resolve().parent.parent
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", "robot-emulator", "--telemetry-to",
+                          f"127.0.0.1:{telemetry_port}", "--listen", str(listen_port),
+                          "--profile", "ideal", "--duration", str(seconds)], cwd=root,
+                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    if "RADA robot emulator" not in (p.stdout.readline() or ""):
+        p.kill()
+        raise RuntimeError("the robot emulator did not start")
+    return p
+
+
+def run_mode(mode: str, counts: list[int], seconds: float) -> dict:
+    """Every client count of one mode; the rows by client count (and 'machine')."""
     from playwright.sync_api import sync_playwright
 
-    from app.console import start_sim_console
+    from app.console.process import SessionSpec
+    from app.console.server import start_console
     from rada_model.parameter_sets import parameter_set
     from tests import browser as br
 
-    console = start_sim_console(parameter_set(), port=0, light=True)
+    emulator = None
+    if mode == "hardware":
+        tport, cport = free_udp_port(), free_udp_port()
+        # long enough for every window, the browsers' start and the control experiment
+        emulator = start_emulator(tport, cport, 60.0 + 4 * seconds * (len(counts) + 2))
+        spec = SessionSpec("hardware", parameter_set(), telemetry_port=tport,
+                           robot=("127.0.0.1", cport))
+    else:
+        spec = SessionSpec("sim", parameter_set())
+    console = start_console(spec, port=0, light=True)
     results = {}
     try:
+        end = time.monotonic() + 20.0
+        while console.session.latest.robot_time is None and mode == "hardware":
+            if time.monotonic() > end:
+                raise RuntimeError("no telemetry from the robot emulator")
+            time.sleep(0.05)
         time.sleep(1.0)
-        results["0"] = measure(console, args.seconds)
+        results["0"] = measure(console, seconds)
         with sync_playwright() as pw:
             browser = br.launch(pw)
             pages = []
             for n in counts:
                 while len(pages) < n:
                     pages.append(br.open_console(browser, console.url, 480, 360, timeout_s=120))
-                renice_browsers()
+                br.renice_browsers()
                 time.sleep(2.0)
-                results[str(n)] = measure(console, args.seconds)
+                results[str(n)] = measure(console, seconds)
                 results[str(n)]["clients_seen"] = len(console.server.get_clients())
             for p in pages:
                 p.close()
             browser.close()
-        results["machine"] = control_experiment(console, max(counts), args.seconds)
+        results["machine"] = control_experiment(console, max(counts), seconds)
     finally:
         console.close()
+        if emulator is not None:
+            emulator.terminate()
+            emulator.wait(timeout=20)
+    return results
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--seconds", type=float, default=20.0,
+                    help="window per client count (2000 periods at 20 s: one miss is 0.05 %%)")
+    ap.add_argument("--clients", default="1,5,10")
+    ap.add_argument("--mode", choices=("sim", "hardware", "both"), default="both")
+    args = ap.parse_args()
+    counts = [int(c) for c in args.clients.split(",")]
+    modes = ("sim", "hardware") if args.mode == "both" else (args.mode,)
+    results = {mode: run_mode(mode, counts, args.seconds) for mode in modes}
     if args.json:
         print(json.dumps(results))
         return 0
-    print(f"{'clients':>7} {'rtf':>6} {'missed %':>9} {'missed':>11} {'cpu':>6} "
-          f"{'scene Hz':>9} {'swap ms med':>12} {'p95':>7}")
-    for n, r in results.items():
-        print(f"{n:>7} {r['rtf']:6.3f} {r['missed_pct']:9.3f} "
-              f"{r['missed']:>5}/{r['periods']:<5} {r['server_cpu']:6.2f} "
-              f"{r['scene_hz']:9.1f} {r['swap_ms_median']:12.2f} {r['swap_ms_p95']:7.2f}")
+    for mode, rows in results.items():
+        print(f"== {mode}")
+        if mode == "sim":
+            print(f"{'clients':>7} {'rtf':>6} {'missed %':>9} {'missed':>11} {'cpu':>6} "
+                  f"{'scene Hz':>9} {'swap ms med':>12} {'p95':>7}")
+            for n, r in rows.items():
+                print(f"{n:>7} {r['rtf']:6.3f} {r['missed_pct']:9.3f} "
+                      f"{r['missed']:>5}/{r['periods']:<5} {r['server_cpu']:6.2f} "
+                      f"{r['scene_hz']:9.1f} {r['swap_ms_median']:12.2f} {r['swap_ms_p95']:7.2f}")
+        else:
+            print(f"{'clients':>7} {'missed':>11} {'pkt/s':>6} {'lost %':>7} {'dropped':>8} "
+                  f"{'lat ms':>7} {'cpu':>6} {'scene Hz':>9}")
+            for n, r in rows.items():
+                print(f"{n:>7} {r['missed']:>5}/{r['periods']:<5} {r['pkt_rate']:6.1f} "
+                      f"{r['pkt_loss_pct']:7.3f} {r['dropped']:>8} {r['latency_ms']:7.2f} "
+                      f"{r['server_cpu']:6.2f} {r['scene_hz']:9.1f}")
     print("(clients 0 is the anchor: the same window with no browser connected; 'machine' has "
           "the browsers on another console process, so it shows what they alone cost this one)")
     return 0

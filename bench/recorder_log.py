@@ -1,7 +1,7 @@
 """Benchmark the recorder: batched ``send_columns`` against one ``rr.log`` per signal per tick.
 
 Logs N hardware-mode snapshots (real robot + shadow simulation + references, default 10 s at
-100 Hz) through :class:`app.recorder.Recorder` as fast as it goes (snapshots/s), then, as the
+100 Hz) through :class:`app.record.writer.Recorder` as fast as it goes (snapshots/s), then, as the
 anchor in the same run, the same data (every scalar signal and the three robot transforms of each
 source) with one ``rec.log(path, ...)`` per signal per tick into another file; the ratio is the
 recorder's speed over the anchor's. Then the recorder again, paced at 100 Hz real time as in a
@@ -28,10 +28,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 import rerun as rr  # noqa: E402
 
-from app.recorder import (  # noqa: E402
-    GROUPS, ROBOT_TIME, SIM_TIME, entity, open_recorder, poses)
-from app.snapshot import Sample, Snapshot, frozen  # noqa: E402
-from rada_model.names import N_STATE, REF_NAMES, State# noqa: E402
+from app.record.schema import GROUPS, ROBOT_TIME, SIM_TIME, entity, poses  # noqa: E402
+from app.record.writer import open_recorder  # noqa: E402
+from app.snapshot import Snapshot  # noqa: E402
+from controllers.closed_loop import Sample, frozen  # noqa: E402
+from rada_model.names import N_STATE, REF_NAMES, State  # noqa: E402
 from rada_model.parameter_sets import parameter_set  # noqa: E402
 
 DT = 0.01

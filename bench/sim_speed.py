@@ -52,7 +52,7 @@ def main() -> int:
     from controllers.steptest import thesis_references
     from rada_model import dynamics as dyn
     from rada_model import simulator as sim
-    from rada_model.names import N_ACT, N_STATE, State, Output
+    from rada_model.names import N_ACT, N_STATE, Output, State
     from rada_model.parameter_sets import parameter_set
 
     p = parameter_set()

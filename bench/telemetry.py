@@ -37,9 +37,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
-from app.recorder import SIM_TIME, open_recorder  # noqa: E402
 from app.link.protocol import Flag, Telemetry, decode, encode_telemetry  # noqa: E402
 from app.link.stats import LinkMonitor, Verdict  # noqa: E402
+from app.record.schema import SIM_TIME  # noqa: E402
+from app.record.writer import open_recorder  # noqa: E402
 from rada_model.names import State  # noqa: E402
 from rada_model.parameter_sets import parameter_set  # noqa: E402
 

@@ -42,8 +42,19 @@ from rada_model import dynamics as dyn
 from rada_model import noise as nz
 from rada_model.names import N_ACT, N_STATE, Actuator, Input, LinState, Output
 from rada_model.parameters import Params
-from rada_model.simulator import (DIVERGED, N_CAM, N_MEAS, OK, STATUS, CameraConfig, SimConfig,
-                                  Simulator, camera_sample, new_camera_state, plant_status)
+from rada_model.simulator import (
+    DIVERGED,
+    N_CAM,
+    N_MEAS,
+    OK,
+    STATUS,
+    CameraConfig,
+    SimConfig,
+    Simulator,
+    camera_sample,
+    new_camera_state,
+    plant_status,
+)
 
 
 # ---------------------------------------------------------------------------- one period

@@ -1,4 +1,4 @@
-r"""LQG with integral tracking (thesis chapter 6.2, ERRATA "The LQG form") and the subsystem LQGs
+r"""LQG with integral tracking (thesis chapter 6.2; the reading of docs/model-notes.md section 4) and the subsystem LQGs
 of chapter 7, designed with python-control from the linearised model.
 
 The thesis used MATLAB's ``lqg(sys, QXU, QWV, QI)`` on the discrete plant. This reproduces it:
@@ -43,8 +43,16 @@ import scipy.linalg
 from controllers.mixing import Mixer, OpenLoopWheel
 from controllers.weights import LQGWeights, preset_data
 from rada_model.linearize import LinearModel, linearize
-from rada_model.names import (BOT_INPUTS, BOT_OUTPUTS, INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES,
-                              PEN_INPUTS, PEN_OUTPUTS, REF_NAMES)
+from rada_model.names import (
+    BOT_INPUTS,
+    BOT_OUTPUTS,
+    INPUT_NAMES,
+    LIN_STATE_NAMES,
+    OUTPUT_NAMES,
+    PEN_INPUTS,
+    PEN_OUTPUTS,
+    REF_NAMES,
+)
 from rada_model.parameters import Params
 
 T_S = 0.01  # controller period [s], 100 Hz
@@ -134,14 +142,14 @@ class LQGDesign:
             "controller": self.name, "Ts": self.Ts, "G_B": self.G_B,
             "A": self.A_lqg.tolist(), "B": self.B_lqg.tolist(), "C": self.C_lqg.tolist(),
             "D": self.D_lqg.tolist(), "states": list(self.states), "inputs": list(self.inputs),
-            "outputs": list(self.outputs), "poles": _pole_list(self.poles_cl),
-            "poles_regulator": _pole_list(self.poles_reg),
-            "poles_estimator": _pole_list(self.poles_est),
+            "outputs": list(self.outputs), "poles": pole_list(self.poles_cl),
+            "poles_regulator": pole_list(self.poles_reg),
+            "poles_estimator": pole_list(self.poles_est),
             "K": self.K.tolist(), "L": self.L.tolist(), "design_time_s": self.design_time_s,
         }
 
 
-def _pole_list(p: np.ndarray) -> list[list[float]]:
+def pole_list(p: np.ndarray) -> list[list[float]]:
     """Poles as [re, im] pairs, sorted by |z| (largest first)."""
     p = sorted(np.asarray(p, dtype=complex), key=lambda z: (-abs(z), -z.imag))
     return [[float(z.real), float(z.imag)] for z in p]

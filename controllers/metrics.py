@@ -60,3 +60,23 @@ def step_metrics(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,
         out["peak_stop_deg"] = math.degrees(peak)
         out["reject_stop_s"] = _settle_time(t[stop], ang[stop] <= reject_band * peak, t_stop)
     return out
+
+
+METRIC_LABELS = {
+    "rise_s": "velocity rise time",
+    "stop_s": "stopping time",
+    "overshoot_mps": "velocity overshoot",
+    "peak_accel_deg": "peak angle, accelerating",
+    "peak_stop_deg": "peak angle, stopping",
+    "reject_accel_s": "rejection time, accelerating",
+    "reject_stop_s": "rejection time, stopping",
+}
+"""Each metric in words (the console's tables, the reports)."""
+METRIC_UNITS = {"rise_s": "s", "stop_s": "s", "overshoot_mps": "m/s", "peak_accel_deg": "deg",
+                "peak_stop_deg": "deg", "reject_accel_s": "s", "reject_stop_s": "s"}
+"""Each metric's unit."""
+
+
+def metric_title(key: str) -> str:
+    """``"velocity rise time [s]"`` for ``"rise_s"``."""
+    return f"{METRIC_LABELS[key]} [{METRIC_UNITS[key]}]"

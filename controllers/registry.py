@@ -128,6 +128,13 @@ def name_of_label(label: str) -> str:
         raise ValueError(f"unknown controller label {label!r}") from None
 
 
+def build_mixer(params: Params, name: str) -> Mixer:
+    """The mixing controller ``name`` uses, with the design model's ``u_nom`` and offset:
+    eq. 5.1 for the PID set, eq. 3.37 at the measured yaw for the LQGs."""
+    info(name)
+    return Mixer.for_params(params, Mixing.ROBOT_FRAME if name == "pid" else Mixing.YAW)
+
+
 def build(name: str, params: Params, data: dict | None = None, role: str | None = None):
     """The runtime controller ``name`` designed on ``params``.
 
@@ -156,8 +163,8 @@ def build(name: str, params: Params, data: dict | None = None, role: str | None 
         raise ValueError(f"controller {name} takes no weights or gains (the thesis's designs)")
     if name == "pid":
         gains = PIDGains.from_mapping(data) if data is not None else None
-        return PIDSet.for_params(params, gains)
-    yaw_mixer = Mixer.for_params(params, Mixing.YAW)
+        return PIDSet.for_params(params, gains, mixer=build_mixer(params, name))
+    yaw_mixer = build_mixer(params, name)
     if name == "lqg":
         return lqg.runtime(lqg.design(params, "lqg", data), mixer=yaw_mixer)
     pendulum = lqg.design(params, "lqg-pendulum")

@@ -29,3 +29,10 @@ if "NUMBA_CACHE_DIR" not in os.environ:
     os.environ["NUMBA_CACHE_DIR"] = _numba_cache_dir()
     if "numba" in sys.modules:  # numba read its configuration already
         sys.modules["numba"].config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+
+
+def compiled_cache_is_warm() -> bool:
+    """Whether the compiled kernels of these sources are on disk already (otherwise the first
+    simulation compiles them, which takes about a minute)."""
+    cache = Path(os.environ.get("NUMBA_CACHE_DIR", _numba_cache_dir()))
+    return cache.is_dir() and any(cache.rglob("*.nbi"))

@@ -14,8 +14,8 @@ Body dynamics (eq. 3.14-3.23). The generalised coordinates are ``q = (phi, theta
   Newton-Euler form ``Jv^T M_p (Jdot_v qd) + Jw^T (J Jdot_w qd + omega x J omega)``;
 * ``Q_g = Jv^T [0, 0, M_p g]`` the gravity of eq. 3.16;
 * ``Q`` the generalised forces: the propeller forces f_x, f_y (eq. 3.32-3.33) at the mast top
-  plus l_mot, mapped by the transpose of that point's Jacobian (ERRATA eq. 3.18); the wheel forces
-  (eq. 3.25, ERRATA) and rolling resistance (eq. 3.26-3.27) in the robot frame, rotated by L_ER;
+  plus l_mot, mapped by the transpose of that point's Jacobian (eq. 3.18, docs/model-notes.md 1.3); the wheel forces
+  (eq. 3.25, docs/model-notes.md 1.4) and rolling resistance (eq. 3.26-3.27) in the robot frame, rotated by L_ER;
   the yaw torques ``-R_r sum F_wi + T_f_psi``; and external pushes on roll and pitch.
 
 Actuators: saturation (eq. 3.34-3.35) and dead zone (eq. 3.36) of the commands, propeller motor
@@ -327,15 +327,15 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
 
 
 @njit(cache=True, inline="always")
-def _rim_speeds(rxd, ryd, psidot, pk):
-    """Rim speeds of the four wheels (ERRATA eq. 3.25) from the robot-frame velocity and yaw rate."""
+def rim_speeds(rxd, ryd, psidot, pk):
+    """Rim speeds of the four wheels (eq. 3.25, docs/model-notes.md 1.4) from the robot-frame velocity and yaw rate."""
     rp = pk[Packed.R_R] * psidot
     return -rxd - rp, ryd - rp, rxd - rp, -ryd - rp
 
 
 @njit(cache=True, inline="always")
-def _wheel_force(u_out, v, v_bat, pk):
-    """Eq. 3.25 (ERRATA): force of one wheel from its effective command and rim speed."""
+def wheel_force(u_out, v, v_bat, pk):
+    """Eq. 3.25 (docs/model-notes.md 1.4): force of one wheel from its effective command and rim speed."""
     return pk[Packed.C_WU] * v_bat * u_out - pk[Packed.C_WV] * v
 
 
@@ -350,13 +350,13 @@ def deriv(t, s, a, pk, ds):
     cp, sp = np.cos(psi), np.sin(psi)
     rxd = cp * s[State.XDOT] + sp * s[State.YDOT]  # robot-frame velocity, L_RE X_dot
     ryd = -sp * s[State.XDOT] + cp * s[State.YDOT]
-    v1, v2, v3, v4 = _rim_speeds(rxd, ryd, s[State.PSIDOT], pk)
+    v1, v2, v3, v4 = rim_speeds(rxd, ryd, s[State.PSIDOT], pk)
     ov = pk[Packed.OVALITY]
     half_pi = 0.5 * np.pi
-    fw1 = _wheel_force(dead_zone(saturate(a[Actuator.UW1], -uwm, uwm), udz), v1, v_bat, pk)
-    fw2 = _wheel_force(dead_zone(saturate(a[Actuator.UW2], -uwm, uwm), udz), v2, v_bat, pk)
-    fw3 = _wheel_force(dead_zone(saturate(a[Actuator.UW3], -uwm, uwm), udz), v3, v_bat, pk)
-    fw4 = _wheel_force(dead_zone(saturate(a[Actuator.UW4], -uwm, uwm), udz), v4, v_bat, pk)
+    fw1 = wheel_force(dead_zone(saturate(a[Actuator.UW1], -uwm, uwm), udz), v1, v_bat, pk)
+    fw2 = wheel_force(dead_zone(saturate(a[Actuator.UW2], -uwm, uwm), udz), v2, v_bat, pk)
+    fw3 = wheel_force(dead_zone(saturate(a[Actuator.UW3], -uwm, uwm), udz), v3, v_bat, pk)
+    fw4 = wheel_force(dead_zone(saturate(a[Actuator.UW4], -uwm, uwm), udz), v4, v_bat, pk)
     if ov != 0.0:
         fw1 += ov * np.sin(2.0 * s[State.ALPHA1])
         fw2 += ov * np.sin(2.0 * s[State.ALPHA2] + half_pi)

@@ -90,6 +90,26 @@ def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
+Z_UP_FLIP = np.diag([1.0, -1.0, -1.0])
+"""Rx(pi): the model's z-down frames drawn z-up (viser's world, Rerun's ``RIGHT_HAND_Z_UP``)."""
+
+
+def point_z_up(p) -> np.ndarray:
+    """Model-frame point(s) ``(..., 3)`` drawn z-up: ``(x, y, z) -> (x, -y, -z)``."""
+    return np.asarray(p, dtype=float) * np.diag(Z_UP_FLIP)
+
+
+def rotation_z_up(R) -> np.ndarray:
+    """A rotation between two z-down model frames (e.g. L_EP) drawn z-up: ``F R F``."""
+    return Z_UP_FLIP @ np.asarray(R, dtype=float) @ Z_UP_FLIP
+
+
+def wheel_positions(R_r: float) -> np.ndarray:
+    """Robot-frame (x, y) of wheels 1..4 [m]: (0, -R_r), (-R_r, 0), (0, R_r), (R_r, 0)
+    (eq. 3.25, ``docs/conventions.md``)."""
+    return np.array([[0.0, -R_r], [-R_r, 0.0], [0.0, R_r], [R_r, 0.0]])
+
+
 def wxyz_to_xyzw(q) -> np.ndarray:
     """viser uses (w, x, y, z), Rerun (x, y, z, w): convert here and nowhere else."""
     q = np.asarray(q, dtype=float)

@@ -22,7 +22,23 @@ import numpy as np
 
 from rada_model import dynamics as dyn
 from rada_model.mixing import mix
-from rada_model.names import (BOT_INPUTS, BOT_OUTPUTS, BOT_STATES, DIST_NAMES, INPUT_NAMES, LIN_FROM_SIM, LIN_STATE_NAMES, OUTPUT_NAMES, PEN_INPUTS, PEN_OUTPUTS, PEN_STATES, N_STATE, LinState, State, Disturbance)
+from rada_model.names import (
+    BOT_INPUTS,
+    BOT_OUTPUTS,
+    BOT_STATES,
+    DIST_NAMES,
+    INPUT_NAMES,
+    LIN_FROM_SIM,
+    LIN_STATE_NAMES,
+    N_STATE,
+    OUTPUT_NAMES,
+    PEN_INPUTS,
+    PEN_OUTPUTS,
+    PEN_STATES,
+    Disturbance,
+    LinState,
+    State,
+)
 from rada_model.parameters import Params
 
 SUBSYSTEMS = ("full", "pendulum", "bot")
@@ -48,9 +64,9 @@ def design_derivative(lam, u, w, params: Params, pk: np.ndarray | None = None) -
     motors = mix(u, lam[LinState.PSI], params.u_nom)
     om = [dyn.omega_steady(m, params.V_quad, pk) for m in motors[:4]]
     cp, sp = np.cos(s[State.PSI]), np.sin(s[State.PSI])
-    v = dyn._rim_speeds(cp * s[State.XDOT] + sp * s[State.YDOT], -sp * s[State.XDOT] + cp * s[State.YDOT],
-                        s[State.PSIDOT], pk)
-    fw = [dyn._wheel_force(motors[4 + i], v[i], params.V_bat, pk) for i in range(4)]
+    v = dyn.rim_speeds(cp * s[State.XDOT] + sp * s[State.YDOT],
+                       -sp * s[State.XDOT] + cp * s[State.YDOT], s[State.PSIDOT], pk)
+    fw = [dyn.wheel_force(motors[4 + i], v[i], params.V_bat, pk) for i in range(4)]
     qdd = np.empty(5)
     dyn.body_accel(s, om[0], om[1], om[2], om[3], fw[0], fw[1], fw[2], fw[3],
                    float(w[Disturbance.X]), float(w[Disturbance.Y]), float(w[Disturbance.PSI]), 0.0, 0.0, pk, qdd)

@@ -124,7 +124,7 @@ REF_NAMES = tuple(n + "_ref" for n in OUTPUT_NAMES)
 # Subsystems of chapter 7.1: indices into the full linear state / input / output.
 PEN_STATES = (LinState.PHI, LinState.THETA, LinState.PHIDOT, LinState.THETADOT)  # eq. 7.2
 PEN_INPUTS = (Input.PHI, Input.THETA)  # eq. 7.3
-PEN_OUTPUTS = (Output.PHI, Output.THETA)  # eq. 7.6 (ERRATA)
+PEN_OUTPUTS = (Output.PHI, Output.THETA)  # eq. 7.6 (docs/model-notes.md 1.8)
 BOT_STATES = (LinState.PSI, LinState.XDOT, LinState.YDOT, LinState.PSIDOT)  # eq. 7.9
 BOT_INPUTS = (Input.PSI, Input.X, Input.Y)  # eq. 7.10
 BOT_OUTPUTS = (Output.PSI, Output.XDOT, Output.YDOT)  # eq. 7.14

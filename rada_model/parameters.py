@@ -128,7 +128,7 @@ class Params:
         """Pendulum roll inertia about its centre of mass [kg m^2], eq. 4.4 (= J_yy).
 
         ``rod_inertia='printed'`` uses the rod term ``m_rod (l - l_p)^2`` as printed, which the
-        published A needs (ERRATA); ``'physical'`` uses ``m_rod (l/2 - l_p)^2``.
+        published A needs (docs/model-notes.md 1.7); ``'physical'`` uses ``m_rod (l/2 - l_p)^2``.
         """
         rod_arm = self.l - self.l_p if self.rod_inertia == "printed" else self.l / 2.0 - self.l_p
         return (self.J_mbody + self.m_quad * (self.l + self.l_quad / 2.0 - self.l_p) ** 2
@@ -156,7 +156,8 @@ class Params:
 
     @property
     def wheel_force_gain(self) -> float:
-        """Prefactor of eq. 3.25, ``eta_g K_g eta_m / (K_Qw R_mw r_w^2)`` (ERRATA) [1/(m ohm)]."""
+        """Prefactor of eq. 3.25, ``eta_g K_g eta_m / (K_Qw R_mw r_w^2)`` [1/(m ohm)]
+        (docs/model-notes.md 1.4)."""
         return self.eta_g * self.K_g * self.eta_m / (self.K_Qw * self.R_mw * self.r_w**2)
 
     # ------------------------------------------------------------------ checks

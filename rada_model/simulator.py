@@ -168,6 +168,12 @@ class Push:
         self.remaining = self.duration
 
 
+def compile_kernels(params: Params) -> None:
+    """Compile the plant's kernels now (or load them from numba's on-disk cache), so that a
+    real-time loop's first period does not: a cold cache takes about a minute."""
+    Simulator(params).step(np.zeros(8))
+
+
 class Simulator:
     """The full model advanced one controller period at a time (the plant side of the loop).
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import time
 
@@ -62,3 +63,77 @@ def wait_until(fn, timeout: float = 10.0, interval: float = 0.1):
 def expand_folder(page, title: str) -> None:
     page.get_by_text(title, exact=True).first.click()
     time.sleep(0.3)
+
+
+def chromium_pids() -> set[int]:
+    """The process ids of every Chromium process now."""
+    out = set()
+    for pid in os.listdir("/proc"):
+        if pid.isdigit():
+            try:
+                with open(f"/proc/{pid}/comm") as f:
+                    if "chrom" in f.read():
+                        out.add(int(pid))
+            except OSError:
+                pass
+    return out
+
+
+def renice_browsers(exclude: set[int] = frozenset()) -> None:
+    """Lowest CPU priority for every Chromium process but ``exclude``: on this 2-core machine
+    the clients' software WebGL would otherwise starve the server, which in use runs on its own
+    machine.
+
+    Two settings, because Playwright starts Chromium in a session of its own: with the
+    kernel's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``) a thread's
+    nice only ranks it within its session's group, and the groups share the CPU as equals. So
+    the browsers' group gets nice 19 too (``/proc/<pid>/autogroup``), not only their threads."""
+    for pid in chromium_pids() - set(exclude):
+        try:
+            for tid in os.listdir(f"/proc/{pid}/task"):  # nice is per thread on Linux
+                os.setpriority(os.PRIO_PROCESS, int(tid), 19)
+            with open(f"/proc/{pid}/autogroup", "w") as f:
+                f.write("19")
+        except OSError:
+            pass
+
+
+def slider_box(page, text: str) -> float:
+    """The number in the box beside the slider labelled ``text`` (what the user reads)."""
+    uid = label(page, text).get_attribute("for")
+    box = page.locator(f"[id='{uid}']").locator("xpath=..").locator("input").first
+    return float(box.input_value())
+
+
+def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360):
+    """``n`` small pages of the console, each frozen (as Chrome freezes a background tab) once it
+    has loaded: the other clients of a load test. Each stays connected and costs the console what
+    any client costs (its scene and GUI updates are serialised and sent to it), but none takes
+    this two-core machine's cores from the driver's page, as on their own machines they would
+    not. Returns the pages."""
+    pages = []
+    for _ in range(n):
+        p = open_console(browser, url, width, height, timeout_s=120)
+        p.context.new_cdp_session(p).send("Page.setWebLifecycleState", {"state": "frozen"})
+        pages.append(p)
+    return pages
+
+
+def hold_button(page, label: str, seconds: float) -> float:
+    """Press the button ``label`` with a real pointer for ``seconds`` and let go; returns the
+    time the page took the pointer up (its event's own timestamp, epoch seconds)."""
+    page.evaluate("""() => window.addEventListener('pointerup',
+        e => { window.__pointer_up = performance.timeOrigin + e.timeStamp; }, true)""")
+    box = page.get_by_role("button", name=label).bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.down()
+    time.sleep(seconds)
+    page.mouse.up()
+    return page.evaluate("() => window.__pointer_up") / 1e3
+
+
+def rises(values, level: float = 0.02) -> int:
+    """How many times ``values`` goes from at most ``level`` to above it."""
+    import numpy as np
+    v = np.asarray(values)
+    return int(np.count_nonzero((v[1:] > level) & (v[:-1] <= level)))

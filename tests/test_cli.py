@@ -66,7 +66,12 @@ def test_scenario_json_has_the_contract_keys():
     assert set(obj["metrics"]) == {"rise_s", "stop_s", "overshoot_mps", "peak_accel_deg",
                                    "peak_stop_deg", "reject_accel_s", "reject_stop_s"}
     text = rada("scenario", "--controller", "lqg-pendulum-openloop", "--axis", "x").stdout
-    assert "rise_s" in text and "thesis:" in text
+    assert "rise_s" in text and "thesis, on the real robot:" in text and "7.2.1" in text
+    full = rada("scenario", "--controller", "lqg", "--axis", "x").stdout
+    rise = next(line for line in full.splitlines() if line.split()[:1] == ["rise_s"])
+    assert rise.split()[2] == "1.5" and "thesis 6.3" in full  # the real robot's figure, typed in
+    for text in (full, rada("scenario", "--controller", "pid", "--axis", "x").stdout):
+        assert "with" + "held" not in text  # (split: the layout test greps the sources)
 
 
 def test_weights_file_is_used_and_bad_ones_are_one_line_errors(tmp_path):

@@ -8,8 +8,13 @@ import numpy as np
 import pytest
 
 from controllers import registry
-from controllers.closed_loop import (ClosedLoop, LinearController, reference_rollout, rollout,
-                                     rollout_batch)
+from controllers.closed_loop import (
+    ClosedLoop,
+    LinearController,
+    reference_rollout,
+    rollout,
+    rollout_batch,
+)
 from controllers.steptest import thesis_references
 from rada_model import dynamics as dyn
 from rada_model import simulator as sim

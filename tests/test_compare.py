@@ -1,5 +1,5 @@
-"""Tests of app.compare (``rada compare``): logs of the simulator itself as the "real" robot, a
-perfect copy, .rrd round trips through app.recorder, irregular timestamps, bad input."""
+"""Tests of app.review (``rada compare``): logs of the simulator itself as the "real" robot, a
+perfect copy, .rrd round trips through the recorder, irregular timestamps, bad input."""
 
 from __future__ import annotations
 
@@ -14,16 +14,25 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from app.compare import (CONTROLLERS, CSV_REQUIRED, DT, RMS_KEYS, add_arguments, compare,
-                         default_out, find_step, load_log, run_from_args)
-from app.recorder import open_recorder
-from app.shadow import SHADOW_CONTROLLERS
-from app.snapshot import Sample, Snapshot, frozen
-from app.telemetry import Telemetry, decode, encode_telemetry
+from app.link.protocol import Telemetry, decode, encode_telemetry
+from app.record.writer import open_recorder
+from app.review.compare import (
+    RMS_KEYS,
+    add_arguments,
+    compare,
+    default_out,
+    find_step,
+    run_from_args,
+)
+from app.review.logs import CONTROLLERS, CSV_REQUIRED, DT, load_log
+from app.snapshot import Snapshot
+from controllers import registry
+from controllers.closed_loop import ClosedLoop, Sample, frozen
 from controllers.metrics import METRIC_KEYS
 from controllers.steptest import run_step_test
 from rada_model.names import INPUT_NAMES, MOTOR_NAMES, N_STATE, OUTPUT_NAMES, REF_NAMES
 from rada_model.parameter_sets import parameter_set
+from rada_model.simulator import Simulator
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = str(Path(sys.executable).parent / "rerun")
@@ -35,7 +44,7 @@ COLUMNS = (("t",) + OUTPUT_NAMES + ("x", "y") + REF_NAMES + ("V_quad", "V_bat") 
 def step_run(axis: str, params) -> tuple:
     """run_step_test('lqg') and the camera positions it saw, per period."""
     pos = []
-    r = run_step_test("lqg", axis, params, on_step=lambda t, y, p, *rest: pos.append(p.copy()))
+    r = run_step_test("lqg", axis, params, on_step=lambda s, refs: pos.append(s.positions.copy()))
     return r, np.array(pos)
 
 
@@ -86,7 +95,7 @@ def other_robot_x():
 
 
 def test_controller_names_are_the_shadows():
-    assert CONTROLLERS == SHADOW_CONTROLLERS
+    assert CONTROLLERS == registry.names("shadow")
 
 
 # ---------------------------------------------------------------------------- comparisons
@@ -253,9 +262,8 @@ def test_recording_without_robot_clock_uses_sim_time(tmp_path):
 def test_live_hardware_recording_pattern(tmp_path):
     """What app.hardware logs per packet: log_sample real (with robot_time) and the shadow's
     sample on its own clock; no controller event, so the default (or --controller) applies."""
-    from app.shadow import ShadowSim
     path = tmp_path / "live.rrd"
-    shadow = ShadowSim(parameter_set(), "lqg")
+    shadow = ClosedLoop(registry.build("lqg", parameter_set()), Simulator(parameter_set()))
     n = 200
     with open_recorder(str(path), "hardware", parameter_set()) as rec:
         for k in range(n):
@@ -393,13 +401,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
 
 
 def cli(argv: list[str]) -> int:
-    """``rada compare ...`` through app.cli if the lead has wired it, else run_from_args."""
+    """``rada compare ...`` through the command line's own error handling."""
     from app import cli as app_cli
-    sub = next((a for a in app_cli.build_parser()._actions
-                if isinstance(a, argparse._SubParsersAction)), None)
-    if sub is not None and "compare" in sub.choices:
-        return app_cli.main(["compare", *argv])
-    return run_from_args(parse(argv))
+    return app_cli.main(["compare", *argv])
 
 
 @pytest.mark.parametrize("case", ["nan", "t_not_increasing", "missing", "empty_file"])
@@ -421,7 +425,7 @@ def test_cli_refuses_to_overwrite_the_log(tmp_path, capsys):
 
 def test_module_entry_point_has_no_traceback(tmp_path):
     path = bad_case(tmp_path, "not_a_number")
-    res = subprocess.run([sys.executable, "-m", "app.compare", str(path)], capture_output=True,
+    res = subprocess.run([sys.executable, "-m", "app.cli", "compare", str(path)], capture_output=True,
                          text=True, cwd=ROOT, timeout=60)
     assert res.returncode == 2
     assert res.stderr.count("\n") == 1 and "Traceback" not in res.stderr

@@ -10,10 +10,14 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from app import session as ss
-from app.console import host_warning, start_sim_console
+from app.console import commands as cm
+from app.console.process import SessionSpec
+from app.console.server import host_warning, start_console
+from app.console.session import SessionConfig
+from app.console.teleop import HOLD_TIMEOUT_S
 from controllers import lqg
 from rada_model.parameter_sets import parameter_set
 from tests import browser as br
@@ -37,8 +41,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def start_sim_console(params, **config):
+    return start_console(SessionSpec("sim", params, config=SessionConfig(**config)), port=0,
+                         light=True)
+
+
 def test_server_starts_and_stops_and_frees_its_port(params):
-    c = start_sim_console(params, port=0, light=True)
+    c = start_sim_console(params)
     port = int(c.url.rsplit(":", 1)[1])
     try:
         assert c.url.startswith("http://127.0.0.1:")
@@ -110,8 +119,7 @@ def test_bad_flags_are_one_line_errors():
 # ------------------------------------------------------------------ in a real browser
 @pytest.fixture(scope="module")
 def console():
-    from rada_model.parameter_sets import parameter_set
-    c = start_sim_console(parameter_set(), port=0, light=True)
+    c = start_sim_console(parameter_set())
     yield c
     c.close()
 
@@ -129,7 +137,7 @@ def chromium():
 
 @pytest.fixture
 def page(console, chromium):
-    console.session.submit(ss.Reset())
+    console.session.submit(cm.Reset())
     p = br.open_console(chromium, console.url)
     yield p
     p.close()
@@ -219,7 +227,7 @@ def test_keyboard_hotkeys_move_the_references(page):
 
 @pytest.mark.browser
 def test_a_closed_browser_stops_the_robot_it_was_driving(console, chromium):
-    console.session.submit(ss.Reset())
+    console.session.submit(cm.Reset())
     driver = br.open_console(chromium, console.url)
     watcher = br.open_console(chromium, console.url)
     try:
@@ -238,3 +246,126 @@ def test_a_closed_browser_stops_the_robot_it_was_driving(console, chromium):
         if not driver.is_closed():
             driver.close()
         watcher.close()
+
+
+@pytest.mark.browser
+def test_weight_sliders_show_the_weight_itself(page):
+    """The box next to a weight's slider reads the weight in force (182 for Q_x psi, 0 for a
+    zero weight), not its logarithm."""
+    br.expand_folder(page, "LQG weights")
+    assert br.slider_box(page, "Q_x psi") == pytest.approx(182.0, abs=0.6)
+    assert br.slider_box(page, "Q_x psidot") == 0.0
+    assert br.slider_box(page, "Q_I xdot") == pytest.approx(60000.0)
+    assert br.slider_box(page, "Q_v psi") == pytest.approx(100.0)
+    br.press_slider(page, "Q_x psi", "ArrowRight", 3)  # one step is a thousandth of the decade
+    br.wait_until(lambda: br.slider_box(page, "Q_x psi") == pytest.approx(185.0, abs=0.6))
+    page.get_by_role("button", name="Reset to thesis weights").click()
+    br.wait_until(lambda: br.slider_box(page, "Q_x psi") == pytest.approx(182.0, abs=0.6))
+
+
+@pytest.mark.browser
+def test_the_step_test_table_names_its_metrics_in_words(page, console):
+    console.session.submit(cm.ThesisStep(None, "x"))
+    br.wait_until(lambda: console.session.latest.metrics is not None, timeout=40)
+    br.wait_until(lambda: page.get_by_text("velocity rise time [s]").count() > 0, timeout=5)
+    for words in ("stopping time [s]", "peak angle, accelerating [deg]",
+                  "rejection time, stopping [s]"):
+        assert page.get_by_text(words).count() > 0, words
+    assert page.get_by_text("rise_s").count() == 0
+
+
+@pytest.fixture(scope="module")
+def deadman_console():
+    c = start_sim_console(parameter_set(), deadman_required=True)
+    yield c
+    c.close()
+
+
+@pytest.mark.browser
+def test_a_held_deadman_drives_without_a_gap_and_letting_go_stops(deadman_console, chromium,
+                                                                  artifacts):
+    """Chromium holds "Hold to drive" down for 8 s: the x reference in force rises exactly once
+    and the robot follows the 0.2 m/s target; letting go zeroes it within 0.3 s of the pointer
+    going up. (With 10 other clients and hardware mode's process: tests/test_hardware.py.)"""
+    console = deadman_console
+    page = br.open_console(chromium, console.url, 1024, 720)
+    try:
+        console.session.submit(cm.Reset())
+        br.press_slider(page, "x velocity ref [m/s]", "ArrowRight", 20)
+        br.wait_until(lambda: console.session.latest.targets[0] == pytest.approx(0.2))
+        assert console.session.latest.refs[3] == 0.0  # nothing moves without the deadman
+        seen = []
+        console.session.add_sink(lambda s: seen.append((time.time(), s)))
+        released = br.hold_button(page, "Hold to drive", 8.0)
+        time.sleep(0.5)
+        held = [s for t, s in seen if t < released]
+        x_ref = [s.refs[3] for s in held]
+        assert br.rises(x_ref) == 1 and max(x_ref) == pytest.approx(0.2)
+        first = next(i for i, r in enumerate(x_ref) if r > 0.02)
+        assert min(x_ref[first:]) > 0.02  # not a single gap while held
+        assert np.mean([s.main.y[3] for s in held[-100:]]) == pytest.approx(0.2, abs=0.02)
+        zero = next(t for t, s in seen if t >= released and s.refs[3] == 0.0)
+        assert zero - released < 0.3
+        assert seen[-1][1].gate == "deadman released"
+        gap = max(s.deadman_max_gap_s for s in held)
+        assert gap < HOLD_TIMEOUT_S
+        (artifacts / "deadman-sim.txt").write_text(
+            f"largest heartbeat gap {gap * 1e3:.0f} ms, pointer up to zero "
+            f"{(zero - released) * 1e3:.0f} ms\n")
+    finally:
+        page.close()
+
+
+def test_liveness_reports_a_client_that_stops_answering_and_its_return():
+    """By ticks: a client whose last pong is older than LINK_TIMEOUT_S is lost, once."""
+    from app.console.liveness import LINK_TIMEOUT_S, Liveness
+    seen = []
+    lv = Liveness(server=None, submit=seen.append)
+    lv.check(10.0, {1, 2})
+    lv.last_pong.update({1: 10.0, 2: 10.0})
+    lv.check(10.0 + LINK_TIMEOUT_S - 0.01, {1, 2})
+    assert seen == []
+    lv.last_pong[2] = 10.3
+    lv.check(10.0 + LINK_TIMEOUT_S + 0.01, {1, 2})
+    lv.check(10.0 + LINK_TIMEOUT_S + 0.05, {1, 2})
+    assert seen == [cm.ClientLost(1)]
+    lv.last_pong[1] = 10.5
+    lv.check(10.5, {1, 2})
+    assert seen[-1] == cm.ClientBack(1) and len(seen) == 2
+    lv.check(10.6, {2})  # client 1 disconnected: forgotten, nothing reported
+    assert 1 not in lv.last_pong and len(seen) == 2
+
+
+CLIENT = """
+import sys, websockets.sync.client as c
+ws = c.connect(sys.argv[1], subprotocols=["viser-v1.1.1"], max_size=None)
+print("connected", flush=True)
+while True:
+    ws.recv()
+"""
+
+
+@pytest.mark.realtime
+def test_a_stopped_client_is_lost_within_half_a_second_and_back_when_it_resumes(params):
+    """A websocket client that stops answering (SIGSTOP: no pongs, no close) is reported lost
+    within 0.5 s; when it resumes, back."""
+    c = start_sim_console(params)
+    proc = subprocess.Popen([sys.executable, "-c", CLIENT, c.url.replace("http", "ws")],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().startswith("connected")
+        lv = c.dashboard.liveness
+        br.wait_until(lambda: len(lv.last_pong) == 1, timeout=10)
+        (cid,) = lv.last_pong
+        time.sleep(0.5)
+        assert not lv.lost
+        os.kill(proc.pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        br.wait_until(lambda: cid in lv.lost, timeout=3, interval=0.005)
+        assert time.monotonic() - t0 < 0.5
+        os.kill(proc.pid, signal.SIGCONT)
+        br.wait_until(lambda: cid not in lv.lost, timeout=3)
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.kill()
+        c.close()

@@ -180,15 +180,15 @@ def test_pid_anti_windup_clamps_the_integrator(params):
 # ------------------------------------------------------------------ weights
 def test_presets_hold_the_thesis_weights():
     full = preset_data("lqg")
-    assert full["Q_I"] == [800.0, 800.0, 500.0, 60000.0, 60000.0]  # eq. 6.16 (ERRATA)
+    assert full["Q_I"] == [800.0, 800.0, 500.0, 60000.0, 60000.0]  # eq. 6.16 (model notes 3.1)
     assert full["Q_x"][2] == pytest.approx(1800 / math.pi**2)  # eq. 6.17
-    assert full["Q_w"] == [0.2] * 5 + [25.0] * 3  # eq. 6.19 (ERRATA)
+    assert full["Q_w"] == [0.2] * 5 + [25.0] * 3  # eq. 6.19 (model notes 3.2)
     assert full["Q_v"] == [10.0, 10.0, 100.0, 100.0, 100.0]  # eq. 6.20
     pen = preset_data("lqg-pendulum")
-    assert pen["Q_w"] + pen["Q_v"] == [0.2, 0.2, 25.0, 25.0, 100.0, 100.0]  # eq. 7.18 (ERRATA)
+    assert pen["Q_w"] + pen["Q_v"] == [0.2, 0.2, 25.0, 25.0, 100.0, 100.0]  # eq. 7.18 (model notes 3.3)
     assert pen["Q_I"] == [8500.0, 8500.0]
     bot = preset_data("lqg-bot")
-    assert bot["Q_x"][0] == pytest.approx(1800 / math.pi**2)  # eq. 7.25 read as in ERRATA
+    assert bot["Q_x"][0] == pytest.approx(1800 / math.pi**2)  # eq. 7.25, model notes 3.4
     assert thesis_gains().pitch.P == 48000 and thesis_gains().x.I == 380000  # Tables 5.1, 5.2
 
 

@@ -106,7 +106,7 @@ def test_kernel_equals_the_lagrangian_of_eq_3_14_and_3_16(params):
 
 def test_propeller_forces_do_the_virtual_work_of_the_mast_top(params):
     """Generalised forces of f_x, f_y are the transpose of the Jacobian of the point they act at
-    (ERRATA eq. 3.18): M (qdd_with - qdd_without) = J_top^T L_EP [f_x, f_y, 0]."""
+    (eq. 3.18, docs/model-notes.md 1.3): M (qdd_with - qdd_without) = J_top^T L_EP [f_x, f_y, 0]."""
     p = params
     rng = np.random.default_rng(5)
     pk_free = free_motion_pack(p)

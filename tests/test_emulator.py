@@ -1,5 +1,5 @@
-"""The robot emulator (app/emulator.py): the model part without sockets, then the real thing on
-loopback (in a thread and as a subprocess) with a real TelemetryReceiver and CommandSender."""
+"""The robot emulator (app/robot/emulator.py): the model part without sockets, then the real thing
+on loopback (in a thread and as a subprocess) with a real TelemetryReceiver and CommandSender."""
 
 from __future__ import annotations
 
@@ -19,12 +19,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.emulator import (BATTERY_NOISE_STD, VELOCITY_LIMIT, EmulatedRobot, EmulatorConfig,
-                          add_arguments, config_from_args, make_profile, run_emulator,
-                          run_from_args)
-from app.telemetry import (HEARTBEAT_DEADLINE_S, HEARTBEAT_TIMEOUT_S, Command, CommandSender,
-                           Controller, Flag, Telemetry, TelemetryReceiver, encode_telemetry)
-from rada_model.names import State, Output
+from app.link.protocol import (
+    HEARTBEAT_DEADLINE_S,
+    HEARTBEAT_TIMEOUT_S,
+    CommandPacket,
+    Flag,
+    Telemetry,
+    encode_telemetry,
+)
+from app.link.sockets import CommandSender, TelemetryReceiver
+from app.robot.emulator import (
+    BATTERY_NOISE_STD,
+    VELOCITY_LIMIT,
+    EmulatedRobot,
+    EmulatorConfig,
+    add_arguments,
+    config_from_args,
+    make_profile,
+    run_emulator,
+    run_from_args,
+)
+from rada_model.names import Output, State
 
 ROOT = Path(__file__).resolve().parent.parent
 READY = re.compile(r"^RADA robot emulator \((ideal|reality), (lqg|pid|lqg-split)\): "
@@ -126,7 +141,7 @@ def _command_env():
 
 
 def _spawn(*args):
-    return subprocess.Popen([sys.executable, "-m", "app.emulator", *args], cwd=ROOT,
+    return subprocess.Popen([sys.executable, "-m", "app.cli", "robot-emulator", *args], cwd=ROOT,
                             env=_command_env(), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
@@ -154,7 +169,7 @@ def test_profiles():
 
 
 def test_deterministic_for_a_seed():
-    cmd = Command(0.1, 0.3, -0.2, seq=5)
+    cmd = CommandPacket(0.1, 0.3, -0.2, seq=5)
 
     def run(seed):
         robot = EmulatedRobot("reality", "lqg", seed)
@@ -163,7 +178,7 @@ def test_deterministic_for_a_seed():
     a, b, c = run(3), run(3), run(4)
     assert all(p == q for p, q in zip(a, b))
     assert not all(np.array_equal(p.y, q.y) for p, q in zip(a, c))
-    assert a[-1].last_command_seq == 5 and a[-1].controller is Controller.LQG
+    assert a[-1].last_command_seq == 5 and a[-1].controller == "lqg"
 
 
 def test_ideal_profile_is_noise_free_and_reality_is_not():
@@ -183,17 +198,17 @@ def test_ideal_profile_is_noise_free_and_reality_is_not():
 
 def test_reference_rules_without_sockets():
     robot = EmulatedRobot("ideal")
-    cmd = Command(0.4, 0.2, -0.1, seq=7)
+    cmd = CommandPacket(0.4, 0.2, -0.1, seq=7)
     refs, flags = robot.references(cmd, 1.0, 1.0 + HEARTBEAT_TIMEOUT_S)
     np.testing.assert_array_equal(refs, [0, 0, 0.4, 0.2, -0.1])
     assert flags == Flag(0)
     refs, flags = robot.references(cmd, 1.0, 1.0 + HEARTBEAT_TIMEOUT_S + 0.01)
     np.testing.assert_array_equal(refs, [0, 0, 0.4, 0, 0])  # heading held, velocities zero
     assert flags == Flag.HEARTBEAT_LOST
-    refs, flags = robot.references(Command(0.1, 0.9, -0.6), 2.0, 2.0)
+    refs, flags = robot.references(CommandPacket(0.1, 0.9, -0.6), 2.0, 2.0)
     np.testing.assert_array_equal(refs, [0, 0, 0.1, VELOCITY_LIMIT, -VELOCITY_LIMIT])
     assert flags == Flag.REFS_CLAMPED
-    refs, flags = robot.references(Command(0.3, 0.4, 0.1, stop=True), 3.0, 3.0)
+    refs, flags = robot.references(CommandPacket(0.3, 0.4, 0.1, stop=True), 3.0, 3.0)
     np.testing.assert_array_equal(refs, np.zeros(5))  # stop: everything zero, yaw included
     assert flags == Flag(0)
     refs, flags = robot.references(None, None, 4.0)
@@ -202,6 +217,7 @@ def test_reference_rules_without_sockets():
 
 
 # ---------------------------------------------------------------------------- live, in a thread
+@pytest.mark.realtime
 def test_telemetry_rate_flags_and_values():
     with emulator_rig() as rig:
         time.sleep(0.3)
@@ -222,7 +238,7 @@ def test_telemetry_rate_flags_and_values():
         assert p.flags & BASE_FLAGS == BASE_FLAGS
         assert Flag.HEARTBEAT_LOST in p.flags  # no command yet
         assert Flag.FALLEN not in p.flags and Flag.REFS_CLAMPED not in p.flags
-        assert p.controller is Controller.LQG and p.last_command_seq == 0
+        assert p.controller == "lqg" and p.last_command_seq == 0
         np.testing.assert_array_equal(p.refs, np.zeros(5))
         assert abs(p.y[Output.PHI]) < 0.03 and abs(p.y[Output.THETA]) < 0.03
         assert abs(p.y[Output.XDOT]) < 0.2 and abs(p.y[Output.YDOT]) < 0.2
@@ -232,6 +248,7 @@ def test_telemetry_rate_flags_and_values():
         assert all(math.isfinite(v) for v in p.as_dict().values())
 
 
+@pytest.mark.realtime
 def test_velocity_tracking_then_heartbeat_loss_holds_heading():
     with emulator_rig(profile="reality") as rig:
         seqs = rig.drive(4.0, psi=0.2, xdot=0.3)
@@ -263,6 +280,7 @@ def test_velocity_tracking_then_heartbeat_loss_holds_heading():
     assert abs(lost[-1].y[Output.PSI] - 0.2) < 0.08  # the robot keeps its heading
 
 
+@pytest.mark.realtime
 def test_clamping_and_stop():
     with emulator_rig() as rig:
         s_clamp_x = set(rig.drive(0.3, xdot=0.8))
@@ -291,6 +309,7 @@ def test_clamping_and_stop():
         np.testing.assert_array_equal(p.refs, np.zeros(5))
 
 
+@pytest.mark.realtime
 def test_mast_started_tilted_far_falls_and_motors_stop():
     from rada_model import dynamics
     from rada_model.parameter_sets import parameter_set
@@ -315,6 +334,7 @@ def test_mast_started_tilted_far_falls_and_motors_stop():
     assert Telemetry.to_sample(fallen[-1]).status == "fallen"
 
 
+@pytest.mark.realtime
 def test_garbage_on_the_command_port_is_survived():
     with emulator_rig(controller="pid") as rig:
         port = rig.emulator.listen_port
@@ -329,12 +349,13 @@ def test_garbage_on_the_command_port_is_survived():
         p = rig.wait_for(lambda p: p.last_command_seq == seqs[-1])
         stats = rig.emulator.receiver.stats
         assert rig.emulator.receiver.alive
-    assert p.controller is Controller.PID and p.refs[Output.XDOT] == 0.1
+    assert p.controller == "pid" and p.refs[Output.XDOT] == 0.1
     assert stats.dropped_total == 10 and stats.dropped["unexpected_type"] == 1
     assert stats.accepted == len(seqs) and stats.dropped["internal"] == 0
 
 
 # ---------------------------------------------------------------------------- subprocess
+@pytest.mark.realtime
 def test_subprocess_duration_exits_zero_by_itself():
     with TelemetryReceiver(0) as rx:
         t0 = time.monotonic()
@@ -358,6 +379,7 @@ def test_subprocess_duration_exits_zero_by_itself():
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+@pytest.mark.realtime
 def test_subprocess_signal_exits_zero_quickly(sig):
     with TelemetryReceiver(0) as rx:
         proc = _spawn("--telemetry-to", f"127.0.0.1:{rx.port}", "--listen", "0")

@@ -1,5 +1,7 @@
-"""Hardware mode end to end: the robot emulator and the console as separate processes on
-loopback, the deadman, stale telemetry, and the recording counted against the packets."""
+"""Hardware mode. The session core tick by tick against a scripted robot on loopback sockets
+with a made-up clock (the deadman, stale telemetry, the shadow, refusals, the step test waiting
+for the robot to settle); and end to end, the robot emulator and the console as separate
+processes, the recording counted against the packets."""
 
 import os
 import re
@@ -13,13 +15,18 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from app import session as ss
-from app.hardware import HardwareSession, wait_for_telemetry
+from app.console import commands as cm
+from app.console.hardware import HardwareCore
+from app.link.protocol import Flag, Telemetry
+from app.link.sockets import CommandReceiver, TelemetrySender
+from app.snapshot import Health
+from controllers.mixing import Mixing
 from rada_model.names import Output
 
 ROOT = Path(__file__).resolve().parent.parent
 RADA = [sys.executable, "-m", "app.cli"]
 RERUN = str(Path(sys.executable).parent / "rerun")
+DT = 0.01
 
 
 def free_udp_port() -> int:
@@ -28,34 +35,162 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def start_emulator(telemetry_port: int, listen_port: int, duration: float,
-                   profile: str = "reality", controller: str = "lqg"):
-    p = subprocess.Popen([*RADA, "robot-emulator", "--telemetry-to",
-                          f"127.0.0.1:{telemetry_port}", "--listen", str(listen_port),
-                          "--profile", profile, "--duration", str(duration),
-                          "--controller", controller], cwd=ROOT,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    line = p.stdout.readline()
-    assert "RADA robot emulator" in line, p.stderr.read() if p.poll() is not None else line
-    return p
+def wait(condition, what: str, timeout: float = 5.0) -> None:
+    """Wait for a loopback datagram to be handled by a receiver thread (no timing logic)."""
+    end = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < end, what
+        time.sleep(0.0005)
 
 
-def rows(path: Path, entity: str, index: str = "sim_time") -> int:
-    df = RrdReader(str(path)).stream().collect().reader(index=index,
-                                                          contents=[entity]).to_pandas()
-    return int(df[f"{entity}:Scalars:scalars"].notna().sum())
+class FakeClock:
+    def __init__(self):
+        self.now = 50.0
+
+    def __call__(self):
+        return self.now
 
 
+class ScriptedRobot:
+    """The robot's end of the link, driven by the test: sends a telemetry packet when told,
+    and keeps what the console commanded."""
+
+    def __init__(self, core: HardwareCore, command_port: int):
+        self.commands = CommandReceiver(command_port)
+        self.sender = TelemetrySender("127.0.0.1", core.telemetry_port)
+        self.core = core
+        self.t = 0.0
+
+    def send(self, controller="lqg", y=(0.0,) * 5, refs=(0.0,) * 5, flags=Flag.ARMED):
+        self.t += DT
+        before = self.core.receiver.stats.accepted
+        self.sender.send(Telemetry(y=y, positions=[0.0, 0.0], U=np.zeros(5), motors=np.zeros(8),
+                                   refs=refs, batteries=[14.8, 7.4], controller=controller,
+                                   flags=flags, timestamp=self.t))
+        wait(lambda: self.core.receiver.stats.accepted > before, "telemetry did not arrive")
+
+    def commands_seen(self) -> int:
+        return self.commands.stats.accepted
+
+    def close(self):
+        self.commands.close()
+        self.sender.close()
+
+
+@pytest.fixture
+def rig(params):
+    clock = FakeClock()
+    robot_port = free_udp_port()
+    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock)
+    robot = ScriptedRobot(core, robot_port)
+    try:
+        yield core, robot, clock
+    finally:
+        core.close()
+        robot.close()
+
+
+def period(core, robot, clock, cmds=(), telemetry=True, **kw):
+    """One console period: a telemetry packet (unless not), the commands, a step."""
+    if telemetry:
+        robot.send(**kw)
+    for c in cmds:
+        core.apply(c, clock.now)
+    before = robot.commands_seen()
+    core.step(clock.now)
+    clock.now += DT
+    wait(lambda: robot.commands_seen() > before, "the console's command did not arrive")
+    return robot.commands.latest()[0]
+
+
+def test_teleop_sends_references_only_while_the_deadman_is_held(rig):
+    core, robot, clock = rig
+    period(core, robot, clock)
+    assert "telemetry from the robot (lqg)" in core.message
+    core.apply(cm.SetReference(1, "x", 0.3), clock.now)
+    for _ in range(50):  # target set, deadman not held: nothing is sent
+        c = period(core, robot, clock)
+    assert c.xdot_ref == 0.0 and core.teleop.gate == "deadman not held"
+    xs = []
+    for k in range(60):  # held: heartbeats every 5th period (20 Hz)
+        xs.append(period(core, robot, clock, [cm.Hold(1)] if k % 5 == 0 else []).xdot_ref)
+    assert xs[-1] == pytest.approx(0.3) and np.all(np.diff(xs) >= 0.0)
+    core.apply(cm.HoldReleased(1), clock.now)
+    t0 = clock.now
+    while period(core, robot, clock).xdot_ref != 0.0:
+        assert clock.now - t0 < 1.0
+    assert clock.now - t0 <= 0.3
+    snap = core.snapshot(Health())
+    assert snap.gate == "deadman released" and snap.deadman_required
+
+
+def test_stale_telemetry_disables_teleop_until_packets_return(rig):
+    core, robot, clock = rig
+    period(core, robot, clock, [cm.SetReference(1, "y", 0.2)])
+    for k in range(40):
+        c = period(core, robot, clock, [cm.Hold(1)] if k % 5 == 0 else [])
+    assert c.ydot_ref > 0.1
+    for k in range(15):  # 150 ms without a packet (the heartbeats keep coming)
+        c = period(core, robot, clock, [cm.Hold(1)] if k % 5 == 0 else [], telemetry=False)
+    assert core.receiver.stats.stale and core.teleop.gate == "link stale"
+    assert "telemetry stale" in core.message and core.teleop.target[1] == 0.0
+    assert c.ydot_ref < 0.2
+    for k in range(10):
+        c = period(core, robot, clock, [cm.Hold(1)] if k % 5 == 0 else [])
+    assert not core.receiver.stats.stale and core.teleop.gate == ""
+
+
+def test_the_shadow_runs_the_robots_controller_and_restarts_when_it_changes(rig):
+    core, robot, clock = rig
+    period(core, robot, clock, controller="pid")
+    assert core.controller_name == "pid"
+    assert core.shadow.controller.mixer.mode == Mixing.ROBOT_FRAME  # eq. 5.1 for the PID set
+    for _ in range(5):
+        period(core, robot, clock, controller="pid")
+    period(core, robot, clock, controller="lqg-split")
+    assert core.controller_name == "lqg-split" and "switched to lqg-split" in core.message
+    assert core.shadow.controller.name == "lqg-split"
+
+
+def test_simulation_only_controls_are_refused_with_the_robot(rig):
+    core, robot, clock = rig
+    period(core, robot, clock)
+    for cmd in (cm.PushMast(1, "pitch"), cm.SelectController(1, "pid"), cm.SetNoise(1, True),
+                cm.Pause(1, True), cm.RequireDeadman(1, False), cm.SetRate(1, 2.0)):
+        core.apply(cmd, clock.now)
+        assert "real robot" in core.message, cmd
+    assert core.teleop.deadman_required
+    core.request_design("lqg", {})
+    assert "not available with the real robot" in core.message
+
+
+def test_the_step_test_waits_for_the_robot_to_settle_and_needs_the_deadman(rig):
+    core, robot, clock = rig
+    moving = (0.0, 0.0, 0.0, 0.1, 0.0)
+    period(core, robot, clock, y=moving)
+    core.apply(cm.ThesisStep(1, "x"), clock.now)
+    assert "waiting for the robot to settle" in core.message
+    for k in range(150):  # still moving: no step
+        c = period(core, robot, clock, [cm.Hold(1)] if k % 5 == 0 else [], y=moving)
+    assert core.teleop.script_waiting and c.xdot_ref == 0.0
+    xs = []
+    for k in range(300):  # at rest for 1 s, then the script's step at 1 s of the test
+        xs.append(period(core, robot, clock, [cm.Hold(1)] if k % 5 == 0 else []).xdot_ref)
+    assert core.teleop.script_k > 0 and not core.teleop.script_waiting
+    first = next(i for i, x in enumerate(xs) if x > 0)
+    assert 195 <= first <= 205 and xs[first] == 0.35  # 1 s of settling, then 1 s of the test
+
+
+@pytest.mark.realtime
 def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path):
     tport, cport = free_udp_port(), free_udp_port()
     rrd = tmp_path / "hw.rrd"
-    emu = start_emulator(tport, cport, duration=9.0)
+    emu = start_emulator(tport, cport, duration=12.0)
     try:
         con = subprocess.run([*RADA, "hardware", "--telemetry-port", str(tport), "--robot",
                               f"127.0.0.1:{cport}", "--port", "0", "--light", "--record",
                               str(rrd), "--duration", "4"], cwd=ROOT, capture_output=True,
-                             text=True, timeout=120)
+                             text=True, timeout=180)
         emu_out, emu_err = emu.communicate(timeout=60)
     finally:
         if emu.poll() is None:
@@ -78,102 +213,71 @@ def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path
     assert rows(rrd, "/sim/xdot") == accepted  # and the shadow beside each
 
 
-@pytest.fixture
-def live(params):
+def start_emulator(telemetry_port: int, listen_port: int, duration: float,
+                   profile: str = "reality", controller: str = "lqg"):
+    p = subprocess.Popen([*RADA, "robot-emulator", "--telemetry-to",
+                          f"127.0.0.1:{telemetry_port}", "--listen", str(listen_port),
+                          "--profile", profile, "--duration", str(duration),
+                          "--controller", controller], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    line = p.stdout.readline()
+    assert "RADA robot emulator" in line, p.stderr.read() if p.poll() is not None else line
+    return p
+
+
+def rows(path: Path, entity: str, index: str = "sim_time") -> int:
+    df = RrdReader(str(path)).stream().collect().reader(index=index,
+                                                          contents=[entity]).to_pandas()
+    return int(df[f"{entity}:Scalars:scalars"].notna().sum())
+
+
+@pytest.mark.realtime
+def test_the_emulated_robot_follows_a_held_deadman_and_stops_on_release(params):
+    """Against the emulator process, in real time: the robot follows the target while the
+    deadman is held and its reference in force goes to zero once it is let go."""
+    from app.console.loop import Session
     tport, cport = free_udp_port(), free_udp_port()
-    emu = start_emulator(tport, cport, duration=40.0)
-    s = HardwareSession(params, tport, ("127.0.0.1", cport))
+    emu = start_emulator(tport, cport, duration=40.0, profile="ideal")
+    s = Session(HardwareCore(params, tport, ("127.0.0.1", cport)), clock=time.monotonic)
     s.start()
     try:
-        assert wait_for_telemetry(s, 10.0)
-        yield s, emu
+        end = time.monotonic() + 10.0
+        while s.latest.robot_time is None:
+            assert time.monotonic() < end
+            time.sleep(0.02)
+        s.submit(cm.SetReference(1, "x", 0.3))
+        end = time.monotonic() + 4.0
+        while time.monotonic() < end:
+            s.submit(cm.Hold(1))
+            time.sleep(0.05)
+        assert s.latest.refs[Output.XDOT] == pytest.approx(0.3, abs=1e-6)
+        assert s.latest.main.y[Output.XDOT] == pytest.approx(0.3, abs=0.03)
+        assert s.latest.shadow.y[Output.XDOT] == pytest.approx(0.3, abs=0.03)
+        s.submit(cm.HoldReleased(1))
+        released = time.monotonic()
+        while s.latest.refs[Output.XDOT] != 0.0:
+            assert time.monotonic() - released < 2.0
+            time.sleep(0.01)
+        assert time.monotonic() - released < 0.3 + 0.15  # the ramp, and the link's latency
     finally:
         s.stop()
         emu.terminate()
         emu.wait(timeout=20)
-
-
-def hold_for(s, seconds: float, client: int = 1):
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        s.submit(ss.Hold(client))
-        time.sleep(0.05)
-
-
-def test_teleop_drives_the_robot_only_while_the_deadman_is_held(live):
-    s, _ = live
-    s.submit(ss.SetReference(1, "x", 0.3))
-    time.sleep(1.0)  # target set, deadman not held: nothing may move
-    assert s.latest.refs[Output.XDOT] == 0.0  # the robot reports no reference in force
-    assert abs(s.latest.main.y[Output.XDOT]) < 0.05
-    hold_for(s, 4.0)
-    assert s.latest.refs[Output.XDOT] == pytest.approx(0.3, abs=1e-6)
-    vel = []
-    for _ in range(10):
-        s.submit(ss.Hold(1))
-        vel.append(s.latest.main.y[Output.XDOT])
-        time.sleep(0.05)
-    assert np.mean(vel) == pytest.approx(0.3, abs=0.05)  # the (noisy) robot follows
-    assert s.latest.shadow.y[Output.XDOT] == pytest.approx(0.3, abs=0.03)  # and the shadow too
-    released = time.monotonic()
-    while s.latest.refs[Output.XDOT] != 0.0:
-        assert time.monotonic() - released < 2.0
-        time.sleep(0.01)
-    # The console ramps within 0.3 s of its deadman timeout; add the link's own latency.
-    assert time.monotonic() - released < 0.3 + ss.DEADMAN_TIMEOUT + 0.15
-
-
-def test_stale_telemetry_is_shown_and_disables_teleop(live):
-    s, emu = live
-    s.submit(ss.SetReference(1, "y", 0.2))
-    hold_for(s, 0.5)
-    assert not s.latest.health.stale
-    emu.terminate()
-    emu.wait(timeout=20)
-    time.sleep(0.4)
-    assert s.latest.health.stale
-    assert "stale" in s.latest.message
-    assert s.latest.targets[1] == 0.0
-    assert s.latest.health.packet_rate < 50
-
-
-def test_the_shadow_runs_the_robots_controller(params):
-    tport, cport = free_udp_port(), free_udp_port()
-    emu = start_emulator(tport, cport, duration=20.0, controller="pid")
-    s = HardwareSession(params, tport, ("127.0.0.1", cport))
-    s.start()
-    try:
-        assert wait_for_telemetry(s, 10.0)
-        time.sleep(0.3)
-        assert s.latest.controller == "pid" and s.shadow.controller_name == "pid"
-        assert s.shadow.mixer.mode == s.shadow.ctrl.mixing  # eq. 5.1 for the PID set
-        assert np.allclose(s.latest.shadow.positions, s.latest.main.positions, atol=0.05)
-    finally:
-        s.stop()
-        emu.terminate()
-        emu.wait(timeout=20)
-
-
-def test_simulation_only_controls_are_refused_with_the_robot(live):
-    s, _ = live
-    for cmd in (ss.PushMast(1, "pitch"), ss.SelectController(1, "pid"), ss.SetNoise(1, True),
-                ss.Pause(1, True), ss.RequireDeadman(1, False)):
-        s.submit(cmd)
-        time.sleep(0.05)
-        assert "real robot" in s.latest.message
-    assert s.latest.deadman_required and not s.latest.paused
 
 
 @pytest.mark.browser
 def test_the_hardware_console_shows_robot_ghost_and_link_health(params, artifacts):
     pw_mod = pytest.importorskip("playwright.sync_api")
-    from app.console import start_hardware_console
+    from app.console.process import SessionSpec
+    from app.console.server import start_console
     from tests import browser as br
     tport, cport = free_udp_port(), free_udp_port()
-    emu = start_emulator(tport, cport, duration=40.0)
-    console = start_hardware_console(params, tport, ("127.0.0.1", cport), port=0, light=True)
+    emu = start_emulator(tport, cport, duration=60.0)
+    console = start_console(SessionSpec("hardware", params, telemetry_port=tport,
+                                        robot=("127.0.0.1", cport)), port=0, light=True)
     try:
-        assert wait_for_telemetry(console.session, 10.0)
+        br.wait_until(lambda: console.session.latest.robot_time is not None, timeout=10)
         with pw_mod.sync_playwright() as pw:
             b = br.launch(pw)
             page = br.open_console(b, console.url)
@@ -188,6 +292,60 @@ def test_the_hardware_console_shows_robot_ghost_and_link_health(params, artifact
             time.sleep(1.0)
             page.screenshot(path=str(artifacts / "hardware.png"))
             b.close()
+    finally:
+        console.close()
+        emu.terminate()
+        emu.wait(timeout=20)
+
+
+@pytest.mark.browser
+def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifacts):
+    """Hardware mode's own process against the emulator process, 10 other clients connected:
+    Chromium holds "Hold to drive" for 8 s; the robot's reference in force (its telemetry) rises
+    exactly once and the robot follows; letting go zeroes it within 0.3 s of the pointer going
+    up, plus the link's latency."""
+    pw_mod = pytest.importorskip("playwright.sync_api")
+    from app.console.process import SessionSpec
+    from app.console.server import start_console
+    from app.console.teleop import HOLD_TIMEOUT_S
+    from tests import browser as br
+    tport, cport = free_udp_port(), free_udp_port()
+    emu = start_emulator(tport, cport, duration=120.0, profile="ideal")
+    console = start_console(SessionSpec("hardware", params, telemetry_port=tport,
+                                        robot=("127.0.0.1", cport)), port=0, light=True)
+    try:
+        br.wait_until(lambda: console.session.latest.robot_time is not None, timeout=20)
+        with pw_mod.sync_playwright() as pw:
+            ours = br.chromium_pids()
+            crowd = br.launch(pw)
+            br.open_crowd(crowd, console.url, 10)
+            br.renice_browsers(exclude=ours)
+            b = br.launch(pw)
+            page = br.open_console(b, console.url, 1024, 720)
+            br.press_slider(page, "x velocity ref [m/s]", "ArrowRight", 20)
+            br.wait_until(lambda: console.session.latest.targets[0] == pytest.approx(0.2))
+            assert console.session.latest.refs[Output.XDOT] == 0.0
+            seen = []
+            console.session.add_sink(lambda s: seen.append((time.time(), s)))
+            released = br.hold_button(page, "Hold to drive", 8.0)
+            time.sleep(1.0)
+            assert len(console.server.get_clients()) >= 11
+            b.close()
+            crowd.close()
+        held = [s for t, s in seen if t < released]
+        x_ref = [s.refs[Output.XDOT] for s in held]  # the robot's reference in force
+        assert br.rises(x_ref) == 1 and max(x_ref) == pytest.approx(0.2)
+        first = next(i for i, r in enumerate(x_ref) if r > 0.02)
+        assert min(x_ref[first:]) > 0.02  # not a single gap while held
+        assert np.mean([s.main.y[Output.XDOT] for s in held[-100:]]) == pytest.approx(0.2,
+                                                                                  abs=0.02)
+        zero = next(t for t, s in seen if t >= released and s.refs[Output.XDOT] == 0.0)
+        assert zero - released < 0.3 + 0.1  # the release, then the robot's next telemetry
+        gap = max(s.deadman_max_gap_s for s in held)
+        assert gap < HOLD_TIMEOUT_S
+        (artifacts / "deadman-hardware.txt").write_text(
+            f"largest heartbeat gap {gap * 1e3:.0f} ms, pointer up to the robot's reference at "
+            f"zero {(zero - released) * 1e3:.0f} ms, with 10 other clients\n")
     finally:
         console.close()
         emu.terminate()

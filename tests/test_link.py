@@ -17,13 +17,36 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.link.protocol import (COMMAND_SIZE, DECODE_REASONS, DROP_REASONS, HEADER_SIZE, MAGIC,
-                               PROTOCOL_VERSION, SEQ_MAX, SEQ_MOD, TELEMETRY_SIZE, CommandPacket,
-                               DecodeError, Flag, PacketType, Telemetry, commanded_refs, decode,
-                               encode_command, encode_telemetry, field_offsets, layout_table,
-                               packet_fields)
-from app.link.sockets import (CommandReceiver, CommandSender, TelemetryReceiver, TelemetrySender,
-                              parse_hostport)
+from app.link.protocol import (
+    COMMAND_SIZE,
+    DECODE_REASONS,
+    DROP_REASONS,
+    HEADER_SIZE,
+    MAGIC,
+    PROTOCOL_VERSION,
+    SEQ_MAX,
+    SEQ_MOD,
+    TELEMETRY_SIZE,
+    CommandPacket,
+    DecodeError,
+    Flag,
+    PacketType,
+    Telemetry,
+    commanded_refs,
+    decode,
+    encode_command,
+    encode_telemetry,
+    field_offsets,
+    layout_table,
+    packet_fields,
+)
+from app.link.sockets import (
+    CommandReceiver,
+    CommandSender,
+    TelemetryReceiver,
+    TelemetrySender,
+    parse_hostport,
+)
 from app.link.stats import LinkMonitor, Sequencer, Verdict
 from app.snapshot import Health
 from controllers import registry

@@ -6,9 +6,12 @@ import math
 import pytest
 
 from rada_model.linearize import linearize
-from rada_model.names import LinState, Input
-from rada_model.parameter_sets import (PUBLISHED_B_BOT_XDOT_UX, PUBLISHED_B_PEN_PHIDOT_UPHI,
-                                       parameter_set)
+from rada_model.names import Input, LinState
+from rada_model.parameter_sets import (
+    PUBLISHED_B_BOT_XDOT_UX,
+    PUBLISHED_B_PEN_PHIDOT_UPHI,
+    parameter_set,
+)
 from rada_model.parameters import Params
 
 
@@ -44,7 +47,7 @@ def test_physical_rod_inertia_is_a_named_option():
 
 
 def test_a_h_and_u_nom_are_derived_from_the_published_B(params):
-    # ERRATA: a_H slightly below the printed 0.0040, u_nom a little below 50 % of u_max.
+    # docs/model-notes.md 2.2-2.3: a_H slightly below the printed 0.0040, u_nom a little below 50 % of u_max.
     assert 0.00395 <= params.a_H < 0.0040
     assert round(params.a_H, 4) == 0.0040
     assert 0.45 * params.u_max < params.u_nom < 0.5 * params.u_max

@@ -1,4 +1,4 @@
-"""Tests of app.recorder: round trips through real .rrd files, rerun's verifier, signals, a disk
+"""Tests of app.record (schema, writer): round trips through real .rrd files, rerun's verifier, signals, a disk
 that fills, bad paths, the viewer launcher and the drawing-frame poses."""
 
 from __future__ import annotations
@@ -19,10 +19,12 @@ import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 
-from app import recorder as recmod
-from app.recorder import (blueprint, install_signal_flush, open_recorder, poses, review,
-                          review_command)
-from app.snapshot import Sample, Snapshot, frozen
+from app.record import writer as recmod
+from app.record.schema import blueprint, poses
+from app.record.writer import install_signal_flush, open_recorder
+from app.review.viewer import review, review_command
+from app.snapshot import Snapshot
+from controllers.closed_loop import Sample, frozen
 from rada_model.kinematics import mast_top
 from rada_model.names import INPUT_NAMES, MOTOR_NAMES, N_STATE, OUTPUT_NAMES, REF_NAMES, STATE_NAMES
 from rada_model.parameter_sets import parameter_set
@@ -185,8 +187,8 @@ def test_log_sample_scenario_hook_and_pause(tmp_path, params):
         y = np.zeros(5)
         for k in range(50):
             y[1] = 0.001 * k  # the caller reuses its arrays: the recorder must copy
-            hook(k * DT, y, np.zeros(2), np.zeros(5), np.zeros(8), np.full(N_STATE, k * 1.0),
-                 make_refs(k))
+            hook(Sample(t=k * DT, y=y, positions=np.zeros(2), U=np.zeros(5), motors=np.zeros(8),
+                        state=np.full(N_STATE, k * 1.0)), make_refs(k))
         rec.log_sample("sim", make_sample(50, "sim"), 50 * DT, refs=make_refs(50))
         rec.log_sample("sim", make_sample(50, "sim"), 50 * DT)  # a paused session: same instant
         with pytest.raises(ValueError):
@@ -198,9 +200,28 @@ def test_log_sample_scenario_hook_and_pause(tmp_path, params):
                                                                       make_sample(50, "sim").state[2]])
 
 
+def views(container) -> dict:
+    """``{view name: contents}`` of every view under a blueprint container."""
+    out = {}
+    for child in getattr(container, "contents", ()):
+        if hasattr(child, "origin"):
+            out[child.name] = list(child.contents or [])
+        else:
+            out.update(views(child))
+    return out
+
+
 def test_blueprint_views_per_mode():
-    for mode in ("sim", "scenario", "hardware"):
-        assert isinstance(blueprint(mode), rr.blueprint.Blueprint)
+    hw = views(blueprint("hardware").root_container)
+    sim = views(blueprint("sim").root_container)
+    # one plot per axis pair, real against simulation against the reference in force
+    assert hw["x velocity [m/s]"] == ["/real/xdot", "/sim/xdot", "/ref/xdot_ref"]
+    assert hw["pitch theta [rad]"] == ["/real/theta", "/sim/theta", "/ref/theta_ref"]
+    assert sim["y velocity [m/s]"] == ["/sim/ydot", "/ref/ydot_ref"]  # no /real in simulation
+    assert not any("/real" in c for cs in sim.values() for c in cs)
+    assert hw["robots"] == ["/real/robot/**", "/sim/robot/**"]
+    assert set(sim) == set(hw)  # the same views, only the sources differ
+    assert set(views(blueprint("scenario").root_container)) == set(sim)
     with pytest.raises(ValueError):
         blueprint("replay")
 
@@ -209,8 +230,9 @@ def test_blueprint_views_per_mode():
 SIGNAL_CHILD = textwrap.dedent("""
     import json, sys, time
     import numpy as np
-    from app.recorder import install_signal_flush, open_recorder
-    from app.snapshot import Sample, Snapshot, frozen
+    from app.record.writer import install_signal_flush, open_recorder
+    from app.snapshot import Snapshot
+    from controllers.closed_loop import Sample, frozen
     from rada_model.parameters import Params
 
     rec = open_recorder(sys.argv[1], "sim", Params())
@@ -308,8 +330,9 @@ def test_logging_calls_do_not_wait_for_a_slow_disk(tmp_path, params):
 WRITE_FAIL_CHILD = textwrap.dedent("""
     import json, resource, signal, sys
     import numpy as np
-    from app.recorder import open_recorder
-    from app.snapshot import Sample, Snapshot, frozen
+    from app.record.writer import open_recorder
+    from app.snapshot import Snapshot
+    from controllers.closed_loop import Sample, frozen
     from rada_model.parameters import Params
 
     rec = open_recorder(sys.argv[1], "sim", Params(), flush_timeout=1.0, close_timeout=1.0)
@@ -396,7 +419,7 @@ def test_review_web_serves_on_localhost_and_ctrl_c_ends_the_viewer(tmp_path, par
     with open_recorder(str(path), "sim", params) as rec:
         for k in range(10):
             rec.log_snapshot(make_snapshot(k, "sim"))
-    code = ("import sys; from app.recorder import review; "
+    code = ("import sys; from app.review.viewer import review; "
             "sys.exit(review(sys.argv[1], web=True, port=0, grpc_port=0, open_browser=False))")
     proc = subprocess.Popen([sys.executable, "-c", code, str(path)], stderr=subprocess.PIPE,
                             stdout=subprocess.DEVNULL, text=True, env=child_env(), cwd=ROOT)

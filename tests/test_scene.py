@@ -17,13 +17,15 @@ import pytest
 
 viser = pytest.importorskip("viser")
 
-from app import scene as sc  # noqa: E402
-from app.scene import (RobotScene, add_environment, follow_camera, model_to_viewer,  # noqa: E402
-                       rot_to_viewer)
+from viser import transforms as vtf  # noqa: E402
+
+from app.console import scene as sc  # noqa: E402
+from app.console.scene import RobotScene, add_environment, follow_camera  # noqa: E402
 from rada_model.dynamics import equilibrium_state  # noqa: E402
 from rada_model.kinematics import mast_top, rot_ep, rot_er  # noqa: E402
-from rada_model.names import N_STATE, State# noqa: E402
-from viser import transforms as vtf  # noqa: E402
+from rada_model.kinematics import point_z_up as model_to_viewer  # noqa: E402
+from rada_model.kinematics import rotation_z_up as rot_to_viewer  # noqa: E402
+from rada_model.names import N_STATE, State  # noqa: E402
 
 TOL = 1e-9
 
@@ -136,7 +138,7 @@ def test_wheel_angle_spins_about_the_axle(server, params):
     for i, w in enumerate(r.wheels):
         a = s[State.ALPHA1 + i]
         rel = R0[i].T @ _mat(w.wxyz)
-        assert np.allclose(rel, sc._rz(a), atol=1e-9)
+        assert np.allclose(rel, sc.rotation_about_z(a), atol=1e-9)
     # rolling: a positive angle moves the wheel's bottom point backwards against the drive
     # direction (contact point at rest), i.e. about up x d
     for i in range(4):
@@ -157,7 +159,7 @@ def test_propellers_advance_with_omega(server, params):
     assert np.allclose(got, step, atol=1e-9)
     assert got[3] == 0.0
     for i in range(4):
-        assert np.allclose(_mat(r.blades[i].wxyz), sc._rz(r.prop_angle[i]), atol=1e-9)
+        assert np.allclose(_mat(r.blades[i].wxyz), sc.rotation_about_z(r.prop_angle[i]), atol=1e-9)
     # a slow redraw never steps more than MAX_SPIN_STEP (no aliasing)
     a1 = r.prop_angle.copy()
     r.update(s, t=11.0)
@@ -205,6 +207,9 @@ def test_arrows_and_trail(server, params):
     assert r.vel.visible and r.vel_ref.visible
     r.update(s, None, t=2.01)
     assert not r.vel_ref.visible
+    r.update(s, np.zeros(5), t=2.02)  # no commanded speed: parked under the deck, not hidden
+    ps, pe = r.vel_ref.points[0]
+    assert r.vel_ref.visible and np.linalg.norm(pe - ps) <= sc.PARKED_LENGTH + 1e-12
     # the trail samples at 10 Hz
     tp = r.trail_points()
     assert len(tp) == 21 and np.allclose(np.diff(tp[:, 0]), sc.TRAIL_PERIOD, atol=1e-6)

@@ -12,11 +12,12 @@ from pathlib import Path
 import pytest
 from rerun.chunk import RrdReader
 
-from app import session as ss
-from app.session_process import SessionProcess
+from app.console import commands as cm
+from app.console.process import SessionProcess, SessionSpec
 from controllers.weights import preset_data
 
 ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.realtime  # a child process running its loop on the wall clock
 
 
 def wait_for(fn, timeout=20.0):
@@ -31,7 +32,7 @@ def wait_for(fn, timeout=20.0):
 
 @pytest.fixture(scope="module")
 def proc(params):
-    p = SessionProcess(params, ss.SessionConfig())
+    p = SessionProcess(SessionSpec("sim", params))
     seen = []
     p.add_sink(seen.append)
     p.start()
@@ -48,13 +49,13 @@ def test_snapshots_stream_back_at_the_loop_rate(proc):
     assert n == pytest.approx(t / 0.01, abs=3)  # every period's snapshot, none dropped
     ks = [s.k for s in proc.seen[n0:]]
     assert ks == list(range(ks[0], ks[0] + len(ks)))
-    assert proc.k_total >= ks[-1] and proc.missed >= 0
+    assert proc.k_total >= ks[-1]
 
 
 def test_commands_cross_the_pipe(proc):
-    proc.submit(ss.SetReference(1, "x", 0.2))
+    proc.submit(cm.SetReference(1, "x", 0.2))
     wait_for(lambda: abs(proc.latest.refs[3] - 0.2) < 1e-9)
-    proc.submit(ss.Stop(1))
+    proc.submit(cm.Stop(1))
     wait_for(lambda: proc.latest.refs[3] == 0.0)
 
 
@@ -75,23 +76,22 @@ def test_a_redesign_is_swapped_and_timed_and_a_refusal_is_reported(proc):
 
 
 def test_stop_ends_the_child_and_later_commands_are_dropped(params):
-    p = SessionProcess(params, ss.SessionConfig())
+    p = SessionProcess(SessionSpec("sim", params))
     p.start()
-    pid = p._proc.pid
+    pid = p.pid
     p.stop()
     assert not p.alive and not Path(f"/proc/{pid}").exists()
-    p.submit(ss.Stop(1))  # no exception into a GUI callback
+    p.submit(cm.Stop(1))  # no exception into a GUI callback
     p.stop()  # idempotent
 
 
 PARENT = """
 import sys, time
-from app import session as ss
-from app.session_process import SessionProcess
+from app.console.process import SessionProcess, SessionSpec
 from rada_model.parameter_sets import parameter_set
-p = SessionProcess(parameter_set(), ss.SessionConfig())
+p = SessionProcess(SessionSpec("sim", parameter_set()))
 p.start()
-print(p._proc.pid, flush=True)
+print(p.pid, flush=True)
 time.sleep(120)
 """
 
@@ -112,7 +112,7 @@ def test_the_child_stops_when_its_parent_is_killed():
 
 
 def test_a_recording_it_cannot_open_is_a_clear_error(params, tmp_path):
-    p = SessionProcess(params, ss.SessionConfig(), record=str(tmp_path / "no" / "x.rrd"))
+    p = SessionProcess(SessionSpec("sim", params, record=str(tmp_path / "no" / "x.rrd")))
     with pytest.raises(ValueError, match="does not exist"):
         p.start()
     assert not p.alive

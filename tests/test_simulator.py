@@ -9,7 +9,7 @@ import pytest
 from controllers.mixing import Mixer
 from rada_model import dynamics as dyn
 from rada_model import simulator as sim
-from rada_model.names import State, Output
+from rada_model.names import Output, State
 
 
 def test_camera_differences_positions_and_delays_samples(params):

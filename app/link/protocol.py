@@ -26,8 +26,15 @@ import numpy as np
 
 from controllers import registry
 from controllers.closed_loop import Sample
-from rada_model.names import (BATTERY_NAMES, INPUT_NAMES, MOTOR_NAMES, OUTPUT_NAMES,
-                              POSITION_NAMES, REF_NAMES, Output)
+from rada_model.names import (
+    BATTERY_NAMES,
+    INPUT_NAMES,
+    MOTOR_NAMES,
+    OUTPUT_NAMES,
+    POSITION_NAMES,
+    REF_NAMES,
+    Output,
+)
 
 # ---------------------------------------------------------------------------- constants
 MAGIC = b"RADA"

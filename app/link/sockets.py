@@ -16,10 +16,23 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from app.link.protocol import (ANGLE_LIMIT, COMMAND_REF_NAMES, HEARTBEAT_TIMEOUT_S, SEQ_MOD,
-                               STALE_AFTER_S, CommandPacket, DecodeError, Telemetry, check_uint, commanded_refs,
-                               decode, encode_command, encode_telemetry)
+from app.link.protocol import (
+    ANGLE_LIMIT,
+    COMMAND_REF_NAMES,
+    HEARTBEAT_TIMEOUT_S,
+    SEQ_MOD,
+    STALE_AFTER_S,
+    CommandPacket,
+    DecodeError,
+    Telemetry,
+    check_uint,
+    commanded_refs,
+    decode,
+    encode_command,
+    encode_telemetry,
+)
 from app.link.stats import LinkMonitor, LinkStats, Verdict
+
 
 # ---------------------------------------------------------------------------- sockets
 def parse_hostport(text: str, allow_port_zero: bool = False) -> tuple[str, int]:

@@ -18,6 +18,7 @@ from types import MappingProxyType
 
 from app.link.protocol import DROP_REASONS, SEQ_MAX, SEQ_MOD, STALE_AFTER_S
 
+
 # ---------------------------------------------------------------------------- sequencing
 class Verdict(str, Enum):
     """What the :class:`Sequencer` decides about a packet."""

@@ -2,7 +2,7 @@
 
 Tolerance rule (issue 2): |ours - published| <= max(1e-3 |published|, half a unit of the last
 printed digit). Entries printed as 0 or 1 are structural and held to 1e-9 absolute.
-Corrections from ERRATA.md are applied and marked.
+The readings of docs/model-notes.md are applied and marked.
 """
 
 # eq. 6.7
@@ -57,7 +57,7 @@ B_PEN = [
     ["3.8356e-4", "6.1693e-6"],
     ["-6.1693e-6", "3.8356e-4"],
 ]
-# eq. 7.6 (ERRATA: [I_2 0])
+# eq. 7.6 (model notes 1.8: [I_2 0])
 C_PEN = [["1", "0", "0", "0"], ["0", "1", "0", "0"]]
 # eq. 7.17
 G_B_PEN = "2607"
@@ -76,7 +76,7 @@ B_BOT = [
     ["0", "0", "1.2402e-4"],
     ["0.0032", "0", "0"],
 ]
-# eq. 7.13 (ERRATA: -4.1428 is a digit swap of -4.1482)
+# eq. 7.13 (model notes 1.9: -4.1428 is a digit swap of -4.1482)
 W_BOT = [
     ["0", "0", "0"],
     ["0", "-1.2838", "0"],

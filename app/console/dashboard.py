@@ -2,7 +2,9 @@
 
 No physics here and no direct access to the running system: every callback turns the user's
 action into a session command (``Session.submit``) or a design request, and a render thread
-draws the latest snapshot inside ``server.atomic()`` at up to 60 Hz. Slider values the session
+draws the latest snapshot inside ``server.atomic()`` at up to 60 Hz. The deadman's callbacks
+are ``async``: they run on viser's event loop in the order the browser sent them (a release is
+never overtaken by a late heartbeat), without waiting for a thread of the pool. Slider values the session
 changes (hotkeys, Stop, the deadman, clamping) are written back to the GUI; such programmatic
 updates arrive at callbacks without a client and are ignored there.
 
@@ -19,56 +21,98 @@ from collections import deque
 
 import numpy as np
 
-from app import session as ss
-from app.scene import RobotScene, add_environment, follow_camera, initial_camera_pose
+from app.console import commands as cm
+from app.console.liveness import Liveness
+from app.console.scene import RobotScene, add_environment, follow_camera, initial_camera_pose
+from app.console.teleop import HOLD_HZ, V_MAX
 from app.snapshot import Snapshot
-from controllers.metrics import METRIC_KEYS
+from controllers import registry
+from controllers.metrics import METRIC_KEYS, metric_title
 from controllers.pid import GAIN_KEYS, LOOPS, thesis_gains
-from controllers.weights import WEIGHT_KEYS, preset_data
+from controllers.weights import R_TYPE, WEIGHT_KEYS, preset_data
 from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES, Output
 
 RENDER_HZ = 60.0
 RENDER_HZ_MANY = 40.0  # with more than MANY_CLIENTS browsers: every client costs the server
+RENDER_HZ_LIGHT = 10.0
+"""Scene updates per second in light mode (for browsers that render in software, at 11-18
+frames/s at best): a page flooded with more updates than it can draw starves its own timers,
+the deadman's heartbeats among them."""
 GUI_HZ = 10.0
 GUI_HZ_MANY = 4.0
 MANY_CLIENTS = 2
 PLOT_WINDOW_S = 10.0
 PLOT_HZ = 50.0  # plot sample rate (decimated from 100 Hz)
-LOG_RANGE = {"Q": (-3.0, 6.0), "R": (-4.0, 4.0), "gain": (-1.0, 7.0), "N": (0.0, 2.0)}
+DECADES = {"Q": (-2.0, 7.0), "R": (-3.0, 5.0), "gain": (0.0, 7.0), "N": (1.0, 3.0)}
+"""The smallest and largest decade tops of the weight and gain sliders (powers of ten)."""
 WEIGHT_NAMES = {"Q_x": LIN_STATE_NAMES, "Q_u": INPUT_NAMES, "Q_I": OUTPUT_NAMES,
                 "Q_w": LIN_STATE_NAMES, "Q_v": OUTPUT_NAMES}
 HOTKEYS = (("W", "x", +0.05), ("S", "x", -0.05), ("A", "y", -0.05), ("D", "y", +0.05),
            ("Q", "yaw", math.radians(5.0)), ("E", "yaw", -math.radians(5.0)))
-DEADMAN_HOLD_HZ = 20.0
 GHOST_OFFSET_M = 1.0  # the shadow simulation is drawn this far to the robot's side (viewer y)
 
 
-class LogSlider:
-    """A slider over log10 of a non-negative value; its leftmost position is 0 where allowed."""
+class WeightSlider:
+    """A slider whose value is the weight (or gain) itself, over one decade at a time.
 
-    def __init__(self, gui, label: str, value: float, lo: float, hi: float, zero_ok: bool):
-        self.lo, self.hi, self.zero_ok = lo, hi, zero_ok
-        marks = tuple((e, _fmt_pow(e)) for e in range(int(math.ceil(lo)), int(hi) + 1, 3))
-        hint = "log scale" + ("; leftmost = 0" if zero_ok else "")
-        self.handle = gui.add_slider(label, min=lo, max=hi, step=0.05,
-                                     initial_value=self.to_slider(value), marks=marks, hint=hint)
+    A viser slider is linear and its box shows the slider's value, so a slider over log10 of
+    the weight showed ``2.25`` for a weight of 178. This one runs linearly over ``[0, top]``
+    with ``top`` a power of ten above the value (1000 for 178); reaching the top end moves the
+    range up a decade, falling below a hundredth of it moves the range down, and a value typed
+    into the box sets the range around it. The box always reads the weight in force.
 
-    def to_slider(self, value: float) -> float:
-        if value <= 0.0:
-            return self.lo
-        return float(np.clip(round(math.log10(value) / 0.05) * 0.05, self.lo, self.hi))
+    Parameters
+    ----------
+    gui : viser GUI API
+    label : str
+    value : float
+        The initial weight (>= 0).
+    lo_exp, hi_exp : float
+        The smallest and largest decade tops, as powers of ten.
+    """
 
-    def to_value(self, pos: float) -> float:
-        if self.zero_ok and pos <= self.lo + 1e-9:
-            return 0.0
-        return 10.0 ** float(pos)
+    STEPS = 1000
+
+    def __init__(self, gui, label: str, value: float, lo_exp: float, hi_exp: float):
+        self.top_min, self.top_max = 10.0 ** lo_exp, 10.0 ** hi_exp
+        self.top = self.top_for(value)
+        self.handle = gui.add_slider(label, min=0.0, max=self.top, step=self.top / self.STEPS,
+                                     initial_value=float(value),
+                                     hint="drag to an end to move a decade, or type a value")
+
+    def top_for(self, value: float) -> float:
+        """The decade top for ``value``: the power of ten above it (within the limits)."""
+        if not value > 0.0:
+            return min(max(1.0, self.top_min), self.top_max)
+        top = 10.0 ** (math.floor(math.log10(value)) + 1)
+        return min(max(top, self.top_min), self.top_max)
 
     @property
     def value(self) -> float:
-        return self.to_value(self.handle.value)
+        return float(self.handle.value)
+
+    def follow(self) -> float:
+        """After a user change: move the decade if the value left it; returns the value."""
+        v = self.value
+        top = self.top
+        if v >= 0.999 * top and top < self.top_max:
+            top = min(top * 10.0, self.top_max)
+        elif 0.0 < v < top / 100.0 or v > top:
+            top = self.top_for(v)
+        if top != self.top:
+            self.top = top
+            self.handle.max = top
+            self.handle.step = top / self.STEPS
+        return v
 
     def set(self, value: float) -> None:
-        self.handle.value = self.to_slider(value)
+        """Show ``value`` (a reset to the thesis's weights)."""
+        top = self.top_for(value)
+        if top != self.top:
+            self.top = top
+            self.handle.max = top
+            self.handle.step = top / self.STEPS
+        self.handle.value = float(value)
 
 
 def thesis_weights() -> dict[str, list[float]]:
@@ -76,19 +120,17 @@ def thesis_weights() -> dict[str, list[float]]:
     return {k: [float(v) for v in preset_data("lqg")[k]] for k in WEIGHT_KEYS}
 
 
-def _fmt_pow(e: int) -> str:
-    return {-3: "0.001", 0: "1", 3: "1e3", 6: "1e6", -1: "0.1", 2: "100", 5: "1e5",
-            -4: "1e-4", 4: "1e4", 1: "10", 7: "1e7"}.get(e, f"1e{e}")
-
-
 class Dashboard:
     """Builds the GUI and the 3D scene on ``server`` for ``session`` and draws its snapshots."""
 
-    def __init__(self, server, session, params, light: bool = False, hardware: bool = False):
+    def __init__(self, server, session, params, light: bool = False):
+        first = session.latest  # the session is running: its first snapshot says what it is
         self.server = server
         self.session = session
         self.params = params
-        self.hardware = hardware
+        self.hardware = first.mode == "hardware"
+        hardware = self.hardware
+        self._first = first
         self.light = light
         self.frames = 0
         self._lock = threading.Lock()
@@ -116,6 +158,7 @@ class Dashboard:
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
         session.add_sink(self._sink)
+        self.liveness = Liveness(server, session.submit)
 
     # ---------------------------------------------------------------- GUI
     def build_gui(self) -> None:
@@ -126,24 +169,24 @@ class Dashboard:
             self.pause = gui.add_button("Pause", icon=None, visible=not hw)
             self.pause.on_click(self._on_pause)
             gui.add_button("Reset shadow" if hw else "Reset").on_click(
-                lambda e: e.client and sub(ss.Reset(e.client_id)))
+                lambda e: e.client and sub(cm.Reset(e.client_id)))
             self.rate = gui.add_slider("real-time rate", min=0.1,
-                                       max=max(4.0, self.session.rate), step=0.1,
-                                       initial_value=self.session.rate, visible=not hw)
-            self.rate.on_update(lambda e: e.client and sub(ss.SetRate(e.client_id,
+                                       max=max(4.0, self._first.rate), step=0.1,
+                                       initial_value=self._first.rate, visible=not hw)
+            self.rate.on_update(lambda e: e.client and sub(cm.SetRate(e.client_id,
                                                                       float(e.target.value))))
             self.follow_box = gui.add_checkbox("Follow robot", True)
             self.follow_box.on_update(self._on_follow)
             self.status = gui.add_markdown("starting...")
         with gui.add_folder("Controller"):
-            labels = list(ss.CONTROLLER_LABELS)
-            initial = next(k for k, v in ss.CONTROLLER_LABELS.items()
-                           if v == self.session.controller_name)
+            role = "shadow" if hw else "console"
+            labels = [registry.info(n).label for n in registry.names(role)]
+            initial = registry.info(self._first.controller).label
             self.ctrl = gui.add_dropdown("Controller", labels, initial_value=initial,
                                          disabled=hw,
                                          hint="the robot's own controller" if hw else None)
-            self.ctrl.on_update(lambda e: e.client and sub(ss.SelectController(
-                e.client_id, ss.CONTROLLER_LABELS[e.target.value])))
+            self.ctrl.on_update(lambda e: e.client and sub(cm.SelectController(
+                e.client_id, registry.name_of_label(e.target.value))))
             self.ctrl_info = gui.add_markdown("")
         if not hw:
             self._tuning_folders(gui)
@@ -152,25 +195,22 @@ class Dashboard:
     def _tuning_folders(self, gui) -> None:
         with gui.add_folder("LQG weights", expand_by_default=False):
             self.lqg_info = gui.add_markdown("")
-            self.weight_sliders: dict[tuple[str, int], LogSlider] = {}
+            self.weight_sliders: dict[tuple[str, int], WeightSlider] = {}
             for key in WEIGHT_KEYS:
-                kind = "R" if key in ("Q_u", "Q_v") else "Q"
-                lo, hi = LOG_RANGE[kind]
+                lo, hi = DECADES["R" if key in R_TYPE else "Q"]
                 for i, name in enumerate(WEIGHT_NAMES[key]):
-                    sl = LogSlider(gui, f"{key} {name}", self.weights[key][i], lo, hi,
-                                   zero_ok=kind == "Q")
+                    sl = WeightSlider(gui, f"{key} {name}", self.weights[key][i], lo, hi)
                     sl.handle.on_update(self._weight_cb(key, i, sl))
                     self.weight_sliders[(key, i)] = sl
             self.lqg_values = gui.add_markdown(_values_text(self.weights))
             gui.add_button("Reset to thesis weights").on_click(self._reset_weights)
         with gui.add_folder("PID gains", expand_by_default=False):
             self.pid_info = gui.add_markdown("")
-            self.gain_sliders: dict[tuple[str, str], LogSlider] = {}
+            self.gain_sliders: dict[tuple[str, str], WeightSlider] = {}
             for loop in LOOPS:
                 for k in GAIN_KEYS:
-                    lo, hi = LOG_RANGE["N" if k == "N" else "gain"]
-                    sl = LogSlider(gui, f"{loop} {k}", self.gains[loop][k], lo, hi,
-                                   zero_ok=k != "N")
+                    lo, hi = DECADES["N" if k == "N" else "gain"]
+                    sl = WeightSlider(gui, f"{loop} {k}", self.gains[loop][k], lo, hi)
                     sl.handle.on_update(self._gain_cb(loop, k, sl))
                     self.gain_sliders[(loop, k)] = sl
             self.pid_values = gui.add_markdown(_gains_text(self.gains))
@@ -179,9 +219,9 @@ class Dashboard:
     def _teleop_folder(self, gui, sub) -> None:
         hw = self.hardware
         with gui.add_folder("Teleop"):
-            self.ref_x = gui.add_slider("x velocity ref [m/s]", min=-ss.V_MAX, max=ss.V_MAX,
+            self.ref_x = gui.add_slider("x velocity ref [m/s]", min=-V_MAX, max=V_MAX,
                                         step=0.01, initial_value=0.0)
-            self.ref_y = gui.add_slider("y velocity ref [m/s]", min=-ss.V_MAX, max=ss.V_MAX,
+            self.ref_y = gui.add_slider("y velocity ref [m/s]", min=-V_MAX, max=V_MAX,
                                         step=0.01, initial_value=0.0)
             self.ref_yaw = gui.add_slider("yaw ref [deg]", min=-180.0, max=180.0, step=1.0,
                                           initial_value=0.0)
@@ -189,21 +229,21 @@ class Dashboard:
             self.ref_y.on_update(self._ref_cb("y", 1.0))
             self.ref_yaw.on_update(self._ref_cb("yaw", math.pi / 180.0))
             gui.add_button("Stop", color="red").on_click(
-                lambda e: e.client and sub(ss.Stop(e.client_id)))
+                lambda e: e.client and sub(cm.Stop(e.client_id)))
             self.hold = gui.add_button("Hold to drive", color="green",
                                        hint="deadman: references apply only while held")
-            self.hold.on_hold(lambda e: e.client and sub(ss.Hold(e.client_id)),
-                              callback_hz=DEADMAN_HOLD_HZ)
-            self.deadman_box = gui.add_checkbox("Require deadman", self.session.deadman_required,
+            self.hold.on_hold(self._on_hold, callback_hz=HOLD_HZ)
+            self.hold.on_click(self._on_hold_released)  # the pointer went up
+            self.deadman_box = gui.add_checkbox("Require deadman", self._first.deadman_required,
                                                 disabled=self.hardware)
-            self.deadman_box.on_update(lambda e: e.client and sub(ss.RequireDeadman(
+            self.deadman_box.on_update(lambda e: e.client and sub(cm.RequireDeadman(
                 e.client_id, bool(e.target.value))))
             gui.add_button("Release control").on_click(
-                lambda e: e.client and sub(ss.ReleaseDriver(e.client_id)))
+                lambda e: e.client and sub(cm.ReleaseDriver(e.client_id)))
             gui.add_button("Thesis step x").on_click(
-                lambda e: e.client and sub(ss.ThesisStep(e.client_id, "x")))
+                lambda e: e.client and sub(cm.ThesisStep(e.client_id, "x")))
             gui.add_button("Thesis step y").on_click(
-                lambda e: e.client and sub(ss.ThesisStep(e.client_id, "y")))
+                lambda e: e.client and sub(cm.ThesisStep(e.client_id, "y")))
             self.read = {name: gui.add_number(name, 0.0, disabled=True, step=0.001)
                          for name in ("x velocity [m/s]", "y velocity [m/s]", "yaw [deg]",
                                       "pitch [deg]", "roll [deg]")}
@@ -213,7 +253,7 @@ class Dashboard:
                                   description=f"nudge the {axis} reference")
             cmd.on_trigger(self._nudge_cb(axis, delta))
         gui.add_command("stop", hotkey="space", description="all velocity references to zero") \
-            .on_trigger(lambda e: e.client and sub(ss.Stop(e.client_id)))
+            .on_trigger(lambda e: e.client and sub(cm.Stop(e.client_id)))
         if hw:
             self.ovality = self.noise = None
         else:
@@ -226,14 +266,14 @@ class Dashboard:
     def _disturbance_folder(self, gui, sub) -> None:
         with gui.add_folder("Disturbances", expand_by_default=False):
             gui.add_button("Push pitch").on_click(
-                lambda e: e.client and sub(ss.PushMast(e.client_id, "pitch")))
+                lambda e: e.client and sub(cm.PushMast(e.client_id, "pitch")))
             gui.add_button("Push roll").on_click(
-                lambda e: e.client and sub(ss.PushMast(e.client_id, "roll")))
+                lambda e: e.client and sub(cm.PushMast(e.client_id, "roll")))
             self.ovality = gui.add_checkbox("Wheel ovality", False)
-            self.ovality.on_update(lambda e: e.client and sub(ss.SetOvality(
+            self.ovality.on_update(lambda e: e.client and sub(cm.SetOvality(
                 e.client_id, bool(e.target.value))))
-            self.noise = gui.add_checkbox("Sensor noise", self.session.noise_on)
-            self.noise.on_update(lambda e: e.client and sub(ss.SetNoise(
+            self.noise = gui.add_checkbox("Sensor noise", self._first.noise)
+            self.noise.on_update(lambda e: e.client and sub(cm.SetNoise(
                 e.client_id, bool(e.target.value))))
 
     def _make_plots(self, gui) -> None:
@@ -268,7 +308,7 @@ class Dashboard:
         if e.client is None:
             return
         snap = self.session.latest
-        self.session.submit(ss.Pause(e.client_id, not (snap and snap.paused)))
+        self.session.submit(cm.Pause(e.client_id, not (snap and snap.paused)))
 
     def _on_follow(self, e) -> None:
         self.follow = bool(e.target.value)
@@ -276,32 +316,40 @@ class Dashboard:
     def _ref_cb(self, axis: str, scale: float):
         def cb(e):
             if e.client is not None:
-                self.session.submit(ss.SetReference(e.client_id, axis,
+                self.session.submit(cm.SetReference(e.client_id, axis,
                                                     float(e.target.value) * scale))
         return cb
 
     def _nudge_cb(self, axis: str, delta: float):
         def cb(e):
             if e.client is not None:
-                self.session.submit(ss.NudgeReference(e.client_id, axis, delta))
+                self.session.submit(cm.NudgeReference(e.client_id, axis, delta))
         return cb
 
-    def _weight_cb(self, key: str, i: int, slider: LogSlider):
+    async def _on_hold(self, e) -> None:
+        if e.client is not None:
+            self.session.submit(cm.Hold(e.client_id))
+
+    async def _on_hold_released(self, e) -> None:
+        if e.client is not None:
+            self.session.submit(cm.HoldReleased(e.client_id))
+
+    def _weight_cb(self, key: str, i: int, slider: WeightSlider):
         def cb(e):
             if e.client is None:
                 return
             with self._lock:
-                self.weights[key][i] = slider.value
+                self.weights[key][i] = slider.follow()
                 data = {k: list(v) for k, v in self.weights.items()}
             self.session.request_design("lqg", data)
         return cb
 
-    def _gain_cb(self, loop: str, k: str, slider: LogSlider):
+    def _gain_cb(self, loop: str, k: str, slider: WeightSlider):
         def cb(e):
             if e.client is None:
                 return
             with self._lock:
-                self.gains[loop][k] = slider.value
+                self.gains[loop][k] = slider.follow()
                 data = {n: dict(g) for n, g in self.gains.items()}
             self.session.request_design("pid", data)
         return cb
@@ -327,12 +375,12 @@ class Dashboard:
         self.session.request_design("pid", {n: dict(g) for n, g in thesis.items()})
 
     def _on_connect(self, client) -> None:
-        self.session.submit(ss.ClientsChanged(count=len(self.server.get_clients())))
+        self.session.submit(cm.ClientsChanged(count=len(self.server.get_clients())))
         client.gui.add_markdown(f"You are **client {client.client_id}**.")
 
     def _on_disconnect(self, client) -> None:
-        self.session.submit(ss.ClientsChanged(count=len(self.server.get_clients())))
-        self.session.submit(ss.ClientGone(client.client_id))
+        self.session.submit(cm.ClientsChanged(count=len(self.server.get_clients())))
+        self.session.submit(cm.ClientGone(client.client_id))
 
     def _sink(self, snap: Snapshot) -> None:
         """Loop thread: keep a decimated history for the plots (cheap)."""
@@ -349,12 +397,14 @@ class Dashboard:
 
     # ---------------------------------------------------------------- render loop
     def start(self) -> None:
+        self.liveness.start()
         self._running.set()
         self._thread = threading.Thread(target=self._render_loop, name="rada-render",
                                         daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
+        self.liveness.stop()
         self._running.clear()
         if self._thread is not None:
             self._thread.join(timeout=3.0)
@@ -373,7 +423,8 @@ class Dashboard:
                 except Exception as e:  # a disappearing client must not stop the drawing
                     self.status.content = f"render error: {e}"
             many = len(self.server.get_clients()) > MANY_CLIENTS
-            period = 1.0 / (RENDER_HZ_MANY if many else RENDER_HZ)
+            hz = RENDER_HZ_MANY if many else RENDER_HZ
+            period = 1.0 / (min(hz, RENDER_HZ_LIGHT) if self.light else hz)
             now = time.perf_counter()
             if snap is not None and now >= next_gui:
                 next_gui = now + 1.0 / (GUI_HZ_MANY if many else GUI_HZ)
@@ -418,9 +469,11 @@ class Dashboard:
             link = (f" · link {h.packet_rate:.0f} pkt/s, loss {100 * h.packet_loss:.1f} %, "
                     f"latency {h.latency_ms:.1f} ms{' · **STALE**' if h.stale else ''}")
         design = "" if self.hardware else f"design {snap.design_time_ms:.1f} ms · "
+        deadman = " · deadman **held**" if snap.deadman_held else ""
+        gate = f" · **{snap.gate}**: velocity references to zero" if snap.gate else ""
         self.status.content = (
             f"t = {snap.t:.2f} s · RTF {h.rtf:.2f} · missed {h.missed} · clients {h.clients} · "
-            f"{design}{'paused' if snap.paused else 'running'}"
+            f"{design}{'paused' if snap.paused else 'running'}{deadman}{gate}"
             f"{link}{' · ' + h.recorder if h.recorder else ''}\n\n{snap.message}")
         want = "Resume" if snap.paused else "Pause"
         if self.pause.label != want:
@@ -430,8 +483,8 @@ class Dashboard:
         self.ctrl_info.content = (f"running **{snap.controller}**, largest |z| = "
                                   f"{snap.max_pole:.5f}")
         if self.hardware:
-            label = next((k for k, v in ss.CONTROLLER_LABELS.items() if v == snap.controller),
-                         None)
+            label = (registry.info(snap.controller).label
+                     if snap.controller in registry.names("shadow") else None)
             if label and self.ctrl.value != label:
                 self.ctrl.value = label
             self.ctrl_info.content = f"the robot runs **{snap.controller}**"
@@ -508,7 +561,7 @@ def _num(v: float) -> str:
 
 
 def _values_text(weights: dict) -> str:
-    """The diagonals in force (the sliders show log10 of each weight)."""
+    """The diagonals in force."""
     return "  \n".join(f"{k} = diag({', '.join(_num(v) for v in weights[k])})"
                        for k in WEIGHT_KEYS)
 
@@ -519,9 +572,8 @@ def _gains_text(gains: dict) -> str:
 
 
 def metrics_table(axis: str | None, controller: str, m: dict) -> str:
-    units = {"rise_s": "s", "stop_s": "s", "overshoot_mps": "m/s", "peak_accel_deg": "deg",
-             "peak_stop_deg": "deg", "reject_accel_s": "s", "reject_stop_s": "s"}
-    rows = "\n".join(f"| {k} | {'never' if m[k] is None else f'{m[k]:.3f}'} | {units[k]} |"
+    """The step test's metrics as a markdown table, each in words with its unit."""
+    rows = "\n".join(f"| {metric_title(k)} | {'never' if m[k] is None else f'{m[k]:.3f}'} |"
                      for k in METRIC_KEYS)
-    return (f"Step test on **{axis}** with **{controller}**\n\n| metric | value | unit |\n"
-            f"|---|---|---|\n{rows}")
+    return (f"Step test on **{axis}** with **{controller}**\n\n| metric | value |\n"
+            f"|---|---:|\n{rows}")

@@ -1,9 +1,9 @@
 """The RADA robot drawn in 3D with viser, every size derived from the parameters.
 
 The model works in the thesis's earth frame E with z along gravity (down); viser draws in a z-up
-world. ``model_to_viewer`` and ``rot_to_viewer`` are the one place that conversion happens: a model
-point ``(x, y, z)`` is drawn at ``(x, -y, -z)`` and a rotation ``R`` as ``Rx(pi) R Rx(pi)^T``
-(docs/conventions.md, "Viewers").
+world. ``rada_model.kinematics.point_z_up`` and ``rotation_z_up`` are the one place that conversion
+happens (the recordings use them too): a model point ``(x, y, z)`` is drawn at ``(x, -y, -z)`` and
+a rotation ``R`` as ``Rx(pi) R Rx(pi)^T`` (docs/conventions.md, "Viewers").
 
 Scene tree of one robot (``prefix`` defaults to ``/robot``)::
 
@@ -51,13 +51,20 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from rada_model.dynamics import omega_steady, pack
-from rada_model.kinematics import quat_wxyz_from_matrix, rot_ep, rot_er
-from rada_model.names import Actuator, N_STATE, State, Output
+from rada_model.kinematics import (
+    point_z_up,
+    quat_wxyz_from_matrix,
+    rot_ep,
+    rot_er,
+    rotation_z_up,
+    wheel_positions,
+)
+from rada_model.names import N_STATE, Actuator, Output, State
 from rada_model.parameters import Params
 
 # ----------------------------------------------------------------------------- display constants
@@ -83,7 +90,9 @@ the model only uses the speeds)."""
 ARROW_SECONDS = 1.0
 """A velocity arrow is as long as the distance covered in this time [s]."""
 MIN_ARROW_SPEED = 1e-3
-"""Arrows for slower speeds [m/s] are hidden."""
+"""Slower than this [m/s], an arrow is parked (see ``PARKED_LENGTH``)."""
+PARKED_LENGTH = 1e-3
+"""Length of a parked arrow or trail [m]: a speck under the cart's deck."""
 TRAIL_SECONDS = 10.0
 """Length of the drawn path history [s]."""
 TRAIL_PERIOD = 0.1
@@ -120,44 +129,11 @@ PROP_COLOR_NOMINAL = np.array([40.0, 190.0, 80.0])
 PROP_COLOR_MAX = np.array([235.0, 45.0, 30.0])
 PROP_COLOR_UNKNOWN = (200, 200, 200)
 
-_FLIP = np.diag([1.0, -1.0, -1.0])  # Rx(pi): model (z down) to viewer (z up)
 _UP = np.array([0.0, 0.0, 1.0])
 
 
 # ----------------------------------------------------------------------------- conversions
-def model_to_viewer(p: Sequence[float] | np.ndarray) -> np.ndarray:
-    """A model-frame point drawn in viser's z-up world: ``(x, y, z) -> (x, -y, -z)``.
-
-    Parameters
-    ----------
-    p : array_like, shape (..., 3)
-        Point(s) in a z-down model frame (earth E, robot R or pendulum P) [m].
-
-    Returns
-    -------
-    numpy.ndarray, shape (..., 3)
-        The same point(s) in the viewer's convention.
-    """
-    return np.asarray(p, dtype=float) * np.array([1.0, -1.0, -1.0])
-
-
-def rot_to_viewer(R: np.ndarray) -> np.ndarray:
-    """A model-frame rotation in viser's z-up world: ``Rx(pi) R Rx(pi)^T``.
-
-    Parameters
-    ----------
-    R : numpy.ndarray, shape (3, 3)
-        Rotation between two z-down model frames (for example L_EP).
-
-    Returns
-    -------
-    numpy.ndarray, shape (3, 3)
-        The rotation between the corresponding viewer frames.
-    """
-    return _FLIP @ np.asarray(R, dtype=float) @ _FLIP
-
-
-def _rz(angle: float) -> np.ndarray:
+def rotation_about_z(angle: float) -> np.ndarray:
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
@@ -190,8 +166,8 @@ def wheel_positions_robot(params: Params) -> np.ndarray:
     Wheel 1 at (0, -R_r), 2 at (-R_r, 0), 3 at (0, +R_r), 4 at (+R_r, 0) (eq. 3.25); z is the
     wheel centre's depth below the pivot, ``pivot_height - r_w``.
     """
-    r, z = params.R_r, pivot_height(params) - params.r_w
-    return np.array([[0.0, -r, z], [-r, 0.0, z], [0.0, r, z], [r, 0.0, z]])
+    z = pivot_height(params) - params.r_w
+    return np.column_stack([wheel_positions(params.R_r), np.full(4, z)])
 
 
 WHEEL_DRIVE_ROBOT = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -209,7 +185,7 @@ def wheel_axle_viewer(i: int) -> np.ndarray:
     positive wheel angle (rim travel along ``d``) is a positive rotation about this axis. All four
     axles point at the cart's centre.
     """
-    return np.cross(_UP, model_to_viewer(WHEEL_DRIVE_ROBOT[i]))
+    return np.cross(_UP, point_z_up(WHEEL_DRIVE_ROBOT[i]))
 
 
 def propeller_omega_nominal(params: Params) -> tuple[float, float]:
@@ -360,7 +336,7 @@ class RobotScene:
         for i, pos in enumerate(wheel_positions_robot(p)):
             base = _frame_along(wheel_axle_viewer(i))
             self._wheel_base.append(base)
-            centre = model_to_viewer(pos)
+            centre = point_z_up(pos)
             q = quat_wxyz_from_matrix(base)
             frame = scene.add_frame(f"{name}/cart/wheel_{i + 1}", show_axes=False,
                                     position=centre, wxyz=q)
@@ -376,12 +352,12 @@ class RobotScene:
         rod_r = MAST_RADIUS_FACTOR * p.r_rod
         self.mast = scene.add_frame(f"{name}/mast", show_axes=False)
         self.rod = self._cylinder(f"{name}/mast/rod", rod_r, p.l, "mast",
-                                  position=model_to_viewer((0.0, 0.0, -0.5 * p.l)))
+                                  position=point_z_up((0.0, 0.0, -0.5 * p.l)))
         self._box(f"{name}/mast/pivot", (3.0 * rod_r, 3.0 * rod_r, 3.0 * rod_r), "pivot")
 
         # --- quadrotor cross: pendulum frame at the rod's top ------------------------------
         self.top = scene.add_frame(f"{name}/top", show_axes=False,
-                                   position=model_to_viewer((0.0, 0.0, -p.l)))
+                                   position=point_z_up((0.0, 0.0, -p.l)))
         arm = ARM_LENGTH_LMOT * p.l_mot
         prop_r = PROP_RADIUS_LMOT * p.l_mot
         arm_t = 0.25 * p.l_quad
@@ -399,7 +375,7 @@ class RobotScene:
         can_r, can_h = 0.45 * p.l_mot, 0.9 * p.l_mot
         disk_z = 0.5 * can_h + 0.1 * p.l_mot
         for i, e in enumerate(PROP_ARM_PENDULUM):
-            out = model_to_viewer(e)
+            out = point_z_up(e)
             q = quat_wxyz_from_matrix(_frame_along(out))
             base = f"{name}/top/prop_{i + 1}"
             frame = scene.add_frame(base, show_axes=False, position=out * arm + (0.0, 0.0, z_prop),
@@ -419,16 +395,20 @@ class RobotScene:
         self._arrow_head = 1.5 * r_w
         self._arrow_z = fz + 0.5 * r_w
         self._trail_z = fz + 0.05 * r_w
-        zero = np.zeros((1, 2, 3))
-        zero[0, 1, 0] = 1.0  # a placeholder segment until the first update
-        self.vel = scene.add_arrows(f"{name}/vel", zero, self._rgb("vel"),
+        # The arrows and the trail are never hidden, only parked: a speck under the cart's deck
+        # when there is nothing to show. A browser that renders in software compiles a node's
+        # shaders the first time it is drawn, a stall of a few hundred ms; parked nodes are
+        # compiled when the page loads instead of when the robot starts moving (which is when
+        # the driver holds the deadman, whose heartbeats such a stall delays).
+        parked = self._parked(0.0, 0.0)
+        self.vel = scene.add_arrows(f"{name}/vel", parked, self._rgb("vel"),
                                     shaft_radius=0.25 * r_w, head_radius=0.5 * r_w,
-                                    head_length=self._arrow_head, visible=False)
-        self.vel_ref = scene.add_arrows(f"{name}/vel_ref", zero, self._rgb("vel_ref"),
+                                    head_length=PARKED_LENGTH)
+        self.vel_ref = scene.add_arrows(f"{name}/vel_ref", parked, self._rgb("vel_ref"),
                                         shaft_radius=0.18 * r_w, head_radius=0.42 * r_w,
-                                        head_length=self._arrow_head, visible=False)
-        self.trail = scene.add_line_segments(f"{name}/trail", zero, self._rgb("trail"),
-                                             thickness=0.3 * r_w, visible=False)
+                                        head_length=PARKED_LENGTH)
+        self.trail = scene.add_line_segments(f"{name}/trail", parked, self._rgb("trail"),
+                                             thickness=0.3 * r_w)
 
     # ------------------------------------------------------------------------ node helpers
     def _rgb(self, part: str) -> tuple[int, int, int]:
@@ -527,21 +507,21 @@ class RobotScene:
         self._t_prev = now
         phi, theta, psi, x, y = (float(s[State.PHI]), float(s[State.THETA]), float(s[State.PSI]),
                                  float(s[State.X]), float(s[State.Y]))
-        pivot = model_to_viewer((x, y, 0.0))
+        pivot = point_z_up((x, y, 0.0))
 
         # cart and wheels
         self.cart.position = pivot
-        self.cart.wxyz = quat_wxyz_from_matrix(rot_to_viewer(rot_er(psi)))
+        self.cart.wxyz = quat_wxyz_from_matrix(rotation_z_up(rot_er(psi)))
         for i, wheel in enumerate(self.wheels):
             alpha = float(s[State.ALPHA1 + i])
-            wheel.wxyz = quat_wxyz_from_matrix(self._wheel_base[i] @ _rz(alpha))
+            wheel.wxyz = quat_wxyz_from_matrix(self._wheel_base[i] @ rotation_about_z(alpha))
 
         # mast and quadrotor cross
-        L_v = rot_to_viewer(rot_ep(phi, theta, psi))
+        L_v = rotation_z_up(rot_ep(phi, theta, psi))
         q = quat_wxyz_from_matrix(L_v)
         self.mast.position = pivot
         self.mast.wxyz = q
-        self.top.position = pivot + L_v @ model_to_viewer((0.0, 0.0, -p.l))
+        self.top.position = pivot + L_v @ point_z_up((0.0, 0.0, -p.l))
         self.top.wxyz = q
 
         # propellers
@@ -553,7 +533,7 @@ class RobotScene:
                 rgb = propeller_color(w, self.omega_nom, self.omega_max)
             else:
                 rgb = PROP_COLOR_UNKNOWN
-            self.blades[i].wxyz = quat_wxyz_from_matrix(_rz(float(self.prop_angle[i])))
+            self.blades[i].wxyz = quat_wxyz_from_matrix(rotation_about_z(float(self.prop_angle[i])))
             if rgb != self._prop_colors[i]:
                 self.disks[i].color = rgb
                 self._prop_colors[i] = rgb
@@ -569,14 +549,22 @@ class RobotScene:
         self._update_trail(now, x, y)
         self.state = s.copy()
 
+    def _parked(self, x: float, y: float) -> np.ndarray:
+        """A speck of a segment at the cart's centre on the floor (hidden by the deck)."""
+        start = point_z_up((x, y, 0.0))
+        start[2] = self._trail_z
+        return np.array([[start, start + (PARKED_LENGTH, 0.0, 0.0)]])
+
     def _set_arrow(self, handle: Any, x: float, y: float, vx: float, vy: float) -> None:
         speed = math.hypot(vx, vy)
         if speed < MIN_ARROW_SPEED:
-            handle.visible = False
+            handle.points = self._parked(x, y)
+            handle.head_length = PARKED_LENGTH
+            handle.visible = True
             return
-        start = model_to_viewer((x, y, 0.0))
+        start = point_z_up((x, y, 0.0))
         start[2] = self._arrow_z
-        end = start + model_to_viewer((vx, vy, 0.0)) * ARROW_SECONDS
+        end = start + point_z_up((vx, vy, 0.0)) * ARROW_SECONDS
         handle.points = np.array([[start, end]])
         handle.head_length = min(self._arrow_head, 0.5 * speed * ARROW_SECONDS)
         handle.visible = True
@@ -592,10 +580,10 @@ class RobotScene:
         while self._trail and t - self._trail[0][0] > TRAIL_SECONDS:
             self._trail.popleft()
         if len(self._trail) < 2:
-            self.trail.visible = False
+            self.trail.points = self._parked(x, y)
             return
         pts = np.array([(xx, yy, 0.0) for _, xx, yy in self._trail])
-        pts = model_to_viewer(pts)
+        pts = point_z_up(pts)
         pts[:, 2] = self._trail_z
         ages = t - np.array([tt for tt, _, _ in self._trail])
         fresh = np.clip(1.0 - ages / TRAIL_SECONDS, 0.0, 1.0)[:, None]
@@ -612,7 +600,7 @@ class RobotScene:
         """Forget the path history (for example after a reset)."""
         self._trail.clear()
         self._trail_t_last = None
-        self.trail.visible = False
+        self.trail.points = self._parked(float(self.state[State.X]), float(self.state[State.Y]))
 
     def set_visible(self, visible: bool) -> None:
         """Show or hide the whole robot."""
@@ -636,7 +624,7 @@ def follow_camera(client: Any, state: np.ndarray) -> None:
     x, y = (s[0], s[1]) if s.shape == (2,) else (s[State.X], s[State.Y])
     cam = client.camera
     look = np.array(cam.look_at, dtype=float)
-    target = model_to_viewer((x, y, 0.0))
+    target = point_z_up((x, y, 0.0))
     target[2] = look[2]
     offset = np.array(cam.position, dtype=float) - look
     with client.atomic():

@@ -2,10 +2,11 @@
 
 We have no robot. ``rada robot-emulator`` stands in for it: it runs the full nonlinear model
 (:class:`rada_model.simulator.Simulator`) in real time at 100 Hz, flies it with its own onboard
-controller, takes the console's commands from a :class:`app.telemetry.CommandReceiver` and
-sends 100 Hz telemetry with a :class:`app.telemetry.TelemetrySender`, exactly as
+controller, takes the console's commands from an :class:`app.link.sockets.CommandReceiver` and
+sends 100 Hz telemetry with an :class:`app.link.sockets.TelemetrySender`, exactly as
 ``docs/telemetry.md`` describes the robot. The console cannot tell it from the robot except by
-:attr:`app.telemetry.Flag.SIMULATED`, which the emulator always sets.
+:attr:`app.link.protocol.Flag.SIMULATED`, which the emulator always sets. Its onboard loop is the
+project's one closed loop (:class:`controllers.closed_loop.ClosedLoop`).
 
 Two profiles:
 
@@ -21,16 +22,16 @@ Two profiles:
     The thesis's model itself: Table 4.5, no offsets, no noise, no delay, no ovality, nominal
     batteries.
 
-The onboard controller is always designed on the NOMINAL model (``build_controller(name,
-parameter_set("table-4.5"))`` and the :class:`controllers.mixing.Mixer` of its mixing): the
-robot's code was designed on the thesis's model, not on the true parameters.
+The onboard controller is always designed on the NOMINAL model (``registry.build(name,
+parameter_set("table-4.5"))``, which carries the mixing of that model): the robot's code was
+designed on the thesis's model, not on the true parameters.
 
 References and the deadman (robot side)
 ---------------------------------------
 Each period the references in force come from the last accepted command through
-:func:`app.telemetry.commanded_refs`:
+:func:`app.link.protocol.commanded_refs`:
 
-* a fresh command (accepted within :data:`app.telemetry.HEARTBEAT_TIMEOUT_S` = 0.25 s) gives
+* a fresh command (accepted within :data:`app.link.protocol.HEARTBEAT_TIMEOUT_S` = 0.25 s) gives
   (psi_ref, xdot_ref, ydot_ref); the velocity references are clamped to
   +-:data:`VELOCITY_LIMIT` (0.5 m/s) each, and :attr:`Flag.REFS_CLAMPED` is set in every
   period where clamping changed them;
@@ -64,24 +65,27 @@ timing (which command is seen in which period).
 from __future__ import annotations
 
 import argparse
-import gc
 import math
-import os
-import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy: fast small designs
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from app.telemetry import (HEARTBEAT_TIMEOUT_S, TELEMETRY_RATE_HZ, Command,  # noqa: E402
-                           CommandReceiver, Controller, Flag, Telemetry, TelemetrySender,
-                           commanded_refs, parse_hostport)
-from rada_model.names import Output# noqa: E402
+from app import runtime
+from app.link.protocol import (
+    HEARTBEAT_TIMEOUT_S,
+    TELEMETRY_RATE_HZ,
+    CommandPacket,
+    Flag,
+    Telemetry,
+    commanded_refs,
+)
+from app.link.sockets import CommandReceiver, TelemetrySender, parse_hostport
+from controllers import registry
+from rada_model.names import Output
+from rada_model.simulator import compile_kernels
 
 if TYPE_CHECKING:  # the model and controllers load lazily: bad flags fail fast
     from rada_model.parameters import Params
@@ -89,8 +93,8 @@ if TYPE_CHECKING:  # the model and controllers load lazily: bad flags fail fast
 
 PROFILES = ("ideal", "reality")
 """The emulator's profiles (``reality`` is the default)."""
-EMULATOR_CONTROLLERS = ("lqg", "pid", "lqg-split")
-"""The onboard controllers the emulator can fly."""
+EMULATOR_CONTROLLERS = registry.names("onboard")
+"""The onboard controllers the emulator can fly (the registry's ``onboard`` role)."""
 VELOCITY_LIMIT = 0.5
 """|xdot_ref|, |ydot_ref| above this [m/s] are clamped (and :attr:`Flag.REFS_CLAMPED` set)."""
 REALITY_CM_OFFSET = (0.004, -0.003)
@@ -193,8 +197,7 @@ class EmulatedRobot:
 
     def __init__(self, profile: str = "reality", controller: str = "lqg", seed: int = 0,
                  initial_state=None, heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S) -> None:
-        from controllers.mixing import Mixer
-        from controllers.steptest import build_controller
+        from controllers.closed_loop import ClosedLoop
         from rada_model.parameter_sets import parameter_set
         from rada_model.simulator import SimConfig, Simulator
 
@@ -203,17 +206,15 @@ class EmulatedRobot:
                              f"{', '.join(EMULATOR_CONTROLLERS)}")
         self.profile = make_profile(profile)
         self.controller_name = controller
-        self.controller_code = Controller.from_label(controller)
         nominal = parameter_set("table-4.5")  # the robot's code was designed on the thesis model
-        self.ctrl = build_controller(controller, nominal)
-        self.mixer = Mixer.for_params(nominal, self.ctrl.mixing)
         self.config = SimConfig(dt=PERIOD_S)
         self.seed = int(seed)
-        self.sim = Simulator(self.profile.params, self.config, self.profile.camera, self.seed,
-                             state0=initial_state)
+        plant = Simulator(self.profile.params, self.config, self.profile.camera, self.seed,
+                          state0=initial_state)
+        self.loop = ClosedLoop(registry.build(controller, nominal, role="onboard"), plant)
+        self.sim = plant
         self.heartbeat_timeout = float(heartbeat_timeout)
         self._rng = np.random.default_rng([self.seed, 0xBA77])  # battery readings
-        self._z = self.ctrl.initial_state()
         self._psi_held = 0.0
         self.k = 0
         """Periods run."""
@@ -225,7 +226,7 @@ class EmulatedRobot:
         """The mast fell (or the simulation diverged): motors stopped."""
         return self.sim.status != "ok"
 
-    def references(self, command: Command | None, received_at: float | None,
+    def references(self, command: CommandPacket | None, received_at: float | None,
                    now: float) -> tuple[np.ndarray, Flag]:
         """The five references in force now and the reference flags (HEARTBEAT_LOST,
         REFS_CLAMPED); updates the held heading.
@@ -253,7 +254,7 @@ class EmulatedRobot:
             self._psi_held = psi
         return refs, flags
 
-    def period(self, command: Command | None, received_at: float | None,
+    def period(self, command: CommandPacket | None, received_at: float | None,
                now: float) -> Telemetry:
         """One control period: references, controller, mixing, telemetry, then one plant step.
 
@@ -279,23 +280,16 @@ class EmulatedRobot:
         if self.profile.battery_noise_std > 0.0:
             noise = self._rng.standard_normal(2) * self.profile.battery_noise_std
             reported_v = np.maximum(true_v + noise, 0.0)
-        sim = self.sim
-        y = sim.y
-        if self.fallen:
+        was_fallen = self.fallen
+        period = self.loop.step(refs, true_v)  # a fallen mast: motors stopped
+        if was_fallen:
             flags |= Flag.FALLEN
-            U = np.zeros(5)
-            motors = np.zeros(8)
-        else:
-            self._z, U = self.ctrl.step(self._z, refs, y)
-            motors = self.mixer(U, y, refs)
+        elif self.fallen:
+            self.fall_period = self.k
         telemetry = Telemetry(
-            y=y, positions=sim.positions, U=U, motors=motors, refs=refs,
-            batteries=reported_v, controller=self.controller_code, flags=flags,
+            y=period.y, positions=period.positions, U=period.U, motors=period.motors, refs=refs,
+            batteries=reported_v, controller=self.controller_name, flags=flags,
             last_command_seq=command.seq if command is not None else 0, timestamp=now)
-        if not self.fallen:
-            sim.step(motors, V_quad=float(true_v[0]), V_bat=float(true_v[1]))
-            if self.fallen:
-                self.fall_period = self.k
         self.k += 1
         return telemetry
 
@@ -393,6 +387,7 @@ class RobotEmulator:
         self.config = config.validate()
         self.robot = EmulatedRobot(config.profile, config.controller, config.seed,
                                    initial_state)
+        compile_kernels(self.robot.sim.params)  # before the clock starts, not in period one
         self._t0 = time.monotonic()
         self.periods = 0
         """Periods run."""
@@ -528,33 +523,13 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
     config = EmulatorConfig(telemetry_to=telemetry_to, listen_port=listen_port,
                             profile=profile, seed=seed, duration=duration,
                             listen_host=listen_host, controller=controller).validate()
-    stop = stop_event if stop_event is not None else threading.Event()
-    main_thread = threading.current_thread() is threading.main_thread()
-    previous: dict = {}
-    switch = sys.getswitchinterval()
-    with RobotEmulator(config, initial_state) as emulator:
-        try:
-            if main_thread:
-                def handler(signum, frame):
-                    stop.set()
-
-                for sig in (signal.SIGINT, signal.SIGTERM):
-                    previous[sig] = signal.signal(sig, handler)
-                # The loop must get the GIL back quickly from the receiving thread, and no
-                # full garbage collection over the start-up objects may stall it (~80 ms).
-                sys.setswitchinterval(0.001)
-                gc.freeze()
-            if not quiet:
-                print(emulator.ready_line(), flush=True)
-            if on_ready is not None:
-                on_ready(emulator)
-            code = emulator.run(stop)
-        finally:
-            for sig, h in previous.items():
-                signal.signal(sig, h)
-            if main_thread:
-                sys.setswitchinterval(switch)
-                gc.unfreeze()
+    with (runtime.stop_on_signals(stop_event) as stop,
+          RobotEmulator(config, initial_state) as emulator, runtime.realtime()):
+        if not quiet:
+            print(emulator.ready_line(), flush=True)
+        if on_ready is not None:
+            on_ready(emulator)
+        code = emulator.run(stop)
     if not quiet:
         print(emulator.summary_line(), flush=True)
     return code
@@ -640,14 +615,3 @@ def run_from_args(args: argparse.Namespace) -> int:
     c = config_from_args(args)
     return run_emulator(c.telemetry_to, c.listen_port, profile=c.profile, seed=c.seed,
                         duration=c.duration, listen_host=c.listen_host, controller=c.controller)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m app.emulator ...``: ``rada robot-emulator`` (the one CLI's error handling:
-    0 after a clean run, 2 for bad input on one stderr line, 1 for a system error)."""
-    from app.cli import main as rada_main
-    return rada_main(["robot-emulator", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""Rerun recording of a session: simulator, robot and references in one ``.rrd`` file.
+"""The recording writer: a session's simulator, robot and references in one ``.rrd`` file.
 
 One :class:`Recorder` per session writes one explicit ``rr.RecordingStream`` (never the global
 one) to a file. Samples are buffered and written with ``send_columns`` (one chunk per signal)
@@ -11,43 +11,7 @@ helper thread. The file grows by about 0.5 MB per second of hardware data (about
 one small chunk per signal and batch; ``flush_period=1.0`` roughly halves it, and
 ``rerun rrd optimize`` compacts a finished file by about half again).
 
-Entity paths
-------------
-One name scheme for every signal, with the names of :mod:`rada_model.names`:
-
-==============================  =====================================================  ========
-path                            what                                                   unit
-==============================  =====================================================  ========
-``/<src>/phi`` ... ``ydot``     measured outputs y (``OUTPUT_NAMES``), eq. 6.10        rad, m/s
-``/<src>/x``, ``/<src>/y``      measured positions                                     m
-``/<src>/u_phi`` ... ``u_y``    commands U (``INPUT_NAMES``), eq. 6.2                  PWM
-``/<src>/motors/u1`` ... uw4    motor commands after mixing (``MOTOR_NAMES``)          PWM
-``/<src>/V_quad``, ``V_bat``    battery voltages (when the sample has them)            V
-``/<src>/state/<name>``         full simulator state (``STATE_NAMES``), simulations    SI
-``/ref/phi_ref`` ... ydot_ref   references in force (``REF_NAMES``)                    rad, m/s
-``/<src>/robot``                cart position (``Transform3D`` translation, per tick)
-``/<src>/robot/cart``           cart yaw (``Transform3D`` quaternion) + static geometry
-``/<src>/robot/mast``           mast attitude (``Transform3D`` quaternion) + geometry
-``/params``                     parameter table (static markdown ``TextDocument``)
-``/metrics/<name>``             step-test metrics (static markdown ``TextDocument``)
-``/events``                     controller changes and session messages (``TextLog``)
-==============================  =====================================================  ========
-
-``<src>`` is ``sim`` for the simulator (in hardware mode: the shadow simulation) and ``real``
-for the robot. The data are **SI** (radians, m/s, m, V; commands in the robot's PWM units, see
-``docs/conventions.md``); each series' display name carries its unit, e.g. ``theta [rad] (sim)``.
-Degrees never enter the recording.
-
-Timelines: ``sim_time`` (a duration in seconds, the session clock ``Snapshot.t``) on every row;
-in hardware mode the ``/real/...`` rows additionally carry ``robot_time`` (``Snapshot.robot_time``,
-the robot's own clock) when the robot reports it.
-
-3D scene: the model's earth frame is z-down; the scene is drawn z-up with the mapping
-``(x, y, z) -> (x, -y, -z)`` (a rotation of pi about x; rotations ``F R F`` with
-``F = diag(1, -1, -1)``) and ``ViewCoordinates.RIGHT_HAND_Z_UP`` on ``/``, as
-``docs/conventions.md`` prescribes. Quaternions come from ``rada_model.kinematics``
-(``quat_wxyz_from_matrix`` then ``wxyz_to_xyzw``: Rerun is xyzw). The simulator is posed from its
-true state, the robot from its measured y and positions.
+The entity paths, units and blueprint are ``app.record.schema``'s.
 
 Disk full and write errors
 --------------------------
@@ -84,13 +48,6 @@ process exits, so an interrupted session leaves a file for which ``rerun rrd ver
 (``.venv/bin/rerun``); ``tests/test_recorder.py`` checks it with real SIGTERM and SIGINT.
 A SIGKILL or power cut loses the footer and the last batch; such a file still loads
 (``rerun rrd verify --check-footers false``).
-
-Reviewing
----------
-:func:`review` opens the viewer on a file: the native viewer, or the web viewer served on
-127.0.0.1 only. It runs the ``rerun`` binary itself in its own process group (the
-``.venv/bin/rerun`` entry point is a Python wrapper whose child survives killing it), so Ctrl-C or
-SIGTERM ends the viewer and anything it started.
 """
 
 from __future__ import annotations
@@ -103,32 +60,39 @@ import os
 import queue
 import shutil
 import signal
-import subprocess
-import sys
 import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import rerun as rr
-import rerun.blueprint as rrb
 
-from app.snapshot import Sample, Snapshot
-from rada_model.kinematics import quat_wxyz_from_matrix, rot_ep, rot_er, wxyz_to_xyzw
-from rada_model.names import (ACT_NAMES, INPUT_NAMES, MOTOR_NAMES, N_STATE, OUTPUT_NAMES, REF_NAMES, STATE_NAMES, State, Output)
+from app.record.schema import (
+    APP_ID,
+    GROUP_SIZES,
+    GROUPS,
+    MODES,
+    ROBOT_TIME,
+    SIM_TIME,
+    SOURCES,
+    blueprint,
+    entity,
+    log_static_scene,
+    log_static_styling,
+    metrics_markdown,
+    params_markdown,
+    poses,
+    sources_of,
+)
+from app.snapshot import Snapshot
+from controllers.closed_loop import Sample
+from rada_model.names import N_STATE, REF_NAMES, Output, State
 from rada_model.parameters import Params
 
 log = logging.getLogger(__name__)
-
-MODES = ("sim", "scenario", "hardware")
-SOURCES = ("sim", "real")
-APP_ID = "rada_console"
-SIM_TIME = "sim_time"
-ROBOT_TIME = "robot_time"
 
 FLUSH_PERIOD_S = 0.25
 STEP_BUDGET_S = 0.0004  # time a logging call may spend writing the batch in flight
@@ -141,155 +105,6 @@ CLOSE_TIMEOUT_S = 5.0
 # bytes per chunk; the free-space check reserves this much on top of the margin.
 FOOTER_BASE_BYTES = 1_000_000
 FOOTER_BYTES_PER_CHUNK = 64
-
-OUTPUT_UNITS = ("rad", "rad", "rad", "m/s", "m/s")
-POSITION_NAMES = ("x", "y")
-BATTERY_NAMES = ACT_NAMES[8:10]  # ("V_quad", "V_bat")
-CMD_UNIT = "PWM"
-
-
-def _state_unit(s: State) -> str:
-    if s in (State.X, State.Y):
-        return "m"
-    if s in (State.XDOT, State.YDOT):
-        return "m/s"
-    if s in (State.PHIDOT, State.THETADOT, State.PSIDOT, State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4):
-        return "rad/s"
-    return "rad"
-
-
-STATE_UNITS = tuple(_state_unit(s) for s in State)
-
-# Sample groups: (group, entity sub-paths, units). The one table of what a source logs.
-GROUPS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
-    ("y", OUTPUT_NAMES, OUTPUT_UNITS),
-    ("positions", POSITION_NAMES, ("m", "m")),
-    ("U", INPUT_NAMES, (CMD_UNIT,) * len(INPUT_NAMES)),
-    ("motors", tuple("motors/" + n for n in MOTOR_NAMES), (CMD_UNIT,) * len(MOTOR_NAMES)),
-    ("batteries", BATTERY_NAMES, ("V", "V")),
-    ("state", tuple("state/" + n for n in STATE_NAMES), STATE_UNITS),
-)
-GROUP_SIZES = {"y": len(OUTPUT_NAMES), "positions": 2, "U": len(INPUT_NAMES),
-               "motors": len(MOTOR_NAMES), "batteries": 2, "state": N_STATE}
-
-COLORS = {"sim": (31, 119, 180), "real": (255, 127, 14), "ref": (110, 110, 110)}
-_F = np.diag([1.0, -1.0, -1.0])  # model (z down) -> drawing (z up): a rotation of pi about x
-
-
-# ---------------------------------------------------------------------------- paths, blueprint
-def entity(source: str, name: str) -> str:
-    """The entity path of signal ``name`` of ``source`` ('sim', 'real' or 'ref')."""
-    return f"/{source}/{name}"
-
-
-def _sources_of(mode: str) -> tuple[str, ...]:
-    return ("real", "sim") if mode == "hardware" else ("sim",)
-
-
-def blueprint(mode: str) -> rrb.Blueprint:
-    """The default layout for a recording of ``mode`` ('sim', 'scenario' or 'hardware').
-
-    Per axis pair, real against simulation against reference side by side: (x velocity, pitch),
-    (y velocity, roll), (yaw, commands U); on the right the 3D scene and tabs with the motor
-    commands, batteries, parameters and metrics.
-
-    Parameters
-    ----------
-    mode : str
-        'sim', 'scenario' or 'hardware' (only hardware recordings have ``/real``).
-
-    Returns
-    -------
-    rerun.blueprint.Blueprint
-    """
-    if mode not in MODES:
-        raise ValueError(f"unknown recorder mode {mode!r}; choose one of {', '.join(MODES)}")
-    srcs = _sources_of(mode)
-
-    def series(name: str, label: str) -> rrb.TimeSeriesView:
-        col = OUTPUT_NAMES.index(name)
-        contents = [entity(s, name) for s in srcs] + [entity("ref", REF_NAMES[col])]
-        return rrb.TimeSeriesView(name=f"{label} [{OUTPUT_UNITS[col]}]", origin="/",
-                                  contents=contents)
-
-    x_pair = rrb.Horizontal(series("xdot", "x velocity"), series("theta", "pitch theta"))
-    y_pair = rrb.Horizontal(series("ydot", "y velocity"), series("phi", "roll phi"))
-    commands = rrb.TimeSeriesView(name=f"commands U [{CMD_UNIT}]", origin="/",
-                                  contents=[entity(s, n) for s in srcs for n in INPUT_NAMES])
-    yaw_pair = rrb.Horizontal(series("psi", "yaw psi"), commands)
-    scene = rrb.Spatial3DView(name="robots", origin="/",
-                              contents=[entity(s, "robot/**") for s in srcs],
-                              line_grid=rrb.LineGrid3D(visible=True, spacing=0.5))
-    motors = rrb.TimeSeriesView(name=f"motors [{CMD_UNIT}]", origin="/",
-                                contents=[entity(s, "motors/**") for s in srcs])
-    batteries = rrb.TimeSeriesView(name="batteries [V]", origin="/",
-                                   contents=[entity(s, n) for s in srcs for n in BATTERY_NAMES])
-    tabs = rrb.Tabs(motors, batteries,
-                    rrb.TextDocumentView(name="parameters", origin="/params"),
-                    rrb.TextDocumentView(name="metrics", origin="/metrics"),
-                    rrb.TextLogView(name="events", origin="/events"))
-    root = rrb.Horizontal(rrb.Vertical(x_pair, y_pair, yaw_pair),
-                          rrb.Vertical(scene, tabs, row_shares=[3, 2]),
-                          column_shares=[3, 2])
-    return rrb.Blueprint(root, rrb.TimePanel(timeline=SIM_TIME), collapse_panels=False)
-
-
-# ---------------------------------------------------------------------------- poses
-def _draw_rot(R: np.ndarray) -> np.ndarray:
-    return _F @ R @ _F
-
-
-def _quat_xyzw(R: np.ndarray) -> np.ndarray:
-    return wxyz_to_xyzw(quat_wxyz_from_matrix(R))
-
-
-def poses(angles: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Drawing-frame (z-up) poses of the cart and mast for rows of (phi, theta, psi) and (x, y).
-
-    Parameters
-    ----------
-    angles : (n, 3) array
-        Roll, pitch, yaw [rad] per row.
-    xy : (n, 2) array
-        Earth-frame cart position [m] per row.
-
-    Returns
-    -------
-    translation : (n, 3) array
-        Cart position in the drawing frame ``(x, -y, 0)``.
-    cart_q, mast_q : (n, 4) arrays
-        xyzw quaternions of the cart (yaw) and of the mast (``L_EP``), in the drawing frame.
-    """
-    n = angles.shape[0]
-    translation = np.column_stack([xy[:, 0], -xy[:, 1], np.zeros(n)])
-    cart_q = np.empty((n, 4))
-    mast_q = np.empty((n, 4))
-    for i, (phi, theta, psi) in enumerate(angles):
-        cart_q[i] = _quat_xyzw(_draw_rot(rot_er(psi)))
-        mast_q[i] = _quat_xyzw(_draw_rot(rot_ep(phi, theta, psi)))
-    return translation, cart_q, mast_q
-
-
-def _params_markdown(params: Params) -> str:
-    lines = [f"# RADA parameters: set `{params.name}` (rod inertia: {params.rod_inertia})", "",
-             "| name | value | unit | source |", "|---|---:|---|---|"]
-    for name, value, unit, source in params.table():
-        val = f"{value:.6g}" if isinstance(value, float) else str(value)
-        lines.append(f"| {name} | {val} | {unit} | {source} |")
-    return "\n".join(lines)
-
-
-def _metrics_markdown(name: str, metrics: dict) -> str:
-    lines = [f"# {name}", "", "| metric | value |", "|---|---:|"]
-    for key, value in metrics.items():
-        if isinstance(value, float):
-            val = f"{value:.6g}"
-        elif isinstance(value, (list, tuple, np.ndarray)):
-            val = ", ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in value)
-        else:
-            val = str(value)
-        lines.append(f"| {key} | {val} |")
-    return "\n".join(lines)
 
 
 def _as_row(a: Any, n: int, what: str) -> np.ndarray:
@@ -495,23 +310,17 @@ class Recorder:
                 self._append_refs(t, refs)
             self._maybe_flush(t)
 
-    def scenario_hook(self) -> Callable[..., None]:
+    def scenario_hook(self) -> Callable[[Sample, Any], None]:
         """A callback for ``controllers.steptest.run_step_test(on_step=...)``.
 
         Returns
         -------
         callable
-            ``on_step(t, y, positions, U, motors, state, refs)``, logging to ``/sim`` and
-            ``/ref`` at ``sim_time = t``.
+            ``on_step(sample, refs)``, logging the period's sample to ``/sim`` and the references
+            to ``/ref`` at ``sim_time = sample.t``.
         """
-        def on_step(t, y, positions, U, motors, state, refs) -> None:
-            with self._locked():
-                if not self._accepting():
-                    return
-                t = float(t)
-                self._append_arrays("sim", t, None, y, positions, U, motors, state, None)
-                self._append_refs(t, refs)
-                self._maybe_flush(t)
+        def on_step(sample: Sample, refs) -> None:
+            self.log_sample("sim", sample, sample.t, refs)
         return on_step
 
     def log_metrics(self, name: str, metrics: dict) -> None:
@@ -531,7 +340,7 @@ class Recorder:
             if not self._accepting():
                 return
             safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in name) or "metrics"
-            doc = rr.TextDocument(_metrics_markdown(name, metrics),
+            doc = rr.TextDocument(metrics_markdown(name, metrics),
                                   media_type=rr.MediaType.MARKDOWN)
             self._logs.append(lambda: self._rec.log(f"/metrics/{safe}", doc, static=True))
 
@@ -853,51 +662,6 @@ def _bounded_rerun_shutdown(timeout: float) -> None:
 
 
 # ---------------------------------------------------------------------------- opening
-def _static_scene(rec: rr.RecordingStream, source: str, params: Params) -> None:
-    color = COLORS[source]
-    cart_h = 0.02
-    rec.log(entity(source, "robot/cart"),
-            rr.Cylinders3D(lengths=[cart_h], radii=[params.R_r], centers=[[0.0, 0.0, -params.r_w]],
-                           colors=[color], fill_mode="solid"), static=True)
-    # Wheels (conventions.md): robot frame (0, -R_r), (-R_r, 0), (0, R_r), (R_r, 0); y flipped.
-    wheel_xy = [(0.0, params.R_r), (-params.R_r, 0.0), (0.0, -params.R_r), (params.R_r, 0.0)]
-    axes = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
-    rec.log(entity(source, "robot/cart/wheels"),
-            rr.Cylinders3D(lengths=[0.02] * 4, radii=[params.r_w] * 4,
-                           centers=[[x, y, -params.r_w] for x, y in wheel_xy],
-                           rotation_axis_angles=[rr.RotationAxisAngle(axis=a, degrees=90.0)
-                                                 for a in axes],
-                           colors=[(60, 60, 60)] * 4), static=True)
-    rec.log(entity(source, "robot/mast"),
-            rr.LineStrips3D([[[0.0, 0.0, 0.0], [0.0, 0.0, params.l]]], radii=[params.r_rod],
-                            colors=[color], labels=[source], show_labels=False), static=True)
-    half = 0.12
-    rec.log(entity(source, "robot/mast/quad"),
-            rr.Boxes3D(centers=[[0.0, 0.0, params.l + params.l_quad / 2.0]],
-                       half_sizes=[[half, half, params.l_quad / 2.0]], colors=[color],
-                       fill_mode="solid"), static=True)
-    rec.log(entity(source, "robot/mast/propellers"),
-            rr.Points3D([[half, 0, params.h_top], [0, -half, params.h_top],
-                         [-half, 0, params.h_top], [0, half, params.h_top]],
-                        radii=[0.02], labels=["1", "2", "3", "4"], colors=[color]), static=True)
-
-
-def _static_styling(rec: rr.RecordingStream, mode: str) -> None:
-    for source in _sources_of(mode):
-        for group, names, units in GROUPS:
-            if source == "real" and group == "state":
-                continue
-            for name, unit in zip(names, units):
-                label = name.split("/")[-1]
-                rec.log(entity(source, name),
-                        rr.SeriesLines(names=f"{label} [{unit}] ({source})",
-                                       colors=[COLORS[source]]), static=True)
-    for name, unit in zip(REF_NAMES, OUTPUT_UNITS):
-        rec.log(entity("ref", name), rr.SeriesLines(names=f"{name} [{unit}]",
-                                                    colors=[COLORS["ref"]], widths=[1.0]),
-                static=True)
-
-
 def _check_path(path: str, min_free_mb: float) -> str:
     if not isinstance(path, (str, os.PathLike)) or not str(path):
         raise ValueError("recording path must be a non-empty file name")
@@ -973,12 +737,12 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
         def statics() -> None:
             rec.send_recording_name(recording_name or os.path.basename(p))
             rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-            rec.log("/params", rr.TextDocument(_params_markdown(params),
+            rec.log("/params", rr.TextDocument(params_markdown(params),
                                                media_type=rr.MediaType.MARKDOWN), static=True)
             rec.log("/mode", rr.TextDocument(f"mode: {mode}"), static=True)
-            for source in _sources_of(mode):
-                _static_scene(rec, source, params)
-            _static_styling(rec, mode)
+            for source in sources_of(mode):
+                log_static_scene(rec, source, params)
+            log_static_styling(rec, mode)
             rec.flush(timeout_sec=flush_timeout)
         recorder._guard(statics)
         recorder._good_size = recorder.size_bytes
@@ -1049,145 +813,3 @@ def install_signal_flush(recorder: Recorder,
             signal.signal(s, h if h is not None else signal.SIG_DFL)
 
     return restore
-
-
-# ---------------------------------------------------------------------------- review
-def rerun_executable() -> str:
-    """Path of the ``rerun`` viewer binary shipped in the wheel (not the Python wrapper).
-
-    The ``.venv/bin/rerun`` entry point is a Python wrapper that runs this binary as a child;
-    killing the wrapper leaves the child running, so :func:`review` starts the binary directly.
-    """
-    try:
-        import rerun_cli
-        exe = Path(rerun_cli.__file__).parent / "rerun"
-        if exe.exists():
-            return str(exe)
-    except ImportError:
-        pass
-    found = shutil.which("rerun")
-    if found is None:
-        raise FileNotFoundError("the rerun viewer binary was not found (pip install rerun-sdk)")
-    return found
-
-
-def review_command(path: str, web: bool = False, port: int | None = None,
-                   grpc_port: int | None = None) -> list[str]:
-    """The viewer command line for :func:`review` (checks the file).
-
-    Parameters
-    ----------
-    path : str
-        An ``.rrd`` file.
-    web : bool
-        Serve the web viewer (HTTP on 127.0.0.1 only) instead of a native window.
-    port : int, optional
-        The web viewer's HTTP port (default 9090; 0 picks a free one).
-    grpc_port : int, optional
-        The port of the gRPC server the web viewer reads the file from (default 9876; 0 picks a
-        free one). Tunnel both ports to reach them from another machine.
-
-    Returns
-    -------
-    list of str
-
-    Raises
-    ------
-    ValueError
-        Missing, unreadable or non-file path, or a bad port.
-    """
-    p = os.path.abspath(os.fspath(path))
-    if not os.path.isfile(p):
-        raise ValueError(f"no recording at {path}")
-    try:
-        with open(p, "rb") as f:
-            f.read(4)
-    except OSError as exc:
-        raise ValueError(f"cannot read {path}: {exc}") from exc
-    cmd = [rerun_executable(), p]
-    if web:
-        for name, value in (("port", port), ("grpc_port", grpc_port)):
-            if value is not None and not (0 <= int(value) <= 65535):
-                raise ValueError(f"{name} must be in 0..65535, got {value}")
-        cmd += ["--web-viewer", "--bind", "127.0.0.1",
-                "--web-viewer-port", str(9090 if port is None else int(port)),
-                "--port", str(9876 if grpc_port is None else int(grpc_port))]
-    return cmd
-
-
-def _end_process_group(proc: subprocess.Popen) -> None:
-    for sig, wait in ((signal.SIGINT, 3.0), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
-        if proc.poll() is not None:
-            break
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, sig)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.wait(wait)
-    with contextlib.suppress(ProcessLookupError):  # anything it left in its group
-        os.killpg(proc.pid, signal.SIGKILL)
-
-
-def review(path: str, web: bool = False, port: int | None = None, *,
-           grpc_port: int | None = None, open_browser: bool = True) -> int:
-    """Open the Rerun viewer on a recording and wait until it ends.
-
-    The native viewer runs in a window; ``web=True`` serves the web viewer on 127.0.0.1 only
-    (rerun prints the URL). The viewer runs in its own process group: Ctrl-C or SIGTERM here ends
-    it and everything it started (``rerun --web-viewer`` may start a browser, which is then ended
-    too).
-
-    Parameters
-    ----------
-    path : str
-        The ``.rrd`` file.
-    web : bool
-        Serve the web viewer instead of opening a window.
-    port : int, optional
-        Web viewer HTTP port (default 9090, 0 = any free port).
-    grpc_port : int, optional
-        Web mode: the gRPC port the viewer loads the data from (default 9876, 0 = any).
-    open_browser : bool
-        Web mode: let rerun open a browser on the page (False sets ``BROWSER=true``).
-
-    Returns
-    -------
-    int
-        The viewer's exit code (130 after Ctrl-C).
-
-    Raises
-    ------
-    ValueError
-        Missing or unreadable file.
-    """
-    cmd = review_command(path, web, port, grpc_port)
-    env = dict(os.environ)
-    if web and not open_browser:
-        env["BROWSER"] = "true"
-    on_main = threading.current_thread() is threading.main_thread()
-    prev = signal.getsignal(signal.SIGTERM) if on_main else None
-
-    def on_term(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    if on_main:  # SIGTERM here ends the viewer too, like Ctrl-C
-        signal.signal(signal.SIGTERM, on_term)
-    proc: subprocess.Popen | None = None
-    try:
-        proc = subprocess.Popen(cmd, env=env, start_new_session=True)
-        return proc.wait()
-    except KeyboardInterrupt:
-        if proc is not None:
-            _end_process_group(proc)
-        return 130
-    finally:
-        if proc is not None and proc.poll() is None:
-            _end_process_group(proc)
-        if on_main:
-            signal.signal(signal.SIGTERM, prev if prev is not None else signal.SIG_DFL)
-
-
-__all__ = ["MODES", "Recorder", "blueprint", "entity", "install_signal_flush", "open_recorder",
-           "poses", "rerun_executable", "review", "review_command"]
-
-if __name__ == "__main__":  # pragma: no cover - `python -m app.recorder FILE [--web]`
-    sys.exit(review(sys.argv[1], web="--web" in sys.argv[2:]))

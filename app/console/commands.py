@@ -1,0 +1,159 @@
+"""The commands a session applies between two periods (the only way anything changes it).
+
+GUI callbacks, hotkeys and the designer thread build these and submit them; the session loop
+applies them in order. ``client_id`` is the browser that sent it (``None``: the console itself).
+Teleop's commands go to the session's :class:`app.console.teleop.Teleop`; the rest are the
+session's own (some exist in simulation only: a hardware session refuses them, saying so).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class Command:
+    """Base of every session command."""
+
+    client_id: int | None = None
+
+
+# ---------------------------------------------------------------------------- teleop
+@dataclass(frozen=True)
+class SetReference(Command):
+    """Teleop target for ``'x'``, ``'y'`` (m/s, earth frame) or ``'yaw'`` (rad)."""
+
+    axis: str = "x"
+    value: float = 0.0
+
+
+@dataclass(frozen=True)
+class NudgeReference(Command):
+    """Move a teleop target by ``delta`` (the hotkeys)."""
+
+    axis: str = "x"
+    delta: float = 0.0
+
+
+@dataclass(frozen=True)
+class Stop(Command):
+    """Velocity targets to zero, heading held."""
+
+
+@dataclass(frozen=True)
+class Hold(Command):
+    """A deadman heartbeat: the "Hold to drive" button is down (sent at ``HOLD_HZ``)."""
+
+
+@dataclass(frozen=True)
+class HoldReleased(Command):
+    """The "Hold to drive" button was let go (pointer up)."""
+
+
+@dataclass(frozen=True)
+class ReleaseDriver(Command):
+    """Give up the driver role."""
+
+
+@dataclass(frozen=True)
+class ClientGone(Command):
+    """A browser disconnected."""
+
+
+@dataclass(frozen=True)
+class ClientLost(Command):
+    """A browser's connection stopped answering (``app.console.liveness``)."""
+
+
+@dataclass(frozen=True)
+class ClientBack(Command):
+    """A lost browser's connection answers again."""
+
+
+@dataclass(frozen=True)
+class ThesisStep(Command):
+    """Run the thesis's step test on ``axis``."""
+
+    axis: str = "x"
+
+
+TELEOP_COMMANDS = (SetReference, NudgeReference, Stop, Hold, HoldReleased, ReleaseDriver,
+                   ClientGone, ClientLost, ClientBack, ThesisStep)
+
+
+# ---------------------------------------------------------------------------- session
+@dataclass(frozen=True)
+class ClientsChanged(Command):
+    """The number of connected browsers (for the status line)."""
+
+    count: int = 0
+
+
+@dataclass(frozen=True)
+class SelectController(Command):
+    """Switch to controller ``name`` (bumpless)."""
+
+    name: str = "lqg"
+
+
+@dataclass(frozen=True)
+class SwapDesign(Command):
+    """A finished redesign (from the designer thread)."""
+
+    name: str = "lqg"
+    runtime: object = None
+    info: dict = field(default_factory=dict)
+    requested_at: float = 0.0
+
+
+@dataclass(frozen=True)
+class DesignFailed(Command):
+    """A refused redesign (the running controller stays)."""
+
+    name: str = "lqg"
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class Pause(Command):
+    paused: bool = True
+
+
+@dataclass(frozen=True)
+class Reset(Command):
+    """Back to rest (simulation) or restart the shadow simulation at the robot (hardware)."""
+
+
+@dataclass(frozen=True)
+class SetRate(Command):
+    """The simulation's real-time factor."""
+
+    rate: float = 1.0
+
+
+@dataclass(frozen=True)
+class PushMast(Command):
+    """An impulse torque on the mast (``'pitch'`` or ``'roll'``) [N m]."""
+
+    axis: str = "pitch"
+    torque: float = 3.0
+
+
+@dataclass(frozen=True)
+class SetOvality(Command):
+    on: bool = False
+
+
+@dataclass(frozen=True)
+class SetNoise(Command):
+    on: bool = False
+
+
+@dataclass(frozen=True)
+class RequireDeadman(Command):
+    on: bool = True
+
+
+SIMULATION_ONLY = (SelectController, SwapDesign, DesignFailed, Pause, SetRate, PushMast,
+                   SetOvality, SetNoise, RequireDeadman)
+"""What a hardware session refuses: nothing of the simulation's tuning reaches the robot."""

@@ -1,0 +1,120 @@
+"""Controller redesigns off the session loop: the latest request wins, results come back as
+commands (:class:`~app.console.commands.SwapDesign` or :class:`~app.console.commands.DesignFailed`).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from app.console import commands as cm
+from controllers import lqg, registry
+from rada_model.linearize import LinearModel, linearize
+from rada_model.parameters import Params
+
+
+def design_runtime(params: Params, model: LinearModel, name: str, data: dict | None = None,
+                   plant: lqg.DesignPlant | None = None):
+    """(runtime controller, info) for a console controller, with optional weights or gains.
+
+    Parameters
+    ----------
+    params : Params
+        The design model.
+    model : LinearModel
+        ``linearize(params)``: weights change at slider speed, the model does not.
+    name : str
+        A registry name with the ``console`` role.
+    data : dict, optional
+        LQG weights (``lqg``) or PID gains (``pid``).
+    plant : DesignPlant, optional
+        ``lqg.prepare(model)``: what every design on the model shares.
+
+    Returns
+    -------
+    runtime, dict
+        The controller and ``{"max_pole": largest |z| of the linear closed loop on the full
+        plant, "design_ms": design time}``.
+
+    Raises
+    ------
+    ValueError
+        A refused design, or a controller that does not stabilise the linear model.
+    """
+    t0 = time.perf_counter()
+    registry.info(name, "console")
+    if name == "lqg":  # the designer's hot path: the prepared plant saves a third of the time
+        rt = lqg.runtime(lqg.design_lqg(model, lqg.weights_for(model, data, "lqg"), name="lqg",
+                                        plant=plant),
+                         mixer=registry.build_mixer(params, "lqg"))
+    else:
+        rt = registry.build(name, params, data, role="console")
+    A, B, C, D = rt.state_space()
+    max_pole = float(np.max(np.abs(lqg.plant_loop_poles(model, A, B, C, D, rt.Ts, plant))))
+    if not max_pole < 1.0:
+        raise ValueError(f"this {name} controller does not stabilise the linear model "
+                         f"(largest |z| = {max_pole:.4f})")
+    return rt, {"max_pole": max_pole, "design_ms": (time.perf_counter() - t0) * 1e3}
+
+
+class Designer:
+    """A thread that runs requested designs; ``post(command)`` receives each result.
+
+    Parameters
+    ----------
+    params : Params
+        The design model.
+    post : callable
+        Called (on the designer thread) with a ``SwapDesign`` or ``DesignFailed``.
+    """
+
+    def __init__(self, params: Params, post: Callable[[cm.Command], None]):
+        self.params = params
+        self.model = linearize(params)
+        self.plant = lqg.prepare(self.model)  # shared by every redesign on this model
+        self._post = post
+        self._pending: dict[str, tuple[object, float]] = {}
+        self._cv = threading.Condition()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="rada-designer", daemon=True)
+        self._thread.start()
+
+    def request(self, name: str, data, requested_at: float | None = None) -> None:
+        """Design ``name`` ('lqg' with a weights mapping, 'pid' with a gains mapping).
+
+        ``requested_at`` (``time.perf_counter()``, default now) starts the swap latency.
+        """
+        with self._cv:
+            self._pending[name] = (data, time.perf_counter() if requested_at is None
+                                   else requested_at)
+            self._cv.notify()
+
+    def design(self, name: str, data=None):
+        """Design now, on the caller's thread (the session's start-up designs)."""
+        return design_runtime(self.params, self.model, name, data, self.plant)
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._pending and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                name, (data, t_req) = self._pending.popitem()
+            try:
+                rt, info = self.design(name, data)
+                self._post(cm.SwapDesign(name=name, runtime=rt, info=info, requested_at=t_req))
+            except ValueError as e:
+                self._post(cm.DesignFailed(name=name, reason=str(e)))
+            except Exception as e:  # a design must never take the console down
+                self._post(cm.DesignFailed(name=name, reason=f"design error: {e}"))
+
+    def close(self) -> None:
+        """Stop the thread (a design in progress finishes first)."""
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(timeout=2.0)

@@ -1,0 +1,254 @@
+"""The hardware session core: the console drives a real robot (or its emulator) over UDP.
+
+Telemetry comes in at 100 Hz (an ``app.link.sockets.TelemetryReceiver`` on its own thread hands
+packets over through a deque); each console period :meth:`HardwareCore.step` takes every packet
+that arrived, turns it into the robot's sample, advances the shadow simulation (a
+:class:`controllers.closed_loop.ClosedLoop` running the robot's controller on the thesis's model)
+with the packet's references and battery voltages, logs both (every packet, nothing dropped), and
+sends the references of its :class:`app.console.teleop.Teleop` back with a heartbeat.
+
+Safety, where the robot is real:
+
+* the hold-to-drive deadman is always required, the thesis step test included: without a held
+  deadman the velocity references sent go to zero (and if the console dies, the robot's own
+  heartbeat timeout zeroes them);
+* stale telemetry (no packet for 100 ms) is shown and disables teleop until packets return:
+  zero-velocity commands (heading held) are sent meanwhile;
+* nothing of the simulation's tuning (weights, gains, pushes, noise) reaches the robot: those
+  commands are refused, saying so.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from app.console import commands as cm
+from app.console.teleop import Teleop
+from app.link.protocol import Flag, Telemetry
+from app.link.sockets import CommandSender, TelemetryReceiver
+from app.snapshot import Health, Snapshot
+from controllers import registry
+from controllers.closed_loop import ClosedLoop, Sample, frozen
+from controllers.steptest import StepScript
+from rada_model.dynamics import equilibrium_state
+from rada_model.names import Output, State
+from rada_model.parameters import Params
+from rada_model.simulator import SimConfig, Simulator
+
+SETTLED_S = 1.0
+"""A step test waits until the robot has been at rest this long [s] ..."""
+SETTLED_SPEED = 0.02
+"""... with |xdot|, |ydot| below this [m/s] ..."""
+SETTLED_ANGLE = math.radians(0.25)
+"""... and |roll|, |pitch| below this [rad]."""
+MAX_SHADOW_CATCH_UP = 100
+"""Shadow periods run for one packet at most (after a gap in the telemetry)."""
+
+
+class HardwareCore:
+    """The session core of ``rada hardware`` (see the module docstring).
+
+    Parameters
+    ----------
+    params : Params
+        The thesis's model: the shadow simulation's plant and its controllers' design model.
+    telemetry_port : int
+        UDP port to receive telemetry on (0 picks one: :attr:`telemetry_port`).
+    robot : (str, int)
+        The robot's command address.
+    telemetry_host : str
+        Local address to bind.
+    recorder : app.record.writer.Recorder, optional
+        Gets a snapshot per accepted packet (robot and shadow).
+    clock : callable
+        The console's clock [s] (the receiver's too).
+    """
+
+    mode = "hardware"
+
+    def __init__(self, params: Params, telemetry_port: int, robot: tuple[str, int],
+                 telemetry_host: str = "127.0.0.1", recorder=None,
+                 clock: Callable[[], float] = time.monotonic):
+        self.params = params.validate()
+        self.sim_config = SimConfig()
+        self.dt = self.sim_config.dt
+        self.rate = 1.0
+        self.period_s = self.dt
+        self.post = lambda command: None
+        self.recorder = recorder
+        self.message = "waiting for telemetry"
+        self.controller_name = "lqg"  # until the robot says which it runs
+        self.shadow: ClosedLoop | None = None
+        self.real: Telemetry | None = None
+        self.t0_robot: float | None = None
+        self.t = 0.0
+        """The robot's run time of the latest packet [s]."""
+        self.packets_logged = 0
+        self.resets = 0
+        self.metrics: dict | None = None
+        self.metrics_axis: str | None = None
+        self._script_rows: list[tuple[float, np.ndarray]] = []
+        self._settled_packets = 0
+        self.inbox: deque = deque()
+        """Accepted telemetry packets not yet taken by a period (filled by the receiver thread)."""
+        self.teleop = Teleop(self.dt, deadman_required=True, scripts_need_deadman=True,
+                             say=self.say)
+        self.receiver = TelemetryReceiver(telemetry_port, host=telemetry_host,
+                                          on_packet=self._on_packet, clock=clock)
+        try:
+            self.sender = CommandSender(*robot, first_seq=1, clock=clock)  # 0: 'none yet'
+        except BaseException:
+            self.receiver.close()
+            raise
+        self._clock = clock
+
+    @property
+    def telemetry_port(self) -> int:
+        return self.receiver.port
+
+    def say(self, text: str) -> None:
+        if text:
+            self.message = text
+
+    def request_design(self, name: str, data, requested_at: float | None = None) -> None:
+        self.say("redesigns are not available with the real robot")
+
+    def _on_packet(self, telemetry: Telemetry, recv_time: float) -> None:
+        """Receiver thread: hand the packet to the loop (deque append is thread-safe)."""
+        self.inbox.append(telemetry)
+
+    # ---------------------------------------------------------------- commands
+    def apply(self, cmd: cm.Command, now: float) -> None:
+        if isinstance(cmd, cm.SIMULATION_ONLY):
+            if isinstance(cmd, cm.RequireDeadman):
+                self.say("the deadman is always required with the real robot")
+            else:
+                self.say(f"{type(cmd).__name__} is not available with the real robot")
+        elif isinstance(cmd, cm.Reset):
+            self.teleop.apply(cm.Stop(cmd.client_id), now)
+            if self.real is not None:
+                self._restart_shadow(self.real, "shadow simulation restarted at the robot")
+        elif isinstance(cmd, cm.ThesisStep):
+            if self.teleop.apply(cmd, now):
+                self.teleop.start_script(StepScript(cmd.axis, self.dt), wait_until_settled=True)
+                self.metrics = None
+                self._script_rows = []
+                self.say(f"thesis step test on {cmd.axis}: waiting for the robot to settle; "
+                         "hold the deadman for 20 s")
+        elif isinstance(cmd, cm.TELEOP_COMMANDS):
+            self.teleop.apply(cmd, now)
+
+    # ---------------------------------------------------------------- one period
+    def step(self, now: float) -> None:
+        while self.inbox:
+            self._take(self.inbox.popleft())
+        stale = self.receiver.stats.stale or self.real is None
+        teleop = self.teleop
+        settled = self._settled_packets >= round(SETTLED_S / self.dt)
+        refs = teleop.tick(now, link_ok=not stale, settled=settled)
+        if teleop.finished is not None:
+            self._finish_script(teleop.finished)
+        try:  # gated: zero velocity, heading held (never stop=1, which zeroes the yaw too)
+            self.sender.send(refs[Output.PSI], refs[Output.XDOT], refs[Output.YDOT])
+        except ValueError as e:
+            self.say(f"command not sent: {e}")
+
+    def _restart_shadow(self, pkt: Telemetry, why: str) -> None:
+        """A fresh shadow simulation running the robot's controller, upright at rest at the
+        robot's measured position and heading (so the ghost stays beside the robot)."""
+        state0 = equilibrium_state(self.params, psi=float(pkt.y[Output.PSI]))
+        state0[State.X], state0[State.Y] = pkt.positions
+        ctrl = registry.build(self.controller_name, self.params, role="shadow")
+        self.shadow = ClosedLoop(ctrl, Simulator(self.params, self.sim_config, state0=state0))
+        self.say(why)
+
+    def _take(self, pkt: Telemetry) -> None:
+        """One accepted telemetry packet: the real sample, the shadow's matching periods, logs."""
+        prev = self.real
+        self.real = pkt
+        name = pkt.controller
+        known = name in registry.names("shadow")
+        if self.t0_robot is None or (name != self.controller_name and known):
+            first = self.t0_robot is None
+            if first:
+                self.t0_robot = pkt.timestamp
+            if known:
+                self.controller_name = name
+            self._restart_shadow(pkt, f"telemetry from the robot ({name})" if first else
+                                 f"the robot switched to {name}: shadow restarted with it")
+            prev = None
+        self.t = pkt.timestamp - self.t0_robot
+        # One shadow period per 10 ms of robot time (packets lost on the way still advance it).
+        periods = 1 if prev is None else max(0, round((pkt.timestamp - prev.timestamp) / self.dt))
+        shadow = self.shadow.sample()
+        for _ in range(min(periods, MAX_SHADOW_CATCH_UP)):
+            shadow = self.shadow.step(pkt.refs, pkt.batteries)
+        y = pkt.y
+        still = (max(abs(y[Output.XDOT]), abs(y[Output.YDOT])) < SETTLED_SPEED
+                 and max(abs(y[Output.PHI]), abs(y[Output.THETA])) < SETTLED_ANGLE)
+        self._settled_packets = self._settled_packets + 1 if still else 0
+        if self.teleop.script is not None and not self.teleop.script_waiting:
+            self._script_rows.append((pkt.timestamp, y))
+        if self.recorder is not None:  # every accepted packet, with the shadow's period
+            self.recorder.log_snapshot(Snapshot(
+                k=self.packets_logged, t=self.t, mode="hardware", controller=self.controller_name,
+                refs=pkt.refs, main=pkt.to_sample(), shadow=shadow, message=self.message,
+                robot_time=pkt.timestamp))
+            self.packets_logged += 1
+        if Flag.FALLEN in pkt.flags and "fell" not in self.message:
+            self.say("the robot reports the mast fell: motors stopped")
+
+    def _finish_script(self, script: StepScript) -> None:
+        """Metrics on the robot's own clock, from the packet at which the test started."""
+        rows = self._script_rows
+        self._script_rows = []
+        if len(rows) < 2:
+            self.say("step test ended without telemetry: no metrics")
+            return
+        t = np.array([r[0] for r in rows]) - rows[0][0]
+        y = np.array([r[1] for r in rows])
+        self.metrics, self.metrics_axis = script.metrics(t, y), script.axis
+        self.say(f"step test on {script.axis} done")
+
+    def snapshot(self, health: Health) -> Snapshot:
+        link = self.receiver.stats.health_fields()
+        health = Health(rtf=health.rtf, missed=health.missed, clients=health.clients,
+                        packet_rate=link["packet_rate"], packet_loss=link["packet_loss"],
+                        latency_ms=link["latency_ms"], stale=bool(link["stale"]),
+                        dropped=int(link["dropped"]),
+                        recorder=self.recorder.status if self.recorder is not None else "")
+        if self.real is not None:
+            main = self.real.to_sample()
+            refs, robot_time = self.real.refs, self.real.timestamp
+        else:
+            z = frozen(np.zeros(5))
+            main = Sample(t=0.0, y=z, positions=frozen(np.zeros(2)), U=z,
+                          motors=frozen(np.zeros(8)), status="waiting")
+            refs, robot_time = z, None
+        teleop = self.teleop
+        return Snapshot(
+            k=self.packets_logged, t=self.t, mode=self.mode, controller=self.controller_name,
+            refs=frozen(refs), main=main,
+            shadow=self.shadow.sample() if self.shadow is not None else None, health=health,
+            message=self.message, robot_time=robot_time, targets=frozen(teleop.target),
+            driver=teleop.driver, deadman_required=True, deadman_held=teleop.held,
+            deadman_max_gap_s=teleop.max_gap,
+            gate=teleop.gate, metrics=self.metrics, metrics_axis=self.metrics_axis,
+            resets=self.resets, rate=1.0)
+
+    def close(self) -> None:
+        """A last zero-velocity command (heading held), then silence: the robot's heartbeat
+        rule takes over. Nothing received is lost from the recording."""
+        try:
+            self.sender.send(self.teleop.value[2], 0.0, 0.0)
+        except ValueError:
+            pass
+        self.receiver.close()
+        self.sender.close()
+        while self.inbox:
+            self._take(self.inbox.popleft())

@@ -1,0 +1,157 @@
+"""Starting and stopping the console: the session process, the viser server and the dashboard.
+
+``rada sim`` (and plain ``rada``) runs the simulator in real time under the LQG with the browser
+console on 127.0.0.1:8080; ``rada hardware`` drives the robot (or its emulator) over UDP. Either
+way the session (loop, controller or link, recorder) runs in a process of its own
+(``app.console.process``) and this process serves the browsers. Ctrl-C or SIGTERM stops the
+session, closes the recording and frees the port. Binding anything but loopback prints a
+warning: viser has no authentication, so anyone who can reach the port can drive the robot.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import sys
+from dataclasses import dataclass
+
+from app import runtime
+from app.console.process import SessionProcess, SessionSpec
+from app.console.session import SessionConfig
+
+LOOPBACK = "127.0.0.1"
+
+
+def is_loopback(host: str) -> bool:
+    """``host`` is a loopback address (or ``localhost``)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def host_warning(host: str) -> str | None:
+    """The warning to print for a console bound to ``host`` (None for loopback)."""
+    if is_loopback(host):
+        return None
+    return (f"WARNING: the console is listening on {host}: anyone on that network can open it "
+            f"and drive the robot (viser has no authentication). Use --host {LOOPBACK} and an "
+            f"SSH tunnel unless you mean it.")
+
+
+@dataclass
+class Console:
+    """A running console: ``close()`` stops it."""
+
+    server: object
+    session: SessionProcess
+    dashboard: object
+    url: str
+
+    def close(self) -> None:
+        self.dashboard.stop()
+        self.session.stop()
+        self.server.stop()
+
+
+def start_console(spec: SessionSpec, host: str = LOOPBACK, port: int = 8080,
+                  light: bool = False, on_compile=None) -> Console:
+    """The session process of ``spec`` and the browser console for it; everything started, or
+    everything undone.
+
+    Parameters
+    ----------
+    spec : SessionSpec
+        The session to run (simulator or hardware).
+    host, port : str, int
+        Where the browsers connect.
+    light : bool
+        No environment map and no shadows (fast on software rendering).
+    on_compile : callable, optional
+        Called with a message when the compiled simulator has to be built first (the first
+        start on a machine takes a minute).
+
+    Raises
+    ------
+    ValueError
+        A recording that cannot be opened, a port that cannot be bound.
+    """
+    import viser
+
+    from app.console.dashboard import Dashboard
+    if spec.record:
+        from app.record.writer import check_recording_path
+        check_recording_path(spec.record)  # a one-line error before anything starts
+    if on_compile is not None:
+        from rada_model import compiled_cache_is_warm
+        if not compiled_cache_is_warm():
+            on_compile("compiling the simulator (first start on this machine: about a minute)")
+    session = SessionProcess(spec)
+    session.start()
+    try:
+        server = viser.ViserServer(host=host, port=port, verbose=False)
+    except OSError as e:
+        session.stop()
+        raise ValueError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
+    dashboard = Dashboard(server, session, spec.params, light=light)
+    dashboard.start()
+    # Everything imported and built so far lives as long as the console: out of the garbage
+    # collector's sight (app.runtime), the render loop never stalls on a full collection.
+    runtime.realtime_process()
+    shown = LOOPBACK if host in ("0.0.0.0", "::") else host
+    return Console(server, session, dashboard, f"http://{shown}:{server.get_port()}")
+
+
+def run_console(spec: SessionSpec, host: str, port: int, light: bool,
+                duration: float | None, banner) -> Console:
+    """Run a console until Ctrl-C, SIGTERM or the end of ``duration``; returns it stopped.
+
+    ``banner(console)`` gives the line printed once it is up.
+    """
+    warning = host_warning(host)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
+    with runtime.stop_on_signals() as stop:
+        console = start_console(spec, host, port, light,
+                                on_compile=lambda text: print(text, flush=True))
+        try:
+            print(banner(console), flush=True)
+            if spec.record:
+                print(f"recording to {spec.record}", flush=True)
+            stop.wait(duration)  # until a signal, or the end of --duration
+        finally:
+            console.close()
+    return console
+
+
+def run_sim(args) -> int:
+    """The ``rada sim`` command."""
+    from rada_model.parameter_sets import parameter_set
+    config = SessionConfig(controller=args.controller, rate=args.rate,
+                           deadman_required=args.deadman, noise=args.noise,
+                           seed=args.seed).validate()
+    spec = SessionSpec("sim", parameter_set(args.params), config=config, record=args.record)
+    run_console(spec, args.host, args.port, args.light, args.duration,
+                lambda c: f"RADA console (simulator, {args.controller}): {c.url}")
+    print("RADA console stopped", flush=True)
+    return 0
+
+
+def run_hardware(args) -> int:
+    """The ``rada hardware`` command."""
+    from app.link.sockets import parse_hostport
+    from rada_model.parameter_sets import parameter_set
+    robot = parse_hostport(args.robot)
+    spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
+                       telemetry_port=args.telemetry_port, robot=robot)
+
+    def banner(c: Console) -> str:
+        return (f"RADA console (hardware: telemetry on {LOOPBACK}:"
+                f"{c.session.info.get('telemetry_port')}, robot {robot[0]}:{robot[1]}): {c.url}")
+
+    console = run_console(spec, args.host, args.port, args.light, args.duration, banner)
+    f = console.session.final
+    print(f"RADA console stopped: {f.get('accepted', 0)} telemetry packets accepted, "
+          f"{f.get('dropped', 0)} dropped, {f.get('packets_logged', 0)} logged", flush=True)
+    return 0

@@ -1,0 +1,263 @@
+"""The simulator's session core: the closed loop, teleop, redesigns, the switches (sim mode).
+
+:class:`SimCore` is what :class:`app.console.loop.Session` runs in ``rada sim``: one period of
+:class:`controllers.closed_loop.ClosedLoop` per :meth:`SimCore.step`, with the references of its
+:class:`app.console.teleop.Teleop`, controllers redesigned off the loop by its
+:class:`app.console.designer.Designer` and swapped in bumplessly, and the simulation's switches
+(pause, rate, pushes, ovality, camera noise, reset). A design that fails leaves the running
+controller as it is; its reason is published in the snapshot.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from app.console import commands as cm
+from app.console.designer import Designer
+from app.console.teleop import Teleop
+from app.snapshot import Snapshot
+from controllers import registry
+from controllers.closed_loop import ClosedLoop, frozen
+from rada_model.dynamics import equilibrium_state
+from rada_model.names import State
+from rada_model.parameters import Params
+from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig, Simulator
+
+PUSH_TORQUE = 3.0
+"""The "Push" buttons' torque [N m], held for :data:`PUSH_DURATION`."""
+PUSH_DURATION = 0.1
+OVALITY_FORCE = 0.3
+"""The "Wheel ovality" amplitude [N] (chapter 8's order of magnitude)."""
+RATE_RANGE = (0.05, 20.0)
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """How a simulator session starts.
+
+    Attributes
+    ----------
+    controller : str
+        A registry name with the ``console`` role.
+    rate : float
+        Real-time factor.
+    deadman_required : bool
+        Require the hold-to-drive deadman in simulation too.
+    seed : int
+        The camera noise's seed.
+    noise : bool
+        Camera noise on at start.
+    """
+
+    controller: str = "lqg"
+    rate: float = 1.0
+    deadman_required: bool = False
+    seed: int = 0
+    noise: bool = False
+
+    def validate(self) -> SessionConfig:
+        registry.info(self.controller, "console")
+        check_rate(self.rate)
+        return self
+
+
+def check_rate(rate: float) -> float:
+    """``rate`` as a float within :data:`RATE_RANGE`, or ``ValueError``."""
+    lo, hi = RATE_RANGE
+    if not (isinstance(rate, (int, float)) and math.isfinite(rate) and lo <= rate <= hi):
+        raise ValueError(f"real-time rate must be between {lo:g} and {hi:g}, got {rate!r}")
+    return float(rate)
+
+
+def _camera(noise: bool) -> CameraConfig:
+    return CameraConfig(noise_std=CAMERA_NOISE_TYPICAL if noise else (0.0,) * 5)
+
+
+class SimCore:
+    """The simulator session (see the module docstring).
+
+    Parameters
+    ----------
+    params : Params
+        The design model and, here, the simulated plant.
+    config : SessionConfig
+    sim_config : SimConfig
+    """
+
+    mode = "sim"
+
+    def __init__(self, params: Params, config: SessionConfig = SessionConfig(),
+                 sim_config: SimConfig = SimConfig()):
+        self.params = params.validate()
+        self.config = config.validate()
+        self.sim_config = sim_config.validate()
+        self.dt = self.sim_config.dt
+        self.rate = check_rate(config.rate)
+        self.post = lambda command: None  # replaced by the Session that runs this core
+        self.designer = Designer(self.params, lambda command: self.post(command))
+        self.bank: dict[str, object] = {}
+        self.design_info: dict[str, dict] = {}
+        for name in registry.names("console"):
+            self.bank[name], self.design_info[name] = self.designer.design(name)
+        self.swap_latencies_ms: deque = deque(maxlen=1000)
+        self.swaps = 0
+        self.resets = -1
+        self.message = ""
+        self.noise_on = self.config.noise
+        self.ovality_on = False
+        self.controller_name = self.config.controller
+        self._reset(self.config.deadman_required)
+
+    # ---------------------------------------------------------------- state
+    def _reset(self, deadman_required: bool) -> None:
+        plant = Simulator(self.params.replace(wheel_ovality=OVALITY_FORCE if self.ovality_on
+                                              else 0.0),
+                          self.sim_config, _camera(self.noise_on), self.config.seed)
+        self.loop = ClosedLoop(self.bank[self.controller_name], plant)
+        self.teleop = Teleop(self.dt, deadman_required, scripts_need_deadman=False, say=self.say)
+        self.paused = False
+        self.metrics: dict | None = None
+        self.metrics_axis: str | None = None
+        self._script_rows: list[tuple[float, np.ndarray]] = []
+        self.resets += 1
+        self.last = self.loop.sample()
+        self.refs = np.zeros(5)
+
+    @property
+    def t(self) -> float:
+        """Simulated time [s]."""
+        return self.loop.t
+
+    @property
+    def period_s(self) -> float:
+        """Wall-clock seconds per period (``dt / rate``)."""
+        return self.dt / self.rate
+
+    def say(self, text: str) -> None:
+        """Show ``text`` on the status line (empty texts are ignored)."""
+        if text:
+            self.message = text
+
+    def request_design(self, name: str, data, requested_at: float | None = None) -> None:
+        self.designer.request(name, data, requested_at)
+
+    def close(self) -> None:
+        self.designer.close()
+
+    # ---------------------------------------------------------------- commands
+    def apply(self, cmd: cm.Command, now: float) -> None:
+        """Apply one command at the console's time ``now``."""
+        if isinstance(cmd, cm.TELEOP_COMMANDS):
+            if self.teleop.apply(cmd, now) and isinstance(cmd, cm.ThesisStep):
+                self._start_from_rest(cmd.axis)
+        elif isinstance(cmd, cm.SelectController):
+            self._switch(cmd.name, self.bank.get(cmd.name))
+        elif isinstance(cmd, cm.SwapDesign):
+            self.bank[cmd.name] = cmd.runtime
+            self.design_info[cmd.name] = dict(cmd.info)  # a success clears an earlier refusal
+            if cmd.name == self.controller_name:
+                self._switch(cmd.name, cmd.runtime, announce=False)
+            self.swap_latencies_ms.append((time.perf_counter() - cmd.requested_at) * 1e3)
+            self.swaps += 1
+            self.say(f"{cmd.name} redesigned: largest |z| = {cmd.info['max_pole']:.5f}")
+        elif isinstance(cmd, cm.DesignFailed):
+            self.design_info[cmd.name] = {**self.design_info.get(cmd.name, {}),
+                                          "error": cmd.reason}
+            self.say(f"{cmd.name} design refused, running controller kept: {cmd.reason}")
+        elif isinstance(cmd, cm.Pause):
+            self.paused = bool(cmd.paused)
+        elif isinstance(cmd, cm.Reset):  # the switches and the controller in use stay
+            self._reset(self.teleop.deadman_required)
+            self.say("reset")
+        elif isinstance(cmd, cm.SetRate):
+            try:
+                self.rate = check_rate(cmd.rate)
+            except ValueError as e:
+                self.say(str(e))
+        elif isinstance(cmd, cm.PushMast):
+            try:
+                axis = "pitch" if cmd.axis == "pitch" else "roll"
+                self.loop.plant.push(axis, cmd.torque, PUSH_DURATION)
+                self.say(f"push in {axis}: {cmd.torque:g} N m for {PUSH_DURATION:g} s")
+            except ValueError as e:
+                self.say(str(e))
+        elif isinstance(cmd, cm.SetOvality):
+            self.ovality_on = bool(cmd.on)
+            self.loop.plant.set_params(self.params.replace(
+                wheel_ovality=OVALITY_FORCE if self.ovality_on else 0.0))
+        elif isinstance(cmd, cm.SetNoise):
+            self.noise_on = bool(cmd.on)
+            plant = self.loop.plant
+            plant.set_camera(replace(plant.camera, noise_std=_camera(self.noise_on).noise_std))
+        elif isinstance(cmd, cm.RequireDeadman):
+            self.teleop.deadman_required = bool(cmd.on)
+
+    def _switch(self, name: str, rt, announce: bool = True) -> None:
+        if rt is None:
+            self.say(f"unknown controller {name!r}")
+            return
+        self.loop.switch(rt, self.refs)
+        self.controller_name = name
+        if announce:
+            self.say(f"controller: {name} (bumpless)")
+
+    def _start_from_rest(self, axis: str) -> None:
+        """The thesis's test starts from rest: the robot is put upright at rest where it stands,
+        heading 0, with the controller's state cleared (the run then equals ``rada scenario``)."""
+        plant = self.loop.plant
+        state0 = equilibrium_state(plant.params)
+        state0[State.X], state0[State.Y] = plant.state[State.X], plant.state[State.Y]
+        plant.reset(state0)
+        self.teleop.target[2] = self.teleop.value[2] = 0.0  # the thesis's test holds yaw 0
+        self.loop = ClosedLoop(self.loop.controller, plant)
+        self.metrics = None
+        self._script_rows = []
+        self.say(f"thesis step test on {axis}: from rest, 0 -> 0.35 -> 0 m/s, 20 s")
+
+    # ---------------------------------------------------------------- one period
+    def step(self, now: float) -> None:
+        """One controller period (nothing while paused)."""
+        if self.paused:
+            return
+        teleop = self.teleop
+        running = teleop.script
+        self.refs = teleop.tick(now)
+        was_ok = self.loop.ok
+        self.last = self.loop.step(self.refs)
+        if running is not None:
+            self._script_rows.append((self.last.t, self.last.y))
+        if teleop.finished is not None:
+            script = teleop.finished
+            t0 = self._script_rows[0][0]
+            t = np.array([r[0] for r in self._script_rows]) - t0
+            y = np.array([r[1] for r in self._script_rows])
+            self.metrics, self.metrics_axis = script.metrics(t, y), script.axis
+            self._script_rows = []
+            self.say(f"step test on {script.axis} done")
+        if was_ok and not self.loop.ok:
+            self.say(f"the mast {self.loop.plant.status} at t = {self.loop.t:.2f} s: press Reset")
+
+    def snapshot(self, health) -> Snapshot:
+        """The snapshot of the last period."""
+        info = self.design_info.get(self.controller_name, {})
+        teleop = self.teleop
+        return Snapshot(
+            k=self.loop.plant.k, t=self.last.t, mode=self.mode, controller=self.controller_name,
+            refs=frozen(self.refs), main=self.last, paused=self.paused, health=health,
+            message=self.message, design_time_ms=float(info.get("design_ms", math.nan)),
+            max_pole=float(info.get("max_pole", math.nan)), targets=frozen(teleop.target),
+            driver=teleop.driver, deadman_required=teleop.deadman_required,
+            deadman_held=teleop.held, deadman_max_gap_s=teleop.max_gap, gate=teleop.gate,
+            metrics=self.metrics,
+            metrics_axis=self.metrics_axis, resets=self.resets, rate=self.rate,
+            noise=self.noise_on, ovality=self.ovality_on,
+            design_errors={k: v["error"] for k, v in self.design_info.items() if "error" in v},
+            design_info={k: {"max_pole": v.get("max_pole"), "design_ms": v.get("design_ms")}
+                         for k, v in self.design_info.items()},
+            swaps=self.swaps,
+            last_swap_ms=self.swap_latencies_ms[-1] if self.swap_latencies_ms else math.nan)

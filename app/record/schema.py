@@ -1,0 +1,258 @@
+"""The recordings' schema: entity paths, units, timelines, the default blueprint, 3D poses.
+
+One name scheme for every signal, with the names of :mod:`rada_model.names`:
+
+==============================  =====================================================  ========
+path                            what                                                   unit
+==============================  =====================================================  ========
+``/<src>/phi`` ... ``ydot``     measured outputs y (``OUTPUT_NAMES``), eq. 6.10        rad, m/s
+``/<src>/x``, ``/<src>/y``      measured positions                                     m
+``/<src>/u_phi`` ... ``u_y``    commands U (``INPUT_NAMES``), eq. 6.2                  PWM
+``/<src>/motors/u1`` ... uw4    motor commands after mixing (``MOTOR_NAMES``)          PWM
+``/<src>/V_quad``, ``V_bat``    battery voltages (when the sample has them)            V
+``/<src>/state/<name>``         full simulator state (``STATE_NAMES``), simulations    SI
+``/ref/phi_ref`` ... ydot_ref   references in force (``REF_NAMES``)                    rad, m/s
+``/<src>/robot``                cart position (``Transform3D`` translation, per tick)
+``/<src>/robot/cart``           cart yaw (``Transform3D`` quaternion) + static geometry
+``/<src>/robot/mast``           mast attitude (``Transform3D`` quaternion) + geometry
+``/params``                     parameter table (static markdown ``TextDocument``)
+``/metrics/<name>``             step-test metrics (static markdown ``TextDocument``)
+``/events``                     controller changes and session messages (``TextLog``)
+==============================  =====================================================  ========
+
+``<src>`` is ``sim`` for the simulator (in hardware mode: the shadow simulation) and ``real``
+for the robot. The data are **SI** (radians, m/s, m, V; commands in the robot's PWM units, see
+``docs/conventions.md``); each series' display name carries its unit, e.g. ``theta [rad] (sim)``.
+Degrees never enter the recording.
+
+Timelines: ``sim_time`` (a duration in seconds, the session clock ``Snapshot.t``) on every row;
+in hardware mode the ``/real/...`` rows additionally carry ``robot_time`` (``Snapshot.robot_time``,
+the robot's own clock) when the robot reports it.
+
+3D scene: the model's earth frame is z-down; the scene is drawn z-up with
+``rada_model.kinematics.point_z_up`` / ``rotation_z_up`` and ``ViewCoordinates.RIGHT_HAND_Z_UP``
+on ``/``, as ``docs/conventions.md`` prescribes. Quaternions come from ``rada_model.kinematics``
+(``quat_wxyz_from_matrix`` then ``wxyz_to_xyzw``: Rerun is xyzw). The simulator is posed from its
+true state, the robot from its measured y and positions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from rada_model.kinematics import (
+    point_z_up,
+    quat_wxyz_from_matrix,
+    rot_ep,
+    rot_er,
+    rotation_z_up,
+    wheel_positions,
+    wxyz_to_xyzw,
+)
+from rada_model.names import (
+    BATTERY_NAMES,
+    INPUT_NAMES,
+    MOTOR_NAMES,
+    N_STATE,
+    OUTPUT_NAMES,
+    POSITION_NAMES,
+    REF_NAMES,
+    STATE_NAMES,
+    State,
+)
+from rada_model.parameters import Params
+
+MODES = ("sim", "scenario", "hardware")
+SOURCES = ("sim", "real")
+APP_ID = "rada_console"
+SIM_TIME = "sim_time"
+ROBOT_TIME = "robot_time"
+
+OUTPUT_UNITS = ("rad", "rad", "rad", "m/s", "m/s")
+CMD_UNIT = "PWM"
+
+
+def _state_unit(s: State) -> str:
+    if s in (State.X, State.Y):
+        return "m"
+    if s in (State.XDOT, State.YDOT):
+        return "m/s"
+    if s in (State.PHIDOT, State.THETADOT, State.PSIDOT, State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4):
+        return "rad/s"
+    return "rad"
+
+
+STATE_UNITS = tuple(_state_unit(s) for s in State)
+
+# Sample groups: (group, entity sub-paths, units). The one table of what a source logs.
+GROUPS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
+    ("y", OUTPUT_NAMES, OUTPUT_UNITS),
+    ("positions", POSITION_NAMES, ("m", "m")),
+    ("U", INPUT_NAMES, (CMD_UNIT,) * len(INPUT_NAMES)),
+    ("motors", tuple("motors/" + n for n in MOTOR_NAMES), (CMD_UNIT,) * len(MOTOR_NAMES)),
+    ("batteries", BATTERY_NAMES, ("V", "V")),
+    ("state", tuple("state/" + n for n in STATE_NAMES), STATE_UNITS),
+)
+GROUP_SIZES = {"y": len(OUTPUT_NAMES), "positions": 2, "U": len(INPUT_NAMES),
+               "motors": len(MOTOR_NAMES), "batteries": 2, "state": N_STATE}
+
+COLORS = {"sim": (31, 119, 180), "real": (255, 127, 14), "ref": (110, 110, 110)}
+
+
+# ---------------------------------------------------------------------------- paths, blueprint
+def entity(source: str, name: str) -> str:
+    """The entity path of signal ``name`` of ``source`` ('sim', 'real' or 'ref')."""
+    return f"/{source}/{name}"
+
+
+def sources_of(mode: str) -> tuple[str, ...]:
+    return ("real", "sim") if mode == "hardware" else ("sim",)
+
+
+def blueprint(mode: str) -> rrb.Blueprint:
+    """The default layout for a recording of ``mode`` ('sim', 'scenario' or 'hardware').
+
+    Per axis pair, real against simulation against reference side by side: (x velocity, pitch),
+    (y velocity, roll), (yaw, commands U); on the right the 3D scene and tabs with the motor
+    commands, batteries, parameters and metrics.
+
+    Parameters
+    ----------
+    mode : str
+        'sim', 'scenario' or 'hardware' (only hardware recordings have ``/real``).
+
+    Returns
+    -------
+    rerun.blueprint.Blueprint
+    """
+    if mode not in MODES:
+        raise ValueError(f"unknown recorder mode {mode!r}; choose one of {', '.join(MODES)}")
+    srcs = sources_of(mode)
+
+    def series(name: str, label: str) -> rrb.TimeSeriesView:
+        col = OUTPUT_NAMES.index(name)
+        contents = [entity(s, name) for s in srcs] + [entity("ref", REF_NAMES[col])]
+        return rrb.TimeSeriesView(name=f"{label} [{OUTPUT_UNITS[col]}]", origin="/",
+                                  contents=contents)
+
+    x_pair = rrb.Horizontal(series("xdot", "x velocity"), series("theta", "pitch theta"))
+    y_pair = rrb.Horizontal(series("ydot", "y velocity"), series("phi", "roll phi"))
+    commands = rrb.TimeSeriesView(name=f"commands U [{CMD_UNIT}]", origin="/",
+                                  contents=[entity(s, n) for s in srcs for n in INPUT_NAMES])
+    yaw_pair = rrb.Horizontal(series("psi", "yaw psi"), commands)
+    scene = rrb.Spatial3DView(name="robots", origin="/",
+                              contents=[entity(s, "robot/**") for s in srcs],
+                              line_grid=rrb.LineGrid3D(visible=True, spacing=0.5))
+    motors = rrb.TimeSeriesView(name=f"motors [{CMD_UNIT}]", origin="/",
+                                contents=[entity(s, "motors/**") for s in srcs])
+    batteries = rrb.TimeSeriesView(name="batteries [V]", origin="/",
+                                   contents=[entity(s, n) for s in srcs for n in BATTERY_NAMES])
+    tabs = rrb.Tabs(motors, batteries,
+                    rrb.TextDocumentView(name="parameters", origin="/params"),
+                    rrb.TextDocumentView(name="metrics", origin="/metrics"),
+                    rrb.TextLogView(name="events", origin="/events"))
+    root = rrb.Horizontal(rrb.Vertical(x_pair, y_pair, yaw_pair),
+                          rrb.Vertical(scene, tabs, row_shares=[3, 2]),
+                          column_shares=[3, 2])
+    return rrb.Blueprint(root, rrb.TimePanel(timeline=SIM_TIME), collapse_panels=False)
+
+
+# ---------------------------------------------------------------------------- poses
+def _quat_xyzw(R: np.ndarray) -> np.ndarray:
+    return wxyz_to_xyzw(quat_wxyz_from_matrix(R))
+
+
+def poses(angles: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Drawing-frame (z-up) poses of the cart and mast for rows of (phi, theta, psi) and (x, y).
+
+    Parameters
+    ----------
+    angles : (n, 3) array
+        Roll, pitch, yaw [rad] per row.
+    xy : (n, 2) array
+        Earth-frame cart position [m] per row.
+
+    Returns
+    -------
+    translation : (n, 3) array
+        Cart position in the drawing frame ``(x, -y, 0)``.
+    cart_q, mast_q : (n, 4) arrays
+        xyzw quaternions of the cart (yaw) and of the mast (``L_EP``), in the drawing frame.
+    """
+    n = angles.shape[0]
+    translation = point_z_up(np.column_stack([xy, np.zeros(n)]))
+    cart_q = np.empty((n, 4))
+    mast_q = np.empty((n, 4))
+    for i, (phi, theta, psi) in enumerate(angles):
+        cart_q[i] = _quat_xyzw(rotation_z_up(rot_er(psi)))
+        mast_q[i] = _quat_xyzw(rotation_z_up(rot_ep(phi, theta, psi)))
+    return translation, cart_q, mast_q
+
+
+def params_markdown(params: Params) -> str:
+    lines = [f"# RADA parameters: set `{params.name}` (rod inertia: {params.rod_inertia})", "",
+             "| name | value | unit | source |", "|---|---:|---|---|"]
+    for name, value, unit, source in params.table():
+        val = f"{value:.6g}" if isinstance(value, float) else str(value)
+        lines.append(f"| {name} | {val} | {unit} | {source} |")
+    return "\n".join(lines)
+
+
+def metrics_markdown(name: str, metrics: dict) -> str:
+    lines = [f"# {name}", "", "| metric | value |", "|---|---:|"]
+    for key, value in metrics.items():
+        if isinstance(value, float):
+            val = f"{value:.6g}"
+        elif isinstance(value, (list, tuple, np.ndarray)):
+            val = ", ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in value)
+        else:
+            val = str(value)
+        lines.append(f"| {key} | {val} |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- static entities
+def log_static_scene(rec: rr.RecordingStream, source: str, params: Params) -> None:
+    color = COLORS[source]
+    cart_h = 0.02
+    rec.log(entity(source, "robot/cart"),
+            rr.Cylinders3D(lengths=[cart_h], radii=[params.R_r], centers=[[0.0, 0.0, -params.r_w]],
+                           colors=[color], fill_mode="solid"), static=True)
+    wheel_xy = point_z_up(np.column_stack([wheel_positions(params.R_r), np.zeros(4)]))[:, :2]
+    axes = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+    rec.log(entity(source, "robot/cart/wheels"),
+            rr.Cylinders3D(lengths=[0.02] * 4, radii=[params.r_w] * 4,
+                           centers=[[x, y, -params.r_w] for x, y in wheel_xy],
+                           rotation_axis_angles=[rr.RotationAxisAngle(axis=a, degrees=90.0)
+                                                 for a in axes],
+                           colors=[(60, 60, 60)] * 4), static=True)
+    rec.log(entity(source, "robot/mast"),
+            rr.LineStrips3D([[[0.0, 0.0, 0.0], [0.0, 0.0, params.l]]], radii=[params.r_rod],
+                            colors=[color], labels=[source], show_labels=False), static=True)
+    half = 0.12
+    rec.log(entity(source, "robot/mast/quad"),
+            rr.Boxes3D(centers=[[0.0, 0.0, params.l + params.l_quad / 2.0]],
+                       half_sizes=[[half, half, params.l_quad / 2.0]], colors=[color],
+                       fill_mode="solid"), static=True)
+    rec.log(entity(source, "robot/mast/propellers"),
+            rr.Points3D([[half, 0, params.h_top], [0, -half, params.h_top],
+                         [-half, 0, params.h_top], [0, half, params.h_top]],
+                        radii=[0.02], labels=["1", "2", "3", "4"], colors=[color]), static=True)
+
+
+def log_static_styling(rec: rr.RecordingStream, mode: str) -> None:
+    for source in sources_of(mode):
+        for group, names, units in GROUPS:
+            if source == "real" and group == "state":
+                continue
+            for name, unit in zip(names, units):
+                label = name.split("/")[-1]
+                rec.log(entity(source, name),
+                        rr.SeriesLines(names=f"{label} [{unit}] ({source})",
+                                       colors=[COLORS[source]]), static=True)
+    for name, unit in zip(REF_NAMES, OUTPUT_UNITS):
+        rec.log(entity("ref", name), rr.SeriesLines(names=f"{name} [{unit}]",
+                                                    colors=[COLORS["ref"]], widths=[1.0]),
+                static=True)

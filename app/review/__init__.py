@@ -1,0 +1,1 @@
+"""Review: log readers, comparison with the simulation, the viewer."""

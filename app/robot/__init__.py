@@ -1,0 +1,1 @@
+"""The robot emulator: a separate process that behaves like RADA on the wire protocol."""

@@ -1,0 +1,216 @@
+"""Teleop, tick by tick with a made-up clock: targets, limits, the driver role, stop on
+disconnect, the deadman (hold, release, lost heartbeats, re-arming), a stale link, the step
+script."""
+
+import math
+
+import numpy as np
+import pytest
+
+from app.console import commands as cm
+from app.console import teleop as tp
+from controllers.steptest import StepScript
+from rada_model.names import Output
+
+DT = 0.01
+HB = 1.0 / tp.HOLD_HZ  # the browser's heartbeat period
+
+
+class Clock:
+    """Ticks a Teleop with the time advancing by one period per tick."""
+
+    def __init__(self, teleop: tp.Teleop):
+        self.tp = teleop
+        self.now = 100.0  # any origin: nothing may depend on it
+        self.messages: list[str] = []
+        teleop._say = self.messages.append
+
+    def tick(self, n: int = 1, heartbeat_client: int | None = None, hb_period: float = HB):
+        """n ticks; with ``heartbeat_client``, a Hold every ``hb_period`` seconds."""
+        refs = None
+        for _ in range(n):
+            if heartbeat_client is not None and (self.now + 1e-9) % hb_period < DT - 1e-9:
+                self.tp.apply(cm.Hold(heartbeat_client), self.now)
+            refs = self.tp.tick(self.now)
+            self.now += DT
+        return refs
+
+    def apply(self, cmd) -> bool:
+        return self.tp.apply(cmd, self.now)
+
+
+@pytest.fixture
+def clock():
+    return Clock(tp.Teleop(DT))
+
+
+@pytest.fixture
+def deadman():
+    return Clock(tp.Teleop(DT, deadman_required=True, scripts_need_deadman=True))
+
+
+def test_targets_are_clamped_said_so_and_followed_at_the_rate_limits(clock):
+    assert clock.apply(cm.SetReference(1, "x", 0.9))
+    assert clock.tp.target[0] == tp.V_MAX and "clamped to 0.5" in clock.messages[-1]
+    xs = [clock.tick()[Output.XDOT] for _ in range(80)]
+    assert np.diff(xs).max() <= tp.ACCEL_LIMIT * DT + 1e-12
+    assert xs[-1] == pytest.approx(0.5)
+    clock.apply(cm.SetReference(1, "yaw", 10.0))
+    assert clock.tp.target[2] == pytest.approx(math.pi)
+    clock.apply(cm.SetReference(1, "x", float("nan")))
+    assert clock.tp.target[0] == 0.0 and "not a number" in clock.messages[-1]
+    ys = [clock.tick()[Output.XDOT] for _ in range(30)]
+    assert -np.diff(ys).max() <= tp.STOP_DECEL * DT + 1e-12 and ys[-1] == 0.0
+    assert not clock.apply(cm.SetReference(1, "z", 1.0))
+
+
+def test_one_client_drives_the_others_watch(clock):
+    clock.apply(cm.SetReference(7, "x", 0.2))
+    assert clock.tp.driver == 7
+    assert not clock.apply(cm.SetReference(8, "x", -0.4))
+    assert clock.tp.target[0] == 0.2 and "client 8 is watching" in clock.messages[-1]
+    assert not clock.apply(cm.ReleaseDriver(8))  # only the driver can release
+    assert clock.apply(cm.ReleaseDriver(7)) and clock.tp.target[0] == 0.0
+    assert clock.apply(cm.SetReference(8, "x", -0.1)) and clock.tp.driver == 8
+
+
+def test_the_driving_browser_disconnecting_stops_with_the_heading_held(clock):
+    clock.apply(cm.SetReference(3, "x", 0.4))
+    clock.apply(cm.SetReference(3, "yaw", 0.3))
+    clock.tick(150)
+    yaw = clock.tp.value[2]
+    assert clock.apply(cm.ClientGone(3))
+    assert clock.tp.driver is None and "disconnected" in clock.messages[-1]
+    t0 = clock.now
+    while clock.tick()[Output.XDOT] != 0.0:
+        assert clock.now - t0 < 1.0
+    assert clock.now - t0 <= 0.3
+    assert clock.tp.value[2] == pytest.approx(yaw)
+    # a late command from the client that has gone is ignored, whatever it is
+    assert not clock.apply(cm.SetReference(3, "x", 0.2)) and not clock.apply(cm.Hold(3))
+    assert clock.tp.driver is None and clock.tp.target[0] == 0.0
+    clock.apply(cm.ClientGone(99))  # someone else leaving changes nothing
+    assert clock.tp.target[2] == pytest.approx(yaw)
+
+
+def test_a_continuous_hold_drives_without_a_single_gap(deadman):
+    """20 Hz heartbeats for 8 s: the reference in force rises once and stays up."""
+    deadman.apply(cm.SetReference(1, "x", 0.2))
+    xs = [deadman.tick(heartbeat_client=1)[Output.XDOT] for _ in range(800)]
+    xs = np.array(xs)
+    rises = np.count_nonzero((xs[1:] > 0.02) & (xs[:-1] <= 0.02))
+    assert rises == 1 and xs[-1] == pytest.approx(0.2)
+    assert np.all(np.diff(xs) >= 0.0)  # never ramped down
+    assert deadman.tp.gate == "" and deadman.tp.held
+
+
+def test_heartbeat_jitter_below_the_timeout_does_not_gate(deadman):
+    """Gaps up to just under HOLD_TIMEOUT_S between heartbeats (a busy browser) never stop it."""
+    deadman.apply(cm.SetReference(1, "x", 0.2))
+    gap = tp.HOLD_TIMEOUT_S - 2 * DT
+    xs = [deadman.tick(heartbeat_client=1, hb_period=gap)[Output.XDOT] for _ in range(600)]
+    assert np.all(np.diff(xs) >= 0.0) and xs[-1] == pytest.approx(0.2)
+
+
+def test_letting_go_stops_at_once_and_pressing_again_resumes(deadman):
+    deadman.apply(cm.SetReference(1, "y", 0.5))
+    deadman.tick(100, heartbeat_client=1)
+    assert deadman.tp.value[1] == pytest.approx(0.5)
+    assert deadman.apply(cm.HoldReleased(1))
+    assert deadman.tick()[Output.YDOT] == 0.0  # at once, the next period
+    assert deadman.tp.gate == tp.GATE_RELEASED
+    assert deadman.tp.target[1] == 0.5  # the slider keeps the driver's target
+    deadman.tick(50)
+    assert deadman.tp.value[1] == 0.0  # without a hold nothing moves
+    deadman.tick(20, heartbeat_client=1)
+    assert deadman.tp.value[1] > 0.1 and deadman.tp.gate == ""
+
+
+def test_heartbeats_that_stop_coming_end_the_hold_and_need_a_new_press(deadman):
+    deadman.apply(cm.SetReference(1, "x", 0.5))
+    deadman.tick(100, heartbeat_client=1)
+    t_last = deadman.tp.last_heartbeat  # the page stops: no release event, no heartbeats
+    while deadman.tick()[Output.XDOT] != 0.0:
+        assert deadman.now - t_last < 2.0
+    assert tp.HOLD_TIMEOUT_S <= deadman.now - t_last <= tp.HOLD_TIMEOUT_S + 2 * DT
+    assert deadman.tp.gate == tp.GATE_LOST and "heartbeat lost" in " ".join(deadman.messages)
+    # a throttled background tab still sends a heartbeat every second: it does not re-engage
+    for _ in range(3):
+        assert not deadman.apply(cm.Hold(1))
+        deadman.tick(100)
+        assert deadman.tp.value[0] == 0.0
+    assert tp.HOLD_TIMEOUT_S < 1.0  # so such heartbeats could never have kept a hold alive
+    # letting go and pressing again does
+    deadman.apply(cm.HoldReleased(1))
+    deadman.tick(30, heartbeat_client=1)
+    assert deadman.tp.value[0] > 0.2
+
+
+def test_a_lost_connection_ends_the_hold_at_once(deadman):
+    deadman.apply(cm.SetReference(1, "x", 0.4))
+    deadman.tick(60, heartbeat_client=1)
+    assert deadman.tp.value[0] > 0.3
+    assert not deadman.apply(cm.ClientLost(2))  # someone else's connection: nothing changes
+    assert deadman.tp.held
+    assert deadman.apply(cm.ClientLost(1))
+    assert deadman.tick()[Output.XDOT] == 0.0 and deadman.tp.gate == tp.GATE_LOST
+    assert "connection to the driving client 1 lost" in deadman.messages[-1]
+    deadman.apply(cm.ClientBack(1))
+    deadman.tick(20, heartbeat_client=1)  # late heartbeats do not re-engage it
+    assert deadman.tp.value[0] == 0.0 and "press Hold to drive again" in " ".join(deadman.messages)
+    deadman.apply(cm.HoldReleased(1))
+    deadman.tick(30, heartbeat_client=1)
+    assert deadman.tp.value[0] > 0.2
+
+
+def test_a_second_browser_cannot_hold_for_the_driver(deadman):
+    deadman.apply(cm.SetReference(1, "x", 0.3))
+    for _ in range(100):
+        deadman.apply(cm.Hold(2)) if round(deadman.now / DT) % 5 == 0 else None
+        deadman.tick()
+    assert deadman.tp.value[0] == 0.0 and not deadman.tp.held
+    assert "client 2 is watching" in deadman.messages[-1]
+    assert not deadman.apply(cm.HoldReleased(2))
+
+
+def test_a_stale_link_disables_teleop(deadman):
+    deadman.apply(cm.SetReference(1, "x", 0.3))
+    deadman.tick(80, heartbeat_client=1)
+    assert deadman.tp.value[0] > 0.2
+    deadman.tp.apply(cm.Hold(1), deadman.now)
+    deadman.tp.tick(deadman.now, link_ok=False)
+    assert deadman.tp.gate == tp.GATE_STALE and deadman.tp.target[0] == 0.0
+    assert "telemetry stale" in deadman.messages[-1]
+
+
+def test_the_step_script_plays_the_thesis_references(clock):
+    clock.apply(cm.ThesisStep(1, "y"))
+    refs = np.array([clock.tick()[Output.YDOT] for _ in range(2000)])
+    assert np.array_equal(refs, StepScript("y").references()[:, Output.YDOT])
+    assert clock.tp.finished is not None and clock.tp.finished.axis == "y"
+    clock.tick()
+    assert clock.tp.finished is None and clock.tp.script is None
+    assert not clock.apply(cm.ThesisStep(1, "z")) and "unknown axis" in clock.messages[-1]
+
+
+def test_a_waiting_script_starts_once_settled_and_a_real_robot_needs_the_deadman(deadman):
+    t = deadman.tp
+    deadman.apply(cm.Hold(1))
+    t.start_script(StepScript("x"), wait_until_settled=True)
+    for _ in range(50):  # not settled yet: the script waits, nothing moves
+        t.apply(cm.Hold(1), deadman.now)
+        t.tick(deadman.now, settled=False)
+        deadman.now += DT
+    assert t.script_waiting and t.script_k == 0 and t.value[0] == 0.0
+    xs = []
+    for _ in range(200):
+        t.apply(cm.Hold(1), deadman.now)
+        xs.append(t.tick(deadman.now, settled=True)[Output.XDOT])
+        deadman.now += DT
+    assert not t.script_waiting and "has settled" in " ".join(deadman.messages)
+    assert xs[99] == 0.0 and xs[100] == 0.35  # the step at 1 s of the script
+    t.apply(cm.HoldReleased(1), deadman.now)  # the real robot's script is gated too
+    for _ in range(30):
+        x = t.tick(deadman.now)[Output.XDOT]
+        deadman.now += DT
+    assert x == 0.0 and t.gate == tp.GATE_RELEASED
