@@ -48,7 +48,8 @@ def main() -> int:
 
     import control
 
-    from controllers import lqg
+    from controllers import closed_loop as cl
+    from controllers import registry
     from controllers.steptest import thesis_references
     from rada_model import dynamics as dyn
     from rada_model import simulator as sim
@@ -56,7 +57,8 @@ def main() -> int:
     from rada_model.parameter_sets import parameter_set
 
     p = parameter_set()
-    ctrl = lqg.runtime(lqg.design(p, "lqg")).as_linear_controller()
+    runtime = registry.build("lqg", p)
+    ctrl = cl.LinearController.of(runtime)
     refs = thesis_references("x")
     refs[300:, Output.PSI] = 0.3
     cam = sim.CameraConfig(noise_std=sim.CAMERA_NOISE_TYPICAL)
@@ -65,19 +67,19 @@ def main() -> int:
     t_sim = refs.shape[0] * cfg.dt
 
     t0 = time.perf_counter()
-    sim.rollout(p, ctrl, refs[:10], camera=cam)  # compile (cached after the first run)
+    cl.rollout(p, ctrl, refs[:10], camera=cam)  # compile (cached after the first run)
     compile_s = time.perf_counter() - t0
     best = np.inf
     for _ in range(5):
         t0 = time.perf_counter()
-        r = sim.rollout(p, ctrl, refs, camera=cam, seed=1)
+        r = cl.rollout(p, ctrl, refs, camera=cam, seed=1)
         best = min(best, time.perf_counter() - t0)
     single_rtf = t_sim / best
 
-    ref = sim.reference_rollout(p, ctrl, refs, camera=cam, seed=1)
+    ref = cl.reference_rollout(p, ctrl, refs, camera=cam, seed=1)
     idx = [State.PHI, State.THETA, State.PSI]
     accuracy = float(np.abs(r.states[:, idx] - ref.states[:, idx]).max())
-    rb = sim.rollout(p, ctrl, refs, camera=cam, seed=1, config=batch_cfg)
+    rb = cl.rollout(p, ctrl, refs, camera=cam, seed=1, config=batch_cfg)
     batch_accuracy = float(np.abs(rb.states[:, idx] - ref.states[:, idx]).max())
 
     # Anchor: python-control on the same model and controller.
@@ -96,8 +98,7 @@ def main() -> int:
         v = np.concatenate([refs[k], m[:5]])
         Uc = Cc @ xc + Dc @ v
         xc = Ac @ xc + Bc @ v
-        sim._mix_into(Uc, m[Output.PSI], ctrl.mixing, p.u_nom, p.u_sign_offset, refs[k, Output.XDOT],
-                      refs[k, Output.YDOT], a)
+        a[:8] = runtime.mixer(Uc, m[:5], refs[k])
         resp = control.input_output_response(plant, [k * cfg.dt, (k + 1) * cfg.dt],
                                              np.tile(a[:, None], (1, 2)), s)
         s = resp.states[:, -1].copy()
@@ -108,11 +109,11 @@ def main() -> int:
     rng = np.random.default_rng(0)
     plist = [p.replace(x_cm=float(dx), y_cm=float(dy))
              for dx, dy in rng.uniform(-0.01, 0.01, (args.batch, 2))]
-    sim.rollout_batch(plist[:4], ctrl, refs[:10], camera=cam, config=batch_cfg)  # compile
+    cl.rollout_batch(plist[:4], ctrl, refs[:10], camera=cam, config=batch_cfg)  # compile
     runs = []
     for _ in range(max(1, args.repeat)):
         t0 = time.perf_counter()
-        b = sim.rollout_batch(plist, ctrl, refs, camera=cam, seed=2, config=batch_cfg)
+        b = cl.rollout_batch(plist, ctrl, refs, camera=cam, seed=2, config=batch_cfg)
         runs.append(time.perf_counter() - t0)
         fallen = sum(st != "ok" for st in b.status)
         del b  # free the outputs before the next run
