@@ -1,0 +1,233 @@
+"""Step-test metrics on noisy records (controllers/metrics.py): camera noise leaves them within
+stated tolerances of the noiseless run for every scenario controller and axis; synthetic
+responses with known answers; bad inputs are refused."""
+
+import math
+
+import numpy as np
+import pytest
+
+from controllers.metrics import METRIC_KEYS, RAW, MetricSettings, step_metrics
+from controllers.steptest import AXES, SCENARIO_CONTROLLERS, run_step_test
+from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig
+
+SEEDS = (0, 1, 2, 3, 4)
+# The brief's tolerances (noisy - noiseless), plus the overshoot's (3 % of the 0.35 m/s step).
+TOL = {"rise_s": 0.05, "stop_s": 0.05, "overshoot_mps": 0.01, "peak_accel_deg": 0.1,
+       "peak_stop_deg": 0.1, "reject_accel_s": 0.3, "reject_stop_s": 0.3}
+EPS = 1e-9  # band times are whole samples: 0.05 s may come out as 0.0500000001
+
+
+def deviations(noisy: dict, clean: dict) -> dict:
+    """|noisy - clean| per metric; inf where only one of them is None."""
+    out = {}
+    for k in METRIC_KEYS:
+        a, b = noisy[k], clean[k]
+        out[k] = 0.0 if a is None and b is None else math.inf if a is None or b is None \
+            else abs(a - b)
+    return out
+
+
+# ------------------------------------------------------------------ the scenarios with noise
+@pytest.fixture(scope="module")
+def scenario_runs(params):
+    """(controller, axis, seed) -> ScenarioResult; seed None is the noiseless run."""
+    noisy = CameraConfig(noise_std=CAMERA_NOISE_TYPICAL)
+    runs = {}
+    for c in SCENARIO_CONTROLLERS:
+        for ax in AXES:
+            runs[(c, ax, None)] = run_step_test(c, ax, params)
+            for s in SEEDS:
+                runs[(c, ax, s)] = run_step_test(c, ax, params, SimConfig(), noisy, s)
+    return runs
+
+
+def _metrics(r, settings):
+    vel, ang = (3, 1) if r.axis == "x" else (4, 0)  # Yo.XDOT, Yo.THETA / Yo.YDOT, Yo.PHI
+    return step_metrics(r.t, r.y[:, vel], r.y[:, ang], 1.0, 11.0, 0.35, settings=settings)
+
+
+@pytest.mark.parametrize("controller", SCENARIO_CONTROLLERS)
+@pytest.mark.parametrize("axis", AXES)
+def test_camera_noise_leaves_the_metrics_within_tolerance(scenario_runs, controller, axis):
+    """``rada scenario --noise`` (0.05 deg, 0.2 mm, seeds 0-4) against the noiseless run: rise
+    and stop within 0.05 s, peaks within 0.1 deg, rejection times within 0.3 s, overshoot within
+    0.01 m/s. The thesis's definitions on the raw samples (RAW) fail the same check."""
+    clean = scenario_runs[(controller, axis, None)]
+    assert clean.status == "ok" and all(v is not None for v in clean.metrics.values())
+    for s in SEEDS:
+        noisy = scenario_runs[(controller, axis, s)]
+        assert noisy.status == "ok"
+        dev = deviations(noisy.metrics, clean.metrics)
+        bad = {k: round(d, 3) for k, d in dev.items() if d > TOL[k] + EPS}
+        assert not bad, f"seed {s}: {bad}"
+    raw_dev = deviations(_metrics(scenario_runs[(controller, axis, 0)], RAW),
+                         _metrics(clean, RAW))
+    assert sum(raw_dev[k] > TOL[k] for k in METRIC_KEYS) >= 3, raw_dev
+
+
+def test_run_step_test_reports_the_default_method(scenario_runs):
+    r = scenario_runs[("lqg", "x", 1)]
+    assert r.metrics == _metrics(r, MetricSettings())
+
+
+def test_raw_settings_reproduce_the_definitions_on_the_samples(scenario_runs):
+    """RAW is the previous behaviour: the noiseless LQG x step test's figures as printed
+    before the method existed (rise 0.55 s, stop 0.21 s, rejection 2.93 s and 3.20 s)."""
+    m = _metrics(scenario_runs[("lqg", "x", None)], RAW)
+    assert (m["rise_s"], m["stop_s"], m["reject_accel_s"], m["reject_stop_s"]) == \
+        (0.55, 0.21, 2.93, 3.2)
+    assert m["peak_accel_deg"] == pytest.approx(0.81300, abs=1e-4)
+
+
+# ------------------------------------------------------------------ synthetic, known answers
+DT = 0.01
+T = np.arange(2000) * DT
+T_STEP, T_STOP, V = 1.0, 11.0, 0.35
+
+
+def first_order_velocity(tau: float, position_noise: float, rng) -> np.ndarray:
+    """A first-order step 0 -> V -> 0 with time constant ``tau``, measured as the camera does:
+    differences of positions carrying white noise."""
+    v = np.where(T < T_STEP, 0.0, V * (1 - np.exp(-(T - T_STEP) / tau)))
+    v_stop = V * (1 - math.exp(-(T_STOP - T_STEP) / tau))
+    v = np.where(T >= T_STOP, v_stop * np.exp(-(T - T_STOP) / tau), v)
+    x = np.concatenate([[0.0], np.cumsum(v[1:]) * DT])
+    x = x + position_noise * rng.standard_normal(T.size)
+    return np.concatenate([[0.0], np.diff(x) / DT])
+
+
+def decaying_swing(amp: float, tau: float, freq: float, noise: float, rng) -> np.ndarray:
+    """``amp exp(-t/tau) sin(2 pi freq t)`` from the step and (negated) from the stop, plus white
+    noise [rad]."""
+    a = np.zeros(T.size)
+    for t0, sign in ((T_STEP, 1.0), (T_STOP, -1.0)):
+        m = T >= t0
+        a[m] += sign * amp * np.exp(-(T[m] - t0) / tau) * np.sin(2 * math.pi * freq * (T[m] - t0))
+    return a + noise * rng.standard_normal(T.size)
+
+
+def envelope_time(tau: float, freq: float) -> float:
+    """When ``exp(-t/tau)`` falls to 1 % of the swing's peak ``max exp(-t/tau) sin(w t)``."""
+    w = 2 * math.pi * freq
+    tp = math.atan(w * tau) / w
+    return tau * math.log(100.0 / (math.exp(-tp / tau) * math.sin(w * tp)))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_first_order_step_with_noise_rises_and_stops_on_time(seed):
+    """tau = 0.15 s: the band of 5 % is entered tau ln 20 = 0.449 s after each step. With 0.2 mm
+    of position noise (0.028 m/s on the velocity, more than the band) the figures stay within
+    0.05 s of that; on the raw samples there is no rise time or a meaningless one."""
+    rng = np.random.default_rng(seed)
+    v = first_order_velocity(0.15, 2e-4, rng)
+    a = decaying_swing(math.radians(2.0), 0.6, 1.5, math.radians(0.05), rng)
+    m = step_metrics(T, v, a, T_STEP, T_STOP, V)
+    analytic = 0.15 * math.log(20.0)
+    assert m["rise_s"] == pytest.approx(analytic, abs=0.05)
+    assert m["stop_s"] == pytest.approx(analytic, abs=0.05)
+    assert 0.0 <= m["overshoot_mps"] < 0.01
+    raw = step_metrics(T, v, a, T_STEP, T_STOP, V, settings=RAW)
+    assert raw["rise_s"] is None or raw["rise_s"] > 5.0
+
+
+@pytest.mark.parametrize("tau", [0.6, 1.0])
+def test_decaying_oscillation_with_noise_is_rejected_on_time(tau):
+    """2 deg, 1.5 Hz, 0.05 deg white noise. The method's rejection time is the envelope's 1 %
+    time: 0.15-0.2 s after the analytic ``envelope_time`` on the noiseless signal (its 1 s
+    envelope starts on a decaying swing), within 0.4 s with noise (five seeds); the
+    difference between two decay rates is the analytic one within 0.05 s noiseless, 0.4 s
+    noisy. The peak is found within 0.05 deg. Raw samples never settle."""
+    amp, freq = math.radians(2.0), 1.5
+    rng = np.random.default_rng(0)
+    v = first_order_velocity(0.15, 0.0, rng)
+    analytic = envelope_time(tau, freq)
+    clean = step_metrics(T, v, decaying_swing(amp, tau, freq, 0.0, rng), T_STEP, T_STOP, V)
+    assert 0.1 < clean["reject_accel_s"] - analytic < 0.25
+    ref = step_metrics(T, v, decaying_swing(amp, 0.6, freq, 0.0, rng), T_STEP, T_STOP, V)
+    assert clean["reject_accel_s"] - ref["reject_accel_s"] == pytest.approx(
+        analytic - envelope_time(0.6, freq), abs=0.05)
+    peak = amp * max(np.exp(-T[:500] / tau) * np.sin(2 * math.pi * freq * T[:500]))
+    for s in range(5):
+        rng = np.random.default_rng(100 + s)
+        a = decaying_swing(amp, tau, freq, math.radians(0.05), rng)
+        m = step_metrics(T, v, a, T_STEP, T_STOP, V)
+        for k in ("reject_accel_s", "reject_stop_s"):
+            assert m[k] == pytest.approx(analytic, abs=0.4), (s, k)
+            assert m[k] - ref["reject_accel_s"] == pytest.approx(
+                analytic - envelope_time(0.6, freq), abs=0.4)
+        assert m["peak_accel_deg"] == pytest.approx(math.degrees(peak), abs=0.05)
+        raw = step_metrics(T, v, a, T_STEP, T_STOP, V, settings=RAW)
+        assert raw["reject_accel_s"] is None or raw["reject_accel_s"] > 9.0
+
+
+def test_a_response_that_never_decays_is_not_rejected():
+    """A swing that keeps its amplitude while the robot moves (a limit cycle) has no rejection
+    time; the stop's decaying swing afterwards still has one."""
+    rng = np.random.default_rng(3)
+    v = first_order_velocity(0.15, 2e-4, rng)
+    a = decaying_swing(math.radians(2.0), 0.6, 1.5, math.radians(0.05), rng)
+    moving = (T >= T_STEP) & (T < T_STOP)
+    a[moving] = math.radians(1.0) * np.sin(2 * math.pi * 1.5 * T[moving])
+    m = step_metrics(T, v, a, T_STEP, T_STOP, V)
+    assert m["reject_accel_s"] is None
+    assert m["reject_stop_s"] == pytest.approx(envelope_time(0.6, 1.5), abs=0.4)
+    assert m["peak_accel_deg"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_a_negative_step_measures_the_same():
+    rng = np.random.default_rng(4)
+    v = first_order_velocity(0.15, 2e-4, rng)
+    a = decaying_swing(math.radians(2.0), 0.6, 1.5, math.radians(0.05), rng)
+    up = step_metrics(T, v, a, T_STEP, T_STOP, V)
+    down = step_metrics(T, -v, -a, T_STEP, T_STOP, -V)
+    assert down == up
+
+
+# ------------------------------------------------------------------ bad inputs
+def _good():
+    rng = np.random.default_rng(0)
+    return T.copy(), first_order_velocity(0.15, 2e-4, rng), decaying_swing(0.03, 0.6, 1.5, 0, rng)
+
+
+@pytest.mark.parametrize("which", [0, 1, 2])
+def test_nan_and_inf_are_refused(which):
+    arrays = list(_good())
+    for bad in (np.nan, np.inf):
+        a = [x.copy() for x in arrays]
+        a[which][700] = bad
+        with pytest.raises(ValueError, match="finite"):
+            step_metrics(*a, T_STEP, T_STOP, V)
+
+
+def test_shapes_and_times_are_checked():
+    t, v, a = _good()
+    with pytest.raises(ValueError, match="one length"):
+        step_metrics(t, v[:-1], a, T_STEP, T_STOP, V)
+    with pytest.raises(ValueError, match="one length"):
+        step_metrics(t, v, a[:10], T_STEP, T_STOP, V)
+    with pytest.raises(ValueError, match="1-D"):
+        step_metrics(t[:, None], v[:, None], a[:, None], T_STEP, T_STOP, V)
+    t2 = t.copy()
+    t2[500] = t2[499]
+    with pytest.raises(ValueError, match="increasing"):
+        step_metrics(t2, v, a, T_STEP, T_STOP, V)
+    with pytest.raises(ValueError, match="t_step < t_stop"):
+        step_metrics(t, v, a, T_STOP, T_STEP, V)
+    with pytest.raises(ValueError, match="v_ref"):
+        step_metrics(t, v, a, T_STEP, T_STOP, 0.0)
+    with pytest.raises(ValueError, match="bands"):
+        step_metrics(t, v, a, T_STEP, T_STOP, V, band=0.0)
+    with pytest.raises(ValueError, match="fit_levels"):
+        step_metrics(t, v, a, T_STEP, T_STOP, V, settings=MetricSettings(fit_levels=(0.5, 0.1)))
+    with pytest.raises(ValueError, match="rejection"):
+        step_metrics(t, v, a, T_STEP, T_STOP, V, settings=MetricSettings(rejection="guess"))
+    with pytest.raises(ValueError, match="non-negative"):
+        step_metrics(t, v, a, T_STEP, T_STOP, V, settings=MetricSettings(envelope_s=-1.0))
+
+
+def test_windows_outside_the_record_give_none():
+    t, v, a = _good()
+    m = step_metrics(t[:50], v[:50], a[:50], T_STEP, T_STOP, V)  # ends before the step
+    assert all(m[k] is None for k in METRIC_KEYS)
+
