@@ -75,7 +75,8 @@ survive:
 
 :data:`RAW` switches all of this off (the definitions on the raw samples, as before).
 ``docs/compare.md`` ("The metrics on real data") gives the figures: noiseless before and
-after, and the spread with camera noise.
+after, and the spread with camera noise. :func:`fit_percent` is the fit figure of MATLAB's
+``compare`` for whole responses.
 """
 
 from __future__ import annotations
@@ -322,3 +323,44 @@ METRIC_UNITS = {"rise_s": "s", "stop_s": "s", "overshoot_mps": "m/s", "peak_acce
 def metric_title(key: str) -> str:
     """``"velocity rise time [s]"`` for ``"rise_s"``."""
     return f"{METRIC_LABELS[key]} [{METRIC_UNITS[key]}]"
+
+
+def fit_percent(y, y_sim):
+    """Normalised-RMSE fit of a simulated response, per column: the figure of MATLAB's
+    ``compare``, ``100 (1 - ||y - y_sim|| / ||y - mean(y)||)``.
+
+    Parameters
+    ----------
+    y, y_sim : array_like
+        Measured and simulated outputs, one (n,) series or (n, m) columns of one shape. Rows
+        where either holds a NaN are left out of that column.
+
+    Returns
+    -------
+    float or ndarray
+        100 for a perfect fit, 0 for one no better than the mean of ``y``, negative when
+        worse; a float for 1-D input, else one value per column. NaN for a column with no
+        complete rows or a constant ``y``.
+
+    Raises
+    ------
+    ValueError
+        ``y`` and ``y_sim`` of different shapes, or not 1-D or 2-D.
+    """
+    y = np.asarray(y, dtype=float)
+    ys = np.asarray(y_sim, dtype=float)
+    if y.shape != ys.shape:
+        raise ValueError(f"y and y_sim must have one shape, got {y.shape} and {ys.shape}")
+    if y.ndim not in (1, 2):
+        raise ValueError(f"y must be 1-D or 2-D (samples x outputs), got {y.ndim}-D")
+    cols_y, cols_s = (y[:, None], ys[:, None]) if y.ndim == 1 else (y, ys)
+    fits = np.full(cols_y.shape[1], np.nan)
+    for j in range(cols_y.shape[1]):
+        ok = np.isfinite(cols_y[:, j]) & np.isfinite(cols_s[:, j])
+        if not ok.any():
+            continue
+        yj = cols_y[ok, j]
+        spread = np.linalg.norm(yj - yj.mean())
+        if spread > 0:
+            fits[j] = 100.0 * (1.0 - np.linalg.norm(yj - cols_s[ok, j]) / spread)
+    return float(fits[0]) if y.ndim == 1 else fits

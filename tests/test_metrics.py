@@ -1,13 +1,14 @@
 """Step-test metrics on noisy records (controllers/metrics.py): camera noise leaves them within
 stated tolerances of the noiseless run for every scenario controller and axis; synthetic
-responses with known answers; bad inputs are refused."""
+responses with known answers; bad inputs are refused; the fit figure of MATLAB's compare."""
 
 import math
 
 import numpy as np
 import pytest
 
-from controllers.metrics import METRIC_KEYS, RAW, MetricSettings, step_metrics
+from controllers.metrics import (METRIC_KEYS, RAW, MetricSettings, fit_percent,
+                                 step_metrics)
 from controllers.steptest import AXES, SCENARIO_CONTROLLERS, run_step_test
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig
 
@@ -231,3 +232,35 @@ def test_windows_outside_the_record_give_none():
     m = step_metrics(t[:50], v[:50], a[:50], T_STEP, T_STOP, V)  # ends before the step
     assert all(m[k] is None for k in METRIC_KEYS)
 
+
+# ------------------------------------------------------------------ fit_percent
+def test_fit_percent_closed_form():
+    """y = 1, 2, 3, 4 (||y - mean|| = sqrt 5); y_sim off by 1 in one sample: 100 (1 - 1/sqrt 5).
+    A perfect model is 100, the mean of y is 0, per column for 2-D input."""
+    y = np.array([1.0, 2.0, 3.0, 4.0])
+    assert fit_percent(y, [1.0, 2.0, 3.0, 5.0]) == pytest.approx(100 * (1 - 1 / math.sqrt(5)))
+    assert fit_percent(y, y) == 100.0
+    assert fit_percent(y, np.full(4, y.mean())) == pytest.approx(0.0, abs=1e-12)
+    assert fit_percent(y, -y) < 0
+    two = fit_percent(np.column_stack([y, 2 * y]), np.column_stack([y + [0, 0, 0, 1], 2 * y]))
+    np.testing.assert_allclose(two, [100 * (1 - 1 / math.sqrt(5)), 100.0])
+    assert isinstance(fit_percent(y, y), float) and two.shape == (2,)
+
+
+def test_fit_percent_leaves_nan_rows_out():
+    y = np.array([1.0, 2.0, np.nan, 3.0, 4.0])
+    ys = np.array([1.0, 2.0, 7.0, 3.0, np.nan])
+    # rows 2 and 4 dropped: y = 1, 2, 3 against 1, 2, 3
+    assert fit_percent(y, ys) == 100.0
+    cols = fit_percent(np.column_stack([y, np.full(5, np.nan)]), np.column_stack([ys, ys]))
+    assert cols[0] == 100.0 and math.isnan(cols[1])
+    assert math.isnan(fit_percent(np.ones(4), np.arange(4.0)))  # constant y: no scale
+
+
+def test_fit_percent_refuses_mismatched_shapes():
+    with pytest.raises(ValueError, match="one shape"):
+        fit_percent(np.zeros(5), np.zeros(4))
+    with pytest.raises(ValueError, match="one shape"):
+        fit_percent(np.zeros((5, 2)), np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="1-D or 2-D"):
+        fit_percent(np.zeros((2, 2, 2)), np.zeros((2, 2, 2)))
