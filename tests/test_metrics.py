@@ -7,13 +7,21 @@ import math
 import numpy as np
 import pytest
 
-from controllers.metrics import (METRIC_KEYS, RAW, MetricSettings, fit_percent,
-                                 step_metrics)
-from controllers.steptest import AXES, SCENARIO_CONTROLLERS, run_step_test
+from controllers import registry
+from controllers.metrics import (
+    METRIC_KEYS,
+    RAW,
+    MetricSettings,
+    fit_percent,
+    step_metrics,
+)
+from controllers.steptest import AXES, run_step_test
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig
 
+SCENARIO = registry.names("scenario")
+
 SEEDS = (0, 1, 2, 3, 4)
-# The brief's tolerances (noisy - noiseless), plus the overshoot's (3 % of the 0.35 m/s step).
+# The required tolerances (noisy - noiseless), plus the overshoot's (3 % of the 0.35 m/s step).
 TOL = {"rise_s": 0.05, "stop_s": 0.05, "overshoot_mps": 0.01, "peak_accel_deg": 0.1,
        "peak_stop_deg": 0.1, "reject_accel_s": 0.3, "reject_stop_s": 0.3}
 EPS = 1e-9  # band times are whole samples: 0.05 s may come out as 0.0500000001
@@ -35,7 +43,7 @@ def scenario_runs(params):
     """(controller, axis, seed) -> ScenarioResult; seed None is the noiseless run."""
     noisy = CameraConfig(noise_std=CAMERA_NOISE_TYPICAL)
     runs = {}
-    for c in SCENARIO_CONTROLLERS:
+    for c in SCENARIO:
         for ax in AXES:
             runs[(c, ax, None)] = run_step_test(c, ax, params)
             for s in SEEDS:
@@ -48,7 +56,7 @@ def _metrics(r, settings):
     return step_metrics(r.t, r.y[:, vel], r.y[:, ang], 1.0, 11.0, 0.35, settings=settings)
 
 
-@pytest.mark.parametrize("controller", SCENARIO_CONTROLLERS)
+@pytest.mark.parametrize("controller", SCENARIO)
 @pytest.mark.parametrize("axis", AXES)
 def test_camera_noise_leaves_the_metrics_within_tolerance(scenario_runs, controller, axis):
     """``rada scenario --noise`` (0.05 deg, 0.2 mm, seeds 0-4) against the noiseless run: rise
