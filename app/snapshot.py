@@ -2,8 +2,8 @@
 
 The session loop is the only writer of the running state; after every period it publishes one
 ``Snapshot``: the period's :class:`controllers.closed_loop.Sample` of each source, the references,
-health and the console's state. The dashboard draws the latest one, the recorder logs every one. Nothing in a
-snapshot is mutated after publication (arrays are copies, flagged read-only).
+health and the console's state. The dashboard draws the latest one, the recorder logs every one.
+Nothing in a snapshot is mutated after publication (arrays are copies, flagged read-only).
 """
 
 from __future__ import annotations

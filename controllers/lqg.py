@@ -1,5 +1,5 @@
-r"""LQG with integral tracking (thesis chapter 6.2; the reading of docs/model-notes.md section 4) and the subsystem LQGs
-of chapter 7, designed with python-control from the linearised model.
+r"""LQG with integral tracking (thesis chapter 6.2; the reading of docs/model-notes.md section 4)
+and the subsystem LQGs of chapter 7, designed with python-control from the linearised model.
 
 The thesis used MATLAB's ``lqg(sys, QXU, QWV, QI)`` on the discrete plant. This reproduces it:
 

@@ -9,8 +9,8 @@ name                     label                 code thesis                      
 ``pid``                  PID                   1    the PID set, ch. 5, mixing eq. 5.1    all
 ``lqg``                  LQG                   2    the full-system LQG, ch. 6            all
 ``lqg-split``            LQG (subsystems)      3    pendulum + ground-robot LQGs, ch. 7.4 all
-``lqg-pendulum-openloop`` LQG pendulum, open-  4    pendulum LQG, open-loop cart, 7.2.1   scenario, shadow
-                         loop cart
+``lqg-pendulum-openloop`` LQG pendulum, open-  4    pendulum LQG, open-loop cart, 7.2.1   scenario,
+                         loop cart                                                        shadow
 ======================== ===================== ==== ===================================== =====
 
 Roles: ``console`` (the simulator console's dropdown), ``scenario`` (``rada scenario``, sweeps),

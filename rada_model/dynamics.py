@@ -1,8 +1,9 @@
 r"""The nonlinear RADA model of thesis chapter 3: state derivative as a pure function.
 
 ``derivative(t, s, a, params) -> sdot`` is python-control's ``updfcn`` order. ``s`` is the
-simulator state of ``rada_model.names.State`` (18), ``a`` the actuator input of ``names.Actuator`` (12): the
-eight raw motor commands (after mixing), both battery voltages and two external torques.
+simulator state of ``rada_model.names.State`` (18), ``a`` the actuator input of
+``names.Actuator`` (12): the eight raw motor commands (after mixing), both battery voltages and
+two external torques.
 
 Body dynamics (eq. 3.14-3.23). The generalised coordinates are ``q = (phi, theta, psi, x, y)``
 (z held at 0). The Lagrangian of eq. 3.17 gives ``M(q) qdd + b(q, qd) = Q_g(q) + Q`` with
@@ -14,9 +15,10 @@ Body dynamics (eq. 3.14-3.23). The generalised coordinates are ``q = (phi, theta
   Newton-Euler form ``Jv^T M_p (Jdot_v qd) + Jw^T (J Jdot_w qd + omega x J omega)``;
 * ``Q_g = Jv^T [0, 0, M_p g]`` the gravity of eq. 3.16;
 * ``Q`` the generalised forces: the propeller forces f_x, f_y (eq. 3.32-3.33) at the mast top
-  plus l_mot, mapped by the transpose of that point's Jacobian (eq. 3.18, docs/model-notes.md 1.3); the wheel forces
-  (eq. 3.25, docs/model-notes.md 1.4) and rolling resistance (eq. 3.26-3.27) in the robot frame, rotated by L_ER;
-  the yaw torques ``-R_r sum F_wi + T_f_psi``; and external pushes on roll and pitch.
+  plus l_mot, mapped by the transpose of that point's Jacobian (eq. 3.18,
+  docs/model-notes.md 1.3); the wheel forces (eq. 3.25, docs/model-notes.md 1.4) and rolling
+  resistance (eq. 3.26-3.27) in the robot frame, rotated by L_ER; the yaw torques
+  ``-R_r sum F_wi + T_f_psi``; and external pushes on roll and pitch.
 
 Actuators: saturation (eq. 3.34-3.35) and dead zone (eq. 3.36) of the commands, propeller motor
 speeds (eq. 3.28, four states), thrust and drag torque with the delta_T term (eq. 3.30-3.33),
@@ -110,12 +112,13 @@ def pack(p: Params) -> np.ndarray:
     v = np.empty(N_PACKED)
     v[Packed.M_P], v[Packed.M_C], v[Packed.J_ZZ_R] = p.M_p, p.M_c, p.J_zz_R
     v[Packed.J_XX], v[Packed.J_YY], v[Packed.J_ZZ] = p.J_xx, p.J_yy, p.J_zz
-    v[Packed.X_CM], v[Packed.Y_CM], v[Packed.L_P], v[Packed.G], v[Packed.H_TOP] = p.x_cm, p.y_cm, p.l_p, p.g, p.h_top
+    v[Packed.X_CM], v[Packed.Y_CM], v[Packed.L_P], v[Packed.G], v[Packed.H_TOP] = (
+        p.x_cm, p.y_cm, p.l_p, p.g, p.h_top)
     v[Packed.K_T], v[Packed.K_D], v[Packed.DELTA_T] = p.K_T, p.K_d, p.delta_T
     v[Packed.TAU], v[Packed.J_R], v[Packed.K_Q], v[Packed.R_M], v[Packed.I_F], v[Packed.U_MAX] = (
         p.tau, p.J_r, p.K_Q, p.R_m, p.i_f, p.u_max)
-    v[Packed.W_GAIN], v[Packed.R_W], v[Packed.A_H], v[Packed.U_WG], v[Packed.K_G], v[Packed.K_VW] = (
-        p.wheel_force_gain, p.r_w, p.a_H, p.u_wg, p.K_g, p.K_Vw)
+    (v[Packed.W_GAIN], v[Packed.R_W], v[Packed.A_H], v[Packed.U_WG], v[Packed.K_G],
+     v[Packed.K_VW]) = (p.wheel_force_gain, p.r_w, p.a_H, p.u_wg, p.K_g, p.K_Vw)
     v[Packed.R_R], v[Packed.MU_RX], v[Packed.MU_RY], v[Packed.MU_RPSI], v[Packed.M_TOT] = (
         p.R_r, p.mu_rx, p.mu_ry, p.mu_rpsi, p.M_tot)
     v[Packed.C_T], v[Packed.U_W_MAX], v[Packed.U_DEAD], v[Packed.OVALITY], v[Packed.K_V] = (
@@ -186,7 +189,8 @@ def omega_steady(u: float, v_quad: float, pk: np.ndarray) -> float:
     """
     k_v = pk[Packed.K_V]
     a = 1.0 / (pk[Packed.R_M] * k_v * pk[Packed.K_Q])
-    c = pk[Packed.I_F] / pk[Packed.K_Q] - v_quad * u / (pk[Packed.U_MAX] * pk[Packed.R_M] * pk[Packed.K_Q])
+    c = pk[Packed.I_F] / pk[Packed.K_Q] - v_quad * u / (pk[Packed.U_MAX] * pk[Packed.R_M]
+                                                        * pk[Packed.K_Q])
     if c >= 0.0:
         return 0.0
     return (-a + np.sqrt(a * a - 4.0 * pk[Packed.K_D] * c)) / (2.0 * pk[Packed.K_D])
@@ -294,7 +298,8 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     fry = fw2 - fw4 - pk[Packed.MU_RY] * g_tot * s_y
     fx += cp * frx - sp * fry
     fy += sp * frx + cp * fry
-    f2 += -pk[Packed.R_R] * (fw1 + fw2 + fw3 + fw4) - pk[Packed.MU_RPSI] * pk[Packed.R_R] * g_tot / 4.0 * s_psi
+    f2 += (-pk[Packed.R_R] * (fw1 + fw2 + fw3 + fw4)
+           - pk[Packed.MU_RPSI] * pk[Packed.R_R] * g_tot / 4.0 * s_psi)
 
     # Solve [[Mtt, C], [C^T, mt I]] qdd = f by the Schur complement on the 3x3 angle block.
     ix = pk[Packed.INV_MT]
@@ -328,14 +333,16 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
 
 @njit(cache=True, inline="always")
 def rim_speeds(rxd, ryd, psidot, pk):
-    """Rim speeds of the four wheels (eq. 3.25, docs/model-notes.md 1.4) from the robot-frame velocity and yaw rate."""
+    """Rim speeds of the four wheels (eq. 3.25, docs/model-notes.md 1.4) from the robot-frame
+    velocity and yaw rate."""
     rp = pk[Packed.R_R] * psidot
     return -rxd - rp, ryd - rp, rxd - rp, -ryd - rp
 
 
 @njit(cache=True, inline="always")
 def wheel_force(u_out, v, v_bat, pk):
-    """Eq. 3.25 (docs/model-notes.md 1.4): force of one wheel from its effective command and rim speed."""
+    """Eq. 3.25 (docs/model-notes.md 1.4): force of one wheel from its effective command and rim
+    speed."""
     return pk[Packed.C_WU] * v_bat * u_out - pk[Packed.C_WV] * v
 
 
@@ -363,7 +370,8 @@ def deriv(t, s, a, pk, ds):
         fw3 += ov * np.sin(2.0 * s[State.ALPHA3] + 2.0 * half_pi)
         fw4 += ov * np.sin(2.0 * s[State.ALPHA4] + 3.0 * half_pi)
     _body_accel(s, np.cos(phi), np.sin(phi), np.cos(th), np.sin(th), cp, sp,
-                s[State.OMEGA1], s[State.OMEGA2], s[State.OMEGA3], s[State.OMEGA4], fw1, fw2, fw3, fw4,
+                s[State.OMEGA1], s[State.OMEGA2], s[State.OMEGA3], s[State.OMEGA4],
+                fw1, fw2, fw3, fw4,
                 smooth_sign(rxd, c_t), smooth_sign(ryd, c_t), smooth_sign(s[State.PSIDOT], c_t),
                 a[Actuator.TAU_PHI], a[Actuator.TAU_THETA], pk, ds[5:10])
     for i in range(5):

@@ -69,9 +69,11 @@ def design_derivative(lam, u, w, params: Params, pk: np.ndarray | None = None) -
     fw = [dyn.wheel_force(motors[4 + i], v[i], params.V_bat, pk) for i in range(4)]
     qdd = np.empty(5)
     dyn.body_accel(s, om[0], om[1], om[2], om[3], fw[0], fw[1], fw[2], fw[3],
-                   float(w[Disturbance.X]), float(w[Disturbance.Y]), float(w[Disturbance.PSI]), 0.0, 0.0, pk, qdd)
+                   float(w[Disturbance.X]), float(w[Disturbance.Y]), float(w[Disturbance.PSI]),
+                   0.0, 0.0, pk, qdd)
     out = np.empty(8)
-    out[LinState.PHI], out[LinState.THETA], out[LinState.PSI] = lam[LinState.PHIDOT], lam[LinState.THETADOT], lam[LinState.PSIDOT]
+    out[LinState.PHI], out[LinState.THETA], out[LinState.PSI] = (
+        lam[LinState.PHIDOT], lam[LinState.THETADOT], lam[LinState.PSIDOT])
     out[LinState.XDOT], out[LinState.YDOT] = qdd[3], qdd[4]
     out[LinState.PHIDOT], out[LinState.THETADOT], out[LinState.PSIDOT] = qdd[0], qdd[1], qdd[2]
     return out

@@ -13,7 +13,8 @@ from enum import IntEnum
 
 
 class State(IntEnum):
-    """Simulator state vector (18): generalised coordinates, their rates, motor speeds, wheel angles."""
+    """Simulator state vector (18): generalised coordinates, their rates, motor speeds, wheel
+    angles."""
 
     PHI = 0  # roll [rad]
     THETA = 1  # pitch [rad]
@@ -81,7 +82,8 @@ class LinState(IntEnum):
 
 LIN_STATE_NAMES = ("phi", "theta", "psi", "xdot", "ydot", "phidot", "thetadot", "psidot")
 # The simulator-state index of each linear state, in eq. 6.1's order.
-LIN_FROM_SIM = (State.PHI, State.THETA, State.PSI, State.XDOT, State.YDOT, State.PHIDOT, State.THETADOT, State.PSIDOT)
+LIN_FROM_SIM = (State.PHI, State.THETA, State.PSI, State.XDOT, State.YDOT, State.PHIDOT,
+                State.THETADOT, State.PSIDOT)
 
 
 class Input(IntEnum):

@@ -1,4 +1,5 @@
-"""The plant: the full model advanced at a fixed step under a 100 Hz zero-order hold, and its camera.
+"""The plant: the full model advanced at a fixed step under a 100 Hz zero-order hold, and its
+camera.
 
 ``Simulator`` advances the nonlinear model (``dynamics.advance``) one controller period per
 ``step(motor_commands)`` with the commands held, and returns what the camera measures at the
@@ -227,7 +228,9 @@ class Simulator:
 
     def _sample(self) -> None:
         noise = np.zeros(N_CAM)
-        self._rng = np.uint64(nz.scaled_normals(self._rng, np.asarray(self.camera.noise_std, dtype=float), noise))
+        self._rng = np.uint64(nz.scaled_normals(self._rng,
+                                                np.asarray(self.camera.noise_std, dtype=float),
+                                                noise))
         camera_sample(self.state, noise, self._cam, self._buf, self._m)
 
     @property

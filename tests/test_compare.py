@@ -425,8 +425,8 @@ def test_cli_refuses_to_overwrite_the_log(tmp_path, capsys):
 
 def test_module_entry_point_has_no_traceback(tmp_path):
     path = bad_case(tmp_path, "not_a_number")
-    res = subprocess.run([sys.executable, "-m", "app.cli", "compare", str(path)], capture_output=True,
-                         text=True, cwd=ROOT, timeout=60)
+    res = subprocess.run([sys.executable, "-m", "app.cli", "compare", str(path)],
+                         capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert res.returncode == 2
     assert res.stderr.count("\n") == 1 and "Traceback" not in res.stderr
     assert "column xdot is not a number" in res.stderr

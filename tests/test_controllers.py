@@ -185,7 +185,8 @@ def test_presets_hold_the_thesis_weights():
     assert full["Q_w"] == [0.2] * 5 + [25.0] * 3  # eq. 6.19 (model notes 3.2)
     assert full["Q_v"] == [10.0, 10.0, 100.0, 100.0, 100.0]  # eq. 6.20
     pen = preset_data("lqg-pendulum")
-    assert pen["Q_w"] + pen["Q_v"] == [0.2, 0.2, 25.0, 25.0, 100.0, 100.0]  # eq. 7.18 (model notes 3.3)
+    # eq. 7.18 (model notes 3.3)
+    assert pen["Q_w"] + pen["Q_v"] == [0.2, 0.2, 25.0, 25.0, 100.0, 100.0]
     assert pen["Q_I"] == [8500.0, 8500.0]
     bot = preset_data("lqg-bot")
     assert bot["Q_x"][0] == pytest.approx(1800 / math.pi**2)  # eq. 7.25, model notes 3.4
@@ -210,7 +211,8 @@ def _with(key, value):
 
 
 @pytest.mark.parametrize("data,words", [
-    (_with("Q_x", [120, 120, float("nan"), 500, 500, 25, 25, 0]), "Q_x has entries that are not finite"),
+    (_with("Q_x", [120, 120, float("nan"), 500, 500, 25, 25, 0]),
+     "Q_x has entries that are not finite"),
     (_with("Q_u", [1, 1, -1, 1, 1]), "Q_u must be positive definite"),
     (_with("Q_v", [10, 10, 0, 100, 100]), "Q_v must be positive definite"),
     (_with("Q_w", [0.2] * 5 + [25, -25, 25]), "Q_w must be positive semi-definite"),

@@ -18,8 +18,8 @@ QD_IDX = [State.PHIDOT, State.THETADOT, State.PSIDOT, State.XDOT, State.YDOT]
 def free_motion_pack(p):
     """Packed parameters with wheel forces, propeller forces and friction removed."""
     pk = dyn.pack(p)
-    for k in (dyn.Packed.W_GAIN, dyn.Packed.K_T, dyn.Packed.K_D, dyn.Packed.DELTA_T, dyn.Packed.MU_RX, dyn.Packed.MU_RY,
-              dyn.Packed.MU_RPSI, dyn.Packed.OVALITY):
+    for k in (dyn.Packed.W_GAIN, dyn.Packed.K_T, dyn.Packed.K_D, dyn.Packed.DELTA_T,
+              dyn.Packed.MU_RX, dyn.Packed.MU_RY, dyn.Packed.MU_RPSI, dyn.Packed.OVALITY):
         pk[k] = 0.0
     return dyn.derive_packed(pk)
 
@@ -188,11 +188,13 @@ def random_motion(rng, p, scale=1.0):
     s[[State.PHI, State.THETA]] = scale * rng.uniform(-0.1, 0.1, 2)
     s[[State.PHIDOT, State.THETADOT, State.PSIDOT]] = scale * rng.uniform(-0.3, 0.3, 3)
     s[[State.XDOT, State.YDOT]] = scale * rng.uniform(-0.3, 0.3, 2)
-    s[[State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4]] *= 1.0 + scale * rng.uniform(-0.1, 0.1, 4)
+    s[[State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4]] *= (
+        1.0 + scale * rng.uniform(-0.1, 0.1, 4))
     a = dyn.nominal_input(p)
     a[[Actuator.U1, Actuator.U2, Actuator.U3, Actuator.U4]] += scale * rng.uniform(-2000, 2000, 4)
     # Wheels well outside the dead zone (so a flipped command shows), not scaled.
-    a[[Actuator.UW1, Actuator.UW2, Actuator.UW3, Actuator.UW4]] = [-15000.0, 12000.0, 9000.0, -11000.0]
+    a[[Actuator.UW1, Actuator.UW2, Actuator.UW3, Actuator.UW4]] = [-15000.0, 12000.0, 9000.0,
+                                                                   -11000.0]
     return s, a
 
 
@@ -251,7 +253,8 @@ def test_eq_3_29_is_the_fixed_point_of_eq_3_28(params, u):
     a = dyn.nominal_input(params, [u, u, u, u, 0, 0, 0, 0])
     ds = np.empty(N_STATE)
     dyn.deriv(0.0, s, a, pk, ds)
-    assert np.all(np.abs(ds[[State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4]]) < 1e-9 * w / params.tau)
+    assert np.all(np.abs(ds[[State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4]])
+                  < 1e-9 * w / params.tau)
     # And it attracts: slightly off, the speed returns with time constant about tau.
     s[State.OMEGA1] = 1.1 * w
     dyn.deriv(0.0, s, a, pk, ds)

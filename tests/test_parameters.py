@@ -47,7 +47,8 @@ def test_physical_rod_inertia_is_a_named_option():
 
 
 def test_a_h_and_u_nom_are_derived_from_the_published_B(params):
-    # docs/model-notes.md 2.2-2.3: a_H slightly below the printed 0.0040, u_nom a little below 50 % of u_max.
+    # docs/model-notes.md 2.2-2.3: a_H slightly below the printed 0.0040, u_nom a little below
+    # 50 % of u_max.
     assert 0.00395 <= params.a_H < 0.0040
     assert round(params.a_H, 4) == 0.0040
     assert 0.45 * params.u_max < params.u_nom < 0.5 * params.u_max
@@ -79,7 +80,8 @@ def test_unknown_set_names_itself():
 
 
 @pytest.mark.parametrize("field,value,word", [
-    ("m_rod", -0.5, "m_rod"), ("l", 0.0, "parameter l "), ("M", math.nan, "parameter M must be a finite"),
+    ("m_rod", -0.5, "m_rod"), ("l", 0.0, "parameter l "),
+    ("M", math.nan, "parameter M must be a finite"),
     ("K_T", math.inf, "K_T"), ("eta_m", 1.5, "efficienc"), ("u_nom", 40000.0, "u_nom"),
 ])
 def test_non_physical_parameters_are_refused_by_name(params, field, value, word):

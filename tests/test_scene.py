@@ -77,7 +77,8 @@ def test_mast_top_matches_kinematics(server, params):
     r = _robot(server, params)
     s = _tilted(params)
     r.update(s, t=0.0)
-    want = model_to_viewer(mast_top(s[State.PHI], s[State.THETA], s[State.PSI], s[State.X], s[State.Y], params.l))
+    want = model_to_viewer(mast_top(s[State.PHI], s[State.THETA], s[State.PSI], s[State.X],
+                                    s[State.Y], params.l))
     assert np.all(np.isfinite(r.top.position))
     assert np.max(np.abs(r.top.position - want)) < TOL
     Rv = rot_to_viewer(rot_ep(s[State.PHI], s[State.THETA], s[State.PSI]))

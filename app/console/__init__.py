@@ -1,1 +1,2 @@
-"""The browser console: teleop, session loop and its process, hardware session, dashboard, 3D scene."""
+"""The browser console: teleop, session loop and its process, hardware session, dashboard, 3D
+scene."""

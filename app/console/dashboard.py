@@ -4,9 +4,9 @@ No physics here and no direct access to the running system: every callback turns
 action into a session command (``Session.submit``) or a design request, and a render thread
 draws the latest snapshot inside ``server.atomic()`` at up to 60 Hz. The deadman's callbacks
 are ``async``: they run on viser's event loop in the order the browser sent them (a release is
-never overtaken by a late heartbeat), without waiting for a thread of the pool. Slider values the session
-changes (hotkeys, Stop, the deadman, clamping) are written back to the GUI; such programmatic
-updates arrive at callbacks without a client and are ignored there.
+never overtaken by a late heartbeat), without waiting for a thread of the pool. Slider values
+the session changes (hotkeys, Stop, the deadman, clamping) are written back to the GUI; such
+programmatic updates arrive at callbacks without a client and are ignored there.
 
 GUI labels are a contract (tests and users rely on them): folders "Run", "Controller",
 "LQG weights", "PID gains", "Teleop", "Disturbances"; see ``build_gui``.
@@ -391,9 +391,9 @@ class Dashboard:
         with self._lock:
             if snap.resets != self._seen_resets:
                 self._plot_buf.clear()
-            self._plot_buf.append((snap.t, y[Output.THETA], y[Output.PHI], y[Output.XDOT], y[Output.YDOT],
-                                   y[Output.PSI], snap.refs[Output.XDOT], snap.refs[Output.YDOT],
-                                   snap.refs[Output.PSI]))
+            self._plot_buf.append((snap.t, y[Output.THETA], y[Output.PHI], y[Output.XDOT],
+                                   y[Output.YDOT], y[Output.PSI], snap.refs[Output.XDOT],
+                                   snap.refs[Output.YDOT], snap.refs[Output.PSI]))
 
     # ---------------------------------------------------------------- render loop
     def start(self) -> None:

@@ -74,8 +74,9 @@ gaps (``docs/architecture.md``, "The deadman"): with a GPU the browser's heartbe
 between frames, and viser's GUI sender merges messages within 50 ms: they arrived every 120-180
 ms (median), with the largest gap of an 8 s hold at 0.3-0.8 s with the light mode's scene rate
 and 10 other clients (and up to 1.0 s at 40 Hz). Below the 1 s of a throttled background tab's
-timers, so such a tab's heartbeats never keep a hold alive. A lost connection is caught sooner, within 0.35 s, by
-``app.console.liveness`` (network-level pings that a busy page still answers)."""
+timers, so such a tab's heartbeats never keep a hold alive. A lost connection is caught sooner,
+within 0.35 s, by ``app.console.liveness`` (network-level pings that a busy page still
+answers)."""
 
 AXIS_INDEX = {"x": 0, "y": 1, "yaw": 2}
 AXIS_LIMIT = {"x": V_MAX, "y": V_MAX, "yaw": YAW_MAX}
