@@ -316,6 +316,44 @@ def test_a_held_deadman_drives_without_a_gap_and_letting_go_stops(deadman_consol
         page.close()
 
 
+LET_GO = {
+    "focus lost": "window.dispatchEvent(new FocusEvent('blur'))",
+    "page hidden": "Object.defineProperty(document, 'hidden', {configurable: true, get: () => true});"
+                   " document.dispatchEvent(new Event('visibilitychange'))",
+}
+
+
+@pytest.mark.browser
+@pytest.mark.parametrize("how", sorted(LET_GO))
+def test_focus_lost_or_page_hidden_while_held_releases_at_once(deadman_console, chromium, how):
+    """The pointer stays down on "Hold to drive" while the window loses focus (or the page is
+    hidden): the x reference in force is zero within 0.3 s of that event and stays zero while
+    the pointer is still down (the page's heartbeats stopped; a new press is needed)."""
+    console = deadman_console
+    page = br.open_console(chromium, console.url, 1024, 720)
+    try:
+        console.session.submit(cm.Reset())
+        br.press_slider(page, "x velocity ref [m/s]", "ArrowRight", 20)
+        br.wait_until(lambda: console.session.latest.targets[0] == pytest.approx(0.2))
+        box = page.get_by_role("button", name="Hold to drive").bounding_box()
+        page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+        page.mouse.down()
+        br.wait_until(lambda: console.session.latest.refs[3] > 0.15, timeout=10)
+        seen = []
+        console.session.add_sink(lambda s: seen.append((time.time(), s)))
+        let_go = page.evaluate(f"() => {{ {LET_GO[how]}; "
+                               "return performance.timeOrigin + performance.now(); }") / 1e3
+        time.sleep(1.5)  # the pointer is still down
+        page.mouse.up()
+        zero = next(t for t, s in seen if t >= let_go and s.refs[3] == 0.0)
+        assert zero - let_go < 0.3
+        after = [s for t, s in seen if zero <= t < let_go + 1.5]
+        assert after and all(s.refs[3] == 0.0 for s in after)
+        assert after[-1].gate == "deadman released" and not after[-1].deadman_held
+    finally:
+        page.close()
+
+
 def test_liveness_reports_a_client_that_stops_answering_and_its_return():
     """By ticks: a client whose last pong is older than LINK_TIMEOUT_S is lost, once."""
     from app.console.liveness import LINK_TIMEOUT_S, Liveness

@@ -22,6 +22,7 @@ from collections import deque
 import numpy as np
 
 from app.console import commands as cm
+from app.console import release
 from app.console.liveness import Liveness
 from app.console.scene import RobotScene, add_environment, follow_camera, initial_camera_pose
 from app.console.teleop import HOLD_HZ, V_MAX
@@ -35,6 +36,7 @@ from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES, Output
 RENDER_HZ = 60.0
 RENDER_HZ_MANY = 40.0  # with more than MANY_CLIENTS browsers: every client costs the server
 RENDER_HZ_LIGHT = 10.0
+HOLD_LABEL = "Hold to drive"
 """Scene updates per second in light mode (for browsers that render in software, at 11-18
 frames/s at best): a page flooded with more updates than it can draw starves its own timers,
 the deadman's heartbeats among them."""
@@ -230,7 +232,7 @@ class Dashboard:
             self.ref_yaw.on_update(self._ref_cb("yaw", math.pi / 180.0))
             gui.add_button("Stop", color="red").on_click(
                 lambda e: e.client and sub(cm.Stop(e.client_id)))
-            self.hold = gui.add_button("Hold to drive", color="green",
+            self.hold = gui.add_button(HOLD_LABEL, color="green",
                                        hint="deadman: references apply only while held")
             self.hold.on_hold(self._on_hold, callback_hz=HOLD_HZ)
             self.hold.on_click(self._on_hold_released)  # the pointer went up
@@ -377,6 +379,7 @@ class Dashboard:
     def _on_connect(self, client) -> None:
         self.session.submit(cm.ClientsChanged(count=len(self.server.get_clients())))
         client.gui.add_markdown(f"You are **client {client.client_id}**.")
+        release.install(client, HOLD_LABEL)  # focus lost, page hidden: released at once
 
     def _on_disconnect(self, client) -> None:
         self.session.submit(cm.ClientsChanged(count=len(self.server.get_clients())))
