@@ -350,3 +350,15 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
         console.close()
         emu.terminate()
         emu.wait(timeout=20)
+
+
+def test_each_packet_is_a_new_snapshot_without_a_recorder(rig):
+    """The dashboard redraws when ``k`` changes: it counts the packets taken, recorded or not."""
+    core, robot, clock = rig
+    ks = []
+    for _ in range(5):
+        period(core, robot, clock)
+        ks.append(core.snapshot(Health()).k)
+    assert core.recorder is None and ks == [1, 2, 3, 4, 5]
+    period(core, robot, clock, telemetry=False)  # no packet: the same snapshot number
+    assert core.snapshot(Health()).k == 5

@@ -88,6 +88,8 @@ class HardwareCore:
         self.t0_robot: float | None = None
         self.t = 0.0
         """The robot's run time of the latest packet [s]."""
+        self.packets_taken = 0
+        """Accepted telemetry packets taken by the loop (the snapshots' ``k``)."""
         self.packets_logged = 0
         self.resets = 0
         self.metrics: dict | None = None
@@ -171,6 +173,7 @@ class HardwareCore:
         """One accepted telemetry packet: the real sample, the shadow's matching periods, logs."""
         prev = self.real
         self.real = pkt
+        self.packets_taken += 1
         name = pkt.controller
         known = name in registry.names("shadow")
         if self.t0_robot is None or (name != self.controller_name and known):
@@ -232,7 +235,7 @@ class HardwareCore:
             refs, robot_time = z, None
         teleop = self.teleop
         return Snapshot(
-            k=self.packets_logged, t=self.t, mode=self.mode, controller=self.controller_name,
+            k=self.packets_taken, t=self.t, mode=self.mode, controller=self.controller_name,
             refs=frozen(refs), main=main,
             shadow=self.shadow.sample() if self.shadow is not None else None, health=health,
             message=self.message, robot_time=robot_time, targets=frozen(teleop.target),
