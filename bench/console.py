@@ -162,8 +162,7 @@ def run_mode(mode: str, counts: list[int], seconds: float) -> dict:
     emulator = None
     if mode == "hardware":
         tport, cport = free_udp_port(), free_udp_port()
-        # long enough for every window, the browsers' start and the control experiment
-        emulator = start_emulator(tport, cport, 60.0 + 4 * seconds * (len(counts) + 2))
+        emulator = start_emulator(tport, cport, 3600.0)  # stopped at the end
         spec = SessionSpec("hardware", parameter_set(), telemetry_port=tport,
                            robot=("127.0.0.1", cport))
     else:
