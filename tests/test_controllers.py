@@ -336,6 +336,8 @@ def test_switching_controllers_is_bumpless(params, first, second):
 # ------------------------------------------------------------------ C++ export
 @pytest.mark.skipif(shutil.which("g++") is None, reason="needs g++")
 def test_cpp_header_compiles_and_matches_python(tmp_path, designs):
+    """The exported header is C++17 (rada::lqg::step) and C99 (rada_lqg_step), both strict-clean,
+    and both step like the Python runtime."""
     d = designs["lqg"]
     rt = lqg.runtime(d, mixer=Mixer(0.0, 0.0))
     hdr = cpp_header("lqg", d.A_lqg, d.B_lqg, d.C_lqg, d.D_lqg, d.Ts, d.states, d.inputs,
@@ -343,20 +345,34 @@ def test_cpp_header_compiles_and_matches_python(tmp_path, designs):
     (tmp_path / "lqg.hpp").write_text(hdr)
     rng = np.random.default_rng(2)
     v = rng.normal(size=(50, 10)) * 0.1
+    table = "{" + ",".join("{" + ",".join(f"{a:.17g}" for a in row) + "}" for row in v) + "}"
     src = ['#include "lqg.hpp"', "#include <cstdio>", "int main() {",
            "  double x[rada::lqg::n_states] = {0}; double U[5];",
-           "  const double v[][10] = {" + ",".join(
-               "{" + ",".join(f"{a:.17g}" for a in row) + "}" for row in v) + "};",
+           "  const double v[][10] = " + table + ";",
            "  for (int k = 0; k < 50; ++k) { rada::lqg::step(x, v[k], U);",
            '    for (int i = 0; i < 5; ++i) std::printf("%.17g\\n", U[i]); }', "}"]
     (tmp_path / "main.cpp").write_text("\n".join(src))
-    subprocess.run(["g++", "-std=c++17", "-O1", "-o", str(tmp_path / "m"),
-                    str(tmp_path / "main.cpp")], check=True, cwd=tmp_path)
-    out = np.array(subprocess.run([str(tmp_path / "m")], capture_output=True, text=True,
-                                  check=True).stdout.split(), dtype=float).reshape(50, 5)
+    c_src = ['#include "lqg.hpp"', "#include <stdio.h>", "int main(void) {",
+             "  double x[rada_lqg_n_states] = {0}; double U[rada_lqg_n_outputs]; int k, i;",
+             "  static const double v[][rada_lqg_n_inputs] = " + table + ";",
+             "  for (k = 0; k < 50; ++k) { rada_lqg_step(x, v[k], U);",
+             '    for (i = 0; i < 5; ++i) printf("%.17g\\n", U[i]); }',
+             "  return rada_lqg_Ts == 0.01 ? 0 : 1;", "}"]
+    (tmp_path / "main.c").write_text("\n".join(c_src))
+    subprocess.run(["g++", "-std=c++17", "-O1", "-Wall", "-Wextra", "-Werror", "-o",
+                    str(tmp_path / "m"), str(tmp_path / "main.cpp")], check=True, cwd=tmp_path)
+    cc = shutil.which("cc") or shutil.which("gcc")
+    assert cc, "no C compiler"
+    subprocess.run([cc, "-std=c99", "-pedantic", "-O1", "-Wall", "-Wextra", "-Werror", "-o",
+                    str(tmp_path / "mc"), str(tmp_path / "main.c")], check=True, cwd=tmp_path)
     z = rt.initial_state()
     ours = []
     for k in range(50):
         z, u = rt.step(z, v[k, :5], v[k, 5:])
         ours.append(u)
-    assert np.allclose(out, np.array(ours), rtol=1e-9, atol=1e-6)
+    outs = {}
+    for exe in ("m", "mc"):
+        out = subprocess.run([str(tmp_path / exe)], capture_output=True, text=True, check=True)
+        outs[exe] = np.array(out.stdout.split(), dtype=float).reshape(50, 5)
+        assert np.allclose(outs[exe], np.array(ours), rtol=1e-9, atol=1e-6), exe
+    np.testing.assert_array_equal(outs["m"], outs["mc"])  # the same arithmetic, bit for bit
