@@ -6,21 +6,26 @@ Two packet types travel as single UDP datagrams with fixed, packed, little-endia
 * **telemetry**, robot -> console, 100 Hz: what the robot measures and commands;
 * **command**, console -> robot, every console period: the references and the heartbeat.
 
-Every datagram is a header (magic ``b"RADA"``, version, type, sequence number, the sender's
-timestamp), a fixed payload, and a CRC32 (``zlib.crc32``) of everything before it. :func:`decode`
-trusts nothing: every failure is a :class:`DecodeError` with a short machine-readable ``reason``.
-The robot's heartbeat rule is :func:`commanded_refs`. Link statistics are ``app.link.stats``,
-sockets ``app.link.sockets``. Field names are the model's, from :mod:`rada_model.names`; the
-controller byte is ``controllers.registry``'s code.
+Every datagram is a 44-byte header (magic ``b"RADA"``, version, type, auth, sequence number,
+the sender's timestamp, its session id, its challenge and the echo of the peer's), a fixed
+payload, and a trailer: a CRC32 (``zlib.crc32``, ``auth`` = 0, no key) or the first 16 bytes of
+an HMAC-SHA256 of everything before it (``auth`` = 1, a shared key). :func:`decode_frame` trusts
+nothing: every failure is a :class:`DecodeError` with a short machine-readable ``reason``. The
+session binding (who is the peer, which challenges are current) is ``app.link.auth``'s
+:class:`~app.link.auth.Endpoint`. The robot's heartbeat rule is :func:`commanded_refs`. Link
+statistics are ``app.link.stats``, sockets ``app.link.sockets``. Field names are the model's,
+from :mod:`rada_model.names`; the controller byte is ``controllers.registry``'s code.
 """
 
 from __future__ import annotations
 
+import hmac
 import math
 import struct
 import zlib
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
+from typing import NamedTuple
 
 import numpy as np
 
@@ -39,11 +44,18 @@ from rada_model.names import (
 # ---------------------------------------------------------------------------- constants
 MAGIC = b"RADA"
 """The first four bytes of every datagram."""
-PROTOCOL_VERSION = 1
-"""The only version this module speaks; anything else is dropped with reason ``"version"``."""
+PROTOCOL_VERSION = 2
+"""The only version this module speaks; anything else (version 1 included) is dropped with
+reason ``"version"``."""
 SEQ_MOD = 2**32
 """Sequence numbers are uint32 and wrap at this modulus."""
 SEQ_MAX = SEQ_MOD - 1
+U64_MAX = 2**64 - 1
+"""Session ids, challenges and echoes are uint64."""
+TAG_SIZE = 16
+"""Bytes of HMAC-SHA256 kept as the tag (the first 16 of 32)."""
+KEY_SIZE = 32
+"""Bytes of a key file (``app.link.keys``)."""
 
 ANGLE_LIMIT = 4.0 * math.pi
 """|angle| above this [rad] is a ``"range"`` error (phi, theta, psi and their references)."""
@@ -62,13 +74,15 @@ HEARTBEAT_TIMEOUT_S = 0.25
 STALE_AFTER_S = 0.1
 """A link with no accepted packet for longer than this is ``stale``."""
 
-DECODE_REASONS = ("truncated", "oversized", "magic", "version", "type", "crc", "nonfinite",
-                  "range")
-"""Every :attr:`DecodeError.reason`."""
-DROP_REASONS = DECODE_REASONS + ("unexpected_type", "duplicate", "out_of_order", "internal")
-"""Every key of :attr:`LinkStats.dropped`: the decode reasons, a valid packet of the other type
-(``"unexpected_type"``), the sequencer's verdicts, and ``"internal"`` (a decoder bug, which
-must never happen; counted rather than allowed to kill the receiver)."""
+DECODE_REASONS = ("truncated", "oversized", "magic", "version", "type", "unexpected_type", "auth",
+                  "unauthenticated", "unexpected_tag", "bad_tag", "crc", "nonfinite", "range")
+"""Every :attr:`DecodeError.reason`, in the order :func:`decode_frame` checks them
+(``"truncated"`` is also the first check, against the header's size)."""
+DROP_REASONS = DECODE_REASONS + ("stale_session", "duplicate", "out_of_order", "internal")
+"""Every key of :attr:`LinkStats.dropped`: the decode reasons, the session binding's verdict
+(``"stale_session"``, :class:`app.link.auth.Endpoint`), the sequencer's verdicts, and
+``"internal"`` (a decoder bug, which must never happen; counted rather than allowed to kill the
+receiver). The C library (``static/c/rada_link.h``) numbers them -1, -2, ... in this order."""
 
 COMMAND_REF_NAMES = (REF_NAMES[Output.PSI], REF_NAMES[Output.XDOT], REF_NAMES[Output.YDOT])
 """The references a command carries; they are also the :class:`CommandPacket` attribute names."""
@@ -80,6 +94,15 @@ class PacketType(IntEnum):
 
     TELEMETRY = 1
     COMMAND = 2
+
+
+class Auth(IntEnum):
+    """The header's trailer kind."""
+
+    CRC = 0
+    """A uint32 ``zlib.crc32`` of all bytes before it: no key, corruption only."""
+    TAG = 1
+    """The first :data:`TAG_SIZE` bytes of HMAC-SHA256(key, all bytes before it)."""
 
 
 class Flag(IntFlag):
@@ -99,16 +122,20 @@ class Flag(IntFlag):
 
 
 # ---------------------------------------------------------------------------- layouts
-_TYPE_NAMES = {"4s": "char[4]", "B": "uint8", "H": "uint16", "I": "uint32", "f": "float32",
-               "d": "float64"}
+_TYPE_NAMES = {"4s": "char[4]", "B": "uint8", "H": "uint16", "I": "uint32", "Q": "uint64",
+               "f": "float32", "d": "float64", f"{TAG_SIZE}s": f"uint8[{TAG_SIZE}]"}
 
 # (name, struct code, unit, meaning) per field, in wire order.
 HEADER_FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("magic", "4s", "-", 'b"RADA"'),
     ("version", "H", "-", f"protocol version, {PROTOCOL_VERSION}"),
-    ("type", "H", "-", "packet type: 1 telemetry, 2 command"),
+    ("type", "B", "-", "packet type: 1 telemetry, 2 command"),
+    ("auth", "B", "-", "trailer: 0 CRC32 (no key), 1 HMAC-SHA256 tag"),
     ("seq", "I", "-", "sequence number, per sender, +1 per datagram, wraps at 2**32"),
     ("timestamp", "d", "s", "sender's clock at sending (robot clock / console clock)"),
+    ("session", "Q", "-", "sender's session id: random, nonzero, fixed for the process"),
+    ("challenge", "Q", "-", "sender's current challenge: random, nonzero; the peer echoes it"),
+    ("echo", "Q", "-", "the peer's challenge the sender last learned (0 before any)"),
 )
 _OUTPUT_UNITS = {"phi": "rad", "theta": "rad", "psi": "rad", "xdot": "m/s", "ydot": "m/s"}
 TELEMETRY_FIELDS: tuple[tuple[str, str, str, str], ...] = HEADER_FIELDS + (
@@ -131,7 +158,10 @@ COMMAND_FIELDS: tuple[tuple[str, str, str, str], ...] = HEADER_FIELDS + (
     ("stop", "B", "-", "1: bring all references to zero and hold; 0: follow the references"),
     ("heartbeat", "I", "-", "commands sent since the driver last engaged the deadman"),
 )
-CRC_FIELD = ("crc32", "I", "-", "zlib.crc32 of all bytes before it")
+CRC_FIELD = ("crc32", "I", "-", "auth = 0: zlib.crc32 of all bytes before it")
+TAG_FIELD = ("tag", f"{TAG_SIZE}s", "-",
+             f"auth = 1: the first {TAG_SIZE} bytes of HMAC-SHA256(key, all bytes before it)")
+_TRAILER_FIELD = {Auth.CRC: CRC_FIELD, Auth.TAG: TAG_FIELD}
 
 
 def _struct(fields) -> struct.Struct:
@@ -139,39 +169,66 @@ def _struct(fields) -> struct.Struct:
 
 
 _HEADER = _struct(HEADER_FIELDS)
-_TELEMETRY = _struct(TELEMETRY_FIELDS)  # everything but the CRC
+_TELEMETRY = _struct(TELEMETRY_FIELDS)  # everything but the trailer
 _COMMAND = _struct(COMMAND_FIELDS)
 _CRC = struct.Struct("<I")
 HEADER_SIZE = _HEADER.size
 TELEMETRY_SIZE = _TELEMETRY.size + _CRC.size
+"""A telemetry datagram with a CRC trailer (``auth`` = 0)."""
+TELEMETRY_TAGGED_SIZE = _TELEMETRY.size + TAG_SIZE
+"""A telemetry datagram with a tag trailer (``auth`` = 1)."""
 COMMAND_SIZE = _COMMAND.size + _CRC.size
+"""A command datagram with a CRC trailer (``auth`` = 0)."""
+COMMAND_TAGGED_SIZE = _COMMAND.size + TAG_SIZE
+"""A command datagram with a tag trailer (``auth`` = 1)."""
 _BODY = {PacketType.TELEMETRY: _TELEMETRY, PacketType.COMMAND: _COMMAND}
 _FIELDS = {PacketType.TELEMETRY: TELEMETRY_FIELDS, PacketType.COMMAND: COMMAND_FIELDS}
+_TRAILER_SIZE = {Auth.CRC: _CRC.size, Auth.TAG: TAG_SIZE}
+_SIZE = {(t, a): _BODY[t].size + _TRAILER_SIZE[a] for t in PacketType for a in Auth}
 
 
-def packet_fields(ptype: PacketType) -> tuple[tuple[str, str, str, str], ...]:
-    """The wire fields of a packet type, CRC included, as (name, struct code, unit, meaning)."""
-    return _FIELDS[PacketType(ptype)] + (CRC_FIELD,)
+def packet_size(ptype: PacketType, auth: Auth = Auth.CRC) -> int:
+    """The one valid length [bytes] of a datagram of this type and trailer."""
+    return _SIZE[PacketType(ptype), Auth(auth)]
 
 
-def field_offsets(ptype: PacketType) -> dict[str, tuple[int, int]]:
-    """``{field name: (byte offset, size)}`` of a packet type's datagram, CRC included."""
+def packet_fields(ptype: PacketType,
+                  auth: Auth = Auth.CRC) -> tuple[tuple[str, str, str, str], ...]:
+    """The wire fields of a packet type, trailer included, as (name, struct code, unit,
+    meaning)."""
+    return _FIELDS[PacketType(ptype)] + (_TRAILER_FIELD[Auth(auth)],)
+
+
+def field_offsets(ptype: PacketType, auth: Auth = Auth.CRC) -> dict[str, tuple[int, int]]:
+    """``{field name: (byte offset, size)}`` of a packet type's datagram, trailer included."""
     out, fmt = {}, "<"
-    for name, code, _, _ in packet_fields(ptype):
+    for name, code, _, _ in packet_fields(ptype, auth):
         out[name] = (struct.calcsize(fmt), struct.calcsize("<" + code))
         fmt += code
     return out
 
 
+def _rows(fields, offsets) -> list[str]:
+    return [f"| {offsets[n][0]} | {offsets[n][1]} | {_TYPE_NAMES[c]} | `{n}` | {u} | {m} |"
+            for n, c, u, m in fields]
+
+
+_TABLE_HEAD = ["| offset | size | type | field | unit | meaning |", "|---:|---:|---|---|---|---|"]
+
+
 def layout_table(ptype: PacketType) -> str:
-    """The Markdown table of a packet type's layout, as ``docs/telemetry.md`` shows it."""
-    offsets = field_offsets(ptype)
-    rows = ["| offset | size | type | field | unit | meaning |",
-            "|---:|---:|---|---|---|---|"]
-    for name, code, unit, meaning in packet_fields(ptype):
-        off, size = offsets[name]
-        rows.append(f"| {off} | {size} | {_TYPE_NAMES[code]} | `{name}` | {unit} | {meaning} |")
+    """The Markdown table of a packet type's layout, as ``docs/telemetry.md`` shows it: the
+    header, the payload, then both trailers (at the same offset; ``auth`` says which)."""
+    crc, tag = field_offsets(ptype, Auth.CRC), field_offsets(ptype, Auth.TAG)
+    rows = _TABLE_HEAD + _rows(packet_fields(ptype, Auth.CRC), crc)
+    rows += _rows((TAG_FIELD,), tag)
     return "\n".join(rows)
+
+
+def header_table() -> str:
+    """The Markdown table of the header (both types), as ``docs/telemetry.md`` shows it."""
+    offsets = field_offsets(PacketType.COMMAND)
+    return "\n".join(_TABLE_HEAD + _rows(HEADER_FIELDS, offsets))
 
 
 def _span(fields, first: str, count: int) -> slice:
@@ -180,9 +237,15 @@ def _span(fields, first: str, count: int) -> slice:
     return slice(i, i + count)
 
 
-# Where the groups sit in the unpacked telemetry tuple (derived from the layout, no bare indices).
-_T_TS = _span(TELEMETRY_FIELDS, "timestamp", 1).start
-_T_FLOATS = slice(_T_TS, _span(TELEMETRY_FIELDS, BATTERY_NAMES[0], 2).stop)
+# Where the groups sit in the unpacked tuples (derived from the layout, no bare indices).
+_H_VERSION = _span(HEADER_FIELDS, "version", 1).start
+_H_TYPE = _span(HEADER_FIELDS, "type", 1).start
+_H_AUTH = _span(HEADER_FIELDS, "auth", 1).start
+_H_SEQ = _span(HEADER_FIELDS, "seq", 1).start
+_H_TS = _span(HEADER_FIELDS, "timestamp", 1).start
+_H_END = len(HEADER_FIELDS)
+_T_FLOATS = slice(_span(TELEMETRY_FIELDS, OUTPUT_NAMES[0], 1).start,
+                  _span(TELEMETRY_FIELDS, BATTERY_NAMES[0], len(BATTERY_NAMES)).stop)
 _T_CONTROLLER = _span(TELEMETRY_FIELDS, "controller", 1).start
 
 
@@ -199,10 +262,7 @@ _F_BAT = _rel(_span(TELEMETRY_FIELDS, BATTERY_NAMES[0], len(BATTERY_NAMES)))
 _ANGLES = (Output.PHI, Output.THETA, Output.PSI)
 _F_ANGLES = tuple([_F_Y.start + i for i in _ANGLES] + [_F_REFS.start + i for i in _ANGLES])
 _FLOAT_FIELD_NAMES = tuple(f[0] for f in TELEMETRY_FIELDS[_T_FLOATS])
-_C_TS = _span(COMMAND_FIELDS, "timestamp", 1).start
-_H_VERSION = _span(HEADER_FIELDS, "version", 1).start
-_H_SEQ = _span(HEADER_FIELDS, "seq", 1).start
-_F_TS = _T_TS - _T_FLOATS.start
+_C_PAYLOAD = _span(COMMAND_FIELDS, COMMAND_REF_NAMES[0], 1).start
 _CONTROLLER_NAME = {c.code: c.name for c in registry.CONTROLLERS} | {0: registry.NO_CONTROLLER}
 
 
@@ -390,51 +450,124 @@ assert tuple(f.name for f in CommandPacket.__dataclass_fields__.values())[:3] ==
 
 
 # ---------------------------------------------------------------------------- encode / decode
-def _seal(body: bytes) -> bytes:
-    return body + _CRC.pack(zlib.crc32(body))
+class Header(NamedTuple):
+    """A datagram's header fields after the magic (``docs/telemetry.md``)."""
+
+    version: int
+    type: PacketType
+    auth: Auth
+    seq: int
+    timestamp: float
+    """The sender's clock [s]."""
+    session: int
+    """The sender's session id (uint64)."""
+    challenge: int
+    """The sender's current challenge (uint64)."""
+    echo: int
+    """The receiver's challenge as the sender last learned it (uint64, 0 before any)."""
 
 
-def _pack_telemetry(t: Telemetry, seq: int) -> bytes:
+class Frame(NamedTuple):
+    """A decoded datagram: its header and its packet."""
+
+    header: Header
+    packet: Telemetry | CommandPacket
+
+
+def check_key(key) -> bytes | None:
+    """``key`` as bytes (``None`` stays ``None``: no key), or ``ValueError`` naming it."""
+    if key is None:
+        return None
+    if not isinstance(key, (bytes, bytearray)) or not key:
+        raise ValueError("key must be non-empty bytes (or None for no key)")
+    return bytes(key)
+
+
+def tag_of(key: bytes, body) -> bytes:
+    """The :data:`TAG_SIZE`-byte tag of ``body``: HMAC-SHA256(key, body) truncated."""
+    return hmac.digest(key, body, "sha256")[:TAG_SIZE]
+
+
+def _seal(body: bytes, key: bytes | None) -> bytes:
+    if key is None:
+        return body + _CRC.pack(zlib.crc32(body))
+    return body + tag_of(key, body)
+
+
+def _head(ptype: PacketType, version: int, seq: int, timestamp: float, session: int,
+          challenge: int, echo: int, key: bytes | None) -> tuple:
+    return (MAGIC, version, ptype, Auth.CRC if key is None else Auth.TAG, seq, timestamp,
+            session, challenge, echo)
+
+
+def encode_telemetry(t: Telemetry, seq: int | None = None, *, session: int = 0,
+                     challenge: int = 0, echo: int = 0, key: bytes | None = None) -> bytes:
+    """The datagram of a telemetry packet, numbered ``seq`` (default ``t.seq``).
+
+    Parameters
+    ----------
+    t
+        The packet.
+    seq
+        Header sequence number (default ``t.seq``).
+    session, challenge, echo
+        The header's session binding (uint64; an :class:`app.link.auth.Endpoint` fills them).
+    key
+        ``None``: a CRC trailer (:data:`TELEMETRY_SIZE` bytes); bytes: an HMAC tag
+        (:data:`TELEMETRY_TAGGED_SIZE` bytes).
+
+    Values are written as they are (NaN included: the receiver drops them); a value a field
+    cannot hold (a float32 overflow, a negative session) raises ``ValueError``.
+    """
+    key = check_key(key)
     try:
-        body = _TELEMETRY.pack(MAGIC, t.version, PacketType.TELEMETRY, seq, t.timestamp,
-                               *t.y.tolist(), *t.positions.tolist(), *t.U.tolist(),
-                               *t.motors.tolist(), *t.refs.tolist(), *t.batteries.tolist(),
-                               registry.code_of(t.controller), int(t.flags), t.last_command_seq)
+        body = _TELEMETRY.pack(
+            *_head(PacketType.TELEMETRY, t.version, t.seq if seq is None else seq, t.timestamp,
+                   session, challenge, echo, key),
+            *t.y.tolist(), *t.positions.tolist(), *t.U.tolist(), *t.motors.tolist(),
+            *t.refs.tolist(), *t.batteries.tolist(), registry.code_of(t.controller),
+            int(t.flags), t.last_command_seq)
     except (struct.error, OverflowError) as e:
         raise ValueError(f"cannot encode telemetry: {e}") from None
-    return _seal(body)
+    return _seal(body, key)
 
 
-def _pack_command(c: CommandPacket, seq: int) -> bytes:
+def encode_command(c: CommandPacket, seq: int | None = None, *, session: int = 0,
+                   challenge: int = 0, echo: int = 0, key: bytes | None = None) -> bytes:
+    """The datagram of a command packet, numbered ``seq`` (default ``c.seq``): as
+    :func:`encode_telemetry`, :data:`COMMAND_SIZE` or :data:`COMMAND_TAGGED_SIZE` bytes."""
+    key = check_key(key)
     try:
-        body = _COMMAND.pack(MAGIC, c.version, PacketType.COMMAND, seq, c.timestamp,
-                             c.psi_ref, c.xdot_ref, c.ydot_ref, int(c.stop), c.heartbeat)
+        body = _COMMAND.pack(
+            *_head(PacketType.COMMAND, c.version, c.seq if seq is None else seq, c.timestamp,
+                   session, challenge, echo, key),
+            c.psi_ref, c.xdot_ref, c.ydot_ref, int(c.stop), c.heartbeat)
     except (struct.error, OverflowError) as e:
         raise ValueError(f"cannot encode command: {e}") from None
-    return _seal(body)
+    return _seal(body, key)
 
 
-def encode_telemetry(t: Telemetry, seq: int | None = None) -> bytes:
-    """The datagram of a telemetry packet (:data:`TELEMETRY_SIZE` bytes), numbered ``seq``
-    (default ``t.seq``).
+def decode_frame(datagram: bytes | bytearray | memoryview, key: bytes | None = None,
+                 expects: PacketType | None = None) -> Frame:
+    """The header and packet a datagram carries, checked field by field.
 
-    Values are written as they are (NaN included: the receiver drops them); a value a float32
-    field cannot hold raises ``ValueError``.
-    """
-    return _pack_telemetry(t, t.seq if seq is None else seq)
+    Checks, in order (the first failing one is the reason): length against the header
+    (``truncated``), ``magic``, ``version``, ``type``, the expected type if ``expects`` is given
+    (``unexpected_type``), the ``auth`` byte, the length against the type and trailer
+    (``truncated``/``oversized``); then with a key: a CRC trailer is ``unauthenticated``, a
+    wrong tag ``bad_tag`` (compared in constant time); without a key: a tag is
+    ``unexpected_tag`` (it cannot be checked), a wrong CRC ``crc``; last the finiteness of every
+    float (``nonfinite``) and the ranges (``range``). The session binding and the sequence
+    number are :class:`app.link.auth.Endpoint`'s.
 
-
-def encode_command(c: CommandPacket, seq: int | None = None) -> bytes:
-    """The datagram of a command packet (:data:`COMMAND_SIZE` bytes), numbered ``seq``
-    (default ``c.seq``)."""
-    return _pack_command(c, c.seq if seq is None else seq)
-
-
-def decode(datagram: bytes | bytearray | memoryview) -> Telemetry | CommandPacket:
-    """The packet a datagram carries, checked field by field.
-
-    Checks, in order: length against the header, magic, version, type, length against the
-    type's layout, CRC, finiteness of every float, ranges.
+    Parameters
+    ----------
+    datagram
+        The received bytes.
+    key
+        The shared key, or ``None`` for the unkeyed (CRC) link.
+    expects
+        The only packet type wanted, or ``None`` for either.
 
     Raises
     ------
@@ -444,7 +577,8 @@ def decode(datagram: bytes | bytearray | memoryview) -> Telemetry | CommandPacke
     n = len(datagram)
     if n < HEADER_SIZE:
         raise DecodeError("truncated", f"{n} bytes, shorter than the {HEADER_SIZE}-byte header")
-    magic, version, ptype, _, _ = _HEADER.unpack_from(datagram)
+    head = _HEADER.unpack_from(datagram)
+    magic, version, ptype, auth = head[0], head[_H_VERSION], head[_H_TYPE], head[_H_AUTH]
     if magic != MAGIC:
         raise DecodeError("magic", f"magic {magic!r}, expected {MAGIC!r}")
     if version != PROTOCOL_VERSION:
@@ -453,17 +587,47 @@ def decode(datagram: bytes | bytearray | memoryview) -> Telemetry | CommandPacke
     body = _BODY.get(ptype)
     if body is None:
         raise DecodeError("type", f"unknown packet type {ptype}")
-    size = body.size + _CRC.size
+    if expects is not None and ptype != expects:
+        raise DecodeError("unexpected_type", f"a {PacketType(ptype).name.lower()} packet, "
+                                             f"expected {PacketType(expects).name.lower()}")
+    if auth not in (Auth.CRC, Auth.TAG):
+        raise DecodeError("auth", f"auth byte {auth}, expected 0 (CRC) or 1 (tag)")
+    size = _SIZE[ptype, auth]
     if n != size:
         raise DecodeError("truncated" if n < size else "oversized",
-                          f"{n} bytes, a {PacketType(ptype).name.lower()} packet has {size}")
-    (crc,) = _CRC.unpack_from(datagram, body.size)
-    if zlib.crc32(memoryview(datagram)[:body.size]) != crc:
-        raise DecodeError("crc", "CRC32 mismatch")
+                          f"{n} bytes, a {PacketType(ptype).name.lower()} packet with "
+                          f"{Auth(auth).name} has {size}")
+    signed = memoryview(datagram)[:body.size]
+    if key is not None:
+        if auth == Auth.CRC:
+            raise DecodeError("unauthenticated", "a CRC trailer where a tag is required")
+        if not hmac.compare_digest(tag_of(key, signed), memoryview(datagram)[body.size:]):
+            raise DecodeError("bad_tag", "HMAC tag mismatch")
+    else:
+        if auth == Auth.TAG:
+            raise DecodeError("unexpected_tag", "a tagged packet, and no key to check it")
+        (crc,) = _CRC.unpack_from(datagram, body.size)
+        if zlib.crc32(signed) != crc:
+            raise DecodeError("crc", "CRC32 mismatch")
     vals = body.unpack_from(datagram)
+    header = Header(version, PacketType(ptype), Auth(auth), *vals[_H_SEQ:_H_END])
+    if not math.isfinite(header.timestamp):
+        raise DecodeError("nonfinite", f"timestamp is {header.timestamp}")
     if ptype == PacketType.TELEMETRY:
-        return _telemetry_from(vals)
-    return _command_from(vals)
+        return Frame(header, _telemetry_from(vals))
+    return Frame(header, _command_from(vals))
+
+
+def decode(datagram: bytes | bytearray | memoryview,
+           key: bytes | None = None) -> Telemetry | CommandPacket:
+    """The packet a datagram carries: :func:`decode_frame` without the header.
+
+    Raises
+    ------
+    DecodeError
+        With ``reason`` one of :data:`DECODE_REASONS`.
+    """
+    return decode_frame(datagram, key).packet
 
 
 def _telemetry_from(vals: tuple) -> Telemetry:
@@ -495,22 +659,23 @@ def _telemetry_from(vals: tuple) -> Telemetry:
     put(t, "flags", Flag(flags))
     put(t, "last_command_seq", last_cmd)
     put(t, "seq", vals[_H_SEQ])
-    put(t, "timestamp", floats[_F_TS])
+    put(t, "timestamp", vals[_H_TS])
     put(t, "version", vals[_H_VERSION])
     return t
 
 
 def _command_from(vals: tuple) -> CommandPacket:
-    ts, psi, xd, yd, stop, heartbeat = vals[_C_TS:]
-    for name, v in (("timestamp", ts), ("psi_ref", psi), ("xdot_ref", xd), ("ydot_ref", yd)):
+    psi, xd, yd, stop, heartbeat = vals[_C_PAYLOAD:]
+    for name, v in (("psi_ref", psi), ("xdot_ref", xd), ("ydot_ref", yd)):
         if not math.isfinite(v):
             raise DecodeError("nonfinite", f"{name} is {v}")
     if abs(psi) > ANGLE_LIMIT:
         raise DecodeError("range", f"psi_ref {psi} exceeds {ANGLE_LIMIT:.4f} rad")
     if stop > 1:
         raise DecodeError("range", f"stop flag {stop}, expected 0 or 1")
-    return CommandPacket(psi_ref=psi, xdot_ref=xd, ydot_ref=yd, stop=bool(stop), heartbeat=heartbeat,
-                   seq=vals[_H_SEQ], timestamp=ts, version=vals[_H_VERSION])
+    return CommandPacket(psi_ref=psi, xdot_ref=xd, ydot_ref=yd, stop=bool(stop),
+                         heartbeat=heartbeat, seq=vals[_H_SEQ], timestamp=vals[_H_TS],
+                         version=vals[_H_VERSION])
 
 
 # ---------------------------------------------------------------------------- heartbeat rule

@@ -1,8 +1,12 @@
-"""The link's sockets: receivers on a thread that decode, sequence and dispatch packets, and
-senders that number them.
+"""The link's sockets: receivers on a thread that decode, authenticate, sequence and dispatch
+packets, and senders that number and seal them.
 
 :class:`TelemetryReceiver` (console) and :class:`CommandReceiver` (robot) bind a UDP socket and
 run a daemon thread; :class:`TelemetrySender` (robot) and :class:`CommandSender` (console) send.
+An end's receiver and sender share one :class:`~app.link.auth.Endpoint` (its key, session id
+and challenges: the sender echoes what the receiver learned); each makes an unkeyed one if none
+is given. ``impairment=`` (an :class:`~app.link.impair.Impairment`) passes the datagrams through
+a lossy, late :class:`~app.link.impair.DelayLine`.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
+from app.link.auth import Endpoint, Reception
+from app.link.impair import DelayLine, Impairment
 from app.link.protocol import (
     ANGLE_LIMIT,
     COMMAND_REF_NAMES,
@@ -23,15 +29,12 @@ from app.link.protocol import (
     SEQ_MOD,
     STALE_AFTER_S,
     CommandPacket,
-    DecodeError,
+    PacketType,
     Telemetry,
     check_uint,
     commanded_refs,
-    decode,
-    encode_command,
-    encode_telemetry,
 )
-from app.link.stats import LinkMonitor, LinkStats, Verdict
+from app.link.stats import LinkMonitor, LinkStats
 
 
 # ---------------------------------------------------------------------------- sockets
@@ -84,15 +87,30 @@ def _resolve(host: str, port: int, passive: bool) -> tuple[int, tuple]:
 P = TypeVar("P", Telemetry, CommandPacket)
 
 
+def _endpoint(endpoint: Endpoint | None, receives: PacketType, who: str) -> Endpoint:
+    if endpoint is None:
+        return Endpoint(receives)
+    if not isinstance(endpoint, Endpoint):
+        raise ValueError(f"endpoint must be an Endpoint, got {type(endpoint).__name__}")
+    if endpoint.receives is not receives:
+        raise ValueError(f"a {who} needs the endpoint that receives "
+                         f"{receives.name.lower()} packets, not {endpoint.receives.name.lower()}")
+    return endpoint
+
+
 class _Receiver(Generic[P]):
     """A bound UDP socket and a thread that decodes, sequences and dispatches packets."""
 
     _expects: type = Telemetry
+    _ptype = PacketType.TELEMETRY
 
     def __init__(self, port: int = 0, host: str = "127.0.0.1",
                  on_packet: Callable[[P, float], object] | None = None, *,
+                 endpoint: Endpoint | None = None, impairment: Impairment | None = None,
                  stale_after: float = STALE_AFTER_S, poll_s: float = 0.05,
                  rcvbuf: int = 1 << 20, clock: Callable[[], float] = time.monotonic) -> None:
+        self.endpoint = _endpoint(endpoint, self._ptype, type(self).__name__)
+        """This end's :class:`~app.link.auth.Endpoint` (share it with the end's sender)."""
         family, addr = _resolve(host, port, passive=True)
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
@@ -116,6 +134,8 @@ class _Receiver(Generic[P]):
         self._latest_time: float | None = None
         self._stop = threading.Event()
         self._closed = False
+        self._delay = (DelayLine(impairment, lambda d: self._handle(memoryview(d), self._clock()),
+                                 clock) if impairment is not None else None)
         self._thread = threading.Thread(target=self._run, daemon=True,
                                         name=f"{type(self).__name__}:{self.port}")
         self._thread.start()
@@ -147,6 +167,8 @@ class _Receiver(Generic[P]):
         own = threading.current_thread() is self._thread  # close() from inside the callback
         if not own:
             self._thread.join(timeout=2.0)
+        if self._delay is not None:
+            self._delay.close()
         self._sock.close()
         if not own:
             self._thread.join(timeout=1.0)
@@ -161,11 +183,11 @@ class _Receiver(Generic[P]):
     def _run(self) -> None:
         buf = bytearray(65536)  # larger than any UDP datagram: oversized ones are seen whole
         view = memoryview(buf)
-        sock, stop = self._sock, self._stop
+        sock, stop, delay = self._sock, self._stop, self._delay
         while not stop.is_set():
             try:
                 n, _ = sock.recvfrom_into(buf)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError as e:
                 if stop.is_set():
@@ -174,25 +196,22 @@ class _Receiver(Generic[P]):
                     self._monitor.error("socket", e)
                 stop.wait(0.01)
                 continue
-            self._handle(view[:n], self._clock())
+            if delay is not None:
+                delay.put(bytes(view[:n]))
+            else:
+                self._handle(view[:n], self._clock())
 
     def _handle(self, data: memoryview, now: float) -> None:
         try:
-            pkt = decode(data)
-        except DecodeError as e:
-            reason = e.reason
+            rec = self.endpoint.open(data)
         except Exception as e:  # a decoder bug must not kill the thread
-            reason = "internal"
+            rec = Reception("internal")
             with self._lock:
                 self._monitor.last_error = f"internal: {type(e).__name__}: {e}"
-        else:
-            reason = None if isinstance(pkt, self._expects) else "unexpected_type"
         with self._lock:
-            if reason is not None:
-                self._monitor.drop(reason)
+            if not self._monitor.record(rec, now):
                 return
-            if self._monitor.packet(pkt.seq, pkt.timestamp, now) is not Verdict.ACCEPT:
-                return
+            pkt = rec.packet
             self._latest, self._latest_time = pkt, now
         if self._on_packet is not None:
             try:
@@ -220,6 +239,12 @@ class TelemetryReceiver(_Receiver[Telemetry]):
         Local address to bind.
     on_packet
         ``on_packet(telemetry, recv_time)``, or ``None``.
+    endpoint
+        The console's :class:`~app.link.auth.Endpoint` (``receives=PacketType.TELEMETRY``),
+        shared with its :class:`CommandSender`; default: an unkeyed one.
+    impairment
+        Pass received datagrams through this lossy, late network (``on_packet`` then runs on the
+        delay line's thread); ``None``: none.
     stale_after
         The stale threshold [s].
     poll_s
@@ -231,16 +256,19 @@ class TelemetryReceiver(_Receiver[Telemetry]):
     """
 
     _expects = Telemetry
+    _ptype = PacketType.TELEMETRY
 
 
 class CommandReceiver(_Receiver[CommandPacket]):
     """The robot's (or emulator's) end of the command link; like :class:`TelemetryReceiver`.
 
     :meth:`latest` gives the last accepted command and its local arrival time;
-    :meth:`refs_in_force` applies the heartbeat rule.
+    :meth:`refs_in_force` applies the heartbeat rule. Its ``endpoint`` is the robot's
+    (``receives=PacketType.COMMAND``), shared with its :class:`TelemetrySender`.
     """
 
     _expects = CommandPacket
+    _ptype = PacketType.COMMAND
 
     def refs_in_force(self, now: float | None = None,
                       timeout: float = HEARTBEAT_TIMEOUT_S) -> tuple[np.ndarray, bool]:
@@ -253,16 +281,37 @@ class CommandReceiver(_Receiver[CommandPacket]):
 
 
 class _Sender:
-    """An unconnected UDP socket to one address, with the sender's sequence counter.
+    """An unconnected UDP socket to one address, with the sender's sequence counter and its
+    end's :class:`~app.link.auth.Endpoint` (which seals each datagram).
 
     Send failures (``OSError``) do not raise: they are counted in :attr:`errors`,
     :attr:`last_error` keeps the last, and ``send`` returns ``None``. The sequence number
-    advances anyway (the receiver sees a gap).
+    advances anyway (the receiver sees a gap). With ``impairment`` the datagrams go through a
+    :class:`~app.link.impair.DelayLine`: ``send`` then returns at once and a datagram the
+    impairment loses counts as sent (the network lost it); a later failing ``sendto`` is
+    counted in :attr:`errors`.
+
+    Parameters
+    ----------
+    host, port
+        The destination.
+    first_seq
+        The first sequence number.
+    endpoint
+        This end's :class:`~app.link.auth.Endpoint`; default: an unkeyed one.
+    impairment
+        Send through this lossy, late network; ``None``: none.
     """
 
-    def __init__(self, host: str, port: int, *, first_seq: int = 0) -> None:
+    _receives = PacketType.COMMAND  # the endpoint of the end that sends this type
+
+    def __init__(self, host: str, port: int, *, first_seq: int = 0,
+                 endpoint: Endpoint | None = None,
+                 impairment: Impairment | None = None) -> None:
         if not isinstance(port, int) or not 1 <= port <= 65535:
             raise ValueError(f"destination port must be an integer 1..65535, got {port!r}")
+        self.endpoint = _endpoint(endpoint, self._receives, type(self).__name__)
+        """This end's :class:`~app.link.auth.Endpoint` (shared with the end's receiver)."""
         family, self._addr = _resolve(host, port, passive=False)
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         self._lock = threading.Lock()
@@ -271,24 +320,35 @@ class _Sender:
         self.sent = 0
         self.errors = 0
         self.last_error = ""
+        self._delay = (DelayLine(impairment, self._sendto) if impairment is not None
+                       else None)
 
     def _take_seq(self) -> int:
         s = self._seq
         self._seq = (s + 1) % SEQ_MOD
         return s
 
-    def _transmit(self, data: bytes) -> bool:
+    def _sendto(self, data: bytes) -> bool:
         try:
             self._sock.sendto(data, self._addr)
         except OSError as e:
             self.errors += 1
             self.last_error = f"{type(e).__name__}: {e}"
             return False
+        return True
+
+    def _transmit(self, data: bytes) -> bool:
+        if self._delay is not None:
+            self._delay.put(data)
+        elif not self._sendto(data):
+            return False
         self.sent += 1
         return True
 
     def close(self) -> None:
-        """Close the socket."""
+        """Stop the delay line, if any, and close the socket."""
+        if self._delay is not None:
+            self._delay.close()
         self._sock.close()
 
     def __enter__(self):
@@ -302,14 +362,17 @@ class TelemetrySender(_Sender):
     """The robot's (or emulator's) telemetry sender.
 
     :meth:`send` numbers packets itself (the packet's ``seq`` is ignored) and keeps its
-    ``timestamp`` (the robot's clock).
+    ``timestamp`` (the robot's clock). ``endpoint`` is the robot's
+    (``receives=PacketType.COMMAND``), shared with its :class:`CommandReceiver`.
     """
+
+    _receives = PacketType.COMMAND
 
     def send(self, t: Telemetry) -> int | None:
         """Send one packet; returns the sequence number used, ``None`` if sending failed."""
         with self._lock:
             seq = self._take_seq()
-            return seq if self._transmit(encode_telemetry(t, seq)) else None
+            return seq if self._transmit(self.endpoint.seal(t, seq)) else None
 
 
 class CommandSender(_Sender):
@@ -321,11 +384,23 @@ class CommandSender(_Sender):
         The robot's command port.
     clock
         The console clock stamped into each command [s].
+    first_seq
+        The first sequence number.
+    endpoint
+        The console's :class:`~app.link.auth.Endpoint` (``receives=PacketType.TELEMETRY``),
+        shared with its :class:`TelemetryReceiver`; default: an unkeyed one.
+    impairment
+        Send through this lossy, late network; ``None``: none.
     """
 
+    _receives = PacketType.TELEMETRY
+
     def __init__(self, robot_host: str, robot_port: int, *,
-                 clock: Callable[[], float] = time.monotonic, first_seq: int = 0) -> None:
-        super().__init__(robot_host, robot_port, first_seq=first_seq)
+                 clock: Callable[[], float] = time.monotonic, first_seq: int = 0,
+                 endpoint: Endpoint | None = None,
+                 impairment: Impairment | None = None) -> None:
+        super().__init__(robot_host, robot_port, first_seq=first_seq, endpoint=endpoint,
+                         impairment=impairment)
         self._clock = clock
         self._heartbeat = 0
 
@@ -353,4 +428,4 @@ class CommandSender(_Sender):
             cmd = CommandPacket(*refs, stop=stop, heartbeat=self._heartbeat, seq=self._take_seq(),
                           timestamp=self._clock())
             self._heartbeat = (self._heartbeat + 1) % SEQ_MOD
-            return cmd if self._transmit(encode_command(cmd)) else None
+            return cmd if self._transmit(self.endpoint.seal(cmd)) else None

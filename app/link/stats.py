@@ -1,9 +1,10 @@
 """Link statistics: sequencing (duplicates, reordering, loss, sender restarts) and health.
 
-:class:`Sequencer` decides about each valid packet's sequence number; :class:`LinkMonitor`
-accumulates a link's counters and gives immutable :class:`LinkStats` snapshots (rates, loss,
-latency, staleness, drops by reason) at a time the caller passes in, so the rules are tested by
-ticks with an injected clock.
+:class:`Sequencer` decides about each valid packet's sequence number (an
+:class:`app.link.auth.Endpoint` keeps one per peer session); :class:`LinkMonitor` accumulates a
+link's counters and gives immutable :class:`LinkStats` snapshots (rates, loss, latency,
+staleness, drops by reason) at a time the caller passes in, so the rules are tested by ticks
+with an injected clock.
 """
 
 from __future__ import annotations
@@ -39,19 +40,24 @@ class Sequencer:
     Sender restarts: a jump ahead by more than ``max_gap`` is accepted as a resync (no gaps
     counted); ``resync_after`` consecutive packets that each lie more than ``window`` behind
     and continue one another are taken as a restarted sender, and the last of them is accepted.
+    Protocol version 2 gives a restarted sender a new session id and a fresh sequencer, so its
+    :class:`~app.link.auth.Endpoint` turns that backward resync off (``resync_after=None``): a
+    replay of old packets of the current session is then always dropped.
 
     Parameters
     ----------
     window
         How many sequence numbers behind the newest are remembered for duplicate detection.
     resync_after
-        Consecutive far-behind packets that make a resync.
+        Consecutive far-behind packets that make a resync; ``None``: never (far-behind packets
+        are always ``out_of_order``).
     max_gap
         Larger forward jumps are resyncs, not loss.
     """
 
-    def __init__(self, window: int = 64, resync_after: int = 8, max_gap: int = 65536) -> None:
-        if window < 1 or resync_after < 1 or max_gap < 0:
+    def __init__(self, window: int = 64, resync_after: int | None = 8,
+                 max_gap: int = 65536) -> None:
+        if window < 1 or (resync_after is not None and resync_after < 1) or max_gap < 0:
             raise ValueError("window and resync_after must be >= 1, max_gap >= 0")
         self.window = window
         self.resync_after = resync_after
@@ -106,6 +112,9 @@ class Sequencer:
             self.out_of_order += 1
             return Verdict.OUT_OF_ORDER
         # Far behind: a stray old packet, or a restarted sender.
+        if self.resync_after is None:
+            self.out_of_order += 1
+            return Verdict.OUT_OF_ORDER
         if self._cand is not None and 0 < (seq - self._cand) % SEQ_MOD <= self.window:
             self._cand_run += 1
         else:
@@ -147,7 +156,9 @@ class LinkStats:
     gaps: int = 0
     """Sequence numbers never accepted, inferred from forward jumps (lost packets)."""
     resyncs: int = 0
-    """Sender restarts detected (see :class:`Sequencer`)."""
+    """Sender restarts detected within a session by sequence number (see :class:`Sequencer`)."""
+    sessions: int = 0
+    """Peer sessions accepted: 1 after the first packet, +1 per restart of the peer."""
     callback_errors: int = 0
     """Exceptions raised by the ``on_packet`` callback."""
     socket_errors: int = 0
@@ -183,11 +194,21 @@ class LinkStats:
                 "latency_ms": self.latency_ms, "stale": self.stale,
                 "dropped": self.dropped_total}
 
+    def to_json(self) -> dict:
+        """``{"accepted": N, "dropped": {reason: N, ...}}`` with every reason of
+        :data:`DROP_REASONS`, in that order: the format of
+        ``rada robot-emulator --stats-json FILE`` (``json.dumps`` it)."""
+        return {"accepted": self.accepted,
+                "dropped": {r: int(self.dropped[r]) for r in DROP_REASONS}}
+
 
 class LinkMonitor:
     """Accumulates a link's counters and produces :class:`LinkStats` snapshots.
 
-    Not thread-safe: the receivers guard it with their lock.
+    Not thread-safe: the receivers guard it with their lock. Each received datagram is counted
+    once: :meth:`drop` (with its reason), :meth:`accept` (sequenced elsewhere, e.g. by an
+    :class:`~app.link.auth.Endpoint`: :meth:`record` takes its verdict), or :meth:`packet`
+    (sequenced here by :attr:`sequencer`).
 
     Parameters
     ----------
@@ -200,7 +221,7 @@ class LinkMonitor:
     offset_window
         Window of the minimum clock offset the latency is measured from [s].
     sequencer
-        The sequence tracker (a fresh :class:`Sequencer` by default).
+        The sequence tracker :meth:`packet` uses (a fresh :class:`Sequencer` by default).
     """
 
     def __init__(self, clock: Callable[[], float] = time.monotonic,
@@ -212,6 +233,11 @@ class LinkMonitor:
         self.offset_window = offset_window
         self.sequencer = sequencer if sequencer is not None else Sequencer()
         self.received = 0
+        self.accepted = 0
+        self.gaps = 0
+        self.resyncs = 0
+        self.sessions = 0
+        self.last_seq: int | None = None
         self.dropped = dict.fromkeys(DROP_REASONS, 0)
         self.callback_errors = 0
         self.socket_errors = 0
@@ -221,20 +247,40 @@ class LinkMonitor:
         self._offsets: deque[tuple[float, float]] = deque()  # monotone (t, offset): window min
 
     def drop(self, reason: str) -> None:
-        """Count a datagram dropped before sequencing (a decode reason, unexpected type...)."""
+        """Count a dropped datagram (a decode reason, ``stale_session``, a sequencer verdict...).
+
+        Raises
+        ------
+        ValueError
+            For a reason not in :data:`DROP_REASONS`.
+        """
         if reason not in self.dropped:
             raise ValueError(f"unknown drop reason {reason!r}")
         self.received += 1
         self.dropped[reason] += 1
 
-    def packet(self, seq: int, sender_time: float, now: float | None = None) -> Verdict:
-        """Count a valid packet; returns the sequencer's verdict (only ``ACCEPT`` is used)."""
+    def accept(self, seq: int, sender_time: float, now: float | None = None, gap: int = 0,
+               resync: bool = False, new_session: bool = False) -> None:
+        """Count an accepted packet whose sequence number was judged elsewhere.
+
+        Parameters
+        ----------
+        seq, sender_time
+            Its header's sequence number and timestamp [s].
+        now
+            Local receive time [s] (the clock's now by default).
+        gap
+            Sequence numbers it skipped (lost packets).
+        resync, new_session
+            It was a sequencer resync / the first packet of a new peer session.
+        """
         now = self.clock() if now is None else now
         self.received += 1
-        verdict = self.sequencer.check(seq)
-        if verdict is not Verdict.ACCEPT:
-            self.dropped[verdict.value] += 1
-            return verdict
+        self.accepted += 1
+        self.gaps += gap
+        self.resyncs += resync
+        self.sessions += new_session
+        self.last_seq = seq
         self.last_accept = now
         offset = now - sender_time
         offs = self._offsets
@@ -243,8 +289,30 @@ class LinkMonitor:
         offs.append((now, offset))
         while offs[0][0] < now - self.offset_window:
             offs.popleft()
-        self._recent.append((now, offset - offs[0][1], self.sequencer.last_gap))
+        self._recent.append((now, offset - offs[0][1], gap))
         self._trim(now)
+
+    def record(self, reception, now: float | None = None) -> bool:
+        """Count an :class:`app.link.auth.Reception` (an endpoint's verdict on a datagram);
+        returns whether it was accepted."""
+        if reception.reason is not None:
+            self.drop(reception.reason)
+            return False
+        h = reception.header
+        self.accept(h.seq, h.timestamp, now, reception.gap, reception.resync,
+                    reception.new_session)
+        return True
+
+    def packet(self, seq: int, sender_time: float, now: float | None = None) -> Verdict:
+        """Sequence a valid packet with :attr:`sequencer` and count it; returns the verdict
+        (only ``ACCEPT`` is used)."""
+        sq = self.sequencer
+        resyncs = sq.resyncs
+        verdict = sq.check(seq)
+        if verdict is not Verdict.ACCEPT:
+            self.drop(verdict.value)
+            return verdict
+        self.accept(seq, sender_time, now, sq.last_gap, sq.resyncs != resyncs)
         return verdict
 
     def error(self, kind: str, exc: BaseException) -> None:
@@ -266,19 +334,20 @@ class LinkMonitor:
         """A snapshot at local time ``now`` (the clock's now by default)."""
         now = self.clock() if now is None else now
         self._trim(now)
-        sq = self.sequencer
         n = len(self._recent)
         gaps_1s = sum(r[2] for r in self._recent)
         lat = [r[1] for r in self._recent]
         age = now - self.last_accept if self.last_accept is not None else math.inf
+        acc, gaps = self.accepted, self.gaps
         return LinkStats(
-            received=self.received, accepted=sq.accepted,
-            dropped=MappingProxyType(dict(self.dropped)), duplicates=sq.duplicates,
-            out_of_order=sq.out_of_order, gaps=sq.gaps, resyncs=sq.resyncs,
+            received=self.received, accepted=acc,
+            dropped=MappingProxyType(dict(self.dropped)),
+            duplicates=self.dropped["duplicate"], out_of_order=self.dropped["out_of_order"],
+            gaps=gaps, resyncs=self.resyncs, sessions=self.sessions,
             callback_errors=self.callback_errors, socket_errors=self.socket_errors,
             last_error=self.last_error, rate_hz=n / self.rate_window,
             loss=gaps_1s / (gaps_1s + n) if gaps_1s + n else 0.0,
-            loss_total=sq.gaps / (sq.gaps + sq.accepted) if sq.gaps + sq.accepted else 0.0,
+            loss_total=gaps / (gaps + acc) if gaps + acc else 0.0,
             latency_ms=1e3 * sum(lat) / n if n else math.nan,
             latency_max_ms=1e3 * max(lat) if n else math.nan,
-            age_s=age, stale=age > self.stale_after, last_seq=sq.newest)
+            age_s=age, stale=age > self.stale_after, last_seq=self.last_seq)
