@@ -1,0 +1,191 @@
+/* rada_link.h: the robot's end of the RADA UDP link, protocol version 2 (docs/telemetry.md).
+ *
+ * C99 and libc only (stdint, string, stdio for /dev/urandom, math for isfinite, time for the
+ * seeding fallback). No allocation, no global mutable state: everything lives in the caller's
+ * rada_link. Every function is safe on any input: a decoder never reads outside buf[0..len), an
+ * encoder never writes outside buf[0..cap). SHA-256 and HMAC-SHA256 are implemented inside.
+ *
+ * The robot decodes commands (rada_command_decode) and encodes telemetry
+ * (rada_telemetry_encode); a rada_link holds the session binding of app/link/auth.py's Endpoint
+ * with the same rules and the same drop reasons:
+ *
+ *   - the robot's session id is drawn once at init, its challenge at init and again whenever a
+ *     new peer (console) session is accepted; both are random and nonzero;
+ *   - with a key, a command from the current peer session must echo the current or the previous
+ *     challenge, and be newer than the newest accepted (serial arithmetic on uint32, a 64-packet
+ *     window for duplicates); a command from any other session must echo the current
+ *     challenge, and then opens a new peer session (fresh sequencer, new challenge). Until a
+ *     first peer session is accepted, the challenge of every authenticated command refused as
+ *     stale is learned (bootstrap), so the next telemetry echoes it;
+ *   - without a key: tagged packets are refused (UNEXPECTED_TAG), the CRC32 is checked, there
+ *     is no echo rule, and a new session id starts a fresh sequencer.
+ *
+ * Session ids and challenges come from a SplitMix64 generator seeded at rada_link_init from 8
+ * bytes of /dev/urandom; if that cannot be read, from time(NULL), clock() and the address of the
+ * rada_link mixed together (weak: a restart within the same second may repeat ids; the session
+ * binding then relies on the peer's challenge, and a robot without /dev/urandom should seed
+ * rada_link_init_seeded from a hardware source). rada_link_init_seeded takes the seed for
+ * deterministic tests.
+ */
+#ifndef RADA_LINK_H
+#define RADA_LINK_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define RADA_PROTOCOL_VERSION 2
+#define RADA_TYPE_TELEMETRY 1
+#define RADA_TYPE_COMMAND 2
+#define RADA_AUTH_CRC 0
+#define RADA_AUTH_TAG 1
+#define RADA_HEADER_SIZE 44
+#define RADA_TAG_SIZE 16
+#define RADA_KEY_SIZE 32 /* the length of a key file; the library takes any length */
+#define RADA_TELEMETRY_SIZE 231        /* with a CRC trailer */
+#define RADA_TELEMETRY_TAGGED_SIZE 243 /* with a tag trailer */
+#define RADA_COMMAND_SIZE 77
+#define RADA_COMMAND_TAGGED_SIZE 89
+#define RADA_MAX_PACKET_SIZE 243
+#define RADA_SEQ_WINDOW 64
+#define RADA_HEARTBEAT_TIMEOUT_S 0.25
+#define RADA_TELEMETRY_RATE_HZ 100.0
+#define RADA_ANGLE_LIMIT (4.0 * 3.14159265358979323846) /* |psi_ref| above this: RANGE */
+
+/* Telemetry status bits (app/link/protocol.py Flag). */
+#define RADA_FLAG_ARMED 0x0001u
+#define RADA_FLAG_FALLEN 0x0002u
+#define RADA_FLAG_HEARTBEAT_LOST 0x0004u
+#define RADA_FLAG_REFS_CLAMPED 0x0008u
+#define RADA_FLAG_SIMULATED 0x0010u
+
+/* rada_command_decode's results: 0 accepted, else the drop reason. The names (rada_drop_name)
+ * and the order are app/link/protocol.py's DROP_REASONS. */
+enum rada_result {
+    RADA_ACCEPTED = 0,
+    RADA_DROP_TRUNCATED = -1,
+    RADA_DROP_OVERSIZED = -2,
+    RADA_DROP_MAGIC = -3,
+    RADA_DROP_VERSION = -4,
+    RADA_DROP_TYPE = -5,
+    RADA_DROP_UNEXPECTED_TYPE = -6,
+    RADA_DROP_AUTH = -7,
+    RADA_DROP_UNAUTHENTICATED = -8,
+    RADA_DROP_UNEXPECTED_TAG = -9,
+    RADA_DROP_BAD_TAG = -10,
+    RADA_DROP_CRC = -11,
+    RADA_DROP_NONFINITE = -12,
+    RADA_DROP_RANGE = -13,
+    RADA_DROP_STALE_SESSION = -14,
+    RADA_DROP_DUPLICATE = -15,
+    RADA_DROP_OUT_OF_ORDER = -16,
+    RADA_DROP_INTERNAL = -17 /* a decoder bug in Python's receiver; never returned here */
+};
+#define RADA_DROP_COUNT 17
+
+/* One command, console -> robot. */
+typedef struct {
+    double psi_ref;     /* yaw reference [rad] */
+    double xdot_ref;    /* earth-frame x velocity reference [m/s] */
+    double ydot_ref;    /* earth-frame y velocity reference [m/s] */
+    int stop;           /* 1: bring all references to zero and hold */
+    uint32_t heartbeat; /* commands sent since the driver last engaged the deadman */
+    uint32_t seq;       /* the console's sequence number */
+    double timestamp;   /* the console's clock at sending [s] */
+} rada_command;
+
+/* One telemetry packet, robot -> console; names and order of rada_model/names.py. */
+typedef struct {
+    double y[5];          /* phi, theta, psi [rad], xdot, ydot [m/s] */
+    double positions[2];  /* x, y [m], earth frame */
+    double U[5];          /* u_phi, u_theta, u_psi, u_x, u_y [PWM] */
+    float motors[8];      /* u1..u4, uw1..uw4 after mixing [PWM] */
+    double refs[5];       /* phi_ref, theta_ref, psi_ref, xdot_ref, ydot_ref in force */
+    float batteries[2];   /* V_quad, V_bat [V] */
+    uint8_t controller;   /* 0 none, 1 pid, 2 lqg, 3 lqg-split, 4 lqg-pendulum-openloop */
+    uint16_t flags;       /* RADA_FLAG_* */
+    uint32_t last_command_seq; /* seq of the last command accepted (0 before any) */
+    double timestamp;     /* the robot's clock at sending [s] */
+} rada_telemetry;
+
+/* SHA-256 (FIPS 180-4), incremental. */
+typedef struct {
+    uint32_t h[8];
+    uint64_t bytes; /* message length so far */
+    uint8_t block[64];
+    size_t used;    /* bytes in block */
+} rada_sha256_ctx;
+
+/* The robot's end of the link. Read the counters freely; change nothing else but tx_seq. */
+typedef struct {
+    int keyed;                   /* a key was given */
+    rada_sha256_ctx hmac_inner;  /* SHA-256 state after (key ^ ipad), keyed only */
+    rada_sha256_ctx hmac_outer;  /* SHA-256 state after (key ^ opad), keyed only */
+    uint64_t rng;                /* SplitMix64 state */
+    uint64_t my_session;         /* fixed after init */
+    uint64_t my_challenge;       /* sent in every telemetry; the console echoes it */
+    uint64_t prev_challenge;     /* the one before the last redraw */
+    int has_peer;                /* a peer session has been accepted */
+    uint64_t peer_session;       /* the console's session id (valid if has_peer) */
+    uint64_t peer_challenge;     /* what the telemetry echoes (0 before any) */
+    int seq_started;             /* the sequencer has accepted a packet of this peer session */
+    uint32_t seq_newest;         /* newest accepted command seq */
+    uint64_t seq_seen;           /* bit i: seq_newest - i was seen */
+    uint32_t tx_seq;             /* the next telemetry sequence number */
+    uint32_t accepted;           /* commands accepted */
+    uint32_t dropped[RADA_DROP_COUNT]; /* datagrams dropped, by reason: index -code - 1 */
+} rada_link;
+
+/* Initialise a link with a key (NULL or key_len 0: unkeyed, CRC trailers), seeding the session
+ * id and challenges from /dev/urandom (fallback: time, clock and the link's address). */
+void rada_link_init(rada_link *link, const uint8_t *key, size_t key_len);
+/* The same with an explicit SplitMix64 seed (deterministic tests). */
+void rada_link_init_seeded(rada_link *link, const uint8_t *key, size_t key_len, uint64_t seed);
+
+/* Decode, authenticate and sequence one datagram buf[0..len) received on the command port.
+ * Returns RADA_ACCEPTED (0) and fills *out (if out is not NULL), or a negative RADA_DROP_* code
+ * and leaves *out untouched. Counts the result in link->accepted / link->dropped. */
+int rada_command_decode(rada_link *link, const uint8_t *buf, size_t len, rada_command *out);
+
+/* Encode one telemetry packet into buf[0..cap) with the link's session id, challenge, echo and
+ * the next sequence number (link->tx_seq, then incremented), sealed with a tag (keyed) or a CRC.
+ * Returns the bytes written (RADA_TELEMETRY_TAGGED_SIZE or RADA_TELEMETRY_SIZE), 0 if cap is
+ * too small (nothing written, tx_seq unchanged). Values are written as they are. */
+size_t rada_telemetry_encode(rada_link *link, const rada_telemetry *t, uint8_t *buf,
+                             size_t cap);
+
+/* The name of a result code: "accepted" for 0, the Python drop reason ("truncated", ...,
+ * "stale_session", ...) for a RADA_DROP_* code, "unknown" otherwise. */
+const char *rada_drop_name(int code);
+/* Datagrams dropped with that code (0 for anything but a RADA_DROP_* code). */
+uint32_t rada_link_dropped(const rada_link *link, int code);
+
+/* The heartbeat rule (app/link/protocol.py commanded_refs): the (psi_ref, xdot_ref, ydot_ref)
+ * to apply, given the last accepted command (NULL before any), its local arrival time and the
+ * local time now [s]. Returns 1 if the heartbeat is lost (no command, or it arrived more than
+ * timeout ago; use RADA_HEARTBEAT_TIMEOUT_S): refs are then zero; 0 otherwise: refs are the
+ * command's, or zero if it says stop. Zero psi_ref is yaw 0 in the earth frame: a robot that
+ * loses the heartbeat should hold its heading instead, by overwriting refs[0] with the yaw
+ * reference in force when it was lost (docs/telemetry.md; onboard_example.c does). */
+int rada_commanded_refs(const rada_command *cmd, double received_at, double now, double timeout,
+                        double refs[3]);
+
+/* SHA-256 and HMAC-SHA256 (RFC 2104, any key length), exposed for the tests. */
+void rada_sha256_init(rada_sha256_ctx *ctx);
+void rada_sha256_update(rada_sha256_ctx *ctx, const void *data, size_t len);
+void rada_sha256_final(rada_sha256_ctx *ctx, uint8_t digest[32]);
+void rada_sha256(const void *data, size_t len, uint8_t digest[32]);
+void rada_hmac_sha256(const uint8_t *key, size_t key_len, const void *msg, size_t len,
+                      uint8_t mac[32]);
+/* zlib's crc32 of buf[0..len). */
+uint32_t rada_crc32(const uint8_t *buf, size_t len);
+/* One SplitMix64 draw, advancing *state. */
+uint64_t rada_splitmix64(uint64_t *state);
+
+#ifdef __cplusplus
+}
+#endif
+#endif /* RADA_LINK_H */

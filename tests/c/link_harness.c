@@ -1,0 +1,219 @@
+/* link_harness.c: drives static/c/rada_link.c for tests/test_c_link.py, one command per line on
+ * stdin, one answer line per command on stdout (flushed), so a Python test can run it in
+ * lockstep with a Python Endpoint.
+ *
+ *   init KEYHEX|- SEED|-      rada_link_init_seeded (SEED decimal) or rada_link_init; "ok"
+ *   state                     "state my_session my_challenge prev_challenge has_peer
+ *                              peer_session peer_challenge tx_seq accepted d1 .. d17"
+ *   cmd HEX|-                 decode a datagram ("-": empty): "accept seq timestamp psi_ref
+ *                              xdot_ref ydot_ref stop heartbeat" (%.17g) or "drop REASON"
+ *   tel TS Y*5 POS*2 U*5 MOTORS*8 REFS*5 BAT*2 CONTROLLER FLAGS LAST_CMD
+ *                             encode telemetry: "tel HEX"
+ *   telcap CAP                encode a zero telemetry into a CAP-byte buffer: "size N"
+ *   refs HAVE PSI XD YD STOP RECEIVED_AT NOW TIMEOUT
+ *                             the heartbeat rule: "refs LOST R0 R1 R2"
+ *   sha HEX                   "sha DIGEST"
+ *   sharep HEX COUNT          SHA-256 of HEX repeated COUNT times, fed in pieces: "sha DIGEST"
+ *   hmac KEYHEX MSGHEX        "hmac MAC"
+ *   name CODE                 "name NAME"
+ *   fuzz SEED COUNT           decode COUNT random datagrams (half with a valid header prefix),
+ *                             "fuzz ACCEPTED BAD" (BAD: results outside the codes; must be 0)
+ *   edges                     decode with NULL/short buffers and encode into every cap below
+ *                             the size: "edges OK" or "edges FAIL"
+ */
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "rada_link.h"
+
+#define LINE_MAX_CHARS 65536
+#define BUF_MAX 32768
+
+static int hexval(int c) {
+    if (c >= '0' && c <= '9') return c - '0';
+    if (c >= 'a' && c <= 'f') return c - 'a' + 10;
+    if (c >= 'A' && c <= 'F') return c - 'A' + 10;
+    return -1;
+}
+
+/* Parse hex (or "-" for empty) into out; returns the length, or -1. */
+static long parse_hex(const char *s, uint8_t *out, size_t cap) {
+    size_t n = 0;
+    if (strcmp(s, "-") == 0) return 0;
+    while (s[0] && s[1]) {
+        int hi = hexval(s[0]), lo = hexval(s[1]);
+        if (hi < 0 || lo < 0 || n >= cap) return -1;
+        out[n++] = (uint8_t)(hi * 16 + lo);
+        s += 2;
+    }
+    return s[0] ? -1 : (long)n;
+}
+
+static void print_hex(const char *tag, const uint8_t *p, size_t n) {
+    size_t i;
+    printf("%s ", tag);
+    for (i = 0; i < n; ++i) printf("%02x", p[i]);
+    if (n == 0) printf("-");
+    printf("\n");
+}
+
+
+int main(void) {
+    static char line[LINE_MAX_CHARS];
+    static uint8_t buf[BUF_MAX], buf2[BUF_MAX];
+    rada_link link;
+    rada_link_init_seeded(&link, NULL, 0, 1);
+    while (fgets(line, sizeof line, stdin) != NULL) {
+        char *tok[64];
+        int nt = 0;
+        char *p = line;
+        size_t L = strlen(line);
+        if (L > 0 && line[L - 1] != '\n' && !feof(stdin)) {
+            printf("error line too long\n");
+            return 2;
+        }
+        while (nt < 64) {
+            while (*p == ' ' || *p == '\n' || *p == '\r') *p++ = '\0';
+            if (!*p) break;
+            tok[nt++] = p;
+            while (*p && *p != ' ' && *p != '\n' && *p != '\r') ++p;
+        }
+        if (nt == 0) continue;
+        if (strcmp(tok[0], "init") == 0 && nt == 3) {
+            long n = parse_hex(tok[1], buf, sizeof buf);
+            if (n < 0) { printf("error hex\n"); return 2; }
+            if (strcmp(tok[2], "-") == 0)
+                rada_link_init(&link, n ? buf : NULL, (size_t)n);
+            else
+                rada_link_init_seeded(&link, n ? buf : NULL, (size_t)n,
+                                      strtoull(tok[2], NULL, 10));
+            printf("ok\n");
+        } else if (strcmp(tok[0], "state") == 0) {
+            int i;
+            printf("state %llu %llu %llu %d %llu %llu %lu %lu",
+                   (unsigned long long)link.my_session, (unsigned long long)link.my_challenge,
+                   (unsigned long long)link.prev_challenge, link.has_peer,
+                   (unsigned long long)link.peer_session,
+                   (unsigned long long)link.peer_challenge, (unsigned long)link.tx_seq,
+                   (unsigned long)link.accepted);
+            for (i = 0; i < RADA_DROP_COUNT; ++i) printf(" %lu", (unsigned long)link.dropped[i]);
+            printf("\n");
+        } else if (strcmp(tok[0], "cmd") == 0 && nt == 2) {
+            rada_command c;
+            long n = parse_hex(tok[1], buf, sizeof buf);
+            int r;
+            if (n < 0) { printf("error hex\n"); return 2; }
+            /* decode from an exact-size copy so ASan sees any read past len */
+            {
+                uint8_t *exact = buf2 + (BUF_MAX - (size_t)n);
+                memmove(exact, buf, (size_t)n);
+                r = rada_command_decode(&link, exact, (size_t)n, &c);
+            }
+            if (r == RADA_ACCEPTED)
+                printf("accept %lu %.17g %.17g %.17g %.17g %d %lu\n", (unsigned long)c.seq,
+                       c.timestamp, c.psi_ref, c.xdot_ref, c.ydot_ref, c.stop,
+                       (unsigned long)c.heartbeat);
+            else
+                printf("drop %s\n", rada_drop_name(r));
+        } else if (strcmp(tok[0], "tel") == 0 && nt == 1 + 1 + 5 + 2 + 5 + 8 + 5 + 2 + 3) {
+            rada_telemetry t;
+            int i, k = 1;
+            size_t n;
+            t.timestamp = strtod(tok[k++], NULL);
+            for (i = 0; i < 5; ++i) t.y[i] = strtod(tok[k++], NULL);
+            for (i = 0; i < 2; ++i) t.positions[i] = strtod(tok[k++], NULL);
+            for (i = 0; i < 5; ++i) t.U[i] = strtod(tok[k++], NULL);
+            for (i = 0; i < 8; ++i) t.motors[i] = (float)strtod(tok[k++], NULL);
+            for (i = 0; i < 5; ++i) t.refs[i] = strtod(tok[k++], NULL);
+            for (i = 0; i < 2; ++i) t.batteries[i] = (float)strtod(tok[k++], NULL);
+            t.controller = (uint8_t)strtoul(tok[k++], NULL, 10);
+            t.flags = (uint16_t)strtoul(tok[k++], NULL, 10);
+            t.last_command_seq = (uint32_t)strtoul(tok[k++], NULL, 10);
+            n = rada_telemetry_encode(&link, &t, buf, RADA_MAX_PACKET_SIZE);
+            print_hex("tel", buf, n);
+        } else if (strcmp(tok[0], "telcap") == 0 && nt == 2) {
+            rada_telemetry t;
+            size_t cap = (size_t)strtoul(tok[1], NULL, 10);
+            memset(&t, 0, sizeof t);
+            if (cap > BUF_MAX) cap = BUF_MAX;
+            printf("size %lu\n", (unsigned long)rada_telemetry_encode(&link, &t, buf2 + BUF_MAX - cap,
+                                                                     cap));
+        } else if (strcmp(tok[0], "refs") == 0 && nt == 9) {
+            rada_command c;
+            double r[3];
+            int lost;
+            memset(&c, 0, sizeof c);
+            c.psi_ref = strtod(tok[2], NULL);
+            c.xdot_ref = strtod(tok[3], NULL);
+            c.ydot_ref = strtod(tok[4], NULL);
+            c.stop = atoi(tok[5]);
+            lost = rada_commanded_refs(atoi(tok[1]) ? &c : NULL, strtod(tok[6], NULL),
+                                       strtod(tok[7], NULL), strtod(tok[8], NULL), r);
+            printf("refs %d %.17g %.17g %.17g\n", lost, r[0], r[1], r[2]);
+        } else if (strcmp(tok[0], "sha") == 0 && nt == 2) {
+            uint8_t d[32];
+            long n = parse_hex(tok[1], buf, sizeof buf);
+            if (n < 0) { printf("error hex\n"); return 2; }
+            rada_sha256(buf, (size_t)n, d);
+            print_hex("sha", d, 32);
+        } else if (strcmp(tok[0], "sharep") == 0 && nt == 3) {
+            uint8_t d[32];
+            rada_sha256_ctx ctx;
+            long n = parse_hex(tok[1], buf, sizeof buf), count = atol(tok[2]), i;
+            if (n < 0) { printf("error hex\n"); return 2; }
+            rada_sha256_init(&ctx);
+            for (i = 0; i < count; ++i) rada_sha256_update(&ctx, buf, (size_t)n);
+            rada_sha256_final(&ctx, d);
+            print_hex("sha", d, 32);
+        } else if (strcmp(tok[0], "hmac") == 0 && nt == 3) {
+            uint8_t mac[32];
+            long nk = parse_hex(tok[1], buf, sizeof buf);
+            long nm = parse_hex(tok[2], buf2, sizeof buf2);
+            if (nk < 0 || nm < 0) { printf("error hex\n"); return 2; }
+            rada_hmac_sha256(buf, (size_t)nk, buf2, (size_t)nm, mac);
+            print_hex("hmac", mac, 32);
+        } else if (strcmp(tok[0], "name") == 0 && nt == 2) {
+            printf("name %s\n", rada_drop_name(atoi(tok[1])));
+        } else if (strcmp(tok[0], "fuzz") == 0 && nt == 3) {
+            uint64_t s = strtoull(tok[1], NULL, 10);
+            long count = atol(tok[2]), i, accepted = 0, bad = 0;
+            for (i = 0; i < count; ++i) {
+                uint64_t r = rada_splitmix64(&s);
+                size_t n = (size_t)(r % 120u), j;
+                uint8_t *exact = buf2 + BUF_MAX - n;
+                int code;
+                for (j = 0; j < n; ++j) exact[j] = (uint8_t)rada_splitmix64(&s);
+                if ((r >> 32) & 1u && n >= 8) {
+                    memcpy(exact, "RADA\x02\x00", 6);
+                    exact[6] = (uint8_t)(1 + ((r >> 33) & 1u));
+                    exact[7] = (uint8_t)((r >> 34) & 1u);
+                }
+                code = rada_command_decode(&link, exact, n, NULL);
+                if (code == RADA_ACCEPTED) ++accepted;
+                else if (code > 0 || code < -RADA_DROP_COUNT) ++bad;
+            }
+            printf("fuzz %ld %ld\n", accepted, bad);
+        } else if (strcmp(tok[0], "edges") == 0) {
+            rada_telemetry t;
+            rada_command c;
+            size_t cap, size = link.keyed ? RADA_TELEMETRY_TAGGED_SIZE : RADA_TELEMETRY_SIZE;
+            uint32_t seq0 = link.tx_seq;
+            int ok = rada_command_decode(&link, NULL, 0, &c) == RADA_DROP_TRUNCATED;
+            ok &= rada_command_decode(&link, NULL, 100, &c) == RADA_DROP_TRUNCATED;
+            memset(&t, 0, sizeof t);
+            ok &= rada_telemetry_encode(&link, &t, NULL, 1000) == 0;
+            for (cap = 0; cap < size; ++cap)
+                ok &= rada_telemetry_encode(&link, &t, buf2 + BUF_MAX - cap, cap) == 0;
+            ok &= link.tx_seq == seq0;
+            ok &= rada_telemetry_encode(&link, &t, buf2 + BUF_MAX - size, size) == size;
+            ok &= link.tx_seq == seq0 + 1u;
+            printf("edges %s\n", ok ? "OK" : "FAIL");
+        } else {
+            printf("error unknown command %s\n", tok[0]);
+            return 2;
+        }
+        fflush(stdout);
+    }
+    return 0;
+}
