@@ -1,7 +1,8 @@
 """The robot's end in C (static/c/rada_link.c): strict C99 builds and sanitizer builds, SHA-256
 and HMAC-SHA256 against the FIPS 180-4 and RFC 4231 vectors, datagrams exchanged with the Python
 end both ways (keyed and unkeyed, the session handshake included), the Python fuzz corpus fed to
-the C decoder with identical verdicts and no sanitizer report.
+the C decoder with identical verdicts and no sanitizer report, and the onboard example run
+against the Python console over loopback.
 
 The harness ``tests/c/link_harness.c`` answers one line per command line (see its header).
 """
@@ -9,18 +10,24 @@ The harness ``tests/c/link_harness.c`` answers one line per command line (see it
 from __future__ import annotations
 
 import hashlib
+import json
+import math
 import os
 import random
 import shutil
+import socket
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from app.link.auth import Endpoint
-from app.link.protocol import (DROP_REASONS, SEQ_MOD, TELEMETRY_SIZE, TELEMETRY_TAGGED_SIZE,
-                               PacketType, Telemetry, commanded_refs, decode_frame)
+from app.link.protocol import (DROP_REASONS, KEY_SIZE, SEQ_MOD, TELEMETRY_SIZE,
+                               TELEMETRY_TAGGED_SIZE, Flag, PacketType, Telemetry, commanded_refs,
+                               decode_frame)
+from app.link.sockets import CommandSender, TelemetryReceiver
 from tests.test_link import (CORPUS_KEY, KEY, link_corpus, make_command, make_telemetry, run_corpus,
                              splitmix64)
 
@@ -389,3 +396,89 @@ def test_the_c_heartbeat_rule_matches_python_tick_by_tick(c_robot):
             assert (bool(int(a[1])), [float(x) for x in a[2:]]) == (lost, refs.tolist()), k
             assert lost == (now - 5.0 > 0.25)
     assert c_robot.ask("refs 0 1 1 1 0 0 0 0.25") == "refs 1 0 0 0"  # no command yet
+
+
+# ---------------------------------------------------------------------------- onboard example
+@pytest.fixture(scope="module")
+def onboard(tmp_path_factory, params) -> dict[str, Path]:
+    from controllers import lqg
+    from controllers.export import cpp_header
+    d = tmp_path_factory.mktemp("onboard")
+    design = lqg.design(params, "lqg")
+    (d / "lqg.h").write_text(cpp_header("lqg", design.A_lqg, design.B_lqg, design.C_lqg,
+                                        design.D_lqg, design.Ts, design.states, design.inputs,
+                                        design.outputs))
+    return {name: compile_c(d / f"onboard_{name}", [C_DIR / "onboard_example.c", LIB], flags,
+                            extra=["-I", str(d)])
+            for name, flags in BUILDS.items()}
+
+
+def _free_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+@pytest.mark.parametrize("build, keyed", [("strict", True), ("strict", False),
+                                          ("sanitized", True)])
+def test_the_onboard_example_follows_commands_and_falls_back_without_them(onboard, tmp_path,
+                                                                          build, keyed):
+    key_args, key = [], None
+    if keyed:
+        key = os.urandom(KEY_SIZE)
+        kf = tmp_path / "robot.key"
+        kf.write_bytes(key)
+        kf.chmod(0o600)
+        key_args = ["--key", str(kf)]
+    console = Endpoint(TEL, key)
+    packets = []
+    with TelemetryReceiver(0, endpoint=console, on_packet=lambda p, t: packets.append((p, t))
+                           ) as rx:
+        cmd_port = _free_port()
+        proc = subprocess.Popen([str(onboard[build]), "--listen", f"127.0.0.1:{cmd_port}",
+                                 "--console", f"127.0.0.1:{rx.port}", *key_args,
+                                 "--duration", "3.0"], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, env=_env())
+        try:
+            deadline = time.monotonic() + 5.0  # the robot talks first
+            while rx.stats.received == 0 and time.monotonic() < deadline:
+                time.sleep(0.005)
+            assert rx.stats.received > 0, "no telemetry"
+            sent = []
+            with CommandSender("127.0.0.1", cmd_port, endpoint=console, first_seq=1) as tx:
+                t_end = time.monotonic() + 1.0
+                while time.monotonic() < t_end:
+                    t_send = time.monotonic()  # before: the robot receives after it
+                    sent.append((tx.send(0.5, 0.3, -0.1), t_send))
+                    time.sleep(0.02)
+            t_last = sent[-1][1]
+            out, err = proc.communicate(timeout=10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        s = rx.stats
+    assert proc.returncode == 0 and not any(m in err for m in SAN_MARKS), err
+    robot_stats = json.loads(out)
+    assert robot_stats == {"accepted": len(sent), "dropped": dict.fromkeys(DROP_REASONS, 0)}, (
+        len(sent), robot_stats)
+    assert s.accepted >= 50 and s.dropped["bad_tag"] == 0 and s.dropped["crc"] == 0
+    assert s.dropped_total == s.dropped["stale_session"]  # only the bootstrap (keyed)
+    assert (s.dropped["stale_session"] > 0) == keyed
+    pkts = [p for p, _ in packets]
+    assert all(Flag.SIMULATED in p.flags and p.controller == "lqg" for p in pkts)
+    following = [p for p in pkts if Flag.HEARTBEAT_LOST not in p.flags]
+    assert following and all(p.refs.tolist() == [0.0, 0.0, 0.5, 0.3, -0.1] for p in following)
+    assert {p.last_command_seq for p in following} <= {c.seq for c, _ in sent}
+    assert following[-1].y[3] > 0.25, following[-1].y  # the stand-in followed xdot_ref = 0.3
+    late = [p for p in pkts if p.timestamp > t_last]
+    lost = [p for p in late if Flag.HEARTBEAT_LOST in p.flags]
+    assert lost and lost[-1] is pkts[-1], (len(late), len(lost))
+    assert all(Flag.HEARTBEAT_LOST in p.flags for p in late[late.index(lost[0]):])
+    # robot and console share CLOCK_MONOTONIC here: the fallback came after 0.25 s
+    fallback = lost[0].timestamp - t_last
+    assert 0.25 < fallback < 1.0, fallback  # 0.26 s unloaded
+    assert all(p.refs.tolist() == [0.0, 0.0, 0.5, 0.0, 0.0] for p in lost)  # heading held
+    assert abs(pkts[-1].y[3]) < 0.3 * math.exp(-0.5 / 0.2) + 0.05  # decaying to zero

@@ -1,0 +1,265 @@
+/* onboard_example.c: the robot's loop as an example of static/c/rada_link (docs/telemetry.md).
+ *
+ *   onboard_example --listen HOST:PORT --console HOST:PORT [--key FILE] [--duration S]
+ *
+ * Receives commands on --listen, runs the heartbeat rule and the LQG controller exported by
+ * `rada design --format cpp` (the header is C99 too: rada_lqg_step), and sends telemetry to
+ * --console at 100 Hz, authenticated with the 32-byte key file of `rada keygen` if --key is
+ * given. Runs until --duration seconds have passed (default: forever), then prints its link
+ * counters as JSON on stdout ({"accepted": N, "dropped": {...}}, LinkStats.to_json's format).
+ *
+ * THE PLANT IS A STAND-IN: there are no sensors or motors here. The measured xdot, ydot and psi
+ * follow the references in force with a first-order lag (time constant PLANT_TAU_S, integrated
+ * over the time actually elapsed between periods), x and y integrate the velocities, phi and
+ * theta stay 0, the batteries read 12 V. The controller runs
+ * on [refs; measurements] and its commands U are reported in the telemetry, but nothing applies
+ * them and the motor commands are 0. Telemetry carries the SIMULATED flag. On a robot, replace
+ * read_sensors() and write_motors() (and mix U into the motor commands, eq. 3.37).
+ *
+ * The library is C99 + libc; this example also uses POSIX (sockets, poll, clock_gettime).
+ * Build:
+ *   rada design --controller lqg --format cpp > lqg.h
+ *   cc -std=c99 -O2 -I. -Istatic/c -o onboard static/c/onboard_example.c static/c/rada_link.c -lm
+ */
+#define _POSIX_C_SOURCE 200809L
+
+#include <errno.h>
+#include <fcntl.h>
+#include <netdb.h>
+#include <poll.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/socket.h>
+#include <sys/stat.h>
+#include <sys/types.h>
+#include <time.h>
+#include <unistd.h>
+
+#include "rada_link.h"
+
+#ifndef RADA_CONTROLLER_HEADER
+#define RADA_CONTROLLER_HEADER "lqg.h"
+#endif
+#include RADA_CONTROLLER_HEADER
+
+/* The loop below feeds the lqg design's layout: v = [5 references; 5 outputs], U has 5. */
+typedef char onboard_needs_the_lqg_layout[(rada_lqg_n_inputs == 10 && rada_lqg_n_outputs == 5)
+                                              ? 1 : -1];
+
+#define PERIOD_S (1.0 / RADA_TELEMETRY_RATE_HZ)
+#define PLANT_TAU_S 0.2
+#define CONTROLLER_CODE 2 /* lqg, controllers.registry */
+
+static volatile sig_atomic_t stop_requested = 0;
+
+static void on_signal(int sig) {
+    (void)sig;
+    stop_requested = 1;
+}
+
+static double now_s(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+/* "HOST:PORT" (IPv6 as "[::1]:PORT") into an address; 0 on success. */
+static int resolve(const char *text, int passive, struct sockaddr_storage *addr,
+                   socklen_t *len, int *family) {
+    char host[256];
+    const char *colon = strrchr(text, ':'), *h = text;
+    size_t n;
+    struct addrinfo hints, *res = NULL;
+    if (colon == NULL || colon == text) return -1;
+    n = (size_t)(colon - text);
+    if (text[0] == '[' && n >= 2 && text[n - 1] == ']') { /* [v6]:port */
+        h = text + 1;
+        n -= 2;
+    }
+    if (n >= sizeof host) return -1;
+    memcpy(host, h, n);
+    host[n] = '\0';
+    memset(&hints, 0, sizeof hints);
+    hints.ai_family = AF_UNSPEC;
+    hints.ai_socktype = SOCK_DGRAM;
+    hints.ai_flags = passive ? AI_PASSIVE : 0;
+    if (getaddrinfo(host, colon + 1, &hints, &res) != 0 || res == NULL) return -1;
+    memcpy(addr, res->ai_addr, res->ai_addrlen);
+    *len = (socklen_t)res->ai_addrlen;
+    *family = res->ai_family;
+    freeaddrinfo(res);
+    return 0;
+}
+
+/* The 32 raw bytes of a key file; 0 on success. Warns about group/other permissions. */
+static int read_key(const char *path, uint8_t key[RADA_KEY_SIZE]) {
+    uint8_t extra;
+    struct stat st;
+    FILE *f = fopen(path, "rb");
+    size_t n;
+    if (f == NULL) {
+        fprintf(stderr, "key file %s: %s\n", path, strerror(errno));
+        return -1;
+    }
+    n = fread(key, 1, RADA_KEY_SIZE, f);
+    if (n != RADA_KEY_SIZE || fread(&extra, 1, 1, f) != 0) {
+        fprintf(stderr, "key file %s: a key is exactly %d bytes\n", path, RADA_KEY_SIZE);
+        fclose(f);
+        return -1;
+    }
+    if (fstat(fileno(f), &st) == 0 && (st.st_mode & 077))
+        fprintf(stderr, "warning: key file %s is accessible by its group or others: "
+                        "chmod 600 %s\n", path, path);
+    fclose(f);
+    return 0;
+}
+
+/* The plant stand-in (see the top of this file). */
+typedef struct {
+    double y[5];         /* phi, theta, psi, xdot, ydot */
+    double positions[2]; /* x, y */
+} plant;
+
+static void read_sensors(const plant *p, double y[5], double positions[2]) {
+    memcpy(y, p->y, sizeof p->y);
+    memcpy(positions, p->positions, sizeof p->positions);
+}
+
+static void write_motors(plant *p, const double U[5], const double refs[5], double dt) {
+    const double a = dt < PLANT_TAU_S ? dt / PLANT_TAU_S : 1.0;
+    (void)U; /* a real robot mixes U into its motor commands here */
+    p->y[2] += a * (refs[2] - p->y[2]);
+    p->y[3] += a * (refs[3] - p->y[3]);
+    p->y[4] += a * (refs[4] - p->y[4]);
+    p->positions[0] += dt * p->y[3];
+    p->positions[1] += dt * p->y[4];
+}
+
+static void print_stats(const rada_link *link) {
+    int i;
+    printf("{\"accepted\": %lu, \"dropped\": {", (unsigned long)link->accepted);
+    for (i = 1; i <= RADA_DROP_COUNT; ++i)
+        printf("%s\"%s\": %lu", i > 1 ? ", " : "", rada_drop_name(-i),
+               (unsigned long)rada_link_dropped(link, -i));
+    printf("}}\n");
+}
+
+static int usage(void) {
+    fprintf(stderr, "usage: onboard_example --listen HOST:PORT --console HOST:PORT "
+                    "[--key FILE] [--duration S]\n");
+    return 2;
+}
+
+int main(int argc, char **argv) {
+    const char *listen_at = NULL, *console_at = NULL, *key_path = NULL;
+    double duration = -1.0, t0, next_tick, last_tick, received_at = 0.0, held_psi = 0.0;
+    struct sockaddr_storage laddr, caddr;
+    socklen_t llen, clen;
+    int lfam, cfam, sock, out, i, have_cmd = 0, was_lost = 1;
+    uint8_t key[RADA_KEY_SIZE], buf[2048];
+    rada_link link;
+    rada_command cmd, last;
+    plant p;
+    double x[rada_lqg_n_states] = {0}, v[rada_lqg_n_inputs], U[rada_lqg_n_outputs];
+
+    for (i = 1; i < argc; ++i) {
+        if (i + 1 < argc && strcmp(argv[i], "--listen") == 0) listen_at = argv[++i];
+        else if (i + 1 < argc && strcmp(argv[i], "--console") == 0) console_at = argv[++i];
+        else if (i + 1 < argc && strcmp(argv[i], "--key") == 0) key_path = argv[++i];
+        else if (i + 1 < argc && strcmp(argv[i], "--duration") == 0)
+            duration = strtod(argv[++i], NULL);
+        else return usage();
+    }
+    if (listen_at == NULL || console_at == NULL) return usage();
+    if (resolve(listen_at, 1, &laddr, &llen, &lfam) != 0) {
+        fprintf(stderr, "bad --listen address %s\n", listen_at);
+        return 2;
+    }
+    if (resolve(console_at, 0, &caddr, &clen, &cfam) != 0) {
+        fprintf(stderr, "bad --console address %s\n", console_at);
+        return 2;
+    }
+    if (key_path != NULL && read_key(key_path, key) != 0) return 2;
+    rada_link_init(&link, key_path != NULL ? key : NULL, key_path != NULL ? RADA_KEY_SIZE : 0);
+    memset(key, 0, sizeof key);
+
+    sock = socket(lfam, SOCK_DGRAM, 0);
+    out = socket(cfam, SOCK_DGRAM, 0);
+    if (sock < 0 || out < 0 || bind(sock, (struct sockaddr *)&laddr, llen) != 0) {
+        fprintf(stderr, "cannot open the sockets: %s\n", strerror(errno));
+        return 1;
+    }
+    fcntl(sock, F_SETFL, fcntl(sock, F_GETFL) | O_NONBLOCK);
+    signal(SIGINT, on_signal);
+    signal(SIGTERM, on_signal);
+
+    memset(&p, 0, sizeof p);
+    memset(&last, 0, sizeof last);
+    t0 = now_s();
+    next_tick = last_tick = t0;
+    while (!stop_requested && (duration < 0.0 || now_s() - t0 < duration)) {
+        struct pollfd pfd;
+        double now = now_s(), refs3[3], refs[5];
+        int wait_ms = (int)((next_tick - now) * 1000.0), lost;
+        rada_telemetry t;
+        size_t n;
+        pfd.fd = sock;
+        pfd.events = POLLIN;
+        pfd.revents = 0;
+        if (wait_ms > 0) poll(&pfd, 1, wait_ms);
+        for (;;) { /* every datagram waiting */
+            ssize_t got = recv(sock, buf, sizeof buf, 0);
+            if (got < 0) break;
+            if (rada_command_decode(&link, buf, (size_t)got, &cmd) == RADA_ACCEPTED) {
+                last = cmd;
+                have_cmd = 1;
+                received_at = now_s();
+            }
+        }
+        now = now_s();
+        if (now < next_tick) continue;
+        next_tick += PERIOD_S;
+        if (next_tick < now) next_tick = now + PERIOD_S; /* fell behind: do not burst */
+
+        /* the heartbeat rule; heading held while lost (docs/telemetry.md) */
+        lost = rada_commanded_refs(have_cmd ? &last : NULL, received_at, now,
+                                   RADA_HEARTBEAT_TIMEOUT_S, refs3);
+        if (lost) refs3[0] = held_psi;
+        else held_psi = refs3[0];
+        was_lost = lost;
+        refs[0] = 0.0; /* phi_ref */
+        refs[1] = 0.0; /* theta_ref */
+        refs[2] = refs3[0];
+        refs[3] = refs3[1];
+        refs[4] = refs3[2];
+
+        memset(&t, 0, sizeof t);
+        read_sensors(&p, t.y, t.positions);
+        for (i = 0; i < 5; ++i) {
+            v[i] = refs[i];
+            v[5 + i] = t.y[i];
+        }
+        rada_lqg_step(x, v, U);
+        write_motors(&p, U, refs, now - last_tick);
+        last_tick = now;
+
+        for (i = 0; i < 5; ++i) {
+            t.U[i] = U[i];
+            t.refs[i] = refs[i];
+        }
+        t.batteries[0] = 12.0f;
+        t.batteries[1] = 12.0f;
+        t.controller = CONTROLLER_CODE;
+        t.flags = (uint16_t)(RADA_FLAG_SIMULATED | (was_lost ? RADA_FLAG_HEARTBEAT_LOST : 0u));
+        t.last_command_seq = have_cmd ? last.seq : 0u;
+        t.timestamp = now;
+        n = rada_telemetry_encode(&link, &t, buf, sizeof buf);
+        if (n > 0) sendto(out, buf, n, 0, (struct sockaddr *)&caddr, clen);
+    }
+    print_stats(&link);
+    close(sock);
+    close(out);
+    return 0;
+}
