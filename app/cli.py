@@ -134,6 +134,15 @@ def _run_emulator(args) -> int:
     return run_from_args(args)
 
 
+def cmd_keygen(args) -> int:
+    from app.link.keys import KEY_FILE_MODE, write_key_file
+    from app.link.protocol import KEY_SIZE
+    path = write_key_file(args.file)  # ValueError (one line) if it exists or cannot be made
+    print(f"wrote a {KEY_SIZE}-byte key to {path} (mode {KEY_FILE_MODE:04o}): copy it to the "
+          f"robot and give it to both ends with --key-file {path}")
+    return 0
+
+
 def _run_compare(args) -> int:
     from app.review.compare import run_from_args
     return run_from_args(args)
@@ -220,7 +229,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--light", action="store_true")
     sp.add_argument("--duration", type=_positive_float, metavar="S",
                     help="run S seconds, then exit 0")
+    sp.add_argument("--key-file", metavar="FILE",
+                    help="the link's shared key (`rada keygen FILE`; the robot needs the same "
+                         "file): tag every command, accept only authenticated, fresh telemetry")
     sp.set_defaults(func=_run_hardware)
+
+    sp = sub.add_parser("keygen", help="write a random key for the authenticated robot link")
+    sp.add_argument("file", metavar="FILE", help="the key file to create (never overwritten)")
+    sp.set_defaults(func=cmd_keygen)
 
     sp = sub.add_parser("review", help="open the Rerun viewer on a recording")
     sp.add_argument("file", metavar="FILE.rrd")

@@ -25,10 +25,17 @@ class Health:
     """Controller deadlines missed since start."""
     clients: int = 0
     packet_rate: float = 0.0
+    """Accepted telemetry packets in the last second."""
     packet_loss: float = 0.0
+    """Fraction of the telemetry lost over the last second."""
     latency_ms: float = 0.0
     stale: bool = False
     dropped: int = 0
+    """Telemetry datagrams dropped since the start (every reason)."""
+    lost: int = 0
+    """Telemetry packets lost since the start (sequence numbers never accepted)."""
+    dropped_by: tuple = ()
+    """The drop reasons seen, most frequent first, as (reason, count) pairs."""
     recorder: str = ""
 
 

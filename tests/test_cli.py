@@ -1,6 +1,7 @@
 """The command line: the JSON contracts of the issues, readable output, one-line errors."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -105,3 +106,91 @@ def test_bad_input_is_one_line_and_non_zero(args, words):
     assert r.returncode != 0
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert words in r.stderr and "Traceback" not in r.stderr
+
+
+# ---------------------------------------------------------------------------- key files
+def test_keygen_writes_a_private_random_key_and_never_overwrites(tmp_path):
+    key = tmp_path / "robot.key"
+    out = rada("keygen", str(key)).stdout
+    assert "32-byte key" in out and "--key-file" in out
+    assert key.stat().st_mode & 0o777 == 0o600 and len(key.read_bytes()) == 32
+    other = tmp_path / "other.key"
+    rada("keygen", str(other))
+    assert other.read_bytes() != key.read_bytes()
+    before = key.read_bytes()
+    r = rada("keygen", str(key), check=False)
+    assert r.returncode == 2 and "already exists: refusing to overwrite it" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and key.read_bytes() == before
+
+
+def bad_key_files(tmp_path) -> list[tuple[str, str]]:
+    """(path, words of the error) for every kind of bad key file."""
+    short = tmp_path / "short.key"
+    short.write_bytes(b"k" * 16)
+    short.chmod(0o600)
+    long = tmp_path / "long.key"
+    long.write_bytes(b"k" * 33)
+    long.chmod(0o600)
+    cases = [(str(tmp_path / "missing.key"), "does not exist"), (str(tmp_path), "a directory"),
+             (str(short), "holds 16 bytes, a key is exactly 32 bytes"),
+             (str(long), "holds 33 bytes")]
+    if os.geteuid() == 0:  # root reads any file: one the kernel refuses to read
+        cases.append(("/proc/self/mem", "is not readable"))
+    else:
+        locked = tmp_path / "locked.key"
+        locked.write_bytes(b"k" * 32)
+        locked.chmod(0)
+        cases.append((str(locked), "is not readable"))
+    return cases
+
+
+@pytest.mark.parametrize("command", [
+    ("hardware", "--telemetry-port", "0", "--robot", "127.0.0.1:9", "--port", "0"),
+    ("robot-emulator", "--telemetry-to", "127.0.0.1:9", "--listen", "0")],
+    ids=["hardware", "robot-emulator"])
+def test_bad_key_files_are_one_line_and_exit_2(tmp_path, command):
+    for path, words in bad_key_files(tmp_path):
+        r = rada(*command, "--key-file", path, check=False)
+        assert r.returncode == 2, (path, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert r.stderr.startswith("rada: error: --key-file: ") and words in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr and not r.stdout
+
+
+@pytest.mark.parametrize("flags, words", [
+    (("--loss", "1.5"), "--loss: a probability in [0, 1]"),
+    (("--loss", "x"), "--loss: not a number"),
+    (("--latency", "-5"), "--latency: must be a finite number >= 0"),
+    (("--jitter", "inf"), "--jitter: must be a finite number >= 0"),
+    (("--stats-json", "/nonexistent/stats.json"), "--stats-json: stats file"),
+])
+def test_bad_network_and_stats_flags_are_one_line(flags, words):
+    r = rada("robot-emulator", "--telemetry-to", "127.0.0.1:9", "--listen", "0", *flags,
+             check=False)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert words in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_loose_key_file_is_warned_about_and_the_stats_json_keys_are_exact(tmp_path):
+    from app.link.protocol import DROP_REASONS
+    key = tmp_path / "loose.key"
+    rada("keygen", str(key))
+    key.chmod(0o644)
+    stats = tmp_path / "stats.json"
+    r = rada("robot-emulator", "--telemetry-to", "127.0.0.1:9", "--listen", "0", "--duration",
+             "0.3", "--key-file", str(key), "--stats-json", str(stats))
+    warnings = [line for line in r.stderr.splitlines() if "warning" in line.lower()]
+    assert len(warnings) == 1 and "accessible by its group or others (mode 0o644)" in warnings[0]
+    assert f"chmod 600 {key}" in warnings[0] and "no --key-file" not in r.stderr
+    obj = json.loads(stats.read_text())
+    assert list(obj) == ["accepted", "dropped"] and obj["accepted"] == 0
+    assert list(obj["dropped"]) == list(DROP_REASONS) and not any(obj["dropped"].values())
+    assert "commands authenticated" in r.stdout
+
+
+def test_the_unkeyed_emulator_says_anyone_can_drive_the_robot():
+    r = rada("robot-emulator", "--telemetry-to", "127.0.0.1:9", "--listen", "0", "--duration",
+             "0.2")
+    warning = [line for line in r.stderr.splitlines() if line.startswith("WARNING")]
+    assert len(warning) == 1 and "no --key-file" in warning[0]
+    assert "can drive the robot" in warning[0] and "NOT authenticated" in r.stdout

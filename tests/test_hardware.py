@@ -198,8 +198,9 @@ def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path
     assert con.returncode == 0, con.stderr
     assert emu.returncode == 0, emu_err
     assert "Traceback" not in con.stderr + emu_err
-    m = re.search(r"(\d+) telemetry packets accepted, (\d+) dropped, (\d+) logged", con.stdout)
-    accepted, dropped, logged = map(int, m.groups())
+    m = re.search(r"(\d+) telemetry packets accepted, (\d+) dropped, (\d+) lost, (\d+) logged",
+                  con.stdout)
+    accepted, dropped, lost, logged = map(int, m.groups())
     assert accepted > 300 and dropped == 0 and logged == accepted
     sent = int(re.search(r"(\d+) telemetry packets sent", emu_out).group(1))
     assert sent >= accepted  # the emulator ran longer than the console listened

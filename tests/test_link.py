@@ -194,7 +194,8 @@ telemetry_st = st.builds(
     Telemetry,
     y=st.tuples(angle, angle, angle, finite, finite), positions=vec(finite, 2),
     U=vec(finite, 5), motors=vec(f32, 8), refs=st.tuples(angle, angle, angle, finite, finite),
-    batteries=vec(volt, 2), controller=st.sampled_from((registry.NO_CONTROLLER,) + registry.names()),
+    batteries=vec(volt, 2),
+    controller=st.sampled_from((registry.NO_CONTROLLER,) + registry.names()),
     flags=st.integers(0, 0xFFFF), last_command_seq=uint32, seq=uint32, timestamp=finite)
 command_st = st.builds(CommandPacket, psi_ref=angle, xdot_ref=finite, ydot_ref=finite,
                        stop=st.booleans(), heartbeat=uint32, seq=uint32, timestamp=finite)
@@ -658,7 +659,9 @@ def test_monitor_rate_loss_latency_and_staleness():
     assert mon.stats(now=1.98 + 0.101).stale is True
     assert mon.stats(now=5.0).rate_hz == 0.0
     assert s.health_fields() == {"packet_rate": 90.0, "packet_loss": s.loss,
-                                 "latency_ms": s.latency_ms, "stale": False, "dropped": 2}
+                                 "latency_ms": s.latency_ms, "stale": False, "dropped": 2,
+                                 "lost": 19, "dropped_by": (("crc", 1), ("duplicate", 1))}
+    assert mon.counts() == (180, 19, 2)
     with pytest.raises(TypeError):
         s.dropped["crc"] = 5  # type: ignore[index]
 

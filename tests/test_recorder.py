@@ -220,7 +220,8 @@ def test_blueprint_views_per_mode():
     assert sim["y velocity [m/s]"] == ["/sim/ydot", "/ref/ydot_ref"]  # no /real in simulation
     assert not any("/real" in c for cs in sim.values() for c in cs)
     assert hw["robots"] == ["/real/robot/**", "/sim/robot/**"]
-    assert set(sim) == set(hw)  # the same views, only the sources differ
+    assert hw["link [packets]"] == ["/real/link/lost", "/real/link/dropped"]
+    assert set(sim) == set(hw) - {"link [packets]"}  # the same views, only the sources differ
     assert set(views(blueprint("scenario").root_container)) == set(sim)
     with pytest.raises(ValueError):
         blueprint("replay")

@@ -25,12 +25,30 @@ from app.console import commands as cm
 from app.console.liveness import Liveness
 from app.console.scene import RobotScene, add_environment, follow_camera, initial_camera_pose
 from app.console.teleop import HOLD_HZ, V_MAX
-from app.snapshot import Snapshot
+from app.snapshot import Health, Snapshot
 from controllers import registry
 from controllers.metrics import METRIC_KEYS, metric_title
 from controllers.pid import GAIN_KEYS, LOOPS, thesis_gains
 from controllers.weights import R_TYPE, WEIGHT_KEYS, preset_data
 from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES, Output
+
+def link_line(h: Health) -> str:
+    """The status line's link part in hardware mode: the telemetry rate, the loss over the
+    last second and the packets lost since the start, the relative latency, the datagrams
+    dropped by their commonest reason, and STALE.
+
+    Parameters
+    ----------
+    h : Health
+        The snapshot's health (``LinkStats.health_fields``).
+    """
+    text = (f"link {h.packet_rate:.0f} pkt/s, loss {100 * h.packet_loss:.1f} % "
+            f"({h.lost} lost), latency {h.latency_ms:.1f} ms")
+    if h.dropped:
+        top = f", mostly {h.dropped_by[0][0]}" if h.dropped_by else ""
+        text += f", {h.dropped} dropped{top}"
+    return text + (" · **STALE**" if h.stale else "")
+
 
 RENDER_HZ = 60.0
 RENDER_HZ_MANY = 40.0  # with more than MANY_CLIENTS browsers: every client costs the server
@@ -464,10 +482,7 @@ class Dashboard:
         read["pitch [deg]"].value = round(math.degrees(y[Output.THETA]), 3)
         read["roll [deg]"].value = round(math.degrees(y[Output.PHI]), 3)
         driver = "nobody" if snap.driver is None else f"client {snap.driver}"
-        link = ""
-        if snap.mode == "hardware":
-            link = (f" · link {h.packet_rate:.0f} pkt/s, loss {100 * h.packet_loss:.1f} %, "
-                    f"latency {h.latency_ms:.1f} ms{' · **STALE**' if h.stale else ''}")
+        link = f" · {link_line(h)}" if snap.mode == "hardware" else ""
         design = "" if self.hardware else f"design {snap.design_time_ms:.1f} ms · "
         deadman = " · deadman **held**" if snap.deadman_held else ""
         gate = f" · **{snap.gate}**: velocity references to zero" if snap.gate else ""

@@ -29,8 +29,10 @@ import numpy as np
 
 from app.console import commands as cm
 from app.console.teleop import Teleop
-from app.link.protocol import Flag, Telemetry
+from app.link.auth import Endpoint
+from app.link.protocol import DROP_HINTS, Flag, PacketType, Telemetry
 from app.link.sockets import CommandSender, TelemetryReceiver
+from app.link.stats import LinkCounts
 from app.snapshot import Health, Snapshot
 from controllers import registry
 from controllers.closed_loop import ClosedLoop, Sample, frozen
@@ -50,6 +52,22 @@ MAX_SHADOW_CATCH_UP = 100
 """Shadow periods run for one packet at most (after a gap in the telemetry)."""
 
 
+def waiting_message(dropped_by) -> str:
+    """What the console says while no telemetry has been accepted but datagrams arrive: how
+    many were refused, why, and what that usually means (``DROP_HINTS``).
+
+    Parameters
+    ----------
+    dropped_by : sequence of (str, int)
+        The drop reasons seen, most frequent first (``LinkStats.dropped_by``).
+    """
+    total = sum(n for _, n in dropped_by)
+    reasons = ", ".join(f"{r} {n}" for r, n in dropped_by[:3])
+    top = dropped_by[0][0] if dropped_by else ""
+    hint = f": {DROP_HINTS[top]}" if top in DROP_HINTS else ""
+    return f"waiting for telemetry: {total} datagrams refused ({reasons}){hint}"
+
+
 class HardwareCore:
     """The session core of ``rada hardware`` (see the module docstring).
 
@@ -67,13 +85,17 @@ class HardwareCore:
         Gets a snapshot per accepted packet (robot and shadow).
     clock : callable
         The console's clock [s] (the receiver's too).
+    key : bytes, optional
+        The link's shared key (``app.link.keys.read_key_file``): every command is tagged and
+        only authenticated, fresh telemetry is accepted (``docs/telemetry.md``); ``None``: the
+        unkeyed link (CRC trailers), which anyone who reaches the ports can use.
     """
 
     mode = "hardware"
 
     def __init__(self, params: Params, telemetry_port: int, robot: tuple[str, int],
                  telemetry_host: str = "127.0.0.1", recorder=None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, key: bytes | None = None):
         self.params = params.validate()
         self.sim_config = SimConfig()
         self.dt = self.sim_config.dt
@@ -98,10 +120,14 @@ class HardwareCore:
         """Accepted telemetry packets not yet taken by a period (filled by the receiver thread)."""
         self.teleop = Teleop(self.dt, deadman_required=True, scripts_need_deadman=True,
                              say=self.say)
+        self.endpoint = Endpoint(PacketType.TELEMETRY, key)
+        """The console's end of the link, shared by its receiver and sender."""
         self.receiver = TelemetryReceiver(telemetry_port, host=telemetry_host,
-                                          on_packet=self._on_packet, clock=clock)
+                                          on_packet=self._on_packet, clock=clock,
+                                          endpoint=self.endpoint, with_counts=True)
         try:
-            self.sender = CommandSender(*robot, first_seq=1, clock=clock)  # 0: 'none yet'
+            self.sender = CommandSender(*robot, first_seq=1, clock=clock,  # 0: 'none yet'
+                                        endpoint=self.endpoint)
         except BaseException:
             self.receiver.close()
             raise
@@ -118,9 +144,10 @@ class HardwareCore:
     def request_design(self, name: str, data, requested_at: float | None = None) -> None:
         self.say("redesigns are not available with the real robot")
 
-    def _on_packet(self, telemetry: Telemetry, recv_time: float) -> None:
-        """Receiver thread: hand the packet to the loop (deque append is thread-safe)."""
-        self.inbox.append(telemetry)
+    def _on_packet(self, telemetry: Telemetry, recv_time: float, counts: LinkCounts) -> None:
+        """Receiver thread: hand the packet and the link's totals after it to the loop (deque
+        append is thread-safe)."""
+        self.inbox.append((telemetry, counts))
 
     # ---------------------------------------------------------------- commands
     def apply(self, cmd: cm.Command, now: float) -> None:
@@ -146,8 +173,11 @@ class HardwareCore:
     # ---------------------------------------------------------------- one period
     def step(self, now: float) -> None:
         while self.inbox:
-            self._take(self.inbox.popleft())
-        stale = self.receiver.stats.stale or self.real is None
+            self._take(*self.inbox.popleft())
+        stats = self.receiver.stats
+        stale = stats.stale or self.real is None
+        if self.real is None and stats.dropped_total:
+            self.say(waiting_message(stats.dropped_by()))
         teleop = self.teleop
         settled = self._settled_packets >= round(SETTLED_S / self.dt)
         refs = teleop.tick(now, link_ok=not stale, settled=settled)
@@ -167,8 +197,9 @@ class HardwareCore:
         self.shadow = ClosedLoop(ctrl, Simulator(self.params, self.sim_config, state0=state0))
         self.say(why)
 
-    def _take(self, pkt: Telemetry) -> None:
-        """One accepted telemetry packet: the real sample, the shadow's matching periods, logs."""
+    def _take(self, pkt: Telemetry, counts: LinkCounts) -> None:
+        """One accepted telemetry packet: the real sample, the shadow's matching periods, logs
+        (with the link's totals after it: packets lost and dropped so far)."""
         prev = self.real
         self.real = pkt
         name = pkt.controller
@@ -198,7 +229,8 @@ class HardwareCore:
             self.recorder.log_snapshot(Snapshot(
                 k=self.packets_logged, t=self.t, mode="hardware", controller=self.controller_name,
                 refs=pkt.refs, main=pkt.to_sample(), shadow=shadow, message=self.message,
-                robot_time=pkt.timestamp))
+                robot_time=pkt.timestamp,
+                health=Health(lost=counts.lost, dropped=counts.dropped)))
             self.packets_logged += 1
         if Flag.FALLEN in pkt.flags and "fell" not in self.message:
             self.say("the robot reports the mast fell: motors stopped")
@@ -220,7 +252,8 @@ class HardwareCore:
         health = Health(rtf=health.rtf, missed=health.missed, clients=health.clients,
                         packet_rate=link["packet_rate"], packet_loss=link["packet_loss"],
                         latency_ms=link["latency_ms"], stale=bool(link["stale"]),
-                        dropped=int(link["dropped"]),
+                        dropped=int(link["dropped"]), lost=int(link["lost"]),
+                        dropped_by=link["dropped_by"],
                         recorder=self.recorder.status if self.recorder is not None else "")
         if self.real is not None:
             main = self.real.to_sample()
@@ -251,4 +284,4 @@ class HardwareCore:
         self.receiver.close()
         self.sender.close()
         while self.inbox:
-            self._take(self.inbox.popleft())
+            self._take(*self.inbox.popleft())

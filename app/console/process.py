@@ -63,6 +63,10 @@ class SessionSpec:
         A recording to write.
     telemetry_port, telemetry_host, robot
         Hardware mode: where telemetry arrives, where commands go.
+    key : bytes, optional
+        Hardware mode: the link's shared key, read and checked by the parent
+        (``app.link.keys.read_key_file``) so that a bad key file stops ``rada hardware`` before
+        anything starts; ``None``: the unkeyed link. Never shown in the spec's repr.
     """
 
     mode: str
@@ -73,6 +77,7 @@ class SessionSpec:
     telemetry_port: int = 0
     telemetry_host: str = "127.0.0.1"
     robot: tuple[str, int] | None = None
+    key: bytes | None = field(default=None, repr=False)
 
     def validate(self) -> SessionSpec:
         if self.mode not in MODES:
@@ -82,6 +87,8 @@ class SessionSpec:
         self.sim_config.validate()
         if self.mode == "hardware" and self.robot is None:
             raise ValueError("a hardware session needs the robot's address")
+        if self.key is not None and (not isinstance(self.key, bytes) or not self.key):
+            raise ValueError("the link key must be non-empty bytes (or None)")
         return self
 
 
@@ -110,7 +117,7 @@ def build_session(spec: SessionSpec):
             from app.console.hardware import HardwareCore
             try:
                 core = HardwareCore(spec.params, spec.telemetry_port, spec.robot,
-                                    spec.telemetry_host, recorder)
+                                    spec.telemetry_host, recorder, key=spec.key)
             except OSError as e:
                 raise ValueError(f"cannot listen for telemetry on {spec.telemetry_host}:"
                                  f"{spec.telemetry_port}: {e.strerror or e}") from None
@@ -134,8 +141,8 @@ def session_final(session) -> dict:
     out = {"k_total": session.k_total, "missed": session.missed}
     if core.mode == "hardware":
         s = core.receiver.stats
-        out.update(accepted=s.accepted, dropped=s.dropped_total,
-                   packets_logged=core.packets_logged)
+        out.update(accepted=s.accepted, dropped=s.dropped_total, lost=s.gaps,
+                   dropped_by=dict(s.dropped_by()), packets_logged=core.packets_logged)
     return out
 
 

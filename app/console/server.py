@@ -138,20 +138,36 @@ def run_sim(args) -> int:
     return 0
 
 
+def unkeyed_warning(telemetry_port: int) -> str:
+    """What ``rada hardware`` prints at start without a key file."""
+    return (f"WARNING: no --key-file: the robot link is not authenticated; any host that can "
+            f"reach the robot's command port can drive the robot, and any that can reach UDP "
+            f"port {telemetry_port} can feed this console telemetry (create a key with "
+            f"`rada keygen FILE` and give it to both ends with --key-file FILE)")
+
+
 def run_hardware(args) -> int:
     """The ``rada hardware`` command."""
     from app.link.sockets import parse_hostport
+    from app.link.keys import load_key
     from rada_model.parameter_sets import parameter_set
     robot = parse_hostport(args.robot)
+    key = load_key(args.key_file)  # a bad key file: one line, exit 2, before anything starts
+    if key is None:
+        print(unkeyed_warning(args.telemetry_port), file=sys.stderr, flush=True)
     spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
-                       telemetry_port=args.telemetry_port, robot=robot)
+                       telemetry_port=args.telemetry_port, robot=robot, key=key)
 
     def banner(c: Console) -> str:
+        auth = "authenticated" if key is not None else "NOT authenticated"
         return (f"RADA console (hardware: telemetry on {LOOPBACK}:"
-                f"{c.session.info.get('telemetry_port')}, robot {robot[0]}:{robot[1]}): {c.url}")
+                f"{c.session.info.get('telemetry_port')}, robot {robot[0]}:{robot[1]}, link "
+                f"{auth}): {c.url}")
 
     console = run_console(spec, args.host, args.port, args.light, args.duration, banner)
     f = console.session.final
+    reasons = ", ".join(f"{r} {n}" for r, n in f.get("dropped_by", {}).items())
     print(f"RADA console stopped: {f.get('accepted', 0)} telemetry packets accepted, "
-          f"{f.get('dropped', 0)} dropped, {f.get('packets_logged', 0)} logged", flush=True)
+          f"{f.get('dropped', 0)} dropped{f' ({reasons})' if reasons else ''}, "
+          f"{f.get('lost', 0)} lost, {f.get('packets_logged', 0)} logged", flush=True)
     return 0

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import secrets
 import stat
+import sys
 from pathlib import Path
 
 from app.link.protocol import KEY_SIZE
@@ -45,7 +46,13 @@ def write_key_file(path: str | os.PathLike) -> Path:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(secrets.token_bytes(KEY_SIZE))
+            f.flush()
+            os.fsync(f.fileno())
     except OSError as e:
+        try:
+            p.unlink()  # no half-written key left behind
+        except OSError:
+            pass
         raise ValueError(f"cannot write key file {p}: {e.strerror}") from None
     return p
 
@@ -91,3 +98,24 @@ def read_key_file(path: str | os.PathLike) -> tuple[bytes, str | None]:
         warning = (f"key file {p} is accessible by its group or others (mode {mode:#o}): "
                    f"run `chmod 600 {p}`")
     return key, warning
+
+
+def load_key(path: str | os.PathLike | None, flag: str = "--key-file") -> bytes | None:
+    """The key of a key file named on the command line (``None`` for ``None``: no key); a loose
+    permission is warned about on stderr, in one line, and the key is used.
+
+    Raises
+    ------
+    ValueError
+        One line naming the flag and the problem (missing, unreadable, a folder, a wrong
+        length).
+    """
+    if path is None:
+        return None
+    try:
+        key, warning = read_key_file(path)
+    except ValueError as e:
+        raise ValueError(f"{flag}: {e}") from None
+    if warning:
+        print(f"rada: warning: {warning}", file=sys.stderr, flush=True)
+    return key

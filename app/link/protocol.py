@@ -84,6 +84,16 @@ DROP_REASONS = DECODE_REASONS + ("stale_session", "duplicate", "out_of_order", "
 ``"internal"`` (a decoder bug, which must never happen; counted rather than allowed to kill the
 receiver). The C library (``static/c/rada_link.h``) numbers them -1, -2, ... in this order."""
 
+DROP_HINTS = {
+    "bad_tag": "the other end uses another key",
+    "unauthenticated": "the other end has no key file",
+    "unexpected_tag": "the other end has a key file and this end none",
+    "version": "the other end speaks another protocol version",
+    "stale_session": "the session handshake has not completed (it needs packets both ways)",
+    "unexpected_type": "packets of the other direction arrive on this port",
+}
+"""What a drop reason usually means, for messages to the operator."""
+
 COMMAND_REF_NAMES = (REF_NAMES[Output.PSI], REF_NAMES[Output.XDOT], REF_NAMES[Output.YDOT])
 """The references a command carries; they are also the :class:`CommandPacket` attribute names."""
 _CONTROLLER_CODES = "0 none, " + ", ".join(f"{c.code} {c.name}" for c in registry.CONTROLLERS)
@@ -442,7 +452,8 @@ class CommandPacket:
         when ``stop``."""
         r = np.zeros(len(REF_NAMES))
         if not self.stop:
-            r[Output.PSI], r[Output.XDOT], r[Output.YDOT] = self.psi_ref, self.xdot_ref, self.ydot_ref
+            r[Output.PSI], r[Output.XDOT] = self.psi_ref, self.xdot_ref
+            r[Output.YDOT] = self.ydot_ref
         return r
 
 

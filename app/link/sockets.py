@@ -34,7 +34,7 @@ from app.link.protocol import (
     check_uint,
     commanded_refs,
 )
-from app.link.stats import LinkMonitor, LinkStats
+from app.link.stats import LinkCounts, LinkMonitor, LinkStats
 
 
 # ---------------------------------------------------------------------------- sockets
@@ -108,7 +108,8 @@ class _Receiver(Generic[P]):
                  on_packet: Callable[[P, float], object] | None = None, *,
                  endpoint: Endpoint | None = None, impairment: Impairment | None = None,
                  stale_after: float = STALE_AFTER_S, poll_s: float = 0.05,
-                 rcvbuf: int = 1 << 20, clock: Callable[[], float] = time.monotonic) -> None:
+                 rcvbuf: int = 1 << 20, clock: Callable[[], float] = time.monotonic,
+                 with_counts: bool = False) -> None:
         self.endpoint = _endpoint(endpoint, self._ptype, type(self).__name__)
         """This end's :class:`~app.link.auth.Endpoint` (share it with the end's sender)."""
         family, addr = _resolve(host, port, passive=True)
@@ -127,6 +128,7 @@ class _Receiver(Generic[P]):
         self.port: int = self._sock.getsockname()[1]
         """The bound port (the one picked when ``port=0``)."""
         self._on_packet = on_packet
+        self._with_counts = bool(with_counts)
         self._clock = clock
         self._lock = threading.Lock()
         self._monitor = LinkMonitor(clock=clock, stale_after=stale_after)
@@ -146,6 +148,11 @@ class _Receiver(Generic[P]):
         """An immutable snapshot of the link's counters, now."""
         with self._lock:
             return self._monitor.stats(self._clock())
+
+    def counts(self) -> LinkCounts:
+        """The link's running totals now (accepted, lost, dropped)."""
+        with self._lock:
+            return self._monitor.counts()
 
     def latest(self) -> tuple[P | None, float | None]:
         """The last accepted packet and its local receive time (``None, None`` before any)."""
@@ -213,9 +220,13 @@ class _Receiver(Generic[P]):
                 return
             pkt = rec.packet
             self._latest, self._latest_time = pkt, now
+            counts = self._monitor.counts() if self._with_counts else None
         if self._on_packet is not None:
             try:
-                self._on_packet(pkt, now)
+                if counts is None:
+                    self._on_packet(pkt, now)
+                else:
+                    self._on_packet(pkt, now, counts)
             except BaseException as e:  # the callback must never kill the thread
                 with self._lock:
                     self._monitor.error("callback", e)
@@ -253,6 +264,10 @@ class TelemetryReceiver(_Receiver[Telemetry]):
         Requested socket receive buffer [bytes] (the kernel may cap it).
     clock
         Local monotonic clock [s].
+    with_counts
+        Call ``on_packet(telemetry, recv_time, counts)`` instead, ``counts`` the link's
+        :class:`~app.link.stats.LinkCounts` right after this packet was counted (what a
+        recording logs beside it).
     """
 
     _expects = Telemetry

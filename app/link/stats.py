@@ -16,6 +16,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum
 from types import MappingProxyType
+from typing import NamedTuple
 
 from app.link.protocol import DROP_REASONS, SEQ_MAX, SEQ_MOD, STALE_AFTER_S
 
@@ -137,6 +138,17 @@ class Sequencer:
 
 
 # ---------------------------------------------------------------------------- link statistics
+class LinkCounts(NamedTuple):
+    """A link's running totals, cheap to take after every packet (the recording logs them)."""
+
+    accepted: int
+    """Packets accepted."""
+    lost: int
+    """Sequence numbers never accepted: lost on the way, or late (the ``gaps``)."""
+    dropped: int
+    """Datagrams dropped, every reason together."""
+
+
 @dataclass(frozen=True)
 class LinkStats:
     """An immutable snapshot of a link's health.
@@ -192,7 +204,13 @@ class LinkStats:
         """The link part of :class:`app.snapshot.Health` as keyword arguments."""
         return {"packet_rate": self.rate_hz, "packet_loss": self.loss,
                 "latency_ms": self.latency_ms, "stale": self.stale,
-                "dropped": self.dropped_total}
+                "dropped": self.dropped_total, "lost": self.gaps,
+                "dropped_by": self.dropped_by()}
+
+    def dropped_by(self) -> tuple[tuple[str, int], ...]:
+        """The reasons that dropped anything, most frequent first, as (reason, count)."""
+        return tuple(sorted(((r, n) for r, n in self.dropped.items() if n),
+                            key=lambda rn: (-rn[1], DROP_REASONS.index(rn[0]))))
 
     def to_json(self) -> dict:
         """``{"accepted": N, "dropped": {reason: N, ...}}`` with every reason of
@@ -314,6 +332,10 @@ class LinkMonitor:
             return verdict
         self.accept(seq, sender_time, now, sq.last_gap, sq.resyncs != resyncs)
         return verdict
+
+    def counts(self) -> LinkCounts:
+        """The running totals now (no windowed figures: cheap)."""
+        return LinkCounts(self.accepted, self.gaps, self.received - self.accepted)
 
     def error(self, kind: str, exc: BaseException) -> None:
         """Count a ``"callback"`` or ``"socket"`` error."""

@@ -11,6 +11,8 @@ path                            what                                            
 ``/<src>/motors/u1`` ... uw4    motor commands after mixing (``MOTOR_NAMES``)          PWM
 ``/<src>/V_quad``, ``V_bat``    battery voltages (when the sample has them)            V
 ``/<src>/state/<name>``         full simulator state (``STATE_NAMES``), simulations    SI
+``/real/link/lost``             telemetry packets lost so far (hardware: per packet)   packets
+``/real/link/dropped``          datagrams dropped so far, every reason                 packets
 ``/ref/phi_ref`` ... ydot_ref   references in force (``REF_NAMES``)                    rad, m/s
 ``/<src>/robot``                cart position (``Transform3D`` translation, per tick)
 ``/<src>/robot/cart``           cart yaw (``Transform3D`` quaternion) + static geometry
@@ -86,6 +88,10 @@ def _state_unit(s: State) -> str:
 
 STATE_UNITS = tuple(_state_unit(s) for s in State)
 
+LINK_NAMES = ("link/lost", "link/dropped")
+"""The robot's link counters beside each accepted telemetry packet: telemetry packets lost so
+far (sequence numbers never accepted) and datagrams dropped so far (every reason)."""
+
 # Sample groups: (group, entity sub-paths, units). The one table of what a source logs.
 GROUPS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
     ("y", OUTPUT_NAMES, OUTPUT_UNITS),
@@ -94,9 +100,13 @@ GROUPS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
     ("motors", tuple("motors/" + n for n in MOTOR_NAMES), (CMD_UNIT,) * len(MOTOR_NAMES)),
     ("batteries", BATTERY_NAMES, ("V", "V")),
     ("state", tuple("state/" + n for n in STATE_NAMES), STATE_UNITS),
+    ("link", LINK_NAMES, ("packets", "packets")),
 )
 GROUP_SIZES = {"y": len(OUTPUT_NAMES), "positions": 2, "U": len(INPUT_NAMES),
-               "motors": len(MOTOR_NAMES), "batteries": 2, "state": N_STATE}
+               "motors": len(MOTOR_NAMES), "batteries": 2, "state": N_STATE,
+               "link": len(LINK_NAMES)}
+ONLY_SOURCE = {"state": "sim", "link": "real"}
+"""Groups only one source logs: the simulator's full state; the robot link's counters."""
 
 COLORS = {"sim": (31, 119, 180), "real": (255, 127, 14), "ref": (110, 110, 110)}
 
@@ -116,7 +126,7 @@ def blueprint(mode: str) -> rrb.Blueprint:
 
     Per axis pair, real against simulation against reference side by side: (x velocity, pitch),
     (y velocity, roll), (yaw, commands U); on the right the 3D scene and tabs with the motor
-    commands, batteries, parameters and metrics.
+    commands, batteries, the link's counters (hardware), parameters and metrics.
 
     Parameters
     ----------
@@ -149,7 +159,10 @@ def blueprint(mode: str) -> rrb.Blueprint:
                                 contents=[entity(s, "motors/**") for s in srcs])
     batteries = rrb.TimeSeriesView(name="batteries [V]", origin="/",
                                    contents=[entity(s, n) for s in srcs for n in BATTERY_NAMES])
-    tabs = rrb.Tabs(motors, batteries,
+    link = ([rrb.TimeSeriesView(name="link [packets]", origin="/",
+                                contents=[entity("real", n) for n in LINK_NAMES])]
+            if "real" in srcs else [])
+    tabs = rrb.Tabs(motors, batteries, *link,
                     rrb.TextDocumentView(name="parameters", origin="/params"),
                     rrb.TextDocumentView(name="metrics", origin="/metrics"),
                     rrb.TextLogView(name="events", origin="/events"))
@@ -245,7 +258,7 @@ def log_static_scene(rec: rr.RecordingStream, source: str, params: Params) -> No
 def log_static_styling(rec: rr.RecordingStream, mode: str) -> None:
     for source in sources_of(mode):
         for group, names, units in GROUPS:
-            if source == "real" and group == "state":
+            if ONLY_SOURCE.get(group, source) != source:
                 continue
             for name, unit in zip(names, units):
                 label = name.split("/")[-1]

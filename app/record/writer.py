@@ -256,7 +256,9 @@ class Recorder:
 
         Mode 'sim'/'scenario': ``snapshot.main`` is the simulator (``/sim``). Mode 'hardware':
         ``snapshot.main`` is the robot (``/real``, with ``robot_time`` when set) and
-        ``snapshot.shadow`` the shadow simulation (``/sim``). ``snapshot.refs`` goes to ``/ref``.
+        ``snapshot.shadow`` the shadow simulation (``/sim``); ``snapshot.health.lost`` and
+        ``.dropped`` (the link's totals after that packet) go to ``/real/link/lost`` and
+        ``/real/link/dropped``. ``snapshot.refs`` goes to ``/ref``.
         All rows are indexed by ``sim_time = snapshot.t``. Controller changes and new
         ``snapshot.message`` texts go to ``/events``. Write problems never raise (see
         :attr:`status`).
@@ -275,7 +277,9 @@ class Recorder:
                 return
             t = float(snapshot.t)
             if self.mode == "hardware":
-                self._append("real", t, snapshot.main, snapshot.robot_time)
+                h = snapshot.health
+                self._append("real", t, snapshot.main, snapshot.robot_time,
+                             (h.lost, h.dropped))
                 if snapshot.shadow is not None:
                     self._append("sim", t, snapshot.shadow, None)
             else:
@@ -364,12 +368,13 @@ class Recorder:
             return False
         return True
 
-    def _append(self, source: str, t: float, sample: Sample, robot_time: float | None) -> None:
+    def _append(self, source: str, t: float, sample: Sample, robot_time: float | None,
+                link: tuple[int, int] | None = None) -> None:
         self._append_arrays(source, t, robot_time, sample.y, sample.positions, sample.U,
-                            sample.motors, sample.state, sample.batteries)
+                            sample.motors, sample.state, sample.batteries, link)
 
     def _append_arrays(self, source, t, robot_time, y, positions, U, motors, state,
-                       batteries) -> None:
+                       batteries, link=None) -> None:
         if self._last_t.get(source) == t:
             self.rows_skipped += 1
             return
@@ -379,7 +384,8 @@ class Recorder:
                _as_row(U, GROUP_SIZES["U"], "U"),
                _as_row(motors, GROUP_SIZES["motors"], "motors"),
                None if batteries is None else _as_row(batteries, 2, "batteries"),
-               None if state is None else _as_row(state, N_STATE, "state"))
+               None if state is None else _as_row(state, N_STATE, "state"),
+               None if link is None else _as_row(link, GROUP_SIZES["link"], "link"))
         self._buf[source].append(row)  # one append: a signal handler never sees half a row
         self._last_t[source] = t
 
@@ -556,7 +562,8 @@ class Recorder:
         idx = [rr.TimeColumn(SIM_TIME, duration=t)]
         if has_rt:
             idx.append(rr.TimeColumn(ROBOT_TIME, duration=np.array([r[1] for r in rows])))
-        fields = {"y": 2, "positions": 3, "U": 4, "motors": 5, "batteries": 6, "state": 7}
+        fields = {"y": 2, "positions": 3, "U": 4, "motors": 5, "batteries": 6, "state": 7,
+                  "link": 8}
         stacked: dict[str, np.ndarray] = {}
         for group, names, _units in GROUPS:
             k = fields[group]

@@ -66,19 +66,25 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from app import runtime
+from app.link.auth import Endpoint
+from app.link.impair import Impairment
+from app.link.keys import load_key
 from app.link.protocol import (
     HEARTBEAT_TIMEOUT_S,
     TELEMETRY_RATE_HZ,
     CommandPacket,
     Flag,
+    PacketType,
     Telemetry,
     commanded_refs,
 )
@@ -299,6 +305,56 @@ def _format_hostport(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 
+def check_output_file(path: str, what: str) -> str:
+    """``path`` if a file can be written there: its folder exists and is writable, and it is
+    not a folder itself.
+
+    Raises
+    ------
+    ValueError
+        One line naming the problem.
+    """
+    p = os.path.abspath(os.fspath(path))
+    folder = os.path.dirname(p)
+    if os.path.isdir(p):
+        raise ValueError(f"{what} {path} is a folder, not a file")
+    if not os.path.isdir(folder):
+        raise ValueError(f"{what} {path}: the folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK) or (os.path.exists(p)
+                                                   and not os.access(p, os.W_OK)):
+        raise ValueError(f"{what} {path} is not writable")
+    return path
+
+
+def write_stats_json(path: str, stats) -> None:
+    """Write ``stats.to_json()`` (``{"accepted": N, "dropped": {reason: N, ...}}``) to ``path``
+    atomically (a temporary file in the same folder, then renamed).
+
+    Raises
+    ------
+    ValueError
+        If the file cannot be written (one line).
+    """
+    import json
+    import tempfile
+    folder = os.path.dirname(os.path.abspath(path))
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".stats-", suffix=".json", dir=folder)
+        with os.fdopen(fd, "w") as f:
+            json.dump(stats.to_json(), f, indent=1)
+            f.write("\n")
+        os.replace(tmp, path)
+    except OSError as e:
+        raise ValueError(f"cannot write stats file {path}: {e.strerror or e}") from None
+
+
+def unkeyed_warning(port: int) -> str:
+    """What the emulator prints at start without a key file."""
+    return (f"WARNING: no --key-file: the link is not authenticated; any host that can reach "
+            f"UDP port {port} can drive the robot (create a key with `rada keygen FILE` and "
+            f"give it to both ends with --key-file FILE)")
+
+
 @dataclass(frozen=True)
 class EmulatorConfig:
     """Everything ``rada robot-emulator`` takes.
@@ -319,6 +375,17 @@ class EmulatorConfig:
         Local address the command socket binds (``"0.0.0.0"`` for the robot's network).
     controller
         The onboard controller, one of :data:`EMULATOR_CONTROLLERS`.
+    key
+        The link's shared key (``--key-file``): commands must carry a valid tag and be fresh
+        (``docs/telemetry.md``), telemetry is tagged; ``None``: the unkeyed link. Never shown in
+        the repr.
+    loss, latency_s, jitter_s
+        The lossy network on both directions (``--loss``, ``--latency``, ``--jitter``): each
+        datagram lost with probability ``loss``, else delayed by ``latency_s`` plus a uniform
+        draw in [0, ``jitter_s``) [s]; all zero: no impairment. Seeded by ``seed``
+        (:meth:`impairments`).
+    stats_json
+        Write the command link's counters here at exit (``--stats-json``), or ``None``.
     """
 
     telemetry_to: tuple[str, int]
@@ -328,6 +395,25 @@ class EmulatorConfig:
     duration: float | None = None
     listen_host: str = "127.0.0.1"
     controller: str = "lqg"
+    key: bytes | None = field(default=None, repr=False)
+    loss: float = 0.0
+    latency_s: float = 0.0
+    jitter_s: float = 0.0
+    stats_json: str | None = None
+
+    @property
+    def impaired(self) -> bool:
+        """A lossy or late network was asked for."""
+        return bool(self.loss or self.latency_s or self.jitter_s)
+
+    def impairments(self) -> tuple[Impairment | None, Impairment | None]:
+        """The (telemetry, commands) impairments, seeded ``2 seed`` and ``2 seed + 1`` (each
+        direction its own stream, the same fates for the same seed); ``(None, None)`` when
+        :attr:`impaired` is false."""
+        if not self.impaired:
+            return None, None
+        return tuple(Impairment(self.loss, self.latency_s, self.jitter_s, seed=2 * self.seed + i)
+                     for i in (0, 1))
 
     def validate(self) -> "EmulatorConfig":
         """Check every field; returns self.
@@ -360,6 +446,11 @@ class EmulatorConfig:
         if d is not None and (isinstance(d, bool) or not isinstance(d, (int, float))
                               or not math.isfinite(d) or d <= 0):
             raise ValueError(f"duration must be a positive number of seconds, got {d!r}")
+        if self.key is not None and (not isinstance(self.key, bytes) or not self.key):
+            raise ValueError("the link key must be non-empty bytes (or None)")
+        Impairment(self.loss, self.latency_s, self.jitter_s)  # ValueError naming the setting
+        if self.stats_json is not None:
+            check_output_file(self.stats_json, "stats file")
         return self
 
 
@@ -398,10 +489,17 @@ class RobotEmulator:
         self.elapsed = 0.0
         """Emulator clock at the end of the run [s]."""
         host, port = config.telemetry_to
-        self.sender = TelemetrySender(host, port)  # ValueError if the host does not resolve
+        self.endpoint = Endpoint(PacketType.COMMAND, config.key)
+        """The robot's end of the link, shared by the receiver and the sender."""
+        tel_net, cmd_net = config.impairments()
+        self.impairments = {"telemetry": tel_net, "commands": cmd_net}
+        """The lossy network of each direction (``None``: none); ``.lost`` counts its losses."""
+        self.sender = TelemetrySender(host, port, endpoint=self.endpoint,
+                                      impairment=tel_net)  # ValueError: unresolvable host
         try:
             self.receiver = CommandReceiver(config.listen_port, config.listen_host,
-                                            clock=self.clock)
+                                            clock=self.clock, endpoint=self.endpoint,
+                                            impairment=cmd_net)
         except OSError as e:
             self.sender.close()
             raise ValueError(f"cannot listen on "
@@ -427,13 +525,31 @@ class RobotEmulator:
                 f"{_format_hostport(*c.telemetry_to)}, commands on "
                 f"{_format_hostport(c.listen_host, self.listen_port)}")
 
+    def link_line(self) -> str:
+        """One line on the link's security and network (printed after the ready line)."""
+        c = self.config
+        auth = ("commands authenticated (HMAC-SHA256 tags, session-bound)" if c.key is not None
+                else "NOT authenticated (no --key-file)")
+        net = "no impairment"
+        if c.impaired:
+            net = (f"lossy network both ways: loss {100 * c.loss:g} %, latency "
+                   f"{1e3 * c.latency_s:g} ms, jitter {1e3 * c.jitter_s:g} ms, seed {c.seed}")
+        return f"RADA robot emulator link: {auth}; {net}"
+
     def summary_line(self) -> str:
         """One line on how the run went."""
         rx = self.receiver.stats
         fall = "" if not self.robot.fallen else f", fell at t = {self.robot.sim.fall_time:.2f} s"
+        reasons = ", ".join(f"{r} {n}" for r, n in rx.dropped_by())
+        net = ""
+        tel, cmd = self.impairments["telemetry"], self.impairments["commands"]
+        if tel is not None:
+            net = (f"; the lossy network lost {tel.lost} telemetry packets and {cmd.lost} "
+                   f"commands")
         return (f"RADA robot emulator stopped after {self.elapsed:.1f} s: {self.periods} periods, "
                 f"{self.missed} missed deadlines, {self.sender.sent} telemetry packets sent, "
-                f"{rx.accepted} commands accepted, {rx.dropped_total} dropped{fall}")
+                f"{rx.accepted} commands accepted, {rx.dropped_total} dropped"
+                f"{f' ({reasons})' if reasons else ''}, {rx.gaps} lost{net}{fall}")
 
     def run(self, stop: threading.Event) -> int:
         """The fixed-rate loop: until ``stop`` is set or the duration is over. Returns 0."""
@@ -478,11 +594,15 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
                  seed: int = 0, duration: float | None = None, listen_host: str = "127.0.0.1",
                  controller: str = "lqg", stop_event: threading.Event | None = None,
                  on_ready: Callable[[RobotEmulator], object] | None = None,
-                 initial_state=None, quiet: bool = False) -> int:
+                 initial_state=None, quiet: bool = False, *, key: bytes | None = None,
+                 loss: float = 0.0, latency_s: float = 0.0, jitter_s: float = 0.0,
+                 stats_json: str | None = None) -> int:
     """Run the robot emulator until ``duration`` is over, ``stop_event`` is set, or SIGTERM /
     SIGINT arrives (handlers are installed only when called from the main thread).
 
-    Prints the ready line (flushed) once the sockets are open, then calls ``on_ready``.
+    Prints the ready line (flushed) once the sockets are open, then the link line (and, on
+    stderr, the warning of an unkeyed link), then calls ``on_ready``; at the end the summary
+    line, and writes the command link's counters to ``stats_json``.
 
     Parameters
     ----------
@@ -508,7 +628,9 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
     initial_state
         Test-only: the plant's initial 18-state, e.g. a mast started tilted far.
     quiet
-        Do not print the ready and summary lines.
+        Do not print the ready, link and summary lines (nor the unkeyed warning).
+    key, loss, latency_s, jitter_s, stats_json
+        See :class:`EmulatorConfig`.
 
     Returns
     -------
@@ -522,16 +644,37 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
     """
     config = EmulatorConfig(telemetry_to=telemetry_to, listen_port=listen_port,
                             profile=profile, seed=seed, duration=duration,
-                            listen_host=listen_host, controller=controller).validate()
+                            listen_host=listen_host, controller=controller, key=key, loss=loss,
+                            latency_s=latency_s, jitter_s=jitter_s, stats_json=stats_json)
+    return run_config(config, stop_event, on_ready, initial_state, quiet)
+
+
+def run_config(config: EmulatorConfig, stop_event: threading.Event | None = None,
+               on_ready: Callable[[RobotEmulator], object] | None = None,
+               initial_state=None, quiet: bool = False) -> int:
+    """:func:`run_emulator` for an :class:`EmulatorConfig`.
+
+    Raises
+    ------
+    ValueError
+        For a bad configuration, an unresolvable host, a command port that cannot be bound, or
+        a stats file that cannot be written at the end.
+    """
+    config.validate()
     with (runtime.stop_on_signals(stop_event) as stop,
           RobotEmulator(config, initial_state) as emulator, runtime.realtime()):
         if not quiet:
             print(emulator.ready_line(), flush=True)
+            print(emulator.link_line(), flush=True)
+            if config.key is None:
+                print(unkeyed_warning(emulator.listen_port), file=sys.stderr, flush=True)
         if on_ready is not None:
             on_ready(emulator)
         code = emulator.run(stop)
     if not quiet:
         print(emulator.summary_line(), flush=True)
+    if config.stats_json is not None:
+        write_stats_json(config.stats_json, emulator.receiver.stats)
     return code
 
 
@@ -540,8 +683,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``rada robot-emulator`` flags to ``parser`` (returns it).
 
     ``--telemetry-to HOST:PORT`` (required), ``--listen PORT`` (required), ``--profile``
-    ideal|reality, ``--seed N``, ``--duration S``, ``--controller`` lqg|pid|lqg-split. The
-    addresses and numbers are checked by :func:`run_from_args` (``ValueError``), not by argparse.
+    ideal|reality, ``--seed N``, ``--duration S``, ``--controller`` lqg|pid|lqg-split,
+    ``--key-file FILE``, ``--loss P``, ``--latency MS``, ``--jitter MS``, ``--stats-json FILE``.
+    The addresses, numbers and files are checked by :func:`run_from_args` (``ValueError``), not
+    by argparse.
     """
     parser.add_argument("--telemetry-to", required=True, metavar="HOST:PORT",
                         help="where to send the 100 Hz telemetry (the console's telemetry port)")
@@ -558,7 +703,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         help="run S seconds, then exit 0 (default: until SIGTERM / Ctrl-C)")
     parser.add_argument("--controller", choices=EMULATOR_CONTROLLERS, default="lqg",
                         help="the onboard controller, designed on Table 4.5 (default lqg)")
+    parser.add_argument("--key-file", metavar="FILE", default=None,
+                        help="the link's shared key (`rada keygen FILE`): accept only "
+                             "authenticated, fresh commands and tag the telemetry; without it "
+                             "any host that reaches the port can drive the robot")
+    parser.add_argument("--loss", default="0", metavar="P",
+                        help="lossy network, both directions: lose each datagram with "
+                             "probability P in [0, 1] (default 0; seeded by --seed)")
+    parser.add_argument("--latency", default="0", metavar="MS",
+                        help="delay every datagram by MS milliseconds, both directions "
+                             "(default 0)")
+    parser.add_argument("--jitter", default="0", metavar="MS",
+                        help="and by a further uniform 0..MS milliseconds (reorders "
+                             "datagrams; default 0)")
+    parser.add_argument("--stats-json", metavar="FILE", default=None,
+                        help='write the command link\'s counters at exit: {"accepted": N, '
+                             '"dropped": {"<reason>": N, ...}}')
     return parser
+
+
+def _number(args, name: str, flag: str, scale: float = 1.0) -> float:
+    text = str(getattr(args, name))
+    try:
+        v = float(text)
+    except ValueError:
+        raise ValueError(f"{flag}: not a number: {text!r}") from None
+    if not math.isfinite(v) or v < 0:
+        raise ValueError(f"{flag}: must be a finite number >= 0, got {text}")
+    return v * scale
 
 
 def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
@@ -598,9 +770,23 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
         if not (math.isfinite(duration) and duration > 0):
             raise ValueError(f"--duration: must be a positive number of seconds, "
                              f"got {args.duration}")
+    loss = _number(args, "loss", "--loss")
+    if loss > 1:
+        raise ValueError(f"--loss: a probability in [0, 1], got {args.loss}")
+    latency_s = _number(args, "latency", "--latency", 1e-3)
+    jitter_s = _number(args, "jitter", "--jitter", 1e-3)
+    stats_json = None
+    if args.stats_json is not None:
+        try:
+            stats_json = check_output_file(args.stats_json, "stats file")
+        except ValueError as e:
+            raise ValueError(f"--stats-json: {e}") from None
+    key = load_key(args.key_file)
     config = EmulatorConfig(telemetry_to=telemetry_to, listen_port=listen_port,
                             profile=args.profile, seed=seed, duration=duration,
-                            listen_host=listen_host, controller=args.controller)
+                            listen_host=listen_host, controller=args.controller, key=key,
+                            loss=loss, latency_s=latency_s, jitter_s=jitter_s,
+                            stats_json=stats_json)
     return config.validate()
 
 
@@ -612,6 +798,4 @@ def run_from_args(args: argparse.Namespace) -> int:
     ValueError
         For a bad flag, an unresolvable host, or a command port that cannot be bound.
     """
-    c = config_from_args(args)
-    return run_emulator(c.telemetry_to, c.listen_port, profile=c.profile, seed=c.seed,
-                        duration=c.duration, listen_host=c.listen_host, controller=c.controller)
+    return run_config(config_from_args(args))

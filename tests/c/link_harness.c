@@ -137,8 +137,8 @@ int main(void) {
             size_t cap = (size_t)strtoul(tok[1], NULL, 10);
             memset(&t, 0, sizeof t);
             if (cap > BUF_MAX) cap = BUF_MAX;
-            printf("size %lu\n", (unsigned long)rada_telemetry_encode(&link, &t, buf2 + BUF_MAX - cap,
-                                                                     cap));
+            printf("size %lu\n",
+                   (unsigned long)rada_telemetry_encode(&link, &t, buf2 + BUF_MAX - cap, cap));
         } else if (strcmp(tok[0], "refs") == 0 && nt == 9) {
             rada_command c;
             double r[3];
