@@ -375,7 +375,9 @@ def test_subprocess_duration_exits_zero_by_itself():
     assert lines[-1].startswith("RADA robot emulator stopped after 1.5 s")
     assert 1.5 < elapsed < 20
     assert 130 <= stats.accepted <= 160, stats.accepted
-    assert err == ""
+    assert lines[1] == ("RADA robot emulator link: NOT authenticated (no --key-file); "
+                        "no impairment")
+    assert err.startswith("WARNING: no --key-file") and len(err.splitlines()) == 1, err
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
@@ -404,7 +406,8 @@ def test_subprocess_signal_exits_zero_quickly(sig):
     # control and numba (some 0.3-0.5 s on a shared core)
     assert took < 2.0, took
     assert got >= 15
-    assert out.startswith("RADA robot emulator stopped")
+    assert out.startswith("RADA robot emulator link:")
+    assert out.splitlines()[1].startswith("RADA robot emulator stopped")
     assert "Traceback" not in err
 
 
@@ -436,14 +439,36 @@ def test_good_flags_and_config():
     c = config_from_args(_parse(["--telemetry-to", "h:1", "--listen", "0.0.0.0:9101"]))
     assert (c.listen_host, c.listen_port, c.profile, c.controller, c.duration) == (
         "0.0.0.0", 9101, "reality", "lqg", None)
+    assert c.key is None and not c.impaired and c.impairments() == (None, None)
     for bad in (dict(profile="real"), dict(controller="lqr"), dict(listen_port=-1),
                 dict(telemetry_to=("h", 0)), dict(telemetry_to="h:1"), dict(duration=0.0),
-                dict(seed=-1)):
+                dict(seed=-1), dict(key=b""), dict(key="k" * 32), dict(loss=1.5),
+                dict(latency_s=-0.001), dict(jitter_s=math.nan),
+                dict(stats_json="/nonexistent/s.json")):
         kw = dict(telemetry_to=("127.0.0.1", 9100), listen_port=0) | bad
         with pytest.raises(ValueError):
             EmulatorConfig(**kw).validate()
         with pytest.raises(ValueError):
             run_emulator(**kw, quiet=True)
+
+
+def test_key_network_and_stats_flags(tmp_path):
+    from app.link.keys import write_key_file
+    key = write_key_file(tmp_path / "k.key")
+    c = config_from_args(_parse(["--telemetry-to", "127.0.0.1:9100", "--listen", "9101",
+                                 "--seed", "4", "--key-file", str(key), "--loss", "0.2",
+                                 "--latency", "5", "--jitter", "2.5", "--stats-json",
+                                 str(tmp_path / "s.json")]))
+    assert c.key == key.read_bytes() and key.read_bytes().hex() not in repr(c)
+    assert (c.loss, c.latency_s, c.jitter_s) == (0.2, 0.005, 0.0025) and c.impaired
+    assert c.stats_json == str(tmp_path / "s.json")
+    tel, cmd = c.impairments()  # each direction its own seeded stream: 2 seed, 2 seed + 1
+    fates = [[imp.offer(b"x", 0.0) is None for _ in range(200)] for imp in (tel, cmd)]
+    assert fates[0] != fates[1]
+    from app.link.impair import Impairment
+    for seed, fate in zip((8, 9), fates):
+        again = Impairment(0.2, 0.005, 0.0025, seed=seed)
+        assert [again.offer(b"x", 0.0) is None for _ in range(200)] == fate
 
 
 def test_busy_command_port_is_a_value_error():
@@ -461,4 +486,4 @@ def test_subprocess_bad_address_is_one_line():
         out, err = proc.communicate(timeout=30)
         assert proc.returncode == 2, (argv, err)
         assert out == "" and len(err.strip().splitlines()) == 1, err
-        assert err.startswith("rada"), err  # "rada: error: ..." or argparse's "rada robot-emulator: ..."
+        assert err.startswith("rada"), err  # "rada: error: ..." or "rada robot-emulator: ..."

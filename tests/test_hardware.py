@@ -3,11 +3,13 @@ with a made-up clock (the deadman, stale telemetry, the shadow, refusals, the st
 for the robot to settle); and end to end, the robot emulator and the console as separate
 processes, the recording counted against the packets."""
 
+import json
 import os
 import re
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -17,8 +19,10 @@ from rerun.chunk import RrdReader
 
 from app.console import commands as cm
 from app.console.hardware import HardwareCore
-from app.link.protocol import Flag, Telemetry
-from app.link.sockets import CommandReceiver, TelemetrySender
+from app.link.auth import Endpoint
+from app.link.keys import write_key_file
+from app.link.protocol import Flag, PacketType, Telemetry
+from app.link.sockets import CommandReceiver, CommandSender, TelemetryReceiver, TelemetrySender
 from app.snapshot import Health
 from controllers.mixing import Mixing
 from rada_model.names import Output
@@ -55,19 +59,26 @@ class ScriptedRobot:
     """The robot's end of the link, driven by the test: sends a telemetry packet when told,
     and keeps what the console commanded."""
 
-    def __init__(self, core: HardwareCore, command_port: int):
-        self.commands = CommandReceiver(command_port)
-        self.sender = TelemetrySender("127.0.0.1", core.telemetry_port)
+    def __init__(self, core: HardwareCore, command_port: int, key: bytes | None = None):
+        robot = Endpoint(PacketType.COMMAND, key)  # shared by the robot's receiver and sender
+        self.commands = CommandReceiver(command_port, endpoint=robot)
+        self.sender = TelemetrySender("127.0.0.1", core.telemetry_port, endpoint=robot)
         self.core = core
         self.t = 0.0
 
-    def send(self, controller="lqg", y=(0.0,) * 5, refs=(0.0,) * 5, flags=Flag.ARMED):
+    def send(self, controller="lqg", y=(0.0,) * 5, refs=(0.0,) * 5, flags=Flag.ARMED,
+             accepted=True):
         self.t += DT
-        before = self.core.receiver.stats.accepted
+        before = self.core.receiver.stats
         self.sender.send(Telemetry(y=y, positions=[0.0, 0.0], U=np.zeros(5), motors=np.zeros(8),
                                    refs=refs, batteries=[14.8, 7.4], controller=controller,
                                    flags=flags, timestamp=self.t))
-        wait(lambda: self.core.receiver.stats.accepted > before, "telemetry did not arrive")
+        if accepted:
+            wait(lambda: self.core.receiver.stats.accepted > before.accepted,
+                 "telemetry did not arrive")
+        else:
+            wait(lambda: self.core.receiver.stats.received > before.received,
+                 "telemetry did not arrive")
 
     def commands_seen(self) -> int:
         return self.commands.stats.accepted
@@ -181,6 +192,40 @@ def test_the_step_test_waits_for_the_robot_to_settle_and_needs_the_deadman(rig):
     assert 195 <= first <= 205 and xs[first] == 0.35  # 1 s of settling, then 1 s of the test
 
 
+@pytest.mark.parametrize("robot_key", ["same", "other"])
+def test_a_keyed_console_handshakes_with_a_keyed_robot_and_names_a_wrong_key(params, robot_key):
+    key = bytes(range(32))
+    clock = FakeClock()
+    robot_port = free_udp_port()
+    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock, key=key)
+    robot = ScriptedRobot(core, robot_port, key if robot_key == "same" else bytes(32))
+    try:
+        robot.send(accepted=False)  # echoes nothing yet: refused; the console learns its
+        # challenge (or, with another key, cannot even read it)
+        assert core.receiver.stats.dropped["stale_session" if robot_key == "same" else "bad_tag"]
+        core.step(clock.now)
+        assert "waiting for telemetry: 1 datagrams refused" in core.message
+        clock.now += DT
+        if robot_key == "other":
+            assert "bad_tag 1" in core.message and "another key" in core.message
+            wait(lambda: robot.commands.stats.received == 1, "no command")
+            assert robot.commands.stats.dropped["bad_tag"] == 1
+            return
+        wait(lambda: robot.commands_seen() == 1, "the command echoing the robot was refused")
+        robot.send()  # echoes the console's challenge: accepted
+        core.step(clock.now)
+        clock.now += DT
+        assert core.real is not None and "telemetry from the robot" in core.message
+        wait(lambda: robot.commands_seen() == 2, "the console's command did not arrive")
+        for k in range(19):
+            period(core, robot, clock, [cm.Hold(1)] if k % 5 == 0 else [])
+        assert robot.commands.stats.dropped_total == 0
+        assert core.receiver.stats.dropped_total == 1 and core.receiver.stats.accepted == 20
+    finally:
+        core.close()
+        robot.close()
+
+
 @pytest.mark.realtime
 def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path):
     tport, cport = free_udp_port(), free_udp_port()
@@ -201,7 +246,10 @@ def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path
     m = re.search(r"(\d+) telemetry packets accepted, (\d+) dropped, (\d+) lost, (\d+) logged",
                   con.stdout)
     accepted, dropped, lost, logged = map(int, m.groups())
-    assert accepted > 300 and dropped == 0 and logged == accepted
+    assert accepted > 300 and dropped == 0 and lost == 0 and logged == accepted
+    for err in (con.stderr, emu_err):  # both ends say that anyone can drive the robot
+        warning = [line for line in err.splitlines() if line.startswith("WARNING: no --key")]
+        assert len(warning) == 1 and "can drive the robot" in warning[0], err
     sent = int(re.search(r"(\d+) telemetry packets sent", emu_out).group(1))
     assert sent >= accepted  # the emulator ran longer than the console listened
     commands = int(re.search(r"(\d+) commands accepted", emu_out).group(1))
@@ -215,11 +263,11 @@ def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path
 
 
 def start_emulator(telemetry_port: int, listen_port: int, duration: float,
-                   profile: str = "reality", controller: str = "lqg"):
+                   profile: str = "reality", controller: str = "lqg", *extra: str):
     p = subprocess.Popen([*RADA, "robot-emulator", "--telemetry-to",
                           f"127.0.0.1:{telemetry_port}", "--listen", str(listen_port),
                           "--profile", profile, "--duration", str(duration),
-                          "--controller", controller], cwd=ROOT,
+                          "--controller", controller, *extra], cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
     line = p.stdout.readline()
@@ -351,3 +399,300 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
         console.close()
         emu.terminate()
         emu.wait(timeout=20)
+
+
+# ---------------------------------------------------------------------------- the keyed link
+def run_hardware_against_emulator(tmp_path, console_flags=(), emulator_flags=(),
+                                  seconds: float = 4.0):
+    """``rada hardware`` (a process) for ``seconds`` against ``rada robot-emulator`` (another),
+    with a recording; (console's final counters, its stderr, the emulator's stats JSON and
+    stderr, the recording)."""
+    tport, cport = free_udp_port(), free_udp_port()
+    rrd, stats = tmp_path / "hw.rrd", tmp_path / "emulator-stats.json"
+    emu = start_emulator(tport, cport, seconds + 8.0, "reality", "lqg", "--stats-json",
+                         str(stats), *emulator_flags)
+    try:
+        con = subprocess.run([*RADA, "hardware", "--telemetry-port", str(tport), "--robot",
+                              f"127.0.0.1:{cport}", "--port", "0", "--light", "--record",
+                              str(rrd), "--duration", str(seconds), *console_flags], cwd=ROOT,
+                             capture_output=True, text=True, timeout=180)
+        emu.terminate()  # the console has gone: no need to wait for the emulator's duration
+        _, emu_err = emu.communicate(timeout=60)
+    finally:
+        if emu.poll() is None:
+            emu.kill()
+    assert con.returncode == 0, con.stderr
+    assert emu.returncode == 0, emu_err
+    assert "Traceback" not in con.stderr + emu_err
+    m = re.search(r"(\d+) telemetry packets accepted, (\d+) dropped(?: \(([^)]*)\))?, "
+                  r"(\d+) lost, (\d+) logged", con.stdout)
+    assert m, con.stdout
+    reasons = dict((r, int(n)) for r, n in (x.split() for x in (m.group(3) or "").split(", ")
+                                           if x))
+    final = {"accepted": int(m.group(1)), "dropped": int(m.group(2)), "by": reasons,
+             "lost": int(m.group(4)), "logged": int(m.group(5))}
+    return final, con.stderr, json.loads(stats.read_text()), emu_err, rrd
+
+
+@pytest.mark.realtime
+def test_keyed_console_and_emulator_accept_each_other(tmp_path):
+    key = write_key_file(tmp_path / "robot.key")
+    flags = ("--key-file", str(key))
+    final, con_err, emu, emu_err, rrd = run_hardware_against_emulator(tmp_path, flags, flags)
+    # the handshake drops a few packets each way at most (those sent before each end had
+    # heard the other), and nothing else is refused
+    assert final["accepted"] > 300 and final["logged"] == final["accepted"]
+    assert set(final["by"]) <= {"stale_session"} and final["dropped"] <= 50, final
+    assert emu["accepted"] > 300
+    assert {r for r, n in emu["dropped"].items() if n} <= {"stale_session"}, emu
+    assert emu["dropped"]["stale_session"] <= 50
+    assert "no --key-file" not in con_err + emu_err
+    assert rows(rrd, "/real/xdot") == final["accepted"]
+
+
+@pytest.mark.realtime
+def test_a_key_mismatch_drops_everything_as_bad_tags(tmp_path):
+    ours, theirs = write_key_file(tmp_path / "a.key"), write_key_file(tmp_path / "b.key")
+    final, _, emu, _, _ = run_hardware_against_emulator(
+        tmp_path, ("--key-file", str(ours)), ("--key-file", str(theirs)), seconds=3.0)
+    assert final["accepted"] == 0 and final["logged"] == 0
+    assert final["dropped"] > 200 and final["by"] == {"bad_tag": final["dropped"]}
+    assert emu["accepted"] == 0 and emu["dropped"]["bad_tag"] > 200
+    assert sum(emu["dropped"].values()) == emu["dropped"]["bad_tag"]
+
+
+class Tap:
+    """A UDP relay that records every datagram it forwards (an eavesdropper on the wire)."""
+
+    def __init__(self, to_port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.port = self.sock.getsockname()[1]
+        self.to = ("127.0.0.1", to_port)
+        self.seen: list[bytes] = []
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop:
+            try:
+                data = self.sock.recv(65536)
+            except (TimeoutError, OSError):
+                continue
+            self.seen.append(data)
+            try:
+                self.sock.sendto(data, self.to)
+            except OSError:
+                pass  # nobody listening there now
+
+    def close(self):
+        self._stop = True
+        self._thread.join(2.0)
+        self.sock.close()
+
+
+def replay(datagrams, port: int) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for d in datagrams:
+            s.sendto(d, ("127.0.0.1", port))
+            time.sleep(0.0005)  # loopback never loses, but a burst could overflow a buffer
+
+
+@pytest.mark.realtime
+def test_recorded_packets_are_refused_in_their_session_and_after_a_restart(tmp_path):
+    """An eavesdropper records both directions of a keyed session; replayed to the same robot
+    they are duplicates, to a restarted robot (and to a restarted console) they are stale,
+    and the console that stayed up reconnects to the restarted robot."""
+    key = write_key_file(tmp_path / "robot.key").read_bytes()
+    key_flags = ("--key-file", str(tmp_path / "robot.key"))
+    console = Endpoint(PacketType.TELEMETRY, key)
+    packets = []
+    rx = TelemetryReceiver(0, endpoint=console, on_packet=lambda p, t: packets.append(p))
+    cport = free_udp_port()
+    commands_tap, telemetry_tap = Tap(cport), Tap(rx.port)
+    tx = CommandSender("127.0.0.1", commands_tap.port, endpoint=console, first_seq=1)
+
+    def drive(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            tx.send(0.0, 0.2, 0.0)
+            time.sleep(0.01)
+
+    def run_robot(name, during):
+        stats = tmp_path / f"{name}.json"
+        emu = start_emulator(telemetry_tap.port, cport, 60.0, "ideal", "lqg", *key_flags,
+                             "--stats-json", str(stats))
+        try:
+            during()
+        finally:
+            emu.terminate()
+            emu.communicate(timeout=30)
+        assert emu.returncode == 0
+        return json.loads(stats.read_text())
+
+    box = {}
+    try:
+        def first_session():
+            drive(1.5)
+            assert packets and packets[-1].last_command_seq > 0  # the robot follows us
+            assert Flag.HEARTBEAT_LOST not in packets[-1].flags
+            box["commands"] = list(commands_tap.seen)  # the live commands, as recorded
+            replay(box["commands"], cport)  # to the same robot, in the same session
+            time.sleep(0.3)
+
+        first = run_robot("first", first_session)
+        recorded_commands = box["commands"]
+        n = len(recorded_commands)
+        # every live command was accepted or refused in the handshake; every replay refused
+        assert first["accepted"] > 100
+        assert sum(first["dropped"].values()) == 2 * n - first["accepted"]
+        assert {r for r, k in first["dropped"].items() if k} <= {"duplicate", "out_of_order",
+                                                                "stale_session"}
+        assert first["dropped"]["duplicate"] + first["dropped"]["out_of_order"] >= n - 5
+
+        recorded_telemetry = list(telemetry_tap.seen)
+        before = rx.stats
+        replay(recorded_telemetry, rx.port)  # to the console's own session, the robot gone
+        time.sleep(0.3)
+        after = rx.stats
+        assert after.accepted == before.accepted
+        assert after.dropped_total - before.dropped_total == len(recorded_telemetry)
+
+        sent_before = tx.sent
+
+        def second_session():
+            replay(recorded_commands, cport)  # a restarted robot: nothing recorded gets in
+            time.sleep(0.3)
+            k = len(packets)
+            drive(1.5)  # the console that stayed up reconnects
+            assert any(p.last_command_seq > sent_before for p in packets[k:])
+            replay(recorded_commands, cport)  # and still nothing recorded gets in
+            time.sleep(0.3)
+
+        second = run_robot("second", second_session)
+        live = tx.sent - sent_before
+        stale = second["dropped"]["stale_session"]
+        assert 2 * n <= stale <= 2 * n + 5  # the replays, and the handshake's few
+        assert second["accepted"] + stale - 2 * n == live
+        assert sum(second["dropped"].values()) == stale
+
+        restarted = Endpoint(PacketType.TELEMETRY, key)  # a restarted console
+        with TelemetryReceiver(0, endpoint=restarted) as fresh:
+            replay(recorded_telemetry, fresh.port)
+            time.sleep(0.3)
+            s = fresh.stats
+        assert s.accepted == 0 and s.dropped["stale_session"] == len(recorded_telemetry)
+    finally:
+        tx.close()
+        rx.close()
+        commands_tap.close()
+        telemetry_tap.close()
+
+
+# ---------------------------------------------------------------------------- a lossy network
+def last_values(path: Path, entity: str) -> np.ndarray:
+    df = RrdReader(str(path)).stream().collect().reader(index="sim_time",
+                                                          contents=[entity]).to_pandas()
+    col = df[f"{entity}:Scalars:scalars"].dropna()
+    return np.array([v[0] for v in col])
+
+
+@pytest.mark.realtime
+def test_at_20_percent_loss_the_deadman_holds_the_link_line_shows_it_and_every_loss_is_recorded(
+        params, tmp_path, artifacts):
+    """The emulator (a process) loses 20 % of the datagrams both ways, 5 ms late plus up to
+    3 ms of jitter. The console (its session core, in this process, with a recording) drives it
+    with the deadman held: the robot's reference in force never drops (its heartbeat is never
+    lost), the status line's link part shows the loss, and the recording's lost-packet count is
+    exactly what the seeded network lost between the first and last packet received (plus any
+    packet it made late). Then the console goes silent with the references up: the robot's
+    heartbeat rule zeroes them within 0.3 s."""
+    from app.console.dashboard import link_line
+    from app.console.loop import Session
+    from app.link.impair import Impairment
+    from app.record.writer import open_recorder
+    seed, loss, latency, jitter = 5, 0.2, 0.005, 0.003
+    tport, cport = free_udp_port(), free_udp_port()
+    emu = start_emulator(tport, cport, 120.0, "ideal", "lqg", "--loss", str(loss), "--latency",
+                         str(latency * 1e3), "--jitter", str(jitter * 1e3), "--seed", str(seed))
+    rrd = tmp_path / "lossy.rrd"
+    try:
+        rec = open_recorder(str(rrd), mode="hardware", params=params)
+        core = HardwareCore(params, tport, ("127.0.0.1", cport), recorder=rec)
+        session = Session(core, clock=time.monotonic)
+        seen: list = []
+        session.add_sink(seen.append)
+        session.start()
+        try:
+            end = time.monotonic() + 10.0
+            while session.latest.robot_time is None:
+                assert time.monotonic() < end, "no telemetry"
+                time.sleep(0.02)
+            session.submit(cm.SetReference(1, "x", 0.3))
+            end = time.monotonic() + 5.0
+            while time.monotonic() < end:
+                session.submit(cm.Hold(1))
+                time.sleep(0.05)
+            held = list(seen)
+        finally:
+            session.stop()
+            rec.close()
+        stats = core.receiver.stats
+        # the deadman held through the lossy network: once up, the robot's reference stays up
+        x_ref = [s.refs[Output.XDOT] for s in held]
+        first = next(i for i, r in enumerate(x_ref) if r > 0.3 - 1e-9)
+        assert min(x_ref[first:]) > 0.3 - 1e-9
+        # the link line shows the loss (the last second's fraction, and the count)
+        late = [s.health for s in held[-300:]]
+        assert 0.12 <= np.mean([h.packet_loss for h in late]) <= 0.28
+        h = late[-1]
+        line = link_line(h)
+        assert f"loss {100 * h.packet_loss:.1f} % ({h.lost} lost)" in line and h.lost > 50
+        # the recording counts every lost packet
+        lost = last_values(rrd, "/real/link/lost")
+        assert len(lost) == stats.accepted and lost[-1] == stats.gaps
+        assert np.all(np.diff(lost) >= 0) and lost[0] == 0
+        fates = Impairment(loss, latency, jitter, seed=2 * seed)  # the telemetry's direction
+        kept = [fates.offer(b"", 0.0) is not None for _ in range(stats.last_seq + 1)]
+        a = stats.last_seq - (stats.accepted + stats.gaps) + 1  # the first packet accepted
+        assert kept[a] and kept[stats.last_seq]
+        network_lost = kept[a:].count(False)
+        assert stats.gaps == network_lost + stats.dropped["out_of_order"]
+        assert stats.dropped_total == stats.dropped["out_of_order"]
+
+        # the console goes silent with the references up: the robot's own rule
+        got: list = []
+        with (TelemetryReceiver(tport, on_packet=lambda p, t: got.append((p, t))) as rx,
+              CommandSender("127.0.0.1", cport, first_seq=1) as tx):
+            end = time.monotonic() + 2.0
+            while time.monotonic() < end:
+                tx.send(0.0, 0.3, 0.0)
+                time.sleep(0.01)
+            last_sent = time.monotonic()
+            following = [p for p, t in got if t > last_sent - 1.0]
+            assert following and all(Flag.HEARTBEAT_LOST not in p.flags for p in following)
+            assert all(p.refs[Output.XDOT] == 0.3 for p in following)
+            end = last_sent + 2.0
+            while not any(Flag.HEARTBEAT_LOST in p.flags for p, _ in got[-5:]):
+                assert time.monotonic() < end, "the robot never noticed the silence"
+                time.sleep(0.005)
+            p, t = next((p, t) for p, t in got if t > last_sent and Flag.HEARTBEAT_LOST in p.flags)
+            silence = t - last_sent
+            assert silence < 0.3 + 0.15  # the rule's 0.3 s, and the lossy way back
+            assert p.refs[Output.XDOT] == 0.0
+            assert rx.stats.loss_total > 0.1
+        (artifacts / "link-loss.txt").write_text(
+            f"20 % loss both ways, 5 ms + 0..3 ms: {stats.accepted} telemetry packets accepted, "
+            f"{stats.gaps} lost ({network_lost} by the network, "
+            f"{stats.dropped['out_of_order']} late), recorded {int(lost[-1])}; loss shown over "
+            f"the last 300 periods {100 * np.mean([h.packet_loss for h in late]):.1f} % "
+            f"(last line: {line}); smallest x reference in force while held "
+            f"{min(x_ref[first:]):.3f} m/s; silence to HEARTBEAT_LOST seen "
+            f"{silence * 1e3:.0f} ms\n")
+    finally:
+        emu.terminate()
+        out, _ = emu.communicate(timeout=30)
+    m = re.search(r"lost (\d+) telemetry packets and (\d+) commands", out)
+    assert m and int(m.group(1)) >= network_lost and int(m.group(2)) > 50
