@@ -101,6 +101,7 @@ def children(pid: int) -> list[int]:
 def test_anything_but_loopback_warns():
     assert host_warning("127.0.0.1") is None and host_warning("localhost") is None
     assert "anyone on that network can" in host_warning("0.0.0.0")
+    assert "SSH tunnel (ssh -N -L PORT:127.0.0.1:PORT" in host_warning("192.168.1.5")
     port = free_port()
     r = subprocess.run([*RADA, "sim", "--light", "--host", "0.0.0.0", "--port", str(port),
                         "--duration", "1"], cwd=ROOT, capture_output=True, text=True,

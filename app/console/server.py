@@ -37,7 +37,7 @@ def host_warning(host: str) -> str | None:
         return None
     return (f"WARNING: the console is listening on {host}: anyone on that network can open it "
             f"and drive the robot (viser has no authentication). Use --host {LOOPBACK} and an "
-            f"SSH tunnel unless you mean it.")
+            f"SSH tunnel (ssh -N -L PORT:{LOOPBACK}:PORT THIS-HOST; README) unless you mean it.")
 
 
 @dataclass

@@ -51,6 +51,14 @@ When the mast falls past the simulator's fall limit (or the state diverges: any
 then on, :attr:`Flag.FALLEN` set, telemetry still sent at 100 Hz with the last measured state.
 :attr:`Flag.ARMED` and :attr:`Flag.SIMULATED` are always set.
 
+The link
+--------
+With ``--key-file`` the emulator's :class:`app.link.auth.Endpoint` holds the shared key: only
+authenticated, fresh commands are accepted and the telemetry is tagged (``docs/telemetry.md``);
+without one it says at start that anyone who reaches its command port can drive it.
+``--loss``, ``--latency`` and ``--jitter`` put a seeded lossy network (:mod:`app.link.impair`)
+on both directions; ``--stats-json`` writes the command link's counters at exit.
+
 Timing
 ------
 A fixed-rate loop: the target time advances by 10 ms per period, the loop sleeps the
