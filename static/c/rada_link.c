@@ -321,6 +321,7 @@ int rada_command_decode(rada_link *link, const uint8_t *buf, size_t len, rada_co
     uint64_t session, challenge, echo;
     double ts, psi, xd, yd;
     int r;
+    if (link == NULL) return RADA_DROP_INTERNAL; /* a caller bug: nothing to count it in */
     if (len < RADA_HEADER_SIZE || buf == NULL) return drop(link, RADA_DROP_TRUNCATED);
     if (memcmp(buf, "RADA", 4) != 0) return drop(link, RADA_DROP_MAGIC);
     if (get16(buf + OFF_VERSION) != RADA_PROTOCOL_VERSION) return drop(link, RADA_DROP_VERSION);
@@ -386,9 +387,11 @@ int rada_command_decode(rada_link *link, const uint8_t *buf, size_t len, rada_co
 /* ------------------------------------------------------------------ telemetry encoding */
 size_t rada_telemetry_encode(rada_link *link, const rada_telemetry *t, uint8_t *buf,
                              size_t cap) {
-    size_t size = link->keyed ? RADA_TELEMETRY_TAGGED_SIZE : RADA_TELEMETRY_SIZE;
+    size_t size;
     uint8_t *p;
     int i;
+    if (link == NULL || t == NULL) return 0;
+    size = link->keyed ? RADA_TELEMETRY_TAGGED_SIZE : RADA_TELEMETRY_SIZE;
     if (buf == NULL || cap < size) return 0;
     memcpy(buf, "RADA", 4);
     put16(buf + OFF_VERSION, RADA_PROTOCOL_VERSION);

@@ -82,7 +82,7 @@ enum rada_result {
     RADA_DROP_STALE_SESSION = -14,
     RADA_DROP_DUPLICATE = -15,
     RADA_DROP_OUT_OF_ORDER = -16,
-    RADA_DROP_INTERNAL = -17 /* a decoder bug in Python's receiver; never returned here */
+    RADA_DROP_INTERNAL = -17 /* Python: a decoder bug; C: only for a NULL link (a caller bug) */
 };
 #define RADA_DROP_COUNT 17
 
@@ -153,7 +153,8 @@ int rada_command_decode(rada_link *link, const uint8_t *buf, size_t len, rada_co
 /* Encode one telemetry packet into buf[0..cap) with the link's session id, challenge, echo and
  * the next sequence number (link->tx_seq, then incremented), sealed with a tag (keyed) or a CRC.
  * Returns the bytes written (RADA_TELEMETRY_TAGGED_SIZE or RADA_TELEMETRY_SIZE), 0 if cap is
- * too small (nothing written, tx_seq unchanged). Values are written as they are. */
+ * too small or a pointer is NULL (nothing written, tx_seq unchanged). Values are written as
+ * they are. */
 size_t rada_telemetry_encode(rada_link *link, const rada_telemetry *t, uint8_t *buf,
                              size_t cap);
 

@@ -18,8 +18,9 @@
  *   name CODE                 "name NAME"
  *   fuzz SEED COUNT           decode COUNT random datagrams (half with a valid header prefix),
  *                             "fuzz ACCEPTED BAD" (BAD: results outside the codes; must be 0)
- *   edges                     decode with NULL/short buffers and encode into every cap below
- *                             the size: "edges OK" or "edges FAIL"
+ *   edges                     decode with NULL/short buffers (and a NULL link), encode with NULL
+ *                             pointers and into every cap below the size: "edges OK" or
+ *                             "edges FAIL"
  */
 #include <stdio.h>
 #include <stdlib.h>
@@ -203,6 +204,9 @@ int main(void) {
             ok &= rada_command_decode(&link, NULL, 100, &c) == RADA_DROP_TRUNCATED;
             memset(&t, 0, sizeof t);
             ok &= rada_telemetry_encode(&link, &t, NULL, 1000) == 0;
+            ok &= rada_telemetry_encode(&link, NULL, buf2, BUF_MAX) == 0;
+            ok &= rada_telemetry_encode(NULL, &t, buf2, BUF_MAX) == 0;
+            ok &= rada_command_decode(NULL, buf2, 100, &c) == RADA_DROP_INTERNAL;
             for (cap = 0; cap < size; ++cap)
                 ok &= rada_telemetry_encode(&link, &t, buf2 + BUF_MAX - cap, cap) == 0;
             ok &= link.tx_seq == seq0;
