@@ -24,12 +24,28 @@ import numpy as np
 import pytest
 
 from app.link.auth import Endpoint
-from app.link.protocol import (DROP_REASONS, KEY_SIZE, SEQ_MOD, TELEMETRY_SIZE,
-                               TELEMETRY_TAGGED_SIZE, Flag, PacketType, Telemetry, commanded_refs,
-                               decode_frame)
+from app.link.protocol import (
+    DROP_REASONS,
+    KEY_SIZE,
+    SEQ_MOD,
+    TELEMETRY_SIZE,
+    TELEMETRY_TAGGED_SIZE,
+    Flag,
+    PacketType,
+    Telemetry,
+    commanded_refs,
+    decode_frame,
+)
 from app.link.sockets import CommandSender, TelemetryReceiver
-from tests.test_link import (CORPUS_KEY, KEY, link_corpus, make_command, make_telemetry, run_corpus,
-                             splitmix64)
+from tests.test_link import (
+    CORPUS_KEY,
+    KEY,
+    link_corpus,
+    make_command,
+    make_telemetry,
+    run_corpus,
+    splitmix64,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 C_DIR = ROOT / "static" / "c"

@@ -71,6 +71,7 @@ from app.link.sockets import (
     parse_hostport,
 )
 from app.link.stats import LinkMonitor, LinkStats, Sequencer, Verdict
+from app.snapshot import Health
 from controllers import registry
 from controllers.closed_loop import Sample
 from rada_model.names import INPUT_NAMES, MOTOR_NAMES, OUTPUT_NAMES, REF_NAMES
@@ -682,7 +683,6 @@ def test_monitor_latency_is_relative_to_a_windowed_minimum():
 
 
 def test_health_fields_build_a_health():
-    Health = pytest.importorskip("app.snapshot").Health
     mon = LinkMonitor()
     mon.packet(0, 0.0, now=0.0)
     h = Health(**mon.stats(now=0.01).health_fields())

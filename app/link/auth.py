@@ -30,8 +30,18 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from app.link.protocol import (U64_MAX, CommandPacket, DecodeError, Header, PacketType, Telemetry,
-                               check_key, decode_frame, encode_command, encode_telemetry)
+from app.link.protocol import (
+    U64_MAX,
+    CommandPacket,
+    DecodeError,
+    Header,
+    PacketType,
+    Telemetry,
+    check_key,
+    decode_frame,
+    encode_command,
+    encode_telemetry,
+)
 from app.link.stats import Sequencer, Verdict
 
 
