@@ -232,6 +232,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--key-file", metavar="FILE",
                     help="the link's shared key (`rada keygen FILE`; the robot needs the same "
                          "file): tag every command, accept only authenticated, fresh telemetry")
+    sp.add_argument("--mocap", metavar="TYPE[:HOST]",
+                    help="motion capture beside the robot: mock, vrpn, optitrack (NatNet), "
+                         "vicon or qualisys with its HOST (the [mocap] extra), or "
+                         "replay:FILE.csv|FILE.rrd; logged as /mocap, drawn as an outline")
+    sp.add_argument("--mocap-body", metavar="NAME", default="rada",
+                    help="the rigid body to follow (default rada)")
     sp.set_defaults(func=_run_hardware)
 
     sp = sub.add_parser("keygen", help="write a random key for the authenticated robot link")

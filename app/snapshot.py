@@ -36,6 +36,8 @@ class Health:
     """Telemetry packets lost since the start (sequence numbers never accepted)."""
     dropped_by: tuple = ()
     """The drop reasons seen, most frequent first, as (reason, count) pairs."""
+    mocap: str = ""
+    """The motion-capture source's status line (hardware mode with ``--mocap``), '' without."""
     recorder: str = ""
 
 
@@ -62,6 +64,9 @@ class Snapshot:
     max_pole: float = float("nan")
     message: str = ""
     robot_time: float | None = None
+    mocap: np.ndarray | None = None
+    """The latest motion-capture pose of the rigid body followed (earth-frame x, y, z, phi,
+    theta, psi; ``app.mocap.source``), while poses arrive; ``None`` otherwise."""
     targets: np.ndarray | None = None
     """Teleop targets (xdot, ydot [m/s], psi [rad]) the references are moving toward."""
     driver: int | None = None

@@ -219,9 +219,11 @@ def test_blueprint_views_per_mode():
     assert hw["pitch theta [rad]"] == ["/real/theta", "/sim/theta", "/ref/theta_ref"]
     assert sim["y velocity [m/s]"] == ["/sim/ydot", "/ref/ydot_ref"]  # no /real in simulation
     assert not any("/real" in c for cs in sim.values() for c in cs)
-    assert hw["robots"] == ["/real/robot/**", "/sim/robot/**"]
+    assert hw["robots"] == ["/real/robot/**", "/sim/robot/**", "/mocap/robot/**"]
     assert hw["link [packets]"] == ["/real/link/lost", "/real/link/dropped"]
-    assert set(sim) == set(hw) - {"link [packets]"}  # the same views, only the sources differ
+    assert hw["mocap against the robot [m]"] == ["/real/x", "/real/y", "/mocap/x", "/mocap/y"]
+    hardware_only = {"link [packets]", "mocap against the robot [m]"}
+    assert set(sim) == set(hw) - hardware_only  # the same views, only the sources differ
     assert set(views(blueprint("scenario").root_container)) == set(sim)
     with pytest.raises(ValueError):
         blueprint("replay")

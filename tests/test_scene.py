@@ -389,3 +389,19 @@ def test_scene_screenshot(params, artifacts):
         assert green.sum() > 20 and red.sum() > 20
     finally:
         server.stop()
+
+
+def test_the_mocap_outline_draws_the_pose_at_the_robots_place(server, params):
+    outline = sc.MocapOutline(server.scene, params, name=f"/mocap{next(_counter)}")
+    assert not outline.lines.visible
+    pose = (1.0, -0.5, 0.0, 0.05, -0.03, 0.4)
+    outline.update(pose)
+    assert outline.lines.visible
+    pts = np.asarray(outline.lines.points)
+    centre = model_to_viewer((1.0, -0.5, 0.0))
+    rim = pts[:-1].reshape(-1, 3)
+    np.testing.assert_allclose(np.linalg.norm(rim - centre, axis=1), params.R_r, atol=1e-6)
+    want = model_to_viewer(mast_top(0.05, -0.03, 0.4, 1.0, -0.5, params.l))
+    np.testing.assert_allclose(pts[-1, 1], want, atol=1e-6)  # the same mast top as the robot
+    outline.update(None)
+    assert not outline.lines.visible

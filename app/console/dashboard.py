@@ -23,7 +23,13 @@ import numpy as np
 
 from app.console import commands as cm
 from app.console.liveness import Liveness
-from app.console.scene import RobotScene, add_environment, follow_camera, initial_camera_pose
+from app.console.scene import (
+    MocapOutline,
+    RobotScene,
+    add_environment,
+    follow_camera,
+    initial_camera_pose,
+)
 from app.console.teleop import HOLD_HZ, V_MAX
 from app.snapshot import Health, Snapshot
 from controllers import registry
@@ -167,6 +173,7 @@ class Dashboard:
                                  color=(90, 140, 255), light=light) if hardware else None)
         if self.ghost is not None:  # beside the robot, not on it: both stay visible
             self.ghost.root.position = (0.0, GHOST_OFFSET_M, 0.0)
+        self.outline = MocapOutline(server.scene, params) if hardware else None
         pos, look = initial_camera_pose(params)
         server.initial_camera.position = tuple(pos)
         server.initial_camera.look_at = tuple(look)
@@ -469,6 +476,8 @@ class Dashboard:
                                            snap.refs, snap.t)
                 if self.ghost is not None and snap.shadow is not None:
                     self.ghost.update(snap.shadow.state, snap.refs, snap.t)
+                if self.outline is not None:
+                    self.outline.update(snap.mocap)
         self.frames += 1
 
     def update_gui(self, snap: Snapshot) -> None:
@@ -483,6 +492,8 @@ class Dashboard:
         read["roll [deg]"].value = round(math.degrees(y[Output.PHI]), 3)
         driver = "nobody" if snap.driver is None else f"client {snap.driver}"
         link = f" · {link_line(h)}" if snap.mode == "hardware" else ""
+        if h.mocap:
+            link += f" · {h.mocap}"
         design = "" if self.hardware else f"design {snap.design_time_ms:.1f} ms · "
         deadman = " · deadman **held**" if snap.deadman_held else ""
         gate = f" · **{snap.gate}**: velocity references to zero" if snap.gate else ""

@@ -89,13 +89,21 @@ class HardwareCore:
         The link's shared key (``app.link.keys.read_key_file``): every command is tagged and
         only authenticated, fresh telemetry is accepted (``docs/telemetry.md``); ``None``: the
         unkeyed link (CRC trailers), which anyone who reaches the ports can use.
+    mocap : str or object, optional
+        A motion-capture source: a ``TYPE[:HOST]`` spec (an ``app.mocap.source.MocapSource``
+        is started on this core's clock) or an object with its ``poll``, ``take``, ``status``,
+        ``ok`` and ``close``. Its poses are logged as ``/mocap`` on the robot's timelines and
+        drawn as an outline; its status joins the console's.
+    mocap_body : str
+        The rigid body to follow (with a spec).
     """
 
     mode = "hardware"
 
     def __init__(self, params: Params, telemetry_port: int, robot: tuple[str, int],
                  telemetry_host: str = "127.0.0.1", recorder=None,
-                 clock: Callable[[], float] = time.monotonic, key: bytes | None = None):
+                 clock: Callable[[], float] = time.monotonic, key: bytes | None = None,
+                 mocap=None, mocap_body: str = "rada"):
         self.params = params.validate()
         self.sim_config = SimConfig()
         self.dt = self.sim_config.dt
@@ -132,6 +140,22 @@ class HardwareCore:
             self.receiver.close()
             raise
         self._clock = clock
+        self.real_received_at: float | None = None
+        """The local arrival time of :attr:`real`."""
+        self.mocap_pose: np.ndarray | None = None
+        self.mocap_logged = 0
+        """Motion-capture poses logged."""
+        self.mocap = None
+        if mocap is not None:
+            try:
+                if isinstance(mocap, str):
+                    from app.mocap.source import MocapSource
+                    mocap = MocapSource(mocap, mocap_body, clock=clock)
+            except BaseException:
+                self.receiver.close()
+                self.sender.close()
+                raise
+            self.mocap = mocap
 
     @property
     def telemetry_port(self) -> int:
@@ -145,9 +169,9 @@ class HardwareCore:
         self.say("redesigns are not available with the real robot")
 
     def _on_packet(self, telemetry: Telemetry, recv_time: float, counts: LinkCounts) -> None:
-        """Receiver thread: hand the packet and the link's totals after it to the loop (deque
-        append is thread-safe)."""
-        self.inbox.append((telemetry, counts))
+        """Receiver thread: hand the packet, its arrival time and the link's totals after it to
+        the loop (deque append is thread-safe)."""
+        self.inbox.append((telemetry, recv_time, counts))
 
     # ---------------------------------------------------------------- commands
     def apply(self, cmd: cm.Command, now: float) -> None:
@@ -178,6 +202,8 @@ class HardwareCore:
         stale = stats.stale or self.real is None
         if self.real is None and stats.dropped_total:
             self.say(waiting_message(stats.dropped_by()))
+        if self.mocap is not None:
+            self._take_mocap(now)
         teleop = self.teleop
         settled = self._settled_packets >= round(SETTLED_S / self.dt)
         refs = teleop.tick(now, link_ok=not stale, settled=settled)
@@ -197,11 +223,27 @@ class HardwareCore:
         self.shadow = ClosedLoop(ctrl, Simulator(self.params, self.sim_config, state0=state0))
         self.say(why)
 
-    def _take(self, pkt: Telemetry, counts: LinkCounts) -> None:
+    def _take_mocap(self, now: float) -> None:
+        """The motion-capture poses that arrived: the latest is drawn, each is logged on the
+        robot's timelines (its arrival mapped to the robot's clock through the latest packet's
+        arrival; before any telemetry there is no robot time to put it on)."""
+        mocap = self.mocap
+        mocap.poll(now)
+        for t_local, pose in mocap.take():
+            self.mocap_pose = frozen(np.asarray(pose, dtype=float))
+            if self.real is None or self.recorder is None:
+                continue
+            robot_time = self.real.timestamp + (t_local - self.real_received_at)
+            self.recorder.log_mocap(robot_time - self.t0_robot, robot_time, pose)
+            self.mocap_logged += 1
+        if not mocap.ok(now):
+            self.mocap_pose = None
+
+    def _take(self, pkt: Telemetry, recv_time: float, counts: LinkCounts) -> None:
         """One accepted telemetry packet: the real sample, the shadow's matching periods, logs
         (with the link's totals after it: packets lost and dropped so far)."""
         prev = self.real
-        self.real = pkt
+        self.real, self.real_received_at = pkt, recv_time
         name = pkt.controller
         known = name in registry.names("shadow")
         if self.t0_robot is None or (name != self.controller_name and known):
@@ -254,6 +296,7 @@ class HardwareCore:
                         latency_ms=link["latency_ms"], stale=bool(link["stale"]),
                         dropped=int(link["dropped"]), lost=int(link["lost"]),
                         dropped_by=link["dropped_by"],
+                        mocap=self.mocap.status() if self.mocap is not None else "",
                         recorder=self.recorder.status if self.recorder is not None else "")
         if self.real is not None:
             main = self.real.to_sample()
@@ -268,6 +311,7 @@ class HardwareCore:
             k=self.packets_logged, t=self.t, mode=self.mode, controller=self.controller_name,
             refs=frozen(refs), main=main,
             shadow=self.shadow.sample() if self.shadow is not None else None, health=health,
+            mocap=self.mocap_pose,
             message=self.message, robot_time=robot_time, targets=frozen(teleop.target),
             driver=teleop.driver, deadman_required=True, deadman_held=teleop.held,
             deadman_max_gap_s=teleop.max_gap,
@@ -283,5 +327,7 @@ class HardwareCore:
             pass
         self.receiver.close()
         self.sender.close()
+        if self.mocap is not None:
+            self.mocap.close()
         while self.inbox:
             self._take(*self.inbox.popleft())

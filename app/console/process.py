@@ -67,6 +67,9 @@ class SessionSpec:
         Hardware mode: the link's shared key, read and checked by the parent
         (``app.link.keys.read_key_file``) so that a bad key file stops ``rada hardware`` before
         anything starts; ``None``: the unkeyed link. Never shown in the spec's repr.
+    mocap, mocap_body : str
+        Hardware mode: a motion-capture source (``TYPE[:HOST]``, ``app.mocap.source``; checked
+        by :meth:`validate`) and the rigid body to follow.
     """
 
     mode: str
@@ -78,6 +81,8 @@ class SessionSpec:
     telemetry_host: str = "127.0.0.1"
     robot: tuple[str, int] | None = None
     key: bytes | None = field(default=None, repr=False)
+    mocap: str | None = None
+    mocap_body: str = "rada"
 
     def validate(self) -> SessionSpec:
         if self.mode not in MODES:
@@ -89,6 +94,11 @@ class SessionSpec:
             raise ValueError("a hardware session needs the robot's address")
         if self.key is not None and (not isinstance(self.key, bytes) or not self.key):
             raise ValueError("the link key must be non-empty bytes (or None)")
+        if self.mocap is not None:
+            from app.mocap.source import parse_spec
+            parse_spec(self.mocap)
+            if not self.mocap_body.strip():
+                raise ValueError("--mocap-body: the rigid body's name must not be empty")
         return self
 
 
@@ -117,7 +127,8 @@ def build_session(spec: SessionSpec):
             from app.console.hardware import HardwareCore
             try:
                 core = HardwareCore(spec.params, spec.telemetry_port, spec.robot,
-                                    spec.telemetry_host, recorder, key=spec.key)
+                                    spec.telemetry_host, recorder, key=spec.key,
+                                    mocap=spec.mocap, mocap_body=spec.mocap_body)
             except OSError as e:
                 raise ValueError(f"cannot listen for telemetry on {spec.telemetry_host}:"
                                  f"{spec.telemetry_port}: {e.strerror or e}") from None

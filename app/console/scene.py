@@ -630,3 +630,46 @@ def follow_camera(client: Any, state: np.ndarray) -> None:
     with client.atomic():
         cam.position = target + offset  # moves look_at by the same shift
         cam.look_at = target
+
+
+class MocapOutline:
+    """A motion-capture pose drawn as an outline: the cart's rim and the mast, thin lines at the
+    measured position and attitude (``rada hardware --mocap``), hidden until a pose arrives.
+
+    Parameters
+    ----------
+    scene : viser.SceneApi
+    params : Params
+        The rim's radius (R_r) and the mast's length (l).
+    name : str
+        The scene node.
+    color : tuple of int
+    """
+
+    def __init__(self, scene: Any, params: Params, name: str = "/mocap",
+                 color: tuple[int, int, int] = (44, 160, 44)) -> None:
+        a = np.linspace(0.0, 2.0 * math.pi, 33)
+        rim = np.column_stack([params.R_r * np.cos(a), params.R_r * np.sin(a), np.zeros_like(a)])
+        self._rim = np.stack([rim[:-1], rim[1:]], axis=1)  # (32, 2, 3) in the body frame
+        self._mast = np.array([[[0.0, 0.0, 0.0], [0.0, 0.0, params.l]]])  # up, drawing frame
+        self.lines = scene.add_line_segments(name, np.concatenate([self._rim, self._mast]),
+                                             color, thickness=0.01, visible=False)
+        self.pose: np.ndarray | None = None
+
+    def update(self, pose) -> None:
+        """Draw ``pose`` (earth-frame x, y, z, phi, theta, psi; ``app.mocap.source``), or hide
+        the outline for ``None``."""
+        if pose is None:
+            if self.lines.visible:
+                self.lines.visible = False
+            return
+        x, y, _z, phi, theta, psi = (float(v) for v in pose)
+        cart = rotation_z_up(rot_er(psi))
+        mast = rotation_z_up(rot_ep(phi, theta, psi))
+        rim = self._rim @ cart.T
+        top = self._mast @ mast.T  # as the robot's mast: L_v (0, 0, l) in the drawing frame
+        pts = np.concatenate([rim, top]) + point_z_up((x, y, 0.0))
+        self.lines.points = pts
+        if not self.lines.visible:
+            self.lines.visible = True
+        self.pose = np.asarray(pose, dtype=float)

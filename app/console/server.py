@@ -153,10 +153,11 @@ def run_hardware(args) -> int:
     from rada_model.parameter_sets import parameter_set
     robot = parse_hostport(args.robot)
     key = load_key(args.key_file)  # a bad key file: one line, exit 2, before anything starts
+    spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
+                       telemetry_port=args.telemetry_port, robot=robot, key=key,
+                       mocap=args.mocap, mocap_body=args.mocap_body).validate()
     if key is None:
         print(unkeyed_warning(args.telemetry_port), file=sys.stderr, flush=True)
-    spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
-                       telemetry_port=args.telemetry_port, robot=robot, key=key)
 
     def banner(c: Console) -> str:
         auth = "authenticated" if key is not None else "NOT authenticated"

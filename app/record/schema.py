@@ -12,6 +12,8 @@ path                            what                                            
 ``/<src>/V_quad``, ``V_bat``    battery voltages (when the sample has them)            V
 ``/<src>/state/<name>``         full simulator state (``STATE_NAMES``), simulations    SI
 ``/real/link/lost``             telemetry packets lost so far (hardware: per packet)   packets
+``/mocap/x`` ... ``psi``        motion-capture pose of the rigid body (``--mocap``)    m, rad
+``/mocap/robot``                its outline (``Transform3D``; cart circle, mast line)
 ``/real/link/dropped``          datagrams dropped so far, every reason                 packets
 ``/ref/phi_ref`` ... ydot_ref   references in force (``REF_NAMES``)                    rad, m/s
 ``/<src>/robot``                cart position (``Transform3D`` translation, per tick)
@@ -88,6 +90,11 @@ def _state_unit(s: State) -> str:
 
 STATE_UNITS = tuple(_state_unit(s) for s in State)
 
+MOCAP_NAMES = ("x", "y", "z", "phi", "theta", "psi")
+"""A motion-capture pose (``/mocap/<name>``, hardware mode): earth-frame position [m] (z down)
+and the Euler angles of ``L_EP`` [rad] of the rigid body followed."""
+MOCAP_UNITS = ("m", "m", "m", "rad", "rad", "rad")
+
 LINK_NAMES = ("link/lost", "link/dropped")
 """The robot's link counters beside each accepted telemetry packet: telemetry packets lost so
 far (sequence numbers never accepted) and datagrams dropped so far (every reason)."""
@@ -108,7 +115,8 @@ GROUP_SIZES = {"y": len(OUTPUT_NAMES), "positions": 2, "U": len(INPUT_NAMES),
 ONLY_SOURCE = {"state": "sim", "link": "real"}
 """Groups only one source logs: the simulator's full state; the robot link's counters."""
 
-COLORS = {"sim": (31, 119, 180), "real": (255, 127, 14), "ref": (110, 110, 110)}
+COLORS = {"sim": (31, 119, 180), "real": (255, 127, 14), "ref": (110, 110, 110),
+          "mocap": (44, 160, 44)}
 
 
 # ---------------------------------------------------------------------------- paths, blueprint
@@ -153,14 +161,18 @@ def blueprint(mode: str) -> rrb.Blueprint:
                                   contents=[entity(s, n) for s in srcs for n in INPUT_NAMES])
     yaw_pair = rrb.Horizontal(series("psi", "yaw psi"), commands)
     scene = rrb.Spatial3DView(name="robots", origin="/",
-                              contents=[entity(s, "robot/**") for s in srcs],
+                              contents=[entity(s, "robot/**") for s in srcs]
+                              + ([entity("mocap", "robot/**")] if "real" in srcs else []),
                               line_grid=rrb.LineGrid3D(visible=True, spacing=0.5))
     motors = rrb.TimeSeriesView(name=f"motors [{CMD_UNIT}]", origin="/",
                                 contents=[entity(s, "motors/**") for s in srcs])
     batteries = rrb.TimeSeriesView(name="batteries [V]", origin="/",
                                    contents=[entity(s, n) for s in srcs for n in BATTERY_NAMES])
     link = ([rrb.TimeSeriesView(name="link [packets]", origin="/",
-                                contents=[entity("real", n) for n in LINK_NAMES])]
+                                contents=[entity("real", n) for n in LINK_NAMES]),
+             rrb.TimeSeriesView(name="mocap against the robot [m]", origin="/",
+                                contents=[entity(s, n) for s in ("real", "mocap")
+                                          for n in POSITION_NAMES])]
             if "real" in srcs else [])
     tabs = rrb.Tabs(motors, batteries, *link,
                     rrb.TextDocumentView(name="parameters", origin="/params"),
@@ -255,6 +267,18 @@ def log_static_scene(rec: rr.RecordingStream, source: str, params: Params) -> No
                         radii=[0.02], labels=["1", "2", "3", "4"], colors=[color]), static=True)
 
 
+def log_static_outline(rec: rr.RecordingStream, source: str, params: Params) -> None:
+    """The outline a pose without a full robot is drawn as: the cart's rim and the mast."""
+    color = COLORS[source]
+    a = np.linspace(0.0, 2.0 * np.pi, 49)
+    rim = np.column_stack([params.R_r * np.cos(a), params.R_r * np.sin(a), np.zeros_like(a)])
+    rec.log(entity(source, "robot/cart"), rr.LineStrips3D([rim], colors=[color], radii=[0.005]),
+            static=True)
+    rec.log(entity(source, "robot/mast"),
+            rr.LineStrips3D([[[0.0, 0.0, 0.0], [0.0, 0.0, params.l]]], colors=[color],
+                            radii=[0.005], labels=[source], show_labels=False), static=True)
+
+
 def log_static_styling(rec: rr.RecordingStream, mode: str) -> None:
     for source in sources_of(mode):
         for group, names, units in GROUPS:
@@ -265,6 +289,11 @@ def log_static_styling(rec: rr.RecordingStream, mode: str) -> None:
                 rec.log(entity(source, name),
                         rr.SeriesLines(names=f"{label} [{unit}] ({source})",
                                        colors=[COLORS[source]]), static=True)
+    if mode == "hardware":
+        for name, unit in zip(MOCAP_NAMES, MOCAP_UNITS):
+            rec.log(entity("mocap", name),
+                    rr.SeriesLines(names=f"{name} [{unit}] (mocap)", colors=[COLORS["mocap"]]),
+                    static=True)
     for name, unit in zip(REF_NAMES, OUTPUT_UNITS):
         rec.log(entity("ref", name), rr.SeriesLines(names=f"{name} [{unit}]",
                                                     colors=[COLORS["ref"]], widths=[1.0]),

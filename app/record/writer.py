@@ -74,12 +74,14 @@ from app.record.schema import (
     APP_ID,
     GROUP_SIZES,
     GROUPS,
+    MOCAP_NAMES,
     MODES,
     ROBOT_TIME,
     SIM_TIME,
     SOURCES,
     blueprint,
     entity,
+    log_static_outline,
     log_static_scene,
     log_static_styling,
     metrics_markdown,
@@ -190,7 +192,7 @@ class Recorder:
         self._owner: int | None = None
         self._deferred_signal: tuple[int, Any] | None = None
         self._on_deferred_signal: Callable[[int, Any], None] | None = None
-        self._buf: dict[str, list[tuple]] = {"sim": [], "real": [], "ref": []}
+        self._buf: dict[str, list[tuple]] = {"sim": [], "real": [], "ref": [], "mocap": []}
         self._logs: list[Callable[[], None]] = []  # rr.log calls, sent within the next batch
         self._t0: float | None = None
         self._last_t: dict[str, float] = {}
@@ -314,6 +316,27 @@ class Recorder:
                 self._append_refs(t, refs)
             self._maybe_flush(t)
 
+    def log_mocap(self, t: float, robot_time: float, pose: Any) -> None:
+        """Log one motion-capture pose on the robot's timelines (hardware mode).
+
+        Parameters
+        ----------
+        t : float
+            Session time [s] (``sim_time``: the robot's run time, as ``/real``).
+        robot_time : float
+            The robot's clock at the pose [s] (estimated from the latest telemetry).
+        pose : array of 6
+            Earth-frame x, y, z [m] and the Euler angles phi, theta, psi of ``L_EP`` [rad]
+            (``app.mocap.source.pose_in_earth_frame``), logged to ``/mocap/<name>`` and drawn
+            as an outline at ``/mocap/robot``.
+        """
+        with self._locked():
+            if not self._accepting():
+                return
+            self._buf["mocap"].append((float(t), float(robot_time),
+                                       _as_row(pose, len(MOCAP_NAMES), "pose")))
+            self._maybe_flush(float(t))
+
     def scenario_hook(self) -> Callable[[Sample, Any], None]:
         """A callback for ``controllers.steptest.run_step_test(on_step=...)``.
 
@@ -430,7 +453,7 @@ class Recorder:
         self._t0 = None
         bufs = {k: v for k, v in self._buf.items() if v}
         logs, self._logs = self._logs, []
-        self._buf = {"sim": [], "real": [], "ref": []}
+        self._buf = {"sim": [], "real": [], "ref": [], "mocap": []}
         if bufs or logs:
             self._batch = self._batch_steps(bufs, logs)
 
@@ -505,6 +528,8 @@ class Recorder:
         for source, rows in bufs.items():
             if source == "ref":
                 yield from self._send_refs(rows)
+            elif source == "mocap":
+                yield from self._send_mocap(rows)
             else:
                 for part in ([r for r in rows if r[1] is not None],
                              [r for r in rows if r[1] is None]):
@@ -527,7 +552,7 @@ class Recorder:
                     size = self.size_bytes
                     with self._stats_lock:
                         for source, n in counts.items():
-                            self.rows_logged[source] += n
+                            self.rows_logged[source] = self.rows_logged.get(source, 0) + n
                         self._good_size = size
             except Exception as exc:  # noqa: BLE001 - reported through status
                 self._write_error = f"write error: {exc}"
@@ -553,6 +578,23 @@ class Recorder:
         idx = [rr.TimeColumn(SIM_TIME, duration=t)]
         for j, name in enumerate(REF_NAMES):
             self._send_scalars(entity("ref", name), idx, vals[j])
+            yield
+
+    def _send_mocap(self, rows: list[tuple]) -> Iterator[None]:
+        """Motion-capture poses: one scalar series per pose value and the outline's pose."""
+        idx = [rr.TimeColumn(SIM_TIME, duration=np.array([r[0] for r in rows])),
+               rr.TimeColumn(ROBOT_TIME, duration=np.array([r[1] for r in rows]))]
+        vals = np.stack([r[2] for r in rows])
+        for j, name in enumerate(MOCAP_NAMES):
+            self._send_scalars(entity("mocap", name), idx, vals[:, j].copy())
+            yield
+        angles = vals[:, [MOCAP_NAMES.index(n) for n in ("phi", "theta", "psi")]]
+        translation, cart_q, mast_q = poses(angles, vals[:, :2])
+        for sub, columns in (("robot", rr.Transform3D.columns(translation=translation)),
+                             ("robot/cart", rr.Transform3D.columns(quaternion=cart_q)),
+                             ("robot/mast", rr.Transform3D.columns(quaternion=mast_q))):
+            self._rec.send_columns(entity("mocap", sub), indexes=idx, columns=columns)
+            self.chunks_sent += 1
             yield
 
     def _send_part(self, source: str, rows: list[tuple]) -> Iterator[None]:
@@ -613,7 +655,7 @@ class Recorder:
         self.failed = True
         self.message = message
         self.rows_dropped += sum(len(b) for b in self._buf.values()) + self._inflight_rows
-        self._buf = {"sim": [], "real": [], "ref": []}
+        self._buf = {"sim": [], "real": [], "ref": [], "mocap": []}
         self._logs = []
         self._batch = None
         self._inflight_rows = 0
@@ -749,6 +791,8 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
             rec.log("/mode", rr.TextDocument(f"mode: {mode}"), static=True)
             for source in sources_of(mode):
                 log_static_scene(rec, source, params)
+            if mode == "hardware":
+                log_static_outline(rec, "mocap", params)
             log_static_styling(rec, mode)
             rec.flush(timeout_sec=flush_timeout)
         recorder._guard(statics)

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.review.logs import RobotLog, frozen_rows, load_log
+from app.review.logs import RobotLog, frozen_rows, load_log, with_mocap_positions
 from controllers import registry
 from controllers.metrics import METRIC_UNITS
 from controllers.steptest import AXIS_COLUMNS
@@ -346,7 +346,7 @@ def default_out(log_path: str | os.PathLike) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``rada compare`` arguments to ``parser``.
 
-    ``LOG``, ``--out FILE.rrd``, ``--controller``, ``--params``, ``--json``.
+    ``LOG``, ``--out FILE.rrd``, ``--controller``, ``--params``, ``--positions``, ``--json``.
     """
     from rada_model.parameter_sets import PARAM_SETS
     parser.add_argument("log", metavar="LOG",
@@ -358,6 +358,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="controller to simulate (default: the log's, else lqg)")
     parser.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
                         help="the model to simulate (default table-4.5, the thesis's)")
+    parser.add_argument("--positions", choices=("real", "mocap"), default="real",
+                        help="where the robot's positions come from: its telemetry (real), or "
+                             "the motion-capture poses recorded beside it (mocap; a recording "
+                             "of rada hardware --mocap)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -420,6 +424,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {out} is the log itself; choose another file")
     params = parameter_set(args.params)
     log = load_log(args.log)
+    if getattr(args, "positions", "real") == "mocap":
+        log = with_mocap_positions(log, args.log)
     res = compare(log, params, args.controller, out)
     if args.json:
         print(json.dumps(res.to_json(), allow_nan=False))

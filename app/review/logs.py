@@ -503,3 +503,45 @@ def _regularise(name: str, cols: dict, controller: str, from_log: bool,
                     resampled=resampled, notes=tuple(notes))
 
 
+
+
+# ---------------------------------------------------------------------------- mocap positions
+MOCAP_GAP_S = 0.1
+"""A row whose latest motion-capture pose is older than this is noted (the pose is held)."""
+
+
+def with_mocap_positions(log: RobotLog, path: str | os.PathLike) -> RobotLog:
+    """``log`` with its positions taken from the motion-capture poses recorded beside it
+    (``/mocap/x``, ``/mocap/y`` of a ``rada hardware --mocap ... --record`` file, on the robot's
+    clock): each row gets the latest pose at or before its time (rows before the first pose
+    get the first; rows more than :data:`MOCAP_GAP_S` after their pose are noted).
+
+    Raises
+    ------
+    ValueError
+        A log that is not a recording, or one without ``/mocap`` poses (one line).
+    """
+    from dataclasses import replace
+
+    from app.mocap.source import POSE_NAMES, read_replay
+    if Path(path).suffix.lower() != ".rrd":
+        raise ValueError(f"--positions mocap: {path} is not a recording (.rrd) with /mocap "
+                         "poses")
+    try:
+        frames = read_replay(path)
+    except ValueError as e:
+        raise ValueError(f"--positions mocap: {e}") from None
+    t_m = np.array([f[0] for f in frames])
+    xy = np.array([[f[1]["recorded"][POSE_NAMES.index(n)] for n in POSITION_NAMES]
+                   for f in frames])
+    i = np.searchsorted(t_m, log.t, side="right") - 1
+    held = np.maximum(i, 0)
+    notes = list(log.notes) + [f"positions from the motion capture ({len(frames)} poses)"]
+    before = int(np.count_nonzero(i < 0))
+    if before:
+        notes.append(f"{before} rows before the first motion-capture pose take its position")
+    stale = int(np.count_nonzero((i >= 0) & (log.t - t_m[held] > MOCAP_GAP_S)))
+    if stale:
+        notes.append(f"{stale} rows are more than {MOCAP_GAP_S:g} s after their "
+                     "motion-capture pose (held)")
+    return replace(log, positions=frozen_rows(xy[held]), notes=tuple(notes))

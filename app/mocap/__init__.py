@@ -1,0 +1,1 @@
+"""Motion capture beside the robot: ``rada hardware --mocap TYPE[:HOST]`` (``source``, ``client``)."""
