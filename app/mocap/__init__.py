@@ -1,1 +1,1 @@
-"""Motion capture beside the robot: ``rada hardware --mocap TYPE[:HOST]`` (``source``, ``client``)."""
+"""Motion capture beside the robot (``rada hardware --mocap TYPE[:HOST]``): source, client."""
