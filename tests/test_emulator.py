@@ -406,8 +406,8 @@ def test_subprocess_signal_exits_zero_quickly(sig):
     # control and numba (some 0.3-0.5 s on a shared core)
     assert took < 2.0, took
     assert got >= 15
-    assert out.startswith("RADA robot emulator link:")
-    assert out.splitlines()[1].startswith("RADA robot emulator stopped")
+    # (the link line after the ready line may sit in the buffer readline filled)
+    assert out.splitlines()[-1].startswith("RADA robot emulator stopped")
     assert "Traceback" not in err
 
 

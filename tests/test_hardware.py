@@ -230,12 +230,13 @@ def test_a_keyed_console_handshakes_with_a_keyed_robot_and_names_a_wrong_key(par
 def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path):
     tport, cport = free_udp_port(), free_udp_port()
     rrd = tmp_path / "hw.rrd"
-    emu = start_emulator(tport, cport, duration=12.0)
+    emu = start_emulator(tport, cport, duration=120.0)  # ended once the console is done
     try:
         con = subprocess.run([*RADA, "hardware", "--telemetry-port", str(tport), "--robot",
                               f"127.0.0.1:{cport}", "--port", "0", "--light", "--record",
                               str(rrd), "--duration", "4"], cwd=ROOT, capture_output=True,
                              text=True, timeout=180)
+        emu.terminate()
         emu_out, emu_err = emu.communicate(timeout=60)
     finally:
         if emu.poll() is None:
@@ -409,8 +410,8 @@ def run_hardware_against_emulator(tmp_path, console_flags=(), emulator_flags=(),
     stderr, the recording)."""
     tport, cport = free_udp_port(), free_udp_port()
     rrd, stats = tmp_path / "hw.rrd", tmp_path / "emulator-stats.json"
-    emu = start_emulator(tport, cport, seconds + 8.0, "reality", "lqg", "--stats-json",
-                         str(stats), *emulator_flags)
+    emu = start_emulator(tport, cport, 120.0, "reality", "lqg", "--stats-json",
+                         str(stats), *emulator_flags)  # ended once the console is done
     try:
         con = subprocess.run([*RADA, "hardware", "--telemetry-port", str(tport), "--robot",
                               f"127.0.0.1:{cport}", "--port", "0", "--light", "--record",
