@@ -118,6 +118,9 @@ def test_teleop_sends_references_only_while_the_deadman_is_held(rig):
     core, robot, clock = rig
     period(core, robot, clock)
     assert "telemetry from the robot (lqg)" in core.message
+    k = core.snapshot(Health()).k
+    period(core, robot, clock)  # a new packet is a new snapshot to draw, recorded or not
+    assert core.snapshot(Health()).k == k + 1 and core.recorder is None
     core.apply(cm.SetReference(1, "x", 0.3), clock.now)
     for _ in range(50):  # target set, deadman not held: nothing is sent
         c = period(core, robot, clock)
@@ -317,13 +320,14 @@ def test_the_emulated_robot_follows_a_held_deadman_and_stops_on_release(params):
 
 
 @pytest.mark.browser
-def test_the_hardware_console_shows_robot_ghost_and_link_health(params, artifacts):
+@pytest.mark.parametrize("loss", [0.0, 0.2], ids=["clean", "lossy"])
+def test_the_hardware_console_shows_robot_ghost_and_link_health(params, artifacts, loss):
     pw_mod = pytest.importorskip("playwright.sync_api")
     from app.console.process import SessionSpec
     from app.console.server import start_console
     from tests import browser as br
     tport, cport = free_udp_port(), free_udp_port()
-    emu = start_emulator(tport, cport, duration=60.0)
+    emu = start_emulator(tport, cport, 60.0, "reality", "lqg", "--loss", str(loss))
     console = start_console(SessionSpec("hardware", params, telemetry_port=tport,
                                         robot=("127.0.0.1", cport)), port=0, light=True)
     try:
@@ -335,12 +339,18 @@ def test_the_hardware_console_shows_robot_ghost_and_link_health(params, artifact
             assert page.get_by_text("Teleop", exact=True).first.is_visible()
             for hidden in ("LQG weights", "PID gains", "Disturbances"):
                 assert page.get_by_text(hidden, exact=True).count() == 0  # not offered
+            time.sleep(1.5)  # a full second of the loss window
             status = page.get_by_text("pkt/s").first.inner_text()
             rate = float(re.search(r"link (\d+) pkt/s", status).group(1))
-            assert 80 <= rate <= 110
+            shown = re.search(r"loss (\d+\.\d) % \((\d+) lost\)", status)
+            assert shown, status
+            if loss:  # the link line shows the loss: the last second's fraction, the count
+                assert 55 <= rate <= 100 and 5.0 <= float(shown.group(1)) <= 40.0, status
+                assert int(shown.group(2)) > 0
+            else:
+                assert 80 <= rate <= 110 and shown.groups() == ("0.0", "0"), status
             assert page.get_by_text("deadman required").first.is_visible()
-            time.sleep(1.0)
-            page.screenshot(path=str(artifacts / "hardware.png"))
+            page.screenshot(path=str(artifacts / f"hardware-{'lossy' if loss else 'clean'}.png"))
             b.close()
     finally:
         console.close()

@@ -325,3 +325,43 @@ def test_bad_mocap_flags_are_one_line(flags, words):
                        timeout=120)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert words in r.stderr
+
+
+@pytest.mark.browser
+def test_the_console_draws_the_mocap_outline_and_says_its_status(params, artifacts, tmp_path):
+    pw_mod = pytest.importorskip("playwright.sync_api")
+    from app.console.process import SessionSpec
+    from app.console.server import start_console
+    from tests import browser as br
+    from tests.test_hardware import start_emulator
+    poses = tmp_path / "poses.csv"
+    lines = ["t,body,x,y,z,qw,qx,qy,qz"]
+    for k in range(3000):  # beside the robot, toward the ghost, the mast tilted 10 degrees
+        a = 0.2 * k * 0.01
+        lines.append(f"{k * 0.01:.2f},rada,{0.4 + 0.1 * math.cos(a):.4f},"
+                     f"{0.5 + 0.1 * math.sin(a):.4f},0,"
+                     f"{math.cos(0.0873):.6f},{math.sin(0.0873):.6f},0,0")
+    poses.write_text("\n".join(lines) + "\n")
+    tport, cport = free_udp_port(), free_udp_port()
+    emu = start_emulator(tport, cport, 60.0, "ideal", "lqg")
+    console = start_console(SessionSpec("hardware", params, telemetry_port=tport,
+                                        robot=("127.0.0.1", cport), mocap=f"replay:{poses}"),
+                            port=0, light=True)
+    try:
+        br.wait_until(lambda: console.session.latest.mocap is not None, timeout=20)
+        with pw_mod.sync_playwright() as pw:
+            b = br.launch(pw)
+            page = br.open_console(b, console.url)
+            br.wait_until(lambda: page.get_by_text("mocap: replay").count() > 0, timeout=20)
+            status = page.get_by_text("mocap: replay").first.inner_text()
+            assert "body 'rada'" in status and " Hz" in status, status
+            time.sleep(1.0)
+            page.screenshot(path=str(artifacts / "hardware-mocap.png"))
+            outline = console.dashboard.outline
+            assert outline.lines.visible and outline.pose is not None  # drawn, and moving
+            b.close()
+        assert console.session.latest.mocap[3] == pytest.approx(0.1745, abs=1e-3)  # phi
+    finally:
+        console.close()
+        emu.terminate()
+        emu.wait(timeout=20)

@@ -119,6 +119,11 @@ class HardwareCore:
         self.t = 0.0
         """The robot's run time of the latest packet [s]."""
         self.packets_logged = 0
+        self.packets_taken = 0
+        """Telemetry packets taken by the loop (logged or not)."""
+        self.updates = 0
+        """Packets and motion-capture poses taken: the snapshot's ``k``, which the dashboard
+        redraws the scene on (``packets_logged`` stays 0 without a recording)."""
         self.resets = 0
         self.metrics: dict | None = None
         self.metrics_axis: str | None = None
@@ -231,19 +236,23 @@ class HardwareCore:
         mocap.poll(now)
         for t_local, pose in mocap.take():
             self.mocap_pose = frozen(np.asarray(pose, dtype=float))
+            self.updates += 1
             if self.real is None or self.recorder is None:
                 continue
             robot_time = self.real.timestamp + (t_local - self.real_received_at)
             self.recorder.log_mocap(robot_time - self.t0_robot, robot_time, pose)
             self.mocap_logged += 1
-        if not mocap.ok(now):
-            self.mocap_pose = None
+        if not mocap.ok(now) and self.mocap_pose is not None:
+            self.mocap_pose = None  # nothing drawn from a stopped stream
+            self.updates += 1
 
     def _take(self, pkt: Telemetry, recv_time: float, counts: LinkCounts) -> None:
         """One accepted telemetry packet: the real sample, the shadow's matching periods, logs
         (with the link's totals after it: packets lost and dropped so far)."""
         prev = self.real
         self.real, self.real_received_at = pkt, recv_time
+        self.packets_taken += 1
+        self.updates += 1
         name = pkt.controller
         known = name in registry.names("shadow")
         if self.t0_robot is None or (name != self.controller_name and known):
@@ -308,7 +317,7 @@ class HardwareCore:
             refs, robot_time = z, None
         teleop = self.teleop
         return Snapshot(
-            k=self.packets_logged, t=self.t, mode=self.mode, controller=self.controller_name,
+            k=self.updates, t=self.t, mode=self.mode, controller=self.controller_name,
             refs=frozen(refs), main=main,
             shadow=self.shadow.sample() if self.shadow is not None else None, health=health,
             mocap=self.mocap_pose,
