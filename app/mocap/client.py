@@ -79,7 +79,10 @@ def run_replay(path: str, speed: float = 1.0) -> int:
 
 
 def main(argv: list[str]) -> int:
+    import signal
+
     from app.mocap.source import parse_spec
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the console's: its parent ends us
     try:
         kind, host = parse_spec(argv[0] if argv else "")
     except ValueError as e:
