@@ -447,7 +447,7 @@ def test_the_onboard_example_follows_commands_and_falls_back_without_them(onboar
         kf = tmp_path / "robot.key"
         kf.write_bytes(key)
         kf.chmod(0o600)
-        key_args = ["--key", str(kf)]
+        key_args = ["--key-file", str(kf)]
     console = Endpoint(TEL, key)
     packets = []
     with TelemetryReceiver(0, endpoint=console, on_packet=lambda p, t: packets.append((p, t))

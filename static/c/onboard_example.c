@@ -1,12 +1,13 @@
 /* onboard_example.c: the robot's loop as an example of static/c/rada_link (docs/telemetry.md).
  *
- *   onboard_example --listen HOST:PORT --console HOST:PORT [--key FILE] [--duration S]
+ *   onboard_example --listen HOST:PORT --console HOST:PORT [--key-file FILE] [--duration S]
  *
  * Receives commands on --listen, runs the heartbeat rule and the LQG controller exported by
  * `rada design --format cpp` (the header is C99 too: rada_lqg_step), and sends telemetry to
- * --console at 100 Hz, authenticated with the 32-byte key file of `rada keygen` if --key is
- * given. Runs until --duration seconds have passed (default: forever), then prints its link
- * counters as JSON on stdout ({"accepted": N, "dropped": {...}}, LinkStats.to_json's format).
+ * --console at 100 Hz, authenticated with the 32-byte key file of `rada keygen` if --key-file
+ * (or --key) is given. Runs until --duration seconds have passed (default: forever), then
+ * prints its link counters as JSON on stdout ({"accepted": N, "dropped": {...}},
+ * LinkStats.to_json's format).
  *
  * THE PLANT IS A STAND-IN: there are no sensors or motors here. The measured xdot, ydot and psi
  * follow the references in force with a first-order lag (time constant PLANT_TAU_S, integrated
@@ -148,7 +149,7 @@ static void print_stats(const rada_link *link) {
 
 static int usage(void) {
     fprintf(stderr, "usage: onboard_example --listen HOST:PORT --console HOST:PORT "
-                    "[--key FILE] [--duration S]\n");
+                    "[--key-file FILE] [--duration S]\n");
     return 2;
 }
 
@@ -167,7 +168,9 @@ int main(int argc, char **argv) {
     for (i = 1; i < argc; ++i) {
         if (i + 1 < argc && strcmp(argv[i], "--listen") == 0) listen_at = argv[++i];
         else if (i + 1 < argc && strcmp(argv[i], "--console") == 0) console_at = argv[++i];
-        else if (i + 1 < argc && strcmp(argv[i], "--key") == 0) key_path = argv[++i];
+        else if (i + 1 < argc && (strcmp(argv[i], "--key-file") == 0 ||
+                                  strcmp(argv[i], "--key") == 0))
+            key_path = argv[++i];
         else if (i + 1 < argc && strcmp(argv[i], "--duration") == 0)
             duration = strtod(argv[++i], NULL);
         else return usage();
