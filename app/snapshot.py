@@ -25,10 +25,19 @@ class Health:
     """Controller deadlines missed since start."""
     clients: int = 0
     packet_rate: float = 0.0
+    """Accepted telemetry packets in the last second."""
     packet_loss: float = 0.0
+    """Fraction of the telemetry lost over the last second."""
     latency_ms: float = 0.0
     stale: bool = False
     dropped: int = 0
+    """Telemetry datagrams dropped since the start (every reason)."""
+    lost: int = 0
+    """Telemetry packets lost since the start (sequence numbers never accepted)."""
+    dropped_by: tuple = ()
+    """The drop reasons seen, most frequent first, as (reason, count) pairs."""
+    mocap: str = ""
+    """The motion-capture source's status line (hardware mode with ``--mocap``), '' without."""
     recorder: str = ""
 
 
@@ -55,6 +64,9 @@ class Snapshot:
     max_pole: float = float("nan")
     message: str = ""
     robot_time: float | None = None
+    mocap: np.ndarray | None = None
+    """The latest motion-capture pose of the rigid body followed (earth-frame x, y, z, phi,
+    theta, psi; ``app.mocap.source``), while poses arrive; ``None`` otherwise."""
     targets: np.ndarray | None = None
     """Teleop targets (xdot, ydot [m/s], psi [rad]) the references are moving toward."""
     driver: int | None = None

@@ -63,6 +63,13 @@ class SessionSpec:
         A recording to write.
     telemetry_port, telemetry_host, robot
         Hardware mode: where telemetry arrives, where commands go.
+    key : bytes, optional
+        Hardware mode: the link's shared key, read and checked by the parent
+        (``app.link.keys.read_key_file``) so that a bad key file stops ``rada hardware`` before
+        anything starts; ``None``: the unkeyed link. Never shown in the spec's repr.
+    mocap, mocap_body : str
+        Hardware mode: a motion-capture source (``TYPE[:HOST]``, ``app.mocap.source``; checked
+        by :meth:`validate`) and the rigid body to follow.
     """
 
     mode: str
@@ -73,6 +80,9 @@ class SessionSpec:
     telemetry_port: int = 0
     telemetry_host: str = "127.0.0.1"
     robot: tuple[str, int] | None = None
+    key: bytes | None = field(default=None, repr=False)
+    mocap: str | None = None
+    mocap_body: str = "rada"
 
     def validate(self) -> SessionSpec:
         if self.mode not in MODES:
@@ -82,6 +92,13 @@ class SessionSpec:
         self.sim_config.validate()
         if self.mode == "hardware" and self.robot is None:
             raise ValueError("a hardware session needs the robot's address")
+        if self.key is not None and (not isinstance(self.key, bytes) or not self.key):
+            raise ValueError("the link key must be non-empty bytes (or None)")
+        if self.mocap is not None:
+            from app.mocap.source import parse_spec
+            parse_spec(self.mocap)
+            if not self.mocap_body.strip():
+                raise ValueError("--mocap-body: the rigid body's name must not be empty")
         return self
 
 
@@ -110,7 +127,8 @@ def build_session(spec: SessionSpec):
             from app.console.hardware import HardwareCore
             try:
                 core = HardwareCore(spec.params, spec.telemetry_port, spec.robot,
-                                    spec.telemetry_host, recorder)
+                                    spec.telemetry_host, recorder, key=spec.key,
+                                    mocap=spec.mocap, mocap_body=spec.mocap_body)
             except OSError as e:
                 raise ValueError(f"cannot listen for telemetry on {spec.telemetry_host}:"
                                  f"{spec.telemetry_port}: {e.strerror or e}") from None
@@ -134,8 +152,8 @@ def session_final(session) -> dict:
     out = {"k_total": session.k_total, "missed": session.missed}
     if core.mode == "hardware":
         s = core.receiver.stats
-        out.update(accepted=s.accepted, dropped=s.dropped_total,
-                   packets_logged=core.packets_logged)
+        out.update(accepted=s.accepted, dropped=s.dropped_total, lost=s.gaps,
+                   dropped_by=dict(s.dropped_by()), packets_logged=core.packets_logged)
     return out
 
 

@@ -11,6 +11,10 @@ path                            what                                            
 ``/<src>/motors/u1`` ... uw4    motor commands after mixing (``MOTOR_NAMES``)          PWM
 ``/<src>/V_quad``, ``V_bat``    battery voltages (when the sample has them)            V
 ``/<src>/state/<name>``         full simulator state (``STATE_NAMES``), simulations    SI
+``/real/link/lost``             telemetry packets lost so far (hardware: per packet)   packets
+``/mocap/x`` ... ``psi``        motion-capture pose of the rigid body (``--mocap``)    m, rad
+``/mocap/robot``                its outline (``Transform3D``; cart circle, mast line)
+``/real/link/dropped``          datagrams dropped so far, every reason                 packets
 ``/ref/phi_ref`` ... ydot_ref   references in force (``REF_NAMES``)                    rad, m/s
 ``/<src>/robot``                cart position (``Transform3D`` translation, per tick)
 ``/<src>/robot/cart``           cart yaw (``Transform3D`` quaternion) + static geometry
@@ -86,6 +90,15 @@ def _state_unit(s: State) -> str:
 
 STATE_UNITS = tuple(_state_unit(s) for s in State)
 
+MOCAP_NAMES = ("x", "y", "z", "phi", "theta", "psi")
+"""A motion-capture pose (``/mocap/<name>``, hardware mode): earth-frame position [m] (z down)
+and the Euler angles of ``L_EP`` [rad] of the rigid body followed."""
+MOCAP_UNITS = ("m", "m", "m", "rad", "rad", "rad")
+
+LINK_NAMES = ("link/lost", "link/dropped")
+"""The robot's link counters beside each accepted telemetry packet: telemetry packets lost so
+far (sequence numbers never accepted) and datagrams dropped so far (every reason)."""
+
 # Sample groups: (group, entity sub-paths, units). The one table of what a source logs.
 GROUPS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
     ("y", OUTPUT_NAMES, OUTPUT_UNITS),
@@ -94,11 +107,16 @@ GROUPS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
     ("motors", tuple("motors/" + n for n in MOTOR_NAMES), (CMD_UNIT,) * len(MOTOR_NAMES)),
     ("batteries", BATTERY_NAMES, ("V", "V")),
     ("state", tuple("state/" + n for n in STATE_NAMES), STATE_UNITS),
+    ("link", LINK_NAMES, ("packets", "packets")),
 )
 GROUP_SIZES = {"y": len(OUTPUT_NAMES), "positions": 2, "U": len(INPUT_NAMES),
-               "motors": len(MOTOR_NAMES), "batteries": 2, "state": N_STATE}
+               "motors": len(MOTOR_NAMES), "batteries": 2, "state": N_STATE,
+               "link": len(LINK_NAMES)}
+ONLY_SOURCE = {"state": "sim", "link": "real"}
+"""Groups only one source logs: the simulator's full state; the robot link's counters."""
 
-COLORS = {"sim": (31, 119, 180), "real": (255, 127, 14), "ref": (110, 110, 110)}
+COLORS = {"sim": (31, 119, 180), "real": (255, 127, 14), "ref": (110, 110, 110),
+          "mocap": (44, 160, 44)}
 
 
 # ---------------------------------------------------------------------------- paths, blueprint
@@ -116,7 +134,7 @@ def blueprint(mode: str) -> rrb.Blueprint:
 
     Per axis pair, real against simulation against reference side by side: (x velocity, pitch),
     (y velocity, roll), (yaw, commands U); on the right the 3D scene and tabs with the motor
-    commands, batteries, parameters and metrics.
+    commands, batteries, the link's counters (hardware), parameters and metrics.
 
     Parameters
     ----------
@@ -143,13 +161,20 @@ def blueprint(mode: str) -> rrb.Blueprint:
                                   contents=[entity(s, n) for s in srcs for n in INPUT_NAMES])
     yaw_pair = rrb.Horizontal(series("psi", "yaw psi"), commands)
     scene = rrb.Spatial3DView(name="robots", origin="/",
-                              contents=[entity(s, "robot/**") for s in srcs],
+                              contents=[entity(s, "robot/**") for s in srcs]
+                              + ([entity("mocap", "robot/**")] if "real" in srcs else []),
                               line_grid=rrb.LineGrid3D(visible=True, spacing=0.5))
     motors = rrb.TimeSeriesView(name=f"motors [{CMD_UNIT}]", origin="/",
                                 contents=[entity(s, "motors/**") for s in srcs])
     batteries = rrb.TimeSeriesView(name="batteries [V]", origin="/",
                                    contents=[entity(s, n) for s in srcs for n in BATTERY_NAMES])
-    tabs = rrb.Tabs(motors, batteries,
+    link = ([rrb.TimeSeriesView(name="link [packets]", origin="/",
+                                contents=[entity("real", n) for n in LINK_NAMES]),
+             rrb.TimeSeriesView(name="mocap against the robot [m]", origin="/",
+                                contents=[entity(s, n) for s in ("real", "mocap")
+                                          for n in POSITION_NAMES])]
+            if "real" in srcs else [])
+    tabs = rrb.Tabs(motors, batteries, *link,
                     rrb.TextDocumentView(name="parameters", origin="/params"),
                     rrb.TextDocumentView(name="metrics", origin="/metrics"),
                     rrb.TextLogView(name="events", origin="/events"))
@@ -242,16 +267,33 @@ def log_static_scene(rec: rr.RecordingStream, source: str, params: Params) -> No
                         radii=[0.02], labels=["1", "2", "3", "4"], colors=[color]), static=True)
 
 
+def log_static_outline(rec: rr.RecordingStream, source: str, params: Params) -> None:
+    """The outline a pose without a full robot is drawn as: the cart's rim and the mast."""
+    color = COLORS[source]
+    a = np.linspace(0.0, 2.0 * np.pi, 49)
+    rim = np.column_stack([params.R_r * np.cos(a), params.R_r * np.sin(a), np.zeros_like(a)])
+    rec.log(entity(source, "robot/cart"), rr.LineStrips3D([rim], colors=[color], radii=[0.005]),
+            static=True)
+    rec.log(entity(source, "robot/mast"),
+            rr.LineStrips3D([[[0.0, 0.0, 0.0], [0.0, 0.0, params.l]]], colors=[color],
+                            radii=[0.005], labels=[source], show_labels=False), static=True)
+
+
 def log_static_styling(rec: rr.RecordingStream, mode: str) -> None:
     for source in sources_of(mode):
         for group, names, units in GROUPS:
-            if source == "real" and group == "state":
+            if ONLY_SOURCE.get(group, source) != source:
                 continue
             for name, unit in zip(names, units):
                 label = name.split("/")[-1]
                 rec.log(entity(source, name),
                         rr.SeriesLines(names=f"{label} [{unit}] ({source})",
                                        colors=[COLORS[source]]), static=True)
+    if mode == "hardware":
+        for name, unit in zip(MOCAP_NAMES, MOCAP_UNITS):
+            rec.log(entity("mocap", name),
+                    rr.SeriesLines(names=f"{name} [{unit}] (mocap)", colors=[COLORS["mocap"]]),
+                    static=True)
     for name, unit in zip(REF_NAMES, OUTPUT_UNITS):
         rec.log(entity("ref", name), rr.SeriesLines(names=f"{name} [{unit}]",
                                                     colors=[COLORS["ref"]], widths=[1.0]),
