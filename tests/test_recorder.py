@@ -226,6 +226,60 @@ def test_blueprint_views_per_mode():
         blueprint("replay")
 
 
+def test_footerless_recording_is_complete_and_verifies_without_the_footer_check(tmp_path,
+                                                                               params):
+    path = tmp_path / "nofooter.rrd"
+    with open_recorder(str(path), "hardware", params, footer=False) as rec:
+        for k in range(TICKS):
+            rec.log_snapshot(make_snapshot(k, "hardware"))
+    assert rec.rows_logged == {"sim": TICKS, "real": TICKS, "ref": TICKS}
+    assert verify(path, "--check-footers", "false").returncode == 0
+    assert verify(path).returncode != 0, "no footer was asked for"
+    with pytest.warns(Warning, match="no footer"):
+        df = read(path, "sim_time", ["/real/xdot"])
+    np.testing.assert_array_equal(scalars(df, "/real/xdot"),
+                                  [make_sample(k, "real").y[3] for k in range(TICKS)])
+
+
+MEMORY_CHILD = textwrap.dedent("""
+    import json, sys
+    sys.path.insert(0, sys.argv[3])
+    from test_recorder import make_snapshot
+    from app.record.writer import open_recorder
+    from rada_model.parameters import Params
+
+    def rss_mb():
+        with open("/proc/self/status") as f:
+            return next(int(l.split()[1]) for l in f if l.startswith("VmRSS:")) / 1024
+
+    # One tick per batch: 48 chunks per snapshot, as many as 5 minutes of a session make.
+    rec = open_recorder(sys.argv[1], "sim", Params(), footer=sys.argv[2] == "footer")
+    marks = []
+    for k in range(1400):
+        rec.log_snapshot(make_snapshot(k, "sim"))
+        rec.flush()
+        if k in (199, 1399):
+            marks.append((rss_mb(), rec.chunks_sent))
+    rec.close()
+    print(json.dumps({"mb": marks[1][0] - marks[0][0], "chunks": marks[1][1] - marks[0][1]}))
+""")
+
+
+def test_footerless_recorder_memory_stays_flat(tmp_path):
+    """Rerun keeps a footer manifest row per chunk until close (about 1.3 kB each); without the
+    footer nothing the recorder or Rerun keeps may grow with the chunks written."""
+    script = tmp_path / "child.py"
+    script.write_text(MEMORY_CHILD)
+    res = subprocess.run([sys.executable, str(script), str(tmp_path / "m.rrd"), "no-footer",
+                          str(ROOT / "tests")], capture_output=True, text=True, env=child_env(),
+                         cwd=ROOT, timeout=300)
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout.strip().splitlines()[-1])
+    assert report["chunks"] == 1200 * 48
+    # 57,600 chunks: with the footer's manifest the process grows by about 70 MB (measured).
+    assert report["mb"] < 10.0, report
+
+
 # ---------------------------------------------------------------------------- signals
 SIGNAL_CHILD = textwrap.dedent("""
     import json, sys, time

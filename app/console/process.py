@@ -99,7 +99,9 @@ def build_session(spec: SessionSpec):
     recorder = None
     if spec.record:
         from app.record.writer import open_recorder
-        recorder = open_recorder(spec.record, mode=spec.mode, params=spec.params)
+        # No footer: Rerun would keep its manifest in memory for as long as the session runs
+        # (app.record.writer, "Memory and the footer").
+        recorder = open_recorder(spec.record, mode=spec.mode, params=spec.params, footer=False)
     try:
         if spec.mode == "sim":
             from app.console.session import SimCore

@@ -13,6 +13,22 @@ one small chunk per signal and batch; ``flush_period=1.0`` roughly halves it, an
 
 The entity paths, units and blueprint are ``app.record.schema``'s.
 
+Memory and the footer
+---------------------
+Rerun's file sink keeps, for the footer it writes at close, one manifest row per chunk in
+memory, padded in every index column of the recording: about 41 bytes plus 17 per component
+descriptor (a sim recording's manifest has 57 columns, ``rerun rrd stats``; the static scene and
+the series styling bring most of them). Measured: about 1.3 kB of resident memory per chunk
+(the vectors' spare capacity included), at 192 chunks per second of sim data; a recorded
+``rada sim --rate 4`` session process grew by 2770 MB per hour of wall time, 736 MB per
+simulated hour (``bench/leak_probe.py``, slope after the first minute), released only when the
+file is closed. With ``footer=False`` (:func:`open_recorder`) Rerun keeps no manifest: 4.8 MB
+per hour of wall time (1.2 per simulated hour), the same probe.
+The consoles record that way, since a session has no length bound. Such a file loads and passes
+``rerun rrd verify --check-footers false``; ``rerun rrd optimize FILE -o OUT`` adds the footer
+later and compacts the chunks. Scenario runs and ``rada compare`` outputs are short and keep
+their footer.
+
 Disk full and write errors
 --------------------------
 Rerun 0.41 writes the file from a background thread. Measured on this machine (tmpfs of 256 kB
@@ -24,9 +40,10 @@ and in the second case ``rec.disconnect()`` and the interpreter's exit hook can 
 The truncated file has no footer, so ``rerun rrd verify`` rejects it. So the recorder:
 
 1. checks the free space (``shutil.disk_usage``) before every batch and stops cleanly below a
-   margin (``min_free_mb``, default 50 MB, plus a reserve for the footer, which grows by about
-   25-40 bytes per chunk written): the stream is flushed and closed normally, the file keeps
-   its footer and verifies. This is the path a slowly filling disk takes.
+   margin (``min_free_mb``, default 50 MB, plus, if it writes a footer, a reserve for it, which
+   grows by about 25-40 bytes per chunk written): the stream is flushed and closed normally,
+   the file keeps its footer (if any) and verifies. This is the path a slowly filling disk
+   takes.
 2. as a backstop for a sudden failure, does a *blocking* ``rec.flush(timeout_sec=flush_timeout)``
    after every batch, in a helper thread (typically 0.5 ms), and records the file size each
    time it succeeds; nothing is sent while a flush is being confirmed, so that size is a message
@@ -47,7 +64,8 @@ Signals
 process exits, so an interrupted session leaves a file for which ``rerun rrd verify FILE`` exits 0
 (``.venv/bin/rerun``); ``tests/test_recorder.py`` checks it with real SIGTERM and SIGINT.
 A SIGKILL or power cut loses the footer and the last batch; such a file still loads
-(``rerun rrd verify --check-footers false``).
+(``rerun rrd verify --check-footers false``). A recording opened with ``footer=False`` verifies
+with ``--check-footers false`` only, however it ends.
 """
 
 from __future__ import annotations
@@ -158,6 +176,8 @@ class Recorder:
         session republishing the same instant).
     chunks_sent : int
         ``send_columns`` calls so far (each is one chunk in the file).
+    footer : bool
+        Whether the file gets a footer at close (see :func:`open_recorder`).
     failed : bool
         True once the recording stopped on a write problem (see :attr:`status`).
     closed : bool
@@ -169,7 +189,7 @@ class Recorder:
     def __init__(self, rec: rr.RecordingStream, path: str, mode: str, params: Params, *,
                  flush_period: float = FLUSH_PERIOD_S, min_free_mb: float = MIN_FREE_MB,
                  flush_timeout: float = FLUSH_TIMEOUT_S,
-                 close_timeout: float = CLOSE_TIMEOUT_S) -> None:
+                 close_timeout: float = CLOSE_TIMEOUT_S, footer: bool = True) -> None:
         """Use :func:`open_recorder`, which checks the path and starts the file sink."""
         self._rec = rec
         self.path = path
@@ -179,6 +199,7 @@ class Recorder:
         self.min_free_bytes = int(min_free_mb * 1e6)
         self.flush_timeout = float(flush_timeout)
         self.close_timeout = float(close_timeout)
+        self.footer = bool(footer)
         self.chunks_sent = 0
         self.rows_logged: dict[str, int] = {"sim": 0, "real": 0, "ref": 0}
         self.rows_dropped = 0
@@ -488,7 +509,9 @@ class Recorder:
         except OSError as exc:
             self._fail(f"cannot check free space: {exc}", hard=False)
             return
-        need = self.min_free_bytes + FOOTER_BASE_BYTES + FOOTER_BYTES_PER_CHUNK * self.chunks_sent
+        need = self.min_free_bytes
+        if self.footer:
+            need += FOOTER_BASE_BYTES + FOOTER_BYTES_PER_CHUNK * self.chunks_sent
         if free < need:
             self._fail(f"disk full ({free / 1e6:.0f} MB free, margin {need / 1e6:.0f} MB)",
                        hard=False)
@@ -689,8 +712,8 @@ def check_recording_path(path: str, min_free_mb: float = MIN_FREE_MB) -> str:
 
 def open_recorder(path: str, mode: str, params: Params, *, flush_period: float = FLUSH_PERIOD_S,
                   min_free_mb: float = MIN_FREE_MB, flush_timeout: float = FLUSH_TIMEOUT_S,
-                  close_timeout: float = CLOSE_TIMEOUT_S,
-                  recording_name: str | None = None) -> Recorder:
+                  close_timeout: float = CLOSE_TIMEOUT_S, recording_name: str | None = None,
+                  footer: bool = True) -> Recorder:
     """Start recording a session to ``path``.
 
     Parameters
@@ -711,6 +734,10 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
         Bound on closing the file sink (Rerun can block forever on a dead writer).
     recording_name : str, optional
         Name shown in the viewer's recording list (default: the file name).
+    footer : bool
+        Write Rerun's footer (a manifest of every chunk) at close. Rerun keeps that manifest in
+        memory until then, about 1.3 kB per chunk here (820 MB per hour of sim data); pass
+        False for sessions of unbounded length (see "Memory and the footer" above).
 
     Returns
     -------
@@ -727,12 +754,12 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
     p = _check_path(path, min_free_mb)
     rec = rr.RecordingStream(APP_ID, recording_id=uuid.uuid4())
     try:
-        rec.save(p, default_blueprint=blueprint(mode))
+        rec.save(p, default_blueprint=blueprint(mode), write_footer=footer)
     except Exception as exc:  # rerun raises RuntimeError on a file it cannot write
         raise ValueError(f"cannot record to {path}: {exc}") from exc
     recorder = Recorder(rec, p, mode, params, flush_period=flush_period,
                         min_free_mb=min_free_mb, flush_timeout=flush_timeout,
-                        close_timeout=close_timeout)
+                        close_timeout=close_timeout, footer=footer)
     with recorder._locked():
         def statics() -> None:
             rec.send_recording_name(recording_name or os.path.basename(p))
