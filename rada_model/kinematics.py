@@ -48,9 +48,11 @@ def rot_ep_partials(phi: float, theta: float, psi: float) -> tuple[np.ndarray, .
 
 
 def rot_er(psi: float) -> np.ndarray:
-    """L_ER, eq. 2.2: robot body frame to earth frame (3x3)."""
+    """L_ER, eq. 2.2: robot body frame to earth frame (3x3; ``(3, 3, n)`` for ``n`` angles, as
+    :func:`rot_ep` gives them)."""
     c, s = np.cos(psi), np.sin(psi)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    z, o = np.zeros_like(c), np.ones_like(c)
+    return np.array([[c, -s, z], [s, c, z], [z, z, o]])
 
 
 def a_pe(phi: float, theta: float) -> np.ndarray:
@@ -90,6 +92,32 @@ def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
+def quat_wxyz_from_matrices(R: np.ndarray) -> np.ndarray:
+    """:func:`quat_wxyz_from_matrix` of a stack of rotation matrices ``(..., 3, 3)``, vectorised
+    (the same branch for each matrix, so the same quaternion, not its negative): ``(..., 4)``."""
+    m = np.asarray(R, dtype=float)
+    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    d21, d02, d10 = (m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
+                     m[..., 1, 0] - m[..., 0, 1])
+    a01, a02, a12 = (m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0],
+                     m[..., 1, 2] + m[..., 2, 1])
+    tr = m00 + m11 + m22
+    b0 = tr > 0.0
+    b1 = ~b0 & (m00 > m11) & (m00 > m22)
+    b2 = ~b0 & ~b1 & (m11 > m22)
+    with np.errstate(invalid="ignore", divide="ignore"):  # the branches not taken
+        s0 = 2.0 * np.sqrt(tr + 1.0)
+        s1 = 2.0 * np.sqrt(1.0 + m00 - m11 - m22)
+        s2 = 2.0 * np.sqrt(1.0 + m11 - m00 - m22)
+        s3 = 2.0 * np.sqrt(1.0 + m22 - m00 - m11)
+        q0 = np.stack([0.25 * s0, d21 / s0, d02 / s0, d10 / s0], axis=-1)
+        q1 = np.stack([d21 / s1, 0.25 * s1, a01 / s1, a02 / s1], axis=-1)
+        q2 = np.stack([d02 / s2, a01 / s2, 0.25 * s2, a12 / s2], axis=-1)
+        q3 = np.stack([d10 / s3, a02 / s3, a12 / s3, 0.25 * s3], axis=-1)
+    q = np.where(b0[..., None], q0, np.where(b1[..., None], q1, np.where(b2[..., None], q2, q3)))
+    return q / np.sqrt(np.sum(q * q, axis=-1, keepdims=True))
+
+
 Z_UP_FLIP = np.diag([1.0, -1.0, -1.0])
 """Rx(pi): the model's z-down frames drawn z-up (viser's world, Rerun's ``RIGHT_HAND_Z_UP``)."""
 
@@ -113,4 +141,4 @@ def wheel_positions(R_r: float) -> np.ndarray:
 def wxyz_to_xyzw(q) -> np.ndarray:
     """viser uses (w, x, y, z), Rerun (x, y, z, w): convert here and nowhere else."""
     q = np.asarray(q, dtype=float)
-    return np.array([q[1], q[2], q[3], q[0]])
+    return q[..., [1, 2, 3, 0]]

@@ -25,7 +25,14 @@ from app.record.writer import install_signal_flush, open_recorder
 from app.review.viewer import review, review_command
 from app.snapshot import Snapshot
 from controllers.closed_loop import Sample, frozen
-from rada_model.kinematics import mast_top
+from rada_model.kinematics import (
+    mast_top,
+    quat_wxyz_from_matrix,
+    rot_ep,
+    rot_er,
+    rotation_z_up,
+    wxyz_to_xyzw,
+)
 from rada_model.names import INPUT_NAMES, MOTOR_NAMES, N_STATE, OUTPUT_NAMES, REF_NAMES, STATE_NAMES
 from rada_model.parameter_sets import parameter_set
 from rada_model.parameters import Params
@@ -339,7 +346,7 @@ def test_signal_mid_run_leaves_a_verified_complete_file(tmp_path, signum):
 # ---------------------------------------------------------------------------- disk full
 def test_disk_full_margin_stops_cleanly(tmp_path, params, monkeypatch):
     path = tmp_path / "full.rrd"
-    rec = open_recorder(str(path), "hardware", params)
+    rec = open_recorder(str(path), "hardware", params, flush_period=0.25)
     for k in range(100):
         rec.log_snapshot(make_snapshot(k, "hardware"))
     rec.flush()
@@ -389,7 +396,8 @@ WRITE_FAIL_CHILD = textwrap.dedent("""
     from controllers.closed_loop import Sample, frozen
     from rada_model.parameters import Params
 
-    rec = open_recorder(sys.argv[1], "sim", Params(), flush_timeout=1.0, close_timeout=1.0)
+    rec = open_recorder(sys.argv[1], "sim", Params(), flush_period=0.25, flush_timeout=1.0,
+                        close_timeout=1.0)
     # Writes past 250 kB fail with EFBIG in rerun's writer thread, like a disk that just filled.
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     resource.setrlimit(resource.RLIMIT_FSIZE, (250_000, resource.RLIM_INFINITY))
@@ -526,6 +534,25 @@ def test_poses_draw_the_model_z_up():
     assert _rotate(mast_q[2], [0, 0, l])[1] < 0  # positive roll: top toward model +y = drawn -y
     heading = _rotate(cart_q[3], [1.0, 0.0, 0.0])  # yaw 0.7: +x turns toward model +y
     np.testing.assert_allclose(heading, [np.cos(0.7), -np.sin(0.7), 0.0], atol=1e-12)
+
+
+def test_poses_of_many_rows_equal_the_one_matrix_formulas():
+    """The vectorised poses are the scalar kinematics row by row, every quaternion branch
+    (trace > 0 and each largest diagonal) and the same sign."""
+    rng = np.random.default_rng(5)
+    angles = np.r_[rng.normal(0, 0.1, (200, 3)), rng.uniform(-np.pi, np.pi, (200, 3)),
+                   [[0, 0, np.pi], [np.pi, 0, 0], [0, np.pi, 0], [np.pi, 0, np.pi / 2]]]
+    xy = rng.normal(0, 1, (len(angles), 2))
+    _, cart_q, mast_q = poses(angles, xy)
+    for (phi, theta, psi), cq, mq in zip(angles, cart_q, mast_q):
+        np.testing.assert_allclose(
+            cq, wxyz_to_xyzw(quat_wxyz_from_matrix(rotation_z_up(rot_er(psi)))), atol=1e-15)
+        np.testing.assert_allclose(
+            mq, wxyz_to_xyzw(quat_wxyz_from_matrix(rotation_z_up(rot_ep(phi, theta, psi)))),
+            atol=1e-15)
+    branches = {int(np.argmax([np.trace(m) > 0, *(np.diag(m) == np.diag(m).max())]))
+                for m in (rotation_z_up(rot_ep(*a)) for a in angles)}
+    assert branches == {0, 1, 2, 3}
 
 
 def test_signal_between_ticks_closes_then_exits_and_handlers_restore(tmp_path, params):

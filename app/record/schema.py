@@ -32,7 +32,7 @@ the robot's own clock) when the robot reports it.
 3D scene: the model's earth frame is z-down; the scene is drawn z-up with
 ``rada_model.kinematics.point_z_up`` / ``rotation_z_up`` and ``ViewCoordinates.RIGHT_HAND_Z_UP``
 on ``/``, as ``docs/conventions.md`` prescribes. Quaternions come from ``rada_model.kinematics``
-(``quat_wxyz_from_matrix`` then ``wxyz_to_xyzw``: Rerun is xyzw). The simulator is posed from its
+(``quat_wxyz_from_matrices`` then ``wxyz_to_xyzw``: Rerun is xyzw). The simulator is posed from its
 true state, the robot from its measured y and positions.
 """
 
@@ -44,7 +44,7 @@ import rerun.blueprint as rrb
 
 from rada_model.kinematics import (
     point_z_up,
-    quat_wxyz_from_matrix,
+    quat_wxyz_from_matrices,
     rot_ep,
     rot_er,
     rotation_z_up,
@@ -160,10 +160,6 @@ def blueprint(mode: str) -> rrb.Blueprint:
 
 
 # ---------------------------------------------------------------------------- poses
-def _quat_xyzw(R: np.ndarray) -> np.ndarray:
-    return wxyz_to_xyzw(quat_wxyz_from_matrix(R))
-
-
 def poses(angles: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drawing-frame (z-up) poses of the cart and mast for rows of (phi, theta, psi) and (x, y).
 
@@ -181,14 +177,14 @@ def poses(angles: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     cart_q, mast_q : (n, 4) arrays
         xyzw quaternions of the cart (yaw) and of the mast (``L_EP``), in the drawing frame.
     """
+    angles = np.asarray(angles, dtype=float)
     n = angles.shape[0]
     translation = point_z_up(np.column_stack([xy, np.zeros(n)]))
-    cart_q = np.empty((n, 4))
-    mast_q = np.empty((n, 4))
-    for i, (phi, theta, psi) in enumerate(angles):
-        cart_q[i] = _quat_xyzw(rotation_z_up(rot_er(psi)))
-        mast_q[i] = _quat_xyzw(rotation_z_up(rot_ep(phi, theta, psi)))
-    return translation, cart_q, mast_q
+    phi, theta, psi = angles[:, 0], angles[:, 1], angles[:, 2]
+    cart = rotation_z_up(np.moveaxis(rot_er(psi), -1, 0))  # (n, 3, 3), all rows at once
+    mast = rotation_z_up(np.moveaxis(rot_ep(phi, theta, psi), -1, 0))
+    return (translation, wxyz_to_xyzw(quat_wxyz_from_matrices(cart)),
+            wxyz_to_xyzw(quat_wxyz_from_matrices(mast)))
 
 
 def params_markdown(params: Params) -> str:

@@ -2,14 +2,20 @@
 
 One :class:`Recorder` per session writes one explicit ``rr.RecordingStream`` (never the global
 one) to a file. Samples are buffered and written with ``send_columns`` (one chunk per signal)
-about every 0.25 s of data, not one ``rr.log`` per signal per tick.
+every 2 s of data (``FLUSH_PERIOD_S``), not one ``rr.log`` per signal per tick.
 
 Cost (``bench/recorder_log.py``, hardware mode: 67 scalars + 6 transforms per tick): logging
 calls never wait for the disk. A batch is about 80 ``send_columns`` calls, spread over the
 following logging calls, a few per call; the blocking flush that confirms a batch runs in a
-helper thread. The file grows by about 0.5 MB per second of hardware data (about 2 GB an hour:
-one small chunk per signal and batch; ``flush_period=1.0`` roughly halves it, and
-``rerun rrd optimize`` compacts a finished file by about half again).
+helper thread.
+
+Size (``bench/recording_size.py``, MB per hour of data): every chunk carries about 0.9 kB of
+schema and metadata besides its rows (36 bytes per scalar row: value, offset, ``sim_time``,
+row id), so the batch length sets most of it. Batches of 0.25 s: 1115 MB/h in simulation, 1797
+in hardware mode; 0.5 s: 731 (sim); 1 s: 544; 2 s: 449 and 752; 4 s: 402. 2 s costs nothing
+that matters: a batch is still spread over the logging calls (the 3D poses of a batch are
+computed at once, 0.2 ms per 100 rows), and a SIGKILL or power cut loses at most the batches
+in flight (a few seconds of data).
 
 The entity paths, units and blueprint are ``app.record.schema``'s.
 
@@ -112,7 +118,7 @@ from rada_model.parameters import Params
 
 log = logging.getLogger(__name__)
 
-FLUSH_PERIOD_S = 0.25
+FLUSH_PERIOD_S = 2.0  # seconds of data per batch (see Size above)
 STEP_BUDGET_S = 0.0004  # time a logging call may spend writing the batch in flight
 MIN_STEPS_PER_CALL = 4  # sends per logging call at least (a hardware batch is about 80)
 MAX_BUFFER_ROWS = 1000
