@@ -29,6 +29,13 @@ Timelines: ``sim_time`` (a duration in seconds, the session clock ``Snapshot.t``
 in hardware mode the ``/real/...`` rows additionally carry ``robot_time`` (``Snapshot.robot_time``,
 the robot's own clock) when the robot reports it.
 
+Rows: every signal has a row per period (per accepted packet in hardware mode), except the
+references ``/ref/...`` and the battery voltages ``V_quad``, ``V_bat`` (:data:`HELD_GROUPS`),
+which mostly hold for minutes: of each run of equal values they have the first and the last
+row, and a file's first and last row. A reader holds each value until the next row
+(step-hold, as ``app.review.logs`` does) and gets every period's value; a plot draws the steps
+as steps.
+
 3D scene: the model's earth frame is z-down; the scene is drawn z-up with
 ``rada_model.kinematics.point_z_up`` / ``rotation_z_up`` and ``ViewCoordinates.RIGHT_HAND_Z_UP``
 on ``/``, as ``docs/conventions.md`` prescribes. Quaternions come from ``rada_model.kinematics``
@@ -95,6 +102,8 @@ GROUPS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
     ("batteries", BATTERY_NAMES, ("V", "V")),
     ("state", tuple("state/" + n for n in STATE_NAMES), STATE_UNITS),
 )
+HELD_GROUPS = ("batteries",)
+"""Groups logged on change, as the references are (see the module docstring)."""
 GROUP_SIZES = {"y": len(OUTPUT_NAMES), "positions": 2, "U": len(INPUT_NAMES),
                "motors": len(MOTOR_NAMES), "batteries": 2, "state": N_STATE}
 

@@ -1,8 +1,11 @@
-"""The recording writer: a session's simulator, robot and references in one ``.rrd`` file.
+"""The recording writer: a session's simulator, robot and references in one ``.rrd`` file, or in
+a set of files in sequence.
 
 One :class:`Recorder` per session writes one explicit ``rr.RecordingStream`` (never the global
 one) to a file. Samples are buffered and written with ``send_columns`` (one chunk per signal)
-every 2 s of data (``FLUSH_PERIOD_S``), not one ``rr.log`` per signal per tick.
+every 2 s of data (``FLUSH_PERIOD_S``), not one ``rr.log`` per signal per tick. The references
+and battery voltages are logged on change (``app.record.schema``: the first and last row of
+each run of equal values; readers hold each value until the next row).
 
 Cost (``bench/recorder_log.py``, hardware mode: 67 scalars + 6 transforms per tick): logging
 calls never wait for the disk. A batch is about 80 ``send_columns`` calls, spread over the
@@ -15,9 +18,32 @@ row id), so the batch length sets most of it. Batches of 0.25 s: 1115 MB/h in si
 in hardware mode; 0.5 s: 731 (sim); 1 s: 544; 2 s: 449 and 752; 4 s: 402. 2 s costs nothing
 that matters: a batch is still spread over the logging calls (the 3D poses of a batch are
 computed at once, 0.2 ms per 100 rows), and a SIGKILL or power cut loses at most the batches
-in flight (a few seconds of data).
+in flight (a few seconds of data). Logging the references and batteries on change: 449 -> 401
+MB/h in simulation, 752 -> 685 in hardware mode (signals that hold for minutes had a chunk per
+batch and a row per period).
 
 The entity paths, units and blueprint are ``app.record.schema``'s.
+
+Splitting
+---------
+With ``split`` (:func:`open_recorder`; ``--record-split 1h`` or ``500MB`` on the command line,
+:mod:`app.record.sets`) the session goes into ``run-0001.rrd``, ``run-0002.rrd``, ... A file
+ends at a batch boundary: a duration split cuts at the first row at or past each multiple of
+the duration of *recorded time* (the sum of ``sim_time``'s forward steps: at ``--rate 1`` the
+wall clock; a pause or a robot restarting its clock adds nothing), so each part holds exactly
+that much; a size split ends a file with the batch that starts once the file, grown by twice
+its last batch, would pass the limit, so files stay below it (within a few batches of it).
+Every row goes into exactly one file: the next file starts with the period after the last one
+of the previous file. Each part is complete on its own: the recording name, the static scene,
+the parameters, the styling and the blueprint again, the controller in force as its first
+event, and the first and last row of every signal logged on change; every part has the same
+recording id, so a viewer given the set shows one recording.
+
+The logging calls never wait for a split: the confirmer thread, after confirming a file's last
+batch, closes that file (its footer, if any, is written then), and opens the next one when the
+next batch asks for it (the batch waits, a few milliseconds, while the session goes on and
+rows are buffered). A set replaces what an earlier recording of the same name left (the base
+file and its parts), as a single recording overwrites its file.
 
 Memory and the footer
 ---------------------
@@ -60,6 +86,12 @@ The truncated file has no footer, so ``rerun rrd verify`` rejects it. So the rec
    false`` passes (``rerun rrd optimize`` adds a footer later). Rows counted in
    :attr:`Recorder.rows_logged` are exactly the rows in the kept file.
 
+A split meets a full disk the same way: the next part is opened only if the disk has the margin
+free, otherwise (or if Rerun cannot create it) the recorder stops cleanly with ``disk full
+(... MB free, margin ... MB) before run-0003.rrd`` and no part is left half-made; a write error
+in a part cuts that part back to its last confirmed batch. The parts written before stay as
+they were, each a valid recording.
+
 Nothing raises into the caller after :func:`open_recorder` returned: a failure sets
 :attr:`Recorder.failed`, :attr:`Recorder.status` (``"recording stopped: disk full (...)"``) and
 logs one warning; later calls are no-ops.
@@ -98,6 +130,7 @@ from app.record.schema import (
     APP_ID,
     GROUP_SIZES,
     GROUPS,
+    HELD_GROUPS,
     MODES,
     ROBOT_TIME,
     SIM_TIME,
@@ -111,6 +144,7 @@ from app.record.schema import (
     poses,
     sources_of,
 )
+from app.record.sets import Split, parse_split, part_path, parts_of
 from app.snapshot import Snapshot
 from controllers.closed_loop import Sample
 from rada_model.names import N_STATE, REF_NAMES, Output, State
@@ -157,18 +191,35 @@ class _ArrowBatch:
         return self.array
 
 
+def _same(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Element-wise equality in which NaN equals NaN (a value held, even if not a number)."""
+    return (a == b) | (np.isnan(a) & np.isnan(b))
+
+
 class Recorder:
-    """Writes one session into one ``.rrd`` file. Create with :func:`open_recorder`.
+    """Writes one session into one ``.rrd`` file, or a set of them. Create with
+    :func:`open_recorder`.
 
     Thread-safe: every public method takes one lock, so the session loop may log from its thread
     while a signal handler in the main thread closes the file. Logging calls do not wait for the
     disk: a batch is sent a few ``send_columns`` per call, and the blocking flush that confirms it
-    runs in a helper thread (see :meth:`_batch_steps`).
+    runs in a helper thread, which also closes a finished part of a set and opens the next one
+    (see :meth:`_batch_steps`).
 
     Attributes
     ----------
     path : str
-        The file being written.
+        The file being written (with a split: the current part).
+    base_path : str
+        The name given to :func:`open_recorder` (with a split, the parts are named after it).
+    split : app.record.sets.Split or None
+        When the next part starts.
+    files : list of str
+        Every file written so far, the current one last.
+    part : int
+        The number of the current file (1 for the first).
+    recording_id : str
+        The Rerun recording id, the same in every part of a set.
     mode : str
         'sim', 'scenario' or 'hardware'.
     rows_logged : dict[str, int]
@@ -181,9 +232,9 @@ class Recorder:
         Rows not logged because their ``sim_time`` repeated the source's previous row (a paused
         session republishing the same instant).
     chunks_sent : int
-        ``send_columns`` calls so far (each is one chunk in the file).
+        ``send_columns`` calls so far (each is one chunk in a file).
     footer : bool
-        Whether the file gets a footer at close (see :func:`open_recorder`).
+        Whether each file gets a footer at close (see :func:`open_recorder`).
     failed : bool
         True once the recording stopped on a write problem (see :attr:`status`).
     closed : bool
@@ -192,13 +243,19 @@ class Recorder:
         Why it stopped (empty while healthy).
     """
 
-    def __init__(self, rec: rr.RecordingStream, path: str, mode: str, params: Params, *,
+    def __init__(self, path: str, mode: str, params: Params, *,
                  flush_period: float = FLUSH_PERIOD_S, min_free_mb: float = MIN_FREE_MB,
-                 flush_timeout: float = FLUSH_TIMEOUT_S,
-                 close_timeout: float = CLOSE_TIMEOUT_S, footer: bool = True) -> None:
-        """Use :func:`open_recorder`, which checks the path and starts the file sink."""
-        self._rec = rec
-        self.path = path
+                 flush_timeout: float = FLUSH_TIMEOUT_S, close_timeout: float = CLOSE_TIMEOUT_S,
+                 footer: bool = True, split: Split | None = None,
+                 recording_name: str | None = None) -> None:
+        """Use :func:`open_recorder`, which checks the path and opens the first file."""
+        self.base_path = path
+        self.split = split
+        self.path = path if split is None else part_path(path, 1)
+        self.files: list[str] = []
+        self.part = 0
+        self.recording_id = str(uuid.uuid4())
+        self.recording_name = recording_name or os.path.basename(path)
         self.mode = mode
         self.params = params
         self.flush_period = float(flush_period)
@@ -213,6 +270,8 @@ class Recorder:
         self.failed = False
         self.closed = False
         self.message = ""
+        self._rec: rr.RecordingStream | None = None
+        self._rec_open = False
         self._lock = threading.Lock()
         self._owner: int | None = None
         self._deferred_signal: tuple[int, Any] | None = None
@@ -226,7 +285,26 @@ class Recorder:
         self._batch: Iterator[object] | None = None
         self._blocking = False
         self._inflight_rows = 0
-        # The confirmer thread: blocking flushes, off the caller's thread.
+        # Signals logged on change: per entity path the last row seen (t, robot_time, value,
+        # whether it was sent), forgotten at the start of each file.
+        self._held: dict[str, tuple[float, float | None, float, bool]] = {}
+        # Splitting. The logging side decides which batch is a file's last (a duration cut, or
+        # the size rule the confirmer reports); the confirmer closes that file after confirming
+        # it, and opens the next one when the next batch asks for it.
+        self._clock_t: float | None = None
+        self._elapsed = 0.0  # recorded time [s]: the sum of the forward steps of sim_time
+        self._next_cut = (math.inf if split is None or split.seconds is None
+                          else float(split.seconds))
+        self._file_rows = 0  # rows appended since the last cut
+        self._cut: tuple[dict[str, list[tuple]], list[Callable[[], None]]] | None = None
+        self._parts_cut = 0  # batches started as a file's last
+        self._full_part = 0  # a part the size rule says is full
+        self._need_next = False  # the current file is finished; the next batch opens the next
+        self._new_part = False
+        self._roll_error: str | None = None
+        self._done_bytes = 0  # size of the finished parts
+        # The confirmer thread: blocking flushes, closing and opening parts, off the caller's
+        # thread.
         self._good_size = 0  # file size at the last confirmed flush: a message boundary
         self._stats_lock = threading.Lock()
         self._confirm_q: queue.SimpleQueue = queue.SimpleQueue()
@@ -259,16 +337,26 @@ class Recorder:
     # ------------------------------------------------------------------ status
     @property
     def size_bytes(self) -> int:
-        """Current size of the file [bytes] (0 if it cannot be read)."""
+        """Current size of the file being written [bytes] (0 if it cannot be read)."""
         try:
             return os.path.getsize(self.path)
         except OSError:
             return 0
 
     @property
+    def total_bytes(self) -> int:
+        """Size of every file written so far [bytes]."""
+        return self._done_bytes + self.size_bytes
+
+    @property
     def status(self) -> str:
-        """One line for the health bar, e.g. ``recording: 12.3 MB``."""
+        """One line for the health bar, e.g. ``recording: 12.3 MB`` or, split, ``recording:
+        run-0003.rrd 12.3 MB (3 files, 1012.3 MB)``."""
         size = f"{self.size_bytes / 1e6:.1f} MB"
+        if self.split is not None:
+            size = (f"{os.path.basename(self.path)} {size} ({len(self.files)} "
+                    f"file{'s' if len(self.files) != 1 else ''}, "
+                    f"{self.total_bytes / 1e6:.1f} MB)")
         if self.failed:
             return f"recording stopped: {self.message} ({size} kept)"
         if self._write_error is not None:
@@ -301,6 +389,7 @@ class Recorder:
             if not self._accepting():
                 return
             t = float(snapshot.t)
+            self._tick_clock(t)
             if self.mode == "hardware":
                 self._append("real", t, snapshot.main, snapshot.robot_time)
                 if snapshot.shadow is not None:
@@ -332,6 +421,7 @@ class Recorder:
             if not self._accepting():
                 return
             t = float(t)
+            self._tick_clock(t)
             self._append(source, t, sample, robot_time if source == "real" else None)
             if refs is not None:
                 self._append_refs(t, refs)
@@ -391,6 +481,31 @@ class Recorder:
             return False
         return True
 
+    def _tick_clock(self, t: float) -> None:
+        """Advance the recorded time to the row at ``t``; at a duration boundary, cut: the rows
+        so far end the current file, this one starts the next. Time going back (a reset of the
+        robot's clock) or standing (a pause) adds nothing."""
+        if self._clock_t is not None and t > self._clock_t:
+            self._elapsed += t - self._clock_t
+        self._clock_t = t
+        if self._elapsed >= self._next_cut - 1e-6:
+            while self._next_cut <= self._elapsed + 1e-6:
+                self._next_cut += self.split.seconds
+            if self._file_rows:
+                self._cut_here()
+
+    def _cut_here(self) -> None:
+        if self._cut is not None:  # the previous cut is not even started (a split shorter
+            self._drain()  # than a batch in flight): send it first
+            self._start_batch()
+        self._cut = (self._buf, self._logs)
+        self._buf = {"sim": [], "real": [], "ref": []}
+        self._logs = []
+        self._t0 = None
+        self._file_rows = 0
+        if self._batch is None:
+            self._start_batch()
+
     def _append(self, source: str, t: float, sample: Sample, robot_time: float | None) -> None:
         self._append_arrays(source, t, robot_time, sample.y, sample.positions, sample.U,
                             sample.motors, sample.state, sample.batteries)
@@ -409,6 +524,7 @@ class Recorder:
                None if state is None else _as_row(state, N_STATE, "state"))
         self._buf[source].append(row)  # one append: a signal handler never sees half a row
         self._last_t[source] = t
+        self._file_rows += 1
 
     def _append_refs(self, t: float, refs: Any) -> None:
         if self._last_t.get("ref") == t:
@@ -435,7 +551,7 @@ class Recorder:
         if self._t0 is None:
             self._t0 = t
         due = t - self._t0 >= self.flush_period - 1e-9 or t < self._t0
-        if due and self._batch is None:
+        if self._batch is None and (due or self._cut is not None):
             self._start_batch()
         elif max(len(b) for b in self._buf.values()) >= MAX_BUFFER_ROWS:
             self._drain()  # the disk cannot keep up: wait rather than grow without bound
@@ -448,12 +564,25 @@ class Recorder:
     # (about 80 sends in hardware mode, 3-14 ms in one go on this machine). ``flush``/``close``
     # drain it at once.
     def _start_batch(self) -> None:
-        self._t0 = None
-        bufs = {k: v for k, v in self._buf.items() if v}
-        logs, self._logs = self._logs, []
-        self._buf = {"sim": [], "real": [], "ref": []}
-        if bufs or logs:
-            self._batch = self._batch_steps(bufs, logs)
+        """Hand the rows buffered (a pending cut first) to a new batch; call with none in
+        flight."""
+        if self._cut is not None:
+            bufs, logs = self._cut
+            self._cut = None
+            last = True
+        else:
+            self._t0 = None
+            bufs, logs = self._buf, self._logs
+            self._buf = {"sim": [], "real": [], "ref": []}
+            self._logs = []
+            last = self._full_part == self._parts_cut + 1  # the size rule says: the last
+            if last:
+                self._file_rows = 0
+        bufs = {k: v for k, v in bufs.items() if v}
+        if bufs or logs or last:
+            if last:
+                self._parts_cut += 1
+            self._batch = self._batch_steps(bufs, logs, last)
 
     def _advance(self, budget_s: float, min_steps: int) -> None:
         gen = self._batch
@@ -488,28 +617,54 @@ class Recorder:
         if self._write_error is not None and not self.failed:
             self._fail(self._write_error, hard=True)
 
-    def _flush_all(self) -> None:
+    def _flush_all(self, final: bool = False) -> None:
+        """Send everything buffered and wait for its confirmation; ``final``: and finish the
+        file (its signals logged on change end with their last value)."""
         self._drain()
-        self._start_batch()
-        self._drain()
+        while not self.failed and (self._cut is not None or any(self._buf.values())
+                                   or self._logs):
+            self._start_batch()
+            self._drain()
+        if final and not self.failed:
+            self._wait_confirmed()
+            if not self.failed and self._rec_open and not self._need_next:
+                self._parts_cut += 1
+                self._batch = self._batch_steps({}, [], True)
+                self._drain()
         self._wait_confirmed()
 
-    def _batch_steps(self, bufs: dict[str, list[tuple]],
-                     logs: list[Callable[[], None]]) -> Iterator[object]:
-        """Send one batch, a step at a time, then hand its confirmation to the confirmer.
-
-        Nothing is sent while the previous batch's flush is being confirmed, so the size the
-        confirmer records after its flush is a message boundary (the file can be cut back to it).
-        """
-        self._inflight_rows = sum(len(r) for r in bufs.values())
-        while not self._confirm_idle.is_set():
+    def _await_confirmer(self) -> Iterator[object]:
+        while not self._confirm_idle.is_set() and not self.failed:
             if self._blocking:
                 self._wait_confirmed()
             else:
                 yield _WAIT
+
+    def _batch_steps(self, bufs: dict[str, list[tuple]], logs: list[Callable[[], None]],
+                     last: bool) -> Iterator[object]:
+        """Send one batch, a step at a time, then hand its confirmation to the confirmer.
+
+        Nothing is sent while the previous batch's flush is being confirmed, so the size the
+        confirmer records after its flush is a message boundary (the file can be cut back to
+        it). If the previous batch was its file's last, the confirmer first opens the next part
+        (the loop goes on meanwhile, this batch waits). ``last``: the file ends with this batch.
+        """
+        self._inflight_rows = sum(len(r) for r in bufs.values())
+        yield from self._await_confirmer()
+        if self.failed:
+            return
         if self._write_error is not None:
             self._fail(self._write_error, hard=True)
             return
+        if self._need_next:
+            self._confirm_idle.clear()
+            self._confirm_q.put(("open",))
+            yield from self._await_confirmer()
+            if self.failed:
+                return
+            if self._roll_error is not None:
+                self._fail(self._roll_error, hard=False)
+                return
         try:
             free = self._free_bytes()
         except OSError as exc:
@@ -522,36 +677,54 @@ class Recorder:
             self._fail(f"disk full ({free / 1e6:.0f} MB free, margin {need / 1e6:.0f} MB)",
                        hard=False)
             return
+        if self._new_part and bufs:  # a part read alone still says which controller ran
+            self._new_part = False
+            if self._controller:
+                t_first = min(rows[0][0] for rows in bufs.values())
+                self._rec.set_time(SIM_TIME, duration=t_first)
+                self._rec.log("/events", rr.TextLog(f"controller: {self._controller}"))
         for emit in logs:
             emit()
         yield
         for source, rows in bufs.items():
             if source == "ref":
-                yield from self._send_refs(rows)
+                yield from self._send_refs(rows, last)
             else:
                 for part in ([r for r in rows if r[1] is not None],
                              [r for r in rows if r[1] is None]):
                     if part:
-                        yield from self._send_part(source, part)
+                        yield from self._send_part(source, part, last)
+        if last:
+            yield from self._send_held_ends()
         self._inflight_rows = 0
         self._confirm_idle.clear()
-        self._confirm_q.put({source: len(rows) for source, rows in bufs.items()})
+        self._confirm_q.put(("confirm", {source: len(rows) for source, rows in bufs.items()},
+                             last, self.part))
 
     def _confirm_loop(self) -> None:
         """Confirmer thread: a blocking flush per batch, the only way Rerun 0.41 reports that its
-        writer thread failed; then count the rows and note the file size."""
+        writer thread failed; then count the rows, note the file size and apply the size rule;
+        close a file after its last batch; open the next part when asked."""
         while True:
-            counts = self._confirm_q.get()
-            if counts is None:
+            job = self._confirm_q.get()
+            if job is None:
                 return
             try:
-                if self._write_error is None:
+                if job[0] == "open":
+                    self._open_next()
+                elif self._write_error is None:
+                    _, counts, last, part = job
                     self._rec.flush(timeout_sec=self.flush_timeout)
                     size = self.size_bytes
                     with self._stats_lock:
                         for source, n in counts.items():
                             self.rows_logged[source] += n
-                        self._good_size = size
+                        grew, self._good_size = size - self._good_size, size
+                    if last:
+                        self._finish_file()
+                    elif (self.split is not None and self.split.max_bytes is not None
+                          and size + 2 * grew > self.split.max_bytes):
+                        self._full_part = part  # the next batch started ends this file
             except Exception as exc:  # noqa: BLE001 - reported through status
                 self._write_error = f"write error: {exc}"
                 log.warning("recorder %s: %s", self.path, self._write_error)
@@ -561,6 +734,88 @@ class Recorder:
     def _free_bytes(self) -> int:
         return shutil.disk_usage(os.path.dirname(os.path.abspath(self.path))).free
 
+    # ------------------------------------------------------------------ files
+    def _open_file(self, path: str) -> rr.RecordingStream:
+        """A stream writing ``path`` with the static entities and the blueprint (raises if the
+        file cannot be written)."""
+        rec = rr.RecordingStream(APP_ID, recording_id=self.recording_id)
+        try:
+            rec.save(path, default_blueprint=blueprint(self.mode), write_footer=self.footer)
+            rec.send_recording_name(self.recording_name)
+            rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            rec.log("/params", rr.TextDocument(params_markdown(self.params),
+                                               media_type=rr.MediaType.MARKDOWN), static=True)
+            rec.log("/mode", rr.TextDocument(f"mode: {self.mode}"), static=True)
+            for source in sources_of(self.mode):
+                log_static_scene(rec, source, self.params)
+            log_static_styling(rec, self.mode)
+            rec.flush(timeout_sec=self.flush_timeout)
+        except BaseException:
+            self._close_stream(rec, flush_first=False)
+            raise
+        return rec
+
+    def _began(self, rec: rr.RecordingStream, path: str) -> None:
+        """``rec`` writing ``path`` is now the current file."""
+        if self.files and path != self.path:
+            self._done_bytes += self.size_bytes
+        self._rec, self._rec_open, self.path = rec, True, path
+        self.part += 1
+        self.files.append(path)
+        self._good_size = self.size_bytes
+        self._held = {}
+        self._need_next = False
+        self._new_part = self.part > 1
+
+    def _start(self) -> None:
+        """Open the first file (in the caller's thread); with a split, what an earlier
+        recording of the same name left (the base file, its parts) goes first.
+
+        Raises
+        ------
+        ValueError
+            The file cannot be written.
+        """
+        try:
+            if self.split is not None:
+                for old in [self.base_path] * os.path.isfile(self.base_path) + parts_of(
+                        self.base_path):
+                    os.remove(old)
+            rec = self._open_file(self.path)
+        except Exception as exc:  # rerun raises RuntimeError on a file it cannot write
+            self._confirm_q.put(None)
+            self.closed = True
+            raise ValueError(f"cannot record to {self.path}: "
+                             f"{getattr(exc, 'strerror', None) or exc}") from exc
+        self._began(rec, self.path)
+
+    def _open_next(self) -> None:
+        """Confirmer thread: open the next part, or say why not in ``_roll_error``."""
+        nxt = part_path(self.base_path, self.part + 1)
+        try:
+            free = self._free_bytes()
+            need = self.min_free_bytes + (FOOTER_BASE_BYTES if self.footer else 0)
+            if free < need:
+                self._roll_error = (f"disk full ({free / 1e6:.0f} MB free, margin "
+                                    f"{need / 1e6:.0f} MB) before {os.path.basename(nxt)}")
+                return
+            rec = self._open_file(nxt)
+        except Exception as exc:  # noqa: BLE001 - reported through status
+            self._roll_error = f"cannot start {os.path.basename(nxt)}: {exc}"
+            with contextlib.suppress(OSError):
+                os.remove(nxt)  # nothing of the session is in it yet
+            return
+        self._began(rec, nxt)
+
+    def _finish_file(self) -> None:
+        """Confirmer thread: the current file's last batch is confirmed; close it (its footer,
+        if any, is written now)."""
+        self._rec_open = False
+        self._close_stream(self._rec, flush_first=False)
+        self._good_size = self.size_bytes
+        self._need_next = True
+
+    # ------------------------------------------------------------------ sending
     def _send_scalars(self, path: str, indexes: list, values: np.ndarray) -> None:
         """``send_columns`` of one scalar per row: the same arrow data ``rr.Scalars.columns``
         makes (a list<float64> column of unit-length rows), built without its per-call overhead,
@@ -570,21 +825,66 @@ class Recorder:
         self._rec.send_columns(path, indexes=indexes, columns=[column])
         self.chunks_sent += 1
 
-    def _send_refs(self, rows: list[tuple]) -> Iterator[None]:
+    @staticmethod
+    def _indexes(t: np.ndarray, rt: np.ndarray | None) -> list:
+        idx = [rr.TimeColumn(SIM_TIME, duration=t)]
+        if rt is not None:
+            idx.append(rr.TimeColumn(ROBOT_TIME, duration=rt))
+        return idx
+
+    def _send_held(self, path: str, t: np.ndarray, rt: np.ndarray | None, v: np.ndarray,
+                   last: bool) -> None:
+        """A signal logged on change: of each run of equal values, its first and its last row
+        (so a plot draws a step, not a ramp, and a reader holding each value until the next row
+        gets every row's value); a file's first row and, at its end, its last. The batch's last
+        row waits for the next batch to tell whether it ends a run."""
+        prev = self._held.get(path)
+        n = v.shape[0]
+        same_prev = np.empty(n, dtype=bool)
+        same_prev[1:] = _same(v[1:], v[:-1])
+        same_prev[0] = prev is not None and bool(_same(v[:1], np.array([prev[2]]))[0])
+        keep = ~same_prev
+        keep[:-1] |= ~same_prev[1:]  # the row before a change ends its run
+        keep[-1] |= last
+        if prev is not None and not prev[3] and not same_prev[0]:
+            # the previous batch's last row ended its run: send it now
+            if (prev[1] is None) == (rt is None):
+                t = np.r_[prev[0], t]
+                rt = None if rt is None else np.r_[prev[1], rt]
+                v = np.r_[prev[2], v]
+                keep = np.r_[True, keep]
+            else:
+                self._send_scalars(path, self._indexes(np.array([prev[0]]), None if prev[1] is None
+                                                       else np.array([prev[1]])),
+                                   np.array([prev[2]]))
+        self._held[path] = (float(t[-1]), None if rt is None else float(rt[-1]), float(v[-1]),
+                            bool(keep[-1]))
+        if keep.any():
+            self._send_scalars(path, self._indexes(t[keep], None if rt is None else rt[keep]),
+                               v[keep])
+
+    def _send_held_ends(self) -> Iterator[None]:
+        """A file's end: the last row of each signal logged on change, if not sent yet."""
+        for path, (t, rt, v, sent) in list(self._held.items()):
+            if not sent:
+                self._send_scalars(path, self._indexes(np.array([t]), None if rt is None
+                                                       else np.array([rt])), np.array([v]))
+                self._held[path] = (t, rt, v, True)
+                yield
+
+    def _send_refs(self, rows: list[tuple], last: bool) -> Iterator[None]:
         t = np.array([r[0] for r in rows])
         vals = np.stack([r[1] for r in rows]).T.copy()
-        idx = [rr.TimeColumn(SIM_TIME, duration=t)]
         for j, name in enumerate(REF_NAMES):
-            self._send_scalars(entity("ref", name), idx, vals[j])
+            self._send_held(entity("ref", name), t, None, vals[j], last)
             yield
 
-    def _send_part(self, source: str, rows: list[tuple]) -> Iterator[None]:
+    def _send_part(self, source: str, rows: list[tuple], last: bool) -> Iterator[None]:
         """Rows of one source that all have (or all lack) ``robot_time``."""
         t = np.array([r[0] for r in rows])
         has_rt = rows[0][1] is not None
-        idx = [rr.TimeColumn(SIM_TIME, duration=t)]
-        if has_rt:
-            idx.append(rr.TimeColumn(ROBOT_TIME, duration=np.array([r[1] for r in rows])))
+        rt = np.array([r[1] for r in rows]) if has_rt else None
+        idx = self._indexes(t, rt)
         fields = {"y": 2, "positions": 3, "U": 4, "motors": 5, "batteries": 6, "state": 7}
         stacked: dict[str, np.ndarray] = {}
         for group, names, _units in GROUPS:
@@ -596,14 +896,15 @@ class Recorder:
             stacked[group] = vals
             cols = vals.T.copy()  # contiguous per signal
             if len(present) == len(rows):
-                gidx = idx
+                gt, grt, gidx = t, rt, idx
             else:  # e.g. batteries reported on some ticks only
-                gidx = [rr.TimeColumn(SIM_TIME, duration=t[present])]
-                if has_rt:
-                    gidx.append(rr.TimeColumn(ROBOT_TIME,
-                                              duration=np.array([rows[i][1] for i in present])))
+                gt, grt = t[present], None if rt is None else rt[present]
+                gidx = self._indexes(gt, grt)
             for j, name in enumerate(names):
-                self._send_scalars(entity(source, name), gidx, cols[j])
+                if group in HELD_GROUPS:
+                    self._send_held(entity(source, name), gt, grt, cols[j], last)
+                else:
+                    self._send_scalars(entity(source, name), gidx, cols[j])
                 yield
         # 3D pose: a simulation from its true state, the robot from its measurements.
         if "state" in stacked and len(stacked["state"]) == len(rows):
@@ -622,21 +923,16 @@ class Recorder:
             yield
 
     # ------------------------------------------------------------------ stopping
-    def _guard(self, fn: Callable[[], None]) -> None:
-        """Run a write; any exception marks the recorder failed instead of reaching the caller."""
-        try:
-            fn()
-        except Exception as exc:  # noqa: BLE001 - a recorder must not take the session down
-            self._fail(f"write error: {exc}", hard=True)
-
     def _fail(self, message: str, *, hard: bool) -> None:
         if self.failed:
             return
         self.failed = True
         self.message = message
-        self.rows_dropped += sum(len(b) for b in self._buf.values()) + self._inflight_rows
+        cut = sum(len(b) for b in self._cut[0].values()) if self._cut is not None else 0
+        self.rows_dropped += sum(len(b) for b in self._buf.values()) + self._inflight_rows + cut
         self._buf = {"sim": [], "real": [], "ref": []}
         self._logs = []
+        self._cut = None
         self._batch = None
         self._inflight_rows = 0
         log.warning("recorder %s: recording stopped: %s", self.path, message)
@@ -651,10 +947,14 @@ class Recorder:
         self.closed = True
 
     def _detach(self, *, flush_first: bool) -> None:
-        """Disconnect the file sink (writes the footer) without blocking the caller for long."""
-        self._confirm_q.put(None)  # the confirmer ends after the batch it is on
-        rec = self._rec
+        """End the confirmer and close the current file, if open."""
+        self._confirm_q.put(None)  # the confirmer ends after the job it is on
+        if self._rec is not None and self._rec_open:
+            self._rec_open = False
+            self._close_stream(self._rec, flush_first=flush_first)
 
+    def _close_stream(self, rec: rr.RecordingStream, *, flush_first: bool) -> None:
+        """Disconnect a file sink (writes the footer) without blocking the caller for long."""
         def finish() -> None:
             with contextlib.suppress(Exception):
                 if flush_first:
@@ -675,7 +975,7 @@ class Recorder:
         if self.closed:
             return
         if not self.failed:
-            self._flush_all()
+            self._flush_all(final=True)
         if not self.failed:
             self._detach(flush_first=True)
             self._good_size = self.size_bytes
@@ -719,17 +1019,20 @@ def check_recording_path(path: str, min_free_mb: float = MIN_FREE_MB) -> str:
 def open_recorder(path: str, mode: str, params: Params, *, flush_period: float = FLUSH_PERIOD_S,
                   min_free_mb: float = MIN_FREE_MB, flush_timeout: float = FLUSH_TIMEOUT_S,
                   close_timeout: float = CLOSE_TIMEOUT_S, recording_name: str | None = None,
-                  footer: bool = True) -> Recorder:
-    """Start recording a session to ``path``.
+                  footer: bool = True, split: Split | str | None = None) -> Recorder:
+    """Start recording a session to ``path`` (or, with ``split``, to the set named after it).
 
     Parameters
     ----------
     path : str
         The ``.rrd`` file to write (overwritten). Its directory must exist and be writable.
+        With ``split`` the files are ``path``'s parts (``run.rrd``: ``run-0001.rrd``, ...; see
+        :mod:`app.record.sets`), and ``path`` itself and any parts an earlier recording of
+        that name left are removed first, as a single file would be overwritten.
     mode : {'sim', 'scenario', 'hardware'}
         What ``Snapshot.main`` is; hardware recordings have ``/real`` and the shadow ``/sim``.
     params : Params
-        Logged once as the static parameter table and used for the 3D geometry.
+        Logged once per file as the static parameter table and used for the 3D geometry.
     flush_period : float
         Seconds of data buffered before a batch is written.
     min_free_mb : float
@@ -739,11 +1042,14 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
     close_timeout : float
         Bound on closing the file sink (Rerun can block forever on a dead writer).
     recording_name : str, optional
-        Name shown in the viewer's recording list (default: the file name).
+        Name shown in the viewer's recording list (default: the file name given).
     footer : bool
         Write Rerun's footer (a manifest of every chunk) at close. Rerun keeps that manifest in
-        memory until then, about 1.3 kB per chunk here (820 MB per hour of sim data); pass
-        False for sessions of unbounded length (see "Memory and the footer" above).
+        memory until then, about 1.3 kB per chunk here; pass False for sessions of unbounded
+        length (see "Memory and the footer" above).
+    split : Split or str, optional
+        Start a new file after this much recorded time or before this size
+        (:func:`app.record.sets.parse_split`: ``"1h"``, ``"500MB"``); see "Splitting" above.
 
     Returns
     -------
@@ -752,35 +1058,19 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
     Raises
     ------
     ValueError
-        Unknown mode, a path whose directory is missing or not writable, too little free space, or
-        a file Rerun cannot create.
+        Unknown mode, a path whose directory is missing or not writable, too little free space,
+        a bad split, or a file Rerun cannot create.
     """
     if mode not in MODES:
         raise ValueError(f"unknown recorder mode {mode!r}; choose one of {', '.join(MODES)}")
+    if isinstance(split, str):
+        split = parse_split(split)
     p = _check_path(path, min_free_mb)
-    rec = rr.RecordingStream(APP_ID, recording_id=uuid.uuid4())
-    try:
-        rec.save(p, default_blueprint=blueprint(mode), write_footer=footer)
-    except Exception as exc:  # rerun raises RuntimeError on a file it cannot write
-        raise ValueError(f"cannot record to {path}: {exc}") from exc
-    recorder = Recorder(rec, p, mode, params, flush_period=flush_period,
-                        min_free_mb=min_free_mb, flush_timeout=flush_timeout,
-                        close_timeout=close_timeout, footer=footer)
+    recorder = Recorder(p, mode, params, flush_period=flush_period, min_free_mb=min_free_mb,
+                        flush_timeout=flush_timeout, close_timeout=close_timeout, footer=footer,
+                        split=split, recording_name=recording_name)
     with recorder._locked():
-        def statics() -> None:
-            rec.send_recording_name(recording_name or os.path.basename(p))
-            rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-            rec.log("/params", rr.TextDocument(params_markdown(params),
-                                               media_type=rr.MediaType.MARKDOWN), static=True)
-            rec.log("/mode", rr.TextDocument(f"mode: {mode}"), static=True)
-            for source in sources_of(mode):
-                log_static_scene(rec, source, params)
-            log_static_styling(rec, mode)
-            rec.flush(timeout_sec=flush_timeout)
-        recorder._guard(statics)
-        recorder._good_size = recorder.size_bytes
-    if recorder.failed:
-        raise ValueError(f"cannot record to {path}: {recorder.message}")
+        recorder._start()
     return recorder
 
 
