@@ -146,6 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     from controllers import registry
     from controllers.steptest import AXES
     from rada_model.linearize import SUBSYSTEMS
+    from app.record.sets import SPLIT_HELP
     from rada_model.parameter_sets import PARAM_SETS
     ap = _Parser(prog="rada", description="RADA console: simulate, tune, drive and review the "
                  "2-DOF pendulum on an omnidirectional robot.")
@@ -157,6 +158,14 @@ def build_parser() -> argparse.ArgumentParser:
         if rod:
             sp.add_argument("--rod-inertia", choices=("printed", "physical"), default="printed",
                             help="rod term of eq. 4.4 (docs/model-notes.md)")
+
+    def record_flags(sp):
+        sp.add_argument("--record", metavar="FILE.rrd",
+                        help="write a Rerun recording (without a footer: verify it with rerun "
+                             "rrd verify --check-footers false)")
+        sp.add_argument("--record-split", type=_split, metavar="DURATION|SIZE",
+                        help=f"with --record: {SPLIT_HELP}; an earlier set of that name is "
+                             "replaced")
 
     sp = sub.add_parser("params", help="print the parameter table")
     params_flags(sp)
@@ -199,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--light", action="store_true",
                     help="no environment map, no shadows: fast on software rendering")
     sp.add_argument("--rate", type=_positive_float, default=1.0, help="real-time factor")
-    sp.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
+    record_flags(sp)
     sp.add_argument("--noise", action="store_true", help="camera noise on at start")
     sp.add_argument("--deadman", action="store_true",
                     help="require the hold-to-drive deadman in simulation too")
@@ -216,14 +225,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the robot's command port")
     sp.add_argument("--host", default="127.0.0.1", help="interface for the browser console")
     sp.add_argument("--port", type=_port, default=8080, help="browser console port")
-    sp.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
+    record_flags(sp)
     sp.add_argument("--light", action="store_true")
     sp.add_argument("--duration", type=_positive_float, metavar="S",
                     help="run S seconds, then exit 0")
     sp.set_defaults(func=_run_hardware)
 
-    sp = sub.add_parser("review", help="open the Rerun viewer on a recording")
-    sp.add_argument("file", metavar="FILE.rrd")
+    sp = sub.add_parser("review", help="open the Rerun viewer on a recording (or a set)")
+    sp.add_argument("file", metavar="FILE.rrd", nargs="+",
+                    help="recordings; the base name of a split set (run.rrd, if no such file "
+                         "exists) stands for its parts run-0001.rrd, run-0002.rrd, ...")
     sp.add_argument("--web", action="store_true", help="the web viewer on localhost")
     sp.add_argument("--port", type=_port, default=None, help="web viewer port")
     sp.set_defaults(func=_run_review)
@@ -248,6 +259,14 @@ def _port(text: str) -> int:
     if not 0 <= v <= 65535:
         raise argparse.ArgumentTypeError(f"port must be 0..65535, got {v}")
     return v
+
+
+def _split(text: str):
+    from app.record.sets import parse_split
+    try:
+        return parse_split(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("--record-split ")) from None
 
 
 def _positive_float(text: str) -> float:

@@ -342,3 +342,99 @@ def test_write_error_in_a_later_part_keeps_the_earlier_parts_whole(tmp_path):
     assert t1.size == 100 and t2.size >= 50  # the first part whole, the second up to the cut
     assert t1.size + t2.size == report["rows"]
     np.testing.assert_array_equal(np.rint(np.r_[t1, t2] / DT), np.arange(report["rows"]))
+
+
+# ---------------------------------------------------------------------------- readers
+def record_set(path, params, n: int, mode: str = "hardware", seconds: float = 1.0,
+               footer: bool = False) -> list[str]:
+    rec = open_recorder(str(path), mode, params, flush_period=0.25, footer=footer,
+                        split=None if seconds is None else Split(seconds=seconds))
+    for k in range(n):
+        rec.log_snapshot(make_snapshot(k, mode))
+    rec.close()
+    assert not rec.failed
+    return rec.files
+
+
+def test_review_takes_a_set_by_its_base_name_or_its_files(tmp_path, params, capsys):
+    from app.review.viewer import review_command
+    base = tmp_path / "run.rrd"
+    files = record_set(base, params, 250, mode="sim")
+    assert len(files) == 3
+    exe = review_command(files[0])[0]
+    assert review_command(str(base)) == [exe, *files]  # the set, in order
+    assert review_command(files[::-1]) == [exe, *files[::-1]]  # the files given
+    assert review_command([files[1], str(base)]) == [exe, files[1], files[0], files[2]]
+    with pytest.raises(ValueError, match="no recording at"):
+        review_command(str(tmp_path / "other.rrd"))
+
+
+def test_compare_reads_one_part_or_the_whole_set(tmp_path, params):
+    from app.review.logs import load_log
+    files = record_set(tmp_path / "hw.rrd", params, 350)
+    whole = load_log(record_set(tmp_path / "single.rrd", params, 350, seconds=None)[0])
+    assert len(files) == 4
+    joined = load_log(str(tmp_path / "hw.rrd"))
+    assert joined.n == whole.n == 350
+    for key in ("t", "y", "positions", "refs", "batteries", "U", "motors"):
+        np.testing.assert_array_equal(getattr(joined, key), getattr(whole, key))
+    assert joined.notes[0].startswith("a split set of 4 files (hw-0001.rrd .. hw-0004.rrd)")
+    part = load_log(files[2])  # one part alone: 2.0 .. 2.99 s, complete
+    assert part.n == 100 and part.controller_from_log and part.controller == "lqg"
+    np.testing.assert_allclose(part.t, 500.0 + np.arange(200, 300) * DT, atol=1e-9)
+    np.testing.assert_array_equal(part.refs, whole.refs[200:300])
+    np.testing.assert_array_equal(part.batteries, whole.batteries[200:300])
+
+
+def test_rada_compare_takes_a_part_and_the_set(tmp_path, params, capsys):
+    from app.cli import main
+    files = record_set(tmp_path / "hw.rrd", params, 250)
+    for log, rows in ((files[1], 100), (str(tmp_path / "hw.rrd"), 250)):
+        out = tmp_path / "cmp.rrd"
+        assert main(["compare", log, "--out", str(out), "--json"]) == 0
+        res = json.loads(capsys.readouterr().out)
+        assert res["rows"] == rows and res["controller"] == "lqg", res
+        assert verify(out).returncode == 0
+
+
+@pytest.mark.parametrize("argv,why", [
+    (["sim", "--record", "x.rrd", "--record-split", "5x"], "unknown unit 'x'"),
+    (["sim", "--record", "x.rrd", "--record-split", "3s"], "at least 10 s"),
+    (["sim", "--record", "x.rrd", "--record-split", "500"], "expected a duration"),
+    (["hardware", "--telemetry-port", "9", "--robot", "127.0.0.1:9", "--record", "x.rrd",
+      "--record-split", "0.1MB"], "at least 1 MB"),
+    (["sim", "--record-split", "1h"], "--record-split needs --record"),
+    (["hardware", "--telemetry-port", "9", "--robot", "127.0.0.1:9", "--record-split", "1h"],
+     "--record-split needs --record"),
+])
+def test_bad_record_split_is_one_line_and_exit_2(argv, why, capsys):
+    from app.cli import main
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert why in err and err.count("\n") == 1, err
+
+
+@pytest.mark.realtime
+def test_rada_sim_records_a_split_set_with_every_period(tmp_path):
+    """The session process writes the set: parts of 10 s of recorded time each, every period
+    exactly once across them, each part a valid (footerless) recording."""
+    base = tmp_path / "run.rrd"
+    res = subprocess.run([sys.executable, "-m", "app.cli", "sim", "--light", "--port", "0",
+                          "--rate", "5", "--duration", "8", "--record", str(base),
+                          "--record-split", "10s"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert res.returncode == 0, res.stderr
+    assert (f"recording to {part_path(base, 1)}, {part_path(base, 2)}, ... (a new file every "
+            "10 s of recorded time)") in res.stdout
+    files = parts_of(base)
+    assert len(files) >= 3, files  # about 40 s recorded at rate 5 (less on a busy machine)
+    ticks = []
+    for i, f in enumerate(files):
+        assert verify(f, "--check-footers", "false").returncode == 0, f
+        t, _ = rows_of(f, "/sim/xdot")
+        k = np.rint(np.sort(t) / DT).astype(int)
+        ticks.append(k)
+        if i < len(files) - 1:  # exactly 10 s of periods, each part from its multiple of 10 s
+            assert k.size == 1000 and k[0] == ticks[0][0] + 1000 * i, (f, k[0], k.size)
+    ks = np.concatenate(ticks)
+    np.testing.assert_array_equal(ks, np.arange(ks[0], ks[0] + ks.size))  # no gap, no repeat

@@ -61,6 +61,8 @@ class SessionSpec:
     sim_config : SimConfig
     record : str, optional
         A recording to write.
+    record_split : app.record.sets.Split, optional
+        Split the recording into files in sequence (``--record-split``).
     telemetry_port, telemetry_host, robot
         Hardware mode: where telemetry arrives, where commands go.
     """
@@ -70,6 +72,7 @@ class SessionSpec:
     config: SessionConfig = field(default_factory=SessionConfig)
     sim_config: SimConfig = field(default_factory=SimConfig)
     record: str | None = None
+    record_split: object | None = None
     telemetry_port: int = 0
     telemetry_host: str = "127.0.0.1"
     robot: tuple[str, int] | None = None
@@ -82,6 +85,8 @@ class SessionSpec:
         self.sim_config.validate()
         if self.mode == "hardware" and self.robot is None:
             raise ValueError("a hardware session needs the robot's address")
+        if self.record_split is not None and not self.record:
+            raise ValueError("--record-split needs --record FILE.rrd")
         return self
 
 
@@ -101,7 +106,8 @@ def build_session(spec: SessionSpec):
         from app.record.writer import open_recorder
         # No footer: Rerun would keep its manifest in memory for as long as the session runs
         # (app.record.writer, "Memory and the footer").
-        recorder = open_recorder(spec.record, mode=spec.mode, params=spec.params, footer=False)
+        recorder = open_recorder(spec.record, mode=spec.mode, params=spec.params, footer=False,
+                                 split=spec.record_split)
     try:
         if spec.mode == "sim":
             from app.console.session import SimCore

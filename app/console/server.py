@@ -118,11 +118,22 @@ def run_console(spec: SessionSpec, host: str, port: int, light: bool,
         try:
             print(banner(console), flush=True)
             if spec.record:
-                print(f"recording to {spec.record}", flush=True)
+                print(f"recording to {recording_banner(spec.record, spec.record_split)}",
+                      flush=True)
             stop.wait(duration)  # until a signal, or the end of --duration
         finally:
             console.close()
     return console
+
+
+def recording_banner(record: str, split) -> str:
+    """``run.rrd``, or with a split ``run-0001.rrd, run-0002.rrd, ... (a new file every 1 h of
+    recorded time)``."""
+    if split is None:
+        return record
+    from app.record.sets import part_path
+    return (f"{part_path(record, 1)}, {part_path(record, 2)}, ... (a new file "
+            f"{split.describe()})")
 
 
 def run_sim(args) -> int:
@@ -131,7 +142,8 @@ def run_sim(args) -> int:
     config = SessionConfig(controller=args.controller, rate=args.rate,
                            deadman_required=args.deadman, noise=args.noise,
                            seed=args.seed).validate()
-    spec = SessionSpec("sim", parameter_set(args.params), config=config, record=args.record)
+    spec = SessionSpec("sim", parameter_set(args.params), config=config, record=args.record,
+                       record_split=args.record_split).validate()
     run_console(spec, args.host, args.port, args.light, args.duration,
                 lambda c: f"RADA console (simulator, {args.controller}): {c.url}")
     print("RADA console stopped", flush=True)
@@ -144,7 +156,8 @@ def run_hardware(args) -> int:
     from rada_model.parameter_sets import parameter_set
     robot = parse_hostport(args.robot)
     spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
-                       telemetry_port=args.telemetry_port, robot=robot)
+                       record_split=args.record_split, telemetry_port=args.telemetry_port,
+                       robot=robot).validate()
 
     def banner(c: Console) -> str:
         return (f"RADA console (hardware: telemetry on {LOOPBACK}:"

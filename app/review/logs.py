@@ -127,7 +127,9 @@ def load_log(path: str | os.PathLike, controller: str = "lqg") -> RobotLog:
     """Read a robot's run from an ``.rrd`` (``rada hardware --record``) or a ``.csv``.
 
     a) ``.rrd``: the ``/real/...`` and ``/ref/...`` signals of a hardware-mode recording of
-       :mod:`app.record`, row by row on ``sim_time``; ``t`` is each row's ``robot_time``
+       :mod:`app.record` (one file, any part of a split set, or, by its base name, the whole
+       set: ``run.rrd`` for ``run-0001.rrd``, ... when no ``run.rrd`` exists), row by row on
+       ``sim_time``; ``t`` is each row's ``robot_time``
        (``sim_time`` if the robot did not report its clock). References and batteries missing
        on a row hold their previous value (references are zero, batteries the first reading,
        before the first). The controller is the first ``controller: ...`` event of ``/events``.
@@ -166,14 +168,24 @@ def load_log(path: str | os.PathLike, controller: str = "lqg") -> RobotLog:
     if ext not in (".csv", ".rrd"):
         raise ValueError(f"{name}: unknown log type {ext or '(no extension)'!r}; expected .csv "
                          "(the robot's logger) or .rrd (rada hardware --record)")
-    if not os.path.exists(name):
-        raise ValueError(f"cannot read {name}: no such file")
     if os.path.isdir(name):
         raise ValueError(f"cannot read {name}: it is a directory")
+    files = [name]
+    if ext == ".rrd" and not os.path.exists(name):
+        from app.record.sets import parts_of
+        files = parts_of(name)  # the base name of a split set stands for its parts
+    if not files or not os.path.exists(files[0]):
+        raise ValueError(f"cannot read {name}: no such file")
     if ext == ".csv":
         cols, label, notes = _read_csv(name)
     else:
-        cols, label, notes = _read_rrd(name)
+        cols, label, notes = _read_rrd(name, files)
+        if len(files) > 1:
+            from app.record.sets import missing_parts
+            gaps = missing_parts(files)
+            notes.insert(0, f"a split set of {len(files)} files ({Path(files[0]).name} .. "
+                            f"{Path(files[-1]).name})"
+                            + (f"; parts {', '.join(map(str, gaps))} missing" if gaps else ""))
     from_log = label is not None
     return _regularise(name, cols, label if from_log else controller, from_log, notes)
 
@@ -310,8 +322,9 @@ def _rrd_paths() -> dict[str, tuple[str, ...]]:
             "refs": tuple(entity("ref", n) for n in REF_NAMES)}
 
 
-def _read_rrd(name: str) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
-    """Columns of the ``/real`` rows of a hardware recording, its controller, notes."""
+def _read_rrd(name: str, files: list[str]) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
+    """Columns of the ``/real`` rows of a hardware recording (``files``: one, or the parts of a
+    set, read as one), its controller, notes."""
     import pyarrow.compute as pc
     from rerun.chunk import ChunkStore, RrdReader
 
@@ -323,7 +336,8 @@ def _read_rrd(name: str) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            chunks = RrdReader(name).stream().filter(content=paths + ["/events"]).to_chunks()
+            chunks = [c for f in files for c in
+                      RrdReader(f).stream().filter(content=paths + ["/events"]).to_chunks()]
             store = ChunkStore.from_chunks([c for c in chunks if c.entity_path != "/events"])
             table = store.reader(index=SIM_TIME, contents=paths).to_arrow_table()
         except Exception as e:  # noqa: BLE001 - rerun raises assorted errors on bad files

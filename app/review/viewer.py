@@ -1,4 +1,9 @@
-"""``rada review``: the Rerun viewer on a recording.
+"""``rada review``: the Rerun viewer on a recording, or on several (a split set together).
+
+The names given may be files or the base name of a split set (``run.rrd`` when no file of that
+name exists stands for ``run-0001.rrd``, ``run-0002.rrd``, ...; :mod:`app.record.sets`); the
+viewer gets every file, and shows the parts of a set, which share one recording id, as one
+recording.
 
 :func:`review` runs the ``rerun`` binary itself in its own process group (the ``.venv/bin/rerun``
 entry point is a Python wrapper whose child survives killing it), so Ctrl-C or SIGTERM ends the
@@ -12,9 +17,13 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from app.record.sets import missing_parts, resolve_recordings
 
 
 # ---------------------------------------------------------------------------- review
@@ -37,14 +46,14 @@ def rerun_executable() -> str:
     return found
 
 
-def review_command(path: str, web: bool = False, port: int | None = None,
+def review_command(path: str | Sequence[str], web: bool = False, port: int | None = None,
                    grpc_port: int | None = None) -> list[str]:
-    """The viewer command line for :func:`review` (checks the file).
+    """The viewer command line for :func:`review` (checks the files).
 
     Parameters
     ----------
-    path : str
-        An ``.rrd`` file.
+    path : str or sequence of str
+        ``.rrd`` files, or base names of split sets (each stands for its parts).
     web : bool
         Serve the web viewer (HTTP on 127.0.0.1 only) instead of a native window.
     port : int, optional
@@ -60,17 +69,22 @@ def review_command(path: str, web: bool = False, port: int | None = None,
     Raises
     ------
     ValueError
-        Missing, unreadable or non-file path, or a bad port.
+        A name that is neither a file nor the base name of a set, an unreadable file, or a bad
+        port.
     """
-    p = os.path.abspath(os.fspath(path))
-    if not os.path.isfile(p):
-        raise ValueError(f"no recording at {path}")
-    try:
-        with open(p, "rb") as f:
-            f.read(4)
-    except OSError as exc:
-        raise ValueError(f"cannot read {path}: {exc}") from exc
-    cmd = [rerun_executable(), p]
+    names = [path] if isinstance(path, (str, os.PathLike)) else list(path)
+    files = []
+    for f in resolve_recordings(names):
+        p = os.path.abspath(os.fspath(f))
+        if not os.path.isfile(p):
+            raise ValueError(f"no recording at {f}")
+        try:
+            with open(p, "rb") as fh:
+                fh.read(4)
+        except OSError as exc:
+            raise ValueError(f"cannot read {f}: {exc}") from exc
+        files.append(p)
+    cmd = [rerun_executable(), *files]
     if web:
         for name, value in (("port", port), ("grpc_port", grpc_port)):
             if value is not None and not (0 <= int(value) <= 65535):
@@ -93,9 +107,9 @@ def _end_process_group(proc: subprocess.Popen) -> None:
         os.killpg(proc.pid, signal.SIGKILL)
 
 
-def review(path: str, web: bool = False, port: int | None = None, *,
+def review(path: str | Sequence[str], web: bool = False, port: int | None = None, *,
            grpc_port: int | None = None, open_browser: bool = True) -> int:
-    """Open the Rerun viewer on a recording and wait until it ends.
+    """Open the Rerun viewer on a recording (or several) and wait until it ends.
 
     The native viewer runs in a window; ``web=True`` serves the web viewer on 127.0.0.1 only
     (rerun prints the URL). The viewer runs in its own process group: Ctrl-C or SIGTERM here ends
@@ -104,8 +118,8 @@ def review(path: str, web: bool = False, port: int | None = None, *,
 
     Parameters
     ----------
-    path : str
-        The ``.rrd`` file.
+    path : str or sequence of str
+        The ``.rrd`` files, or base names of split sets.
     web : bool
         Serve the web viewer instead of opening a window.
     port : int, optional
@@ -126,6 +140,10 @@ def review(path: str, web: bool = False, port: int | None = None, *,
         Missing or unreadable file.
     """
     cmd = review_command(path, web, port, grpc_port)
+    gaps = missing_parts(cmd[1:cmd.index("--web-viewer")] if web else cmd[1:])
+    if gaps:
+        print(f"rada review: note: parts {', '.join(map(str, gaps))} of the set are missing",
+              file=sys.stderr, flush=True)
     env = dict(os.environ)
     if web and not open_browser:
         env["BROWSER"] = "true"
