@@ -271,6 +271,50 @@ def test_paused_or_reset_time_does_not_count_toward_a_duration(tmp_path, params)
     np.testing.assert_allclose(t2, np.arange(41, 60) * DT, atol=1e-9)
 
 
+PARTS_MEMORY_CHILD = textwrap.dedent("""
+    import json, sys
+    sys.path.insert(0, sys.argv[2])
+    from test_recorder import make_snapshot
+    from app.record.sets import Split
+    from app.record.writer import open_recorder
+    from rada_model.parameters import Params
+
+    def rss_mb():
+        with open("/proc/self/status") as f:
+            return next(int(l.split()[1]) for l in f if l.startswith("VmRSS:")) / 1024
+
+    rec = open_recorder(sys.argv[1], "sim", Params(), flush_period=0.25, footer=False,
+                        split=Split(seconds=0.5))
+    marks = []
+    for k in range(4000):
+        rec.log_snapshot(make_snapshot(k, "sim"))
+        if (k + 1) % 25 == 0:
+            rec.flush()
+        if k + 1 in (500, 4000):
+            marks.append((rss_mb(), len(rec.files)))
+    rec.close()
+    print(json.dumps({"mb": marks[1][0] - marks[0][0], "parts": marks[1][1] - marks[0][1]}))
+""")
+
+
+def test_many_parts_do_not_grow_the_process(tmp_path):
+    """Rerun keeps every stream made from Python until exit (0.26 MB each) and a new blueprint
+    stream per ``save(default_blueprint=...)`` (0.63 MB): the writer reuses one of each, so 70
+    parts cost next to nothing (about 90 MB made the other way)."""
+    script = tmp_path / "child.py"
+    script.write_text(PARTS_MEMORY_CHILD)
+    res = subprocess.run([sys.executable, str(script), str(tmp_path / "p.rrd"),
+                          str(ROOT / "tests")], capture_output=True, text=True, env=child_env(),
+                         cwd=ROOT, timeout=300)
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout.strip().splitlines()[-1])
+    assert report["parts"] == 70
+    assert report["mb"] < 8.0, report
+    assert len(parts_of(tmp_path / "p.rrd")) == 80
+    for f in parts_of(tmp_path / "p.rrd")[-3:]:
+        assert RrdReader(f).blueprints(), f"{f} has no blueprint"
+
+
 # ---------------------------------------------------------------------------- disk full
 def test_disk_full_at_a_split_stops_cleanly_and_keeps_the_files_written(tmp_path, params,
                                                                         monkeypatch):

@@ -45,6 +45,11 @@ next batch asks for it (the batch waits, a few milliseconds, while the session g
 rows are buffered). A set replaces what an earlier recording of the same name left (the base
 file and its parts), as a single recording overwrites its file.
 
+Every part is written by the same ``RecordingStream`` (pointed at the next file) with the
+blueprint from the same blueprint stream: Rerun 0.41 never frees a stream made from Python, and
+a new stream plus blueprint per part stayed in memory at 1.35 MB per part (measured); this way
+200 parts cost 2 MB (:class:`_Blueprints`).
+
 Memory and the footer
 ---------------------
 Rerun's file sink keeps, for the footer it writes at close, one manifest row per chunk in
@@ -191,6 +196,50 @@ class _ArrowBatch:
         return self.array
 
 
+class _Blueprints:
+    """The default blueprint of a recording, written into each of its files.
+
+    Rerun 0.41 never frees a ``RecordingStream`` made from Python (its lifetime is the Rust
+    SDK's; rerun-io/rerun#2116), and ``RecordingStream.save(path, default_blueprint=...)`` makes
+    a new blueprint stream at every call: measured 0.63 MB that stays per call, so a part every
+    90 s would grow the session by 25 MB an hour. This keeps one blueprint stream and logs the
+    blueprint into a new memory sink of it for each file, which is what Rerun's
+    ``create_in_memory_blueprint`` does, minus the new stream (no growth, measured over 80
+    files). It uses internals of the pinned Rerun (``rerun_bindings.new_blueprint`` and
+    ``save``, ``Blueprint._log_to_stream``); without them each file takes the public call, and
+    its cost.
+    """
+
+    def __init__(self, mode: str) -> None:
+        self.mode = mode
+        self._stream: rr.RecordingStream | None = None
+        self._internal = True
+
+    def save(self, rec: rr.RecordingStream, path: str, footer: bool) -> None:
+        """Start writing ``rec`` to ``path`` with the blueprint (raises as ``rec.save``)."""
+        if self._internal:
+            try:
+                import rerun_bindings
+                if self._stream is None:
+                    self._stream = rr.RecordingStream._from_native(rerun_bindings.new_blueprint(
+                        application_id=APP_ID, make_default=False, make_thread_default=False,
+                        default_enabled=True))
+                memory = self._stream.memory_recording()
+                self._stream.set_time("blueprint", sequence=0)
+                blueprint(self.mode).to_blueprint()._log_to_stream(self._stream)
+                storage = memory.storage
+                save = rerun_bindings.save
+            except (ImportError, AttributeError, TypeError) as exc:
+                log.info("recorder: Rerun's blueprint internals are not there (%s); every file "
+                         "makes its own blueprint stream", exc)
+                self._internal = False
+            else:
+                save(path=str(path), default_blueprint=storage, recording=rec.to_native(),
+                     write_footer=footer)
+                return
+        rec.save(path, default_blueprint=blueprint(self.mode), write_footer=footer)
+
+
 def _same(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Element-wise equality in which NaN equals NaN (a value held, even if not a number)."""
     return (a == b) | (np.isnan(a) & np.isnan(b))
@@ -272,6 +321,7 @@ class Recorder:
         self.message = ""
         self._rec: rr.RecordingStream | None = None
         self._rec_open = False
+        self._blueprints = _Blueprints(mode)
         self._lock = threading.Lock()
         self._owner: int | None = None
         self._deferred_signal: tuple[int, Any] | None = None
@@ -735,12 +785,15 @@ class Recorder:
         return shutil.disk_usage(os.path.dirname(os.path.abspath(self.path))).free
 
     # ------------------------------------------------------------------ files
-    def _open_file(self, path: str) -> rr.RecordingStream:
-        """A stream writing ``path`` with the static entities and the blueprint (raises if the
-        file cannot be written)."""
-        rec = rr.RecordingStream(APP_ID, recording_id=self.recording_id)
+    def _open_file(self, path: str) -> None:
+        """Point the recording stream at ``path`` and write the static entities and the
+        blueprint (raises if the file cannot be written). One stream serves every part: Rerun
+        never frees a stream made from Python (see :class:`_Blueprints`)."""
+        if self._rec is None:
+            self._rec = rr.RecordingStream(APP_ID, recording_id=self.recording_id)
+        rec = self._rec
         try:
-            rec.save(path, default_blueprint=blueprint(self.mode), write_footer=self.footer)
+            self._blueprints.save(rec, path, self.footer)
             rec.send_recording_name(self.recording_name)
             rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
             rec.log("/params", rr.TextDocument(params_markdown(self.params),
@@ -753,13 +806,12 @@ class Recorder:
         except BaseException:
             self._close_stream(rec, flush_first=False)
             raise
-        return rec
 
-    def _began(self, rec: rr.RecordingStream, path: str) -> None:
-        """``rec`` writing ``path`` is now the current file."""
+    def _began(self, path: str) -> None:
+        """The stream now writes ``path``, the current file."""
         if self.files and path != self.path:
             self._done_bytes += self.size_bytes
-        self._rec, self._rec_open, self.path = rec, True, path
+        self._rec_open, self.path = True, path
         self.part += 1
         self.files.append(path)
         self._good_size = self.size_bytes
@@ -781,13 +833,13 @@ class Recorder:
                 for old in [self.base_path] * os.path.isfile(self.base_path) + parts_of(
                         self.base_path):
                     os.remove(old)
-            rec = self._open_file(self.path)
+            self._open_file(self.path)
         except Exception as exc:  # rerun raises RuntimeError on a file it cannot write
             self._confirm_q.put(None)
             self.closed = True
             raise ValueError(f"cannot record to {self.path}: "
                              f"{getattr(exc, 'strerror', None) or exc}") from exc
-        self._began(rec, self.path)
+        self._began(self.path)
 
     def _open_next(self) -> None:
         """Confirmer thread: open the next part, or say why not in ``_roll_error``."""
@@ -799,13 +851,13 @@ class Recorder:
                 self._roll_error = (f"disk full ({free / 1e6:.0f} MB free, margin "
                                     f"{need / 1e6:.0f} MB) before {os.path.basename(nxt)}")
                 return
-            rec = self._open_file(nxt)
+            self._open_file(nxt)
         except Exception as exc:  # noqa: BLE001 - reported through status
             self._roll_error = f"cannot start {os.path.basename(nxt)}: {exc}"
             with contextlib.suppress(OSError):
                 os.remove(nxt)  # nothing of the session is in it yet
             return
-        self._began(rec, nxt)
+        self._began(nxt)
 
     def _finish_file(self) -> None:
         """Confirmer thread: the current file's last batch is confirmed; close it (its footer,
