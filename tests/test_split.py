@@ -226,6 +226,37 @@ def test_size_split_keeps_files_below_the_limit(tmp_path, params):
         assert verify(f, "--check-footers", "false").returncode == 0
 
 
+def events_of(path) -> list[tuple[float, str]]:
+    """(sim_time [s], text) of every ``/events`` row of a file, in time order."""
+    out = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        chunks = RrdReader(str(path)).stream().filter(content=["/events"]).to_chunks()
+    for c in chunks:
+        if c.entity_path == "/events":
+            for row in c.to_record_batch().to_pylist():
+                for text in row.get("TextLog:text") or ():
+                    out.append((row["sim_time"].total_seconds(), text))
+    return sorted(out)
+
+
+def test_each_part_starts_with_the_controller_in_force(tmp_path, params):
+    """A part read alone says which controller ran from its first row, even when the
+    controller changes soon after the split (before the part's first batch is written)."""
+    from dataclasses import replace
+    rec = open_recorder(str(tmp_path / "ctl.rrd"), "sim", params, flush_period=2.0,
+                        split=Split(seconds=1.0))
+    for k in range(300):
+        snap = make_snapshot(k, "sim")
+        rec.log_snapshot(replace(snap, controller="pid") if k >= 105 else snap)
+    rec.close()
+    assert len(rec.files) == 3
+    first, second, third = (events_of(f) for f in rec.files)
+    assert first == [(0.0, "controller: lqg")]
+    assert second == [(1.0, "controller: lqg"), (pytest.approx(1.05), "controller: pid")]
+    assert third == [(2.0, "controller: pid")]
+
+
 def test_a_set_replaces_what_an_earlier_recording_of_that_name_left(tmp_path, params):
     base = tmp_path / "run.rrd"
     base.write_bytes(b"old")

@@ -346,7 +346,10 @@ class Recorder:
         self._next_cut = (math.inf if split is None or split.seconds is None
                           else float(split.seconds))
         self._file_rows = 0  # rows appended since the last cut
-        self._cut: tuple[dict[str, list[tuple]], list[Callable[[], None]]] | None = None
+        # The rows, rr.log calls and controller of a file that a duration cut ended, not yet
+        # handed to a batch.
+        self._cut: tuple[dict[str, list[tuple]], list[Callable[[], None]], str] | None = None
+        self._part_controller = ""  # the controller in force where the next part starts
         self._parts_cut = 0  # batches started as a file's last
         self._full_part = 0  # a part the size rule says is full
         self._need_next = False  # the current file is finished; the next batch opens the next
@@ -548,7 +551,7 @@ class Recorder:
         if self._cut is not None:  # the previous cut is not even started (a split shorter
             self._drain()  # than a batch in flight): send it first
             self._start_batch()
-        self._cut = (self._buf, self._logs)
+        self._cut = (self._buf, self._logs, self._controller)
         self._buf = {"sim": [], "real": [], "ref": []}
         self._logs = []
         self._t0 = None
@@ -616,8 +619,9 @@ class Recorder:
     def _start_batch(self) -> None:
         """Hand the rows buffered (a pending cut first) to a new batch; call with none in
         flight."""
+        controller = self._controller
         if self._cut is not None:
-            bufs, logs = self._cut
+            bufs, logs, controller = self._cut
             self._cut = None
             last = True
         else:
@@ -630,9 +634,11 @@ class Recorder:
                 self._file_rows = 0
         bufs = {k: v for k, v in bufs.items() if v}
         if bufs or logs or last:
+            starts_with = self._part_controller  # if this batch is the first of a part
             if last:
                 self._parts_cut += 1
-            self._batch = self._batch_steps(bufs, logs, last)
+                self._part_controller = controller  # in force where the next part starts
+            self._batch = self._batch_steps(bufs, logs, last, starts_with)
 
     def _advance(self, budget_s: float, min_steps: int) -> None:
         gen = self._batch
@@ -679,7 +685,7 @@ class Recorder:
             self._wait_confirmed()
             if not self.failed and self._rec_open and not self._need_next:
                 self._parts_cut += 1
-                self._batch = self._batch_steps({}, [], True)
+                self._batch = self._batch_steps({}, [], True, self._part_controller)
                 self._drain()
         self._wait_confirmed()
 
@@ -691,13 +697,14 @@ class Recorder:
                 yield _WAIT
 
     def _batch_steps(self, bufs: dict[str, list[tuple]], logs: list[Callable[[], None]],
-                     last: bool) -> Iterator[object]:
+                     last: bool, starts_with: str = "") -> Iterator[object]:
         """Send one batch, a step at a time, then hand its confirmation to the confirmer.
 
         Nothing is sent while the previous batch's flush is being confirmed, so the size the
         confirmer records after its flush is a message boundary (the file can be cut back to
         it). If the previous batch was its file's last, the confirmer first opens the next part
-        (the loop goes on meanwhile, this batch waits). ``last``: the file ends with this batch.
+        (the loop goes on meanwhile, this batch waits). ``last``: the file ends with this batch;
+        ``starts_with``: the controller in force where a part this batch begins starts.
         """
         self._inflight_rows = sum(len(r) for r in bufs.values())
         yield from self._await_confirmer()
@@ -729,10 +736,10 @@ class Recorder:
             return
         if self._new_part and bufs:  # a part read alone still says which controller ran
             self._new_part = False
-            if self._controller:
+            if starts_with:
                 t_first = min(rows[0][0] for rows in bufs.values())
                 self._rec.set_time(SIM_TIME, duration=t_first)
-                self._rec.log("/events", rr.TextLog(f"controller: {self._controller}"))
+                self._rec.log("/events", rr.TextLog(f"controller: {starts_with}"))
         for emit in logs:
             emit()
         yield
