@@ -25,7 +25,14 @@ from app.record.writer import install_signal_flush, open_recorder
 from app.review.viewer import review, review_command
 from app.snapshot import Snapshot
 from controllers.closed_loop import Sample, frozen
-from rada_model.kinematics import mast_top
+from rada_model.kinematics import (
+    mast_top,
+    quat_wxyz_from_matrix,
+    rot_ep,
+    rot_er,
+    rotation_z_up,
+    wxyz_to_xyzw,
+)
 from rada_model.names import INPUT_NAMES, MOTOR_NAMES, N_STATE, OUTPUT_NAMES, REF_NAMES, STATE_NAMES
 from rada_model.parameter_sets import parameter_set
 from rada_model.parameters import Params
@@ -87,6 +94,15 @@ def times_s(df, index: str = "sim_time", path: str | None = None) -> np.ndarray:
     return df[index].to_numpy().astype("timedelta64[ns]").astype(np.int64) / 1e9
 
 
+def step_held(df, path: str, t: np.ndarray) -> np.ndarray:
+    """The values at times ``t`` of a signal logged on change: each row's value holds until the
+    next row (every ``t`` must be at or after the first row)."""
+    rows_t, values = times_s(df, path=path), scalars(df, path)
+    i = np.searchsorted(rows_t, np.asarray(t) + 1e-9, side="right") - 1
+    assert (i >= 0).all(), f"{path}: times before its first row"
+    return values[i]
+
+
 def verify(path, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run([RERUN, "rrd", "verify", *extra, str(path)], capture_output=True,
                           text=True, timeout=60)
@@ -134,10 +150,15 @@ def test_sim_run_round_trip(tmp_path, params):
     assert df["/sim/theta:SeriesLines:names"].dropna().iloc[0][0] == "theta [rad] (sim)"
     assert df["/sim/xdot:SeriesLines:names"].dropna().iloc[0][0] == "xdot [m/s] (sim)"
 
+    # The references are logged on change: every tick's value, held until the next row.
     ref = read(path, "sim_time", ["/ref/**"])
     for j, name in enumerate(REF_NAMES):
-        np.testing.assert_array_equal(scalars(ref, f"/ref/{name}"),
+        np.testing.assert_array_equal(step_held(ref, f"/ref/{name}", t_expected),
                                       [make_refs(k)[j] for k in range(TICKS)])
+    # Of each run of equal values the first and the last row: a step, drawn as a step.
+    np.testing.assert_allclose(times_s(ref, path="/ref/xdot_ref"), [0.0, 0.99, 1.0, 2.99])
+    np.testing.assert_allclose(times_s(ref, path="/ref/phi_ref"), [0.0, 2.99])
+    assert scalars(ref, "/ref/ydot_ref").size == TICKS  # changes every tick
     static = read(path, None, ["/params", "/metrics/**"])
     params_doc = static["/params:TextDocument:text"].iloc[0][0]
     assert "| R_r | 0.1143 | m | Table 4.2 |" in params_doc
@@ -229,6 +250,60 @@ def test_blueprint_views_per_mode():
         blueprint("replay")
 
 
+def test_footerless_recording_is_complete_and_verifies_without_the_footer_check(tmp_path,
+                                                                               params):
+    path = tmp_path / "nofooter.rrd"
+    with open_recorder(str(path), "hardware", params, footer=False) as rec:
+        for k in range(TICKS):
+            rec.log_snapshot(make_snapshot(k, "hardware"))
+    assert rec.rows_logged == {"sim": TICKS, "real": TICKS, "ref": TICKS}
+    assert verify(path, "--check-footers", "false").returncode == 0
+    assert verify(path).returncode != 0, "no footer was asked for"
+    with pytest.warns(Warning, match="no footer"):
+        df = read(path, "sim_time", ["/real/xdot"])
+    np.testing.assert_array_equal(scalars(df, "/real/xdot"),
+                                  [make_sample(k, "real").y[3] for k in range(TICKS)])
+
+
+MEMORY_CHILD = textwrap.dedent("""
+    import json, sys
+    sys.path.insert(0, sys.argv[3])
+    from test_recorder import make_snapshot
+    from app.record.writer import open_recorder
+    from rada_model.parameters import Params
+
+    def rss_mb():
+        with open("/proc/self/status") as f:
+            return next(int(l.split()[1]) for l in f if l.startswith("VmRSS:")) / 1024
+
+    # One tick per batch: 43 chunks per snapshot, as many as 36 minutes of a session make.
+    rec = open_recorder(sys.argv[1], "sim", Params(), footer=sys.argv[2] == "footer")
+    marks = []
+    for k in range(1400):
+        rec.log_snapshot(make_snapshot(k, "sim"))
+        rec.flush()
+        if k in (199, 1399):
+            marks.append((rss_mb(), rec.chunks_sent))
+    rec.close()
+    print(json.dumps({"mb": marks[1][0] - marks[0][0], "chunks": marks[1][1] - marks[0][1]}))
+""")
+
+
+def test_footerless_recorder_memory_stays_flat(tmp_path):
+    """Rerun keeps a footer manifest row per chunk until close (about 1.3 kB each); without the
+    footer nothing the recorder or Rerun keeps may grow with the chunks written."""
+    script = tmp_path / "child.py"
+    script.write_text(MEMORY_CHILD)
+    res = subprocess.run([sys.executable, str(script), str(tmp_path / "m.rrd"), "no-footer",
+                          str(ROOT / "tests")], capture_output=True, text=True, env=child_env(),
+                         cwd=ROOT, timeout=300)
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout.strip().splitlines()[-1])
+    assert report["chunks"] >= 1200 * 40  # 43 per tick (three references stay at zero)
+    # 51,600 chunks: with the footer's manifest the process grows by about 65 MB (measured).
+    assert report["mb"] < 10.0, report
+
+
 # ---------------------------------------------------------------------------- signals
 SIGNAL_CHILD = textwrap.dedent("""
     import json, sys, time
@@ -288,7 +363,7 @@ def test_signal_mid_run_leaves_a_verified_complete_file(tmp_path, signum):
 # ---------------------------------------------------------------------------- disk full
 def test_disk_full_margin_stops_cleanly(tmp_path, params, monkeypatch):
     path = tmp_path / "full.rrd"
-    rec = open_recorder(str(path), "hardware", params)
+    rec = open_recorder(str(path), "hardware", params, flush_period=0.25)
     for k in range(100):
         rec.log_snapshot(make_snapshot(k, "hardware"))
     rec.flush()
@@ -338,7 +413,8 @@ WRITE_FAIL_CHILD = textwrap.dedent("""
     from controllers.closed_loop import Sample, frozen
     from rada_model.parameters import Params
 
-    rec = open_recorder(sys.argv[1], "sim", Params(), flush_timeout=1.0, close_timeout=1.0)
+    rec = open_recorder(sys.argv[1], "sim", Params(), flush_period=0.25, flush_timeout=1.0,
+                        close_timeout=1.0)
     # Writes past 250 kB fail with EFBIG in rerun's writer thread, like a disk that just filled.
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     resource.setrlimit(resource.RLIMIT_FSIZE, (250_000, resource.RLIM_INFINITY))
@@ -475,6 +551,25 @@ def test_poses_draw_the_model_z_up():
     assert _rotate(mast_q[2], [0, 0, l])[1] < 0  # positive roll: top toward model +y = drawn -y
     heading = _rotate(cart_q[3], [1.0, 0.0, 0.0])  # yaw 0.7: +x turns toward model +y
     np.testing.assert_allclose(heading, [np.cos(0.7), -np.sin(0.7), 0.0], atol=1e-12)
+
+
+def test_poses_of_many_rows_equal_the_one_matrix_formulas():
+    """The vectorised poses are the scalar kinematics row by row, every quaternion branch
+    (trace > 0 and each largest diagonal) and the same sign."""
+    rng = np.random.default_rng(5)
+    angles = np.r_[rng.normal(0, 0.1, (200, 3)), rng.uniform(-np.pi, np.pi, (200, 3)),
+                   [[0, 0, np.pi], [np.pi, 0, 0], [0, np.pi, 0], [np.pi, 0, np.pi / 2]]]
+    xy = rng.normal(0, 1, (len(angles), 2))
+    _, cart_q, mast_q = poses(angles, xy)
+    for (phi, theta, psi), cq, mq in zip(angles, cart_q, mast_q):
+        np.testing.assert_allclose(
+            cq, wxyz_to_xyzw(quat_wxyz_from_matrix(rotation_z_up(rot_er(psi)))), atol=1e-15)
+        np.testing.assert_allclose(
+            mq, wxyz_to_xyzw(quat_wxyz_from_matrix(rotation_z_up(rot_ep(phi, theta, psi)))),
+            atol=1e-15)
+    branches = {int(np.argmax([np.trace(m) > 0, *(np.diag(m) == np.diag(m).max())]))
+                for m in (rotation_z_up(rot_ep(*a)) for a in angles)}
+    assert branches == {0, 1, 2, 3}
 
 
 def test_signal_between_ticks_closes_then_exits_and_handlers_restore(tmp_path, params):
