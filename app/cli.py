@@ -79,13 +79,15 @@ def cmd_design(args) -> int:
 
 
 def cmd_scenario(args) -> int:
+    from app.plants import plant_profile, scenario_camera
     from app.reports import scenario_text
-    from controllers.steptest import run_step_test
+    from controllers.steptest import StepScript, run_step_test
     from controllers.targets import thesis_real_robot
     from rada_model.parameter_sets import parameter_set
-    from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig
+    from rada_model.simulator import SimConfig
     p = parameter_set(args.params)
-    camera = CameraConfig(noise_std=CAMERA_NOISE_TYPICAL if args.noise else (0.0,) * 5)
+    profile = plant_profile(args.profile)  # the plant; the controller is designed on p
+    camera = scenario_camera(profile, args.noise)
     recorder = restore = None
     if args.record:
         from app.record.writer import install_signal_flush, open_recorder
@@ -94,7 +96,10 @@ def cmd_scenario(args) -> int:
     try:
         r = run_step_test(args.controller, args.axis, p, SimConfig(), camera, args.seed,
                           _load_toml(args.weights),
-                          on_step=recorder.scenario_hook() if recorder else None)
+                          on_step=recorder.scenario_hook() if recorder else None,
+                          plant=profile.params if profile else None,
+                          batteries=profile.battery_series(StepScript(args.axis).periods)
+                          if profile else None)
         if recorder is not None:
             recorder.log_metrics(f"{args.controller} {args.axis}", r.metrics)
     finally:
@@ -108,9 +113,11 @@ def cmd_scenario(args) -> int:
         if thesis:
             obj["thesis_real_robot"] = {"section": targets.sections.get(args.controller),
                                         "metrics": thesis}
+        obj["profile"] = profile.name if profile else None
         _print_json(obj)
     else:
-        print(scenario_text(r, p, thesis, targets.sections.get(args.controller)))
+        print(scenario_text(r, p, thesis, targets.sections.get(args.controller),
+                            plant_name=profile.name if profile else None))
     return 0 if r.status == "ok" else 1
 
 
@@ -141,9 +148,11 @@ def _run_compare(args) -> int:
 
 # ---------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
+    from app.plants import add_profile_argument
     from app.review.compare import add_arguments as compare_arguments
     from app.robot.emulator import add_arguments as emulator_arguments
     from controllers import registry
+    from controllers.scripts import SCENARIOS
     from controllers.steptest import AXES
     from rada_model.linearize import SUBSYSTEMS
     from rada_model.parameter_sets import PARAM_SETS
@@ -187,6 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--seed", type=int, default=0)
     sp.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
     sp.add_argument("--json", action="store_true")
+    add_profile_argument(sp)
     sp.set_defaults(func=cmd_scenario)
 
     sp = sub.add_parser("sim", help="the simulator in real time with the browser console "
@@ -206,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--seed", type=int, default=0)
     sp.add_argument("--duration", type=_positive_float, metavar="S",
                     help="run S seconds, then exit 0")
+    add_profile_argument(sp)
     sp.set_defaults(func=_run_sim)
 
     sp = sub.add_parser("hardware", help="the console for the real robot (or its emulator)")
@@ -220,6 +231,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--light", action="store_true")
     sp.add_argument("--duration", type=_positive_float, metavar="S",
                     help="run S seconds, then exit 0")
+    add_profile_argument(sp, help="the shadow simulation's plant (default: the --params model)")
+    sp.add_argument("--scenario", choices=SCENARIOS, default=None,
+                    help="headless: play this script (the thesis's step test, or excite for "
+                         "rada calibrate) and exit when done; only on a robot that reports "
+                         "itself simulated (the emulator)")
     sp.set_defaults(func=_run_hardware)
 
     sp = sub.add_parser("review", help="open the Rerun viewer on a recording")

@@ -83,3 +83,7 @@ class Snapshot:
     """Redesigns swapped in so far (sim mode)."""
     last_swap_ms: float = float("nan")
     """Latency of the latest one: from the weight change to the controller running [ms]."""
+    plant: str = ""
+    """The simulated plant's profile (sim mode; the shadow's in hardware mode)."""
+    plants: tuple[str, ...] = ()
+    """The plants the console can switch between (sim mode)."""

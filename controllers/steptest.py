@@ -110,7 +110,7 @@ class ScenarioResult:
 def run_step_test(controller: str, axis: str, params: Params,
                   config: SimConfig = SimConfig(), camera: CameraConfig = CameraConfig(),
                   seed: int = 0, weights: dict | None = None, on_step=None,
-                  plant: Params | None = None) -> ScenarioResult:
+                  plant: Params | None = None, batteries=None) -> ScenarioResult:
     """Run the step test and compute its metrics.
 
     Parameters
@@ -130,6 +130,9 @@ def run_step_test(controller: str, axis: str, params: Params,
         :class:`controllers.closed_loop.Sample` (how a recorder sees the run).
     plant : Params, optional
         The simulated robot, if it differs from the design model (a profile).
+    batteries : array_like, optional
+        (periods, 2) true (V_quad, V_bat) of every period (a profile's sagging batteries);
+        default the plant's nominal voltages throughout.
     """
     script = StepScript(axis, config.dt)
     if isinstance(controller, str):
@@ -139,11 +142,14 @@ def run_step_test(controller: str, axis: str, params: Params,
     loop = ClosedLoop(ctrl, Simulator(plant or params, config, camera, seed))
     refs = script.references()
     n = refs.shape[0]
+    bat = None if batteries is None else np.asarray(batteries, dtype=float)
+    if bat is not None and bat.shape != (n, 2):
+        raise ValueError(f"batteries must be ({n}, 2) for the step test, got {bat.shape}")
     ys, us, ms, ss = (np.zeros((n, 5)), np.zeros((n, 5)), np.zeros((n, 8)),
                       np.zeros((n, N_STATE)))
     k_done = n
     for k in range(n):
-        s = loop.step(refs[k])
+        s = loop.step(refs[k], None if bat is None else bat[k])
         ys[k], us[k], ms[k], ss[k] = s.y, s.U, s.motors, s.state
         if on_step is not None:
             on_step(s, refs[k])

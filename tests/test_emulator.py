@@ -29,7 +29,6 @@ from app.link.protocol import (
 )
 from app.link.sockets import CommandSender, TelemetryReceiver
 from app.robot.emulator import (
-    BATTERY_NOISE_STD,
     VELOCITY_LIMIT,
     EmulatedRobot,
     EmulatorConfig,
@@ -152,17 +151,18 @@ def _parse(argv):
 
 # ---------------------------------------------------------------------------- model, no sockets
 def test_profiles():
+    """The emulator's profiles are the files of static/profiles (rada_model.profiles)."""
+    from rada_model.profiles import load_profile
     ideal, real = make_profile("ideal"), make_profile("reality")
-    assert ideal.params.name == "table-4.5" and real.params.name == "table-4.6"
+    assert ideal == load_profile("ideal") and real == load_profile("reality")
+    assert ideal.params.name == "table-4.5"
     assert (ideal.params.x_cm, ideal.params.y_cm, ideal.params.wheel_ovality) == (0, 0, 0)
-    assert (real.params.x_cm, real.params.y_cm) == (0.004, -0.003)
-    assert real.params.wheel_ovality == 0.3
-    assert real.params.K_Vw == 124.6165 and real.params.mu_ry == 0.1765
     assert ideal.camera.delay == 0 and not any(ideal.camera.noise_std)
-    assert real.camera.delay == 1 and all(s > 0 for s in real.camera.noise_std)
-    np.testing.assert_allclose(real.batteries(0.0), [14.8, 7.4])
-    np.testing.assert_allclose(real.batteries(60.0), [14.7, 7.35])
-    np.testing.assert_allclose(real.batteries(600.0), [13.8, 6.9])
+    assert all(s > 0 for s in real.camera.noise_std) and real.battery_noise_std > 0
+    v0 = np.array(real.battery_start)
+    np.testing.assert_allclose(real.batteries(0.0), v0)
+    np.testing.assert_allclose(real.batteries(60.0), v0 - np.array(real.battery_sag) * 60.0)
+    assert all(s > 0 for s in real.battery_sag)
     np.testing.assert_allclose(ideal.batteries(600.0), [14.8, 7.4])
     with pytest.raises(ValueError, match="unknown profile"):
         make_profile("realistic")
@@ -190,8 +190,9 @@ def test_ideal_profile_is_noise_free_and_reality_is_not():
     vel = np.array([p.y[Output.XDOT] for p in pr[50:]])
     assert 0.005 < vel.std() < 0.1  # differenced camera noise
     bat = np.array([p.batteries for p in pr], dtype=float)
-    assert 0.3 * BATTERY_NOISE_STD < bat[:, 0].std() < 3 * BATTERY_NOISE_STD
-    assert abs(bat[:, 0].mean() - 14.8) < 0.01 and abs(bat[:, 1].mean() - 7.4) < 0.01
+    noise = real.profile.battery_noise_std
+    assert 0.3 * noise < bat[:, 0].std() < 3 * noise
+    np.testing.assert_allclose(bat.mean(axis=0), real.profile.battery_start, atol=0.01)
     # the onboard controller flies the real plant at rest: mast upright
     assert max(abs(p.y[Output.PHI]) + abs(p.y[Output.THETA]) for p in pr) < math.radians(2)
 
@@ -244,7 +245,7 @@ def test_telemetry_rate_flags_and_values():
         assert abs(p.y[Output.XDOT]) < 0.2 and abs(p.y[Output.YDOT]) < 0.2
         assert np.all(np.abs(p.positions) < 0.2)
         assert np.all((p.motors[:4] > 5000) & (p.motors[:4] < 25000))  # near u_nom
-        assert abs(p.batteries[0] - 14.8) < 0.1 and abs(p.batteries[1] - 7.4) < 0.1
+        np.testing.assert_allclose(p.batteries, make_profile("reality").battery_start, atol=0.1)
         assert all(math.isfinite(v) for v in p.as_dict().values())
 
 

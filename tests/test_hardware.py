@@ -178,7 +178,9 @@ def test_the_step_test_waits_for_the_robot_to_settle_and_needs_the_deadman(rig):
         xs.append(period(core, robot, clock, [cm.Hold(1)] if k % 5 == 0 else []).xdot_ref)
     assert core.teleop.script_k > 0 and not core.teleop.script_waiting
     first = next(i for i, x in enumerate(xs) if x > 0)
-    assert 195 <= first <= 205 and xs[first] == 0.35  # 1 s of settling, then 1 s of the test
+    # the speed's 0.25 s mean falls below 0.02 m/s after ~20 packets, then 1 s of settling,
+    # then 1 s of the test
+    assert 215 <= first <= 225 and xs[first] == 0.35
 
 
 @pytest.mark.realtime

@@ -154,6 +154,20 @@ class RequireDeadman(Command):
     on: bool = True
 
 
+@dataclass(frozen=True)
+class RunScenario(Command):
+    """A scripted run on the robot link (``controllers.scripts``: step-x, step-y, excite)."""
+
+    name: str = "step-x"
+
+
+@dataclass(frozen=True)
+class SelectPlant(Command):
+    """The simulated plant: one of the session's profiles by its label (a reset)."""
+
+    name: str = "ideal"
+
+
 SIMULATION_ONLY = (SelectController, SwapDesign, DesignFailed, Pause, SetRate, PushMast,
-                   SetOvality, SetNoise, RequireDeadman)
+                   SetOvality, SetNoise, RequireDeadman, SelectPlant)
 """What a hardware session refuses: nothing of the simulation's tuning reaches the robot."""

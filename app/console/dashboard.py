@@ -177,6 +177,14 @@ class Dashboard:
                                        initial_value=self._first.rate, visible=not hw)
             self.rate.on_update(lambda e: e.client and sub(cm.SetRate(e.client_id,
                                                                       float(e.target.value))))
+            self.plant = None
+            if not hw and self._first.plants:  # the simulated plant: a profile (a reset)
+                self.plant = gui.add_dropdown(
+                    "Plant", list(self._first.plants), initial_value=self._first.plant,
+                    hint="what the simulated robot is made of (docs/profiles.md); the "
+                         "controllers stay designed on the thesis's model")
+                self.plant.on_update(lambda e: e.client and sub(cm.SelectPlant(
+                    e.client_id, str(e.target.value))))
             self.follow_box = gui.add_checkbox("Follow robot", True)
             self.follow_box.on_update(self._on_follow)
             self.status = gui.add_markdown("starting...")
@@ -271,7 +279,7 @@ class Dashboard:
                 lambda e: e.client and sub(cm.PushMast(e.client_id, "pitch")))
             gui.add_button("Push roll").on_click(
                 lambda e: e.client and sub(cm.PushMast(e.client_id, "roll")))
-            self.ovality = gui.add_checkbox("Wheel ovality", False)
+            self.ovality = gui.add_checkbox("Wheel ovality", self._first.ovality)
             self.ovality.on_update(lambda e: e.client and sub(cm.SetOvality(
                 e.client_id, bool(e.target.value))))
             self.noise = gui.add_checkbox("Sensor noise", self._first.noise)
@@ -496,9 +504,18 @@ class Dashboard:
                     handle.disabled = h.stale  # teleop disabled while telemetry is stale
         else:
             self._tuning_readouts(snap, info, errs)
+            self._sync_plant(snap)
         self.teleop_info.content = (f"driver: {driver}"
                                     + (" · deadman required" if snap.deadman_required else ""))
         self._sync_and_plot(snap)
+
+    def _sync_plant(self, snap) -> None:
+        """The plant choice and the switches a plant sets (noise, ovality), as the session
+        has them."""
+        for handle, value in ((self.plant, snap.plant), (self.noise, snap.noise),
+                              (self.ovality, snap.ovality)):
+            if handle is not None and value != "" and handle.value != value:
+                handle.value = value
 
     def _tuning_readouts(self, snap, info, errs) -> None:
         self.lqg_info.content = _design_text("lqg", info, errs)

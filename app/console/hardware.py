@@ -15,7 +15,11 @@ Safety, where the robot is real:
 * stale telemetry (no packet for 100 ms) is shown and disables teleop until packets return:
   zero-velocity commands (heading held) are sent meanwhile;
 * nothing of the simulation's tuning (weights, gains, pushes, noise) reaches the robot: those
-  commands are refused, saying so.
+  commands are refused, saying so;
+* a scripted run (``rada hardware --scenario``, :class:`app.console.commands.RunScenario`, only
+  with ``scripted``) goes ahead without the deadman only while every packet reports
+  :attr:`app.link.protocol.Flag.SIMULATED` (the emulator); with a real robot it is gated by the
+  deadman like any reference.
 """
 
 from __future__ import annotations
@@ -38,12 +42,15 @@ from controllers.steptest import StepScript
 from rada_model.dynamics import equilibrium_state
 from rada_model.names import Output, State
 from rada_model.parameters import Params
-from rada_model.simulator import SimConfig, Simulator
+from rada_model.simulator import CameraConfig, SimConfig, Simulator
 
 SETTLED_S = 1.0
 """A step test waits until the robot has been at rest this long [s] ..."""
 SETTLED_SPEED = 0.02
-"""... with |xdot|, |ydot| below this [m/s] ..."""
+"""... with |xdot|, |ydot| below this [m/s] (their mean over :data:`SPEED_AVERAGE_S`: the
+camera velocity is a difference of positions, 0.028 m/s of noise for 0.2 mm) ..."""
+SPEED_AVERAGE_S = 0.25
+"""The window of the speed's mean for the settling rule [s]."""
 SETTLED_ANGLE = math.radians(0.25)
 """... and |roll|, |pitch| below this [rad]."""
 MAX_SHADOW_CATCH_UP = 100
@@ -67,14 +74,25 @@ class HardwareCore:
         Gets a snapshot per accepted packet (robot and shadow).
     clock : callable
         The console's clock [s] (the receiver's too).
+    plant : rada_model.profiles.Profile, optional
+        The shadow simulation's plant (its parameters and camera); default ``params``.
+    scripted : bool
+        Accept :class:`app.console.commands.RunScenario` (``rada hardware --scenario``).
     """
 
     mode = "hardware"
 
     def __init__(self, params: Params, telemetry_port: int, robot: tuple[str, int],
                  telemetry_host: str = "127.0.0.1", recorder=None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, plant=None,
+                 scripted: bool = False):
         self.params = params.validate()
+        self.plant = plant
+        self.scripted = bool(scripted)
+        self.robot_simulated: bool | None = None
+        """The latest packet reported :attr:`Flag.SIMULATED` (``None`` before any)."""
+        self.scripts_done = 0
+        """Scripted runs (or step tests) finished."""
         self.sim_config = SimConfig()
         self.dt = self.sim_config.dt
         self.rate = 1.0
@@ -96,6 +114,7 @@ class HardwareCore:
         self.metrics_axis: str | None = None
         self._script_rows: list[tuple[float, np.ndarray]] = []
         self._settled_packets = 0
+        self._speeds: deque = deque(maxlen=round(SPEED_AVERAGE_S / self.dt))
         self.inbox: deque = deque()
         """Accepted telemetry packets not yet taken by a period (filled by the receiver thread)."""
         self.teleop = Teleop(self.dt, deadman_required=True, scripts_need_deadman=True,
@@ -142,8 +161,25 @@ class HardwareCore:
                 self._script_rows = []
                 self.say(f"thesis step test on {cmd.axis}: waiting for the robot to settle; "
                          "hold the deadman for 20 s")
+        elif isinstance(cmd, cm.RunScenario):
+            self._run_scenario(cmd.name)
         elif isinstance(cmd, cm.TELEOP_COMMANDS):
             self.teleop.apply(cmd, now)
+
+    def _run_scenario(self, name: str) -> None:
+        from controllers.scripts import scenario_script
+        if not self.scripted:
+            self.say("scripted runs are for rada hardware --scenario")
+            return
+        try:
+            script = scenario_script(name, self.dt)
+        except ValueError as e:
+            self.say(str(e))
+            return
+        self.teleop.start_script(script, wait_until_settled=True)
+        self.metrics = None
+        self._script_rows = []
+        self.say(f"scripted run {name}: waiting for the robot to settle")
 
     # ---------------------------------------------------------------- one period
     def step(self, now: float) -> None:
@@ -163,10 +199,12 @@ class HardwareCore:
     def _restart_shadow(self, pkt: Telemetry, why: str) -> None:
         """A fresh shadow simulation running the robot's controller, upright at rest at the
         robot's measured position and heading (so the ghost stays beside the robot)."""
-        state0 = equilibrium_state(self.params, psi=float(pkt.y[Output.PSI]))
+        true = self.plant.params if self.plant is not None else self.params
+        camera = self.plant.camera if self.plant is not None else CameraConfig()
+        state0 = equilibrium_state(true, psi=float(pkt.y[Output.PSI]))
         state0[State.X], state0[State.Y] = pkt.positions
         ctrl = registry.build(self.controller_name, self.params, role="shadow")
-        self.shadow = ClosedLoop(ctrl, Simulator(self.params, self.sim_config, state0=state0))
+        self.shadow = ClosedLoop(ctrl, Simulator(true, self.sim_config, camera, state0=state0))
         self.say(why)
 
     def _take(self, pkt: Telemetry) -> None:
@@ -174,6 +212,8 @@ class HardwareCore:
         prev = self.real
         self.real = pkt
         self.packets_taken += 1
+        self.robot_simulated = Flag.SIMULATED in pkt.flags  # a real robot: the deadman, always
+        self.teleop.scripts_need_deadman = not (self.scripted and self.robot_simulated)
         name = pkt.controller
         known = name in registry.names("shadow")
         if self.t0_robot is None or (name != self.controller_name and known):
@@ -192,7 +232,9 @@ class HardwareCore:
         for _ in range(min(periods, MAX_SHADOW_CATCH_UP)):
             shadow = self.shadow.step(pkt.refs, pkt.batteries)
         y = pkt.y
-        still = (max(abs(y[Output.XDOT]), abs(y[Output.YDOT])) < SETTLED_SPEED
+        self._speeds.append((y[Output.XDOT], y[Output.YDOT]))
+        speed = np.abs(np.mean(self._speeds, axis=0))
+        still = (max(speed) < SETTLED_SPEED
                  and max(abs(y[Output.PHI]), abs(y[Output.THETA])) < SETTLED_ANGLE)
         self._settled_packets = self._settled_packets + 1 if still else 0
         if self.teleop.script is not None and not self.teleop.script_waiting:
@@ -210,6 +252,10 @@ class HardwareCore:
         """Metrics on the robot's own clock, from the packet at which the test started."""
         rows = self._script_rows
         self._script_rows = []
+        self.scripts_done += 1
+        if not isinstance(script, StepScript):
+            self.say(f"scripted run {getattr(script, 'name', '')} done")
+            return
         if len(rows) < 2:
             self.say("step test ended without telemetry: no metrics")
             return

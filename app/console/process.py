@@ -63,6 +63,14 @@ class SessionSpec:
         A recording to write.
     telemetry_port, telemetry_host, robot
         Hardware mode: where telemetry arrives, where commands go.
+    plants : dict, optional
+        ``{label: rada_model.profiles.Profile}``: the simulated plants (sim mode: the "Plant"
+        choice; hardware mode: the shadow simulation's plant); default the design model.
+    plant : str, optional
+        The label of the plant to start with (default the first).
+    scripted : bool
+        Hardware mode: scripted runs (``rada hardware --scenario``) may go ahead without the
+        deadman while the robot reports itself simulated.
     """
 
     mode: str
@@ -73,6 +81,9 @@ class SessionSpec:
     telemetry_port: int = 0
     telemetry_host: str = "127.0.0.1"
     robot: tuple[str, int] | None = None
+    plants: dict | None = None
+    plant: str | None = None
+    scripted: bool = False
 
     def validate(self) -> SessionSpec:
         if self.mode not in MODES:
@@ -82,7 +93,16 @@ class SessionSpec:
         self.sim_config.validate()
         if self.mode == "hardware" and self.robot is None:
             raise ValueError("a hardware session needs the robot's address")
+        if self.plant is not None and self.plant not in (self.plants or {}):
+            raise ValueError(f"unknown plant {self.plant!r}")
         return self
+
+    @property
+    def plant_profile(self):
+        """The plant to start with (``None``: the design model)."""
+        if not self.plants:
+            return None
+        return self.plants[self.plant if self.plant is not None else next(iter(self.plants))]
 
 
 def build_session(spec: SessionSpec):
@@ -103,14 +123,16 @@ def build_session(spec: SessionSpec):
     try:
         if spec.mode == "sim":
             from app.console.session import SimCore
-            session = Session(SimCore(spec.params, spec.config, spec.sim_config))
+            session = Session(SimCore(spec.params, spec.config, spec.sim_config, spec.plants,
+                                      spec.plant))
             if recorder is not None:
                 session.add_sink(recorder.log_snapshot)
         else:
             from app.console.hardware import HardwareCore
             try:
                 core = HardwareCore(spec.params, spec.telemetry_port, spec.robot,
-                                    spec.telemetry_host, recorder)
+                                    spec.telemetry_host, recorder, plant=spec.plant_profile,
+                                    scripted=spec.scripted)
             except OSError as e:
                 raise ValueError(f"cannot listen for telemetry on {spec.telemetry_host}:"
                                  f"{spec.telemetry_port}: {e.strerror or e}") from None

@@ -127,11 +127,15 @@ def run_console(spec: SessionSpec, host: str, port: int, light: bool,
 
 def run_sim(args) -> int:
     """The ``rada sim`` command."""
+    from app.plants import plant_choices, plant_profile
     from rada_model.parameter_sets import parameter_set
     config = SessionConfig(controller=args.controller, rate=args.rate,
                            deadman_required=args.deadman, noise=args.noise,
                            seed=args.seed).validate()
-    spec = SessionSpec("sim", parameter_set(args.params), config=config, record=args.record)
+    params = parameter_set(args.params)
+    plants, plant = plant_choices(params, plant_profile(getattr(args, "profile", None)))
+    spec = SessionSpec("sim", params, config=config, record=args.record, plants=plants,
+                       plant=plant)
     run_console(spec, args.host, args.port, args.light, args.duration,
                 lambda c: f"RADA console (simulator, {args.controller}): {c.url}")
     print("RADA console stopped", flush=True)
@@ -141,10 +145,16 @@ def run_sim(args) -> int:
 def run_hardware(args) -> int:
     """The ``rada hardware`` command."""
     from app.link.sockets import parse_hostport
+    from app.plants import plant_profile
     from rada_model.parameter_sets import parameter_set
     robot = parse_hostport(args.robot)
+    shadow = plant_profile(getattr(args, "profile", None))  # the shadow's plant
     spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
-                       telemetry_port=args.telemetry_port, robot=robot)
+                       telemetry_port=args.telemetry_port, robot=robot,
+                       plants={shadow.name: shadow} if shadow else None)
+    if getattr(args, "scenario", None):  # headless: no browser, exits when the script is done
+        from app.console.scripted import run_scripted
+        return run_scripted(spec, args.scenario)
 
     def banner(c: Console) -> str:
         return (f"RADA console (hardware: telemetry on {LOOPBACK}:"

@@ -26,6 +26,7 @@ from controllers.closed_loop import ClosedLoop, frozen
 from rada_model.dynamics import equilibrium_state
 from rada_model.names import State
 from rada_model.parameters import Params
+from rada_model.profiles import Profile, profile_of_params
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig, Simulator
 
 PUSH_TORQUE = 3.0
@@ -74,8 +75,13 @@ def check_rate(rate: float) -> float:
     return float(rate)
 
 
-def _camera(noise: bool) -> CameraConfig:
-    return CameraConfig(noise_std=CAMERA_NOISE_TYPICAL if noise else (0.0,) * 5)
+def _camera(noise: bool, plant: Profile | None = None) -> CameraConfig:
+    """The plant's camera (its delay) with its noise (the typical noise if it has none) or
+    none."""
+    cam = plant.camera if plant is not None else CameraConfig()
+    if not noise:
+        return replace(cam, noise_std=(0.0,) * 5)
+    return cam if any(cam.noise_std) else replace(cam, noise_std=CAMERA_NOISE_TYPICAL)
 
 
 class SimCore:
@@ -84,16 +90,29 @@ class SimCore:
     Parameters
     ----------
     params : Params
-        The design model and, here, the simulated plant.
+        The design model (and the simulated plant without ``plants``).
     config : SessionConfig
     sim_config : SimConfig
+    plants : dict, optional
+        ``{label: rada_model.profiles.Profile}``: the plants the "Plant" choice offers
+        (default: the design model only, as ``model (NAME)``).
+    plant : str, optional
+        The label of the plant to start with (default the first).
     """
 
     mode = "sim"
 
     def __init__(self, params: Params, config: SessionConfig = SessionConfig(),
-                 sim_config: SimConfig = SimConfig()):
+                 sim_config: SimConfig = SimConfig(), plants: dict | None = None,
+                 plant: str | None = None):
         self.params = params.validate()
+        self.plants = (dict(plants) if plants else
+                       {f"model ({params.name})": profile_of_params(params,
+                                                                    f"model ({params.name})")})
+        self.plant_name = plant if plant is not None else next(iter(self.plants))
+        if self.plant_name not in self.plants:
+            raise ValueError(f"unknown plant {self.plant_name!r}; choose one of "
+                             f"{', '.join(self.plants)}")
         self.config = config.validate()
         self.sim_config = sim_config.validate()
         self.dt = self.sim_config.dt
@@ -108,16 +127,32 @@ class SimCore:
         self.swaps = 0
         self.resets = -1
         self.message = ""
-        self.noise_on = self.config.noise
-        self.ovality_on = False
+        self._plant_switches()
+        self.noise_on = self.noise_on or self.config.noise
         self.controller_name = self.config.controller
         self._reset(self.config.deadman_required)
 
     # ---------------------------------------------------------------- state
+    @property
+    def plant(self) -> Profile:
+        """The simulated plant's profile."""
+        return self.plants[self.plant_name]
+
+    def _plant_switches(self) -> None:
+        """The noise and ovality switches as the plant has them."""
+        self.noise_on = bool(any(self.plant.camera.noise_std))
+        self.ovality_on = self.plant.params.wheel_ovality > 0.0
+
+    def _plant_params(self) -> Params:
+        """The plant's parameters with the ovality switch applied (its own amplitude, or
+        :data:`OVALITY_FORCE` for a plant without)."""
+        own = self.plant.params.wheel_ovality
+        return self.plant.params.replace(
+            wheel_ovality=(own if own > 0 else OVALITY_FORCE) if self.ovality_on else 0.0)
+
     def _reset(self, deadman_required: bool) -> None:
-        plant = Simulator(self.params.replace(wheel_ovality=OVALITY_FORCE if self.ovality_on
-                                              else 0.0),
-                          self.sim_config, _camera(self.noise_on), self.config.seed)
+        plant = Simulator(self._plant_params(), self.sim_config,
+                          _camera(self.noise_on, self.plant), self.config.seed)
         self.loop = ClosedLoop(self.bank[self.controller_name], plant)
         self.teleop = Teleop(self.dt, deadman_required, scripts_need_deadman=False, say=self.say)
         self.paused = False
@@ -188,12 +223,21 @@ class SimCore:
                 self.say(str(e))
         elif isinstance(cmd, cm.SetOvality):
             self.ovality_on = bool(cmd.on)
-            self.loop.plant.set_params(self.params.replace(
-                wheel_ovality=OVALITY_FORCE if self.ovality_on else 0.0))
+            self.loop.plant.set_params(self._plant_params())
         elif isinstance(cmd, cm.SetNoise):
             self.noise_on = bool(cmd.on)
             plant = self.loop.plant
-            plant.set_camera(replace(plant.camera, noise_std=_camera(self.noise_on).noise_std))
+            plant.set_camera(replace(plant.camera,
+                                     noise_std=_camera(self.noise_on, self.plant).noise_std))
+        elif isinstance(cmd, cm.SelectPlant):
+            if cmd.name not in self.plants:
+                self.say(f"unknown plant {cmd.name!r}; choose one of {', '.join(self.plants)}")
+            elif cmd.name != self.plant_name:
+                self.plant_name = cmd.name
+                self._plant_switches()
+                self._reset(self.teleop.deadman_required)
+                self.say(f"plant: {cmd.name} (reset; the controller is still designed on "
+                         f"{self.params.name})")
         elif isinstance(cmd, cm.RequireDeadman):
             self.teleop.deadman_required = bool(cmd.on)
 
@@ -228,7 +272,7 @@ class SimCore:
         running = teleop.script
         self.refs = teleop.tick(now)
         was_ok = self.loop.ok
-        self.last = self.loop.step(self.refs)
+        self.last = self.loop.step(self.refs, self.plant.batteries(self.loop.t))
         if running is not None:
             self._script_rows.append((self.last.t, self.last.y))
         if teleop.finished is not None:
@@ -260,4 +304,5 @@ class SimCore:
             design_info={k: {"max_pole": v.get("max_pole"), "design_ms": v.get("design_ms")}
                          for k, v in self.design_info.items()},
             swaps=self.swaps,
-            last_swap_ms=self.swap_latencies_ms[-1] if self.swap_latencies_ms else math.nan)
+            last_swap_ms=self.swap_latencies_ms[-1] if self.swap_latencies_ms else math.nan,
+            plant=self.plant_name, plants=tuple(self.plants))

@@ -151,6 +151,8 @@ class Teleop:
         """The script waits for the robot to settle before it starts."""
         self.finished: StepScript | None = None
         """The script that ended at the last tick (for the session's metrics), else None."""
+        self.script_yaw0 = 0.0
+        """The heading when the running script started (its yaw targets are relative)."""
 
     # ---------------------------------------------------------------- commands
     def apply(self, cmd: cm.Command, now: float) -> bool:
@@ -239,10 +241,15 @@ class Teleop:
             return True
         return False
 
-    def start_script(self, script: StepScript, wait_until_settled: bool) -> None:
-        """Play ``script`` from the next tick (or from when ``settled`` turns true)."""
+    def start_script(self, script, wait_until_settled: bool) -> None:
+        """Play ``script`` from the next tick (or from when ``settled`` turns true).
+
+        ``script`` is a :class:`controllers.steptest.StepScript` (its axis's velocity) or any
+        script with ``targets(k) -> (xdot, ydot, yaw offset)`` and ``done(k)``
+        (``controllers.scripts``; the yaw relative to the heading when it starts)."""
         self.target[:2] = self.value[:2] = 0.0
         self.script, self.script_k, self.script_waiting = script, 0, wait_until_settled
+        self.script_yaw0 = float(self.value[2])
         self.finished = None
 
     # ---------------------------------------------------------------- one period
@@ -305,9 +312,15 @@ class Teleop:
             if not settled:
                 return
             self.script_waiting = False
-            self._say(f"the robot has settled: thesis step test on {script.axis} started")
-        i = AXIS_INDEX[script.axis]
-        self.target[i] = script.velocity(self.script_k)
+            self.script_yaw0 = float(self.value[2])
+            what = (f"thesis step test on {script.axis}" if isinstance(script, StepScript)
+                    else f"scripted run {getattr(script, 'name', '')}")
+            self._say(f"the robot has settled: {what} started")
+        if isinstance(script, StepScript):
+            self.target[AXIS_INDEX[script.axis]] = script.velocity(self.script_k)
+        else:
+            xd, yd, yaw = script.targets(self.script_k)
+            self.target[:] = (xd, yd, self.script_yaw0 + yaw)
         self.script_k += 1
         if script.done(self.script_k):
             self.finished = script

@@ -196,6 +196,11 @@ class CompareResult:
         ``real - sim`` (``None`` where a metric is); ``None`` without a step.
     rms : dict
         RMS of ``real - sim`` per output (:data:`RMS_KEYS`).
+    fit : dict
+        :func:`controllers.metrics.fit_percent` of the simulation per output
+        (``OUTPUT_NAMES``; ``None`` where undefined, e.g. a constant output).
+    profile : str or None
+        The simulated plant's profile (``None``: the model ``params`` itself).
     out : str or None
         The ``.rrd`` written.
     rows_logged : dict
@@ -218,6 +223,8 @@ class CompareResult:
     difference: dict | None
     rms: dict
     out: str | None
+    fit: dict = field(default_factory=dict)
+    profile: str | None = None
     rows_logged: dict = field(default_factory=dict)
     recording: str = ""
     recording_failed: bool = False
@@ -229,14 +236,15 @@ class CompareResult:
                 "params": self.params, "axis": self.step.axis if self.step else None,
                 "step": self.step.to_json() if self.step else None,
                 "real": self.real_metrics, "sim": self.sim_metrics,
-                "difference": self.difference, "rms": self.rms, "rows": self.log.n,
+                "difference": self.difference, "rms": self.rms,
+                "fit_percent": dict(self.fit), "profile": self.profile, "rows": self.log.n,
                 "duration_s": self.log.duration, "resampled": self.log.resampled,
                 "sim_status": self.sim_status, "rows_logged": dict(self.rows_logged),
                 "recording": self.recording, "notes": list(self.notes)}
 
 
 def compare(log: RobotLog, params, controller: str | None = None,
-            out_rrd: str | os.PathLike | None = None) -> CompareResult:
+            out_rrd: str | os.PathLike | None = None, plant=None) -> CompareResult:
     """Run the shadow simulation on ``log``'s references and batteries and compare.
 
     One shadow period (:class:`controllers.closed_loop.ClosedLoop`) per row. If ``out_rrd`` is given, a hardware-mode
@@ -253,6 +261,9 @@ def compare(log: RobotLog, params, controller: str | None = None,
         The controller to simulate (default: the log's).
     out_rrd : str or PathLike, optional
         The ``.rrd`` to write (overwritten).
+    plant : rada_model.profiles.Profile, optional
+        The simulated plant (its parameters and camera); default ``params`` itself. The
+        controller is designed on ``params`` either way.
 
     Returns
     -------
@@ -266,11 +277,15 @@ def compare(log: RobotLog, params, controller: str | None = None,
     from app.record.writer import open_recorder
     from app.snapshot import Snapshot
     from controllers.closed_loop import ClosedLoop, Sample, frozen
-    from rada_model.simulator import Simulator
+    from controllers.metrics import fit_percent
+    from rada_model.simulator import CameraConfig, Simulator
 
     ctrl = controller or log.controller
     registry.info(ctrl, "shadow")
-    shadow = ClosedLoop(registry.build(ctrl, params, role="shadow"), Simulator(params))
+    true = plant.params if plant is not None else params
+    camera = plant.camera if plant is not None else CameraConfig()
+    shadow = ClosedLoop(registry.build(ctrl, params, role="shadow"), Simulator(true,
+                                                                               camera=camera))
     n = log.n
     st = log.sim_time
     sy, sp, su, sm = np.empty((n, 5)), np.empty((n, 2)), np.empty((n, 5)), np.empty((n, 8))
@@ -312,6 +327,8 @@ def compare(log: RobotLog, params, controller: str | None = None,
             diff = {k: (None if real_m[k] is None or sim_m[k] is None
                         else float(real_m[k] - sim_m[k])) for k in real_m}
         rms = rms_difference(log.y, sy)
+        fits = fit_percent(log.y, sy)
+        fit = {n: (float(v) if np.isfinite(v) else None) for n, v in zip(OUTPUT_NAMES, fits)}
         if rec is not None:
             if step is not None:
                 tag = f"{ctrl} {step.axis}"
@@ -329,7 +346,8 @@ def compare(log: RobotLog, params, controller: str | None = None,
         notes.append(f"the recording failed: {rec.status}")
     return CompareResult(log=log, sim=sim_log, sim_states=frozen_rows(states), sim_status=status,
                          controller=ctrl, params=params.name, step=step, real_metrics=real_m,
-                         sim_metrics=sim_m, difference=diff, rms=rms,
+                         sim_metrics=sim_m, difference=diff, rms=rms, fit=fit,
+                         profile=plant.name if plant is not None else None,
                          out=None if out_rrd is None else os.fspath(out_rrd),
                          rows_logged=dict(rec.rows_logged) if rec is not None else {},
                          recording=rec.status if rec is not None else "",
@@ -346,8 +364,9 @@ def default_out(log_path: str | os.PathLike) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``rada compare`` arguments to ``parser``.
 
-    ``LOG``, ``--out FILE.rrd``, ``--controller``, ``--params``, ``--json``.
+    ``LOG``, ``--out FILE.rrd``, ``--controller``, ``--params``, ``--profile``, ``--json``.
     """
+    from app.plants import add_profile_argument
     from rada_model.parameter_sets import PARAM_SETS
     parser.add_argument("log", metavar="LOG",
                         help="the robot's run: FILE.rrd (rada hardware --record) or FILE.csv "
@@ -358,6 +377,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="controller to simulate (default: the log's, else lqg)")
     parser.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
                         help="the model to simulate (default table-4.5, the thesis's)")
+    add_profile_argument(parser, help="the simulated plant (ideal, reality or a profile "
+                         "FILE.toml, docs/profiles.md; default the --params model itself); the "
+                         "controller is still designed on --params")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -374,8 +396,9 @@ def format_result(res: CompareResult) -> str:
         src = "--controller"
     else:
         src = "from the log" if log.controller_from_log else "default"
+    plant = f" flying the plant {res.profile}" if res.profile else ""
     lines = [f"RADA compare: {log.source} ({log.n} rows, {log.duration:.2f} s"
-             f"{', resampled' if log.resampled else ''}) against the model {res.params}, "
+             f"{', resampled' if log.resampled else ''}) against the model {res.params}{plant}, "
              f"controller {res.controller} ({src}); simulation {res.sim_status}", ""]
     if res.step is not None:
         s = res.step
@@ -388,10 +411,11 @@ def format_result(res: CompareResult) -> str:
                          f"{_fmt(res.difference[k])}  {METRIC_UNITS.get(k, '')}")
     else:
         lines.append("step test: none found")
-    lines += ["", "  RMS real - sim over the whole log:"]
-    for k, v in res.rms.items():
+    lines += ["", "  RMS real - sim over the whole log, and the simulation's fit:"]
+    for (k, v), f in zip(res.rms.items(), res.fit.values() if res.fit else [None] * 5):
         name, unit = k.rsplit("_", 1)
-        lines.append(f"  {name:<16}{v:>11.4g}  {'deg' if unit == 'deg' else 'm/s'}")
+        fit = "" if f is None else f"   fit {f:6.1f} %"
+        lines.append(f"  {name:<16}{v:>11.4g}  {'deg' if unit == 'deg' else 'm/s'}{fit}")
     if res.notes:
         lines += [""] + [f"  note: {n}" for n in res.notes]
     if res.out is not None:
@@ -414,13 +438,15 @@ def run_from_args(args: argparse.Namespace) -> int:
     int
         0 on success, 1 if the recording failed, 2 on bad input (one line on stderr).
     """
+    from app.plants import plant_profile
     from rada_model.parameter_sets import parameter_set
     out = args.out or default_out(args.log)  # errors: app.cli.main makes them one line
     if os.path.exists(args.log) and _same_file(out, args.log):
         raise ValueError(f"--out {out} is the log itself; choose another file")
     params = parameter_set(args.params)
+    plant = plant_profile(args.profile)
     log = load_log(args.log)
-    res = compare(log, params, args.controller, out)
+    res = compare(log, params, args.controller, out, plant=plant)
     if args.json:
         print(json.dumps(res.to_json(), allow_nan=False))
     else:

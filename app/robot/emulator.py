@@ -8,16 +8,14 @@ sends 100 Hz telemetry with an :class:`app.link.sockets.TelemetrySender`, exactl
 :attr:`app.link.protocol.Flag.SIMULATED`, which the emulator always sets. Its onboard loop is the
 project's one closed loop (:class:`controllers.closed_loop.ClosedLoop`).
 
-Two profiles:
+Profiles (``rada_model.profiles``, files in ``static/profiles/``, or any FILE.toml in their
+format, ``docs/profiles.md``):
 
 ``reality`` (the default)
-    The real robot's deviations from the thesis's model: the Table 4.6 wheel values, a
-    centre-of-mass offset (x_cm = 4 mm, y_cm = -3 mm; the thesis says the centre of mass is
-    "slightly off centre"), camera noise (:data:`rada_model.simulator.CAMERA_NOISE_TYPICAL`)
-    with one sample of delay, wheel ovality (0.3 N), and slowly sagging batteries (V_quad from
-    14.8 V falling 0.1 V per minute, V_bat from 7.4 V falling 0.05 V per minute). The plant is
-    driven by the true voltages; the telemetry reports them with a little seeded measurement
-    noise (:data:`BATTERY_NOISE_STD`), as the robot's ADC would.
+    The real robot as calibrated against the thesis's real-robot step tests
+    (``docs/reality.md``): its plant parameters, camera noise and delay, and slowly sagging
+    batteries. The plant is driven by the true voltages; the telemetry reports them with the
+    profile's seeded measurement noise, as the robot's ADC would.
 ``ideal``
     The thesis's model itself: Table 4.5, no offsets, no noise, no delay, no ovality, nominal
     batteries.
@@ -69,7 +67,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import numpy as np
 
@@ -85,30 +83,15 @@ from app.link.protocol import (
 from app.link.sockets import CommandReceiver, TelemetrySender, parse_hostport
 from controllers import registry
 from rada_model.names import Output
+from rada_model.profiles import PROFILE_NAMES, Profile, load_profile
 from rada_model.simulator import compile_kernels
 
-if TYPE_CHECKING:  # the model and controllers load lazily: bad flags fail fast
-    from rada_model.parameters import Params
-    from rada_model.simulator import CameraConfig
-
-PROFILES = ("ideal", "reality")
-"""The emulator's profiles (``reality`` is the default)."""
+PROFILES = PROFILE_NAMES
+"""The emulator's built-in profiles (``reality`` is the default); any profile file works too."""
 EMULATOR_CONTROLLERS = registry.names("onboard")
 """The onboard controllers the emulator can fly (the registry's ``onboard`` role)."""
 VELOCITY_LIMIT = 0.5
 """|xdot_ref|, |ydot_ref| above this [m/s] are clamped (and :attr:`Flag.REFS_CLAMPED` set)."""
-REALITY_CM_OFFSET = (0.004, -0.003)
-"""The reality profile's pendulum centre-of-mass offset (x_cm, y_cm) [m]."""
-REALITY_WHEEL_OVALITY = 0.3
-"""The reality profile's wheel ovality amplitude [N]."""
-REALITY_CAMERA_DELAY = 1
-"""The reality profile's camera delay [samples]."""
-BATTERY_START = (14.8, 7.4)
-"""(V_quad, V_bat) of the reality profile's fresh batteries [V]."""
-BATTERY_SAG_PER_MIN = (0.1, 0.05)
-"""How fast (V_quad, V_bat) fall in the reality profile [V/min]."""
-BATTERY_NOISE_STD = 0.01
-"""Standard deviation of the reality profile's reported battery voltages [V]."""
 PERIOD_S = 1.0 / TELEMETRY_RATE_HZ
 """The control and telemetry period [s]."""
 RESYNC_AFTER_S = 0.25
@@ -116,62 +99,15 @@ RESYNC_AFTER_S = 0.25
 
 
 # ---------------------------------------------------------------------------- profiles
-@dataclass(frozen=True)
-class Profile:
-    """What the emulated robot is made of: the true plant, its camera, its batteries.
-
-    Attributes
-    ----------
-    name
-        ``'ideal'`` or ``'reality'``.
-    params
-        The true plant parameters (:class:`rada_model.parameters.Params`).
-    camera
-        The camera model (:class:`rada_model.simulator.CameraConfig`).
-    battery_start
-        (V_quad, V_bat) at t = 0 [V].
-    battery_sag
-        (V_quad, V_bat) fall rates [V/s].
-    battery_noise_std
-        Standard deviation of the reported voltages [V] (0: report the true ones).
-    """
-
-    name: str
-    params: Params
-    camera: CameraConfig
-    battery_start: tuple[float, float]
-    battery_sag: tuple[float, float]
-    battery_noise_std: float
-
-    def batteries(self, t: float) -> np.ndarray:
-        """The true (V_quad, V_bat) at time ``t`` [s] (never below 0 V)."""
-        v = np.asarray(self.battery_start) - np.asarray(self.battery_sag) * max(0.0, t)
-        return np.maximum(v, 0.0)
-
-
-def make_profile(name: str) -> Profile:
-    """The profile called ``name`` (one of :data:`PROFILES`).
+def make_profile(name: str | Profile) -> Profile:
+    """The profile ``name``: one of :data:`PROFILES` or a profile file (``.toml``).
 
     Raises
     ------
     ValueError
-        For an unknown name.
+        For an unknown name or a bad file (one line naming the key).
     """
-    from rada_model.parameter_sets import parameter_set
-    from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig
-
-    if name == "ideal":
-        p = parameter_set("table-4.5")
-        return Profile("ideal", p, CameraConfig(), (p.V_quad, p.V_bat), (0.0, 0.0), 0.0)
-    if name == "reality":
-        p = parameter_set("table-4.6").replace(
-            x_cm=REALITY_CM_OFFSET[0], y_cm=REALITY_CM_OFFSET[1],
-            wheel_ovality=REALITY_WHEEL_OVALITY, V_quad=BATTERY_START[0],
-            V_bat=BATTERY_START[1])
-        camera = CameraConfig(noise_std=CAMERA_NOISE_TYPICAL, delay=REALITY_CAMERA_DELAY)
-        sag = tuple(v / 60.0 for v in BATTERY_SAG_PER_MIN)
-        return Profile("reality", p, camera, BATTERY_START, sag, BATTERY_NOISE_STD)
-    raise ValueError(f"unknown profile {name!r}; choose one of {', '.join(PROFILES)}")
+    return load_profile(name)
 
 
 # ---------------------------------------------------------------------------- the robot
@@ -348,9 +284,7 @@ class EmulatorConfig:
             raise ValueError(f"listen port must be an integer 0..65535, got {lp!r}")
         if not isinstance(self.listen_host, str) or not self.listen_host.strip():
             raise ValueError(f"listen host must be a non-empty string, got {self.listen_host!r}")
-        if self.profile not in PROFILES:
-            raise ValueError(f"unknown profile {self.profile!r}; choose one of "
-                             f"{', '.join(PROFILES)}")
+        make_profile(self.profile)  # a bad name or file: one line naming it
         if self.controller not in EMULATOR_CONTROLLERS:
             raise ValueError(f"unknown controller {self.controller!r}; choose one of "
                              f"{', '.join(EMULATOR_CONTROLLERS)}")
@@ -548,10 +482,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--listen", required=True, metavar="PORT",
                         help="UDP port to receive commands on, on 127.0.0.1 (HOST:PORT binds "
                              "another interface; 0 picks a free port)")
-    parser.add_argument("--profile", choices=PROFILES, default="reality",
-                        help="reality: the real robot's deviations (Table 4.6 wheels, centre of "
-                             "mass off centre, camera noise and delay, wheel ovality, sagging "
-                             "batteries); ideal: the thesis's model (default reality)")
+    parser.add_argument("--profile", default="reality", metavar="NAME|FILE.toml",
+                        help="the robot's plant: reality (calibrated on the thesis's real "
+                             "robot, docs/reality.md), ideal (the thesis's model) or a profile "
+                             "file (docs/profiles.md); default reality")
     parser.add_argument("--seed", default="0", metavar="N",
                         help="seed of the noise (default 0)")
     parser.add_argument("--duration", default=None, metavar="S",

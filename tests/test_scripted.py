@@ -1,0 +1,224 @@
+"""Scripted runs on the robot link (``rada hardware --scenario``): the scripts, the hardware
+core tick by tick against a scripted robot (no deadman only while the robot reports itself
+simulated), the run's logic with a made-up clock, and end to end against the emulator as its
+own process."""
+
+import math
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from app.console import commands as cm
+from app.console.hardware import HardwareCore
+from app.console.scripted import DONE, NO_TELEMETRY, REFUSED, ScriptedRun
+from app.link.protocol import Flag, Telemetry
+from app.link.sockets import TelemetrySender
+from controllers.scripts import EXCITE_END_S, SCENARIOS, ExciteScript, scenario_script
+from controllers.steptest import StepScript
+from rada_model.names import Output
+from tests.test_hardware import (
+    RADA,
+    ROOT,
+    FakeClock,
+    ScriptedRobot,
+    free_udp_port,
+    period,
+    rig,  # noqa: F401 - the fixture
+    rows,
+    start_emulator,
+)
+
+SIM = Flag.ARMED | Flag.SIMULATED
+
+
+def test_the_scripts():
+    assert SCENARIOS == ("step-x", "step-y", "excite")
+    assert scenario_script("step-y") == StepScript("y")
+    e = scenario_script("excite")
+    assert isinstance(e, ExciteScript) and e.periods == round(EXCITE_END_S / 0.01) == 6000
+    refs = e.references()
+    for col in (Output.XDOT, Output.YDOT):  # steps of both signs on x and y
+        assert refs[:, col].max() == pytest.approx(0.35) and refs[:, col].min() < -0.1
+    assert refs[:, Output.PSI].max() == pytest.approx(math.radians(30))
+    assert refs[:, Output.PSI].min() == pytest.approx(-math.radians(30))
+    moving = np.abs(refs[:, [Output.XDOT, Output.YDOT]]).max(axis=1) > 0
+    assert not np.any(moving & (refs[:, Output.PSI] != 0))  # never moving while turned
+    assert not moving[:200].any() and not moving[-300:].any()  # rest at both ends
+    assert not e.done(5999) and e.done(6000)
+    with pytest.raises(ValueError, match="unknown scenario"):
+        scenario_script("wiggle")
+
+
+@pytest.fixture
+def scripted_rig(params):
+    clock = FakeClock()
+    robot_port = free_udp_port()
+    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock, scripted=True)
+    robot = ScriptedRobot(core, robot_port)
+    try:
+        yield core, robot, clock
+    finally:
+        core.close()
+        robot.close()
+
+
+def test_a_simulated_robot_runs_the_script_without_the_deadman(scripted_rig):
+    core, robot, clock = scripted_rig
+    period(core, robot, clock, flags=SIM)
+    core.apply(cm.RunScenario(None, "step-x"), clock.now)
+    assert "waiting for the robot to settle" in core.message
+    sent = [period(core, robot, clock, flags=SIM) for _ in range(100 + 150)]
+    assert core.robot_simulated and not core.teleop.scripts_need_deadman
+    assert sent[-1].xdot_ref == pytest.approx(0.35)  # started after 1 s at rest, 1 s of rest
+    assert all(c.xdot_ref == 0.0 for c in sent[:150])
+    assert core.teleop.gate == ""
+
+
+def test_a_real_robot_gates_the_script_by_the_deadman(scripted_rig):
+    """The same run against telemetry without the SIMULATED flag: the references stay at zero
+    (the deadman rule of the real robot) and switch off the moment the flag disappears."""
+    core, robot, clock = scripted_rig
+    period(core, robot, clock)
+    core.apply(cm.RunScenario(None, "step-x"), clock.now)
+    sent = [period(core, robot, clock) for _ in range(300)]
+    assert core.robot_simulated is False and core.teleop.scripts_need_deadman
+    assert all(c.xdot_ref == 0.0 for c in sent) and core.teleop.gate == "deadman not held"
+    core.apply(cm.RunScenario(None, "step-x"), clock.now)
+    sent = [period(core, robot, clock, flags=SIM) for _ in range(250)]
+    assert sent[-1].xdot_ref == pytest.approx(0.35)
+    assert period(core, robot, clock).xdot_ref == 0.0  # the flag is gone: gated at once
+
+
+def test_the_console_takes_no_scripted_runs(rig):
+    core, robot, clock = rig
+    period(core, robot, clock, flags=SIM)
+    core.apply(cm.RunScenario(None, "excite"), clock.now)
+    assert core.teleop.script is None and "rada hardware --scenario" in core.message
+
+
+def test_the_excite_script_plays_all_axes(scripted_rig):
+    core, robot, clock = scripted_rig
+    period(core, robot, clock, flags=SIM)
+    core.apply(cm.RunScenario(None, "excite"), clock.now)
+    for _ in range(100):
+        period(core, robot, clock, flags=SIM)
+    k0 = core.teleop.script_k  # periods of the script played already
+    assert 0 < k0 < 10 and not core.teleop.script_waiting
+    seen = np.array([core.teleop.tick(clock.now + 0.01 * k)[[Output.XDOT, Output.YDOT,
+                                                               Output.PSI]]
+                     for k in range(6000 - k0)])
+    ref = ExciteScript().references()[k0:, [Output.XDOT, Output.YDOT, Output.PSI]]
+    np.testing.assert_allclose(seen[:, :2], ref[:, :2], atol=1e-12)
+    assert np.max(np.abs(seen[:, 2] - ref[:, 2])) <= math.radians(30) + 1e-9  # rate-limited yaw
+    assert seen[3300 - k0, 2] == pytest.approx(math.radians(30))
+    assert core.teleop.finished is not None
+
+
+def _packet(flags, timestamp=0.0) -> Telemetry:
+    return Telemetry(y=np.zeros(5), positions=np.zeros(2), U=np.zeros(5), motors=np.zeros(8),
+                     refs=np.zeros(5), batteries=[14.8, 7.4], controller="lqg", flags=flags,
+                     timestamp=timestamp)
+
+
+class StubCore:
+    """What ScriptedRun reads of a hardware core."""
+
+    def __init__(self):
+        self.real = None
+        self.robot_simulated = None
+        self.scripts_done = 0
+        self.dt = 0.01
+        self.metrics = None
+        self.metrics_axis = None
+        self.controller_name = "lqg"
+
+        class Stats:
+            stale = False
+
+        class Receiver:
+            stats = Stats()
+
+        class Teleop:
+            script = None
+            script_waiting = False
+
+        self.receiver, self.teleop = Receiver(), Teleop()
+
+
+def test_the_run_logic_by_ticks():
+    core, sent = StubCore(), []
+    run = ScriptedRun(core, "step-x", sent.append, start=0.0)
+    assert not run.check(5.0) and not sent
+    core.real = _packet(SIM)
+    core.robot_simulated = True
+    assert not run.check(5.1) and isinstance(sent[0], cm.RunScenario)
+    assert not run.check(20.0)
+    core.scripts_done = 1
+    assert run.check(21.0) and run.outcome == DONE and run.exit_code == 0
+    # a real robot: refused before anything is requested
+    core, sent = StubCore(), []
+    run = ScriptedRun(core, "excite", sent.append, start=0.0)
+    core.real, core.robot_simulated = _packet(Flag.ARMED), False
+    assert run.check(0.5) and run.outcome == REFUSED and run.exit_code == 2 and not sent
+    assert "needs the deadman" in run.reason
+    # no telemetry at all
+    run = ScriptedRun(StubCore(), "step-y", sent.append, start=0.0)
+    assert not run.check(9.9) and run.check(10.1) and run.outcome == NO_TELEMETRY
+
+
+@pytest.mark.realtime
+def test_scenario_against_the_emulator_process_exits_by_itself(tmp_path):
+    from app.review.logs import load_log
+    tport, cport = free_udp_port(), free_udp_port()
+    emu = start_emulator(tport, cport, duration=120.0, profile="reality")
+    out = tmp_path / "step.rrd"
+    try:
+        r = subprocess.run([*RADA, "hardware", "--telemetry-port", str(tport), "--robot",
+                            f"127.0.0.1:{cport}", "--scenario", "step-x", "--record", str(out)],
+                           cwd=ROOT, capture_output=True, text=True, timeout=120)
+    finally:
+        emu.terminate()
+        emu.wait(timeout=20)
+    assert r.returncode == 0, r.stderr
+    assert "scripted run step-x done" in r.stdout and "rise_s" in r.stdout
+    assert rows(out, "/real/xdot") > 2000
+    log = load_log(out)
+    assert log.refs[:, Output.XDOT].max() == pytest.approx(0.35)
+
+
+@pytest.mark.realtime
+def test_scenario_refuses_a_robot_that_is_not_simulated():
+    """A 'robot' whose telemetry lacks the SIMULATED flag: one line, exit 2, and nothing but
+    zero velocities sent."""
+    from app.link.sockets import CommandReceiver
+    tport, cport = free_udp_port(), free_udp_port()
+    commands = CommandReceiver(cport)
+    sender = TelemetrySender("127.0.0.1", tport)
+    stop = threading.Event()
+
+    def robot():
+        k = 0
+        while not stop.is_set():
+            k += 1
+            sender.send(_packet(Flag.ARMED, 0.01 * k))
+            time.sleep(0.01)
+
+    th = threading.Thread(target=robot, daemon=True)
+    th.start()
+    try:
+        r = subprocess.run([*RADA, "hardware", "--telemetry-port", str(tport), "--robot",
+                            f"127.0.0.1:{cport}", "--scenario", "step-x"], cwd=ROOT,
+                           capture_output=True, text=True, timeout=120)
+    finally:
+        stop.set()
+        th.join(timeout=5)
+        sender.close()
+    latest = commands.latest()[0]
+    commands.close()
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "does not report itself simulated" in lines[0]
+    assert latest is None or (latest.xdot_ref == 0.0 and latest.ydot_ref == 0.0)
