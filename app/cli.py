@@ -146,9 +146,15 @@ def _run_compare(args) -> int:
     return run_from_args(args)
 
 
+def _run_calibrate(args) -> int:
+    from app.review.calibrate import run_from_args
+    return run_from_args(args)
+
+
 # ---------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     from app.plants import add_profile_argument
+    from app.review.calibrate import add_arguments as calibrate_arguments
     from app.review.compare import add_arguments as compare_arguments
     from app.robot.emulator import add_arguments as emulator_arguments
     from controllers import registry
@@ -253,6 +259,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "simulation (thesis 5.5.1)")
     compare_arguments(sp)
     sp.set_defaults(func=_run_compare)
+
+    sp = sub.add_parser("calibrate", help="fit a plant profile to the robot's logs (or to "
+                        "step-test figures, --targets)")
+    calibrate_arguments(sp)
+    sp.set_defaults(func=_run_calibrate)
     return ap
 
 

@@ -308,18 +308,19 @@ def profile_of_params(params: Params, name: str | None = None) -> Profile:
                    source=f"parameter set {params.name}")
 
 
-def _toml_value(v) -> str:
+def _toml_value(v, digits: int | None = None) -> str:
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int):
         return str(v)
-    s = repr(float(v))
+    s = repr(float(v) if digits is None else float(f"{float(v):.{digits}g}"))
     return s if any(c in s for c in ".en") else s + ".0"
 
 
-def profile_toml(profile: Profile, header: str = "", comments: dict | None = None) -> str:
+def profile_toml(profile: Profile, header: str = "", comments: dict | None = None,
+                 digits: int | None = None) -> str:
     """The profile as a TOML file that :func:`read_profile` reads back to an equal profile.
 
     Parameters
@@ -329,7 +330,12 @@ def profile_toml(profile: Profile, header: str = "", comments: dict | None = Non
         Comment lines put first (each prefixed with ``# ``).
     comments : dict, optional
         ``{parameter: text}``: an end-of-line comment for some ``[params]`` keys.
+    digits : int, optional
+        Round every number to this many significant digits (default: exact).
     """
+    def val(v):
+        return _toml_value(v, digits)
+
     comments = comments or {}
     lines = [("# " + h).rstrip() for h in header.splitlines()] if header else []
     if lines:
@@ -339,19 +345,19 @@ def profile_toml(profile: Profile, header: str = "", comments: dict | None = Non
         lines.append(f"description = {_toml_value(profile.description)}")
     lines += ["", "[params]"]
     for k, v in profile.overrides.items():
-        line = f"{k} = {_toml_value(v)}"
+        line = f"{k} = {val(v)}"
         if k in comments:
             line = f"{line:<28}# {comments[k]}"
         lines.append(line)
     cam = profile.camera
     std = np.asarray(cam.noise_std, dtype=float)
     lines += ["", "[camera]", f"delay = {int(cam.delay)}",
-              f"angle_noise_deg = {_toml_value(math.degrees(float(std[0])))}",
-              f"position_noise_mm = {_toml_value(float(std[3]) * 1e3)}",
+              f"angle_noise_deg = {val(math.degrees(float(std[0])))}",
+              f"position_noise_mm = {val(float(std[3]) * 1e3)}",
               "", "[batteries]",
-              f"V_quad_sag_per_min = {_toml_value(profile.battery_sag[0] * 60.0)}",
-              f"V_bat_sag_per_min = {_toml_value(profile.battery_sag[1] * 60.0)}",
-              f"reported_noise_V = {_toml_value(profile.battery_noise_std)}", ""]
+              f"V_quad_sag_per_min = {val(profile.battery_sag[0] * 60.0)}",
+              f"V_bat_sag_per_min = {val(profile.battery_sag[1] * 60.0)}",
+              f"reported_noise_V = {val(profile.battery_noise_std)}", ""]
     return "\n".join(lines)
 
 

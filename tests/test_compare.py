@@ -168,6 +168,25 @@ def test_a_perfect_copy_compares_equal(tmp_path, axis):
     assert max(res.rms.values()) < 1e-12
     np.testing.assert_allclose(res.sim.y, log.y, atol=1e-12)
     np.testing.assert_allclose(res.sim.U, log.U, atol=1e-9)
+    assert set(res.fit) == set(OUTPUT_NAMES)
+    moved = ("xdot", "theta") if axis == "x" else ("ydot", "phi")
+    assert all(res.fit[n] == pytest.approx(100.0, abs=1e-6) for n in moved)
+
+
+def test_the_json_fit_and_a_profile_as_the_plant(tmp_path, capsys, other_robot_x):
+    """``fit_percent`` per output in ``--json``; ``--profile`` flies another plant with the
+    same nominal design."""
+    r, pos = other_robot_x
+    path = write_csv(tmp_path / "run.csv", run_rows(r, pos))
+    assert run_from_args(parse(["--json", str(path), "--out", str(tmp_path / "a.rrd")])) == 0
+    obj = json.loads(capsys.readouterr().out)
+    assert set(obj["fit_percent"]) == set(OUTPUT_NAMES) and obj["profile"] is None
+    assert 0.0 < obj["fit_percent"]["xdot"] < 100.0
+    assert run_from_args(parse(["--json", str(path), "--out", str(tmp_path / "b.rrd"),
+                                "--profile", "reality"])) == 0
+    other = json.loads(capsys.readouterr().out)
+    assert other["profile"] == "reality" and other["params"] == "table-4.5"
+    assert other["fit_percent"] != obj["fit_percent"]
 
 
 def test_no_step_still_records_and_reports_rms(tmp_path, capsys):

@@ -155,7 +155,8 @@ def test_a_bad_profile_is_one_line_and_exit_2_for_every_command(tmp_path):
             ("hardware", "--telemetry-port", "0", "--robot", "127.0.0.1:9", "--profile", str(f),
              "--duration", "1"),
             ("robot-emulator", "--telemetry-to", "127.0.0.1:9", "--listen", "0", "--profile",
-             str(f), "--duration", "1")]
+             str(f), "--duration", "1"),
+            ("calibrate", str(ROOT / "tests/data/none.csv"), "--profile", str(f))]
     for args in runs:
         r = rada(*args)
         assert r.returncode == 2, (args, r.stderr)
@@ -251,7 +252,7 @@ def test_the_hardware_shadow_flies_the_profile(params):
 def test_every_simulating_command_takes_profile():
     from app.cli import build_parser
     ap = build_parser()
-    for argv in (["scenario"], ["sim"], ["compare", "x.csv"],
+    for argv in (["scenario"], ["sim"], ["compare", "x.csv"], ["calibrate", "x.csv"],
                  ["hardware", "--telemetry-port", "1", "--robot", "h:1"],
                  ["robot-emulator", "--telemetry-to", "h:1", "--listen", "1"]):
         args = ap.parse_args(argv + ["--profile", "reality"])

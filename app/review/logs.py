@@ -85,6 +85,12 @@ class RobotLog:
         True if the timestamps were irregular and the log was resampled onto the grid.
     notes : tuple of str
         What the loader noticed (resampling, gaps, controller changes, a missing footer).
+    gaps : tuple of (float, float)
+        The robot times (``t``) before and after every interval longer than
+        :data:`GAP_NOTE_S` in the original timestamps (interpolated across on the grid).
+    controller_change_t : float or None
+        The robot time of the first row that names another controller than the first one
+        (``None`` if the controller never changes).
     """
 
     t: np.ndarray
@@ -99,6 +105,8 @@ class RobotLog:
     source: str = ""
     resampled: bool = False
     notes: tuple[str, ...] = ()
+    gaps: tuple[tuple[float, float], ...] = ()
+    controller_change_t: float | None = None
 
     @property
     def n(self) -> int:
@@ -178,6 +186,33 @@ def load_log(path: str | os.PathLike, controller: str = "lqg") -> RobotLog:
     return _regularise(name, cols, label if from_log else controller, from_log, notes)
 
 
+def write_csv(path: str | os.PathLike, log: RobotLog, comment: str = "") -> None:
+    """Write ``log`` as a robot logger's CSV (``docs/compare.md``) that :func:`load_log` reads
+    back: the required columns, the commands if the log has them, the controller.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The file (overwritten).
+    log : RobotLog
+    comment : str
+        Lines written first as ``#`` comments.
+    """
+    cols = ["t", *OUTPUT_NAMES, *POSITION_NAMES, *REF_NAMES, *BATTERY_NAMES]
+    blocks = [log.t[:, None], log.y, log.positions, log.refs, log.batteries]
+    for names, a in ((INPUT_NAMES, log.U), (MOTOR_NAMES, log.motors)):
+        if np.all(np.isfinite(a)):
+            cols += names
+            blocks.append(a)
+    table = np.column_stack(blocks)
+    with open(path, "w", encoding="utf-8", newline="") as f:
+        for line in comment.splitlines():
+            f.write(f"# {line}\n")
+        f.write(",".join(cols + ["controller"]) + "\n")
+        for row in table:
+            f.write(",".join(f"{v:.10g}" for v in row) + f",{log.controller}\n")
+
+
 # ---------------------------------------------------------------------------- CSV
 def _read_csv(name: str) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
     """Columns of a CSV log (``t``, ``y``, ...), the controller it names, notes."""
@@ -233,6 +268,7 @@ def _read_csv(name: str) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
 
     label: str | None = None
     notes: list[str] = []
+    change_t = None
     if "controller" in idx:
         ci = idx["controller"]
         labels = []
@@ -246,6 +282,8 @@ def _read_csv(name: str) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
                                  f"or none")
             if not labels or labels[-1] != v:
                 labels.append(v)
+                if len(labels) == 2:
+                    change_t = float(cols["t"][r - 1])
         if labels:
             label = labels[0]
             if len(labels) > 1:
@@ -267,6 +305,7 @@ def _read_csv(name: str) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
         out[key] = (np.column_stack([cols[c] for c in names]) if present
                     else np.full((n, len(names)), np.nan))
     out["_lines"] = np.array([line for line, _ in rows])
+    out["_change_t"] = change_t
     return out, label, notes
 
 
@@ -425,11 +464,14 @@ def _read_rrd(name: str) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
 
     label = None
     labels: list[str] = []
-    for _, _, text in events:
+    for ns, _, text in events:
         if text.startswith("controller: "):
             v = text[len("controller: "):].strip()
             if not labels or labels[-1] != v:
                 labels.append(v)
+                if len(labels) == 2:  # the first /real row at or after the change
+                    k = min(int(np.searchsorted(t_rows, ns / 1e9 - 1e-9)), t_rows.size - 1)
+                    out["_change_t"] = float(out["t"][k])
     known = [v for v in labels if v in CONTROLLERS]
     if known:
         label = known[0]
@@ -473,7 +515,10 @@ def _regularise(name: str, cols: dict, controller: str, from_log: bool,
     data = {k: np.asarray(cols[k], dtype=float)
             for k in ("y", "positions", "refs", "batteries", "U", "motors")}
     resampled = False
+    gaps: tuple[tuple[float, float], ...] = ()
     if n >= 2:
+        long = np.flatnonzero(d > GAP_NOTE_S)
+        gaps = tuple((float(t[k]), float(t[k + 1])) for k in long)
         med = float(np.median(d))
         if not MIN_PERIOD_S <= med <= MAX_PERIOD_S:
             raise ValueError(f"{name}: rows are {med * 1e3:.6g} ms apart ({1.0 / med:.4g} Hz); "
@@ -500,6 +545,7 @@ def _regularise(name: str, cols: dict, controller: str, from_log: bool,
             resampled = True
     return RobotLog(t=frozen_rows(t), **{k: frozen_rows(v) for k, v in data.items()},
                     controller=controller, controller_from_log=from_log, source=name,
-                    resampled=resampled, notes=tuple(notes))
+                    resampled=resampled, notes=tuple(notes), gaps=gaps,
+                    controller_change_t=cols.get("_change_t"))
 
 

@@ -1,0 +1,264 @@
+"""``rada calibrate`` (controllers/calibrate.py, app/review/calibrate.py): known parameters
+recovered from a synthetic log of a simulated robot, the delay found exactly, the JSON contract,
+logs refused or cut with a message, an input never overwritten, the targets fit."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.review.calibrate import parse_free, prepare_run
+from app.review.logs import RobotLog, frozen_rows, load_log, write_csv
+from controllers.calibrate import (
+    BOUNDS,
+    DEFAULT_FREE,
+    Free,
+    battery_line,
+    noise_estimate,
+    resolve_free,
+    simulate_run,
+)
+from controllers.scripts import ExciteScript
+from rada_model.names import OUTPUT_NAMES
+from rada_model.parameter_sets import parameter_set
+from rada_model.profiles import load_profile
+from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig
+
+ROOT = Path(__file__).resolve().parent.parent
+JSON_KEYS = {"params", "delay", "fit_before", "fit_after", "correlated", "simulations",
+             "seconds"}
+TRUTH = dict(V_bat=7.1, u_dead=7000.0, mu_rx=0.2, mu_ry=0.15, mu_rpsi=0.12, x_cm=0.003,
+             y_cm=-0.002)
+TRUE_DELAY = 2
+TOLERANCE = dict(V_bat=0.03, u_dead=0.05, mu_rx=0.05, mu_ry=0.05, mu_rpsi=0.05)
+"""Relative tolerances of the recovered values (the offsets: 1.5 mm absolute)."""
+
+
+def rada(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def truth_profile():
+    ideal = load_profile("ideal")
+    return ideal.replace(name="truth", params=ideal.params.replace(**TRUTH),
+                         camera=CameraConfig(noise_std=CAMERA_NOISE_TYPICAL, delay=TRUE_DELAY),
+                         battery_sag=(0.1 / 60, 0.05 / 60), battery_noise_std=0.01)
+
+
+def log_of(run, U, controller="lqg") -> RobotLog:
+    n = run.n
+    return RobotLog(t=frozen_rows(np.arange(n) * 0.01), y=frozen_rows(run.y),
+                    positions=frozen_rows(run.positions), refs=frozen_rows(run.refs),
+                    batteries=frozen_rows(run.batteries), U=frozen_rows(U),
+                    motors=frozen_rows(np.full((n, 8), np.nan)), controller=controller,
+                    controller_from_log=True, source="synthetic")
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    """60 s of the excite sequence on a robot with known parameters, as a logger's CSV."""
+    run, U = simulate_run(truth_profile(), parameter_set("table-4.5"), "lqg",
+                          ExciteScript().references(), seed=1)
+    path = tmp_path_factory.mktemp("cal") / "excite.csv"
+    write_csv(path, log_of(run, U), comment="synthetic: the excite sequence on a known robot")
+    return path
+
+
+def test_calibrate_recovers_known_parameters(synthetic, tmp_path):
+    out = tmp_path / "fitted.toml"
+    r = rada("calibrate", str(synthetic), "--json", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    obj = json.loads(r.stdout)
+    assert set(obj) == JSON_KEYS
+    assert obj["delay"] == TRUE_DELAY  # searched, found exactly
+    assert set(obj["params"]) == set(DEFAULT_FREE) - {"delay"}
+    for name, truth in TRUTH.items():
+        p = obj["params"][name]
+        assert set(p) == {"value", "stderr", "ci95"}
+        v, se, (lo, hi) = p["value"], p["stderr"], p["ci95"]
+        if name in TOLERANCE:
+            assert abs(v - truth) <= TOLERANCE[name] * abs(truth), (name, v)
+        else:
+            assert abs(v - truth) <= 1.5e-3, (name, v)
+        assert 0 < se and lo < truth < hi, (name, v, se, lo, hi)  # the interval covers it
+        assert hi - lo == pytest.approx(2 * 1.96 * se, rel=0.01)
+    assert set(obj["fit_before"]) == set(obj["fit_after"]) == set(OUTPUT_NAMES)
+    for name in OUTPUT_NAMES:
+        assert obj["fit_after"][name] >= obj["fit_before"][name] - 0.1, name
+    assert obj["fit_after"]["theta"] > 70 and obj["fit_before"]["theta"] < 50
+    assert obj["simulations"] > 0 and obj["seconds"] > 0
+    assert all(len(c) == 3 and abs(c[2]) > 0.95 for c in obj["correlated"])
+    # the written profile is one every command takes, with the log's camera and batteries
+    fitted = load_profile(out)
+    assert fitted.camera.delay == TRUE_DELAY
+    assert math.degrees(fitted.camera.noise_std[0]) == pytest.approx(0.05, rel=0.1)
+    assert fitted.camera.noise_std[3] == pytest.approx(2e-4, rel=0.1)
+    assert fitted.battery_sag[1] * 60 == pytest.approx(0.05, rel=0.2)
+    assert fitted.battery_noise_std == pytest.approx(0.01, rel=0.2)
+    assert fitted.params.u_dead == pytest.approx(obj["params"]["u_dead"]["value"], rel=1e-5)
+    assert out.read_text().startswith("# Made by: rada calibrate ")
+    s = rada("scenario", "--profile", str(out), "--json")
+    assert s.returncode == 0 and json.loads(s.stdout)["profile"] == "fitted"
+
+
+def test_the_text_report(synthetic):
+    r = rada("calibrate", str(synthetic), "--free", "u_dead", "--profile",
+             str(ROOT / "static/profiles/ideal.toml"))
+    assert r.returncode == 0, r.stderr
+    for text in ("camera delay: 0", "u_dead", "95 % interval", "fit [%]", "before", "after",
+                 "closed-loop simulations in"):
+        assert text in r.stdout, text
+
+
+def test_short_still_and_unparseable_logs_are_one_line_exit_2(synthetic, tmp_path):
+    lines = synthetic.read_text().splitlines()
+    short = tmp_path / "short.csv"
+    short.write_text("\n".join(lines[:300]) + "\n")
+    header = lines[1].split(",")
+    still = tmp_path / "still.csv"
+    rows = []
+    for line in lines[2:]:
+        cells = line.split(",")
+        for c in ("xdot_ref", "ydot_ref", "psi_ref"):
+            cells[header.index(c)] = "0"
+        rows.append(",".join(cells))
+    still.write_text("\n".join(lines[:2] + rows) + "\n")
+    bad = tmp_path / "bad.csv"
+    bad.write_text(lines[1] + "\n" + lines[2].replace(lines[2].split(",")[1], "nan", 1) + "\n")
+    garbage = tmp_path / "garbage.rrd"
+    garbage.write_bytes(b"not a recording")
+    for path, message in ((short, "too short to calibrate on"), (still, "no excitation"),
+                          (bad, "not a finite number"), (garbage, "cannot read"),
+                          (tmp_path / "missing.csv", "no such file")):
+        r = rada("calibrate", str(path))
+        assert r.returncode == 2, (path, r.stderr)
+        err = r.stderr.strip().splitlines()
+        assert len(err) == 1 and message in err[0], (path, r.stderr)
+
+
+def test_gaps_and_a_changed_controller_are_cut_with_a_message(synthetic):
+    run = load_log(synthetic)
+    t = np.array(run.t)
+    t[3000:] += 0.3  # 0.3 s of lost telemetry at 30 s
+    gap = RobotLog(t=frozen_rows(t), y=run.y, positions=run.positions, refs=run.refs,
+                   batteries=run.batteries, U=run.U, motors=run.motors, source="gappy",
+                   gaps=((float(t[2999]), float(t[3000])),))
+    r, notes = prepare_run(gap)
+    assert r.n == 3000 and any("a gap of 0.310 s" in n and "using the 3000 rows" in n
+                               for n in notes)
+    changed = RobotLog(t=run.t, y=run.y, positions=run.positions, refs=run.refs,
+                       batteries=run.batteries, U=run.U, motors=run.motors, source="switch",
+                       controller="lqg", controller_from_log=True,
+                       controller_change_t=float(run.t[4500]))
+    r, notes = prepare_run(changed)
+    assert r.n == 4500 and any("the controller changes at t = 45.000 s" in n for n in notes)
+    early = RobotLog(t=run.t, y=run.y, positions=run.positions, refs=run.refs,
+                     batteries=run.batteries, U=run.U, motors=run.motors, source="early",
+                     controller_change_t=float(run.t[300]))
+    with pytest.raises(ValueError, match="too short to calibrate on: 2.99 s of rows before"):
+        prepare_run(early)
+
+
+def test_the_loader_sees_gaps_and_controller_changes(synthetic, tmp_path):
+    lines = synthetic.read_text().splitlines()
+    rows = lines[2:]
+    kept = rows[:3000] + rows[3030:]
+    kept = [r if i < 4000 else r.rsplit(",", 1)[0] + ",pid" for i, r in enumerate(kept)]
+    path = tmp_path / "both.csv"
+    path.write_text("\n".join(lines[:2] + kept) + "\n")
+    log = load_log(path)
+    assert log.gaps == ((pytest.approx(29.99), pytest.approx(30.3)),)
+    assert log.controller == "lqg" and log.controller_change_t == pytest.approx(40.3)
+    r = rada("calibrate", str(path), "--free", "V_bat", "--json")
+    assert r.returncode == 0, r.stderr
+    assert "a gap of 0.310 s in the timestamps after t = 29.990 s: using the 3000 rows" in r.stderr
+    assert set(json.loads(r.stdout)) == JSON_KEYS
+
+
+def test_out_never_overwrites_an_input(synthetic, tmp_path):
+    start = tmp_path / "start.toml"
+    builtin = ROOT / "static/profiles/ideal.toml"
+    kept = builtin.read_text()
+    start.write_text(kept)
+    before = start.read_text()
+    targets = tmp_path / "targets.toml"
+    targets.write_text((ROOT / "static/targets/thesis-real-robot.toml").read_text())
+    for args in ((str(synthetic), "--profile", str(start), "--out", str(start)),
+                 ("--targets", str(targets), "--out", str(targets)),
+                 ("--targets", str(targets), "--profile", "ideal", "--free", "V_quad",
+                  "--out", str(builtin))):
+        try:
+            r = rada("calibrate", *args)
+        finally:
+            if builtin.read_text() != kept:  # never expected: put the built-in back
+                builtin.write_text(kept)
+                pytest.fail("the built-in profile was overwritten")
+        assert r.returncode == 2 and "never writes over an input" in r.stderr, (args, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1
+    assert start.read_text() == before
+    r = rada("calibrate", str(synthetic), "--out", str(tmp_path / "fit.txt"))
+    assert r.returncode == 2 and "a profile is a .toml file" in r.stderr
+
+
+def test_targets_fit_keys_and_table(tmp_path):
+    figures = tmp_path / "figures.toml"
+    figures.write_text('[pid]\naxes = ["x"]\nrise_s = 0.6\npeak_accel_deg = 1.5\n')
+    out = tmp_path / "t.toml"
+    r = rada("calibrate", "--targets", str(figures), "--profile", "ideal", "--free",
+             "V_bat,u_dead", "--json", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    obj = json.loads(r.stdout)
+    assert set(obj) == JSON_KEYS | {"metrics"} and obj["delay"] == 0
+    cells = obj["metrics"]["pid"]["x"]
+    assert set(cells) == {"rise_s", "peak_accel_deg"}
+    assert set(cells["rise_s"]) == {"target", "before", "after"}
+    before = sum(abs(c["before"] - c["target"]) / c["target"] for c in cells.values())
+    after = sum(abs(c["after"] - c["target"]) / c["target"] for c in cells.values())
+    assert after < before
+    assert set(obj["fit_after"]) == {"pid x rise_s", "pid x peak_accel_deg"}
+    assert load_profile(out).params.V_bat == pytest.approx(obj["params"]["V_bat"]["value"],
+                                                           rel=1e-5)
+    r = rada("calibrate", "--targets", str(figures), str(out))
+    assert r.returncode == 2 and "not both" in r.stderr
+
+
+def test_free_sets_and_bounds():
+    p = parameter_set("table-4.5")
+    free, delay = resolve_free(DEFAULT_FREE, p)
+    assert delay and [f.name for f in free] == list(DEFAULT_FREE[:-1])
+    assert all((f.lo, f.hi) == BOUNDS[f.name] for f in free)
+    (k,), delay = resolve_free(["K_T"], p)
+    assert not delay and (k.lo, k.hi) == (p.K_T / 2, p.K_T * 2)
+    (w,), _ = resolve_free([("wheel_ovality", 0.0, 2.0)], p)
+    assert w == Free("wheel_ovality", 0.0, 2.0) and w.value(w.z(0.5)) == pytest.approx(0.5)
+    for bad, message in ((["nonsense"], "not a parameter"), (["V_bat", "V_bat"], "twice"),
+                         ([("V_bat", 8.0, 7.0)], "LO < HI"), ([("V_bat", -1.0, 7.0)],
+                                                              "not physical"),
+                         ([("delay", 0, 3)], "takes no bounds"), ([], "nothing to fit")):
+        with pytest.raises(ValueError, match=message):
+            resolve_free(bad, p)
+    assert parse_free("V_bat, u_dead=3000:9000,delay", ()) == ["V_bat", ("u_dead", 3000.0,
+                                                                       9000.0), "delay"]
+    assert parse_free(None, ("a",)) == ["a"]
+    for bad in ("u_dead=3000", "u_dead=a:b", ","):
+        with pytest.raises(ValueError, match="--free"):
+            parse_free(bad, ())
+
+
+def test_battery_and_noise_estimates():
+    t = np.arange(1000) * 0.01
+    rng = np.random.default_rng(0)
+    a, b, sd = battery_line(t, 7.4 - 0.001 * t + rng.normal(0, 0.01, t.size))
+    assert a == pytest.approx(7.4, abs=0.003) and b == pytest.approx(-0.001, abs=5e-4)
+    assert sd == pytest.approx(0.01, rel=0.1)
+    assert battery_line(t, np.full(t.size, np.nan)) is None
+    run, _ = simulate_run(truth_profile(), parameter_set("table-4.5"), "lqg",
+                          ExciteScript().references()[:2000], seed=3)
+    ang, pos = noise_estimate([run])
+    assert math.degrees(ang) == pytest.approx(0.05, rel=0.1) and pos == pytest.approx(2e-4,
+                                                                                      rel=0.1)
