@@ -72,6 +72,14 @@ class SessionSpec:
     mocap, mocap_body : str
         Hardware mode: a motion-capture source (``TYPE[:HOST]``, ``app.mocap.source``; checked
         by :meth:`validate`) and the rigid body to follow.
+    plants : dict, optional
+        ``{label: rada_model.profiles.Profile}``: the simulated plants (sim mode: the "Plant"
+        choice; hardware mode: the shadow simulation's plant); default the design model.
+    plant : str, optional
+        The label of the plant to start with (default the first).
+    scripted : bool
+        Hardware mode: scripted runs (``rada hardware --scenario``) may go ahead without the
+        deadman while the robot reports itself simulated.
     """
 
     mode: str
@@ -86,6 +94,9 @@ class SessionSpec:
     key: bytes | None = field(default=None, repr=False)
     mocap: str | None = None
     mocap_body: str = "rada"
+    plants: dict | None = None
+    plant: str | None = None
+    scripted: bool = False
 
     def validate(self) -> SessionSpec:
         if self.mode not in MODES:
@@ -104,7 +115,16 @@ class SessionSpec:
                 raise ValueError("--mocap-body: the rigid body's name must not be empty")
         if self.record_split is not None and not self.record:
             raise ValueError("--record-split needs --record FILE.rrd")
+        if self.plant is not None and self.plant not in (self.plants or {}):
+            raise ValueError(f"unknown plant {self.plant!r}")
         return self
+
+    @property
+    def plant_profile(self):
+        """The plant to start with (``None``: the design model)."""
+        if not self.plants:
+            return None
+        return self.plants[self.plant if self.plant is not None else next(iter(self.plants))]
 
 
 def build_session(spec: SessionSpec):
@@ -128,7 +148,8 @@ def build_session(spec: SessionSpec):
     try:
         if spec.mode == "sim":
             from app.console.session import SimCore
-            session = Session(SimCore(spec.params, spec.config, spec.sim_config))
+            session = Session(SimCore(spec.params, spec.config, spec.sim_config, spec.plants,
+                                      spec.plant))
             if recorder is not None:
                 session.add_sink(recorder.log_snapshot)
         else:
@@ -136,7 +157,8 @@ def build_session(spec: SessionSpec):
             try:
                 core = HardwareCore(spec.params, spec.telemetry_port, spec.robot,
                                     spec.telemetry_host, recorder, key=spec.key,
-                                    mocap=spec.mocap, mocap_body=spec.mocap_body)
+                                    mocap=spec.mocap, mocap_body=spec.mocap_body,
+                                    plant=spec.plant_profile, scripted=spec.scripted)
             except OSError as e:
                 raise ValueError(f"cannot listen for telemetry on {spec.telemetry_host}:"
                                  f"{spec.telemetry_port}: {e.strerror or e}") from None

@@ -138,12 +138,15 @@ def recording_banner(record: str, split) -> str:
 
 def run_sim(args) -> int:
     """The ``rada sim`` command."""
+    from app.plants import plant_choices, plant_profile
     from rada_model.parameter_sets import parameter_set
     config = SessionConfig(controller=args.controller, rate=args.rate,
                            deadman_required=args.deadman, noise=args.noise,
                            seed=args.seed).validate()
-    spec = SessionSpec("sim", parameter_set(args.params), config=config, record=args.record,
-                       record_split=args.record_split).validate()
+    params = parameter_set(args.params)
+    plants, plant = plant_choices(params, plant_profile(getattr(args, "profile", None)))
+    spec = SessionSpec("sim", params, config=config, record=args.record,
+                       record_split=args.record_split, plants=plants, plant=plant).validate()
     run_console(spec, args.host, args.port, args.light, args.duration,
                 lambda c: f"RADA console (simulator, {args.controller}): {c.url}")
     print("RADA console stopped", flush=True)
@@ -162,15 +165,20 @@ def run_hardware(args) -> int:
     """The ``rada hardware`` command."""
     from app.link.sockets import parse_hostport
     from app.link.keys import load_key
+    from app.plants import plant_profile
     from rada_model.parameter_sets import parameter_set
     robot = parse_hostport(args.robot)
     key = load_key(args.key_file)  # a bad key file: one line, exit 2, before anything starts
+    shadow = plant_profile(getattr(args, "profile", None))  # the shadow's plant
     spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
                        record_split=args.record_split, telemetry_port=args.telemetry_port,
-                       robot=robot, key=key, mocap=args.mocap,
-                       mocap_body=args.mocap_body).validate()
+                       robot=robot, key=key, mocap=args.mocap, mocap_body=args.mocap_body,
+                       plants={shadow.name: shadow} if shadow else None).validate()
     if key is None:
         print(unkeyed_warning(args.telemetry_port), file=sys.stderr, flush=True)
+    if getattr(args, "scenario", None):  # headless: no browser, exits when the script is done
+        from app.console.scripted import run_scripted
+        return run_scripted(spec, args.scenario)
 
     def banner(c: Console) -> str:
         auth = "authenticated" if key is not None else "NOT authenticated"
