@@ -2,7 +2,7 @@
 
 The rollout: the thesis's step test on the x axis (0 -> 0.35 -> 0 m/s) plus a yaw step, the full
 nonlinear model (motor dynamics, friction, saturation, dead zone) under the full LQG at 100 Hz,
-camera noise on. Three timings in the same run:
+camera noise on. Timings in the same run:
 
 * ``single_rtf``: one compiled rollout (``rada_model.simulator.rollout``), real-time factor;
 * ``anchor_rtf``: python-control's ``input_output_response`` on the same model
@@ -15,6 +15,14 @@ camera noise on. Three timings in the same run:
   one 10 ms step per period (four derivatives, against RK4's eight at 2 x 5 ms): the step that
   keeps the trajectory within 1e-4 rad. The best of ``--repeat`` runs counts (the machine is
   shared and noisy); the median is printed too.
+* ``plants_rtf``: the same batch with a different robot per rollout, as a Monte Carlo sweep
+  samples them (``static/uncertainty/thesis.toml``'s spreads): wheel battery, propeller battery,
+  wheel motor constants and rolling resistances between Tables 4.5 and 4.6, centre-of-mass
+  offsets, and a camera delay of 0-2 periods per rollout. Goal: >= 20000 x aggregate.
+
+Each batch row also gives ``*_cpu_rtf``: simulated seconds per CPU second of the process (all
+threads); on an idle machine the wall figure approaches it times the cores (the machine this
+runs on is shared, so the wall figure can be a fraction of that).
 
 Accuracy: each fixed-step setting's trajectory against a DOP853 integration at rtol 1e-10
 (``reference_rollout``): largest roll/pitch/yaw difference in rad.
@@ -35,6 +43,22 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
+
+
+def sample_robots(p, n: int, cam):
+    """``n`` robots and cameras spread as ``static/uncertainty/thesis.toml`` spreads them."""
+    from rada_model.simulator import CameraConfig
+    rng = np.random.default_rng(1)
+    plants = []
+    for _ in range(n):
+        k = float(rng.uniform(124.6165, 127.6347))
+        plants.append(p.replace(
+            V_bat=float(rng.uniform(6.8, 8.2)), V_quad=float(rng.uniform(14.0, 16.4)),
+            K_Vw=k, K_Qw=k, mu_rx=float(rng.uniform(0.1014, 0.1562)),
+            mu_ry=float(rng.uniform(0.1014, 0.1765)), mu_rpsi=float(rng.uniform(0.1014, 0.1663)),
+            x_cm=float(rng.normal(0.0, 0.003)), y_cm=float(rng.normal(0.0, 0.003))))
+    cams = [CameraConfig(noise_std=cam.noise_std, delay=int(d)) for d in rng.integers(0, 3, n)]
+    return plants, cams
 
 
 def main() -> int:
@@ -110,21 +134,38 @@ def main() -> int:
     plist = [p.replace(x_cm=float(dx), y_cm=float(dy))
              for dx, dy in rng.uniform(-0.01, 0.01, (args.batch, 2))]
     cl.rollout_batch(plist[:4], ctrl, refs[:10], camera=cam, config=batch_cfg)  # compile
-    runs = []
+    runs, cpu = [], []
     for _ in range(max(1, args.repeat)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         b = cl.rollout_batch(plist, ctrl, refs, camera=cam, seed=2, config=batch_cfg)
         runs.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         fallen = sum(st != "ok" for st in b.status)
         del b  # free the outputs before the next run
     batch_s = min(runs)
     batch_rtf = args.batch * t_sim / batch_s
     batch_median_rtf = args.batch * t_sim / float(np.median(runs))
+    batch_cpu_rtf = args.batch * t_sim / min(cpu)
+
+    # Per-plant batch: N different robots and camera delays.
+    plants, cams = sample_robots(p, args.batch, cam)
+    plant_runs, plant_cpu = [], []
+    for _ in range(max(1, args.repeat)):
+        t0, c0 = time.perf_counter(), time.process_time()
+        b = cl.rollout_batch(plants, ctrl, refs, camera=cams, seed=3, config=batch_cfg)
+        plant_runs.append(time.perf_counter() - t0)
+        plant_cpu.append(time.process_time() - c0)
+        plants_fallen = sum(st != "ok" for st in b.status)
+        del b
+    plants_rtf = args.batch * t_sim / min(plant_runs)
+    plants_cpu_rtf = args.batch * t_sim / min(plant_cpu)
 
     out = {"single_rtf": single_rtf, "anchor_rtf": anchor_rtf, "batch_rtf": batch_rtf,
            "single_vs_anchor": single_rtf / anchor_rtf, "batch_n": args.batch,
            "batch_median_rtf": batch_median_rtf, "batch_runs_s": runs,
-           "batch_not_ok": fallen, "accuracy_rad": accuracy,
+           "batch_not_ok": fallen, "batch_cpu_rtf": batch_cpu_rtf, "plants_rtf": plants_rtf,
+           "plants_cpu_rtf": plants_cpu_rtf, "plants_runs_s": plant_runs,
+           "plants_not_ok": plants_fallen, "accuracy_rad": accuracy,
            "batch_accuracy_rad": batch_accuracy,
            "integrator": f"{cfg.integrator} x{cfg.substeps} per {cfg.dt * 1e3:g} ms",
            "batch_integrator": (f"{batch_cfg.integrator} x{batch_cfg.substeps} per "
@@ -139,7 +180,11 @@ def main() -> int:
         print(f"ratio          : {single_rtf / anchor_rtf:10.0f}")
         print(f"batch of {args.batch:<5} : {batch_rtf:10.0f} x real time aggregate "
               f"(best of {len(runs)}: {batch_s:.2f} s wall; median {batch_median_rtf:.0f} x; "
-              f"{fallen} not ok)")
+              f"{fallen} not ok; {batch_cpu_rtf:.0f} x per CPU second)")
+        print(f"{f'{args.batch} robots':<15}: {plants_rtf:10.0f} x real time aggregate, a plant and "
+              f"camera delay per rollout (best of {len(plant_runs)}: {min(plant_runs):.2f} s "
+              f"wall; {plants_fallen} not ok; {plants_cpu_rtf:.0f} x per CPU second; "
+              f"goal 20000 x)")
         print(f"accuracy       : {accuracy:.2e} rad against DOP853 rtol 1e-10 "
               f"(single: {out['integrator']})")
         print(f"                 {batch_accuracy:.2e} rad (batch: {out['batch_integrator']})")

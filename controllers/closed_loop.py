@@ -23,7 +23,8 @@ Two forms of the same loop:
 * :func:`rollout` / :func:`rollout_batch`, compiled with numba for linear state-space
   controllers (``x_c+ = A_c x_c + B_c [r; y]``, ``U = C_c x_c + D_c [r; y]``, eq. 6.21): a
   20 s run in a few milliseconds, and N rollouts at once over all cores with a plant, camera
-  delay and batteries per rollout (Monte Carlo, tuning generations, calibration Jacobians).
+  delay, noise stream and batteries per rollout (Monte Carlo over the robot), and a controller
+  and references per rollout (a tuning generation, both axes of a step test in one batch).
   ``tests/test_closed_loop.py`` holds the two forms equal to 1e-11.
 
 A mast that falls (or a state that diverges) stops the motors: from then on the commands are
@@ -315,20 +316,27 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
     return n_steps, OK
 
 
-@njit(cache=True, parallel=True)
-def _closed_loop_batch(S0, PK, MT, XC0, refs, uff, yaw_mixing, u_nom, offset, BAT, dt, nsub,
-                       method, NOISE, seed, DELAY, fall_limit, out_y, out_u, done, status):
+@njit(cache=True, parallel=True, nogil=True)
+def _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF, yaw_mixing, u_nom, offset, BAT, dt, nsub,
+                       method, NOISE, RNG0, DELAY, fall_limit, out_y, out_u, done, status):
     """Rollout ``r`` runs plant ``PK[r]`` from ``S0[r]`` with batteries ``BAT[r]``, camera
-    noise ``NOISE[r]`` (stream ``r`` of ``seed``) and camera delay ``DELAY[r]``."""
+    noise ``NOISE[r]`` drawn from the stream state ``RNG0[r]`` and camera delay ``DELAY[r]``.
+    ``MT``, ``REFS`` and ``UFF`` hold one controller, reference and feedforward sequence for
+    all rollouts (first axis 1) or one per rollout. Releases the GIL (a caller's thread can
+    compute metrics of the previous batch meanwhile)."""
     n = S0.shape[0]
     dummy = np.zeros((0, S0.shape[1]))
+    per_ctrl = MT.shape[0] > 1
+    per_ref = REFS.shape[0] > 1
     for r in prange(n):
         xc = XC0[r].copy()
         s = S0[r].copy()
-        rng = nz.stream_seed(seed, np.uint64(r))
-        k, code = _closed_loop(s, PK[r], MT, xc, refs, uff, yaw_mixing, u_nom, offset, BAT[r],
-                               dt, nsub, method, NOISE[r], rng, DELAY[r], fall_limit, out_y[r],
-                               out_u[r], dummy)
+        mt = MT[r] if per_ctrl else MT[0]
+        refs = REFS[r] if per_ref else REFS[0]
+        uff = UFF[r] if per_ref else UFF[0]
+        k, code = _closed_loop(s, PK[r], mt, xc, refs, uff, yaw_mixing, u_nom, offset, BAT[r],
+                               dt, nsub, method, NOISE[r], RNG0[r], DELAY[r], fall_limit,
+                               out_y[r], out_u[r], dummy)
         S0[r, :] = s
         done[r] = k
         status[r] = code
@@ -438,20 +446,65 @@ def rollout(params: Params, controller, refs: np.ndarray, state0: np.ndarray | N
                    states=out_s[:k] if record_states else None, status=STATUS[code], periods=k)
 
 
+def _batch_controllers(controller, N: int) -> tuple[LinearController, np.ndarray]:
+    """The controllers of a batch: the first (its mixing and feedforward serve all) and the
+    (1 or N, nz, no) stacked, transposed matrices."""
+    if isinstance(controller, (list, tuple)):
+        lcs = [LinearController.of(c) for c in controller]
+        if len(lcs) != N:
+            raise ValueError(f"got {len(lcs)} controllers for {N} rollouts")
+        first = lcs[0]
+        for c in lcs[1:]:
+            if (c.A.shape != first.A.shape or c.mixer != first.mixer
+                    or c.feedforward is not first.feedforward):
+                raise ValueError("the controllers of a batch must share their state dimension, "
+                                 "mixing and feedforward")
+        return first, np.ascontiguousarray(np.stack([c.stacked_T() for c in lcs]))
+    lc = LinearController.of(controller)
+    return lc, lc.stacked_T()[None]
+
+
+def _batch_refs(lc: LinearController, refs, N: int) -> tuple[np.ndarray, np.ndarray]:
+    """(1 or N, periods, 5) references and their feedforward."""
+    arr = np.asarray(refs, dtype=float)
+    if arr.ndim == 3:
+        if arr.shape[0] != N:
+            raise ValueError(f"got references for {arr.shape[0]} rollouts, not {N}")
+        R = np.ascontiguousarray(np.stack([_check_refs(a) for a in arr]))
+    else:
+        R = _check_refs(arr)[None]
+    return R, np.ascontiguousarray(np.stack([lc.feedforward_of(a) for a in R]))
+
+
+def _batch_rng(seed, streams, N: int) -> np.ndarray:
+    """The (N,) noise stream states: stream ``streams[r]`` (default ``r``) of ``seed`` (one
+    seed for all or one per rollout)."""
+    seeds = ([seed] * N if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)
+             else list(seed))
+    idx = list(range(N)) if streams is None else list(streams)
+    if len(seeds) != N or len(idx) != N:
+        raise ValueError(f"need one seed (or {N}) and {N} stream indices for {N} rollouts")
+    return np.array([nz.stream_state(int(s), int(i)) for s, i in zip(seeds, idx)],
+                    dtype=np.uint64)
+
+
 def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
                   states0: np.ndarray | None = None, n: int | None = None,
                   config: SimConfig = SimConfig(),
-                  camera: CameraConfig | list[CameraConfig] = CameraConfig(), seed: int = 0,
-                  batteries=None) -> BatchRollout:
+                  camera: CameraConfig | list[CameraConfig] = CameraConfig(), seed=0,
+                  batteries=None, streams=None) -> BatchRollout:
     """N compiled closed-loop runs at once, in parallel over the machine's cores.
 
     Parameters
     ----------
     params : Params or list of Params
         One plant for all ``n`` rollouts, or one per rollout (Monte Carlo over the robot).
-    controller : LinearController or runtime controller
-        The same controller (designed on the nominal model) flies every plant.
-    refs : ndarray, shape (periods, 5)
+    controller : LinearController or runtime controller, or a list of them
+        The same controller (designed on the nominal model) flies every plant, or one per
+        rollout (a tuning generation); a list must share the state dimension, the mixing and
+        the feedforward.
+    refs : ndarray, shape (periods, 5) or (N, periods, 5)
+        The references of every rollout, or of each (both axes of a step test in one batch).
     states0 : ndarray, shape (N, 18), optional
         Initial states (default each plant upright at rest).
     n : int, optional
@@ -459,14 +512,16 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
     config : SimConfig
     camera : CameraConfig or list of CameraConfig
         One camera for all, or one per rollout (noise and delay per rollout).
-    seed : int
-        Rollout ``r`` draws its camera noise from stream ``r`` of ``seed``, inside the compiled
-        loop, so the batch is deterministic whatever the thread count and rollout ``r`` equals
-        ``rollout(..., seed=seed, stream=r)``.
+    seed : int or sequence of int
+        Rollout ``r`` draws its camera noise from stream ``streams[r]`` of ``seed`` (or of
+        ``seed[r]``), inside the compiled loop, so the batch is deterministic whatever the
+        thread count and rollout ``r`` equals ``rollout(..., seed=seed, stream=streams[r])``
+        bit for bit, whatever else is in the batch (chunks of a sweep equal the whole).
     batteries : array_like, optional
         (2,), (periods, 2) or (N, periods, 2); default each plant's nominal voltages.
+    streams : sequence of int, optional
+        The noise stream of each rollout; default ``r`` for rollout ``r``.
     """
-    lc = LinearController.of(controller)
     plist = [params] * (n or 1) if isinstance(params, Params) else list(params)
     if n is not None and len(plist) != n:
         raise ValueError(f"got {len(plist)} parameter sets for {n} rollouts")
@@ -475,9 +530,17 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
         if len(plist) == 1 and states0.shape[0] > 1:
             plist = plist * states0.shape[0]
     N = len(plist)
+    if isinstance(params, Params) and n is None:
+        for many in (controller, refs):  # one plant, N controllers or references: N rollouts
+            size = (len(many) if isinstance(many, (list, tuple))
+                    else many.shape[0] if np.ndim(many) == 3 else 1)
+            if size > 1:
+                plist, N = plist * size, size
+                break
+    lc, MT = _batch_controllers(controller, N)
     config = config.validate()
-    refs = _check_refs(refs)
-    n_steps = refs.shape[0]
+    REFS, UFF = _batch_refs(lc, refs, N)
+    n_steps = REFS.shape[1]
     PK = np.stack([dyn.pack(p.validate()) for p in plist])
     S0 = (np.stack([dyn.equilibrium_state(p, pk=pk) for p, pk in zip(plist, PK)])
           if states0 is None else states0)
@@ -485,15 +548,15 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
         raise ValueError(f"initial states must be a finite ({N}, {N_STATE}) array")
     noise, delay = _per_rollout_cameras(camera, N)
     bat = _batteries(batteries, plist, n_steps)
+    rng0 = _batch_rng(seed, streams, N)
     out_y = np.zeros((N, n_steps, 5))
     out_u = np.zeros((N, n_steps, 5))
     done = np.zeros(N, dtype=np.int64)
     status = np.zeros(N, dtype=np.int64)
-    _closed_loop_batch(S0, PK, lc.stacked_T(), np.zeros((N, lc.A.shape[0])), refs,
-                       lc.feedforward_of(refs), lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom,
-                       lc.mixer.sign_offset, bat, config.dt, config.substeps,
-                       dyn.method_code(config.integrator), noise, nz.check_seed(seed), delay,
-                       config.fall_limit, out_y, out_u, done, status)
+    _closed_loop_batch(S0, PK, MT, np.zeros((N, lc.A.shape[0])), REFS, UFF,
+                       lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset, bat,
+                       config.dt, config.substeps, dyn.method_code(config.integrator), noise,
+                       rng0, delay, config.fall_limit, out_y, out_u, done, status)
     return BatchRollout(t=np.arange(n_steps) * config.dt, y=out_y, u=out_u, final_states=S0,
                         periods=done, status=[STATUS[c] for c in status])
 
