@@ -81,13 +81,13 @@ after, and the spread with camera noise. :func:`fit_percent` is the fit figure o
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import uniform_filter1d
-from scipy.signal import savgol_filter
-from scipy.stats import linregress, median_abs_deviation
+from scipy.ndimage import convolve1d, uniform_filter1d
+from scipy.signal import savgol_coeffs
 
 METRIC_KEYS = ("rise_s", "stop_s", "overshoot_mps", "peak_accel_deg", "peak_stop_deg",
                "reject_accel_s", "reject_stop_s")
@@ -159,19 +159,47 @@ RAW = MetricSettings(velocity_window_s=0.0, angle_window_s=0.0, hysteresis=0.0,
 
 
 # ---------------------------------------------------------------------------- pieces
+# The three scipy functions of the method, computed as scipy computes them (the same operations
+# in the same order, so the results are identical to the last bit; tests/test_metrics_fast.py)
+# without their per-call overheads (argument inspection, coefficient fits), which made up two
+# thirds of a step test's metrics: sweeps and tuning compute thousands.
+@functools.lru_cache(maxsize=64)
+def _savgol_coeffs(n: int, order: int) -> np.ndarray:
+    c = savgol_coeffs(n, order)
+    c.setflags(write=False)
+    return c
+
+
+def _savgol(x: np.ndarray, n: int, order: int) -> np.ndarray:
+    """``scipy.signal.savgol_filter(x, n, order, mode="mirror")``."""
+    return convolve1d(np.asarray(x, dtype=float), _savgol_coeffs(n, order), mode="mirror")
+
+
+def _mad_normal(x: np.ndarray) -> float:
+    """``scipy.stats.median_abs_deviation(x, scale="normal")`` of a 1-D array."""
+    return float(np.median(np.abs(x - np.median(x))) / 0.6744897501960817)
+
+
+def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(slope, intercept) of ``scipy.stats.linregress(x, y)``."""
+    ssxm, ssxym, _, _ = np.cov(x, y, bias=1).flat
+    slope = ssxym / ssxm
+    return slope, np.mean(y, None) - slope * np.mean(x, None)
+
+
 def _smooth(x: np.ndarray, dt: float, window_s: float, order: int) -> np.ndarray:
     """Zero-phase cubic (``order``) Savitzky-Golay smoothing over ``window_s`` (odd samples)."""
     n = int(round(window_s / dt)) | 1
     n = min(n, x.size if x.size % 2 else x.size - 1)
     if n <= order:
         return x.copy()
-    return savgol_filter(x, n, order, mode="mirror")
+    return _savgol(x, n, order)
 
 
 def _floor(parts: list[np.ndarray]) -> float:
     """Normal-scaled MAD of the quiet parts, each about its own median."""
     dev = np.concatenate([p - np.median(p) for p in parts if p.size])
-    return float(median_abs_deviation(dev, scale="normal")) if dev.size else 0.0
+    return _mad_normal(dev) if dev.size else 0.0
 
 
 def _settle(t: np.ndarray, err: np.ndarray, tol: float, margin: float, t0: float) -> float | None:
@@ -210,10 +238,10 @@ def _reject_fit(t: np.ndarray, a: np.ndarray, dt: float, noise: float, t0: float
     k = jumps[-1] + 1 if jumps.size else 0
     if levels.size - k < 3:
         return None
-    fit = linregress(np.log(levels[k:]), T[k:])
-    if not fit.slope < 0:
+    slope, intercept = _line(np.log(levels[k:]), T[k:])
+    if not slope < 0:
         return None
-    tc = max(fit.intercept + fit.slope * math.log(band), float(T[-1]))
+    tc = max(intercept + slope * math.log(band), float(T[-1]))
     if tc > t[-1]:
         return None
     return round(float(tc - t0), 9)
