@@ -79,6 +79,9 @@ def cmd_design(args) -> int:
 
 
 def cmd_scenario(args) -> int:
+    if getattr(args, "replay", None):  # a robot of `rada sweep --out` (app/robust.py)
+        from app.robust import replay
+        return replay(args)
     from app.reports import scenario_text
     from controllers.steptest import run_step_test
     from controllers.targets import thesis_real_robot
@@ -187,6 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--seed", type=int, default=0)
     sp.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
     sp.add_argument("--json", action="store_true")
+    sp.add_argument("--replay", metavar="FILE.parquet:K",
+                    help="robot K of a `rada sweep --out` file again (its plant, camera, seed "
+                         "and controller)")
     sp.set_defaults(func=cmd_scenario)
 
     sp = sub.add_parser("sim", help="the simulator in real time with the browser console "
@@ -237,6 +243,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "simulation (thesis 5.5.1)")
     compare_arguments(sp)
     sp.set_defaults(func=_run_compare)
+
+    # Robust design (app/robust.py): Monte Carlo over the robot's uncertainty.
+    from app.robust import add_sweep_arguments, run_sweep
+    sp = sub.add_parser("sweep", help="the step test on N robots drawn from an uncertainty "
+                        "file: success rate, percentiles, sensitivities, worst robots")
+    add_sweep_arguments(sp, PARAM_SETS)
+    sp.set_defaults(func=run_sweep)
     return ap
 
 

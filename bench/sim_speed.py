@@ -181,8 +181,8 @@ def main() -> int:
         print(f"batch of {args.batch:<5} : {batch_rtf:10.0f} x real time aggregate "
               f"(best of {len(runs)}: {batch_s:.2f} s wall; median {batch_median_rtf:.0f} x; "
               f"{fallen} not ok; {batch_cpu_rtf:.0f} x per CPU second)")
-        print(f"{f'{args.batch} robots':<15}: {plants_rtf:10.0f} x real time aggregate, a plant and "
-              f"camera delay per rollout (best of {len(plant_runs)}: {min(plant_runs):.2f} s "
+        print(f"{f'{args.batch} robots':<15}: {plants_rtf:10.0f} x real time aggregate, a plant "
+              f"and camera delay per rollout (best of {len(plant_runs)}: {min(plant_runs):.2f} s "
               f"wall; {plants_fallen} not ok; {plants_cpu_rtf:.0f} x per CPU second; "
               f"goal 20000 x)")
         print(f"accuracy       : {accuracy:.2e} rad against DOP853 rtol 1e-10 "

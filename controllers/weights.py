@@ -94,17 +94,18 @@ class LQGWeights:
         return "\n".join(lines) + "\n"
 
 
-def read_toml(path: str | Path) -> dict:
-    """Parse a TOML file; ``ValueError`` with the file and the parser's reason if it does not."""
+def read_toml(path: str | Path, what: str = "weights file") -> dict:
+    """Parse a TOML file; ``ValueError`` with ``what``, the file and the parser's reason if it
+    does not."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
-        raise ValueError(f"cannot read weights file {path}: {e.strerror}") from None
+        raise ValueError(f"cannot read {what} {path}: {e.strerror}") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"weights file {path} is not valid TOML: {e}") from None
+        raise ValueError(f"{what} {path} is not valid TOML: {e}") from None
 
 
 def preset_data(controller: str) -> dict:

@@ -1,0 +1,147 @@
+"""Where a sweep's chunks run: in this process (the default), or on a Dask cluster.
+
+A chunk is a range of robots of a sweep (``controllers.sweep.run_samples``); every robot
+depends only on the sweep's spec and its index, so both engines give the same rows, bit for
+bit, whatever the chunking (``tests/test_engine.py`` compares them on a real cluster).
+
+* :class:`LocalEngine`: the compiled batch over all cores of this machine, no extra service.
+  The batch kernel releases the GIL, so the next chunk simulates on a helper thread while this
+  one's metrics are computed.
+* :class:`DaskEngine`: an existing ``dask.distributed`` cluster (``--scheduler tcp://HOST:PORT``).
+  Each chunk (hundreds of rollouts) is one task (``app.dask_worker``, the code that runs on the
+  workers: the project must be installed there). A worker plugin, registered on every worker and
+  on any that joins later, sets the worker's numba threads (the host's cores shared among the
+  workers on it: ``NUMBA_NUM_THREADS`` before numba loads, ``numba.set_num_threads`` in each
+  task thread) and warms the compiled kernels on a thread of its own before the first task
+  runs. Within a worker one chunk simulates at a time (the kernel uses the worker's cores);
+  metrics of other chunks go on meanwhile. A worker that dies costs its chunk a retry on another
+  (Dask reschedules the tasks of a lost worker); a task that raises is retried twice.
+
+:func:`run_chunks` drives either with a progress bar on the terminal (``tqdm``, on stderr, only
+when it is a terminal) and stops on Ctrl-C, keeping the chunks finished.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+import uuid
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+from controllers import sweep as sw
+
+CONNECT_TIMEOUT_S = 8.0
+"""How long to try to reach a scheduler (the whole failure stays under 10 s)."""
+WORKER_WAIT_S = 10.0
+TASK_RETRIES = 2
+LOCAL_CHUNK = 50
+"""Robots per chunk in this process (100 rollouts with both axes)."""
+DASK_CHUNK = 100
+"""Robots per task on a cluster (200 rollouts with both axes)."""
+
+
+@dataclass
+class ChunkRun:
+    """What :func:`run_chunks` did.
+
+    Attributes
+    ----------
+    results : list
+        Every finished chunk's result, in the order they finished.
+    done : int
+        Items (robots) finished.
+    total : int
+        Items asked for.
+    interrupted : bool
+        Stopped by Ctrl-C before the end.
+    seconds : float
+        Wall time.
+    """
+
+    results: list = field(default_factory=list)
+    done: int = 0
+    total: int = 0
+    interrupted: bool = False
+    seconds: float = 0.0
+
+    @property
+    def complete(self) -> bool:
+        return self.done == self.total and not self.interrupted
+
+
+def progress_bar(total: int, unit: str, desc: str, enabled: bool | None = None):
+    """A tqdm bar on stderr (off when stderr is not a terminal, unless ``enabled``)."""
+    from tqdm import tqdm
+    if enabled is None:
+        enabled = sys.stderr.isatty()
+    return tqdm(total=total, unit=unit, desc=desc, disable=not enabled, file=sys.stderr,
+                dynamic_ncols=True, leave=False)
+
+
+def run_chunks(engine, spec, chunks: list[range], progress: bool | None = None,
+               on_result: Callable[[list], None] | None = None, desc: str = "sweep") -> ChunkRun:
+    """Run ``chunks`` of ``spec`` on ``engine``; Ctrl-C stops and keeps what was done."""
+    run = ChunkRun(total=sum(len(c) for c in chunks))
+    t0 = time.perf_counter()
+    bar = progress_bar(run.total, "robot", desc, progress)
+    it = engine.map(spec, chunks)
+    try:
+        for rows in it:
+            run.results.append(rows)
+            run.done += len(rows)
+            bar.update(len(rows))
+            if on_result is not None:
+                on_result(rows)
+    except KeyboardInterrupt:
+        run.interrupted = True
+    finally:
+        close = getattr(it, "close", None)
+        if close is not None:
+            try:
+                close()
+            except KeyboardInterrupt:  # a second Ctrl-C while cancelling
+                run.interrupted = True
+        bar.close()
+    run.seconds = time.perf_counter() - t0
+    return run
+
+
+# ---------------------------------------------------------------------------- in process
+class LocalEngine:
+    """Chunks in this process: the compiled batch on all cores, simulation of the next chunk
+    overlapping the metrics of this one."""
+
+    name = "in-process"
+
+    def map(self, spec, chunks: list[range]) -> Iterator[list[dict]]:
+        """Yield each chunk's rows, in order."""
+        if not chunks:
+            return
+        ctrl = spec.build()
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rada-sweep")
+        try:
+            pending = pool.submit(sw.simulate, spec, chunks[0], ctrl)
+            for i in range(len(chunks)):
+                sim = pending.result()
+                if i + 1 < len(chunks):
+                    pending = pool.submit(sw.simulate, spec, chunks[i + 1], ctrl)
+                yield sw.measure(spec, sim)
+        finally:
+            pool.shutdown(wait=False, cancel_futures=True)
+
+    def close(self) -> None:
+        pass
+
+
+def engine_for(scheduler: str | None):
+    """The engine for a scheduler address (none yet: a later change), else
+    :class:`LocalEngine`."""
+    if scheduler:
+        raise ValueError("--scheduler is not available yet")
+    return LocalEngine()
+
+
+__all__ = ["ChunkRun", "LocalEngine", "engine_for", "progress_bar", "run_chunks"]

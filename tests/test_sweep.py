@@ -1,0 +1,165 @@
+"""Monte Carlo sweeps: robots independent of the chunking, the summary (success, percentiles,
+sensitivities, worst), results files, the exact replay of any robot, and `rada sweep` on the
+command line (p50 with every spread zero equals `rada scenario`; Ctrl-C keeps what was done)."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from app import engine as eng
+from app.robust import read_results, write_results
+from controllers.metrics import METRIC_KEYS
+from controllers.sweep import SweepSpec, robot_of_row, run_samples, simulate_robots, summarize
+from controllers.sweep import measure as measure_chunk
+from controllers.uncertainty import Uncertainty
+
+ROOT = Path(__file__).resolve().parent.parent
+ZERO = """
+[params.V_bat]
+dist = "uniform"
+low = 7.4
+high = 7.4
+[params.x_cm]
+dist = "normal"
+mean = 0.0
+std = 0.0
+[camera.delay]
+dist = "choice"
+values = [0]
+"""
+
+
+def rada(*args, check=True, timeout=300):
+    r = subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=ROOT, capture_output=True,
+                       text=True, timeout=timeout)
+    if check:
+        assert r.returncode == 0, r.stderr
+    return r
+
+
+@pytest.fixture(scope="module")
+def thesis_spec(params):
+    return SweepSpec(Uncertainty.load(nominal=params), seed=5).validate()
+
+
+def test_chunks_give_the_rows_of_the_whole_bit_for_bit(thesis_spec):
+    whole = run_samples(thesis_spec, range(9))
+    parts = run_samples(thesis_spec, [0, 1, 2, 3]) + run_samples(thesis_spec, range(4, 9))
+    assert whole == parts
+    run = eng.run_chunks(eng.LocalEngine(), thesis_spec, [range(0, 2), range(2, 5),
+                                                          range(5, 9)], progress=False)
+    assert run.complete and [r for part in run.results for r in part] == whole
+    assert len({r["seed"] for r in whole}) == 9  # every robot its own seed
+    assert len({r["x.reject_accel_s"] for r in whole}) == 9  # and its own run
+
+
+def test_the_summary_ranks_the_parameter_that_matters(params):
+    u = Uncertainty.from_text("""
+[params.mu_rx]
+dist = "uniform"
+low = 0.08
+high = 0.2
+[params.y_cm]
+dist = "normal"
+mean = 0.0
+std = 0.0005
+[camera.delay]
+dist = "choice"
+values = [0]
+""", nominal=params)
+    spec = SweepSpec(u, axes=("x",)).validate()
+    s = summarize(spec, run_samples(spec, range(40)))
+    assert s["samples"] == 40 and s["success_rate"] == 1.0
+    rise = s["sensitivity"]["x"]["rise_s"]
+    assert rise[0][0] == "mu_rx" and rise[0][1] > 0.7  # more rolling resistance, slower cart
+    assert {n for n, _ in rise} == {"mu_rx", "y_cm"}  # the delay does not spread: not ranked
+    for m in METRIC_KEYS:
+        p = s["percentiles"]["x"][m]
+        assert p["p5"] <= p["p50"] <= p["p95"], m
+    assert s["percentiles"]["x"]["rise_s"]["p95"] > s["percentiles"]["x"]["rise_s"]["p5"]
+
+
+def test_falls_count_against_the_success_rate_and_lead_the_worst(params):
+    u = Uncertainty.from_text('[camera.delay]\ndist = "choice"\nvalues = [0, 12]\n',
+                              nominal=params)
+    spec = SweepSpec(u, axes=("x",)).validate()
+    rows = run_samples(spec, range(8))
+    fell = [r for r in rows if r["fallen"]]
+    assert 0 < len(fell) < 8 and all(r["camera.delay"] == 12 for r in fell)
+    s = summarize(spec, rows)
+    assert s["success_rate"] == pytest.approx(1 - len(fell) / 8, abs=1e-12)
+    assert [w["status"] for w in s["worst"][:len(fell)]] == ["fallen"] * min(len(fell), 5)
+    assert all(w["metrics"]["rise_s"] is None for w in s["worst"] if w["status"] != "ok")
+    assert all(r["x.rise_s"] is None and r["x.fall_s"] > 1.0 for r in fell)
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv"])
+def test_results_files_keep_rows_and_sweep_and_replay_exactly(tmp_path, thesis_spec, suffix):
+    rows = run_samples(thesis_spec, range(3, 7))
+    path = tmp_path / f"r{suffix}"
+    write_results(str(path), thesis_spec, rows, {"complete": True})
+    spec, back, info = read_results(str(path))
+    assert back == rows and info["complete"] is True
+    assert spec.to_meta() == thesis_spec.to_meta()
+    row = back[2]
+    robot = robot_of_row(spec, row)
+    assert robot.seed == row["seed"] and robot.values == thesis_spec.robot(5).values
+    again = measure_chunk(spec, simulate_robots(spec, [robot], spec.build()))[0]
+    assert again == row  # bit for bit
+
+
+def test_sweep_on_the_command_line_p50_equals_scenario_and_replay(tmp_path):
+    zero = tmp_path / "zero.toml"
+    zero.write_text(ZERO)
+    out = tmp_path / "z.parquet"
+    s = json.loads(rada("sweep", "--uncertainty", str(zero), "--samples", "3", "--out",
+                        str(out), "--json").stdout)
+    for k in ("samples", "success_rate", "percentiles", "sensitivity", "worst", "seconds"):
+        assert k in s, k
+    assert s["samples"] == 3 and s["success_rate"] == 1.0 and s["seconds"] > 0
+    assert set(s["percentiles"]) == {"x", "y"} and s["sensitivity"]["x"]["rise_s"] == []
+    assert set(s["worst"][0]) >= {"sample", "seed", "axis", "metrics"}
+    for axis in ("x", "y"):
+        sc = json.loads(rada("scenario", "--axis", axis, "--json").stdout)["metrics"]
+        for m in METRIC_KEYS:
+            p = s["percentiles"][axis][m]
+            assert p["p5"] == p["p50"] == p["p95"]  # three identical robots
+            # the compiled batch against the Python-stepped loop: equal to ~1e-11
+            assert math.isclose(p["p50"], sc[m], rel_tol=1e-9, abs_tol=1e-12), (axis, m)
+            if m.endswith("_s"):
+                assert p["p50"] == sc[m]  # times are whole samples (or fitted): identical
+    rec = tmp_path / "replay.rrd"
+    r = json.loads(rada("scenario", "--replay", f"{out}:1", "--record", str(rec),
+                        "--json").stdout)
+    assert r["identical"] is True and r["sample"] == 1 and rec.stat().st_size > 10_000
+    bad = rada("scenario", "--replay", f"{out}:7", check=False)
+    assert bad.returncode == 2 and "robot 7 is not in" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.realtime
+def test_ctrl_c_stops_a_sweep_and_keeps_what_was_done(tmp_path):
+    out = tmp_path / "part.csv"
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", "sweep", "--samples", "4000",
+                          "--chunk", "20", "--out", str(out), "--json"], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(8.0)  # start-up, then a few chunks
+        os.kill(p.pid, signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, stderr
+    s = json.loads(stdout)
+    assert 0 < s["samples"] < 4000 and s["complete"] is False
+    spec, rows, info = read_results(str(out))
+    assert len(rows) == s["samples"] and info["complete"] is False
+    assert [r["sample"] for r in rows] == list(range(len(rows)))  # whole chunks, in order
