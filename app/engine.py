@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 from controllers import sweep as sw
 
-CONNECT_TIMEOUT_S = 8.0
+CONNECT_TIMEOUT_S = 5.0
 """How long to try to reach a scheduler (the whole failure stays under 10 s)."""
 WORKER_WAIT_S = 10.0
 TASK_RETRIES = 2
@@ -78,7 +78,7 @@ def progress_bar(total: int, unit: str, desc: str, enabled: bool | None = None):
     if enabled is None:
         enabled = sys.stderr.isatty()
     return tqdm(total=total, unit=unit, desc=desc, disable=not enabled, file=sys.stderr,
-                dynamic_ncols=True, leave=False)
+                dynamic_ncols=True, leave=True)
 
 
 def run_chunks(engine, spec, chunks: list[range], progress: bool | None = None,
@@ -136,12 +136,85 @@ class LocalEngine:
         pass
 
 
+# ---------------------------------------------------------------------------- Dask
+class DaskEngine:
+    """Chunks as tasks on an existing Dask cluster.
+
+    Parameters
+    ----------
+    address : str
+        The scheduler, ``tcp://HOST:PORT``.
+    connect_timeout : float
+        Seconds to reach it.
+
+    Raises
+    ------
+    ValueError
+        The scheduler cannot be reached (its address in the message), or it has no worker.
+    """
+
+    name = "dask"
+
+    def __init__(self, address: str, connect_timeout: float = CONNECT_TIMEOUT_S,
+                 worker_wait: float = WORKER_WAIT_S):
+        try:
+            from distributed import Client
+        except ImportError:  # pragma: no cover - a pinned dependency
+            raise ValueError("--scheduler needs dask[distributed] installed") from None
+        self.address = address
+        try:
+            self.client = Client(address, timeout=connect_timeout, set_as_default=False)
+        except Exception as e:  # OSError, TimeoutError, a malformed address
+            reason = " ".join(str(e).split()) or type(e).__name__
+            raise ValueError(f"cannot reach the Dask scheduler at {address}: {reason}") from None
+        try:
+            self.client.wait_for_workers(1, timeout=worker_wait)
+        except Exception:
+            self.client.close()
+            raise ValueError(f"the Dask scheduler at {address} has no worker (waited "
+                             f"{worker_wait:g} s)") from None
+        from app import dask_worker
+        self.threads = self._threads_per_host()
+        self.client.register_plugin(dask_worker.WarmPlugin(self.threads),
+                                    name=dask_worker.WarmPlugin.name)
+
+    def _threads_per_host(self) -> dict[str, int]:
+        workers = self.client.scheduler_info(n_workers=-1)["workers"]
+        cpus = self.client.run(os.cpu_count)
+        from app.dask_worker import host_of
+        per_host: dict[str, list[str]] = {}
+        for addr in workers:
+            per_host.setdefault(host_of(addr), []).append(addr)
+        return {h: max(1, min(cpus.get(a) or 1 for a in addrs) // len(addrs))
+                for h, addrs in per_host.items()}
+
+    def workers(self) -> dict:
+        """Each worker's ``app.dask_worker.worker_state``, by address."""
+        from app.dask_worker import worker_state
+        return self.client.run(worker_state)
+
+    def map(self, spec, chunks: Iterable[range]) -> Iterator[list[dict]]:
+        """Yield each chunk's rows as it finishes (any order)."""
+        from distributed import as_completed
+
+        from app.dask_worker import sweep_task
+        token = uuid.uuid4().hex[:8]
+        futures = [self.client.submit(sweep_task, spec, list(c), key=f"rada-sweep-{token}-{i}",
+                                      retries=TASK_RETRIES, pure=False)
+                   for i, c in enumerate(chunks)]
+        try:
+            for fut in as_completed(futures, loop=self.client.loop):
+                yield fut.result()
+        finally:
+            self.client.cancel([f for f in futures if not f.done()])
+
+    def close(self) -> None:
+        self.client.close()
+
+
 def engine_for(scheduler: str | None):
-    """The engine for a scheduler address (none yet: a later change), else
-    :class:`LocalEngine`."""
-    if scheduler:
-        raise ValueError("--scheduler is not available yet")
-    return LocalEngine()
+    """:class:`DaskEngine` for a scheduler address, else :class:`LocalEngine`."""
+    return DaskEngine(scheduler) if scheduler else LocalEngine()
 
 
-__all__ = ["ChunkRun", "LocalEngine", "engine_for", "progress_bar", "run_chunks"]
+__all__ = ["ChunkRun", "DaskEngine", "LocalEngine", "engine_for", "progress_bar", "run_chunks"]
