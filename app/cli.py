@@ -207,6 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--rate", type=_positive_float, default=1.0, help="real-time factor")
     sp.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
     sp.add_argument("--noise", action="store_true", help="camera noise on at start")
+    sp.add_argument("--weights", metavar="FILE.toml",
+                    help="LQG weights or PID gains at start (e.g. of rada tune --out)")
     sp.add_argument("--deadman", action="store_true",
                     help="require the hold-to-drive deadman in simulation too")
     sp.add_argument("--seed", type=int, default=0)
@@ -244,12 +246,18 @@ def build_parser() -> argparse.ArgumentParser:
     compare_arguments(sp)
     sp.set_defaults(func=_run_compare)
 
-    # Robust design (app/robust.py): Monte Carlo over the robot's uncertainty.
+    # Robust design (app/robust.py, app/tuning.py): Monte Carlo over the robot's uncertainty,
+    # weights tuned to a spec.
     from app.robust import add_sweep_arguments, run_sweep
     sp = sub.add_parser("sweep", help="the step test on N robots drawn from an uncertainty "
                         "file: success rate, percentiles, sensitivities, worst robots")
     add_sweep_arguments(sp, PARAM_SETS)
     sp.set_defaults(func=run_sweep)
+    from app.tuning import add_tune_arguments, run_tune
+    sp = sub.add_parser("tune", help="LQG weights that meet time-domain specs on the step test "
+                        "(CMA-ES), for the nominal robot or the worst of N")
+    add_tune_arguments(sp, PARAM_SETS)
+    sp.set_defaults(func=run_tune)
     return ap
 
 

@@ -142,20 +142,21 @@ def add_sweep_arguments(sp, params_choices) -> None:
     sp.add_argument("--weights", metavar="FILE.toml", help="LQG weights or PID gains file")
     sp.add_argument("--uncertainty", metavar="FILE.toml",
                     help="the robot's uncertainty (default static/uncertainty/thesis.toml)")
-    sp.add_argument("--samples", type=_positive_int, default=1000, metavar="N",
+    sp.add_argument("--samples", type=positive_int, default=1000, metavar="N",
                     help="robots to draw (default 1000)")
-    sp.add_argument("--seed", type=_seed, default=0, metavar="S")
+    sp.add_argument("--seed", type=seed_arg, default=0, metavar="S")
     sp.add_argument("--axis", choices=(*AXES, "both"), default="both")
     sp.add_argument("--scheduler", metavar="ADDRESS",
                     help="run on a Dask cluster, e.g. tcp://10.0.0.5:8786 (default: in process)")
-    sp.add_argument("--chunk", type=_positive_int, metavar="N",
+    sp.add_argument("--chunk", type=positive_int, metavar="N",
                     help="robots per chunk (default 50 in process, 100 a Dask task)")
     sp.add_argument("--out", metavar="FILE.parquet|FILE.csv", help="write every robot's row")
     sp.add_argument("--record", metavar="FILE.rrd", help="record the worst five runs")
     sp.add_argument("--json", action="store_true")
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
+    """An argparse type: a whole number >= 1."""
     import argparse
     try:
         v = int(text)
@@ -166,7 +167,8 @@ def _positive_int(text: str) -> int:
     return v
 
 
-def _seed(text: str) -> int:
+def seed_arg(text: str) -> int:
+    """An argparse type: a seed in [0, 2**63)."""
     import argparse
     try:
         v = int(text)
@@ -332,5 +334,5 @@ def replay_text(obj: dict, row: dict, spec: SweepSpec) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["add_sweep_arguments", "parse_replay", "read_results", "record_runs", "replay",
+__all__ = ["add_sweep_arguments", "parse_replay", "positive_int", "seed_arg", "read_results", "record_runs", "replay",
            "run_sweep", "spec_from_args", "sweep_text", "write_results"]

@@ -29,7 +29,7 @@ from app.console.teleop import HOLD_HZ, V_MAX
 from app.snapshot import Snapshot
 from controllers import registry
 from controllers.metrics import METRIC_KEYS, metric_title
-from controllers.pid import GAIN_KEYS, LOOPS, thesis_gains
+from controllers.pid import GAIN_KEYS, LOOPS, PIDGains, thesis_gains
 from controllers.weights import R_TYPE, WEIGHT_KEYS, preset_data
 from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES, Output
 
@@ -122,6 +122,21 @@ def thesis_weights() -> dict[str, list[float]]:
     return {k: [float(v) for v in preset_data("lqg")[k]] for k in WEIGHT_KEYS}
 
 
+def initial_tuning(session) -> tuple[dict, dict]:
+    """The sliders' start: the session's ``--weights`` (LQG diagonals or PID gains) where it
+    has them, else the thesis's."""
+    weights, gains = thesis_weights(), thesis_gains().as_mapping()
+    config = getattr(getattr(session, "spec", None), "config", None)
+    data = getattr(config, "weights", None)
+    if data is not None and config.weights_for == "lqg":
+        weights = {k: [float(v) for v in np.diag(np.array(data[k], dtype=float))]
+                   if np.ndim(data[k]) == 2 else [float(v) for v in data[k]]
+                   for k in WEIGHT_KEYS}
+    elif data is not None:
+        gains = PIDGains.from_mapping(data).as_mapping()
+    return weights, gains
+
+
 class Dashboard:
     """Builds the GUI and the 3D scene on ``server`` for ``session`` and draws its snapshots."""
 
@@ -142,8 +157,7 @@ class Dashboard:
         self._seen_resets = -1
         self._running = threading.Event()
         self._thread: threading.Thread | None = None
-        self.weights = thesis_weights()
-        self.gains = thesis_gains().as_mapping()
+        self.weights, self.gains = initial_tuning(session)
         self.follow = True
         add_environment(server.scene, params, light)
         self.robot = RobotScene(server.scene, params, "/robot", light=light)

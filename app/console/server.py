@@ -128,9 +128,16 @@ def run_console(spec: SessionSpec, host: str, port: int, light: bool,
 def run_sim(args) -> int:
     """The ``rada sim`` command."""
     from rada_model.parameter_sets import parameter_set
+    weights = None
+    if getattr(args, "weights", None):  # LQG weights or PID gains (e.g. of `rada tune`)
+        from controllers import registry
+        from controllers.weights import read_toml
+        weights = read_toml(args.weights)
+        weights_for = "lqg" if "Q_x" in weights else "pid"
+        registry.build(weights_for, parameter_set(args.params), weights)  # one-line refusal
     config = SessionConfig(controller=args.controller, rate=args.rate,
                            deadman_required=args.deadman, noise=args.noise,
-                           seed=args.seed).validate()
+                           seed=args.seed, weights=weights).validate()
     spec = SessionSpec("sim", parameter_set(args.params), config=config, record=args.record)
     run_console(spec, args.host, args.port, args.light, args.duration,
                 lambda c: f"RADA console (simulator, {args.controller}): {c.url}")

@@ -52,6 +52,9 @@ class SessionConfig:
         The camera noise's seed.
     noise : bool
         Camera noise on at start.
+    weights : dict, optional
+        LQG weights (a mapping with ``Q_x``, ...) or PID gains to start with (``rada sim
+        --weights``, e.g. a file of ``rada tune``); default the thesis's.
     """
 
     controller: str = "lqg"
@@ -59,6 +62,14 @@ class SessionConfig:
     deadman_required: bool = False
     seed: int = 0
     noise: bool = False
+    weights: dict | None = None
+
+    @property
+    def weights_for(self) -> str | None:
+        """The controller ``weights`` are for: ``lqg`` (weights) or ``pid`` (gains)."""
+        if self.weights is None:
+            return None
+        return "lqg" if "Q_x" in self.weights else "pid"
 
     def validate(self) -> SessionConfig:
         registry.info(self.controller, "console")
@@ -103,7 +114,8 @@ class SimCore:
         self.bank: dict[str, object] = {}
         self.design_info: dict[str, dict] = {}
         for name in registry.names("console"):
-            self.bank[name], self.design_info[name] = self.designer.design(name)
+            data = self.config.weights if name == self.config.weights_for else None
+            self.bank[name], self.design_info[name] = self.designer.design(name, data)
         self.swap_latencies_ms: deque = deque(maxlen=1000)
         self.swaps = 0
         self.resets = -1

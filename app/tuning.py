@@ -1,0 +1,134 @@
+"""``rada tune``: LQG weights that meet a spec on the step test (``controllers.tune``), with a
+progress bar on the terminal; Ctrl-C stops the search and keeps the best weights found.
+
+The weights file it writes (``--out``) is the format of ``static/weights/thesis-lqg.toml`` with
+the spec and the verdict as comments: ``rada design --weights``, ``rada scenario --weights``,
+``rada sim --weights`` and ``rada sweep --weights`` load it.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+from controllers.metrics import METRIC_UNITS
+
+
+def add_tune_arguments(sp, params_choices) -> None:
+    """The flags of ``rada tune``."""
+    from app.robust import positive_int, seed_arg
+    sp.add_argument("--spec", metavar="FILE.toml", required=True,
+                    help="[max] and [min] tables of step-test metrics")
+    sp.add_argument("--controller", choices=("lqg",), default="lqg")
+    sp.add_argument("--params", choices=params_choices, default="table-4.5",
+                    help="design model (default table-4.5)")
+    sp.add_argument("--robust", type=positive_int, metavar="N",
+                    help="meet the spec on the worst of N robots of the uncertainty file")
+    sp.add_argument("--uncertainty", metavar="FILE.toml",
+                    help="for --robust (default static/uncertainty/thesis.toml)")
+    sp.add_argument("--weights", metavar="FILE.toml", help="start weights (default the thesis's)")
+    sp.add_argument("--independent", action="store_true",
+                    help="every diagonal entry on its own (default: x/y pairs share one)")
+    sp.add_argument("--budget", type=_positive_float, default=120.0, metavar="SECONDS")
+    sp.add_argument("--seed", type=seed_arg, default=0, metavar="S")
+    sp.add_argument("--out", metavar="weights.toml", help="write the weights found")
+    sp.add_argument("--json", action="store_true")
+
+
+def _positive_float(text: str) -> float:
+    import argparse
+    import math
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return v
+
+
+def run_tune(args) -> int:
+    """``rada tune``."""
+    from app import runtime
+    from app.engine import progress_bar
+    from controllers.tune import TuneSpec, tune, weights_toml
+    from controllers.uncertainty import Uncertainty
+    from controllers.weights import read_toml
+    from rada_model.parameter_sets import parameter_set
+    if args.out and Path(args.out).suffix != ".toml":
+        raise ValueError(f"--out must name a .toml file, got {args.out}")
+    spec = TuneSpec.load(args.spec)
+    params = parameter_set(args.params)
+    start = read_toml(args.weights) if args.weights else None
+    robots = None
+    if args.robust:
+        unc = Uncertainty.load(args.uncertainty, params)
+        robots = [unc.robot(params, args.seed, k) for k in range(args.robust)]
+    elif args.uncertainty:
+        raise ValueError("--uncertainty is for --robust N")
+    bar = progress_bar(round(args.budget), "s", "tune")
+    shown = [0.0]
+
+    def on_generation(gen, elapsed, best):
+        step = min(elapsed, args.budget) - shown[0]
+        shown[0] += step
+        bar.set_postfix_str(f"gen {gen}, {best.evaluations} designs, best score "
+                            f"{best.evaluation.score:.3g}", refresh=False)
+        bar.update(step)
+
+    with runtime.stop_on_signals() as stop:
+        try:
+            result = tune(params, spec, args.budget, args.seed, robots, start,
+                          args.independent, on_generation=on_generation,
+                          should_stop=stop.is_set)
+        finally:
+            bar.close()
+    note = f"robust over {args.robust} robots (seed {args.seed})" if robots else "nominal robot"
+    text = weights_toml(result, spec, note)
+    if args.out:
+        Path(args.out).write_text(text, encoding="utf-8")
+    obj = {"weights": tomllib.loads(text), "metrics": result.evaluation.metrics,
+           "met": result.met, "evaluations": result.evaluations, "seconds": result.seconds,
+           "generations": result.generations, "score": result.evaluation.score,
+           "stopped": result.stopped, "robots": args.robust or 1,
+           "start": {"score": result.start.score, "metrics": result.start.metrics}}
+    if args.json:
+        print(json.dumps(obj, allow_nan=False))
+    else:
+        print(tune_text(obj, spec, args, note))
+    if result.stopped == "asked":
+        return 130
+    return 0 if result.met else 1
+
+
+def tune_text(obj: dict, spec, args, note: str) -> str:
+    bounds = ", ".join([f"{k} <= {v:g}" for k, v in spec.max.items()]
+                       + [f"{k} >= {v:g}" for k, v in spec.min.items()])
+    verdict = "met" if obj["met"] else "NOT met"
+    lines = [f"RADA tune: LQG weights for {bounds} ({note}): {verdict} after "
+             f"{obj['evaluations']} designs, {obj['generations']} generations, "
+             f"{obj['seconds']:.1f} s (stopped: {obj['stopped']})", ""]
+    axes = list(obj["metrics"] or {})
+    lines.append(f"  {'metric':<18}" + "".join(f"{a + ' start':>10}{a + ' tuned':>10}"
+                                              for a in axes) + "  unit  bound")
+    for m in spec.metrics:
+        u = METRIC_UNITS[m]
+        bound = " ".join([f"<= {spec.max[m]:g}"] if m in spec.max else []) + \
+            " ".join([f">= {spec.min[m]:g}"] if m in spec.min else [])
+        row = f"  {m:<18}"
+        for a in axes:
+            for src in (obj["start"]["metrics"], obj["metrics"]):
+                v = (src or {}).get(a, {}).get(m)
+                row += f"{'never' if v is None else f'{v:.3f}':>10}"
+        lines.append(f"{row}  {u:<5} {bound}")
+    w = obj["weights"]
+    lines += ["", "  " + "\n  ".join(f"{k} = diag({', '.join(f'{v:.4g}' for v in w[k])})"
+                                     for k in ("Q_x", "Q_u", "Q_I", "Q_w", "Q_v"))]
+    lines.append("" if not getattr(args, "out", None) else
+                 f"\nwritten to {args.out} (rada design/scenario/sim/sweep --weights "
+                 f"{args.out})")
+    return "\n".join(lines).rstrip()
+
+
+__all__ = ["add_tune_arguments", "run_tune", "tune_text"]
