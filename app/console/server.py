@@ -140,9 +140,16 @@ def run_sim(args) -> int:
     """The ``rada sim`` command."""
     from app.plants import plant_choices, plant_profile
     from rada_model.parameter_sets import parameter_set
+    weights = None
+    if getattr(args, "weights", None):  # LQG weights or PID gains (e.g. of `rada tune`)
+        from controllers import registry
+        from controllers.weights import read_toml
+        weights = read_toml(args.weights)
+        weights_for = "lqg" if "Q_x" in weights else "pid"
+        registry.build(weights_for, parameter_set(args.params), weights)  # one-line refusal
     config = SessionConfig(controller=args.controller, rate=args.rate,
                            deadman_required=args.deadman, noise=args.noise,
-                           seed=args.seed).validate()
+                           seed=args.seed, weights=weights).validate()
     params = parameter_set(args.params)
     plants, plant = plant_choices(params, plant_profile(getattr(args, "profile", None)))
     spec = SessionSpec("sim", params, config=config, record=args.record,
