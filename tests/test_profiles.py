@@ -236,12 +236,13 @@ def test_the_simulator_session_switches_plants(params):
 def test_the_hardware_shadow_flies_the_profile(params):
     from app.console.hardware import HardwareCore
     from app.link.protocol import Telemetry
+    from app.link.stats import LinkCounts
     real = load_profile("reality")
     core = HardwareCore(params, 0, ("127.0.0.1", 9), plant=real)
     try:
         pkt = Telemetry(y=np.zeros(5), positions=[0.1, 0.2], U=np.zeros(5), motors=np.zeros(8),
                         refs=np.zeros(5), batteries=[14.8, 7.4], controller="lqg", timestamp=1.0)
-        core.inbox.append(pkt)
+        core.inbox.append((pkt, 0.0, LinkCounts(1, 0, 0)))  # as the receiver hands it over
         core.step(0.0)
         assert core.shadow.plant.params == real.params
         assert core.shadow.plant.camera == real.camera
