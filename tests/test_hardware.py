@@ -370,7 +370,8 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
     from app.console.teleop import HOLD_TIMEOUT_S
     from tests import browser as br
     tport, cport = free_udp_port(), free_udp_port()
-    emu = start_emulator(tport, cport, duration=120.0, profile="ideal")
+    # ended in the finally: opening the crowd alone takes 30-110 s on a loaded 2-core machine
+    emu = start_emulator(tport, cport, duration=900.0, profile="ideal")
     console = start_console(SessionSpec("hardware", params, telemetry_port=tport,
                                         robot=("127.0.0.1", cport)), port=0, light=True)
     try:
