@@ -23,13 +23,21 @@ sequence numbers), ``dropped`` (malformed or out-of-order packets) and ``latency
 one-way latency estimate); there are no swaps (the robot's controller is not redesigned from the
 console). ``--mode both`` runs one after the other.
 
+``--robust`` adds the row ``robust``: the same window with no client, while the "Robustness"
+folder (``app.console.robustness``) runs a Monte Carlo of 200 robots after a weight change every
+``--robust-every`` seconds and a tuning run (a spec it cannot meet, so it lasts the window) goes
+on: ``missed_pct`` there is the goal (< 0.1 %), beside ``mc_runs`` (Monte Carlos finished),
+``mc_latency_s`` (median, from the change to all robots shown; goal <= 2 s) and
+``tune_generations``. ``--clients none`` skips the browser rows.
+
 Anchor, measured in the same run: the same window with no client connected. The browsers run
 at the lowest CPU priority (``nice 19``, their threads and their scheduling group): on this
 2-core machine ten software-rendering WebGL clients would otherwise take the server's cores,
 which in use they would not share. ``machine``: the browsers on another console process, so
 that row shows what their load on the machine alone does to this console.
 
-    python bench/console.py [--json] [--seconds 20] [--clients 1,5,10] [--mode sim|hardware|both]
+    python bench/console.py [--json] [--seconds 20] [--clients 1,5,10|none]
+                            [--mode sim|hardware|both] [--robust] [--robust-every 3]
 """
 
 from __future__ import annotations
@@ -92,6 +100,49 @@ def measure(console, seconds: float, design_every: float = 0.25) -> dict:
     return out
 
 
+def measure_robust(console, seconds: float, every: float) -> dict:
+    """:func:`measure` while the Robustness folder's Monte Carlo and tuning run."""
+    import threading
+    panel = console.dashboard.robust
+    end = time.monotonic() + 300
+    while panel.mc_done_jobs < 1 and time.monotonic() < end:  # the start-up Monte Carlo
+        time.sleep(0.1)
+    runs0 = panel.mc_done_jobs
+    latencies = []
+    stop = threading.Event()
+    panel.start_tune("[max]\npeak_accel_deg = 0.01\n", seconds + 10.0, 0)
+
+    def changes():
+        i = 0
+        while not stop.is_set():
+            w = console.dashboard._weights_now()
+            w["Q_x"][0] = 120.0 * (1.0 + 0.05 * (i % 5))
+            i += 1
+            done = panel.mc_done_jobs
+            panel.redesigned("lqg", w)
+            t_end = time.monotonic() + every
+            while time.monotonic() < t_end and not stop.is_set():
+                if panel.mc_done_jobs > done and panel.mc_latency_s is not None:
+                    latencies.append(panel.mc_latency_s)
+                    done = panel.mc_done_jobs
+                time.sleep(0.01)
+
+    t = threading.Thread(target=changes, daemon=True)
+    t.start()
+    try:
+        out = measure(console, seconds)
+    finally:
+        stop.set()
+        t.join(timeout=5)
+        state = panel.tune_state or {}
+        panel.cancel_tune()
+    out.update(mc_runs=panel.mc_done_jobs - runs0,
+               mc_latency_s=float(np.median(latencies)) if latencies else float("nan"),
+               mc_latency_max_s=float(np.max(latencies)) if latencies else float("nan"),
+               tune_generations=int(state.get("generation", 0)))
+    return out
+
+
 def control_experiment(console, n: int, seconds: float) -> dict:
     """The same window with ``n`` browsers connected to *another* console process: what the
     co-located browsers alone do to this server's deadlines."""
@@ -150,7 +201,8 @@ def start_emulator(telemetry_port: int, listen_port: int, seconds: float):
     return p
 
 
-def run_mode(mode: str, counts: list[int], seconds: float) -> dict:
+def run_mode(mode: str, counts: list[int], seconds: float, robust: bool = False,
+             every: float = 3.0) -> dict:
     """Every client count of one mode; the rows by client count (and 'machine')."""
     from playwright.sync_api import sync_playwright
 
@@ -177,6 +229,10 @@ def run_mode(mode: str, counts: list[int], seconds: float) -> dict:
             time.sleep(0.05)
         time.sleep(1.0)
         results["0"] = measure(console, seconds)
+        if robust and mode == "sim":
+            results["robust"] = measure_robust(console, seconds, every)
+        if not counts:
+            return results
         with sync_playwright() as pw:
             browser = br.launch(pw)
             pages = []
@@ -206,10 +262,15 @@ def main() -> int:
                     help="window per client count (2000 periods at 20 s: one miss is 0.05 %%)")
     ap.add_argument("--clients", default="1,5,10")
     ap.add_argument("--mode", choices=("sim", "hardware", "both"), default="both")
+    ap.add_argument("--robust", action="store_true",
+                    help="a row with the Robustness folder's Monte Carlo and tuning going")
+    ap.add_argument("--robust-every", type=float, default=3.0,
+                    help="seconds between weight changes in the robust row")
     args = ap.parse_args()
-    counts = [int(c) for c in args.clients.split(",")]
+    counts = [] if args.clients == "none" else [int(c) for c in args.clients.split(",")]
     modes = ("sim", "hardware") if args.mode == "both" else (args.mode,)
-    results = {mode: run_mode(mode, counts, args.seconds) for mode in modes}
+    results = {mode: run_mode(mode, counts, args.seconds, args.robust, args.robust_every)
+               for mode in modes}
     if args.json:
         print(json.dumps(results))
         return 0
@@ -222,6 +283,10 @@ def main() -> int:
                 print(f"{n:>7} {r['rtf']:6.3f} {r['missed_pct']:9.3f} "
                       f"{r['missed']:>5}/{r['periods']:<5} {r['server_cpu']:6.2f} "
                       f"{r['scene_hz']:9.1f} {r['swap_ms_median']:12.2f} {r['swap_ms_p95']:7.2f}")
+                if "mc_runs" in r:
+                    print(f"{'':>7} robust: {r['mc_runs']} Monte Carlos of 200 robots, median "
+                          f"{r['mc_latency_s']:.2f} s (max {r['mc_latency_max_s']:.2f} s) from "
+                          f"the change to all robots; {r['tune_generations']} tuning generations")
         else:
             print(f"{'clients':>7} {'missed':>11} {'pkt/s':>6} {'lost %':>7} {'dropped':>8} "
                   f"{'lat ms':>7} {'cpu':>6} {'scene Hz':>9}")

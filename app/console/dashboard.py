@@ -9,7 +9,8 @@ the session changes (hotkeys, Stop, the deadman, clamping) are written back to t
 programmatic updates arrive at callbacks without a client and are ignored there.
 
 GUI labels are a contract (tests and users rely on them): folders "Run", "Controller",
-"LQG weights", "PID gains", "Teleop", "Disturbances"; see ``build_gui``.
+"LQG weights", "PID gains", "Robustness" (``app.console.robustness``), "Teleop",
+"Disturbances"; see ``build_gui``.
 """
 
 from __future__ import annotations
@@ -231,6 +232,25 @@ class Dashboard:
                     self.gain_sliders[(loop, k)] = sl
             self.pid_values = gui.add_markdown(_gains_text(self.gains))
             gui.add_button("Reset to thesis gains").on_click(self._reset_gains)
+        # "Robustness": a Monte Carlo after each redesign and the Tune action, each in a child
+        # process of its own (app/console/robustness.py)
+        from app.console.robustness import RobustnessPanel
+        self.robust = RobustnessPanel(gui, self.params, self._accept_weights, self._weights_now)
+        self.robust.redesigned("lqg", self._weights_now())
+
+    def _weights_now(self) -> dict:
+        with self._lock:
+            return {k: list(v) for k, v in self.weights.items()}
+
+    def _accept_weights(self, weights: dict) -> None:
+        """Tuned weights into the sliders, then a redesign (the user accepted them)."""
+        with self._lock:
+            self.weights = {k: [float(v) for v in weights[k]] for k in WEIGHT_KEYS}
+            for (key, i), sl in self.weight_sliders.items():
+                sl.set(self.weights[key][i])
+            data = {k: list(v) for k, v in self.weights.items()}
+        self.session.request_design("lqg", data)
+        self.robust.redesigned("lqg", data)
 
     def _teleop_folder(self, gui, sub) -> None:
         hw = self.hardware
@@ -358,6 +378,7 @@ class Dashboard:
                 self.weights[key][i] = slider.follow()
                 data = {k: list(v) for k, v in self.weights.items()}
             self.session.request_design("lqg", data)
+            self.robust.redesigned("lqg", data)
         return cb
 
     def _gain_cb(self, loop: str, k: str, slider: WeightSlider):
@@ -368,6 +389,7 @@ class Dashboard:
                 self.gains[loop][k] = slider.follow()
                 data = {n: dict(g) for n, g in self.gains.items()}
             self.session.request_design("pid", data)
+            self.robust.redesigned("pid", data)
         return cb
 
     def _reset_weights(self, e) -> None:
@@ -379,6 +401,7 @@ class Dashboard:
             for (key, i), sl in self.weight_sliders.items():
                 sl.set(thesis[key][i])
         self.session.request_design("lqg", {k: list(v) for k, v in thesis.items()})
+        self.robust.redesigned("lqg", {k: list(v) for k, v in thesis.items()})
 
     def _reset_gains(self, e) -> None:
         if e.client is None:
@@ -389,6 +412,7 @@ class Dashboard:
             for (loop, k), sl in self.gain_sliders.items():
                 sl.set(thesis[loop][k])
         self.session.request_design("pid", {n: dict(g) for n, g in thesis.items()})
+        self.robust.redesigned("pid", {n: dict(g) for n, g in thesis.items()})
 
     def _on_connect(self, client) -> None:
         self.session.submit(cm.ClientsChanged(count=len(self.server.get_clients())))
@@ -421,6 +445,8 @@ class Dashboard:
         self._thread.start()
 
     def stop(self) -> None:
+        if getattr(self, "robust", None) is not None:
+            self.robust.close()
         self.liveness.stop()
         self._running.clear()
         if self._thread is not None:
@@ -525,6 +551,7 @@ class Dashboard:
             self.lqg_values.content = lqg_values
         if self.pid_values.content != pid_values:
             self.pid_values.content = pid_values
+        self.robust.update()
 
     def _sync_and_plot(self, snap) -> None:
         """Slider values the session changed, the metrics table, plots, camera follow."""

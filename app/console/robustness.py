@@ -1,0 +1,619 @@
+"""The console's "Robustness" folder: a Monte Carlo of the step test after each redesign, and
+a "Tune" action, both off the loop.
+
+Neither runs in the session process or in this (the viser) process: each has a child process
+of its own (a fresh interpreter at the lowest CPU priority: nice 19 in a scheduling group of
+its own, :func:`lowest_priority`), so a control period never waits for them
+(``bench/console.py --robust`` measures the missed periods with both going):
+
+* the Monte Carlo child (:func:`mc_main`) flies the controller just designed (the LQG weights or
+  PID gains of the sliders) on N robots of ``static/uncertainty/thesis.toml`` (200 by default,
+  the same robots every time, so that two designs are compared on the same draws) through the
+  step test of both axes, in chunks of :data:`MC_CHUNK` robots, and reports after each chunk: a
+  newer request replaces the running one at the next chunk (the latest slider position wins).
+  It integrates with SSPRK(4,3) at one 10 ms step (``bench/sim_speed.py``'s batch setting,
+  within 3e-5 rad of the reference), which answers 200 robots within 2 s; ``rada sweep`` uses
+  the scenario's RK4.
+* the tuning child (:func:`tune_main`) runs ``controllers.tune.tune`` on the spec typed in the
+  folder, from the sliders' weights, reporting every generation; "Cancel" stops it. Its result
+  is shown and goes into the sliders only when the user presses "Accept tuned weights".
+
+The folder shows the success rate (no fall), the p95 of the peak angles and rejection times per
+axis, and a histogram of one chosen metric. Its labels are a contract like the dashboard's:
+"Robustness", "Monte Carlo after each redesign", "robots", "histogram", "Run Monte Carlo",
+"Tune", "spec (TOML)", "robust robots (0: nominal)", "budget [s]", "Start tuning",
+"Cancel tuning", "Accept tuned weights", "Discard".
+"""
+
+from __future__ import annotations
+
+if __name__ == "__main__":  # before numpy: the child's numerics
+    from app.runtime import configure_numerics
+    configure_numerics()
+
+import math  # noqa: E402
+import os  # noqa: E402
+import socket  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from concurrent.futures import ThreadPoolExecutor  # noqa: E402
+from multiprocessing.connection import Connection  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from controllers.metrics import METRIC_KEYS, metric_title  # noqa: E402
+
+MC_ROBOTS = 200
+MC_CHUNK = 25
+MC_SEED = 0
+SHOWN = ("peak_accel_deg", "peak_stop_deg", "reject_accel_s", "reject_stop_s")
+"""The metrics whose p95 the folder shows."""
+DEFAULT_SPEC = "[max]\nrise_s = 0.7\npeak_accel_deg = 0.69\nreject_accel_s = 3.05\n"
+HIST_BINS = 20
+
+
+def lowest_priority() -> None:
+    """Run this process at the lowest CPU priority, also against the console's session.
+
+    With the kernel's autogroup scheduling a thread's nice only ranks it within its session's
+    group, and groups share the CPU as equals: a child at nice 19 in the console's session still
+    takes the session group's share, and on a loaded machine the control loop then misses
+    periods. So the child starts a session of its own (``setsid``: a new group) and gives that
+    group nice 19 (``/proc/self/autogroup``), besides its own threads (inherited by the numba
+    threads it starts later)."""
+    try:
+        os.setsid()
+    except OSError:  # already a session leader
+        pass
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write("19")
+    except OSError:  # no autogroup scheduling here: the thread nice is what counts
+        pass
+    try:
+        os.nice(19)
+    except OSError:  # pragma: no cover - not permitted: run anyway
+        pass
+
+
+# ---------------------------------------------------------------------------- children
+def mc_summary(rows: list[dict], total: int, seconds: float, axes) -> dict:
+    """What the folder shows of a Monte Carlo's rows (so far)."""
+    n = len(rows)
+    values = {a: {m: [r[f"{a}.{m}"] for r in rows] for m in METRIC_KEYS} for a in axes}
+    p95 = {}
+    for a in axes:
+        p95[a] = {}
+        for m in METRIC_KEYS:
+            v = np.array([x for x in values[a][m] if x is not None], dtype=float)
+            p95[a][m] = float(np.percentile(v, 95.0)) if v.size else None
+    return {"done": n, "total": total, "seconds": seconds,
+            "success_rate": (sum(not r["fallen"] for r in rows) / n) if n else None,
+            "falls": {a: sum(r[f"{a}.status"] != "ok" for r in rows) for a in axes},
+            "p95": p95, "values": values}
+
+
+def mc_main(conn, params, uncertainty_text: str | None = None, chunk: int = MC_CHUNK) -> None:
+    """The Monte Carlo child: ``("mc", job, controller, data, robots)`` runs one (the latest
+    wins), ``("stop",)`` ends; it answers ``("mc_progress" | "mc_done" | "mc_error", job,
+    payload)``."""
+    lowest_priority()
+    from controllers import registry
+    from controllers.sweep import SweepSpec, chunks, measure, simulate_robots
+    from controllers.uncertainty import Uncertainty
+    from rada_model.simulator import SimConfig
+    unc = (Uncertainty.from_text(uncertainty_text, "<console>", params) if uncertainty_text
+           else Uncertainty.load(None, params))
+    spec = SweepSpec(unc, config=SimConfig(integrator="ssprk43", substeps=1))
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rada-mc-sim")
+    robots: list = []
+    pending = None
+    while True:
+        try:
+            msg = pending if pending is not None else conn.recv()
+        except (EOFError, OSError):
+            return
+        pending = None
+        if msg[0] == "stop":
+            return
+        if msg[0] != "mc":
+            continue
+        _, job, controller, data, n = msg
+        t0 = time.perf_counter()
+        try:
+            ctrl = registry.build(controller, params, data, role="scenario")
+        except ValueError as e:
+            conn.send(("mc_error", job, f"design refused: {e}"))
+            continue
+        while len(robots) < n:
+            robots.append(unc.robot(params, MC_SEED, len(robots)))
+        rows: list[dict] = []
+        parts = chunks(n, chunk)
+
+        def sim(i):  # on the helper thread: the batch kernel releases the GIL
+            return simulate_robots(spec, robots[parts[i].start:parts[i].stop], ctrl)
+
+        nxt = pool.submit(sim, 0)
+        for i in range(len(parts)):
+            now = nxt.result()
+            nxt = pool.submit(sim, i + 1) if i + 1 < len(parts) else None
+            rows += measure(spec, now)  # the next chunk simulates meanwhile
+            done = len(rows) == n
+            conn.send(("mc_done" if done else "mc_progress", job,
+                       mc_summary(rows, n, time.perf_counter() - t0, spec.axes)))
+            if conn.poll():
+                pending = conn.recv()
+                if pending[0] in ("mc", "stop"):
+                    break
+                pending = None
+        if nxt is not None:
+            nxt.result()  # let an abandoned chunk finish before the next job's
+
+
+def tune_main(conn, params, uncertainty_text: str | None = None) -> None:
+    """The tuning child: ``("tune", job, spec_text, budget, robust, start)`` runs one,
+    ``("cancel",)`` stops it, ``("stop",)`` ends; it answers ``("tune_progress" | "tune_done" |
+    "tune_error", job, payload)``."""
+    lowest_priority()
+    import tomllib
+
+    from controllers.tune import TuneSpec, tune
+    from controllers.uncertainty import Uncertainty
+    pending = None
+    while True:
+        try:
+            msg = pending if pending is not None else conn.recv()
+        except (EOFError, OSError):
+            return
+        pending = None
+        if msg[0] == "stop":
+            return
+        if msg[0] != "tune":
+            continue
+        _, job, text, budget, robust, start = msg
+        try:
+            spec = TuneSpec.from_mapping(tomllib.loads(text), "the spec")
+            robots = None
+            if robust:
+                unc = (Uncertainty.from_text(uncertainty_text, "<console>", params)
+                       if uncertainty_text else Uncertainty.load(None, params))
+                robots = [unc.robot(params, MC_SEED, k) for k in range(int(robust))]
+        except (ValueError, tomllib.TOMLDecodeError) as e:
+            conn.send(("tune_error", job, f"spec refused: {' '.join(str(e).split())}"))
+            continue
+        stop = {"now": False, "end": False}
+
+        def should_stop() -> bool:
+            nonlocal pending
+            while conn.poll():
+                m = conn.recv()
+                if m[0] in ("cancel", "stop", "tune"):  # a new tuning replaces this one
+                    stop["now"] = True
+                    stop["end"] = stop["end"] or m[0] == "stop"
+                    pending = m if m[0] == "tune" else pending
+            return stop["now"]
+
+        def progress(gen, elapsed, best) -> None:
+            conn.send(("tune_progress", job, {
+                "generation": gen, "seconds": elapsed, "budget": budget,
+                "evaluations": best.evaluations, "score": best.evaluation.score}))
+
+        try:
+            r = tune(params, spec, float(budget), 0, robots, start, on_generation=progress,
+                     should_stop=should_stop)
+        except ValueError as e:
+            conn.send(("tune_error", job, str(e)))
+            continue
+        conn.send(("tune_done", job, {
+            "weights": r.weights, "met": r.met, "score": r.evaluation.score,
+            "metrics": r.evaluation.metrics, "evaluations": r.evaluations,
+            "generations": r.generations, "seconds": r.seconds, "stopped": r.stopped,
+            "spec": {"max": spec.max, "min": spec.min}}))
+        if stop["end"]:
+            return
+
+
+CHILDREN = {"mc": mc_main, "tune": tune_main}
+
+
+class JobProcess:
+    """A child process running one kind of job; messages from it go to ``on_message`` (on a
+    receiver thread of this process).
+
+    The child is a fresh interpreter (``python -m app.console.robustness KIND FD``, as the
+    session process is started), not multiprocessing's spawn (which would re-run the caller's
+    main script and start a resource tracker); it stops by itself when this process goes (its
+    end of the socket pair closes).
+
+    Parameters
+    ----------
+    kind : str
+        ``"mc"`` (:func:`mc_main`) or ``"tune"`` (:func:`tune_main`).
+    params : Params
+        The design model, sent to the child first.
+    on_message : callable
+    name : str
+    """
+
+    def __init__(self, kind: str, params, on_message: Callable[[tuple], None], name: str):
+        if kind not in CHILDREN:
+            raise ValueError(f"unknown job kind {kind!r}")
+        mine, theirs = socket.socketpair()
+        root = str(Path(__file__).resolve().parent.parent.parent)
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+            [root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "app.console.robustness", kind, str(theirs.fileno())],
+            pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL)
+        theirs.close()
+        self._conn = Connection(mine.detach())
+        self._lock = threading.Lock()
+        self._on_message = on_message
+        self.send(("init", params))
+        self._thread = threading.Thread(target=self._receive, name=f"{name}-receiver",
+                                        daemon=True)
+        self._thread.start()
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.poll() is None
+
+    def send(self, msg: tuple) -> bool:
+        """Send to the child; False if it is gone (a GUI callback must never raise)."""
+        try:
+            with self._lock:
+                self._conn.send(msg)
+            return True
+        except (OSError, ValueError):
+            return False
+
+    def _receive(self) -> None:
+        while True:
+            try:
+                msg = self._conn.recv()
+            except (EOFError, OSError):
+                return
+            try:
+                self._on_message(msg)
+            except Exception:  # a display problem must not end the receiver
+                pass
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Ask the child to stop; kill it after ``timeout`` (it holds nothing to save)."""
+        stop_all([self], timeout)
+
+
+def stop_all(procs: list[JobProcess], timeout: float = 2.0) -> None:
+    """Stop children together: ask all, wait ``timeout`` in all, then kill those left."""
+    for p in procs:
+        p.send(("stop",))
+    end = time.monotonic() + timeout
+    for p in procs:
+        try:
+            p._proc.wait(timeout=max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p._proc.kill()
+            p._proc.wait(timeout=5.0)
+        p._conn.close()
+
+
+def _child_main(kind: str, conn: Connection) -> None:
+    from app import runtime
+    runtime.ignore_interrupts()  # the parent decides when we stop
+    try:
+        msg = conn.recv()
+    except (EOFError, OSError, ValueError):
+        return
+    if msg[0] == "init":
+        CHILDREN[kind](conn, msg[1])
+
+
+class _Outbox:
+    """A stand-in for the children: what would have been sent."""
+
+    def __init__(self, sent: list):
+        self.sent = sent
+
+    def send(self, msg: tuple) -> bool:
+        self.sent.append(msg)
+        return True
+
+    def stop(self) -> None:
+        pass
+
+
+# ---------------------------------------------------------------------------- the folder
+class RobustnessPanel:
+    """The "Robustness" folder (module docstring).
+
+    Parameters
+    ----------
+    gui : viser GUI API, or None
+        None builds no GUI (the jobs and their state only: tests, benchmarks).
+    params : Params
+        The design model (the console's).
+    accept : callable
+        ``accept(weights)`` loads tuned weights into the sliders (and redesigns).
+    current_weights : callable
+        The sliders' LQG weights now (the tuning's start).
+    spawn : bool
+        Start the two child processes (False: messages are kept in ``sent``, for tests that
+        drive :meth:`receive` themselves).
+    """
+
+    def __init__(self, gui, params, accept: Callable[[dict], None],
+                 current_weights: Callable[[], dict], spawn: bool = True):
+        self.params = params
+        self._accept = accept
+        self._current = current_weights
+        self._lock = threading.Lock()
+        self._job = 0
+        self._tune_job = 0
+        self.requested_at: dict[int, float] = {}
+        self.mc: dict | None = None  # the latest summary of the latest job
+        self.mc_job = 0
+        self.mc_error = ""
+        self.mc_latency_s: float | None = None  # request -> all robots, of the last done job
+        self.mc_first_s: float | None = None  # request -> first chunk shown
+        self.mc_controller = ""
+        self.mc_done_jobs = 0
+        self._last_data: dict | None = None
+        self.tune_state: dict | None = None
+        self.tune_result: dict | None = None
+        self.tune_error = ""
+        self._dirty = True
+        self._shown_hist = None
+        self.sent: list[tuple] = []
+        if spawn:
+            self.mc_proc = JobProcess("mc", params, self.receive, "rada-montecarlo")
+            self.tune_proc = JobProcess("tune", params, self.receive, "rada-tune")
+        else:
+            self.mc_proc = self.tune_proc = _Outbox(self.sent)
+        self.handles = self._build(gui) if gui is not None else None
+
+    # ---------------------------------------------------------------- GUI
+    def _build(self, gui) -> dict:
+        from viser import uplot
+        h: dict = {}
+        with gui.add_folder("Robustness", expand_by_default=False):
+            h["auto"] = gui.add_checkbox("Monte Carlo after each redesign", True,
+                                         hint="off the loop, in a process of its own")
+            h["robots"] = gui.add_number("robots", MC_ROBOTS, min=10, max=5000, step=10)
+            labels = [metric_title(m) for m in METRIC_KEYS]
+            h["metric"] = gui.add_dropdown("histogram", labels,
+                                           initial_value=metric_title("reject_accel_s"))
+            h["metric"].on_update(lambda e: self._touch())
+            h["run"] = gui.add_button("Run Monte Carlo")
+            h["run"].on_click(lambda e: e.client and self.request(
+                self.mc_controller or "lqg", self._last_data))
+            h["summary"] = gui.add_markdown("Monte Carlo: starting...")
+            empty = np.zeros(2)
+            scales = {"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=True)}
+            h["hist"] = gui.add_uplot(
+                (empty, empty, empty),
+                (uplot.Series(label="value"),
+                 uplot.Series(label="x axis", stroke="#d62728", width=1.5),
+                 uplot.Series(label="y axis", stroke="#1f77b4", width=1.5)),
+                title="robots per bin", scales=scales, aspect=2.0)
+            with gui.add_folder("Tune", expand_by_default=False):
+                h["spec"] = gui.add_text("spec (TOML)", DEFAULT_SPEC, multiline=True,
+                                         hint="[max] and [min] tables of step-test metrics")
+                h["robust"] = gui.add_number("robust robots (0: nominal)", 0, min=0, max=200,
+                                             step=1)
+                h["budget"] = gui.add_number("budget [s]", 60.0, min=1.0, max=3600.0,
+                                             step=1.0)
+                h["start"] = gui.add_button("Start tuning")
+                h["start"].on_click(lambda e: e.client and self.start_tune(
+                    h["spec"].value, float(h["budget"].value), int(h["robust"].value)))
+                h["cancel"] = gui.add_button("Cancel tuning")
+                h["cancel"].on_click(lambda e: e.client and self.cancel_tune())
+                h["tune_md"] = gui.add_markdown("Type a spec and press **Start tuning**.")
+                h["accept"] = gui.add_button("Accept tuned weights", disabled=True,
+                                             color="green")
+                h["accept"].on_click(lambda e: e.client and self.accept())
+                h["discard"] = gui.add_button("Discard", disabled=True)
+                h["discard"].on_click(lambda e: e.client and self.discard())
+        return h
+
+    def _touch(self) -> None:
+        with self._lock:
+            self._dirty = True
+
+    # ---------------------------------------------------------------- Monte Carlo
+    def redesigned(self, controller: str, data: dict | None) -> None:
+        """A redesign was requested: a Monte Carlo of it, if "after each redesign" is on."""
+        self.mc_controller, self._last_data = controller, data
+        h = self.handles
+        if h is None or h["auto"].value:
+            self.request(controller, data)
+
+    def request(self, controller: str, data: dict | None, robots: int | None = None) -> int:
+        """Start a Monte Carlo of ``controller`` with ``data`` (replacing any running)."""
+        h = self.handles
+        n = int(robots if robots is not None else (h["robots"].value if h else MC_ROBOTS))
+        n = max(1, n)
+        with self._lock:
+            self._job += 1
+            job = self._job
+            self.requested_at[job] = time.perf_counter()
+            self.mc_controller = controller
+        self.mc_proc.send(("mc", job, controller, data, n))
+        return job
+
+    def receive(self, msg: tuple) -> None:
+        """A child's message (on the receiver thread): the state the folder shows."""
+        kind, job, payload = msg
+        now = time.perf_counter()
+        with self._lock:
+            if kind.startswith("mc"):
+                if job != self._job:
+                    return  # an older request's answer
+                t_req = self.requested_at.get(job, now)
+                if job != self.mc_job:
+                    self.mc_first_s = now - t_req
+                self.mc_job = job
+                if kind == "mc_error":
+                    self.mc_error, self.mc = payload, None
+                else:
+                    self.mc_error, self.mc = "", payload
+                    if kind == "mc_done":
+                        self.mc_latency_s = now - t_req
+                        self.mc_done_jobs += 1
+            elif kind.startswith("tune"):
+                if job != self._tune_job:
+                    return
+                if kind == "tune_progress":
+                    self.tune_state = payload
+                elif kind == "tune_error":
+                    self.tune_error, self.tune_state = payload, None
+                else:
+                    self.tune_result, self.tune_state = payload, None
+            self._dirty = True
+
+    # ---------------------------------------------------------------- tuning
+    def start_tune(self, spec_text: str, budget: float, robust: int = 0) -> int:
+        with self._lock:
+            self._tune_job += 1
+            job = self._tune_job
+            self.tune_result, self.tune_error = None, ""
+            self.tune_state = {"generation": 0, "seconds": 0.0, "budget": budget,
+                               "evaluations": 0, "score": math.nan}
+            self._dirty = True
+        self.tune_proc.send(("tune", job, spec_text, float(budget), int(robust),
+                             self._current()))
+        return job
+
+    def cancel_tune(self) -> None:
+        self.tune_proc.send(("cancel",))
+
+    def accept(self) -> bool:
+        """Load the tuned weights into the sliders (only on the user's word)."""
+        with self._lock:
+            result, self.tune_result = self.tune_result, None
+            self._dirty = True
+        if result is None:
+            return False
+        self._accept({k: v for k, v in result["weights"].items() if k != "controller"})
+        return True
+
+    def discard(self) -> None:
+        with self._lock:
+            self.tune_result = None
+            self._dirty = True
+
+    # ---------------------------------------------------------------- display
+    def update(self) -> None:
+        """Redraw what changed (the dashboard's GUI thread, 10 Hz)."""
+        h = self.handles
+        if h is None:
+            return
+        with self._lock:
+            if not self._dirty:
+                return
+            self._dirty = False
+            mc, err, ctrl = self.mc, self.mc_error, self.mc_controller
+            latency = self.mc_latency_s
+            state, result, terr = self.tune_state, self.tune_result, self.tune_error
+        metric = METRIC_KEYS[[metric_title(m) for m in METRIC_KEYS].index(h["metric"].value)]
+        h["summary"].content = mc_text(ctrl, mc, err, latency)
+        if mc is not None:
+            hist = histogram(mc["values"], metric)
+            if hist is not None and hist != self._shown_hist:
+                self._shown_hist = hist
+                h["hist"].data = tuple(np.array(a) for a in hist)
+                h["hist"].title = f"robots per bin: {metric_title(metric)}"
+        h["tune_md"].content = tune_text(state, result, terr)
+        h["accept"].disabled = result is None
+        h["discard"].disabled = result is None
+        h["start"].disabled = state is not None
+
+    def close(self) -> None:
+        if isinstance(self.mc_proc, JobProcess):
+            stop_all([self.mc_proc, self.tune_proc])
+
+
+def histogram(values: dict, metric: str, bins: int = HIST_BINS):
+    """Staircase outlines of the robots per bin of ``metric``, per axis, over common bins:
+    (edges, x counts, y counts) as tuples (None if no value)."""
+    per_axis = {a: np.array([v for v in vals[metric] if v is not None], dtype=float)
+                for a, vals in values.items()}
+    allv = np.concatenate([v for v in per_axis.values()]) if per_axis else np.zeros(0)
+    if allv.size == 0:
+        return None
+    lo, hi = float(allv.min()), float(allv.max())
+    if hi <= lo:
+        lo, hi = lo - 0.5 * max(abs(lo), 1e-3), hi + 0.5 * max(abs(hi), 1e-3)
+    edges = np.linspace(lo, hi, bins + 1)
+    xs = np.repeat(edges, 2)[1:-1]  # e0 e1 e1 e2 e2 ... : a staircase over the bins
+    out = [tuple(float(x) for x in xs)]
+    for a in ("x", "y"):
+        counts = np.histogram(per_axis.get(a, np.zeros(0)), edges)[0]
+        out.append(tuple(float(c) for c in np.repeat(counts, 2)))
+    return tuple(out)
+
+
+def mc_text(controller: str, mc: dict | None, error: str, latency: float | None) -> str:
+    """The folder's summary in markdown."""
+    if error:
+        return f"Monte Carlo of **{controller}**: {error}"
+    if mc is None:
+        return "Monte Carlo: waiting for the first design..."
+    done, total = mc["done"], mc["total"]
+    state = (f"{done} robots in {mc['seconds']:.1f} s" if done == total else
+             f"running: {done}/{total} robots, {mc['seconds']:.1f} s")
+    falls = ", ".join(f"{a} {n}" for a, n in mc["falls"].items())
+    lines = [f"**{controller}** on {state}: success **{100 * mc['success_rate']:.1f} %** "
+             f"(falls: {falls})", "", "| p95 | x | y |", "|---|---:|---:|"]
+    for m in SHOWN:
+        cells = []
+        for a in ("x", "y"):
+            v = mc["p95"].get(a, {}).get(m)
+            cells.append("never" if v is None else f"{v:.2f}" if m.endswith("deg")
+                         else f"{v:.3f}")
+        lines.append(f"| {metric_title(m)} | {cells[0]} | {cells[1]} |")
+    if latency is not None and done == total:
+        lines.append(f"\nlast: {latency:.2f} s from the change to all robots")
+    return "\n".join(lines)
+
+
+def tune_text(state: dict | None, result: dict | None, error: str) -> str:
+    """The tuning's progress or result in markdown."""
+    if error:
+        return f"**{error}**"
+    if state is not None:
+        score = state["score"]
+        return (f"tuning: generation {state['generation']}, {state['evaluations']} designs, "
+                f"{state['seconds']:.0f} of {state['budget']:.0f} s; best score "
+                f"{'-' if not math.isfinite(score) else f'{score:.3g}'} (0 meets the spec)")
+    if result is None:
+        return "Type a spec and press **Start tuning**."
+    verdict = "**met**" if result["met"] else f"**not met** (score {result['score']:.3g})"
+    lines = [f"{verdict} after {result['evaluations']} designs, {result['seconds']:.1f} s "
+             f"({result['stopped']}).", "", "| metric | x | y |", "|---|---:|---:|"]
+    metrics = result["metrics"] or {}
+    names = list(result["spec"]["max"]) + [m for m in result["spec"]["min"]
+                                           if m not in result["spec"]["max"]]
+    for m in names:
+        cells = [metrics.get(a, {}).get(m) for a in ("x", "y")]
+        lines.append(f"| {metric_title(m)} | " + " | ".join(
+            "never" if v is None else f"{v:.3f}" for v in cells) + " |")
+    lines += ["", "**Accept tuned weights** loads them into the sliders; **Discard** keeps "
+                  "the sliders as they are."]
+    return "\n".join(lines)
+
+
+__all__ = ["DEFAULT_SPEC", "JobProcess", "MC_ROBOTS", "RobustnessPanel", "histogram",
+           "lowest_priority", "mc_main", "mc_summary", "mc_text", "stop_all", "tune_main",
+           "tune_text"]
+
+
+if __name__ == "__main__":
+    _child_main(sys.argv[1], Connection(int(sys.argv[2])))

@@ -1,0 +1,179 @@
+"""The console's Robustness folder: its state from the children's messages (latest request
+wins, tuned weights only on accept), the children themselves (the sweep's rows, a tuning that
+meets and one cancelled, at the lowest priority), and the console running a Monte Carlo after
+a slider change."""
+
+import queue
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from app.console import robustness as rb
+from controllers import registry
+from controllers.sweep import SweepSpec, measure, simulate_robots
+from controllers.uncertainty import Uncertainty
+from controllers.weights import WEIGHT_KEYS, preset_data
+from rada_model.simulator import SimConfig
+
+
+def rows_of(params, n, controller="lqg", data=None):
+    """What the Monte Carlo child computes, computed here."""
+    unc = Uncertainty.load(None, params)
+    spec = SweepSpec(unc, config=SimConfig(integrator="ssprk43", substeps=1))
+    robots = [unc.robot(params, rb.MC_SEED, k) for k in range(n)]
+    ctrl = registry.build(controller, params, data)
+    return spec, measure(spec, simulate_robots(spec, robots, ctrl))
+
+
+def test_the_summary_histogram_and_texts(params):
+    spec, rows = rows_of(params, 6)
+    rows[2] = dict(rows[2], fallen=True, **{"x.status": "fallen", "x.rise_s": None})
+    s = rb.mc_summary(rows, 10, 1.5, spec.axes)
+    assert s["done"] == 6 and s["total"] == 10 and s["success_rate"] == 5 / 6
+    assert s["falls"] == {"x": 1, "y": 0}
+    v = [r["y.reject_accel_s"] for r in rows]
+    assert s["p95"]["y"]["reject_accel_s"] == pytest.approx(np.percentile(v, 95), rel=1e-12)
+    edges, cx, cy = rb.histogram(s["values"], "rise_s")
+    assert sum(cx) / 2 == 5 and sum(cy) / 2 == 6  # the staircase counts every bin twice
+    assert len(edges) == len(cx) == len(cy) == 2 * rb.HIST_BINS
+    assert list(edges) == sorted(edges)
+    text = rb.mc_text("lqg", s, "", None)
+    assert "running: 6/10 robots" in text and "83.3 %" in text and "falls: x 1, y 0" in text
+    assert "rejection time, accelerating [s]" in text
+    assert "design refused" in rb.mc_text("lqg", None, "design refused: Q_u ...", None)
+
+
+def test_the_latest_request_wins_and_weights_load_only_on_accept(params):
+    accepted = []
+    thesis = {k: list(v) for k, v in preset_data("lqg").items() if k in WEIGHT_KEYS}
+    panel = rb.RobustnessPanel(None, params, accepted.append, lambda: thesis, spawn=False)
+    spec, rows = rows_of(params, 3)
+    a = panel.request("lqg", None, robots=3)
+    b = panel.request("lqg", thesis, robots=3)
+    assert [m[:2] for m in panel.sent] == [("mc", a), ("mc", b)]
+    done = rb.mc_summary(rows, 3, 0.2, spec.axes)
+    panel.receive(("mc_done", a, done))  # the older job's answer: not shown
+    assert panel.mc is None and panel.mc_done_jobs == 0
+    panel.receive(("mc_progress", b, rb.mc_summary(rows[:1], 3, 0.1, spec.axes)))
+    assert panel.mc["done"] == 1 and panel.mc_latency_s is None
+    panel.receive(("mc_done", b, done))
+    assert panel.mc_done_jobs == 1 and panel.mc_latency_s >= 0 and panel.mc["done"] == 3
+    t = panel.start_tune(rb.DEFAULT_SPEC, 30.0, 0)
+    assert panel.sent[-1] == ("tune", t, rb.DEFAULT_SPEC, 30.0, 0, thesis)
+    panel.receive(("tune_progress", t, {"generation": 2, "seconds": 1.0, "budget": 30.0,
+                                        "evaluations": 19, "score": 0.2}))
+    assert "generation 2" in rb.tune_text(panel.tune_state, panel.tune_result, "")
+    tuned = dict(thesis, Q_x=[10.0] * 7 + [0.0])
+    panel.receive(("tune_done", t, {"weights": {"controller": "lqg", **tuned}, "met": True,
+                                    "score": 0.0, "metrics": {"x": {}, "y": {}},
+                                    "evaluations": 28, "generations": 3, "seconds": 1.2,
+                                    "stopped": "met", "spec": {"max": {}, "min": {}}}))
+    assert accepted == [] and panel.tune_result is not None  # shown, not loaded
+    assert panel.accept() and accepted == [tuned] and not panel.accept()
+    panel.receive(("tune_done", t, {"weights": tuned}))
+    panel.discard()
+    assert panel.tune_result is None and not panel.accept() and len(accepted) == 1
+
+
+def collect(q, until, timeout=120.0):
+    out = []
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            msg = q.get(timeout=1.0)
+        except queue.Empty:
+            continue
+        out.append(msg)
+        if until(msg):
+            return out
+    raise AssertionError(f"no answer in {timeout} s: {[m[:2] for m in out]}")
+
+
+@pytest.mark.realtime
+def test_the_monte_carlo_child_gives_the_sweep_rows_and_drops_a_replaced_job(params):
+    q = queue.Queue()
+    proc = rb.JobProcess("mc", params, q.put, "test-montecarlo")
+    try:
+        prio = rb_priority(proc.pid)
+        proc.send(("mc", 1, "lqg", None, 150))
+        proc.send(("mc", 2, "pid", None, 30))
+        msgs = collect(q, lambda m: m[0] == "mc_done" and m[1] == 2)
+        assert not any(m[0] == "mc_done" and m[1] == 1 for m in msgs)
+        spec, rows = rows_of(params, 30, "pid")
+        want = rb.mc_summary(rows, 30, 0.0, spec.axes)
+        got = msgs[-1][2]
+        assert got["values"] == want["values"] and got["success_rate"] == want["success_rate"]
+        assert [m[2]["done"] for m in msgs if m[1] == 2] == [25, 30]
+        proc.send(("mc", 3, "lqg", {"Q_x": [1.0]}, 10))
+        err = collect(q, lambda m: m[1] == 3)[-1]
+        assert err[0] == "mc_error" and "design refused" in err[2]
+    finally:
+        proc.stop()
+    assert prio == (19, 19)
+
+
+def rb_priority(pid):
+    """(thread nice, autogroup nice) of a child."""
+    import os
+    deadline = time.monotonic() + 30
+    while True:  # the child renices itself once it runs
+        nice = os.getpriority(os.PRIO_PROCESS, pid)
+        with open(f"/proc/{pid}/autogroup") as f:
+            group = int(f.read().split("nice")[-1])
+        if (nice, group) == (19, 19) or time.monotonic() > deadline:
+            return nice, group
+        time.sleep(0.1)
+
+
+@pytest.mark.realtime
+def test_the_tuning_child_meets_a_spec_and_can_be_cancelled(params):
+    q = queue.Queue()
+    proc = rb.JobProcess("tune", params, q.put, "test-tune")
+    try:
+        proc.send(("tune", 1, rb.DEFAULT_SPEC, 120.0, 0, None))
+        done = collect(q, lambda m: m[0] == "tune_done")[-1][2]
+        assert done["met"] is True and done["weights"]["Q_u"][0] == 1.0
+        proc.send(("tune", 2, "[max]\npeak_accel_deg = 0.01\n", 120.0, 0, None))
+        collect(q, lambda m: m[0] == "tune_progress" and m[1] == 2)
+        t0 = time.monotonic()
+        proc.send(("cancel",))
+        last = collect(q, lambda m: m[0] == "tune_done" and m[1] == 2)[-1][2]
+        assert last["stopped"] == "asked" and time.monotonic() - t0 < 30
+        proc.send(("tune", 3, "[max]\nrise = 1\n", 10.0, 0, None))
+        err = collect(q, lambda m: m[1] == 3)[-1]
+        assert err[0] == "tune_error" and "unknown metric 'rise'" in err[2]
+    finally:
+        proc.stop()
+
+
+@pytest.mark.realtime
+def test_the_console_runs_a_monte_carlo_after_a_slider_change(params):
+    from app.console.process import SessionSpec
+    from app.console.server import start_console
+    console = start_console(SessionSpec("sim", params), port=0, light=True)
+    try:
+        d = console.dashboard
+        panel = d.robust
+        end = time.monotonic() + 180
+        while panel.mc_done_jobs < 1:  # the thesis's weights at start
+            assert time.monotonic() < end, panel.mc_error
+            time.sleep(0.1)
+        first = panel.mc
+        slider = d.weight_sliders[("Q_x", 0)]
+        slider.handle.value = 20.0  # as the browser moves it; then viser's callback:
+        d._weight_cb("Q_x", 0, slider)(SimpleNamespace(client=object(), client_id=1))
+        n = panel.mc_done_jobs
+        end = time.monotonic() + 180
+        while panel.mc_done_jobs == n:
+            assert time.monotonic() < end, panel.mc_error
+            time.sleep(0.05)
+        assert panel.mc["total"] == rb.MC_ROBOTS == panel.mc["done"]
+        assert panel.mc["values"] != first["values"]  # the new design flew the same robots
+        time.sleep(0.5)  # the GUI's 10 Hz update
+        assert f"{rb.MC_ROBOTS} robots in" in panel.handles["summary"].content
+        print(f"Monte Carlo of {rb.MC_ROBOTS} robots: {panel.mc_latency_s:.2f} s after the "
+              f"change (first chunk {panel.mc_first_s:.2f} s)")
+    finally:
+        console.close()
