@@ -334,5 +334,5 @@ def replay_text(obj: dict, row: dict, spec: SweepSpec) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["add_sweep_arguments", "parse_replay", "positive_int", "seed_arg", "read_results", "record_runs", "replay",
-           "run_sweep", "spec_from_args", "sweep_text", "write_results"]
+__all__ = ["add_sweep_arguments", "parse_replay", "positive_int", "read_results", "record_runs",
+           "replay", "run_sweep", "seed_arg", "spec_from_args", "sweep_text", "write_results"]

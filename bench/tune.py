@@ -4,8 +4,9 @@ The spec, from the thesis LQG's own simulated step tests (``rada scenario``, bot
 larger of the two): the accelerating peak angle and the accelerating rejection time 15 % below
 the thesis's, and the cart no slower than 0.7 s (rise time). ``controllers.tune.tune`` searches
 from the thesis's weights (nominal robot, noiseless, as ``rada scenario``) with a 120 s budget,
-once per seed (``--independent``: every diagonal entry on its own); each row gives whether the spec was met, the candidates evaluated (designs), the
-generations and the seconds, and the tuned metrics beside the bounds. Goal: met within 120 s.
+once per seed (``--independent``: every diagonal entry on its own); each row gives whether the
+spec was met, the candidates evaluated (designs), the generations and the seconds, and the
+tuned metrics beside the bounds. Goal: met within 120 s.
 
     python bench/tune.py [--json] [--seeds 0,1,2] [--budget 120]
 """
