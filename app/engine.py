@@ -146,6 +146,9 @@ class DaskEngine:
         The scheduler, ``tcp://HOST:PORT``.
     connect_timeout : float
         Seconds to reach it.
+    worker_wait, min_workers : float, int
+        Wait up to ``worker_wait`` seconds for ``min_workers`` workers (the numba threads are
+        shared out among the workers present then).
 
     Raises
     ------
@@ -156,7 +159,7 @@ class DaskEngine:
     name = "dask"
 
     def __init__(self, address: str, connect_timeout: float = CONNECT_TIMEOUT_S,
-                 worker_wait: float = WORKER_WAIT_S):
+                 worker_wait: float = WORKER_WAIT_S, min_workers: int = 1):
         try:
             from distributed import Client
         except ImportError:  # pragma: no cover - a pinned dependency
@@ -168,11 +171,11 @@ class DaskEngine:
             reason = " ".join(str(e).split()) or type(e).__name__
             raise ValueError(f"cannot reach the Dask scheduler at {address}: {reason}") from None
         try:
-            self.client.wait_for_workers(1, timeout=worker_wait)
+            self.client.wait_for_workers(min_workers, timeout=worker_wait)
         except Exception:
             self.client.close()
-            raise ValueError(f"the Dask scheduler at {address} has no worker (waited "
-                             f"{worker_wait:g} s)") from None
+            raise ValueError(f"the Dask scheduler at {address} has fewer than {min_workers} "
+                             f"worker(s) (waited {worker_wait:g} s)") from None
         from app import dask_worker
         self.threads = self._threads_per_host()
         self.client.register_plugin(dask_worker.WarmPlugin(self.threads),

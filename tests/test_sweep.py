@@ -118,9 +118,10 @@ def test_results_files_keep_rows_and_sweep_and_replay_exactly(tmp_path, thesis_s
 def test_sweep_on_the_command_line_p50_equals_scenario_and_replay(tmp_path):
     zero = tmp_path / "zero.toml"
     zero.write_text(ZERO)
-    out = tmp_path / "z.parquet"
+    out, worst = tmp_path / "z.parquet", tmp_path / "worst.rrd"
     s = json.loads(rada("sweep", "--uncertainty", str(zero), "--samples", "3", "--out",
-                        str(out), "--json").stdout)
+                        str(out), "--record", str(worst), "--json").stdout)
+    assert worst.stat().st_size > 10_000 and len(s["worst"]) == 5  # 3 robots x 2 axes
     for k in ("samples", "success_rate", "percentiles", "sensitivity", "worst", "seconds"):
         assert k in s, k
     assert s["samples"] == 3 and s["success_rate"] == 1.0 and s["seconds"] > 0

@@ -154,3 +154,28 @@ def test_tuned_weights_start_the_console_and_its_sliders(params, tmp_path):
     r = rada("sim", "--weights", str(bad), "--port", "0", "--duration", "1", check=False)
     assert r.returncode == 2 and "Q_u must be positive definite" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.realtime
+def test_ctrl_c_stops_rada_tune_and_keeps_the_best_weights(tmp_path):
+    import os
+    import signal
+    import time
+    spec = tmp_path / "spec.toml"
+    spec.write_text("[max]\npeak_accel_deg = 0.01\n")  # never met: runs to the budget
+    out = tmp_path / "best.toml"
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", "tune", "--spec", str(spec),
+                          "--budget", "300", "--out", str(out), "--json"], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(12.0)
+        os.kill(p.pid, signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, stderr
+    o = json.loads(stdout)
+    assert o["stopped"] == "asked" and o["met"] is False and o["seconds"] < 100
+    design = json.loads(rada("design", "--weights", str(out), "--json").stdout)
+    assert max(abs(complex(*z)) for z in design["poles"]) < 1.0
