@@ -33,8 +33,9 @@ from dataclasses import dataclass, field
 
 from controllers import sweep as sw
 
-CONNECT_TIMEOUT_S = 5.0
-"""How long to try to reach a scheduler (the whole failure stays under 10 s)."""
+CONNECT_TIMEOUT_S = 3.0
+"""How long to try to reach a scheduler: with the command's start-up (about 3 s here, most of
+it importing the numerics) the whole failure stays under 10 s."""
 WORKER_WAIT_S = 10.0
 TASK_RETRIES = 2
 LOCAL_CHUNK = 50
@@ -57,6 +58,8 @@ class ChunkRun:
         Items asked for.
     interrupted : bool
         Stopped by Ctrl-C before the end.
+    error : str
+        Why it stopped early otherwise (a chunk that failed for good on a cluster), or ''.
     seconds : float
         Wall time.
     """
@@ -65,11 +68,12 @@ class ChunkRun:
     done: int = 0
     total: int = 0
     interrupted: bool = False
+    error: str = ""
     seconds: float = 0.0
 
     @property
     def complete(self) -> bool:
-        return self.done == self.total and not self.interrupted
+        return self.done == self.total and not self.interrupted and not self.error
 
 
 def progress_bar(total: int, unit: str, desc: str, enabled: bool | None = None):
@@ -83,7 +87,9 @@ def progress_bar(total: int, unit: str, desc: str, enabled: bool | None = None):
 
 def run_chunks(engine, spec, chunks: list[range], progress: bool | None = None,
                on_result: Callable[[list], None] | None = None, desc: str = "sweep") -> ChunkRun:
-    """Run ``chunks`` of ``spec`` on ``engine``; Ctrl-C stops and keeps what was done."""
+    """Run ``chunks`` of ``spec`` on ``engine``; Ctrl-C, or a chunk that fails for good, stops
+    and keeps what was done (a ``ValueError``, bad input such as a robot drawn outside what its
+    parameters may be, is raised)."""
     run = ChunkRun(total=sum(len(c) for c in chunks))
     t0 = time.perf_counter()
     bar = progress_bar(run.total, "robot", desc, progress)
@@ -97,6 +103,10 @@ def run_chunks(engine, spec, chunks: list[range], progress: bool | None = None,
                 on_result(rows)
     except KeyboardInterrupt:
         run.interrupted = True
+    except ValueError:
+        raise
+    except Exception as e:  # a chunk failed for good (its retries spent, a lost cluster)
+        run.error = f"{type(e).__name__}: {' '.join(str(e).split())}"
     finally:
         close = getattr(it, "close", None)
         if close is not None:

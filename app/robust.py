@@ -14,6 +14,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import sys
 from pathlib import Path
 
 from controllers.metrics import METRIC_KEYS, METRIC_UNITS
@@ -202,8 +203,12 @@ def run_sweep(args) -> int:
     if args.record:
         from app.record.writer import check_recording_path
         check_recording_path(args.record)
-    spec = spec_from_args(args)
-    engine = eng.engine_for(args.scheduler)
+    engine = eng.engine_for(args.scheduler)  # an unreachable scheduler fails first, fast
+    try:
+        spec = spec_from_args(args)
+    except BaseException:
+        engine.close()
+        raise
     try:
         size = args.chunk or (eng.DASK_CHUNK if args.scheduler else eng.LOCAL_CHUNK)
         run = eng.run_chunks(engine, spec, chunks(args.samples, size))
@@ -228,6 +233,10 @@ def run_sweep(args) -> int:
         print(json.dumps(summary, allow_nan=False))
     else:
         print(sweep_text(spec, summary, args))
+    if run.error:
+        print(f"rada: error: the sweep stopped after {run.done} of {run.total} robots: "
+              f"{run.error}", file=sys.stderr)
+        return 1
     return 130 if run.interrupted else 0
 
 

@@ -161,3 +161,24 @@ def test_the_progress_bar_counts_robots(params, monkeypatch):
     run = eng.run_chunks(eng.LocalEngine(), spec, chunks(3, 2), progress=True)
     assert run.complete and run.done == 3
     assert "3/3" in err.getvalue() and "robot" in err.getvalue()
+
+
+class Broken:
+    """An engine whose second chunk fails for good."""
+
+    name = "broken"
+
+    def map(self, spec, chunks):
+        yield eng.LocalEngine().map(spec, chunks[:1]).__next__()
+        raise RuntimeError("KilledWorker: chunk 1 lost three workers")
+
+
+def test_a_chunk_that_fails_for_good_stops_the_sweep_keeping_what_was_done(params):
+    spec = SweepSpec(Uncertainty.from_text("", nominal=params), axes=("x",)).validate()
+    run = eng.run_chunks(Broken(), spec, chunks(4, 2), progress=False)
+    assert run.done == 2 and not run.complete and "KilledWorker" in run.error
+    bad = Uncertainty.from_text('[params.V_bat]\ndist = "normal"\nmean = 0.5\nstd = 1.0\n',
+                                nominal=params)
+    with pytest.raises(ValueError, match="robot"):  # a draw V_bat cannot take: bad input
+        eng.run_chunks(eng.LocalEngine(), SweepSpec(bad, axes=("x",)).validate(),
+                       chunks(20, 10), progress=False)
