@@ -47,6 +47,22 @@ def wait_for_workers(address: str, n: int) -> None:
         c.wait_for_workers(n, timeout=90)
 
 
+@pytest.mark.realtime
+def test_an_unreachable_scheduler_fails_within_10_s_naming_it():
+    """First in the module: before the cluster's processes load the machine."""
+    t0 = time.monotonic()
+    with pytest.raises(ValueError, match="tcp://127.0.0.1:9"):
+        eng.DaskEngine("tcp://127.0.0.1:9")
+    assert time.monotonic() - t0 < 5.0  # the engine's part: the connect timeout
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "app.cli", "sweep", "--samples", "2",
+                        "--scheduler", "tcp://127.0.0.1:9"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    elapsed = time.monotonic() - t0  # the command's start-up included
+    assert r.returncode == 2 and elapsed < 10.0, (elapsed, r.stderr)
+    assert "tcp://127.0.0.1:9" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     d = tmp_path_factory.mktemp("dask")
@@ -141,17 +157,6 @@ def test_a_worker_killed_mid_sweep_costs_its_chunk_a_retry(cluster, spec):
         assert rows == run_samples(spec, range(160))
     finally:
         _stop([extra])
-
-
-@pytest.mark.realtime
-def test_an_unreachable_scheduler_fails_within_10_s_naming_it():
-    t0 = time.monotonic()
-    r = subprocess.run([sys.executable, "-m", "app.cli", "sweep", "--samples", "2",
-                        "--scheduler", "tcp://127.0.0.1:9"], cwd=ROOT, capture_output=True,
-                       text=True, timeout=60)
-    elapsed = time.monotonic() - t0
-    assert r.returncode == 2 and elapsed < 10.0, (elapsed, r.stderr)
-    assert "tcp://127.0.0.1:9" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_the_progress_bar_counts_robots(params, monkeypatch):
