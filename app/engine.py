@@ -33,8 +33,9 @@ from dataclasses import dataclass, field
 
 from controllers import sweep as sw
 
-CONNECT_TIMEOUT_S = 5.0
-"""How long to try to reach a scheduler (the whole failure stays under 10 s)."""
+CONNECT_TIMEOUT_S = 3.0
+"""How long to try to reach a scheduler: with the command's start-up (about 3 s here, most of
+it importing the numerics) the whole failure stays under 10 s."""
 WORKER_WAIT_S = 10.0
 TASK_RETRIES = 2
 LOCAL_CHUNK = 50
@@ -57,6 +58,8 @@ class ChunkRun:
         Items asked for.
     interrupted : bool
         Stopped by Ctrl-C before the end.
+    error : str
+        Why it stopped early otherwise (a chunk that failed for good on a cluster), or ''.
     seconds : float
         Wall time.
     """
@@ -65,11 +68,12 @@ class ChunkRun:
     done: int = 0
     total: int = 0
     interrupted: bool = False
+    error: str = ""
     seconds: float = 0.0
 
     @property
     def complete(self) -> bool:
-        return self.done == self.total and not self.interrupted
+        return self.done == self.total and not self.interrupted and not self.error
 
 
 def progress_bar(total: int, unit: str, desc: str, enabled: bool | None = None):
@@ -83,7 +87,9 @@ def progress_bar(total: int, unit: str, desc: str, enabled: bool | None = None):
 
 def run_chunks(engine, spec, chunks: list[range], progress: bool | None = None,
                on_result: Callable[[list], None] | None = None, desc: str = "sweep") -> ChunkRun:
-    """Run ``chunks`` of ``spec`` on ``engine``; Ctrl-C stops and keeps what was done."""
+    """Run ``chunks`` of ``spec`` on ``engine``; Ctrl-C, or a chunk that fails for good, stops
+    and keeps what was done (a ``ValueError``, bad input such as a robot drawn outside what its
+    parameters may be, is raised)."""
     run = ChunkRun(total=sum(len(c) for c in chunks))
     t0 = time.perf_counter()
     bar = progress_bar(run.total, "robot", desc, progress)
@@ -97,6 +103,10 @@ def run_chunks(engine, spec, chunks: list[range], progress: bool | None = None,
                 on_result(rows)
     except KeyboardInterrupt:
         run.interrupted = True
+    except ValueError:
+        raise
+    except Exception as e:  # a chunk failed for good (its retries spent, a lost cluster)
+        run.error = f"{type(e).__name__}: {' '.join(str(e).split())}"
     finally:
         close = getattr(it, "close", None)
         if close is not None:
@@ -146,6 +156,9 @@ class DaskEngine:
         The scheduler, ``tcp://HOST:PORT``.
     connect_timeout : float
         Seconds to reach it.
+    worker_wait, min_workers : float, int
+        Wait up to ``worker_wait`` seconds for ``min_workers`` workers (the numba threads are
+        shared out among the workers present then).
 
     Raises
     ------
@@ -156,7 +169,7 @@ class DaskEngine:
     name = "dask"
 
     def __init__(self, address: str, connect_timeout: float = CONNECT_TIMEOUT_S,
-                 worker_wait: float = WORKER_WAIT_S):
+                 worker_wait: float = WORKER_WAIT_S, min_workers: int = 1):
         try:
             from distributed import Client
         except ImportError:  # pragma: no cover - a pinned dependency
@@ -168,11 +181,11 @@ class DaskEngine:
             reason = " ".join(str(e).split()) or type(e).__name__
             raise ValueError(f"cannot reach the Dask scheduler at {address}: {reason}") from None
         try:
-            self.client.wait_for_workers(1, timeout=worker_wait)
+            self.client.wait_for_workers(min_workers, timeout=worker_wait)
         except Exception:
             self.client.close()
-            raise ValueError(f"the Dask scheduler at {address} has no worker (waited "
-                             f"{worker_wait:g} s)") from None
+            raise ValueError(f"the Dask scheduler at {address} has fewer than {min_workers} "
+                             f"worker(s) (waited {worker_wait:g} s)") from None
         from app import dask_worker
         self.threads = self._threads_per_host()
         self.client.register_plugin(dask_worker.WarmPlugin(self.threads),

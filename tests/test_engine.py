@@ -47,6 +47,22 @@ def wait_for_workers(address: str, n: int) -> None:
         c.wait_for_workers(n, timeout=90)
 
 
+@pytest.mark.realtime
+def test_an_unreachable_scheduler_fails_within_10_s_naming_it():
+    """First in the module: before the cluster's processes load the machine."""
+    t0 = time.monotonic()
+    with pytest.raises(ValueError, match="tcp://127.0.0.1:9"):
+        eng.DaskEngine("tcp://127.0.0.1:9")
+    assert time.monotonic() - t0 < 5.0  # the engine's part: the connect timeout
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "app.cli", "sweep", "--samples", "2",
+                        "--scheduler", "tcp://127.0.0.1:9"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    elapsed = time.monotonic() - t0  # the command's start-up included
+    assert r.returncode == 2 and elapsed < 10.0, (elapsed, r.stderr)
+    assert "tcp://127.0.0.1:9" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     d = tmp_path_factory.mktemp("dask")
@@ -143,17 +159,6 @@ def test_a_worker_killed_mid_sweep_costs_its_chunk_a_retry(cluster, spec):
         _stop([extra])
 
 
-@pytest.mark.realtime
-def test_an_unreachable_scheduler_fails_within_10_s_naming_it():
-    t0 = time.monotonic()
-    r = subprocess.run([sys.executable, "-m", "app.cli", "sweep", "--samples", "2",
-                        "--scheduler", "tcp://127.0.0.1:9"], cwd=ROOT, capture_output=True,
-                       text=True, timeout=60)
-    elapsed = time.monotonic() - t0
-    assert r.returncode == 2 and elapsed < 10.0, (elapsed, r.stderr)
-    assert "tcp://127.0.0.1:9" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-
-
 def test_the_progress_bar_counts_robots(params, monkeypatch):
     spec = SweepSpec(Uncertainty.from_text("", nominal=params), axes=("x",)).validate()
     err = io.StringIO()
@@ -161,3 +166,24 @@ def test_the_progress_bar_counts_robots(params, monkeypatch):
     run = eng.run_chunks(eng.LocalEngine(), spec, chunks(3, 2), progress=True)
     assert run.complete and run.done == 3
     assert "3/3" in err.getvalue() and "robot" in err.getvalue()
+
+
+class Broken:
+    """An engine whose second chunk fails for good."""
+
+    name = "broken"
+
+    def map(self, spec, chunks):
+        yield eng.LocalEngine().map(spec, chunks[:1]).__next__()
+        raise RuntimeError("KilledWorker: chunk 1 lost three workers")
+
+
+def test_a_chunk_that_fails_for_good_stops_the_sweep_keeping_what_was_done(params):
+    spec = SweepSpec(Uncertainty.from_text("", nominal=params), axes=("x",)).validate()
+    run = eng.run_chunks(Broken(), spec, chunks(4, 2), progress=False)
+    assert run.done == 2 and not run.complete and "KilledWorker" in run.error
+    bad = Uncertainty.from_text('[params.V_bat]\ndist = "normal"\nmean = 0.5\nstd = 1.0\n',
+                                nominal=params)
+    with pytest.raises(ValueError, match="robot"):  # a draw V_bat cannot take: bad input
+        eng.run_chunks(eng.LocalEngine(), SweepSpec(bad, axes=("x",)).validate(),
+                       chunks(20, 10), progress=False)
