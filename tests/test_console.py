@@ -272,7 +272,8 @@ def test_the_step_test_table_names_its_metrics_in_words(page, console):
     for words in ("stopping time [s]", "peak angle, accelerating [deg]",
                   "rejection time, stopping [s]"):
         assert page.get_by_text(words).count() > 0, words
-    assert page.get_by_text("rise_s").count() == 0
+    table = page.locator("table").filter(has_text="velocity rise time [s]").first.inner_text()
+    assert "rise_s" not in table and "reject_stop_s" not in table  # (a tuning spec may show keys)
 
 
 @pytest.fixture(scope="module")

@@ -219,6 +219,6 @@ def test_scenario_refuses_a_robot_that_is_not_simulated():
     latest = commands.latest()[0]
     commands.close()
     assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "does not report itself simulated" in lines[0]
+    lines = [x for x in r.stderr.strip().splitlines() if not x.startswith("WARNING: no --key-file")]
+    assert len(lines) == 1 and "does not report itself simulated" in lines[0]  # the one error
     assert latest is None or (latest.xdot_ref == 0.0 and latest.ydot_ref == 0.0)
