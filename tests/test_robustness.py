@@ -177,3 +177,51 @@ def test_the_console_runs_a_monte_carlo_after_a_slider_change(params):
               f"change (first chunk {panel.mc_first_s:.2f} s)")
     finally:
         console.close()
+
+
+@pytest.mark.browser
+def test_in_a_browser_the_folder_follows_a_slider_and_loads_a_tuning_on_accept(params,
+                                                                                artifacts):
+    import re
+    from pathlib import Path
+
+    from app.console.process import SessionSpec
+    from app.console.server import start_console
+    from tests import browser as br
+    pw_mod = pytest.importorskip("playwright.sync_api")
+    if not Path(br.CHROMIUM).exists():
+        pytest.fail("Debian's chromium is not installed (./dev test installs it)")
+    console = start_console(SessionSpec("sim", params), port=0, light=True)
+    panel = console.dashboard.robust
+    try:
+        with pw_mod.sync_playwright() as pw:
+            b = br.launch(pw)
+            page = br.open_console(b, console.url, timeout_s=120)
+            br.expand_folder(page, "Robustness")
+            found = page.get_by_text(re.compile(r"success \d"))
+
+            def summary() -> str:  # the folder's summary as the user reads it ('' before)
+                return found.first.inner_text() if found.count() else ""
+
+            br.wait_until(lambda: f"{rb.MC_ROBOTS} robots in" in summary(), 240)
+            before, done = summary(), panel.mc_done_jobs
+            br.expand_folder(page, "LQG weights")
+            br.press_slider(page, "Q_x phi", "End")  # a heavy roll weight
+            br.wait_until(lambda: panel.mc_done_jobs > done, 240)
+            br.wait_until(lambda: summary() != before
+                          and f"{rb.MC_ROBOTS} robots in" in summary(), 20)
+            br.expand_folder(page, "Tune")
+            page.get_by_role("button", name="Start tuning").click()
+            accept = page.get_by_role("button", name="Accept tuned weights")
+            br.wait_until(lambda: accept.is_enabled(), 240)
+            shown = br.slider_box(page, "Q_x phi")
+            assert console.dashboard.weights["Q_x"][0] == pytest.approx(shown, rel=1e-3)
+            tuned = panel.tune_result["weights"]["Q_x"][0]
+            accept.click()
+            br.wait_until(lambda: br.slider_box(page, "Q_x phi") == pytest.approx(
+                tuned, rel=1e-3), 20)
+            assert console.dashboard.weights["Q_x"][0] == tuned
+            page.screenshot(path=str(artifacts / "console-robustness.png"), full_page=True)
+            b.close()
+    finally:
+        console.close()
