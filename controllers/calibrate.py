@@ -77,7 +77,7 @@ BOUNDS = {
     "K_Vw": (100.0, 150.0),
     "wheel_ovality": (0.0, 1.0),
 }
-"""Physically defensible ranges of the usual free parameters (``docs/reality.md``): the
+"""Physically defensible ranges of the usual free parameters: the
 batteries within a LiPo's range (2S for the wheels, 4S for the propellers: 3.0 to 4.2 V a
 cell); the dead zone within a factor 2 of Table 4.5's 5632; the rolling resistance within a
 factor 2 of the thesis's two identifications (0.1014 in Table 4.5, 0.156-0.177 in Table 4.6);

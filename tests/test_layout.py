@@ -135,3 +135,22 @@ def test_the_project_cites_nothing_outside_itself():
             continue
         hits += [f"{name}: {w}" for w in words if w in text]
     assert not hits, hits
+
+
+def test_every_document_the_project_cites_exists():
+    """A document of docs/ named anywhere in a tracked file is a tracked file itself."""
+    import re
+    files = set(subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
+                               check=True).stdout.split())
+    missing = []
+    for name in sorted(files):
+        path = ROOT / name
+        if not path.is_file():
+            continue
+        try:
+            text = path.read_text()
+        except UnicodeDecodeError:
+            continue
+        missing += [f"{name}: {doc}" for doc in set(re.findall(r"docs/[\w-]+\.md", text))
+                    if doc not in files]
+    assert not missing, missing

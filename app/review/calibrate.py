@@ -8,8 +8,7 @@ flying a plant with the candidate parameters, replayed with each log's reference
 voltages, until it reproduces the measured outputs. ``--targets FILE.toml`` fits to step-test
 metric targets instead (:func:`controllers.calibrate.fit_targets`; the format of
 ``controllers.targets``). ``--out`` writes the fitted profile, which every command's
-``--profile`` takes. ``docs/profiles.md`` describes it all; ``docs/reality.md`` the reality
-profile made with it.
+``--profile`` takes. ``docs/profiles.md`` describes it all.
 
 What is used of a log, and what is refused (each a one-line ``ValueError``, exit 2):
 
