@@ -114,8 +114,8 @@ def tune_text(obj: dict, spec, args, note: str) -> str:
                                               for a in axes) + "  unit  bound")
     for m in spec.metrics:
         u = METRIC_UNITS[m]
-        bound = " ".join([f"<= {spec.max[m]:g}"] if m in spec.max else []) + \
-            " ".join([f">= {spec.min[m]:g}"] if m in spec.min else [])
+        bound = " ".join(([f"<= {spec.max[m]:g}"] if m in spec.max else [])
+                         + ([f">= {spec.min[m]:g}"] if m in spec.min else []))
         row = f"  {m:<18}"
         for a in axes:
             for src in (obj["start"]["metrics"], obj["metrics"]):

@@ -82,7 +82,7 @@ def _signals(sample: Sample):
     fields = {"y": sample.y, "positions": sample.positions, "U": sample.U,
               "motors": sample.motors, "batteries": sample.batteries, "state": sample.state}
     for group, names, _units in GROUPS:
-        vals = fields[group]
+        vals = fields.get(group)  # (the link counts are not part of a sample)
         if vals is None:
             continue
         yield from zip(names, vals)

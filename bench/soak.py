@@ -3,7 +3,7 @@
 The console is started as ``rada sim`` starts it (``app.console.server.start_console`` with a
 ``SessionSpec``: the viser server and render loop in this process, the session loop and the
 recorder in a process of its own), at ``--rate`` (default 10), recording to a set split every
-``--split`` (default ``1h`` of recorded time), with one page of Debian's headless Chromium
+``--record-split`` (default ``1h`` of recorded time), with one page of Debian's headless Chromium
 connected (``tests/browser.py``; the browser is driven from a helper process, so that this
 process's memory is the console's alone, and runs at the lowest CPU priority). It runs until
 ``--hours`` of simulated time (default 8) are recorded, sampling every ``--interval`` seconds:
@@ -24,9 +24,9 @@ leaves the browser out. Benchmarks report figures, nothing here is asserted.
 
 Usage::
 
-    python bench/soak.py [--hours 8] [--rate 10] [--split 1h] [--mode sim|hardware]
+    python bench/soak.py [--hours 8] [--rate 10] [--record-split 1h] [--mode sim|hardware]
                          [--warmup 60] [--interval 5] [--dir DIR] [--keep] [--json]
-    python bench/soak.py --hours 0.5 --split 10min     # a short run: about 4 min
+    python bench/soak.py --hours 0.5 --record-split 10min     # a short run: about 4 min
 """
 
 from __future__ import annotations
@@ -270,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--hours", type=float, default=8.0,
                     help="hours to record (simulated; wall hours in hardware mode)")
     ap.add_argument("--rate", type=float, default=10.0, help="real-time factor (sim)")
-    ap.add_argument("--split", default="1h", help="--record-split value (default 1h)")
+    ap.add_argument("--record-split", default="1h", help="as rada sim --record-split (default 1h)")
     ap.add_argument("--warmup", type=float, default=60.0,
                     help="wall seconds left out of the memory slopes")
     ap.add_argument("--interval", type=float, default=5.0, help="sampling period [s]")
@@ -283,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
         return browser_client(args.browser_client)
     folder = tempfile.mkdtemp(prefix="soak_", dir=args.dir)
     try:
-        res = soak(args.mode, args.hours, args.rate, args.split, args.warmup, args.interval,
+        res = soak(args.mode, args.hours, args.rate, args.record_split, args.warmup, args.interval,
                    folder, not args.no_browser,
                    log=(lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json
                    else (lambda *a: print(*a, flush=True)))

@@ -77,8 +77,8 @@ def parse_targets(data: dict, source: str = "targets") -> Targets:
                 raise ValueError(f"{source}: {controller}.{key} is not a metric; choose from "
                                  f"{', '.join(METRIC_KEYS)}")
             if (isinstance(value, bool) or not isinstance(value, (int, float))
-                    or not math.isfinite(value) or value < 0):
-                raise ValueError(f"{source}: {controller}.{key} must be a non-negative number, "
+                    or not math.isfinite(value) or value <= 0):
+                raise ValueError(f"{source}: {controller}.{key} must be a positive number, "
                                  f"got {value!r}")
             metrics[key] = float(value)
         if not metrics:

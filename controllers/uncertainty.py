@@ -65,6 +65,9 @@ def _number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+NORMAL_REACH = 6.0
+"""How many standard deviations of a normal spread must stay physical (see ``support``)."""
+
 @dataclass(frozen=True)
 class Entry:
     """One uncertain quantity.
@@ -108,11 +111,13 @@ class Entry:
         return 0.0
 
     def support(self) -> tuple[float, ...]:
-        """The values that bound the draws (the nominal checks them)."""
+        """The values that bound the draws (the nominal checks them). For a normal, 6 standard
+        deviations either side (a draw beyond: 2e-9): a spread that reaches a non-physical
+        value is refused when the file is read, not found mid-sweep."""
         if self.dist == "uniform":
             return (self.low, self.high)
         if self.dist == "normal":
-            return (self.mean,)
+            return (self.mean - NORMAL_REACH * self.std, self.mean + NORMAL_REACH * self.std)
         return tuple(self.values)
 
     def draw(self, rng: np.random.Generator) -> float:

@@ -223,7 +223,17 @@ class Simulator:
         self.camera = camera
 
     def push(self, axis: str, torque: float, duration: float = 0.1) -> None:
-        """Schedule an impulse torque on the mast (``axis`` 'roll' or 'pitch')."""
+        """Schedule an impulse torque on the mast (``axis`` 'roll' or 'pitch').
+
+        Raises
+        ------
+        ValueError
+            For another axis, or a torque or duration that is not a finite number.
+        """
+        if axis not in ("roll", "pitch"):
+            raise ValueError(f"push axis must be 'roll' or 'pitch', got {axis!r}")
+        if not (math.isfinite(float(torque)) and math.isfinite(float(duration))):
+            raise ValueError("push torque and duration must be finite numbers")
         self._pushes.append(Push(axis, float(torque), float(duration)))
 
     def _sample(self) -> None:

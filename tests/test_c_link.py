@@ -498,3 +498,21 @@ def test_the_onboard_example_follows_commands_and_falls_back_without_them(onboar
     assert 0.25 < fallback < 1.0, fallback  # 0.26 s unloaded
     assert all(p.refs.tolist() == [0.0, 0.0, 0.5, 0.0, 0.0] for p in lost)  # heading held
     assert abs(pkts[-1].y[3]) < 0.3 * math.exp(-0.5 / 0.2) + 0.05  # decaying to zero
+
+
+def test_a_keyed_robot_without_entropy_refuses_every_command(tmp_path):
+    """Built with an entropy file that does not exist: keyed, no command gets in (ids a restart
+    may repeat would let an earlier boot's commands in); unkeyed, it still works."""
+    exe = compile_c(tmp_path / "harness_noentropy", [HARNESS, LIB], STRICT,
+                    ['-DRADA_LINK_ENTROPY_FILE="/nonexistent/entropy"'])
+    robot = Harness(exe)
+    try:
+        console = Endpoint(TEL, KEY)
+        robot.init(KEY, None)
+        assert [robot.command(console.seal(make_command(1, seq=s))) for s in (1, 2, 3)] == [
+            "internal"] * 3
+        plain = Endpoint(TEL, None)
+        robot.init(None, None)
+        assert robot.command(plain.seal(make_command(1, seq=1))) == "accept"
+    finally:
+        robot.close()

@@ -381,3 +381,9 @@ def test_cpp_header_compiles_and_matches_python(tmp_path, designs):
     subprocess.run([cc, "-std=c99", "-pedantic", "-O1", "-Wall", "-Wextra", "-Werror", "-o",
                     str(tmp_path / "mc"), str(tmp_path / "main.c")], check=True, cwd=tmp_path)
     np.testing.assert_array_equal(run("mc"), cpp)  # the same arithmetic, bit for bit
+
+
+def test_a_target_of_zero_is_refused_it_would_divide_a_relative_residual():
+    from controllers.targets import parse_targets
+    with pytest.raises(ValueError, match="lqg.stop_s must be a positive number"):
+        parse_targets({"lqg": {"rise_s": 1.5, "stop_s": 0.0}}, "t.toml")

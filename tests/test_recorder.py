@@ -385,10 +385,12 @@ def test_disk_full_margin_stops_cleanly(tmp_path, params, monkeypatch):
 
 def test_logging_calls_do_not_wait_for_a_slow_disk(tmp_path, params):
     path = tmp_path / "slow.rrd"
-    rec = open_recorder(str(path), "hardware", params)
+    rec = open_recorder(str(path), "hardware", params, flush_period=0.25)  # 8 batches in 2 s
     real_flush = rec._rec.flush
+    slow = []
 
     def slow_flush(**kw):  # a disk that takes 0.3 s to confirm each batch
+        slow.append(time.perf_counter())
         time.sleep(0.3)
         real_flush(**kw)
 
@@ -399,6 +401,7 @@ def test_logging_calls_do_not_wait_for_a_slow_disk(tmp_path, params):
         rec.log_snapshot(make_snapshot(k, "hardware"))
         worst = max(worst, time.perf_counter() - t0)
     assert worst < 0.15, f"a logging call waited {worst:.3f} s"
+    assert len(slow) >= 1  # a slow confirmation was under way while logging, not only at close
     rec.close()
     assert not rec.failed and rec.rows_logged == {"sim": 200, "real": 200, "ref": 200}
     assert verify(path).returncode == 0

@@ -181,9 +181,13 @@ def test_thesis_step_after_driving_starts_from_rest_and_equals_the_scenario(para
     ticker.submit(cm.SetReference(1, "x", 0.3))
     ticker.submit(cm.SetReference(1, "yaw", 0.5))
     ticker.run(300)
+    before = ticker.run()
     ticker.submit(cm.ThesisStep(1, "x"))
-    assert "from rest" in ticker.run().message
-    snap = ticker.run(2000)
+    start = ticker.run()
+    assert "from rest" in start.message
+    assert start.resets == before.resets + 1  # time restarts: the plots are cleared
+    assert start.health.rtf >= 0.0 and ticker.run(100).health.rtf == pytest.approx(1.0)
+    snap = ticker.run(1900)
     assert snap.metrics_axis == "x" and "done" in snap.message
     ours = snap.metrics
     ref = run_step_test("lqg", "x", params).metrics
@@ -198,6 +202,8 @@ def test_disturbance_switches_and_pushes(ticker):
     snap = ticker.run(30)
     assert snap.ovality and snap.noise
     assert abs(snap.main.state[1]) > 1e-3  # the push tilted the mast in pitch
+    ticker.submit(cm.PushMast(1, "yaw"))
+    assert "push axis must be 'roll' or 'pitch'" in ticker.run().message
     ticker.submit(cm.SetRate(1, 100.0))
     snap = ticker.run()
     assert "real-time rate" in snap.message and snap.rate == 1.0

@@ -127,6 +127,9 @@ def test_part_names_and_sets(tmp_path):
     assert parts_of(base) == expected
     assert recording_files(base) == expected  # the base name stands for its set
     assert missing_parts(expected) == list(range(4, 10))
+    two_sets = [part_path(tmp_path / "a.rrd", 1), part_path(tmp_path / "a.rrd", 2),
+                part_path(tmp_path / "b.rrd", 5)]
+    assert missing_parts(two_sets) == []  # each set complete: a's 1-2, b's 5
     assert recording_files(part_path(base, 2)) == [part_path(base, 2)]  # one part
     assert resolve_recordings([part_path(base, 3), str(base)]) == [expected[2]] + [
         e for e in expected if e != expected[2]]

@@ -60,7 +60,9 @@ def test_targets_are_clamped_said_so_and_followed_at_the_rate_limits(clock):
     clock.apply(cm.SetReference(1, "x", float("nan")))
     assert clock.tp.target[0] == 0.0 and "not a number" in clock.messages[-1]
     ys = [clock.tick()[Output.XDOT] for _ in range(30)]
-    assert -np.diff(ys).max() <= tp.STOP_DECEL * DT + 1e-12 and ys[-1] == 0.0
+    drops = -np.diff([0.5] + ys)  # from the value in force before the stop
+    assert drops.max() <= tp.STOP_DECEL * DT + 1e-12 and ys[-1] == 0.0
+    assert drops.max() == pytest.approx(tp.STOP_DECEL * DT)  # and it does brake at the limit
     assert not clock.apply(cm.SetReference(1, "z", 1.0))
 
 

@@ -179,3 +179,14 @@ def test_ctrl_c_stops_rada_tune_and_keeps_the_best_weights(tmp_path):
     assert o["stopped"] == "asked" and o["met"] is False and o["seconds"] < 100
     design = json.loads(rada("design", "--weights", str(out), "--json").stdout)
     assert max(abs(complex(*z)) for z in design["poles"]) < 1.0
+
+
+def test_a_metric_bounded_both_ways_prints_both_bounds():
+    from app.tuning import tune_text
+    spec = TuneSpec.from_mapping({"max": {"rise_s": 0.7}, "min": {"rise_s": 0.1}}, "spec")
+    obj = {"met": True, "evaluations": 1, "generations": 1, "seconds": 0.1, "stopped": "met",
+           "metrics": {"x": {"rise_s": 0.5}}, "start": {"metrics": {"x": {"rise_s": 0.6}}},
+           "weights": {k: preset_data("lqg")[k] for k in ("Q_x", "Q_u", "Q_I", "Q_w", "Q_v")}}
+    row = next(line for line in tune_text(obj, spec, None, "nominal").splitlines()
+               if line.split()[:1] == ["rise_s"])
+    assert row.endswith("<= 0.7 >= 0.1")

@@ -59,6 +59,8 @@ BAD = [
     ('[robot.mass]\ndist = "choice"\nvalues = [1]\n', "unknown section [robot]"),
     ('[params.M_c]\ndist = "choice"\nvalues = [3]\n', "M_c is derived"),
     ('[params.K_Qw]\nsame_as = "K_Vw"\n', "same_as must name another parameter"),
+    # a normal spread that reaches negative friction within 6 std: refused now, not mid-sweep
+    ('[params.mu_rx]\ndist = "normal"\nmean = 0.1\nstd = 0.1\n', "mu_rx"),
 ]
 
 

@@ -127,6 +127,8 @@ class Session:
         self.drain(now)
         self.core.step(now)
         self.k_total += 1
+        if self._window and self.core.t < self._window[-1][1]:
+            self._window.clear()  # simulated time restarted (reset, step test from rest)
         self._window.append((now, self.core.t))
         rtf = 0.0
         if len(self._window) > 1 and self._window[-1][0] > self._window[0][0]:

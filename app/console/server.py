@@ -94,8 +94,16 @@ def start_console(spec: SessionSpec, host: str = LOOPBACK, port: int = 8080,
     except OSError as e:
         session.stop()
         raise ValueError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
-    dashboard = Dashboard(server, session, spec.params, light=light)
-    dashboard.start()
+    dashboard = None
+    try:
+        dashboard = Dashboard(server, session, spec.params, light=light)
+        dashboard.start()
+    except BaseException:  # everything started, or everything undone
+        if dashboard is not None:
+            dashboard.stop()
+        session.stop()
+        server.stop()
+        raise
     # Everything imported and built so far lives as long as the console: out of the garbage
     # collector's sight (app.runtime), the render loop never stalls on a full collection.
     runtime.realtime_process()

@@ -228,9 +228,8 @@ class SimCore:
                 self.say(str(e))
         elif isinstance(cmd, cm.PushMast):
             try:
-                axis = "pitch" if cmd.axis == "pitch" else "roll"
-                self.loop.plant.push(axis, cmd.torque, PUSH_DURATION)
-                self.say(f"push in {axis}: {cmd.torque:g} N m for {PUSH_DURATION:g} s")
+                self.loop.plant.push(cmd.axis, cmd.torque, PUSH_DURATION)
+                self.say(f"push in {cmd.axis}: {cmd.torque:g} N m for {PUSH_DURATION:g} s")
             except ValueError as e:
                 self.say(str(e))
         elif isinstance(cmd, cm.SetOvality):
@@ -271,6 +270,7 @@ class SimCore:
         plant.reset(state0)
         self.teleop.target[2] = self.teleop.value[2] = 0.0  # the thesis's test holds yaw 0
         self.loop = ClosedLoop(self.loop.controller, plant)
+        self.resets += 1  # time starts again at 0: the dashboard clears its plots and trail
         self.metrics = None
         self._script_rows = []
         self.say(f"thesis step test on {axis}: from rest, 0 -> 0.35 -> 0 m/s, 20 s")

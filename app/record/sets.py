@@ -140,12 +140,17 @@ def part_number(path: str | os.PathLike) -> int | None:
 
 
 def missing_parts(paths: Sequence[str]) -> list[int]:
-    """Part numbers absent between the first and the last of ``paths`` (a set with a hole)."""
-    nums = sorted(n for n in (part_number(p) for p in paths) if n is not None)
-    if not nums:
-        return []
-    have = set(nums)
-    return [n for n in range(nums[0], nums[-1] + 1) if n not in have]
+    """Part numbers absent between the first and the last part of each set among ``paths``
+    (sets told apart by their folder and base name), in order."""
+    sets: dict[tuple[str, str], set[int]] = {}
+    for p in paths:
+        n = part_number(p)
+        if n is not None:
+            path = Path(os.fspath(p))
+            base = re.sub(r"-\d{%d,}$" % PART_DIGITS, "", path.stem)
+            sets.setdefault((str(path.parent), base), set()).add(n)
+    return [n for have in sets.values() for n in range(min(have), max(have) + 1)
+            if n not in have]
 
 
 def recording_files(name: str | os.PathLike) -> list[str]:

@@ -758,7 +758,8 @@ class Recorder:
             return
         need = self.min_free_bytes
         if self.footer:
-            need += FOOTER_BASE_BYTES + FOOTER_BYTES_PER_CHUNK * self.chunks_sent
+            need += FOOTER_BASE_BYTES + FOOTER_BYTES_PER_CHUNK * (
+                self.chunks_sent - getattr(self, "_file_chunks0", 0))
         if free < need:
             self._fail(f"disk full ({free / 1e6:.0f} MB free, margin {need / 1e6:.0f} MB)",
                        hard=False)
@@ -855,6 +856,7 @@ class Recorder:
         self.part += 1
         self.files.append(path)
         self._good_size = self.size_bytes
+        self._file_chunks0 = self.chunks_sent  # the footer of this file indexes what follows
         self._held = {}
         self._need_next = False
         self._new_part = self.part > 1

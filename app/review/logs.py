@@ -587,8 +587,9 @@ def with_mocap_positions(log: RobotLog, path: str | os.PathLike) -> RobotLog:
     if Path(path).suffix.lower() != ".rrd":
         raise ValueError(f"--positions mocap: {path} is not a recording (.rrd) with /mocap "
                          "poses")
-    try:
-        frames = read_replay(path)
+    from app.record.sets import recording_files
+    try:  # one recording, or every part of a split set (by its base name)
+        frames = [f for part in recording_files(path) for f in read_replay(part)]
     except ValueError as e:
         raise ValueError(f"--positions mocap: {e}") from None
     t_m = np.array([f[0] for f in frames])

@@ -228,11 +228,15 @@ void rada_link_init_seeded(rada_link *link, const uint8_t *key, size_t key_len, 
     link->prev_challenge = link->my_challenge;
 }
 
+#ifndef RADA_LINK_ENTROPY_FILE
+#define RADA_LINK_ENTROPY_FILE "/dev/urandom"
+#endif
+
 void rada_link_init(rada_link *link, const uint8_t *key, size_t key_len) {
     uint8_t b[8];
     uint64_t seed = 0;
     int i, ok = 0;
-    FILE *f = fopen("/dev/urandom", "rb");
+    FILE *f = fopen(RADA_LINK_ENTROPY_FILE, "rb");
     if (f != NULL) {
         ok = fread(b, 1, sizeof b, f) == sizeof b;
         fclose(f);
@@ -246,6 +250,9 @@ void rada_link_init(rada_link *link, const uint8_t *key, size_t key_len) {
         seed = rada_splitmix64(&s);
     }
     rada_link_init_seeded(link, key, key_len, seed);
+    /* Keyed, the session binding needs ids a restart cannot repeat: without entropy they may
+     * repeat at every boot, and a command recorded in an earlier boot would be fresh again. */
+    link->unseeded = !ok && link->keyed;
 }
 
 /* ------------------------------------------------------------------ names, counters */
@@ -335,6 +342,7 @@ int rada_command_decode(rada_link *link, const uint8_t *buf, size_t len, rada_co
     if (len < size) return drop(link, RADA_DROP_TRUNCATED);
     if (len > size) return drop(link, RADA_DROP_OVERSIZED);
     if (link->keyed) {
+        if (link->unseeded) return drop(link, RADA_DROP_INTERNAL); /* see rada_link_init */
         if (auth == RADA_AUTH_CRC) return drop(link, RADA_DROP_UNAUTHENTICATED);
         if (!tag_ok(link, buf, CMD_BODY)) return drop(link, RADA_DROP_BAD_TAG);
     } else {

@@ -21,11 +21,11 @@
  *     is no echo rule, and a new session id starts a fresh sequencer.
  *
  * Session ids and challenges come from a SplitMix64 generator seeded at rada_link_init from 8
- * bytes of /dev/urandom; if that cannot be read, from time(NULL), clock() and the address of the
- * rada_link mixed together (weak: a restart within the same second may repeat ids; the session
- * binding then relies on the peer's challenge, and a robot without /dev/urandom should seed
- * rada_link_init_seeded from a hardware source). rada_link_init_seeded takes the seed for
- * deterministic tests.
+ * bytes of /dev/urandom. If that cannot be read, a keyed link refuses every command
+ * (RADA_DROP_INTERNAL): ids that a restart may repeat would let a command recorded before the
+ * restart in again. Unkeyed, ids then come from time(NULL), clock() and the link's address. A
+ * robot without /dev/urandom seeds rada_link_init_seeded from a hardware entropy source, which
+ * is also how the tests get deterministic ids.
  */
 #ifndef RADA_LINK_H
 #define RADA_LINK_H
@@ -122,6 +122,7 @@ typedef struct {
 /* The robot's end of the link. Read the counters freely; change nothing else but tx_seq. */
 typedef struct {
     int keyed;                   /* a key was given */
+    int unseeded;                /* keyed, but no entropy at rada_link_init: commands refused */
     rada_sha256_ctx hmac_inner;  /* SHA-256 state after (key ^ ipad), keyed only */
     rada_sha256_ctx hmac_outer;  /* SHA-256 state after (key ^ opad), keyed only */
     uint64_t rng;                /* SplitMix64 state */
@@ -140,7 +141,8 @@ typedef struct {
 } rada_link;
 
 /* Initialise a link with a key (NULL or key_len 0: unkeyed, CRC trailers), seeding the session
- * id and challenges from /dev/urandom (fallback: time, clock and the link's address). */
+ * id and challenges from /dev/urandom (unreadable: a keyed link refuses commands, an unkeyed
+ * one falls back to time, clock and the link's address; see the top of this file). */
 void rada_link_init(rada_link *link, const uint8_t *key, size_t key_len);
 /* The same with an explicit SplitMix64 seed (deterministic tests). */
 void rada_link_init_seeded(rada_link *link, const uint8_t *key, size_t key_len, uint64_t seed);
