@@ -6,11 +6,18 @@ recorder as ``rada sim --record`` does, with a lab's activity: a thesis step tes
 drive on y, then rest, repeated every 60 s (the references change, most of the time they
 hold). The recorder is flushed every ``flush_period`` of data, so that its batches are as long
 as in a session at rate 1 (here the ticks come faster than a session's). ``--mode hardware``
-records hardware-mode snapshots instead: a second, noisy simulation stands in for the robot (``/real``, its state not logged, ``robot_time`` set) beside the shadow.
-Prints the file's MB per simulated hour, chunks per simulated second, and the bytes per group
-of entities (``/sim/state/**``, ``/ref/**``, transforms, ...: the sizes of the chunks as Rerun
-encodes them in memory, whose sum is close to the file's). ``--flush-period`` overrides the
-recorder's batch length.
+records hardware-mode snapshots instead: a second, noisy simulation stands in for the robot
+(``/real``, its state not logged, ``robot_time`` set) beside the shadow.
+
+Prints the file's MB per simulated hour, chunks per simulated second, and the bytes of the rows
+per group of entities (``/sim/state/**``, ``/ref/**``, transforms, ...: the arrow data of the
+chunks' rows, 36 bytes per scalar row; the rest of the file is each chunk's schema and metadata,
+about 0.9 kB per chunk, which longer batches spread over more rows). ``--flush-period``
+overrides the recorder's batch length.
+
+Measured (``--seconds 120``): sim 1115 MB/h with batches of 0.25 s, 544 with 1 s, 449 with 2 s,
+401 with 2 s and the references and batteries logged on change; hardware mode 1797 -> 752 ->
+685.
 
 Usage::
 

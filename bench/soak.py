@@ -157,7 +157,8 @@ def soak(mode: str, hours: float, rate: float, split: str, warmup: float, interv
         spec = SessionSpec("sim", params, config=SessionConfig(rate=rate), record=record,
                            record_split=parse_split(split))
     target_s = hours * 3600.0
-    console = start_console(spec, port=0, light=True)
+    with contextlib.redirect_stdout(sys.stderr):  # viser's banner: not in the JSON output
+        console = start_console(spec, port=0, light=True)
     session = console.session
     helper = None
     samples: list[tuple] = []  # (wall s, sim s, console MB, session MB, browser MB, bytes)

@@ -343,7 +343,9 @@ def test_many_parts_do_not_grow_the_process(tmp_path):
     assert report["mb"] < 8.0, report
     assert len(parts_of(tmp_path / "p.rrd")) == 80
     for f in parts_of(tmp_path / "p.rrd")[-3:]:
-        assert RrdReader(f).blueprints(), f"{f} has no blueprint"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # footerless
+            assert RrdReader(f).blueprints(), f"{f} has no blueprint"
 
 
 # ---------------------------------------------------------------------------- disk full
