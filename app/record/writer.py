@@ -60,7 +60,9 @@ the series styling bring most of them). Measured: about 1.3 kB of resident memor
 ``rada sim --rate 4`` session process grew by 2770 MB per hour of wall time, 736 MB per
 simulated hour (``bench/leak_probe.py``, slope after the first minute), released only when the
 file is closed. With ``footer=False`` (:func:`open_recorder`) Rerun keeps no manifest: 4.8 MB
-per hour of wall time (1.2 per simulated hour), the same probe.
+per hour of wall time (1.2 per simulated hour), the same probe; in hardware mode 1400 -> 5.7
+MB/h; over 8 simulated hours split every hour with a browser connected (``bench/soak.py``,
+rate 10) 11 MB per hour of wall time, most of it in the first ten minutes.
 The consoles record that way, since a session has no length bound. Such a file loads and passes
 ``rerun rrd verify --check-footers false``; ``rerun rrd optimize FILE -o OUT`` adds the footer
 later and compacts the chunks. Scenario runs and ``rada compare`` outputs are short and keep
