@@ -5,7 +5,7 @@ on stderr and exit code 2, never a traceback.
 
 from __future__ import annotations
 
-from app import runtime
+from app import argtypes, runtime
 
 runtime.configure_numerics()  # before numpy is imported anywhere below
 
@@ -166,6 +166,7 @@ def _run_calibrate(args) -> int:
 # ---------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     from app.plants import add_profile_argument
+    from app.record.sets import SPLIT_HELP
     from app.review.calibrate import add_arguments as calibrate_arguments
     from app.review.compare import add_arguments as compare_arguments
     from app.robot.emulator import add_arguments as emulator_arguments
@@ -173,7 +174,6 @@ def build_parser() -> argparse.ArgumentParser:
     from controllers.scripts import SCENARIOS
     from controllers.steptest import AXES
     from rada_model.linearize import SUBSYSTEMS
-    from app.record.sets import SPLIT_HELP
     from rada_model.parameter_sets import PARAM_SETS
     ap = _Parser(prog="rada", description="RADA console: simulate, tune, drive and review the "
                  "2-DOF pendulum on an omnidirectional robot.")
@@ -234,11 +234,11 @@ def build_parser() -> argparse.ArgumentParser:
     params_flags(sp, rod=False)
     sp.add_argument("--host", default="127.0.0.1",
                     help="interface to listen on (default 127.0.0.1; others print a warning)")
-    sp.add_argument("--port", type=_port, default=8080)
+    sp.add_argument("--port", type=argtypes.port, default=8080)
     sp.add_argument("--controller", choices=registry.names("console"), default="lqg")
     sp.add_argument("--light", action="store_true",
                     help="no environment map, no shadows: fast on software rendering")
-    sp.add_argument("--rate", type=_positive_float, default=1.0, help="real-time factor")
+    sp.add_argument("--rate", type=argtypes.positive_float, default=1.0, help="real-time factor")
     record_flags(sp)
     sp.add_argument("--noise", action="store_true", help="camera noise on at start")
     sp.add_argument("--weights", metavar="FILE.toml",
@@ -246,22 +246,22 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--deadman", action="store_true",
                     help="require the hold-to-drive deadman in simulation too")
     sp.add_argument("--seed", type=int, default=0)
-    sp.add_argument("--duration", type=_positive_float, metavar="S",
+    sp.add_argument("--duration", type=argtypes.positive_float, metavar="S",
                     help="run S seconds, then exit 0")
     add_profile_argument(sp)
     sp.set_defaults(func=_run_sim)
 
     sp = sub.add_parser("hardware", help="the console for the real robot (or its emulator)")
     params_flags(sp, rod=False)
-    sp.add_argument("--telemetry-port", type=_port, required=True,
+    sp.add_argument("--telemetry-port", type=argtypes.port, required=True,
                     help="UDP port the robot sends telemetry to")
     sp.add_argument("--robot", required=True, metavar="HOST:PORT",
                     help="the robot's command port")
     sp.add_argument("--host", default="127.0.0.1", help="interface for the browser console")
-    sp.add_argument("--port", type=_port, default=8080, help="browser console port")
+    sp.add_argument("--port", type=argtypes.port, default=8080, help="browser console port")
     record_flags(sp)
     sp.add_argument("--light", action="store_true")
-    sp.add_argument("--duration", type=_positive_float, metavar="S",
+    sp.add_argument("--duration", type=argtypes.positive_float, metavar="S",
                     help="run S seconds, then exit 0")
     sp.add_argument("--key-file", metavar="FILE",
                     help="the link's shared key (`rada keygen FILE`; the robot needs the same "
@@ -288,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="recordings; the base name of a split set (run.rrd, if no such file "
                          "exists) stands for its parts run-0001.rrd, run-0002.rrd, ...")
     sp.add_argument("--web", action="store_true", help="the web viewer on localhost")
-    sp.add_argument("--port", type=_port, default=None, help="web viewer port")
+    sp.add_argument("--port", type=argtypes.port, default=None, help="web viewer port")
     sp.set_defaults(func=_run_review)
 
     sp = sub.add_parser("robot-emulator", help="a separate process that behaves like the robot "
@@ -321,32 +321,12 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _port(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be 0..65535, got {v}")
-    return v
-
-
 def _split(text: str):
     from app.record.sets import parse_split
     try:
         return parse_split(text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e).removeprefix("--record-split ")) from None
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (v > 0 and v == v and v != float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return v
 
 
 def main(argv: list[str] | None = None) -> int:

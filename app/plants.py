@@ -16,8 +16,8 @@ from rada_model.profiles import PROFILE_NAMES, Profile, load_profile, profile_of
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig
 
 PROFILE_HELP = ("the simulated plant: ideal (the thesis's model), reality (a first guess of "
-                "the real robot's deviations) or a profile FILE.toml (docs/profiles.md); the controller is "
-                "still designed on --params")
+                "the real robot's deviations) or a profile FILE.toml (docs/profiles.md); the "
+                "controller is still designed on --params")
 
 
 def add_profile_argument(parser: argparse.ArgumentParser, help: str = PROFILE_HELP,
@@ -74,13 +74,3 @@ def plant_choices(design: Params, profile: Profile | None) -> tuple[dict[str, Pr
     return choices, label
 
 
-def describe(profile: Profile) -> str:
-    """One line: the profile's name, base and what it overrides (for banners)."""
-    parts = [f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-             for k, v in profile.overrides.items()]
-    cam = profile.camera
-    noisy = "noise" if any(cam.noise_std) else "no noise"
-    sag = max(profile.battery_sag) * 60.0
-    sags = f"up to {sag:.3g} V/min" if sag > 0 else "none"
-    return (f"{profile.name} (base {profile.base}; {', '.join(parts) or 'no overrides'}; camera "
-            f"delay {cam.delay}, {noisy}; batteries sag {sags})")

@@ -17,6 +17,7 @@ import math
 import sys
 from pathlib import Path
 
+from app import argtypes
 from controllers.metrics import METRIC_KEYS, METRIC_UNITS
 from controllers.steptest import AXES
 from controllers.sweep import SweepSpec, chunks, robot_of_row, simulate_robots, summarize
@@ -143,41 +144,17 @@ def add_sweep_arguments(sp, params_choices) -> None:
     sp.add_argument("--weights", metavar="FILE.toml", help="LQG weights or PID gains file")
     sp.add_argument("--uncertainty", metavar="FILE.toml",
                     help="the robot's uncertainty (default static/uncertainty/thesis.toml)")
-    sp.add_argument("--samples", type=positive_int, default=1000, metavar="N",
+    sp.add_argument("--samples", type=argtypes.positive_int, default=1000, metavar="N",
                     help="robots to draw (default 1000)")
-    sp.add_argument("--seed", type=seed_arg, default=0, metavar="S")
+    sp.add_argument("--seed", type=argtypes.seed, default=0, metavar="S")
     sp.add_argument("--axis", choices=(*AXES, "both"), default="both")
     sp.add_argument("--scheduler", metavar="ADDRESS",
                     help="run on a Dask cluster, e.g. tcp://10.0.0.5:8786 (default: in process)")
-    sp.add_argument("--chunk", type=positive_int, metavar="N",
+    sp.add_argument("--chunk", type=argtypes.positive_int, metavar="N",
                     help="robots per chunk (default 50 in process, 100 a Dask task)")
     sp.add_argument("--out", metavar="FILE.parquet|FILE.csv", help="write every robot's row")
     sp.add_argument("--record", metavar="FILE.rrd", help="record the worst five runs")
     sp.add_argument("--json", action="store_true")
-
-
-def positive_int(text: str) -> int:
-    """An argparse type: a whole number >= 1."""
-    import argparse
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
-    return v
-
-
-def seed_arg(text: str) -> int:
-    """An argparse type: a seed in [0, 2**63)."""
-    import argparse
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if not 0 <= v < 2**63:
-        raise argparse.ArgumentTypeError(f"must be in [0, 2**63), got {v}")
-    return v
 
 
 def spec_from_args(args) -> SweepSpec:
@@ -343,5 +320,5 @@ def replay_text(obj: dict, row: dict, spec: SweepSpec) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["add_sweep_arguments", "parse_replay", "positive_int", "read_results", "record_runs",
-           "replay", "run_sweep", "seed_arg", "spec_from_args", "sweep_text", "write_results"]
+__all__ = ["add_sweep_arguments", "parse_replay", "read_results", "record_runs",
+           "replay", "run_sweep", "spec_from_args", "sweep_text", "write_results"]

@@ -12,40 +12,28 @@ import json
 import tomllib
 from pathlib import Path
 
+from app import argtypes
 from controllers.metrics import METRIC_UNITS
 
 
 def add_tune_arguments(sp, params_choices) -> None:
     """The flags of ``rada tune``."""
-    from app.robust import positive_int, seed_arg
     sp.add_argument("--spec", metavar="FILE.toml", required=True,
                     help="[max] and [min] tables of step-test metrics")
     sp.add_argument("--controller", choices=("lqg",), default="lqg")
     sp.add_argument("--params", choices=params_choices, default="table-4.5",
                     help="design model (default table-4.5)")
-    sp.add_argument("--robust", type=positive_int, metavar="N",
+    sp.add_argument("--robust", type=argtypes.positive_int, metavar="N",
                     help="meet the spec on the worst of N robots of the uncertainty file")
     sp.add_argument("--uncertainty", metavar="FILE.toml",
                     help="for --robust (default static/uncertainty/thesis.toml)")
     sp.add_argument("--weights", metavar="FILE.toml", help="start weights (default the thesis's)")
     sp.add_argument("--independent", action="store_true",
                     help="every diagonal entry on its own (default: x/y pairs share one)")
-    sp.add_argument("--budget", type=_positive_float, default=120.0, metavar="SECONDS")
-    sp.add_argument("--seed", type=seed_arg, default=0, metavar="S")
+    sp.add_argument("--budget", type=argtypes.positive_float, default=120.0, metavar="SECONDS")
+    sp.add_argument("--seed", type=argtypes.seed, default=0, metavar="S")
     sp.add_argument("--out", metavar="weights.toml", help="write the weights found")
     sp.add_argument("--json", action="store_true")
-
-
-def _positive_float(text: str) -> float:
-    import argparse
-    import math
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return v
 
 
 def run_tune(args) -> int:

@@ -21,11 +21,14 @@ its columns simulated as **one batch** (one plant per column). The camera delay 
 it is searched over :data:`DELAYS` with a continuous fit per value, never relaxed.
 
 Uncertainty, as a system-identification tool gives it: the covariance of the estimate is
-``s^2 (J^T J)^{-1}`` with ``J`` the Jacobian at the optimum and ``s^2 = |r|^2 / (m - n)``; the
-standard error is the root of its diagonal, the 95 % interval ``value +- t_{0.975, m - n} se``,
-and a pair whose correlation exceeds :data:`CORRELATED` in magnitude is flagged as not
-separately identifiable. A parameter that has no effect on the data (a zero column, e.g. the
-yaw friction without yaw motion) is left at its start value and said so.
+``s^2 (J^T J)^{-1}`` with ``J`` the Jacobian at the optimum and ``s^2 = |r|^2 / (m - n)``; for
+logs, whose residuals are correlated from one period to the next, the Newey-West sandwich
+``(J^T J)^{-1} S (J^T J)^{-1} m / (m - n)`` instead (``S`` the long-run covariance of the
+score, Bartlett weights, :meth:`_Problem.long_run`); the standard error is the root of its
+diagonal, the 95 % interval ``value +- t_{0.975, m - n} se``, and a pair whose correlation
+exceeds :data:`CORRELATED` in magnitude is flagged as not separately identifiable. A parameter
+that has no effect on the data (a zero column, e.g. the yaw friction without yaw motion) is left
+at its start value and said so.
 
 The free ``V_bat`` (and ``V_quad``) of a log fit is the effective voltage of that battery at
 the log's start: the replay drives the plant with the logged readings scaled by

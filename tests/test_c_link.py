@@ -437,6 +437,7 @@ def _free_port() -> int:
     return port
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("build, keyed", [("strict", True), ("strict", False),
                                           ("sanitized", True)])
 def test_the_onboard_example_follows_commands_and_falls_back_without_them(onboard, tmp_path,

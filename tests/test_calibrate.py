@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from app.review.calibrate import parse_free, prepare_run
-from app.review.logs import RobotLog, frozen_rows, load_log, write_csv
+from app.review.logs import RobotLog, load_log, write_csv
 from controllers.calibrate import (
     BOUNDS,
     DEFAULT_FREE,
@@ -22,6 +22,7 @@ from controllers.calibrate import (
     resolve_free,
     simulate_run,
 )
+from controllers.closed_loop import frozen
 from controllers.scripts import ExciteScript
 from rada_model.names import OUTPUT_NAMES
 from rada_model.parameter_sets import parameter_set
@@ -52,10 +53,10 @@ def truth_profile():
 
 def log_of(run, U, controller="lqg") -> RobotLog:
     n = run.n
-    return RobotLog(t=frozen_rows(np.arange(n) * 0.01), y=frozen_rows(run.y),
-                    positions=frozen_rows(run.positions), refs=frozen_rows(run.refs),
-                    batteries=frozen_rows(run.batteries), U=frozen_rows(U),
-                    motors=frozen_rows(np.full((n, 8), np.nan)), controller=controller,
+    return RobotLog(t=frozen(np.arange(n) * 0.01), y=frozen(run.y),
+                    positions=frozen(run.positions), refs=frozen(run.refs),
+                    batteries=frozen(run.batteries), U=frozen(U),
+                    motors=frozen(np.full((n, 8), np.nan)), controller=controller,
                     controller_from_log=True, source="synthetic")
 
 
@@ -145,7 +146,7 @@ def test_gaps_and_a_changed_controller_are_cut_with_a_message(synthetic):
     run = load_log(synthetic)
     t = np.array(run.t)
     t[3000:] += 0.3  # 0.3 s of lost telemetry at 30 s
-    gap = RobotLog(t=frozen_rows(t), y=run.y, positions=run.positions, refs=run.refs,
+    gap = RobotLog(t=frozen(t), y=run.y, positions=run.positions, refs=run.refs,
                    batteries=run.batteries, U=run.U, motors=run.motors, source="gappy",
                    gaps=((float(t[2999]), float(t[3000])),))
     r, notes = prepare_run(gap)

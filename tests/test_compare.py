@@ -279,8 +279,8 @@ def test_recording_without_robot_clock_uses_sim_time(tmp_path):
 
 
 def test_live_hardware_recording_pattern(tmp_path):
-    """What app.hardware logs per packet: log_sample real (with robot_time) and the shadow's
-    sample on its own clock; no controller event, so the default (or --controller) applies."""
+    """Per-packet `log_sample` logging (real with robot_time, the shadow's sample on its own
+    clock) writes no controller event, so the default (or --controller) applies."""
     path = tmp_path / "live.rrd"
     shadow = ClosedLoop(registry.build("lqg", parameter_set()), Simulator(parameter_set()))
     n = 200

@@ -1538,6 +1538,7 @@ def test_receiver_end_to_end_with_garbage_duplicates_and_late_packets(udp):
     assert not rx.alive
 
 
+@pytest.mark.realtime
 def test_receiver_goes_stale_100_ms_after_the_sender_stops(udp):
     got = Collector()
     with TelemetryReceiver(0, on_packet=got) as rx:
@@ -1654,7 +1655,7 @@ def test_command_link_and_heartbeat_rule():
         assert wait_until(lambda: rx.stats.accepted == 5)
         cmd, t_arr = rx.latest()
         assert cmd == sent[-1] and cmd.timestamp == pytest.approx(10.25)
-        refs, lost = rx.refs_in_force()
+        refs, lost = rx.refs_in_force(now=t_arr)  # at its arrival: no wall-clock race
         assert not lost and refs.tolist() == [0.4, 0.35, -0.1]
         np.testing.assert_array_equal(cmd.references(), [0, 0, 0.4, 0.35, -0.1])
         # the heartbeat rule: refs zero once the commands stop for the timeout
@@ -1665,7 +1666,7 @@ def test_command_link_and_heartbeat_rule():
         stop = tx.send(0.3, 0.2, 0.2, stop=True)
         assert stop.heartbeat == 0 and stop.seq == 5
         assert wait_until(lambda: rx.latest()[0].seq == 5)
-        refs, lost = rx.refs_in_force()
+        refs, lost = rx.refs_in_force(now=rx.latest()[1])  # at its arrival: no clock race
         assert not lost and refs.tolist() == [0.0, 0.0, 0.0]
         with pytest.raises(ValueError, match="xdot_ref must be finite"):
             tx.send(0.0, math.nan, 0.0)
@@ -1789,8 +1790,8 @@ def test_keyed_link_over_loopback_handshakes_and_survives_a_robot_restart(udp):
         assert cs.sessions == 2 and rs.sessions == 1
         assert cs.received == cs.accepted + cs.dropped_total == 13
         assert (cs.accepted, rs.accepted, rs.received) == (10, 5, 6)
-        cmd, _ = robot.rx.latest()
-        assert cmd.xdot_ref == 0.2 and robot.rx.refs_in_force()[1] is False
+        cmd, t_arr = robot.rx.latest()
+        assert cmd.xdot_ref == 0.2 and robot.rx.refs_in_force(now=t_arr)[1] is False
     finally:
         robot.close()
         console.close()

@@ -161,8 +161,8 @@ def test_a_replay_streams_at_its_pace_then_says_it_stopped(tmp_path):
         t = np.array([p[0] for p in poses])
         assert 0.5 < t[-1] - t[0] < 5.0  # about 1 s: paced, not dumped
         assert poses[-1][1] == pytest.approx([0.99, -0.5, -0.1, 0, 0, 0])
-        time.sleep(STALE_AFTER_S + 0.1)
-        assert "finished" in src.status() and not src.ok()
+        later = time.monotonic() + STALE_AFTER_S + 0.1  # the source's clock (monotonic), ahead
+        assert "finished" in src.status(later) and not src.ok(later)
     finally:
         src.close()
 

@@ -1,5 +1,5 @@
-"""Tests of app.record (schema, writer): round trips through real .rrd files, rerun's verifier, signals, a disk
-that fills, bad paths, the viewer launcher and the drawing-frame poses."""
+"""Tests of app.record (schema, writer): round trips through real .rrd files, rerun's verifier,
+signals, a disk that fills, bad paths, the viewer launcher and the drawing-frame poses."""
 
 from __future__ import annotations
 
@@ -80,7 +80,8 @@ def make_snapshot(k: int, mode: str) -> Snapshot:
 
 
 def read(path, index: str | None, contents):
-    return RrdReader(str(path)).stream().collect().reader(index=index, contents=contents).to_pandas()
+    return (RrdReader(str(path)).stream().collect().reader(index=index, contents=contents)
+            .to_pandas())
 
 
 def scalars(df, path: str) -> np.ndarray:
@@ -217,8 +218,8 @@ def test_log_sample_scenario_hook_and_pause(tmp_path, params):
     assert rec.rows_logged["sim"] == 51 and rec.rows_skipped == 1
     df = read(path, "sim_time", ["/sim/theta", "/sim/state/psi"])
     np.testing.assert_allclose(scalars(df, "/sim/theta")[:50], 0.001 * np.arange(50))
-    np.testing.assert_array_equal(scalars(df, "/sim/state/psi"), np.r_[np.arange(50.0),
-                                                                      make_sample(50, "sim").state[2]])
+    last_psi = make_sample(50, "sim").state[2]
+    np.testing.assert_array_equal(scalars(df, "/sim/state/psi"), np.r_[np.arange(50.0), last_psi])
 
 
 def views(container) -> dict:

@@ -39,9 +39,7 @@ from tests.test_recorder import (
     make_sample,
     make_snapshot,
     read,
-    scalars,
     step_held,
-    times_s,
     verify,
 )
 

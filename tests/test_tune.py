@@ -103,6 +103,7 @@ def test_the_budget_and_the_seed_on_an_injected_clock(params):
     assert stop.stopped == "asked" and stop.generations == 0
 
 
+@pytest.mark.realtime
 def test_rada_tune_meets_the_benchmark_spec_and_writes_loadable_weights(tmp_path):
     spec = tmp_path / "spec.toml"
     spec.write_text(TuneSpec.from_mapping(BENCH).to_toml())

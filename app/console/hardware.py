@@ -136,8 +136,7 @@ class HardwareCore:
         self.t = 0.0
         """The robot's run time of the latest packet [s]."""
         self.packets_logged = 0
-        self.packets_taken = 0
-        """Telemetry packets taken by the loop (logged or not)."""
+        """Telemetry packets recorded."""
         self.updates = 0
         """Packets and motion-capture poses taken: the snapshot's ``k``, which the dashboard
         redraws the scene on (``packets_logged`` stays 0 without a recording)."""
@@ -288,7 +287,6 @@ class HardwareCore:
         (with the link's totals after it: packets lost and dropped so far)."""
         prev = self.real
         self.real, self.real_received_at = pkt, recv_time
-        self.packets_taken += 1
         self.updates += 1
         self.robot_simulated = Flag.SIMULATED in pkt.flags  # a real robot: the deadman, always
         self.teleop.scripts_need_deadman = not (self.scripted and self.robot_simulated)

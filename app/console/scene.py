@@ -603,10 +603,6 @@ class RobotScene:
         self._trail_t_last = None
         self.trail.points = self._parked(float(self.state[State.X]), float(self.state[State.Y]))
 
-    def set_visible(self, visible: bool) -> None:
-        """Show or hide the whole robot."""
-        self.root.visible = bool(visible)
-
 
 def follow_camera(client: Any, state: np.ndarray) -> None:
     """Point a client's camera at the robot, keeping the current viewing offset.

@@ -64,8 +64,6 @@ VOLTAGE_MIN, VOLTAGE_MAX = 0.0, 60.0
 
 TELEMETRY_RATE_HZ = 100.0
 """The robot's telemetry rate."""
-COMMAND_MIN_RATE_HZ = 20.0
-"""The console sends commands at least this often while a driver holds the deadman."""
 HEARTBEAT_DEADLINE_S = 0.3
 """The robot's references are zero at most this long after the last command arrived."""
 HEARTBEAT_TIMEOUT_S = 0.25

@@ -101,7 +101,6 @@ def _endpoint(endpoint: Endpoint | None, receives: PacketType, who: str) -> Endp
 class _Receiver(Generic[P]):
     """A bound UDP socket and a thread that decodes, sequences and dispatches packets."""
 
-    _expects: type = Telemetry
     _ptype = PacketType.TELEMETRY
 
     def __init__(self, port: int = 0, host: str = "127.0.0.1",
@@ -270,7 +269,6 @@ class TelemetryReceiver(_Receiver[Telemetry]):
         recording logs beside it).
     """
 
-    _expects = Telemetry
     _ptype = PacketType.TELEMETRY
 
 
@@ -282,7 +280,6 @@ class CommandReceiver(_Receiver[CommandPacket]):
     (``receives=PacketType.COMMAND``), shared with its :class:`TelemetrySender`.
     """
 
-    _expects = CommandPacket
     _ptype = PacketType.COMMAND
 
     def refs_in_force(self, now: float | None = None,

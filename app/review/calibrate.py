@@ -121,21 +121,15 @@ def prepare_run(log, controller: str | None = None):
     return run, notes
 
 
-def _same(a: str, b: str) -> bool:
-    try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return os.path.realpath(a) == os.path.realpath(b)
-
-
 def check_out(out: str | None, inputs: list[str]) -> None:
     """Refuse an ``--out`` that is one of the inputs, or not a ``.toml``."""
     if out is None:
         return
     if not out.lower().endswith(".toml"):
         raise ValueError(f"--out {out}: a profile is a .toml file")
+    from app.review.logs import same_file
     for i in inputs:
-        if i and os.path.exists(i) and os.path.exists(out) and _same(out, i):
+        if i and os.path.exists(i) and os.path.exists(out) and same_file(out, i):
             raise ValueError(f"--out {out} is an input ({i}); calibration never writes over an "
                              "input: choose another file")
     parent = Path(out).resolve().parent

@@ -7,11 +7,11 @@ followed and the battery voltages it reported, and comparing the two responses (
 1. ``app.review.logs.load_log`` reads the robot's run, either the console's own capture (an
    ``.rrd`` that ``rada hardware --record`` wrote) or a CSV written by the robot's logger
    (columns in ``docs/compare.md``), into a ``RobotLog`` on a 10 ms grid;
-2. :func:`compare` runs the shadow simulation (a :class:`controllers.closed_loop.ClosedLoop`) one period per row with the
-   log's references and batteries, writes both into one hardware-mode ``.rrd`` (``/real`` from
-   the log, ``/sim`` from the simulation), finds the thesis's step test in the references and
-   computes :func:`controllers.metrics.step_metrics` for both, plus the RMS difference of every
-   output;
+2. :func:`compare` runs the shadow simulation (a :class:`controllers.closed_loop.ClosedLoop`) one
+   period per row with the log's references and batteries, writes both into one hardware-mode
+   ``.rrd`` (``/real`` from the log, ``/sim`` from the simulation), finds the thesis's step test in
+   the references and computes :func:`controllers.metrics.step_metrics` for both, plus the RMS
+   difference of every output;
 3. :func:`add_arguments` / :func:`run_from_args` are the ``rada compare`` sub-command: a
    side-by-side table, or JSON with ``--json``.
 
@@ -38,8 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from app.review.logs import RobotLog, frozen_rows, load_log, with_mocap_positions
+from app.review.logs import RobotLog, load_log, same_file, with_mocap_positions
 from controllers import registry
+from controllers.closed_loop import frozen
 from controllers.metrics import METRIC_UNITS
 from controllers.steptest import AXIS_COLUMNS
 from rada_model.names import OUTPUT_NAMES, Output
@@ -247,10 +248,11 @@ def compare(log: RobotLog, params, controller: str | None = None,
             out_rrd: str | os.PathLike | None = None, plant=None) -> CompareResult:
     """Run the shadow simulation on ``log``'s references and batteries and compare.
 
-    One shadow period (:class:`controllers.closed_loop.ClosedLoop`) per row. If ``out_rrd`` is given, a hardware-mode
-    recording is written with ``/real`` from the log (``sim_time = t - t0``, ``robot_time =
-    t``), ``/sim`` from the simulation, ``/ref`` the references, the controller on ``/events``
-    and the metric tables (``real ...``, ``sim ...``, ``rms real - sim``) on ``/metrics``.
+    One shadow period (:class:`controllers.closed_loop.ClosedLoop`) per row. If ``out_rrd`` is
+    given, a hardware-mode recording is written with ``/real`` from the log (``sim_time = t - t0``,
+    ``robot_time = t``), ``/sim`` from the simulation, ``/ref`` the references, the controller on
+    ``/events`` and the metric tables (``real ...``, ``sim ...``, ``rms real - sim``) on
+    ``/metrics``.
 
     Parameters
     ----------
@@ -276,7 +278,7 @@ def compare(log: RobotLog, params, controller: str | None = None,
     """
     from app.record.writer import open_recorder
     from app.snapshot import Snapshot
-    from controllers.closed_loop import ClosedLoop, Sample, frozen
+    from controllers.closed_loop import ClosedLoop, Sample
     from controllers.metrics import fit_percent
     from rada_model.simulator import CameraConfig, Simulator
 
@@ -338,13 +340,13 @@ def compare(log: RobotLog, params, controller: str | None = None,
     finally:
         if rec is not None:
             rec.close()
-    sim_log = RobotLog(t=log.t, y=frozen_rows(sy), positions=frozen_rows(sp), refs=log.refs,
-                       batteries=frozen_rows(sb), U=frozen_rows(su), motors=frozen_rows(sm),
+    sim_log = RobotLog(t=log.t, y=frozen(sy), positions=frozen(sp), refs=log.refs,
+                       batteries=frozen(sb), U=frozen(su), motors=frozen(sm),
                        controller=ctrl,
                        controller_from_log=False, source=f"simulation ({params.name})")
     if rec is not None and rec.failed:
         notes.append(f"the recording failed: {rec.status}")
-    return CompareResult(log=log, sim=sim_log, sim_states=frozen_rows(states), sim_status=status,
+    return CompareResult(log=log, sim=sim_log, sim_states=frozen(states), sim_status=status,
                          controller=ctrl, params=params.name, step=step, real_metrics=real_m,
                          sim_metrics=sim_m, difference=diff, rms=rms, fit=fit,
                          profile=plant.name if plant is not None else None,
@@ -428,13 +430,6 @@ def format_result(res: CompareResult) -> str:
     return "\n".join(lines)
 
 
-def _same_file(a: str, b: str) -> bool:
-    try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return os.path.realpath(a) == os.path.realpath(b)
-
-
 def run_from_args(args: argparse.Namespace) -> int:
     """Run ``rada compare`` from parsed arguments: print the report, write the ``.rrd``.
 
@@ -446,7 +441,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     from app.plants import plant_profile
     from rada_model.parameter_sets import parameter_set
     out = args.out or default_out(args.log)  # errors: app.cli.main makes them one line
-    if os.path.exists(args.log) and _same_file(out, args.log):
+    if os.path.exists(args.log) and same_file(out, args.log):
         raise ValueError(f"--out {out} is the log itself; choose another file")
     params = parameter_set(args.params)
     plant = plant_profile(args.profile)

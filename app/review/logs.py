@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from controllers import registry
+from controllers.closed_loop import frozen
 from rada_model.names import (
     BATTERY_NAMES,
     INPUT_NAMES,
@@ -48,6 +49,14 @@ CSV_OPTIONAL = INPUT_NAMES + MOTOR_NAMES + ("controller",)
 """CSV columns a log may have; absent commands are NaN (``not logged``)."""
 CSV_NONE_LABELS = ("", "none")
 """``controller`` cells that say nothing about the controller."""
+
+
+def same_file(a: str, b: str) -> bool:
+    """``a`` and ``b`` name one file (or, for files not there, the same resolved path)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
 
 
 # ---------------------------------------------------------------------------- the log
@@ -122,13 +131,6 @@ class RobotLog:
     def duration(self) -> float:
         """``t[-1] - t[0]`` [s]."""
         return float(self.t[-1] - self.t[0])
-
-
-def frozen_rows(a: np.ndarray) -> np.ndarray:
-    """A read-only float copy (the arrays of a :class:`RobotLog`)."""
-    arr = np.array(a, dtype=float)
-    arr.setflags(write=False)
-    return arr
 
 
 def load_log(path: str | os.PathLike, controller: str = "lqg") -> RobotLog:
@@ -557,7 +559,7 @@ def _regularise(name: str, cols: dict, controller: str, from_log: bool,
                          f"10 ms grid ({n} -> {grid.size} rows; references held)")
             t = grid
             resampled = True
-    return RobotLog(t=frozen_rows(t), **{k: frozen_rows(v) for k, v in data.items()},
+    return RobotLog(t=frozen(t), **{k: frozen(v) for k, v in data.items()},
                     controller=controller, controller_from_log=from_log, source=name,
                     resampled=resampled, notes=tuple(notes), gaps=gaps,
                     controller_change_t=cols.get("_change_t"))
@@ -605,4 +607,4 @@ def with_mocap_positions(log: RobotLog, path: str | os.PathLike) -> RobotLog:
     if stale:
         notes.append(f"{stale} rows are more than {MOCAP_GAP_S:g} s after their "
                      "motion-capture pose (held)")
-    return replace(log, positions=frozen_rows(xy[held]), notes=tuple(notes))
+    return replace(log, positions=frozen(xy[held]), notes=tuple(notes))
