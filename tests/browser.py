@@ -119,17 +119,32 @@ def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360):
     return pages
 
 
+def page_clock_offset(page) -> float:
+    """The page's epoch clock (``performance.timeOrigin + performance.now()``) minus this
+    process's ``time.time()`` [s], read at the middle of one round trip."""
+    t0 = time.time()
+    t_page = page.evaluate("() => performance.timeOrigin + performance.now()") / 1e3
+    t1 = time.time()
+    return t_page - (t0 + t1) / 2
+
+
 def hold_button(page, label: str, seconds: float) -> float:
     """Press the button ``label`` with a real pointer for ``seconds`` and let go; returns the
-    time the page took the pointer up (its event's own timestamp, epoch seconds)."""
+    time the page took the pointer up on this process's clock (``time.time()``): the event's own
+    timestamp, moved by the page's clock offset, and kept within the call that let go (a page
+    clock a little off cannot put the release before the pointer went up, or after)."""
     page.evaluate("""() => window.addEventListener('pointerup',
         e => { window.__pointer_up = performance.timeOrigin + e.timeStamp; }, true)""")
     box = page.get_by_role("button", name=label).bounding_box()
     page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
     page.mouse.down()
     time.sleep(seconds)
+    offset = page_clock_offset(page)
+    before = time.time()
     page.mouse.up()
-    return page.evaluate("() => window.__pointer_up") / 1e3
+    after = time.time()
+    up = page.evaluate("() => window.__pointer_up") / 1e3 - offset
+    return min(max(up, before), after)
 
 
 def rises(values, level: float = 0.02) -> int:

@@ -1,10 +1,40 @@
 """Shared fixtures. Environment for fast, deterministic numerics is set before numpy loads."""
 
 import os
+import signal
+import warnings
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import psutil  # noqa: E402
 import pytest  # noqa: E402
+
+# A suite started in the background by a non-interactive shell inherits SIGINT ignored, and so
+# would every child it starts: the tests that stop a child with Ctrl-C (SIGINT) would then wait
+# for nothing. A handler here (not SIG_IGN) is reset to the default in each exec'd child.
+signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+@pytest.fixture(autouse=True)
+def _no_process_outlives_its_test():
+    """Kill what a test leaves running (a child its own clean-up missed, e.g. after a failed
+    assertion), so that it cannot load the machine for the tests after it; warns naming it."""
+    me = psutil.Process()
+    before = {p.pid for p in me.children(recursive=True)}
+    yield
+    left = [p for p in me.children(recursive=True) if p.pid not in before]
+    if not left:
+        return
+    _, alive = psutil.wait_procs(left, timeout=2.0)  # a child still exiting by itself
+    for p in alive:
+        try:
+            name = " ".join(p.cmdline()[:3])
+            p.kill()
+            warnings.warn(f"killed process {p.pid} ({name}) left running by the test",
+                          stacklevel=1)
+        except psutil.Error:
+            pass
+    psutil.wait_procs(alive, timeout=5.0)
 
 
 @pytest.fixture(scope="session")

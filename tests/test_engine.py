@@ -182,8 +182,16 @@ def test_a_chunk_that_fails_for_good_stops_the_sweep_keeping_what_was_done(param
     spec = SweepSpec(Uncertainty.from_text("", nominal=params), axes=("x",)).validate()
     run = eng.run_chunks(Broken(), spec, chunks(4, 2), progress=False)
     assert run.done == 2 and not run.complete and "KilledWorker" in run.error
-    bad = Uncertainty.from_text('[params.V_bat]\ndist = "normal"\nmean = 0.5\nstd = 1.0\n',
-                                nominal=params)
-    with pytest.raises(ValueError, match="robot"):  # a draw V_bat cannot take: bad input
-        eng.run_chunks(eng.LocalEngine(), SweepSpec(bad, axes=("x",)).validate(),
-                       chunks(20, 10), progress=False)
+    with pytest.raises(ValueError, match=r"\[params.V_bat\].*positive"):  # refused when read
+        Uncertainty.from_text('[params.V_bat]\ndist = "normal"\nmean = 0.5\nstd = 1.0\n',
+                              nominal=params)
+
+    class BadInput:  # a robot its parameters cannot be: bad input, raised, not kept as an error
+        name = "bad-input"
+
+        def map(self, spec, chunks):
+            yield eng.LocalEngine().map(spec, chunks[:1]).__next__()
+            raise ValueError("robot 3: parameter V_bat must be positive, got -0.1 [V]")
+
+    with pytest.raises(ValueError, match="robot 3"):
+        eng.run_chunks(BadInput(), spec, chunks(4, 2), progress=False)

@@ -400,7 +400,12 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
         x_ref = [s.refs[Output.XDOT] for s in held]  # the robot's reference in force
         assert br.rises(x_ref) == 1 and max(x_ref) == pytest.approx(0.2)
         first = next(i for i, r in enumerate(x_ref) if r > 0.02)
-        assert min(x_ref[first:]) > 0.02  # not a single gap while held
+        gaps = [(round(t - released, 3), s.gate, round(s.deadman_max_gap_s, 3), s.health.stale,
+                 s.health.missed, s.health.lost) for t, s in seen[first:]
+                if t < released and s.refs[Output.XDOT] <= 0.02]
+        # not a single gap while held; if one comes, say why (time to the release [s], the
+        # console's gate, the largest heartbeat gap, stale telemetry, missed periods, lost packets)
+        assert not gaps, f"the reference in force fell while held: {gaps[:3]}"
         assert np.mean([s.main.y[Output.XDOT] for s in held[-100:]]) == pytest.approx(0.2,
                                                                                   abs=0.02)
         zero = next(t for t, s in seen if t >= released and s.refs[Output.XDOT] == 0.0)

@@ -114,14 +114,23 @@ def test_the_monte_carlo_child_gives_the_sweep_rows_and_drops_a_replaced_job(par
     assert prio == (19, 19)
 
 
+def autogroup_nice(pid):
+    """A process's autogroup nice, or 19 where the kernel has no autogroup scheduling (the file
+    is missing or empty: the thread nice is then all that ranks the child)."""
+    try:
+        with open(f"/proc/{pid}/autogroup") as f:
+            text = f.read()
+    except OSError:
+        return 19
+    return int(text.split("nice")[-1]) if "nice" in text else 19
+
+
 def rb_priority(pid):
     """(thread nice, autogroup nice) of a child."""
     import os
     deadline = time.monotonic() + 30
     while True:  # the child renices itself once it runs
-        nice = os.getpriority(os.PRIO_PROCESS, pid)
-        with open(f"/proc/{pid}/autogroup") as f:
-            group = int(f.read().split("nice")[-1])
+        nice, group = os.getpriority(os.PRIO_PROCESS, pid), autogroup_nice(pid)
         if (nice, group) == (19, 19) or time.monotonic() > deadline:
             return nice, group
         time.sleep(0.1)
