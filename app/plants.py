@@ -15,8 +15,8 @@ from rada_model.parameters import Params
 from rada_model.profiles import PROFILE_NAMES, Profile, load_profile, profile_of_params
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig
 
-PROFILE_HELP = ("the simulated plant: ideal (the thesis's model), reality (a first guess of "
-                "the real robot's deviations) or a profile FILE.toml (docs/profiles.md); the "
+PROFILE_HELP = ("the simulated plant: ideal (the thesis's model), reality (the real robot, "
+                "calibrated to the thesis's step tests, docs/reality.md) or a profile FILE.toml (docs/profiles.md); the "
                 "controller is still designed on --params")
 
 

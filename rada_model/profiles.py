@@ -3,8 +3,9 @@
 A profile is the true plant (a named parameter set with overrides), its camera (noise and delay)
 and its batteries (voltages at the start, how fast they sag, how noisily they are reported).
 ``static/profiles/ideal.toml`` (the thesis's model itself) and ``static/profiles/reality.toml``
-(a hand-set first guess of the real robot's deviations) are the built-in ones; every command
-that simulates a plant takes ``--profile NAME|FILE.toml``. The format (``docs/profiles.md``)::
+(the real robot, calibrated to the thesis's real-robot step tests: ``docs/reality.md``) are the
+built-in ones; every command that simulates a plant takes ``--profile NAME|FILE.toml``. The
+format (``docs/profiles.md``)::
 
     base = "table-4.6"           # a parameter set of `rada params`
     description = "..."          # optional, one line of text

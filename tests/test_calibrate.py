@@ -263,3 +263,28 @@ def test_battery_and_noise_estimates():
     ang, pos = noise_estimate([run])
     assert math.degrees(ang) == pytest.approx(0.05, rel=0.1) and pos == pytest.approx(2e-4,
                                                                                       rel=0.1)
+
+
+def test_the_reality_profile_is_the_fit_of_the_thesis_figures(params):
+    """static/profiles/reality.toml is what fitting static/targets/thesis-real-robot.toml from
+    static/targets/reality-start.toml gives (docs/reality.md); here at the fit's camera delay
+    only and from the start profile only (the full fit also tries 0, 2 and 3 samples and a start
+    in the middle of every range, each ending worse: docs/reality.md)."""
+    from controllers.calibrate import TARGET_FREE, fit_targets
+    from controllers.targets import read_targets
+    targets = read_targets(ROOT / "static/targets/thesis-real-robot.toml")
+    start = load_profile(ROOT / "static/targets/reality-start.toml")
+    shipped = load_profile("reality")
+    assert shipped.camera.delay == start.camera.delay == 1
+    cal = fit_targets(targets, params, start, TARGET_FREE, delays=(1,), starts=1)
+    for name in cal.names:
+        assert cal.values[name] == pytest.approx(getattr(shipped.params, name), rel=1e-4), name
+
+    def rms(when):  # RMS relative error of the twenty figures
+        err = [(m[when] - m["target"]) / m["target"] for axes in cal.metrics.values()
+               for cells in axes.values() for m in cells.values()]
+        return math.sqrt(sum(e * e for e in err) / len(err))
+
+    assert len(cal.fit_after) == 20
+    assert rms("before") == pytest.approx(0.371, abs=0.005)
+    assert rms("after") == pytest.approx(0.223, abs=0.005)

@@ -12,9 +12,10 @@ Profiles (``rada_model.profiles``, files in ``static/profiles/``, or any FILE.to
 format, ``docs/profiles.md``):
 
 ``reality`` (the default)
-    A hand-set first guess of the real robot's deviations (not yet calibrated): its plant
-    parameters, camera noise and delay, and slowly sagging batteries. The plant is driven by the true voltages; the telemetry reports them with the
-    profile's seeded measurement noise, as the robot's ADC would.
+    The real robot as calibrated to the thesis's real-robot step tests (``docs/reality.md``):
+    its plant parameters, camera noise and delay, and slowly sagging batteries. The plant is
+    driven by the true voltages; the telemetry reports them with the profile's seeded
+    measurement noise, as the robot's ADC would.
 ``ideal``
     The thesis's model itself: Table 4.5, no offsets, no noise, no delay, no ovality, nominal
     batteries.
@@ -635,8 +636,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         help="UDP port to receive commands on, on 127.0.0.1 (HOST:PORT binds "
                              "another interface; 0 picks a free port)")
     parser.add_argument("--profile", default="reality", metavar="NAME|FILE.toml",
-                        help="the robot's plant: reality (a first guess of the real robot's "
-                             "deviations), ideal (the thesis's model) or a profile "
+                        help="the robot's plant: reality (the real robot, calibrated to the "
+                             "thesis's step tests), ideal (the thesis's model) or a profile "
                              "file (docs/profiles.md); default reality")
     parser.add_argument("--seed", default="0", metavar="N",
                         help="seed of the noise (default 0)")
