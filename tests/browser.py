@@ -24,6 +24,7 @@ def open_console(browser, url: str, width: int = 1400, height: int = 900,
                                      .some(c => c.width * c.height > 0)""",
                            timeout=timeout_s * 1000)
     page.get_by_text("Teleop", exact=True).first.wait_for(timeout=timeout_s * 1000)
+    no_raised_priority()
     time.sleep(1.0)
     return page
 
@@ -77,6 +78,20 @@ def chromium_pids() -> set[int]:
             except OSError:
                 pass
     return out
+
+
+def no_raised_priority() -> None:
+    """Chromium run as root raises its browser and GPU processes to nice -8 (display-critical
+    work). Here the page renders its WebGL scene in software, so those processes would preempt
+    the console's own 100 Hz loops on this 2-core machine (in use the browser has a GPU, or a
+    machine of its own). Every Chromium thread above the normal priority goes back to nice 0."""
+    for pid in chromium_pids():
+        try:
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                if os.getpriority(os.PRIO_PROCESS, int(tid)) < 0:
+                    os.setpriority(os.PRIO_PROCESS, int(tid), 0)
+        except OSError:  # gone meanwhile
+            pass
 
 
 def renice_browsers(exclude: set[int] = frozenset()) -> None:
@@ -136,6 +151,7 @@ def hold_button(page, label: str, seconds: float) -> float:
     page.evaluate("""() => window.addEventListener('pointerup',
         e => { window.__pointer_up = performance.timeOrigin + e.timeStamp; }, true)""")
     box = page.get_by_role("button", name=label).bounding_box()
+    no_raised_priority()
     page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
     page.mouse.down()
     time.sleep(seconds)

@@ -361,16 +361,32 @@ def test_the_hardware_console_shows_robot_ghost_and_link_health(params, artifact
         emu.wait(timeout=20)
 
 
+def falls_while_held(seen, released):
+    """Each snapshot, before ``released``, after the reference in force first rose, in which it
+    was down again: (time to the release [s], the console's gate, its status message, the
+    largest heartbeat gap [s], stale telemetry, missed periods, lost packets)."""
+    held = [s for t, s in seen if t < released]
+    x_ref = [s.refs[Output.XDOT] for s in held]
+    first = next((i for i, r in enumerate(x_ref) if r > 0.02), len(x_ref))
+    return [(round(t - released, 3), s.gate, s.message, round(s.deadman_max_gap_s, 3),
+             s.health.stale, s.health.missed, s.health.lost) for t, s in seen[first:len(held)]
+            if s.refs[Output.XDOT] <= 0.02]
+
+
 @pytest.mark.browser
 def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifacts):
     """Hardware mode's own process against the emulator process, 10 other clients connected:
     Chromium holds "Hold to drive" for 8 s; the robot's reference in force (its telemetry) rises
     exactly once and the robot follows; letting go zeroes it within 0.3 s of the pointer going
-    up, plus the link's latency."""
+    up, plus the link's latency.
+
+    One hold is tried again, once, if the reference fell only because the robot's telemetry went
+    stale (the link's own safety stop, a machine too loaded to run the 100 Hz loops: not the
+    deadman); a fall for any other reason, the deadman's gate above all, fails at once."""
     pw_mod = pytest.importorskip("playwright.sync_api")
     from app.console.process import SessionSpec
     from app.console.server import start_console
-    from app.console.teleop import HOLD_TIMEOUT_S
+    from app.console.teleop import GATE_STALE, HOLD_TIMEOUT_S
     from tests import browser as br
     tport, cport = free_udp_port(), free_udp_port()
     # ended in the finally: opening the crowd alone takes 30-110 s on a loaded 2-core machine
@@ -386,26 +402,38 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
             br.renice_browsers(exclude=ours)
             b = br.launch(pw)
             page = br.open_console(b, console.url, 1024, 720)
-            br.press_slider(page, "x velocity ref [m/s]", "ArrowRight", 20)
-            br.wait_until(lambda: console.session.latest.targets[0] == pytest.approx(0.2))
-            assert console.session.latest.refs[Output.XDOT] == 0.0
-            seen = []
-            console.session.add_sink(lambda s: seen.append((time.time(), s)))
-            released = br.hold_button(page, "Hold to drive", 8.0)
-            time.sleep(1.0)
+            retried = []
+            log = []
+            console.session.add_sink(lambda s: log.append((time.time(), s)))
+            for attempt in range(2):
+                # from a target of 0 (the start, or the stale link's stop), as the user would
+                br.wait_until(lambda: console.session.latest.targets[0] == 0.0
+                              and br.slider_box(page, "x velocity ref [m/s]") == 0.0)
+                br.wait_until(lambda: console.session.latest.refs[Output.XDOT] == 0.0)
+                br.press_slider(page, "x velocity ref [m/s]", "ArrowRight", 20)
+                br.wait_until(lambda: console.session.latest.targets[0] == pytest.approx(0.2))
+                assert console.session.latest.refs[Output.XDOT] == 0.0
+                start = len(log)
+                released = br.hold_button(page, "Hold to drive", 8.0)
+                time.sleep(1.0)
+                seen = log[start:]
+                falls = falls_while_held(seen, released)
+                if not falls:
+                    break
+                # not a single gap while held; if one comes, say why
+                # (the stale link's stop zeroes the target and says so; once the packets are
+                # back the gate is clear again while the reference ramps down)
+                stale = all(f[1] == GATE_STALE or f[2].startswith("telemetry stale")
+                            for f in falls)
+                assert attempt == 0 and stale, \
+                    f"the reference in force fell while held: {falls[:3]} (before: {retried})"
+                retried = falls[:3]
             assert len(console.server.get_clients()) >= 11
             b.close()
             crowd.close()
         held = [s for t, s in seen if t < released]
         x_ref = [s.refs[Output.XDOT] for s in held]  # the robot's reference in force
         assert br.rises(x_ref) == 1 and max(x_ref) == pytest.approx(0.2)
-        first = next(i for i, r in enumerate(x_ref) if r > 0.02)
-        gaps = [(round(t - released, 3), s.gate, round(s.deadman_max_gap_s, 3), s.health.stale,
-                 s.health.missed, s.health.lost) for t, s in seen[first:]
-                if t < released and s.refs[Output.XDOT] <= 0.02]
-        # not a single gap while held; if one comes, say why (time to the release [s], the
-        # console's gate, the largest heartbeat gap, stale telemetry, missed periods, lost packets)
-        assert not gaps, f"the reference in force fell while held: {gaps[:3]}"
         assert np.mean([s.main.y[Output.XDOT] for s in held[-100:]]) == pytest.approx(0.2,
                                                                                   abs=0.02)
         zero = next(t for t, s in seen if t >= released and s.refs[Output.XDOT] == 0.0)
@@ -414,7 +442,9 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
         assert gap < HOLD_TIMEOUT_S
         (artifacts / "deadman-hardware.txt").write_text(
             f"largest heartbeat gap {gap * 1e3:.0f} ms, pointer up to the robot's reference at "
-            f"zero {(zero - released) * 1e3:.0f} ms, with 10 other clients\n")
+            f"zero {(zero - released) * 1e3:.0f} ms, with 10 other clients"
+            + (f"; a first hold stopped by stale telemetry: {retried}" if retried else "")
+            + "\n")
     finally:
         console.close()
         emu.terminate()
