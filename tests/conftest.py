@@ -15,6 +15,20 @@ import pytest  # noqa: E402
 signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
+def _become_subreaper() -> None:
+    """Orphans of the tests' children (a viewer whose parent a test killed) are re-parented to
+    this process rather than to init, so the fixture below still sees them (Linux's
+    ``PR_SET_CHILD_SUBREAPER``; elsewhere nothing happens)."""
+    import ctypes
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0)  # PR_SET_CHILD_SUBREAPER
+    except (OSError, AttributeError):
+        pass
+
+
+_become_subreaper()
+
+
 @pytest.fixture(autouse=True)
 def _no_process_outlives_its_test():
     """Kill what a test leaves running (a child its own clean-up missed, e.g. after a failed
