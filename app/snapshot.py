@@ -99,3 +99,6 @@ class Snapshot:
     """The simulated plant's profile (sim mode; the shadow's in hardware mode)."""
     plants: tuple[str, ...] = ()
     """The plants the console can switch between (sim mode)."""
+    targets_rev: int = 0
+    """The teleop targets' revision (``Teleop.revision``): it changes when the session changed
+    them itself, and only then are they written back to the sliders."""

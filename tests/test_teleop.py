@@ -216,3 +216,37 @@ def test_a_waiting_script_starts_once_settled_and_a_real_robot_needs_the_deadman
         x = t.tick(deadman.now)[Output.XDOT]
         deadman.now += DT
     assert x == 0.0 and t.gate == tp.GATE_RELEASED
+
+
+def test_the_targets_revision_changes_only_when_the_session_changed_them(clock):
+    """A value a slider sent is in force as sent: no new revision, so the dashboard does not
+    write it back (an echo of an older value would move the slider under the user). Everything
+    else that changes the targets, or refuses a slider's value, is a new revision."""
+    tp_ = clock.tp
+    rev = tp_.revision
+    for v in (0.01, 0.02, 0.03):  # a user moving the slider
+        assert clock.apply(cm.SetReference(1, "x", v))
+        clock.tick()
+    assert tp_.revision == rev and tp_.target[0] == 0.03
+
+    def bumped(what) -> bool:
+        nonlocal rev
+        what()
+        changed, rev = tp_.revision != rev, tp_.revision
+        return changed
+
+    assert bumped(lambda: clock.apply(cm.SetReference(1, "x", 0.9)))  # clamped to 0.5
+    assert bumped(lambda: clock.apply(cm.NudgeReference(1, "y", 0.05)))  # a hotkey
+    assert bumped(lambda: clock.apply(cm.SetReference(2, "x", 0.1)))  # refused: not the driver
+    assert tp_.target[0] == tp.V_MAX  # the refused value left the clamped one in force
+    assert bumped(lambda: clock.apply(cm.Stop(1)))
+    assert not bumped(lambda: clock.tick(5))  # nothing changed
+    clock.apply(cm.SetReference(1, "x", 0.2))
+    rev = tp_.revision
+    assert bumped(lambda: tp_.tick(clock.now, link_ok=False))  # the stale link's stop
+    assert tp_.target[0] == 0.0
+    clock.apply(cm.SetReference(1, "x", 0.2))
+    rev = tp_.revision
+    assert bumped(lambda: clock.apply(cm.ThesisStep(1, "x")))  # from rest: the target zeroed
+    assert bumped(lambda: clock.tick(120))  # the script's step (at 1 s)
+    assert bumped(lambda: clock.apply(cm.ClientGone(1)))  # the driver gone: stopped

@@ -5,7 +5,9 @@ action into a session command (``Session.submit``) or a design request, and a re
 draws the latest snapshot inside ``server.atomic()`` at up to 60 Hz. The deadman's callbacks
 are ``async``: they run on viser's event loop in the order the browser sent them (a release is
 never overtaken by a late heartbeat), without waiting for a thread of the pool. Slider values
-the session changes (hotkeys, Stop, the deadman, clamping) are written back to the GUI; such
+the session changes (hotkeys, Stop, the deadman, clamping) are written back to the GUI, when
+``Snapshot.targets_rev`` says the session changed them, never as an echo of what a slider sent
+(an echo of an older value would move the slider back under a user still moving it); such
 programmatic updates arrive at callbacks without a client and are ignored there.
 
 GUI labels are a contract (tests and users rely on them): folders "Run", "Controller",
@@ -178,7 +180,7 @@ class Dashboard:
         self._lock = threading.Lock()
         self._plot_buf: deque = deque(maxlen=int(PLOT_WINDOW_S * PLOT_HZ))
         self._last_plot_t = -math.inf
-        self._seen_targets = None
+        self._seen_targets_rev: int | None = None
         self._seen_resets = -1
         self._running = threading.Event()
         self._thread: threading.Thread | None = None
@@ -598,13 +600,12 @@ class Dashboard:
 
     def _sync_and_plot(self, snap) -> None:
         """Slider values the session changed, the metrics table, plots, camera follow."""
-        if snap.targets is not None:
+        if snap.targets is not None and snap.targets_rev != self._seen_targets_rev:
+            self._seen_targets_rev = snap.targets_rev  # the session changed them (Teleop.revision)
             t = np.asarray(snap.targets)
-            if self._seen_targets is None or not np.array_equal(t, self._seen_targets):
-                self._seen_targets = t.copy()
-                self._sync(self.ref_x, float(t[0]))
-                self._sync(self.ref_y, float(t[1]))
-                self._sync(self.ref_yaw, math.degrees(float(t[2])))
+            self._sync(self.ref_x, float(t[0]))
+            self._sync(self.ref_y, float(t[1]))
+            self._sync(self.ref_yaw, math.degrees(float(t[2])))
         if snap.metrics is not None:
             self.metrics_md.content = metrics_table(snap.metrics_axis, snap.controller,
                                                     snap.metrics)

@@ -365,6 +365,7 @@ class HardwareCore:
             shadow=self.shadow.sample() if self.shadow is not None else None, health=health,
             mocap=self.mocap_pose,
             message=self.message, robot_time=robot_time, targets=frozen(teleop.target),
+            targets_rev=teleop.revision,
             driver=teleop.driver, deadman_required=True, deadman_held=teleop.held,
             deadman_max_gap_s=teleop.max_gap,
             gate=teleop.gate, metrics=self.metrics, metrics_axis=self.metrics_axis,

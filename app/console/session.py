@@ -307,6 +307,7 @@ class SimCore:
             refs=frozen(self.refs), main=self.last, paused=self.paused, health=health,
             message=self.message, design_time_ms=float(info.get("design_ms", math.nan)),
             max_pole=float(info.get("max_pole", math.nan)), targets=frozen(teleop.target),
+            targets_rev=teleop.revision,
             driver=teleop.driver, deadman_required=teleop.deadman_required,
             deadman_held=teleop.held, deadman_max_gap_s=teleop.max_gap, gate=teleop.gate,
             metrics=self.metrics,

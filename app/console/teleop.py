@@ -133,6 +133,11 @@ class Teleop:
         """Targets (xdot [m/s], ydot [m/s], yaw [rad])."""
         self.value = np.zeros(3)
         """References in force (xdot, ydot, yaw)."""
+        self.revision = 0
+        """Counts the changes of the targets that the browser did not make itself (a clamp, a
+        refused or nudged reference, Stop, a stop by the session, a script's step): the
+        dashboard writes the targets back to its sliders only when this changes, never to echo
+        a value a slider sent (that would move a slider back under a user still moving it)."""
         self.driver: int | None = None
         self.gone: set[int] = set()
         self.held = False
@@ -165,6 +170,16 @@ class Teleop:
         now : float
             The console's clock (the deadman's time base, wall-clock seconds).
         """
+        before = self.target.copy()
+        took = self._apply(cmd, now)
+        as_sent = (took and isinstance(cmd, cm.SetReference) and cmd.axis in AXIS_INDEX
+                   and self.target[AXIS_INDEX[cmd.axis]] == cmd.value)
+        refused = not took and isinstance(cmd, cm.SetReference | cm.NudgeReference)
+        if refused or (not as_sent and not np.array_equal(before, self.target)):
+            self.revision += 1
+        return took
+
+    def _apply(self, cmd: cm.Command, now: float) -> bool:
         cid = cmd.client_id
         if cid is not None and cid in self.gone:
             return False  # a late command from a browser that has disconnected
@@ -267,6 +282,7 @@ class Teleop:
             The robot is at rest (a waiting step test starts once it is).
         """
         self.finished = None
+        before = self.target.copy()
         if self.held and now - self.last_heartbeat > HOLD_TIMEOUT_S:
             self.held = False
             self.needs_release = True
@@ -275,6 +291,8 @@ class Teleop:
         if not link_ok and (np.any(self.target[:2]) or self.script is not None):
             self._stop("telemetry stale: teleop disabled until packets return")
         self._play_script(settled)
+        if not np.array_equal(before, self.target):
+            self.revision += 1
         self.gate = self._gate(link_ok)
         target = self.target.copy()
         if self.gate:  # gated: zero velocity at once, heading held
