@@ -16,8 +16,8 @@ from rada_model.profiles import PROFILE_NAMES, Profile, load_profile, profile_of
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig
 
 PROFILE_HELP = ("the simulated plant: ideal (the thesis's model), reality (the real robot, "
-                "calibrated to the thesis's step tests, docs/reality.md) or a profile FILE.toml (docs/profiles.md); the "
-                "controller is still designed on --params")
+                "calibrated to the thesis's step tests, docs/reality.md) or a profile "
+                "FILE.toml (docs/profiles.md); the controller is still designed on --params")
 
 
 def add_profile_argument(parser: argparse.ArgumentParser, help: str = PROFILE_HELP,

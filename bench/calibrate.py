@@ -51,19 +51,6 @@ def truth(seed: int):
     return profile, values, delay
 
 
-def log_of(run, U):
-    import numpy as np
-
-    from app.review.logs import RobotLog
-    from controllers.closed_loop import frozen
-    n = run.n
-    return RobotLog(t=frozen(np.arange(n) * 0.01), y=frozen(run.y),
-                    positions=frozen(run.positions), refs=frozen(run.refs),
-                    batteries=frozen(run.batteries), U=frozen(U),
-                    motors=frozen(np.full((n, 8), np.nan)), controller="lqg",
-                    controller_from_log=True, source="synthetic")
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=4)
@@ -71,6 +58,7 @@ def main() -> int:
     args = ap.parse_args()
 
     from app.review.calibrate import prepare_run
+    from app.review.logs import log_of_run
     from controllers.calibrate import DEFAULT_FREE, fit_runs, simulate_run
     from controllers.scripts import ExciteScript
     from rada_model.parameter_sets import parameter_set
@@ -84,7 +72,7 @@ def main() -> int:
         t0 = time.perf_counter()
         run, U = simulate_run(profile, design, "lqg", refs, seed=seed)
         rollout_s = time.perf_counter() - t0
-        fit_run, _ = prepare_run(log_of(run, U))
+        fit_run, _ = prepare_run(log_of_run(run, U))
         cal = fit_runs([fit_run], design, start, DEFAULT_FREE)
         phys = max(abs(cal.values[k] - v) / abs(v) for k, v in values.items() if k in SHIFT)
         off = max(abs(cal.values[k] - values[k]) for k in ("x_cm", "y_cm"))

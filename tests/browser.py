@@ -87,11 +87,16 @@ def no_raised_priority() -> None:
     machine of its own). Every Chromium thread above the normal priority goes back to nice 0."""
     for pid in chromium_pids():
         try:
-            for tid in os.listdir(f"/proc/{pid}/task"):
-                if os.getpriority(os.PRIO_PROCESS, int(tid)) < 0:
-                    os.setpriority(os.PRIO_PROCESS, int(tid), 0)
+            for tid in _threads(pid):
+                if os.getpriority(os.PRIO_PROCESS, tid) < 0:
+                    os.setpriority(os.PRIO_PROCESS, tid, 0)
         except OSError:  # gone meanwhile
             pass
+
+
+def _threads(pid: int) -> list[int]:
+    """The thread ids of a process (nice is per thread on Linux)."""
+    return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
 
 
 def renice_browsers(exclude: set[int] = frozenset()) -> None:
@@ -105,8 +110,8 @@ def renice_browsers(exclude: set[int] = frozenset()) -> None:
     the browsers' group gets nice 19 too (``/proc/<pid>/autogroup``), not only their threads."""
     for pid in chromium_pids() - set(exclude):
         try:
-            for tid in os.listdir(f"/proc/{pid}/task"):  # nice is per thread on Linux
-                os.setpriority(os.PRIO_PROCESS, int(tid), 19)
+            for tid in _threads(pid):
+                os.setpriority(os.PRIO_PROCESS, tid, 19)
             with open(f"/proc/{pid}/autogroup", "w") as f:
                 f.write("19")
         except OSError:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from app.review.calibrate import parse_free, prepare_run
-from app.review.logs import RobotLog, load_log, write_csv
+from app.review.logs import RobotLog, load_log, log_of_run, write_csv
 from controllers.calibrate import (
     BOUNDS,
     DEFAULT_FREE,
@@ -51,22 +51,14 @@ def truth_profile():
                          battery_sag=(0.1 / 60, 0.05 / 60), battery_noise_std=0.01)
 
 
-def log_of(run, U, controller="lqg") -> RobotLog:
-    n = run.n
-    return RobotLog(t=frozen(np.arange(n) * 0.01), y=frozen(run.y),
-                    positions=frozen(run.positions), refs=frozen(run.refs),
-                    batteries=frozen(run.batteries), U=frozen(U),
-                    motors=frozen(np.full((n, 8), np.nan)), controller=controller,
-                    controller_from_log=True, source="synthetic")
-
-
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory):
     """60 s of the excite sequence on a robot with known parameters, as a logger's CSV."""
     run, U = simulate_run(truth_profile(), parameter_set("table-4.5"), "lqg",
                           ExciteScript().references(), seed=1)
     path = tmp_path_factory.mktemp("cal") / "excite.csv"
-    write_csv(path, log_of(run, U), comment="synthetic: the excite sequence on a known robot")
+    write_csv(path, log_of_run(run, U),
+              comment="synthetic: the excite sequence on a known robot")
     return path
 
 

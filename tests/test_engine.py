@@ -169,13 +169,16 @@ def test_the_progress_bar_counts_robots(params, monkeypatch):
 
 
 class Broken:
-    """An engine whose second chunk fails for good."""
+    """An engine whose second chunk fails with ``error`` (by default: for good)."""
 
     name = "broken"
 
+    def __init__(self, error: Exception | None = None):
+        self.error = error or RuntimeError("KilledWorker: chunk 1 lost three workers")
+
     def map(self, spec, chunks):
         yield eng.LocalEngine().map(spec, chunks[:1]).__next__()
-        raise RuntimeError("KilledWorker: chunk 1 lost three workers")
+        raise self.error
 
 
 def test_a_chunk_that_fails_for_good_stops_the_sweep_keeping_what_was_done(params):
@@ -185,13 +188,7 @@ def test_a_chunk_that_fails_for_good_stops_the_sweep_keeping_what_was_done(param
     with pytest.raises(ValueError, match=r"\[params.V_bat\].*positive"):  # refused when read
         Uncertainty.from_text('[params.V_bat]\ndist = "normal"\nmean = 0.5\nstd = 1.0\n',
                               nominal=params)
-
-    class BadInput:  # a robot its parameters cannot be: bad input, raised, not kept as an error
-        name = "bad-input"
-
-        def map(self, spec, chunks):
-            yield eng.LocalEngine().map(spec, chunks[:1]).__next__()
-            raise ValueError("robot 3: parameter V_bat must be positive, got -0.1 [V]")
-
+    # a robot its parameters cannot be: bad input, raised, not kept as a chunk's error
+    bad = Broken(ValueError("robot 3: parameter V_bat must be positive, got -0.1 [V]"))
     with pytest.raises(ValueError, match="robot 3"):
-        eng.run_chunks(BadInput(), spec, chunks(4, 2), progress=False)
+        eng.run_chunks(bad, spec, chunks(4, 2), progress=False)

@@ -374,7 +374,7 @@ def falls_while_held(seen, released):
 
 
 @pytest.mark.browser
-@pytest.mark.xfail(strict=False, reason="known, open: with 10 other browser clients the "
+@pytest.mark.xfail(strict=False, raises=AssertionError, reason="known, open: with 10 other browser clients the "
                    "robot's telemetry goes stale (no packet for 0.1 s) now and then on this "
                    "2-core machine, and the link's stale rule stops teleop (issue 14's note)")
 def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifacts):
@@ -414,10 +414,12 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
                               and br.slider_box(page, "x velocity ref [m/s]") == 0.0)
                 br.wait_until(lambda: console.session.latest.refs[Output.XDOT] == 0.0)
                 br.press_slider(page, "x velocity ref [m/s]", "ArrowRight", 20)
-                br.wait_until(lambda: console.session.latest.targets[0] == pytest.approx(0.2)
-                              or console.session.latest.message.startswith("telemetry stale"))
-                assert console.session.latest.targets[0] == pytest.approx(0.2), \
-                    f"the target did not stay: {console.session.latest.message}"
+                try:
+                    br.wait_until(lambda: console.session.latest.targets[0] == pytest.approx(0.2))
+                except AssertionError:  # say why (a stale link's stop zeroes the target)
+                    latest = console.session.latest
+                    raise AssertionError(f"target {latest.targets[0]} after 20 steps of 0.01: "
+                                         f"{latest.message} (before: {retried})") from None
                 assert console.session.latest.refs[Output.XDOT] == 0.0
                 start = len(log)
                 released = br.hold_button(page, "Hold to drive", 8.0)

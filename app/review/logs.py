@@ -572,6 +572,19 @@ MOCAP_GAP_S = 0.1
 """A row whose latest motion-capture pose is older than this is noted (the pose is held)."""
 
 
+def log_of_run(run, U: np.ndarray, controller: str = "lqg", dt: float = 0.01,
+               source: str = "synthetic") -> RobotLog:
+    """A simulated run (``controllers.calibrate.Run``, e.g. of ``simulate_run``) and its
+    commands ``U`` as the robot's log would hold them: what the tests and ``bench/calibrate.py``
+    fit (the motors not logged)."""
+    n = run.n
+    return RobotLog(t=frozen(np.arange(n) * dt), y=frozen(run.y),
+                    positions=frozen(run.positions), refs=frozen(run.refs),
+                    batteries=frozen(run.batteries), U=frozen(U),
+                    motors=frozen(np.full((n, 8), np.nan)), controller=controller,
+                    controller_from_log=True, source=source)
+
+
 def with_mocap_positions(log: RobotLog, path: str | os.PathLike) -> RobotLog:
     """``log`` with its positions taken from the motion-capture poses recorded beside it
     (``/mocap/x``, ``/mocap/y`` of a ``rada hardware --mocap ... --record`` file, on the robot's
