@@ -9,6 +9,10 @@ robot emulator, benchmarks and tests): numerics, the garbage collector, the GIL,
   ``gc.freeze()`` (call it once everything is imported and built) takes the ~190,000 start-up
   objects out of the cyclic collector's sight, whose full collections otherwise took ~80 ms and
   stalled the loop for several periods.
+* :func:`realtime_thread` is for the threads of a 100 Hz loop (the session's loop, the link's
+  receiver, the emulator's loop): real-time scheduling (``SCHED_FIFO``) where the system allows
+  it, so a browser rendering its scene on the same cores cannot hold them off for the 100 ms that
+  make the robot's telemetry stale; otherwise a raised nice; otherwise as it was.
 * :func:`stop_on_signals` turns SIGINT and SIGTERM into an event the caller waits on;
   :func:`ignore_interrupts` is for a child that its parent stops.
 
@@ -27,6 +31,64 @@ from contextlib import contextmanager
 
 SWITCH_INTERVAL_S = 0.001
 """The GIL switch interval of a process with a real-time loop [s] (Python's default: 5 ms)."""
+
+
+REALTIME_PRIORITY = 10
+"""The ``SCHED_FIFO`` priority of a real-time loop's threads (1..99: above every normal thread,
+below the kernel's own real-time threads, which run at 50 and above)."""
+LOOP_NICE = -10
+"""The nice value a loop's thread asks for when real-time scheduling is refused."""
+REALTIME_ENV = "RADA_REALTIME"
+"""``RADA_REALTIME=0`` in the environment keeps every thread at normal priority."""
+
+
+def realtime_thread() -> str:
+    """Prefer the calling thread (Linux schedules threads one by one) over normal work.
+
+    ``SCHED_FIFO`` at :data:`REALTIME_PRIORITY`, with ``SCHED_RESET_ON_FORK`` so that no thread
+    or process it starts inherits it (a Monte Carlo child, a designer thread); if the system
+    refuses (no root, no ``CAP_SYS_NICE``, no ``RLIMIT_RTPRIO``), nice :data:`LOOP_NICE`; if that
+    is refused too, nothing changes. The kernel's real-time throttling (95 % of each second by
+    default) keeps a loop that never sleeps from freezing the machine.
+
+    Returns
+    -------
+    str
+        ``"fifo"``, ``"nice"`` or ``"normal"`` (also with ``RADA_REALTIME=0``, or off Linux).
+    """
+    if os.environ.get(REALTIME_ENV, "1").strip() in ("0", "off", "no", "false"):
+        return "normal"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                              os.sched_param(REALTIME_PRIORITY))
+        return "fifo"
+    except (OSError, AttributeError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOOP_NICE)
+        return "nice"
+    except (OSError, AttributeError):
+        return "normal"
+
+
+def realtime_line() -> str:
+    """One line saying what :func:`realtime_thread` gives the loops of this machine and user
+    (found on a short-lived thread, so nothing here changes), for a start-up banner."""
+    got: list[str] = []
+    probe = threading.Thread(target=lambda: got.append(realtime_thread()), name="rada-rt-probe")
+    probe.start()
+    probe.join()
+    level = got[0] if got else "normal"
+    if level == "fifo":
+        return f"control loops: real-time priority (SCHED_FIFO {REALTIME_PRIORITY})"
+    if level == "nice":
+        return (f"control loops: raised priority (nice {LOOP_NICE}); real-time scheduling was "
+                f"refused (it needs root, CAP_SYS_NICE or an rtprio limit of "
+                f"{REALTIME_PRIORITY})")
+    if os.environ.get(REALTIME_ENV, "1").strip() in ("0", "off", "no", "false"):
+        return f"control loops: normal priority ({REALTIME_ENV}=0)"
+    return ("control loops: normal priority (raising it was refused: it needs root, "
+            "CAP_SYS_NICE or an rtprio limit)")
 
 
 def configure_numerics() -> None:

@@ -441,7 +441,10 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
             crowd.close()
         held = [s for t, s in seen if t < released]
         x_ref = [s.refs[Output.XDOT] for s in held]  # the robot's reference in force
-        assert br.rises(x_ref) == 1 and max(x_ref) == pytest.approx(0.2)
+        states = sorted({(s.deadman_held, s.gate, s.driver, s.message) for s in held}, key=str)
+        assert br.rises(x_ref) == 1 and max(x_ref) == pytest.approx(0.2), \
+            f"{br.rises(x_ref)} rises, largest {max(x_ref, default=None)}, over {len(held)} " \
+            f"snapshots held; (held, gate, driver, message) seen: {states[:8]}"
         assert np.mean([s.main.y[Output.XDOT] for s in held[-100:]]) == pytest.approx(0.2,
                                                                                   abs=0.02)
         zero = next(t for t, s in seen if t >= released and s.refs[Output.XDOT] == 0.0)

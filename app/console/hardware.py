@@ -154,7 +154,8 @@ class HardwareCore:
         """The console's end of the link, shared by its receiver and sender."""
         self.receiver = TelemetryReceiver(telemetry_port, host=telemetry_host,
                                           on_packet=self._on_packet, clock=clock,
-                                          endpoint=self.endpoint, with_counts=True)
+                                          endpoint=self.endpoint, with_counts=True,
+                                          realtime=True)
         try:
             self.sender = CommandSender(*robot, first_seq=1, clock=clock,  # 0: 'none yet'
                                         endpoint=self.endpoint)

@@ -19,13 +19,13 @@ commands, then advances the core one period and publishes its snapshot to every 
 
 from __future__ import annotations
 
-import os
 import queue
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 
+from app import runtime
 from app.console import commands as cm
 from app.snapshot import Health, Snapshot
 
@@ -153,7 +153,7 @@ class Session:
         return False
 
     def _loop(self) -> None:
-        _raise_thread_priority()
+        runtime.realtime_thread()
         self._fixed_rate(None)
 
     def run(self, until: Callable[[], bool]) -> None:
@@ -177,13 +177,3 @@ class Session:
                 if self._wait(next_t - now):
                     self.drain(clock())  # ...applying commands as they come
                 now = clock()
-
-
-def _raise_thread_priority(nice: int = -10) -> bool:
-    """Ask the OS to prefer the loop's thread (Linux: nice is per thread). Allowed for root or
-    with CAP_SYS_NICE; otherwise the loop runs at normal priority (and says nothing)."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
-        return True
-    except (OSError, AttributeError):
-        return False

@@ -125,6 +125,7 @@ def run_console(spec: SessionSpec, host: str, port: int, light: bool,
                                 on_compile=lambda text: print(text, flush=True))
         try:
             print(banner(console), flush=True)
+            print(runtime.realtime_line(), flush=True)
             if spec.record:
                 print(f"recording to {recording_banner(spec.record, spec.record_split)}",
                       flush=True)

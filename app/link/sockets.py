@@ -20,6 +20,7 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
+from app import runtime
 from app.link.auth import Endpoint, Reception
 from app.link.impair import DelayLine, Impairment
 from app.link.protocol import (
@@ -108,7 +109,7 @@ class _Receiver(Generic[P]):
                  endpoint: Endpoint | None = None, impairment: Impairment | None = None,
                  stale_after: float = STALE_AFTER_S, poll_s: float = 0.05,
                  rcvbuf: int = 1 << 20, clock: Callable[[], float] = time.monotonic,
-                 with_counts: bool = False) -> None:
+                 with_counts: bool = False, realtime: bool = False) -> None:
         self.endpoint = _endpoint(endpoint, self._ptype, type(self).__name__)
         """This end's :class:`~app.link.auth.Endpoint` (share it with the end's sender)."""
         family, addr = _resolve(host, port, passive=True)
@@ -128,6 +129,7 @@ class _Receiver(Generic[P]):
         """The bound port (the one picked when ``port=0``)."""
         self._on_packet = on_packet
         self._with_counts = bool(with_counts)
+        self._realtime = bool(realtime)
         self._clock = clock
         self._lock = threading.Lock()
         self._monitor = LinkMonitor(clock=clock, stale_after=stale_after)
@@ -159,6 +161,11 @@ class _Receiver(Generic[P]):
             return self._latest, self._latest_time
 
     @property
+    def thread_id(self) -> int | None:
+        """The receiving thread's native id (the kernel's, as ``ps -L`` shows it)."""
+        return self._thread.native_id
+
+    @property
     def alive(self) -> bool:
         """The receiving thread is running."""
         return self._thread.is_alive()
@@ -187,6 +194,8 @@ class _Receiver(Generic[P]):
 
     # -- thread
     def _run(self) -> None:
+        if self._realtime:
+            runtime.realtime_thread()
         buf = bytearray(65536)  # larger than any UDP datagram: oversized ones are seen whole
         view = memoryview(buf)
         sock, stop, delay = self._sock, self._stop, self._delay
@@ -267,6 +276,9 @@ class TelemetryReceiver(_Receiver[Telemetry]):
         Call ``on_packet(telemetry, recv_time, counts)`` instead, ``counts`` the link's
         :class:`~app.link.stats.LinkCounts` right after this packet was counted (what a
         recording logs beside it).
+    realtime
+        Run the receiving thread with :func:`app.runtime.realtime_thread` (a 100 Hz loop's
+        receiver: packets taken as they come, whatever else the machine runs).
     """
 
     _ptype = PacketType.TELEMETRY

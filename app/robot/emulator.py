@@ -441,7 +441,7 @@ class RobotEmulator:
         try:
             self.receiver = CommandReceiver(config.listen_port, config.listen_host,
                                             clock=self.clock, endpoint=self.endpoint,
-                                            impairment=cmd_net)
+                                            impairment=cmd_net, realtime=True)
         except OSError as e:
             self.sender.close()
             raise ValueError(f"cannot listen on "
@@ -494,7 +494,12 @@ class RobotEmulator:
                 f"{f' ({reasons})' if reasons else ''}, {rx.gaps} lost{net}{fall}")
 
     def run(self, stop: threading.Event) -> int:
-        """The fixed-rate loop: until ``stop`` is set or the duration is over. Returns 0."""
+        """The fixed-rate loop: until ``stop`` is set or the duration is over. Returns 0.
+
+        The calling thread gets real-time priority where the system allows it
+        (:func:`app.runtime.realtime_thread`), as the robot's onboard loop has.
+        """
+        runtime.realtime_thread()
         duration = self.config.duration
         robot, receiver, sender = self.robot, self.receiver, self.sender
         next_t = self.clock()
@@ -608,6 +613,7 @@ def run_config(config: EmulatorConfig, stop_event: threading.Event | None = None
         if not quiet:
             print(emulator.ready_line(), flush=True)
             print(emulator.link_line(), flush=True)
+            print(runtime.realtime_line(), flush=True)
             if config.key is None:
                 print(unkeyed_warning(emulator.listen_port), file=sys.stderr, flush=True)
         if on_ready is not None:
