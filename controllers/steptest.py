@@ -21,15 +21,13 @@ import numpy as np
 from controllers import registry
 from controllers.closed_loop import ClosedLoop
 from controllers.metrics import step_metrics
-from rada_model.names import N_STATE, Output
+from rada_model.names import AXIS_COLUMNS, N_STATE, Output
 from rada_model.parameters import Params
 from rada_model.simulator import CameraConfig, SimConfig, Simulator
 
 AXES = ("x", "y")
 V_STEP = 0.35  # m/s
 T_STEP, T_STOP, T_END = 1.0, 11.0, 20.0
-AXIS_COLUMNS = {"x": (Output.XDOT, Output.THETA), "y": (Output.YDOT, Output.PHI)}
-"""Per axis: the velocity output and the mast angle of its metrics (pitch for x, roll for y)."""
 
 
 @dataclass(frozen=True)

@@ -122,6 +122,9 @@ class Output(IntEnum):
 
 OUTPUT_NAMES = ("phi", "theta", "psi", "xdot", "ydot")
 REF_NAMES = tuple(n + "_ref" for n in OUTPUT_NAMES)
+AXIS_COLUMNS = {"x": (Output.XDOT, Output.THETA), "y": (Output.YDOT, Output.PHI)}
+"""Per axis of the step test: the velocity output and the mast angle of its metrics (pitch for
+x, roll for y)."""
 
 # Subsystems of chapter 7.1: indices into the full linear state / input / output.
 PEN_STATES = (LinState.PHI, LinState.THETA, LinState.PHIDOT, LinState.THETADOT)  # eq. 7.2
