@@ -136,7 +136,11 @@ def _run_hardware(args) -> int:
 
 def _run_review(args) -> int:
     from app.review.viewer import review
-    return int(review(args.file, web=args.web, port=args.port) or 0)
+    try:
+        return int(review(args.file, web=args.web, port=args.port, grpc_port=args.grpc_port,
+                          labels=args.label) or 0)
+    except ValueError as e:  # refused before anything starts: one line, exit 2
+        raise UsageError(f"rada review: {' '.join(str(e).split())}") from None
 
 
 def _run_emulator(args) -> int:
@@ -283,12 +287,24 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("file", metavar="FILE", help="the key file to create (never overwritten)")
     sp.set_defaults(func=cmd_keygen)
 
-    sp = sub.add_parser("review", help="open the Rerun viewer on a recording (or a set)")
+    sp = sub.add_parser("review", help="open the Rerun viewer on a recording (or a set), or "
+                        "on several runs side by side")
     sp.add_argument("file", metavar="FILE.rrd", nargs="+",
                     help="recordings; the base name of a split set (run.rrd, if no such file "
-                         "exists) stands for its parts run-0001.rrd, run-0002.rrd, ...")
-    sp.add_argument("--web", action="store_true", help="the web viewer on localhost")
-    sp.add_argument("--port", type=argtypes.port, default=None, help="web viewer port")
+                         "exists) stands for its parts run-0001.rrd, run-0002.rrd, ...; several "
+                         "runs are shown side by side, each under its label, lined up on the "
+                         "step's start when every run has one")
+    sp.add_argument("--label", metavar="NAME", action="append", default=None,
+                    help="a run's label and prefix (once per run, in the order of the runs; "
+                         "default: each file's stem)")
+    sp.add_argument("--web", action="store_true",
+                    help="the web viewer on 127.0.0.1 (the default without a display); prints "
+                         "the URL to open")
+    sp.add_argument("--port", type=argtypes.port, default=None,
+                    help="web viewer HTTP port (default 9090; 0: any free port)")
+    sp.add_argument("--grpc-port", type=argtypes.port, default=None,
+                    help="web viewer: the gRPC port it loads the data from (default 9876; 0: "
+                         "any free port); tunnel both ports to view from another machine")
     sp.set_defaults(func=_run_review)
 
     sp = sub.add_parser("robot-emulator", help="a separate process that behaves like the robot "

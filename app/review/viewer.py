@@ -1,9 +1,16 @@
-"""``rada review``: the Rerun viewer on a recording, or on several (a split set together).
+"""``rada review``: the Rerun viewer on a recording, or several runs side by side.
 
 The names given may be files or the base name of a split set (``run.rrd`` when no file of that
-name exists stands for ``run-0001.rrd``, ``run-0002.rrd``, ...; :mod:`app.record.sets`); the
-viewer gets every file, and shows the parts of a set, which share one recording id, as one
-recording.
+name exists stands for ``run-0001.rrd``, ``run-0002.rrd``, ...; :mod:`app.record.sets`). Every
+file is checked before anything starts: one that is not a readable Rerun recording (another
+kind of file, an empty or truncated one) is refused with one line. Files that share one
+recording id (the parts of a set) are one run; one run is opened as it is, several are combined
+into one temporary recording with each run under its own prefix and plots that overlay the runs
+(:mod:`app.review.runs`), removed when the viewer ends.
+
+Without a display (no ``DISPLAY``, ``WAYLAND_DISPLAY`` or ``WAYLAND_SOCKET`` on Linux: a lab
+server, a container, an SSH session) the web viewer is served on 127.0.0.1 instead of a
+window, and one line says which URL to open and which ports to tunnel.
 
 :func:`review` runs the ``rerun`` binary itself in its own process group (the ``.venv/bin/rerun``
 entry point is a Python wrapper whose child survives killing it), so Ctrl-C or SIGTERM ends the
@@ -14,10 +21,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -107,14 +116,63 @@ def _end_process_group(proc: subprocess.Popen) -> None:
         os.killpg(proc.pid, signal.SIGKILL)
 
 
-def review(path: str | Sequence[str], web: bool = False, port: int | None = None, *,
-           grpc_port: int | None = None, open_browser: bool = True) -> int:
-    """Open the Rerun viewer on a recording (or several) and wait until it ends.
+def has_display(environ: dict | None = None) -> bool:
+    """Whether a native window can be opened: always off Linux and the BSDs; there, only with
+    ``DISPLAY``, ``WAYLAND_DISPLAY`` or ``WAYLAND_SOCKET`` set (non-empty)."""
+    env = os.environ if environ is None else environ
+    if sys.platform == "darwin" or sys.platform.startswith("win"):
+        return True
+    return any(env.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
 
-    The native viewer runs in a window; ``web=True`` serves the web viewer on 127.0.0.1 only
-    (rerun prints the URL). The viewer runs in its own process group: Ctrl-C or SIGTERM here ends
-    it and everything it started (``rerun --web-viewer`` may start a browser, which is then ended
-    too).
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_HOSTING = re.compile(r"Hosting a web-viewer at http://\S+ - connect at (http://\S+)")
+
+
+def viewer_url_line(url: str) -> str:
+    """The one line ``rada review`` prints for the web viewer: the URL rerun serves, and the
+    SSH tunnel of its two ports (the page's and, in its ``url=`` query, the gRPC server's)
+    that reaches it from another machine."""
+    from urllib.parse import parse_qs, unquote, urlsplit
+    parts = urlsplit(url)
+    ports = [parts.port] if parts.port else []
+    for inner in parse_qs(parts.query).get("url", []):
+        m = re.search(r"://[^/:]+:(\d+)", unquote(inner))
+        if m:
+            ports.append(int(m.group(1)))
+    tunnel = " ".join(f"-L {p}:127.0.0.1:{p}" for p in ports)
+    return (f"rada review: open {url} in a browser (served on 127.0.0.1 only; from another "
+            f"machine tunnel the ports first: ssh {tunnel} THIS_HOST, then open the same URL)")
+
+
+def _forward(stream) -> None:
+    """Copy the viewer's stderr to ours; print the URL line once rerun names it."""
+    for line in stream:
+        with contextlib.suppress(OSError, ValueError):
+            sys.stderr.write(line)
+            sys.stderr.flush()
+        h = _HOSTING.search(_ANSI.sub("", line))
+        if h:
+            with contextlib.suppress(OSError, ValueError):
+                print(viewer_url_line(h.group(1)), flush=True)
+
+
+def review(path: str | Sequence[str], web: bool = False, port: int | None = None, *,
+           grpc_port: int | None = None, open_browser: bool = True,
+           labels: Sequence[str] | None = None) -> int:
+    """Open the Rerun viewer on a recording (or several runs side by side); wait until it ends.
+
+    Every file is checked first (:func:`app.review.runs.recording_id`). One run (one file, or
+    the parts of a split set) is opened as it is; several are combined into one temporary
+    recording (:func:`app.review.runs.combine`: each run under ``/<label>``, the runs lined up
+    on the step's start when every run has one, plots that overlay the runs), removed when the
+    viewer ends.
+
+    The native viewer runs in a window; ``web=True``, or no display (:func:`has_display`),
+    serves the web viewer on 127.0.0.1 only and prints one line with the URL to open and the
+    ports to tunnel. The viewer runs in its own process group: Ctrl-C or SIGTERM here ends it
+    and everything it started (``rerun --web-viewer`` may start a browser, which is then ended
+    too), and so frees its ports.
 
     Parameters
     ----------
@@ -127,23 +185,61 @@ def review(path: str | Sequence[str], web: bool = False, port: int | None = None
     grpc_port : int, optional
         Web mode: the gRPC port the viewer loads the data from (default 9876, 0 = any).
     open_browser : bool
-        Web mode: let rerun open a browser on the page (False sets ``BROWSER=true``).
+        Web mode with a display: let rerun open a browser on the page (False, or no display,
+        sets ``BROWSER=true``).
+    labels : sequence of str, optional
+        Several runs: each run's prefix, in the order of the runs (default: each file's stem).
 
     Returns
     -------
     int
-        The viewer's exit code (130 after Ctrl-C).
+        The viewer's exit code (130 after Ctrl-C or SIGTERM).
 
     Raises
     ------
     ValueError
-        Missing or unreadable file.
+        A missing file, one that is not a readable recording, bad labels, runs without a
+        common signal, a bad port.
     """
-    cmd = review_command(path, web, port, grpc_port)
-    gaps = missing_parts(cmd[1:cmd.index("--web-viewer")] if web else cmd[1:])
+    from app.review.runs import combine, group_runs, scan_runs
+
+    names = [path] if isinstance(path, (str, os.PathLike)) else list(path)
+    files = review_command(names)[1:]  # checks that each name is there
+    gaps = missing_parts(files)
+    groups = group_runs(files)  # checks that each is a readable recording
+    if labels and len(groups) == 1 and len(labels) != 1:
+        raise ValueError(f"{len(labels)} --label for 1 run: give one per run")
+    display = has_display()
+    if not web and not display:
+        print("rada review: no display (DISPLAY, WAYLAND_DISPLAY and WAYLAND_SOCKET are unset): "
+              "serving the web viewer on 127.0.0.1 instead of a window", file=sys.stderr,
+              flush=True)
+        web = True
+    if web:  # check the ports before anything is written
+        review_command(files[:1], True, port, grpc_port)
     if gaps:
         print(f"rada review: note: parts {', '.join(map(str, gaps))} of the set are missing",
               file=sys.stderr, flush=True)
+    tmp = None
+    try:
+        if len(groups) > 1:
+            runs, alignment = scan_runs(groups, labels)
+            tmp = tempfile.mkdtemp(prefix="rada-review-")
+            combined = os.path.join(tmp, "+".join(r.label for r in runs)[:120] + ".rrd")
+            print(f"rada review: {len(runs)} runs side by side "
+                  f"({', '.join(f'/{r.label} = {r.files[0]}' for r in runs)}), {alignment}",
+                  file=sys.stderr, flush=True)
+            combine(runs, combined)
+            files = [combined]
+        return _run_viewer(review_command(files, web, port, grpc_port), web,
+                           open_browser and display)
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _run_viewer(cmd: list[str], web: bool, open_browser: bool) -> int:
+    """Run the viewer ``cmd`` in its own process group until it ends, Ctrl-C or SIGTERM."""
     env = dict(os.environ)
     if web and not open_browser:
         env["BROWSER"] = "true"
@@ -156,8 +252,15 @@ def review(path: str | Sequence[str], web: bool = False, port: int | None = None
     if on_main:  # SIGTERM here ends the viewer too, like Ctrl-C
         signal.signal(signal.SIGTERM, on_term)
     proc: subprocess.Popen | None = None
+    reader: threading.Thread | None = None
     try:
-        proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+        proc = subprocess.Popen(cmd, env=env, start_new_session=True,
+                                stderr=subprocess.PIPE if web else None,
+                                text=True if web else None, errors="replace" if web else None)
+        if web:
+            reader = threading.Thread(target=_forward, args=(proc.stderr,),
+                                      name="rada-review-stderr", daemon=True)
+            reader.start()
         return proc.wait()
     except KeyboardInterrupt:
         if proc is not None:
@@ -166,5 +269,7 @@ def review(path: str | Sequence[str], web: bool = False, port: int | None = None
     finally:
         if proc is not None and proc.poll() is None:
             _end_process_group(proc)
+        if reader is not None:
+            reader.join(2.0)
         if on_main:
             signal.signal(signal.SIGTERM, prev if prev is not None else signal.SIG_DFL)
