@@ -39,119 +39,14 @@ from pathlib import Path
 import numpy as np
 
 from app.review.logs import RobotLog, load_log, same_file, with_mocap_positions
+from app.review.steps import STEP_FLAT, ZERO_REF, StepTest, find_step  # noqa: F401 - re-exported
 from controllers import registry
 from controllers.closed_loop import frozen
 from controllers.metrics import METRIC_UNITS
-from controllers.steptest import AXIS_COLUMNS
-from rada_model.names import OUTPUT_NAMES, Output
+from rada_model.names import AXIS_COLUMNS, OUTPUT_NAMES, Output
 
-ZERO_REF = 1e-6
-"""A velocity reference with ``|v| <= ZERO_REF`` [m/s] counts as zero for the step detection."""
-STEP_FLAT = 1e-6
-"""Relative (and absolute, m/s) tolerance for a step's reference to count as constant."""
 RMS_KEYS = tuple(n + ("_deg" if i <= Output.PSI else "_mps") for i, n in enumerate(OUTPUT_NAMES))
 """Keys of :attr:`CompareResult.rms`: angles in degrees, velocities in m/s (as the metrics)."""
-
-
-# ---------------------------------------------------------------------------- the step test
-@dataclass(frozen=True)
-class StepTest:
-    """A velocity step found in a log's references (the thesis's 0 -> v -> 0 test).
-
-    Attributes
-    ----------
-    axis : str
-        'x' or 'y'.
-    v_ref : float
-        The step size [m/s].
-    t_step, t_stop : float
-        Session times (``t - t0``) of the step and of the return to 0 [s].
-    t_end : float
-        End of the metrics window: the next time a velocity reference leaves 0, or the end of
-        the log [s].
-    k_step, k_stop, k_end : int
-        The matching row indices (``k_end`` is exclusive).
-    """
-
-    axis: str
-    v_ref: float
-    t_step: float
-    t_stop: float
-    t_end: float
-    k_step: int
-    k_stop: int
-    k_end: int
-
-    def to_json(self) -> dict:
-        return {"axis": self.axis, "v_ref_mps": self.v_ref, "t_step_s": self.t_step,
-                "t_stop_s": self.t_stop, "t_end_s": self.t_end}
-
-
-def find_step(refs: np.ndarray, sim_time: np.ndarray) -> tuple[StepTest | None, list[str]]:
-    """The first velocity step 0 -> v -> 0 in ``refs``, on either axis.
-
-    A step is a row where the axis's velocity reference leaves 0 (``|v| > ZERO_REF``) after at
-    least one zero row, stays at that value (within :data:`STEP_FLAT`) and returns to 0. Its
-    metrics window ends where a velocity reference next leaves 0 (or at the end of the log).
-
-    Parameters
-    ----------
-    refs : (N, 5) array
-        References, ``REF_NAMES`` order.
-    sim_time : (N,) array
-        Session time of each row [s].
-
-    Returns
-    -------
-    step : StepTest or None
-    notes : list of str
-        Why no step was found, or what else the references do.
-    """
-    refs = np.asarray(refs, dtype=float)
-    n = refs.shape[0]
-    moving = np.abs(refs[:, [Output.XDOT, Output.YDOT]]) > ZERO_REF
-    found: list[StepTest] = []
-    reasons: list[str] = []
-    for axis, (vcol, _) in AXIS_COLUMNS.items():
-        r = refs[:, vcol]
-        nz = np.abs(r) > ZERO_REF
-        if not nz.any():
-            continue
-        starts = np.flatnonzero(nz[1:] & ~nz[:-1]) + 1
-        if starts.size == 0:
-            reasons.append(f"the {axis} velocity reference is non-zero from the first row")
-            continue
-        i = int(starts[0])
-        after = np.flatnonzero(~nz[i:])
-        if after.size == 0:
-            reasons.append(f"the {axis} velocity reference leaves 0 at {sim_time[i]:.3f} s "
-                           "and never returns")
-            continue
-        j = i + int(after[0])
-        v = float(r[i])
-        if np.max(np.abs(r[i:j] - v)) > STEP_FLAT * (1.0 + abs(v)):
-            reasons.append(f"the {axis} velocity reference varies between {sim_time[i]:.3f} s "
-                           f"and {sim_time[j]:.3f} s: not a step")
-            continue
-        later = np.flatnonzero(moving[j:].any(axis=1))
-        k_end = j + int(later[0]) if later.size else n
-        t_end = float(sim_time[k_end]) if k_end < n else float(sim_time[-1])
-        found.append(StepTest(axis, v, float(sim_time[i]), float(sim_time[j]), t_end, i, j,
-                              k_end))
-    if not found:
-        if not reasons:
-            reasons.append("no velocity reference leaves 0")
-        return None, reasons
-    step = min(found, key=lambda s: s.k_step)
-    notes = []
-    other = "y" if step.axis == "x" else "x"
-    ocol = AXIS_COLUMNS[other][0]
-    if np.any(np.abs(refs[step.k_step:step.k_stop, ocol]) > ZERO_REF):
-        notes.append(f"the {other} velocity reference is non-zero during the {step.axis} step")
-    if step.k_end < n:
-        notes.append(f"the metrics window ends at {step.t_end:.3f} s, where a velocity "
-                     "reference leaves 0 again")
-    return step, notes
 
 
 def _metrics(sim_time: np.ndarray, y: np.ndarray, step: StepTest) -> dict:
@@ -366,16 +261,22 @@ def default_out(log_path: str | os.PathLike) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``rada compare`` arguments to ``parser``.
 
-    ``LOG``, ``--out FILE.rrd``, ``--controller``, ``--params``, ``--profile``, ``--positions``,
-    ``--json``.
+    ``LOG...``, ``--label``, ``--out FILE.rrd``, ``--controller``, ``--params``, ``--profile``,
+    ``--positions``, ``--plot FILE.png|FILE.svg``, ``--plot-size``, ``--plot-dpi``, ``--json``.
     """
     from app.plants import add_profile_argument
+    from app.review.plot import DEFAULT_DPI, DEFAULT_SIZE_IN
     from rada_model.parameter_sets import PARAM_SETS
-    parser.add_argument("log", metavar="LOG",
+    parser.add_argument("log", metavar="LOG", nargs="+",
                         help="the robot's run: FILE.rrd (rada hardware --record) or FILE.csv "
-                             "(columns in docs/compare.md)")
+                             "(columns in docs/compare.md); several: each run's metrics side "
+                             "by side")
+    parser.add_argument("--label", metavar="NAME", action="append", default=None,
+                        help="several logs: a run's name (once per log, in order; default: "
+                             "each file's stem)")
     parser.add_argument("--out", metavar="FILE.rrd",
-                        help="the comparison recording (default: LOG with suffix .compare.rrd)")
+                        help="the comparison recording (default: LOG with suffix "
+                             ".compare.rrd; one log only)")
     parser.add_argument("--controller", choices=registry.names("shadow"), default=None,
                         help="controller to simulate (default: the log's, else lqg)")
     parser.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
@@ -387,6 +288,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_profile_argument(parser, help="the simulated plant (ideal, reality or a profile "
                          "FILE.toml, docs/profiles.md; default the --params model itself); the "
                          "controller is still designed on --params")
+    parser.add_argument("--plot", metavar="FILE.png|FILE.svg",
+                        help="also draw the report figure: velocity and reference, pendulum "
+                             "angle, real against simulated, one column per axis")
+    parser.add_argument("--plot-size", metavar="WxH", default=None,
+                        help=f"the figure's size in inches (default "
+                             f"{DEFAULT_SIZE_IN[0]:g}x{DEFAULT_SIZE_IN[1]:g})")
+    parser.add_argument("--plot-dpi", type=int, default=DEFAULT_DPI, metavar="N",
+                        help=f"PNG pixels per inch (default {DEFAULT_DPI}; a PNG is W*N x H*N "
+                             "pixels, an SVG 72 pt per inch)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -430,30 +340,109 @@ def format_result(res: CompareResult) -> str:
     return "\n".join(lines)
 
 
+def format_runs(labels: list[str], results: list[CompareResult]) -> str:
+    """The readable report of several runs: one table with each run's real and simulated
+    metrics side by side, then each run's RMS, fit and notes."""
+    lines = [f"RADA compare: {len(results)} runs against the model {results[0].params}, "
+             "side by side", ""]
+    for label, res in zip(labels, results):
+        s = res.step
+        what = (f"{s.axis} axis, 0 -> {s.v_ref:.3f} m/s at {s.t_step:.3f} s" if s is not None
+                else "no step test found")
+        lines.append(f"  {label}: {res.log.source} ({res.log.n} rows, controller "
+                     f"{res.controller}, simulation {res.sim_status}); step: {what}")
+    width = max(11, *(len(f"{label} real") + 1 for label in labels))
+    head = "".join(f"{label + ' real':>{width}}{label + ' sim':>{width}}" for label in labels)
+    lines += ["", f"  {'metric':<16}{head}  unit"]
+    keys = next((list(r.real_metrics) for r in results if r.real_metrics), [])
+    for k in keys:
+        row = ""
+        for res in results:
+            for m in (res.real_metrics, res.sim_metrics):
+                row += _fmt(None if m is None else m[k], width) if m else "-".rjust(width)
+        lines.append(f"  {k:<16}{row}  {METRIC_UNITS.get(k, '')}")
+    lines += ["", "  RMS real - sim over the whole log:"]
+    for key in RMS_KEYS:
+        name, unit = key.rsplit("_", 1)
+        vals = "".join(f"{res.rms[key]:>{width}.4g}" for res in results)
+        lines.append(f"  {name:<16}{vals}  {'deg' if unit == 'deg' else 'm/s'}")
+    for label, res in zip(labels, results):
+        lines += [f"  note ({label}): {n}" for n in res.notes]
+        if res.out is not None:
+            lines.append(f"  recording ({label}): {res.out} ({res.recording})")
+    return "\n".join(lines)
+
+
 def run_from_args(args: argparse.Namespace) -> int:
-    """Run ``rada compare`` from parsed arguments: print the report, write the ``.rrd``.
+    """Run ``rada compare`` from parsed arguments: print the report, write the ``.rrd`` (and
+    the figure with ``--plot``).
+
+    One log prints its report (or ``--json``: :meth:`CompareResult.to_json`). Several print
+    their metrics side by side (``--json``: ``{"runs": [{"label", "file", ...}, ...]}``, each
+    run's entry the single-log object plus its label and file); each run's recording is
+    ``LOG.compare.rrd``.
 
     Returns
     -------
     int
-        0 on success, 1 if the recording failed, 2 on bad input (one line on stderr).
+        0 on success, 1 if a recording failed, 2 on bad input (one line on stderr).
     """
     from app.plants import plant_profile
+    from app.review.plot import check_target, parse_size, plot_comparison
+    from app.review.runs import run_labels
     from rada_model.parameter_sets import parameter_set
-    out = args.out or default_out(args.log)  # errors: app.cli.main makes them one line
-    if os.path.exists(args.log) and same_file(out, args.log):
-        raise ValueError(f"--out {out} is the log itself; choose another file")
+    logs = [args.log] if isinstance(args.log, str) else list(args.log)
+    if len(logs) > 1 and args.out:
+        raise ValueError("--out takes one log; with several, each run's recording is "
+                         "LOG.compare.rrd")
+    labels = run_labels([[log] for log in logs], getattr(args, "label", None))
+    outs = [args.out or default_out(log) for log in logs]  # errors: app.cli.main: one line
+    for out in outs:
+        for log in logs:
+            if os.path.exists(log) and same_file(out, log):
+                raise ValueError(f"--out {out} is the log itself; choose another file")
+    plot = getattr(args, "plot", None)
+    size = parse_size(args.plot_size) if getattr(args, "plot_size", None) else None
+    dpi = getattr(args, "plot_dpi", None)
+    if plot is not None:
+        check_target(plot)
+        if dpi is not None and not 10 <= dpi <= 1200:
+            raise ValueError(f"--plot-dpi {dpi}: expected 10..1200")
+        for f in logs + outs:
+            if os.path.exists(f) and same_file(plot, f):
+                raise ValueError(f"--plot {plot} is {f}, an input or the recording; choose "
+                                 "another file")
     params = parameter_set(args.params)
     plant = plant_profile(args.profile)
-    log = load_log(args.log)
-    if getattr(args, "positions", "real") == "mocap":
-        log = with_mocap_positions(log, args.log)
-    res = compare(log, params, args.controller, out, plant=plant)
-    if args.json:
-        print(json.dumps(res.to_json(), allow_nan=False))
+    loaded = []
+    for log_path in logs:  # every log read before any simulation runs
+        log = load_log(log_path)
+        if getattr(args, "positions", "real") == "mocap":
+            log = with_mocap_positions(log, log_path)
+        loaded.append(log)
+    results = [compare(log, params, args.controller, out, plant=plant)
+               for log, out in zip(loaded, outs)]
+    axes = {res.step.axis for res in results if res.step is not None}
+    if len(axes) > 1:
+        which = ", ".join(f"{label}: {res.step.axis if res.step else 'none'}"
+                          for label, res in zip(labels, results))
+        raise ValueError(f"the runs have no common signal: their step tests are on different "
+                         f"axes ({which})")
+    if plot is not None:
+        from app.review.plot import DEFAULT_DPI, DEFAULT_SIZE_IN
+        plot_comparison(results, labels, plot, size or DEFAULT_SIZE_IN, dpi or DEFAULT_DPI)
+    if len(results) == 1:
+        res = results[0]
+        print(json.dumps(res.to_json(), allow_nan=False) if args.json else format_result(res))
+    elif args.json:
+        runs = [{"label": label, "file": log, **res.to_json()}
+                for label, log, res in zip(labels, logs, results)]
+        print(json.dumps({"runs": runs}, allow_nan=False))
     else:
-        print(format_result(res))
-    if res.recording_failed:
+        print(format_runs(labels, results))
+    if plot is not None:
+        print(f"rada compare: figure {plot}", file=sys.stderr)
+    failed = [res for res in results if res.recording_failed]
+    for res in failed:
         print(f"rada: error: {res.recording}", file=sys.stderr)
-        return 1
-    return 0
+    return 1 if failed else 0
