@@ -162,6 +162,14 @@ def _run_compare(args) -> int:
     return run_from_args(args)
 
 
+def _run_export(args) -> int:
+    from app.review.export import run_from_args
+    try:
+        return run_from_args(args)
+    except ValueError as e:  # one line, exit 2; nothing written
+        raise UsageError(f"rada export: {' '.join(str(e).split())}") from None
+
+
 def _run_calibrate(args) -> int:
     from app.review.calibrate import run_from_args
     return run_from_args(args)
@@ -173,6 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     from app.record.sets import SPLIT_HELP
     from app.review.calibrate import add_arguments as calibrate_arguments
     from app.review.compare import add_arguments as compare_arguments
+    from app.review.export import add_arguments as export_arguments
     from app.robot.emulator import add_arguments as emulator_arguments
     from controllers import registry
     from controllers.scripts import SCENARIOS
@@ -316,6 +325,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "simulation (thesis 5.5.1)")
     compare_arguments(sp)
     sp.set_defaults(func=_run_compare)
+
+    sp = sub.add_parser("export", help="a recording's time series as a table (CSV, Parquet) "
+                        "for pandas or MATLAB")
+    export_arguments(sp)
+    sp.set_defaults(func=_run_export)
 
     sp = sub.add_parser("calibrate", help="fit a plant profile to the robot's logs (or to "
                         "step-test figures, --targets)")

@@ -133,7 +133,7 @@ class RobotLog:
         return float(self.t[-1] - self.t[0])
 
 
-def load_log(path: str | os.PathLike, controller: str = "lqg") -> RobotLog:
+def load_log(path: str | os.PathLike, controller: str = "lqg", source: str = "real") -> RobotLog:
     """Read a robot's run from an ``.rrd`` (``rada hardware --record``) or a ``.csv``.
 
     a) ``.rrd``: the ``/real/...`` and ``/ref/...`` signals of a hardware-mode recording of
@@ -158,6 +158,10 @@ def load_log(path: str | os.PathLike, controller: str = "lqg") -> RobotLog:
         The log; the extension (``.rrd`` or ``.csv``, any case) says which kind.
     controller : str
         The controller to assume when the log does not name one.
+    source : str
+        ``.rrd`` only: 'real' (the robot, above) or 'sim' (the ``/sim/...`` rows of any
+        recording, the simulator's or a hardware recording's shadow, timed by ``sim_time``:
+        what ``rada export --what sim`` writes).
 
     Returns
     -------
@@ -171,6 +175,8 @@ def load_log(path: str | os.PathLike, controller: str = "lqg") -> RobotLog:
         sampled at about 100 Hz, an unknown controller.
     """
     name = os.fspath(path)
+    if source not in ("real", "sim"):
+        raise ValueError(f"unknown source {source!r}; expected real or sim")
     if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; choose one of "
                          f"{', '.join(CONTROLLERS)}")
@@ -189,7 +195,7 @@ def load_log(path: str | os.PathLike, controller: str = "lqg") -> RobotLog:
     if ext == ".csv":
         cols, label, notes = _read_csv(name)
     else:
-        cols, label, notes = _read_rrd(name, files)
+        cols, label, notes = _read_rrd(name, files, source)
         if len(files) > 1:
             from app.record.sets import missing_parts
             gaps = missing_parts(files)
@@ -353,26 +359,27 @@ def _parse_numbers(name: str, rows: list[tuple[int, list[str]]], cidx: list[int]
 
 
 # ---------------------------------------------------------------------------- .rrd
-def _rrd_paths() -> dict[str, tuple[str, ...]]:
+def _rrd_paths(source: str = "real") -> dict[str, tuple[str, ...]]:
     from app.record.schema import entity
-    return {"y": tuple(entity("real", n) for n in OUTPUT_NAMES),
-            "positions": tuple(entity("real", n) for n in POSITION_NAMES),
-            "U": tuple(entity("real", n) for n in INPUT_NAMES),
-            "motors": tuple(entity("real", "motors/" + n) for n in MOTOR_NAMES),
-            "batteries": tuple(entity("real", n) for n in BATTERY_NAMES),
+    return {"y": tuple(entity(source, n) for n in OUTPUT_NAMES),
+            "positions": tuple(entity(source, n) for n in POSITION_NAMES),
+            "U": tuple(entity(source, n) for n in INPUT_NAMES),
+            "motors": tuple(entity(source, "motors/" + n) for n in MOTOR_NAMES),
+            "batteries": tuple(entity(source, n) for n in BATTERY_NAMES),
             "refs": tuple(entity("ref", n) for n in REF_NAMES)}
 
 
-def _read_rrd(name: str, files: list[str]) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
-    """Columns of the ``/real`` rows of a hardware recording (``files``: one, or the parts of a
-    set, read as one), its controller, notes."""
+def _read_rrd(name: str, files: list[str], source: str = "real"
+              ) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
+    """Columns of the ``/real`` (or ``/sim``) rows of a recording (``files``: one, or the parts
+    of a set, read as one), its controller, notes."""
     import pyarrow.compute as pc
     from rerun.chunk import ChunkStore, RrdReader
 
     from app.record.schema import ROBOT_TIME, SIM_TIME
 
     notes: list[str] = []
-    groups = _rrd_paths()
+    groups = _rrd_paths(source)
     paths = [p for ps in groups.values() for p in ps]
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -408,6 +415,8 @@ def _read_rrd(name: str, files: list[str]) -> tuple[dict[str, np.ndarray], str |
 
     anchor = column(groups["y"][Output.XDOT])
     if anchor is None or table.num_rows == 0:
+        if source == "sim":
+            raise ValueError(f"{name}: no /sim data: neither a simulation nor a shadow in it")
         raise ValueError(f"{name}: no /real data: not a hardware recording of the robot "
                          "(rada hardware --record FILE.rrd)")
     sim_t = _seconds(table.column(SIM_TIME))
@@ -425,7 +434,7 @@ def _read_rrd(name: str, files: list[str]) -> tuple[dict[str, np.ndarray], str |
 
     _, real = values(groups["y"][Output.XDOT])
     if not real.any():
-        raise ValueError(f"{name}: empty log: the recording has no /real rows")
+        raise ValueError(f"{name}: empty log: the recording has no /{source} rows")
     t_rows = sim_t[real]
     rows = np.flatnonzero(real)
     out: dict[str, np.ndarray] = {}
@@ -458,7 +467,8 @@ def _read_rrd(name: str, files: list[str]) -> tuple[dict[str, np.ndarray], str |
     if np.isnan(out["batteries"]).all():
         notes.append("the recording has no battery voltages: the simulation uses the nominal ones")
 
-    robot_col = table.column(ROBOT_TIME) if ROBOT_TIME in table.column_names else None
+    robot_col = (table.column(ROBOT_TIME) if ROBOT_TIME in table.column_names
+                 and source == "real" else None)
     if robot_col is not None:
         rt = _seconds(robot_col)[order][rows]
         have = np.isfinite(rt)
@@ -468,7 +478,7 @@ def _read_rrd(name: str, files: list[str]) -> tuple[dict[str, np.ndarray], str |
         out["t"] = rt
     else:
         out["t"] = t_rows
-        if have.any():
+        if have.any() and source == "real":
             notes.append("robot_time is missing on some rows: the log is timed by sim_time")
     for key in ("y", "positions", "refs"):
         bad = ~np.isfinite(out[key])
