@@ -420,14 +420,13 @@ def run_from_args(args: argparse.Namespace) -> int:
         if getattr(args, "positions", "real") == "mocap":
             log = with_mocap_positions(log, log_path)
         loaded.append(log)
-    results = [compare(log, params, args.controller, out, plant=plant)
-               for log, out in zip(loaded, outs)]
-    axes = {res.step.axis for res in results if res.step is not None}
-    if len(axes) > 1:
-        which = ", ".join(f"{label}: {res.step.axis if res.step else 'none'}"
-                          for label, res in zip(labels, results))
+    steps = [find_step(log.refs, log.sim_time)[0] for log in loaded]
+    if len({s.axis for s in steps if s is not None}) > 1:  # before anything is written
+        which = ", ".join(f"{label}: {s.axis if s else 'none'}" for label, s in zip(labels, steps))
         raise ValueError(f"the runs have no common signal: their step tests are on different "
                          f"axes ({which})")
+    results = [compare(log, params, args.controller, out, plant=plant)
+               for log, out in zip(loaded, outs)]
     if plot is not None:
         from app.review.plot import DEFAULT_DPI, DEFAULT_SIZE_IN
         plot_comparison(results, labels, plot, size or DEFAULT_SIZE_IN, dpi or DEFAULT_DPI)

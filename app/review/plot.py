@@ -145,7 +145,8 @@ def plot_comparison(results: Sequence, labels: Sequence[str], path: str | os.Pat
     fd, tmp = tempfile.mkstemp(dir=d, prefix=f".{Path(target).name}.", suffix=fmt)
     os.close(fd)
     try:
-        fig.savefig(tmp, format=fmt[1:], dpi=dpi)
+        with matplotlib.rc_context({"svg.fonttype": "none"}):  # SVG text stays text
+            fig.savefig(tmp, format=fmt[1:], dpi=dpi)
         os.replace(tmp, target)
     except OSError as e:
         raise ValueError(f"cannot write {target}: {e.strerror or e}") from None

@@ -224,12 +224,10 @@ def scan_runs(groups: Sequence[Sequence[str]], labels: Sequence[str] | None = No
     common = {n for n in PLOTTED
               if all(any(entity(s, n) in r.signals for s in ("real", "sim")) for r in runs)}
     if not common:
-        have = "; ".join(f"{r.label}: "
-                         + (", ".join(sorted({p.rsplit('/', 1)[-1] for p in r.signals
-                                              if p.rsplit('/', 1)[-1] in PLOTTED})) or "none")
-                         for r in runs)
-        raise ValueError(f"the runs have no common signal to put side by side (of "
-                         f"{', '.join(PLOTTED)} under /real or /sim, {have})")
+        have = "; ".join(f"{r.label}: " + (", ".join(n for n in PLOTTED if any(
+            entity(s, n) in r.signals for s in ("real", "sim"))) or "none") for r in runs)
+        raise ValueError(f"the runs have no common signal to put side by side (outputs and "
+                         f"commands under /real or /sim: {have})")
     if all(r.step_s is not None for r in runs):
         for r in runs:
             r.offset_s = r.step_s

@@ -205,25 +205,25 @@ def review(path: str | Sequence[str], web: bool = False, port: int | None = None
 
     names = [path] if isinstance(path, (str, os.PathLike)) else list(path)
     files = review_command(names)[1:]  # checks that each name is there
-    gaps = missing_parts(files)
+    review_command(files[:1], True, port, grpc_port)  # and the ports
     groups = group_runs(files)  # checks that each is a readable recording
     if labels and len(groups) == 1 and len(labels) != 1:
         raise ValueError(f"{len(labels)} --label for 1 run: give one per run")
+    runs, alignment = scan_runs(groups, labels) if len(groups) > 1 else (None, "")
+    # Everything is checked: from here on the viewer starts.
     display = has_display()
     if not web and not display:
         print("rada review: no display (DISPLAY, WAYLAND_DISPLAY and WAYLAND_SOCKET are unset): "
               "serving the web viewer on 127.0.0.1 instead of a window", file=sys.stderr,
               flush=True)
         web = True
-    if web:  # check the ports before anything is written
-        review_command(files[:1], True, port, grpc_port)
+    gaps = missing_parts(files)
     if gaps:
         print(f"rada review: note: parts {', '.join(map(str, gaps))} of the set are missing",
               file=sys.stderr, flush=True)
     tmp = None
     try:
-        if len(groups) > 1:
-            runs, alignment = scan_runs(groups, labels)
+        if runs is not None:
             tmp = tempfile.mkdtemp(prefix="rada-review-")
             combined = os.path.join(tmp, "+".join(r.label for r in runs)[:120] + ".rrd")
             print(f"rada review: {len(runs)} runs side by side "
