@@ -75,6 +75,8 @@ class Run:
         ``sim_time`` of the first velocity step of its references [s] (``None``: none).
     signals : set of str
         The scalar entities the run has (``/real/theta``, ``/sim/xdot``, ``/ref/xdot_ref``...).
+    start_s : float
+        Its first ``sim_time`` [s].
     """
 
     label: str
