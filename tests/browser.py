@@ -155,9 +155,8 @@ def hold_button(page, label: str, seconds: float) -> float:
     clock a little off cannot put the release before the pointer went up, or after)."""
     page.evaluate("""() => window.addEventListener('pointerup',
         e => { window.__pointer_up = performance.timeOrigin + e.timeStamp; }, true)""")
-    box = page.get_by_role("button", name=label).bounding_box()
     no_raised_priority()
-    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    aim_at_button(page, label)
     page.mouse.down()
     time.sleep(seconds)
     offset = page_clock_offset(page)
@@ -166,6 +165,24 @@ def hold_button(page, label: str, seconds: float) -> float:
     after = time.time()
     up = page.evaluate("() => window.__pointer_up") / 1e3 - offset
     return min(max(up, before), after)
+
+
+def aim_at_button(page, label: str, tries: int = 20) -> None:
+    """Move the pointer onto the button ``label`` and check that it is the button under the
+    pointer now: the status lines above it change height as their text changes, so a box taken
+    a moment earlier may have moved (a press there would hit "Stop", or nothing)."""
+    button = page.get_by_role("button", name=label)
+    for _ in range(tries):
+        box = button.bounding_box()
+        x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        page.mouse.move(x, y)
+        under = page.evaluate("""([x, y, label]) => {
+            const b = document.elementFromPoint(x, y)?.closest('button');
+            return b !== null && b !== undefined && b.textContent.trim() === label; }""",
+                              [x, y, label])
+        if under:
+            return
+    raise AssertionError(f"the button {label!r} kept moving from under the pointer")
 
 
 def rises(values, level: float = 0.02) -> int:

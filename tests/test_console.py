@@ -337,8 +337,7 @@ def test_focus_lost_or_page_hidden_while_held_releases_at_once(deadman_console, 
         console.session.submit(cm.Reset())
         br.press_slider(page, "x velocity ref [m/s]", "ArrowRight", 20)
         br.wait_until(lambda: console.session.latest.targets[0] == pytest.approx(0.2))
-        box = page.get_by_role("button", name="Hold to drive").bounding_box()
-        page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+        br.aim_at_button(page, "Hold to drive")
         page.mouse.down()
         br.wait_until(lambda: console.session.latest.refs[3] > 0.15, timeout=10)
         seen = []
@@ -357,23 +356,46 @@ def test_focus_lost_or_page_hidden_while_held_releases_at_once(deadman_console, 
 
 
 def test_liveness_reports_a_client_that_stops_answering_and_its_return():
-    """By ticks: a client whose last pong is older than LINK_TIMEOUT_S is lost, once."""
-    from app.console.liveness import LINK_TIMEOUT_S, Liveness
+    """By ticks every PING_S: a client whose last pong is older than LINK_TIMEOUT_S is lost,
+    once."""
+    from app.console.liveness import LINK_TIMEOUT_S, PING_S, Liveness
     seen = []
     lv = Liveness(server=None, submit=seen.append)
     lv.check(10.0, {1, 2})
     lv.last_pong.update({1: 10.0, 2: 10.0})
-    lv.check(10.0 + LINK_TIMEOUT_S - 0.01, {1, 2})
-    assert seen == []
+    for k in range(1, 4):  # up to 10.3
+        lv.check(10.0 + k * PING_S, {1, 2})
+    assert 10.0 + 3 * PING_S < 10.0 + LINK_TIMEOUT_S and seen == []
     lv.last_pong[2] = 10.3
-    lv.check(10.0 + LINK_TIMEOUT_S + 0.01, {1, 2})
-    lv.check(10.0 + LINK_TIMEOUT_S + 0.05, {1, 2})
-    assert seen == [cm.ClientLost(1)]
+    lv.check(10.0 + 4 * PING_S, {1, 2})  # 0.4 s since client 1's last pong
+    lv.check(10.0 + 4.5 * PING_S, {1, 2})
+    assert seen == [cm.ClientLost(1)] and lv.late_checks == 0
     lv.last_pong[1] = 10.5
     lv.check(10.5, {1, 2})
     assert seen[-1] == cm.ClientBack(1) and len(seen) == 2
     lv.check(10.6, {2})  # client 1 disconnected: forgotten, nothing reported
     assert 1 not in lv.last_pong and len(seen) == 2
+
+
+def test_liveness_does_not_count_its_own_late_check_against_the_clients():
+    """The console's loop held off for 0.6 s (the pongs that came meanwhile are still unread):
+    nobody is lost at the late check; a client that then stays silent is lost LINK_TIMEOUT_S
+    of listening time after its last pong, not sooner."""
+    from app.console.liveness import LINK_TIMEOUT_S, PING_S, Liveness
+    seen = []
+    lv = Liveness(server=None, submit=seen.append)
+    lv.check(10.0, {1})
+    lv.last_pong[1] = 10.0
+    lv.check(10.6, {1})  # 0.5 s late
+    assert seen == [] and lv.late_checks == 1
+    assert lv.last_pong[1] == pytest.approx(10.5)
+    t = 10.6
+    while t < 10.5 + LINK_TIMEOUT_S - 1e-9:
+        assert seen == []
+        t += PING_S
+        lv.check(t, {1})
+    assert seen == [cm.ClientLost(1)]
+    assert t - 10.5 == pytest.approx(LINK_TIMEOUT_S, abs=PING_S + 1e-9)
 
 
 CLIENT = """

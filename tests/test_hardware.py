@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
+from app import runtime
 from app.console import commands as cm
 from app.console.hardware import HardwareCore
 from app.link.auth import Endpoint
@@ -373,10 +374,15 @@ def falls_while_held(seen, released):
             if s.refs[Output.XDOT] <= 0.02]
 
 
+REALTIME = runtime.realtime_line().startswith("control loops: real-time")
+"""The 100 Hz loops get real-time scheduling on this machine (root, CAP_SYS_NICE or rtprio)."""
+
+
 @pytest.mark.browser
-@pytest.mark.xfail(strict=False, raises=AssertionError, reason="known, open: with 10 other browser clients the "
-                   "robot's telemetry goes stale (no packet for 0.1 s) now and then on this "
-                   "2-core machine, and the link's stale rule stops teleop (issue 14's note)")
+@pytest.mark.xfail(not REALTIME, strict=False, raises=AssertionError,
+                   reason="the loops run at normal priority here (no real-time scheduling): "
+                   "with 10 browsers rendering on two cores the robot's telemetry can go stale "
+                   "(no packet for 0.1 s), and the link's stale rule stops teleop")
 def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifacts):
     """Hardware mode's own process against the emulator process, 10 other clients connected:
     Chromium holds "Hold to drive" for 8 s; the robot's reference in force (its telemetry) rises

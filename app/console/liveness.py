@@ -11,6 +11,13 @@ frozen). So :class:`Liveness` pings every client every :data:`PING_S` on viser's
 reports a client whose pongs stop for :data:`LINK_TIMEOUT_S` as lost
 (``commands.ClientLost``), and as back when they return.
 
+Only the time the console could hear a pong counts: when the console's own event loop ran late
+(its process held off the cores, or the loop busy sending scenes to many clients), the pongs
+that came meanwhile are still unread, so a check that comes more than :data:`PING_S` late moves
+every client's last pong on by its lateness rather than calling them lost (with 10 clients on a
+loaded two-core machine the loop was seen 0.4-0.6 s late, which ended a held deadman as if its
+browser had gone).
+
 viser 1.1.1 keeps its websocket connections in ``ViserServer._websock_server._live_connections``
 (a ``websockets`` ``ServerConnection`` per client id); it has no public accessor, so this module
 is the one place that reads it (``tests/test_console.py`` checks it still exists).
@@ -55,6 +62,9 @@ class Liveness:
         self.clock = clock
         self.last_pong: dict[int, float] = {}
         self.lost: set[int] = set()
+        self.late_checks = 0
+        """Checks that came more than :data:`PING_S` late (the console's loop held off)."""
+        self._last_check: float | None = None
         self._task: asyncio.Future | None = None
 
     def start(self) -> None:
@@ -68,7 +78,17 @@ class Liveness:
 
     def check(self, now: float, live: set[int]) -> None:
         """Report the changes at time ``now`` given the clients connected (``live``): lost
-        when the last pong is older than :data:`LINK_TIMEOUT_S`, back when it is fresh."""
+        when the last pong is older than :data:`LINK_TIMEOUT_S`, back when it is fresh.
+
+        Checks come every :data:`PING_S`; one that comes later than two of them does not count
+        the extra time against the clients (see the module docstring)."""
+        if self._last_check is not None:
+            deaf = now - self._last_check - PING_S
+            if deaf > PING_S:  # this loop was held off: no pong could be read meanwhile
+                self.late_checks += 1
+                for cid, last in self.last_pong.items():
+                    self.last_pong[cid] = min(last + deaf, now)
+        self._last_check = now
         for cid in list(self.last_pong):
             if cid not in live:  # disconnected: viser reports that itself
                 self.last_pong.pop(cid, None)

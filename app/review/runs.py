@@ -53,10 +53,10 @@ RUN_COLORS = ((31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (25
 LABEL_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 """What a run label may be: it becomes one part of an entity path."""
 SKIPPED = ("/__properties",)
+"""Entities not copied into the combined recording (the recording's own properties)."""
 UNITS = {**{n: u for _, names, units in GROUPS for n, u in zip(names, units)},
          **dict(zip(REF_NAMES, OUTPUT_UNITS)), **dict(zip(MOCAP_NAMES, MOCAP_UNITS))}
 """Unit of each signal below its source (``theta``, ``motors/u1``, ``xdot_ref``, ...)."""
-"""Entities not copied into the combined recording (the recording's own properties)."""
 
 
 @dataclass
