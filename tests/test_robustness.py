@@ -45,6 +45,64 @@ def test_the_summary_histogram_and_texts(params):
     assert "design refused" in rb.mc_text("lqg", None, "design refused: Q_u ...", None)
 
 
+def test_a_running_tuning_waits_while_a_monte_carlo_answers(params):
+    """By ticks: a request while a tuning runs pauses it; the answer (done or refused) resumes
+    it, an older job's answer does not; a Monte Carlo that never answers holds it
+    MAX_TUNE_PAUSE_S at most; cancelling resumes it at once; without a tuning nothing pauses."""
+    thesis = {k: list(v) for k, v in preset_data("lqg").items() if k in WEIGHT_KEYS}
+    panel = rb.RobustnessPanel(None, params, lambda w: None, lambda: thesis, spawn=False)
+    tune = panel.tune_proc
+    spec, rows = rows_of(params, 3)
+    done = rb.mc_summary(rows, 3, 0.2, spec.axes)
+    panel.request("lqg", None, robots=3)
+    assert not tune.paused  # nothing to pause
+    t = panel.start_tune(rb.DEFAULT_SPEC, 30.0, 0)
+    a = panel.request("lqg", thesis, robots=3)
+    b = panel.request("lqg", thesis, robots=3)
+    assert tune.paused
+    panel.receive(("mc_done", a, done))  # superseded: still waiting for b
+    assert tune.paused
+    panel.receive(("mc_progress", b, rb.mc_summary(rows[:1], 3, 0.1, spec.axes)))
+    assert tune.paused
+    panel.receive(("mc_done", b, done))
+    assert not tune.paused and panel.tune_paused_at is None
+    c = panel.request("lqg", thesis, robots=3)
+    panel.receive(("mc_error", c, "design refused: ..."))
+    assert not tune.paused
+    panel.request("lqg", thesis, robots=3)  # its child never answers
+    t0 = panel.tune_paused_at
+    panel.check_pause(t0 + rb.MAX_TUNE_PAUSE_S - 0.1)
+    assert tune.paused
+    panel.check_pause(t0 + rb.MAX_TUNE_PAUSE_S + 0.1)
+    assert not tune.paused
+    panel.request("lqg", thesis, robots=3)
+    panel.cancel_tune()
+    assert not tune.paused and panel.sent[-1] == ("cancel",)
+    panel.receive(("tune_error", t, "cancelled"))
+    panel.request("lqg", thesis, robots=3)
+    assert not tune.paused  # the tuning has ended
+
+
+def test_a_paused_child_is_resumed_and_stops(params):
+    """A real child paused (SIGSTOP) is stopped (state T) and still ends when the folder
+    closes: it is resumed before it is asked to stop."""
+    import psutil
+    proc = rb.JobProcess("tune", params, lambda m: None, "rada-tune-test")
+    try:
+        proc.pause()
+        deadline = time.monotonic() + 10.0
+        while psutil.Process(proc.pid).status() != psutil.STATUS_STOPPED:
+            assert time.monotonic() < deadline, "the child never stopped"
+            time.sleep(0.01)
+        t0 = time.monotonic()
+        rb.stop_all([proc], timeout=5.0)
+        assert not proc.alive and proc._proc.returncode == 0  # it read its stop, not killed
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        if proc.alive:
+            proc._proc.kill()
+
+
 def test_the_latest_request_wins_and_weights_load_only_on_accept(params):
     accepted = []
     thesis = {k: list(v) for k, v in preset_data("lqg").items() if k in WEIGHT_KEYS}

@@ -17,6 +17,10 @@ its own, :func:`lowest_priority`), so a control period never waits for them
 * the tuning child (:func:`tune_main`) runs ``controllers.tune.tune`` on the spec typed in the
   folder, from the sliders' weights, reporting every generation; "Cancel" stops it. Its result
   is shown and goes into the sliders only when the user presses "Accept tuned weights".
+  While a Monte Carlo answers a change, a running tuning is paused (``SIGSTOP``, resumed when
+  the Monte Carlo is done, or after :data:`MAX_TUNE_PAUSE_S` at most): both want both cores,
+  and the answer to the slider the user just moved comes first (2.4 s median with the tuning
+  going, against the 2 s goal; its budget counts the pause).
 
 The folder shows the success rate (no fall), the p95 of the peak angles and rejection times per
 axis, and a histogram of one chosen metric. Its labels are a contract like the dashboard's:
@@ -33,6 +37,7 @@ if __name__ == "__main__":  # before numpy: the child's numerics
 
 import math  # noqa: E402
 import os  # noqa: E402
+import signal  # noqa: E402
 import socket  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -48,6 +53,9 @@ import numpy as np  # noqa: E402
 from controllers.metrics import METRIC_KEYS, metric_title  # noqa: E402
 
 MC_ROBOTS = 200
+MAX_TUNE_PAUSE_S = 10.0
+"""A tuning paused for a Monte Carlo resumes after this at the latest [s] (a Monte Carlo child
+that does not answer cannot hold it)."""
 MC_CHUNK = 25
 MC_SEED = 0
 SHOWN = ("peak_accel_deg", "peak_stop_deg", "reject_accel_s", "reject_stop_s")
@@ -275,6 +283,21 @@ class JobProcess:
         except (OSError, ValueError):
             return False
 
+    def pause(self) -> None:
+        """Stop the child where it is (``SIGSTOP``) until :meth:`resume`."""
+        self._signal(signal.SIGSTOP)
+
+    def resume(self) -> None:
+        """Let a paused child go on (``SIGCONT``; harmless if it was not paused)."""
+        self._signal(signal.SIGCONT)
+
+    def _signal(self, sig: int) -> None:
+        if self.alive:
+            try:
+                os.kill(self._proc.pid, sig)
+            except ProcessLookupError:  # gone meanwhile
+                pass
+
     def _receive(self) -> None:
         while True:
             try:
@@ -294,6 +317,7 @@ class JobProcess:
 def stop_all(procs: list[JobProcess], timeout: float = 2.0) -> None:
     """Stop children together: ask all, wait ``timeout`` in all, then kill those left."""
     for p in procs:
+        p.resume()  # a paused child cannot read its stop
         p.send(("stop",))
     end = time.monotonic() + timeout
     for p in procs:
@@ -317,14 +341,22 @@ def _child_main(kind: str, conn: Connection) -> None:
 
 
 class _Outbox:
-    """A stand-in for the children: what would have been sent."""
+    """A stand-in for the children: what would have been sent, and whether it is paused."""
 
     def __init__(self, sent: list):
         self.sent = sent
 
+        self.paused = False
+
     def send(self, msg: tuple) -> bool:
         self.sent.append(msg)
         return True
+
+    def pause(self) -> None:
+        self.paused = True
+
+    def resume(self) -> None:
+        self.paused = False
 
     def stop(self) -> None:
         pass
@@ -369,6 +401,9 @@ class RobustnessPanel:
         self.tune_state: dict | None = None
         self.tune_result: dict | None = None
         self.tune_error = ""
+        self.tune_paused_at: float | None = None
+        """When the running tuning was paused for a Monte Carlo (``time.perf_counter``), or
+        None."""
         self._dirty = True
         self._shown_hist = None
         self.sent: list[tuple] = []
@@ -445,8 +480,31 @@ class RobustnessPanel:
             job = self._job
             self.requested_at[job] = time.perf_counter()
             self.mc_controller = controller
+            tuning = self.tune_state is not None
+            if tuning and self.tune_paused_at is None:
+                self.tune_paused_at = self.requested_at[job]
+        if tuning:  # the answer to this change first
+            self.tune_proc.pause()
         self.mc_proc.send(("mc", job, controller, data, n))
         return job
+
+    def check_pause(self, now: float | None = None) -> None:
+        """Resume a tuning paused for longer than :data:`MAX_TUNE_PAUSE_S` (at ``now``,
+        ``time.perf_counter`` by default)."""
+        now = time.perf_counter() if now is None else now
+        with self._lock:
+            late = (self.tune_paused_at is not None
+                    and now - self.tune_paused_at > MAX_TUNE_PAUSE_S)
+            if late:
+                self.tune_paused_at = None
+        if late:
+            self.tune_proc.resume()
+
+    def _resume_tuning(self) -> None:
+        """The lock held: the Monte Carlo it waited for has answered."""
+        if self.tune_paused_at is not None:
+            self.tune_paused_at = None
+            self.tune_proc.resume()
 
     def receive(self, msg: tuple) -> None:
         """A child's message (on the receiver thread): the state the folder shows."""
@@ -462,11 +520,13 @@ class RobustnessPanel:
                 self.mc_job = job
                 if kind == "mc_error":
                     self.mc_error, self.mc = payload, None
+                    self._resume_tuning()
                 else:
                     self.mc_error, self.mc = "", payload
                     if kind == "mc_done":
                         self.mc_latency_s = now - t_req
                         self.mc_done_jobs += 1
+                        self._resume_tuning()
             elif kind.startswith("tune"):
                 if job != self._tune_job:
                     return
@@ -474,8 +534,10 @@ class RobustnessPanel:
                     self.tune_state = payload
                 elif kind == "tune_error":
                     self.tune_error, self.tune_state = payload, None
+                    self._resume_tuning()
                 else:
                     self.tune_result, self.tune_state = payload, None
+                    self._resume_tuning()
             self._dirty = True
 
     # ---------------------------------------------------------------- tuning
@@ -492,6 +554,8 @@ class RobustnessPanel:
         return job
 
     def cancel_tune(self) -> None:
+        with self._lock:
+            self._resume_tuning()  # a paused child could not read the cancel
         self.tune_proc.send(("cancel",))
 
     def accept(self) -> bool:
@@ -512,6 +576,7 @@ class RobustnessPanel:
     # ---------------------------------------------------------------- display
     def update(self) -> None:
         """Redraw what changed (the dashboard's GUI thread, 10 Hz)."""
+        self.check_pause()
         h = self.handles
         if h is None:
             return
