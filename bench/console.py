@@ -19,8 +19,10 @@ For each client count, over a window of ``--seconds``:
 process (``rada robot-emulator``, ideal profile): the session process receives the emulator's
 100 Hz telemetry, runs the shadow simulation, records nothing and sends commands back. Its rows
 give ``missed`` periods, ``pkt_rate``, ``pkt_loss_pct`` (telemetry lost on the way, from the
-sequence numbers), ``dropped`` (malformed or out-of-order packets) and ``latency_ms`` (the link's
-one-way latency estimate); there are no swaps (the robot's controller is not redesigned from the
+sequence numbers), ``dropped`` (malformed or out-of-order packets), ``latency_ms`` (the link's
+one-way latency estimate) and ``stale_pct`` (snapshots taken while the robot's telemetry was
+stale: no packet for 0.1 s, which stops teleop); the result's ``emulator`` gives the emulator's
+own periods and missed deadlines; there are no swaps (the robot's controller is not redesigned from the
 console). ``--mode both`` runs one after the other.
 
 ``--robust`` adds the row ``robust``: the same window with no client, while the "Robustness"
@@ -45,6 +47,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -55,9 +58,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 
-def measure(console, seconds: float, design_every: float = 0.25) -> dict:
+def measure(console, seconds: float, design_every: float = 0.25, tally=None) -> dict:
     from controllers.weights import preset_data
     s = console.session
+    stale0, snaps0 = (tally["stale"], tally["snapshots"]) if tally is not None else (0, 0)
     hardware = s.spec.mode == "hardware"
     base = {k: v for k, v in preset_data("lqg").items() if k != "controller"}
     s.swap_latencies_ms.clear()
@@ -97,7 +101,22 @@ def measure(console, seconds: float, design_every: float = 0.25) -> dict:
         h = s.latest.health
         out.update(pkt_rate=float(np.median(rates)), pkt_loss_pct=100.0 * float(np.max(losses)),
                    dropped=h.dropped - h0.dropped, latency_ms=float(np.median(latencies)))
+        if tally is not None:
+            n = max(1, tally["snapshots"] - snaps0)
+            out["stale_pct"] = 100.0 * (tally["stale"] - stale0) / n
     return out
+
+
+def stale_tally(console) -> dict:
+    """Counts of the snapshots the console receives, and of those with stale telemetry."""
+    tally = {"stale": 0, "snapshots": 0}
+
+    def sink(snap) -> None:
+        tally["snapshots"] += 1
+        tally["stale"] += bool(snap.health.stale)
+
+    console.session.add_sink(sink)
+    return tally
 
 
 def measure_robust(console, seconds: float, every: float) -> dict:
@@ -220,6 +239,7 @@ def run_mode(mode: str, counts: list[int], seconds: float, robust: bool = False,
     else:
         spec = SessionSpec("sim", parameter_set())
     console = start_console(spec, port=0, light=True)
+    tally = stale_tally(console) if mode == "hardware" else None
     results = {}
     try:
         end = time.monotonic() + 20.0
@@ -228,7 +248,7 @@ def run_mode(mode: str, counts: list[int], seconds: float, robust: bool = False,
                 raise RuntimeError("no telemetry from the robot emulator")
             time.sleep(0.05)
         time.sleep(1.0)
-        results["0"] = measure(console, seconds)
+        results["0"] = measure(console, seconds, tally=tally)
         if robust and mode == "sim":
             results["robust"] = measure_robust(console, seconds, every)
         if not counts:
@@ -241,7 +261,7 @@ def run_mode(mode: str, counts: list[int], seconds: float, robust: bool = False,
                     pages.append(br.open_console(browser, console.url, 480, 360, timeout_s=120))
                 br.renice_browsers()
                 time.sleep(2.0)
-                results[str(n)] = measure(console, seconds)
+                results[str(n)] = measure(console, seconds, tally=tally)
                 results[str(n)]["clients_seen"] = len(console.server.get_clients())
             for p in pages:
                 p.close()
@@ -251,7 +271,10 @@ def run_mode(mode: str, counts: list[int], seconds: float, robust: bool = False,
         console.close()
         if emulator is not None:
             emulator.terminate()
-            emulator.wait(timeout=20)
+            out, _ = emulator.communicate(timeout=20)
+            m = re.search(r"(\d+) periods, (\d+) missed deadlines", out or "")
+            if m:
+                results["emulator"] = {"periods": int(m.group(1)), "missed": int(m.group(2))}
     return results
 
 
@@ -289,11 +312,16 @@ def main() -> int:
                           f"the change to all robots; {r['tune_generations']} tuning generations")
         else:
             print(f"{'clients':>7} {'missed':>11} {'pkt/s':>6} {'lost %':>7} {'dropped':>8} "
-                  f"{'lat ms':>7} {'cpu':>6} {'scene Hz':>9}")
+                  f"{'lat ms':>7} {'cpu':>6} {'scene Hz':>9} {'stale %':>8}")
+            emu = rows.pop("emulator", None)
             for n, r in rows.items():
+                stale = f"{r['stale_pct']:8.3f}" if "stale_pct" in r else f"{'-':>8}"
                 print(f"{n:>7} {r['missed']:>5}/{r['periods']:<5} {r['pkt_rate']:6.1f} "
                       f"{r['pkt_loss_pct']:7.3f} {r['dropped']:>8} {r['latency_ms']:7.2f} "
-                      f"{r['server_cpu']:6.2f} {r['scene_hz']:9.1f}")
+                      f"{r['server_cpu']:6.2f} {r['scene_hz']:9.1f} {stale}")
+            if emu is not None:
+                print(f"{'':>7} the emulator: {emu['missed']} of {emu['periods']} deadlines "
+                      "missed over the whole run")
     print("(clients 0 is the anchor: the same window with no browser connected; 'machine' has "
           "the browsers on another console process, so it shows what they alone cost this one)")
     return 0

@@ -306,8 +306,11 @@ def test_compare_several_runs_side_by_side(tmp_path, logs, capsys):
     assert [r["label"] for r in runs] == ["model", "robot"]
     assert [r["file"] for r in runs] == [str(model), str(robot)]
     code, single, _ = cli(["compare", str(robot), "--json"], capsys)  # the one-log object
-    assert code == 0 and json.loads(single) == {k: v for k, v in runs[1].items()
-                                                if k not in ("label", "file")}
+    one = json.loads(single)
+    # the same object (but the recording's size, "recording closed: 3.9 MB", which Rerun's
+    # compression may round either way between two writes of the same data)
+    assert code == 0 and one.pop("recording").startswith("recording closed")
+    assert one == {k: v for k, v in runs[1].items() if k not in ("label", "file", "recording")}
     for k in METRIC_KEYS:  # the model compared with itself: equal; the other robot: not
         assert runs[0]["real"][k] == pytest.approx(runs[0]["sim"][k], abs=1e-12), k
     assert runs[1]["real"]["rise_s"] - runs[1]["sim"]["rise_s"] == pytest.approx(0.07,

@@ -22,15 +22,14 @@ that is one of the inputs is refused.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import sys
-import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
 
+from app.outfiles import replaced
 from app.review.logs import RobotLog, load_log, same_file
 from rada_model.names import (
     BATTERY_NAMES,
@@ -197,10 +196,7 @@ def export(path: str | os.PathLike, out: str | os.PathLike, what: str = "real") 
 def _write_atomically(target: str, fmt: str, cols: dict[str, np.ndarray],
                       controller: str | None, comments: list[str]) -> None:
     """Write the table to a temporary file beside ``target``, then rename it over ``target``."""
-    d = os.path.dirname(os.path.abspath(target))
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=f".{Path(target).name}.", suffix=".part")
-    os.close(fd)
-    try:
+    with replaced(target) as tmp:
         if fmt == ".csv":
             names = list(cols)
             table = np.column_stack([cols[k] for k in names])
@@ -220,12 +216,6 @@ def _write_atomically(target: str, fmt: str, cols: dict[str, np.ndarray],
             table = pa.table(arrays).replace_schema_metadata(
                 {"rada": "\n".join(comments)})
             pq.write_table(table, tmp)
-        os.replace(tmp, target)
-    except OSError as e:
-        raise ValueError(f"cannot write {target}: {e.strerror or e}") from None
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(tmp)
 
 
 # ---------------------------------------------------------------------------- command line

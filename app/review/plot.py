@@ -10,16 +10,15 @@ solid, simulated dashed). Times are session times ``t - t0`` [s].
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import re
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from app.outfiles import replaced
 from rada_model.names import AXIS_COLUMNS
 
 FORMATS = (".png", ".svg")
@@ -141,18 +140,9 @@ def plot_comparison(results: Sequence, labels: Sequence[str], path: str | os.Pat
         title = (f"{runs}: real against simulated ({first.controller}, model {first.params}"
                  + (f", plant {first.profile}" if first.profile else "") + ")")
     fig.suptitle(title)
-    d = os.path.dirname(os.path.abspath(target))
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=f".{Path(target).name}.", suffix=fmt)
-    os.close(fd)
-    try:
-        with matplotlib.rc_context({"svg.fonttype": "none"}):  # SVG text stays text
-            fig.savefig(tmp, format=fmt[1:], dpi=dpi)
-        os.replace(tmp, target)
-    except OSError as e:
-        raise ValueError(f"cannot write {target}: {e.strerror or e}") from None
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(tmp)
+    with replaced(target, suffix=fmt) as tmp, \
+            matplotlib.rc_context({"svg.fonttype": "none"}):  # SVG text stays text
+        fig.savefig(tmp, format=fmt[1:], dpi=dpi)
     return target
 
 

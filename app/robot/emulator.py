@@ -280,16 +280,11 @@ def write_stats_json(path: str, stats) -> None:
         If the file cannot be written (one line).
     """
     import json
-    import tempfile
-    folder = os.path.dirname(os.path.abspath(path))
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=".stats-", suffix=".json", dir=folder)
-        with os.fdopen(fd, "w") as f:
-            json.dump(stats.to_json(), f, indent=1)
-            f.write("\n")
-        os.replace(tmp, path)
-    except OSError as e:
-        raise ValueError(f"cannot write stats file {path}: {e.strerror or e}") from None
+
+    from app.outfiles import replaced
+    with replaced(path, "stats file ", suffix=".json") as tmp, open(tmp, "w") as f:
+        json.dump(stats.to_json(), f, indent=1)
+        f.write("\n")
 
 
 def unkeyed_warning(port: int) -> str:
