@@ -19,8 +19,9 @@ its own, :func:`lowest_priority`), so a control period never waits for them
   is shown and goes into the sliders only when the user presses "Accept tuned weights".
   While a Monte Carlo answers a change, a running tuning is paused (``SIGSTOP``, resumed when
   the Monte Carlo is done, or after :data:`MAX_TUNE_PAUSE_S` at most): both want both cores,
-  and the answer to the slider the user just moved comes first (2.4 s median with the tuning
-  going, against the 2 s goal; its budget counts the pause).
+  and the answer to the slider the user just moved comes first (``bench/console.py --robust``:
+  200 robots answered in 2.4 s median with a tuning going, 1.3 s with it paused; the 2 s goal).
+  The tuning's budget counts the pause.
 
 The folder shows the success rate (no fall), the p95 of the peak angles and rejection times per
 axis, and a histogram of one chosen metric. Its labels are a contract like the dashboard's:
@@ -345,7 +346,6 @@ class _Outbox:
 
     def __init__(self, sent: list):
         self.sent = sent
-
         self.paused = False
 
     def send(self, msg: tuple) -> bool:
