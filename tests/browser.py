@@ -20,13 +20,18 @@ def open_console(browser, url: str, width: int = 1400, height: int = 900,
                  timeout_s: float = 30.0):
     page = browser.new_page(viewport={"width": width, "height": height})
     page.goto(url, timeout=timeout_s * 1000)
+    wait_loaded(page, timeout_s)
+    no_raised_priority()
+    time.sleep(1.0)
+    return page
+
+
+def wait_loaded(page, timeout_s: float) -> None:
+    """Until the page shows its 3D canvas and the GUI's "Teleop" folder."""
     page.wait_for_function("""() => [...document.querySelectorAll('canvas')]
                                      .some(c => c.width * c.height > 0)""",
                            timeout=timeout_s * 1000)
     page.get_by_text("Teleop", exact=True).first.wait_for(timeout=timeout_s * 1000)
-    no_raised_priority()
-    time.sleep(1.0)
-    return page
 
 
 def label(page, text: str):
@@ -130,12 +135,15 @@ def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360):
     has loaded: the other clients of a load test. Each stays connected and costs the console what
     any client costs (its scene and GUI updates are serialised and sent to it), but none takes
     this two-core machine's cores from the driver's page, as on their own machines they would
-    not. Returns the pages."""
-    pages = []
-    for _ in range(n):
-        p = open_console(browser, url, width, height, timeout_s=120)
+    not. The pages load together (each navigation is started before the first has loaded),
+    and each is frozen as soon as it has loaded. Returns the pages."""
+    pages = [browser.new_page(viewport={"width": width, "height": height}) for _ in range(n)]
+    for p in pages:
+        p.goto(url, wait_until="commit", timeout=120_000)
+    for p in pages:
+        wait_loaded(p, 120.0)
         p.context.new_cdp_session(p).send("Page.setWebLifecycleState", {"state": "frozen"})
-        pages.append(p)
+    no_raised_priority()
     return pages
 
 

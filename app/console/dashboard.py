@@ -612,8 +612,9 @@ class Dashboard:
         self._seen_resets = snap.resets
         self._update_plots()
         if self.follow:
-            for client in list(self.server.get_clients().values()):
-                follow_camera(client, np.asarray(snap.main.positions))
+            for cid, client in list(self.server.get_clients().items()):
+                if cid in self.server.get_clients():  # not gone meanwhile (a closed page)
+                    follow_camera(client, np.asarray(snap.main.positions))
 
     @staticmethod
     def _sync(handle, value: float) -> None:
