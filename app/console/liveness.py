@@ -15,8 +15,8 @@ Only the time the console could hear a pong counts: when the console's own event
 (its process held off the cores, or the loop busy sending scenes to many clients), the pongs
 that came meanwhile are still unread, so a check that comes more than :data:`PING_S` late moves
 every client's last pong on by its lateness rather than calling them lost (with 10 clients on a
-loaded two-core machine the loop was seen 0.4-0.6 s late, which ended a held deadman as if its
-browser had gone).
+loaded two-core machine a held deadman was ended as "lost" while its heartbeats had never been
+more than 0.58 s apart: the console itself had stopped listening).
 
 viser 1.1.1 keeps its websocket connections in ``ViserServer._websock_server._live_connections``
 (a ``websockets`` ``ServerConnection`` per client id); it has no public accessor, so this module
