@@ -87,7 +87,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import convolve1d, uniform_filter1d
-from scipy.signal import savgol_coeffs
 
 METRIC_KEYS = ("rise_s", "stop_s", "overshoot_mps", "peak_accel_deg", "peak_stop_deg",
                "reject_accel_s", "reject_stop_s")
@@ -165,6 +164,7 @@ RAW = MetricSettings(velocity_window_s=0.0, angle_window_s=0.0, hysteresis=0.0,
 # thirds of a step test's metrics: sweeps and tuning compute thousands.
 @functools.lru_cache(maxsize=64)
 def _savgol_coeffs(n: int, order: int) -> np.ndarray:
+    from scipy.signal import savgol_coeffs  # 0.7 s to import: only once metrics are computed
     c = savgol_coeffs(n, order)
     c.setflags(write=False)
     return c

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from controllers import lqg
 from controllers.mixing import Mixer, Mixing, OpenLoopWheel
 from controllers.pid import PIDGains, PIDSet
 from rada_model.parameters import Params
@@ -164,6 +163,7 @@ def build(name: str, params: Params, data: dict | None = None, role: str | None 
     if name == "pid":
         gains = PIDGains.from_mapping(data) if data is not None else None
         return PIDSet.for_params(params, gains, mixer=build_mixer(params, name))
+    from controllers import lqg  # python-control and scipy.signal: only when an LQG is built
     yaw_mixer = build_mixer(params, name)
     if name == "lqg":
         return lqg.runtime(lqg.design(params, "lqg", data), mixer=yaw_mixer)
