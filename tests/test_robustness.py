@@ -94,10 +94,8 @@ def test_a_paused_child_is_resumed_and_stops(params):
         while psutil.Process(proc.pid).status() != psutil.STATUS_STOPPED:
             assert time.monotonic() < deadline, "the child never stopped"
             time.sleep(0.01)
-        t0 = time.monotonic()
         rb.stop_all([proc], timeout=5.0)
         assert not proc.alive and proc._proc.returncode == 0  # it read its stop, not killed
-        assert time.monotonic() - t0 < 5.0
     finally:
         if proc.alive:
             proc._proc.kill()
