@@ -3,8 +3,12 @@ wins, tuned weights only on accept), the children themselves (the sweep's rows, 
 meets and one cancelled, at the lowest priority), and the console running a Monte Carlo after
 a slider change."""
 
+import os
 import queue
+import subprocess
+import sys
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -101,6 +105,55 @@ def test_a_paused_child_is_resumed_and_stops(params):
             proc._proc.kill()
 
 
+@pytest.mark.realtime
+def test_a_closing_folder_waits_for_its_children_no_longer_than_it_says(params):
+    """Closed while both children are still starting (importing at the lowest priority, so
+    neither can read its stop yet): both are gone within CLOSE_WAIT_S and the kill, not after
+    the children's own start-up. (With the old 2 s wait this took 2 s.)"""
+    panel = rb.RobustnessPanel(None, params, lambda w: None, lambda: {}, spawn=True)
+    procs = [panel.mc_proc, panel.tune_proc]
+    try:
+        t0 = time.monotonic()
+        panel.close()
+        took = time.monotonic() - t0
+        assert not any(p.alive for p in procs)
+        assert took < rb.CLOSE_WAIT_S + 1.0, f"close took {took:.2f} s"
+    finally:
+        for p in procs:
+            if p.alive:
+                p._proc.kill()
+
+
+ORPHAN = """
+import os, queue
+from rada_model.parameter_sets import parameter_set
+from app.console import robustness as rb
+q = queue.Queue()
+child = rb.JobProcess("mc", parameter_set(), q.put, "orphan-test")
+child.send(("mc", 1, "lqg", None, 2000))
+while q.get(timeout=120)[0] != "mc_progress":
+    pass
+print(child.pid, flush=True)
+os._exit(0)  # the console vanishes in the middle of the job
+"""
+
+
+@pytest.mark.realtime
+def test_a_child_whose_console_vanishes_mid_job_ends_quietly():
+    """The Monte Carlo child's next answer finds its console gone: it ends (status 0) and
+    writes no traceback (its standard error is the console's: the test reads it to its end,
+    which is when the child has ended too)."""
+    r = subprocess.run([sys.executable, "-c", ORPHAN], capture_output=True, text=True,
+                       timeout=180, cwd=Path(__file__).resolve().parent.parent)
+    pid = int(r.stdout.split()[0])
+    try:  # re-parented to this process (the suite is a subreaper): its exit status
+        _, status = os.waitpid(pid, 0)
+        assert os.waitstatus_to_exitcode(status) == 0
+    except ChildProcessError:  # re-parented elsewhere: it has ended, as the pipe says
+        pass
+    assert "Traceback" not in r.stderr and "Error" not in r.stderr, r.stderr[-3000:]
+
+
 def test_the_latest_request_wins_and_weights_load_only_on_accept(params):
     accepted = []
     thesis = {k: list(v) for k, v in preset_data("lqg").items() if k in WEIGHT_KEYS}
@@ -183,7 +236,6 @@ def autogroup_nice(pid):
 
 def rb_priority(pid):
     """(thread nice, autogroup nice) of a child."""
-    import os
     deadline = time.monotonic() + 30
     while True:  # the child renices itself once it runs
         nice, group = os.getpriority(os.PRIO_PROCESS, pid), autogroup_nice(pid)
@@ -248,7 +300,6 @@ def test_the_console_runs_a_monte_carlo_after_a_slider_change(params):
 def test_in_a_browser_the_folder_follows_a_slider_and_loads_a_tuning_on_accept(params,
                                                                                 artifacts):
     import re
-    from pathlib import Path
 
     from app.console.process import SessionSpec
     from app.console.server import start_console

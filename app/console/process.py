@@ -249,7 +249,8 @@ class SessionProcess:
         self._sinks.append(fn)
 
     def start(self) -> None:
-        """Start the child and wait for its first snapshot.
+        """Start the child and wait for its first snapshot (:meth:`launch`, then
+        :meth:`wait_started`).
 
         Raises
         ------
@@ -259,6 +260,13 @@ class SessionProcess:
         RuntimeError
             If it did not start for another reason.
         """
+        self.launch()
+        self.wait_started()
+
+    def launch(self) -> None:
+        """Start the child and return at once: it takes a second or two to import and build its
+        session, which the caller can spend on its own start-up (the console imports viser and
+        binds its port meanwhile). Idempotent; :meth:`wait_started` waits for it."""
         if self._receiver is not None:
             return
         # A fresh interpreter (``python -m app.console.process FD``), not multiprocessing's
@@ -277,6 +285,15 @@ class SessionProcess:
         self._receiver = threading.Thread(target=self._receive, name="rada-session-rx",
                                           daemon=True)
         self._receiver.start()
+
+    def wait_started(self) -> None:
+        """Wait for the first snapshot of the child :meth:`launch` started.
+
+        Raises
+        ------
+        ValueError, RuntimeError
+            As :meth:`start`; the child is stopped first.
+        """
         end = time.monotonic() + START_TIMEOUT_S
         while not self._ready.wait(0.1):
             if not self.alive or time.monotonic() > end:

@@ -58,6 +58,11 @@ MAX_TUNE_PAUSE_S = 10.0
 """A tuning paused for a Monte Carlo resumes after this at the latest [s] (a Monte Carlo child
 that does not answer cannot hold it)."""
 MC_CHUNK = 25
+CLOSE_WAIT_S = 0.5
+"""How long a closing console waits for its children to end by themselves. An idle child ends in
+0.3-0.4 s; one still starting (its imports take seconds at the lowest priority) or in the middle
+of a chunk reads its stop only later, and is killed: it holds nothing to save. (With a 2 s wait,
+a console closed within its first seconds, as the tests' consoles are, took 2 s to close.)"""
 MC_SEED = 0
 SHOWN = ("peak_accel_deg", "peak_stop_deg", "reject_accel_s", "reject_stop_s")
 """The metrics whose p95 the folder shows."""
@@ -338,7 +343,10 @@ def _child_main(kind: str, conn: Connection) -> None:
     except (EOFError, OSError, ValueError):
         return
     if msg[0] == "init":
-        CHILDREN[kind](conn, msg[1])
+        try:
+            CHILDREN[kind](conn, msg[1])
+        except (ConnectionError, EOFError):  # the console has gone: nobody to answer
+            pass
 
 
 class _Outbox:
@@ -601,8 +609,10 @@ class RobustnessPanel:
         h["start"].disabled = state is not None
 
     def close(self) -> None:
+        """End both children (the console is closing): each is asked to stop and killed if it
+        has not ended within :data:`CLOSE_WAIT_S`."""
         if isinstance(self.mc_proc, JobProcess):
-            stop_all([self.mc_proc, self.tune_proc])
+            stop_all([self.mc_proc, self.tune_proc], timeout=CLOSE_WAIT_S)
 
 
 def histogram(values: dict, metric: str, bins: int = HIST_BINS):

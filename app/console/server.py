@@ -77,9 +77,6 @@ def start_console(spec: SessionSpec, host: str = LOOPBACK, port: int = 8080,
     ValueError
         A recording that cannot be opened, a port that cannot be bound.
     """
-    import viser
-
-    from app.console.dashboard import Dashboard
     if spec.record:
         from app.record.writer import check_recording_path
         check_recording_path(spec.record)  # a one-line error before anything starts
@@ -88,12 +85,23 @@ def start_console(spec: SessionSpec, host: str = LOOPBACK, port: int = 8080,
         if not compiled_cache_is_warm():
             on_compile("compiling the simulator (first start on this machine: about a minute)")
     session = SessionProcess(spec)
-    session.start()
+    session.launch()  # its start-up (imports, the session) overlaps viser's import here
     try:
+        import viser
+
+        from app.console.dashboard import Dashboard
         server = viser.ViserServer(host=host, port=port, verbose=False)
     except OSError as e:
         session.stop()
         raise ValueError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
+    except BaseException:
+        session.stop()
+        raise
+    try:
+        session.wait_started()
+    except BaseException:
+        server.stop()
+        raise
     dashboard = None
     try:
         dashboard = Dashboard(server, session, spec.params, light=light)
