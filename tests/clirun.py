@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -30,14 +31,14 @@ def rada(*args: str, check: bool = True, timeout: float = 300,
     the test's own thread real-time priority, and ``sys.argv`` is ``["rada", *args]``; an
     argparse error (``SystemExit``) gives its code.
     With ``check``, a non-zero exit fails the test, showing standard error. ``timeout`` [s]
-    bounds a process of its own (in this process the command runs to its end); both run with
+    bounds a process of its own (in this process the command runs to its end): one still
+    running then fails the test with the stack of each of its threads; both run with
     the same working directory only when the suite runs from the project folder, as
     ``./dev test`` does, so tests pass absolute paths.
     """
     argv = [str(a) for a in args]
     if process:
-        r = subprocess.run([sys.executable, "-m", "app.cli", *argv], cwd=ROOT,
-                           capture_output=True, text=True, timeout=timeout)
+        r = _run_process(argv, timeout)
     else:
         from app import cli
         out, err = io.StringIO(), io.StringIO()
@@ -60,3 +61,24 @@ def rada(*args: str, check: bool = True, timeout: float = 300,
     if check:
         assert r.returncode == 0, r.stderr
     return r
+
+
+def _run_process(argv: list[str], timeout: float) -> subprocess.CompletedProcess:
+    """``python -m app.cli ARGV`` with Python's faulthandler on: if it is still running after
+    ``timeout`` it gets SIGABRT, on which faulthandler prints every thread's stack to its
+    standard error, and the test fails showing them (a hang says where it hangs)."""
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", *argv], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONFAULTHANDLER": "1"})
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)
+        try:
+            out, err = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, err = proc.communicate()
+        raise AssertionError(f"rada {' '.join(argv)} still running after {timeout:g} s; its "
+                             f"output:\n{out[-2000:]}\nits threads:\n{err[-8000:]}") from None
+    return subprocess.CompletedProcess(["rada", *argv], proc.returncode, out, err)

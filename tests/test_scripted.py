@@ -4,7 +4,6 @@ simulated), the run's logic with a made-up clock, and end to end against the emu
 own process."""
 
 import math
-import subprocess
 import threading
 import time
 
@@ -19,9 +18,8 @@ from app.link.sockets import TelemetrySender
 from controllers.scripts import EXCITE_END_S, SCENARIOS, ExciteScript, scenario_script
 from controllers.steptest import StepScript
 from rada_model.names import Output
+from tests.clirun import rada
 from tests.test_hardware import (
-    RADA,
-    ROOT,
     FakeClock,
     ScriptedRobot,
     free_udp_port,
@@ -176,9 +174,9 @@ def test_scenario_against_the_emulator_process_exits_by_itself(tmp_path):
     emu = start_emulator(tport, cport, duration=120.0, profile="reality")
     out = tmp_path / "step.rrd"
     try:
-        r = subprocess.run([*RADA, "hardware", "--telemetry-port", str(tport), "--robot",
-                            f"127.0.0.1:{cport}", "--scenario", "step-x", "--record", str(out)],
-                           cwd=ROOT, capture_output=True, text=True, timeout=120)
+        r = rada("hardware", "--telemetry-port", tport, "--robot", f"127.0.0.1:{cport}",
+                 "--scenario", "step-x", "--record", out, check=False, timeout=120,
+                 process=True)
     finally:
         emu.terminate()
         emu.wait(timeout=20)
@@ -209,9 +207,8 @@ def test_scenario_refuses_a_robot_that_is_not_simulated():
     th = threading.Thread(target=robot, daemon=True)
     th.start()
     try:
-        r = subprocess.run([*RADA, "hardware", "--telemetry-port", str(tport), "--robot",
-                            f"127.0.0.1:{cport}", "--scenario", "step-x"], cwd=ROOT,
-                           capture_output=True, text=True, timeout=120)
+        r = rada("hardware", "--telemetry-port", tport, "--robot", f"127.0.0.1:{cport}",
+                 "--scenario", "step-x", check=False, timeout=120, process=True)
     finally:
         stop.set()
         th.join(timeout=5)
