@@ -16,13 +16,35 @@ def launch(pw):
     return pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
 
 
+PAGE_FRAME_RATE = 15.0
+"""Frames per second a test's page draws at most: about what Chromium draws the console's
+scene at in software on this machine anyway (17-22), at a fraction of the cost."""
+PAGE_CANVAS_SCALE = 0.5
+"""The 3D view's pixels per CSS pixel on a test's page (viser's ``fixedDpr``): the GUI is
+laid out and hit-tested as ever, the scene is drawn at a quarter of the pixels."""
+
+
+def frame_rate_cap(fps: float) -> str:
+    """A page script that lets the page draw at most ``fps`` frames per second: its
+    ``requestAnimationFrame`` callbacks run on a timer. viser draws on demand, and while
+    updates come it draws every frame it can; in software, on two cores, every frame costs
+    about 0.1 s of CPU at full size, so a page left at its own pace takes 1.3-1.5 cores and
+    starves the console it tests. (viser also applies its websocket messages in these
+    callbacks: at 15 frames/s a message waits at most 67 ms.)"""
+    return (f"window.requestAnimationFrame = cb => setTimeout(() => cb(performance.now()), "
+            f"{1000.0 / fps:.0f});")
+
+
 def open_console(browser, url: str, width: int = 1400, height: int = 900,
                  timeout_s: float = 30.0):
+    """A page of the console at ``url``, loaded: drawing at most :data:`PAGE_FRAME_RATE`
+    frames per second, its 3D view at :data:`PAGE_CANVAS_SCALE`."""
     page = browser.new_page(viewport={"width": width, "height": height})
-    page.goto(url, timeout=timeout_s * 1000)
+    page.add_init_script(frame_rate_cap(PAGE_FRAME_RATE))
+    page.goto(f"{url}?fixedDpr={PAGE_CANVAS_SCALE}", timeout=timeout_s * 1000)
     wait_loaded(page, timeout_s)
+    wait_connected(page, timeout_s)
     no_raised_priority()
-    time.sleep(1.0)
     return page
 
 
@@ -32,6 +54,14 @@ def wait_loaded(page, timeout_s: float) -> None:
                                      .some(c => c.width * c.height > 0)""",
                            timeout=timeout_s * 1000)
     page.get_by_text("Teleop", exact=True).first.wait_for(timeout=timeout_s * 1000)
+
+
+def wait_connected(page, timeout_s: float) -> None:
+    """Until the console has taken the page as a client: its "You are client N" line and the
+    deadman's release script (``app.console.release``), both sent when the client connects."""
+    page.get_by_text("You are client").first.wait_for(timeout=timeout_s * 1000)
+    page.wait_for_function("() => window.__radaRelease !== undefined",
+                           timeout=timeout_s * 1000)
 
 
 def label(page, text: str):
@@ -143,11 +173,13 @@ def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360,
     not. The pages load together (each navigation is started before the first has loaded),
     each draws its scene at most every :data:`CROWD_FRAME_S` while it loads (its
     ``requestAnimationFrame`` deferred; it builds its GUI and takes its scene as any page does),
-    and each is frozen as soon as it has loaded. Drawing in software at its own pace, the ten
-    took 45 s to load, throttled 27 s. Returns the pages."""
-    slow_frames = (f"window.requestAnimationFrame = cb => setTimeout(() => "
-                   f"cb(performance.now()), {CROWD_FRAME_S * 1000:.0f});")
-    pages = [browser.new_page(viewport={"width": width, "height": height}) for _ in range(n)]
+    and each is frozen as soon as it has loaded. The pages are tabs of one browser profile (one
+    context): each is a client of its own, and they share the profile's HTTP cache, as a user's
+    tabs do. Drawing in software at its own pace, the ten took 45 s to load, throttled 23 s, as
+    tabs of one profile 18-22 s. Returns the pages."""
+    slow_frames = frame_rate_cap(1.0 / CROWD_FRAME_S)
+    tabs = browser.new_context(viewport={"width": width, "height": height})
+    pages = [tabs.new_page() for _ in range(n)]
     for p in pages:
         p.add_init_script(slow_frames)
         p.goto(url, wait_until="commit", timeout=timeout_s * 1000)
