@@ -12,7 +12,14 @@ import pytest
 
 from app.console import commands as cm
 from app.console.hardware import HardwareCore
-from app.console.scripted import DONE, NO_TELEMETRY, REFUSED, ScriptedRun
+from app.console.scripted import (
+    ABORTED,
+    DONE,
+    NO_TELEMETRY,
+    REFUSED,
+    SCRIPT_START_S,
+    ScriptedRun,
+)
 from app.link.protocol import Flag, Telemetry
 from app.link.sockets import TelemetrySender
 from controllers.scripts import EXCITE_END_S, SCENARIOS, ExciteScript, scenario_script
@@ -132,6 +139,7 @@ class StubCore:
         self.metrics = None
         self.metrics_axis = None
         self.controller_name = "lqg"
+        self.message = ""
 
         class Stats:
             stale = False
@@ -153,8 +161,9 @@ def test_the_run_logic_by_ticks():
     core.real = _packet(SIM)
     core.robot_simulated = True
     assert not run.check(5.1) and isinstance(sent[0], cm.RunScenario)
-    assert not run.check(20.0)
-    core.scripts_done = 1
+    core.teleop.script = "step-x"  # the core has started it
+    assert not run.check(5.11) and not run.check(20.0)
+    core.teleop.script, core.scripts_done = None, 1
     assert run.check(21.0) and run.outcome == DONE and run.exit_code == 0
     # a real robot: refused before anything is requested
     core, sent = StubCore(), []
@@ -167,20 +176,54 @@ def test_the_run_logic_by_ticks():
     assert not run.check(9.9) and run.check(10.1) and run.outcome == NO_TELEMETRY
 
 
+def test_a_script_teleop_stopped_ends_the_run_instead_of_waiting_for_ever():
+    """Teleop's safety stops (a stale link's above all) end the script: the run is then over
+    with the reason (it used to wait for a script that would never finish); a script that
+    never starts ends it after SCRIPT_START_S."""
+    core, sent = StubCore(), []
+    run = ScriptedRun(core, "step-x", sent.append, start=0.0)
+    core.real, core.robot_simulated = _packet(SIM), True
+    assert not run.check(1.0) and sent
+    core.teleop.script = "step-x"
+    core.teleop.script_waiting = True
+    assert not run.check(1.01)
+    core.teleop.script_waiting = False
+    assert not run.check(3.0)
+    core.teleop.script = None  # teleop's stale-link stop
+    core.message = "telemetry stale: teleop disabled until packets return"
+    assert run.check(3.01) and run.outcome == ABORTED and run.exit_code == 1
+    assert "stopped before its end (telemetry stale" in run.reason
+    # requested, never started
+    core, sent = StubCore(), []
+    run = ScriptedRun(core, "excite", sent.append, start=0.0)
+    core.real, core.robot_simulated = _packet(SIM), True
+    assert not run.check(1.0)
+    assert not run.check(1.0 + SCRIPT_START_S - 0.01)
+    assert run.check(1.0 + SCRIPT_START_S + 0.01) and run.outcome == ABORTED
+
+
 @pytest.mark.realtime
 def test_scenario_against_the_emulator_process_exits_by_itself(tmp_path):
+    """``rada hardware --scenario step-x`` against the emulator process exits 0 by itself with
+    the step test's metrics and a recording of the run. Tried again, once, if teleop's stale-link
+    stop ended the script (a machine too loaded to run the 100 Hz loops: the run then says so
+    and exits 1, as it must); any other failure fails at once."""
     from app.review.logs import load_log
-    tport, cport = free_udp_port(), free_udp_port()
-    emu = start_emulator(tport, cport, duration=120.0, profile="reality")
-    out = tmp_path / "step.rrd"
-    try:
-        r = rada("hardware", "--telemetry-port", tport, "--robot", f"127.0.0.1:{cport}",
-                 "--scenario", "step-x", "--record", out, check=False, timeout=120,
-                 process=True)
-    finally:
-        emu.terminate()
-        emu.wait(timeout=20)
-    assert r.returncode == 0, r.stderr
+    for attempt in range(2):
+        tport, cport = free_udp_port(), free_udp_port()
+        emu = start_emulator(tport, cport, duration=120.0, profile="reality")
+        out = tmp_path / f"step-{attempt}.rrd"
+        try:
+            r = rada("hardware", "--telemetry-port", tport, "--robot", f"127.0.0.1:{cport}",
+                     "--scenario", "step-x", "--record", out, check=False, timeout=120,
+                     process=True)
+        finally:
+            emu.terminate()
+            emu.wait(timeout=20)
+        stale = r.returncode == 1 and "stopped before its end (telemetry stale" in r.stdout
+        if not (stale and attempt == 0):
+            break
+    assert r.returncode == 0, r.stdout + r.stderr
     assert "scripted run step-x done" in r.stdout and "rise_s" in r.stdout
     assert rows(out, "/real/xdot") > 2000
     log = load_log(out)

@@ -29,11 +29,14 @@ SETTLE_TIMEOUT_S = 60.0
 """The robot not settled this long after the script was requested: abandoned [s]."""
 STALE_TIMEOUT_S = 2.0
 """The telemetry stale this long during the run: abandoned [s]."""
+SCRIPT_START_S = 1.0
+"""The requested script not playing (or waiting for the robot to settle) this long after the
+request: abandoned [s]."""
 
-DONE, REFUSED, NO_TELEMETRY, FALLEN, TIMEOUT, LINK_LOST, STOPPED = (
-    "done", "refused", "no telemetry", "fallen", "timeout", "link lost", "stopped")
+DONE, REFUSED, NO_TELEMETRY, FALLEN, TIMEOUT, LINK_LOST, STOPPED, ABORTED = (
+    "done", "refused", "no telemetry", "fallen", "timeout", "link lost", "stopped", "aborted")
 EXIT_CODES = {DONE: 0, REFUSED: 2, NO_TELEMETRY: 1, FALLEN: 1, TIMEOUT: 1, LINK_LOST: 1,
-              STOPPED: 130}
+              STOPPED: 130, ABORTED: 1}
 
 
 class ScriptedRun:
@@ -59,6 +62,7 @@ class ScriptedRun:
         self.submit = submit
         self.start = float(start)
         self.requested_at: float | None = None
+        self.started = False  # the script has been seen playing or waiting to settle
         self.stale_since: float | None = None
         self.outcome: str | None = None
         self.reason = ""
@@ -99,6 +103,13 @@ class ScriptedRun:
         else:
             self.stale_since = None
         teleop = core.teleop
+        if teleop.script is not None:
+            self.started = True
+        elif self.started or now - self.requested_at > SCRIPT_START_S:
+            # teleop stopped it (a stale link's safety stop, above all) or never started it:
+            # nothing will finish it now
+            return self.finish(ABORTED, f"scripted run {self.scenario} stopped before its end "
+                                        f"({core.message})")
         if (teleop.script is not None and teleop.script_waiting
                 and now - self.requested_at > SETTLE_TIMEOUT_S):
             return self.finish(TIMEOUT, f"the robot did not settle within {SETTLE_TIMEOUT_S:g} s")
