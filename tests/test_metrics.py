@@ -20,6 +20,10 @@ from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig
 
 SCENARIO = registry.names("scenario")
 
+# One worker computes the module's noisy runs (13 s): under ./dev test's --dist loadgroup its
+# tests are not spread over the workers, each of which would compute them all again.
+pytestmark = pytest.mark.xdist_group("camera-noise-runs")
+
 SEEDS = (0, 1, 2, 3, 4)
 # The required tolerances (noisy - noiseless), plus the overshoot's (3 % of the 0.35 m/s step).
 TOL = {"rise_s": 0.05, "stop_s": 0.05, "overshoot_mps": 0.01, "peak_accel_deg": 0.1,
