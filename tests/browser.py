@@ -28,9 +28,9 @@ def frame_rate_cap(fps: float) -> str:
     """A page script that lets the page draw at most ``fps`` frames per second: its
     ``requestAnimationFrame`` callbacks run on a timer. viser draws on demand, and while
     updates come it draws every frame it can; in software, on two cores, every frame costs
-    about 0.1 s of CPU at full size, so a page left at its own pace takes 1.3-1.5 cores and
+    about 0.1 s of CPU at full size, so a page left at its own pace takes 1.2-1.5 cores and
     starves the console it tests. (viser also applies its websocket messages in these
-    callbacks: at 15 frames/s a message waits at most 67 ms.)"""
+    callbacks: a message waits at most ``1 / fps``, 67 ms at :data:`PAGE_FRAME_RATE`.)"""
     return (f"window.requestAnimationFrame = cb => setTimeout(() => cb(performance.now()), "
             f"{1000.0 / fps:.0f});")
 
@@ -177,11 +177,10 @@ def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360,
     context): each is a client of its own, and they share the profile's HTTP cache, as a user's
     tabs do. Drawing in software at its own pace, the ten took 45 s to load, throttled 23 s, as
     tabs of one profile 18-22 s. Returns the pages."""
-    slow_frames = frame_rate_cap(1.0 / CROWD_FRAME_S)
     tabs = browser.new_context(viewport={"width": width, "height": height})
+    tabs.add_init_script(frame_rate_cap(1.0 / CROWD_FRAME_S))  # for every page of the context
     pages = [tabs.new_page() for _ in range(n)]
     for p in pages:
-        p.add_init_script(slow_frames)
         p.goto(url, wait_until="commit", timeout=timeout_s * 1000)
     for p in pages:
         wait_loaded(p, timeout_s)

@@ -240,8 +240,8 @@ def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path
     try:
         con = subprocess.run([*RADA, "hardware", "--telemetry-port", str(tport), "--robot",
                               f"127.0.0.1:{cport}", "--port", "0", "--light", "--record",
-                              str(rrd), "--duration", "4"], cwd=ROOT, capture_output=True,
-                             text=True, timeout=180)
+                              str(rrd), "--duration", str(WINDOW_S)], cwd=ROOT,
+                             capture_output=True, text=True, timeout=180)
         emu.terminate()
         emu_out, emu_err = emu.communicate(timeout=60)
     finally:
@@ -268,6 +268,12 @@ def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path
     assert rows(rrd, "/real/xdot") == accepted  # every valid packet received is recorded
     assert rows(rrd, "/real/xdot", "robot_time") == accepted
     assert rows(rrd, "/sim/xdot") == accepted  # and the shadow beside each
+
+
+WINDOW_S = 5.0
+"""How long ``rada hardware --duration`` runs against the emulator in the link tests: at 100 Hz
+their "more than 300 packets" leaves room for a loaded machine's stalls. (With 4 s, once the
+console started 1 s sooner, a slow hour counted 283 and 292.)"""
 
 
 def start_emulator(telemetry_port: int, listen_port: int, duration: float,
@@ -482,7 +488,7 @@ def test_each_packet_is_a_new_snapshot_without_a_recorder(rig):
 
 # ---------------------------------------------------------------------------- the keyed link
 def run_hardware_against_emulator(tmp_path, console_flags=(), emulator_flags=(),
-                                  seconds: float = 4.0):
+                                  seconds: float = WINDOW_S):
     """``rada hardware`` (a process) for ``seconds`` against ``rada robot-emulator`` (another),
     with a recording; (console's final counters, its stderr, the emulator's stats JSON and
     stderr, the recording)."""

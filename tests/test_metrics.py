@@ -20,7 +20,7 @@ from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig
 
 SCENARIO = registry.names("scenario")
 
-# One worker computes the module's noisy runs (13 s): under ./dev test's --dist loadgroup its
+# One worker computes the module's noisy runs (13-16 s): under ./dev test's --dist loadgroup its
 # tests are not spread over the workers, each of which would compute them all again.
 pytestmark = pytest.mark.xdist_group("camera-noise-runs")
 

@@ -26,6 +26,7 @@ from rada_model.kinematics import mast_top, rot_ep, rot_er  # noqa: E402
 from rada_model.kinematics import point_z_up as model_to_viewer  # noqa: E402
 from rada_model.kinematics import rotation_z_up as rot_to_viewer  # noqa: E402
 from rada_model.names import N_STATE, State  # noqa: E402
+from tests import browser as br  # noqa: E402
 
 TOL = 1e-9
 
@@ -314,8 +315,8 @@ def _png_pixels(data: bytes) -> np.ndarray:
 @pytest.mark.browser
 def test_scene_screenshot(params, artifacts):
     sync_api = pytest.importorskip("playwright.sync_api")
-    if not Path("/usr/bin/chromium").exists():
-        pytest.skip("Debian's chromium is not installed")
+    if not Path(br.CHROMIUM).exists():
+        pytest.fail("Debian's chromium is not installed (./dev test installs it)")
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         position, look_at = sc.initial_camera_pose(params)
@@ -336,13 +337,9 @@ def test_scene_screenshot(params, artifacts):
                 tr = s.copy()
                 tr[State.X], tr[State.Y] = 0.45 * tk, 0.3 * math.sin(0.8 * tk)
                 robot.update(tr, refs, t=tk)
-        args = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync", "--no-first-run",
-                "--disable-quic"]
         shots = []
         with sync_api.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path="/usr/bin/chromium", headless=True,
-                                         args=args)
+            browser = br.launch(pw)
             try:
                 page = browser.new_page(viewport={"width": 900, "height": 760})
                 page.goto(f"http://127.0.0.1:{server.get_port()}/")

@@ -103,15 +103,16 @@ class ScriptedRun:
         else:
             self.stale_since = None
         teleop = core.teleop
-        if teleop.script is not None:
-            self.started = True
-        elif self.started or now - self.requested_at > SCRIPT_START_S:
-            # teleop stopped it (a stale link's safety stop, above all) or never started it:
-            # nothing will finish it now
-            return self.finish(ABORTED, f"scripted run {self.scenario} stopped before its end "
-                                        f"({core.message})")
-        if (teleop.script is not None and teleop.script_waiting
-                and now - self.requested_at > SETTLE_TIMEOUT_S):
+        if teleop.script is None:
+            if self.started:  # teleop stopped it (a stale link's safety stop, above all)
+                return self.finish(ABORTED, f"scripted run {self.scenario} stopped before its "
+                                            f"end ({core.message})")
+            if now - self.requested_at > SCRIPT_START_S:
+                return self.finish(ABORTED, f"scripted run {self.scenario} did not start "
+                                            f"within {SCRIPT_START_S:g} s ({core.message})")
+            return False  # requested, not taken by the core yet
+        self.started = True
+        if teleop.script_waiting and now - self.requested_at > SETTLE_TIMEOUT_S:
             return self.finish(TIMEOUT, f"the robot did not settle within {SETTLE_TIMEOUT_S:g} s")
         return False
 
