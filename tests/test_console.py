@@ -197,9 +197,11 @@ def test_a_refused_design_shows_its_reason_and_keeps_the_controller(page, consol
     running = console.session.latest.design_info["lqg"]
     br.expand_folder(page, "LQG weights")
     br.press_slider(page, "Q_I psi", "Home")  # leftmost: a weight of 0 on the yaw integrator
-    reason = br.wait_until(lambda: page.get_by_text("refused").count() > 0, timeout=8)
-    assert reason
-    assert page.get_by_text("not detectable").first.is_visible()
+    # the reason, as the user reads it: waited for visible (the design runs in the session
+    # process and its text comes with the next GUI update; a count of matches would also take
+    # a text in a closed folder)
+    page.get_by_text("refused").first.wait_for(state="visible", timeout=8000)
+    page.get_by_text("not detectable").first.wait_for(state="visible", timeout=8000)
     page.screenshot(path=str(artifacts / "console-refused.png"))
     assert console.session.latest.design_info["lqg"] == running  # the same design runs
     assert console.session.latest.controller == "lqg"
