@@ -82,3 +82,80 @@ def _run_process(argv: list[str], timeout: float) -> subprocess.CompletedProcess
         raise AssertionError(f"rada {' '.join(argv)} still running after {timeout:g} s; its "
                              f"output:\n{out[-2000:]}\nits threads:\n{err[-8000:]}") from None
     return subprocess.CompletedProcess(["rada", *argv], proc.returncode, out, err)
+
+
+class OnATerminal:
+    """``rada ARGV`` as a process whose standard error is a terminal (a pseudo-terminal), as a
+    user at a shell runs it: its progress bar shows, so a test can wait for the progress it
+    needs (:meth:`wait_for`) instead of sleeping, then press Ctrl-C (:meth:`interrupt`).
+
+    A thread reads the terminal to its end all along (a full terminal would block the
+    command's writes)."""
+
+    def __init__(self, argv: list[str]):
+        import fcntl
+        import pty
+        import struct
+        import termios
+        import threading
+        master, slave = pty.openpty()
+        # 120 columns: room for the bar and its postfix (a new terminal says 0 x 0)
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))
+        self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", *map(str, argv)],
+                                     cwd=ROOT, stdout=subprocess.PIPE, stderr=slave, text=True,
+                                     env={**os.environ, "PYTHONFAULTHANDLER": "1"})
+        os.close(slave)
+        self._master = master
+        self._text = ""
+        self._changed = threading.Condition()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                data = os.read(self._master, 4096)
+            except OSError:  # EIO: the command's end of the terminal is closed
+                data = b""
+            with self._changed:
+                if not data:
+                    self._changed.notify_all()
+                    return
+                self._text += data.decode(errors="replace")
+                self._changed.notify_all()
+
+    @property
+    def stderr(self) -> str:
+        """Everything written to the terminal so far (the bar's redraws included)."""
+        with self._changed:
+            return self._text
+
+    def wait_for(self, pattern: str, timeout: float = 120.0):
+        """The first match of the regular expression ``pattern`` in the terminal's text;
+        fails the test (showing the text) if none within ``timeout`` s or once it has ended."""
+        import re
+        import time
+        end = time.monotonic() + timeout
+        with self._changed:
+            while (m := re.search(pattern, self._text)) is None:
+                left = end - time.monotonic()
+                if left <= 0 or not self._reader.is_alive():
+                    raise AssertionError(f"no {pattern!r} on the terminal of rada "
+                                         f"{' '.join(self.proc.args[3:])} within {timeout:g} s:"
+                                         f"\n{self._text[-2000:]}")
+                self._changed.wait(min(left, 0.5))
+        return m
+
+    def interrupt(self, timeout: float = 60.0) -> subprocess.CompletedProcess:
+        """Ctrl-C (SIGINT), then its exit code, standard output and terminal text."""
+        try:
+            self.proc.send_signal(signal.SIGINT)
+            out, _ = self.proc.communicate(timeout=timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.communicate()
+            self._reader.join(10)
+            os.close(self._master)
+        return subprocess.CompletedProcess(self.proc.args, self.proc.returncode, out,
+                                           self.stderr)

@@ -4,11 +4,6 @@ command line (p50 with every spread zero equals `rada scenario`; Ctrl-C keeps wh
 
 import json
 import math
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -19,6 +14,7 @@ from controllers.metrics import METRIC_KEYS
 from controllers.sweep import SweepSpec, robot_of_row, run_samples, simulate_robots, summarize
 from controllers.sweep import measure as measure_chunk
 from controllers.uncertainty import Uncertainty
+from tests import clirun
 from tests.clirun import rada
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -141,18 +137,12 @@ def test_sweep_on_the_command_line_p50_equals_scenario_and_replay(tmp_path):
 @pytest.mark.realtime
 def test_ctrl_c_stops_a_sweep_and_keeps_what_was_done(tmp_path):
     out = tmp_path / "part.csv"
-    p = subprocess.Popen([sys.executable, "-m", "app.cli", "sweep", "--samples", "4000",
-                          "--chunk", "20", "--out", str(out), "--json"], cwd=ROOT,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        time.sleep(8.0)  # start-up, then a few chunks
-        os.kill(p.pid, signal.SIGINT)
-        stdout, stderr = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 130, stderr
-    s = json.loads(stdout)
+    run = clirun.OnATerminal(["sweep", "--samples", "4000", "--chunk", "20", "--out", out,
+                              "--json"])
+    run.wait_for(r" (6\d|[1-9]\d\d+)/4000 ")  # the bar: three chunks done, then Ctrl-C
+    p = run.interrupt()
+    assert p.returncode == 130, p.stderr
+    s = json.loads(p.stdout)
     assert 0 < s["samples"] < 4000 and s["complete"] is False
     spec, rows, info = read_results(str(out))
     assert len(rows) == s["samples"] and info["complete"] is False

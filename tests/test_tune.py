@@ -4,8 +4,6 @@ writing weights that `rada design` and `rada scenario` load."""
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -14,6 +12,7 @@ from controllers import tune as tn
 from controllers.tune import DESIGN_PENALTY, FALL_PENALTY, Evaluator, Space, TuneSpec, tune
 from controllers.uncertainty import Uncertainty
 from controllers.weights import preset_data
+from tests import clirun
 from tests.clirun import rada
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -152,25 +151,17 @@ def test_tuned_weights_start_the_console_and_its_sliders(params, tmp_path):
 
 @pytest.mark.realtime
 def test_ctrl_c_stops_rada_tune_and_keeps_the_best_weights(tmp_path):
-    import os
-    import signal
-    import time
     spec = tmp_path / "spec.toml"
     spec.write_text("[max]\npeak_accel_deg = 0.01\n")  # never met: runs to the budget
     out = tmp_path / "best.toml"
-    p = subprocess.Popen([sys.executable, "-m", "app.cli", "tune", "--spec", str(spec),
-                          "--budget", "300", "--out", str(out), "--json"], cwd=ROOT,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        time.sleep(12.0)
-        os.kill(p.pid, signal.SIGINT)
-        stdout, stderr = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 130, stderr
-    o = json.loads(stdout)
+    run = clirun.OnATerminal(["tune", "--spec", spec, "--budget", "300", "--out", out,
+                              "--json"])
+    run.wait_for(r"gen 2, \d+ designs")  # the bar: two generations done, then Ctrl-C
+    p = run.interrupt()
+    assert p.returncode == 130, p.stderr
+    o = json.loads(p.stdout)
     assert o["stopped"] == "asked" and o["met"] is False and o["seconds"] < 100
+    assert o["generations"] >= 2 and o["evaluations"] > 2
     design = json.loads(rada("design", "--weights", str(out), "--json").stdout)
     assert max(abs(complex(*z)) for z in design["poles"]) < 1.0
 
