@@ -16,9 +16,10 @@ def launch(pw):
     return pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
 
 
-PAGE_FRAME_RATE = 15.0
-"""Frames per second a test's page draws at most: about what Chromium draws the console's
-scene at in software on this machine anyway (17-22), at a fraction of the cost."""
+PAGE_FRAME_RATE = 10.0
+"""Frames per second a test's page draws at most: half of what Chromium draws the console's
+scene at in software on this machine anyway (17-22), at a fraction of the cost (the console's
+browser tests took 134 s of CPU at 15, 121 s at 10)."""
 PAGE_CANVAS_SCALE = 0.5
 """The 3D view's pixels per CSS pixel on a test's page (viser's ``fixedDpr``): the GUI is
 laid out and hit-tested as ever, the scene is drawn at a quarter of the pixels."""
@@ -30,7 +31,7 @@ def frame_rate_cap(fps: float) -> str:
     updates come it draws every frame it can; in software, on two cores, every frame costs
     about 0.1 s of CPU at full size, so a page left at its own pace takes 1.2-1.5 cores and
     starves the console it tests. (viser also applies its websocket messages in these
-    callbacks: a message waits at most ``1 / fps``, 67 ms at :data:`PAGE_FRAME_RATE`.)"""
+    callbacks: a message waits at most ``1 / fps``, 100 ms at :data:`PAGE_FRAME_RATE`.)"""
     return (f"window.requestAnimationFrame = cb => setTimeout(() => cb(performance.now()), "
             f"{1000.0 / fps:.0f});")
 
