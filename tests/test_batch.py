@@ -10,6 +10,9 @@ from controllers.steptest import thesis_references
 from controllers.weights import preset_data
 from rada_model import simulator as sim
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 NOISY = sim.CameraConfig(noise_std=sim.CAMERA_NOISE_TYPICAL)
 
 

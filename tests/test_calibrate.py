@@ -29,6 +29,9 @@ from rada_model.profiles import load_profile
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig
 from tests import clirun
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 ROOT = Path(__file__).resolve().parent.parent
 JSON_KEYS = {"params", "delay", "fit_before", "fit_after", "correlated", "simulations",
              "seconds"}

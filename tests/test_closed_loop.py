@@ -20,6 +20,9 @@ from rada_model import dynamics as dyn
 from rada_model import simulator as sim
 from rada_model.names import Input, Output, State
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 
 @pytest.fixture(scope="module")
 def lqg_runtime(params):

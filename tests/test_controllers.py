@@ -21,6 +21,9 @@ from rada_model.linearize import linearize
 from rada_model.names import Input, Output
 from rada_model.simulator import Simulator
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 
 @pytest.fixture(scope="module")
 def designs(params):

@@ -2,12 +2,13 @@
 
 The script runs here against a stand-in virtual environment whose `python` only records its
 arguments and exits with the code chosen for that run, so what is checked is the script's own
-logic: which runs it starts, that all three always run, and that its exit code is the first
-failing run's (0 only when all three pass).
+logic: which runs it starts, that all four always run, and that its exit code is the first
+failing run's (0 only when all four pass).
 """
 
 from __future__ import annotations
 
+import ast
 import os
 import shutil
 import subprocess
@@ -18,7 +19,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 # the stand-in interpreter: records "<marker expression>" per run, exits with the code given in
-# the environment for that run (FAKE_RC_LOGIC, FAKE_RC_REALTIME, FAKE_RC_BROWSER)
+# the environment for that run (FAKE_RC_LOGIC, FAKE_RC_REALTIME, FAKE_RC_BROWSER, FAKE_RC_PURE)
 FAKE_PYTHON = r"""#!/usr/bin/env bash
 marker=""
 prev=""
@@ -28,9 +29,10 @@ for a in "$@"; do
 done
 echo "$marker" >> "$FAKE_LOG"
 case "$marker" in
-    "not browser and not realtime") exit "${FAKE_RC_LOGIC:-0}" ;;
+    "not browser and not realtime and not pure") exit "${FAKE_RC_LOGIC:-0}" ;;
     "realtime and not browser") exit "${FAKE_RC_REALTIME:-0}" ;;
     browser) exit "${FAKE_RC_BROWSER:-0}" ;;
+    "pure and not browser and not realtime") exit "${FAKE_RC_PURE:-0}" ;;
 esac
 exit 99
 """
@@ -66,17 +68,21 @@ def run_dev(tmp_path: Path, **codes: int) -> tuple[int, list[str], str]:
     return proc.returncode, runs, proc.stdout + proc.stderr
 
 
-def test_all_three_runs_pass_and_the_script_exits_0(tmp_path):
+LOGIC, REALTIME = "not browser and not realtime and not pure", "realtime and not browser"
+BROWSER, PURE = "browser", "pure and not browser and not realtime"
+
+
+def test_all_four_runs_pass_and_the_script_exits_0(tmp_path):
     rc, runs, out = run_dev(tmp_path)
     assert rc == 0, out
-    assert sorted(runs) == sorted(
-        ["not browser and not realtime", "realtime and not browser", "browser"]
-    )
-    # the browsers run last, after both others have ended
-    assert runs[-1] == "browser"
-    # the logic run's log is printed and its temporary file removed
+    assert sorted(runs) == sorted([LOGIC, REALTIME, BROWSER, PURE])
+    # the browsers and the pure computations start after both others have ended
+    assert set(runs[2:]) == {BROWSER, PURE}
+    # the background runs' reports are printed and their temporary files removed
     assert "== 1. the logic tests (run in the background)" in out
-    assert not list(tmp_path.glob("rada-logic-tests.*"))
+    assert "== 4. the tests that only compute (run in the background)" in out
+    assert out.index("== 1. the logic tests (run") < out.index("== 3. the browser tests")
+    assert not list(tmp_path.glob("rada-*-tests.*"))
 
 
 @pytest.mark.parametrize(
@@ -85,13 +91,74 @@ def test_all_three_runs_pass_and_the_script_exits_0(tmp_path):
         ({"logic": 1}, 1),
         ({"realtime": 2}, 2),
         ({"browser": 1}, 1),
-        # the first failing run's code, in the runs' order: 1 logic, 2 realtime, 3 browser
+        ({"pure": 4}, 4),
+        # the first failing run's code, in the runs' order: 1 logic, 2 realtime, 3 browser,
+        # 4 pure
         ({"realtime": 2, "browser": 1}, 2),
         ({"logic": 3, "browser": 1}, 3),
         ({"logic": 3, "realtime": 2}, 3),
+        ({"browser": 1, "pure": 4}, 1),
+        ({"realtime": 2, "pure": 4}, 2),
     ],
 )
 def test_a_failing_run_fails_the_script_and_the_others_still_run(tmp_path, codes, expected):
     rc, runs, out = run_dev(tmp_path, **codes)
     assert rc == expected, out
-    assert len(runs) == 3, runs
+    assert len(runs) == 4, runs
+
+
+# ------------------------------------------------------------------ the `pure` marker's promise
+# What a test marked `pure` may not do: it runs at the lowest priority beside the browser tests
+# and may wait for the CPU for tens of seconds, so nothing in it may wait on the wall clock (a
+# process it runs to its end, a compiler say, is allowed: without a timeout nothing can expire).
+NOT_PURE_NAMES = {"Popen", "Thread", "Timer", "socket", "sleep", "monotonic", "perf_counter",
+                  "open_recorder", "start_console", "start_emulator", "sync_playwright",
+                  "SessionProcess", "DaskEngine"}
+NOT_PURE_KEYWORDS = {"timeout", "timeout_s", "process"}
+NOT_PURE_MARKS = {"realtime", "browser"}
+
+
+def pure_modules() -> list[Path]:
+    """The test modules whose module-level ``pytestmark`` holds ``pytest.mark.pure``."""
+    out = []
+    for path in sorted((ROOT / "tests").glob("test_*.py")):
+        for node in ast.parse(path.read_text()).body:
+            if isinstance(node, ast.Assign) and any(
+                    isinstance(t, ast.Name) and t.id == "pytestmark" for t in node.targets):
+                if any(isinstance(n, ast.Attribute) and n.attr == "pure"
+                       for n in ast.walk(node.value)):
+                    out.append(path)
+    return out
+
+
+def wall_clock_uses(path: Path) -> list[str]:
+    """``name (line)`` of everything in ``path`` that would wait on the wall clock."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Name) and node.id in NOT_PURE_NAMES:
+            found.append(f"{node.id} ({node.lineno})")
+        elif isinstance(node, ast.Attribute) and node.attr in NOT_PURE_NAMES | NOT_PURE_MARKS:
+            found.append(f"{node.attr} ({node.lineno})")
+        elif isinstance(node, ast.keyword) and node.arg in NOT_PURE_KEYWORDS:
+            found.append(f"{node.arg}= ({node.value.lineno})")
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            names = [a.name for a in node.names] + [getattr(node, "module", None) or ""]
+            found += [f"import {n} ({node.lineno})" for n in names
+                      if n.split(".")[0] in ("threading", "socket", "viser", "playwright")]
+    return found
+
+
+def test_the_pure_modules_wait_on_nothing():
+    mods = pure_modules()
+    assert len(mods) >= 10, mods  # the marker is in use (a rename would empty this test)
+    bad = {p.name: uses for p in mods if (uses := wall_clock_uses(p))}
+    assert not bad, f"marked pure but waits on the wall clock: {bad}"
+
+
+def test_the_guard_sees_what_it_forbids(tmp_path):
+    f = tmp_path / "test_x.py"
+    f.write_text("import threading\nimport time\n\n"
+                 "def test_a():\n    time.sleep(1)\n    rada('sim', process=True)\n"
+                 "    subprocess.run(['cc'], timeout=5)\n")
+    assert sorted(wall_clock_uses(f)) == sorted(
+        ["import threading (1)", "sleep (5)", "process= (6)", "timeout= (7)"])

@@ -11,6 +11,9 @@ from rada_model import energy
 from rada_model.kinematics import a_pe, mast_top, rot_ep
 from rada_model.names import N_ACT, N_STATE, Actuator, State
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 Q_IDX = [State.PHI, State.THETA, State.PSI, State.X, State.Y]
 QD_IDX = [State.PHIDOT, State.THETADOT, State.PSIDOT, State.XDOT, State.YDOT]
 

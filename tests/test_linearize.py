@@ -7,6 +7,9 @@ from rada_model.linearize import design_derivative, linearize
 from rada_model.parameter_sets import parameter_set
 from tests.data import published as pub
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 
 def _check(ours: np.ndarray, printed: list[list[str]], name: str):
     assert ours.shape == (len(printed), len(printed[0])), name

@@ -20,9 +20,10 @@ from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig
 
 SCENARIO = registry.names("scenario")
 
-# One worker computes the module's noisy runs (13-16 s): under ./dev test's --dist loadgroup its
-# tests are not spread over the workers, each of which would compute them all again.
-pytestmark = pytest.mark.xdist_group("camera-noise-runs")
+# Computes only (the `pure` marker, pyproject.toml). One worker computes the module's noisy runs
+# (13-16 s): under ./dev test's --dist loadgroup its tests are not spread over the workers, each
+# of which would compute them all again.
+pytestmark = [pytest.mark.pure, pytest.mark.xdist_group("camera-noise-runs")]
 
 SEEDS = (0, 1, 2, 3, 4)
 # The required tolerances (noisy - noiseless), plus the overshoot's (3 % of the 0.35 m/s step).

@@ -12,6 +12,9 @@ from controllers.closed_loop import rollout
 from controllers.steptest import StepScript
 from rada_model import simulator as sim
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 
 def test_each_piece_equals_scipy_bit_for_bit():
     rng = np.random.default_rng(0)

@@ -9,6 +9,9 @@ from scipy import stats
 
 from rada_model import noise as nz
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 N = 1_000_000
 
 

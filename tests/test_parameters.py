@@ -14,6 +14,9 @@ from rada_model.parameter_sets import (
 )
 from rada_model.parameters import Params
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 
 def test_every_field_has_unit_and_source():
     for f in dataclasses.fields(Params):

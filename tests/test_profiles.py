@@ -22,6 +22,9 @@ from rada_model.profiles import (
 )
 from tests import clirun
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = """\
 base = "table-4.6"

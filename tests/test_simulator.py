@@ -11,6 +11,9 @@ from rada_model import dynamics as dyn
 from rada_model import simulator as sim
 from rada_model.names import Output, State
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 
 def test_camera_differences_positions_and_delays_samples(params):
     cam = sim.CameraConfig(delay=3)

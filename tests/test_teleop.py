@@ -12,6 +12,9 @@ from app.console import teleop as tp
 from controllers.steptest import StepScript
 from rada_model.names import Output
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 DT = 0.01
 HB = 1.0 / tp.HOLD_HZ  # the browser's heartbeat period
 

@@ -10,6 +10,9 @@ from controllers.uncertainty import Uncertainty, sample_seed
 from rada_model.parameter_sets import TABLE_4_6
 from tests.clirun import rada
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 
 def test_the_default_file_spans_tables_4_5_and_4_6_batteries_offsets_and_the_camera(params):
     u = Uncertainty.load(nominal=params)
