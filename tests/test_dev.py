@@ -1,4 +1,4 @@
-"""`./dev test`: the whole suite's three runs and the exit code it gives CI.
+"""`./dev test`: the whole suite's four runs and the exit code it gives CI.
 
 The script runs here against a stand-in virtual environment whose `python` only records its
 arguments and exits with the code chosen for that run, so what is checked is the script's own
