@@ -75,3 +75,15 @@ def artifacts(tmp_path_factory):
     d = Path(__file__).resolve().parent.parent / "test-artifacts"
     d.mkdir(exist_ok=True)
     return d
+
+
+RUN_LAST = (
+    "tests/test_hardware.py::test_a_held_deadman_drives_the_robot_with_ten_other_browsers",
+)
+"""Tests run after the others of their run: beside ``./dev test``'s run 4 (the tests that only
+compute, at the lowest priority) the ten other browsers, themselves at the lowest priority, would
+share the CPU with it while they load (55 s alone, 63 s beside it); run 4 is over by then."""
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: item.nodeid in RUN_LAST)  # stable: the others keep their order
