@@ -1578,6 +1578,7 @@ def test_a_raising_callback_does_not_stop_the_receiver(udp):
     assert s.callback_errors == 6 and "RuntimeError: boom" in s.last_error
 
 
+@pytest.mark.realtime  # a rate on the wall clock, of a receiving thread
 def test_receiver_survives_a_flood(udp):
     """A burst far above 10x the telemetry rate: nothing stalls, every seq is accounted for."""
     n = 2000
@@ -1615,12 +1616,14 @@ def test_decode_rate_exceeds_1000_per_second(key):
     robot.peer_challenge = console.my_challenge  # as if the console's command had arrived
     data = [robot.seal(make_telemetry(k % 50), k) for k in range(1, 3001)]
     mon = LinkMonitor()
-    t0 = time.perf_counter()
+    # the thread's own CPU time, not the wall clock: the rate of the code, however busy the
+    # machine (bench/link.py measures the cost per packet)
+    t0 = time.thread_time()
     for d in data:
         mon.record(console.open(d))
-    rate = len(data) / (time.perf_counter() - t0)
+    rate = len(data) / max(time.thread_time() - t0, 1e-9)
     assert mon.stats().accepted == 3000, dict(mon.stats().dropped)
-    assert rate > 1000.0, f"{rate:.0f} packets/s"
+    assert rate > 1000.0, f"{rate:.0f} packets per second of CPU"
 
 
 def test_close_joins_and_is_idempotent(udp):
