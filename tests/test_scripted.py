@@ -206,11 +206,13 @@ def test_a_script_teleop_stopped_ends_the_run_instead_of_waiting_for_ever():
 @pytest.mark.realtime
 def test_scenario_against_the_emulator_process_exits_by_itself(tmp_path):
     """``rada hardware --scenario step-x`` against the emulator process exits 0 by itself with
-    the step test's metrics and a recording of the run. Tried again, once, if teleop's stale-link
-    stop ended the script (a machine too loaded to run the 100 Hz loops: the run then says so
-    and exits 1, as it must); any other failure fails at once."""
+    the step test's metrics and a recording of the run. Tried again, up to twice, if teleop's
+    stale-link stop ended the script (a machine too loaded to run the 100 Hz loops: the run then
+    says so and exits 1, as it must; once, in a slow hour of the shared host, the first two
+    tries both met it); any other failure fails at once."""
     from app.review.logs import load_log
-    for attempt in range(2):
+    tries = 3
+    for attempt in range(tries):
         tport, cport = free_udp_port(), free_udp_port()
         emu = start_emulator(tport, cport, duration=120.0, profile="reality")
         out = tmp_path / f"step-{attempt}.rrd"
@@ -222,7 +224,7 @@ def test_scenario_against_the_emulator_process_exits_by_itself(tmp_path):
             emu.terminate()
             emu.wait(timeout=20)
         stale = r.returncode == 1 and "stopped before its end (telemetry stale" in r.stdout
-        if not (stale and attempt == 0):
+        if not (stale and attempt < tries - 1):
             break
     assert r.returncode == 0, r.stdout + r.stderr
     assert "scripted run step-x done" in r.stdout and "rise_s" in r.stdout
