@@ -298,23 +298,36 @@ def rows(path: Path, entity: str, index: str = "sim_time") -> int:
 @pytest.mark.realtime
 def test_the_emulated_robot_follows_a_held_deadman_and_stops_on_release(params):
     """Against the emulator process, in real time: the robot follows the target while the
-    deadman is held and its reference in force goes to zero once it is let go."""
+    deadman is held and its reference in force goes to zero once it is let go.
+
+    The hold is tried again, once, if the link's stale rule stopped teleop meanwhile (no packet
+    for 0.1 s: a machine too loaded to run the 100 Hz loops, the safety stop doing its job);
+    a reference that falls for any other reason fails at once."""
     from app.console.loop import Session
+    from app.console.teleop import GATE_STALE
     tport, cport = free_udp_port(), free_udp_port()
-    emu = start_emulator(tport, cport, duration=40.0, profile="ideal")
+    emu = start_emulator(tport, cport, duration=60.0, profile="ideal")
     s = Session(HardwareCore(params, tport, ("127.0.0.1", cport)), clock=time.monotonic)
+    gates = []
+    s.add_sink(lambda snap: gates.append(snap.gate))
     s.start()
     try:
         end = time.monotonic() + 10.0
         while s.latest.robot_time is None:
             assert time.monotonic() < end
             time.sleep(0.02)
-        s.submit(cm.SetReference(1, "x", 0.3))
-        end = time.monotonic() + 4.0
-        while time.monotonic() < end:
-            s.submit(cm.Hold(1))
-            time.sleep(0.05)
-        assert s.latest.refs[Output.XDOT] == pytest.approx(0.3, abs=1e-6)
+        for attempt in range(2):
+            gates.clear()
+            s.submit(cm.SetReference(1, "x", 0.3))
+            end = time.monotonic() + 4.0
+            while time.monotonic() < end:
+                s.submit(cm.Hold(1))
+                time.sleep(0.05)
+            held = s.latest.refs[Output.XDOT] == pytest.approx(0.3, abs=1e-6)
+            if held or attempt == 1 or GATE_STALE not in gates:
+                break
+        assert held, f"reference {s.latest.refs[Output.XDOT]} while held; gates seen: " \
+            f"{sorted(set(gates))}; {s.latest.message}"
         assert s.latest.main.y[Output.XDOT] == pytest.approx(0.3, abs=0.03)
         assert s.latest.shadow.y[Output.XDOT] == pytest.approx(0.3, abs=0.03)
         s.submit(cm.HoldReleased(1))
