@@ -140,16 +140,22 @@ class OnATerminal:
             while (m := re.search(pattern, self._text)) is None:
                 left = end - time.monotonic()
                 if left <= 0 or not self._reader.is_alive():
-                    raise AssertionError(f"no {pattern!r} on the terminal of rada "
-                                         f"{' '.join(self.proc.args[3:])} within {timeout:g} s:"
-                                         f"\n{self._text[-2000:]}")
+                    break
                 self._changed.wait(min(left, 0.5))
+        if m is None:  # the command is not left running after the test
+            text = self.stderr
+            self.proc.kill()
+            self.interrupt()
+            raise AssertionError(f"no {pattern!r} on the terminal of rada "
+                                 f"{' '.join(self.proc.args[3:])} within {timeout:g} s:"
+                                 f"\n{text[-2000:]}")
         return m
 
     def interrupt(self, timeout: float = 60.0) -> subprocess.CompletedProcess:
         """Ctrl-C (SIGINT), then its exit code, standard output and terminal text."""
         try:
-            self.proc.send_signal(signal.SIGINT)
+            if self.proc.poll() is None:
+                self.proc.send_signal(signal.SIGINT)
             out, _ = self.proc.communicate(timeout=timeout)
         finally:
             if self.proc.poll() is None:

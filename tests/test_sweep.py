@@ -139,7 +139,7 @@ def test_ctrl_c_stops_a_sweep_and_keeps_what_was_done(tmp_path):
     out = tmp_path / "part.csv"
     run = clirun.OnATerminal(["sweep", "--samples", "4000", "--chunk", "20", "--out", out,
                               "--json"])
-    run.wait_for(r" (6\d|[1-9]\d\d+)/4000 ")  # the bar: three chunks done, then Ctrl-C
+    run.wait_for(r" ([6-9]\d|[1-9]\d\d+)/4000 ")  # the bar: 60 or more robots done
     p = run.interrupt()
     assert p.returncode == 130, p.stderr
     s = json.loads(p.stdout)

@@ -156,7 +156,8 @@ def test_ctrl_c_stops_rada_tune_and_keeps_the_best_weights(tmp_path):
     out = tmp_path / "best.toml"
     run = clirun.OnATerminal(["tune", "--spec", spec, "--budget", "300", "--out", out,
                               "--json"])
-    run.wait_for(r"gen 2, \d+ designs")  # the bar: two generations done, then Ctrl-C
+    # the bar (redrawn at most every 0.1 s, so it may skip one): two generations done
+    run.wait_for(r"gen ([2-9]|\d\d+), \d+ designs")
     p = run.interrupt()
     assert p.returncode == 130, p.stderr
     o = json.loads(p.stdout)
