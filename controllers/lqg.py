@@ -210,8 +210,9 @@ def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
     Q_aug = scipy.linalg.block_diag(weights.Q_x, weights.Q_I)
     if reason := plant.reason or _why_not(plant, Q_aug, weights):
         raise ValueError(reason)  # before solving: a marginal mode can "solve" numerically
-    # python-control (and the matplotlib and scipy.signal it loads, 1.3 s) only where a design
-    # is solved: the console's own process never needs it, its session process does
+    # python-control (with the matplotlib and scipy.signal it loads, 1.8 s of CPU in a fresh
+    # process) only where a design is solved: the console's own process never needs it, its
+    # session process does
     import control
     try:
         K, P_reg, poles_reg = control.dlqr(A_aug, B_aug, Q_aug, weights.Q_u, method="scipy")

@@ -63,13 +63,19 @@ def rada(*args: str, check: bool = True, timeout: float = 300,
     return r
 
 
-def _run_process(argv: list[str], timeout: float) -> subprocess.CompletedProcess:
-    """``python -m app.cli ARGV`` with Python's faulthandler on: if it is still running after
-    ``timeout`` it gets SIGABRT, on which faulthandler prints every thread's stack to its
-    standard error, and the test fails showing them (a hang says where it hangs)."""
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", *argv], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+def _start(argv: list[str], stderr) -> subprocess.Popen:
+    """``python -m app.cli ARGV`` from the project folder, its standard output a pipe, with
+    Python's faulthandler on (SIGABRT prints every thread's stack to its standard error)."""
+    return subprocess.Popen([sys.executable, "-m", "app.cli", *map(str, argv)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=stderr, text=True,
                             env={**os.environ, "PYTHONFAULTHANDLER": "1"})
+
+
+def _run_process(argv: list[str], timeout: float) -> subprocess.CompletedProcess:
+    """``rada ARGV`` as a process (:func:`_start`): if it is still running after ``timeout``
+    it gets SIGABRT, and the test fails showing every thread's stack (a hang says where it
+    hangs)."""
+    proc = _start(argv, subprocess.PIPE)
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -101,9 +107,7 @@ class OnATerminal:
         master, slave = pty.openpty()
         # 120 columns: room for the bar and its postfix (a new terminal says 0 x 0)
         fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))
-        self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", *map(str, argv)],
-                                     cwd=ROOT, stdout=subprocess.PIPE, stderr=slave, text=True,
-                                     env={**os.environ, "PYTHONFAULTHANDLER": "1"})
+        self.proc = _start(argv, slave)
         os.close(slave)
         self._master = master
         self._text = ""

@@ -115,6 +115,7 @@ NOT_PURE_NAMES = {"Popen", "Thread", "Timer", "socket", "sleep", "monotonic", "p
                   "open_recorder", "start_console", "start_emulator", "sync_playwright",
                   "SessionProcess", "DaskEngine"}
 NOT_PURE_KEYWORDS = {"timeout", "timeout_s", "process"}
+NOT_PURE_FLAGS = {"--record", "--port"}  # a command's recording or server, run in-process
 NOT_PURE_MARKS = {"realtime", "browser"}
 
 
@@ -141,6 +142,8 @@ def wall_clock_uses(path: Path) -> list[str]:
             found.append(f"{node.attr} ({node.lineno})")
         elif isinstance(node, ast.keyword) and node.arg in NOT_PURE_KEYWORDS:
             found.append(f"{node.arg}= ({node.value.lineno})")
+        elif isinstance(node, ast.Constant) and node.value in NOT_PURE_FLAGS:
+            found.append(f"{node.value} ({node.lineno})")
         elif isinstance(node, (ast.Import, ast.ImportFrom)):
             names = [a.name for a in node.names] + [getattr(node, "module", None) or ""]
             found += [f"import {n} ({node.lineno})" for n in names
@@ -159,6 +162,7 @@ def test_the_guard_sees_what_it_forbids(tmp_path):
     f = tmp_path / "test_x.py"
     f.write_text("import threading\nimport time\n\n"
                  "def test_a():\n    time.sleep(1)\n    rada('sim', process=True)\n"
-                 "    subprocess.run(['cc'], timeout=5)\n")
+                 "    subprocess.run(['cc'], timeout=5)\n"
+                 "    rada('scenario', '--record', 'r.rrd')\n")
     assert sorted(wall_clock_uses(f)) == sorted(
-        ["import threading (1)", "sleep (5)", "process= (6)", "timeout= (7)"])
+        ["import threading (1)", "sleep (5)", "process= (6)", "timeout= (7)", "--record (8)"])

@@ -200,7 +200,7 @@ def test_a_script_teleop_stopped_ends_the_run_instead_of_waiting_for_ever():
     assert not run.check(1.0)
     assert not run.check(1.0 + SCRIPT_START_S - 0.01)
     assert run.check(1.0 + SCRIPT_START_S + 0.01) and run.outcome == ABORTED
-    assert "did not start within 1 s" in run.reason
+    assert f"did not start within {SCRIPT_START_S:g} s" in run.reason
 
 
 @pytest.mark.realtime
