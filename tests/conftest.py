@@ -62,6 +62,22 @@ def _no_process_outlives_its_test():
     psutil.wait_procs(alive, timeout=5.0)
 
 
+@pytest.fixture(autouse=True)
+def _realtime_tests_run_as_the_loops_processes(request):
+    """A test marked ``realtime`` runs its loops (an emulator, a hardware session, a receiver)
+    in this process as the product's processes run theirs (``app.runtime.realtime``: a short
+    switch interval, the objects alive now frozen out of the collector's sight), then the
+    process is as it was. Without it, a full collection of this worker's heap (every test
+    module, numba's compiled code: 0.2-2.9 s measured in a loaded hour) holds the GIL, and the
+    link goes stale."""
+    if request.node.get_closest_marker("realtime") is None:
+        yield
+        return
+    from app import runtime
+    with runtime.realtime():
+        yield
+
+
 @pytest.fixture(scope="session")
 def params():
     from rada_model.parameter_sets import parameter_set

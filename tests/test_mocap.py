@@ -278,11 +278,12 @@ def test_the_core_logs_poses_on_the_robots_timelines_and_shows_them(params, tmp_
     assert [t for t, _ in frames] == pytest.approx(list(t_real + 0.004), abs=1e-6)
 
 
-def real_times(rrd: Path) -> np.ndarray:
+def real_times(rrd: Path, entity: str = "/real/x") -> np.ndarray:
+    """The ``robot_time`` of each row of ``entity`` [s]."""
     from rerun.chunk import RrdReader
     df = RrdReader(str(rrd)).stream().collect().reader(index="robot_time",
-                                                       contents=["/real/x"]).to_pandas()
-    df = df.dropna(subset=["/real/x:Scalars:scalars"])
+                                                       contents=[entity]).to_pandas()
+    df = df.dropna(subset=[f"{entity}:Scalars:scalars"])
     return np.array([t.total_seconds() for t in df["robot_time"]])
 
 
@@ -302,8 +303,11 @@ def test_rada_hardware_with_a_replayed_mocap_and_rada_compare_takes_its_position
         emu.terminate()
         emu.communicate(timeout=30)
     assert con.returncode == 0, con.stderr
-    n = rows(rrd, "/mocap/x", "robot_time")
-    assert n > 200, con.stdout  # 100 Hz for the seconds the robot's telemetry ran
+    # Logged at the replay's 100 Hz from the first pose on (the client is a process of its own:
+    # in a loaded hour the 4 s run had poses for its last 1.45 s only), at least 1 s of them.
+    t = real_times(rrd, "/mocap/x")
+    assert len(t) >= 100, con.stdout
+    assert len(t) >= 0.9 * (t.max() - t.min()) / 0.01, (len(t), t.max() - t.min())
     r = subprocess.run([*RADA, "compare", str(rrd), "--positions", "mocap", "--json", "--out",
                         str(tmp_path / "c.rrd")], cwd=ROOT, capture_output=True, text=True,
                        timeout=180)

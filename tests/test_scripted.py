@@ -203,6 +203,45 @@ def test_a_script_teleop_stopped_ends_the_run_instead_of_waiting_for_ever():
     assert f"did not start within {SCRIPT_START_S:g} s" in run.reason
 
 
+def test_the_scripted_loop_runs_as_a_real_time_loop(monkeypatch, params, capsys):
+    """``run_scripted`` runs the session's loop in its own thread as the session process runs its
+    loop: that thread asks for real-time priority, and while the loop runs the switch interval is
+    short and the start-up objects are frozen out of the collector's sight (before, a full
+    collection held the GIL for 0.1-0.15 s on a loaded machine, the receiver waited for it, and
+    the telemetry went stale). Afterwards both are as they were."""
+    import gc
+    import sys
+
+    from app import runtime
+    from app.console import process, scripted
+    seen = {}
+
+    class StandIn:
+        core = StubCore()
+        core.telemetry_port = 9
+
+        def submit(self, cmd):
+            pass
+
+        def run(self, until):
+            seen.update(frozen=gc.get_freeze_count(), switch=sys.getswitchinterval(),
+                        asked=list(asked), done=until())
+
+        def stop(self):
+            seen["stopped"] = True
+
+    asked = []
+    monkeypatch.setattr(runtime, "realtime_thread", lambda: asked.append("rt") or "fifo")
+    monkeypatch.setattr(process, "build_session", lambda spec: (StandIn(), None))
+    switch = sys.getswitchinterval()
+    spec = process.SessionSpec("hardware", params, robot=("127.0.0.1", 9))
+    assert scripted.run_scripted(spec, "step-x") == 130  # the stand-in returns: "a signal"
+    assert seen["asked"] == ["rt"] and seen["frozen"] > 1000 and seen["stopped"]
+    assert seen["switch"] == runtime.SWITCH_INTERVAL_S and seen["done"] is False
+    assert gc.get_freeze_count() == 0 and sys.getswitchinterval() == switch
+    assert "stopped by a signal" in capsys.readouterr().out
+
+
 @pytest.mark.realtime
 def test_scenario_against_the_emulator_process_exits_by_itself(tmp_path):
     """``rada hardware --scenario step-x`` against the emulator process exits 0 by itself with

@@ -158,7 +158,12 @@ def run_scripted(spec, scenario: str) -> int:
     print(f"RADA scripted run {scenario}: telemetry on {spec.telemetry_host}:"
           f"{session.core.telemetry_port}, robot {spec.robot[0]}:{spec.robot[1]}"
           + (f", recording to {spec.record}" if spec.record else ""), flush=True)
-    with runtime.stop_on_signals() as stop:
+    # The loop runs in this thread as the session process runs its own: real-time priority, a
+    # short switch interval, and the start-up objects out of the collector's sight (without
+    # that, each full collection held the GIL for 0.1-0.15 s on a loaded machine, and the
+    # receiver thread, waiting for it, let the telemetry go stale and stopped the script).
+    runtime.realtime_thread()
+    with runtime.stop_on_signals() as stop, runtime.realtime():
         try:
             session.run(until=lambda: stop.is_set() or run.check(time.monotonic()))
         finally:
