@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
+from controllers import riccati
 from controllers.mixing import Mixer, OpenLoopWheel
 from controllers.weights import LQGWeights, preset_data
 from rada_model.linearize import LinearModel, linearize
@@ -194,9 +195,12 @@ def prepare(model: LinearModel, Ts: float = T_S) -> DesignPlant:
 
 
 def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
-               name: str = "lqg", plant: DesignPlant | None = None) -> LQGDesign:
+               name: str = "lqg", plant: DesignPlant | None = None,
+               cached: bool = False) -> LQGDesign:
     """Design the LQG with integral tracking of eq. 6.21 for ``model`` (full or a subsystem);
-    ``plant`` is ``prepare(model, Ts)`` when designs are repeated on one model."""
+    ``plant`` is ``prepare(model, Ts)`` when designs are repeated on one model; ``cached``: the
+    Riccati solutions from the cache on disk where it has them (``controllers.riccati``: for
+    designs with fixed weights, never for designs in a loop)."""
     t0 = time.perf_counter()
     if plant is None or not plant.fits(model, Ts):
         plant = prepare(model, Ts)
@@ -210,18 +214,10 @@ def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
     Q_aug = scipy.linalg.block_diag(weights.Q_x, weights.Q_I)
     if reason := plant.reason or _why_not(plant, Q_aug, weights):
         raise ValueError(reason)  # before solving: a marginal mode can "solve" numerically
-    # python-control (with the matplotlib and scipy.signal it loads, 1.8 s of CPU in a fresh
-    # process) only where a design is solved: the console's own process never needs it, its
-    # session process does
-    import control
-    try:
-        K, P_reg, poles_reg = control.dlqr(A_aug, B_aug, Q_aug, weights.Q_u, method="scipy")
-        L, P_est, poles_est = control.dlqe(A_d, np.eye(n), C, weights.Q_w, weights.Q_v,
-                                           method="scipy")
-    except (ValueError, np.linalg.LinAlgError, control.ControlArgument) as e:
-        raise ValueError(f"the Riccati equations have no stabilising solution: {e}") from None
-    K = np.asarray(K)
-    L = np.asarray(L)
+    # python-control (with the matplotlib and scipy.signal it loads, 1.4 s of CPU in a fresh
+    # process) is imported only where an equation is solved, not for a solution on disk
+    K, P_reg, poles_reg, L, P_est, poles_est = riccati.solve(
+        A_aug, B_aug, Q_aug, weights.Q_u, A_d, C, weights.Q_w, weights.Q_v, cached=cached)
     Kx, Ki = K[:, :n], K[:, n:]
     A_lqg = np.block([[A_d - B_ds @ Kx - L @ C, -B_ds @ Ki], [np.zeros((p, n)), np.eye(p)]])
     B_lqg = np.block([[np.zeros((n, p)), L], [Ts * np.eye(p), -Ts * np.eye(p)]])
@@ -291,7 +287,8 @@ def design(params: Params, controller: str = "lqg", weights: dict | None = None)
     if controller not in DESIGNS:
         raise ValueError(f"unknown LQG design {controller!r}; choose one of {', '.join(DESIGNS)}")
     model = linearize(params, DESIGNS[controller])
-    return design_lqg(model, weights_for(model, weights, controller), name=controller)
+    return design_lqg(model, weights_for(model, weights, controller), name=controller,
+                      cached=True)
 
 
 # ---------------------------------------------------------------------------- runtime

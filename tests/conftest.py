@@ -6,6 +6,23 @@ import warnings
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+
+def _own_design_cache() -> None:
+    """The Riccati solutions the suite's processes keep on disk (``controllers.riccati``) go to
+    a folder of this run, shared by its workers and every process they start (they inherit the
+    environment), never to the user's cache; removed at the end. ``./dev test`` gives its four
+    runs one folder."""
+    import atexit
+    import shutil
+    import tempfile
+    if "RADA_CACHE_DIR" not in os.environ:
+        folder = tempfile.mkdtemp(prefix="rada-test-cache-")
+        os.environ["RADA_CACHE_DIR"] = folder
+        atexit.register(shutil.rmtree, folder, True)
+
+
+_own_design_cache()
+
 import psutil  # noqa: E402
 import pytest  # noqa: E402
 

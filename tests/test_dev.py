@@ -28,6 +28,7 @@ for a in "$@"; do
     prev=$a
 done
 echo "$marker" >> "$FAKE_LOG"
+[ -d "$RADA_CACHE_DIR" ] && echo "$RADA_CACHE_DIR" >> "$FAKE_LOG.cache"
 case "$marker" in
     "not browser and not realtime and not pure") exit "${FAKE_RC_LOGIC:-0}" ;;
     "realtime and not browser") exit "${FAKE_RC_REALTIME:-0}" ;;
@@ -83,6 +84,10 @@ def test_all_four_runs_pass_and_the_script_exits_0(tmp_path):
     assert "== 4. the tests that only compute (run in the background)" in out
     assert out.index("== 1. the logic tests (run") < out.index("== 3. the browser tests")
     assert not list(tmp_path.glob("rada-*-tests.*"))
+    # one folder of Riccati solutions for the four runs, in TMPDIR, removed at the end
+    caches = (tmp_path / "runs.log.cache").read_text().splitlines()
+    assert len(caches) == 4 and len(set(caches)) == 1
+    assert Path(caches[0]).parent == tmp_path and not Path(caches[0]).exists()
 
 
 @pytest.mark.parametrize(

@@ -17,7 +17,7 @@ from rada_model.parameters import Params
 
 
 def design_runtime(params: Params, model: LinearModel, name: str, data: dict | None = None,
-                   plant: lqg.DesignPlant | None = None):
+                   plant: lqg.DesignPlant | None = None, cached: bool = False):
     """(runtime controller, info) for a console controller, with optional weights or gains.
 
     Parameters
@@ -32,6 +32,9 @@ def design_runtime(params: Params, model: LinearModel, name: str, data: dict | N
         LQG weights (``lqg``) or PID gains (``pid``).
     plant : DesignPlant, optional
         ``lqg.prepare(model)``: what every design on the model shares.
+    cached : bool
+        The LQG's Riccati solutions from the cache on disk where it has them
+        (``controllers.riccati``): for the start-up designs, never for redesigns.
 
     Returns
     -------
@@ -48,7 +51,7 @@ def design_runtime(params: Params, model: LinearModel, name: str, data: dict | N
     registry.info(name, "console")
     if name == "lqg":  # the designer's hot path: the prepared plant saves a third of the time
         rt = lqg.runtime(lqg.design_lqg(model, lqg.weights_for(model, data, "lqg"), name="lqg",
-                                        plant=plant),
+                                        plant=plant, cached=cached),
                          mixer=registry.build_mixer(params, "lqg"))
     else:
         rt = registry.build(name, params, data, role="console")
@@ -75,6 +78,10 @@ class Designer:
         self.params = params
         self.model = linearize(params)
         self.plant = lqg.prepare(self.model)  # shared by every redesign on this model
+        # Redesigns solve their equations with python-control: imported now, at the start (the
+        # start-up designs may not need it, their solutions on disk), not by the first slider
+        # move, which would wait the 1.4 s of its import, or during the loop.
+        import control  # noqa: F401
         self._post = post
         self._pending: dict[str, tuple[object, float]] = {}
         self._cv = threading.Condition()
@@ -93,8 +100,9 @@ class Designer:
             self._cv.notify()
 
     def design(self, name: str, data=None):
-        """Design now, on the caller's thread (the session's start-up designs)."""
-        return design_runtime(self.params, self.model, name, data, self.plant)
+        """Design now, on the caller's thread (the session's start-up designs: their Riccati
+        solutions may come from the cache on disk, ``controllers.riccati``)."""
+        return design_runtime(self.params, self.model, name, data, self.plant, cached=True)
 
     def _run(self) -> None:
         while True:
@@ -105,7 +113,7 @@ class Designer:
                     return
                 name, (data, t_req) = self._pending.popitem()
             try:
-                rt, info = self.design(name, data)
+                rt, info = design_runtime(self.params, self.model, name, data, self.plant)
                 self._post(cm.SwapDesign(name=name, runtime=rt, info=info, requested_at=t_req))
             except ValueError as e:
                 self._post(cm.DesignFailed(name=name, reason=str(e)))
