@@ -190,13 +190,20 @@ def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360,
     return pages
 
 
-def page_clock_offset(page) -> float:
+def page_clock_offset(page, tries: int = 7) -> float:
     """The page's epoch clock (``performance.timeOrigin + performance.now()``) minus this
-    process's ``time.time()`` [s], read at the middle of one round trip."""
-    t0 = time.time()
-    t_page = page.evaluate("() => performance.timeOrigin + performance.now()") / 1e3
-    t1 = time.time()
-    return t_page - (t0 + t1) / 2
+    process's ``time.time()`` [s], read at the middle of the shortest of ``tries`` round trips:
+    its error is at most half that round trip. (From one round trip, in a loaded hour, it was
+    once off by more than the release's own way to the console, and a snapshot after the release
+    counted as one before it.)"""
+    best = None
+    for _ in range(tries):
+        t0 = time.time()
+        t_page = page.evaluate("() => performance.timeOrigin + performance.now()") / 1e3
+        t1 = time.time()
+        if best is None or t1 - t0 < best[0]:
+            best = (t1 - t0, t_page - (t0 + t1) / 2)
+    return best[1]
 
 
 def hold_button(page, label: str, seconds: float) -> float:
