@@ -5,7 +5,6 @@ import math
 import shutil
 import subprocess
 
-import control
 import numpy as np
 import pytest
 import scipy.linalg
@@ -69,6 +68,7 @@ def test_riccati_solutions_satisfy_their_equations(designs, name):
 def test_g_b_only_rescales_the_input_weight(params, designs):
     """The G_B trick (eq. 6.13-6.15) is a conditioning device: the design equals one on the
     unscaled plant with Q_u / G_B^2."""
+    import control
     d = designs["lqg"]
     n, p = 8, 5
     A_aug = np.block([[d.A_d, np.zeros((n, p))], [-d.Ts * d.model.C, np.eye(p)]])
@@ -110,6 +110,7 @@ def test_split_controller_is_stable_on_the_full_plant(params, designs):
 
 def test_runtime_controller_equals_the_state_space_form_step_by_step(designs):
     """Our pure step() against python-control simulating (A_lqg, B_lqg, C_lqg, D_lqg)."""
+    import control
     d = designs["lqg"]
     rt = lqg.runtime(d, mixer=Mixer(0.0, 0.0))
     rng = np.random.default_rng(0)
@@ -125,6 +126,7 @@ def test_runtime_controller_equals_the_state_space_form_step_by_step(designs):
 
 
 def test_pid_runtime_equals_its_state_space_at_zero_yaw(params):
+    import control
     pid = PIDSet.for_params(params)
     A, B, C, D = pid.state_space()
     rng = np.random.default_rng(1)

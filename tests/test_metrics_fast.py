@@ -4,8 +4,6 @@ are those of the scipy functions exactly (sweeps and tuning compute thousands of
 
 import numpy as np
 import pytest
-from scipy.signal import savgol_filter
-from scipy.stats import linregress, median_abs_deviation
 
 from controllers import metrics, registry
 from controllers.closed_loop import rollout
@@ -16,7 +14,16 @@ from rada_model import simulator as sim
 pytestmark = pytest.mark.pure
 
 
+def scipy_pieces():
+    """scipy.signal's and scipy.stats's functions, imported by the tests that use them (not at
+    collection: 1.4 s for every run of the suite's four)."""
+    from scipy.signal import savgol_filter
+    from scipy.stats import linregress, median_abs_deviation
+    return savgol_filter, median_abs_deviation, linregress
+
+
 def test_each_piece_equals_scipy_bit_for_bit():
+    savgol_filter, median_abs_deviation, linregress = scipy_pieces()
     rng = np.random.default_rng(0)
     for size in (7, 35, 101, 999, 1000):
         x = rng.standard_normal(size) * 10.0 ** rng.uniform(-6, 2)
@@ -35,6 +42,7 @@ def test_each_piece_equals_scipy_bit_for_bit():
                                                    ("pid", True, 5), ("lqg", True, 8)])
 def test_step_metrics_equal_those_of_the_scipy_functions(params, monkeypatch, controller, noise,
                                                          seed):
+    savgol_filter, median_abs_deviation, linregress = scipy_pieces()
     script = StepScript("x")
     cam = sim.CameraConfig(noise_std=sim.CAMERA_NOISE_TYPICAL if noise else (0.0,) * 5)
     r = rollout(params, registry.build(controller, params), script.references(), camera=cam,

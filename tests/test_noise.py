@@ -5,7 +5,6 @@ import math
 
 import numpy as np
 import pytest
-from scipy import stats
 
 from rada_model import noise as nz
 
@@ -23,6 +22,7 @@ def sample():
 
 
 def test_moments_are_those_of_a_standard_normal(sample):
+    from scipy import stats  # here, not at collection (0.6 s in each of the suite's runs)
     se = 1.0 / math.sqrt(N)  # standard error of the mean
     assert abs(sample.mean()) < 5 * se
     assert abs(sample.std() - 1.0) < 5 / math.sqrt(2 * N)  # standard error of the std
@@ -31,6 +31,7 @@ def test_moments_are_those_of_a_standard_normal(sample):
 
 
 def test_distribution_and_tails_match_the_normal(sample):
+    from scipy import stats
     assert stats.kstest(sample, "norm").pvalue > 1e-3
     # the ziggurat's wedges and its tail beyond R = 3.4426 are separate code paths
     for edge in (1.0, 2.0, 3.0, nz._R, 4.0):
