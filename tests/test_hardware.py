@@ -760,14 +760,22 @@ def test_at_20_percent_loss_the_deadman_holds_the_link_line_shows_it_and_every_l
         assert stats.gaps == network_lost + stats.dropped["out_of_order"]
         assert stats.dropped_total == stats.dropped["out_of_order"]
 
-        # the console goes silent with the references up: the robot's own rule
+        # the console goes silent with the references up: the robot's own rule (this stand-in
+        # console sends and receives on real-time threads, as the console's loop and receiver
+        # do: on this thread, a loaded hour once held the 100 Hz sends off for 0.3 s)
         got: list = []
-        with (TelemetryReceiver(tport, on_packet=lambda p, t: got.append((p, t))) as rx,
+        with (TelemetryReceiver(tport, on_packet=lambda p, t: got.append((p, t)),
+                                realtime=True) as rx,
               CommandSender("127.0.0.1", cport, first_seq=1) as tx):
-            end = time.monotonic() + 2.0
-            while time.monotonic() < end:
-                tx.send(0.0, 0.3, 0.0)
-                time.sleep(0.01)
+            def send_for(seconds):
+                runtime.realtime_thread()
+                end = time.monotonic() + seconds
+                while time.monotonic() < end:
+                    tx.send(0.0, 0.3, 0.0)
+                    time.sleep(0.01)
+            sender = threading.Thread(target=send_for, args=(2.0,), name="stand-in console")
+            sender.start()
+            sender.join()
             last_sent = time.monotonic()
             following = [p for p, t in got if t > last_sent - 1.0]
             assert following and all(Flag.HEARTBEAT_LOST not in p.flags for p in following)
