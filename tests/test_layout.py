@@ -9,6 +9,9 @@ from pathlib import Path
 
 import pytest
 
+# computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
+pytestmark = pytest.mark.pure
+
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("rada_model", "controllers", "app")
 LAYER = {"rada_model": 0, "controllers": 1, "app": 2}
