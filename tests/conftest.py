@@ -83,16 +83,26 @@ def _no_process_outlives_its_test():
 def _realtime_tests_run_as_the_loops_processes(request):
     """A test marked ``realtime`` runs its loops (an emulator, a hardware session, a receiver)
     in this process as the product's processes run theirs (``app.runtime.realtime``: a short
-    switch interval, the objects alive now frozen out of the collector's sight), then the
-    process is as it was. Without it, a full collection of this worker's heap (every test
-    module, numba's compiled code: 0.2-2.9 s measured in a loaded hour) holds the GIL, and the
-    link goes stale."""
+    switch interval, the objects alive now frozen out of the collector's sight), and with the
+    cyclic garbage collector off; then the process is as it was. A full collection holds the
+    GIL, and beyond 0.1 s the link goes stale: over this worker's heap (every test module,
+    numba's compiled code) they took 0.2-2.9 s in a loaded hour; over the test's own objects
+    alone (the 1,500 snapshots a 15 s test keeps to check) still 0.1 s, where the product's
+    processes keep none."""
     if request.node.get_closest_marker("realtime") is None:
         yield
         return
+    import gc
+
     from app import runtime
+    enabled = gc.isenabled()
     with runtime.realtime():
-        yield
+        gc.disable()
+        try:
+            yield
+        finally:
+            if enabled:
+                gc.enable()
 
 
 @pytest.fixture(scope="session")
