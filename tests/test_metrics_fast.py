@@ -15,8 +15,8 @@ pytestmark = pytest.mark.pure
 
 
 def scipy_pieces():
-    """scipy.signal's and scipy.stats's functions, imported by the tests that use them (not at
-    collection: 1.4 s for every run of the suite's four)."""
+    """scipy.signal's and scipy.stats's functions, imported by the tests that use them, not at
+    collection (1.4 s in a slow hour, in every pytest process of the suite)."""
     from scipy.signal import savgol_filter
     from scipy.stats import linregress, median_abs_deviation
     return savgol_filter, median_abs_deviation, linregress

@@ -22,7 +22,7 @@ def sample():
 
 
 def test_moments_are_those_of_a_standard_normal(sample):
-    from scipy import stats  # here, not at collection (0.6 s in each of the suite's runs)
+    from scipy import stats  # here, not at collection (0.6 s in every pytest process of the suite)
     se = 1.0 / math.sqrt(N)  # standard error of the mean
     assert abs(sample.mean()) < 5 * se
     assert abs(sample.std() - 1.0) < 5 / math.sqrt(2 * N)  # standard error of the std

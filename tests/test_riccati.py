@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
-    """An empty cache folder for this test; yields the folder the entries go to."""
+    """An empty cache folder for this test (``RADA_CACHE_DIR``); the folder its entries go to."""
     monkeypatch.setenv(riccati.CACHE_ENV, str(tmp_path / "cache"))
     return tmp_path / "cache" / "riccati"
 
@@ -64,16 +64,16 @@ def test_a_warm_cache_designs_without_python_control_in_a_fresh_process(params, 
         "c = registry.build('lqg-split', parameter_set('table-4.5'), role='onboard')\n"
         "A, B, C, D = c.state_space()\n"
         "print(json.dumps({'control': 'control' in sys.modules, 'C': C.tolist()}))\n")
-    env_out = []
+    outs = []
     for _ in range(2):  # the first fills the cache, the second reads it
         r = subprocess.run([sys.executable, "-c", child], cwd=ROOT, capture_output=True,
                            text=True, timeout=120)
         assert r.returncode == 0, r.stderr
-        env_out.append(json.loads(r.stdout))
-    assert env_out[0]["control"] and not env_out[1]["control"]
+        outs.append(json.loads(r.stdout))
+    assert outs[0]["control"] and not outs[1]["control"]
     assert len(entries(cache)) == 2  # the pendulum's and the bot's designs
     _, _, C, _ = registry.build("lqg-split", params, role="onboard").state_space()
-    np.testing.assert_array_equal(np.array(env_out[1]["C"]), C)
+    np.testing.assert_array_equal(np.array(outs[1]["C"]), C)
 
 
 def test_designs_in_a_loop_and_refusals_are_not_kept(params, cache):
