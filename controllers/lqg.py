@@ -200,7 +200,7 @@ def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
     """Design the LQG with integral tracking of eq. 6.21 for ``model`` (full or a subsystem);
     ``plant`` is ``prepare(model, Ts)`` when designs are repeated on one model; ``cached``: the
     Riccati solutions from the cache on disk where it has them (``controllers.riccati``: for
-    designs with fixed weights, never for designs in a loop)."""
+    the thesis's weights only)."""
     t0 = time.perf_counter()
     if plant is None or not plant.fits(model, Ts):
         plant = prepare(model, Ts)
@@ -288,7 +288,7 @@ def design(params: Params, controller: str = "lqg", weights: dict | None = None)
         raise ValueError(f"unknown LQG design {controller!r}; choose one of {', '.join(DESIGNS)}")
     model = linearize(params, DESIGNS[controller])
     return design_lqg(model, weights_for(model, weights, controller), name=controller,
-                      cached=True)
+                      cached=weights is None)
 
 
 # ---------------------------------------------------------------------------- runtime

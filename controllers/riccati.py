@@ -8,10 +8,10 @@ solutions the previous start found already. :func:`solve` with ``cached=True`` k
 ``joblib.Memory``: a hit returns the arrays python-control returned for exactly these inputs
 (joblib hashes the arrays' bytes, shapes and types; the key also holds the versions of
 python-control, scipy and numpy, and joblib clears the entries when the solving function's code
-changes), and python-control is not imported. The cache is for designs with fixed weights (the
-thesis's, a weights file's); designs in a loop (a slider's redesigns, the tuner's candidates)
-solve every time, so that it holds a few entries per parameter set and weights file. Failures
-are not kept: a refused design is solved again, and refused again.
+changes), and python-control is not imported. The cache is for the designs with the thesis's
+weights; any other weights (a slider's redesigns and the Monte Carlo after each, the tuner's
+candidates, a weights file) are solved every time, so that it holds a few entries per parameter
+set. Failures are not kept: a refused design is solved again, and refused again.
 
 Where: ``RADA_CACHE_DIR``; else ``$XDG_CACHE_HOME/rada``; else ``~/.cache/rada``; a folder
 ``riccati`` inside it. ``RADA_CACHE_DIR=off`` (or empty) solves every time. A folder that cannot

@@ -76,7 +76,7 @@ def test_a_warm_cache_designs_without_python_control_in_a_fresh_process(params, 
     np.testing.assert_array_equal(np.array(outs[1]["C"]), C)
 
 
-def test_designs_in_a_loop_and_refusals_are_not_kept(params, cache):
+def test_other_weights_and_refusals_are_not_kept(params, cache):
     model = linearize(params)
     lqg.design_lqg(model, lqg.weights_for(model))  # a redesign, a tuner's candidate
     from app.console.designer import design_runtime
@@ -86,7 +86,11 @@ def test_designs_in_a_loop_and_refusals_are_not_kept(params, cache):
         riccati.solve(2 * np.eye(2), np.zeros((2, 1)), np.eye(2), np.eye(1), 2 * np.eye(2),
                       np.zeros((1, 2)), np.eye(2), np.eye(1), cached=True)
     assert not entries(cache)
-    lqg.design(params, "lqg")  # the start-up design of registry.build: kept
+    weights = dict(lqg.preset_data("lqg"))
+    weights["Q_u"] = [2.0 * q for q in weights["Q_u"]]
+    lqg.design(params, "lqg", weights)  # other weights (a Monte Carlo's, a weights file's)
+    assert not entries(cache)
+    lqg.design(params, "lqg")  # the thesis's, as registry.build makes it: kept
     assert len(entries(cache)) == 1
 
 

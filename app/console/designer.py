@@ -34,7 +34,7 @@ def design_runtime(params: Params, model: LinearModel, name: str, data: dict | N
         ``lqg.prepare(model)``: what every design on the model shares.
     cached : bool
         The LQG's Riccati solutions from the cache on disk where it has them
-        (``controllers.riccati``): for the start-up designs, never for redesigns.
+        (``controllers.riccati``): for the start-up designs with the thesis's weights.
 
     Returns
     -------
@@ -100,9 +100,11 @@ class Designer:
             self._cv.notify()
 
     def design(self, name: str, data=None):
-        """Design now, on the caller's thread (the session's start-up designs: their Riccati
-        solutions may come from the cache on disk, ``controllers.riccati``)."""
-        return design_runtime(self.params, self.model, name, data, self.plant, cached=True)
+        """Design now, on the caller's thread (the session's start-up designs: with the thesis's
+        weights, their Riccati solutions may come from the cache on disk,
+        ``controllers.riccati``)."""
+        return design_runtime(self.params, self.model, name, data, self.plant,
+                              cached=data is None)
 
     def _run(self) -> None:
         while True:
