@@ -115,8 +115,11 @@ def _memorised():
                 import joblib
                 where.mkdir(parents=True, exist_ok=True)
                 # A write that fails (a full disk) warns with joblib's CacheWarning, an entry that
-                # cannot be read logs a traceback on joblib's logger: both cost only the time.
+                # cannot be read logs a traceback on joblib's logger: both cost only the time;
+                # so does a write that a busy machine makes slow (a UserWarning beyond 0.5 s).
                 warnings.filterwarnings("ignore", category=joblib.memory.CacheWarning)
+                warnings.filterwarnings("ignore", message="Persisting input arguments took",
+                                        category=UserWarning)
                 logging.getLogger("joblib").setLevel(logging.CRITICAL)
                 _cached_solve = joblib.Memory(str(where), verbose=0).cache(_solve)
             except OSError:

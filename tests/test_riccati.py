@@ -133,3 +133,15 @@ def test_a_cache_that_cannot_be_made_or_written_costs_only_the_time(params, tmp_
     monkeypatch.setattr(joblib.numpy_pickle, "dump", disk_full)
     assert same(riccati.solve(*eq, cached=True), fresh)
     assert not entries(tmp_path / "full" / "riccati")
+
+
+def test_a_slow_write_says_nothing(params, cache, monkeypatch, recwarn):
+    """joblib warns when keeping a call's inputs takes over 0.5 s (a loaded machine once made it
+    0.7 s): the solution is still kept, and nothing is said."""
+    import joblib.memory as jm
+    keep = jm.MemorizedFunc._persist_input
+    monkeypatch.setattr(jm.MemorizedFunc, "_persist_input", lambda self, *a, **k: keep(
+        self, *a, **{**k, "this_duration_limit": -1.0}))  # every write counts as slow
+    riccati.solve(*equations(params), cached=True)
+    assert len(entries(cache)) == 1
+    assert not [str(w.message) for w in recwarn], [str(w.message) for w in recwarn]
