@@ -53,7 +53,8 @@ def test_a_hit_is_what_python_control_returns_and_the_key_is_the_inputs(params, 
     assert len(entries(cache)) == 2 and not np.array_equal(other[0], fresh[0])
 
 
-def test_a_warm_cache_designs_without_python_control_in_a_fresh_process(params, cache):
+def test_a_warm_cache_designs_without_python_control_in_a_fresh_process(params, cache,
+                                                                        monkeypatch):
     """What the cache is for: a process that builds the thesis's controllers (a robot emulator,
     ``rada design``) finds their solutions and never imports python-control; its controller is
     exactly the one designed without the cache."""
@@ -72,6 +73,7 @@ def test_a_warm_cache_designs_without_python_control_in_a_fresh_process(params, 
         outs.append(json.loads(r.stdout))
     assert outs[0]["control"] and not outs[1]["control"]
     assert len(entries(cache)) == 2  # the pendulum's and the bot's designs
+    monkeypatch.setenv(riccati.CACHE_ENV, "off")  # here, solved again
     _, _, C, _ = registry.build("lqg-split", params, role="onboard").state_space()
     np.testing.assert_array_equal(np.array(outs[1]["C"]), C)
 
