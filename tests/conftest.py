@@ -87,8 +87,8 @@ def _realtime_tests_run_as_the_loops_processes(request):
     cyclic garbage collector off; then the process is as it was. A full collection holds the
     GIL, and beyond 0.1 s the link goes stale: over this worker's heap (every test module,
     numba's compiled code) they took 0.2-2.9 s in a loaded hour; over the test's own objects
-    alone (the 1,500 snapshots a 15 s test keeps to check) still 0.1 s, where the product's
-    processes keep none."""
+    alone (the 20 %-loss test keeps about 500 snapshots and a recording's queue) still 0.1 s,
+    where the product's processes keep no such objects."""
     if request.node.get_closest_marker("realtime") is None:
         yield
         return
