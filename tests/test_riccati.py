@@ -1,6 +1,6 @@
-"""The Riccati solutions of the start-up designs, kept on disk (``controllers.riccati``): a hit is
-what python-control returns and needs no python-control; designs in a loop never use it; a
-missing, corrupt or unwritable cache costs only the time."""
+"""The Riccati solutions of the designs with the thesis's weights, kept on disk
+(``controllers.riccati``): a hit is what python-control returns and needs no python-control; other
+weights and refusals are never kept; a missing, corrupt or unwritable cache costs only the time."""
 
 import json
 import subprocess
@@ -80,9 +80,9 @@ def test_a_warm_cache_designs_without_python_control_in_a_fresh_process(params, 
 
 def test_other_weights_and_refusals_are_not_kept(params, cache):
     model = linearize(params)
-    lqg.design_lqg(model, lqg.weights_for(model))  # a redesign, a tuner's candidate
+    lqg.design_lqg(model, lqg.weights_for(model))  # a tuner's candidate: never cached
     from app.console.designer import design_runtime
-    design_runtime(params, model, "lqg", lqg.preset_data("lqg"))  # the designer's redesigns
+    design_runtime(params, model, "lqg", lqg.preset_data("lqg"))  # a slider's redesign
     assert not entries(cache)
     with pytest.raises(ValueError, match="no stabilising solution"):
         riccati.solve(2 * np.eye(2), np.zeros((2, 1)), np.eye(2), np.eye(1), 2 * np.eye(2),
@@ -94,13 +94,16 @@ def test_other_weights_and_refusals_are_not_kept(params, cache):
     assert not entries(cache)
     lqg.design(params, "lqg")  # the thesis's, as registry.build makes it: kept
     assert len(entries(cache)) == 1
+    design_runtime(params, model, "lqg")  # the session's start-up design: the same entry
+    assert len(entries(cache)) == 1
 
 
 def test_off_means_no_folder(params, tmp_path, monkeypatch):
     for value in ("off", ""):
         monkeypatch.setenv(riccati.CACHE_ENV, value)
         assert riccati.cache_dir() is None
-        assert same(riccati.solve(*equations(params), cached=True), riccati.solve(*equations(params)))
+        eq = equations(params)
+        assert same(riccati.solve(*eq, cached=True), riccati.solve(*eq))
     monkeypatch.delenv(riccati.CACHE_ENV)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert riccati.cache_dir() == tmp_path / "xdg" / "rada" / "riccati"

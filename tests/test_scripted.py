@@ -233,12 +233,12 @@ def test_the_scripted_loop_runs_as_a_real_time_loop(monkeypatch, params, capsys)
     asked = []
     monkeypatch.setattr(runtime, "realtime_thread", lambda: asked.append("rt") or "fifo")
     monkeypatch.setattr(process, "build_session", lambda spec: (StandIn(), None))
-    switch = sys.getswitchinterval()
+    switch, frozen = sys.getswitchinterval(), gc.get_freeze_count()
     spec = process.SessionSpec("hardware", params, robot=("127.0.0.1", 9))
     assert scripted.run_scripted(spec, "step-x") == 130  # the stand-in returns: "a signal"
-    assert seen["asked"] == ["rt"] and seen["frozen"] > 1000 and seen["stopped"]
+    assert seen["asked"] == ["rt"] and seen["frozen"] > frozen + 1000 and seen["stopped"]
     assert seen["switch"] == runtime.SWITCH_INTERVAL_S and seen["done"] is False
-    assert gc.get_freeze_count() == 0 and sys.getswitchinterval() == switch
+    assert gc.get_freeze_count() == 0 and sys.getswitchinterval() == switch  # unfrozen
     assert "stopped by a signal" in capsys.readouterr().out
 
 

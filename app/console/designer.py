@@ -17,7 +17,7 @@ from rada_model.parameters import Params
 
 
 def design_runtime(params: Params, model: LinearModel, name: str, data: dict | None = None,
-                   plant: lqg.DesignPlant | None = None, cached: bool = False):
+                   plant: lqg.DesignPlant | None = None):
     """(runtime controller, info) for a console controller, with optional weights or gains.
 
     Parameters
@@ -32,9 +32,6 @@ def design_runtime(params: Params, model: LinearModel, name: str, data: dict | N
         LQG weights (``lqg``) or PID gains (``pid``).
     plant : DesignPlant, optional
         ``lqg.prepare(model)``: what every design on the model shares.
-    cached : bool
-        The LQG's Riccati solutions from the cache on disk where it has them
-        (``controllers.riccati``): for the start-up designs with the thesis's weights.
 
     Returns
     -------
@@ -49,9 +46,11 @@ def design_runtime(params: Params, model: LinearModel, name: str, data: dict | N
     """
     t0 = time.perf_counter()
     registry.info(name, "console")
+    # with the thesis's weights (``data`` None) the Riccati solutions may come from the cache on
+    # disk (``controllers.riccati``), as they do for every ``lqg.design``
     if name == "lqg":  # the designer's hot path: the prepared plant saves a third of the time
         rt = lqg.runtime(lqg.design_lqg(model, lqg.weights_for(model, data, "lqg"), name="lqg",
-                                        plant=plant, cached=cached),
+                                        plant=plant, cached=data is None),
                          mixer=registry.build_mixer(params, "lqg"))
     else:
         rt = registry.build(name, params, data, role="console")
@@ -100,11 +99,8 @@ class Designer:
             self._cv.notify()
 
     def design(self, name: str, data=None):
-        """Design now, on the caller's thread (the session's start-up designs: with the thesis's
-        weights, their Riccati solutions may come from the cache on disk,
-        ``controllers.riccati``)."""
-        return design_runtime(self.params, self.model, name, data, self.plant,
-                              cached=data is None)
+        """Design now, on the caller's thread (the session's start-up designs)."""
+        return design_runtime(self.params, self.model, name, data, self.plant)
 
     def _run(self) -> None:
         while True:
@@ -115,7 +111,7 @@ class Designer:
                     return
                 name, (data, t_req) = self._pending.popitem()
             try:
-                rt, info = design_runtime(self.params, self.model, name, data, self.plant)
+                rt, info = self.design(name, data)
                 self._post(cm.SwapDesign(name=name, runtime=rt, info=info, requested_at=t_req))
             except ValueError as e:
                 self._post(cm.DesignFailed(name=name, reason=str(e)))
