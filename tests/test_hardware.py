@@ -741,7 +741,9 @@ def test_at_20_percent_loss_the_deadman_holds_the_link_line_shows_it_and_every_l
         # the deadman held through the lossy network: once up, the robot's reference stays up
         x_ref = [s.refs[Output.XDOT] for s in held]
         first = next(i for i, r in enumerate(x_ref) if r > 0.3 - 1e-9)
-        assert min(x_ref[first:]) > 0.3 - 1e-9
+        falls = [(round(s.t, 2), s.gate, s.message, s.health.stale, round(s.deadman_max_gap_s, 3))
+                 for s in held[first:] if s.refs[Output.XDOT] <= 0.3 - 1e-9]
+        assert not falls, falls[:4]
         # the link line shows the loss (the last second's fraction, and the count)
         late = [s.health for s in held[-300:]]
         assert 0.12 <= np.mean([h.packet_loss for h in late]) <= 0.28
