@@ -86,7 +86,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import convolve1d, uniform_filter1d
 
 METRIC_KEYS = ("rise_s", "stop_s", "overshoot_mps", "peak_accel_deg", "peak_stop_deg",
                "reject_accel_s", "reject_stop_s")
@@ -172,6 +171,7 @@ def _savgol_coeffs(n: int, order: int) -> np.ndarray:
 
 def _savgol(x: np.ndarray, n: int, order: int) -> np.ndarray:
     """``scipy.signal.savgol_filter(x, n, order, mode="mirror")``."""
+    from scipy.ndimage import convolve1d  # 0.2 s to import: only once metrics are computed
     return convolve1d(np.asarray(x, dtype=float), _savgol_coeffs(n, order), mode="mirror")
 
 
@@ -216,6 +216,7 @@ def _settle(t: np.ndarray, err: np.ndarray, tol: float, margin: float, t0: float
 def _reject_fit(t: np.ndarray, a: np.ndarray, dt: float, noise: float, t0: float, band: float,
                 s: MetricSettings) -> float | None:
     """Step 6 of the module docstring on one window (``a``: smoothed angle)."""
+    from scipy.ndimage import uniform_filter1d
     n = max(1, min(int(round(s.envelope_s / dt)), a.size))
     power = uniform_filter1d(a * a, n, mode="mirror") - noise * noise
     top = float(power.max())
