@@ -163,6 +163,11 @@ def slider_box(page, text: str) -> float:
 
 CROWD_FRAME_S = 1.0
 """A crowd page draws its scene at most once a second (a background tab draws none)."""
+CROWD_CANVAS_SCALE = 0.25
+"""The 3D view's pixels per CSS pixel on a crowd page (viser's ``fixedDpr``): what the console
+sends a client does not depend on it. The ten pages took 23-28 s to load and 9-11 s of the GPU
+process's CPU at 0.25, against 28-32 s and 12-14 s at 1; once they were frozen the GPU process
+took 0.15-0.19 of a core against 0.31-0.39."""
 
 
 def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360,
@@ -176,13 +181,15 @@ def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360,
     ``requestAnimationFrame`` deferred; it builds its GUI and takes its scene as any page does),
     and each is frozen as soon as it has loaded. The pages are tabs of one browser profile (one
     context): each is a client of its own, and they share the profile's HTTP cache, as a user's
-    tabs do. Drawing in software at its own pace, the ten took 45 s to load, throttled 23 s, as
-    tabs of one profile 18-22 s. Returns the pages."""
+    tabs do. Their 3D view is drawn at :data:`CROWD_CANVAS_SCALE`. Drawing in software at its own
+    pace, the ten took 45 s to load, throttled 23 s, as tabs of one profile 18-22 s. Returns the
+    pages."""
     tabs = browser.new_context(viewport={"width": width, "height": height})
     tabs.add_init_script(frame_rate_cap(1.0 / CROWD_FRAME_S))  # for every page of the context
     pages = [tabs.new_page() for _ in range(n)]
     for p in pages:
-        p.goto(url, wait_until="commit", timeout=timeout_s * 1000)
+        p.goto(f"{url}?fixedDpr={CROWD_CANVAS_SCALE}", wait_until="commit",
+               timeout=timeout_s * 1000)
     for p in pages:
         wait_loaded(p, timeout_s)
         p.context.new_cdp_session(p).send("Page.setWebLifecycleState", {"state": "frozen"})
