@@ -124,8 +124,9 @@ RUN_LAST = (
     "tests/test_hardware.py::test_a_held_deadman_drives_the_robot_with_ten_other_browsers",
 )
 """Tests run after the others of their run: beside ``./dev test``'s run 4 (the tests that only
-compute, at the lowest priority) the ten other browsers, themselves at the lowest priority, would
-share the CPU with it while they load (55 s alone, 63 s beside it); run 4 is over by then."""
+compute) at nice 19, where it cannot have a control group of its own whose CPU share is idle, the
+ten other browsers, themselves at the lowest priority, would share the CPU with it while they load
+(55 s alone, 63 s beside it); run 4 is over by then."""
 
 
 def pytest_collection_modifyitems(config, items):

@@ -1,15 +1,16 @@
 """`./dev test`: the whole suite's four runs and the exit code it gives CI.
 
 The script runs here against a stand-in virtual environment whose `python` only records its
-arguments and exits with the code chosen for that run, so what is checked is the script's own
-logic: which runs it starts, that all four always run, and that its exit code is the first
-failing run's (0 only when all four pass).
+arguments, when it started and ended, and exits with the code chosen for that run, so what is
+checked is the script's own logic: which runs it starts and in which order, that all four always
+run, and that its exit code is the first failing run's (0 only when all four pass).
 """
 
 from __future__ import annotations
 
 import ast
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -28,7 +29,11 @@ for a in "$@"; do
     prev=$a
 done
 echo "$marker" >> "$FAKE_LOG"
+echo "start $marker" >> "$FAKE_LOG.events"
+echo "end $marker" >> "$FAKE_LOG.events"
 [ -d "$RADA_CACHE_DIR" ] && echo "$RADA_CACHE_DIR" >> "$FAKE_LOG.cache"
+echo "$marker|$(grep -E '^[0-9]+:(cpu|cpu,cpuacct|):' /proc/self/cgroup | tr '\n' ' ')" \
+    >> "$FAKE_LOG.cgroup"
 case "$marker" in
     "not browser and not realtime and not pure") exit "${FAKE_RC_LOGIC:-0}" ;;
     "realtime and not browser") exit "${FAKE_RC_REALTIME:-0}" ;;
@@ -77,17 +82,46 @@ def test_all_four_runs_pass_and_the_script_exits_0(tmp_path):
     rc, runs, out = run_dev(tmp_path)
     assert rc == 0, out
     assert sorted(runs) == sorted([LOGIC, REALTIME, BROWSER, PURE])
-    # the browsers and the pure computations start after both others have ended
-    assert set(runs[2:]) == {BROWSER, PURE}
+    # the browsers and the pure computations start once both others have ended
+    events = (tmp_path / "runs.log.events").read_text().splitlines()
+    assert max(events.index(f"end {m}") for m in (LOGIC, REALTIME)) < \
+        min(events.index(f"start {m}") for m in (BROWSER, PURE))
     # the background runs' reports are printed and their temporary files removed
     assert "== 1. the logic tests (run in the background)" in out
     assert "== 4. the tests that only compute (run in the background)" in out
     assert out.index("== 1. the logic tests (run") < out.index("== 3. the browser tests")
-    assert not list(tmp_path.glob("rada-*-tests.*"))
+    assert not list(tmp_path.glob("rada-*"))
     # one folder of Riccati solutions for the four runs, in TMPDIR, removed at the end
     caches = (tmp_path / "runs.log.cache").read_text().splitlines()
     assert len(caches) == 4 and len(set(caches)) == 1
     assert Path(caches[0]).parent == tmp_path and not Path(caches[0]).exists()
+
+
+def idle_cgroup_possible() -> bool:
+    """Whether this machine lets ``./dev test`` make a control group with ``cpu.idle``."""
+    return os.geteuid() == 0 and any(
+        Path(b, "cpu.idle").exists() or Path(b, "cgroup.subtree_control").exists()
+        and "cpu" in Path(b, "cgroup.subtree_control").read_text().split()
+        for b in ("/sys/fs/cgroup/cpu", "/sys/fs/cgroup"))
+
+
+def test_run_4_has_an_idle_cpu_group_removed_at_the_end(tmp_path):
+    """Run 4 runs in a control group of its own (``rada-tests-<pid>``, its CPU share idle), runs
+    1, 2 and 3 where the script runs; the group is gone once the script has ended."""
+    if not idle_cgroup_possible():
+        pytest.skip("no control group with cpu.idle can be made here: run 4 is at nice 19 "
+                    "only")
+    rc, runs, out = run_dev(tmp_path)
+    assert rc == 0, out
+    where = dict(line.split("|", 1) for line in
+                 (tmp_path / "runs.log.cgroup").read_text().splitlines())
+    assert set(where) == {LOGIC, REALTIME, BROWSER, PURE}
+    found = re.search(r"/(rada-tests-\d+)", where[PURE])
+    assert found, where
+    name = found.group(1)  # (the others may be in another: this suite's own run 4)
+    assert all(name not in where[m] for m in (LOGIC, REALTIME, BROWSER)), where
+    assert not Path("/sys/fs/cgroup/cpu", name).exists() and \
+        not Path("/sys/fs/cgroup", name).exists()
 
 
 @pytest.mark.parametrize(
