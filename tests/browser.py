@@ -12,8 +12,21 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networki
                  "--disable-quic"]
 
 
-def launch(pw):
-    return pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+def launch(pw, *extra_args: str):
+    return pw.chromium.launch(executable_path=CHROMIUM, headless=True,
+                              args=CHROMIUM_ARGS + list(extra_args))
+
+
+CROWD_ARGS = ("--process-per-site",)
+"""The crowd's browser keeps the tabs of one site in one renderer process, as Chrome does when
+memory is short: each page is still a client of its own (its own document, scripts and
+websocket). The ten pages' scripts then took 15-16 s of CPU to load against 23-24 s with a
+process each, and the ten loaded in 20-23 s against 22-23 s."""
+
+
+def launch_crowd(pw):
+    """The browser for :func:`open_crowd`'s pages."""
+    return launch(pw, *CROWD_ARGS)
 
 
 PAGE_FRAME_RATE = 10.0
@@ -172,18 +185,18 @@ took 0.15-0.19 of a core against 0.31-0.39."""
 
 def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360,
                timeout_s: float = 120.0):
-    """``n`` small pages of the console, each frozen (as Chrome freezes a background tab) once it
-    has loaded: the other clients of a load test. Each stays connected and costs the console what
-    any client costs (its scene and GUI updates are serialised and sent to it), but none takes
-    this two-core machine's cores from the driver's page, as on their own machines they would
-    not. The pages load together (each navigation is started before the first has loaded),
-    each draws its scene at most every :data:`CROWD_FRAME_S` while it loads (its
-    ``requestAnimationFrame`` deferred; it builds its GUI and takes its scene as any page does),
-    and each is frozen as soon as it has loaded. The pages are tabs of one browser profile (one
-    context): each is a client of its own, and they share the profile's HTTP cache, as a user's
-    tabs do. Their 3D view is drawn at :data:`CROWD_CANVAS_SCALE`. Drawing in software at its own
-    pace, the ten took 45 s to load, throttled 23 s, as tabs of one profile 18-22 s. Returns the
-    pages."""
+    """``n`` small pages of the console in ``browser`` (:func:`launch_crowd`), each frozen (as
+    Chrome freezes a background tab) once it has loaded: the other clients of a load test. Each
+    stays connected and costs the console what any client costs (its scene and GUI updates are
+    serialised and sent to it), but none takes this two-core machine's cores from the driver's
+    page, as on their own machines they would not. The pages load together (each navigation is
+    started before the first has loaded), each draws its scene at most every
+    :data:`CROWD_FRAME_S` while it loads (its ``requestAnimationFrame`` deferred; it builds its
+    GUI and takes its scene as any page does), and each is frozen as soon as it has loaded. The
+    pages are tabs of one browser profile (one context): each is a client of its own, and they
+    share the profile's HTTP cache, as a user's tabs do. Their 3D view is drawn at
+    :data:`CROWD_CANVAS_SCALE`. Drawing in software at its own pace, the ten took 45 s to load,
+    throttled 23 s, as tabs of one profile 18-22 s. Returns the pages."""
     tabs = browser.new_context(viewport={"width": width, "height": height})
     tabs.add_init_script(frame_rate_cap(1.0 / CROWD_FRAME_S))  # for every page of the context
     pages = [tabs.new_page() for _ in range(n)]

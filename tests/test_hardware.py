@@ -425,7 +425,7 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
         br.wait_until(lambda: console.session.latest.robot_time is not None, timeout=20)
         with pw_mod.sync_playwright() as pw:
             ours = br.chromium_pids()
-            crowd = br.launch(pw)
+            crowd = br.launch_crowd(pw)
             br.open_crowd(crowd, console.url, 10)
             br.renice_browsers(exclude=ours)
             b = br.launch(pw)
