@@ -32,8 +32,11 @@ echo "$marker" >> "$FAKE_LOG"
 echo "start $marker" >> "$FAKE_LOG.events"
 echo "end $marker" >> "$FAKE_LOG.events"
 [ -d "$RADA_CACHE_DIR" ] && echo "$RADA_CACHE_DIR" >> "$FAKE_LOG.cache"
-echo "$marker|$(grep -E '^[0-9]+:(cpu|cpu,cpuacct|):' /proc/self/cgroup | tr '\n' ' ')" \
-    >> "$FAKE_LOG.cgroup"
+v1=$(sed -n 's/^[0-9]*:\(cpu\|cpu,cpuacct\|cpuacct,cpu\):\(.*\)$/\2/p' /proc/self/cgroup)
+v2=$(sed -n 's/^0::\(.*\)$/\1/p' /proc/self/cgroup)
+idle=$(cat "/sys/fs/cgroup/cpu$v1/cpu.idle" 2>/dev/null || cat "/sys/fs/cgroup$v2/cpu.idle" \
+       2>/dev/null || echo "-")
+echo "$marker|cpu:$v1 unified:$v2|$idle" >> "$FAKE_LOG.cgroup"
 case "$marker" in
     "not browser and not realtime and not pure") exit "${FAKE_RC_LOGIC:-0}" ;;
     "realtime and not browser") exit "${FAKE_RC_REALTIME:-0}" ;;
@@ -113,12 +116,14 @@ def test_run_4_has_an_idle_cpu_group_removed_at_the_end(tmp_path):
                     "only")
     rc, runs, out = run_dev(tmp_path)
     assert rc == 0, out
-    where = dict(line.split("|", 1) for line in
-                 (tmp_path / "runs.log.cgroup").read_text().splitlines())
+    rows = [line.split("|") for line in (tmp_path / "runs.log.cgroup").read_text().splitlines()]
+    where = {marker: group for marker, group, _ in rows}
+    idle = {marker: flag for marker, _, flag in rows}
     assert set(where) == {LOGIC, REALTIME, BROWSER, PURE}
     found = re.search(r"/(rada-tests-\d+)", where[PURE])
     assert found, where
-    name = found.group(1)  # (the others may be in another: this suite's own run 4)
+    assert idle[PURE] == "1", idle  # its CPU share idle
+    name = found.group(1)  # (the others run where this test runs, in a group or not)
     assert all(name not in where[m] for m in (LOGIC, REALTIME, BROWSER)), where
     assert not Path("/sys/fs/cgroup/cpu", name).exists() and \
         not Path("/sys/fs/cgroup", name).exists()
