@@ -706,8 +706,8 @@ def test_at_20_percent_loss_the_deadman_holds_the_link_line_shows_it_and_every_l
     lost), the status line's link part shows the loss, and the recording's lost-packet count is
     exactly what the seeded network lost between the first and last packet received (plus any
     packet it made late). The hold is tried again, once, if only the stale-link stop ended it.
-    Then the console goes silent with the references up: the robot's
-    heartbeat rule zeroes them within 0.3 s."""
+    Then the console goes silent with the references up: the robot's heartbeat rule zeroes them
+    within 0.3 s."""
     from app.console.dashboard import link_line
     from app.console.loop import Session
     from app.link.impair import Impairment
@@ -742,7 +742,8 @@ def test_at_20_percent_loss_the_deadman_holds_the_link_line_shows_it_and_every_l
                     time.sleep(0.05)
                 held = seen[start:]
                 x_ref = [s.refs[Output.XDOT] for s in held]
-                first = next(i for i, r in enumerate(x_ref) if r > 0.3 - 1e-9)
+                # from its rise on (a reference that never rose: every snapshot, and why)
+                first = next((i for i, r in enumerate(x_ref) if r > 0.3 - 1e-9), 0)
                 falls = [(round(s.t, 2), s.gate, s.message, s.health.stale,
                           round(s.deadman_max_gap_s, 3))
                          for s in held[first:] if s.refs[Output.XDOT] <= 0.3 - 1e-9]

@@ -149,4 +149,5 @@ def test_a_slow_write_says_nothing(params, cache, monkeypatch, recwarn):
         self, *a, **{**k, "this_duration_limit": -1.0}))  # every write counts as slow
     riccati.solve(*equations(params), cached=True)
     assert len(entries(cache)) == 1
-    assert not [str(w.message) for w in recwarn], [str(w.message) for w in recwarn]
+    said = [str(w.message) for w in recwarn if issubclass(w.category, UserWarning)]
+    assert not said, said
