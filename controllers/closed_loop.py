@@ -53,6 +53,7 @@ from rada_model.simulator import (
     SimConfig,
     Simulator,
     camera_sample,
+    compile_kernels as compile_plant_kernels,
     new_camera_state,
     plant_status,
 )
@@ -366,8 +367,15 @@ class BatchRollout:
     status: list[str]
 
 
+def writable(a) -> np.ndarray:
+    """``a`` as a C-contiguous, writable float array (a copy only when needed): a read-only
+    array (a published sample's, a broadcast view) is another type to numba, and each type
+    compiles the kernels it is passed to once more (a cold start's 5-10 s)."""
+    return np.require(a, dtype=float, requirements=("C", "W"))
+
+
 def _check_refs(refs) -> np.ndarray:
-    refs = np.ascontiguousarray(refs, dtype=float)
+    refs = writable(refs)
     if refs.ndim != 2 or refs.shape[1] != 5 or not np.all(np.isfinite(refs)):
         raise ValueError("references must be a finite (periods, 5) array")
     return refs
@@ -389,7 +397,7 @@ def _batteries(batteries, plist: list[Params], n_steps: int) -> np.ndarray:
                          f"{b.shape}")
     if not (np.all(np.isfinite(b)) and np.all(b >= 0.0)):
         raise ValueError("battery voltages must be finite and non-negative")
-    return np.ascontiguousarray(b)
+    return writable(b)
 
 
 def _per_rollout_cameras(camera, N: int) -> tuple[np.ndarray, np.ndarray]:
@@ -613,5 +621,23 @@ def reference_rollout(params: Params, controller, refs: np.ndarray,
     return Rollout(np.arange(n) * config.dt, out_y, out_u, out_s, "ok", n)
 
 
+def compile_all_kernels(params: Params | None = None) -> None:
+    """Compile every kernel of the plant and the loop now (or load them from numba's cache):
+    the plant's (:func:`rada_model.simulator.compile_kernels`), then a rollout and a batch of
+    two periods on ``params`` (default: the parameter set of Table 4.5) with a controller of
+    zeros. Compiling takes 15-30 s of one core, and each process that needs a kernel that no
+    other process has cached yet compiles it itself: a program that starts several at once
+    (the test suite) calls this first, once."""
+    if params is None:
+        from rada_model.parameter_sets import parameter_set
+        params = parameter_set()
+    compile_plant_kernels(params)
+    lc = LinearController(np.zeros((1, 1)), np.zeros((1, 10)), np.zeros((5, 1)),
+                          np.zeros((5, 10)), Mixer.for_params(params))
+    refs = np.zeros((2, 5))
+    rollout(params, lc, refs)
+    rollout_batch(params, lc, refs, n=2)
+
+
 __all__ = ["BatchRollout", "ClosedLoop", "DIVERGED", "LinearController", "Rollout", "Sample",
-           "frozen", "reference_rollout", "rollout", "rollout_batch"]
+           "compile_all_kernels", "frozen", "reference_rollout", "rollout", "rollout_batch"]

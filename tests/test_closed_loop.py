@@ -48,6 +48,27 @@ def test_compiled_loop_equals_python_stepping(params, lqg_runtime):
     assert np.allclose(r.states, states, rtol=0, atol=1e-11)
 
 
+def test_read_only_inputs_run_the_kernels_compiled_for_writable_ones(params, lqg_runtime):
+    """Read-only references and batteries (a published sample's arrays, a broadcast view) are
+    another argument type to numba, which would compile the kernels once more for them (5-10 s
+    at a cold start): the loop's entry points hand the kernels writable copies instead."""
+    from controllers import closed_loop as cl
+    c = LinearController.of(lqg_runtime)
+    refs = thesis_references("x")[:50]
+    frozen = refs.copy()
+    frozen.setflags(write=False)
+    volts = np.broadcast_to(np.array([params.V_quad, params.V_bat]), (50, 2))  # read-only
+    assert not (frozen.flags.writeable or volts.flags.writeable)
+    a = rollout(params, c, refs)
+    b = rollout(params, c, frozen, batteries=volts)
+    m = rollout_batch(params, c, refs, n=1)
+    n = rollout_batch(params, c, frozen, n=1, batteries=np.array([params.V_quad, params.V_bat]))
+    assert np.array_equal(a.y, b.y) and np.array_equal(m.y[0], n.y[0])
+    assert np.allclose(a.y, m.y[0], rtol=0, atol=1e-12)
+    assert len(cl._closed_loop.signatures) == 1, cl._closed_loop.signatures
+    assert len(cl._closed_loop_batch.signatures) == 1, cl._closed_loop_batch.signatures
+
+
 def test_runs_are_seeded_and_deterministic(params, lqg_runtime):
     refs = thesis_references("x")[:300]
     c = LinearController.of(lqg_runtime)

@@ -31,7 +31,7 @@ def integrate(s, a, pk, t_end, h):
     s = s.copy()
     work = np.zeros((5, N_STATE))
     n = round(t_end / h)
-    dyn.advance(s, a, pk, 0.0, t_end, n, 0, work)
+    dyn.advance(s, a, pk, 0.0, t_end, n, dyn.Integrator.RK4, work)
     return s
 
 
