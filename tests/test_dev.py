@@ -20,8 +20,14 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 # the stand-in interpreter: records "<marker expression>" per run, exits with the code given in
-# the environment for that run (FAKE_RC_LOGIC, FAKE_RC_REALTIME, FAKE_RC_BROWSER, FAKE_RC_PURE)
+# the environment for that run (FAKE_RC_LOGIC, FAKE_RC_REALTIME, FAKE_RC_BROWSER, FAKE_RC_PURE);
+# the kernels' compilation before them (`python -c ...`) is the event "compile"
 FAKE_PYTHON = r"""#!/usr/bin/env bash
+case " $* " in *" --collect-only "*) echo "collect" >> "$FAKE_LOG.events"; exit 0 ;; esac
+if [ "$1" = "-c" ]; then
+    case "$2" in *compile_all_kernels*) echo "compile" >> "$FAKE_LOG.events" ;; esac
+    exit "${FAKE_RC_COMPILE:-0}"
+fi
 marker=""
 prev=""
 for a in "$@"; do
@@ -85,8 +91,10 @@ def test_all_four_runs_pass_and_the_script_exits_0(tmp_path):
     rc, runs, out = run_dev(tmp_path)
     assert rc == 0, out
     assert sorted(runs) == sorted([LOGIC, REALTIME, BROWSER, PURE])
-    # the browsers and the pure computations start once both others have ended
+    # the kernels are compiled first, once; the browsers and the pure computations start
+    # once both others have ended
     events = (tmp_path / "runs.log.events").read_text().splitlines()
+    assert events[0] == "compile" and events.count("compile") == 1, events
     assert max(events.index(f"end {m}") for m in (LOGIC, REALTIME)) < \
         min(events.index(f"start {m}") for m in (BROWSER, PURE))
     # the background runs' reports are printed and their temporary files removed
@@ -149,6 +157,16 @@ def test_a_failing_run_fails_the_script_and_the_others_still_run(tmp_path, codes
     rc, runs, out = run_dev(tmp_path, **codes)
     assert rc == expected, out
     assert len(runs) == 4, runs
+
+
+def test_a_failing_compilation_of_the_kernels_still_runs_the_four(tmp_path):
+    """The kernels' compilation only saves time: if it fails, the runs still run (their
+    tests then say what is wrong) and the exit code is theirs."""
+    rc, runs, out = run_dev(tmp_path, compile=1)
+    assert rc == 0, out
+    assert sorted(runs) == sorted([LOGIC, REALTIME, BROWSER, PURE])
+    rc, runs, out = run_dev(tmp_path / "again", compile=1, browser=3)
+    assert rc == 3 and len(runs) == 4, out
 
 
 # ------------------------------------------------------------------ the `pure` marker's promise
