@@ -385,28 +385,38 @@ def test_disk_full_margin_stops_cleanly(tmp_path, params, monkeypatch):
 
 
 def test_logging_calls_do_not_wait_for_a_slow_disk(tmp_path, params):
+    """While the recorder's thread waits for a slow disk to confirm a batch, logging goes on:
+    calls begin and end inside one confirmation. (Counted, not timed: this run may wait for
+    the CPU at the lowest priority, and a call then takes as long as the wait.)"""
     path = tmp_path / "slow.rrd"
     rec = open_recorder(str(path), "hardware", params, flush_period=0.25)  # 8 batches in 2 s
     real_flush = rec._rec.flush
-    slow = []
+    confirming = []  # one entry per confirmation: true while it is under way
 
     def slow_flush(**kw):  # a disk that takes 0.3 s to confirm each batch
-        slow.append(time.perf_counter())
+        confirming.append(True)
         time.sleep(0.3)
         real_flush(**kw)
+        confirming[-1] = False
 
     rec._rec.flush = slow_flush
-    worst = 0.0
-    for k in range(200):
-        t0 = time.perf_counter()
+    # at least 200 rows, and on until 20 calls began and ended inside one confirmation (the
+    # recorder's thread confirms every 0.25 s, later on a loaded machine)
+    inside, k = 0, 0
+    deadline = time.monotonic() + 60.0
+    while k < 200 or inside < 20:
+        assert time.monotonic() < deadline, \
+            f"{inside} calls inside a confirmation, {len(confirming)} confirmations in 60 s"
+        n, under_way = len(confirming), bool(confirming) and confirming[-1]
         rec.log_snapshot(make_snapshot(k, "hardware"))
-        worst = max(worst, time.perf_counter() - t0)
-    assert worst < 0.15, f"a logging call waited {worst:.3f} s"
-    assert len(slow) >= 1  # a slow confirmation was under way while logging, not only at close
+        k += 1
+        inside += under_way and len(confirming) == n and confirming[-1]
+        if k % 50 == 0:
+            time.sleep(0.01)  # (a 100 Hz session's pace, roughly)
     rec.close()
-    assert not rec.failed and rec.rows_logged == {"sim": 200, "real": 200, "ref": 200}
+    assert not rec.failed and rec.rows_logged == {"sim": k, "real": k, "ref": k}
     assert verify(path).returncode == 0
-    assert scalars(read(path, "sim_time", ["/real/theta"]), "/real/theta").size == 200
+    assert scalars(read(path, "sim_time", ["/real/theta"]), "/real/theta").size == k
 
 
 WRITE_FAIL_CHILD = textwrap.dedent("""
