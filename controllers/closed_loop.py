@@ -367,7 +367,7 @@ class BatchRollout:
     status: list[str]
 
 
-def writable(a) -> np.ndarray:
+def _writable(a) -> np.ndarray:
     """``a`` as a C-contiguous, writable float array (a copy only when needed): a read-only
     array (a published sample's, a broadcast view) is another type to numba, and each type
     compiles the kernels it is passed to once more (a cold start's 5-10 s)."""
@@ -375,7 +375,7 @@ def writable(a) -> np.ndarray:
 
 
 def _check_refs(refs) -> np.ndarray:
-    refs = writable(refs)
+    refs = _writable(refs)
     if refs.ndim != 2 or refs.shape[1] != 5 or not np.all(np.isfinite(refs)):
         raise ValueError("references must be a finite (periods, 5) array")
     return refs
@@ -397,7 +397,7 @@ def _batteries(batteries, plist: list[Params], n_steps: int) -> np.ndarray:
                          f"{b.shape}")
     if not (np.all(np.isfinite(b)) and np.all(b >= 0.0)):
         raise ValueError("battery voltages must be finite and non-negative")
-    return writable(b)
+    return _writable(b)
 
 
 def _per_rollout_cameras(camera, N: int) -> tuple[np.ndarray, np.ndarray]:
