@@ -625,7 +625,7 @@ def compile_all_kernels(params: Params | None = None) -> None:
     """Compile every kernel of the plant and the loop now (or load them from numba's cache):
     the plant's (:func:`rada_model.simulator.compile_kernels`), then a rollout and a batch of
     two periods on ``params`` (default: the parameter set of Table 4.5) with a controller of
-    zeros. Compiling takes 15-30 s of one core, and each process that needs a kernel that no
+    zeros. Compiling takes 14-16 s of one core here, and each process that needs a kernel that no
     other process has cached yet compiles it itself: a program that starts several at once
     (the test suite) calls this first, once."""
     if params is None:

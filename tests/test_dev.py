@@ -23,7 +23,6 @@ ROOT = Path(__file__).resolve().parent.parent
 # the environment for that run (FAKE_RC_LOGIC, FAKE_RC_REALTIME, FAKE_RC_BROWSER, FAKE_RC_PURE);
 # the kernels' compilation before them (`python -c ...`) is the event "compile"
 FAKE_PYTHON = r"""#!/usr/bin/env bash
-case " $* " in *" --collect-only "*) echo "collect" >> "$FAKE_LOG.events"; exit 0 ;; esac
 if [ "$1" = "-c" ]; then
     case "$2" in *compile_all_kernels*) echo "compile" >> "$FAKE_LOG.events" ;; esac
     exit "${FAKE_RC_COMPILE:-0}"

@@ -411,8 +411,8 @@ def test_logging_calls_do_not_wait_for_a_slow_disk(tmp_path, params):
         rec.log_snapshot(make_snapshot(k, "hardware"))
         k += 1
         inside += under_way and len(confirming) == n and confirming[-1]
-        if k % 50 == 0:
-            time.sleep(0.01)  # (a 100 Hz session's pace, roughly)
+        if k % 10 == 0:
+            time.sleep(0.01)  # at most about 1000 rows a second, however long this takes
     rec.close()
     assert not rec.failed and rec.rows_logged == {"sim": k, "real": k, "ref": k}
     assert verify(path).returncode == 0
