@@ -1,21 +1,50 @@
-"""``rada``: the command line. Every sub-command parses its flags, calls the module that does the
-work, and prints readable text by default and JSON with ``--json``; every bad input is one line
-on stderr and exit code 2, never a traceback.
+"""``rada``: the command line. This module only assembles the parser and dispatches.
+
+Every command is a module (:data:`COMMANDS`) with ``add_arguments(parser)`` and
+``run(args) -> int``: its flags in one function, its work behind one call. Every bad input is
+one line on stderr and exit code 2, never a traceback: argparse's errors
+(:class:`_Parser`), a command's own :class:`app.argtypes.UsageError`, and any ``ValueError``
+a command raises (``rada: error: ...``). Readable text by default, JSON with ``--json``.
 """
 
 from __future__ import annotations
 
-from app import argtypes, runtime
+from app import runtime
 
 runtime.configure_numerics()  # before numpy is imported anywhere below
 
 import argparse  # noqa: E402
-import json  # noqa: E402
+import importlib  # noqa: E402
 import sys  # noqa: E402
 
+from app.argtypes import UsageError  # noqa: E402
 
-class UsageError(Exception):
-    """A user mistake: printed as one line, exit code 2."""
+COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("params", "app.commands.params", "print the parameter table"),
+    ("linearize", "app.commands.linearize", "A, B, W, C, D_U, D_w about eq. 6.5"),
+    ("design", "app.commands.design", "design a controller from the linearised model"),
+    ("scenario", "app.commands.scenario", "the thesis's 0 -> 0.35 -> 0 m/s step test"),
+    ("sim", "app.commands.sim", "the simulator in real time with the browser console "
+     "(the default)"),
+    ("hardware", "app.commands.hardware", "the console for the real robot (or its emulator)"),
+    ("keygen", "app.commands.keygen", "write a random key for the authenticated robot link"),
+    ("review", "app.review.viewer", "open the Rerun viewer on a recording (or a set), or on "
+     "several runs side by side"),
+    ("robot-emulator", "app.robot.emulator", "a separate process that behaves like the robot "
+     "over the wire protocol"),
+    ("compare", "app.review.compare", "a recorded run of the robot against the shadow "
+     "simulation (thesis 5.5.1)"),
+    ("export", "app.review.export", "a recording's time series as a table (CSV, Parquet) for "
+     "pandas or MATLAB"),
+    ("calibrate", "app.review.calibrate", "fit a plant profile to the robot's logs (or to "
+     "step-test figures, --targets)"),
+    ("sweep", "app.studies.sweep", "the step test on N robots drawn from an uncertainty file: "
+     "success rate, percentiles, sensitivities, worst robots"),
+    ("tune", "app.studies.tune", "LQG weights that meet time-domain specs on the step test "
+     "(CMA-ES), for the nominal robot or the worst of N"),
+)
+"""Each command: its name, the module that adds its arguments and runs it, its one-line help
+(in the order ``rada --help`` lists them)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -23,343 +52,21 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
-def _print_json(obj) -> None:
-    print(json.dumps(obj, allow_nan=False))
-
-
-def _load_toml(path):
-    if path is None:
-        return None
-    from controllers.weights import read_toml
-    return read_toml(path)
-
-
-# ---------------------------------------------------------------------------- commands
-def cmd_params(args) -> int:
-    from rada_model.parameter_sets import parameter_set
-    p = parameter_set(args.params, args.rod_inertia)
-    rows = p.table()
-    if args.json:
-        _print_json({n: {"value": v, "unit": u, "source": s} for n, v, u, s in rows})
-        return 0
-    w = max(len(r[0]) for r in rows)
-    print(f"RADA parameters, set {p.name} (rod inertia: {p.rod_inertia})")
-    for n, v, u, s in rows:
-        val = f"{v:.6g}" if isinstance(v, float) else str(v)
-        print(f"  {n.ljust(w)}  {val:>14}  {u:<18} {s}")
-    return 0
-
-
-def cmd_linearize(args) -> int:
-    from app.reports import linearization_text
-    from rada_model.linearize import linearize
-    from rada_model.parameter_sets import parameter_set
-    p = parameter_set(args.params, args.rod_inertia)
-    lm = linearize(p, args.subsystem)
-    if args.json:
-        _print_json(lm.to_json())
-    else:
-        print(linearization_text(lm, p))
-    return 0
-
-
-def cmd_design(args) -> int:
-    from app.reports import design_report
-    from rada_model.parameter_sets import parameter_set
-    p = parameter_set(args.params)
-    obj, text, exp = design_report(args.controller, p, _load_toml(args.weights))
-    if args.format == "cpp":
-        from controllers.export import cpp_header
-        print(cpp_header(args.controller, note=f"parameters {p.name}", **exp), end="")
-    elif args.json or args.format == "json":
-        _print_json(obj)
-    else:
-        print(text)
-    return 0
-
-
-def cmd_scenario(args) -> int:
-    if getattr(args, "replay", None):  # a robot of `rada sweep --out` (app/robust.py)
-        from app.robust import replay
-        return replay(args)
-    from app.plants import plant_profile, scenario_camera
-    from app.reports import scenario_text
-    from controllers.steptest import StepScript, run_step_test
-    from controllers.targets import thesis_real_robot
-    from rada_model.parameter_sets import parameter_set
-    from rada_model.simulator import SimConfig
-    p = parameter_set(args.params)
-    profile = plant_profile(args.profile)  # the plant; the controller is designed on p
-    camera = scenario_camera(profile, args.noise)
-    recorder = restore = None
-    if args.record:
-        from app.record.writer import install_signal_flush, open_recorder
-        recorder = open_recorder(args.record, mode="scenario", params=p)
-        restore = install_signal_flush(recorder)  # Ctrl-C / SIGTERM still leave a valid file
-    try:
-        r = run_step_test(args.controller, args.axis, p, SimConfig(), camera, args.seed,
-                          _load_toml(args.weights),
-                          on_step=recorder.scenario_hook() if recorder else None,
-                          plant=profile.params if profile else None,
-                          batteries=profile.battery_series(StepScript(args.axis).periods)
-                          if profile else None)
-        if recorder is not None:
-            recorder.log_metrics(f"{args.controller} {args.axis}", r.metrics)
-    finally:
-        if recorder is not None:
-            recorder.close()
-            restore()
-    targets = thesis_real_robot()
-    thesis = targets.for_controller(args.controller, args.axis)
-    if args.json:
-        obj = r.to_json()
-        if thesis:
-            obj["thesis_real_robot"] = {"section": targets.sections.get(args.controller),
-                                        "metrics": thesis}
-        obj["profile"] = profile.name if profile else None
-        _print_json(obj)
-    else:
-        print(scenario_text(r, p, thesis, targets.sections.get(args.controller),
-                            plant_name=profile.name if profile else None))
-    return 0 if r.status == "ok" else 1
-
-
-def _run_sim(args) -> int:
-    from app.console.server import run_sim
-    return run_sim(args)
-
-
-def _run_hardware(args) -> int:
-    from app.console.server import run_hardware
-    return run_hardware(args)
-
-
-def _run_review(args) -> int:
-    from app.review.viewer import review
-    try:
-        return int(review(args.file, web=args.web, port=args.port, grpc_port=args.grpc_port,
-                          labels=args.label) or 0)
-    except ValueError as e:  # refused before anything starts: one line, exit 2
-        raise UsageError(f"rada review: {' '.join(str(e).split())}") from None
-
-
-def _run_emulator(args) -> int:
-    from app.robot.emulator import run_from_args
-    return run_from_args(args)
-
-
-def cmd_keygen(args) -> int:
-    from app.link.keys import KEY_FILE_MODE, write_key_file
-    from app.link.protocol import KEY_SIZE
-    path = write_key_file(args.file)  # ValueError (one line) if it exists or cannot be made
-    print(f"wrote a {KEY_SIZE}-byte key to {path} (mode {KEY_FILE_MODE:04o}): copy it to the "
-          f"robot and give it to both ends with --key-file {path}")
-    return 0
-
-
-def _run_compare(args) -> int:
-    from app.review.compare import run_from_args
-    return run_from_args(args)
-
-
-def _run_export(args) -> int:
-    from app.review.export import run_from_args
-    try:
-        return run_from_args(args)
-    except ValueError as e:  # one line, exit 2; nothing written
-        raise UsageError(f"rada export: {' '.join(str(e).split())}") from None
-
-
-def _run_calibrate(args) -> int:
-    from app.review.calibrate import run_from_args
-    return run_from_args(args)
-
-
-# ---------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
-    from app.plants import add_profile_argument
-    from app.record.sets import SPLIT_HELP
-    from app.review.calibrate import add_arguments as calibrate_arguments
-    from app.review.compare import add_arguments as compare_arguments
-    from app.review.export import add_arguments as export_arguments
-    from app.robot.emulator import add_arguments as emulator_arguments
-    from controllers import registry
-    from controllers.scripts import SCENARIOS
-    from controllers.steptest import AXES
-    from rada_model.linearize import SUBSYSTEMS
-    from rada_model.parameter_sets import PARAM_SETS
+    """The whole ``rada`` parser: one sub-parser per entry of :data:`COMMANDS`."""
     ap = _Parser(prog="rada", description="RADA console: simulate, tune, drive and review the "
                  "2-DOF pendulum on an omnidirectional robot.")
     sub = ap.add_subparsers(dest="command", parser_class=_Parser)
-
-    def params_flags(sp, rod=True):
-        sp.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
-                        help="parameter set (default table-4.5, the thesis's designs)")
-        if rod:
-            sp.add_argument("--rod-inertia", choices=("printed", "physical"), default="printed",
-                            help="rod term of eq. 4.4 (docs/model-notes.md)")
-
-    def record_flags(sp):
-        sp.add_argument("--record", metavar="FILE.rrd",
-                        help="write a Rerun recording (without a footer: verify it with rerun "
-                             "rrd verify --check-footers false)")
-        sp.add_argument("--record-split", type=_split, metavar="DURATION|SIZE",
-                        help=f"with --record: {SPLIT_HELP}; an earlier set of that name is "
-                             "replaced")
-
-    sp = sub.add_parser("params", help="print the parameter table")
-    params_flags(sp)
-    sp.add_argument("--json", action="store_true")
-    sp.set_defaults(func=cmd_params)
-
-    sp = sub.add_parser("linearize", help="A, B, W, C, D_U, D_w about eq. 6.5")
-    params_flags(sp)
-    sp.add_argument("--subsystem", choices=SUBSYSTEMS, default="full")
-    sp.add_argument("--json", action="store_true")
-    sp.set_defaults(func=cmd_linearize)
-
-    sp = sub.add_parser("design", help="design a controller from the linearised model")
-    params_flags(sp, rod=False)
-    sp.add_argument("--controller", choices=registry.DESIGNS, default="lqg")
-    sp.add_argument("--weights", metavar="FILE.toml", help="weights (or PID gains) file")
-    sp.add_argument("--json", action="store_true")
-    sp.add_argument("--format", choices=("text", "json", "cpp"), default="text",
-                    help="cpp: a self-contained C++ header for the robot")
-    sp.set_defaults(func=cmd_design)
-
-    sp = sub.add_parser("scenario", help="the thesis's 0 -> 0.35 -> 0 m/s step test")
-    params_flags(sp, rod=False)
-    sp.add_argument("--controller", choices=registry.names("scenario"), default="lqg")
-    sp.add_argument("--axis", choices=AXES, default="x")
-    sp.add_argument("--weights", metavar="FILE.toml", help="LQG weights or PID gains file")
-    sp.add_argument("--noise", action="store_true", help="camera noise on")
-    sp.add_argument("--seed", type=int, default=0)
-    sp.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
-    sp.add_argument("--json", action="store_true")
-    add_profile_argument(sp)
-    sp.add_argument("--replay", metavar="FILE.parquet:K",
-                    help="robot K of a `rada sweep --out` file again (its plant, camera, seed "
-                         "and controller)")
-    sp.set_defaults(func=cmd_scenario)
-
-    sp = sub.add_parser("sim", help="the simulator in real time with the browser console "
-                        "(the default)")
-    params_flags(sp, rod=False)
-    sp.add_argument("--host", default="127.0.0.1",
-                    help="interface to listen on (default 127.0.0.1; others print a warning)")
-    sp.add_argument("--port", type=argtypes.port, default=8080)
-    sp.add_argument("--controller", choices=registry.names("console"), default="lqg")
-    sp.add_argument("--light", action="store_true",
-                    help="no environment map, no shadows: fast on software rendering")
-    sp.add_argument("--rate", type=argtypes.positive_float, default=1.0, help="real-time factor")
-    record_flags(sp)
-    sp.add_argument("--noise", action="store_true", help="camera noise on at start")
-    sp.add_argument("--weights", metavar="FILE.toml",
-                    help="LQG weights or PID gains at start (e.g. of rada tune --out)")
-    sp.add_argument("--deadman", action="store_true",
-                    help="require the hold-to-drive deadman in simulation too")
-    sp.add_argument("--seed", type=int, default=0)
-    sp.add_argument("--duration", type=argtypes.positive_float, metavar="S",
-                    help="run S seconds, then exit 0")
-    add_profile_argument(sp)
-    sp.set_defaults(func=_run_sim)
-
-    sp = sub.add_parser("hardware", help="the console for the real robot (or its emulator)")
-    params_flags(sp, rod=False)
-    sp.add_argument("--telemetry-port", type=argtypes.port, required=True,
-                    help="UDP port the robot sends telemetry to")
-    sp.add_argument("--robot", required=True, metavar="HOST:PORT",
-                    help="the robot's command port")
-    sp.add_argument("--host", default="127.0.0.1", help="interface for the browser console")
-    sp.add_argument("--port", type=argtypes.port, default=8080, help="browser console port")
-    record_flags(sp)
-    sp.add_argument("--light", action="store_true")
-    sp.add_argument("--duration", type=argtypes.positive_float, metavar="S",
-                    help="run S seconds, then exit 0")
-    sp.add_argument("--key-file", metavar="FILE",
-                    help="the link's shared key (`rada keygen FILE`; the robot needs the same "
-                         "file): tag every command, accept only authenticated, fresh telemetry")
-    sp.add_argument("--mocap", metavar="TYPE[:HOST]",
-                    help="motion capture beside the robot: mock, vrpn, optitrack (NatNet), "
-                         "vicon or qualisys with its HOST (the [mocap] extra), or "
-                         "replay:FILE.csv|FILE.rrd; logged as /mocap, drawn as an outline")
-    sp.add_argument("--mocap-body", metavar="NAME", default="rada",
-                    help="the rigid body to follow (default rada)")
-    add_profile_argument(sp, help="the shadow simulation's plant (default: the --params model)")
-    sp.add_argument("--scenario", choices=SCENARIOS, default=None,
-                    help="headless: play this script (the thesis's step test, or excite for "
-                         "rada calibrate) and exit when done; only on a robot that reports "
-                         "itself simulated (the emulator)")
-    sp.set_defaults(func=_run_hardware)
-
-    sp = sub.add_parser("keygen", help="write a random key for the authenticated robot link")
-    sp.add_argument("file", metavar="FILE", help="the key file to create (never overwritten)")
-    sp.set_defaults(func=cmd_keygen)
-
-    sp = sub.add_parser("review", help="open the Rerun viewer on a recording (or a set), or "
-                        "on several runs side by side")
-    sp.add_argument("file", metavar="FILE.rrd", nargs="+",
-                    help="recordings; the base name of a split set (run.rrd, if no such file "
-                         "exists) stands for its parts run-0001.rrd, run-0002.rrd, ...; several "
-                         "runs are shown side by side, each under its label, lined up on the "
-                         "step's start when every run has one")
-    sp.add_argument("--label", metavar="NAME", action="append", default=None,
-                    help="a run's label and prefix (once per run, in the order of the runs; "
-                         "default: each file's stem)")
-    sp.add_argument("--web", action="store_true",
-                    help="the web viewer on 127.0.0.1 (the default without a display); prints "
-                         "the URL to open")
-    sp.add_argument("--port", type=argtypes.port, default=None,
-                    help="web viewer HTTP port (default 9090; 0: any free port)")
-    sp.add_argument("--grpc-port", type=argtypes.port, default=None,
-                    help="web viewer: the gRPC port it loads the data from (default 9876; 0: "
-                         "any free port); tunnel both ports to view from another machine")
-    sp.set_defaults(func=_run_review)
-
-    sp = sub.add_parser("robot-emulator", help="a separate process that behaves like the robot "
-                        "over the wire protocol")
-    emulator_arguments(sp)
-    sp.set_defaults(func=_run_emulator)
-
-    sp = sub.add_parser("compare", help="a recorded run of the robot against the shadow "
-                        "simulation (thesis 5.5.1)")
-    compare_arguments(sp)
-    sp.set_defaults(func=_run_compare)
-
-    sp = sub.add_parser("export", help="a recording's time series as a table (CSV, Parquet) "
-                        "for pandas or MATLAB")
-    export_arguments(sp)
-    sp.set_defaults(func=_run_export)
-
-    sp = sub.add_parser("calibrate", help="fit a plant profile to the robot's logs (or to "
-                        "step-test figures, --targets)")
-    calibrate_arguments(sp)
-    sp.set_defaults(func=_run_calibrate)
-
-    # Robust design (app/robust.py, app/tuning.py): Monte Carlo over the robot's uncertainty,
-    # weights tuned to a spec.
-    from app.robust import add_sweep_arguments, run_sweep
-    sp = sub.add_parser("sweep", help="the step test on N robots drawn from an uncertainty "
-                        "file: success rate, percentiles, sensitivities, worst robots")
-    add_sweep_arguments(sp, PARAM_SETS)
-    sp.set_defaults(func=run_sweep)
-    from app.tuning import add_tune_arguments, run_tune
-    sp = sub.add_parser("tune", help="LQG weights that meet time-domain specs on the step test "
-                        "(CMA-ES), for the nominal robot or the worst of N")
-    add_tune_arguments(sp, PARAM_SETS)
-    sp.set_defaults(func=run_tune)
+    for name, module, help in COMMANDS:
+        command = importlib.import_module(module)
+        sp = sub.add_parser(name, help=help)
+        command.add_arguments(sp)
+        sp.set_defaults(func=command.run)
     return ap
 
 
-def _split(text: str):
-    from app.record.sets import parse_split
-    try:
-        return parse_split(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e).removeprefix("--record-split ")) from None
-
-
 def main(argv: list[str] | None = None) -> int:
+    """Run ``rada`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
     argv = sys.argv[1:] if argv is None else argv
     try:
         ap = build_parser()

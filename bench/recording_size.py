@@ -77,7 +77,7 @@ def run(seconds: float, mode: str, path: str, flush_period: float | None) -> dic
 
     from app.console import commands as cm
     from app.console.loop import Session
-    from app.console.session import SessionConfig, SimCore
+    from app.console.simcore import SessionConfig, SimCore
     from app.record.writer import open_recorder
     from app.snapshot import Snapshot
     from rada_model.parameter_sets import parameter_set

@@ -134,7 +134,7 @@ def soak(mode: str, hours: float, rate: float, split: str, warmup: float, interv
          folder: str, browser: bool, log=print) -> dict:
     from app.console.process import SessionSpec
     from app.console.server import start_console
-    from app.console.session import SessionConfig
+    from app.console.simcore import SessionConfig
     from app.record.sets import parse_split
     from rada_model.parameter_sets import parameter_set
     from rada_model.simulator import SimConfig

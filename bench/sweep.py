@@ -74,8 +74,8 @@ def main() -> int:
 
     import tempfile
 
-    from app import engine as eng
-    from controllers.sweep import SweepSpec, chunks
+    from app.studies import engine as eng
+    from controllers.montecarlo import SweepSpec, chunks
     from controllers.uncertainty import Uncertainty
     from rada_model.parameter_sets import parameter_set
     spec = SweepSpec(Uncertainty.load(nominal=parameter_set())).validate()

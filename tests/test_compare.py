@@ -22,8 +22,8 @@ from app.review.compare import (
     compare,
     default_out,
     find_step,
-    run_from_args,
 )
+from app.review.compare import run as run_command
 from app.review.logs import CONTROLLERS, CSV_REQUIRED, DT, load_log
 from app.snapshot import Snapshot
 from controllers import registry
@@ -179,11 +179,11 @@ def test_the_json_fit_and_a_profile_as_the_plant(tmp_path, capsys, other_robot_x
     same nominal design."""
     r, pos = other_robot_x
     path = write_csv(tmp_path / "run.csv", run_rows(r, pos))
-    assert run_from_args(parse(["--json", str(path), "--out", str(tmp_path / "a.rrd")])) == 0
+    assert run_command(parse(["--json", str(path), "--out", str(tmp_path / "a.rrd")])) == 0
     obj = json.loads(capsys.readouterr().out)
     assert set(obj["fit_percent"]) == set(OUTPUT_NAMES) and obj["profile"] is None
     assert 0.0 < obj["fit_percent"]["xdot"] < 100.0
-    assert run_from_args(parse(["--json", str(path), "--out", str(tmp_path / "b.rrd"),
+    assert run_command(parse(["--json", str(path), "--out", str(tmp_path / "b.rrd"),
                                 "--profile", "reality"])) == 0
     other = json.loads(capsys.readouterr().out)
     assert other["profile"] == "reality" and other["params"] == "table-4.5"
@@ -198,7 +198,7 @@ def test_no_step_still_records_and_reports_rms(tmp_path, capsys):
         row[ramp] = repr(0.001 * k)
     path = write_csv(tmp_path / "ramp.csv", rows)
     args = parse(["--json", str(path)])
-    assert run_from_args(args) == 0
+    assert run_command(args) == 0
     obj = json.loads(capsys.readouterr().out)
     assert obj["axis"] is None and obj["real"] is None and obj["sim"] is None
     assert set(obj["rms"]) == set(RMS_KEYS) and obj["rms"]["xdot_mps"] > 0

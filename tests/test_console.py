@@ -16,7 +16,7 @@ import pytest
 from app.console import commands as cm
 from app.console.process import SessionSpec
 from app.console.server import host_warning, start_console
-from app.console.session import SessionConfig
+from app.console.simcore import SessionConfig
 from app.console.teleop import HOLD_TIMEOUT_S
 from controllers import lqg
 from rada_model.parameter_sets import parameter_set

@@ -36,8 +36,8 @@ from app.robot.emulator import (
     config_from_args,
     make_profile,
     run_emulator,
-    run_from_args,
 )
+from app.robot.emulator import run as run_command
 from rada_model.names import Output, State
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -429,7 +429,7 @@ def test_bad_flags_raise_value_error(argv, match):
     with pytest.raises(ValueError, match=re.escape(match)):
         config_from_args(args)
     with pytest.raises(ValueError):
-        run_from_args(args)
+        run_command(args)
 
 
 def test_good_flags_and_config():

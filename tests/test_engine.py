@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from app import engine as eng
-from app.robust import read_results
-from controllers.sweep import SweepSpec, chunks, run_samples
+from app.studies import engine as eng
+from app.studies.sweep import read_results
+from controllers.montecarlo import SweepSpec, chunks, run_samples
 from controllers.uncertainty import Uncertainty
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -108,7 +108,7 @@ def test_a_sweep_on_the_cluster_equals_the_in_process_one_bit_for_bit(cluster, s
     assert rows == local  # every column of every robot, bit for bit
     s = json.loads(r.stdout)
     local_run = eng.run_chunks(eng.LocalEngine(), spec, chunks(90, 50), progress=False)
-    from controllers.sweep import summarize
+    from controllers.montecarlo import summarize
     expect = summarize(spec, [x for part in local_run.results for x in part])
     assert {k: s[k] for k in expect} == json.loads(json.dumps(expect))
     e = eng.DaskEngine(cluster["address"])

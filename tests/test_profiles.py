@@ -204,7 +204,7 @@ def test_the_simulator_session_switches_plants(params):
     """The console's "Plant" choice: a reset onto the other profile, its camera, ovality and
     batteries; the controllers stay designed on the thesis's model."""
     from app.console import commands as cm
-    from app.console.session import SimCore
+    from app.console.simcore import SimCore
     from app.plants import plant_choices
     plants, initial = plant_choices(params, None)
     core = SimCore(params, plants=plants, plant=initial)

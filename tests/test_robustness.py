@@ -16,7 +16,7 @@ import pytest
 
 from app.console import robustness as rb
 from controllers import registry
-from controllers.sweep import SweepSpec, measure, simulate_robots
+from controllers.montecarlo import SweepSpec, measure, simulate_robots
 from controllers.uncertainty import Uncertainty
 from controllers.weights import WEIGHT_KEYS, preset_data
 from rada_model.simulator import SimConfig

@@ -10,7 +10,7 @@ import pytest
 
 from app.console import commands as cm
 from app.console.loop import Session
-from app.console.session import SessionConfig, SimCore
+from app.console.simcore import SessionConfig, SimCore
 from controllers.steptest import run_step_test
 from controllers.weights import preset_data
 from rada_model.names import Output

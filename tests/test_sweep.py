@@ -8,11 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from app import engine as eng
-from app.robust import read_results, write_results
+from app.studies import engine as eng
+from app.studies.sweep import read_results, write_results
 from controllers.metrics import METRIC_KEYS
-from controllers.sweep import SweepSpec, robot_of_row, run_samples, simulate_robots, summarize
-from controllers.sweep import measure as measure_chunk
+from controllers.montecarlo import SweepSpec, robot_of_row, run_samples, simulate_robots, summarize
+from controllers.montecarlo import measure as measure_chunk
 from controllers.uncertainty import Uncertainty
 from tests import clirun
 from tests.clirun import rada

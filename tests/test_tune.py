@@ -124,7 +124,7 @@ def test_tuned_weights_start_the_console_and_its_sliders(params, tmp_path):
     import numpy as np
 
     from app.console.dashboard import initial_tuning, thesis_weights
-    from app.console.session import SessionConfig, SimCore
+    from app.console.simcore import SessionConfig, SimCore
     from controllers import registry
     sp = Space.around()
     tuned = {"controller": "lqg", **sp.weights(sp.x0() + 0.3)}
@@ -168,7 +168,7 @@ def test_ctrl_c_stops_rada_tune_and_keeps_the_best_weights(tmp_path):
 
 
 def test_a_metric_bounded_both_ways_prints_both_bounds():
-    from app.tuning import tune_text
+    from app.studies.tune import tune_text
     spec = TuneSpec.from_mapping({"max": {"rise_s": 0.7}, "min": {"rise_s": 0.1}}, "spec")
     obj = {"met": True, "evaluations": 1, "generations": 1, "seconds": 0.1, "stopped": "met",
            "metrics": {"x": {"rise_s": 0.5}}, "start": {"metrics": {"x": {"rise_s": 0.6}}},

@@ -6,7 +6,7 @@
                                           immutable Snapshot  -->  dashboard (latest only)
                                                               -->  recorder (every one)
 
-A :class:`Session` runs a *core*, the simulator's (:class:`app.console.session.SimCore`) or the
+A :class:`Session` runs a *core*, the simulator's (:class:`app.console.simcore.SimCore`) or the
 robot's (:class:`app.console.hardware.HardwareCore`): between two periods it applies the queued
 commands, then advances the core one period and publishes its snapshot to every sink.
 

@@ -37,7 +37,7 @@ from multiprocessing.connection import Connection  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from app import runtime  # noqa: E402
-from app.console.session import SessionConfig  # noqa: E402
+from app.console.simcore import SessionConfig  # noqa: E402
 from rada_model.parameters import Params  # noqa: E402
 from rada_model.simulator import SimConfig  # noqa: E402
 
@@ -147,7 +147,7 @@ def build_session(spec: SessionSpec):
                                  split=spec.record_split)
     try:
         if spec.mode == "sim":
-            from app.console.session import SimCore
+            from app.console.simcore import SimCore
             session = Session(SimCore(spec.params, spec.config, spec.sim_config, spec.plants,
                                       spec.plant))
             if recorder is not None:

@@ -117,7 +117,7 @@ def mc_main(conn, params, uncertainty_text: str | None = None, chunk: int = MC_C
     payload)``."""
     lowest_priority()
     from controllers import registry
-    from controllers.sweep import SweepSpec, chunks, measure, simulate_robots
+    from controllers.montecarlo import SweepSpec, chunks, measure, simulate_robots
     from controllers.uncertainty import Uncertainty
     from rada_model.simulator import SimConfig
     unc = (Uncertainty.from_text(uncertainty_text, "<console>", params) if uncertainty_text

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 from app import runtime
 from app.console.process import SessionProcess, SessionSpec
-from app.console.session import SessionConfig
 
 LOOPBACK = "127.0.0.1"
 
@@ -151,69 +150,3 @@ def recording_banner(record: str, split) -> str:
     from app.record.sets import part_path
     return (f"{part_path(record, 1)}, {part_path(record, 2)}, ... (a new file "
             f"{split.describe()})")
-
-
-def run_sim(args) -> int:
-    """The ``rada sim`` command."""
-    from app.plants import plant_choices, plant_profile
-    from rada_model.parameter_sets import parameter_set
-    weights = None
-    if getattr(args, "weights", None):  # LQG weights or PID gains (e.g. of `rada tune`)
-        from controllers import registry
-        from controllers.weights import read_toml
-        weights = read_toml(args.weights)
-        weights_for = "lqg" if "Q_x" in weights else "pid"
-        registry.build(weights_for, parameter_set(args.params), weights)  # one-line refusal
-    config = SessionConfig(controller=args.controller, rate=args.rate,
-                           deadman_required=args.deadman, noise=args.noise,
-                           seed=args.seed, weights=weights).validate()
-    params = parameter_set(args.params)
-    plants, plant = plant_choices(params, plant_profile(getattr(args, "profile", None)))
-    spec = SessionSpec("sim", params, config=config, record=args.record,
-                       record_split=args.record_split, plants=plants, plant=plant).validate()
-    run_console(spec, args.host, args.port, args.light, args.duration,
-                lambda c: f"RADA console (simulator, {args.controller}): {c.url}")
-    print("RADA console stopped", flush=True)
-    return 0
-
-
-def unkeyed_warning(telemetry_port: int) -> str:
-    """What ``rada hardware`` prints at start without a key file."""
-    return (f"WARNING: no --key-file: the robot link is not authenticated; any host that can "
-            f"reach the robot's command port can drive the robot, and any that can reach UDP "
-            f"port {telemetry_port} can feed this console telemetry (create a key with "
-            f"`rada keygen FILE` and give it to both ends with --key-file FILE)")
-
-
-def run_hardware(args) -> int:
-    """The ``rada hardware`` command."""
-    from app.link.sockets import parse_hostport
-    from app.link.keys import load_key
-    from app.plants import plant_profile
-    from rada_model.parameter_sets import parameter_set
-    robot = parse_hostport(args.robot)
-    key = load_key(args.key_file)  # a bad key file: one line, exit 2, before anything starts
-    shadow = plant_profile(getattr(args, "profile", None))  # the shadow's plant
-    spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
-                       record_split=args.record_split, telemetry_port=args.telemetry_port,
-                       robot=robot, key=key, mocap=args.mocap, mocap_body=args.mocap_body,
-                       plants={shadow.name: shadow} if shadow else None).validate()
-    if key is None:
-        print(unkeyed_warning(args.telemetry_port), file=sys.stderr, flush=True)
-    if getattr(args, "scenario", None):  # headless: no browser, exits when the script is done
-        from app.console.scripted import run_scripted
-        return run_scripted(spec, args.scenario)
-
-    def banner(c: Console) -> str:
-        auth = "authenticated" if key is not None else "NOT authenticated"
-        return (f"RADA console (hardware: telemetry on {LOOPBACK}:"
-                f"{c.session.info.get('telemetry_port')}, robot {robot[0]}:{robot[1]}, link "
-                f"{auth}): {c.url}")
-
-    console = run_console(spec, args.host, args.port, args.light, args.duration, banner)
-    f = console.session.final
-    reasons = ", ".join(f"{r} {n}" for r, n in f.get("dropped_by", {}).items())
-    print(f"RADA console stopped: {f.get('accepted', 0)} telemetry packets accepted, "
-          f"{f.get('dropped', 0)} dropped{f' ({reasons})' if reasons else ''}, "
-          f"{f.get('lost', 0)} lost, {f.get('packets_logged', 0)} logged", flush=True)
-    return 0

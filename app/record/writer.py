@@ -1,177 +1,61 @@
-"""The recording writer: a session's simulator, robot and references in one ``.rrd`` file, or in
-a set of files in sequence.
+"""The recorder: one session (simulator, robot, shadow, references, motion capture) written to
+one Rerun ``.rrd`` file, or to a split set of files in sequence.
 
 One :class:`Recorder` per session writes one explicit ``rr.RecordingStream`` (never the global
-one) to a file. Samples are buffered and written with ``send_columns`` (one chunk per signal)
-every 2 s of data (``FLUSH_PERIOD_S``), not one ``rr.log`` per signal per tick. The references
-and battery voltages are logged on change (``app.record.schema``: the first and last row of
-each run of equal values; readers hold each value until the next row).
-
-Cost (``bench/recorder_log.py``, hardware mode: 67 scalars + 6 transforms per tick): logging
-calls never wait for the disk. A batch is about 80 ``send_columns`` calls, spread over the
-following logging calls, a few per call; the blocking flush that confirms a batch runs in a
-helper thread.
-
-Size (``bench/recording_size.py``, MB per hour of data): every chunk carries about 0.9 kB of
-schema and metadata besides its rows (36 bytes per scalar row: value, offset, ``sim_time``,
-row id), so the batch length sets most of it. Batches of 0.25 s: 1115 MB/h in simulation, 1797
-in hardware mode; 0.5 s: 731 (sim); 1 s: 544; 2 s: 449 and 752; 4 s: 402. 2 s costs nothing
-that matters: a batch is still spread over the logging calls (the 3D poses of a batch are
-computed at once, 0.2 ms per 100 rows), and a SIGKILL or power cut loses at most the batches
-in flight (a few seconds of data). Logging the references and batteries on change: 449 -> 401
-MB/h in simulation, 752 -> 685 in hardware mode (signals that hold for minutes had a chunk per
-batch and a row per period).
-
-The entity paths, units and blueprint are ``app.record.schema``'s.
-
-Splitting
----------
-With ``split`` (:func:`open_recorder`; ``--record-split 1h`` or ``500MB`` on the command line,
-:mod:`app.record.sets`) the session goes into ``run-0001.rrd``, ``run-0002.rrd``, ... A file
-ends at a batch boundary: a duration split cuts at the first row at or past each multiple of
-the duration of *recorded time* (the sum of ``sim_time``'s forward steps: at ``--rate 1`` the
-wall clock; a pause or a robot restarting its clock adds nothing), so each part holds exactly
-that much; a size split ends a file with the batch that starts once the file, grown by twice
-its last batch, would pass the limit, so files stay below it (within a few batches of it).
-Every row goes into exactly one file: the next file starts with the period after the last one
-of the previous file. Each part is complete on its own: the recording name, the static scene,
-the parameters, the styling and the blueprint again, the controller in force as its first
-event, and the first and last row of every signal logged on change; every part has the same
-recording id, so a viewer given the set shows one recording.
-
-The logging calls never wait for a split: the confirmer thread, after confirming a file's last
-batch, closes that file (its footer, if any, is written then), and opens the next one when the
-next batch asks for it (the batch waits, a few milliseconds, while the session goes on and
-rows are buffered). A set replaces what an earlier recording of the same name left (the base
-file and its parts), as a single recording overwrites its file.
-
-Every part is written by the same ``RecordingStream`` (pointed at the next file) with the
-blueprint from the same blueprint stream: Rerun 0.41 never frees a stream made from Python, and
-a new stream plus blueprint per part stayed in memory at 1.35 MB per part (measured); this way
-200 parts cost 2 MB (:class:`_Blueprints`).
-
-Memory and the footer
----------------------
-Rerun's file sink keeps, for the footer it writes at close, one manifest row per chunk in
-memory, padded in every index column of the recording: about 41 bytes plus 17 per component
-descriptor (a sim recording's manifest has 57 columns, ``rerun rrd stats``; the static scene and
-the series styling bring most of them). Measured: about 1.3 kB of resident memory per chunk
-(the vectors' spare capacity included), at 192 chunks per second of sim data; a recorded
-``rada sim --rate 4`` session process grew by 2770 MB per hour of wall time, 736 MB per
-simulated hour (``bench/leak_probe.py``, slope after the first minute), released only when the
-file is closed. With ``footer=False`` (:func:`open_recorder`) Rerun keeps no manifest: 4.8 MB
-per hour of wall time (1.2 per simulated hour), the same probe; in hardware mode 1400 -> 5.7
-MB/h; over 8 simulated hours split every hour with a browser connected (``bench/soak.py``,
-rate 10) 11 MB per hour of wall time, most of it in the first ten minutes.
-The consoles record that way, since a session has no length bound. Such a file loads and passes
-``rerun rrd verify --check-footers false``; ``rerun rrd optimize FILE -o OUT`` adds the footer
-later and compacts the chunks. Scenario runs and ``rada compare`` outputs are short and keep
-their footer.
-
-Disk full and write errors
---------------------------
-Rerun 0.41 writes the file from a background thread. Measured on this machine (tmpfs of 256 kB
-and ``RLIMIT_FSIZE``): when a write fails the thread logs ``Failed to write log stream ...: No
-space left on device`` on stderr and dies; ``rec.log``/``send_columns`` keep returning normally;
-``rec.flush(timeout_sec=0)`` reports nothing; a blocking ``rec.flush(timeout_sec=T)`` raises
-``RuntimeError("File-writer thread shut down prematurely")`` or, racily, ``"Flush timed out"``;
-and in the second case ``rec.disconnect()`` and the interpreter's exit hook can then block forever.
-The truncated file has no footer, so ``rerun rrd verify`` rejects it. So the recorder:
-
-1. checks the free space (``shutil.disk_usage``) before every batch and stops cleanly below a
-   margin (``min_free_mb``, default 50 MB, plus, if it writes a footer, a reserve for it, which
-   grows by about 25-40 bytes per chunk written): the stream is flushed and closed normally,
-   the file keeps its footer (if any) and verifies. This is the path a slowly filling disk
-   takes.
-2. as a backstop for a sudden failure, does a *blocking* ``rec.flush(timeout_sec=flush_timeout)``
-   after every batch, in a helper thread (typically 0.5 ms), and records the file size each
-   time it succeeds; nothing is sent while a flush is being confirmed, so that size is a message
-   boundary. If the flush raises, the next logging call marks the recorder failed, disconnects in
-   a daemon thread with a bounded wait (if that thread stays blocked, Rerun's at-exit hook is
-   swapped for a bounded one so the process can still exit), and truncates the file to the last
-   confirmed size: everything confirmed stays readable and ``rerun rrd verify --check-footers
-   false`` passes (``rerun rrd optimize`` adds a footer later). Rows counted in
-   :attr:`Recorder.rows_logged` are exactly the rows in the kept file.
-
-A split meets a full disk the same way: the next part is opened only if the disk has the margin
-free, otherwise (or if Rerun cannot create it) the recorder stops cleanly with ``disk full
-(... MB free, margin ... MB) before run-0003.rrd`` and no part is left half-made; a write error
-in a part cuts that part back to its last confirmed batch. The parts written before stay as
-they were, each a valid recording.
-
-Nothing raises into the caller after :func:`open_recorder` returned: a failure sets
-:attr:`Recorder.failed`, :attr:`Recorder.status` (``"recording stopped: disk full (...)"``) and
-logs one warning; later calls are no-ops.
-
-Signals
--------
-:func:`install_signal_flush` makes SIGTERM and SIGINT (Ctrl-C) flush and close the file before the
-process exits, so an interrupted session leaves a file for which ``rerun rrd verify FILE`` exits 0
-(``.venv/bin/rerun``); ``tests/test_recorder.py`` checks it with real SIGTERM and SIGINT.
-A SIGKILL or power cut loses the footer and the last batch; such a file still loads
-(``rerun rrd verify --check-footers false``). A recording opened with ``footer=False`` verifies
-with ``--check-footers false`` only, however it ends.
+one). It is shaped by the session loop it sits under: no logging call waits for the disk or
+raises for a write problem. Rows are buffered and written every 2 s of data as one chunk per
+signal (:mod:`app.record.batching`, which also confirms each batch on a helper thread), files
+are opened, cut and closed by :mod:`app.record.rotation`, and SIGTERM/SIGINT close the file by
+:mod:`app.record.signals`. A full disk or a write error stops the recording cleanly: everything
+confirmed stays readable (the file is cut back to its last confirmed batch), :attr:`Recorder.status`
+says why, and later calls are no-ops. The consoles record without Rerun's footer, whose
+manifest Rerun keeps in memory until the file closes (a session has no length bound); such a
+file passes ``rerun rrd verify --check-footers false``, and ``rerun rrd optimize`` adds the
+footer later. The entity paths, units and blueprint are :mod:`app.record.schema`'s.
 """
 
 from __future__ import annotations
 
-import atexit
 import contextlib
 import logging
-import math
 import os
-import queue
 import shutil
-import signal
 import threading
-import time
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 import rerun as rr
 
+from app.record.batching import Batching
+from app.record.rotation import Rotation
 from app.record.schema import (
-    APP_ID,
     GROUP_SIZES,
-    GROUPS,
     MOCAP_NAMES,
-    HELD_GROUPS,
     MODES,
-    ROBOT_TIME,
     SIM_TIME,
     SOURCES,
-    blueprint,
-    entity,
-    log_static_outline,
-    log_static_scene,
-    log_static_styling,
     metrics_markdown,
-    params_markdown,
-    poses,
-    sources_of,
 )
-from app.record.sets import Split, parse_split, part_path, parts_of
+from app.record.sets import Split, parse_split
+from app.record.signals import install_signal_flush
 from app.snapshot import Snapshot
+from app.vendor import rerun_private
 from controllers.closed_loop import Sample
-from rada_model.names import N_STATE, REF_NAMES, Output, State
+from rada_model.names import N_STATE, REF_NAMES
 from rada_model.parameters import Params
 
 log = logging.getLogger(__name__)
 
-FLUSH_PERIOD_S = 2.0  # seconds of data per batch (see Size above)
-STEP_BUDGET_S = 0.0004  # time a logging call may spend writing the batch in flight
-MIN_STEPS_PER_CALL = 4  # sends per logging call at least (a hardware batch is about 80)
-MAX_BUFFER_ROWS = 1000
+FLUSH_PERIOD_S = 2.0
+"""Seconds of data per batch."""
 MIN_FREE_MB = 50.0
+"""The recording stops cleanly when the disk has less free [MB]."""
 FLUSH_TIMEOUT_S = 2.0
+"""Bound on the blocking flush that confirms a batch [s]; beyond, it is a write failure."""
 CLOSE_TIMEOUT_S = 5.0
-# The footer (a manifest of every chunk) is written at close: measured about 150 kB plus 25-40
-# bytes per chunk; the free-space check reserves this much on top of the margin.
-FOOTER_BASE_BYTES = 1_000_000
-FOOTER_BYTES_PER_CHUNK = 64
+"""Bound on closing a file sink [s] (Rerun can block for ever on a dead writer)."""
 
 
 def _as_row(a: Any, n: int, what: str) -> np.ndarray:
@@ -183,73 +67,7 @@ def _as_row(a: Any, n: int, what: str) -> np.ndarray:
     return arr
 
 
-# ---------------------------------------------------------------------------- recorder
-_SCALARS = rr.Scalars.descriptor_scalars()
-_WAIT = object()  # yielded by a batch that waits for the previous one's confirmation
-
-
-class _ArrowBatch:
-    """A ready arrow array as a ``rerun.ComponentBatchLike``."""
-
-    __slots__ = ("array",)
-
-    def __init__(self, array: pa.Array) -> None:
-        self.array = array
-
-    def as_arrow_array(self) -> pa.Array:
-        return self.array
-
-
-class _Blueprints:
-    """The default blueprint of a recording, written into each of its files.
-
-    Rerun 0.41 never frees a ``RecordingStream`` made from Python (its lifetime is the Rust
-    SDK's; rerun-io/rerun#2116), and ``RecordingStream.save(path, default_blueprint=...)`` makes
-    a new blueprint stream at every call: measured 0.63 MB that stays per call, so a part every
-    90 s would grow the session by 25 MB an hour. This keeps one blueprint stream and logs the
-    blueprint into a new memory sink of it for each file, which is what Rerun's
-    ``create_in_memory_blueprint`` does, minus the new stream (no growth, measured over 80
-    files). It uses internals of the pinned Rerun (``rerun_bindings.new_blueprint`` and
-    ``save``, ``Blueprint._log_to_stream``); without them each file takes the public call, and
-    its cost.
-    """
-
-    def __init__(self, mode: str) -> None:
-        self.mode = mode
-        self._stream: rr.RecordingStream | None = None
-        self._internal = True
-
-    def save(self, rec: rr.RecordingStream, path: str, footer: bool) -> None:
-        """Start writing ``rec`` to ``path`` with the blueprint (raises as ``rec.save``)."""
-        if self._internal:
-            try:
-                import rerun_bindings
-                if self._stream is None:
-                    self._stream = rr.RecordingStream._from_native(rerun_bindings.new_blueprint(
-                        application_id=APP_ID, make_default=False, make_thread_default=False,
-                        default_enabled=True))
-                memory = self._stream.memory_recording()
-                self._stream.set_time("blueprint", sequence=0)
-                blueprint(self.mode).to_blueprint()._log_to_stream(self._stream)
-                storage = memory.storage
-                save = rerun_bindings.save
-            except (ImportError, AttributeError, TypeError) as exc:
-                log.info("recorder: Rerun's blueprint internals are not there (%s); every file "
-                         "makes its own blueprint stream", exc)
-                self._internal = False
-            else:
-                save(path=str(path), default_blueprint=storage, recording=rec.to_native(),
-                     write_footer=footer)
-                return
-        rec.save(path, default_blueprint=blueprint(self.mode), write_footer=footer)
-
-
-def _same(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Element-wise equality in which NaN equals NaN (a value held, even if not a number)."""
-    return (a == b) | (np.isnan(a) & np.isnan(b))
-
-
-class Recorder:
+class Recorder(Rotation, Batching):
     """Writes one session into one ``.rrd`` file, or a set of them. Create with
     :func:`open_recorder`.
 
@@ -257,7 +75,7 @@ class Recorder:
     while a signal handler in the main thread closes the file. Logging calls do not wait for the
     disk: a batch is sent a few ``send_columns`` per call, and the blocking flush that confirms it
     runs in a helper thread, which also closes a finished part of a set and opens the next one
-    (see :meth:`_batch_steps`).
+    (:mod:`app.record.batching`).
 
     Attributes
     ----------
@@ -302,11 +120,6 @@ class Recorder:
                  footer: bool = True, split: Split | None = None,
                  recording_name: str | None = None) -> None:
         """Use :func:`open_recorder`, which checks the path and opens the first file."""
-        self.base_path = path
-        self.split = split
-        self.path = path if split is None else part_path(path, 1)
-        self.files: list[str] = []
-        self.part = 0
         self.recording_id = str(uuid.uuid4())
         self.recording_name = recording_name or os.path.basename(path)
         self.mode = mode
@@ -316,63 +129,23 @@ class Recorder:
         self.flush_timeout = float(flush_timeout)
         self.close_timeout = float(close_timeout)
         self.footer = bool(footer)
-        self.chunks_sent = 0
-        self.rows_logged: dict[str, int] = {"sim": 0, "real": 0, "ref": 0}
         self.rows_dropped = 0
         self.rows_skipped = 0
         self.failed = False
         self.closed = False
         self.message = ""
-        self._rec: rr.RecordingStream | None = None
-        self._rec_open = False
-        self._blueprints = _Blueprints(mode)
         self._lock = threading.Lock()
         self._owner: int | None = None
-        self._deferred_signal: tuple[int, Any] | None = None
-        self._on_deferred_signal: Callable[[int, Any], None] | None = None
+        self._deferred_signal: tuple[int, Any, Callable[[int, Any], None]] | None = None
         self._buf: dict[str, list[tuple]] = {"sim": [], "real": [], "ref": [], "mocap": []}
         self._logs: list[Callable[[], None]] = []  # rr.log calls, sent within the next batch
         self._t0: float | None = None
         self._last_t: dict[str, float] = {}
         self._controller = ""
         self._last_message = ""
-        self._batch: Iterator[object] | None = None
-        self._blocking = False
-        self._inflight_rows = 0
-        # Signals logged on change: per entity path the last row seen (t, robot_time, value,
-        # whether it was sent), forgotten at the start of each file.
-        self._held: dict[str, tuple[float, float | None, float, bool]] = {}
-        # Splitting. The logging side decides which batch is a file's last (a duration cut, or
-        # the size rule the confirmer reports); the confirmer closes that file after confirming
-        # it, and opens the next one when the next batch asks for it.
-        self._clock_t: float | None = None
-        self._elapsed = 0.0  # recorded time [s]: the sum of the forward steps of sim_time
-        self._next_cut = (math.inf if split is None or split.seconds is None
-                          else float(split.seconds))
-        self._file_rows = 0  # rows appended since the last cut
-        # The rows, rr.log calls and controller of a file that a duration cut ended, not yet
-        # handed to a batch.
-        self._cut: tuple[dict[str, list[tuple]], list[Callable[[], None]], str] | None = None
-        self._part_controller = ""  # the controller in force where the next part starts
-        self._parts_cut = 0  # batches started as a file's last
-        self._full_part = 0  # a part the size rule says is full
-        self._need_next = False  # the current file is finished; the next batch opens the next
-        self._new_part = False
-        self._roll_error: str | None = None
-        self._done_bytes = 0  # size of the finished parts
-        # The confirmer thread: blocking flushes, closing and opening parts, off the caller's
-        # thread.
-        self._good_size = 0  # file size at the last confirmed flush: a message boundary
-        self._stats_lock = threading.Lock()
-        self._confirm_q: queue.SimpleQueue = queue.SimpleQueue()
-        self._confirm_idle = threading.Event()
-        self._confirm_idle.set()
-        self._write_error: str | None = None
-        self._confirmer = threading.Thread(target=self._confirm_loop, daemon=True,
-                                           name="rada-recorder-confirm")
-        self._confirmer.start()
+        self._init_rotation(path, split)
+        self._init_batching()
 
-    # ------------------------------------------------------------------ context / locking
     def __enter__(self) -> Recorder:
         return self
 
@@ -388,8 +161,10 @@ class Recorder:
             finally:
                 self._owner = None
         pending, self._deferred_signal = self._deferred_signal, None
-        if pending is not None and self._on_deferred_signal is not None:
-            self._on_deferred_signal(*pending)
+        if pending is not None:
+            signum, frame, then = pending
+            self.close()
+            then(signum, frame)
 
     # ------------------------------------------------------------------ status
     @property
@@ -554,6 +329,21 @@ class Recorder:
         with self._locked():
             self._close()
 
+    def close_on_signal(self, signum: int, frame: Any, then: Callable[[int, Any], None]) -> None:
+        """Close the file from a signal handler on the main thread, then call ``then(signum,
+        frame)`` (:func:`app.record.signals.install_signal_flush`). If the signal interrupted a
+        recorder method on this thread, both run as that method returns; otherwise the close
+        waits for another thread's call at most :attr:`close_timeout` seconds."""
+        if self._owner == threading.get_ident():
+            self._deferred_signal = (signum, frame, then)
+            return
+        if self._lock.acquire(timeout=self.close_timeout):
+            try:
+                self._close()
+            finally:
+                self._lock.release()
+        then(signum, frame)
+
     # ------------------------------------------------------------------ buffering
     def _accepting(self) -> bool:
         if self._write_error is not None and not self.failed:
@@ -562,31 +352,6 @@ class Recorder:
             self.rows_dropped += 1
             return False
         return True
-
-    def _tick_clock(self, t: float) -> None:
-        """Advance the recorded time to the row at ``t``; at a duration boundary, cut: the rows
-        so far end the current file, this one starts the next. Time going back (a reset of the
-        robot's clock) or standing (a pause) adds nothing."""
-        if self._clock_t is not None and t > self._clock_t:
-            self._elapsed += t - self._clock_t
-        self._clock_t = t
-        if self._elapsed >= self._next_cut - 1e-6:
-            while self._next_cut <= self._elapsed + 1e-6:
-                self._next_cut += self.split.seconds
-            if self._file_rows:
-                self._cut_here()
-
-    def _cut_here(self) -> None:
-        if self._cut is not None:  # the previous cut is not even started (a split shorter
-            self._drain()  # than a batch in flight): send it first
-            self._start_batch()
-        self._cut = (self._buf, self._logs, self._controller)
-        self._buf = {"sim": [], "real": [], "ref": [], "mocap": []}
-        self._logs = []
-        self._t0 = None
-        self._file_rows = 0
-        if self._batch is None:
-            self._start_batch()
 
     def _append(self, source: str, t: float, sample: Sample, robot_time: float | None,
                 link: tuple[int, int] | None = None) -> None:
@@ -630,411 +395,6 @@ class Recorder:
                 for line in lines:
                     self._rec.log("/events", rr.TextLog(line))
             self._logs.append(emit)
-
-    def _maybe_flush(self, t: float) -> None:
-        if self._t0 is None:
-            self._t0 = t
-        due = t - self._t0 >= self.flush_period - 1e-9 or t < self._t0
-        if self._batch is None and (due or self._cut is not None):
-            self._start_batch()
-        elif max(len(b) for b in self._buf.values()) >= MAX_BUFFER_ROWS:
-            self._drain()  # the disk cannot keep up: wait rather than grow without bound
-            self._start_batch()
-        self._advance(STEP_BUDGET_S, MIN_STEPS_PER_CALL)
-
-    # ------------------------------------------------------------------ writing
-    # A batch is written by a generator that yields after every ``send_columns``: each logging
-    # call advances it by a few sends (``_advance``), so no single call carries a whole batch
-    # (about 80 sends in hardware mode, 3-14 ms in one go on this machine). ``flush``/``close``
-    # drain it at once.
-    def _start_batch(self) -> None:
-        """Hand the rows buffered (a pending cut first) to a new batch; call with none in
-        flight."""
-        controller = self._controller
-        if self._cut is not None:
-            bufs, logs, controller = self._cut
-            self._cut = None
-            last = True
-        else:
-            self._t0 = None
-            bufs, logs = self._buf, self._logs
-            self._buf = {"sim": [], "real": [], "ref": [], "mocap": []}
-            self._logs = []
-            last = self._full_part == self._parts_cut + 1  # the size rule says: the last
-            if last:
-                self._file_rows = 0
-        bufs = {k: v for k, v in bufs.items() if v}
-        if bufs or logs or last:
-            starts_with = self._part_controller  # if this batch is the first of a part
-            if last:
-                self._parts_cut += 1
-                self._part_controller = controller  # in force where the next part starts
-            self._batch = self._batch_steps(bufs, logs, last, starts_with)
-
-    def _advance(self, budget_s: float, min_steps: int) -> None:
-        gen = self._batch
-        if gen is None:
-            return
-        end = time.perf_counter() + budget_s
-        steps = 0
-        try:
-            while steps < min_steps or time.perf_counter() < end:
-                if next(gen) is _WAIT:  # the previous batch is still being confirmed
-                    break
-                steps += 1
-        except StopIteration:
-            if self._batch is gen:
-                self._batch = None
-        except Exception as exc:  # noqa: BLE001 - a recorder must not take the session down
-            self._batch = None
-            self._fail(f"write error: {exc}", hard=True)
-
-    def _drain(self) -> None:
-        self._blocking = True
-        try:
-            while self._batch is not None:
-                self._advance(math.inf, 1)
-        finally:
-            self._blocking = False
-
-    def _wait_confirmed(self) -> None:
-        """Block until the batch handed to the confirmer is on disk (or failed)."""
-        if not self._confirm_idle.wait(self.flush_timeout + self.close_timeout):
-            self._write_error = self._write_error or "write error: flush did not return"
-        if self._write_error is not None and not self.failed:
-            self._fail(self._write_error, hard=True)
-
-    def _flush_all(self, final: bool = False) -> None:
-        """Send everything buffered and wait for its confirmation; ``final``: and finish the
-        file (its signals logged on change end with their last value)."""
-        self._drain()
-        while not self.failed and (self._cut is not None or any(self._buf.values())
-                                   or self._logs):
-            self._start_batch()
-            self._drain()
-        if final and not self.failed:
-            self._wait_confirmed()
-            if not self.failed and self._rec_open and not self._need_next:
-                self._parts_cut += 1
-                self._batch = self._batch_steps({}, [], True, self._part_controller)
-                self._drain()
-        self._wait_confirmed()
-
-    def _await_confirmer(self) -> Iterator[object]:
-        while not self._confirm_idle.is_set() and not self.failed:
-            if self._blocking:
-                self._wait_confirmed()
-            else:
-                yield _WAIT
-
-    def _batch_steps(self, bufs: dict[str, list[tuple]], logs: list[Callable[[], None]],
-                     last: bool, starts_with: str = "") -> Iterator[object]:
-        """Send one batch, a step at a time, then hand its confirmation to the confirmer.
-
-        Nothing is sent while the previous batch's flush is being confirmed, so the size the
-        confirmer records after its flush is a message boundary (the file can be cut back to
-        it). If the previous batch was its file's last, the confirmer first opens the next part
-        (the loop goes on meanwhile, this batch waits). ``last``: the file ends with this batch;
-        ``starts_with``: the controller in force where a part this batch begins starts.
-        """
-        self._inflight_rows = sum(len(r) for r in bufs.values())
-        yield from self._await_confirmer()
-        if self.failed:
-            return
-        if self._write_error is not None:
-            self._fail(self._write_error, hard=True)
-            return
-        if self._need_next:
-            self._confirm_idle.clear()
-            self._confirm_q.put(("open",))
-            yield from self._await_confirmer()
-            if self.failed:
-                return
-            if self._roll_error is not None:
-                self._fail(self._roll_error, hard=False)
-                return
-        try:
-            free = self._free_bytes()
-        except OSError as exc:
-            self._fail(f"cannot check free space: {exc}", hard=False)
-            return
-        need = self.min_free_bytes
-        if self.footer:
-            need += FOOTER_BASE_BYTES + FOOTER_BYTES_PER_CHUNK * (
-                self.chunks_sent - getattr(self, "_file_chunks0", 0))
-        if free < need:
-            self._fail(f"disk full ({free / 1e6:.0f} MB free, margin {need / 1e6:.0f} MB)",
-                       hard=False)
-            return
-        if self._new_part and bufs:  # a part read alone still says which controller ran
-            self._new_part = False
-            if starts_with:
-                t_first = min(rows[0][0] for rows in bufs.values())
-                self._rec.set_time(SIM_TIME, duration=t_first)
-                self._rec.log("/events", rr.TextLog(f"controller: {starts_with}"))
-        for emit in logs:
-            emit()
-        yield
-        for source, rows in bufs.items():
-            if source == "ref":
-                yield from self._send_refs(rows, last)
-            elif source == "mocap":
-                yield from self._send_mocap(rows)
-            else:
-                for part in ([r for r in rows if r[1] is not None],
-                             [r for r in rows if r[1] is None]):
-                    if part:
-                        yield from self._send_part(source, part, last)
-        if last:
-            yield from self._send_held_ends()
-        self._inflight_rows = 0
-        self._confirm_idle.clear()
-        self._confirm_q.put(("confirm", {source: len(rows) for source, rows in bufs.items()},
-                             last, self.part))
-
-    def _confirm_loop(self) -> None:
-        """Confirmer thread: a blocking flush per batch, the only way Rerun 0.41 reports that its
-        writer thread failed; then count the rows, note the file size and apply the size rule;
-        close a file after its last batch; open the next part when asked."""
-        while True:
-            job = self._confirm_q.get()
-            if job is None:
-                return
-            try:
-                if job[0] == "open":
-                    self._open_next()
-                elif self._write_error is None:
-                    _, counts, last, part = job
-                    self._rec.flush(timeout_sec=self.flush_timeout)
-                    size = self.size_bytes
-                    with self._stats_lock:
-                        for source, n in counts.items():
-                            self.rows_logged[source] = self.rows_logged.get(source, 0) + n
-                        grew, self._good_size = size - self._good_size, size
-                    if last:
-                        self._finish_file()
-                    elif (self.split is not None and self.split.max_bytes is not None
-                          and size + 2 * grew > self.split.max_bytes):
-                        self._full_part = part  # the next batch started ends this file
-            except Exception as exc:  # noqa: BLE001 - reported through status
-                self._write_error = f"write error: {exc}"
-                log.warning("recorder %s: %s", self.path, self._write_error)
-            finally:
-                self._confirm_idle.set()
-
-    def _free_bytes(self) -> int:
-        return shutil.disk_usage(os.path.dirname(os.path.abspath(self.path))).free
-
-    # ------------------------------------------------------------------ files
-    def _open_file(self, path: str) -> None:
-        """Point the recording stream at ``path`` and write the static entities and the
-        blueprint (raises if the file cannot be written). One stream serves every part: Rerun
-        never frees a stream made from Python (see :class:`_Blueprints`)."""
-        if self._rec is None:
-            self._rec = rr.RecordingStream(APP_ID, recording_id=self.recording_id)
-        rec = self._rec
-        try:
-            self._blueprints.save(rec, path, self.footer)
-            rec.send_recording_name(self.recording_name)
-            rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-            rec.log("/params", rr.TextDocument(params_markdown(self.params),
-                                               media_type=rr.MediaType.MARKDOWN), static=True)
-            rec.log("/mode", rr.TextDocument(f"mode: {self.mode}"), static=True)
-            for source in sources_of(self.mode):
-                log_static_scene(rec, source, self.params)
-            if self.mode == "hardware":
-                log_static_outline(rec, "mocap", self.params)
-            log_static_styling(rec, self.mode)
-            rec.flush(timeout_sec=self.flush_timeout)
-        except BaseException:
-            self._close_stream(rec, flush_first=False)
-            raise
-
-    def _began(self, path: str) -> None:
-        """The stream now writes ``path``, the current file."""
-        if self.files and path != self.path:
-            self._done_bytes += self.size_bytes
-        self._rec_open, self.path = True, path
-        self.part += 1
-        self.files.append(path)
-        self._good_size = self.size_bytes
-        self._file_chunks0 = self.chunks_sent  # the footer of this file indexes what follows
-        self._held = {}
-        self._need_next = False
-        self._new_part = self.part > 1
-
-    def _start(self) -> None:
-        """Open the first file (in the caller's thread); with a split, what an earlier
-        recording of the same name left (the base file, its parts) goes first.
-
-        Raises
-        ------
-        ValueError
-            The file cannot be written.
-        """
-        try:
-            if self.split is not None:
-                for old in [self.base_path] * os.path.isfile(self.base_path) + parts_of(
-                        self.base_path):
-                    os.remove(old)
-            self._open_file(self.path)
-        except Exception as exc:  # rerun raises RuntimeError on a file it cannot write
-            self._confirm_q.put(None)
-            self.closed = True
-            raise ValueError(f"cannot record to {self.path}: "
-                             f"{getattr(exc, 'strerror', None) or exc}") from exc
-        self._began(self.path)
-
-    def _open_next(self) -> None:
-        """Confirmer thread: open the next part, or say why not in ``_roll_error``."""
-        nxt = part_path(self.base_path, self.part + 1)
-        try:
-            free = self._free_bytes()
-            need = self.min_free_bytes + (FOOTER_BASE_BYTES if self.footer else 0)
-            if free < need:
-                self._roll_error = (f"disk full ({free / 1e6:.0f} MB free, margin "
-                                    f"{need / 1e6:.0f} MB) before {os.path.basename(nxt)}")
-                return
-            self._open_file(nxt)
-        except Exception as exc:  # noqa: BLE001 - reported through status
-            self._roll_error = f"cannot start {os.path.basename(nxt)}: {exc}"
-            with contextlib.suppress(OSError):
-                os.remove(nxt)  # nothing of the session is in it yet
-            return
-        self._began(nxt)
-
-    def _finish_file(self) -> None:
-        """Confirmer thread: the current file's last batch is confirmed; close it (its footer,
-        if any, is written now)."""
-        self._rec_open = False
-        self._close_stream(self._rec, flush_first=False)
-        self._good_size = self.size_bytes
-        self._need_next = True
-
-    # ------------------------------------------------------------------ sending
-    def _send_scalars(self, path: str, indexes: list, values: np.ndarray) -> None:
-        """``send_columns`` of one scalar per row: the same arrow data ``rr.Scalars.columns``
-        makes (a list<float64> column of unit-length rows), built without its per-call overhead,
-        which dominated the recorder's cost (about 3x)."""
-        column = rr.ComponentColumn(_SCALARS, _ArrowBatch(pa.array(values, type=pa.float64())),
-                                    offsets=np.arange(values.shape[0] + 1, dtype=np.int32))
-        self._rec.send_columns(path, indexes=indexes, columns=[column])
-        self.chunks_sent += 1
-
-    @staticmethod
-    def _indexes(t: np.ndarray, rt: np.ndarray | None) -> list:
-        idx = [rr.TimeColumn(SIM_TIME, duration=t)]
-        if rt is not None:
-            idx.append(rr.TimeColumn(ROBOT_TIME, duration=rt))
-        return idx
-
-    def _send_held(self, path: str, t: np.ndarray, rt: np.ndarray | None, v: np.ndarray,
-                   last: bool) -> None:
-        """A signal logged on change: of each run of equal values, its first and its last row
-        (so a plot draws a step, not a ramp, and a reader holding each value until the next row
-        gets every row's value); a file's first row and, at its end, its last. The batch's last
-        row waits for the next batch to tell whether it ends a run."""
-        prev = self._held.get(path)
-        n = v.shape[0]
-        same_prev = np.empty(n, dtype=bool)
-        same_prev[1:] = _same(v[1:], v[:-1])
-        same_prev[0] = prev is not None and bool(_same(v[:1], np.array([prev[2]]))[0])
-        keep = ~same_prev
-        keep[:-1] |= ~same_prev[1:]  # the row before a change ends its run
-        keep[-1] |= last
-        if prev is not None and not prev[3] and not same_prev[0]:
-            # the previous batch's last row ended its run: send it now
-            if (prev[1] is None) == (rt is None):
-                t = np.r_[prev[0], t]
-                rt = None if rt is None else np.r_[prev[1], rt]
-                v = np.r_[prev[2], v]
-                keep = np.r_[True, keep]
-            else:
-                self._send_scalars(path, self._indexes(np.array([prev[0]]), None if prev[1] is None
-                                                       else np.array([prev[1]])),
-                                   np.array([prev[2]]))
-        self._held[path] = (float(t[-1]), None if rt is None else float(rt[-1]), float(v[-1]),
-                            bool(keep[-1]))
-        if keep.any():
-            self._send_scalars(path, self._indexes(t[keep], None if rt is None else rt[keep]),
-                               v[keep])
-
-    def _send_held_ends(self) -> Iterator[None]:
-        """A file's end: the last row of each signal logged on change, if not sent yet."""
-        for path, (t, rt, v, sent) in list(self._held.items()):
-            if not sent:
-                self._send_scalars(path, self._indexes(np.array([t]), None if rt is None
-                                                       else np.array([rt])), np.array([v]))
-                self._held[path] = (t, rt, v, True)
-                yield
-
-    def _send_refs(self, rows: list[tuple], last: bool) -> Iterator[None]:
-        t = np.array([r[0] for r in rows])
-        vals = np.stack([r[1] for r in rows]).T.copy()
-        for j, name in enumerate(REF_NAMES):
-            self._send_held(entity("ref", name), t, None, vals[j], last)
-            yield
-
-    def _send_mocap(self, rows: list[tuple]) -> Iterator[None]:
-        """Motion-capture poses: one scalar series per pose value and the outline's pose."""
-        idx = [rr.TimeColumn(SIM_TIME, duration=np.array([r[0] for r in rows])),
-               rr.TimeColumn(ROBOT_TIME, duration=np.array([r[1] for r in rows]))]
-        vals = np.stack([r[2] for r in rows])
-        for j, name in enumerate(MOCAP_NAMES):
-            self._send_scalars(entity("mocap", name), idx, vals[:, j].copy())
-            yield
-        angles = vals[:, [MOCAP_NAMES.index(n) for n in ("phi", "theta", "psi")]]
-        translation, cart_q, mast_q = poses(angles, vals[:, :2])
-        for sub, columns in (("robot", rr.Transform3D.columns(translation=translation)),
-                             ("robot/cart", rr.Transform3D.columns(quaternion=cart_q)),
-                             ("robot/mast", rr.Transform3D.columns(quaternion=mast_q))):
-            self._rec.send_columns(entity("mocap", sub), indexes=idx, columns=columns)
-            self.chunks_sent += 1
-            yield
-
-    def _send_part(self, source: str, rows: list[tuple], last: bool) -> Iterator[None]:
-        """Rows of one source that all have (or all lack) ``robot_time``."""
-        t = np.array([r[0] for r in rows])
-        has_rt = rows[0][1] is not None
-        rt = np.array([r[1] for r in rows]) if has_rt else None
-        idx = self._indexes(t, rt)
-        fields = {"y": 2, "positions": 3, "U": 4, "motors": 5, "batteries": 6, "state": 7,
-                  "link": 8}
-        stacked: dict[str, np.ndarray] = {}
-        for group, names, _units in GROUPS:
-            k = fields[group]
-            present = [i for i, r in enumerate(rows) if r[k] is not None]
-            if not present:
-                continue
-            vals = np.stack([rows[i][k] for i in present])
-            stacked[group] = vals
-            cols = vals.T.copy()  # contiguous per signal
-            if len(present) == len(rows):
-                gt, grt, gidx = t, rt, idx
-            else:  # e.g. batteries reported on some ticks only
-                gt, grt = t[present], None if rt is None else rt[present]
-                gidx = self._indexes(gt, grt)
-            for j, name in enumerate(names):
-                if group in HELD_GROUPS:
-                    self._send_held(entity(source, name), gt, grt, cols[j], last)
-                else:
-                    self._send_scalars(entity(source, name), gidx, cols[j])
-                yield
-        # 3D pose: a simulation from its true state, the robot from its measurements.
-        if "state" in stacked and len(stacked["state"]) == len(rows):
-            st = stacked["state"]
-            angles, xy = st[:, [State.PHI, State.THETA, State.PSI]], st[:, [State.X, State.Y]]
-        else:
-            angles = stacked["y"][:, [Output.PHI, Output.THETA, Output.PSI]]
-            xy = stacked["positions"]
-        translation, cart_q, mast_q = poses(angles, xy)
-        yield
-        for sub, columns in (("robot", rr.Transform3D.columns(translation=translation)),
-                             ("robot/cart", rr.Transform3D.columns(quaternion=cart_q)),
-                             ("robot/mast", rr.Transform3D.columns(quaternion=mast_q))):
-            self._rec.send_columns(entity(source, sub), indexes=idx, columns=columns)
-            self.chunks_sent += 1
-            yield
 
     # ------------------------------------------------------------------ stopping
     def _fail(self, message: str, *, hard: bool) -> None:
@@ -1082,8 +442,7 @@ class Recorder:
             # Rerun is wedged on a dead writer: its at-exit hook would block the process forever.
             log.warning("recorder %s: rerun did not close the file in %.0f s", self.path,
                         self.close_timeout)
-            rr.unregister_shutdown()
-            atexit.register(_bounded_rerun_shutdown, self.close_timeout)
+            rerun_private.bound_shutdown(self.close_timeout)
 
     def _close(self) -> None:
         if self.closed:
@@ -1094,14 +453,6 @@ class Recorder:
             self._detach(flush_first=True)
             self._good_size = self.size_bytes
         self.closed = True
-
-
-def _bounded_rerun_shutdown(timeout: float) -> None:
-    """Rerun's at-exit shutdown, abandoned after ``timeout`` seconds (installed only when Rerun
-    is wedged on a dead file writer)."""
-    worker = threading.Thread(target=rr.rerun_shutdown, daemon=True)
-    worker.start()
-    worker.join(timeout)
 
 
 # ---------------------------------------------------------------------------- opening
@@ -1159,11 +510,11 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
         Name shown in the viewer's recording list (default: the file name given).
     footer : bool
         Write Rerun's footer (a manifest of every chunk) at close. Rerun keeps that manifest in
-        memory until then, about 1.3 kB per chunk here; pass False for sessions of unbounded
-        length (see "Memory and the footer" above).
+        memory until then (``docs/measurements.md``); pass False for sessions of unbounded
+        length.
     split : Split or str, optional
         Start a new file after this much recorded time or before this size
-        (:func:`app.record.sets.parse_split`: ``"1h"``, ``"500MB"``); see "Splitting" above.
+        (:func:`app.record.sets.parse_split`: ``"1h"``, ``"500MB"``; :mod:`app.record.rotation`).
 
     Returns
     -------
@@ -1188,65 +539,5 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
     return recorder
 
 
-# ---------------------------------------------------------------------------- signals
-def install_signal_flush(recorder: Recorder,
-                         signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)
-                         ) -> Callable[[], None]:
-    """Make SIGTERM and SIGINT close ``recorder`` (flush + footer) before the process exits.
-
-    The handler closes the file and then does what the previous handler would have done: calls
-    it if it was a Python function (SIGINT's default raises ``KeyboardInterrupt``), does nothing
-    if it was ``SIG_IGN``, and otherwise raises ``SystemExit(128 + signum)``. If the signal
-    interrupts a recorder method on the main thread, the close runs as that method returns. The
-    resulting file passes ``rerun rrd verify FILE``.
-
-    Must be called from the main thread (Python delivers signals there).
-
-    Parameters
-    ----------
-    recorder : Recorder
-    signals : sequence of int
-        The signals to handle.
-
-    Returns
-    -------
-    callable
-        Restores the previous handlers.
-    """
-    previous = {s: signal.getsignal(s) for s in signals}
-
-    def chain(signum: int, frame: Any) -> None:
-        prev = previous.get(signum)
-        if callable(prev):
-            prev(signum, frame)
-        elif prev == signal.SIG_IGN:
-            return
-        else:
-            raise SystemExit(128 + signum)
-
-    def handler(signum: int, frame: Any) -> None:
-        if recorder._owner == threading.get_ident():
-            # Interrupted inside a recorder method on this thread: finish it first.
-            recorder._deferred_signal = (signum, frame)
-            return
-        if recorder._lock.acquire(timeout=recorder.close_timeout):
-            try:
-                recorder._close()
-            finally:
-                recorder._lock.release()
-        chain(signum, frame)
-
-    def deferred(signum: int, frame: Any) -> None:
-        recorder.close()
-        chain(signum, frame)
-
-    recorder._on_deferred_signal = deferred
-    for s in signals:
-        signal.signal(s, handler)
-
-    def restore() -> None:
-        recorder._on_deferred_signal = None
-        for s, h in previous.items():
-            signal.signal(s, h if h is not None else signal.SIG_DFL)
-
-    return restore
+__all__ = ["CLOSE_TIMEOUT_S", "FLUSH_PERIOD_S", "FLUSH_TIMEOUT_S", "MIN_FREE_MB", "Recorder",
+           "check_recording_path", "install_signal_flush", "open_recorder"]

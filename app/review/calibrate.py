@@ -226,7 +226,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def run_from_args(args: argparse.Namespace, argv: list[str] | None = None) -> int:
+def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
     """Run ``rada calibrate``; returns the exit code (bad input raises ``ValueError``)."""
     from app.plants import plant_profile
     from controllers.calibrate import DEFAULT_FREE, TARGET_FREE, fit_runs, fit_targets

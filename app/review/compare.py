@@ -12,7 +12,7 @@ followed and the battery voltages it reported, and comparing the two responses (
    ``.rrd`` (``/real`` from the log, ``/sim`` from the simulation), finds the thesis's step test in
    the references and computes :func:`controllers.metrics.step_metrics` for both, plus the RMS
    difference of every output;
-3. :func:`add_arguments` / :func:`run_from_args` are the ``rada compare`` sub-command: a
+3. :func:`add_arguments` / :func:`run` are the ``rada compare`` sub-command: a
    side-by-side table, or JSON with ``--json``.
 
 Alignment: row ``k`` of a log is one controller period: the measurement ``y_k`` at ``t_k``, the
@@ -373,7 +373,7 @@ def format_runs(labels: list[str], results: list[CompareResult]) -> str:
     return "\n".join(lines)
 
 
-def run_from_args(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """Run ``rada compare`` from parsed arguments: print the report, write the ``.rrd`` (and
     the figure with ``--plot``).
 

@@ -233,15 +233,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "columns <source>_<name>")
 
 
-def run_from_args(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """Run ``rada export``: write the table, say what was written (one line on stderr).
 
     Returns
     -------
     int
-        0 (bad input raises ``ValueError``: one line, exit 2).
+        0 (bad input raises ``app.argtypes.UsageError``: one line, exit 2; nothing written).
     """
-    res = export(args.file, args.out, args.what)
+    from app.argtypes import UsageError
+    try:
+        res = export(args.file, args.out, args.what)
+    except ValueError as e:
+        raise UsageError(f"rada export: {' '.join(str(e).split())}") from None
     print(f"rada export: wrote {res['out']}: {res['rows']} rows, {len(res['columns'])} columns "
           f"({args.what})", file=sys.stderr)
     for note in res["notes"]:

@@ -273,3 +273,37 @@ def _run_viewer(cmd: list[str], web: bool, open_browser: bool) -> int:
             reader.join(2.0)
         if on_main:
             signal.signal(signal.SIGTERM, prev if prev is not None else signal.SIG_DFL)
+
+
+# ---------------------------------------------------------------------------- command line
+def add_arguments(parser) -> None:
+    """``FILE.rrd...``, ``--label``, ``--web``, ``--port``, ``--grpc-port``."""
+    from app import argtypes
+    parser.add_argument("file", metavar="FILE.rrd", nargs="+",
+                        help="recordings; the base name of a split set (run.rrd, if no such "
+                             "file exists) stands for its parts run-0001.rrd, run-0002.rrd, "
+                             "...; several runs are shown side by side, each under its label, "
+                             "lined up on the step's start when every run has one")
+    parser.add_argument("--label", metavar="NAME", action="append", default=None,
+                        help="a run's label and prefix (once per run, in the order of the "
+                             "runs; default: each file's stem)")
+    parser.add_argument("--web", action="store_true",
+                        help="the web viewer on 127.0.0.1 (the default without a display); "
+                             "prints the URL to open")
+    parser.add_argument("--port", type=argtypes.port, default=None,
+                        help="web viewer HTTP port (default 9090; 0: any free port)")
+    parser.add_argument("--grpc-port", type=argtypes.port, default=None,
+                        help="web viewer: the gRPC port it loads the data from (default 9876; "
+                             "0: any free port); tunnel both ports to view from another "
+                             "machine")
+
+
+def run(args) -> int:
+    """Run ``rada review``: the viewer until it ends; returns its exit code (a file refused
+    before anything starts: ``UsageError``, one line, exit 2)."""
+    from app.argtypes import UsageError
+    try:
+        return int(review(args.file, web=args.web, port=args.port, grpc_port=args.grpc_port,
+                          labels=args.label) or 0)
+    except ValueError as e:
+        raise UsageError(f"rada review: {' '.join(str(e).split())}") from None

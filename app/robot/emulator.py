@@ -628,7 +628,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ``--telemetry-to HOST:PORT`` (required), ``--listen PORT`` (required), ``--profile``
     ideal|reality, ``--seed N``, ``--duration S``, ``--controller`` lqg|pid|lqg-split,
     ``--key-file FILE``, ``--loss P``, ``--latency MS``, ``--jitter MS``, ``--stats-json FILE``.
-    The addresses, numbers and files are checked by :func:`run_from_args` (``ValueError``), not
+    The addresses, numbers and files are checked by :func:`run` (``ValueError``), not
     by argparse.
     """
     parser.add_argument("--telemetry-to", required=True, metavar="HOST:PORT",
@@ -733,7 +733,7 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
     return config.validate()
 
 
-def run_from_args(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """Run the emulator from parsed :func:`add_arguments` flags; returns the exit code (0).
 
     Raises

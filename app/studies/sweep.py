@@ -1,7 +1,7 @@
 """``rada sweep`` and ``rada scenario --replay``: Monte Carlo over the robot's uncertainty on the
 command line, its results files, the replay of any robot and recordings of the worst.
 
-The work is ``controllers.sweep``'s; the chunks run on ``app.engine`` (this process, or a Dask
+The work is ``controllers.montecarlo``'s; the chunks run on ``app.studies.engine`` (this process, or a Dask
 cluster with ``--scheduler``). A results file (``--out``) is Parquet or CSV: one row per robot
 (``SweepSpec.columns``: its index, seed, fall, drawn values, and per axis status, fall time and
 metrics; a metric never met is empty) and the sweep itself as metadata (Parquet: the schema's
@@ -20,8 +20,8 @@ from pathlib import Path
 from app import argtypes
 from controllers.metrics import METRIC_KEYS, METRIC_UNITS
 from controllers.steptest import AXES
-from controllers.sweep import SweepSpec, chunks, robot_of_row, simulate_robots, summarize
-from controllers.sweep import measure as measure_chunk
+from controllers.montecarlo import SweepSpec, chunks, robot_of_row, simulate_robots, summarize
+from controllers.montecarlo import measure as measure_chunk
 
 META_KEY = "rada.sweep"
 RECORD_GAP_S = 25.0
@@ -135,10 +135,11 @@ def record_runs(path: str, spec: SweepSpec, runs: list[tuple[dict, str, str]]) -
 
 
 # ---------------------------------------------------------------------------- rada sweep
-def add_sweep_arguments(sp, params_choices) -> None:
+def add_arguments(sp) -> None:
     """The flags of ``rada sweep``."""
     from controllers import registry
-    sp.add_argument("--params", choices=params_choices, default="table-4.5",
+    from rada_model.parameter_sets import PARAM_SETS
+    sp.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
                     help="design model and the robots' nominal (default table-4.5)")
     sp.add_argument("--controller", choices=registry.names("scenario"), default="lqg")
     sp.add_argument("--weights", metavar="FILE.toml", help="LQG weights or PID gains file")
@@ -170,9 +171,9 @@ def spec_from_args(args) -> SweepSpec:
                      params=args.params, seed=args.seed, axes=axes).validate()
 
 
-def run_sweep(args) -> int:
+def run(args) -> int:
     """``rada sweep``."""
-    from app import engine as eng
+    from app.studies import engine as eng
     for flag, value, suffixes in (("--out", args.out, (".parquet", ".csv")),
                                   ("--record", args.record, (".rrd",))):
         if value and Path(value).suffix not in suffixes:
@@ -320,5 +321,5 @@ def replay_text(obj: dict, row: dict, spec: SweepSpec) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["add_sweep_arguments", "parse_replay", "read_results", "record_runs",
-           "replay", "run_sweep", "spec_from_args", "sweep_text", "write_results"]
+__all__ = ["add_arguments", "parse_replay", "read_results", "record_runs", "replay", "run",
+           "spec_from_args", "sweep_text", "write_results"]

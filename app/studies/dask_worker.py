@@ -1,4 +1,4 @@
-"""The worker side of :class:`app.engine.DaskEngine`: what runs inside ``dask worker``
+"""The worker side of :class:`app.studies.engine.DaskEngine`: what runs inside ``dask worker``
 processes (imported there; the project must be installed on the workers).
 
 :class:`WarmPlugin` is registered on every worker, present and future (a worker restarted by its
@@ -32,10 +32,10 @@ def host_of(address: str) -> str:
 
 def warm_kernels() -> None:
     """Compile (or load from numba's cache) every kernel a chunk uses, on a tiny sweep."""
-    from controllers import sweep as sw
+    from controllers import montecarlo as mc
     from controllers.uncertainty import Uncertainty
-    spec = sw.SweepSpec(Uncertainty.from_text("", "<warm-up>"), axes=("x",))
-    sw.run_samples(spec, [0])
+    spec = mc.SweepSpec(Uncertainty.from_text("", "<warm-up>"), axes=("x",))
+    mc.run_samples(spec, [0])
 
 
 class WarmPlugin(WorkerPlugin):
@@ -90,7 +90,7 @@ def sweep_task(spec, indices: list[int]) -> list[dict]:
     worker, on its numba threads), then the metrics."""
     import numba
 
-    from controllers import sweep as sw
+    from controllers import montecarlo as mc
     ready = _WORKER.get("ready")
     if ready is not None:
         ready.wait()
@@ -98,8 +98,8 @@ def sweep_task(spec, indices: list[int]) -> list[dict]:
     if n:
         numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
     with _SIM_LOCK:
-        sim = sw.simulate(spec, indices)
-    return sw.measure(spec, sim)
+        sim = mc.simulate(spec, indices)
+    return mc.measure(spec, sim)
 
 
 __all__ = ["WarmPlugin", "host_of", "sweep_task", "warm_kernels", "worker_state"]

@@ -16,12 +16,13 @@ from app import argtypes
 from controllers.metrics import METRIC_UNITS
 
 
-def add_tune_arguments(sp, params_choices) -> None:
+def add_arguments(sp) -> None:
     """The flags of ``rada tune``."""
+    from rada_model.parameter_sets import PARAM_SETS
     sp.add_argument("--spec", metavar="FILE.toml", required=True,
                     help="[max] and [min] tables of step-test metrics")
     sp.add_argument("--controller", choices=("lqg",), default="lqg")
-    sp.add_argument("--params", choices=params_choices, default="table-4.5",
+    sp.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
                     help="design model (default table-4.5)")
     sp.add_argument("--robust", type=argtypes.positive_int, metavar="N",
                     help="meet the spec on the worst of N robots of the uncertainty file")
@@ -36,10 +37,10 @@ def add_tune_arguments(sp, params_choices) -> None:
     sp.add_argument("--json", action="store_true")
 
 
-def run_tune(args) -> int:
+def run(args) -> int:
     """``rada tune``."""
     from app import runtime
-    from app.engine import progress_bar
+    from app.studies.engine import progress_bar
     from controllers.tune import TuneSpec, tune, weights_toml
     from controllers.uncertainty import Uncertainty
     from controllers.weights import read_toml
@@ -119,4 +120,4 @@ def tune_text(obj: dict, spec, args, note: str) -> str:
     return "\n".join(lines).rstrip()
 
 
-__all__ = ["add_tune_arguments", "run_tune", "tune_text"]
+__all__ = ["add_arguments", "run", "tune_text"]

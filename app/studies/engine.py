@@ -1,6 +1,6 @@
 """Where a sweep's chunks run: in this process (the default), or on a Dask cluster.
 
-A chunk is a range of robots of a sweep (``controllers.sweep.run_samples``); every robot
+A chunk is a range of robots of a sweep (``controllers.montecarlo.run_samples``); every robot
 depends only on the sweep's spec and its index, so both engines give the same rows, bit for
 bit, whatever the chunking (``tests/test_engine.py`` compares them on a real cluster).
 
@@ -8,7 +8,7 @@ bit, whatever the chunking (``tests/test_engine.py`` compares them on a real clu
   The batch kernel releases the GIL, so the next chunk simulates on a helper thread while this
   one's metrics are computed.
 * :class:`DaskEngine`: an existing ``dask.distributed`` cluster (``--scheduler tcp://HOST:PORT``).
-  Each chunk (hundreds of rollouts) is one task (``app.dask_worker``, the code that runs on the
+  Each chunk (hundreds of rollouts) is one task (``app.studies.dask_worker``, the code that runs on the
   workers: the project must be installed there). A worker plugin, registered on every worker and
   on any that joins later, sets the worker's numba threads (the host's cores shared among the
   workers on it: ``NUMBA_NUM_THREADS`` before numba loads, ``numba.set_num_threads`` in each
@@ -31,7 +31,7 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
-from controllers import sweep as sw
+from controllers import montecarlo as mc
 
 CONNECT_TIMEOUT_S = 3.0
 """How long to try to reach a scheduler: with the command's start-up (about 3 s here, most of
@@ -133,12 +133,12 @@ class LocalEngine:
         ctrl = spec.build()
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rada-sweep")
         try:
-            pending = pool.submit(sw.simulate, spec, chunks[0], ctrl)
+            pending = pool.submit(mc.simulate, spec, chunks[0], ctrl)
             for i in range(len(chunks)):
                 sim = pending.result()
                 if i + 1 < len(chunks):
-                    pending = pool.submit(sw.simulate, spec, chunks[i + 1], ctrl)
-                yield sw.measure(spec, sim)
+                    pending = pool.submit(mc.simulate, spec, chunks[i + 1], ctrl)
+                yield mc.measure(spec, sim)
         finally:
             pool.shutdown(wait=False, cancel_futures=True)
 
@@ -186,7 +186,7 @@ class DaskEngine:
             self.client.close()
             raise ValueError(f"the Dask scheduler at {address} has fewer than {min_workers} "
                              f"worker(s) (waited {worker_wait:g} s)") from None
-        from app import dask_worker
+        from app.studies import dask_worker
         self.threads = self._threads_per_host()
         self.client.register_plugin(dask_worker.WarmPlugin(self.threads),
                                     name=dask_worker.WarmPlugin.name)
@@ -194,7 +194,7 @@ class DaskEngine:
     def _threads_per_host(self) -> dict[str, int]:
         workers = self.client.scheduler_info(n_workers=-1)["workers"]
         cpus = self.client.run(os.cpu_count)
-        from app.dask_worker import host_of
+        from app.studies.dask_worker import host_of
         per_host: dict[str, list[str]] = {}
         for addr in workers:
             per_host.setdefault(host_of(addr), []).append(addr)
@@ -202,15 +202,15 @@ class DaskEngine:
                 for h, addrs in per_host.items()}
 
     def workers(self) -> dict:
-        """Each worker's ``app.dask_worker.worker_state``, by address."""
-        from app.dask_worker import worker_state
+        """Each worker's ``app.studies.dask_worker.worker_state``, by address."""
+        from app.studies.dask_worker import worker_state
         return self.client.run(worker_state)
 
     def map(self, spec, chunks: Iterable[range]) -> Iterator[list[dict]]:
         """Yield each chunk's rows as it finishes (any order)."""
         from distributed import as_completed
 
-        from app.dask_worker import sweep_task
+        from app.studies.dask_worker import sweep_task
         token = uuid.uuid4().hex[:8]
         futures = [self.client.submit(sweep_task, spec, list(c), key=f"rada-sweep-{token}-{i}",
                                       retries=TASK_RETRIES, pure=False)

@@ -1,0 +1,89 @@
+"""``rada hardware``: the console for the real robot (or its emulator) over the UDP link, with a
+shadow simulation beside it; ``--scenario`` plays a script headless (``app.console.scripted``)
+on a robot that reports itself simulated."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from app import argtypes
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--params``, ``--telemetry-port``, ``--robot``, ``--host``, ``--port``, ``--record``,
+    ``--record-split``, ``--light``, ``--duration``, ``--key-file``, ``--mocap``,
+    ``--mocap-body``, ``--profile``, ``--scenario``."""
+    from app.plants import add_profile_argument
+    from controllers.scripts import SCENARIOS
+    argtypes.add_params_arguments(parser, rod=False)
+    parser.add_argument("--telemetry-port", type=argtypes.port, required=True,
+                        help="UDP port the robot sends telemetry to")
+    parser.add_argument("--robot", required=True, metavar="HOST:PORT",
+                        help="the robot's command port")
+    parser.add_argument("--host", default="127.0.0.1", help="interface for the browser console")
+    parser.add_argument("--port", type=argtypes.port, default=8080, help="browser console port")
+    argtypes.add_record_arguments(parser)
+    parser.add_argument("--light", action="store_true")
+    parser.add_argument("--duration", type=argtypes.positive_float, metavar="S",
+                        help="run S seconds, then exit 0")
+    parser.add_argument("--key-file", metavar="FILE",
+                        help="the link's shared key (`rada keygen FILE`; the robot needs the "
+                             "same file): tag every command, accept only authenticated, fresh "
+                             "telemetry")
+    parser.add_argument("--mocap", metavar="TYPE[:HOST]",
+                        help="motion capture beside the robot: mock, vrpn, optitrack (NatNet), "
+                             "vicon or qualisys with its HOST (the [mocap] extra), or "
+                             "replay:FILE.csv|FILE.rrd; logged as /mocap, drawn as an outline")
+    parser.add_argument("--mocap-body", metavar="NAME", default="rada",
+                        help="the rigid body to follow (default rada)")
+    add_profile_argument(parser,
+                         help="the shadow simulation's plant (default: the --params model)")
+    parser.add_argument("--scenario", choices=SCENARIOS, default=None,
+                        help="headless: play this script (the thesis's step test, or excite "
+                             "for rada calibrate) and exit when done; only on a robot that "
+                             "reports itself simulated (the emulator)")
+
+
+def unkeyed_warning(telemetry_port: int) -> str:
+    """What ``rada hardware`` prints at start without a key file."""
+    return (f"WARNING: no --key-file: the robot link is not authenticated; any host that can "
+            f"reach the robot's command port can drive the robot, and any that can reach UDP "
+            f"port {telemetry_port} can feed this console telemetry (create a key with "
+            f"`rada keygen FILE` and give it to both ends with --key-file FILE)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the console (or the headless script) until it ends; returns its exit code."""
+    from app.console.process import SessionSpec
+    from app.console.server import LOOPBACK, run_console
+    from app.link.keys import load_key
+    from app.link.sockets import parse_hostport
+    from app.plants import plant_profile
+    from rada_model.parameter_sets import parameter_set
+    robot = parse_hostport(args.robot)
+    key = load_key(args.key_file)  # a bad key file: one line, exit 2, before anything starts
+    shadow = plant_profile(getattr(args, "profile", None))  # the shadow's plant
+    spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
+                       record_split=args.record_split, telemetry_port=args.telemetry_port,
+                       robot=robot, key=key, mocap=args.mocap, mocap_body=args.mocap_body,
+                       plants={shadow.name: shadow} if shadow else None).validate()
+    if key is None:
+        print(unkeyed_warning(args.telemetry_port), file=sys.stderr, flush=True)
+    if getattr(args, "scenario", None):  # headless: no browser, exits when the script is done
+        from app.console.scripted import run_scripted
+        return run_scripted(spec, args.scenario)
+
+    def banner(c) -> str:
+        auth = "authenticated" if key is not None else "NOT authenticated"
+        return (f"RADA console (hardware: telemetry on {LOOPBACK}:"
+                f"{c.session.info.get('telemetry_port')}, robot {robot[0]}:{robot[1]}, link "
+                f"{auth}): {c.url}")
+
+    console = run_console(spec, args.host, args.port, args.light, args.duration, banner)
+    f = console.session.final
+    reasons = ", ".join(f"{r} {n}" for r, n in f.get("dropped_by", {}).items())
+    print(f"RADA console stopped: {f.get('accepted', 0)} telemetry packets accepted, "
+          f"{f.get('dropped', 0)} dropped{f' ({reasons})' if reasons else ''}, "
+          f"{f.get('lost', 0)} lost, {f.get('packets_logged', 0)} logged", flush=True)
+    return 0
