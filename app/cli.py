@@ -9,15 +9,12 @@ a command raises (``rada: error: ...``). Readable text by default, JSON with ``-
 
 from __future__ import annotations
 
+import argparse
+import importlib
+import sys
+
 from app import runtime
-
-runtime.configure_numerics()  # before numpy is imported anywhere below
-
-import argparse  # noqa: E402
-import importlib  # noqa: E402
-import sys  # noqa: E402
-
-from app.argtypes import UsageError  # noqa: E402
+from app.argtypes import UsageError
 
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("params", "app.commands.params", "print the parameter table"),
@@ -67,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run ``rada`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
+    runtime.setup()  # before any command imports numpy
     argv = sys.argv[1:] if argv is None else argv
     try:
         ap = build_parser()

@@ -1,22 +1,16 @@
-"""Process set-up shared by every entry point (the ``rada`` command, the session process, the
-robot emulator, benchmarks and tests): numerics, the garbage collector, the GIL, signals.
+"""Process set-up, explicit: :func:`setup` is the one call every entry point makes first (the
+``rada`` command, the session process, the Monte Carlo and tuning children, the Dask workers'
+plugin, the motion-capture client, the benchmarks and the tests' conftest); importing any module
+of the project changes nothing in the process (``tests/test_runtime.py`` checks it).
 
-* :func:`configure_numerics` must run before numpy is imported: one OpenBLAS thread makes the
-  small matrix work of a design about 20x faster on a two-core machine (a 13-state ``dlqr``:
-  0.36 ms against 8 ms with OpenBLAS's threads fighting the loop for the cores).
-* :func:`realtime_process` is for processes that run a 100 Hz loop: a 1 ms switch interval gives
-  the loop's thread the GIL back quickly from a designer or receiver thread, and
-  ``gc.freeze()`` (call it once everything is imported and built) takes the ~190,000 start-up
-  objects out of the cyclic collector's sight, whose full collections otherwise took ~80 ms and
-  stalled the loop for several periods.
-* :func:`realtime_thread` is for the threads of a 100 Hz loop (the session's loop, the link's
-  receiver, the emulator's loop): real-time scheduling (``SCHED_FIFO``) where the system allows
-  it, so a browser rendering its scene on the same cores cannot hold them off for the 100 ms that
-  make the robot's telemetry stale; otherwise a raised nice; otherwise as it was.
-* :func:`stop_on_signals` turns SIGINT and SIGTERM into an event the caller waits on;
-  :func:`ignore_interrupts` is for a child that its parent stops.
-
-This module imports nothing heavy, so an entry point can import it first.
+:func:`setup` sets what must be set before the numerics load: one OpenBLAS thread (the loop's
+small matrices are slower with OpenBLAS's threads fighting it for the cores) and numba's cache
+folder (:func:`numba_cache_dir`). The rest is for the processes and threads of a 100 Hz loop:
+:func:`realtime_process` (a short GIL switch interval, start-up objects frozen out of the cyclic
+collector's sight), :func:`realtime_thread` (real-time scheduling where allowed, so a browser on
+the same cores cannot make the robot's telemetry stale), and :func:`stop_on_signals` /
+:func:`ignore_interrupts` for how a process stops. This module imports nothing heavy, so an
+entry point can import it first.
 """
 
 from __future__ import annotations
@@ -92,9 +86,58 @@ def realtime_line() -> str:
             "CAP_SYS_NICE or an rtprio limit)")
 
 
-def configure_numerics() -> None:
-    """One OpenBLAS thread (unless the user set another count). Call before importing numpy."""
+COMPILED_PACKAGES = ("rada_model", "controllers")
+"""The packages whose sources numba compiles into one kernel (the closed loop inlines the
+model's derivative)."""
+
+
+def setup() -> None:
+    """The process-wide set-up of an entry point: call it first, before numpy or numba is
+    imported. Idempotent; what the user set in the environment is kept.
+
+    * ``OPENBLAS_NUM_THREADS=1``;
+    * ``NUMBA_CACHE_DIR``: :func:`numba_cache_dir` (also numba's configuration, if numba is
+      loaded already).
+
+    The children a process starts inherit both through the environment.
+    """
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    if "NUMBA_CACHE_DIR" not in os.environ:
+        os.environ["NUMBA_CACHE_DIR"] = numba_cache_dir()
+        if "numba" in sys.modules:  # numba read its configuration already
+            sys.modules["numba"].config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+
+
+def numba_cache_dir() -> str:
+    """numba's cache folder for the current sources: ``rada/numba/<hash>`` in the user's cache.
+
+    numba's ``cache=True`` checks only the source file of the function it loads, but the closed
+    loop (``controllers/closed_loop.py``) inlines the model's derivative
+    (``rada_model/dynamics.py``): after an edit of the model the cached loop would still run the
+    old physics. So the folder is named by a hash of the sources of both packages
+    (:data:`COMPILED_PACKAGES`): any edit there starts a fresh cache. The sources are read, not
+    imported.
+    """
+    import hashlib
+    from importlib.util import find_spec
+    from pathlib import Path
+    digest = hashlib.sha256()
+    for name in COMPILED_PACKAGES:
+        spec = find_spec(name)
+        folder = Path(next(iter(spec.submodule_search_locations))) if spec else None
+        for p in sorted(folder.glob("*.py")) if folder else ():
+            digest.update(f"{name}/{p.name}".encode())
+            digest.update(p.read_bytes())
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return str(base / "rada" / "numba" / digest.hexdigest()[:16])
+
+
+def compiled_cache_is_warm() -> bool:
+    """Whether the compiled kernels of these sources are on disk already (otherwise the first
+    simulation compiles them)."""
+    from pathlib import Path
+    cache = Path(os.environ.get("NUMBA_CACHE_DIR") or numba_cache_dir())
+    return cache.is_dir() and any(cache.rglob("*.nbi"))
 
 
 def realtime_process(freeze: bool = True) -> None:

@@ -25,8 +25,11 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from app import runtime  # noqa: E402
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
 
 SHIFT = {"V_bat": 0.06, "u_dead": 0.3, "mu_rx": 0.4, "mu_ry": 0.4, "mu_rpsi": 0.4}
 """The largest relative move of each physical parameter from Table 4.5's value."""

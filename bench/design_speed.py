@@ -14,13 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from app import runtime  # noqa: E402
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
 
 import numpy as np  # noqa: E402
 

@@ -48,6 +48,10 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+from app import runtime  # noqa: E402
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
+
 
 def children(pid: int) -> list[int]:
     """Process ids whose parent is ``pid`` (Linux ``/proc``)."""

@@ -25,6 +25,10 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from app import runtime  # noqa: E402
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
+
 import numpy as np  # noqa: E402
 import rerun as rr  # noqa: E402
 

@@ -39,7 +39,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from app import runtime  # noqa: E402
 
-runtime.configure_numerics()
+runtime.setup()  # this benchmark's process set-up, before numpy loads
+
 
 
 def group_of(path: str) -> str:

@@ -42,9 +42,12 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from app import runtime  # noqa: E402
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
 
 from bench.leak_probe import (  # noqa: E402
     free_udp_port,

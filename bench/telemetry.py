@@ -34,7 +34,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from app import runtime  # noqa: E402
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
 
 
 from app.link.protocol import Flag, Telemetry, decode, encode_telemetry  # noqa: E402

@@ -25,6 +25,8 @@ import logging
 import os
 import threading
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -80,7 +82,9 @@ def solve(A_aug, B_aug, Q_aug, Q_u, A_d, C, Q_w, Q_v, *, cached: bool = False):
         return _solve(*args)
     import scipy
     try:
-        return memorised(*args, versions=(_control_version(), scipy.__version__, np.__version__))
+        with _joblib_quiet():
+            return memorised(*args, versions=(_control_version(), scipy.__version__,
+                                              np.__version__))
     except OSError:  # the cache's own files (its record of the function's code: a full disk)
         return _solve(*args)
 
@@ -102,6 +106,30 @@ def _control_version() -> str:
     return version("control")
 
 
+@contextmanager
+def _joblib_quiet() -> Iterator[None]:
+    """joblib's complaints about its cache, silenced for one call and nothing else: a write that
+    fails (a full disk: its ``CacheWarning``) or that a busy machine makes slow (a
+    ``UserWarning`` beyond 0.5 s), an entry that cannot be read (a traceback on its logger) all
+    cost only the time. (``warnings.catch_warnings`` swaps the process's filters for the block;
+    the filters added only match joblib's own warnings.)"""
+    from joblib.memory import CacheWarning
+    joblib_log = logging.getLogger("joblib")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=CacheWarning)
+        warnings.filterwarnings("ignore", message="Persisting input arguments took",
+                                category=UserWarning)
+        joblib_log.addFilter(_drop_record)
+        try:
+            yield
+        finally:
+            joblib_log.removeFilter(_drop_record)
+
+
+def _drop_record(record: logging.LogRecord) -> bool:
+    return False
+
+
 def _memorised():
     """``_solve`` memorised in :func:`cache_dir` (``None`` if there is no cache, or its folder
     cannot be made)."""
@@ -114,13 +142,6 @@ def _memorised():
             try:
                 import joblib
                 where.mkdir(parents=True, exist_ok=True)
-                # A write that fails (a full disk) warns with joblib's CacheWarning, an entry that
-                # cannot be read logs a traceback on joblib's logger: both cost only the time;
-                # so does a write that a busy machine makes slow (a UserWarning beyond 0.5 s).
-                warnings.filterwarnings("ignore", category=joblib.memory.CacheWarning)
-                warnings.filterwarnings("ignore", message="Persisting input arguments took",
-                                        category=UserWarning)
-                logging.getLogger("joblib").setLevel(logging.CRITICAL)
                 _cached_solve = joblib.Memory(str(where), verbose=0).cache(_solve)
             except OSError:
                 _cached_solve = None

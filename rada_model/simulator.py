@@ -171,7 +171,7 @@ class Push:
 
 def compile_kernels(params: Params) -> None:
     """Compile the plant's kernels now (or load them from numba's on-disk cache), so that a
-    real-time loop's first period does not: a cold cache takes about a minute."""
+    real-time loop's first period does not (a cold cache compiles them: docs/measurements.md)."""
     Simulator(params).step(np.zeros(8))
 
 

@@ -1,10 +1,26 @@
-"""Shared fixtures. Environment for fast, deterministic numerics is set before numpy loads."""
+"""Shared fixtures, and the suite's process set-up (:func:`pytest_configure`, before any test
+module imports numpy)."""
 
 import os
 import signal
 import warnings
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+import psutil
+import pytest
+
+
+def pytest_configure(config):
+    """The suite's entry point: the project's process set-up (``app.runtime.setup``), then what
+    the tests need of this process."""
+    from app import runtime
+    runtime.setup()
+    _own_design_cache()
+    # A suite started in the background by a non-interactive shell inherits SIGINT ignored, and
+    # so would every child it starts: the tests that stop a child with Ctrl-C (SIGINT) would
+    # then wait for nothing. A handler here (not SIG_IGN) is reset to the default in each exec'd
+    # child.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    _become_subreaper()
 
 
 def _own_design_cache() -> None:
@@ -21,17 +37,6 @@ def _own_design_cache() -> None:
         atexit.register(shutil.rmtree, folder, True)
 
 
-_own_design_cache()
-
-import psutil  # noqa: E402
-import pytest  # noqa: E402
-
-# A suite started in the background by a non-interactive shell inherits SIGINT ignored, and so
-# would every child it starts: the tests that stop a child with Ctrl-C (SIGINT) would then wait
-# for nothing. A handler here (not SIG_IGN) is reset to the default in each exec'd child.
-signal.signal(signal.SIGINT, signal.default_int_handler)
-
-
 def _become_subreaper() -> None:
     """Orphans of the tests' children (a viewer whose parent a test killed) are re-parented to
     this process rather than to init, so the fixture below still sees them (Linux's
@@ -41,9 +46,6 @@ def _become_subreaper() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0)  # PR_SET_CHILD_SUBREAPER
     except (OSError, AttributeError):
         pass
-
-
-_become_subreaper()
 
 
 def _started_by(proc: psutil.Process, owners: set[int]) -> bool:

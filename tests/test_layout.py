@@ -24,9 +24,9 @@ def module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def sources() -> dict[str, ast.Module]:
+def sources(folders=PACKAGES) -> dict[str, ast.Module]:
     out = {}
-    for pkg in PACKAGES:
+    for pkg in folders:
         for path in sorted((ROOT / pkg).rglob("*.py")):
             out[module_name(path)] = ast.parse(path.read_text(), str(path))
     return out
@@ -157,3 +157,66 @@ def test_every_document_the_project_cites_exists():
         missing += [f"{name}: {doc}" for doc in set(re.findall(r"docs/[\w-]+\.md", text))
                     if doc not in files]
     assert not missing, missing
+
+
+# ---------------------------------------------------------------------------- fenced internals
+FENCES = {"app.vendor.viser_private": "viser", "app.vendor.rerun_private": "rerun"}
+"""The one module of each library that may touch its private interfaces."""
+FENCED_NAMES = {
+    "viser": {"_websock_server", "_live_connections", "_websock_connection", "_messages",
+              "_handle_from_node_name"},
+    "rerun": {"rerun_bindings", "_from_native", "_log_to_stream", "unregister_shutdown",
+              "rerun_shutdown"},
+}
+"""The private names each fence uses today: no other module may name them."""
+LIBRARIES = {"viser": ("viser",), "rerun": ("rerun", "rerun_bindings", "rerun_sdk")}
+
+
+def private_uses(tree: ast.Module) -> list[str]:
+    """Every use in ``tree`` of a fenced name, of a library's ``_``-prefixed module, or of a
+    ``_``-prefixed attribute of a name bound to a library (``rr._x``, ``viser._y``)."""
+    libs = {n for names in LIBRARIES.values() for n in names}
+    fenced = set().union(*FENCED_NAMES.values())
+    bound = {}  # local name -> library module it is bound to
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                parts = a.name.split(".")
+                if parts[0] not in libs:
+                    continue
+                bound[a.asname or parts[0]] = a.name
+                if any(p.startswith("_") or p in fenced for p in parts):
+                    found.append(f"import {a.name} ({node.lineno})")
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            parts = node.module.split(".")
+            if parts[0] in libs:
+                for a in node.names:
+                    if any(p.startswith("_") for p in parts) or a.name.startswith("_") or \
+                            a.name in fenced:
+                        found.append(f"from {node.module} import {a.name} ({node.lineno})")
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute):
+            if node.attr in fenced:
+                found.append(f".{node.attr} ({node.lineno})")
+            elif (node.attr.startswith("_") and not node.attr.startswith("__")
+                  and isinstance(node.value, ast.Name) and node.value.id in bound):
+                found.append(f"{node.value.id}.{node.attr} ({node.lineno})")
+    return found
+
+
+def test_only_the_fences_touch_viser_and_reruns_private_interfaces():
+    trees = sources(PACKAGES + ("bench", "tests"))
+    bad = {m: uses for m, t in trees.items() if m not in FENCES and (uses := private_uses(t))}
+    assert not bad, f"third-party internals outside app/vendor/: {bad}"
+    for fence in FENCES:  # each fence still holds what it fences (else this test sees nothing)
+        assert private_uses(trees[fence]), fence
+
+
+def test_the_guard_sees_every_kind_of_private_use():
+    tree = ast.parse("import rerun as rr\nimport rerun_bindings\nfrom viser._messages import M\n"
+                     "rr._private()\nserver._websock_server\nrr.unregister_shutdown()\n"
+                     "rr.log('x')\nself._own = 1\nimport _thread\n")
+    assert sorted(private_uses(tree)) == sorted([
+        "import rerun_bindings (2)", "from viser._messages import M (3)", "rr._private (4)",
+        "._websock_server (5)", ".unregister_shutdown (6)"])

@@ -5,6 +5,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -118,3 +119,88 @@ def test_a_signal_while_the_loop_holds_the_stop_events_lock_still_stops_it(sig):
     child = subprocess.run([sys.executable, "-c", SIGNAL_WHILE_WAITING.format(sig=sig)],
                            capture_output=True, text=True, timeout=30)
     assert (child.returncode, child.stdout.strip()) == (0, "set"), child.stderr
+
+
+# ---------------------------------------------------------------------------- explicit set-up
+# A fresh interpreter, without what the suite's own set-up put in the environment: the libraries
+# first (what they change when imported is theirs), then every module of the project; then
+# app.runtime.setup(), which must change what the imports did not.
+IMPORT_EVERYTHING = """
+import importlib, json, os, pkgutil, sys, warnings
+import control, dask, distributed, joblib, matplotlib, numba, numpy, pyarrow, rerun, scipy
+import scipy.signal, scipy.stats, viser
+def state():
+    return {"environ": dict(os.environ), "filters": [repr(f) for f in warnings.filters],
+            "switch": sys.getswitchinterval(), "path": list(sys.path),
+            "numba_cache": str(numba.config.CACHE_DIR)}
+before = state()
+imported = []
+for package in ("rada_model", "controllers", "static", "app"):
+    importlib.import_module(package)
+    imported.append(package)
+    for info in pkgutil.walk_packages(sys.modules[package].__path__, package + "."):
+        importlib.import_module(info.name)
+        imported.append(info.name)
+after = state()
+from app import runtime
+runtime.setup()
+print(json.dumps({"imported": imported, "before": before, "after": after, "setup": state()}))
+"""
+
+
+def test_importing_the_project_changes_nothing_in_the_process():
+    """No module changes the environment, the warning filters, the GIL's switch interval,
+    ``sys.path`` or numba's configuration when imported; ``app.runtime.setup()`` (the entry
+    points' call) is what sets the numerics' environment."""
+    import json
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OPENBLAS_NUM_THREADS", "NUMBA_CACHE_DIR", "NUMBA_NUM_THREADS")}
+    child = subprocess.run([sys.executable, "-c", IMPORT_EVERYTHING], capture_output=True,
+                           text=True, timeout=300, env=env, cwd=runtime.__file__.rsplit("/", 2)[0])
+    assert child.returncode == 0, child.stderr
+    out = json.loads(child.stdout)
+    assert {"rada_model.simulator", "controllers.closed_loop", "app.cli",
+            "app.record.writer", "app.console.dashboard"} <= set(out["imported"])
+    before, after = out["before"], out["after"]
+    changed = {k: v for k, v in after["environ"].items() if before["environ"].get(k) != v}
+    assert changed == {} and after["environ"].keys() == before["environ"].keys(), changed
+    assert after["filters"] == before["filters"]
+    assert (after["switch"], after["path"], after["numba_cache"]) == (
+        before["switch"], before["path"], before["numba_cache"])
+    done = out["setup"]["environ"]  # what the entry points' set-up does, and only it
+    assert done["OPENBLAS_NUM_THREADS"] == "1"
+    assert done["NUMBA_CACHE_DIR"] == runtime.numba_cache_dir()
+    assert out["setup"]["numba_cache"] == done["NUMBA_CACHE_DIR"]  # numba was loaded already
+
+
+def test_numbas_cache_folder_follows_the_compiled_sources(tmp_path, monkeypatch):
+    """The folder is named by the sources of both packages numba compiles into one kernel: an
+    edit of the model (inlined into the closed loop) gives a new folder, so no stale kernel."""
+    import shutil
+    from importlib.machinery import ModuleSpec
+    trees = {}
+    for name in runtime.COMPILED_PACKAGES:
+        src = Path(importlib_spec(name))
+        trees[name] = tmp_path / name
+        shutil.copytree(src, trees[name], ignore=shutil.ignore_patterns("__pycache__"))
+
+    def find_spec(name):
+        spec = ModuleSpec(name, None, is_package=True)
+        spec.submodule_search_locations = [str(trees[name])]
+        return spec
+
+    monkeypatch.setattr("importlib.util.find_spec", find_spec)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    first = runtime.numba_cache_dir()
+    assert first.startswith(str(tmp_path / "cache" / "rada" / "numba"))
+    assert runtime.numba_cache_dir() == first  # the same sources, the same folder
+    for name, tree in trees.items():
+        source = tree / ("dynamics.py" if name == "rada_model" else "closed_loop.py")
+        source.write_text(source.read_text() + "\n# an edit\n")
+        assert runtime.numba_cache_dir() != first, name
+        first = runtime.numba_cache_dir()
+
+
+def importlib_spec(name: str) -> str:
+    from importlib.util import find_spec
+    return next(iter(find_spec(name).submodule_search_locations))

@@ -21,6 +21,7 @@ from viser import transforms as vtf  # noqa: E402
 
 from app.console import scene as sc  # noqa: E402
 from app.console.scene import RobotScene, add_environment, follow_camera  # noqa: E402
+from app.vendor import viser_private  # noqa: E402
 from rada_model.dynamics import equilibrium_state  # noqa: E402
 from rada_model.kinematics import mast_top, rot_ep, rot_er  # noqa: E402
 from rada_model.kinematics import point_z_up as model_to_viewer  # noqa: E402
@@ -242,12 +243,12 @@ def test_ghost_opacity_and_colour(server, params):
 
 def test_updates_never_create_nodes(server, params):
     r = _robot(server, params)
-    before = set(server.scene._handle_from_node_name)  # private, but the one way to count nodes
+    before = viser_private.scene_node_names(server)
     s = _tilted(params)
     for k in range(20):
         r.update(s, np.zeros(5), t=0.05 * k)
     r.update_measured(np.zeros(5), np.zeros(2), np.full(8, params.u_nom), t=2.0)
-    assert set(server.scene._handle_from_node_name) == before
+    assert viser_private.scene_node_names(server) == before
 
 
 def test_update_measured(server, params):

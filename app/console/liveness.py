@@ -18,9 +18,8 @@ every client's last pong on by its lateness rather than calling them lost (with 
 loaded two-core machine a held deadman was ended as "lost" while its heartbeats had never been
 more than 0.58 s apart: the console itself had stopped listening).
 
-viser 1.1.1 keeps its websocket connections in ``ViserServer._websock_server._live_connections``
-(a ``websockets`` ``ServerConnection`` per client id); it has no public accessor, so this module
-is the one place that reads it (``tests/test_console.py`` checks it still exists).
+viser has no public accessor for a client's websocket connection: it comes through
+``app.vendor.viser_private``.
 """
 
 from __future__ import annotations
@@ -30,6 +29,7 @@ import time
 from collections.abc import Callable
 
 from app.console import commands as cm
+from app.vendor import viser_private
 
 PING_S = 0.1
 """How often every client is pinged [s]."""
@@ -39,8 +39,8 @@ within 0.1-0.5 ms here, page busy or not, so a missing one means the connection,
 
 
 def connections(server) -> dict:
-    """viser's websocket connection per client id (see the module docstring)."""
-    return server._websock_server._live_connections  # noqa: SLF001 - the one place, documented
+    """viser's websocket connection per client id (``app.vendor.viser_private``)."""
+    return viser_private.connections(server)
 
 
 class Liveness:

@@ -20,9 +20,9 @@ disappears (its pipe closes).
 
 from __future__ import annotations
 
-if __name__ == "__main__":  # before numpy: the child's numerics
-    from app.runtime import configure_numerics
-    configure_numerics()
+if __name__ == "__main__":  # this child's entry point: its set-up before numpy loads
+    from app.runtime import setup
+    setup()
 
 import os  # noqa: E402
 import queue  # noqa: E402

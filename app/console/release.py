@@ -13,9 +13,8 @@ held, it cancels the button's pointer (which stops viser's heartbeat timers) and
 the server receives as ``HoldReleased``, as for a pointer coming up). So the references go to zero
 within the link's latency and one period, as for a pointer up.
 
-viser 1.1.1 (pinned) has no public call to run a script on a page; it sends its own scripts
-(plotly's) with ``viser._messages.RunJavascriptMessage`` over a client's websocket connection,
-which is what :func:`install` does, once per connecting client.
+viser has no public call to run a script on a page: :func:`install` sends it once per connecting
+client through ``app.vendor.viser_private``.
 """
 
 from __future__ import annotations
@@ -60,8 +59,9 @@ def script(label: str) -> str:
 def install(client, label: str) -> None:
     """Send the release script for the button ``label`` to one viser client (see the module
     docstring); a client that has gone already is ignored."""
-    from viser._messages import RunJavascriptMessage
+    from app.vendor import viser_private
+    viser_private.check()  # a viser this was not written for: refused, not swallowed below
     try:
-        client._websock_connection.queue_message(RunJavascriptMessage(source=script(label)))
+        viser_private.run_javascript(client, script(label))
     except Exception:  # noqa: BLE001 - a vanished client: nothing to release
         pass

@@ -32,9 +32,9 @@ axis, and a histogram of one chosen metric. Its labels are a contract like the d
 
 from __future__ import annotations
 
-if __name__ == "__main__":  # before numpy: the child's numerics
-    from app.runtime import configure_numerics
-    configure_numerics()
+if __name__ == "__main__":  # this child's entry point: its set-up before numpy loads
+    from app.runtime import setup
+    setup()
 
 import math  # noqa: E402
 import os  # noqa: E402

@@ -69,20 +69,21 @@ def start_console(spec: SessionSpec, host: str = LOOPBACK, port: int = 8080,
         No environment map and no shadows (fast on software rendering).
     on_compile : callable, optional
         Called with a message when the compiled simulator has to be built first (the first
-        start on a machine takes a minute).
+        start on a machine).
 
     Raises
     ------
     ValueError
         A recording that cannot be opened, a port that cannot be bound.
     """
+    from app.vendor import viser_private
+    viser_private.check()  # the deadman needs viser's internals: one line before anything starts
     if spec.record:
         from app.record.writer import check_recording_path
         check_recording_path(spec.record)  # a one-line error before anything starts
     if on_compile is not None:
-        from rada_model import compiled_cache_is_warm
-        if not compiled_cache_is_warm():
-            on_compile("compiling the simulator (first start on this machine: about a minute)")
+        if not runtime.compiled_cache_is_warm():
+            on_compile("compiling the simulator (the first start on this machine takes longer)")
     session = SessionProcess(spec)
     session.launch()  # its start-up (imports, the session) overlaps viser's import here
     try:

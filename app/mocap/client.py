@@ -81,6 +81,8 @@ def run_replay(path: str, speed: float = 1.0) -> int:
 def main(argv: list[str]) -> int:
     import signal
 
+    from app import runtime
+    runtime.setup()
     from app.mocap.source import parse_spec
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the console's: its parent ends us
     try:

@@ -477,7 +477,9 @@ def _check_path(path: str, min_free_mb: float) -> str:
 
 
 def check_recording_path(path: str, min_free_mb: float = MIN_FREE_MB) -> str:
-    """The absolute path if a recording can be written there, else ``ValueError`` saying why."""
+    """The absolute path if a recording can be written there (and the installed Rerun is one
+    the recorder was written for), else ``ValueError`` saying why in one line."""
+    rerun_private.check()
     return _check_path(path, min_free_mb)
 
 
@@ -524,12 +526,14 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
     ------
     ValueError
         Unknown mode, a path whose directory is missing or not writable, too little free space,
-        a bad split, or a file Rerun cannot create.
+        a bad split, a file Rerun cannot create, or a Rerun the recorder was not written for
+        (``app.vendor.rerun_private``).
     """
     if mode not in MODES:
         raise ValueError(f"unknown recorder mode {mode!r}; choose one of {', '.join(MODES)}")
     if isinstance(split, str):
         split = parse_split(split)
+    rerun_private.check()
     p = _check_path(path, min_free_mb)
     recorder = Recorder(p, mode, params, flush_period=flush_period, min_free_mb=min_free_mb,
                         flush_timeout=flush_timeout, close_timeout=close_timeout, footer=footer,

@@ -56,6 +56,8 @@ class WarmPlugin(WorkerPlugin):
     def setup(self, worker) -> None:
         n = self.threads.get(host_of(worker.address)) or max(
             1, (os.cpu_count() or 1) // max(1, worker.state.nthreads))
+        from app import runtime
+        runtime.setup()  # this worker's process set-up (numba's cache folder), before numba
         if "numba" not in sys.modules:
             os.environ["NUMBA_NUM_THREADS"] = str(n)
         ready = threading.Event()
