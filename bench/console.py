@@ -54,11 +54,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from app import runtime  # noqa: E402
+from app import runtime
 
 runtime.setup()  # this benchmark's process set-up, before numpy loads
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def measure(console, seconds: float, design_every: float = 0.25, tally=None) -> dict:

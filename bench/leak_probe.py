@@ -48,7 +48,7 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from app import runtime  # noqa: E402
+from app import runtime
 
 runtime.setup()  # this benchmark's process set-up, before numpy loads
 
@@ -102,7 +102,7 @@ def slope(ts: list[float], ys: list[float]) -> float:
         return float("nan")
     mt, my = sum(ts) / n, sum(ys) / n
     den = sum((t - mt) ** 2 for t in ts)
-    return sum((t - mt) * (y - my) for t, y in zip(ts, ys)) / den if den > 0 else float("nan")
+    return sum((t - mt) * (y - my) for t, y in zip(ts, ys, strict=False)) / den if den > 0 else float("nan")
 
 
 def set_files(record: str) -> list[str]:

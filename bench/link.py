@@ -27,13 +27,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app import runtime  # noqa: E402
+from app import runtime
 
 runtime.setup()  # this benchmark's process set-up, before numpy loads
 
-from app.link.auth import Endpoint  # noqa: E402
-from app.link.protocol import KEY_SIZE, CommandPacket, Flag, PacketType, Telemetry  # noqa: E402
-from app.link.stats import LinkMonitor  # noqa: E402
+from app.link.auth import Endpoint
+from app.link.protocol import KEY_SIZE, CommandPacket, Flag, PacketType, Telemetry
+from app.link.stats import LinkMonitor
 
 KEY = bytes(range(KEY_SIZE))
 

@@ -25,19 +25,19 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from app import runtime  # noqa: E402
+from app import runtime
 
 runtime.setup()  # this benchmark's process set-up, before numpy loads
 
-import numpy as np  # noqa: E402
-import rerun as rr  # noqa: E402
+import numpy as np
+import rerun as rr
 
-from app.record.schema import GROUPS, ROBOT_TIME, SIM_TIME, entity, poses  # noqa: E402
-from app.record.writer import open_recorder  # noqa: E402
-from app.snapshot import Snapshot  # noqa: E402
-from controllers.closed_loop import Sample, frozen  # noqa: E402
-from rada_model.names import N_STATE, REF_NAMES, State  # noqa: E402
-from rada_model.parameter_sets import parameter_set  # noqa: E402
+from app.record.schema import GROUPS, ROBOT_TIME, SIM_TIME, entity, poses
+from app.record.writer import open_recorder
+from app.snapshot import Snapshot
+from controllers.closed_loop import Sample, frozen
+from rada_model.names import N_STATE, REF_NAMES, State
+from rada_model.parameter_sets import parameter_set
 
 DT = 0.01
 
@@ -89,7 +89,7 @@ def _signals(sample: Sample):
         vals = fields.get(group)  # (the link counts are not part of a sample)
         if vals is None:
             continue
-        yield from zip(names, vals)
+        yield from zip(names, vals, strict=False)
 
 
 def run_anchor(path: str, snaps: list[Snapshot]) -> tuple[float, float]:
@@ -115,7 +115,7 @@ def run_anchor(path: str, snaps: list[Snapshot]) -> tuple[float, float]:
             rec.log(entity(source, "robot/cart"), rr.Transform3D(quaternion=cq[0]))
             rec.log(entity(source, "robot/mast"), rr.Transform3D(quaternion=mq[0]))
         rec.disable_timeline(ROBOT_TIME)
-        for name, v in zip(REF_NAMES, s.refs):
+        for name, v in zip(REF_NAMES, s.refs, strict=False):
             rec.log(entity("ref", name), rr.Scalars(float(v)))
     rec.flush()
     rec.disconnect()

@@ -45,11 +45,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app import runtime  # noqa: E402
+from app import runtime
 
 runtime.setup()  # this benchmark's process set-up, before numpy loads
 
-from bench.leak_probe import (  # noqa: E402
+from bench.leak_probe import (
     free_udp_port,
     recorded_rows,
     rss_mb,
@@ -140,7 +140,6 @@ def soak(mode: str, hours: float, rate: float, split: str, warmup: float, interv
     from app.console.simcore import SessionConfig
     from app.record.sets import parse_split
     from rada_model.parameter_sets import parameter_set
-    from rada_model.simulator import SimConfig
 
     params = parameter_set()
     record = os.path.join(folder, "soak.rrd")

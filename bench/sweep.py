@@ -27,7 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app import runtime  # noqa: E402
+from app import runtime
 
 runtime.setup()  # this benchmark's process set-up, before numpy loads
 

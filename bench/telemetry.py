@@ -35,17 +35,17 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from app import runtime  # noqa: E402
+from app import runtime
 
 runtime.setup()  # this benchmark's process set-up, before numpy loads
 
 
-from app.link.protocol import Flag, Telemetry, decode, encode_telemetry  # noqa: E402
-from app.link.stats import LinkMonitor, Verdict  # noqa: E402
-from app.record.schema import SIM_TIME  # noqa: E402
-from app.record.writer import open_recorder  # noqa: E402
-from rada_model.names import State  # noqa: E402
-from rada_model.parameter_sets import parameter_set  # noqa: E402
+from app.link.protocol import Flag, Telemetry, decode, encode_telemetry
+from app.link.stats import LinkMonitor, Verdict
+from app.record.schema import SIM_TIME
+from app.record.writer import open_recorder
+from rada_model.names import State
+from rada_model.parameter_sets import parameter_set
 
 REQUIRED_PER_S = 1000.0
 RATE_HZ = 100.0

@@ -364,7 +364,7 @@ class _Problem:
         self.z0 = np.array([f.z(getattr(start.params, f.name)) for f in free])
 
     def params_of(self, z) -> dict:
-        return {f.name: f.value(zi) for f, zi in zip(self.free, z)}
+        return {f.name: f.value(zi) for f, zi in zip(self.free, z, strict=False)}
 
     def residuals(self, Z: np.ndarray, delay: int) -> np.ndarray:  # (N, m)
         raise NotImplementedError
@@ -408,7 +408,7 @@ class _Problem:
         m, n = r.size, len(names)
         se = {k: None for k in names}
         ci = {k: None for k in names}
-        correlated, at_bound = [], [f.name for f, zi in zip(self.free, z)
+        correlated, at_bound = [], [f.name for f, zi in zip(self.free, z, strict=False)
                                     if zi <= 1e-3 or zi >= 1.0 - 1e-3]
         if n == 0 or m <= n:
             return se, ci, {}, correlated, at_bound
@@ -483,7 +483,7 @@ class _Problem:
                    for i in range(z.size)]
         F = self.residuals(np.array(Z), delay)
         norms = np.linalg.norm(F[1:] - F[0][None, :], axis=1)
-        dead = [f.name for f, nm in zip(self.free, norms) if not nm > 1e-9 * max(norms.max(),
+        dead = [f.name for f, nm in zip(self.free, norms, strict=False) if not nm > 1e-9 * max(norms.max(),
                                                                                   1e-300)]
         if dead:
             notes.append(f"no effect on these data, left at the start value: {', '.join(dead)}")
@@ -540,7 +540,7 @@ class _RunProblem(_Problem):
         N = Z.shape[0]
         cams = [CameraConfig(delay=int(delay))] * N
         v0 = self.ref_v0
-        for r, bat, psi0 in zip(self.runs, self.bat, self.psi0):
+        for r, bat, psi0 in zip(self.runs, self.bat, self.psi0, strict=False):
             plist, B, S0 = [], np.empty((N, r.n, 2)), np.empty((N, 18))
             for i, z in enumerate(Z):
                 vals = self.params_of(z)
@@ -564,14 +564,14 @@ class _RunProblem(_Problem):
     def residuals(self, Z: np.ndarray, delay: int) -> np.ndarray:
         sims = self.simulate(Z, delay)
         parts = [((r.y[None] - y) / self.scale).reshape(Z.shape[0], -1)
-                 for r, y in zip(self.runs, sims)]
+                 for r, y in zip(self.runs, sims, strict=False)]
         return np.concatenate(parts, axis=1)
 
     def fit_table(self, z, delay) -> dict:
         sims = self.simulate(z[None, :], delay)
         f = fit_percent(np.concatenate([r.y for r in self.runs]),
                         np.concatenate([y[0] for y in sims]))
-        return {n: (float(v) if np.isfinite(v) else None) for n, v in zip(OUTPUT_NAMES, f)}
+        return {n: (float(v) if np.isfinite(v) else None) for n, v in zip(OUTPUT_NAMES, f, strict=False)}
 
 
 def fit_runs(runs: list[Run], design: Params, start: Profile, free=DEFAULT_FREE,
@@ -678,7 +678,7 @@ class _TargetProblem(_Problem):
         cams = [CameraConfig(delay=int(delay))] * N
         out = [[None] * len(self.tests) for _ in range(N)]
         plist = [self.start.params.replace(**self.params_of(z)) for z in Z]
-        for j, (c, axis, ctrl, _) in enumerate(self.tests):
+        for j, (_c, axis, ctrl, _) in enumerate(self.tests):
             script = StepScript(axis)
             refs = script.references()
             bat = np.stack([self.start.replace(params=p).battery_series(script.periods)
@@ -695,7 +695,7 @@ class _TargetProblem(_Problem):
         rows = []
         for per_test in self.metrics(Z, delay):
             r = []
-            for (c, axis, _, figures), m in zip(self.tests, per_test):
+            for (_c, _axis, _, figures), m in zip(self.tests, per_test, strict=False):
                 for key, target in figures.items():
                     v = m.get(key)
                     r.append(MISSING_METRIC if v is None else (v - target) / target)
@@ -706,7 +706,7 @@ class _TargetProblem(_Problem):
         """(agreement per figure, metrics per controller/axis) at ``z``."""
         per_test = self.metrics(z[None, :], delay)[0]
         agree, table = {}, {}
-        for (c, axis, _, figures), m in zip(self.tests, per_test):
+        for (c, axis, _, figures), m in zip(self.tests, per_test, strict=False):
             for key, target in figures.items():
                 v = m.get(key)
                 agree[f"{c} {axis} {key}"] = (None if v is None

@@ -53,10 +53,10 @@ from rada_model.simulator import (
     SimConfig,
     Simulator,
     camera_sample,
-    compile_kernels as compile_plant_kernels,
     new_camera_state,
     plant_status,
 )
+from rada_model.simulator import compile_kernels as compile_plant_kernels
 
 
 # ---------------------------------------------------------------------------- one period
@@ -492,7 +492,7 @@ def _batch_rng(seed, streams, N: int) -> np.ndarray:
     idx = list(range(N)) if streams is None else list(streams)
     if len(seeds) != N or len(idx) != N:
         raise ValueError(f"need one seed (or {N}) and {N} stream indices for {N} rollouts")
-    return np.array([nz.stream_state(int(s), int(i)) for s, i in zip(seeds, idx)],
+    return np.array([nz.stream_state(int(s), int(i)) for s, i in zip(seeds, idx, strict=False)],
                     dtype=np.uint64)
 
 
@@ -550,7 +550,7 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
     REFS, UFF = _batch_refs(lc, refs, N)
     n_steps = REFS.shape[1]
     PK = np.stack([dyn.pack(p.validate()) for p in plist])
-    S0 = (np.stack([dyn.equilibrium_state(p, pk=pk) for p, pk in zip(plist, PK)])
+    S0 = (np.stack([dyn.equilibrium_state(p, pk=pk) for p, pk in zip(plist, PK, strict=False)])
           if states0 is None else states0)
     if S0.shape != (N, N_STATE) or not np.all(np.isfinite(S0)):
         raise ValueError(f"initial states must be a finite ({N}, {N_STATE}) array")

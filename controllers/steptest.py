@@ -21,7 +21,7 @@ import numpy as np
 from controllers import registry
 from controllers.closed_loop import ClosedLoop
 from controllers.metrics import step_metrics
-from rada_model.names import AXIS_COLUMNS, N_STATE, Output
+from rada_model.names import AXIS_COLUMNS, N_STATE
 from rada_model.parameters import Params
 from rada_model.simulator import CameraConfig, SimConfig, Simulator
 

@@ -227,7 +227,7 @@ class Space:
     def weights(self, x) -> dict:
         """The weights mapping (diagonals) of a point."""
         w = {k: list(v) for k, v in self.start.items()}
-        for g, v in zip(self.groups, x):
+        for g, v in zip(self.groups, x, strict=False):
             for k, i in g:
                 w[k][i] = float(10.0 ** float(v))
         return w

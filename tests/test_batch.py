@@ -59,7 +59,7 @@ def test_both_axes_and_a_controller_per_rollout_in_one_batch(params, lqg_runtime
     ctrls = [lqg_runtime, other, other]
     refs = np.stack([rx, rx, ry])
     b = rollout_batch(params, ctrls, refs, camera=NOISY, seed=4)
-    for r, (c, ref) in enumerate(zip(ctrls, refs)):
+    for r, (c, ref) in enumerate(zip(ctrls, refs, strict=False)):
         one = rollout(params, LinearController.of(c), ref, camera=NOISY, seed=4, stream=r)
         assert np.array_equal(b.y[r], one.y) and np.array_equal(b.u[r], one.u)
     assert not np.allclose(b.y[0], b.y[1], atol=1e-6)  # the weights did change the run

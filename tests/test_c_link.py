@@ -139,8 +139,8 @@ class Harness:
         f = self.ask("state").split()[1:]
         names = ["my_session", "my_challenge", "prev_challenge", "has_peer", "peer_session",
                  "peer_challenge", "tx_seq", "accepted"]
-        out = dict(zip(names, map(int, f[:8])))
-        out["dropped"] = dict(zip(DROP_REASONS, map(int, f[8:])))
+        out = dict(zip(names, map(int, f[:8]), strict=False))
+        out["dropped"] = dict(zip(DROP_REASONS, map(int, f[8:]), strict=False))
         return out
 
 

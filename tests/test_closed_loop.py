@@ -168,7 +168,7 @@ def test_batch_takes_a_plant_camera_and_batteries_per_rollout(params, lqg_runtim
               params.replace(y_cm=-0.002, V_quad=14.0)]
     cams = [sim.CameraConfig(delay=d) for d in (0, 1, 2)]
     b = rollout_batch(plants, lqg_runtime, refs, camera=cams)
-    for i, (p, cam) in enumerate(zip(plants, cams)):
+    for i, (p, cam) in enumerate(zip(plants, cams, strict=False)):
         one = rollout(p, lqg_runtime, refs, camera=cam)
         assert np.array_equal(b.y[i], one.y) and np.array_equal(b.u[i], one.u)
         ys, _, us = python_loop(params, lqg_runtime, refs, cam, 0, plant=p)

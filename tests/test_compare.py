@@ -240,7 +240,7 @@ def telemetry_sample(k: int) -> tuple[Telemetry, Sample]:
 def test_hardware_recording_loads_back(tmp_path):
     path = tmp_path / "hw.rrd"
     n = 200
-    pkts, real = zip(*(telemetry_sample(k) for k in range(n)))
+    pkts, real = zip(*(telemetry_sample(k) for k in range(n)), strict=False)
     shadow = Sample(t=0.0, y=frozen(np.ones(5)), positions=frozen(np.zeros(2)),
                     U=frozen(np.zeros(5)), motors=frozen(np.zeros(8)),
                     state=frozen(np.zeros(N_STATE)), batteries=frozen([14.8, 7.4]))

@@ -325,7 +325,7 @@ def test_switching_controllers_is_bumpless(params, first, second):
     sim = loop.plant
     refs = np.zeros(5)
     refs[Output.XDOT] = 0.2
-    for k in range(300):
+    for _k in range(300):
         prev_u = loop.step(refs).U
     x_hat = np.array([sim.state[State.PHI], sim.state[State.THETA], sim.state[State.PSI],
                       sim.state[State.XDOT], sim.state[State.YDOT], sim.state[State.PHIDOT],

@@ -176,8 +176,8 @@ def test_deterministic_for_a_seed():
         return [robot.period(cmd, 0.01 * k, 0.01 * k) for k in range(150)]
 
     a, b, c = run(3), run(3), run(4)
-    assert all(p == q for p, q in zip(a, b))
-    assert not all(np.array_equal(p.y, q.y) for p, q in zip(a, c))
+    assert all(p == q for p, q in zip(a, b, strict=False))
+    assert not all(np.array_equal(p.y, q.y) for p, q in zip(a, c, strict=False))
     assert a[-1].last_command_seq == 5 and a[-1].controller == "lqg"
 
 
@@ -467,7 +467,7 @@ def test_key_network_and_stats_flags(tmp_path):
     fates = [[imp.offer(b"x", 0.0) is None for _ in range(200)] for imp in (tel, cmd)]
     assert fates[0] != fates[1]
     from app.link.impair import Impairment
-    for seed, fate in zip((8, 9), fates):
+    for seed, fate in zip((8, 9), fates, strict=False):
         again = Impairment(0.2, 0.005, 0.0025, seed=seed)
         assert [again.offer(b"x", 0.0) is None for _ in range(200)] == fate
 

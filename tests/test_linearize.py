@@ -95,7 +95,7 @@ def test_nonlinear_against_linear_bounded_from_both_sides(params, direction):
         errs = [np.linalg.norm(f(e) - lin(e)) for e in eps]
         sizes = [np.linalg.norm(lin(e)) for e in eps]
         ratio = 4.0 if direction == "state" else 8.0
-        for e_big, e_small in zip(errs, errs[1:]):
+        for e_big, e_small in zip(errs, errs[1:], strict=False):
             assert 0.75 * ratio < e_big / e_small < 1.25 * ratio
         assert errs[-1] > 1e-7 * sizes[-1]  # the nonlinearity is there
         assert errs[-1] < 0.05 * sizes[-1]  # and small for small perturbations

@@ -557,7 +557,7 @@ def test_poses_draw_the_model_z_up():
     translation, cart_q, mast_q = poses(cases, xy)
     np.testing.assert_allclose(translation, [[1.0, -2.0, 0.0]] * len(cases))
     np.testing.assert_allclose(mast_q[0], [0, 0, 0, 1], atol=1e-12)
-    for (phi, theta, psi), tr, q in zip(cases, translation, mast_q):
+    for (phi, theta, psi), tr, q in zip(cases, translation, mast_q, strict=False):
         top_model = mast_top(phi, theta, psi, 1.0, 2.0, l)  # z down
         top_drawn = tr + _rotate(q, [0.0, 0.0, l])  # the mast drawn along +z
         np.testing.assert_allclose(top_drawn, top_model * [1, -1, -1], atol=1e-12)
@@ -575,7 +575,7 @@ def test_poses_of_many_rows_equal_the_one_matrix_formulas():
                    [[0, 0, np.pi], [np.pi, 0, 0], [0, np.pi, 0], [np.pi, 0, np.pi / 2]]]
     xy = rng.normal(0, 1, (len(angles), 2))
     _, cart_q, mast_q = poses(angles, xy)
-    for (phi, theta, psi), cq, mq in zip(angles, cart_q, mast_q):
+    for (phi, theta, psi), cq, mq in zip(angles, cart_q, mast_q, strict=False):
         np.testing.assert_allclose(
             cq, wxyz_to_xyzw(quat_wxyz_from_matrix(rotation_z_up(rot_er(psi)))), atol=1e-15)
         np.testing.assert_allclose(

@@ -32,6 +32,7 @@ from app.snapshot import Snapshot
 from controllers.closed_loop import Sample, frozen
 from controllers.metrics import METRIC_KEYS
 from rada_model.names import N_STATE
+from tests.clirun import rada
 from tests.test_compare import (  # noqa: F401 - model_x, other_robot_x are fixtures
     DT,
     model_x,
@@ -42,7 +43,6 @@ from tests.test_compare import (  # noqa: F401 - model_x, other_robot_x are fixt
     telemetry_sample,
     write_csv,
 )
-from tests.clirun import rada
 from tests.test_recorder import _listeners, child_env
 
 ROOT = Path(__file__).resolve().parents[1]

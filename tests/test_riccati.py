@@ -38,7 +38,7 @@ def equations(params, q_u_scale=1.0):
 
 
 def same(a, b):
-    return len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    return len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=False))
 
 
 def test_a_hit_is_what_python_control_returns_and_the_key_is_the_inputs(params, cache):

@@ -172,7 +172,7 @@ def test_duration_split_files_hold_consecutive_periods(tmp_path, params, footer)
         assert t[0] == pytest.approx(2.0 * i) and t[-1] == pytest.approx(2.0 * i + 1.99)
     check_contiguous(rec.files, "/sim/theta", n, lambda k: make_sample(k, "sim").y[1])
     ids = set()
-    for f, t in zip(rec.files, per_file):
+    for f, t in zip(rec.files, per_file, strict=False):
         res = verify(f) if footer else verify(f, "--check-footers", "false")
         assert res.returncode == 0, res.stderr
         # Each file is a recording on its own: robot_time, the static entities, the blueprint,

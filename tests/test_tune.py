@@ -131,7 +131,7 @@ def test_tuned_weights_start_the_console_and_its_sliders(params, tmp_path):
     core = SimCore(params, SessionConfig(weights=tuned))
     try:
         want = registry.build("lqg", params, tuned).state_space()
-        for a, b in zip(core.bank["lqg"].state_space(), want):
+        for a, b in zip(core.bank["lqg"].state_space(), want, strict=False):
             assert np.array_equal(a, b)
         thesis = registry.build("lqg", params).state_space()
         assert not np.array_equal(core.bank["lqg"].state_space()[2], thesis[2])

@@ -29,7 +29,7 @@ def format_matrix(name: str, M, row_names=None, col_names=None, width: int = 12)
 
     out = [f"{name} ({M.shape[0]}x{M.shape[1]})",
            " " * rw + " " + "".join(c[:width - 1].rjust(width) for c in cols)]
-    for r, row in zip(rows, M):
+    for r, row in zip(rows, M, strict=False):
         out.append(r.ljust(rw) + " " + "".join(cell(v) for v in row))
     return "\n".join(out)
 

@@ -42,6 +42,7 @@ from controllers.pid import GAIN_KEYS, LOOPS, PIDGains, thesis_gains
 from controllers.weights import R_TYPE, WEIGHT_KEYS, preset_data
 from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES, Output
 
+
 def link_line(h: Health) -> str:
     """The status line's link part in hardware mode: the telemetry rate, the loss over the
     last second and the packets lost since the start, the relative latency, the datagrams

@@ -24,22 +24,22 @@ if __name__ == "__main__":  # this child's entry point: its set-up before numpy 
     from app.runtime import setup
     setup()
 
-import os  # noqa: E402
-import queue  # noqa: E402
-import socket  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
-from collections import deque  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from multiprocessing.connection import Connection  # noqa: E402
-from pathlib import Path  # noqa: E402
+import os
+import queue
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from pathlib import Path
 
-from app import runtime  # noqa: E402
-from app.console.simcore import SessionConfig  # noqa: E402
-from rada_model.parameters import Params  # noqa: E402
-from rada_model.simulator import SimConfig  # noqa: E402
+from app import runtime
+from app.console.simcore import SessionConfig
+from rada_model.parameters import Params
+from rada_model.simulator import SimConfig
 
 START_TIMEOUT_S = 120.0
 """The child imports numpy, scipy, control and the compiled model (the first start compiles)."""

@@ -36,22 +36,22 @@ if __name__ == "__main__":  # this child's entry point: its set-up before numpy 
     from app.runtime import setup
     setup()
 
-import math  # noqa: E402
-import os  # noqa: E402
-import signal  # noqa: E402
-import socket  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from concurrent.futures import ThreadPoolExecutor  # noqa: E402
-from multiprocessing.connection import Connection  # noqa: E402
-from pathlib import Path  # noqa: E402
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from multiprocessing.connection import Connection
+from pathlib import Path
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from controllers.metrics import METRIC_KEYS, metric_title  # noqa: E402
+from controllers.metrics import METRIC_KEYS, metric_title
 
 MC_ROBOTS = 200
 MAX_TUNE_PAUSE_S = 10.0

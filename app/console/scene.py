@@ -495,7 +495,7 @@ class RobotScene:
             m = np.asarray(motors, dtype=float)
             pk = pack(self.params)
             for si, ai in zip(range(State.OMEGA1, State.OMEGA4 + 1),
-                              range(Actuator.U1, Actuator.U4 + 1)):
+                              range(Actuator.U1, Actuator.U4 + 1), strict=False):
                 u = min(max(float(m[ai]), 0.0), self.params.u_max)
                 s[si] = omega_steady(u, self.params.V_quad, pk)
         self._draw(s, refs, t, spin_known=motors is not None)

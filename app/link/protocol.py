@@ -152,7 +152,7 @@ TELEMETRY_FIELDS: tuple[tuple[str, str, str, str], ...] = HEADER_FIELDS + (
     + tuple((n, "d", "PWM", "controller command U, eq. 6.2") for n in INPUT_NAMES)
     + tuple((n, "f", "PWM", "motor command after mixing, eq. 3.37") for n in MOTOR_NAMES)
     + tuple((r, "d", _OUTPUT_UNITS[o], "reference in force") for r, o in zip(REF_NAMES,
-                                                                             OUTPUT_NAMES))
+                                                                             OUTPUT_NAMES, strict=False))
     + tuple((n, "f", "V", "battery voltage") for n in BATTERY_NAMES)
     + (("controller", "B", "-", f"controller in use: {_CONTROLLER_CODES}"),
        ("flags", "H", "-", "status bits: 0 armed, 1 fallen, 2 heartbeat lost, "
@@ -388,7 +388,7 @@ class Telemetry:
         for names, vec in ((OUTPUT_NAMES, self.y), (POSITION_NAMES, self.positions),
                            (INPUT_NAMES, self.U), (MOTOR_NAMES, self.motors),
                            (REF_NAMES, self.refs), (BATTERY_NAMES, self.batteries)):
-            out.update(zip(names, vec.tolist()))
+            out.update(zip(names, vec.tolist(), strict=False))
         return out
 
     def to_sample(self) -> Sample:

@@ -443,7 +443,7 @@ class CommandSender(_Sender):
             For a non-finite reference or |psi_ref| > 4 pi (the robot would drop it).
         """
         refs = (float(psi_ref), float(xdot_ref), float(ydot_ref))
-        for name, v in zip(COMMAND_REF_NAMES, refs):
+        for name, v in zip(COMMAND_REF_NAMES, refs, strict=False):
             if not math.isfinite(v):
                 raise ValueError(f"{name} must be finite, got {v}")
         if abs(refs[0]) > ANGLE_LIMIT:

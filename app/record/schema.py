@@ -289,17 +289,17 @@ def log_static_styling(rec: rr.RecordingStream, mode: str) -> None:
         for group, names, units in GROUPS:
             if ONLY_SOURCE.get(group, source) != source:
                 continue
-            for name, unit in zip(names, units):
+            for name, unit in zip(names, units, strict=False):
                 label = name.split("/")[-1]
                 rec.log(entity(source, name),
                         rr.SeriesLines(names=f"{label} [{unit}] ({source})",
                                        colors=[COLORS[source]]), static=True)
     if mode == "hardware":
-        for name, unit in zip(MOCAP_NAMES, MOCAP_UNITS):
+        for name, unit in zip(MOCAP_NAMES, MOCAP_UNITS, strict=False):
             rec.log(entity("mocap", name),
                     rr.SeriesLines(names=f"{name} [{unit}] (mocap)", colors=[COLORS["mocap"]]),
                     static=True)
-    for name, unit in zip(REF_NAMES, OUTPUT_UNITS):
+    for name, unit in zip(REF_NAMES, OUTPUT_UNITS, strict=False):
         rec.log(entity("ref", name), rr.SeriesLines(names=f"{name} [{unit}]",
                                                     colors=[COLORS["ref"]], widths=[1.0]),
                 static=True)

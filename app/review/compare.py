@@ -225,7 +225,7 @@ def compare(log: RobotLog, params, controller: str | None = None,
                         else float(real_m[k] - sim_m[k])) for k in real_m}
         rms = rms_difference(log.y, sy)
         fits = fit_percent(log.y, sy)
-        fit = {n: (float(v) if np.isfinite(v) else None) for n, v in zip(OUTPUT_NAMES, fits)}
+        fit = {n: (float(v) if np.isfinite(v) else None) for n, v in zip(OUTPUT_NAMES, fits, strict=False)}
         if rec is not None:
             if step is not None:
                 tag = f"{ctrl} {step.axis}"
@@ -329,7 +329,7 @@ def format_result(res: CompareResult) -> str:
     else:
         lines.append("step test: none found")
     lines += ["", "  RMS real - sim over the whole log, and the simulation's fit:"]
-    for (k, v), f in zip(res.rms.items(), res.fit.values() if res.fit else [None] * 5):
+    for (k, v), f in zip(res.rms.items(), res.fit.values() if res.fit else [None] * 5, strict=False):
         name, unit = k.rsplit("_", 1)
         fit = "" if f is None else f"   fit {f:6.1f} %"
         lines.append(f"  {name:<16}{v:>11.4g}  {'deg' if unit == 'deg' else 'm/s'}{fit}")
@@ -345,7 +345,7 @@ def format_runs(labels: list[str], results: list[CompareResult]) -> str:
     metrics side by side, then each run's RMS, fit and notes."""
     lines = [f"RADA compare: {len(results)} runs against the model {results[0].params}, "
              "side by side", ""]
-    for label, res in zip(labels, results):
+    for label, res in zip(labels, results, strict=False):
         s = res.step
         what = (f"{s.axis} axis, 0 -> {s.v_ref:.3f} m/s at {s.t_step:.3f} s" if s is not None
                 else "no step test found")
@@ -366,7 +366,7 @@ def format_runs(labels: list[str], results: list[CompareResult]) -> str:
         name, unit = key.rsplit("_", 1)
         vals = "".join(f"{res.rms[key]:>{width}.4g}" for res in results)
         lines.append(f"  {name:<16}{vals}  {'deg' if unit == 'deg' else 'm/s'}")
-    for label, res in zip(labels, results):
+    for label, res in zip(labels, results, strict=False):
         lines += [f"  note ({label}): {n}" for n in res.notes]
         if res.out is not None:
             lines.append(f"  recording ({label}): {res.out} ({res.recording})")
@@ -422,11 +422,11 @@ def run(args: argparse.Namespace) -> int:
         loaded.append(log)
     steps = [find_step(log.refs, log.sim_time)[0] for log in loaded]
     if len({s.axis for s in steps if s is not None}) > 1:  # before anything is written
-        which = ", ".join(f"{label}: {s.axis if s else 'none'}" for label, s in zip(labels, steps))
+        which = ", ".join(f"{label}: {s.axis if s else 'none'}" for label, s in zip(labels, steps, strict=False))
         raise ValueError(f"the runs have no common signal: their step tests are on different "
                          f"axes ({which})")
     results = [compare(log, params, args.controller, out, plant=plant)
-               for log, out in zip(loaded, outs)]
+               for log, out in zip(loaded, outs, strict=False)]
     if plot is not None:
         from app.review.plot import DEFAULT_DPI, DEFAULT_SIZE_IN
         plot_comparison(results, labels, plot, size or DEFAULT_SIZE_IN, dpi or DEFAULT_DPI)
@@ -435,7 +435,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(res.to_json(), allow_nan=False) if args.json else format_result(res))
     elif args.json:
         runs = [{"label": label, "file": log, **res.to_json()}
-                for label, log, res in zip(labels, logs, results)]
+                for label, log, res in zip(labels, logs, results, strict=False)]
         print(json.dumps({"runs": runs}, allow_nan=False))
     else:
         print(format_runs(labels, results))

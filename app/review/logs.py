@@ -340,7 +340,7 @@ def _parse_numbers(name: str, rows: list[tuple[int, list[str]]], cidx: list[int]
         table = None
     if table is None:  # find the first bad cell
         for r, (line, row) in enumerate(rows, start=1):
-            for i, c in zip(cidx, cnames):
+            for i, c in zip(cidx, cnames, strict=False):
                 try:
                     float(row[i])
                 except ValueError:

@@ -110,7 +110,7 @@ def plot_comparison(results: Sequence, labels: Sequence[str], path: str | os.Pat
     for col, axis in enumerate(("x", "y")):
         vcol, acol = AXIS_COLUMNS[axis]
         top, bottom = axes[0][col], axes[1][col]
-        for i, (res, label) in enumerate(zip(results, labels)):
+        for i, (res, label) in enumerate(zip(results, labels, strict=False)):
             color = COLORS[i % len(COLORS)]
             real_c, sim_c = (color, color) if several else (REAL_COLOR, SIM_COLOR)
             t = np.asarray(res.log.sim_time)

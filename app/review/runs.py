@@ -54,8 +54,8 @@ LABEL_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 """What a run label may be: it becomes one part of an entity path."""
 SKIPPED = ("/__properties",)
 """Entities not copied into the combined recording (the recording's own properties)."""
-UNITS = {**{n: u for _, names, units in GROUPS for n, u in zip(names, units)},
-         **dict(zip(REF_NAMES, OUTPUT_UNITS)), **dict(zip(MOCAP_NAMES, MOCAP_UNITS))}
+UNITS = {**{n: u for _, names, units in GROUPS for n, u in zip(names, units, strict=False)},
+         **dict(zip(REF_NAMES, OUTPUT_UNITS, strict=False)), **dict(zip(MOCAP_NAMES, MOCAP_UNITS, strict=False))}
 """Unit of each signal below its source (``theta``, ``motors/u1``, ``xdot_ref``, ...)."""
 
 
@@ -220,7 +220,7 @@ def scan_runs(groups: Sequence[Sequence[str]], labels: Sequence[str] | None = No
         Bad labels, a run without ``sim_time`` data, or runs without a common signal.
     """
     names = run_labels(groups, labels)
-    runs = [Run(label, list(files)) for label, files in zip(names, groups)]
+    runs = [Run(label, list(files)) for label, files in zip(names, groups, strict=False)]
     for run in runs:
         _scan(run)
     common = {n for n in PLOTTED

@@ -19,9 +19,9 @@ from pathlib import Path
 
 from app import argtypes
 from controllers.metrics import METRIC_KEYS, METRIC_UNITS
-from controllers.steptest import AXES
 from controllers.montecarlo import SweepSpec, chunks, robot_of_row, simulate_robots, summarize
 from controllers.montecarlo import measure as measure_chunk
+from controllers.steptest import AXES
 
 META_KEY = "rada.sweep"
 RECORD_GAP_S = 25.0
