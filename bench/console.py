@@ -22,8 +22,8 @@ give ``missed`` periods, ``pkt_rate``, ``pkt_loss_pct`` (telemetry lost on the w
 sequence numbers), ``dropped`` (malformed or out-of-order packets), ``latency_ms`` (the link's
 one-way latency estimate) and ``stale_pct`` (snapshots taken while the robot's telemetry was
 stale: no packet for 0.1 s, which stops teleop); the result's ``emulator`` gives the emulator's
-own periods and missed deadlines; there are no swaps (the robot's controller is not redesigned from the
-console). ``--mode both`` runs one after the other.
+own periods and missed deadlines; there are no swaps (the robot's controller is not redesigned
+from the console). ``--mode both`` runs one after the other.
 
 ``--robust`` adds the row ``robust``: the same window with no client, while the "Robustness"
 folder (``app.console.robustness``) runs a Monte Carlo of 200 robots after a weight change every

@@ -52,7 +52,7 @@ def main() -> int:
     for name, sub in (("lqg", "full"), ("lqg-pendulum", "pendulum"), ("lqg-bot", "bot")):
         lm = linearize(p, sub)
         w = lqg.weights_for(lm, controller=name)
-        out[name] = timed(lambda: lqg.design_lqg(lm, w, name=name), args.n)
+        out[name] = timed(lambda lm=lm, w=w, name=name: lqg.design_lqg(lm, w, name=name), args.n)
     lm = linearize(p)
     d = lqg.design_lqg(lm, lqg.weights_for(lm))
     A = np.block([[d.A_d, np.zeros((8, 5))], [-d.Ts * lm.C, np.eye(5)]])

@@ -102,7 +102,9 @@ def slope(ts: list[float], ys: list[float]) -> float:
         return float("nan")
     mt, my = sum(ts) / n, sum(ys) / n
     den = sum((t - mt) ** 2 for t in ts)
-    return sum((t - mt) * (y - my) for t, y in zip(ts, ys, strict=False)) / den if den > 0 else float("nan")
+    if den <= 0:
+        return float("nan")
+    return sum((t - mt) * (y - my) for t, y in zip(ts, ys, strict=False)) / den
 
 
 def set_files(record: str) -> list[str]:

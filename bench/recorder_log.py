@@ -49,7 +49,7 @@ def make_snapshots(n: int, seed: int = 0) -> list[Snapshot]:
     for k in range(n):
         t = k * DT
 
-        def sample(with_state: bool) -> Sample:
+        def sample(with_state: bool, t=t) -> Sample:
             return Sample(t=t, y=frozen(rng.normal(0, 0.05, 5)),
                           positions=frozen(rng.normal(0, 1, 2)),
                           U=frozen(rng.normal(0, 1000, 5)),
@@ -107,7 +107,8 @@ def run_anchor(path: str, snaps: list[Snapshot]) -> tuple[float, float]:
             for name, v in _signals(sample):
                 rec.log(entity(source, name), rr.Scalars(float(v)))
             if sample.state is not None:
-                ang, xy = sample.state[[State.PHI, State.THETA, State.PSI]], sample.state[[State.X, State.Y]]
+                ang = sample.state[[State.PHI, State.THETA, State.PSI]]
+                xy = sample.state[[State.X, State.Y]]
             else:
                 ang, xy = sample.y[:3], sample.positions
             tr, cq, mq = poses(ang[None, :], xy[None, :])
@@ -125,7 +126,8 @@ def run_anchor(path: str, snaps: list[Snapshot]) -> tuple[float, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="seconds of 100 Hz data")
-    ap.add_argument("--dir", default=None, help="where to write the two files (default: a temp dir)")
+    ap.add_argument("--dir", default=None,
+                    help="where to write the two files (default: a temp dir)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--no-paced", action="store_true", help="skip the real-time run")
     args = ap.parse_args(argv)

@@ -483,8 +483,8 @@ class _Problem:
                    for i in range(z.size)]
         F = self.residuals(np.array(Z), delay)
         norms = np.linalg.norm(F[1:] - F[0][None, :], axis=1)
-        dead = [f.name for f, nm in zip(self.free, norms, strict=False) if not nm > 1e-9 * max(norms.max(),
-                                                                                  1e-300)]
+        floor = 1e-9 * max(norms.max(), 1e-300)
+        dead = [f.name for f, nm in zip(self.free, norms, strict=False) if not nm > floor]
         if dead:
             notes.append(f"no effect on these data, left at the start value: {', '.join(dead)}")
             keep = [i for i, f in enumerate(self.free) if f.name not in dead]
@@ -571,7 +571,8 @@ class _RunProblem(_Problem):
         sims = self.simulate(z[None, :], delay)
         f = fit_percent(np.concatenate([r.y for r in self.runs]),
                         np.concatenate([y[0] for y in sims]))
-        return {n: (float(v) if np.isfinite(v) else None) for n, v in zip(OUTPUT_NAMES, f, strict=False)}
+        return {n: (float(v) if np.isfinite(v) else None)
+                for n, v in zip(OUTPUT_NAMES, f, strict=False)}
 
 
 def fit_runs(runs: list[Run], design: Params, start: Profile, free=DEFAULT_FREE,

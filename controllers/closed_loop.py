@@ -224,8 +224,7 @@ class LinearController:
         return cls(A, B, C, D, controller.mixer, controller.feedforward)
 
     def arrays(self):
-        f = lambda m: np.ascontiguousarray(m, dtype=float)  # noqa: E731
-        return f(self.A), f(self.B), f(self.C), f(self.D)
+        return tuple(np.ascontiguousarray(m, dtype=float) for m in (self.A, self.B, self.C, self.D))
 
     def stacked_T(self) -> np.ndarray:
         """``[[A, B], [C, D]]`` transposed, contiguous: the compiled loop's form."""

@@ -48,7 +48,7 @@ ANTI_WINDUP = ("none", "clamp")
 @dataclass(frozen=True)
 class LoopGains:
     P: float
-    I: float  # noqa: E741
+    I: float  # noqa: E741 - I: the integral gain, the thesis's name
     D: float
     N: float
 
@@ -159,7 +159,7 @@ class PIDSet:
         e = self.errors(y_ref, y)
         c = DISCRETIZATIONS[self.discretization]
         T = self.Ts
-        P, I, D, N = self._g.T  # noqa: E741
+        P, I, D, N = self._g.T  # noqa: E741 - I: the integral gain, the thesis's name
         xi, f = state[0::2], state[1::2]
         d = N * (D * e - f) / (1.0 + c * N * T)
         u_loop = P * e + xi + c * I * T * e + d
@@ -188,7 +188,7 @@ class PIDSet:
         C = np.zeros((5, n))
         D = np.zeros((5, 10))
         for j, name in enumerate(LOOPS):
-            P, I, Dg, N = self._g[j]  # noqa: E741
+            P, I, Dg, N = self._g[j]  # noqa: E741 - I: the integral gain, the thesis's name
             k = N / (1.0 + c * N * T)
             out, col = LOOP_COMMAND[name], _LOOP_OUTPUT[name]
             A[2 * j + 1, 2 * j + 1] = 1.0 - T * k
@@ -210,7 +210,7 @@ class PIDSet:
         y_ref = np.zeros(5) if y_ref is None else y_ref
         e = self.errors(y_ref, y)
         c = DISCRETIZATIONS[self.discretization]
-        P, I, D, N = self._g.T  # noqa: E741
+        P, I, D, N = self._g.T  # noqa: E741 - I: the integral gain, the thesis's name
         u_loop = np.array([u_now[LOOP_COMMAND[n]] for n in LOOPS])
         state = np.empty(self.n_states)
         state[1::2] = D * e

@@ -85,7 +85,7 @@ def _jacobian(f, n: int, step: float) -> np.ndarray:
     for j in range(n):
         e = np.zeros(n)
 
-        def cd(h):
+        def cd(h, e=e, j=j):
             e[j] = h
             fp = f(e.copy())
             e[j] = -h

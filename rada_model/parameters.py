@@ -38,7 +38,7 @@ class Params:
     g: float = _p(9.81, "m/s^2", "Table 4.1", "gravity")
     # Table 4.2, lengths
     l_quad: float = _p(0.0508, "m", "Table 4.2", "height of the quadrotor system")
-    l: float = _p(1.8288, "m", "Table 4.2", "length of the pendulum")
+    l: float = _p(1.8288, "m", "Table 4.2", "length of the pendulum")  # noqa: E741 - the thesis's l
     l_mot: float = _p(0.0413, "m", "Table 4.2", "top of the pendulum to the propeller centre")
     r_w: float = _p(0.03, "m", "Table 4.2", "wheel radius")
     r_rod: float = _p(0.0095, "m", "Table 4.2", "rod radius")

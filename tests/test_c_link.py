@@ -235,7 +235,9 @@ def test_hmac_sha256_matches_rfc_4231(c_robot, case):
 
 # ---------------------------------------------------------------------------- packets
 def random_telemetry(rng: random.Random, k: int) -> Telemetry:
-    f32 = lambda x: float(np.float32(x))
+    def f32(x):
+        return float(np.float32(x))
+
     return Telemetry(
         y=[rng.uniform(-12, 12), rng.uniform(-12, 12), rng.uniform(-12, 12),
            rng.gauss(0, 100), rng.gauss(0, 1e-9)],
@@ -334,7 +336,9 @@ def test_python_console_and_c_robot_handshake_and_exchange_commands(c_robot, key
 def test_the_c_robot_starts_first_too(c_robot):
     console = Endpoint(TEL, KEY)
     c_robot.init(KEY, 7)
-    tel = lambda: console.open(c_robot.telemetry(make_telemetry(1))).reason
+    def tel():
+        return console.open(c_robot.telemetry(make_telemetry(1))).reason
+
     assert tel() == "stale_session"  # echo 0: the console bootstraps
     assert c_robot.command(console.seal(make_command(1, seq=1))) == "accept"
     assert tel() is None

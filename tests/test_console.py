@@ -327,7 +327,8 @@ def test_a_held_deadman_drives_without_a_gap_and_letting_go_stops(deadman_consol
 
 LET_GO = {
     "focus lost": "window.dispatchEvent(new FocusEvent('blur'))",
-    "page hidden": "Object.defineProperty(document, 'hidden', {configurable: true, get: () => true});"
+    "page hidden": "Object.defineProperty(document, 'hidden', "
+                   "{configurable: true, get: () => true});"
                    " document.dispatchEvent(new Event('visibilitychange'))",
 }
 

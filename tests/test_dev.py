@@ -21,8 +21,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # the stand-in interpreter: records "<marker expression>" per run, exits with the code given in
 # the environment for that run (FAKE_RC_LOGIC, FAKE_RC_REALTIME, FAKE_RC_BROWSER, FAKE_RC_PURE);
-# the kernels' compilation before them (`python -c ...`) is the event "compile"
+# the kernels' compilation before them (`python -c ...`) is the event "compile", the lint gate
+# before that (`python -m ruff check ...`) the event "lint ARGS" (exit code FAKE_RC_LINT)
 FAKE_PYTHON = r"""#!/usr/bin/env bash
+if [ "$1" = "-m" ] && [ "$2" = "ruff" ]; then
+    shift 2
+    echo "lint $*" >> "$FAKE_LOG.events"
+    exit "${FAKE_RC_LINT:-0}"
+fi
 if [ "$1" = "-c" ]; then
     case "$2" in *compile_all_kernels*) echo "compile" >> "$FAKE_LOG.events" ;; esac
     exit "${FAKE_RC_COMPILE:-0}"
@@ -57,7 +63,8 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def run_dev(tmp_path: Path, **codes: int) -> tuple[int, list[str], str]:
+def run_dev(tmp_path: Path, *args: str, command: str = "test",
+            **codes: int) -> tuple[int, list[str], str]:
     venv = tmp_path / "venv"
     (venv / "bin").mkdir(parents=True, exist_ok=True)
     python = venv / "bin" / "python"
@@ -72,7 +79,7 @@ def run_dev(tmp_path: Path, **codes: int) -> tuple[int, list[str], str]:
     env = dict(os.environ, RADA_VENV=str(venv), FAKE_LOG=str(log), TMPDIR=str(tmp_path))
     env.update({f"FAKE_RC_{name.upper()}": str(code) for name, code in codes.items()})
     proc = subprocess.run(
-        ["bash", str(ROOT / "dev"), "test"],
+        ["bash", str(ROOT / "dev"), command, *args],
         env=env,
         capture_output=True,
         text=True,
@@ -93,7 +100,8 @@ def test_all_four_runs_pass_and_the_script_exits_0(tmp_path):
     # the kernels are compiled first, once; the browsers and the pure computations start
     # once both others have ended
     events = (tmp_path / "runs.log.events").read_text().splitlines()
-    assert events[0] == "compile" and events.count("compile") == 1, events
+    assert events[0] == "lint check ." and events.count("lint check .") == 1, events
+    assert events[1] == "compile" and events.count("compile") == 1, events
     assert max(events.index(f"end {m}") for m in (LOGIC, REALTIME)) < \
         min(events.index(f"start {m}") for m in (BROWSER, PURE))
     # the background runs' reports are printed and their temporary files removed
@@ -156,6 +164,25 @@ def test_a_failing_run_fails_the_script_and_the_others_still_run(tmp_path, codes
     rc, runs, out = run_dev(tmp_path, **codes)
     assert rc == expected, out
     assert len(runs) == 4, runs
+
+
+@pytest.mark.parametrize("code", [1, 2])
+def test_a_failing_lint_gate_fails_the_suite_and_runs_no_test(tmp_path, code):
+    """ruff's findings (exit 1) or its own error (exit 2): the suite's exit code, nothing run."""
+    rc, runs, out = run_dev(tmp_path, lint=code)
+    assert rc == code, out
+    assert runs == [] and "== 0. the lint gate" in out and "== 2." not in out
+    events = (tmp_path / "runs.log.events").read_text().splitlines()
+    assert events == ["lint check ."], events
+
+
+def test_dev_lint_runs_the_gate_alone_with_its_arguments(tmp_path):
+    rc, runs, _ = run_dev(tmp_path, command="lint")
+    assert rc == 0 and runs == []
+    rc, _, _ = run_dev(tmp_path, "app/cli.py", "--statistics", command="lint", lint=1)
+    assert rc == 1
+    events = (tmp_path / "runs.log.events").read_text().splitlines()
+    assert events == ["lint check .", "lint check app/cli.py --statistics"], events
 
 
 def test_a_failing_compilation_of_the_kernels_still_runs_the_four(tmp_path):

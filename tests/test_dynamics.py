@@ -131,7 +131,9 @@ def test_propeller_forces_do_the_virtual_work_of_the_mast_top(params):
         for k in range(5):
             e = np.zeros(5)
             e[k] = 1e-6
-            top = lambda q: mast_top(q[0], q[1], q[2], q[3], q[4], p.h_top)  # noqa: E731
+            def top(q):
+                return mast_top(q[0], q[1], q[2], q[3], q[4], p.h_top)
+
             J[:, k] = (top(s[Q_IDX] + e) - top(s[Q_IDX] - e)) / 2e-6
         assert np.allclose(Q, J.T @ F, rtol=1e-6, atol=1e-9)
 

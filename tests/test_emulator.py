@@ -110,7 +110,7 @@ def emulator_rig(**kw):
         try:
             box["rc"] = run_emulator(("127.0.0.1", receiver.port), 0, stop_event=stop,
                                      on_ready=on_ready, quiet=True, **kw)
-        except BaseException as e:  # surfaced below
+        except BaseException as e:  # noqa: BLE001 - surfaced below, on the test's thread
             box["error"] = e
             ready.set()
 

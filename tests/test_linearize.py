@@ -84,13 +84,19 @@ def test_nonlinear_against_linear_bounded_from_both_sides(params, direction):
     for _ in range(5):
         if direction == "state":
             v = rng.normal(size=8) * np.array([1, 1, 1, 0.3, 0.3, 1, 1, 1])
-            f = lambda e: design_derivative(e * v, np.zeros(5), z3, params)  # noqa: E731
-            lin = lambda e: lm.A @ (e * v)  # noqa: E731
+            def f(e, v=v):
+                return design_derivative(e * v, np.zeros(5), z3, params)
+
+            def lin(e, v=v):
+                return lm.A @ (e * v)
         else:
             v = rng.normal(size=5) * 3000.0
             v[2] = 0.0  # yaw command is linear in the model; keep it out of the ratio
-            f = lambda e: design_derivative(np.zeros(8), e * v, z3, params)  # noqa: E731
-            lin = lambda e: lm.B @ (e * v)  # noqa: E731
+            def f(e, v=v):
+                return design_derivative(np.zeros(8), e * v, z3, params)
+
+            def lin(e, v=v):
+                return lm.B @ (e * v)
         eps = (0.04, 0.02, 0.01) if direction == "state" else (0.4, 0.2, 0.1)
         errs = [np.linalg.norm(f(e) - lin(e)) for e in eps]
         sizes = [np.linalg.norm(lin(e)) for e in eps]

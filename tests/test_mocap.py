@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parent.parent
 RADA = [sys.executable, "-m", "app.cli"]
 RX_PI = np.diag([1.0, -1.0, -1.0])
 try:
-    import motioncapture  # noqa: F401
+    import motioncapture  # noqa: F401 - only whether the optional package is there
     HAVE_MOTIONCAPTURE = True
 except ImportError:
     HAVE_MOTIONCAPTURE = False

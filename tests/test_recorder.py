@@ -140,7 +140,7 @@ def test_sim_run_round_trip(tmp_path, params):
     for j, name in enumerate(MOTOR_NAMES):
         np.testing.assert_array_equal(scalars(df, f"/sim/motors/{name}"),
                                       [make_sample(k, "sim").motors[j] for k in range(TICKS)])
-    for j, name in enumerate(INPUT_NAMES):
+    for name in INPUT_NAMES:
         assert scalars(df, f"/sim/{name}").size == TICKS
     np.testing.assert_array_equal(scalars(df, "/sim/x"),
                                   [make_sample(k, "sim").positions[0] for k in range(TICKS)])
@@ -551,18 +551,18 @@ def _rotate(q_xyzw: np.ndarray, v) -> np.ndarray:
 
 
 def test_poses_draw_the_model_z_up():
-    l = 1.8288
+    mast = 1.8288
     cases = np.array([[0.0, 0.0, 0.0], [0.0, 0.2, 0.0], [0.2, 0.0, 0.0], [0.1, -0.15, 0.7]])
     xy = np.array([[1.0, 2.0]] * len(cases))
     translation, cart_q, mast_q = poses(cases, xy)
     np.testing.assert_allclose(translation, [[1.0, -2.0, 0.0]] * len(cases))
     np.testing.assert_allclose(mast_q[0], [0, 0, 0, 1], atol=1e-12)
     for (phi, theta, psi), tr, q in zip(cases, translation, mast_q, strict=False):
-        top_model = mast_top(phi, theta, psi, 1.0, 2.0, l)  # z down
-        top_drawn = tr + _rotate(q, [0.0, 0.0, l])  # the mast drawn along +z
+        top_model = mast_top(phi, theta, psi, 1.0, 2.0, mast)  # z down
+        top_drawn = tr + _rotate(q, [0.0, 0.0, mast])  # the mast drawn along +z
         np.testing.assert_allclose(top_drawn, top_model * [1, -1, -1], atol=1e-12)
-    assert _rotate(mast_q[1], [0, 0, l])[0] < 0  # positive pitch: top toward -x
-    assert _rotate(mast_q[2], [0, 0, l])[1] < 0  # positive roll: top toward model +y = drawn -y
+    assert _rotate(mast_q[1], [0, 0, mast])[0] < 0  # positive pitch: top toward -x
+    assert _rotate(mast_q[2], [0, 0, mast])[1] < 0  # positive roll: top toward model +y = drawn -y
     heading = _rotate(cart_q[3], [1.0, 0.0, 0.0])  # yaw 0.7: +x turns toward model +y
     np.testing.assert_allclose(heading, [np.cos(0.7), -np.sin(0.7), 0.0], atol=1e-12)
 

@@ -14,20 +14,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import viser
+from viser import transforms as vtf
 
-viser = pytest.importorskip("viser")
-
-from viser import transforms as vtf  # noqa: E402
-
-from app.console import scene as sc  # noqa: E402
-from app.console.scene import RobotScene, add_environment, follow_camera  # noqa: E402
-from app.vendor import viser_private  # noqa: E402
-from rada_model.dynamics import equilibrium_state  # noqa: E402
-from rada_model.kinematics import mast_top, rot_ep, rot_er  # noqa: E402
-from rada_model.kinematics import point_z_up as model_to_viewer  # noqa: E402
-from rada_model.kinematics import rotation_z_up as rot_to_viewer  # noqa: E402
-from rada_model.names import N_STATE, State  # noqa: E402
-from tests import browser as br  # noqa: E402
+from app.console import scene as sc
+from app.console.scene import RobotScene, add_environment, follow_camera
+from app.vendor import viser_private
+from rada_model.dynamics import equilibrium_state
+from rada_model.kinematics import mast_top, rot_ep, rot_er
+from rada_model.kinematics import point_z_up as model_to_viewer
+from rada_model.kinematics import rotation_z_up as rot_to_viewer
+from rada_model.names import N_STATE, State
+from tests import browser as br
 
 TOL = 1e-9
 

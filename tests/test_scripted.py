@@ -97,7 +97,7 @@ def test_a_real_robot_gates_the_script_by_the_deadman(scripted_rig):
     assert period(core, robot, clock).xdot_ref == 0.0  # the flag is gone: gated at once
 
 
-def test_the_console_takes_no_scripted_runs(rig):
+def test_the_console_takes_no_scripted_runs(rig):  # noqa: F811 - the fixture imported above
     core, robot, clock = rig
     period(core, robot, clock, flags=SIM)
     core.apply(cm.RunScenario(None, "excite"), clock.now)

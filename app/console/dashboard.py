@@ -499,7 +499,7 @@ class Dashboard:
                 last_k = (snap.k, snap.resets)
                 try:
                     self.draw(snap)
-                except Exception as e:  # a disappearing client must not stop the drawing
+                except Exception as e:  # noqa: BLE001 - a disappearing client must not stop the drawing
                     self.status.content = f"render error: {e}"
             many = len(self.server.get_clients()) > MANY_CLIENTS
             hz = RENDER_HZ_MANY if many else RENDER_HZ
@@ -509,7 +509,7 @@ class Dashboard:
                 next_gui = now + 1.0 / (GUI_HZ_MANY if many else GUI_HZ)
                 try:
                     self.update_gui(snap)
-                except Exception as e:
+                except Exception as e:  # noqa: BLE001 - nor the GUI's updates
                     self.status.content = f"gui error: {e}"
             next_t += period
             delay = next_t - time.perf_counter()

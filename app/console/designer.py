@@ -80,7 +80,7 @@ class Designer:
         # Redesigns solve their equations with python-control: imported now, at the start (the
         # start-up designs may not need it, their solutions on disk), not by the first slider
         # move, which would wait the 1.4 s of its import, or during the loop.
-        import control  # noqa: F401
+        import control  # noqa: F401 - imported for its cost now, as said above
         self._post = post
         self._pending: dict[str, tuple[object, float]] = {}
         self._cv = threading.Condition()
@@ -115,7 +115,7 @@ class Designer:
                 self._post(cm.SwapDesign(name=name, runtime=rt, info=info, requested_at=t_req))
             except ValueError as e:
                 self._post(cm.DesignFailed(name=name, reason=str(e)))
-            except Exception as e:  # a design must never take the console down
+            except Exception as e:  # noqa: BLE001 - a design must never take the console down
                 self._post(cm.DesignFailed(name=name, reason=f"design error: {e}"))
 
     def close(self) -> None:

@@ -107,7 +107,7 @@ class Liveness:
             waiter = await conn.ping()
             await asyncio.wait_for(waiter, 10 * LINK_TIMEOUT_S)  # no pile of pending pings
             self.last_pong[cid] = self.clock()
-        except Exception:  # a closing connection: viser reports the disconnection
+        except Exception:  # noqa: BLE001 - a closing connection: viser reports it
             pass
 
     async def _run(self) -> None:

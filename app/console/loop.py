@@ -143,7 +143,7 @@ class Session:
         for sink in self._sinks:
             try:
                 sink(snap)
-            except Exception as e:  # a sink (recorder) must not stop the loop
+            except Exception as e:  # noqa: BLE001 - a sink (recorder) must not stop the loop
                 self.core.say(f"sink: {e}")
 
     def _wait_for_wake(self, seconds: float) -> bool:

@@ -354,7 +354,7 @@ class SessionProcess:
                 for sink in self._sinks:
                     try:
                         sink(snap)
-                    except Exception as e:  # a sink must not stop the stream
+                    except Exception as e:  # noqa: BLE001 - a sink must not stop the stream
                         self.error = f"sink: {e}"
 
 
@@ -369,7 +369,7 @@ def _child_main(conn: Connection) -> None:
     except ValueError as e:  # reported to the parent, which raises it
         conn.send(("error", str(e)))
         return
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001 - anything else: one line to the parent
         conn.send(("error", f"the session could not start: {type(e).__name__}: {e}"))
         return
     out: queue.SimpleQueue = queue.SimpleQueue()

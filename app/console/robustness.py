@@ -148,7 +148,7 @@ def mc_main(conn, params, uncertainty_text: str | None = None, chunk: int = MC_C
         rows: list[dict] = []
         parts = chunks(n, chunk)
 
-        def sim(i):  # on the helper thread: the batch kernel releases the GIL
+        def sim(i, parts=parts, ctrl=ctrl):  # on the helper thread: the kernel frees the GIL
             return simulate_robots(spec, robots[parts[i].start:parts[i].stop], ctrl)
 
         nxt = pool.submit(sim, 0)
@@ -201,7 +201,7 @@ def tune_main(conn, params, uncertainty_text: str | None = None) -> None:
             continue
         stop = {"now": False, "end": False}
 
-        def should_stop() -> bool:
+        def should_stop(stop=stop) -> bool:
             nonlocal pending
             while conn.poll():
                 m = conn.recv()
@@ -211,7 +211,7 @@ def tune_main(conn, params, uncertainty_text: str | None = None) -> None:
                     pending = m if m[0] == "tune" else pending
             return stop["now"]
 
-        def progress(gen, elapsed, best) -> None:
+        def progress(gen, elapsed, best, job=job, budget=budget) -> None:
             conn.send(("tune_progress", job, {
                 "generation": gen, "seconds": elapsed, "budget": budget,
                 "evaluations": best.evaluations, "score": best.evaluation.score}))
@@ -312,7 +312,7 @@ class JobProcess:
                 return
             try:
                 self._on_message(msg)
-            except Exception:  # a display problem must not end the receiver
+            except Exception:  # noqa: BLE001 - a display problem must not end the receiver
                 pass
 
     def stop(self, timeout: float = 2.0) -> None:

@@ -141,7 +141,7 @@ class DelayLine:
             for d in ready:
                 try:
                     self._deliver(d)
-                except Exception as e:  # a failed delivery must not stop the line
+                except Exception as e:  # noqa: BLE001 - a failed delivery must not stop the line
                     self.errors += 1
                     self.last_error = f"{type(e).__name__}: {e}"
 

@@ -151,8 +151,8 @@ TELEMETRY_FIELDS: tuple[tuple[str, str, str, str], ...] = HEADER_FIELDS + (
     + tuple((n, "d", "m", "measured position, earth frame") for n in POSITION_NAMES)
     + tuple((n, "d", "PWM", "controller command U, eq. 6.2") for n in INPUT_NAMES)
     + tuple((n, "f", "PWM", "motor command after mixing, eq. 3.37") for n in MOTOR_NAMES)
-    + tuple((r, "d", _OUTPUT_UNITS[o], "reference in force") for r, o in zip(REF_NAMES,
-                                                                             OUTPUT_NAMES, strict=False))
+    + tuple((r, "d", _OUTPUT_UNITS[o], "reference in force")
+            for r, o in zip(REF_NAMES, OUTPUT_NAMES, strict=False))
     + tuple((n, "f", "V", "battery voltage") for n in BATTERY_NAMES)
     + (("controller", "B", "-", f"controller in use: {_CONTROLLER_CODES}"),
        ("flags", "H", "-", "status bits: 0 armed, 1 fallen, 2 heartbeat lost, "

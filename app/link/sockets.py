@@ -219,7 +219,7 @@ class _Receiver(Generic[P]):
     def _handle(self, data: memoryview, now: float) -> None:
         try:
             rec = self.endpoint.open(data)
-        except Exception as e:  # a decoder bug must not kill the thread
+        except Exception as e:  # noqa: BLE001 - a decoder bug must not kill the thread
             rec = Reception("internal")
             with self._lock:
                 self._monitor.last_error = f"internal: {type(e).__name__}: {e}"
@@ -235,7 +235,7 @@ class _Receiver(Generic[P]):
                     self._on_packet(pkt, now)
                 else:
                     self._on_packet(pkt, now, counts)
-            except BaseException as e:  # the callback must never kill the thread
+            except BaseException as e:  # noqa: BLE001 - the callback must never kill the thread
                 with self._lock:
                     self._monitor.error("callback", e)
 

@@ -90,7 +90,8 @@ def _state_unit(s: State) -> str:
         return "m"
     if s in (State.XDOT, State.YDOT):
         return "m/s"
-    if s in (State.PHIDOT, State.THETADOT, State.PSIDOT, State.OMEGA1, State.OMEGA2, State.OMEGA3, State.OMEGA4):
+    if s in (State.PHIDOT, State.THETADOT, State.PSIDOT, State.OMEGA1, State.OMEGA2, State.OMEGA3,
+             State.OMEGA4):
         return "rad/s"
     return "rad"
 

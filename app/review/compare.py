@@ -225,7 +225,8 @@ def compare(log: RobotLog, params, controller: str | None = None,
                         else float(real_m[k] - sim_m[k])) for k in real_m}
         rms = rms_difference(log.y, sy)
         fits = fit_percent(log.y, sy)
-        fit = {n: (float(v) if np.isfinite(v) else None) for n, v in zip(OUTPUT_NAMES, fits, strict=False)}
+        fit = {n: (float(v) if np.isfinite(v) else None)
+               for n, v in zip(OUTPUT_NAMES, fits, strict=False)}
         if rec is not None:
             if step is not None:
                 tag = f"{ctrl} {step.axis}"
@@ -329,7 +330,8 @@ def format_result(res: CompareResult) -> str:
     else:
         lines.append("step test: none found")
     lines += ["", "  RMS real - sim over the whole log, and the simulation's fit:"]
-    for (k, v), f in zip(res.rms.items(), res.fit.values() if res.fit else [None] * 5, strict=False):
+    fits = res.fit.values() if res.fit else [None] * 5
+    for (k, v), f in zip(res.rms.items(), fits, strict=False):
         name, unit = k.rsplit("_", 1)
         fit = "" if f is None else f"   fit {f:6.1f} %"
         lines.append(f"  {name:<16}{v:>11.4g}  {'deg' if unit == 'deg' else 'm/s'}{fit}")
@@ -422,7 +424,8 @@ def run(args: argparse.Namespace) -> int:
         loaded.append(log)
     steps = [find_step(log.refs, log.sim_time)[0] for log in loaded]
     if len({s.axis for s in steps if s is not None}) > 1:  # before anything is written
-        which = ", ".join(f"{label}: {s.axis if s else 'none'}" for label, s in zip(labels, steps, strict=False))
+        which = ", ".join(f"{label}: {s.axis if s else 'none'}"
+                          for label, s in zip(labels, steps, strict=False))
         raise ValueError(f"the runs have no common signal: their step tests are on different "
                          f"axes ({which})")
     results = [compare(log, params, args.controller, out, plant=plant)

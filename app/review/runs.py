@@ -55,7 +55,8 @@ LABEL_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 SKIPPED = ("/__properties",)
 """Entities not copied into the combined recording (the recording's own properties)."""
 UNITS = {**{n: u for _, names, units in GROUPS for n, u in zip(names, units, strict=False)},
-         **dict(zip(REF_NAMES, OUTPUT_UNITS, strict=False)), **dict(zip(MOCAP_NAMES, MOCAP_UNITS, strict=False))}
+         **dict(zip(REF_NAMES, OUTPUT_UNITS, strict=False)),
+         **dict(zip(MOCAP_NAMES, MOCAP_UNITS, strict=False))}
 """Unit of each signal below its source (``theta``, ``motors/u1``, ``xdot_ref``, ...)."""
 
 
@@ -278,7 +279,8 @@ def multi_blueprint(labels: Sequence[str]):
         name=f"commands U [{CMD_UNIT}], every run", origin="/",
         contents=[f"/{run}{entity(s, n)}" for run in labels for s in ("real", "sim")
                   for n in INPUT_NAMES])
-    left = rrb.Vertical(rrb.Horizontal(series("xdot", "x velocity"), series("theta", "pitch theta")),
+    left = rrb.Vertical(rrb.Horizontal(series("xdot", "x velocity"),
+                                       series("theta", "pitch theta")),
                         rrb.Horizontal(series("ydot", "y velocity"), series("phi", "roll phi")),
                         rrb.Horizontal(series("psi", "yaw psi"), commands))
     scene = rrb.Spatial3DView(name="robots", origin="/",
@@ -336,7 +338,7 @@ def combine(runs: Sequence[Run], out: str | os.PathLike) -> None:
     rec = rr.RecordingStream(REVIEW_APP_ID, recording_id=str(uuid.uuid4()))
     try:
         rec.save(os.fspath(out), default_blueprint=multi_blueprint([r.label for r in runs]))
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:  # noqa: BLE001 - rerun raises assorted errors on a file it cannot write
         raise ValueError(f"cannot write the combined recording {out}: {e}") from None
     try:
         for i, run in enumerate(runs):

@@ -4,21 +4,17 @@ A chunk is a range of robots of a sweep (``controllers.montecarlo.run_samples``)
 depends only on the sweep's spec and its index, so both engines give the same rows, bit for
 bit, whatever the chunking (``tests/test_engine.py`` compares them on a real cluster).
 
-* :class:`LocalEngine`: the compiled batch over all cores of this machine, no extra service.
-  The batch kernel releases the GIL, so the next chunk simulates on a helper thread while this
-  one's metrics are computed.
-* :class:`DaskEngine`: an existing ``dask.distributed`` cluster (``--scheduler tcp://HOST:PORT``).
-  Each chunk (hundreds of rollouts) is one task (``app.studies.dask_worker``, the code that runs on the
-  workers: the project must be installed there). A worker plugin, registered on every worker and
-  on any that joins later, sets the worker's numba threads (the host's cores shared among the
-  workers on it: ``NUMBA_NUM_THREADS`` before numba loads, ``numba.set_num_threads`` in each
-  task thread) and warms the compiled kernels on a thread of its own before the first task
-  runs. Within a worker one chunk simulates at a time (the kernel uses the worker's cores);
-  metrics of other chunks go on meanwhile. A worker that dies costs its chunk a retry on another
-  (Dask reschedules the tasks of a lost worker); a task that raises is retried twice.
+* :class:`LocalEngine`: the compiled batch over all cores of this machine, no extra service; the
+  next chunk simulates on a helper thread (the kernel releases the GIL) while this one's metrics
+  are computed.
+* :class:`DaskEngine`: an existing ``dask.distributed`` cluster (``--scheduler tcp://HOST:PORT``),
+  one task per chunk (``app.studies.dask_worker`` runs on the workers: the project must be
+  installed there). A worker plugin sets each worker's numba threads (its host's cores shared
+  among the workers there) and warms the kernels before the first task; a lost worker costs its
+  chunk a retry elsewhere, a task that raises is retried twice.
 
-:func:`run_chunks` drives either with a progress bar on the terminal (``tqdm``, on stderr, only
-when it is a terminal) and stops on Ctrl-C, keeping the chunks finished.
+:func:`run_chunks` drives either with a progress bar on a terminal and stops on Ctrl-C, keeping
+the chunks finished.
 """
 
 from __future__ import annotations
@@ -105,7 +101,7 @@ def run_chunks(engine, spec, chunks: list[range], progress: bool | None = None,
         run.interrupted = True
     except ValueError:
         raise
-    except Exception as e:  # a chunk failed for good (its retries spent, a lost cluster)
+    except Exception as e:  # noqa: BLE001 - a chunk failed for good (retries spent, cluster lost)
         run.error = f"{type(e).__name__}: {' '.join(str(e).split())}"
     finally:
         close = getattr(it, "close", None)
@@ -177,12 +173,12 @@ class DaskEngine:
         self.address = address
         try:
             self.client = Client(address, timeout=connect_timeout, set_as_default=False)
-        except Exception as e:  # OSError, TimeoutError, a malformed address
+        except Exception as e:  # noqa: BLE001 - OSError, TimeoutError, a malformed address
             reason = " ".join(str(e).split()) or type(e).__name__
             raise ValueError(f"cannot reach the Dask scheduler at {address}: {reason}") from None
         try:
             self.client.wait_for_workers(min_workers, timeout=worker_wait)
-        except Exception:
+        except Exception:  # noqa: BLE001 - a TimeoutError, or the scheduler gone meanwhile
             self.client.close()
             raise ValueError(f"the Dask scheduler at {address} has fewer than {min_workers} "
                              f"worker(s) (waited {worker_wait:g} s)") from None

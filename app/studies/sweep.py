@@ -1,10 +1,10 @@
 """``rada sweep`` and ``rada scenario --replay``: Monte Carlo over the robot's uncertainty on the
 command line, its results files, the replay of any robot and recordings of the worst.
 
-The work is ``controllers.montecarlo``'s; the chunks run on ``app.studies.engine`` (this process, or a Dask
-cluster with ``--scheduler``). A results file (``--out``) is Parquet or CSV: one row per robot
-(``SweepSpec.columns``: its index, seed, fall, drawn values, and per axis status, fall time and
-metrics; a metric never met is empty) and the sweep itself as metadata (Parquet: the schema's
+The work is ``controllers.montecarlo``'s; the chunks run on ``app.studies.engine`` (this process,
+or a Dask cluster with ``--scheduler``). A results file (``--out``) is Parquet or CSV: one row per
+robot (``SweepSpec.columns``: its index, seed, fall, drawn values, and per axis status, fall time
+and metrics; a metric never met is empty) and the sweep itself as metadata (Parquet: the schema's
 ``rada.sweep`` key; CSV: a first line ``# rada.sweep {...}``), so that
 ``rada scenario --replay FILE:K`` rebuilds robot ``K`` and its controller from the file alone.
 """
