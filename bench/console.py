@@ -137,7 +137,7 @@ def measure_robust(console, seconds: float, every: float) -> dict:
     def changes():
         i = 0
         while not stop.is_set():
-            w = console.dashboard._weights_now()
+            w = console.dashboard.weights_now()
             w["Q_x"][0] = 120.0 * (1.0 + 0.05 * (i % 5))
             i += 1
             done = panel.mc_done_jobs
@@ -173,7 +173,7 @@ def control_experiment(console, n: int, seconds: float) -> dict:
 
     from playwright.sync_api import sync_playwright
 
-    from tests import browser as br
+    from bench import browser as br
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -230,8 +230,8 @@ def run_mode(mode: str, counts: list[int], seconds: float, robust: bool = False,
 
     from app.console.process import SessionSpec
     from app.console.server import start_console
+    from bench import browser as br
     from rada_model.parameter_sets import parameter_set
-    from tests import browser as br
 
     emulator = None
     if mode == "hardware":

@@ -64,7 +64,7 @@ def browser_client(url: str) -> int:
     """The helper process: one page of the console, open until stdin closes."""
     from playwright.sync_api import sync_playwright
 
-    from tests import browser as br
+    from bench import browser as br
     with sync_playwright() as pw:
         browser = br.launch(pw)
         br.open_console(browser, url, 1000, 700, timeout_s=180)

@@ -1,21 +1,27 @@
-"""Playwright helpers for the browser tests: Debian's Chromium, never a downloaded browser."""
+"""Playwright helpers for the browser tests: the console's page driven as the benchmarks drive
+it (``bench/browser.py``: Debian's Chromium, never a downloaded browser), and what the tests do
+on it (sliders, folders, a held button, a crowd of other clients)."""
 
 from __future__ import annotations
 
-import os
 import re
 import time
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run",
-                 "--disable-quic"]
-
-
-def launch(pw, *extra_args: str):
-    return pw.chromium.launch(executable_path=CHROMIUM, headless=True,
-                              args=CHROMIUM_ARGS + list(extra_args))
-
+from bench.browser import (  # noqa: F401 - the tests use them through this module
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    PAGE_CANVAS_SCALE,
+    PAGE_FRAME_RATE,
+    chromium_pids,
+    frame_rate_cap,
+    launch,
+    no_raised_priority,
+    open_console,
+    renice_browsers,
+    wait_connected,
+    wait_loaded,
+)
+from tests import helpers
 
 CROWD_ARGS = ("--process-per-site",)
 """The crowd's browser keeps the tabs of one site in one renderer process, as Chrome does when
@@ -27,55 +33,6 @@ process each, and the ten loaded in 20-23 s against 22-23 s."""
 def launch_crowd(pw):
     """The browser for :func:`open_crowd`'s pages."""
     return launch(pw, *CROWD_ARGS)
-
-
-PAGE_FRAME_RATE = 10.0
-"""Frames per second a test's page draws at most: half of what Chromium draws the console's
-scene at in software on this machine anyway (17-22), at a fraction of the cost (the console's
-browser tests took 134 s of CPU at 15, 121 s at 10)."""
-PAGE_CANVAS_SCALE = 0.5
-"""The 3D view's pixels per CSS pixel on a test's page (viser's ``fixedDpr``): the GUI is
-laid out and hit-tested as ever, the scene is drawn at a quarter of the pixels."""
-
-
-def frame_rate_cap(fps: float) -> str:
-    """A page script that lets the page draw at most ``fps`` frames per second: its
-    ``requestAnimationFrame`` callbacks run on a timer. viser draws on demand, and while
-    updates come it draws every frame it can; in software, on two cores, every frame costs
-    about 0.1 s of CPU at full size, so a page left at its own pace takes 1.2-1.5 cores and
-    starves the console it tests. (viser also applies its websocket messages in these
-    callbacks: a message waits at most ``1 / fps``, 100 ms at :data:`PAGE_FRAME_RATE`.)"""
-    return (f"window.requestAnimationFrame = cb => setTimeout(() => cb(performance.now()), "
-            f"{1000.0 / fps:.0f});")
-
-
-def open_console(browser, url: str, width: int = 1400, height: int = 900,
-                 timeout_s: float = 30.0):
-    """A page of the console at ``url``, loaded: drawing at most :data:`PAGE_FRAME_RATE`
-    frames per second, its 3D view at :data:`PAGE_CANVAS_SCALE`."""
-    page = browser.new_page(viewport={"width": width, "height": height})
-    page.add_init_script(frame_rate_cap(PAGE_FRAME_RATE))
-    page.goto(f"{url}?fixedDpr={PAGE_CANVAS_SCALE}", timeout=timeout_s * 1000)
-    wait_loaded(page, timeout_s)
-    wait_connected(page, timeout_s)
-    no_raised_priority()
-    return page
-
-
-def wait_loaded(page, timeout_s: float) -> None:
-    """Until the page shows its 3D canvas and the GUI's "Teleop" folder."""
-    page.wait_for_function("""() => [...document.querySelectorAll('canvas')]
-                                     .some(c => c.width * c.height > 0)""",
-                           timeout=timeout_s * 1000)
-    page.get_by_text("Teleop", exact=True).first.wait_for(timeout=timeout_s * 1000)
-
-
-def wait_connected(page, timeout_s: float) -> None:
-    """Until the console has taken the page as a client: its "You are client N" line and the
-    deadman's release script (``app.console.release``), both sent when the client connects."""
-    page.get_by_text("You are client").first.wait_for(timeout=timeout_s * 1000)
-    page.wait_for_function("() => window.__radaRelease !== undefined",
-                           timeout=timeout_s * 1000)
 
 
 def label(page, text: str):
@@ -99,72 +56,14 @@ def number(page, text: str) -> float:
     return float(page.get_by_label(text, exact=True).first.input_value())
 
 
-def wait_until(fn, timeout: float = 10.0, interval: float = 0.1):
-    end = time.monotonic() + timeout
-    last = None
-    while time.monotonic() < end:
-        last = fn()
-        if last:
-            return last
-        time.sleep(interval)
-    raise AssertionError(f"condition not met within {timeout} s (last value {last!r})")
+def wait_until(fn, timeout: float = 10.0, interval: float = 0.1, what: str = "the condition"):
+    """:func:`tests.helpers.wait_until`, asking a page at most ten times a second."""
+    return helpers.wait_until(fn, timeout, interval, what)
 
 
 def expand_folder(page, title: str) -> None:
     page.get_by_text(title, exact=True).first.click()
     time.sleep(0.3)
-
-
-def chromium_pids() -> set[int]:
-    """The process ids of every Chromium process now."""
-    out = set()
-    for pid in os.listdir("/proc"):
-        if pid.isdigit():
-            try:
-                with open(f"/proc/{pid}/comm") as f:
-                    if "chrom" in f.read():
-                        out.add(int(pid))
-            except OSError:
-                pass
-    return out
-
-
-def no_raised_priority() -> None:
-    """Chromium run as root raises its browser and GPU processes to nice -8 (display-critical
-    work). Here the page renders its WebGL scene in software, so those processes would preempt
-    the console's own 100 Hz loops on this 2-core machine (in use the browser has a GPU, or a
-    machine of its own). Every Chromium thread above the normal priority goes back to nice 0."""
-    for pid in chromium_pids():
-        try:
-            for tid in _threads(pid):
-                if os.getpriority(os.PRIO_PROCESS, tid) < 0:
-                    os.setpriority(os.PRIO_PROCESS, tid, 0)
-        except OSError:  # gone meanwhile
-            pass
-
-
-def _threads(pid: int) -> list[int]:
-    """The thread ids of a process (nice is per thread on Linux)."""
-    return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
-
-
-def renice_browsers(exclude: set[int] = frozenset()) -> None:
-    """Lowest CPU priority for every Chromium process but ``exclude``: on this 2-core machine
-    the clients' software WebGL would otherwise starve the server, which in use runs on its own
-    machine.
-
-    Two settings, because Playwright starts Chromium in a session of its own: with the
-    kernel's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``) a thread's
-    nice only ranks it within its session's group, and the groups share the CPU as equals. So
-    the browsers' group gets nice 19 too (``/proc/<pid>/autogroup``), not only their threads."""
-    for pid in chromium_pids() - set(exclude):
-        try:
-            for tid in _threads(pid):
-                os.setpriority(os.PRIO_PROCESS, tid, 19)
-            with open(f"/proc/{pid}/autogroup", "w") as f:
-                f.write("19")
-        except OSError:
-            pass
 
 
 def slider_box(page, text: str) -> float:

@@ -23,6 +23,28 @@ def pytest_configure(config):
     _become_subreaper()
 
 
+_retries: list[tuple[str, str]] = []  # (test, what it said) of every retry in this run
+
+
+def pytest_warning_recorded(warning_message, when, nodeid, location):
+    """Count the tests that tried a step again (``tests.helpers.retried``), on every worker."""
+    from tests.helpers import Retry
+    if issubclass(warning_message.category, Retry):
+        _retries.append((nodeid, str(warning_message.message)))
+
+
+def pytest_terminal_summary(terminalreporter):
+    """A retry is a flake: each one is listed, and counted, at the end of the report."""
+    if not _retries:
+        return
+    terminalreporter.section("retries", sep="=", yellow=True)
+    for nodeid, message in _retries:
+        terminalreporter.write_line(f"RETRIED {nodeid}: {message}")
+    n = len(_retries)
+    terminalreporter.write_line(f"{n} retr{'y' if n == 1 else 'ies'} in "
+                                f"{len({t for t, _ in _retries})} test(s)", yellow=True)
+
+
 def _own_design_cache() -> None:
     """The Riccati solutions the suite's processes keep on disk (``controllers.riccati``) go to
     a folder of this run, shared by its workers and every process they start (they inherit the

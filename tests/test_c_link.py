@@ -15,7 +15,6 @@ import math
 import os
 import random
 import shutil
-import socket
 import subprocess
 import time
 from pathlib import Path
@@ -37,6 +36,7 @@ from app.link.protocol import (
     decode_frame,
 )
 from app.link.sockets import CommandSender, TelemetryReceiver
+from tests.helpers import free_udp_port
 from tests.test_link import (
     CORPUS_KEY,
     KEY,
@@ -433,14 +433,6 @@ def onboard(tmp_path_factory, params) -> dict[str, Path]:
             for name, flags in BUILDS.items()}
 
 
-def _free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 @pytest.mark.realtime
 @pytest.mark.parametrize("build, keyed", [("strict", True), ("strict", False),
                                           ("sanitized", True)])
@@ -457,7 +449,7 @@ def test_the_onboard_example_follows_commands_and_falls_back_without_them(onboar
     packets = []
     with TelemetryReceiver(0, endpoint=console, on_packet=lambda p, t: packets.append((p, t))
                            ) as rx:
-        cmd_port = _free_port()
+        cmd_port = free_udp_port()
         proc = subprocess.Popen([str(onboard[build]), "--listen", f"127.0.0.1:{cmd_port}",
                                  "--console", f"127.0.0.1:{rx.port}", *key_args,
                                  "--duration", "3.0"], stdout=subprocess.PIPE,

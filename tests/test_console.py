@@ -21,6 +21,7 @@ from app.console.teleop import HOLD_TIMEOUT_S
 from controllers import lqg
 from rada_model.parameter_sets import parameter_set
 from tests import browser as br
+from tests.helpers import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 RADA = [sys.executable, "-m", "app.cli"]
@@ -33,12 +34,6 @@ def port_is_free(port: int) -> bool:
             return True
         except OSError:
             return False
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_sim_console(params, **config):

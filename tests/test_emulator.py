@@ -39,6 +39,7 @@ from app.robot.emulator import (
 )
 from app.robot.emulator import run as run_command
 from rada_model.names import Output, State
+from tests.helpers import wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 READY = re.compile(r"^RADA robot emulator \((ideal|reality), (lqg|pid|lqg-split)\): "
@@ -64,13 +65,8 @@ class Rig:
     def wait_for(self, pred, timeout: float = 3.0) -> Telemetry:
         """The first packet (from now on) satisfying ``pred``."""
         start = len(self.packets())
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for p, _ in self.packets()[start:]:
-                if pred(p):
-                    return p
-            time.sleep(0.01)
-        raise AssertionError("no telemetry packet satisfied the condition in time")
+        return wait_until(lambda: next((p for p, _ in self.packets()[start:] if pred(p)), None),
+                          timeout, 0.01, "a telemetry packet satisfying the condition")
 
     def drive(self, seconds: float, psi=0.0, xdot=0.0, ydot=0.0, stop=False,
               rate_hz: float = 50.0) -> list[int]:

@@ -27,6 +27,7 @@ from app.link.sockets import CommandReceiver, CommandSender, TelemetryReceiver, 
 from app.snapshot import Health
 from controllers.mixing import Mixing
 from rada_model.names import Output
+from tests.helpers import free_udp_port, retried, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 RADA = [sys.executable, "-m", "app.cli"]
@@ -34,18 +35,9 @@ RERUN = str(Path(sys.executable).parent / "rerun")
 DT = 0.01
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait(condition, what: str, timeout: float = 5.0) -> None:
     """Wait for a loopback datagram to be handled by a receiver thread (no timing logic)."""
-    end = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < end, what
-        time.sleep(0.0005)
+    wait_until(condition, timeout, 0.0005, what)
 
 
 class FakeClock:
@@ -312,10 +304,7 @@ def test_the_emulated_robot_follows_a_held_deadman_and_stops_on_release(params):
     s.add_sink(lambda snap: gates.append(snap.gate))
     s.start()
     try:
-        end = time.monotonic() + 10.0
-        while s.latest.robot_time is None:
-            assert time.monotonic() < end
-            time.sleep(0.02)
+        wait_until(lambda: s.latest.robot_time is not None, 10.0, what="telemetry")
         for attempt in range(2):
             gates.clear()
             s.submit(cm.SetReference(1, "x", 0.3))
@@ -326,6 +315,7 @@ def test_the_emulated_robot_follows_a_held_deadman_and_stops_on_release(params):
             held = s.latest.refs[Output.XDOT] == pytest.approx(0.3, abs=1e-6)
             if held or attempt == 1 or GATE_STALE not in gates:
                 break
+            retried(1, 1, f"teleop's stale-link stop ended the hold (gates {sorted(set(gates))})")
         assert held, f"reference {s.latest.refs[Output.XDOT]} while held; gates seen: " \
             f"{sorted(set(gates))}; {s.latest.message}"
         assert s.latest.main.y[Output.XDOT] == pytest.approx(0.3, abs=0.03)
@@ -430,7 +420,7 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
             br.renice_browsers(exclude=ours)
             b = br.launch(pw)
             page = br.open_console(b, console.url, 1024, 720)
-            retried = []
+            before = []
             log = []
             console.session.add_sink(lambda s: log.append((time.time(), s)))
             for attempt in range(2):
@@ -444,7 +434,7 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
                 except AssertionError:  # say why (a stale link's stop zeroes the target)
                     latest = console.session.latest
                     raise AssertionError(f"target {latest.targets[0]} after 20 steps of 0.01: "
-                                         f"{latest.message} (before: {retried})") from None
+                                         f"{latest.message} (before: {before})") from None
                 assert console.session.latest.refs[Output.XDOT] == 0.0
                 start = len(log)
                 released = br.hold_button(page, "Hold to drive", 8.0)
@@ -459,8 +449,9 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
                 stale = all(f[1] == GATE_STALE or f[2].startswith("telemetry stale")
                             for f in falls)
                 assert attempt == 0 and stale, \
-                    f"the reference in force fell while held: {falls[:3]} (before: {retried})"
-                retried = falls[:3]
+                    f"the reference in force fell while held: {falls[:3]} (before: {before})"
+                before = falls[:3]
+                retried(1, 1, f"the robot's telemetry went stale while held: {before}")
             assert len(console.server.get_clients()) >= 11
             b.close()
             crowd.close()
@@ -725,10 +716,7 @@ def test_at_20_percent_loss_the_deadman_holds_the_link_line_shows_it_and_every_l
         session.add_sink(seen.append)
         session.start()
         try:
-            end = time.monotonic() + 10.0
-            while session.latest.robot_time is None:
-                assert time.monotonic() < end, "no telemetry"
-                time.sleep(0.02)
+            wait_until(lambda: session.latest.robot_time is not None, 10.0, what="telemetry")
             for attempt in range(2):
                 # the deadman held through the lossy network: once up, the robot's reference
                 # stays up. Tried again, once, if it fell only because teleop's stale-link stop
@@ -751,6 +739,7 @@ def test_at_20_percent_loss_the_deadman_holds_the_link_line_shows_it_and_every_l
                     break
                 stale = all(f[2].startswith("telemetry stale") for f in falls)
                 assert attempt == 0 and stale, falls[:4]
+                retried(1, 1, f"teleop's stale-link stop ended the hold: {falls[:2]}")
         finally:
             session.stop()
             rec.close()

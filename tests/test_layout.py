@@ -14,7 +14,10 @@ pytestmark = pytest.mark.pure
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("rada_model", "controllers", "app")
-LAYER = {"rada_model": 0, "controllers": 1, "app": 2}
+LAYER = {"rada_model": 0, "controllers": 1, "app": 2, "bench": 3}
+SCRIPTS = ("bench",)
+"""The benchmarks, above the packages: they may import any package (and each other), no test
+module, and no module's private names."""
 
 
 def module_name(path: Path) -> str:
@@ -24,7 +27,7 @@ def module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def sources(folders=PACKAGES) -> dict[str, ast.Module]:
+def sources(folders=PACKAGES + SCRIPTS) -> dict[str, ast.Module]:
     out = {}
     for pkg in folders:
         for path in sorted((ROOT / pkg).rglob("*.py")):
@@ -73,6 +76,29 @@ def test_the_layers_are_one_way(graph):
     wrong = [(a, b) for a, targets in edges.items() for b in targets
              if LAYER[b.split(".")[0]] > LAYER[a.split(".")[0]]]
     assert not wrong, wrong
+
+
+def test_the_benchmarks_import_no_test_module():
+    found = []
+    for mod, tree in sources(SCRIPTS).items():
+        for node in ast.walk(tree):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level
+                     else [])
+            found += [f"{mod}: {n}" for n in names if n.split(".")[0] == "tests"]
+    assert not found, found
+    assert len(sources(SCRIPTS)) >= 10  # the benchmarks are read (a moved folder fails here)
+
+
+def test_the_benchmarks_use_no_private_name():
+    """A benchmark measures through the public interface: no ``_``-prefixed attribute of any
+    object but its own (``console.dashboard._weights_now()`` was one)."""
+    found = [f"{mod}: .{node.attr} ({node.lineno})" for mod, tree in sources(SCRIPTS).items()
+             for node in ast.walk(tree)
+             if isinstance(node, ast.Attribute) and node.attr.startswith("_")
+             and not node.attr.startswith("__")
+             and not (isinstance(node.value, ast.Name) and node.value.id == "self")]
+    assert not found, found
 
 
 def test_there_are_no_import_cycles(graph):
@@ -206,7 +232,7 @@ def private_uses(tree: ast.Module) -> list[str]:
 
 
 def test_only_the_fences_touch_viser_and_reruns_private_interfaces():
-    trees = sources(PACKAGES + ("bench", "tests"))
+    trees = sources(PACKAGES + SCRIPTS + ("tests",))
     bad = {m: uses for m, t in trees.items() if m not in FENCES and (uses := private_uses(t))}
     assert not bad, f"third-party internals outside app/vendor/: {bad}"
     for fence in FENCES:  # each fence still holds what it fences (else this test sees nothing)

@@ -29,7 +29,8 @@ from app.mocap.source import (
 from app.snapshot import Health
 from rada_model.kinematics import rot_ep
 from tests.clirun import rada
-from tests.test_hardware import FakeClock, ScriptedRobot, free_udp_port, period, rows
+from tests.helpers import free_udp_port, wait_until
+from tests.test_hardware import FakeClock, ScriptedRobot, period, rows
 
 ROOT = Path(__file__).resolve().parent.parent
 RADA = [sys.executable, "-m", "app.cli"]
@@ -144,10 +145,7 @@ def test_the_status_by_ticks():
 
 # ---------------------------------------------------------------------------- the client process
 def wait_for(cond, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < end, what
-        time.sleep(0.02)
+    wait_until(cond, timeout, what=what)
 
 
 @pytest.mark.realtime

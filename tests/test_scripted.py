@@ -26,10 +26,10 @@ from controllers.scripts import EXCITE_END_S, SCENARIOS, ExciteScript, scenario_
 from controllers.steptest import StepScript
 from rada_model.names import Output
 from tests.clirun import rada
+from tests.helpers import free_udp_port, retried
 from tests.test_hardware import (
     FakeClock,
     ScriptedRobot,
-    free_udp_port,
     period,
     rig,  # noqa: F401 - the fixture
     rows,
@@ -265,6 +265,7 @@ def test_scenario_against_the_emulator_process_exits_by_itself(tmp_path):
         stale = r.returncode == 1 and "stopped before its end (telemetry stale" in r.stdout
         if not (stale and attempt < tries - 1):
             break
+        retried(attempt + 1, tries - 1, "teleop's stale-link stop ended the script")
     assert r.returncode == 0, r.stdout + r.stderr
     assert "scripted run step-x done" in r.stdout and "rise_s" in r.stdout
     assert rows(out, "/real/xdot") > 2000

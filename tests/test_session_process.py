@@ -15,19 +15,14 @@ from rerun.chunk import RrdReader
 from app.console import commands as cm
 from app.console.process import SessionProcess, SessionSpec
 from controllers.weights import preset_data
+from tests.helpers import wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.realtime  # a child process running its loop on the wall clock
 
 
 def wait_for(fn, timeout=20.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = fn()
-        if v:
-            return v
-        time.sleep(0.02)
-    raise AssertionError("condition not reached")
+    return wait_until(fn, timeout, what="the session's state")
 
 
 @pytest.fixture(scope="module")

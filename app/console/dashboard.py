@@ -271,10 +271,12 @@ class Dashboard:
         # "Robustness": a Monte Carlo after each redesign and the Tune action, each in a child
         # process of its own (app/console/robustness.py)
         from app.console.robustness import RobustnessPanel
-        self.robust = RobustnessPanel(gui, self.params, self._accept_weights, self._weights_now)
-        self.robust.redesigned("lqg", self._weights_now())
+        self.robust = RobustnessPanel(gui, self.params, self._accept_weights, self.weights_now)
+        self.robust.redesigned("lqg", self.weights_now())
 
-    def _weights_now(self) -> dict:
+    def weights_now(self) -> dict:
+        """The sliders' LQG weights now (a copy): the Robustness folder's start, and what a
+        benchmark changes."""
         with self._lock:
             return {k: list(v) for k, v in self.weights.items()}
 

@@ -1,0 +1,71 @@
+"""What the tests share for waiting, ports and retries.
+
+* :func:`wait_until`: poll a predicate until it holds, or fail the test saying what was awaited
+  and the last value seen;
+* :func:`free_port`: a port nothing listens on now (TCP or UDP);
+* :func:`retried`: a test that tries a timing-sensitive step again says so, as a
+  :class:`Retry` warning that pytest's report shows and ``tests/conftest.py`` counts: a retry is
+  a flake made visible, never hidden.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+import warnings
+from collections.abc import Callable
+from typing import TypeVar
+
+T = TypeVar("T")
+
+
+def wait_until(predicate: Callable[[], T], timeout: float = 10.0, interval: float = 0.02,
+               what: str = "the condition") -> T:
+    """Call ``predicate`` every ``interval`` seconds until it returns something true; return it.
+
+    Parameters
+    ----------
+    predicate : callable
+        Returns a value; a true one ends the wait.
+    timeout : float
+        Seconds to wait at most (the predicate is called once more at the end).
+    interval : float
+        Seconds between calls.
+    what : str
+        What is awaited, for the failure message.
+
+    Raises
+    ------
+    AssertionError
+        ``"<what> not met within <timeout> s (last value: ...)"``.
+    """
+    end = time.monotonic() + timeout
+    while True:
+        last = predicate()
+        if last:
+            return last
+        if time.monotonic() >= end:
+            raise AssertionError(f"{what} not met within {timeout:g} s (last value: {last!r})")
+        time.sleep(interval)
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port on 127.0.0.1 that nothing is bound to now (``socket.SOCK_DGRAM``: a UDP port)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_udp_port() -> int:
+    """:func:`free_port` for UDP."""
+    return free_port(socket.SOCK_DGRAM)
+
+
+class Retry(UserWarning):
+    """A test tried a step again (``tests/conftest.py`` counts these in the report)."""
+
+
+def retried(attempt: int, of: int, reason: str) -> None:
+    """Say that a test tries again: attempt ``attempt`` (1 for the first retry) of ``of`` more,
+    because of ``reason``. Shown in pytest's warnings summary and counted at the end."""
+    warnings.warn(Retry(f"retry {attempt} of {of}: {reason}"), stacklevel=2)
