@@ -4,8 +4,7 @@ Times ``controllers.lqg.design_lqg`` (ZOH discretisation, PBH checks, two Riccat
 the controller matrices, closed-loop poles) on the cached linearisation, as a slider redesign
 does, and the subsystem designs. Anchor in the same run: one bare ``scipy.linalg.
 solve_discrete_are`` on the same augmented 13-state plant (the irreducible core).
-OPENBLAS_NUM_THREADS=1 is set before numpy loads (measured: about 20x faster on this 2-core
-machine).
+OPENBLAS_NUM_THREADS=1 is set before numpy loads (``app.runtime.setup``).
 
     python bench/design_speed.py [--json] [--n 200]
 """
@@ -77,4 +76,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

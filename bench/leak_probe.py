@@ -12,16 +12,6 @@ packet) in the files (``rerun rrd print``) to get the time actually recorded, so
 could not keep up with ``--rate`` is not misreported. ``--no-record`` runs the same session
 without a recording (the reference: flat).
 
-Measured on a 2-core machine shared with other work, the session process's slope, MB per hour
-of wall time (per simulated hour), and the recording's MB per recorded hour:
-
-* ``--rate 4 --duration 240``: 2773 (736) and 1012 with Rerun's footer manifest in memory;
-  4.8 (1.2) without it; 15.8 (4.0) and 387 with the final recorder (2 s batches, held
-  signals). The console process: 1.9-2.1 throughout.
-* ``--mode hardware --duration 300``: 1401 and 1698 before; 5.7 and 691 after; console 2.5, 1.8.
-* ``--rate 12 --duration 360 --record-split 10min``: 105 (8.8) while each part made a new Rerun
-  stream and blueprint stream (never freed by Rerun); 11.8 (1.0) with one of each.
-
 Windows of a few minutes measure slopes to a few MB/h (the allocator's steps); ``bench/soak.py``
 runs for hours.
 
@@ -275,4 +265,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

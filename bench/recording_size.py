@@ -15,10 +15,6 @@ chunks' rows, 36 bytes per scalar row; the rest of the file is each chunk's sche
 about 0.9 kB per chunk, which longer batches spread over more rows). ``--flush-period``
 overrides the recorder's batch length.
 
-Measured (``--seconds 120``): sim 1115 MB/h with batches of 0.25 s, 544 with 1 s, 449 with 2 s,
-401 with 2 s and the references and batteries logged on change; hardware mode 1797 -> 752 ->
-685.
-
 Usage::
 
     python bench/recording_size.py [--seconds 300] [--mode sim|hardware] [--flush-period S]
@@ -164,4 +160,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

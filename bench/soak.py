@@ -26,7 +26,7 @@ Usage::
 
     python bench/soak.py [--hours 8] [--rate 10] [--record-split 1h] [--mode sim|hardware]
                          [--warmup 60] [--interval 5] [--dir DIR] [--keep] [--json]
-    python bench/soak.py --hours 0.5 --record-split 10min     # a short run: about 4 min
+    python bench/soak.py --hours 0.5 --record-split 10min     # a short run
 """
 
 from __future__ import annotations
@@ -298,4 +298,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

@@ -3,38 +3,15 @@ robot, from its logs or from step-test figures.
 
 The closed loop is always the robot's: its controller designed on the nominal model (Table 4.5,
 as the robot's code was), mixing and feedforward included, flying a plant with the candidate
-parameters (:func:`controllers.closed_loop.rollout_batch`, compiled). Two kinds of data:
-
-* **Logs** (:func:`fit_runs`): each run is replayed with its references and battery voltages,
-  and the residuals are the measured outputs minus the simulated ones, every output scaled by
-  its measured spread (so the cost is the sum over outputs of ``(1 - fit / 100)^2``, ``fit``
-  being :func:`controllers.metrics.fit_percent`). The replay is noise-free: the camera's noise
-  is the residual's.
-* **Step-test figures** (:func:`fit_targets`): the residuals are the thesis's step-test
-  metrics (:mod:`controllers.metrics`) of the simulated plant against the figures, each
-  divided by its figure.
-
-Parameters are fitted within bounds (:data:`BOUNDS`, physically defensible ranges) by scipy's
-trust-region reflective least squares (:func:`scipy.optimize.least_squares`) in coordinates
-scaled to the bounds, ``z = (p - lo) / (hi - lo)``. The Jacobian is by forward differences,
-its columns simulated as **one batch** (one plant per column). The camera delay is an integer:
-it is searched over :data:`DELAYS` with a continuous fit per value, never relaxed.
-
-Uncertainty, as a system-identification tool gives it: the covariance of the estimate is
-``s^2 (J^T J)^{-1}`` with ``J`` the Jacobian at the optimum and ``s^2 = |r|^2 / (m - n)``; for
-logs, whose residuals are correlated from one period to the next, the Newey-West sandwich
-``(J^T J)^{-1} S (J^T J)^{-1} m / (m - n)`` instead (``S`` the long-run covariance of the
-score, Bartlett weights, :meth:`_Problem.long_run`); the standard error is the root of its
-diagonal, the 95 % interval ``value +- t_{0.975, m - n} se``, and a pair whose correlation
-exceeds :data:`CORRELATED` in magnitude is flagged as not separately identifiable. A parameter
-that has no effect on the data (a zero column, e.g. the yaw friction without yaw motion) is left
-at its start value and said so.
-
-The free ``V_bat`` (and ``V_quad``) of a log fit is the effective voltage of that battery at
-the log's start: the replay drives the plant with the logged readings scaled by
-``V_bat / V_0``, ``V_0`` being the readings' straight-line fit at the start, so that a battery
-reported wrong (an ADC's gain, an H-bridge's drop) is found while the sag the log shows is
-kept.
+parameters (:func:`controllers.closed_loop.rollout_batch`, compiled). Two kinds of data: logs
+(:func:`fit_runs`: each run replayed with its references and battery voltages, residuals the
+measured minus the simulated outputs scaled by their spread, so the cost follows
+:func:`controllers.metrics.fit_percent`) and step-test figures (:func:`fit_targets`: the
+thesis's metrics of the simulated plant against the figures, relative). Parameters are fitted
+within :data:`BOUNDS` by trust-region reflective least squares in coordinates scaled to the
+bounds, the Jacobian's columns simulated as one batch; the camera delay, an integer, is searched
+over :data:`DELAYS` with a continuous fit per value. :class:`Calibration` holds the estimate
+with its uncertainty, as a system-identification tool gives it.
 """
 
 from __future__ import annotations
@@ -307,6 +284,18 @@ class Calibration:
     metrics : dict or None
         Targets fit: ``{controller: {axis: {metric: {target, before, after}}}}``.
     notes : list of str
+
+    Notes
+    -----
+    Uncertainty, as a system-identification tool gives it: the covariance of the estimate is
+    ``s^2 (J^T J)^{-1}`` with ``J`` the Jacobian at the optimum and ``s^2 = |r|^2 / (m - n)``; for
+    logs, whose residuals are correlated from one period to the next, the Newey-West sandwich
+    ``(J^T J)^{-1} S (J^T J)^{-1} m / (m - n)`` instead (``S`` the long-run covariance of the
+    score, Bartlett weights, :meth:`_Problem.long_run`); the standard error is the root of its
+    diagonal, the 95 % interval ``value +- t_{0.975, m - n} se``, and a pair whose correlation
+    exceeds :data:`CORRELATED` in magnitude is flagged as not separately identifiable. A parameter
+    that has no effect on the data (a zero column, e.g. the yaw friction without yaw motion) is left
+    at its start value and said so.
     """
 
     names: list[str]
@@ -598,6 +587,14 @@ def fit_runs(runs: list[Run], design: Params, start: Profile, free=DEFAULT_FREE,
     Returns
     -------
     Calibration
+
+    Notes
+    -----
+    The free ``V_bat`` (and ``V_quad``) of a log fit is the effective voltage of that battery at
+    the log's start: the replay drives the plant with the logged readings scaled by
+    ``V_bat / V_0``, ``V_0`` being the readings' straight-line fit at the start, so that a battery
+    reported wrong (an ADC's gain, an H-bridge's drop) is found while the sag the log shows is
+    kept.
     """
     t0 = time.perf_counter()
     cont, search = resolve_free(free, start.params)

@@ -11,24 +11,13 @@ compare``, sweeps and calibration. One period ``k`` is
    m_k = \mathrm{mixer}(U_k, y_k, r_k), \quad
    x_{k+1} = \mathrm{plant}(x_k, m_k, V_k)
 
-where ``y_k`` is the camera measurement at the period's start, ``r_k`` the references in force,
-``m_k`` the eight motor commands held during the period (zero-order hold) and ``V_k`` the two
-battery voltages. The :class:`Sample` of period ``k`` pairs ``y_k`` (and the plant's state at
-the period's start) with the commands computed from it, as the robot's telemetry does.
-
-Two forms of the same loop:
-
-* :class:`ClosedLoop`, stepped from Python: any controller (PID set, LQGs, a swapped-in
-  redesign), one period per :meth:`ClosedLoop.step`;
-* :func:`rollout` / :func:`rollout_batch`, compiled with numba for linear state-space
-  controllers (``x_c+ = A_c x_c + B_c [r; y]``, ``U = C_c x_c + D_c [r; y]``, eq. 6.21): a
-  20 s run in a few milliseconds, and N rollouts at once over all cores with a plant, camera
-  delay, noise stream and batteries per rollout (Monte Carlo over the robot), and a controller
-  and references per rollout (a tuning generation, both axes of a step test in one batch).
-  ``tests/test_closed_loop.py`` holds the two forms equal to 1e-11.
-
-A mast that falls (or a state that diverges) stops the motors: from then on the commands are
-zero, as on the robot.
+with ``y_k`` the camera measurement at the period's start, ``r_k`` the references, ``m_k`` the
+eight motor commands held during the period and ``V_k`` the battery voltages; a :class:`Sample`
+pairs ``y_k`` with the commands computed from it, as the robot's telemetry does. Two forms of
+the same loop (``tests/test_closed_loop.py`` holds them equal to 1e-11): :class:`ClosedLoop`,
+stepped from Python for any controller, and :func:`rollout` / :func:`rollout_batch`, compiled
+with numba for linear state-space controllers, N rollouts at once over all cores, each with its
+own plant, camera, noise, batteries, controller and references. A fall stops the motors.
 """
 
 from __future__ import annotations
@@ -369,7 +358,7 @@ class BatchRollout:
 def _writable(a) -> np.ndarray:
     """``a`` as a C-contiguous, writable float array (a copy only when needed): a read-only
     array (a published sample's, a broadcast view) is another type to numba, and each type
-    compiles the kernels it is passed to once more (a cold start's 5-10 s)."""
+    compiles the kernels it is passed to once more (a cold start each)."""
     return np.require(a, dtype=float, requirements=("C", "W"))
 
 
@@ -624,8 +613,8 @@ def compile_all_kernels(params: Params | None = None) -> None:
     """Compile every kernel of the plant and the loop now (or load them from numba's cache):
     the plant's (:func:`rada_model.simulator.compile_kernels`), then a rollout and a batch of
     two periods on ``params`` (default: the parameter set of Table 4.5) with a controller of
-    zeros. Compiling takes 14-16 s of one core here, and each process that needs a kernel that no
-    other process has cached yet compiles it itself: a program that starts several at once
+    zeros. Each process that needs a kernel that no other process has cached yet compiles it
+    itself (``docs/measurements.md``: seconds of a core): a program that starts several at once
     (the test suite) calls this first, once."""
     if params is None:
         from rada_model.parameter_sets import parameter_set

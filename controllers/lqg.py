@@ -1,34 +1,13 @@
 r"""LQG with integral tracking (thesis chapter 6.2; the reading of docs/model-notes.md section 4)
 and the subsystem LQGs of chapter 7, designed with python-control from the linearised model.
 
-The thesis used MATLAB's ``lqg(sys, QXU, QWV, QI)`` on the discrete plant. This reproduces it:
-
-1. zero-order hold at ``T = 0.01 s`` with the input matrix scaled by ``G_B`` (eq. 6.13-6.15):
-   ``A_d = e^{AT}``, ``B_d = G_B \int_0^T e^{A\tau} B d\tau``;
-2. the regulator on the plant augmented with one integrator per tracked output,
-   ``x_i[k+1] = x_i[k] + T (r[k] - y[k])``, weighted ``blkdiag(Q_x, Q_I)`` and ``Q_u``
-   (``control.dlqr``): ``u_s = -K [x; x_i]``;
-3. the Kalman one-step predictor with process noise on every state (G = I, weight Q_w) and
-   measurement noise Q_v (``control.dlqe``, gain ``L = A P C^T (C P C^T + Q_v)^{-1}``):
-   ``x^[k+1] = A_d x^[k] + B_d u_s[k] + L (y[k] - C x^[k])``;
-4. the controller of eq. 6.21 with states ``[x^; x_i]`` (model-state estimates in eq. 6.1's
-   order, then the integrators in output order) and inputs ``[Y_ref; Y]``:
-
-.. math::
-
-   A_{lqg} = \begin{bmatrix} A_d - B_d K_x - L C & -B_d K_i \\ 0 & I \end{bmatrix},\quad
-   B_{lqg} = \begin{bmatrix} 0 & L \\ T I & -T I \end{bmatrix},\quad
-   C_{lqg} = -G_B [K_x\; K_i],\quad D_{lqg} = 0
-
-(``C_lqg`` is the regulator multiplied back by G_B, so U is in the robot's command units.)
-
-The Riccati equations are solved through python-control with its ``scipy`` method: on this
-plant its DARE residual is 4e-16 against 2e-10 with slycot's (and it is faster).
-
-Before solving, the pairs are checked (PBH test): ``(A_aug, B_aug)`` stabilisable and
-``(A_aug, Q^{1/2})`` detectable for the regulator, ``(A_d, C)`` detectable and
-``(A_d, Q_w^{1/2})`` stabilisable for the estimator; the closed loop must have every pole inside
-the unit circle. Any failure is a ``ValueError`` naming the matrix and the reason.
+The thesis used MATLAB's ``lqg(sys, QXU, QWV, QI)`` on the discrete plant; :func:`design_lqg`
+reproduces it (zero-order hold with ``G_B``, the regulator on the plant augmented with one
+integrator per tracked output, the Kalman one-step predictor, the controller of eq. 6.21: the
+steps are its Notes). The Riccati equations are solved through python-control's ``scipy``
+method (``controllers.riccati``), whose DARE residual on this plant is the smaller
+(``docs/measurements.md``). Before solving, the pairs are checked (PBH test) and after it the
+closed loop's poles: any failure is a ``ValueError`` naming the matrix and the reason.
 """
 
 from __future__ import annotations
@@ -197,10 +176,39 @@ def prepare(model: LinearModel, Ts: float = T_S) -> DesignPlant:
 def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
                name: str = "lqg", plant: DesignPlant | None = None,
                cached: bool = False) -> LQGDesign:
-    """Design the LQG with integral tracking of eq. 6.21 for ``model`` (full or a subsystem);
+    r"""Design the LQG with integral tracking of eq. 6.21 for ``model`` (full or a subsystem);
     ``plant`` is ``prepare(model, Ts)`` when designs are repeated on one model; ``cached``: the
     Riccati solutions from the cache on disk where it has them (``controllers.riccati``: for
-    the thesis's weights only)."""
+    the thesis's weights only).
+
+    Notes
+    -----
+    The thesis used MATLAB's ``lqg(sys, QXU, QWV, QI)`` on the discrete plant. This reproduces it:
+
+    1. zero-order hold at ``T = 0.01 s`` with the input matrix scaled by ``G_B`` (eq. 6.13-6.15):
+       ``A_d = e^{AT}``, ``B_d = G_B \int_0^T e^{A\tau} B d\tau``;
+    2. the regulator on the plant augmented with one integrator per tracked output,
+       ``x_i[k+1] = x_i[k] + T (r[k] - y[k])``, weighted ``blkdiag(Q_x, Q_I)`` and ``Q_u``
+       (``control.dlqr``): ``u_s = -K [x; x_i]``;
+    3. the Kalman one-step predictor with process noise on every state (G = I, weight Q_w) and
+       measurement noise Q_v (``control.dlqe``, gain ``L = A P C^T (C P C^T + Q_v)^{-1}``):
+       ``x^[k+1] = A_d x^[k] + B_d u_s[k] + L (y[k] - C x^[k])``;
+    4. the controller of eq. 6.21 with states ``[x^; x_i]`` (model-state estimates in eq. 6.1's
+       order, then the integrators in output order) and inputs ``[Y_ref; Y]``:
+
+    .. math::
+
+       A_{lqg} = \begin{bmatrix} A_d - B_d K_x - L C & -B_d K_i \\ 0 & I \end{bmatrix},\quad
+       B_{lqg} = \begin{bmatrix} 0 & L \\ T I & -T I \end{bmatrix},\quad
+       C_{lqg} = -G_B [K_x\; K_i],\quad D_{lqg} = 0
+
+    (``C_lqg`` is the regulator multiplied back by G_B, so U is in the robot's command units.)
+
+    Before solving, the pairs are checked (PBH test): ``(A_aug, B_aug)`` stabilisable and
+    ``(A_aug, Q^{1/2})`` detectable for the regulator, ``(A_d, C)`` detectable and
+    ``(A_d, Q_w^{1/2})`` stabilisable for the estimator; the closed loop must have every pole inside
+    the unit circle. Any failure is a ``ValueError`` naming the matrix and the reason.
+    """
     t0 = time.perf_counter()
     if plant is None or not plant.fits(model, Ts):
         plant = prepare(model, Ts)
@@ -214,8 +222,8 @@ def design_lqg(model: LinearModel, weights: LQGWeights, Ts: float = T_S,
     Q_aug = scipy.linalg.block_diag(weights.Q_x, weights.Q_I)
     if reason := plant.reason or _why_not(plant, Q_aug, weights):
         raise ValueError(reason)  # before solving: a marginal mode can "solve" numerically
-    # python-control (with the matplotlib and scipy.signal it loads, 1.4 s of CPU in a fresh
-    # process) is imported only where an equation is solved, not for a solution on disk
+    # python-control (with the matplotlib and scipy.signal it loads, slow to import) is
+    # imported only where an equation is solved, not for a solution on disk
     K, P_reg, poles_reg, L, P_est, poles_est = riccati.solve(
         A_aug, B_aug, Q_aug, weights.Q_u, A_d, C, weights.Q_w, weights.Q_v, cached=cached)
     Kx, Ki = K[:, :n], K[:, n:]

@@ -3,80 +3,20 @@
 For a step of the velocity reference to ``v_ref`` at ``t_step`` and back to 0 at ``t_stop``
 (:data:`METRIC_KEYS`):
 
-* ``rise_s``: from the step until the velocity enters and stays within 5 % of v_ref (until the
-  stop);
-* ``stop_s``: from the stop until |velocity| stays within 5 % of v_ref;
+* ``rise_s`` (``stop_s``): from the step (stop) until the velocity stays within 5 % of v_ref (0);
 * ``overshoot_mps``: the largest velocity above v_ref before the stop (0 if none);
-* ``peak_accel_deg``, ``peak_stop_deg``: the largest |angle| (pitch for x, roll for y) after the
-  step (before the stop) and after the stop;
-* ``reject_accel_s``, ``reject_stop_s``: from the step (the stop) until the angle has decayed to
-  1 % of that disturbance's peak (the disturbance rejection time of 5.5.2).
+* ``peak_accel_deg`` (``peak_stop_deg``): the largest |angle| (pitch for x, roll for y) after the
+  step, before the stop (after the stop);
+* ``reject_accel_s``, ``reject_stop_s``: from the step (the stop) until the angle has decayed to 1 %
+  of that disturbance's peak (the disturbance rejection time of 5.5.2).
 
-A metric whose condition is never met within the record is ``None``. Angles are in degrees here
-(the user's edge); inputs are SI. Everything here is a pure function of its arguments.
-
-Method
-------
-Measured signals are not the ideal curves the definitions assume. The camera velocity is a
-difference of positions 10 ms apart: 0.2 mm of position noise is 0.028 m/s of velocity noise,
-more than the 5 % band (0.0175 m/s). The mast never stands still to 1 % of its peak (0.008 to
-0.025 deg): with the camera noise of ``rada scenario --noise`` the smoothed angle keeps a floor
-of about 0.025 deg, as much real motion (the controller answering the noise, broadband around
-1-3 Hz like the response itself) as sensor noise; the real pendulum adds vibration and
-oscillation. Applied to the raw samples the definitions report the noise (a 9.97 s rise time,
-no rejection time). One method, the same for measured and noiseless records, makes them
-survive:
-
-1. **Windows.** ``[t_step, t_stop)`` (accelerating), ``[t_stop, end]`` (stopping) and the rest
-   before the step are processed separately, so filters do not smear the kinks at the
-   reference steps from one window into the other.
-2. **Zero-phase smoothing**: a cubic Savitzky-Golay filter (:func:`scipy.signal.savgol_filter`,
-   mirrored edges) over ``velocity_window_s`` = 0.35 s for the velocity and
-   ``angle_window_s`` = 0.21 s for the angle. Zero phase shifts no time; a cubic filter keeps
-   peaks and crossings of smooth curves (the noiseless times move by at most 0.02 s, one stop
-   time by 0.05 s). The velocity noise above becomes 0.0013 m/s, the angle's white noise
-   0.016 deg. The angle window is short against the mast's swing (about 0.6 s) so peaks keep
-   their height; the velocity window is the longest that keeps the noiseless stop times.
-3. **Noise floor from the data itself**: the normal-scaled median absolute deviation
-   (:func:`scipy.stats.median_abs_deviation`) of each smoothed signal about its median over the
-   quiet parts of the record: the rest before the step and the last ``quiet_s`` = 1 s of each
-   window (the thesis's test leaves the response 10 s and 9 s to die out). Unlike a MAD of
-   differences, which sees only white sensor noise, this includes vibration and the mast's own
-   jitter. A window that ends before the response has died out gives a larger floor, which
-   makes the results below more cautious, never less.
-4. **Band times with hysteresis**: settled from the first sample inside the 5 % band after the
-   last sample outside the band widened by ``hysteresis`` = 3 noise floors of the smoothed
-   velocity. A noiseless record has a zero floor: the plain definition.
-5. **Overshoot and peaks** are the maxima of the smoothed signals.
-6. **Rejection time by a fitted decay.** A 1 % band below the noise floor cannot be tested
-   sample by sample; the time is extrapolated from the levels the data resolve:
-
-   a. power envelope: the moving mean of the squared smoothed angle over ``envelope_s`` = 1 s
-      (:func:`scipy.ndimage.uniform_filter1d`, about two swings of the mast, so an
-      oscillation's envelope is smooth), minus the noise power (the floor squared: noise adds
-      its variance to a mean square); ``E`` = its square root relative to its maximum;
-   b. for levels ``L`` log-spaced between ``fit_levels`` = (5 %, 50 %) of that maximum, and
-      not below ``resolve`` = 2 noise floors, the time ``T(L)`` after which ``E`` stays below
-      ``L`` until it first reaches the lowest level (noise crossings later are ignored);
-   c. where ``T(L)`` jumps by more than ``plateau_s`` = 0.8 s between neighbouring levels (a
-      second, slower hump of the response, as PID's), only the levels below the jump;
-   d. a straight line ``T = a + b ln L`` through them (least squares,
-      :func:`scipy.stats.linregress`; exact for an exponential decay), evaluated at 1 %, not
-      earlier than the time at the lowest level. ``None`` if the envelope never reaches the
-      lowest level in the window, the line does not fall, or 1 % lies beyond the record.
-
-   The same levels serve noiseless records, so that a noisy and a noiseless record of one
-   response are judged on the same part of its decay; structure below 5 % of the peak (PID's
-   tail steepening towards a zero crossing, a 0.9 % bump late in LQG's stopping tail) no longer
-   counts. The 1 % is of the envelope's own maximum, which the 1 s mean square takes over the
-   first swing and the start of the decay: for ``A exp(-t / tau) sin(2 pi 1.5 Hz t)`` the time
-   comes out 0.15 to 0.27 s (tau = 1.5 to 0.4 s) after the amplitude ``A exp(-t / tau)`` falls
-   to 1 % of the peak; differences between decay rates are kept (within 0.01 s).
-
-:data:`RAW` switches all of this off (the definitions on the raw samples, as before).
-``docs/compare.md`` ("The metrics on real data") gives the figures: noiseless before and
-after, and the spread with camera noise. :func:`fit_percent` is the fit figure of MATLAB's
-``compare`` for whole responses.
+A metric never met within the record is ``None``. Angles are in degrees here (the user's edge);
+inputs are SI. Everything here is a pure function of its arguments. Measured signals are not the
+ideal curves the definitions assume (camera noise larger than the 5 % band, a mast that never stands
+still to 1 % of its peak), so :func:`step_metrics` applies one method to measured and noiseless
+records alike: per-window zero-phase smoothing, a noise floor from the data, band times with
+hysteresis, and rejection times from a fitted decay (its Notes). :data:`RAW` switches it off;
+``docs/compare.md`` gives the figures; :func:`fit_percent` is MATLAB's ``compare`` fit.
 """
 
 from __future__ import annotations
@@ -93,7 +33,7 @@ METRIC_KEYS = ("rise_s", "stop_s", "overshoot_mps", "peak_accel_deg", "peak_stop
 
 @dataclass(frozen=True)
 class MetricSettings:
-    """The method's parameters (module docstring, "Method"). Times in seconds.
+    """The method's parameters (:func:`step_metrics`, Notes). Times in seconds.
 
     Attributes
     ----------
@@ -163,7 +103,7 @@ RAW = MetricSettings(velocity_window_s=0.0, angle_window_s=0.0, hysteresis=0.0,
 # thirds of a step test's metrics: sweeps and tuning compute thousands.
 @functools.lru_cache(maxsize=64)
 def _savgol_coeffs(n: int, order: int) -> np.ndarray:
-    from scipy.signal import savgol_coeffs  # 0.7 s to import: only once metrics are computed
+    from scipy.signal import savgol_coeffs  # heavy to import: only once metrics are computed
     c = savgol_coeffs(n, order)
     c.setflags(write=False)
     return c
@@ -171,7 +111,7 @@ def _savgol_coeffs(n: int, order: int) -> np.ndarray:
 
 def _savgol(x: np.ndarray, n: int, order: int) -> np.ndarray:
     """``scipy.signal.savgol_filter(x, n, order, mode="mirror")``."""
-    from scipy.ndimage import convolve1d  # 0.2 s to import: only once metrics are computed
+    from scipy.ndimage import convolve1d  # heavy to import: only once metrics are computed
     return convolve1d(np.asarray(x, dtype=float), _savgol_coeffs(n, order), mode="mirror")
 
 
@@ -215,7 +155,7 @@ def _settle(t: np.ndarray, err: np.ndarray, tol: float, margin: float, t0: float
 
 def _reject_fit(t: np.ndarray, a: np.ndarray, dt: float, noise: float, t0: float, band: float,
                 s: MetricSettings) -> float | None:
-    """Step 6 of the module docstring on one window (``a``: smoothed angle)."""
+    """Step 6 of :func:`step_metrics` (Notes) on one window (``a``: smoothed angle)."""
     from scipy.ndimage import uniform_filter1d
     n = max(1, min(int(round(s.envelope_s / dt)), a.size))
     power = uniform_filter1d(a * a, n, mode="mirror") - noise * noise
@@ -252,7 +192,7 @@ def _reject_fit(t: np.ndarray, a: np.ndarray, dt: float, noise: float, t0: float
 def step_metrics(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,
                  band: float = 0.05, reject_band: float = 0.01,
                  settings: MetricSettings = DEFAULT_SETTINGS) -> dict:
-    """The metrics of a step test (module docstring).
+    """The metrics of a step test (the module docstring; the method: Notes).
 
     Parameters
     ----------
@@ -283,6 +223,53 @@ def step_metrics(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,
     ValueError
         Arrays not 1-D of one length, non-finite samples, times not increasing, or bad
         ``t_step``, ``t_stop``, ``v_ref``, bands or settings.
+
+    Notes
+    -----
+    The camera velocity is a difference of positions 10 ms apart: 0.2 mm of position noise is
+    0.028 m/s of velocity noise, more than the 5 % band (0.0175 m/s). The mast never stands still
+    to 1 % of its peak: with camera noise the smoothed angle keeps a floor (real motion, the
+    controller answering the noise, as much as sensor noise). Applied to the raw samples the
+    definitions report the noise; so:
+
+    1. **Windows.** ``[t_step, t_stop)`` (accelerating), ``[t_stop, end]`` (stopping) and the rest
+       before the step are processed separately, so filters do not smear the kinks at the
+       reference steps from one window into the other.
+    2. **Zero-phase smoothing**: a cubic Savitzky-Golay filter (``scipy.signal.savgol_filter``,
+       mirrored edges) over ``velocity_window_s`` for the velocity and ``angle_window_s`` for
+       the angle. Zero phase shifts no time; a cubic filter keeps peaks and crossings of smooth
+       curves. The angle window is short against the mast's swing (about 0.6 s) so peaks keep
+       their height; the velocity window is the longest that keeps the noiseless stop times.
+    3. **Noise floor from the data itself**: the normal-scaled median absolute deviation of each
+       smoothed signal about its median over the quiet parts of the record: the rest before the
+       step and the last ``quiet_s`` of each window. Unlike a MAD of differences, which sees only
+       white sensor noise, this includes vibration and the mast's own jitter. A window that ends
+       before the response has died out gives a larger floor: more cautious, never less.
+    4. **Band times with hysteresis**: settled from the first sample inside the 5 % band after
+       the last sample outside the band widened by ``hysteresis`` noise floors of the smoothed
+       velocity. A noiseless record has a zero floor: the plain definition.
+    5. **Overshoot and peaks** are the maxima of the smoothed signals.
+    6. **Rejection time by a fitted decay.** A 1 % band below the noise floor cannot be tested
+       sample by sample; the time is extrapolated from the levels the data resolve:
+
+       a. power envelope: the moving mean of the squared smoothed angle over ``envelope_s``
+          (about two swings of the mast, so an oscillation's envelope is smooth), minus the
+          noise power (the floor squared); ``E`` = its square root relative to its maximum;
+       b. for levels ``L`` log-spaced between ``fit_levels`` of that maximum, and not below
+          ``resolve`` noise floors, the time ``T(L)`` after which ``E`` stays below ``L`` until it
+          first reaches the lowest level (noise crossings later are ignored);
+       c. where ``T(L)`` jumps by more than ``plateau_s`` between neighbouring levels (a second,
+          slower hump of the response, as PID's), only the levels below the jump;
+       d. a straight line ``T = a + b ln L`` through them (least squares; exact for an
+          exponential decay), evaluated at 1 %, not earlier than the time at the lowest level.
+          ``None`` if the envelope never reaches the lowest level in the window, the line does
+          not fall, or 1 % lies beyond the record.
+
+       The same levels serve noiseless records, so that a noisy and a noiseless record of one
+       response are judged on the same part of its decay; structure below the lowest level no
+       longer counts. The 1 % is of the envelope's own maximum, which the mean square takes
+       over the first swing and the start of the decay, so the time comes out a little after
+       the amplitude of a damped sine falls to 1 % (``docs/measurements.md``, "Metrics").
     """
     s = settings.validate()
     t = np.asarray(t, dtype=float)

@@ -9,19 +9,9 @@ camera noise stream 0 of its own seed, each axis's references) and its metrics a
 any split of ``range(N)`` into chunks, run in this process or on a cluster, gives the same rows
 bit for bit (:func:`run_samples`).
 
-A run that falls (or diverges) has no metrics; its row says when it fell. The summary
-(:func:`summarize`):
-
-* ``success_rate``: robots that fell on no axis, over robots;
-* ``percentiles``: p5, p50, p95 of each metric per axis over the runs that have it (linear
-  interpolation, ``numpy.percentile``);
-* ``sensitivity``: per axis and metric, the parameters ranked by Spearman's rank correlation of
-  parameter and metric over the runs (the "correlation" ranking of MATLAB's Sensitivity Analyzer,
-  robust to monotonic non-linearity): ``[[name, rho], ...]``, largest ``|rho|`` first; only
-  quantities that spread (a ``same_as`` parameter shares its parameter's rank);
-* ``worst``: the runs with the worst scores: falls first (earliest first), then the mean, over
-  the seven metrics, of the run's percentile rank among its axis's runs (a metric never met
-  counts as the worst); every metric is better smaller.
+A run that falls (or diverges) has no metrics; its row says when it fell. :func:`summarize`
+gives the success rate, percentiles, sensitivities (Spearman's rank correlation, as MATLAB's
+Sensitivity Analyzer ranks) and the worst runs.
 """
 
 from __future__ import annotations
@@ -271,7 +261,23 @@ def worst(rows: list[dict], axes, n: int = WORST_N) -> list[dict]:
 
 
 def summarize(spec: SweepSpec, rows: list[dict], worst_n: int = WORST_N) -> dict:
-    """The summary of a sweep's rows (module docstring); ``seconds`` is the caller's."""
+    """The summary of a sweep's rows (module docstring); ``seconds`` is the caller's.
+
+    Notes
+    -----
+    The summary's keys:
+
+    * ``success_rate``: robots that fell on no axis, over robots;
+    * ``percentiles``: p5, p50, p95 of each metric per axis over the runs that have it (linear
+      interpolation, ``numpy.percentile``);
+    * ``sensitivity``: per axis and metric, the parameters ranked by Spearman's rank correlation of
+      parameter and metric over the runs (the "correlation" ranking of MATLAB's Sensitivity
+      Analyzer, robust to monotonic non-linearity): ``[[name, rho], ...]``, largest ``|rho|`` first;
+      only quantities that spread (a ``same_as`` parameter shares its parameter's rank);
+    * ``worst``: the runs with the worst scores: falls first (earliest first), then the mean, over
+      the seven metrics, of the run's percentile rank among its axis's runs (a metric never met
+      counts as the worst); every metric is better smaller.
+    """
     rows = sorted(rows, key=lambda r: r["sample"])
     n = len(rows)
     return {

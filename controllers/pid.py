@@ -7,21 +7,9 @@ is MATLAB's parallel PID block
 
 .. math::  C(s) = P + \frac{I}{s} + D \frac{N}{1 + N/s}
 
-discretised by replacing ``1/s`` with ``T g(z)``. **Forward Euler** (``g = 1/(z-1)``) is the
-default because it is the default integrator and filter method of MATLAB's discrete PID block,
-which the thesis's Simulink models used; with ``N T = 0.16`` it is well inside its stability
-limit ``N T < 2``. Backward Euler (``z/(z-1)``) and Tustin (``(z+1)/(2(z-1))``) are options.
-In difference equations, with ``c`` = 0, 1 or 1/2 for the three methods:
-
-    d[k]    = N (D e[k] - f[k]) / (1 + c N T),      f[k+1] = f[k] + T d[k]
-    i[k]    = x_i[k] + c I T e[k],                  x_i[k+1] = x_i[k] + I T e[k]
-    u[k]    = P e[k] + i[k] + d[k]
-
-The controller state is explicit: ``(x_i, f)`` per loop, 10 numbers. Anti-windup
-(``anti_windup="clamp"``, off by default as in the thesis) stops a loop's integrator while its
-command is past the actuator limit and the error would push it further: the propeller loops are
-limited by ``min(u_nom, u_max - u_nom)`` (where one propeller of the pair saturates), the wheel
-loops by ``u_w_max``.
+discretised by replacing ``1/s`` with ``T g(z)`` (forward Euler by default, as MATLAB's discrete
+PID block of the thesis's Simulink models: the difference equations, the methods and the
+anti-windup are :class:`PIDSet`'s Notes).
 """
 
 from __future__ import annotations
@@ -107,7 +95,27 @@ def thesis_gains() -> PIDGains:
 
 @dataclass(frozen=True)
 class PIDSet:
-    """The runtime PID set: ``step(state, y_ref, y) -> (state, U)``, pure."""
+    """The runtime PID set: ``step(state, y_ref, y) -> (state, U)``, pure.
+
+    Notes
+    -----
+    The loops are discretised by replacing ``1/s`` with ``T g(z)``. **Forward Euler** (``g =
+    1/(z-1)``) is the default because it is the default integrator and filter method of MATLAB's
+    discrete PID block, which the thesis's Simulink models used; with ``N T = 0.16`` it is well
+    inside its stability limit ``N T < 2``. Backward Euler (``z/(z-1)``) and Tustin
+    (``(z+1)/(2(z-1))``) are options. In difference equations, with ``c`` = 0, 1 or 1/2 for the
+    three methods:
+
+        d[k]    = N (D e[k] - f[k]) / (1 + c N T),      f[k+1] = f[k] + T d[k]
+        i[k]    = x_i[k] + c I T e[k],                  x_i[k+1] = x_i[k] + I T e[k]
+        u[k]    = P e[k] + i[k] + d[k]
+
+    The controller state is explicit: ``(x_i, f)`` per loop, 10 numbers. Anti-windup
+    (``anti_windup="clamp"``, off by default as in the thesis) stops a loop's integrator while its
+    command is past the actuator limit and the error would push it further: the propeller loops are
+    limited by ``min(u_nom, u_max - u_nom)`` (where one propeller of the pair saturates), the wheel
+    loops by ``u_w_max``.
+    """
 
     gains: PIDGains
     Ts: float = 0.01

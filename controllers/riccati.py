@@ -2,9 +2,9 @@
 on disk of the solutions of the designs a process makes when it starts.
 
 Every console session process and every robot emulator designs the thesis's LQGs when it starts.
-python-control, with the scipy.signal, scipy.stats and matplotlib it imports, costs about 1.4 s
-of CPU in a fresh process (and 3 s in a slow hour of a shared machine), for equations whose
-solutions the previous start found already. :func:`solve` with ``cached=True`` keeps them with
+python-control, with the scipy.signal, scipy.stats and matplotlib it imports, costs seconds of
+CPU in a fresh process (``docs/measurements.md``), for equations whose solutions the previous
+start found already. :func:`solve` with ``cached=True`` keeps them with
 ``joblib.Memory``: a hit returns the arrays python-control returned for exactly these inputs
 (joblib hashes the arrays' bytes, shapes and types; the key also holds the versions of
 python-control, scipy and numpy, and joblib clears the entries when the solving function's code

@@ -11,26 +11,10 @@ A spec file holds ``[max]`` and ``[min]`` tables of step-test metrics
     stop_s = 0.1
 
 Every bound holds on every axis tested (x and y) and, with robots (``--robust N``), on every
-robot: the worst case counts.
-
-The search (:func:`tune`) is CMA-ES (pycma) over the base-10 logarithms of diagonal weights of
-the full LQG (eq. 6.16-6.18), starting from the thesis's: by default the entries the step test
-exercises, each x/y pair sharing one value as in the thesis (roll and pitch angles and rates,
-x and y velocities and their integrators, the u_x and u_y commands); with ``independent`` every
-non-zero entry of Q_x, Q_I and Q_u on its own. The first R entry (u_phi) stays fixed: scaling Q
-and R together does not change the gains. Zero entries stay zero; the estimator's Q_w and Q_v
-and, by default, the yaw weights (the step test does not excite yaw) keep their start values.
-The search stays within :data:`DECADES` of the start.
-
-Each generation is one compiled batch: every candidate designed (``lqg.design_lqg`` on the
-prepared plant), then every candidate x robot x axis as one rollout of ``rollout_batch`` (a
-controller and references per rollout), then the metrics of ``StepScript.metrics``. The score of
-a candidate is the worst, over its runs, of the sum over the bounds of the relative violations
-(each ``r / (1 + r / MAX_VIOLATION)``: increasing, so that far from the spec CMA-ES still sees
-a slope, and below :data:`MAX_VIOLATION`, which a metric never met counts); a run that falls
-scores :data:`FALL_PENALTY`, a design refused or unstable :data:`DESIGN_PENALTY`: large, finite
-numbers, so CMA-ES ranks everything. A score of 0 meets the spec; the search stops then, at the
-time budget, when CMA-ES stops, or when asked to.
+robot: the worst case counts. :func:`tune` searches the base-10 logarithms of the full LQG's
+diagonal weights from the thesis's, each generation one compiled batch (every candidate x robot
+x axis one rollout), scoring each candidate by its worst run (the search and the score: its
+Notes).
 """
 
 from __future__ import annotations
@@ -402,6 +386,27 @@ def tune(params: Params, spec: TuneSpec, budget_s: float = 120.0, seed: int = 0,
         Polled between generations (Ctrl-C, the console's Cancel).
     clock : callable
         Seconds (injected by tests).
+
+    Notes
+    -----
+    The search (:func:`tune`) is CMA-ES (pycma) over the base-10 logarithms of diagonal weights of
+    the full LQG (eq. 6.16-6.18), starting from the thesis's: by default the entries the step test
+    exercises, each x/y pair sharing one value as in the thesis (roll and pitch angles and rates,
+    x and y velocities and their integrators, the u_x and u_y commands); with ``independent`` every
+    non-zero entry of Q_x, Q_I and Q_u on its own. The first R entry (u_phi) stays fixed: scaling Q
+    and R together does not change the gains. Zero entries stay zero; the estimator's Q_w and Q_v
+    and, by default, the yaw weights (the step test does not excite yaw) keep their start values.
+    The search stays within :data:`DECADES` of the start.
+
+    Each generation is one compiled batch: every candidate designed (``lqg.design_lqg`` on the
+    prepared plant), then every candidate x robot x axis as one rollout of ``rollout_batch`` (a
+    controller and references per rollout), then the metrics of ``StepScript.metrics``. The score of
+    a candidate is the worst, over its runs, of the sum over the bounds of the relative violations
+    (each ``r / (1 + r / MAX_VIOLATION)``: increasing, so that far from the spec CMA-ES still sees
+    a slope, and below :data:`MAX_VIOLATION`, which a metric never met counts); a run that falls
+    scores :data:`FALL_PENALTY`, a design refused or unstable :data:`DESIGN_PENALTY`: large, finite
+    numbers, so CMA-ES ranks everything. A score of 0 meets the spec; the search stops then, at the
+    time budget, when CMA-ES stops, or when asked to.
     """
     import cma
     if not (math.isfinite(budget_s) and budget_s > 0):

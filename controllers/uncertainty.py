@@ -1,30 +1,10 @@
 """The robot's uncertainty: distributions of plant parameters and camera settings, and the
 robots drawn from them (Monte Carlo sweeps, robust tuning, the console's Robustness folder).
 
-An uncertainty file is TOML with one table per uncertain quantity::
-
-    [params.V_bat]          # any parameter of `rada params --json`, in its units
-    dist = "uniform"        # low <= high
-    low = 6.8
-    high = 8.2
-    [params.x_cm]
-    dist = "normal"         # mean, std >= 0
-    mean = 0.0
-    std = 0.003
-    [params.K_Qw]
-    same_as = "K_Vw"        # the value drawn for another parameter (one physical constant)
-    [camera.delay]          # whole controller periods: "uniform" over the integers
-    dist = "choice"         # low..high, or "choice"
-    values = [0, 1, 2]
-    [camera.noise]          # a factor on the typical camera noise (0: none, 1: typical)
-    dist = "uniform"
-    low = 0.5
-    high = 2.0
-
-Parameters not named keep the design model's value (the thesis's Table 4.5); without
-``[camera.noise]`` the camera is noiseless, as ``rada scenario`` without ``--noise``. A
-robot's battery voltages are its ``V_bat`` and ``V_quad``. ``static/uncertainty/thesis.toml`` is
-the default, each range justified.
+An uncertainty file is TOML with one table per uncertain quantity (``[params.V_bat]``,
+``[camera.delay]``, ``[camera.noise]``: a distribution, or ``same_as`` another parameter; the
+format: :class:`Uncertainty`); ``static/uncertainty/thesis.toml`` is the default, each range
+justified. Parameters not named keep the design model's value.
 
 Draws are reproducible one robot at a time: robot ``k`` of seed ``S`` has its own seed
 (:func:`sample_seed`), each quantity its own generator from that seed and its name, and the
@@ -192,6 +172,33 @@ class Uncertainty:
     text : str
         The file's TOML text (kept with a sweep's results, so that any robot can be drawn
         again).
+
+    File format
+    -----------
+    An uncertainty file is TOML with one table per uncertain quantity::
+
+        [params.V_bat]          # any parameter of `rada params --json`, in its units
+        dist = "uniform"        # low <= high
+        low = 6.8
+        high = 8.2
+        [params.x_cm]
+        dist = "normal"         # mean, std >= 0
+        mean = 0.0
+        std = 0.003
+        [params.K_Qw]
+        same_as = "K_Vw"        # the value drawn for another parameter (one physical constant)
+        [camera.delay]          # whole controller periods: "uniform" over the integers
+        dist = "choice"         # low..high, or "choice"
+        values = [0, 1, 2]
+        [camera.noise]          # a factor on the typical camera noise (0: none, 1: typical)
+        dist = "uniform"
+        low = 0.5
+        high = 2.0
+
+    Parameters not named keep the design model's value (the thesis's Table 4.5); without
+    ``[camera.noise]`` the camera is noiseless, as ``rada scenario`` without ``--noise``. A
+    robot's battery voltages are its ``V_bat`` and ``V_quad``. ``static/uncertainty/thesis.toml`` is
+    the default, each range justified.
     """
 
     entries: tuple[Entry, ...]

@@ -3,37 +3,14 @@ r"""The nonlinear RADA model of thesis chapter 3: state derivative as a pure fun
 ``derivative(t, s, a, params) -> sdot`` is python-control's ``updfcn`` order. ``s`` is the
 simulator state of ``rada_model.names.State`` (18), ``a`` the actuator input of
 ``names.Actuator`` (12): the eight raw motor commands (after mixing), both battery voltages and
-two external torques.
+two external torques. The body is the Lagrangian of eq. 3.14-3.23 in generalised coordinates
+``(phi, theta, psi, x, y)``; the actuators are the saturation, dead zone, propeller motor speeds,
+thrust and drag, and wheel forces of chapter 3 (the equations: :func:`derivative`).
 
-Body dynamics (eq. 3.14-3.23). The generalised coordinates are ``q = (phi, theta, psi, x, y)``
-(z held at 0). The Lagrangian of eq. 3.17 gives ``M(q) qdd + b(q, qd) = Q_g(q) + Q`` with
-
-* ``M = M_p Jv^T Jv + Jw^T J Jw + diag(0, 0, J_zz_R, M_c, M_c)``, where ``Jv`` is the Jacobian of
-  the pendulum centre of mass ``L_EP [x_cm, y_cm, -l_p] + X`` (eq. 3.2) and ``Jw = A_PE`` (eq. 2.5)
-  maps Euler rates to body rates; this is the mass matrix of eq. 3.23;
-* ``b`` the velocity-product terms (eq. 3.19-3.21), written in the equivalent projected
-  Newton-Euler form ``Jv^T M_p (Jdot_v qd) + Jw^T (J Jdot_w qd + omega x J omega)``;
-* ``Q_g = Jv^T [0, 0, M_p g]`` the gravity of eq. 3.16;
-* ``Q`` the generalised forces: the propeller forces f_x, f_y (eq. 3.32-3.33) at the mast top
-  plus l_mot, mapped by the transpose of that point's Jacobian (eq. 3.18,
-  docs/model-notes.md 1.3); the wheel forces (eq. 3.25, docs/model-notes.md 1.4) and rolling
-  resistance (eq. 3.26-3.27) in the robot frame, rotated by L_ER; the yaw torques
-  ``-R_r sum F_wi + T_f_psi``; and external pushes on roll and pitch.
-
-Actuators: saturation (eq. 3.34-3.35) and dead zone (eq. 3.36) of the commands, propeller motor
-speeds (eq. 3.28, four states), thrust and drag torque with the delta_T term (eq. 3.30-3.33),
-wheel forces with the yaw term in every rim speed, and a wheel-ovality force at twice each wheel's
-angle (chapter 8), for which four wheel angles are integrated.
-
-The kernels are compiled with numba: one derivative costs a few hundred nanoseconds instead of
-the ~100 us of a straightforward numpy version, which is what lets a 20 s closed loop run at
-thousands of times real time and a batch of rollouts run on both cores (``prange``). The physics
-stays in this one readable Python file; ``tests/test_dynamics.py`` holds it against an
-independent Lagrangian built from the energies of eq. 3.14 and 3.16.
-
-Motor-speed note: eq. 3.28 assumes omega >= 0. The ESCs cannot reverse, so the friction current
-acts against the motion through the smooth sign of eq. 3.27 and the drag as ``K_d omega |omega|``;
-for any positive speed this is eq. 3.28 exactly.
+The kernels are compiled with numba, so that a 20 s closed loop runs at thousands of times real
+time and a batch of rollouts runs on every core (``prange``), while the physics stays in this
+one readable Python file; ``tests/test_dynamics.py`` holds it against an independent Lagrangian
+built from the energies of eq. 3.14 and 3.16.
 """
 
 from __future__ import annotations
@@ -521,6 +498,32 @@ def derivative(t: float, s, a, params: Params) -> np.ndarray:
     Returns
     -------
     ndarray, shape (18,)
+
+    Notes
+    -----
+    Body dynamics (eq. 3.14-3.23). The generalised coordinates are ``q = (phi, theta, psi, x, y)``
+    (z held at 0). The Lagrangian of eq. 3.17 gives ``M(q) qdd + b(q, qd) = Q_g(q) + Q`` with
+
+    * ``M = M_p Jv^T Jv + Jw^T J Jw + diag(0, 0, J_zz_R, M_c, M_c)``, where ``Jv`` is the Jacobian
+      of the pendulum centre of mass ``L_EP [x_cm, y_cm, -l_p] + X`` (eq. 3.2) and ``Jw = A_PE``
+      (eq. 2.5) maps Euler rates to body rates; this is the mass matrix of eq. 3.23;
+    * ``b`` the velocity-product terms (eq. 3.19-3.21), written in the equivalent projected
+      Newton-Euler form ``Jv^T M_p (Jdot_v qd) + Jw^T (J Jdot_w qd + omega x J omega)``;
+    * ``Q_g = Jv^T [0, 0, M_p g]`` the gravity of eq. 3.16;
+    * ``Q`` the generalised forces: the propeller forces f_x, f_y (eq. 3.32-3.33) at the mast top
+      plus l_mot, mapped by the transpose of that point's Jacobian (eq. 3.18,
+      docs/model-notes.md 1.3); the wheel forces (eq. 3.25, docs/model-notes.md 1.4) and rolling
+      resistance (eq. 3.26-3.27) in the robot frame, rotated by L_ER; the yaw torques
+      ``-R_r sum F_wi + T_f_psi``; and external pushes on roll and pitch.
+
+    Actuators: saturation (eq. 3.34-3.35) and dead zone (eq. 3.36) of the commands, propeller motor
+    speeds (eq. 3.28, four states), thrust and drag torque with the delta_T term (eq. 3.30-3.33),
+    wheel forces with the yaw term in every rim speed, and a wheel-ovality force at twice each
+    wheel's angle (chapter 8), for which four wheel angles are integrated.
+
+    Motor-speed note: eq. 3.28 assumes omega >= 0. The ESCs cannot reverse, so the friction current
+    acts against the motion through the smooth sign of eq. 3.27 and the drag as ``K_d omega
+    |omega|``; for any positive speed this is eq. 3.28 exactly.
     """
     s = check_state(s)
     a = check_input(a)

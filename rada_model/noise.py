@@ -13,7 +13,7 @@ filling an array of rollouts x periods x channels normals first.
 
 The state is a plain ``uint64`` passed in and returned (``x, state = standard_normal(state)``):
 numba passes scalars for free, where an array argument costs reference counting on every call
-(3 ns against 15 ns per normal here).
+(``docs/measurements.md``).
 """
 
 from __future__ import annotations

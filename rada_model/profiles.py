@@ -5,26 +5,9 @@ and its batteries (voltages at the start, how fast they sag, how noisily they ar
 ``static/profiles/ideal.toml`` (the thesis's model itself) and ``static/profiles/reality.toml``
 (the real robot, calibrated to the thesis's real-robot step tests: ``docs/reality.md``) are the
 built-in ones; every command that simulates a plant takes ``--profile NAME|FILE.toml``. The
-format (``docs/profiles.md``)::
-
-    base = "table-4.6"           # a parameter set of `rada params`
-    description = "..."          # optional, one line of text
-    [params]                     # overrides: any parameter of `rada params`, in its units
-    x_cm = 0.004
-    V_bat = 7.4                  # V_quad and V_bat: the batteries at the start
-    [camera]
-    delay = 1                    # samples of 10 ms (an integer)
-    angle_noise_deg = 0.05       # standard deviations (roll, pitch, yaw samples)
-    position_noise_mm = 0.2      # (x, y samples)
-    [batteries]
-    V_quad_sag_per_min = 0.1     # V per minute, >= 0
-    V_bat_sag_per_min = 0.05
-    reported_noise_V = 0.01      # standard deviation of the reported voltages
-
-Every table and key is optional (a missing one is the base set's value, an ideal camera,
-batteries that do not sag). Anything else is refused with a ``ValueError`` of one line that
-names the file and the key: an unknown key, a value of the wrong type, a non-physical value
-(``Params.validate``'s rules, negative noise or sag), a base that does not exist.
+format is ``docs/profiles.md`` (and :class:`Profile`'s docstring). Every table and key is
+optional; anything else is refused with a ``ValueError`` of one line that names the file and the
+key.
 """
 
 from __future__ import annotations
@@ -75,6 +58,30 @@ class Profile:
         One line of text (may be empty).
     source : str
         Where it was read from (a file, or ``static/profiles/NAME.toml``).
+
+    File format
+    -----------
+    The file format::
+
+
+        base = "table-4.6"           # a parameter set of `rada params`
+        description = "..."          # optional, one line of text
+        [params]                     # overrides: any parameter of `rada params`, in its units
+        x_cm = 0.004
+        V_bat = 7.4                  # V_quad and V_bat: the batteries at the start
+        [camera]
+        delay = 1                    # samples of 10 ms (an integer)
+        angle_noise_deg = 0.05       # standard deviations (roll, pitch, yaw samples)
+        position_noise_mm = 0.2      # (x, y samples)
+        [batteries]
+        V_quad_sag_per_min = 0.1     # V per minute, >= 0
+        V_bat_sag_per_min = 0.05
+        reported_noise_V = 0.01      # standard deviation of the reported voltages
+
+    Every table and key is optional (a missing one is the base set's value, an ideal camera,
+    batteries that do not sag). Anything else is refused with a ``ValueError`` of one line that
+    names the file and the key: an unknown key, a value of the wrong type, a non-physical value
+    (``Params.validate``'s rules, negative noise or sag), a base that does not exist.
     """
 
     name: str

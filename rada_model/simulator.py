@@ -38,13 +38,12 @@ class SimConfig:
     dt: float = 0.01
     """Controller period [s] (100 Hz, chapter 5)."""
     substeps: int = 2
-    """Integrator steps per controller period. RK4 at 2 x 5 ms keeps a 20 s closed-loop step
-    test within 7e-6 rad of a DOP853 reference at rtol 1e-10 (1 x 10 ms is 600 times worse:
-    the yaw rolling resistance's smooth sign is stiff near zero yaw rate), see
-    ``bench/sim_speed.py``."""
+    """Integrator steps per controller period: RK4 at 2 x 5 ms is the step that keeps a step test
+    close to a DOP853 reference (one 10 ms step is much worse: the yaw rolling resistance's
+    smooth sign is stiff near zero yaw rate); ``bench/sim_speed.py`` measures it."""
     integrator: str = "rk4"
-    """``rk4`` (default), ``ssprk43`` (same cost per step, stable at one 10 ms step: within
-    3e-5 rad at ``substeps=1``, the batch benchmark's setting), ``rk2``, ``euler``."""
+    """``rk4`` (default), ``ssprk43`` (same cost per step, stable at one 10 ms step: the batch's
+    setting, ``substeps=1``), ``rk2``, ``euler``."""
     fall_limit: float = math.radians(30.0)
     """|roll| or |pitch| beyond which the mast has fallen [rad]."""
 

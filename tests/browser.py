@@ -26,8 +26,7 @@ from tests import helpers
 CROWD_ARGS = ("--process-per-site",)
 """The crowd's browser keeps the tabs of one site in one renderer process, as Chrome does when
 memory is short: each page is still a client of its own (its own document, scripts and
-websocket). The ten pages' scripts then took 15-16 s of CPU to load against 23-24 s with a
-process each, and the ten loaded in 20-23 s against 22-23 s."""
+websocket); their scripts load with less CPU (``docs/measurements.md``, "Browsers")."""
 
 
 def launch_crowd(pw):
@@ -77,9 +76,7 @@ CROWD_FRAME_S = 1.0
 """A crowd page draws its scene at most once a second (a background tab draws none)."""
 CROWD_CANVAS_SCALE = 0.25
 """The 3D view's pixels per CSS pixel on a crowd page (viser's ``fixedDpr``): what the console
-sends a client does not depend on it. The ten pages took 23-28 s to load and 9-11 s of the GPU
-process's CPU at 0.25, against 28-32 s and 12-14 s at 1; once they were frozen the GPU process
-took 0.15-0.19 of a core against 0.31-0.39."""
+sends a client does not depend on it, and the pages load faster (``docs/measurements.md``)."""
 
 
 def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360,
@@ -94,8 +91,7 @@ def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360,
     GUI and takes its scene as any page does), and each is frozen as soon as it has loaded. The
     pages are tabs of one browser profile (one context): each is a client of its own, and they
     share the profile's HTTP cache, as a user's tabs do. Their 3D view is drawn at
-    :data:`CROWD_CANVAS_SCALE`. Drawing in software at its own pace, the ten took 45 s to load,
-    throttled 23 s, as tabs of one profile 18-22 s. Returns the pages."""
+    :data:`CROWD_CANVAS_SCALE`. Returns the pages."""
     tabs = browser.new_context(viewport={"width": width, "height": height})
     tabs.add_init_script(frame_rate_cap(1.0 / CROWD_FRAME_S))  # for every page of the context
     pages = [tabs.new_page() for _ in range(n)]
@@ -112,9 +108,8 @@ def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360,
 def page_clock_offset(page, tries: int = 7) -> float:
     """The page's epoch clock (``performance.timeOrigin + performance.now()``) minus this
     process's ``time.time()`` [s], read at the middle of the shortest of ``tries`` round trips:
-    its error is at most half that round trip. (From one round trip, in a loaded hour, it was
-    once off by more than the release's own way to the console, and a snapshot after the release
-    counted as one before it.)"""
+    its error is at most half that round trip (one round trip alone, on a loaded machine, can be
+    off by more than the release's own way to the console)."""
     best = None
     for _ in range(tries):
         t0 = time.time()

@@ -109,10 +109,9 @@ def _realtime_tests_run_as_the_loops_processes(request):
     in this process as the product's processes run theirs (``app.runtime.realtime``: a short
     switch interval, the objects alive now frozen out of the collector's sight), and with the
     cyclic garbage collector off; then the process is as it was. A full collection holds the
-    GIL, and beyond 0.1 s the link goes stale: over this worker's heap (every test module,
-    numba's compiled code) they took 0.2-2.9 s in a loaded hour; over the test's own objects
-    alone (the 20 %-loss test keeps about 500 snapshots and a recording's queue) still 0.1 s,
-    where the product's processes keep no such objects."""
+    GIL, and beyond 0.1 s the link goes stale: over a pytest worker's heap (every test module,
+    numba's compiled code) and a test's own objects (the 20 %-loss test keeps its snapshots) a
+    collection can take that long, where the product's processes keep no such objects."""
     if request.node.get_closest_marker("realtime") is None:
         yield
         return
@@ -149,8 +148,8 @@ RUN_LAST = (
 )
 """Tests run after the others of their run: beside ``./dev test``'s run 4 (the tests that only
 compute) at nice 19, where it cannot have a control group of its own whose CPU share is idle, the
-ten other browsers, themselves at the lowest priority, would share the CPU with it while they load
-(55 s alone, 63 s beside it); run 4 is over by then."""
+ten other browsers, themselves at the lowest priority, would share the CPU with it while they load;
+run 4 is over by then."""
 
 
 def pytest_collection_modifyitems(config, items):

@@ -264,8 +264,7 @@ def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path
 
 WINDOW_S = 5.0
 """How long ``rada hardware --duration`` runs against the emulator in the link tests: at 100 Hz
-their "more than 300 packets" leaves room for a loaded machine's stalls. (With 4 s, once the
-console started 1 s sooner, a slow hour counted 283 and 292.)"""
+their "more than 300 packets" leaves room for a loaded machine's stalls (4 s once did not)."""
 
 
 def start_emulator(telemetry_port: int, listen_port: int, duration: float,

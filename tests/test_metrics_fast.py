@@ -16,7 +16,7 @@ pytestmark = pytest.mark.pure
 
 def scipy_pieces():
     """scipy.signal's and scipy.stats's functions, imported by the tests that use them, not at
-    collection (1.4 s in a slow hour, in every pytest process of the suite)."""
+    collection (slow to import, in every pytest process of the suite)."""
     from scipy.signal import savgol_filter
     from scipy.stats import linregress, median_abs_deviation
     return savgol_filter, median_abs_deviation, linregress

@@ -109,7 +109,7 @@ def test_a_paused_child_is_resumed_and_stops(params):
 def test_a_closing_folder_waits_for_its_children_no_longer_than_it_says(params):
     """Closed while both children are still starting (importing at the lowest priority, so
     neither can read its stop yet): both are gone within CLOSE_WAIT_S and the kill, not after
-    the children's own start-up. (With the old 2 s wait this took 1.83 s.)"""
+    the children's own start-up."""
     panel = rb.RobustnessPanel(None, params, lambda w: None, lambda: {}, spawn=True)
     procs = [panel.mc_proc, panel.tune_proc]
     try:

@@ -79,7 +79,7 @@ class Designer:
         self.plant = lqg.prepare(self.model)  # shared by every redesign on this model
         # Redesigns solve their equations with python-control: imported now, at the start (the
         # start-up designs may not need it, their solutions on disk), not by the first slider
-        # move, which would wait the 1.4 s of its import, or during the loop.
+        # move, which would wait for its import, or during the loop.
         import control  # noqa: F401 - imported for its cost now, as said above
         self._post = post
         self._pending: dict[str, tuple[object, float]] = {}

@@ -7,19 +7,14 @@ that arrived, turns it into the robot's sample, advances the shadow simulation (
 with the packet's references and battery voltages, logs both (every packet, nothing dropped), and
 sends the references of its :class:`app.console.teleop.Teleop` back with a heartbeat.
 
-Safety, where the robot is real:
-
-* the hold-to-drive deadman is always required, the thesis step test included: without a held
-  deadman the velocity references sent go to zero (and if the console dies, the robot's own
-  heartbeat timeout zeroes them);
-* stale telemetry (no packet for 100 ms) is shown and disables teleop until packets return:
-  zero-velocity commands (heading held) are sent meanwhile;
-* nothing of the simulation's tuning (weights, gains, pushes, noise) reaches the robot: those
-  commands are refused, saying so;
-* a scripted run (``rada hardware --scenario``, :class:`app.console.commands.RunScenario`, only
-  with ``scripted``) goes ahead without the deadman only while every packet reports
-  :attr:`app.link.protocol.Flag.SIMULATED` (the emulator); with a real robot it is gated by the
-  deadman like any reference.
+Safety, where the robot is real: the hold-to-drive deadman is always required, the thesis step
+test included (without it the velocity references sent go to zero; if the console dies, the
+robot's own heartbeat timeout zeroes them); stale telemetry (no packet for 100 ms) is shown and
+disables teleop until packets return, zero-velocity commands (heading held) sent meanwhile;
+nothing of the simulation's tuning (weights, gains, pushes, noise) reaches the robot (refused,
+saying so); a scripted run (``rada hardware --scenario``, only with ``scripted``) goes ahead
+without the deadman only while every packet reports :attr:`app.link.protocol.Flag.SIMULATED`
+(the emulator), and is gated by the deadman like any reference with a real robot.
 """
 
 from __future__ import annotations

@@ -4,22 +4,16 @@ The deadman needs to know quickly when the driver's browser is gone. A closed ta
 browser closes its websocket (viser then reports the disconnection at once); a lost connection
 (a network that drops, a laptop that sleeps) closes nothing. The page's own heartbeats (the hold
 button's, ``app.console.teleop``) do stop then, but they also stop whenever the page's main
-thread is busy: a browser that renders the 3D scene in software was measured to leave gaps of up
-to 1 s between them. Websocket pings do not have that problem: the browser answers them in its
-network service, whatever its page is doing (measured: the same ~0.1 ms round trip with the page
-frozen). So :class:`Liveness` pings every client every :data:`PING_S` on viser's event loop and
-reports a client whose pongs stop for :data:`LINK_TIMEOUT_S` as lost
-(``commands.ClientLost``), and as back when they return.
+thread is busy (a browser rendering the 3D scene in software). Websocket pings do not: the
+browser answers them in its network service, whatever its page is doing. So :class:`Liveness`
+pings every client every :data:`PING_S` on viser's event loop and reports a client whose pongs
+stop for :data:`LINK_TIMEOUT_S` as lost (``commands.ClientLost``), and as back when they return.
 
 Only the time the console could hear a pong counts: when the console's own event loop ran late
-(its process held off the cores, or the loop busy sending scenes to many clients), the pongs
-that came meanwhile are still unread, so a check that comes more than :data:`PING_S` late moves
-every client's last pong on by its lateness rather than calling them lost (with 10 clients on a
-loaded two-core machine a held deadman was ended as "lost" while its heartbeats had never been
-more than 0.58 s apart: the console itself had stopped listening).
-
-viser has no public accessor for a client's websocket connection: it comes through
-``app.vendor.viser_private``.
+(its process held off the cores, or busy sending scenes to many clients), the pongs that came
+meanwhile are still unread, so a check that comes more than :data:`PING_S` late moves every
+client's last pong on by its lateness rather than calling them lost. viser has no public
+accessor for a client's websocket connection: it comes through ``app.vendor.viser_private``.
 """
 
 from __future__ import annotations
@@ -34,8 +28,8 @@ from app.vendor import viser_private
 PING_S = 0.1
 """How often every client is pinged [s]."""
 LINK_TIMEOUT_S = 0.35
-"""A client whose last pong is older than this is lost [s]: 3.5 ping periods. Pongs came back
-within 0.1-0.5 ms here, page busy or not, so a missing one means the connection, not the page."""
+"""A client whose last pong is older than this is lost [s]: 3.5 ping periods. A pong comes back
+within a millisecond, page busy or not, so a missing one means the connection, not the page."""
 
 
 def connections(server) -> dict:

@@ -3,9 +3,9 @@
 
 Why a process: the session loop must finish a period every 10 ms and a redesign should be swapped
 in within a few milliseconds, but in one Python process the loop shares the GIL with the viser
-server and the render loop, whose work grows with every connected browser. With ten browsers
-0.6 % of the periods were late and the swap latency doubled; in a process of its own the loop
-shares its GIL only with its designer or telemetry receiver (``bench/console.py``).
+server and the render loop, whose work grows with every connected browser; in a process of its
+own the loop shares its GIL only with its designer or telemetry receiver (``bench/console.py``
+measures both).
 
 Parent side (:class:`SessionProcess`): ``submit``, ``request_design``, ``latest``, ``add_sink``,
 ``start``, ``stop`` as ``Session`` has them, plus the loop's counters (``k_total``, ``missed``,

@@ -2,32 +2,17 @@
 a "Tune" action, both off the loop.
 
 Neither runs in the session process or in this (the viser) process: each has a child process
-of its own (a fresh interpreter at the lowest CPU priority: nice 19 in a scheduling group of
-its own, :func:`lowest_priority`), so a control period never waits for them
-(``bench/console.py --robust`` measures the missed periods with both going):
-
-* the Monte Carlo child (:func:`mc_main`) flies the controller just designed (the LQG weights or
-  PID gains of the sliders) on N robots of ``static/uncertainty/thesis.toml`` (200 by default,
-  the same robots every time, so that two designs are compared on the same draws) through the
-  step test of both axes, in chunks of :data:`MC_CHUNK` robots, and reports after each chunk: a
-  newer request replaces the running one at the next chunk (the latest slider position wins).
-  It integrates with SSPRK(4,3) at one 10 ms step (``bench/sim_speed.py``'s batch setting,
-  within 3e-5 rad of the reference), which answers 200 robots within 2 s; ``rada sweep`` uses
-  the scenario's RK4.
-* the tuning child (:func:`tune_main`) runs ``controllers.tune.tune`` on the spec typed in the
-  folder, from the sliders' weights, reporting every generation; "Cancel" stops it. Its result
-  is shown and goes into the sliders only when the user presses "Accept tuned weights".
-  While a Monte Carlo answers a change, a running tuning is paused (``SIGSTOP``, resumed when
-  the Monte Carlo is done, or after :data:`MAX_TUNE_PAUSE_S` at most): both want both cores,
-  and the answer to the slider the user just moved comes first (``bench/console.py --robust``:
-  200 robots answered in 2.4 s median with a tuning going, 1.3 s with it paused; the 2 s goal).
-  The tuning's budget counts the pause.
-
-The folder shows the success rate (no fall), the p95 of the peak angles and rejection times per
-axis, and a histogram of one chosen metric. Its labels are a contract like the dashboard's:
-"Robustness", "Monte Carlo after each redesign", "robots", "histogram", "Run Monte Carlo",
-"Tune", "spec (TOML)", "robust robots (0: nominal)", "budget [s]", "Start tuning",
-"Cancel tuning", "Accept tuned weights", "Discard".
+of its own at the lowest CPU priority (nice 19 in a scheduling group of its own,
+:func:`lowest_priority`), so a control period never waits for them. The Monte Carlo child
+(:func:`mc_main`) flies the controller just designed on the same N robots every time (so two
+designs are compared on the same draws), in chunks, and a newer request replaces the running
+one at the next chunk: the latest slider position wins. The tuning child (:func:`tune_main`)
+runs ``controllers.tune.tune`` on the typed spec; its result goes into the sliders only on
+"Accept tuned weights", and it is paused while a Monte Carlo answers a change (both want both
+cores; the answer to the slider just moved comes first). The folder's labels are a contract
+like the dashboard's: "Robustness", "Monte Carlo after each redesign", "robots", "histogram",
+"Run Monte Carlo", "Tune", "spec (TOML)", "robust robots (0: nominal)", "budget [s]",
+"Start tuning", "Cancel tuning", "Accept tuned weights", "Discard".
 """
 
 from __future__ import annotations
@@ -59,10 +44,9 @@ MAX_TUNE_PAUSE_S = 10.0
 that does not answer cannot hold it)."""
 MC_CHUNK = 25
 CLOSE_WAIT_S = 0.5
-"""How long a closing console waits for its children to end by themselves. An idle child ends in
-0.3-0.4 s; one still starting (its imports take seconds at the lowest priority) or in the middle
-of a chunk reads its stop only later, and is killed: it holds nothing to save. (With a 2 s wait,
-a console closed within its first seconds, as the tests' consoles are, took 2 s to close.)"""
+"""How long a closing console waits for its children to end by themselves [s]: an idle child
+ends well within it; one still starting (its imports are slow at the lowest priority) or in the
+middle of a chunk reads its stop only later, and is killed: it holds nothing to save."""
 MC_SEED = 0
 SHOWN = ("peak_accel_deg", "peak_stop_deg", "reject_accel_s", "reject_stop_s")
 """The metrics whose p95 the folder shows."""
@@ -114,7 +98,16 @@ def mc_summary(rows: list[dict], total: int, seconds: float, axes) -> dict:
 def mc_main(conn, params, uncertainty_text: str | None = None, chunk: int = MC_CHUNK) -> None:
     """The Monte Carlo child: ``("mc", job, controller, data, robots)`` runs one (the latest
     wins), ``("stop",)`` ends; it answers ``("mc_progress" | "mc_done" | "mc_error", job,
-    payload)``."""
+    payload)``.
+
+    Notes
+    -----
+    It flies N robots of ``static/uncertainty/thesis.toml`` (:data:`MC_ROBOTS` by default)
+    through the step test of both axes in chunks of :data:`MC_CHUNK` robots and reports after each
+    chunk. It integrates with SSPRK(4,3) at one 10 ms step (the batch setting of
+    ``bench/sim_speed.py``), so that 200 robots answer within the folder's 2 s goal; ``rada sweep``
+    uses the scenario's RK4.
+    """
     lowest_priority()
     from controllers import registry
     from controllers.montecarlo import SweepSpec, chunks, measure, simulate_robots
@@ -171,7 +164,14 @@ def mc_main(conn, params, uncertainty_text: str | None = None, chunk: int = MC_C
 def tune_main(conn, params, uncertainty_text: str | None = None) -> None:
     """The tuning child: ``("tune", job, spec_text, budget, robust, start)`` runs one,
     ``("cancel",)`` stops it, ``("stop",)`` ends; it answers ``("tune_progress" | "tune_done" |
-    "tune_error", job, payload)``."""
+    "tune_error", job, payload)``.
+
+    Notes
+    -----
+    Runs from the sliders' weights, reporting every generation; "Cancel" stops it. While a Monte
+    Carlo answers a change it is paused (``SIGSTOP``, resumed when the Monte Carlo is done, or after
+    :data:`MAX_TUNE_PAUSE_S` at most); its budget counts the pause.
+    """
     lowest_priority()
     import tomllib
 

@@ -5,45 +5,11 @@ world. ``rada_model.kinematics.point_z_up`` and ``rotation_z_up`` are the one pl
 happens (the recordings use them too): a model point ``(x, y, z)`` is drawn at ``(x, -y, -z)`` and
 a rotation ``R`` as ``Rx(pi) R Rx(pi)^T`` (docs/conventions.md, "Viewers").
 
-Scene tree of one robot (``prefix`` defaults to ``/robot``)::
-
-    {prefix}                 root frame (identity; move it to offset a whole robot)
-    {prefix}/cart            robot frame R at the pivot: position (x, y, 0), yaw psi
-        deck, heading        the cart body (radius R_r) and a marker along robot +x
-        wheel_i/...          omni wheel i (axle per conventions), spun by ALPHA_i
-        wheel_motor_i        the wheel's motor housing along its axle
-    {prefix}/mast            pendulum frame P at the pivot, pose L_EP (roll, pitch, yaw)
-        rod, pivot           the rod (length l) and its universal joint
-    {prefix}/top             pendulum frame P moved up to the rod's top, [0, 0, -l] in P
-        hub, arm_x, arm_y    the quadrotor cross at the propeller height l_mot above the top
-        prop_i/...           propeller i on its arm, disk facing outward, blade spun by omega_i
-    {prefix}/vel, vel_ref    actual and commanded earth-frame velocity arrows on the floor
-    {prefix}/trail           the last ``TRAIL_SECONDS`` of the cart's path, fading with age
-
-The pivot (model z = 0) is drawn at viewer z = 0, so the floor lies ``pivot_height(params)`` below
-it; ``add_environment`` puts the grid there.
-
-Drawing choices (display constants below, each a multiple of a parameter):
-
-* cart deck: a cylinder of radius ``R_r``, ``CART_DECK_WHEEL_RADII * r_w`` thick, its underside
-  ``CART_GAP_WHEEL_RADII * r_w`` above the wheels' tops; the pivot sits on the deck's top;
-* wheels: radius ``r_w``, width ``WHEEL_WIDTH_WHEEL_RADII * r_w``, centred ``R_r`` from the cart's
-  centre, axle along the wheel's position vector (wheel 1 at robot (0, -R_r) drives along x, so its
-  axle is along y); a spoke across the diameter makes ``ALPHA_i`` visible;
-* mast: radius ``MAST_RADIUS_FACTOR * r_rod`` (exaggerated x1.5 to stay visible from a few metres);
-* quadrotor: the hub is ``l_quad`` high; the arms sit at the propeller centre ``l_mot`` above the
-  rod's top (where f_x, f_y act, eq. 3.18); each arm reaches ``ARM_LENGTH_LMOT * l_mot`` from the
-  mast and carries a propeller of radius ``PROP_RADIUS_LMOT * l_mot`` (the thesis gives no propeller
-  size; 2 l_mot = 83 mm is a 6.5 inch propeller, and at 4 l_mot the disks clear the hub and each
-  other);
-* propeller spin: the displayed blade angle advances by ``SPIN_DISPLAY_FACTOR * omega_i * dt``
-  (1/50 of the real speed: about 11 rad/s at the nominal 530 rad/s), each step clamped to
-  ``MAX_SPIN_STEP`` (pi/4, half of the pi/2 Nyquist limit of a two-bladed propeller) so a slow
-  redraw never aliases; the disk's colour runs grey (stopped), green (nominal speed for u_nom,
-  eq. 3.29), red (speed for u_max);
-* velocity arrows: length = velocity times ``ARROW_SECONDS`` (the distance covered in 1 s);
-* trail: a sample every ``TRAIL_PERIOD`` (10 Hz), the last ``TRAIL_SECONDS``; line segments can't
-  be transparent per vertex, so old segments fade towards the white background instead.
+The scene tree of one robot (under ``prefix``, default ``/robot``: the cart, the mast, the
+quadrotor cross, the velocity arrows, the trail) is :class:`RobotScene`'s, and every drawn size
+is a multiple of a parameter (which: the same docstring). The pivot (model z = 0) is drawn at
+viewer z = 0, so the floor lies ``pivot_height(params)`` below it; ``add_environment`` puts the
+grid there.
 """
 
 from __future__ import annotations
@@ -267,6 +233,29 @@ class RobotScene:
     All nodes are created once here; ``update`` and ``update_measured`` only move them (and
     change a few colours and line points). Call them inside ``with server.atomic():``.
 
+    Drawing choices (display constants below, each a multiple of a parameter):
+
+    * cart deck: a cylinder of radius ``R_r``, ``CART_DECK_WHEEL_RADII * r_w`` thick, its underside
+      ``CART_GAP_WHEEL_RADII * r_w`` above the wheels' tops; the pivot sits on the deck's top;
+    * wheels: radius ``r_w``, width ``WHEEL_WIDTH_WHEEL_RADII * r_w``, centred ``R_r`` from the
+      cart's centre, axle along the wheel's position vector (wheel 1 at robot (0, -R_r) drives along
+      x, so its axle is along y); a spoke across the diameter makes ``ALPHA_i`` visible;
+    * mast: radius ``MAST_RADIUS_FACTOR * r_rod`` (exaggerated x1.5 to stay visible from a few
+      metres);
+    * quadrotor: the hub is ``l_quad`` high; the arms sit at the propeller centre ``l_mot`` above
+      the rod's top (where f_x, f_y act, eq. 3.18); each arm reaches ``ARM_LENGTH_LMOT * l_mot``
+      from the mast and carries a propeller of radius ``PROP_RADIUS_LMOT * l_mot`` (the thesis gives
+      no propeller size; 2 l_mot = 83 mm is a 6.5 inch propeller, and at 4 l_mot the disks clear the
+      hub and each other);
+    * propeller spin: the displayed blade angle advances by ``SPIN_DISPLAY_FACTOR * omega_i * dt``
+      (1/50 of the real speed: about 11 rad/s at the nominal 530 rad/s), each step clamped to
+      ``MAX_SPIN_STEP`` (pi/4, half of the pi/2 Nyquist limit of a two-bladed propeller) so a slow
+      redraw never aliases; the disk's colour runs grey (stopped), green (nominal speed for u_nom,
+      eq. 3.29), red (speed for u_max);
+    * velocity arrows: length = velocity times ``ARROW_SECONDS`` (the distance covered in 1 s);
+    * trail: a sample every ``TRAIL_PERIOD`` (10 Hz), the last ``TRAIL_SECONDS``; line segments
+      can't be transparent per vertex, so old segments fade towards the white background instead.
+
     Parameters
     ----------
     scene : viser.SceneApi
@@ -289,6 +278,23 @@ class RobotScene:
         Drawn blade angles of propellers 1..4 [rad].
     state : numpy.ndarray, shape (18,)
         The last drawn state.
+
+    Scene tree
+    ----------
+    Scene tree of one robot (``prefix`` defaults to ``/robot``)::
+
+        {prefix}                 root frame (identity; move it to offset a whole robot)
+        {prefix}/cart            robot frame R at the pivot: position (x, y, 0), yaw psi
+            deck, heading        the cart body (radius R_r) and a marker along robot +x
+            wheel_i/...          omni wheel i (axle per conventions), spun by ALPHA_i
+            wheel_motor_i        the wheel's motor housing along its axle
+        {prefix}/mast            pendulum frame P at the pivot, pose L_EP (roll, pitch, yaw)
+            rod, pivot           the rod (length l) and its universal joint
+        {prefix}/top             pendulum frame P moved up to the rod's top, [0, 0, -l] in P
+            hub, arm_x, arm_y    the quadrotor cross at the propeller height l_mot above the top
+            prop_i/...           propeller i on its arm, disk facing outward, blade spun by omega_i
+        {prefix}/vel, vel_ref    actual and commanded earth-frame velocity arrows on the floor
+        {prefix}/trail           the last ``TRAIL_SECONDS`` of the cart's path, fading with age
     """
 
     def __init__(self, scene: Any, params: Params, prefix: str = "/robot", opacity: float = 1.0,

@@ -159,9 +159,9 @@ def run_scripted(spec, scenario: str) -> int:
           f"{session.core.telemetry_port}, robot {spec.robot[0]}:{spec.robot[1]}"
           + (f", recording to {spec.record}" if spec.record else ""), flush=True)
     # The loop runs in this thread as the session process runs its own: real-time priority, a
-    # short switch interval, and the start-up objects out of the collector's sight (without
-    # that, each full collection held the GIL for 0.1-0.15 s on a loaded machine, and the
-    # receiver thread, waiting for it, let the telemetry go stale and stopped the script).
+    # short switch interval, and the start-up objects out of the collector's sight (a full
+    # collection holds the GIL, and the receiver thread, waiting for it, could let the
+    # telemetry go stale and stop the script).
     runtime.realtime_thread()
     with runtime.stop_on_signals() as stop, runtime.realtime():
         try:

@@ -3,44 +3,8 @@ disconnect and the thesis's step-test script, as one pure component.
 
 A :class:`Teleop` has no thread, no clock and no I/O: :meth:`Teleop.apply` takes a command and
 the time it is applied, :meth:`Teleop.tick` advances one controller period and returns the five
-references in force. The simulator session and the hardware session each own one (and the tests
-drive it tick by tick with a made-up clock).
-
-Rules
------
-* **Targets and references.** A driver sets targets (x, y velocity [m/s, earth frame], yaw
-  [rad]); they are clamped to +-:data:`V_MAX` and +-pi (and said so). The references in force
-  follow the targets at :data:`ACCEL_LIMIT` (velocities) and :data:`YAW_RATE_LIMIT`, and go to
-  zero velocity at :data:`STOP_DECEL`.
-* **Driver role.** The first client that sets a reference (or holds the deadman, or starts a
-  step test) drives; the others watch until it releases control or disconnects. Anything from a
-  client that has disconnected is ignored.
-* **Stop on disconnect.** The driving client's disconnection, Stop and Release control set the
-  velocity targets to zero and hold the current heading.
-* **The deadman** (where required: always with the real robot, optionally in simulation).
-  "Hold to drive" sends a heartbeat at :data:`HOLD_HZ` while held and a release event when let
-  go. The velocity references apply only while it is held; otherwise they are zero (a step, as
-  the thesis's stop test), the heading is held and the targets are kept. It stops being held
-
-  - at once when it is let go (the release event), and
-  - when the driver's connection is lost (``commands.ClientLost``, from the console's websocket
-    pings: within 0.35 s of the last answer) or closes (``ClientGone``: a closed tab, a killed
-    browser), and
-  - when the page's heartbeats stop coming for :data:`HOLD_TIMEOUT_S` (a page whose timers are
-    throttled in a background tab, a window that lost the pointer).
-
-  After a loss the deadman must be let go and pressed again: a late or throttled heartbeat
-  never re-engages it.
-
-  Pressing again ramps the references back toward the targets at :data:`ACCEL_LIMIT`.
-
-  ``gate`` says why the references are gated: ``"deadman released"``, ``"deadman heartbeat
-  lost"``, ``"deadman not held"`` or ``"link stale"`` (the hardware session's telemetry).
-* **Step test.** :class:`controllers.steptest.StepScript` played period by period: the references
-  of its axis step as the thesis's test does (no rate limit). The simulator session starts it
-  from rest; the hardware session waits until the robot has settled (``settled`` of
-  :meth:`tick`). Where the deadman is required and ``scripts_need_deadman`` is set (a real
-  robot), the script's references are gated like any others.
+references in force. So the rules (the class's docstring) are tested tick by tick with a
+made-up clock, and the simulator session and the hardware session each own one, the same.
 """
 
 from __future__ import annotations
@@ -68,15 +32,11 @@ YAW_RATE_LIMIT = math.radians(90.0)
 HOLD_HZ = 20.0
 """The browser's deadman heartbeat rate while "Hold to drive" is held [Hz]."""
 HOLD_TIMEOUT_S = 0.95
-"""The page's heartbeats missing this long end the hold [s]. Sized from the measured heartbeat
-gaps (``docs/architecture.md``, "The deadman"): with a GPU the browser's heartbeats come every
-50 ms, but a page rendering its WebGL scene in software (headless Chromium here) runs its timers
-between frames, and viser's GUI sender merges messages within 50 ms: they arrived every 120-180
-ms (median), with the largest gap of an 8 s hold at 0.3-0.8 s with the light mode's scene rate
-and 10 other clients (and up to 1.0 s at 40 Hz). Below the 1 s of a throttled background tab's
-timers, so such a tab's heartbeats never keep a hold alive. A lost connection is caught sooner,
-within 0.35 s, by ``app.console.liveness`` (network-level pings that a busy page still
-answers)."""
+"""The page's heartbeats missing this long end the hold [s]: above the largest gap between the
+heartbeats of a button held without a break on a page rendering its scene in software (so a
+continuous hold never stops and starts the robot), below the 1 s of a throttled background tab's
+timers (so such a tab never keeps a hold alive). A lost connection is caught sooner, by
+``app.console.liveness``. Heartbeat gaps: ``docs/measurements.md``, "The deadman"."""
 
 AXIS_INDEX = {"x": 0, "y": 1, "yaw": 2}
 AXIS_LIMIT = {"x": V_MAX, "y": V_MAX, "yaw": YAW_MAX}
@@ -108,7 +68,43 @@ def clamp_reference(axis: str, value: float) -> tuple[float, str]:
 
 
 class Teleop:
-    """The teleop component (see the module docstring for its rules).
+    """The teleop component.
+
+    Rules:
+
+    * **Targets and references.** A driver sets targets (x, y velocity [m/s, earth frame], yaw
+      [rad]); they are clamped to +-:data:`V_MAX` and +-pi (and said so). The references in force
+      follow the targets at :data:`ACCEL_LIMIT` (velocities) and :data:`YAW_RATE_LIMIT`, and go to
+      zero velocity at :data:`STOP_DECEL`.
+    * **Driver role.** The first client that sets a reference (or holds the deadman, or starts a
+      step test) drives; the others watch until it releases control or disconnects. Anything from a
+      client that has disconnected is ignored.
+    * **Stop on disconnect.** The driving client's disconnection, Stop and Release control set the
+      velocity targets to zero and hold the current heading.
+    * **The deadman** (where required: always with the real robot, optionally in simulation). "Hold
+      to drive" sends a heartbeat at :data:`HOLD_HZ` while held and a release event when let go. The
+      velocity references apply only while it is held; otherwise they are zero (a step, as the
+      thesis's stop test), the heading is held and the targets are kept. It stops being held
+
+      - at once when it is let go (the release event), and
+      - when the driver's connection is lost (``commands.ClientLost``, from the console's websocket
+        pings: within 0.35 s of the last answer) or closes (``ClientGone``: a closed tab, a killed
+        browser), and
+      - when the page's heartbeats stop coming for :data:`HOLD_TIMEOUT_S` (a page whose timers are
+        throttled in a background tab, a window that lost the pointer).
+
+      After a loss the deadman must be let go and pressed again: a late or throttled heartbeat never
+      re-engages it.
+
+      Pressing again ramps the references back toward the targets at :data:`ACCEL_LIMIT`.
+
+      ``gate`` says why the references are gated: ``"deadman released"``, ``"deadman heartbeat
+      lost"``, ``"deadman not held"`` or ``"link stale"`` (the hardware session's telemetry).
+    * **Step test.** :class:`controllers.steptest.StepScript` played period by period: the
+      references of its axis step as the thesis's test does (no rate limit). The simulator session
+      starts it from rest; the hardware session waits until the robot has settled (``settled`` of
+      :meth:`tick`). Where the deadman is required and ``scripts_need_deadman`` is set (a real
+      robot), the script's references are gated like any others.
 
     Parameters
     ----------

@@ -13,15 +13,12 @@ datagram's HMAC tag covers the whole header) a receiver accepts:
   (``"stale_session"``): a replay across a restart of either end cannot be accepted.
 
 Until an endpoint has accepted any peer session it learns the challenge of every authenticated
-packet it refuses as stale (*bootstrap*), so two ends started in either order find each other:
-the first packet one end sends after hearing the other echoes the other's challenge. Without a
-key nothing can be trusted: tagged packets are refused (``"unexpected_tag"``), there is no echo
-rule, and a new session id simply starts a fresh sequencer (a restarted sender).
+packet it refuses as stale (*bootstrap*), so two ends started in either order find each other.
+Without a key nothing can be trusted: tagged packets are refused (``"unexpected_tag"``), there is no
+echo rule, and a new session id simply starts a fresh sequencer (a restarted sender).
 
-The rules are pure logic on datagrams (:meth:`Endpoint.open`, :meth:`Endpoint.seal`); the
-sockets (``app.link.sockets``) share one endpoint between an end's receiver and sender. The C
-library ``static/c/rada_link.c`` implements the same rules for the robot.
-"""
+Pure logic on datagrams, shared by an end's receiver and sender; ``static/c/rada_link.c``
+implements the same rules for the robot."""
 
 from __future__ import annotations
 

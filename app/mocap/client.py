@@ -16,9 +16,8 @@ The protocol on stdout, one JSON object per line, flushed:
   replay file that cannot be read);
 * ``{"end": "TEXT"}`` then exit 0: a replay has no more frames.
 
-``SPEC`` is ``TYPE[:HOST]`` (:func:`app.mocap.source.parse_spec`). The ``motioncapture``
-package (the ``[mocap]`` extra) is imported here only, and only for a system's type; the
-replay source (``replay:FILE.csv`` or ``replay:FILE.rrd``) needs nothing extra.
+``SPEC`` is ``TYPE[:HOST]`` (:func:`app.mocap.source.parse_spec`); ``motioncapture`` (the
+``[mocap]`` extra) is imported here only, for a system's type, never for a replay.
 """
 
 from __future__ import annotations

@@ -2,26 +2,20 @@
 (through the optional ``motioncapture`` package, libmotioncapture's Python binding) or from a
 replay of recorded poses, as a status the console can show and never a hang.
 
-``rada hardware --mocap TYPE[:HOST] [--mocap-body NAME]``:
-
-* ``TYPE`` one of :data:`SYSTEM_TYPES` (``mock``, ``vrpn``, ``optitrack`` (NatNet), ``vicon``,
-  ``qualisys``: the types the ``motioncapture`` 1.1 wheel has) with the system's ``HOST``; for
-  ``mock`` the part after the colon is its rigid bodies, ``NAME(x,y,z,qw,qx,qy,qz);...``
-  (default :data:`MOCK_BODIES`);
-* ``replay:FILE.csv`` or ``replay:FILE.rrd``: recorded poses at their recorded pace
-  (:func:`read_replay`), for tests and for reviewing a session.
+``rada hardware --mocap TYPE[:HOST] [--mocap-body NAME]``: ``TYPE`` one of :data:`SYSTEM_TYPES`
+(``mock``, ``vrpn``, ``optitrack`` (NatNet), ``vicon``, ``qualisys``) with the system's ``HOST``
+(for ``mock``, its rigid bodies ``NAME(x,y,z,qw,qx,qy,qz);...``), or ``replay:FILE.csv`` /
+``replay:FILE.rrd``: recorded poses at their recorded pace (:func:`read_replay`).
 
 The client runs in a process of its own (``app.mocap.client``): the library's ``connect`` holds
 the interpreter lock and can wait forever. :class:`MocapSource` starts it, reads its frames on
 a thread, and gives it :data:`CONNECT_TIMEOUT_S` to answer (ended otherwise); its
-:class:`MocapMonitor` (pure, clock-injected) turns what arrived into the console's status:
-connecting, "did not answer within 5 s", streaming at N Hz, "stopped streaming", "no rigid body
-'NAME' (seen: ...)", or the client's one-line error.
-
-Frames: a system's world is taken as z-up with x along the robot's earth-frame x and y along
-its -y (the same flip as the viewers, ``docs/conventions.md``); poses are converted to the
-earth frame (z down) and to the Euler angles of ``L_EP`` (:func:`pose_in_earth_frame`), so
-``/mocap`` compares directly with ``/real``.
+:class:`MocapMonitor` (pure, clock-injected) turns what arrived into the console's status
+(connecting, did not answer, streaming at N Hz, stopped streaming, no such rigid body, or the
+client's one-line error). A system's world is taken as z-up with x along the robot's
+earth-frame x and y along its -y (``docs/conventions.md``); poses are converted to the earth
+frame and the Euler angles of ``L_EP`` (:func:`pose_in_earth_frame`), so ``/mocap`` compares
+directly with ``/real``.
 """
 
 from __future__ import annotations

@@ -291,7 +291,7 @@ class Batching:
     def _send_scalars(self, path: str, indexes: list, values: np.ndarray) -> None:
         """``send_columns`` of one scalar per row: the same arrow data ``rr.Scalars.columns``
         makes (a list<float64> column of unit-length rows), built without its per-call overhead,
-        which dominated the recorder's cost (about 3x)."""
+        which dominated the recorder's cost (``bench/recorder_log.py``)."""
         column = rr.ComponentColumn(_SCALARS, _ArrowBatch(pa.array(values, type=pa.float64())),
                                     offsets=np.arange(values.shape[0] + 1, dtype=np.int32))
         self._rec.send_columns(path, indexes=indexes, columns=[column])

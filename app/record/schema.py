@@ -1,50 +1,14 @@
 """The recordings' schema: entity paths, units, timelines, the default blueprint, 3D poses.
 
-One name scheme for every signal, with the names of :mod:`rada_model.names`:
-
-==============================  =====================================================  ========
-path                            what                                                   unit
-==============================  =====================================================  ========
-``/<src>/phi`` ... ``ydot``     measured outputs y (``OUTPUT_NAMES``), eq. 6.10        rad, m/s
-``/<src>/x``, ``/<src>/y``      measured positions                                     m
-``/<src>/u_phi`` ... ``u_y``    commands U (``INPUT_NAMES``), eq. 6.2                  PWM
-``/<src>/motors/u1`` ... uw4    motor commands after mixing (``MOTOR_NAMES``)          PWM
-``/<src>/V_quad``, ``V_bat``    battery voltages (when the sample has them)            V
-``/<src>/state/<name>``         full simulator state (``STATE_NAMES``), simulations    SI
-``/real/link/lost``             telemetry packets lost so far (hardware: per packet)   packets
-``/mocap/x`` ... ``psi``        motion-capture pose of the rigid body (``--mocap``)    m, rad
-``/mocap/robot``                its outline (``Transform3D``; cart circle, mast line)
-``/real/link/dropped``          datagrams dropped so far, every reason                 packets
-``/ref/phi_ref`` ... ydot_ref   references in force (``REF_NAMES``)                    rad, m/s
-``/<src>/robot``                cart position (``Transform3D`` translation, per tick)
-``/<src>/robot/cart``           cart yaw (``Transform3D`` quaternion) + static geometry
-``/<src>/robot/mast``           mast attitude (``Transform3D`` quaternion) + geometry
-``/params``                     parameter table (static markdown ``TextDocument``)
-``/metrics/<name>``             step-test metrics (static markdown ``TextDocument``)
-``/events``                     controller changes and session messages (``TextLog``)
-==============================  =====================================================  ========
-
-``<src>`` is ``sim`` for the simulator (in hardware mode: the shadow simulation) and ``real``
-for the robot. The data are **SI** (radians, m/s, m, V; commands in the robot's PWM units, see
-``docs/conventions.md``); each series' display name carries its unit, e.g. ``theta [rad] (sim)``.
-Degrees never enter the recording.
-
-Timelines: ``sim_time`` (a duration in seconds, the session clock ``Snapshot.t``) on every row;
-in hardware mode the ``/real/...`` rows additionally carry ``robot_time`` (``Snapshot.robot_time``,
-the robot's own clock) when the robot reports it.
-
-Rows: every signal has a row per period (per accepted packet in hardware mode), except the
-references ``/ref/...`` and the battery voltages ``V_quad``, ``V_bat`` (:data:`HELD_GROUPS`),
-which mostly hold for minutes: of each run of equal values they have the first and the last
-row, and a file's first and last row. A reader holds each value until the next row
-(step-hold, as ``app.review.logs`` does) and gets every period's value; a plot draws the steps
-as steps.
-
-3D scene: the model's earth frame is z-down; the scene is drawn z-up with
-``rada_model.kinematics.point_z_up`` / ``rotation_z_up`` and ``ViewCoordinates.RIGHT_HAND_Z_UP``
-on ``/``, as ``docs/conventions.md`` prescribes. Quaternions come from ``rada_model.kinematics``
-(``quat_wxyz_from_matrices`` then ``wxyz_to_xyzw``: Rerun is xyzw). The simulator is posed from its
-true state, the robot from its measured y and positions.
+This module is the contract between the recorder and everything that reads a recording
+(``rada review``, ``rada compare``, ``rada export``, the tests): one entity per signal, named
+with :mod:`rada_model.names` (``/<src>/theta``, ``/ref/xdot_ref``, ``/real/link/lost``, ...),
+``sim_time`` on every row (and ``robot_time`` on the robot's), the data in SI with the unit in
+each series' display name, and the references and batteries logged on change
+(:data:`HELD_GROUPS`: a reader holds each value until the next row). The full table, the
+timelines and the 3D frames are ``docs/recordings.md``. The 3D scene is drawn z-up from the
+model's z-down earth frame (``rada_model.kinematics``), the simulator posed from its true state,
+the robot from its measurements.
 """
 
 from __future__ import annotations

@@ -1,26 +1,15 @@
 """``rada calibrate``: fit a plant profile to the robot's logs, or to step-test figures.
 
-``rada calibrate LOG... [--free NAME,...] [--profile START] [--out FILE.toml] [--json]`` reads
-one or more logs (``.rrd`` of ``rada hardware --record``, or the robot logger's CSV of
+``rada calibrate LOG... [--free NAME,...] [--profile START] [--out FILE.toml] [--json]`` reads one
+or more logs (``.rrd`` of ``rada hardware --record``, or the robot logger's CSV of
 ``docs/compare.md``), checks and cuts them, and fits the free parameters with
 :func:`controllers.calibrate.fit_runs`: the robot's controller, designed on the nominal model,
 flying a plant with the candidate parameters, replayed with each log's references and battery
-voltages, until it reproduces the measured outputs. ``--targets FILE.toml`` fits to step-test
-metric targets instead (:func:`controllers.calibrate.fit_targets`; the format of
-``controllers.targets``). ``--out`` writes the fitted profile, which every command's
-``--profile`` takes. ``docs/profiles.md`` describes it all.
-
-What is used of a log, and what is refused (each a one-line ``ValueError``, exit 2):
-
-* a log that does not parse: the loader's message (missing column, a NaN, a duplicated or
-  out-of-order timestamp, not about 100 Hz: ``app.review.logs``);
-* a gap of more than ``GAP_NOTE_S`` (0.1 s) in the timestamps, or a change of controller: the
-  log is cut there and the rows before it are used (a note says which); the closed loop cannot
-  be restarted mid-run from a state nobody measured;
-* too short (less than :data:`MIN_DURATION_S` after the cut) or without excitation (no
-  velocity or yaw reference ever leaves 0): refused;
-* ``--out`` that is one of the inputs (a log, the start profile, the targets file): refused,
-  calibration never writes over an input.
+voltages, until it reproduces the measured outputs. ``--targets FILE.toml`` fits to step-test metric
+targets instead (:func:`controllers.calibrate.fit_targets`; the format of ``controllers.targets``).
+``--out`` writes the fitted profile, which every command's ``--profile`` takes. ``docs/profiles.md``
+describes it all. What is used of a log and what is refused (each a one-line ``ValueError``, exit
+2): :func:`prepare_run` and :func:`check_out`.
 """
 
 from __future__ import annotations
@@ -81,6 +70,20 @@ def prepare_run(log, controller: str | None = None):
     ------
     ValueError
         Too short, no excitation (one line naming the log).
+
+    Notes
+    -----
+    What is used of a log, and what is refused (each a one-line ``ValueError``, exit 2):
+
+    * a log that does not parse: the loader's message (missing column, a NaN, a duplicated or
+      out-of-order timestamp, not about 100 Hz: ``app.review.logs``);
+    * a gap of more than ``GAP_NOTE_S`` (0.1 s) in the timestamps, or a change of controller: the
+      log is cut there and the rows before it are used (a note says which); the closed loop cannot
+      be restarted mid-run from a state nobody measured;
+    * too short (less than :data:`MIN_DURATION_S` after the cut) or without excitation (no
+      velocity or yaw reference ever leaves 0): refused;
+    * ``--out`` that is one of the inputs (a log, the start profile, the targets file): refused,
+      calibration never writes over an input.
     """
     from controllers import registry
     from controllers.calibrate import Run

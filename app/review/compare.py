@@ -2,28 +2,14 @@
 
 The thesis validates its model by driving the simulation with the references the robot
 followed and the battery voltages it reported, and comparing the two responses (procedure
-5.5.1). This module does that for a finished run:
-
-1. ``app.review.logs.load_log`` reads the robot's run, either the console's own capture (an
-   ``.rrd`` that ``rada hardware --record`` wrote) or a CSV written by the robot's logger
-   (columns in ``docs/compare.md``), into a ``RobotLog`` on a 10 ms grid;
-2. :func:`compare` runs the shadow simulation (a :class:`controllers.closed_loop.ClosedLoop`) one
-   period per row with the log's references and batteries, writes both into one hardware-mode
-   ``.rrd`` (``/real`` from the log, ``/sim`` from the simulation), finds the thesis's step test in
-   the references and computes :func:`controllers.metrics.step_metrics` for both, plus the RMS
-   difference of every output;
-3. :func:`add_arguments` / :func:`run` are the ``rada compare`` sub-command: a
-   side-by-side table, or JSON with ``--json``.
-
-Alignment: row ``k`` of a log is one controller period: the measurement ``y_k`` at ``t_k``, the
-references in force and the commands computed from ``y_k``, the batteries during the period
-(what the telemetry packet of that period carries, and how
-:func:`controllers.steptest.run_step_test` stores its rows). The simulated row ``k`` is the
-same: the shadow's measurement before its ``k``-th step and the commands of that step. So a log
-of the simulator itself compares exactly equal to it.
-
-Every bad input is a ``ValueError`` whose message names the problem (the file, the row, the
-column); the command prints it as one line on stderr.
+5.5.1). This module does that for a finished run: ``app.review.logs.load_log`` reads the run (an
+``.rrd`` of ``rada hardware --record``, or a CSV of the robot's logger, ``docs/compare.md``) onto
+a 10 ms grid; :func:`compare` runs the shadow simulation one period per row with the log's
+references and batteries, writes both into one hardware-mode ``.rrd``, finds the thesis's step
+test in the references and computes the step metrics of both and the RMS difference of every
+output; :func:`add_arguments` / :func:`run` are the command. A log of the simulator itself
+compares exactly equal to it (the alignment: :func:`compare`). Every bad input is a
+``ValueError`` whose message names the file, the row, the column.
 """
 
 from __future__ import annotations
@@ -170,6 +156,15 @@ def compare(log: RobotLog, params, controller: str | None = None,
     ------
     ValueError
         Unknown controller, or an ``out_rrd`` that cannot be written.
+
+    Notes
+    -----
+    Alignment: row ``k`` of a log is one controller period: the measurement ``y_k`` at ``t_k``, the
+    references in force and the commands computed from ``y_k``, the batteries during the period
+    (what the telemetry packet of that period carries, and how
+    :func:`controllers.steptest.run_step_test` stores its rows). The simulated row ``k`` is the
+    same: the shadow's measurement before its ``k``-th step and the commands of that step. So a log
+    of the simulator itself compares exactly equal to it.
     """
     from app.record.writer import open_recorder
     from app.snapshot import Snapshot

@@ -1,71 +1,18 @@
 """The robot emulator: a separate process that behaves like RADA on the UDP wire protocol.
 
-We have no robot. ``rada robot-emulator`` stands in for it: it runs the full nonlinear model
-(:class:`rada_model.simulator.Simulator`) in real time at 100 Hz, flies it with its own onboard
-controller, takes the console's commands from an :class:`app.link.sockets.CommandReceiver` and
-sends 100 Hz telemetry with an :class:`app.link.sockets.TelemetrySender`, exactly as
-``docs/telemetry.md`` describes the robot. The console cannot tell it from the robot except by
-:attr:`app.link.protocol.Flag.SIMULATED`, which the emulator always sets. Its onboard loop is the
-project's one closed loop (:class:`controllers.closed_loop.ClosedLoop`).
-
-Profiles (``rada_model.profiles``, files in ``static/profiles/``, or any FILE.toml in their
-format, ``docs/profiles.md``):
-
-``reality`` (the default)
-    The real robot as calibrated to the thesis's real-robot step tests (``docs/reality.md``):
-    its plant parameters, camera noise and delay, and slowly sagging batteries. The plant is
-    driven by the true voltages; the telemetry reports them with the profile's seeded
-    measurement noise, as the robot's ADC would.
-``ideal``
-    The thesis's model itself: Table 4.5, no offsets, no noise, no delay, no ovality, nominal
-    batteries.
-
-The onboard controller is always designed on the NOMINAL model (``registry.build(name,
-parameter_set("table-4.5"))``, which carries the mixing of that model): the robot's code was
-designed on the thesis's model, not on the true parameters.
-
-References and the deadman (robot side)
----------------------------------------
-Each period the references in force come from the last accepted command through
-:func:`app.link.protocol.commanded_refs`:
-
-* a fresh command (accepted within :data:`app.link.protocol.HEARTBEAT_TIMEOUT_S` = 0.25 s) gives
-  (psi_ref, xdot_ref, ydot_ref); the velocity references are clamped to
-  +-:data:`VELOCITY_LIMIT` (0.5 m/s) each, and :attr:`Flag.REFS_CLAMPED` is set in every
-  period where clamping changed them;
-* a ``stop`` command brings every reference to zero, the yaw reference included (the
-  protocol's definition of ``stop``);
-* **a lost heartbeat** (no command yet, or none for more than 0.25 s) sets
-  :attr:`Flag.HEARTBEAT_LOST` and zeroes the velocity references (within 0.3 s of the last
-  command, at the 10 ms period) **but holds the heading**: psi_ref stays at the yaw reference in
-  force when the heartbeat was lost, instead of jumping to 0 (earth-frame yaw 0), which would
-  spin a robot whose driver just let go. The telemetry's ``psi_ref`` shows the held value.
-  Before the first command the held heading is 0.
-
-Fall
-----
-When the mast falls past the simulator's fall limit (or the state diverges: any
-``Simulator.status`` other than ``'ok'``) the motors stop: all-zero motor commands and U from
-then on, :attr:`Flag.FALLEN` set, telemetry still sent at 100 Hz with the last measured state.
-:attr:`Flag.ARMED` and :attr:`Flag.SIMULATED` are always set.
-
-The link
---------
-With ``--key-file`` the emulator's :class:`app.link.auth.Endpoint` holds the shared key: only
-authenticated, fresh commands are accepted and the telemetry is tagged (``docs/telemetry.md``);
-without one it says at start that anyone who reaches its command port can drive it.
-``--loss``, ``--latency`` and ``--jitter`` put a seeded lossy network (:mod:`app.link.impair`)
-on both directions; ``--stats-json`` writes the command link's counters at exit.
-
-Timing
-------
-A fixed-rate loop: the target time advances by 10 ms per period, the loop sleeps the
-remainder, and a period finished after its deadline is counted as missed (the loop then runs
-the next periods back to back to catch up; more than 0.25 s behind it resynchronises). The
-telemetry's ``timestamp`` is the emulator's own clock, seconds since it started, read at the
-start of each period; the heartbeat rule uses the same clock. Everything random (camera noise,
-battery readings) is seeded: for a given seed the run is deterministic apart from wall-clock
-timing (which command is seen in which period).
+``rada robot-emulator`` stands in for the robot: the full nonlinear model
+(:class:`rada_model.simulator.Simulator`) in real time at 100 Hz under its own onboard controller
+(the project's one closed loop, :class:`controllers.closed_loop.ClosedLoop`), taking the
+console's commands and sending telemetry exactly as ``docs/telemetry.md`` describes the robot;
+the console can tell it from the robot only by :attr:`app.link.protocol.Flag.SIMULATED`. The
+plant is a profile (``docs/profiles.md``): ``reality`` (the default: the real robot as calibrated
+to the thesis's step tests, its camera and sagging batteries, ``docs/reality.md``) or ``ideal``
+(the thesis's model), or a profile file. The onboard controller is always designed on the
+nominal model, as the robot's code was. :class:`EmulatedRobot` is the onboard loop without
+sockets or clocks (the robot-side deadman rules are in its docstring); :class:`RobotEmulator`
+puts it on the sockets and the wall clock. With ``--key-file`` only authenticated, fresh
+commands are accepted and the telemetry is tagged; ``--loss``, ``--latency`` and ``--jitter``
+put a seeded lossy network (:mod:`app.link.impair`) on both directions.
 """
 
 from __future__ import annotations
@@ -129,6 +76,27 @@ class EmulatedRobot:
     """The robot's onboard loop without sockets or clocks: one :meth:`period` per 10 ms.
 
     Deterministic: the same seed, commands and times give the same telemetry.
+
+    References and the deadman, robot side: each period the references in force come from the
+    last accepted command through :func:`app.link.protocol.commanded_refs`:
+
+    * a fresh command (accepted within :data:`app.link.protocol.HEARTBEAT_TIMEOUT_S` = 0.25 s) gives
+      (psi_ref, xdot_ref, ydot_ref); the velocity references are clamped to +-:data:`VELOCITY_LIMIT`
+      (0.5 m/s) each, and :attr:`Flag.REFS_CLAMPED` is set in every period where clamping changed
+      them;
+    * a ``stop`` command brings every reference to zero, the yaw reference included (the protocol's
+      definition of ``stop``);
+    * **a lost heartbeat** (no command yet, or none for more than 0.25 s) sets
+      :attr:`Flag.HEARTBEAT_LOST` and zeroes the velocity references (within 0.3 s of the last
+      command, at the 10 ms period) **but holds the heading**: psi_ref stays at the yaw reference in
+      force when the heartbeat was lost, instead of jumping to 0 (earth-frame yaw 0), which would
+      spin a robot whose driver just let go. The telemetry's ``psi_ref`` shows the held value.
+      Before the first command the held heading is 0.
+
+    When the mast falls past the simulator's fall limit (or the state diverges: any
+    ``Simulator.status`` other than ``'ok'``) the motors stop: all-zero motor commands and U from
+    then on, :attr:`Flag.FALLEN` set, telemetry still sent at 100 Hz with the last measured state.
+    :attr:`Flag.ARMED` and :attr:`Flag.SIMULATED` are always set.
 
     Parameters
     ----------
@@ -397,6 +365,14 @@ class RobotEmulator:
 
     Binds the command socket and opens the telemetry socket on construction; :meth:`run` runs
     the loop until ``stop`` is set or the duration is over; :meth:`close` closes the sockets.
+
+    A fixed-rate loop: the target time advances by 10 ms per period, the loop sleeps the
+    remainder, and a period finished after its deadline is counted as missed (the loop then runs
+    the next periods back to back to catch up; more than 0.25 s behind it resynchronises). The
+    telemetry's ``timestamp`` is the emulator's own clock, seconds since it started, read at the
+    start of each period; the heartbeat rule uses the same clock. Everything random (camera noise,
+    battery readings) is seeded: for a given seed the run is deterministic apart from wall-clock
+    timing (which command is seen in which period).
 
     Parameters
     ----------

@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 from controllers import montecarlo as mc
 
 CONNECT_TIMEOUT_S = 3.0
-"""How long to try to reach a scheduler: with the command's start-up (about 3 s here, most of
-it importing the numerics) the whole failure stays under 10 s."""
+"""How long to try to reach a scheduler [s]: with the command's start-up (mostly importing the
+numerics) the whole failure stays under 10 s."""
 WORKER_WAIT_S = 10.0
 TASK_RETRIES = 2
 LOCAL_CHUNK = 50
