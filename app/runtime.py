@@ -99,7 +99,9 @@ def setup() -> None:
     * ``NUMBA_CACHE_DIR``: :func:`numba_cache_dir` (also numba's configuration, if numba is
       loaded already).
 
-    The children a process starts inherit both through the environment.
+    The children a process starts inherit both through the environment. A script of one's own
+    that runs the compiled kernels calls it first too: without it numba caches beside the
+    sources, where an edit of the model would leave the closed loop's cached kernel stale.
     """
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     if "NUMBA_CACHE_DIR" not in os.environ:
