@@ -37,7 +37,7 @@ from app.link.protocol import (
     decode_frame,
 )
 from app.link.sockets import CommandSender, TelemetryReceiver
-from tests.test_link import (
+from tests.linkkit import (
     CORPUS_KEY,
     KEY,
     link_corpus,

@@ -1,0 +1,431 @@
+"""Shared helpers of the link tests (tests/test_link_*.py, tests/test_c_link.py): valid packets,
+datagram surgery, hypothesis strategies, two endpoints exchanging datagrams by hand (:class:`Ends`)
+and the deterministic corpus of :func:`link_corpus` (the fuzz mutations as a stream of datagrams
+to a robot endpoint), which ``tests/test_c_link.py`` feeds to the C decoder to check that it
+agrees with the Python one datagram by datagram.
+"""
+
+from __future__ import annotations
+
+import hmac
+import math
+import random
+import struct
+import time
+import zlib
+from pathlib import Path
+
+import pytest
+from hypothesis import settings
+from hypothesis import strategies as st
+
+from app.link.auth import Endpoint, Reception
+from app.link.protocol import (
+    DECODE_REASONS,
+    HEADER_SIZE,
+    KEY_SIZE,
+    MAGIC,
+    PROTOCOL_VERSION,
+    SEQ_MAX,
+    SEQ_MOD,
+    TAG_SIZE,
+    Auth,
+    CommandPacket,
+    DecodeError,
+    Flag,
+    PacketType,
+    Telemetry,
+    decode_frame,
+    encode_command,
+    encode_telemetry,
+    field_offsets,
+    packet_fields,
+    packet_size,
+)
+from controllers import registry
+
+ROOT = Path(__file__).resolve().parent.parent
+FAST = settings(max_examples=150, deadline=None)
+TAU = 4 * math.pi  # the angle limit
+KEY = bytes(range(KEY_SIZE))
+OTHER_KEY = bytes(range(1, KEY_SIZE + 1))
+TEL, CMD = PacketType.TELEMETRY, PacketType.COMMAND
+U64 = 2**64 - 1
+
+
+# ---------------------------------------------------------------------------- helpers
+def make_telemetry(i: int = 0, **kw) -> Telemetry:
+    """A valid packet whose float32 fields are exactly representable (exact round trips)."""
+    base = dict(y=[0.01 * i, -0.02, 0.5 + i * 1e-3, 0.35, -0.1], positions=[1.25 + i, -2.5],
+                U=[10.5, -20.25, 3.0, 100.0 * i, -7.0],
+                motors=[15000.0, 15000.5, 14999.25, 16000.0, 6656.0, -6656.0, 0.0, 65535.0],
+                refs=[0.0, 0.0, 0.25, 0.35, 0.0], batteries=[11.5, 12.25],
+                controller="lqg", flags=Flag.ARMED | Flag.SIMULATED,
+                last_command_seq=3 * i, seq=i, timestamp=100.0 + 0.01 * i)
+    base.update(kw)
+    return Telemetry(**base)
+
+
+def make_command(i: int = 0, **kw) -> CommandPacket:
+    base = dict(psi_ref=0.1 * i, xdot_ref=0.35, ydot_ref=-0.2, stop=False, heartbeat=i, seq=i,
+                timestamp=50.0 + 0.05 * i)
+    base.update(kw)
+    return CommandPacket(**base)
+
+
+def reseal(data: bytes, key: bytes | None = None) -> bytes:
+    """The datagram with its trailer recomputed: a CRC without a key, a tag with one (so a test
+    reaches the checks after the trailer)."""
+    if key is None:
+        body = data[:-4]
+        return body + struct.pack("<I", zlib.crc32(body))
+    body = data[:-TAG_SIZE]
+    return body + hmac.new(key, body, "sha256").digest()[:TAG_SIZE]
+
+
+def patch(data: bytes, ptype: PacketType, name: str, value, seal: bool = True,
+          key: bytes | None = None) -> bytes:
+    """The datagram with field ``name`` overwritten with ``value`` (its own wire type)."""
+    auth = Auth.TAG if key is not None else Auth.CRC
+    code = dict((f[0], f[1]) for f in packet_fields(ptype, auth))[name]
+    off, size = field_offsets(ptype, auth)[name]
+    out = data[:off] + struct.pack("<" + code, value) + data[off + size:]
+    return reseal(out, key) if seal else out
+
+
+def reason_of(data, key: bytes | None = None, expects: PacketType | None = None) -> str:
+    with pytest.raises(DecodeError) as ei:
+        decode_frame(data, key, expects)
+    assert ei.value.reason in DECODE_REASONS
+    return ei.value.reason
+
+
+def wait_until(pred, timeout: float = 5.0, step: float = 0.002) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()
+
+
+def splitmix64(seed: int):
+    """A SplitMix64 generator as a ``random64`` for an :class:`Endpoint`: the same draws as the
+    C library's ``rada_link_init_seeded(link, key, len, seed)``."""
+    state = seed & U64
+
+    def draw() -> int:
+        nonlocal state
+        state = (state + 0x9E3779B97F4A7C15) & U64
+        z = state
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & U64
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & U64
+        return z ^ (z >> 31)
+
+    return draw
+
+
+def v1_datagram(ptype: PacketType, seq: int = 1) -> bytes:
+    """A valid protocol-version-1 datagram (20-byte header, same payload, CRC32)."""
+    if ptype is TEL:
+        payload = encode_telemetry(make_telemetry(seq))[HEADER_SIZE:-4]
+        ts = make_telemetry(seq).timestamp
+    else:
+        payload = encode_command(make_command(seq))[HEADER_SIZE:-4]
+        ts = make_command(seq).timestamp
+    body = struct.pack("<4sHHId", MAGIC, 1, ptype, seq, ts) + payload
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def seq_of(datagram: bytes) -> int:
+    return struct.unpack_from("<I", datagram, 8)[0]
+
+
+def session_of(datagram: bytes) -> int:
+    return struct.unpack_from("<Q", datagram, 20)[0]
+
+
+# ---------------------------------------------------------------------------- strategies
+finite = st.floats(allow_nan=False, allow_infinity=False)
+angle = st.floats(-TAU, TAU)
+f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
+volt = st.floats(0.0, 60.0, width=32)
+uint32 = st.integers(0, SEQ_MAX)
+uint64 = st.integers(0, U64)
+keys = st.sampled_from([None, KEY])
+
+
+def vec(elem, n):
+    return st.lists(elem, min_size=n, max_size=n)
+
+
+telemetry_st = st.builds(
+    Telemetry,
+    y=st.tuples(angle, angle, angle, finite, finite), positions=vec(finite, 2),
+    U=vec(finite, 5), motors=vec(f32, 8), refs=st.tuples(angle, angle, angle, finite, finite),
+    batteries=vec(volt, 2),
+    controller=st.sampled_from((registry.NO_CONTROLLER,) + registry.names()),
+    flags=st.integers(0, 0xFFFF), last_command_seq=uint32, seq=uint32, timestamp=finite)
+command_st = st.builds(CommandPacket, psi_ref=angle, xdot_ref=finite, ydot_ref=finite,
+                       stop=st.booleans(), heartbeat=uint32, seq=uint32, timestamp=finite)
+
+
+def encode_any(packet, key=None, session=0, challenge=0, echo=0) -> bytes:
+    enc = encode_telemetry if isinstance(packet, Telemetry) else encode_command
+    return enc(packet, session=session, challenge=challenge, echo=echo, key=key)
+
+
+# (key, datagram): valid datagrams of either type and trailer, any session binding
+framed_st = st.builds(lambda k, p, s, c, e: (k, encode_any(p, k, s, c, e)), keys,
+                      st.one_of(telemetry_st, command_st), uint64, uint64, uint64)
+
+
+# ---------------------------------------------------------------------------- endpoints
+class Ends:
+    """A robot and a console :class:`Endpoint` exchanging datagrams by hand (no sockets, no
+    clocks): ``tel()`` / ``cmd()`` seal the next datagram, ``to_console`` / ``to_robot``
+    deliver one and return the verdict (``"accept"`` or the drop reason)."""
+
+    def __init__(self, key: bytes | None = KEY, seed: int = 1, robot_key="same",
+                 console_key="same") -> None:
+        self.rng = random.Random(seed)
+        self.robot_key = key if robot_key == "same" else robot_key
+        self.console_key = key if console_key == "same" else console_key
+        self.restart_robot()
+        self.restart_console()
+
+    def _random64(self) -> int:
+        return self.rng.getrandbits(64)
+
+    def restart_robot(self) -> None:
+        self.robot = Endpoint(CMD, self.robot_key, random64=self._random64)
+        self.rseq = 0
+
+    def restart_console(self) -> None:
+        self.console = Endpoint(TEL, self.console_key, random64=self._random64)
+        self.cseq = 1
+
+    def tel(self) -> bytes:
+        d = self.robot.seal(make_telemetry(self.rseq % 50), self.rseq)
+        self.rseq = (self.rseq + 1) % SEQ_MOD
+        return d
+
+    def cmd(self) -> bytes:
+        d = self.console.seal(make_command(self.cseq % 40, seq=self.cseq))
+        self.cseq = (self.cseq + 1) % SEQ_MOD
+        return d
+
+    @staticmethod
+    def _verdict(rec: Reception) -> str:
+        return "accept" if rec.accepted else rec.reason
+
+    def to_console(self, d: bytes) -> str:
+        return self._verdict(self.console.open(d))
+
+    def to_robot(self, d: bytes) -> str:
+        return self._verdict(self.robot.open(d))
+
+    def bound(self) -> bool:
+        """Each end's peer is the other, and each echoes a challenge the other accepts."""
+        r, c = self.robot, self.console
+        return ((r.peer_session, c.peer_session) == (c.my_session, r.my_session)
+                and r.peer_challenge in (c.my_challenge, c.prev_challenge)
+                and c.peer_challenge in (r.my_challenge, r.prev_challenge))
+
+
+def established(key: bytes | None = KEY, seed: int = 1) -> Ends:
+    e = Ends(key, seed)
+    e.to_console(e.tel())
+    e.to_robot(e.cmd())
+    e.to_console(e.tel())
+    assert e.bound()
+    return e
+
+
+# ---------------------------------------------------------------------------- the corpus
+CORPUS_KEY = bytes(range(0xA0, 0xA0 + KEY_SIZE))
+GARBAGE = "garbage"
+"""Intent of random bytes: any drop reason."""
+HEADER_REASONS = ("magic", "version", "type", "unexpected_type", "auth", "truncated",
+                  "oversized")
+_OPS = (["good"] * 30 + ["truncate", "extend", "bitflip", "header_flip", "random",
+                         "random_header", "sealed_junk", "version", "v1", "auth", "nonfinite",
+                         "range",
+                         "wrong_key", "untagged", "telemetry", "replay_recent", "replay_recent",
+                         "replay_run", "reorder", "replay_old", "replay_old"] * 2
+        + ["restart_console", "restart_robot"])
+
+
+def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
+    """A deterministic stream of datagrams to a robot's endpoint, from a console that talks to
+    it, with the mutations of the fuzz tests above, replays, reordering and restarts.
+
+    Entries are ``("init", robot_seed)``, a (re)started robot (an ``Endpoint(COMMAND, key,
+    random64=splitmix64(robot_seed))``, the C ``rada_link_init_seeded(link, key, 32,
+    robot_seed)``), or ``("dgram", datagram, intent)`` with ``intent`` ``None`` (accepted), a
+    drop reason, a tuple of the reasons allowed, or :data:`GARBAGE` (any drop). The intents are
+    worked out from the mutations, not from a decoder. The console learns the robot's
+    challenges from the telemetry of a Python robot that receives the same datagrams.
+    """
+    rng = random.Random(seed)
+    keyed = key is not None
+    out: list[tuple] = []
+    s = {"cseq": 0, "rseq": 0, "peer": None}
+    history: list[bytes] = []  # accepted commands of the current console session and robot
+    old: list[bytes] = []  # accepted commands of replaced sessions
+    ends: dict[str, Endpoint] = {}
+
+    def feed(d: bytes, intent) -> None:
+        out.append(("dgram", d, intent))
+        ends["robot"].open(d)  # the robot whose telemetry teaches the console its challenges
+        if intent is None:
+            s["peer"] = session_of(d)
+
+    def telemetry() -> None:
+        ends["console"].open(ends["robot"].seal(make_telemetry(s["rseq"] % 50), s["rseq"]))
+        s["rseq"] = (s["rseq"] + 1) % SEQ_MOD
+
+    def command(**kw) -> CommandPacket:
+        c = make_command(s["cseq"] % 40, seq=s["cseq"], **kw)
+        s["cseq"] = (s["cseq"] + 1) % SEQ_MOD
+        return c
+
+    def binding() -> dict:
+        c = ends["console"]
+        return dict(session=c.my_session, challenge=c.my_challenge, echo=c.peer_challenge or 0)
+
+    def good() -> bytes:
+        d = ends["console"].seal(command())
+        feed(d, None)
+        history.append(d)
+        return d
+
+    def start_robot() -> None:
+        rs = rng.getrandbits(64)
+        out.append(("init", rs))
+        ends["robot"] = Endpoint(CMD, key, random64=splitmix64(rs))
+        s["peer"] = None
+
+    def start_console() -> None:
+        ends["console"] = Endpoint(TEL, key, random64=lambda: rng.getrandbits(64))
+        s["cseq"] = rng.choice([0, 1, SEQ_MAX - 3, rng.randrange(SEQ_MOD)])
+
+    def console_handshake() -> None:
+        if keyed:  # echoes 0 (or nothing current): refused; then it bootstraps
+            feed(ends["console"].seal(command()), "stale_session")
+            telemetry()
+        good()  # echoes the robot's current challenge: a new peer session
+        telemetry()
+
+    start_robot()
+    start_console()
+    console_handshake()
+    for _ in range(n):
+        op = rng.choice(_OPS)
+        c = ends["console"]
+        if op == "good":
+            good()
+        elif op == "truncate":
+            d = c.seal(command())
+            feed(d[:rng.randrange(len(d))], "truncated")
+        elif op == "extend":
+            feed(c.seal(command()) + rng.randbytes(rng.randint(1, 40)), "oversized")
+        elif op == "bitflip":
+            d = bytearray(c.seal(command()))
+            d[rng.randrange(8, len(d))] ^= 1 << rng.randrange(8)
+            feed(bytes(d), "bad_tag" if keyed else "crc")
+        elif op == "header_flip":
+            d = bytearray(c.seal(command()))
+            d[rng.randrange(8)] ^= rng.randint(1, 255)
+            feed(bytes(d), HEADER_REASONS)
+        elif op == "random":
+            feed(rng.randbytes(rng.randrange(120)), GARBAGE)
+        elif op == "random_header":
+            auth = rng.randrange(2)
+            size = packet_size(CMD, Auth(auth))
+            d = struct.pack("<4sHBB", MAGIC, PROTOCOL_VERSION, CMD, auth)
+            feed(d + rng.randbytes(size - len(d)),
+                 ("bad_tag" if auth else "unauthenticated") if keyed else
+                 ("unexpected_tag" if auth else "crc"))
+        elif op == "sealed_junk":  # a valid, sealed header; random payload; stop byte >= 2
+            d = bytearray(c.seal(command()))
+            d[44:68] = rng.randbytes(24)
+            d[68] = rng.randint(2, 255)
+            feed(reseal(bytes(d), key), ("nonfinite", "range"))
+        elif op == "version":
+            v = rng.choice([0, 1, 3, 0xFFFF])
+            d = c.seal(command())
+            feed(reseal(d[:4] + struct.pack("<H", v) + d[6:], key), "version")
+        elif op == "v1":
+            feed(v1_datagram(CMD, rng.randrange(100)), "version")
+        elif op == "auth":
+            d = c.seal(command())
+            feed(d[:7] + bytes([rng.randint(2, 255)]) + d[8:], "auth")
+        elif op == "nonfinite":
+            name = rng.choice(["timestamp", "psi_ref", "xdot_ref", "ydot_ref"])
+            feed(c.seal(command(**{name: rng.choice([math.nan, math.inf, -math.inf])})),
+                 "nonfinite")
+        elif op == "range":
+            if rng.random() < 0.5:
+                feed(c.seal(command(psi_ref=rng.choice([13.0, -1e9]))), "range")
+            else:
+                feed(patch(c.seal(command()), CMD, "stop", rng.randint(2, 255), key=key),
+                     "range")
+        elif op == "wrong_key":
+            feed(encode_command(command(), key=OTHER_KEY if keyed else KEY, **binding()),
+                 "bad_tag" if keyed else "unexpected_tag")
+        elif op == "untagged":
+            if keyed:
+                feed(encode_command(command(), **binding()), "unauthenticated")
+        elif op == "telemetry":  # the robot's own telemetry reflected to its command port
+            feed(ends["robot"].seal(make_telemetry(1), rng.randrange(SEQ_MOD)),
+                 "unexpected_type")
+        elif op == "replay_recent" and history and s["peer"] == c.my_session:
+            d = history[-rng.randint(1, min(len(history), 70))]
+            back = (seq_of(history[-1]) - seq_of(d)) % SEQ_MOD
+            feed(d, "duplicate" if back < 64 else "out_of_order")
+        elif op == "replay_run" and len(history) > 80 and s["peer"] == c.my_session:
+            i = rng.randrange(len(history) - 80)
+            for d in history[i:i + 10]:
+                feed(d, "out_of_order")
+        elif op == "reorder":
+            late, d = c.seal(command()), c.seal(command())
+            feed(d, None)
+            feed(late, "out_of_order")
+            history.append(d)
+        elif op == "replay_old" and old:
+            d = rng.choice(old)
+            if keyed:
+                feed(d, "stale_session")
+            elif session_of(d) != s["peer"]:  # unkeyed: taken for a new session
+                feed(d, None)
+                history.clear()
+        elif op == "restart_console":
+            old.extend(history)
+            history.clear()
+            start_console()
+            console_handshake()
+        elif op == "restart_robot":
+            if keyed:  # unkeyed, the console's session continues: those are in-session replays
+                old.extend(history)
+            history.clear()
+            start_robot()
+            if keyed:  # echoes the old robot's challenge: refused, the new robot bootstraps
+                feed(ends["console"].seal(command()), "stale_session")
+                telemetry()  # echoes the console's challenge: a new session for the console
+            good()
+            telemetry()
+        if rng.random() < 0.3:
+            telemetry()
+    return out
+
+
+def run_corpus(entries: list[tuple], key: bytes | None) -> tuple[list[Reception], Endpoint]:
+    """A fresh Python robot's verdicts on a :func:`link_corpus`, and that robot."""
+    robot, recs = None, []
+    for entry in entries:
+        if entry[0] == "init":
+            robot = Endpoint(CMD, key, random64=splitmix64(entry[1]))
+        else:
+            recs.append(robot.open(entry[1]))
+    return recs, robot
