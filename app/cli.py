@@ -279,6 +279,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--key-file", metavar="FILE",
                     help="the link's shared key (`rada keygen FILE`; the robot needs the same "
                          "file): tag every command, accept only authenticated, fresh telemetry")
+    sp.add_argument("--unauthenticated", action="store_true",
+                    help="without --key-file, drive a robot that does not report itself "
+                         "simulated anyway (refused by default: anyone on the network could "
+                         "drive it too)")
     sp.add_argument("--mocap", metavar="TYPE[:HOST]",
                     help="motion capture beside the robot: mock, vrpn, optitrack (NatNet), "
                          "vicon or qualisys with its HOST (the [mocap] extra), or "

@@ -102,3 +102,7 @@ class Snapshot:
     targets_rev: int = 0
     """The teleop targets' revision (``Teleop.revision``): it changes when the session changed
     them itself, and only then are they written back to the sliders."""
+    refused: str = ""
+    """Hardware mode: why the console refused the robot and stopped commanding it (an
+    unauthenticated link to a robot that is not simulated), '' otherwise; ``rada hardware``
+    then exits 2 with this line."""

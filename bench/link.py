@@ -5,7 +5,7 @@ Python (the console and the emulator): ``Endpoint.seal`` of a telemetry packet a
 (decoding every check, the tag or CRC, the session binding, sequencing, counting): what a
 receiving thread does per datagram. The datagrams are consecutive packets of one session, so
 every one is accepted. C (the robot, ``static/c/rada_link.c`` built with ``-O2``):
-``rada_telemetry_encode`` and ``rada_command_decode`` (``bench/link_bench.c``; skipped without
+``rada_telemetry_encode`` and ``rada_packet_decode`` (``bench/link_bench.c``; skipped without
 a C compiler).
 
 Best of ``--repeats`` runs of ``--n`` packets each, microseconds per packet (CPU time in C).

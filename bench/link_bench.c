@@ -37,7 +37,7 @@ int main(int argc, char **argv) {
     long key_len, cmd_len, count, i;
     rada_link link;
     rada_telemetry t;
-    rada_command c;
+    rada_packet c;
     clock_t t0;
     double enc, dec;
     volatile size_t sink = 0;
@@ -52,7 +52,7 @@ int main(int argc, char **argv) {
         fprintf(stderr, "link_bench: bad arguments\n");
         return 2;
     }
-    rada_link_init_seeded(&link, key_len ? key : NULL, (size_t)key_len, 1u);
+    rada_link_init_seeded(&link, key_len ? key : NULL, (size_t)key_len, 1u, 0.0);
     memset(&t, 0, sizeof t);
     t.batteries[0] = 14.8f;
     t.batteries[1] = 7.4f;
@@ -60,12 +60,12 @@ int main(int argc, char **argv) {
     t0 = clock();
     for (i = 0; i < count; ++i) {
         t.timestamp = 0.01 * (double)i;
-        sink += rada_telemetry_encode(&link, &t, buf, sizeof buf);
+        sink += rada_telemetry_encode(&link, &t, t.timestamp, buf, sizeof buf);
     }
     enc = (double)(clock() - t0) / CLOCKS_PER_SEC;
     t0 = clock();
     for (i = 0; i < count; ++i)
-        sink += (size_t)(-rada_command_decode(&link, cmd, (size_t)cmd_len, &c));
+        sink += (size_t)(-rada_packet_decode(&link, cmd, (size_t)cmd_len, 0.0, &c));
     dec = (double)(clock() - t0) / CLOCKS_PER_SEC;
     printf("encode %.1f decode %.1f\n", 1e9 * enc / (double)count, 1e9 * dec / (double)count);
     return sink == 0 ? 1 : 0;

@@ -10,7 +10,9 @@ from __future__ import annotations
 import hmac
 import math
 import random
+import socket
 import struct
+import threading
 import time
 import zlib
 from pathlib import Path
@@ -21,6 +23,7 @@ from hypothesis import strategies as st
 
 from app.link.auth import Endpoint, Reception
 from app.link.protocol import (
+    AGE_BOUND_S,
     DECODE_REASONS,
     HEADER_SIZE,
     KEY_SIZE,
@@ -37,6 +40,7 @@ from app.link.protocol import (
     Telemetry,
     decode_frame,
     encode_command,
+    encode_packet,
     encode_telemetry,
     field_offsets,
     packet_fields,
@@ -50,6 +54,7 @@ TAU = 4 * math.pi  # the angle limit
 KEY = bytes(range(KEY_SIZE))
 OTHER_KEY = bytes(range(1, KEY_SIZE + 1))
 TEL, CMD = PacketType.TELEMETRY, PacketType.COMMAND
+UPD, ROLL = PacketType.UPDATE, PacketType.ROLLBACK
 U64 = 2**64 - 1
 
 
@@ -125,16 +130,35 @@ def splitmix64(seed: int):
     return draw
 
 
+V2_PAYLOAD = {TEL: 183, CMD: 29}
+"""The payload bytes of versions 1 and 2 (telemetry ended at ``last_command_seq``)."""
+
+
+def _old_payload(ptype: PacketType, seq: int) -> tuple[bytes, float]:
+    p = make_telemetry(seq) if ptype is TEL else make_command(seq)
+    return encode_packet(p)[HEADER_SIZE:HEADER_SIZE + V2_PAYLOAD[ptype]], p.timestamp
+
+
 def v1_datagram(ptype: PacketType, seq: int = 1) -> bytes:
-    """A valid protocol-version-1 datagram (20-byte header, same payload, CRC32)."""
-    if ptype is TEL:
-        payload = encode_telemetry(make_telemetry(seq))[HEADER_SIZE:-4]
-        ts = make_telemetry(seq).timestamp
-    else:
-        payload = encode_command(make_command(seq))[HEADER_SIZE:-4]
-        ts = make_command(seq).timestamp
+    """A valid protocol-version-1 datagram (20-byte header, its payload, CRC32)."""
+    payload, ts = _old_payload(ptype, seq)
     body = struct.pack("<4sHHId", MAGIC, 1, ptype, seq, ts) + payload
     return body + struct.pack("<I", zlib.crc32(body))
+
+
+def v2_datagram(ptype: PacketType, key: bytes | None = None, seq: int = 1) -> bytes:
+    """A valid protocol-version-2 datagram (the 44-byte header, its payload, a CRC or tag)."""
+    payload, ts = _old_payload(ptype, seq)
+    body = struct.pack("<4sHBBIdQQQ", MAGIC, 2, ptype, 0 if key is None else 1, seq, ts, 7, 9,
+                       0) + payload
+    return reseal(body + bytes(4 if key is None else TAG_SIZE), key)
+
+
+def wire(packet, key: bytes | None = None, session: int = 7, challenge: int = 9,
+         echo: int = 0) -> bytes:
+    """A packet's datagram with a valid session binding (nonzero session id and challenge,
+    which an endpoint requires), unkeyed unless ``key``."""
+    return encode_packet(packet, session=session, challenge=challenge, echo=echo, key=key)
 
 
 def seq_of(datagram: bytes) -> int:
@@ -180,15 +204,90 @@ framed_st = st.builds(lambda k, p, s, c, e: (k, encode_any(p, k, s, c, e)), keys
                       st.one_of(telemetry_st, command_st), uint64, uint64, uint64)
 
 
+# ---------------------------------------------------------------------------- a relay
+class Relay:
+    """A UDP relay on loopback, a man in the middle: it forwards every datagram that reaches
+    :attr:`port` to ``to_port`` and records it (:attr:`seen`, with its arrival time); while
+    :meth:`hold` is on it keeps them instead, and :meth:`release` sends the ones it kept
+    on (in their order), however late."""
+
+    def __init__(self, to_port: int) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.02)
+        self.port = self.sock.getsockname()[1]
+        self.to = ("127.0.0.1", to_port)
+        self.seen: list[tuple[float, bytes]] = []
+        self.held: list[bytes] = []
+        self._holding = False
+        self._lock = threading.Lock()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, daemon=True, name="relay")
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop:
+            try:
+                data = self.sock.recv(65536)
+            except (TimeoutError, OSError):
+                continue
+            with self._lock:
+                self.seen.append((time.monotonic(), data))
+                if self._holding:
+                    self.held.append(data)
+                    continue
+            self._forward(data)
+
+    def _forward(self, data: bytes) -> None:
+        try:
+            self.sock.sendto(data, self.to)
+        except OSError:
+            pass  # nobody listening there now
+
+    def hold(self) -> None:
+        """Hold back every datagram from now on."""
+        with self._lock:
+            self._holding = True
+
+    def release(self, forward: bool = True) -> list[bytes]:
+        """Stop holding; send the datagrams held on (paced: none lost to a full
+        buffer) unless not ``forward``; returns them."""
+        with self._lock:
+            self._holding = False
+            held, self.held = self.held, []
+        if forward:
+            for d in held:
+                self._forward(d)
+                time.sleep(0.0002)
+        return held
+
+    def datagrams(self) -> list[bytes]:
+        with self._lock:
+            return [d for _, d in self.seen]
+
+    def close(self) -> None:
+        self._stop = True
+        self._thread.join(2.0)
+        self.sock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 # ---------------------------------------------------------------------------- endpoints
 class Ends:
-    """A robot and a console :class:`Endpoint` exchanging datagrams by hand (no sockets, no
-    clocks): ``tel()`` / ``cmd()`` seal the next datagram, ``to_console`` / ``to_robot``
-    deliver one and return the verdict (``"accept"`` or the drop reason)."""
+    """A robot and a console :class:`Endpoint` exchanging datagrams by hand (no sockets) on one
+    made-up clock (:attr:`now`, still unless a test advances it: :meth:`advance`):
+    ``tel()`` / ``cmd()`` seal the next datagram, ``to_console`` / ``to_robot`` deliver one and
+    return the verdict (``"accept"`` or the drop reason)."""
 
     def __init__(self, key: bytes | None = KEY, seed: int = 1, robot_key="same",
                  console_key="same") -> None:
         self.rng = random.Random(seed)
+        self.now = 1000.0
         self.robot_key = key if robot_key == "same" else robot_key
         self.console_key = key if console_key == "same" else console_key
         self.restart_robot()
@@ -197,12 +296,19 @@ class Ends:
     def _random64(self) -> int:
         return self.rng.getrandbits(64)
 
+    def clock(self) -> float:
+        return self.now
+
+    def advance(self, dt: float) -> None:
+        self.now += dt
+
     def restart_robot(self) -> None:
-        self.robot = Endpoint(CMD, self.robot_key, random64=self._random64)
+        self.robot = Endpoint(CMD, self.robot_key, random64=self._random64, clock=self.clock)
         self.rseq = 0
 
     def restart_console(self) -> None:
-        self.console = Endpoint(TEL, self.console_key, random64=self._random64)
+        self.console = Endpoint(TEL, self.console_key, random64=self._random64,
+                                clock=self.clock)
         self.cseq = 1
 
     def tel(self) -> bytes:
@@ -226,11 +332,16 @@ class Ends:
         return self._verdict(self.robot.open(d))
 
     def bound(self) -> bool:
-        """Each end's peer is the other, and each echoes a challenge the other accepts."""
+        """Each end's peer is the other, and each echoes a challenge the other drew within the
+        age bound."""
         r, c = self.robot, self.console
+
+        def fresh(ep: Endpoint, challenge) -> bool:
+            return any(ch == challenge and self.now - t <= AGE_BOUND_S
+                       for ch, t in ep.challenges())
+
         return ((r.peer_session, c.peer_session) == (c.my_session, r.my_session)
-                and r.peer_challenge in (c.my_challenge, c.prev_challenge)
-                and c.peer_challenge in (r.my_challenge, r.prev_challenge))
+                and fresh(c, r.peer_challenge) and fresh(r, c.peer_challenge))
 
 
 def established(key: bytes | None = KEY, seed: int = 1) -> Ends:
@@ -250,39 +361,50 @@ HEADER_REASONS = ("magic", "version", "type", "unexpected_type", "auth", "trunca
                   "oversized")
 _OPS = (["good"] * 30 + ["truncate", "extend", "bitflip", "header_flip", "random",
                          "random_header", "sealed_junk", "version", "v1", "auth", "nonfinite",
-                         "range",
+                         "range", "zero_ids", "bad_type",
                          "wrong_key", "untagged", "telemetry", "replay_recent", "replay_recent",
-                         "replay_run", "reorder", "replay_old", "replay_old"] * 2
-        + ["restart_console", "restart_robot"])
+                         "replay_run", "reorder", "replay_old", "replay_old", "delay",
+                         "pause"] * 2
+        + ["restart_console", "restart_robot", "delay_long"])
 
 
 def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
     """A deterministic stream of datagrams to a robot's endpoint, from a console that talks to
-    it, with the mutations of the fuzz tests above, replays, reordering and restarts.
+    it, with the mutations of the fuzz tests above, replays, reordering, restarts, and datagrams
+    held back past the age bound, on the robot's clock (10-20 ms per step, pauses of seconds).
 
-    Entries are ``("init", robot_seed)``, a (re)started robot (an ``Endpoint(COMMAND, key,
-    random64=splitmix64(robot_seed))``, the C ``rada_link_init_seeded(link, key, 32,
-    robot_seed)``), or ``("dgram", datagram, intent)`` with ``intent`` ``None`` (accepted), a
-    drop reason, a tuple of the reasons allowed, or :data:`GARBAGE` (any drop). The intents are
-    worked out from the mutations, not from a decoder. The console learns the robot's
-    challenges from the telemetry of a Python robot that receives the same datagrams.
+    Entries are ``("init", robot_seed, t)``, a (re)started robot at time ``t`` (an
+    ``Endpoint(COMMAND, key, random64=splitmix64(robot_seed))``, the C
+    ``rada_link_init_seeded(link, key, 32, robot_seed, t)``); ``("tick", t)``, the robot sealed
+    a telemetry packet at ``t`` (its challenge may be redrawn); or ``("dgram", datagram, intent,
+    t)``, a datagram arriving at ``t``, with ``intent`` ``None`` (accepted), a drop reason, a
+    tuple of the reasons allowed, or :data:`GARBAGE` (any drop). The intents are worked out
+    from the mutations and the robot's challenges' draw times, not from a decoder. The console
+    learns the robot's challenges from the telemetry of a Python robot that receives the same
+    datagrams.
     """
     rng = random.Random(seed)
     keyed = key is not None
     out: list[tuple] = []
-    s = {"cseq": 0, "rseq": 0, "peer": None}
+    s = {"cseq": 0, "rseq": 0, "peer": None, "t": 1000.0}
     history: list[bytes] = []  # accepted commands of the current console session and robot
     old: list[bytes] = []  # accepted commands of replaced sessions
     ends: dict[str, Endpoint] = {}
+    clock = lambda: s["t"]  # noqa: E731
+
+    def step(dt: float | None = None) -> None:
+        s["t"] += rng.uniform(0.002, 0.02) if dt is None else dt
 
     def feed(d: bytes, intent) -> None:
-        out.append(("dgram", d, intent))
-        ends["robot"].open(d)  # the robot whose telemetry teaches the console its challenges
+        out.append(("dgram", d, intent, s["t"]))
+        ends["robot"].open(d, s["t"])  # the robot whose telemetry teaches the console
         if intent is None:
             s["peer"] = session_of(d)
 
     def telemetry() -> None:
-        ends["console"].open(ends["robot"].seal(make_telemetry(s["rseq"] % 50), s["rseq"]))
+        out.append(("tick", s["t"]))
+        d = ends["robot"].seal(make_telemetry(s["rseq"] % 50), s["rseq"], now=s["t"])
+        ends["console"].open(d, s["t"])
         s["rseq"] = (s["rseq"] + 1) % SEQ_MOD
 
     def command(**kw) -> CommandPacket:
@@ -294,20 +416,31 @@ def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
         c = ends["console"]
         return dict(session=c.my_session, challenge=c.my_challenge, echo=c.peer_challenge or 0)
 
+    def aged(d: bytes, verdict):
+        """``verdict`` for an in-session datagram whose echo is fresh, else what its age
+        makes it (keyed)."""
+        if not keyed:
+            return verdict
+        echo = struct.unpack_from("<Q", d, 36)[0]
+        drawn = [t for c, t in ends["robot"].challenges() if c == echo]
+        if not drawn:
+            return "stale_session"
+        return "stale" if s["t"] - drawn[-1] > AGE_BOUND_S else verdict
+
     def good() -> bytes:
-        d = ends["console"].seal(command())
+        d = ends["console"].seal(command(), now=s["t"])
         feed(d, None)
         history.append(d)
         return d
 
     def start_robot() -> None:
         rs = rng.getrandbits(64)
-        out.append(("init", rs))
-        ends["robot"] = Endpoint(CMD, key, random64=splitmix64(rs))
+        out.append(("init", rs, s["t"]))
+        ends["robot"] = Endpoint(CMD, key, random64=splitmix64(rs), clock=clock)
         s["peer"] = None
 
     def start_console() -> None:
-        ends["console"] = Endpoint(TEL, key, random64=lambda: rng.getrandbits(64))
+        ends["console"] = Endpoint(TEL, key, random64=lambda: rng.getrandbits(64), clock=clock)
         s["cseq"] = rng.choice([0, 1, SEQ_MAX - 3, rng.randrange(SEQ_MOD)])
 
     def console_handshake() -> None:
@@ -317,10 +450,18 @@ def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
         good()  # echoes the robot's current challenge: a new peer session
         telemetry()
 
+    def pause(seconds: float) -> None:
+        """Nothing from the console for ``seconds``; the robot's telemetry every 0.1 s (the
+        console refuses it, its echo too old, and learns the robot's challenge from it)."""
+        for _ in range(round(seconds / 0.1)):
+            step(0.1)
+            telemetry()
+
     start_robot()
     start_console()
     console_handshake()
     for _ in range(n):
+        step()
         op = rng.choice(_OPS)
         c = ends["console"]
         if op == "good":
@@ -353,9 +494,12 @@ def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
             d[68] = rng.randint(2, 255)
             feed(reseal(bytes(d), key), ("nonfinite", "range"))
         elif op == "version":
-            v = rng.choice([0, 1, 3, 0xFFFF])
+            v = rng.choice([0, 1, 2, 4, 0xFFFF])
             d = c.seal(command())
             feed(reseal(d[:4] + struct.pack("<H", v) + d[6:], key), "version")
+        elif op == "bad_type":
+            d = c.seal(command())
+            feed(d[:6] + bytes([rng.randint(5, 255)]) + d[7:], "type")
         elif op == "v1":
             feed(v1_datagram(CMD, rng.randrange(100)), "version")
         elif op == "auth":
@@ -371,6 +515,10 @@ def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
             else:
                 feed(patch(c.seal(command()), CMD, "stop", rng.randint(2, 255), key=key),
                      "range")
+        elif op == "zero_ids":  # a session id or challenge of 0, sealed: never valid
+            b = binding()
+            b[rng.choice(["session", "challenge"])] = 0
+            feed(encode_command(command(), key=key, **b), "range")
         elif op == "wrong_key":
             feed(encode_command(command(), key=OTHER_KEY if keyed else KEY, **binding()),
                  "bad_tag" if keyed else "unexpected_tag")
@@ -378,16 +526,17 @@ def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
             if keyed:
                 feed(encode_command(command(), **binding()), "unauthenticated")
         elif op == "telemetry":  # the robot's own telemetry reflected to its command port
-            feed(ends["robot"].seal(make_telemetry(1), rng.randrange(SEQ_MOD)),
+            out.append(("tick", s["t"]))
+            feed(ends["robot"].seal(make_telemetry(1), rng.randrange(SEQ_MOD), now=s["t"]),
                  "unexpected_type")
         elif op == "replay_recent" and history and s["peer"] == c.my_session:
             d = history[-rng.randint(1, min(len(history), 70))]
             back = (seq_of(history[-1]) - seq_of(d)) % SEQ_MOD
-            feed(d, "duplicate" if back < 64 else "out_of_order")
+            feed(d, aged(d, "duplicate" if back < 64 else "out_of_order"))
         elif op == "replay_run" and len(history) > 80 and s["peer"] == c.my_session:
             i = rng.randrange(len(history) - 80)
             for d in history[i:i + 10]:
-                feed(d, "out_of_order")
+                feed(d, aged(d, "out_of_order"))
         elif op == "reorder":
             late, d = c.seal(command()), c.seal(command())
             feed(d, None)
@@ -400,6 +549,17 @@ def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
             elif session_of(d) != s["peer"]:  # unkeyed: taken for a new session
                 feed(d, None)
                 history.clear()
+        elif op in ("delay", "delay_long") and s["peer"] == c.my_session:
+            # a man in the middle holds the console's next commands back and releases them
+            # later: past the age bound they are stale (forgotten after 12.8 s: stale_session)
+            held = [c.seal(command()) for _ in range(rng.randint(1, 4))]
+            pause(rng.uniform(0.4, 2.0) if op == "delay" else 13.5)
+            for d in held:
+                feed(d, aged(d, None))
+            if not keyed:
+                history.extend(held)
+        elif op == "pause":  # the console pauses: it finds the robot again at once
+            pause(rng.uniform(0.3, 1.5))
         elif op == "restart_console":
             old.extend(history)
             history.clear()
@@ -415,8 +575,7 @@ def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
                 telemetry()  # echoes the console's challenge: a new session for the console
             good()
             telemetry()
-        if rng.random() < 0.3:
-            telemetry()
+        telemetry()
     return out
 
 
@@ -425,7 +584,10 @@ def run_corpus(entries: list[tuple], key: bytes | None) -> tuple[list[Reception]
     robot, recs = None, []
     for entry in entries:
         if entry[0] == "init":
-            robot = Endpoint(CMD, key, random64=splitmix64(entry[1]))
+            t0 = entry[2]
+            robot = Endpoint(CMD, key, random64=splitmix64(entry[1]), clock=lambda t=t0: t)
+        elif entry[0] == "tick":
+            robot.tick(entry[1])
         else:
-            recs.append(robot.open(entry[1]))
+            recs.append(robot.open(entry[1], entry[3]))
     return recs, robot

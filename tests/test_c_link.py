@@ -24,21 +24,27 @@ import numpy as np
 import pytest
 
 from app.link.auth import Endpoint
+from controllers import registry
 from app.link.protocol import (
     DROP_REASONS,
+    UPDATE_REASONS,
+    UPDATE_REASON_CODES,
     KEY_SIZE,
     SEQ_MOD,
     TELEMETRY_SIZE,
     TELEMETRY_TAGGED_SIZE,
+    CommandPacket,
     Flag,
     PacketType,
     Telemetry,
+    UpdateChunk,
     commanded_refs,
     decode_frame,
 )
 from app.link.sockets import CommandSender, TelemetryReceiver
 from tests.linkkit import (
     CORPUS_KEY,
+    Relay,
     KEY,
     link_corpus,
     make_command,
@@ -115,24 +121,34 @@ class Harness:
         err = self.p.stderr.read()
         assert self.p.wait(timeout=30) == 0 and not any(m in err for m in SAN_MARKS), err
 
-    # -- the robot's side
+    # -- the robot's side, at the robot's time :attr:`now` (still unless a test moves it)
+    now = 1000.0
+
+    def clock(self) -> float:
+        return self.now
+
     def init(self, key: bytes | None, seed: int | None) -> None:
         assert self.ask(f"init {key.hex() if key else '-'} "
-                        f"{seed if seed is not None else '-'}") == "ok"
+                        f"{seed if seed is not None else '-'} {self.now!r}") == "ok"
 
     def command(self, datagram: bytes) -> str:
         """``"accept"`` or the drop reason."""
-        a = self.ask(f"cmd {datagram.hex() or '-'}").split()
+        a = self.ask(f"pkt {datagram.hex() or '-'} {self.now!r}").split()
         return "accept" if a[0] == "accept" else a[1]
 
     def command_fields(self, datagram: bytes) -> list[str]:
-        return self.ask(f"cmd {datagram.hex() or '-'}").split()
+        """``accept command seq timestamp psi xdot ydot stop heartbeat drawn_at`` (the first
+        word dropped: ``command ...``) or ``drop REASON``."""
+        a = self.ask(f"pkt {datagram.hex() or '-'} {self.now!r}").split()
+        return ["accept", *a[2:]] if a[0] == "accept" else a
 
     def telemetry(self, t: Telemetry) -> bytes:
         vals = [t.timestamp, *t.y, *t.positions, *t.U, *t.motors, *t.refs, *t.batteries]
-        from controllers import registry
-        line = " ".join(["tel", *map(repr, map(float, vals)), str(registry.code_of(t.controller)),
-                         str(int(t.flags)), str(t.last_command_seq)])
+        line = " ".join(["tel", repr(self.now), *map(repr, map(float, vals)),
+                         str(registry.code_of(t.controller)), str(int(t.flags)),
+                         str(t.last_command_seq), str(t.controller_id), repr(t.swap_time),
+                         str(t.update_id), str(t.update_transfer), str(int(t.update_state)),
+                         str(UPDATE_REASON_CODES[t.update_reason]), str(t.update_chunks)])
         return bytes.fromhex(self.ask(line).split()[1])
 
     def state(self) -> dict:
@@ -235,7 +251,7 @@ def test_hmac_sha256_matches_rfc_4231(c_robot, case):
 
 # ---------------------------------------------------------------------------- packets
 def random_telemetry(rng: random.Random, k: int) -> Telemetry:
-    f32 = lambda x: float(np.float32(x))
+    f32 = lambda x: float(np.float32(x))  # noqa: E731
     return Telemetry(
         y=[rng.uniform(-12, 12), rng.uniform(-12, 12), rng.uniform(-12, 12),
            rng.gauss(0, 100), rng.gauss(0, 1e-9)],
@@ -244,14 +260,17 @@ def random_telemetry(rng: random.Random, k: int) -> Telemetry:
         refs=[rng.uniform(-12, 12) for _ in range(3)] + [rng.gauss(0, 1), 5e-324],
         batteries=[f32(rng.uniform(0, 60)), 60.0], controller=rng.randrange(5),
         flags=rng.randrange(1 << 16), last_command_seq=rng.randrange(SEQ_MOD),
-        timestamp=rng.uniform(0, 1e9) + k)
+        timestamp=rng.uniform(0, 1e9) + k, controller_id=rng.getrandbits(64),
+        swap_time=rng.uniform(-1e6, 1e9), update_id=rng.getrandbits(64),
+        update_transfer=rng.randrange(SEQ_MOD), update_state=rng.randrange(5),
+        update_reason=rng.choice(list(UPDATE_REASONS)), update_chunks=rng.randrange(1 << 16))
 
 
 @pytest.mark.parametrize("key", [KEY, None], ids=["keyed", "unkeyed"])
 def test_c_telemetry_is_byte_identical_to_python_and_decodes(c_robot, key):
     c_robot.init(key, 42)
     st = c_robot.state()
-    robot = Endpoint(CMD, key, random64=splitmix64(42))  # the same draws
+    robot = Endpoint(CMD, key, random64=splitmix64(42), clock=c_robot.clock)  # the same draws
     assert (robot.my_session, robot.my_challenge) == (st["my_session"], st["my_challenge"])
     rng = random.Random(5)
     for k in range(200):
@@ -269,7 +288,10 @@ def test_c_telemetry_is_byte_identical_to_python_and_decodes(c_robot, key):
 def _fields(t: Telemetry) -> dict:
     return dict(y=t.y, positions=t.positions, U=t.U, motors=t.motors, refs=t.refs,
                 batteries=t.batteries, controller=t.controller, flags=t.flags,
-                last_command_seq=t.last_command_seq, timestamp=t.timestamp)
+                last_command_seq=t.last_command_seq, timestamp=t.timestamp,
+                controller_id=t.controller_id, swap_time=t.swap_time, update_id=t.update_id,
+                update_transfer=t.update_transfer, update_state=t.update_state,
+                update_reason=t.update_reason, update_chunks=t.update_chunks)
 
 
 @pytest.mark.parametrize("key", [KEY, None], ids=["keyed", "unkeyed"])
@@ -277,7 +299,7 @@ def test_python_console_and_c_robot_handshake_and_exchange_commands(c_robot, key
     """A Python console Endpoint and the C rada_link: the handshake in both orders, commands
     with identical fields, restarts of either end, and replays refused."""
     rng = random.Random(9)
-    console = Endpoint(TEL, key, random64=lambda: rng.getrandbits(64))
+    console = Endpoint(TEL, key, random64=lambda: rng.getrandbits(64), clock=c_robot.clock)
     c_robot.init(key, None)  # seeded from /dev/urandom
     seq = [1]
 
@@ -303,8 +325,9 @@ def test_python_console_and_c_robot_handshake_and_exchange_commands(c_robot, key
         fields = c_robot.command_fields(d)
         assert fields[0] == "accept"
         assert [int(fields[1]), float(fields[2]), float(fields[3]), float(fields[4]),
-                float(fields[5]), bool(int(fields[6])), int(fields[7])] == [
-            c.seq, c.timestamp, c.psi_ref, c.xdot_ref, c.ydot_ref, c.stop, c.heartbeat]
+                float(fields[5]), bool(int(fields[6])), int(fields[7]), float(fields[8])] == [
+            c.seq, c.timestamp, c.psi_ref, c.xdot_ref, c.ydot_ref, c.stop, c.heartbeat,
+            c_robot.now]  # keyed: drawn at this still instant; unkeyed: the arrival
         assert tel() == "accept"
     st = c_robot.state()
     assert (st["has_peer"], st["peer_session"]) == (1, console.my_session)
@@ -321,7 +344,7 @@ def test_python_console_and_c_robot_handshake_and_exchange_commands(c_robot, key
         assert [c_robot.command(d) for d in recorded] == ["stale_session"] * 30
     # the Python console restarts
     old = console
-    console = Endpoint(TEL, key, random64=lambda: rng.getrandbits(64))
+    console = Endpoint(TEL, key, random64=lambda: rng.getrandbits(64), clock=c_robot.clock)
     if key:
         assert (c_robot.command(cmd()), tel()) == ("stale_session", "stale_session")
     assert (c_robot.command(cmd()), tel(), c_robot.command(cmd())) == ("accept",) * 3
@@ -332,7 +355,7 @@ def test_python_console_and_c_robot_handshake_and_exchange_commands(c_robot, key
 
 
 def test_the_c_robot_starts_first_too(c_robot):
-    console = Endpoint(TEL, KEY)
+    console = Endpoint(TEL, KEY, clock=c_robot.clock)
     c_robot.init(KEY, 7)
     tel = lambda: console.open(c_robot.telemetry(make_telemetry(1))).reason
     assert tel() == "stale_session"  # echo 0: the console bootstraps
@@ -340,7 +363,7 @@ def test_the_c_robot_starts_first_too(c_robot):
     assert tel() is None
     assert c_robot.command(console.seal(make_command(2, seq=2))) == "accept"
     # the key decides: an unkeyed console and the keyed robot refuse each other
-    plain = Endpoint(TEL, None)
+    plain = Endpoint(TEL, None, clock=c_robot.clock)
     assert c_robot.command(plain.seal(make_command(3, seq=3))) == "unauthenticated"
     assert plain.open(c_robot.telemetry(make_telemetry(2))).reason == "unexpected_tag"
     c_robot.init(None, 7)
@@ -350,14 +373,47 @@ def test_the_c_robot_starts_first_too(c_robot):
 # ---------------------------------------------------------------------------- the corpus
 def corpus_lines(entries: list[tuple], key: bytes | None) -> list[str]:
     k = key.hex() if key else "-"
-    return [f"init {k} {e[1]}" if e[0] == "init" else f"cmd {e[1].hex() or '-'}"
-            for e in entries] + ["state"]
+    out = []
+    for e in entries:
+        if e[0] == "init":
+            out.append(f"init {k} {e[1]} {e[2]!r}")
+        elif e[0] == "tick":
+            out.append(f"tick {e[1]!r}")
+        else:
+            out.append(f"pkt {e[1].hex() or '-'} {e[3]!r}")
+    return out + ["state"]
+
+
+def packet_words(rec, now: float) -> list:
+    """What the harness prints for an accepted packet, from the Python verdict (``drawn_at``:
+    the echoed challenge's draw time, or the arrival without a key)."""
+    p = rec.packet
+    if isinstance(p, CommandPacket):
+        drawn = rec.echo_drawn_at if rec.echo_drawn_at is not None else now
+        return ["accept", "command", p.seq, p.timestamp, p.psi_ref, p.xdot_ref, p.ydot_ref,
+                int(p.stop), p.heartbeat, drawn]
+    if isinstance(p, UpdateChunk):
+        return ["accept", "update", p.seq, p.timestamp, p.update_id, p.transfer, p.index,
+                p.count, p.total, len(p.data), p.data.hex() or "-"]
+    return ["accept", "rollback", p.seq, p.timestamp, p.from_id, p.transfer]
+
+
+def parse_words(line: str) -> list:
+    w = line.split()
+    if w[0] != "accept":
+        return w
+    conv = {"command": (int, float, float, float, float, int, int, float),
+            "update": (int, float, int, int, int, int, int, int, str),
+            "rollback": (int, float, int, int)}[w[1]]
+    return w[:2] + [f(x) for f, x in zip(conv, w[2:])]
 
 
 @pytest.mark.parametrize("build", list(BUILDS))
 @pytest.mark.parametrize("key", [CORPUS_KEY, None], ids=["keyed", "unkeyed"])
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_the_c_decoder_agrees_with_python_on_the_fuzz_corpus(harness, build, key, seed):
+    """The same datagrams at the same robot times, the same challenge draws: the same verdict
+    for every one (stale and held back ones included) and the same session state after."""
     entries = link_corpus(seed, key)
     out = run_batch(harness[build], corpus_lines(entries, key))
     recs, robot = run_corpus(entries, key)
@@ -366,22 +422,19 @@ def test_the_c_decoder_agrees_with_python_on_the_fuzz_corpus(harness, build, key
     since_init = []
     for entry in entries:
         a = next(answers)
-        if entry[0] == "init":
+        if entry[0] in ("init", "tick"):
             assert a == "ok"
-            since_init = []
+            if entry[0] == "init":
+                since_init = []
             continue
         rec = recs[i]
         i += 1
         since_init.append(rec)
-        words = a.split()
         if rec.accepted:
-            p = rec.packet
-            assert words[0] == "accept", (i, a)
-            assert [int(words[1]), float(words[2]), float(words[3]), float(words[4]),
-                    float(words[5]), bool(int(words[6])), int(words[7])] == [
-                p.seq, p.timestamp, p.psi_ref, p.xdot_ref, p.ydot_ref, p.stop, p.heartbeat]
+            assert parse_words(a) == packet_words(rec, entry[3]), (i, a)
         else:
-            assert words == ["drop", rec.reason], (i, a, rec.reason)
+            assert a.split() == ["drop", rec.reason], (i, a, rec.reason)
+    assert {r.reason for r in recs} >= ({"stale", "stale_session"} if key else {None})
     st = next(answers).split()[1:]
     dropped = {r: sum(x.reason == r for x in since_init) for r in DROP_REASONS}
     assert list(map(int, st)) == [
@@ -391,9 +444,9 @@ def test_the_c_decoder_agrees_with_python_on_the_fuzz_corpus(harness, build, key
 
 
 def test_random_datagrams_under_the_sanitizers(harness):
-    out = run_batch(harness["sanitized"], [f"init {KEY.hex()} 1", "fuzz 11 200000",
-                                           "init - 2", "fuzz 12 200000", "edges",
-                                           f"init {KEY.hex()} 3", "edges", "telcap 0",
+    out = run_batch(harness["sanitized"], [f"init {KEY.hex()} 1 0", "fuzz 11 200000",
+                                           "init - 2 0", "fuzz 12 200000", "edges",
+                                           f"init {KEY.hex()} 3 0", "edges", "telcap 0",
                                            f"telcap {TELEMETRY_TAGGED_SIZE - 1}",
                                            f"telcap {TELEMETRY_TAGGED_SIZE}"])
     assert out == ["ok", "fuzz 0 0", "ok", "fuzz 0 0", "edges OK", "ok", "edges OK", "size 0",
@@ -401,17 +454,24 @@ def test_random_datagrams_under_the_sanitizers(harness):
 
 
 # ---------------------------------------------------------------------------- heartbeat rule
-def test_the_c_heartbeat_rule_matches_python_tick_by_tick(c_robot):
+@pytest.mark.parametrize("drawn", [None, 5.0, 4.95, 4.75], ids=["unkeyed", "fresh", "aged",
+                                                                   "old"])
+def test_the_c_heartbeat_rule_matches_python_tick_by_tick(c_robot, drawn):
+    """The references hold 0.25 s after the arrival (at 5 s), and keyed at most 0.35 s after
+    the robot drew the challenge the command echoes: whichever comes first."""
     cmd = make_command(3, psi_ref=0.4, xdot_ref=0.3, ydot_ref=-0.2)
+    c_drawn = 5.0 if drawn is None else drawn  # the C library's unkeyed drawn_at: the arrival
     for command, stop in ((cmd, 0), (make_command(3, stop=True), 1)):
         for k in range(40):  # 10 ms ticks from the arrival at t = 5 s
             now = 5.0 + 0.01 * k
-            refs, lost = commanded_refs(command, 5.0, now, timeout=0.25)
+            refs, lost = commanded_refs(command, 5.0, now, timeout=0.25, drawn_at=drawn,
+                                        hold=0.35)
             a = c_robot.ask(f"refs 1 {command.psi_ref!r} {command.xdot_ref!r} "
-                            f"{command.ydot_ref!r} {stop} 5.0 {now!r} 0.25").split()
+                            f"{command.ydot_ref!r} {stop} 5.0 {now!r} 0.25 {c_drawn!r} "
+                            f"0.35").split()
             assert (bool(int(a[1])), [float(x) for x in a[2:]]) == (lost, refs.tolist()), k
-            assert lost == (now - 5.0 > 0.25)
-    assert c_robot.ask("refs 0 1 1 1 0 0 0 0.25") == "refs 1 0 0 0"  # no command yet
+            assert lost == (now - 5.0 > 0.25 or now - c_drawn > 0.35)
+    assert c_robot.ask("refs 0 1 1 1 0 0 0 0.25 0 0.35") == "refs 1 0 0 0"  # no command yet
 
 
 # ---------------------------------------------------------------------------- onboard example
@@ -442,6 +502,10 @@ def _free_port() -> int:
                                           ("sanitized", True)])
 def test_the_onboard_example_follows_commands_and_falls_back_without_them(onboard, tmp_path,
                                                                           build, keyed):
+    """Commands for 1 s, then none: the robot follows, then zeroes the velocities within
+    0.25 s + a period, heading held. Its telemetry is read from a relay on the way (with the
+    key): after the console's last command the console itself refuses it once the challenge
+    the robot echoes is older than 0.3 s (stale), which is the bound at work, not a fault."""
     key_args, key = [], None
     if keyed:
         key = os.urandom(KEY_SIZE)
@@ -450,12 +514,10 @@ def test_the_onboard_example_follows_commands_and_falls_back_without_them(onboar
         kf.chmod(0o600)
         key_args = ["--key-file", str(kf)]
     console = Endpoint(TEL, key)
-    packets = []
-    with TelemetryReceiver(0, endpoint=console, on_packet=lambda p, t: packets.append((p, t))
-                           ) as rx:
+    with TelemetryReceiver(0, endpoint=console) as rx, Relay(rx.port) as relay:
         cmd_port = _free_port()
         proc = subprocess.Popen([str(onboard[build]), "--listen", f"127.0.0.1:{cmd_port}",
-                                 "--console", f"127.0.0.1:{rx.port}", *key_args,
+                                 "--console", f"127.0.0.1:{relay.port}", *key_args,
                                  "--duration", "3.0"], stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, env=_env())
         try:
@@ -477,28 +539,70 @@ def test_the_onboard_example_follows_commands_and_falls_back_without_them(onboar
                 proc.kill()
                 proc.wait()
         s = rx.stats
+        datagrams = relay.datagrams()
     assert proc.returncode == 0 and not any(m in err for m in SAN_MARKS), err
     robot_stats = json.loads(out)
     assert robot_stats == {"accepted": len(sent), "dropped": dict.fromkeys(DROP_REASONS, 0)}, (
         len(sent), robot_stats)
     assert s.accepted >= 50 and s.dropped["bad_tag"] == 0 and s.dropped["crc"] == 0
-    assert s.dropped_total == s.dropped["stale_session"]  # only the bootstrap (keyed)
-    assert (s.dropped["stale_session"] > 0) == keyed
-    pkts = [p for p, _ in packets]
+    # the bootstrap (keyed), and the telemetry after the console fell silent (keyed)
+    assert s.dropped_total == s.dropped["stale_session"] + s.dropped["stale"]
+    assert (s.dropped["stale_session"] > 0) == keyed and (s.dropped["stale"] > 100) == keyed
+    pkts = [decode_frame(d, key, TEL).packet for d in datagrams]
+    assert len(pkts) > 250
     assert all(Flag.SIMULATED in p.flags and p.controller == "lqg" for p in pkts)
     following = [p for p in pkts if Flag.HEARTBEAT_LOST not in p.flags]
     assert following and all(p.refs.tolist() == [0.0, 0.0, 0.5, 0.3, -0.1] for p in following)
+    assert all(Flag.COMMANDED in p.flags for p in following)
+    assert not any(Flag.REFS_CLAMPED in p.flags for p in pkts)  # within the robot's limits
     assert {p.last_command_seq for p in following} <= {c.seq for c, _ in sent}
     assert following[-1].y[3] > 0.25, following[-1].y  # the stand-in followed xdot_ref = 0.3
     late = [p for p in pkts if p.timestamp > t_last]
     lost = [p for p in late if Flag.HEARTBEAT_LOST in p.flags]
     assert lost and lost[-1] is pkts[-1], (len(late), len(lost))
     assert all(Flag.HEARTBEAT_LOST in p.flags for p in late[late.index(lost[0]):])
-    # robot and console share CLOCK_MONOTONIC here: the fallback came after 0.25 s
+    # robot and console share CLOCK_MONOTONIC here: the fallback came after 0.25 s (keyed: or
+    # 0.35 s after the robot drew the challenge the last command echoed, at most 0.1 s + a
+    # period before it was sent, whichever is first)
     fallback = lost[0].timestamp - t_last
-    assert 0.25 < fallback < 1.0, fallback  # 0.26 s unloaded
+    assert (0.2 if keyed else 0.25) < fallback < 1.0, fallback
     assert all(p.refs.tolist() == [0.0, 0.0, 0.5, 0.0, 0.0] for p in lost)  # heading held
     assert abs(pkts[-1].y[3]) < 0.3 * math.exp(-0.5 / 0.2) + 0.05  # decaying to zero
+
+
+@pytest.mark.realtime
+def test_the_onboard_example_clamps_the_references_it_applies(onboard):
+    """A yaw beyond pi and velocities beyond 0.5 m/s: the robot applies them clamped (yaw to
+    +-pi, velocities to +-0.5 m/s) and says so (REFS_CLAMPED); within the limits, no flag."""
+    packets = []
+    with TelemetryReceiver(0, on_packet=lambda p, t: packets.append(p)) as rx:
+        cmd_port = _free_port()
+        proc = subprocess.Popen([str(onboard["strict"]), "--listen", f"127.0.0.1:{cmd_port}",
+                                 "--console", f"127.0.0.1:{rx.port}", "--duration", "2.0"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 5.0  # the robot talks first: its port is bound
+            while rx.stats.received == 0 and time.monotonic() < deadline:
+                time.sleep(0.005)
+            with CommandSender("127.0.0.1", cmd_port, first_seq=0) as tx:
+                for refs in ((4.0, 0.8, -0.9), (-7.0, 0.2, -0.3), (1.0, 0.2, 0.1)):
+                    t_end = time.monotonic() + 0.4
+                    while time.monotonic() < t_end:
+                        tx.send(*refs)
+                        time.sleep(0.02)
+            proc.communicate(timeout=10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    seen = {(tuple(p.refs.tolist()), Flag.REFS_CLAMPED in p.flags) for p in packets
+            if Flag.HEARTBEAT_LOST not in p.flags}
+    assert seen == {((0.0, 0.0, math.pi, 0.5, -0.5), True), ((0.0, 0.0, -math.pi, 0.2, -0.3),
+                                                            True),
+                    ((0.0, 0.0, 1.0, 0.2, 0.1), False)}, seen
+    # before the first command: no COMMANDED; then seq 0 (the first command) reads as one
+    assert Flag.COMMANDED not in packets[0].flags and packets[0].last_command_seq == 0
+    assert any(Flag.COMMANDED in p.flags and p.last_command_seq == 0 for p in packets)
 
 
 def test_a_keyed_robot_without_entropy_refuses_every_command(tmp_path):

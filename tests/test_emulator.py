@@ -199,22 +199,35 @@ def test_ideal_profile_is_noise_free_and_reality_is_not():
 
 def test_reference_rules_without_sockets():
     robot = EmulatedRobot("ideal")
+    refs, flags = robot.references(None, None, 0.5)  # at start-up: no command yet
+    np.testing.assert_array_equal(refs, np.zeros(5))
+    assert flags == Flag.HEARTBEAT_LOST  # and not COMMANDED: last_command_seq means nothing
     cmd = CommandPacket(0.4, 0.2, -0.1, seq=7)
     refs, flags = robot.references(cmd, 1.0, 1.0 + HEARTBEAT_TIMEOUT_S)
     np.testing.assert_array_equal(refs, [0, 0, 0.4, 0.2, -0.1])
-    assert flags == Flag(0)
+    assert flags == Flag.COMMANDED
     refs, flags = robot.references(cmd, 1.0, 1.0 + HEARTBEAT_TIMEOUT_S + 0.01)
     np.testing.assert_array_equal(refs, [0, 0, 0.4, 0, 0])  # heading held, velocities zero
-    assert flags == Flag.HEARTBEAT_LOST
+    assert flags == Flag.HEARTBEAT_LOST | Flag.COMMANDED
+    # keyed: the command holds at most HOLD_S after the robot drew the challenge it echoes
+    refs, flags = robot.references(cmd, 1.0, 1.2, drawn_at=1.2 - 0.34)  # drawn 0.34 s ago
+    assert flags == Flag.COMMANDED and refs[3] == 0.2
+    refs, flags = robot.references(cmd, 1.0, 1.2, drawn_at=1.2 - 0.36)  # 0.36 s: no longer
+    assert flags == Flag.HEARTBEAT_LOST | Flag.COMMANDED and refs[3] == 0.0
     refs, flags = robot.references(CommandPacket(0.1, 0.9, -0.6), 2.0, 2.0)
     np.testing.assert_array_equal(refs, [0, 0, 0.1, VELOCITY_LIMIT, -VELOCITY_LIMIT])
-    assert flags == Flag.REFS_CLAMPED
+    assert flags == Flag.REFS_CLAMPED | Flag.COMMANDED
+    refs, flags = robot.references(CommandPacket(4.0, 0.1, 0.0), 2.0, 2.0)  # yaw: +-pi
+    np.testing.assert_array_equal(refs, [0, 0, math.pi, 0.1, 0.0])
+    assert flags == Flag.REFS_CLAMPED | Flag.COMMANDED
+    refs, flags = robot.references(CommandPacket(-math.pi, 0.1, 0.0), 2.0, 2.0)  # at the limit
+    assert refs[2] == -math.pi and flags == Flag.COMMANDED
     refs, flags = robot.references(CommandPacket(0.3, 0.4, 0.1, stop=True), 3.0, 3.0)
     np.testing.assert_array_equal(refs, np.zeros(5))  # stop: everything zero, yaw included
-    assert flags == Flag(0)
-    refs, flags = robot.references(None, None, 4.0)
+    assert flags == Flag.COMMANDED
+    refs, flags = robot.references(cmd, 1.0, 4.0)
     np.testing.assert_array_equal(refs, np.zeros(5))  # held heading is the stop's 0
-    assert flags == Flag.HEARTBEAT_LOST
+    assert flags == Flag.HEARTBEAT_LOST | Flag.COMMANDED
 
 
 # ---------------------------------------------------------------------------- live, in a thread

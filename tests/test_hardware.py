@@ -91,9 +91,11 @@ class ScriptedRobot:
 
 @pytest.fixture
 def rig(params):
+    """A console and a scripted robot that does not report itself simulated, on an open link
+    the test chose (``unauthenticated``: as ``rada hardware --unauthenticated``)."""
     clock = FakeClock()
     robot_port = free_udp_port()
-    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock)
+    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock, unauthenticated=True)
     robot = ScriptedRobot(core, robot_port)
     try:
         yield core, robot, clock
@@ -137,6 +139,52 @@ def test_teleop_sends_references_only_while_the_deadman_is_held(rig):
     assert clock.now - t0 <= 0.3
     snap = core.snapshot(Health())
     assert snap.gate == "deadman released" and snap.deadman_required
+
+
+@pytest.mark.parametrize("flags, unauthenticated, refused", [
+    (Flag.ARMED, False, True), (Flag.ARMED | Flag.SIMULATED, False, False),
+    (Flag.ARMED, True, False)], ids=["real", "simulated", "real-unauthenticated"])
+def test_without_a_key_a_real_robot_is_refused_unless_the_user_says_so(params, flags,
+                                                                      unauthenticated, refused):
+    """No key: a robot that does not report itself simulated gets no command at all once its
+    first packet arrives (the snapshot says why; rada hardware exits 2 with it), unless
+    --unauthenticated; the emulator (SIMULATED) is driven as before."""
+    clock = FakeClock()
+    robot_port = free_udp_port()
+    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock,
+                        unauthenticated=unauthenticated)
+    robot = ScriptedRobot(core, robot_port)
+    try:
+        core.step(clock.now)  # before any telemetry: the zero-velocity heartbeat goes out
+        wait(lambda: robot.commands_seen() == 1, "no command before the first packet")
+        robot.send(flags=flags)
+        for _ in range(30):
+            core.step(clock.now)
+            clock.now += DT
+        snap = core.snapshot(Health())
+        if refused:
+            assert snap.refused == core.refused and "--unauthenticated" in snap.refused
+            assert "--key-file" in snap.refused and "refused" in core.message
+            time.sleep(0.05)  # nothing more is coming
+            assert robot.commands_seen() == 1 and robot.commands.stats.received == 1
+        else:
+            assert snap.refused == ""
+            wait(lambda: robot.commands_seen() == 31, "the console's commands did not arrive")
+        core.close()  # a refused console does not even send the closing command
+        time.sleep(0.02)
+        assert robot.commands.stats.received == (1 if refused else 32)
+    finally:
+        core.close()
+        robot.close()
+
+
+def test_the_yaw_sent_is_clamped_to_pi(rig):
+    core, robot, clock = rig
+    period(core, robot, clock, y=(0.0, 0.0, 3.0, 0.0, 0.0))
+    core.teleop.value[2] = 3.6  # e.g. a script's yaw offset from a heading near pi
+    core.teleop.target[2] = 3.6
+    c = period(core, robot, clock)
+    assert c.psi_ref == pytest.approx(np.pi) and "clamped" in core.message
 
 
 def test_stale_telemetry_disables_teleop_until_packets_return(rig):
@@ -601,8 +649,9 @@ def replay(datagrams, port: int) -> None:
 @pytest.mark.realtime
 def test_recorded_packets_are_refused_in_their_session_and_after_a_restart(tmp_path):
     """An eavesdropper records both directions of a keyed session; replayed to the same robot
-    they are duplicates, to a restarted robot (and to a restarted console) they are stale,
-    and the console that stayed up reconnects to the restarted robot."""
+    they are stale (older than 0.3 s) or duplicates, to a restarted robot (and to a restarted
+    console) they are stale sessions, and the console that stayed up reconnects to the
+    restarted robot."""
     key = write_key_file(tmp_path / "robot.key").read_bytes()
     key_flags = ("--key-file", str(tmp_path / "robot.key"))
     console = Endpoint(PacketType.TELEMETRY, key)
@@ -647,8 +696,9 @@ def test_recorded_packets_are_refused_in_their_session_and_after_a_restart(tmp_p
         assert first["accepted"] > 100
         assert sum(first["dropped"].values()) == 2 * n - first["accepted"]
         assert {r for r, k in first["dropped"].items() if k} <= {"duplicate", "out_of_order",
-                                                                "stale_session"}
-        assert first["dropped"]["duplicate"] + first["dropped"]["out_of_order"] >= n - 5
+                                                                "stale_session", "stale"}
+        replays = sum(first["dropped"][r] for r in ("duplicate", "out_of_order", "stale"))
+        assert replays >= n - 5 and first["dropped"]["stale"] >= n - 40  # 1.5 s of them
 
         recorded_telemetry = list(telemetry_tap.seen)
         before = rx.stats

@@ -15,6 +15,8 @@ from hypothesis import strategies as st
 
 from app.link.auth import Endpoint
 from app.link.protocol import (
+    MAX_PACKET_SIZE,
+    PACKET_TYPE,
     COMMAND_SIZE,
     COMMAND_TAGGED_SIZE,
     DECODE_REASONS,
@@ -47,6 +49,8 @@ from controllers import registry
 from controllers.closed_loop import Sample
 from rada_model.names import INPUT_NAMES, MOTOR_NAMES, OUTPUT_NAMES, REF_NAMES
 from tests.linkkit import (
+    ROLL,
+    UPD,
     CMD,
     FAST,
     KEY,
@@ -68,25 +72,28 @@ from tests.linkkit import (
     uint32,
     uint64,
     v1_datagram,
+    v2_datagram,
 )
 
 
 # ---------------------------------------------------------------------------- layout
 def test_sizes_and_header_bytes():
     assert (HEADER_SIZE, TELEMETRY_SIZE, TELEMETRY_TAGGED_SIZE, COMMAND_SIZE,
-            COMMAND_TAGGED_SIZE) == (44, 231, 243, 77, 89)
-    assert [packet_size(t, a) for t in (TEL, CMD) for a in Auth] == [231, 243, 77, 89]
+            COMMAND_TAGGED_SIZE, MAX_PACKET_SIZE) == (44, 263, 275, 77, 89, 1104)
+    assert [packet_size(t, a) for t in PacketType for a in Auth] == [
+        263, 275, 77, 89, 1092, 1104, 60, 72]
+    assert MAX_PACKET_SIZE < 1400  # one datagram of any type fits a 1500-byte Ethernet frame
     t = make_telemetry(7)
     b = encode_telemetry(t, session=11, challenge=12, echo=13)
-    assert len(b) == 231 and b[:4] == b"RADA"
-    assert struct.unpack_from("<HBBIdQQQ", b, 4) == (2, 1, 0, 7, t.timestamp, 11, 12, 13)
-    assert struct.unpack_from("<I", b, 227)[0] == zlib.crc32(b[:227])
+    assert len(b) == 263 and b[:4] == b"RADA"
+    assert struct.unpack_from("<HBBIdQQQ", b, 4) == (3, 1, 0, 7, t.timestamp, 11, 12, 13)
+    assert struct.unpack_from("<I", b, 259)[0] == zlib.crc32(b[:259])
     bk = encode_telemetry(t, session=11, challenge=12, echo=13, key=KEY)
-    assert len(bk) == 243 and bk[7] == 1 and bk[:4] + bk[8:227] == b[:4] + b[8:227]
-    assert bk[227:] == hmac.new(KEY, bk[:227], "sha256").digest()[:16]
+    assert len(bk) == 275 and bk[7] == 1 and bk[:4] + bk[8:259] == b[:4] + b[8:259]
+    assert bk[259:] == hmac.new(KEY, bk[:259], "sha256").digest()[:16]
     c = encode_command(make_command(3), session=U64, challenge=1, echo=2**63)
     assert len(c) == 77
-    assert struct.unpack_from("<4sHBBIdQQQ", c, 0) == (b"RADA", 2, 2, 0, 3, 50.15, U64, 1, 2**63)
+    assert struct.unpack_from("<4sHBBIdQQQ", c, 0) == (b"RADA", 3, 2, 0, 3, 50.15, U64, 1, 2**63)
     assert struct.unpack_from("<dddBI", c, 44) == (0.1 * 3, 0.35, -0.2, 0, 3)
     ck = encode_command(make_command(3), key=KEY)
     assert len(ck) == 89 and ck[73:] == hmac.new(KEY, ck[:73], "sha256").digest()[:16]
@@ -105,12 +112,21 @@ def test_field_offsets_are_the_documented_ones():
     assert tel["u_phi"] == (100, 8) and tel["u1"] == (140, 4) and tel["uw4"] == (168, 4)
     assert tel["phi_ref"] == (172, 8) and tel["V_quad"] == (212, 4) and tel["V_bat"] == (216, 4)
     assert tel["controller"] == (220, 1) and tel["flags"] == (221, 2)
-    assert tel["last_command_seq"] == (223, 4) and tel["crc32"] == (227, 4)
-    assert field_offsets(TEL, Auth.TAG)["tag"] == (227, 16)
+    assert tel["last_command_seq"] == (223, 4) and tel["controller_id"] == (227, 8)
+    assert tel["swap_time"] == (235, 8) and tel["update_id"] == (243, 8)
+    assert tel["update_transfer"] == (251, 4) and tel["update_state"] == (255, 1)
+    assert tel["update_reason"] == (256, 1) and tel["update_chunks"] == (257, 2)
+    assert tel["crc32"] == (259, 4) and field_offsets(TEL, Auth.TAG)["tag"] == (259, 16)
     cmd = field_offsets(CMD)
     assert cmd["psi_ref"] == (44, 8) and cmd["stop"] == (68, 1)
     assert cmd["heartbeat"] == (69, 4) and cmd["crc32"] == (73, 4)
     assert field_offsets(CMD, Auth.TAG)["tag"] == (73, 16)
+    up = field_offsets(UPD)
+    assert (up["update_id"], up["transfer"], up["index"], up["count"], up["total"]) == (
+        (44, 8), (52, 4), (56, 2), (58, 2), (60, 4))
+    assert up["data"] == (64, 1024) and up["crc32"] == (1088, 4)
+    rb = field_offsets(ROLL)
+    assert rb["from_id"] == (44, 8) and rb["transfer"] == (52, 4) and rb["crc32"] == (56, 4)
     # The bytes really are there.
     t = make_telemetry(2)
     b = encode_telemetry(t)
@@ -123,8 +139,8 @@ def test_field_offsets_are_the_documented_ones():
 def test_doc_page_shows_the_code_layout():
     doc = (ROOT / "docs" / "telemetry.md").read_text()
     assert header_table() in doc
-    assert layout_table(TEL) in doc
-    assert layout_table(CMD) in doc
+    for ptype in PacketType:
+        assert layout_table(ptype) in doc, ptype
     assert f"| telemetry (type 1) | robot -> console | 100 Hz | {TELEMETRY_SIZE} | " \
            f"{TELEMETRY_TAGGED_SIZE} |" in doc
     assert f"| command (type 2) | console -> robot | >= 20 Hz while a driver holds the " \
@@ -224,7 +240,7 @@ def test_arbitrary_bytes_raise_only_decode_errors(data, key, expects):
 
 @FAST
 @given(st.sampled_from(list(PacketType)), keys,
-       st.binary(min_size=TELEMETRY_TAGGED_SIZE - 8, max_size=TELEMETRY_TAGGED_SIZE - 8))
+       st.binary(min_size=MAX_PACKET_SIZE - 8, max_size=MAX_PACKET_SIZE - 8))
 def test_sealed_random_payloads_decode_or_fail_on_values(ptype, key, junk):
     """A header and trailer that pass, arbitrary bytes after them: only value checks can fail."""
     auth = Auth.CRC if key is None else Auth.TAG
@@ -236,7 +252,7 @@ def test_sealed_random_payloads_decode_or_fail_on_values(ptype, key, junk):
     except DecodeError as e:
         assert e.reason in ("nonfinite", "range")
     else:
-        assert isinstance(p, Telemetry if ptype is TEL else CommandPacket)
+        assert PACKET_TYPE[type(p)] is ptype
 
 
 def test_truncated_at_every_length():
@@ -283,16 +299,21 @@ def test_wrong_version(framed, version, seal):
 
 @pytest.mark.parametrize("key", [None, KEY], ids=["unkeyed", "keyed"])
 @pytest.mark.parametrize("ptype", [TEL, CMD])
-def test_version_1_packets_are_dropped(key, ptype):
+def test_version_1_and_2_packets_are_dropped(key, ptype):
     old = v1_datagram(ptype)
     assert len(old) == (207 if ptype is TEL else 53)
     assert struct.unpack_from("<H", old, 4)[0] == 1
     assert reason_of(old, key) == "version"
     assert Endpoint(ptype, key).open(old).reason == "version"
+    v2 = v2_datagram(ptype, key)
+    assert len(v2) == {(TEL, None): 231, (TEL, KEY): 243, (CMD, None): 77, (CMD, KEY): 89}[
+        ptype, key]
+    assert reason_of(v2, key) == "version"
+    assert Endpoint(ptype, key).open(v2).reason == "version"
 
 
 @FAST
-@given(framed_st, st.integers(0, 0xFF).filter(lambda v: v not in (1, 2)), st.booleans())
+@given(framed_st, st.integers(0, 0xFF).filter(lambda v: v not in (1, 2, 3, 4)), st.booleans())
 def test_wrong_type(framed, ptype, seal):
     key, data = framed
     bad = data[:6] + bytes([ptype]) + data[7:]

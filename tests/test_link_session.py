@@ -280,6 +280,8 @@ def test_no_datagram_is_accepted_twice_or_after_its_session_was_replaced(actions
     verdicts = [(deliver("robot", e.cmd()), deliver("console", e.tel())) for _ in range(4)]
     assert verdicts[2:] == [("accept", "accept")] * 2, verdicts
     assert e.bound()
+
+
 @pytest.mark.parametrize("key", [CORPUS_KEY, None], ids=["keyed", "unkeyed"])
 @pytest.mark.parametrize("seed", [1, 2])
 def test_the_corpus_verdicts_are_the_intended_ones(key, seed):
@@ -288,7 +290,7 @@ def test_the_corpus_verdicts_are_the_intended_ones(key, seed):
     recs, _ = run_corpus(entries, key)
     dgrams = [e for e in entries if e[0] == "dgram"]
     assert len(recs) == len(dgrams) > 500
-    for i, ((_, d, intent), rec) in enumerate(zip(dgrams, recs)):
+    for i, ((_, d, intent, _), rec) in enumerate(zip(dgrams, recs)):
         if intent == GARBAGE:
             assert not rec.accepted, i
         elif isinstance(intent, tuple):
@@ -297,6 +299,6 @@ def test_the_corpus_verdicts_are_the_intended_ones(key, seed):
             assert rec.reason == intent, (i, rec.reason, intent)
     seen = {rec.reason for rec in recs}
     never = {"internal"} | ({"crc", "unexpected_tag"} if key else
-                            {"unauthenticated", "bad_tag", "stale_session"})
+                            {"unauthenticated", "bad_tag", "stale_session", "stale"})
     assert seen == ({None} | set(DROP_REASONS)) - never
     assert sum(e[0] == "init" for e in entries) >= 2  # the robot restarted at least once

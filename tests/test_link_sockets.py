@@ -38,6 +38,7 @@ from tests.linkkit import (
     patch,
     v1_datagram,
     wait_until,
+    wire,
 )
 
 
@@ -191,7 +192,7 @@ def send_paced(sock, rx, datagrams, batch: int = 20) -> None:
 def test_receiver_end_to_end_with_garbage_duplicates_and_late_packets(udp):
     rng = random.Random(1)
     good = {k: make_telemetry(k) for k in range(60)}
-    enc = {k: encode_telemetry(t) for k, t in good.items()}
+    enc = {k: wire(t) for k, t in good.items()}
     ref = enc[0]
     garbage = [  # (datagram, reason)
         (bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))), None),
@@ -200,11 +201,11 @@ def test_receiver_end_to_end_with_garbage_duplicates_and_late_packets(udp):
         (patch(ref, PacketType.TELEMETRY, "type", 9), "type"),
         (ref[:50] + bytes([ref[50] ^ 1]) + ref[51:], "crc"),
         (patch(ref, PacketType.TELEMETRY, "auth", 7), "auth"),
-        (encode_telemetry(make_telemetry(1), key=KEY), "unexpected_tag"),
+        (wire(make_telemetry(1), key=KEY), "unexpected_tag"),
         (v1_datagram(TEL), "version"),
         (patch(ref, PacketType.TELEMETRY, "xdot", math.nan), "nonfinite"),
         (patch(ref, PacketType.TELEMETRY, "V_bat", 99.0), "range"),
-        (encode_command(make_command(1)), "unexpected_type"),
+        (wire(make_command(1)), "unexpected_type"),
         (b"", "truncated"),
     ]
     plan, want_drops = [], dict.fromkeys(DROP_REASONS, 0)
@@ -255,7 +256,7 @@ def test_receiver_goes_stale_100_ms_after_the_sender_stops(udp):
         assert rx.stats.stale  # nothing received yet
         for k in range(5):
             got.arrived.clear()
-            udp.sendto(encode_telemetry(make_telemetry(k)), ("127.0.0.1", rx.port))
+            udp.sendto(wire(make_telemetry(k)), ("127.0.0.1", rx.port))
             assert got.arrived.wait(2.0)
             time.sleep(0.02)
         s = rx.stats
@@ -278,10 +279,10 @@ def test_a_raising_callback_does_not_stop_the_receiver(udp):
             raise SystemExit(1)  # would end a thread that did not catch it
 
     with TelemetryReceiver(0, on_packet=bad) as rx:
-        send_paced(udp, rx, [encode_telemetry(make_telemetry(k)) for k in range(10)])
+        send_paced(udp, rx, [wire(make_telemetry(k)) for k in range(10)])
         assert wait_until(lambda: rx.stats.callback_errors == 6)
         assert rx.alive
-        send_paced(udp, rx, [encode_telemetry(make_telemetry(11))])
+        send_paced(udp, rx, [wire(make_telemetry(11))])
         assert wait_until(lambda: rx.stats.accepted == 11)
         s = rx.stats
     assert calls == list(range(10)) + [11]
@@ -292,7 +293,7 @@ def test_a_raising_callback_does_not_stop_the_receiver(udp):
 def test_receiver_survives_a_flood(udp):
     """A burst far above 10x the telemetry rate: nothing stalls, every seq is accounted for."""
     n = 2000
-    data = [encode_telemetry(make_telemetry(k % 50, seq=k)) for k in range(n + 1)]
+    data = [wire(make_telemetry(k % 50, seq=k)) for k in range(n + 1)]
     count = [0]
     with TelemetryReceiver(0, on_packet=lambda p, t: count.__setitem__(0, count[0] + 1)) as rx:
         t0 = time.perf_counter()
@@ -318,10 +319,9 @@ def test_receiver_survives_a_flood(udp):
 
 @pytest.mark.parametrize("key", [None, KEY], ids=["unkeyed", "keyed"])
 def test_decode_rate_exceeds_1000_per_second(key):
-    robot = Endpoint(CMD, key)
-    console = Endpoint(TEL, key)
-    data = [robot.seal(make_telemetry(k % 50), k) for k in range(3000)]
-    console.peer_challenge = None
+    still = lambda: 5.0  # noqa: E731  (one instant: the rate, not the age, is measured)
+    robot = Endpoint(CMD, key, clock=still)
+    console = Endpoint(TEL, key, clock=still)
     console.open(robot.seal(make_telemetry(), 0))  # bootstrap (keyed) or the first packet
     robot.peer_challenge = console.my_challenge  # as if the console's command had arrived
     data = [robot.seal(make_telemetry(k % 50), k) for k in range(1, 3001)]
@@ -348,7 +348,7 @@ def test_close_joins_and_is_idempotent(udp):
     box = []
     rx = TelemetryReceiver(0, on_packet=lambda p, t: box[0].close())
     box.append(rx)
-    udp.sendto(encode_telemetry(make_telemetry()), ("127.0.0.1", rx.port))
+    udp.sendto(wire(make_telemetry()), ("127.0.0.1", rx.port))
     assert wait_until(lambda: not rx.alive, timeout=3.0)
     assert rx.stats.callback_errors == 0
 

@@ -249,7 +249,7 @@ def test_the_core_logs_poses_on_the_robots_timelines_and_shows_them(params, tmp_
     rec = open_recorder(str(rrd), mode="hardware", params=params)
     robot_port = free_udp_port()
     core = HardwareCore(params, 0, ("127.0.0.1", robot_port), recorder=rec, clock=clock,
-                        mocap=mocap)
+                        mocap=mocap, unauthenticated=True)  # a scripted real robot
     robot = ScriptedRobot(core, robot_port)
     try:
         mocap.poses.append((clock.now, [9.0] * 6))  # before any telemetry: no robot time yet

@@ -59,9 +59,12 @@ def test_the_scripts():
 
 @pytest.fixture
 def scripted_rig(params):
+    """As test_hardware's rig (an open link the test chose: a robot without the SIMULATED flag
+    is driven, gated by the deadman)."""
     clock = FakeClock()
     robot_port = free_udp_port()
-    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock, scripted=True)
+    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock, scripted=True,
+                        unauthenticated=True)
     robot = ScriptedRobot(core, robot_port)
     try:
         yield core, robot, clock
@@ -140,6 +143,7 @@ class StubCore:
         self.metrics_axis = None
         self.controller_name = "lqg"
         self.message = ""
+        self.refused = ""
 
         class Stats:
             stale = False

@@ -19,7 +19,13 @@ Safety, where the robot is real:
 * a scripted run (``rada hardware --scenario``, :class:`app.console.commands.RunScenario`, only
   with ``scripted``) goes ahead without the deadman only while every packet reports
   :attr:`app.link.protocol.Flag.SIMULATED` (the emulator); with a real robot it is gated by the
-  deadman like any reference.
+  deadman like any reference;
+* without a key the link is not authenticated: a robot whose telemetry does not report itself
+  simulated is refused (:attr:`HardwareCore.refused` says why, commands stop at once and
+  ``rada hardware`` exits 2) unless ``unauthenticated`` says the user means it
+  (``--unauthenticated``);
+* the yaw reference sent is clamped to +-pi (:data:`app.link.protocol.YAW_REF_LIMIT`), as the
+  robot clamps what it applies.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ import numpy as np
 from app.console import commands as cm
 from app.console.teleop import Teleop
 from app.link.auth import Endpoint
-from app.link.protocol import DROP_HINTS, Flag, PacketType, Telemetry
+from app.link.protocol import DROP_HINTS, YAW_REF_LIMIT, Flag, PacketType, Telemetry
 from app.link.sockets import CommandSender, TelemetryReceiver
 from app.link.stats import LinkCounts
 from app.snapshot import Health, Snapshot
@@ -57,6 +63,11 @@ SETTLED_ANGLE = math.radians(0.25)
 """... and |roll|, |pitch| below this [rad]."""
 MAX_SHADOW_CATCH_UP = 100
 """Shadow periods run for one packet at most (after a gap in the telemetry)."""
+UNAUTHENTICATED_REFUSAL = (
+    "the robot does not report itself simulated (telemetry flag SIMULATED) and the link is not "
+    "authenticated: give both ends a key (rada keygen FILE, then --key-file FILE) or pass "
+    "--unauthenticated to drive it over an open link anyway")
+"""Why a console without a key refuses a real robot (``rada hardware`` prints it, exit 2)."""
 
 
 def waiting_message(dropped_by) -> str:
@@ -107,6 +118,9 @@ class HardwareCore:
         The shadow simulation's plant (its parameters and camera); default ``params``.
     scripted : bool
         Accept :class:`app.console.commands.RunScenario` (``rada hardware --scenario``).
+    unauthenticated : bool
+        Without a key, drive a robot that does not report itself simulated anyway
+        (``--unauthenticated``); by default such a robot is refused (:attr:`refused`).
     """
 
     mode = "hardware"
@@ -114,10 +128,15 @@ class HardwareCore:
     def __init__(self, params: Params, telemetry_port: int, robot: tuple[str, int],
                  telemetry_host: str = "127.0.0.1", recorder=None,
                  clock: Callable[[], float] = time.monotonic, key: bytes | None = None,
-                 mocap=None, mocap_body: str = "rada", plant=None, scripted: bool = False):
+                 mocap=None, mocap_body: str = "rada", plant=None, scripted: bool = False,
+                 unauthenticated: bool = False):
         self.params = params.validate()
         self.plant = plant
         self.scripted = bool(scripted)
+        self.unauthenticated = bool(unauthenticated)
+        self.refused = ""
+        """Why this console refused the robot (commands stopped for good), '' while it drives
+        it: :data:`UNAUTHENTICATED_REFUSAL`."""
         self.robot_simulated: bool | None = None
         """The latest packet reported :attr:`Flag.SIMULATED` (``None`` before any)."""
         self.scripts_done = 0
@@ -150,7 +169,7 @@ class HardwareCore:
         """Accepted telemetry packets not yet taken by a period (filled by the receiver thread)."""
         self.teleop = Teleop(self.dt, deadman_required=True, scripts_need_deadman=True,
                              say=self.say)
-        self.endpoint = Endpoint(PacketType.TELEMETRY, key)
+        self.endpoint = Endpoint(PacketType.TELEMETRY, key, clock=clock)
         """The console's end of the link, shared by its receiver and sender."""
         self.receiver = TelemetryReceiver(telemetry_port, host=telemetry_host,
                                           on_packet=self._on_packet, clock=clock,
@@ -249,8 +268,14 @@ class HardwareCore:
         refs = teleop.tick(now, link_ok=not stale, settled=settled)
         if teleop.finished is not None:
             self._finish_script(teleop.finished)
+        if self.refused:
+            return  # commands stopped: the robot's deadman takes over
+        psi = float(refs[Output.PSI])
+        clamped = min(max(psi, -YAW_REF_LIMIT), YAW_REF_LIMIT)
+        if clamped != psi:
+            self.say(f"yaw reference {psi:.3f} rad clamped to {clamped:.3f} rad (+-pi)")
         try:  # gated: zero velocity, heading held (never stop=1, which zeroes the yaw too)
-            self.sender.send(refs[Output.PSI], refs[Output.XDOT], refs[Output.YDOT])
+            self.sender.send(clamped, refs[Output.XDOT], refs[Output.YDOT])
         except ValueError as e:
             self.say(f"command not sent: {e}")
 
@@ -325,6 +350,10 @@ class HardwareCore:
             self.packets_logged += 1
         if Flag.FALLEN in pkt.flags and "fell" not in self.message:
             self.say("the robot reports the mast fell: motors stopped")
+        if (not self.robot_simulated and self.endpoint.key is None and not self.unauthenticated
+                and not self.refused):
+            self.refused = UNAUTHENTICATED_REFUSAL
+            self.say(f"refused: {UNAUTHENTICATED_REFUSAL}")
 
     def _finish_script(self, script: StepScript) -> None:
         """Metrics on the robot's own clock, from the packet at which the test started."""
@@ -370,15 +399,18 @@ class HardwareCore:
             driver=teleop.driver, deadman_required=True, deadman_held=teleop.held,
             deadman_max_gap_s=teleop.max_gap,
             gate=teleop.gate, metrics=self.metrics, metrics_axis=self.metrics_axis,
-            resets=self.resets, rate=1.0)
+            resets=self.resets, rate=1.0, refused=self.refused)
 
     def close(self) -> None:
         """A last zero-velocity command (heading held), then silence: the robot's heartbeat
-        rule takes over. Nothing received is lost from the recording."""
-        try:
-            self.sender.send(self.teleop.value[2], 0.0, 0.0)
-        except ValueError:
-            pass
+        rule takes over (nothing at all after a refusal). Nothing received is lost from the
+        recording."""
+        if not self.refused:
+            try:
+                psi = float(self.teleop.value[2])
+                self.sender.send(min(max(psi, -YAW_REF_LIMIT), YAW_REF_LIMIT), 0.0, 0.0)
+            except ValueError:
+                pass
         self.receiver.close()
         self.sender.close()
         if self.mocap is not None:

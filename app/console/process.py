@@ -80,6 +80,9 @@ class SessionSpec:
     scripted : bool
         Hardware mode: scripted runs (``rada hardware --scenario``) may go ahead without the
         deadman while the robot reports itself simulated.
+    unauthenticated : bool
+        Hardware mode without a key: drive a robot that does not report itself simulated
+        anyway (``--unauthenticated``); refused otherwise.
     """
 
     mode: str
@@ -97,6 +100,7 @@ class SessionSpec:
     plants: dict | None = None
     plant: str | None = None
     scripted: bool = False
+    unauthenticated: bool = False
 
     def validate(self) -> SessionSpec:
         if self.mode not in MODES:
@@ -158,7 +162,8 @@ def build_session(spec: SessionSpec):
                 core = HardwareCore(spec.params, spec.telemetry_port, spec.robot,
                                     spec.telemetry_host, recorder, key=spec.key,
                                     mocap=spec.mocap, mocap_body=spec.mocap_body,
-                                    plant=spec.plant_profile, scripted=spec.scripted)
+                                    plant=spec.plant_profile, scripted=spec.scripted,
+                                    unauthenticated=spec.unauthenticated)
             except OSError as e:
                 raise ValueError(f"cannot listen for telemetry on {spec.telemetry_host}:"
                                  f"{spec.telemetry_port}: {e.strerror or e}") from None

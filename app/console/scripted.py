@@ -82,6 +82,8 @@ class ScriptedRun:
                 return self.finish(NO_TELEMETRY, f"no telemetry from the robot within "
                                     f"{TELEMETRY_TIMEOUT_S:g} s")
             return False
+        if core.refused:  # no key, not simulated: commands stopped
+            return self.finish(REFUSED, core.refused)
         if not core.robot_simulated:
             what = "stopped: " if self.requested_at is not None else ""
             return self.finish(REFUSED, f"{what}the robot does not report itself simulated "

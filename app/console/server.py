@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ipaddress
 import sys
+import time
 from dataclasses import dataclass
 
 from app import runtime
@@ -120,10 +121,12 @@ def start_console(spec: SessionSpec, host: str = LOOPBACK, port: int = 8080,
 
 
 def run_console(spec: SessionSpec, host: str, port: int, light: bool,
-                duration: float | None, banner) -> Console:
+                duration: float | None, banner, refused=None) -> Console:
     """Run a console until Ctrl-C, SIGTERM or the end of ``duration``; returns it stopped.
 
-    ``banner(console)`` gives the line printed once it is up.
+    ``banner(console)`` gives the line printed once it is up; ``refused(console)``, if given,
+    is asked every 0.1 s and a non-empty answer (why the session refused to go on) stops the
+    console too.
     """
     warning = host_warning(host)
     if warning:
@@ -137,7 +140,14 @@ def run_console(spec: SessionSpec, host: str, port: int, light: bool,
             if spec.record:
                 print(f"recording to {recording_banner(spec.record, spec.record_split)}",
                       flush=True)
-            stop.wait(duration)  # until a signal, or the end of --duration
+            if refused is None:
+                stop.wait(duration)  # until a signal, or the end of --duration
+            else:
+                end = None if duration is None else time.monotonic() + duration
+                while not refused(console):
+                    left = 0.1 if end is None else min(0.1, end - time.monotonic())
+                    if left <= 0 or stop.wait(left):
+                        break
         finally:
             console.close()
     return console
@@ -197,7 +207,8 @@ def run_hardware(args) -> int:
     spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
                        record_split=args.record_split, telemetry_port=args.telemetry_port,
                        robot=robot, key=key, mocap=args.mocap, mocap_body=args.mocap_body,
-                       plants={shadow.name: shadow} if shadow else None).validate()
+                       plants={shadow.name: shadow} if shadow else None,
+                       unauthenticated=bool(getattr(args, "unauthenticated", False))).validate()
     if key is None:
         print(unkeyed_warning(args.telemetry_port), file=sys.stderr, flush=True)
     if getattr(args, "scenario", None):  # headless: no browser, exits when the script is done
@@ -210,10 +221,17 @@ def run_hardware(args) -> int:
                 f"{c.session.info.get('telemetry_port')}, robot {robot[0]}:{robot[1]}, link "
                 f"{auth}): {c.url}")
 
-    console = run_console(spec, args.host, args.port, args.light, args.duration, banner)
+    def refused(c: Console) -> str:
+        snap = c.session.latest
+        return snap.refused if snap is not None else ""
+
+    console = run_console(spec, args.host, args.port, args.light, args.duration, banner,
+                          refused)
     f = console.session.final
     reasons = ", ".join(f"{r} {n}" for r, n in f.get("dropped_by", {}).items())
     print(f"RADA console stopped: {f.get('accepted', 0)} telemetry packets accepted, "
           f"{f.get('dropped', 0)} dropped{f' ({reasons})' if reasons else ''}, "
           f"{f.get('lost', 0)} lost, {f.get('packets_logged', 0)} logged", flush=True)
+    if refused(console):
+        raise ValueError(refused(console))  # one line, exit 2: nothing was commanded
     return 0

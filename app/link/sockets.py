@@ -11,12 +11,13 @@ a lossy, late :class:`~app.link.impair.DelayLine`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import socket
 import threading
 import time
 from collections.abc import Callable
-from typing import Generic, TypeVar
+from typing import Generic, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -31,7 +32,9 @@ from app.link.protocol import (
     STALE_AFTER_S,
     CommandPacket,
     PacketType,
+    RollbackRequest,
     Telemetry,
+    UpdateChunk,
     check_uint,
     commanded_refs,
 )
@@ -88,6 +91,16 @@ def _resolve(host: str, port: int, passive: bool) -> tuple[int, tuple]:
 P = TypeVar("P", Telemetry, CommandPacket)
 
 
+class Latest(NamedTuple):
+    """The last accepted packet of a receiver's main type (telemetry; a command)."""
+
+    packet: Telemetry | CommandPacket | None
+    received_at: float | None
+    """Its local arrival time (the receiver's clock)."""
+    drawn_at: float | None
+    """Keyed: when this end drew the challenge it echoes (``Reception.echo_drawn_at``)."""
+
+
 def _endpoint(endpoint: Endpoint | None, receives: PacketType, who: str) -> Endpoint:
     if endpoint is None:
         return Endpoint(receives)
@@ -103,6 +116,7 @@ class _Receiver(Generic[P]):
     """A bound UDP socket and a thread that decodes, sequences and dispatches packets."""
 
     _ptype = PacketType.TELEMETRY
+    _main: type = Telemetry
 
     def __init__(self, port: int = 0, host: str = "127.0.0.1",
                  on_packet: Callable[[P, float], object] | None = None, *,
@@ -135,6 +149,7 @@ class _Receiver(Generic[P]):
         self._monitor = LinkMonitor(clock=clock, stale_after=stale_after)
         self._latest: P | None = None
         self._latest_time: float | None = None
+        self._latest_drawn: float | None = None
         self._stop = threading.Event()
         self._closed = False
         self._delay = (DelayLine(impairment, lambda d: self._handle(memoryview(d), self._clock()),
@@ -156,9 +171,15 @@ class _Receiver(Generic[P]):
             return self._monitor.counts()
 
     def latest(self) -> tuple[P | None, float | None]:
-        """The last accepted packet and its local receive time (``None, None`` before any)."""
+        """The last accepted packet of the main type (telemetry; a command) and its local
+        receive time (``None, None`` before any)."""
         with self._lock:
             return self._latest, self._latest_time
+
+    def latest_packet(self) -> Latest:
+        """:meth:`latest` with the draw time of the challenge it echoed (keyed)."""
+        with self._lock:
+            return Latest(self._latest, self._latest_time, self._latest_drawn)
 
     @property
     def thread_id(self) -> int | None:
@@ -218,7 +239,7 @@ class _Receiver(Generic[P]):
 
     def _handle(self, data: memoryview, now: float) -> None:
         try:
-            rec = self.endpoint.open(data)
+            rec = self.endpoint.open(data, now)
         except Exception as e:  # a decoder bug must not kill the thread
             rec = Reception("internal")
             with self._lock:
@@ -227,7 +248,9 @@ class _Receiver(Generic[P]):
             if not self._monitor.record(rec, now):
                 return
             pkt = rec.packet
-            self._latest, self._latest_time = pkt, now
+            if isinstance(pkt, self._main):
+                self._latest, self._latest_time = pkt, now
+                self._latest_drawn = rec.echo_drawn_at
             counts = self._monitor.counts() if self._with_counts else None
         if self._on_packet is not None:
             try:
@@ -285,23 +308,26 @@ class TelemetryReceiver(_Receiver[Telemetry]):
 
 
 class CommandReceiver(_Receiver[CommandPacket]):
-    """The robot's (or emulator's) end of the command link; like :class:`TelemetryReceiver`.
+    """The robot's (or emulator's) end of the console's stream; like :class:`TelemetryReceiver`.
 
-    :meth:`latest` gives the last accepted command and its local arrival time;
-    :meth:`refs_in_force` applies the heartbeat rule. Its ``endpoint`` is the robot's
+    It accepts commands, update chunks and rollback requests (one sequence space);
+    ``on_packet`` gets each accepted one. :meth:`latest` gives the last accepted command and
+    its local arrival time, :meth:`latest_packet` also the draw time of the challenge it
+    echoed; :meth:`refs_in_force` applies the heartbeat rule. Its ``endpoint`` is the robot's
     (``receives=PacketType.COMMAND``), shared with its :class:`TelemetrySender`.
     """
 
     _ptype = PacketType.COMMAND
+    _main = CommandPacket
 
     def refs_in_force(self, now: float | None = None,
                       timeout: float = HEARTBEAT_TIMEOUT_S) -> tuple[np.ndarray, bool]:
         """The (psi_ref, xdot_ref, ydot_ref) to apply now and whether the heartbeat is lost.
 
-        See :func:`commanded_refs`.
+        See :func:`commanded_refs` (keyed, with the echoed challenge's draw time).
         """
-        cmd, t = self.latest()
-        return commanded_refs(cmd, t, self._clock() if now is None else now, timeout)
+        cmd, t, drawn = self.latest_packet()
+        return commanded_refs(cmd, t, self._clock() if now is None else now, timeout, drawn)
 
 
 class _Sender:
@@ -393,14 +419,17 @@ class TelemetrySender(_Sender):
     _receives = PacketType.COMMAND
 
     def send(self, t: Telemetry) -> int | None:
-        """Send one packet; returns the sequence number used, ``None`` if sending failed."""
+        """Send one packet; returns the sequence number used, ``None`` if sending failed (the
+        endpoint's clock decides its challenge)."""
         with self._lock:
             seq = self._take_seq()
             return seq if self._transmit(self.endpoint.seal(t, seq)) else None
 
 
 class CommandSender(_Sender):
-    """The console's command sender: sequence numbers, the console's clock, the heartbeat.
+    """The console's sender: commands (:meth:`send`), update chunks and rollback requests
+    (:meth:`send_packet`) in one stream (one sequence counter), the console's clock, the
+    heartbeat.
 
     Parameters
     ----------
@@ -449,7 +478,27 @@ class CommandSender(_Sender):
         if abs(refs[0]) > ANGLE_LIMIT:
             raise ValueError(f"psi_ref must be within +-{ANGLE_LIMIT:.4f} rad, got {refs[0]}")
         with self._lock:
+            now = self._clock()
             cmd = CommandPacket(*refs, stop=stop, heartbeat=self._heartbeat, seq=self._take_seq(),
-                          timestamp=self._clock())
+                                timestamp=now)
             self._heartbeat = (self._heartbeat + 1) % SEQ_MOD
-            return cmd if self._transmit(self.endpoint.seal(cmd)) else None
+            return cmd if self._transmit(self.endpoint.seal(cmd, now=now)) else None
+
+    def send_packet(self, packet: UpdateChunk | RollbackRequest
+                    ) -> UpdateChunk | RollbackRequest | None:
+        """Send an update chunk or a rollback request, numbered in the commands' stream and
+        stamped with the console clock (the packet's own ``seq`` and ``timestamp`` are
+        ignored); returns it as sent, ``None`` if sending failed.
+
+        Raises
+        ------
+        ValueError
+            For anything else.
+        """
+        if not isinstance(packet, (UpdateChunk, RollbackRequest)):
+            raise ValueError(f"send_packet sends update chunks and rollback requests, not a "
+                             f"{type(packet).__name__}")
+        with self._lock:
+            now = self._clock()
+            pkt = dataclasses.replace(packet, seq=self._take_seq(), timestamp=now)
+            return pkt if self._transmit(self.endpoint.seal(pkt, now=now)) else None

@@ -29,10 +29,12 @@ References and the deadman (robot side)
 Each period the references in force come from the last accepted command through
 :func:`app.link.protocol.commanded_refs`:
 
-* a fresh command (accepted within :data:`app.link.protocol.HEARTBEAT_TIMEOUT_S` = 0.25 s) gives
-  (psi_ref, xdot_ref, ydot_ref); the velocity references are clamped to
-  +-:data:`VELOCITY_LIMIT` (0.5 m/s) each, and :attr:`Flag.REFS_CLAMPED` is set in every
-  period where clamping changed them;
+* a fresh command (accepted within :data:`app.link.protocol.HEARTBEAT_TIMEOUT_S` = 0.25 s,
+  and with a key echoing a challenge the emulator drew at most :data:`app.link.protocol.HOLD_S`
+  = 0.35 s ago) gives (psi_ref, xdot_ref, ydot_ref); the velocity references are clamped to
+  +-:data:`VELOCITY_LIMIT` (0.5 m/s) each and the yaw reference to
+  +-:data:`app.link.protocol.YAW_REF_LIMIT` (pi), and :attr:`Flag.REFS_CLAMPED` is set in
+  every period where clamping changed them;
 * a ``stop`` command brings every reference to zero, the yaw reference included (the
   protocol's definition of ``stop``);
 * **a lost heartbeat** (no command yet, or none for more than 0.25 s) sets
@@ -88,6 +90,7 @@ from app.link.keys import load_key
 from app.link.protocol import (
     HEARTBEAT_TIMEOUT_S,
     TELEMETRY_RATE_HZ,
+    YAW_REF_LIMIT,
     CommandPacket,
     Flag,
     PacketType,
@@ -177,9 +180,9 @@ class EmulatedRobot:
         return self.sim.status != "ok"
 
     def references(self, command: CommandPacket | None, received_at: float | None,
-                   now: float) -> tuple[np.ndarray, Flag]:
+                   now: float, drawn_at: float | None = None) -> tuple[np.ndarray, Flag]:
         """The five references in force now and the reference flags (HEARTBEAT_LOST,
-        REFS_CLAMPED); updates the held heading.
+        REFS_CLAMPED, COMMANDED); updates the held heading.
 
         Parameters
         ----------
@@ -187,25 +190,29 @@ class EmulatedRobot:
             The last accepted command and its arrival time (``None`` before any).
         now
             The current time, same clock as ``received_at`` [s].
+        drawn_at
+            With a key: when the emulator drew the challenge the command echoes
+            (``Reception.echo_drawn_at``); ``None`` unkeyed.
         """
-        cmd, lost = commanded_refs(command, received_at, now, self.heartbeat_timeout)
+        cmd, lost = commanded_refs(command, received_at, now, self.heartbeat_timeout, drawn_at)
         refs = np.zeros(5)
-        flags = Flag(0)
+        flags = Flag.COMMANDED if command is not None else Flag(0)
         if lost:
             flags |= Flag.HEARTBEAT_LOST
             refs[Output.PSI] = self._psi_held  # hold the heading, zero the velocities
         else:
             psi, xd, yd = (float(v) for v in cmd)
+            pc = min(max(psi, -YAW_REF_LIMIT), YAW_REF_LIMIT)
             xc = min(max(xd, -VELOCITY_LIMIT), VELOCITY_LIMIT)
             yc = min(max(yd, -VELOCITY_LIMIT), VELOCITY_LIMIT)
-            if xc != xd or yc != yd:
+            if (pc, xc, yc) != (psi, xd, yd):
                 flags |= Flag.REFS_CLAMPED
-            refs[Output.PSI], refs[Output.XDOT], refs[Output.YDOT] = psi, xc, yc
-            self._psi_held = psi
+            refs[Output.PSI], refs[Output.XDOT], refs[Output.YDOT] = pc, xc, yc
+            self._psi_held = pc
         return refs, flags
 
     def period(self, command: CommandPacket | None, received_at: float | None,
-               now: float) -> Telemetry:
+               now: float, drawn_at: float | None = None) -> Telemetry:
         """One control period: references, controller, mixing, telemetry, then one plant step.
 
         The telemetry carries the measurement the controller used this period and the commands
@@ -217,13 +224,15 @@ class EmulatedRobot:
             The last accepted command and its arrival time (``None`` before any).
         now
             The emulator's clock [s]; also the telemetry's timestamp.
+        drawn_at
+            Keyed: when the challenge the command echoes was drawn (see :meth:`references`).
 
         Returns
         -------
         Telemetry
             The packet to send for this period (its ``seq`` is the sender's business).
         """
-        refs, flags = self.references(command, received_at, now)
+        refs, flags = self.references(command, received_at, now, drawn_at)
         flags |= Flag.ARMED | Flag.SIMULATED
         true_v = self.profile.batteries(self.k * self.config.dt)
         reported_v = true_v
@@ -325,7 +334,7 @@ class EmulatorConfig:
         (:meth:`impairments`).
     stats_json
         Write the command link's counters here at exit (``--stats-json``), or ``None``.
-    """
+"""
 
     telemetry_to: tuple[str, int]
     listen_port: int
@@ -339,7 +348,6 @@ class EmulatorConfig:
     latency_s: float = 0.0
     jitter_s: float = 0.0
     stats_json: str | None = None
-
     @property
     def impaired(self) -> bool:
         """A lossy or late network was asked for."""
@@ -426,7 +434,7 @@ class RobotEmulator:
         self.elapsed = 0.0
         """Emulator clock at the end of the run [s]."""
         host, port = config.telemetry_to
-        self.endpoint = Endpoint(PacketType.COMMAND, config.key)
+        self.endpoint = Endpoint(PacketType.COMMAND, config.key, clock=self.clock)
         """The robot's end of the link, shared by the receiver and the sender."""
         tel_net, cmd_net = config.impairments()
         self.impairments = {"telemetry": tel_net, "commands": cmd_net}
@@ -465,8 +473,8 @@ class RobotEmulator:
     def link_line(self) -> str:
         """One line on the link's security and network (printed after the ready line)."""
         c = self.config
-        auth = ("commands authenticated (HMAC-SHA256 tags, session-bound)" if c.key is not None
-                else "NOT authenticated (no --key-file)")
+        auth = ("commands authenticated (HMAC-SHA256 tags, session-bound, at most 0.3 s old)"
+                if c.key is not None else "NOT authenticated (no --key-file)")
         net = "no impairment"
         if c.impaired:
             net = (f"lossy network both ways: loss {100 * c.loss:g} %, latency "
@@ -502,8 +510,8 @@ class RobotEmulator:
             now = self.clock()
             if duration is not None and now >= duration:
                 break
-            command, received_at = receiver.latest()
-            telemetry = robot.period(command, received_at, now)
+            command, received_at, drawn_at = receiver.latest_packet()
+            telemetry = robot.period(command, received_at, now, drawn_at)
             try:
                 sender.send(telemetry)  # a failed sendto is counted by the sender, not raised
             except ValueError:

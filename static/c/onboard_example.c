@@ -51,6 +51,7 @@ typedef char onboard_needs_the_lqg_layout[(rada_lqg_n_inputs == 10 && rada_lqg_n
 
 #define PERIOD_S (1.0 / RADA_TELEMETRY_RATE_HZ)
 #define PLANT_TAU_S 0.2
+#define VELOCITY_LIMIT 0.5 /* |xdot_ref|, |ydot_ref| clamped to this [m/s] (REFS_CLAMPED) */
 #define CONTROLLER_CODE 2 /* lqg, controllers.registry */
 
 static volatile sig_atomic_t stop_requested = 0;
@@ -138,6 +139,19 @@ static void write_motors(plant *p, const double U[5], const double refs[5], doub
     p->positions[1] += dt * p->y[4];
 }
 
+/* Clamp *v to [-limit, limit]; 1 if it changed. */
+static int clamp(double *v, double limit) {
+    if (*v > limit) {
+        *v = limit;
+        return 1;
+    }
+    if (*v < -limit) {
+        *v = -limit;
+        return 1;
+    }
+    return 0;
+}
+
 static void print_stats(const rada_link *link) {
     int i;
     printf("{\"accepted\": %lu, \"dropped\": {", (unsigned long)link->accepted);
@@ -159,9 +173,11 @@ int main(int argc, char **argv) {
     struct sockaddr_storage laddr, caddr;
     socklen_t llen, clen;
     int lfam, cfam, sock, out, i, have_cmd = 0, was_lost = 1;
-    uint8_t key[RADA_KEY_SIZE], buf[2048];
-    rada_link link;
-    rada_command cmd, last;
+    uint8_t key[RADA_KEY_SIZE];
+    static uint8_t buf[2048];
+    static rada_link link;
+    static rada_packet pkt;
+    rada_command last;
     plant p;
     double x[rada_lqg_n_states] = {0}, v[rada_lqg_n_inputs], U[rada_lqg_n_outputs];
 
@@ -185,7 +201,8 @@ int main(int argc, char **argv) {
         return 2;
     }
     if (key_path != NULL && read_key(key_path, key) != 0) return 2;
-    rada_link_init(&link, key_path != NULL ? key : NULL, key_path != NULL ? RADA_KEY_SIZE : 0);
+    rada_link_init(&link, key_path != NULL ? key : NULL, key_path != NULL ? RADA_KEY_SIZE : 0,
+                   now_s());
     memset(key, 0, sizeof key);
 
     sock = socket(lfam, SOCK_DGRAM, 0);
@@ -205,7 +222,7 @@ int main(int argc, char **argv) {
     while (!stop_requested && (duration < 0.0 || now_s() - t0 < duration)) {
         struct pollfd pfd;
         double now = now_s(), refs3[3], refs[5];
-        int wait_ms = (int)((next_tick - now) * 1000.0), lost;
+        int wait_ms = (int)((next_tick - now) * 1000.0), lost, clamped;
         rada_telemetry t;
         size_t n;
         pfd.fd = sock;
@@ -214,11 +231,14 @@ int main(int argc, char **argv) {
         if (wait_ms > 0) poll(&pfd, 1, wait_ms);
         for (;;) { /* every datagram waiting */
             ssize_t got = recv(sock, buf, sizeof buf, 0);
+            double at;
             if (got < 0) break;
-            if (rada_command_decode(&link, buf, (size_t)got, &cmd) == RADA_ACCEPTED) {
-                last = cmd;
+            at = now_s();
+            if (rada_packet_decode(&link, buf, (size_t)got, at, &pkt) == RADA_ACCEPTED &&
+                pkt.type == RADA_TYPE_COMMAND) {
+                last = pkt.command;
                 have_cmd = 1;
-                received_at = now_s();
+                received_at = at;
             }
         }
         now = now_s();
@@ -226,11 +246,17 @@ int main(int argc, char **argv) {
         next_tick += PERIOD_S;
         if (next_tick < now) next_tick = now + PERIOD_S; /* fell behind: do not burst */
 
-        /* the heartbeat rule; heading held while lost (docs/telemetry.md) */
+        /* the heartbeat rule; heading held while lost; the robot's clamps (docs/telemetry.md) */
         lost = rada_commanded_refs(have_cmd ? &last : NULL, received_at, now,
-                                   RADA_HEARTBEAT_TIMEOUT_S, refs3);
-        if (lost) refs3[0] = held_psi;
-        else held_psi = refs3[0];
+                                   RADA_HEARTBEAT_TIMEOUT_S, RADA_HOLD_S, refs3);
+        clamped = 0;
+        if (lost) {
+            refs3[0] = held_psi;
+        } else {
+            clamped = clamp(&refs3[0], RADA_YAW_REF_LIMIT) | clamp(&refs3[1], VELOCITY_LIMIT) |
+                      clamp(&refs3[2], VELOCITY_LIMIT);
+            held_psi = refs3[0];
+        }
         was_lost = lost;
         refs[0] = 0.0; /* phi_ref */
         refs[1] = 0.0; /* theta_ref */
@@ -255,10 +281,13 @@ int main(int argc, char **argv) {
         t.batteries[0] = 12.0f;
         t.batteries[1] = 12.0f;
         t.controller = CONTROLLER_CODE;
-        t.flags = (uint16_t)(RADA_FLAG_SIMULATED | (was_lost ? RADA_FLAG_HEARTBEAT_LOST : 0u));
+        t.flags = (uint16_t)(RADA_FLAG_SIMULATED | (was_lost ? RADA_FLAG_HEARTBEAT_LOST : 0u) |
+                             (clamped ? RADA_FLAG_REFS_CLAMPED : 0u) |
+                             (have_cmd ? RADA_FLAG_COMMANDED : 0u));
         t.last_command_seq = have_cmd ? last.seq : 0u;
         t.timestamp = now;
-        n = rada_telemetry_encode(&link, &t, buf, sizeof buf);
+        t.swap_time = t0;
+        n = rada_telemetry_encode(&link, &t, now, buf, sizeof buf);
         if (n > 0) sendto(out, buf, n, 0, (struct sockaddr *)&caddr, clen);
     }
     print_stats(&link);

@@ -217,14 +217,47 @@ static uint64_t draw_nonzero(rada_link *link) {
     return v;
 }
 
+/* ------------------------------------------------------------------ challenges */
+static void new_challenge(rada_link *link, double now) {
+    rada_challenge *c;
+    if (link->ring_used > 0) link->ring_head = (link->ring_head + 1) % RADA_CHALLENGE_MEMORY;
+    if (link->ring_used < RADA_CHALLENGE_MEMORY) link->ring_used += 1;
+    c = &link->ring[link->ring_head];
+    c->challenge = draw_nonzero(link);
+    c->drawn_at = now;
+    c->draw = ++link->draws;
+    if (link->ring_used > 1) link->prev_challenge = link->my_challenge;
+    link->my_challenge = c->challenge;
+}
+
+static void tick(rada_link *link, double now) {
+    if (now - link->ring[link->ring_head].drawn_at >= RADA_CHALLENGE_PERIOD_S)
+        new_challenge(link, now);
+}
+
+void rada_link_tick(rada_link *link, double now) {
+    if (link != NULL) tick(link, now);
+}
+
+/* The remembered challenge equal to `echo`, newest first; NULL if none. */
+static const rada_challenge *find_challenge(const rada_link *link, uint64_t echo) {
+    uint32_t k, i = link->ring_head;
+    for (k = 0; k < link->ring_used; ++k) {
+        if (link->ring[i].challenge == echo) return &link->ring[i];
+        i = i == 0 ? RADA_CHALLENGE_MEMORY - 1 : i - 1;
+    }
+    return NULL;
+}
+
 /* ------------------------------------------------------------------ init */
-void rada_link_init_seeded(rada_link *link, const uint8_t *key, size_t key_len, uint64_t seed) {
+void rada_link_init_seeded(rada_link *link, const uint8_t *key, size_t key_len, uint64_t seed,
+                           double now) {
     memset(link, 0, sizeof *link);
     link->keyed = key != NULL && key_len > 0;
     if (link->keyed) hmac_prepare(key, key_len, &link->hmac_inner, &link->hmac_outer);
     link->rng = seed;
     link->my_session = draw_nonzero(link);
-    link->my_challenge = draw_nonzero(link);
+    new_challenge(link, now);
     link->prev_challenge = link->my_challenge;
 }
 
@@ -232,7 +265,7 @@ void rada_link_init_seeded(rada_link *link, const uint8_t *key, size_t key_len, 
 #define RADA_LINK_ENTROPY_FILE "/dev/urandom"
 #endif
 
-void rada_link_init(rada_link *link, const uint8_t *key, size_t key_len) {
+void rada_link_init(rada_link *link, const uint8_t *key, size_t key_len, double now) {
     uint8_t b[8];
     uint64_t seed = 0;
     int i, ok = 0;
@@ -249,7 +282,7 @@ void rada_link_init(rada_link *link, const uint8_t *key, size_t key_len) {
         s = seed ^ (uint64_t)(uintptr_t)link;
         seed = rada_splitmix64(&s);
     }
-    rada_link_init_seeded(link, key, key_len, seed);
+    rada_link_init_seeded(link, key, key_len, seed, now);
     /* Keyed, the session binding needs ids a restart cannot repeat: without entropy they may
      * repeat at every boot, and a command recorded in an earlier boot would be fresh again. */
     link->unseeded = !ok && link->keyed;
@@ -259,7 +292,7 @@ void rada_link_init(rada_link *link, const uint8_t *key, size_t key_len) {
 static const char *const drop_names[RADA_DROP_COUNT] = {
     "truncated", "oversized", "magic", "version", "type", "unexpected_type",
     "auth", "unauthenticated", "unexpected_tag", "bad_tag", "crc", "nonfinite",
-    "range", "stale_session", "duplicate", "out_of_order", "internal"};
+    "range", "stale_session", "duplicate", "out_of_order", "internal", "stale"};
 
 const char *rada_drop_name(int code) {
     if (code == RADA_ACCEPTED) return "accepted";
@@ -277,13 +310,17 @@ static int drop(rada_link *link, int code) {
     return code;
 }
 
-/* ------------------------------------------------------------------ command decoding */
+/* ------------------------------------------------------------------ packet decoding */
 /* Header offsets (docs/telemetry.md). */
 enum {
     OFF_VERSION = 4, OFF_TYPE = 6, OFF_AUTH = 7, OFF_SEQ = 8, OFF_TIMESTAMP = 12,
     OFF_SESSION = 20, OFF_CHALLENGE = 28, OFF_ECHO = 36,
     CMD_PSI = 44, CMD_XDOT = 52, CMD_YDOT = 60, CMD_STOP = 68, CMD_HEARTBEAT = 69,
-    CMD_BODY = 73, TEL_BODY = 227
+    CMD_BODY = 73,
+    UPD_ID = 44, UPD_TRANSFER = 52, UPD_INDEX = 56, UPD_COUNT = 58, UPD_TOTAL = 60,
+    UPD_DATA = 64, UPD_BODY = 1088,
+    RB_FROM = 44, RB_TRANSFER = 52, RB_BODY = 56,
+    TEL_BODY = 259
 };
 
 /* The sequencer of app/link/stats.py with resync_after=None: 1 newer (accepted), else the
@@ -322,78 +359,150 @@ static int tag_ok(const rada_link *link, const uint8_t *buf, size_t body) {
     return diff == 0;
 }
 
-int rada_command_decode(rada_link *link, const uint8_t *buf, size_t len, rada_command *out) {
+/* The value checks of one type's payload (nonfinite, range); 0 if they pass. */
+static int check_payload(unsigned type, const uint8_t *buf) {
+    if (type == RADA_TYPE_COMMAND) {
+        double psi = getf64(buf + CMD_PSI), xd = getf64(buf + CMD_XDOT),
+               yd = getf64(buf + CMD_YDOT);
+        if (!isfinite(getf64(buf + OFF_TIMESTAMP)) || !isfinite(psi) || !isfinite(xd) ||
+            !isfinite(yd))
+            return RADA_DROP_NONFINITE;
+        if (fabs(psi) > RADA_ANGLE_LIMIT || buf[CMD_STOP] > 1) return RADA_DROP_RANGE;
+        return 0;
+    }
+    if (!isfinite(getf64(buf + OFF_TIMESTAMP))) return RADA_DROP_NONFINITE;
+    if (type == RADA_TYPE_UPDATE) {
+        uint32_t index = get16(buf + UPD_INDEX), count = get16(buf + UPD_COUNT);
+        uint32_t total = get32(buf + UPD_TOTAL), used, i;
+        if (get64(buf + UPD_ID) == 0 || get32(buf + UPD_TRANSFER) == 0) return RADA_DROP_RANGE;
+        if (count < 1 || count > RADA_UPDATE_MAX_CHUNKS || index >= count) return RADA_DROP_RANGE;
+        if (total < 1 || total > RADA_UPDATE_MAX_BYTES ||
+            count != (total + RADA_UPDATE_CHUNK - 1) / RADA_UPDATE_CHUNK)
+            return RADA_DROP_RANGE;
+        used = total - index * RADA_UPDATE_CHUNK;
+        if (used > RADA_UPDATE_CHUNK) used = RADA_UPDATE_CHUNK;
+        for (i = used; i < RADA_UPDATE_CHUNK; ++i)
+            if (buf[UPD_DATA + i] != 0) return RADA_DROP_RANGE;
+        return 0;
+    }
+    /* rollback */
+    if (get32(buf + RB_TRANSFER) == 0) return RADA_DROP_RANGE;
+    return 0;
+}
+
+int rada_packet_decode(rada_link *link, const uint8_t *buf, size_t len, double now,
+                       rada_packet *out) {
     unsigned type, auth;
-    size_t size;
+    size_t size, body;
     uint64_t session, challenge, echo;
-    double ts, psi, xd, yd;
+    uint32_t seq;
+    double drawn_at = now;
     int r;
     if (link == NULL) return RADA_DROP_INTERNAL; /* a caller bug: nothing to count it in */
     if (len < RADA_HEADER_SIZE || buf == NULL) return drop(link, RADA_DROP_TRUNCATED);
     if (memcmp(buf, "RADA", 4) != 0) return drop(link, RADA_DROP_MAGIC);
     if (get16(buf + OFF_VERSION) != RADA_PROTOCOL_VERSION) return drop(link, RADA_DROP_VERSION);
     type = buf[OFF_TYPE];
-    if (type != RADA_TYPE_TELEMETRY && type != RADA_TYPE_COMMAND)
+    if (type < RADA_TYPE_TELEMETRY || type > RADA_TYPE_ROLLBACK)
         return drop(link, RADA_DROP_TYPE);
-    if (type != RADA_TYPE_COMMAND) return drop(link, RADA_DROP_UNEXPECTED_TYPE);
+    if (type == RADA_TYPE_TELEMETRY) return drop(link, RADA_DROP_UNEXPECTED_TYPE);
     auth = buf[OFF_AUTH];
     if (auth != RADA_AUTH_CRC && auth != RADA_AUTH_TAG) return drop(link, RADA_DROP_AUTH);
-    size = auth == RADA_AUTH_TAG ? RADA_COMMAND_TAGGED_SIZE : RADA_COMMAND_SIZE;
+    body = type == RADA_TYPE_COMMAND ? CMD_BODY : type == RADA_TYPE_UPDATE ? UPD_BODY : RB_BODY;
+    size = body + (auth == RADA_AUTH_TAG ? RADA_TAG_SIZE : 4);
     if (len < size) return drop(link, RADA_DROP_TRUNCATED);
     if (len > size) return drop(link, RADA_DROP_OVERSIZED);
     if (link->keyed) {
         if (link->unseeded) return drop(link, RADA_DROP_INTERNAL); /* see rada_link_init */
         if (auth == RADA_AUTH_CRC) return drop(link, RADA_DROP_UNAUTHENTICATED);
-        if (!tag_ok(link, buf, CMD_BODY)) return drop(link, RADA_DROP_BAD_TAG);
+        if (!tag_ok(link, buf, body)) return drop(link, RADA_DROP_BAD_TAG);
     } else {
         if (auth == RADA_AUTH_TAG) return drop(link, RADA_DROP_UNEXPECTED_TAG);
-        if (rada_crc32(buf, CMD_BODY) != get32(buf + CMD_BODY)) return drop(link, RADA_DROP_CRC);
+        if (rada_crc32(buf, body) != get32(buf + body)) return drop(link, RADA_DROP_CRC);
     }
-    ts = getf64(buf + OFF_TIMESTAMP);
-    psi = getf64(buf + CMD_PSI);
-    xd = getf64(buf + CMD_XDOT);
-    yd = getf64(buf + CMD_YDOT);
-    if (!isfinite(ts) || !isfinite(psi) || !isfinite(xd) || !isfinite(yd))
-        return drop(link, RADA_DROP_NONFINITE);
-    if (fabs(psi) > RADA_ANGLE_LIMIT || buf[CMD_STOP] > 1) return drop(link, RADA_DROP_RANGE);
+    r = check_payload(type, buf);
+    if (r < 0) return drop(link, r);
 
     session = get64(buf + OFF_SESSION);
     challenge = get64(buf + OFF_CHALLENGE);
     echo = get64(buf + OFF_ECHO);
+    seq = get32(buf + OFF_SEQ);
+    if (session == 0 || challenge == 0) return drop(link, RADA_DROP_RANGE);
+    tick(link, now);
     if (link->has_peer && session == link->peer_session) {
-        if (link->keyed && echo != link->my_challenge && echo != link->prev_challenge)
-            return drop(link, RADA_DROP_STALE_SESSION);
-        r = sequence(link, get32(buf + OFF_SEQ));
+        if (link->keyed) {
+            const rada_challenge *c = find_challenge(link, echo);
+            if (c == NULL || now - c->drawn_at > RADA_AGE_BOUND_S) {
+                uint32_t d = (uint32_t)(seq - link->peer_newest);
+                if (d != 0 && d < 0x80000000u) { /* the peer's newest: answer its challenge */
+                    link->peer_challenge = challenge;
+                    link->peer_newest = seq;
+                }
+                return drop(link, c == NULL ? RADA_DROP_STALE_SESSION : RADA_DROP_STALE);
+            }
+            drawn_at = c->drawn_at;
+        }
+        r = sequence(link, seq);
         if (r < 0) return drop(link, r);
     } else {
-        if (link->keyed && echo != link->my_challenge) {
-            if (!link->has_peer) link->peer_challenge = challenge; /* bootstrap */
-            return drop(link, RADA_DROP_STALE_SESSION);
+        if (link->keyed) {
+            const rada_challenge *c = find_challenge(link, echo);
+            if (c == NULL || c->draw < link->min_new_session_draw) {
+                if (!link->has_peer) link->peer_challenge = challenge; /* bootstrap */
+                return drop(link, RADA_DROP_STALE_SESSION);
+            }
+            if (now - c->drawn_at > RADA_AGE_BOUND_S) {
+                if (!link->has_peer) link->peer_challenge = challenge;
+                return drop(link, RADA_DROP_STALE);
+            }
+            drawn_at = c->drawn_at;
         }
         /* a new peer session: fresh sequencer, a new challenge of ours */
         link->has_peer = 1;
         link->peer_session = session;
         link->seq_started = 0;
-        (void)sequence(link, get32(buf + OFF_SEQ));
-        link->prev_challenge = link->my_challenge;
-        link->my_challenge = draw_nonzero(link);
+        (void)sequence(link, seq);
+        new_challenge(link, now);
+        link->min_new_session_draw = link->draws;
     }
     link->peer_challenge = challenge;
+    link->peer_newest = seq;
     link->accepted += 1;
     if (out != NULL) {
-        out->psi_ref = psi;
-        out->xdot_ref = xd;
-        out->ydot_ref = yd;
-        out->stop = buf[CMD_STOP];
-        out->heartbeat = get32(buf + CMD_HEARTBEAT);
-        out->seq = get32(buf + OFF_SEQ);
-        out->timestamp = ts;
+        out->type = (int)type;
+        out->seq = seq;
+        out->timestamp = getf64(buf + OFF_TIMESTAMP);
+        if (type == RADA_TYPE_COMMAND) {
+            out->command.psi_ref = getf64(buf + CMD_PSI);
+            out->command.xdot_ref = getf64(buf + CMD_XDOT);
+            out->command.ydot_ref = getf64(buf + CMD_YDOT);
+            out->command.stop = buf[CMD_STOP];
+            out->command.heartbeat = get32(buf + CMD_HEARTBEAT);
+            out->command.seq = seq;
+            out->command.timestamp = out->timestamp;
+            out->command.drawn_at = drawn_at;
+        } else if (type == RADA_TYPE_UPDATE) {
+            rada_update_chunk *u = &out->update;
+            u->update_id = get64(buf + UPD_ID);
+            u->transfer = get32(buf + UPD_TRANSFER);
+            u->index = get16(buf + UPD_INDEX);
+            u->count = get16(buf + UPD_COUNT);
+            u->total = get32(buf + UPD_TOTAL);
+            u->used = (uint16_t)(u->total - (uint32_t)u->index * RADA_UPDATE_CHUNK >
+                                         RADA_UPDATE_CHUNK
+                                     ? RADA_UPDATE_CHUNK
+                                     : u->total - (uint32_t)u->index * RADA_UPDATE_CHUNK);
+            memcpy(u->data, buf + UPD_DATA, RADA_UPDATE_CHUNK);
+        } else {
+            out->rollback.from_id = get64(buf + RB_FROM);
+            out->rollback.transfer = get32(buf + RB_TRANSFER);
+        }
     }
     return RADA_ACCEPTED;
 }
 
 /* ------------------------------------------------------------------ telemetry encoding */
-size_t rada_telemetry_encode(rada_link *link, const rada_telemetry *t, uint8_t *buf,
+size_t rada_telemetry_encode(rada_link *link, const rada_telemetry *t, double now, uint8_t *buf,
                              size_t cap) {
     size_t size;
     uint8_t *p;
@@ -401,6 +510,7 @@ size_t rada_telemetry_encode(rada_link *link, const rada_telemetry *t, uint8_t *
     if (link == NULL || t == NULL) return 0;
     size = link->keyed ? RADA_TELEMETRY_TAGGED_SIZE : RADA_TELEMETRY_SIZE;
     if (buf == NULL || cap < size) return 0;
+    tick(link, now);
     memcpy(buf, "RADA", 4);
     put16(buf + OFF_VERSION, RADA_PROTOCOL_VERSION);
     buf[OFF_TYPE] = RADA_TYPE_TELEMETRY;
@@ -422,6 +532,18 @@ size_t rada_telemetry_encode(rada_link *link, const rada_telemetry *t, uint8_t *
     p += 2;
     put32(p, t->last_command_seq);
     p += 4;
+    put64(p, t->controller_id);
+    p += 8;
+    putf64(p, t->swap_time);
+    p += 8;
+    put64(p, t->update_id);
+    p += 8;
+    put32(p, t->update_transfer);
+    p += 4;
+    *p++ = t->update_state;
+    *p++ = t->update_reason;
+    put16(p, t->update_chunks);
+    p += 2;
     if ((size_t)(p - buf) != TEL_BODY) return 0; /* layout drift: cannot happen */
     if (link->keyed) {
         uint8_t mac[32];
@@ -436,9 +558,9 @@ size_t rada_telemetry_encode(rada_link *link, const rada_telemetry *t, uint8_t *
 
 /* ------------------------------------------------------------------ heartbeat rule */
 int rada_commanded_refs(const rada_command *cmd, double received_at, double now, double timeout,
-                        double refs[3]) {
+                        double hold, double refs[3]) {
     refs[0] = refs[1] = refs[2] = 0.0;
-    if (cmd == NULL || now - received_at > timeout) return 1;
+    if (cmd == NULL || now - received_at > timeout || now - cmd->drawn_at > hold) return 1;
     if (!cmd->stop) {
         refs[0] = cmd->psi_ref;
         refs[1] = cmd->xdot_ref;

@@ -1,24 +1,32 @@
-/* rada_link.h: the robot's end of the RADA UDP link, protocol version 2 (docs/telemetry.md).
+/* rada_link.h: the robot's end of the RADA UDP link, protocol version 3 (docs/telemetry.md).
  *
  * C99 and libc only (stdint, string, stdio for /dev/urandom, math for isfinite, time for the
  * seeding fallback). No allocation, no global mutable state: everything lives in the caller's
  * rada_link. Every function is safe on any input: a decoder never reads outside buf[0..len), an
  * encoder never writes outside buf[0..cap). SHA-256 and HMAC-SHA256 are implemented inside.
  *
- * The robot decodes commands (rada_command_decode) and encodes telemetry
- * (rada_telemetry_encode); a rada_link holds the session binding of app/link/auth.py's Endpoint
- * with the same rules and the same drop reasons:
+ * The robot decodes the console's packets (rada_packet_decode: commands, controller update
+ * chunks, rollback requests, one sequence space) and encodes telemetry (rada_telemetry_encode);
+ * a rada_link holds the session binding of app/link/auth.py's Endpoint with the same rules and
+ * the same drop reasons. Every call takes the robot's clock `now` [s] (any monotonic clock):
  *
- *   - the robot's session id is drawn once at init, its challenge at init and again whenever a
- *     new peer (console) session is accepted; both are random and nonzero;
- *   - with a key, a command from the current peer session must echo the current or the previous
- *     challenge, and be newer than the newest accepted (serial arithmetic on uint32, a 64-packet
- *     window for duplicates); a command from any other session must echo the current
- *     challenge, and then opens a new peer session (fresh sequencer, new challenge). Until a
- *     first peer session is accepted, the challenge of every authenticated command refused as
- *     stale is learned (bootstrap), so the next telemetry echoes it;
+ *   - the robot's session id is drawn once at init; its challenge at init, every
+ *     RADA_CHALLENGE_PERIOD_S (0.1 s) after (at the first decode or encode past it), and
+ *     whenever a new peer (console) session is accepted; both are random and nonzero. The last
+ *     RADA_CHALLENGE_MEMORY challenges are remembered with their draw times;
+ *   - with a key, a packet from the current peer session must echo a challenge drawn at most
+ *     RADA_AGE_BOUND_S (0.3 s) ago (older but remembered: STALE; never drawn or forgotten:
+ *     STALE_SESSION), and be newer than the newest accepted (serial arithmetic on uint32, the
+ *     newest and the 63 before it remembered for duplicates). One refused for its echo still
+ *     teaches its challenge if it is the newest of that session so far, so both ends recover
+ *     from a silence longer than the bound. A packet from any other session must echo a
+ *     challenge drawn within the bound and since the last new peer session was accepted, and
+ *     then opens a new peer session (fresh sequencer, new challenge). Until a first peer
+ *     session is accepted, the challenge of every authenticated packet refused as stale is
+ *     learned (bootstrap), so the next telemetry echoes it;
  *   - without a key: tagged packets are refused (UNEXPECTED_TAG), the CRC32 is checked, there
- *     is no echo rule, and a new session id starts a fresh sequencer.
+ *     is no echo rule and no bounded age, and a new session id starts a fresh sequencer;
+ *   - a session id or challenge of 0 is RANGE.
  *
  * Session ids and challenges come from a SplitMix64 generator seeded at rada_link_init from 8
  * bytes of /dev/urandom. If that cannot be read, a keyed link refuses every command
@@ -37,23 +45,38 @@
 extern "C" {
 #endif
 
-#define RADA_PROTOCOL_VERSION 2
+#define RADA_PROTOCOL_VERSION 3
 #define RADA_TYPE_TELEMETRY 1
 #define RADA_TYPE_COMMAND 2
+#define RADA_TYPE_UPDATE 3
+#define RADA_TYPE_ROLLBACK 4
 #define RADA_AUTH_CRC 0
 #define RADA_AUTH_TAG 1
 #define RADA_HEADER_SIZE 44
 #define RADA_TAG_SIZE 16
 #define RADA_KEY_SIZE 32 /* the length of a key file; the library takes any length */
-#define RADA_TELEMETRY_SIZE 231        /* with a CRC trailer */
-#define RADA_TELEMETRY_TAGGED_SIZE 243 /* with a tag trailer */
+#define RADA_TELEMETRY_SIZE 263        /* with a CRC trailer */
+#define RADA_TELEMETRY_TAGGED_SIZE 275 /* with a tag trailer */
 #define RADA_COMMAND_SIZE 77
 #define RADA_COMMAND_TAGGED_SIZE 89
-#define RADA_MAX_PACKET_SIZE 243
-#define RADA_SEQ_WINDOW 64
+#define RADA_UPDATE_SIZE 1092
+#define RADA_UPDATE_TAGGED_SIZE 1104
+#define RADA_ROLLBACK_SIZE 60
+#define RADA_ROLLBACK_TAGGED_SIZE 72
+#define RADA_MAX_PACKET_SIZE 1104
+#define RADA_SEQ_WINDOW 64 /* the newest and the 63 before it */
 #define RADA_HEARTBEAT_TIMEOUT_S 0.25
+#define RADA_HOLD_S 0.35 /* keyed: a command holds at most this long after its echo's draw */
 #define RADA_TELEMETRY_RATE_HZ 100.0
-#define RADA_ANGLE_LIMIT (4.0 * 3.14159265358979323846) /* |psi_ref| above this: RANGE */
+#define RADA_PI 3.14159265358979323846
+#define RADA_ANGLE_LIMIT (4.0 * RADA_PI) /* |psi_ref| above this: RANGE */
+#define RADA_YAW_REF_LIMIT RADA_PI       /* the robot clamps psi_ref to +-this (REFS_CLAMPED) */
+#define RADA_CHALLENGE_PERIOD_S 0.1
+#define RADA_AGE_BOUND_S 0.3
+#define RADA_CHALLENGE_MEMORY 128
+#define RADA_UPDATE_CHUNK 1024    /* payload bytes of an update chunk */
+#define RADA_UPDATE_MAX_CHUNKS 16 /* chunks of one update at most */
+#define RADA_UPDATE_MAX_BYTES (RADA_UPDATE_CHUNK * RADA_UPDATE_MAX_CHUNKS)
 
 /* Telemetry status bits (app/link/protocol.py Flag). */
 #define RADA_FLAG_ARMED 0x0001u
@@ -61,9 +84,10 @@ extern "C" {
 #define RADA_FLAG_HEARTBEAT_LOST 0x0004u
 #define RADA_FLAG_REFS_CLAMPED 0x0008u
 #define RADA_FLAG_SIMULATED 0x0010u
+#define RADA_FLAG_COMMANDED 0x0020u /* a command was accepted: last_command_seq is meaningful */
 
-/* rada_command_decode's results: 0 accepted, else the drop reason. The names (rada_drop_name)
- * and the order are app/link/protocol.py's DROP_REASONS. */
+/* rada_packet_decode's results: 0 accepted, else the drop reason. The names (rada_drop_name)
+ * and the numbers are app/link/protocol.py's DROP_REASONS (not the order of the checks). */
 enum rada_result {
     RADA_ACCEPTED = 0,
     RADA_DROP_TRUNCATED = -1,
@@ -82,9 +106,34 @@ enum rada_result {
     RADA_DROP_STALE_SESSION = -14,
     RADA_DROP_DUPLICATE = -15,
     RADA_DROP_OUT_OF_ORDER = -16,
-    RADA_DROP_INTERNAL = -17 /* Python: a decoder bug; C: only for a NULL link (a caller bug) */
+    RADA_DROP_INTERNAL = -17, /* Python: a decoder bug; C: only for a NULL link (a caller bug) */
+    RADA_DROP_STALE = -18     /* echoes a challenge drawn more than RADA_AGE_BOUND_S ago */
 };
-#define RADA_DROP_COUNT 17
+#define RADA_DROP_COUNT 18
+
+/* The telemetry's update_state (app/link/protocol.py UpdateState). */
+#define RADA_UPDATE_NONE 0
+#define RADA_UPDATE_RECEIVING 1
+#define RADA_UPDATE_REFUSED 2
+#define RADA_UPDATE_IN_FORCE 3
+#define RADA_UPDATE_ROLLED_BACK 4
+
+/* The telemetry's update_reason (app/link/protocol.py UPDATE_REASONS, docs/telemetry.md). */
+#define RADA_REASON_NONE 0
+#define RADA_REASON_FORMAT 1
+#define RADA_REASON_SIZE 2
+#define RADA_REASON_PERIOD 3
+#define RADA_REASON_NONFINITE 4
+#define RADA_REASON_BOUNDS 5
+#define RADA_REASON_FORM 6
+#define RADA_REASON_UNSTABLE 7
+#define RADA_REASON_ID 8
+#define RADA_REASON_FALLEN 9
+#define RADA_REASON_INCOMPLETE 10
+#define RADA_REASON_REQUESTED 16
+#define RADA_REASON_WATCHDOG 17
+#define RADA_REASON_NO_PREVIOUS 18
+#define RADA_REASON_NOT_IN_FORCE 19
 
 /* One command, console -> robot. */
 typedef struct {
@@ -95,7 +144,35 @@ typedef struct {
     uint32_t heartbeat; /* commands sent since the driver last engaged the deadman */
     uint32_t seq;       /* the console's sequence number */
     double timestamp;   /* the console's clock at sending [s] */
+    double drawn_at;    /* keyed: when the robot drew the challenge it echoes (robot clock);
+                           unkeyed: its arrival (`now` of the decode) */
 } rada_command;
+
+/* One chunk of a controller update, console -> robot. */
+typedef struct {
+    uint64_t update_id; /* the first 8 bytes of SHA-256 of the blob, big-endian */
+    uint32_t transfer;  /* the console's transfer number (nonzero) */
+    uint16_t index, count;
+    uint32_t total;     /* the blob's length [bytes] */
+    uint16_t used;      /* bytes of data that belong to the blob (the rest is zero) */
+    uint8_t data[RADA_UPDATE_CHUNK];
+} rada_update_chunk;
+
+/* A rollback request, console -> robot: acted on only while from_id is in force. */
+typedef struct {
+    uint64_t from_id;
+    uint32_t transfer;
+} rada_rollback;
+
+/* One accepted packet of the console's stream. */
+typedef struct {
+    int type;           /* RADA_TYPE_COMMAND, RADA_TYPE_UPDATE or RADA_TYPE_ROLLBACK */
+    uint32_t seq;       /* the console's sequence number (one space for the three types) */
+    double timestamp;   /* the console's clock at sending [s] */
+    rada_command command;        /* type COMMAND */
+    rada_update_chunk update;    /* type UPDATE */
+    rada_rollback rollback;      /* type ROLLBACK */
+} rada_packet;
 
 /* One telemetry packet, robot -> console; names and order of rada_model/names.py. */
 typedef struct {
@@ -107,8 +184,15 @@ typedef struct {
     float batteries[2];   /* V_quad, V_bat [V] */
     uint8_t controller;   /* 0 none, 1 pid, 2 lqg, 3 lqg-split, 4 lqg-pendulum-openloop */
     uint16_t flags;       /* RADA_FLAG_* */
-    uint32_t last_command_seq; /* seq of the last command accepted (0 before any) */
+    uint32_t last_command_seq; /* seq of the last command accepted (with RADA_FLAG_COMMANDED) */
     double timestamp;     /* the robot's clock at sending [s] */
+    uint64_t controller_id;   /* the controller in force (0: the built-in one) */
+    double swap_time;         /* robot clock of the first period it ran [s] */
+    uint64_t update_id;       /* the last update or rollback request (0: none) */
+    uint32_t update_transfer; /* its transfer number */
+    uint8_t update_state;     /* RADA_UPDATE_NONE .. RADA_UPDATE_ROLLED_BACK */
+    uint8_t update_reason;    /* RADA_REASON_* */
+    uint16_t update_chunks;   /* bitmap of its chunks received */
 } rada_telemetry;
 
 /* SHA-256 (FIPS 180-4), incremental. */
@@ -118,6 +202,13 @@ typedef struct {
     uint8_t block[64];
     size_t used;    /* bytes in block */
 } rada_sha256_ctx;
+
+/* One remembered challenge. */
+typedef struct {
+    uint64_t challenge;
+    double drawn_at;   /* the robot's clock when it was drawn */
+    uint32_t draw;     /* its draw number (1, 2, ...) */
+} rada_challenge;
 
 /* The robot's end of the link. Read the counters freely; change nothing else but tx_seq. */
 typedef struct {
@@ -129,35 +220,46 @@ typedef struct {
     uint64_t my_session;         /* fixed after init */
     uint64_t my_challenge;       /* sent in every telemetry; the console echoes it */
     uint64_t prev_challenge;     /* the one before the last redraw */
+    rada_challenge ring[RADA_CHALLENGE_MEMORY]; /* the last challenges, ring[ring_head] newest */
+    uint32_t ring_head, ring_used, draws;
+    uint32_t min_new_session_draw; /* a new peer session echoes a draw at least this one */
     int has_peer;                /* a peer session has been accepted */
     uint64_t peer_session;       /* the console's session id (valid if has_peer) */
     uint64_t peer_challenge;     /* what the telemetry echoes (0 before any) */
     int seq_started;             /* the sequencer has accepted a packet of this peer session */
     uint32_t seq_newest;         /* newest accepted command seq */
     uint64_t seq_seen;           /* bit i: seq_newest - i was seen */
+    uint32_t peer_newest;        /* newest seq of the peer session accepted or learned from */
     uint32_t tx_seq;             /* the next telemetry sequence number */
     uint32_t accepted;           /* commands accepted */
     uint32_t dropped[RADA_DROP_COUNT]; /* datagrams dropped, by reason: index -code - 1 */
 } rada_link;
 
-/* Initialise a link with a key (NULL or key_len 0: unkeyed, CRC trailers), seeding the session
- * id and challenges from /dev/urandom (unreadable: a keyed link refuses commands, an unkeyed
- * one falls back to time, clock and the link's address; see the top of this file). */
-void rada_link_init(rada_link *link, const uint8_t *key, size_t key_len);
+/* Initialise a link with a key (NULL or key_len 0: unkeyed, CRC trailers) at the robot's time
+ * `now` [s], seeding the session id and challenges from /dev/urandom (unreadable: a keyed link
+ * refuses every packet, an unkeyed one falls back to time, clock and the link's address; see
+ * the top of this file). */
+void rada_link_init(rada_link *link, const uint8_t *key, size_t key_len, double now);
 /* The same with an explicit SplitMix64 seed (deterministic tests). */
-void rada_link_init_seeded(rada_link *link, const uint8_t *key, size_t key_len, uint64_t seed);
+void rada_link_init_seeded(rada_link *link, const uint8_t *key, size_t key_len, uint64_t seed,
+                           double now);
+/* Draw a new challenge if the current one is RADA_CHALLENGE_PERIOD_S old (decode and encode
+ * do it too). */
+void rada_link_tick(rada_link *link, double now);
 
-/* Decode, authenticate and sequence one datagram buf[0..len) received on the command port.
- * Returns RADA_ACCEPTED (0) and fills *out (if out is not NULL), or a negative RADA_DROP_* code
- * and leaves *out untouched. Counts the result in link->accepted / link->dropped. */
-int rada_command_decode(rada_link *link, const uint8_t *buf, size_t len, rada_command *out);
+/* Decode, authenticate, check the age of and sequence one datagram buf[0..len) received on the
+ * command port at the robot's time `now` [s]. Returns RADA_ACCEPTED (0) and fills *out (if out
+ * is not NULL: its type and the matching member), or a negative RADA_DROP_* code and leaves
+ * *out untouched. Counts the result in link->accepted / link->dropped. */
+int rada_packet_decode(rada_link *link, const uint8_t *buf, size_t len, double now,
+                       rada_packet *out);
 
-/* Encode one telemetry packet into buf[0..cap) with the link's session id, challenge, echo and
- * the next sequence number (link->tx_seq, then incremented), sealed with a tag (keyed) or a CRC.
- * Returns the bytes written (RADA_TELEMETRY_TAGGED_SIZE or RADA_TELEMETRY_SIZE), 0 if cap is
- * too small or a pointer is NULL (nothing written, tx_seq unchanged). Values are written as
- * they are. */
-size_t rada_telemetry_encode(rada_link *link, const rada_telemetry *t, uint8_t *buf,
+/* Encode one telemetry packet into buf[0..cap) with the link's session id, challenge (after a
+ * tick at `now`), echo and the next sequence number (link->tx_seq, then incremented), sealed
+ * with a tag (keyed) or a CRC. Returns the bytes written (RADA_TELEMETRY_TAGGED_SIZE or
+ * RADA_TELEMETRY_SIZE), 0 if cap is too small or a pointer is NULL (nothing written, tx_seq
+ * unchanged). Values are written as they are. */
+size_t rada_telemetry_encode(rada_link *link, const rada_telemetry *t, double now, uint8_t *buf,
                              size_t cap);
 
 /* The name of a result code: "accepted" for 0, the Python drop reason ("truncated", ...,
@@ -168,13 +270,14 @@ uint32_t rada_link_dropped(const rada_link *link, int code);
 
 /* The heartbeat rule (app/link/protocol.py commanded_refs): the (psi_ref, xdot_ref, ydot_ref)
  * to apply, given the last accepted command (NULL before any), its local arrival time and the
- * local time now [s]. Returns 1 if the heartbeat is lost (no command, or it arrived more than
- * timeout ago; use RADA_HEARTBEAT_TIMEOUT_S): refs are then zero; 0 otherwise: refs are the
+ * local time now [s]. Returns 1 if the heartbeat is lost (no command, it arrived more than
+ * timeout ago, or the challenge it echoes was drawn more than hold ago: cmd->drawn_at; use
+ * RADA_HEARTBEAT_TIMEOUT_S and RADA_HOLD_S): refs are then zero; 0 otherwise: refs are the
  * command's, or zero if it says stop. Zero psi_ref is yaw 0 in the earth frame: a robot that
  * loses the heartbeat should hold its heading instead, by overwriting refs[0] with the yaw
  * reference in force when it was lost (docs/telemetry.md; onboard_example.c does). */
 int rada_commanded_refs(const rada_command *cmd, double received_at, double now, double timeout,
-                        double refs[3]);
+                        double hold, double refs[3]);
 
 /* SHA-256 and HMAC-SHA256 (RFC 2104, any key length), exposed for the tests. */
 void rada_sha256_init(rada_sha256_ctx *ctx);

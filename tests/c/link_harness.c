@@ -2,15 +2,21 @@
  * stdin, one answer line per command on stdout (flushed), so a Python test can run it in
  * lockstep with a Python Endpoint.
  *
- *   init KEYHEX|- SEED|-      rada_link_init_seeded (SEED decimal) or rada_link_init; "ok"
+ *   init KEYHEX|- SEED|- NOW  rada_link_init_seeded (SEED decimal) or rada_link_init at NOW;
+ *                             "ok"
+ *   tick NOW                  rada_link_tick: "ok"
  *   state                     "state my_session my_challenge prev_challenge has_peer
- *                              peer_session peer_challenge tx_seq accepted d1 .. d17"
- *   cmd HEX|-                 decode a datagram ("-": empty): "accept seq timestamp psi_ref
- *                              xdot_ref ydot_ref stop heartbeat" (%.17g) or "drop REASON"
- *   tel TS Y*5 POS*2 U*5 MOTORS*8 REFS*5 BAT*2 CONTROLLER FLAGS LAST_CMD
- *                             encode telemetry: "tel HEX"
+ *                              peer_session peer_challenge tx_seq accepted d1 .. d18"
+ *   pkt HEX|- NOW             decode a datagram ("-": empty) at NOW: "accept command seq
+ *                              timestamp psi_ref xdot_ref ydot_ref stop heartbeat drawn_at",
+ *                              "accept update seq timestamp id transfer index count total used
+ *                              DATAHEX", "accept rollback seq timestamp from_id transfer"
+ *                              (%.17g, %llu) or "drop REASON"
+ *   tel NOW TS Y*5 POS*2 U*5 MOTORS*8 REFS*5 BAT*2 CONTROLLER FLAGS LAST_CMD CONTROLLER_ID
+ *       SWAP_TIME UPDATE_ID TRANSFER STATE REASON CHUNKS
+ *                             encode telemetry at NOW: "tel HEX"
  *   telcap CAP                encode a zero telemetry into a CAP-byte buffer: "size N"
- *   refs HAVE PSI XD YD STOP RECEIVED_AT NOW TIMEOUT
+ *   refs HAVE PSI XD YD STOP RECEIVED_AT NOW TIMEOUT DRAWN_AT HOLD
  *                             the heartbeat rule: "refs LOST R0 R1 R2"
  *   sha HEX                   "sha DIGEST"
  *   sharep HEX COUNT          SHA-256 of HEX repeated COUNT times, fed in pieces: "sha DIGEST"
@@ -53,7 +59,7 @@ static long parse_hex(const char *s, uint8_t *out, size_t cap) {
 
 static void print_hex(const char *tag, const uint8_t *p, size_t n) {
     size_t i;
-    printf("%s ", tag);
+    if (tag[0]) printf("%s ", tag);
     for (i = 0; i < n; ++i) printf("%02x", p[i]);
     if (n == 0) printf("-");
     printf("\n");
@@ -63,8 +69,9 @@ static void print_hex(const char *tag, const uint8_t *p, size_t n) {
 int main(void) {
     static char line[LINE_MAX_CHARS];
     static uint8_t buf[BUF_MAX], buf2[BUF_MAX];
-    rada_link link;
-    rada_link_init_seeded(&link, NULL, 0, 1);
+    static rada_link link;
+    static rada_packet pk;
+    rada_link_init_seeded(&link, NULL, 0, 1, 0.0);
     while (fgets(line, sizeof line, stdin) != NULL) {
         char *tok[64];
         int nt = 0;
@@ -81,14 +88,18 @@ int main(void) {
             while (*p && *p != ' ' && *p != '\n' && *p != '\r') ++p;
         }
         if (nt == 0) continue;
-        if (strcmp(tok[0], "init") == 0 && nt == 3) {
+        if (strcmp(tok[0], "init") == 0 && nt == 4) {
             long n = parse_hex(tok[1], buf, sizeof buf);
+            double now = strtod(tok[3], NULL);
             if (n < 0) { printf("error hex\n"); return 2; }
             if (strcmp(tok[2], "-") == 0)
-                rada_link_init(&link, n ? buf : NULL, (size_t)n);
+                rada_link_init(&link, n ? buf : NULL, (size_t)n, now);
             else
                 rada_link_init_seeded(&link, n ? buf : NULL, (size_t)n,
-                                      strtoull(tok[2], NULL, 10));
+                                      strtoull(tok[2], NULL, 10), now);
+            printf("ok\n");
+        } else if (strcmp(tok[0], "tick") == 0 && nt == 2) {
+            rada_link_tick(&link, strtod(tok[1], NULL));
             printf("ok\n");
         } else if (strcmp(tok[0], "state") == 0) {
             int i;
@@ -100,8 +111,7 @@ int main(void) {
                    (unsigned long)link.accepted);
             for (i = 0; i < RADA_DROP_COUNT; ++i) printf(" %lu", (unsigned long)link.dropped[i]);
             printf("\n");
-        } else if (strcmp(tok[0], "cmd") == 0 && nt == 2) {
-            rada_command c;
+        } else if (strcmp(tok[0], "pkt") == 0 && nt == 3) {
             long n = parse_hex(tok[1], buf, sizeof buf);
             int r;
             if (n < 0) { printf("error hex\n"); return 2; }
@@ -109,18 +119,33 @@ int main(void) {
             {
                 uint8_t *exact = buf2 + (BUF_MAX - (size_t)n);
                 memmove(exact, buf, (size_t)n);
-                r = rada_command_decode(&link, exact, (size_t)n, &c);
+                r = rada_packet_decode(&link, exact, (size_t)n, strtod(tok[2], NULL), &pk);
             }
-            if (r == RADA_ACCEPTED)
-                printf("accept %lu %.17g %.17g %.17g %.17g %d %lu\n", (unsigned long)c.seq,
-                       c.timestamp, c.psi_ref, c.xdot_ref, c.ydot_ref, c.stop,
-                       (unsigned long)c.heartbeat);
-            else
+            if (r != RADA_ACCEPTED) {
                 printf("drop %s\n", rada_drop_name(r));
-        } else if (strcmp(tok[0], "tel") == 0 && nt == 1 + 1 + 5 + 2 + 5 + 8 + 5 + 2 + 3) {
+            } else if (pk.type == RADA_TYPE_COMMAND) {
+                const rada_command *c = &pk.command;
+                printf("accept command %lu %.17g %.17g %.17g %.17g %d %lu %.17g\n",
+                       (unsigned long)c->seq, c->timestamp, c->psi_ref, c->xdot_ref,
+                       c->ydot_ref, c->stop, (unsigned long)c->heartbeat, c->drawn_at);
+            } else if (pk.type == RADA_TYPE_UPDATE) {
+                const rada_update_chunk *u = &pk.update;
+                printf("accept update %lu %.17g %llu %lu %u %u %lu %u ", (unsigned long)pk.seq,
+                       pk.timestamp, (unsigned long long)u->update_id,
+                       (unsigned long)u->transfer, u->index, u->count,
+                       (unsigned long)u->total, u->used);
+                print_hex("", u->data, u->used);
+            } else {
+                printf("accept rollback %lu %.17g %llu %lu\n", (unsigned long)pk.seq,
+                       pk.timestamp, (unsigned long long)pk.rollback.from_id,
+                       (unsigned long)pk.rollback.transfer);
+            }
+        } else if (strcmp(tok[0], "tel") == 0 &&
+                   nt == 1 + 2 + 5 + 2 + 5 + 8 + 5 + 2 + 3 + 7) {
             rada_telemetry t;
             int i, k = 1;
             size_t n;
+            double now = strtod(tok[k++], NULL);
             t.timestamp = strtod(tok[k++], NULL);
             for (i = 0; i < 5; ++i) t.y[i] = strtod(tok[k++], NULL);
             for (i = 0; i < 2; ++i) t.positions[i] = strtod(tok[k++], NULL);
@@ -131,7 +156,14 @@ int main(void) {
             t.controller = (uint8_t)strtoul(tok[k++], NULL, 10);
             t.flags = (uint16_t)strtoul(tok[k++], NULL, 10);
             t.last_command_seq = (uint32_t)strtoul(tok[k++], NULL, 10);
-            n = rada_telemetry_encode(&link, &t, buf, RADA_MAX_PACKET_SIZE);
+            t.controller_id = strtoull(tok[k++], NULL, 10);
+            t.swap_time = strtod(tok[k++], NULL);
+            t.update_id = strtoull(tok[k++], NULL, 10);
+            t.update_transfer = (uint32_t)strtoul(tok[k++], NULL, 10);
+            t.update_state = (uint8_t)strtoul(tok[k++], NULL, 10);
+            t.update_reason = (uint8_t)strtoul(tok[k++], NULL, 10);
+            t.update_chunks = (uint16_t)strtoul(tok[k++], NULL, 10);
+            n = rada_telemetry_encode(&link, &t, now, buf, RADA_MAX_PACKET_SIZE);
             print_hex("tel", buf, n);
         } else if (strcmp(tok[0], "telcap") == 0 && nt == 2) {
             rada_telemetry t;
@@ -139,8 +171,9 @@ int main(void) {
             memset(&t, 0, sizeof t);
             if (cap > BUF_MAX) cap = BUF_MAX;
             printf("size %lu\n",
-                   (unsigned long)rada_telemetry_encode(&link, &t, buf2 + BUF_MAX - cap, cap));
-        } else if (strcmp(tok[0], "refs") == 0 && nt == 9) {
+                   (unsigned long)rada_telemetry_encode(&link, &t, 0.0, buf2 + BUF_MAX - cap,
+                                                        cap));
+        } else if (strcmp(tok[0], "refs") == 0 && nt == 11) {
             rada_command c;
             double r[3];
             int lost;
@@ -149,8 +182,10 @@ int main(void) {
             c.xdot_ref = strtod(tok[3], NULL);
             c.ydot_ref = strtod(tok[4], NULL);
             c.stop = atoi(tok[5]);
+            c.drawn_at = strtod(tok[9], NULL);
             lost = rada_commanded_refs(atoi(tok[1]) ? &c : NULL, strtod(tok[6], NULL),
-                                       strtod(tok[7], NULL), strtod(tok[8], NULL), r);
+                                       strtod(tok[7], NULL), strtod(tok[8], NULL),
+                                       strtod(tok[10], NULL), r);
             printf("refs %d %.17g %.17g %.17g\n", lost, r[0], r[1], r[2]);
         } else if (strcmp(tok[0], "sha") == 0 && nt == 2) {
             uint8_t d[32];
@@ -181,36 +216,35 @@ int main(void) {
             long count = atol(tok[2]), i, accepted = 0, bad = 0;
             for (i = 0; i < count; ++i) {
                 uint64_t r = rada_splitmix64(&s);
-                size_t n = (size_t)(r % 120u), j;
+                size_t n = (r >> 40) & 1u ? (size_t)(r % 1200u) : (size_t)(r % 120u), j;
                 uint8_t *exact = buf2 + BUF_MAX - n;
                 int code;
                 for (j = 0; j < n; ++j) exact[j] = (uint8_t)rada_splitmix64(&s);
                 if ((r >> 32) & 1u && n >= 8) {
-                    memcpy(exact, "RADA\x02\x00", 6);
-                    exact[6] = (uint8_t)(1 + ((r >> 33) & 1u));
-                    exact[7] = (uint8_t)((r >> 34) & 1u);
+                    memcpy(exact, "RADA\x03\x00", 6);
+                    exact[6] = (uint8_t)(1 + ((r >> 33) & 3u));
+                    exact[7] = (uint8_t)((r >> 35) & 1u);
                 }
-                code = rada_command_decode(&link, exact, n, NULL);
+                code = rada_packet_decode(&link, exact, n, (double)i * 0.01, i & 1 ? &pk : NULL);
                 if (code == RADA_ACCEPTED) ++accepted;
                 else if (code > 0 || code < -RADA_DROP_COUNT) ++bad;
             }
             printf("fuzz %ld %ld\n", accepted, bad);
         } else if (strcmp(tok[0], "edges") == 0) {
             rada_telemetry t;
-            rada_command c;
             size_t cap, size = link.keyed ? RADA_TELEMETRY_TAGGED_SIZE : RADA_TELEMETRY_SIZE;
             uint32_t seq0 = link.tx_seq;
-            int ok = rada_command_decode(&link, NULL, 0, &c) == RADA_DROP_TRUNCATED;
-            ok &= rada_command_decode(&link, NULL, 100, &c) == RADA_DROP_TRUNCATED;
+            int ok = rada_packet_decode(&link, NULL, 0, 0.0, &pk) == RADA_DROP_TRUNCATED;
+            ok &= rada_packet_decode(&link, NULL, 100, 0.0, &pk) == RADA_DROP_TRUNCATED;
             memset(&t, 0, sizeof t);
-            ok &= rada_telemetry_encode(&link, &t, NULL, 1000) == 0;
-            ok &= rada_telemetry_encode(&link, NULL, buf2, BUF_MAX) == 0;
-            ok &= rada_telemetry_encode(NULL, &t, buf2, BUF_MAX) == 0;
-            ok &= rada_command_decode(NULL, buf2, 100, &c) == RADA_DROP_INTERNAL;
+            ok &= rada_telemetry_encode(&link, &t, 0.0, NULL, 1000) == 0;
+            ok &= rada_telemetry_encode(&link, NULL, 0.0, buf2, BUF_MAX) == 0;
+            ok &= rada_telemetry_encode(NULL, &t, 0.0, buf2, BUF_MAX) == 0;
+            ok &= rada_packet_decode(NULL, buf2, 100, 0.0, &pk) == RADA_DROP_INTERNAL;
             for (cap = 0; cap < size; ++cap)
-                ok &= rada_telemetry_encode(&link, &t, buf2 + BUF_MAX - cap, cap) == 0;
+                ok &= rada_telemetry_encode(&link, &t, 0.0, buf2 + BUF_MAX - cap, cap) == 0;
             ok &= link.tx_seq == seq0;
-            ok &= rada_telemetry_encode(&link, &t, buf2 + BUF_MAX - size, size) == size;
+            ok &= rada_telemetry_encode(&link, &t, 0.0, buf2 + BUF_MAX - size, size) == size;
             ok &= link.tx_seq == seq0 + 1u;
             printf("edges %s\n", ok ? "OK" : "FAIL");
         } else {
