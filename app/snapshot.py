@@ -42,6 +42,37 @@ class Health:
 
 
 @dataclass(frozen=True)
+class UpdateStatus:
+    """Hardware mode: the latest controller update or rollback the console sent, as the robot's
+    telemetry reports it (``app.link.update``)."""
+
+    kind: str
+    """``update`` or ``rollback``."""
+    update_id: int
+    """The update's id (a rollback's: the controller it leaves)."""
+    id_hex: str
+    """The id as 16 hex digits (the first of the blob's SHA-256)."""
+    transfer: int
+    label: str
+    """What the sender called it ('' if nothing)."""
+    state: str
+    """``pending``, ``in force``, ``refused``, ``rolled back`` or ``timed out``."""
+    reason: str
+    """Why refused or rolled back (``app.link.protocol.UPDATE_REASONS``), '' otherwise."""
+    chunks_acked: int
+    chunks_total: int
+    """Chunks the robot acknowledged, of all (0 and 0 for a rollback)."""
+    started_at: float
+    """Console time of the send [s]."""
+    elapsed_s: float
+    """From the send to the telemetry that reported the outcome (so far, while pending) [s]."""
+    robot_time: float | None
+    """The robot's time of the swap (or of the rollback) [s, robot clock]; ``None`` before."""
+    message: str
+    """One line for the status bar."""
+
+
+@dataclass(frozen=True)
 class Snapshot:
     """Everything the dashboard and recorder need about one controller period."""
 
@@ -102,6 +133,12 @@ class Snapshot:
     targets_rev: int = 0
     """The teleop targets' revision (``Teleop.revision``): it changes when the session changed
     them itself, and only then are they written back to the sliders."""
+    update: UpdateStatus | None = None
+    """Hardware mode: the latest controller update or rollback sent (``None`` before any)."""
+    controller_id: int = 0
+    """Hardware mode: the id of the controller in force on the robot (0: its built-in one)."""
+    controller_since: float | None = None
+    """Hardware mode: the robot's time of the first period that controller ran [s]."""
     refused: str = ""
     """Hardware mode: why the console refused the robot and stopped commanding it (an
     unauthenticated link to a robot that is not simulated), '' otherwise; ``rada hardware``

@@ -7,6 +7,7 @@ agrees with the Python one datagram by datagram.
 
 from __future__ import annotations
 
+import dataclasses
 import hmac
 import math
 import random
@@ -22,6 +23,7 @@ from hypothesis import settings
 from hypothesis import strategies as st
 
 from app.link.auth import Endpoint, Reception
+from app.link.update import split
 from app.link.protocol import (
     AGE_BOUND_S,
     DECODE_REASONS,
@@ -37,6 +39,7 @@ from app.link.protocol import (
     DecodeError,
     Flag,
     PacketType,
+    RollbackRequest,
     Telemetry,
     decode_frame,
     encode_command,
@@ -364,7 +367,7 @@ _OPS = (["good"] * 30 + ["truncate", "extend", "bitflip", "header_flip", "random
                          "range", "zero_ids", "bad_type",
                          "wrong_key", "untagged", "telemetry", "replay_recent", "replay_recent",
                          "replay_run", "reorder", "replay_old", "replay_old", "delay",
-                         "pause"] * 2
+                         "pause", "chunk", "chunk", "rollback", "bad_chunk"] * 2
         + ["restart_console", "restart_robot", "delay_long"])
 
 
@@ -386,6 +389,7 @@ def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
     rng = random.Random(seed)
     keyed = key is not None
     out: list[tuple] = []
+    chunks = split(rng.randbytes(3000), 1 + rng.randrange(1000))  # 3 chunks
     s = {"cseq": 0, "rseq": 0, "peer": None, "t": 1000.0}
     history: list[bytes] = []  # accepted commands of the current console session and robot
     old: list[bytes] = []  # accepted commands of replaced sessions
@@ -427,11 +431,17 @@ def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
             return "stale_session"
         return "stale" if s["t"] - drawn[-1] > AGE_BOUND_S else verdict
 
-    def good() -> bytes:
-        d = ends["console"].seal(command(), now=s["t"])
+    def good(packet=None) -> bytes:
+        d = ends["console"].seal(packet if packet is not None else command(), now=s["t"])
         feed(d, None)
         history.append(d)
         return d
+
+    def numbered(packet):
+        """An update chunk or rollback request numbered in the commands' stream."""
+        p = dataclasses.replace(packet, seq=s["cseq"], timestamp=50.0 + 0.01 * s["cseq"])
+        s["cseq"] = (s["cseq"] + 1) % SEQ_MOD
+        return p
 
     def start_robot() -> None:
         rs = rng.getrandbits(64)
@@ -515,6 +525,13 @@ def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
             else:
                 feed(patch(c.seal(command()), CMD, "stop", rng.randint(2, 255), key=key),
                      "range")
+        elif op == "chunk":  # a chunk of a controller update, in the commands' stream
+            good(numbered(rng.choice(chunks)))
+        elif op == "rollback":
+            good(numbered(RollbackRequest(rng.getrandbits(64), rng.randrange(1, SEQ_MOD))))
+        elif op == "bad_chunk":  # sealed, but its index lies beyond its count
+            d = c.seal(numbered(rng.choice(chunks)))
+            feed(patch(d, UPD, "index", 9, key=key), "range")
         elif op == "zero_ids":  # a session id or challenge of 0, sealed: never valid
             b = binding()
             b[rng.choice(["session", "challenge"])] = 0

@@ -36,6 +36,7 @@ from app.link.protocol import (
     CommandPacket,
     Flag,
     PacketType,
+    RollbackRequest,
     Telemetry,
     UpdateChunk,
     commanded_refs,
@@ -435,6 +436,8 @@ def test_the_c_decoder_agrees_with_python_on_the_fuzz_corpus(harness, build, key
         else:
             assert a.split() == ["drop", rec.reason], (i, a, rec.reason)
     assert {r.reason for r in recs} >= ({"stale", "stale_session"} if key else {None})
+    kinds = {type(r.packet) for r in recs if r.accepted}
+    assert kinds == {CommandPacket, UpdateChunk, RollbackRequest}  # all three were compared
     st = next(answers).split()[1:]
     dropped = {r: sum(x.reason == r for x in since_init) for r in DROP_REASONS}
     assert list(map(int, st)) == [
