@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from controllers.mixing import Mixer, Mixing
+from controllers.mixing import Mixer, Mixing, continue_command
 from rada_model import dynamics as dyn
 from rada_model import noise as nz
 from rada_model.names import N_ACT, N_STATE, Actuator, Input, LinState, Output
@@ -195,6 +195,27 @@ class ClosedLoop:
         one's (bumpless transfer)."""
         self.z = controller.bumpless_state(self.state_estimate(), self.U,
                                            np.asarray(refs, dtype=float), self.plant.y)
+        self.controller = controller
+
+    def swap(self, controller, refs) -> None:
+        """Continue with ``controller`` from this period on, bumpless: its state is set so its
+        first command gives the motors what the running controller would have given them this
+        period (the running one's command for this period's measurement and references, through
+        ``controllers.mixing.continue_command``: the same U when both mix alike; u_x, u_y
+        rotated by the yaw and the sign offsets moved when one mixes by eq. 3.37 and the other
+        by eq. 5.1; net of the new one's feedforward), from the running one's state estimate.
+        The robot's swap of a controller update, and the shadow simulation's beside it; a swap
+        to the same matrices changes nothing at all."""
+        refs = np.asarray(refs, dtype=float)
+        y = self.plant.y
+        old = self.controller
+        _, u = old.step(self.z, refs, y)
+        if old.feedforward is not None:
+            u = u + old.feedforward(refs)
+        u = continue_command(u, old.mixer, controller.mixer, float(y[Output.PSI]), refs)
+        if controller.feedforward is not None:
+            u = u - controller.feedforward(refs)
+        self.z = controller.bumpless_state(self.state_estimate(), u, refs, y)
         self.controller = controller
 
 

@@ -75,6 +75,29 @@ class Mixer:
                    float(y_ref[Output.YDOT]))
 
 
+def continue_command(U, old: Mixer, new: Mixer, psi: float, y_ref) -> np.ndarray:
+    """The command U for mixer ``new`` that gives the wheels the commands ``U`` gives them
+    through mixer ``old`` (at yaw ``psi``, with the references' sign offsets): what a bumpless
+    swap between controllers of different mixings aims the new one's first command at.
+
+    Eq. 3.37 takes earth-frame u_x, u_y and rotates them by the yaw; eq. 5.1 takes them in the
+    robot frame; each adds its sign offset in its own frame. ``u_phi``, ``u_theta`` and
+    ``u_psi`` are kept (the propellers' operating point is each mixer's ``u_nom``).
+    """
+    u = np.array(U, dtype=float)
+    r = np.asarray(y_ref, dtype=float)
+    sgn = np.array([np.sign(r[Output.XDOT]), np.sign(r[Output.YDOT])])
+    xy = u[[Input.X, Input.Y]] + old.sign_offset * sgn
+    c, s = np.cos(psi), np.sin(psi)
+    to_robot = np.array([[c, s], [-s, c]])  # earth-frame (u_x, u_y) -> robot frame
+    if old.mode == Mixing.YAW:
+        xy = to_robot @ xy  # what the wheels got, in the robot frame
+    if new.mode == Mixing.YAW:
+        xy = to_robot.T @ xy
+    u[[Input.X, Input.Y]] = xy - new.sign_offset * sgn
+    return u
+
+
 OPEN_LOOP_WHEEL = 26880.0
 """The open-loop wheel command of chapter 7.2.1 [PWM]."""
 

@@ -436,6 +436,16 @@ def test_subprocess_signal_exits_zero_quickly(sig):
     (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--duration", "-1"], "--duration"),
     (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--duration", "nan"], "--duration"),
     (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--seed", "1.5"], "--seed"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--watchdog-deg", "0"],
+     "--watchdog-deg: an angle in (0, 90]"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--watchdog-deg", "120"],
+     "--watchdog-deg: an angle in (0, 90]"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--watchdog-deg", "x"],
+     "--watchdog-deg: not a number"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--watchdog-s", "-1"],
+     "--watchdog-s: must be a finite number >= 0"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--watchdog-s", "inf"],
+     "--watchdog-s: must be a finite number >= 0"),
 ])
 def test_bad_flags_raise_value_error(argv, match):
     args = _parse(argv)
@@ -454,11 +464,16 @@ def test_good_flags_and_config():
     assert (c.listen_host, c.listen_port, c.profile, c.controller, c.duration) == (
         "0.0.0.0", 9101, "reality", "lqg", None)
     assert c.key is None and not c.impaired and c.impairments() == (None, None)
+    assert (c.watchdog_deg, c.watchdog_s) == (8.0, 10.0)  # the documented defaults
+    c = config_from_args(_parse(["--telemetry-to", "h:1", "--listen", "0", "--watchdog-deg",
+                                 "12.5", "--watchdog-s", "0"]))
+    assert (c.watchdog_deg, c.watchdog_s) == (12.5, 0.0)
     for bad in (dict(profile="real"), dict(controller="lqr"), dict(listen_port=-1),
                 dict(telemetry_to=("h", 0)), dict(telemetry_to="h:1"), dict(duration=0.0),
                 dict(seed=-1), dict(key=b""), dict(key="k" * 32), dict(loss=1.5),
                 dict(latency_s=-0.001), dict(jitter_s=math.nan),
-                dict(stats_json="/nonexistent/s.json")):
+                dict(stats_json="/nonexistent/s.json"), dict(watchdog_deg=0.0),
+                dict(watchdog_deg=91.0), dict(watchdog_s=-1.0), dict(watchdog_s=math.nan)):
         kw = dict(telemetry_to=("127.0.0.1", 9100), listen_port=0) | bad
         with pytest.raises(ValueError):
             EmulatorConfig(**kw).validate()

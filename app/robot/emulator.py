@@ -98,6 +98,7 @@ from app.link.protocol import (
     commanded_refs,
 )
 from app.link.sockets import CommandReceiver, TelemetrySender, parse_hostport
+from app.robot.onboard import WATCHDOG_DEG, WATCHDOG_S, Onboard
 from controllers import registry
 from rada_model.names import Output
 from rada_model.profiles import PROFILE_NAMES, Profile, load_profile
@@ -149,7 +150,8 @@ class EmulatedRobot:
     """
 
     def __init__(self, profile: str = "reality", controller: str = "lqg", seed: int = 0,
-                 initial_state=None, heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S) -> None:
+                 initial_state=None, heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S,
+                 watchdog_deg: float = WATCHDOG_DEG, watchdog_s: float = WATCHDOG_S) -> None:
         from controllers.closed_loop import ClosedLoop
         from rada_model.parameter_sets import parameter_set
         from rada_model.simulator import SimConfig, Simulator
@@ -165,6 +167,8 @@ class EmulatedRobot:
         plant = Simulator(self.profile.params, self.config, self.profile.camera, self.seed,
                           state0=initial_state)
         self.loop = ClosedLoop(registry.build(controller, nominal, role="onboard"), plant)
+        self.onboard = Onboard(self.loop, controller, watchdog_deg, watchdog_s)
+        """Its controllers: the built-in one, updates, rollbacks, the watchdog."""
         self.sim = plant
         self.heartbeat_timeout = float(heartbeat_timeout)
         self._rng = np.random.default_rng([self.seed, 0xBA77])  # battery readings
@@ -240,6 +244,7 @@ class EmulatedRobot:
             noise = self._rng.standard_normal(2) * self.profile.battery_noise_std
             reported_v = np.maximum(true_v + noise, 0.0)
         was_fallen = self.fallen
+        self.onboard.begin_period(now, refs)  # updates, rollbacks, the watchdog: at this boundary
         period = self.loop.step(refs, true_v)  # a fallen mast: motors stopped
         if was_fallen:
             flags |= Flag.FALLEN
@@ -247,10 +252,16 @@ class EmulatedRobot:
             self.fall_period = self.k
         telemetry = Telemetry(
             y=period.y, positions=period.positions, U=period.U, motors=period.motors, refs=refs,
-            batteries=reported_v, controller=self.controller_name, flags=flags,
-            last_command_seq=command.seq if command is not None else 0, timestamp=now)
+            batteries=reported_v, controller=self.onboard.name, flags=flags,
+            last_command_seq=command.seq if command is not None else 0, timestamp=now,
+            **self.onboard.fields())
         self.k += 1
         return telemetry
+
+    def take(self, packet) -> None:
+        """An accepted packet of the console's stream other than a command (an update chunk, a
+        rollback request), from the receiver's thread: taken at the next period's start."""
+        self.onboard.take(packet)
 
 
 # ---------------------------------------------------------------------------- configuration
@@ -334,7 +345,11 @@ class EmulatorConfig:
         (:meth:`impairments`).
     stats_json
         Write the command link's counters here at exit (``--stats-json``), or ``None``.
-"""
+    watchdog_deg, watchdog_s
+        The watchdog after a controller update (``--watchdog-deg``, ``--watchdog-s``): a
+        |roll| or |pitch| beyond ``watchdog_deg`` within ``watchdog_s`` of the swap rolls back
+        to the previous controller (``app.robot.onboard``; 0 s: off).
+    """
 
     telemetry_to: tuple[str, int]
     listen_port: int
@@ -348,6 +363,9 @@ class EmulatorConfig:
     latency_s: float = 0.0
     jitter_s: float = 0.0
     stats_json: str | None = None
+    watchdog_deg: float = WATCHDOG_DEG
+    watchdog_s: float = WATCHDOG_S
+
     @property
     def impaired(self) -> bool:
         """A lossy or late network was asked for."""
@@ -396,6 +414,13 @@ class EmulatorConfig:
         Impairment(self.loss, self.latency_s, self.jitter_s)  # ValueError naming the setting
         if self.stats_json is not None:
             check_output_file(self.stats_json, "stats file")
+        for name, v, lo in (("watchdog limit", self.watchdog_deg, "> 0 deg"),
+                            ("watchdog time", self.watchdog_s, ">= 0 s")):
+            if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                    or v < 0 or (v == 0 and name == "watchdog limit")):
+                raise ValueError(f"{name} must be a finite number {lo}, got {v!r}")
+        if self.watchdog_deg > 90:
+            raise ValueError(f"watchdog limit must be at most 90 deg, got {self.watchdog_deg}")
         return self
 
 
@@ -422,7 +447,8 @@ class RobotEmulator:
     def __init__(self, config: EmulatorConfig, initial_state=None) -> None:
         self.config = config.validate()
         self.robot = EmulatedRobot(config.profile, config.controller, config.seed,
-                                   initial_state)
+                                   initial_state, watchdog_deg=config.watchdog_deg,
+                                   watchdog_s=config.watchdog_s)
         compile_kernels(self.robot.sim.params)  # before the clock starts, not in period one
         self._t0 = time.monotonic()
         self.periods = 0
@@ -443,8 +469,9 @@ class RobotEmulator:
                                       impairment=tel_net)  # ValueError: unresolvable host
         try:
             self.receiver = CommandReceiver(config.listen_port, config.listen_host,
-                                            clock=self.clock, endpoint=self.endpoint,
-                                            impairment=cmd_net, realtime=True)
+                                            on_packet=self._on_packet, clock=self.clock,
+                                            endpoint=self.endpoint, impairment=cmd_net,
+                                            realtime=True)
         except OSError as e:
             self.sender.close()
             raise ValueError(f"cannot listen on "
@@ -453,6 +480,11 @@ class RobotEmulator:
         except BaseException:
             self.sender.close()
             raise
+
+    def _on_packet(self, packet, recv_time: float) -> None:
+        """The receiver's thread: updates and rollbacks go to the robot's next period (the
+        commands it reads with ``latest_packet`` at each period's start)."""
+        self.robot.take(packet)
 
     def clock(self) -> float:
         """The emulator's clock: seconds since it was created (monotonic)."""
@@ -491,10 +523,16 @@ class RobotEmulator:
         if tel is not None:
             net = (f"; the lossy network lost {tel.lost} telemetry packets and {cmd.lost} "
                    f"commands")
+        events = [e[1] for e in self.robot.onboard.events]
+        swaps = ""
+        if events:
+            swaps = (f"; controller updates swapped in: {events.count('update')}, rolled back: "
+                     f"{events.count('rollback')} on request, {events.count('watchdog')} by "
+                     f"the watchdog")
         return (f"RADA robot emulator stopped after {self.elapsed:.1f} s: {self.periods} periods, "
                 f"{self.missed} missed deadlines, {self.sender.sent} telemetry packets sent, "
                 f"{rx.accepted} commands accepted, {rx.dropped_total} dropped"
-                f"{f' ({reasons})' if reasons else ''}, {rx.gaps} lost{net}{fall}")
+                f"{f' ({reasons})' if reasons else ''}, {rx.gaps} lost{net}{swaps}{fall}")
 
     def run(self, stop: threading.Event) -> int:
         """The fixed-rate loop: until ``stop`` is set or the duration is over. Returns 0.
@@ -546,7 +584,8 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
                  on_ready: Callable[[RobotEmulator], object] | None = None,
                  initial_state=None, quiet: bool = False, *, key: bytes | None = None,
                  loss: float = 0.0, latency_s: float = 0.0, jitter_s: float = 0.0,
-                 stats_json: str | None = None) -> int:
+                 stats_json: str | None = None, watchdog_deg: float = WATCHDOG_DEG,
+                 watchdog_s: float = WATCHDOG_S) -> int:
     """Run the robot emulator until ``duration`` is over, ``stop_event`` is set, or SIGTERM /
     SIGINT arrives (handlers are installed only when called from the main thread).
 
@@ -579,7 +618,7 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
         Test-only: the plant's initial 18-state, e.g. a mast started tilted far.
     quiet
         Do not print the ready, link and summary lines (nor the unkeyed warning).
-    key, loss, latency_s, jitter_s, stats_json
+    key, loss, latency_s, jitter_s, stats_json, watchdog_deg, watchdog_s
         See :class:`EmulatorConfig`.
 
     Returns
@@ -595,7 +634,8 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
     config = EmulatorConfig(telemetry_to=telemetry_to, listen_port=listen_port,
                             profile=profile, seed=seed, duration=duration,
                             listen_host=listen_host, controller=controller, key=key, loss=loss,
-                            latency_s=latency_s, jitter_s=jitter_s, stats_json=stats_json)
+                            latency_s=latency_s, jitter_s=jitter_s, stats_json=stats_json,
+                            watchdog_deg=watchdog_deg, watchdog_s=watchdog_s)
     return run_config(config, stop_event, on_ready, initial_state, quiet)
 
 
@@ -635,7 +675,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
     ``--telemetry-to HOST:PORT`` (required), ``--listen PORT`` (required), ``--profile``
     ideal|reality, ``--seed N``, ``--duration S``, ``--controller`` lqg|pid|lqg-split,
-    ``--key-file FILE``, ``--loss P``, ``--latency MS``, ``--jitter MS``, ``--stats-json FILE``.
+    ``--key-file FILE``, ``--loss P``, ``--latency MS``, ``--jitter MS``, ``--stats-json FILE``,
+    ``--watchdog-deg D``, ``--watchdog-s S``.
     The addresses, numbers and files are checked by :func:`run_from_args` (``ValueError``), not
     by argparse.
     """
@@ -670,6 +711,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--stats-json", metavar="FILE", default=None,
                         help='write the command link\'s counters at exit: {"accepted": N, '
                              '"dropped": {"<reason>": N, ...}}')
+    parser.add_argument("--watchdog-deg", default=str(WATCHDOG_DEG), metavar="D",
+                        help="after a controller update, roll back to the previous controller "
+                             f"if |roll| or |pitch| passes D degrees (default {WATCHDOG_DEG:g})")
+    parser.add_argument("--watchdog-s", default=str(WATCHDOG_S), metavar="S",
+                        help="... within S seconds of the swap (default "
+                             f"{WATCHDOG_S:g}; 0: no watchdog)")
     return parser
 
 
@@ -732,12 +779,17 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
             stats_json = check_output_file(args.stats_json, "stats file")
         except ValueError as e:
             raise ValueError(f"--stats-json: {e}") from None
+    watchdog_deg = _number(args, "watchdog_deg", "--watchdog-deg")
+    if not 0 < watchdog_deg <= 90:
+        raise ValueError(f"--watchdog-deg: an angle in (0, 90] degrees, got {args.watchdog_deg}")
+    watchdog_s = _number(args, "watchdog_s", "--watchdog-s")
     key = load_key(args.key_file)
     config = EmulatorConfig(telemetry_to=telemetry_to, listen_port=listen_port,
                             profile=args.profile, seed=seed, duration=duration,
                             listen_host=listen_host, controller=args.controller, key=key,
                             loss=loss, latency_s=latency_s, jitter_s=jitter_s,
-                            stats_json=stats_json)
+                            stats_json=stats_json, watchdog_deg=watchdog_deg,
+                            watchdog_s=watchdog_s)
     return config.validate()
 
 
