@@ -212,7 +212,8 @@ class Relay:
     """A UDP relay on loopback, a man in the middle: it forwards every datagram that reaches
     :attr:`port` to ``to_port`` and records it (:attr:`seen`, with its arrival time); while
     :meth:`hold` is on it keeps them instead, and :meth:`release` sends the ones it kept
-    on (in their order), however late."""
+    on (in their order), however late; with :meth:`delay` it sends each on that long after it
+    arrived (a delay line: :attr:`released` lists them with the time they went on)."""
 
     def __init__(self, to_port: int) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -222,11 +223,16 @@ class Relay:
         self.to = ("127.0.0.1", to_port)
         self.seen: list[tuple[float, bytes]] = []
         self.held: list[bytes] = []
+        self.released: list[tuple[float, bytes]] = []
         self._holding = False
+        self._delay: float | None = None
+        self._line: list[tuple[float, bytes]] = []
         self._lock = threading.Lock()
         self._stop = False
         self._thread = threading.Thread(target=self._run, daemon=True, name="relay")
         self._thread.start()
+        self._pump = threading.Thread(target=self._release_due, daemon=True, name="relay-line")
+        self._pump.start()
 
     def _run(self) -> None:
         while not self._stop:
@@ -234,12 +240,39 @@ class Relay:
                 data = self.sock.recv(65536)
             except (TimeoutError, OSError):
                 continue
+            now = time.monotonic()
             with self._lock:
-                self.seen.append((time.monotonic(), data))
+                self.seen.append((now, data))
                 if self._holding:
                     self.held.append(data)
                     continue
+                if self._delay is not None:
+                    self._line.append((now + self._delay, data))
+                    continue
             self._forward(data)
+
+    def _release_due(self) -> None:
+        while not self._stop:
+            now = time.monotonic()
+            with self._lock:
+                due = [x for x in self._line if x[0] <= now]
+                self._line = [x for x in self._line if x[0] > now]
+            for _, d in due:
+                self._forward(d)
+                with self._lock:
+                    self.released.append((time.monotonic(), d))
+            time.sleep(0.001)
+
+    def delay(self, seconds: float | None) -> None:
+        """Send every datagram arriving from now on ``seconds`` after it arrived (``None``:
+        straight on again; the ones on the line still go when due)."""
+        with self._lock:
+            self._delay = seconds
+
+    @property
+    def pending(self) -> int:
+        with self._lock:
+            return len(self._line)
 
     def _forward(self, data: bytes) -> None:
         try:
@@ -271,6 +304,7 @@ class Relay:
     def close(self) -> None:
         self._stop = True
         self._thread.join(2.0)
+        self._pump.join(2.0)
         self.sock.close()
 
     def __enter__(self):

@@ -168,6 +168,21 @@ class SelectPlant(Command):
     name: str = "ideal"
 
 
+@dataclass(frozen=True)
+class SendController(Command):
+    """Hardware mode: send a controller to the robot (``blob``: ``controllers.onboard``'s bytes
+    of it, e.g. ``encode_blob(registry.build(...))``); ``label`` names it in the messages. Only
+    the driver (or the console itself, ``client_id`` None) may send; one transfer at a time."""
+
+    blob: bytes = b""
+    label: str = ""
+
+
+@dataclass(frozen=True)
+class RollbackController(Command):
+    """Hardware mode: ask the robot to return to the controller before the one in force."""
+
+
 SIMULATION_ONLY = (SelectController, SwapDesign, DesignFailed, Pause, SetRate, PushMast,
                    SetOvality, SetNoise, RequireDeadman, SelectPlant)
 """What a hardware session refuses: nothing of the simulation's tuning reaches the robot."""

@@ -26,11 +26,20 @@ Safety, where the robot is real:
   (``--unauthenticated``);
 * the yaw reference sent is clamped to +-pi (:data:`app.link.protocol.YAW_REF_LIMIT`), as the
   robot clamps what it applies.
+
+Controller updates (:class:`app.console.commands.SendController`, ``RollbackController``): the
+core checks the blob as the robot will (``controllers.onboard.decode_blob``), then an
+:class:`app.link.update.UpdateSender` resends its unacknowledged chunks every 50 ms in the
+commands' stream until the telemetry reports the outcome (or gives up after 5 s); the snapshot's
+``update`` says where it stands. When the telemetry reports a new controller in force (its id
+and the robot time of its first period), the shadow simulation swaps to the same controller,
+bumpless in the same way, at that same period (``ClosedLoop.swap``).
 """
 
 from __future__ import annotations
 
 import math
+import secrets
 import time
 from collections import deque
 from collections.abc import Callable
@@ -43,9 +52,11 @@ from app.link.auth import Endpoint
 from app.link.protocol import DROP_HINTS, YAW_REF_LIMIT, Flag, PacketType, Telemetry
 from app.link.sockets import CommandSender, TelemetryReceiver
 from app.link.stats import LinkCounts
+from app.link.update import RollbackSender, UpdateSender
 from app.snapshot import Health, Snapshot
 from controllers import registry
 from controllers.closed_loop import ClosedLoop, Sample, frozen
+from controllers.onboard import BlobError, decode_blob, id_hex, runtime_controller, update_id
 from controllers.steptest import StepScript
 from rada_model.dynamics import equilibrium_state
 from rada_model.names import Output, State
@@ -121,6 +132,9 @@ class HardwareCore:
     unauthenticated : bool
         Without a key, drive a robot that does not report itself simulated anyway
         (``--unauthenticated``); by default such a robot is refused (:attr:`refused`).
+    first_transfer : int, optional
+        The first transfer number of the console's updates (default: a random one, so a
+        restarted console's transfers never meet the robot's record of an earlier one's).
     """
 
     mode = "hardware"
@@ -129,7 +143,7 @@ class HardwareCore:
                  telemetry_host: str = "127.0.0.1", recorder=None,
                  clock: Callable[[], float] = time.monotonic, key: bytes | None = None,
                  mocap=None, mocap_body: str = "rada", plant=None, scripted: bool = False,
-                 unauthenticated: bool = False):
+                 unauthenticated: bool = False, first_transfer: int | None = None):
         self.params = params.validate()
         self.plant = plant
         self.scripted = bool(scripted)
@@ -137,6 +151,17 @@ class HardwareCore:
         self.refused = ""
         """Why this console refused the robot (commands stopped for good), '' while it drives
         it: :data:`UNAUTHENTICATED_REFUSAL`."""
+        self.update: UpdateSender | RollbackSender | None = None
+        """The latest controller update or rollback sent (``None`` before any)."""
+        self.blobs: dict[int, bytes] = {}
+        """Every controller blob this console sent, by id: what the shadow runs when the robot
+        reports one of them in force."""
+        self._transfer = (int(first_transfer) if first_transfer is not None
+                          else 1 + secrets.randbelow(2**31))
+        self._activation: tuple[int, float] | None = None
+        self.shadow_swaps: list[tuple[float, int]] = []
+        """(robot time of the shadow's period, id) of every swap the shadow made."""
+        self._update_state = ""
         self.robot_simulated: bool | None = None
         """The latest packet reported :attr:`Flag.SIMULATED` (``None`` before any)."""
         self.scripts_done = 0
@@ -235,8 +260,75 @@ class HardwareCore:
                          "hold the deadman for 20 s")
         elif isinstance(cmd, cm.RunScenario):
             self._run_scenario(cmd.name)
+        elif isinstance(cmd, cm.SendController):
+            self._send_controller(cmd, now)
+        elif isinstance(cmd, cm.RollbackController):
+            self._rollback(cmd, now)
         elif isinstance(cmd, cm.TELEOP_COMMANDS):
             self.teleop.apply(cmd, now)
+
+    # ---------------------------------------------------------------- controller updates
+    def _may_send(self, cmd: cm.Command) -> bool:
+        if cmd.client_id is not None and cmd.client_id != self.teleop.driver:
+            self.say("only the driver may change the robot's controller")
+            return False
+        if self.refused:
+            self.say(f"refused: {self.refused}")
+            return False
+        if self.update is not None and not self.update.done:
+            self.say(f"wait: {self.update.message()}")
+            return False
+        return True
+
+    def _next_transfer(self) -> int:
+        t = self._transfer
+        self._transfer = t % (2**32 - 1) + 1  # never 0
+        return t
+
+    def _send_controller(self, cmd: cm.SendController, now: float) -> None:
+        if not self._may_send(cmd):
+            return
+        blob = bytes(cmd.blob)
+        try:
+            decode_blob(blob)  # the robot's own checks, before anything is sent
+        except BlobError as e:
+            self.say(f"controller not sent, the robot would refuse it: {e}")
+            return
+        try:
+            self.update = UpdateSender(blob, self._next_transfer(), now, cmd.label)
+        except ValueError as e:
+            self.say(f"controller not sent: {e}")
+            return
+        self.blobs[update_id(blob)] = blob
+        self._update_state = self.update.state
+        self.say(self.update.message())
+
+    def _rollback(self, cmd: cm.RollbackController, now: float) -> None:
+        if not self._may_send(cmd):
+            return
+        if self.real is None:
+            self.say("no telemetry from the robot yet: nothing to roll back")
+            return
+        if self.real.controller_id == 0:
+            self.say("the robot runs its built-in controller: nothing to roll back to")
+            return
+        self.update = RollbackSender(self.real.controller_id, self._next_transfer(), now)
+        self._update_state = self.update.state
+        self.say(self.update.message())
+
+    def _follow_update(self) -> None:
+        """Say it when the update's state changes."""
+        if self.update is not None and self.update.state != self._update_state:
+            self._update_state = self.update.state
+            self.say(self.update.message())
+
+    def _shadow_controller(self, controller_id: int, name: str):
+        """The runtime controller the robot reports in force (``None``: unknown here)."""
+        if controller_id == 0:
+            return (registry.build(name, self.params, role="shadow")
+                    if name in registry.names("shadow") else None)
+        blob = self.blobs.get(controller_id)
+        return runtime_controller(decode_blob(blob)) if blob is not None else None
 
     def _run_scenario(self, name: str) -> None:
         from controllers.scripts import scenario_script
@@ -278,6 +370,10 @@ class HardwareCore:
             self.sender.send(clamped, refs[Output.XDOT], refs[Output.YDOT])
         except ValueError as e:
             self.say(f"command not sent: {e}")
+        if self.update is not None:  # the update's chunks (or request), in the same stream
+            for pkt in self.update.due(now):
+                self.sender.send_packet(pkt)
+            self._follow_update()
 
     def _restart_shadow(self, pkt: Telemetry, why: str) -> None:
         """A fresh shadow simulation running the robot's controller, upright at rest at the
@@ -286,9 +382,26 @@ class HardwareCore:
         camera = self.plant.camera if self.plant is not None else CameraConfig()
         state0 = equilibrium_state(true, psi=float(pkt.y[Output.PSI]))
         state0[State.X], state0[State.Y] = pkt.positions
-        ctrl = registry.build(self.controller_name, self.params, role="shadow")
+        ctrl = self._shadow_controller(pkt.controller_id, pkt.controller)
+        if ctrl is None:  # an update this console did not send: its family's design
+            ctrl = registry.build(self.controller_name, self.params, role="shadow")
         self.shadow = ClosedLoop(ctrl, Simulator(true, self.sim_config, camera, state0=state0))
+        self._activation = (pkt.controller_id, pkt.swap_time)
         self.say(why)
+
+    def _swap_shadow(self, pkt: Telemetry, robot_time: float) -> None:
+        """The robot reports another controller in force: the shadow takes it, bumpless as the
+        robot does, before its period at ``robot_time``."""
+        self._activation = (pkt.controller_id, pkt.swap_time)
+        ctrl = self._shadow_controller(pkt.controller_id, pkt.controller)
+        if ctrl is None:
+            self.say(f"the robot runs controller {id_hex(pkt.controller_id)}, which this console "
+                     f"did not send: the shadow keeps its own")
+            return
+        self.shadow.swap(ctrl, pkt.refs)
+        if pkt.controller in registry.names("shadow"):
+            self.controller_name = pkt.controller
+        self.shadow_swaps.append((robot_time, pkt.controller_id))
 
     def _take_mocap(self, now: float) -> None:
         """The motion-capture poses that arrived: the latest is drawn, each is logged on the
@@ -316,9 +429,15 @@ class HardwareCore:
         self.updates += 1
         self.robot_simulated = Flag.SIMULATED in pkt.flags  # a real robot: the deadman, always
         self.teleop.scripts_need_deadman = not (self.scripted and self.robot_simulated)
+        if self.update is not None:
+            self.update.on_telemetry(pkt, recv_time)
+            self._follow_update()
         name = pkt.controller
         known = name in registry.names("shadow")
-        if self.t0_robot is None or (name != self.controller_name and known):
+        activation = (pkt.controller_id, pkt.swap_time)
+        swap_at = None
+        if self.t0_robot is None or (activation == self._activation and known
+                                     and pkt.controller_id == 0 and name != self.controller_name):
             first = self.t0_robot is None
             if first:
                 self.t0_robot = pkt.timestamp
@@ -327,12 +446,21 @@ class HardwareCore:
             self._restart_shadow(pkt, f"telemetry from the robot ({name})" if first else
                                  f"the robot switched to {name}: shadow restarted with it")
             prev = None
+        elif activation != self._activation:
+            swap_at = pkt.swap_time  # the shadow swaps at the robot's period of the swap
         self.t = pkt.timestamp - self.t0_robot
         # One shadow period per 10 ms of robot time (packets lost on the way still advance it).
         periods = 1 if prev is None else max(0, round((pkt.timestamp - prev.timestamp) / self.dt))
         shadow = self.shadow.sample()
-        for _ in range(min(periods, MAX_SHADOW_CATCH_UP)):
+        n = min(periods, MAX_SHADOW_CATCH_UP)
+        for i in range(n):
+            robot_time = pkt.timestamp - (n - 1 - i) * self.dt  # this shadow period's
+            if swap_at is not None and robot_time >= swap_at - self.dt / 2:
+                self._swap_shadow(pkt, robot_time)
+                swap_at = None
             shadow = self.shadow.step(pkt.refs, pkt.batteries)
+        if swap_at is not None:  # (no period of the shadow to put it on: swap now)
+            self._swap_shadow(pkt, pkt.timestamp)
         y = pkt.y
         self._speeds.append((y[Output.XDOT], y[Output.YDOT]))
         speed = np.abs(np.mean(self._speeds, axis=0))
@@ -399,7 +527,10 @@ class HardwareCore:
             driver=teleop.driver, deadman_required=True, deadman_held=teleop.held,
             deadman_max_gap_s=teleop.max_gap,
             gate=teleop.gate, metrics=self.metrics, metrics_axis=self.metrics_axis,
-            resets=self.resets, rate=1.0, refused=self.refused)
+            resets=self.resets, rate=1.0, refused=self.refused,
+            update=self.update.status(self._clock()) if self.update is not None else None,
+            controller_id=self.real.controller_id if self.real is not None else 0,
+            controller_since=self.real.swap_time if self.real is not None else None)
 
     def close(self) -> None:
         """A last zero-velocity command (heading held), then silence: the robot's heartbeat
