@@ -185,7 +185,8 @@ def test_the_library_is_strict_c99_without_mutable_globals_or_allocation(tmp_pat
     undefined = {line.split()[-1] for line in nm.splitlines() if line.split()[0] == "U"}
     assert not undefined & {"malloc", "calloc", "realloc", "free"}, undefined
     assert undefined <= {"memcpy", "memset", "memcmp", "memmove", "fopen", "fread", "fclose",
-                         "time", "clock", "fabs", "__stack_chk_fail"}, undefined
+                         "time", "clock", "fabs", "cos", "sin", "sincos",  # (libm: PID, mixing)
+                         "__stack_chk_fail"}, undefined
     # the header is usable from C++ too
     r = subprocess.run(["g++", "-std=c++17", "-Wall", "-Wextra", "-Werror", "-fsyntax-only",
                         "-x", "c++", "-I", str(C_DIR), "-"], input='#include "rada_link.h"\n',

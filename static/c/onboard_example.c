@@ -1,21 +1,26 @@
 /* onboard_example.c: the robot's loop as an example of static/c/rada_link (docs/telemetry.md).
  *
  *   onboard_example --listen HOST:PORT --console HOST:PORT [--key-file FILE] [--duration S]
+ *                   [--watchdog-deg D] [--watchdog-s S]
  *
- * Receives commands on --listen, runs the heartbeat rule and the LQG controller exported by
- * `rada design --format cpp` (the header is C99 too: rada_lqg_step), and sends telemetry to
- * --console at 100 Hz, authenticated with the 32-byte key file of `rada keygen` if --key-file
- * (or --key) is given. Runs until --duration seconds have passed (default: forever), then
- * prints its link counters as JSON on stdout ({"accepted": N, "dropped": {...}},
- * LinkStats.to_json's format).
+ * Receives the console's packets on --listen (commands, controller update chunks, rollback
+ * requests), runs the heartbeat rule and its controllers: the LQG exported by
+ * `rada design --format cpp` as the built-in one (the header is C99 too), then any update the
+ * console sends, checked, swapped in bumpless at a period boundary, rolled back on request or by
+ * the watchdog (rada_onboard_*: a state-space controller or the PID set; D degrees within S
+ * seconds of a swap, defaults 8 and 10, S = 0: off). Sends telemetry to --console at 100 Hz,
+ * authenticated with the 32-byte key file of `rada keygen` if --key-file (or --key) is given.
+ * Runs until --duration seconds have passed (default: forever), then prints its link counters
+ * as JSON on stdout ({"accepted": N, "dropped": {...}}, LinkStats.to_json's format) and the
+ * count of its swaps on stderr.
  *
  * THE PLANT IS A STAND-IN: there are no sensors or motors here. The measured xdot, ydot and psi
  * follow the references in force with a first-order lag (time constant PLANT_TAU_S, integrated
  * over the time actually elapsed between periods), x and y integrate the velocities, phi and
  * theta stay 0, the batteries read 12 V. The controller runs
  * on [refs; measurements] and its commands U are reported in the telemetry, but nothing applies
- * them and the motor commands are 0. Telemetry carries the SIMULATED flag. On a robot, replace
- * read_sensors() and write_motors() (and mix U into the motor commands, eq. 3.37).
+ * them (the motor commands the mixing gives are reported). Telemetry carries the SIMULATED flag.
+ * On a robot, replace read_sensors() and write_motors().
  *
  * The library is C99 + libc; this example also uses POSIX (sockets, poll, clock_gettime).
  * Build:
@@ -45,14 +50,20 @@
 #endif
 #include RADA_CONTROLLER_HEADER
 
-/* The loop below feeds the lqg design's layout: v = [5 references; 5 outputs], U has 5. */
-typedef char onboard_needs_the_lqg_layout[(rada_lqg_n_inputs == 10 && rada_lqg_n_outputs == 5)
-                                              ? 1 : -1];
+/* The built-in controller is the full LQG of eq. 6.21: v = [5 references; 5 outputs], U has
+ * 5, its 13 states the 8 estimates of eq. 6.1 then the 5 integrators (controllers/lqg.py). */
+typedef char onboard_needs_the_lqg_layout[(rada_lqg_n_inputs == 10 && rada_lqg_n_outputs == 5 &&
+                                           rada_lqg_n_states == 13) ? 1 : -1];
 
 #define PERIOD_S (1.0 / RADA_TELEMETRY_RATE_HZ)
 #define PLANT_TAU_S 0.2
 #define VELOCITY_LIMIT 0.5 /* |xdot_ref|, |ydot_ref| clamped to this [m/s] (REFS_CLAMPED) */
 #define CONTROLLER_CODE 2 /* lqg, controllers.registry */
+/* The built-in LQG's mixing (eq. 3.37): the design model's nominal propeller command and sign
+ * offset (Table 4.5's, `rada params`: u_nom, u_sign_offset); the header carries the matrices. */
+#define BUILTIN_U_NOM 14494.27098848499
+#define BUILTIN_SIGN_OFFSET 6656.0
+#define QUEUE_MAX 64 /* update chunks and rollback requests between two periods at most */
 
 static volatile sig_atomic_t stop_requested = 0;
 
@@ -129,9 +140,9 @@ static void read_sensors(const plant *p, double y[5], double positions[2]) {
     memcpy(positions, p->positions, sizeof p->positions);
 }
 
-static void write_motors(plant *p, const double U[5], const double refs[5], double dt) {
+static void write_motors(plant *p, const double motors[8], const double refs[5], double dt) {
     const double a = dt < PLANT_TAU_S ? dt / PLANT_TAU_S : 1.0;
-    (void)U; /* a real robot mixes U into its motor commands here */
+    (void)motors; /* a real robot writes its eight motor commands here */
     p->y[2] += a * (refs[2] - p->y[2]);
     p->y[3] += a * (refs[3] - p->y[3]);
     p->y[4] += a * (refs[4] - p->y[4]);
@@ -163,23 +174,51 @@ static void print_stats(const rada_link *link) {
 
 static int usage(void) {
     fprintf(stderr, "usage: onboard_example --listen HOST:PORT --console HOST:PORT "
-                    "[--key-file FILE] [--duration S]\n");
+                    "[--key-file FILE] [--duration S] [--watchdog-deg D] [--watchdog-s S]\n");
     return 2;
+}
+
+/* The built-in controller: the header's LQG. */
+static void builtin_controller(rada_controller *c) {
+    int i, j;
+    memset(c, 0, sizeof *c);
+    c->kind = RADA_KIND_STATE_SPACE;
+    c->code = CONTROLLER_CODE;
+    c->mixing = RADA_MIXING_YAW;
+    c->n = rada_lqg_n_states;
+    c->Ts = rada_lqg_Ts;
+    c->u_nom = BUILTIN_U_NOM;
+    c->sign_offset = BUILTIN_SIGN_OFFSET;
+    for (i = 0; i < c->n; ++i)
+        c->roles[i] = (uint8_t)(i < 8 ? i : RADA_ROLE_INTEGRATOR + (i - 8));
+    for (i = 0; i < c->n; ++i) {
+        for (j = 0; j < c->n; ++j) c->A[i * c->n + j] = rada_lqg_A[i][j];
+        for (j = 0; j < 10; ++j) c->B[i * 10 + j] = rada_lqg_B[i][j];
+    }
+    for (i = 0; i < 5; ++i) {
+        for (j = 0; j < c->n; ++j) c->C[i * c->n + j] = rada_lqg_C[i][j];
+        for (j = 0; j < 10; ++j) c->D[i * 10 + j] = rada_lqg_D[i][j];
+    }
 }
 
 int main(int argc, char **argv) {
     const char *listen_at = NULL, *console_at = NULL, *key_path = NULL;
     double duration = -1.0, t0, next_tick, last_tick, received_at = 0.0, held_psi = 0.0;
+    double watchdog_deg = RADA_WATCHDOG_DEG, watchdog_s = RADA_WATCHDOG_S;
     struct sockaddr_storage laddr, caddr;
     socklen_t llen, clen;
     int lfam, cfam, sock, out, i, have_cmd = 0, was_lost = 1;
     uint8_t key[RADA_KEY_SIZE];
-    static uint8_t buf[2048];
+    static uint8_t buf[4096];
     static rada_link link;
-    static rada_packet pkt;
+    static rada_packet pkt, queue[QUEUE_MAX];
+    static rada_onboard onboard;
+    static rada_controller builtin;
+    size_t nq = 0;
+    unsigned long queue_overflows = 0;
     rada_command last;
     plant p;
-    double x[rada_lqg_n_states] = {0}, v[rada_lqg_n_inputs], U[rada_lqg_n_outputs];
+    double U[5], motors[8];
 
     for (i = 1; i < argc; ++i) {
         if (i + 1 < argc && strcmp(argv[i], "--listen") == 0) listen_at = argv[++i];
@@ -189,8 +228,18 @@ int main(int argc, char **argv) {
             key_path = argv[++i];
         else if (i + 1 < argc && strcmp(argv[i], "--duration") == 0)
             duration = strtod(argv[++i], NULL);
+        else if (i + 1 < argc && strcmp(argv[i], "--watchdog-deg") == 0)
+            watchdog_deg = strtod(argv[++i], NULL);
+        else if (i + 1 < argc && strcmp(argv[i], "--watchdog-s") == 0)
+            watchdog_s = strtod(argv[++i], NULL);
         else return usage();
     }
+    if (!(watchdog_deg > 0.0 && watchdog_deg <= 90.0) || !(watchdog_s >= 0.0 && watchdog_s < 1e9)) {
+        fprintf(stderr, "--watchdog-deg must be in (0, 90] and --watchdog-s >= 0\n");
+        return 2;
+    }
+    builtin_controller(&builtin);
+    rada_onboard_init(&onboard, &builtin, watchdog_deg, watchdog_s);
     if (listen_at == NULL || console_at == NULL) return usage();
     if (resolve(listen_at, 1, &laddr, &llen, &lfam) != 0) {
         fprintf(stderr, "bad --listen address %s\n", listen_at);
@@ -234,11 +283,15 @@ int main(int argc, char **argv) {
             double at;
             if (got < 0) break;
             at = now_s();
-            if (rada_packet_decode(&link, buf, (size_t)got, at, &pkt) == RADA_ACCEPTED &&
-                pkt.type == RADA_TYPE_COMMAND) {
+            if (rada_packet_decode(&link, buf, (size_t)got, at, &pkt) != RADA_ACCEPTED) continue;
+            if (pkt.type == RADA_TYPE_COMMAND) {
                 last = pkt.command;
                 have_cmd = 1;
                 received_at = at;
+            } else if (nq < QUEUE_MAX) { /* taken at the next period's start */
+                queue[nq++] = pkt;
+            } else {
+                queue_overflows += 1; /* the console resends what is not acknowledged */
             }
         }
         now = now_s();
@@ -266,31 +319,31 @@ int main(int argc, char **argv) {
 
         memset(&t, 0, sizeof t);
         read_sensors(&p, t.y, t.positions);
-        for (i = 0; i < 5; ++i) {
-            v[i] = refs[i];
-            v[5 + i] = t.y[i];
-        }
-        rada_lqg_step(x, v, U);
-        write_motors(&p, U, refs, now - last_tick);
+        /* updates and rollbacks at this boundary, the watchdog, then the controller in force */
+        rada_onboard_period(&onboard, queue, nq, now, 0, refs, t.y, U, motors);
+        nq = 0;
+        write_motors(&p, motors, refs, now - last_tick);
         last_tick = now;
 
         for (i = 0; i < 5; ++i) {
             t.U[i] = U[i];
             t.refs[i] = refs[i];
         }
+        for (i = 0; i < 8; ++i) t.motors[i] = (float)motors[i];
         t.batteries[0] = 12.0f;
         t.batteries[1] = 12.0f;
-        t.controller = CONTROLLER_CODE;
+        rada_onboard_fields(&onboard, &t); /* controller, its id and since when, update_* */
         t.flags = (uint16_t)(RADA_FLAG_SIMULATED | (was_lost ? RADA_FLAG_HEARTBEAT_LOST : 0u) |
                              (clamped ? RADA_FLAG_REFS_CLAMPED : 0u) |
                              (have_cmd ? RADA_FLAG_COMMANDED : 0u));
         t.last_command_seq = have_cmd ? last.seq : 0u;
         t.timestamp = now;
-        t.swap_time = t0;
         n = rada_telemetry_encode(&link, &t, now, buf, sizeof buf);
         if (n > 0) sendto(out, buf, n, 0, (struct sockaddr *)&caddr, clen);
     }
     print_stats(&link);
+    fprintf(stderr, "onboard_example: %lu controller swaps, %lu update packets dropped "
+                    "(queue full)\n", (unsigned long)onboard.swaps, queue_overflows);
     close(sock);
     close(out);
     return 0;

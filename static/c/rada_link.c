@@ -568,3 +568,567 @@ int rada_commanded_refs(const rada_command *cmd, double received_at, double now,
     }
     return 0;
 }
+
+/* ------------------------------------------------------------------ controllers */
+/* The blob's header (controllers/onboard.py): magic, format, kind, mixing, code,
+ * discretisation, anti-windup, n, n_in, n_out, Ts, u_nom, sign_offset. */
+enum { BLOB_HEADER = 40, BLOB_FORMAT = 1 };
+#define RADA_BOUND_AB 1e4
+#define RADA_BOUND_CD 1e9
+#define RADA_BOUND_U_NOM 30000.0
+#define RADA_BOUND_OFFSET 65535.0
+#define RADA_BOUND_GAIN 1e7
+#define RADA_BOUND_N 1e4
+#define RADA_BOUND_LIMIT 65535.0
+#define RADA_TS_TOLERANCE 1e-12
+#define RADA_INTEGRATOR_TOLERANCE 1e-9
+#define RADA_SINGULAR_PIVOT 1e-9
+#define RADA_STABILITY_SQUARINGS 10
+
+static const double disc_c[3] = {0.0, 1.0, 0.5}; /* forward Euler, backward Euler, Tustin */
+
+uint64_t rada_update_id(const uint8_t *buf, size_t len) {
+    uint8_t d[32];
+    uint64_t id = 0;
+    int i;
+    rada_sha256(buf, len, d);
+    for (i = 0; i < 8; ++i) id = (id << 8) | d[i];
+    return id;
+}
+
+static size_t blob_length(int kind, int n) {
+    size_t un = (size_t)n, roles = un + ((8u - un % 8u) % 8u);
+    if (kind == RADA_KIND_PID) return BLOB_HEADER + 8u * 25u;
+    return BLOB_HEADER + roles + 8u * (un * un + un * 10u + 5u * un + 50u);
+}
+
+static int all_finite(const double *v, size_t n) {
+    size_t i;
+    for (i = 0; i < n; ++i)
+        if (!isfinite(v[i])) return 0;
+    return 1;
+}
+
+static int abs_within(const double *v, size_t n, double bound) {
+    size_t i;
+    for (i = 0; i < n; ++i)
+        if (fabs(v[i]) > bound) return 0;
+    return 1;
+}
+
+static void read_f64s(const uint8_t *p, double *out, size_t n) {
+    size_t i;
+    for (i = 0; i < n; ++i) out[i] = getf64(p + 8u * i);
+}
+
+/* Gaussian elimination with partial pivoting on the k x k matrix m (row-major, stride k,
+ * overwritten): 1 if a pivot is below RADA_SINGULAR_PIVOT times the largest |entry|. */
+static int pivots_singular(double *m, int k) {
+    double scale = 0.0;
+    int i, j, r;
+    for (i = 0; i < k * k; ++i)
+        if (fabs(m[i]) > scale) scale = fabs(m[i]);
+    if (!(scale > 0.0)) return 1;
+    for (j = 0; j < k; ++j) {
+        int p = j;
+        for (i = j + 1; i < k; ++i)
+            if (fabs(m[i * k + j]) > fabs(m[p * k + j])) p = i;
+        if (fabs(m[p * k + j]) <= RADA_SINGULAR_PIVOT * scale) return 1;
+        if (p != j)
+            for (r = 0; r < k; ++r) {
+                double t = m[j * k + r];
+                m[j * k + r] = m[p * k + r];
+                m[p * k + r] = t;
+            }
+        for (i = j + 1; i < k; ++i) {
+            double f = m[i * k + j] / m[j * k + j];
+            for (r = 0; r < k; ++r) m[i * k + r] -= f * m[j * k + r];
+        }
+    }
+    return 0;
+}
+
+/* Solve the k x k system m z = b (m overwritten, partial pivoting); z into b. */
+static void solve(double *m, double *b, int k) {
+    int i, j, r;
+    for (j = 0; j < k; ++j) {
+        int p = j;
+        for (i = j + 1; i < k; ++i)
+            if (fabs(m[i * k + j]) > fabs(m[p * k + j])) p = i;
+        if (p != j) {
+            double t;
+            for (r = 0; r < k; ++r) {
+                t = m[j * k + r];
+                m[j * k + r] = m[p * k + r];
+                m[p * k + r] = t;
+            }
+            t = b[j];
+            b[j] = b[p];
+            b[p] = t;
+        }
+        for (i = j + 1; i < k; ++i) {
+            double f = m[i * k + j] / m[j * k + j];
+            for (r = j; r < k; ++r) m[i * k + r] -= f * m[j * k + r];
+            b[i] -= f * b[j];
+        }
+    }
+    for (i = k - 1; i >= 0; --i) {
+        double acc = b[i];
+        for (r = i + 1; r < k; ++r) acc -= m[i * k + r] * b[r];
+        b[i] = acc / m[i * k + i];
+    }
+}
+
+/* ||M^(2^squarings)||_inf < 1 for the k x k matrix in s->m[0] (controllers/onboard.py
+ * power_norm_below_one); a power that overflows is not below one. */
+static int power_norm_below_one(rada_scratch *s, int k) {
+    int q, i, j, l, cur = 0;
+    double worst = 0.0;
+    for (q = 0; q < RADA_STABILITY_SQUARINGS; ++q) {
+        const double *a = s->m[cur];
+        double *o = s->m[1 - cur];
+        for (i = 0; i < k; ++i)
+            for (j = 0; j < k; ++j) {
+                double acc = 0.0;
+                for (l = 0; l < k; ++l) acc += a[i * k + l] * a[l * k + j];
+                o[i * k + j] = acc;
+            }
+        cur = 1 - cur;
+        if (!all_finite(s->m[cur], (size_t)(k * k))) return 0;
+    }
+    for (i = 0; i < k; ++i) {
+        double row = 0.0;
+        for (j = 0; j < k; ++j) row += fabs(s->m[cur][i * k + j]);
+        if (row > worst) worst = row;
+    }
+    return worst < 1.0;
+}
+
+static int parse_pid(const uint8_t *buf, rada_controller *c) {
+    double flat[20];
+    int j;
+    read_f64s(buf + BLOB_HEADER, flat, 20);
+    read_f64s(buf + BLOB_HEADER + 160, c->limits, 5);
+    for (j = 0; j < 20; ++j) c->gains[j / 4][j % 4] = flat[j];
+    if (!isfinite(c->u_nom) || !isfinite(c->sign_offset) || !all_finite(flat, 20) ||
+        !all_finite(c->limits, 5))
+        return RADA_REASON_NONFINITE;
+    if (c->u_nom < 0.0 || c->u_nom > RADA_BOUND_U_NOM || c->sign_offset < 0.0 ||
+        c->sign_offset > RADA_BOUND_OFFSET)
+        return RADA_REASON_BOUNDS;
+    for (j = 0; j < 5; ++j) {
+        int k;
+        for (k = 0; k < 3; ++k)
+            if (c->gains[j][k] < 0.0 || c->gains[j][k] > RADA_BOUND_GAIN)
+                return RADA_REASON_BOUNDS;
+        if (c->gains[j][3] < 0.0 || c->gains[j][3] > RADA_BOUND_N) return RADA_REASON_BOUNDS;
+        if (c->limits[j] <= 0.0 || c->limits[j] > RADA_BOUND_LIMIT) return RADA_REASON_BOUNDS;
+    }
+    for (j = 0; j < 5; ++j) {
+        double D = c->gains[j][2], N = c->gains[j][3];
+        double Tk = c->Ts * N / (1.0 + disc_c[c->discretization] * N * c->Ts);
+        if (D > 0.0 && !(N > 0.0)) return RADA_REASON_FORM;
+        if (!(Tk < 2.0)) return RADA_REASON_UNSTABLE;
+    }
+    return 0;
+}
+
+static int parse_state_space(const uint8_t *buf, rada_controller *c, rada_scratch *s) {
+    int n = c->n, i, j, seen[5] = {0, 0, 0, 0, 0}, integ[RADA_MAX_STATES], ni = 0;
+    int rest[RADA_MAX_STATES], nr = 0;
+    size_t off = BLOB_HEADER + (size_t)n + (size_t)((8 - n % 8) % 8);
+    for (i = 0; i < n; ++i) c->roles[i] = buf[BLOB_HEADER + i];
+    for (i = BLOB_HEADER + n; i < (int)off; ++i)
+        if (buf[i] != 0) return RADA_REASON_FORMAT;
+    for (i = 0; i < n; ++i) {
+        int r = c->roles[i];
+        if (!(r < 8 || (r >= RADA_ROLE_INTEGRATOR && r < RADA_ROLE_INTEGRATOR + 5) ||
+              r == RADA_ROLE_OTHER))
+            return RADA_REASON_FORMAT;
+    }
+    read_f64s(buf + off, c->A, (size_t)(n * n));
+    off += 8u * (size_t)(n * n);
+    read_f64s(buf + off, c->B, (size_t)(n * 10));
+    off += 8u * (size_t)(n * 10);
+    read_f64s(buf + off, c->C, (size_t)(5 * n));
+    off += 8u * (size_t)(5 * n);
+    read_f64s(buf + off, c->D, 50);
+    if (!isfinite(c->u_nom) || !isfinite(c->sign_offset) || !all_finite(c->A, (size_t)(n * n)) ||
+        !all_finite(c->B, (size_t)(n * 10)) || !all_finite(c->C, (size_t)(5 * n)) ||
+        !all_finite(c->D, 50))
+        return RADA_REASON_NONFINITE;
+    if (c->u_nom < 0.0 || c->u_nom > RADA_BOUND_U_NOM || c->sign_offset < 0.0 ||
+        c->sign_offset > RADA_BOUND_OFFSET)
+        return RADA_REASON_BOUNDS;
+    if (!abs_within(c->A, (size_t)(n * n), RADA_BOUND_AB) ||
+        !abs_within(c->B, (size_t)(n * 10), RADA_BOUND_AB) ||
+        !abs_within(c->C, (size_t)(5 * n), RADA_BOUND_CD) || !abs_within(c->D, 50, RADA_BOUND_CD))
+        return RADA_REASON_BOUNDS;
+    for (i = 0; i < n; ++i) {
+        int r = c->roles[i];
+        if (r >= RADA_ROLE_INTEGRATOR && r != RADA_ROLE_OTHER) {
+            seen[r - RADA_ROLE_INTEGRATOR] += 1;
+            integ[ni++] = i;
+        } else {
+            rest[nr++] = i;
+        }
+    }
+    for (j = 0; j < 5; ++j)
+        if (seen[j] != 1) return RADA_REASON_FORM;
+    for (i = 0; i < ni; ++i) {
+        int row = integ[i], out = c->roles[row] - RADA_ROLE_INTEGRATOR;
+        for (j = 0; j < n; ++j)
+            if (fabs(c->A[row * n + j] - (j == row ? 1.0 : 0.0)) > RADA_INTEGRATOR_TOLERANCE)
+                return RADA_REASON_FORM;
+        for (j = 0; j < 10; ++j) {
+            double want = j == out ? c->Ts : j == 5 + out ? -c->Ts : 0.0;
+            if (fabs(c->B[row * 10 + j] - want) > RADA_INTEGRATOR_TOLERANCE * c->Ts)
+                return RADA_REASON_FORM;
+        }
+    }
+    for (i = 0; i < 5; ++i) /* C on the integrators, 5 x 5, columns in state order */
+        for (j = 0; j < 5; ++j) s->m[0][i * 5 + j] = c->C[i * n + integ[j]];
+    if (pivots_singular(s->m[0], 5)) return RADA_REASON_FORM;
+    if (nr > 0) {
+        for (i = 0; i < nr; ++i)
+            for (j = 0; j < nr; ++j) s->m[0][i * nr + j] = c->A[rest[i] * n + rest[j]];
+        if (!power_norm_below_one(s, nr)) return RADA_REASON_UNSTABLE;
+    }
+    return 0;
+}
+
+int rada_controller_parse(const uint8_t *buf, size_t len, int check_id, uint64_t id,
+                          rada_controller *out, rada_scratch *scratch) {
+    int kind, mixing, code, disc, aw, n, n_in, n_out;
+    if (buf == NULL || out == NULL || scratch == NULL) return RADA_REASON_FORMAT;
+    if (check_id && rada_update_id(buf, len) != id) return RADA_REASON_ID;
+    if (len < BLOB_HEADER) return RADA_REASON_FORMAT;
+    if (memcmp(buf, "RCTL", 4) != 0 || buf[4] != BLOB_FORMAT) return RADA_REASON_FORMAT;
+    kind = buf[5];
+    mixing = buf[6];
+    code = buf[7];
+    disc = buf[8];
+    aw = buf[9];
+    if ((kind != RADA_KIND_STATE_SPACE && kind != RADA_KIND_PID) || mixing > 1 || code < 1 ||
+        code > 3)
+        return RADA_REASON_FORMAT;
+    if ((code == 1) != (kind == RADA_KIND_PID)) return RADA_REASON_FORMAT;
+    if (disc > 2 || aw > 1 || (kind == RADA_KIND_STATE_SPACE && (disc || aw)))
+        return RADA_REASON_FORMAT;
+    n = get16(buf + 10);
+    n_in = get16(buf + 12);
+    n_out = get16(buf + 14);
+    if (n_in != RADA_N_INPUTS || n_out != RADA_N_OUTPUTS) return RADA_REASON_SIZE;
+    if (kind == RADA_KIND_PID && n != 10) return RADA_REASON_SIZE;
+    if (kind == RADA_KIND_STATE_SPACE && (n < 1 || n > RADA_MAX_STATES)) return RADA_REASON_SIZE;
+    if (len != blob_length(kind, n)) return RADA_REASON_FORMAT;
+    memset(out, 0, sizeof *out);
+    out->kind = kind;
+    out->code = code;
+    out->mixing = mixing;
+    out->discretization = disc;
+    out->anti_windup = aw;
+    out->n = n;
+    out->Ts = getf64(buf + 16);
+    out->u_nom = getf64(buf + 24);
+    out->sign_offset = getf64(buf + 32);
+    if (!isfinite(out->Ts) || fabs(out->Ts - RADA_CONTROL_PERIOD_S) > RADA_TS_TOLERANCE)
+        return RADA_REASON_PERIOD;
+    return kind == RADA_KIND_PID ? parse_pid(buf, out) : parse_state_space(buf, out, scratch);
+}
+
+static double sgn(double v) { return v > 0.0 ? 1.0 : v < 0.0 ? -1.0 : 0.0; }
+
+/* The PID set's loop errors: angles directly, velocities in the robot frame (measured yaw). */
+static void pid_errors(const double r[5], const double y[5], double e[5]) {
+    double c = cos(y[2]), s = sin(y[2]), ex = r[3] - y[3], ey = r[4] - y[4];
+    e[0] = r[0] - y[0];
+    e[1] = r[1] - y[1];
+    e[2] = r[2] - y[2];
+    e[3] = c * ex + s * ey;
+    e[4] = -s * ex + c * ey;
+}
+
+void rada_controller_step(const rada_controller *c, double x[RADA_MAX_STATES],
+                          const double refs[5], const double y[5], double U[5]) {
+    int i, j;
+    if (c->kind == RADA_KIND_PID) {
+        double e[5], T = c->Ts, cc = disc_c[c->discretization];
+        pid_errors(refs, y, e);
+        for (j = 0; j < 5; ++j) {
+            double P = c->gains[j][0], I = c->gains[j][1], D = c->gains[j][2], N = c->gains[j][3];
+            double xi = x[2 * j], f = x[2 * j + 1];
+            double d = N * (D * e[j] - f) / (1.0 + cc * N * T);
+            double u = P * e[j] + xi + cc * I * T * e[j] + d;
+            double xi_next = xi + I * T * e[j];
+            if (c->anti_windup == 1 && fabs(u) > c->limits[j] && sgn(e[j]) == sgn(u))
+                xi_next = xi;
+            x[2 * j] = xi_next;
+            x[2 * j + 1] = f + T * d;
+            U[j] = u;
+        }
+        return;
+    }
+    {
+        double v[10], xn[RADA_MAX_STATES];
+        int n = c->n;
+        for (i = 0; i < 5; ++i) {
+            v[i] = refs[i];
+            v[5 + i] = y[i];
+        }
+        for (i = 0; i < 5; ++i) {
+            double acc = 0.0;
+            for (j = 0; j < n; ++j) acc += c->C[i * n + j] * x[j];
+            for (j = 0; j < 10; ++j) acc += c->D[i * 10 + j] * v[j];
+            U[i] = acc;
+        }
+        for (i = 0; i < n; ++i) {
+            double acc = 0.0;
+            for (j = 0; j < n; ++j) acc += c->A[i * n + j] * x[j];
+            for (j = 0; j < 10; ++j) acc += c->B[i * 10 + j] * v[j];
+            xn[i] = acc;
+        }
+        for (i = 0; i < n; ++i) x[i] = xn[i];
+    }
+}
+
+void rada_controller_bumpless(const rada_controller *c, const double x_hat[8],
+                              const double u_now[5], const double refs[5], const double y[5],
+                              double x[RADA_MAX_STATES]) {
+    int i, j, n = c->n, integ[5], ni = 0;
+    double m[25], rhs[5], v[10];
+    if (c->kind == RADA_KIND_PID) {
+        double e[5], cc = disc_c[c->discretization];
+        pid_errors(refs, y, e);
+        for (j = 0; j < 5; ++j) {
+            x[2 * j + 1] = c->gains[j][2] * e[j];
+            x[2 * j] = u_now[j] - c->gains[j][0] * e[j] - cc * c->gains[j][1] * c->Ts * e[j];
+        }
+        return;
+    }
+    for (i = 0; i < n; ++i) {
+        int r = c->roles[i];
+        x[i] = r < 8 ? x_hat[r] : 0.0;
+        if (r >= RADA_ROLE_INTEGRATOR && r != RADA_ROLE_OTHER && ni < 5) integ[ni++] = i;
+    }
+    for (i = 0; i < 5; ++i) {
+        v[i] = refs[i];
+        v[5 + i] = y[i];
+    }
+    for (i = 0; i < 5; ++i) {
+        double acc = u_now[i];
+        for (j = 0; j < n; ++j) acc -= c->C[i * n + j] * x[j];
+        for (j = 0; j < 10; ++j) acc -= c->D[i * 10 + j] * v[j];
+        rhs[i] = acc;
+        for (j = 0; j < 5; ++j) m[i * 5 + j] = c->C[i * n + integ[j]];
+    }
+    solve(m, rhs, 5);
+    for (j = 0; j < 5; ++j) x[integ[j]] = rhs[j];
+}
+
+void rada_controller_mix(const rada_controller *c, const double U[5], const double y[5],
+                         const double refs[5], double motors[8]) {
+    double psi = c->mixing == RADA_MIXING_YAW ? y[2] : 0.0, cs = cos(psi), sn = sin(psi);
+    double ux = U[3] + c->sign_offset * sgn(refs[3]), uy = U[4] + c->sign_offset * sgn(refs[4]);
+    motors[0] = c->u_nom + U[1];
+    motors[1] = c->u_nom - U[0];
+    motors[2] = c->u_nom - U[1];
+    motors[3] = c->u_nom + U[0];
+    motors[4] = -U[2] - cs * ux - sn * uy;
+    motors[5] = -U[2] - sn * ux + cs * uy;
+    motors[6] = -U[2] + cs * ux + sn * uy;
+    motors[7] = -U[2] + sn * ux - cs * uy;
+}
+
+/* controllers/mixing.py continue_command: the U for `to` that gives the wheels what U gives
+ * them through `from` at yaw psi. */
+static void continue_command(const double U[5], const rada_controller *from,
+                             const rada_controller *to, double psi, const double refs[5],
+                             double out[5]) {
+    double sx = sgn(refs[3]), sy = sgn(refs[4]), c = cos(psi), s = sin(psi);
+    double x = U[3] + from->sign_offset * sx, y = U[4] + from->sign_offset * sy, t;
+    int i;
+    for (i = 0; i < 5; ++i) out[i] = U[i];
+    if (from->mixing == RADA_MIXING_YAW) { /* earth frame -> robot frame */
+        t = c * x + s * y;
+        y = -s * x + c * y;
+        x = t;
+    }
+    if (to->mixing == RADA_MIXING_YAW) { /* robot frame -> earth frame */
+        t = c * x - s * y;
+        y = s * x + c * y;
+        x = t;
+    }
+    out[3] = x - to->sign_offset * sx;
+    out[4] = y - to->sign_offset * sy;
+}
+
+/* ------------------------------------------------------------------ the robot's controllers */
+void rada_onboard_init(rada_onboard *o, const rada_controller *builtin, double watchdog_deg,
+                       double watchdog_s) {
+    memset(o, 0, sizeof *o);
+    o->slot[0] = *builtin;
+    o->watchdog_rad = watchdog_deg * RADA_PI / 180.0;
+    o->watchdog_s = watchdog_s;
+}
+
+/* ClosedLoop.swap: the new controller's state from which its first command gives the motors
+ * what the running one would have given them this period. */
+static void swap_to(rada_onboard *o, int to, const double refs[5], const double y[5],
+                    double now) {
+    const rada_controller *old = &o->slot[o->active], *nc = &o->slot[to];
+    double x_hat[8], xs[RADA_MAX_STATES], u_old[5], u[5];
+    int i;
+    for (i = 0; i < 5; ++i) x_hat[i] = y[i];
+    for (i = 0; i < 3; ++i) x_hat[5 + i] = (y[i] - o->prev_y[i]) / RADA_CONTROL_PERIOD_S;
+    if (old->kind == RADA_KIND_STATE_SPACE)
+        for (i = 0; i < old->n; ++i)
+            if (old->roles[i] < 8) x_hat[old->roles[i]] = o->x[i];
+    memcpy(xs, o->x, sizeof xs);
+    rada_controller_step(old, xs, refs, y, u_old);
+    continue_command(u_old, old, nc, y[2], refs, u);
+    rada_controller_bumpless(nc, x_hat, u, refs, y, o->x);
+    o->active = to;
+    o->slot_since[to] = now;
+    o->swaps += 1;
+}
+
+static void record_refuse(rada_onboard *o, int reason) {
+    o->rec_state = RADA_UPDATE_REFUSED;
+    o->rec_reason = (uint8_t)reason;
+}
+
+/* A complete blob of the current transfer: check it, swap it in at this boundary. */
+static void complete(rada_onboard *o, uint64_t id, uint32_t transfer, int fallen, double now,
+                     const double refs[5], const double y[5]) {
+    int r = rada_controller_parse(o->blob, o->rec_total, 1, id, &o->candidate, &o->scratch);
+    int to = 1 - o->active;
+    if (r != 0) {
+        record_refuse(o, r);
+        return;
+    }
+    if (fallen) {
+        record_refuse(o, RADA_REASON_FALLEN);
+        return;
+    }
+    o->rec_state = RADA_UPDATE_IN_FORCE;
+    o->rec_reason = RADA_REASON_NONE;
+    if (id == o->slot_id[o->active]) return; /* already in force: nothing to swap */
+    o->slot[to] = o->candidate;
+    o->slot_id[to] = id;
+    o->slot_transfer[to] = transfer;
+    swap_to(o, to, refs, y, now);
+    o->has_previous = 1;
+    o->watching = o->watchdog_s > 0.0;
+    o->watch_until = now + o->watchdog_s;
+}
+
+static void take_chunk(rada_onboard *o, const rada_update_chunk *c, int fallen, double now,
+                       const double refs[5], const double y[5]) {
+    uint16_t all;
+    if (c->update_id == o->rec_id && c->transfer == o->rec_transfer) {
+        if (o->rec_state != RADA_UPDATE_RECEIVING) return; /* a resend after the end */
+        if (c->count != o->rec_count || c->total != o->rec_total) {
+            record_refuse(o, RADA_REASON_FORMAT);
+            return;
+        }
+    } else {
+        o->rec_id = c->update_id;
+        o->rec_transfer = c->transfer;
+        o->rec_state = RADA_UPDATE_RECEIVING;
+        o->rec_reason = RADA_REASON_NONE;
+        o->rec_chunks = 0;
+        o->rec_count = c->count;
+        o->rec_total = c->total;
+    }
+    o->last_chunk_at = now;
+    if (!(o->rec_chunks >> c->index & 1u)) {
+        memcpy(o->blob + (size_t)c->index * RADA_UPDATE_CHUNK, c->data, c->used);
+        o->rec_chunks = (uint16_t)(o->rec_chunks | (1u << c->index));
+    }
+    all = (uint16_t)((1u << o->rec_count) - 1u);
+    if ((o->rec_chunks & all) == all) complete(o, c->update_id, c->transfer, fallen, now, refs, y);
+}
+
+static void take_rollback(rada_onboard *o, const rada_rollback *r, int fallen, double now,
+                          const double refs[5], const double y[5]) {
+    if (o->rec_transfer == r->transfer && o->rec_id == r->from_id &&
+        (o->rec_state == RADA_UPDATE_ROLLED_BACK || o->rec_state == RADA_UPDATE_REFUSED))
+        return; /* a resend of the request the record holds */
+    o->rec_id = r->from_id;
+    o->rec_transfer = r->transfer;
+    o->rec_chunks = 0;
+    if (r->from_id != o->slot_id[o->active]) {
+        record_refuse(o, RADA_REASON_NOT_IN_FORCE);
+    } else if (!o->has_previous) {
+        record_refuse(o, RADA_REASON_NO_PREVIOUS);
+    } else if (fallen) {
+        record_refuse(o, RADA_REASON_FALLEN);
+    } else {
+        swap_to(o, 1 - o->active, refs, y, now);
+        o->has_previous = 0;
+        o->watching = 0;
+        o->rec_state = RADA_UPDATE_ROLLED_BACK;
+        o->rec_reason = RADA_REASON_REQUESTED;
+    }
+}
+
+static void watchdog(rada_onboard *o, int fallen, double now, const double refs[5],
+                     const double y[5]) {
+    int undone = o->active;
+    if (!o->watching) return;
+    if (now > o->watch_until) {
+        o->watching = 0;
+        return;
+    }
+    if (!(fabs(y[0]) > o->watchdog_rad || fabs(y[1]) > o->watchdog_rad)) return;
+    o->watching = 0;
+    if (!o->has_previous || fallen) return;
+    swap_to(o, 1 - o->active, refs, y, now);
+    o->has_previous = 0;
+    o->rec_id = o->slot_id[undone];
+    o->rec_transfer = o->slot_transfer[undone];
+    o->rec_state = RADA_UPDATE_ROLLED_BACK;
+    o->rec_reason = RADA_REASON_WATCHDOG;
+}
+
+void rada_onboard_period(rada_onboard *o, const rada_packet *packets, size_t n, double now,
+                         int fallen, const double refs[5], const double y[5], double U[5],
+                         double motors[8]) {
+    size_t k;
+    int i;
+    if (!o->started) {
+        o->started = 1;
+        o->slot_since[o->active] = now; /* the built-in controller's first period */
+        memcpy(o->prev_y, y, sizeof o->prev_y);
+    }
+    for (k = 0; packets != NULL && k < n; ++k) {
+        if (packets[k].type == RADA_TYPE_UPDATE)
+            take_chunk(o, &packets[k].update, fallen, now, refs, y);
+        else if (packets[k].type == RADA_TYPE_ROLLBACK)
+            take_rollback(o, &packets[k].rollback, fallen, now, refs, y);
+    }
+    if (o->rec_state == RADA_UPDATE_RECEIVING && now - o->last_chunk_at > RADA_STALL_S)
+        record_refuse(o, RADA_REASON_INCOMPLETE);
+    watchdog(o, fallen, now, refs, y);
+    if (fallen) {
+        for (i = 0; i < 5; ++i) U[i] = 0.0;
+        for (i = 0; i < 8; ++i) motors[i] = 0.0;
+    } else {
+        rada_controller_step(&o->slot[o->active], o->x, refs, y, U);
+        rada_controller_mix(&o->slot[o->active], U, y, refs, motors);
+    }
+    memcpy(o->U, U, sizeof o->U);
+    memcpy(o->prev_y, y, sizeof o->prev_y);
+}
+
+void rada_onboard_fields(const rada_onboard *o, rada_telemetry *t) {
+    t->controller = (uint8_t)o->slot[o->active].code;
+    t->controller_id = o->slot_id[o->active];
+    t->swap_time = o->slot_since[o->active];
+    t->update_id = o->rec_id;
+    t->update_transfer = o->rec_transfer;
+    t->update_state = o->rec_state;
+    t->update_reason = o->rec_reason;
+    t->update_chunks = o->rec_chunks;
+}

@@ -279,6 +279,107 @@ uint32_t rada_link_dropped(const rada_link *link, int code);
 int rada_commanded_refs(const rada_command *cmd, double received_at, double now, double timeout,
                         double hold, double refs[3]);
 
+/* ------------------------------------------------------------------ controllers
+ * A controller in the form the robot runs (controllers/onboard.py's blob: docs/telemetry.md):
+ * the LQG of eq. 6.21 as state-space matrices with its state roles, or the PID set's gains. All
+ * in fixed-size storage: at most RADA_MAX_STATES states. */
+#define RADA_MAX_STATES 32
+#define RADA_N_INPUTS 10 /* [Y_ref (5); Y (5)] */
+#define RADA_N_OUTPUTS 5 /* U (5) */
+#define RADA_CONTROL_PERIOD_S 0.01
+#define RADA_KIND_STATE_SPACE 1
+#define RADA_KIND_PID 2
+#define RADA_MIXING_YAW 0         /* eq. 3.37 at the measured yaw (the LQGs) */
+#define RADA_MIXING_ROBOT_FRAME 1 /* eq. 5.1 (the PID set) */
+#define RADA_ROLE_INTEGRATOR 16   /* a state's role: 0..7 estimate, 16 + j integrator, 255 other */
+#define RADA_ROLE_OTHER 255
+#define RADA_WATCHDOG_DEG 8.0     /* the watchdog's defaults (app/robot/onboard.py) */
+#define RADA_WATCHDOG_S 10.0
+#define RADA_STALL_S 5.0          /* a reassembly with no new chunk this long: incomplete */
+
+typedef struct {
+    int kind;        /* RADA_KIND_* */
+    int code;        /* the telemetry's controller code: 1 pid, 2 lqg, 3 lqg-split */
+    int mixing;      /* RADA_MIXING_* */
+    int discretization; /* PID: 0 forward Euler, 1 backward Euler, 2 Tustin */
+    int anti_windup;    /* PID: 0 none, 1 clamp */
+    int n;           /* states */
+    double Ts, u_nom, sign_offset;
+    uint8_t roles[RADA_MAX_STATES];
+    double A[RADA_MAX_STATES * RADA_MAX_STATES]; /* row-major, n x n */
+    double B[RADA_MAX_STATES * RADA_N_INPUTS];   /* n x 10 */
+    double C[RADA_N_OUTPUTS * RADA_MAX_STATES];  /* 5 x n */
+    double D[RADA_N_OUTPUTS * RADA_N_INPUTS];    /* 5 x 10 */
+    double gains[5][4];  /* PID: P, I, D, N of roll, pitch, yaw, x, y */
+    double limits[5];    /* PID: the anti-windup's command limits */
+} rada_controller;
+
+/* Scratch for the checks' stability test (two matrices of the largest size). */
+typedef struct {
+    double m[2][RADA_MAX_STATES * RADA_MAX_STATES];
+} rada_scratch;
+
+/* Read and check a blob buf[0..len) as controllers/onboard.py's decode_blob does, in the same
+ * order (id if check_id, format, size, period, nonfinite, bounds, form, unstable). Returns 0
+ * and fills *out, or the RADA_REASON_* of the first failing check (*out then undefined). */
+int rada_controller_parse(const uint8_t *buf, size_t len, int check_id, uint64_t id,
+                          rada_controller *out, rada_scratch *scratch);
+/* The update id of a blob: the first 8 bytes of its SHA-256, big-endian. */
+uint64_t rada_update_id(const uint8_t *buf, size_t len);
+/* One period: U from the state x (advanced in place), the references and the measurement. */
+void rada_controller_step(const rada_controller *c, double x[RADA_MAX_STATES],
+                          const double refs[5], const double y[5], double U[5]);
+/* The state from which c's first command is u_now (controllers/onboard.py bumpless_state for a
+ * state-space controller, controllers/pid.py PIDSet.bumpless_state for the PID set); x_hat is
+ * eq. 6.1's state estimate (phi, theta, psi, xdot, ydot, phidot, thetadot, psidot). */
+void rada_controller_bumpless(const rada_controller *c, const double x_hat[8],
+                              const double u_now[5], const double refs[5], const double y[5],
+                              double x[RADA_MAX_STATES]);
+/* The eight motor commands of U through c's mixing (eq. 3.37 or eq. 5.1, u_nom, offsets). */
+void rada_controller_mix(const rada_controller *c, const double U[5], const double y[5],
+                         const double refs[5], double motors[8]);
+
+/* ------------------------------------------------------------------ the robot's controllers
+ * app/robot/onboard.py in C: the controller in force (the built-in one at first, id 0), the
+ * previous one, the record of the last update or rollback (the telemetry's update_* fields),
+ * the reassembly of a transfer, the bumpless swap at a period boundary, the watchdog. Fixed
+ * size (about 60 KiB): keep one in static storage. */
+typedef struct {
+    rada_controller slot[2];   /* slot[active] in force, slot[!active] the previous one */
+    uint64_t slot_id[2];
+    uint32_t slot_transfer[2];
+    double slot_since[2];
+    int active, has_previous, started;
+    double x[RADA_MAX_STATES]; /* the controller's state */
+    double U[5];               /* the last command */
+    double prev_y[5];
+    uint64_t rec_id;
+    uint32_t rec_transfer;
+    uint8_t rec_state, rec_reason;
+    uint16_t rec_chunks, rec_count;
+    uint32_t rec_total;
+    double last_chunk_at;
+    uint8_t blob[RADA_UPDATE_MAX_BYTES];
+    rada_controller candidate;
+    rada_scratch scratch;
+    double watchdog_rad, watchdog_s, watch_until;
+    int watching;
+    uint32_t swaps;            /* swaps done (updates and rollbacks) */
+} rada_onboard;
+
+/* Start on `builtin` (id 0) with the watchdog's limit [deg] and window [s] (0: off). */
+void rada_onboard_init(rada_onboard *o, const rada_controller *builtin, double watchdog_deg,
+                       double watchdog_s);
+/* One control period at the robot's time `now`: takes the accepted update chunks and rollback
+ * requests packets[0..n) (commands among them are ignored) in order, swaps or rolls back at
+ * this boundary, runs the watchdog on the measurement y, then the controller: U and the motor
+ * commands (zero if `fallen`). */
+void rada_onboard_period(rada_onboard *o, const rada_packet *packets, size_t n, double now,
+                         int fallen, const double refs[5], const double y[5], double U[5],
+                         double motors[8]);
+/* The telemetry's controller fields: controller, controller_id, swap_time, update_*. */
+void rada_onboard_fields(const rada_onboard *o, rada_telemetry *t);
+
 /* SHA-256 and HMAC-SHA256 (RFC 2104, any key length), exposed for the tests. */
 void rada_sha256_init(rada_sha256_ctx *ctx);
 void rada_sha256_update(rada_sha256_ctx *ctx, const void *data, size_t len);

@@ -27,6 +27,15 @@
  *   edges                     decode with NULL/short buffers (and a NULL link), encode with NULL
  *                             pointers and into every cap below the size: "edges OK" or
  *                             "edges FAIL"
+ *   parse HEX CHECK ID        rada_controller_parse of a blob (CHECK 1: against update id ID):
+ *                             "parse REASON"
+ *   obinit HEX DEG S          the robot's controllers on the built-in blob HEX, the watchdog's
+ *                             limit DEG and window S: "ok" or "parse REASON"
+ *   obchunk ID TRANSFER INDEX COUNT TOTAL HEX   queue an update chunk: "ok"
+ *   obroll FROM TRANSFER      queue a rollback request: "ok"
+ *   obperiod NOW FALLEN R*5 Y*5
+ *                             one period with the queued packets: "period U*5 M*8 CODE ID
+ *                             SWAP UID TRANSFER STATE REASON CHUNKS"
  */
 #include <stdio.h>
 #include <stdlib.h>
@@ -71,6 +80,11 @@ int main(void) {
     static uint8_t buf[BUF_MAX], buf2[BUF_MAX];
     static rada_link link;
     static rada_packet pk;
+    static rada_onboard ob;
+    static rada_controller ctl;
+    static rada_scratch scratch;
+    static rada_packet queue[64];
+    size_t nq = 0;
     rada_link_init_seeded(&link, NULL, 0, 1, 0.0);
     while (fgets(line, sizeof line, stdin) != NULL) {
         char *tok[64];
@@ -247,6 +261,65 @@ int main(void) {
             ok &= rada_telemetry_encode(&link, &t, 0.0, buf2 + BUF_MAX - size, size) == size;
             ok &= link.tx_seq == seq0 + 1u;
             printf("edges %s\n", ok ? "OK" : "FAIL");
+        } else if (strcmp(tok[0], "parse") == 0 && nt == 4) {
+            long n = parse_hex(tok[1], buf, sizeof buf);
+            if (n < 0) { printf("error hex\n"); return 2; }
+            printf("parse %d\n", rada_controller_parse(buf, (size_t)n, atoi(tok[2]),
+                                                       strtoull(tok[3], NULL, 10), &ctl,
+                                                       &scratch));
+        } else if (strcmp(tok[0], "obinit") == 0 && nt == 4) {
+            long n = parse_hex(tok[1], buf, sizeof buf);
+            int r;
+            if (n < 0) { printf("error hex\n"); return 2; }
+            r = rada_controller_parse(buf, (size_t)n, 0, 0, &ctl, &scratch);
+            if (r != 0) {
+                printf("parse %d\n", r);
+            } else {
+                rada_onboard_init(&ob, &ctl, strtod(tok[2], NULL), strtod(tok[3], NULL));
+                nq = 0;
+                printf("ok\n");
+            }
+        } else if (strcmp(tok[0], "obchunk") == 0 && nt == 7 && nq < 64) {
+            rada_update_chunk *u = &queue[nq].update;
+            long n = parse_hex(tok[6], buf, sizeof buf);
+            if (n < 0 || n > RADA_UPDATE_CHUNK) { printf("error hex\n"); return 2; }
+            memset(&queue[nq], 0, sizeof queue[nq]);
+            queue[nq].type = RADA_TYPE_UPDATE;
+            u->update_id = strtoull(tok[1], NULL, 10);
+            u->transfer = (uint32_t)strtoul(tok[2], NULL, 10);
+            u->index = (uint16_t)atoi(tok[3]);
+            u->count = (uint16_t)atoi(tok[4]);
+            u->total = (uint32_t)strtoul(tok[5], NULL, 10);
+            u->used = (uint16_t)n;
+            memcpy(u->data, buf, (size_t)n);
+            nq += 1;
+            printf("ok\n");
+        } else if (strcmp(tok[0], "obroll") == 0 && nt == 3 && nq < 64) {
+            memset(&queue[nq], 0, sizeof queue[nq]);
+            queue[nq].type = RADA_TYPE_ROLLBACK;
+            queue[nq].rollback.from_id = strtoull(tok[1], NULL, 10);
+            queue[nq].rollback.transfer = (uint32_t)strtoul(tok[2], NULL, 10);
+            nq += 1;
+            printf("ok\n");
+        } else if (strcmp(tok[0], "obperiod") == 0 && nt == 13) {
+            double r[5], y[5], U[5], m[8];
+            rada_telemetry t;
+            int i;
+            for (i = 0; i < 5; ++i) {
+                r[i] = strtod(tok[3 + i], NULL);
+                y[i] = strtod(tok[8 + i], NULL);
+            }
+            rada_onboard_period(&ob, queue, nq, strtod(tok[1], NULL), atoi(tok[2]), r, y, U, m);
+            nq = 0;
+            memset(&t, 0, sizeof t);
+            rada_onboard_fields(&ob, &t);
+            printf("period");
+            for (i = 0; i < 5; ++i) printf(" %.17g", U[i]);
+            for (i = 0; i < 8; ++i) printf(" %.17g", m[i]);
+            printf(" %u %llu %.17g %llu %lu %u %u %u\n", t.controller,
+                   (unsigned long long)t.controller_id, t.swap_time,
+                   (unsigned long long)t.update_id, (unsigned long)t.update_transfer,
+                   t.update_state, t.update_reason, t.update_chunks);
         } else {
             printf("error unknown command %s\n", tok[0]);
             return 2;
