@@ -111,7 +111,7 @@ def measurements(n: int) -> np.ndarray:
     f = np.array([[0.7, 1.1, 0.3, 0.5, 0.9]])
     amp = np.array([[0.02, 0.03, 0.4, 0.2, 0.15]])
     y = amp * np.sin(0.01 * k * 2 * np.pi * f + np.array([[0.1, 0.7, 1.3, 0.2, 2.0]]))
-    y[300:330, 1] = np.linspace(0.0, 0.25, 30)  # a lean past 8 deg: the watchdog's turn
+    y[300:330, 1] = np.linspace(0.0, 0.25, 30)  # a lean past 6 deg: the watchdog's turn
     return y
 
 
@@ -160,7 +160,7 @@ def test_the_c_robot_runs_the_same_controllers_period_by_period(params, harness,
     ys = measurements(1000)
     events = scenario(params)
     fallen = lambda k: 880 <= k < 920  # noqa: E731
-    lines = [f"obinit {blob_for('lqg', params).hex()} 8 10"]
+    lines = [f"obinit {blob_for('lqg', params).hex()} 6 10"]
     for k, y in enumerate(ys):
         for p in events.get(k, []):
             if isinstance(p, UpdateChunk):

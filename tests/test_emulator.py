@@ -464,7 +464,7 @@ def test_good_flags_and_config():
     assert (c.listen_host, c.listen_port, c.profile, c.controller, c.duration) == (
         "0.0.0.0", 9101, "reality", "lqg", None)
     assert c.key is None and not c.impaired and c.impairments() == (None, None)
-    assert (c.watchdog_deg, c.watchdog_s) == (8.0, 10.0)  # the documented defaults
+    assert (c.watchdog_deg, c.watchdog_s) == (6.0, 10.0)  # the documented defaults
     c = config_from_args(_parse(["--telemetry-to", "h:1", "--listen", "0", "--watchdog-deg",
                                  "12.5", "--watchdog-s", "0"]))
     assert (c.watchdog_deg, c.watchdog_s) == (12.5, 0.0)

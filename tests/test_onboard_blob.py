@@ -281,3 +281,12 @@ def test_the_singularity_test():
     m = np.eye(5)
     m[4] = m[3]
     assert pivots_singular(m) and pivots_singular(np.ones((5, 4)))
+
+
+def test_the_bounds_are_documented():
+    from pathlib import Path
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "telemetry.md").read_text()
+    for key in BOUNDS:
+        assert f"`{key}`" in doc, key
+    for r in CHECK_REASONS:
+        assert f"| `{r}` |" in doc, r

@@ -224,7 +224,7 @@ def test_two_updates_then_a_rollback_returns_to_the_first(params):
 
 # ---------------------------------------------------------------------------- watchdog
 def test_the_watchdog_rolls_back_a_controller_that_cannot_hold_the_mast(params):
-    """A PID set at 5 % of the thesis's gains: the mast leans past 8 deg a second or so after
+    """A PID set at 5 % of the thesis's gains: the mast leans past 6 deg a second or so after
     the swap, the robot goes back to the previous controller by itself in that very period and
     says so (rolled back, watchdog, the undone update's id and transfer), and recovers."""
     blob = weak_pid(params)

@@ -81,7 +81,7 @@ def test_an_update_reaches_the_emulator_and_is_rolled_back(params, tmp_path, los
 
 def test_the_emulators_watchdog_undoes_a_controller_that_cannot_hold_the_mast(params,
                                                                               tmp_path):
-    live = Live(params, tmp_path, "reality", "--watchdog-deg", "6")
+    live = Live(params, tmp_path, "reality", "--watchdog-deg", "5")  # (the flag is taken)
     try:
         live.session.submit(cm.SendController(None, weak_pid(params), "weak"))
         snap = live.wait_for(lambda s: s.update is not None and s.update.state

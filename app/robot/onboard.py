@@ -35,11 +35,12 @@ from app.link.update import UpdateRecord
 from controllers.onboard import BlobError, decode_blob, runtime_controller
 from rada_model.names import Output
 
-WATCHDOG_DEG = 8.0
-"""The watchdog's default limit on |roll| and |pitch| after a swap [deg]: 2.5 times the largest
+WATCHDOG_DEG = 6.0
+"""The watchdog's default limit on |roll| and |pitch| after a swap [deg]: about twice the largest
 peak of the step tests (3.1 deg, the split LQG on the calibrated robot; the thesis's real robot
-peaks at 1-2 deg), well short of where the mast is lost (the emulator's fall limit is 30 deg and
-the linear designs stop holding long before)."""
+peaks at 1-2 deg; 4.5 deg for the split LQG on an instant 0.5 m/s step, teleop's top speed
+without its ramp), and the largest limit at which the built-in LQG still catches the two
+controllers ``bench/link_update.py`` makes fall (at 7 deg one of them is already lost)."""
 WATCHDOG_S = 10.0
 """How long after a swap the watchdog watches [s]: a step test's rise and its disturbance
 rejection (3-7 s) fit in it; a controller that cannot hold the mast shows it within about a

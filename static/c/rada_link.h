@@ -293,7 +293,7 @@ int rada_commanded_refs(const rada_command *cmd, double received_at, double now,
 #define RADA_MIXING_ROBOT_FRAME 1 /* eq. 5.1 (the PID set) */
 #define RADA_ROLE_INTEGRATOR 16   /* a state's role: 0..7 estimate, 16 + j integrator, 255 other */
 #define RADA_ROLE_OTHER 255
-#define RADA_WATCHDOG_DEG 8.0     /* the watchdog's defaults (app/robot/onboard.py) */
+#define RADA_WATCHDOG_DEG 6.0     /* the watchdog's defaults (app/robot/onboard.py) */
 #define RADA_WATCHDOG_S 10.0
 #define RADA_STALL_S 5.0          /* a reassembly with no new chunk this long: incomplete */
 
