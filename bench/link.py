@@ -53,9 +53,10 @@ def python_costs(key: bytes | None, n: int) -> dict[str, float]:
     for name, receives, make in (("telemetry", PacketType.TELEMETRY, telemetry),
                                  ("command", PacketType.COMMAND, command)):
         packets = [make(k) for k in range(n)]
+        still = lambda: 0.0  # noqa: E731  (one instant: the cost, not the age, is measured)
         sender = Endpoint(PacketType.COMMAND if receives is PacketType.TELEMETRY
-                          else PacketType.TELEMETRY, key)
-        receiver = Endpoint(receives, key)
+                          else PacketType.TELEMETRY, key, clock=still)
+        receiver = Endpoint(receives, key, clock=still)
         # as after one exchange: the first datagram echoes the receiver's challenge
         sender.peer_challenge = receiver.my_challenge
         t0 = time.perf_counter()
