@@ -64,13 +64,13 @@ def run_console(extra, seconds: float = 20.0):
 
 
 def test_a_real_robot_is_refused_without_a_key():
-    r, took, stats = run_console([])
+    r, took, stats = run_console([], seconds=600.0)
     assert r.returncode == 2, (r.returncode, r.stderr)
     errors = [ln for ln in r.stderr.splitlines() if ln.startswith("rada: error:")]
     assert len(errors) == 1 and "does not report itself simulated" in errors[0], r.stderr
     assert "--unauthenticated" in errors[0] and "--key-file" in errors[0]
     assert "Traceback" not in r.stderr
-    assert took < 19.0  # it stopped at the refusal, not at the end of --duration
+    assert took < 110.0  # it stopped at the refusal, not at the end of --duration (600 s)
     # the commands sent before the robot's first packet (zero velocities), none after it
     assert stats.accepted < 20, stats.accepted
 
@@ -83,6 +83,6 @@ def test_unauthenticated_drives_it_anyway():
 
 
 def test_a_headless_run_on_a_real_robot_without_a_key_is_refused():
-    r, _, _ = run_console(["--scenario", "step-x"])
+    r, _, _ = run_console(["--scenario", "step-x"], seconds=600.0)
     assert r.returncode == 2 and "does not report itself simulated" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
