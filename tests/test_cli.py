@@ -169,8 +169,19 @@ def test_bad_key_files_are_one_line_and_exit_2(tmp_path, command):
         assert "Traceback" not in r.stderr and not r.stdout
 
 
+def test_unauthenticated_and_a_key_file_contradict_each_other(tmp_path):
+    key = tmp_path / "robot.key"
+    rada("keygen", str(key))
+    r = rada("hardware", "--telemetry-port", "0", "--robot", "127.0.0.1:9", "--port", "0",
+             "--key-file", str(key), "--unauthenticated", check=False)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "--unauthenticated and --key-file contradict" in r.stderr and not r.stdout
+
+
 @pytest.mark.parametrize("flags, words", [
     (("--loss", "1.5"), "--loss: a probability in [0, 1]"),
+    (("--watchdog-deg", "0"), "--watchdog-deg: an angle in (0, 90]"),
+    (("--watchdog-s", "-2"), "--watchdog-s: must be a finite number >= 0"),
     (("--loss", "x"), "--loss: not a number"),
     (("--latency", "-5"), "--latency: must be a finite number >= 0"),
     (("--jitter", "inf"), "--jitter: must be a finite number >= 0"),

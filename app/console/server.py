@@ -202,6 +202,9 @@ def run_hardware(args) -> int:
     from app.plants import plant_profile
     from rada_model.parameter_sets import parameter_set
     robot = parse_hostport(args.robot)
+    if getattr(args, "unauthenticated", False) and args.key_file is not None:
+        raise ValueError("--unauthenticated and --key-file contradict each other: a key "
+                         "authenticates the link")
     key = load_key(args.key_file)  # a bad key file: one line, exit 2, before anything starts
     shadow = plant_profile(getattr(args, "profile", None))  # the shadow's plant
     spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
