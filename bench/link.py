@@ -5,7 +5,7 @@ Python (the console and the emulator): ``Endpoint.seal`` of a telemetry packet a
 (decoding every check, the tag or CRC, the session binding, sequencing, counting): what a
 receiving thread does per datagram. The datagrams are consecutive packets of one session, so
 every one is accepted. C (the robot, ``static/c/rada_link.c`` built with ``-O2``):
-``rada_telemetry_encode`` and ``rada_command_decode`` (``bench/link_bench.c``; skipped without
+``rada_telemetry_encode`` and ``rada_packet_decode`` (``bench/link_bench.c``; skipped without
 a C compiler).
 
 Best of ``--repeats`` runs of ``--n`` packets each, microseconds per packet (CPU time in C).
@@ -55,9 +55,10 @@ def python_costs(key: bytes | None, n: int) -> dict[str, float]:
     for name, receives, make in (("telemetry", PacketType.TELEMETRY, telemetry),
                                  ("command", PacketType.COMMAND, command)):
         packets = [make(k) for k in range(n)]
+        still = lambda: 0.0  # noqa: E731  (one instant: the cost, not the age, is measured)
         sender = Endpoint(PacketType.COMMAND if receives is PacketType.TELEMETRY
-                          else PacketType.TELEMETRY, key)
-        receiver = Endpoint(receives, key)
+                          else PacketType.TELEMETRY, key, clock=still)
+        receiver = Endpoint(receives, key, clock=still)
         # as after one exchange: the first datagram echoes the receiver's challenge
         sender.peer_challenge = receiver.my_challenge
         t0 = time.perf_counter()

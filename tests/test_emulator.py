@@ -195,22 +195,35 @@ def test_ideal_profile_is_noise_free_and_reality_is_not():
 
 def test_reference_rules_without_sockets():
     robot = EmulatedRobot("ideal")
+    refs, flags = robot.references(None, None, 0.5)  # at start-up: no command yet
+    np.testing.assert_array_equal(refs, np.zeros(5))
+    assert flags == Flag.HEARTBEAT_LOST  # and not COMMANDED: last_command_seq means nothing
     cmd = CommandPacket(0.4, 0.2, -0.1, seq=7)
     refs, flags = robot.references(cmd, 1.0, 1.0 + HEARTBEAT_TIMEOUT_S)
     np.testing.assert_array_equal(refs, [0, 0, 0.4, 0.2, -0.1])
-    assert flags == Flag(0)
+    assert flags == Flag.COMMANDED
     refs, flags = robot.references(cmd, 1.0, 1.0 + HEARTBEAT_TIMEOUT_S + 0.01)
     np.testing.assert_array_equal(refs, [0, 0, 0.4, 0, 0])  # heading held, velocities zero
-    assert flags == Flag.HEARTBEAT_LOST
+    assert flags == Flag.HEARTBEAT_LOST | Flag.COMMANDED
+    # keyed: the command holds at most HOLD_S after the robot drew the challenge it echoes
+    refs, flags = robot.references(cmd, 1.0, 1.2, drawn_at=1.2 - 0.34)  # drawn 0.34 s ago
+    assert flags == Flag.COMMANDED and refs[3] == 0.2
+    refs, flags = robot.references(cmd, 1.0, 1.2, drawn_at=1.2 - 0.36)  # 0.36 s: no longer
+    assert flags == Flag.HEARTBEAT_LOST | Flag.COMMANDED and refs[3] == 0.0
     refs, flags = robot.references(CommandPacket(0.1, 0.9, -0.6), 2.0, 2.0)
     np.testing.assert_array_equal(refs, [0, 0, 0.1, VELOCITY_LIMIT, -VELOCITY_LIMIT])
-    assert flags == Flag.REFS_CLAMPED
+    assert flags == Flag.REFS_CLAMPED | Flag.COMMANDED
+    refs, flags = robot.references(CommandPacket(4.0, 0.1, 0.0), 2.0, 2.0)  # yaw: +-pi
+    np.testing.assert_array_equal(refs, [0, 0, math.pi, 0.1, 0.0])
+    assert flags == Flag.REFS_CLAMPED | Flag.COMMANDED
+    refs, flags = robot.references(CommandPacket(-math.pi, 0.1, 0.0), 2.0, 2.0)  # at the limit
+    assert refs[2] == -math.pi and flags == Flag.COMMANDED
     refs, flags = robot.references(CommandPacket(0.3, 0.4, 0.1, stop=True), 3.0, 3.0)
     np.testing.assert_array_equal(refs, np.zeros(5))  # stop: everything zero, yaw included
-    assert flags == Flag(0)
-    refs, flags = robot.references(None, None, 4.0)
+    assert flags == Flag.COMMANDED
+    refs, flags = robot.references(cmd, 1.0, 4.0)
     np.testing.assert_array_equal(refs, np.zeros(5))  # held heading is the stop's 0
-    assert flags == Flag.HEARTBEAT_LOST
+    assert flags == Flag.HEARTBEAT_LOST | Flag.COMMANDED
 
 
 # ---------------------------------------------------------------------------- live, in a thread
@@ -419,6 +432,16 @@ def test_subprocess_signal_exits_zero_quickly(sig):
     (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--duration", "-1"], "--duration"),
     (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--duration", "nan"], "--duration"),
     (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--seed", "1.5"], "--seed"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--watchdog-deg", "0"],
+     "--watchdog-deg: an angle in (0, 90]"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--watchdog-deg", "120"],
+     "--watchdog-deg: an angle in (0, 90]"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--watchdog-deg", "x"],
+     "--watchdog-deg: not a number"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--watchdog-s", "-1"],
+     "--watchdog-s: must be a finite number >= 0"),
+    (["--telemetry-to", "127.0.0.1:9100", "--listen", "0", "--watchdog-s", "inf"],
+     "--watchdog-s: must be a finite number >= 0"),
 ])
 def test_bad_flags_raise_value_error(argv, match):
     args = _parse(argv)
@@ -437,11 +460,16 @@ def test_good_flags_and_config():
     assert (c.listen_host, c.listen_port, c.profile, c.controller, c.duration) == (
         "0.0.0.0", 9101, "reality", "lqg", None)
     assert c.key is None and not c.impaired and c.impairments() == (None, None)
+    assert (c.watchdog_deg, c.watchdog_s) == (6.0, 10.0)  # the documented defaults
+    c = config_from_args(_parse(["--telemetry-to", "h:1", "--listen", "0", "--watchdog-deg",
+                                 "12.5", "--watchdog-s", "0"]))
+    assert (c.watchdog_deg, c.watchdog_s) == (12.5, 0.0)
     for bad in (dict(profile="real"), dict(controller="lqr"), dict(listen_port=-1),
                 dict(telemetry_to=("h", 0)), dict(telemetry_to="h:1"), dict(duration=0.0),
                 dict(seed=-1), dict(key=b""), dict(key="k" * 32), dict(loss=1.5),
                 dict(latency_s=-0.001), dict(jitter_s=math.nan),
-                dict(stats_json="/nonexistent/s.json")):
+                dict(stats_json="/nonexistent/s.json"), dict(watchdog_deg=0.0),
+                dict(watchdog_deg=91.0), dict(watchdog_s=-1.0), dict(watchdog_s=math.nan)):
         kw = dict(telemetry_to=("127.0.0.1", 9100), listen_port=0) | bad
         with pytest.raises(ValueError):
             EmulatorConfig(**kw).validate()

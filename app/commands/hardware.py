@@ -31,6 +31,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the link's shared key (`rada keygen FILE`; the robot needs the "
                              "same file): tag every command, accept only authenticated, fresh "
                              "telemetry")
+    parser.add_argument("--unauthenticated", action="store_true",
+                        help="without --key-file, drive a robot that does not report itself "
+                             "simulated anyway (refused by default: anyone on the network could "
+                             "drive it too)")
     parser.add_argument("--mocap", metavar="TYPE[:HOST]",
                         help="motion capture beside the robot: mock, vrpn, optitrack (NatNet), "
                              "vicon or qualisys with its HOST (the [mocap] extra), or "
@@ -62,12 +66,16 @@ def run(args: argparse.Namespace) -> int:
     from app.plants import plant_profile
     from rada_model.parameter_sets import parameter_set
     robot = parse_hostport(args.robot)
+    if getattr(args, "unauthenticated", False) and args.key_file is not None:
+        raise ValueError("--unauthenticated and --key-file contradict each other: a key "
+                         "authenticates the link")
     key = load_key(args.key_file)  # a bad key file: one line, exit 2, before anything starts
     shadow = plant_profile(getattr(args, "profile", None))  # the shadow's plant
     spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
                        record_split=args.record_split, telemetry_port=args.telemetry_port,
                        robot=robot, key=key, mocap=args.mocap, mocap_body=args.mocap_body,
-                       plants={shadow.name: shadow} if shadow else None).validate()
+                       plants={shadow.name: shadow} if shadow else None,
+                       unauthenticated=bool(getattr(args, "unauthenticated", False))).validate()
     if key is None:
         print(unkeyed_warning(args.telemetry_port), file=sys.stderr, flush=True)
     if getattr(args, "scenario", None):  # headless: no browser, exits when the script is done
@@ -80,10 +88,17 @@ def run(args: argparse.Namespace) -> int:
                 f"{c.session.info.get('telemetry_port')}, robot {robot[0]}:{robot[1]}, link "
                 f"{auth}): {c.url}")
 
-    console = run_console(spec, args.host, args.port, args.light, args.duration, banner)
+    def refused(c) -> str:
+        snap = c.session.latest
+        return snap.refused if snap is not None else ""
+
+    console = run_console(spec, args.host, args.port, args.light, args.duration, banner,
+                          refused)
     f = console.session.final
     reasons = ", ".join(f"{r} {n}" for r, n in f.get("dropped_by", {}).items())
     print(f"RADA console stopped: {f.get('accepted', 0)} telemetry packets accepted, "
           f"{f.get('dropped', 0)} dropped{f' ({reasons})' if reasons else ''}, "
           f"{f.get('lost', 0)} lost, {f.get('packets_logged', 0)} logged", flush=True)
+    if refused(console):
+        raise ValueError(refused(console))  # one line, exit 2: nothing was commanded
     return 0

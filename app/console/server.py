@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ipaddress
 import sys
+import time
 from dataclasses import dataclass
 
 from app import runtime
@@ -120,10 +121,12 @@ def start_console(spec: SessionSpec, host: str = LOOPBACK, port: int = 8080,
 
 
 def run_console(spec: SessionSpec, host: str, port: int, light: bool,
-                duration: float | None, banner) -> Console:
+                duration: float | None, banner, refused=None) -> Console:
     """Run a console until Ctrl-C, SIGTERM or the end of ``duration``; returns it stopped.
 
-    ``banner(console)`` gives the line printed once it is up.
+    ``banner(console)`` gives the line printed once it is up; ``refused(console)``, if given,
+    is asked every 0.1 s and a non-empty answer (why the session refused to go on) stops the
+    console too.
     """
     warning = host_warning(host)
     if warning:
@@ -137,7 +140,14 @@ def run_console(spec: SessionSpec, host: str, port: int, light: bool,
             if spec.record:
                 print(f"recording to {recording_banner(spec.record, spec.record_split)}",
                       flush=True)
-            stop.wait(duration)  # until a signal, or the end of --duration
+            if refused is None:
+                stop.wait(duration)  # until a signal, or the end of --duration
+            else:
+                end = None if duration is None else time.monotonic() + duration
+                while not refused(console):
+                    left = 0.1 if end is None else min(0.1, end - time.monotonic())
+                    if left <= 0 or stop.wait(left):
+                        break
         finally:
             console.close()
     return console

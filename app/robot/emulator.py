@@ -35,6 +35,7 @@ from app.link.keys import load_key
 from app.link.protocol import (
     HEARTBEAT_TIMEOUT_S,
     TELEMETRY_RATE_HZ,
+    YAW_REF_LIMIT,
     CommandPacket,
     Flag,
     PacketType,
@@ -42,6 +43,7 @@ from app.link.protocol import (
     commanded_refs,
 )
 from app.link.sockets import CommandReceiver, TelemetrySender, parse_hostport
+from app.robot.onboard import WATCHDOG_DEG, WATCHDOG_S, Onboard
 from controllers import registry
 from rada_model.names import Output
 from rada_model.profiles import PROFILE_NAMES, Profile, load_profile
@@ -80,10 +82,12 @@ class EmulatedRobot:
     References and the deadman, robot side: each period the references in force come from the
     last accepted command through :func:`app.link.protocol.commanded_refs`:
 
-    * a fresh command (accepted within :data:`app.link.protocol.HEARTBEAT_TIMEOUT_S` = 0.25 s) gives
-      (psi_ref, xdot_ref, ydot_ref); the velocity references are clamped to +-:data:`VELOCITY_LIMIT`
-      (0.5 m/s) each, and :attr:`Flag.REFS_CLAMPED` is set in every period where clamping changed
-      them;
+    * a fresh command (accepted within :data:`app.link.protocol.HEARTBEAT_TIMEOUT_S` = 0.25 s,
+      and with a key echoing a challenge the emulator drew at most :data:`app.link.protocol.HOLD_S`
+      = 0.35 s ago) gives (psi_ref, xdot_ref, ydot_ref); the velocity references are clamped to
+      +-:data:`VELOCITY_LIMIT` (0.5 m/s) each and the yaw reference to
+      +-:data:`app.link.protocol.YAW_REF_LIMIT` (pi), and :attr:`Flag.REFS_CLAMPED` is set in
+      every period where clamping changed them;
     * a ``stop`` command brings every reference to zero, the yaw reference included (the protocol's
       definition of ``stop``);
     * **a lost heartbeat** (no command yet, or none for more than 0.25 s) sets
@@ -96,7 +100,8 @@ class EmulatedRobot:
     When the mast falls past the simulator's fall limit (or the state diverges: any
     ``Simulator.status`` other than ``'ok'``) the motors stop: all-zero motor commands and U from
     then on, :attr:`Flag.FALLEN` set, telemetry still sent at 100 Hz with the last measured state.
-    :attr:`Flag.ARMED` and :attr:`Flag.SIMULATED` are always set.
+    :attr:`Flag.ARMED` and :attr:`Flag.SIMULATED` are always set. Controller updates, rollbacks
+    and the watchdog are :class:`app.robot.onboard.Onboard`'s, at each period's start.
 
     Parameters
     ----------
@@ -114,7 +119,8 @@ class EmulatedRobot:
     """
 
     def __init__(self, profile: str = "reality", controller: str = "lqg", seed: int = 0,
-                 initial_state=None, heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S) -> None:
+                 initial_state=None, heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S,
+                 watchdog_deg: float = WATCHDOG_DEG, watchdog_s: float = WATCHDOG_S) -> None:
         from controllers.closed_loop import ClosedLoop
         from rada_model.parameter_sets import parameter_set
         from rada_model.simulator import SimConfig, Simulator
@@ -130,6 +136,8 @@ class EmulatedRobot:
         plant = Simulator(self.profile.params, self.config, self.profile.camera, self.seed,
                           state0=initial_state)
         self.loop = ClosedLoop(registry.build(controller, nominal, role="onboard"), plant)
+        self.onboard = Onboard(self.loop, controller, watchdog_deg, watchdog_s)
+        """Its controllers: the built-in one, updates, rollbacks, the watchdog."""
         self.sim = plant
         self.heartbeat_timeout = float(heartbeat_timeout)
         self._rng = np.random.default_rng([self.seed, 0xBA77])  # battery readings
@@ -145,9 +153,9 @@ class EmulatedRobot:
         return self.sim.status != "ok"
 
     def references(self, command: CommandPacket | None, received_at: float | None,
-                   now: float) -> tuple[np.ndarray, Flag]:
+                   now: float, drawn_at: float | None = None) -> tuple[np.ndarray, Flag]:
         """The five references in force now and the reference flags (HEARTBEAT_LOST,
-        REFS_CLAMPED); updates the held heading.
+        REFS_CLAMPED, COMMANDED); updates the held heading.
 
         Parameters
         ----------
@@ -155,25 +163,29 @@ class EmulatedRobot:
             The last accepted command and its arrival time (``None`` before any).
         now
             The current time, same clock as ``received_at`` [s].
+        drawn_at
+            With a key: when the emulator drew the challenge the command echoes
+            (``Reception.echo_drawn_at``); ``None`` unkeyed.
         """
-        cmd, lost = commanded_refs(command, received_at, now, self.heartbeat_timeout)
+        cmd, lost = commanded_refs(command, received_at, now, self.heartbeat_timeout, drawn_at)
         refs = np.zeros(5)
-        flags = Flag(0)
+        flags = Flag.COMMANDED if command is not None else Flag(0)
         if lost:
             flags |= Flag.HEARTBEAT_LOST
             refs[Output.PSI] = self._psi_held  # hold the heading, zero the velocities
         else:
             psi, xd, yd = (float(v) for v in cmd)
+            pc = min(max(psi, -YAW_REF_LIMIT), YAW_REF_LIMIT)
             xc = min(max(xd, -VELOCITY_LIMIT), VELOCITY_LIMIT)
             yc = min(max(yd, -VELOCITY_LIMIT), VELOCITY_LIMIT)
-            if xc != xd or yc != yd:
+            if (pc, xc, yc) != (psi, xd, yd):
                 flags |= Flag.REFS_CLAMPED
-            refs[Output.PSI], refs[Output.XDOT], refs[Output.YDOT] = psi, xc, yc
-            self._psi_held = psi
+            refs[Output.PSI], refs[Output.XDOT], refs[Output.YDOT] = pc, xc, yc
+            self._psi_held = pc
         return refs, flags
 
     def period(self, command: CommandPacket | None, received_at: float | None,
-               now: float) -> Telemetry:
+               now: float, drawn_at: float | None = None) -> Telemetry:
         """One control period: references, controller, mixing, telemetry, then one plant step.
 
         The telemetry carries the measurement the controller used this period and the commands
@@ -185,13 +197,15 @@ class EmulatedRobot:
             The last accepted command and its arrival time (``None`` before any).
         now
             The emulator's clock [s]; also the telemetry's timestamp.
+        drawn_at
+            Keyed: when the challenge the command echoes was drawn (see :meth:`references`).
 
         Returns
         -------
         Telemetry
             The packet to send for this period (its ``seq`` is the sender's business).
         """
-        refs, flags = self.references(command, received_at, now)
+        refs, flags = self.references(command, received_at, now, drawn_at)
         flags |= Flag.ARMED | Flag.SIMULATED
         true_v = self.profile.batteries(self.k * self.config.dt)
         reported_v = true_v
@@ -199,6 +213,7 @@ class EmulatedRobot:
             noise = self._rng.standard_normal(2) * self.profile.battery_noise_std
             reported_v = np.maximum(true_v + noise, 0.0)
         was_fallen = self.fallen
+        self.onboard.begin_period(now, refs)  # updates, rollbacks, the watchdog: at this boundary
         period = self.loop.step(refs, true_v)  # a fallen mast: motors stopped
         if was_fallen:
             flags |= Flag.FALLEN
@@ -206,10 +221,16 @@ class EmulatedRobot:
             self.fall_period = self.k
         telemetry = Telemetry(
             y=period.y, positions=period.positions, U=period.U, motors=period.motors, refs=refs,
-            batteries=reported_v, controller=self.controller_name, flags=flags,
-            last_command_seq=command.seq if command is not None else 0, timestamp=now)
+            batteries=reported_v, controller=self.onboard.name, flags=flags,
+            last_command_seq=command.seq if command is not None else 0, timestamp=now,
+            **self.onboard.fields())
         self.k += 1
         return telemetry
+
+    def take(self, packet) -> None:
+        """An accepted packet of the console's stream other than a command (an update chunk, a
+        rollback request), from the receiver's thread: taken at the next period's start."""
+        self.onboard.take(packet)
 
 
 # ---------------------------------------------------------------------------- configuration
@@ -293,6 +314,10 @@ class EmulatorConfig:
         (:meth:`impairments`).
     stats_json
         Write the command link's counters here at exit (``--stats-json``), or ``None``.
+    watchdog_deg, watchdog_s
+        The watchdog after a controller update (``--watchdog-deg``, ``--watchdog-s``): a
+        |roll| or |pitch| beyond ``watchdog_deg`` within ``watchdog_s`` of the swap rolls back
+        to the previous controller (``app.robot.onboard``; 0 s: off).
     """
 
     telemetry_to: tuple[str, int]
@@ -307,6 +332,8 @@ class EmulatorConfig:
     latency_s: float = 0.0
     jitter_s: float = 0.0
     stats_json: str | None = None
+    watchdog_deg: float = WATCHDOG_DEG
+    watchdog_s: float = WATCHDOG_S
 
     @property
     def impaired(self) -> bool:
@@ -356,6 +383,13 @@ class EmulatorConfig:
         Impairment(self.loss, self.latency_s, self.jitter_s)  # ValueError naming the setting
         if self.stats_json is not None:
             check_output_file(self.stats_json, "stats file")
+        for name, v, lo in (("watchdog limit", self.watchdog_deg, "> 0 deg"),
+                            ("watchdog time", self.watchdog_s, ">= 0 s")):
+            if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                    or v < 0 or (v == 0 and name == "watchdog limit")):
+                raise ValueError(f"{name} must be a finite number {lo}, got {v!r}")
+        if self.watchdog_deg > 90:
+            raise ValueError(f"watchdog limit must be at most 90 deg, got {self.watchdog_deg}")
         return self
 
 
@@ -390,7 +424,8 @@ class RobotEmulator:
     def __init__(self, config: EmulatorConfig, initial_state=None) -> None:
         self.config = config.validate()
         self.robot = EmulatedRobot(config.profile, config.controller, config.seed,
-                                   initial_state)
+                                   initial_state, watchdog_deg=config.watchdog_deg,
+                                   watchdog_s=config.watchdog_s)
         compile_kernels(self.robot.sim.params)  # before the clock starts, not in period one
         self._t0 = time.monotonic()
         self.periods = 0
@@ -402,7 +437,7 @@ class RobotEmulator:
         self.elapsed = 0.0
         """Emulator clock at the end of the run [s]."""
         host, port = config.telemetry_to
-        self.endpoint = Endpoint(PacketType.COMMAND, config.key)
+        self.endpoint = Endpoint(PacketType.COMMAND, config.key, clock=self.clock)
         """The robot's end of the link, shared by the receiver and the sender."""
         tel_net, cmd_net = config.impairments()
         self.impairments = {"telemetry": tel_net, "commands": cmd_net}
@@ -411,8 +446,9 @@ class RobotEmulator:
                                       impairment=tel_net)  # ValueError: unresolvable host
         try:
             self.receiver = CommandReceiver(config.listen_port, config.listen_host,
-                                            clock=self.clock, endpoint=self.endpoint,
-                                            impairment=cmd_net, realtime=True)
+                                            on_packet=self._on_packet, clock=self.clock,
+                                            endpoint=self.endpoint, impairment=cmd_net,
+                                            realtime=True)
         except OSError as e:
             self.sender.close()
             raise ValueError(f"cannot listen on "
@@ -421,6 +457,11 @@ class RobotEmulator:
         except BaseException:
             self.sender.close()
             raise
+
+    def _on_packet(self, packet, recv_time: float) -> None:
+        """The receiver's thread: updates and rollbacks go to the robot's next period (the
+        commands it reads with ``latest_packet`` at each period's start)."""
+        self.robot.take(packet)
 
     def clock(self) -> float:
         """The emulator's clock: seconds since it was created (monotonic)."""
@@ -441,8 +482,8 @@ class RobotEmulator:
     def link_line(self) -> str:
         """One line on the link's security and network (printed after the ready line)."""
         c = self.config
-        auth = ("commands authenticated (HMAC-SHA256 tags, session-bound)" if c.key is not None
-                else "NOT authenticated (no --key-file)")
+        auth = ("commands authenticated (HMAC-SHA256 tags, session-bound, at most 0.3 s old)"
+                if c.key is not None else "NOT authenticated (no --key-file)")
         net = "no impairment"
         if c.impaired:
             net = (f"lossy network both ways: loss {100 * c.loss:g} %, latency "
@@ -459,10 +500,16 @@ class RobotEmulator:
         if tel is not None:
             net = (f"; the lossy network lost {tel.lost} telemetry packets and {cmd.lost} "
                    f"commands")
+        events = [e[1] for e in self.robot.onboard.events]
+        swaps = ""
+        if events:
+            swaps = (f"; controller updates swapped in: {events.count('update')}, rolled back: "
+                     f"{events.count('rollback')} on request, {events.count('watchdog')} by "
+                     f"the watchdog")
         return (f"RADA robot emulator stopped after {self.elapsed:.1f} s: {self.periods} periods, "
                 f"{self.missed} missed deadlines, {self.sender.sent} telemetry packets sent, "
                 f"{rx.accepted} commands accepted, {rx.dropped_total} dropped"
-                f"{f' ({reasons})' if reasons else ''}, {rx.gaps} lost{net}{fall}")
+                f"{f' ({reasons})' if reasons else ''}, {rx.gaps} lost{net}{swaps}{fall}")
 
     def run(self, stop: threading.Event) -> int:
         """The fixed-rate loop: until ``stop`` is set or the duration is over. Returns 0.
@@ -478,8 +525,8 @@ class RobotEmulator:
             now = self.clock()
             if duration is not None and now >= duration:
                 break
-            command, received_at = receiver.latest()
-            telemetry = robot.period(command, received_at, now)
+            command, received_at, drawn_at = receiver.latest_packet()
+            telemetry = robot.period(command, received_at, now, drawn_at)
             try:
                 sender.send(telemetry)  # a failed sendto is counted by the sender, not raised
             except ValueError:
@@ -514,7 +561,8 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
                  on_ready: Callable[[RobotEmulator], object] | None = None,
                  initial_state=None, quiet: bool = False, *, key: bytes | None = None,
                  loss: float = 0.0, latency_s: float = 0.0, jitter_s: float = 0.0,
-                 stats_json: str | None = None) -> int:
+                 stats_json: str | None = None, watchdog_deg: float = WATCHDOG_DEG,
+                 watchdog_s: float = WATCHDOG_S) -> int:
     """Run the robot emulator until ``duration`` is over, ``stop_event`` is set, or SIGTERM /
     SIGINT arrives (handlers are installed only when called from the main thread).
 
@@ -547,7 +595,7 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
         Test-only: the plant's initial 18-state, e.g. a mast started tilted far.
     quiet
         Do not print the ready, link and summary lines (nor the unkeyed warning).
-    key, loss, latency_s, jitter_s, stats_json
+    key, loss, latency_s, jitter_s, stats_json, watchdog_deg, watchdog_s
         See :class:`EmulatorConfig`.
 
     Returns
@@ -563,7 +611,8 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
     config = EmulatorConfig(telemetry_to=telemetry_to, listen_port=listen_port,
                             profile=profile, seed=seed, duration=duration,
                             listen_host=listen_host, controller=controller, key=key, loss=loss,
-                            latency_s=latency_s, jitter_s=jitter_s, stats_json=stats_json)
+                            latency_s=latency_s, jitter_s=jitter_s, stats_json=stats_json,
+                            watchdog_deg=watchdog_deg, watchdog_s=watchdog_s)
     return run_config(config, stop_event, on_ready, initial_state, quiet)
 
 
@@ -603,7 +652,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
     ``--telemetry-to HOST:PORT`` (required), ``--listen PORT`` (required), ``--profile``
     ideal|reality, ``--seed N``, ``--duration S``, ``--controller`` lqg|pid|lqg-split,
-    ``--key-file FILE``, ``--loss P``, ``--latency MS``, ``--jitter MS``, ``--stats-json FILE``.
+    ``--key-file FILE``, ``--loss P``, ``--latency MS``, ``--jitter MS``, ``--stats-json FILE``,
+    ``--watchdog-deg D``, ``--watchdog-s S``.
     The addresses, numbers and files are checked by :func:`run` (``ValueError``), not
     by argparse.
     """
@@ -638,6 +688,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--stats-json", metavar="FILE", default=None,
                         help='write the command link\'s counters at exit: {"accepted": N, '
                              '"dropped": {"<reason>": N, ...}}')
+    parser.add_argument("--watchdog-deg", default=str(WATCHDOG_DEG), metavar="D",
+                        help="after a controller update, roll back to the previous controller "
+                             f"if |roll| or |pitch| passes D degrees (default {WATCHDOG_DEG:g})")
+    parser.add_argument("--watchdog-s", default=str(WATCHDOG_S), metavar="S",
+                        help="... within S seconds of the swap (default "
+                             f"{WATCHDOG_S:g}; 0: no watchdog)")
     return parser
 
 
@@ -700,12 +756,17 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
             stats_json = check_output_file(args.stats_json, "stats file")
         except ValueError as e:
             raise ValueError(f"--stats-json: {e}") from None
+    watchdog_deg = _number(args, "watchdog_deg", "--watchdog-deg")
+    if not 0 < watchdog_deg <= 90:
+        raise ValueError(f"--watchdog-deg: an angle in (0, 90] degrees, got {args.watchdog_deg}")
+    watchdog_s = _number(args, "watchdog_s", "--watchdog-s")
     key = load_key(args.key_file)
     config = EmulatorConfig(telemetry_to=telemetry_to, listen_port=listen_port,
                             profile=args.profile, seed=seed, duration=duration,
                             listen_host=listen_host, controller=args.controller, key=key,
                             loss=loss, latency_s=latency_s, jitter_s=jitter_s,
-                            stats_json=stats_json)
+                            stats_json=stats_json, watchdog_deg=watchdog_deg,
+                            watchdog_s=watchdog_s)
     return config.validate()
 
 
