@@ -38,20 +38,20 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from app.console import commands as cm  # noqa: E402
-from app.console.hardware import HardwareCore  # noqa: E402
-from app.console.loop import Session  # noqa: E402
-from app.link.keys import write_key_file  # noqa: E402
-from app.link.protocol import CommandPacket, RollbackRequest, UpdateState  # noqa: E402
-from app.link.update import split  # noqa: E402
-from app.robot.emulator import EmulatedRobot  # noqa: E402
-from app.robot.onboard import WATCHDOG_DEG  # noqa: E402
-from controllers import registry  # noqa: E402
-from controllers.onboard import blob_for, encode_blob  # noqa: E402
-from controllers.weights import preset_data  # noqa: E402
-from rada_model.parameter_sets import parameter_set  # noqa: E402
+from app.console import commands as cm
+from app.console.hardware import HardwareCore
+from app.console.loop import Session
+from app.link.keys import write_key_file
+from app.link.protocol import CommandPacket, RollbackRequest, UpdateState
+from app.link.update import split
+from app.robot.emulator import EmulatedRobot
+from app.robot.onboard import WATCHDOG_DEG
+from controllers import registry
+from controllers.onboard import blob_for, encode_blob
+from controllers.weights import preset_data
+from rada_model.parameter_sets import parameter_set
 
 PARAMS = parameter_set("table-4.5")
 CRUISE = CommandPacket(0.0, 0.2, 0.0)

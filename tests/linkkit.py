@@ -23,7 +23,6 @@ from hypothesis import settings
 from hypothesis import strategies as st
 
 from app.link.auth import Endpoint, Reception
-from app.link.update import split
 from app.link.protocol import (
     AGE_BOUND_S,
     DECODE_REASONS,
@@ -49,6 +48,7 @@ from app.link.protocol import (
     packet_fields,
     packet_size,
 )
+from app.link.update import split
 from controllers import registry
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -106,15 +106,6 @@ def reason_of(data, key: bytes | None = None, expects: PacketType | None = None)
         decode_frame(data, key, expects)
     assert ei.value.reason in DECODE_REASONS
     return ei.value.reason
-
-
-def wait_until(pred, timeout: float = 5.0, step: float = 0.002) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
 
 
 def splitmix64(seed: int):

@@ -23,15 +23,14 @@ import numpy as np
 import pytest
 
 from app.link.auth import Endpoint
-from controllers import registry
 from app.link.protocol import (
     DROP_REASONS,
-    UPDATE_REASONS,
-    UPDATE_REASON_CODES,
     KEY_SIZE,
     SEQ_MOD,
     TELEMETRY_SIZE,
     TELEMETRY_TAGGED_SIZE,
+    UPDATE_REASON_CODES,
+    UPDATE_REASONS,
     CommandPacket,
     Flag,
     PacketType,
@@ -42,11 +41,12 @@ from app.link.protocol import (
     decode_frame,
 )
 from app.link.sockets import CommandSender, TelemetryReceiver
+from controllers import registry
 from tests.helpers import free_udp_port
 from tests.linkkit import (
     CORPUS_KEY,
-    Relay,
     KEY,
+    Relay,
     link_corpus,
     make_command,
     make_telemetry,
@@ -411,7 +411,7 @@ def parse_words(line: str) -> list:
     conv = {"command": (int, float, float, float, float, int, int, float),
             "update": (int, float, int, int, int, int, int, int, str),
             "rollback": (int, float, int, int)}[w[1]]
-    return w[:2] + [f(x) for f, x in zip(conv, w[2:])]
+    return w[:2] + [f(x) for f, x in zip(conv, w[2:], strict=True)]
 
 
 @pytest.mark.parametrize("build", list(BUILDS))

@@ -21,7 +21,7 @@ from app.link.update import split
 from app.robot.onboard import Onboard
 from controllers.closed_loop import ClosedLoop
 from controllers.onboard import BlobError, blob_for, decode_blob, load_blob, update_id
-from tests.test_c_link import BUILDS, CC, HARNESS, LIB, Harness, compile_c, run_batch
+from tests.test_c_link import BUILDS, CC, HARNESS, LIB, compile_c, run_batch
 from tests.test_onboard_swap import weak_pid
 
 pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler (cc) on PATH")
@@ -77,7 +77,7 @@ def test_the_c_checks_agree_with_python_on_every_blob(params, harness, build):
     lines = [f"parse {b.hex()} {int(uid is not None)} {uid or 0}" for _, b, uid in corpus]
     out = run_batch(harness[build], lines)
     verdicts = {name: python_verdict(b, uid) for name, b, uid in corpus}
-    assert dict(zip(verdicts, (int(a.split()[1]) for a in out))) == verdicts
+    assert dict(zip(verdicts, (int(a.split()[1]) for a in out), strict=True)) == verdicts
     reasons = {UPDATE_REASON_CODES[r] for r in ("id", "format", "size", "period", "nonfinite",
                                                 "bounds", "form", "unstable")}
     assert set(verdicts.values()) == reasons | {0}  # every check exercised, both ways
@@ -177,7 +177,7 @@ def test_the_c_robot_runs_the_same_controllers_period_by_period(params, harness,
     family = {update_id(blob_for(n, params)): n for n in ("pid", "lqg-split")}
     family[update_id(weak_pid(params))] = "pid"
     states = []
-    for k, (a, p) in enumerate(zip(out, py)):
+    for k, (a, p) in enumerate(zip(out, py, strict=True)):
         w = a.split()[1:]
         c_cmd = np.array(list(map(float, w[:13])))
         np.testing.assert_allclose(c_cmd, np.array(p[:13], dtype=float), rtol=1e-9, atol=1e-6,
@@ -208,7 +208,7 @@ def test_the_onboard_example_takes_updates_from_the_console(params, tmp_path):
     from app.link.keys import write_key_file
     from controllers import lqg
     from controllers.export import cpp_header
-    from tests.test_c_link import STRICT, C_DIR, _free_port
+    from tests.test_c_link import C_DIR, STRICT, _free_port
     d = lqg.design(params, "lqg")
     (tmp_path / "lqg.h").write_text(cpp_header("lqg", d.A_lqg, d.B_lqg, d.C_lqg, d.D_lqg, d.Ts,
                                                d.states, d.inputs, d.outputs))

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import struct
 
-import numpy as np
 import pytest
 
 from app.console import commands as cm
@@ -20,7 +19,7 @@ from app.link.protocol import PacketType, UpdateState
 from app.link.sockets import CommandReceiver, TelemetrySender
 from app.robot.emulator import EmulatedRobot
 from app.snapshot import Health
-from controllers.onboard import blob_for, encode_blob, update_id
+from controllers.onboard import blob_for, update_id
 from tests.test_hardware import DT, FakeClock, free_udp_port, wait
 from tests.test_onboard_swap import weak_pid
 

@@ -15,14 +15,14 @@ from hypothesis import strategies as st
 
 from app.link.auth import Endpoint
 from app.link.protocol import (
-    MAX_PACKET_SIZE,
-    PACKET_TYPE,
     COMMAND_SIZE,
     COMMAND_TAGGED_SIZE,
     DECODE_REASONS,
     DROP_REASONS,
     HEADER_SIZE,
     MAGIC,
+    MAX_PACKET_SIZE,
+    PACKET_TYPE,
     PROTOCOL_VERSION,
     SEQ_MOD,
     TAG_SIZE,
@@ -49,16 +49,16 @@ from controllers import registry
 from controllers.closed_loop import Sample
 from rada_model.names import INPUT_NAMES, MOTOR_NAMES, OUTPUT_NAMES, REF_NAMES
 from tests.linkkit import (
-    ROLL,
-    UPD,
     CMD,
     FAST,
     KEY,
     OTHER_KEY,
+    ROLL,
     ROOT,
     TAU,
     TEL,
     U64,
+    UPD,
     command_st,
     encode_any,
     framed_st,
@@ -69,7 +69,6 @@ from tests.linkkit import (
     reason_of,
     reseal,
     telemetry_st,
-    uint32,
     uint64,
     v1_datagram,
     v2_datagram,

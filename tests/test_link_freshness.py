@@ -17,7 +17,6 @@ from app.link.protocol import (
     AGE_BOUND_S,
     CHALLENGE_MEMORY,
     CHALLENGE_PERIOD_S,
-    HEARTBEAT_TIMEOUT_S,
     HOLD_S,
     commanded_refs,
     encode_command,
@@ -45,7 +44,7 @@ def test_challenges_are_redrawn_every_period_on_the_endpoints_clock():
         ep.tick(now[0] + 0.125 * (k + 1))
     got = ep.challenges()
     assert len(got) == CHALLENGE_MEMORY and got[-1][0] == ep.my_challenge
-    assert all(b[1] - a[1] == pytest.approx(0.125) for a, b in zip(got, got[1:]))
+    assert all(b[1] - a[1] == pytest.approx(0.125) for a, b in zip(got, got[1:], strict=False))
     assert len({c for c, _ in got}) == CHALLENGE_MEMORY and 0 not in {c for c, _ in got}
 
 
@@ -211,7 +210,7 @@ def test_the_deadman_holds_at_most_hold_s_after_the_console_sealed_its_last_comm
     line: list[tuple[float, bytes, float]] = []  # (due, datagram, sealed at)
     accepted_sealed: list[float] = []
     moving: list[tuple[float, bool]] = []
-    for k in range(int((1.0 + delay_s + 1.0) / PERIOD)):
+    for _ in range(int((1.0 + delay_s + 1.0) / PERIOD)):
         e.advance(PERIOD)
         d = e.console.seal(make_command(1, seq=e.cseq, xdot_ref=0.3))
         e.cseq += 1

@@ -10,7 +10,6 @@ import pytest
 
 from app.link.keys import KEY_FILE_MODE, read_key_file, write_key_file
 from app.link.protocol import KEY_SIZE
-from tests.linkkit import keys
 
 
 # ---------------------------------------------------------------------------- key files

@@ -13,11 +13,11 @@ from app.link.protocol import DROP_REASONS, CommandPacket, encode_command
 from tests.linkkit import (
     CMD,
     CORPUS_KEY,
-    Ends,
     GARBAGE,
     KEY,
     OTHER_KEY,
     TEL,
+    Ends,
     established,
     link_corpus,
     make_command,
@@ -25,7 +25,6 @@ from tests.linkkit import (
     run_corpus,
     seq_of,
     session_of,
-    uint64,
 )
 
 
@@ -99,7 +98,7 @@ def test_a_robot_restart_reconnects_and_no_replay_is_accepted():
     e = established()
     old_tel = [e.tel() for _ in range(5)]
     old_cmd = [e.cmd() for _ in range(5)]
-    for t, c in zip(old_tel, old_cmd):
+    for t, c in zip(old_tel, old_cmd, strict=True):
         assert (e.to_console(t), e.to_robot(c)) == ("accept", "accept")
     learned = e.console.peer_challenge
     e.restart_robot()
@@ -121,7 +120,7 @@ def test_a_console_restart_reconnects_and_no_replay_is_accepted():
     e = established()
     old_cmd = [e.cmd() for _ in range(5)]
     old_tel = [e.tel() for _ in range(5)]
-    for c, t in zip(old_cmd, old_tel):
+    for c, t in zip(old_cmd, old_tel, strict=True):
         assert (e.to_robot(c), e.to_console(t)) == ("accept", "accept")
     e.restart_console()
     assert e.to_robot(e.cmd()) == "stale_session"  # echoes 0; the robot keeps its peer
@@ -290,7 +289,7 @@ def test_the_corpus_verdicts_are_the_intended_ones(key, seed):
     recs, _ = run_corpus(entries, key)
     dgrams = [e for e in entries if e[0] == "dgram"]
     assert len(recs) == len(dgrams) > 500
-    for i, ((_, d, intent, _), rec) in enumerate(zip(dgrams, recs)):
+    for i, ((_, _d, intent, _), rec) in enumerate(zip(dgrams, recs, strict=True)):
         if intent == GARBAGE:
             assert not rec.accepted, i
         elif isinstance(intent, tuple):

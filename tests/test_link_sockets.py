@@ -23,21 +23,18 @@ from app.link.protocol import (
     Telemetry,
     commanded_refs,
     decode,
-    encode_command,
-    encode_telemetry,
 )
 from app.link.sockets import CommandReceiver, CommandSender, TelemetryReceiver, TelemetrySender
 from app.link.stats import LinkMonitor
+from tests.helpers import wait_until
 from tests.linkkit import (
     CMD,
     KEY,
     TEL,
-    finite,
     make_command,
     make_telemetry,
     patch,
     v1_datagram,
-    wait_until,
     wire,
 )
 
@@ -145,7 +142,8 @@ def test_senders_and_receivers_through_a_lossy_network():
                 if imp.lost == lost_before:
                     kept.append(k + 1)
                 if k % 20 == 19:
-                    wait_until(lambda n=len(kept): rx.stats.received == n)
+                    want = len(kept)
+                    wait_until(lambda want=want: rx.stats.received == want)
             assert tx.sent == 200 and tx.errors == 0
             assert wait_until(lambda: rx.stats.accepted == len(kept))
         s = rx.stats
@@ -186,7 +184,7 @@ def send_paced(sock, rx, datagrams, batch: int = 20) -> None:
         for d in datagrams[i:i + batch]:
             sock.sendto(d, ("127.0.0.1", rx.port))
         n = start + min(i + batch, len(datagrams))
-        assert wait_until(lambda: rx.stats.received >= n), "receiver did not keep up"
+        assert wait_until(lambda n=n: rx.stats.received >= n), "receiver did not keep up"
 
 
 def test_receiver_end_to_end_with_garbage_duplicates_and_late_packets(udp):
@@ -262,7 +260,7 @@ def test_receiver_goes_stale_100_ms_after_the_sender_stops(udp):
         s = rx.stats
         t_last = got.packets[-1][1]
         assert not s.stale and s.age_s < 0.1 and s.rate_hz == 5.0
-        assert wait_until(lambda: rx.stats.stale, timeout=2.0, step=0.001)
+        assert wait_until(lambda: rx.stats.stale, timeout=2.0, interval=0.001)
         became = time.monotonic() - t_last
         assert 0.1 <= became < 0.35
         assert rx.stats.age_s > 0.1
@@ -306,7 +304,7 @@ def test_receiver_survives_a_flood(udp):
             r, last[0] = last[0], rx.stats.received
             return r == last[0]
 
-        assert wait_until(drained, timeout=5.0, step=0.05)
+        assert wait_until(drained, timeout=5.0, interval=0.05)
         udp.sendto(data[n], ("127.0.0.1", rx.port))
         assert wait_until(lambda: rx.stats.last_seq == n)
         elapsed = time.perf_counter() - t0

@@ -15,7 +15,6 @@ from app.link.protocol import (
     UPDATE_MAX_CHUNKS,
     RollbackRequest,
     Telemetry,
-    UpdateChunk,
     UpdateState,
     decode,
     encode_rollback,
