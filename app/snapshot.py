@@ -102,3 +102,11 @@ class Snapshot:
     targets_rev: int = 0
     """The teleop targets' revision (``Teleop.revision``): it changes when the session changed
     them itself, and only then are they written back to the sliders."""
+    script: object | None = None
+    """The step test's (or scripted run's) state: ``app.console.teleop.ScriptStatus`` (waiting,
+    running with its progress, done, or aborted and why), ``None`` before any."""
+    input_source: str = ""
+    """'keyboard' or 'gamepad' while the driver's keys or sticks command the velocities, ''
+    otherwise."""
+    input_pad: str = ""
+    """The name of the driver's gamepad ('' without one)."""

@@ -253,3 +253,210 @@ def test_the_targets_revision_changes_only_when_the_session_changed_them(clock):
     assert bumped(lambda: clock.apply(cm.ThesisStep(1, "x")))  # from rest: the target zeroed
     assert bumped(lambda: clock.tick(120))  # the script's step (at 1 s)
     assert bumped(lambda: clock.apply(cm.ClientGone(1)))  # the driver gone: stopped
+
+
+# ------------------------------------------------------------------ keyboard and gamepad
+def keys(*held, client=1, seq=0):
+    return cm.DriveInput(client, keys=tuple(held), seq=seq)
+
+
+def pad(axes=(0.0, 0.0, 0.0, 0.0), buttons=(0.0,) * 8, client=1, name="pad"):
+    return cm.DriveInput(client, pad=name, axes=tuple(axes), buttons=tuple(buttons))
+
+
+def reports(clock, cmd, n: int, period: float = HB):
+    """``n`` ticks with ``cmd`` reported every ``period`` (a page holding a key or button);
+    returns the x, y references and the yaw target of every tick."""
+    out = []
+    for _ in range(n):
+        if (clock.now + 1e-9) % period < DT - 1e-9:
+            clock.tp.apply(cmd, clock.now)
+        r = clock.tp.tick(clock.now)
+        out.append((r[Output.XDOT], r[Output.YDOT], clock.tp.target[2]))
+        clock.now += DT
+    return np.array(out)
+
+
+def test_a_key_held_drives_at_the_keyboard_speed_and_letting_go_stops(clock):
+    """W held: the x target is the speed setting while held (ramped at the limit), zero at
+    once when the report says it is up; D and W together: both axes; W and S: nothing."""
+    speed = clock.tp.drive.speed_x
+    xs = reports(clock, keys("KeyW"), 100)[:, 0]
+    assert np.diff(xs).max() <= tp.ACCEL_LIMIT * DT + 1e-12 and xs[-1] == pytest.approx(speed)
+    assert clock.tp.driver == 1 and clock.tp.input_active
+    assert "driving with the keyboard" in clock.messages[-1]
+    clock.apply(keys())  # let go
+    assert clock.tp.target[0] == 0.0 and "let go" in clock.messages[-1]
+    ys = [clock.tick()[Output.XDOT] for _ in range(int(0.3 / DT))]
+    assert ys[-1] == 0.0  # zero within 0.3 s at the stop's rate
+    both = reports(clock, keys("KeyW", "KeyD"), 100)
+    assert both[-1, 0] == pytest.approx(speed) and both[-1, 1] == pytest.approx(speed)
+    clock.apply(keys("KeyW", "KeyS"))
+    assert clock.tp.target[0] == 0.0 and clock.tp.target[1] == 0.0
+    clock.apply(keys("ArrowUp", "ShiftLeft"))  # the arrows and the turbo
+    assert clock.tp.target[0] == pytest.approx(clock.tp.drive.turbo_x)
+
+
+def test_the_heading_turns_at_the_rate_while_held_and_stays_when_let_go(clock):
+    rate = math.radians(clock.tp.drive.turn_rate_deg)
+    out = reports(clock, keys("KeyE"), 100)  # 1 s
+    assert out[-1, 2] == pytest.approx(rate * 1.0, rel=0.02)
+    assert clock.tp.value[2] == pytest.approx(out[-1, 2], abs=rate * 0.05)
+    clock.apply(keys())
+    yaw = clock.tp.target[2]
+    clock.tick(50)
+    assert clock.tp.target[2] == yaw  # kept where it was turned to
+    out = reports(clock, keys("KeyQ"), 100)
+    assert out[-1, 2] == pytest.approx(yaw - rate, rel=0.03, abs=0.01)
+    t = tp.Teleop(DT)  # integrated up to the limit and no further
+    t.apply(keys("KeyE"), 0.0)
+    t.target[2] = tp.YAW_MAX - 0.001
+    for k in range(10):
+        t.apply(keys("KeyE", seq=k), k * DT)
+        t.tick(k * DT)
+    assert t.target[2] == tp.YAW_MAX
+
+
+def test_the_keys_with_the_deadman_required_drive_only_while_space_is_held(deadman):
+    """W held without Space: the target is set but nothing moves (and nothing adds up for
+    later); Space and W: one rise of the reference; Space up: zero at once, W still down."""
+    deadman.apply(keys("KeyW"))
+    out = reports(deadman, keys("KeyW"), 100)
+    assert np.all(out[:, 0] == 0.0) and deadman.tp.gate == tp.GATE_NOT_HELD
+    assert "hold the deadman" in " ".join(deadman.messages)
+    out = reports(deadman, keys("KeyW", "Space"), 300)
+    assert br_rises(out[:, 0]) == 1 and out[-1, 0] == pytest.approx(0.2)
+    assert deadman.tp.held and deadman.tp.gate == ""
+    deadman.apply(keys("KeyW"))  # Space up
+    assert deadman.tick()[Output.XDOT] == 0.0 and deadman.tp.gate == tp.GATE_RELEASED
+    deadman.apply(keys())  # W up too: the target goes back to zero, nothing waits
+    assert deadman.tp.target[0] == 0.0
+    out = reports(deadman, keys("Space"), 100)  # the deadman alone moves nothing
+    assert np.all(out[:, 0] == 0.0)
+
+
+def br_rises(values, level: float = 0.02) -> int:
+    v = np.asarray(values)
+    return int(np.count_nonzero((v[1:] > level) & (v[:-1] <= level)))
+
+
+def test_the_gamepad_scales_its_sticks_past_the_dead_band_and_its_enable_is_the_deadman(deadman):
+    d = deadman.tp.drive
+    enable = [0.0] * 8
+    enable[d.enable_button] = 1.0
+    turbo = list(enable)
+    turbo[d.enable_turbo_button] = 1.0
+    # inside the dead band (a stick at rest that drifts): nothing, not even a driver
+    assert not deadman.apply(pad(axes=(0.05, -0.08, 0.09, 0.0)))
+    assert deadman.tp.driver is None
+    # left stick pushed up halfway, enable held: x at half the scale past the band
+    stick = 0.5
+    expect = (stick - d.dead_band) / (1 - d.dead_band) * d.speed_x
+    out = reports(deadman, pad(axes=(0.0, -stick, 0.0, 0.0), buttons=enable), 100)
+    assert out[-1, 0] == pytest.approx(expect) and deadman.tp.held
+    assert deadman.tp.input_pad == "pad"
+    out = reports(deadman, pad(axes=(0.0, -1.0, 0.0, 0.0), buttons=turbo), 100)
+    assert out[-1, 0] == pytest.approx(d.turbo_x)
+    out = reports(deadman, pad(axes=(1.0, 0.0, 0.0, 0.0), buttons=enable), 100)
+    assert out[-1, 1] == pytest.approx(d.speed_y) and out[-1, 0] == 0.0
+    # the right stick turns the heading; the enable button let go: released at once
+    yaw0 = deadman.tp.target[2]
+    reports(deadman, pad(axes=(0.0, 0.0, 1.0, 0.0), buttons=enable), 100)
+    assert deadman.tp.target[2] - yaw0 == pytest.approx(math.radians(d.turn_rate_deg), rel=0.03)
+    deadman.apply(pad(axes=(0.0, -1.0, 0.0, 0.0)))  # enable up, stick still pushed
+    assert deadman.tick()[Output.XDOT] == 0.0 and deadman.tp.gate == tp.GATE_RELEASED
+    yaw = deadman.tp.target[2]
+    deadman.apply(pad(axes=(0.0, 0.0, 1.0, 0.0)))  # not held: the heading does not turn
+    deadman.tick(50)
+    assert deadman.tp.target[2] == yaw
+
+
+def test_only_the_drivers_input_counts(deadman):
+    deadman.apply(cm.SetReference(1, "x", 0.3))
+    enable = [0.0] * 8
+    enable[deadman.tp.drive.enable_button] = 1.0
+    # another browser's gamepad: refused, and its enable button holds nothing
+    assert not deadman.apply(pad(axes=(0.0, -1.0, 0.0, 0.0), buttons=enable, client=2))
+    deadman.tick(10)
+    assert not deadman.tp.held and deadman.tp.target[0] == 0.3
+    assert "client 2 is watching" in deadman.messages[-1]
+    n = len(deadman.messages)
+    assert not deadman.apply(pad(client=2))  # an idle pad says nothing at all
+    assert len(deadman.messages) == n
+
+
+def test_input_reports_that_stop_coming_count_as_let_go(clock):
+    """A page that stalled with W down (no key-up will come): the target goes to zero once
+    its reports have been missing for HOLD_TIMEOUT_S; the deadman's hold ends the same way."""
+    reports(clock, keys("KeyW"), 50)
+    last = clock.tp.last_input
+    while clock.tp.target[0] != 0.0:
+        clock.tick()
+        assert clock.now - last < 2.0
+    assert tp.HOLD_TIMEOUT_S <= clock.now - last <= tp.HOLD_TIMEOUT_S + 2 * DT
+    assert "stopped coming" in clock.messages[-1]
+
+
+def test_letting_go_of_space_after_a_lost_hold_re_arms_it(deadman):
+    reports(deadman, keys("KeyW", "Space"), 100)
+    deadman.tick(120)  # the page stalls: heartbeats lost
+    assert deadman.tp.gate == tp.GATE_LOST
+    out = reports(deadman, keys("KeyW", "Space"), 50)  # late reports do not re-engage
+    assert np.all(out[:, 0] == 0.0)
+    deadman.apply(keys("KeyW"))  # Space up, then down again
+    out = reports(deadman, keys("KeyW", "Space"), 50)
+    assert out[-1, 0] > 0.1
+
+
+def test_settings_change_the_scales(clock):
+    from app.console.drive import DriveConfig
+    assert clock.apply(cm.SetDriveConfig(1, DriveConfig(speed_x=0.1)))
+    reports(clock, keys("KeyW"), 50)
+    assert clock.tp.target[0] == pytest.approx(0.1)
+    assert clock.apply(cm.SetDriveConfig(1, DriveConfig(keyboard=False)))
+    clock.apply(keys("KeyW", seq=1))
+    assert clock.tp.target[0] == 0.0  # the keys no longer drive (they move the camera)
+    assert not clock.apply(cm.SetDriveConfig(1, {"speed_x": 1.0}))
+
+
+# ------------------------------------------------------------------ the script's truth
+def test_a_script_the_deadman_interrupts_is_aborted_without_figures(deadman):
+    """The real robot's step test: it waits for the robot to settle and the deadman; letting go
+    while it runs aborts it (no ``finished``, so no metrics), and says when and why."""
+    t = deadman.tp
+    t.start_script(StepScript("x"), wait_until_settled=True)
+    t.tick(deadman.now, settled=True)
+    assert t.script_waiting and t.script_status.state == "waiting"
+    assert "deadman" in t.script_status.reason
+    for _ in range(300):
+        t.apply(cm.Hold(1), deadman.now)
+        t.tick(deadman.now, settled=True)
+        deadman.now += DT
+    assert t.script_status.state == "running"
+    assert t.script_status.elapsed_s == pytest.approx(3.0, abs=0.02)
+    assert t.script_status.total_s == pytest.approx(20.0)
+    t.apply(cm.HoldReleased(1), deadman.now)
+    t.tick(deadman.now, settled=True)
+    st = t.script_status
+    assert st.state == "aborted" and st.reason == "the deadman was released"
+    assert t.script is None and t.finished is None
+    assert "aborted after 3.0 of 20 s: the deadman was released" in deadman.messages[-1]
+
+
+def test_a_script_stopped_or_overridden_is_aborted_and_one_run_to_its_end_is_done(clock):
+    clock.apply(cm.ThesisStep(1, "y"))
+    clock.tick(150)
+    clock.apply(cm.Stop(1))
+    assert clock.tp.script_status.state == "aborted"
+    assert clock.tp.script_status.reason == "Stop was pressed"
+    clock.apply(cm.ThesisStep(1, "x"))
+    clock.tick(10)
+    clock.apply(cm.SetReference(1, "y", 0.1))
+    assert clock.tp.script_status.reason == "a reference was set by hand"
+    clock.apply(cm.ThesisStep(1, "x"))
+    clock.tick(50)
+    reports(clock, keys("KeyD"), 1)
+    assert clock.tp.script_status.reason == "the keyboard drove"
+    clock.apply(cm.ThesisStep(1, "x"))
+    clock.tick(2000)
+    assert clock.tp.script_status.state == "done" and clock.tp.finished is not None

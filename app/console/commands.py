@@ -77,8 +77,29 @@ class ThesisStep(Command):
     axis: str = "x"
 
 
+@dataclass(frozen=True)
+class DriveInput(Command):
+    """A page's raw input (``app.console.inputs``): the keys held (``KeyboardEvent.code``) and
+    its gamepad's name, axes and buttons (empty without one). The teleop component turns it
+    into references and the hold (``app.console.drive``). A page sends it on every change and,
+    while a key or button is held, at ``HOLD_HZ`` (``seq`` counts its reports)."""
+
+    keys: tuple[str, ...] = ()
+    pad: str = ""
+    axes: tuple[float, ...] = ()
+    buttons: tuple[float, ...] = ()
+    seq: int = 0
+
+
+@dataclass(frozen=True)
+class SetDriveConfig(Command):
+    """The keyboard's and gamepad's settings (``app.console.drive.DriveConfig``)."""
+
+    config: object = None
+
+
 TELEOP_COMMANDS = (SetReference, NudgeReference, Stop, Hold, HoldReleased, ReleaseDriver,
-                   ClientGone, ClientLost, ClientBack, ThesisStep)
+                   ClientGone, ClientLost, ClientBack, ThesisStep, DriveInput, SetDriveConfig)
 
 
 # ---------------------------------------------------------------------------- session

@@ -370,7 +370,9 @@ class HardwareCore:
             driver=teleop.driver, deadman_required=True, deadman_held=teleop.held,
             deadman_max_gap_s=teleop.max_gap,
             gate=teleop.gate, metrics=self.metrics, metrics_axis=self.metrics_axis,
-            resets=self.resets, rate=1.0)
+            resets=self.resets, rate=1.0, script=teleop.script_status,
+            input_source=teleop.input.source if teleop.input_active else "",
+            input_pad=teleop.input_pad)
 
     def close(self) -> None:
         """A last zero-velocity command (heading held), then silence: the robot's heartbeat

@@ -166,7 +166,9 @@ class SimCore:
         plant = Simulator(self._plant_params(), self.sim_config,
                           _camera(self.noise_on, self.plant), self.config.seed)
         self.loop = ClosedLoop(self.bank[self.controller_name], plant)
-        self.teleop = Teleop(self.dt, deadman_required, scripts_need_deadman=False, say=self.say)
+        drive = getattr(getattr(self, "teleop", None), "drive", None)  # kept over a reset
+        self.teleop = Teleop(self.dt, deadman_required, scripts_need_deadman=False, say=self.say,
+                             drive=drive)
         self.paused = False
         self.metrics: dict | None = None
         self.metrics_axis: str | None = None
@@ -250,7 +252,11 @@ class SimCore:
                 self.say(f"plant: {cmd.name} (reset; the controller is still designed on "
                          f"{self.params.name})")
         elif isinstance(cmd, cm.RequireDeadman):
-            self.teleop.deadman_required = bool(cmd.on)
+            if self.config.deadman_required and not cmd.on:
+                self.say("the deadman stays required: the command line asked for it "
+                         "(--deadman)")
+            else:
+                self.teleop.deadman_required = bool(cmd.on)
 
     def _switch(self, name: str, rt, announce: bool = True) -> None:
         if rt is None:
@@ -285,8 +291,10 @@ class SimCore:
         self.refs = teleop.tick(now)
         was_ok = self.loop.ok
         self.last = self.loop.step(self.refs, self.plant.batteries(self.loop.t))
-        if running is not None:
+        if running is not None and (teleop.script is not None or teleop.finished is not None):
             self._script_rows.append((self.last.t, self.last.y))
+        elif running is not None:  # aborted: its rows are no test's
+            self._script_rows = []
         if teleop.finished is not None:
             script = teleop.finished
             t0 = self._script_rows[0][0]
@@ -318,4 +326,6 @@ class SimCore:
                          for k, v in self.design_info.items()},
             swaps=self.swaps,
             last_swap_ms=self.swap_latencies_ms[-1] if self.swap_latencies_ms else math.nan,
-            plant=self.plant_name, plants=tuple(self.plants))
+            plant=self.plant_name, plants=tuple(self.plants), script=teleop.script_status,
+            input_source=teleop.input.source if teleop.input_active else "",
+            input_pad=teleop.input_pad)
