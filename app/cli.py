@@ -199,6 +199,12 @@ def build_parser() -> argparse.ArgumentParser:
             sp.add_argument("--rod-inertia", choices=("printed", "physical"), default="printed",
                             help="rod term of eq. 4.4 (docs/model-notes.md)")
 
+    def teleop_flag(sp) -> None:
+        sp.add_argument("--teleop", metavar="FILE.toml",
+                        help="the keyboard's and gamepad's settings (enable and turbo "
+                             "buttons, axes, scales, dead band; teleop_twist_joy's names: "
+                             "docs/architecture.md, The deadman)")
+
     def record_flags(sp):
         sp.add_argument("--record", metavar="FILE.rrd",
                         help="write a Rerun recording (without a footer: verify it with rerun "
@@ -257,7 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--weights", metavar="FILE.toml",
                     help="LQG weights or PID gains at start (e.g. of rada tune --out)")
     sp.add_argument("--deadman", action="store_true",
-                    help="require the hold-to-drive deadman in simulation too")
+                    help="require the hold-to-drive deadman in simulation too (locked on)")
+    teleop_flag(sp)
     sp.add_argument("--seed", type=int, default=0)
     sp.add_argument("--duration", type=argtypes.positive_float, metavar="S",
                     help="run S seconds, then exit 0")
@@ -285,6 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "replay:FILE.csv|FILE.rrd; logged as /mocap, drawn as an outline")
     sp.add_argument("--mocap-body", metavar="NAME", default="rada",
                     help="the rigid body to follow (default rada)")
+    teleop_flag(sp)
     add_profile_argument(sp, help="the shadow simulation's plant (default: the --params model)")
     sp.add_argument("--scenario", choices=SCENARIOS, default=None,
                     help="headless: play this script (the thesis's step test, or excite for "

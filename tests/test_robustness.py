@@ -5,6 +5,7 @@ a slider change."""
 
 import os
 import queue
+import re
 import subprocess
 import sys
 import time
@@ -44,7 +45,7 @@ def test_the_summary_histogram_and_texts(params):
     assert len(edges) == len(cx) == len(cy) == 2 * rb.HIST_BINS
     assert list(edges) == sorted(edges)
     text = rb.mc_text("lqg", s, "", None)
-    assert "running: 6/10 robots" in text and "83.3 %" in text and "falls: x 1, y 0" in text
+    assert "running: 6 of 10 robots" in text and "83.3 %" in text and "falls: x 1, y 0" in text
     assert "rejection time, accelerating [s]" in text
     assert "design refused" in rb.mc_text("lqg", None, "design refused: Q_u ...", None)
 
@@ -341,3 +342,49 @@ def test_in_a_browser_the_folder_follows_a_slider_and_loads_a_tuning_on_accept(p
             b.close()
     finally:
         console.close()
+
+
+def test_every_slow_action_says_it_started_how_far_it_is_and_how_it_ended(params):
+    """The Monte Carlo: started at once (not the old result), the design it flies named; the
+    tuning: started, its generations, a result that says met once, the spec and the weights,
+    why it stopped; Cancel with nothing running sends nothing; Accept and Discard say so."""
+    thesis = {k: list(v) for k, v in preset_data("lqg").items() if k in WEIGHT_KEYS}
+    accepted = []
+    panel = rb.RobustnessPanel(None, params, accepted.append, lambda: thesis, spawn=False)
+    spec, rows = rows_of(params, 3)
+    panel.in_force("pid", {"x": {"P": 1.0}})
+    job = panel.request(*panel._in_force, robots=3, what="the design in force")
+    assert panel.sent[-1] == ("mc", job, "pid", {"x": {"P": 1.0}}, 3)
+    text = rb.mc_text(panel.mc_controller, panel.mc, panel.mc_error, None, panel.mc_started,
+                      panel.mc_previous, panel.mc_started["at"] + 12.0)
+    assert "Monte Carlo of **pid** (the design in force): **started**, 12 s ago" in text
+    assert "0 of 3 robots" in text
+    panel.receive(("mc_done", job, rb.mc_summary(rows, 3, 0.2, spec.axes)))
+    again = panel.request("pid", None, robots=3)
+    assert panel.mc is None and panel.mc_previous.startswith("previous: pid")
+    panel.receive(("mc_error", again, "design refused: Q_u ..."))
+    assert "**failed**: design refused" in rb.mc_text("pid", None, panel.mc_error, None)
+    n = len(panel.sent)
+    panel.cancel_tune()  # nothing runs
+    assert len(panel.sent) == n
+    t = panel.start_tune(rb.DEFAULT_SPEC, 60.0, 0)
+    assert "**started** 3 s ago" in rb.tune_text(panel.tune_state, None, "", 3.0)
+    panel.receive(("tune_progress", t, {"generation": 4, "seconds": 7.0, "budget": 60.0,
+                                        "evaluations": 37, "score": 0.02}))
+    assert "generation 4, 37 designs, 7 of 60 s" in rb.tune_text(panel.tune_state, None, "")
+    panel.cancel_tune()
+    assert panel.sent[-1] == ("cancel",) and "cancelling" in rb.tune_text(
+        panel.tune_state, None, "")
+    result = {"weights": {"controller": "lqg", **thesis}, "met": True, "score": 0.0,
+              "metrics": {"x": {"rise_s": 0.61}, "y": {"rise_s": 0.64}}, "evaluations": 37,
+              "generations": 4, "seconds": 34.1, "stopped": "met",
+              "spec": {"max": {"rise_s": 0.7}, "min": {}}}
+    text = rb.tune_text(None, result, "")
+    assert len(re.findall(r"\bmet\b", text)) == 1 and "after 37 designs in 34.1 s." in text
+    assert "| velocity rise time [s] | ≤ 0.7 | 0.61 | 0.64 |" in text
+    assert "Q_I = diag(800, 800, 500, 60 000, 60 000)".replace(" 0", "\u202f0") in text
+    spent = rb.tune_text(None, dict(result, met=False, score=0.4, stopped="budget"), "")
+    assert "did **not** meet the spec" in spent and "the time budget was spent" in spent
+    panel.receive(("tune_done", t, result))
+    assert panel.accept() and "Accepted at" in panel.accepted_note
+    assert "Accepted at" in rb.tune_text(None, None, "", note=panel.accepted_note)

@@ -125,6 +125,18 @@ class SwapDesign(Command):
     runtime: object = None
     info: dict = field(default_factory=dict)
     requested_at: float = 0.0
+    data: object = None
+    """The weights or gains it was designed with (``None``: the thesis's)."""
+
+
+@dataclass(frozen=True)
+class DesignAnalysis(Command):
+    """The margins and poles of a design swapped in (``controllers.margins.analyse``), computed
+    after the swap; ``requested_at`` names the design (its ``SwapDesign``'s)."""
+
+    name: str = "lqg"
+    analysis: dict = field(default_factory=dict)
+    requested_at: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -189,6 +201,6 @@ class SelectPlant(Command):
     name: str = "ideal"
 
 
-SIMULATION_ONLY = (SelectController, SwapDesign, DesignFailed, Pause, SetRate, PushMast,
+SIMULATION_ONLY = (SelectController, SwapDesign, DesignAnalysis, DesignFailed, Pause, SetRate, PushMast,
                    SetOvality, SetNoise, RequireDeadman, SelectPlant)
 """What a hardware session refuses: nothing of the simulation's tuning reaches the robot."""

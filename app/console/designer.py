@@ -13,6 +13,7 @@ import numpy as np
 from app.console import commands as cm
 from controllers import lqg, registry
 from rada_model.linearize import LinearModel, linearize
+from rada_model.names import INPUT_NAMES
 from rada_model.parameters import Params
 
 
@@ -60,6 +61,17 @@ def design_runtime(params: Params, model: LinearModel, name: str, data: dict | N
         raise ValueError(f"this {name} controller does not stabilise the linear model "
                          f"(largest |z| = {max_pole:.4f})")
     return rt, {"max_pole": max_pole, "design_ms": (time.perf_counter() - t0) * 1e3}
+
+
+def design_analysis(model: LinearModel, plant: lqg.DesignPlant, rt) -> dict:
+    """The margins at each input, the Bode data of the weakest loop and the pole table of a
+    runtime controller on the design model (``controllers.margins.analyse``); the Bode data as
+    the bytes of a (3, n) float32 array (frequency [Hz], magnitude [dB], phase [deg])."""
+    from controllers.margins import analyse
+    out = analyse(plant.A_d, plant.B_d, model.C, rt.state_space(), rt.Ts, INPUT_NAMES)
+    # bytes: every snapshot carries it, cheap to pickle, and two analyses compare with ==
+    out["bode"] = np.asarray(out["bode"], dtype=np.float32).tobytes()
+    return out
 
 
 class Designer:
@@ -112,11 +124,26 @@ class Designer:
                 name, (data, t_req) = self._pending.popitem()
             try:
                 rt, info = self.design(name, data)
-                self._post(cm.SwapDesign(name=name, runtime=rt, info=info, requested_at=t_req))
+                self._post(cm.SwapDesign(name=name, runtime=rt, info=info, requested_at=t_req,
+                                         data=data))
             except ValueError as e:
                 self._post(cm.DesignFailed(name=name, reason=str(e)))
+                continue
             except Exception as e:  # a design must never take the console down
                 self._post(cm.DesignFailed(name=name, reason=f"design error: {e}"))
+                continue
+            with self._cv:
+                newer = name in self._pending  # a newer design comes: its analysis counts
+            if not newer:  # after the swap: the margins never delay a controller
+                try:
+                    self._post(cm.DesignAnalysis(name=name, requested_at=t_req,
+                                                 analysis=self.analyse(rt)))
+                except Exception:  # noqa: BLE001 - no margins is no reason to stop designing
+                    pass
+
+    def analyse(self, rt) -> dict:
+        """:func:`design_analysis` of ``rt`` on this designer's model."""
+        return design_analysis(self.model, self.plant, rt)
 
     def close(self) -> None:
         """Stop the thread (a design in progress finishes first)."""

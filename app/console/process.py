@@ -80,6 +80,9 @@ class SessionSpec:
     scripted : bool
         Hardware mode: scripted runs (``rada hardware --scenario``) may go ahead without the
         deadman while the robot reports itself simulated.
+    teleop : app.console.drive.DriveConfig, optional
+        The keyboard's and gamepad's settings (``--teleop FILE.toml``); default
+        ``DriveConfig()``.
     """
 
     mode: str
@@ -97,6 +100,7 @@ class SessionSpec:
     plants: dict | None = None
     plant: str | None = None
     scripted: bool = False
+    teleop: object | None = None
 
     def validate(self) -> SessionSpec:
         if self.mode not in MODES:
@@ -117,6 +121,11 @@ class SessionSpec:
             raise ValueError("--record-split needs --record FILE.rrd")
         if self.plant is not None and self.plant not in (self.plants or {}):
             raise ValueError(f"unknown plant {self.plant!r}")
+        if self.teleop is not None:
+            from app.console.drive import DriveConfig
+            if not isinstance(self.teleop, DriveConfig):
+                raise ValueError("teleop settings must be a DriveConfig")
+            self.teleop.validate()
         return self
 
     @property
@@ -167,6 +176,9 @@ def build_session(spec: SessionSpec):
         if recorder is not None:
             recorder.close()
         raise
+    if spec.teleop is not None:  # before the first period: a scripted run has them too
+        from app.console import commands as cm
+        session.submit(cm.SetDriveConfig(None, spec.teleop))
     return session, recorder
 
 

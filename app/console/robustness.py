@@ -51,6 +51,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from app.numfmt import readable  # noqa: E402
 from controllers.metrics import METRIC_KEYS, metric_title  # noqa: E402
 
 MC_ROBOTS = 200
@@ -406,6 +407,15 @@ class RobustnessPanel:
         self.mc_controller = ""
         self.mc_done_jobs = 0
         self._last_data: dict | None = None
+        self._in_force: tuple[str, dict | None] = ("lqg", None)
+        """The running controller and the weights or gains of its design in force."""
+        self.mc_started: dict | None = None
+        """The latest job's request: job, controller, what it flies, when (perf_counter)."""
+        self.mc_previous = ""
+        """A line on the result before the latest request (shown while it runs)."""
+        self.tune_started_at: float | None = None
+        self.tune_spec_text = ""
+        self.accepted_note = ""
         self.tune_state: dict | None = None
         self.tune_result: dict | None = None
         self.tune_error = ""
@@ -427,6 +437,9 @@ class RobustnessPanel:
         from viser import uplot
         h: dict = {}
         with gui.add_folder("Robustness", expand_by_default=False):
+            gui.add_markdown("*Each design flown on 200 robots drawn from the parameters' "
+                             "uncertainty, through the step test of both axes (the same robots "
+                             "every time); Tune searches weights that meet a spec.*")
             h["auto"] = gui.add_checkbox("Monte Carlo after each redesign", True,
                                          hint="off the loop, in a process of its own")
             h["robots"] = gui.add_number("robots", MC_ROBOTS, min=10, max=5000, step=10)
@@ -434,9 +447,11 @@ class RobustnessPanel:
             h["metric"] = gui.add_dropdown("histogram", labels,
                                            initial_value=metric_title("reject_accel_s"))
             h["metric"].on_update(lambda e: self._touch())
-            h["run"] = gui.add_button("Run Monte Carlo")
-            h["run"].on_click(lambda e: e.client and self.request(
-                self.mc_controller or "lqg", self._last_data))
+            h["run"] = gui.add_button("Run Monte Carlo",
+                                      hint="the controller running now, with its design in "
+                                           "force")
+            h["run"].on_click(lambda e: e.client and self.request(*self._in_force,
+                                                                  what="the design in force"))
             h["summary"] = gui.add_markdown("Monte Carlo: starting...")
             empty = np.zeros(2)
             scales = {"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=True)}
@@ -456,7 +471,7 @@ class RobustnessPanel:
                 h["start"] = gui.add_button("Start tuning")
                 h["start"].on_click(lambda e: e.client and self.start_tune(
                     h["spec"].value, float(h["budget"].value), int(h["robust"].value)))
-                h["cancel"] = gui.add_button("Cancel tuning")
+                h["cancel"] = gui.add_button("Cancel tuning", disabled=True)
                 h["cancel"].on_click(lambda e: e.client and self.cancel_tune())
                 h["tune_md"] = gui.add_markdown("Type a spec and press **Start tuning**.")
                 h["accept"] = gui.add_button("Accept tuned weights", disabled=True,
@@ -472,13 +487,19 @@ class RobustnessPanel:
 
     # ---------------------------------------------------------------- Monte Carlo
     def redesigned(self, controller: str, data: dict | None) -> None:
-        """A redesign was requested: a Monte Carlo of it, if "after each redesign" is on."""
-        self.mc_controller, self._last_data = controller, data
+        """A design is in force (at the start, after each redesign): a Monte Carlo of it, if
+        "after each redesign" is on."""
+        self._last_data = data
         h = self.handles
         if h is None or h["auto"].value:
-            self.request(controller, data)
+            self.request(controller, data, what="the design just made")
 
-    def request(self, controller: str, data: dict | None, robots: int | None = None) -> int:
+    def in_force(self, controller: str, data: dict | None) -> None:
+        """The running controller and its design in force ("Run Monte Carlo" flies it)."""
+        self._in_force = (controller, data)
+
+    def request(self, controller: str, data: dict | None, robots: int | None = None,
+                what: str = "") -> int:
         """Start a Monte Carlo of ``controller`` with ``data`` (replacing any running)."""
         h = self.handles
         n = int(robots if robots is not None else (h["robots"].value if h else MC_ROBOTS))
@@ -487,7 +508,14 @@ class RobustnessPanel:
             self._job += 1
             job = self._job
             self.requested_at[job] = time.perf_counter()
+            if self.mc is not None and self.mc["done"] == self.mc["total"]:
+                self.mc_previous = (f"previous: {self.mc_controller} "
+                                    f"{100 * self.mc['success_rate']:.1f} % success")
             self.mc_controller = controller
+            self.mc_started = {"job": job, "controller": controller, "robots": n,
+                               "what": what, "at": self.requested_at[job]}
+            self.mc, self.mc_error = None, ""
+            self._dirty = True
             tuning = self.tune_state is not None
             if tuning and self.tune_paused_at is None:
                 self.tune_paused_at = self.requested_at[job]
@@ -553,7 +581,9 @@ class RobustnessPanel:
         with self._lock:
             self._tune_job += 1
             job = self._tune_job
-            self.tune_result, self.tune_error = None, ""
+            self.tune_result, self.tune_error, self.accepted_note = None, "", ""
+            self.tune_started_at = time.perf_counter()
+            self.tune_spec_text = spec_text
             self.tune_state = {"generation": 0, "seconds": 0.0, "budget": budget,
                                "evaluations": 0, "score": math.nan}
             self._dirty = True
@@ -563,7 +593,11 @@ class RobustnessPanel:
 
     def cancel_tune(self) -> None:
         with self._lock:
+            if self.tune_state is None:
+                return  # nothing runs: nothing to cancel
             self._resume_tuning()  # a paused child could not read the cancel
+            self.tune_state = {**self.tune_state, "cancelling": True}
+            self._dirty = True
         self.tune_proc.send(("cancel",))
 
     def accept(self) -> bool:
@@ -574,10 +608,17 @@ class RobustnessPanel:
         if result is None:
             return False
         self._accept({k: v for k, v in result["weights"].items() if k != "controller"})
+        with self._lock:
+            self.accepted_note = (f"Accepted at {time.strftime('%H:%M:%S')}: the tuned "
+                                  "weights are in the LQG sliders, and the LQG is redesigned "
+                                  "with them (LQG weights shows the design).")
+            self._dirty = True
         return True
 
     def discard(self) -> None:
         with self._lock:
+            if self.tune_result is not None:
+                self.accepted_note = "Discarded: the sliders are as they were."
             self.tune_result = None
             self._dirty = True
 
@@ -589,24 +630,36 @@ class RobustnessPanel:
         if h is None:
             return
         with self._lock:
-            if not self._dirty:
+            now = time.perf_counter()
+            waiting = (self.mc_started is not None and self.mc is None and not self.mc_error) \
+                or self.tune_state is not None  # a clock to move on
+            if not self._dirty and not waiting:
                 return
             self._dirty = False
             mc, err, ctrl = self.mc, self.mc_error, self.mc_controller
             latency = self.mc_latency_s
+            started, previous = self.mc_started, self.mc_previous
             state, result, terr = self.tune_state, self.tune_result, self.tune_error
+            t_start, note, spec_text = self.tune_started_at, self.accepted_note, \
+                self.tune_spec_text
         metric = METRIC_KEYS[[metric_title(m) for m in METRIC_KEYS].index(h["metric"].value)]
-        h["summary"].content = mc_text(ctrl, mc, err, latency)
+        text = mc_text(ctrl, mc, err, latency, started, previous, now)
+        if h["summary"].content != text:
+            h["summary"].content = text
         if mc is not None:
             hist = histogram(mc["values"], metric)
             if hist is not None and hist != self._shown_hist:
                 self._shown_hist = hist
                 h["hist"].data = tuple(np.array(a) for a in hist)
                 h["hist"].title = f"robots per bin: {metric_title(metric)}"
-        h["tune_md"].content = tune_text(state, result, terr)
+        ttext = tune_text(state, result, terr, None if t_start is None else now - t_start,
+                          note, spec_text)
+        if h["tune_md"].content != ttext:
+            h["tune_md"].content = ttext
         h["accept"].disabled = result is None
         h["discard"].disabled = result is None
         h["start"].disabled = state is not None
+        h["cancel"].disabled = state is None or bool(state.get("cancelling"))
 
     def close(self) -> None:
         """End both children (the console is closing): each is asked to stop and killed if it
@@ -635,51 +688,88 @@ def histogram(values: dict, metric: str, bins: int = HIST_BINS):
     return tuple(out)
 
 
-def mc_text(controller: str, mc: dict | None, error: str, latency: float | None) -> str:
-    """The folder's summary in markdown."""
+def mc_text(controller: str, mc: dict | None, error: str, latency: float | None,
+            started: dict | None = None, previous: str = "", now: float | None = None) -> str:
+    """The folder's summary in markdown: what runs and how far it is, or its result, or why
+    it has none."""
+    what = ""
+    if started is not None:
+        what = f" ({started['what']})" if started.get("what") else ""
     if error:
-        return f"Monte Carlo of **{controller}**: {error}"
+        return f"Monte Carlo of **{controller}**{what} **failed**: {error}"
     if mc is None:
-        return "Monte Carlo: waiting for the first design..."
+        if started is None:
+            return "Monte Carlo: none run yet."
+        waited = "" if now is None else f", {now - started['at']:.0f} s ago"
+        return (f"Monte Carlo of **{started['controller']}**{what}: **started**{waited}, "
+                f"0 of {started['robots']} robots (the first run starts its process and "
+                f"compiles: it takes longest)" + (f"\n\n{previous}" if previous else ""))
     done, total = mc["done"], mc["total"]
     state = (f"{done} robots in {mc['seconds']:.1f} s" if done == total else
-             f"running: {done}/{total} robots, {mc['seconds']:.1f} s")
+             f"running: {done} of {total} robots, {mc['seconds']:.1f} s")
     falls = ", ".join(f"{a} {n}" for a, n in mc["falls"].items())
-    lines = [f"**{controller}** on {state}: success **{100 * mc['success_rate']:.1f} %** "
-             f"(falls: {falls})", "", "| p95 | x | y |", "|---|---:|---:|"]
+    lines = [f"Monte Carlo of **{controller}**{what}: {state}; success "
+             f"{'so far ' if done != total else ''}**{100 * mc['success_rate']:.1f} %** "
+             f"(falls: {falls})", "",
+             "| p95 | x | y |", "|---|---:|---:|"]
     for m in SHOWN:
         cells = []
         for a in ("x", "y"):
             v = mc["p95"].get(a, {}).get(m)
-            cells.append("never" if v is None else f"{v:.2f}" if m.endswith("deg")
-                         else f"{v:.3f}")
+            cells.append("never" if v is None else readable(v, 3))
         lines.append(f"| {metric_title(m)} | {cells[0]} | {cells[1]} |")
     if latency is not None and done == total:
         lines.append(f"\nlast: {latency:.2f} s from the change to all robots")
+    elif previous:
+        lines.append(f"\n{previous}")
     return "\n".join(lines)
 
 
-def tune_text(state: dict | None, result: dict | None, error: str) -> str:
+STOPPED = {"met": "it met the spec", "budget": "the time budget was spent",
+           "cma": "the search converged", "asked": "cancelled"}
+
+
+def tune_text(state: dict | None, result: dict | None, error: str,
+              elapsed: float | None = None, note: str = "", spec_text: str = "") -> str:
     """The tuning's progress or result in markdown."""
     if error:
-        return f"**{error}**"
+        return f"Tuning **failed**: {error}"
     if state is not None:
         score = state["score"]
-        return (f"tuning: generation {state['generation']}, {state['evaluations']} designs, "
+        if state.get("cancelling"):
+            return "Tuning: **cancelling** (the current generation ends first)..."
+        if state["generation"] == 0:
+            waited = "" if elapsed is None else f" {elapsed:.0f} s ago"
+            return (f"Tuning: **started**{waited}; the first generation's designs are being "
+                    f"flown (budget {state['budget']:.0f} s).")
+        return (f"Tuning: generation {state['generation']}, {state['evaluations']} designs, "
                 f"{state['seconds']:.0f} of {state['budget']:.0f} s; best score "
-                f"{'-' if not math.isfinite(score) else f'{score:.3g}'} (0 meets the spec)")
+                f"{'-' if not math.isfinite(score) else readable(score, 3)} (0 meets the spec)")
     if result is None:
-        return "Type a spec and press **Start tuning**."
-    verdict = "**met**" if result["met"] else f"**not met** (score {result['score']:.3g})"
-    lines = [f"{verdict} after {result['evaluations']} designs, {result['seconds']:.1f} s "
-             f"({result['stopped']}).", "", "| metric | x | y |", "|---|---:|---:|"]
+        return note or "Type a spec and press **Start tuning**."
+    verdict = ("**met** the spec" if result["met"] else
+               f"did **not** meet the spec (score {readable(result['score'], 3)})")
+    why = STOPPED.get(result["stopped"], result["stopped"])
+    lines = [f"The tuning {verdict} after {result['evaluations']} designs in "
+             f"{result['seconds']:.1f} s"
+             + ("." if result["stopped"] == "met" else f"; it stopped because {why}."), "",
+             "| metric | limit | x | y |", "|---|---:|---:|---:|"]
     metrics = result["metrics"] or {}
-    names = list(result["spec"]["max"]) + [m for m in result["spec"]["min"]
-                                           if m not in result["spec"]["max"]]
+    spec = result.get("spec") or {"max": {}, "min": {}}
+    names = list(spec.get("max", {})) + [m for m in spec.get("min", {})
+                                         if m not in spec.get("max", {})]
     for m in names:
+        limit = ", ".join(x for x in (
+            f"≤ {readable(spec['max'][m], 3)}" if m in spec.get("max", {}) else "",
+            f"≥ {readable(spec['min'][m], 3)}" if m in spec.get("min", {}) else "") if x)
         cells = [metrics.get(a, {}).get(m) for a in ("x", "y")]
-        lines.append(f"| {metric_title(m)} | " + " | ".join(
-            "never" if v is None else f"{v:.3f}" for v in cells) + " |")
+        lines.append(f"| {metric_title(m)} | {limit} | " + " | ".join(
+            "never" if v is None else readable(v, 3) for v in cells) + " |")
+    weights = result.get("weights") or {}
+    shown = [f"{k} = diag({', '.join(readable(v, 3) for v in weights[k])})"
+             for k in ("Q_x", "Q_u", "Q_I", "Q_w", "Q_v") if k in weights]
+    if shown:
+        lines += ["", "Tuned weights:  ", "  \n".join(shown)]
     lines += ["", "**Accept tuned weights** loads them into the sliders; **Discard** keeps "
                   "the sliders as they are."]
     return "\n".join(lines)

@@ -17,6 +17,7 @@ Scene tree of one robot (``prefix`` defaults to ``/robot``)::
     {prefix}/top             pendulum frame P moved up to the rod's top, [0, 0, -l] in P
         hub, arm_x, arm_y    the quadrotor cross at the propeller height l_mot above the top
         prop_i/...           propeller i on its arm, disk facing outward, blade spun by omega_i
+    {prefix}/cart/label      the robot's name above it, if it has one ("robot", "shadow")
     {prefix}/vel, vel_ref    actual and commanded earth-frame velocity arrows on the floor
     {prefix}/trail           the last ``TRAIL_SECONDS`` of the cart's path, fading with age
 
@@ -282,6 +283,9 @@ class RobotScene:
         One RGB colour for every structural part of a ghost; ``None`` keeps the normal colours.
     light : bool
         Cheaper geometry for software rendering: fewer segments and no shadows.
+    label : str, optional
+        A name drawn above the robot (``"robot"``, ``"shadow"``: which is which in hardware
+        mode), following it; ``None`` draws none.
 
     Attributes
     ----------
@@ -292,7 +296,8 @@ class RobotScene:
     """
 
     def __init__(self, scene: Any, params: Params, prefix: str = "/robot", opacity: float = 1.0,
-                 color: tuple[int, int, int] | None = None, light: bool = False) -> None:
+                 color: tuple[int, int, int] | None = None, light: bool = False,
+                 label: str | None = None) -> None:
         if not 0.0 < opacity <= 1.0:
             raise ValueError(f"opacity must lie in (0, 1], got {opacity!r}")
         self.scene = scene
@@ -389,6 +394,11 @@ class RobotScene:
             self.props.append(frame)
             self.blades.append(spin)
             self.disks.append(disk)
+
+        self.label = None
+        if label is not None:  # above the propellers, on the cart's frame: it follows the robot
+            self.label = scene.add_label(f"{name}/cart/label", label, anchor="bottom-center",
+                                         position=(0.0, 0.0, p.l + 2.0 * p.l_mot + 0.05))
 
         # --- floor: velocity arrows and the trail ------------------------------------------
         fz = floor_z(p)

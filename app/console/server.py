@@ -170,11 +170,22 @@ def run_sim(args) -> int:
     params = parameter_set(args.params)
     plants, plant = plant_choices(params, plant_profile(getattr(args, "profile", None)))
     spec = SessionSpec("sim", params, config=config, record=args.record,
-                       record_split=args.record_split, plants=plants, plant=plant).validate()
+                       record_split=args.record_split, plants=plants, plant=plant,
+                       teleop=teleop_settings(args)).validate()
     run_console(spec, args.host, args.port, args.light, args.duration,
                 lambda c: f"RADA console (simulator, {args.controller}): {c.url}")
     print("RADA console stopped", flush=True)
     return 0
+
+
+def teleop_settings(args):
+    """The keyboard's and gamepad's settings of ``--teleop FILE.toml`` (``None`` without;
+    ``app.console.drive``): a bad file is one line, before anything starts."""
+    path = getattr(args, "teleop", None)
+    if not path:
+        return None
+    from app.console.drive import read_drive_config
+    return read_drive_config(path)
 
 
 def unkeyed_warning(telemetry_port: int) -> str:
@@ -197,7 +208,8 @@ def run_hardware(args) -> int:
     spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
                        record_split=args.record_split, telemetry_port=args.telemetry_port,
                        robot=robot, key=key, mocap=args.mocap, mocap_body=args.mocap_body,
-                       plants={shadow.name: shadow} if shadow else None).validate()
+                       plants={shadow.name: shadow} if shadow else None,
+                       teleop=teleop_settings(args)).validate()
     if key is None:
         print(unkeyed_warning(args.telemetry_port), file=sys.stderr, flush=True)
     if getattr(args, "scenario", None):  # headless: no browser, exits when the script is done

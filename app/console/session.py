@@ -134,7 +134,9 @@ class SimCore:
         self.design_info: dict[str, dict] = {}
         for name in registry.names("console"):
             data = self.config.weights if name == self.config.weights_for else None
-            self.bank[name], self.design_info[name] = self.designer.design(name, data)
+            self.bank[name], info = self.designer.design(name, data)
+            self.design_info[name] = {**info, "data": data, "rev": 0, "requested_at": None,
+                                      "analysis": self._analysis(self.bank[name])}
         self.swap_latencies_ms: deque = deque(maxlen=1000)
         self.swaps = 0
         self.resets = -1
@@ -195,6 +197,12 @@ class SimCore:
     def request_design(self, name: str, data, requested_at: float | None = None) -> None:
         self.designer.request(name, data, requested_at)
 
+    def _analysis(self, rt) -> dict | None:
+        try:
+            return self.designer.analyse(rt)
+        except Exception:  # noqa: BLE001 - a controller without margins still runs
+            return None
+
     def close(self) -> None:
         self.designer.close()
 
@@ -208,12 +216,19 @@ class SimCore:
             self._switch(cmd.name, self.bank.get(cmd.name))
         elif isinstance(cmd, cm.SwapDesign):
             self.bank[cmd.name] = cmd.runtime
-            self.design_info[cmd.name] = dict(cmd.info)  # a success clears an earlier refusal
+            rev = self.design_info.get(cmd.name, {}).get("rev", 0) + 1
+            # a success clears an earlier refusal; its margins follow (DesignAnalysis)
+            self.design_info[cmd.name] = {**cmd.info, "data": cmd.data, "rev": rev,
+                                          "requested_at": cmd.requested_at, "analysis": None}
             if cmd.name == self.controller_name:
                 self._switch(cmd.name, cmd.runtime, announce=False)
             self.swap_latencies_ms.append((time.perf_counter() - cmd.requested_at) * 1e3)
             self.swaps += 1
             self.say(f"{cmd.name} redesigned: largest |z| = {cmd.info['max_pole']:.5f}")
+        elif isinstance(cmd, cm.DesignAnalysis):
+            info = self.design_info.get(cmd.name)
+            if info is not None and info.get("requested_at") == cmd.requested_at:
+                self.design_info[cmd.name] = {**info, "analysis": cmd.analysis}
         elif isinstance(cmd, cm.DesignFailed):
             self.design_info[cmd.name] = {**self.design_info.get(cmd.name, {}),
                                           "error": cmd.reason}
@@ -322,7 +337,8 @@ class SimCore:
             metrics_axis=self.metrics_axis, resets=self.resets, rate=self.rate,
             noise=self.noise_on, ovality=self.ovality_on,
             design_errors={k: v["error"] for k, v in self.design_info.items() if "error" in v},
-            design_info={k: {"max_pole": v.get("max_pole"), "design_ms": v.get("design_ms")}
+            design_info={k: {key: v.get(key) for key in ("max_pole", "design_ms", "analysis",
+                                                       "data", "rev")}
                          for k, v in self.design_info.items()},
             swaps=self.swaps,
             last_swap_ms=self.swap_latencies_ms[-1] if self.swap_latencies_ms else math.nan,
