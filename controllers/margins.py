@@ -39,7 +39,9 @@ W_MIN = 1e-3
 """The lowest frequency searched [rad/s]."""
 GRID_POINTS = 600
 BODE_POINTS = 160
-"""Frequencies of the Bode plot of the weakest loop (log-spaced to the Nyquist frequency)."""
+"""Frequencies of the Bode plot of the weakest loop (log-spaced to the Nyquist frequency) ..."""
+BODE_W_MIN = 0.05
+"""... from this one [rad/s] (0.008 Hz)."""
 
 
 # ---------------------------------------------------------------------------- the loops
@@ -218,7 +220,7 @@ def analyse(A_d, B_d, C, controller_ss, Ts: float, input_names, poles=None) -> d
                 r["phase_deg"] if r["phase_deg"] is not None else math.inf)
 
     weakest = min(range(len(rows)), key=lambda i: fragility(rows[i]))
-    w = np.geomspace(1e-2, math.pi / Ts, BODE_POINTS)
+    w = np.geomspace(BODE_W_MIN, math.pi / Ts, BODE_POINTS)
     L = _Response(*loops[weakest], Ts)(w)
     phase = np.degrees(np.unwrap(np.angle(L)))
     if phase.size and phase[0] > 0:  # the usual picture: the phase starts at or below 0

@@ -49,12 +49,44 @@ def frame_rate_cap(fps: float) -> str:
             f"{1000.0 / fps:.0f});")
 
 
+GAMEPAD_STAND_IN = """
+(() => {
+  // A scripted stand-in for a real gamepad: navigator.getGamepads() returns one pad in the
+  // browser's standard mapping (17 buttons, 4 axes) whose axes and buttons the test sets with
+  // window.__pad.set(axes, pressedButtons) and unplugs with window.__pad.unplug(). A real pad
+  // is read the same way, once per animation frame, by the console's page script: what the
+  // Gamepad API reports is all the page ever sees of a pad.
+  const pad = {id: "RADA test pad (STANDARD GAMEPAD)", index: 0, connected: true,
+               mapping: "standard", timestamp: 0, axes: [0, 0, 0, 0],
+               buttons: Array.from({length: 17}, () => ({pressed: false, touched: false,
+                                                        value: 0}))};
+  window.__pad = {
+    set(axes, pressed) {
+      pad.axes = axes.slice();
+      pad.buttons = pad.buttons.map((_, i) => {
+        const on = pressed.includes(i);
+        return {pressed: on, touched: on, value: on ? 1 : 0};
+      });
+      pad.timestamp = performance.now();
+    },
+    unplug() { pad.connected = false; window.dispatchEvent(new Event("gamepaddisconnected")); },
+  };
+  Object.defineProperty(navigator, "getGamepads", {configurable: true,
+    value: () => [pad.connected ? pad : null, null, null, null]});
+})();
+"""
+"""The gamepad stand-in a test injects before the page loads (``open_console(gamepad=True)``)."""
+
+
 def open_console(browser, url: str, width: int = 1400, height: int = 900,
-                 timeout_s: float = 30.0):
+                 timeout_s: float = 30.0, gamepad: bool = False):
     """A page of the console at ``url``, loaded: drawing at most :data:`PAGE_FRAME_RATE`
-    frames per second, its 3D view at :data:`PAGE_CANVAS_SCALE`."""
+    frames per second, its 3D view at :data:`PAGE_CANVAS_SCALE`; with ``gamepad``, the
+    scripted pad of :data:`GAMEPAD_STAND_IN` plugged in."""
     page = browser.new_page(viewport={"width": width, "height": height})
     page.add_init_script(frame_rate_cap(PAGE_FRAME_RATE))
+    if gamepad:
+        page.add_init_script(GAMEPAD_STAND_IN)
     page.goto(f"{url}?fixedDpr={PAGE_CANVAS_SCALE}", timeout=timeout_s * 1000)
     wait_loaded(page, timeout_s)
     wait_connected(page, timeout_s)
@@ -71,11 +103,12 @@ def wait_loaded(page, timeout_s: float) -> None:
 
 
 def wait_connected(page, timeout_s: float) -> None:
-    """Until the console has taken the page as a client: its "You are client N" line and the
-    deadman's release script (``app.console.release``), both sent when the client connects."""
+    """Until the console has taken the page as a client: its "You are client N" line, the
+    deadman's release script (``app.console.release``) and the input script
+    (``app.console.inputs``), all sent when the client connects."""
     page.get_by_text("You are client").first.wait_for(timeout=timeout_s * 1000)
-    page.wait_for_function("() => window.__radaRelease !== undefined",
-                           timeout=timeout_s * 1000)
+    page.wait_for_function("() => window.__radaRelease !== undefined"
+                           " && window.__radaInput !== undefined", timeout=timeout_s * 1000)
 
 
 def label(page, text: str):
@@ -250,6 +283,7 @@ def aim_at_button(page, label: str, tries: int = 20) -> None:
     pointer now: the status lines above it change height as their text changes, so a box taken
     a moment earlier may have moved (a press there would hit "Stop", or nothing)."""
     button = page.get_by_role("button", name=label)
+    button.scroll_into_view_if_needed()
     for _ in range(tries):
         box = button.bounding_box()
         x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2

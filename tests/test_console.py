@@ -17,6 +17,7 @@ from app.console import commands as cm
 from app.console.process import SessionSpec
 from app.console.server import host_warning, start_console
 from app.console.session import SessionConfig
+from app.console.dashboard import weight_label
 from app.console.teleop import HOLD_TIMEOUT_S
 from controllers import lqg
 from rada_model.parameter_sets import parameter_set
@@ -145,7 +146,8 @@ def page(console, chromium):
     time.sleep(0.3)
 
 
-FOLDERS = ("Run", "Controller", "LQG weights", "PID gains", "Teleop", "Disturbances")
+FOLDERS = ("Run", "Controller", "Teleop", "Keyboard and gamepad", "LQG weights", "PID gains",
+           "Margins", "Robustness", "Disturbances", "Plots", "Step test")
 
 
 @pytest.mark.browser
@@ -185,7 +187,7 @@ def test_a_q_slider_changes_the_poles_readout(page, console):
 
     before = pole()
     assert before == pytest.approx(lqg.design(parameter_set(), "lqg").max_pole, abs=1e-5)
-    br.press_slider(page, "Q_x phi", "End")
+    br.press_slider(page, weight_label("Q_x", "phi"), "End")
     br.wait_until(lambda: pole() != before, timeout=8)
     assert pole() > before  # a heavy roll weight makes the slowest pole slower here
     page.get_by_role("button", name="Reset to thesis weights").click()
@@ -194,38 +196,19 @@ def test_a_q_slider_changes_the_poles_readout(page, console):
 
 @pytest.mark.browser
 def test_a_refused_design_shows_its_reason_and_keeps_the_controller(page, console, artifacts):
-    running = console.session.latest.design_info["lqg"]
+    running = console.session.latest.design_info["lqg"]["rev"]
     br.expand_folder(page, "LQG weights")
-    br.press_slider(page, "Q_I psi", "Home")  # leftmost: a weight of 0 on the yaw integrator
+    br.press_slider(page, weight_label("Q_I", "psi"), "Home")  # a weight of 0 on the yaw integral
     # the reason, as the user reads it: waited for visible (the design runs in the session
     # process and its text comes with the next GUI update; a count of matches would also take
     # a text in a closed folder)
     page.get_by_text("refused").first.wait_for(state="visible", timeout=8000)
     page.get_by_text("not detectable").first.wait_for(state="visible", timeout=8000)
     page.screenshot(path=str(artifacts / "console-refused.png"))
-    assert console.session.latest.design_info["lqg"] == running  # the same design runs
+    assert console.session.latest.design_info["lqg"]["rev"] == running  # the same design runs
     assert console.session.latest.controller == "lqg"
     page.get_by_role("button", name="Reset to thesis weights").click()
     br.wait_until(lambda: page.get_by_text("refused").count() == 0, timeout=8)
-
-
-@pytest.mark.browser
-def test_keyboard_hotkeys_move_the_references(page):
-    page.mouse.click(400, 450)  # focus the 3D view
-    for _ in range(3):
-        page.keyboard.press("w")
-        time.sleep(0.1)
-    def shown(name):
-        return float(br.slider(page, name).get_attribute("aria-valuenow"))
-
-    br.wait_until(lambda: shown("x velocity ref [m/s]") == pytest.approx(0.15), timeout=5)
-    page.keyboard.press("d")
-    br.wait_until(lambda: shown("y velocity ref [m/s]") == pytest.approx(0.05), timeout=5)
-    page.keyboard.press("q")
-    br.wait_until(lambda: shown("yaw ref [deg]") == pytest.approx(5.0), timeout=5)
-    br.wait_until(lambda: br.number(page, "x velocity [m/s]") > 0.1, timeout=8)
-    page.keyboard.press(" ")
-    br.wait_until(lambda: abs(br.number(page, "x velocity [m/s]")) < 0.01, timeout=8)
 
 
 @pytest.mark.browser
@@ -256,14 +239,16 @@ def test_weight_sliders_show_the_weight_itself(page):
     """The box next to a weight's slider reads the weight in force (182 for Q_x psi, 0 for a
     zero weight), not its logarithm."""
     br.expand_folder(page, "LQG weights")
-    assert br.slider_box(page, "Q_x psi") == pytest.approx(182.0, abs=0.6)
-    assert br.slider_box(page, "Q_x psidot") == 0.0
-    assert br.slider_box(page, "Q_I xdot") == pytest.approx(60000.0)
-    assert br.slider_box(page, "Q_v psi") == pytest.approx(100.0)
-    br.press_slider(page, "Q_x psi", "ArrowRight", 3)  # one step is a thousandth of the decade
-    br.wait_until(lambda: br.slider_box(page, "Q_x psi") == pytest.approx(185.0, abs=0.6))
+    q_psi = weight_label("Q_x", "psi")
+    assert q_psi == "Q_x psi [rad⁻²]"
+    assert br.slider_box(page, q_psi) == pytest.approx(182.4, abs=0.05)  # 4 digits: the box
+    assert br.slider_box(page, weight_label("Q_x", "psidot")) == 0.0
+    assert br.slider_box(page, weight_label("Q_I", "xdot")) == pytest.approx(60000.0)
+    assert br.slider_box(page, weight_label("Q_v", "psi")) == pytest.approx(100.0)
+    br.press_slider(page, q_psi, "ArrowRight", 3)  # one step is a thousandth of the decade
+    br.wait_until(lambda: br.slider_box(page, q_psi) == pytest.approx(185.0, abs=0.6))
     page.get_by_role("button", name="Reset to thesis weights").click()
-    br.wait_until(lambda: br.slider_box(page, "Q_x psi") == pytest.approx(182.0, abs=0.6))
+    br.wait_until(lambda: br.slider_box(page, q_psi) == pytest.approx(182.4, abs=0.05))
 
 
 @pytest.mark.browser
@@ -438,3 +423,260 @@ def test_a_stopped_client_is_lost_within_half_a_second_and_back_when_it_resumes(
         os.kill(proc.pid, signal.SIGCONT)
         proc.kill()
         c.close()
+
+
+# ------------------------------------------------------------------ keyboard and gamepad
+def watch(console) -> list:
+    """Every snapshot from now on, with this process's time of its arrival."""
+    seen = []
+    console.session.add_sink(lambda s: seen.append((time.time(), s)))
+    return seen
+
+
+def at_rest(console) -> None:
+    console.session.submit(cm.Reset())
+    br.wait_until(lambda: console.session.latest.refs[3] == 0.0
+                  and console.session.latest.targets[0] == 0.0, timeout=10)
+
+
+def let_go(page, what: str) -> float:
+    """Run ``what`` (a Playwright action that lets go) and return this process's time just
+    before it: a release measured from then is measured strictly."""
+    before = time.time()
+    what()
+    return before
+
+
+def check_one_rise_and_zero(seen, start: int, released: float, level: float, column: int = 3):
+    """While held (from ``start`` to ``released``): the reference in force rose exactly once to
+    ``level`` and never fell back; after the release it is zero within 0.3 s."""
+    held = [s for t, s in seen[start:] if t < released]
+    ref = [s.refs[column] for s in held]
+    assert br.rises(ref) == 1 and max(ref) == pytest.approx(level), \
+        f"{br.rises(ref)} rises, largest {max(ref, default=None)}; gates " \
+        f"{sorted({s.gate for s in held})}; {held[-1].message if held else ''}"
+    first = next(i for i, r in enumerate(ref) if r > 0.02)
+    assert min(ref[first:]) > 0.02  # not a single gap while held
+    zero = next(t for t, s in seen if t >= released and s.refs[column] == 0.0)
+    assert zero - released < 0.3, f"{zero - released:.3f} s from the release to zero"
+    return held, zero - released
+
+
+@pytest.mark.browser
+def test_keys_held_drive_only_while_space_is_held_and_letting_go_stops(deadman_console, chromium,
+                                                                      artifacts):
+    """rada sim --deadman. Chromium holds W on the 3D view (keyboard.down): the target is the
+    keyboard's speed but nothing moves; with Space held as well the x reference in force rises
+    once and the robot follows; Space let go with W still down: zero within 0.3 s and it stays
+    zero; W let go: the target is zero again (nothing waits for a later press)."""
+    console = deadman_console
+    page = br.open_console(chromium, console.url, 1024, 720)
+    try:
+        at_rest(console)
+        page.mouse.click(300, 400)  # the focus in the 3D view
+        seen = watch(console)
+        page.keyboard.down("w")
+        br.wait_until(lambda: console.session.latest.targets[0] == pytest.approx(0.2))
+        time.sleep(1.0)
+        assert all(s.refs[3] == 0.0 for _, s in seen)  # the deadman not held: nothing moves
+        start = len(seen)
+        page.keyboard.down(" ")
+        time.sleep(6.0)
+        released = let_go(page, lambda: page.keyboard.up(" "))
+        time.sleep(1.0)
+        held, took = check_one_rise_and_zero(seen, start, released, 0.2)
+        assert np.mean([s.main.y[3] for s in held[-100:]]) == pytest.approx(0.2, abs=0.02)
+        after = [s for t, s in seen if t > released + 0.3]
+        assert after and all(s.refs[3] == 0.0 for s in after)  # W still down: it stays zero
+        assert after[-1].gate == "deadman released"
+        page.keyboard.up("w")
+        br.wait_until(lambda: console.session.latest.targets[0] == 0.0, timeout=2)
+        gap = max(s.deadman_max_gap_s for s in held)
+        (artifacts / "deadman-keyboard-sim.txt").write_text(
+            f"largest report gap {gap * 1e3:.0f} ms, Space up to zero {took * 1e3:.0f} ms\n")
+    finally:
+        page.close()
+
+
+CAMERA = "() => window.__viserMutable.camera.position.toArray()"
+
+
+@pytest.mark.browser
+def test_keys_repeat_two_at_once_a_release_without_focus_and_the_camera(page, console):
+    """Without the deadman: W held drives at the keyboard's speed and its repeats change
+    nothing; W and D together drive both axes; the window losing focus while both are down
+    zeroes them at once (within 0.3 s; their key-ups come later); while they drove, viser's
+    camera did not move with them; with "Keyboard drives" off the same W moves the camera and
+    not the robot."""
+    console.dashboard.follow = False  # the camera moves only if the keys move it
+    page.mouse.click(300, 400)
+    cam = page.evaluate(CAMERA)
+    page.keyboard.down("w")
+    br.wait_until(lambda: console.session.latest.targets[0] == pytest.approx(0.2))
+    sent = page.evaluate("() => window.__radaInput.sent")
+    for _ in range(5):
+        page.keyboard.down("w")  # auto-repeat: Playwright sends these with repeat set
+    page.keyboard.down("d")
+    br.wait_until(lambda: console.session.latest.targets[1] == pytest.approx(0.2))
+    assert console.session.latest.targets[0] == pytest.approx(0.2)
+    assert page.evaluate("() => window.__radaInput.keys.size") == 2
+    br.wait_until(lambda: console.session.latest.refs[4] == pytest.approx(0.2), timeout=5)
+    assert page.evaluate("() => window.__radaInput.sent") > sent  # D (and the heartbeats)
+    time.sleep(1.0)
+    assert page.evaluate(CAMERA) == pytest.approx(cam, abs=1e-9)  # driving, not the camera
+    seen = watch(console)
+    offset = br.page_clock_offset(page)
+    lost = page.evaluate("() => { window.dispatchEvent(new FocusEvent('blur'));"
+                         " return performance.timeOrigin + performance.now(); }") / 1e3 - offset
+    time.sleep(1.0)
+    zero = next(t for t, s in seen if t >= lost and s.refs[3] == 0.0 and s.refs[4] == 0.0)
+    assert zero - lost < 0.3
+    assert console.session.latest.targets[0] == 0.0 == console.session.latest.targets[1]
+    page.keyboard.up("w")  # the key-ups come after the focus came back: nothing changes
+    page.keyboard.up("d")
+    time.sleep(0.5)
+    assert console.session.latest.refs[3] == 0.0
+    br.expand_folder(page, "Keyboard and gamepad")
+    uid = br.label(page, "Keyboard drives").get_attribute("for")
+    page.locator(f"[id='{uid}']").click()
+    br.wait_until(lambda: not page.evaluate("() => window.__radaInput.keyboard"), timeout=5)
+    page.mouse.click(300, 400)
+    page.keyboard.down("w")
+    time.sleep(1.0)
+    page.keyboard.up("w")
+    moved = np.linalg.norm(np.subtract(page.evaluate(CAMERA), cam))
+    assert moved > 0.1 and console.session.latest.targets[0] == 0.0
+    page.locator(f"[id='{uid}']").click()  # back on, for the next test
+    br.wait_until(lambda: page.evaluate("() => window.__radaInput.keyboard"), timeout=5)
+    console.dashboard.follow = True
+
+
+def pad(page, axes, pressed=()) -> float:
+    """Set the stand-in pad's axes and the buttons pressed; returns this process's time just
+    before."""
+    before = time.time()
+    page.evaluate("([a, b]) => window.__pad.set(a, b)", [list(axes), list(pressed)])
+    return before
+
+
+@pytest.mark.browser
+def test_a_gamepad_drives_while_its_enable_button_is_held(deadman_console, chromium, artifacts):
+    """rada sim --deadman, a scripted stand-in for the Gamepad API (tests/browser.py
+    GAMEPAD_STAND_IN). The left stick up without the enable button: nothing moves; LB held:
+    one rise of the x reference in force to the stick's speed; LB let go with the stick still
+    up: zero within 0.3 s; the pad unplugged while held: zero within 0.3 s. The Teleop folder
+    shows the pad's name and its axes."""
+    console = deadman_console
+    page = br.open_console(chromium, console.url, 1024, 720, gamepad=True)
+    try:
+        at_rest(console)
+        seen = watch(console)
+        enable = console.dashboard.drive.enable_button
+        pad(page, (0.0, -1.0, 0.0, 0.0))
+        br.wait_until(lambda: console.session.latest.targets[0] == pytest.approx(0.2))
+        time.sleep(1.0)
+        assert all(s.refs[3] == 0.0 for _, s in seen)
+        br.expand_folder(page, "Keyboard and gamepad")
+        page.get_by_text("RADA test pad").first.wait_for(state="visible", timeout=5000)
+        assert page.get_by_text("1: -1.00").count() > 0  # the live axes
+        start = len(seen)
+        pad(page, (0.0, -1.0, 0.0, 0.0), [enable])
+        time.sleep(6.0)
+        released = pad(page, (0.0, -1.0, 0.0, 0.0))
+        time.sleep(1.0)
+        _, took = check_one_rise_and_zero(seen, start, released, 0.2)
+        assert all(s.refs[3] == 0.0 for t, s in seen if t > released + 0.3)
+        pad(page, (0.0, 0.0, 0.0, 0.0))
+        time.sleep(0.5)
+        start = len(seen)
+        pad(page, (0.0, -1.0, 0.0, 0.0), [enable])
+        time.sleep(3.0)
+        unplugged = let_go(page, lambda: page.evaluate("() => window.__pad.unplug()"))
+        time.sleep(1.0)
+        check_one_rise_and_zero(seen, start, unplugged, 0.2)
+        page.screenshot(path=str(artifacts / "console-gamepad.png"))
+        (artifacts / "deadman-gamepad-sim.txt").write_text(
+            f"enable button up to zero {took * 1e3:.0f} ms\n")
+    finally:
+        page.close()
+
+
+@pytest.mark.browser
+def test_rada_sim_deadman_locks_require_deadman(deadman_console, chromium):
+    """The command line asked for the deadman: the box is ticked and disabled in the page, and
+    a browser that sends the change anyway is refused (the session says so)."""
+    console = deadman_console
+    page = br.open_console(chromium, console.url, 1024, 720)
+    try:
+        uid = br.label(page, "Require deadman").get_attribute("for")
+        box = page.locator(f"[id='{uid}']")
+        assert box.is_checked() and box.is_disabled()
+        console.session.submit(cm.RequireDeadman(None, False))
+        br.wait_until(lambda: "stays required" in console.session.latest.message)
+        assert console.session.latest.deadman_required
+    finally:
+        page.close()
+
+
+@pytest.mark.browser
+def test_hold_to_drive_never_moves_when_the_status_changes(page, console):
+    """Messages of one line and of many, a push, the step test's progress: the button stays
+    where it was, to the pixel."""
+    button = page.get_by_role("button", name="Hold to drive")
+    y0 = button.bounding_box()["y"]
+    ys = []
+    for cmd in (cm.PushMast(None, "pitch"), cm.SelectPlant(None, "no such plant " * 30),
+                cm.SetReference(None, "x", 0.1), cm.ThesisStep(None, "x"),
+                cm.SelectPlant(None, "x"), cm.Stop(None)):
+        console.session.submit(cmd)
+        for _ in range(4):
+            time.sleep(0.15)
+            ys.append(button.bounding_box()["y"])
+    assert max(abs(y - y0) for y in ys) < 0.5, ys
+
+
+PLOTS = """() => Object.values(window.__viserTestpoints.uplots).map(u => ({
+  title: u.chart.root.querySelector('.u-title')?.textContent, y: [u.chart.scales.y.min,
+  u.chart.scales.y.max], x: [u.chart.scales.x.min, u.chart.scales.x.max],
+  ticks: u.chart.axes[1]._values}))"""
+
+
+def plots(page) -> dict:
+    return {p["title"]: p for p in page.evaluate(PLOTS)}
+
+
+@pytest.mark.browser
+def test_the_plots_keep_a_minimum_range_readable_ticks_a_window_and_freeze(page, console,
+                                                                           artifacts):
+    """At rest the pitch plot spans at least +-0.5 deg (the camera's noise is not stretched
+    over its height) with distinct ticks; after a push it grows to the peak; the window can be
+    lengthened to 30 s; frozen, the plots stop moving."""
+    br.wait_until(lambda: "pitch and roll [deg]" in plots(page), timeout=10)
+    time.sleep(1.0)
+    p = plots(page)
+    for title, half in (("pitch and roll [deg]", 0.5), ("x and y velocity [m/s]", 0.05),
+                        ("yaw [deg]", 5.0)):
+        lo, hi = p[title]["y"]
+        assert lo <= -half and hi >= half, (title, lo, hi)
+        ticks = p[title]["ticks"]
+        assert len(ticks) >= 3 and len(set(ticks)) == len(ticks), ticks
+    console.session.submit(cm.PushMast(None, "pitch"))
+    br.wait_until(lambda: max(map(abs, plots(page)["pitch and roll [deg]"]["y"])) > 0.8, 5)
+    ticks = plots(page)["pitch and roll [deg]"]["ticks"]
+    assert len(set(ticks)) == len(ticks) >= 4 and "0" in ticks
+    page.screenshot(path=str(artifacts / "console-plots.png"))
+    console.session.submit(cm.SetRate(None, 4.0))
+    try:
+        console.dashboard.plot_window.value = "30 s"
+        br.wait_until(lambda: np.diff(plots(page)["yaw [deg]"]["x"])[0] > 20.0, timeout=15)
+        uid = br.label(page, "Freeze plots").get_attribute("for")
+        page.locator(f"[id='{uid}']").click()
+        time.sleep(0.5)
+        frozen = plots(page)["yaw [deg]"]["x"]
+        time.sleep(1.5)
+        assert plots(page)["yaw [deg]"]["x"] == frozen
+        page.locator(f"[id='{uid}']").click()
+        br.wait_until(lambda: plots(page)["yaw [deg]"]["x"] != frozen, timeout=5)
+    finally:
+        console.session.submit(cm.SetRate(None, 1.0))
+        console.dashboard.plot_window.value = "10 s"

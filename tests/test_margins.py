@@ -142,7 +142,7 @@ def test_the_console_analysis_has_every_input_and_the_bode_of_the_weakest(rada):
     plant, model, ss, a = rada["lqg"]
     assert [r["input"] for r in a["inputs"]] == list(INPUT_NAMES)
     f, mag, phase = a["bode"]
-    assert f[0] == pytest.approx(1e-2 / (2 * math.pi), rel=1e-6)
+    assert f[0] == pytest.approx(0.05 / (2 * math.pi), rel=1e-6)
     assert f[-1] == pytest.approx(50.0, rel=1e-6)  # the Nyquist frequency of 100 Hz
     w = [r["input"] for r in a["inputs"]].index(a["weakest"])
     wc = a["inputs"][w]["crossover_rad_s"] / (2 * math.pi)

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from app.console import robustness as rb
+from app.console.dashboard import weight_label
 from controllers import registry
 from controllers.sweep import SweepSpec, measure, simulate_robots
 from controllers.uncertainty import Uncertainty
@@ -323,7 +324,7 @@ def test_in_a_browser_the_folder_follows_a_slider_and_loads_a_tuning_on_accept(p
             br.wait_until(lambda: f"{rb.MC_ROBOTS} robots in" in summary(), 240)
             before, done = summary(), panel.mc_done_jobs
             br.expand_folder(page, "LQG weights")
-            br.press_slider(page, "Q_x phi", "End")  # a heavy roll weight
+            br.press_slider(page, weight_label("Q_x", "phi"), "End")  # a heavy roll weight
             br.wait_until(lambda: panel.mc_done_jobs > done, 240)
             br.wait_until(lambda: summary() != before
                           and f"{rb.MC_ROBOTS} robots in" in summary(), 20)
@@ -331,11 +332,11 @@ def test_in_a_browser_the_folder_follows_a_slider_and_loads_a_tuning_on_accept(p
             page.get_by_role("button", name="Start tuning").click()
             accept = page.get_by_role("button", name="Accept tuned weights")
             br.wait_until(lambda: accept.is_enabled(), 240)
-            shown = br.slider_box(page, "Q_x phi")
+            shown = br.slider_box(page, weight_label("Q_x", "phi"))
             assert console.dashboard.weights["Q_x"][0] == pytest.approx(shown, rel=1e-3)
             tuned = panel.tune_result["weights"]["Q_x"][0]
             accept.click()
-            br.wait_until(lambda: br.slider_box(page, "Q_x phi") == pytest.approx(
+            br.wait_until(lambda: br.slider_box(page, weight_label("Q_x", "phi")) == pytest.approx(
                 tuned, rel=1e-3), 20)
             assert console.dashboard.weights["Q_x"][0] == tuned
             page.screenshot(path=str(artifacts / "console-robustness.png"), full_page=True)

@@ -84,7 +84,7 @@ PLOT_WINDOWS = ("10 s", "30 s", "60 s", "120 s", "300 s")
 """The plots' time windows the user can choose."""
 PLOT_HISTORY_S = 300.0
 """The plots keep this much history (the longest window) [s]."""
-PLOT_POINTS = 500
+PLOT_POINTS = 600
 """The most points per series sent to a page (a longer window is thinned)."""
 PLOT_SPAN = {"angles": 0.5, "vel": 0.05, "yaw": 5.0}
 """Each plot's y axis spans at least +- this about zero (deg, m/s, deg): the camera's noise at
@@ -447,7 +447,7 @@ class Dashboard:
             empty = np.array([1e-3, 50.0])
             scales = {"x": uplot.Scale(time=False, auto=True, distr=3, log=10),
                       "y": uplot.Scale(auto=True)}
-            axes = (uplot.Axis(label="f [Hz]"), uplot.Axis(size=55))
+            axes = (uplot.Axis(size=34), uplot.Axis(size=56, space=18))  # f [Hz]: the legend
             self.bode_mag = gui.add_uplot(
                 (empty, np.zeros(2), np.zeros(2)),
                 (uplot.Series(label="f [Hz]"),
@@ -1055,26 +1055,30 @@ def margin_words(row: dict, Ts: float) -> str:
 
 
 def margins_text(name: str, a: dict | None, running: str) -> str:
-    """The Margins folder's table in markdown."""
+    """The Margins folder's table in markdown (narrow: the panel's width)."""
     which = f"**{name}**" + (" (running)" if name == running else
                              f" (just redesigned; **{running}** runs)")
     if a is None:
         return f"{which}: computing the margins..."
-    lines = [f"{which}, each input's loop broken, the others closed; the weakest "
-             f"(smallest delay margin): **{a['weakest']}**", "",
-             "| input | gain margin | phase | delay margin | crossover |",
-             "|---|---|---:|---|---:|"]
+    lines = [f"{which}: the weakest loop (smallest delay margin) is at **{a['weakest']}**", "",
+             "| input | gain × | phase | delay |", "|---|---|---:|---|"]
     for r in a["inputs"]:
-        pm, dm, wc = r.get("phase_deg"), r.get("delay_s"), r.get("crossover_rad_s")
-        delay = "∞" if dm is None else (f"{readable(dm * 1e3, 3)} ms = "
-                                        f"{readable(r['delay_samples'], 2)} samples")
-        lines.append(f"| {r['input']} | {gain_margin_text(r)} | "
-                     f"{'∞' if pm is None else fixed(pm, 1) + '°'} | {delay} | "
-                     f"{'-' if wc is None else readable(wc / (2 * math.pi), 3) + ' Hz'} |")
-    lines.append("")
-    lines.append("A delay margin in samples of the 100 Hz camera: how many frames of extra "
-                 "delay the loop takes. MATLAB's allmargin reports the same, on the discrete "
-                 "loop.")
+        pm, dm = r.get("phase_deg"), r.get("delay_s")
+        up, down = r.get("gain_up"), r.get("gain_down")
+        gain = (f"{readable(down, 2)} … " if down is not None else "") + \
+            ("∞" if up is None else readable(up, 2))
+        delay = "∞" if dm is None else (f"{readable(dm * 1e3, 2)} ms · "
+                                        f"{readable(r['delay_samples'], 2)}")
+        lines.append(f"| {r['input']} | {gain} | {'∞' if pm is None else fixed(pm, 0) + '°'} "
+                     f"| {delay} |")
+    row = next(r for r in a["inputs"] if r["input"] == a["weakest"])
+    wc = row.get("crossover_rad_s")
+    lines += ["", f"gain ×: the factor the loop's gain may fall to and rise to; delay: the "
+                  f"extra delay it takes, in ms and in samples of the 100 Hz camera. At "
+                  f"{a['weakest']}: {gain_margin_text(row)}"
+                  + ("" if wc is None else f", crossover {readable(wc / (2 * math.pi), 3)} "
+                                           "Hz") + ". As MATLAB's allmargin, on the discrete "
+                  "loop."]
     return "\n".join(lines)
 
 

@@ -14,9 +14,10 @@ while anything is held (a key, a button, a stick off its centre), every ``1 / HO
   the arrows, the page does not scroll, Space does not press a focused button. Key repeat is
   ignored (the key is held already). With "Keyboard drives" off the drive keys go to the
   camera as before; Space is the deadman either way.
-* **Gamepad** (the Gamepad API, ``navigator.getGamepads()``, read each animation frame): the
-  first connected pad, or the last one whose button was pressed; its axes and buttons
-  rounded to 0.01.
+* **Gamepad** (the Gamepad API, ``navigator.getGamepads()``, read each animation frame, and
+  at each heartbeat period too, so that a page drawing few frames still reads it at
+  ``HOLD_HZ``): the first connected pad, or the last one whose button was pressed; its axes
+  and buttons rounded to 0.01.
 * **Ends.** The window losing focus or the page being hidden reports everything let go at
   once; a key held across such a loss needs a fresh press (its repeats are ignored), a gamepad
   button held across it reads as up until it is let go, and a stick reads as at rest until it
@@ -105,6 +106,9 @@ SCRIPT = """
   const poll = () => {
     if (st.stopped) return;
     requestAnimationFrame(poll);
+    readPad();
+  };
+  const readPad = () => {
     if (document.hidden || !document.hasFocus()) return;
     const pads = navigator.getGamepads ? [...navigator.getGamepads()] : [];
     const live = pads.filter((p) => p && p.connected);
@@ -137,8 +141,10 @@ SCRIPT = """
   window.addEventListener("pagehide", letGo);
   const onHidden = () => { if (document.hidden) letGo(); };
   document.addEventListener("visibilitychange", onHidden);
-  window.addEventListener("gamepaddisconnected", () => requestAnimationFrame(poll));
-  const beat = setInterval(() => { if (held()) send(true); }, %(period_ms)d);
+  window.addEventListener("gamepaddisconnected", readPad);
+  // the heartbeat's timer reads the pad too: a page that draws few frames (software WebGL,
+  // a slow machine) still sees a button let go within a heartbeat period
+  const beat = setInterval(() => { readPad(); if (held()) send(true); }, %(period_ms)d);
   st.stop = () => {
     st.stopped = true;
     clearInterval(beat);
