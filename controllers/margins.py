@@ -119,7 +119,15 @@ def _root(f, a: float, b: float) -> float:
     """The root of ``f`` between the grid frequencies ``a`` and ``b`` (a sign change), by
     Brent's method on log frequency, to 1e-12 relative."""
     from scipy.optimize import brentq
-    return math.exp(brentq(lambda u: f(math.exp(u)), math.log(a), math.log(b), xtol=1e-12))
+
+    def g(u: float) -> float:
+        return f(math.exp(u))
+
+    ua, ub = math.log(a), math.log(b)
+    fa, fb = g(ua), g(ub)
+    if fa == 0.0 or fb == 0.0 or (fa > 0) == (fb > 0):  # on a grid point (within rounding)
+        return math.exp(ua if abs(fa) <= abs(fb) else ub)
+    return math.exp(brentq(g, ua, ub, xtol=1e-12))
 
 
 def margins(A, B, C, D, Ts: float) -> Margins:

@@ -198,6 +198,26 @@ def test_the_step_test_waits_for_the_robot_to_settle_and_needs_the_deadman(rig):
     assert 215 <= first <= 225 and xs[first] == 0.35
 
 
+def test_a_step_test_the_deadman_interrupts_is_aborted_and_shows_no_figures(rig):
+    """The robot's step test runs while the deadman is held; let go at 3 s of the test it is
+    aborted: no metrics (the console's table would show figures of no test), the snapshot's
+    script says aborted and why, the references go to zero."""
+    core, robot, clock = rig
+    period(core, robot, clock)
+    core.apply(cm.ThesisStep(1, "x"), clock.now)
+    for k in range(300 + 300):  # settles (1 s and the speed's mean), then 3 s of the test
+        period(core, robot, clock, [cm.Hold(1)] if k % 5 == 0 else [])
+    snap = core.snapshot(Health())
+    assert snap.script.state == "running" and snap.script.elapsed_s > 2.0
+    c = period(core, robot, clock, [cm.HoldReleased(1)])
+    for _ in range(2000):  # the rest of the test's 20 s, and more
+        c = period(core, robot, clock)
+    snap = core.snapshot(Health())
+    assert snap.script.state == "aborted" and snap.script.reason == "the deadman was released"
+    assert snap.metrics is None and core.scripts_done == 0 and c.xdot_ref == 0.0
+    assert "aborted after" in snap.message
+
+
 @pytest.mark.parametrize("robot_key", ["same", "other"])
 def test_a_keyed_console_handshakes_with_a_keyed_robot_and_names_a_wrong_key(params, robot_key):
     key = bytes(range(32))
@@ -815,3 +835,83 @@ def test_at_20_percent_loss_the_deadman_holds_the_link_line_shows_it_and_every_l
         out, _ = emu.communicate(timeout=30)
     m = re.search(r"lost (\d+) telemetry packets and (\d+) commands", out)
     assert m and int(m.group(1)) >= network_lost and int(m.group(2)) > 50
+
+
+@pytest.mark.browser
+def test_the_keyboard_and_a_gamepad_drive_the_robot_through_the_emulator(params, artifacts):
+    """Hardware mode against the emulator's process, in Chromium. Space and W held
+    (keyboard.down): the robot's own reference in force (its telemetry) rises once to the
+    keyboard's speed; Space let go: zero within 0.3 s; W alone: nothing. The same with a
+    scripted stand-in for the Gamepad API (tests/browser.py GAMEPAD_STAND_IN): LB and the left
+    stick up, then LB let go. The 3D scene names the robot and the shadow, and every plot has
+    the shadow's series beside the robot's."""
+    pw_mod = pytest.importorskip("playwright.sync_api")
+    from app.console.process import SessionSpec
+    from app.console.server import start_console
+    from tests import browser as br
+    tport, cport = free_udp_port(), free_udp_port()
+    emu = start_emulator(tport, cport, duration=600.0, profile="ideal")
+    console = start_console(SessionSpec("hardware", params, telemetry_port=tport,
+                                        robot=("127.0.0.1", cport)), port=0, light=True)
+    s = console.session
+    try:
+        br.wait_until(lambda: s.latest.robot_time is not None, timeout=20)
+        with pw_mod.sync_playwright() as pw:
+            b = br.launch(pw)
+            page = br.open_console(b, console.url, 1024, 720, gamepad=True)
+            log = []
+            s.add_sink(lambda snap: log.append((time.time(), snap)))
+            names = page.evaluate("""() => Object.values(window.__viserSceneTree.getState())
+                .map(n => n?.message?.props?.text).filter(t => typeof t === 'string')""")
+            assert "robot" in names and "shadow (simulation)" in names
+            series = page.evaluate("""() => Object.values(window.__viserTestpoints.uplots)
+                .flatMap(u => u.chart.series.map(x => x.label))""")
+            for name in ("pitch", "roll", "x velocity", "y velocity", "yaw"):
+                assert f"{name} (robot)" in series and f"{name} (shadow)" in series, series
+            page.mouse.click(300, 400)
+            results = {}
+            for how in ("keyboard", "gamepad"):
+                br.wait_until(lambda: s.latest.refs[Output.XDOT] == 0.0, timeout=10)
+                if how == "keyboard":
+                    page.keyboard.down("w")
+                else:
+                    page.evaluate("() => window.__pad.set([0, -1, 0, 0], [])")
+                br.wait_until(lambda: s.latest.targets[0] == pytest.approx(0.2), timeout=5)
+                start = len(log)
+                time.sleep(1.0)
+                assert all(snap.refs[Output.XDOT] == 0.0 for _, snap in log[start:])
+                start = len(log)
+                if how == "keyboard":
+                    page.keyboard.down(" ")
+                else:
+                    page.evaluate("() => window.__pad.set([0, -1, 0, 0], [4])")
+                time.sleep(5.0)
+                released = time.time()
+                if how == "keyboard":
+                    page.keyboard.up(" ")
+                else:
+                    page.evaluate("() => window.__pad.set([0, -1, 0, 0], [])")
+                time.sleep(1.0)
+                held = [snap for t, snap in log[start:] if t < released]
+                x_ref = [snap.refs[Output.XDOT] for snap in held]
+                assert br.rises(x_ref) == 1 and max(x_ref) == pytest.approx(0.2), \
+                    f"{how}: {br.rises(x_ref)} rises; {sorted({x.gate for x in held})}"
+                zero = next(t for t, snap in log if t >= released
+                            and snap.refs[Output.XDOT] == 0.0)
+                results[how] = zero - released
+                assert zero - released < 0.3, f"{how}: {zero - released:.3f} s to zero"
+                assert all(snap.refs[Output.XDOT] == 0.0 for t, snap in log
+                           if t > released + 0.3)
+                if how == "keyboard":
+                    page.keyboard.up("w")
+                else:
+                    page.evaluate("() => window.__pad.set([0, 0, 0, 0], [])")
+            page.screenshot(path=str(artifacts / "hardware-keyboard-gamepad.png"))
+            b.close()
+        (artifacts / "deadman-keyboard-gamepad-hardware.txt").write_text(
+            "".join(f"{how}: let go to the robot's reference at zero {v * 1e3:.0f} ms\n"
+                    for how, v in results.items()))
+    finally:
+        console.close()
+        emu.terminate()
+        emu.wait(timeout=20)

@@ -144,6 +144,62 @@ def test_a_weight_change_is_swapped_in_bumplessly(ticker):
     assert snap.swaps == 1 and len(ticker.s.core.swap_latencies_ms) == 1
 
 
+def test_a_redesign_brings_its_weights_and_then_its_margins(ticker):
+    """The snapshot says which design is in force (its weights, a revision) at once, and its
+    margins and poles once the designer has computed them after the swap; a refused design
+    changes neither."""
+    first = ticker.run(2).design_info["lqg"]
+    assert first["rev"] == 0 and first["data"] is None and first["analysis"]["weakest"]
+    w = {k: v for k, v in preset_data("lqg").items() if k != "controller"}
+    w["Q_x"] = [1200.0] + w["Q_x"][1:]
+    ticker.s.request_design("lqg", w)
+    snap = ticker.until(lambda sn: sn.design_info["lqg"]["rev"] == 1)
+    assert snap.design_info["lqg"]["data"]["Q_x"][0] == 1200.0
+    snap = ticker.until(lambda sn: sn.design_info["lqg"]["analysis"] is not None)
+    a = snap.design_info["lqg"]["analysis"]
+    assert a != first["analysis"] and len(a["inputs"]) == 5
+    assert a["poles"][0]["z"] == pytest.approx(snap.design_info["lqg"]["max_pole"], rel=1e-9)
+    bad = dict(w, Q_I=[800, 800, 0, 60000, 60000])
+    ticker.s.request_design("lqg", bad)
+    snap = ticker.until(lambda sn: "lqg" in (sn.design_errors or {}))
+    assert snap.design_info["lqg"]["rev"] == 1 and snap.design_info["lqg"]["analysis"] == a
+
+
+def test_the_command_lines_deadman_cannot_be_turned_off(params):
+    t = Ticker(params, SessionConfig(deadman_required=True))
+    try:
+        t.submit(cm.RequireDeadman(1, False))
+        snap = t.run(2)
+        assert snap.deadman_required and "stays required" in snap.message
+        t.submit(cm.Reset(1))
+        assert t.run(2).deadman_required
+    finally:
+        t.s.stop()
+    free = Ticker(params)
+    try:
+        free.submit(cm.RequireDeadman(1, True))
+        assert free.run(2).deadman_required  # asked for in the page: it may be turned off again
+        free.submit(cm.RequireDeadman(1, False))
+        assert not free.run(2).deadman_required
+    finally:
+        free.s.stop()
+
+
+def test_the_keyboard_drives_the_simulation_and_its_settings_survive_a_reset(ticker):
+    from app.console.drive import DriveConfig
+    ticker.submit(cm.SetDriveConfig(1, DriveConfig(speed_x=0.3)))
+    ticker.submit(cm.Reset(1))
+    for k in range(150):
+        if k % 5 == 0:
+            ticker.submit(cm.DriveInput(1, keys=("KeyW",), seq=k))
+        snap = ticker.run()
+    assert snap.targets[0] == pytest.approx(0.3) and snap.input_source == "keyboard"
+    assert snap.main.y[Output.XDOT] > 0.15
+    ticker.submit(cm.DriveInput(1, keys=(), seq=999))
+    snap = ticker.run(20)
+    assert snap.refs[Output.XDOT] == 0.0 and snap.input_source == ""
+
+
 @pytest.mark.parametrize("target", ["pid", "lqg-split", "lqg"])
 def test_switching_controllers_while_running_is_bumpless(params, target):
     t = Ticker(params, SessionConfig(controller="pid" if target == "lqg" else "lqg"))

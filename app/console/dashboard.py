@@ -77,6 +77,9 @@ HOLD_LABEL = "Hold to drive"
 frames/s at best): a page flooded with more updates than it can draw starves its own timers,
 the deadman's heartbeats among them."""
 GUI_HZ = 10.0
+STATUS_LINES, STATUS_LINES_HARDWARE = 5.0, 7.0
+"""The status box's height in lines (the link's line and the mocap's join it in hardware)."""
+GHOST_OFFSET_M = 1.0  # the shadow simulation is drawn this far to the robot's side (viewer y)
 GUI_HZ_MANY = 4.0
 MANY_CLIENTS = 2
 PLOT_HZ = 50.0  # plot sample rate (decimated from 100 Hz)
@@ -364,7 +367,8 @@ class Dashboard:
                                  "**shadow** (translucent blue, 1 m to its side) the "
                                  "simulation of the same controller fed the same references. "
                                  "The plots draw the shadow dashed.")
-            self.status = gui.add_html(fixed_box(5.0, "starting..."))
+            self.status_lines = STATUS_LINES_HARDWARE if hw else STATUS_LINES
+            self.status = gui.add_html(fixed_box(self.status_lines, "starting..."))
         with gui.add_folder("Controller"):
             help_line(gui, "Controller")
             role = "shadow" if hw else "console"
@@ -666,7 +670,7 @@ class Dashboard:
                 self.drive = self.drive.with_values(**values)
             except ValueError as err:
                 self.session.submit(cm.SetDriveConfig(e.client_id, self.drive))
-                self.status.content = fixed_box(5.0, html.escape(str(err)))
+                self.status.content = fixed_box(self.status_lines, html.escape(str(err)))
                 return
             self.session.submit(cm.SetDriveConfig(e.client_id, self.drive))
             if name == "keyboard":
@@ -771,7 +775,8 @@ class Dashboard:
                 try:
                     self.draw(snap)
                 except Exception as e:  # a disappearing client must not stop the drawing
-                    self.status.content = fixed_box(5.0, html.escape(f"render error: {e}"))
+                    self.status.content = fixed_box(self.status_lines,
+                                                    html.escape(f"render error: {e}"))
             many = len(self.server.get_clients()) > MANY_CLIENTS
             hz = RENDER_HZ_MANY if many else RENDER_HZ
             period = 1.0 / (min(hz, RENDER_HZ_LIGHT) if self.light else hz)
@@ -781,7 +786,8 @@ class Dashboard:
                 try:
                     self.update_gui(snap)
                 except Exception as e:
-                    self.status.content = fixed_box(5.0, html.escape(f"gui error: {e}"))
+                    self.status.content = fixed_box(self.status_lines,
+                                                    html.escape(f"gui error: {e}"))
             next_t += period
             delay = next_t - time.perf_counter()
             if delay > 0:
@@ -815,7 +821,7 @@ class Dashboard:
         read["yaw [deg]"].value = round(math.degrees(y[Output.PSI]), 2)
         read["pitch [deg]"].value = round(math.degrees(y[Output.THETA]), 3)
         read["roll [deg]"].value = round(math.degrees(y[Output.PHI]), 3)
-        box = status_html(snap, self.hardware)
+        box = status_html(snap, self.hardware, self.status_lines)
         if self.status.content != box:
             self.status.content = box
         want = "Resume" if snap.paused else "Pause"
@@ -910,7 +916,7 @@ class Dashboard:
         self._shown_analysis = key
         self.margins_md.content = margins_text(name, a, running)
         self.poles_md.content = poles_text(a)
-        if a is None:
+        if a is None or "error" in a:
             return
         f, mag, phase = np.frombuffer(a["bode"], dtype=np.float32).reshape(3, -1) \
             .astype(float)
@@ -975,11 +981,10 @@ class Dashboard:
         self.plot_yaw.data = tuple(yaw)
 
 
-GHOST_OFFSET_M = 1.0  # the shadow simulation is drawn this far to the robot's side (viewer y)
 
 
 # ---------------------------------------------------------------------------- texts
-def status_html(snap: Snapshot, hardware: bool) -> str:
+def status_html(snap: Snapshot, hardware: bool, lines_high: float = 5.0) -> str:
     """The status box: time and health, what the references are now (the truth, not the
     last command), the deadman, the link, and the latest message."""
     h = snap.health
@@ -1008,7 +1013,7 @@ def status_html(snap: Snapshot, hardware: bool) -> str:
         lines.append(html.escape(" · ".join(extra)))
     if snap.message:
         lines.append(f"last: {html.escape(snap.message)}")
-    return fixed_box(5.0, "<br>".join(lines))
+    return fixed_box(lines_high, "<br>".join(lines))
 
 
 def teleop_text(snap: Snapshot) -> str:
@@ -1025,7 +1030,7 @@ def controller_line(name: str, info: dict | None) -> str:
     if info.get("max_pole") is not None:
         text += f" · slowest closed-loop pole |z| = {info['max_pole']:.5f} (1: unstable)"
     a = info.get("analysis")
-    if a:
+    if a and "error" not in a:
         text += f"<br>{html.escape(weakest_line(a))}"
     return text
 
@@ -1060,6 +1065,8 @@ def margins_text(name: str, a: dict | None, running: str) -> str:
                              f" (just redesigned; **{running}** runs)")
     if a is None:
         return f"{which}: computing the margins..."
+    if "error" in a:
+        return f"{which}: no margins ({a['error']})"
     lines = [f"{which}: the weakest loop (smallest delay margin) is at **{a['weakest']}**", "",
              "| input | gain × | phase | delay |", "|---|---|---:|---|"]
     for r in a["inputs"]:
@@ -1083,7 +1090,7 @@ def margins_text(name: str, a: dict | None, running: str) -> str:
 
 
 def poles_text(a: dict | None, rows: int = 8) -> str:
-    if not a:
+    if not a or "error" in a:
         return ""
     lines = ["**Closed-loop poles**, the slowest first (a pair once)", "",
              "| z | damping | natural frequency | time constant |", "|---:|---:|---:|---:|"]
@@ -1101,7 +1108,7 @@ def _design_text(name: str, info: dict, errs: dict) -> str:
     if i.get("max_pole") is not None:
         text = (f"closed loop: largest |z| = **{i['max_pole']:.5f}** (the slowest pole; 1 is "
                 f"unstable) · designed in {i['design_ms']:.1f} ms")
-        if i.get("analysis"):
+        if i.get("analysis") and "error" not in i["analysis"]:
             text += f"  \n{weakest_line(i['analysis'])}"
     if name in errs:
         text += f"\n\n**refused** (running controller kept): {errs[name]}"

@@ -136,10 +136,10 @@ class Designer:
                 newer = name in self._pending  # a newer design comes: its analysis counts
             if not newer:  # after the swap: the margins never delay a controller
                 try:
-                    self._post(cm.DesignAnalysis(name=name, requested_at=t_req,
-                                                 analysis=self.analyse(rt)))
-                except Exception:  # noqa: BLE001 - no margins is no reason to stop designing
-                    pass
+                    analysis = self.analyse(rt)
+                except Exception as e:  # noqa: BLE001 - no margins: no reason to stop designing
+                    analysis = {"error": f"{type(e).__name__}: {e}"}
+                self._post(cm.DesignAnalysis(name=name, requested_at=t_req, analysis=analysis))
 
     def analyse(self, rt) -> dict:
         """:func:`design_analysis` of ``rt`` on this designer's model."""

@@ -200,8 +200,8 @@ class SimCore:
     def _analysis(self, rt) -> dict | None:
         try:
             return self.designer.analyse(rt)
-        except Exception:  # noqa: BLE001 - a controller without margins still runs
-            return None
+        except Exception as e:  # noqa: BLE001 - a controller without margins still runs
+            return {"error": f"{type(e).__name__}: {e}"}
 
     def close(self) -> None:
         self.designer.close()
