@@ -20,6 +20,7 @@ from app.console.session import SessionConfig
 from app.console.dashboard import weight_label
 from app.console.teleop import HOLD_TIMEOUT_S
 from controllers import lqg
+from rada_model.names import INPUT_NAMES
 from rada_model.parameter_sets import parameter_set
 from tests import browser as br
 
@@ -192,6 +193,45 @@ def test_a_q_slider_changes_the_poles_readout(page, console):
     assert pole() > before  # a heavy roll weight makes the slowest pole slower here
     page.get_by_role("button", name="Reset to thesis weights").click()
     br.wait_until(lambda: pole() == before, timeout=8)
+    # dragged with the mouse: the slider's value label does not cover the readout
+    thumb = br.slider(page, weight_label("Q_x", "phi"))
+    thumb.scroll_into_view_if_needed()
+    box = thumb.bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.down()
+    page.mouse.move(box["x"] + box["width"] / 2 + 25, box["y"] + box["height"] / 2, steps=5)
+    time.sleep(0.8)
+    label = page.locator(".mantine-Slider-label").first.bounding_box()
+    shown = readout.bounding_box()
+    page.mouse.up()
+    assert label is not None and shown is not None
+    assert label["y"] >= shown["y"] + shown["height"] or \
+        label["y"] + label["height"] <= shown["y"], (label, shown)
+    page.get_by_role("button", name="Reset to thesis weights").click()
+    br.wait_until(lambda: pole() == before, timeout=8)
+
+
+@pytest.mark.browser
+def test_the_margins_follow_a_redesign(page, console, artifacts):
+    """The Margins folder: every input's margins, the weakest named, its Bode plot and the
+    pole table; a heavier roll weight redesigns and the table changes with it."""
+    br.expand_folder(page, "Margins")
+    table = page.locator("table").filter(has_text="u_theta").first
+    table.wait_for(state="visible", timeout=10000)
+    before = table.inner_text()
+    for name in INPUT_NAMES:
+        assert name in before
+    assert page.get_by_text("the weakest loop (smallest delay margin) is at").count() > 0
+    assert page.get_by_text("Closed-loop poles").count() > 0
+    titles = page.evaluate("""() => Object.values(window.__viserTestpoints.uplots)
+        .map(u => u.chart.root.querySelector('.u-title')?.textContent)""")
+    assert any(t and t.startswith("Bode of the loop at u_") for t in titles), titles
+    br.expand_folder(page, "LQG weights")
+    br.press_slider(page, weight_label("Q_x", "phi"), "End")
+    br.wait_until(lambda: table.inner_text() != before, timeout=15)
+    page.screenshot(path=str(artifacts / "console-margins.png"))
+    page.get_by_role("button", name="Reset to thesis weights").click()
+    br.wait_until(lambda: table.inner_text() == before, timeout=15)
 
 
 @pytest.mark.browser
@@ -253,14 +293,23 @@ def test_weight_sliders_show_the_weight_itself(page):
 
 @pytest.mark.browser
 def test_the_step_test_table_names_its_metrics_in_words(page, console):
+    """The step test says how far it is while it runs, that it was aborted (and why, without
+    figures) when Stop ends it, and its metrics in words when it is done."""
     # what is tested is the table, not the run's timing: the step test at 4x real time
     console.session.submit(cm.SetRate(None, 4.0))
     try:
+        console.session.submit(cm.ThesisStep(None, "y"))
+        page.get_by_text(re.compile(r"running: \d+\.\d of 20 s")).first.wait_for(timeout=10000)
+        console.session.submit(cm.Stop(None))  # aborted: said so, and no figures
+        page.get_by_text(re.compile(r"aborted after \d+\.\d of 20 s: Stop was pressed\. No "
+                                    r"figures")).first.wait_for(timeout=5000)
+        assert page.locator("table").filter(has_text="velocity rise time [s]").count() == 0
         console.session.submit(cm.ThesisStep(None, "x"))
         br.wait_until(lambda: console.session.latest.metrics is not None, timeout=40)
     finally:
         console.session.submit(cm.SetRate(None, 1.0))
-    br.wait_until(lambda: page.get_by_text("velocity rise time [s]").count() > 0, timeout=5)
+    br.wait_until(lambda: page.locator("table").filter(has_text="velocity rise time [s]")
+                  .count() > 0, timeout=5)
     for words in ("stopping time [s]", "peak angle, accelerating [deg]",
                   "rejection time, stopping [s]"):
         assert page.get_by_text(words).count() > 0, words

@@ -460,3 +460,19 @@ def test_a_script_stopped_or_overridden_is_aborted_and_one_run_to_its_end_is_don
     clock.apply(cm.ThesisStep(1, "x"))
     clock.tick(2000)
     assert clock.tp.script_status.state == "done" and clock.tp.finished is not None
+
+
+def test_the_message_never_says_stop_while_the_robot_is_driven_again(clock):
+    """After Stop, a new reference (a slider, the keyboard) replaces the stop's message: the
+    status line says what is being done now."""
+    clock.apply(cm.SetReference(1, "x", 0.3))
+    clock.tick(50)
+    clock.apply(cm.Stop(1))
+    assert clock.messages[-1].startswith("stop:")
+    clock.apply(cm.SetReference(1, "x", 0.15))
+    assert clock.messages[-1] == "x reference 0.15 m/s"
+    clock.apply(cm.Stop(1))
+    clock.apply(keys("KeyW"))
+    assert clock.messages[-1] == "driving with the keyboard"
+    clock.apply(cm.SetReference(1, "yaw", math.radians(30)))
+    assert clock.messages[-1] == "yaw reference 30 deg"

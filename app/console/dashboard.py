@@ -78,6 +78,9 @@ frames/s at best): a page flooded with more updates than it can draw starves its
 the deadman's heartbeats among them."""
 GUI_HZ = 10.0
 STATUS_LINES, STATUS_LINES_HARDWARE = 5.0, 7.0
+DESIGN_LINES = 5.0
+"""The design's readout at the top of the LQG and PID folders: a refusal first, then the
+slowest pole and the weakest loop."""
 """The status box's height in lines (the link's line and the mocap's join it in hardware)."""
 GHOST_OFFSET_M = 1.0  # the shadow simulation is drawn this far to the robot's side (viewer y)
 GUI_HZ_MANY = 4.0
@@ -406,7 +409,7 @@ class Dashboard:
     def _tuning_folders(self, gui) -> None:
         with gui.add_folder("LQG weights", expand_by_default=False):
             help_line(gui, "LQG weights")
-            self.lqg_info = gui.add_html(fixed_box(3.0))
+            self.lqg_info = gui.add_html(fixed_box(DESIGN_LINES))
             self.weight_sliders: dict[tuple[str, int], WeightSlider] = {}
             for key in WEIGHT_KEYS:
                 lo, hi = DECADES["R" if key in R_TYPE else "Q"]
@@ -423,7 +426,7 @@ class Dashboard:
             gui.add_button("Reset to thesis weights").on_click(self._reset_weights)
         with gui.add_folder("PID gains", expand_by_default=False):
             help_line(gui, "PID gains")
-            self.pid_info = gui.add_html(fixed_box(3.0))
+            self.pid_info = gui.add_html(fixed_box(DESIGN_LINES))
             self.gain_sliders: dict[tuple[str, str], WeightSlider] = {}
             for loop in LOOPS:
                 for k in GAIN_KEYS:
@@ -732,7 +735,17 @@ class Dashboard:
         self.session.submit(cm.ClientGone(client.client_id))
 
     def _sink(self, snap: Snapshot) -> None:
-        """Loop thread: keep a decimated history for the plots (cheap)."""
+        """The snapshots' receiver thread, for every one: a design newly in force (its Monte
+        Carlo starts at once, its margins are shown), and a decimated history for the plots
+        (cheap)."""
+        robust = getattr(self, "robust", None)
+        if robust is not None and snap.design_info:
+            for name, i in snap.design_info.items():
+                rev = i.get("rev", 0)
+                if rev != self._seen_rev.get(name, 0):
+                    self._seen_rev[name] = rev
+                    self._analysis_of = name
+                    robust.redesigned(name, i.get("data"))
         if snap.t - self._last_plot_t < 1.0 / PLOT_HZ - 1e-9 and snap.t >= self._last_plot_t:
             return
         self._last_plot_t = snap.t
@@ -880,7 +893,8 @@ class Dashboard:
                 handle.value = value
 
     def _tuning_readouts(self, snap, info, errs) -> None:
-        lqg_box, pid_box = (fixed_box(3.0, _design_html(n, info, errs)) for n in ("lqg", "pid"))
+        lqg_box, pid_box = (fixed_box(DESIGN_LINES, _design_html(n, info, errs))
+                            for n in ("lqg", "pid"))
         if self.lqg_info.content != lqg_box:
             self.lqg_info.content = lqg_box
         if self.pid_info.content != pid_box:
@@ -893,13 +907,6 @@ class Dashboard:
             self.lqg_values.content = lqg_values
         if self.pid_values.content != pid_values:
             self.pid_values.content = pid_values
-        # a design newly in force: its Monte Carlo, and its margins shown
-        for name, i in info.items():
-            rev = i.get("rev", 0)
-            if rev != self._seen_rev.get(name, 0):
-                self._seen_rev[name] = rev
-                self._analysis_of = name
-                self.robust.redesigned(name, i.get("data"))
         running = info.get(snap.controller, {})
         self.robust.in_force(snap.controller, running.get("data"))
         if self._analysis_of is None or self._analysis_of not in info:
@@ -1116,9 +1123,12 @@ def _design_text(name: str, info: dict, errs: dict) -> str:
 
 
 def _design_html(name: str, info: dict, errs: dict) -> str:
-    text = html.escape(_design_text(name, info, errs))
-    return (text.replace("**", "").replace("  \n", "<br>").replace("\n\n", "<br>")
-            .replace("refused", "<b>refused</b>"))
+    """The readout box: a refusal first (what the user must see), then the design in force."""
+    ok = html.escape(_design_text(name, info, {})).replace("**", "").replace("  \n", "<br>")
+    if name in errs:
+        return (f"<b>refused</b> (running controller kept): {html.escape(errs[name])}<br>"
+                + ok)
+    return ok
 
 
 def _values_text(weights: dict) -> str:
