@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +21,6 @@ from app.review.compare import (
     RMS_KEYS,
     add_arguments,
     compare,
-    default_out,
     find_step,
     run_from_args,
 )
@@ -197,7 +197,10 @@ def test_no_step_still_records_and_reports_rms(tmp_path, capsys):
     for k, row in enumerate(rows):  # a ramp, not a step
         row[ramp] = repr(0.001 * k)
     path = write_csv(tmp_path / "ramp.csv", rows)
-    args = parse(["--json", str(path)])
+    assert run_from_args(parse(["--json", str(path)])) == 0  # no --out: no recording
+    plain = json.loads(capsys.readouterr().out)
+    assert plain["out"] is None and plain["recording"] == "" and list(tmp_path.iterdir()) == [path]
+    args = parse(["--json", str(path), "--out", str(tmp_path / "ramp.compare.rrd")])
     assert run_from_args(args) == 0
     obj = json.loads(capsys.readouterr().out)
     assert obj["axis"] is None and obj["real"] is None and obj["sim"] is None
@@ -433,7 +436,7 @@ def test_cli_prints_one_line_and_exits_non_zero(tmp_path, case):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("rada: error: ") and r.stdout == ""
     assert path.name in lines[0]
-    assert not Path(default_out(path)).exists()
+    assert not Path(path).with_suffix(".compare.rrd").exists()
 
 
 def test_cli_refuses_to_overwrite_the_log(tmp_path):
@@ -462,3 +465,13 @@ def test_cli_text_report(tmp_path):
     assert "model table-4.6" in text and out.exists()
     for k in METRIC_KEYS:
         assert k in text
+    assert not re.search(r"\de[+-]\d", text) and "-0.0 " not in text and "-0.000" not in text
+
+
+def test_the_report_writes_numbers_a_person_reads():
+    """A fit of -0.0 % (a simulation no better than the mean, rounded), an RMS of 3e-5 and a
+    tiny metric: none as Python writes them."""
+    from app.review.compare import _fmt
+    assert _fmt(-0.0004) == "-4·10⁻⁴".rjust(11) and _fmt(-0.00001, 8) == "-1·10⁻⁵".rjust(8)
+    assert _fmt(-0.0) == "0.000".rjust(11) and _fmt(12345.6789) == "12 345.679".rjust(11)
+    assert _fmt(None) == "never".rjust(11)

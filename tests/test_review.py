@@ -305,12 +305,15 @@ def test_compare_several_runs_side_by_side(tmp_path, logs):
     runs = json.loads(out)["runs"]
     assert [r["label"] for r in runs] == ["model", "robot"]
     assert [r["file"] for r in runs] == [str(model), str(robot)]
+    assert all(r["out"] is None and r["recording"] == "" for r in runs)  # none unless asked
     code, single, _ = cli(["compare", str(robot), "--json"])  # the one-log object
     one = json.loads(single)
-    # the same object (but the recording's size, "recording closed: 3.9 MB", which Rerun's
-    # compression may round either way between two writes of the same data)
-    assert code == 0 and one.pop("recording").startswith("recording closed")
-    assert one == {k: v for k, v in runs[1].items() if k not in ("label", "file", "recording")}
+    assert code == 0 and one == {k: v for k, v in runs[1].items() if k not in ("label", "file")}
+    code, out, _ = cli(["compare", str(model), str(robot), "--json", "--out",
+                        str(tmp_path / "m.rrd"), "--out", str(tmp_path / "r.rrd")])
+    assert code == 0 and [r["out"] for r in json.loads(out)["runs"]] == [
+        str(tmp_path / "m.rrd"), str(tmp_path / "r.rrd")]
+    assert (tmp_path / "m.rrd").exists() and (tmp_path / "r.rrd").exists()
     for k in METRIC_KEYS:  # the model compared with itself: equal; the other robot: not
         assert runs[0]["real"][k] == pytest.approx(runs[0]["sim"][k], abs=1e-12), k
     assert runs[1]["real"]["rise_s"] - runs[1]["sim"]["rise_s"] == pytest.approx(0.07,
@@ -328,7 +331,7 @@ def test_compare_runs_with_no_common_signal_are_refused(tmp_path, logs):
     assert not (tmp_path / "y.compare.rrd").exists()  # refused before anything is written
     line = one_line_exit_2(*cli(["compare", str(logs[0]), str(y_run), "--out", "o.rrd"]),
                            "rada: error:")
-    assert "--out takes one log" in line
+    assert "--out: once per log (2 logs, 1 --out)" in line
 
 
 def _swap_axes():
@@ -474,3 +477,15 @@ def test_help_names_the_new_commands():
     code, text, _ = cli(["--help"])
     assert code == 0
     assert "export" in text and "review" in text and "compare" in text
+
+
+def test_the_viewers_log_shows_only_its_warnings_and_errors_without_colour_codes():
+    from app.review.viewer import viewer_log_line
+    info = ("\x1b[2m2026-12-23T17:20:45.449686Z\x1b[0m \x1b[32m INFO\x1b[0m "
+            "\x1b[2mre_importer::import_file\x1b[0m\x1b[2m:\x1b[0m Loading \"run.rrd\"\n")
+    warn = ("\x1b[2m2026-12-23T17:20:45.5Z\x1b[0m \x1b[33m WARN\x1b[0m "
+            "\x1b[2mre_viewer\x1b[0m\x1b[2m:\x1b[0m something odd\n")
+    assert viewer_log_line(info) is None
+    assert viewer_log_line(warn) == "rerun: warn: something odd"
+    assert viewer_log_line("\x1b[31mthread 'main' panicked\x1b[0m\n") == "thread 'main' panicked"
+    assert viewer_log_line("\n") is None

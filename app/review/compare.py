@@ -13,7 +13,7 @@ followed and the battery voltages it reported, and comparing the two responses (
    the references and computes :func:`controllers.metrics.step_metrics` for both, plus the RMS
    difference of every output;
 3. :func:`add_arguments` / :func:`run_from_args` are the ``rada compare`` sub-command: a
-   side-by-side table, or JSON with ``--json``.
+   side-by-side table, or JSON with ``--json``; the recording only with ``--out``.
 
 Alignment: row ``k`` of a log is one controller period: the measurement ``y_k`` at ``t_k``, the
 references in force and the commands computed from ``y_k``, the batteries during the period
@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.numfmt import fixed, readable
 from app.review.logs import RobotLog, load_log, same_file, with_mocap_positions
 from app.review.steps import STEP_FLAT, ZERO_REF, StepTest, find_step  # noqa: F401 - re-exported
 from controllers import registry
@@ -253,11 +254,6 @@ def compare(log: RobotLog, params, controller: str | None = None,
 
 
 # ---------------------------------------------------------------------------- command line
-def default_out(log_path: str | os.PathLike) -> str:
-    """``LOG`` with its suffix replaced by ``.compare.rrd``."""
-    return os.fspath(Path(log_path).with_suffix(".compare.rrd"))
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``rada compare`` arguments to ``parser``.
 
@@ -274,9 +270,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--label", metavar="NAME", action="append", default=None,
                         help="several logs: a run's name (once per log, in order; default: "
                              "each file's stem)")
-    parser.add_argument("--out", metavar="FILE.rrd",
-                        help="the comparison recording (default: LOG with suffix "
-                             ".compare.rrd; one log only)")
+    parser.add_argument("--out", metavar="FILE.rrd", action="append", default=None,
+                        help="also write the comparison recording (robot and simulation side "
+                             "by side, for rada review); with several logs, once per log in "
+                             "their order; none is written without it")
     parser.add_argument("--controller", choices=registry.names("shadow"), default=None,
                         help="controller to simulate (default: the log's, else lqg)")
     parser.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
@@ -301,9 +298,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _fmt(v, width: int = 11) -> str:
+    """A metric in a column: three decimals, or four significant digits for a small one, never
+    ``-0.000`` or an e-notation (``app.numfmt``)."""
     if v is None:
         return "never".rjust(width)
-    return f"{v:.4g}".rjust(width) if abs(v) < 1e-3 and v != 0 else f"{v:.3f}".rjust(width)
+    if v != 0 and abs(v) < 1e-3:
+        return readable(v, 4, sep=" ").rjust(width)
+    return fixed(v, 3, sep=" ").rjust(width)
 
 
 def format_result(res: CompareResult) -> str:
@@ -331,12 +332,14 @@ def format_result(res: CompareResult) -> str:
     lines += ["", "  RMS real - sim over the whole log, and the simulation's fit:"]
     for (k, v), f in zip(res.rms.items(), res.fit.values() if res.fit else [None] * 5):
         name, unit = k.rsplit("_", 1)
-        fit = "" if f is None else f"   fit {f:6.1f} %"
-        lines.append(f"  {name:<16}{v:>11.4g}  {'deg' if unit == 'deg' else 'm/s'}{fit}")
+        fit = "" if f is None else f"   fit {fixed(f, 1, sep=' '):>6} %"
+        lines.append(f"  {name:<16}{readable(v, 4, sep=' '):>11}  "
+                     f"{'deg' if unit == 'deg' else 'm/s'}{fit}")
     if res.notes:
         lines += [""] + [f"  note: {n}" for n in res.notes]
     if res.out is not None:
-        lines += ["", f"recording: {res.out} ({res.recording}); view with: rerun {res.out}"]
+        lines += ["", f"recording: {res.out} ({res.recording}); view with: rada review "
+                      f"{res.out}"]
     return "\n".join(lines)
 
 
@@ -364,7 +367,7 @@ def format_runs(labels: list[str], results: list[CompareResult]) -> str:
     lines += ["", "  RMS real - sim over the whole log:"]
     for key in RMS_KEYS:
         name, unit = key.rsplit("_", 1)
-        vals = "".join(f"{res.rms[key]:>{width}.4g}" for res in results)
+        vals = "".join(f"{readable(res.rms[key], 4, sep=' '):>{width}}" for res in results)
         lines.append(f"  {name:<16}{vals}  {'deg' if unit == 'deg' else 'm/s'}")
     for label, res in zip(labels, results):
         lines += [f"  note ({label}): {n}" for n in res.notes]
@@ -374,13 +377,13 @@ def format_runs(labels: list[str], results: list[CompareResult]) -> str:
 
 
 def run_from_args(args: argparse.Namespace) -> int:
-    """Run ``rada compare`` from parsed arguments: print the report, write the ``.rrd`` (and
-    the figure with ``--plot``).
+    """Run ``rada compare`` from parsed arguments: print the report, write the ``.rrd`` with
+    ``--out`` (and the figure with ``--plot``).
 
     One log prints its report (or ``--json``: :meth:`CompareResult.to_json`). Several print
     their metrics side by side (``--json``: ``{"runs": [{"label", "file", ...}, ...]}``, each
-    run's entry the single-log object plus its label and file); each run's recording is
-    ``LOG.compare.rrd``.
+    run's entry the single-log object plus its label and file); with ``--out`` once per log,
+    each run's recording is written.
 
     Returns
     -------
@@ -392,12 +395,15 @@ def run_from_args(args: argparse.Namespace) -> int:
     from app.review.runs import run_labels
     from rada_model.parameter_sets import parameter_set
     logs = [args.log] if isinstance(args.log, str) else list(args.log)
-    if len(logs) > 1 and args.out:
-        raise ValueError("--out takes one log; with several, each run's recording is "
-                         "LOG.compare.rrd")
+    given = [args.out] if isinstance(args.out, str) else list(args.out or [])
+    if given and len(given) != len(logs):
+        raise ValueError(f"--out: once per log ({len(logs)} log{'s' if len(logs) > 1 else ''}, "
+                         f"{len(given)} --out)")
     labels = run_labels([[log] for log in logs], getattr(args, "label", None))
-    outs = [args.out or default_out(log) for log in logs]  # errors: app.cli.main: one line
-    for out in outs:
+    outs = given or [None] * len(logs)  # no recording unless asked for
+    if len({os.path.abspath(o) for o in given}) != len(given):
+        raise ValueError("--out: the same file twice")
+    for out in given:
         for log in logs:
             if os.path.exists(log) and same_file(out, log):
                 raise ValueError(f"--out {out} is the log itself; choose another file")
@@ -408,7 +414,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         check_target(plot)
         if dpi is not None and not 10 <= dpi <= 1200:
             raise ValueError(f"--plot-dpi {dpi}: expected 10..1200")
-        for f in logs + outs:
+        for f in logs + given:
             if os.path.exists(f) and same_file(plot, f):
                 raise ValueError(f"--plot {plot} is {f}, an input or the recording; choose "
                                  "another file")

@@ -406,6 +406,8 @@ def _read_rrd(name: str, files: list[str], source: str = "real"
         events.sort(key=lambda e: (e[0], e[1]))
     for w in caught:
         text = " ".join(str(w.message).split())
+        if "no footer" in text:  # the consoles record without one (app.record.writer): fine
+            continue
         if text and text not in notes:
             notes.append(f"reading the recording: {text}")
 

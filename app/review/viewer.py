@@ -10,7 +10,9 @@ into one temporary recording with each run under its own prefix and plots that o
 
 Without a display (no ``DISPLAY``, ``WAYLAND_DISPLAY`` or ``WAYLAND_SOCKET`` on Linux: a lab
 server, a container, an SSH session) the web viewer is served on 127.0.0.1 instead of a
-window, and one line says which URL to open and which ports to tunnel.
+window, and one line says which URL to open and which ports to tunnel. Of the viewer's own
+log only its warnings and errors are shown, without colour codes (its start-up lines are not
+the user's business).
 
 :func:`review` runs the ``rerun`` binary itself in its own process group (the ``.venv/bin/rerun``
 entry point is a Python wrapper whose child survives killing it), so Ctrl-C or SIGTERM ends the
@@ -145,16 +147,38 @@ def viewer_url_line(url: str) -> str:
             f"machine tunnel the ports first: ssh {tunnel} THIS_HOST, then open the same URL)")
 
 
+_LOG_LINE = re.compile(r"^\S+Z\s+(TRACE|DEBUG|INFO|WARN|ERROR)\s+(\S+?):\s?(.*)$")
+
+
+def viewer_log_line(line: str) -> str | None:
+    """What ``rada review`` shows of one line of the viewer's log: nothing of its ``INFO`` and
+    finer lines (its start-up chatter), the others as ``rerun: LEVEL message`` without its
+    colour codes and time stamp; a line that is not a log line (a panic) as it is, without
+    colour codes."""
+    plain = _ANSI.sub("", line).rstrip("\n")
+    m = _LOG_LINE.match(plain)
+    if m is None:
+        return plain if plain.strip() else None
+    level, _module, message = m.groups()
+    if level in ("TRACE", "DEBUG", "INFO"):
+        return None
+    return f"rerun: {level.lower()}: {message}"
+
+
 def _forward(stream) -> None:
-    """Copy the viewer's stderr to ours; print the URL line once rerun names it."""
+    """The viewer's stderr: print the URL line once rerun names it, and its warnings and
+    errors (:func:`viewer_log_line`)."""
     for line in stream:
-        with contextlib.suppress(OSError, ValueError):
-            sys.stderr.write(line)
-            sys.stderr.flush()
         h = _HOSTING.search(_ANSI.sub("", line))
         if h:
             with contextlib.suppress(OSError, ValueError):
                 print(viewer_url_line(h.group(1)), flush=True)
+            continue
+        shown = viewer_log_line(line)
+        if shown is not None:
+            with contextlib.suppress(OSError, ValueError):
+                sys.stderr.write(shown + "\n")
+                sys.stderr.flush()
 
 
 def review(path: str | Sequence[str], web: bool = False, port: int | None = None, *,
@@ -255,12 +279,10 @@ def _run_viewer(cmd: list[str], web: bool, open_browser: bool) -> int:
     reader: threading.Thread | None = None
     try:
         proc = subprocess.Popen(cmd, env=env, start_new_session=True,
-                                stderr=subprocess.PIPE if web else None,
-                                text=True if web else None, errors="replace" if web else None)
-        if web:
-            reader = threading.Thread(target=_forward, args=(proc.stderr,),
-                                      name="rada-review-stderr", daemon=True)
-            reader.start()
+                                stderr=subprocess.PIPE, text=True, errors="replace")
+        reader = threading.Thread(target=_forward, args=(proc.stderr,),
+                                  name="rada-review-stderr", daemon=True)
+        reader.start()
         return proc.wait()
     except KeyboardInterrupt:
         if proc is not None:
