@@ -223,11 +223,12 @@ def test_log_sample_scenario_hook_and_pause(tmp_path, params):
 
 
 def views(container) -> dict:
-    """``{view name: contents}`` of every view under a blueprint container."""
+    """``{view name: contents}`` of every view under a blueprint container (the name up to its
+    colour key, ``x velocity [m/s]: robot orange, ...``)."""
     out = {}
     for child in getattr(container, "contents", ()):
         if hasattr(child, "origin"):
-            out[child.name] = list(child.contents or [])
+            out[child.name.split(":")[0]] = list(child.contents or [])
         else:
             out.update(views(child))
     return out

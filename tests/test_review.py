@@ -219,16 +219,28 @@ def test_several_runs_become_one_recording_aligned_on_the_step(tmp_path, two_run
     assert static["/pid/real/xdot:SeriesLines:names"].iloc[0][0] == "xdot [m/s] (pid real)"
     assert static["/lqg/sim/theta:SeriesLines:names"].iloc[0][0] == \
         "theta [rad] (lqg shadow sim)"
-    # The layout: one plot per signal with every run in it.
+    # the angles again in degrees, each run's
+    deg = read_rrd(out, "sim_time", ["/lqg/deg/sim/theta", "/lqg/sim/theta"])
+    np.testing.assert_allclose(scalars(deg, "/lqg/deg/sim/theta"),
+                               np.degrees(scalars(deg, "/lqg/sim/theta")), rtol=1e-12)
+    static = read_rrd(out, None, ["/lqg/deg/sim/theta"])
+    assert static["/lqg/deg/sim/theta:SeriesLines:names"].iloc[0][0] == \
+        "theta [deg] (lqg shadow sim)"
+    # The layout: one plot per signal with every run in it, no legend over the data.
     left = multi_blueprint(["pid", "lqg"]).root_container.contents[0]
-    views = {v.name: list(v.contents) for pair in left.contents for v in pair.contents}
+    views = {v.name.split(":")[0]: list(v.contents) for pair in left.contents
+             for v in pair.contents}
     assert views["x velocity [m/s], every run"] == [
         "/pid/real/xdot", "/pid/sim/xdot", "/pid/ref/xdot_ref",
         "/lqg/real/xdot", "/lqg/sim/xdot", "/lqg/ref/xdot_ref"]
-    assert set(views) == {"x velocity [m/s], every run", "pitch theta [rad], every run",
-                          "y velocity [m/s], every run", "roll phi [rad], every run",
-                          "yaw psi [rad], every run", "commands U [PWM], every run"}
+    assert views["pitch theta [deg], every run"][:3] == [
+        "/pid/deg/real/theta", "/pid/deg/sim/theta", "/pid/deg/ref/theta_ref"]
+    assert set(views) == {"x velocity [m/s], every run", "pitch theta [deg], every run",
+                          "y velocity [m/s], every run", "roll phi [deg], every run",
+                          "yaw psi [deg], every run", "commands U [PWM], every run"}
     assert len(views["commands U [PWM], every run"]) == 2 * 2 * 5
+    names = [v.name for pair in left.contents for v in pair.contents]
+    assert all("pid blue; lqg red" in n for n in names), names
 
 
 def test_runs_without_a_step_start_at_their_own_start(tmp_path, two_runs, params):
@@ -489,3 +501,73 @@ def test_the_viewers_log_shows_only_its_warnings_and_errors_without_colour_codes
     assert viewer_log_line(warn) == "rerun: warn: something odd"
     assert viewer_log_line("\x1b[31mthread 'main' panicked\x1b[0m\n") == "thread 'main' panicked"
     assert viewer_log_line("\n") is None
+
+
+def test_the_review_blueprint_draws_degrees_without_legends_and_an_eye_on_the_whole_robot():
+    """The degree blueprint's angle plots draw the /deg series, the velocities stay in m/s;
+    no time series draws a legend (each name says its colours); the 3D view's eye looks at
+    the robot from far enough to hold its 1.9 m mast."""
+    import math
+
+    from app.record.schema import EYE, blueprint
+
+    def leaves(container):
+        for child in getattr(container, "contents", ()):
+            if hasattr(child, "origin"):
+                yield child
+            else:
+                yield from leaves(child)
+
+    for mode, sources in (("hardware", ("real", "sim")), ("sim", ("sim",))):
+        views = {v.name.split(":")[0]: v for v in leaves(blueprint(mode, degrees=True)
+                                                         .root_container)}
+        assert list(views["pitch theta [deg]"].contents) == [
+            f"/deg/{s}/theta" for s in sources] + ["/deg/ref/theta_ref"]
+        assert list(views["x velocity [m/s]"].contents) == [
+            f"/{s}/xdot" for s in sources] + ["/ref/xdot_ref"]
+        for v in views.values():
+            if type(v).__name__ == "TimeSeriesView":
+                assert ":" in v.name, v.name  # the colour key
+                legend = [p for p in v.properties.values() if type(p).__name__ == "PlotLegend"]
+                assert legend and legend[0].visible.as_arrow_array().to_pylist() == [False]
+    eye, target = EYE["position"], EYE["look_target"]
+    distance = math.dist(eye, target)
+    assert distance > 3.0  # a 75-degree view 3 m away holds 4.6 m: the mast and its travel
+
+
+def test_one_run_opens_with_its_angles_in_degrees_and_the_file_untouched(tmp_path, two_runs,
+                                                                         monkeypatch):
+    """``rada review run.rrd`` opens the run, a companion of the same recording with every
+    angle in degrees, and the degree blueprint; the run's file is not changed; they go in a
+    temporary folder that is removed when the viewer ends."""
+    run = two_runs[0]
+    before = run.read_bytes()
+    seen = {}
+
+    class Viewer:
+        def __init__(self, cmd, **kw):
+            seen["cmd"] = list(cmd)
+            seen["exist"] = [Path(c).is_file() for c in cmd[1:4]]
+            seen["companion"] = read_rrd(Path(cmd[2]), "sim_time",
+                                         ["/deg/real/theta", "/deg/ref/theta_ref"])
+            seen["ids"] = [r.recording_id for r in RrdReader(cmd[2]).recordings()] + \
+                [r.recording_id for r in RrdReader(str(run)).recordings()]
+            self.stderr = iter(())
+            self.pid = os.getpid()
+
+        def wait(self, timeout=None):
+            return 0
+
+        def poll(self):
+            return 0
+
+    monkeypatch.setattr(viewer_mod.subprocess, "Popen", Viewer)
+    assert viewer_mod.review(str(run), web=True, port=0, grpc_port=0, open_browser=False) == 0
+    cmd = seen["cmd"]
+    assert cmd[1] == str(run) and cmd[2].endswith("degrees.rrd") and cmd[3].endswith(".rbl")
+    assert all(seen["exist"]) and not Path(cmd[2]).exists()  # removed after the viewer
+    assert seen["ids"][0] == seen["ids"][1]  # one recording in the viewer
+    theta = read_rrd(run, "sim_time", ["/real/theta"])
+    np.testing.assert_allclose(scalars(seen["companion"], "/deg/real/theta"),
+                               np.degrees(scalars(theta, "/real/theta")), rtol=1e-12)
+    assert run.read_bytes() == before

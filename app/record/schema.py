@@ -22,12 +22,14 @@ path                            what                                            
 ``/params``                     parameter table (static markdown ``TextDocument``)
 ``/metrics/<name>``             step-test metrics (static markdown ``TextDocument``)
 ``/events``                     controller changes and session messages (``TextLog``)
+``/deg/<src>/phi`` ... ``psi``  ``rada review`` only: the angles in degrees, in a companion  deg
 ==============================  =====================================================  ========
 
 ``<src>`` is ``sim`` for the simulator (in hardware mode: the shadow simulation) and ``real``
 for the robot. The data are **SI** (radians, m/s, m, V; commands in the robot's PWM units, see
 ``docs/conventions.md``); each series' display name carries its unit, e.g. ``theta [rad] (sim)``.
-Degrees never enter the recording.
+Degrees never enter the recording: ``rada review`` draws them from a companion recording it
+writes beside it for the viewer (``app.review.degrees``).
 
 Timelines: ``sim_time`` (a duration in seconds, the session clock ``Snapshot.t``) on every row;
 in hardware mode the ``/real/...`` rows additionally carry ``robot_time`` (``Snapshot.robot_time``,
@@ -126,6 +128,30 @@ ONLY_SOURCE = {"state": "sim", "link": "real"}
 
 COLORS = {"sim": (31, 119, 180), "real": (255, 127, 14), "ref": (110, 110, 110),
           "mocap": (44, 160, 44)}
+SOURCE_WORDS = {"sim": "simulation", "real": "robot", "ref": "reference", "mocap": "mocap"}
+SIGNAL_COLORS = {
+    "u_phi": (214, 39, 40), "u_theta": (44, 160, 44), "u_psi": (148, 103, 189),
+    "u_x": (140, 86, 75), "u_y": (227, 119, 194),
+    "motors/u1": (31, 119, 180), "motors/u2": (23, 190, 207), "motors/u3": (57, 59, 121),
+    "motors/u4": (107, 174, 214), "motors/uw1": (255, 127, 14), "motors/uw2": (214, 39, 40),
+    "motors/uw3": (140, 86, 75), "motors/uw4": (188, 189, 34),
+    "V_quad": (214, 39, 40), "V_bat": (44, 160, 44),
+    "link/lost": (214, 39, 40), "link/dropped": (110, 110, 110),
+}
+"""The colour of a signal that shares a plot with others of its source (the commands, the
+motors, the batteries, the link): the plots keep no legend over their data, their names say
+which colour is which."""
+WIDTHS = {"real": 2.0, "sim": 1.0, "ref": 1.0, "mocap": 1.5}
+"""Line widths in a hardware recording: the robot wide, its shadow simulation thin."""
+DEG = "deg"
+"""The review's angle series in degrees live under ``/deg/<src>/<name>``
+(``app.review.degrees``; never in a recording of the console)."""
+ANGLE_NAMES = OUTPUT_NAMES[:3]
+"""The angles a person reads in degrees: roll phi, pitch theta, yaw psi."""
+EYE = {"position": (3.3, 2.5, 2.0), "look_target": (0.4, -0.4, 0.85)}
+"""The 3D view's first eye (drawing frame, z up, metres): from the front right and above, far
+enough to show the whole robot (its 1.9 m mast and the propellers) and the 3.5 m a step test
+drives on either axis."""
 
 
 # ---------------------------------------------------------------------------- paths, blueprint
@@ -138,17 +164,51 @@ def sources_of(mode: str) -> tuple[str, ...]:
     return ("real", "sim") if mode == "hardware" else ("sim",)
 
 
-def blueprint(mode: str) -> rrb.Blueprint:
+def degree_entity(source: str, name: str) -> str:
+    """The review's degree series of angle ``name`` of ``source`` (``/deg/sim/theta``)."""
+    return f"/{DEG}/{source}/{name}"
+
+
+def degree_paths() -> dict[str, str]:
+    """Every angle the recordings log (in radians) -> its review series in degrees."""
+    out = {}
+    for src in ("sim", "real", "mocap"):
+        for name in ANGLE_NAMES:
+            out[entity(src, name)] = degree_entity(src, name)
+    for name in REF_NAMES[:3]:
+        out[entity("ref", name)] = degree_entity("ref", name)
+    return out
+
+
+def degree_style(source_path: str) -> rr.SeriesLines:
+    """The style of the degree series of the recorded angle ``source_path``."""
+    src, _, name = source_path.strip("/").partition("/")
+    label = f"{name} [deg]" + ("" if src == "ref" else f" ({src})")
+    return rr.SeriesLines(names=label, colors=[COLORS[src]], widths=[WIDTHS[src]])
+
+
+def _key(sources) -> str:
+    return ", ".join(f"{SOURCE_WORDS[s]} {c}" for s, c in
+                     (("real", "orange"), ("sim", "blue"), ("mocap", "green"),
+                      ("ref", "grey")) if s in sources)
+
+
+def blueprint(mode: str, degrees: bool = False) -> rrb.Blueprint:
     """The default layout for a recording of ``mode`` ('sim', 'scenario' or 'hardware').
 
     Per axis pair, real against simulation against reference side by side: (x velocity, pitch),
-    (y velocity, roll), (yaw, commands U); on the right the 3D scene and tabs with the motor
-    commands, batteries, the link's counters (hardware), parameters and metrics.
+    (y velocity, roll), (yaw, commands U); on the right the 3D scene, from an eye that shows
+    the whole robot, and tabs with the motor commands, batteries, the link's counters
+    (hardware), parameters and metrics. No plot draws a legend over its data: each plot's name
+    says which colour is which (hovering names every series).
 
     Parameters
     ----------
     mode : str
         'sim', 'scenario' or 'hardware' (only hardware recordings have ``/real``).
+    degrees : bool
+        The angle plots draw the review's degree series (``/deg/...``,
+        ``app.review.degrees``) instead of the recorded radians.
 
     Returns
     -------
@@ -157,31 +217,52 @@ def blueprint(mode: str) -> rrb.Blueprint:
     if mode not in MODES:
         raise ValueError(f"unknown recorder mode {mode!r}; choose one of {', '.join(MODES)}")
     srcs = sources_of(mode)
+    hidden = rrb.PlotLegend(visible=False)
 
     def series(name: str, label: str) -> rrb.TimeSeriesView:
         col = OUTPUT_NAMES.index(name)
-        contents = [entity(s, name) for s in srcs] + [entity("ref", REF_NAMES[col])]
-        return rrb.TimeSeriesView(name=f"{label} [{OUTPUT_UNITS[col]}]", origin="/",
-                                  contents=contents)
+        if degrees and name in ANGLE_NAMES:
+            contents = [degree_entity(s, name) for s in srcs] + [
+                degree_entity("ref", REF_NAMES[col])]
+            unit = "deg"
+        else:
+            contents = [entity(s, name) for s in srcs] + [entity("ref", REF_NAMES[col])]
+            unit = OUTPUT_UNITS[col]
+        return rrb.TimeSeriesView(name=f"{label} [{unit}]: {_key(list(srcs) + ['ref'])}",
+                                  origin="/", contents=contents, plot_legend=hidden)
 
+    def colours(names) -> str:
+        return ", ".join(f"{n.split('/')[-1]} {_colour_word(SIGNAL_COLORS[n])}" for n in names)
+
+    widths = "; robot wide, simulation thin" if "real" in srcs else ""
     x_pair = rrb.Horizontal(series("xdot", "x velocity"), series("theta", "pitch theta"))
     y_pair = rrb.Horizontal(series("ydot", "y velocity"), series("phi", "roll phi"))
-    commands = rrb.TimeSeriesView(name=f"commands U [{CMD_UNIT}]", origin="/",
-                                  contents=[entity(s, n) for s in srcs for n in INPUT_NAMES])
+    commands = rrb.TimeSeriesView(
+        name=f"commands U [{CMD_UNIT}]: {colours(INPUT_NAMES)}{widths}", origin="/",
+        contents=[entity(s, n) for s in srcs for n in INPUT_NAMES], plot_legend=hidden)
     yaw_pair = rrb.Horizontal(series("psi", "yaw psi"), commands)
-    scene = rrb.Spatial3DView(name="robots", origin="/",
+    scene = rrb.Spatial3DView(name="robots: " + _key(list(srcs)
+                                                      + (["mocap"] if "real" in srcs else [])),
+                              origin="/",
                               contents=[entity(s, "robot/**") for s in srcs]
                               + ([entity("mocap", "robot/**")] if "real" in srcs else []),
-                              line_grid=rrb.LineGrid3D(visible=True, spacing=0.5))
-    motors = rrb.TimeSeriesView(name=f"motors [{CMD_UNIT}]", origin="/",
-                                contents=[entity(s, "motors/**") for s in srcs])
-    batteries = rrb.TimeSeriesView(name="batteries [V]", origin="/",
-                                   contents=[entity(s, n) for s in srcs for n in BATTERY_NAMES])
-    link = ([rrb.TimeSeriesView(name="link [packets]", origin="/",
-                                contents=[entity("real", n) for n in LINK_NAMES]),
-             rrb.TimeSeriesView(name="mocap against the robot [m]", origin="/",
+                              line_grid=rrb.LineGrid3D(visible=True, spacing=0.5),
+                              eye_controls=rrb.EyeControls3D(**EYE))
+    motor_names = ["motors/" + n for n in MOTOR_NAMES]
+    motors = rrb.TimeSeriesView(name=f"motors [{CMD_UNIT}]: {colours(motor_names)}{widths}",
+                                origin="/", contents=[entity(s, "motors/**") for s in srcs],
+                                plot_legend=hidden)
+    batteries = rrb.TimeSeriesView(name=f"batteries [V]: {colours(BATTERY_NAMES)}{widths}",
+                                   origin="/",
+                                   contents=[entity(s, n) for s in srcs for n in BATTERY_NAMES],
+                                   plot_legend=hidden)
+    link = ([rrb.TimeSeriesView(name=f"link [packets]: {colours(LINK_NAMES)}", origin="/",
+                                contents=[entity("real", n) for n in LINK_NAMES],
+                                plot_legend=hidden),
+             rrb.TimeSeriesView(name="mocap against the robot [m]: x, y; robot orange, mocap "
+                                     "green (x the darker)", origin="/",
                                 contents=[entity(s, n) for s in ("real", "mocap")
-                                          for n in POSITION_NAMES])]
+                                          for n in POSITION_NAMES], plot_legend=hidden)]
             if "real" in srcs else [])
     tabs = rrb.Tabs(motors, batteries, *link,
                     rrb.TextDocumentView(name="parameters", origin="/params"),
@@ -191,6 +272,16 @@ def blueprint(mode: str) -> rrb.Blueprint:
                           rrb.Vertical(scene, tabs, row_shares=[3, 2]),
                           column_shares=[3, 2])
     return rrb.Blueprint(root, rrb.TimePanel(timeline=SIM_TIME), collapse_panels=False)
+
+
+COLOUR_WORDS = {(214, 39, 40): "red", (44, 160, 44): "green", (148, 103, 189): "purple",
+                (140, 86, 75): "brown", (227, 119, 194): "pink", (31, 119, 180): "blue",
+                (23, 190, 207): "cyan", (57, 59, 121): "navy", (107, 174, 214): "light blue",
+                (255, 127, 14): "orange", (188, 189, 34): "olive", (110, 110, 110): "grey"}
+
+
+def _colour_word(rgb) -> str:
+    return COLOUR_WORDS[tuple(rgb)]
 
 
 # ---------------------------------------------------------------------------- poses
@@ -284,21 +375,30 @@ def log_static_outline(rec: rr.RecordingStream, source: str, params: Params) -> 
                             radii=[0.005], labels=[source], show_labels=False), static=True)
 
 
+def series_style(source: str, name: str, unit: str, mode: str) -> rr.SeriesLines:
+    """A recorded series' name and line: the source's colour (a signal that shares its plot
+    with others of its source its own, :data:`SIGNAL_COLORS`), the robot wide in a hardware
+    recording."""
+    label = name.split("/")[-1]
+    color = SIGNAL_COLORS.get(name, COLORS[source])
+    if source == "mocap" or name in POSITION_NAMES:
+        color = COLORS[source] if name != "y" else tuple(
+            int(round(c + (255 - c) * 0.45)) for c in COLORS[source])
+    width = WIDTHS[source] if mode == "hardware" else 1.5
+    return rr.SeriesLines(names=f"{label} [{unit}] ({source})", colors=[color], widths=[width])
+
+
 def log_static_styling(rec: rr.RecordingStream, mode: str) -> None:
     for source in sources_of(mode):
         for group, names, units in GROUPS:
             if ONLY_SOURCE.get(group, source) != source:
                 continue
             for name, unit in zip(names, units):
-                label = name.split("/")[-1]
-                rec.log(entity(source, name),
-                        rr.SeriesLines(names=f"{label} [{unit}] ({source})",
-                                       colors=[COLORS[source]]), static=True)
+                rec.log(entity(source, name), series_style(source, name, unit, mode),
+                        static=True)
     if mode == "hardware":
         for name, unit in zip(MOCAP_NAMES, MOCAP_UNITS):
-            rec.log(entity("mocap", name),
-                    rr.SeriesLines(names=f"{name} [{unit}] (mocap)", colors=[COLORS["mocap"]]),
-                    static=True)
+            rec.log(entity("mocap", name), series_style("mocap", name, unit, mode), static=True)
     for name, unit in zip(REF_NAMES, OUTPUT_UNITS):
         rec.log(entity("ref", name), rr.SeriesLines(names=f"{name} [{unit}]",
                                                     colors=[COLORS["ref"]], widths=[1.0]),

@@ -15,7 +15,9 @@ one new recording in which
   simulation thinner and lighter, the references grey), and a name that says the run;
 * the blueprint (:func:`multi_blueprint`) overlays the same signal of every run in one plot per
   axis: x velocity and its reference, pitch, y velocity and its reference, roll, yaw, the
-  commands; real and shadow alike.
+  commands; real and shadow alike; the angles in degrees (each angle is also written again in
+  degrees, ``/<label>/deg/...``: ``app.review.degrees``), no legend over the data (each plot's
+  name says which colour is which run).
 
 Runs are identified by their labels (:func:`run_labels`: given, or each file's stem).
 """
@@ -33,12 +35,17 @@ from pathlib import Path
 import numpy as np
 
 from app.record.schema import (
+    ANGLE_NAMES,
     CMD_UNIT,
+    DEG,
+    EYE,
     GROUPS,
     MOCAP_NAMES,
     MOCAP_UNITS,
     OUTPUT_UNITS,
     SIM_TIME,
+    degree_entity,
+    degree_paths,
     entity,
 )
 from rada_model.names import INPUT_NAMES, OUTPUT_NAMES, REF_NAMES
@@ -267,24 +274,31 @@ def multi_blueprint(labels: Sequence[str]):
 
     def series(name: str, label: str) -> rrb.TimeSeriesView:
         col = OUTPUT_NAMES.index(name)
+        angle = name in ANGLE_NAMES
+        path = degree_entity if angle else entity
         contents = []
         for run in labels:
-            contents += [f"/{run}{entity(s, name)}" for s in ("real", "sim")]
-            contents.append(f"/{run}{entity('ref', REF_NAMES[col])}")
-        return rrb.TimeSeriesView(name=f"{label} [{OUTPUT_UNITS[col]}], every run", origin="/",
-                                  contents=contents)
+            contents += [f"/{run}{path(s, name)}" for s in ("real", "sim")]
+            contents.append(f"/{run}{path('ref', REF_NAMES[col])}")
+        unit = "deg" if angle else OUTPUT_UNITS[col]
+        return rrb.TimeSeriesView(name=f"{label} [{unit}], every run: {key}", origin="/",
+                                  contents=contents, plot_legend=rrb.PlotLegend(visible=False))
 
+    key = "; ".join(f"{run} {_colour_name(RUN_COLORS[i % len(RUN_COLORS)])}"
+                    for i, run in enumerate(labels)) + " (robot wide, shadow light, reference "\
+        "grey)"
     commands = rrb.TimeSeriesView(
-        name=f"commands U [{CMD_UNIT}], every run", origin="/",
+        name=f"commands U [{CMD_UNIT}], every run: {key}", origin="/",
         contents=[f"/{run}{entity(s, n)}" for run in labels for s in ("real", "sim")
-                  for n in INPUT_NAMES])
+                  for n in INPUT_NAMES], plot_legend=rrb.PlotLegend(visible=False))
     left = rrb.Vertical(rrb.Horizontal(series("xdot", "x velocity"), series("theta", "pitch theta")),
                         rrb.Horizontal(series("ydot", "y velocity"), series("phi", "roll phi")),
                         rrb.Horizontal(series("psi", "yaw psi"), commands))
     scene = rrb.Spatial3DView(name="robots", origin="/",
                               contents=[f"/{run}/{s}/robot/**" for run in labels
                                         for s in ("real", "sim", "mocap")],
-                              line_grid=rrb.LineGrid3D(visible=True, spacing=0.5))
+                              line_grid=rrb.LineGrid3D(visible=True, spacing=0.5),
+                              eye_controls=rrb.EyeControls3D(**EYE))
     tabs = []
     for run in labels:
         tabs += [rrb.TimeSeriesView(name=f"{run}: motors [{CMD_UNIT}]", origin=f"/{run}",
@@ -296,6 +310,13 @@ def multi_blueprint(labels: Sequence[str]):
     root = rrb.Horizontal(left, rrb.Vertical(scene, rrb.Tabs(*tabs), row_shares=[3, 2]),
                           column_shares=[3, 2])
     return rrb.Blueprint(root, rrb.TimePanel(timeline=SIM_TIME), collapse_panels=False)
+
+
+RUN_COLOUR_NAMES = ("blue", "red", "green", "purple", "orange", "brown", "pink", "cyan")
+
+
+def _colour_name(rgb) -> str:
+    return RUN_COLOUR_NAMES[RUN_COLORS.index(tuple(rgb))]
 
 
 def _shifted(chunk, label: str, offset_ns: int):
@@ -333,6 +354,8 @@ def combine(runs: Sequence[Run], out: str | os.PathLike) -> None:
     import rerun as rr
     from rerun.chunk import RrdReader
 
+    from app.review.degrees import send_degrees
+    degrees = degree_paths()
     rec = rr.RecordingStream(REVIEW_APP_ID, recording_id=str(uuid.uuid4()))
     try:
         rec.save(os.fspath(out), default_blueprint=multi_blueprint([r.label for r in runs]))
@@ -353,11 +376,18 @@ def combine(runs: Sequence[Run], out: str | os.PathLike) -> None:
                         moved = _shifted(c, run.label, offset_ns)
                         if moved is not None:
                             chunks.append(moved)
+                            target = degrees.get(c.entity_path)
+                            if target is not None:  # the angle again, in degrees
+                                send_degrees(rec, moved, f"/{run.label}{target}")
                     rr.send_chunks(chunks, recording=rec)
             color = RUN_COLORS[i % len(RUN_COLORS)]
-            for path in sorted(run.signals):
+            angles = {degrees[p] for p in run.signals if p in degrees}
+            for path in sorted(run.signals) + sorted(angles):
                 src, _, name = path.strip("/").partition("/")
                 unit = UNITS.get(name, "-")
+                if src == DEG:  # /deg/<src>/<name>: the degree series
+                    src, _, name = name.partition("/")
+                    unit = "deg"
                 if src == "ref":
                     style = rr.SeriesLines(names=f"{name} [{unit}] ({run.label})",
                                            colors=[_tint((110, 110, 110), 0.4 * (i > 0))],

@@ -247,19 +247,46 @@ def review(path: str | Sequence[str], web: bool = False, port: int | None = None
               file=sys.stderr, flush=True)
     tmp = None
     try:
+        tmp = tempfile.mkdtemp(prefix="rada-review-")
         if runs is not None:
-            tmp = tempfile.mkdtemp(prefix="rada-review-")
             combined = os.path.join(tmp, "+".join(r.label for r in runs)[:120] + ".rrd")
             print(f"rada review: {len(runs)} runs side by side "
                   f"({', '.join(f'/{r.label} = {r.files[0]}' for r in runs)}), {alignment}",
                   file=sys.stderr, flush=True)
             combine(runs, combined)
             files = [combined]
+        else:
+            files = files + with_degrees(files, tmp)
         return _run_viewer(review_command(files, web, port, grpc_port), web,
                            open_browser and display)
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def with_degrees(files: list[str], folder: str) -> list[str]:
+    """The companion of one run's ``files`` with its angles in degrees and the blueprint that
+    draws them (``app.review.degrees``), written in ``folder``: the files to open beside the
+    run's. A run whose angles cannot be read again is opened as it is, in radians, saying so."""
+    from app.review.degrees import write_blueprint, write_companion
+    companion = os.path.join(folder, "degrees.rrd")
+    blueprint = os.path.join(folder, "review.rbl")
+
+    def progress(text: str) -> None:
+        print(f"rada review: the angles in degrees: {text}", file=sys.stderr, flush=True) \
+            if text != "100 %" else None
+
+    try:
+        info = write_companion(files, companion, progress)
+        write_blueprint(blueprint, info["mode"], info["application_id"])
+    except ValueError as e:
+        print(f"rada review: note: the angles stay in radians ({e})", file=sys.stderr,
+              flush=True)
+        return []
+    print(f"rada review: the angles in degrees ({info['series']} series, "
+          f"{info['seconds']:.1f} s; the recording stays in radians)", file=sys.stderr,
+          flush=True)
+    return [companion, blueprint]
 
 
 def _run_viewer(cmd: list[str], web: bool, open_browser: bool) -> int:
