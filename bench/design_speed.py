@@ -2,8 +2,10 @@
 
 Times ``controllers.lqg.design_lqg`` (ZOH discretisation, PBH checks, two Riccati equations,
 the controller matrices, closed-loop poles) on the cached linearisation, as a slider redesign
-does, and the subsystem designs. Anchor in the same run: one bare ``scipy.linalg.
-solve_discrete_are`` on the same augmented 13-state plant (the irreducible core).
+does, and the subsystem designs, and the margins the console computes after each swap
+(``controllers.margins.analyse``: every input's loop, the Bode data, the poles). Anchor in the
+same run: one bare ``scipy.linalg.solve_discrete_are`` on the same augmented 13-state plant (the
+irreducible core).
 OPENBLAS_NUM_THREADS=1 is set before numpy loads (measured: about 20x faster on this 2-core
 machine).
 
@@ -58,10 +60,20 @@ def main() -> int:
     Q = scipy.linalg.block_diag(d.weights.Q_x, d.weights.Q_I)
     anchor = timed(lambda: scipy.linalg.solve_discrete_are(A, B, Q, d.weights.Q_u), args.n)
     lin = timed(lambda: linearize(p), max(10, args.n // 10))
+    # the margins the console computes after each swap (controllers.margins, Margins folder)
+    from controllers import registry
+    from controllers.margins import analyse
+    from rada_model.names import INPUT_NAMES
+    plant = lqg.prepare(lm)
+    margins = {name: timed(lambda rt=registry.build(name, p, role="console"): analyse(
+        plant.A_d, plant.B_d, lm.C, rt.state_space(), rt.Ts, INPUT_NAMES),
+        max(5, args.n // 20)) for name in ("lqg", "pid")}
     res = {"lqg_ms_median": out["lqg"][0], "lqg_ms_p95": out["lqg"][1],
            "pendulum_ms_median": out["lqg-pendulum"][0], "bot_ms_median": out["lqg-bot"][0],
            "anchor_dare_ms_median": anchor[0], "ratio_to_anchor": out["lqg"][0] / anchor[0],
-           "linearize_ms_median": lin[0]}
+           "linearize_ms_median": lin[0], "margins_lqg_ms_median": margins["lqg"][0],
+           "margins_pid_ms_median": margins["pid"][0],
+           "margins_lqg_ratio_to_design": margins["lqg"][0] / out["lqg"][0]}
     if args.json:
         print(json.dumps(res))
     else:
@@ -71,6 +83,9 @@ def main() -> int:
         print(f"anchor: one DARE     : {anchor[0]:6.2f} ms median "
               f"(design = {res['ratio_to_anchor']:.1f} x anchor)")
         print(f"linearisation        : {lin[0]:6.2f} ms median (cached for slider redesigns)")
+        print(f"margins, LQG         : {margins['lqg'][0]:6.2f} ms median "
+              f"({res['margins_lqg_ratio_to_design']:.1f} x its design; after the swap)")
+        print(f"margins, PID         : {margins['pid'][0]:6.2f} ms median")
     return 0
 
 
