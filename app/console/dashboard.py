@@ -444,7 +444,7 @@ class Dashboard:
         self.robust = RobustnessPanel(gui, self.params, self._accept_weights, self._weights_now)
         info = (self._first.design_info or {}).get(self._first.controller, {})
         self._seen_rev = {k: v.get("rev", 0) for k, v in (self._first.design_info or {}).items()}
-        self.robust.redesigned(self._first.controller, info.get("data"))
+        self.robust.redesigned(self._first.controller, info.get("data"), "the design in force")
 
     def _margins_folder(self, gui) -> None:
         from viser import uplot

@@ -486,13 +486,14 @@ class RobustnessPanel:
             self._dirty = True
 
     # ---------------------------------------------------------------- Monte Carlo
-    def redesigned(self, controller: str, data: dict | None) -> None:
+    def redesigned(self, controller: str, data: dict | None,
+                   what: str = "the design just made") -> None:
         """A design is in force (at the start, after each redesign): a Monte Carlo of it, if
         "after each redesign" is on."""
         self._last_data = data
         h = self.handles
         if h is None or h["auto"].value:
-            self.request(controller, data, what="the design just made")
+            self.request(controller, data, what=what)
 
     def in_force(self, controller: str, data: dict | None) -> None:
         """The running controller and its design in force ("Run Monte Carlo" flies it)."""

@@ -224,7 +224,8 @@ class SimCore:
                 self._switch(cmd.name, cmd.runtime, announce=False)
             self.swap_latencies_ms.append((time.perf_counter() - cmd.requested_at) * 1e3)
             self.swaps += 1
-            self.say(f"{cmd.name} redesigned: largest |z| = {cmd.info['max_pole']:.5f}")
+            self.say(f"{cmd.name} redesigned: slowest closed-loop pole |z| = "
+                     f"{cmd.info['max_pole']:.5f}")
         elif isinstance(cmd, cm.DesignAnalysis):
             info = self.design_info.get(cmd.name)
             if info is not None and info.get("requested_at") == cmd.requested_at:
