@@ -82,6 +82,24 @@ def add_record_arguments(parser: argparse.ArgumentParser) -> None:
                              "replaced")
 
 
+def add_teleop_argument(parser: argparse.ArgumentParser) -> None:
+    """``--teleop FILE.toml`` of the consoles: the keyboard's and gamepad's settings."""
+    parser.add_argument("--teleop", metavar="FILE.toml",
+                        help="the keyboard's and gamepad's settings (enable and turbo "
+                             "buttons, axes, scales, dead band; teleop_twist_joy's names: "
+                             "docs/architecture.md, The deadman)")
+
+
+def teleop_settings(args: argparse.Namespace):
+    """The settings of ``--teleop FILE.toml`` (``None`` without; ``app.console.drive``): a bad
+    file is one line, before anything starts."""
+    path = getattr(args, "teleop", None)
+    if not path:
+        return None
+    from app.console.drive import read_drive_config
+    return read_drive_config(path)
+
+
 def print_json(obj) -> None:
     """One JSON object on stdout (no NaN: a command's JSON is strict)."""
     import json

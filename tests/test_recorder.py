@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import re
 import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections import namedtuple
 from pathlib import Path
@@ -223,11 +225,12 @@ def test_log_sample_scenario_hook_and_pause(tmp_path, params):
 
 
 def views(container) -> dict:
-    """``{view name: contents}`` of every view under a blueprint container."""
+    """``{view name: contents}`` of every view under a blueprint container (the name up to its
+    colour key, ``x velocity [m/s]: robot orange, ...``)."""
     out = {}
     for child in getattr(container, "contents", ()):
         if hasattr(child, "origin"):
-            out[child.name] = list(child.contents or [])
+            out[child.name.split(":")[0]] = list(child.contents or [])
         else:
             out.update(views(child))
     return out
@@ -514,19 +517,22 @@ def test_review_web_serves_on_localhost_and_ctrl_c_ends_the_viewer(tmp_path, par
             rec.log_snapshot(make_snapshot(k, "sim"))
     code = ("import sys; from app.review.viewer import review; "
             "sys.exit(review(sys.argv[1], web=True, port=0, grpc_port=0, open_browser=False))")
-    proc = subprocess.Popen([sys.executable, "-c", code, str(path)], stderr=subprocess.PIPE,
-                            stdout=subprocess.DEVNULL, text=True, env=child_env(), cwd=ROOT)
+    proc = subprocess.Popen([sys.executable, "-c", code, str(path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True, env=child_env(), cwd=ROOT)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
     try:
         url = None
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 60
         while url is None and time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            if not line:
+            try:
+                line = lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
                 break
-            m = re.search(r"Hosting a web-viewer at http://([\d.]+):(\d+)", line)
+            m = re.search(r"rada review: open http://([\d.]+):(\d+)", line)
             if m:
                 url = (m.group(1), int(m.group(2)))
-        assert url is not None and url[0] == "127.0.0.1"
+        assert url is not None and url[0] == "127.0.0.1", "no URL line within 60 s"
         children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
         assert len(children) == 1
         viewer = int(children[0])

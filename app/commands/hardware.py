@@ -13,7 +13,7 @@ from app import argtypes
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``--params``, ``--telemetry-port``, ``--robot``, ``--host``, ``--port``, ``--record``,
     ``--record-split``, ``--light``, ``--duration``, ``--key-file``, ``--mocap``,
-    ``--mocap-body``, ``--profile``, ``--scenario``."""
+    ``--mocap-body``, ``--teleop``, ``--profile``, ``--scenario``."""
     from app.plants import add_profile_argument
     from controllers.scripts import SCENARIOS
     argtypes.add_params_arguments(parser, rod=False)
@@ -41,6 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "replay:FILE.csv|FILE.rrd; logged as /mocap, drawn as an outline")
     parser.add_argument("--mocap-body", metavar="NAME", default="rada",
                         help="the rigid body to follow (default rada)")
+    argtypes.add_teleop_argument(parser)
     add_profile_argument(parser,
                          help="the shadow simulation's plant (default: the --params model)")
     parser.add_argument("--scenario", choices=SCENARIOS, default=None,
@@ -75,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
                        record_split=args.record_split, telemetry_port=args.telemetry_port,
                        robot=robot, key=key, mocap=args.mocap, mocap_body=args.mocap_body,
                        plants={shadow.name: shadow} if shadow else None,
-                       unauthenticated=bool(getattr(args, "unauthenticated", False))).validate()
+                       unauthenticated=bool(getattr(args, "unauthenticated", False)),
+                       teleop=argtypes.teleop_settings(args)).validate()
     if key is None:
         print(unkeyed_warning(args.telemetry_port), file=sys.stderr, flush=True)
     if getattr(args, "scenario", None):  # headless: no browser, exits when the script is done

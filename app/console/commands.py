@@ -77,8 +77,29 @@ class ThesisStep(Command):
     axis: str = "x"
 
 
+@dataclass(frozen=True)
+class DriveInput(Command):
+    """A page's raw input (``app.console.inputs``): the keys held (``KeyboardEvent.code``) and
+    its gamepad's name, axes and buttons (empty without one). The teleop component turns it
+    into references and the hold (``app.console.drive``). A page sends it on every change and,
+    while a key or button is held, at ``HOLD_HZ`` (``seq`` counts its reports)."""
+
+    keys: tuple[str, ...] = ()
+    pad: str = ""
+    axes: tuple[float, ...] = ()
+    buttons: tuple[float, ...] = ()
+    seq: int = 0
+
+
+@dataclass(frozen=True)
+class SetDriveConfig(Command):
+    """The keyboard's and gamepad's settings (``app.console.drive.DriveConfig``)."""
+
+    config: object = None
+
+
 TELEOP_COMMANDS = (SetReference, NudgeReference, Stop, Hold, HoldReleased, ReleaseDriver,
-                   ClientGone, ClientLost, ClientBack, ThesisStep)
+                   ClientGone, ClientLost, ClientBack, ThesisStep, DriveInput, SetDriveConfig)
 
 
 # ---------------------------------------------------------------------------- session
@@ -103,6 +124,18 @@ class SwapDesign(Command):
     name: str = "lqg"
     runtime: object = None
     info: dict = field(default_factory=dict)
+    requested_at: float = 0.0
+    data: object = None
+    """The weights or gains it was designed with (``None``: the thesis's)."""
+
+
+@dataclass(frozen=True)
+class DesignAnalysis(Command):
+    """The margins and poles of a design swapped in (``controllers.margins.analyse``), computed
+    after the swap; ``requested_at`` names the design (its ``SwapDesign``'s)."""
+
+    name: str = "lqg"
+    analysis: dict = field(default_factory=dict)
     requested_at: float = 0.0
 
 
@@ -183,6 +216,7 @@ class RollbackController(Command):
     """Hardware mode: ask the robot to return to the controller before the one in force."""
 
 
-SIMULATION_ONLY = (SelectController, SwapDesign, DesignFailed, Pause, SetRate, PushMast,
+SIMULATION_ONLY = (SelectController, SwapDesign, DesignAnalysis, DesignFailed, Pause, SetRate,
+                   PushMast,
                    SetOvality, SetNoise, RequireDeadman, SelectPlant)
 """What a hardware session refuses: nothing of the simulation's tuning reaches the robot."""
