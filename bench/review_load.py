@@ -28,7 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from app.review.viewer import rerun_executable
-from tests import browser as br
+from bench import browser as br
 
 QUIET_S = 30.0
 """No growth this long: the page has it all [s]."""

@@ -211,7 +211,7 @@ def install(client, on_report, keyboard: bool = True):
     """Give one viser client its hidden report element and the page script; ``on_report(
     command)`` gets each report as a ``DriveInput``. Returns the element (``None`` for a client
     that has gone already)."""
-    from viser._messages import RunJavascriptMessage
+    from app.vendor import viser_private
     try:
         element = client.gui.add_text(ELEMENT_LABEL, "", visible=False)
     except Exception:  # noqa: BLE001 - a vanished client
@@ -225,8 +225,8 @@ def install(client, on_report, keyboard: bool = True):
 
     element.on_update(on_update)
     try:
-        client._websock_connection.queue_message(RunJavascriptMessage(
-            source=script(element._impl.uuid, keyboard)))
+        viser_private.run_javascript(
+            client, script(viser_private.gui_element_uuid(element), keyboard))
     except Exception:  # noqa: BLE001 - a vanished client
         return None
     return element
@@ -234,8 +234,8 @@ def install(client, on_report, keyboard: bool = True):
 
 def send_script(client, source: str) -> None:
     """Run ``source`` on one client's page (a client that has gone is ignored)."""
-    from viser._messages import RunJavascriptMessage
+    from app.vendor import viser_private
     try:
-        client._websock_connection.queue_message(RunJavascriptMessage(source=source))
-    except Exception:  # noqa: BLE001
+        viser_private.run_javascript(client, source)
+    except Exception:  # noqa: BLE001 - a client that has gone
         pass
