@@ -419,7 +419,9 @@ def link_corpus(seed: int, key: bytes | None, n: int = 600) -> list[tuple]:
     history: list[bytes] = []  # accepted commands of the current console session and robot
     old: list[bytes] = []  # accepted commands of replaced sessions
     ends: dict[str, Endpoint] = {}
-    clock = lambda: s["t"]  # noqa: E731
+
+    def clock() -> float:
+        return s["t"]
 
     def step(dt: float | None = None) -> None:
         s["t"] += rng.uniform(0.002, 0.02) if dt is None else dt

@@ -159,7 +159,8 @@ def python_run(params, ys, events, fallen) -> list[tuple]:
 def test_the_c_robot_runs_the_same_controllers_period_by_period(params, harness, build):
     ys = measurements(1000)
     events = scenario(params)
-    fallen = lambda k: 880 <= k < 920  # noqa: E731
+    def fallen(k: int) -> bool:
+        return 880 <= k < 920
     lines = [f"obinit {blob_for('lqg', params).hex()} 6 10"]
     for k, y in enumerate(ys):
         for p in events.get(k, []):

@@ -14,7 +14,8 @@ from app.console.hardware import HardwareCore
 from app.console.loop import Session
 from app.link.keys import write_key_file
 from controllers.onboard import blob_for, update_id
-from tests.test_hardware import free_udp_port, start_emulator
+from tests.helpers import free_udp_port, wait_until
+from tests.test_hardware import start_emulator
 from tests.test_onboard_swap import weak_pid
 
 pytestmark = pytest.mark.realtime
@@ -29,19 +30,18 @@ class Live:
         self.session = Session(HardwareCore(params, tport, ("127.0.0.1", cport),
                                             key=key_file.read_bytes()), clock=time.monotonic)
         self.session.start()
-        end = time.monotonic() + 15.0
-        while self.session.latest.robot_time is None:
-            assert time.monotonic() < end, "no telemetry from the emulator"
-            time.sleep(0.02)
+        wait_until(lambda: self.session.latest.robot_time is not None, 15.0,
+                   what="telemetry from the emulator")
 
     def wait_for(self, pred, seconds: float, what: str):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            snap = self.session.latest
-            if pred(snap):
-                return snap
-            time.sleep(0.01)
-        raise AssertionError(f"{what}: {self.session.latest.update}")
+        """The first snapshot satisfying ``pred`` (the update's state in the failure)."""
+        try:
+            def met():
+                snap = self.session.latest
+                return snap if pred(snap) else None
+            return wait_until(met, seconds, 0.01, what)
+        except AssertionError as e:
+            raise AssertionError(f"{e}: {self.session.latest.update}") from None
 
     def close(self):
         self.session.stop()

@@ -81,7 +81,7 @@ def write_companion(files: Sequence[str], out: str,
     rec = rr.RecordingStream(app_id, recording_id=rec_id)
     try:
         rec.save(os.fspath(out))
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:  # noqa: BLE001 - Rerun raises its own types; one line names the file
         raise ValueError(f"cannot write the degree series to {out}: {e}") from None
     mode, series, rows = "sim", set(), 0
     size = sum(os.path.getsize(f) for f in files)
