@@ -209,14 +209,15 @@ def test_the_onboard_example_takes_updates_from_the_console(params, tmp_path):
     from app.link.keys import write_key_file
     from controllers import lqg
     from controllers.export import cpp_header
-    from tests.test_c_link import C_DIR, STRICT, _free_port
+    from tests.helpers import free_udp_port
+    from tests.test_c_link import C_DIR, STRICT
     d = lqg.design(params, "lqg")
     (tmp_path / "lqg.h").write_text(cpp_header("lqg", d.A_lqg, d.B_lqg, d.C_lqg, d.D_lqg, d.Ts,
                                                d.states, d.inputs, d.outputs))
     exe = compile_c(tmp_path / "onboard", [C_DIR / "onboard_example.c", LIB], STRICT,
                     extra=["-I", str(tmp_path)])
     key_file = write_key_file(tmp_path / "robot.key")
-    tport, cport = _free_port(), _free_port()
+    tport, cport = free_udp_port(), free_udp_port()
     proc = subprocess.Popen([str(exe), "--listen", f"127.0.0.1:{cport}", "--console",
                              f"127.0.0.1:{tport}", "--key-file", str(key_file), "--duration",
                              "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
