@@ -61,6 +61,8 @@ def test_a_redesign_is_swapped_and_timed_and_a_refusal_is_reported(proc):
     wait_for(lambda: proc.latest.swaps == swaps + 1)
     assert 0.0 < proc.swap_latencies_ms[-1] < 2000.0
     assert math.isfinite(proc.latest.last_swap_ms)
+    # its margins follow the swap (DesignAnalysis): the design in force is complete with them
+    wait_for(lambda: proc.latest.design_info["lqg"].get("analysis") is not None)
     before = proc.latest.design_info["lqg"]
     proc.request_design("lqg", dict(base, Q_I=[800, 800, 0, 60000, 60000]))
     wait_for(lambda: "lqg" in (proc.latest.design_errors or {}))
