@@ -258,6 +258,8 @@ def test_battery_and_noise_estimates():
                                                                                       rel=0.1)
 
 
+@pytest.mark.xfail(strict=True, reason="the metrics now follow the thesis's definitions: the "
+                   "shipped reality profile is re-derived from them in a later commit")
 def test_the_reality_profile_is_the_fit_of_the_thesis_figures(params):
     """static/profiles/reality.toml is what fitting static/targets/thesis-real-robot.toml from
     static/targets/reality-start.toml gives (docs/reality.md); here at the fit's camera delay

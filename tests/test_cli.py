@@ -58,7 +58,11 @@ def test_scenario_json_has_the_contract_keys():
     obj = json.loads(rada("scenario", "--controller", "lqg", "--axis", "y", "--json").stdout)
     assert obj["controller"] == "lqg" and obj["axis"] == "y"
     assert set(obj["metrics"]) == {"rise_s", "stop_s", "overshoot_mps", "peak_accel_deg",
-                                   "peak_stop_deg", "reject_accel_s", "reject_stop_s"}
+                                   "peak_stop_deg", "reject_accel_s", "reject_stop_s",
+                                   # the band times' uncertainties (0 without noise)
+                                   "rise_sd_s", "stop_sd_s", "reject_accel_sd_s",
+                                   "reject_stop_sd_s"}
+    assert all(obj["metrics"][k] == 0.0 for k in obj["metrics"] if "_sd_" in k)
     text = rada("scenario", "--controller", "lqg-pendulum-openloop", "--axis", "x").stdout
     assert "rise_s" in text and "thesis, on the real robot:" in text and "7.2.1" in text
     full = rada("scenario", "--controller", "lqg", "--axis", "x").stdout

@@ -28,7 +28,7 @@ from app.review.logs import CONTROLLERS, CSV_REQUIRED, DT, load_log
 from app.snapshot import Snapshot
 from controllers import registry
 from controllers.closed_loop import ClosedLoop, Sample, frozen
-from controllers.metrics import METRIC_KEYS
+from controllers.metrics import METRIC_KEYS, UNCERTAINTY_KEYS
 from controllers.steptest import run_step_test
 from rada_model.names import INPUT_NAMES, MOTOR_NAMES, N_STATE, OUTPUT_NAMES, REF_NAMES
 from rada_model.parameter_sets import parameter_set
@@ -132,7 +132,8 @@ def test_a_different_robot_against_the_model(tmp_path, model_x, other_robot_x):
     s = res.step
     assert (s.axis, s.v_ref) == ("x", 0.35)
     assert s.t_step == pytest.approx(1.0) and s.t_stop == pytest.approx(11.0)
-    assert set(res.real_metrics) == set(res.sim_metrics) == set(METRIC_KEYS)
+    assert set(res.real_metrics) == set(res.sim_metrics) == set(METRIC_KEYS) | set(
+        UNCERTAINTY_KEYS.values())
     assert all(v is not None for v in (*res.real_metrics.values(), *res.sim_metrics.values()))
     # The simulated side is the thesis's model on the thesis's test.
     for k in METRIC_KEYS:

@@ -1,6 +1,8 @@
-"""Step-test metrics on noisy records (controllers/metrics.py): camera noise leaves them within
-stated tolerances of the noiseless run for every scenario controller and axis; synthetic
-responses with known answers; bad inputs are refused; the fit figure of MATLAB's compare."""
+"""Step-test metrics (controllers/metrics.py): on noiseless records the thesis's definitions on
+the raw samples; with camera noise within stated tolerances of the noiseless run for every
+scenario controller and axis, or within three of the standard uncertainties reported beside the
+figure where the noise leaves it undetermined; synthetic responses with known answers; bad
+inputs are refused; the fit figure of MATLAB's compare."""
 
 import math
 
@@ -11,8 +13,11 @@ from controllers import registry
 from controllers.metrics import (
     METRIC_KEYS,
     RAW,
+    UNCERTAINTY_KEYS,
     MetricSettings,
+    band_time,
     fit_percent,
+    level_spread,
     step_metrics,
 )
 from controllers.steptest import AXES, run_step_test
@@ -63,35 +68,75 @@ def _metrics(r, settings):
 
 @pytest.mark.parametrize("controller", SCENARIO)
 @pytest.mark.parametrize("axis", AXES)
-def test_camera_noise_leaves_the_metrics_within_tolerance(scenario_runs, controller, axis):
-    """``rada scenario --noise`` (0.05 deg, 0.2 mm, seeds 0-4) against the noiseless run: rise
-    and stop within 0.05 s, peaks within 0.1 deg, rejection times within 0.3 s, overshoot within
-    0.01 m/s. The thesis's definitions on the raw samples (RAW) fail the same check."""
+def test_noiseless_records_give_the_definitions_on_the_raw_samples(scenario_runs, controller,
+                                                                   axis):
+    """Without camera noise every metric is the thesis's definition on the raw samples (5 %
+    band for rise and stop, 1 % of the disturbance's peak for rejection): RAW's figures, to
+    the sample, with uncertainties 0. The figures of PID and LQG on x, as docs/compare.md
+    prints them, pin the definitions themselves."""
     clean = scenario_runs[(controller, axis, None)]
-    assert clean.status == "ok" and all(v is not None for v in clean.metrics.values())
+    assert clean.status == "ok" and all(clean.metrics[k] is not None for k in METRIC_KEYS)
+    raw = _metrics(clean, RAW)
+    for k in METRIC_KEYS:
+        assert clean.metrics[k] == pytest.approx(raw[k], abs=1e-12), k
+    assert all(clean.metrics[k] == 0.0 for k in UNCERTAINTY_KEYS.values())
+    pinned = {("pid", "x"): (0.52, 0.17, 6.01, 5.84), ("lqg", "x"): (0.55, 0.21, 2.93, 3.2)}
+    if (controller, axis) in pinned:
+        m = clean.metrics
+        assert (m["rise_s"], m["stop_s"], m["reject_accel_s"], m["reject_stop_s"]) == \
+            pinned[(controller, axis)]
+
+
+@pytest.mark.parametrize("controller", SCENARIO)
+@pytest.mark.parametrize("axis", AXES)
+def test_camera_noise_leaves_the_metrics_within_tolerance_or_their_uncertainty(
+        scenario_runs, controller, axis):
+    """``rada scenario --noise`` (0.05 deg, 0.2 mm, seeds 0-4) against the noiseless run: rise
+    within 0.05 s, peaks within 0.1 deg and overshoot within 0.01 m/s outright; stop within
+    0.05 s and rejection within 0.3 s, or, where the noise leaves the figure undetermined (the
+    response runs along the band), within three of its reported standard uncertainties. The
+    thesis's definitions on the raw samples (RAW) fail the same check."""
+    clean = scenario_runs[(controller, axis, None)]
     for s in SEEDS:
         noisy = scenario_runs[(controller, axis, s)]
         assert noisy.status == "ok"
-        dev = deviations(noisy.metrics, clean.metrics)
-        bad = {k: round(d, 3) for k, d in dev.items() if d > TOL[k] + EPS}
+        m = noisy.metrics
+        dev = deviations(m, clean.metrics)
+        allowed = {k: TOL[k] if k in ("rise_s",) or k not in UNCERTAINTY_KEYS
+                   else max(TOL[k], 3.0 * m[UNCERTAINTY_KEYS[k]]) for k in METRIC_KEYS}
+        bad = {k: (round(d, 3), round(allowed[k], 3)) for k, d in dev.items()
+               if d > allowed[k] + EPS}
         assert not bad, f"seed {s}: {bad}"
+        for k, sd_key in UNCERTAINTY_KEYS.items():
+            assert m[sd_key] is not None and 0.0 <= m[sd_key] < math.inf, (s, sd_key)
     raw_dev = deviations(_metrics(scenario_runs[(controller, axis, 0)], RAW),
                          _metrics(clean, RAW))
     assert sum(raw_dev[k] > TOL[k] for k in METRIC_KEYS) >= 3, raw_dev
 
 
+def test_most_noisy_figures_are_within_the_tolerance_itself(scenario_runs):
+    """The uncertainties do the work only where they must: over the four controllers, both
+    axes and seeds 0-4, at least 90 % of the stop times and of the accelerating rejection
+    times are within 0.05 s and 0.3 s of the noiseless figure, 70 % of the stopping rejection
+    times (LQG's stopping tail runs along its 1 % band; docs/compare.md gives the counts)."""
+    counts = {k: [0, 0] for k in ("stop_s", "reject_accel_s", "reject_stop_s")}
+    for c in SCENARIO:
+        for ax in AXES:
+            clean = scenario_runs[(c, ax, None)].metrics
+            for s in SEEDS:
+                dev = deviations(scenario_runs[(c, ax, s)].metrics, clean)
+                for k in counts:
+                    counts[k][0] += dev[k] <= TOL[k] + EPS
+                    counts[k][1] += 1
+    for k, share in (("stop_s", 0.9), ("reject_accel_s", 0.9), ("reject_stop_s", 0.7)):
+        assert counts[k][0] >= share * counts[k][1], counts
+
+
 def test_run_step_test_reports_the_default_method(scenario_runs):
     r = scenario_runs[("lqg", "x", 1)]
     assert r.metrics == _metrics(r, MetricSettings())
-
-
-def test_raw_settings_reproduce_the_definitions_on_the_samples(scenario_runs):
-    """RAW is the previous behaviour: the noiseless LQG x step test's figures as printed
-    before the method existed (rise 0.55 s, stop 0.21 s, rejection 2.93 s and 3.20 s)."""
-    m = _metrics(scenario_runs[("lqg", "x", None)], RAW)
-    assert (m["rise_s"], m["stop_s"], m["reject_accel_s"], m["reject_stop_s"]) == \
-        (0.55, 0.21, 2.93, 3.2)
-    assert m["peak_accel_deg"] == pytest.approx(0.81300, abs=1e-4)
+    assert list(r.metrics)[:len(METRIC_KEYS)] == list(METRIC_KEYS)
+    assert set(r.metrics) == set(METRIC_KEYS) | set(UNCERTAINTY_KEYS.values())
 
 
 # ------------------------------------------------------------------ synthetic, known answers
@@ -121,11 +166,23 @@ def decaying_swing(amp: float, tau: float, freq: float, noise: float, rng) -> np
     return a + noise * rng.standard_normal(T.size)
 
 
-def envelope_time(tau: float, freq: float) -> float:
-    """When ``exp(-t/tau)`` falls to 1 % of the swing's peak ``max exp(-t/tau) sin(w t)``."""
-    w = 2 * math.pi * freq
-    tp = math.atan(w * tau) / w
-    return tau * math.log(100.0 / (math.exp(-tp / tau) * math.sin(w * tp)))
+def slow_tail(amp: float, fast: float, slow: float, noise: float, rng) -> np.ndarray:
+    """A lean that rises and dies away slowly, ``amp (exp(-t/slow) - exp(-t/fast))`` from the
+    step and (negated) from the stop (the shape of the PID set's tail), plus white noise."""
+    a = np.zeros(T.size)
+    for t0, sign in ((T_STEP, 1.0), (T_STOP, -1.0)):
+        m = T >= t0
+        a[m] += sign * amp * (np.exp(-(T[m] - t0) / slow) - np.exp(-(T[m] - t0) / fast))
+    return a + noise * rng.standard_normal(T.size)
+
+
+def definition(a: np.ndarray, t0: float, t1: float) -> float:
+    """The thesis's rejection time written out: after the last sample of [t0, t1) with |a|
+    beyond 1 % of the window's peak, the next sample's time, from t0."""
+    m = (T >= t0) & (T < t1)
+    mag = np.abs(a[m])
+    last = np.flatnonzero(mag > 0.01 * mag.max())[-1]
+    return float(T[m][last + 1] - t0)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -141,52 +198,61 @@ def test_first_order_step_with_noise_rises_and_stops_on_time(seed):
     assert m["rise_s"] == pytest.approx(analytic, abs=0.05)
     assert m["stop_s"] == pytest.approx(analytic, abs=0.05)
     assert 0.0 <= m["overshoot_mps"] < 0.01
+    assert 0.0 < m["rise_sd_s"] < 0.05 and 0.0 < m["stop_sd_s"] < 0.05
     raw = step_metrics(T, v, a, T_STEP, T_STOP, V, settings=RAW)
     assert raw["rise_s"] is None or raw["rise_s"] > 5.0
+    clean = step_metrics(T, first_order_velocity(0.15, 0.0, rng), a, T_STEP, T_STOP, V)
+    assert clean["rise_s"] == clean["stop_s"] == pytest.approx(analytic, abs=DT)
 
 
-@pytest.mark.parametrize("tau", [0.6, 1.0])
-def test_decaying_oscillation_with_noise_is_rejected_on_time(tau):
-    """2 deg, 1.5 Hz, 0.05 deg white noise. The method's rejection time is the envelope's 1 %
-    time: 0.15-0.2 s after the analytic ``envelope_time`` on the noiseless signal (its 1 s
-    envelope starts on a decaying swing), within 0.4 s with noise (five seeds); the
-    difference between two decay rates is the analytic one within 0.05 s noiseless, 0.4 s
-    noisy. The peak is found within 0.05 deg. Raw samples never settle."""
-    amp, freq = math.radians(2.0), 1.5
+@pytest.mark.parametrize("tau,freq", [(0.6, 1.5), (1.0, 1.5), (1.0, 0.5)])
+def test_a_noiseless_decaying_oscillation_is_measured_by_the_definition(tau, freq):
+    """Noise-free, the rejection time is the definition itself, to the sample, oscillating or
+    not; uncertainty 0."""
     rng = np.random.default_rng(0)
     v = first_order_velocity(0.15, 0.0, rng)
-    analytic = envelope_time(tau, freq)
-    clean = step_metrics(T, v, decaying_swing(amp, tau, freq, 0.0, rng), T_STEP, T_STOP, V)
-    assert 0.1 < clean["reject_accel_s"] - analytic < 0.25
-    ref = step_metrics(T, v, decaying_swing(amp, 0.6, freq, 0.0, rng), T_STEP, T_STOP, V)
-    assert clean["reject_accel_s"] - ref["reject_accel_s"] == pytest.approx(
-        analytic - envelope_time(0.6, freq), abs=0.05)
-    peak = amp * max(np.exp(-T[:500] / tau) * np.sin(2 * math.pi * freq * T[:500]))
-    for s in range(5):
-        rng = np.random.default_rng(100 + s)
-        a = decaying_swing(amp, tau, freq, math.radians(0.05), rng)
-        m = step_metrics(T, v, a, T_STEP, T_STOP, V)
+    a = decaying_swing(math.radians(2.0), tau, freq, 0.0, rng)
+    m = step_metrics(T, v, a, T_STEP, T_STOP, V)
+    assert m["reject_accel_s"] == pytest.approx(definition(a, T_STEP, T_STOP), abs=1e-9)
+    assert m["reject_stop_s"] == pytest.approx(definition(a, T_STOP, 99.0), abs=1e-9)
+    assert m["reject_accel_sd_s"] == m["reject_stop_sd_s"] == 0.0
+
+
+@pytest.mark.parametrize("slow", [0.8, 1.5])
+def test_a_slow_tail_with_noise_is_rejected_near_the_definition(slow):
+    """A lean of 1.5 deg dying away with a time constant of 0.8 or 1.5 s, with 0.05 deg of
+    white camera noise (seeds 0-5): the estimate is within 0.3 s of the noise-free definition,
+    or within three of its uncertainties, and the uncertainty is finite; the peak within
+    0.05 deg."""
+    amp = math.radians(1.5) / 0.6  # the hump's height is about 0.6 amp for these constants
+    clean_a = slow_tail(amp, 0.2, slow, 0.0, np.random.default_rng(0))
+    v = first_order_velocity(0.15, 0.0, np.random.default_rng(0))
+    clean = step_metrics(T, v, clean_a, T_STEP, T_STOP, V)
+    assert clean["reject_accel_s"] == pytest.approx(definition(clean_a, T_STEP, T_STOP))
+    for s in range(6):
+        rng = np.random.default_rng(200 + s)
+        m = step_metrics(T, first_order_velocity(0.15, 2e-4, rng),
+                         slow_tail(amp, 0.2, slow, math.radians(0.05), rng), T_STEP, T_STOP, V)
         for k in ("reject_accel_s", "reject_stop_s"):
-            assert m[k] == pytest.approx(analytic, abs=0.4), (s, k)
-            assert m[k] - ref["reject_accel_s"] == pytest.approx(
-                analytic - envelope_time(0.6, freq), abs=0.4)
-        assert m["peak_accel_deg"] == pytest.approx(math.degrees(peak), abs=0.05)
-        raw = step_metrics(T, v, a, T_STEP, T_STOP, V, settings=RAW)
-        assert raw["reject_accel_s"] is None or raw["reject_accel_s"] > 9.0
+            sd = m[UNCERTAINTY_KEYS[k]]
+            assert 0.0 < sd < math.inf, (s, k)
+            assert abs(m[k] - clean[k]) <= max(0.3, 3 * sd), (s, k, m[k], clean[k], sd)
+        assert m["peak_accel_deg"] == pytest.approx(clean["peak_accel_deg"], abs=0.05)
 
 
 def test_a_response_that_never_decays_is_not_rejected():
     """A swing that keeps its amplitude while the robot moves (a limit cycle) has no rejection
-    time; the stop's decaying swing afterwards still has one."""
+    time, noisy or not; the stop's decaying swing afterwards still has one."""
     rng = np.random.default_rng(3)
-    v = first_order_velocity(0.15, 2e-4, rng)
-    a = decaying_swing(math.radians(2.0), 0.6, 1.5, math.radians(0.05), rng)
-    moving = (T >= T_STEP) & (T < T_STOP)
-    a[moving] = math.radians(1.0) * np.sin(2 * math.pi * 1.5 * T[moving])
-    m = step_metrics(T, v, a, T_STEP, T_STOP, V)
-    assert m["reject_accel_s"] is None
-    assert m["reject_stop_s"] == pytest.approx(envelope_time(0.6, 1.5), abs=0.4)
-    assert m["peak_accel_deg"] == pytest.approx(1.0, abs=0.05)
+    for noise in (0.0, math.radians(0.05)):
+        v = first_order_velocity(0.15, 2e-4 if noise else 0.0, rng)
+        a = decaying_swing(math.radians(2.0), 0.6, 1.5, noise, rng)
+        moving = (T >= T_STEP) & (T < T_STOP)
+        a[moving] = math.radians(1.0) * np.sin(2 * math.pi * 1.5 * T[moving])
+        m = step_metrics(T, v, a, T_STEP, T_STOP, V)
+        assert m["reject_accel_s"] is None and m["reject_accel_sd_s"] is None, noise
+        assert m["reject_stop_s"] is not None, noise
+        assert m["peak_accel_deg"] == pytest.approx(1.0, abs=0.05)
 
 
 def test_a_negative_step_measures_the_same():
@@ -196,6 +262,23 @@ def test_a_negative_step_measures_the_same():
     up = step_metrics(T, v, a, T_STEP, T_STOP, V)
     down = step_metrics(T, -v, -a, T_STEP, T_STOP, -V)
     assert down == up
+
+
+def test_band_time_and_level_spread():
+    """The band time is the first sample within the band after the last one beyond band plus
+    margin; the level spread is half the change of that time when the band moves by one floor
+    either way (a clean ramp: the floor over the slope)."""
+    t = np.arange(100) * 0.1
+    err = np.maximum(5.0 - t, 0.0)  # falls 1 per second, within 1.0 from t = 4.0 s
+    assert band_time(t, err, 1.0, 0.0, 0.0) == pytest.approx(4.0)
+    spike = err.copy()
+    spike[70] = 1.2  # a late excursion: counts without a margin, not with one
+    assert band_time(t, spike, 1.0, 0.0, 0.0) == pytest.approx(7.1)
+    assert band_time(t, spike, 1.0, 0.5, 0.0) == pytest.approx(4.0)
+    assert band_time(t, err + 2.0, 1.0, 0.0, 0.0) is None
+    at = lambda level: band_time(t, err, level, 0.0, 0.0)  # noqa: E731
+    assert level_spread(at, 1.0, 0.2) == pytest.approx(0.2)
+    assert level_spread(lambda level: None, 1.0, 0.2) == math.inf
 
 
 # ------------------------------------------------------------------ bad inputs
@@ -232,12 +315,12 @@ def test_shapes_and_times_are_checked():
         step_metrics(t, v, a, T_STEP, T_STOP, 0.0)
     with pytest.raises(ValueError, match="bands"):
         step_metrics(t, v, a, T_STEP, T_STOP, V, band=0.0)
-    with pytest.raises(ValueError, match="fit_levels"):
-        step_metrics(t, v, a, T_STEP, T_STOP, V, settings=MetricSettings(fit_levels=(0.5, 0.1)))
     with pytest.raises(ValueError, match="rejection"):
         step_metrics(t, v, a, T_STEP, T_STOP, V, settings=MetricSettings(rejection="guess"))
     with pytest.raises(ValueError, match="non-negative"):
-        step_metrics(t, v, a, T_STEP, T_STOP, V, settings=MetricSettings(envelope_s=-1.0))
+        step_metrics(t, v, a, T_STEP, T_STOP, V, settings=MetricSettings(reject_window_s=-1.0))
+    with pytest.raises(ValueError, match="polyorder"):
+        step_metrics(t, v, a, T_STEP, T_STOP, V, settings=MetricSettings(polyorder=1.5))
 
 
 def test_windows_outside_the_record_give_none():

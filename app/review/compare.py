@@ -42,7 +42,7 @@ from app.review.logs import RobotLog, load_log, same_file, with_mocap_positions
 from app.review.steps import STEP_FLAT, ZERO_REF, StepTest, find_step  # noqa: F401 - re-exported
 from controllers import registry
 from controllers.closed_loop import frozen
-from controllers.metrics import METRIC_UNITS
+from controllers.metrics import METRIC_KEYS, METRIC_UNITS
 from rada_model.names import AXIS_COLUMNS, OUTPUT_NAMES, Output
 
 RMS_KEYS = tuple(n + ("_deg" if i <= Output.PSI else "_mps") for i, n in enumerate(OUTPUT_NAMES))
@@ -88,8 +88,9 @@ class CompareResult:
     step : StepTest or None
         The step test found in the references.
     real_metrics, sim_metrics, difference : dict or None
-        :data:`controllers.metrics.METRIC_KEYS` of the real and simulated run and
-        ``real - sim`` (``None`` where a metric is); ``None`` without a step.
+        :data:`controllers.metrics.METRIC_KEYS` of the real and simulated run (with their
+        uncertainties, ``UNCERTAINTY_KEYS``) and ``real - sim`` of the metrics (``None``
+        where a metric is); ``None`` without a step.
     rms : dict
         RMS of ``real - sim`` per output (:data:`RMS_KEYS`).
     fit : dict
@@ -222,7 +223,7 @@ def compare(log: RobotLog, params, controller: str | None = None,
             real_m = _metrics(st, log.y, step)
             sim_m = _metrics(st, sy, step)
             diff = {k: (None if real_m[k] is None or sim_m[k] is None
-                        else float(real_m[k] - sim_m[k])) for k in real_m}
+                        else float(real_m[k] - sim_m[k])) for k in METRIC_KEYS}
         rms = rms_difference(log.y, sy)
         fits = fit_percent(log.y, sy)
         fit = {n: (float(v) if np.isfinite(v) else None) for n, v in zip(OUTPUT_NAMES, fits)}
@@ -325,7 +326,7 @@ def format_result(res: CompareResult) -> str:
         lines.append(f"  {'metric':<16}{'real':>11}{'simulated':>11}{'real - sim':>11}  unit")
         for k in res.real_metrics:
             lines.append(f"  {k:<16}{_fmt(res.real_metrics[k])}{_fmt(res.sim_metrics[k])}"
-                         f"{_fmt(res.difference[k])}  {METRIC_UNITS.get(k, '')}")
+                         f"{_fmt(res.difference.get(k))}  {METRIC_UNITS.get(k, 's')}")
     else:
         lines.append("step test: none found")
     lines += ["", "  RMS real - sim over the whole log, and the simulation's fit:"]
@@ -360,7 +361,7 @@ def format_runs(labels: list[str], results: list[CompareResult]) -> str:
         for res in results:
             for m in (res.real_metrics, res.sim_metrics):
                 row += _fmt(None if m is None else m[k], width) if m else "-".rjust(width)
-        lines.append(f"  {k:<16}{row}  {METRIC_UNITS.get(k, '')}")
+        lines.append(f"  {k:<16}{row}  {METRIC_UNITS.get(k, 's')}")
     lines += ["", "  RMS real - sim over the whole log:"]
     for key in RMS_KEYS:
         name, unit = key.rsplit("_", 1)
