@@ -34,8 +34,10 @@ def warm_kernels() -> None:
     """Compile (or load from numba's cache) every kernel a chunk uses, on a tiny sweep."""
     from controllers import sweep as sw
     from controllers.uncertainty import Uncertainty
+    from controllers.metrics import compile_kernels
     spec = sw.SweepSpec(Uncertainty.from_text("", "<warm-up>"), axes=("x",))
     sw.run_samples(spec, [0])
+    compile_kernels()  # the metrics of a batch too, not only of the one run above
 
 
 class WarmPlugin(WorkerPlugin):

@@ -625,9 +625,10 @@ def compile_all_kernels(params: Params | None = None) -> None:
     """Compile every kernel of the plant and the loop now (or load them from numba's cache):
     the plant's (:func:`rada_model.simulator.compile_kernels`), then a rollout and a batch of
     two periods on ``params`` (default: the parameter set of Table 4.5) with a controller of
-    zeros. Compiling takes 14-16 s of one core here, and each process that needs a kernel that no
-    other process has cached yet compiles it itself: a program that starts several at once
-    (the test suite) calls this first, once."""
+    zeros, and the step metrics' (``controllers.metrics.compile_kernels``). Compiling takes
+    14-16 s of one core here for the loop's, and the metrics' add to it; each process that
+    needs a kernel that no other process has cached yet compiles it itself: a program that
+    starts several at once (the test suite) calls this first, once."""
     if params is None:
         from rada_model.parameter_sets import parameter_set
         params = parameter_set()
@@ -637,6 +638,8 @@ def compile_all_kernels(params: Params | None = None) -> None:
     refs = np.zeros((2, 5))
     rollout(params, lc, refs)
     rollout_batch(params, lc, refs, n=2)
+    from controllers.metrics import compile_kernels as compile_metric_kernels
+    compile_metric_kernels()
 
 
 __all__ = ["BatchRollout", "ClosedLoop", "DIVERGED", "LinearController", "Rollout", "Sample",

@@ -13,9 +13,11 @@ noise) is measured on its raw samples: the definitions exactly. A noisy one is s
 figure, with its standard uncertainty in an extra key (:data:`UNCERTAINTY_KEYS`; 0 for a
 noise-free record): no estimator both equals the definition on clean records and stays within
 the 0.3 s of a noisy one where the response runs along the 1 % band. ``docs/compare.md`` ("The
-metrics on real data") gives the method and its figures. Each piece is a function of arrays
-with the time axis last and explicit (``t``), so that it extends to a batch of records;
-everything here is pure. :func:`fit_percent` is the fit figure of MATLAB's ``compare``.
+metrics on real data") gives the method and its figures. The method runs compiled
+(``controllers.metric_kernels``): :func:`step_metrics_batch` measures N records at once over
+the cores, each exactly as :func:`step_metrics` measures it alone (which is the batch of one);
+sweeps, tuning and the console's Monte Carlo measure their batches so. Everything here is
+pure. :func:`fit_percent` is the fit figure of MATLAB's ``compare``.
 """
 
 from __future__ import annotations
@@ -93,10 +95,15 @@ RAW = MetricSettings(velocity_window_s=0.0, angle_window_s=0.0, reject_window_s=
 
 
 # ---------------------------------------------------------------------------- pieces
-# The scipy functions the method uses, computed as scipy computes them (the same operations in
-# the same order, so the results are identical to the last bit; tests/test_metrics_fast.py)
-# without their per-call overheads (argument inspection, coefficient fits): sweeps and tuning
-# compute thousands of step tests' metrics.
+# The method runs compiled (``controllers.metric_kernels``, imported on first use: numba and
+# scipy take a second to import, which a command that computes no metric does not pay). What
+# stays here prepares a record's windows and filters and turns the kernel's raw numbers into the
+# metrics; the pieces below are the kernel's, callable on arrays.
+def _kernels():
+    from controllers import metric_kernels
+    return metric_kernels
+
+
 @functools.lru_cache(maxsize=64)
 def _savgol_coeffs(n: int, order: int) -> np.ndarray:
     from scipy.signal import savgol_coeffs  # 0.7 s to import: only once metrics are computed
@@ -105,35 +112,58 @@ def _savgol_coeffs(n: int, order: int) -> np.ndarray:
     return c
 
 
+def _filter_size(size: int, dt: float, window_s: float, order: int) -> int:
+    """The Savitzky-Golay window over ``window_s`` for a window of ``size`` samples: an odd
+    number of samples, at most the window's; 0 (no smoothing) when it holds no more samples
+    than ``order``."""
+    n = int(round(window_s / dt)) | 1
+    n = min(n, size if size % 2 else size - 1)
+    return 0 if n <= order else n
+
+
+def _filter(n: int, order: int) -> tuple[np.ndarray, int]:
+    """The kernel's form of a filter of ``n`` taps: the reversed coefficients and whether
+    scipy takes its symmetric form for them."""
+    w = np.ascontiguousarray(_savgol_coeffs(n, order)[::-1])
+    return w, _kernels().symmetric_filter(w)
+
+
 def _savgol(x: np.ndarray, n: int, order: int) -> np.ndarray:
-    """``scipy.signal.savgol_filter(x, n, order, mode="mirror", axis=-1)``."""
-    from scipy.ndimage import convolve1d  # 0.2 s to import: only once metrics are computed
-    return convolve1d(np.asarray(x, dtype=float), _savgol_coeffs(n, order), axis=-1,
-                      mode="mirror")
+    """``scipy.signal.savgol_filter(x, n, order, mode="mirror")`` of a 1-D array."""
+    k = _kernels()
+    x = np.ascontiguousarray(x, dtype=float)
+    w, sym = _filter(n, order)
+    out = np.empty_like(x)
+    k.smooth_into(x, 0, x.size, w, n, sym, np.empty(x.size + n), out)
+    return out
 
 
 def _mad_normal(x: np.ndarray) -> float:
     """``scipy.stats.median_abs_deviation(x, scale="normal")`` of a 1-D array."""
-    return float(np.median(np.abs(x - np.median(x))) / 0.6744897501960817)
+    return float(_kernels().mad_normal(np.ascontiguousarray(x, dtype=float)))
 
 
 def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """(slope, intercept) of ``scipy.stats.linregress(x, y)``."""
-    ssxm, ssxym, _, _ = np.cov(x, y, bias=1).flat
-    slope = ssxym / ssxm
-    return slope, np.mean(y, None) - slope * np.mean(x, None)
+    """(slope, intercept) of the least-squares line through ``(x, y)`` (the rejection time's
+    fit; within 1e-12 of ``scipy.stats.linregress``, whose dot product is BLAS's, and the same
+    on every machine)."""
+    x, y = np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(y, dtype=float)
+    b, a = _kernels().fit_line(x, y, 0, x.size)
+    return float(b), float(a)
 
 
 def smooth(x: np.ndarray, dt: float, window_s: float, order: int) -> np.ndarray:
     """Zero-phase Savitzky-Golay smoothing of ``x`` along its last (time) axis over
     ``window_s`` (an odd number of samples, at most the record's); ``x`` itself when the
     window holds no more samples than ``order``."""
-    size = x.shape[-1]
-    n = int(round(window_s / dt)) | 1
-    n = min(n, size if size % 2 else size - 1)
-    if n <= order:
-        return np.array(x, dtype=float)
-    return _savgol(x, n, order)
+    x = np.array(x, dtype=float)
+    n = _filter_size(x.shape[-1], dt, window_s, order)
+    if n == 0:
+        return x
+    rows = x.reshape(-1, x.shape[-1])
+    for i in range(rows.shape[0]):
+        rows[i] = _savgol(rows[i], n, order)
+    return x
 
 
 def sample_noise(x: np.ndarray) -> float:
@@ -141,23 +171,8 @@ def sample_noise(x: np.ndarray) -> float:
     difference over ``sqrt(70)`` (white noise ``e`` has ``var(d4 e) = 70 var(e)``; a response
     sampled at 100 Hz adds next to nothing: a 1.5 Hz swing's fourth difference is 8e-5 of its
     amplitude). 0 for fewer than five samples."""
-    if x.shape[-1] < 5:
-        return 0.0
-    return _mad_normal(np.diff(x, 4)) / math.sqrt(70.0)
-
-
-def quiet_floor(parts: list[np.ndarray], about: str = "median") -> float:
-    """The noise floor of the quiet parts of a record: the normal-scaled MAD of each part about
-    its own median, pooled (``about="median"``), or the root mean square about zero of them
-    all (``"zero"``: a response whose reference is 0, so that an offset counts too). 0
-    without samples."""
-    parts = [p for p in parts if p.size]
-    if not parts:
-        return 0.0
-    if about == "zero":
-        q = np.concatenate(parts)
-        return float(np.sqrt(np.mean(q * q)))
-    return _mad_normal(np.concatenate([p - np.median(p) for p in parts]))
+    x = np.ascontiguousarray(x, dtype=float)
+    return float(_kernels().sample_noise(x, x.shape[-1]))
 
 
 def band_time(t: np.ndarray, err: np.ndarray, tol: float, margin: float,
@@ -166,21 +181,18 @@ def band_time(t: np.ndarray, err: np.ndarray, tol: float, margin: float,
     ``err <= tol`` after the last one with ``err > tol + margin`` (``margin = 0``: the
     definition; a margin of noise floors keeps noise from counting as leaving the band).
     ``None`` if ``err`` is never within ``tol`` after its last exit."""
-    n = err.shape[-1]
-    outside = err > tol + margin
-    last = n - 1 - int(np.argmax(outside[::-1])) if outside.any() else -1
-    inside = err[last + 1:] <= tol
-    if not inside.any():
-        return None
-    return round(float(t[last + 1 + int(np.argmax(inside))] - t0), 9)  # 0.17, not 0.16999..
+    t = np.ascontiguousarray(t, dtype=float)
+    err = np.ascontiguousarray(err, dtype=float)
+    return _rounded(_kernels().band_time(t, err, 0, err.shape[-1], tol, margin, t0))
 
 
-def level_spread(time_at, level: float, floor: float) -> float:
-    """Half the change of a band time when its band moves by one noise floor either way,
-    ``(T(level - floor) - T(level + floor)) / 2`` for ``time_at(level) = T``: the noise over
-    the slope where the crossing is clean, large where the signal runs along the band. A
-    band that never sees the crossing counts as the other band's distance (``inf`` if both)."""
-    mid, lo, hi = time_at(level), time_at(level - floor), time_at(level + floor)
+def _rounded(x: float) -> float | None:
+    """A time of the kernel to the nanosecond (``0.17``, not ``0.16999..``); NaN is none."""
+    return None if x != x else round(float(x), 9)
+
+
+def _spread(mid: float | None, lo: float | None, hi: float | None) -> float:
+    """:func:`level_spread` of the three times."""
     if lo is None and hi is None:
         return math.inf
     if lo is None or hi is None:
@@ -188,62 +200,126 @@ def level_spread(time_at, level: float, floor: float) -> float:
     return abs(lo - hi) / 2.0
 
 
-def _quantum(t: np.ndarray) -> float:
-    """The uncertainty of a time read off whole samples, ``dt / sqrt(12)`` (the least a noisy
-    record's band time is given)."""
-    return float(t[1] - t[0]) / math.sqrt(12.0) if t.shape[-1] > 1 else 0.0
-
-
-def rejection_time(t: np.ndarray, long: np.ndarray, half: np.ndarray, t0: float, band: float,
-                   floors: tuple[float, float], hysteresis: float, window_s: float
-                   ) -> tuple[float | None, float | None]:
-    """The time from ``t0`` until a noisy |angle| stays within ``band``, and its uncertainty.
-
-    ``long`` and ``half`` are one disturbance's window of the angle smoothed over ``window_s``
-    and half of it, ``floors`` their noise floors in the record's quiet parts. On ``long``, the
-    last sample beyond ``band + hysteresis * floor`` is the last certain exit, and the crossing
-    of ``band`` after it is read off the straight line through |long| from there down to
-    ``max(band - hysteresis * floor, band / 4)`` (:func:`_crossing`). The uncertainty combines
-    :func:`level_spread` (the noise over the slope, large where the response runs along the
-    band) with the change of the estimate on ``half`` (the smoothing's own bias, which grows
-    with the window); at least :func:`_quantum`."""
-    mag = np.abs(long)
-
-    def at(level):
-        return _crossing(t, mag, level, floors[0], t0, hysteresis, window_s / 2)
-
-    est = at(band)
-    if est is None:
-        return None, None
-    other = _crossing(t, np.abs(half), band, floors[1], t0, hysteresis, window_s / 4)
-    sd = math.hypot(level_spread(at, band, floors[0]), 0.0 if other is None else est - other)
-    return est, max(float(sd), _quantum(t))
-
-
-def _crossing(t: np.ndarray, mag: np.ndarray, band: float, floor: float, t0: float,
-              hysteresis: float, edge_s: float) -> float | None:
-    """:func:`rejection_time`'s crossing of ``band`` by a smoothed |angle|; exits within the
-    last ``edge_s`` of the window (half the smoothing window, where its mirrored edge bends
-    the curve) do not count (the end of a window is taken as quiet, as for the floors)."""
-    if not band > 0:
-        return None
-    outside = (mag > band + hysteresis * floor) & (t <= t[-1] - edge_s)
-    start = mag.shape[-1] - int(np.argmax(outside[::-1])) if outside.any() else 0
-    tail = mag[start:]
-    if not (tail <= band).any():
-        return None
-    below = tail <= max(band - hysteresis * floor, 0.25 * band)
-    end = start + (int(np.argmax(below)) if below.any() else tail.size - 1)
-    begin = max(start - 1, 0)
-    tc = float(t[start + int(np.argmax(tail <= band))])
-    if end - begin >= 2:
-        b, a = _line(t[begin:end + 1], mag[begin:end + 1])
-        if b < 0:
-            tc = min(max((band - a) / b, float(t[begin])), float(t[end]))
-    return round(tc - t0, 9)
+def level_spread(time_at, level: float, floor: float) -> float:
+    """Half the change of a band time when its band moves by one noise floor either way,
+    ``(T(level - floor) - T(level + floor)) / 2`` for ``time_at(level) = T``: the noise over
+    the slope where the crossing is clean, large where the signal runs along the band. A
+    band that never sees the crossing counts as the other band's distance (``inf`` if both)."""
+    return _spread(time_at(level), time_at(level - floor), time_at(level + floor))
 
 
 # ---------------------------------------------------------------------------- public
+_ALL_KEYS = (*METRIC_KEYS, *UNCERTAINTY_KEYS.values())
+
+
+@functools.lru_cache(maxsize=256)
+def _bank(sizes: tuple[int, int, int], dt: float, s: MetricSettings):
+    """The smoothing filters of windows of ``sizes`` (rest, accelerating, stopping) samples:
+    the kernel's (15, taps) reversed coefficients, their sizes and symmetric flags."""
+    k = _kernels()
+    spans = (s.velocity_window_s, s.velocity_window_s / 2, s.angle_window_s,
+             s.reject_window_s, s.reject_window_s / 2)
+    n = np.zeros(3 * k.N_FILTERS, dtype=np.int64)
+    sym = np.zeros(3 * k.N_FILTERS, dtype=np.int64)
+    coefs = {}
+    for w, size in enumerate(sizes):
+        for f, span in enumerate(spans):
+            i = w * k.N_FILTERS + f
+            n[i] = _filter_size(size, dt, span, s.polyorder)
+            if n[i]:
+                coefs[i], sym[i] = _filter(int(n[i]), s.polyorder)
+    taps = np.zeros((3 * k.N_FILTERS, max([int(m) for m in n] + [1])))
+    for i, c in coefs.items():
+        taps[i, :c.size] = c
+    return taps, n, sym  # writable, as every array the kernel is given (one compiled form)
+
+
+def _writable(a) -> np.ndarray:
+    """``a`` as a C-contiguous, writable float array (a copy only when needed: numba compiles
+    a kernel once more for a read-only array)."""
+    return np.require(a, dtype=float, requirements=("C", "W"))
+
+
+def compile_kernels() -> None:
+    """Compile the kernels now (or load them from numba's cache): a record alone and a batch,
+    the noisy path (``controllers.closed_loop.compile_all_kernels`` calls this)."""
+    t = np.arange(400) * 0.01
+    rng = np.random.default_rng(0)
+    v = np.where(t >= 1.0, 0.35, 0.0) + 0.01 * rng.standard_normal((3, t.size))
+    a = 1e-3 * rng.standard_normal((3, t.size))
+    step_metrics(t, v[0], a[0], 1.0, 3.0, 0.35)
+    step_metrics_batch(t, v, a, 1.0, 3.0, 0.35)
+
+
+def _check_common(t_step, t_stop, v_ref, band, reject_band) -> None:
+    if not (math.isfinite(t_step) and math.isfinite(t_stop) and t_step < t_stop):
+        raise ValueError(f"need finite t_step < t_stop, got {t_step!r} and {t_stop!r}")
+    if not (math.isfinite(v_ref) and v_ref != 0.0):
+        raise ValueError(f"v_ref must be finite and non-zero, got {v_ref!r}")
+    if not (0 < band < 1 and 0 < reject_band < 1):
+        raise ValueError(f"bands must lie in (0, 1), got {band!r} and {reject_band!r}")
+
+
+def _finish(raw: list[float], quanta: tuple[float, float]) -> dict:
+    """The metrics of a record from its kernel row (``metric_kernels``'s layout)."""
+    k = _kernels()
+    out: dict[str, float | None] = dict.fromkeys(_ALL_KEYS)
+    for key, base, q in (("rise_s", k.RISE, quanta[0]), ("stop_s", k.STOP, quanta[1]),
+                         ("reject_accel_s", k.REJECT_ACCEL, quanta[0]),
+                         ("reject_stop_s", k.REJECT_STOP, quanta[1])):
+        mode, time = raw[base + k.MODE], _rounded(raw[base + k.MID])
+        if mode == 0.0 or time is None:
+            continue
+        sd = 0.0  # noise-free: the definition itself
+        if mode == 2.0:  # an estimate: the noise over the slope and the smoothing's bias
+            lo, hi, other = (_rounded(raw[base + j]) for j in (k.LOWER, k.UPPER, k.OTHER))
+            sd = max(float(math.hypot(_spread(time, lo, hi),
+                                      0.0 if other is None else time - other)), q)
+        out[key], out[UNCERTAINTY_KEYS[key]] = time, sd
+    over, pa, ps = raw[k.OVERSHOOT], raw[k.PEAK_ACCEL], raw[k.PEAK_STOP]
+    out["overshoot_mps"] = None if over != over else over
+    out["peak_accel_deg"] = None if pa != pa else math.degrees(pa)
+    out["peak_stop_deg"] = None if ps != ps else math.degrees(ps)
+    return out
+
+
+def _measure(t: np.ndarray, V: np.ndarray, A: np.ndarray, lengths: np.ndarray,
+             t_step: float, t_stop: float, v_ref: float, band: float, reject_band: float,
+             s: MetricSettings) -> list[dict]:
+    """The metrics of checked records ``V[r, :lengths[r]]``, ``A[r, :lengths[r]]`` on ``t``:
+    the records of one length share their windows and filters and go to the kernel
+    together."""
+    k = _kernels()
+    out: list[dict | None] = [None] * V.shape[0]
+    tol = band * abs(v_ref)
+    for n in np.unique(lengths):
+        n = int(n)
+        rows = np.flatnonzero(lengths == n)
+        tn = t[:n]
+        dt = float(np.median(np.diff(tn))) if n > 1 else 1.0
+        r1 = min(int(np.searchsorted(t, t_step, "left")), n)
+        r2 = min(int(np.searchsorted(t, t_stop, "left")), n)
+        win = np.array([[0, r1], [r1, r2], [r2, n]], dtype=np.int64)
+        quiet = win.copy()
+        for w in (1, 2):  # the last quiet_s of each window
+            a, b = win[w]
+            if b > a:
+                quiet[w, 0] = a + int(np.searchsorted(tn[a:b], float(tn[b - 1]) - s.quiet_s,
+                                                      "right"))
+        quanta = tuple(float(tn[a + 1] - tn[a]) / math.sqrt(12.0) if b - a > 1 else 0.0
+                       for a, b in win[1:])
+        taps, sizes, sym = _bank((r1, r2 - r1, n - r2), dt, s)
+        raw = np.empty((rows.size, k.N_OUT))
+        kernel = k.records if rows.size > 2 else k.records_serial
+        kernel(t, V, A, rows, n, win, quiet, t_step, t_stop, v_ref, tol, reject_band, taps,
+               sizes, sym, s.velocity_window_s > 0, s.angle_window_s > 0,
+               s.rejection == "estimate" and s.reject_window_s > 0, s.noise_free, s.hysteresis,
+               s.reject_hysteresis, s.reject_window_s, raw)
+        for j, r in enumerate(rows.tolist()):
+            out[r] = _finish(raw[j].tolist(), quanta)
+    return out  # type: ignore[return-value]
+
+
 def step_metrics(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,
                  band: float = 0.05, reject_band: float = 0.01,
                  settings: MetricSettings = DEFAULT_SETTINGS) -> dict:
@@ -289,89 +365,58 @@ def step_metrics(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,
         raise ValueError("time, velocity and angle must be finite")
     if t.size > 1 and not np.all(np.diff(t) > 0):
         raise ValueError("time must be strictly increasing")
-    if not (math.isfinite(t_step) and math.isfinite(t_stop) and t_step < t_stop):
-        raise ValueError(f"need finite t_step < t_stop, got {t_step!r} and {t_stop!r}")
-    if not (math.isfinite(v_ref) and v_ref != 0.0):
-        raise ValueError(f"v_ref must be finite and non-zero, got {v_ref!r}")
-    if not (0 < band < 1 and 0 < reject_band < 1):
-        raise ValueError(f"bands must lie in (0, 1), got {band!r} and {reject_band!r}")
-    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
-    k = s.polyorder
-    masks = {"rest": t < t_step, "accel": (t >= t_step) & (t < t_stop), "stop": t >= t_stop}
-    win = {name: (t[m], v[m], ang[m]) for name, m in masks.items()}
-    tol = band * abs(v_ref)
-    out: dict[str, float | None] = dict.fromkeys((*METRIC_KEYS, *UNCERTAINTY_KEYS.values()))
+    _check_common(t_step, t_stop, v_ref, band, reject_band)
+    return _measure(_writable(t), _writable(v[None]), _writable(ang[None]),
+                    np.array([t.size]), t_step, t_stop, v_ref, band, reject_band, s)[0]
 
-    def quiet(name, x):  # the rest before the step, the last quiet_s of each window
-        tw = win[name][0]
-        return x if name == "rest" or not tw.size else x[tw > tw[-1] - s.quiet_s]
 
-    # the velocity: raw if its noise is below noise_free of the band, else smoothed
-    v_noisy = sample_noise(v) > s.noise_free * tol and s.velocity_window_s > 0
-    vs = {n: (smooth(w[1], dt, s.velocity_window_s, k) if v_noisy else w[1])
-          for n, w in win.items()}
-    floor_v = quiet_floor([quiet(n, x) for n, x in vs.items()]) if v_noisy else 0.0
-    sign = math.copysign(1.0, v_ref)
-    for name, t0, target, key in (("accel", t_step, v_ref, "rise_s"),
-                                  ("stop", t_stop, 0.0, "stop_s")):
-        tw = win[name][0]
-        if tw.size == 0:
-            continue
-        err = np.abs(vs[name] - target)
-        at = functools.partial(band_time, tw, err, margin=s.hysteresis * floor_v, t0=t0)
-        time, sd = at(tol), None
-        if time is not None:
-            sd = level_spread(at, tol, floor_v) if v_noisy else 0.0
-        if time is not None and v_noisy:  # the smoothing's own bias: the change when the
-            half = smooth(win[name][1], dt, s.velocity_window_s / 2, k)  # window is halved
-            other = band_time(tw, np.abs(half - target), tol, s.hysteresis * floor_v, t0)
-            sd = max(float(math.hypot(sd, 0.0 if other is None else time - other)),
-                     _quantum(tw))
-        out[key], out[UNCERTAINTY_KEYS[key]] = time, sd
-        if name == "accel":
-            out["overshoot_mps"] = float(max(np.max(vs[name] * sign) - abs(v_ref), 0.0))
+def step_metrics_batch(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,
+                       lengths=None, band: float = 0.05, reject_band: float = 0.01,
+                       settings: MetricSettings = DEFAULT_SETTINGS) -> list[dict]:
+    """:func:`step_metrics` of N records at once, over the cores: each result is the one
+    :func:`step_metrics` gives for that record alone, to the last bit.
 
-    # the angle: peaks, and the rejection times against 1 % of each peak
-    peaks = {}
-    a_noisy = s.angle_window_s > 0
-    for name in ("accel", "stop"):
-        if win[name][0].size:
-            a = win[name][2]
-            peaks[name] = float(np.max(np.abs(smooth(a, dt, s.angle_window_s, k)
-                                              if a_noisy else a)))
-    noise_a = sample_noise(ang)
-    resolved = [reject_band * p for p in peaks.values() if p > 0]
-    a_noisy = a_noisy and bool(resolved) and noise_a > s.noise_free * min(resolved)
-    if not a_noisy:  # noise-free: the raw samples' peaks
-        peaks = {n: float(np.max(np.abs(win[n][2]))) for n in peaks}
-    est = None  # noisy: per window the long, half and short smoothings, and their floors
-    if a_noisy and s.rejection == "estimate" and s.reject_window_s > 0:
-        est = {n: (smooth(w[2], dt, s.reject_window_s, k),
-                   smooth(w[2], dt, s.reject_window_s / 2, k),
-                   smooth(w[2], dt, s.angle_window_s, k)) for n, w in win.items()}
-        floors = tuple(quiet_floor([quiet(n, x[j]) for n, x in est.items()], about="zero")
-                       for j in range(2))
-        # the short smoothing's floor: the median of the quiet parts' (one may be disturbed)
-        calm = float(np.median([np.sqrt(np.mean(q * q)) for q in
-                                (quiet(n, x[2]) for n, x in est.items()) if q.size]))
-    for name, t0 in (("accel", t_step), ("stop", t_stop)):
-        if name not in peaks:
-            continue
-        tw, _, a = win[name]
-        out[f"peak_{name}_deg"] = math.degrees(peaks[name])
-        key = f"reject_{name}_s"
-        if est is None:  # noise-free or "direct": the definition on the raw samples
-            time = band_time(tw, np.abs(a), reject_band * peaks[name], 0.0, t0)
-            out[key], out[UNCERTAINTY_KEYS[key]] = time, (None if time is None else 0.0)
-        else:
-            long, half, short = est[name]
-            end = np.abs(quiet(name, short))
-            if end.size and np.median(end) > reject_band * peaks[name] + 3.0 * calm:
-                continue  # the window's end is still disturbed (a limit cycle): never rejected
-            out[key], out[UNCERTAINTY_KEYS[key]] = rejection_time(
-                tw, long, half, t0, reject_band * peaks[name], floors,
-                s.reject_hysteresis, s.reject_window_s)
-    return out
+    Parameters
+    ----------
+    t : array_like, shape (n,)
+        The records' common sample times [s], strictly increasing, evenly spaced.
+    velocity, angle : array_like, shape (N, n)
+        One record per row (a batch of rollouts' outputs).
+    lengths : array_like of int, shape (N,), optional
+        Record ``r`` is the first ``lengths[r]`` samples of its row (a run that fell ends
+        early); default ``n`` for all. Samples past a record's end are not read.
+    t_step, t_stop, v_ref, band, reject_band, settings
+        As for :func:`step_metrics`, the same for every record.
+
+    Returns
+    -------
+    list of dict
+        The metrics of each record, in order.
+
+    Raises
+    ------
+    ValueError
+        As :func:`step_metrics` (a sample past a record's end may be anything), or lengths
+        not N integers in [0, n].
+    """
+    s = settings.validate()
+    t, V, A = (_writable(x) for x in (t, velocity, angle))
+    if t.ndim != 1 or V.ndim != 2 or V.shape != A.shape or V.shape[1] != t.size:
+        raise ValueError("time must be 1-D (n,), velocity and angle 2-D (records, n)")
+    N, n = V.shape
+    L = np.full(N, n, dtype=np.int64) if lengths is None else np.asarray(lengths)
+    if (L.shape != (N,) or not np.issubdtype(L.dtype, np.integer) or np.any(L < 0)
+            or np.any(L > n)):
+        raise ValueError(f"lengths must be {N} integers in [0, {n}]")
+    L = L.astype(np.int64)
+    inside = np.arange(n) < L[:, None]
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(V) | ~inside)
+            and np.all(np.isfinite(A) | ~inside)):
+        raise ValueError("time, velocity and angle must be finite")
+    if t.size > 1 and not np.all(np.diff(t) > 0):
+        raise ValueError("time must be strictly increasing")
+    _check_common(t_step, t_stop, v_ref, band, reject_band)
+    return _measure(t, V, A, L, t_step, t_stop, v_ref, band, reject_band, s)
 
 
 METRIC_LABELS = {
