@@ -20,7 +20,7 @@ import numpy as np
 
 from controllers import registry
 from controllers.closed_loop import ClosedLoop
-from controllers.metrics import step_metrics
+from controllers.metrics import step_metrics, step_metrics_batch
 from rada_model.names import AXIS_COLUMNS, N_STATE, Output
 from rada_model.parameters import Params
 from rada_model.simulator import CameraConfig, SimConfig, Simulator
@@ -77,6 +77,14 @@ class StepScript:
         """The step metrics of a run: ``t`` [s] from the test's start, ``y`` (n, 5) outputs."""
         vel, ang = AXIS_COLUMNS[self.axis]
         return step_metrics(t, y[:, vel], y[:, ang], T_STEP, T_STOP, V_STEP)
+
+    def metrics_batch(self, t: np.ndarray, y: np.ndarray, lengths=None) -> list[dict]:
+        """:meth:`metrics` of N runs at once (``step_metrics_batch``): ``t`` (n,) [s] from the
+        test's start, ``y`` (N, n, 5) outputs, run ``r`` the first ``lengths[r]`` periods of
+        its row (default all)."""
+        vel, ang = AXIS_COLUMNS[self.axis]
+        return step_metrics_batch(t, y[:, :, vel], y[:, :, ang], T_STEP, T_STOP, V_STEP,
+                                  lengths)
 
 
 def thesis_references(axis: str, dt: float = 0.01) -> np.ndarray:

@@ -158,20 +158,26 @@ def simulate_robots(spec: SweepSpec, robots: list[Robot], controller, indices=No
 
 def measure(spec: SweepSpec, chunk: SimChunk) -> list[dict]:
     """The rows of a simulated chunk: each robot's draws, and per axis its status, fall time and
-    metrics (``StepScript.metrics``, as ``run_step_test``)."""
+    metrics (``StepScript.metrics``, as ``run_step_test``, computed for the chunk's runs of
+    each axis at once: ``StepScript.metrics_batch``)."""
     scripts = [StepScript(a, spec.config.dt) for a in spec.axes]
     b = chunk.batch
+    n_ax = len(scripts)
+    metrics: dict[int, dict] = {}
+    for j, sc in enumerate(scripts):
+        ok = [i * n_ax + j for i in range(len(chunk.robots)) if b.status[i * n_ax + j] == "ok"]
+        if ok:
+            metrics.update(zip(ok, sc.metrics_batch(b.t, b.y[ok], b.periods[ok])))
     rows = []
     for i, rb in enumerate(chunk.robots):
         row = {"sample": rb.index, "seed": rb.seed, "fallen": False, **rb.values}
         for j, sc in enumerate(scripts):
-            r = i * len(scripts) + j
+            r = i * n_ax + j
             k = int(b.periods[r])
             status = b.status[r]
             row[f"{sc.axis}.status"] = status
             row[f"{sc.axis}.fall_s"] = None if status == "ok" else k * spec.config.dt
-            m = sc.metrics(b.t[:k], b.y[r, :k]) if status == "ok" else dict.fromkeys(
-                METRIC_KEYS)
+            m = metrics.get(r) or dict.fromkeys(METRIC_KEYS)
             row["fallen"] = row["fallen"] or status != "ok"
             for key in METRIC_KEYS:
                 row[f"{sc.axis}.{key}"] = m[key]

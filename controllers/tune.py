@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from controllers import lqg, registry
-from controllers.closed_loop import rollout_batch
+from controllers.closed_loop import BatchRollout, rollout_batch
 from controllers.metrics import METRIC_KEYS
 from controllers.steptest import AXES, StepScript
 from controllers.uncertainty import Robot
@@ -257,6 +257,21 @@ class Evaluation:
         return self.score == 0.0
 
 
+@dataclass
+class Generation:
+    """A generation being scored (:meth:`Evaluator.designs`): the verdicts so far (``None``
+    until judged) and the batch's rollouts, ``owner`` naming each one's (candidate, robot,
+    axis)."""
+
+    out: list
+    ctrls: list = field(default_factory=list)
+    plants: list = field(default_factory=list)
+    cams: list = field(default_factory=list)
+    seeds: list = field(default_factory=list)
+    refs: list = field(default_factory=list)
+    owner: list = field(default_factory=list)
+
+
 class Evaluator:
     """Scores weight candidates on the step test, a generation per compiled batch.
 
@@ -293,37 +308,50 @@ class Evaluator:
 
     def evaluate(self, candidates: list[dict]) -> list[Evaluation]:
         """Score every candidate (a weights mapping each): designs, then one batch."""
+        gen = self.designs(candidates)
+        if gen.owner:
+            self.judge(gen, self.simulate(gen))
+        return gen.out  # type: ignore[return-value]
+
+    def designs(self, candidates: list[dict]) -> Generation:
+        """A generation's designs and the batch they fly: each candidate's controller on every
+        robot and axis (a refused design scores :data:`DESIGN_PENALTY` already)."""
         self.evaluations += len(candidates)
-        out: list[Evaluation | None] = [None] * len(candidates)
-        ctrls, plants, cams, seeds, refs, owner = [], [], [], [], [], []
+        gen = Generation([None] * len(candidates))
         for c, w in enumerate(candidates):
             try:
                 rt = self.design(w)
             except ValueError as e:
-                out[c] = Evaluation(DESIGN_PENALTY, None, f"design refused: {e}")
+                gen.out[c] = Evaluation(DESIGN_PENALTY, None, f"design refused: {e}")
                 continue
             for rb in self.robots:
                 for j in range(len(self.axes)):
-                    ctrls.append(rt)
-                    plants.append(rb.params)
-                    cams.append(rb.camera)
-                    seeds.append(rb.seed)
-                    refs.append(self.refs[j])
-                    owner.append((c, rb.index, j))
-        if ctrls:
-            b = rollout_batch(plants, ctrls, np.stack(refs), config=self.config, camera=cams,
-                              seed=seeds, streams=[0] * len(ctrls))
-            runs: dict[int, list] = {}
-            for r, (c, _, j) in enumerate(owner):
-                k = int(b.periods[r])
-                if b.status[r] != "ok":
-                    runs.setdefault(c, []).append((j, None))
-                else:
-                    runs.setdefault(c, []).append((j, self.scripts[j].metrics(b.t[:k],
-                                                                               b.y[r, :k])))
-            for c, lst in runs.items():
-                out[c] = self._verdict(lst)
-        return out  # type: ignore[return-value]
+                    gen.ctrls.append(rt)
+                    gen.plants.append(rb.params)
+                    gen.cams.append(rb.camera)
+                    gen.seeds.append(rb.seed)
+                    gen.refs.append(self.refs[j])
+                    gen.owner.append((c, rb.index, j))
+        return gen
+
+    def simulate(self, gen: Generation) -> BatchRollout:
+        """The generation's step tests, one compiled batch."""
+        return rollout_batch(gen.plants, gen.ctrls, np.stack(gen.refs), config=self.config,
+                             camera=gen.cams, seed=gen.seeds, streams=[0] * len(gen.ctrls))
+
+    def judge(self, gen: Generation, b: BatchRollout) -> None:
+        """Each designed candidate's verdict from the batch: the metrics of each axis's runs
+        that stood, measured at once (``StepScript.metrics_batch``)."""
+        metrics: dict[int, dict] = {}
+        for j, sc in enumerate(self.scripts):
+            ok = [r for r, (_, _, jr) in enumerate(gen.owner) if jr == j and b.status[r] == "ok"]
+            if ok:
+                metrics.update(zip(ok, sc.metrics_batch(b.t, b.y[ok], b.periods[ok])))
+        runs: dict[int, list] = {}
+        for r, (c, _, j) in enumerate(gen.owner):
+            runs.setdefault(c, []).append((j, metrics.get(r)))
+        for c, lst in runs.items():
+            gen.out[c] = self._verdict(lst)
 
     def _verdict(self, runs: list[tuple[int, dict | None]]) -> Evaluation:
         fell = sum(m is None for _, m in runs)
@@ -468,5 +496,5 @@ def weights_toml(result: TuneResult, spec: TuneSpec, note: str = "") -> str:
     return "\n".join(head) + "\n" + lw.to_toml("lqg")
 
 
-__all__ = ["DESIGN_PENALTY", "Evaluation", "Evaluator", "FALL_PENALTY", "Space", "TuneResult",
-           "TuneSpec", "tune", "weights_toml"]
+__all__ = ["DESIGN_PENALTY", "Evaluation", "Evaluator", "FALL_PENALTY", "Generation", "Space",
+           "TuneResult", "TuneSpec", "tune", "weights_toml"]

@@ -111,18 +111,51 @@ def mc_summary(rows: list[dict], total: int, seconds: float, axes) -> dict:
             "p95": p95, "values": values}
 
 
+def mc_spec(uncertainty):
+    """The console's Monte Carlo: the step test of both axes on robots of ``uncertainty``,
+    integrated with SSPRK(4,3) at one 10 ms step (module docstring)."""
+    from controllers.sweep import SweepSpec
+    from rada_model.simulator import SimConfig
+    return SweepSpec(uncertainty, config=SimConfig(integrator="ssprk43", substeps=1))
+
+
+def monte_carlo(spec, robots: list, controller, chunk: int = MC_CHUNK, pool=None):
+    """The rows of ``robots`` (``controllers.sweep.measure``), a chunk of ``chunk`` robots at a
+    time as each is done: the next chunk simulates on ``pool``'s thread (one of its own if
+    none; the batch kernel releases the GIL) while this one's metrics are computed. Closed
+    early, it waits for the chunk still simulating."""
+    from controllers.sweep import chunks, measure, simulate_robots
+    parts = chunks(len(robots), chunk)
+    own = pool is None
+    if own:
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rada-mc-sim")
+
+    def sim(i):
+        return simulate_robots(spec, robots[parts[i].start:parts[i].stop], controller)
+
+    nxt = pool.submit(sim, 0) if parts else None
+    try:
+        for i in range(len(parts)):
+            now = nxt.result()
+            nxt = pool.submit(sim, i + 1) if i + 1 < len(parts) else None
+            yield measure(spec, now)  # the next chunk simulates meanwhile
+    finally:
+        if nxt is not None:
+            nxt.result()
+        if own:
+            pool.shutdown()
+
+
 def mc_main(conn, params, uncertainty_text: str | None = None, chunk: int = MC_CHUNK) -> None:
     """The Monte Carlo child: ``("mc", job, controller, data, robots)`` runs one (the latest
     wins), ``("stop",)`` ends; it answers ``("mc_progress" | "mc_done" | "mc_error", job,
     payload)``."""
     lowest_priority()
     from controllers import registry
-    from controllers.sweep import SweepSpec, chunks, measure, simulate_robots
     from controllers.uncertainty import Uncertainty
-    from rada_model.simulator import SimConfig
     unc = (Uncertainty.from_text(uncertainty_text, "<console>", params) if uncertainty_text
            else Uncertainty.load(None, params))
-    spec = SweepSpec(unc, config=SimConfig(integrator="ssprk43", substeps=1))
+    spec = mc_spec(unc)
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rada-mc-sim")
     robots: list = []
     pending = None
@@ -146,26 +179,20 @@ def mc_main(conn, params, uncertainty_text: str | None = None, chunk: int = MC_C
         while len(robots) < n:
             robots.append(unc.robot(params, MC_SEED, len(robots)))
         rows: list[dict] = []
-        parts = chunks(n, chunk)
-
-        def sim(i):  # on the helper thread: the batch kernel releases the GIL
-            return simulate_robots(spec, robots[parts[i].start:parts[i].stop], ctrl)
-
-        nxt = pool.submit(sim, 0)
-        for i in range(len(parts)):
-            now = nxt.result()
-            nxt = pool.submit(sim, i + 1) if i + 1 < len(parts) else None
-            rows += measure(spec, now)  # the next chunk simulates meanwhile
-            done = len(rows) == n
-            conn.send(("mc_done" if done else "mc_progress", job,
-                       mc_summary(rows, n, time.perf_counter() - t0, spec.axes)))
-            if conn.poll():
-                pending = conn.recv()
-                if pending[0] in ("mc", "stop"):
-                    break
-                pending = None
-        if nxt is not None:
-            nxt.result()  # let an abandoned chunk finish before the next job's
+        parts = monte_carlo(spec, robots[:n], ctrl, chunk, pool)
+        try:
+            for part in parts:
+                rows += part
+                done = len(rows) == n
+                conn.send(("mc_done" if done else "mc_progress", job,
+                           mc_summary(rows, n, time.perf_counter() - t0, spec.axes)))
+                if conn.poll():
+                    pending = conn.recv()
+                    if pending[0] in ("mc", "stop"):
+                        break
+                    pending = None
+        finally:
+            parts.close()  # an abandoned chunk finishes before the next job's
 
 
 def tune_main(conn, params, uncertainty_text: str | None = None) -> None:
@@ -686,8 +713,8 @@ def tune_text(state: dict | None, result: dict | None, error: str) -> str:
 
 
 __all__ = ["DEFAULT_SPEC", "JobProcess", "MC_ROBOTS", "RobustnessPanel", "histogram",
-           "lowest_priority", "mc_main", "mc_summary", "mc_text", "stop_all", "tune_main",
-           "tune_text"]
+           "lowest_priority", "mc_main", "mc_spec", "mc_summary", "mc_text", "monte_carlo",
+           "stop_all", "tune_main", "tune_text"]
 
 
 if __name__ == "__main__":
