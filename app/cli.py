@@ -176,50 +176,46 @@ def _run_calibrate(args) -> int:
 
 
 # ---------------------------------------------------------------------------- parser
-def build_parser() -> argparse.ArgumentParser:
-    from app.plants import add_profile_argument
-    from app.record.sets import SPLIT_HELP
-    from app.review.calibrate import add_arguments as calibrate_arguments
-    from app.review.compare import add_arguments as compare_arguments
-    from app.review.export import add_arguments as export_arguments
-    from app.robot.emulator import add_arguments as emulator_arguments
-    from controllers import registry
-    from controllers.scripts import SCENARIOS
-    from controllers.steptest import AXES
-    from rada_model.linearize import SUBSYSTEMS
+# Each command's flags are added by a function of its own, only for the command being run (and
+# for every command when a caller asks for the whole parser): the modules they come from (the
+# model, the controllers, the console) take seconds to import, which `rada --help`, `rada
+# params` or `rada keygen` need not pay.
+def _params_flags(sp, rod=True):
     from rada_model.parameter_sets import PARAM_SETS
-    ap = _Parser(prog="rada", description="RADA console: simulate, tune, drive and review the "
-                 "2-DOF pendulum on an omnidirectional robot.")
-    sub = ap.add_subparsers(dest="command", parser_class=_Parser)
+    sp.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
+                    help="parameter set (default table-4.5, the thesis's designs)")
+    if rod:
+        sp.add_argument("--rod-inertia", choices=("printed", "physical"), default="printed",
+                        help="rod term of eq. 4.4 (docs/model-notes.md)")
 
-    def params_flags(sp, rod=True):
-        sp.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
-                        help="parameter set (default table-4.5, the thesis's designs)")
-        if rod:
-            sp.add_argument("--rod-inertia", choices=("printed", "physical"), default="printed",
-                            help="rod term of eq. 4.4 (docs/model-notes.md)")
 
-    def record_flags(sp):
-        sp.add_argument("--record", metavar="FILE.rrd",
-                        help="write a Rerun recording (without a footer: verify it with rerun "
-                             "rrd verify --check-footers false)")
-        sp.add_argument("--record-split", type=_split, metavar="DURATION|SIZE",
-                        help=f"with --record: {SPLIT_HELP}; an earlier set of that name is "
-                             "replaced")
+def _record_flags(sp):
+    from app.record.sets import SPLIT_HELP
+    sp.add_argument("--record", metavar="FILE.rrd",
+                    help="write a Rerun recording (without a footer: verify it with rerun "
+                         "rrd verify --check-footers false)")
+    sp.add_argument("--record-split", type=_split, metavar="DURATION|SIZE",
+                    help=f"with --record: {SPLIT_HELP}; an earlier set of that name is "
+                         "replaced")
 
-    sp = sub.add_parser("params", help="print the parameter table")
-    params_flags(sp)
+
+def _args_params(sp):
+    _params_flags(sp)
     sp.add_argument("--json", action="store_true")
     sp.set_defaults(func=cmd_params)
 
-    sp = sub.add_parser("linearize", help="A, B, W, C, D_U, D_w about eq. 6.5")
-    params_flags(sp)
+
+def _args_linearize(sp):
+    from rada_model.linearize import SUBSYSTEMS
+    _params_flags(sp)
     sp.add_argument("--subsystem", choices=SUBSYSTEMS, default="full")
     sp.add_argument("--json", action="store_true")
     sp.set_defaults(func=cmd_linearize)
 
-    sp = sub.add_parser("design", help="design a controller from the linearised model")
-    params_flags(sp, rod=False)
+
+def _args_design(sp):
+    from controllers import registry
+    _params_flags(sp, rod=False)
     sp.add_argument("--controller", choices=registry.DESIGNS, default="lqg")
     sp.add_argument("--weights", metavar="FILE.toml", help="weights (or PID gains) file")
     sp.add_argument("--json", action="store_true")
@@ -227,8 +223,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="cpp: a self-contained C++ header for the robot")
     sp.set_defaults(func=cmd_design)
 
-    sp = sub.add_parser("scenario", help="the thesis's 0 -> 0.35 -> 0 m/s step test")
-    params_flags(sp, rod=False)
+
+def _args_scenario(sp):
+    from app.plants import add_profile_argument
+    from controllers import registry
+    from controllers.steptest import AXES
+    _params_flags(sp, rod=False)
     sp.add_argument("--controller", choices=registry.names("scenario"), default="lqg")
     sp.add_argument("--axis", choices=AXES, default="x")
     sp.add_argument("--weights", metavar="FILE.toml", help="LQG weights or PID gains file")
@@ -242,9 +242,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "and controller)")
     sp.set_defaults(func=cmd_scenario)
 
-    sp = sub.add_parser("sim", help="the simulator in real time with the browser console "
-                        "(the default)")
-    params_flags(sp, rod=False)
+
+def _args_sim(sp):
+    from app.plants import add_profile_argument
+    from controllers import registry
+    _params_flags(sp, rod=False)
     sp.add_argument("--host", default="127.0.0.1",
                     help="interface to listen on (default 127.0.0.1; others print a warning)")
     sp.add_argument("--port", type=argtypes.port, default=8080)
@@ -252,7 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--light", action="store_true",
                     help="no environment map, no shadows: fast on software rendering")
     sp.add_argument("--rate", type=argtypes.positive_float, default=1.0, help="real-time factor")
-    record_flags(sp)
+    _record_flags(sp)
     sp.add_argument("--noise", action="store_true", help="camera noise on at start")
     sp.add_argument("--weights", metavar="FILE.toml",
                     help="LQG weights or PID gains at start (e.g. of rada tune --out)")
@@ -264,15 +266,18 @@ def build_parser() -> argparse.ArgumentParser:
     add_profile_argument(sp)
     sp.set_defaults(func=_run_sim)
 
-    sp = sub.add_parser("hardware", help="the console for the real robot (or its emulator)")
-    params_flags(sp, rod=False)
+
+def _args_hardware(sp):
+    from app.plants import add_profile_argument
+    from controllers.scripts import SCENARIOS
+    _params_flags(sp, rod=False)
     sp.add_argument("--telemetry-port", type=argtypes.port, required=True,
                     help="UDP port the robot sends telemetry to")
     sp.add_argument("--robot", required=True, metavar="HOST:PORT",
                     help="the robot's command port")
     sp.add_argument("--host", default="127.0.0.1", help="interface for the browser console")
     sp.add_argument("--port", type=argtypes.port, default=8080, help="browser console port")
-    record_flags(sp)
+    _record_flags(sp)
     sp.add_argument("--light", action="store_true")
     sp.add_argument("--duration", type=argtypes.positive_float, metavar="S",
                     help="run S seconds, then exit 0")
@@ -292,12 +297,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "itself simulated (the emulator)")
     sp.set_defaults(func=_run_hardware)
 
-    sp = sub.add_parser("keygen", help="write a random key for the authenticated robot link")
+
+def _args_keygen(sp):
     sp.add_argument("file", metavar="FILE", help="the key file to create (never overwritten)")
     sp.set_defaults(func=cmd_keygen)
 
-    sp = sub.add_parser("review", help="open the Rerun viewer on a recording (or a set), or "
-                        "on several runs side by side")
+
+def _args_review(sp):
     sp.add_argument("file", metavar="FILE.rrd", nargs="+",
                     help="recordings; the base name of a split set (run.rrd, if no such file "
                          "exists) stands for its parts run-0001.rrd, run-0002.rrd, ...; several "
@@ -316,38 +322,83 @@ def build_parser() -> argparse.ArgumentParser:
                          "any free port); tunnel both ports to view from another machine")
     sp.set_defaults(func=_run_review)
 
-    sp = sub.add_parser("robot-emulator", help="a separate process that behaves like the robot "
-                        "over the wire protocol")
-    emulator_arguments(sp)
+
+def _args_emulator(sp):
+    from app.robot.emulator import add_arguments
+    add_arguments(sp)
     sp.set_defaults(func=_run_emulator)
 
-    sp = sub.add_parser("compare", help="a recorded run of the robot against the shadow "
-                        "simulation (thesis 5.5.1)")
-    compare_arguments(sp)
+
+def _args_compare(sp):
+    from app.review.compare import add_arguments
+    add_arguments(sp)
     sp.set_defaults(func=_run_compare)
 
-    sp = sub.add_parser("export", help="a recording's time series as a table (CSV, Parquet) "
-                        "for pandas or MATLAB")
-    export_arguments(sp)
+
+def _args_export(sp):
+    from app.review.export import add_arguments
+    add_arguments(sp)
     sp.set_defaults(func=_run_export)
 
-    sp = sub.add_parser("calibrate", help="fit a plant profile to the robot's logs (or to "
-                        "step-test figures, --targets)")
-    calibrate_arguments(sp)
+
+def _args_calibrate(sp):
+    from app.review.calibrate import add_arguments
+    add_arguments(sp)
     sp.set_defaults(func=_run_calibrate)
 
-    # Robust design (app/robust.py, app/tuning.py): Monte Carlo over the robot's uncertainty,
-    # weights tuned to a spec.
+
+# Robust design (app/robust.py, app/tuning.py): Monte Carlo over the robot's uncertainty,
+# weights tuned to a spec.
+def _args_sweep(sp):
     from app.robust import add_sweep_arguments, run_sweep
-    sp = sub.add_parser("sweep", help="the step test on N robots drawn from an uncertainty "
-                        "file: success rate, percentiles, sensitivities, worst robots")
+    from rada_model.parameter_sets import PARAM_SETS
     add_sweep_arguments(sp, PARAM_SETS)
     sp.set_defaults(func=run_sweep)
+
+
+def _args_tune(sp):
     from app.tuning import add_tune_arguments, run_tune
-    sp = sub.add_parser("tune", help="LQG weights that meet time-domain specs on the step test "
-                        "(CMA-ES), for the nominal robot or the worst of N")
+    from rada_model.parameter_sets import PARAM_SETS
     add_tune_arguments(sp, PARAM_SETS)
     sp.set_defaults(func=run_tune)
+
+
+COMMANDS = (
+    ("params", "print the parameter table", _args_params),
+    ("linearize", "A, B, W, C, D_U, D_w about eq. 6.5", _args_linearize),
+    ("design", "design a controller from the linearised model", _args_design),
+    ("scenario", "the thesis's 0 -> 0.35 -> 0 m/s step test", _args_scenario),
+    ("sim", "the simulator in real time with the browser console (the default)", _args_sim),
+    ("hardware", "the console for the real robot (or its emulator)", _args_hardware),
+    ("keygen", "write a random key for the authenticated robot link", _args_keygen),
+    ("review", "open the Rerun viewer on a recording (or a set), or on several runs side by "
+               "side", _args_review),
+    ("robot-emulator", "a separate process that behaves like the robot over the wire "
+                       "protocol", _args_emulator),
+    ("compare", "a recorded run of the robot against the shadow simulation (thesis 5.5.1)",
+     _args_compare),
+    ("export", "a recording's time series as a table (CSV, Parquet) for pandas or MATLAB",
+     _args_export),
+    ("calibrate", "fit a plant profile to the robot's logs (or to step-test figures, "
+                  "--targets)", _args_calibrate),
+    ("sweep", "the step test on N robots drawn from an uncertainty file: success rate, "
+              "percentiles, sensitivities, worst robots", _args_sweep),
+    ("tune", "LQG weights that meet time-domain specs on the step test (CMA-ES), for the "
+             "nominal robot or the worst of N", _args_tune),
+)
+"""Every command: its name, its line in ``rada --help`` and the function adding its flags."""
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The command line's parser: every command, with the flags of ``command`` only (of all of
+    them when ``None``)."""
+    ap = _Parser(prog="rada", description="RADA console: simulate, tune, drive and review the "
+                 "2-DOF pendulum on an omnidirectional robot.")
+    sub = ap.add_subparsers(dest="command", parser_class=_Parser)
+    for name, text, add_flags in COMMANDS:
+        sp = sub.add_parser(name, help=text)
+        if command is None or command == name:
+            add_flags(sp)
     return ap
 
 
@@ -362,9 +413,9 @@ def _split(text: str):
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
-        ap = build_parser()
         if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
             argv = ["sim", *argv]  # plain `rada` is `rada sim`
+        ap = build_parser(argv[0])  # only that command's flags (COMMANDS)
         args = ap.parse_args(argv)
         if args.command is None:
             ap.print_help()

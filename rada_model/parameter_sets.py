@@ -13,15 +13,23 @@ Two values are derived here from the published matrices, with the model's own li
   root finding.
 
 This module sits above both ``parameters`` and ``linearize`` (it needs the model to derive the
-values), so neither of them imports the other's user.
+values), so neither of them imports the other's user. The two derivations take the compiled
+model and scipy's root finder (a second or more in a fresh process); the values are kept on disk
+(:func:`derived_values`), so that a command that only reads a parameter set (``rada params``)
+imports neither.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
+import os
+import platform
+import sys
+from pathlib import Path
 
-from rada_model.linearize import linearize
 from rada_model.names import Input, LinState
 from rada_model.parameters import Params, RodInertia
 
@@ -43,6 +51,7 @@ def derive_a_H(p: Params) -> float:
     The wheel force (eq. 3.25) is linear in ``a_H`` and nothing else in ``B[xdot, u_x]`` depends
     on it, so one linearisation at ``a_H = 1`` gives it exactly.
     """
+    from rada_model.linearize import linearize
     unit = dataclasses.replace(p, a_H=1.0)
     return PUBLISHED_B_BOT_XDOT_UX / linearize(unit).B[LinState.XDOT, Input.X]
 
@@ -55,11 +64,69 @@ def derive_u_nom(p: Params) -> float:
     """
     from scipy.optimize import brentq
 
+    from rada_model.linearize import linearize
+
     def residual(u_nom: float) -> float:
         q = dataclasses.replace(p, u_nom=u_nom)
         return linearize(q).B[LinState.PHIDOT, Input.PHI] - PUBLISHED_B_PEN_PHIDOT_UPHI
 
     return brentq(residual, 0.05 * p.u_max, 0.95 * p.u_max, xtol=1e-9, rtol=1e-13)
+
+
+CACHE_ENV = "RADA_CACHE_DIR"
+"""The cache's folder (``off`` or empty: none), as ``controllers.riccati``'s; else
+``$XDG_CACHE_HOME/rada``, else ``~/.cache/rada``; the values go to ``derived/`` inside it."""
+
+
+def _cache_file(base: Params) -> Path | None:
+    """Where the derived values of ``base`` are kept: a file named by a hash of the model's
+    sources (this package's modules, the project's pinned versions if present), the Python
+    version and the machine, and of ``base`` itself; ``None`` without a cache."""
+    env = os.environ.get(CACHE_ENV)
+    if env is not None:
+        env = env.strip()
+        if env.lower() in ("", "off", "0", "no"):
+            return None
+        folder = Path(env)
+    else:
+        home = os.environ.get("XDG_CACHE_HOME", "").strip() or os.path.join(
+            os.path.expanduser("~"), ".cache")
+        folder = Path(home) / "rada"
+    here = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in [*sorted(here.glob("*.py")), here.parent / "pyproject.toml"]:
+        if path.is_file():
+            digest.update(path.name.encode())
+            digest.update(path.read_bytes())
+    digest.update(f"{sys.version} {platform.machine()} {base!r}".encode())
+    return folder / "derived" / f"{digest.hexdigest()[:24]}.json"
+
+
+def derived_values(base: Params) -> tuple[float, float]:
+    """(a_H, u_nom) of ``base`` (:func:`derive_a_H`, then :func:`derive_u_nom` with it): read
+    from the cache when these sources derived them already, else derived and kept there. A
+    cache that cannot be read or written costs only the time (the values are derived again)."""
+    path = _cache_file(base)
+    if path is not None:
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+            return float(data["a_H"]), float(data["u_nom"])
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+    a_H = float(derive_a_H(base))
+    u_nom = float(derive_u_nom(dataclasses.replace(base, a_H=a_H)))
+    if path is not None:
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps({"a_H": a_H, "u_nom": u_nom}), encoding="utf-8")
+            os.replace(tmp, path)  # whole or not at all, whoever else writes it meanwhile
+        except OSError:
+            try:
+                tmp.unlink(missing_ok=True)
+            except OSError:  # its folder could not be made
+                pass
+    return a_H, u_nom
 
 
 @functools.lru_cache(maxsize=None)
@@ -75,8 +142,7 @@ def parameter_set(name: str = "table-4.5", rod_inertia: RodInertia = "printed") 
     if rod_inertia not in ("printed", "physical"):
         raise ValueError(f"unknown rod inertia {rod_inertia!r}; choose 'printed' or 'physical'")
     base = Params()  # Table 4.5, printed rod inertia: the thesis's design model
-    a_H = derive_a_H(base)
-    u_nom = derive_u_nom(dataclasses.replace(base, a_H=a_H))
+    a_H, u_nom = derived_values(base)
     p = dataclasses.replace(base, a_H=a_H, u_nom=u_nom, rod_inertia=rod_inertia, name=name)
     if name == "table-4.6":
         p = dataclasses.replace(p, **TABLE_4_6)

@@ -30,7 +30,7 @@ from typing import NamedTuple
 import numpy as np
 
 from controllers import registry
-from controllers.closed_loop import Sample
+from controllers.sample import Sample
 from rada_model.names import (
     BATTERY_NAMES,
     INPUT_NAMES,
@@ -392,7 +392,7 @@ class Telemetry:
         return out
 
     def to_sample(self) -> Sample:
-        """This packet as a :class:`controllers.closed_loop.Sample` (``t`` is the robot clock)."""
+        """This packet as a :class:`controllers.sample.Sample` (``t`` is the robot clock)."""
         return Sample(t=self.timestamp, y=self.y, positions=self.positions, U=self.U,
                       motors=self.motors, batteries=self.batteries,
                       status="fallen" if Flag.FALLEN in self.flags else "ok")
@@ -400,7 +400,7 @@ class Telemetry:
     @classmethod
     def from_sample(cls, sample: Sample, refs, controller: int | str = registry.NO_CONTROLLER,
                     flags: Flag | int = Flag(0), last_command_seq: int = 0) -> Telemetry:
-        """A packet from a :class:`controllers.closed_loop.Sample` (an emulator's view of itself).
+        """A packet from a :class:`controllers.sample.Sample` (an emulator's view of itself).
 
         ``batteries`` of ``None`` become 0 V; ``sample.t`` becomes the timestamp; a status other
         than 'ok' sets :attr:`Flag.FALLEN`.

@@ -41,7 +41,7 @@ import numpy as np
 from app.review.logs import RobotLog, load_log, same_file, with_mocap_positions
 from app.review.steps import STEP_FLAT, ZERO_REF, StepTest, find_step  # noqa: F401 - re-exported
 from controllers import registry
-from controllers.closed_loop import frozen
+from controllers.sample import frozen
 from controllers.metrics import METRIC_KEYS, METRIC_UNITS
 from rada_model.names import AXIS_COLUMNS, OUTPUT_NAMES, Output
 

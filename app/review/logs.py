@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from controllers import registry
-from controllers.closed_loop import frozen
+from controllers.sample import frozen
 from rada_model.names import (
     BATTERY_NAMES,
     INPUT_NAMES,
