@@ -27,7 +27,16 @@ runs on is shared, so the wall figure can be a fraction of that).
 Accuracy: each fixed-step setting's trajectory against a DOP853 integration at rtol 1e-10
 (``reference_rollout``): largest roll/pitch/yaw difference in rad.
 
+``--split`` measures instead where a period's time goes, in CPU nanoseconds per rollout and
+period of a batch of ``--batch`` step tests (the LQG, camera noise and a delay of one period),
+for the sweep's RK4 at 2 x 5 ms and the batch's SSPRK(4,3) at one 10 ms step: the whole loop,
+the loop without the plant's integration (the state held; the rest is the plant), and without
+the controller's update or the noise draws besides (a copy of the loop's steps, switched off
+one by one), against the floating-point work of a period (``FLOPS``, counted from the code:
+``docs/measurements.md``).
+
     python bench/sim_speed.py [--json] [--batch N] [--repeat K]
+    python bench/sim_speed.py --split [--json] [--batch 200] [--repeat 5]
 """
 
 from __future__ import annotations
@@ -61,6 +70,118 @@ def sample_robots(p, n: int, cam):
     return plants, cams
 
 
+# Floating-point operations counted from the code (docs/measurements.md): the derivative
+# (dynamics.deriv with the body's accelerations) is about 550 additions and multiplications, 6
+# sines and cosines and up to 3 exponentials; the integrators combine the stages (RK4: 234 per
+# step, SSPRK(4,3): about 200); the LQG's update is a 23 x 18 matrix-vector product (828).
+FLOPS = {"rk4 x2": {"plant": 2 * (4 * 550 + 234), "transcendental": 2 * 4 * 9},
+         "ssprk43 x1": {"plant": 4 * 550 + 200, "transcendental": 4 * 9},
+         "controller": 23 * 18 * 2 + 5, "rest": 40}
+
+
+def split(n: int, repeat: int) -> dict:
+    """CPU ns per rollout-period of a batch: the whole loop and with parts switched off."""
+    from numba import njit, prange
+
+    from controllers import closed_loop as cl
+    from controllers import registry
+    from controllers.steptest import thesis_references
+    from rada_model import dynamics as dyn
+    from rada_model import noise as nz
+    from rada_model import simulator as sim
+    from rada_model.names import N_ACT, Actuator, Output
+    from rada_model.parameter_sets import parameter_set
+    mix = cl._mix_into
+
+    @njit
+    def loop(s, pk, MT, xc, refs, uff, yaw, u_nom, offset, bat, dt, nsub, method, std, rng,
+             delay, fall_limit, out_y, plant, ctrl, noisy):
+        nc, nz_, no = xc.shape[0], MT.shape[0], MT.shape[1]
+        z, acc, work = np.zeros(nz_), np.zeros(no), np.zeros((5, s.shape[0]))
+        a, Uc, noise = np.zeros(N_ACT), np.zeros(5), np.zeros(sim.N_CAM)
+        cam, buf = sim.new_camera_state(dt), np.zeros((delay + 1, sim.N_CAM))
+        y = np.zeros(sim.N_MEAS)
+        rng = nz.scaled_normals(rng, std, noise)
+        sim.camera_sample(s, noise, cam, buf, y)
+        for k in range(refs.shape[0]):
+            if ctrl:
+                for i in range(nc):
+                    z[i] = xc[i]
+                for i in range(5):
+                    z[nc + i] = refs[k, i]
+                    z[nc + 5 + i] = y[i]
+                for i in range(no):
+                    acc[i] = 0.0
+                nz4 = nz_ - nz_ % 4  # as closed_loop._closed_loop: four rows at a time
+                for j in range(0, nz4, 4):
+                    m0, m1, m2, m3 = MT[j], MT[j + 1], MT[j + 2], MT[j + 3]
+                    for i in range(no):
+                        acc[i] = (((acc[i] + m0[i] * z[j]) + m1[i] * z[j + 1])
+                                  + m2[i] * z[j + 2]) + m3[i] * z[j + 3]
+                for j in range(nz4, nz_):
+                    for i in range(no):
+                        acc[i] += MT[j, i] * z[j]
+                for i in range(nc):
+                    xc[i] = acc[i]
+                for i in range(5):
+                    Uc[i] = acc[nc + i] + uff[k, i]
+            for i in range(5):
+                out_y[k, i] = y[i]
+            a[Actuator.V_QUAD], a[Actuator.V_BAT] = bat[0, 0], bat[0, 1]
+            mix(Uc, y[Output.PSI], yaw, u_nom, offset, refs[k, Output.XDOT],
+                refs[k, Output.YDOT], a)
+            if plant:
+                dyn.advance(s, a, pk, k * dt, dt, nsub, method, work)
+            if sim.plant_status(s, fall_limit) != sim.OK:
+                return k + 1
+            if noisy:
+                rng = nz.scaled_normals(rng, std, noise)
+            sim.camera_sample(s, noise, cam, buf, y)
+        return refs.shape[0]
+
+    @njit(parallel=True)
+    def batch(S0, pk, MT, refs, uff, yaw, u_nom, offset, bat, dt, nsub, method, std, RNG,
+              delay, fall_limit, out_y, plant, ctrl, noisy, done):
+        for r in prange(S0.shape[0]):
+            done[r] = loop(S0[r].copy(), pk, MT, np.zeros(MT.shape[1] - 5), refs, uff, yaw,
+                           u_nom, offset, bat, dt, nsub, method, std, RNG[r], delay,
+                           fall_limit, out_y[r], plant, ctrl, noisy)
+
+    p = parameter_set()
+    lc = cl.LinearController.of(registry.build("lqg", p, role="scenario"))
+    refs = thesis_references("x")
+    std = np.asarray(sim.CAMERA_NOISE_TYPICAL, dtype=float)
+    S0 = np.stack([dyn.equilibrium_state(p)] * n)
+    RNG = np.array([nz.stream_state(0, r) for r in range(n)], dtype=np.uint64)
+    out_y, done = np.zeros((n, refs.shape[0], 5)), np.zeros(n, dtype=np.int64)
+    parts = {"loop": (True, True, True), "without the plant": (False, True, True),
+             "without plant and controller": (False, False, True),
+             "without plant and noise": (False, True, False)}
+    out = {}
+    for cfg in (sim.SimConfig(), sim.SimConfig(integrator="ssprk43", substeps=1)):
+        args = (dyn.pack(p), lc.stacked_T(), refs, lc.feedforward_of(refs),
+                lc.mixer.mode == cl.Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset,
+                np.array([[p.V_quad, p.V_bat]]), cfg.dt, cfg.substeps,
+                dyn.method_code(cfg.integrator), std, RNG, 1, cfg.fall_limit, out_y)
+        best = {k: np.inf for k in parts}
+        for _ in range(max(1, repeat) + 1):  # the first compiles
+            for k, flags in parts.items():
+                c0 = time.process_time()
+                batch(S0.copy(), *args, *flags, done)
+                best[k] = min(best[k], time.process_time() - c0)
+                assert done.min() == refs.shape[0]
+        ns = {k: v / (n * refs.shape[0]) * 1e9 for k, v in best.items()}
+        key = f"{cfg.integrator} x{cfg.substeps}"
+        out[key] = {"loop_ns": ns["loop"], "plant_ns": ns["loop"] - ns["without the plant"],
+                    "controller_ns": ns["without the plant"] - ns["without plant and controller"],
+                    "noise_ns": ns["without the plant"] - ns["without plant and noise"],
+                    "flops": FLOPS[key]["plant"] + FLOPS["controller"] + FLOPS["rest"],
+                    "transcendentals": FLOPS[key]["transcendental"] + 2}
+        out[key]["rest_ns"] = (out[key]["loop_ns"] - out[key]["plant_ns"]
+                               - out[key]["controller_ns"] - out[key]["noise_ns"])
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
@@ -68,7 +189,22 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3, help="batch runs; the best counts")
     ap.add_argument("--anchor-seconds", type=float, default=2.0,
                     help="simulated seconds for the (slow) python-control anchor")
+    ap.add_argument("--split", action="store_true",
+                    help="where a period's time goes, instead of the speeds")
     args = ap.parse_args()
+    if args.split:
+        n = args.batch if args.batch != 1000 else 200
+        res = split(n, args.repeat)
+        if args.json:
+            print(json.dumps({"rollouts": n, **res}))
+            return 0
+        print(f"CPU ns per rollout and period, batch of {n} (best of {args.repeat})")
+        for key, r in res.items():
+            print(f"{key:<11}: loop {r['loop_ns']:6.0f} = plant {r['plant_ns']:5.0f} + "
+                  f"controller {r['controller_ns']:4.0f} + noise {r['noise_ns']:3.0f} + rest "
+                  f"{r['rest_ns']:4.0f}; {r['flops']} flops and {r['transcendentals']} "
+                  f"sin/cos/exp a period: {r['flops'] / r['loop_ns']:.2f} flops per ns")
+        return 0
 
     import control
 

@@ -220,13 +220,16 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
 
     ``MT`` is the controller ``[[A, B], [C, D]]`` transposed (``LinearController.stacked_T``):
     one pass over its rows, each a contiguous vector of x_c+ and U coefficients, does the whole
-    update (and vectorises). ``bat`` is (1 or periods, 2): the batteries of every period. The
+    update (and vectorises); four rows at a time, so that each output is loaded and stored once
+    per four terms, which it still adds one after the other, in the order of the rows (the
+    same sums to the bit). ``bat`` is (1 or periods, 2): the batteries of every period. The
     camera noise (standard deviations ``noise_std``) is drawn from the stream state ``rng``
     (``rada_model.noise``) as the periods go. After a fall the motors stop (zero commands)."""
     n_steps = refs.shape[0]
     nc = xc.shape[0]
     nz_ = MT.shape[0]  # nc + 10 inputs (r, y)
     no = MT.shape[1]  # nc + 5 outputs (x_c+, U)
+    nz4 = nz_ - nz_ % 4
     z = np.zeros(nz_)
     acc = np.zeros(no)
     work = np.zeros((5, s.shape[0]))
@@ -249,18 +252,25 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
             z[nc + 5 + i] = y[i]
         for i in range(no):
             acc[i] = 0.0
-        for j in range(nz_):
-            zj = z[j]
+        for j in range(0, nz4, 4):
+            z0, z1, z2, z3 = z[j], z[j + 1], z[j + 2], z[j + 3]
+            m0, m1, m2, m3 = MT[j], MT[j + 1], MT[j + 2], MT[j + 3]
             for i in range(no):
-                acc[i] += MT[j, i] * zj
+                acc[i] = (((acc[i] + m0[i] * z0) + m1[i] * z1) + m2[i] * z2) + m3[i] * z3
+        for j in range(nz4, nz_):
+            zj = z[j]
+            m = MT[j]
+            for i in range(no):
+                acc[i] += m[i] * zj
         for i in range(nc):
             xc[i] = acc[i]
         for i in range(5):
             Uc[i] = acc[nc + i] + uff[k, i]
-        out_y[k, :] = y[:5]
-        out_u[k, :] = Uc
+            out_y[k, i] = y[i]
+            out_u[k, i] = Uc[i]
         if rec_s:
-            out_s[k, :] = s
+            for i in range(s.shape[0]):
+                out_s[k, i] = s[i]
         kb = k if per_period_bat else 0
         a[Actuator.V_QUAD] = bat[kb, 0]
         a[Actuator.V_BAT] = bat[kb, 1]

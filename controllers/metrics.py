@@ -106,8 +106,16 @@ def _kernels():
 
 @functools.lru_cache(maxsize=64)
 def _savgol_coeffs(n: int, order: int) -> np.ndarray:
-    from scipy.signal import savgol_coeffs  # 0.7 s to import: only once metrics are computed
-    c = savgol_coeffs(n, order)
+    """``scipy.signal.savgol_coeffs(n, order)`` for an odd ``n``, computed as scipy computes it
+    (the same least-squares problem, solved by the same ``scipy.linalg.lstsq``), without
+    importing ``scipy.signal`` (0.7 s, or seconds in a busy hour)."""
+    from scipy.linalg import lstsq
+    h = n // 2
+    x = np.arange(-h, n - h, dtype=float)[::-1]
+    A = x ** np.arange(order + 1, dtype=float).reshape(-1, 1)
+    y = np.zeros(order + 1)
+    y[0] = 1.0
+    c = lstsq(A, y, cond=np.finfo(float).eps * max(A.shape))[0]
     c.setflags(write=False)
     return c
 

@@ -73,6 +73,11 @@ def test_the_compiled_pieces_equal_numpy_and_scipy():
             assert mk.median(x) == float(np.median(x))
             assert metrics._mad_normal(x) == float(median_abs_deviation(x, scale="normal"))
         assert metrics.sample_noise(x) == reference.sample_noise(x)
+    from scipy.signal import savgol_coeffs
+    for n in (1, 3, 5, 7, 9, 17, 21, 35, 99, 151, 301, 999):
+        for order in range(min(n, 7)):
+            assert np.array_equal(metrics._savgol_coeffs(n, order), savgol_coeffs(n, order)), \
+                (n, order)
     for size in (2, 5, 17, 35, 100, 999, 1000):
         x = rng.standard_normal(size) * 10.0 ** rng.uniform(-6, 2)
         for order in (0, 1, 2, 3, 4, 5, 6):
