@@ -25,15 +25,19 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import numpy as np  # noqa: E402
-import rerun as rr  # noqa: E402
+from app import runtime
 
-from app.record.schema import GROUPS, ROBOT_TIME, SIM_TIME, entity, poses  # noqa: E402
-from app.record.writer import open_recorder  # noqa: E402
-from app.snapshot import Snapshot  # noqa: E402
-from controllers.closed_loop import Sample, frozen  # noqa: E402
-from rada_model.names import N_STATE, REF_NAMES, State  # noqa: E402
-from rada_model.parameter_sets import parameter_set  # noqa: E402
+runtime.setup()  # this benchmark's process set-up, before numpy loads
+
+import numpy as np
+import rerun as rr
+
+from app.record.schema import GROUPS, ROBOT_TIME, SIM_TIME, entity, poses
+from app.record.writer import open_recorder
+from app.snapshot import Snapshot
+from controllers.closed_loop import Sample, frozen
+from rada_model.names import N_STATE, REF_NAMES, State
+from rada_model.parameter_sets import parameter_set
 
 DT = 0.01
 
@@ -45,7 +49,7 @@ def make_snapshots(n: int, seed: int = 0) -> list[Snapshot]:
     for k in range(n):
         t = k * DT
 
-        def sample(with_state: bool) -> Sample:
+        def sample(with_state: bool, t=t) -> Sample:
             return Sample(t=t, y=frozen(rng.normal(0, 0.05, 5)),
                           positions=frozen(rng.normal(0, 1, 2)),
                           U=frozen(rng.normal(0, 1000, 5)),
@@ -85,7 +89,7 @@ def _signals(sample: Sample):
         vals = fields.get(group)  # (the link counts are not part of a sample)
         if vals is None:
             continue
-        yield from zip(names, vals)
+        yield from zip(names, vals, strict=False)
 
 
 def run_anchor(path: str, snaps: list[Snapshot]) -> tuple[float, float]:
@@ -103,7 +107,8 @@ def run_anchor(path: str, snaps: list[Snapshot]) -> tuple[float, float]:
             for name, v in _signals(sample):
                 rec.log(entity(source, name), rr.Scalars(float(v)))
             if sample.state is not None:
-                ang, xy = sample.state[[State.PHI, State.THETA, State.PSI]], sample.state[[State.X, State.Y]]
+                ang = sample.state[[State.PHI, State.THETA, State.PSI]]
+                xy = sample.state[[State.X, State.Y]]
             else:
                 ang, xy = sample.y[:3], sample.positions
             tr, cq, mq = poses(ang[None, :], xy[None, :])
@@ -111,7 +116,7 @@ def run_anchor(path: str, snaps: list[Snapshot]) -> tuple[float, float]:
             rec.log(entity(source, "robot/cart"), rr.Transform3D(quaternion=cq[0]))
             rec.log(entity(source, "robot/mast"), rr.Transform3D(quaternion=mq[0]))
         rec.disable_timeline(ROBOT_TIME)
-        for name, v in zip(REF_NAMES, s.refs):
+        for name, v in zip(REF_NAMES, s.refs, strict=False):
             rec.log(entity("ref", name), rr.Scalars(float(v)))
     rec.flush()
     rec.disconnect()
@@ -121,7 +126,8 @@ def run_anchor(path: str, snaps: list[Snapshot]) -> tuple[float, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="seconds of 100 Hz data")
-    ap.add_argument("--dir", default=None, help="where to write the two files (default: a temp dir)")
+    ap.add_argument("--dir", default=None,
+                    help="where to write the two files (default: a temp dir)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--no-paced", action="store_true", help="skip the real-time run")
     args = ap.parse_args(argv)
@@ -164,4 +170,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

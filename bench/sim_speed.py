@@ -48,10 +48,13 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import numpy as np  # noqa: E402
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
+
+import numpy as np
 
 
 def sample_robots(p, n: int, cam):
@@ -91,7 +94,7 @@ def split(n: int, repeat: int) -> dict:
     from rada_model import simulator as sim
     from rada_model.names import N_ACT, Actuator, Output
     from rada_model.parameter_sets import parameter_set
-    mix = cl._mix_into
+    mix = cl.mix_into  # the loop's own mixer: the copy below differs only by its switches
 
     @njit
     def loop(s, pk, MT, xc, refs, uff, yaw, u_nom, offset, bat, dt, nsub, method, std, rng,
@@ -329,4 +332,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

@@ -2,9 +2,9 @@
 axes, against the batch of rollouts alone, in this process and on a Dask cluster on loopback.
 
 Anchor, in the same run: ``rollouts_s``, the compiled batch of the sweep's rollouts alone
-(``controllers.sweep.simulate`` of every chunk, one after the other, nothing else). Then:
+(``controllers.montecarlo.simulate`` of every chunk, one after the other, nothing else). Then:
 
-* ``metrics_s``: the step metrics of those chunks alone (``controllers.sweep.measure``, the
+* ``metrics_s``: the step metrics of those chunks alone (``controllers.montecarlo.measure``, the
   batch metrics over the cores); goal: under a quarter of ``local_s``;
 * ``local_s``: ``rada sweep``'s in-process engine end to end (the compiled batch on all cores,
   the next chunk simulating while this one's metrics are computed), and ``local_vs_rollouts``,
@@ -41,9 +41,12 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
 
 
 def start_cluster(workers: int, tmp: Path):
@@ -83,7 +86,7 @@ def stop(procs) -> None:
 
 def parts(spec, chunk_list, ctrl) -> tuple[float, float, list]:
     """The anchor and the metrics alone: (rollouts_s, metrics_s, rows)."""
-    from controllers import sweep as sw
+    from controllers import montecarlo as sw
     t0 = time.perf_counter()
     sims = [sw.simulate(spec, c, ctrl) for c in chunk_list]
     t1 = time.perf_counter()
@@ -106,7 +109,7 @@ def console_mc(n: int, repeat: int) -> dict:
     ``repeat``): wall and CPU seconds of each."""
     from app.console import robustness as rb
     from controllers import registry
-    from controllers.sweep import chunks, simulate_robots
+    from controllers.montecarlo import chunks, simulate_robots
     from controllers.uncertainty import Uncertainty
     from rada_model.parameter_sets import parameter_set
     params = parameter_set()
@@ -146,8 +149,8 @@ def main() -> int:
 
     import tempfile
 
-    from app import engine as eng
-    from controllers.sweep import SweepSpec, chunks
+    from app.studies import engine as eng
+    from controllers.montecarlo import SweepSpec, chunks
     from controllers.uncertainty import Uncertainty
     from rada_model.parameter_sets import parameter_set
     spec = SweepSpec(Uncertainty.load(nominal=parameter_set())).validate()
@@ -230,4 +233,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

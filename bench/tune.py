@@ -27,8 +27,11 @@ import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
 
 
 def benchmark_spec(params):
@@ -140,4 +143,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

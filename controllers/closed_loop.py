@@ -11,24 +11,13 @@ compare``, sweeps and calibration. One period ``k`` is
    m_k = \mathrm{mixer}(U_k, y_k, r_k), \quad
    x_{k+1} = \mathrm{plant}(x_k, m_k, V_k)
 
-where ``y_k`` is the camera measurement at the period's start, ``r_k`` the references in force,
-``m_k`` the eight motor commands held during the period (zero-order hold) and ``V_k`` the two
-battery voltages. The :class:`Sample` of period ``k`` pairs ``y_k`` (and the plant's state at
-the period's start) with the commands computed from it, as the robot's telemetry does.
-
-Two forms of the same loop:
-
-* :class:`ClosedLoop`, stepped from Python: any controller (PID set, LQGs, a swapped-in
-  redesign), one period per :meth:`ClosedLoop.step`;
-* :func:`rollout` / :func:`rollout_batch`, compiled with numba for linear state-space
-  controllers (``x_c+ = A_c x_c + B_c [r; y]``, ``U = C_c x_c + D_c [r; y]``, eq. 6.21): a
-  20 s run in a few milliseconds, and N rollouts at once over all cores with a plant, camera
-  delay, noise stream and batteries per rollout (Monte Carlo over the robot), and a controller
-  and references per rollout (a tuning generation, both axes of a step test in one batch).
-  ``tests/test_closed_loop.py`` holds the two forms equal to 1e-11.
-
-A mast that falls (or a state that diverges) stops the motors: from then on the commands are
-zero, as on the robot.
+with ``y_k`` the camera measurement at the period's start, ``r_k`` the references, ``m_k`` the
+eight motor commands held during the period and ``V_k`` the battery voltages; a :class:`Sample`
+pairs ``y_k`` with the commands computed from it, as the robot's telemetry does. Two forms of
+the same loop (``tests/test_closed_loop.py`` holds them equal to 1e-11): :class:`ClosedLoop`,
+stepped from Python for any controller, and :func:`rollout` / :func:`rollout_batch`, compiled
+with numba for linear state-space controllers, N rollouts at once over all cores, each with its
+own plant, camera, noise, batteries, controller and references. A fall stops the motors.
 """
 
 from __future__ import annotations
@@ -38,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from controllers.mixing import Mixer, Mixing
+from controllers.mixing import Mixer, Mixing, continue_command
 from controllers.sample import Sample, frozen
 from rada_model import dynamics as dyn
 from rada_model import noise as nz
@@ -54,10 +43,10 @@ from rada_model.simulator import (
     SimConfig,
     Simulator,
     camera_sample,
-    compile_kernels as compile_plant_kernels,
     new_camera_state,
     plant_status,
 )
+from rada_model.simulator import compile_kernels as compile_plant_kernels
 
 
 # ---------------------------------------------------------------------------- one period
@@ -155,6 +144,27 @@ class ClosedLoop:
                                            np.asarray(refs, dtype=float), self.plant.y)
         self.controller = controller
 
+    def swap(self, controller, refs) -> None:
+        """Continue with ``controller`` from this period on, bumpless: its state is set so its
+        first command gives the motors what the running controller would have given them this
+        period (the running one's command for this period's measurement and references, through
+        ``controllers.mixing.continue_command``: the same U when both mix alike; u_x, u_y
+        rotated by the yaw and the sign offsets moved when one mixes by eq. 3.37 and the other
+        by eq. 5.1; net of the new one's feedforward), from the running one's state estimate.
+        The robot's swap of a controller update, and the shadow simulation's beside it; a swap
+        to the same matrices changes nothing at all."""
+        refs = np.asarray(refs, dtype=float)
+        y = self.plant.y
+        old = self.controller
+        _, u = old.step(self.z, refs, y)
+        if old.feedforward is not None:
+            u = u + old.feedforward(refs)
+        u = continue_command(u, old.mixer, controller.mixer, float(y[Output.PSI]), refs)
+        if controller.feedforward is not None:
+            u = u - controller.feedforward(refs)
+        self.z = controller.bumpless_state(self.state_estimate(), u, refs, y)
+        self.controller = controller
+
 
 # ---------------------------------------------------------------------------- compiled form
 @dataclass(frozen=True)
@@ -182,8 +192,7 @@ class LinearController:
         return cls(A, B, C, D, controller.mixer, controller.feedforward)
 
     def arrays(self):
-        f = lambda m: np.ascontiguousarray(m, dtype=float)  # noqa: E731
-        return f(self.A), f(self.B), f(self.C), f(self.D)
+        return tuple(np.ascontiguousarray(m, dtype=float) for m in (self.A, self.B, self.C, self.D))
 
     def stacked_T(self) -> np.ndarray:
         """``[[A, B], [C, D]]`` transposed, contiguous: the compiled loop's form."""
@@ -198,7 +207,7 @@ class LinearController:
 
 
 @njit(cache=True)
-def _mix_into(Uc, psi, yaw_mixing, u_nom, offset, rx, ry, a):
+def mix_into(Uc, psi, yaw_mixing, u_nom, offset, rx, ry, a):
     """Eq. 3.37 at yaw ``psi`` (``yaw_mixing``) or eq. 5.1 into ``a[0:8]``."""
     ux = Uc[Input.X] + offset * np.sign(rx)
     uy = Uc[Input.Y] + offset * np.sign(ry)
@@ -274,7 +283,7 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
         kb = k if per_period_bat else 0
         a[Actuator.V_QUAD] = bat[kb, 0]
         a[Actuator.V_BAT] = bat[kb, 1]
-        _mix_into(Uc, y[Output.PSI], yaw_mixing, u_nom, offset, refs[k, Output.XDOT],
+        mix_into(Uc, y[Output.PSI], yaw_mixing, u_nom, offset, refs[k, Output.XDOT],
                   refs[k, Output.YDOT], a)
         dyn.advance(s, a, pk, k * dt, dt, nsub, method, work)
         code = plant_status(s, fall_limit)
@@ -338,7 +347,7 @@ class BatchRollout:
 def _writable(a) -> np.ndarray:
     """``a`` as a C-contiguous, writable float array (a copy only when needed): a read-only
     array (a published sample's, a broadcast view) is another type to numba, and each type
-    compiles the kernels it is passed to once more (a cold start's 5-10 s)."""
+    compiles the kernels it is passed to once more (a cold start each)."""
     return np.require(a, dtype=float, requirements=("C", "W"))
 
 
@@ -460,7 +469,7 @@ def _batch_rng(seed, streams, N: int) -> np.ndarray:
     idx = list(range(N)) if streams is None else list(streams)
     if len(seeds) != N or len(idx) != N:
         raise ValueError(f"need one seed (or {N}) and {N} stream indices for {N} rollouts")
-    return np.array([nz.stream_state(int(s), int(i)) for s, i in zip(seeds, idx)],
+    return np.array([nz.stream_state(int(s), int(i)) for s, i in zip(seeds, idx, strict=False)],
                     dtype=np.uint64)
 
 
@@ -518,7 +527,7 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
     REFS, UFF = _batch_refs(lc, refs, N)
     n_steps = REFS.shape[1]
     PK = np.stack([dyn.pack(p.validate()) for p in plist])
-    S0 = (np.stack([dyn.equilibrium_state(p, pk=pk) for p, pk in zip(plist, PK)])
+    S0 = (np.stack([dyn.equilibrium_state(p, pk=pk) for p, pk in zip(plist, PK, strict=False)])
           if states0 is None else states0)
     if S0.shape != (N, N_STATE) or not np.all(np.isfinite(S0)):
         raise ValueError(f"initial states must be a finite ({N}, {N_STATE}) array")
@@ -575,7 +584,7 @@ def reference_rollout(params: Params, controller, refs: np.ndarray,
         Uc = Cc @ xc + Dc @ v + uff[k]
         xc = Ac @ xc + Bc @ v
         out_y[k], out_u[k], out_s[k] = m[:5], Uc, s
-        _mix_into(Uc, m[Output.PSI], lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom,
+        mix_into(Uc, m[Output.PSI], lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom,
                   lc.mixer.sign_offset, refs[k, Output.XDOT], refs[k, Output.YDOT], a)
         sol = solve_ivp(f, (k * config.dt, (k + 1) * config.dt), s, method="DOP853",
                         rtol=rtol, atol=atol)
@@ -593,10 +602,10 @@ def compile_all_kernels(params: Params | None = None) -> None:
     """Compile every kernel of the plant and the loop now (or load them from numba's cache):
     the plant's (:func:`rada_model.simulator.compile_kernels`), then a rollout and a batch of
     two periods on ``params`` (default: the parameter set of Table 4.5) with a controller of
-    zeros, and the step metrics' (``controllers.metrics.compile_kernels``). Compiling takes
-    14-16 s of one core here for the loop's, and the metrics' add to it; each process that
-    needs a kernel that no other process has cached yet compiles it itself: a program that
-    starts several at once (the test suite) calls this first, once."""
+    zeros, and the step metrics' (``controllers.metrics.compile_kernels``). Each process that
+    needs a kernel that no other process has cached yet compiles it itself
+    (``docs/measurements.md``: seconds of a core): a program that starts several at once (the
+    test suite) calls this first, once."""
     if params is None:
         from rada_model.parameter_sets import parameter_set
         params = parameter_set()

@@ -16,11 +16,12 @@ import pytest
 from app.console import commands as cm
 from app.console.process import SessionSpec
 from app.console.server import host_warning, start_console
-from app.console.session import SessionConfig
+from app.console.simcore import SessionConfig
 from app.console.teleop import HOLD_TIMEOUT_S
 from controllers import lqg
 from rada_model.parameter_sets import parameter_set
 from tests import browser as br
+from tests.helpers import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 RADA = [sys.executable, "-m", "app.cli"]
@@ -33,12 +34,6 @@ def port_is_free(port: int) -> bool:
             return True
         except OSError:
             return False
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_sim_console(params, **config):
@@ -327,7 +322,8 @@ def test_a_held_deadman_drives_without_a_gap_and_letting_go_stops(deadman_consol
 
 LET_GO = {
     "focus lost": "window.dispatchEvent(new FocusEvent('blur'))",
-    "page hidden": "Object.defineProperty(document, 'hidden', {configurable: true, get: () => true});"
+    "page hidden": "Object.defineProperty(document, 'hidden', "
+                   "{configurable: true, get: () => true});"
                    " document.dispatchEvent(new Event('visibilitychange'))",
 }
 

@@ -27,6 +27,7 @@ from app.link.sockets import CommandReceiver, CommandSender, TelemetryReceiver, 
 from app.snapshot import Health
 from controllers.mixing import Mixing
 from rada_model.names import Output
+from tests.helpers import free_udp_port, retried, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 RADA = [sys.executable, "-m", "app.cli"]
@@ -34,18 +35,9 @@ RERUN = str(Path(sys.executable).parent / "rerun")
 DT = 0.01
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait(condition, what: str, timeout: float = 5.0) -> None:
     """Wait for a loopback datagram to be handled by a receiver thread (no timing logic)."""
-    end = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < end, what
-        time.sleep(0.0005)
+    wait_until(condition, timeout, 0.0005, what)
 
 
 class FakeClock:
@@ -91,9 +83,11 @@ class ScriptedRobot:
 
 @pytest.fixture
 def rig(params):
+    """A console and a scripted robot that does not report itself simulated, on an open link
+    the test chose (``unauthenticated``: as ``rada hardware --unauthenticated``)."""
     clock = FakeClock()
     robot_port = free_udp_port()
-    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock)
+    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock, unauthenticated=True)
     robot = ScriptedRobot(core, robot_port)
     try:
         yield core, robot, clock
@@ -137,6 +131,52 @@ def test_teleop_sends_references_only_while_the_deadman_is_held(rig):
     assert clock.now - t0 <= 0.3
     snap = core.snapshot(Health())
     assert snap.gate == "deadman released" and snap.deadman_required
+
+
+@pytest.mark.parametrize("flags, unauthenticated, refused", [
+    (Flag.ARMED, False, True), (Flag.ARMED | Flag.SIMULATED, False, False),
+    (Flag.ARMED, True, False)], ids=["real", "simulated", "real-unauthenticated"])
+def test_without_a_key_a_real_robot_is_refused_unless_the_user_says_so(params, flags,
+                                                                      unauthenticated, refused):
+    """No key: a robot that does not report itself simulated gets no command at all once its
+    first packet arrives (the snapshot says why; rada hardware exits 2 with it), unless
+    --unauthenticated; the emulator (SIMULATED) is driven as before."""
+    clock = FakeClock()
+    robot_port = free_udp_port()
+    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock,
+                        unauthenticated=unauthenticated)
+    robot = ScriptedRobot(core, robot_port)
+    try:
+        core.step(clock.now)  # before any telemetry: the zero-velocity heartbeat goes out
+        wait(lambda: robot.commands_seen() == 1, "no command before the first packet")
+        robot.send(flags=flags)
+        for _ in range(30):
+            core.step(clock.now)
+            clock.now += DT
+        snap = core.snapshot(Health())
+        if refused:
+            assert snap.refused == core.refused and "--unauthenticated" in snap.refused
+            assert "--key-file" in snap.refused and "refused" in core.message
+            time.sleep(0.05)  # nothing more is coming
+            assert robot.commands_seen() == 1 and robot.commands.stats.received == 1
+        else:
+            assert snap.refused == ""
+            wait(lambda: robot.commands_seen() == 31, "the console's commands did not arrive")
+        core.close()  # a refused console does not even send the closing command
+        time.sleep(0.02)
+        assert robot.commands.stats.received == (1 if refused else 32)
+    finally:
+        core.close()
+        robot.close()
+
+
+def test_the_yaw_sent_is_clamped_to_pi(rig):
+    core, robot, clock = rig
+    period(core, robot, clock, y=(0.0, 0.0, 3.0, 0.0, 0.0))
+    core.teleop.value[2] = 3.6  # e.g. a script's yaw offset from a heading near pi
+    core.teleop.target[2] = 3.6
+    c = period(core, robot, clock)
+    assert c.psi_ref == pytest.approx(np.pi) and "clamped" in core.message
 
 
 def test_stale_telemetry_disables_teleop_until_packets_return(rig):
@@ -272,8 +312,7 @@ def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path
 
 WINDOW_S = 5.0
 """How long ``rada hardware --duration`` runs against the emulator in the link tests: at 100 Hz
-their "more than 300 packets" leaves room for a loaded machine's stalls. (With 4 s, once the
-console started 1 s sooner, a slow hour counted 283 and 292.)"""
+their "more than 300 packets" leaves room for a loaded machine's stalls (4 s once did not)."""
 
 
 def start_emulator(telemetry_port: int, listen_port: int, duration: float,
@@ -312,10 +351,7 @@ def test_the_emulated_robot_follows_a_held_deadman_and_stops_on_release(params):
     s.add_sink(lambda snap: gates.append(snap.gate))
     s.start()
     try:
-        end = time.monotonic() + 10.0
-        while s.latest.robot_time is None:
-            assert time.monotonic() < end
-            time.sleep(0.02)
+        wait_until(lambda: s.latest.robot_time is not None, 10.0, what="telemetry")
         for attempt in range(2):
             gates.clear()
             s.submit(cm.SetReference(1, "x", 0.3))
@@ -326,6 +362,7 @@ def test_the_emulated_robot_follows_a_held_deadman_and_stops_on_release(params):
             held = s.latest.refs[Output.XDOT] == pytest.approx(0.3, abs=1e-6)
             if held or attempt == 1 or GATE_STALE not in gates:
                 break
+            retried(1, 1, f"teleop's stale-link stop ended the hold (gates {sorted(set(gates))})")
         assert held, f"reference {s.latest.refs[Output.XDOT]} while held; gates seen: " \
             f"{sorted(set(gates))}; {s.latest.message}"
         assert s.latest.main.y[Output.XDOT] == pytest.approx(0.3, abs=0.03)
@@ -430,7 +467,7 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
             br.renice_browsers(exclude=ours)
             b = br.launch(pw)
             page = br.open_console(b, console.url, 1024, 720)
-            retried = []
+            before = []
             log = []
             console.session.add_sink(lambda s: log.append((time.time(), s)))
             for attempt in range(2):
@@ -444,7 +481,7 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
                 except AssertionError:  # say why (a stale link's stop zeroes the target)
                     latest = console.session.latest
                     raise AssertionError(f"target {latest.targets[0]} after 20 steps of 0.01: "
-                                         f"{latest.message} (before: {retried})") from None
+                                         f"{latest.message} (before: {before})") from None
                 assert console.session.latest.refs[Output.XDOT] == 0.0
                 start = len(log)
                 released = br.hold_button(page, "Hold to drive", 8.0)
@@ -459,8 +496,9 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
                 stale = all(f[1] == GATE_STALE or f[2].startswith("telemetry stale")
                             for f in falls)
                 assert attempt == 0 and stale, \
-                    f"the reference in force fell while held: {falls[:3]} (before: {retried})"
-                retried = falls[:3]
+                    f"the reference in force fell while held: {falls[:3]} (before: {before})"
+                before = falls[:3]
+                retried(1, 1, f"the robot's telemetry went stale while held: {before}")
             assert len(console.server.get_clients()) >= 11
             b.close()
             crowd.close()
@@ -601,8 +639,9 @@ def replay(datagrams, port: int) -> None:
 @pytest.mark.realtime
 def test_recorded_packets_are_refused_in_their_session_and_after_a_restart(tmp_path):
     """An eavesdropper records both directions of a keyed session; replayed to the same robot
-    they are duplicates, to a restarted robot (and to a restarted console) they are stale,
-    and the console that stayed up reconnects to the restarted robot."""
+    they are stale (older than 0.3 s) or duplicates, to a restarted robot (and to a restarted
+    console) they are stale sessions, and the console that stayed up reconnects to the
+    restarted robot."""
     key = write_key_file(tmp_path / "robot.key").read_bytes()
     key_flags = ("--key-file", str(tmp_path / "robot.key"))
     console = Endpoint(PacketType.TELEMETRY, key)
@@ -647,8 +686,9 @@ def test_recorded_packets_are_refused_in_their_session_and_after_a_restart(tmp_p
         assert first["accepted"] > 100
         assert sum(first["dropped"].values()) == 2 * n - first["accepted"]
         assert {r for r, k in first["dropped"].items() if k} <= {"duplicate", "out_of_order",
-                                                                "stale_session"}
-        assert first["dropped"]["duplicate"] + first["dropped"]["out_of_order"] >= n - 5
+                                                                "stale_session", "stale"}
+        replays = sum(first["dropped"][r] for r in ("duplicate", "out_of_order", "stale"))
+        assert replays >= n - 5 and first["dropped"]["stale"] >= n - 40  # 1.5 s of them
 
         recorded_telemetry = list(telemetry_tap.seen)
         before = rx.stats
@@ -725,10 +765,7 @@ def test_at_20_percent_loss_the_deadman_holds_the_link_line_shows_it_and_every_l
         session.add_sink(seen.append)
         session.start()
         try:
-            end = time.monotonic() + 10.0
-            while session.latest.robot_time is None:
-                assert time.monotonic() < end, "no telemetry"
-                time.sleep(0.02)
+            wait_until(lambda: session.latest.robot_time is not None, 10.0, what="telemetry")
             for attempt in range(2):
                 # the deadman held through the lossy network: once up, the robot's reference
                 # stays up. Tried again, once, if it fell only because teleop's stale-link stop
@@ -751,6 +788,7 @@ def test_at_20_percent_loss_the_deadman_holds_the_link_line_shows_it_and_every_l
                     break
                 stale = all(f[2].startswith("telemetry stale") for f in falls)
                 assert attempt == 0 and stale, falls[:4]
+                retried(1, 1, f"teleop's stale-link stop ended the hold: {falls[:2]}")
         finally:
             session.stop()
             rec.close()

@@ -41,7 +41,7 @@ def same(a: dict, b: dict) -> bool:
     return list(a) == list(b) and all(
         (x is None and y is None) or (x is not None and y is not None
                                       and np.float64(x).tobytes() == np.float64(y).tobytes())
-        for x, y in zip(a.values(), b.values()))
+        for x, y in zip(a.values(), b.values(), strict=True))
 
 
 def check_batch(t, V, A, lengths, t_step=T_STEP, t_stop=T_STOP, v_ref=V_STEP,

@@ -29,13 +29,14 @@ from app.mocap.source import (
 from app.snapshot import Health
 from rada_model.kinematics import rot_ep
 from tests.clirun import rada
-from tests.test_hardware import FakeClock, ScriptedRobot, free_udp_port, period, rows
+from tests.helpers import free_udp_port, wait_until
+from tests.test_hardware import FakeClock, ScriptedRobot, period, rows
 
 ROOT = Path(__file__).resolve().parent.parent
 RADA = [sys.executable, "-m", "app.cli"]
 RX_PI = np.diag([1.0, -1.0, -1.0])
 try:
-    import motioncapture  # noqa: F401
+    import motioncapture  # noqa: F401 - only whether the optional package is there
     HAVE_MOTIONCAPTURE = True
 except ImportError:
     HAVE_MOTIONCAPTURE = False
@@ -144,10 +145,7 @@ def test_the_status_by_ticks():
 
 # ---------------------------------------------------------------------------- the client process
 def wait_for(cond, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < end, what
-        time.sleep(0.02)
+    wait_until(cond, timeout, what=what)
 
 
 @pytest.mark.realtime
@@ -249,7 +247,7 @@ def test_the_core_logs_poses_on_the_robots_timelines_and_shows_them(params, tmp_
     rec = open_recorder(str(rrd), mode="hardware", params=params)
     robot_port = free_udp_port()
     core = HardwareCore(params, 0, ("127.0.0.1", robot_port), recorder=rec, clock=clock,
-                        mocap=mocap)
+                        mocap=mocap, unauthenticated=True)  # a scripted real robot
     robot = ScriptedRobot(core, robot_port)
     try:
         mocap.poses.append((clock.now, [9.0] * 6))  # before any telemetry: no robot time yet

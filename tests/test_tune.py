@@ -124,14 +124,14 @@ def test_tuned_weights_start_the_console_and_its_sliders(params, tmp_path):
     import numpy as np
 
     from app.console.dashboard import initial_tuning, thesis_weights
-    from app.console.session import SessionConfig, SimCore
+    from app.console.simcore import SessionConfig, SimCore
     from controllers import registry
     sp = Space.around()
     tuned = {"controller": "lqg", **sp.weights(sp.x0() + 0.3)}
     core = SimCore(params, SessionConfig(weights=tuned))
     try:
         want = registry.build("lqg", params, tuned).state_space()
-        for a, b in zip(core.bank["lqg"].state_space(), want):
+        for a, b in zip(core.bank["lqg"].state_space(), want, strict=False):
             assert np.array_equal(a, b)
         thesis = registry.build("lqg", params).state_space()
         assert not np.array_equal(core.bank["lqg"].state_space()[2], thesis[2])
@@ -168,7 +168,7 @@ def test_ctrl_c_stops_rada_tune_and_keeps_the_best_weights(tmp_path):
 
 
 def test_a_metric_bounded_both_ways_prints_both_bounds():
-    from app.tuning import tune_text
+    from app.studies.tune import tune_text
     spec = TuneSpec.from_mapping({"max": {"rise_s": 0.7}, "min": {"rise_s": 0.1}}, "spec")
     obj = {"met": True, "evaluations": 1, "generations": 1, "seconds": 0.1, "stopped": "met",
            "metrics": {"x": {"rise_s": 0.5}}, "start": {"metrics": {"x": {"rise_s": 0.6}}},

@@ -42,6 +42,7 @@ from controllers.pid import GAIN_KEYS, LOOPS, PIDGains, thesis_gains
 from controllers.weights import R_TYPE, WEIGHT_KEYS, preset_data
 from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES, Output
 
+
 def link_line(h: Health) -> str:
     """The status line's link part in hardware mode: the telemetry rate, the loss over the
     last second and the packets lost since the start, the relative latency, the datagrams
@@ -270,10 +271,12 @@ class Dashboard:
         # "Robustness": a Monte Carlo after each redesign and the Tune action, each in a child
         # process of its own (app/console/robustness.py)
         from app.console.robustness import RobustnessPanel
-        self.robust = RobustnessPanel(gui, self.params, self._accept_weights, self._weights_now)
-        self.robust.redesigned("lqg", self._weights_now())
+        self.robust = RobustnessPanel(gui, self.params, self._accept_weights, self.weights_now)
+        self.robust.redesigned("lqg", self.weights_now())
 
-    def _weights_now(self) -> dict:
+    def weights_now(self) -> dict:
+        """The sliders' LQG weights now (a copy): the Robustness folder's start, and what a
+        benchmark changes."""
         with self._lock:
             return {k: list(v) for k, v in self.weights.items()}
 
@@ -498,7 +501,7 @@ class Dashboard:
                 last_k = (snap.k, snap.resets)
                 try:
                     self.draw(snap)
-                except Exception as e:  # a disappearing client must not stop the drawing
+                except Exception as e:  # noqa: BLE001 - a disappearing client must not stop the drawing
                     self.status.content = f"render error: {e}"
             many = len(self.server.get_clients()) > MANY_CLIENTS
             hz = RENDER_HZ_MANY if many else RENDER_HZ
@@ -508,7 +511,7 @@ class Dashboard:
                 next_gui = now + 1.0 / (GUI_HZ_MANY if many else GUI_HZ)
                 try:
                     self.update_gui(snap)
-                except Exception as e:
+                except Exception as e:  # noqa: BLE001 - nor the GUI's updates
                     self.status.content = f"gui error: {e}"
             next_t += period
             delay = next_t - time.perf_counter()

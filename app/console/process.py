@@ -3,9 +3,9 @@
 
 Why a process: the session loop must finish a period every 10 ms and a redesign should be swapped
 in within a few milliseconds, but in one Python process the loop shares the GIL with the viser
-server and the render loop, whose work grows with every connected browser. With ten browsers
-0.6 % of the periods were late and the swap latency doubled; in a process of its own the loop
-shares its GIL only with its designer or telemetry receiver (``bench/console.py``).
+server and the render loop, whose work grows with every connected browser; in a process of its
+own the loop shares its GIL only with its designer or telemetry receiver (``bench/console.py``
+measures both).
 
 Parent side (:class:`SessionProcess`): ``submit``, ``request_design``, ``latest``, ``add_sink``,
 ``start``, ``stop`` as ``Session`` has them, plus the loop's counters (``k_total``, ``missed``,
@@ -20,26 +20,26 @@ disappears (its pipe closes).
 
 from __future__ import annotations
 
-if __name__ == "__main__":  # before numpy: the child's numerics
-    from app.runtime import configure_numerics
-    configure_numerics()
+if __name__ == "__main__":  # this child's entry point: its set-up before numpy loads
+    from app.runtime import setup
+    setup()
 
-import os  # noqa: E402
-import queue  # noqa: E402
-import socket  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
-from collections import deque  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from multiprocessing.connection import Connection  # noqa: E402
-from pathlib import Path  # noqa: E402
+import os
+import queue
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from pathlib import Path
 
-from app import runtime  # noqa: E402
-from app.console.session import SessionConfig  # noqa: E402
-from rada_model.parameters import Params  # noqa: E402
-from rada_model.simulator import SimConfig  # noqa: E402
+from app import runtime
+from app.console.simcore import SessionConfig
+from rada_model.parameters import Params
+from rada_model.simulator import SimConfig
 
 START_TIMEOUT_S = 120.0
 """The child imports numpy, scipy, control and the compiled model (the first start compiles)."""
@@ -80,6 +80,9 @@ class SessionSpec:
     scripted : bool
         Hardware mode: scripted runs (``rada hardware --scenario``) may go ahead without the
         deadman while the robot reports itself simulated.
+    unauthenticated : bool
+        Hardware mode without a key: drive a robot that does not report itself simulated
+        anyway (``--unauthenticated``); refused otherwise.
     """
 
     mode: str
@@ -97,6 +100,7 @@ class SessionSpec:
     plants: dict | None = None
     plant: str | None = None
     scripted: bool = False
+    unauthenticated: bool = False
 
     def validate(self) -> SessionSpec:
         if self.mode not in MODES:
@@ -147,7 +151,7 @@ def build_session(spec: SessionSpec):
                                  split=spec.record_split)
     try:
         if spec.mode == "sim":
-            from app.console.session import SimCore
+            from app.console.simcore import SimCore
             session = Session(SimCore(spec.params, spec.config, spec.sim_config, spec.plants,
                                       spec.plant))
             if recorder is not None:
@@ -158,7 +162,8 @@ def build_session(spec: SessionSpec):
                 core = HardwareCore(spec.params, spec.telemetry_port, spec.robot,
                                     spec.telemetry_host, recorder, key=spec.key,
                                     mocap=spec.mocap, mocap_body=spec.mocap_body,
-                                    plant=spec.plant_profile, scripted=spec.scripted)
+                                    plant=spec.plant_profile, scripted=spec.scripted,
+                                    unauthenticated=spec.unauthenticated)
             except OSError as e:
                 raise ValueError(f"cannot listen for telemetry on {spec.telemetry_host}:"
                                  f"{spec.telemetry_port}: {e.strerror or e}") from None
@@ -354,7 +359,7 @@ class SessionProcess:
                 for sink in self._sinks:
                     try:
                         sink(snap)
-                    except Exception as e:  # a sink must not stop the stream
+                    except Exception as e:  # noqa: BLE001 - a sink must not stop the stream
                         self.error = f"sink: {e}"
 
 
@@ -369,7 +374,7 @@ def _child_main(conn: Connection) -> None:
     except ValueError as e:  # reported to the parent, which raises it
         conn.send(("error", str(e)))
         return
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001 - anything else: one line to the parent
         conn.send(("error", f"the session could not start: {type(e).__name__}: {e}"))
         return
     out: queue.SimpleQueue = queue.SimpleQueue()

@@ -2,56 +2,41 @@
 a "Tune" action, both off the loop.
 
 Neither runs in the session process or in this (the viser) process: each has a child process
-of its own (a fresh interpreter at the lowest CPU priority: nice 19 in a scheduling group of
-its own, :func:`lowest_priority`), so a control period never waits for them
-(``bench/console.py --robust`` measures the missed periods with both going):
-
-* the Monte Carlo child (:func:`mc_main`) flies the controller just designed (the LQG weights or
-  PID gains of the sliders) on N robots of ``static/uncertainty/thesis.toml`` (200 by default,
-  the same robots every time, so that two designs are compared on the same draws) through the
-  step test of both axes, in chunks of :data:`MC_CHUNK` robots, and reports after each chunk: a
-  newer request replaces the running one at the next chunk (the latest slider position wins).
-  It integrates with SSPRK(4,3) at one 10 ms step (``bench/sim_speed.py``'s batch setting,
-  within 3e-5 rad of the reference), which answers 200 robots within 2 s; ``rada sweep`` uses
-  the scenario's RK4.
-* the tuning child (:func:`tune_main`) runs ``controllers.tune.tune`` on the spec typed in the
-  folder, from the sliders' weights, reporting every generation; "Cancel" stops it. Its result
-  is shown and goes into the sliders only when the user presses "Accept tuned weights".
-  While a Monte Carlo answers a change, a running tuning is paused (``SIGSTOP``, resumed when
-  the Monte Carlo is done, or after :data:`MAX_TUNE_PAUSE_S` at most): both want both cores,
-  and the answer to the slider the user just moved comes first (``bench/console.py --robust``:
-  200 robots answered in 2.4 s median with a tuning going, 1.3 s with it paused; the 2 s goal).
-  The tuning's budget counts the pause.
-
-The folder shows the success rate (no fall), the p95 of the peak angles and rejection times per
-axis, and a histogram of one chosen metric. Its labels are a contract like the dashboard's:
-"Robustness", "Monte Carlo after each redesign", "robots", "histogram", "Run Monte Carlo",
-"Tune", "spec (TOML)", "robust robots (0: nominal)", "budget [s]", "Start tuning",
-"Cancel tuning", "Accept tuned weights", "Discard".
+of its own at the lowest CPU priority (nice 19 in a scheduling group of its own,
+:func:`lowest_priority`), so a control period never waits for them. The Monte Carlo child
+(:func:`mc_main`) flies the controller just designed on the same N robots every time (so two
+designs are compared on the same draws), in chunks, and a newer request replaces the running
+one at the next chunk: the latest slider position wins. The tuning child (:func:`tune_main`)
+runs ``controllers.tune.tune`` on the typed spec; its result goes into the sliders only on
+"Accept tuned weights", and it is paused while a Monte Carlo answers a change (both want both
+cores; the answer to the slider just moved comes first). The folder's labels are a contract
+like the dashboard's: "Robustness", "Monte Carlo after each redesign", "robots", "histogram",
+"Run Monte Carlo", "Tune", "spec (TOML)", "robust robots (0: nominal)", "budget [s]",
+"Start tuning", "Cancel tuning", "Accept tuned weights", "Discard".
 """
 
 from __future__ import annotations
 
-if __name__ == "__main__":  # before numpy: the child's numerics
-    from app.runtime import configure_numerics
-    configure_numerics()
+if __name__ == "__main__":  # this child's entry point: its set-up before numpy loads
+    from app.runtime import setup
+    setup()
 
-import math  # noqa: E402
-import os  # noqa: E402
-import signal  # noqa: E402
-import socket  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from concurrent.futures import ThreadPoolExecutor  # noqa: E402
-from multiprocessing.connection import Connection  # noqa: E402
-from pathlib import Path  # noqa: E402
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from multiprocessing.connection import Connection
+from pathlib import Path
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from controllers.metrics import METRIC_KEYS, metric_title  # noqa: E402
+from controllers.metrics import METRIC_KEYS, metric_title
 
 MC_ROBOTS = 200
 MAX_TUNE_PAUSE_S = 10.0
@@ -59,10 +44,9 @@ MAX_TUNE_PAUSE_S = 10.0
 that does not answer cannot hold it)."""
 MC_CHUNK = 25
 CLOSE_WAIT_S = 0.5
-"""How long a closing console waits for its children to end by themselves. An idle child ends in
-0.3-0.4 s; one still starting (its imports take seconds at the lowest priority) or in the middle
-of a chunk reads its stop only later, and is killed: it holds nothing to save. (With a 2 s wait,
-a console closed within its first seconds, as the tests' consoles are, took 2 s to close.)"""
+"""How long a closing console waits for its children to end by themselves [s]: an idle child
+ends well within it; one still starting (its imports are slow at the lowest priority) or in the
+middle of a chunk reads its stop only later, and is killed: it holds nothing to save."""
 MC_SEED = 0
 SHOWN = ("peak_accel_deg", "peak_stop_deg", "reject_accel_s", "reject_stop_s")
 """The metrics whose p95 the folder shows."""
@@ -114,17 +98,17 @@ def mc_summary(rows: list[dict], total: int, seconds: float, axes) -> dict:
 def mc_spec(uncertainty):
     """The console's Monte Carlo: the step test of both axes on robots of ``uncertainty``,
     integrated with SSPRK(4,3) at one 10 ms step (module docstring)."""
-    from controllers.sweep import SweepSpec
+    from controllers.montecarlo import SweepSpec
     from rada_model.simulator import SimConfig
     return SweepSpec(uncertainty, config=SimConfig(integrator="ssprk43", substeps=1))
 
 
 def monte_carlo(spec, robots: list, controller, chunk: int = MC_CHUNK, pool=None):
-    """The rows of ``robots`` (``controllers.sweep.measure``), a chunk of ``chunk`` robots at a
+    """The rows of ``robots`` (``controllers.montecarlo.measure``), a chunk of ``chunk`` robots at a
     time as each is done: the next chunk simulates on ``pool``'s thread (one of its own if
     none; the batch kernel releases the GIL) while this one's metrics are computed. Closed
     early, it waits for the chunk still simulating."""
-    from controllers.sweep import chunks, measure, simulate_robots
+    from controllers.montecarlo import chunks, measure, simulate_robots
     parts = chunks(len(robots), chunk)
     own = pool is None
     if own:
@@ -149,7 +133,16 @@ def monte_carlo(spec, robots: list, controller, chunk: int = MC_CHUNK, pool=None
 def mc_main(conn, params, uncertainty_text: str | None = None, chunk: int = MC_CHUNK) -> None:
     """The Monte Carlo child: ``("mc", job, controller, data, robots)`` runs one (the latest
     wins), ``("stop",)`` ends; it answers ``("mc_progress" | "mc_done" | "mc_error", job,
-    payload)``."""
+    payload)``.
+
+    Notes
+    -----
+    It flies N robots of ``static/uncertainty/thesis.toml`` (:data:`MC_ROBOTS` by default)
+    through the step test of both axes in chunks of :data:`MC_CHUNK` robots and reports after each
+    chunk. It integrates with SSPRK(4,3) at one 10 ms step (the batch setting of
+    ``bench/sim_speed.py``), so that 200 robots answer within the folder's 2 s goal; ``rada sweep``
+    uses the scenario's RK4.
+    """
     lowest_priority()
     from controllers import registry
     from controllers.uncertainty import Uncertainty
@@ -198,7 +191,14 @@ def mc_main(conn, params, uncertainty_text: str | None = None, chunk: int = MC_C
 def tune_main(conn, params, uncertainty_text: str | None = None) -> None:
     """The tuning child: ``("tune", job, spec_text, budget, robust, start)`` runs one,
     ``("cancel",)`` stops it, ``("stop",)`` ends; it answers ``("tune_progress" | "tune_done" |
-    "tune_error", job, payload)``."""
+    "tune_error", job, payload)``.
+
+    Notes
+    -----
+    Runs from the sliders' weights, reporting every generation; "Cancel" stops it. While a Monte
+    Carlo answers a change it is paused (``SIGSTOP``, resumed when the Monte Carlo is done, or after
+    :data:`MAX_TUNE_PAUSE_S` at most); its budget counts the pause.
+    """
     lowest_priority()
     import tomllib
 
@@ -228,7 +228,7 @@ def tune_main(conn, params, uncertainty_text: str | None = None) -> None:
             continue
         stop = {"now": False, "end": False}
 
-        def should_stop() -> bool:
+        def should_stop(stop=stop) -> bool:
             nonlocal pending
             while conn.poll():
                 m = conn.recv()
@@ -238,7 +238,7 @@ def tune_main(conn, params, uncertainty_text: str | None = None) -> None:
                     pending = m if m[0] == "tune" else pending
             return stop["now"]
 
-        def progress(gen, elapsed, best) -> None:
+        def progress(gen, elapsed, best, job=job, budget=budget) -> None:
             conn.send(("tune_progress", job, {
                 "generation": gen, "seconds": elapsed, "budget": budget,
                 "evaluations": best.evaluations, "score": best.evaluation.score}))
@@ -339,7 +339,7 @@ class JobProcess:
                 return
             try:
                 self._on_message(msg)
-            except Exception:  # a display problem must not end the receiver
+            except Exception:  # noqa: BLE001 - a display problem must not end the receiver
                 pass
 
     def stop(self, timeout: float = 2.0) -> None:

@@ -82,6 +82,8 @@ class ScriptedRun:
                 return self.finish(NO_TELEMETRY, f"no telemetry from the robot within "
                                     f"{TELEMETRY_TIMEOUT_S:g} s")
             return False
+        if core.refused:  # no key, not simulated: commands stopped
+            return self.finish(REFUSED, core.refused)
         if not core.robot_simulated:
             what = "stopped: " if self.requested_at is not None else ""
             return self.finish(REFUSED, f"{what}the robot does not report itself simulated "
@@ -159,9 +161,9 @@ def run_scripted(spec, scenario: str) -> int:
           f"{session.core.telemetry_port}, robot {spec.robot[0]}:{spec.robot[1]}"
           + (f", recording to {spec.record}" if spec.record else ""), flush=True)
     # The loop runs in this thread as the session process runs its own: real-time priority, a
-    # short switch interval, and the start-up objects out of the collector's sight (without
-    # that, each full collection held the GIL for 0.1-0.15 s on a loaded machine, and the
-    # receiver thread, waiting for it, let the telemetry go stale and stopped the script).
+    # short switch interval, and the start-up objects out of the collector's sight (a full
+    # collection holds the GIL, and the receiver thread, waiting for it, could let the
+    # telemetry go stale and stop the script).
     runtime.realtime_thread()
     with runtime.stop_on_signals() as stop, runtime.realtime():
         try:

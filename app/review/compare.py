@@ -2,28 +2,14 @@
 
 The thesis validates its model by driving the simulation with the references the robot
 followed and the battery voltages it reported, and comparing the two responses (procedure
-5.5.1). This module does that for a finished run:
-
-1. ``app.review.logs.load_log`` reads the robot's run, either the console's own capture (an
-   ``.rrd`` that ``rada hardware --record`` wrote) or a CSV written by the robot's logger
-   (columns in ``docs/compare.md``), into a ``RobotLog`` on a 10 ms grid;
-2. :func:`compare` runs the shadow simulation (a :class:`controllers.closed_loop.ClosedLoop`) one
-   period per row with the log's references and batteries, writes both into one hardware-mode
-   ``.rrd`` (``/real`` from the log, ``/sim`` from the simulation), finds the thesis's step test in
-   the references and computes :func:`controllers.metrics.step_metrics` for both, plus the RMS
-   difference of every output;
-3. :func:`add_arguments` / :func:`run_from_args` are the ``rada compare`` sub-command: a
-   side-by-side table, or JSON with ``--json``.
-
-Alignment: row ``k`` of a log is one controller period: the measurement ``y_k`` at ``t_k``, the
-references in force and the commands computed from ``y_k``, the batteries during the period
-(what the telemetry packet of that period carries, and how
-:func:`controllers.steptest.run_step_test` stores its rows). The simulated row ``k`` is the
-same: the shadow's measurement before its ``k``-th step and the commands of that step. So a log
-of the simulator itself compares exactly equal to it.
-
-Every bad input is a ``ValueError`` whose message names the problem (the file, the row, the
-column); the command prints it as one line on stderr.
+5.5.1). This module does that for a finished run: ``app.review.logs.load_log`` reads the run (an
+``.rrd`` of ``rada hardware --record``, or a CSV of the robot's logger, ``docs/compare.md``) onto
+a 10 ms grid; :func:`compare` runs the shadow simulation one period per row with the log's
+references and batteries, writes both into one hardware-mode ``.rrd``, finds the thesis's step
+test in the references and computes the step metrics of both and the RMS difference of every
+output; :func:`add_arguments` / :func:`run` are the command. A log of the simulator itself
+compares exactly equal to it (the alignment: :func:`compare`). Every bad input is a
+``ValueError`` whose message names the file, the row, the column.
 """
 
 from __future__ import annotations
@@ -41,8 +27,8 @@ import numpy as np
 from app.review.logs import RobotLog, load_log, same_file, with_mocap_positions
 from app.review.steps import STEP_FLAT, ZERO_REF, StepTest, find_step  # noqa: F401 - re-exported
 from controllers import registry
-from controllers.sample import frozen
 from controllers.metrics import METRIC_KEYS, METRIC_UNITS
+from controllers.sample import frozen
 from rada_model.names import AXIS_COLUMNS, OUTPUT_NAMES, Output
 
 RMS_KEYS = tuple(n + ("_deg" if i <= Output.PSI else "_mps") for i, n in enumerate(OUTPUT_NAMES))
@@ -171,6 +157,15 @@ def compare(log: RobotLog, params, controller: str | None = None,
     ------
     ValueError
         Unknown controller, or an ``out_rrd`` that cannot be written.
+
+    Notes
+    -----
+    Alignment: row ``k`` of a log is one controller period: the measurement ``y_k`` at ``t_k``, the
+    references in force and the commands computed from ``y_k``, the batteries during the period
+    (what the telemetry packet of that period carries, and how
+    :func:`controllers.steptest.run_step_test` stores its rows). The simulated row ``k`` is the
+    same: the shadow's measurement before its ``k``-th step and the commands of that step. So a log
+    of the simulator itself compares exactly equal to it.
     """
     from app.record.writer import open_recorder
     from app.snapshot import Snapshot
@@ -226,7 +221,8 @@ def compare(log: RobotLog, params, controller: str | None = None,
                         else float(real_m[k] - sim_m[k])) for k in METRIC_KEYS}
         rms = rms_difference(log.y, sy)
         fits = fit_percent(log.y, sy)
-        fit = {n: (float(v) if np.isfinite(v) else None) for n, v in zip(OUTPUT_NAMES, fits)}
+        fit = {n: (float(v) if np.isfinite(v) else None)
+               for n, v in zip(OUTPUT_NAMES, fits, strict=False)}
         if rec is not None:
             if step is not None:
                 tag = f"{ctrl} {step.axis}"
@@ -330,7 +326,8 @@ def format_result(res: CompareResult) -> str:
     else:
         lines.append("step test: none found")
     lines += ["", "  RMS real - sim over the whole log, and the simulation's fit:"]
-    for (k, v), f in zip(res.rms.items(), res.fit.values() if res.fit else [None] * 5):
+    fits = res.fit.values() if res.fit else [None] * 5
+    for (k, v), f in zip(res.rms.items(), fits, strict=False):
         name, unit = k.rsplit("_", 1)
         fit = "" if f is None else f"   fit {f:6.1f} %"
         lines.append(f"  {name:<16}{v:>11.4g}  {'deg' if unit == 'deg' else 'm/s'}{fit}")
@@ -346,7 +343,7 @@ def format_runs(labels: list[str], results: list[CompareResult]) -> str:
     metrics side by side, then each run's RMS, fit and notes."""
     lines = [f"RADA compare: {len(results)} runs against the model {results[0].params}, "
              "side by side", ""]
-    for label, res in zip(labels, results):
+    for label, res in zip(labels, results, strict=False):
         s = res.step
         what = (f"{s.axis} axis, 0 -> {s.v_ref:.3f} m/s at {s.t_step:.3f} s" if s is not None
                 else "no step test found")
@@ -367,14 +364,14 @@ def format_runs(labels: list[str], results: list[CompareResult]) -> str:
         name, unit = key.rsplit("_", 1)
         vals = "".join(f"{res.rms[key]:>{width}.4g}" for res in results)
         lines.append(f"  {name:<16}{vals}  {'deg' if unit == 'deg' else 'm/s'}")
-    for label, res in zip(labels, results):
+    for label, res in zip(labels, results, strict=False):
         lines += [f"  note ({label}): {n}" for n in res.notes]
         if res.out is not None:
             lines.append(f"  recording ({label}): {res.out} ({res.recording})")
     return "\n".join(lines)
 
 
-def run_from_args(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """Run ``rada compare`` from parsed arguments: print the report, write the ``.rrd`` (and
     the figure with ``--plot``).
 
@@ -423,11 +420,12 @@ def run_from_args(args: argparse.Namespace) -> int:
         loaded.append(log)
     steps = [find_step(log.refs, log.sim_time)[0] for log in loaded]
     if len({s.axis for s in steps if s is not None}) > 1:  # before anything is written
-        which = ", ".join(f"{label}: {s.axis if s else 'none'}" for label, s in zip(labels, steps))
+        which = ", ".join(f"{label}: {s.axis if s else 'none'}"
+                          for label, s in zip(labels, steps, strict=False))
         raise ValueError(f"the runs have no common signal: their step tests are on different "
                          f"axes ({which})")
     results = [compare(log, params, args.controller, out, plant=plant)
-               for log, out in zip(loaded, outs)]
+               for log, out in zip(loaded, outs, strict=False)]
     if plot is not None:
         from app.review.plot import DEFAULT_DPI, DEFAULT_SIZE_IN
         plot_comparison(results, labels, plot, size or DEFAULT_SIZE_IN, dpi or DEFAULT_DPI)
@@ -436,7 +434,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(json.dumps(res.to_json(), allow_nan=False) if args.json else format_result(res))
     elif args.json:
         runs = [{"label": label, "file": log, **res.to_json()}
-                for label, log, res in zip(labels, logs, results)]
+                for label, log, res in zip(labels, logs, results, strict=False)]
         print(json.dumps({"runs": runs}, allow_nan=False))
     else:
         print(format_runs(labels, results))

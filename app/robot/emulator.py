@@ -1,71 +1,18 @@
 """The robot emulator: a separate process that behaves like RADA on the UDP wire protocol.
 
-We have no robot. ``rada robot-emulator`` stands in for it: it runs the full nonlinear model
-(:class:`rada_model.simulator.Simulator`) in real time at 100 Hz, flies it with its own onboard
-controller, takes the console's commands from an :class:`app.link.sockets.CommandReceiver` and
-sends 100 Hz telemetry with an :class:`app.link.sockets.TelemetrySender`, exactly as
-``docs/telemetry.md`` describes the robot. The console cannot tell it from the robot except by
-:attr:`app.link.protocol.Flag.SIMULATED`, which the emulator always sets. Its onboard loop is the
-project's one closed loop (:class:`controllers.closed_loop.ClosedLoop`).
-
-Profiles (``rada_model.profiles``, files in ``static/profiles/``, or any FILE.toml in their
-format, ``docs/profiles.md``):
-
-``reality`` (the default)
-    The real robot as calibrated to the thesis's real-robot step tests (``docs/reality.md``):
-    its plant parameters, camera noise and delay, and slowly sagging batteries. The plant is
-    driven by the true voltages; the telemetry reports them with the profile's seeded
-    measurement noise, as the robot's ADC would.
-``ideal``
-    The thesis's model itself: Table 4.5, no offsets, no noise, no delay, no ovality, nominal
-    batteries.
-
-The onboard controller is always designed on the NOMINAL model (``registry.build(name,
-parameter_set("table-4.5"))``, which carries the mixing of that model): the robot's code was
-designed on the thesis's model, not on the true parameters.
-
-References and the deadman (robot side)
----------------------------------------
-Each period the references in force come from the last accepted command through
-:func:`app.link.protocol.commanded_refs`:
-
-* a fresh command (accepted within :data:`app.link.protocol.HEARTBEAT_TIMEOUT_S` = 0.25 s) gives
-  (psi_ref, xdot_ref, ydot_ref); the velocity references are clamped to
-  +-:data:`VELOCITY_LIMIT` (0.5 m/s) each, and :attr:`Flag.REFS_CLAMPED` is set in every
-  period where clamping changed them;
-* a ``stop`` command brings every reference to zero, the yaw reference included (the
-  protocol's definition of ``stop``);
-* **a lost heartbeat** (no command yet, or none for more than 0.25 s) sets
-  :attr:`Flag.HEARTBEAT_LOST` and zeroes the velocity references (within 0.3 s of the last
-  command, at the 10 ms period) **but holds the heading**: psi_ref stays at the yaw reference in
-  force when the heartbeat was lost, instead of jumping to 0 (earth-frame yaw 0), which would
-  spin a robot whose driver just let go. The telemetry's ``psi_ref`` shows the held value.
-  Before the first command the held heading is 0.
-
-Fall
-----
-When the mast falls past the simulator's fall limit (or the state diverges: any
-``Simulator.status`` other than ``'ok'``) the motors stop: all-zero motor commands and U from
-then on, :attr:`Flag.FALLEN` set, telemetry still sent at 100 Hz with the last measured state.
-:attr:`Flag.ARMED` and :attr:`Flag.SIMULATED` are always set.
-
-The link
---------
-With ``--key-file`` the emulator's :class:`app.link.auth.Endpoint` holds the shared key: only
-authenticated, fresh commands are accepted and the telemetry is tagged (``docs/telemetry.md``);
-without one it says at start that anyone who reaches its command port can drive it.
-``--loss``, ``--latency`` and ``--jitter`` put a seeded lossy network (:mod:`app.link.impair`)
-on both directions; ``--stats-json`` writes the command link's counters at exit.
-
-Timing
-------
-A fixed-rate loop: the target time advances by 10 ms per period, the loop sleeps the
-remainder, and a period finished after its deadline is counted as missed (the loop then runs
-the next periods back to back to catch up; more than 0.25 s behind it resynchronises). The
-telemetry's ``timestamp`` is the emulator's own clock, seconds since it started, read at the
-start of each period; the heartbeat rule uses the same clock. Everything random (camera noise,
-battery readings) is seeded: for a given seed the run is deterministic apart from wall-clock
-timing (which command is seen in which period).
+``rada robot-emulator`` stands in for the robot: the full nonlinear model
+(:class:`rada_model.simulator.Simulator`) in real time at 100 Hz under its own onboard controller
+(the project's one closed loop, :class:`controllers.closed_loop.ClosedLoop`), taking the
+console's commands and sending telemetry exactly as ``docs/telemetry.md`` describes the robot;
+the console can tell it from the robot only by :attr:`app.link.protocol.Flag.SIMULATED`. The
+plant is a profile (``docs/profiles.md``): ``reality`` (the default: the real robot as calibrated
+to the thesis's step tests, its camera and sagging batteries, ``docs/reality.md``) or ``ideal``
+(the thesis's model), or a profile file. The onboard controller is always designed on the
+nominal model, as the robot's code was. :class:`EmulatedRobot` is the onboard loop without
+sockets or clocks (the robot-side deadman rules are in its docstring); :class:`RobotEmulator`
+puts it on the sockets and the wall clock. With ``--key-file`` only authenticated, fresh
+commands are accepted and the telemetry is tagged; ``--loss``, ``--latency`` and ``--jitter``
+put a seeded lossy network (:mod:`app.link.impair`) on both directions.
 """
 
 from __future__ import annotations
@@ -77,7 +24,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import numpy as np
 
@@ -88,6 +35,7 @@ from app.link.keys import load_key
 from app.link.protocol import (
     HEARTBEAT_TIMEOUT_S,
     TELEMETRY_RATE_HZ,
+    YAW_REF_LIMIT,
     CommandPacket,
     Flag,
     PacketType,
@@ -95,6 +43,7 @@ from app.link.protocol import (
     commanded_refs,
 )
 from app.link.sockets import CommandReceiver, TelemetrySender, parse_hostport
+from app.robot.onboard import WATCHDOG_DEG, WATCHDOG_S, Onboard
 from controllers import registry
 from rada_model.names import Output
 from rada_model.profiles import PROFILE_NAMES, Profile, load_profile
@@ -130,6 +79,30 @@ class EmulatedRobot:
 
     Deterministic: the same seed, commands and times give the same telemetry.
 
+    References and the deadman, robot side: each period the references in force come from the
+    last accepted command through :func:`app.link.protocol.commanded_refs`:
+
+    * a fresh command (accepted within :data:`app.link.protocol.HEARTBEAT_TIMEOUT_S` = 0.25 s,
+      and with a key echoing a challenge the emulator drew at most :data:`app.link.protocol.HOLD_S`
+      = 0.35 s ago) gives (psi_ref, xdot_ref, ydot_ref); the velocity references are clamped to
+      +-:data:`VELOCITY_LIMIT` (0.5 m/s) each and the yaw reference to
+      +-:data:`app.link.protocol.YAW_REF_LIMIT` (pi), and :attr:`Flag.REFS_CLAMPED` is set in
+      every period where clamping changed them;
+    * a ``stop`` command brings every reference to zero, the yaw reference included (the protocol's
+      definition of ``stop``);
+    * **a lost heartbeat** (no command yet, or none for more than 0.25 s) sets
+      :attr:`Flag.HEARTBEAT_LOST` and zeroes the velocity references (within 0.3 s of the last
+      command, at the 10 ms period) **but holds the heading**: psi_ref stays at the yaw reference in
+      force when the heartbeat was lost, instead of jumping to 0 (earth-frame yaw 0), which would
+      spin a robot whose driver just let go. The telemetry's ``psi_ref`` shows the held value.
+      Before the first command the held heading is 0.
+
+    When the mast falls past the simulator's fall limit (or the state diverges: any
+    ``Simulator.status`` other than ``'ok'``) the motors stop: all-zero motor commands and U from
+    then on, :attr:`Flag.FALLEN` set, telemetry still sent at 100 Hz with the last measured state.
+    :attr:`Flag.ARMED` and :attr:`Flag.SIMULATED` are always set. Controller updates, rollbacks
+    and the watchdog are :class:`app.robot.onboard.Onboard`'s, at each period's start.
+
     Parameters
     ----------
     profile
@@ -146,7 +119,8 @@ class EmulatedRobot:
     """
 
     def __init__(self, profile: str = "reality", controller: str = "lqg", seed: int = 0,
-                 initial_state=None, heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S) -> None:
+                 initial_state=None, heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S,
+                 watchdog_deg: float = WATCHDOG_DEG, watchdog_s: float = WATCHDOG_S) -> None:
         from controllers.closed_loop import ClosedLoop
         from rada_model.parameter_sets import parameter_set
         from rada_model.simulator import SimConfig, Simulator
@@ -162,6 +136,8 @@ class EmulatedRobot:
         plant = Simulator(self.profile.params, self.config, self.profile.camera, self.seed,
                           state0=initial_state)
         self.loop = ClosedLoop(registry.build(controller, nominal, role="onboard"), plant)
+        self.onboard = Onboard(self.loop, controller, watchdog_deg, watchdog_s)
+        """Its controllers: the built-in one, updates, rollbacks, the watchdog."""
         self.sim = plant
         self.heartbeat_timeout = float(heartbeat_timeout)
         self._rng = np.random.default_rng([self.seed, 0xBA77])  # battery readings
@@ -177,9 +153,9 @@ class EmulatedRobot:
         return self.sim.status != "ok"
 
     def references(self, command: CommandPacket | None, received_at: float | None,
-                   now: float) -> tuple[np.ndarray, Flag]:
+                   now: float, drawn_at: float | None = None) -> tuple[np.ndarray, Flag]:
         """The five references in force now and the reference flags (HEARTBEAT_LOST,
-        REFS_CLAMPED); updates the held heading.
+        REFS_CLAMPED, COMMANDED); updates the held heading.
 
         Parameters
         ----------
@@ -187,25 +163,29 @@ class EmulatedRobot:
             The last accepted command and its arrival time (``None`` before any).
         now
             The current time, same clock as ``received_at`` [s].
+        drawn_at
+            With a key: when the emulator drew the challenge the command echoes
+            (``Reception.echo_drawn_at``); ``None`` unkeyed.
         """
-        cmd, lost = commanded_refs(command, received_at, now, self.heartbeat_timeout)
+        cmd, lost = commanded_refs(command, received_at, now, self.heartbeat_timeout, drawn_at)
         refs = np.zeros(5)
-        flags = Flag(0)
+        flags = Flag.COMMANDED if command is not None else Flag(0)
         if lost:
             flags |= Flag.HEARTBEAT_LOST
             refs[Output.PSI] = self._psi_held  # hold the heading, zero the velocities
         else:
             psi, xd, yd = (float(v) for v in cmd)
+            pc = min(max(psi, -YAW_REF_LIMIT), YAW_REF_LIMIT)
             xc = min(max(xd, -VELOCITY_LIMIT), VELOCITY_LIMIT)
             yc = min(max(yd, -VELOCITY_LIMIT), VELOCITY_LIMIT)
-            if xc != xd or yc != yd:
+            if (pc, xc, yc) != (psi, xd, yd):
                 flags |= Flag.REFS_CLAMPED
-            refs[Output.PSI], refs[Output.XDOT], refs[Output.YDOT] = psi, xc, yc
-            self._psi_held = psi
+            refs[Output.PSI], refs[Output.XDOT], refs[Output.YDOT] = pc, xc, yc
+            self._psi_held = pc
         return refs, flags
 
     def period(self, command: CommandPacket | None, received_at: float | None,
-               now: float) -> Telemetry:
+               now: float, drawn_at: float | None = None) -> Telemetry:
         """One control period: references, controller, mixing, telemetry, then one plant step.
 
         The telemetry carries the measurement the controller used this period and the commands
@@ -217,13 +197,15 @@ class EmulatedRobot:
             The last accepted command and its arrival time (``None`` before any).
         now
             The emulator's clock [s]; also the telemetry's timestamp.
+        drawn_at
+            Keyed: when the challenge the command echoes was drawn (see :meth:`references`).
 
         Returns
         -------
         Telemetry
             The packet to send for this period (its ``seq`` is the sender's business).
         """
-        refs, flags = self.references(command, received_at, now)
+        refs, flags = self.references(command, received_at, now, drawn_at)
         flags |= Flag.ARMED | Flag.SIMULATED
         true_v = self.profile.batteries(self.k * self.config.dt)
         reported_v = true_v
@@ -231,6 +213,7 @@ class EmulatedRobot:
             noise = self._rng.standard_normal(2) * self.profile.battery_noise_std
             reported_v = np.maximum(true_v + noise, 0.0)
         was_fallen = self.fallen
+        self.onboard.begin_period(now, refs)  # updates, rollbacks, the watchdog: at this boundary
         period = self.loop.step(refs, true_v)  # a fallen mast: motors stopped
         if was_fallen:
             flags |= Flag.FALLEN
@@ -238,10 +221,16 @@ class EmulatedRobot:
             self.fall_period = self.k
         telemetry = Telemetry(
             y=period.y, positions=period.positions, U=period.U, motors=period.motors, refs=refs,
-            batteries=reported_v, controller=self.controller_name, flags=flags,
-            last_command_seq=command.seq if command is not None else 0, timestamp=now)
+            batteries=reported_v, controller=self.onboard.name, flags=flags,
+            last_command_seq=command.seq if command is not None else 0, timestamp=now,
+            **self.onboard.fields())
         self.k += 1
         return telemetry
+
+    def take(self, packet) -> None:
+        """An accepted packet of the console's stream other than a command (an update chunk, a
+        rollback request), from the receiver's thread: taken at the next period's start."""
+        self.onboard.take(packet)
 
 
 # ---------------------------------------------------------------------------- configuration
@@ -325,6 +314,10 @@ class EmulatorConfig:
         (:meth:`impairments`).
     stats_json
         Write the command link's counters here at exit (``--stats-json``), or ``None``.
+    watchdog_deg, watchdog_s
+        The watchdog after a controller update (``--watchdog-deg``, ``--watchdog-s``): a
+        |roll| or |pitch| beyond ``watchdog_deg`` within ``watchdog_s`` of the swap rolls back
+        to the previous controller (``app.robot.onboard``; 0 s: off).
     """
 
     telemetry_to: tuple[str, int]
@@ -339,6 +332,8 @@ class EmulatorConfig:
     latency_s: float = 0.0
     jitter_s: float = 0.0
     stats_json: str | None = None
+    watchdog_deg: float = WATCHDOG_DEG
+    watchdog_s: float = WATCHDOG_S
 
     @property
     def impaired(self) -> bool:
@@ -388,6 +383,13 @@ class EmulatorConfig:
         Impairment(self.loss, self.latency_s, self.jitter_s)  # ValueError naming the setting
         if self.stats_json is not None:
             check_output_file(self.stats_json, "stats file")
+        for name, v, lo in (("watchdog limit", self.watchdog_deg, "> 0 deg"),
+                            ("watchdog time", self.watchdog_s, ">= 0 s")):
+            if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                    or v < 0 or (v == 0 and name == "watchdog limit")):
+                raise ValueError(f"{name} must be a finite number {lo}, got {v!r}")
+        if self.watchdog_deg > 90:
+            raise ValueError(f"watchdog limit must be at most 90 deg, got {self.watchdog_deg}")
         return self
 
 
@@ -397,6 +399,14 @@ class RobotEmulator:
 
     Binds the command socket and opens the telemetry socket on construction; :meth:`run` runs
     the loop until ``stop`` is set or the duration is over; :meth:`close` closes the sockets.
+
+    A fixed-rate loop: the target time advances by 10 ms per period, the loop sleeps the
+    remainder, and a period finished after its deadline is counted as missed (the loop then runs
+    the next periods back to back to catch up; more than 0.25 s behind it resynchronises). The
+    telemetry's ``timestamp`` is the emulator's own clock, seconds since it started, read at the
+    start of each period; the heartbeat rule uses the same clock. Everything random (camera noise,
+    battery readings) is seeded: for a given seed the run is deterministic apart from wall-clock
+    timing (which command is seen in which period).
 
     Parameters
     ----------
@@ -414,7 +424,8 @@ class RobotEmulator:
     def __init__(self, config: EmulatorConfig, initial_state=None) -> None:
         self.config = config.validate()
         self.robot = EmulatedRobot(config.profile, config.controller, config.seed,
-                                   initial_state)
+                                   initial_state, watchdog_deg=config.watchdog_deg,
+                                   watchdog_s=config.watchdog_s)
         compile_kernels(self.robot.sim.params)  # before the clock starts, not in period one
         self._t0 = time.monotonic()
         self.periods = 0
@@ -426,7 +437,7 @@ class RobotEmulator:
         self.elapsed = 0.0
         """Emulator clock at the end of the run [s]."""
         host, port = config.telemetry_to
-        self.endpoint = Endpoint(PacketType.COMMAND, config.key)
+        self.endpoint = Endpoint(PacketType.COMMAND, config.key, clock=self.clock)
         """The robot's end of the link, shared by the receiver and the sender."""
         tel_net, cmd_net = config.impairments()
         self.impairments = {"telemetry": tel_net, "commands": cmd_net}
@@ -435,8 +446,9 @@ class RobotEmulator:
                                       impairment=tel_net)  # ValueError: unresolvable host
         try:
             self.receiver = CommandReceiver(config.listen_port, config.listen_host,
-                                            clock=self.clock, endpoint=self.endpoint,
-                                            impairment=cmd_net, realtime=True)
+                                            on_packet=self._on_packet, clock=self.clock,
+                                            endpoint=self.endpoint, impairment=cmd_net,
+                                            realtime=True)
         except OSError as e:
             self.sender.close()
             raise ValueError(f"cannot listen on "
@@ -445,6 +457,11 @@ class RobotEmulator:
         except BaseException:
             self.sender.close()
             raise
+
+    def _on_packet(self, packet, recv_time: float) -> None:
+        """The receiver's thread: updates and rollbacks go to the robot's next period (the
+        commands it reads with ``latest_packet`` at each period's start)."""
+        self.robot.take(packet)
 
     def clock(self) -> float:
         """The emulator's clock: seconds since it was created (monotonic)."""
@@ -465,8 +482,8 @@ class RobotEmulator:
     def link_line(self) -> str:
         """One line on the link's security and network (printed after the ready line)."""
         c = self.config
-        auth = ("commands authenticated (HMAC-SHA256 tags, session-bound)" if c.key is not None
-                else "NOT authenticated (no --key-file)")
+        auth = ("commands authenticated (HMAC-SHA256 tags, session-bound, at most 0.3 s old)"
+                if c.key is not None else "NOT authenticated (no --key-file)")
         net = "no impairment"
         if c.impaired:
             net = (f"lossy network both ways: loss {100 * c.loss:g} %, latency "
@@ -483,10 +500,16 @@ class RobotEmulator:
         if tel is not None:
             net = (f"; the lossy network lost {tel.lost} telemetry packets and {cmd.lost} "
                    f"commands")
+        events = [e[1] for e in self.robot.onboard.events]
+        swaps = ""
+        if events:
+            swaps = (f"; controller updates swapped in: {events.count('update')}, rolled back: "
+                     f"{events.count('rollback')} on request, {events.count('watchdog')} by "
+                     f"the watchdog")
         return (f"RADA robot emulator stopped after {self.elapsed:.1f} s: {self.periods} periods, "
                 f"{self.missed} missed deadlines, {self.sender.sent} telemetry packets sent, "
                 f"{rx.accepted} commands accepted, {rx.dropped_total} dropped"
-                f"{f' ({reasons})' if reasons else ''}, {rx.gaps} lost{net}{fall}")
+                f"{f' ({reasons})' if reasons else ''}, {rx.gaps} lost{net}{swaps}{fall}")
 
     def run(self, stop: threading.Event) -> int:
         """The fixed-rate loop: until ``stop`` is set or the duration is over. Returns 0.
@@ -502,8 +525,8 @@ class RobotEmulator:
             now = self.clock()
             if duration is not None and now >= duration:
                 break
-            command, received_at = receiver.latest()
-            telemetry = robot.period(command, received_at, now)
+            command, received_at, drawn_at = receiver.latest_packet()
+            telemetry = robot.period(command, received_at, now, drawn_at)
             try:
                 sender.send(telemetry)  # a failed sendto is counted by the sender, not raised
             except ValueError:
@@ -538,7 +561,8 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
                  on_ready: Callable[[RobotEmulator], object] | None = None,
                  initial_state=None, quiet: bool = False, *, key: bytes | None = None,
                  loss: float = 0.0, latency_s: float = 0.0, jitter_s: float = 0.0,
-                 stats_json: str | None = None) -> int:
+                 stats_json: str | None = None, watchdog_deg: float = WATCHDOG_DEG,
+                 watchdog_s: float = WATCHDOG_S) -> int:
     """Run the robot emulator until ``duration`` is over, ``stop_event`` is set, or SIGTERM /
     SIGINT arrives (handlers are installed only when called from the main thread).
 
@@ -571,7 +595,7 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
         Test-only: the plant's initial 18-state, e.g. a mast started tilted far.
     quiet
         Do not print the ready, link and summary lines (nor the unkeyed warning).
-    key, loss, latency_s, jitter_s, stats_json
+    key, loss, latency_s, jitter_s, stats_json, watchdog_deg, watchdog_s
         See :class:`EmulatorConfig`.
 
     Returns
@@ -587,7 +611,8 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
     config = EmulatorConfig(telemetry_to=telemetry_to, listen_port=listen_port,
                             profile=profile, seed=seed, duration=duration,
                             listen_host=listen_host, controller=controller, key=key, loss=loss,
-                            latency_s=latency_s, jitter_s=jitter_s, stats_json=stats_json)
+                            latency_s=latency_s, jitter_s=jitter_s, stats_json=stats_json,
+                            watchdog_deg=watchdog_deg, watchdog_s=watchdog_s)
     return run_config(config, stop_event, on_ready, initial_state, quiet)
 
 
@@ -627,8 +652,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
     ``--telemetry-to HOST:PORT`` (required), ``--listen PORT`` (required), ``--profile``
     ideal|reality, ``--seed N``, ``--duration S``, ``--controller`` lqg|pid|lqg-split,
-    ``--key-file FILE``, ``--loss P``, ``--latency MS``, ``--jitter MS``, ``--stats-json FILE``.
-    The addresses, numbers and files are checked by :func:`run_from_args` (``ValueError``), not
+    ``--key-file FILE``, ``--loss P``, ``--latency MS``, ``--jitter MS``, ``--stats-json FILE``,
+    ``--watchdog-deg D``, ``--watchdog-s S``.
+    The addresses, numbers and files are checked by :func:`run` (``ValueError``), not
     by argparse.
     """
     parser.add_argument("--telemetry-to", required=True, metavar="HOST:PORT",
@@ -662,6 +688,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--stats-json", metavar="FILE", default=None,
                         help='write the command link\'s counters at exit: {"accepted": N, '
                              '"dropped": {"<reason>": N, ...}}')
+    parser.add_argument("--watchdog-deg", default=str(WATCHDOG_DEG), metavar="D",
+                        help="after a controller update, roll back to the previous controller "
+                             f"if |roll| or |pitch| passes D degrees (default {WATCHDOG_DEG:g})")
+    parser.add_argument("--watchdog-s", default=str(WATCHDOG_S), metavar="S",
+                        help="... within S seconds of the swap (default "
+                             f"{WATCHDOG_S:g}; 0: no watchdog)")
     return parser
 
 
@@ -724,16 +756,21 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
             stats_json = check_output_file(args.stats_json, "stats file")
         except ValueError as e:
             raise ValueError(f"--stats-json: {e}") from None
+    watchdog_deg = _number(args, "watchdog_deg", "--watchdog-deg")
+    if not 0 < watchdog_deg <= 90:
+        raise ValueError(f"--watchdog-deg: an angle in (0, 90] degrees, got {args.watchdog_deg}")
+    watchdog_s = _number(args, "watchdog_s", "--watchdog-s")
     key = load_key(args.key_file)
     config = EmulatorConfig(telemetry_to=telemetry_to, listen_port=listen_port,
                             profile=args.profile, seed=seed, duration=duration,
                             listen_host=listen_host, controller=args.controller, key=key,
                             loss=loss, latency_s=latency_s, jitter_s=jitter_s,
-                            stats_json=stats_json)
+                            stats_json=stats_json, watchdog_deg=watchdog_deg,
+                            watchdog_s=watchdog_s)
     return config.validate()
 
 
-def run_from_args(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """Run the emulator from parsed :func:`add_arguments` flags; returns the exit code (0).
 
     Raises
