@@ -218,19 +218,28 @@ def _ranks(x: np.ndarray) -> np.ndarray:
     return rankdata(x)
 
 
+def _column(rows: list[dict], key: str) -> np.ndarray:
+    """``key`` of every row as floats, NaN for ``None``."""
+    return np.array([math.nan if r[key] is None else r[key] for r in rows], dtype=float)
+
+
 def sensitivity(rows: list[dict], axes, names) -> dict:
     """{axis: {metric: [[name, rho], ...]}}: Spearman's rank correlation of each quantity that
-    spreads with each metric, largest |rho| first (module docstring)."""
+    spreads with each metric, largest |rho| first (module docstring). Each column is read out
+    of the rows once (the arrays of the runs that have a metric are those a loop over the rows
+    would build)."""
+    cols = {n: np.array([float(r[n]) for r in rows]) for n in names}
     out = {}
     for a in axes:
         out[a] = {}
         for m in METRIC_KEYS:
-            have = [r for r in rows if r[f"{a}.{m}"] is not None]
+            key = f"{a}.{m}"
+            have = np.array([r[key] is not None for r in rows], dtype=bool)
             ranking = []
-            if len(have) >= 3:
-                y = _ranks(np.array([r[f"{a}.{m}"] for r in have], dtype=float))
+            if int(have.sum()) >= 3:
+                y = _ranks(_column(rows, key)[have])
                 for n in names:
-                    x = _ranks(np.array([float(r[n]) for r in have]))
+                    x = _ranks(cols[n][have])
                     if np.ptp(x) > 0 and np.ptp(y) > 0:
                         rho = float(np.corrcoef(x, y)[0, 1])
                         ranking.append([n, rho])
@@ -240,26 +249,27 @@ def sensitivity(rows: list[dict], axes, names) -> dict:
 
 
 def worst(rows: list[dict], axes, n: int = WORST_N) -> list[dict]:
-    """The ``n`` worst runs (module docstring): [{sample, seed, axis, status, score, metrics}]."""
+    """The ``n`` worst runs (module docstring): [{sample, seed, axis, status, score, metrics}].
+    The percentile ranks of all runs at once: the same floats, summed over the metrics in
+    their order and divided by their count, as ``numpy.mean`` of each run's seven."""
     runs = []
     for a in axes:
-        ok = [r for r in rows if r[f"{a}.status"] == "ok"]
-        pct = {}
+        ok = np.array([r[f"{a}.status"] == "ok" for r in rows], dtype=bool)
+        total = np.zeros(len(rows))
         for m in METRIC_KEYS:
-            v = _finite(r[f"{a}.{m}"] for r in ok)
-            pct[m] = np.sort(v)
-        for r in rows:
-            if r[f"{a}.status"] != "ok":
-                score = 2.0 + 1.0 / (1.0 + float(r[f"{a}.fall_s"]))  # earlier falls worse
+            v = _column(rows, f"{a}.{m}")
+            s = np.sort(v[ok & np.isfinite(v)])
+            rank = (np.ones(len(rows)) if s.size == 0 else
+                    np.where(np.isnan(v), 1.0,
+                             np.searchsorted(s, v, side="right").astype(float) / s.size))
+            total = total + rank
+        score = total / len(METRIC_KEYS)
+        for i, r in enumerate(rows):
+            if ok[i]:
+                runs.append((float(score[i]), r, a))
             else:
-                ranks = []
-                for m in METRIC_KEYS:
-                    v = r[f"{a}.{m}"]
-                    s = pct[m]
-                    ranks.append(1.0 if v is None or s.size == 0
-                                 else float(np.searchsorted(s, v, side="right")) / s.size)
-                score = float(np.mean(ranks))
-            runs.append((score, r, a))
+                runs.append((2.0 + 1.0 / (1.0 + float(r[f"{a}.fall_s"])), r, a))  # earlier
+                # falls worse
     runs.sort(key=lambda e: (-e[0], e[1]["sample"], e[2]))
     return [{"sample": int(r["sample"]), "seed": int(r["seed"]), "axis": a,
              "status": r[f"{a}.status"], "score": score,

@@ -89,6 +89,60 @@ def test_falls_count_against_the_success_rate_and_lead_the_worst(params):
     assert all(r["x.rise_s"] is None and r["x.fall_s"] > 1.0 for r in fell)
 
 
+def _reference_summary(rows, axes, names):
+    """The sensitivities and the worst runs' scores, a loop over the rows per figure."""
+    import numpy as np
+    from scipy.stats import rankdata
+    sens, scores = {}, []
+    for a in axes:
+        for m in METRIC_KEYS:
+            have = [r for r in rows if r[f"{a}.{m}"] is not None]
+            y = rankdata(np.array([r[f"{a}.{m}"] for r in have], dtype=float))
+            for n in names:
+                x = rankdata(np.array([float(r[n]) for r in have]))
+                if len(have) >= 3 and np.ptp(x) > 0 and np.ptp(y) > 0:
+                    sens[(a, m, n)] = float(np.corrcoef(x, y)[0, 1])
+        ok = [r for r in rows if r[f"{a}.status"] == "ok"]
+        pct = {m: np.sort([r[f"{a}.{m}"] for r in ok if r[f"{a}.{m}"] is not None
+                           and math.isfinite(r[f"{a}.{m}"])]) for m in METRIC_KEYS}
+        for r in rows:
+            if r[f"{a}.status"] != "ok":
+                scores.append((2.0 + 1.0 / (1.0 + float(r[f"{a}.fall_s"])), r["sample"], a))
+                continue
+            ranks = [1.0 if r[f"{a}.{m}"] is None or pct[m].size == 0 else
+                     float(np.searchsorted(pct[m], r[f"{a}.{m}"], side="right")) / pct[m].size
+                     for m in METRIC_KEYS]
+            scores.append((float(np.mean(ranks)), r["sample"], a))
+    scores.sort(key=lambda e: (-e[0], e[1], e[2]))
+    return sens, scores
+
+
+def test_the_summary_is_the_loop_over_the_rows_to_the_bit(params):
+    """Sensitivities and worst runs read column by column equal the loop over the rows: real
+    rows with falls and metrics never met, then the same rows with holes punched at random."""
+    import random
+    u = Uncertainty.from_text('[camera.delay]\ndist = "choice"\nvalues = [0, 1, 12]\n'
+                              '[params.mu_rx]\ndist = "uniform"\nlow = 0.08\nhigh = 0.2\n',
+                              nominal=params)
+    spec = SweepSpec(u).validate()
+    rows = run_samples(spec, range(24))
+    assert any(r["fallen"] for r in rows) and not all(r["fallen"] for r in rows)
+    rng = random.Random(3)
+    holed = [dict(r) for r in rows]
+    for r in holed:
+        for a in spec.axes:
+            for m in METRIC_KEYS:
+                if rng.random() < 0.2:
+                    r[f"{a}.{m}"] = None
+    for case in (rows, holed):
+        s = summarize(spec, case, worst_n=len(case) * 2)
+        sens, scores = _reference_summary(case, spec.axes, spec.uncertainty.varied)
+        got = {(a, m, n): rho for a in spec.axes for m in METRIC_KEYS
+               for n, rho in s["sensitivity"][a][m]}
+        assert got == sens
+        assert [(w["score"], w["sample"], w["axis"]) for w in s["worst"]] == scores
+
+
 @pytest.mark.parametrize("suffix", [".parquet", ".csv"])
 def test_results_files_keep_rows_and_sweep_and_replay_exactly(tmp_path, thesis_spec, suffix):
     rows = run_samples(thesis_spec, range(3, 7))
