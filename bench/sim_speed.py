@@ -33,7 +33,8 @@ for the sweep's RK4 at 2 x 5 ms and the batch's SSPRK(4,3) at one 10 ms step: th
 the loop without the plant's integration (the state held; the rest is the plant), and without
 the controller's update or the noise draws besides (a copy of the loop's steps, switched off
 one by one), against the floating-point work of a period (``FLOPS``, counted from the code:
-``docs/measurements.md``).
+``docs/measurements.md``) and the time of its sines, cosines and exponentials alone (a
+compiled loop of independent calls).
 
     python bench/sim_speed.py [--json] [--batch N] [--repeat K]
     python bench/sim_speed.py --split [--json] [--batch 200] [--repeat 5]
@@ -150,6 +151,14 @@ def split(n: int, repeat: int) -> dict:
                            u_nom, offset, bat, dt, nsub, method, std, RNG[r], delay,
                            fall_limit, out_y[r], plant, ctrl, noisy)
 
+    @njit
+    def libm(n, x0):  # independent calls, as a derivative's: the throughput of sin, cos, exp
+        acc, x = 0.0, x0
+        for _ in range(n):
+            x = x * 0.9999 + 1e-4
+            acc += np.sin(x) + np.cos(x) + np.exp(-x)
+        return acc
+
     p = parameter_set()
     lc = cl.LinearController.of(registry.build("lqg", p, role="scenario"))
     refs = thesis_references("x")
@@ -182,6 +191,14 @@ def split(n: int, repeat: int) -> dict:
                     "transcendentals": FLOPS[key]["transcendental"] + 2}
         out[key]["rest_ns"] = (out[key]["loop_ns"] - out[key]["plant_ns"]
                                - out[key]["controller_ns"] - out[key]["noise_ns"])
+    libm(10, 0.1)
+    m = 2_000_000
+    c0 = time.process_time()
+    libm(m, 0.1)
+    call_ns = (time.process_time() - c0) / (3 * m) * 1e9
+    for r in out.values():
+        r["libm_call_ns"] = call_ns
+        r["libm_ns"] = call_ns * r["transcendentals"]
     return out
 
 
@@ -206,7 +223,8 @@ def main() -> int:
             print(f"{key:<11}: loop {r['loop_ns']:6.0f} = plant {r['plant_ns']:5.0f} + "
                   f"controller {r['controller_ns']:4.0f} + noise {r['noise_ns']:3.0f} + rest "
                   f"{r['rest_ns']:4.0f}; {r['flops']} flops and {r['transcendentals']} "
-                  f"sin/cos/exp a period: {r['flops'] / r['loop_ns']:.2f} flops per ns")
+                  f"sin/cos/exp a period: {r['flops'] / r['loop_ns']:.2f} flops per ns; the "
+                  f"sin/cos/exp alone {r['libm_ns']:.0f} ns ({r['libm_call_ns']:.1f} ns a call)")
         return 0
 
     import control

@@ -18,7 +18,9 @@ Anchor, in the same run: ``rollouts_s``, the compiled batch of the sweep's rollo
   cores); goal: under 0.5 s on an idle machine;
 * ``dask_s``: the same sweep on a real ``dask scheduler`` with ``--workers`` ``dask worker``
   processes on this machine (one thread each; started and warmed before the clock starts), and
-  ``identical``: every row of the two runs equal.
+  ``identical``: every row of the two runs equal; and a task's data (its spec and robots in,
+  the bytes of a robot's row out, as pickled) and this process's peak memory, for
+  ``docs/scale.md``.
 
 Each gives the aggregate real-time factor (``*_rtf``: simulated seconds per wall second, 20 s
 per run, two runs per robot); goal for the command: 10 000 x on two cores. ``--repeat`` runs
@@ -147,6 +149,8 @@ def main() -> int:
     ap.add_argument("--console-robots", type=int, default=200, help="0: no console row")
     args = ap.parse_args()
 
+    import pickle
+    import resource
     import tempfile
 
     from app.studies import engine as eng
@@ -199,6 +203,12 @@ def main() -> int:
             finally:
                 stop(procs)
         rows_dask = sorted((r for p in run.results for r in p), key=lambda r: r["sample"])
+        # the data of a task as pickle carries it (Dask's own framing adds little): its spec
+        # and chunk in, its rows out
+        task_in = len(pickle.dumps((spec, list(chunks(n, eng.DASK_CHUNK)[0]))))
+        out.update(dask_task_in_bytes=task_in, dask_tasks=len(run.results),
+                   dask_row_bytes=len(pickle.dumps(rows_dask)) / n,
+                   client_maxrss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
         out.update(dask_s=run.seconds, dask_rtf=sim_s / run.seconds,
                    dask_robots_per_s=n / run.seconds, dask_workers=args.workers,
                    dask_vs_rollouts=run.seconds / best["rollouts"],
@@ -229,6 +239,10 @@ def main() -> int:
         print(f"{'Dask':<22}: {out['dask_s']:7.2f} s  ({out['dask_rtf']:7.0f} x; "
               f"{args.workers} workers on loopback; {out['dask_vs_rollouts']:.2f} x the anchor); "
               f"identical rows: {'yes' if out['identical'] else 'NO'}")
+        print(f"{'  its data':<22}: {out['dask_tasks']} tasks of {eng.DASK_CHUNK} robots, "
+              f"{out['dask_task_in_bytes'] / 1e3:.1f} kB in each, "
+              f"{out['dask_row_bytes']:.0f} B a robot's row out; this process's peak RSS "
+              f"{out['client_maxrss_mb']:.0f} MB")
     return 0
 
 
