@@ -530,7 +530,10 @@ class HardwareCore:
             resets=self.resets, rate=1.0, refused=self.refused,
             update=self.update.status(self._clock()) if self.update is not None else None,
             controller_id=self.real.controller_id if self.real is not None else 0,
-            controller_since=self.real.swap_time if self.real is not None else None)
+            controller_since=self.real.swap_time if self.real is not None else None,
+            script=teleop.script_status,
+            input_source=teleop.input.source if teleop.input_active else "",
+            input_pad=teleop.input_pad)
 
     def close(self) -> None:
         """A last zero-velocity command (heading held), then silence: the robot's heartbeat

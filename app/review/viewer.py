@@ -10,7 +10,9 @@ into one temporary recording with each run under its own prefix and plots that o
 
 Without a display (no ``DISPLAY``, ``WAYLAND_DISPLAY`` or ``WAYLAND_SOCKET`` on Linux: a lab
 server, a container, an SSH session) the web viewer is served on 127.0.0.1 instead of a
-window, and one line says which URL to open and which ports to tunnel.
+window, and one line says which URL to open and which ports to tunnel. Of the viewer's own
+log only its warnings and errors are shown, without colour codes (its start-up lines are not
+the user's business).
 
 :func:`review` runs the ``rerun`` binary itself in its own process group (the ``.venv/bin/rerun``
 entry point is a Python wrapper whose child survives killing it), so Ctrl-C or SIGTERM ends the
@@ -145,16 +147,38 @@ def viewer_url_line(url: str) -> str:
             f"machine tunnel the ports first: ssh {tunnel} THIS_HOST, then open the same URL)")
 
 
+_LOG_LINE = re.compile(r"^\S+Z\s+(TRACE|DEBUG|INFO|WARN|ERROR)\s+(\S+?):\s?(.*)$")
+
+
+def viewer_log_line(line: str) -> str | None:
+    """What ``rada review`` shows of one line of the viewer's log: nothing of its ``INFO`` and
+    finer lines (its start-up chatter), the others as ``rerun: LEVEL message`` without its
+    colour codes and time stamp; a line that is not a log line (a panic) as it is, without
+    colour codes."""
+    plain = _ANSI.sub("", line).rstrip("\n")
+    m = _LOG_LINE.match(plain)
+    if m is None:
+        return plain if plain.strip() else None
+    level, _module, message = m.groups()
+    if level in ("TRACE", "DEBUG", "INFO"):
+        return None
+    return f"rerun: {level.lower()}: {message}"
+
+
 def _forward(stream) -> None:
-    """Copy the viewer's stderr to ours; print the URL line once rerun names it."""
+    """The viewer's stderr: print the URL line once rerun names it, and its warnings and
+    errors (:func:`viewer_log_line`)."""
     for line in stream:
-        with contextlib.suppress(OSError, ValueError):
-            sys.stderr.write(line)
-            sys.stderr.flush()
         h = _HOSTING.search(_ANSI.sub("", line))
         if h:
             with contextlib.suppress(OSError, ValueError):
                 print(viewer_url_line(h.group(1)), flush=True)
+            continue
+        shown = viewer_log_line(line)
+        if shown is not None:
+            with contextlib.suppress(OSError, ValueError):
+                sys.stderr.write(shown + "\n")
+                sys.stderr.flush()
 
 
 def review(path: str | Sequence[str], web: bool = False, port: int | None = None, *,
@@ -223,19 +247,46 @@ def review(path: str | Sequence[str], web: bool = False, port: int | None = None
               file=sys.stderr, flush=True)
     tmp = None
     try:
+        tmp = tempfile.mkdtemp(prefix="rada-review-")
         if runs is not None:
-            tmp = tempfile.mkdtemp(prefix="rada-review-")
             combined = os.path.join(tmp, "+".join(r.label for r in runs)[:120] + ".rrd")
             print(f"rada review: {len(runs)} runs side by side "
                   f"({', '.join(f'/{r.label} = {r.files[0]}' for r in runs)}), {alignment}",
                   file=sys.stderr, flush=True)
             combine(runs, combined)
             files = [combined]
+        else:
+            files = files + with_degrees(files, tmp)
         return _run_viewer(review_command(files, web, port, grpc_port), web,
                            open_browser and display)
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def with_degrees(files: list[str], folder: str) -> list[str]:
+    """The companion of one run's ``files`` with its angles in degrees and the blueprint that
+    draws them (``app.review.degrees``), written in ``folder``: the files to open beside the
+    run's. A run whose angles cannot be read again is opened as it is, in radians, saying so."""
+    from app.review.degrees import write_blueprint, write_companion
+    companion = os.path.join(folder, "degrees.rrd")
+    blueprint = os.path.join(folder, "review.rbl")
+
+    def progress(text: str) -> None:
+        print(f"rada review: the angles in degrees: {text}", file=sys.stderr, flush=True) \
+            if text != "100 %" else None
+
+    try:
+        info = write_companion(files, companion, progress)
+        write_blueprint(blueprint, info["mode"], info["application_id"])
+    except ValueError as e:
+        print(f"rada review: note: the angles stay in radians ({e})", file=sys.stderr,
+              flush=True)
+        return []
+    print(f"rada review: the angles in degrees ({info['series']} series, "
+          f"{info['seconds']:.1f} s; the recording stays in radians)", file=sys.stderr,
+          flush=True)
+    return [companion, blueprint]
 
 
 def _run_viewer(cmd: list[str], web: bool, open_browser: bool) -> int:
@@ -255,12 +306,10 @@ def _run_viewer(cmd: list[str], web: bool, open_browser: bool) -> int:
     reader: threading.Thread | None = None
     try:
         proc = subprocess.Popen(cmd, env=env, start_new_session=True,
-                                stderr=subprocess.PIPE if web else None,
-                                text=True if web else None, errors="replace" if web else None)
-        if web:
-            reader = threading.Thread(target=_forward, args=(proc.stderr,),
-                                      name="rada-review-stderr", daemon=True)
-            reader.start()
+                                stderr=subprocess.PIPE, text=True, errors="replace")
+        reader = threading.Thread(target=_forward, args=(proc.stderr,),
+                                  name="rada-review-stderr", daemon=True)
+        reader.start()
         return proc.wait()
     except KeyboardInterrupt:
         if proc is not None:
