@@ -49,16 +49,21 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The whole ``rada`` parser: one sub-parser per entry of :data:`COMMANDS`."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``rada`` parser: one sub-parser per entry of :data:`COMMANDS`, each with its flags
+    when ``command`` is ``None`` (the whole parser), else only ``command``'s: a command's
+    module, and what its flags need (the model, the controllers, the console), is imported only
+    when that command runs, which ``rada --help``, ``rada params`` or ``rada keygen`` need not
+    pay (``tests/test_startup.py``)."""
     ap = _Parser(prog="rada", description="RADA console: simulate, tune, drive and review the "
                  "2-DOF pendulum on an omnidirectional robot.")
     sub = ap.add_subparsers(dest="command", parser_class=_Parser)
     for name, module, help in COMMANDS:
-        command = importlib.import_module(module)
         sp = sub.add_parser(name, help=help)
-        command.add_arguments(sp)
-        sp.set_defaults(func=command.run)
+        if command is None or command == name:
+            cmd = importlib.import_module(module)
+            cmd.add_arguments(sp)
+            sp.set_defaults(func=cmd.run)
     return ap
 
 
@@ -67,9 +72,9 @@ def main(argv: list[str] | None = None) -> int:
     runtime.setup()  # before any command imports numpy
     argv = sys.argv[1:] if argv is None else argv
     try:
-        ap = build_parser()
         if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
             argv = ["sim", *argv]  # plain `rada` is `rada sim`
+        ap = build_parser(argv[0])  # only that command's flags
         args = ap.parse_args(argv)
         if args.command is None:
             ap.print_help()

@@ -28,6 +28,7 @@ import numpy as np
 from numba import njit, prange
 
 from controllers.mixing import Mixer, Mixing, continue_command
+from controllers.sample import Sample, frozen
 from rada_model import dynamics as dyn
 from rada_model import noise as nz
 from rada_model.names import N_ACT, N_STATE, Actuator, Input, LinState, Output
@@ -49,49 +50,6 @@ from rada_model.simulator import compile_kernels as compile_plant_kernels
 
 
 # ---------------------------------------------------------------------------- one period
-@dataclass(frozen=True)
-class Sample:
-    """One source's view of the robot over one period (a simulation, the shadow simulation or
-    the robot's telemetry).
-
-    Attributes
-    ----------
-    t : float
-        The period's start [s].
-    y : ndarray, shape (5,)
-        Measured outputs (phi, theta, psi [rad], xdot, ydot [m/s]), eq. 6.10.
-    positions : ndarray, shape (2,)
-        Measured x, y [m].
-    U : ndarray, shape (5,)
-        Commands U (u_phi, u_theta, u_psi, u_x, u_y), eq. 6.2 [PWM].
-    motors : ndarray, shape (8,)
-        Motor commands after mixing (u1..u4, uw1..uw4), eq. 3.37 [PWM].
-    state : ndarray, shape (18,) or None
-        The plant's full state (``rada_model.names.State``) for a simulation; ``None`` for the
-        real robot, which reports only what it measures.
-    batteries : ndarray, shape (2,) or None
-        (V_quad, V_bat) [V].
-    status : str
-        ``'ok'``, ``'fallen'`` or ``'diverged'`` (the robot: ``'ok'`` or ``'fallen'``).
-    """
-
-    t: float
-    y: np.ndarray
-    positions: np.ndarray
-    U: np.ndarray
-    motors: np.ndarray
-    state: np.ndarray | None = None
-    batteries: np.ndarray | None = None
-    status: str = "ok"
-
-
-def frozen(a) -> np.ndarray:
-    """A read-only float copy (what a published sample holds)."""
-    arr = np.array(a, dtype=float)
-    arr.setflags(write=False)
-    return arr
-
-
 class ClosedLoop:
     """One controller flying one simulated plant, a period per :meth:`step`.
 
@@ -249,7 +207,7 @@ class LinearController:
 
 
 @njit(cache=True)
-def _mix_into(Uc, psi, yaw_mixing, u_nom, offset, rx, ry, a):
+def mix_into(Uc, psi, yaw_mixing, u_nom, offset, rx, ry, a):
     """Eq. 3.37 at yaw ``psi`` (``yaw_mixing``) or eq. 5.1 into ``a[0:8]``."""
     ux = Uc[Input.X] + offset * np.sign(rx)
     uy = Uc[Input.Y] + offset * np.sign(ry)
@@ -271,13 +229,16 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
 
     ``MT`` is the controller ``[[A, B], [C, D]]`` transposed (``LinearController.stacked_T``):
     one pass over its rows, each a contiguous vector of x_c+ and U coefficients, does the whole
-    update (and vectorises). ``bat`` is (1 or periods, 2): the batteries of every period. The
+    update (and vectorises); four rows at a time, so that each output is loaded and stored once
+    per four terms, which it still adds one after the other, in the order of the rows (the
+    same sums to the bit). ``bat`` is (1 or periods, 2): the batteries of every period. The
     camera noise (standard deviations ``noise_std``) is drawn from the stream state ``rng``
     (``rada_model.noise``) as the periods go. After a fall the motors stop (zero commands)."""
     n_steps = refs.shape[0]
     nc = xc.shape[0]
     nz_ = MT.shape[0]  # nc + 10 inputs (r, y)
     no = MT.shape[1]  # nc + 5 outputs (x_c+, U)
+    nz4 = nz_ - nz_ % 4
     z = np.zeros(nz_)
     acc = np.zeros(no)
     work = np.zeros((5, s.shape[0]))
@@ -300,22 +261,29 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
             z[nc + 5 + i] = y[i]
         for i in range(no):
             acc[i] = 0.0
-        for j in range(nz_):
-            zj = z[j]
+        for j in range(0, nz4, 4):
+            z0, z1, z2, z3 = z[j], z[j + 1], z[j + 2], z[j + 3]
+            m0, m1, m2, m3 = MT[j], MT[j + 1], MT[j + 2], MT[j + 3]
             for i in range(no):
-                acc[i] += MT[j, i] * zj
+                acc[i] = (((acc[i] + m0[i] * z0) + m1[i] * z1) + m2[i] * z2) + m3[i] * z3
+        for j in range(nz4, nz_):
+            zj = z[j]
+            m = MT[j]
+            for i in range(no):
+                acc[i] += m[i] * zj
         for i in range(nc):
             xc[i] = acc[i]
         for i in range(5):
             Uc[i] = acc[nc + i] + uff[k, i]
-        out_y[k, :] = y[:5]
-        out_u[k, :] = Uc
+            out_y[k, i] = y[i]
+            out_u[k, i] = Uc[i]
         if rec_s:
-            out_s[k, :] = s
+            for i in range(s.shape[0]):
+                out_s[k, i] = s[i]
         kb = k if per_period_bat else 0
         a[Actuator.V_QUAD] = bat[kb, 0]
         a[Actuator.V_BAT] = bat[kb, 1]
-        _mix_into(Uc, y[Output.PSI], yaw_mixing, u_nom, offset, refs[k, Output.XDOT],
+        mix_into(Uc, y[Output.PSI], yaw_mixing, u_nom, offset, refs[k, Output.XDOT],
                   refs[k, Output.YDOT], a)
         dyn.advance(s, a, pk, k * dt, dt, nsub, method, work)
         code = plant_status(s, fall_limit)
@@ -616,7 +584,7 @@ def reference_rollout(params: Params, controller, refs: np.ndarray,
         Uc = Cc @ xc + Dc @ v + uff[k]
         xc = Ac @ xc + Bc @ v
         out_y[k], out_u[k], out_s[k] = m[:5], Uc, s
-        _mix_into(Uc, m[Output.PSI], lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom,
+        mix_into(Uc, m[Output.PSI], lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom,
                   lc.mixer.sign_offset, refs[k, Output.XDOT], refs[k, Output.YDOT], a)
         sol = solve_ivp(f, (k * config.dt, (k + 1) * config.dt), s, method="DOP853",
                         rtol=rtol, atol=atol)
@@ -634,9 +602,10 @@ def compile_all_kernels(params: Params | None = None) -> None:
     """Compile every kernel of the plant and the loop now (or load them from numba's cache):
     the plant's (:func:`rada_model.simulator.compile_kernels`), then a rollout and a batch of
     two periods on ``params`` (default: the parameter set of Table 4.5) with a controller of
-    zeros. Each process that needs a kernel that no other process has cached yet compiles it
-    itself (``docs/measurements.md``: seconds of a core): a program that starts several at once
-    (the test suite) calls this first, once."""
+    zeros, and the step metrics' (``controllers.metrics.compile_kernels``). Each process that
+    needs a kernel that no other process has cached yet compiles it itself
+    (``docs/measurements.md``: seconds of a core): a program that starts several at once (the
+    test suite) calls this first, once."""
     if params is None:
         from rada_model.parameter_sets import parameter_set
         params = parameter_set()
@@ -646,6 +615,8 @@ def compile_all_kernels(params: Params | None = None) -> None:
     refs = np.zeros((2, 5))
     rollout(params, lc, refs)
     rollout_batch(params, lc, refs, n=2)
+    from controllers.metrics import compile_kernels as compile_metric_kernels
+    compile_metric_kernels()
 
 
 __all__ = ["BatchRollout", "ClosedLoop", "DIVERGED", "LinearController", "Rollout", "Sample",

@@ -1,22 +1,23 @@
 """Step-test metrics of thesis chapter 5.5.2, from time series of velocity and mast angle.
 
 For a step of the velocity reference to ``v_ref`` at ``t_step`` and back to 0 at ``t_stop``
-(:data:`METRIC_KEYS`):
+(:data:`METRIC_KEYS`, each as the thesis defines it): ``rise_s`` and ``stop_s``, the time until
+the velocity enters and stays within 5 % of ``v_ref`` of its new reference; ``overshoot_mps``;
+``peak_accel_deg`` and ``peak_stop_deg``, the largest |angle| (pitch for x, roll for y) of each
+disturbance; ``reject_accel_s`` and ``reject_stop_s``, the time from the disturbance's start
+until the angle stays within 1 % of that disturbance's peak. ``None`` where never met.
 
-* ``rise_s`` (``stop_s``): from the step (stop) until the velocity stays within 5 % of v_ref (0);
-* ``overshoot_mps``: the largest velocity above v_ref before the stop (0 if none);
-* ``peak_accel_deg`` (``peak_stop_deg``): the largest |angle| (pitch for x, roll for y) after the
-  step, before the stop (after the stop);
-* ``reject_accel_s``, ``reject_stop_s``: from the step (the stop) until the angle has decayed to 1 %
-  of that disturbance's peak (the disturbance rejection time of 5.5.2).
-
-A metric never met within the record is ``None``. Angles are in degrees here (the user's edge);
-inputs are SI. Everything here is a pure function of its arguments. Measured signals are not the
-ideal curves the definitions assume (camera noise larger than the 5 % band, a mast that never stands
-still to 1 % of its peak), so :func:`step_metrics` applies one method to measured and noiseless
-records alike: per-window zero-phase smoothing, a noise floor from the data, band times with
-hysteresis, and rejection times from a fitted decay (its Notes). :data:`RAW` switches it off;
-``docs/compare.md`` gives the figures; :func:`fit_percent` is MATLAB's ``compare`` fit.
+A record whose sample-to-sample noise is far below the bands (a simulation without camera
+noise) is measured on its raw samples: the definitions exactly. A noisy one is smoothed first
+(zero-phase Savitzky-Golay), and each band time is then an *estimate* of the definition's
+figure, with its standard uncertainty in an extra key (:data:`UNCERTAINTY_KEYS`; 0 for a
+noise-free record): no estimator both equals the definition on clean records and stays within
+the 0.3 s of a noisy one where the response runs along the 1 % band. ``docs/compare.md`` ("The
+metrics on real data") gives the method and its figures. The method runs compiled
+(``controllers.metric_kernels``): :func:`step_metrics_batch` measures N records at once over
+the cores, each exactly as :func:`step_metrics` measures it alone (which is the batch of one);
+sweeps, tuning and the console's Monte Carlo measure their batches so. Everything here is
+pure. :func:`fit_percent` is the fit figure of MATLAB's ``compare``.
 """
 
 from __future__ import annotations
@@ -29,166 +30,304 @@ import numpy as np
 
 METRIC_KEYS = ("rise_s", "stop_s", "overshoot_mps", "peak_accel_deg", "peak_stop_deg",
                "reject_accel_s", "reject_stop_s")
+UNCERTAINTY_KEYS = {"rise_s": "rise_sd_s", "stop_s": "stop_sd_s",
+                    "reject_accel_s": "reject_accel_sd_s", "reject_stop_s": "reject_stop_sd_s"}
+"""The band times' standard uncertainties [s], extra keys of :func:`step_metrics` (``None``
+where the figure is): 0 for a noise-free record, where each figure is the definition."""
 
 
 @dataclass(frozen=True)
 class MetricSettings:
-    """The method's parameters (:func:`step_metrics`, Notes). Times in seconds.
+    """The method's parameters (``docs/compare.md``, "The metrics on real data"). Times in s.
 
     Attributes
     ----------
     velocity_window_s, angle_window_s : float
-        Savitzky-Golay window of the velocity and of the angle; 0 for none.
+        Savitzky-Golay window of a noisy velocity (band times, overshoot) and angle (peaks);
+        0 for none.
+    reject_window_s : float
+        Window of a noisy angle for the rejection times (the slow tail where the 1 % band is
+        crossed); 0 for none.
     polyorder : int
-        Polynomial order of the Savitzky-Golay filter.
+        Polynomial order of the Savitzky-Golay filters.
     quiet_s : float
-        Length of the end of each window counted as quiet for the noise floor.
+        Length of the end of each window counted as quiet for the noise floors.
     hysteresis : float
-        Noise floors of the smoothed velocity a sample must leave the band by to count as out.
+        Noise floors a noisy velocity must leave its band by to count as outside.
+    reject_hysteresis : float
+        Noise floors a noisy angle must leave the 1 % band by to count as outside.
+    noise_free : float
+        A signal whose sample-to-sample noise is below this fraction of its band is measured
+        on its raw samples (the band is resolved sample by sample).
     rejection : str
-        ``"fit"`` (the fitted decay) or ``"direct"`` (|angle| sample by sample, the thesis's
-        definition on the raw record).
-    envelope_s : float
-        Window of the moving mean square of the angle.
-    fit_levels : tuple of float
-        Lowest and highest envelope level of the fit, relative to the envelope's maximum.
-    resolve : float
-        Noise floors the envelope must exceed for a level to be used.
-    plateau_s : float
-        A jump of the settling time between neighbouring levels longer than this ends the fit.
-    n_levels : int
-        Levels of the fit (log-spaced).
+        ``"estimate"`` (smoothed, as above) or ``"direct"`` (|angle| sample by sample).
     """
 
     velocity_window_s: float = 0.35
     angle_window_s: float = 0.21
+    reject_window_s: float = 3.01
     polyorder: int = 3
     quiet_s: float = 1.0
     hysteresis: float = 3.0
-    rejection: str = "fit"
-    envelope_s: float = 1.0
-    fit_levels: tuple[float, float] = (0.05, 0.5)
-    resolve: float = 2.0
-    plateau_s: float = 0.8
-    n_levels: int = 40
+    reject_hysteresis: float = 1.0
+    noise_free: float = 0.01
+    rejection: str = "estimate"
 
     def validate(self) -> "MetricSettings":
-        nums = (self.velocity_window_s, self.angle_window_s, self.quiet_s, self.hysteresis,
-                self.envelope_s, self.resolve, self.plateau_s)
+        nums = (self.velocity_window_s, self.angle_window_s, self.reject_window_s,
+                self.quiet_s, self.hysteresis, self.reject_hysteresis,
+                self.noise_free)
         if not all(math.isfinite(x) and x >= 0 for x in nums):
-            raise ValueError("metric settings: windows, hysteresis, resolve and plateau must be "
-                             "finite and non-negative")
+            raise ValueError("metric settings: windows, hysteresis and noise_free must be finite "
+                             "and non-negative")
         if int(self.polyorder) != self.polyorder or self.polyorder < 0:
             raise ValueError(f"polyorder must be a non-negative integer, got {self.polyorder!r}")
-        if self.rejection not in ("fit", "direct"):
-            raise ValueError(f"rejection must be 'fit' or 'direct', got {self.rejection!r}")
-        lo, hi = self.fit_levels
-        if not 0 < lo < hi <= 1:
-            raise ValueError(f"fit_levels must satisfy 0 < low < high <= 1, got {self.fit_levels}")
-        if int(self.n_levels) != self.n_levels or self.n_levels < 3:
-            raise ValueError(f"n_levels must be an integer >= 3, got {self.n_levels!r}")
+        if self.rejection not in ("estimate", "direct"):
+            raise ValueError(f"rejection must be 'estimate' or 'direct', got "
+                             f"{self.rejection!r}")
         return self
 
 
 DEFAULT_SETTINGS = MetricSettings()
-RAW = MetricSettings(velocity_window_s=0.0, angle_window_s=0.0, hysteresis=0.0,
-                     rejection="direct")
-"""The definitions applied to the raw samples (no smoothing, no noise floor, no fit)."""
+RAW = MetricSettings(velocity_window_s=0.0, angle_window_s=0.0, reject_window_s=0.0,
+                     hysteresis=0.0, reject_hysteresis=0.0, rejection="direct")
+"""The definitions applied to the raw samples, noisy or not (no smoothing, no noise floor)."""
 
 
 # ---------------------------------------------------------------------------- pieces
-# The three scipy functions of the method, computed as scipy computes them (the same operations
-# in the same order, so the results are identical to the last bit; tests/test_metrics_fast.py)
-# without their per-call overheads (argument inspection, coefficient fits), which made up two
-# thirds of a step test's metrics: sweeps and tuning compute thousands.
+# The method runs compiled (``controllers.metric_kernels``, imported on first use: numba and
+# scipy take a second to import, which a command that computes no metric does not pay). What
+# stays here prepares a record's windows and filters and turns the kernel's raw numbers into the
+# metrics; the pieces below are the kernel's, callable on arrays.
+def _kernels():
+    from controllers import metric_kernels
+    return metric_kernels
+
+
 @functools.lru_cache(maxsize=64)
 def _savgol_coeffs(n: int, order: int) -> np.ndarray:
-    from scipy.signal import savgol_coeffs  # heavy to import: only once metrics are computed
-    c = savgol_coeffs(n, order)
+    """``scipy.signal.savgol_coeffs(n, order)`` for an odd ``n``, computed as scipy computes it
+    (the same least-squares problem, solved by the same ``scipy.linalg.lstsq``), without
+    importing ``scipy.signal`` (0.7 s, or seconds in a busy hour)."""
+    from scipy.linalg import lstsq
+    h = n // 2
+    x = np.arange(-h, n - h, dtype=float)[::-1]
+    A = x ** np.arange(order + 1, dtype=float).reshape(-1, 1)
+    y = np.zeros(order + 1)
+    y[0] = 1.0
+    c = lstsq(A, y, cond=np.finfo(float).eps * max(A.shape))[0]
     c.setflags(write=False)
     return c
 
 
+def _filter_size(size: int, dt: float, window_s: float, order: int) -> int:
+    """The Savitzky-Golay window over ``window_s`` for a window of ``size`` samples: an odd
+    number of samples, at most the window's; 0 (no smoothing) when it holds no more samples
+    than ``order``."""
+    n = int(round(window_s / dt)) | 1
+    n = min(n, size if size % 2 else size - 1)
+    return 0 if n <= order else n
+
+
+def _filter(n: int, order: int) -> tuple[np.ndarray, int]:
+    """The kernel's form of a filter of ``n`` taps: the reversed coefficients and whether
+    scipy takes its symmetric form for them."""
+    w = np.ascontiguousarray(_savgol_coeffs(n, order)[::-1])
+    return w, _kernels().symmetric_filter(w)
+
+
 def _savgol(x: np.ndarray, n: int, order: int) -> np.ndarray:
-    """``scipy.signal.savgol_filter(x, n, order, mode="mirror")``."""
-    from scipy.ndimage import convolve1d  # heavy to import: only once metrics are computed
-    return convolve1d(np.asarray(x, dtype=float), _savgol_coeffs(n, order), mode="mirror")
+    """``scipy.signal.savgol_filter(x, n, order, mode="mirror")`` of a 1-D array."""
+    k = _kernels()
+    x = np.ascontiguousarray(x, dtype=float)
+    w, sym = _filter(n, order)
+    out = np.empty_like(x)
+    k.smooth_into(x, 0, x.size, w, n, sym, np.empty(x.size + n), out)
+    return out
 
 
 def _mad_normal(x: np.ndarray) -> float:
     """``scipy.stats.median_abs_deviation(x, scale="normal")`` of a 1-D array."""
-    return float(np.median(np.abs(x - np.median(x))) / 0.6744897501960817)
+    return float(_kernels().mad_normal(np.ascontiguousarray(x, dtype=float)))
 
 
 def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """(slope, intercept) of ``scipy.stats.linregress(x, y)``."""
-    ssxm, ssxym, _, _ = np.cov(x, y, bias=1).flat
-    slope = ssxym / ssxm
-    return slope, np.mean(y, None) - slope * np.mean(x, None)
+    """(slope, intercept) of the least-squares line through ``(x, y)`` (the rejection time's
+    fit; within 1e-12 of ``scipy.stats.linregress``, whose dot product is BLAS's, and the same
+    on every machine)."""
+    x, y = np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(y, dtype=float)
+    b, a = _kernels().fit_line(x, y, 0, x.size)
+    return float(b), float(a)
 
 
-def _smooth(x: np.ndarray, dt: float, window_s: float, order: int) -> np.ndarray:
-    """Zero-phase cubic (``order``) Savitzky-Golay smoothing over ``window_s`` (odd samples)."""
-    n = int(round(window_s / dt)) | 1
-    n = min(n, x.size if x.size % 2 else x.size - 1)
-    if n <= order:
-        return x.copy()
-    return _savgol(x, n, order)
+def smooth(x: np.ndarray, dt: float, window_s: float, order: int) -> np.ndarray:
+    """Zero-phase Savitzky-Golay smoothing of ``x`` along its last (time) axis over
+    ``window_s`` (an odd number of samples, at most the record's); ``x`` itself when the
+    window holds no more samples than ``order``."""
+    x = np.array(x, dtype=float)
+    n = _filter_size(x.shape[-1], dt, window_s, order)
+    if n == 0:
+        return x
+    rows = x.reshape(-1, x.shape[-1])
+    for i in range(rows.shape[0]):
+        rows[i] = _savgol(rows[i], n, order)
+    return x
 
 
-def _floor(parts: list[np.ndarray]) -> float:
-    """Normal-scaled MAD of the quiet parts, each about its own median."""
-    dev = np.concatenate([p - np.median(p) for p in parts if p.size])
-    return _mad_normal(dev) if dev.size else 0.0
+def sample_noise(x: np.ndarray) -> float:
+    """The sample-to-sample noise of a 1-D record: the normal-scaled median absolute fourth
+    difference over ``sqrt(70)`` (white noise ``e`` has ``var(d4 e) = 70 var(e)``; a response
+    sampled at 100 Hz adds next to nothing: a 1.5 Hz swing's fourth difference is 8e-5 of its
+    amplitude). 0 for fewer than five samples."""
+    x = np.ascontiguousarray(x, dtype=float)
+    return float(_kernels().sample_noise(x, x.shape[-1]))
 
 
-def _settle(t: np.ndarray, err: np.ndarray, tol: float, margin: float, t0: float) -> float | None:
-    """Time from ``t0`` to the first sample with ``err <= tol`` after the last one with
-    ``err > tol + margin`` (``margin = 0``: enters and stays within ``tol``)."""
-    out = np.flatnonzero(err > tol + margin)
-    start = 0 if out.size == 0 else out[-1] + 1
-    inside = np.flatnonzero(err[start:] <= tol)
-    if inside.size == 0:
-        return None
-    return round(float(t[start + inside[0]] - t0), 9)  # whole samples: 0.17, not 0.1699999...
+def band_time(t: np.ndarray, err: np.ndarray, tol: float, margin: float,
+              t0: float) -> float | None:
+    """When ``err`` enters and stays within ``tol``, from ``t0``: the first sample with
+    ``err <= tol`` after the last one with ``err > tol + margin`` (``margin = 0``: the
+    definition; a margin of noise floors keeps noise from counting as leaving the band).
+    ``None`` if ``err`` is never within ``tol`` after its last exit."""
+    t = np.ascontiguousarray(t, dtype=float)
+    err = np.ascontiguousarray(err, dtype=float)
+    return _rounded(_kernels().band_time(t, err, 0, err.shape[-1], tol, margin, t0))
 
 
-def _reject_fit(t: np.ndarray, a: np.ndarray, dt: float, noise: float, t0: float, band: float,
-                s: MetricSettings) -> float | None:
-    """Step 6 of :func:`step_metrics` (Notes) on one window (``a``: smoothed angle)."""
-    from scipy.ndimage import uniform_filter1d
-    n = max(1, min(int(round(s.envelope_s / dt)), a.size))
-    power = uniform_filter1d(a * a, n, mode="mirror") - noise * noise
-    top = float(power.max())
-    if not top > 0.0:
-        return None
-    env = np.sqrt(np.clip(power / top, 0.0, None))
-    lo = max(s.fit_levels[0], s.resolve * noise / math.sqrt(top))
-    hi = s.fit_levels[1]
-    if not lo < hi:
-        return None  # the noise floor is above the fit's highest level
-    i_hi = np.flatnonzero(env >= hi)[-1]
-    reached = np.flatnonzero(env[i_hi:] <= lo)
-    if reached.size == 0:
-        return None  # never decays to the lowest level in this window
-    seg = env[:i_hi + reached[0] + 1]
-    stays = np.maximum.accumulate(seg[::-1])[::-1]  # largest envelope from each sample on
-    levels = np.geomspace(hi, lo, s.n_levels)
-    T = t[np.searchsorted(-stays, -levels, side="left")]  # first sample with stays <= level
-    jumps = np.flatnonzero(np.diff(T) > s.plateau_s)
-    k = jumps[-1] + 1 if jumps.size else 0
-    if levels.size - k < 3:
-        return None
-    slope, intercept = _line(np.log(levels[k:]), T[k:])
-    if not slope < 0:
-        return None
-    tc = max(intercept + slope * math.log(band), float(T[-1]))
-    if tc > t[-1]:
-        return None
-    return round(float(tc - t0), 9)
+def _rounded(x: float) -> float | None:
+    """A time of the kernel to the nanosecond (``0.17``, not ``0.16999..``); NaN is none."""
+    return None if x != x else round(float(x), 9)
+
+
+def _spread(mid: float | None, lo: float | None, hi: float | None) -> float:
+    """:func:`level_spread` of the three times."""
+    if lo is None and hi is None:
+        return math.inf
+    if lo is None or hi is None:
+        return abs((lo if lo is not None else hi) - mid) if mid is not None else math.inf
+    return abs(lo - hi) / 2.0
+
+
+def level_spread(time_at, level: float, floor: float) -> float:
+    """Half the change of a band time when its band moves by one noise floor either way,
+    ``(T(level - floor) - T(level + floor)) / 2`` for ``time_at(level) = T``: the noise over
+    the slope where the crossing is clean, large where the signal runs along the band. A
+    band that never sees the crossing counts as the other band's distance (``inf`` if both)."""
+    return _spread(time_at(level), time_at(level - floor), time_at(level + floor))
 
 
 # ---------------------------------------------------------------------------- public
+_ALL_KEYS = (*METRIC_KEYS, *UNCERTAINTY_KEYS.values())
+
+
+@functools.lru_cache(maxsize=256)
+def _bank(sizes: tuple[int, int, int], dt: float, s: MetricSettings):
+    """The smoothing filters of windows of ``sizes`` (rest, accelerating, stopping) samples:
+    the kernel's (15, taps) reversed coefficients, their sizes and symmetric flags."""
+    k = _kernels()
+    spans = (s.velocity_window_s, s.velocity_window_s / 2, s.angle_window_s,
+             s.reject_window_s, s.reject_window_s / 2)
+    n = np.zeros(3 * k.N_FILTERS, dtype=np.int64)
+    sym = np.zeros(3 * k.N_FILTERS, dtype=np.int64)
+    coefs = {}
+    for w, size in enumerate(sizes):
+        for f, span in enumerate(spans):
+            i = w * k.N_FILTERS + f
+            n[i] = _filter_size(size, dt, span, s.polyorder)
+            if n[i]:
+                coefs[i], sym[i] = _filter(int(n[i]), s.polyorder)
+    taps = np.zeros((3 * k.N_FILTERS, max([int(m) for m in n] + [1])))
+    for i, c in coefs.items():
+        taps[i, :c.size] = c
+    return taps, n, sym  # writable, as every array the kernel is given (one compiled form)
+
+
+def _writable(a) -> np.ndarray:
+    """``a`` as a C-contiguous, writable float array (a copy only when needed: numba compiles
+    a kernel once more for a read-only array)."""
+    return np.require(a, dtype=float, requirements=("C", "W"))
+
+
+def compile_kernels() -> None:
+    """Compile the kernels now (or load them from numba's cache): a record alone and a batch,
+    the noisy path (``controllers.closed_loop.compile_all_kernels`` calls this)."""
+    t = np.arange(400) * 0.01
+    rng = np.random.default_rng(0)
+    v = np.where(t >= 1.0, 0.35, 0.0) + 0.01 * rng.standard_normal((3, t.size))
+    a = 1e-3 * rng.standard_normal((3, t.size))
+    step_metrics(t, v[0], a[0], 1.0, 3.0, 0.35)
+    step_metrics_batch(t, v, a, 1.0, 3.0, 0.35)
+
+
+def _check_common(t_step, t_stop, v_ref, band, reject_band) -> None:
+    if not (math.isfinite(t_step) and math.isfinite(t_stop) and t_step < t_stop):
+        raise ValueError(f"need finite t_step < t_stop, got {t_step!r} and {t_stop!r}")
+    if not (math.isfinite(v_ref) and v_ref != 0.0):
+        raise ValueError(f"v_ref must be finite and non-zero, got {v_ref!r}")
+    if not (0 < band < 1 and 0 < reject_band < 1):
+        raise ValueError(f"bands must lie in (0, 1), got {band!r} and {reject_band!r}")
+
+
+def _finish(raw: list[float], quanta: tuple[float, float]) -> dict:
+    """The metrics of a record from its kernel row (``metric_kernels``'s layout)."""
+    k = _kernels()
+    out: dict[str, float | None] = dict.fromkeys(_ALL_KEYS)
+    for key, base, q in (("rise_s", k.RISE, quanta[0]), ("stop_s", k.STOP, quanta[1]),
+                         ("reject_accel_s", k.REJECT_ACCEL, quanta[0]),
+                         ("reject_stop_s", k.REJECT_STOP, quanta[1])):
+        mode, time = raw[base + k.MODE], _rounded(raw[base + k.MID])
+        if mode == 0.0 or time is None:
+            continue
+        sd = 0.0  # noise-free: the definition itself
+        if mode == 2.0:  # an estimate: the noise over the slope and the smoothing's bias
+            lo, hi, other = (_rounded(raw[base + j]) for j in (k.LOWER, k.UPPER, k.OTHER))
+            sd = max(float(math.hypot(_spread(time, lo, hi),
+                                      0.0 if other is None else time - other)), q)
+        out[key], out[UNCERTAINTY_KEYS[key]] = time, sd
+    over, pa, ps = raw[k.OVERSHOOT], raw[k.PEAK_ACCEL], raw[k.PEAK_STOP]
+    out["overshoot_mps"] = None if over != over else over
+    out["peak_accel_deg"] = None if pa != pa else math.degrees(pa)
+    out["peak_stop_deg"] = None if ps != ps else math.degrees(ps)
+    return out
+
+
+def _measure(t: np.ndarray, V: np.ndarray, A: np.ndarray, lengths: np.ndarray,
+             t_step: float, t_stop: float, v_ref: float, band: float, reject_band: float,
+             s: MetricSettings) -> list[dict]:
+    """The metrics of checked records ``V[r, :lengths[r]]``, ``A[r, :lengths[r]]`` on ``t``:
+    the records of one length share their windows and filters and go to the kernel
+    together."""
+    k = _kernels()
+    out: list[dict | None] = [None] * V.shape[0]
+    tol = band * abs(v_ref)
+    for n in np.unique(lengths):
+        n = int(n)
+        rows = np.flatnonzero(lengths == n)
+        tn = t[:n]
+        dt = float(np.median(np.diff(tn))) if n > 1 else 1.0
+        r1 = min(int(np.searchsorted(t, t_step, "left")), n)
+        r2 = min(int(np.searchsorted(t, t_stop, "left")), n)
+        win = np.array([[0, r1], [r1, r2], [r2, n]], dtype=np.int64)
+        quiet = win.copy()
+        for w in (1, 2):  # the last quiet_s of each window
+            a, b = win[w]
+            if b > a:
+                quiet[w, 0] = a + int(np.searchsorted(tn[a:b], float(tn[b - 1]) - s.quiet_s,
+                                                      "right"))
+        quanta = tuple(float(tn[a + 1] - tn[a]) / math.sqrt(12.0) if b - a > 1 else 0.0
+                       for a, b in win[1:])
+        taps, sizes, sym = _bank((r1, r2 - r1, n - r2), dt, s)
+        raw = np.empty((rows.size, k.N_OUT))
+        kernel = k.records if rows.size > 2 else k.records_serial
+        kernel(t, V, A, rows, n, win, quiet, t_step, t_stop, v_ref, tol, reject_band, taps,
+               sizes, sym, s.velocity_window_s > 0, s.angle_window_s > 0,
+               s.rejection == "estimate" and s.reject_window_s > 0, s.noise_free, s.hysteresis,
+               s.reject_hysteresis, s.reject_window_s, raw)
+        for j, r in enumerate(rows.tolist()):
+            out[r] = _finish(raw[j].tolist(), quanta)
+    return out  # type: ignore[return-value]
+
+
 def step_metrics(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,
                  band: float = 0.05, reject_band: float = 0.01,
                  settings: MetricSettings = DEFAULT_SETTINGS) -> dict:
@@ -216,7 +355,7 @@ def step_metrics(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,
     -------
     dict
         :data:`METRIC_KEYS` to floats (angles in degrees), ``None`` where a condition is never
-        met.
+        met; then the uncertainties of :data:`UNCERTAINTY_KEYS` [s].
 
     Raises
     ------
@@ -281,44 +420,58 @@ def step_metrics(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,
         raise ValueError("time, velocity and angle must be finite")
     if t.size > 1 and not np.all(np.diff(t) > 0):
         raise ValueError("time must be strictly increasing")
-    if not (math.isfinite(t_step) and math.isfinite(t_stop) and t_step < t_stop):
-        raise ValueError(f"need finite t_step < t_stop, got {t_step!r} and {t_stop!r}")
-    if not (math.isfinite(v_ref) and v_ref != 0.0):
-        raise ValueError(f"v_ref must be finite and non-zero, got {v_ref!r}")
-    if not (0 < band < 1 and 0 < reject_band < 1):
-        raise ValueError(f"bands must lie in (0, 1), got {band!r} and {reject_band!r}")
-    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
-    k = s.polyorder
-    windows = {"rest": t < t_step, "accel": (t >= t_step) & (t < t_stop), "stop": t >= t_stop}
-    sm = {name: (t[m], _smooth(v[m], dt, s.velocity_window_s, k),
-                 _smooth(ang[m], dt, s.angle_window_s, k)) for name, m in windows.items()}
-    quiet_v, quiet_a = [], []  # the rest before the step, the last quiet_s of each window
-    for name, (tw, vs, As) in sm.items():
-        q = (tw > tw[-1] - s.quiet_s) if name != "rest" and tw.size else slice(None)
-        quiet_v.append(vs[q])
-        quiet_a.append(As[q])
-    noise_v, noise_a = _floor(quiet_v), _floor(quiet_a)
+    _check_common(t_step, t_stop, v_ref, band, reject_band)
+    return _measure(_writable(t), _writable(v[None]), _writable(ang[None]),
+                    np.array([t.size]), t_step, t_stop, v_ref, band, reject_band, s)[0]
 
-    tol = band * abs(v_ref)
-    sign = math.copysign(1.0, v_ref)
-    out: dict[str, float | None] = dict.fromkeys(METRIC_KEYS)
-    for name, t0 in (("accel", t_step), ("stop", t_stop)):
-        tw, vs, As = sm[name]
-        if tw.size == 0:
-            continue
-        if name == "accel":
-            out["rise_s"] = _settle(tw, np.abs(vs - v_ref), tol, s.hysteresis * noise_v, t0)
-            out["overshoot_mps"] = float(max(np.max(vs * sign) - abs(v_ref), 0.0))
-        else:
-            out["stop_s"] = _settle(tw, np.abs(vs), tol, s.hysteresis * noise_v, t0)
-        mag = np.abs(As)
-        peak = float(np.max(mag))
-        out[f"peak_{name}_deg"] = math.degrees(peak)
-        if s.rejection == "direct":
-            out[f"reject_{name}_s"] = _settle(tw, mag, reject_band * peak, 0.0, t0)
-        else:
-            out[f"reject_{name}_s"] = _reject_fit(tw, As, dt, noise_a, t0, reject_band, s)
-    return out
+
+def step_metrics_batch(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,
+                       lengths=None, band: float = 0.05, reject_band: float = 0.01,
+                       settings: MetricSettings = DEFAULT_SETTINGS) -> list[dict]:
+    """:func:`step_metrics` of N records at once, over the cores: each result is the one
+    :func:`step_metrics` gives for that record alone, to the last bit.
+
+    Parameters
+    ----------
+    t : array_like, shape (n,)
+        The records' common sample times [s], strictly increasing, evenly spaced.
+    velocity, angle : array_like, shape (N, n)
+        One record per row (a batch of rollouts' outputs).
+    lengths : array_like of int, shape (N,), optional
+        Record ``r`` is the first ``lengths[r]`` samples of its row (a run that fell ends
+        early); default ``n`` for all. Samples past a record's end are not read.
+    t_step, t_stop, v_ref, band, reject_band, settings
+        As for :func:`step_metrics`, the same for every record.
+
+    Returns
+    -------
+    list of dict
+        The metrics of each record, in order.
+
+    Raises
+    ------
+    ValueError
+        As :func:`step_metrics` (a sample past a record's end may be anything), or lengths
+        not N integers in [0, n].
+    """
+    s = settings.validate()
+    t, V, A = (_writable(x) for x in (t, velocity, angle))
+    if t.ndim != 1 or V.ndim != 2 or V.shape != A.shape or V.shape[1] != t.size:
+        raise ValueError("time must be 1-D (n,), velocity and angle 2-D (records, n)")
+    N, n = V.shape
+    L = np.full(N, n, dtype=np.int64) if lengths is None else np.asarray(lengths)
+    if (L.shape != (N,) or not np.issubdtype(L.dtype, np.integer) or np.any(L < 0)
+            or np.any(L > n)):
+        raise ValueError(f"lengths must be {N} integers in [0, {n}]")
+    L = L.astype(np.int64)
+    inside = np.arange(n) < L[:, None]
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(V) | ~inside)
+            and np.all(np.isfinite(A) | ~inside)):
+        raise ValueError("time, velocity and angle must be finite")
+    if t.size > 1 and not np.all(np.diff(t) > 0):
+        raise ValueError("time must be strictly increasing")
+    _check_common(t_step, t_stop, v_ref, band, reject_band)
+    return _measure(t, V, A, L, t_step, t_stop, v_ref, band, reject_band, s)
 
 
 METRIC_LABELS = {

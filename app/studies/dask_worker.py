@@ -33,9 +33,11 @@ def host_of(address: str) -> str:
 def warm_kernels() -> None:
     """Compile (or load from numba's cache) every kernel a chunk uses, on a tiny sweep."""
     from controllers import montecarlo as mc
+    from controllers.metrics import compile_kernels
     from controllers.uncertainty import Uncertainty
     spec = mc.SweepSpec(Uncertainty.from_text("", "<warm-up>"), axes=("x",))
     mc.run_samples(spec, [0])
+    compile_kernels()  # the metrics of a batch too, not only of the one run above
 
 
 class WarmPlugin(WorkerPlugin):
