@@ -1,6 +1,8 @@
 """What the commands of ``rada`` share: the argparse types (each turns a bad value into
-argparse's one-line error, exit 2, naming what was wrong), the flag groups several commands
-take, and the one-line usage error a command raises itself."""
+argparse's one-line error, exit 2, naming what was wrong), the types of the files a command
+reads and writes (:class:`FileArg`: ``app.cli`` checks them all with :mod:`app.filecheck`
+before the command runs), the flag groups several commands take, and the one-line usage error
+a command raises itself."""
 
 from __future__ import annotations
 
@@ -56,6 +58,179 @@ def split(text: str):
         raise argparse.ArgumentTypeError(str(e).removeprefix("--record-split ")) from None
 
 
+# ---------------------------------------------------------------------------- files
+class FileArg:
+    """The argparse ``type`` of a file a command reads (``role="in"``) or writes (``"out"``).
+
+    The value is kept as given; :func:`check_files` (called by ``app.cli`` once the command
+    line is parsed) checks every input (a regular file of at most ``app.filecheck.LIMITS
+    [kind]`` bytes, never opened) and every output (its folder writable, not an input, not
+    another output), one line naming the flag and the file, before the command runs.
+
+    Parameters
+    ----------
+    role : {'in', 'out'}
+    what : str
+        What the file is, in the messages (``"weights file"``).
+    kind : str, optional
+        An input's kind (``toml``, ``key``, ``csv``, ``parquet``, ``rrd``): its size bound.
+    """
+
+    def __init__(self, role: str, what: str, kind: str | None = None) -> None:
+        self.role, self.what, self.kind = role, what, kind
+        self.__name__ = what  # argparse names a type by it
+
+    def __call__(self, text: str) -> str:
+        return text
+
+    def paths(self, value: str, args: argparse.Namespace) -> list[str]:
+        """The files ``value`` stands for (none: a value that names no file)."""
+        return [value]
+
+    def limit(self, path: str) -> int | None:
+        from app.filecheck import LIMITS
+        return LIMITS.get(self.kind) if self.kind else None
+
+
+def input_file(what: str, kind: str = "toml") -> FileArg:
+    """A file the command reads (``kind``: its size bound, ``app.filecheck.LIMITS``)."""
+    return FileArg("in", what, kind)
+
+
+def output_file(what: str) -> FileArg:
+    """A file the command writes."""
+    return FileArg("out", what)
+
+
+class ProfileArg(FileArg):
+    """``--profile NAME|FILE.toml``: a file unless it is a built-in name
+    (``rada_model.profiles.load_profile``'s rule)."""
+
+    def __init__(self) -> None:
+        super().__init__("in", "profile", "toml")
+
+    def paths(self, value, args):
+        is_file = value.lower().endswith(".toml") or "/" in value or "\\" in value
+        return [value] if is_file else []
+
+
+class MocapArg(FileArg):
+    """``--mocap TYPE[:HOST]``: the file of ``replay:FILE.csv|FILE.rrd``."""
+
+    def __init__(self) -> None:
+        super().__init__("in", "motion-capture replay file")
+
+    def paths(self, value, args):
+        kind, _, rest = value.strip().partition(":")
+        return [rest.strip()] if kind.strip().lower() == "replay" and rest.strip() else []
+
+    def limit(self, path):
+        from app.filecheck import LIMITS
+        return LIMITS["csv"] if path.lower().endswith(".csv") else None
+
+
+class ReplayArg(FileArg):
+    """``--replay FILE.parquet:K``: the results file."""
+
+    def __init__(self) -> None:
+        super().__init__("in", "results file", "parquet")
+
+    def paths(self, value, args):
+        path, sep, _ = value.rpartition(":")
+        return [path] if sep and path else []
+
+
+class RecordingsArg(FileArg):
+    """A recording or log to read: a file (``.rrd``; ``.csv`` where ``csv`` is set), or the
+    base name of a split set, which stands for its parts (``app.record.sets``). A name that is
+    neither is left to the command, which says so in its own words."""
+
+    def __init__(self, what: str = "recording", csv: bool = False) -> None:
+        super().__init__("in", what, "rrd")
+        self.csv = csv
+
+    def paths(self, value, args):
+        from app.record.sets import recording_files
+        try:
+            return recording_files(value)
+        except ValueError:
+            return []
+
+    def limit(self, path):
+        from app.filecheck import LIMITS
+        return LIMITS["csv"] if self.csv and path.lower().endswith(".csv") else None
+
+
+class RecordArg(FileArg):
+    """``--record FILE.rrd``: the file, and with ``--record-split`` the parts an earlier set
+    of that name left (the recorder removes them first)."""
+
+    def __init__(self) -> None:
+        super().__init__("out", "recording")
+
+    def paths(self, value, args):
+        if getattr(args, "record_split", None) is None:
+            return [value]
+        from app.record.sets import part_path, parts_of
+        return [value, part_path(value, 1), *[p for p in parts_of(value)
+                                              if p != part_path(value, 1)]]
+
+
+def file_arguments(parser: argparse.ArgumentParser) -> list[tuple[str, str, FileArg]]:
+    """(dest, flag as the user writes it, type) of every :class:`FileArg` argument of
+    ``parser``."""
+    out = []
+    for action in parser._actions:  # argparse keeps a parser's arguments only there
+        if isinstance(action.type, FileArg):
+            flag = action.option_strings[-1] if action.option_strings else (
+                action.metavar or action.dest)
+            out.append((action.dest, flag, action.type))
+    return out
+
+
+def check_files(args: argparse.Namespace, arguments, extra=None) -> None:
+    """Check the files of a parsed command line before the command runs (``app.filecheck``):
+    every input a regular file of a sane size, every output writable and none an input.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+    arguments : list
+        :func:`file_arguments` of the command's parser.
+    extra : callable, optional
+        The command's ``files(args) -> (inputs, outputs)``: files it derives from the others
+        (``app.filecheck.Named``), e.g. ``rada compare``'s default recording.
+
+    Raises
+    ------
+    ValueError
+        One line naming the flag and the file.
+    """
+    from app.filecheck import Named, check, check_input
+    inputs, outputs = [], []
+    for dest, flag, kind in arguments:
+        value = getattr(args, dest, None)
+        if value is None:
+            continue
+        for v in value if isinstance(value, list) else [value]:
+            for path in kind.paths(str(v), args):
+                named = Named(flag, path, kind.what)
+                if kind.role == "in":
+                    try:
+                        check_input(path, kind.what, kind.limit(path))
+                    except ValueError as e:
+                        raise ValueError(f"{flag}: {e}" if flag.startswith("-") else str(e)
+                                         ) from None
+                    inputs.append(named)
+                else:
+                    outputs.append(named)
+    if extra is not None:
+        more_in, more_out = extra(args)
+        inputs += more_in
+        outputs += more_out
+    check(inputs, outputs)
+
+
 # ---------------------------------------------------------------------------- shared flags
 class UsageError(Exception):
     """A user mistake a command reports itself: printed as one line, exit code 2."""
@@ -74,7 +249,7 @@ def add_params_arguments(parser: argparse.ArgumentParser, rod: bool = True) -> N
 def add_record_arguments(parser: argparse.ArgumentParser) -> None:
     """``--record FILE.rrd`` and ``--record-split DURATION|SIZE`` of the consoles."""
     from app.record.sets import SPLIT_HELP
-    parser.add_argument("--record", metavar="FILE.rrd",
+    parser.add_argument("--record", metavar="FILE.rrd", type=RecordArg(),
                         help="write a Rerun recording (without a footer: verify it with rerun "
                              "rrd verify --check-footers false)")
     parser.add_argument("--record-split", type=split, metavar="DURATION|SIZE",

@@ -1,7 +1,9 @@
 """``rada``: the command line. This module only assembles the parser and dispatches.
 
 Every command is a module (:data:`COMMANDS`) with ``add_arguments(parser)`` and
-``run(args) -> int``: its flags in one function, its work behind one call. Every bad input is
+``run(args) -> int``: its flags in one function, its work behind one call; the files it reads
+and writes are typed (``app.argtypes.FileArg``, plus an optional ``files(args)`` for those it
+derives) and checked before it runs (``app.filecheck``). Every bad input is
 one line on stderr and exit code 2, never a traceback: argparse's errors
 (:class:`_Parser`), a command's own :class:`app.argtypes.UsageError`, and any ``ValueError``
 a command raises (``rada: error: ...``). Readable text by default, JSON with ``--json``.
@@ -17,6 +19,7 @@ import argparse  # noqa: E402
 import importlib  # noqa: E402
 import sys  # noqa: E402
 
+from app import argtypes  # noqa: E402
 from app.argtypes import UsageError  # noqa: E402
 
 COMMANDS: tuple[tuple[str, str, str], ...] = (
@@ -61,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
         command = importlib.import_module(module)
         sp = sub.add_parser(name, help=help)
         command.add_arguments(sp)
-        sp.set_defaults(func=command.run)
+        sp.set_defaults(func=command.run, rada_files=(argtypes.file_arguments(sp),
+                                                      getattr(command, "files", None)))
     return ap
 
 
@@ -76,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             ap.print_help()
             return 0
+        argtypes.check_files(args, *args.rada_files)  # before the command starts: one line
         return int(args.func(args) or 0)
     except UsageError as e:
         print(f"{e}", file=sys.stderr)

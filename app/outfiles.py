@@ -1,10 +1,13 @@
 """Output files written whole or not at all: a temporary file beside the target, renamed over it
-once complete (``os.replace`` is atomic within a folder), removed if anything fails."""
+once complete (``os.replace`` is atomic within a folder), removed if anything fails. The file
+gets the mode an ``open`` would give it (the umask's usual ``0644``, or the mode of the file
+it replaces), not the temporary file's private ``0600``."""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -43,6 +46,7 @@ def replaced(target: str | os.PathLike, what: str = "", suffix: str = ".part") -
         fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{Path(target).name}.", suffix=suffix)
         os.close(fd)
         yield tmp
+        os.chmod(tmp, _mode_for(target))  # mkstemp's 0600 would make a table private
         os.replace(tmp, target)
         tmp = None
     except OSError as e:
@@ -51,3 +55,14 @@ def replaced(target: str | os.PathLike, what: str = "", suffix: str = ".part") -
         if tmp is not None:
             with contextlib.suppress(FileNotFoundError):
                 os.remove(tmp)
+
+
+def _mode_for(target: str) -> int:
+    """The mode of the file ``target`` replaces, or a new file's under the umask."""
+    try:
+        return stat.S_IMODE(os.stat(target).st_mode)
+    except OSError:
+        pass
+    mask = os.umask(0o022)  # read the umask (setting it is the only way), put it back
+    os.umask(mask)
+    return 0o666 & ~mask

@@ -23,7 +23,9 @@ PROFILE_HELP = ("the simulated plant: ideal (the thesis's model), reality (the r
 def add_profile_argument(parser: argparse.ArgumentParser, help: str = PROFILE_HELP,
                          default: str | None = None) -> None:
     """Add ``--profile NAME|FILE.toml`` to ``parser`` (checked when loaded, not by argparse)."""
-    parser.add_argument("--profile", default=default, metavar="NAME|FILE.toml", help=help)
+    from app.argtypes import ProfileArg
+    parser.add_argument("--profile", default=default, metavar="NAME|FILE.toml", type=ProfileArg(),
+                        help=help)
 
 
 def plant_profile(value: str | None) -> Profile | None:

@@ -192,7 +192,9 @@ def test_out_never_overwrites_an_input(synthetic, tmp_path):
             if builtin.read_text() != kept:  # never expected: put the built-in back
                 builtin.write_text(kept)
                 pytest.fail("the built-in profile was overwritten")
-        assert r.returncode == 2 and "never writes over an input" in r.stderr, (args, r.stderr)
+        assert r.returncode == 2, (args, r.stderr)
+        assert ("never writes over an input" in r.stderr  # the built-in profile, by its name
+                or "refusing to overwrite an input" in r.stderr), (args, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1
     assert start.read_text() == before
     r = rada("calibrate", str(synthetic), "--out", str(tmp_path / "fit.txt"))

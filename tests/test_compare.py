@@ -439,7 +439,7 @@ def test_cli_prints_one_line_and_exits_non_zero(tmp_path, case):
 def test_cli_refuses_to_overwrite_the_log(tmp_path):
     path = write_csv(tmp_path / "a.csv", good_rows(), CSV_REQUIRED)
     r = cli(["--out", str(path), str(path)])
-    assert r.returncode == 2 and "is the log itself" in r.stderr
+    assert r.returncode == 2 and "is the log of LOG: refusing to overwrite an input" in r.stderr
 
 
 def test_module_entry_point_has_no_traceback(tmp_path):

@@ -394,7 +394,7 @@ def test_export_sim_ref_and_all(tmp_path, robot_rrd):
     ("format", "unknown table format '.txt'"),
     ("not_rrd", "not a recording (.rrd)"),
     ("truncated", "cannot read"),
-    ("itself", "is the recording itself"),
+    ("itself", "the recording of FILE.rrd: refusing to overwrite an input"),
     ("no_dir", "does not exist"),
     ("sim_recording", "no /real data"),
 ])
@@ -421,8 +421,9 @@ def test_export_bad_input_is_one_line_and_writes_nothing(tmp_path, params, case,
                                       refs=frozen(np.zeros(5)), main=telemetry_sample(0)[1]))
     before = sorted(p.name for p in tmp_path.rglob("*"))
     size = Path(rrd).stat().st_size if Path(rrd).exists() else None
+    # The files are checked before the command starts (app.filecheck): "rada: error: ".
     line = one_line_exit_2(*cli(["export", str(rrd), "--out", str(out)]),
-                           "rada export: ")
+                           "rada: error: " if case in ("itself", "no_dir") else "rada export: ")
     assert why in line, line
     assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing (half-)written
     if size is not None:

@@ -13,7 +13,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from controllers import registry
     argtypes.add_params_arguments(parser, rod=False)
     parser.add_argument("--controller", choices=registry.DESIGNS, default="lqg")
-    parser.add_argument("--weights", metavar="FILE.toml", help="weights (or PID gains) file")
+    parser.add_argument("--weights", metavar="FILE.toml",
+                        type=argtypes.input_file("weights file"),
+                        help="weights (or PID gains) file")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--format", choices=("text", "json", "cpp"), default="text",
                         help="cpp: a self-contained C++ header for the robot")

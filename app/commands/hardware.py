@@ -27,11 +27,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--light", action="store_true")
     parser.add_argument("--duration", type=argtypes.positive_float, metavar="S",
                         help="run S seconds, then exit 0")
-    parser.add_argument("--key-file", metavar="FILE",
+    parser.add_argument("--key-file", metavar="FILE", type=argtypes.input_file("key file", "key"),
                         help="the link's shared key (`rada keygen FILE`; the robot needs the "
                              "same file): tag every command, accept only authenticated, fresh "
                              "telemetry")
-    parser.add_argument("--mocap", metavar="TYPE[:HOST]",
+    parser.add_argument("--mocap", metavar="TYPE[:HOST]", type=argtypes.MocapArg(),
                         help="motion capture beside the robot: mock, vrpn, optitrack (NatNet), "
                              "vicon or qualisys with its HOST (the [mocap] extra), or "
                              "replay:FILE.csv|FILE.rrd; logged as /mocap, drawn as an outline")

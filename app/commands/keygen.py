@@ -8,7 +8,9 @@ import argparse
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``FILE``."""
-    parser.add_argument("file", metavar="FILE", help="the key file to create (never overwritten)")
+    from app import argtypes
+    parser.add_argument("file", metavar="FILE", type=argtypes.output_file("key file"),
+                        help="the key file to create (never overwritten)")
 
 
 def run(args: argparse.Namespace) -> int:

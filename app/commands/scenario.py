@@ -18,13 +18,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     argtypes.add_params_arguments(parser, rod=False)
     parser.add_argument("--controller", choices=registry.names("scenario"), default="lqg")
     parser.add_argument("--axis", choices=AXES, default="x")
-    parser.add_argument("--weights", metavar="FILE.toml", help="LQG weights or PID gains file")
+    parser.add_argument("--weights", metavar="FILE.toml",
+                        type=argtypes.input_file("weights file"),
+                        help="LQG weights or PID gains file")
     parser.add_argument("--noise", action="store_true", help="camera noise on")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
+    parser.add_argument("--record", metavar="FILE.rrd", type=argtypes.RecordArg(),
+                        help="write a Rerun recording")
     parser.add_argument("--json", action="store_true")
     add_profile_argument(parser)
-    parser.add_argument("--replay", metavar="FILE.parquet:K",
+    parser.add_argument("--replay", metavar="FILE.parquet:K", type=argtypes.ReplayArg(),
                         help="robot K of a `rada sweep --out` file again (its plant, camera, "
                              "seed and controller)")
 

@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="real-time factor")
     argtypes.add_record_arguments(parser)
     parser.add_argument("--noise", action="store_true", help="camera noise on at start")
-    parser.add_argument("--weights", metavar="FILE.toml",
+    parser.add_argument("--weights", metavar="FILE.toml", type=argtypes.input_file("weights file"),
                         help="LQG weights or PID gains at start (e.g. of rada tune --out)")
     parser.add_argument("--deadman", action="store_true",
                         help="require the hold-to-drive deadman in simulation too")

@@ -201,14 +201,16 @@ def header(cal, command: str, what: str) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``LOG...``, ``--targets``, ``--free``, ``--profile``, ``--params``, ``--controller``,
     ``--out``, ``--json``."""
+    from app import argtypes
     from app.plants import add_profile_argument
     from controllers import registry
     from controllers.calibrate import DEFAULT_FREE, TARGET_FREE
     from rada_model.parameter_sets import PARAM_SETS
     parser.add_argument("logs", nargs="*", metavar="LOG",
+                        type=argtypes.RecordingsArg("log", csv=True),
                         help="the robot's runs: FILE.rrd (rada hardware --record) or FILE.csv "
                              "(docs/compare.md)")
-    parser.add_argument("--targets", metavar="FILE.toml",
+    parser.add_argument("--targets", metavar="FILE.toml", type=argtypes.input_file("targets file"),
                         help="fit to step-test metric targets instead of logs "
                              "(static/targets/thesis-real-robot.toml's format)")
     parser.add_argument("--free", metavar="NAME,...",
@@ -222,7 +224,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "table-4.5)")
     parser.add_argument("--controller", choices=registry.names("shadow"), default=None,
                         help="the robot's controller (default: the log's, else lqg)")
-    parser.add_argument("--out", metavar="FILE.toml", help="write the fitted profile")
+    parser.add_argument("--out", metavar="FILE.toml", type=argtypes.output_file("profile"),
+                        help="write the fitted profile")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 

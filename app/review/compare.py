@@ -264,17 +264,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     ``LOG...``, ``--label``, ``--out FILE.rrd``, ``--controller``, ``--params``, ``--profile``,
     ``--positions``, ``--plot FILE.png|FILE.svg``, ``--plot-size``, ``--plot-dpi``, ``--json``.
     """
+    from app import argtypes
     from app.plants import add_profile_argument
     from app.review.plot import DEFAULT_DPI, DEFAULT_SIZE_IN
     from rada_model.parameter_sets import PARAM_SETS
     parser.add_argument("log", metavar="LOG", nargs="+",
+                        type=argtypes.RecordingsArg("log", csv=True),
                         help="the robot's run: FILE.rrd (rada hardware --record) or FILE.csv "
                              "(columns in docs/compare.md); several: each run's metrics side "
                              "by side")
     parser.add_argument("--label", metavar="NAME", action="append", default=None,
                         help="several logs: a run's name (once per log, in order; default: "
                              "each file's stem)")
-    parser.add_argument("--out", metavar="FILE.rrd",
+    parser.add_argument("--out", metavar="FILE.rrd", type=argtypes.output_file("recording"),
                         help="the comparison recording (default: LOG with suffix "
                              ".compare.rrd; one log only)")
     parser.add_argument("--controller", choices=registry.names("shadow"), default=None,
@@ -288,7 +290,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_profile_argument(parser, help="the simulated plant (ideal, reality or a profile "
                          "FILE.toml, docs/profiles.md; default the --params model itself); the "
                          "controller is still designed on --params")
-    parser.add_argument("--plot", metavar="FILE.png|FILE.svg",
+    parser.add_argument("--plot", metavar="FILE.png|FILE.svg", type=argtypes.output_file("figure"),
                         help="also draw the report figure: velocity and reference, pendulum "
                              "angle, real against simulated, one column per axis")
     parser.add_argument("--plot-size", metavar="WxH", default=None,
@@ -298,6 +300,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"PNG pixels per inch (default {DEFAULT_DPI}; a PNG is W*N x H*N "
                              "pixels, an SVG 72 pt per inch)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def files(args: argparse.Namespace) -> tuple[list, list]:
+    """The files ``rada compare`` derives (``app.argtypes.check_files``): without ``--out``,
+    each log's recording ``LOG.compare.rrd``."""
+    from app.filecheck import Named
+    if getattr(args, "out", None):
+        return [], []
+    logs = [args.log] if isinstance(args.log, str) else list(args.log)
+    return [], [Named("LOG", default_out(log), "recording") for log in logs]
 
 
 def _fmt(v, width: int = 11) -> str:

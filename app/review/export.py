@@ -221,9 +221,11 @@ def _write_atomically(target: str, fmt: str, cols: dict[str, np.ndarray],
 # ---------------------------------------------------------------------------- command line
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``rada export`` arguments: ``FILE.rrd``, ``--out``, ``--what``."""
-    parser.add_argument("file", metavar="FILE.rrd",
+    from app import argtypes
+    parser.add_argument("file", metavar="FILE.rrd", type=argtypes.RecordingsArg(),
                         help="the recording (a split set by its base name)")
     parser.add_argument("--out", metavar="FILE.csv|FILE.parquet", required=True,
+                        type=argtypes.output_file("table"),
                         help="the table to write (the extension chooses the format; written "
                              "whole or not at all)")
     parser.add_argument("--what", choices=WHATS, default="real",

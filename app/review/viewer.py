@@ -279,7 +279,7 @@ def _run_viewer(cmd: list[str], web: bool, open_browser: bool) -> int:
 def add_arguments(parser) -> None:
     """``FILE.rrd...``, ``--label``, ``--web``, ``--port``, ``--grpc-port``."""
     from app import argtypes
-    parser.add_argument("file", metavar="FILE.rrd", nargs="+",
+    parser.add_argument("file", metavar="FILE.rrd", nargs="+", type=argtypes.RecordingsArg(),
                         help="recordings; the base name of a split set (run.rrd, if no such "
                              "file exists) stands for its parts run-0001.rrd, run-0002.rrd, "
                              "...; several runs are shown side by side, each under its label, "

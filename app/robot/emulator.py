@@ -631,12 +631,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     The addresses, numbers and files are checked by :func:`run` (``ValueError``), not
     by argparse.
     """
+    from app import argtypes
     parser.add_argument("--telemetry-to", required=True, metavar="HOST:PORT",
                         help="where to send the 100 Hz telemetry (the console's telemetry port)")
     parser.add_argument("--listen", required=True, metavar="PORT",
                         help="UDP port to receive commands on, on 127.0.0.1 (HOST:PORT binds "
                              "another interface; 0 picks a free port)")
     parser.add_argument("--profile", default="reality", metavar="NAME|FILE.toml",
+                        type=argtypes.ProfileArg(),
                         help="the robot's plant: reality (the real robot, calibrated to the "
                              "thesis's step tests), ideal (the thesis's model) or a profile "
                              "file (docs/profiles.md); default reality")
@@ -647,6 +649,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--controller", choices=EMULATOR_CONTROLLERS, default="lqg",
                         help="the onboard controller, designed on Table 4.5 (default lqg)")
     parser.add_argument("--key-file", metavar="FILE", default=None,
+                        type=argtypes.input_file("key file", "key"),
                         help="the link's shared key (`rada keygen FILE`): accept only "
                              "authenticated, fresh commands and tag the telemetry; without it "
                              "any host that reaches the port can drive the robot")
@@ -660,6 +663,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         help="and by a further uniform 0..MS milliseconds (reorders "
                              "datagrams; default 0)")
     parser.add_argument("--stats-json", metavar="FILE", default=None,
+                        type=argtypes.output_file("stats file"),
                         help='write the command link\'s counters at exit: {"accepted": N, '
                              '"dropped": {"<reason>": N, ...}}')
     return parser

@@ -142,8 +142,10 @@ def add_arguments(sp) -> None:
     sp.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
                     help="design model and the robots' nominal (default table-4.5)")
     sp.add_argument("--controller", choices=registry.names("scenario"), default="lqg")
-    sp.add_argument("--weights", metavar="FILE.toml", help="LQG weights or PID gains file")
+    sp.add_argument("--weights", metavar="FILE.toml", type=argtypes.input_file("weights file"),
+                    help="LQG weights or PID gains file")
     sp.add_argument("--uncertainty", metavar="FILE.toml",
+                    type=argtypes.input_file("uncertainty file"),
                     help="the robot's uncertainty (default static/uncertainty/thesis.toml)")
     sp.add_argument("--samples", type=argtypes.positive_int, default=1000, metavar="N",
                     help="robots to draw (default 1000)")
@@ -153,8 +155,10 @@ def add_arguments(sp) -> None:
                     help="run on a Dask cluster, e.g. tcp://10.0.0.5:8786 (default: in process)")
     sp.add_argument("--chunk", type=argtypes.positive_int, metavar="N",
                     help="robots per chunk (default 50 in process, 100 a Dask task)")
-    sp.add_argument("--out", metavar="FILE.parquet|FILE.csv", help="write every robot's row")
-    sp.add_argument("--record", metavar="FILE.rrd", help="record the worst five runs")
+    sp.add_argument("--out", metavar="FILE.parquet|FILE.csv",
+                    type=argtypes.output_file("results file"), help="write every robot's row")
+    sp.add_argument("--record", metavar="FILE.rrd", type=argtypes.RecordArg(),
+                    help="record the worst five runs")
     sp.add_argument("--json", action="store_true")
 
 

@@ -20,6 +20,7 @@ def add_arguments(sp) -> None:
     """The flags of ``rada tune``."""
     from rada_model.parameter_sets import PARAM_SETS
     sp.add_argument("--spec", metavar="FILE.toml", required=True,
+                    type=argtypes.input_file("spec file"),
                     help="[max] and [min] tables of step-test metrics")
     sp.add_argument("--controller", choices=("lqg",), default="lqg")
     sp.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
@@ -27,13 +28,16 @@ def add_arguments(sp) -> None:
     sp.add_argument("--robust", type=argtypes.positive_int, metavar="N",
                     help="meet the spec on the worst of N robots of the uncertainty file")
     sp.add_argument("--uncertainty", metavar="FILE.toml",
+                    type=argtypes.input_file("uncertainty file"),
                     help="for --robust (default static/uncertainty/thesis.toml)")
-    sp.add_argument("--weights", metavar="FILE.toml", help="start weights (default the thesis's)")
+    sp.add_argument("--weights", metavar="FILE.toml", type=argtypes.input_file("weights file"),
+                    help="start weights (default the thesis's)")
     sp.add_argument("--independent", action="store_true",
                     help="every diagonal entry on its own (default: x/y pairs share one)")
     sp.add_argument("--budget", type=argtypes.positive_float, default=120.0, metavar="SECONDS")
     sp.add_argument("--seed", type=argtypes.seed, default=0, metavar="S")
-    sp.add_argument("--out", metavar="weights.toml", help="write the weights found")
+    sp.add_argument("--out", metavar="weights.toml", type=argtypes.output_file("weights file"),
+                    help="write the weights found")
     sp.add_argument("--json", action="store_true")
 
 
