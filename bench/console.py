@@ -22,8 +22,8 @@ give ``missed`` periods, ``pkt_rate``, ``pkt_loss_pct`` (telemetry lost on the w
 sequence numbers), ``dropped`` (malformed or out-of-order packets), ``latency_ms`` (the link's
 one-way latency estimate) and ``stale_pct`` (snapshots taken while the robot's telemetry was
 stale: no packet for 0.1 s, which stops teleop); the result's ``emulator`` gives the emulator's
-own periods and missed deadlines; there are no swaps (the robot's controller is not redesigned from the
-console). ``--mode both`` runs one after the other.
+own periods and missed deadlines; there are no swaps (the robot's controller is not redesigned
+from the console). ``--mode both`` runs one after the other.
 
 ``--robust`` adds the row ``robust``: the same window with no client, while the "Robustness"
 folder (``app.console.robustness``) runs a Monte Carlo of 200 robots after a weight change every
@@ -52,10 +52,13 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import numpy as np  # noqa: E402
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
+
+import numpy as np
 
 
 def measure(console, seconds: float, design_every: float = 0.25, tally=None) -> dict:
@@ -134,7 +137,7 @@ def measure_robust(console, seconds: float, every: float) -> dict:
     def changes():
         i = 0
         while not stop.is_set():
-            w = console.dashboard._weights_now()
+            w = console.dashboard.weights_now()
             w["Q_x"][0] = 120.0 * (1.0 + 0.05 * (i % 5))
             i += 1
             done = panel.mc_done_jobs
@@ -170,7 +173,7 @@ def control_experiment(console, n: int, seconds: float) -> dict:
 
     from playwright.sync_api import sync_playwright
 
-    from tests import browser as br
+    from bench import browser as br
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -227,8 +230,8 @@ def run_mode(mode: str, counts: list[int], seconds: float, robust: bool = False,
 
     from app.console.process import SessionSpec
     from app.console.server import start_console
+    from bench import browser as br
     from rada_model.parameter_sets import parameter_set
-    from tests import browser as br
 
     emulator = None
     if mode == "hardware":
@@ -328,4 +331,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

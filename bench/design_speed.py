@@ -4,8 +4,7 @@ Times ``controllers.lqg.design_lqg`` (ZOH discretisation, PBH checks, two Riccat
 the controller matrices, closed-loop poles) on the cached linearisation, as a slider redesign
 does, and the subsystem designs. Anchor in the same run: one bare ``scipy.linalg.
 solve_discrete_are`` on the same augmented 13-state plant (the irreducible core).
-OPENBLAS_NUM_THREADS=1 is set before numpy loads (measured: about 20x faster on this 2-core
-machine).
+OPENBLAS_NUM_THREADS=1 is set before numpy loads (``app.runtime.setup``).
 
     python bench/design_speed.py [--json] [--n 200]
 """
@@ -14,15 +13,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import numpy as np  # noqa: E402
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
+
+import numpy as np
 
 
 def timed(fn, n):
@@ -50,7 +51,7 @@ def main() -> int:
     for name, sub in (("lqg", "full"), ("lqg-pendulum", "pendulum"), ("lqg-bot", "bot")):
         lm = linearize(p, sub)
         w = lqg.weights_for(lm, controller=name)
-        out[name] = timed(lambda: lqg.design_lqg(lm, w, name=name), args.n)
+        out[name] = timed(lambda lm=lm, w=w, name=name: lqg.design_lqg(lm, w, name=name), args.n)
     lm = linearize(p)
     d = lqg.design_lqg(lm, lqg.weights_for(lm))
     A = np.block([[d.A_d, np.zeros((8, 5))], [-d.Ts * lm.C, np.eye(5)]])
@@ -75,4 +76,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

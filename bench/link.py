@@ -5,7 +5,7 @@ Python (the console and the emulator): ``Endpoint.seal`` of a telemetry packet a
 (decoding every check, the tag or CRC, the session binding, sequencing, counting): what a
 receiving thread does per datagram. The datagrams are consecutive packets of one session, so
 every one is accepted. C (the robot, ``static/c/rada_link.c`` built with ``-O2``):
-``rada_telemetry_encode`` and ``rada_command_decode`` (``bench/link_bench.c``; skipped without
+``rada_telemetry_encode`` and ``rada_packet_decode`` (``bench/link_bench.c``; skipped without
 a C compiler).
 
 Best of ``--repeats`` runs of ``--n`` packets each, microseconds per packet (CPU time in C).
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -27,11 +26,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from app.link.auth import Endpoint  # noqa: E402
-from app.link.protocol import KEY_SIZE, CommandPacket, Flag, PacketType, Telemetry  # noqa: E402
-from app.link.stats import LinkMonitor  # noqa: E402
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
+
+from app.link.auth import Endpoint
+from app.link.protocol import KEY_SIZE, CommandPacket, Flag, PacketType, Telemetry
+from app.link.stats import LinkMonitor
 
 KEY = bytes(range(KEY_SIZE))
 
@@ -53,9 +55,10 @@ def python_costs(key: bytes | None, n: int) -> dict[str, float]:
     for name, receives, make in (("telemetry", PacketType.TELEMETRY, telemetry),
                                  ("command", PacketType.COMMAND, command)):
         packets = [make(k) for k in range(n)]
+        still = lambda: 0.0  # noqa: E731  (one instant: the cost, not the age, is measured)
         sender = Endpoint(PacketType.COMMAND if receives is PacketType.TELEMETRY
-                          else PacketType.TELEMETRY, key)
-        receiver = Endpoint(receives, key)
+                          else PacketType.TELEMETRY, key, clock=still)
+        receiver = Endpoint(receives, key, clock=still)
         # as after one exchange: the first datagram echoes the receiver's challenge
         sender.peer_challenge = receiver.my_challenge
         t0 = time.perf_counter()
@@ -133,4 +136,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

@@ -39,10 +39,13 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import numpy as np  # noqa: E402
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
+
+import numpy as np
 
 
 def sample_robots(p, n: int, cam):
@@ -193,4 +196,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

@@ -3,38 +3,15 @@ robot, from its logs or from step-test figures.
 
 The closed loop is always the robot's: its controller designed on the nominal model (Table 4.5,
 as the robot's code was), mixing and feedforward included, flying a plant with the candidate
-parameters (:func:`controllers.closed_loop.rollout_batch`, compiled). Two kinds of data:
-
-* **Logs** (:func:`fit_runs`): each run is replayed with its references and battery voltages,
-  and the residuals are the measured outputs minus the simulated ones, every output scaled by
-  its measured spread (so the cost is the sum over outputs of ``(1 - fit / 100)^2``, ``fit``
-  being :func:`controllers.metrics.fit_percent`). The replay is noise-free: the camera's noise
-  is the residual's.
-* **Step-test figures** (:func:`fit_targets`): the residuals are the thesis's step-test
-  metrics (:mod:`controllers.metrics`) of the simulated plant against the figures, each
-  divided by its figure.
-
-Parameters are fitted within bounds (:data:`BOUNDS`, physically defensible ranges) by scipy's
-trust-region reflective least squares (:func:`scipy.optimize.least_squares`) in coordinates
-scaled to the bounds, ``z = (p - lo) / (hi - lo)``. The Jacobian is by forward differences,
-its columns simulated as **one batch** (one plant per column). The camera delay is an integer:
-it is searched over :data:`DELAYS` with a continuous fit per value, never relaxed.
-
-Uncertainty, as a system-identification tool gives it: the covariance of the estimate is
-``s^2 (J^T J)^{-1}`` with ``J`` the Jacobian at the optimum and ``s^2 = |r|^2 / (m - n)``; for
-logs, whose residuals are correlated from one period to the next, the Newey-West sandwich
-``(J^T J)^{-1} S (J^T J)^{-1} m / (m - n)`` instead (``S`` the long-run covariance of the
-score, Bartlett weights, :meth:`_Problem.long_run`); the standard error is the root of its
-diagonal, the 95 % interval ``value +- t_{0.975, m - n} se``, and a pair whose correlation
-exceeds :data:`CORRELATED` in magnitude is flagged as not separately identifiable. A parameter
-that has no effect on the data (a zero column, e.g. the yaw friction without yaw motion) is left
-at its start value and said so.
-
-The free ``V_bat`` (and ``V_quad``) of a log fit is the effective voltage of that battery at
-the log's start: the replay drives the plant with the logged readings scaled by
-``V_bat / V_0``, ``V_0`` being the readings' straight-line fit at the start, so that a battery
-reported wrong (an ADC's gain, an H-bridge's drop) is found while the sag the log shows is
-kept.
+parameters (:func:`controllers.closed_loop.rollout_batch`, compiled). Two kinds of data: logs
+(:func:`fit_runs`: each run replayed with its references and battery voltages, residuals the
+measured minus the simulated outputs scaled by their spread, so the cost follows
+:func:`controllers.metrics.fit_percent`) and step-test figures (:func:`fit_targets`: the
+thesis's metrics of the simulated plant against the figures, relative). Parameters are fitted
+within :data:`BOUNDS` by trust-region reflective least squares in coordinates scaled to the
+bounds, the Jacobian's columns simulated as one batch; the camera delay, an integer, is searched
+over :data:`DELAYS` with a continuous fit per value. :class:`Calibration` holds the estimate
+with its uncertainty, as a system-identification tool gives it.
 """
 
 from __future__ import annotations
@@ -307,6 +284,18 @@ class Calibration:
     metrics : dict or None
         Targets fit: ``{controller: {axis: {metric: {target, before, after}}}}``.
     notes : list of str
+
+    Notes
+    -----
+    Uncertainty, as a system-identification tool gives it: the covariance of the estimate is
+    ``s^2 (J^T J)^{-1}`` with ``J`` the Jacobian at the optimum and ``s^2 = |r|^2 / (m - n)``; for
+    logs, whose residuals are correlated from one period to the next, the Newey-West sandwich
+    ``(J^T J)^{-1} S (J^T J)^{-1} m / (m - n)`` instead (``S`` the long-run covariance of the
+    score, Bartlett weights, :meth:`_Problem.long_run`); the standard error is the root of its
+    diagonal, the 95 % interval ``value +- t_{0.975, m - n} se``, and a pair whose correlation
+    exceeds :data:`CORRELATED` in magnitude is flagged as not separately identifiable. A parameter
+    that has no effect on the data (a zero column, e.g. the yaw friction without yaw motion) is left
+    at its start value and said so.
     """
 
     names: list[str]
@@ -364,7 +353,7 @@ class _Problem:
         self.z0 = np.array([f.z(getattr(start.params, f.name)) for f in free])
 
     def params_of(self, z) -> dict:
-        return {f.name: f.value(zi) for f, zi in zip(self.free, z)}
+        return {f.name: f.value(zi) for f, zi in zip(self.free, z, strict=False)}
 
     def residuals(self, Z: np.ndarray, delay: int) -> np.ndarray:  # (N, m)
         raise NotImplementedError
@@ -408,7 +397,7 @@ class _Problem:
         m, n = r.size, len(names)
         se = {k: None for k in names}
         ci = {k: None for k in names}
-        correlated, at_bound = [], [f.name for f, zi in zip(self.free, z)
+        correlated, at_bound = [], [f.name for f, zi in zip(self.free, z, strict=False)
                                     if zi <= 1e-3 or zi >= 1.0 - 1e-3]
         if n == 0 or m <= n:
             return se, ci, {}, correlated, at_bound
@@ -483,8 +472,8 @@ class _Problem:
                    for i in range(z.size)]
         F = self.residuals(np.array(Z), delay)
         norms = np.linalg.norm(F[1:] - F[0][None, :], axis=1)
-        dead = [f.name for f, nm in zip(self.free, norms) if not nm > 1e-9 * max(norms.max(),
-                                                                                  1e-300)]
+        floor = 1e-9 * max(norms.max(), 1e-300)
+        dead = [f.name for f, nm in zip(self.free, norms, strict=False) if not nm > floor]
         if dead:
             notes.append(f"no effect on these data, left at the start value: {', '.join(dead)}")
             keep = [i for i, f in enumerate(self.free) if f.name not in dead]
@@ -540,7 +529,7 @@ class _RunProblem(_Problem):
         N = Z.shape[0]
         cams = [CameraConfig(delay=int(delay))] * N
         v0 = self.ref_v0
-        for r, bat, psi0 in zip(self.runs, self.bat, self.psi0):
+        for r, bat, psi0 in zip(self.runs, self.bat, self.psi0, strict=False):
             plist, B, S0 = [], np.empty((N, r.n, 2)), np.empty((N, 18))
             for i, z in enumerate(Z):
                 vals = self.params_of(z)
@@ -564,14 +553,15 @@ class _RunProblem(_Problem):
     def residuals(self, Z: np.ndarray, delay: int) -> np.ndarray:
         sims = self.simulate(Z, delay)
         parts = [((r.y[None] - y) / self.scale).reshape(Z.shape[0], -1)
-                 for r, y in zip(self.runs, sims)]
+                 for r, y in zip(self.runs, sims, strict=False)]
         return np.concatenate(parts, axis=1)
 
     def fit_table(self, z, delay) -> dict:
         sims = self.simulate(z[None, :], delay)
         f = fit_percent(np.concatenate([r.y for r in self.runs]),
                         np.concatenate([y[0] for y in sims]))
-        return {n: (float(v) if np.isfinite(v) else None) for n, v in zip(OUTPUT_NAMES, f)}
+        return {n: (float(v) if np.isfinite(v) else None)
+                for n, v in zip(OUTPUT_NAMES, f, strict=False)}
 
 
 def fit_runs(runs: list[Run], design: Params, start: Profile, free=DEFAULT_FREE,
@@ -597,6 +587,14 @@ def fit_runs(runs: list[Run], design: Params, start: Profile, free=DEFAULT_FREE,
     Returns
     -------
     Calibration
+
+    Notes
+    -----
+    The free ``V_bat`` (and ``V_quad``) of a log fit is the effective voltage of that battery at
+    the log's start: the replay drives the plant with the logged readings scaled by
+    ``V_bat / V_0``, ``V_0`` being the readings' straight-line fit at the start, so that a battery
+    reported wrong (an ADC's gain, an H-bridge's drop) is found while the sag the log shows is
+    kept.
     """
     t0 = time.perf_counter()
     cont, search = resolve_free(free, start.params)
@@ -678,7 +676,7 @@ class _TargetProblem(_Problem):
         cams = [CameraConfig(delay=int(delay))] * N
         out = [[None] * len(self.tests) for _ in range(N)]
         plist = [self.start.params.replace(**self.params_of(z)) for z in Z]
-        for j, (c, axis, ctrl, _) in enumerate(self.tests):
+        for j, (_c, axis, ctrl, _) in enumerate(self.tests):
             script = StepScript(axis)
             refs = script.references()
             bat = np.stack([self.start.replace(params=p).battery_series(script.periods)
@@ -695,7 +693,7 @@ class _TargetProblem(_Problem):
         rows = []
         for per_test in self.metrics(Z, delay):
             r = []
-            for (c, axis, _, figures), m in zip(self.tests, per_test):
+            for (_c, _axis, _, figures), m in zip(self.tests, per_test, strict=False):
                 for key, target in figures.items():
                     v = m.get(key)
                     r.append(MISSING_METRIC if v is None else (v - target) / target)
@@ -706,7 +704,7 @@ class _TargetProblem(_Problem):
         """(agreement per figure, metrics per controller/axis) at ``z``."""
         per_test = self.metrics(z[None, :], delay)[0]
         agree, table = {}, {}
-        for (c, axis, _, figures), m in zip(self.tests, per_test):
+        for (c, axis, _, figures), m in zip(self.tests, per_test, strict=False):
             for key, target in figures.items():
                 v = m.get(key)
                 agree[f"{c} {axis} {key}"] = (None if v is None

@@ -14,7 +14,10 @@ pytestmark = pytest.mark.pure
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("rada_model", "controllers", "app")
-LAYER = {"rada_model": 0, "controllers": 1, "app": 2}
+LAYER = {"rada_model": 0, "controllers": 1, "app": 2, "bench": 3}
+SCRIPTS = ("bench",)
+"""The benchmarks, above the packages: they may import any package (and each other), no test
+module, and no module's private names."""
 
 
 def module_name(path: Path) -> str:
@@ -24,9 +27,9 @@ def module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def sources() -> dict[str, ast.Module]:
+def sources(folders=PACKAGES + SCRIPTS) -> dict[str, ast.Module]:
     out = {}
-    for pkg in PACKAGES:
+    for pkg in folders:
         for path in sorted((ROOT / pkg).rglob("*.py")):
             out[module_name(path)] = ast.parse(path.read_text(), str(path))
     return out
@@ -73,6 +76,29 @@ def test_the_layers_are_one_way(graph):
     wrong = [(a, b) for a, targets in edges.items() for b in targets
              if LAYER[b.split(".")[0]] > LAYER[a.split(".")[0]]]
     assert not wrong, wrong
+
+
+def test_the_benchmarks_import_no_test_module():
+    found = []
+    for mod, tree in sources(SCRIPTS).items():
+        for node in ast.walk(tree):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level
+                     else [])
+            found += [f"{mod}: {n}" for n in names if n.split(".")[0] == "tests"]
+    assert not found, found
+    assert len(sources(SCRIPTS)) >= 10  # the benchmarks are read (a moved folder fails here)
+
+
+def test_the_benchmarks_use_no_private_name():
+    """A benchmark measures through the public interface: no ``_``-prefixed attribute of any
+    object but its own (``console.dashboard._weights_now()`` was one)."""
+    found = [f"{mod}: .{node.attr} ({node.lineno})" for mod, tree in sources(SCRIPTS).items()
+             for node in ast.walk(tree)
+             if isinstance(node, ast.Attribute) and node.attr.startswith("_")
+             and not node.attr.startswith("__")
+             and not (isinstance(node.value, ast.Name) and node.value.id == "self")]
+    assert not found, found
 
 
 def test_there_are_no_import_cycles(graph):
@@ -157,3 +183,66 @@ def test_every_document_the_project_cites_exists():
         missing += [f"{name}: {doc}" for doc in set(re.findall(r"docs/[\w-]+\.md", text))
                     if doc not in files]
     assert not missing, missing
+
+
+# ---------------------------------------------------------------------------- fenced internals
+FENCES = {"app.vendor.viser_private": "viser", "app.vendor.rerun_private": "rerun"}
+"""The one module of each library that may touch its private interfaces."""
+FENCED_NAMES = {
+    "viser": {"_websock_server", "_live_connections", "_websock_connection", "_messages",
+              "_handle_from_node_name"},
+    "rerun": {"rerun_bindings", "_from_native", "_log_to_stream", "unregister_shutdown",
+              "rerun_shutdown"},
+}
+"""The private names each fence uses today: no other module may name them."""
+LIBRARIES = {"viser": ("viser",), "rerun": ("rerun", "rerun_bindings", "rerun_sdk")}
+
+
+def private_uses(tree: ast.Module) -> list[str]:
+    """Every use in ``tree`` of a fenced name, of a library's ``_``-prefixed module, or of a
+    ``_``-prefixed attribute of a name bound to a library (``rr._x``, ``viser._y``)."""
+    libs = {n for names in LIBRARIES.values() for n in names}
+    fenced = set().union(*FENCED_NAMES.values())
+    bound = {}  # local name -> library module it is bound to
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                parts = a.name.split(".")
+                if parts[0] not in libs:
+                    continue
+                bound[a.asname or parts[0]] = a.name
+                if any(p.startswith("_") or p in fenced for p in parts):
+                    found.append(f"import {a.name} ({node.lineno})")
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            parts = node.module.split(".")
+            if parts[0] in libs:
+                for a in node.names:
+                    if any(p.startswith("_") for p in parts) or a.name.startswith("_") or \
+                            a.name in fenced:
+                        found.append(f"from {node.module} import {a.name} ({node.lineno})")
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute):
+            if node.attr in fenced:
+                found.append(f".{node.attr} ({node.lineno})")
+            elif (node.attr.startswith("_") and not node.attr.startswith("__")
+                  and isinstance(node.value, ast.Name) and node.value.id in bound):
+                found.append(f"{node.value.id}.{node.attr} ({node.lineno})")
+    return found
+
+
+def test_only_the_fences_touch_viser_and_reruns_private_interfaces():
+    trees = sources(PACKAGES + SCRIPTS + ("tests",))
+    bad = {m: uses for m, t in trees.items() if m not in FENCES and (uses := private_uses(t))}
+    assert not bad, f"third-party internals outside app/vendor/: {bad}"
+    for fence in FENCES:  # each fence still holds what it fences (else this test sees nothing)
+        assert private_uses(trees[fence]), fence
+
+
+def test_the_guard_sees_every_kind_of_private_use():
+    tree = ast.parse("import rerun as rr\nimport rerun_bindings\nfrom viser._messages import M\n"
+                     "rr._private()\nserver._websock_server\nrr.unregister_shutdown()\n"
+                     "rr.log('x')\nself._own = 1\nimport _thread\n")
+    assert sorted(private_uses(tree)) == sorted([
+        "import rerun_bindings (2)", "from viser._messages import M (3)", "rr._private (4)",
+        "._websock_server (5)", ".unregister_shutdown (6)"])
