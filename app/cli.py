@@ -15,8 +15,7 @@ import argparse
 import importlib
 import sys
 
-from app import runtime
-from app import argtypes
+from app import argtypes, runtime
 from app.argtypes import UsageError
 
 COMMANDS: tuple[tuple[str, str, str], ...] = (
