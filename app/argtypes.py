@@ -231,6 +231,66 @@ def check_files(args: argparse.Namespace, arguments, extra=None) -> None:
     check(inputs, outputs)
 
 
+# ---------------------------------------------------------------------------- listening
+RESOLVE_TIMEOUT_S = 5.0
+"""How long the name of ``--host`` may take to resolve [s]."""
+
+
+def check_listen(host: str, port: int, flag: str = "--host",
+                 port_flag: str = "--port") -> None:
+    """Refuse, before anything starts, a console that could not listen where it is told:
+    ``host`` must resolve (within :data:`RESOLVE_TIMEOUT_S`) to addresses of this machine,
+    and ``port`` (0: any free one) must be free on each of them.
+
+    viser's server thread dies on an address that is not the machine's (``--host 8.8.8.8``)
+    and the console would wait for it for ever; and on a taken port viser silently serves the
+    next one. A socket bound here (with ``SO_REUSEADDR``, as viser's is, so a port a console
+    just left in ``TIME_WAIT`` is free) says either at once.
+
+    Raises
+    ------
+    ValueError
+        One line naming the flag and the value.
+    """
+    import errno
+    import socket
+    import threading
+    answer: list = []
+
+    def resolve() -> None:
+        try:
+            answer.append(socket.getaddrinfo(host, port, type=socket.SOCK_STREAM))
+        except (OSError, UnicodeError) as e:
+            answer.append(e)
+
+    worker = threading.Thread(target=resolve, name="rada-resolve", daemon=True)
+    worker.start()
+    worker.join(RESOLVE_TIMEOUT_S)
+    if not answer:
+        raise ValueError(f"{flag} {host}: the name did not resolve within "
+                         f"{RESOLVE_TIMEOUT_S:g} s")
+    if isinstance(answer[0], Exception):
+        e = answer[0]
+        raise ValueError(f"{flag} {host} does not resolve to an address of this machine "
+                         f"({getattr(e, 'strerror', None) or e})")
+    for family, kind, proto, _, addr in {a[:4] + (a[4][:2],) for a in answer[0]}:
+        with socket.socket(family, kind, proto) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                sock.bind(addr)
+            except OSError as e:
+                if e.errno == errno.EADDRINUSE:
+                    raise ValueError(f"{port_flag} {port} is taken on {addr[0]} (another "
+                                     f"console or program listens there): choose another "
+                                     f"port, or {port_flag} 0 for any free one") from None
+                if e.errno == errno.EADDRNOTAVAIL:
+                    raise ValueError(f"{flag} {host}: {addr[0]} is not an address of this "
+                                     "machine (use 127.0.0.1, or one of its own interfaces)"
+                                     ) from None
+                raise ValueError(f"cannot listen on {addr[0]}:{port}: {e.strerror or e}"
+                                 ) from None
+
+
 # ---------------------------------------------------------------------------- shared flags
 class UsageError(Exception):
     """A user mistake a command reports itself: printed as one line, exit code 2."""

@@ -8,9 +8,11 @@ small matrices are slower with OpenBLAS's threads fighting it for the cores) and
 folder (:func:`numba_cache_dir`). The rest is for the processes and threads of a 100 Hz loop:
 :func:`realtime_process` (a short GIL switch interval, start-up objects frozen out of the cyclic
 collector's sight), :func:`realtime_thread` (real-time scheduling where allowed, so a browser on
-the same cores cannot make the robot's telemetry stale), and :func:`stop_on_signals` /
-:func:`ignore_interrupts` for how a process stops. This module imports nothing heavy, so an
-entry point can import it first.
+the same cores cannot make the robot's telemetry stale), and for how a process stops
+:func:`stop_on_signals` (SIGINT and SIGTERM as an event; the stop bounded: a process still
+running :data:`STOP_GRACE_S` after the signal, or given a second one, exits at once, saying so)
+and :func:`ignore_interrupts`. This module imports nothing heavy, so an entry point can import
+it first.
 """
 
 from __future__ import annotations
@@ -166,20 +168,53 @@ def realtime() -> Iterator[None]:
         sys.setswitchinterval(switch)
 
 
+STOP_GRACE_S = 10.0
+"""How long a process may take to stop after SIGINT or SIGTERM [s] before it exits regardless
+(:func:`stop_on_signals`): a console closes its session (and its recording) in about a second;
+a child it leaves behind notices its parent gone and closes its own files."""
+
+
+def _exit_after(signum: int, seconds: float, done: threading.Event) -> None:
+    if done.wait(seconds):
+        return
+    _hard_exit(signum, f"still running {seconds:g} s after {signal.Signals(signum).name}")
+
+
+def _hard_exit(signum: int, why: str) -> None:
+    try:
+        sys.stderr.write(f"rada: {why}: exiting now\n")
+        sys.stderr.flush()
+    except (OSError, ValueError):
+        pass
+    os._exit(128 + signum)
+
+
 @contextmanager
-def stop_on_signals(event: threading.Event | None = None) -> Iterator[threading.Event]:
+def stop_on_signals(event: threading.Event | None = None,
+                    grace: float = STOP_GRACE_S) -> Iterator[threading.Event]:
     """An event (``event``, or a new one) set by SIGINT or SIGTERM while the block runs (the
     previous handlers are restored afterwards). Outside the main thread no handler can be
-    installed: the event is then only set by the caller."""
+    installed: the event is then only set by the caller.
+
+    The stop is bounded: if the block has not ended ``grace`` seconds after the first signal,
+    or a second signal comes, the process exits at once with ``128 + signal`` (one line on
+    stderr says so). Whatever state it is in (a start-up waiting for a server thread that
+    died, a close waiting for a wedged library), a signal ends it within ``grace`` seconds."""
     stop = event if event is not None else threading.Event()
     previous = {}
+    done = threading.Event()
+    signalled = []
 
     def handler(signum, frame):
         # Python runs this handler on the main thread between two bytecodes, possibly while that
         # thread holds the event's own (non-reentrant) lock inside ``stop.wait()``, which a 100 Hz
         # loop calls every period: ``stop.set()`` here would then wait for ever. A new thread sets
         # it instead, as soon as the main thread lets the lock go.
+        if signalled:
+            _hard_exit(signum, f"a second {signal.Signals(signum).name}")
+        signalled.append(signum)
         _thread.start_new_thread(stop.set, ())
+        _thread.start_new_thread(_exit_after, (signum, grace, done))
 
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -187,6 +222,7 @@ def stop_on_signals(event: threading.Event | None = None) -> Iterator[threading.
     try:
         yield stop
     finally:
+        done.set()
         for sig, h in previous.items():
             signal.signal(sig, h)
 

@@ -39,6 +39,10 @@ class Health:
     mocap: str = ""
     """The motion-capture source's status line (hardware mode with ``--mocap``), '' without."""
     recorder: str = ""
+    accepted: int = 0
+    """Hardware mode: telemetry packets accepted since the start."""
+    logged: int = 0
+    """Hardware mode: telemetry packets handed to the recorder since the start."""
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,16 @@ class Files:
     def __init__(self, root: Path, recording: Path):
         self.root = root
         self._recording = recording
+        self.sockets: list = []
+
+    def taken_port(self) -> str:
+        """A TCP port of 127.0.0.1 something listens on (until the case ends)."""
+        import socket
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        self.sockets.append(s)
+        return str(s.getsockname()[1])
 
     def __truediv__(self, name: str) -> str:
         return str(self.root / name)
@@ -207,7 +217,36 @@ def _usage_cases() -> list:
     ]
 
 
-CASES = _same_input_cases() + _not_a_file_cases() + _usage_cases()
+def _listen_cases() -> list:
+    """Where a console or viewer cannot listen: refused before anything starts (viser's server
+    thread died on such a host and the console waited for ever; it moved to the next port)."""
+    sim = ("sim", "--light", "--duration", "1")
+    return [
+        ("sim", "host-not-of-this-machine", lambda f: [*sim, "--host", "8.8.8.8"],
+         "--host 8.8.8.8: 8.8.8.8 is not an address of this machine"),
+        ("sim", "host-does-not-resolve", lambda f: [*sim, "--host", "no.such.host.invalid"],
+         "--host no.such.host.invalid does not resolve"),
+        ("sim", "port-taken", lambda f: [*sim, "--port", f.taken_port()],
+         "is taken on 127.0.0.1", "--port 0 for any free one"),
+        ("hardware", "host-not-of-this-machine",
+         lambda f: [*HW[:-2], "--host", "8.8.8.8"], "is not an address of this machine"),
+        ("hardware", "host-does-not-resolve",
+         lambda f: [*HW[:-2], "--host", "no.such.host.invalid"], "does not resolve"),
+        ("hardware", "port-taken", lambda f: [*HW[:-2], "--port", f.taken_port()],
+         "is taken"),
+        ("hardware", "telemetry-port-is-the-robots",
+         lambda f: ["hardware", "--telemetry-port", "9000", "--robot", "127.0.0.1:9000"],
+         "--telemetry-port 9000 is the robot's own command port"),
+        ("review", "port-taken",
+         lambda f: ["review", "--web", "--port", f.taken_port(), "--grpc-port", "0",
+                    f.recording()], "rada review: --port", "is taken"),
+        ("review", "grpc-port-taken",
+         lambda f: ["review", "--web", "--port", "0", "--grpc-port", f.taken_port(),
+                    f.recording()], "--grpc-port", "is taken"),
+    ]
+
+
+CASES = _same_input_cases() + _not_a_file_cases() + _usage_cases() + _listen_cases()
 """(command, id, argv(files), *words) for every command."""
 
 
@@ -262,7 +301,11 @@ def test_bad_input_is_one_line_exit_2_and_nothing_written(tmp_path, recording, c
     args = argv(files)
     assert args[0] == command
     before = tree(tmp_path)
-    r = rada(*args, check=False)
+    try:
+        r = rada(*args, check=False)
+    finally:
+        for sock in files.sockets:
+            sock.close()
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2, (args, r.returncode, r.stderr)
     assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
@@ -277,3 +320,135 @@ def test_every_command_has_cases():
     have = {c[0] for c in CASES}
     missing = [name for name, _, _ in cli.COMMANDS if name not in have]
     assert not missing, f"no bad-input cases for: {', '.join(missing)}"
+
+
+# ---------------------------------------------------------------------------- as processes
+STOP_BOUND_S = 15.0
+"""A signalled command must have ended within this [s]: ``app.runtime.STOP_GRACE_S`` (10 s,
+the hard bound) and a start-up's slack on a loaded machine."""
+
+RUNNING = [
+    # (id, argv(files), a line that says it is running, or None: signalled at once)
+    ("sim", lambda f: ["sim", "--light", "--port", "0"], "RADA console"),
+    ("sim-starting", lambda f: ["sim", "--light", "--port", "0"], None),
+    ("hardware", lambda f: [*HW, "--light"], "RADA console"),
+    ("robot-emulator", lambda f: list(EMU), "RADA robot emulator"),
+    ("review-web", lambda f: ["review", "--web", "--port", "0", "--grpc-port", "0",
+                              f.recording()], "rada review: open"),
+    ("tune", lambda f: ["tune", "--spec", f.text("s.toml", "[max]\nrise_s = 0.01\n"),
+                        "--budget", "600"], None),
+    ("sweep", lambda f: ["sweep", "--samples", "100000"], None),
+]
+
+
+def _start(argv: list[str]):
+    import subprocess
+    import sys
+    return subprocess.Popen([sys.executable, "-m", "app.cli", *argv], cwd=ROOT,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def _wait_for(proc, words: str, timeout: float = 120.0) -> str:
+    """The output up to the first line with ``words`` (a thread reads it, so a command that
+    says nothing cannot block the test)."""
+    import queue
+    import threading
+    import time
+    lines: queue.SimpleQueue = queue.SimpleQueue()
+    seen: list[str] = []
+
+    def read():
+        for line in proc.stdout:
+            lines.put(line)
+        lines.put(None)
+
+    threading.Thread(target=read, daemon=True).start()
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            line = lines.get(timeout=0.5)
+        except queue.Empty:
+            continue
+        if line is None:
+            break
+        seen.append(line)
+        if words in line:
+            return "".join(seen)
+    raise AssertionError(f"no {words!r} within {timeout:g} s:\n{''.join(seen)[-2000:]}")
+
+
+@pytest.mark.realtime
+@pytest.mark.parametrize("signum", ["SIGTERM", "SIGINT"])
+@pytest.mark.parametrize("case,argv,running", RUNNING, ids=[c[0] for c in RUNNING])
+def test_every_long_command_ends_soon_on_a_signal(tmp_path, recording, case, argv, running,
+                                                  signum):
+    """SIGTERM or Ctrl-C ends a command within :data:`STOP_BOUND_S`, in whatever state: just
+    started (importing, compiling, starting its session) or running."""
+    import signal
+    import subprocess
+    import time
+    proc = _start(argv(Files(tmp_path, recording)))
+    try:
+        if running:
+            _wait_for(proc, running)
+        else:
+            time.sleep(1.0)  # mid start-up
+        t0 = time.monotonic()
+        proc.send_signal(getattr(signal, signum))
+        try:
+            proc.wait(STOP_BOUND_S)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"rada {case} still running {STOP_BOUND_S:g} s after "
+                                 f"{signum}") from None
+        assert time.monotonic() - t0 < STOP_BOUND_S
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        else:
+            import contextlib
+            with contextlib.suppress(ProcessLookupError):  # nothing left in its group
+                os.killpg(proc.pid, signal.SIGKILL)
+
+
+WEDGED = """
+import sys, threading, time
+from app import runtime
+with runtime.stop_on_signals(grace=float(sys.argv[1])) as stop:
+    print("ready", flush=True)
+    stop.wait()
+    threading.Event().wait()  # a close that never ends
+"""
+
+
+@pytest.mark.realtime
+@pytest.mark.parametrize("second", [False, True], ids=["grace", "second-signal"])
+def test_a_stop_that_hangs_is_cut_short(second):
+    """``app.runtime.stop_on_signals`` bounds the stop: a process whose close hangs exits
+    ``grace`` s after the signal, or at a second signal at once, saying so in one line."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    proc = subprocess.Popen([sys.executable, "-c", WEDGED, "1.5"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        if second:
+            time.sleep(0.2)
+            proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if second:
+        assert proc.returncode == 128 + signal.SIGINT and took < 1.4, (proc.returncode, took)
+        assert err.strip() == "rada: a second SIGINT: exiting now"
+    else:
+        assert proc.returncode == 128 + signal.SIGTERM and 1.4 < took < 6.0, took
+        assert err.strip() == "rada: still running 1.5 s after SIGTERM: exiting now"

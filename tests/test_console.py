@@ -1,6 +1,7 @@
 """The console: lifecycle (start, stop, port freed, Ctrl-C, host warning) and, in a real
 headless Chromium, what the user sees and changes."""
 
+import contextlib
 import os
 import re
 import signal
@@ -433,4 +434,60 @@ def test_a_stopped_client_is_lost_within_half_a_second_and_back_when_it_resumes(
     finally:
         os.kill(proc.pid, signal.SIGCONT)
         proc.kill()
+        c.close()
+
+
+# ------------------------------------------------------------------ a dead session process
+@pytest.mark.realtime
+def test_a_killed_session_process_stops_the_console_and_says_so():
+    """The session process killed under a running console: one line on the terminal saying
+    so, and the command exits 1 (it served the page on, exiting 0)."""
+    proc = subprocess.Popen([*RADA, "sim", "--light", "--port", "0"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                            start_new_session=True)
+    try:
+        line = ""
+        end = time.monotonic() + 60
+        while "RADA console" not in line and time.monotonic() < end:
+            line = proc.stdout.readline()
+        kids = [k for k in children(proc.pid)
+                if b"app.console.process" in Path(f"/proc/{k}/cmdline").read_bytes()]
+        assert len(kids) == 1, kids  # the session process
+        t0 = time.monotonic()
+        os.kill(kids[0], signal.SIGKILL)
+        out, err = proc.communicate(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        with contextlib.suppress(ProcessLookupError):  # its Monte Carlo children too
+            os.killpg(proc.pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.communicate(timeout=10)
+    assert proc.returncode == 1, err
+    assert "rada: error: the session process died (killed by SIGKILL): the console stops" in err
+    assert "Traceback" not in err and "RADA console stopped" in out
+    assert took < 15.0  # noticed within a period of the watch, served 3 s more, closed
+
+
+@pytest.mark.browser
+def test_every_page_says_that_the_session_process_died(chromium):
+    """Every connected browser gets a notification that stays: the session has stopped, and
+    how."""
+    import threading
+
+    from app.console.server import notify_clients, watch
+    c = start_sim_console(parameter_set())
+    pages = []
+    try:
+        pages = [br.open_console(chromium, c.url) for _ in range(2)]
+        os.kill(c.session.pid, signal.SIGKILL)
+        why = watch(threading.Event(), 20.0, c.session)
+        assert why.startswith("the session process died (killed by SIGKILL)"), why
+        notify_clients(c.server, why)
+        for p in pages:
+            p.get_by_text("The session has stopped").first.wait_for(timeout=15_000)
+            assert p.get_by_text("killed by SIGKILL").first.is_visible()
+    finally:
+        for p in pages:
+            p.close()
         c.close()

@@ -6,6 +6,7 @@ processes, the recording counted against the packets."""
 import json
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -853,3 +854,46 @@ def test_at_20_percent_loss_the_deadman_holds_the_link_line_shows_it_and_every_l
         out, _ = emu.communicate(timeout=30)
     m = re.search(r"lost (\d+) telemetry packets and (\d+) commands", out)
     assert m and int(m.group(1)) >= network_lost and int(m.group(2)) > 50
+
+
+@pytest.mark.realtime
+def test_a_killed_session_process_gives_the_counts_of_its_last_snapshot(tmp_path):
+    """``rada hardware`` whose session process is killed: exit 1, and the summary is not the
+    zeros of a session that never reported (it printed "0 telemetry packets accepted ... 0
+    logged" although hundreds of rows were recorded) but the counts of its last snapshot,
+    said so; the recording holds the packets its writer had confirmed."""
+    from tests.test_console import children
+    tport, cport = free_udp_port(), free_udp_port()
+    rrd = tmp_path / "hw.rrd"
+    emu = start_emulator(tport, cport, duration=120.0)
+    con = subprocess.Popen([*RADA, "hardware", "--telemetry-port", str(tport), "--robot",
+                            f"127.0.0.1:{cport}", "--port", "0", "--light", "--record",
+                            str(rrd)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        line = ""
+        end = time.monotonic() + 60
+        while "RADA console" not in line and time.monotonic() < end:
+            line = con.stdout.readline()
+        time.sleep(WINDOW_S)
+        kids = [k for k in children(con.pid)
+                if b"app.console.process" in Path(f"/proc/{k}/cmdline").read_bytes()]
+        assert len(kids) == 1, kids
+        os.kill(kids[0], signal.SIGKILL)
+        out, err = con.communicate(timeout=30)
+    finally:
+        for p in (con, emu):
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert con.returncode == 1, err
+    assert "the session process died (killed by SIGKILL)" in err
+    m = re.search(r"the session process died; as of its last snapshot (\d+) telemetry packets "
+                  r"accepted, (\d+) dropped, (\d+) lost, (\d+) logged", out)
+    assert m, out
+    accepted, dropped, lost, logged = map(int, m.groups())
+    assert accepted > 300 and logged > 300 and abs(accepted - logged) <= 5
+    recorded = rows(rrd, "/real/xdot")
+    # what the writer had confirmed: everything but the batch being written (2 s at most,
+    # 200 packets) and what came after the last snapshot sent
+    assert logged - 300 <= recorded <= logged, (recorded, logged)

@@ -49,6 +49,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "reports itself simulated (the emulator)")
 
 
+def check_ports(robot: tuple[str, int], telemetry_port: int) -> None:
+    """Refuse a telemetry port that is the robot's own command port on this machine: the
+    console would receive its own commands as telemetry and send them to itself.
+
+    Raises
+    ------
+    ValueError
+        One line naming both flags.
+    """
+    import socket
+    host, port = robot
+    if telemetry_port != port:
+        return
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind((host, 0))  # an address of this machine
+    except OSError:
+        return  # the robot is another machine: the ports may well be equal
+    raise ValueError(f"--telemetry-port {telemetry_port} is the robot's own command port "
+                     f"(--robot {host}:{port}, on this machine): give the telemetry a port "
+                     "of its own")
+
+
 def unkeyed_warning(telemetry_port: int) -> str:
     """What ``rada hardware`` prints at start without a key file."""
     return (f"WARNING: no --key-file: the robot link is not authenticated; any host that can "
@@ -59,6 +82,7 @@ def unkeyed_warning(telemetry_port: int) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the console (or the headless script) until it ends; returns its exit code."""
+    from app.argtypes import check_listen
     from app.console.process import SessionSpec
     from app.console.server import LOOPBACK, run_console
     from app.link.keys import load_key
@@ -69,6 +93,9 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "unauthenticated", False) and args.key_file is not None:
         raise ValueError("--unauthenticated and --key-file contradict each other: a key "
                          "authenticates the link")
+    check_ports(robot, args.telemetry_port)
+    if not getattr(args, "scenario", None):
+        check_listen(args.host, args.port)  # one line, before anything starts
     key = load_key(args.key_file)  # a bad key file: one line, exit 2, before anything starts
     shadow = plant_profile(getattr(args, "profile", None))  # the shadow's plant
     spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
@@ -94,11 +121,26 @@ def run(args: argparse.Namespace) -> int:
 
     console = run_console(spec, args.host, args.port, args.light, args.duration, banner,
                           refused)
-    f = console.session.final
-    reasons = ", ".join(f"{r} {n}" for r, n in f.get("dropped_by", {}).items())
-    print(f"RADA console stopped: {f.get('accepted', 0)} telemetry packets accepted, "
-          f"{f.get('dropped', 0)} dropped{f' ({reasons})' if reasons else ''}, "
-          f"{f.get('lost', 0)} lost, {f.get('packets_logged', 0)} logged", flush=True)
+    print(final_line(console.session.final, console.session.latest), flush=True)
     if refused(console):
         raise ValueError(refused(console))  # one line, exit 2: nothing was commanded
-    return 0
+    return 1 if console.died else 0
+
+
+def final_line(final: dict, latest) -> str:
+    """The summary ``rada hardware`` prints when it stops: the session's own counts, or, if
+    the session process died before it could send them, those of its last snapshot, said so.
+    """
+    if final:
+        f = final
+        reasons = ", ".join(f"{r} {n}" for r, n in f.get("dropped_by", {}).items())
+        return (f"RADA console stopped: {f.get('accepted', 0)} telemetry packets accepted, "
+                f"{f.get('dropped', 0)} dropped{f' ({reasons})' if reasons else ''}, "
+                f"{f.get('lost', 0)} lost, {f.get('packets_logged', 0)} logged")
+    if latest is None:
+        return "RADA console stopped: the session process ended before its first snapshot"
+    h = latest.health
+    reasons = ", ".join(f"{r} {n}" for r, n in h.dropped_by)
+    return (f"RADA console stopped: the session process died; as of its last snapshot "
+            f"{h.accepted} telemetry packets accepted, {h.dropped} dropped"
+            f"{f' ({reasons})' if reasons else ''}, {h.lost} lost, {h.logged} logged")

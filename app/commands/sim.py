@@ -37,12 +37,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the console until Ctrl-C, SIGTERM or ``--duration``; returns 0."""
+    """Run the console until Ctrl-C, SIGTERM or ``--duration``; returns 0 (1 if the session
+    process died)."""
+    from app.argtypes import check_listen
     from app.console.process import SessionSpec
     from app.console.server import run_console
     from app.console.simcore import SessionConfig
     from app.plants import plant_choices, plant_profile
     from rada_model.parameter_sets import parameter_set
+    check_listen(args.host, args.port)  # one line, before anything starts
     weights = None
     if getattr(args, "weights", None):  # LQG weights or PID gains (e.g. of `rada tune`)
         from controllers import registry
@@ -56,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     plants, plant = plant_choices(params, plant_profile(getattr(args, "profile", None)))
     spec = SessionSpec("sim", params, config=config, record=args.record,
                        record_split=args.record_split, plants=plants, plant=plant).validate()
-    run_console(spec, args.host, args.port, args.light, args.duration,
-                lambda c: f"RADA console (simulator, {args.controller}): {c.url}")
+    console = run_console(spec, args.host, args.port, args.light, args.duration,
+                          lambda c: f"RADA console (simulator, {args.controller}): {c.url}")
     print("RADA console stopped", flush=True)
-    return 0
+    return 1 if console.died else 0

@@ -507,7 +507,8 @@ class HardwareCore:
                         dropped=int(link["dropped"]), lost=int(link["lost"]),
                         dropped_by=link["dropped_by"],
                         mocap=self.mocap.status() if self.mocap is not None else "",
-                        recorder=self.recorder.status if self.recorder is not None else "")
+                        recorder=self.recorder.status if self.recorder is not None else "",
+                        accepted=int(self.receiver.stats.accepted), logged=self.packets_logged)
         if self.real is not None:
             main = self.real.to_sample()
             refs, robot_time = self.real.refs, self.real.timestamp

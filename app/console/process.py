@@ -234,6 +234,20 @@ class SessionProcess:
         return self._proc is not None and self._proc.poll() is None
 
     @property
+    def exit_status(self) -> str:
+        """How the child ended: ``exit code N``, ``killed by SIGKILL``, or ``running``."""
+        code = None if self._proc is None else self._proc.poll()
+        if code is None:
+            return "running"
+        if code < 0:
+            import signal
+            try:
+                return f"killed by {signal.Signals(-code).name}"
+            except ValueError:
+                return f"killed by signal {-code}"
+        return f"exit code {code}"
+
+    @property
     def pid(self) -> int | None:
         """The child's process id (None before start)."""
         return None if self._proc is None else self._proc.pid

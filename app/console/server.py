@@ -6,6 +6,9 @@ way the session (loop, controller or link, recorder) runs in a process of its ow
 (``app.console.process``) and this process serves the browsers. Ctrl-C or SIGTERM stops the
 session, closes the recording and frees the port. Binding anything but loopback prints a
 warning: viser has no authentication, so anyone who can reach the port can drive the robot.
+Where the console cannot listen (a host not of this machine, a name that does not resolve, a
+taken port) it says so in one line before anything starts; if its session process dies, it
+says so in every page and on the terminal, and the command exits 1.
 """
 
 from __future__ import annotations
@@ -48,6 +51,8 @@ class Console:
     session: SessionProcess
     dashboard: object
     url: str
+    died: str = ""
+    """Why the session process ended without being asked to ('' if it did not)."""
 
     def close(self) -> None:
         self.dashboard.stop()
@@ -98,6 +103,11 @@ def start_console(spec: SessionSpec, host: str = LOOPBACK, port: int = 8080,
     except BaseException:
         session.stop()
         raise
+    if port and server.get_port() != port:  # taken since check_listen: viser moved on
+        server.stop()
+        session.stop()
+        raise ValueError(f"--port {port} is taken (another console or program listens "
+                         "there): choose another port, or --port 0 for any free one")
     try:
         session.wait_started()
     except BaseException:
@@ -122,7 +132,9 @@ def start_console(spec: SessionSpec, host: str = LOOPBACK, port: int = 8080,
 
 def run_console(spec: SessionSpec, host: str, port: int, light: bool,
                 duration: float | None, banner, refused=None) -> Console:
-    """Run a console until Ctrl-C, SIGTERM or the end of ``duration``; returns it stopped.
+    """Run a console until Ctrl-C, SIGTERM, the end of ``duration`` or the death of its session
+    process (then ``Console.died`` says how); returns it stopped. The commands call
+    :func:`app.argtypes.check_listen` first.
 
     ``banner(console)`` gives the line printed once it is up; ``refused(console)``, if given,
     is asked every 0.1 s and a non-empty answer (why the session refused to go on) stops the
@@ -140,17 +152,59 @@ def run_console(spec: SessionSpec, host: str, port: int, light: bool,
             if spec.record:
                 print(f"recording to {recording_banner(spec.record, spec.record_split)}",
                       flush=True)
-            if refused is None:
-                stop.wait(duration)  # until a signal, or the end of --duration
-            else:
-                end = None if duration is None else time.monotonic() + duration
-                while not refused(console):
-                    left = 0.1 if end is None else min(0.1, end - time.monotonic())
-                    if left <= 0 or stop.wait(left):
-                        break
+            # until a signal, the end of --duration, or the session process's death
+            console.died = watch(stop, duration, console.session,
+                                 None if refused is None else lambda: refused(console))
+            if console.died:
+                print(f"rada: error: {console.died}", file=sys.stderr, flush=True)
+                notify_clients(console.server, console.died)
+                stop.wait(DEAD_NOTICE_S)  # the clients receive it before the console ends
         finally:
             console.close()
     return console
+
+
+WATCH_PERIOD_S = 0.25
+"""How often the console looks at its session process [s]."""
+REFUSED_PERIOD_S = 0.1
+"""How often the console asks whether its session refused to go on [s]."""
+DEAD_NOTICE_S = 3.0
+"""How long the console still serves its pages once the session process died [s], so that
+every client receives the message."""
+
+
+def watch(stop, duration: float | None, session, refused=None, clock=None) -> str:
+    """Wait until ``stop`` is set, ``duration`` seconds have passed, ``refused()`` (if given)
+    answers non-empty, or ``session`` (a ``SessionProcess``) has died; returns why it died
+    ('' otherwise)."""
+    clock = clock or time.monotonic
+    end = None if duration is None else clock() + duration
+    while True:
+        period = WATCH_PERIOD_S if refused is None else min(WATCH_PERIOD_S, REFUSED_PERIOD_S)
+        left = period if end is None else min(period, end - clock())
+        if left <= 0 or stop.wait(left) or (refused is not None and refused()):
+            return ""
+        if not session.alive:
+            return death_message(session)
+
+
+def death_message(session) -> str:
+    """The line that says the session process ended without being asked to."""
+    how = session.exit_status
+    record = session.spec.record
+    kept = (f"; the recording {record} keeps what its writer confirmed (check it with rada "
+            f"verify {record})" if record else "")
+    return f"the session process died ({how}): the console stops{kept}"
+
+
+def notify_clients(server, text: str) -> None:
+    """A red notification that stays, to every connected browser."""
+    for client in list(server.get_clients().values()):
+        try:
+            client.add_notification("The session has stopped", text,
+                                    with_close_button=False, color="red")
+        except Exception:  # noqa: BLE001 - a client gone meanwhile
+            pass
 
 
 def recording_banner(record: str, split) -> str:
