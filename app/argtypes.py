@@ -310,8 +310,8 @@ def add_record_arguments(parser: argparse.ArgumentParser) -> None:
     """``--record FILE.rrd`` and ``--record-split DURATION|SIZE`` of the consoles."""
     from app.record.sets import SPLIT_HELP
     parser.add_argument("--record", metavar="FILE.rrd", type=RecordArg(),
-                        help="write a Rerun recording (without a footer: verify it with rerun "
-                             "rrd verify --check-footers false)")
+                        help="write a Rerun recording (its footer added when the session "
+                             "ends; check it with rada verify FILE.rrd)")
     parser.add_argument("--record-split", type=split, metavar="DURATION|SIZE",
                         help=f"with --record: {SPLIT_HELP}; an earlier set of that name is "
                              "replaced")

@@ -33,6 +33,8 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
      "over the wire protocol"),
     ("compare", "app.review.compare", "a recorded run of the robot against the shadow "
      "simulation (thesis 5.5.1)"),
+    ("verify", "app.review.verify", "whether each recording is complete, or cut, damaged or "
+     "not closed (one line per file)"),
     ("export", "app.review.export", "a recording's time series as a table (CSV, Parquet) for "
      "pandas or MATLAB"),
     ("calibrate", "app.review.calibrate", "fit a plant profile to the robot's logs (or to "

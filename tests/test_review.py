@@ -5,6 +5,7 @@ the requested size."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -12,6 +13,8 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from types import SimpleNamespace
@@ -146,10 +149,9 @@ def bad_file(tmp_path: Path, case: str, params) -> Path:
 
 
 @pytest.mark.parametrize("case,why", [
-    ("readme", 'not a readable Rerun recording (Not an RRD file: expected FourCC header "RRF2"'),
-    ("empty", "not a readable Rerun recording (Failed to decode frame: file too small"),
-    ("header_only", "not a readable Rerun recording"),
-    ("truncated", "not a readable Rerun recording (Failed to decode frame: Message payload"),
+    ("readme", "is not a readable Rerun recording (no RRF2 header)"),
+    ("empty", "is not a readable Rerun recording (empty)"),
+    ("header_only", "is not a readable Rerun recording (only 4 bytes)"),
     ("directory", "is a directory, not a recording"),
     ("missing", "no recording at"),
 ])
@@ -264,6 +266,7 @@ def test_review_without_a_display_serves_the_web_viewer_and_sigterm_ends_it(two_
     SIGTERM ends it, its process group, its ports and the combined temporary recording."""
     env = {k: v for k, v in child_env().items()
            if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET", "BROWSER")}
+    earlier = set(Path(tempfile.gettempdir()).glob("rada-review-*"))
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "review", *map(str, two_runs),
                              "--label", "pid", "--label", "lqg", "--port", "0",
                              "--grpc-port", "0"], cwd=ROOT, env=env, text=True,
@@ -280,9 +283,12 @@ def test_review_without_a_display_serves_the_web_viewer_and_sigterm_ends_it(two_
         viewer = int(children[0])
         assert os.getpgid(viewer) == viewer != os.getpgid(proc.pid)  # its own group
         cmd = Path(f"/proc/{viewer}/cmdline").read_bytes().split(b"\0")
-        combined = Path(cmd[1].decode())
-        assert combined.name == "pid+lqg.rrd" and combined.is_file()
         assert "--web-viewer" in [c.decode() for c in cmd]
+        # the combined recording, which review sends the viewer (app.review.viewer._push)
+        made = [p / "pid+lqg.rrd" for p in set(Path(tempfile.gettempdir()).glob("rada-review-*"))
+                - earlier]
+        assert len(made) == 1 and made[0].is_file(), made
+        combined = made[0]
         listening = _listeners()
         assert {("127.0.0.1", http), ("127.0.0.1", grpc)} <= listening
         assert not {("0.0.0.0", http), ("0.0.0.0", grpc)} & listening
@@ -295,6 +301,55 @@ def test_review_without_a_display_serves_the_web_viewer_and_sigterm_ends_it(two_
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.realtime
+def test_the_web_viewer_serves_the_whole_recording_and_idles_with_nobody_watching(two_runs,
+                                                                                   tmp_path):
+    """``rada review --web``: the viewer's server holds every chunk of the recording (a client
+    saving what it serves gets them all, with the blueprint), and with no browser connected the
+    viewer takes no CPU to speak of (rerun given the file on its command line took 35 % of a
+    core: ``bench/review_idle.py``)."""
+    from app.review.viewer import rerun_executable
+    env = {k: v for k, v in child_env().items()
+           if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")}
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "review", str(two_runs[0]),
+                             "--web", "--port", "0", "--grpc-port", "0"], cwd=ROOT, env=env,
+                            text=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    saver = None
+    try:
+        line = proc.stdout.readline()
+        grpc = int(re.search(r"%3A(\d+)%2Fproxy", line).group(1))
+        viewer = psutil.Process(int(Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+                                    .read_text().split()[0]))
+        got = tmp_path / "served.rrd"
+        saver = subprocess.Popen([rerun_executable(), "--connect",
+                                  f"rerun+http://127.0.0.1:{grpc}/proxy", "--save", str(got),
+                                  "--bind", "127.0.0.1", "--port", "0"],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        want = sum(1 for _ in RrdReader(str(two_runs[0])).stream())
+        deadline = time.monotonic() + 30
+        have = 0
+        while have < want and time.monotonic() < deadline:
+            time.sleep(0.5)
+            with contextlib.suppress(Exception):  # still being written
+                have = sum(1 for _ in RrdReader(str(got)).stream())
+        assert have == want
+        assert len(RrdReader(str(got)).blueprints()) == 1
+        saver.terminate()
+        saver.wait(10)
+        viewer.cpu_percent()  # nobody connected now
+        time.sleep(5.0)
+        assert viewer.cpu_percent() < 10.0  # percent of one core
+    finally:
+        for p in (saver, proc):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.wait(20)
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
 
 
 # ---------------------------------------------------------------------------- compare, several
@@ -393,7 +448,7 @@ def test_export_sim_ref_and_all(tmp_path, robot_rrd):
 @pytest.mark.parametrize("case,why", [
     ("format", "unknown table format '.txt'"),
     ("not_rrd", "not a recording (.rrd)"),
-    ("truncated", "cannot read"),
+    ("truncated", "nothing of /real read from the damaged recording (truncated.rrd: cut at"),
     ("itself", "the recording of FILE.rrd: refusing to overwrite an input"),
     ("no_dir", "does not exist"),
     ("sim_recording", "no /real data"),

@@ -482,7 +482,7 @@ def test_rada_compare_takes_a_part_and_the_set(tmp_path, params, capsys):
     (["hardware", "--telemetry-port", "9", "--robot", "127.0.0.1:9", "--record", "x.rrd",
       "--record-split", "0.1MB"], "at least 1 MB"),
     (["sim", "--record-split", "1h"], "--record-split needs --record"),
-    (["hardware", "--telemetry-port", "9", "--robot", "127.0.0.1:9", "--record-split", "1h"],
+    (["hardware", "--telemetry-port", "9", "--robot", "127.0.0.1:10", "--record-split", "1h"],
      "--record-split needs --record"),
 ])
 def test_bad_record_split_is_one_line_and_exit_2(argv, why, capsys):

@@ -146,9 +146,10 @@ def build_session(spec: SessionSpec):
     if spec.record:
         from app.record.writer import open_recorder
         # No footer: Rerun would keep its manifest in memory for as long as the session runs
-        # (app.record.writer, "Memory and the footer").
+        # (app.record.writer, "Memory and the footer"); each file closed cleanly gets it
+        # afterwards (app.record.finish).
         recorder = open_recorder(spec.record, mode=spec.mode, params=spec.params, footer=False,
-                                 split=spec.record_split)
+                                 split=spec.record_split, finish=True)
     try:
         if spec.mode == "sim":
             from app.console.simcore import SimCore
@@ -190,6 +191,11 @@ def session_final(session) -> dict:
         out.update(accepted=s.accepted, dropped=s.dropped_total, lost=s.gaps,
                    dropped_by=dict(s.dropped_by()), packets_logged=core.packets_logged)
     return out
+
+
+QUIET_RERUN = "warn,re_log_encoding::rrd::file_sink=error"
+"""The session process's ``RUST_LOG`` unless the user sets one: Rerun's warnings, but not the
+file sink's about the footer written later."""
 
 
 class SessionProcess:
@@ -295,6 +301,9 @@ class SessionProcess:
         root = str(Path(__file__).resolve().parent.parent.parent)
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(
             [root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+        # Rerun's file sink warns at every recording that a file without a footer is slow to
+        # seek: this one gets its footer at close (app.record.finish), so that line is noise.
+        env.setdefault("RUST_LOG", QUIET_RERUN)
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "app.console.process", str(theirs.fileno())],
             pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL)

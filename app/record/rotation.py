@@ -178,3 +178,4 @@ class Rotation:
         self._close_stream(self._rec, flush_first=False)
         self._good_size = self.size_bytes
         self._need_next = True
+        self._finished(self.path)  # its footer, in the background

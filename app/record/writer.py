@@ -9,9 +9,10 @@ are opened, cut and closed by :mod:`app.record.rotation`, and SIGTERM/SIGINT clo
 :mod:`app.record.signals`. A full disk or a write error stops the recording cleanly: everything
 confirmed stays readable (the file is cut back to its last confirmed batch), :attr:`Recorder.status`
 says why, and later calls are no-ops. The consoles record without Rerun's footer, whose
-manifest Rerun keeps in memory until the file closes (a session has no length bound); such a
-file passes ``rerun rrd verify --check-footers false``, and ``rerun rrd optimize`` adds the
-footer later. The entity paths, units and blueprint are :mod:`app.record.schema`'s.
+manifest Rerun keeps in memory until the file closes (a session has no length bound); each file
+closed cleanly gets it afterwards from a process of its own (:mod:`app.record.finish`), so
+``rada verify`` finds it complete and review loads it fast. The entity paths, units and
+blueprint are :mod:`app.record.schema`'s.
 """
 
 from __future__ import annotations
@@ -106,6 +107,9 @@ class Recorder(Rotation, Batching):
         ``send_columns`` calls so far (each is one chunk in a file).
     footer : bool
         Whether each file gets a footer at close (see :func:`open_recorder`).
+    finish : bool
+        Without a footer: each file closed cleanly is given it afterwards, by a process of its
+        own (:mod:`app.record.finish`; :attr:`finishers`).
     failed : bool
         True once the recording stopped on a write problem (see :attr:`status`).
     closed : bool
@@ -118,7 +122,7 @@ class Recorder(Rotation, Batching):
                  flush_period: float = FLUSH_PERIOD_S, min_free_mb: float = MIN_FREE_MB,
                  flush_timeout: float = FLUSH_TIMEOUT_S, close_timeout: float = CLOSE_TIMEOUT_S,
                  footer: bool = True, split: Split | None = None,
-                 recording_name: str | None = None) -> None:
+                 recording_name: str | None = None, finish: bool = False) -> None:
         """Use :func:`open_recorder`, which checks the path and opens the first file."""
         self.recording_id = str(uuid.uuid4())
         self.recording_name = recording_name or os.path.basename(path)
@@ -129,6 +133,8 @@ class Recorder(Rotation, Batching):
         self.flush_timeout = float(flush_timeout)
         self.close_timeout = float(close_timeout)
         self.footer = bool(footer)
+        self.finish = bool(finish) and not self.footer
+        self.finishers: list = []  # app.record.finish, one per file closed cleanly
         self.rows_dropped = 0
         self.rows_skipped = 0
         self.failed = False
@@ -452,7 +458,19 @@ class Recorder(Rotation, Batching):
         if not self.failed:
             self._detach(flush_first=True)
             self._good_size = self.size_bytes
+            self._finished(self.path, wait=True)
         self.closed = True
+
+    def _finished(self, path: str, wait: bool = False) -> None:
+        """``path`` is closed cleanly: give it its footer (``finish``), waiting a little at
+        the session's end (:data:`app.record.finish.WAIT_S`)."""
+        if not self.finish:
+            return
+        from app.record import finish
+        f = finish.start(path)
+        self.finishers.append(f)
+        if wait:
+            f.wait(finish.WAIT_S)
 
 
 # ---------------------------------------------------------------------------- opening
@@ -486,7 +504,8 @@ def check_recording_path(path: str, min_free_mb: float = MIN_FREE_MB) -> str:
 def open_recorder(path: str, mode: str, params: Params, *, flush_period: float = FLUSH_PERIOD_S,
                   min_free_mb: float = MIN_FREE_MB, flush_timeout: float = FLUSH_TIMEOUT_S,
                   close_timeout: float = CLOSE_TIMEOUT_S, recording_name: str | None = None,
-                  footer: bool = True, split: Split | str | None = None) -> Recorder:
+                  footer: bool = True, split: Split | str | None = None,
+                  finish: bool = False) -> Recorder:
     """Start recording a session to ``path`` (or, with ``split``, to the set named after it).
 
     Parameters
@@ -514,6 +533,10 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
         Write Rerun's footer (a manifest of every chunk) at close. Rerun keeps that manifest in
         memory until then (``docs/measurements.md``); pass False for sessions of unbounded
         length.
+    finish : bool
+        Without ``footer``: give each file its footer once it is closed cleanly, in a process
+        of its own (:mod:`app.record.finish`), so that review loads it fast and ``rada verify``
+        finds it complete.
     split : Split or str, optional
         Start a new file after this much recorded time or before this size
         (:func:`app.record.sets.parse_split`: ``"1h"``, ``"500MB"``; :mod:`app.record.rotation`).
@@ -537,7 +560,7 @@ def open_recorder(path: str, mode: str, params: Params, *, flush_period: float =
     p = _check_path(path, min_free_mb)
     recorder = Recorder(p, mode, params, flush_period=flush_period, min_free_mb=min_free_mb,
                         flush_timeout=flush_timeout, close_timeout=close_timeout, footer=footer,
-                        split=split, recording_name=recording_name)
+                        split=split, recording_name=recording_name, finish=finish)
     with recorder._locked():
         recorder._start()
     return recorder

@@ -71,9 +71,11 @@ def log_columns(log: RobotLog) -> tuple[dict[str, np.ndarray], list[str]]:
     return cols, notes
 
 
-def all_columns(path: str) -> dict[str, np.ndarray]:
+def all_columns(path: str, notes: list[str] | None = None) -> dict[str, np.ndarray]:
     """Every scalar series of the recording ``path`` (one file or a split set by its base
-    name) on its ``sim_time`` instants (see the module docstring).
+    name) on its ``sim_time`` instants (see the module docstring). A damaged file is salvaged
+    (``app.review.salvage``): the rows of a lost time range are left out and ``notes`` (if
+    given) gets one line per damaged file saying what was lost.
 
     Raises
     ------
@@ -81,16 +83,16 @@ def all_columns(path: str) -> dict[str, np.ndarray]:
         Not a readable recording, or one without scalar series on ``sim_time``.
     """
     import pyarrow.compute as pc
-    from rerun.chunk import RrdReader
 
     from app.record.schema import ROBOT_TIME, SIM_TIME
     from app.record.sets import recording_files
+    from app.review.salvage import read_files
 
     files = recording_files(path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            chunks = [c for f in files for c in RrdReader(f).stream().to_chunks()]
+            chunks, losses = read_files(files)  # a damaged file: what precedes (and follows) it
         except Exception as e:  # noqa: BLE001 - rerun raises assorted errors on bad files
             raise ValueError(f"cannot read {path} as a Rerun recording: "
                              f"{' '.join(str(e).split())}") from None
@@ -104,6 +106,15 @@ def all_columns(path: str) -> dict[str, np.ndarray]:
     table = store.reader(index=SIM_TIME, contents=paths, fill_latest_at=True).to_arrow_table()
     t = table.column(SIM_TIME).cast("int64").to_numpy(zero_copy_only=False) / 1e9
     order = np.argsort(t, kind="stable")
+    if losses:  # the rows of a lost time range: left out, and counted
+        lost = np.zeros(t.shape, dtype=bool)
+        for loss in losses:
+            lost |= loss.covers(t)
+        for loss in losses:
+            if notes is not None:
+                notes.append("damaged recording: " + loss.line(
+                    int(loss.covers(t).sum()) if loss.lost else None))
+        order = order[~lost[order]]
     cols: dict[str, np.ndarray] = {"sim_time": t[order]}
     if ROBOT_TIME in table.column_names:
         rt = table.column(ROBOT_TIME)
@@ -169,7 +180,7 @@ def export(path: str | os.PathLike, out: str | os.PathLike, what: str = "real") 
     notes: list[str] = []
     controller = None
     if what == "all":
-        cols = all_columns(name)
+        cols = all_columns(name, notes)
     else:
         if what == "ref":
             try:

@@ -369,14 +369,19 @@ def _rrd_paths(source: str = "real") -> dict[str, tuple[str, ...]]:
             "refs": tuple(entity("ref", n) for n in REF_NAMES)}
 
 
+class _Nothing(Exception):
+    """A damaged recording of which nothing readable is left before its damage."""
+
+
 def _read_rrd(name: str, files: list[str], source: str = "real"
               ) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
     """Columns of the ``/real`` (or ``/sim``) rows of a recording (``files``: one, or the parts
     of a set, read as one), its controller, notes."""
     import pyarrow.compute as pc
-    from rerun.chunk import ChunkStore, RrdReader
+    from rerun.chunk import ChunkStore
 
     from app.record.schema import ROBOT_TIME, SIM_TIME
+    from app.review.salvage import read_files
 
     notes: list[str] = []
     groups = _rrd_paths(source)
@@ -384,10 +389,15 @@ def _read_rrd(name: str, files: list[str], source: str = "real"
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            chunks = [c for f in files for c in
-                      RrdReader(f).stream().filter(content=paths + ["/events"]).to_chunks()]
+            chunks, losses = read_files(files, paths + ["/events"])  # a damaged file salvaged
+            if losses and not any(SIM_TIME in c.timeline_names for c in chunks
+                                  if c.entity_path != "/events"):
+                raise _Nothing("; ".join(loss.line() for loss in losses))
             store = ChunkStore.from_chunks([c for c in chunks if c.entity_path != "/events"])
             table = store.reader(index=SIM_TIME, contents=paths).to_arrow_table()
+        except _Nothing as e:
+            raise ValueError(f"{name}: nothing of /{source} read from the damaged recording ({e})"
+                             ) from None
         except Exception as e:  # noqa: BLE001 - rerun raises assorted errors on bad files
             msg = " ".join(str(e).split()) or type(e).__name__
             raise ValueError(f"cannot read {name} as a Rerun recording: {msg}") from None
@@ -406,7 +416,7 @@ def _read_rrd(name: str, files: list[str], source: str = "real"
         events.sort(key=lambda e: (e[0], e[1]))
     for w in caught:
         text = " ".join(str(w.message).split())
-        if text and text not in notes:
+        if text and text not in notes and "footer" not in text:  # no footer: read all the same
             notes.append(f"reading the recording: {text}")
 
     def column(path: str):
@@ -433,6 +443,21 @@ def _read_rrd(name: str, files: list[str], source: str = "real"
         return v[order], ok[order]
 
     _, real = values(groups["y"][Output.XDOT])
+    if losses:  # rows a skipped part held some of: dropped whole, and counted
+        whole = np.ones_like(real)
+        for path in groups["y"] + groups["positions"]:
+            whole &= values(path)[1]
+        partial = real & ~whole
+        for loss in losses:
+            partial |= real & loss.covers(sim_t)
+        real = real & ~partial
+        notes[:0] = ["damaged recording: " + loss.line() for loss in losses]
+        if partial.any():
+            notes.insert(len(losses), f"{int(partial.sum())} rows left out: a damaged part held "
+                                      "some of their signals")
+    if not real.any() and losses:
+        raise ValueError(f"{name}: nothing of /{source} read from the damaged recording ("
+                         + "; ".join(loss.line() for loss in losses) + ")")
     if not real.any():
         raise ValueError(f"{name}: empty log: the recording has no /{source} rows")
     t_rows = sim_t[real]

@@ -14,7 +14,8 @@ window, and one line says which URL to open and which ports to tunnel.
 
 :func:`review` runs the ``rerun`` binary itself in its own process group (the ``.venv/bin/rerun``
 entry point is a Python wrapper whose child survives killing it), so Ctrl-C or SIGTERM ends the
-viewer and anything it started.
+viewer and anything it started. The web viewer is given the files by this process, as a client
+of its gRPC server (:func:`_run_viewer` says why: it then sits idle with nobody watching).
 """
 
 from __future__ import annotations
@@ -145,8 +146,9 @@ def viewer_url_line(url: str) -> str:
             f"machine tunnel the ports first: ssh {tunnel} THIS_HOST, then open the same URL)")
 
 
-def _forward(stream) -> None:
-    """Copy the viewer's stderr to ours; print the URL line once rerun names it."""
+def _forward(stream, hosted: list | None = None, ready: threading.Event | None = None) -> None:
+    """Copy the viewer's stderr to ours; print the URL line once rerun names it (and put the
+    URL in ``hosted``, setting ``ready``)."""
     for line in stream:
         with contextlib.suppress(OSError, ValueError):
             sys.stderr.write(line)
@@ -155,6 +157,52 @@ def _forward(stream) -> None:
         if h:
             with contextlib.suppress(OSError, ValueError):
                 print(viewer_url_line(h.group(1)), flush=True)
+            if hosted is not None:
+                hosted.append(h.group(1))
+            if ready is not None:
+                ready.set()
+    if ready is not None:
+        ready.set()  # the viewer ended without serving
+
+
+def grpc_url(viewer_url: str) -> str | None:
+    """The gRPC server a web viewer's URL points at (its ``url=`` query), or None."""
+    from urllib.parse import parse_qs, unquote, urlsplit
+    inner = parse_qs(urlsplit(viewer_url).query).get("url", [])
+    return unquote(inner[0]) if inner else None
+
+
+def _push(files: Sequence[str], url: str) -> list:
+    """Send the recordings ``files`` to the viewer's server at ``url`` as the Rerun SDK's
+    client would: one stream per recording (its application and recording id, so the viewer
+    shows the file's recording, no other), connected until the viewer ends (returned)."""
+    import warnings
+
+    import rerun as rr
+    from rerun.chunk import RrdReader
+    streams: dict[tuple[str, str], rr.RecordingStream] = {}
+    for f in files:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            store = RrdReader(f).recordings()[0]
+        key = (store.application_id, store.recording_id)
+        if key not in streams:
+            rec = rr.RecordingStream(key[0], recording_id=key[1], send_properties=False)
+            rec.connect_grpc(url)
+            streams[key] = rec
+        streams[key].log_file_from_path(f)
+    return list(streams.values())
+
+
+def _disconnect(streams: list) -> None:
+    """End the pushing streams, bounded (the viewer may be gone)."""
+    def end() -> None:
+        for rec in streams:
+            with contextlib.suppress(Exception):
+                rec.disconnect()
+    worker = threading.Thread(target=end, name="rada-review-disconnect", daemon=True)
+    worker.start()
+    worker.join(3.0)
 
 
 def review(path: str | Sequence[str], web: bool = False, port: int | None = None, *,
@@ -199,13 +247,42 @@ def review(path: str | Sequence[str], web: bool = False, port: int | None = None
     ------
     ValueError
         A missing file, one that is not a readable recording, bad labels, runs without a
-        common signal, a bad port.
+        common signal, a bad port. A damaged recording is read up to (and past) the damage,
+        one line saying what was lost.
     """
-    from app.review.runs import combine, group_runs, scan_runs
-
     names = [path] if isinstance(path, (str, os.PathLike)) else list(path)
     files = review_command(names)[1:]  # checks that each name is there
     review_command(files[:1], True, port, grpc_port)  # and the ports
+    tmp = tempfile.mkdtemp(prefix="rada-review-")
+    try:
+        return _review(files, tmp, web, port, grpc_port, open_browser, labels)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def salvaged(files: Sequence[str], folder: str) -> list[str]:
+    """``files``, each damaged one replaced by a copy in ``folder`` of what it holds up to (and
+    past) the damage (``app.review.salvage``), one line on stderr saying what was lost."""
+    from app.review.salvage import salvaged_copy
+    out = []
+    for i, f in enumerate(files):
+        sub = os.path.join(folder, f"salvaged-{i}")
+        os.makedirs(sub, exist_ok=True)
+        copy, loss = salvaged_copy(f, sub)
+        if loss.damaged:
+            print(f"rada review: note: damaged recording: {loss.line()}", file=sys.stderr,
+                  flush=True)
+        out.append(copy)
+    return out
+
+
+def _review(files: list[str], tmp: str, web: bool, port, grpc_port, open_browser: bool,
+            labels) -> int:
+    """:func:`review` once the names are checked; ``tmp`` is removed by the caller."""
+    from app.review.runs import combine, group_runs, scan_runs
+
+    gaps = missing_parts(files)
+    files = salvaged(files, tmp)
     groups = group_runs(files)  # checks that each is a readable recording
     if labels and len(groups) == 1 and len(labels) != 1:
         raise ValueError(f"{len(labels)} --label for 1 run: give one per run")
@@ -217,29 +294,35 @@ def review(path: str | Sequence[str], web: bool = False, port: int | None = None
               "serving the web viewer on 127.0.0.1 instead of a window", file=sys.stderr,
               flush=True)
         web = True
-    gaps = missing_parts(files)
+    if web:  # a taken port: one line before anything starts (rerun would fail after its log)
+        from app.argtypes import check_listen
+        for flag, value, default in (("--port", port, 9090), ("--grpc-port", grpc_port, 9876)):
+            check_listen("127.0.0.1", default if value is None else int(value),
+                         port_flag=flag)
     if gaps:
         print(f"rada review: note: parts {', '.join(map(str, gaps))} of the set are missing",
               file=sys.stderr, flush=True)
-    tmp = None
-    try:
-        if runs is not None:
-            tmp = tempfile.mkdtemp(prefix="rada-review-")
-            combined = os.path.join(tmp, "+".join(r.label for r in runs)[:120] + ".rrd")
-            print(f"rada review: {len(runs)} runs side by side "
-                  f"({', '.join(f'/{r.label} = {r.files[0]}' for r in runs)}), {alignment}",
-                  file=sys.stderr, flush=True)
-            combine(runs, combined)
-            files = [combined]
-        return _run_viewer(review_command(files, web, port, grpc_port), web,
-                           open_browser and display)
-    finally:
-        if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
+    if runs is not None:
+        combined = os.path.join(tmp, "+".join(r.label for r in runs)[:120] + ".rrd")
+        print(f"rada review: {len(runs)} runs side by side "
+              f"({', '.join(f'/{r.label} = {r.files[0]}' for r in runs)}), {alignment}",
+              file=sys.stderr, flush=True)
+        combine(runs, combined)
+        files = [combined]
+    cmd = review_command(files, web, port, grpc_port)
+    if web:  # the files go to the viewer's server from here (_push), not on its command line
+        cmd = [cmd[0], *cmd[1 + len(files):]]
+    return _run_viewer(cmd, web, open_browser and display, files if web else ())
 
 
-def _run_viewer(cmd: list[str], web: bool, open_browser: bool) -> int:
-    """Run the viewer ``cmd`` in its own process group until it ends, Ctrl-C or SIGTERM."""
+def _run_viewer(cmd: list[str], web: bool, open_browser: bool,
+                files: Sequence[str] = ()) -> int:
+    """Run the viewer ``cmd`` in its own process group until it ends, Ctrl-C or SIGTERM.
+
+    The web viewer gets ``files`` from this process (:func:`_push`), over its gRPC server,
+    not on its command line: once rerun 0.41's server has read a file it names, it polls the
+    finished source without rest (most of a core, with no browser connected); data a client
+    sends and a client still connected leave it idle."""
     env = dict(os.environ)
     if web and not open_browser:
         env["BROWSER"] = "true"
@@ -253,14 +336,22 @@ def _run_viewer(cmd: list[str], web: bool, open_browser: bool) -> int:
         signal.signal(signal.SIGTERM, on_term)
     proc: subprocess.Popen | None = None
     reader: threading.Thread | None = None
+    streams: list = []
     try:
         proc = subprocess.Popen(cmd, env=env, start_new_session=True,
                                 stderr=subprocess.PIPE if web else None,
                                 text=True if web else None, errors="replace" if web else None)
         if web:
-            reader = threading.Thread(target=_forward, args=(proc.stderr,),
+            hosted: list[str] = []
+            ready = threading.Event()
+            reader = threading.Thread(target=_forward, args=(proc.stderr, hosted, ready),
                                       name="rada-review-stderr", daemon=True)
             reader.start()
+            while not ready.wait(0.2) and proc.poll() is None:
+                pass
+            url = grpc_url(hosted[0]) if hosted else None
+            if files and url and proc.poll() is None:
+                streams = _push(files, url)
         return proc.wait()
     except KeyboardInterrupt:
         if proc is not None:
@@ -269,6 +360,8 @@ def _run_viewer(cmd: list[str], web: bool, open_browser: bool) -> int:
     finally:
         if proc is not None and proc.poll() is None:
             _end_process_group(proc)
+        if streams:
+            _disconnect(streams)
         if reader is not None:
             reader.join(2.0)
         if on_main:

@@ -1,0 +1,212 @@
+"""Damaged recordings: cut at any byte or with bytes overwritten mid-file, ``rada export``,
+``compare``, ``calibrate`` (``load_log``) and ``review`` read everything outside the damage and
+say in one line what was lost; ``rada verify`` tells a complete recording from a cut, damaged,
+unclosed one or not a recording at all."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from app.review.logs import load_log
+from app.review.salvage import read_file, salvaged_copy, verify
+from app.vendor import rerun_private as rp
+from rada_model.parameter_sets import parameter_set
+from tests.clirun import rada
+from tests.test_review import hardware_run
+
+N = 1500
+"""Telemetry packets in the recording (15 s: several 2 s batches)."""
+DT = 0.01
+
+
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory) -> Path:
+    """A hardware recording of :data:`N` packets, closed by its writer."""
+    return hardware_run(tmp_path_factory.mktemp("salvage") / "run.rrd", parameter_set(), n=N)
+
+
+def cut(src: Path, dst: Path, n: int) -> Path:
+    """``head -c n src > dst``."""
+    dst.write_bytes(src.read_bytes()[:n])
+    return dst
+
+
+def damaged(src: Path, dst: Path, at: float, n: int = 64, seed: int = 1) -> Path:
+    """``src`` with ``n`` random bytes written at the fraction ``at`` of its length."""
+    data = bytearray(src.read_bytes())
+    i = int(len(data) * at)
+    data[i:i + n] = np.random.default_rng(seed).integers(0, 256, n, dtype=np.uint8).tobytes()
+    dst.write_bytes(bytes(data))
+    return dst
+
+
+def test_the_whole_recording_reads_whole_and_verifies_complete(whole):
+    chunks, loss = read_file(str(whole))
+    assert not loss.damaged and loss.closed and chunks
+    v = verify(str(whole))
+    assert v.complete and ": complete: " in v.line and "sim_time 0.00-14.99 s" in v.line
+
+
+def test_a_file_cut_inside_its_first_batch_is_one_clear_line(whole, tmp_path):
+    f = cut(whole, tmp_path / "cut.rrd", int(whole.stat().st_size * 0.05))
+    with pytest.raises(ValueError, match=r"cut.rrd: nothing of /real read from the damaged "
+                                         r"recording \(cut.rrd: cut at byte"):
+        load_log(str(f))
+    r = rada("export", str(f), "--out", str(tmp_path / "cut.csv"), check=False)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not (tmp_path / "cut.csv").exists()
+
+
+@pytest.mark.parametrize("fraction", [0.3, 0.5, 0.77, 0.999])
+def test_a_file_cut_at_any_byte_reads_to_the_cut(whole, tmp_path, fraction):
+    """Rerun's reader refuses the whole of such a file; ours gives every row before the cut
+    (within one 2 s batch) and the line says where it was cut and up to when it reads."""
+    size = int(rp.scan(str(whole)).data_end * fraction)  # of the messages (then the footer)
+    f = cut(whole, tmp_path / "cut.rrd", size)
+    log = load_log(str(f))  # what compare and calibrate read
+    assert "damaged recording: cut.rrd: cut at byte" in log.notes[0]
+    assert f"of {size:,}" in log.notes[0]
+    # the rows are those of the start, on the 10 ms grid, as many as the fraction allows
+    full = load_log(str(whole))
+    n = len(log.t)
+    assert n > 0 and np.array_equal(log.y, full.y[:n])
+    # a prefix, up to the last batch before the cut (the start holds the blueprint and
+    # statics, so rows are not spread evenly over the bytes)
+    assert 0.5 * N * fraction < n <= N, (n, fraction)
+    read_to = float(re.search(r"read to sim_time ([0-9.]+) s", log.notes[0]).group(1))
+    # every signal up to there; the last batch may have been written in part (its other
+    # signals' rows left out of the log, at most one 2 s batch)
+    assert (n - 1) * DT - 1e-9 <= read_to <= (n - 1) * DT + 2.0 + DT
+    v = verify(str(f))
+    assert not v.complete and ": DAMAGED: cut at byte" in v.line
+
+
+def test_64_bytes_overwritten_mid_file_lose_only_their_part(whole, tmp_path):
+    f = damaged(whole, tmp_path / "bad.rrd", 0.5)
+    chunks, loss = read_file(str(f))
+    assert loss.damaged and loss.cut_at is None and len(loss.skipped) >= 1
+    (t0, t1), = [r for r in loss.lost if None not in r]
+    assert 0 < t0 < t1 < N * DT and t1 - t0 <= 4.1  # about a batch on either side
+    r = rada("export", str(f), "--out", str(tmp_path / "bad.csv"), "--what", "all")
+    notes = [ln for ln in r.stderr.splitlines() if "damaged recording" in ln]
+    assert len(notes) == 1 and "bad.rrd: damaged at byte" in notes[0], r.stderr
+    assert f"{t0:.2f}-{t1:.2f} s" in notes[0] and "the rest was read" in notes[0]
+    table = pd.read_csv(tmp_path / "bad.csv", comment="#")
+    t = table["sim_time"].to_numpy()
+    assert not ((t >= t0) & (t <= t1)).any()  # nothing half-read from the lost range
+    assert t.min() == 0.0 and t.max() == pytest.approx((N - 1) * DT)  # both sides kept
+    r = rada("compare", str(f), "--out", str(tmp_path / "bad.compare.rrd"))
+    assert r.returncode == 0 and "damaged recording: bad.rrd: damaged at byte" in r.stdout
+    assert not verify(str(f)).complete
+
+
+def test_a_cut_file_through_export_and_compare_exits_0_with_one_line(whole, tmp_path):
+    f = cut(whole, tmp_path / "cut.rrd", 2_000_000 if whole.stat().st_size > 2_500_000
+            else whole.stat().st_size // 2)
+    r = rada("export", str(f), "--out", str(tmp_path / "cut.csv"))
+    assert r.returncode == 0
+    lines = [ln for ln in r.stderr.splitlines() if "damaged" in ln]
+    assert len(lines) == 1 and "anything recorded after it is lost" in lines[0]
+    r = rada("compare", str(f), "--out", str(tmp_path / "cut.compare.rrd"), "--json")
+    assert r.returncode == 0, r.stderr
+
+
+def test_review_is_given_a_readable_copy_of_a_damaged_file(whole, tmp_path, capsys):
+    from app.review.viewer import salvaged
+    f = damaged(whole, tmp_path / "bad.rrd", 0.4)
+    (copy,) = salvaged([str(f)], str(tmp_path / "tmp"))
+    assert copy != str(f) and os.path.basename(copy) == "bad.rrd"
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "rada review: note: damaged recording: bad.rrd" in err
+    chunks, loss = read_file(copy)
+    assert not loss.damaged and chunks
+    assert salvaged([str(whole)], str(tmp_path / "tmp2")) == [str(whole)]
+
+
+def test_verify_tells_each_kind_apart(whole, tmp_path):
+    """One line per file; exit 0 only if every file is complete; a missing file is bad input
+    (exit 2)."""
+    unclosed = tmp_path / "unclosed.rrd"
+    fr = rp.scan(str(whole))
+    rp.write_messages(str(whole), str(unclosed), fr.messages)  # no End: as if killed
+    tiny = cut(whole, tmp_path / "tiny.rrd", 100)
+    text = tmp_path / "notes.rrd"
+    text.write_text("not a recording\n")
+    cases = [(whole, "complete"), (unclosed, "NOT CLOSED"), (tiny, "NOT A RECORDING"),
+             (text, "NOT A RECORDING"), (damaged(whole, tmp_path / "bad.rrd", 0.6), "DAMAGED"),
+             (cut(whole, tmp_path / "cut.rrd", whole.stat().st_size - 1000), "DAMAGED")]
+    r = rada("verify", *(str(p) for p, _ in cases), check=False)
+    assert r.returncode == 1, r.stderr
+    lines = r.stdout.strip().splitlines()
+    assert len(lines) == len(cases)
+    for line, (p, word) in zip(lines, cases, strict=True):
+        assert line.startswith(f"{p}: {word}"), line
+    assert rada("verify", str(whole)).returncode == 0
+    r = rada("verify", str(tmp_path / "nothere.rrd"), check=False)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_file_cut_inside_its_end_marker_loses_only_the_footer(whole, tmp_path):
+    fr = rp.scan(str(whole))
+    f = cut(whole, tmp_path / "cut.rrd", fr.end[0] + rp.MESSAGE_HEADER_BYTES + 3)
+    log = load_log(str(f))
+    assert "inside its end marker: every message was read" in log.notes[0]
+    assert len(log.t) == N
+    assert not verify(str(f)).complete
+
+
+def test_salvaged_copy_of_a_cut_file_is_what_rerun_reads_as_unclosed(whole, tmp_path):
+    f = cut(whole, tmp_path / "cut.rrd", whole.stat().st_size // 3)
+    (tmp_path / "out").mkdir()
+    copy, loss = salvaged_copy(str(f), str(tmp_path / "out"))
+    assert loss.cut_at is not None
+    v = verify(copy)
+    assert ": NOT CLOSED: " in v.line  # readable, no end marker
+
+
+# ---------------------------------------------------------------------------- the footer at close
+def test_a_file_recorded_without_footer_is_finished_with_the_same_rows(tmp_path):
+    """``app.record.finish``: a console's file (no footer: Rerun would hold the manifest in
+    memory all session) gets it after the close; rada verify then finds it complete, and it
+    holds the same rows (the finisher checks that before it renames)."""
+    from app.record.finish import _rows, finish
+    from app.record.writer import open_recorder
+    from app.snapshot import Snapshot
+    from tests.test_compare import telemetry_sample
+    path = tmp_path / "run.rrd"
+    with open_recorder(str(path), "hardware", parameter_set(), footer=False) as rec:
+        for k in range(600):
+            pkt, real = telemetry_sample(k)
+            rec.log_snapshot(Snapshot(k=k, t=k * DT, mode="hardware", controller="pid",
+                                      refs=pkt.refs, main=real, robot_time=real.t))
+    assert ": NOT CLOSED: " in verify(str(path)).line
+    before = _rows(str(path))
+    mode = path.stat().st_mode
+    assert finish(str(path)) == ""
+    assert verify(str(path)).complete and _rows(str(path)) == before
+    assert path.stat().st_mode == mode
+    assert not [p for p in tmp_path.iterdir() if p.name != "run.rrd"]  # no copy left
+    assert finish(str(path)) == ""  # already finished: left as it is
+
+
+@pytest.mark.realtime
+def test_the_consoles_recordings_are_complete_when_the_session_ends(tmp_path):
+    """``rada sim --record`` (a split set too): every file closed is finished, and no Rerun
+    warning about the footer is printed."""
+    for args, files in ((["--record", str(tmp_path / "a.rrd")], ["a.rrd"]),
+                        (["--record", str(tmp_path / "b.rrd"), "--record-split", "10s"],
+                         None)):
+        seconds = "4" if files else "13"  # a split set: two parts of 10 s at least
+        r = rada("sim", "--light", "--port", "0", "--duration", seconds, *args, process=True,
+                 timeout=180)
+        assert "footer" not in r.stdout + r.stderr and "WARN" not in r.stderr, r.stderr
+        got = files or sorted(p.name for p in tmp_path.glob("b-*.rrd"))
+        assert files or len(got) >= 2, got
+        v = rada("verify", *(str(tmp_path / f) for f in got), check=False)
+        assert v.returncode == 0, v.stdout
