@@ -33,6 +33,18 @@ def positive_int(text: str) -> int:
     return v
 
 
+def at_most(kind, limit, why: str):
+    """``positive_int`` or ``positive_float`` bounded by ``limit`` (``why`` says what the bound
+    is for, in the one-line refusal)."""
+    def parse(text: str):
+        v = kind(text)
+        if v > limit:
+            raise argparse.ArgumentTypeError(f"at most {limit:,} ({why}), got {text}")
+        return v
+    parse.__name__ = kind.__name__
+    return parse
+
+
 def seed(text: str) -> int:
     """A seed in [0, 2**63)."""
     v = _number(text, int, "a whole number")
@@ -323,9 +335,16 @@ def print_json(obj) -> None:
     print(json.dumps(obj, allow_nan=False))
 
 
-def read_toml(path):
-    """A weights or gains file (``controllers.weights.read_toml``), or ``None`` without one."""
+def read_toml(path, controller: str | None = None):
+    """A weights or gains file (``controllers.weights.read_toml``), checked
+    (``controllers.weights.check_data``: for ``controller``, if given), or ``None`` without
+    one. A bad file is one line naming the file and the key."""
     if path is None:
         return None
+    from controllers.weights import check_data
     from controllers.weights import read_toml as read
-    return read(path)
+    data = read(path)
+    try:
+        return check_data(data, controller)
+    except ValueError as e:
+        raise ValueError(f"weights file {path}: {e}") from None

@@ -25,9 +25,12 @@ import numpy as np
 
 from controllers.weights import read_toml
 from rada_model.parameters import Params
+from rada_model.profiles import MAX_DELAY
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig
 
 DISTS = ("uniform", "normal", "choice")
+MAX_NOISE_FACTOR = 100.0
+"""The largest camera noise factor accepted (a hundred times the typical)."""
 CAMERA_KEYS = ("delay", "noise")
 """The quantities of ``[camera.*]``: delay in periods, noise as a factor on the typical."""
 DEFAULT_FILE = "thesis.toml"
@@ -353,6 +356,12 @@ def _entry(name: str, spec: dict, where: str) -> Entry:
             if v < 0 or (e.integer and v != int(v)):
                 what = "whole numbers of periods >= 0" if e.integer else "factors >= 0"
                 raise ValueError(f"{where}: values must be {what}, got {v:g}")
+            if e.integer and v > MAX_DELAY:  # as a profile's camera.delay
+                raise ValueError(f"{where}: a camera delay of {v:g} periods is beyond "
+                                 f"{MAX_DELAY} (0.5 s)")
+            if not e.integer and v > MAX_NOISE_FACTOR:
+                raise ValueError(f"{where}: a noise factor of {v:g} is beyond "
+                                 f"{MAX_NOISE_FACTOR:g} times the typical")
     return e
 
 

@@ -102,10 +102,79 @@ def read_toml(path: str | Path, what: str = "weights file") -> dict:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise ValueError(f"cannot read {what} {path}: {e.strerror}") from None
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{what} {path} is not UTF-8 text (byte {e.start})") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{what} {path} is not valid TOML: {e}") from None
+
+
+MAX_WEIGHT = 1e12
+"""The largest weight entry accepted (the thesis's are at most about 10^5; the Riccati
+equations lose every digit of the others long before 10^308)."""
+MAX_GAIN = 1e8
+"""The largest PID gain accepted (the thesis's are at most about 5 * 10^4)."""
+
+
+def kind_of(data: dict) -> str:
+    """``'lqg'`` for a file of weights (``Q_x``, ...), ``'pid'`` for one of gains."""
+    return "lqg" if any(k in data for k in WEIGHT_KEYS) else "pid"
+
+
+def check_data(data: dict, controller: str | None = None) -> dict:
+    """Refuse, in one line naming the key, what a weights or gains file must not hold: a
+    ``controller`` that is not a name (or, given ``controller``, names another kind), weights
+    for the other kind, a value that is not a number (``true`` is not 1), a PID loop that is
+    not a table, a gain or key unknown, an entry beyond :data:`MAX_WEIGHT` or
+    :data:`MAX_GAIN`. Returns ``data``; the shapes and definiteness are checked where the
+    design reads it."""
+    from controllers.pid import GAIN_KEYS, LOOPS
+    named = data.get("controller")
+    if named is not None and not isinstance(named, str):
+        raise ValueError(f"controller = {named!r} must be a controller's name in quotes "
+                         "(\"lqg\", \"pid\", ...)")
+    kind = kind_of(data)
+    if controller is not None:
+        want = "pid" if controller == "pid" else "lqg"
+        if kind != want:
+            what = "LQG weights (Q_x, ...)" if kind == "lqg" else "PID gains (roll, ...)"
+            raise ValueError(f"{what} given to --controller {controller}: use a file of "
+                             f"{'PID gains' if want == 'pid' else 'LQG weights'}")
+        if named is not None and ("pid" if named == "pid" else "lqg") != want:
+            raise ValueError(f"controller = \"{named}\": the file is for {named}, not "
+                             f"--controller {controller}")
+
+    def numbers(key: str, value, bound: float) -> None:
+        items = value if isinstance(value, list) else [value]
+        for v in items:
+            if isinstance(v, list):
+                numbers(key, v, bound)
+            elif isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ValueError(f"{key}: {str(v).lower() if isinstance(v, bool) else repr(v)}"
+                                 " is not a number")
+            elif abs(v) > bound:
+                raise ValueError(f"{key}: {v:g} is beyond {bound:g}")
+
+    if kind == "lqg":
+        for k in WEIGHT_KEYS:
+            if k in data:
+                numbers(k, data[k], MAX_WEIGHT)
+        return data
+    for loop in LOOPS:
+        if loop not in data:
+            continue
+        g = data[loop]
+        if not isinstance(g, dict):
+            raise ValueError(f"{loop} = {g!r} must be a table of gains ([{loop}] with "
+                             f"{', '.join(GAIN_KEYS)})")
+        unknown = sorted(set(g) - set(GAIN_KEYS))
+        if unknown:
+            raise ValueError(f"{loop}: unknown gains {', '.join(unknown)} (expected "
+                             f"{', '.join(GAIN_KEYS)})")
+        for k, v in g.items():
+            numbers(f"{loop}.{k}", v, MAX_GAIN)
+    return data
 
 
 def preset_data(controller: str) -> dict:

@@ -187,6 +187,11 @@ class Params:
             raise ValueError(f"parameter u_nom must lie in (0, u_max), got {self.u_nom!r}")
         if self.u_dead >= self.u_w_max:
             raise ValueError("parameter u_dead must be below u_w_max")
+        for name, (lo, hi) in PHYSICAL_RANGES.items():
+            v = getattr(self, name)
+            if not lo <= v <= hi:
+                raise ValueError(f"parameter {name} = {v!r} [{_UNITS[name]}] is outside "
+                                 f"{lo:g}..{hi:g}, the range a RADA robot can have")
         object.__setattr__(self, "_valid", True)  # not a field: no effect on ==, hash, repr
         return self
 
@@ -212,6 +217,12 @@ _POSITIVE = frozenset((
 _NONNEG = frozenset((
     "m_w", "l_quad", "l_mot", "r_rod", "J_mbody", "J_quad_zz", "i_f", "K_d", "delta_T", "mu_rx",
     "mu_ry", "mu_rpsi", "u_dead", "J_m", "u_sign_offset", "wheel_ovality"))
+
+PHYSICAL_RANGES = {"V_quad": (1.0, 50.0), "V_bat": (1.0, 50.0), "wheel_ovality": (0.0, 5.0)}
+"""Bounds beyond positivity [V, V, N]: a battery of 1 to 50 V (Tables 4.4-4.5: a 4S and a 2S
+LiPo, 14.8 and 7.4 V nominal), a wheel ovality force of at most 5 N (chapter 8's order of
+magnitude is 0.3 N)."""
+_UNITS = {"V_quad": "V", "V_bat": "V", "wheel_ovality": "N"}
 
 
 @functools.cache

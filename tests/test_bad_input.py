@@ -57,6 +57,12 @@ class Files:
             p.write_text(text)
         return str(p)
 
+    def binary(self, name: str) -> str:
+        """A file that is not UTF-8 text."""
+        p = self.root / name
+        p.write_bytes(b"\xff\xfe\x00 not text\n")
+        return str(p)
+
     def weights(self, name: str = "w.toml") -> str:
         return self.text(name, WEIGHTS)
 
@@ -220,6 +226,64 @@ def _usage_cases() -> list:
     ]
 
 
+QX_TRUE = ("controller = \"lqg\"\nQ_x = [true, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n"
+           "Q_u = [1, 1, 1, 1, 1]\nQ_I = [1, 1, 1, 1, 1]\n"
+           "Q_w = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\nQ_v = [1, 1, 1, 1, 1]\n")
+PID_HUGE = "".join(f"[{n}]\nP = {'1e308' if n == 'pitch' else '1'}\nI = 0\n"
+                   for n in ("roll", "pitch", "yaw", "x", "y"))
+
+
+def _content_cases() -> list:
+    """Files that parse but hold nonsense: one line naming the file and the key (they gave an
+    AttributeError, a MemoryError, or were accepted: true read as 1.0, a gain of 1e308)."""
+    return [
+        ("design", "pid-loop-not-a-table",
+         lambda f: ["design", "--controller", "pid", "--weights", f.text("w.toml", "roll = 5\n")],
+         "weights file", "w.toml: roll = 5 must be a table of gains"),
+        ("design", "true-is-not-a-number",
+         lambda f: ["design", "--weights", f.text("w.toml", QX_TRUE)],
+         "w.toml: Q_x: true is not a number"),
+        ("design", "controller-not-a-name",
+         lambda f: ["design", "--weights", f.text("w.toml", "controller = 5\n")],
+         "w.toml: controller = 5 must be a controller's name"),
+        ("design", "lqg-weights-for-pid",
+         lambda f: ["design", "--controller", "pid", "--weights", f.text("w.toml", QX_TRUE)],
+         "LQG weights (Q_x, ...) given to --controller pid"),
+        ("scenario", "gain-1e308",
+         lambda f: ["scenario", "--controller", "pid", "--weights", f.text("w.toml", PID_HUGE)],
+         "w.toml: pitch.P: 1e+308 is beyond"),
+        ("sim", "weights-not-utf8", lambda f: ["sim", "--weights", f.binary("w.toml")],
+         "weights file", "w.toml is not UTF-8 text"),
+        ("scenario", "wheel-ovality-50",
+         lambda f: ["scenario", "--profile", f.text("p.toml", "[params]\nwheel_ovality = 50\n")],
+         "p.toml: params: parameter wheel_ovality = 50.0 [N] is outside 0..5"),
+        ("scenario", "v-bat-0.0001",
+         lambda f: ["scenario", "--profile", f.text("p.toml", "[params]\nV_bat = 0.0001\n")],
+         "parameter V_bat = 0.0001 [V] is outside 1..50"),
+        ("sweep", "camera-delay-100000",
+         lambda f: ["sweep", "--uncertainty", f.text("u.toml", "[camera.delay]\ndist = "
+                                                     "\"choice\"\nvalues = [100000]\n")],
+         "u.toml: [camera.delay]: a camera delay of 100000 periods is beyond 50"),
+        ("sweep", "uncertainty-not-utf8", lambda f: ["sweep", "--uncertainty", f.binary("u.toml")],
+         "uncertainty file", "u.toml is not UTF-8 text"),
+        ("tune", "spec-not-utf8", lambda f: ["tune", "--spec", f.binary("s.toml")],
+         "spec file", "s.toml is not UTF-8 text"),
+        ("sweep", "scheduler-bogus", lambda f: ["sweep", "--scheduler", "bogus"],
+         "--scheduler bogus: expected tcp://HOST:PORT"),
+        ("sweep", "scheduler-unreachable",
+         lambda f: ["sweep", "--scheduler", "tcp://127.0.0.1:9"],
+         "cannot reach the Dask scheduler at tcp://127.0.0.1:9"),
+        ("sweep", "samples-a-billion", lambda f: ["sweep", "--samples", "1000000000"],
+         "--samples: at most 1,000,000"),
+        ("tune", "robust-a-billion",
+         lambda f: ["tune", "--spec", f.text("s.toml", SPEC), "--robust", "1000000000",
+                    "--budget", "5"], "--robust: at most 1,000"),
+        ("tune", "budget-beyond-a-week",
+         lambda f: ["tune", "--spec", f.text("s.toml", SPEC), "--budget", "1e9"],
+         "--budget: at most"),
+    ]
+
+
 def _listen_cases() -> list:
     """Where a console or viewer cannot listen: refused before anything starts (viser's server
     thread died on such a host and the console waited for ever; it moved to the next port)."""
@@ -249,7 +313,8 @@ def _listen_cases() -> list:
     ]
 
 
-CASES = _same_input_cases() + _not_a_file_cases() + _usage_cases() + _listen_cases()
+CASES = (_same_input_cases() + _not_a_file_cases() + _usage_cases() + _content_cases()
+         + _listen_cases())
 """(command, id, argv(files), *words) for every command."""
 
 

@@ -26,7 +26,8 @@ def run(args: argparse.Namespace) -> int:
     from app.commands.reports import design_report
     from rada_model.parameter_sets import parameter_set
     p = parameter_set(args.params)
-    obj, text, exp = design_report(args.controller, p, argtypes.read_toml(args.weights))
+    obj, text, exp = design_report(args.controller, p, argtypes.read_toml(args.weights,
+                                                                           args.controller))
     if args.format == "cpp":
         from controllers.export import cpp_header
         print(cpp_header(args.controller, note=f"parameters {p.name}", **exp), end="")

@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         restore = install_signal_flush(recorder)  # Ctrl-C / SIGTERM still leave a valid file
     try:
         r = run_step_test(args.controller, args.axis, p, SimConfig(), camera, args.seed,
-                          argtypes.read_toml(args.weights),
+                          argtypes.read_toml(args.weights, args.controller),
                           on_step=recorder.scenario_hook() if recorder else None,
                           plant=profile.params if profile else None,
                           batteries=profile.battery_series(StepScript(args.axis).periods)

@@ -171,11 +171,11 @@ class DaskEngine:
         except ImportError:  # pragma: no cover - a pinned dependency
             raise ValueError("--scheduler needs dask[distributed] installed") from None
         self.address = address
-        try:
-            self.client = Client(address, timeout=connect_timeout, set_as_default=False)
-        except Exception as e:  # noqa: BLE001 - OSError, TimeoutError, a malformed address
-            reason = " ".join(str(e).split()) or type(e).__name__
-            raise ValueError(f"cannot reach the Dask scheduler at {address}: {reason}") from None
+        check_address(address)
+        client, reason = _connect(Client, address, connect_timeout)
+        if client is None:
+            raise ValueError(f"cannot reach the Dask scheduler at {address}: {reason}")
+        self.client = client
         try:
             self.client.wait_for_workers(min_workers, timeout=worker_wait)
         except Exception:  # noqa: BLE001 - a TimeoutError, or the scheduler gone meanwhile
@@ -219,6 +219,36 @@ class DaskEngine:
 
     def close(self) -> None:
         self.client.close()
+
+
+def check_address(address: str) -> None:
+    """Refuse a scheduler address that is not ``[PROTOCOL://]HOST:PORT`` (one line)."""
+    import re
+    m = re.fullmatch(r"(?:(tcp|tls|ws|wss|ucx)://)?(\[[0-9a-fA-F:]+\]|[^:/\s]+):(\d{1,5})",
+                     address)
+    if m is None or not 0 < int(m.group(3)) < 65536:
+        raise ValueError(f"--scheduler {address}: expected tcp://HOST:PORT (a Dask scheduler's "
+                         "address, as `dask scheduler` prints it)")
+
+
+def _connect(Client, address: str, timeout: float):
+    """``(Client(address), '')``, or ``(None, why)``: a client whose start failed is collected
+    here with its ``__del__`` silenced (it retries the close and prints a TimeoutError as
+    "Exception ignored"), so the failure is the one line the caller raises."""
+    import gc
+    import sys
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    reason = ""
+    try:
+        try:
+            return Client(address, timeout=timeout, set_as_default=False), ""
+        except Exception as e:  # noqa: BLE001 - OSError, TimeoutError, a malformed address
+            reason = " ".join(str(e).split()) or type(e).__name__
+        gc.collect()  # the half-made client, now that the exception is gone
+        return None, reason
+    finally:
+        sys.unraisablehook = hook
 
 
 def engine_for(scheduler: str | None):

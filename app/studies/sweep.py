@@ -147,8 +147,10 @@ def add_arguments(sp) -> None:
     sp.add_argument("--uncertainty", metavar="FILE.toml",
                     type=argtypes.input_file("uncertainty file"),
                     help="the robot's uncertainty (default static/uncertainty/thesis.toml)")
-    sp.add_argument("--samples", type=argtypes.positive_int, default=1000, metavar="N",
-                    help="robots to draw (default 1000)")
+    sp.add_argument("--samples", type=argtypes.at_most(
+                        argtypes.positive_int, MAX_SAMPLES, "robots of one sweep; split a "
+                        "larger study by --seed"), default=1000, metavar="N",
+                    help=f"robots to draw (default 1000, at most {MAX_SAMPLES:,})")
     sp.add_argument("--seed", type=argtypes.seed, default=0, metavar="S")
     sp.add_argument("--axis", choices=(*AXES, "both"), default="both")
     sp.add_argument("--scheduler", metavar="ADDRESS",
@@ -160,6 +162,11 @@ def add_arguments(sp) -> None:
     sp.add_argument("--record", metavar="FILE.rrd", type=argtypes.RecordArg(),
                     help="record the worst five runs")
     sp.add_argument("--json", action="store_true")
+
+
+MAX_SAMPLES = 1_000_000
+"""The most robots one sweep draws: every robot's row is kept in memory until the end (a
+larger study is several sweeps, by ``--seed``)."""
 
 
 def spec_from_args(args) -> SweepSpec:

@@ -25,8 +25,11 @@ def add_arguments(sp) -> None:
     sp.add_argument("--controller", choices=("lqg",), default="lqg")
     sp.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
                     help="design model (default table-4.5)")
-    sp.add_argument("--robust", type=argtypes.positive_int, metavar="N",
-                    help="meet the spec on the worst of N robots of the uncertainty file")
+    sp.add_argument("--robust", type=argtypes.at_most(
+                        argtypes.positive_int, MAX_ROBUST, "every design is flown on each "
+                        "robot: a generation would outlast any budget"), metavar="N",
+                    help="meet the spec on the worst of N robots of the uncertainty file "
+                         f"(at most {MAX_ROBUST})")
     sp.add_argument("--uncertainty", metavar="FILE.toml",
                     type=argtypes.input_file("uncertainty file"),
                     help="for --robust (default static/uncertainty/thesis.toml)")
@@ -34,11 +37,21 @@ def add_arguments(sp) -> None:
                     help="start weights (default the thesis's)")
     sp.add_argument("--independent", action="store_true",
                     help="every diagonal entry on its own (default: x/y pairs share one)")
-    sp.add_argument("--budget", type=argtypes.positive_float, default=120.0, metavar="SECONDS")
+    sp.add_argument("--budget", type=argtypes.at_most(argtypes.positive_float, MAX_BUDGET_S,
+                                                      "a week"),
+                    default=120.0, metavar="SECONDS",
+                    help="stop after this long (checked between generations; default 120)")
     sp.add_argument("--seed", type=argtypes.seed, default=0, metavar="S")
     sp.add_argument("--out", metavar="weights.toml", type=argtypes.output_file("weights file"),
                     help="write the weights found")
     sp.add_argument("--json", action="store_true")
+
+
+MAX_ROBUST = 1000
+"""The most robots ``--robust`` flies every design on: a generation takes as long as its
+designs' step tests on all of them, and the budget is checked between generations."""
+MAX_BUDGET_S = 7 * 86400.0
+"""The longest ``--budget`` [s]."""
 
 
 def run(args) -> int:
