@@ -186,3 +186,8 @@ class RollbackController(Command):
 SIMULATION_ONLY = (SelectController, SwapDesign, DesignFailed, Pause, SetRate, PushMast,
                    SetOvality, SetNoise, RequireDeadman, SelectPlant)
 """What a hardware session refuses: nothing of the simulation's tuning reaches the robot."""
+DRIVER_ONLY = (SelectController, Pause, Reset, SetRate, PushMast, SetOvality, SetNoise,
+               SelectPlant, RequireDeadman)
+"""What changes the run in simulation, and so, as in hardware mode, only the driver may send
+(a client with no driver in the session claims the role by it); the console itself (no
+client) may always."""

@@ -248,7 +248,8 @@ class HardwareCore:
             else:
                 self.say(f"{type(cmd).__name__} is not available with the real robot")
         elif isinstance(cmd, cm.Reset):
-            self.teleop.apply(cm.Stop(cmd.client_id), now)
+            if not self.teleop.apply(cm.Stop(cmd.client_id), now):
+                return  # a watcher (teleop says who drives)
             if self.real is not None:
                 self._restart_shadow(self.real, "shadow simulation restarted at the robot")
         elif isinstance(cmd, cm.ThesisStep):

@@ -199,6 +199,8 @@ class SimCore:
     # ---------------------------------------------------------------- commands
     def apply(self, cmd: cm.Command, now: float) -> None:
         """Apply one command at the console's time ``now``."""
+        if isinstance(cmd, cm.DRIVER_ONLY) and not self.teleop.claim(cmd):
+            return  # a watcher: only the driver changes the run (teleop says so)
         if isinstance(cmd, cm.TELEOP_COMMANDS):
             if self.teleop.apply(cmd, now) and isinstance(cmd, cm.ThesisStep):
                 self._start_from_rest(cmd.axis)

@@ -344,6 +344,12 @@ class Teleop:
         self.script = None
         self.script_waiting = False
 
+    def claim(self, cmd: cm.Command) -> bool:
+        """Whether ``cmd``'s client may change the run (``commands.DRIVER_ONLY``): the driver,
+        or any client while nobody drives (it becomes the driver); a watcher is told who
+        drives."""
+        return self._may_drive(cmd)
+
     def _may_drive(self, cmd: cm.Command) -> bool:
         """Claim the driver role if free; refuse clients that are not the driver."""
         cid = cmd.client_id
