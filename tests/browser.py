@@ -7,6 +7,7 @@ from __future__ import annotations
 import re
 import time
 
+from bench import browser as _bench_browser
 from bench.browser import (  # noqa: F401 - the tests use them through this module
     CHROMIUM,
     CHROMIUM_ARGS,
@@ -16,7 +17,6 @@ from bench.browser import (  # noqa: F401 - the tests use them through this modu
     frame_rate_cap,
     launch,
     no_raised_priority,
-    open_console,
     renice_browsers,
     wait_connected,
     wait_loaded,
@@ -32,6 +32,43 @@ websocket); their scripts load with less CPU (``docs/measurements.md``, "Browser
 def launch_crowd(pw):
     """The browser for :func:`open_crowd`'s pages."""
     return launch(pw, *CROWD_ARGS)
+
+
+GAMEPAD_STAND_IN = """
+(() => {
+  // A scripted stand-in for a real gamepad: navigator.getGamepads() returns one pad in the
+  // browser's standard mapping (17 buttons, 4 axes) whose axes and buttons the test sets with
+  // window.__pad.set(axes, pressedButtons) and unplugs with window.__pad.unplug(). A real pad
+  // is read the same way, once per animation frame, by the console's page script: what the
+  // Gamepad API reports is all the page ever sees of a pad.
+  const pad = {id: "RADA test pad (STANDARD GAMEPAD)", index: 0, connected: true,
+               mapping: "standard", timestamp: 0, axes: [0, 0, 0, 0],
+               buttons: Array.from({length: 17}, () => ({pressed: false, touched: false,
+                                                        value: 0}))};
+  window.__pad = {
+    set(axes, pressed) {
+      pad.axes = axes.slice();
+      pad.buttons = pad.buttons.map((_, i) => {
+        const on = pressed.includes(i);
+        return {pressed: on, touched: on, value: on ? 1 : 0};
+      });
+      pad.timestamp = performance.now();
+    },
+    unplug() { pad.connected = false; window.dispatchEvent(new Event("gamepaddisconnected")); },
+  };
+  Object.defineProperty(navigator, "getGamepads", {configurable: true,
+    value: () => [pad.connected ? pad : null, null, null, null]});
+})();
+"""
+"""The gamepad stand-in a test injects before the page loads (``open_console(gamepad=True)``)."""
+
+
+def open_console(browser, url: str, width: int = 1400, height: int = 900,
+                 timeout_s: float = 30.0, gamepad: bool = False):
+    """``bench.browser.open_console``; with ``gamepad``, the scripted pad of
+    :data:`GAMEPAD_STAND_IN` plugged in before the page loads."""
+    return _bench_browser.open_console(browser, url, width, height, timeout_s,
+                                       init_scripts=(GAMEPAD_STAND_IN,) if gamepad else ())
 
 
 def label(page, text: str):
@@ -144,6 +181,7 @@ def aim_at_button(page, label: str, tries: int = 20) -> None:
     pointer now: the status lines above it change height as their text changes, so a box taken
     a moment earlier may have moved (a press there would hit "Stop", or nothing)."""
     button = page.get_by_role("button", name=label)
+    button.scroll_into_view_if_needed()
     for _ in range(tries):
         box = button.bounding_box()
         x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2

@@ -10,8 +10,8 @@ from app import argtypes
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``--params``, ``--host``, ``--port``, ``--controller``, ``--light``, ``--rate``,
-    ``--record``, ``--record-split``, ``--noise``, ``--weights``, ``--deadman``, ``--seed``,
-    ``--duration``, ``--profile``."""
+    ``--record``, ``--record-split``, ``--noise``, ``--weights``, ``--deadman``, ``--teleop``,
+    ``--seed``, ``--duration``, ``--profile``."""
     from app.plants import add_profile_argument
     from controllers import registry
     argtypes.add_params_arguments(parser, rod=False)
@@ -29,7 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", metavar="FILE.toml", type=argtypes.input_file("weights file"),
                         help="LQG weights or PID gains at start (e.g. of rada tune --out)")
     parser.add_argument("--deadman", action="store_true",
-                        help="require the hold-to-drive deadman in simulation too")
+                        help="require the hold-to-drive deadman in simulation too (locked on)")
+    argtypes.add_teleop_argument(parser)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--duration", type=argtypes.positive_float, metavar="S",
                         help="run S seconds, then exit 0")
@@ -58,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
     params = parameter_set(args.params)
     plants, plant = plant_choices(params, plant_profile(getattr(args, "profile", None)))
     spec = SessionSpec("sim", params, config=config, record=args.record,
-                       record_split=args.record_split, plants=plants, plant=plant).validate()
+                       record_split=args.record_split, plants=plants, plant=plant,
+                       teleop=argtypes.teleop_settings(args)).validate()
     console = run_console(spec, args.host, args.port, args.light, args.duration,
                           lambda c: f"RADA console (simulator, {args.controller}): {c.url}")
     print("RADA console stopped", flush=True)

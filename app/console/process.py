@@ -83,6 +83,9 @@ class SessionSpec:
     unauthenticated : bool
         Hardware mode without a key: drive a robot that does not report itself simulated
         anyway (``--unauthenticated``); refused otherwise.
+    teleop : app.console.drive.DriveConfig, optional
+        The keyboard's and gamepad's settings (``--teleop FILE.toml``); default
+        ``DriveConfig()``.
     """
 
     mode: str
@@ -101,6 +104,7 @@ class SessionSpec:
     plant: str | None = None
     scripted: bool = False
     unauthenticated: bool = False
+    teleop: object | None = None
 
     def validate(self) -> SessionSpec:
         if self.mode not in MODES:
@@ -121,6 +125,11 @@ class SessionSpec:
             raise ValueError("--record-split needs --record FILE.rrd")
         if self.plant is not None and self.plant not in (self.plants or {}):
             raise ValueError(f"unknown plant {self.plant!r}")
+        if self.teleop is not None:
+            from app.console.drive import DriveConfig
+            if not isinstance(self.teleop, DriveConfig):
+                raise ValueError("teleop settings must be a DriveConfig")
+            self.teleop.validate()
         return self
 
     @property
@@ -173,6 +182,9 @@ def build_session(spec: SessionSpec):
         if recorder is not None:
             recorder.close()
         raise
+    if spec.teleop is not None:  # before the first period: a scripted run has them too
+        from app.console import commands as cm
+        session.submit(cm.SetDriveConfig(None, spec.teleop))
     return session, recorder
 
 

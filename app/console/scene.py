@@ -271,6 +271,9 @@ class RobotScene:
         One RGB colour for every structural part of a ghost; ``None`` keeps the normal colours.
     light : bool
         Cheaper geometry for software rendering: fewer segments and no shadows.
+    label : str, optional
+        A name drawn above the robot (``"robot"``, ``"shadow"``: which is which in hardware
+        mode), following it; ``None`` draws none.
 
     Attributes
     ----------
@@ -298,7 +301,8 @@ class RobotScene:
     """
 
     def __init__(self, scene: Any, params: Params, prefix: str = "/robot", opacity: float = 1.0,
-                 color: tuple[int, int, int] | None = None, light: bool = False) -> None:
+                 color: tuple[int, int, int] | None = None, light: bool = False,
+                 label: str | None = None) -> None:
         if not 0.0 < opacity <= 1.0:
             raise ValueError(f"opacity must lie in (0, 1], got {opacity!r}")
         self.scene = scene
@@ -395,6 +399,11 @@ class RobotScene:
             self.props.append(frame)
             self.blades.append(spin)
             self.disks.append(disk)
+
+        self.label = None
+        if label is not None:  # above the propellers, on the cart's frame: it follows the robot
+            self.label = scene.add_label(f"{name}/cart/label", label, anchor="bottom-center",
+                                         position=(0.0, 0.0, p.l + 2.0 * p.l_mot + 0.05))
 
         # --- floor: velocity arrows and the trail ------------------------------------------
         fz = floor_z(p)

@@ -10,7 +10,9 @@ into one temporary recording with each run under its own prefix and plots that o
 
 Without a display (no ``DISPLAY``, ``WAYLAND_DISPLAY`` or ``WAYLAND_SOCKET`` on Linux: a lab
 server, a container, an SSH session) the web viewer is served on 127.0.0.1 instead of a
-window, and one line says which URL to open and which ports to tunnel.
+window, and one line says which URL to open and which ports to tunnel. Of the viewer's own
+log only its warnings and errors are shown, without colour codes (its start-up lines are not
+the user's business).
 
 :func:`review` runs the ``rerun`` binary itself in its own process group (the ``.venv/bin/rerun``
 entry point is a Python wrapper whose child survives killing it), so Ctrl-C or SIGTERM ends the
@@ -146,13 +148,28 @@ def viewer_url_line(url: str) -> str:
             f"machine tunnel the ports first: ssh {tunnel} THIS_HOST, then open the same URL)")
 
 
+_LOG_LINE = re.compile(r"^\S+Z\s+(TRACE|DEBUG|INFO|WARN|ERROR)\s+(\S+?):\s?(.*)$")
+
+
+def viewer_log_line(line: str) -> str | None:
+    """What ``rada review`` shows of one line of the viewer's log: nothing of its ``INFO`` and
+    finer lines (its start-up chatter), the others as ``rerun: LEVEL message`` without its
+    colour codes and time stamp; a line that is not a log line (a panic) as it is, without
+    colour codes."""
+    plain = _ANSI.sub("", line).rstrip("\n")
+    m = _LOG_LINE.match(plain)
+    if m is None:
+        return plain if plain.strip() else None
+    level, _module, message = m.groups()
+    if level in ("TRACE", "DEBUG", "INFO"):
+        return None
+    return f"rerun: {level.lower()}: {message}"
+
+
 def _forward(stream, hosted: list | None = None, ready: threading.Event | None = None) -> None:
-    """Copy the viewer's stderr to ours; print the URL line once rerun names it (and put the
-    URL in ``hosted``, setting ``ready``)."""
+    """The viewer's stderr: print the URL line once rerun names it (and put the URL in
+    ``hosted``, setting ``ready``), and its warnings and errors (:func:`viewer_log_line`)."""
     for line in stream:
-        with contextlib.suppress(OSError, ValueError):
-            sys.stderr.write(line)
-            sys.stderr.flush()
         h = _HOSTING.search(_ANSI.sub("", line))
         if h:
             with contextlib.suppress(OSError, ValueError):
@@ -161,6 +178,12 @@ def _forward(stream, hosted: list | None = None, ready: threading.Event | None =
                 hosted.append(h.group(1))
             if ready is not None:
                 ready.set()
+            continue
+        shown = viewer_log_line(line)
+        if shown is not None:
+            with contextlib.suppress(OSError, ValueError):
+                sys.stderr.write(shown + "\n")
+                sys.stderr.flush()
     if ready is not None:
         ready.set()  # the viewer ended without serving
 
@@ -309,10 +332,39 @@ def _review(files: list[str], tmp: str, web: bool, port, grpc_port, open_browser
               file=sys.stderr, flush=True)
         combine(runs, combined)
         files = [combined]
+    else:
+        files = files + with_degrees(files, tmp)
     cmd = review_command(files, web, port, grpc_port)
-    if web:  # the files go to the viewer's server from here (_push), not on its command line
-        cmd = [cmd[0], *cmd[1 + len(files):]]
-    return _run_viewer(cmd, web, open_browser and display, files if web else ())
+    pushed: list[str] = []
+    if web:  # the recordings go to the viewer's server from here (_push), not on its command
+        pushed = [f for f in files if f.endswith(".rrd")]  # line; the blueprint stays there
+        cmd = [cmd[0], *[f for f in files if f not in pushed], *cmd[1 + len(files):]]
+    return _run_viewer(cmd, web, open_browser and display, pushed)
+
+
+def with_degrees(files: list[str], folder: str) -> list[str]:
+    """The companion of one run's ``files`` with its angles in degrees and the blueprint that
+    draws them (``app.review.degrees``), written in ``folder``: the files to open beside the
+    run's. A run whose angles cannot be read again is opened as it is, in radians, saying so."""
+    from app.review.degrees import write_blueprint, write_companion
+    companion = os.path.join(folder, "degrees.rrd")
+    blueprint = os.path.join(folder, "review.rbl")
+
+    def progress(text: str) -> None:
+        print(f"rada review: the angles in degrees: {text}", file=sys.stderr, flush=True) \
+            if text != "100 %" else None
+
+    try:
+        info = write_companion(files, companion, progress)
+        write_blueprint(blueprint, info["mode"], info["application_id"])
+    except ValueError as e:
+        print(f"rada review: note: the angles stay in radians ({e})", file=sys.stderr,
+              flush=True)
+        return []
+    print(f"rada review: the angles in degrees ({info['series']} series, "
+          f"{info['seconds']:.1f} s; the recording stays in radians)", file=sys.stderr,
+          flush=True)
+    return [companion, blueprint]
 
 
 def _run_viewer(cmd: list[str], web: bool, open_browser: bool,
@@ -339,18 +391,17 @@ def _run_viewer(cmd: list[str], web: bool, open_browser: bool,
     streams: list = []
     try:
         proc = subprocess.Popen(cmd, env=env, start_new_session=True,
-                                stderr=subprocess.PIPE if web else None,
-                                text=True if web else None, errors="replace" if web else None)
-        if web:
-            hosted: list[str] = []
-            ready = threading.Event()
-            reader = threading.Thread(target=_forward, args=(proc.stderr, hosted, ready),
-                                      name="rada-review-stderr", daemon=True)
-            reader.start()
+                                stderr=subprocess.PIPE, text=True, errors="replace")
+        hosted: list[str] = []
+        ready = threading.Event()
+        reader = threading.Thread(target=_forward, args=(proc.stderr, hosted, ready),
+                                  name="rada-review-stderr", daemon=True)
+        reader.start()
+        if web and files:
             while not ready.wait(0.2) and proc.poll() is None:
                 pass
             url = grpc_url(hosted[0]) if hosted else None
-            if files and url and proc.poll() is None:
+            if url and proc.poll() is None:
                 streams = _push(files, url)
         return proc.wait()
     except KeyboardInterrupt:
