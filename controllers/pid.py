@@ -20,15 +20,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from controllers.mixing import Mixer, Mixing
+from controllers.weights import PID_GAIN_KEYS, PID_LOOPS
 from rada_model.names import Input, LinState, Output
 from rada_model.parameters import Params
 
-LOOPS = ("roll", "pitch", "yaw", "x", "y")
+LOOPS = PID_LOOPS
 LOOP_COMMAND = {"roll": Input.PHI, "pitch": Input.THETA, "yaw": Input.PSI, "x": Input.X,
                 "y": Input.Y}
 _LOOP_OUTPUT = {"roll": Output.PHI, "pitch": Output.THETA, "yaw": Output.PSI, "x": Output.XDOT,
                 "y": Output.YDOT}
-GAIN_KEYS = ("P", "I", "D", "N")
+GAIN_KEYS = PID_GAIN_KEYS
 DISCRETIZATIONS = {"forward-euler": 0.0, "backward-euler": 1.0, "tustin": 0.5}
 ANTI_WINDUP = ("none", "clamp")
 

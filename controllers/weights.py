@@ -110,6 +110,10 @@ def read_toml(path: str | Path, what: str = "weights file") -> dict:
         raise ValueError(f"{what} {path} is not valid TOML: {e}") from None
 
 
+PID_LOOPS = ("roll", "pitch", "yaw", "x", "y")
+"""The loops of a gains file (``controllers.pid.LOOPS``)."""
+PID_GAIN_KEYS = ("P", "I", "D", "N")
+"""The gains of a loop (``controllers.pid.GAIN_KEYS``)."""
 MAX_WEIGHT = 1e12
 """The largest weight entry accepted (the thesis's are at most about 10^5; the Riccati
 equations lose every digit of the others long before 10^308)."""
@@ -129,7 +133,6 @@ def check_data(data: dict, controller: str | None = None) -> dict:
     not a table, a gain or key unknown, an entry beyond :data:`MAX_WEIGHT` or
     :data:`MAX_GAIN`. Returns ``data``; the shapes and definiteness are checked where the
     design reads it."""
-    from controllers.pid import GAIN_KEYS, LOOPS
     named = data.get("controller")
     if named is not None and not isinstance(named, str):
         raise ValueError(f"controller = {named!r} must be a controller's name in quotes "
@@ -161,17 +164,17 @@ def check_data(data: dict, controller: str | None = None) -> dict:
             if k in data:
                 numbers(k, data[k], MAX_WEIGHT)
         return data
-    for loop in LOOPS:
+    for loop in PID_LOOPS:
         if loop not in data:
             continue
         g = data[loop]
         if not isinstance(g, dict):
             raise ValueError(f"{loop} = {g!r} must be a table of gains ([{loop}] with "
-                             f"{', '.join(GAIN_KEYS)})")
-        unknown = sorted(set(g) - set(GAIN_KEYS))
+                             f"{', '.join(PID_GAIN_KEYS)})")
+        unknown = sorted(set(g) - set(PID_GAIN_KEYS))
         if unknown:
             raise ValueError(f"{loop}: unknown gains {', '.join(unknown)} (expected "
-                             f"{', '.join(GAIN_KEYS)})")
+                             f"{', '.join(PID_GAIN_KEYS)})")
         for k, v in g.items():
             numbers(f"{loop}.{k}", v, MAX_GAIN)
     return data

@@ -318,8 +318,9 @@ def test_review_without_a_display_serves_the_web_viewer_and_sigterm_ends_it(two_
 @pytest.mark.realtime
 def test_the_web_viewer_serves_the_whole_recording_and_idles_with_nobody_watching(two_runs,
                                                                                    tmp_path):
-    """``rada review --web``: the viewer's server holds every chunk of the recording (a client
-    saving what it serves gets them all, with the blueprint), and with no browser connected the
+    """``rada review --web``: the viewer's server holds every chunk of the recording and of
+    its companion in degrees (a client saving what it serves gets them all, with the
+    blueprint), and with no browser connected the
     viewer takes no CPU to speak of (rerun given the file on its command line took 35 % of a
     core: ``bench/review_idle.py``)."""
     from app.review.viewer import rerun_executable
@@ -339,7 +340,10 @@ def test_the_web_viewer_serves_the_whole_recording_and_idles_with_nobody_watchin
                                   f"rerun+http://127.0.0.1:{grpc}/proxy", "--save", str(got),
                                   "--bind", "127.0.0.1", "--port", "0"],
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        want = sum(1 for _ in RrdReader(str(two_runs[0])).stream())
+        from app.review.degrees import write_companion
+        companion = tmp_path / "degrees.rrd"  # what review sends beside the run
+        write_companion([str(two_runs[0])], str(companion))
+        want = sum(1 for f in (two_runs[0], companion) for _ in RrdReader(str(f)).stream())
         deadline = time.monotonic() + 30
         have = 0
         while have < want and time.monotonic() < deadline:
@@ -347,7 +351,7 @@ def test_the_web_viewer_serves_the_whole_recording_and_idles_with_nobody_watchin
             with contextlib.suppress(Exception):  # still being written
                 have = sum(1 for _ in RrdReader(str(got)).stream())
         assert have == want
-        assert len(RrdReader(str(got)).blueprints()) == 1
+        assert len(RrdReader(str(got)).blueprints()) == 2  # the file's, and the degrees one
         saver.terminate()
         saver.wait(10)
         viewer.cpu_percent()  # nobody connected now
@@ -463,7 +467,7 @@ def test_export_sim_ref_and_all(tmp_path, robot_rrd):
 @pytest.mark.parametrize("case,why", [
     ("format", "unknown table format '.txt'"),
     ("not_rrd", "not a recording (.rrd)"),
-    ("truncated", "nothing of /real read from the damaged recording (truncated.rrd: cut at"),
+    ("truncated", "(damaged recording: truncated.rrd: cut at byte"),
     ("itself", "the recording of FILE.rrd: refusing to overwrite an input"),
     ("no_dir", "does not exist"),
     ("sim_recording", "no /real data"),
@@ -595,33 +599,29 @@ def test_one_run_opens_with_its_angles_in_degrees_and_the_file_untouched(tmp_pat
                                                                          monkeypatch):
     """``rada review run.rrd`` opens the run, a companion of the same recording with every
     angle in degrees, and the degree blueprint; the run's file is not changed; they go in a
-    temporary folder that is removed when the viewer ends."""
+    temporary folder that is removed when the viewer ends. The web viewer is given the
+    files over its gRPC server (``app.review.viewer._push``), not on its command line, the
+    degree blueprint last."""
     run = two_runs[0]
     before = run.read_bytes()
     seen = {}
 
-    class Viewer:
-        def __init__(self, cmd, **kw):
-            seen["cmd"] = list(cmd)
-            seen["exist"] = [Path(c).is_file() for c in cmd[1:4]]
-            seen["companion"] = read_rrd(Path(cmd[2]), "sim_time",
-                                         ["/deg/real/theta", "/deg/ref/theta_ref"])
-            seen["ids"] = [r.recording_id for r in RrdReader(cmd[2]).recordings()] + \
-                [r.recording_id for r in RrdReader(str(run)).recordings()]
-            self.stderr = iter(())
-            self.pid = os.getpid()
+    def viewer(cmd, web, open_browser, files=()):
+        seen["cmd"], seen["files"] = list(cmd), list(files)
+        seen["exist"] = [Path(c).is_file() for c in files]
+        seen["companion"] = read_rrd(Path(files[1]), "sim_time",
+                                     ["/deg/real/theta", "/deg/ref/theta_ref"])
+        seen["ids"] = [r.recording_id for r in RrdReader(files[1]).recordings()] + \
+            [r.recording_id for r in RrdReader(str(run)).recordings()]
+        return 0
 
-        def wait(self, timeout=None):
-            return 0
-
-        def poll(self):
-            return 0
-
-    monkeypatch.setattr(viewer_mod.subprocess, "Popen", Viewer)
+    monkeypatch.setattr(viewer_mod, "_run_viewer", viewer)
     assert viewer_mod.review(str(run), web=True, port=0, grpc_port=0, open_browser=False) == 0
-    cmd = seen["cmd"]
-    assert cmd[1] == str(run) and cmd[2].endswith("degrees.rrd") and cmd[3].endswith(".rbl")
-    assert all(seen["exist"]) and not Path(cmd[2]).exists()  # removed after the viewer
+    cmd, files = seen["cmd"], seen["files"]
+    assert files[0] == str(run) and files[1].endswith("degrees.rrd") and files[2].endswith(
+        ".rbl") and len(files) == 3  # the degree blueprint last: the active one
+    assert "--web-viewer" in cmd and not [c for c in cmd if c.endswith((".rrd", ".rbl"))]
+    assert all(seen["exist"]) and not Path(files[1]).exists()  # removed after the viewer
     assert seen["ids"][0] == seen["ids"][1]  # one recording in the viewer
     theta = read_rrd(run, "sim_time", ["/real/theta"])
     np.testing.assert_allclose(scalars(seen["companion"], "/deg/real/theta"),

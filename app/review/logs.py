@@ -376,7 +376,21 @@ class _Nothing(Exception):
 def _read_rrd(name: str, files: list[str], source: str = "real"
               ) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
     """Columns of the ``/real`` (or ``/sim``) rows of a recording (``files``: one, or the parts
-    of a set, read as one), its controller, notes."""
+    of a set, read as one), its controller, notes. A damaged file that lacks what a log needs
+    says so beside the reason (what was lost)."""
+    losses: list = []
+    try:
+        return _read_rrd_salvaged(name, files, source, losses)
+    except ValueError as e:
+        if not losses or "damaged recording" in str(e):
+            raise
+        raise ValueError(f"{e} (damaged recording: "
+                         + "; ".join(loss.line() for loss in losses) + ")") from None
+
+
+def _read_rrd_salvaged(name: str, files: list[str], source: str, found: list
+                       ) -> tuple[dict[str, np.ndarray], str | None, list[str]]:
+    """:func:`_read_rrd`; ``found`` gets the losses of the damaged files."""
     import pyarrow.compute as pc
     from rerun.chunk import ChunkStore
 
@@ -390,6 +404,7 @@ def _read_rrd(name: str, files: list[str], source: str = "real"
         warnings.simplefilter("always")
         try:
             chunks, losses = read_files(files, paths + ["/events"])  # a damaged file salvaged
+            found.extend(losses)
             if losses and not any(SIM_TIME in c.timeline_names for c in chunks
                                   if c.entity_path != "/events"):
                 raise _Nothing("; ".join(loss.line() for loss in losses))

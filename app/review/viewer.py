@@ -207,8 +207,10 @@ def _push(files: Sequence[str], url: str) -> list:
     for f in files:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            store = RrdReader(f).recordings()[0]
-        key = (store.application_id, store.recording_id)
+            reader = RrdReader(f)
+            store = (reader.recordings() or reader.blueprints())[0]
+        key = (store.application_id, store.recording_id) if not f.endswith(".rbl") else (
+            next(iter(streams)) if streams else (store.application_id, store.recording_id))
         if key not in streams:
             rec = rr.RecordingStream(key[0], recording_id=key[1], send_properties=False)
             rec.connect_grpc(url)
@@ -336,9 +338,9 @@ def _review(files: list[str], tmp: str, web: bool, port, grpc_port, open_browser
         files = files + with_degrees(files, tmp)
     cmd = review_command(files, web, port, grpc_port)
     pushed: list[str] = []
-    if web:  # the recordings go to the viewer's server from here (_push), not on its command
-        pushed = [f for f in files if f.endswith(".rrd")]  # line; the blueprint stays there
-        cmd = [cmd[0], *[f for f in files if f not in pushed], *cmd[1 + len(files):]]
+    if web:  # the files go to the viewer's server from here (_push), in this order (the
+        pushed = list(files)  # degree blueprint last, active), not on its command line
+        cmd = [cmd[0], *cmd[1 + len(files):]]
     return _run_viewer(cmd, web, open_browser and display, pushed)
 
 
