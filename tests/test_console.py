@@ -68,7 +68,7 @@ def test_ctrl_c_stops_the_console_cleanly_and_frees_the_port():
         end = time.monotonic() + 60
         while "RADA console" not in line and time.monotonic() < end:
             line = proc.stdout.readline()
-        # viser moves to the next port if another process took this one meanwhile
+        # the port the console serves (a port taken meanwhile is refused: one line, exit 2)
         port = int(re.search(r"http://127\.0\.0\.1:(\d+)", line).group(1))
         kids = children(proc.pid)
         assert kids  # the session process
