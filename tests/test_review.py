@@ -36,6 +36,7 @@ from controllers.closed_loop import Sample, frozen
 from controllers.metrics import METRIC_KEYS
 from rada_model.names import N_STATE
 from tests.clirun import rada
+from tests.helpers import wait_until
 from tests.test_compare import (  # noqa: F401 - model_x, other_robot_x are fixtures
     DT,
     model_x,
@@ -344,13 +345,14 @@ def test_the_web_viewer_serves_the_whole_recording_and_idles_with_nobody_watchin
         companion = tmp_path / "degrees.rrd"  # what review sends beside the run
         write_companion([str(two_runs[0])], str(companion))
         want = sum(1 for f in (two_runs[0], companion) for _ in RrdReader(str(f)).stream())
-        deadline = time.monotonic() + 30
-        have = 0
-        while have < want and time.monotonic() < deadline:
-            time.sleep(0.5)
+        def served() -> int:
             with contextlib.suppress(Exception):  # still being written
-                have = sum(1 for _ in RrdReader(str(got)).stream())
-        assert have == want
+                return sum(1 for _ in RrdReader(str(got)).stream())
+            return 0
+
+        wait_until(lambda: served() >= want, timeout=30, interval=0.5,
+                   what="every chunk served")
+        assert served() == want
         assert len(RrdReader(str(got)).blueprints()) == 2  # the file's, and the degrees one
         saver.terminate()
         saver.wait(10)
