@@ -1,7 +1,9 @@
 """``rada``: the command line. This module only assembles the parser and dispatches.
 
 Every command is a module (:data:`COMMANDS`) with ``add_arguments(parser)`` and
-``run(args) -> int``: its flags in one function, its work behind one call. Every bad input is
+``run(args) -> int``: its flags in one function, its work behind one call; the files it reads
+and writes are typed (``app.argtypes.FileArg``, plus an optional ``files(args)`` for those it
+derives) and checked before it runs (``app.filecheck``). Every bad input is
 one line on stderr and exit code 2, never a traceback: argparse's errors
 (:class:`_Parser`), a command's own :class:`app.argtypes.UsageError`, and any ``ValueError``
 a command raises (``rada: error: ...``). Readable text by default, JSON with ``--json``.
@@ -13,7 +15,7 @@ import argparse
 import importlib
 import sys
 
-from app import runtime
+from app import argtypes, runtime
 from app.argtypes import UsageError
 
 COMMANDS: tuple[tuple[str, str, str], ...] = (
@@ -31,6 +33,8 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
      "over the wire protocol"),
     ("compare", "app.review.compare", "a recorded run of the robot against the shadow "
      "simulation (thesis 5.5.1)"),
+    ("verify", "app.review.verify", "whether each recording is complete, or cut, damaged or "
+     "not closed (one line per file)"),
     ("export", "app.review.export", "a recording's time series as a table (CSV, Parquet) for "
      "pandas or MATLAB"),
     ("calibrate", "app.review.calibrate", "fit a plant profile to the robot's logs (or to "
@@ -63,7 +67,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         if command is None or command == name:
             cmd = importlib.import_module(module)
             cmd.add_arguments(sp)
-            sp.set_defaults(func=cmd.run)
+            sp.set_defaults(func=cmd.run, rada_files=(argtypes.file_arguments(sp),
+                                                      getattr(cmd, "files", None)))
     return ap
 
 
@@ -79,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             ap.print_help()
             return 0
+        argtypes.check_files(args, *args.rada_files)  # before the command starts: one line
         return int(args.func(args) or 0)
     except UsageError as e:
         print(f"{e}", file=sys.stderr)

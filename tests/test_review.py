@@ -5,6 +5,7 @@ the requested size."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -12,6 +13,8 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from types import SimpleNamespace
@@ -33,6 +36,7 @@ from controllers.closed_loop import Sample, frozen
 from controllers.metrics import METRIC_KEYS
 from rada_model.names import N_STATE
 from tests.clirun import rada
+from tests.helpers import wait_until
 from tests.test_compare import (  # noqa: F401 - model_x, other_robot_x are fixtures
     DT,
     model_x,
@@ -146,10 +150,9 @@ def bad_file(tmp_path: Path, case: str, params) -> Path:
 
 
 @pytest.mark.parametrize("case,why", [
-    ("readme", 'not a readable Rerun recording (Not an RRD file: expected FourCC header "RRF2"'),
-    ("empty", "not a readable Rerun recording (Failed to decode frame: file too small"),
-    ("header_only", "not a readable Rerun recording"),
-    ("truncated", "not a readable Rerun recording (Failed to decode frame: Message payload"),
+    ("readme", "is not a readable Rerun recording (no RRF2 header)"),
+    ("empty", "is not a readable Rerun recording (empty)"),
+    ("header_only", "is not a readable Rerun recording (only 4 bytes)"),
     ("directory", "is a directory, not a recording"),
     ("missing", "no recording at"),
 ])
@@ -276,6 +279,7 @@ def test_review_without_a_display_serves_the_web_viewer_and_sigterm_ends_it(two_
     SIGTERM ends it, its process group, its ports and the combined temporary recording."""
     env = {k: v for k, v in child_env().items()
            if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET", "BROWSER")}
+    earlier = set(Path(tempfile.gettempdir()).glob("rada-review-*"))
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "review", *map(str, two_runs),
                              "--label", "pid", "--label", "lqg", "--port", "0",
                              "--grpc-port", "0"], cwd=ROOT, env=env, text=True,
@@ -292,9 +296,12 @@ def test_review_without_a_display_serves_the_web_viewer_and_sigterm_ends_it(two_
         viewer = int(children[0])
         assert os.getpgid(viewer) == viewer != os.getpgid(proc.pid)  # its own group
         cmd = Path(f"/proc/{viewer}/cmdline").read_bytes().split(b"\0")
-        combined = Path(cmd[1].decode())
-        assert combined.name == "pid+lqg.rrd" and combined.is_file()
         assert "--web-viewer" in [c.decode() for c in cmd]
+        # the combined recording, which review sends the viewer (app.review.viewer._push)
+        made = [p / "pid+lqg.rrd" for p in set(Path(tempfile.gettempdir()).glob("rada-review-*"))
+                - earlier]
+        assert len(made) == 1 and made[0].is_file(), made
+        combined = made[0]
         listening = _listeners()
         assert {("127.0.0.1", http), ("127.0.0.1", grpc)} <= listening
         assert not {("0.0.0.0", http), ("0.0.0.0", grpc)} & listening
@@ -307,6 +314,60 @@ def test_review_without_a_display_serves_the_web_viewer_and_sigterm_ends_it(two_
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.realtime
+def test_the_web_viewer_serves_the_whole_recording_and_idles_with_nobody_watching(two_runs,
+                                                                                   tmp_path):
+    """``rada review --web``: the viewer's server holds every chunk of the recording and of
+    its companion in degrees (a client saving what it serves gets them all, with the
+    blueprint), and with no browser connected the
+    viewer takes no CPU to speak of (rerun given the file on its command line took 35 % of a
+    core: ``bench/review_idle.py``)."""
+    from app.review.viewer import rerun_executable
+    env = {k: v for k, v in child_env().items()
+           if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")}
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "review", str(two_runs[0]),
+                             "--web", "--port", "0", "--grpc-port", "0"], cwd=ROOT, env=env,
+                            text=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    saver = None
+    try:
+        line = proc.stdout.readline()
+        grpc = int(re.search(r"%3A(\d+)%2Fproxy", line).group(1))
+        viewer = psutil.Process(int(Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+                                    .read_text().split()[0]))
+        got = tmp_path / "served.rrd"
+        saver = subprocess.Popen([rerun_executable(), "--connect",
+                                  f"rerun+http://127.0.0.1:{grpc}/proxy", "--save", str(got),
+                                  "--bind", "127.0.0.1", "--port", "0"],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        from app.review.degrees import write_companion
+        companion = tmp_path / "degrees.rrd"  # what review sends beside the run
+        write_companion([str(two_runs[0])], str(companion))
+        want = sum(1 for f in (two_runs[0], companion) for _ in RrdReader(str(f)).stream())
+        def served() -> int:
+            with contextlib.suppress(Exception):  # still being written
+                return sum(1 for _ in RrdReader(str(got)).stream())
+            return 0
+
+        wait_until(lambda: served() >= want, timeout=30, interval=0.5,
+                   what="every chunk served")
+        assert served() == want
+        assert len(RrdReader(str(got)).blueprints()) == 2  # the file's, and the degrees one
+        saver.terminate()
+        saver.wait(10)
+        viewer.cpu_percent()  # nobody connected now
+        time.sleep(5.0)
+        assert viewer.cpu_percent() < 10.0  # percent of one core
+    finally:
+        for p in (saver, proc):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.wait(20)
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
 
 
 # ---------------------------------------------------------------------------- compare, several
@@ -408,8 +469,8 @@ def test_export_sim_ref_and_all(tmp_path, robot_rrd):
 @pytest.mark.parametrize("case,why", [
     ("format", "unknown table format '.txt'"),
     ("not_rrd", "not a recording (.rrd)"),
-    ("truncated", "cannot read"),
-    ("itself", "is the recording itself"),
+    ("truncated", "(damaged recording: truncated.rrd: cut at byte"),
+    ("itself", "the recording of FILE.rrd: refusing to overwrite an input"),
     ("no_dir", "does not exist"),
     ("sim_recording", "no /real data"),
 ])
@@ -436,8 +497,9 @@ def test_export_bad_input_is_one_line_and_writes_nothing(tmp_path, params, case,
                                       refs=frozen(np.zeros(5)), main=telemetry_sample(0)[1]))
     before = sorted(p.name for p in tmp_path.rglob("*"))
     size = Path(rrd).stat().st_size if Path(rrd).exists() else None
+    # The files are checked before the command starts (app.filecheck): "rada: error: ".
     line = one_line_exit_2(*cli(["export", str(rrd), "--out", str(out)]),
-                           "rada export: ")
+                           "rada: error: " if case in ("itself", "no_dir") else "rada export: ")
     assert why in line, line
     assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing (half-)written
     if size is not None:
@@ -539,33 +601,29 @@ def test_one_run_opens_with_its_angles_in_degrees_and_the_file_untouched(tmp_pat
                                                                          monkeypatch):
     """``rada review run.rrd`` opens the run, a companion of the same recording with every
     angle in degrees, and the degree blueprint; the run's file is not changed; they go in a
-    temporary folder that is removed when the viewer ends."""
+    temporary folder that is removed when the viewer ends. The web viewer is given the
+    files over its gRPC server (``app.review.viewer._push``), not on its command line, the
+    degree blueprint last."""
     run = two_runs[0]
     before = run.read_bytes()
     seen = {}
 
-    class Viewer:
-        def __init__(self, cmd, **kw):
-            seen["cmd"] = list(cmd)
-            seen["exist"] = [Path(c).is_file() for c in cmd[1:4]]
-            seen["companion"] = read_rrd(Path(cmd[2]), "sim_time",
-                                         ["/deg/real/theta", "/deg/ref/theta_ref"])
-            seen["ids"] = [r.recording_id for r in RrdReader(cmd[2]).recordings()] + \
-                [r.recording_id for r in RrdReader(str(run)).recordings()]
-            self.stderr = iter(())
-            self.pid = os.getpid()
+    def viewer(cmd, web, open_browser, files=()):
+        seen["cmd"], seen["files"] = list(cmd), list(files)
+        seen["exist"] = [Path(c).is_file() for c in files]
+        seen["companion"] = read_rrd(Path(files[1]), "sim_time",
+                                     ["/deg/real/theta", "/deg/ref/theta_ref"])
+        seen["ids"] = [r.recording_id for r in RrdReader(files[1]).recordings()] + \
+            [r.recording_id for r in RrdReader(str(run)).recordings()]
+        return 0
 
-        def wait(self, timeout=None):
-            return 0
-
-        def poll(self):
-            return 0
-
-    monkeypatch.setattr(viewer_mod.subprocess, "Popen", Viewer)
+    monkeypatch.setattr(viewer_mod, "_run_viewer", viewer)
     assert viewer_mod.review(str(run), web=True, port=0, grpc_port=0, open_browser=False) == 0
-    cmd = seen["cmd"]
-    assert cmd[1] == str(run) and cmd[2].endswith("degrees.rrd") and cmd[3].endswith(".rbl")
-    assert all(seen["exist"]) and not Path(cmd[2]).exists()  # removed after the viewer
+    cmd, files = seen["cmd"], seen["files"]
+    assert files[0] == str(run) and files[1].endswith("degrees.rrd") and files[2].endswith(
+        ".rbl") and len(files) == 3  # the degree blueprint last: the active one
+    assert "--web-viewer" in cmd and not [c for c in cmd if c.endswith((".rrd", ".rbl"))]
+    assert all(seen["exist"]) and not Path(files[1]).exists()  # removed after the viewer
     assert seen["ids"][0] == seen["ids"][1]  # one recording in the viewer
     theta = read_rrd(run, "sim_time", ["/real/theta"])
     np.testing.assert_allclose(scalars(seen["companion"], "/deg/real/theta"),

@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="real-time factor")
     argtypes.add_record_arguments(parser)
     parser.add_argument("--noise", action="store_true", help="camera noise on at start")
-    parser.add_argument("--weights", metavar="FILE.toml",
+    parser.add_argument("--weights", metavar="FILE.toml", type=argtypes.input_file("weights file"),
                         help="LQG weights or PID gains at start (e.g. of rada tune --out)")
     parser.add_argument("--deadman", action="store_true",
                         help="require the hold-to-drive deadman in simulation too (locked on)")
@@ -38,12 +38,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the console until Ctrl-C, SIGTERM or ``--duration``; returns 0."""
+    """Run the console until Ctrl-C, SIGTERM or ``--duration``; returns 0 (1 if the session
+    process died)."""
+    from app.argtypes import check_listen
     from app.console.process import SessionSpec
     from app.console.server import run_console
     from app.console.simcore import SessionConfig
     from app.plants import plant_choices, plant_profile
     from rada_model.parameter_sets import parameter_set
+    check_listen(args.host, args.port)  # one line, before anything starts
     weights = None
     if getattr(args, "weights", None):  # LQG weights or PID gains (e.g. of `rada tune`)
         from controllers import registry
@@ -58,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     spec = SessionSpec("sim", params, config=config, record=args.record,
                        record_split=args.record_split, plants=plants, plant=plant,
                        teleop=argtypes.teleop_settings(args)).validate()
-    run_console(spec, args.host, args.port, args.light, args.duration,
-                lambda c: f"RADA console (simulator, {args.controller}): {c.url}")
+    console = run_console(spec, args.host, args.port, args.light, args.duration,
+                          lambda c: f"RADA console (simulator, {args.controller}): {c.url}")
     print("RADA console stopped", flush=True)
-    return 0
+    return 1 if console.died else 0

@@ -248,7 +248,8 @@ class HardwareCore:
             else:
                 self.say(f"{type(cmd).__name__} is not available with the real robot")
         elif isinstance(cmd, cm.Reset):
-            self.teleop.apply(cm.Stop(cmd.client_id), now)
+            if not self.teleop.apply(cm.Stop(cmd.client_id), now):
+                return  # a watcher (teleop says who drives)
             if self.real is not None:
                 self._restart_shadow(self.real, "shadow simulation restarted at the robot")
         elif isinstance(cmd, cm.ThesisStep):
@@ -507,7 +508,8 @@ class HardwareCore:
                         dropped=int(link["dropped"]), lost=int(link["lost"]),
                         dropped_by=link["dropped_by"],
                         mocap=self.mocap.status() if self.mocap is not None else "",
-                        recorder=self.recorder.status if self.recorder is not None else "")
+                        recorder=self.recorder.status if self.recorder is not None else "",
+                        accepted=int(self.receiver.stats.accepted), logged=self.packets_logged)
         if self.real is not None:
             main = self.real.to_sample()
             refs, robot_time = self.real.refs, self.real.timestamp

@@ -155,9 +155,10 @@ def build_session(spec: SessionSpec):
     if spec.record:
         from app.record.writer import open_recorder
         # No footer: Rerun would keep its manifest in memory for as long as the session runs
-        # (app.record.writer, "Memory and the footer").
+        # (app.record.writer, "Memory and the footer"); each file closed cleanly gets it
+        # afterwards (app.record.finish).
         recorder = open_recorder(spec.record, mode=spec.mode, params=spec.params, footer=False,
-                                 split=spec.record_split)
+                                 split=spec.record_split, finish=True)
     try:
         if spec.mode == "sim":
             from app.console.simcore import SimCore
@@ -204,6 +205,11 @@ def session_final(session) -> dict:
     return out
 
 
+QUIET_RERUN = "warn,re_log_encoding::rrd::file_sink=error"
+"""The session process's ``RUST_LOG`` unless the user sets one: Rerun's warnings, but not the
+file sink's about the footer written later."""
+
+
 class SessionProcess:
     """A session running in a child process (either mode).
 
@@ -244,6 +250,20 @@ class SessionProcess:
     @property
     def alive(self) -> bool:
         return self._proc is not None and self._proc.poll() is None
+
+    @property
+    def exit_status(self) -> str:
+        """How the child ended: ``exit code N``, ``killed by SIGKILL``, or ``running``."""
+        code = None if self._proc is None else self._proc.poll()
+        if code is None:
+            return "running"
+        if code < 0:
+            import signal
+            try:
+                return f"killed by {signal.Signals(-code).name}"
+            except ValueError:
+                return f"killed by signal {-code}"
+        return f"exit code {code}"
 
     @property
     def pid(self) -> int | None:
@@ -293,6 +313,9 @@ class SessionProcess:
         root = str(Path(__file__).resolve().parent.parent.parent)
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(
             [root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+        # Rerun's file sink warns at every recording that a file without a footer is slow to
+        # seek: this one gets its footer at close (app.record.finish), so that line is noise.
+        env.setdefault("RUST_LOG", QUIET_RERUN)
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "app.console.process", str(theirs.fileno())],
             pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL)

@@ -507,6 +507,12 @@ class Teleop:
                     if st.state == "running" else " before it started")
             self._say(f"{st.name} aborted{when}: {reason} (no figures)")
 
+    def claim(self, cmd: cm.Command) -> bool:
+        """Whether ``cmd``'s client may change the run (``commands.DRIVER_ONLY``): the driver,
+        or any client while nobody drives (it becomes the driver); a watcher is told who
+        drives."""
+        return self._may_drive(cmd)
+
     def _may_drive(self, cmd: cm.Command) -> bool:
         """Claim the driver role if free; refuse clients that are not the driver."""
         cid = cmd.client_id
