@@ -10,6 +10,7 @@ before profiles existed).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 from rada_model.parameters import Params
 from rada_model.profiles import PROFILE_NAMES, Profile, load_profile, profile_of_params
@@ -42,7 +43,7 @@ def scenario_camera(profile: Profile | None, noise: bool) -> CameraConfig:
     the typical noise where the profile (or the ideal camera without one) has none."""
     cam = profile.camera if profile is not None else CameraConfig()
     if noise and not any(cam.noise_std):
-        cam = CameraConfig(noise_std=CAMERA_NOISE_TYPICAL, delay=cam.delay)
+        cam = dataclasses.replace(cam, noise_std=CAMERA_NOISE_TYPICAL)
     return cam
 
 

@@ -257,14 +257,16 @@ def _mix_into(Uc, psi, yaw_mixing, u_nom, offset, rx, ry, a):
 
 @njit(cache=True)
 def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, nsub, method,
-                 noise_std, rng, delay, fall_limit, out_y, out_u, out_s):
+                 noise_std, rng, delay, span, fall_limit, out_y, out_u, out_s):
     """Run ``refs.shape[0]`` periods in place; returns (periods done, status code).
 
     ``MT`` is the controller ``[[A, B], [C, D]]`` transposed (``LinearController.stacked_T``):
     one pass over its rows, each a contiguous vector of x_c+ and U coefficients, does the whole
     update (and vectorises). ``bat`` is (1 or periods, 2): the batteries of every period. The
     camera noise (standard deviations ``noise_std``) is drawn from the stream state ``rng``
-    (``rada_model.noise``) as the periods go. After a fall the motors stop (zero commands)."""
+    (``rada_model.noise``) as the periods go; the camera's velocities span ``span`` samples.
+    The plant's period is ``rada_model.dynamics.plant_period`` (its mechanisms' state starts
+    afresh with each call). After a fall the motors stop (zero commands)."""
     n_steps = refs.shape[0]
     nc = xc.shape[0]
     nz_ = MT.shape[0]  # nc + 10 inputs (r, y)
@@ -273,7 +275,10 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
     acc = np.zeros(no)
     work = np.zeros((5, s.shape[0]))
     a = np.zeros(N_ACT)
-    cam = new_camera_state(dt)
+    held = np.zeros(N_ACT)
+    aux = np.zeros(dyn.N_AUX)
+    sv = np.zeros(s.shape[0])
+    cam = new_camera_state(dt, span)
     buf = np.zeros((delay + 1, N_CAM))
     y = np.zeros(N_MEAS)
     Uc = np.zeros(5)
@@ -281,7 +286,7 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
     per_period_bat = bat.shape[0] > 1
     noise = np.zeros(N_CAM)
     rng = nz.scaled_normals(rng, noise_std, noise)
-    camera_sample(s, noise, cam, buf, y)
+    camera_sample(dyn.seen(s, aux, pk, sv), noise, cam, buf, y)
     for k in range(n_steps):
         # [x_c+; U] = [[A, B], [C, D]] [x_c; r; y] (eq. 6.21), plus the feedforward on U
         for i in range(nc):
@@ -308,23 +313,25 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
         a[Actuator.V_BAT] = bat[kb, 1]
         _mix_into(Uc, y[Output.PSI], yaw_mixing, u_nom, offset, refs[k, Output.XDOT],
                   refs[k, Output.YDOT], a)
-        dyn.advance(s, a, pk, k * dt, dt, nsub, method, work)
+        dyn.plant_period(s, aux, a, pk, k * dt, dt, nsub, method, work, held)
         code = plant_status(s, fall_limit)
         if code != OK:
             return k + 1, code
         rng = nz.scaled_normals(rng, noise_std, noise)
-        camera_sample(s, noise, cam, buf, y)
+        camera_sample(dyn.seen(s, aux, pk, sv), noise, cam, buf, y)
     return n_steps, OK
 
 
 @njit(cache=True, parallel=True, nogil=True)
 def _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF, yaw_mixing, u_nom, offset, BAT, dt, nsub,
-                       method, NOISE, RNG0, DELAY, fall_limit, out_y, out_u, done, status):
+                       method, NOISE, RNG0, DELAY, SPAN, fall_limit, out_y, out_u, done, status):
     """Rollout ``r`` runs plant ``PK[r]`` from ``S0[r]`` with batteries ``BAT[r]``, camera
-    noise ``NOISE[r]`` drawn from the stream state ``RNG0[r]`` and camera delay ``DELAY[r]``.
+    noise ``NOISE[r]`` drawn from the stream state ``RNG0[r]``, camera delay ``DELAY[r]`` and
+    velocity span ``SPAN[r]``.
     ``MT``, ``REFS`` and ``UFF`` hold one controller, reference and feedforward sequence for
-    all rollouts (first axis 1) or one per rollout. Releases the GIL (a caller's thread can
-    compute metrics of the previous batch meanwhile)."""
+    all rollouts (first axis 1) or one per rollout. ``S0`` and ``XC0`` come back holding the
+    final plant and controller states. Releases the GIL (a caller's thread can compute metrics
+    of the previous batch meanwhile)."""
     n = S0.shape[0]
     dummy = np.zeros((0, S0.shape[1]))
     per_ctrl = MT.shape[0] > 1
@@ -336,9 +343,10 @@ def _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF, yaw_mixing, u_nom, offset, BA
         refs = REFS[r] if per_ref else REFS[0]
         uff = UFF[r] if per_ref else UFF[0]
         k, code = _closed_loop(s, PK[r], mt, xc, refs, uff, yaw_mixing, u_nom, offset, BAT[r],
-                               dt, nsub, method, NOISE[r], RNG0[r], DELAY[r], fall_limit,
-                               out_y[r], out_u[r], dummy)
+                               dt, nsub, method, NOISE[r], RNG0[r], DELAY[r], SPAN[r],
+                               fall_limit, out_y[r], out_u[r], dummy)
         S0[r, :] = s
+        XC0[r, :] = xc
         done[r] = k
         status[r] = code
 
@@ -357,7 +365,8 @@ class Rollout:
 
 @dataclass
 class BatchRollout:
-    """N closed-loop runs: measurements (N, periods, 5), commands, final states, status."""
+    """N closed-loop runs: measurements (N, periods, 5), commands, final states, status, and
+    the controllers' final states (where a run can continue from)."""
 
     t: np.ndarray
     y: np.ndarray
@@ -365,6 +374,7 @@ class BatchRollout:
     final_states: np.ndarray
     periods: np.ndarray
     status: list[str]
+    final_xc: np.ndarray | None = None
 
 
 def _writable(a) -> np.ndarray:
@@ -400,13 +410,14 @@ def _batteries(batteries, plist: list[Params], n_steps: int) -> np.ndarray:
     return _writable(b)
 
 
-def _per_rollout_cameras(camera, N: int) -> tuple[np.ndarray, np.ndarray]:
+def _per_rollout_cameras(camera, N: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     cams = [camera] * N if isinstance(camera, CameraConfig) else list(camera)
     if len(cams) != N:
         raise ValueError(f"got {len(cams)} cameras for {N} rollouts")
     cams = [c.validate() for c in cams]
     return (np.array([c.noise_std for c in cams], dtype=float),
-            np.array([c.delay for c in cams], dtype=np.int64))
+            np.array([c.delay for c in cams], dtype=np.int64),
+            np.array([c.velocity_span for c in cams], dtype=np.int64))
 
 
 def rollout(params: Params, controller, refs: np.ndarray, state0: np.ndarray | None = None,
@@ -449,7 +460,7 @@ def rollout(params: Params, controller, refs: np.ndarray, state0: np.ndarray | N
                            lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset,
                            bat, config.dt, config.substeps, dyn.method_code(config.integrator),
                            np.asarray(camera.noise_std, dtype=float), rng, camera.delay,
-                           config.fall_limit, out_y, out_u, out_s)
+                           camera.velocity_span, config.fall_limit, out_y, out_u, out_s)
     return Rollout(t=np.arange(k) * config.dt, y=out_y[:k], u=out_u[:k],
                    states=out_s[:k] if record_states else None, status=STATUS[code], periods=k)
 
@@ -500,7 +511,8 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
                   states0: np.ndarray | None = None, n: int | None = None,
                   config: SimConfig = SimConfig(),
                   camera: CameraConfig | list[CameraConfig] = CameraConfig(), seed=0,
-                  batteries=None, streams=None) -> BatchRollout:
+                  batteries=None, streams=None, xc0: np.ndarray | None = None
+                  ) -> BatchRollout:
     """N compiled closed-loop runs at once, in parallel over the machine's cores.
 
     Parameters
@@ -529,6 +541,9 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
         (2,), (periods, 2) or (N, periods, 2); default each plant's nominal voltages.
     streams : sequence of int, optional
         The noise stream of each rollout; default ``r`` for rollout ``r``.
+    xc0 : ndarray, shape (N, controller states), optional
+        Initial controller states (default 0): with ``states0`` and a previous batch's
+        ``final_states`` and ``final_xc``, a run continues where that one ended.
     """
     plist = [params] * (n or 1) if isinstance(params, Params) else list(params)
     if n is not None and len(plist) != n:
@@ -554,19 +569,25 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
           if states0 is None else states0)
     if S0.shape != (N, N_STATE) or not np.all(np.isfinite(S0)):
         raise ValueError(f"initial states must be a finite ({N}, {N_STATE}) array")
-    noise, delay = _per_rollout_cameras(camera, N)
+    noise, delay, span = _per_rollout_cameras(camera, N)
     bat = _batteries(batteries, plist, n_steps)
     rng0 = _batch_rng(seed, streams, N)
     out_y = np.zeros((N, n_steps, 5))
     out_u = np.zeros((N, n_steps, 5))
     done = np.zeros(N, dtype=np.int64)
     status = np.zeros(N, dtype=np.int64)
-    _closed_loop_batch(S0, PK, MT, np.zeros((N, lc.A.shape[0])), REFS, UFF,
+    XC0 = np.zeros((N, lc.A.shape[0]))
+    if xc0 is not None:
+        xc0 = np.asarray(xc0, dtype=float)
+        if xc0.shape != XC0.shape or not np.all(np.isfinite(xc0)):
+            raise ValueError(f"initial controller states must be a finite {XC0.shape} array")
+        XC0[:] = xc0
+    _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF,
                        lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset, bat,
                        config.dt, config.substeps, dyn.method_code(config.integrator), noise,
-                       rng0, delay, config.fall_limit, out_y, out_u, done, status)
+                       rng0, delay, span, config.fall_limit, out_y, out_u, done, status)
     return BatchRollout(t=np.arange(n_steps) * config.dt, y=out_y, u=out_u, final_states=S0,
-                        periods=done, status=[STATUS[c] for c in status])
+                        periods=done, status=[STATUS[c] for c in status], final_xc=XC0)
 
 
 def reference_rollout(params: Params, controller, refs: np.ndarray,
@@ -582,6 +603,10 @@ def reference_rollout(params: Params, controller, refs: np.ndarray,
     uff = lc.feedforward_of(refs)
     Ac, Bc, Cc, Dc = lc.arrays()
     pk = dyn.pack(params)
+    if pk[dyn.Packed.PERIOD_MECH] or camera.velocity_span != 1:
+        raise ValueError("the reference rollout integrates the model without the per-period "
+                         "mechanisms (wheel_slew, wheel_lag, propeller_lag, mast_flex_hz) and "
+                         "with a velocity span of 1")
     n = refs.shape[0]
     s = (dyn.equilibrium_state(params) if state0 is None else dyn.check_state(state0)).copy()
     xc = np.zeros(Ac.shape[0])

@@ -98,6 +98,31 @@ class Packed(IntEnum):
     INV_MT = 43  # 1 / M_tot
     KD_H = 44  # K_d / h_top (drag torque as a force at the mast top, eq. 3.32-3.33)
     G_TOT = 45  # M_tot g (normal force of the rolling resistance, eq. 3.26)
+    # The candidate mechanisms (Params.MECHANISMS; 0 is off), then whether any of those that
+    # act once per period is on (``plant_period``).
+    WHEEL_SLEW = 46
+    WHEEL_TRACTION = 47
+    WHEEL_LAG = 48
+    PROP_LAG = 49
+    FLEX_W = 50  # 2 pi mast_flex_hz [rad/s]
+    FLEX_Z = 51
+    PERIOD_MECH = 52  # 1.0 if wheel_slew, wheel_lag, propeller_lag or mast_flex_hz is on
+
+
+class Aux(IntEnum):
+    """Layout of the per-period mechanisms' own state (``plant_period``; internal)."""
+
+    INIT = 0  # 0 until the first period has set the rest
+    WHEEL_CMD = 1  # 1..4: the commands the wheels' slew limit last let through
+    WHEEL_LAG = 5  # 5..8: the lagged wheel commands
+    PROP_LAG = 9  # 9..12: the lagged propeller commands
+    TOP_PHI = 13  # the mast top's roll, roll rate, pitch, pitch rate (bending mode)
+    TOP_PHIDOT = 14
+    TOP_THETA = 15
+    TOP_THETADOT = 16
+
+
+N_AUX = max(Aux) + 1
 
 
 N_PACKED = len(Packed)
@@ -123,6 +148,9 @@ def pack(p: Params) -> np.ndarray:
         p.R_r, p.mu_rx, p.mu_ry, p.mu_rpsi, p.M_tot)
     v[Packed.C_T], v[Packed.U_W_MAX], v[Packed.U_DEAD], v[Packed.OVALITY], v[Packed.K_V] = (
         p.C_t, p.u_w_max, p.u_dead, p.wheel_ovality, p.K_V)
+    v[Packed.WHEEL_SLEW], v[Packed.WHEEL_TRACTION], v[Packed.WHEEL_LAG], v[Packed.PROP_LAG] = (
+        p.wheel_slew, p.wheel_traction, p.wheel_lag, p.propeller_lag)
+    v[Packed.FLEX_W], v[Packed.FLEX_Z] = 2.0 * np.pi * p.mast_flex_hz, p.mast_flex_damping
     return derive_packed(v)
 
 
@@ -139,6 +167,8 @@ def derive_packed(v: np.ndarray) -> np.ndarray:
     v[Packed.INV_MT] = 1.0 / v[Packed.M_TOT]
     v[Packed.KD_H] = v[Packed.K_D] / v[Packed.H_TOP]
     v[Packed.G_TOT] = v[Packed.M_TOT] * v[Packed.G]
+    v[Packed.PERIOD_MECH] = float(v[Packed.WHEEL_SLEW] > 0.0 or v[Packed.WHEEL_LAG] > 0.0
+                                  or v[Packed.PROP_LAG] > 0.0 or v[Packed.FLEX_W] > 0.0)
     return v
 
 
@@ -369,6 +399,12 @@ def deriv(t, s, a, pk, ds):
         fw2 += ov * np.sin(2.0 * s[State.ALPHA2] + half_pi)
         fw3 += ov * np.sin(2.0 * s[State.ALPHA3] + 2.0 * half_pi)
         fw4 += ov * np.sin(2.0 * s[State.ALPHA4] + 3.0 * half_pi)
+    grip = pk[Packed.WHEEL_TRACTION]
+    if grip > 0.0:  # mechanism: a wheel slips beyond its traction
+        fw1 = saturate(fw1, -grip, grip)
+        fw2 = saturate(fw2, -grip, grip)
+        fw3 = saturate(fw3, -grip, grip)
+        fw4 = saturate(fw4, -grip, grip)
     _body_accel(s, np.cos(phi), np.sin(phi), np.cos(th), np.sin(th), cp, sp,
                 s[State.OMEGA1], s[State.OMEGA2], s[State.OMEGA3], s[State.OMEGA4],
                 fw1, fw2, fw3, fw4,
@@ -462,6 +498,112 @@ def advance(s, a, pk, t, dt, nsub, method, work):
         deriv(tj + h, tmp, a, pk, k4)
         for i in range(n):
             s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+@njit(cache=True, inline="always")
+def _lagged(u, f0, e, c):
+    """A first-order lag of time constant ``tau`` behind a command ``u`` held over a period
+    ``dt`` from ``f0``: (its mean over the period, its end value), ``e = exp(-dt / tau)``,
+    ``c = tau / dt (1 - e)``."""
+    return u + (f0 - u) * c, u + (f0 - u) * e
+
+
+@njit(cache=True)
+def _flex_top(x, xd, b0, b1, bd0, bd1, w, z, dt):
+    """The mast top's angle and rate after ``dt``: ``x'' = w^2 (b - x) + 2 z w (b' - x')``, the
+    rigid mast's angle ``b`` and rate ``b'`` taken linear over the period (RK4, 8 steps)."""
+    n = 8
+    h = dt / n
+    for j in range(n):
+        f0, f1 = j / n, (j + 0.5) / n
+        f2 = (j + 1.0) / n
+        ba, bm, bb = b0 + (b1 - b0) * f0, b0 + (b1 - b0) * f1, b0 + (b1 - b0) * f2
+        va, vm, vb = bd0 + (bd1 - bd0) * f0, bd0 + (bd1 - bd0) * f1, bd0 + (bd1 - bd0) * f2
+        k1x, k1v = xd, w * w * (ba - x) + 2.0 * z * w * (va - xd)
+        x2, v2 = x + 0.5 * h * k1x, xd + 0.5 * h * k1v
+        k2x, k2v = v2, w * w * (bm - x2) + 2.0 * z * w * (vm - v2)
+        x3, v3 = x + 0.5 * h * k2x, xd + 0.5 * h * k2v
+        k3x, k3v = v3, w * w * (bm - x3) + 2.0 * z * w * (vm - v3)
+        x4, v4 = x + h * k3x, xd + h * k3v
+        k4x, k4v = v4, w * w * (bb - x4) + 2.0 * z * w * (vb - v4)
+        x += h / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
+        xd += h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+    return x, xd
+
+
+@njit(cache=True)
+def plant_period(s, aux, a, pk, t, dt, nsub, method, work, held):
+    """One controller period of the plant with the commands ``a`` held: :func:`advance`, and
+    the candidate mechanisms that act once per period (``Params.MECHANISMS``), their own
+    state in ``aux`` (:class:`Aux`, zeros at the start: the first period sets it).
+
+    * ``wheel_slew``: each wheel command reaches the H-bridge changed by at most
+      ``wheel_slew dt`` since the last period's;
+    * ``wheel_lag``, ``propeller_lag``: each wheel's (after the slew limit) and propeller's
+      command followed by a first-order lag, its mean over the period held;
+    * ``mast_flex_hz``: the mast top, where the camera's markers sit, follows the rigid mast
+      through a second-order mode (:func:`_flex_top`; the camera reads it, :func:`measure`).
+
+    With none of them on this is :func:`advance` itself. ``held`` is a scratch copy of ``a``.
+    """
+    if pk[Packed.PERIOD_MECH] == 0.0:
+        advance(s, a, pk, t, dt, nsub, method, work)
+        return
+    if aux[Aux.INIT] == 0.0:
+        for i in range(4):
+            aux[Aux.WHEEL_CMD + i] = a[Actuator.UW1 + i]
+            aux[Aux.WHEEL_LAG + i] = a[Actuator.UW1 + i]
+            aux[Aux.PROP_LAG + i] = a[Actuator.U1 + i]
+        aux[Aux.TOP_PHI], aux[Aux.TOP_PHIDOT] = s[State.PHI], s[State.PHIDOT]
+        aux[Aux.TOP_THETA], aux[Aux.TOP_THETADOT] = s[State.THETA], s[State.THETADOT]
+        aux[Aux.INIT] = 1.0
+    for i in range(a.shape[0]):
+        held[i] = a[i]
+    slew = pk[Packed.WHEEL_SLEW] * dt
+    if slew > 0.0:
+        for i in range(4):
+            u = saturate(a[Actuator.UW1 + i] - aux[Aux.WHEEL_CMD + i], -slew, slew)
+            u += aux[Aux.WHEEL_CMD + i]
+            aux[Aux.WHEEL_CMD + i] = u
+            held[Actuator.UW1 + i] = u
+    tau = pk[Packed.WHEEL_LAG]
+    if tau > 0.0:
+        e = np.exp(-dt / tau)
+        c = tau / dt * (1.0 - e)
+        for i in range(4):
+            held[Actuator.UW1 + i], aux[Aux.WHEEL_LAG + i] = _lagged(
+                held[Actuator.UW1 + i], aux[Aux.WHEEL_LAG + i], e, c)
+    tau = pk[Packed.PROP_LAG]
+    if tau > 0.0:
+        e = np.exp(-dt / tau)
+        c = tau / dt * (1.0 - e)
+        for i in range(4):
+            held[Actuator.U1 + i], aux[Aux.PROP_LAG + i] = _lagged(
+                held[Actuator.U1 + i], aux[Aux.PROP_LAG + i], e, c)
+    phi0, th0 = s[State.PHI], s[State.THETA]
+    phid0, thd0 = s[State.PHIDOT], s[State.THETADOT]
+    advance(s, held, pk, t, dt, nsub, method, work)
+    w = pk[Packed.FLEX_W]
+    if w > 0.0:
+        z = pk[Packed.FLEX_Z]
+        aux[Aux.TOP_PHI], aux[Aux.TOP_PHIDOT] = _flex_top(
+            aux[Aux.TOP_PHI], aux[Aux.TOP_PHIDOT], phi0, s[State.PHI], phid0,
+            s[State.PHIDOT], w, z, dt)
+        aux[Aux.TOP_THETA], aux[Aux.TOP_THETADOT] = _flex_top(
+            aux[Aux.TOP_THETA], aux[Aux.TOP_THETADOT], th0, s[State.THETA], thd0,
+            s[State.THETADOT], w, z, dt)
+
+
+@njit(cache=True)
+def seen(s, aux, pk, out):
+    """The state as the camera sees it into ``out``: ``s``, with the mast top's roll and pitch
+    where the mast bends (``mast_flex_hz``, once a period has set them); returns ``out``."""
+    for i in range(s.shape[0]):
+        out[i] = s[i]
+    if pk[Packed.FLEX_W] > 0.0 and aux[Aux.INIT] != 0.0:
+        out[State.PHI] = aux[Aux.TOP_PHI]
+        out[State.THETA] = aux[Aux.TOP_THETA]
+    return out
 
 
 def method_code(name: str) -> Integrator:

@@ -85,6 +85,24 @@ class Params:
     y_cm: float = _p(0.0, "m", "eq. 3.2", "pendulum centre-of-mass offset, body y")
     wheel_ovality: float = _p(0.0, "N", "chapter 8",
                               "amplitude of the sinusoidal wheel force at twice the wheel speed")
+    # Candidate mechanisms the thesis's model leaves out (docs/profiles.md, "Mechanisms"):
+    # each 0 is off, and with all off the model is the thesis's, to the bit.
+    wheel_slew: float = _p(0.0, "1/s", "mechanism (thesis 5.2, 6.3)",
+                           "most a wheel's command changes per second on its way to the "
+                           "H-bridge (0: no limit)")
+    wheel_traction: float = _p(0.0, "N", "mechanism (thesis 3.5.1, 5.2)",
+                               "most force a wheel passes to the floor before it slips (0: no "
+                               "slip)")
+    wheel_lag: float = _p(0.0, "s", "mechanism (eq. 3.25 is quasi-static)",
+                          "time constant of a wheel's drive behind its command (0: none)")
+    propeller_lag: float = _p(0.0, "s", "mechanism (thesis 3.6.1, 8.1)",
+                              "time constant of a propeller's command behind the controller's "
+                              "(ESC input filtering; 0: none)")
+    mast_flex_hz: float = _p(0.0, "Hz", "mechanism (thesis 8.1)",
+                             "first bending mode of the mast as the camera sees its top "
+                             "(0: rigid)")
+    mast_flex_damping: float = _p(0.05, "1", "mechanism (thesis 8.1)",
+                                  "damping ratio of that mode")
     rod_inertia: RodInertia = field(default="printed", metadata={
         "unit": "", "source": "eq. 4.4 / model notes",
         "doc": "'printed': eq. 4.4 as printed (the thesis model); 'physical': uniform-rod "
@@ -187,6 +205,9 @@ class Params:
             raise ValueError(f"parameter u_nom must lie in (0, u_max), got {self.u_nom!r}")
         if self.u_dead >= self.u_w_max:
             raise ValueError("parameter u_dead must be below u_w_max")
+        if self.mast_flex_hz >= 25.0:
+            raise ValueError("parameter mast_flex_hz must be below 25 Hz (the plant is sampled "
+                             "at 100 Hz)")
         object.__setattr__(self, "_valid", True)  # not a field: no effect on ==, hash, repr
         return self
 
@@ -211,7 +232,13 @@ _POSITIVE = frozenset((
     "C_t", "u_nom"))
 _NONNEG = frozenset((
     "m_w", "l_quad", "l_mot", "r_rod", "J_mbody", "J_quad_zz", "i_f", "K_d", "delta_T", "mu_rx",
-    "mu_ry", "mu_rpsi", "u_dead", "J_m", "u_sign_offset", "wheel_ovality"))
+    "mu_ry", "mu_rpsi", "u_dead", "J_m", "u_sign_offset", "wheel_ovality", "wheel_slew",
+    "wheel_traction", "wheel_lag", "propeller_lag", "mast_flex_hz", "mast_flex_damping"))
+
+MECHANISMS = ("wheel_slew", "wheel_traction", "wheel_lag", "propeller_lag", "mast_flex_hz",
+              "mast_flex_damping")
+"""The candidate mechanisms' parameters (a profile's ``[mechanisms]`` table); 0 is off (the
+damping matters only with a bending mode)."""
 
 
 @functools.cache

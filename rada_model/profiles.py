@@ -12,10 +12,13 @@ format (``docs/profiles.md``)::
     [params]                     # overrides: any parameter of `rada params`, in its units
     x_cm = 0.004
     V_bat = 7.4                  # V_quad and V_bat: the batteries at the start
+    [mechanisms]                 # candidate mechanisms, each 0 (off) unless set
+    wheel_lag = 0.05             # (docs/profiles.md, "Mechanisms")
     [camera]
     delay = 1                    # samples of 10 ms (an integer)
     angle_noise_deg = 0.05       # standard deviations (roll, pitch, yaw samples)
     position_noise_mm = 0.2      # (x, y samples)
+    velocity_samples = 1         # velocities from positions this many samples apart
     [batteries]
     V_quad_sag_per_min = 0.1     # V per minute, >= 0
     V_bat_sag_per_min = 0.05
@@ -39,15 +42,15 @@ from pathlib import Path
 import numpy as np
 
 from rada_model.parameter_sets import PARAM_SETS, parameter_set
-from rada_model.parameters import Params
-from rada_model.simulator import CameraConfig
+from rada_model.parameters import MECHANISMS, Params
+from rada_model.simulator import MAX_VELOCITY_SPAN, CameraConfig
 
 PROFILE_NAMES = ("ideal", "reality")
 """The built-in profiles (``static/profiles/NAME.toml``)."""
 MAX_DELAY = 50
 """The largest camera delay a profile may give [samples] (0.5 s: beyond it nothing flies)."""
-TOP_KEYS = ("base", "description", "params", "camera", "batteries")
-CAMERA_KEYS = ("delay", "angle_noise_deg", "position_noise_mm")
+TOP_KEYS = ("base", "description", "params", "mechanisms", "camera", "batteries")
+CAMERA_KEYS = ("delay", "angle_noise_deg", "position_noise_mm", "velocity_samples")
 BATTERY_KEYS = ("V_quad_sag_per_min", "V_bat_sag_per_min", "reported_noise_V")
 STRING_PARAMS = {"rod_inertia": ("printed", "physical")}
 """Parameters whose values are words, with the words allowed."""
@@ -169,7 +172,7 @@ def parse_profile(data: dict, source: str = "profile", name: str = "profile") ->
     if not isinstance(description, str):
         raise ValueError(f"{source}: description must be a string, got {description!r}")
     tables = {}
-    for key in ("params", "camera", "batteries"):
+    for key in ("params", "mechanisms", "camera", "batteries"):
         t = data.get(key, {})
         if not isinstance(t, dict):
             raise ValueError(f"{source}: {key} must be a table ([{key}]), got {t!r}")
@@ -186,6 +189,8 @@ def parse_profile(data: dict, source: str = "profile", name: str = "profile") ->
                              "is derived from")
         if key not in fields or key == "name":
             raise ValueError(f"{where} is not a parameter of `rada params`")
+        if key in MECHANISMS:
+            raise ValueError(f"{where} is a mechanism: set it in [mechanisms]")
         if key in STRING_PARAMS:
             if value not in STRING_PARAMS[key]:
                 raise ValueError(f"{where} must be one of {', '.join(STRING_PARAMS[key])}, got "
@@ -195,6 +200,14 @@ def parse_profile(data: dict, source: str = "profile", name: str = "profile") ->
         if not _number(value):
             raise ValueError(f"{where} must be a finite number [{fields[key].metadata['unit']}], "
                              f"got {value!r}")
+        changes[key] = float(value)
+    for key, value in tables["mechanisms"].items():
+        where = f"{source}: mechanisms.{key}"
+        if key not in MECHANISMS:
+            raise ValueError(f"{where} is not a mechanism; choose from {', '.join(MECHANISMS)}")
+        if not _number(value) or value < 0:
+            raise ValueError(f"{where} must be a non-negative number "
+                             f"[{fields[key].metadata['unit']}] (0: off), got {value!r}")
         changes[key] = float(value)
     rod = changes.pop("rod_inertia", "printed")
     try:
@@ -218,8 +231,13 @@ def parse_profile(data: dict, source: str = "profile", name: str = "profile") ->
         if not _number(v) or v < 0:
             raise ValueError(f"{source}: camera.{key} must be a non-negative number, got {v!r}")
         noise[key] = float(v)
+    span = cam.get("velocity_samples", 1)
+    if (isinstance(span, bool) or not isinstance(span, int)
+            or not 1 <= span <= MAX_VELOCITY_SPAN):
+        raise ValueError(f"{source}: camera.velocity_samples must be an integer number of "
+                         f"samples in 1..{MAX_VELOCITY_SPAN}, got {span!r}")
     a, p = math.radians(noise["angle_noise_deg"]), noise["position_noise_mm"] * 1e-3
-    camera = CameraConfig(noise_std=(a, a, a, p, p), delay=delay)
+    camera = CameraConfig(noise_std=(a, a, a, p, p), delay=delay, velocity_span=span)
 
     # [batteries]
     bat = tables["batteries"]
@@ -344,17 +362,24 @@ def profile_toml(profile: Profile, header: str = "", comments: dict | None = Non
     lines.append(f"base = {_toml_value(profile.base)}")
     if profile.description:
         lines.append(f"description = {_toml_value(profile.description)}")
-    lines += ["", "[params]"]
-    for k, v in profile.overrides.items():
-        line = f"{k} = {val(v)}"
-        if k in comments:
-            line = f"{line:<28}# {comments[k]}"
-        lines.append(line)
+    overrides = profile.overrides
+    for table, keys in (("params", [k for k in overrides if k not in MECHANISMS]),
+                        ("mechanisms", [k for k in overrides if k in MECHANISMS])):
+        if table == "mechanisms" and not keys:
+            continue
+        lines += ["", f"[{table}]"]
+        for k in keys:
+            line = f"{k} = {val(overrides[k])}"
+            if k in comments:
+                line = f"{line:<28}# {comments[k]}"
+            lines.append(line)
     cam = profile.camera
     std = np.asarray(cam.noise_std, dtype=float)
     lines += ["", "[camera]", f"delay = {int(cam.delay)}",
               f"angle_noise_deg = {val(math.degrees(float(std[0])))}",
               f"position_noise_mm = {val(float(std[3]) * 1e3)}",
+              *([f"velocity_samples = {int(cam.velocity_span)}"]
+                if cam.velocity_span != 1 else []),
               "", "[batteries]",
               f"V_quad_sag_per_min = {val(profile.battery_sag[0] * 60.0)}",
               f"V_bat_sag_per_min = {val(profile.battery_sag[1] * 60.0)}",

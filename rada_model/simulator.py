@@ -67,6 +67,10 @@ class CameraConfig:
     """Standard deviation of phi, theta, psi [rad] and x, y [m] samples."""
     delay: int = 0
     """Delay of every sample, in controller periods."""
+    velocity_span: int = 1
+    """The velocities are differences of positions this many samples apart, over that time
+    (1: consecutive samples, eq. 6.10's; more: the smoothed estimate a robot's code may use,
+    a candidate mechanism of ``docs/profiles.md``)."""
 
     def validate(self) -> "CameraConfig":
         n = np.asarray(self.noise_std, dtype=float)
@@ -75,6 +79,10 @@ class CameraConfig:
                              "(phi, theta, psi [rad], x, y [m])")
         if int(self.delay) != self.delay or self.delay < 0:
             raise ValueError(f"camera delay must be a non-negative integer, got {self.delay!r}")
+        if (int(self.velocity_span) != self.velocity_span
+                or not 1 <= self.velocity_span <= MAX_VELOCITY_SPAN):
+            raise ValueError(f"camera velocity_span must be an integer in 1..{MAX_VELOCITY_SPAN}"
+                             f", got {self.velocity_span!r}")
         return self
 
 
@@ -84,16 +92,21 @@ CAMERA_NOISE_TYPICAL = (math.radians(0.05), math.radians(0.05), math.radians(0.0
 
 # ---------------------------------------------------------------------------- camera
 N_MEAS = 7  # camera output: phi, theta, psi, xdot, ydot (the outputs Y), then x, y
+MAX_VELOCITY_SPAN = 20
+"""The longest position difference a camera's velocities may span [samples]."""
+_HIST = 8  # camera state: the delivered positions' ring starts here (x, y pairs)
 
 
 @njit(cache=True)
 def camera_sample(s, noise, cam, buf, m):
     """One 100 Hz camera sample of state ``s`` into ``m`` (phi, theta, psi, xdot, ydot, x, y).
 
-    ``cam`` is ``new_camera_state(dt)``: previous x, y, ring index, samples taken, primed flag,
-    dt. ``buf`` is the (delay + 1, 5) ring of raw samples; the sample delivered is the one taken
-    ``delay`` periods ago (the first one until the ring is full). Velocities are differences of
-    consecutive delivered positions; the first delivered sample has velocity 0.
+    ``cam`` is ``new_camera_state(dt, span)``: previous x, y, ring index, samples taken, primed
+    flag, dt, span, and the ring of the last ``span`` delivered positions. ``buf`` is the
+    (delay + 1, 5) ring of raw samples; the sample delivered is the one taken ``delay`` periods
+    ago (the first one until the ring is full). Velocities are differences of consecutive
+    delivered positions (``span`` 1), or of positions ``span`` samples apart over their time
+    (the first ones from the first sample); the first delivered sample has velocity 0.
     """
     d1 = buf.shape[0]
     idx = int(cam[2])
@@ -107,22 +120,35 @@ def camera_sample(s, noise, cam, buf, m):
     out = int(cam[2]) if cam[3] >= d1 else 0
     px, py = buf[out, 3], buf[out, 4]
     m[0], m[1], m[2] = buf[out, 0], buf[out, 1], buf[out, 2]
+    span = int(cam[6])
     if cam[4] == 0.0:
         m[3] = 0.0
         m[4] = 0.0
         cam[4] = 1.0
-    else:
+        if span > 1:
+            for j in range(span):
+                cam[_HIST + 2 * j], cam[_HIST + 2 * j + 1] = px, py
+    elif span <= 1:
         m[3] = (px - cam[0]) / cam[5]
         m[4] = (py - cam[1]) / cam[5]
+    else:
+        j = int(cam[7])
+        m[3] = (px - cam[_HIST + 2 * j]) / (span * cam[5])
+        m[4] = (py - cam[_HIST + 2 * j + 1]) / (span * cam[5])
+    if span > 1:  # the ring of the last span delivered positions, oldest at cam[7]
+        j = int(cam[7])
+        cam[_HIST + 2 * j], cam[_HIST + 2 * j + 1] = px, py
+        cam[7] = (j + 1) % span
     m[5], m[6] = px, py
     cam[0], cam[1] = px, py
 
 
 @njit(cache=True)
-def new_camera_state(dt):
-    """Fresh camera state for controller period ``dt``."""
-    out = np.zeros(6)
+def new_camera_state(dt, span=1):
+    """Fresh camera state for controller period ``dt``, velocities over ``span`` samples."""
+    out = np.zeros(_HIST + 2 * MAX_VELOCITY_SPAN)
     out[5] = dt
+    out[6] = span
     return out
 
 
@@ -204,10 +230,13 @@ class Simulator:
         self.status = "ok"
         self.fall_time: float | None = None
         self._rng = nz.stream_state(self.seed)
-        self._cam = new_camera_state(self.config.dt)
+        self._cam = new_camera_state(self.config.dt, self.camera.velocity_span)
         self._buf = np.zeros((self.camera.delay + 1, N_CAM))
         self._pushes: list[Push] = []
         self._m = np.zeros(N_MEAS)
+        self._aux = np.zeros(dyn.N_AUX)
+        self._held = np.zeros(N_ACT)
+        self._seen = np.zeros(N_STATE)
         self._sample()
 
     def set_params(self, params: Params) -> None:
@@ -218,8 +247,10 @@ class Simulator:
     def set_camera(self, camera: CameraConfig) -> None:
         """Change the camera's noise (the delay is fixed at construction)."""
         camera = camera.validate()
-        if camera.delay != self.camera.delay:
-            raise ValueError("the camera delay cannot change while running; reset instead")
+        if (camera.delay, camera.velocity_span) != (self.camera.delay,
+                                                    self.camera.velocity_span):
+            raise ValueError("the camera delay and velocity span cannot change while running; "
+                             "reset instead")
         self.camera = camera
 
     def push(self, axis: str, torque: float, duration: float = 0.1) -> None:
@@ -241,7 +272,8 @@ class Simulator:
         self._rng = np.uint64(nz.scaled_normals(self._rng,
                                                 np.asarray(self.camera.noise_std, dtype=float),
                                                 noise))
-        camera_sample(self.state, noise, self._cam, self._buf, self._m)
+        camera_sample(dyn.seen(self.state, self._aux, self._pk, self._seen), noise, self._cam,
+                      self._buf, self._m)
 
     @property
     def y(self) -> np.ndarray:
@@ -275,8 +307,8 @@ class Simulator:
             p.remaining -= dt
         self._pushes = [p for p in self._pushes if p.remaining > 1e-12]
         previous = self.state.copy()
-        dyn.advance(self.state, a, self._pk, self.t, dt, self.config.substeps, self._method,
-                    self._work)
+        dyn.plant_period(self.state, self._aux, a, self._pk, self.t, dt, self.config.substeps,
+                         self._method, self._work, self._held)
         self.k += 1
         self.t = self.k * dt
         code = plant_status(self.state, self.config.fall_limit)
