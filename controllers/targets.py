@@ -76,6 +76,10 @@ def parse_targets(data: dict, source: str = "targets") -> Targets:
             if key not in METRIC_KEYS:
                 raise ValueError(f"{source}: {controller}.{key} is not a metric; choose from "
                                  f"{', '.join(METRIC_KEYS)}")
+            if isinstance(value, str) and value.strip().lower() == "never":
+                raise ValueError(f"{source}: {controller}.{key} = \"never\" is no target: a "
+                                 "figure the controller does not produce has nothing to fit; "
+                                 "leave the key out")
             if (isinstance(value, bool) or not isinstance(value, (int, float))
                     or not math.isfinite(value) or value <= 0):
                 raise ValueError(f"{source}: {controller}.{key} must be a positive number, "

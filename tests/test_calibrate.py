@@ -13,6 +13,7 @@ import pytest
 from app.review.calibrate import parse_free, prepare_run
 from app.review.logs import RobotLog, load_log, log_of_run, write_csv
 from controllers.calibrate import (
+    BOOTSTRAP,
     BOUNDS,
     DEFAULT_FREE,
     Free,
@@ -23,7 +24,7 @@ from controllers.calibrate import (
 )
 from controllers.closed_loop import frozen
 from controllers.scripts import ExciteScript
-from rada_model.names import OUTPUT_NAMES
+from rada_model.names import INPUT_NAMES, OUTPUT_NAMES
 from rada_model.parameter_sets import parameter_set
 from rada_model.profiles import load_profile
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig
@@ -34,7 +35,8 @@ pytestmark = pytest.mark.pure
 
 ROOT = Path(__file__).resolve().parent.parent
 JSON_KEYS = {"params", "delay", "fit_before", "fit_after", "correlated", "simulations",
-             "seconds"}
+             "seconds", "unidentified", "interval"}
+TARGET_KEYS = JSON_KEYS | {"metrics", "fit_error", "ideal_fit_error", "cross_prediction"}
 TRUTH = dict(V_bat=7.1, u_dead=7000.0, mu_rx=0.2, mu_ry=0.15, mu_rpsi=0.12, x_cm=0.003,
              y_cm=-0.002)
 TRUE_DELAY = 2
@@ -71,17 +73,25 @@ def test_calibrate_recovers_known_parameters(synthetic, tmp_path):
     assert set(obj) == JSON_KEYS
     assert obj["delay"] == TRUE_DELAY  # searched, found exactly
     assert set(obj["params"]) == set(DEFAULT_FREE) - {"delay"}
+    from scipy.stats import t as student
+    q = float(student.ppf(0.975, BOOTSTRAP - 1))
+    assert obj["interval"] == {"method": "parametric bootstrap", "replicates": BOOTSTRAP}
+    assert obj["unidentified"] == []
     for name, truth in TRUTH.items():
         p = obj["params"][name]
-        assert set(p) == {"value", "stderr", "ci95"}
+        assert set(p) == {"value", "stderr", "ci95", "identified", "bias"}
         v, se, (lo, hi) = p["value"], p["stderr"], p["ci95"]
         if name in TOLERANCE:
             assert abs(v - truth) <= TOLERANCE[name] * abs(truth), (name, v)
         else:
-            assert abs(v - truth) <= 1.5e-3, (name, v)
-        assert 0 < se and lo < truth < hi, (name, v, se, lo, hi)  # the interval covers it
-        assert hi - lo == pytest.approx(2 * 1.96 * se, rel=0.01)
-    assert set(obj["fit_before"]) == set(obj["fit_after"]) == set(OUTPUT_NAMES)
+            assert abs(v - truth) <= 0.5e-3, (name, v)  # the offsets: from the commands
+        assert p["identified"] and 0 < se and lo < truth < hi, (name, v, se, lo, hi)
+        # the fit and the fit less the bootstrap's bias, each +- t se
+        b = p["bias"]
+        assert lo == pytest.approx(min(v, v - b) - q * se, rel=1e-9, abs=1e-12)
+        assert hi == pytest.approx(max(v, v - b) + q * se, rel=1e-9, abs=1e-12)
+    assert set(obj["fit_before"]) == set(obj["fit_after"]) == set(OUTPUT_NAMES) | set(
+        INPUT_NAMES)
     for name in OUTPUT_NAMES:
         assert obj["fit_after"][name] >= obj["fit_before"][name] - 0.1, name
     assert obj["fit_after"]["theta"] > 70 and obj["fit_before"]["theta"] < 50
@@ -122,17 +132,41 @@ def test_short_still_and_unparseable_logs_are_one_line_exit_2(synthetic, tmp_pat
             cells[header.index(c)] = "0"
         rows.append(",".join(cells))
     still.write_text("\n".join(lines[:2] + rows) + "\n")
+    standing = tmp_path / "standing.csv"  # references that move, a robot that stands still
+    rows = []
+    for line in lines[2:]:
+        cells = line.split(",")
+        for c in ("xdot", "ydot", "psi", "x", "y"):
+            cells[header.index(c)] = "0"
+        rows.append(",".join(cells))
+    standing.write_text("\n".join(lines[:2] + rows) + "\n")
+    late = tmp_path / "late.csv"  # the first reference change 0.99 s before the last row
+    rows = []
+    for i, line in enumerate(lines[2:802]):
+        cells = line.split(",")
+        if i < 700:
+            for c in ("xdot_ref", "ydot_ref", "psi_ref"):
+                cells[header.index(c)] = "0"
+        else:
+            cells[header.index("xdot_ref")] = "0.35"
+        rows.append(",".join(cells))
+    late.write_text("\n".join(lines[:2] + rows) + "\n")
     bad = tmp_path / "bad.csv"
     bad.write_text(lines[1] + "\n" + lines[2].replace(lines[2].split(",")[1], "nan", 1) + "\n")
     garbage = tmp_path / "garbage.rrd"
     garbage.write_bytes(b"not a recording")
+    out = tmp_path / "never-written.toml"
     for path, message in ((short, "too short to calibrate on"), (still, "no excitation"),
+                          (standing, "no excitation: the robot stood still"),
+                          (late, "too short for the camera-delay search: 0.99 s of rows after "
+                                 "the first reference change"),
                           (bad, "not a finite number"), (garbage, "cannot read"),
                           (tmp_path / "missing.csv", "no such file")):
-        r = rada("calibrate", str(path))
+        r = rada("calibrate", str(path), "--out", str(out))
         assert r.returncode == 2, (path, r.stderr)
         err = r.stderr.strip().splitlines()
         assert len(err) == 1 and message in err[0], (path, r.stderr)
+        assert not out.exists()  # nothing written
 
 
 def test_gaps_and_a_changed_controller_are_cut_with_a_message(synthetic):
@@ -207,7 +241,9 @@ def test_targets_fit_keys_and_table(tmp_path):
              "V_bat,u_dead", "--json", "--out", str(out))
     assert r.returncode == 0, r.stderr
     obj = json.loads(r.stdout)
-    assert set(obj) == JSON_KEYS | {"metrics"} and obj["delay"] == 0
+    assert set(obj) == TARGET_KEYS and obj["delay"] == 0
+    assert obj["cross_prediction"] is None  # the figures of one controller
+    assert 0 <= obj["fit_error"] < obj["ideal_fit_error"]
     cells = obj["metrics"]["pid"]["x"]
     assert set(cells) == {"rise_s", "peak_accel_deg"}
     assert set(cells["rise_s"]) == {"target", "before", "after"}
@@ -219,6 +255,69 @@ def test_targets_fit_keys_and_table(tmp_path):
                                                            rel=1e-5)
     r = rada("calibrate", "--targets", str(figures), str(out))
     assert r.returncode == 2 and "not both" in r.stderr
+
+
+def test_cross_prediction_judges_a_fit_where_it_was_not_fitted(tmp_path, params):
+    """Two controllers' figures: each fold fits one controller's and predicts the other's; the
+    ideal model's error on the same figures beside it is the ideal profile's own (text and
+    --json alike)."""
+    from controllers.calibrate import figure_errors
+    from controllers.targets import read_targets
+    figures = tmp_path / "two.toml"
+    figures.write_text('[pid]\naxes = ["x"]\nrise_s = 0.7\npeak_accel_deg = 1.5\n'
+                       '[lqg]\naxes = ["x"]\nrise_s = 0.8\npeak_accel_deg = 0.9\n')
+    r = rada("calibrate", "--targets", str(figures), "--profile", "ideal", "--free",
+             "V_bat,mu_rx", "--json")
+    assert r.returncode == 0, r.stderr
+    cp = json.loads(r.stdout)["cross_prediction"]
+    assert set(cp) == {"measure", "folds", "error", "ideal_error", "better_than_ideal"}
+    assert [f["fitted_on"] for f in cp["folds"]] == ["pid", "lqg"]
+    targets = read_targets(figures)
+    ideal = load_profile("ideal")
+    for fold in cp["folds"]:
+        assert set(fold) == {"fitted_on", "predicted", "fit_error", "error", "ideal_error",
+                             "delay", "params", "figures"}
+        other = fold["predicted"][0]
+        assert fold["predicted"] == [other] and other != fold["fitted_on"]
+        assert set(fold["figures"]) == {f"{other} x rise_s", f"{other} x peak_accel_deg"}
+        from controllers.calibrate import _subset
+        assert fold["ideal_error"] == pytest.approx(
+            figure_errors(ideal, _subset(targets, [other]), params)["error"], rel=1e-12)
+        for cell in fold["figures"].values():
+            assert set(cell) == {"target", "predicted", "ideal"}
+        err = np.mean([abs(c["predicted"] - c["target"]) / c["target"]
+                       for c in fold["figures"].values()])
+        assert fold["error"] == pytest.approx(err, rel=1e-12)
+    assert cp["error"] == pytest.approx(np.mean([f["error"] for f in cp["folds"]]))
+    assert cp["better_than_ideal"] == (cp["error"] < cp["ideal_error"])
+    text = rada("calibrate", "--targets", str(figures), "--profile", "ideal", "--free",
+                "V_bat,mu_rx").stdout
+    assert "judged by what it predicts" in text and "fitted on" in text
+    assert ("predicts better than the ideal model" in text) == cp["better_than_ideal"]
+
+
+def test_targets_with_a_figure_never_produced_are_one_line_exit_2(tmp_path):
+    """A target of "never" (rada scenario's word for a figure not met), or a figure the start
+    profile does not produce (an open-loop cart that never reaches the band): one line, exit
+    2, nothing written."""
+    out = tmp_path / "fit.toml"
+    never = tmp_path / "never.toml"
+    never.write_text('[lqg]\naxes = ["x"]\nrise_s = "never"\n')
+    weak = tmp_path / "weak.toml"  # the wheels so weak the open-loop command falls short
+    weak.write_text('base = "table-4.6"\n[params]\nu_dead = 11264.0\nmu_rx = 0.35\n'
+                    'mu_ry = 0.35\n')
+    figures = tmp_path / "openloop.toml"
+    figures.write_text('[lqg-pendulum-openloop]\naxes = ["x"]\nrise_s = 0.8\n'
+                       'peak_accel_deg = 1.8\n')
+    for args, message in (
+            (("--targets", str(never)), 'lqg.rise_s = "never" is no target'),
+            (("--targets", str(figures), "--profile", str(weak), "--free", "V_bat"),
+             "the start profile never produces lqg-pendulum-openloop x rise_s")):
+        r = rada("calibrate", *args, "--out", str(out))
+        assert r.returncode == 2, (args, r.stderr)
+        err = r.stderr.strip().splitlines()
+        assert len(err) == 1 and message in err[0], (args, r.stderr)
+        assert not out.exists()
 
 
 def test_free_sets_and_bounds():

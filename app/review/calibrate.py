@@ -17,8 +17,12 @@ What is used of a log, and what is refused (each a one-line ``ValueError``, exit
 * a gap of more than ``GAP_NOTE_S`` (0.1 s) in the timestamps, or a change of controller: the
   log is cut there and the rows before it are used (a note says which); the closed loop cannot
   be restarted mid-run from a state nobody measured;
-* too short (less than :data:`MIN_DURATION_S` after the cut) or without excitation (no
-  velocity or yaw reference ever leaves 0): refused;
+* too short (less than :data:`MIN_DURATION_S` after the cut, or less than
+  :data:`DELAY_SEARCH_S` after the first reference change, which the camera-delay search
+  needs) or without excitation (no velocity or yaw reference ever leaves 0, or the robot
+  stood still whatever they did): refused;
+* targets that give a figure the start profile never produces ("never", as ``rada scenario``
+  prints it): refused, such a figure has no residual to fit;
 * ``--out`` that is one of the inputs (a log, the start profile, the targets file): refused,
   calibration never writes over an input.
 """
@@ -40,6 +44,15 @@ MIN_DURATION_S = 5.0
 """Shortest log (after cutting) that is calibrated on [s]."""
 MOVING = 1e-6
 """A reference beyond this counts as excitation (m/s, rad)."""
+STILL_M, STILL_RAD = 0.02, 0.0175
+"""A robot that moved less than this (m, along x or y) and turned less than this (rad, 1 deg)
+over the log stood still: nothing to identify, whatever its references did."""
+GRID_S = 0.01
+"""The logs' grid (``app.review.logs`` resamples onto it) [s]."""
+DELAY_SEARCH_S = 2.0
+"""The least of a log after its first reference change [s]: the camera delay (0-3 samples)
+and everything else show in the response to that change, and the replay's start needs the
+commands' first second."""
 
 
 def parse_free(text: str | None, default) -> list:
@@ -111,13 +124,29 @@ def prepare_run(log, controller: str | None = None):
         raise ValueError(f"{name}: no excitation: the velocity and yaw references never move, "
                          "so nothing can be identified (drive a step: rada hardware --scenario "
                          "excite)")
+    y = np.asarray(log.y[:end])
+    k_move = int(np.argmax(moves.any(axis=1) | turns))
+    path = np.cumsum(y[:, [Output.XDOT, Output.YDOT]], axis=0) * GRID_S
+    travel = float(np.max(np.ptp(path, axis=0)))  # how far the cart went [m]
+    yawed = float(np.ptp(y[:, Output.PSI]))
+    if travel < STILL_M and yawed < STILL_RAD:
+        raise ValueError(f"{name}: no excitation: the robot stood still (moved {travel * 1e3:.0f} "
+                         f"mm, turned {np.degrees(yawed):.2f} deg) although its references "
+                         "moved, so nothing can be identified")
+    after = (log.t[end - 1] - log.t[min(k_move, end - 1)])
+    if after < DELAY_SEARCH_S:
+        raise ValueError(f"{name}: too short for the camera-delay search: {after:.2f} s of rows "
+                         f"after the first reference change (need at least {DELAY_SEARCH_S:g} "
+                         "s of the robot's response)")
     ctrl = controller or log.controller
     registry.info(ctrl, "shadow")
     if controller is None and not log.controller_from_log:
         notes.append(f"{name}: names no controller: assuming {ctrl} (--controller)")
+    U = np.asarray(log.U[:end])
     run = Run(refs=refs, batteries=np.asarray(log.batteries[:end]),
               y=np.asarray(log.y[:end]), controller=ctrl,
-              positions=np.asarray(log.positions[:end]), source=name)
+              positions=np.asarray(log.positions[:end]), source=name,
+              U=U if np.all(np.isfinite(U)) else None)
     return run, notes
 
 
@@ -159,10 +188,11 @@ def report(cal, start, what: str, command: str) -> str:
               f"(cost at each delay's optimum: {delays})", ""]
     lines.append(f"  {'parameter':<14}{'start':>11}{'fitted':>12}{'stderr':>11}"
                  f"{'95 % interval':>26}  unit")
-    for n in cal.names + cal.unidentified:
+    for n in cal.names + [u for u in cal.unidentified if u not in cal.names]:
         ci = cal.ci95.get(n)
         interval = "-" if ci is None else f"[{_fmt(ci[0])}, {_fmt(ci[1])}]"
-        flag = (" (no effect)" if n in cal.unidentified else
+        flag = (" (no effect)" if n not in cal.names else
+                " (not identified: its range)" if n in cal.unidentified else
                 " (at a bound)" if n in cal.at_bound else "")
         lines.append(f"  {n:<14}{_fmt(getattr(start.params, n)):>11}{_fmt(cal.values[n]):>12}"
                      f"{_fmt(cal.stderr.get(n)):>11}{interval:>26}  {units.get(n, '')}{flag}")
@@ -187,14 +217,51 @@ def report(cal, start, what: str, command: str) -> str:
     return "\n".join(lines)
 
 
-def header(cal, command: str, what: str) -> str:
-    """The comment header of a written profile: how it was made."""
+def cross_report(cross: dict) -> str:
+    """The text of a targets fit's judgement: its own error, the cross-prediction folds and
+    the ideal model beside each (``docs/reality.md`` reads it)."""
+    from controllers.calibrate import ERROR_MEASURE
+    lines = ["", f"judged by what it predicts ({ERROR_MEASURE}, noise-free):",
+             f"  the fit on all figures: {cross['fit_error']:.3f} (the ideal model: "
+             f"{cross['ideal_fit_error']:.3f})"]
+    cp = cross["cross_prediction"]
+    if cp is None:
+        lines.append("  cross-prediction: needs the figures of two controllers")
+        return "\n".join(lines)
+    lines.append(f"  {'fitted on':<24}{'its fit':>9}{'predicts':>24}{'error':>9}{'ideal':>9}")
+    for f in cp["folds"]:
+        lines.append(f"  {f['fitted_on']:<24}{f['fit_error']:>9.3f}"
+                     f"{', '.join(f['predicted']):>24}{f['error']:>9.3f}"
+                     f"{f['ideal_error']:>9.3f}")
+    verdict = ("predicts better than the ideal model" if cp["better_than_ideal"]
+               else "predicts no better than the ideal model")
+    lines.append(f"  {'mean':<24}{'':>9}{'':>24}{cp['error']:>9.3f}{cp['ideal_error']:>9.3f}"
+                 f"  -> {verdict}")
+    return "\n".join(lines)
+
+
+def header(cal, command: str, what: str, cross: dict | None = None) -> str:
+    """The comment header of a written profile: how it was made (and, for a targets fit, how
+    well it predicts: its errors beside the ideal model's)."""
     fits = ", ".join(f"{k} {v:.1f} %" for k, v in cal.fit_after.items()
                      if v is not None and cal.metrics is None)
-    return "\n".join([f"Made by: {command}", f"From: {what}",
-                      f"Camera delay {cal.delay}; {cal.simulations} simulations in "
-                      f"{cal.seconds:.1f} s" + (f"; fit after: {fits}" if fits else ""),
-                      "Format: docs/profiles.md"])
+    lines = [f"Made by: {command}", f"From: {what}",
+             f"Camera delay {cal.delay}; {cal.simulations} simulations in "
+             f"{cal.seconds:.1f} s" + (f"; fit after: {fits}" if fits else "")]
+    if cross is not None:
+        lines.append(f"Error on the figures fitted: {cross['fit_error']:.3f} (the ideal "
+                     f"model: {cross['ideal_fit_error']:.3f}); mean |sim - target| / target")
+        cp = cross["cross_prediction"]
+        if cp is not None:
+            for f in cp["folds"]:
+                lines.append(f"Fitted on {f['fitted_on']} only, it predicts "
+                             f"{', '.join(f['predicted'])} with {f['error']:.3f} (the ideal "
+                             f"model: {f['ideal_error']:.3f})")
+            lines.append(f"Cross-prediction: {cp['error']:.3f} against the ideal model's "
+                         f"{cp['ideal_error']:.3f}: "
+                         + ("better" if cp["better_than_ideal"] else "no better"))
+    lines.append("Format: docs/profiles.md")
+    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------- command line
@@ -247,9 +314,15 @@ def run_from_args(args: argparse.Namespace, argv: list[str] | None = None) -> in
     command = "rada calibrate " + " ".join(argv if argv is not None else sys.argv[2:])
     if args.targets:
         from controllers.targets import read_targets
+        from controllers.calibrate import cross_predict, figure_errors
+        from rada_model.profiles import load_profile
         targets = read_targets(args.targets)
         what = f"the step-test figures of {targets.source}"
         cal = fit_targets(targets, design, start, free)
+        ideal = load_profile("ideal")
+        cross = {"fit_error": figure_errors(cal.profile, targets, design)["error"],
+                 "ideal_fit_error": figure_errors(ideal, targets, design)["error"],
+                 "cross_prediction": cross_predict(targets, design, start, ideal, free)}
         notes: list[str] = []
     else:
         from app.review.logs import load_log
@@ -263,17 +336,20 @@ def run_from_args(args: argparse.Namespace, argv: list[str] | None = None) -> in
         what = (f"{len(runs)} log{'s' if len(runs) > 1 else ''} ({', '.join(args.logs)}; "
                 f"{rows} rows, {rows * 0.01:.2f} s; controller {ctrls})")
         cal = fit_runs(runs, design, start, free)
+        cross = None
     cal.notes = notes + cal.notes
     if args.out:
         text = profile_toml(cal.profile.replace(description=f"calibrated: {what}"),
-                            header(cal, command, what), digits=6)
+                            header(cal, command, what, cross), digits=6)
         Path(args.out).write_text(text, encoding="utf-8")
     if args.json:
         for n in cal.notes:
             print(f"rada calibrate: note: {n}", file=sys.stderr)
-        print(json.dumps(cal.to_json(), allow_nan=False))
+        print(json.dumps({**cal.to_json(), **(cross or {})}, allow_nan=False))
     else:
         print(report(cal, start, what, command))
+        if cross is not None:
+            print(cross_report(cross))
         if args.out:
             print(f"profile written: {args.out} (rada scenario --profile {args.out})")
     return 0
