@@ -29,8 +29,11 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
 
 MARGIN = 0.05
 """The share of each bound's range left out at each end when the truth is drawn."""
@@ -152,4 +155,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

@@ -22,13 +22,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
 
 START = "static/targets/reality-start.toml"
 BASE_FREE = ("V_bat", "V_quad", "u_dead", "mu_rx", "mu_ry")
@@ -65,7 +67,7 @@ def run(name, spec, targets, design, start, ideal, fit_kw):
                 best = cp
             else:  # per fold, the span that fits its own figures best
                 best["folds"] = [f if f["fit_error"] <= b["fit_error"] else b
-                                 for f, b in zip(cp["folds"], best["folds"])]
+                                 for f, b in zip(cp["folds"], best["folds"], strict=False)]
         import numpy as np
         best["error"] = float(np.mean([f["error"] for f in best["folds"]]))
         best["ideal_error"] = float(np.mean([f["ideal_error"] for f in best["folds"]]))

@@ -26,7 +26,7 @@ Usage::
 
     python bench/soak.py [--hours 8] [--rate 10] [--record-split 1h] [--mode sim|hardware]
                          [--warmup 60] [--interval 5] [--dir DIR] [--keep] [--json]
-    python bench/soak.py --hours 0.5 --record-split 10min     # a short run: about 4 min
+    python bench/soak.py --hours 0.5 --record-split 10min     # a short run
 """
 
 from __future__ import annotations
@@ -42,11 +42,14 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.leak_probe import (  # noqa: E402
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
+
+from bench.leak_probe import (
     free_udp_port,
     recorded_rows,
     rss_mb,
@@ -61,7 +64,7 @@ def browser_client(url: str) -> int:
     """The helper process: one page of the console, open until stdin closes."""
     from playwright.sync_api import sync_playwright
 
-    from tests import browser as br
+    from bench import browser as br
     with sync_playwright() as pw:
         browser = br.launch(pw)
         br.open_console(browser, url, 1000, 700, timeout_s=180)
@@ -134,10 +137,9 @@ def soak(mode: str, hours: float, rate: float, split: str, warmup: float, interv
          folder: str, browser: bool, log=print) -> dict:
     from app.console.process import SessionSpec
     from app.console.server import start_console
-    from app.console.session import SessionConfig
+    from app.console.simcore import SessionConfig
     from app.record.sets import parse_split
     from rada_model.parameter_sets import parameter_set
-    from rada_model.simulator import SimConfig
 
     params = parameter_set()
     record = os.path.join(folder, "soak.rrd")
@@ -296,4 +298,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

@@ -24,9 +24,12 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
 
 
 def start_cluster(workers: int, tmp: Path):
@@ -74,8 +77,8 @@ def main() -> int:
 
     import tempfile
 
-    from app import engine as eng
-    from controllers.sweep import SweepSpec, chunks
+    from app.studies import engine as eng
+    from controllers.montecarlo import SweepSpec, chunks
     from controllers.uncertainty import Uncertainty
     from rada_model.parameter_sets import parameter_set
     spec = SweepSpec(Uncertainty.load(nominal=parameter_set())).validate()
@@ -117,4 +120,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
     sys.exit(main())

@@ -3,38 +3,16 @@ robot, from its logs or from step-test figures.
 
 The closed loop is always the robot's: its controller designed on the nominal model (Table 4.5,
 as the robot's code was), mixing and feedforward included, flying a plant with the candidate
-parameters (:func:`controllers.closed_loop.rollout_batch`, compiled). Two kinds of data:
-
-* **Logs** (:func:`fit_runs`): each run is replayed with its references and battery voltages,
-  and the residuals are the measured outputs minus the simulated ones, every output scaled by
-  its measured spread (so the cost is the sum over outputs of ``(1 - fit / 100)^2``, ``fit``
-  being :func:`controllers.metrics.fit_percent`). The replay is noise-free: the camera's noise
-  is the residual's.
-* **Step-test figures** (:func:`fit_targets`): the residuals are the thesis's step-test
-  metrics (:mod:`controllers.metrics`) of the simulated plant against the figures, each
-  divided by its figure.
-
-Parameters are fitted within bounds (:data:`BOUNDS`, physically defensible ranges) by scipy's
-trust-region reflective least squares (:func:`scipy.optimize.least_squares`) in coordinates
-scaled to the bounds, ``z = (p - lo) / (hi - lo)``. The Jacobian is by forward differences,
-its columns simulated as **one batch** (one plant per column). The camera delay is an integer:
-it is searched over :data:`DELAYS` with a continuous fit per value, never relaxed.
-
-Uncertainty, as a system-identification tool gives it: the covariance of the estimate is
-``s^2 (J^T J)^{-1}`` with ``J`` the Jacobian at the optimum and ``s^2 = |r|^2 / (m - n)``; for
-logs, whose residuals are correlated from one period to the next, the Newey-West sandwich
-``(J^T J)^{-1} S (J^T J)^{-1} m / (m - n)`` instead (``S`` the long-run covariance of the
-score, Bartlett weights, :meth:`_Problem.long_run`); the standard error is the root of its
-diagonal, the 95 % interval ``value +- t_{0.975, m - n} se``, and a pair whose correlation
-exceeds :data:`CORRELATED` in magnitude is flagged as not separately identifiable. A parameter
-that has no effect on the data (a zero column, e.g. the yaw friction without yaw motion) is left
-at its start value and said so.
-
-The free ``V_bat`` (and ``V_quad``) of a log fit is the effective voltage of that battery at
-the log's start: the replay drives the plant with the logged readings scaled by
-``V_bat / V_0``, ``V_0`` being the readings' straight-line fit at the start, so that a battery
-reported wrong (an ADC's gain, an H-bridge's drop) is found while the sag the log shows is
-kept.
+parameters (:func:`controllers.closed_loop.rollout_batch`, compiled). Two kinds of data: logs
+(:func:`fit_runs`: each run replayed with its references and battery voltages, residuals the
+measured minus the simulated outputs, and the robot's commands where logged, each scaled by
+its spread, so the cost follows :func:`controllers.metrics.fit_percent`) and step-test figures
+(:func:`fit_targets`: the thesis's metrics of the simulated plant against the figures,
+relative; :func:`cross_predict` judges such a fit where it was not fitted). Parameters are fitted
+within :data:`BOUNDS` by trust-region reflective least squares in coordinates scaled to the
+bounds, the Jacobian's columns simulated as one batch; the camera delay, an integer, is searched
+over :data:`DELAYS` with a continuous fit per value. :class:`Calibration` holds the estimate
+with its uncertainty, as a system-identification tool gives it.
 """
 
 from __future__ import annotations
@@ -414,6 +392,21 @@ class Calibration:
         The bootstrap's replicate logs (0: asymptotic intervals).
     interval : str
         How the intervals were found: ``"parametric bootstrap"`` or ``"asymptotic"``.
+
+    Notes
+    -----
+    Uncertainty. A log fit's intervals come from a parametric bootstrap over noise seeds
+    (:func:`bootstrap`, :data:`BOOTSTRAP` replicate logs of the fitted robot, each refitted from
+    the fit): the standard error is the replicates' spread, or the Newey-West sandwich of the
+    log's own residuals if larger (``(J^T J)^{-1} S (J^T J)^{-1} m / (m - n)``, ``S`` the
+    long-run covariance of the score, Bartlett weights, :meth:`_Problem.long_run`: the
+    residuals are correlated from one period to the next); the 95 % interval holds the fit and
+    the fit less the replicates' mean offset, each ``+- t se``. A targets fit's are asymptotic,
+    ``s^2 (J^T J)^{-1}`` with ``s^2 = |r|^2 / (m - n)``. A pair whose correlation exceeds
+    :data:`CORRELATED` in magnitude is flagged as not separately identifiable. A parameter
+    without effect on the data (a zero column, e.g. the yaw friction without yaw motion), or
+    whose interval would span more than :data:`UNIDENTIFIED` of its range, is not identified:
+    left at its start value, its interval the whole range, and said so.
     """
 
     names: list[str]
@@ -478,7 +471,7 @@ class _Problem:
         self.z0 = np.array([f.z(getattr(start.params, f.name)) for f in free])
 
     def params_of(self, z) -> dict:
-        return {f.name: f.value(zi) for f, zi in zip(self.free, z)}
+        return {f.name: f.value(zi) for f, zi in zip(self.free, z, strict=False)}
 
     def camera(self, delay: int, noise=None) -> CameraConfig:
         """The replays' camera: the start profile's velocity span, ``delay``, ``noise`` (five
@@ -528,7 +521,7 @@ class _Problem:
         m, n = r.size, len(names)
         se = {k: None for k in names}
         ci = {k: None for k in names}
-        correlated, at_bound = [], [f.name for f, zi in zip(self.free, z)
+        correlated, at_bound = [], [f.name for f, zi in zip(self.free, z, strict=False)
                                     if zi <= 1e-3 or zi >= 1.0 - 1e-3]
         if n == 0 or m <= n:
             return se, ci, {}, correlated, at_bound
@@ -540,7 +533,7 @@ class _Problem:
         if self.series:  # residuals correlated in time: the Newey-West sandwich
             cov = inv @ self.long_run(Jp, r) @ inv * (m / (m - n))
         q = float(student.ppf(0.975, m - n))
-        values = {f.name: f.value(zi) for f, zi in zip(self.free, z)}
+        values = {f.name: f.value(zi) for f, zi in zip(self.free, z, strict=False)}
         sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
         for i, k in enumerate(names):
             se[k] = float(sd[i])
@@ -603,8 +596,8 @@ class _Problem:
                    for i in range(z.size)]
         F = self.residuals(np.array(Z), delay)
         norms = np.linalg.norm(F[1:] - F[0][None, :], axis=1)
-        dead = [f.name for f, nm in zip(self.free, norms) if not nm > 1e-9 * max(norms.max(),
-                                                                                  1e-300)]
+        floor = 1e-9 * max(norms.max(), 1e-300)
+        dead = [f.name for f, nm in zip(self.free, norms, strict=False) if not nm > floor]
         if dead:
             notes.append(f"no effect on these data, left at the start value: {', '.join(dead)}")
             keep = [i for i, f in enumerate(self.free) if f.name not in dead]
@@ -626,12 +619,12 @@ class _RunProblem(_Problem):
         super().__init__(start, free)
         self.runs = runs
         self.commands = [r.has_commands for r in runs]
-        self.series = [(r.n, 10 if c else 5) for r, c in zip(runs, self.commands)]
+        self.series = [(r.n, 10 if c else 5) for r, c in zip(runs, self.commands, strict=False)]
         self.ctrl = {c: LinearController.of(registry.build(c, design, role="shadow"))
                      for c in sorted({r.controller for r in runs})}
         y = np.concatenate([r.y for r in runs])
         self.scale = np.maximum(np.std(y, axis=0), [1e-5, 1e-5, 1e-5, 1e-4, 1e-4])
-        u = [r.U for r, c in zip(runs, self.commands) if c]
+        u = [r.U for r, c in zip(runs, self.commands, strict=False) if c]
         self.u_scale = (np.maximum(np.std(np.concatenate(u), axis=0), 1e-3) if u
                         else np.ones(5))
         nominal = np.array(start.battery_start)
@@ -648,7 +641,7 @@ class _RunProblem(_Problem):
                 self.z0[i] = f.z(self.ref_v0[0 if f.name == "V_quad" else 1])
         self.psi0 = [float(np.median(r.y[:10, Output.PSI])) for r in runs]
         self.xc0 = [controller_state(self.ctrl[r.controller], r.refs, r.y, r.U)
-                    if c else None for r, c in zip(runs, self.commands)]
+                    if c else None for r, c in zip(runs, self.commands, strict=False)]
         """Per run, its controller's state at the start, from the logged commands (``None``:
         not logged; the replay assumes ``Run.settled``)."""
         self.rates = []
@@ -667,7 +660,7 @@ class _RunProblem(_Problem):
         """The camera's noise the logs show (the bootstrap's replicate logs fly it)."""
 
     def params_of(self, z) -> dict:
-        return {f.name: f.value(zi) for f, zi in zip(self.free, z)
+        return {f.name: f.value(zi) for f, zi in zip(self.free, z, strict=False)
                 if not f.name.startswith(RATE_PREFIX)}
 
     def _with_rates(self, S0: np.ndarray, Z: np.ndarray, j: int) -> np.ndarray:
@@ -733,7 +726,7 @@ class _RunProblem(_Problem):
 
     def _residuals_of(self, sims, runs=None) -> np.ndarray:
         parts = []
-        for r, c, (y, u) in zip(runs or self.runs, self.commands, sims):
+        for r, c, (y, u) in zip(runs or self.runs, self.commands, sims, strict=False):
             e = (r.y[None] - y) / self.scale
             if c:
                 e = np.concatenate([e, (r.U[None] - u) / self.u_scale], axis=2)
@@ -754,7 +747,7 @@ class _RunProblem(_Problem):
         cams = [self.camera(delay, self.noise)] * K
         rng = np.random.default_rng([int(seed), 0xB007])
         out: list[list[Run]] = [[] for _ in range(K)]
-        for j, (r, c) in enumerate(zip(self.runs, self.commands)):
+        for j, (r, c) in enumerate(zip(self.runs, self.commands, strict=False)):
             plist, B = self.plants(Zr, j)
             ctrl = self.ctrl[r.controller]
             t = np.arange(r.n) * r.dt
@@ -819,13 +812,14 @@ class _RunProblem(_Problem):
         sims = self.simulate(z[None, :], delay)
         f = fit_percent(np.concatenate([r.y for r in self.runs]),
                         np.concatenate([y[0] for y, _ in sims]))
-        out = {n: (float(v) if np.isfinite(v) else None) for n, v in zip(OUTPUT_NAMES, f)}
-        with_u = [(r, u) for r, c, (_, u) in zip(self.runs, self.commands, sims) if c]
+        out = {n: (float(v) if np.isfinite(v) else None)
+               for n, v in zip(OUTPUT_NAMES, f, strict=False)}
+        with_u = [(r, u) for r, c, (_, u) in zip(self.runs, self.commands, sims, strict=False) if c]
         if with_u:
             fu = fit_percent(np.concatenate([r.U for r, _ in with_u]),
                              np.concatenate([u[0] for _, u in with_u]))
             out.update({n: (float(v) if np.isfinite(v) else None)
-                        for n, v in zip(INPUT_NAMES, fu)})
+                        for n, v in zip(INPUT_NAMES, fu, strict=False)})
         return out
 
 
@@ -918,13 +912,21 @@ def fit_runs(runs: list[Run], design: Params, start: Profile, free=DEFAULT_FREE,
     Returns
     -------
     Calibration
+
+    Notes
+    -----
+    The free ``V_bat`` (and ``V_quad``) of a log fit is the effective voltage of that battery at
+    the log's start: the replay drives the plant with the logged readings scaled by
+    ``V_bat / V_0``, ``V_0`` being the readings' straight-line fit at the start, so that a battery
+    reported wrong (an ADC's gain, an H-bridge's drop) is found while the sag the log shows is
+    kept.
     """
     t0 = time.perf_counter()
     cont, search = resolve_free(free, start.params)
     prob = _RunProblem(runs, design, start, cont)
     notes: list[str] = []
     if not all(prob.commands):
-        missing = [r.source or "a log" for r, c in zip(runs, prob.commands) if not c]
+        missing = [r.source or "a log" for r, c in zip(runs, prob.commands, strict=False) if not c]
         notes.append(f"no commands logged in {', '.join(missing)}: fitted on the outputs only "
                      "(a centre-of-mass offset shows in the commands that hold the mast up)")
     d0 = int(start.camera.delay)
@@ -1066,7 +1068,7 @@ class _TargetProblem(_Problem):
         cams = [self.camera(delay)] * N
         out = [[None] * len(self.tests) for _ in range(N)]
         plist = [self.start.params.replace(**self.params_of(z)) for z in Z]
-        for j, (c, axis, ctrl, _) in enumerate(self.tests):
+        for j, (_c, axis, ctrl, _) in enumerate(self.tests):
             script = StepScript(axis)
             refs = script.references()
             bat = np.stack([self.start.replace(params=p).battery_series(script.periods)
@@ -1083,7 +1085,7 @@ class _TargetProblem(_Problem):
         rows = []
         for per_test in self.metrics(Z, delay):
             r = []
-            for (c, axis, _, figures), m in zip(self.tests, per_test):
+            for (_c, _axis, _, figures), m in zip(self.tests, per_test, strict=False):
                 for key, target in figures.items():
                     v = m.get(key)
                     r.append(MISSING_METRIC if v is None else (v - target) / target)
@@ -1094,7 +1096,7 @@ class _TargetProblem(_Problem):
         """(agreement per figure, metrics per controller/axis) at ``z``."""
         per_test = self.metrics(z[None, :], delay)[0]
         agree, table = {}, {}
-        for (c, axis, _, figures), m in zip(self.tests, per_test):
+        for (c, axis, _, figures), m in zip(self.tests, per_test, strict=False):
             for key, target in figures.items():
                 v = m.get(key)
                 agree[f"{c} {axis} {key}"] = (None if v is None

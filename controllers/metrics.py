@@ -99,7 +99,7 @@ RAW = MetricSettings(velocity_window_s=0.0, angle_window_s=0.0, reject_window_s=
 # compute thousands of step tests' metrics.
 @functools.lru_cache(maxsize=64)
 def _savgol_coeffs(n: int, order: int) -> np.ndarray:
-    from scipy.signal import savgol_coeffs  # 0.7 s to import: only once metrics are computed
+    from scipy.signal import savgol_coeffs  # heavy to import: only once metrics are computed
     c = savgol_coeffs(n, order)
     c.setflags(write=False)
     return c
@@ -107,7 +107,7 @@ def _savgol_coeffs(n: int, order: int) -> np.ndarray:
 
 def _savgol(x: np.ndarray, n: int, order: int) -> np.ndarray:
     """``scipy.signal.savgol_filter(x, n, order, mode="mirror", axis=-1)``."""
-    from scipy.ndimage import convolve1d  # 0.2 s to import: only once metrics are computed
+    from scipy.ndimage import convolve1d  # heavy to import: only once metrics are computed
     return convolve1d(np.asarray(x, dtype=float), _savgol_coeffs(n, order), axis=-1,
                       mode="mirror")
 
@@ -247,7 +247,7 @@ def _crossing(t: np.ndarray, mag: np.ndarray, band: float, floor: float, t0: flo
 def step_metrics(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,
                  band: float = 0.05, reject_band: float = 0.01,
                  settings: MetricSettings = DEFAULT_SETTINGS) -> dict:
-    """The metrics of a step test (module docstring).
+    """The metrics of a step test (the module docstring; the method: Notes).
 
     Parameters
     ----------
@@ -278,6 +278,53 @@ def step_metrics(t, velocity, angle, t_step: float, t_stop: float, v_ref: float,
     ValueError
         Arrays not 1-D of one length, non-finite samples, times not increasing, or bad
         ``t_step``, ``t_stop``, ``v_ref``, bands or settings.
+
+    Notes
+    -----
+    The camera velocity is a difference of positions 10 ms apart: 0.2 mm of position noise is
+    0.028 m/s of velocity noise, more than the 5 % band (0.0175 m/s). The mast never stands still
+    to 1 % of its peak: with camera noise the smoothed angle keeps a floor (real motion, the
+    controller answering the noise, as much as sensor noise). Applied to the raw samples the
+    definitions report the noise; so:
+
+    1. **Windows.** ``[t_step, t_stop)`` (accelerating), ``[t_stop, end]`` (stopping) and the rest
+       before the step are processed separately, so filters do not smear the kinks at the
+       reference steps from one window into the other.
+    2. **Zero-phase smoothing**: a cubic Savitzky-Golay filter (``scipy.signal.savgol_filter``,
+       mirrored edges) over ``velocity_window_s`` for the velocity and ``angle_window_s`` for
+       the angle. Zero phase shifts no time; a cubic filter keeps peaks and crossings of smooth
+       curves. The angle window is short against the mast's swing (about 0.6 s) so peaks keep
+       their height; the velocity window is the longest that keeps the noiseless stop times.
+    3. **Noise floor from the data itself**: the normal-scaled median absolute deviation of each
+       smoothed signal about its median over the quiet parts of the record: the rest before the
+       step and the last ``quiet_s`` of each window. Unlike a MAD of differences, which sees only
+       white sensor noise, this includes vibration and the mast's own jitter. A window that ends
+       before the response has died out gives a larger floor: more cautious, never less.
+    4. **Band times with hysteresis**: settled from the first sample inside the 5 % band after
+       the last sample outside the band widened by ``hysteresis`` noise floors of the smoothed
+       velocity. A noiseless record has a zero floor: the plain definition.
+    5. **Overshoot and peaks** are the maxima of the smoothed signals.
+    6. **Rejection time by a fitted decay.** A 1 % band below the noise floor cannot be tested
+       sample by sample; the time is extrapolated from the levels the data resolve:
+
+       a. power envelope: the moving mean of the squared smoothed angle over ``envelope_s``
+          (about two swings of the mast, so an oscillation's envelope is smooth), minus the
+          noise power (the floor squared); ``E`` = its square root relative to its maximum;
+       b. for levels ``L`` log-spaced between ``fit_levels`` of that maximum, and not below
+          ``resolve`` noise floors, the time ``T(L)`` after which ``E`` stays below ``L`` until it
+          first reaches the lowest level (noise crossings later are ignored);
+       c. where ``T(L)`` jumps by more than ``plateau_s`` between neighbouring levels (a second,
+          slower hump of the response, as PID's), only the levels below the jump;
+       d. a straight line ``T = a + b ln L`` through them (least squares; exact for an
+          exponential decay), evaluated at 1 %, not earlier than the time at the lowest level.
+          ``None`` if the envelope never reaches the lowest level in the window, the line does
+          not fall, or 1 % lies beyond the record.
+
+       The same levels serve noiseless records, so that a noisy and a noiseless record of one
+       response are judged on the same part of its decay; structure below the lowest level no
+       longer counts. The 1 % is of the envelope's own maximum, which the mean square takes
+       over the first swing and the start of the decay, so the time comes out a little after
+       the amplitude of a damped sine falls to 1 % (``docs/measurements.md``, "Metrics").
     """
     s = settings.validate()
     t = np.asarray(t, dtype=float)

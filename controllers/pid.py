@@ -7,21 +7,9 @@ is MATLAB's parallel PID block
 
 .. math::  C(s) = P + \frac{I}{s} + D \frac{N}{1 + N/s}
 
-discretised by replacing ``1/s`` with ``T g(z)``. **Forward Euler** (``g = 1/(z-1)``) is the
-default because it is the default integrator and filter method of MATLAB's discrete PID block,
-which the thesis's Simulink models used; with ``N T = 0.16`` it is well inside its stability
-limit ``N T < 2``. Backward Euler (``z/(z-1)``) and Tustin (``(z+1)/(2(z-1))``) are options.
-In difference equations, with ``c`` = 0, 1 or 1/2 for the three methods:
-
-    d[k]    = N (D e[k] - f[k]) / (1 + c N T),      f[k+1] = f[k] + T d[k]
-    i[k]    = x_i[k] + c I T e[k],                  x_i[k+1] = x_i[k] + I T e[k]
-    u[k]    = P e[k] + i[k] + d[k]
-
-The controller state is explicit: ``(x_i, f)`` per loop, 10 numbers. Anti-windup
-(``anti_windup="clamp"``, off by default as in the thesis) stops a loop's integrator while its
-command is past the actuator limit and the error would push it further: the propeller loops are
-limited by ``min(u_nom, u_max - u_nom)`` (where one propeller of the pair saturates), the wheel
-loops by ``u_w_max``.
+discretised by replacing ``1/s`` with ``T g(z)`` (forward Euler by default, as MATLAB's discrete
+PID block of the thesis's Simulink models: the difference equations, the methods and the
+anti-windup are :class:`PIDSet`'s Notes).
 """
 
 from __future__ import annotations
@@ -48,7 +36,7 @@ ANTI_WINDUP = ("none", "clamp")
 @dataclass(frozen=True)
 class LoopGains:
     P: float
-    I: float  # noqa: E741
+    I: float  # noqa: E741 - I: the integral gain, the thesis's name
     D: float
     N: float
 
@@ -107,7 +95,27 @@ def thesis_gains() -> PIDGains:
 
 @dataclass(frozen=True)
 class PIDSet:
-    """The runtime PID set: ``step(state, y_ref, y) -> (state, U)``, pure."""
+    """The runtime PID set: ``step(state, y_ref, y) -> (state, U)``, pure.
+
+    Notes
+    -----
+    The loops are discretised by replacing ``1/s`` with ``T g(z)``. **Forward Euler** (``g =
+    1/(z-1)``) is the default because it is the default integrator and filter method of MATLAB's
+    discrete PID block, which the thesis's Simulink models used; with ``N T = 0.16`` it is well
+    inside its stability limit ``N T < 2``. Backward Euler (``z/(z-1)``) and Tustin
+    (``(z+1)/(2(z-1))``) are options. In difference equations, with ``c`` = 0, 1 or 1/2 for the
+    three methods:
+
+        d[k]    = N (D e[k] - f[k]) / (1 + c N T),      f[k+1] = f[k] + T d[k]
+        i[k]    = x_i[k] + c I T e[k],                  x_i[k+1] = x_i[k] + I T e[k]
+        u[k]    = P e[k] + i[k] + d[k]
+
+    The controller state is explicit: ``(x_i, f)`` per loop, 10 numbers. Anti-windup
+    (``anti_windup="clamp"``, off by default as in the thesis) stops a loop's integrator while its
+    command is past the actuator limit and the error would push it further: the propeller loops are
+    limited by ``min(u_nom, u_max - u_nom)`` (where one propeller of the pair saturates), the wheel
+    loops by ``u_w_max``.
+    """
 
     gains: PIDGains
     Ts: float = 0.01
@@ -159,7 +167,7 @@ class PIDSet:
         e = self.errors(y_ref, y)
         c = DISCRETIZATIONS[self.discretization]
         T = self.Ts
-        P, I, D, N = self._g.T  # noqa: E741
+        P, I, D, N = self._g.T  # noqa: E741 - I: the integral gain, the thesis's name
         xi, f = state[0::2], state[1::2]
         d = N * (D * e - f) / (1.0 + c * N * T)
         u_loop = P * e + xi + c * I * T * e + d
@@ -188,7 +196,7 @@ class PIDSet:
         C = np.zeros((5, n))
         D = np.zeros((5, 10))
         for j, name in enumerate(LOOPS):
-            P, I, Dg, N = self._g[j]  # noqa: E741
+            P, I, Dg, N = self._g[j]  # noqa: E741 - I: the integral gain, the thesis's name
             k = N / (1.0 + c * N * T)
             out, col = LOOP_COMMAND[name], _LOOP_OUTPUT[name]
             A[2 * j + 1, 2 * j + 1] = 1.0 - T * k
@@ -210,7 +218,7 @@ class PIDSet:
         y_ref = np.zeros(5) if y_ref is None else y_ref
         e = self.errors(y_ref, y)
         c = DISCRETIZATIONS[self.discretization]
-        P, I, D, N = self._g.T  # noqa: E741
+        P, I, D, N = self._g.T  # noqa: E741 - I: the integral gain, the thesis's name
         u_loop = np.array([u_now[LOOP_COMMAND[n]] for n in LOOPS])
         state = np.empty(self.n_states)
         state[1::2] = D * e

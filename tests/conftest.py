@@ -1,10 +1,48 @@
-"""Shared fixtures. Environment for fast, deterministic numerics is set before numpy loads."""
+"""Shared fixtures, and the suite's process set-up (:func:`pytest_configure`, before any test
+module imports numpy)."""
 
 import os
 import signal
 import warnings
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+import psutil
+import pytest
+
+
+def pytest_configure(config):
+    """The suite's entry point: the project's process set-up (``app.runtime.setup``), then what
+    the tests need of this process."""
+    from app import runtime
+    runtime.setup()
+    _own_design_cache()
+    # A suite started in the background by a non-interactive shell inherits SIGINT ignored, and
+    # so would every child it starts: the tests that stop a child with Ctrl-C (SIGINT) would
+    # then wait for nothing. A handler here (not SIG_IGN) is reset to the default in each exec'd
+    # child.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    _become_subreaper()
+
+
+_retries: list[tuple[str, str]] = []  # (test, what it said) of every retry in this run
+
+
+def pytest_warning_recorded(warning_message, when, nodeid, location):
+    """Count the tests that tried a step again (``tests.helpers.retried``), on every worker."""
+    from tests.helpers import Retry
+    if issubclass(warning_message.category, Retry):
+        _retries.append((nodeid, str(warning_message.message)))
+
+
+def pytest_terminal_summary(terminalreporter):
+    """A retry is a flake: each one is listed, and counted, at the end of the report."""
+    if not _retries:
+        return
+    terminalreporter.section("retries", sep="=", yellow=True)
+    for nodeid, message in _retries:
+        terminalreporter.write_line(f"RETRIED {nodeid}: {message}")
+    n = len(_retries)
+    terminalreporter.write_line(f"{n} retr{'y' if n == 1 else 'ies'} in "
+                                f"{len({t for t, _ in _retries})} test(s)", yellow=True)
 
 
 def _own_design_cache() -> None:
@@ -21,17 +59,6 @@ def _own_design_cache() -> None:
         atexit.register(shutil.rmtree, folder, True)
 
 
-_own_design_cache()
-
-import psutil  # noqa: E402
-import pytest  # noqa: E402
-
-# A suite started in the background by a non-interactive shell inherits SIGINT ignored, and so
-# would every child it starts: the tests that stop a child with Ctrl-C (SIGINT) would then wait
-# for nothing. A handler here (not SIG_IGN) is reset to the default in each exec'd child.
-signal.signal(signal.SIGINT, signal.default_int_handler)
-
-
 def _become_subreaper() -> None:
     """Orphans of the tests' children (a viewer whose parent a test killed) are re-parented to
     this process rather than to init, so the fixture below still sees them (Linux's
@@ -41,9 +68,6 @@ def _become_subreaper() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0)  # PR_SET_CHILD_SUBREAPER
     except (OSError, AttributeError):
         pass
-
-
-_become_subreaper()
 
 
 def _started_by(proc: psutil.Process, owners: set[int]) -> bool:
@@ -85,10 +109,9 @@ def _realtime_tests_run_as_the_loops_processes(request):
     in this process as the product's processes run theirs (``app.runtime.realtime``: a short
     switch interval, the objects alive now frozen out of the collector's sight), and with the
     cyclic garbage collector off; then the process is as it was. A full collection holds the
-    GIL, and beyond 0.1 s the link goes stale: over this worker's heap (every test module,
-    numba's compiled code) they took 0.2-2.9 s in a loaded hour; over the test's own objects
-    alone (the 20 %-loss test keeps about 500 snapshots and a recording's queue) still 0.1 s,
-    where the product's processes keep no such objects."""
+    GIL, and beyond 0.1 s the link goes stale: over a pytest worker's heap (every test module,
+    numba's compiled code) and a test's own objects (the 20 %-loss test keeps its snapshots) a
+    collection can take that long, where the product's processes keep no such objects."""
     if request.node.get_closest_marker("realtime") is None:
         yield
         return
@@ -125,8 +148,8 @@ RUN_LAST = (
 )
 """Tests run after the others of their run: beside ``./dev test``'s run 4 (the tests that only
 compute) at nice 19, where it cannot have a control group of its own whose CPU share is idle, the
-ten other browsers, themselves at the lowest priority, would share the CPU with it while they load
-(55 s alone, 63 s beside it); run 4 is over by then."""
+ten other browsers, themselves at the lowest priority, would share the CPU with it while they load;
+run 4 is over by then."""
 
 
 def pytest_collection_modifyitems(config, items):

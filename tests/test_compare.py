@@ -22,8 +22,8 @@ from app.review.compare import (
     compare,
     default_out,
     find_step,
-    run_from_args,
 )
+from app.review.compare import run as run_command
 from app.review.logs import CONTROLLERS, CSV_REQUIRED, DT, load_log
 from app.snapshot import Snapshot
 from controllers import registry
@@ -180,11 +180,11 @@ def test_the_json_fit_and_a_profile_as_the_plant(tmp_path, capsys, other_robot_x
     same nominal design."""
     r, pos = other_robot_x
     path = write_csv(tmp_path / "run.csv", run_rows(r, pos))
-    assert run_from_args(parse(["--json", str(path), "--out", str(tmp_path / "a.rrd")])) == 0
+    assert run_command(parse(["--json", str(path), "--out", str(tmp_path / "a.rrd")])) == 0
     obj = json.loads(capsys.readouterr().out)
     assert set(obj["fit_percent"]) == set(OUTPUT_NAMES) and obj["profile"] is None
     assert 0.0 < obj["fit_percent"]["xdot"] < 100.0
-    assert run_from_args(parse(["--json", str(path), "--out", str(tmp_path / "b.rrd"),
+    assert run_command(parse(["--json", str(path), "--out", str(tmp_path / "b.rrd"),
                                 "--profile", "reality"])) == 0
     other = json.loads(capsys.readouterr().out)
     assert other["profile"] == "reality" and other["params"] == "table-4.5"
@@ -199,7 +199,7 @@ def test_no_step_still_records_and_reports_rms(tmp_path, capsys):
         row[ramp] = repr(0.001 * k)
     path = write_csv(tmp_path / "ramp.csv", rows)
     args = parse(["--json", str(path)])
-    assert run_from_args(args) == 0
+    assert run_command(args) == 0
     obj = json.loads(capsys.readouterr().out)
     assert obj["axis"] is None and obj["real"] is None and obj["sim"] is None
     assert set(obj["rms"]) == set(RMS_KEYS) and obj["rms"]["xdot_mps"] > 0
@@ -241,7 +241,7 @@ def telemetry_sample(k: int) -> tuple[Telemetry, Sample]:
 def test_hardware_recording_loads_back(tmp_path):
     path = tmp_path / "hw.rrd"
     n = 200
-    pkts, real = zip(*(telemetry_sample(k) for k in range(n)))
+    pkts, real = zip(*(telemetry_sample(k) for k in range(n)), strict=False)
     shadow = Sample(t=0.0, y=frozen(np.ones(5)), positions=frozen(np.zeros(2)),
                     U=frozen(np.zeros(5)), motors=frozen(np.zeros(8)),
                     state=frozen(np.zeros(N_STATE)), batteries=frozen([14.8, 7.4]))

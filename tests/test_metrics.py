@@ -107,7 +107,7 @@ def test_camera_noise_leaves_the_metrics_within_tolerance_or_their_uncertainty(
         bad = {k: (round(d, 3), round(allowed[k], 3)) for k, d in dev.items()
                if d > allowed[k] + EPS}
         assert not bad, f"seed {s}: {bad}"
-        for k, sd_key in UNCERTAINTY_KEYS.items():
+        for _k, sd_key in UNCERTAINTY_KEYS.items():
             assert m[sd_key] is not None and 0.0 <= m[sd_key] < math.inf, (s, sd_key)
     raw_dev = deviations(_metrics(scenario_runs[(controller, axis, 0)], RAW),
                          _metrics(clean, RAW))

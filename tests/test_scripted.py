@@ -26,10 +26,10 @@ from controllers.scripts import EXCITE_END_S, SCENARIOS, ExciteScript, scenario_
 from controllers.steptest import StepScript
 from rada_model.names import Output
 from tests.clirun import rada
+from tests.helpers import free_udp_port, retried
 from tests.test_hardware import (
     FakeClock,
     ScriptedRobot,
-    free_udp_port,
     period,
     rig,  # noqa: F401 - the fixture
     rows,
@@ -59,9 +59,12 @@ def test_the_scripts():
 
 @pytest.fixture
 def scripted_rig(params):
+    """As test_hardware's rig (an open link the test chose: a robot without the SIMULATED flag
+    is driven, gated by the deadman)."""
     clock = FakeClock()
     robot_port = free_udp_port()
-    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock, scripted=True)
+    core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock, scripted=True,
+                        unauthenticated=True)
     robot = ScriptedRobot(core, robot_port)
     try:
         yield core, robot, clock
@@ -97,7 +100,7 @@ def test_a_real_robot_gates_the_script_by_the_deadman(scripted_rig):
     assert period(core, robot, clock).xdot_ref == 0.0  # the flag is gone: gated at once
 
 
-def test_the_console_takes_no_scripted_runs(rig):
+def test_the_console_takes_no_scripted_runs(rig):  # noqa: F811 - the fixture imported above
     core, robot, clock = rig
     period(core, robot, clock, flags=SIM)
     core.apply(cm.RunScenario(None, "excite"), clock.now)
@@ -140,6 +143,7 @@ class StubCore:
         self.metrics_axis = None
         self.controller_name = "lqg"
         self.message = ""
+        self.refused = ""
 
         class Stats:
             stale = False
@@ -265,6 +269,7 @@ def test_scenario_against_the_emulator_process_exits_by_itself(tmp_path):
         stale = r.returncode == 1 and "stopped before its end (telemetry stale" in r.stdout
         if not (stale and attempt < tries - 1):
             break
+        retried(attempt + 1, tries - 1, "teleop's stale-link stop ended the script")
     assert r.returncode == 0, r.stdout + r.stderr
     assert "scripted run step-x done" in r.stdout and "rise_s" in r.stdout
     assert rows(out, "/real/xdot") > 2000

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import ipaddress
 import sys
+import time
 from dataclasses import dataclass
 
 from app import runtime
 from app.console.process import SessionProcess, SessionSpec
-from app.console.session import SessionConfig
 
 LOOPBACK = "127.0.0.1"
 
@@ -70,20 +70,21 @@ def start_console(spec: SessionSpec, host: str = LOOPBACK, port: int = 8080,
         No environment map and no shadows (fast on software rendering).
     on_compile : callable, optional
         Called with a message when the compiled simulator has to be built first (the first
-        start on a machine takes a minute).
+        start on a machine).
 
     Raises
     ------
     ValueError
         A recording that cannot be opened, a port that cannot be bound.
     """
+    from app.vendor import viser_private
+    viser_private.check()  # the deadman needs viser's internals: one line before anything starts
     if spec.record:
         from app.record.writer import check_recording_path
         check_recording_path(spec.record)  # a one-line error before anything starts
     if on_compile is not None:
-        from rada_model import compiled_cache_is_warm
-        if not compiled_cache_is_warm():
-            on_compile("compiling the simulator (first start on this machine: about a minute)")
+        if not runtime.compiled_cache_is_warm():
+            on_compile("compiling the simulator (the first start on this machine takes longer)")
     session = SessionProcess(spec)
     session.launch()  # its start-up (imports, the session) overlaps viser's import here
     try:
@@ -120,10 +121,12 @@ def start_console(spec: SessionSpec, host: str = LOOPBACK, port: int = 8080,
 
 
 def run_console(spec: SessionSpec, host: str, port: int, light: bool,
-                duration: float | None, banner) -> Console:
+                duration: float | None, banner, refused=None) -> Console:
     """Run a console until Ctrl-C, SIGTERM or the end of ``duration``; returns it stopped.
 
-    ``banner(console)`` gives the line printed once it is up.
+    ``banner(console)`` gives the line printed once it is up; ``refused(console)``, if given,
+    is asked every 0.1 s and a non-empty answer (why the session refused to go on) stops the
+    console too.
     """
     warning = host_warning(host)
     if warning:
@@ -137,7 +140,14 @@ def run_console(spec: SessionSpec, host: str, port: int, light: bool,
             if spec.record:
                 print(f"recording to {recording_banner(spec.record, spec.record_split)}",
                       flush=True)
-            stop.wait(duration)  # until a signal, or the end of --duration
+            if refused is None:
+                stop.wait(duration)  # until a signal, or the end of --duration
+            else:
+                end = None if duration is None else time.monotonic() + duration
+                while not refused(console):
+                    left = 0.1 if end is None else min(0.1, end - time.monotonic())
+                    if left <= 0 or stop.wait(left):
+                        break
         finally:
             console.close()
     return console
@@ -151,69 +161,3 @@ def recording_banner(record: str, split) -> str:
     from app.record.sets import part_path
     return (f"{part_path(record, 1)}, {part_path(record, 2)}, ... (a new file "
             f"{split.describe()})")
-
-
-def run_sim(args) -> int:
-    """The ``rada sim`` command."""
-    from app.plants import plant_choices, plant_profile
-    from rada_model.parameter_sets import parameter_set
-    weights = None
-    if getattr(args, "weights", None):  # LQG weights or PID gains (e.g. of `rada tune`)
-        from controllers import registry
-        from controllers.weights import read_toml
-        weights = read_toml(args.weights)
-        weights_for = "lqg" if "Q_x" in weights else "pid"
-        registry.build(weights_for, parameter_set(args.params), weights)  # one-line refusal
-    config = SessionConfig(controller=args.controller, rate=args.rate,
-                           deadman_required=args.deadman, noise=args.noise,
-                           seed=args.seed, weights=weights).validate()
-    params = parameter_set(args.params)
-    plants, plant = plant_choices(params, plant_profile(getattr(args, "profile", None)))
-    spec = SessionSpec("sim", params, config=config, record=args.record,
-                       record_split=args.record_split, plants=plants, plant=plant).validate()
-    run_console(spec, args.host, args.port, args.light, args.duration,
-                lambda c: f"RADA console (simulator, {args.controller}): {c.url}")
-    print("RADA console stopped", flush=True)
-    return 0
-
-
-def unkeyed_warning(telemetry_port: int) -> str:
-    """What ``rada hardware`` prints at start without a key file."""
-    return (f"WARNING: no --key-file: the robot link is not authenticated; any host that can "
-            f"reach the robot's command port can drive the robot, and any that can reach UDP "
-            f"port {telemetry_port} can feed this console telemetry (create a key with "
-            f"`rada keygen FILE` and give it to both ends with --key-file FILE)")
-
-
-def run_hardware(args) -> int:
-    """The ``rada hardware`` command."""
-    from app.link.sockets import parse_hostport
-    from app.link.keys import load_key
-    from app.plants import plant_profile
-    from rada_model.parameter_sets import parameter_set
-    robot = parse_hostport(args.robot)
-    key = load_key(args.key_file)  # a bad key file: one line, exit 2, before anything starts
-    shadow = plant_profile(getattr(args, "profile", None))  # the shadow's plant
-    spec = SessionSpec("hardware", parameter_set(args.params), record=args.record,
-                       record_split=args.record_split, telemetry_port=args.telemetry_port,
-                       robot=robot, key=key, mocap=args.mocap, mocap_body=args.mocap_body,
-                       plants={shadow.name: shadow} if shadow else None).validate()
-    if key is None:
-        print(unkeyed_warning(args.telemetry_port), file=sys.stderr, flush=True)
-    if getattr(args, "scenario", None):  # headless: no browser, exits when the script is done
-        from app.console.scripted import run_scripted
-        return run_scripted(spec, args.scenario)
-
-    def banner(c: Console) -> str:
-        auth = "authenticated" if key is not None else "NOT authenticated"
-        return (f"RADA console (hardware: telemetry on {LOOPBACK}:"
-                f"{c.session.info.get('telemetry_port')}, robot {robot[0]}:{robot[1]}, link "
-                f"{auth}): {c.url}")
-
-    console = run_console(spec, args.host, args.port, args.light, args.duration, banner)
-    f = console.session.final
-    reasons = ", ".join(f"{r} {n}" for r, n in f.get("dropped_by", {}).items())
-    print(f"RADA console stopped: {f.get('accepted', 0)} telemetry packets accepted, "
-          f"{f.get('dropped', 0)} dropped{f' ({reasons})' if reasons else ''}, "
-          f"{f.get('lost', 0)} lost, {f.get('packets_logged', 0)} logged", flush=True)
-    return 0

@@ -1,24 +1,20 @@
 """Where a sweep's chunks run: in this process (the default), or on a Dask cluster.
 
-A chunk is a range of robots of a sweep (``controllers.sweep.run_samples``); every robot
+A chunk is a range of robots of a sweep (``controllers.montecarlo.run_samples``); every robot
 depends only on the sweep's spec and its index, so both engines give the same rows, bit for
 bit, whatever the chunking (``tests/test_engine.py`` compares them on a real cluster).
 
-* :class:`LocalEngine`: the compiled batch over all cores of this machine, no extra service.
-  The batch kernel releases the GIL, so the next chunk simulates on a helper thread while this
-  one's metrics are computed.
-* :class:`DaskEngine`: an existing ``dask.distributed`` cluster (``--scheduler tcp://HOST:PORT``).
-  Each chunk (hundreds of rollouts) is one task (``app.dask_worker``, the code that runs on the
-  workers: the project must be installed there). A worker plugin, registered on every worker and
-  on any that joins later, sets the worker's numba threads (the host's cores shared among the
-  workers on it: ``NUMBA_NUM_THREADS`` before numba loads, ``numba.set_num_threads`` in each
-  task thread) and warms the compiled kernels on a thread of its own before the first task
-  runs. Within a worker one chunk simulates at a time (the kernel uses the worker's cores);
-  metrics of other chunks go on meanwhile. A worker that dies costs its chunk a retry on another
-  (Dask reschedules the tasks of a lost worker); a task that raises is retried twice.
+* :class:`LocalEngine`: the compiled batch over all cores of this machine, no extra service; the
+  next chunk simulates on a helper thread (the kernel releases the GIL) while this one's metrics
+  are computed.
+* :class:`DaskEngine`: an existing ``dask.distributed`` cluster (``--scheduler tcp://HOST:PORT``),
+  one task per chunk (``app.studies.dask_worker`` runs on the workers: the project must be
+  installed there). A worker plugin sets each worker's numba threads (its host's cores shared
+  among the workers there) and warms the kernels before the first task; a lost worker costs its
+  chunk a retry elsewhere, a task that raises is retried twice.
 
-:func:`run_chunks` drives either with a progress bar on the terminal (``tqdm``, on stderr, only
-when it is a terminal) and stops on Ctrl-C, keeping the chunks finished.
+:func:`run_chunks` drives either with a progress bar on a terminal and stops on Ctrl-C, keeping
+the chunks finished.
 """
 
 from __future__ import annotations
@@ -31,11 +27,11 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
-from controllers import sweep as sw
+from controllers import montecarlo as mc
 
 CONNECT_TIMEOUT_S = 3.0
-"""How long to try to reach a scheduler: with the command's start-up (about 3 s here, most of
-it importing the numerics) the whole failure stays under 10 s."""
+"""How long to try to reach a scheduler [s]: with the command's start-up (mostly importing the
+numerics) the whole failure stays under 10 s."""
 WORKER_WAIT_S = 10.0
 TASK_RETRIES = 2
 LOCAL_CHUNK = 50
@@ -105,7 +101,7 @@ def run_chunks(engine, spec, chunks: list[range], progress: bool | None = None,
         run.interrupted = True
     except ValueError:
         raise
-    except Exception as e:  # a chunk failed for good (its retries spent, a lost cluster)
+    except Exception as e:  # noqa: BLE001 - a chunk failed for good (retries spent, cluster lost)
         run.error = f"{type(e).__name__}: {' '.join(str(e).split())}"
     finally:
         close = getattr(it, "close", None)
@@ -133,12 +129,12 @@ class LocalEngine:
         ctrl = spec.build()
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rada-sweep")
         try:
-            pending = pool.submit(sw.simulate, spec, chunks[0], ctrl)
+            pending = pool.submit(mc.simulate, spec, chunks[0], ctrl)
             for i in range(len(chunks)):
                 sim = pending.result()
                 if i + 1 < len(chunks):
-                    pending = pool.submit(sw.simulate, spec, chunks[i + 1], ctrl)
-                yield sw.measure(spec, sim)
+                    pending = pool.submit(mc.simulate, spec, chunks[i + 1], ctrl)
+                yield mc.measure(spec, sim)
         finally:
             pool.shutdown(wait=False, cancel_futures=True)
 
@@ -177,16 +173,16 @@ class DaskEngine:
         self.address = address
         try:
             self.client = Client(address, timeout=connect_timeout, set_as_default=False)
-        except Exception as e:  # OSError, TimeoutError, a malformed address
+        except Exception as e:  # noqa: BLE001 - OSError, TimeoutError, a malformed address
             reason = " ".join(str(e).split()) or type(e).__name__
             raise ValueError(f"cannot reach the Dask scheduler at {address}: {reason}") from None
         try:
             self.client.wait_for_workers(min_workers, timeout=worker_wait)
-        except Exception:
+        except Exception:  # noqa: BLE001 - a TimeoutError, or the scheduler gone meanwhile
             self.client.close()
             raise ValueError(f"the Dask scheduler at {address} has fewer than {min_workers} "
                              f"worker(s) (waited {worker_wait:g} s)") from None
-        from app import dask_worker
+        from app.studies import dask_worker
         self.threads = self._threads_per_host()
         self.client.register_plugin(dask_worker.WarmPlugin(self.threads),
                                     name=dask_worker.WarmPlugin.name)
@@ -194,7 +190,7 @@ class DaskEngine:
     def _threads_per_host(self) -> dict[str, int]:
         workers = self.client.scheduler_info(n_workers=-1)["workers"]
         cpus = self.client.run(os.cpu_count)
-        from app.dask_worker import host_of
+        from app.studies.dask_worker import host_of
         per_host: dict[str, list[str]] = {}
         for addr in workers:
             per_host.setdefault(host_of(addr), []).append(addr)
@@ -202,15 +198,15 @@ class DaskEngine:
                 for h, addrs in per_host.items()}
 
     def workers(self) -> dict:
-        """Each worker's ``app.dask_worker.worker_state``, by address."""
-        from app.dask_worker import worker_state
+        """Each worker's ``app.studies.dask_worker.worker_state``, by address."""
+        from app.studies.dask_worker import worker_state
         return self.client.run(worker_state)
 
     def map(self, spec, chunks: Iterable[range]) -> Iterator[list[dict]]:
         """Yield each chunk's rows as it finishes (any order)."""
         from distributed import as_completed
 
-        from app.dask_worker import sweep_task
+        from app.studies.dask_worker import sweep_task
         token = uuid.uuid4().hex[:8]
         futures = [self.client.submit(sweep_task, spec, list(c), key=f"rada-sweep-{token}-{i}",
                                       retries=TASK_RETRIES, pure=False)
