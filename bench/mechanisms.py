@@ -48,6 +48,9 @@ CANDIDATES = {
 }
 """Each candidate: the free strength and its physically defensible range (``docs/profiles.md``
 says why), ``None`` for the start alone, ``"span"`` for the velocity span (searched)."""
+WEAK_HIGH = ("wheel_slew", "wheel_traction", "mast_flex_hz")
+"""Mechanisms weakest at the top of their range (a fast slew, a firm grip, a stiff mast): a
+fit starts there, at the model nearest the thesis's; the lags start at their smallest."""
 SPANS = (1, 2, 4)
 DELAYS = (0, 1, 2)
 """The camera delays searched (the start's, 1, and either side)."""
@@ -74,7 +77,11 @@ def run(name, spec, targets, design, start, ideal, fit_kw):
         best["better_than_ideal"] = best["error"] < best["ideal_error"]
         return best
     if spec is not None:
-        free.append(spec)
+        name, lo, hi = spec
+        free.append((name, lo, hi))
+        if name in WEAK_HIGH or getattr(start.params, name) == 0.0:  # start at its weakest
+            weak = hi if name in WEAK_HIGH else lo
+            start = start.replace(params=start.params.replace(**{name: weak}))
     return cross_predict(targets, design, start, ideal, free, **fit_kw)
 
 

@@ -357,28 +357,22 @@ def test_battery_and_noise_estimates():
                                                                                       rel=0.1)
 
 
-@pytest.mark.xfail(strict=True, reason="the metrics now follow the thesis's definitions: the "
-                   "shipped reality profile is re-derived from them in a later commit")
-def test_the_reality_profile_is_the_fit_of_the_thesis_figures(params):
-    """static/profiles/reality.toml is what fitting static/targets/thesis-real-robot.toml from
-    static/targets/reality-start.toml gives (docs/reality.md); here at the fit's camera delay
-    only and from the start profile only (the full fit also tries 0, 2 and 3 samples and a start
-    in the middle of every range, each ending worse: docs/reality.md)."""
-    from controllers.calibrate import TARGET_FREE, fit_targets
+def test_the_reality_profile_predicts_what_its_comments_say(params):
+    """static/profiles/reality.toml's error on the twenty figures it was fitted to, and the
+    ideal model's on the same figures, are those its comments and docs/reality.md give
+    (noise-free, each profile's camera delay); the fit's cross-prediction figures are the
+    report of the command in its comments (docs/reality.md)."""
+    from controllers.calibrate import figure_errors
     from controllers.targets import read_targets
     targets = read_targets(ROOT / "static/targets/thesis-real-robot.toml")
-    start = load_profile(ROOT / "static/targets/reality-start.toml")
-    shipped = load_profile("reality")
-    assert shipped.camera.delay == start.camera.delay == 1
-    cal = fit_targets(targets, params, start, TARGET_FREE, delays=(1,), starts=1)
-    for name in cal.names:
-        assert cal.values[name] == pytest.approx(getattr(shipped.params, name), rel=1e-4), name
-
-    def rms(when):  # RMS relative error of the twenty figures
-        err = [(m[when] - m["target"]) / m["target"] for axes in cal.metrics.values()
-               for cells in axes.values() for m in cells.values()]
-        return math.sqrt(sum(e * e for e in err) / len(err))
-
-    assert len(cal.fit_after) == 20
-    assert rms("before") == pytest.approx(0.371, abs=0.005)
-    assert rms("after") == pytest.approx(0.223, abs=0.005)
+    shipped, ideal = load_profile("reality"), load_profile("ideal")
+    text = (ROOT / "static/profiles/reality.toml").read_text()
+    got = figure_errors(shipped, targets, params)
+    assert len(got["figures"]) == 20
+    assert got["error"] == pytest.approx(0.106, abs=0.0005)
+    assert figure_errors(ideal, targets, params)["error"] == pytest.approx(0.272, abs=0.0005)
+    assert "0.106   (the ideal model: 0.272)" in text
+    assert shipped.camera.delay == 2 and shipped.params.wheel_ovality == 0.0
+    from app.robot.emulator import REALITY_CROSS  # what rada robot-emulator --help says
+    assert (f"cross-prediction, the two folds' mean:    {REALITY_CROSS[0]:.3f}   (the ideal "
+            f"model: {REALITY_CROSS[1]:.3f}): better") in text

@@ -5,9 +5,10 @@
 (the project's one closed loop, :class:`controllers.closed_loop.ClosedLoop`), taking the
 console's commands and sending telemetry exactly as ``docs/telemetry.md`` describes the robot;
 the console can tell it from the robot only by :attr:`app.link.protocol.Flag.SIMULATED`. The
-plant is a profile (``docs/profiles.md``): ``reality`` (the default: the real robot as calibrated
-to the thesis's step tests, its camera and sagging batteries, ``docs/reality.md``) or ``ideal``
-(the thesis's model), or a profile file. The onboard controller is always designed on the
+plant is a profile (``docs/profiles.md``): ``reality`` (the default: the model fitted to the
+thesis's real-robot step tests, chosen because it predicts the figures of a controller it was
+not fitted on better than the ideal model does, with its camera and sagging batteries,
+``docs/reality.md``) or ``ideal`` (the thesis's model), or a profile file. The onboard controller is always designed on the
 nominal model, as the robot's code was. :class:`EmulatedRobot` is the onboard loop without
 sockets or clocks (the robot-side deadman rules are in its docstring); :class:`RobotEmulator`
 puts it on the sockets and the wall clock. With ``--key-file`` only authenticated, fresh
@@ -51,6 +52,9 @@ from rada_model.simulator import compile_kernels
 
 PROFILES = PROFILE_NAMES
 """The emulator's built-in profiles (``reality`` is the default); any profile file works too."""
+REALITY_CROSS = (0.212, 0.272)
+"""The reality profile's cross-prediction error and the ideal model's on the same figures (its
+comments, ``docs/reality.md``; ``tests/test_calibrate.py`` holds them to the profile's)."""
 EMULATOR_CONTROLLERS = registry.names("onboard")
 """The onboard controllers the emulator can fly (the registry's ``onboard`` role)."""
 VELOCITY_LIMIT = 0.5
@@ -577,7 +581,8 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
     listen_port
         UDP port for the commands (0 picks a free one, see ``RobotEmulator.listen_port``).
     profile
-        ``'reality'`` (the real robot's deviations) or ``'ideal'`` (the thesis's model).
+        ``'reality'`` (the model fitted to the real robot's figures) or ``'ideal'`` (the thesis's
+        model).
     seed
         Seeds the camera noise and the battery readings.
     duration
@@ -663,9 +668,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         help="UDP port to receive commands on, on 127.0.0.1 (HOST:PORT binds "
                              "another interface; 0 picks a free port)")
     parser.add_argument("--profile", default="reality", metavar="NAME|FILE.toml",
-                        help="the robot's plant: reality (the real robot, calibrated to the "
-                             "thesis's step tests), ideal (the thesis's model) or a profile "
-                             "file (docs/profiles.md); default reality")
+                        help="the robot's plant: reality (the model fitted to the thesis's "
+                             "real-robot step tests; fitted on one controller's figures it "
+                             "predicts the other's with a mean relative error of "
+                             f"{REALITY_CROSS[0]:.2f}, the ideal model {REALITY_CROSS[1]:.2f}: "
+                             "docs/reality.md), ideal (the thesis's model) or a profile file "
+                             "(docs/profiles.md); default reality")
     parser.add_argument("--seed", default="0", metavar="N",
                         help="seed of the noise (default 0)")
     parser.add_argument("--duration", default=None, metavar="S",
