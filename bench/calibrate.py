@@ -16,7 +16,8 @@ offsets' largest error [mm] (goal: within 1.5 mm); the delay found; each fit's s
 their cost in rollouts of the same log (the anchor, run in the same process: a figure that
 does not depend on how loaded the machine is).
 
-    python bench/calibrate.py [--robots 20] [--controller lqg] [--quick] [--json] [--save F]
+    python bench/calibrate.py [--robots 20] [--first 0] [--controller lqg] [--quick] [--json]
+                              [--save F]
 """
 
 from __future__ import annotations
@@ -66,6 +67,8 @@ def truth(seed: int):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robots", type=int, default=20, help="hidden robots (default 20)")
+    ap.add_argument("--first", type=int, default=0,
+                    help="the first robot's seed (default 0): a share of the robots per process")
     ap.add_argument("--controller", default="lqg", help="the robot's controller (default lqg)")
     ap.add_argument("--quick", action="store_true",
                     help="two robots, for a smoke test (no statistics)")
@@ -89,7 +92,7 @@ def main() -> int:
     names = [n for n in DEFAULT_FREE if n != "delay"]
     simulate_run(start, design, args.controller, refs[:100])  # compile before any clock
     rows = []
-    for seed in range(robots):
+    for seed in range(args.first, args.first + robots):
         profile, values, delay = truth(seed)
         t0 = time.perf_counter()
         run, U = simulate_run(profile, design, args.controller, refs, seed=seed)

@@ -258,6 +258,22 @@ def test_telemetry_rate_flags_and_values():
         assert all(math.isfinite(v) for v in p.as_dict().values())
 
 
+def _profile_yaw(profile: str) -> float:
+    """The mean yaw 2.5-3.9 s after the references (yaw 0.2 rad, 0.3 m/s along x) are set,
+    flown in-process by the emulator's plant and onboard controller (no sockets, no clock)."""
+    robot = EmulatedRobot(profile, "lqg", 0)
+    ys = [robot.loop.step(np.array([0.0, 0.0, 0.2, 0.3, 0.0])).y[Output.PSI]
+          for _ in range(390)]
+    return float(np.mean(ys[250:]))
+
+
+def test_the_profiles_yaw_overshoot_while_moving():
+    """What the tracking test below compares the emulator with: the yaw loop overshoots the
+    0.2 rad reference while the cart moves, on the ideal plant and more on the reality one."""
+    ideal, real = _profile_yaw("ideal"), _profile_yaw("reality")
+    assert 0.2 < ideal < 0.26 and ideal < real < 0.3
+
+
 @pytest.mark.realtime
 def test_velocity_tracking_then_heartbeat_loss_holds_heading():
     with emulator_rig(profile="reality") as rig:
@@ -274,8 +290,10 @@ def test_velocity_tracking_then_heartbeat_loss_holds_heading():
     assert len(late) > 100
     assert abs(np.mean([p.y[Output.XDOT] for p in late]) - 0.3) < 0.03
     assert abs(np.mean([p.y[Output.YDOT] for p in late])) < 0.03
-    # the yaw loop is slow and overshoots while the cart moves (ideal profile too)
-    assert abs(np.mean([p.y[Output.PSI] for p in late]) - 0.2) < 0.08
+    # the yaw loop is slow and overshoots while the cart moves (ideal profile too): as far as
+    # the profile's own closed loop, run in-process, overshoots
+    moving = _profile_yaw("reality")
+    assert abs(np.mean([p.y[Output.PSI] for p in late]) - moving) < 0.03
     # heartbeat loss, on the emulator's clock: the last command arrived after pk[i - 1]
     last = seqs[-1]
     i = next(k for k, p in enumerate(pk) if p.last_command_seq == last)
@@ -287,7 +305,8 @@ def test_velocity_tracking_then_heartbeat_loss_holds_heading():
     for p in lost:
         assert Flag.HEARTBEAT_LOST in p.flags
         np.testing.assert_array_equal(p.refs, [0, 0, 0.2, 0, 0])  # heading held at 0.2
-    assert abs(lost[-1].y[Output.PSI] - 0.2) < 0.08  # the robot keeps its heading
+    # the robot keeps its heading: no further from it than its overshoot while moving
+    assert abs(lost[-1].y[Output.PSI] - 0.2) < abs(moving - 0.2) + 0.03
 
 
 @pytest.mark.realtime

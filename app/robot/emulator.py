@@ -8,12 +8,13 @@ the console can tell it from the robot only by :attr:`app.link.protocol.Flag.SIM
 plant is a profile (``docs/profiles.md``): ``reality`` (the default: the model fitted to the
 thesis's real-robot step tests, chosen because it predicts the figures of a controller it was
 not fitted on better than the ideal model does, with its camera and sagging batteries,
-``docs/reality.md``) or ``ideal`` (the thesis's model), or a profile file. The onboard controller is always designed on the
-nominal model, as the robot's code was. :class:`EmulatedRobot` is the onboard loop without
-sockets or clocks (the robot-side deadman rules are in its docstring); :class:`RobotEmulator`
-puts it on the sockets and the wall clock. With ``--key-file`` only authenticated, fresh
-commands are accepted and the telemetry is tagged; ``--loss``, ``--latency`` and ``--jitter``
-put a seeded lossy network (:mod:`app.link.impair`) on both directions.
+``docs/reality.md``) or ``ideal`` (the thesis's model), or a profile file. The onboard
+controller is always designed on the nominal model, as the robot's code was.
+:class:`EmulatedRobot` is the onboard loop without sockets or clocks (the robot-side deadman
+rules are in its docstring); :class:`RobotEmulator` puts it on the sockets and the wall clock.
+With ``--key-file`` only authenticated, fresh commands are accepted and the telemetry is
+tagged; ``--loss``, ``--latency`` and ``--jitter`` put a seeded lossy network
+(:mod:`app.link.impair`) on both directions.
 """
 
 from __future__ import annotations
