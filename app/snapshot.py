@@ -143,3 +143,11 @@ class Snapshot:
     """Hardware mode: why the console refused the robot and stopped commanding it (an
     unauthenticated link to a robot that is not simulated), '' otherwise; ``rada hardware``
     then exits 2 with this line."""
+    script: object | None = None
+    """The step test's (or scripted run's) state: ``app.console.teleop.ScriptStatus`` (waiting,
+    running with its progress, done, or aborted and why), ``None`` before any."""
+    input_source: str = ""
+    """'keyboard' or 'gamepad' while the driver's keys or sticks command the velocities, ''
+    otherwise."""
+    input_pad: str = ""
+    """The name of the driver's gamepad ('' without one)."""

@@ -40,11 +40,14 @@ def frame_rate_cap(fps: float) -> str:
 
 
 def open_console(browser, url: str, width: int = 1400, height: int = 900,
-                 timeout_s: float = 30.0):
+                 timeout_s: float = 30.0, init_scripts: tuple[str, ...] = ()):
     """A page of the console at ``url``, loaded and taken as a client: drawing at most
-    :data:`PAGE_FRAME_RATE` frames per second, its 3D view at :data:`PAGE_CANVAS_SCALE`."""
+    :data:`PAGE_FRAME_RATE` frames per second, its 3D view at :data:`PAGE_CANVAS_SCALE`;
+    ``init_scripts`` run before the page's own (a test's stand-ins)."""
     page = browser.new_page(viewport={"width": width, "height": height})
     page.add_init_script(frame_rate_cap(PAGE_FRAME_RATE))
+    for script in init_scripts:
+        page.add_init_script(script)
     page.goto(f"{url}?fixedDpr={PAGE_CANVAS_SCALE}", timeout=timeout_s * 1000)
     wait_loaded(page, timeout_s)
     wait_connected(page, timeout_s)
@@ -61,11 +64,12 @@ def wait_loaded(page, timeout_s: float) -> None:
 
 
 def wait_connected(page, timeout_s: float) -> None:
-    """Until the console has taken the page as a client: its "You are client N" line and the
-    deadman's release script (``app.console.release``), both sent when the client connects."""
+    """Until the console has taken the page as a client: its "You are client N" line, the
+    deadman's release script (``app.console.release``) and the input script
+    (``app.console.inputs``), all sent when the client connects."""
     page.get_by_text("You are client").first.wait_for(timeout=timeout_s * 1000)
-    page.wait_for_function("() => window.__radaRelease !== undefined",
-                           timeout=timeout_s * 1000)
+    page.wait_for_function("() => window.__radaRelease !== undefined"
+                           " && window.__radaInput !== undefined", timeout=timeout_s * 1000)
 
 
 def chromium_pids() -> set[int]:
