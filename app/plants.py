@@ -16,9 +16,10 @@ from rada_model.parameters import Params
 from rada_model.profiles import PROFILE_NAMES, Profile, load_profile, profile_of_params
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig
 
-PROFILE_HELP = ("the simulated plant: ideal (the thesis's model), reality (the real robot, "
-                "calibrated to the thesis's step tests, docs/reality.md) or a profile "
-                "FILE.toml (docs/profiles.md); the controller is still designed on --params")
+PROFILE_HELP = ("the simulated plant: ideal (the thesis's model), reality (the model fitted to "
+                "the thesis's real-robot step tests, judged by what it predicts: "
+                "docs/reality.md) or a profile FILE.toml (docs/profiles.md); the controller "
+                "is still designed on --params")
 
 
 def add_profile_argument(parser: argparse.ArgumentParser, help: str = PROFILE_HELP,

@@ -3,7 +3,7 @@
 A profile is the true plant (a named parameter set with overrides), its camera (noise and delay)
 and its batteries (voltages at the start, how fast they sag, how noisily they are reported).
 ``static/profiles/ideal.toml`` (the thesis's model itself) and ``static/profiles/reality.toml``
-(the real robot, calibrated to the thesis's real-robot step tests: ``docs/reality.md``) are the
+(the model fitted to the thesis's real-robot step tests: ``docs/reality.md``) are the
 built-in ones; every command that simulates a plant takes ``--profile NAME|FILE.toml``. The
 format is ``docs/profiles.md`` (and :class:`Profile`'s docstring). Every table and key is
 optional; anything else is refused with a ``ValueError`` of one line that names the file and the
