@@ -10,6 +10,7 @@ before profiles existed).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 from rada_model.parameters import Params
 from rada_model.profiles import PROFILE_NAMES, Profile, load_profile, profile_of_params
@@ -42,8 +43,53 @@ def scenario_camera(profile: Profile | None, noise: bool) -> CameraConfig:
     the typical noise where the profile (or the ideal camera without one) has none."""
     cam = profile.camera if profile is not None else CameraConfig()
     if noise and not any(cam.noise_std):
-        cam = CameraConfig(noise_std=CAMERA_NOISE_TYPICAL, delay=cam.delay)
+        cam = dataclasses.replace(cam, noise_std=CAMERA_NOISE_TYPICAL)
     return cam
+
+
+def add_camera_link_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--camera-loss P`` and ``--camera-burst L`` (the camera link's packet loss,
+    ``rada_model.camera_link``; they override a profile's ``[camera]`` loss and burst)."""
+    parser.add_argument("--camera-loss", type=_loss, metavar="P",
+                        help="probability in [0, 1) that a camera packet is lost (the LQG's "
+                             "estimator predicts, the PID set holds the last measurement)")
+    parser.add_argument("--camera-burst", type=_burst, metavar="L",
+                        help="mean length of a burst of lost packets [periods] >= 1 "
+                             "(Gilbert-Elliott channel); default: independent losses")
+
+
+def _float(text: str, what: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what}, got {text!r}") from None
+
+
+def _loss(text: str) -> float:
+    from rada_model.camera_link import check_link
+    try:
+        return check_link(_float(text, "loss must be a probability in [0, 1)"), None)[0]
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("camera ")) from None
+
+
+def _burst(text: str) -> float:
+    from rada_model.camera_link import check_link
+    try:
+        return check_link(0.0, _float(text, "burst must be a mean burst length >= 1 "
+                                           "period"))[1]
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("camera ")) from None
+
+
+def with_camera_link(camera: CameraConfig, args: argparse.Namespace) -> CameraConfig:
+    """``camera`` with ``--camera-loss`` and ``--camera-burst`` where given (checked)."""
+    loss, burst = getattr(args, "camera_loss", None), getattr(args, "camera_burst", None)
+    if loss is None and burst is None:
+        return camera
+    camera = dataclasses.replace(camera, loss=camera.loss if loss is None else loss,
+                                 burst=camera.burst if burst is None else burst)
+    return camera.validate()
 
 
 def plant_choices(design: Params, profile: Profile | None) -> tuple[dict[str, Profile], str]:

@@ -118,6 +118,8 @@ class Snapshot:
     rate: float = 1.0
     noise: bool = False
     ovality: bool = False
+    camera_loss: float = 0.0
+    """The simulated camera link's packet loss rate (0 .. 1)."""
     design_errors: dict | None = None
     """Reason of the last refused design per controller ('lqg', 'pid'), if any."""
     design_info: dict | None = None

@@ -113,6 +113,30 @@ class ClosedLoop:
         self.motors = controller.mixer(self.U, plant.y, np.zeros(5))
         self.batteries = np.array([plant.params.V_quad, plant.params.V_bat])
         self.prev_y = plant.y
+        self._link = None  # the camera link's LossChannel, made when the camera loses packets
+        self._link_key = (0.0, None)
+        self._last_y = np.zeros(5)
+        self.lost = False
+        """Whether the last period's camera packet was lost."""
+
+    def _received(self, y: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What the controller gets this period: ``y``, or in a lost period the substitute of
+        ``controllers.camera_loss`` (the camera link of the plant's camera and seed, stream 0:
+        the compiled :func:`rollout` of the same seed loses the same periods)."""
+        cam = getattr(self.plant, "camera", None)  # a replayed plant has none: nothing lost
+        key = (cam.loss, cam.burst) if cam is not None else (0.0, None)
+        if key != self._link_key:
+            from rada_model.camera_link import LossChannel
+            self._link_key = key
+            self._link = (LossChannel(cam.loss, cam.burst, self.plant.seed) if key[0] else
+                          None)
+        self.lost = self._link is not None and self._link.lost()
+        if not self.lost:
+            self._last_y = y
+            return y, refs
+        from controllers.camera_loss import substitute, substitution
+        H, hold = substitution(self.controller)
+        return substitute(H, hold, self.z, self._last_y, refs)
 
     @property
     def t(self) -> float:
@@ -145,11 +169,12 @@ class ClosedLoop:
         y = plant.y
         if self.ok:
             ctrl = self.controller
-            self.z, U = ctrl.step(self.z, refs, y)
+            y_in, r_in = self._received(y, refs)
+            self.z, U = ctrl.step(self.z, r_in, y_in)
             if ctrl.feedforward is not None:
                 U = U + ctrl.feedforward(refs)
             self.U = U
-            self.motors = ctrl.mixer(U, y, refs)
+            self.motors = ctrl.mixer(U, y_in, refs)
         else:  # the mast fell: motors stopped
             self.U = np.zeros(5)
             self.motors = np.zeros(8)
@@ -223,6 +248,12 @@ class LinearController:
     D: np.ndarray
     mixer: Mixer
     feedforward: object = None
+    loss_H: np.ndarray | None = None
+    """(5, n) prediction of each output from the state in a lost period
+    (``controllers.camera_loss``); ``None``: every output holds."""
+    loss_hold: np.ndarray | None = None
+    """(5,) per output in a lost period: 1 holds the last received measurement, 0 takes the
+    prediction, 2 the prediction for the measurement and the reference (``camera_loss``)."""
 
     @classmethod
     def of(cls, controller) -> LinearController:
@@ -230,8 +261,18 @@ class LinearController:
         exact at yaw 0, where its robot-frame velocity loops need no rotation)."""
         if isinstance(controller, cls):
             return controller
+        from controllers.camera_loss import substitution
         A, B, C, D = controller.state_space()
-        return cls(A, B, C, D, controller.mixer, controller.feedforward)
+        return cls(A, B, C, D, controller.mixer, controller.feedforward,
+                   *substitution(controller))
+
+    def loss_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(H, hold) of a lost period as the compiled loop takes them (hold as uint8)."""
+        n = self.A.shape[0]
+        H = np.zeros((5, n)) if self.loss_H is None else self.loss_H
+        hold = np.ones(5) if self.loss_hold is None else self.loss_hold
+        return (np.ascontiguousarray(H, dtype=float),
+                np.ascontiguousarray(np.asarray(hold, dtype=np.uint8)))
 
     def arrays(self):
         return tuple(np.ascontiguousarray(m, dtype=float) for m in (self.A, self.B, self.C, self.D))
@@ -266,14 +307,18 @@ def _mix_into(Uc, psi, yaw_mixing, u_nom, offset, rx, ry, a):
 
 @njit(cache=True)
 def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, nsub, method,
-                 noise_std, rng, delay, fall_limit, out_y, out_u, out_s):
+                 noise_std, rng, delay, fall_limit, out_y, out_u, out_s, lost, LH, hold):
     """Run ``refs.shape[0]`` periods in place; returns (periods done, status code).
 
     ``MT`` is the controller ``[[A, B], [C, D]]`` transposed (``LinearController.stacked_T``):
     one pass over its rows, each a contiguous vector of x_c+ and U coefficients, does the whole
     update (and vectorises). ``bat`` is (1 or periods, 2): the batteries of every period. The
     camera noise (standard deviations ``noise_std``) is drawn from the stream state ``rng``
-    (``rada_model.noise``) as the periods go. After a fall the motors stop (zero commands)."""
+    (``rada_model.noise``) as the periods go. After a fall the motors stop (zero commands).
+    ``lost`` is (periods,) uint8, 1 where the camera's packet is lost, or empty (none lost): a
+    lost period's controller input is ``LH x_c`` (``hold`` 0; 2: the reference too) or the last
+    received measurement (``hold`` 1), ``controllers.camera_loss``; the recorded ``out_y``
+    stays the camera's sample."""
     n_steps = refs.shape[0]
     nc = xc.shape[0]
     nz_ = MT.shape[0]  # nc + 10 inputs (r, y)
@@ -289,6 +334,8 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
     rec_s = out_s.shape[0] == n_steps
     per_period_bat = bat.shape[0] > 1
     noise = np.zeros(N_CAM)
+    n_lost = lost.shape[0]
+    y_last = np.zeros(5)
     rng = nz.scaled_normals(rng, noise_std, noise)
     camera_sample(s, noise, cam, buf, y)
     for k in range(n_steps):
@@ -298,6 +345,21 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
         for i in range(5):
             z[nc + i] = refs[k, i]
             z[nc + 5 + i] = y[i]
+        if n_lost > 0:
+            if lost[k]:
+                for i in range(5):
+                    if hold[i] == 1:
+                        z[nc + 5 + i] = y_last[i]
+                    else:
+                        v = 0.0
+                        for j in range(nc):
+                            v += LH[i, j] * xc[j]
+                        z[nc + 5 + i] = v
+                        if hold[i] == 2:  # the integrator of e = r - y stands still
+                            z[nc + i] = v
+            else:
+                for i in range(5):
+                    y_last[i] = y[i]
         for i in range(no):
             acc[i] = 0.0
         for j in range(nz_):
@@ -315,8 +377,8 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
         kb = k if per_period_bat else 0
         a[Actuator.V_QUAD] = bat[kb, 0]
         a[Actuator.V_BAT] = bat[kb, 1]
-        _mix_into(Uc, y[Output.PSI], yaw_mixing, u_nom, offset, refs[k, Output.XDOT],
-                  refs[k, Output.YDOT], a)
+        _mix_into(Uc, z[nc + 5 + Output.PSI], yaw_mixing, u_nom, offset,
+                  refs[k, Output.XDOT], refs[k, Output.YDOT], a)
         dyn.advance(s, a, pk, k * dt, dt, nsub, method, work)
         code = plant_status(s, fall_limit)
         if code != OK:
@@ -328,12 +390,14 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
 
 @njit(cache=True, parallel=True, nogil=True)
 def _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF, yaw_mixing, u_nom, offset, BAT, dt, nsub,
-                       method, NOISE, RNG0, DELAY, fall_limit, out_y, out_u, done, status):
+                       method, NOISE, RNG0, DELAY, fall_limit, out_y, out_u, done, status,
+                       LOST, LH, hold):
     """Rollout ``r`` runs plant ``PK[r]`` from ``S0[r]`` with batteries ``BAT[r]``, camera
     noise ``NOISE[r]`` drawn from the stream state ``RNG0[r]`` and camera delay ``DELAY[r]``.
     ``MT``, ``REFS`` and ``UFF`` hold one controller, reference and feedforward sequence for
     all rollouts (first axis 1) or one per rollout. Releases the GIL (a caller's thread can
-    compute metrics of the previous batch meanwhile)."""
+    compute metrics of the previous batch meanwhile). ``LOST`` (N, periods or 0): each
+    rollout's lost camera packets (``_closed_loop``)."""
     n = S0.shape[0]
     dummy = np.zeros((0, S0.shape[1]))
     per_ctrl = MT.shape[0] > 1
@@ -346,7 +410,7 @@ def _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF, yaw_mixing, u_nom, offset, BA
         uff = UFF[r] if per_ref else UFF[0]
         k, code = _closed_loop(s, PK[r], mt, xc, refs, uff, yaw_mixing, u_nom, offset, BAT[r],
                                dt, nsub, method, NOISE[r], RNG0[r], DELAY[r], fall_limit,
-                               out_y[r], out_u[r], dummy)
+                               out_y[r], out_u[r], dummy, LOST[r], LH, hold)
         S0[r, :] = s
         done[r] = k
         status[r] = code
@@ -458,7 +522,8 @@ def rollout(params: Params, controller, refs: np.ndarray, state0: np.ndarray | N
                            lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset,
                            bat, config.dt, config.substeps, dyn.method_code(config.integrator),
                            np.asarray(camera.noise_std, dtype=float), rng, camera.delay,
-                           config.fall_limit, out_y, out_u, out_s)
+                           config.fall_limit, out_y, out_u, out_s,
+                           _loss_masks([camera], [seed], [stream], n)[0], *lc.loss_arrays())
     return Rollout(t=np.arange(k) * config.dt, y=out_y[:k], u=out_u[:k],
                    states=out_s[:k] if record_states else None, status=STATUS[code], periods=k)
 
@@ -493,14 +558,30 @@ def _batch_refs(lc: LinearController, refs, N: int) -> tuple[np.ndarray, np.ndar
     return R, np.ascontiguousarray(np.stack([lc.feedforward_of(a) for a in R]))
 
 
-def _batch_rng(seed, streams, N: int) -> np.ndarray:
-    """The (N,) noise stream states: stream ``streams[r]`` (default ``r``) of ``seed`` (one
-    seed for all or one per rollout)."""
+def _batch_seeds(seed, streams, N: int) -> tuple[list, list]:
+    """The (N,) seeds and stream indices of a batch's rollouts."""
     seeds = ([seed] * N if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)
              else list(seed))
     idx = list(range(N)) if streams is None else list(streams)
     if len(seeds) != N or len(idx) != N:
         raise ValueError(f"need one seed (or {N}) and {N} stream indices for {N} rollouts")
+    return seeds, idx
+
+
+def _loss_masks(cams, seeds, idx, n_steps: int) -> np.ndarray:
+    """(N, periods) lost camera packets of each rollout (``rada_model.camera_link``, the
+    rollout's seed and stream), or (N, 0) when no camera loses any."""
+    from rada_model.camera_link import loss_mask
+    if not any(c.loss > 0 for c in cams):
+        return np.zeros((len(cams), 0), dtype=np.uint8)
+    return np.stack([loss_mask(c.loss, c.burst, int(s), int(i), n_steps)
+                     for c, s, i in zip(cams, seeds, idx, strict=True)])
+
+
+def _batch_rng(seed, streams, N: int) -> np.ndarray:
+    """The (N,) noise stream states: stream ``streams[r]`` (default ``r``) of ``seed`` (one
+    seed for all or one per rollout)."""
+    seeds, idx = _batch_seeds(seed, streams, N)
     return np.array([nz.stream_state(int(s), int(i)) for s, i in zip(seeds, idx, strict=False)],
                     dtype=np.uint64)
 
@@ -566,6 +647,8 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
     noise, delay = _per_rollout_cameras(camera, N)
     bat = _batteries(batteries, plist, n_steps)
     rng0 = _batch_rng(seed, streams, N)
+    lost = _loss_masks([camera] * N if isinstance(camera, CameraConfig) else list(camera),
+                       *_batch_seeds(seed, streams, N), n_steps)
     out_y = np.zeros((N, n_steps, 5))
     out_u = np.zeros((N, n_steps, 5))
     done = np.zeros(N, dtype=np.int64)
@@ -573,7 +656,8 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
     _closed_loop_batch(S0, PK, MT, np.zeros((N, lc.A.shape[0])), REFS, UFF,
                        lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset, bat,
                        config.dt, config.substeps, dyn.method_code(config.integrator), noise,
-                       rng0, delay, config.fall_limit, out_y, out_u, done, status)
+                       rng0, delay, config.fall_limit, out_y, out_u, done, status, lost,
+                       *lc.loss_arrays())
     return BatchRollout(t=np.arange(n_steps) * config.dt, y=out_y, u=out_u, final_states=S0,
                         periods=done, status=[STATUS[c] for c in status])
 
@@ -587,6 +671,8 @@ def reference_rollout(params: Params, controller, refs: np.ndarray,
     from scipy.integrate import solve_ivp
     lc = LinearController.of(controller)
     params, config, camera = params.validate(), config.validate(), camera.validate()
+    if camera.loss:
+        raise ValueError("the reference rollout has no lossy camera link")
     refs = _check_refs(refs)
     uff = lc.feedforward_of(refs)
     Ac, Bc, Cc, Dc = lc.arrays()

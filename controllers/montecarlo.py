@@ -16,6 +16,7 @@ Sensitivity Analyzer ranks) and the worst runs.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -52,6 +53,11 @@ class SweepSpec:
         The step test's axes.
     config : SimConfig
         The plant's integration (that of ``rada scenario``).
+    camera_loss, camera_burst : float, float or None
+        Every robot's camera link (``rada_model.camera_link``): loss rate and mean burst
+        length (``None``: independent losses); the losses are the robot's seed's, stream 0.
+    preview : int
+        ``lqg-preview``'s preview [periods] (the other controllers ignore it).
     """
 
     uncertainty: Uncertainty
@@ -61,6 +67,9 @@ class SweepSpec:
     seed: int = 0
     axes: tuple[str, ...] = AXES
     config: SimConfig = SimConfig()
+    camera_loss: float = 0.0
+    camera_burst: float | None = None
+    preview: int = registry.DEFAULT_PREVIEW
 
     def validate(self) -> SweepSpec:
         registry.info(self.controller, "scenario")
@@ -69,6 +78,8 @@ class SweepSpec:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         self.config.validate()
+        from rada_model.camera_link import check_link
+        check_link(self.camera_loss, self.camera_burst)
         self.build()  # a refused design fails here, before any chunk runs
         return self
 
@@ -77,7 +88,14 @@ class SweepSpec:
 
     def build(self):
         """The runtime controller, designed on the nominal model."""
-        return registry.build(self.controller, self.nominal(), self.weights, role="scenario")
+        return registry.build(self.controller, self.nominal(), self.weights, role="scenario",
+                              preview=self.preview)
+
+    def camera_of(self, robot: Robot):
+        """The camera robot ``robot`` flies with: its own, on the sweep's camera link."""
+        if not self.camera_loss and self.camera_burst is None:
+            return robot.camera
+        return dataclasses.replace(robot.camera, loss=self.camera_loss, burst=self.camera_burst)
 
     def robot(self, k: int) -> Robot:
         return self.uncertainty.robot(self.nominal(), self.seed, k)
@@ -97,7 +115,9 @@ class SweepSpec:
                 "uncertainty": self.uncertainty.text, "uncertainty_source":
                     self.uncertainty.source,
                 "config": {"dt": c.dt, "substeps": c.substeps, "integrator": c.integrator,
-                           "fall_limit": c.fall_limit}}
+                           "fall_limit": c.fall_limit},
+                "camera_link": {"loss": self.camera_loss, "burst": self.camera_burst},
+                "preview": self.preview}
 
     @classmethod
     def from_meta(cls, meta: dict) -> SweepSpec:
@@ -106,7 +126,10 @@ class SweepSpec:
                                                                   "<sweep file>"), nominal)
         return cls(uncertainty=unc, controller=meta["controller"], weights=meta["weights"],
                    params=meta["params"], seed=int(meta["seed"]), axes=tuple(meta["axes"]),
-                   config=SimConfig(**meta["config"]))
+                   config=SimConfig(**meta["config"]),
+                   camera_loss=float(meta.get("camera_link", {}).get("loss", 0.0)),
+                   camera_burst=meta.get("camera_link", {}).get("burst"),
+                   preview=int(meta.get("preview", registry.DEFAULT_PREVIEW)))
 
 
 @dataclass
@@ -137,7 +160,7 @@ def simulate_robots(spec: SweepSpec, robots: list[Robot], controller, indices=No
     for rb in robots:
         for r in refs:
             plants.append(rb.params)
-            cams.append(rb.camera)
+            cams.append(spec.camera_of(rb))
             seeds.append(rb.seed)
             R.append(r)
     batch = rollout_batch(plants, controller, np.stack(R), config=spec.config, camera=cams,

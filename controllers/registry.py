@@ -11,6 +11,8 @@ name                     label                 code thesis                      
 ``lqg-split``            LQG (subsystems)      3    pendulum + ground-robot LQGs, ch. 7.4 all
 ``lqg-pendulum-openloop`` LQG pendulum, open-  4    pendulum LQG, open-loop cart, 7.2.1   scenario,
                          loop cart                                                        shadow
+``lqg-preview``          LQG (subsystems,      5    ch. 7.4 with the cart's command told  console,
+                         preview)                   N periods ahead, 8.1                  scenario
 ======================== ===================== ==== ===================================== =====
 
 Roles: ``console`` (the simulator console's dropdown), ``scenario`` (``rada scenario``, sweeps),
@@ -65,11 +67,18 @@ CONTROLLERS = (
     ControllerInfo("lqg-pendulum-openloop", "LQG pendulum, open-loop cart", 4,
                    "the pendulum LQG with the open-loop wheel command 26880, chapter 7.2.1",
                    ("scenario", "shadow")),
+    ControllerInfo("lqg-preview", "LQG (subsystems, preview)", 5,
+                   "the subsystem LQGs with the cart's velocity command delayed N periods and "
+                   "told to the pendulum's LQG ahead (the co-operative control of 8.1)",
+                   ("console", "scenario")),
 )
 NO_CONTROLLER = "none"
 """The name of code 0 (the robot runs no controller)."""
 DESIGNS = ("pid", "lqg", "lqg-pendulum", "lqg-bot")
 """What ``rada design`` designs: the PID set, the full LQG and the two subsystem LQGs."""
+
+DEFAULT_PREVIEW = 10
+"""``lqg-preview``'s preview without ``--preview`` [periods]."""
 
 _BY_NAME = {c.name: c for c in CONTROLLERS}
 _BY_CODE = {c.code: c for c in CONTROLLERS}
@@ -134,7 +143,8 @@ def build_mixer(params: Params, name: str) -> Mixer:
     return Mixer.for_params(params, Mixing.ROBOT_FRAME if name == "pid" else Mixing.YAW)
 
 
-def build(name: str, params: Params, data: dict | None = None, role: str | None = None):
+def build(name: str, params: Params, data: dict | None = None, role: str | None = None,
+          preview: int | None = None):
     """The runtime controller ``name`` designed on ``params``.
 
     Every runtime controller has ``step(state, y_ref, y) -> (state, U)``, ``initial_state()``,
@@ -148,9 +158,13 @@ def build(name: str, params: Params, data: dict | None = None, role: str | None 
     params : Params
         The design model (the robot's code is designed on the nominal Table 4.5).
     data : dict, optional
-        LQG weights (``lqg``) or PID gains (``pid``) as mappings; default the thesis's.
+        LQG weights (``lqg``) or PID gains (``pid``) as mappings, default the thesis's;
+        ``{"preview": N}`` for ``lqg-preview``.
     role : str, optional
         Refuse names without this role.
+    preview : int
+        ``lqg-preview``'s preview N [periods] (``controllers.preview``; default ``data``'s
+        ``"preview"``, else :data:`DEFAULT_PREVIEW`); the others ignore it.
 
     Raises
     ------
@@ -158,6 +172,13 @@ def build(name: str, params: Params, data: dict | None = None, role: str | None 
         An unknown name, weights for a controller that takes none, or a refused design.
     """
     info(name, role)
+    if name == "lqg-preview":
+        from controllers.preview import build_preview
+        extra = sorted(set(data or {}) - {"preview"})
+        if extra:
+            raise ValueError(f"lqg-preview takes only a preview, not {', '.join(extra)}")
+        n = preview if preview is not None else (data or {}).get("preview", DEFAULT_PREVIEW)
+        return build_preview(params, n, build_mixer(params, name))
     if data is not None and name not in ("pid", "lqg"):
         raise ValueError(f"controller {name} takes no weights or gains (the thesis's designs)")
     if name == "pid":

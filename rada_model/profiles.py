@@ -30,7 +30,7 @@ PROFILE_NAMES = ("ideal", "reality")
 MAX_DELAY = 50
 """The largest camera delay a profile may give [samples] (0.5 s: beyond it nothing flies)."""
 TOP_KEYS = ("base", "description", "params", "camera", "batteries")
-CAMERA_KEYS = ("delay", "angle_noise_deg", "position_noise_mm")
+CAMERA_KEYS = ("delay", "angle_noise_deg", "position_noise_mm", "loss", "burst")
 BATTERY_KEYS = ("V_quad_sag_per_min", "V_bat_sag_per_min", "reported_noise_V")
 STRING_PARAMS = {"rod_inertia": ("printed", "physical")}
 """Parameters whose values are words, with the words allowed."""
@@ -73,6 +73,8 @@ class Profile:
         delay = 1                    # samples of 10 ms (an integer)
         angle_noise_deg = 0.05       # standard deviations (roll, pitch, yaw samples)
         position_noise_mm = 0.2      # (x, y samples)
+        loss = 0.05                  # probability a camera packet is lost, in [0, 1)
+        burst = 3                    # mean burst of losses [periods] >= 1 (default independent)
         [batteries]
         V_quad_sag_per_min = 0.1     # V per minute, >= 0
         V_bat_sag_per_min = 0.05
@@ -226,7 +228,16 @@ def parse_profile(data: dict, source: str = "profile", name: str = "profile") ->
             raise ValueError(f"{source}: camera.{key} must be a non-negative number, got {v!r}")
         noise[key] = float(v)
     a, p = math.radians(noise["angle_noise_deg"]), noise["position_noise_mm"] * 1e-3
-    camera = CameraConfig(noise_std=(a, a, a, p, p), delay=delay)
+    loss, burst = cam.get("loss", 0.0), cam.get("burst")
+    if not _number(loss) or (burst is not None and not _number(burst)):
+        raise ValueError(f"{source}: camera.loss and camera.burst must be numbers, got "
+                         f"{loss!r}, {burst!r}")
+    try:
+        from rada_model.camera_link import check_link
+        loss, burst = check_link(float(loss), None if burst is None else float(burst))
+    except ValueError as e:
+        raise ValueError(f"{source}: {e}") from None
+    camera = CameraConfig(noise_std=(a, a, a, p, p), delay=delay, loss=loss, burst=burst)
 
     # [batteries]
     bat = tables["batteries"]
@@ -362,6 +373,8 @@ def profile_toml(profile: Profile, header: str = "", comments: dict | None = Non
     lines += ["", "[camera]", f"delay = {int(cam.delay)}",
               f"angle_noise_deg = {val(math.degrees(float(std[0])))}",
               f"position_noise_mm = {val(float(std[3]) * 1e3)}",
+              *([f"loss = {val(float(cam.loss))}"] if cam.loss else []),
+              *([f"burst = {val(float(cam.burst))}"] if cam.burst is not None else []),
               "", "[batteries]",
               f"V_quad_sag_per_min = {val(profile.battery_sag[0] * 60.0)}",
               f"V_bat_sag_per_min = {val(profile.battery_sag[1] * 60.0)}",

@@ -66,6 +66,10 @@ class CameraConfig:
     """Standard deviation of phi, theta, psi [rad] and x, y [m] samples."""
     delay: int = 0
     """Delay of every sample, in controller periods."""
+    loss: float = 0.0
+    """Probability that a sample's packet never reaches the controller (``camera_link``)."""
+    burst: float | None = None
+    """Mean length of a burst of losses [periods] (Gilbert-Elliott), or ``None``: independent."""
 
     def validate(self) -> "CameraConfig":
         n = np.asarray(self.noise_std, dtype=float)
@@ -74,6 +78,8 @@ class CameraConfig:
                              "(phi, theta, psi [rad], x, y [m])")
         if int(self.delay) != self.delay or self.delay < 0:
             raise ValueError(f"camera delay must be a non-negative integer, got {self.delay!r}")
+        from rada_model.camera_link import check_link
+        check_link(self.loss, self.burst)
         return self
 
 
@@ -215,7 +221,7 @@ class Simulator:
         self._pk = dyn.pack(self.params)
 
     def set_camera(self, camera: CameraConfig) -> None:
-        """Change the camera's noise (the delay is fixed at construction)."""
+        """Change the camera's noise and link (the delay is fixed at construction)."""
         camera = camera.validate()
         if camera.delay != self.camera.delay:
             raise ValueError("the camera delay cannot change while running; reset instead")

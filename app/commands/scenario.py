@@ -12,7 +12,7 @@ from app import argtypes
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``--params``, ``--controller``, ``--axis``, ``--weights``, ``--noise``, ``--seed``,
     ``--record``, ``--json``, ``--profile``, ``--replay``."""
-    from app.plants import add_profile_argument
+    from app.plants import add_camera_link_arguments, add_profile_argument
     from controllers import registry
     from controllers.steptest import AXES
     argtypes.add_params_arguments(parser, rod=False)
@@ -24,6 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
     parser.add_argument("--json", action="store_true")
     add_profile_argument(parser)
+    add_camera_link_arguments(parser)
+    from app.experiment_args import add_preview_argument
+    add_preview_argument(parser)
     parser.add_argument("--replay", metavar="FILE.parquet:K",
                         help="robot K of a `rada sweep --out` file again (its plant, camera, "
                              "seed and controller)")
@@ -35,22 +38,25 @@ def run(args: argparse.Namespace) -> int:
         from app.studies.sweep import replay
         return replay(args)
     from app.commands.reports import scenario_text
-    from app.plants import plant_profile, scenario_camera
+    from app.plants import plant_profile, scenario_camera, with_camera_link
     from controllers.steptest import StepScript, run_step_test
     from controllers.targets import thesis_real_robot
     from rada_model.parameter_sets import parameter_set
     from rada_model.simulator import SimConfig
     p = parameter_set(args.params)
     profile = plant_profile(args.profile)  # the plant; the controller is designed on p
-    camera = scenario_camera(profile, args.noise)
+    camera = with_camera_link(scenario_camera(profile, args.noise), args)
+    from controllers import registry
+    ctrl = registry.build(args.controller, p, argtypes.read_toml(args.weights), role="scenario",
+                          preview=args.preview)
     recorder = restore = None
     if args.record:
         from app.record.writer import install_signal_flush, open_recorder
         recorder = open_recorder(args.record, mode="scenario", params=p)
         restore = install_signal_flush(recorder)  # Ctrl-C / SIGTERM still leave a valid file
     try:
-        r = run_step_test(args.controller, args.axis, p, SimConfig(), camera, args.seed,
-                          argtypes.read_toml(args.weights),
+        r = run_step_test(ctrl, args.axis, p, SimConfig(), camera, args.seed,
+                          None,
                           on_step=recorder.scenario_hook() if recorder else None,
                           plant=profile.params if profile else None,
                           batteries=profile.battery_series(StepScript(args.axis).periods)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 from app import argtypes
 
@@ -12,7 +13,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``--params``, ``--host``, ``--port``, ``--controller``, ``--light``, ``--rate``,
     ``--record``, ``--record-split``, ``--noise``, ``--weights``, ``--deadman``, ``--teleop``,
     ``--seed``, ``--duration``, ``--profile``."""
-    from app.plants import add_profile_argument
+    from app.plants import add_camera_link_arguments, add_profile_argument
     from controllers import registry
     argtypes.add_params_arguments(parser, rod=False)
     parser.add_argument("--host", default="127.0.0.1",
@@ -35,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=argtypes.positive_float, metavar="S",
                         help="run S seconds, then exit 0")
     add_profile_argument(parser)
+    add_camera_link_arguments(parser)
+    from app.experiment_args import add_preview_argument
+    add_preview_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -42,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from app.console.process import SessionSpec
     from app.console.server import run_console
     from app.console.simcore import SessionConfig
-    from app.plants import plant_choices, plant_profile
+    from app.plants import plant_choices, plant_profile, with_camera_link
     from rada_model.parameter_sets import parameter_set
     weights = None
     if getattr(args, "weights", None):  # LQG weights or PID gains (e.g. of `rada tune`)
@@ -52,9 +56,12 @@ def run(args: argparse.Namespace) -> int:
         registry.build(weights_for, parameter_set(args.params), weights)  # one-line refusal
     config = SessionConfig(controller=args.controller, rate=args.rate,
                            deadman_required=args.deadman, noise=args.noise,
-                           seed=args.seed, weights=weights).validate()
+                           seed=args.seed, weights=weights,
+                           preview=args.preview).validate()
     params = parameter_set(args.params)
     plants, plant = plant_choices(params, plant_profile(getattr(args, "profile", None)))
+    plants = {label: dataclasses.replace(pr, camera=with_camera_link(pr.camera, args))
+              for label, pr in plants.items()}  # --camera-loss/--camera-burst: every plant
     spec = SessionSpec("sim", params, config=config, record=args.record,
                        record_split=args.record_split, plants=plants, plant=plant,
                        teleop=argtypes.teleop_settings(args)).validate()

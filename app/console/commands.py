@@ -183,6 +183,13 @@ class SetNoise(Command):
 
 
 @dataclass(frozen=True)
+class SetCameraLoss(Command):
+    """The simulated camera link's packet loss rate, in [0, 1) (its burst length stays)."""
+
+    loss: float = 0.0
+
+
+@dataclass(frozen=True)
 class RequireDeadman(Command):
     on: bool = True
 
@@ -218,5 +225,5 @@ class RollbackController(Command):
 
 SIMULATION_ONLY = (SelectController, SwapDesign, DesignAnalysis, DesignFailed, Pause, SetRate,
                    PushMast,
-                   SetOvality, SetNoise, RequireDeadman, SelectPlant)
+                   SetOvality, SetNoise, RequireDeadman, SelectPlant, SetCameraLoss)
 """What a hardware session refuses: nothing of the simulation's tuning reaches the robot."""

@@ -170,8 +170,8 @@ FOLDER_HELP = {
     "Margins": "Each plant input's loop broken, the others closed: how far its gain, phase "
                "and delay may change before the loop goes unstable; the poles as damping "
                "and natural frequency.",
-    "Disturbances": "Push the mast, wheel ovality and camera noise: what the controller "
-                    "must reject.",
+    "Disturbances": "Push the mast, wheel ovality, camera noise and packet loss: what the "
+                    "controller must reject.",
     "Plots": "The last seconds of the run; choose the window, freeze to read them.",
     "Step test": "The thesis's step test: 0 -> 0.35 -> 0 m/s over 20 s, and its figures.",
 }
@@ -383,12 +383,24 @@ class Dashboard:
             self.ctrl.on_update(lambda e: e.client and sub(cm.SelectController(
                 e.client_id, registry.name_of_label(e.target.value))))
             self.ctrl_info = gui.add_html(fixed_box(3.0))
+            self.preview = None
+            if not hw and "lqg-preview" in registry.names("console"):
+                from controllers.preview import MAX_PREVIEW
+                self.preview = gui.add_slider(
+                    "preview N [periods]", min=0, max=20, step=1,
+                    initial_value=min(20, int(((self._first.design_info or {}).get(
+                        "lqg-preview", {}).get("data") or {}).get(
+                        "preview", registry.DEFAULT_PREVIEW))),
+                    hint=f"lqg-preview: the cart's command is delayed N periods and told to "
+                         f"the pendulum's LQG ahead (0..{MAX_PREVIEW} on the command line)")
+                self.preview.on_update(lambda e: e.client and self.session.request_design(
+                    "lqg-preview", {"preview": int(e.target.value)}))
         self._teleop_folder(gui, sub)
         if not hw:
             self._tuning_folders(gui)
             self._disturbance_folder(gui, sub)
         else:
-            self.ovality = self.noise = None
+            self.ovality = self.noise = self.camera_loss = None
         with gui.add_folder("Plots"):
             help_line(gui, "Plots")
             self.plot_window = gui.add_dropdown("plot window", PLOT_WINDOWS,
@@ -584,6 +596,13 @@ class Dashboard:
                                           hint="the camera's noise on every measurement")
             self.noise.on_update(lambda e: e.client and sub(cm.SetNoise(
                 e.client_id, bool(e.target.value))))
+            self.camera_loss = gui.add_slider(
+                "Camera packet loss [%]", min=0.0, max=50.0, step=1.0,
+                initial_value=round(100.0 * self._first.camera_loss),
+                hint="camera packets lost at random (the plant's burst length): the LQGs "
+                     "predict without the measurement, the PID set holds the last one")
+            self.camera_loss.on_update(lambda e: e.client and sub(cm.SetCameraLoss(
+                e.client_id, float(e.target.value) / 100.0)))
 
     def _make_plots(self, gui) -> None:
         from viser import uplot
@@ -890,7 +909,8 @@ class Dashboard:
         """The plant choice and the switches a plant sets (noise, ovality), as the session
         has them."""
         for handle, value in ((self.plant, snap.plant), (self.noise, snap.noise),
-                              (self.ovality, snap.ovality)):
+                              (self.ovality, snap.ovality),
+                              (self.camera_loss, round(100.0 * snap.camera_loss))):
             if handle is not None and value != "" and handle.value != value:
                 handle.value = value
 

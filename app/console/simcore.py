@@ -63,6 +63,8 @@ class SessionConfig:
     deadman_required: bool = False
     seed: int = 0
     noise: bool = False
+    preview: int = registry.DEFAULT_PREVIEW
+    """``lqg-preview``'s preview at start [periods] (``--preview``)."""
     weights: dict | None = None
 
     @property
@@ -134,6 +136,8 @@ class SimCore:
         self.design_info: dict[str, dict] = {}
         for name in registry.names("console"):
             data = self.config.weights if name == self.config.weights_for else None
+            if name == "lqg-preview":
+                data = {"preview": self.config.preview}
             self.bank[name], info = self.designer.design(name, data)
             self.design_info[name] = {**info, "data": data, "rev": 0, "requested_at": None,
                                       "analysis": self._analysis(self.bank[name])}
@@ -258,6 +262,13 @@ class SimCore:
             plant = self.loop.plant
             plant.set_camera(replace(plant.camera,
                                      noise_std=_camera(self.noise_on, self.plant).noise_std))
+        elif isinstance(cmd, cm.SetCameraLoss):
+            plant = self.loop.plant
+            try:
+                plant.set_camera(replace(plant.camera, loss=float(cmd.loss)))
+                self.say(f"camera packet loss: {100 * float(cmd.loss):g} %")
+            except (TypeError, ValueError) as e:
+                self.say(str(e))
         elif isinstance(cmd, cm.SelectPlant):
             if cmd.name not in self.plants:
                 self.say(f"unknown plant {cmd.name!r}; choose one of {', '.join(self.plants)}")
@@ -337,6 +348,7 @@ class SimCore:
             metrics=self.metrics,
             metrics_axis=self.metrics_axis, resets=self.resets, rate=self.rate,
             noise=self.noise_on, ovality=self.ovality_on,
+            camera_loss=float(self.loop.plant.camera.loss),
             design_errors={k: v["error"] for k, v in self.design_info.items() if "error" in v},
             design_info={k: {key: v.get(key) for key in ("max_pole", "design_ms", "analysis",
                                                        "data", "rev")}

@@ -126,7 +126,7 @@ def record_runs(path: str, spec: SweepSpec, runs: list[tuple[dict, str, str]]) -
             def on_step(sample, refs, offset=offset):
                 recorder.log_sample("sim", sample, sample.t + offset, refs)
 
-            r = run_step_test(spec.controller, axis, nominal, spec.config, robot.camera,
+            r = run_step_test(spec.controller, axis, nominal, spec.config, spec.camera_of(robot),
                               robot.seed, spec.weights, on_step=on_step, plant=robot.params)
             recorder.log_metrics(f"{title} at {offset:g} s", r.metrics)
     finally:
@@ -156,6 +156,10 @@ def add_arguments(sp) -> None:
     sp.add_argument("--out", metavar="FILE.parquet|FILE.csv", help="write every robot's row")
     sp.add_argument("--record", metavar="FILE.rrd", help="record the worst five runs")
     sp.add_argument("--json", action="store_true")
+    from app.experiment_args import add_preview_argument
+    from app.plants import add_camera_link_arguments
+    add_camera_link_arguments(sp)
+    add_preview_argument(sp)
 
 
 def spec_from_args(args) -> SweepSpec:
@@ -168,7 +172,10 @@ def spec_from_args(args) -> SweepSpec:
     weights = read_toml(args.weights) if args.weights else None
     axes = AXES if args.axis == "both" else (args.axis,)
     return SweepSpec(uncertainty=unc, controller=args.controller, weights=weights,
-                     params=args.params, seed=args.seed, axes=axes).validate()
+                     params=args.params, seed=args.seed, axes=axes,
+                     camera_loss=getattr(args, "camera_loss", None) or 0.0,
+                     camera_burst=getattr(args, "camera_burst", None),
+                     preview=args.preview).validate()
 
 
 def run(args) -> int:

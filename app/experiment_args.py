@@ -1,0 +1,26 @@
+"""``--preview N``: the preview of ``lqg-preview`` (``controllers.preview``) on every command
+whose ``--controller`` can choose it (``rada scenario``, ``rada sim``, ``rada sweep``)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _preview(text: str) -> int:
+    from controllers.preview import check_preview
+    try:
+        return check_preview(int(text))
+    except ValueError:
+        from controllers.preview import MAX_PREVIEW
+        raise argparse.ArgumentTypeError(
+            f"must be a whole number of periods in 0..{MAX_PREVIEW} (the step test's time "
+            f"before its step), got {text!r}") from None
+
+
+def add_preview_argument(parser: argparse.ArgumentParser) -> None:
+    """Add ``--preview N`` (default ``controllers.registry.DEFAULT_PREVIEW``)."""
+    from controllers.registry import DEFAULT_PREVIEW
+    parser.add_argument("--preview", type=_preview, default=DEFAULT_PREVIEW, metavar="N",
+                        help=f"lqg-preview: the cart's velocity command is delayed N periods "
+                             f"and told to the pendulum's LQG ahead (default "
+                             f"{DEFAULT_PREVIEW}; the other controllers ignore it)")
