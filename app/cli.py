@@ -39,6 +39,8 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
      "success rate, percentiles, sensitivities, worst robots"),
     ("tune", "app.studies.tune", "LQG weights that meet time-domain specs on the step test "
      "(CMA-ES), for the nominal robot or the worst of N"),
+    ("study", "app.studies.experiments", "the experiments of chapter 8.1: lqg-preview against "
+     "N, every controller against camera packet loss (a table and a figure)"),
 )
 """Each command: its name, the module that adds its arguments and runs it, its one-line help
 (in the order ``rada --help`` lists them)."""
