@@ -3,6 +3,7 @@ processes): the same rows as in process, bit for bit; workers warmed with their 
 a worker killed mid-sweep costs its chunk a retry, not the sweep; an unreachable scheduler
 fails within 10 s naming its address."""
 
+import dataclasses
 import io
 import json
 import os
@@ -192,3 +193,20 @@ def test_a_chunk_that_fails_for_good_stops_the_sweep_keeping_what_was_done(param
     bad = Broken(ValueError("robot 3: parameter V_bat must be positive, got -0.1 [V]"))
     with pytest.raises(ValueError, match="robot 3"):
         eng.run_chunks(bad, spec, chunks(4, 2), progress=False)
+
+
+@pytest.mark.realtime
+def test_a_lossy_preview_sweep_on_the_cluster_equals_the_in_process_one(cluster, params):
+    """The camera link's losses and lqg-preview travel with the spec: the cluster's rows are
+    this process's, bit for bit."""
+    spec = SweepSpec(Uncertainty.load(nominal=params), controller="lqg-preview", preview=3,
+                     seed=5, axes=("x",), camera_loss=0.3, camera_burst=2.0).validate()
+    e = eng.DaskEngine(cluster["address"])
+    try:
+        run = eng.run_chunks(e, spec, chunks(6, 3), progress=False)
+    finally:
+        e.close()
+    rows = sorted((r for part in run.results for r in part), key=lambda r: r["sample"])
+    assert run.complete and rows == run_samples(spec, range(6))
+    lossless = dataclasses.replace(spec, camera_loss=0.0, camera_burst=None)
+    assert rows != run_samples(lossless, range(6))

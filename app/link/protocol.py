@@ -121,7 +121,9 @@ DROP_HINTS = {
 
 COMMAND_REF_NAMES = (REF_NAMES[Output.PSI], REF_NAMES[Output.XDOT], REF_NAMES[Output.YDOT])
 """The references a command carries; they are also the :class:`CommandPacket` attribute names."""
-_CONTROLLER_CODES = "0 none, " + ", ".join(f"{c.code} {c.name}" for c in registry.CONTROLLERS)
+_WIRE_CONTROLLERS = tuple(c for c in registry.CONTROLLERS if "shadow" in c.roles)
+"""The controllers the robot can report running (a console-only design never flies it)."""
+_CONTROLLER_CODES = "0 none, " + ", ".join(f"{c.code} {c.name}" for c in _WIRE_CONTROLLERS)
 
 
 class PacketType(IntEnum):
@@ -374,7 +376,7 @@ _FLOAT_FIELD_NAMES = tuple(f[0] for f in TELEMETRY_FIELDS[_T_FLOATS])
 _C_PAYLOAD = _span(COMMAND_FIELDS, COMMAND_REF_NAMES[0], 1).start
 _U_PAYLOAD = _span(UPDATE_FIELDS, "update_id", 1).start
 _R_PAYLOAD = _span(ROLLBACK_FIELDS, "from_id", 1).start
-_CONTROLLER_NAME = {c.code: c.name for c in registry.CONTROLLERS} | {0: registry.NO_CONTROLLER}
+_CONTROLLER_NAME = {c.code: c.name for c in _WIRE_CONTROLLERS} | {0: registry.NO_CONTROLLER}
 
 
 # ---------------------------------------------------------------------------- errors
@@ -482,6 +484,8 @@ class Telemetry:
             registry.code_of(c)  # ValueError for an unknown name
         else:
             c = registry.name_of_code(int(c))
+        if c not in _CONTROLLER_NAME.values():
+            raise ValueError(f"controller {c} is not one the robot runs")
         put(self, "controller", c)
         put(self, "flags", Flag(check_uint(self.flags, 16, "flags")))
         put(self, "last_command_seq", check_uint(self.last_command_seq, 32, "last_command_seq"))
