@@ -70,6 +70,10 @@ class CameraConfig:
     """The velocities are differences of positions this many samples apart, over that time
     (1: consecutive samples, eq. 6.10's; more: the smoothed estimate a robot's code may use,
     a candidate mechanism of ``docs/profiles.md``)."""
+    loss: float = 0.0
+    """Probability that a sample's packet never reaches the controller (``camera_link``)."""
+    burst: float | None = None
+    """Mean length of a burst of losses [periods] (Gilbert-Elliott), or ``None``: independent."""
 
     def validate(self) -> "CameraConfig":
         n = np.asarray(self.noise_std, dtype=float)
@@ -82,6 +86,8 @@ class CameraConfig:
                 or not 1 <= self.velocity_span <= MAX_VELOCITY_SPAN):
             raise ValueError(f"camera velocity_span must be an integer in 1..{MAX_VELOCITY_SPAN}"
                              f", got {self.velocity_span!r}")
+        from rada_model.camera_link import check_link
+        check_link(self.loss, self.burst)
         return self
 
 
@@ -244,7 +250,7 @@ class Simulator:
         self._pk = dyn.pack(self.params)
 
     def set_camera(self, camera: CameraConfig) -> None:
-        """Change the camera's noise (the delay is fixed at construction)."""
+        """Change the camera's noise and link (the delay is fixed at construction)."""
         camera = camera.validate()
         if (camera.delay, camera.velocity_span) != (self.camera.delay,
                                                     self.camera.velocity_span):
