@@ -417,8 +417,9 @@ def test_the_hardware_console_shows_robot_ghost_and_link_health(params, artifact
             page = br.open_console(b, console.url)
             br.wait_until(lambda: page.get_by_text("pkt/s").count() > 0, timeout=10)
             assert page.get_by_text("Teleop", exact=True).first.is_visible()
-            for hidden in ("LQG weights", "PID gains", "Disturbances"):
-                assert page.get_by_text(hidden, exact=True).count() == 0  # not offered
+            assert page.get_by_text("Disturbances", exact=True).count() == 0  # not offered
+            for offered in ("LQG weights", "PID gains", "Send to robot", "Design files"):
+                assert page.get_by_text(offered, exact=True).count() > 0
             time.sleep(1.5)  # a full second of the loss window
             status = page.get_by_text("pkt/s").first.inner_text()
             rate = float(re.search(r"link (\d+) pkt/s", status).group(1))

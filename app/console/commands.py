@@ -212,6 +212,17 @@ class SendController(Command):
 
 
 @dataclass(frozen=True)
+class SendDesign(Command):
+    """Hardware mode: send the candidate design of ``name`` (``lqg`` or ``pid``) of revision
+    ``rev`` (``Snapshot.design_info``), the one the browser checked; a newer one is not sent.
+    As :class:`SendController`: only the driver, one transfer at a time."""
+
+    name: str = "lqg"
+    rev: int = 0
+    label: str = ""
+
+
+@dataclass(frozen=True)
 class RollbackController(Command):
     """Hardware mode: ask the robot to return to the controller before the one in force."""
 

@@ -384,8 +384,8 @@ class Dashboard:
                 e.client_id, registry.name_of_label(e.target.value))))
             self.ctrl_info = gui.add_html(fixed_box(3.0))
         self._teleop_folder(gui, sub)
+        self._tuning_folders(gui)
         if not hw:
-            self._tuning_folders(gui)
             self._disturbance_folder(gui, sub)
         else:
             self.ovality = self.noise = None
@@ -444,7 +444,22 @@ class Dashboard:
         self.robust = RobustnessPanel(gui, self.params, self._accept_weights, self.weights_now)
         info = (self._first.design_info or {}).get(self._first.controller, {})
         self._seen_rev = {k: v.get("rev", 0) for k, v in (self._first.design_info or {}).items()}
-        self.robust.redesigned(self._first.controller, info.get("data"), "the design in force")
+        # designs as files, both modes; with the robot, its candidates go through the gate
+        from app.console.tuning import DesignFiles, SendPanel, send_gate
+        self._designs_seen: dict[str, tuple[str, dict | None]] = {}
+        """Every candidate's (family, data) by its id (hardware: what the robot may run)."""
+        self.files = DesignFiles(gui, self.design_in_force, self.load_design)
+        self.send_panel = None
+        if self.hardware:
+            def gate():
+                snap = self.session.latest
+                return send_gate(self.send_panel.candidate, snap.design_info or {},
+                                 snap.design_errors or {}, *self.robust.gate_state(),
+                                 float(self.send_panel.threshold.value))
+            self.send_panel = SendPanel(gui, self.session, gate)
+        else:
+            self.robust.redesigned(self._first.controller, info.get("data"),
+                                   "the design in force")
 
     def _margins_folder(self, gui) -> None:
         from viser import uplot
@@ -747,7 +762,14 @@ class Dashboard:
                 if rev != self._seen_rev.get(name, 0):
                     self._seen_rev[name] = rev
                     self._analysis_of = name
-                    robust.redesigned(name, i.get("data"))
+                    if i.get("id_hex"):
+                        self._designs_seen[i["id_hex"]] = (name, i.get("data"))
+                    if self.send_panel is not None:  # the candidate to check, then offer
+                        self.send_panel.candidate = (name, rev)
+                        robust.in_force(name, i.get("data"))
+                    robust.redesigned(name, i.get("data"),
+                                      "the design to send" if self.hardware
+                                      else "the design just made")
         if snap.t - self._last_plot_t < 1.0 / PLOT_HZ - 1e-9 and snap.t >= self._last_plot_t:
             return
         self._last_plot_t = snap.t
@@ -849,8 +871,10 @@ class Dashboard:
                      if snap.controller in registry.names("shadow") else None)
             if label and self.ctrl.value != label:
                 self.ctrl.value = label
-            text = fixed_box(3.0, f"the robot runs <b>{html.escape(snap.controller)}</b>; the "
-                                  "shadow simulation runs the same")
+            text = fixed_box(3.0, f"the robot runs <b>{html.escape(snap.controller)}</b>"
+                                  f" ({self._in_force_words(snap)}); the shadow simulation "
+                                  "runs the same")
+            self._hardware_readouts(snap, info, errs)
             for handle in (self.ref_x, self.ref_y, self.ref_yaw, self.hold):
                 if handle.disabled != h.stale:
                     handle.disabled = h.stale  # teleop disabled while telemetry is stale
@@ -916,6 +940,62 @@ class Dashboard:
         self._show_analysis(self._analysis_of, info.get(self._analysis_of, {}),
                             snap.controller)
         self.robust.update()
+
+    def _hardware_readouts(self, snap, info, errs) -> None:
+        """The tuning folders with the robot: the candidates' readouts, their margins, the
+        Monte Carlo and the gate (nothing of it reaches the robot but "Send to robot")."""
+        boxes = {n: fixed_box(DESIGN_LINES, _design_html(n, info, errs) or
+                              "the robot's design in force: change a weight or gain to make "
+                              "a design to send") for n in ("lqg", "pid")}
+        for n, handle in (("lqg", self.lqg_info), ("pid", self.pid_info)):
+            if handle.content != boxes[n]:
+                handle.content = boxes[n]
+        with self._lock:
+            lqg_values, pid_values = _values_text(self.weights), _gains_text(self.gains)
+        if self.lqg_values.content != lqg_values:
+            self.lqg_values.content = lqg_values
+        if self.pid_values.content != pid_values:
+            self.pid_values.content = pid_values
+        name = self._analysis_of if self._analysis_of in info else None
+        if name is not None:
+            self._show_analysis(name, info.get(name, {}), "the robot's own")
+        self.robust.update()
+        self.send_panel.update(snap)
+
+    def _in_force_words(self, snap) -> str:
+        if not snap.controller_id:
+            return "its built-in design"
+        from controllers.onboard import id_hex
+        h = id_hex(snap.controller_id)
+        return (f"design {h[:8]} from this console" if h in self._designs_seen
+                else f"design {h[:8]}")
+
+    def design_in_force(self) -> tuple[str, dict | None]:
+        """(family, weights or gains) of the design in force: the running controller's in
+        simulation; with the robot, the one it reports (its built-in one: the thesis's)."""
+        snap = self.session.latest
+        if not self.hardware:
+            return snap.controller, ((snap.design_info or {}).get(snap.controller)
+                                     or {}).get("data")
+        if snap.controller_id:
+            from controllers.onboard import id_hex
+            seen = self._designs_seen.get(id_hex(snap.controller_id))
+            if seen is None:  # design_toml refuses it, naming it
+                return f"design {id_hex(snap.controller_id)[:8]} (not sent from here)", None
+            return seen
+        return snap.controller, None
+
+    def load_design(self, name: str, data: dict) -> None:
+        """A design file's weights or gains into the sliders, then a redesign."""
+        if name == "lqg":
+            self._accept_weights(data)
+            return
+        with self._lock:
+            self.gains = {n: dict(g) for n, g in data.items()}
+            for (loop, k), sl in self.gain_sliders.items():
+                sl.set(self.gains[loop][k])
+            data = {n: dict(g) for n, g in self.gains.items()}
+        self.session.request_design("pid", data)
 
     def _show_analysis(self, name: str, info: dict, running: str) -> None:
         a = info.get("analysis")

@@ -34,6 +34,14 @@ commands' stream until the telemetry reports the outcome (or gives up after 5 s)
 ``update`` says where it stands. When the telemetry reports a new controller in force (its id
 and the robot time of its first period), the shadow simulation swaps to the same controller,
 bumpless in the same way, at that same period (``ClosedLoop.swap``).
+
+Designs to send (the LQG weights and PID gains folders): ``request_design`` designs on the
+thesis's model in a :class:`app.console.designer.Designer` thread (started at the first
+request); a design that stabilises the nominal closed loop becomes the *candidate* of its
+family (``design_info``, with its blob's id), nothing reaches the robot. The browser flies the
+candidate through the Robustness folder's Monte Carlo and only then offers
+:class:`app.console.commands.SendDesign`, which sends that candidate (by its revision: a design
+changed since it was checked is not sent).
 """
 
 from __future__ import annotations
@@ -56,7 +64,14 @@ from app.link.update import RollbackSender, UpdateSender
 from app.snapshot import Health, Snapshot
 from controllers import registry
 from controllers.closed_loop import ClosedLoop, Sample, frozen
-from controllers.onboard import BlobError, decode_blob, id_hex, runtime_controller, update_id
+from controllers.onboard import (
+    BlobError,
+    decode_blob,
+    encode_blob,
+    id_hex,
+    runtime_controller,
+    update_id,
+)
 from controllers.steptest import StepScript
 from rada_model.dynamics import equilibrium_state
 from rada_model.names import Output, State
@@ -162,6 +177,15 @@ class HardwareCore:
         self.shadow_swaps: list[tuple[float, int]] = []
         """(robot time of the shadow's period, id) of every swap the shadow made."""
         self._update_state = ""
+        self.designer = None
+        """The designer of candidate designs (started by the first :meth:`request_design`)."""
+        self.design_info: dict[str, dict] = {}
+        """The candidate design of each family (``lqg``, ``pid``): ``max_pole``, ``design_ms``,
+        ``analysis``, ``data``, ``rev``, ``id_hex`` (and ``error`` after a refused redesign)."""
+        self._candidates: dict[str, tuple[int, bytes]] = {}
+        """Each family's candidate as (rev, blob)."""
+        self.designs: dict[int, dict] = {}
+        """What this console knows of each controller id it sent: name, label, data."""
         self.robot_simulated: bool | None = None
         """The latest packet reported :attr:`Flag.SIMULATED` (``None`` before any)."""
         self.scripts_done = 0
@@ -233,7 +257,15 @@ class HardwareCore:
             self.message = text
 
     def request_design(self, name: str, data, requested_at: float | None = None) -> None:
-        self.say("redesigns are not available with the real robot")
+        """Design a candidate to send (nothing reaches the robot): its result comes back as a
+        ``SwapDesign`` or ``DesignFailed`` command (module docstring)."""
+        if name not in ("lqg", "pid"):
+            self.say(f"no {name} designs to send to the robot: lqg or pid")
+            return
+        if self.designer is None:
+            from app.console.designer import Designer
+            self.designer = Designer(self.params, lambda command: self.post(command))
+        self.designer.request(name, data, requested_at)
 
     def _on_packet(self, telemetry: Telemetry, recv_time: float, counts: LinkCounts) -> None:
         """Receiver thread: hand the packet, its arrival time and the link's totals after it to
@@ -242,7 +274,11 @@ class HardwareCore:
 
     # ---------------------------------------------------------------- commands
     def apply(self, cmd: cm.Command, now: float) -> None:
-        if isinstance(cmd, cm.SIMULATION_ONLY):
+        if isinstance(cmd, (cm.SwapDesign, cm.DesignFailed, cm.DesignAnalysis)):
+            self._candidate(cmd)
+        elif isinstance(cmd, cm.SendDesign):
+            self._send_design(cmd, now)
+        elif isinstance(cmd, cm.SIMULATION_ONLY):
             if isinstance(cmd, cm.RequireDeadman):
                 self.say("the deadman is always required with the real robot")
             else:
@@ -302,6 +338,51 @@ class HardwareCore:
         self.blobs[update_id(blob)] = blob
         self._update_state = self.update.state
         self.say(self.update.message())
+
+    def _candidate(self, cmd) -> None:
+        """A design from the designer: the family's candidate (never the robot's controller)."""
+        name = cmd.name
+        if isinstance(cmd, cm.SwapDesign):
+            try:
+                blob = encode_blob(cmd.runtime)
+                decode_blob(blob)
+            except (ValueError, BlobError) as e:
+                self.design_info[name] = {**self.design_info.get(name, {}), "error": str(e)}
+                self.say(f"{name} design cannot go to the robot: {e}")
+                return
+            rev = self.design_info.get(name, {}).get("rev", 0) + 1
+            self._candidates[name] = (rev, blob)
+            self.design_info[name] = {**cmd.info, "data": cmd.data, "rev": rev,
+                                      "requested_at": cmd.requested_at, "analysis": None,
+                                      "id_hex": id_hex(update_id(blob))}
+            self.say(f"{name} designed (not sent): slowest closed-loop pole |z| = "
+                     f"{cmd.info['max_pole']:.5f}; the Monte Carlo checks it next")
+        elif isinstance(cmd, cm.DesignAnalysis):
+            info = self.design_info.get(name)
+            if info is not None and info.get("requested_at") == cmd.requested_at:
+                self.design_info[name] = {**info, "analysis": cmd.analysis}
+        else:
+            self.design_info[name] = {**self.design_info.get(name, {}), "error": cmd.reason}
+            self.say(f"{name} design refused (nothing sent): {cmd.reason}")
+
+    def _send_design(self, cmd: cm.SendDesign, now: float) -> None:
+        """Send the family's candidate of revision ``cmd.rev`` (the one the browser checked)."""
+        cand = self._candidates.get(cmd.name)
+        info = self.design_info.get(cmd.name, {})
+        if cand is None:
+            self.say(f"no {cmd.name} design to send: change a weight or gain first")
+            return
+        rev, blob = cand
+        if rev != cmd.rev or "error" in info:
+            self.say(f"not sent: the {cmd.name} design changed since it was checked; wait "
+                     "for its Monte Carlo")
+            return
+        label = cmd.label or f"{cmd.name} design {rev}"
+        self._send_controller(cm.SendController(cmd.client_id, blob, label), now)
+        uid = update_id(blob)
+        if uid in self.blobs:
+            self.designs.setdefault(uid, {"name": cmd.name, "label": label,
+                                          "data": info.get("data")})
 
     def _rollback(self, cmd: cm.RollbackController, now: float) -> None:
         if not self._may_send(cmd):
@@ -528,6 +609,10 @@ class HardwareCore:
             deadman_max_gap_s=teleop.max_gap,
             gate=teleop.gate, metrics=self.metrics, metrics_axis=self.metrics_axis,
             resets=self.resets, rate=1.0, refused=self.refused,
+            design_errors={k: v["error"] for k, v in self.design_info.items() if "error" in v},
+            design_info={k: {key: v.get(key) for key in ("max_pole", "design_ms", "analysis",
+                                                       "data", "rev", "id_hex")}
+                         for k, v in self.design_info.items() if "rev" in v},
             update=self.update.status(self._clock()) if self.update is not None else None,
             controller_id=self.real.controller_id if self.real is not None else 0,
             controller_since=self.real.swap_time if self.real is not None else None,
@@ -547,6 +632,8 @@ class HardwareCore:
                 pass
         self.receiver.close()
         self.sender.close()
+        if self.designer is not None:
+            self.designer.close()
         if self.mocap is not None:
             self.mocap.close()
         while self.inbox:

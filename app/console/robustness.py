@@ -487,13 +487,14 @@ class RobustnessPanel:
 
     # ---------------------------------------------------------------- Monte Carlo
     def redesigned(self, controller: str, data: dict | None,
-                   what: str = "the design just made") -> None:
+                   what: str = "the design just made") -> int | None:
         """A design is in force (at the start, after each redesign): a Monte Carlo of it, if
-        "after each redesign" is on."""
+        "after each redesign" is on (its job; ``None`` if off)."""
         self._last_data = data
         h = self.handles
         if h is None or h["auto"].value:
-            self.request(controller, data, what=what)
+            return self.request(controller, data, what=what)
+        return None
 
     def in_force(self, controller: str, data: dict | None) -> None:
         """The running controller and its design in force ("Run Monte Carlo" flies it)."""
@@ -514,7 +515,7 @@ class RobustnessPanel:
                                     f"{100 * self.mc['success_rate']:.1f} % success")
             self.mc_controller = controller
             self.mc_started = {"job": job, "controller": controller, "robots": n,
-                               "what": what, "at": self.requested_at[job]}
+                               "what": what, "at": self.requested_at[job], "data": data}
             self.mc, self.mc_error = None, ""
             self._dirty = True
             tuning = self.tune_state is not None
@@ -524,6 +525,12 @@ class RobustnessPanel:
             self.tune_proc.pause()
         self.mc_proc.send(("mc", job, controller, data, n))
         return job
+
+    def gate_state(self) -> tuple[dict | None, dict | None, str, int]:
+        """(latest request, its summary, error, the summary's job): what the "Send to robot"
+        gate reads (``app.console.tuning.send_gate``)."""
+        with self._lock:
+            return self.mc_started, self.mc, self.mc_error, self.mc_job
 
     def check_pause(self, now: float | None = None) -> None:
         """Resume a tuning paused for longer than :data:`MAX_TUNE_PAUSE_S` (at ``now``,

@@ -1,0 +1,127 @@
+"""Designs made in the hardware console's folders and sent to the robot
+(app/console/hardware.py's candidates, app/console/tuning.py's gate and files): a design is a
+candidate (nothing reaches the robot) until the driver sends the revision that was checked;
+the gate offers "Send to robot" only after a Monte Carlo of that very design reached the
+threshold; design files round-trip and bad ones are one line. The core is ticked against an
+emulated robot on loopback (tests/test_hardware_update.py's rig)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.console import commands as cm
+from app.console.designer import design_runtime
+from app.console.tuning import design_toml, read_design, send_gate, update_text
+from controllers.onboard import encode_blob, id_hex, update_id
+from controllers.weights import preset_data
+from rada_model.linearize import linearize
+from tests.test_hardware_update import rig  # noqa: F401 - the fixture
+
+THESIS = {k: [float(x) for x in v] for k, v in preset_data("lqg").items() if k != "controller"}
+
+
+def designed(params, data, name="lqg"):
+    rt, info = design_runtime(params, linearize(params), name, data)
+    return cm.SwapDesign(name=name, runtime=rt, info=info, requested_at=1.0, data=data), rt
+
+
+def test_a_design_is_a_candidate_until_the_driver_sends_the_checked_revision(rig, params):  # noqa: F811
+    data = {**THESIS, "Q_u": [2.0] * 5}
+    swap, rt = designed(params, data)
+    snap = rig.period([swap])
+    info = snap.design_info["lqg"]
+    assert info["rev"] == 1 and info["data"] == data
+    assert info["id_hex"] == id_hex(update_id(encode_blob(rt)))
+    assert rig.core.update is None and snap.controller_id == 0  # nothing reached the robot
+    assert "not sent" in rig.core.message
+    rig.period([cm.SendDesign(2, "lqg", 1)])  # client 2 watches
+    assert rig.core.update is None and "only the driver" in rig.core.message
+    rig.period([cm.SendDesign(1, "lqg", 0)])  # a revision that is not the candidate's
+    assert rig.core.update is None and "changed since it was checked" in rig.core.message
+    snap = rig.period([cm.SendDesign(1, "lqg", 1)])
+    assert snap.update.state == "pending" and snap.update.label == "lqg design 1"
+    for _ in range(20):
+        snap = rig.period()
+        if snap.update.state != "pending":
+            break
+    assert snap.update.state == "in force", snap.update
+    assert snap.controller_id == update_id(encode_blob(rt))
+    assert rig.core.designs[snap.controller_id]["data"] == data
+    assert rig.core.shadow_swaps[-1] == (pytest.approx(snap.controller_since),
+                                         snap.controller_id)
+    assert "in force" in update_text(snap.update) and "after 0.01 s" in update_text(snap.update)
+
+
+def test_a_refused_redesign_blocks_the_send_of_the_older_candidate(rig, params):  # noqa: F811
+    swap, _ = designed(params, THESIS)
+    rig.period([swap])
+    snap = rig.period([cm.DesignFailed(name="lqg", reason="does not stabilise")])
+    assert snap.design_errors == {"lqg": "does not stabilise"}
+    rig.period([cm.SendDesign(1, "lqg", 1)])
+    assert rig.core.update is None and "changed since it was checked" in rig.core.message
+
+
+def _mc(job, done, total, rate):
+    return {"done": done, "total": total, "success_rate": rate}
+
+
+def test_the_gate_offers_send_only_after_a_passing_monte_carlo_of_this_design():
+    data = {**THESIS, "Q_u": [2.0] * 5}
+    info = {"lqg": {"rev": 3, "data": data, "max_pole": 0.99, "id_hex": "ab" * 8}}
+    started = {"job": 7, "controller": "lqg", "data": data, "robots": 200}
+    ok, text = send_gate(None, info, {}, None, None, "", 0, 100.0)
+    assert not ok and "Change a weight" in text
+    ok, text = send_gate(("lqg", 3), info, {}, {**started, "data": THESIS}, None, "", 0, 100)
+    assert not ok and "waiting for its Monte Carlo" in text  # another design's Monte Carlo
+    ok, text = send_gate(("lqg", 3), info, {}, started, _mc(7, 50, 200, 1.0), "", 7, 100)
+    assert not ok and "running: 50 of 200" in text
+    ok, text = send_gate(("lqg", 3), info, {}, started, _mc(7, 200, 200, 0.995), "", 7, 100)
+    assert not ok and "failed the gate" in text and "99.5 % of 200" in text
+    ok, text = send_gate(("lqg", 3), info, {}, started, _mc(7, 200, 200, 0.995), "", 7, 99.5)
+    assert ok and "passed" in text
+    ok, text = send_gate(("lqg", 3), info, {}, started, _mc(7, 200, 200, 1.0), "", 6, 100)
+    assert not ok  # the summary is an older job's
+    ok, text = send_gate(("lqg", 3), info, {"lqg": "unstable"}, started,
+                         _mc(7, 200, 200, 1.0), "", 7, 100)
+    assert not ok and "refused on the nominal model: unstable" in text
+    ok, text = send_gate(("lqg", 3), info, {}, started, None, "design refused: x", 7, 100)
+    assert not ok and "Monte Carlo failed: design refused: x" in text
+
+
+@pytest.mark.parametrize("name", ["lqg", "pid"])
+def test_a_design_file_round_trips_in_the_format_of_static_weights(name, params):
+    data = preset_data(name)
+    data = {k: v for k, v in data.items() if k != "controller"}
+    if name == "lqg":
+        data["Q_u"] = [1.5, 1.0, 1.0, 1.0, 1.0]
+    else:
+        data["x"] = {**data["x"], "P": 123456.0}
+    text = design_toml(name, data)
+    got_name, got = read_design("f.toml", text.encode())
+    assert got_name == name
+    if name == "lqg":
+        assert all(np.allclose(got[k], data[k], rtol=1e-15) for k in data)
+    else:
+        assert got["x"]["P"] == 123456.0 and got["roll"] == data["roll"]
+    # the file is what the command line reads (rada sim --weights, rada design --weights)
+    import tomllib
+
+    from controllers import registry
+    registry.build(name, params, tomllib.loads(text))
+
+
+@pytest.mark.parametrize("content, why", [
+    (b"Q_x = [1, 2", "not valid TOML"),
+    (b"\xff\xfe", "not a text file"),
+    (b"speed = 3\n", "neither LQG weights"),
+    (b'controller = "lqg"\nQ_x = [1.0]\n', "weights are missing"),
+    (b'Q_x = [1,1,1,1,1,1,1,1]\nQ_u = [1,1,1,1,0]\nQ_I = [1,1,1,1,1]\nQ_w = [1,1,1,1,1,1,1,1]'
+     b'\nQ_v = [1,1,1,1,1]\n', "Q_u must be positive definite"),
+    (b'controller = "pid"\n[roll]\nP = 1.0\n', "missing"),
+])
+def test_a_bad_design_file_is_one_line_naming_the_file(content, why):
+    with pytest.raises(ValueError) as e:
+        read_design("bad.toml", content)
+    assert why in str(e.value) and str(e.value).startswith("bad.toml: ")
+    assert "\n" not in str(e.value)

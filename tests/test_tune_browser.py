@@ -1,0 +1,100 @@
+"""The hardware console's tuning in the browser, against the robot emulator (its own process):
+a design loaded from a file that the Monte Carlo fails is never offered; one that passes is
+offered to both browsers but only the driver's send reaches the robot; the status says in
+force and how long it took; the design in force saves as a weights TOML; a bad file is one line
+in the folder."""
+
+from __future__ import annotations
+
+import time
+import tomllib
+
+import pytest
+
+from app.console.process import SessionSpec
+from app.console.server import start_console
+from controllers.onboard import id_hex
+from controllers.weights import preset_data
+from tests.test_hardware import free_udp_port, start_emulator
+
+pytestmark = pytest.mark.browser
+
+THESIS = {k: [float(x) for x in v] for k, v in preset_data("lqg").items() if k != "controller"}
+
+
+def toml_of(data: dict) -> str:
+    return 'controller = "lqg"\n' + "".join(
+        f"{k} = [{', '.join(repr(x) for x in v)}]\n" for k, v in data.items())
+
+
+def test_only_a_design_that_passed_the_monte_carlo_is_sent_and_only_by_the_driver(
+        params, tmp_path, artifacts):
+    pw_mod = pytest.importorskip("playwright.sync_api")
+    from tests import browser as br
+    fragile, good, bad = (tmp_path / "fragile.toml", tmp_path / "good.toml",
+                          tmp_path / "bad.toml")
+    fragile.write_text(toml_of({**THESIS, "Q_v": [1e5] * 5}))  # 198 of 200 robots hold
+    good.write_text(toml_of({**THESIS, "Q_u": [2.0] * 5}))
+    bad.write_text("Q_x = [1, 2")
+    tport, cport = free_udp_port(), free_udp_port()
+    emu = start_emulator(tport, cport, 300.0, "ideal", "lqg")
+    console = start_console(SessionSpec("hardware", params, telemetry_port=tport,
+                                        robot=("127.0.0.1", cport)), port=0, light=True)
+    try:
+        br.wait_until(lambda: console.session.latest.robot_time is not None, timeout=15)
+        with pw_mod.sync_playwright() as pw:
+            b = br.launch(pw)
+            a_page = br.open_console(b, console.url, timeout_s=90.0)
+            b_page = br.open_console(b, console.url, timeout_s=90.0)
+            br.press_slider(a_page, "x velocity ref [m/s]", "ArrowRight")  # A drives
+            br.press_slider(a_page, "x velocity ref [m/s]", "ArrowLeft")
+            br.wait_until(lambda: console.session.latest.driver is not None, timeout=5)
+            driver = console.session.latest.driver
+            for page in (a_page, b_page):
+                br.expand_folder(page, "Design files")
+            send_a = a_page.get_by_role("button", name="Send to robot")
+            send_b = b_page.get_by_role("button", name="Send to robot")
+            assert send_a.is_disabled() and send_b.is_disabled()  # nothing checked yet
+
+            def load(path):
+                a_page.locator("input[type=file]").first.set_input_files(str(path))
+
+            load(fragile)
+            a_page.get_by_text("failed the gate").first.wait_for(state="visible",
+                                                                 timeout=400000)
+            assert "99.0 % of 200 robots held (needed 100 %)" in \
+                a_page.get_by_text("failed the gate").first.inner_text()
+            assert send_a.is_disabled() and send_b.is_disabled()  # not offered
+            load(good)
+            a_page.get_by_text("Ready to send").first.wait_for(state="visible",
+                                                               timeout=400000)
+            br.wait_until(lambda: not send_a.is_disabled() and not send_b.is_disabled(),
+                          timeout=5)
+            send_b.click()  # the watcher's click: refused by the session
+            br.wait_until(lambda: "only the driver" in console.session.latest.message,
+                          timeout=5)
+            assert console.session.latest.update is None
+            assert console.session.latest.controller_id == 0
+            send_a.click()  # the driver, not holding the deadman: sent at once
+            a_page.get_by_text("in force on the robot").first.wait_for(state="visible",
+                                                                       timeout=10000)
+            snap = console.session.latest
+            assert snap.update.state == "in force" and snap.update.elapsed_s < 1.0
+            assert id_hex(snap.controller_id) == snap.design_info["lqg"]["id_hex"]
+            assert snap.driver == driver
+            a_page.screenshot(path=str(artifacts / "hardware-send.png"))
+            with a_page.expect_download(timeout=10000) as dl:
+                a_page.get_by_role("button", name="Save design (TOML)").click()
+            saved = tomllib.loads(open(dl.value.path(), encoding="utf-8").read())
+            assert saved["controller"] == "lqg" and saved["Q_u"] == [2.0] * 5
+            assert saved["Q_x"] == pytest.approx(THESIS["Q_x"], rel=1e-15)
+            load(bad)
+            a_page.get_by_text("not loaded: bad.toml: not valid TOML").first.wait_for(
+                state="visible", timeout=10000)
+            time.sleep(0.5)
+            assert console.session.latest.controller_id == snap.controller_id  # kept
+            b.close()
+    finally:
+        console.close()
+        emu.terminate()
+        emu.wait(timeout=20)
