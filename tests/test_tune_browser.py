@@ -46,8 +46,8 @@ def test_only_a_design_that_passed_the_monte_carlo_is_sent_and_only_by_the_drive
             b = br.launch(pw)
             a_page = br.open_console(b, console.url, timeout_s=90.0)
             b_page = br.open_console(b, console.url, timeout_s=90.0)
-            br.press_slider(a_page, "x velocity ref [m/s]", "ArrowRight")  # A drives
-            br.press_slider(a_page, "x velocity ref [m/s]", "ArrowLeft")
+            # A drives (a target of 0.01 m/s: without the deadman the robot gets zero)
+            br.press_slider(a_page, "x velocity ref [m/s]", "ArrowRight")
             br.wait_until(lambda: console.session.latest.driver is not None, timeout=5)
             driver = console.session.latest.driver
             for page in (a_page, b_page):

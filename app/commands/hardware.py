@@ -13,7 +13,7 @@ from app import argtypes
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``--params``, ``--telemetry-port``, ``--robot``, ``--host``, ``--port``, ``--record``,
     ``--record-split``, ``--light``, ``--duration``, ``--key-file``, ``--mocap``,
-    ``--mocap-body``, ``--teleop``, ``--profile``, ``--scenario``."""
+    ``--mocap-body``, ``--teleop``, ``--profile``, ``--scenario``, ``--weights``, ``--no-gate``."""
     from app.plants import add_profile_argument
     from controllers.scripts import SCENARIOS
     argtypes.add_params_arguments(parser, rod=False)
@@ -48,6 +48,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="headless: play this script (the thesis's step test, or excite "
                              "for rada calibrate) and exit when done; only on a robot that "
                              "reports itself simulated (the emulator)")
+    parser.add_argument("--weights", metavar="FILE.toml", default=None,
+                        help="with --scenario: send this design (LQG weights or PID gains, "
+                             "e.g. of rada tune --out) first, designed on --params, and wait "
+                             "until the robot reports it in force (exit 2 with the robot's "
+                             "reason if it refuses it); it must pass the Monte Carlo gate "
+                             "first (every one of 200 robots of the uncertainty file)")
+    parser.add_argument("--no-gate", action="store_true",
+                        help="with --weights: send the design without the Monte Carlo gate "
+                             "(the robot's own checks and watchdog still apply)")
 
 
 def unkeyed_warning(telemetry_port: int) -> str:
@@ -56,6 +65,35 @@ def unkeyed_warning(telemetry_port: int) -> str:
             f"reach the robot's command port can drive the robot, and any that can reach UDP "
             f"port {telemetry_port} can feed this console telemetry (create a key with "
             f"`rada keygen FILE` and give it to both ends with --key-file FILE)")
+
+
+def checked_design(params, path: str, gate: bool = True) -> tuple[bytes, str]:
+    """(blob, label) of the design in ``path`` on ``params``: refused (``ValueError``, one
+    line) if it is not a design, if its nominal closed loop is not stable, or if it fails the
+    Monte Carlo gate (unless ``gate`` is False)."""
+    from pathlib import Path
+
+    from app.console.designer import design_runtime
+    from app.console.tuning import monte_carlo_gate
+    from controllers.onboard import encode_blob
+    from rada_model.linearize import linearize
+    data = argtypes.read_toml(path)
+    name = data.get("controller", "lqg" if "Q_x" in data else "pid")
+    if name not in ("lqg", "pid"):
+        raise ValueError(f"{path}: a design to send is LQG weights or PID gains, not {name}")
+    try:
+        rt, info = design_runtime(params, linearize(params), name, data)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    label = Path(path).name
+    if gate:
+        ok, line = monte_carlo_gate(params, name, data)
+        if not ok:
+            raise ValueError(f"{path}: {line}")
+        print(f"RADA {label}: {line}", flush=True)
+    else:
+        print(f"RADA {label}: sent without the Monte Carlo gate (--no-gate)", flush=True)
+    return encode_blob(rt), label
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,9 +118,17 @@ def run(args: argparse.Namespace) -> int:
                        teleop=argtypes.teleop_settings(args)).validate()
     if key is None:
         print(unkeyed_warning(args.telemetry_port), file=sys.stderr, flush=True)
+    weights = getattr(args, "weights", None)
+    if weights is not None and not getattr(args, "scenario", None):
+        raise ValueError("--weights needs --scenario (headless); in the browser console load "
+                         "the file in the Design files folder")
+    if getattr(args, "no_gate", False) and weights is None:
+        raise ValueError("--no-gate goes with --weights")
     if getattr(args, "scenario", None):  # headless: no browser, exits when the script is done
         from app.console.scripted import run_scripted
-        return run_scripted(spec, args.scenario)
+        blob, label = (None, "") if weights is None else checked_design(
+            spec.params, weights, gate=not args.no_gate)
+        return run_scripted(spec, args.scenario, blob, label)
 
     def banner(c) -> str:
         auth = "authenticated" if key is not None else "NOT authenticated"

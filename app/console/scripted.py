@@ -10,6 +10,9 @@ telemetry does not carry the flag is refused before anything moves: nothing is s
 zero-velocity heartbeat, and the command exits 2 saying to use the console, where the deadman
 rule stays as it is. If the flag disappears during a run (another sender on the port), the
 hardware core gates the script's references by the deadman at once and the run is aborted.
+With ``--weights`` a controller goes first: the script starts only once the robot reports it in
+force, and the run is refused (exit 2, the robot's reason) if the robot refuses it, does not
+answer, or rolls it back (its watchdog) at any time during the run.
 
 :class:`ScriptedRun` is the run's logic, decided by ticks with the time passed in (tested
 without a clock); :func:`run_scripted` wires it to a session and the wall clock.
@@ -52,9 +55,15 @@ class ScriptedRun:
         ``submit(command)``: the session's command queue.
     start : float
         The time the run starts [s] (same clock as :meth:`check`).
+    blob : bytes, optional
+        A controller to send first (``rada hardware --weights``): the script starts only once
+        the robot reports it in force; refused, rolled back or unanswered, the run is refused.
+    label : str
+        The controller's name in the messages.
     """
 
-    def __init__(self, core, scenario: str, submit, start: float):
+    def __init__(self, core, scenario: str, submit, start: float, blob: bytes | None = None,
+                 label: str = ""):
         from controllers.scripts import scenario_script
         self.core = core
         self.scenario = scenario
@@ -66,6 +75,10 @@ class ScriptedRun:
         self.stale_since: float | None = None
         self.outcome: str | None = None
         self.reason = ""
+        self.blob, self.label = blob, label
+        self.update_sent = False
+        self.update_took_s: float | None = None
+        """From the send to the telemetry reporting the controller in force [s]."""
 
     def finish(self, outcome: str, reason: str) -> bool:
         """End the run with ``outcome`` (one of the module's outcomes) and ``reason``."""
@@ -90,6 +103,10 @@ class ScriptedRun:
                                 "(telemetry flag SIMULATED): a scripted run on a real robot "
                                 "needs the deadman; run the step test from the console "
                                 "(rada hardware without --scenario) and hold to drive")
+        if self.blob is not None and self.update_took_s is None:
+            return self._check_update()
+        if self.blob is not None and core.update is not None and core.update.state != "in force":
+            return self.finish(REFUSED, core.update.message())
         if self.requested_at is None:
             self.submit(cm.RunScenario(None, self.scenario))
             self.requested_at = now
@@ -118,6 +135,22 @@ class ScriptedRun:
             return self.finish(TIMEOUT, f"the robot did not settle within {SETTLE_TIMEOUT_S:g} s")
         return False
 
+    def _check_update(self) -> bool:
+        """The controller first: sent once, then waited for until the robot reports it."""
+        core = self.core
+        if not self.update_sent:
+            self.submit(cm.SendController(None, self.blob, self.label))
+            self.update_sent = True
+            return False
+        u = core.update
+        if u is None or u.state == "pending":
+            return False
+        if u.state == "in force":
+            self.update_took_s = u.finished_at - u.started_at if u.finished_at else 0.0
+            print(f"RADA scripted run {self.scenario}: {u.message()}", flush=True)
+            return False
+        return self.finish(REFUSED, u.message())
+
     @property
     def exit_code(self) -> int:
         """0 done, 2 refused, 1 abandoned, 130 stopped by a signal."""
@@ -137,7 +170,7 @@ class ScriptedRun:
         return "\n".join(lines)
 
 
-def run_scripted(spec, scenario: str) -> int:
+def run_scripted(spec, scenario: str, blob: bytes | None = None, label: str = "") -> int:
     """Run ``scenario`` headless on the hardware session of ``spec``; returns the exit code.
 
     Prints the outcome (and the step test's metrics); a refusal is one line on stderr.
@@ -156,7 +189,7 @@ def run_scripted(spec, scenario: str) -> int:
     spec = replace(spec, scripted=True).validate()
     scenario_script(scenario)  # an unknown name: before anything binds
     session, recorder = build_session(spec)
-    run = ScriptedRun(session.core, scenario, session.submit, time.monotonic())
+    run = ScriptedRun(session.core, scenario, session.submit, time.monotonic(), blob, label)
     print(f"RADA scripted run {scenario}: telemetry on {spec.telemetry_host}:"
           f"{session.core.telemetry_port}, robot {spec.robot[0]}:{spec.robot[1]}"
           + (f", recording to {spec.record}" if spec.record else ""), flush=True)

@@ -261,3 +261,32 @@ class SendPanel:
         line = update_text(snap.update)
         if self.status_md.content != line:
             self.status_md.content = line
+
+
+# ---------------------------------------------------------------------------- headless
+GATE_ROBOTS = 200
+"""The command line's gate: this many robots of the uncertainty file, every one must hold."""
+
+
+def monte_carlo_gate(params, name: str, data: dict | None, robots: int = GATE_ROBOTS,
+                     uncertainty=None) -> tuple[bool, str]:
+    """The Robustness folder's Monte Carlo for the command line (``rada hardware --weights``):
+    design ``name`` with ``data`` flown through the step test of both axes on ``robots`` robots
+    of the uncertainty file (the folder's robots: seed 0, its integrator); (every one held, one
+    line saying so)."""
+    from app.console.robustness import MC_SEED
+    from controllers import registry
+    from controllers.montecarlo import SweepSpec, measure, simulate_robots
+    from controllers.uncertainty import Uncertainty
+    from rada_model.simulator import SimConfig
+    unc = uncertainty if uncertainty is not None else Uncertainty.load(None, params)
+    spec = SweepSpec(unc, config=SimConfig(integrator="ssprk43", substeps=1))
+    ctrl = registry.build(name, params, data, role="scenario")
+    rows = measure(spec, simulate_robots(
+        spec, [unc.robot(params, MC_SEED, k) for k in range(int(robots))], ctrl))
+    held = sum(not r["fallen"] for r in rows)
+    if held < len(rows):
+        return False, (f"the Monte Carlo gate refused the design: {held} of {len(rows)} robots "
+                       f"of the uncertainty file held the step test (every one must; --no-gate "
+                       f"sends it anyway)")
+    return True, f"the Monte Carlo gate passed: all {len(rows)} robots held the step test"
