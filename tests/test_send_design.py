@@ -125,3 +125,89 @@ def test_a_bad_design_file_is_one_line_naming_the_file(content, why):
         read_design("bad.toml", content)
     assert why in str(e.value) and str(e.value).startswith("bad.toml: ")
     assert "\n" not in str(e.value)
+
+
+class _Handle:
+    def __init__(self, kind, label, log):
+        self.kind, self.label, self.log = kind, label, log
+        self.content, self.disabled, self.value, self._cb = "", False, 100.0, None
+
+    def on_click(self, fn):
+        self._cb = fn
+        return fn
+
+    def click(self, client):
+        self._cb(type("E", (), {"client": client, "client_id": client.client_id})())
+
+    def close(self):
+        self.log.append(("closed", self.label))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
+class _Gui:
+    """Just enough of viser's GUI API for the folder: every handle by its label."""
+
+    def __init__(self):
+        self.log, self.handles = [], {}
+
+    def _add(self, kind, label, **kw):
+        h = _Handle(kind, label, self.log)
+        self.handles[label] = h
+        self.log.append((kind, label))
+        return h
+
+    def add_folder(self, label, **kw):
+        return self._add("folder", label)
+
+    def add_modal(self, label, **kw):
+        return self._add("modal", label)
+
+    def add_markdown(self, text, **kw):
+        return self._add("markdown", text)
+
+    def add_button(self, label, **kw):
+        return self._add("button", label)
+
+    def add_number(self, label, value, **kw):
+        return self._add("number", label)
+
+
+class _Session:
+    def __init__(self, held):
+        self.sent, self.latest = [], type("S", (), {"deadman_held": held, "driver": 1})()
+
+    def submit(self, c):
+        self.sent.append(c)
+
+
+@pytest.mark.parametrize("held", [False, True], ids=["released", "deadman held"])
+def test_sending_while_the_driver_holds_the_deadman_asks_first(held):
+    from app.console.tuning import SendPanel
+    session, gui = _Session(held), _Gui()
+    panel = SendPanel(gui, session, lambda: (True, "ready"))
+    panel.candidate = ("lqg", 4)
+    client = type("C", (), {"client_id": 1, "gui": _Gui()})()
+    gui.handles["Send to robot"].click(client)
+    if not held:
+        assert session.sent == [cm.SendDesign(1, "lqg", 4)] and client.gui.log == []
+        return
+    assert session.sent == [] and ("modal", "Send to robot while driving?") in client.gui.log
+    client.gui.handles["Cancel"].click(client)
+    assert session.sent == [] and ("closed", "Send to robot while driving?") in client.gui.log
+    gui.handles["Send to robot"].click(client)
+    client.gui.handles["Send now"].click(client)
+    assert session.sent == [cm.SendDesign(1, "lqg", 4)]
+
+
+def test_a_click_on_send_while_the_gate_is_closed_sends_nothing():
+    from app.console.tuning import SendPanel
+    session, gui = _Session(False), _Gui()
+    panel = SendPanel(gui, session, lambda: (False, "Monte Carlo running"))
+    panel.candidate = ("lqg", 4)
+    gui.handles["Send to robot"].click(type("C", (), {"client_id": 1, "gui": _Gui()})())
+    assert session.sent == []
