@@ -50,8 +50,6 @@ def test_only_a_design_that_passed_the_monte_carlo_is_sent_and_only_by_the_drive
             br.press_slider(a_page, "x velocity ref [m/s]", "ArrowRight")
             br.wait_until(lambda: console.session.latest.driver is not None, timeout=5)
             driver = console.session.latest.driver
-            for page in (a_page, b_page):
-                br.expand_folder(page, "Design files")
             send_a = a_page.get_by_role("button", name="Send to robot")
             send_b = b_page.get_by_role("button", name="Send to robot")
             assert send_a.is_disabled() and send_b.is_disabled()  # nothing checked yet

@@ -67,9 +67,9 @@ def unkeyed_warning(telemetry_port: int) -> str:
             f"`rada keygen FILE` and give it to both ends with --key-file FILE)")
 
 
-def checked_design(params, path: str, gate: bool = True) -> tuple[bytes, str]:
-    """(blob, label) of the design in ``path`` on ``params``: refused (``ValueError``, one
-    line) if it is not a design, if its nominal closed loop is not stable, or if it fails the
+def checked_design(params, path: str, gate: bool = True) -> tuple[bytes, str, dict]:
+    """(blob, label, weights or gains) of the design in ``path`` on ``params``: refused
+    (``ValueError``, one line) if it is not a design, if its nominal closed loop is not stable, or if it fails the
     Monte Carlo gate (unless ``gate`` is False)."""
     from pathlib import Path
 
@@ -93,7 +93,7 @@ def checked_design(params, path: str, gate: bool = True) -> tuple[bytes, str]:
         print(f"RADA {label}: {line}", flush=True)
     else:
         print(f"RADA {label}: sent without the Monte Carlo gate (--no-gate)", flush=True)
-    return encode_blob(rt), label
+    return encode_blob(rt), label, {k: v for k, v in data.items() if k != "controller"}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -126,9 +126,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--no-gate goes with --weights")
     if getattr(args, "scenario", None):  # headless: no browser, exits when the script is done
         from app.console.scripted import run_scripted
-        blob, label = (None, "") if weights is None else checked_design(
+        blob, label, data = (None, "", None) if weights is None else checked_design(
             spec.params, weights, gate=not args.no_gate)
-        return run_scripted(spec, args.scenario, blob, label)
+        return run_scripted(spec, args.scenario, blob, label, data)
 
     def banner(c) -> str:
         auth = "authenticated" if key is not None else "NOT authenticated"

@@ -209,6 +209,8 @@ class SendController(Command):
 
     blob: bytes = b""
     label: str = ""
+    data: object = None
+    """The weights or gains it was designed with, if known (for the recording)."""
 
 
 @dataclass(frozen=True)

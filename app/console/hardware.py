@@ -174,6 +174,7 @@ class HardwareCore:
         self._transfer = (int(first_transfer) if first_transfer is not None
                           else 1 + secrets.randbelow(2**31))
         self._activation: tuple[int, float] | None = None
+        self._logged_robot: tuple[int, float] | None = None
         self.shadow_swaps: list[tuple[float, int]] = []
         """(robot time of the shadow's period, id) of every swap the shadow made."""
         self._update_state = ""
@@ -336,6 +337,8 @@ class HardwareCore:
             self.say(f"controller not sent: {e}")
             return
         self.blobs[update_id(blob)] = blob
+        self.designs.setdefault(update_id(blob), {"name": decode_blob(blob).name,
+                                                  "label": cmd.label, "data": cmd.data})
         self._update_state = self.update.state
         self.say(self.update.message())
 
@@ -378,11 +381,8 @@ class HardwareCore:
                      "for its Monte Carlo")
             return
         label = cmd.label or f"{cmd.name} design {rev}"
-        self._send_controller(cm.SendController(cmd.client_id, blob, label), now)
-        uid = update_id(blob)
-        if uid in self.blobs:
-            self.designs.setdefault(uid, {"name": cmd.name, "label": label,
-                                          "data": info.get("data")})
+        self._send_controller(cm.SendController(cmd.client_id, blob, label, info.get("data")),
+                              now)
 
     def _rollback(self, cmd: cm.RollbackController, now: float) -> None:
         if not self._may_send(cmd):
@@ -468,6 +468,7 @@ class HardwareCore:
             ctrl = registry.build(self.controller_name, self.params, role="shadow")
         self.shadow = ClosedLoop(ctrl, Simulator(true, self.sim_config, camera, state0=state0))
         self._activation = (pkt.controller_id, pkt.swap_time)
+        self._log_design("shadow", pkt.controller_id, pkt.controller, pkt.timestamp)
         self.say(why)
 
     def _swap_shadow(self, pkt: Telemetry, robot_time: float) -> None:
@@ -483,6 +484,19 @@ class HardwareCore:
         if pkt.controller in registry.names("shadow"):
             self.controller_name = pkt.controller
         self.shadow_swaps.append((robot_time, pkt.controller_id))
+        self._log_design("shadow", pkt.controller_id, pkt.controller, robot_time)
+
+    def _log_design(self, where: str, controller_id: int, name: str,
+                    robot_time: float | None) -> None:
+        """The recording's ``/design`` row of a controller taking effect on the robot or in
+        the shadow (at its robot time); the built-in one's data is ``null`` (the thesis's)."""
+        if self.recorder is None:
+            return
+        d = self.designs.get(controller_id, {}) if controller_id else {}
+        t = self.t if robot_time is None else robot_time - self.t0_robot
+        self.recorder.log_design(t, where, d.get("name", name), id_hex(controller_id),
+                                 d.get("data"), robot_time=robot_time,
+                                 label=d.get("label", "" if controller_id else "built-in"))
 
     def _take_mocap(self, now: float) -> None:
         """The motion-capture poses that arrived: the latest is drawn, each is logged on the
@@ -530,6 +544,9 @@ class HardwareCore:
         elif activation != self._activation:
             swap_at = pkt.swap_time  # the shadow swaps at the robot's period of the swap
         self.t = pkt.timestamp - self.t0_robot
+        if activation != self._logged_robot:
+            self._logged_robot = activation
+            self._log_design("robot", pkt.controller_id, name, pkt.swap_time)
         # One shadow period per 10 ms of robot time (packets lost on the way still advance it).
         periods = 1 if prev is None else max(0, round((pkt.timestamp - prev.timestamp) / self.dt))
         shadow = self.shadow.sample()

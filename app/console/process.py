@@ -140,6 +140,21 @@ class SessionSpec:
         return self.plants[self.plant if self.plant is not None else next(iter(self.plants))]
 
 
+def design_logger(recorder):
+    """A sink that logs each design as it takes effect in the simulation (the running
+    controller or its revision changed): ``Recorder.log_design`` on ``sim``."""
+    seen: list = [None]
+
+    def sink(snap) -> None:
+        info = (snap.design_info or {}).get(snap.controller) or {}
+        key = (snap.controller, info.get("rev"))
+        if key != seen[0]:
+            seen[0] = key
+            recorder.log_design(snap.t, "sim", snap.controller, info.get("id_hex") or "",
+                                info.get("data"), label=f"design {info.get('rev', 0)}")
+    return sink
+
+
 def build_session(spec: SessionSpec):
     """The ``Session`` of ``spec`` and its recorder (or None), started recording.
 
@@ -165,6 +180,7 @@ def build_session(spec: SessionSpec):
                                       spec.plant))
             if recorder is not None:
                 session.add_sink(recorder.log_snapshot)
+                session.add_sink(design_logger(recorder))
         else:
             from app.console.hardware import HardwareCore
             try:

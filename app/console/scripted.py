@@ -63,7 +63,7 @@ class ScriptedRun:
     """
 
     def __init__(self, core, scenario: str, submit, start: float, blob: bytes | None = None,
-                 label: str = ""):
+                 label: str = "", data: dict | None = None):
         from controllers.scripts import scenario_script
         self.core = core
         self.scenario = scenario
@@ -75,7 +75,7 @@ class ScriptedRun:
         self.stale_since: float | None = None
         self.outcome: str | None = None
         self.reason = ""
-        self.blob, self.label = blob, label
+        self.blob, self.label, self.data = blob, label, data
         self.update_sent = False
         self.update_took_s: float | None = None
         """From the send to the telemetry reporting the controller in force [s]."""
@@ -139,7 +139,7 @@ class ScriptedRun:
         """The controller first: sent once, then waited for until the robot reports it."""
         core = self.core
         if not self.update_sent:
-            self.submit(cm.SendController(None, self.blob, self.label))
+            self.submit(cm.SendController(None, self.blob, self.label, self.data))
             self.update_sent = True
             return False
         u = core.update
@@ -170,7 +170,8 @@ class ScriptedRun:
         return "\n".join(lines)
 
 
-def run_scripted(spec, scenario: str, blob: bytes | None = None, label: str = "") -> int:
+def run_scripted(spec, scenario: str, blob: bytes | None = None, label: str = "",
+                 data: dict | None = None) -> int:
     """Run ``scenario`` headless on the hardware session of ``spec``; returns the exit code.
 
     Prints the outcome (and the step test's metrics); a refusal is one line on stderr.
@@ -189,7 +190,8 @@ def run_scripted(spec, scenario: str, blob: bytes | None = None, label: str = ""
     spec = replace(spec, scripted=True).validate()
     scenario_script(scenario)  # an unknown name: before anything binds
     session, recorder = build_session(spec)
-    run = ScriptedRun(session.core, scenario, session.submit, time.monotonic(), blob, label)
+    run = ScriptedRun(session.core, scenario, session.submit, time.monotonic(), blob, label,
+                      data)
     print(f"RADA scripted run {scenario}: telemetry on {spec.telemetry_host}:"
           f"{session.core.telemetry_port}, robot {spec.robot[0]}:{spec.robot[1]}"
           + (f", recording to {spec.record}" if spec.record else ""), flush=True)

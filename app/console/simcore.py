@@ -78,6 +78,16 @@ class SessionConfig:
         return self
 
 
+def controller_id_hex(rt) -> str:
+    """The id the robot would give controller ``rt`` (``controllers.onboard``: the hash of
+    its blob), '' for one it cannot run."""
+    from controllers.onboard import encode_blob, id_hex, update_id
+    try:
+        return id_hex(update_id(encode_blob(rt)))
+    except (ValueError, AttributeError):
+        return ""
+
+
 def check_rate(rate: float) -> float:
     """``rate`` as a float within :data:`RATE_RANGE`, or ``ValueError``."""
     lo, hi = RATE_RANGE
@@ -136,7 +146,8 @@ class SimCore:
             data = self.config.weights if name == self.config.weights_for else None
             self.bank[name], info = self.designer.design(name, data)
             self.design_info[name] = {**info, "data": data, "rev": 0, "requested_at": None,
-                                      "analysis": self._analysis(self.bank[name])}
+                                      "analysis": self._analysis(self.bank[name]),
+                                      "id_hex": controller_id_hex(self.bank[name])}
         self.swap_latencies_ms: deque = deque(maxlen=1000)
         self.swaps = 0
         self.resets = -1
@@ -219,7 +230,8 @@ class SimCore:
             rev = self.design_info.get(cmd.name, {}).get("rev", 0) + 1
             # a success clears an earlier refusal; its margins follow (DesignAnalysis)
             self.design_info[cmd.name] = {**cmd.info, "data": cmd.data, "rev": rev,
-                                          "requested_at": cmd.requested_at, "analysis": None}
+                                          "requested_at": cmd.requested_at, "analysis": None,
+                                          "id_hex": controller_id_hex(cmd.runtime)}
             if cmd.name == self.controller_name:
                 self._switch(cmd.name, cmd.runtime, announce=False)
             self.swap_latencies_ms.append((time.perf_counter() - cmd.requested_at) * 1e3)
@@ -339,7 +351,7 @@ class SimCore:
             noise=self.noise_on, ovality=self.ovality_on,
             design_errors={k: v["error"] for k, v in self.design_info.items() if "error" in v},
             design_info={k: {key: v.get(key) for key in ("max_pole", "design_ms", "analysis",
-                                                       "data", "rev")}
+                                                       "data", "rev", "id_hex")}
                          for k, v in self.design_info.items()},
             swaps=self.swaps,
             last_swap_ms=self.swap_latencies_ms[-1] if self.swap_latencies_ms else math.nan,

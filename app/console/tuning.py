@@ -155,7 +155,7 @@ class DesignFiles:
 
     def __init__(self, gui, in_force, load):
         self._in_force, self._load = in_force, load
-        with gui.add_folder("Design files", expand_by_default=False):
+        with gui.add_folder("Design files"):
             gui.add_markdown("*The design in force as a weights TOML (the format of "
                              "static/weights/), or one loaded into the sliders.*")
             self.save = gui.add_button("Save design (TOML)",

@@ -34,6 +34,7 @@ from app.record.schema import (
     GROUP_SIZES,
     MOCAP_NAMES,
     MODES,
+    ROBOT_TIME,
     SIM_TIME,
     SOURCES,
     metrics_markdown,
@@ -317,6 +318,38 @@ class Recorder(Rotation, Batching):
             doc = rr.TextDocument(metrics_markdown(name, metrics),
                                   media_type=rr.MediaType.MARKDOWN)
             self._logs.append(lambda: self._rec.log(f"/metrics/{safe}", doc, static=True))
+
+    def log_design(self, t: float, where: str, name: str, uid: str, data: dict | None,
+                   robot_time: float | None = None, label: str = "") -> None:
+        """A design taking effect: a ``/design`` text log row (``design in force on WHERE:
+        NAME ID LABEL`` and the weights or gains as JSON, ``null`` for the thesis's) and the
+        same first line in ``/events``, at ``sim_time = t`` (and ``robot_time`` when given).
+
+        Parameters
+        ----------
+        where : str
+            ``robot``, ``shadow`` or ``sim``.
+        uid : str
+            The controller's id (16 hex digits, ``controllers.onboard.id_hex``; all zeros: the
+            robot's built-in design).
+        """
+        import json
+        with self._locked():
+            if not self._accepting():
+                return
+            head = (f"design in force on {where}: {name} {uid}"
+                    + (f" {label}" if label else ""))
+            body = json.dumps(data, sort_keys=True)
+
+            def emit() -> None:
+                self._rec.set_time(SIM_TIME, duration=t)
+                if robot_time is not None:
+                    self._rec.set_time(ROBOT_TIME, duration=robot_time)
+                self._rec.log("/design", rr.TextLog(f"{head}\n{body}"))
+                self._rec.log("/events", rr.TextLog(head))
+                if robot_time is not None:
+                    self._rec.disable_timeline(ROBOT_TIME)
+            self._logs.append(emit)
 
     def flush(self) -> None:
         """Write everything buffered now and wait until Rerun has written it to the file."""

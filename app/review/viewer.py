@@ -241,6 +241,10 @@ def review(path: str | Sequence[str], web: bool = False, port: int | None = None
               "serving the web viewer on 127.0.0.1 instead of a window", file=sys.stderr,
               flush=True)
         web = True
+    from app.review.designs import designs_text, read_designs
+    shown = designs_text(read_designs(files))
+    if shown:  # which design ran when (the /design rows; also in the viewer's events)
+        print(f"rada review: designs in the recording:\n{shown}", file=sys.stderr, flush=True)
     gaps = missing_parts(files)
     if gaps:
         print(f"rada review: note: parts {', '.join(map(str, gaps))} of the set are missing",

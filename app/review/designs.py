@@ -1,0 +1,71 @@
+"""The designs a recording holds (``/design``, ``app.record.writer.Recorder.log_design``): which
+controller took effect where (``robot``, ``shadow``, ``sim``) and when, with its id and its
+weights or gains. ``rada review`` lists them before the viewer opens; the rows come straight
+from the ``/design`` chunks (the dataframe view would keep one row per instant)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import warnings
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class DesignRow:
+    """One design taking effect."""
+
+    where: str
+    """``robot``, ``shadow`` or ``sim``."""
+    name: str
+    id_hex: str
+    label: str
+    data: dict | None
+    """Its weights or gains (``None``: the thesis's)."""
+    sim_time: float
+    robot_time: float | None
+
+
+def parse_design(text: str) -> tuple[str, str, str, str, dict | None]:
+    """(where, name, id, label, data) of one ``/design`` text."""
+    head, _, body = text.partition("\n")
+    where, _, rest = head[len("design in force on "):].partition(": ")
+    name, _, rest = rest.partition(" ")
+    uid, _, label = rest.partition(" ")
+    return where, name, uid, label, json.loads(body) if body else None
+
+
+def read_designs(files: list[str]) -> list[DesignRow]:
+    """Every ``/design`` row of ``files`` (a recording, or the parts of a set), in time order,
+    the robot before the shadow at one instant (``[]`` for a recording without any)."""
+    from rerun.chunk import RrdReader
+
+    from app.record.schema import ROBOT_TIME, SIM_TIME
+    rows: list[DesignRow] = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for f in files:
+            with contextlib.suppress(Exception):
+                for c in RrdReader(f).stream().filter(content=["/design"]).to_chunks():
+                    if c.entity_path != "/design":
+                        continue
+                    for row in c.to_record_batch().to_pylist():
+                        st, rt = row.get(SIM_TIME), row.get(ROBOT_TIME)
+                        for text in row.get("TextLog:text") or ():
+                            where, name, uid, label, data = parse_design(text)
+                            rows.append(DesignRow(
+                                where, name, uid, label, data,
+                                0.0 if st is None else int(st.value) / 1e9,
+                                None if rt is None else int(rt.value) / 1e9))
+    order = {"robot": 0, "shadow": 1}  # at one instant: the robot's swap, then the shadow's
+    rows.sort(key=lambda r: (r.sim_time, order.get(r.where, 2)))
+    return rows
+
+
+def designs_text(rows: list[DesignRow]) -> str:
+    """One line per design for the terminal ('' without any)."""
+    return "\n".join(
+        f"  t = {r.sim_time:8.2f} s  {r.where:<6} {r.name} {r.id_hex[:8]}"
+        + (f" ({r.label})" if r.label else "")
+        + ("" if r.robot_time is None else f", robot time {r.robot_time:.2f} s")
+        for r in rows)

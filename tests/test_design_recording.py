@@ -1,0 +1,73 @@
+"""Every design in the recording (``/design``, app/record/writer.py's ``log_design``), both
+modes: in hardware mode the robot's controller when it takes effect (its id, its weights or
+gains, the robot's time of its first period) and the shadow's swap at that same period; in
+simulation each redesign or switch that takes effect. Read back by app/review/designs.py, which
+``rada review`` prints."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pytest
+
+from app.console import commands as cm
+from app.console.designer import design_runtime
+from app.console.process import design_logger
+from app.record.writer import open_recorder
+from app.review.designs import designs_text, read_designs
+from controllers.onboard import encode_blob, id_hex, update_id
+from controllers.weights import preset_data
+from rada_model.linearize import linearize
+from tests.test_hardware_update import Rig
+
+THESIS = {k: [float(x) for x in v] for k, v in preset_data("lqg").items() if k != "controller"}
+
+
+def test_the_robots_designs_and_the_shadows_swaps_are_recorded(params, tmp_path):
+    path = tmp_path / "hw.rrd"
+    r = Rig(params)
+    rec = open_recorder(str(path), mode="hardware", params=params)
+    r.core.recorder = rec
+    try:
+        r.run(5)
+        r.run(1, r.drive())
+        data = {**THESIS, "Q_u": [2.0] * 5}
+        rt, info = design_runtime(params, linearize(params), "lqg", data)
+        r.period([cm.SwapDesign(name="lqg", runtime=rt, info=info, requested_at=1.0,
+                                data=data)])
+        snap = r.run(20, [cm.SendDesign(1, "lqg", 1)])
+        assert snap.update.state == "in force"
+        since = snap.controller_since
+    finally:
+        r.close()
+        rec.close()
+    rows = read_designs([str(path)])
+    uid = id_hex(update_id(encode_blob(rt)))
+    assert [(x.where, x.id_hex) for x in rows] == [
+        ("robot", "0" * 16), ("shadow", "0" * 16), ("robot", uid), ("shadow", uid)]
+    robot, shadow = rows[2], rows[3]
+    assert robot.data == data and robot.name == "lqg" and robot.label == "lqg design 1"
+    assert robot.robot_time == pytest.approx(since, abs=1e-9)
+    assert shadow.robot_time == pytest.approx(since, abs=1e-9)  # the same period
+    assert rows[0].data is None and rows[0].label == "built-in"
+    assert f"robot  lqg {uid[:8]} (lqg design 1)" in designs_text(rows)
+
+
+def test_each_design_that_takes_effect_in_simulation_is_recorded(params, tmp_path):
+    path = tmp_path / "sim.rrd"
+    rec = open_recorder(str(path), mode="sim", params=params)
+    sink = design_logger(rec)
+
+    def snap(t, controller, rev, data=None, uid="ab" * 8):
+        return SimpleNamespace(t=t, controller=controller, design_info={
+            controller: {"rev": rev, "data": data, "id_hex": uid}})
+
+    for s in (snap(0.0, "lqg", 0), snap(0.01, "lqg", 0), snap(1.5, "lqg", 1, THESIS, "cd" * 8),
+              snap(2.0, "pid", 0, None, "ef" * 8), snap(2.01, "pid", 0, None, "ef" * 8)):
+        sink(s)
+    rec.close()
+    rows = read_designs([str(path)])
+    assert [(x.where, x.name, x.id_hex, x.sim_time) for x in rows] == [
+        ("sim", "lqg", "ab" * 8, 0.0), ("sim", "lqg", "cd" * 8, 1.5),
+        ("sim", "pid", "ef" * 8, 2.0)]
+    assert rows[1].data == THESIS and rows[1].label == "design 1"
