@@ -69,8 +69,8 @@ def unkeyed_warning(telemetry_port: int) -> str:
 
 def checked_design(params, path: str, gate: bool = True) -> tuple[bytes, str, dict]:
     """(blob, label, weights or gains) of the design in ``path`` on ``params``: refused
-    (``ValueError``, one line) if it is not a design, if its nominal closed loop is not stable, or if it fails the
-    Monte Carlo gate (unless ``gate`` is False)."""
+    (``ValueError``, one line) if it is not a design, if its nominal closed loop is not
+    stable, or if it fails the Monte Carlo gate (unless ``gate`` is False)."""
     from pathlib import Path
 
     from app.console.designer import design_runtime
