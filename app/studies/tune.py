@@ -4,6 +4,11 @@ progress bar on the terminal; Ctrl-C stops the search and keeps the best weights
 The weights file it writes (``--out``) is the format of ``static/weights/thesis-lqg.toml`` with
 the spec and the verdict as comments: ``rada design --weights``, ``rada scenario --weights``,
 ``rada sim --weights`` and ``rada sweep --weights`` load it.
+
+``--profile NAME|FILE.toml`` tunes for the robot a plant profile describes (e.g. one ``rada
+calibrate`` fitted): the controller is still designed on ``--params``, as the robot's is, and
+flown on the profile's plant and camera; with ``--robust N`` on N robots of the uncertainty
+file's spread around that robot (``docs/workflow.md``).
 """
 
 from __future__ import annotations
@@ -24,6 +29,10 @@ def add_arguments(sp) -> None:
     sp.add_argument("--controller", choices=("lqg",), default="lqg")
     sp.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
                     help="design model (default table-4.5)")
+    from app.plants import add_profile_argument
+    add_profile_argument(sp, help="tune for the robot this plant profile describes (a name of "
+                                  "docs/profiles.md or a FILE.toml, e.g. of rada calibrate); "
+                                  "the controller is still designed on --params")
     sp.add_argument("--robust", type=argtypes.positive_int, metavar="N",
                     help="meet the spec on the worst of N robots of the uncertainty file")
     sp.add_argument("--uncertainty", metavar="FILE.toml",
@@ -50,12 +59,18 @@ def run(args) -> int:
     spec = TuneSpec.load(args.spec)
     params = parameter_set(args.params)
     start = read_toml(args.weights) if args.weights else None
+    from app.plants import plant_profile
+    profile = plant_profile(getattr(args, "profile", None))  # one line if it is not one
+    plant = profile.params if profile is not None else params  # the robot flown
     robots = None
     if args.robust:
-        unc = Uncertainty.load(args.uncertainty, params)
-        robots = [unc.robot(params, args.seed, k) for k in range(args.robust)]
+        unc = Uncertainty.load(args.uncertainty, plant)
+        robots = [unc.robot(plant, args.seed, k) for k in range(args.robust)]
     elif args.uncertainty:
         raise ValueError("--uncertainty is for --robust N")
+    elif profile is not None:
+        from controllers.uncertainty import Robot
+        robots = [Robot(0, args.seed, {}, profile.params, profile.camera)]
     bar = progress_bar(round(args.budget), "s", "tune")
     shown = [0.0]
 
@@ -73,7 +88,10 @@ def run(args) -> int:
                           should_stop=stop.is_set)
         finally:
             bar.close()
-    note = f"robust over {args.robust} robots (seed {args.seed})" if robots else "nominal robot"
+    note = (f"robust over {args.robust} robots (seed {args.seed})" if args.robust
+            else "nominal robot")
+    if profile is not None:
+        note += f" of profile {profile.name}"
     text = weights_toml(result, spec, note)
     if args.out:
         Path(args.out).write_text(text, encoding="utf-8")

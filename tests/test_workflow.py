@@ -1,0 +1,57 @@
+"""The whole loop of docs/workflow.md on a robot the console has never seen, end to end: the
+robot emulator (its own process) flies tests/data/unseen-robot.toml, which nothing else reads;
+``rada hardware --scenario excite`` logs it, ``rada calibrate`` fits a profile to the log,
+``rada tune --profile`` tunes on the fitted profile (a small budget), ``rada hardware
+--scenario step-x --weights`` sends the tuned design through the Monte Carlo gate and flies the
+step test, and ``rada compare`` reads the flight, which holds both designs."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from app.review.designs import read_designs
+from tests.clirun import rada
+from tests.test_hardware import free_udp_port, start_emulator
+
+pytestmark = pytest.mark.realtime
+
+UNSEEN = Path(__file__).resolve().parent / "data" / "unseen-robot.toml"
+SPEC = "[max]\nrise_s = 0.9\npeak_accel_deg = 1.0\n"
+
+
+def test_tune_fly_compare_on_a_robot_never_seen(tmp_path):
+    tport, cport = free_udp_port(), free_udp_port()
+    emu = start_emulator(tport, cport, 600.0, str(UNSEEN), "lqg")
+    hw = ["hardware", "--telemetry-port", str(tport), "--robot", f"127.0.0.1:{cport}"]
+    try:
+        excite, fitted = tmp_path / "excite.rrd", tmp_path / "fitted.toml"
+        r = rada(*hw, "--scenario", "excite", "--record", str(excite), timeout=240)
+        assert "scripted run excite done" in r.stdout
+        r = rada("calibrate", str(excite), "--out", str(fitted), timeout=300)
+        profile = tomllib.loads(fitted.read_text())
+        assert "params" in profile
+        spec, tuned = tmp_path / "spec.toml", tmp_path / "tuned.toml"
+        spec.write_text(SPEC)
+        r = rada("tune", "--spec", str(spec), "--profile", str(fitted), "--budget", "8",
+                 "--out", str(tuned), timeout=300)
+        assert "profile" in tuned.read_text()
+        step = tmp_path / "step.rrd"
+        r = rada(*hw, "--scenario", "step-x", "--weights", str(tuned), "--record", str(step),
+                 timeout=300)
+        assert "the Monte Carlo gate passed" in r.stdout and "in force on the robot" in r.stdout
+        assert "scripted run step-x done" in r.stdout
+    finally:
+        emu.terminate()
+        emu.wait(timeout=20)
+    rows = read_designs([str(step)])
+    assert [x.where for x in rows][:2] == ["robot", "shadow"] and rows[0].label == "built-in"
+    assert any(x.where == "robot" and x.label == "tuned.toml" for x in rows)
+    tuned_data = {k: v for k, v in tomllib.loads(tuned.read_text()).items()
+                  if k != "controller"}
+    sent = next(x for x in rows if x.label == "tuned.toml")
+    assert sent.data == tuned_data
+    r = rada("compare", str(step), timeout=300)
+    assert r.returncode == 0 and "rise" in r.stdout.lower()
