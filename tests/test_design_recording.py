@@ -71,3 +71,32 @@ def test_each_design_that_takes_effect_in_simulation_is_recorded(params, tmp_pat
         ("sim", "lqg", "ab" * 8, 0.0), ("sim", "lqg", "cd" * 8, 1.5),
         ("sim", "pid", "ef" * 8, 2.0)]
     assert rows[1].data == THESIS and rows[1].label == "design 1"
+
+
+def test_compare_gives_the_step_metrics_of_each_design(params):
+    """A log cut at each robot design: the first (built-in) without a step test, the second
+    with the step on x, its metrics those of that part alone."""
+    import numpy as np
+
+    from app.review.compare import _metrics
+    from app.review.designs import DesignRow, per_design_text, steps_per_design
+    from app.review.steps import find_step
+    n = 4000
+    t = 100.0 + 0.01 * np.arange(n)
+    refs = np.zeros((n, 5))
+    refs[2500:3500, 3] = 0.35  # a step on x, 10 s, in the second design's part
+    y = np.zeros((n, 5))
+    y[:, 3] = np.convolve(refs[:, 3], np.ones(50) / 50, mode="full")[:n]  # a lagging follow
+    log = SimpleNamespace(t=t, y=y, refs=refs, n=n, sim_time=t - t[0])
+    rows = [DesignRow("robot", "lqg", "0" * 16, "built-in", None, 0.0, 100.0),
+            DesignRow("shadow", "lqg", "0" * 16, "built-in", None, 0.0, 100.0),
+            DesignRow("robot", "lqg", "ab" * 8, "tuned.toml", THESIS, 15.0, 115.0)]
+    parts = steps_per_design(log, rows)
+    assert [(p["label"], p["axis"]) for p in parts] == [("built-in", None), ("tuned.toml", "x")]
+    assert parts[0]["from_s"] == 0.0 and parts[1]["from_s"] == pytest.approx(15.0, abs=1e-9)
+    step = find_step(refs[1500:], log.sim_time[1500:])[0]
+    assert parts[1]["metrics"] == _metrics(log.sim_time[1500:], y[1500:], step)
+    text = per_design_text(parts)
+    assert "built-in), 0.00 to 14.99 s: no step test" in text
+    assert "(tuned.toml), 15.00 to 39.99 s: step test on x" in text
+    assert steps_per_design(log, rows[:2]) == []  # one design: nothing per design

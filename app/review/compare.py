@@ -436,7 +436,18 @@ def run(args: argparse.Namespace) -> int:
         plot_comparison(results, labels, plot, size or DEFAULT_SIZE_IN, dpi or DEFAULT_DPI)
     if len(results) == 1:
         res = results[0]
-        print(json.dumps(res.to_json(), allow_nan=False) if args.json else format_result(res))
+        parts = []
+        if logs[0].lower().endswith(".rrd"):  # several designs in it: the metrics of each
+            from app.review.designs import per_design_text, read_designs, steps_per_design
+            from app.record.sets import recording_files
+            parts = steps_per_design(loaded[0], read_designs(recording_files(logs[0])))
+        if args.json:
+            obj = res.to_json()
+            if parts:
+                obj["designs"] = parts
+            print(json.dumps(obj, allow_nan=False))
+        else:
+            print(format_result(res) + (per_design_text(parts) if parts else ""))
     elif args.json:
         runs = [{"label": label, "file": log, **res.to_json()}
                 for label, log, res in zip(labels, logs, results, strict=False)]

@@ -69,3 +69,44 @@ def designs_text(rows: list[DesignRow]) -> str:
         + (f" ({r.label})" if r.label else "")
         + ("" if r.robot_time is None else f", robot time {r.robot_time:.2f} s")
         for r in rows)
+
+
+def steps_per_design(log, rows: list[DesignRow]) -> list[dict]:
+    """The robot's step metrics under each design of a recording that holds several: the log
+    (``app.review.logs.RobotLog``, timed by the robot's clock) cut at each ``robot`` row's
+    robot time, the first step test found in each part (``app.review.steps.find_step``) and
+    its metrics. ``[]`` with fewer than two robot designs."""
+    import numpy as np
+
+    from app.review.compare import _metrics
+    from app.review.steps import find_step
+    robot = [r for r in rows if r.where == "robot" and r.robot_time is not None]
+    if len(robot) < 2:
+        return []
+    st = log.sim_time
+    cuts = [int(np.searchsorted(log.t, r.robot_time - 1e-9)) for r in robot] + [log.n]
+    out = []
+    for r, a, b in zip(robot, cuts[:-1], cuts[1:], strict=False):
+        step = find_step(log.refs[a:b], st[a:b])[0] if b - a > 1 else None
+        out.append({"name": r.name, "id": r.id_hex, "label": r.label,
+                    "from_s": float(st[min(a, log.n - 1)]), "to_s": float(st[b - 1]),
+                    "axis": step.axis if step else None,
+                    "metrics": _metrics(st[a:b], log.y[a:b], step) if step else None})
+    return out
+
+
+def per_design_text(parts: list[dict]) -> str:
+    """``rada compare``'s section of :func:`steps_per_design`."""
+    from controllers.metrics import METRIC_UNITS
+    lines = ["", "step metrics of the robot per design (the recording holds several):"]
+    for p in parts:
+        head = (f"  {p['name']} {p['id'][:8]}" + (f" ({p['label']})" if p["label"] else "")
+                + f", {p['from_s']:.2f} to {p['to_s']:.2f} s: ")
+        if p["metrics"] is None:
+            lines.append(head + "no step test")
+            continue
+        lines.append(head + f"step test on {p['axis']}")
+        for k, v in p["metrics"].items():
+            lines.append(f"    {k:<16}{'never' if v is None else f'{v:.3f}':>10}  "
+                         f"{METRIC_UNITS.get(k, '')}")
+    return "\n".join(lines)
