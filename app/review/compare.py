@@ -438,8 +438,8 @@ def run(args: argparse.Namespace) -> int:
         res = results[0]
         parts = []
         if logs[0].lower().endswith(".rrd"):  # several designs in it: the metrics of each
-            from app.review.designs import per_design_text, read_designs, steps_per_design
             from app.record.sets import recording_files
+            from app.review.designs import per_design_text, read_designs, steps_per_design
             parts = steps_per_design(loaded[0], read_designs(recording_files(logs[0])))
         if args.json:
             obj = res.to_json()
