@@ -46,6 +46,8 @@ def test_only_a_design_that_passed_the_monte_carlo_is_sent_and_only_by_the_drive
             b = br.launch(pw)
             a_page = br.open_console(b, console.url, timeout_s=90.0)
             b_page = br.open_console(b, console.url, timeout_s=90.0)
+            # the page in front is the one the test works in (a tab behind is throttled)
+            a_page.bring_to_front()
             # A drives (a target of 0.01 m/s: without the deadman the robot gets zero)
             br.press_slider(a_page, "x velocity ref [m/s]", "ArrowRight")
             br.wait_until(lambda: console.session.latest.driver is not None, timeout=5)
@@ -67,12 +69,14 @@ def test_only_a_design_that_passed_the_monte_carlo_is_sent_and_only_by_the_drive
             a_page.get_by_text("Ready to send").first.wait_for(state="visible",
                                                                timeout=400000)
             br.wait_until(lambda: not send_a.is_disabled() and not send_b.is_disabled(),
-                          timeout=5)
+                          timeout=30)
+            b_page.bring_to_front()
             send_b.click()  # the watcher's click: refused by the session
             br.wait_until(lambda: "only the driver" in console.session.latest.message,
                           timeout=5)
             assert console.session.latest.update is None
             assert console.session.latest.controller_id == 0
+            a_page.bring_to_front()
             send_a.click()  # the driver, not holding the deadman: sent at once
             a_page.get_by_text("in force on the robot").first.wait_for(state="visible",
                                                                        timeout=10000)

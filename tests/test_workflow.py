@@ -3,7 +3,8 @@ robot emulator (its own process) flies tests/data/unseen-robot.toml, which nothi
 ``rada hardware --scenario excite`` logs it, ``rada calibrate`` fits a profile to the log,
 ``rada tune --profile`` tunes on the fitted profile (a small budget), ``rada hardware
 --scenario step-x --weights`` sends the tuned design through the Monte Carlo gate and flies the
-step test, and ``rada compare`` reads the flight, which holds both designs."""
+step test, and ``rada compare`` reads the flight, which holds both designs. About four minutes
+on a loaded machine, most of it the 60 s excitation and the 20 s step test in real time."""
 
 from __future__ import annotations
 
@@ -54,4 +55,9 @@ def test_tune_fly_compare_on_a_robot_never_seen(tmp_path):
     sent = next(x for x in rows if x.label == "tuned.toml")
     assert sent.data == tuned_data
     r = rada("compare", str(step), timeout=300)
-    assert r.returncode == 0 and "rise" in r.stdout.lower()
+    assert r.returncode == 0 and "step test: x axis" in r.stdout
+    # the flight holds two designs: the robot's built-in one (no step test under it) and the
+    # tuned one, under which the step test flew
+    assert "step metrics of the robot per design" in r.stdout
+    assert "(built-in)" in r.stdout and "no step test" in r.stdout
+    assert "(tuned.toml), " in r.stdout and ": step test on x" in r.stdout
