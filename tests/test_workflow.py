@@ -29,8 +29,10 @@ def test_tune_fly_compare_on_a_robot_never_seen(tmp_path):
     hw = ["hardware", "--telemetry-port", str(tport), "--robot", f"127.0.0.1:{cport}"]
     try:
         excite, fitted = tmp_path / "excite.rrd", tmp_path / "fitted.toml"
-        r = rada(*hw, "--scenario", "excite", "--record", str(excite), timeout=240)
-        assert "scripted run excite done" in r.stdout
+        r = rada(*hw, "--scenario", "excite", "--record", str(excite), timeout=240,
+                 check=False)
+        assert r.returncode == 0 and "scripted run excite done" in r.stdout, (r.stdout,
+                                                                             r.stderr)
         r = rada("calibrate", str(excite), "--out", str(fitted), timeout=300)
         profile = tomllib.loads(fitted.read_text())
         assert "params" in profile

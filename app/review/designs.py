@@ -78,8 +78,15 @@ def steps_per_design(log, rows: list[DesignRow]) -> list[dict]:
     its metrics. ``[]`` with fewer than two robot designs."""
     import numpy as np
 
-    from app.review.compare import _metrics
     from app.review.steps import find_step
+    from controllers.metrics import step_metrics
+    from rada_model.names import AXIS_COLUMNS
+
+    def metrics(t, y, step) -> dict:  # as rada compare's: the window to the step's end
+        vcol, acol = AXIS_COLUMNS[step.axis]
+        w = slice(0, step.k_end)
+        return step_metrics(t[w], y[w, vcol], y[w, acol], step.t_step, step.t_stop, step.v_ref)
+
     robot = [r for r in rows if r.where == "robot" and r.robot_time is not None]
     if len(robot) < 2:
         return []
@@ -91,7 +98,7 @@ def steps_per_design(log, rows: list[DesignRow]) -> list[dict]:
         out.append({"name": r.name, "id": r.id_hex, "label": r.label,
                     "from_s": float(st[min(a, log.n - 1)]), "to_s": float(st[b - 1]),
                     "axis": step.axis if step else None,
-                    "metrics": _metrics(st[a:b], log.y[a:b], step) if step else None})
+                    "metrics": metrics(st[a:b], log.y[a:b], step) if step else None})
     return out
 
 
