@@ -46,8 +46,8 @@ def wait_text(page, text: str, pid: int, timeout: float) -> str:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         unstarve(pid)
-        loc = page.get_by_text(text).first
-        if page.get_by_text(text).count() and loc.is_visible():
+        loc = page.locator("p", has_text=text).first  # the whole line, not its bold part
+        if page.locator("p", has_text=text).count() and loc.is_visible():
             return loc.inner_text()
         time.sleep(0.5)
     raise AssertionError(f"{text!r} not shown within {timeout:g} s")
@@ -93,23 +93,25 @@ def test_only_a_design_that_passed_the_monte_carlo_is_sent_and_only_by_the_drive
             b_page = br.open_console(b, console.url, timeout_s=90.0)
             send_b = b_page.get_by_role("button", name="Send to robot")
             br.wait_until(lambda: not send_b.is_disabled(), timeout=30)
-            send_b.click()
+            send_b.dispatch_event("click")
             br.wait_until(lambda: "only the driver" in console.session.latest.message,
                           timeout=10)
             assert console.session.latest.update is None
             assert console.session.latest.controller_id == 0
             a_page.bring_to_front()
-            # A drives (a target of 0.01 m/s: without the deadman the robot gets zero)
-            br.press_slider(a_page, "x velocity ref [m/s]", "ArrowRight")
+            # A drives (its Stop claims the role). The clicks are dispatched to the buttons, as
+            # a pointer's would be, without Playwright's wait for a page that stands still (a
+            # page drawing the robot at 60 Hz on a loaded machine may not, for long)
+            a_page.get_by_role("button", name="Stop").first.dispatch_event("click")
             br.wait_until(lambda: console.session.latest.driver is not None, timeout=10)
             driver = console.session.latest.driver
             b_page.bring_to_front()
-            send_b.click()  # the watcher's click, with a driver: refused too
+            send_b.dispatch_event("click")  # the watcher's click, with a driver: refused too
             br.wait_until(lambda: "only the driver" in console.session.latest.message,
                           timeout=10)
             assert console.session.latest.update is None
             a_page.bring_to_front()
-            send_a.click()  # the driver, not holding the deadman: sent at once
+            send_a.dispatch_event("click")  # the driver, not holding the deadman: sent at once
             a_page.get_by_text("in force on the robot").first.wait_for(state="visible",
                                                                        timeout=20000)
             snap = console.session.latest
@@ -118,7 +120,7 @@ def test_only_a_design_that_passed_the_monte_carlo_is_sent_and_only_by_the_drive
             assert snap.driver == driver
             a_page.screenshot(path=str(artifacts / "hardware-send.png"))
             with a_page.expect_download(timeout=20000) as dl:
-                a_page.get_by_role("button", name="Save design (TOML)").click()
+                a_page.get_by_role("button", name="Save design (TOML)").dispatch_event("click")
             saved = tomllib.loads(open(dl.value.path(), encoding="utf-8").read())
             assert saved["controller"] == "lqg" and saved["Q_u"] == [2.0] * 5
             assert saved["Q_x"] == pytest.approx(THESIS["Q_x"], rel=1e-15)
