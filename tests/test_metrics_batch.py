@@ -126,7 +126,10 @@ def test_the_batch_equals_each_record_alone_on_the_step_tests(params, controller
     """Both axes, noiseless and camera noise of seeds 0-2 in one batch per axis."""
     t, runs = step_tests(params, controller, (0, 1, 2))
     got = check_runs(t, runs)
-    assert all(m["rise_s"] is not None and m["reject_stop_s"] is not None for m in got)
+    # every figure is there to compare, except the preview's stop rejection: its slow tail
+    # after the stop never stays within 1 % (docs/experiments.md)
+    last = "reject_accel_s" if controller == "lqg-preview" else "reject_stop_s"
+    assert all(m["rise_s"] is not None and m[last] is not None for m in got)
     assert any(m["rise_sd_s"] == 0.0 for m in got) and any(m["rise_sd_s"] > 0 for m in got)
 
 

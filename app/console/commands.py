@@ -216,6 +216,19 @@ class SendController(Command):
 
     blob: bytes = b""
     label: str = ""
+    data: object = None
+    """The weights or gains it was designed with, if known (for the recording)."""
+
+
+@dataclass(frozen=True)
+class SendDesign(Command):
+    """Hardware mode: send the candidate design of ``name`` (``lqg`` or ``pid``) of revision
+    ``rev`` (``Snapshot.design_info``), the one the browser checked; a newer one is not sent.
+    As :class:`SendController`: only the driver, one transfer at a time."""
+
+    name: str = "lqg"
+    rev: int = 0
+    label: str = ""
 
 
 @dataclass(frozen=True)

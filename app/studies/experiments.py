@@ -261,6 +261,12 @@ def run(args) -> int:
     out = Path(args.out) if args.out else None
     if out is not None and out.exists() and not out.is_dir():
         raise ValueError(f"--out must name a directory, got the file {out}")
+    if out is not None:  # before the work: a folder it cannot write is one line, now
+        from app.filecheck import check_output
+        base = out
+        while not base.exists() and base != base.parent:
+            base = base.parent  # the folder --out will be made in
+        check_output(str(base / ".rada-study"), f"--out {out}:")
     engine = eng.engine_for(args.scheduler)
     try:
         rows = (preview_study if args.study == "preview" else camera_loss_study)(args, engine)
