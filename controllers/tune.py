@@ -397,7 +397,8 @@ def tune(params: Params, spec: TuneSpec, budget_s: float = 120.0, seed: int = 0,
         The design model.
     spec : TuneSpec
     budget_s : float
-        Seconds of search (checked between generations, on ``clock``).
+        Seconds of search, on ``clock``: a generation is begun only if it ends within the
+        budget at the last one's pace (the first: at the start's evaluation's, per candidate).
     seed : int
         CMA-ES's seed: the same seed and number of generations give the same result.
     robots : list of Robot, optional
@@ -448,8 +449,12 @@ def tune(params: Params, spec: TuneSpec, budget_s: float = 120.0, seed: int = 0,
     if popsize:
         opts["popsize"] = int(popsize)
     es = cma.CMAEvolutionStrategy(x0, SIGMA0, opts)
+    t_start = clock()
     first = ev.evaluate([space.weights(x0)])[0]
     best_x, best = x0, first
+    # what the next generation will take: the start's evaluation times the population, then
+    # the last generation's own time; a generation that would end past the budget is not begun
+    next_s = (clock() - t_start) * es.popsize
 
     def result(stopped: str, gen: int) -> TuneResult:
         return TuneResult(weights={"controller": "lqg", **space.weights(best_x)},
@@ -459,7 +464,8 @@ def tune(params: Params, spec: TuneSpec, budget_s: float = 120.0, seed: int = 0,
     gen = 0
     stopped = "met" if best.met else ""
     while not stopped:
-        if clock() - t0 >= budget_s:
+        t_gen = clock()
+        if t_gen - t0 + next_s > budget_s:
             stopped = "budget"
             break
         if should_stop is not None and should_stop():
@@ -472,6 +478,7 @@ def tune(params: Params, spec: TuneSpec, budget_s: float = 120.0, seed: int = 0,
         evals = ev.evaluate([space.weights(x) for x in X])
         es.tell(X, [e.score for e in evals])
         gen += 1
+        next_s = clock() - t_gen
         i = int(np.argmin([e.score for e in evals]))
         if evals[i].score < best.score:
             best_x, best = np.array(X[i]), evals[i]

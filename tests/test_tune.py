@@ -85,7 +85,7 @@ def test_the_budget_and_the_seed_on_an_injected_clock(params):
         def clock():
             t[0] += 1.0
             return t[0]
-        return tune(params, impossible, budget_s=6.0, seed=seed, clock=clock, popsize=4)
+        return tune(params, impossible, budget_s=10.0, seed=seed, clock=clock, popsize=4)
 
     a, b, c = runs(3), runs(3), runs(4)
     assert a.stopped == "budget" and not a.met and 1 <= a.generations <= 5
@@ -93,6 +93,11 @@ def test_the_budget_and_the_seed_on_an_injected_clock(params):
     assert c.weights != a.weights
     stop = tune(params, impossible, budget_s=100.0, popsize=4, should_stop=lambda: True)
     assert stop.stopped == "asked" and stop.generations == 0
+    # the start's evaluation took 2 s: a generation of 4 would end at 10 s, past the 6 s budget,
+    # so none is begun (a large --robust with a short --budget ends within the budget)
+    ticks = iter([0.0, 0.0, 2.0] + [2.0] * 10)
+    slow = tune(params, impossible, budget_s=6.0, popsize=4, clock=lambda: next(ticks))
+    assert slow.stopped == "budget" and slow.generations == 0 and slow.evaluations == 1
 
 
 @pytest.mark.realtime
