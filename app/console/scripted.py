@@ -161,12 +161,14 @@ class ScriptedRun:
         lines = [f"RADA scripted run {self.scenario}: {self.reason}"]
         m = self.core.metrics
         if self.outcome == DONE and m is not None:
-            from controllers.metrics import METRIC_UNITS
+            from controllers.metrics import METRIC_KEYS, METRIC_UNITS, UNCERTAINTY_KEYS
             lines.append(f"  step test on {self.core.metrics_axis}, controller "
                          f"{self.core.controller_name}:")
-            for k, v in m.items():
+            for k in METRIC_KEYS:  # each figure, with its standard uncertainty where it has one
+                v, sd = m.get(k), m.get(UNCERTAINTY_KEYS.get(k, ""))
                 val = "never" if v is None else f"{v:.3f}"
-                lines.append(f"  {k:<16}{val:>10}  {METRIC_UNITS[k]}")
+                unc = f"  (sd {sd:.3f})" if v is not None and sd else ""
+                lines.append(f"  {k:<16}{val:>10}  {METRIC_UNITS[k]}{unc}")
         return "\n".join(lines)
 
 
@@ -182,6 +184,10 @@ def run_scripted(spec, scenario: str, blob: bytes | None = None, label: str = ""
         A recording that cannot be opened, a telemetry port that cannot be bound, an unknown
         scenario.
     """
+    import os
+
+    from app.console.process import QUIET_RERUN
+    os.environ.setdefault("RUST_LOG", QUIET_RERUN)  # its footer comes at close, as the console's
     from dataclasses import replace
 
     from app import runtime
