@@ -58,6 +58,7 @@ def test_server_starts_and_stops_and_frees_its_port(params):
     assert not c.session.alive and not c.dashboard._thread
 
 
+@pytest.mark.realtime  # a console's stop is bounded in wall time (10 s): not at idle priority
 def test_ctrl_c_stops_the_console_cleanly_and_frees_the_port():
     port = free_port()
     proc = subprocess.Popen([*RADA, "sim", "--light", "--port", str(port)], cwd=ROOT,
