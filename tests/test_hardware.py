@@ -730,12 +730,15 @@ def test_recorded_packets_are_refused_in_their_session_and_after_a_restart(tmp_p
             assert any(p.last_command_seq > sent_before for p in packets[k:])
             replay(recorded_commands, cport)  # and still nothing recorded gets in
             time.sleep(0.3)
+            box["sent_in_session"] = tx.sent
 
         second = run_robot("second", second_session)
-        live = tx.sent - sent_before
         stale = second["dropped"]["stale_session"]
         assert 2 * n <= stale <= 2 * n + 5  # the replays, and the handshake's few
-        assert second["accepted"] + stale - 2 * n == live
+        # every live command the robot heard was accepted (or refused in the handshake): at least
+        # those sent while the session ran, at most all sent until the robot had stopped
+        heard_live = second["accepted"] + stale - 2 * n
+        assert box["sent_in_session"] - sent_before <= heard_live <= tx.sent - sent_before
         assert sum(second["dropped"].values()) == stale
 
         restarted = Endpoint(PacketType.TELEMETRY, key)  # a restarted console
