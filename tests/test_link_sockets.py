@@ -476,6 +476,7 @@ def _exchange(a: End, b: End) -> tuple[str, str]:
     return tuple(out)
 
 
+@pytest.mark.realtime  # each packet must arrive within the link's 0.3 s age bound
 def test_keyed_link_over_loopback_handshakes_and_survives_a_robot_restart(udp):
     probe = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
     for s in probe:
