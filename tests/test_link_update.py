@@ -257,8 +257,11 @@ def test_a_link_lost_mid_update_times_out_with_one_line():
     assert "3 of 4 chunks" in st.message and "keeps its controller" in st.message
     robot.deliver(split(BLOB, 3))  # it arrives after all (a resend in flight): the truth wins
     robot.record.in_force()
-    s.on_telemetry(telemetry(robot.record), TIMEOUT_S + 2.0)
-    assert s.state == "in force"
+    s.on_telemetry(telemetry(robot.record, swap_time=42.5), TIMEOUT_S + 2.0)
+    st = s.status(TIMEOUT_S + 3.0)
+    assert (st.state, st.robot_time) == ("in force", 42.5)
+    assert st.elapsed_s == pytest.approx(TIMEOUT_S + 2.0)  # the late result's time
+    assert "in force on the robot" in st.message
 
 
 def test_the_rollback_sender():

@@ -208,9 +208,12 @@ class _Transfer:
     def _outcome(self, t: Telemetry, now: float) -> None:
         state = _STATE_NAMES.get(t.update_state)
         if state is None or state == "pending" or state == self.state:
-            return  # (a late outcome after a timeout is the truth: it replaces it)
+            return
+        timed_out = self.state == "timed out"
         self.state, self.reason = state, t.update_reason if t.update_reason != "none" else ""
-        if self.finished_at is None or state == "rolled back":
+        # The first outcome, a late one after a timeout (the truth: it replaces the timeout's
+        # time too) and a rollback (the watchdog's, after "in force") set the times.
+        if self.finished_at is None or timed_out or state == "rolled back":
             self.finished_at = now
             self.robot_time = t.timestamp if state == "rolled back" else t.swap_time
 
