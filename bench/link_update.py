@@ -26,7 +26,6 @@ import argparse
 import json
 import math
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -36,7 +35,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
 
 import numpy as np
 
@@ -48,6 +50,8 @@ from app.link.protocol import CommandPacket, RollbackRequest, UpdateState
 from app.link.update import split
 from app.robot.emulator import EmulatedRobot
 from app.robot.onboard import WATCHDOG_DEG
+from bench import provenance
+from bench.console import free_udp_port
 from controllers import registry
 from controllers.onboard import blob_for, encode_blob
 from controllers.weights import preset_data
@@ -55,12 +59,6 @@ from rada_model.parameter_sets import parameter_set
 
 PARAMS = parameter_set("table-4.5")
 CRUISE = CommandPacket(0.0, 0.2, 0.0)
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def unholdable() -> dict[str, bytes]:
@@ -77,6 +75,8 @@ def unholdable() -> dict[str, bytes]:
 
 # ---------------------------------------------------------------------------- 1. live
 def start_emulator(tport: int, cport: int, key_file: Path, *flags: str) -> subprocess.Popen:
+    """``rada robot-emulator`` as its own process, keyed, with ``flags`` (``bench.console``'s
+    starts an unkeyed ideal one)."""
     p = subprocess.Popen([sys.executable, "-m", "app.cli", "robot-emulator", "--telemetry-to",
                           f"127.0.0.1:{tport}", "--listen", str(cport), "--duration", "600",
                           "--key-file", str(key_file), *flags], cwd=ROOT,
@@ -91,7 +91,7 @@ def start_emulator(tport: int, cport: int, key_file: Path, *flags: str) -> subpr
 class LiveLink:
     def __init__(self, folder: Path, *flags: str) -> None:
         key_file = write_key_file(folder / f"k{time.monotonic_ns()}.key")
-        tport, cport = free_port(), free_port()
+        tport, cport = free_udp_port(), free_udp_port()
         self.emu = start_emulator(tport, cport, key_file, *flags)
         self.core = HardwareCore(PARAMS, tport, ("127.0.0.1", cport), key=key_file.read_bytes())
         self.session = Session(self.core, clock=time.monotonic)
@@ -149,9 +149,10 @@ def send_to_swap(folder: Path, sends: int, loss: float) -> dict:
             "to_swap_ms": summary(to_swap), "to_report_ms": summary(to_report)}
 
 
-def summary(xs: list[float]) -> dict:
+def summary(xs: list[float]) -> dict | None:
+    """Median, largest and smallest of ``xs`` in ms; ``None`` for no value."""
     if not xs:
-        return {}
+        return None
     ms = [1e3 * x for x in xs]
     return {"median": statistics.median(ms), "max": max(ms), "min": min(ms)}
 
@@ -223,6 +224,10 @@ def swap_steps(profile: str) -> dict:
 
 
 # ---------------------------------------------------------------------------- 3. watchdog
+TICK_S, SWAP_AT_S = 18.0, 2.0
+"""The watchdog runs by ticks last this long [s]; the controller is sent at this time."""
+
+
 def watchdog_ticks(limit_deg: float) -> dict:
     out = {}
     for name, blob in unholdable().items():
@@ -231,19 +236,19 @@ def watchdog_ticks(limit_deg: float) -> dict:
             rob = EmulatedRobot("reality", "lqg", watchdog_deg=limit_deg,
                                 watchdog_s=10.0 if watched else 0.0)
             rolled, peak = None, 0.0
-            for k in range(1800):
-                if k == 200:
+            for k in range(round(TICK_S / 0.01)):
+                if k == round(SWAP_AT_S / 0.01):
                     for p in split(blob, 1):
                         rob.take(p)
                 t = rob.period(CommandPacket(0.0, 0.0, 0.0), 0.01 * k, 0.01 * k)
                 peak = max(peak, math.degrees(max(abs(t.y[0]), abs(t.y[1]))))
                 if rolled is None and t.update_state is UpdateState.ROLLED_BACK:
-                    rolled = t.timestamp - 2.0
+                    rolled = t.timestamp - SWAP_AT_S
             if watched:
                 res.update(reaction_s=rolled, peak_deg=peak, fell=rob.fallen)
             else:
                 res["fall_without_watchdog_s"] = (None if rob.fall_period is None
-                                                  else 0.01 * rob.fall_period - 2.0)
+                                                  else 0.01 * rob.fall_period - SWAP_AT_S)
         out[name] = res
     return out
 
@@ -254,7 +259,7 @@ def main(argv=None) -> int:
     ap.add_argument("--loss", type=float, default=0.2)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    cmd = f"python bench/link_update.py --sends {args.sends} --loss {args.loss:g}"
+    cmd = provenance.command([__file__, *(sys.argv[1:] if argv is None else argv)])
     res: dict = {"command": cmd, "steps": {p: swap_steps(p) for p in ("ideal", "reality")},
                  "watchdog_ticks": {d: watchdog_ticks(d) for d in (WATCHDOG_DEG, 7.0, 8.0)}}
     with tempfile.TemporaryDirectory() as d:
@@ -263,12 +268,22 @@ def main(argv=None) -> int:
         res["watchdog_live"] = watchdog_live(Path(d))
     if args.json:
         print(json.dumps(res, indent=1))
-        return 0
-    print(f"controller updates ({cmd})")
+    else:
+        report(res)
+    return 0
+
+
+def report(res: dict) -> None:
+    """Print ``main``'s result as lines of text."""
+    print(f"controller updates ({res['command']})")
     for r in res["live"]:
         s, t = r["to_swap_ms"], r["to_report_ms"]
-        print(f"  send -> swap at {100 * r['loss']:g} % loss, {r['sends']} sends "
-              f"({r['failed']} failed): median {s['median']:.0f} ms, max {s['max']:.0f} ms; "
+        head = f"  send -> swap at {100 * r['loss']:g} % loss, {r['sends']} sends " \
+               f"({r['failed']} failed)"
+        if s is None:
+            print(f"{head}: none in force")
+            continue
+        print(f"{head}: median {s['median']:.0f} ms, max {s['max']:.0f} ms; "
               f"-> in force reported: median {t['median']:.0f} ms, max {t['max']:.0f} ms")
     for profile, steps in res["steps"].items():
         for name, r in steps.items():
@@ -281,9 +296,12 @@ def main(argv=None) -> int:
         for name, r in ticks.items():
             when = "no rollback" if r["reaction_s"] is None else (
                 f"rolled back {r['reaction_s']:.2f} s after the swap")
+            fall = r["fall_without_watchdog_s"]
+            unwatched = (f"it does not fall in the {TICK_S - SWAP_AT_S:g} s after" if fall is None
+                         else f"it falls {fall:.2f} s after")
             print(f"  watchdog at {deg:g} deg, {name} (by ticks): {when}, peak "
                   f"{r['peak_deg']:.1f} deg, {'fell' if r['fell'] else 'held'}; without the "
-                  f"watchdog it falls {r['fall_without_watchdog_s']:.2f} s after")
+                  f"watchdog {unwatched}")
     for name, r in res["watchdog_live"].items():
         if r is None:
             print(f"  watchdog, {name} (live): no rollback seen")
@@ -291,8 +309,8 @@ def main(argv=None) -> int:
             print(f"  watchdog, {name} (live, emulator process): rolled back "
                   f"{r['reaction_s']:.2f} s after the swap ({r['reason']}), "
                   f"{'fell' if r['fell'] else 'held'}")
-    return 0
 
 
 if __name__ == "__main__":
+    provenance.announce()
     sys.exit(main())
