@@ -8,8 +8,9 @@
  * `rada design --format cpp` as the built-in one (the header is C99 too), then any update the
  * console sends, checked, swapped in bumpless at a period boundary, rolled back on request or by
  * the watchdog (rada_onboard_*: a state-space controller or the PID set; D degrees within S
- * seconds of a swap, defaults 8 and 10, S = 0: off). Sends telemetry to --console at 100 Hz,
- * authenticated with the 32-byte key file of `rada keygen` if --key-file (or --key) is given.
+ * seconds of a swap, defaults RADA_WATCHDOG_DEG and RADA_WATCHDOG_S of rada_link.h, S = 0:
+ * off). Sends telemetry to --console at 100 Hz, authenticated with the 32-byte key file of
+ * `rada keygen` if --key-file (or --key) is given.
  * Runs until --duration seconds have passed (default: forever), then prints its link counters
  * as JSON on stdout ({"accepted": N, "dropped": {...}}, LinkStats.to_json's format) and the
  * count of its swaps on stderr.

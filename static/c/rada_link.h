@@ -343,7 +343,8 @@ void rada_controller_mix(const rada_controller *c, const double U[5], const doub
  * app/robot/onboard.py in C: the controller in force (the built-in one at first, id 0), the
  * previous one, the record of the last update or rollback (the telemetry's update_* fields),
  * the reassembly of a transfer, the bumpless swap at a period boundary, the watchdog. Fixed
- * size (about 60 KiB): keep one in static storage. */
+ * size (about 70 KiB: three controllers, a blob of RADA_UPDATE_MAX_BYTES and the scratch):
+ * keep one in static storage. */
 typedef struct {
     rada_controller slot[2];   /* slot[active] in force, slot[!active] the previous one */
     uint64_t slot_id[2];
