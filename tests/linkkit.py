@@ -155,6 +155,12 @@ def wire(packet, key: bytes | None = None, session: int = 7, challenge: int = 9,
     return encode_packet(packet, session=session, challenge=challenge, echo=echo, key=key)
 
 
+def previous_challenge(ep: Endpoint) -> int:
+    """The challenge ``ep`` sent before its last redraw (its current one before any)."""
+    ring = ep.challenges()
+    return ring[-2][0] if len(ring) > 1 else ep.my_challenge
+
+
 def seq_of(datagram: bytes) -> int:
     return struct.unpack_from("<I", datagram, 8)[0]
 
@@ -201,10 +207,9 @@ framed_st = st.builds(lambda k, p, s, c, e: (k, encode_any(p, k, s, c, e)), keys
 # ---------------------------------------------------------------------------- a relay
 class Relay:
     """A UDP relay on loopback, a man in the middle: it forwards every datagram that reaches
-    :attr:`port` to ``to_port`` and records it (:attr:`seen`, with its arrival time); while
-    :meth:`hold` is on it keeps them instead, and :meth:`release` sends the ones it kept
-    on (in their order), however late; with :meth:`delay` it sends each on that long after it
-    arrived (a delay line: :attr:`released` lists them with the time they went on)."""
+    :attr:`port` to ``to_port`` and records it (:attr:`seen`, with its arrival time); with
+    :meth:`delay` it sends each on that long after it arrived (a delay line: :attr:`released`
+    lists them with the time they went on)."""
 
     def __init__(self, to_port: int) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -213,9 +218,7 @@ class Relay:
         self.port = self.sock.getsockname()[1]
         self.to = ("127.0.0.1", to_port)
         self.seen: list[tuple[float, bytes]] = []
-        self.held: list[bytes] = []
         self.released: list[tuple[float, bytes]] = []
-        self._holding = False
         self._delay: float | None = None
         self._line: list[tuple[float, bytes]] = []
         self._lock = threading.Lock()
@@ -234,9 +237,6 @@ class Relay:
             now = time.monotonic()
             with self._lock:
                 self.seen.append((now, data))
-                if self._holding:
-                    self.held.append(data)
-                    continue
                 if self._delay is not None:
                     self._line.append((now + self._delay, data))
                     continue
@@ -270,23 +270,6 @@ class Relay:
             self.sock.sendto(data, self.to)
         except OSError:
             pass  # nobody listening there now
-
-    def hold(self) -> None:
-        """Hold back every datagram from now on."""
-        with self._lock:
-            self._holding = True
-
-    def release(self, forward: bool = True) -> list[bytes]:
-        """Stop holding; send the datagrams held on (paced: none lost to a full
-        buffer) unless not ``forward``; returns them."""
-        with self._lock:
-            self._holding = False
-            held, self.held = self.held, []
-        if forward:
-            for d in held:
-                self._forward(d)
-                time.sleep(0.0002)
-        return held
 
     def datagrams(self) -> list[bytes]:
         with self._lock:

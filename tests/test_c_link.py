@@ -50,6 +50,7 @@ from tests.linkkit import (
     link_corpus,
     make_command,
     make_telemetry,
+    previous_challenge,
     run_corpus,
     splitmix64,
 )
@@ -154,7 +155,7 @@ class Harness:
 
     def state(self) -> dict:
         f = self.ask("state").split()[1:]
-        names = ["my_session", "my_challenge", "prev_challenge", "has_peer", "peer_session",
+        names = ["my_session", "my_challenge", "previous_challenge", "has_peer", "peer_session",
                  "peer_challenge", "tx_seq", "accepted"]
         out = dict(zip(names, map(int, f[:8]), strict=False))
         out["dropped"] = dict(zip(DROP_REASONS, map(int, f[8:]), strict=False))
@@ -446,7 +447,7 @@ def test_the_c_decoder_agrees_with_python_on_the_fuzz_corpus(harness, build, key
     st = next(answers).split()[1:]
     dropped = {r: sum(x.reason == r for x in since_init) for r in DROP_REASONS}
     assert list(map(int, st)) == [
-        robot.my_session, robot.my_challenge, robot.prev_challenge,
+        robot.my_session, robot.my_challenge, previous_challenge(robot),
         int(robot.peer_session is not None), robot.peer_session or 0, robot.peer_challenge or 0,
         0, sum(x.accepted for x in since_init), *dropped.values()]
 

@@ -21,7 +21,16 @@ from app.link.protocol import (
     commanded_refs,
     encode_command,
 )
-from tests.linkkit import CMD, KEY, TEL, Ends, established, make_command, make_telemetry
+from tests.linkkit import (
+    CMD,
+    KEY,
+    TEL,
+    Ends,
+    established,
+    make_command,
+    make_telemetry,
+    previous_challenge,
+)
 
 PERIOD = 0.01
 
@@ -35,7 +44,7 @@ def test_challenges_are_redrawn_every_period_on_the_endpoints_clock():
     assert ep.my_challenge == first and len(ep.challenges()) == 1
     now[0] += 2e-9
     ep.tick()
-    assert ep.my_challenge != first and ep.prev_challenge == first
+    assert ep.my_challenge != first and previous_challenge(ep) == first
     assert ep.challenges() == ((first, 10.0), (ep.my_challenge, now[0]))
     now[0] += 100.0  # however long since: one draw
     ep.seal(make_telemetry(), 0)  # sealing ticks too

@@ -22,6 +22,7 @@ from tests.linkkit import (
     link_corpus,
     make_command,
     make_telemetry,
+    previous_challenge,
     run_corpus,
     seq_of,
     session_of,
@@ -31,7 +32,7 @@ from tests.linkkit import (
 def test_endpoint_draws_nonzero_ids_and_keeps_its_session():
     draws = iter([0, 0, 5, 0, 6, 7, 8, 9])
     ep = Endpoint(CMD, KEY, random64=lambda: next(draws))
-    assert (ep.my_session, ep.my_challenge, ep.prev_challenge) == (5, 6, 6)
+    assert (ep.my_session, ep.my_challenge, previous_challenge(ep)) == (5, 6, 6)
     assert (ep.peer_session, ep.peer_challenge, ep.sequencer) == (None, None, None)
     a, b = Endpoint(CMD), Endpoint(CMD)  # the system's randomness
     assert a.my_session != b.my_session and 0 not in (a.my_session, a.my_challenge)
@@ -62,7 +63,7 @@ def test_handshake_robot_first():
     first = e.robot.my_challenge
     assert e.to_robot(e.cmd()) == "accept"  # echoes it: a new peer session for the robot
     assert e.robot.peer_session == e.console.my_session and e.robot.my_challenge != first
-    assert e.robot.prev_challenge == first
+    assert previous_challenge(e.robot) == first
     assert e.to_console(e.tel()) == "accept"  # echoes the console's challenge
     assert e.bound()
     for _ in range(20):
@@ -158,7 +159,7 @@ def test_packets_in_flight_during_the_handshake_echo_the_previous_challenge():
     old_tel = e.tel()  # carries r1
     r1 = e.robot.my_challenge
     assert e.to_robot(in_flight[0]) == "accept"  # new session: the robot draws r2
-    assert (e.robot.prev_challenge, e.robot.my_challenge != r1) == (r1, True)
+    assert (previous_challenge(e.robot), e.robot.my_challenge != r1) == (r1, True)
     assert [e.to_robot(d) for d in in_flight[1:]] == ["accept", "accept"]  # r1 = previous
     # another console (with the key) that learned r1 is too late: a new session must echo
     # the current challenge, not the previous one
@@ -172,7 +173,7 @@ def test_forged_and_modified_packets_are_bad_tags():
     e = established()
     good = e.cmd()
     state = (e.robot.peer_session, e.robot.peer_challenge, e.robot.my_challenge,
-             e.robot.prev_challenge, e.robot.sequencer.newest)
+             previous_challenge(e.robot), e.robot.sequencer.newest)
     for i in range(8, len(good)):  # every byte after magic, version, type, auth
         bad = bytearray(good)
         bad[i] ^= 0x01
@@ -185,7 +186,7 @@ def test_forged_and_modified_packets_are_bad_tags():
     plain = encode_command(forged, **binding)
     assert e.to_robot(plain[:7] + b"\x01" + plain[8:-4] + bytes(16)) == "bad_tag"  # a guess
     assert (e.robot.peer_session, e.robot.peer_challenge, e.robot.my_challenge,
-            e.robot.prev_challenge, e.robot.sequencer.newest) == state
+            previous_challenge(e.robot), e.robot.sequencer.newest) == state
     assert e.to_robot(good) == "accept"
 
 

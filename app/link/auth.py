@@ -144,8 +144,6 @@ class Endpoint:
         self.my_challenge = 0
         """The challenge this end sends now; the peer must echo it (or a recent one)."""
         self._new_draw(now)
-        self.prev_challenge = self.my_challenge
-        """The challenge before the last redraw."""
         self._min_new_session_draw = 0
         self.peer_session: int | None = None
         """The session id of the accepted peer (``None`` before any)."""
@@ -159,10 +157,6 @@ class Endpoint:
     def key(self) -> bytes | None:
         """The shared key (``None``: unkeyed)."""
         return self._key
-
-    @property
-    def keyed(self) -> bool:
-        return self._key is not None
 
     @property
     def drawn_at(self) -> float:
@@ -192,8 +186,6 @@ class Endpoint:
                 del self._when[old]
         self._ring.append((c, now, self._draws))
         self._when[c] = (now, self._draws)
-        if len(self._ring) > 1:
-            self.prev_challenge = self._ring[-2][0]
         self.my_challenge = c  # what this end sends now; the peer echoes it (or a recent one)
 
     def _tick(self, now: float) -> None:

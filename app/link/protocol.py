@@ -357,7 +357,6 @@ _H_END = len(HEADER_FIELDS)
 _T_FLOATS = slice(_span(TELEMETRY_FIELDS, OUTPUT_NAMES[0], 1).start,
                   _span(TELEMETRY_FIELDS, BATTERY_NAMES[0], len(BATTERY_NAMES)).stop)
 _T_CONTROLLER = _span(TELEMETRY_FIELDS, "controller", 1).start
-_T_SWAP_TIME = _span(TELEMETRY_FIELDS, "swap_time", 1).start
 
 
 def _rel(sl: slice) -> slice:  # a telemetry slice relative to the float block

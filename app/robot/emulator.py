@@ -134,7 +134,6 @@ class EmulatedRobot:
             raise ValueError(f"unknown controller {controller!r}; choose one of "
                              f"{', '.join(EMULATOR_CONTROLLERS)}")
         self.profile = make_profile(profile)
-        self.controller_name = controller
         nominal = parameter_set("table-4.5")  # the robot's code was designed on the thesis model
         self.config = SimConfig(dt=PERIOD_S)
         self.seed = int(seed)

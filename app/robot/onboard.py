@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.link.protocol import RollbackRequest, UpdateChunk, UpdateState
+from app.link.protocol import RollbackRequest, UpdateChunk
 from app.link.update import UpdateRecord
 from controllers.onboard import BlobError, decode_blob, runtime_controller
 from rada_model.names import Output
@@ -88,12 +88,15 @@ class Onboard:
         self.watchdog_rad = math.radians(watchdog_deg)
         self.watchdog_s = float(watchdog_s)
         self.watch_until: float | None = None
-        self.swaps = 0
-        """Swaps done (updates and rollbacks)."""
         self.events: list[tuple[float, str, int]] = []
         """(robot time, what, id) of every swap: ``update``, ``rollback``, ``watchdog``."""
         self._inbox: deque = deque()
         self._lock = threading.Lock()
+
+    @property
+    def swaps(self) -> int:
+        """Swaps done (updates and rollbacks)."""
+        return len(self.events)
 
     @property
     def name(self) -> str:
@@ -151,7 +154,6 @@ class Onboard:
             self.previous = None
         to.since = now
         self.active = to
-        self.swaps += 1
         self.events.append((now, what, to.uid))
 
     def _requested_rollback(self, r: RollbackRequest, now: float, refs) -> None:
@@ -192,7 +194,3 @@ class Onboard:
     @property
     def watching(self) -> bool:
         return self.watch_until is not None
-
-    @property
-    def state(self) -> UpdateState:
-        return self.record.state

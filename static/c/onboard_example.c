@@ -208,7 +208,7 @@ int main(int argc, char **argv) {
     double watchdog_deg = RADA_WATCHDOG_DEG, watchdog_s = RADA_WATCHDOG_S;
     struct sockaddr_storage laddr, caddr;
     socklen_t llen, clen;
-    int lfam, cfam, sock, out, i, have_cmd = 0, was_lost = 1;
+    int lfam, cfam, sock, out, i, have_cmd = 0;
     uint8_t key[RADA_KEY_SIZE];
     static uint8_t buf[4096];
     static rada_link link;
@@ -311,7 +311,6 @@ int main(int argc, char **argv) {
                       clamp(&refs3[2], VELOCITY_LIMIT);
             held_psi = refs3[0];
         }
-        was_lost = lost;
         refs[0] = 0.0; /* phi_ref */
         refs[1] = 0.0; /* theta_ref */
         refs[2] = refs3[0];
@@ -334,7 +333,7 @@ int main(int argc, char **argv) {
         t.batteries[0] = 12.0f;
         t.batteries[1] = 12.0f;
         rada_onboard_fields(&onboard, &t); /* controller, its id and since when, update_* */
-        t.flags = (uint16_t)(RADA_FLAG_SIMULATED | (was_lost ? RADA_FLAG_HEARTBEAT_LOST : 0u) |
+        t.flags = (uint16_t)(RADA_FLAG_SIMULATED | (lost ? RADA_FLAG_HEARTBEAT_LOST : 0u) |
                              (clamped ? RADA_FLAG_REFS_CLAMPED : 0u) |
                              (have_cmd ? RADA_FLAG_COMMANDED : 0u));
         t.last_command_seq = have_cmd ? last.seq : 0u;

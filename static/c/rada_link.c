@@ -226,7 +226,6 @@ static void new_challenge(rada_link *link, double now) {
     c->challenge = draw_nonzero(link);
     c->drawn_at = now;
     c->draw = ++link->draws;
-    if (link->ring_used > 1) link->prev_challenge = link->my_challenge;
     link->my_challenge = c->challenge;
 }
 
@@ -258,7 +257,6 @@ void rada_link_init_seeded(rada_link *link, const uint8_t *key, size_t key_len, 
     link->rng = seed;
     link->my_session = draw_nonzero(link);
     new_challenge(link, now);
-    link->prev_challenge = link->my_challenge;
 }
 
 #ifndef RADA_LINK_ENTROPY_FILE
@@ -1118,7 +1116,6 @@ void rada_onboard_period(rada_onboard *o, const rada_packet *packets, size_t n, 
         rada_controller_step(&o->slot[o->active], o->x, refs, y, U);
         rada_controller_mix(&o->slot[o->active], U, y, refs, motors);
     }
-    memcpy(o->U, U, sizeof o->U);
     memcpy(o->prev_y, y, sizeof o->prev_y);
 }
 

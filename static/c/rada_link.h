@@ -219,7 +219,6 @@ typedef struct {
     uint64_t rng;                /* SplitMix64 state */
     uint64_t my_session;         /* fixed after init */
     uint64_t my_challenge;       /* sent in every telemetry; the console echoes it */
-    uint64_t prev_challenge;     /* the one before the last redraw */
     rada_challenge ring[RADA_CHALLENGE_MEMORY]; /* the last challenges, ring[ring_head] newest */
     uint32_t ring_head, ring_used, draws;
     uint32_t min_new_session_draw; /* a new peer session echoes a draw at least this one */
@@ -352,7 +351,6 @@ typedef struct {
     double slot_since[2];
     int active, has_previous, started;
     double x[RADA_MAX_STATES]; /* the controller's state */
-    double U[5];               /* the last command */
     double prev_y[5];
     uint64_t rec_id;
     uint32_t rec_transfer;

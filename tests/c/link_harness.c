@@ -5,7 +5,7 @@
  *   init KEYHEX|- SEED|- NOW  rada_link_init_seeded (SEED decimal) or rada_link_init at NOW;
  *                             "ok"
  *   tick NOW                  rada_link_tick: "ok"
- *   state                     "state my_session my_challenge prev_challenge has_peer
+ *   state                     "state my_session my_challenge previous_challenge has_peer
  *                              peer_session peer_challenge tx_seq accepted d1 .. d18"
  *   pkt HEX|- NOW             decode a datagram ("-": empty) at NOW: "accept command seq
  *                              timestamp psi_ref xdot_ref ydot_ref stop heartbeat drawn_at",
@@ -66,6 +66,13 @@ static long parse_hex(const char *s, uint8_t *out, size_t cap) {
     return s[0] ? -1 : (long)n;
 }
 
+/* The challenge before the last redraw (the current one before any): the ring's second newest. */
+static uint64_t previous_challenge(const rada_link *link) {
+    if (link->ring_used < 2) return link->my_challenge;
+    return link->ring[(link->ring_head + RADA_CHALLENGE_MEMORY - 1) % RADA_CHALLENGE_MEMORY]
+        .challenge;
+}
+
 static void print_hex(const char *tag, const uint8_t *p, size_t n) {
     size_t i;
     if (tag[0]) printf("%s ", tag);
@@ -119,7 +126,7 @@ int main(void) {
             int i;
             printf("state %llu %llu %llu %d %llu %llu %lu %lu",
                    (unsigned long long)link.my_session, (unsigned long long)link.my_challenge,
-                   (unsigned long long)link.prev_challenge, link.has_peer,
+                   (unsigned long long)previous_challenge(&link), link.has_peer,
                    (unsigned long long)link.peer_session,
                    (unsigned long long)link.peer_challenge, (unsigned long)link.tx_seq,
                    (unsigned long)link.accepted);
