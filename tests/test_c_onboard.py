@@ -207,10 +207,27 @@ def test_the_onboard_example_takes_updates_from_the_console(params, tmp_path):
     from app.console.hardware import HardwareCore
     from app.console.loop import Session
     from app.link.keys import write_key_file
+    from app.link.update import UpdateSender
     from controllers import lqg
     from controllers.export import cpp_header
-    from tests.helpers import free_udp_port
+    from tests.helpers import free_udp_port, wait_until
     from tests.test_c_link import C_DIR, STRICT
+
+    @dataclass(frozen=True)
+    class SendUnchecked(cm.Command):
+        blob: bytes = b""
+        label: str = ""
+
+    class Console(HardwareCore):
+        """The hardware console, and a command that sends a blob without the console's own
+        check (applied on the session's thread, as every command): the robot decides."""
+
+        def apply(self, cmd, now):
+            if isinstance(cmd, SendUnchecked):
+                self.update = UpdateSender(cmd.blob, self._next_transfer(), now, cmd.label)
+            else:
+                super().apply(cmd, now)
+
     d = lqg.design(params, "lqg")
     (tmp_path / "lqg.h").write_text(cpp_header("lqg", d.A_lqg, d.B_lqg, d.C_lqg, d.D_lqg, d.Ts,
                                                d.states, d.inputs, d.outputs))
@@ -221,45 +238,42 @@ def test_the_onboard_example_takes_updates_from_the_console(params, tmp_path):
     proc = subprocess.Popen([str(exe), "--listen", f"127.0.0.1:{cport}", "--console",
                              f"127.0.0.1:{tport}", "--key-file", str(key_file), "--duration",
                              "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    s = Session(HardwareCore(params, tport, ("127.0.0.1", cport), key=key_file.read_bytes()),
+    s = Session(Console(params, tport, ("127.0.0.1", cport), key=key_file.read_bytes()),
                 clock=time.monotonic)
     s.start()
 
-    def outcome(what, seconds=5.0):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            u = s.latest.update
-            if u is not None and u.state != "pending" and (u.kind, u.label) == what:
-                return s.latest
-            time.sleep(0.01)
-        raise AssertionError(f"{what}: {s.latest.update}")
+    def outcome(what):
+        """The snapshot that reports the outcome of the transfer ``what`` (kind, label)."""
+        def done():
+            snap = s.latest
+            u = snap.update
+            return snap if u is not None and u.state != "pending" and (
+                u.kind, u.label) == what else None
+        return wait_until(done, timeout=5.0, interval=0.01, what=f"the outcome of {what}")
+
+    def running(name, uid):
+        wait_until(lambda: (s.latest.controller, s.latest.controller_id) == (name, uid),
+                   timeout=2.0, interval=0.01, what=f"{name} ({uid:#x}) in the telemetry")
 
     try:
-        end = time.monotonic() + 10.0
-        while s.latest.robot_time is None:
-            assert time.monotonic() < end, "no telemetry from the onboard example"
-            time.sleep(0.02)
+        wait_until(lambda: s.latest.robot_time is not None, timeout=10.0,
+                   what="telemetry from the onboard example")
         assert s.latest.controller == "lqg" and s.latest.controller_id == 0
         split_b, pid = blob_for("lqg-split", params), blob_for("pid", params)
         s.submit(cm.SendController(None, split_b, "split"))
         snap = outcome(("update", "split"))
         assert snap.update.state == "in force" and snap.update.chunks_acked == 4
-        time.sleep(0.1)
-        assert (s.latest.controller, s.latest.controller_id) == ("lqg-split", update_id(split_b))
+        running("lqg-split", update_id(split_b))
         s.submit(cm.SendController(None, pid, "pid"))
         assert outcome(("update", "pid")).update.state == "in force"
-        time.sleep(0.1)
-        assert (s.latest.controller, s.latest.controller_id) == ("pid", update_id(pid))
+        running("pid", update_id(pid))
         s.submit(cm.RollbackController(None))
         snap = outcome(("rollback", ""))
         assert (snap.update.state, snap.update.reason) == ("rolled back", "requested")
-        time.sleep(0.1)
-        assert s.latest.controller_id == update_id(split_b)
+        running("lqg-split", update_id(split_b))
         bad = bytearray(weak_pid(params))
         bad[40 + 24:40 + 32] = struct.pack("<d", 300.0)  # N = 300: an unstable filter
-        s.core.update = None  # as if the console's own check were skipped: the robot decides
-        from app.link.update import UpdateSender
-        s.core.update = UpdateSender(bytes(bad), 999, time.monotonic(), "bad")
+        s.submit(SendUnchecked(None, bytes(bad), "bad"))
         snap = outcome(("update", "bad"))
         assert (snap.update.state, snap.update.reason) == ("refused", "unstable")
         assert s.latest.controller_id == update_id(split_b)  # untouched
