@@ -189,8 +189,11 @@ def test_a_rollback_goes_back_and_the_shadow_follows(rig, params):
     back = next(t for t in rig.telemetry if t.update_state is UpdateState.ROLLED_BACK)
     assert rig.core.shadow_swaps[-1] == (pytest.approx(back.swap_time), 0)
     assert rig.core.shadow.controller.name == "lqg"
-    rig.period([cm.RollbackController(1)])  # the built-in is in force: nothing to roll back to
-    assert "nothing to roll back to" in rig.core.message and snap.update.kind == "rollback"
+    transfer = snap.update.transfer
+    snap = rig.period([cm.RollbackController(1)])  # the built-in is in force: nothing to undo
+    assert "nothing to roll back to" in snap.message
+    assert (snap.update.kind, snap.update.transfer, snap.update.state) == ("rollback", transfer,
+                                                                           "rolled back")
 
 
 def test_the_watchdogs_rollback_is_reported(params):

@@ -13,6 +13,8 @@ from app.console import commands as cm
 from app.console.hardware import HardwareCore
 from app.console.loop import Session
 from app.link.keys import write_key_file
+from app.link.protocol import STALE_AFTER_S
+from app.robot.onboard import WATCHDOG_S
 from controllers.onboard import blob_for, update_id
 from tests.helpers import free_udp_port, wait_until
 from tests.test_hardware import start_emulator
@@ -87,10 +89,15 @@ def test_the_emulators_watchdog_undoes_a_controller_that_cannot_hold_the_mast(pa
         snap = live.wait_for(lambda s: s.update is not None and s.update.state
                              == "rolled back", 10.0, "the watchdog did not act")
         assert snap.update.reason == "watchdog"
-        live.wait_for(lambda s: s.controller_id == 0, 1.0, "not back on the built-in one")
+        back = live.wait_for(lambda s: s.controller_id == 0, 1.0, "not back on the built-in one")
         swapped_in = live.session.core.shadow_swaps[0][0]  # the robot's time of the swap
-        reaction = snap.update.robot_time - swapped_in  # to the period it rolled back in
-        assert 0.1 < reaction < 10.0, reaction
+        rolled_back = back.controller_since  # the robot's own time of the rollback
+        # the weak controller ran a while, and the watchdog acted within its window
+        assert 0.1 < rolled_back - swapped_in <= WATCHDOG_S, (swapped_in, rolled_back)
+        # the console's time of it is the first telemetry that said so: that one, or (some
+        # lost) a later one within the link's stale bound (past it, the link is stale)
+        late = snap.update.robot_time - rolled_back
+        assert 0.0 <= late <= STALE_AFTER_S, late
         assert "(watchdog)" in snap.update.message
         time.sleep(2.0)
         assert live.session.latest.main.status == "ok"  # the built-in LQG caught it
