@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -270,6 +271,9 @@ def test_the_watchdog_watches_only_its_window(params):
 
 def test_watchdog_settings_are_checked(params):
     loop = EmulatedRobot("ideal").loop
-    for deg, s in ((0.0, 5.0), (-1.0, 5.0), (math.nan, 5.0), (8.0, -1.0), (8.0, math.inf)):
-        with pytest.raises(ValueError, match="watchdog"):
+    for deg, s in ((0.0, 5.0), (-1.0, 5.0), (math.nan, 5.0), (91.0, 5.0), (True, 5.0),
+                   (8.0, -1.0), (8.0, math.inf), (8.0, "5")):
+        what = "watchdog limit: an angle in (0, 90]" if s == 5.0 else "watchdog time: must be"
+        with pytest.raises(ValueError, match=re.escape(what)):
             Onboard(loop, "lqg", deg, s)
+    Onboard(loop, "lqg", 90.0, 0.0)  # the largest limit; no watchdog

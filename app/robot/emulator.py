@@ -45,7 +45,7 @@ from app.link.protocol import (
     commanded_refs,
 )
 from app.link.sockets import CommandReceiver, TelemetrySender, parse_hostport
-from app.robot.onboard import WATCHDOG_DEG, WATCHDOG_S, Onboard
+from app.robot.onboard import WATCHDOG_DEG, WATCHDOG_S, Onboard, check_watchdog
 from controllers import registry
 from rada_model.names import Output
 from rada_model.profiles import PROFILE_NAMES, Profile, load_profile
@@ -387,13 +387,7 @@ class EmulatorConfig:
         Impairment(self.loss, self.latency_s, self.jitter_s)  # ValueError naming the setting
         if self.stats_json is not None:
             check_output_file(self.stats_json, "stats file")
-        for name, v, lo in (("watchdog limit", self.watchdog_deg, "> 0 deg"),
-                            ("watchdog time", self.watchdog_s, ">= 0 s")):
-            if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
-                    or v < 0 or (v == 0 and name == "watchdog limit")):
-                raise ValueError(f"{name} must be a finite number {lo}, got {v!r}")
-        if self.watchdog_deg > 90:
-            raise ValueError(f"watchdog limit must be at most 90 deg, got {self.watchdog_deg}")
+        check_watchdog(self.watchdog_deg, self.watchdog_s)
         return self
 
 
@@ -769,9 +763,8 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
         except ValueError as e:
             raise ValueError(f"--stats-json: {e}") from None
     watchdog_deg = _number(args, "watchdog_deg", "--watchdog-deg")
-    if not 0 < watchdog_deg <= 90:
-        raise ValueError(f"--watchdog-deg: an angle in (0, 90] degrees, got {args.watchdog_deg}")
     watchdog_s = _number(args, "watchdog_s", "--watchdog-s")
+    check_watchdog(watchdog_deg, watchdog_s, ("--watchdog-deg", "--watchdog-s"))
     key = load_key(args.key_file)
     config = EmulatorConfig(telemetry_to=telemetry_to, listen_port=listen_port,
                             profile=args.profile, seed=seed, duration=duration,

@@ -46,6 +46,37 @@ WATCHDOG_S = 10.0
 rejection (3-7 s) fit in it; a controller that cannot hold the mast shows it within about a
 second."""
 
+WATCHDOG_MAX_DEG = 90.0
+"""The largest watchdog limit [deg] (|roll| or |pitch| beyond it: the mast is down anyway)."""
+
+
+def check_watchdog(watchdog_deg, watchdog_s,
+                   names: tuple[str, str] = ("watchdog limit", "watchdog time")) -> None:
+    """Check the watchdog's settings (the one place: the emulator's config and flags call it).
+
+    Parameters
+    ----------
+    watchdog_deg, watchdog_s
+        The limit on |roll| and |pitch| [deg], in (0, :data:`WATCHDOG_MAX_DEG`], and how long
+        after a swap it watches [s], >= 0 (0: no watchdog); finite numbers.
+    names
+        What to call the two in the message (the flags, for the command line).
+
+    Raises
+    ------
+    ValueError
+        One line naming the setting.
+    """
+    def number(v) -> bool:
+        return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
+    if not (number(watchdog_deg) and 0 < watchdog_deg <= WATCHDOG_MAX_DEG):
+        raise ValueError(f"{names[0]}: an angle in (0, {WATCHDOG_MAX_DEG:g}] degrees, "
+                         f"got {watchdog_deg!r}")
+    if not (number(watchdog_s) and watchdog_s >= 0):
+        raise ValueError(f"{names[1]}: must be a finite number >= 0 (seconds), "
+                         f"got {watchdog_s!r}")
+
 
 @dataclass
 class Slot:
@@ -72,15 +103,16 @@ class Onboard:
     watchdog_deg, watchdog_s
         The watchdog's limit on |roll| and |pitch| [deg] and how long after a swap it watches
         [s] (0 s: no watchdog).
+
+    Raises
+    ------
+    ValueError
+        For watchdog settings :func:`check_watchdog` refuses.
     """
 
     def __init__(self, loop, builtin: str, watchdog_deg: float = WATCHDOG_DEG,
                  watchdog_s: float = WATCHDOG_S) -> None:
-        if not (math.isfinite(watchdog_deg) and watchdog_deg > 0):
-            raise ValueError(f"the watchdog's limit must be a positive angle, got "
-                             f"{watchdog_deg!r} deg")
-        if not (math.isfinite(watchdog_s) and watchdog_s >= 0):
-            raise ValueError(f"the watchdog's time must be >= 0 s, got {watchdog_s!r}")
+        check_watchdog(watchdog_deg, watchdog_s)
         self.loop = loop
         self.active = Slot(0, builtin, loop.controller)
         self.previous: Slot | None = None
