@@ -24,9 +24,14 @@ import pytest
 
 from app.link.auth import Endpoint
 from app.link.protocol import (
+    AGE_BOUND_S,
+    CHALLENGE_PERIOD_S,
     DROP_REASONS,
+    HEARTBEAT_TIMEOUT_S,
+    HOLD_S,
     KEY_SIZE,
     SEQ_MOD,
+    TELEMETRY_RATE_HZ,
     TELEMETRY_SIZE,
     TELEMETRY_TAGGED_SIZE,
     UPDATE_REASON_CODES,
@@ -463,24 +468,33 @@ def test_random_datagrams_under_the_sanitizers(harness):
 
 
 # ---------------------------------------------------------------------------- heartbeat rule
+def test_the_c_headers_times_are_pythons(c_robot):
+    """The rate, the heartbeat timeout, the hold, the challenge period and the age bound: the
+    same doubles at both ends (the hold derived from the age bound the same way)."""
+    got = [float(x) for x in c_robot.ask("times").split()[1:]]
+    assert got == [TELEMETRY_RATE_HZ, HEARTBEAT_TIMEOUT_S, HOLD_S, CHALLENGE_PERIOD_S,
+                   AGE_BOUND_S]
+
+
 @pytest.mark.parametrize("drawn", [None, 5.0, 4.95, 4.75], ids=["unkeyed", "fresh", "aged",
                                                                    "old"])
 def test_the_c_heartbeat_rule_matches_python_tick_by_tick(c_robot, drawn):
-    """The references hold 0.25 s after the arrival (at 5 s), and keyed at most 0.35 s after
-    the robot drew the challenge the command echoes: whichever comes first."""
+    """The references hold HEARTBEAT_TIMEOUT_S after the arrival (at 5 s), and keyed at most
+    HOLD_S after the robot drew the challenge the command echoes: whichever comes first."""
     cmd = make_command(3, psi_ref=0.4, xdot_ref=0.3, ydot_ref=-0.2)
     c_drawn = 5.0 if drawn is None else drawn  # the C library's unkeyed drawn_at: the arrival
+    timeout, hold = HEARTBEAT_TIMEOUT_S, HOLD_S
     for command, stop in ((cmd, 0), (make_command(3, stop=True), 1)):
         for k in range(40):  # 10 ms ticks from the arrival at t = 5 s
             now = 5.0 + 0.01 * k
-            refs, lost = commanded_refs(command, 5.0, now, timeout=0.25, drawn_at=drawn,
-                                        hold=0.35)
+            refs, lost = commanded_refs(command, 5.0, now, timeout=timeout, drawn_at=drawn,
+                                        hold=hold)
             a = c_robot.ask(f"refs 1 {command.psi_ref!r} {command.xdot_ref!r} "
-                            f"{command.ydot_ref!r} {stop} 5.0 {now!r} 0.25 {c_drawn!r} "
-                            f"0.35").split()
+                            f"{command.ydot_ref!r} {stop} 5.0 {now!r} {timeout!r} "
+                            f"{c_drawn!r} {hold!r}").split()
             assert (bool(int(a[1])), [float(x) for x in a[2:]]) == (lost, refs.tolist()), k
-            assert lost == (now - 5.0 > 0.25 or now - c_drawn > 0.35)
-    assert c_robot.ask("refs 0 1 1 1 0 0 0 0.25 0 0.35") == "refs 1 0 0 0"  # no command yet
+            assert lost == (now - 5.0 > timeout or now - c_drawn > hold)
+    assert c_robot.ask(f"refs 0 1 1 1 0 0 0 {timeout!r} 0 {hold!r}") == "refs 1 0 0 0"
 
 
 # ---------------------------------------------------------------------------- onboard example

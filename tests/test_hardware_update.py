@@ -17,6 +17,7 @@ from app.console.hardware import HardwareCore
 from app.link.auth import Endpoint
 from app.link.protocol import PacketType, UpdateState
 from app.link.sockets import CommandReceiver, TelemetrySender
+from app.link.update import split
 from app.robot.emulator import EmulatedRobot
 from app.snapshot import Health
 from controllers.onboard import blob_for, update_id
@@ -239,7 +240,9 @@ def test_the_link_lost_mid_update_leaves_the_old_controller_and_times_out(rig, p
 
 def test_commands_and_chunks_share_one_sequence(rig, params):
     seqs_before = rig.core.sender._seq
-    rig.run(3, [cm.SendController(1, blob_for("lqg", params))])
+    blob, periods = blob_for("lqg", params), 3
+    rig.run(periods, [cm.SendController(1, blob)])
     st = rig.rx.stats
     assert st.dropped_total == 0 and st.gaps == 0  # one stream, no gap between the types
-    assert rig.core.sender._seq - seqs_before == 3 + 4
+    chunks = len(split(blob, 1))  # each sent once: the periods are shorter than RESEND_S
+    assert rig.core.sender._seq - seqs_before == periods + chunks  # a command every period

@@ -18,6 +18,7 @@ from app.link.protocol import (
     CHALLENGE_MEMORY,
     CHALLENGE_PERIOD_S,
     HOLD_S,
+    TELEMETRY_RATE_HZ,
     commanded_refs,
     encode_command,
 )
@@ -255,3 +256,16 @@ def test_commanded_refs_takes_the_earlier_of_the_two_deadlines():
             refs, lost = commanded_refs(cmd, 0.0, float(t), drawn_at=drawn)
             assert lost == (t > expires + 1e-12), (drawn, t)
     assert math.isclose(HOLD_S, 0.35) and math.isclose(AGE_BOUND_S, 0.3)
+
+
+def test_the_hold_is_the_age_bound_and_five_periods():
+    """A command the age bound only just lets in (its echo drawn AGE_BOUND_S before it arrived)
+    holds the references for five control periods and no longer: HOLD_S exceeds the age bound
+    by five periods, so no command the robot accepts is dead on arrival."""
+    period = 1.0 / TELEMETRY_RATE_HZ
+    assert HOLD_S - AGE_BOUND_S == pytest.approx(5 * period, abs=1e-12)
+    cmd = make_command(1, xdot_ref=0.3)
+    arrival = 10.0
+    held = [not commanded_refs(cmd, arrival, arrival + (k + 0.5) * period,
+                               drawn_at=arrival - AGE_BOUND_S)[1] for k in range(10)]
+    assert held == [True] * 5 + [False] * 5  # (mid-period times: never on the deadline)

@@ -88,11 +88,13 @@ CHALLENGE_MEMORY = 128
 """Challenges an end remembers (with their draw times): 12.8 s of them at the 0.1 s period. An
 echo of a remembered challenge too old is ``"stale"``, of one never drawn or forgotten
 ``"stale_session"``."""
-HOLD_S = 0.35
+HOLD_S = AGE_BOUND_S + 5 / TELEMETRY_RATE_HZ
 """With a key, an accepted command holds the robot's references at most this long after the
 robot drew the challenge it echoes [s] (and at most :data:`HEARTBEAT_TIMEOUT_S` after its
 arrival): the references are zero at most HOLD_S + one period after the console sealed its last
-command, however long the network held it back."""
+command, however long the network held it back. It is the age bound and five control periods:
+a command accepted at the edge of :data:`AGE_BOUND_S` still holds the references for five
+periods (none the age bound lets in is dead on arrival)."""
 
 DECODE_REASONS = ("truncated", "oversized", "magic", "version", "type", "unexpected_type", "auth",
                   "unauthenticated", "unexpected_tag", "bad_tag", "crc", "nonfinite", "range")
@@ -114,8 +116,8 @@ DROP_HINTS = {
     "version": "the other end speaks another protocol version",
     "stale_session": "the session handshake has not completed (it needs packets both ways)",
     "unexpected_type": "packets of the other direction arrive on this port",
-    "stale": "packets arrive later than 0.3 s after the challenge they echo was drawn: held "
-             "back on the way, or one end stalls",
+    "stale": f"packets arrive later than {AGE_BOUND_S:g} s after the challenge they echo was "
+             "drawn: held back on the way, or one end stalls",
 }
 """What a drop reason usually means, for messages to the operator."""
 

@@ -35,6 +35,7 @@ from app.link.auth import Endpoint
 from app.link.impair import Impairment
 from app.link.keys import load_key
 from app.link.protocol import (
+    AGE_BOUND_S,
     HEARTBEAT_TIMEOUT_S,
     TELEMETRY_RATE_HZ,
     YAW_REF_LIMIT,
@@ -480,8 +481,9 @@ class RobotEmulator:
     def link_line(self) -> str:
         """One line on the link's security and network (printed after the ready line)."""
         c = self.config
-        auth = ("commands authenticated (HMAC-SHA256 tags, session-bound, at most 0.3 s old)"
-                if c.key is not None else "NOT authenticated (no --key-file)")
+        auth = ("commands authenticated (HMAC-SHA256 tags, session-bound, at most "
+                f"{AGE_BOUND_S:g} s old)" if c.key is not None
+                else "NOT authenticated (no --key-file)")
         net = "no impairment"
         if c.impaired:
             net = (f"lossy network both ways: loss {100 * c.loss:g} %, latency "

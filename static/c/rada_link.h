@@ -66,7 +66,9 @@ extern "C" {
 #define RADA_MAX_PACKET_SIZE 1104
 #define RADA_SEQ_WINDOW 64 /* the newest and the 63 before it */
 #define RADA_HEARTBEAT_TIMEOUT_S 0.25
-#define RADA_HOLD_S 0.35 /* keyed: a command holds at most this long after its echo's draw */
+/* keyed: a command holds at most this long after its echo's draw: the age bound and five
+ * periods (one accepted at the edge of the bound still holds for five) */
+#define RADA_HOLD_S (RADA_AGE_BOUND_S + 5.0 / RADA_TELEMETRY_RATE_HZ)
 #define RADA_TELEMETRY_RATE_HZ 100.0
 #define RADA_PI 3.14159265358979323846
 #define RADA_ANGLE_LIMIT (4.0 * RADA_PI) /* |psi_ref| above this: RANGE */

@@ -18,6 +18,8 @@
  *   telcap CAP                encode a zero telemetry into a CAP-byte buffer: "size N"
  *   refs HAVE PSI XD YD STOP RECEIVED_AT NOW TIMEOUT DRAWN_AT HOLD
  *                             the heartbeat rule: "refs LOST R0 R1 R2"
+ *   times                     the header's times: "times RATE_HZ HEARTBEAT_TIMEOUT HOLD
+ *                              CHALLENGE_PERIOD AGE_BOUND" (%.17g)
  *   sha HEX                   "sha DIGEST"
  *   sharep HEX COUNT          SHA-256 of HEX repeated COUNT times, fed in pieces: "sha DIGEST"
  *   hmac KEYHEX MSGHEX        "hmac MAC"
@@ -208,6 +210,10 @@ int main(void) {
                                        strtod(tok[7], NULL), strtod(tok[8], NULL),
                                        strtod(tok[10], NULL), r);
             printf("refs %d %.17g %.17g %.17g\n", lost, r[0], r[1], r[2]);
+        } else if (strcmp(tok[0], "times") == 0) {
+            printf("times %.17g %.17g %.17g %.17g %.17g\n", RADA_TELEMETRY_RATE_HZ,
+                   RADA_HEARTBEAT_TIMEOUT_S, RADA_HOLD_S, RADA_CHALLENGE_PERIOD_S,
+                   RADA_AGE_BOUND_S);
         } else if (strcmp(tok[0], "sha") == 0 && nt == 2) {
             uint8_t d[32];
             long n = parse_hex(tok[1], buf, sizeof buf);
