@@ -3,8 +3,7 @@ keeps every datagram and sends it on 8 s later), at both ends, against the robot
 process of its own: the commands it delays are all refused as stale when they arrive, the robot
 stops at most HOLD_S + a period after the console sealed the last command that reached it, and
 does not move again; the telemetry it delays is refused by the console. (Before protocol
-version 3 all 300 delayed commands of a 0.35 m/s step were accepted and the robot drove 0.95 m
-after the console's last command.)"""
+version 3 every delayed command was accepted: ``docs/measurements.md``, "The robot link".)"""
 
 from __future__ import annotations
 

@@ -36,15 +36,15 @@ from controllers.onboard import BlobError, decode_blob, runtime_controller
 from rada_model.names import Output
 
 WATCHDOG_DEG = 6.0
-"""The watchdog's default limit on |roll| and |pitch| after a swap [deg]: about twice the largest
-peak of the step tests (3.1 deg, the split LQG on the calibrated robot; the thesis's real robot
-peaks at 1-2 deg; 4.5 deg for the split LQG on an instant 0.5 m/s step, teleop's top speed
-without its ramp), and the largest limit at which the built-in LQG still catches the two
-controllers ``bench/link_update.py`` makes fall (at 7 deg one of them is already lost)."""
+"""The watchdog's default limit on |roll| and |pitch| after a swap [deg]: room above the step
+tests' peaks (the thesis's robot, the emulator's calibrated profile, an instant step at teleop's
+top speed), and the largest limit at which the built-in LQG still catches both controllers
+``bench/link_update.py`` makes fall. The figures behind it: ``docs/measurements.md``,
+"Controller updates"."""
 WATCHDOG_S = 10.0
 """How long after a swap the watchdog watches [s]: a step test's rise and its disturbance
-rejection (3-7 s) fit in it; a controller that cannot hold the mast shows it within about a
-second."""
+rejection fit in it, and so does the slower of the bench's two controllers to diverge (the
+figures: ``docs/measurements.md``, "Controller updates")."""
 
 WATCHDOG_MAX_DEG = 90.0
 """The largest watchdog limit [deg] (|roll| or |pitch| beyond it: the mast is down anyway)."""
