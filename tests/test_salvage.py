@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 
 from app.review.logs import load_log
-from app.review.salvage import read_file, salvaged_copy, verify
+from app.review.salvage import MAX_SKIPPED, read_file, salvaged_copy, verify
 from app.vendor import rerun_private as rp
 from rada_model.parameter_sets import parameter_set
 from tests.clirun import rada
@@ -104,6 +104,58 @@ def test_64_bytes_overwritten_mid_file_lose_only_their_part(whole, tmp_path):
     r = rada("compare", str(f), "--out", str(tmp_path / "bad.compare.rrd"))
     assert r.returncode == 0 and "damaged recording: bad.rrd: damaged at byte" in r.stdout
     assert not verify(str(f)).complete
+
+
+def test_a_zeroed_block_mid_file_is_a_gap_not_the_end(whole, tmp_path):
+    """8 KB of zero bytes read as a kind-0 (End) header of length 0: not the End (more than a
+    trailer follows), so the walk goes on past it and reads every chunk but those it hit."""
+    data = bytearray(whole.read_bytes())
+    i = len(data) // 2
+    data[i:i + 8192] = bytes(8192)
+    f = tmp_path / "zero.rrd"
+    f.write_bytes(bytes(data))
+    fr = rp.scan(str(f))
+    assert fr.closed and fr.end == rp.scan(str(whole)).end  # the real End, past the block
+    assert any(a <= i + 8192 and b >= i + 8192 for a, b in fr.gaps), fr.gaps
+    full, _ = read_file(str(whole))
+    chunks, loss = read_file(str(f))
+    assert len(full) - 3 <= len(chunks) < len(full)  # the block spans at most two messages
+    assert "the rest was read" in loss.line() and not loss.gave_up
+    assert not verify(str(f)).complete
+
+
+def test_damage_in_a_blueprint_message_loses_no_data(whole, tmp_path):
+    """A damaged message that is not a recording chunk (here the first blueprint message,
+    before any chunk): it alone is skipped, every chunk is read."""
+    fr = rp.scan(str(whole))
+    off = next(o for o, kind, _ in fr.messages if kind == rp.KIND_ARROW
+               and rp.store_kind(str(whole), o) != rp.STORE_RECORDING)
+    data = bytearray(whole.read_bytes())
+    at = off + rp.MESSAGE_HEADER_BYTES + 40
+    data[at:at + 64] = np.random.default_rng(1).integers(0, 256, 64, dtype=np.uint8).tobytes()
+    f = tmp_path / "bp.rrd"
+    f.write_bytes(bytes(data))
+    full, _ = read_file(str(whole))
+    chunks, loss = read_file(str(f))
+    assert len(chunks) == len(full) and [s for s, _ in loss.skipped] == [off]
+    assert "no recorded data lost" in loss.line() and "the rest was read" in loss.line()
+    log, ref = load_log(str(f)), load_log(str(whole))
+    assert np.array_equal(log.y, ref.y)
+
+
+def test_many_damaged_parts_give_up_with_one_span_each(whole, tmp_path):
+    data = bytearray(whole.read_bytes())
+    rng = np.random.default_rng(3)
+    for k in range(MAX_SKIPPED + 10):
+        i = 100_000 + k * (len(data) - 200_000) // (MAX_SKIPPED + 10)
+        data[i:i + 64] = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+    f = tmp_path / "many.rrd"
+    f.write_bytes(bytes(data))
+    _, loss = read_file(str(f))
+    line = loss.line()
+    assert loss.gave_up and "read up to the last one" in line and "the rest was read" not in line
+    spans = re.search(r"data lost in sim_time (.*?);", line).group(1).split("; ")
+    assert len(spans) == len(set(spans)) <= 3, line
 
 
 def test_a_cut_file_through_export_and_compare_exits_0_with_one_line(whole, tmp_path):

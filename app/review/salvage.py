@@ -84,11 +84,12 @@ class Loss:
             n = len(self.skipped)
             where = ", ".join(f"{a:,}" for a, _ in self.skipped[:3]) + (
                 ", ..." if n > 3 else "")
-            spans = "; ".join(_span(t0, t1) for t0, t1 in _merged(self.lost)) or "unknown times"
+            spans = "; ".join(_span(t0, t1) for t0, t1 in _merged(self.lost))
             dropped = f", {rows} rows dropped" if rows else ""
+            what = (f"data lost in sim_time {spans}{dropped}" if spans else
+                    "no recorded data lost (only the viewer's layout or stream information)")
             parts.append(f"damaged at byte {where}: {n} unreadable "
-                         f"{'part' if n == 1 else 'parts'} skipped, data lost in sim_time "
-                         f"{spans}{dropped}")
+                         f"{'part' if n == 1 else 'parts'} skipped, {what}")
         if self.gave_up:
             parts.append(f"more than {MAX_SKIPPED} damaged parts: read up to the last one")
         if self.cut_at is not None and self.cut_in_end:
@@ -98,8 +99,8 @@ class Loss:
             to = f"sim_time {self.read_to:.2f} s" if self.read_to is not None else "its start"
             parts.append(f"cut at byte {self.cut_at:,} of {self.size:,} (it ends inside a "
                          f"message): read to {to}; anything recorded after it is lost")
-        return f"{name}: " + "; ".join(parts) + ("; the rest was read" if self.skipped and
-                                                  self.cut_at is None else "")
+        rest = self.skipped and self.cut_at is None and not self.gave_up
+        return f"{name}: " + "; ".join(parts) + ("; the rest was read" if rest else "")
 
 
 def _span(t0, t1) -> str:
@@ -109,10 +110,12 @@ def _span(t0, t1) -> str:
 
 
 def _merged(ranges):
+    """``ranges`` (``None`` ends: the file's start or end) merged where they overlap."""
     out: list[list] = []
     for t0, t1 in sorted(ranges, key=lambda r: -1e300 if r[0] is None else r[0]):
-        if out and out[-1][1] is not None and t0 is not None and t0 <= out[-1][1] + 1e-9:
-            out[-1][1] = None if t1 is None else max(out[-1][1], t1)
+        if out and (out[-1][1] is None or t0 is None or t0 <= out[-1][1] + 1e-9):
+            if out[-1][1] is not None:
+                out[-1][1] = None if t1 is None else max(out[-1][1], t1)
         else:
             out.append([t0, t1])
     return [tuple(r) for r in out]
@@ -162,16 +165,23 @@ def read_file(path: str, entities: Iterable[str] | None = None) -> tuple[list, L
         Not a Rerun recording at all (another kind of file, too short for one, no message).
     """
     wanted = None if entities is None else set(entities)
-    framing = _scan(path)
-    loss = Loss(path, size=framing.size, closed=framing.closed, cut_at=framing.cut,
-                skipped=[(a, b - a) for a, b in framing.gaps], cut_in_end=framing.cut_in_end)
-    _check_messages(path, framing)
+    framing, loss = _framing(path)
     if not loss.damaged:
         chunks, error = _decode(path, wanted)
         if error is None:
             return chunks, loss
     chunks, loss, _ = _salvage(path, framing, wanted, loss)
     return chunks, loss
+
+
+def _framing(path: str):
+    """The framing of ``path`` (:func:`_scan`) and the :class:`Loss` it alone shows (raises
+    ``ValueError`` as :func:`read_file`)."""
+    framing = _scan(path)
+    loss = Loss(path, size=framing.size, closed=framing.closed, cut_at=framing.cut,
+                skipped=[(a, b - a) for a, b in framing.gaps], cut_in_end=framing.cut_in_end)
+    _check_messages(path, framing)
+    return framing, loss
 
 
 def _scan(path: str):
@@ -196,37 +206,63 @@ def _check_messages(path: str, framing) -> None:
 def _salvage(path: str, framing, wanted: set[str] | None, loss: Loss
              ) -> tuple[list, Loss, list]:
     """Read a copy of ``path`` without its damage (the module docstring); also returns the
-    messages kept (``(offset, kind, length)``)."""
+    messages kept (``(offset, kind, length)``).
+
+    The copy is decoded from where the last one stopped (after the chunks already decoded,
+    with the stream's store-info messages before them), so each damaged message costs the
+    rest of the file once, not the whole of it."""
     from app.vendor import rerun_private as rp
     messages = list(framing.messages)
     is_rec = {off: kind == rp.KIND_ARROW and rp.store_kind(path, off) == rp.STORE_RECORDING
               for off, kind, _ in messages}
     fd, tmp = tempfile.mkstemp(prefix="rada-salvage-", suffix=".rrd")
     os.close(fd)
-    skipped_at: list[int] = []  # where in the decoded chunks each skipped message was
+    chunks: list = []
+    skipped_at: list[int] = []  # where in the decoded chunks each skipped recording message was
+    skips = 0
+    pos = 0  # messages[:pos] are decoded (their chunks are in ``chunks``)
+
+    def head(upto: int) -> list:
+        return [m for m in messages[:upto] if m[1] == rp.KIND_STORE_INFO]
+
+    def decodes(msgs: list) -> bool:
+        rp.write_messages(path, tmp, msgs)
+        return _decode(tmp, None, keep=False)[1] is None
+
     try:
         while True:
-            rp.write_messages(path, tmp, messages)
-            chunks, error = _decode(tmp, None)
+            rp.write_messages(path, tmp, head(pos) + messages[pos:])
+            got, error = _decode(tmp, None)
+            recording = [i for i in range(pos, len(messages)) if is_rec[messages[i][0]]]
+            n = min(len(got), len(recording))
+            chunks.extend(got[:n])
             if error is None:
                 break
-            recording = [i for i, (off, _, _) in enumerate(messages) if is_rec[off]]
-            n = len(chunks)
-            if n >= len(recording) or len(skipped_at) >= MAX_SKIPPED:
-                # not a message to point at (or too many): keep what decoded before it
-                loss.gave_up = len(skipped_at) >= MAX_SKIPPED
-                k = recording[n] if n < len(recording) else len(messages)
-                off = messages[k][0] if k < len(messages) else framing.data_end
+            # The message Rerun stopped at lies after the last chunk it gave and at or before
+            # the next recording message: a blueprint or store-info message there is suspected
+            # first (dropping it loses no data), then the recording message.
+            lo = recording[n - 1] + 1 if n > 0 else pos
+            hi = recording[n] if n < len(recording) else len(messages) - 1
+            if skips >= MAX_SKIPPED or hi < lo:
+                loss.gave_up = skips >= MAX_SKIPPED
+                off = messages[lo][0] if lo < len(messages) else framing.data_end
                 loss.skipped.append((off, framing.data_end - off))
-                messages = messages[:k]
-                rp.write_messages(path, tmp, messages)
-                chunks, _ = _decode(tmp, None)
-                skipped_at.append(len(chunks))
+                if n < len(recording):
+                    skipped_at.append(len(chunks))
+                messages = messages[:lo]
                 break
-            bad = messages[recording[n]]
+            window = messages[lo:hi + 1]
+            order = [m for m in window if not is_rec[m[0]]] + [m for m in window if is_rec[m[0]]]
+            bad = order[-1]
+            if len(order) > 1:  # which one: the window alone, without each in turn
+                bad = next((m for m in order[:-1]
+                            if decodes(head(lo) + [w for w in window if w is not m])), bad)
             loss.skipped.append((bad[0], rp.MESSAGE_HEADER_BYTES + bad[2]))
-            skipped_at.append(n)
+            skips += 1
+            if is_rec[bad[0]]:
+                skipped_at.append(len(chunks))
             messages.remove(bad)
+            pos = lo
     finally:
         with contextlib.suppress(OSError):
             os.remove(tmp)
@@ -234,12 +270,13 @@ def _salvage(path: str, framing, wanted: set[str] | None, loss: Loss
     ranges = [_time_range(c) for c in chunks]
 
     def around(i: int) -> tuple[float | None, float | None]:
-        """The times of the chunks on either side of the i-th (in the chunks read)."""
-        near = [r for r in (ranges[i - 1] if 0 < i <= len(ranges) else None,
-                            ranges[i] if i < len(ranges) else None) if r is not None]
-        if not near:
-            return (None, None)
-        return (min(r[0] for r in near), None if i >= len(ranges) else max(r[1] for r in near))
+        """The times of the nearest chunks on a timeline on either side of the i-th (in the
+        chunks read); ``None``: none before it (the start), none after (the end)."""
+        before = next((r for r in reversed(ranges[:i]) if r is not None), None)
+        after = next((r for r in ranges[i:] if r is not None), None)
+        near = [r for r in (before, after) if r is not None]
+        return (None if before is None else min(r[0] for r in near),
+                None if after is None else max(r[1] for r in near))
 
     loss.lost += [around(i) for i in skipped_at]
     kept = [off for off, _, _ in messages if is_rec[off]]  # one per chunk read, in order
@@ -276,10 +313,7 @@ def salvaged_copy(path: str, folder: str) -> tuple[str, Loss]:
         Not a Rerun recording.
     """
     from app.vendor import rerun_private as rp
-    framing = _scan(path)
-    loss = Loss(path, size=framing.size, closed=framing.closed, cut_at=framing.cut,
-                skipped=[(a, b - a) for a, b in framing.gaps], cut_in_end=framing.cut_in_end)
-    _check_messages(path, framing)
+    framing, loss = _framing(path)
     if not loss.damaged:
         _, error = _decode(path, None, keep=False)
         if error is None:
@@ -304,7 +338,6 @@ class Verdict:
 def verify(path: str) -> Verdict:
     """Whether ``path`` is a complete recording: closed by its writer (the end marker and a
     footer) and every message decoded; the line ``rada verify`` prints for it."""
-    from app.record.schema import SIM_TIME  # noqa: F401 - the timeline the line speaks of
     try:
         chunks, loss = read_file(path)
     except ValueError as e:
