@@ -5,6 +5,7 @@ unclosed one or not a recording at all."""
 
 from __future__ import annotations
 
+import bisect
 import os
 import re
 from pathlib import Path
@@ -38,9 +39,15 @@ def cut(src: Path, dst: Path, n: int) -> Path:
 
 
 def damaged(src: Path, dst: Path, at: float, n: int = 64, seed: int = 1) -> Path:
-    """``src`` with ``n`` random bytes written at the fraction ``at`` of its length."""
+    """``src`` with ``n`` random bytes written over the start of the payload of the message at
+    the fraction ``at`` of its length.
+
+    Not at the fraction itself: bytes changed inside a compressed block's literals decode to
+    other values unnoticed (a recording holds no checksum), so no reader can tell that damage;
+    the payload's start (its envelope and block header) is what decoding checks."""
     data = bytearray(src.read_bytes())
-    i = int(len(data) * at)
+    offsets = [off for off, _, _ in rp.scan(str(src)).messages]
+    i = offsets[bisect.bisect_right(offsets, int(len(data) * at)) - 1] + rp.MESSAGE_HEADER_BYTES
     data[i:i + n] = np.random.default_rng(seed).integers(0, 256, n, dtype=np.uint8).tobytes()
     dst.write_bytes(bytes(data))
     return dst
@@ -75,14 +82,27 @@ def test_a_file_cut_at_any_byte_reads_to_the_cut(whole, tmp_path, fraction):
     # the rows are those of the start, on the 10 ms grid, as many as the fraction allows
     full = load_log(str(whole))
     n = len(log.t)
-    assert n > 0 and np.array_equal(log.y, full.y[:n])
-    # a prefix, up to the last batch before the cut (the start holds the blueprint and
-    # statics, so rows are not spread evenly over the bytes)
-    assert 0.5 * N * fraction < n <= N, (n, fraction)
+    assert n > 0
+    for name in ("t", "y", "positions", "refs", "batteries", "U", "motors"):
+        got, want = getattr(log, name), getattr(full, name)[:n]
+        assert np.array_equal(got, want, equal_nan=True), name  # no stale, no missing value
+    assert np.isfinite(log.U).all() and np.isfinite(log.motors).all()
+    # a prefix of whole batches: up to the end of one of the /real/theta chunks of the file
+    from app.review.salvage import _time_range
+    ends = {round(r[1] / DT) + 1 for r in (_time_range(c) for c in read_file(str(whole))[0]
+                                            if c.entity_path == "/real/theta") if r}
+    assert n in ends, (n, sorted(ends))
     read_to = float(re.search(r"read to sim_time ([0-9.]+) s", log.notes[0]).group(1))
-    # every signal up to there; the last batch may have been written in part (its other
-    # signals' rows left out of the log, at most one 2 s batch)
-    assert (n - 1) * DT - 1e-9 <= read_to <= (n - 1) * DT + 2.0 + DT
+    # every signal up to there (the last batch may have been written in part: the series it
+    # cut short end the rows)
+    assert read_to == pytest.approx((n - 1) * DT, abs=1e-9)
+    # --what all: the same rows, none after the first series ends (no value held stale)
+    r = rada("export", str(f), "--out", str(tmp_path / "all.csv"), "--what", "all")
+    assert "damaged recording: cut.rrd: cut at byte" in r.stderr
+    table = pd.read_csv(tmp_path / "all.csv", comment="#")
+    assert table["sim_time"].max() == pytest.approx(read_to, abs=1e-9)
+    assert np.allclose(table["real_theta"].to_numpy()[:n], full.y[:n, 1], rtol=1e-6, atol=1e-9)
+    assert np.diff(table["robot_time"].to_numpy()).min() > 0  # no repeated (stale) row
     v = verify(str(f))
     assert not v.complete and ": DAMAGED: cut at byte" in v.line
 

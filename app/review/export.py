@@ -86,13 +86,12 @@ def all_columns(path: str, notes: list[str] | None = None) -> dict[str, np.ndarr
 
     from app.record.schema import ROBOT_TIME, SIM_TIME
     from app.record.sets import recording_files
-    from app.review.salvage import read_files
 
     files = recording_files(path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            chunks, losses = read_files(files)  # a damaged file: what precedes (and follows) it
+            chunks, losses, ends = _read_salvaged(files)
         except Exception as e:  # noqa: BLE001 - rerun raises assorted errors on bad files
             raise ValueError(f"cannot read {path} as a Rerun recording: "
                              f"{' '.join(str(e).split())}") from None
@@ -115,6 +114,13 @@ def all_columns(path: str, notes: list[str] | None = None) -> dict[str, np.ndarr
                 notes.append("damaged recording: " + loss.line(
                     int(loss.covers(t).sum()) if loss.lost else None))
         order = order[~lost[order]]
+    for end, last in ends:  # a cut file's last rows, after the first series it cut short
+        late = (t[order] > end + 1e-9) & (t[order] <= last + 1e-9)
+        if late.any() and notes is not None:
+            notes.append(f"{int(late.sum())} rows after sim_time {end:.2f} s left out: the cut "
+                         "ended some series there (the others' later values would be shown "
+                         "beside stale ones)")
+        order = order[~late]
     cols: dict[str, np.ndarray] = {"sim_time": t[order]}
     if ROBOT_TIME in table.column_names:
         rt = table.column(ROBOT_TIME)
@@ -129,6 +135,17 @@ def all_columns(path: str, notes: list[str] | None = None) -> dict[str, np.ndarr
         v = pc.list_element(col, 0).to_numpy(zero_copy_only=False).astype(float)
         cols[name] = v[order]
     return cols
+
+
+def _read_salvaged(files: list[str]) -> tuple[list, list, list[tuple[float, float]]]:
+    """The chunks of ``files`` (salvaged), the losses of those damaged and, per file that ends
+    early (cut, or read up to its last damage), where its first series ends and its last."""
+    from app.review.salvage import read_files
+    chunks, losses = read_files(files)
+    ends = [(loss.whole_to, loss.read_to) for loss in losses
+            if (loss.gave_up or (loss.cut_at is not None and not loss.cut_in_end))
+            and loss.whole_to is not None and loss.read_to is not None]
+    return chunks, losses, ends
 
 
 def export(path: str | os.PathLike, out: str | os.PathLike, what: str = "real") -> dict:

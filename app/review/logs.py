@@ -462,8 +462,10 @@ def _read_rrd_salvaged(name: str, files: list[str], source: str, found: list
     _, real = values(groups["y"][Output.XDOT])
     if losses:  # rows a skipped part held some of: dropped whole, and counted
         whole = np.ones_like(real)
-        for path in groups["y"] + groups["positions"]:
-            whole &= values(path)[1]
+        for path in groups["y"] + groups["positions"] + groups["U"] + groups["motors"]:
+            ok = values(path)[1]
+            if path in groups["y"] + groups["positions"] or ok.any():  # commands: if logged
+                whole &= ok
         partial = real & ~whole
         for loss in losses:
             partial |= real & loss.covers(sim_t)
@@ -490,7 +492,11 @@ def _read_rrd_salvaged(name: str, files: list[str], source: str, found: list
                                  f"{path}")
             cols.append(np.where(ok, v, np.nan)[rows])
         out[key] = np.column_stack(cols)
-    # References and batteries: zero-order hold of the latest row at or before each /real row.
+    # References and batteries: zero-order hold of the latest row at or before each /real row;
+    # ``crossed``: rows whose held value was logged before a lost time range they follow.
+    lost_ranges = [(-np.inf if a is None else a, np.inf if b is None else b)
+                   for loss in losses for a, b in loss.lost]
+    crossed = np.zeros(rows.size, dtype=bool)
     for key, before in (("refs", "zero"), ("batteries", "first")):
         cols = []
         for path in groups[key]:
@@ -503,11 +509,23 @@ def _read_rrd_salvaged(name: str, files: list[str], source: str, found: list
                 cols.append(np.full(rows.size, np.nan))
                 continue
             i = np.searchsorted(t_have, t_rows, side="right") - 1
+            # a run's first and last rows are logged: if the next row logged holds another
+            # value (or there is none), the value changed where its first row was lost
+            since = np.where(i >= 0, t_have[np.maximum(i, 0)], -np.inf)
+            j = np.minimum(i + 1, v_have.size - 1)
+            now = v_have[np.maximum(i, 0)]
+            changed = (i + 1 >= v_have.size) | ~((v_have[j] == now) | (np.isnan(v_have[j])
+                                                                       & np.isnan(now)))
+            for a, b in lost_ranges:
+                crossed |= (since < a - 1e-9) & (t_rows > b + 1e-9) & changed
             fill = 0.0 if before == "zero" else v_have[0]
             cols.append(np.where(i >= 0, v_have[np.maximum(i, 0)], fill))
         out[key] = np.column_stack(cols)
     if np.isnan(out["batteries"]).all():
         notes.append("the recording has no battery voltages: the simulation uses the nominal ones")
+    if losses and crossed.any():
+        notes.append(f"{int(crossed.sum())} rows hold a reference or battery voltage logged "
+                     "before a lost time range (a change inside it is lost with it)")
 
     robot_col = (table.column(ROBOT_TIME) if ROBOT_TIME in table.column_names
                  and source == "real" else None)

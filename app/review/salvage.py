@@ -44,6 +44,9 @@ class Loss:
         The ``sim_time`` ranges [s] those held data of (``None`` ends: unknown).
     read_to : float or None
         The last ``sim_time`` read [s] (what a cut file holds up to).
+    whole_to : float or None
+        The earliest last ``sim_time`` [s] of the time series not logged on change: up to
+        it every series was read (a cut ends them at different rows of its last batch).
     closed : bool
         The writer closed the file (its end marker and footer are there).
     gave_up : bool
@@ -56,6 +59,7 @@ class Loss:
     skipped: list[tuple[int, int]] = field(default_factory=list)
     lost: list[tuple[float | None, float | None]] = field(default_factory=list)
     read_to: float | None = None
+    whole_to: float | None = None
     closed: bool = False
     gave_up: bool = False
     cut_in_end: bool = False
@@ -97,6 +101,9 @@ class Loss:
                          "marker: every message was read, only its index (footer) is lost")
         elif self.cut_at is not None:
             to = f"sim_time {self.read_to:.2f} s" if self.read_to is not None else "its start"
+            if self.whole_to is not None and self.read_to is not None and (
+                    self.whole_to < self.read_to - 1e-9):
+                to = f"sim_time {self.whole_to:.2f} s (some series to {self.read_to:.2f} s)"
             parts.append(f"cut at byte {self.cut_at:,} of {self.size:,} (it ends inside a "
                          f"message): read to {to}; anything recorded after it is lost")
         rest = self.skipped and self.cut_at is None and not self.gave_up
@@ -130,6 +137,16 @@ def _time_range(chunk) -> tuple[float, float] | None:
     col = chunk.to_record_batch().column(SIM_TIME).cast("int64")
     lo, hi = pc.min(col).as_py(), pc.max(col).as_py()
     return None if lo is None else (lo / 1e9, hi / 1e9)
+
+
+def _every_row(chunk) -> bool:
+    """A chunk of a scalar series logged on every row (not on change: references, batteries)."""
+    from app.record.schema import GROUPS, HELD_GROUPS
+    path = chunk.entity_path
+    if path.startswith("/ref/") or path.rsplit("/", 1)[-1] in {
+            n for g, names, _ in GROUPS if g in HELD_GROUPS for n in names}:
+        return False
+    return "Scalars:scalars" in chunk.to_record_batch().schema.names
 
 
 def _stream(path: str, entities: set[str] | None = None):
@@ -285,6 +302,11 @@ def _salvage(path: str, framing, wanted: set[str] | None, loss: Loss
         loss.lost.append(around(bisect.bisect_left(kept, gap)))
     times = [r[1] for r in ranges if r is not None]
     loss.read_to = max(times) if times else None
+    last: dict[str, float] = {}
+    for c, r in zip(chunks, ranges, strict=True):
+        if r is not None and _every_row(c):
+            last[c.entity_path] = max(last.get(c.entity_path, r[1]), r[1])
+    loss.whole_to = min(last.values()) if last else None
     if wanted is not None:
         chunks = [c for c in chunks if c.entity_path in wanted]
     return chunks, loss, messages
@@ -337,7 +359,8 @@ class Verdict:
 
 def verify(path: str) -> Verdict:
     """Whether ``path`` is a complete recording: closed by its writer (the end marker and a
-    footer) and every message decoded; the line ``rada verify`` prints for it."""
+    footer) and every message decoded; the line ``rada verify`` prints for it. (The format
+    holds no checksum: changed bytes that still decode are not seen.)"""
     try:
         chunks, loss = read_file(path)
     except ValueError as e:
