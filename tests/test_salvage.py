@@ -5,6 +5,7 @@ unclosed one or not a recording at all."""
 
 from __future__ import annotations
 
+import bisect
 import os
 import re
 from pathlib import Path
@@ -14,7 +15,7 @@ import pandas as pd
 import pytest
 
 from app.review.logs import load_log
-from app.review.salvage import read_file, salvaged_copy, verify
+from app.review.salvage import MAX_SKIPPED, read_file, salvaged_copy, verify
 from app.vendor import rerun_private as rp
 from rada_model.parameter_sets import parameter_set
 from tests.clirun import rada
@@ -38,9 +39,15 @@ def cut(src: Path, dst: Path, n: int) -> Path:
 
 
 def damaged(src: Path, dst: Path, at: float, n: int = 64, seed: int = 1) -> Path:
-    """``src`` with ``n`` random bytes written at the fraction ``at`` of its length."""
+    """``src`` with ``n`` random bytes written over the start of the payload of the message at
+    the fraction ``at`` of its length.
+
+    Not at the fraction itself: bytes changed inside a compressed block's literals decode to
+    other values unnoticed (a recording holds no checksum), so no reader can tell that damage;
+    the payload's start (its envelope and block header) is what decoding checks."""
     data = bytearray(src.read_bytes())
-    i = int(len(data) * at)
+    offsets = [off for off, _, _ in rp.scan(str(src)).messages]
+    i = offsets[bisect.bisect_right(offsets, int(len(data) * at)) - 1] + rp.MESSAGE_HEADER_BYTES
     data[i:i + n] = np.random.default_rng(seed).integers(0, 256, n, dtype=np.uint8).tobytes()
     dst.write_bytes(bytes(data))
     return dst
@@ -75,14 +82,27 @@ def test_a_file_cut_at_any_byte_reads_to_the_cut(whole, tmp_path, fraction):
     # the rows are those of the start, on the 10 ms grid, as many as the fraction allows
     full = load_log(str(whole))
     n = len(log.t)
-    assert n > 0 and np.array_equal(log.y, full.y[:n])
-    # a prefix, up to the last batch before the cut (the start holds the blueprint and
-    # statics, so rows are not spread evenly over the bytes)
-    assert 0.5 * N * fraction < n <= N, (n, fraction)
+    assert n > 0
+    for name in ("t", "y", "positions", "refs", "batteries", "U", "motors"):
+        got, want = getattr(log, name), getattr(full, name)[:n]
+        assert np.array_equal(got, want, equal_nan=True), name  # no stale, no missing value
+    assert np.isfinite(log.U).all() and np.isfinite(log.motors).all()
+    # a prefix of whole batches: up to the end of one of the /real/theta chunks of the file
+    from app.review.salvage import _time_range
+    ends = {round(r[1] / DT) + 1 for r in (_time_range(c) for c in read_file(str(whole))[0]
+                                            if c.entity_path == "/real/theta") if r}
+    assert n in ends, (n, sorted(ends))
     read_to = float(re.search(r"read to sim_time ([0-9.]+) s", log.notes[0]).group(1))
-    # every signal up to there; the last batch may have been written in part (its other
-    # signals' rows left out of the log, at most one 2 s batch)
-    assert (n - 1) * DT - 1e-9 <= read_to <= (n - 1) * DT + 2.0 + DT
+    # every signal up to there (the last batch may have been written in part: the series it
+    # cut short end the rows)
+    assert read_to == pytest.approx((n - 1) * DT, abs=1e-9)
+    # --what all: the same rows, none after the first series ends (no value held stale)
+    r = rada("export", str(f), "--out", str(tmp_path / "all.csv"), "--what", "all")
+    assert "damaged recording: cut.rrd: cut at byte" in r.stderr
+    table = pd.read_csv(tmp_path / "all.csv", comment="#")
+    assert table["sim_time"].max() == pytest.approx(read_to, abs=1e-9)
+    assert np.allclose(table["real_theta"].to_numpy()[:n], full.y[:n, 1], rtol=1e-6, atol=1e-9)
+    assert np.diff(table["robot_time"].to_numpy()).min() > 0  # no repeated (stale) row
     v = verify(str(f))
     assert not v.complete and ": DAMAGED: cut at byte" in v.line
 
@@ -104,6 +124,58 @@ def test_64_bytes_overwritten_mid_file_lose_only_their_part(whole, tmp_path):
     r = rada("compare", str(f), "--out", str(tmp_path / "bad.compare.rrd"))
     assert r.returncode == 0 and "damaged recording: bad.rrd: damaged at byte" in r.stdout
     assert not verify(str(f)).complete
+
+
+def test_a_zeroed_block_mid_file_is_a_gap_not_the_end(whole, tmp_path):
+    """8 KB of zero bytes read as a kind-0 (End) header of length 0: not the End (more than a
+    trailer follows), so the walk goes on past it and reads every chunk but those it hit."""
+    data = bytearray(whole.read_bytes())
+    i = len(data) // 2
+    data[i:i + 8192] = bytes(8192)
+    f = tmp_path / "zero.rrd"
+    f.write_bytes(bytes(data))
+    fr = rp.scan(str(f))
+    assert fr.closed and fr.end == rp.scan(str(whole)).end  # the real End, past the block
+    assert any(a <= i + 8192 and b >= i + 8192 for a, b in fr.gaps), fr.gaps
+    full, _ = read_file(str(whole))
+    chunks, loss = read_file(str(f))
+    assert len(full) - 3 <= len(chunks) < len(full)  # the block spans at most two messages
+    assert "the rest was read" in loss.line() and not loss.gave_up
+    assert not verify(str(f)).complete
+
+
+def test_damage_in_a_blueprint_message_loses_no_data(whole, tmp_path):
+    """A damaged message that is not a recording chunk (here the first blueprint message,
+    before any chunk): it alone is skipped, every chunk is read."""
+    fr = rp.scan(str(whole))
+    off = next(o for o, kind, _ in fr.messages if kind == rp.KIND_ARROW
+               and rp.store_kind(str(whole), o) != rp.STORE_RECORDING)
+    data = bytearray(whole.read_bytes())
+    at = off + rp.MESSAGE_HEADER_BYTES + 40
+    data[at:at + 64] = np.random.default_rng(1).integers(0, 256, 64, dtype=np.uint8).tobytes()
+    f = tmp_path / "bp.rrd"
+    f.write_bytes(bytes(data))
+    full, _ = read_file(str(whole))
+    chunks, loss = read_file(str(f))
+    assert len(chunks) == len(full) and [s for s, _ in loss.skipped] == [off]
+    assert "no recorded data lost" in loss.line() and "the rest was read" in loss.line()
+    log, ref = load_log(str(f)), load_log(str(whole))
+    assert np.array_equal(log.y, ref.y)
+
+
+def test_many_damaged_parts_give_up_with_one_span_each(whole, tmp_path):
+    data = bytearray(whole.read_bytes())
+    rng = np.random.default_rng(3)
+    for k in range(MAX_SKIPPED + 10):
+        i = 100_000 + k * (len(data) - 200_000) // (MAX_SKIPPED + 10)
+        data[i:i + 64] = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+    f = tmp_path / "many.rrd"
+    f.write_bytes(bytes(data))
+    _, loss = read_file(str(f))
+    line = loss.line()
+    assert loss.gave_up and "read up to the last one" in line and "the rest was read" not in line
+    spans = re.search(r"data lost in sim_time (.*?);", line).group(1).split("; ")
+    assert len(spans) == len(set(spans)) <= 3, line
 
 
 def test_a_cut_file_through_export_and_compare_exits_0_with_one_line(whole, tmp_path):
