@@ -267,6 +267,31 @@ def test_a_file_recorded_without_footer_is_finished_with_the_same_rows(tmp_path)
     assert finish(str(path)) == ""  # already finished: left as it is
 
 
+def test_a_finishing_that_fails_says_why_and_leaves_the_file(tmp_path, caplog):
+    """The finisher's child ends with one line of why; the recorder's close logs it (a
+    warning naming the file), and the file is as it was."""
+    from app.record import finish
+    from app.record.writer import open_recorder
+    bad = tmp_path / "notes.rrd"
+    bad.write_text("not a recording\n")
+    f = finish.start(str(bad))
+    assert f.wait(60)
+    assert f.failed and f.status.startswith("left without its index: ") and (
+        "not a" in f.status and "Traceback" not in f.status), f.status
+    assert bad.read_text() == "not a recording\n"
+    big = finish.Finisher(str(bad), None, "left without its index (2.0 GB: over 1.5 GB)")
+    assert big.failed and big.status == big.note
+    path = tmp_path / "run.rrd"
+    with caplog.at_level("WARNING", logger="app.record.writer"):
+        with open_recorder(str(path), "hardware", parameter_set(), footer=False,
+                           finish=True) as rec:
+            rec.finishers.append(f)  # as a split set's earlier part that failed
+    warned = [r.getMessage() for r in caplog.records if "left without its index" in r.message]
+    assert warned == [f"recorder {bad}: {f.status}"], caplog.text
+    assert rec.finishers[-1].path == str(path) and rec.finishers[-1].wait(60)
+    assert verify(str(path)).complete  # its own file was finished
+
+
 @pytest.mark.realtime
 def test_the_consoles_recordings_are_complete_when_the_session_ends(tmp_path):
     """``rada sim --record`` (a split set too): every file closed is finished, and no Rerun

@@ -39,6 +39,7 @@ class Finisher:
         self.path = path
         self.proc = proc
         self.note = note
+        self._why: str | None = None
 
     def wait(self, timeout: float) -> bool:
         """Wait at most ``timeout`` seconds; whether it has ended."""
@@ -58,7 +59,18 @@ class Finisher:
         code = self.proc.poll()
         if code is None:
             return f"indexing in the background (pid {self.proc.pid})"
-        return "indexed" if code == 0 else "left without its index (rada verify says why)"
+        if code == 0:
+            return "indexed"
+        if self._why is None:  # the child's one line (it ended: its pipe is at its end)
+            with contextlib.suppress(OSError, ValueError):
+                self._why = " ".join(self.proc.stderr.read().split()).removeprefix("rada: ")
+        return (f"left without its index: {self._why or f'exit code {code}'} (the file is "
+                "readable as it is)")
+
+    @property
+    def failed(self) -> bool:
+        """It ended without giving the file its footer."""
+        return self.proc is None or self.proc.poll() not in (None, 0)
 
 
 def start(path: str) -> Finisher:
@@ -77,14 +89,16 @@ def start(path: str) -> Finisher:
     try:
         proc = subprocess.Popen([sys.executable, "-m", "app.record.finish", path],
                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL, start_new_session=True, env=env,
-                                preexec_fn=_lowest_priority)
+                                stderr=subprocess.PIPE, start_new_session=True, env=env,
+                                text=True, errors="replace")
     except OSError as e:
         return Finisher(path, None, f"not indexed: {e.strerror or e}")
     return Finisher(path, proc)
 
 
 def _lowest_priority() -> None:
+    """Lower this process to the lowest priority (the child does it itself: a ``preexec_fn``
+    is not safe in the console's threaded process)."""
     with contextlib.suppress(OSError):
         os.nice(NICE)
     with contextlib.suppress(OSError, AttributeError):  # the console's loop keeps its cores
@@ -113,11 +127,12 @@ def finish(path: str) -> str:
         before = os.stat(path)
     except OSError as e:
         return f"{path}: {e.strerror or e}"
-    if rp.scan(path).closed:
-        return ""  # already has its footer
     tmp = os.path.join(os.path.dirname(os.path.abspath(path)),
                        f".{os.path.basename(path)}.finishing-{os.getpid()}.rrd")
     try:
+        if rp.scan(path).closed:
+            tmp = None
+            return ""  # already has its footer
         r = subprocess.run([rerun_executable(), "rrd", "optimize", "--profile", "live", path,
                             "-o", tmp], stdin=subprocess.DEVNULL, capture_output=True,
                            text=True, errors="replace")
@@ -145,6 +160,7 @@ def finish(path: str) -> str:
 
 if __name__ == "__main__":
     from app import runtime
+    _lowest_priority()
     runtime.setup()
     why = finish(sys.argv[1])
     if why:

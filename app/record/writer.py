@@ -504,6 +504,9 @@ class Recorder(Rotation, Batching):
         self.finishers.append(f)
         if wait:
             f.wait(finish.WAIT_S)
+            for done in self.finishers:  # a part of a split set too, if it failed meanwhile
+                if done.failed:
+                    log.warning("recorder %s: %s", done.path, done.status)
 
 
 # ---------------------------------------------------------------------------- opening
