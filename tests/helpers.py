@@ -49,6 +49,21 @@ def wait_until(predicate: Callable[[], T], timeout: float = 10.0, interval: floa
         time.sleep(interval)
 
 
+def readline_within(stream, timeout: float = 60.0) -> str:
+    """The next line of a child's pipe; ``AssertionError`` if none comes within ``timeout``
+    seconds (a child that hangs fails its test instead of stopping the run). The reading
+    thread ends when the test kills the child (its pipe's end)."""
+    import threading
+    got: list[str] = []
+    reader = threading.Thread(target=lambda: got.append(stream.readline()), daemon=True,
+                              name="test-readline")
+    reader.start()
+    reader.join(timeout)
+    if not got:
+        raise AssertionError(f"the child wrote no line within {timeout:g} s")
+    return got[0]
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
     """A port on 127.0.0.1 that nothing is bound to now (``socket.SOCK_DGRAM``: a UDP port)."""
     with socket.socket(socket.AF_INET, kind) as s:

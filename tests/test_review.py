@@ -36,7 +36,7 @@ from controllers.closed_loop import Sample, frozen
 from controllers.metrics import METRIC_KEYS
 from rada_model.names import N_STATE
 from tests.clirun import rada
-from tests.helpers import wait_until
+from tests.helpers import readline_within, wait_until
 from tests.test_compare import (  # noqa: F401 - model_x, other_robot_x are fixtures
     DT,
     model_x,
@@ -285,7 +285,7 @@ def test_review_without_a_display_serves_the_web_viewer_and_sigterm_ends_it(two_
                              "--grpc-port", "0"], cwd=ROOT, env=env, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
     try:
-        line = proc.stdout.readline()  # the URL line is the first thing on stdout
+        line = readline_within(proc.stdout)  # the URL line is the first thing on stdout
         m = re.match(r"rada review: open (http://127\.0\.0\.1:(\d+)\?url=\S+%3A(\d+)%2Fproxy) "
                      r"in a browser .*ssh -L (\d+):127\.0\.0\.1:\d+ -L (\d+):", line)
         assert m, line
@@ -322,8 +322,8 @@ def test_the_web_viewer_serves_the_whole_recording_and_idles_with_nobody_watchin
     """``rada review --web``: the viewer's server holds every chunk of the recording and of
     its companion in degrees (a client saving what it serves gets them all, with the
     blueprint), and with no browser connected the
-    viewer takes no CPU to speak of (rerun given the file on its command line took 35 % of a
-    core: ``bench/review_idle.py``)."""
+    viewer takes no CPU to speak of (rerun given the file on its command line does:
+    ``bench/review_idle.py``, figures in docs/measurements.md)."""
     from app.review.viewer import rerun_executable
     env = {k: v for k, v in child_env().items()
            if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")}
@@ -332,7 +332,7 @@ def test_the_web_viewer_serves_the_whole_recording_and_idles_with_nobody_watchin
                             text=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
     saver = None
     try:
-        line = proc.stdout.readline()
+        line = readline_within(proc.stdout)
         grpc = int(re.search(r"%3A(\d+)%2Fproxy", line).group(1))
         viewer = psutil.Process(int(Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
                                     .read_text().split()[0]))
