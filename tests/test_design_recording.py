@@ -78,7 +78,7 @@ def test_compare_gives_the_step_metrics_of_each_design(params):
     with the step on x, its metrics those of that part alone."""
     import numpy as np
 
-    from app.review.compare import _metrics
+    from app.review.compare import step_test_metrics
     from app.review.designs import DesignRow, per_design_text, steps_per_design
     from app.review.steps import find_step
     n = 4000
@@ -95,8 +95,8 @@ def test_compare_gives_the_step_metrics_of_each_design(params):
     assert [(p["label"], p["axis"]) for p in parts] == [("built-in", None), ("tuned.toml", "x")]
     assert parts[0]["from_s"] == 0.0 and parts[1]["from_s"] == pytest.approx(15.0, abs=1e-9)
     step = find_step(refs[1500:], log.sim_time[1500:])[0]
-    assert parts[1]["metrics"] == _metrics(log.sim_time[1500:], y[1500:], step)
+    assert parts[1]["metrics"] == step_test_metrics(log.sim_time[1500:], y[1500:], step)
     text = per_design_text(parts)
-    assert "built-in), 0.00 to 14.99 s: no step test" in text
-    assert "(tuned.toml), 15.00 to 39.99 s: step test on x" in text
+    assert "built-in), sim_time 0.00 to 14.99 s: no step test" in text
+    assert "(tuned.toml), sim_time 15.00 to 39.99 s: step test on x" in text
     assert steps_per_design(log, rows[:2]) == []  # one design: nothing per design

@@ -36,7 +36,9 @@ RMS_KEYS = tuple(n + ("_deg" if i <= Output.PSI else "_mps") for i, n in enumera
 """Keys of :attr:`CompareResult.rms`: angles in degrees, velocities in m/s (as the metrics)."""
 
 
-def _metrics(sim_time: np.ndarray, y: np.ndarray, step: StepTest) -> dict:
+def step_test_metrics(sim_time: np.ndarray, y: np.ndarray, step: StepTest) -> dict:
+    """The step metrics of ``step`` (on the axis it is on) over its window: from the log's
+    start to the step's end (``step.k_end``)."""
     from controllers.metrics import step_metrics
     vcol, acol = AXIS_COLUMNS[step.axis]
     w = slice(0, step.k_end)
@@ -216,8 +218,8 @@ def compare(log: RobotLog, params, controller: str | None = None,
             real_m = sim_m = diff = None
         else:
             notes.extend(step_notes)
-            real_m = _metrics(st, log.y, step)
-            sim_m = _metrics(st, sy, step)
+            real_m = step_test_metrics(st, log.y, step)
+            sim_m = step_test_metrics(st, sy, step)
             diff = {k: (None if real_m[k] is None or sim_m[k] is None
                         else float(real_m[k] - sim_m[k])) for k in METRIC_KEYS}
         rms = rms_difference(log.y, sy)

@@ -5,9 +5,7 @@ from the ``/design`` chunks (the dataframe view would keep one row per instant).
 
 from __future__ import annotations
 
-import contextlib
 import json
-import warnings
 from dataclasses import dataclass
 
 
@@ -38,25 +36,18 @@ def parse_design(text: str) -> tuple[str, str, str, str, dict | None]:
 def read_designs(files: list[str]) -> list[DesignRow]:
     """Every ``/design`` row of ``files`` (a recording, or the parts of a set), in time order,
     the robot before the shadow at one instant (``[]`` for a recording without any)."""
-    from rerun.chunk import RrdReader
-
     from app.record.schema import ROBOT_TIME, SIM_TIME
+    from app.review.salvage import read_files
     rows: list[DesignRow] = []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for f in files:
-            with contextlib.suppress(Exception):
-                for c in RrdReader(f).stream().filter(content=["/design"]).to_chunks():
-                    if c.entity_path != "/design":
-                        continue
-                    for row in c.to_record_batch().to_pylist():
-                        st, rt = row.get(SIM_TIME), row.get(ROBOT_TIME)
-                        for text in row.get("TextLog:text") or ():
-                            where, name, uid, label, data = parse_design(text)
-                            rows.append(DesignRow(
-                                where, name, uid, label, data,
-                                0.0 if st is None else int(st.value) / 1e9,
-                                None if rt is None else int(rt.value) / 1e9))
+    chunks, _ = read_files(files, ["/design"])  # a damaged file: the designs outside the damage
+    for c in chunks:
+        for row in c.to_record_batch().to_pylist():
+            st, rt = row.get(SIM_TIME), row.get(ROBOT_TIME)
+            for text in row.get("TextLog:text") or ():
+                where, name, uid, label, data = parse_design(text)
+                rows.append(DesignRow(where, name, uid, label, data,
+                                      0.0 if st is None else int(st.value) / 1e9,
+                                      None if rt is None else int(rt.value) / 1e9))
     order = {"robot": 0, "shadow": 1}  # at one instant: the robot's swap, then the shadow's
     rows.sort(key=lambda r: (r.sim_time, order.get(r.where, 2)))
     return rows
@@ -78,14 +69,8 @@ def steps_per_design(log, rows: list[DesignRow]) -> list[dict]:
     its metrics. ``[]`` with fewer than two robot designs."""
     import numpy as np
 
+    from app.review.compare import step_test_metrics
     from app.review.steps import find_step
-    from controllers.metrics import step_metrics
-    from rada_model.names import AXIS_COLUMNS
-
-    def metrics(t, y, step) -> dict:  # as rada compare's: the window to the step's end
-        vcol, acol = AXIS_COLUMNS[step.axis]
-        w = slice(0, step.k_end)
-        return step_metrics(t[w], y[w, vcol], y[w, acol], step.t_step, step.t_stop, step.v_ref)
 
     robot = [r for r in rows if r.where == "robot" and r.robot_time is not None]
     if len(robot) < 2:
@@ -98,22 +83,24 @@ def steps_per_design(log, rows: list[DesignRow]) -> list[dict]:
         out.append({"name": r.name, "id": r.id_hex, "label": r.label,
                     "from_s": float(st[min(a, log.n - 1)]), "to_s": float(st[b - 1]),
                     "axis": step.axis if step else None,
-                    "metrics": metrics(st[a:b], log.y[a:b], step) if step else None})
+                    "metrics": step_test_metrics(st[a:b], log.y[a:b], step) if step
+                    else None})
     return out
 
 
 def per_design_text(parts: list[dict]) -> str:
     """``rada compare``'s section of :func:`steps_per_design`."""
+    from app.numfmt import fixed
     from controllers.metrics import METRIC_UNITS
     lines = ["", "step metrics of the robot per design (the recording holds several):"]
     for p in parts:
         head = (f"  {p['name']} {p['id'][:8]}" + (f" ({p['label']})" if p["label"] else "")
-                + f", {p['from_s']:.2f} to {p['to_s']:.2f} s: ")
+                + f", sim_time {fixed(p['from_s'], 2)} to {fixed(p['to_s'], 2)} s: ")
         if p["metrics"] is None:
             lines.append(head + "no step test")
             continue
         lines.append(head + f"step test on {p['axis']}")
         for k, v in p["metrics"].items():
-            lines.append(f"    {k:<16}{'never' if v is None else f'{v:.3f}':>10}  "
+            lines.append(f"    {k:<16}{'never' if v is None else fixed(v, 3):>10}  "
                          f"{METRIC_UNITS.get(k, '')}")
     return "\n".join(lines)
