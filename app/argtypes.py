@@ -248,6 +248,38 @@ RESOLVE_TIMEOUT_S = 5.0
 """How long the name of ``--host`` may take to resolve [s]."""
 
 
+def resolve(host: str, port: int, flag: str, kind: int, to: str = "") -> list:
+    """``socket.getaddrinfo(host, port, type=kind)``, bounded by :data:`RESOLVE_TIMEOUT_S`
+    (a resolver that hangs would hang the command before it could say anything).
+
+    Raises
+    ------
+    ValueError
+        One line naming ``flag`` and ``host`` (``to``: what it should resolve to).
+    """
+    import socket
+    import threading
+    answer: list = []
+
+    def lookup() -> None:
+        try:
+            answer.append(socket.getaddrinfo(host, port, type=kind))
+        except (OSError, UnicodeError) as e:
+            answer.append(e)
+
+    worker = threading.Thread(target=lookup, name="rada-resolve", daemon=True)
+    worker.start()
+    worker.join(RESOLVE_TIMEOUT_S)
+    if not answer:
+        raise ValueError(f"{flag} {host} does not resolve{to} (no answer within "
+                         f"{RESOLVE_TIMEOUT_S:g} s)")
+    if isinstance(answer[0], Exception):
+        e = answer[0]
+        raise ValueError(f"{flag} {host} does not resolve{to} "
+                         f"({getattr(e, 'strerror', None) or e})")
+    return answer[0]
+
+
 def check_listen(host: str, port: int, flag: str = "--host",
                  port_flag: str = "--port") -> None:
     """Refuse, before anything starts, a console that could not listen where it is told:
@@ -266,26 +298,8 @@ def check_listen(host: str, port: int, flag: str = "--host",
     """
     import errno
     import socket
-    import threading
-    answer: list = []
-
-    def resolve() -> None:
-        try:
-            answer.append(socket.getaddrinfo(host, port, type=socket.SOCK_STREAM))
-        except (OSError, UnicodeError) as e:
-            answer.append(e)
-
-    worker = threading.Thread(target=resolve, name="rada-resolve", daemon=True)
-    worker.start()
-    worker.join(RESOLVE_TIMEOUT_S)
-    if not answer:
-        raise ValueError(f"{flag} {host}: the name did not resolve within "
-                         f"{RESOLVE_TIMEOUT_S:g} s")
-    if isinstance(answer[0], Exception):
-        e = answer[0]
-        raise ValueError(f"{flag} {host} does not resolve to an address of this machine "
-                         f"({getattr(e, 'strerror', None) or e})")
-    for family, kind, proto, _, addr in {a[:4] + (a[4][:2],) for a in answer[0]}:
+    infos = resolve(host, port, flag, socket.SOCK_STREAM, " to an address of this machine")
+    for family, kind, proto, _, addr in {a[:4] + (a[4][:2],) for a in infos}:
         with socket.socket(family, kind, proto) as sock:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             try:
@@ -332,6 +346,7 @@ def add_record_arguments(parser: argparse.ArgumentParser) -> None:
 def add_teleop_argument(parser: argparse.ArgumentParser) -> None:
     """``--teleop FILE.toml`` of the consoles: the keyboard's and gamepad's settings."""
     parser.add_argument("--teleop", metavar="FILE.toml",
+                        type=input_file("teleop settings file"),
                         help="the keyboard's and gamepad's settings (enable and turbo "
                              "buttons, axes, scales, dead band; teleop_twist_joy's names: "
                              "docs/architecture.md, The deadman)")

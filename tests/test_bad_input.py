@@ -27,6 +27,7 @@ PROFILE = (ROOT / "static/profiles/reality.toml").read_text()
 TARGETS = (ROOT / "static/targets/thesis-real-robot.toml").read_text()
 UNCERTAINTY = (ROOT / "static/uncertainty/thesis.toml").read_text()
 SPEC = "[max]\nrise_s = 0.7\n"
+TELEOP = "enable_button = 4\n"
 EMU = ("robot-emulator", "--telemetry-to", "127.0.0.1:9", "--listen", "0")
 HW = ("hardware", "--telemetry-port", "0", "--robot", "127.0.0.1:9", "--port", "0")
 
@@ -45,6 +46,14 @@ class Files:
         s = socket.socket()
         s.bind(("127.0.0.1", 0))
         s.listen()
+        self.sockets.append(s)
+        return str(s.getsockname()[1])
+
+    def taken_udp_port(self) -> str:
+        """A UDP port of 127.0.0.1 something receives on (until the case ends)."""
+        import socket
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
         self.sockets.append(s)
         return str(s.getsockname()[1])
 
@@ -152,6 +161,19 @@ def _same_input_cases() -> list:
         ("export", "out-a-symlink-to-the-recording",
          lambda f: ["export", f.recording(), "--out", f.symlink(f.recording(), "t.csv")],
          "the recording of FILE.rrd"),
+        ("sim", "teleop-as-record",
+         lambda f: ["sim", "--light", "--port", "0", "--duration", "2", "--teleop",
+                    f.text("t.toml", TELEOP), "--record", f.text("t.toml", TELEOP)],
+         "--record", "the teleop settings file of --teleop: refusing"),
+        ("hardware", "teleop-as-record",
+         lambda f: [*HW, "--teleop", f.text("t.toml", TELEOP), "--record",
+                    f.text("t.toml", TELEOP)], "the teleop settings file of --teleop"),
+        ("hardware", "weights-as-record",
+         lambda f: [*HW, "--scenario", "step-x", "--weights", f.weights(), "--record",
+                    f.weights()], "the weights file of --weights: refusing"),
+        ("study", "uncertainty-as-table",  # --out DIR writes DIR/preview.csv
+         lambda f: ["study", "preview", "--uncertainty", f.text("preview.csv", UNCERTAINTY),
+                    "--out", f / ""], "the uncertainty file of --uncertainty"),
         ("robot-emulator", "key-as-stats",
          lambda f: [*EMU, "--key-file", f.key(), "--stats-json", f.key()],
          "the key file of --key-file"),
@@ -177,6 +199,16 @@ def _not_a_file_cases() -> list:
          "--profile: profile", "FIFO"),
         ("scenario", "replay-dev-zero", lambda f: ["scenario", "--replay", "/dev/zero:3"],
          "--replay: results file /dev/zero is a character device"),
+        ("sim", "teleop-a-fifo", lambda f: ["sim", "--teleop", f.fifo("t.toml")],
+         "--teleop: teleop settings file", "FIFO"),
+        ("hardware", "teleop-a-fifo", lambda f: [*HW, "--teleop", f.fifo("t.toml")],
+         "--teleop: teleop settings file", "FIFO"),
+        ("hardware", "weights-a-fifo",
+         lambda f: [*HW, "--scenario", "step-x", "--weights", f.fifo("w.toml")],
+         "--weights: weights file", "FIFO"),
+        ("study", "uncertainty-a-fifo",
+         lambda f: ["study", "preview", "--uncertainty", f.fifo("u.toml")],
+         "--uncertainty: uncertainty file", "FIFO"),
         ("hardware", "key-a-fifo", lambda f: [*HW, "--key-file", f.fifo("k.key")],
          "--key-file: key file", "FIFO"),
         ("hardware", "key-huge", lambda f: [*HW, "--key-file", f.huge("k.key")], "too large"),
@@ -273,6 +305,9 @@ def _content_cases() -> list:
          "w.toml: pitch.P: 1e+308 is beyond"),
         ("sim", "weights-not-utf8", lambda f: ["sim", "--weights", f.binary("w.toml")],
          "weights file", "w.toml is not UTF-8 text"),
+        ("sim", "weights-incomplete",  # refused by the design, named by the file
+         lambda f: ["sim", "--weights", f.text("w.toml", "Q_x = [1, 1, 1]\n")],
+         "weights file", "w.toml: weights are missing Q_u, Q_I, Q_w, Q_v"),
         ("scenario", "wheel-ovality-50",
          lambda f: ["scenario", "--profile", f.text("p.toml", "[params]\nwheel_ovality = 50\n")],
          "p.toml: params: parameter wheel_ovality = 50.0 [N] is outside 0..5"),
@@ -320,6 +355,12 @@ def _listen_cases() -> list:
          lambda f: [*HW[:-2], "--host", "no.such.host.invalid"], "does not resolve"),
         ("hardware", "port-taken", lambda f: [*HW[:-2], "--port", f.taken_port()],
          "is taken"),
+        ("hardware", "robot-does-not-resolve",
+         lambda f: [*HW[:-4], "--robot", "no.such.host.invalid:9000", "--port", "0"],
+         "--robot no.such.host.invalid does not resolve"),
+        ("hardware", "telemetry-port-taken",
+         lambda f: ["hardware", *HW[3:], "--telemetry-port", f.taken_udp_port()],
+         "is taken on 127.0.0.1", "--telemetry-port 0 for any free one"),
         ("hardware", "telemetry-port-is-the-robots",
          lambda f: ["hardware", "--telemetry-port", "9000", "--robot", "127.0.0.1:9000"],
          "--telemetry-port 9000 is the robot's own command port"),
@@ -482,6 +523,7 @@ def test_every_long_command_ends_soon_on_a_signal(tmp_path, recording, case, arg
             _wait_for(proc, running)
         else:
             time.sleep(1.0)  # mid start-up
+        assert proc.poll() is None, f"rada {case} ended before the signal:\n{proc.stdout.read()}"
         t0 = time.monotonic()
         proc.send_signal(getattr(signal, signum))
         try:

@@ -221,3 +221,37 @@ def test_the_unkeyed_emulator_says_anyone_can_drive_the_robot():
     warning = [line for line in r.stderr.splitlines() if line.startswith("WARNING")]
     assert len(warning) == 1 and "no --key-file" in warning[0]
     assert "can drive the robot" in warning[0] and "NOT authenticated" in r.stdout
+
+
+FILE_METAVAR_EXCEPTIONS: dict[tuple[str, str], str] = {}
+"""(command, flag) of a file-naming argument that is not a ``FileArg``, and why: none today."""
+
+
+def _file_metavar(metavar) -> bool:
+    import re
+    return isinstance(metavar, str) and ("FILE" in metavar or bool(
+        re.search(r"\.(toml|rrd|csv|parquet)\b", metavar)))
+
+
+def test_every_argument_that_names_a_file_is_a_checked_file_argument():
+    """An argument whose metavar names a file (``FILE``, ``.toml``, ``.rrd``, ``.csv``,
+    ``.parquet``) has an ``app.argtypes.FileArg`` type: ``app.cli`` checks it before the
+    command runs (a FIFO does not block it, an output does not overwrite it)."""
+    import argparse
+
+    from app import argtypes, cli
+    ap = cli.build_parser()
+    commands = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
+    seen, untyped = 0, []
+    for name, sp in commands.choices.items():
+        for action in sp._actions:
+            if not _file_metavar(action.metavar):
+                continue
+            seen += 1
+            flag = action.option_strings[-1] if action.option_strings else action.metavar
+            if (name, flag) in FILE_METAVAR_EXCEPTIONS:
+                continue
+            if not isinstance(action.type, argtypes.FileArg):
+                untyped.append(f"rada {name} {flag} {action.metavar}")
+    assert seen >= 30  # the scan sees the commands' file arguments
+    assert not untyped, f"file arguments without a FileArg type: {', '.join(untyped)}"

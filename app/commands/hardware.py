@@ -49,6 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "for rada calibrate) and exit when done; only on a robot that "
                              "reports itself simulated (the emulator)")
     parser.add_argument("--weights", metavar="FILE.toml", default=None,
+                        type=argtypes.input_file("weights file"),
                         help="with --scenario: send this design (LQG weights or PID gains, "
                              "e.g. of rada tune --out) first, designed on --params, and wait "
                              "until the robot reports it in force (exit 2 with the robot's "
@@ -82,6 +83,34 @@ def check_ports(robot: tuple[str, int], telemetry_port: int) -> None:
                      "of its own")
 
 
+def check_link(robot: tuple[str, int], telemetry_port: int,
+               telemetry_host: str = "127.0.0.1") -> None:
+    """Refuse, before anything starts, a robot address that does not resolve and a telemetry
+    port taken on ``telemetry_host`` (the session's receiver would fail only after the
+    browser's server had started).
+
+    Raises
+    ------
+    ValueError
+        One line naming the flag.
+    """
+    import errno
+    import socket
+    host, port = robot
+    argtypes.resolve(host, port, "--robot", socket.SOCK_DGRAM)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind((telemetry_host, telemetry_port))
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise ValueError(f"--telemetry-port {telemetry_port} is taken on "
+                                 f"{telemetry_host} (another console or program receives "
+                                 "there): choose another port, or --telemetry-port 0 for "
+                                 "any free one") from None
+            raise ValueError(f"--telemetry-port {telemetry_port}: cannot receive on "
+                             f"{telemetry_host}: {e.strerror or e}") from None
+
+
 def unkeyed_warning(telemetry_port: int) -> str:
     """What ``rada hardware`` prints at start without a key file."""
     return (f"WARNING: no --key-file: the robot link is not authenticated; any host that can "
@@ -99,9 +128,10 @@ def checked_design(params, path: str, gate: bool = True) -> tuple[bytes, str, di
     from app.console.designer import design_runtime
     from app.console.tuning import monte_carlo_gate
     from controllers.onboard import encode_blob
+    from controllers.weights import kind_of
     from rada_model.linearize import linearize
     data = argtypes.read_toml(path)
-    name = data.get("controller", "lqg" if "Q_x" in data else "pid")
+    name = data.get("controller", kind_of(data))
     if name not in ("lqg", "pid"):
         raise ValueError(f"{path}: a design to send is LQG weights or PID gains, not {name}")
     try:
@@ -133,6 +163,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--unauthenticated and --key-file contradict each other: a key "
                          "authenticates the link")
     check_ports(robot, args.telemetry_port)
+    check_link(robot, args.telemetry_port)
     if not getattr(args, "scenario", None):
         check_listen(args.host, args.port)  # one line, before anything starts
     key = load_key(args.key_file)  # a bad key file: one line, exit 2, before anything starts

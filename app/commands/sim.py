@@ -54,9 +54,12 @@ def run(args: argparse.Namespace) -> int:
     weights = None
     if getattr(args, "weights", None):  # LQG weights or PID gains (e.g. of `rada tune`)
         from controllers import registry
+        from controllers.weights import kind_of
         weights = argtypes.read_toml(args.weights)
-        weights_for = "lqg" if "Q_x" in weights else "pid"
-        registry.build(weights_for, parameter_set(args.params), weights)  # one-line refusal
+        try:  # the design itself (shapes, definiteness, a stable loop): one line
+            registry.build(kind_of(weights), parameter_set(args.params), weights)
+        except ValueError as e:
+            raise ValueError(f"weights file {args.weights}: {e}") from None
     config = SessionConfig(controller=args.controller, rate=args.rate,
                            deadman_required=args.deadman, noise=args.noise,
                            seed=args.seed, weights=weights,
