@@ -151,7 +151,7 @@ class ClosedLoop:
                       batteries=frozen(self.batteries), status=p.status)
 
     def state_estimate(self) -> np.ndarray:
-        """Eq. 6.1's state for a bumpless switch: the running LQG's estimates where it has them,
+        """Eq. 6.1's state for a bumpless swap: the running LQG's estimates where it has them,
         else the measurements, with the angle rates from the last two samples."""
         x_hat = np.zeros(8)
         y, y0 = self.plant.y, self.prev_y
@@ -161,13 +161,6 @@ class ClosedLoop:
         for zi, xi in getattr(self.controller, "estimate_index", ()):
             x_hat[xi] = self.z[zi]
         return x_hat
-
-    def switch(self, controller, refs) -> None:
-        """Continue with ``controller``, its state set so its first command equals the running
-        one's (bumpless transfer)."""
-        self.z = controller.bumpless_state(self.state_estimate(), self.U,
-                                           np.asarray(refs, dtype=float), self.plant.y)
-        self.controller = controller
 
     def swap(self, controller, refs) -> None:
         """Continue with ``controller`` from this period on, bumpless: its state is set so its

@@ -18,7 +18,7 @@ from controllers.closed_loop import (
 from controllers.steptest import thesis_references
 from rada_model import dynamics as dyn
 from rada_model import simulator as sim
-from rada_model.names import Input, Output, State
+from rada_model.names import Actuator, Input, Output, State
 
 # computes only: may wait for the CPU for as long as it takes (the `pure` marker, pyproject.toml)
 pytestmark = pytest.mark.pure
@@ -213,13 +213,18 @@ def test_a_fallen_mast_stops_the_motors(params, lqg_runtime):
     assert np.all(after.motors == 0.0) and np.all(after.U == 0.0) and after.status == "fallen"
 
 
-def test_bumpless_switch_keeps_the_command(params, lqg_runtime):
-    loop = ClosedLoop(lqg_runtime, sim.Simulator(params))
+@pytest.mark.parametrize("first, then", [("pid", "lqg"), ("lqg", "pid")])
+def test_a_swap_at_a_yaw_continues_the_wheel_commands(params, first, then):
+    # at yaw 0.62 rad the two mixings differ (eq. 5.1 against eq. 3.37): handing the running U
+    # over untranslated jumped the wheels by ~16 000 PWM; the swap continues them (the next
+    # period differs by that period's motion only)
+    loop = ClosedLoop(registry.build(first, params), sim.Simulator(params))
     refs = np.zeros(5)
-    refs[Output.XDOT] = 0.2
-    for _ in range(150):
+    refs[Output.XDOT], refs[Output.PSI] = 0.2, 0.62
+    for _ in range(300):
         last = loop.step(refs)
-    pid = registry.build("pid", params)
-    loop.switch(pid, refs)
+    assert abs(loop.plant.y[Output.PSI] - 0.62) < 0.05
+    loop.swap(registry.build(then, params), refs)
     nxt = loop.step(refs)
-    assert np.allclose(nxt.U, last.U, rtol=0.05, atol=200.0)
+    assert np.abs(nxt.motors[Actuator.UW1:] - last.motors[Actuator.UW1:]).max() < 50.0
+    assert np.abs(nxt.motors[:Actuator.UW1] - last.motors[:Actuator.UW1]).max() < 50.0

@@ -303,7 +303,7 @@ class SimCore:
         if rt is None:
             self.say(f"unknown controller {name!r}")
             return
-        self.loop.switch(rt, self.refs)
+        self.loop.swap(rt, self.refs)
         self.controller_name = name
         if announce:
             self.say(f"controller: {name} (bumpless)")
