@@ -201,3 +201,26 @@ def test_ctrl_c_stops_a_sweep_and_keeps_what_was_done(tmp_path):
     spec, rows, info = read_results(str(out))
     assert len(rows) == s["samples"] and info["complete"] is False
     assert [r["sample"] for r in rows] == list(range(len(rows)))  # whole chunks, in order
+
+
+def test_recorded_runs_fly_the_sweeps_own_controller(tmp_path, params, monkeypatch):
+    # lqg-preview at N = 3, not the default N: each recorded run's metrics are the row's
+    from app.studies.sweep import record_runs
+    from controllers import steptest
+    spec = SweepSpec(uncertainty=Uncertainty.load(None, params), controller="lqg-preview",
+                     seed=4, axes=("y",), preview=3).validate()
+    row = measure_chunk(spec, simulate_robots(spec, [spec.robot(1)], spec.build()))[0]
+    flown = []
+    real = steptest.run_step_test
+
+    def spy(controller, *a, **kw):
+        flown.append(r := real(controller, *a, **kw))
+        return r
+
+    monkeypatch.setattr(steptest, "run_step_test", spy)
+    record_runs(str(tmp_path / "w.rrd"), spec, [(row, "y", "robot 1 y")])
+    assert len(flown) == 1 and (tmp_path / "w.rrd").stat().st_size > 10_000
+    for m in METRIC_KEYS:
+        want = row[f"y.{m}"]  # None: not met within the test, in both
+        assert flown[0].metrics[m] == (None if want is None else pytest.approx(
+            want, rel=1e-9, abs=1e-12)), m

@@ -116,6 +116,7 @@ def record_runs(path: str, spec: SweepSpec, runs: list[tuple[dict, str, str]]) -
     from app.record.writer import install_signal_flush, open_recorder
     from controllers.steptest import run_step_test
     nominal = spec.nominal()
+    ctrl = spec.build()  # the sweep's controller: its weights and its preview N
     recorder = open_recorder(path, mode="scenario", params=nominal)
     restore = install_signal_flush(recorder)
     try:
@@ -126,8 +127,8 @@ def record_runs(path: str, spec: SweepSpec, runs: list[tuple[dict, str, str]]) -
             def on_step(sample, refs, offset=offset):
                 recorder.log_sample("sim", sample, sample.t + offset, refs)
 
-            r = run_step_test(spec.controller, axis, nominal, spec.config, spec.camera_of(robot),
-                              robot.seed, spec.weights, on_step=on_step, plant=robot.params)
+            r = run_step_test(ctrl, axis, nominal, spec.config, spec.camera_of(robot),
+                              robot.seed, on_step=on_step, plant=robot.params)
             recorder.log_metrics(f"{title} at {offset:g} s", r.metrics)
     finally:
         recorder.close()
@@ -166,6 +167,29 @@ def add_arguments(sp) -> None:
     from app.plants import add_camera_link_arguments
     add_camera_link_arguments(sp)
     add_preview_argument(sp)
+
+
+def files(args):
+    """The files ``rada sweep`` reads without a flag naming them (``app.argtypes.check_files``):
+    the default uncertainty file and the controller's preset weights, which no output may
+    overwrite."""
+    return default_inputs([] if args.weights else [args.controller],
+                          uncertainty=not args.uncertainty), []
+
+
+def default_inputs(controllers, uncertainty: bool) -> list:
+    """``app.filecheck.Named`` of the default files a study reads: the preset weights each of
+    ``controllers`` is designed from (``controllers.registry.presets``) and, with
+    ``uncertainty``, the default uncertainty file."""
+    from app.filecheck import Named
+    from controllers.registry import presets
+    from controllers.uncertainty import default_file
+    from controllers.weights import preset_file
+    out = [Named("--weights (default)", str(preset_file(p)), "preset weights")
+           for p in dict.fromkeys(p for c in controllers for p in presets(c))]
+    if uncertainty:
+        out.append(Named("--uncertainty (default)", str(default_file()), "uncertainty file"))
+    return out
 
 
 MAX_SAMPLES = 1_000_000
@@ -339,5 +363,5 @@ def replay_text(obj: dict, row: dict, spec: SweepSpec) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["add_arguments", "parse_replay", "read_results", "record_runs", "replay", "run",
-           "spec_from_args", "sweep_text", "write_results"]
+__all__ = ["add_arguments", "default_inputs", "files", "parse_replay", "read_results",
+           "record_runs", "replay", "run", "spec_from_args", "sweep_text", "write_results"]
