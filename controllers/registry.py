@@ -136,6 +136,17 @@ def name_of_label(label: str) -> str:
         raise ValueError(f"unknown controller label {label!r}") from None
 
 
+def presets(name: str) -> tuple[str, ...]:
+    """The presets of ``controllers.weights.PRESETS`` that :func:`build` designs ``name`` from
+    when it is given no weights (the files it reads)."""
+    info(name)
+    if name in ("pid", "lqg"):
+        return (name,)
+    if name == "lqg-pendulum-openloop":
+        return ("lqg-pendulum",)
+    return ("lqg-pendulum", "lqg-bot")
+
+
 def build_mixer(params: Params, name: str) -> Mixer:
     """The mixing controller ``name`` uses, with the design model's ``u_nom`` and offset:
     eq. 5.1 for the PID set, eq. 3.37 at the measured yaw for the LQGs."""

@@ -38,6 +38,12 @@ _KEYS = {"uniform": {"low", "high"}, "normal": {"mean", "std"}, "choice": {"valu
 _DERIVED = ("M_c", "M_p", "M_tot", "l_p", "h_top", "J_zz_R", "J_xx", "J_yy", "J_zz", "J_r")
 
 
+def default_file():
+    """The default uncertainty file, ``static/uncertainty/thesis.toml`` (an
+    ``importlib.resources`` path: a file of the installed package)."""
+    return resources.files("static").joinpath("uncertainty", DEFAULT_FILE)
+
+
 def numeric_params() -> tuple[str, ...]:
     """The parameter names an uncertainty file may vary (every numeric field of ``Params``)."""
     return tuple(f.name for f in dataclasses.fields(Params)
@@ -279,8 +285,7 @@ class Uncertainty:
     def load(cls, path: str | Path | None = None, nominal: Params | None = None) -> Uncertainty:
         """The uncertainty file ``path`` (default ``static/uncertainty/thesis.toml``)."""
         if path is None:
-            text = resources.files("static").joinpath("uncertainty", DEFAULT_FILE).read_text(
-                encoding="utf-8")
+            text = default_file().read_text(encoding="utf-8")
             return cls.from_text(text, f"static/uncertainty/{DEFAULT_FILE}", nominal)
         data = read_toml(path, what="uncertainty file")
         return cls.from_mapping(data, str(path), Path(path).read_text(encoding="utf-8"),
@@ -365,5 +370,5 @@ def _entry(name: str, spec: dict, where: str) -> Entry:
     return e
 
 
-__all__ = ["CAMERA_KEYS", "DISTS", "Entry", "Robot", "Uncertainty", "numeric_params",
-           "robot_from_values", "sample_seed"]
+__all__ = ["CAMERA_KEYS", "DISTS", "Entry", "Robot", "Uncertainty", "default_file",
+           "numeric_params", "robot_from_values", "sample_seed"]

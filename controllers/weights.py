@@ -180,11 +180,16 @@ def check_data(data: dict, controller: str | None = None) -> dict:
     return data
 
 
-def preset_data(controller: str) -> dict:
-    """The thesis's weights (or PID gains) for ``controller`` from ``static/weights/``."""
+def preset_file(controller: str):
+    """The file of the thesis's weights (or PID gains) for ``controller`` in ``static/weights/``
+    (an ``importlib.resources`` path: a file of the installed package)."""
     try:
         name = PRESETS[controller]
     except KeyError:
         raise ValueError(f"no preset for controller {controller!r}") from None
-    text = resources.files("static").joinpath("weights", name).read_text(encoding="utf-8")
-    return tomllib.loads(text)
+    return resources.files("static").joinpath("weights", name)
+
+
+def preset_data(controller: str) -> dict:
+    """The thesis's weights (or PID gains) for ``controller`` from ``static/weights/``."""
+    return tomllib.loads(preset_file(controller).read_text(encoding="utf-8"))

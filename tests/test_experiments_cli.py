@@ -120,3 +120,86 @@ def test_the_console_sets_the_camera_loss_and_designs_the_preview(params):
         assert rt.preview == 7 and info["max_pole"] < 1.0
     finally:
         core.close()
+
+
+class _FailingEngine:
+    """An engine whose chunks fail: for good (a cluster lost) or by Ctrl-C."""
+
+    name = "failing"
+
+    def __init__(self, exc):
+        self.exc, self.closed = exc, False
+
+    def map(self, spec, chunks):
+        raise self.exc
+        yield  # a generator, as the real engines' maps are
+
+    def close(self):
+        self.closed = True
+
+
+def _study_args(*argv):
+    from app.cli import build_parser
+    return build_parser("study").parse_args(["study", *argv])
+
+
+@pytest.mark.parametrize("exc, code, words", [
+    (RuntimeError("cluster lost"), 1, "rada: error: the study stopped at a point after 0 of 2"),
+    (KeyboardInterrupt(), 130, "rada study preview: interrupted; nothing written")])
+def test_a_study_whose_robots_do_not_finish_writes_nothing_and_says_so(
+        tmp_path, monkeypatch, capsys, exc, code, words):
+    from app.studies import engine as eng
+    from app.studies import experiments
+    fake = _FailingEngine(exc)
+    monkeypatch.setattr(eng, "engine_for", lambda scheduler: fake)
+    out = tmp_path / "out"
+    args = _study_args("preview", "--max", "0", "--samples", "2", "--out", str(out))
+    assert experiments.run(args) == code
+    err = capsys.readouterr()
+    assert err.out == "" and len(err.err.strip().splitlines()) == 1 and words in err.err, err
+    assert fake.closed and not out.exists()
+
+
+def test_a_diverged_ideal_run_counts_as_the_first_fall():
+    from app.studies.experiments import falls_from
+    rows = [{"controller": "c", "sweep": "loss", "loss": p, "falls": 0, "x.status": s,
+             "y.status": "ok"} for p, s in ((0.0, "ok"), (0.1, "diverged"), (0.2, "fallen"))]
+    rows.append({"controller": "d", "sweep": "loss", "loss": 0.0, "falls": 0, "x.status": "ok",
+                 "y.status": "ok"})
+    assert falls_from(rows) == {"c": 0.1, "d": None}
+
+
+def test_the_study_checks_its_uncertainty_file_first(tmp_path):
+    r = rada("study", "preview", "--uncertainty", str(tmp_path), check=False)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "--uncertainty" in r.stderr and "directory" in r.stderr, r.stderr
+
+
+def _file_check(*argv):
+    """The one-line refusal ``app.cli`` would print before running ``argv`` (never run: the
+    files are only looked at)."""
+    from app import argtypes
+    from app.cli import build_parser
+    args = build_parser(argv[0]).parse_args(list(argv))
+    with pytest.raises(ValueError) as e:
+        argtypes.check_files(args, *args.rada_files)
+    return str(e.value)
+
+
+def test_no_output_may_overwrite_a_default_input(tmp_path):
+    from controllers.uncertainty import default_file
+    from controllers.weights import preset_file
+    spec = tmp_path / "spec.toml"
+    spec.write_text("[max]\npeak_accel_deg = 3\n")
+    err = _file_check("tune", "--spec", str(spec), "--out", str(preset_file("lqg")))
+    assert err.startswith("--out") and "thesis-lqg.toml" in err and "preset weights" in err
+    link = tmp_path / "u.toml"
+    link.symlink_to(default_file())
+    err = _file_check("tune", "--spec", str(spec), "--robust", "2", "--out", str(link))
+    assert "uncertainty file" in err, err
+    (tmp_path / "camera_loss.csv").symlink_to(default_file())
+    err = _file_check("study", "camera-loss", "--out", str(tmp_path))
+    assert "camera_loss.csv" in err and "uncertainty file" in err, err
+    (tmp_path / "preview.png").symlink_to(preset_file("lqg-bot"))
+    err = _file_check("study", "preview", "--out", str(tmp_path))
+    assert "preview.png" in err and "preset weights" in err, err

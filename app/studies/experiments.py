@@ -15,9 +15,11 @@ cluster with ``--scheduler``), each a table and a figure (``--out DIR``: ``NAME.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
+import sys
 from pathlib import Path
 
 from app import argtypes
@@ -28,10 +30,12 @@ SHOWN = ("peak_accel_deg", "peak_stop_deg", "reject_accel_s", "reject_stop_s", "
 
 def add_arguments(sp) -> None:
     """The flags of ``rada study``."""
+    from app.plants import _loss
     from rada_model.parameter_sets import PARAM_SETS
     sp.add_argument("study", choices=("preview", "camera-loss"))
     sp.add_argument("--params", choices=PARAM_SETS, default="table-4.5")
     sp.add_argument("--uncertainty", metavar="FILE.toml",
+                    type=argtypes.input_file("uncertainty file"),
                     help="the robots (default static/uncertainty/thesis.toml)")
     sp.add_argument("--samples", type=_count, default=20, metavar="K",
                     help="robots of the uncertainty file per point, for the falls (default 20;"
@@ -43,7 +47,7 @@ def add_arguments(sp) -> None:
                     metavar="P,P,...", help="camera-loss: the loss rates (default 0,0.1,...,0.5)")
     sp.add_argument("--bursts", type=_bursts, default=(1.0, 2.0, 5.0, 10.0), metavar="L,L,...",
                     help="camera-loss: the mean burst lengths (default 1,2,5,10)")
-    sp.add_argument("--burst-loss", type=_fraction, default=0.2, metavar="P",
+    sp.add_argument("--burst-loss", type=_loss, default=0.2, metavar="P",
                     help="camera-loss: the loss rate of the burst sweep (default 0.2)")
     sp.add_argument("--scheduler", metavar="ADDRESS", help="a Dask scheduler (default: here)")
     sp.add_argument("--out", metavar="DIR", help="write the table (.csv) and the figure (.png)")
@@ -51,7 +55,6 @@ def add_arguments(sp) -> None:
 
 
 def _count(text: str) -> int:
-    import argparse
     try:
         v = int(text)
     except ValueError:
@@ -62,8 +65,6 @@ def _count(text: str) -> int:
 
 
 def _max_preview(text: str) -> int:
-    import argparse
-
     from controllers.preview import MAX_PREVIEW
     v = _count(text)
     if v > MAX_PREVIEW:
@@ -72,36 +73,41 @@ def _max_preview(text: str) -> int:
     return v
 
 
-def _fraction(text: str) -> float:
-    import argparse
-
-    from rada_model.camera_link import check_link
-    try:
-        return check_link(float(text), None)[0]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"loss must be a probability in [0, 1), got {text!r}"
-                                         ) from None
-
-
 def _fractions(text: str) -> tuple[float, ...]:
-    return tuple(_fraction(t) for t in text.split(","))
+    """``--losses``: loss rates, each as ``--camera-loss`` takes it."""
+    from app.plants import _loss
+    return tuple(_loss(t) for t in text.split(","))
 
 
 def _bursts(text: str) -> tuple[float, ...]:
-    import argparse
+    """``--bursts``: mean burst lengths, each as ``--camera-burst`` takes it."""
+    from app.plants import _burst
+    return tuple(_burst(t) for t in text.split(","))
 
-    from rada_model.camera_link import check_link
-    out = []
-    for t in text.split(","):
-        try:
-            out.append(check_link(0.0, float(t))[1])
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"burst must be a mean burst length >= 1 period, "
-                                             f"got {t!r}") from None
-    return tuple(out)
+
+def files(args):
+    """The files ``rada study`` reads without a flag naming them and those it writes
+    (``app.argtypes.check_files``): the preset weights of its controllers and the default
+    uncertainty file are inputs ``--out DIR``'s table and figure may not overwrite."""
+    from app.filecheck import Named
+    from app.studies.sweep import default_inputs
+    from controllers import registry
+    ctrls = (("lqg-preview", "lqg-split") if args.study == "preview"
+             else registry.names("scenario"))
+    outputs = []
+    if args.out and Path(args.out).is_dir():  # a folder not there yet holds no input
+        name = args.study.replace("-", "_")
+        outputs = [Named("--out", str(Path(args.out) / f"{name}{ext}"), what)
+                   for ext, what in ((".csv", "table"), (".png", "figure"))]
+    return default_inputs(ctrls, uncertainty=not args.uncertainty), outputs
 
 
 # ---------------------------------------------------------------------------- one point
+class StudyStopped(Exception):
+    """A point's robots did not all finish (a chunk failed for good on a cluster): the study
+    stops, writes nothing, and says so in one line (exit 1)."""
+
+
 def _point(spec, engine, samples: int) -> dict:
     """The ideal plant's metrics per axis, and the falls over ``samples`` robots."""
     from app.studies import engine as eng
@@ -116,6 +122,11 @@ def _point(spec, engine, samples: int) -> dict:
     falls = 0
     if samples:
         run = eng.run_chunks(engine, spec, chunks(samples, eng.LOCAL_CHUNK), progress=False)
+        if run.interrupted:  # Ctrl-C stops the study, not only this point
+            raise KeyboardInterrupt
+        if not run.complete:  # a chunk lost for good: this point's falls would be short
+            raise StudyStopped(f"the study stopped at a point after {run.done} of "
+                               f"{run.total} robots: {run.error or 'robots missing'}")
         rows = [r for part in run.results for r in part]
         falls = sum(r["fallen"] for r in rows)
         out["robots"] = len(rows)
@@ -159,14 +170,16 @@ def camera_loss_study(args, engine) -> list[dict]:
 
 
 def falls_from(rows: list[dict]) -> dict:
-    """Per controller, the first loss rate (independent losses) at which a robot falls."""
+    """Per controller, the first loss rate (independent losses) at which a robot falls (or the
+    ideal plant's run ends early on an axis: fallen or diverged, any status but "ok")."""
     out = {}
     for r in rows:
         if r.get("sweep") == "loss":
             c = r["controller"]
             if c not in out:
                 out[c] = None
-            if out[c] is None and (r["falls"] or "fallen" in (r["x.status"], r["y.status"])):
+            if out[c] is None and (r["falls"] or any(r[f"{a}.status"] != "ok" for a in AXES
+                                                     if f"{a}.status" in r)):
                 out[c] = r["loss"]
     return out
 
@@ -270,6 +283,12 @@ def run(args) -> int:
     engine = eng.engine_for(args.scheduler)
     try:
         rows = (preview_study if args.study == "preview" else camera_loss_study)(args, engine)
+    except KeyboardInterrupt:
+        print(f"rada study {args.study}: interrupted; nothing written", file=sys.stderr)
+        return 130
+    except StudyStopped as e:
+        print(f"rada: error: {e}; nothing written", file=sys.stderr)
+        return 1
     finally:
         engine.close()
     keys = _columns(args.study)
@@ -296,4 +315,5 @@ def run(args) -> int:
     return 0
 
 
-__all__ = ["add_arguments", "camera_loss_study", "falls_from", "preview_study", "run"]
+__all__ = ["StudyStopped", "add_arguments", "camera_loss_study", "falls_from", "files",
+           "preview_study", "run"]

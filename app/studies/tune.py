@@ -56,6 +56,15 @@ def add_arguments(sp) -> None:
     sp.add_argument("--json", action="store_true")
 
 
+def files(args):
+    """The files ``rada tune`` reads without a flag naming them (``app.argtypes.check_files``):
+    the thesis's weights it starts from without ``--weights``, the default uncertainty file with
+    ``--robust``; ``--out`` may overwrite neither."""
+    from app.studies.sweep import default_inputs
+    return default_inputs([] if args.weights else [args.controller],
+                          uncertainty=bool(args.robust) and not args.uncertainty), []
+
+
 MAX_ROBUST = 1000
 """The most robots ``--robust`` flies every design on: a generation takes as long as its
 designs' step tests on all of them, and the budget is checked between generations."""
@@ -155,4 +164,4 @@ def tune_text(obj: dict, spec, args, note: str) -> str:
     return "\n".join(lines).rstrip()
 
 
-__all__ = ["add_arguments", "run", "tune_text"]
+__all__ = ["add_arguments", "files", "run", "tune_text"]
