@@ -42,8 +42,11 @@ from rada_model.names import BOT_OUTPUTS, LIN_STATE_NAMES, OUTPUT_NAMES, PEN_OUT
 from rada_model.parameters import Params
 
 MAX_PREVIEW = 100
-"""The longest preview [periods]: the step test's 1 s before its step (``controllers.steptest``),
-so that every delayed command still falls in the test's windows."""
+"""The longest preview [periods]: the step test's time before its step,
+``controllers.steptest.T_STEP / T_S`` (1 s at 100 Hz), so that every delayed command still falls
+in the test's windows. A number here, not that quotient: ``controllers.steptest`` imports the
+registry, which builds this controller (an import cycle); ``tests/test_preview.py`` checks the
+two agree."""
 
 
 def check_preview(n) -> int:

@@ -77,8 +77,10 @@ NO_CONTROLLER = "none"
 DESIGNS = ("pid", "lqg", "lqg-pendulum", "lqg-bot")
 """What ``rada design`` designs: the PID set, the full LQG and the two subsystem LQGs."""
 
-DEFAULT_PREVIEW = 10
-"""``lqg-preview``'s preview without ``--preview`` [periods]."""
+DEFAULT_PREVIEW = 0
+"""``lqg-preview``'s preview without ``--preview`` [periods]: the N of ``rada study preview``
+whose step test on the ideal plant has the smallest largest peak angle (docs/experiments.md;
+a longer preview lowers the stopping peak but raises the accelerating one)."""
 
 _BY_NAME = {c.name: c for c in CONTROLLERS}
 _BY_CODE = {c.code: c for c in CONTROLLERS}

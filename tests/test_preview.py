@@ -94,3 +94,20 @@ def test_bad_previews_are_refused(params, bad):
         check_preview(bad)
     with pytest.raises(ValueError, match="preview must be a whole number"):
         registry.build("lqg-preview", params, preview=bad)
+
+
+def test_the_longest_preview_is_the_step_tests_time_before_its_step():
+    from controllers.lqg import T_S
+    from controllers.steptest import T_STEP
+    assert MAX_PREVIEW == round(T_STEP / T_S) and check_preview(MAX_PREVIEW) == MAX_PREVIEW
+
+
+def test_the_default_preview_has_the_smallest_largest_peak(params):
+    # DEFAULT_PREVIEW's rule, against the Ns the study's figure spans (docs/experiments.md)
+    def largest(n):
+        p = _peaks(params, registry.build("lqg-preview", params, preview=n))
+        return max(p[a][m] for a in ("x", "y") for m in PEAKS)
+
+    best = largest(registry.DEFAULT_PREVIEW)
+    for n in (1, 2, 5, 10, 20):
+        assert best < largest(n) - 0.05, n
