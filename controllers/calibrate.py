@@ -461,8 +461,6 @@ class _Problem:
     series: list = []
     """(periods, outputs) of each run whose residuals are a time series (row-major), for the
     covariance of :meth:`long_run`; empty: independent residuals."""
-    lag: int | None = None
-    """The Newey-West bandwidth [samples] (``None``: from the residuals)."""
 
     def __init__(self, start: Profile, free: list[Free]):
         self.start = start
@@ -552,7 +550,7 @@ class _Problem:
 
     def long_run(self, Jp: np.ndarray, r: np.ndarray) -> np.ndarray:
         """Newey-West estimate of ``sum_t sum_s g_t g_s^T`` with ``g_t = J_t^T r_t`` summed over
-        the outputs of period ``t``, Bartlett weights up to the bandwidth :attr:`used_lag`."""
+        the outputs of period ``t``, Bartlett weights up to the bandwidth of :meth:`bandwidth`."""
         g_runs, off = [], 0
         for periods, outputs in self.series:
             size = periods * outputs
@@ -560,8 +558,7 @@ class _Problem:
             g_runs.append(np.einsum("tjk,tj->tk", Jr, r[off:off + size].reshape(periods,
                                                                                  outputs)))
             off += size
-        lag = self.lag if self.lag is not None else self.bandwidth(r)
-        self.used_lag = lag
+        lag = self.bandwidth(r)
         S = sum(g.T @ g for g in g_runs)
         for ell in range(1, lag + 1):
             w = 1.0 - ell / (lag + 1.0)
@@ -639,7 +636,6 @@ class _RunProblem(_Problem):
         for i, f in enumerate(self.free):
             if f.name in ("V_quad", "V_bat"):
                 self.z0[i] = f.z(self.ref_v0[0 if f.name == "V_quad" else 1])
-        self.psi0 = [float(np.median(r.y[:10, Output.PSI])) for r in runs]
         self.xc0 = [controller_state(self.ctrl[r.controller], r.refs, r.y, r.U)
                     if c else None for r, c in zip(runs, self.commands, strict=False)]
         """Per run, its controller's state at the start, from the logged commands (``None``:
@@ -673,16 +669,21 @@ class _RunProblem(_Problem):
     def plants(self, Z: np.ndarray, j: int) -> tuple[list[Params], np.ndarray]:
         """The N candidates' plants for run ``j`` and the batteries that drive them, (N, n, 2):
         the run's readings scaled by ``V_quad / ref_v0``, ``V_bat / ref_v0`` where free."""
-        v0, bat = self.ref_v0, self.bat[j]
+        bat = self.bat[j]
         plist, B = [], np.empty((Z.shape[0], bat.shape[0], 2))
         for i, z in enumerate(Z):
-            vals = self.params_of(z)
-            gain = np.array([vals.get("V_quad", v0[0]) / v0[0],
-                             vals.get("V_bat", v0[1]) / v0[1]])
-            B[i] = bat * gain[None, :]
-            vals["V_quad"], vals["V_bat"] = float(B[i, 0, 0]), float(B[i, 0, 1])
-            plist.append(self.start.params.replace(**vals))
+            p, B[i] = self.plant(z, bat, self.ref_v0)
+            plist.append(p)
         return plist, B
+
+    def plant(self, z: np.ndarray, bat: np.ndarray, v0) -> tuple[Params, np.ndarray]:
+        """Candidate ``z``'s plant and its batteries (n, 2): the readings ``bat`` scaled by
+        ``V_quad / v0[0]``, ``V_bat / v0[1]`` where free, the plant starting from them."""
+        vals = self.params_of(z)
+        gain = np.array([vals.get("V_quad", v0[0]) / v0[0], vals.get("V_bat", v0[1]) / v0[1]])
+        B = bat * gain[None, :]
+        vals["V_quad"], vals["V_bat"] = float(B[0, 0]), float(B[0, 1])
+        return self.start.params.replace(**vals), B
 
     def _fly(self, plist, ctrl, refs, S0, xc0, B, cams, seed, streams):
         b = rollout_batch(plist, ctrl, refs, states0=S0, camera=cams, batteries=B, xc0=xc0,
@@ -786,13 +787,7 @@ class _RunProblem(_Problem):
             plist, B, S0, X0 = [], np.empty((N, r.n, 2)), [], []
             for i, z in enumerate(Z):
                 log = logs[i][j]
-                bat, v0 = _readings(log, nominal)
-                vals = self.params_of(z)
-                gain = np.array([vals.get("V_quad", v0[0]) / v0[0],
-                                 vals.get("V_bat", v0[1]) / v0[1]])
-                B[i] = bat * gain[None, :]
-                vals["V_quad"], vals["V_bat"] = float(B[i, 0, 0]), float(B[i, 0, 1])
-                p = self.start.params.replace(**vals)
+                p, B[i] = self.plant(z, *_readings(log, nominal))
                 plist.append(p)
                 xc = (controller_state(ctrl, log.refs, log.y, log.U) if log.has_commands
                       else None)
@@ -1075,10 +1070,8 @@ class _TargetProblem(_Problem):
                             for p in plist])
             b = rollout_batch(plist, ctrl, refs, camera=cams, batteries=bat)
             self.simulations += N
-            for i in range(N):
-                k = int(b.periods[i])
-                out[i][j] = (script.metrics(b.t[:k], b.y[i, :k]) if b.status[i] == "ok"
-                             else {})
+            for i, m in enumerate(script.metrics_batch(b.t, b.y, b.periods)):
+                out[i][j] = m if b.status[i] == "ok" else {}
         return out
 
     def residuals(self, Z: np.ndarray, delay: int) -> np.ndarray:
