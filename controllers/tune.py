@@ -429,13 +429,15 @@ def tune(params: Params, spec: TuneSpec, budget_s: float = 120.0, seed: int = 0,
 
     Each generation is one compiled batch: every candidate designed (``lqg.design_lqg`` on the
     prepared plant), then every candidate x robot x axis as one rollout of ``rollout_batch`` (a
-    controller and references per rollout), then the metrics of ``StepScript.metrics``. The score of
-    a candidate is the worst, over its runs, of the sum over the bounds of the relative violations
-    (each ``r / (1 + r / MAX_VIOLATION)``: increasing, so that far from the spec CMA-ES still sees
-    a slope, and below :data:`MAX_VIOLATION`, which a metric never met counts); a run that falls
-    scores :data:`FALL_PENALTY`, a design refused or unstable :data:`DESIGN_PENALTY`: large, finite
-    numbers, so CMA-ES ranks everything. A score of 0 meets the spec; the search stops then, at the
-    time budget, when CMA-ES stops, or when asked to.
+    controller and references per rollout), then the metrics of the runs that stood, per axis at
+    once (``StepScript.metrics_batch``). The score of a candidate is the worst, over its runs, of
+    the sum over the bounds of the relative violations (each ``r / (1 + r / MAX_VIOLATION)``:
+    increasing, so that far from the spec CMA-ES still sees a slope, and below
+    :data:`MAX_VIOLATION`, which a metric never met counts); a candidate some of whose runs fall
+    scores :data:`FALL_PENALTY` times one plus the share that fell, a design refused or unstable
+    :data:`DESIGN_PENALTY`: large, finite numbers, so CMA-ES ranks everything. A score of 0
+    meets the spec; the search stops then, at the time budget, when CMA-ES stops, or when asked
+    to.
     """
     import cma
     if not (math.isfinite(budget_s) and budget_s > 0):

@@ -181,3 +181,5 @@ def test_a_metric_bounded_both_ways_prints_both_bounds():
     row = next(line for line in tune_text(obj, spec, None, "nominal").splitlines()
                if line.split()[:1] == ["rise_s"])
     assert row.endswith("<= 0.7 >= 0.1")
+    text = tune_text(obj, spec, None, "nominal")
+    assert "Q_I = diag(800, 800, 500, 60 000, 60 000)" in text and "e+" not in text, text

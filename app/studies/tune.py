@@ -136,8 +136,9 @@ def run(args) -> int:
 
 
 def tune_text(obj: dict, spec, args, note: str) -> str:
-    bounds = ", ".join([f"{k} <= {v:g}" for k, v in spec.max.items()]
-                       + [f"{k} >= {v:g}" for k, v in spec.min.items()])
+    from app.numfmt import readable
+    bounds = ", ".join([f"{k} <= {readable(v, 4, ' ')}" for k, v in spec.max.items()]
+                       + [f"{k} >= {readable(v, 4, ' ')}" for k, v in spec.min.items()])
     verdict = "met" if obj["met"] else "NOT met"
     lines = [f"RADA tune: LQG weights for {bounds} ({note}): {verdict} after "
              f"{obj['evaluations']} designs, {obj['generations']} generations, "
@@ -147,8 +148,8 @@ def tune_text(obj: dict, spec, args, note: str) -> str:
                                               for a in axes) + "  unit  bound")
     for m in spec.metrics:
         u = METRIC_UNITS[m]
-        bound = " ".join(([f"<= {spec.max[m]:g}"] if m in spec.max else [])
-                         + ([f">= {spec.min[m]:g}"] if m in spec.min else []))
+        bound = " ".join(([f"<= {readable(spec.max[m], 4, ' ')}"] if m in spec.max else [])
+                         + ([f">= {readable(spec.min[m], 4, ' ')}"] if m in spec.min else []))
         row = f"  {m:<18}"
         for a in axes:
             for src in (obj["start"]["metrics"], obj["metrics"]):
@@ -156,7 +157,7 @@ def tune_text(obj: dict, spec, args, note: str) -> str:
                 row += f"{'never' if v is None else f'{v:.3f}':>10}"
         lines.append(f"{row}  {u:<5} {bound}")
     w = obj["weights"]
-    lines += ["", "  " + "\n  ".join(f"{k} = diag({', '.join(f'{v:.4g}' for v in w[k])})"
+    lines += ["", "  " + "\n  ".join(f"{k} = diag({', '.join(readable(v, 4, ' ') for v in w[k])})"
                                      for k in ("Q_x", "Q_u", "Q_I", "Q_w", "Q_v"))]
     lines.append("" if not getattr(args, "out", None) else
                  f"\nwritten to {args.out} (rada design/scenario/sim/sweep --weights "
