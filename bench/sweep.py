@@ -228,7 +228,8 @@ def main() -> int:
     line("in process", "local", f"  {out['local_vs_rollouts']:.2f} x the anchor")
     if "command_s" in out:
         line("rada sweep (command)", "command",
-             f"  {out['command_s'] / best['rollouts']:.2f} x the anchor (goal 10000 x)")
+             f"  {out['command_s'] / best['rollouts']:.2f} x the anchor (goal: 10 000 x real "
+             f"time)")
         line("  its sweep", "sweep")
     if "mc_s" in out:
         print(f"{'console Monte Carlo':<22}: {out['mc_s']:7.2f} s  ({out['mc_robots']} robots; "

@@ -10,8 +10,8 @@ the same order: the Savitzky-Golay filters are ``scipy.ndimage.convolve1d``'s lo
 mirrored edges (its symmetric form where scipy takes it, which the caller decides), sums are
 numpy's pairwise summation, medians select the same order statistics. Nothing here is compiled
 with ``fastmath``: a contracted multiply-add or a reordered sum would change the figures. The
-loops run along the time axis, outputs innermost, so that the compiler vectorises them; a
-record of the step test costs about a tenth of a millisecond.
+loops run along the time axis, outputs innermost, so that the compiler vectorises them (what
+a batch costs: ``docs/measurements.md``, the sweep's rows).
 """
 
 from __future__ import annotations

@@ -7,10 +7,10 @@ two external torques. The body is the Lagrangian of eq. 3.14-3.23 in generalised
 ``(phi, theta, psi, x, y)``; the actuators are the saturation, dead zone, propeller motor speeds,
 thrust and drag, and wheel forces of chapter 3 (the equations: :func:`derivative`).
 
-The kernels are compiled with numba, so that a 20 s closed loop runs at thousands of times real
-time and a batch of rollouts runs on every core (``prange``), while the physics stays in this
-one readable Python file; ``tests/test_dynamics.py`` holds it against an independent Lagrangian
-built from the energies of eq. 3.14 and 3.16.
+The kernels are compiled with numba, so that a closed loop runs far faster than real time and
+a batch of rollouts runs on every core (``prange``; the figures: ``docs/measurements.md``),
+while the physics stays in this one readable Python file; ``tests/test_dynamics.py`` holds it
+against an independent Lagrangian built from the energies of eq. 3.14 and 3.16.
 """
 
 from __future__ import annotations

@@ -87,7 +87,7 @@ class Params:
                               "amplitude of the sinusoidal wheel force at twice the wheel speed")
     # Candidate mechanisms the thesis's model leaves out (docs/profiles.md, "Mechanisms"):
     # each 0 is off, and with all off the model is the thesis's, to the bit.
-    wheel_slew: float = _p(0.0, "1/s", "mechanism (thesis 5.2, 6.3)",
+    wheel_slew: float = _p(0.0, "PWM/s", "mechanism (thesis 5.2, 6.3)",
                            "most a wheel's command changes per second on its way to the "
                            "H-bridge (0: no limit)")
     wheel_traction: float = _p(0.0, "N", "mechanism (thesis 3.5.1, 5.2)",

@@ -62,18 +62,20 @@ class Profile:
 
     File format
     -----------
-    The file format::
-
+    ``docs/profiles.md`` ("The file") is the full format; in short::
 
         base = "table-4.6"           # a parameter set of `rada params`
         description = "..."          # optional, one line of text
         [params]                     # overrides: any parameter of `rada params`, in its units
         x_cm = 0.004
         V_bat = 7.4                  # V_quad and V_bat: the batteries at the start
+        [mechanisms]                 # candidate mechanisms (MECHANISMS), each 0 (off) unless set
+        wheel_lag = 0.05
         [camera]
-        delay = 1                    # samples of 10 ms (an integer)
+        delay = 1                    # samples of 10 ms (an integer, at most MAX_DELAY)
         angle_noise_deg = 0.05       # standard deviations (roll, pitch, yaw samples)
         position_noise_mm = 0.2      # (x, y samples)
+        velocity_samples = 1         # velocities from positions this many samples apart
         loss = 0.05                  # probability a camera packet is lost, in [0, 1)
         burst = 3                    # mean burst of losses [periods] >= 1 (default independent)
         [batteries]

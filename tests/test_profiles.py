@@ -259,3 +259,17 @@ def test_every_simulating_command_takes_profile():
                  ["robot-emulator", "--telemetry-to", "h:1", "--listen", "1"]):
         args = ap.parse_args(argv + ["--profile", "reality"])
         assert args.profile == "reality", argv
+
+
+def test_the_docstring_example_loads(tmp_path):
+    # Profile's docstring and docs/profiles.md show the same file; it must load as shown
+    doc = Profile.__doc__.split("in short::", 1)[1].split("\n\n", 2)[1]
+    f = tmp_path / "doc.toml"
+    f.write_text("\n".join(line.strip().replace('"..."', '"an example"') for line in
+                           doc.splitlines()))
+    p = load_profile(str(f))
+    assert (p.params.x_cm, p.params.V_bat, p.params.wheel_lag) == (0.004, 7.4, 0.05)
+    assert (p.camera.delay, p.camera.loss, p.camera.burst) == (1, 0.05, 3)
+    md = (ROOT / "docs" / "profiles.md").read_text().split("```toml\n", 1)[1].split("```")[0]
+    keys = {line.split("=")[0].strip() for line in md.splitlines() if "=" in line}
+    assert keys == {line.split("=")[0].strip() for line in doc.splitlines() if "=" in line}
