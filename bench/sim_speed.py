@@ -28,11 +28,13 @@ Accuracy: each fixed-step setting's trajectory against a DOP853 integration at r
 (``reference_rollout``): largest roll/pitch/yaw difference in rad.
 
 ``--split`` measures instead where a period's time goes, in CPU nanoseconds per rollout and
-period of a batch of ``--batch`` step tests (the LQG, camera noise and a delay of one period),
-for the sweep's RK4 at 2 x 5 ms and the batch's SSPRK(4,3) at one 10 ms step: the whole loop,
-the loop without the plant's integration (the state held; the rest is the plant), and without
-the controller's update or the noise draws besides (a copy of the loop's steps, switched off
-one by one), against the floating-point work of a period (``FLOPS``, counted from the code:
+period of a batch of ``--batch`` step tests (default 200; the LQG, camera noise and a delay of
+one period), for the sweep's RK4 at 2 x 5 ms and the batch's SSPRK(4,3) at one 10 ms step: the
+loop itself (``rollout_batch``), its plant alone (the loop's mixing and
+``dynamics.plant_period`` replaying the commands the loop gave) and its camera alone (the
+noise draws and ``simulator.camera_sample``); the controller's update and the rest are the
+difference. Each part is the loop's own functions, so the split follows the loop as it
+changes. Against them: the floating-point work of a period (``FLOPS``, counted from the code:
 ``docs/measurements.md``) and the time of its sines, cosines and exponentials alone (a
 compiled loop of independent calls).
 
@@ -84,7 +86,8 @@ FLOPS = {"rk4 x2": {"plant": 2 * (4 * 550 + 234), "transcendental": 2 * 4 * 9},
 
 
 def split(n: int, repeat: int) -> dict:
-    """CPU ns per rollout-period of a batch: the whole loop and with parts switched off."""
+    """CPU ns per rollout-period of a batch: the loop itself (``rollout_batch``), and beside it
+    its plant and its camera alone, each the loop's own functions run on what the loop did."""
     from numba import njit, prange
 
     from controllers import closed_loop as cl
@@ -95,61 +98,32 @@ def split(n: int, repeat: int) -> dict:
     from rada_model import simulator as sim
     from rada_model.names import N_ACT, Actuator, Output
     from rada_model.parameter_sets import parameter_set
-    mix = cl.mix_into  # the loop's own mixer: the copy below differs only by its switches
-
-    @njit
-    def loop(s, pk, MT, xc, refs, uff, yaw, u_nom, offset, bat, dt, nsub, method, std, rng,
-             delay, fall_limit, out_y, plant, ctrl, noisy):
-        nc, nz_, no = xc.shape[0], MT.shape[0], MT.shape[1]
-        z, acc, work = np.zeros(nz_), np.zeros(no), np.zeros((5, s.shape[0]))
-        a, Uc, noise = np.zeros(N_ACT), np.zeros(5), np.zeros(sim.N_CAM)
-        cam, buf = sim.new_camera_state(dt), np.zeros((delay + 1, sim.N_CAM))
-        y = np.zeros(sim.N_MEAS)
-        rng = nz.scaled_normals(rng, std, noise)
-        sim.camera_sample(s, noise, cam, buf, y)
-        for k in range(refs.shape[0]):
-            if ctrl:
-                for i in range(nc):
-                    z[i] = xc[i]
-                for i in range(5):
-                    z[nc + i] = refs[k, i]
-                    z[nc + 5 + i] = y[i]
-                for i in range(no):
-                    acc[i] = 0.0
-                nz4 = nz_ - nz_ % 4  # as closed_loop._closed_loop: four rows at a time
-                for j in range(0, nz4, 4):
-                    m0, m1, m2, m3 = MT[j], MT[j + 1], MT[j + 2], MT[j + 3]
-                    for i in range(no):
-                        acc[i] = (((acc[i] + m0[i] * z[j]) + m1[i] * z[j + 1])
-                                  + m2[i] * z[j + 2]) + m3[i] * z[j + 3]
-                for j in range(nz4, nz_):
-                    for i in range(no):
-                        acc[i] += MT[j, i] * z[j]
-                for i in range(nc):
-                    xc[i] = acc[i]
-                for i in range(5):
-                    Uc[i] = acc[nc + i] + uff[k, i]
-            for i in range(5):
-                out_y[k, i] = y[i]
-            a[Actuator.V_QUAD], a[Actuator.V_BAT] = bat[0, 0], bat[0, 1]
-            mix(Uc, y[Output.PSI], yaw, u_nom, offset, refs[k, Output.XDOT],
-                refs[k, Output.YDOT], a)
-            if plant:
-                dyn.advance(s, a, pk, k * dt, dt, nsub, method, work)
-            if sim.plant_status(s, fall_limit) != sim.OK:
-                return k + 1
-            if noisy:
-                rng = nz.scaled_normals(rng, std, noise)
-            sim.camera_sample(s, noise, cam, buf, y)
-        return refs.shape[0]
 
     @njit(parallel=True)
-    def batch(S0, pk, MT, refs, uff, yaw, u_nom, offset, bat, dt, nsub, method, std, RNG,
-              delay, fall_limit, out_y, plant, ctrl, noisy, done):
+    def plant(S0, pk, U, Y, refs, yaw, u_nom, offset, bat, dt, nsub, method, out):
+        # the loop's mixing and plant period on the loop's own commands and measured yaw
         for r in prange(S0.shape[0]):
-            done[r] = loop(S0[r].copy(), pk, MT, np.zeros(MT.shape[1] - 5), refs, uff, yaw,
-                           u_nom, offset, bat, dt, nsub, method, std, RNG[r], delay,
-                           fall_limit, out_y[r], plant, ctrl, noisy)
+            s, aux, held = S0[r].copy(), np.zeros(dyn.N_AUX), np.zeros(N_ACT)
+            work, a = np.zeros((5, s.shape[0])), np.zeros(N_ACT)
+            a[Actuator.V_QUAD], a[Actuator.V_BAT] = bat[0], bat[1]
+            for k in range(U.shape[1]):
+                cl.mix_into(U[r, k], Y[r, k, Output.PSI], yaw, u_nom, offset,
+                            refs[k, Output.XDOT], refs[k, Output.YDOT], a)
+                dyn.plant_period(s, aux, a, pk, k * dt, dt, nsub, method, work, held)
+            out[r] = s[0]
+
+    @njit(parallel=True)
+    def camera(S0, pk, std, RNG, delay, dt, periods, out):
+        # the loop's noise draws and camera sample, on the state at rest
+        for r in prange(S0.shape[0]):
+            s, aux, sv = S0[r].copy(), np.zeros(dyn.N_AUX), np.zeros(S0.shape[1])
+            noise, y = np.zeros(sim.N_CAM), np.zeros(sim.N_MEAS)
+            cam, buf = sim.new_camera_state(dt), np.zeros((delay + 1, sim.N_CAM))
+            rng = RNG[r]
+            for _ in range(periods):
+                rng = nz.scaled_normals(rng, std, noise)
+                sim.camera_sample(dyn.seen(s, aux, pk, sv), noise, cam, buf, y)
+            out[r] = y[0]
 
     @njit
     def libm(n, x0):  # independent calls, as a derivative's: the throughput of sin, cos, exp
@@ -162,35 +136,36 @@ def split(n: int, repeat: int) -> dict:
     p = parameter_set()
     lc = cl.LinearController.of(registry.build("lqg", p, role="scenario"))
     refs = thesis_references("x")
+    periods = refs.shape[0]
     std = np.asarray(sim.CAMERA_NOISE_TYPICAL, dtype=float)
+    cam_cfg = sim.CameraConfig(noise_std=sim.CAMERA_NOISE_TYPICAL, delay=1)
     S0 = np.stack([dyn.equilibrium_state(p)] * n)
     RNG = np.array([nz.stream_state(0, r) for r in range(n)], dtype=np.uint64)
-    out_y, done = np.zeros((n, refs.shape[0], 5)), np.zeros(n, dtype=np.int64)
-    parts = {"loop": (True, True, True), "without the plant": (False, True, True),
-             "without plant and controller": (False, False, True),
-             "without plant and noise": (False, True, False)}
     out = {}
     for cfg in (sim.SimConfig(), sim.SimConfig(integrator="ssprk43", substeps=1)):
-        args = (dyn.pack(p), lc.stacked_T(), refs, lc.feedforward_of(refs),
-                lc.mixer.mode == cl.Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset,
-                np.array([[p.V_quad, p.V_bat]]), cfg.dt, cfg.substeps,
-                dyn.method_code(cfg.integrator), std, RNG, 1, cfg.fall_limit, out_y)
-        best = {k: np.inf for k in parts}
+        pk, res = dyn.pack(p), np.zeros(n)
+        bat = np.array([p.V_quad, p.V_bat])
+        code = dyn.method_code(cfg.integrator)
+        best = {"loop": np.inf, "plant": np.inf, "camera": np.inf}
         for _ in range(max(1, repeat) + 1):  # the first compiles
-            for k, flags in parts.items():
-                c0 = time.process_time()
-                batch(S0.copy(), *args, *flags, done)
-                best[k] = min(best[k], time.process_time() - c0)
-                assert done.min() == refs.shape[0]
-        ns = {k: v / (n * refs.shape[0]) * 1e9 for k, v in best.items()}
+            c0 = time.process_time()
+            b = cl.rollout_batch([p] * n, lc, refs, config=cfg, camera=cam_cfg, seed=0)
+            best["loop"] = min(best["loop"], time.process_time() - c0)
+            assert (b.periods == periods).all()
+            U, Y = np.ascontiguousarray(b.u), np.ascontiguousarray(b.y)
+            c0 = time.process_time()
+            plant(S0, pk, U, Y, refs, lc.mixer.mode == cl.Mixing.YAW, lc.mixer.u_nom,
+                  lc.mixer.sign_offset, bat, cfg.dt, cfg.substeps, code, res)
+            best["plant"] = min(best["plant"], time.process_time() - c0)
+            c0 = time.process_time()
+            camera(S0, pk, std, RNG, 1, cfg.dt, periods, res)
+            best["camera"] = min(best["camera"], time.process_time() - c0)
+        ns = {k: v / (n * periods) * 1e9 for k, v in best.items()}
         key = f"{cfg.integrator} x{cfg.substeps}"
-        out[key] = {"loop_ns": ns["loop"], "plant_ns": ns["loop"] - ns["without the plant"],
-                    "controller_ns": ns["without the plant"] - ns["without plant and controller"],
-                    "noise_ns": ns["without the plant"] - ns["without plant and noise"],
+        out[key] = {"loop_ns": ns["loop"], "plant_ns": ns["plant"], "camera_ns": ns["camera"],
+                    "controller_and_rest_ns": ns["loop"] - ns["plant"] - ns["camera"],
                     "flops": FLOPS[key]["plant"] + FLOPS["controller"] + FLOPS["rest"],
                     "transcendentals": FLOPS[key]["transcendental"] + 2}
-        out[key]["rest_ns"] = (out[key]["loop_ns"] - out[key]["plant_ns"]
-                               - out[key]["controller_ns"] - out[key]["noise_ns"])
     libm(10, 0.1)
     m = 2_000_000
     c0 = time.process_time()
@@ -205,15 +180,18 @@ def split(n: int, repeat: int) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--batch", type=int, default=1000)
+    ap.add_argument("--batch", type=int, default=None,
+                    help="rollouts of a batch (default 1000; with --split 200)")
     ap.add_argument("--repeat", type=int, default=3, help="batch runs; the best counts")
     ap.add_argument("--anchor-seconds", type=float, default=2.0,
                     help="simulated seconds for the (slow) python-control anchor")
     ap.add_argument("--split", action="store_true",
                     help="where a period's time goes, instead of the speeds")
     args = ap.parse_args()
+    if args.batch is not None and args.batch < 1:
+        ap.error(f"--batch must be at least 1, got {args.batch}")
     if args.split:
-        n = args.batch if args.batch != 1000 else 200
+        n = args.batch or 200
         res = split(n, args.repeat)
         if args.json:
             print(json.dumps({"rollouts": n, **res}))
@@ -221,12 +199,14 @@ def main() -> int:
         print(f"CPU ns per rollout and period, batch of {n} (best of {args.repeat})")
         for key, r in res.items():
             print(f"{key:<11}: loop {r['loop_ns']:6.0f} = plant {r['plant_ns']:5.0f} + "
-                  f"controller {r['controller_ns']:4.0f} + noise {r['noise_ns']:3.0f} + rest "
-                  f"{r['rest_ns']:4.0f}; {r['flops']} flops and {r['transcendentals']} "
+                  f"camera {r['camera_ns']:3.0f} + controller and the rest "
+                  f"{r['controller_and_rest_ns']:4.0f}; {r['flops']} flops and "
+                  f"{r['transcendentals']} "
                   f"sin/cos/exp a period: {r['flops'] / r['loop_ns']:.2f} flops per ns; the "
                   f"sin/cos/exp alone {r['libm_ns']:.0f} ns ({r['libm_call_ns']:.1f} ns a call)")
         return 0
 
+    args.batch = args.batch or 1000
     import control
 
     from controllers import closed_loop as cl
