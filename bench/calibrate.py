@@ -10,8 +10,9 @@ on the nominal model: the closed loop of ``rada robot-emulator`` under ``rada ha
 included, is fitted as ``rada calibrate LOG`` fits it (``app.review.calibrate.prepare_run``,
 ``controllers.calibrate.fit_runs``, default free set, from the ideal profile).
 
-Reported: per parameter, how often its true value lies inside its 95 % interval (goal: 90 %
-or more), how often it was identified, its median and largest error in standard errors; the
+Reported: per parameter, how often it was identified and its true value lies inside its 95 %
+interval (goal: 90 % or more; an unidentified parameter is not covered, its interval being
+its whole range), how often it was identified, its median and largest error in standard errors; the
 offsets' largest error [mm] (goal: within 1.5 mm); the delay found; each fit's seconds, and
 their cost in rollouts of the same log (the anchor, run in the same process: a figure that
 does not depend on how loaded the machine is).
@@ -103,12 +104,16 @@ def main() -> int:
                "rollout_s": rollout_s, "fit_per_rollout": cal.seconds / rollout_s,
                "delay_true": delay, "delay_found": cal.delay, "params": {}}
         for n in names:
-            lo, hi = cal.ci95[n]
-            se = cal.stderr[n]
+            identified = n not in cal.unidentified
+            lo, hi = cal.ci95.get(n) or (None, None)
+            se = cal.stderr.get(n)
             err = cal.values[n] - values[n]
+            # an unidentified parameter's interval is its whole range (or none): it holds the
+            # truth by construction, so it does not count as covered
             row["params"][n] = {"true": values[n], "value": cal.values[n], "stderr": se,
-                                "ci95": [lo, hi], "covered": bool(lo <= values[n] <= hi),
-                                "identified": n not in cal.unidentified,
+                                "ci95": [lo, hi], "identified": identified,
+                                "covered": bool(identified and lo is not None
+                                                and lo <= values[n] <= hi),
                                 "error_in_se": (abs(err) / se if se else math.inf)}
         rows.append(row)
         if not args.json:
