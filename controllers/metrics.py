@@ -98,7 +98,7 @@ RAW = MetricSettings(velocity_window_s=0.0, angle_window_s=0.0, reject_window_s=
 # The method runs compiled (``controllers.metric_kernels``, imported on first use: numba and
 # scipy take a second to import, which a command that computes no metric does not pay). What
 # stays here prepares a record's windows and filters and turns the kernel's raw numbers into the
-# metrics; the pieces below are the kernel's, callable on arrays.
+# metrics.
 def _kernels():
     from controllers import metric_kernels
     return metric_kernels
@@ -136,84 +136,21 @@ def _filter(n: int, order: int) -> tuple[np.ndarray, int]:
     return w, _kernels().symmetric_filter(w)
 
 
-def _savgol(x: np.ndarray, n: int, order: int) -> np.ndarray:
-    """``scipy.signal.savgol_filter(x, n, order, mode="mirror")`` of a 1-D array."""
-    k = _kernels()
-    x = np.ascontiguousarray(x, dtype=float)
-    w, sym = _filter(n, order)
-    out = np.empty_like(x)
-    k.smooth_into(x, 0, x.size, w, n, sym, np.empty(x.size + n), out)
-    return out
-
-
-def _mad_normal(x: np.ndarray) -> float:
-    """``scipy.stats.median_abs_deviation(x, scale="normal")`` of a 1-D array."""
-    return float(_kernels().mad_normal(np.ascontiguousarray(x, dtype=float)))
-
-
-def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """(slope, intercept) of the least-squares line through ``(x, y)`` (the rejection time's
-    fit; within 1e-12 of ``scipy.stats.linregress``, whose dot product is BLAS's, and the same
-    on every machine)."""
-    x, y = np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(y, dtype=float)
-    b, a = _kernels().fit_line(x, y, 0, x.size)
-    return float(b), float(a)
-
-
-def smooth(x: np.ndarray, dt: float, window_s: float, order: int) -> np.ndarray:
-    """Zero-phase Savitzky-Golay smoothing of ``x`` along its last (time) axis over
-    ``window_s`` (an odd number of samples, at most the record's); ``x`` itself when the
-    window holds no more samples than ``order``."""
-    x = np.array(x, dtype=float)
-    n = _filter_size(x.shape[-1], dt, window_s, order)
-    if n == 0:
-        return x
-    rows = x.reshape(-1, x.shape[-1])
-    for i in range(rows.shape[0]):
-        rows[i] = _savgol(rows[i], n, order)
-    return x
-
-
-def sample_noise(x: np.ndarray) -> float:
-    """The sample-to-sample noise of a 1-D record: the normal-scaled median absolute fourth
-    difference over ``sqrt(70)`` (white noise ``e`` has ``var(d4 e) = 70 var(e)``; a response
-    sampled at 100 Hz adds next to nothing: a 1.5 Hz swing's fourth difference is 8e-5 of its
-    amplitude). 0 for fewer than five samples."""
-    x = np.ascontiguousarray(x, dtype=float)
-    return float(_kernels().sample_noise(x, x.shape[-1]))
-
-
-def band_time(t: np.ndarray, err: np.ndarray, tol: float, margin: float,
-              t0: float) -> float | None:
-    """When ``err`` enters and stays within ``tol``, from ``t0``: the first sample with
-    ``err <= tol`` after the last one with ``err > tol + margin`` (``margin = 0``: the
-    definition; a margin of noise floors keeps noise from counting as leaving the band).
-    ``None`` if ``err`` is never within ``tol`` after its last exit."""
-    t = np.ascontiguousarray(t, dtype=float)
-    err = np.ascontiguousarray(err, dtype=float)
-    return _rounded(_kernels().band_time(t, err, 0, err.shape[-1], tol, margin, t0))
-
-
 def _rounded(x: float) -> float | None:
     """A time of the kernel to the nanosecond (``0.17``, not ``0.16999..``); NaN is none."""
     return None if x != x else round(float(x), 9)
 
 
 def _spread(mid: float | None, lo: float | None, hi: float | None) -> float:
-    """:func:`level_spread` of the three times."""
+    """A band time's spread from its times ``mid`` at the band, ``lo`` and ``hi`` at the band
+    moved by one noise floor either way: half their difference (the noise over the slope where
+    the crossing is clean, large where the signal runs along the band); a band that never sees
+    the crossing counts as the other's distance from ``mid`` (``inf`` if both)."""
     if lo is None and hi is None:
         return math.inf
     if lo is None or hi is None:
         return abs((lo if lo is not None else hi) - mid) if mid is not None else math.inf
     return abs(lo - hi) / 2.0
-
-
-def level_spread(time_at, level: float, floor: float) -> float:
-    """Half the change of a band time when its band moves by one noise floor either way,
-    ``(T(level - floor) - T(level + floor)) / 2`` for ``time_at(level) = T``: the noise over
-    the slope where the crossing is clean, large where the signal runs along the band. A
-    band that never sees the crossing counts as the other band's distance (``inf`` if both)."""
-    return _spread(time_at(level), time_at(level - floor), time_at(level + floor))
 
 
 # ---------------------------------------------------------------------------- public

@@ -15,17 +15,20 @@ from controllers.metrics import (
     RAW,
     UNCERTAINTY_KEYS,
     MetricSettings,
-    band_time,
     fit_percent,
-    level_spread,
     step_metrics,
 )
 from controllers.steptest import AXES, run_step_test
 from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig
 
 SCENARIO = tuple(n for n in registry.names("scenario") if n != "lqg-preview")
-"""lqg-preview's rejection after the stop is not met within the test (a slow tail,
-docs/experiments.md): it has no clean run to compare with."""
+"""The controllers whose noisy step tests are held to the noiseless ones. Not lqg-preview: its
+slow tail after the stop runs along the 1 % band of the rejection time (docs/experiments.md),
+so that at the default N = 0, where the noiseless run meets it (8.7 s on x), camera noise
+leaves it unmet in some seeds (no figure, no uncertainty to compare), and its accelerating
+rejection moves by more than the tolerance (with it, 38 of the 50 noisy accelerating rejection
+times were within 0.3 s, below the 90 % the four others meet). Its metrics' batch and reference
+forms are still checked (``tests/test_metrics_batch.py``)."""
 
 # Computes only (the `pure` marker, pyproject.toml). One worker computes the module's noisy runs
 # (13-16 s): under ./dev test's --dist loadgroup its tests are not spread over the workers, each
@@ -266,10 +269,18 @@ def test_a_negative_step_measures_the_same():
     assert down == up
 
 
+def band_time(t, err, tol, margin, t0):
+    """The kernel's band time (``None``: never within the band after its last exit)."""
+    from controllers import metric_kernels as mk
+    x = mk.band_time(t, err, 0, err.size, tol, margin, t0)
+    return None if math.isnan(x) else float(x)
+
+
 def test_band_time_and_level_spread():
     """The band time is the first sample within the band after the last one beyond band plus
-    margin; the level spread is half the change of that time when the band moves by one floor
+    margin; its spread is half the change of that time when the band moves by one floor
     either way (a clean ramp: the floor over the slope)."""
+    from controllers.metrics import _spread
     t = np.arange(100) * 0.1
     err = np.maximum(5.0 - t, 0.0)  # falls 1 per second, within 1.0 from t = 4.0 s
     assert band_time(t, err, 1.0, 0.0, 0.0) == pytest.approx(4.0)
@@ -278,9 +289,10 @@ def test_band_time_and_level_spread():
     assert band_time(t, spike, 1.0, 0.0, 0.0) == pytest.approx(7.1)
     assert band_time(t, spike, 1.0, 0.5, 0.0) == pytest.approx(4.0)
     assert band_time(t, err + 2.0, 1.0, 0.0, 0.0) is None
-    at = lambda level: band_time(t, err, level, 0.0, 0.0)  # noqa: E731
-    assert level_spread(at, 1.0, 0.2) == pytest.approx(0.2)
-    assert level_spread(lambda level: None, 1.0, 0.2) == math.inf
+    at = [band_time(t, err, level, 0.0, 0.0) for level in (1.0, 0.8, 1.2)]
+    assert _spread(*at) == pytest.approx(0.2)
+    assert _spread(None, None, None) == math.inf
+    assert _spread(4.0, None, 4.3) == pytest.approx(0.3)  # one side unseen: the other's distance
 
 
 # ------------------------------------------------------------------ bad inputs

@@ -61,6 +61,14 @@ def check_batch(t, V, A, lengths, t_step=T_STEP, t_stop=T_STOP, v_ref=V_STEP,
 
 
 # ------------------------------------------------------------------ the pieces
+def _savgol(x, n, order):
+    """The kernel's Savitzky-Golay filter of ``x`` (as the metrics call it on a window)."""
+    w, sym = metrics._filter(n, order)
+    out = np.empty_like(x)
+    mk.smooth_into(x, 0, x.size, w, n, sym, np.empty(x.size + n), out)
+    return out
+
+
 def test_the_compiled_pieces_equal_numpy_and_scipy():
     from scipy.signal import savgol_filter
     from scipy.stats import linregress, median_abs_deviation
@@ -71,8 +79,8 @@ def test_the_compiled_pieces_equal_numpy_and_scipy():
         assert mk.pairwise_sum(x, 0, n) == float(np.add.reduce(x))
         if n:
             assert mk.median(x) == float(np.median(x))
-            assert metrics._mad_normal(x) == float(median_abs_deviation(x, scale="normal"))
-        assert metrics.sample_noise(x) == reference.sample_noise(x)
+            assert float(mk.mad_normal(x)) == float(median_abs_deviation(x, scale="normal"))
+        assert float(mk.sample_noise(x, x.size)) == reference.sample_noise(x)
     from scipy.signal import savgol_coeffs
     for n in (1, 3, 5, 7, 9, 17, 21, 35, 99, 151, 301, 999):
         for order in range(min(n, 7)):
@@ -83,13 +91,13 @@ def test_the_compiled_pieces_equal_numpy_and_scipy():
         for order in (0, 1, 2, 3, 4, 5, 6):
             for n in (1, 3, 5, 7, 17, 21, 35, 151, 301):
                 if order < n <= size:
-                    assert np.array_equal(metrics._savgol(x, n, order),
+                    assert np.array_equal(_savgol(x, n, order),
                                           savgol_filter(x, n, order, mode="mirror")), \
                         (size, n, order)
     for m in (3, 10, 57, 300):
         x = np.sort(rng.uniform(0.0, 20.0, m))
         y = 3.0 - 0.7 * x + rng.standard_normal(m) * 0.01
-        b, a = metrics._line(x, y)
+        b, a = (float(v) for v in mk.fit_line(x, y, 0, x.size))
         assert (b, a) == reference._line(x, y)
         fit = linregress(x, y)
         assert b == pytest.approx(fit.slope, rel=1e-12)
@@ -130,6 +138,7 @@ def test_the_batch_equals_each_record_alone_on_the_step_tests(params, controller
     # after the stop never stays within 1 % (docs/experiments.md)
     last = "reject_accel_s" if controller == "lqg-preview" else "reject_stop_s"
     assert all(m["rise_s"] is not None and m[last] is not None for m in got)
+    assert all(m["reject_accel_s"] is not None for m in got)  # the rejection's fit ran
     assert any(m["rise_sd_s"] == 0.0 for m in got) and any(m["rise_sd_s"] > 0 for m in got)
 
 
