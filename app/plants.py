@@ -53,10 +53,10 @@ def scenario_camera(profile: Profile | None, noise: bool) -> CameraConfig:
 def add_camera_link_arguments(parser: argparse.ArgumentParser) -> None:
     """Add ``--camera-loss P`` and ``--camera-burst L`` (the camera link's packet loss,
     ``rada_model.camera_link``; they override a profile's ``[camera]`` loss and burst)."""
-    parser.add_argument("--camera-loss", type=_loss, metavar="P",
+    parser.add_argument("--camera-loss", type=loss_arg, metavar="P",
                         help="probability in [0, 1) that a camera packet is lost (the LQG's "
                              "estimator predicts, the PID set holds the last measurement)")
-    parser.add_argument("--camera-burst", type=_burst, metavar="L",
+    parser.add_argument("--camera-burst", type=burst_arg, metavar="L",
                         help="mean length of a burst of lost packets [periods] >= 1 "
                              "(Gilbert-Elliott channel); default: independent losses")
 
@@ -68,7 +68,8 @@ def _float(text: str, what: str) -> float:
         raise argparse.ArgumentTypeError(f"{what}, got {text!r}") from None
 
 
-def _loss(text: str) -> float:
+def loss_arg(text: str) -> float:
+    """The argparse type of a camera loss rate (``--camera-loss``, ``rada study --losses``)."""
     from rada_model.camera_link import check_link
     try:
         return check_link(_float(text, "loss must be a probability in [0, 1)"), None)[0]
@@ -76,7 +77,8 @@ def _loss(text: str) -> float:
         raise argparse.ArgumentTypeError(str(e).removeprefix("camera ")) from None
 
 
-def _burst(text: str) -> float:
+def burst_arg(text: str) -> float:
+    """The argparse type of a mean burst length (``--camera-burst``, ``rada study --bursts``)."""
     from rada_model.camera_link import check_link
     try:
         return check_link(0.0, _float(text, "burst must be a mean burst length >= 1 "

@@ -30,7 +30,7 @@ SHOWN = ("peak_accel_deg", "peak_stop_deg", "reject_accel_s", "reject_stop_s", "
 
 def add_arguments(sp) -> None:
     """The flags of ``rada study``."""
-    from app.plants import _loss
+    from app.plants import loss_arg
     from rada_model.parameter_sets import PARAM_SETS
     sp.add_argument("study", choices=("preview", "camera-loss"))
     sp.add_argument("--params", choices=PARAM_SETS, default="table-4.5")
@@ -47,7 +47,7 @@ def add_arguments(sp) -> None:
                     metavar="P,P,...", help="camera-loss: the loss rates (default 0,0.1,...,0.5)")
     sp.add_argument("--bursts", type=_bursts, default=(1.0, 2.0, 5.0, 10.0), metavar="L,L,...",
                     help="camera-loss: the mean burst lengths (default 1,2,5,10)")
-    sp.add_argument("--burst-loss", type=_loss, default=0.2, metavar="P",
+    sp.add_argument("--burst-loss", type=loss_arg, default=0.2, metavar="P",
                     help="camera-loss: the loss rate of the burst sweep (default 0.2)")
     sp.add_argument("--scheduler", metavar="ADDRESS", help="a Dask scheduler (default: here)")
     sp.add_argument("--out", metavar="DIR", help="write the table (.csv) and the figure (.png)")
@@ -75,14 +75,14 @@ def _max_preview(text: str) -> int:
 
 def _fractions(text: str) -> tuple[float, ...]:
     """``--losses``: loss rates, each as ``--camera-loss`` takes it."""
-    from app.plants import _loss
-    return tuple(_loss(t) for t in text.split(","))
+    from app.plants import loss_arg
+    return tuple(loss_arg(t) for t in text.split(","))
 
 
 def _bursts(text: str) -> tuple[float, ...]:
     """``--bursts``: mean burst lengths, each as ``--camera-burst`` takes it."""
-    from app.plants import _burst
-    return tuple(_burst(t) for t in text.split(","))
+    from app.plants import burst_arg
+    return tuple(burst_arg(t) for t in text.split(","))
 
 
 def files(args):
