@@ -22,7 +22,6 @@ cost only the time.
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import warnings
 from collections.abc import Iterator
@@ -31,8 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-CACHE_ENV = "RADA_CACHE_DIR"
-"""The environment variable naming the cache's folder (``off`` or empty: no cache)."""
+from rada_model.parameter_sets import CACHE_ENV, cache_root
+
+CACHE_ENV = CACHE_ENV
+"""The environment variable naming the cache's folder (``off`` or empty: no cache; the same
+as ``rada_model.parameter_sets``'s)."""
 
 _lock = threading.Lock()
 _cached_solve = None  # the memorised function, made on first use
@@ -40,14 +42,10 @@ _cache_dir: str | None = None  # the folder it was made for
 
 
 def cache_dir() -> Path | None:
-    """The folder the solutions are kept in, from the environment (``None``: no cache)."""
-    env = os.environ.get(CACHE_ENV)
-    if env is not None:
-        env = env.strip()
-        return None if env.lower() in ("", "off", "0", "no") else Path(env) / "riccati"
-    base = os.environ.get("XDG_CACHE_HOME", "").strip() or os.path.join(
-        os.path.expanduser("~"), ".cache")
-    return Path(base) / "rada" / "riccati"
+    """The folder the solutions are kept in: ``riccati/`` in the project's cache
+    (``rada_model.parameter_sets.cache_root``; ``None``: no cache)."""
+    root = cache_root()
+    return None if root is None else root / "riccati"
 
 
 def solve(A_aug, B_aug, Q_aug, Q_u, A_d, C, Q_w, Q_v, *, cached: bool = False):

@@ -78,20 +78,25 @@ CACHE_ENV = "RADA_CACHE_DIR"
 ``$XDG_CACHE_HOME/rada``, else ``~/.cache/rada``; the values go to ``derived/`` inside it."""
 
 
+def cache_root() -> Path | None:
+    """The project's cache folder, from the environment (:data:`CACHE_ENV`; ``None``: no
+    cache). ``controllers.riccati`` keeps its solutions in it too."""
+    env = os.environ.get(CACHE_ENV)
+    if env is not None:
+        env = env.strip()
+        return None if env.lower() in ("", "off", "0", "no") else Path(env)
+    home = os.environ.get("XDG_CACHE_HOME", "").strip() or os.path.join(
+        os.path.expanduser("~"), ".cache")
+    return Path(home) / "rada"
+
+
 def _cache_file(base: Params) -> Path | None:
     """Where the derived values of ``base`` are kept: a file named by a hash of the model's
     sources (this package's modules, the project's pinned versions if present), the Python
     version and the machine, and of ``base`` itself; ``None`` without a cache."""
-    env = os.environ.get(CACHE_ENV)
-    if env is not None:
-        env = env.strip()
-        if env.lower() in ("", "off", "0", "no"):
-            return None
-        folder = Path(env)
-    else:
-        home = os.environ.get("XDG_CACHE_HOME", "").strip() or os.path.join(
-            os.path.expanduser("~"), ".cache")
-        folder = Path(home) / "rada"
+    folder = cache_root()
+    if folder is None:
+        return None
     here = Path(__file__).resolve().parent
     digest = hashlib.sha256()
     for path in [*sorted(here.glob("*.py")), here.parent / "pyproject.toml"]:
