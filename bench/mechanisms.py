@@ -38,16 +38,17 @@ BASE_FREE = ("V_bat", "V_quad", "u_dead", "mu_rx", "mu_ry")
 centre-of-mass offsets they do not, ``docs/reality.md``)."""
 CANDIDATES = {
     "none": None,
-    "wheel_slew": ("wheel_slew", 5e3, 5e5),
-    "wheel_traction": ("wheel_traction", 1.0, 12.0),
-    "wheel_lag": ("wheel_lag", 0.005, 0.3),
-    "propeller_lag": ("propeller_lag", 0.005, 0.2),
-    "propeller_tau": ("tau", 0.03, 0.12),
-    "mast_flex_hz": ("mast_flex_hz", 1.5, 10.0),
+    "wheel_slew": "wheel_slew",
+    "wheel_traction": "wheel_traction",
+    "wheel_lag": "wheel_lag",
+    "propeller_lag": "propeller_lag",
+    "propeller_tau": "tau",
+    "mast_flex_hz": "mast_flex_hz",
     "velocity_samples": "span",
 }
-"""Each candidate: the free strength and its physically defensible range (``docs/profiles.md``
-says why), ``None`` for the start alone, ``"span"`` for the velocity span (searched)."""
+"""Each candidate: the parameter freed, over its physically defensible range
+(``controllers.calibrate.BOUNDS``; ``docs/profiles.md`` says why), ``None`` for the start
+alone, ``"span"`` for the velocity span (searched)."""
 WEAK_HIGH = ("wheel_slew", "wheel_traction", "mast_flex_hz")
 """Mechanisms weakest at the top of their range (a fast slew, a firm grip, a stiff mast): a
 fit starts there, at the model nearest the thesis's; the lags start at their smallest."""
@@ -77,7 +78,8 @@ def run(name, spec, targets, design, start, ideal, fit_kw):
         best["better_than_ideal"] = best["error"] < best["ideal_error"]
         return best
     if spec is not None:
-        name, lo, hi = spec
+        from controllers.calibrate import BOUNDS
+        name, (lo, hi) = spec, BOUNDS[spec]
         free.append((name, lo, hi))
         if name in WEAK_HIGH or getattr(start.params, name) == 0.0:  # start at its weakest
             weak = hi if name in WEAK_HIGH else lo
