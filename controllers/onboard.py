@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controllers import registry
 from controllers.mixing import Mixer, Mixing
 from controllers.pid import ANTI_WINDUP, DISCRETIZATIONS, LOOPS, LoopGains, PIDGains, PIDSet
 from rada_model.names import LIN_STATE_NAMES
@@ -39,9 +40,10 @@ MAGIC = b"RCTL"
 FORMAT = 1
 KIND_STATE_SPACE, KIND_PID = 1, 2
 KINDS = {KIND_STATE_SPACE: "state-space", KIND_PID: "pid"}
-CODES = {1: "pid", 2: "lqg", 3: "lqg-split"}
-"""The controller codes a blob may carry (``controllers.registry``'s; the telemetry reports it)
-and the kind each must be: ``pid`` the PID set, the LQGs state-space."""
+CODES = {c.code: c.name for c in registry.CONTROLLERS if "onboard" in c.roles}
+"""The controller codes a blob may carry (``controllers.registry``'s of the ``onboard`` role,
+1-3: what the robot's C library accepts; the telemetry reports it) and the kind each must be:
+``pid`` the PID set, the LQGs state-space."""
 DISCRETIZATION_CODES = tuple(DISCRETIZATIONS)  # forward-euler, backward-euler, tustin
 ANTI_WINDUP_CODES = ANTI_WINDUP  # none, clamp
 N_INPUTS, N_OUTPUTS = 10, 5
