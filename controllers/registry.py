@@ -77,8 +77,10 @@ NO_CONTROLLER = "none"
 DESIGNS = ("pid", "lqg", "lqg-pendulum", "lqg-bot")
 """What ``rada design`` designs: the PID set, the full LQG and the two subsystem LQGs."""
 
-DEFAULT_PREVIEW = 10
-"""``lqg-preview``'s preview without ``--preview`` [periods]."""
+DEFAULT_PREVIEW = 0
+"""``lqg-preview``'s preview without ``--preview`` [periods]: the N of ``rada study preview``
+whose step test on the ideal plant has the smallest largest peak angle (docs/experiments.md;
+a longer preview lowers the stopping peak but raises the accelerating one)."""
 
 _BY_NAME = {c.name: c for c in CONTROLLERS}
 _BY_CODE = {c.code: c for c in CONTROLLERS}
@@ -134,6 +136,17 @@ def name_of_label(label: str) -> str:
         return _BY_LABEL[label].name
     except KeyError:
         raise ValueError(f"unknown controller label {label!r}") from None
+
+
+def presets(name: str) -> tuple[str, ...]:
+    """The presets of ``controllers.weights.PRESETS`` that :func:`build` designs ``name`` from
+    when it is given no weights (the files it reads)."""
+    info(name)
+    if name in ("pid", "lqg"):
+        return (name,)
+    if name == "lqg-pendulum-openloop":
+        return ("lqg-pendulum",)
+    return ("lqg-pendulum", "lqg-bot")
 
 
 def build_mixer(params: Params, name: str) -> Mixer:
