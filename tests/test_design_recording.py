@@ -78,9 +78,8 @@ def test_compare_gives_the_step_metrics_of_each_design(params):
     with the step on x, its metrics those of that part alone."""
     import numpy as np
 
-    from app.review.compare import step_test_metrics
     from app.review.designs import DesignRow, per_design_text, steps_per_design
-    from app.review.steps import find_step
+    from app.review.steps import find_step, step_test_metrics
     n = 4000
     t = 100.0 + 0.01 * np.arange(n)
     refs = np.zeros((n, 5))

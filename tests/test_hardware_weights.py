@@ -12,7 +12,7 @@ from app.console import commands as cm
 from app.console.scripted import REFUSED, ScriptedRun
 from controllers.onboard import blob_for, update_id
 from controllers.weights import preset_data
-from tests.clirun import rada
+from tests.clirun import ROOT, rada
 from tests.test_hardware import free_udp_port, start_emulator
 from tests.test_hardware_update import Rig
 
@@ -105,7 +105,9 @@ def test_a_design_the_gate_or_the_model_refuses_is_one_line_exit_2(tmp_path, bod
 
 
 def test_weights_without_a_scenario_and_no_gate_without_weights_are_refused(tmp_path):
-    for flags, why in ((["--weights", "x.toml"], "--weights needs --scenario"),
+    weights = tmp_path / "x.toml"  # a readable file: the flag's own check passes
+    weights.write_text((ROOT / "static/weights/thesis-lqg.toml").read_text())
+    for flags, why in ((["--weights", str(weights)], "--weights needs --scenario"),
                        (["--scenario", "step-x", "--no-gate"], "--no-gate goes with")):
         r = rada("hardware", "--telemetry-port", "9999", "--robot", "127.0.0.1:9", *flags,
                  check=False)

@@ -119,12 +119,31 @@ def _rows(path: str) -> tuple[str, int]:
     return rid, rows
 
 
+SETTLE_S = 0.5
+"""How long a file must stay unchanged before it is finished [s]: Rerun's file sink may still
+be writing its last messages just after the recorder disconnected it."""
+
+
+def _settled(path: str, limit: float = 30.0) -> os.stat_result:
+    """``os.stat(path)`` once it has not changed for :data:`SETTLE_S` (at most ``limit`` s)."""
+    import time
+    end = time.monotonic() + limit
+    last = os.stat(path)
+    while time.monotonic() < end:
+        time.sleep(SETTLE_S)
+        now = os.stat(path)
+        if (now.st_size, now.st_mtime_ns) == (last.st_size, last.st_mtime_ns):
+            return now
+        last = now
+    return last
+
+
 def finish(path: str) -> str:
     """Rewrite ``path`` with its footer (see the module); returns '' or why not."""
     from app.review.viewer import rerun_executable
     from app.vendor import rerun_private as rp
     try:
-        before = os.stat(path)
+        before = _settled(path)
     except OSError as e:
         return f"{path}: {e.strerror or e}"
     tmp = os.path.join(os.path.dirname(os.path.abspath(path)),

@@ -26,24 +26,14 @@ import numpy as np
 
 from app.numfmt import fixed, readable
 from app.review.logs import RobotLog, load_log, same_file, with_mocap_positions
-from app.review.steps import STEP_FLAT, ZERO_REF, StepTest, find_step  # noqa: F401 - re-exported
+from app.review.steps import STEP_FLAT, ZERO_REF, StepTest, find_step, step_test_metrics  # noqa: F401 - re-exported
 from controllers import registry
 from controllers.metrics import METRIC_KEYS, METRIC_UNITS
 from controllers.sample import frozen
-from rada_model.names import AXIS_COLUMNS, OUTPUT_NAMES, Output
+from rada_model.names import OUTPUT_NAMES, Output
 
 RMS_KEYS = tuple(n + ("_deg" if i <= Output.PSI else "_mps") for i, n in enumerate(OUTPUT_NAMES))
 """Keys of :attr:`CompareResult.rms`: angles in degrees, velocities in m/s (as the metrics)."""
-
-
-def step_test_metrics(sim_time: np.ndarray, y: np.ndarray, step: StepTest) -> dict:
-    """The step metrics of ``step`` (on the axis it is on) over its window: from the log's
-    start to the step's end (``step.k_end``)."""
-    from controllers.metrics import step_metrics
-    vcol, acol = AXIS_COLUMNS[step.axis]
-    w = slice(0, step.k_end)
-    return step_metrics(sim_time[w], y[w, vcol], y[w, acol], step.t_step, step.t_stop,
-                        step.v_ref)
 
 
 def rms_difference(real_y: np.ndarray, sim_y: np.ndarray) -> dict[str, float]:

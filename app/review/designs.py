@@ -69,8 +69,7 @@ def steps_per_design(log, rows: list[DesignRow]) -> list[dict]:
     its metrics. ``[]`` with fewer than two robot designs."""
     import numpy as np
 
-    from app.review.compare import step_test_metrics
-    from app.review.steps import find_step
+    from app.review.steps import find_step, step_test_metrics
 
     robot = [r for r in rows if r.where == "robot" and r.robot_time is not None]
     if len(robot) < 2:

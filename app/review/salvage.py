@@ -373,13 +373,12 @@ def verify(path: str) -> Verdict:
     if loss.damaged:
         return Verdict(path, False, f"{path}: DAMAGED: {loss.line().split(': ', 1)[1]}")
     if not loss.closed:
-        from app.record.finish import MAX_BYTES
         return Verdict(path, False, f"{path}: NOT CLOSED: {len(chunks)} chunks, {span}, "
                                     f"{size}, readable, but without its end marker: its "
                                     "writer was killed (a power cut, a full disk), it was cut "
                                     "exactly between two messages, or its index was not "
                                     "written after a clean close (rada sim and hardware "
-                                    "index a file as it closes; over "
-                                    f"{MAX_BYTES / 1e9:.1f} GB, or while the indexing runs, "
-                                    "it has none); the end may be missing")
+                                    "index a file as it closes; one over their size bound, "
+                                    "or one still being indexed, has none); the end may be "
+                                    "missing")
     return Verdict(path, True, f"{path}: complete: {len(chunks)} chunks, {span}, {size}")

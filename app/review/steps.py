@@ -2,7 +2,8 @@
 
 :func:`find_step` is what ``rada compare`` computes its metrics on and what ``rada review`` of
 several runs lines them up by; it needs nothing but numpy, so a viewer can use it without
-importing the controllers.
+importing the controllers (:func:`step_test_metrics`, the metrics of the step found, imports
+them when called).
 """
 
 from __future__ import annotations
@@ -117,3 +118,13 @@ def find_step(refs: np.ndarray, sim_time: np.ndarray) -> tuple[StepTest | None, 
         notes.append(f"the metrics window ends at {step.t_end:.3f} s, where a velocity "
                      "reference leaves 0 again")
     return step, notes
+
+
+def step_test_metrics(sim_time: np.ndarray, y: np.ndarray, step: StepTest) -> dict:
+    """The step metrics of ``step`` (on the axis it is on) over its window: from the log's
+    start to the step's end (``step.k_end``)."""
+    from controllers.metrics import step_metrics
+    vcol, acol = AXIS_COLUMNS[step.axis]
+    w = slice(0, step.k_end)
+    return step_metrics(sim_time[w], y[w, vcol], y[w, acol], step.t_step, step.t_stop,
+                        step.v_ref)
