@@ -89,9 +89,11 @@ def test_a_running_tuning_waits_while_a_monte_carlo_answers(params):
     assert not tune.paused  # the tuning has ended
 
 
+@pytest.mark.realtime
 def test_a_paused_child_is_resumed_and_stops(params):
     """A real child paused (SIGSTOP) is stopped (state T) and still ends when the folder
-    closes: it is resumed before it is asked to stop."""
+    closes: it is resumed before it is asked to stop. A wall-clock test: the child, at the
+    lowest priority, must read its stop within the folder's 5 s bound."""
     import psutil
     proc = rb.JobProcess("tune", params, lambda m: None, "rada-tune-test")
     try:
