@@ -233,20 +233,22 @@ def test_pause_holds_the_simulation_and_reset_restarts_it(ticker):
 
 def test_only_the_driver_changes_the_run_in_simulation(ticker):
     """A second browser (client 2) while client 1 drives: its Pause, Reset, pushes, deadman
-    choice, rate, switches, plant and controller are refused with a line saying who drives;
-    the driver's own go through; once nobody drives, the first to change the run drives."""
+    choice, rate, switches, camera loss, plant and controller are refused with a line saying
+    who drives; the driver's own go through; once nobody drives, the first to change the run
+    drives."""
     ticker.submit(cm.SetReference(1, "x", 0.2))
     ticker.run(100)
     before = ticker.run()
     for cmd in (cm.Pause(2, True), cm.Reset(2), cm.PushMast(2, "pitch"),
                 cm.RequireDeadman(2, True), cm.SetRate(2, 2.0), cm.SetOvality(2, True),
-                cm.SetNoise(2, True), cm.SelectController(2, "pid")):
+                cm.SetNoise(2, True), cm.SelectController(2, "pid"), cm.SetCameraLoss(2, 0.4)):
         ticker.submit(cmd)
         snap = ticker.run()
         assert snap.message == "client 2 is watching: client 1 is driving", (cmd, snap.message)
     snap = ticker.run(20)
     assert not snap.paused and snap.resets == before.resets and snap.rate == 1.0
     assert not snap.ovality and not snap.noise and not snap.deadman_required
+    assert snap.camera_loss == before.camera_loss == 0.0
     assert snap.controller == before.controller and snap.targets[0] == pytest.approx(0.2)
     ticker.submit(cm.Pause(1, True))  # the driver's own
     assert ticker.run(2).paused

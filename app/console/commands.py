@@ -241,7 +241,7 @@ SIMULATION_ONLY = (SelectController, SwapDesign, DesignAnalysis, DesignFailed, P
                    SetOvality, SetNoise, RequireDeadman, SelectPlant, SetCameraLoss)
 """What a hardware session refuses: nothing of the simulation's tuning reaches the robot."""
 DRIVER_ONLY = (SelectController, Pause, Reset, SetRate, PushMast, SetOvality, SetNoise,
-               SelectPlant, RequireDeadman)
+               SelectPlant, RequireDeadman, SetCameraLoss)
 """What changes the run in simulation, and so, as in hardware mode, only the driver may send
 (a client with no driver in the session claims the role by it); the console itself (no
 client) may always."""
