@@ -56,7 +56,7 @@ def test_a_running_tuning_waits_while_a_monte_carlo_answers(params):
     it, an older job's answer does not; a Monte Carlo that never answers holds it
     MAX_TUNE_PAUSE_S at most; cancelling resumes it at once; without a tuning nothing pauses."""
     thesis = {k: list(v) for k, v in preset_data("lqg").items() if k in WEIGHT_KEYS}
-    panel = rb.RobustnessPanel(None, params, lambda w: None, lambda: thesis, spawn=False)
+    panel = rb.RobustnessPanel(None, params, lambda w, cid: None, lambda: thesis, spawn=False)
     tune = panel.tune_proc
     spec, rows = rows_of(params, 3)
     done = rb.mc_summary(rows, 3, 0.2, spec.axes)
@@ -112,7 +112,7 @@ def test_a_closing_folder_waits_for_its_children_no_longer_than_it_says(params):
     """Closed while both children are still starting (importing at the lowest priority, so
     neither can read its stop yet): both are gone within CLOSE_WAIT_S and the kill, not after
     the children's own start-up."""
-    panel = rb.RobustnessPanel(None, params, lambda w: None, lambda: {}, spawn=True)
+    panel = rb.RobustnessPanel(None, params, lambda w, cid: None, lambda: {}, spawn=True)
     procs = [panel.mc_proc, panel.tune_proc]
     try:
         t0 = time.monotonic()
@@ -159,7 +159,8 @@ def test_a_child_whose_console_vanishes_mid_job_ends_quietly():
 def test_the_latest_request_wins_and_weights_load_only_on_accept(params):
     accepted = []
     thesis = {k: list(v) for k, v in preset_data("lqg").items() if k in WEIGHT_KEYS}
-    panel = rb.RobustnessPanel(None, params, accepted.append, lambda: thesis, spawn=False)
+    panel = rb.RobustnessPanel(None, params, lambda w, cid: accepted.append(w), lambda: thesis,
+                               spawn=False)
     spec, rows = rows_of(params, 3)
     a = panel.request("lqg", None, robots=3)
     b = panel.request("lqg", thesis, robots=3)
@@ -351,7 +352,8 @@ def test_every_slow_action_says_it_started_how_far_it_is_and_how_it_ended(params
     why it stopped; Cancel with nothing running sends nothing; Accept and Discard say so."""
     thesis = {k: list(v) for k, v in preset_data("lqg").items() if k in WEIGHT_KEYS}
     accepted = []
-    panel = rb.RobustnessPanel(None, params, accepted.append, lambda: thesis, spawn=False)
+    panel = rb.RobustnessPanel(None, params, lambda w, cid: accepted.append(w), lambda: thesis,
+                               spawn=False)
     spec, rows = rows_of(params, 3)
     panel.in_force("pid", {"x": {"P": 1.0}})
     job = panel.request(*panel._in_force, robots=3, what="the design in force")

@@ -16,9 +16,11 @@ from app.console.tuning import design_toml, read_design, send_gate, update_text
 from controllers.onboard import encode_blob, id_hex, update_id
 from controllers.weights import preset_data
 from rada_model.linearize import linearize
-from tests.test_hardware_update import rig  # noqa: F401 - the fixture
+from tests.test_hardware_update import Rig, rig  # noqa: F401 - the fixture
 
 THESIS = {k: [float(x) for x in v] for k, v in preset_data("lqg").items() if k != "controller"}
+THESIS_TOML = design_toml("lqg", THESIS).encode()
+"""A good design file: its comment, its controller line, then the weights."""
 
 
 def designed(params, data, name="lqg"):
@@ -51,6 +53,26 @@ def test_a_design_is_a_candidate_until_the_driver_sends_the_checked_revision(rig
     assert rig.core.shadow_swaps[-1] == (pytest.approx(snap.controller_since),
                                          snap.controller_id)
     assert "in force" in update_text(snap.update) and "after 0.01 s" in update_text(snap.update)
+
+
+def test_a_lone_client_sends_by_taking_the_driver_role_and_a_watcher_designs_nothing(params):
+    """Nobody drives: a client's send claims the driver role (as its first change does in
+    simulation) and goes out; another client's redesign is then refused, naming who drives,
+    and starts no designer (the candidate to send is the driver's)."""
+    r = Rig(params)
+    try:
+        r.run(5)
+        swap, _ = designed(params, THESIS)
+        r.period([swap])
+        assert r.core.teleop.driver is None
+        snap = r.period([cm.SendDesign(3, "lqg", 1)])
+        assert snap.driver == 3 and snap.update.state == "pending"
+        assert r.run(20).update.state == "in force"
+        r.period([cm.RequestDesign(4, "lqg", {**THESIS, "Q_u": [2.0] * 5}, 1.0)])
+        assert r.core.message == "client 4 is watching: client 3 is driving"
+        assert r.core.designer is None and r.core.design_info["lqg"]["rev"] == 1
+    finally:
+        r.close()
 
 
 def test_a_refused_redesign_blocks_the_send_of_the_older_candidate(rig, params):  # noqa: F811

@@ -261,6 +261,35 @@ def test_only_the_driver_changes_the_run_in_simulation(ticker):
     assert snap.paused and snap.driver == 2
 
 
+def test_only_the_driver_redesigns_the_running_controller(ticker):
+    """A watcher's redesign (a slider, a reset button, a design file, accepted weights: each a
+    ``request_design`` with its client) is refused with the line saying who drives and never
+    reaches the designer; the driver's is designed and swapped in; with nobody driving, the
+    first to redesign drives."""
+    ticker.submit(cm.SetReference(1, "x", 0.2))
+    ticker.run(5)
+    w = {k: v for k, v in preset_data("lqg").items() if k != "controller"}
+    w["Q_x"] = [1200.0] + w["Q_x"][1:]
+    asked = []
+    designer = ticker.s.core.designer
+    real = designer.request
+    designer.request = lambda *a: (asked.append(a[0]), real(*a))
+    ticker.s.request_design("lqg", w, client_id=2)
+    snap = ticker.run()
+    assert snap.message == "client 2 is watching: client 1 is driving" and asked == []
+    assert snap.design_info["lqg"]["rev"] == 0
+    ticker.s.request_design("lqg-preview", {"preview": 3}, client_id=2)
+    assert ticker.run().message == "client 2 is watching: client 1 is driving" and asked == []
+    ticker.s.request_design("lqg", w, client_id=1)
+    snap = ticker.until(lambda sn: sn.design_info["lqg"]["rev"] == 1)
+    assert asked == ["lqg"] and snap.design_info["lqg"]["data"]["Q_x"][0] == 1200.0
+    ticker.submit(cm.ReleaseDriver(1))
+    ticker.run()
+    ticker.s.request_design("pid", None, client_id=2)
+    snap = ticker.until(lambda sn: sn.design_info["pid"]["rev"] == 1)
+    assert asked == ["lqg", "pid"] and snap.driver == 2
+
+
 def test_thesis_step_after_driving_starts_from_rest_and_equals_the_scenario(params, ticker):
     """Driven about (and turned) first, the console's step test still gives rada scenario's
     metrics: it starts from rest, as the thesis's test does."""

@@ -118,6 +118,19 @@ class SelectController(Command):
 
 
 @dataclass(frozen=True)
+class RequestDesign(Command):
+    """Redesign ``name`` (``lqg`` with a weights mapping, ``pid`` with a gains mapping,
+    ``lqg-preview`` with its preview) off the loop: the sliders, their reset buttons, a loaded
+    design file, accepted tuned weights. In simulation it changes the run, in hardware mode
+    the candidate to send: either way only the driver's (``DRIVER_ONLY``).
+    ``requested_at`` (``time.perf_counter()``) starts the swap latency."""
+
+    name: str = "lqg"
+    data: object = None
+    requested_at: float = 0.0
+
+
+@dataclass(frozen=True)
 class SwapDesign(Command):
     """A finished redesign (from the designer thread)."""
 
@@ -241,7 +254,7 @@ SIMULATION_ONLY = (SelectController, SwapDesign, DesignAnalysis, DesignFailed, P
                    SetOvality, SetNoise, RequireDeadman, SelectPlant, SetCameraLoss)
 """What a hardware session refuses: nothing of the simulation's tuning reaches the robot."""
 DRIVER_ONLY = (SelectController, Pause, Reset, SetRate, PushMast, SetOvality, SetNoise,
-               SelectPlant, RequireDeadman, SetCameraLoss)
+               SelectPlant, RequireDeadman, SetCameraLoss, RequestDesign)
 """What changes the run in simulation, and so, as in hardware mode, only the driver may send
 (a client with no driver in the session claims the role by it); the console itself (no
 client) may always."""

@@ -394,7 +394,7 @@ class Dashboard:
                     hint=f"lqg-preview: the cart's command is delayed N periods and told to "
                          f"the pendulum's LQG ahead (0..{MAX_PREVIEW} on the command line)")
                 self.preview.on_update(lambda e: e.client and self.session.request_design(
-                    "lqg-preview", {"preview": int(e.target.value)}))
+                    "lqg-preview", {"preview": int(e.target.value)}, client_id=e.client_id))
         self._teleop_folder(gui, sub)
         self._tuning_folders(gui)
         if not hw:
@@ -504,14 +504,15 @@ class Dashboard:
         with self._lock:
             return {k: list(v) for k, v in self.weights.items()}
 
-    def _accept_weights(self, weights: dict) -> None:
-        """Tuned weights into the sliders, then a redesign (the user accepted them)."""
+    def _accept_weights(self, weights: dict, client_id: int | None = None) -> None:
+        """Tuned weights into the sliders, then client ``client_id``'s redesign (the user
+        accepted them)."""
         with self._lock:
             self.weights = {k: [float(v) for v in weights[k]] for k in WEIGHT_KEYS}
             for (key, i), sl in self.weight_sliders.items():
                 sl.set(self.weights[key][i])
             data = {k: list(v) for k, v in self.weights.items()}
-        self.session.request_design("lqg", data)
+        self.session.request_design("lqg", data, client_id=client_id)
 
     def _teleop_folder(self, gui, sub) -> None:
         hw = self.hardware
@@ -724,7 +725,7 @@ class Dashboard:
             with self._lock:
                 self.weights[key][i] = slider.follow()
                 data = {k: list(v) for k, v in self.weights.items()}
-            self.session.request_design("lqg", data)
+            self.session.request_design("lqg", data, client_id=e.client_id)
         return cb
 
     def _gain_cb(self, loop: str, k: str, slider: WeightSlider):
@@ -734,7 +735,7 @@ class Dashboard:
             with self._lock:
                 self.gains[loop][k] = slider.follow()
                 data = {n: dict(g) for n, g in self.gains.items()}
-            self.session.request_design("pid", data)
+            self.session.request_design("pid", data, client_id=e.client_id)
         return cb
 
     def _reset_weights(self, e) -> None:
@@ -745,7 +746,8 @@ class Dashboard:
             self.weights = thesis
             for (key, i), sl in self.weight_sliders.items():
                 sl.set(thesis[key][i])
-        self.session.request_design("lqg", {k: list(v) for k, v in thesis.items()})
+        self.session.request_design("lqg", {k: list(v) for k, v in thesis.items()},
+                                    client_id=e.client_id)
 
     def _reset_gains(self, e) -> None:
         if e.client is None:
@@ -755,7 +757,8 @@ class Dashboard:
             self.gains = thesis
             for (loop, k), sl in self.gain_sliders.items():
                 sl.set(thesis[loop][k])
-        self.session.request_design("pid", {n: dict(g) for n, g in thesis.items()})
+        self.session.request_design("pid", {n: dict(g) for n, g in thesis.items()},
+                                    client_id=e.client_id)
 
     def _on_connect(self, client) -> None:
         self.session.submit(cm.ClientsChanged(count=len(self.server.get_clients())))
@@ -1005,17 +1008,18 @@ class Dashboard:
             return seen
         return snap.controller, None
 
-    def load_design(self, name: str, data: dict) -> None:
-        """A design file's weights or gains into the sliders, then a redesign."""
+    def load_design(self, name: str, data: dict, client_id: int | None = None) -> None:
+        """A design file's weights or gains into the sliders, then client ``client_id``'s
+        redesign."""
         if name == "lqg":
-            self._accept_weights(data)
+            self._accept_weights(data, client_id)
             return
         with self._lock:
             self.gains = {n: dict(g) for n, g in data.items()}
             for (loop, k), sl in self.gain_sliders.items():
                 sl.set(self.gains[loop][k])
             data = {n: dict(g) for n, g in self.gains.items()}
-        self.session.request_design("pid", data)
+        self.session.request_design("pid", data, client_id=client_id)
 
     def _show_analysis(self, name: str, info: dict, running: str) -> None:
         a = info.get("analysis")

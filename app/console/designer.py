@@ -83,22 +83,44 @@ class Designer:
         The design model.
     post : callable
         Called (on the designer thread) with a ``SwapDesign`` or ``DesignFailed``.
+    background : bool
+        Linearize the model and import python-control on the designer's thread (the hardware
+        console: its caller reads commands and must not wait seconds); requests wait for it there,
+        and :meth:`design` on the caller's thread waits too. Default: in the constructor (the
+        simulator designs its start-up controllers at once).
     """
 
-    def __init__(self, params: Params, post: Callable[[cm.Command], None]):
+    def __init__(self, params: Params, post: Callable[[cm.Command], None],
+                 background: bool = False):
         self.params = params
-        self.model = linearize(params)
+        self._post = post
+        self._pending: dict[str, tuple[object, float]] = {}
+        self._cv = threading.Condition()
+        self._stop = False
+        self._ready = threading.Event()
+        self._failed = ""
+        if not background:
+            self._prepare()
+        self._thread = threading.Thread(target=self._run, name="rada-designer", daemon=True)
+        self._thread.start()
+
+    def _prepare(self) -> None:
+        self.model = linearize(self.params)
         self.plant = lqg.prepare(self.model)  # shared by every redesign on this model
         # Redesigns solve their equations with python-control: imported now, at the start (the
         # start-up designs may not need it, their solutions on disk), not by the first slider
         # move, which would wait for its import, or during the loop.
         import control  # noqa: F401 - imported for its cost now, as said above
-        self._post = post
-        self._pending: dict[str, tuple[object, float]] = {}
-        self._cv = threading.Condition()
-        self._stop = False
-        self._thread = threading.Thread(target=self._run, name="rada-designer", daemon=True)
-        self._thread.start()
+        self._ready.set()
+
+    def _prepare_here(self) -> None:
+        """:meth:`_prepare` on the designer thread: a failure refuses every design, saying
+        why (the console goes on)."""
+        try:
+            self._prepare()
+        except Exception as e:  # noqa: BLE001 - no designs: no reason to stop the console
+            self._failed = f"the designer could not start: {type(e).__name__}: {e}"
+        self._ready.set()
 
     def request(self, name: str, data, requested_at: float | None = None) -> None:
         """Design ``name`` ('lqg' with a weights mapping, 'pid' with a gains mapping).
@@ -112,9 +134,19 @@ class Designer:
 
     def design(self, name: str, data=None):
         """Design now, on the caller's thread (the session's start-up designs)."""
+        self._ready.wait()
+        if self._failed:
+            raise ValueError(self._failed)
         return design_runtime(self.params, self.model, name, data, self.plant)
 
+    @property
+    def ready(self) -> bool:
+        """The model is linearized (designs no longer wait for it)."""
+        return self._ready.is_set()
+
     def _run(self) -> None:
+        if not self._ready.is_set():
+            self._prepare_here()
         while True:
             with self._cv:
                 while not self._pending and not self._stop:

@@ -35,9 +35,10 @@ commands' stream until the telemetry reports the outcome (or gives up after 5 s)
 and the robot time of its first period), the shadow simulation swaps to the same controller,
 bumpless in the same way, at that same period (``ClosedLoop.swap``).
 
-Designs to send (the LQG weights and PID gains folders): ``request_design`` designs on the
-thesis's model in a :class:`app.console.designer.Designer` thread (started at the first
-request); a design that stabilises the nominal closed loop becomes the *candidate* of its
+Designs to send (the LQG weights and PID gains folders): the driver's
+:class:`app.console.commands.RequestDesign` designs on the thesis's model in a
+:class:`app.console.designer.Designer` thread (started with the session, linearizing on its own
+thread); a design that stabilises the nominal closed loop becomes the *candidate* of its
 family (``design_info``, with its blob's id), nothing reaches the robot. The browser flies the
 candidate through the Robustness folder's Monte Carlo and only then offers
 :class:`app.console.commands.SendDesign`, which sends that candidate (by its revision: a design
@@ -179,7 +180,8 @@ class HardwareCore:
         """(robot time of the shadow's period, id) of every swap the shadow made."""
         self._update_state = ""
         self.designer = None
-        """The designer of candidate designs (started by the first :meth:`request_design`)."""
+        """The designer of candidate designs (:meth:`start_designer`: at the session's start,
+        or by the first :meth:`request_design`)."""
         self.design_info: dict[str, dict] = {}
         """The candidate design of each family (``lqg``, ``pid``): ``max_pole``, ``design_ms``,
         ``analysis``, ``data``, ``rev``, ``id_hex`` (and ``error`` after a refused redesign)."""
@@ -263,10 +265,16 @@ class HardwareCore:
         if name not in ("lqg", "pid"):
             self.say(f"no {name} designs to send to the robot: lqg or pid")
             return
+        self.start_designer()
+        self.designer.request(name, data, requested_at)
+
+    def start_designer(self) -> None:
+        """Start the designer of candidates (once): it linearizes the model on its own thread,
+        so neither the session's start nor the command it is asked by waits for it."""
         if self.designer is None:
             from app.console.designer import Designer
-            self.designer = Designer(self.params, lambda command: self.post(command))
-        self.designer.request(name, data, requested_at)
+            self.designer = Designer(self.params, lambda command: self.post(command),
+                                     background=True)
 
     def _on_packet(self, telemetry: Telemetry, recv_time: float, counts: LinkCounts) -> None:
         """Receiver thread: hand the packet, its arrival time and the link's totals after it to
@@ -275,7 +283,10 @@ class HardwareCore:
 
     # ---------------------------------------------------------------- commands
     def apply(self, cmd: cm.Command, now: float) -> None:
-        if isinstance(cmd, (cm.SwapDesign, cm.DesignFailed, cm.DesignAnalysis)):
+        if isinstance(cmd, cm.RequestDesign):
+            if self.teleop.claim(cmd):  # the candidate to send is the driver's (as in sim)
+                self.request_design(cmd.name, cmd.data, cmd.requested_at)
+        elif isinstance(cmd, (cm.SwapDesign, cm.DesignFailed, cm.DesignAnalysis)):
             self._candidate(cmd)
         elif isinstance(cmd, cm.SendDesign):
             self._send_design(cmd, now)
@@ -307,7 +318,7 @@ class HardwareCore:
 
     # ---------------------------------------------------------------- controller updates
     def _may_send(self, cmd: cm.Command) -> bool:
-        if cmd.client_id is not None and cmd.client_id != self.teleop.driver:
+        if not self.teleop.claim(cmd):  # a lone client takes the driver role by it, as in sim
             self.say("only the driver may change the robot's controller")
             return False
         if self.refused:

@@ -77,9 +77,13 @@ class Session:
         self._queue.put(command)
         self._wake.set()
 
-    def request_design(self, name: str, data, requested_at: float | None = None) -> None:
-        """Ask for a redesign; the result arrives as a swap (or a refusal) between periods."""
-        self.core.request_design(name, data, requested_at)
+    def request_design(self, name: str, data, requested_at: float | None = None,
+                       client_id: int | None = None) -> None:
+        """Ask for a redesign as client ``client_id`` (``None``: the console itself): a
+        :class:`~app.console.commands.RequestDesign` for the loop, which refuses a watcher's;
+        the result arrives as a swap (or a refusal) between periods."""
+        self.submit(cm.RequestDesign(client_id, name, data, time.perf_counter()
+                                     if requested_at is None else requested_at))
 
     @property
     def latest(self) -> Snapshot | None:

@@ -37,6 +37,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 
 from app import runtime
+from app.console import commands as cm
 from app.console.simcore import SessionConfig
 from rada_model.parameters import Params
 from rada_model.simulator import SimConfig
@@ -194,12 +195,13 @@ def build_session(spec: SessionSpec):
                 raise ValueError(f"cannot listen for telemetry on {spec.telemetry_host}:"
                                  f"{spec.telemetry_port}: {e.strerror or e}") from None
             session = Session(core, clock=time.monotonic)
+            if not spec.scripted:  # a headless scripted run designs nothing
+                core.start_designer()  # linearizes on its thread: the first redesign is quick
     except BaseException:
         if recorder is not None:
             recorder.close()
         raise
     if spec.teleop is not None:  # before the first period: a scripted run has them too
-        from app.console import commands as cm
         session.submit(cm.SetDriveConfig(None, spec.teleop))
     return session, recorder
 
@@ -255,9 +257,10 @@ class SessionProcess:
     def submit(self, command) -> None:
         self._send(("cmd", command))
 
-    def request_design(self, name: str, data, requested_at: float | None = None) -> None:
-        self._send(("design", name, data,
-                    time.perf_counter() if requested_at is None else requested_at))
+    def request_design(self, name: str, data, requested_at: float | None = None,
+                       client_id: int | None = None) -> None:
+        self.submit(cm.RequestDesign(client_id, name, data, time.perf_counter()
+                                     if requested_at is None else requested_at))
 
     @property
     def latest(self):
@@ -447,8 +450,6 @@ def _child_main(conn: Connection) -> None:
                 break
             if msg[0] == "cmd":
                 session.submit(msg[1])
-            elif msg[0] == "design":
-                session.request_design(msg[1], msg[2], requested_at=msg[3])
     finally:
         session.stop()
         if recorder is not None:

@@ -409,7 +409,8 @@ class RobustnessPanel:
     params : Params
         The design model (the console's).
     accept : callable
-        ``accept(weights)`` loads tuned weights into the sliders (and redesigns).
+        ``accept(weights, client_id)`` loads tuned weights into the sliders (and redesigns as
+        that client).
     current_weights : callable
         The sliders' LQG weights now (the tuning's start).
     spawn : bool
@@ -417,7 +418,7 @@ class RobustnessPanel:
         drive :meth:`receive` themselves).
     """
 
-    def __init__(self, gui, params, accept: Callable[[dict], None],
+    def __init__(self, gui, params, accept: Callable[[dict, int | None], None],
                  current_weights: Callable[[], dict], spawn: bool = True):
         self.params = params
         self._accept = accept
@@ -503,7 +504,7 @@ class RobustnessPanel:
                 h["tune_md"] = gui.add_markdown("Type a spec and press **Start tuning**.")
                 h["accept"] = gui.add_button("Accept tuned weights", disabled=True,
                                              color="green")
-                h["accept"].on_click(lambda e: e.client and self.accept())
+                h["accept"].on_click(lambda e: e.client and self.accept(e.client_id))
                 h["discard"] = gui.add_button("Discard", disabled=True)
                 h["discard"].on_click(lambda e: e.client and self.discard())
         return h
@@ -635,14 +636,16 @@ class RobustnessPanel:
             self._dirty = True
         self.tune_proc.send(("cancel",))
 
-    def accept(self) -> bool:
-        """Load the tuned weights into the sliders (only on the user's word)."""
+    def accept(self, client_id: int | None = None) -> bool:
+        """Load the tuned weights into the sliders (only on the user's word: client
+        ``client_id``'s, whose redesign it is)."""
         with self._lock:
             result, self.tune_result = self.tune_result, None
             self._dirty = True
         if result is None:
             return False
-        self._accept({k: v for k, v in result["weights"].items() if k != "controller"})
+        self._accept({k: v for k, v in result["weights"].items() if k != "controller"},
+                     client_id)
         with self._lock:
             self.accepted_note = (f"Accepted at {time.strftime('%H:%M:%S')}: the tuned "
                                   "weights are in the LQG sliders, and the LQG is redesigned "

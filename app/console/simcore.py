@@ -229,6 +229,8 @@ class SimCore:
         if isinstance(cmd, cm.TELEOP_COMMANDS):
             if self.teleop.apply(cmd, now) and isinstance(cmd, cm.ThesisStep):
                 self._start_from_rest(cmd.axis)
+        elif isinstance(cmd, cm.RequestDesign):
+            self.request_design(cmd.name, cmd.data, cmd.requested_at)
         elif isinstance(cmd, cm.SelectController):
             self._switch(cmd.name, self.bank.get(cmd.name))
         elif isinstance(cmd, cm.SwapDesign):

@@ -287,7 +287,7 @@ class Teleop:
             return True
         if isinstance(cmd, cm.DriveInput):
             return self._drive_input(cmd, now)
-        if not self._may_drive(cmd):
+        if not self.claim(cmd):
             return False
         if isinstance(cmd, cm.Hold):
             return self._heartbeat(now)
@@ -339,7 +339,7 @@ class Teleop:
         if cid != self.driver:
             if not (drive.moving or drive.hold):
                 return False  # an idle page is no request to drive, nor a disturbance
-            if not self._may_drive(cmd):
+            if not self.claim(cmd):
                 return False
         self.last_input = now
         self.input_pad = cmd.pad
@@ -508,13 +508,9 @@ class Teleop:
             self._say(f"{st.name} aborted{when}: {reason} (no figures)")
 
     def claim(self, cmd: cm.Command) -> bool:
-        """Whether ``cmd``'s client may change the run (``commands.DRIVER_ONLY``): the driver,
-        or any client while nobody drives (it becomes the driver); a watcher is told who
-        drives."""
-        return self._may_drive(cmd)
-
-    def _may_drive(self, cmd: cm.Command) -> bool:
-        """Claim the driver role if free; refuse clients that are not the driver."""
+        """Whether ``cmd``'s client may drive or change the run (``commands.DRIVER_ONLY``):
+        the console itself (no client), the driver, or any client while nobody drives (it
+        becomes the driver); a watcher is refused and told who drives."""
         cid = cmd.client_id
         if cid is None or self.driver == cid:
             return True

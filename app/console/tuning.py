@@ -149,8 +149,9 @@ def update_text(u) -> str:
 class DesignFiles:
     """The "Design files" folder: save the design in force, load one into the sliders.
 
-    ``in_force()`` gives (family, data) of the design in force; ``load(name, data)`` puts a
-    loaded design into the sliders (a redesign follows). A refusal is one line in the folder.
+    ``in_force()`` gives (family, data) of the design in force; ``load(name, data,
+    client_id)`` puts a loaded design into the sliders (that client's redesign follows). A
+    refusal is one line in the folder.
     """
 
     def __init__(self, gui, in_force, load):
@@ -189,7 +190,7 @@ class DesignFiles:
         except ValueError as err:
             self.line.content = f"not loaded: {html.escape(str(err))}"
             return
-        self._load(name, data)
+        self._load(name, data, e.client_id)
         self.line.content = f"loaded {html.escape(f.name)} ({name}): designing it"
 
 
