@@ -141,6 +141,15 @@ def test_a_design_file_round_trips_in_the_format_of_static_weights(name, params)
     (b'Q_x = [1,1,1,1,1,1,1,1]\nQ_u = [1,1,1,1,0]\nQ_I = [1,1,1,1,1]\nQ_w = [1,1,1,1,1,1,1,1]'
      b'\nQ_v = [1,1,1,1,1]\n', "Q_u must be positive definite"),
     (b'controller = "pid"\n[roll]\nP = 1.0\n', "missing"),
+    # the checks of a file on the command line (controllers.weights.check_data)
+    (THESIS_TOML.replace(b"Q_x = [", b"Q_x = [true, "), "Q_x: true is not a number"),
+    (THESIS_TOML.replace(b"Q_u = [", b"Q_u = [1e308, "), "Q_u: 1e+308 is beyond 1e+12"),
+    (b"controller = 5\n" + THESIS_TOML.split(b"\n", 2)[2], "controller = 5 must be"),
+    (b"[roll]\nP = true\n", "roll.P: true is not a number"),
+    (b'controller = "pid"\n' + THESIS_TOML.split(b"\n", 2)[2],
+     'controller = "pid" but the file holds LQG weights'),
+    (b'controller = "lqg-bot"\n' + THESIS_TOML.split(b"\n", 2)[2],
+     'controller = "lqg-bot" but the file holds LQG weights'),
 ])
 def test_a_bad_design_file_is_one_line_naming_the_file(content, why):
     with pytest.raises(ValueError) as e:

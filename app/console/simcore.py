@@ -23,6 +23,7 @@ from app.console.teleop import Teleop
 from app.snapshot import Snapshot
 from controllers import registry
 from controllers.closed_loop import ClosedLoop, frozen
+from controllers.weights import kind_of
 from rada_model.dynamics import equilibrium_state
 from rada_model.names import State
 from rada_model.parameters import Params
@@ -72,7 +73,7 @@ class SessionConfig:
         """The controller ``weights`` are for: ``lqg`` (weights) or ``pid`` (gains)."""
         if self.weights is None:
             return None
-        return "lqg" if "Q_x" in self.weights else "pid"
+        return kind_of(self.weights)
 
     def validate(self) -> SessionConfig:
         registry.info(self.controller, "console")

@@ -27,11 +27,13 @@ import numpy as np
 
 from app.console import commands as cm
 from controllers.pid import GAIN_KEYS, LOOPS, PIDGains
-from controllers.weights import WEIGHT_KEYS, LQGWeights, preset_data
+from controllers.weights import PID_LOOPS, WEIGHT_KEYS, LQGWeights, check_data, kind_of, preset_data
+from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES
 
 DEFAULT_THRESHOLD_PCT = 100.0
 """The success rate the Monte Carlo must reach by default: every robot."""
-SEND_LINES = 4.0
+SIZES = (len(LIN_STATE_NAMES), len(INPUT_NAMES), len(OUTPUT_NAMES))
+"""The design model's states, inputs and outputs: the sizes of the LQG weights."""
 
 
 # ---------------------------------------------------------------------------- files
@@ -42,7 +44,7 @@ def design_toml(name: str, data: dict | None) -> str:
         raise ValueError(f"no design file for {name}: lqg or pid")
     data = preset_data(name) if data is None else data
     if name == "lqg":
-        w = LQGWeights.from_mapping({k: data[k] for k in WEIGHT_KEYS}, 8, 5, 5)
+        w = LQGWeights.from_mapping({k: data[k] for k in WEIGHT_KEYS}, *SIZES)
         return "# LQG weights saved by the RADA console (eq. 6.16-6.20)\n" + w.to_toml("lqg")
     gains = PIDGains.from_mapping(data).as_mapping()
     lines = ["# PID gains saved by the RADA console (chapter 5)", 'controller = "pid"']
@@ -61,16 +63,23 @@ def read_design(filename: str, content: bytes) -> tuple[str, dict]:
         raise ValueError(f"{filename}: not a text file") from None
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{filename}: not valid TOML ({' '.join(str(e).split())})") from None
-    name = data.get("controller")
-    if name is None:
-        name = "lqg" if "Q_x" in data else "pid" if "roll" in data else None
-    if name not in ("lqg", "pid"):
+    try:  # the checks of a file given on the command line (argtypes.read_toml)
+        check_data(data)
+    except ValueError as e:
+        raise ValueError(f"{filename}: {e}") from None
+    named = data.get("controller")
+    if not any(k in data for k in (*WEIGHT_KEYS, *PID_LOOPS)):
         raise ValueError(f"{filename}: neither LQG weights (Q_x, ...) nor PID gains "
                          "([roll], ...)")
+    name = kind_of(data)
+    if named is not None and named != name:
+        held = "LQG weights (Q_x, ...)" if name == "lqg" else "PID gains ([roll], ...)"
+        raise ValueError(f"{filename}: controller = \"{named}\" but the file holds {held}: "
+                         "a design file is lqg weights or pid gains")
     try:
         if name == "lqg":
             body = {k: v for k, v in data.items() if k != "controller"}
-            w = LQGWeights.from_mapping(body, 8, 5, 5)
+            w = LQGWeights.from_mapping(body, *SIZES)
             out = {k: [float(x) for x in v] for k, v in w.diagonals().items()}
             if any((getattr(w, k) != np.diag(out[k])).any()
                    for k in WEIGHT_KEYS):
