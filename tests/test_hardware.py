@@ -158,14 +158,15 @@ def test_without_a_key_a_real_robot_is_refused_unless_the_user_says_so(params, f
         if refused:
             assert snap.refused == core.refused and "--unauthenticated" in snap.refused
             assert "--key-file" in snap.refused and "refused" in core.message
-            time.sleep(0.05)  # nothing more is coming
+            assert core.sender.sent == 1  # the console's own count: nothing more went out
             assert robot.commands_seen() == 1 and robot.commands.stats.received == 1
         else:
             assert snap.refused == ""
             wait(lambda: robot.commands_seen() == 31, "the console's commands did not arrive")
         core.close()  # a refused console does not even send the closing command
-        time.sleep(0.02)
-        assert robot.commands.stats.received == (1 if refused else 32)
+        assert core.sender.sent == (1 if refused else 32)
+        wait(lambda: robot.commands.stats.received == core.sender.sent,
+             "the console's last commands did not arrive")
     finally:
         core.close()
         robot.close()
@@ -215,9 +216,45 @@ def test_simulation_only_controls_are_refused_with_the_robot(rig):
                 cm.Pause(1, True), cm.RequireDeadman(1, False), cm.SetRate(1, 2.0)):
         core.apply(cmd, clock.now)
         assert "real robot" in core.message, cmd
-    assert core.teleop.deadman_required
-    core.request_design("lqg", {})
-    assert "not available with the real robot" in core.message
+    assert core.teleop.deadman_required and core.designer is None
+
+
+def test_a_redesign_does_not_hold_up_the_commands_behind_it(rig, monkeypatch):
+    """The candidates' designer linearizes the model on its own thread: the driver's redesign,
+    asked while it drives, is queued at once and the release behind it stops the robot within
+    the deadman's bound while the model is still being linearized; the candidate comes once it
+    is."""
+    import app.console.designer as designer
+    core, robot, clock = rig
+    linearizing, go = threading.Event(), threading.Event()
+    real = designer.linearize
+
+    def held_linearize(params):
+        linearizing.set()
+        assert go.wait(60.0), "the test never let the linearization finish"
+        return real(params)
+
+    monkeypatch.setattr(designer, "linearize", held_linearize)
+    posted = []
+    core.post = posted.append
+    try:
+        period(core, robot, clock, [cm.SetReference(1, "x", 0.3)])
+        for k in range(40):
+            c = period(core, robot, clock, [cm.Hold(1)] if k % 5 == 0 else [])
+        assert c.xdot_ref == pytest.approx(0.3)
+        c = period(core, robot, clock, [cm.RequestDesign(1, "lqg", None, 1.0),
+                                        cm.HoldReleased(1)])
+        assert not core.teleop.held and core.teleop.gate == "deadman released"
+        wait(linearizing.is_set, "the designer did not start linearizing")
+        t0 = clock.now
+        while c.xdot_ref != 0.0:
+            c = period(core, robot, clock)
+            assert clock.now - t0 < 1.0
+        assert clock.now - t0 <= 0.3 and not core.designer.ready and posted == []
+    finally:
+        go.set()
+    wait(lambda: posted, "no candidate came from the designer", timeout=60.0)
+    assert isinstance(posted[0], cm.SwapDesign) and posted[0].name == "lqg"
 
 
 def test_the_step_test_waits_for_the_robot_to_settle_and_needs_the_deadman(rig):
@@ -539,7 +576,7 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
         (artifacts / "deadman-hardware.txt").write_text(
             f"largest heartbeat gap {gap * 1e3:.0f} ms, pointer up to the robot's reference at "
             f"zero {(zero - released) * 1e3:.0f} ms, with 10 other clients"
-            + (f"; a first hold stopped by stale telemetry: {retried}" if retried else "")
+            + (f"; a first hold stopped by stale telemetry: {before}" if before else "")
             + "\n")
     finally:
         console.close()
