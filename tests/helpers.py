@@ -1,11 +1,12 @@
-"""What the tests share for waiting, ports and retries.
+"""What the tests share for waiting, ports, retries and design files.
 
 * :func:`wait_until`: poll a predicate until it holds, or fail the test saying what was awaited
   and the last value seen;
 * :func:`free_port`: a port nothing listens on now (TCP or UDP);
 * :func:`retried`: a test that tries a timing-sensitive step again says so, as a
   :class:`Retry` warning that pytest's report shows and ``tests/conftest.py`` counts: a retry is
-  a flake made visible, never hidden.
+  a flake made visible, never hidden;
+* :func:`toml_of`: an LQG weights file's text (as ``--weights`` and "Load design" read it).
 """
 
 from __future__ import annotations
@@ -69,3 +70,9 @@ def retried(attempt: int, of: int, reason: str) -> None:
     """Say that a test tries again: attempt ``attempt`` (1 for the first retry) of ``of`` more,
     because of ``reason``. Shown in pytest's warnings summary and counted at the end."""
     warnings.warn(Retry(f"retry {attempt} of {of}: {reason}"), stacklevel=2)
+
+
+def toml_of(data: dict) -> str:
+    """The text of an LQG weights file holding ``data`` (key: list of diagonal entries)."""
+    return 'controller = "lqg"\n' + "".join(
+        f"{k} = [{', '.join(repr(x) for x in v)}]\n" for k, v in data.items())

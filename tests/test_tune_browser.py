@@ -17,16 +17,12 @@ from app.console.process import SessionSpec
 from app.console.server import start_console
 from controllers.onboard import id_hex
 from controllers.weights import preset_data
+from tests.helpers import toml_of
 from tests.test_hardware import free_udp_port, start_emulator
 
 pytestmark = pytest.mark.browser
 
 THESIS = {k: [float(x) for x in v] for k, v in preset_data("lqg").items() if k != "controller"}
-
-
-def toml_of(data: dict) -> str:
-    return 'controller = "lqg"\n' + "".join(
-        f"{k} = [{', '.join(repr(x) for x in v)}]\n" for k, v in data.items())
 
 
 def unstarve(pid: int) -> None:
