@@ -8,25 +8,28 @@ from __future__ import annotations
 
 import pytest
 
-from app.console import commands as cm
 from app.console.scripted import REFUSED, ScriptedRun
 from controllers.onboard import blob_for, update_id
 from controllers.weights import preset_data
 from tests.clirun import rada
+from tests.helpers import toml_of
 from tests.test_hardware import free_udp_port, start_emulator
 from tests.test_hardware_update import Rig
 
 THESIS = {k: [float(x) for x in v] for k, v in preset_data("lqg").items() if k != "controller"}
 
 
-def toml_of(data: dict) -> str:
-    return 'controller = "lqg"\n' + "".join(
-        f"{k} = [{', '.join(repr(x) for x in v)}]\n" for k, v in data.items())
-
-
-def tick(r: Rig, run: ScriptedRun, n: int):
+def tick(r: Rig, run: ScriptedRun, n: int, log: list | None = None):
+    """``n`` periods of the rig, the run's commands applied in the period after their submit;
+    ``log`` gets (command, the core's update state then) of every submit."""
     out: list = []
-    run.submit = out.append
+
+    def submit(cmd):
+        out.append(cmd)
+        if log is not None:
+            log.append((type(cmd).__name__, r.core.update and r.core.update.state))
+
+    run.submit = submit
     for _ in range(n):
         cmds, out[:] = list(out), []
         r.period(cmds)
@@ -42,11 +45,14 @@ def test_the_script_waits_until_the_controller_is_in_force(params):
         r.run(5)
         blob = blob_for("pid", params)
         run = ScriptedRun(r.core, "step-x", None, r.clock.now, blob, "pid.toml")
-        left = tick(r, run, 12)
+        log: list = []
+        tick(r, run, 12, log)
         assert run.outcome is None and run.update_took_s == pytest.approx(0.01, abs=1e-9)
         assert r.core.real.controller_id == update_id(blob)
-        # the scenario was requested only after the robot reported the controller in force
-        assert left == [cm.RunScenario(None, "step-x")] or run.requested_at is not None
+        # the scenario was requested once, and only after the robot reported the controller in
+        # force
+        assert log == [("SendController", None), ("RunScenario", "in force")]
+        assert run.requested_at is not None
     finally:
         r.close()
 
@@ -65,6 +71,24 @@ def test_a_controller_the_robot_refuses_ends_the_run_with_its_reason(params):
         assert run.outcome == REFUSED and run.exit_code == 2
         assert "the robot refused controller p" in run.reason and "fallen" in run.reason
         assert run.requested_at is None  # the script never started
+    finally:
+        r.close()
+
+
+def test_a_controller_the_console_refuses_to_send_ends_the_run_at_once(params):
+    """A blob the robot would refuse never leaves the console (no sender is made): the run ends
+    at the next check with the console's reason, not by waiting for an answer."""
+    r = Rig(params)
+    try:
+        r.core.scripted = True
+        r.run(5)
+        blob = bytearray(blob_for("pid", params))
+        blob[-1] ^= 0xFF  # its checksum no longer matches
+        run = ScriptedRun(r.core, "step-x", None, r.clock.now, bytes(blob), "bad.toml")
+        tick(r, run, 3)
+        assert r.core.update is None and run.outcome == REFUSED and run.exit_code == 2
+        assert run.reason.startswith("controller not sent, the robot would refuse it: ")
+        assert "\n" not in run.reason and run.requested_at is None
     finally:
         r.close()
 

@@ -143,7 +143,10 @@ class ScriptedRun:
             self.update_sent = True
             return False
         u = core.update
-        if u is None or u.state == "pending":
+        if u is None:  # the command was applied in the period since its submit, and the
+            # core sent nothing: it refused the controller itself (its message says why)
+            return self.finish(REFUSED, core.message or f"controller {self.label} not sent")
+        if u.state == "pending":
             return False
         if u.state == "in force":
             self.update_took_s = u.finished_at - u.started_at if u.finished_at else 0.0
