@@ -27,6 +27,7 @@ from app.link.protocol import Flag, PacketType, Telemetry
 from app.link.sockets import CommandReceiver, CommandSender, TelemetryReceiver, TelemetrySender
 from app.snapshot import Health
 from controllers.mixing import Mixing
+from controllers.onboard import blob_for, update_id
 from rada_model.names import Output
 from tests.helpers import free_udp_port, retried, wait_until
 
@@ -61,12 +62,12 @@ class ScriptedRobot:
         self.t = 0.0
 
     def send(self, controller="lqg", y=(0.0,) * 5, refs=(0.0,) * 5, flags=Flag.ARMED,
-             accepted=True):
+             accepted=True, **fields):
         self.t += DT
         before = self.core.receiver.stats
         self.sender.send(Telemetry(y=y, positions=[0.0, 0.0], U=np.zeros(5), motors=np.zeros(8),
                                    refs=refs, batteries=[14.8, 7.4], controller=controller,
-                                   flags=flags, timestamp=self.t))
+                                   flags=flags, timestamp=self.t, **fields))
         if accepted:
             wait(lambda: self.core.receiver.stats.accepted > before.accepted,
                  "telemetry did not arrive")
@@ -179,6 +180,14 @@ def test_the_yaw_sent_is_clamped_to_pi(rig):
     core.teleop.target[2] = 3.6
     c = period(core, robot, clock)
     assert c.psi_ref == pytest.approx(np.pi) and "clamped" in core.message
+    core.say("another line")  # the clamp, still on, is not said again every period...
+    assert period(core, robot, clock).psi_ref == pytest.approx(np.pi)
+    assert core.message == "another line"
+    core.teleop.value[2] = core.teleop.target[2] = 3.0
+    assert period(core, robot, clock).psi_ref == pytest.approx(3.0)
+    core.teleop.value[2] = core.teleop.target[2] = -3.6  # ...but each time it begins
+    assert period(core, robot, clock).psi_ref == pytest.approx(-np.pi)
+    assert core.message == "yaw reference -3.600 rad clamped to -3.142 rad (+-pi)"
 
 
 def test_stale_telemetry_disables_teleop_until_packets_return(rig):
@@ -207,6 +216,31 @@ def test_the_shadow_runs_the_robots_controller_and_restarts_when_it_changes(rig)
     period(core, robot, clock, controller="lqg-split")
     assert core.controller_name == "lqg-split" and "switched to lqg-split" in core.message
     assert core.shadow.controller.name == "lqg-split"
+
+
+def test_a_swap_with_no_shadow_period_to_put_it_on_uses_the_references_in_force(rig, params):
+    """A packet reporting a new controller at its own robot time, which the shadow already ran
+    (no period of it left): the shadow swaps with the references of its latest period, still in
+    force in it, not the packet's new ones; a swap on one of its periods uses that period's."""
+    core, robot, clock = rig
+    for _ in range(4):
+        period(core, robot, clock, controller="pid", refs=(0.0, 0.0, 0.0, 0.1, 0.0))
+    blob = blob_for("pid", params)
+    uid = update_id(blob)
+    core.blobs[uid] = blob  # as if this console had sent it
+    swapped = []
+    real = core.shadow.swap
+    core.shadow.swap = lambda ctrl, refs: (swapped.append(tuple(refs)), real(ctrl, refs))
+    robot.t -= DT  # the next packet repeats the latest one's robot time
+    period(core, robot, clock, controller="pid", refs=(0.0, 0.0, 0.0, 0.3, 0.0),
+           controller_id=uid, swap_time=robot.t + DT)
+    assert swapped == [(0.0, 0.0, 0.0, 0.1, 0.0)] and core.shadow_swaps[-1][1] == uid
+    period(core, robot, clock, controller="pid", refs=(0.0, 0.0, 0.0, 0.4, 0.0),
+           controller_id=1, swap_time=robot.t + DT)  # unknown here: the shadow keeps its own
+    core.blobs[2] = blob
+    period(core, robot, clock, controller="pid", refs=(0.0, 0.0, 0.0, 0.5, 0.0),
+           controller_id=2, swap_time=robot.t + DT)
+    assert swapped[1:] == [(0.0, 0.0, 0.0, 0.5, 0.0)]
 
 
 def test_simulation_only_controls_are_refused_with_the_robot(rig):

@@ -70,7 +70,7 @@ from controllers.onboard import (
     decode_blob,
     encode_blob,
     id_hex,
-    runtime_controller,
+    load_blob,
     update_id,
 )
 from controllers.steptest import StepScript
@@ -179,6 +179,9 @@ class HardwareCore:
         self.shadow_swaps: list[tuple[float, int]] = []
         """(robot time of the shadow's period, id) of every swap the shadow made."""
         self._update_state = ""
+        self._yaw_clamped = False  # the yaw reference sent was clamped last period
+        self._shadow_refs = np.zeros(5)
+        """The references of the shadow's latest period (in force in it until its next)."""
         self.designer = None
         """The designer of candidate designs (:meth:`start_designer`: at the session's start,
         or by the first :meth:`request_design`)."""
@@ -421,7 +424,7 @@ class HardwareCore:
             return (registry.build(name, self.params, role="shadow")
                     if name in registry.names("shadow") else None)
         blob = self.blobs.get(controller_id)
-        return runtime_controller(decode_blob(blob)) if blob is not None else None
+        return load_blob(blob) if blob is not None else None
 
     def _run_scenario(self, name: str) -> None:
         from controllers.scripts import scenario_script
@@ -457,8 +460,9 @@ class HardwareCore:
             return  # commands stopped: the robot's deadman takes over
         psi = float(refs[Output.PSI])
         clamped = min(max(psi, -YAW_REF_LIMIT), YAW_REF_LIMIT)
-        if clamped != psi:
+        if clamped != psi and not self._yaw_clamped:  # said once while it lasts
             self.say(f"yaw reference {psi:.3f} rad clamped to {clamped:.3f} rad (+-pi)")
+        self._yaw_clamped = clamped != psi
         try:  # gated: zero velocity, heading held (never stop=1, which zeroes the yaw too)
             self.sender.send(clamped, refs[Output.XDOT], refs[Output.YDOT])
         except ValueError as e:
@@ -479,20 +483,22 @@ class HardwareCore:
         if ctrl is None:  # an update this console did not send: its family's design
             ctrl = registry.build(self.controller_name, self.params, role="shadow")
         self.shadow = ClosedLoop(ctrl, Simulator(true, self.sim_config, camera, state0=state0))
+        self._shadow_refs = pkt.refs  # what its first period runs with
         self._activation = (pkt.controller_id, pkt.swap_time)
         self._log_design("shadow", pkt.controller_id, pkt.controller, pkt.timestamp)
         self.say(why)
 
-    def _swap_shadow(self, pkt: Telemetry, robot_time: float) -> None:
+    def _swap_shadow(self, pkt: Telemetry, robot_time: float, refs) -> None:
         """The robot reports another controller in force: the shadow takes it, bumpless as the
-        robot does, before its period at ``robot_time``."""
+        robot does, before its period at ``robot_time``, with ``refs``, the references in force
+        in the shadow at that period (as the robot swaps with its own)."""
         self._activation = (pkt.controller_id, pkt.swap_time)
         ctrl = self._shadow_controller(pkt.controller_id, pkt.controller)
         if ctrl is None:
             self.say(f"the robot runs controller {id_hex(pkt.controller_id)}, which this console "
                      f"did not send: the shadow keeps its own")
             return
-        self.shadow.swap(ctrl, pkt.refs)
+        self.shadow.swap(ctrl, refs)
         if pkt.controller in registry.names("shadow"):
             self.controller_name = pkt.controller
         self.shadow_swaps.append((robot_time, pkt.controller_id))
@@ -566,11 +572,13 @@ class HardwareCore:
         for i in range(n):
             robot_time = pkt.timestamp - (n - 1 - i) * self.dt  # this shadow period's
             if swap_at is not None and robot_time >= swap_at - self.dt / 2:
-                self._swap_shadow(pkt, robot_time)
+                self._swap_shadow(pkt, robot_time, pkt.refs)  # this period's
                 swap_at = None
             shadow = self.shadow.step(pkt.refs, pkt.batteries)
-        if swap_at is not None:  # (no period of the shadow to put it on: swap now)
-            self._swap_shadow(pkt, pkt.timestamp)
+            self._shadow_refs = pkt.refs
+        if swap_at is not None:  # (no period of the shadow to put it on: swap now, with the
+            # references of its last period, still in force: not this packet's if it ran none)
+            self._swap_shadow(pkt, pkt.timestamp, self._shadow_refs)
         y = pkt.y
         self._speeds.append((y[Output.XDOT], y[Output.YDOT]))
         speed = np.abs(np.mean(self._speeds, axis=0))
