@@ -274,29 +274,26 @@ class SendPanel:
 
 
 # ---------------------------------------------------------------------------- headless
-GATE_ROBOTS = 200
-"""The command line's gate: this many robots of the uncertainty file, every one must hold."""
-
-
-def monte_carlo_gate(params, name: str, data: dict | None, robots: int = GATE_ROBOTS,
+def monte_carlo_gate(params, name: str, data: dict | None, robots: int | None = None,
                      uncertainty=None) -> tuple[bool, str]:
     """The Robustness folder's Monte Carlo for the command line (``rada hardware --weights``):
     design ``name`` with ``data`` flown through the step test of both axes on ``robots`` robots
-    of the uncertainty file (the folder's robots: seed 0, its integrator); (every one held, one
-    line saying so)."""
-    from app.console.robustness import MC_SEED
+    (default: the folder's, ``MC_ROBOTS``) of the uncertainty file, as the folder flies them
+    (``robustness.mc_spec``, ``monte_carlo``, ``mc_summary``: its robots of seed ``MC_SEED``,
+    its integrator); (every one held, one line saying so)."""
+    from app.console.robustness import MC_ROBOTS, MC_SEED, mc_spec, mc_summary, monte_carlo
     from controllers import registry
-    from controllers.montecarlo import SweepSpec, measure, simulate_robots
     from controllers.uncertainty import Uncertainty
-    from rada_model.simulator import SimConfig
     unc = uncertainty if uncertainty is not None else Uncertainty.load(None, params)
-    spec = SweepSpec(unc, config=SimConfig(integrator="ssprk43", substeps=1))
+    n = MC_ROBOTS if robots is None else int(robots)
+    spec = mc_spec(unc)
     ctrl = registry.build(name, params, data, role="scenario")
-    rows = measure(spec, simulate_robots(
-        spec, [unc.robot(params, MC_SEED, k) for k in range(int(robots))], ctrl))
-    held = sum(not r["fallen"] for r in rows)
-    if held < len(rows):
-        return False, (f"the Monte Carlo gate refused the design: {held} of {len(rows)} robots "
+    rows = [r for part in monte_carlo(spec, [unc.robot(params, MC_SEED, k) for k in range(n)],
+                                      ctrl) for r in part]
+    summary = mc_summary(rows, n, 0.0, spec.axes)
+    held = round(summary["success_rate"] * n) if n else 0
+    if held < n:
+        return False, (f"the Monte Carlo gate refused the design: {held} of {n} robots "
                        f"of the uncertainty file held the step test (every one must; --no-gate "
                        f"sends it anyway)")
-    return True, f"the Monte Carlo gate passed: all {len(rows)} robots held the step test"
+    return True, f"the Monte Carlo gate passed: all {n} robots held the step test"
