@@ -8,17 +8,13 @@ import re
 import time
 
 from bench import browser as _bench_browser
-from bench.browser import (  # noqa: F401 - the tests use them through this module
+from bench.browser import (  # noqa: F401 - CHROMIUM, launch and the pids: the tests use them here
     CHROMIUM,
-    CHROMIUM_ARGS,
-    PAGE_CANVAS_SCALE,
-    PAGE_FRAME_RATE,
     chromium_pids,
     frame_rate_cap,
     launch,
     no_raised_priority,
     renice_browsers,
-    wait_connected,
     wait_loaded,
 )
 from tests import helpers

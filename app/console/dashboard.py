@@ -453,7 +453,8 @@ class Dashboard:
         # "Robustness": a Monte Carlo after each redesign and the Tune action, each in a child
         # process of its own (app/console/robustness.py)
         from app.console.robustness import RobustnessPanel
-        self.robust = RobustnessPanel(gui, self.params, self._accept_weights, self.weights_now)
+        self.robust = RobustnessPanel(gui, self.params, self._accept_weights, self.weights_now,
+                                      hardware=self.hardware)
         info = (self._first.design_info or {}).get(self._first.controller, {})
         self._seen_rev = {k: v.get("rev", 0) for k, v in (self._first.design_info or {}).items()}
         # designs as files, both modes; with the robot, its candidates go through the gate
@@ -941,21 +942,23 @@ class Dashboard:
             if handle is not None and value != "" and handle.value != value:
                 handle.value = value
 
-    def _tuning_readouts(self, snap, info, errs) -> None:
-        lqg_box, pid_box = (fixed_box(DESIGN_LINES, _design_html(n, info, errs))
-                            for n in ("lqg", "pid"))
-        if self.lqg_info.content != lqg_box:
-            self.lqg_info.content = lqg_box
-        if self.pid_info.content != pid_box:
-            self.pid_info.content = pid_box
+    def _design_readouts(self, info, errs, empty: str = "", designs: bool = True) -> None:
+        """The LQG and PID folders' boxes and values (``empty``: a box with no design yet;
+        ``designs``: each design's text under its values)."""
+        boxes = {n: fixed_box(DESIGN_LINES, _design_html(n, info, errs) or empty)
+                 for n in ("lqg", "pid")}
         with self._lock:
-            lqg_values, pid_values = _values_text(self.weights), _gains_text(self.gains)
-        lqg_values += "\n\n" + _design_text("lqg", info, errs)
-        pid_values += "\n\n" + _design_text("pid", info, errs)
-        if self.lqg_values.content != lqg_values:
-            self.lqg_values.content = lqg_values
-        if self.pid_values.content != pid_values:
-            self.pid_values.content = pid_values
+            values = {"lqg": _values_text(self.weights), "pid": _gains_text(self.gains)}
+        for n, box, md in (("lqg", self.lqg_info, self.lqg_values),
+                           ("pid", self.pid_info, self.pid_values)):
+            text = values[n] + ("\n\n" + _design_text(n, info, errs) if designs else "")
+            if box.content != boxes[n]:
+                box.content = boxes[n]
+            if md.content != text:
+                md.content = text
+
+    def _tuning_readouts(self, snap, info, errs) -> None:
+        self._design_readouts(info, errs)
         running = info.get(snap.controller, {})
         self.robust.in_force(snap.controller, running.get("data"))
         if self._analysis_of is None or self._analysis_of not in info:
@@ -967,21 +970,11 @@ class Dashboard:
     def _hardware_readouts(self, snap, info, errs) -> None:
         """The tuning folders with the robot: the candidates' readouts, their margins, the
         Monte Carlo and the gate (nothing of it reaches the robot but "Send to robot")."""
-        boxes = {n: fixed_box(DESIGN_LINES, _design_html(n, info, errs) or
-                              "the robot's design in force: change a weight or gain to make "
-                              "a design to send") for n in ("lqg", "pid")}
-        for n, handle in (("lqg", self.lqg_info), ("pid", self.pid_info)):
-            if handle.content != boxes[n]:
-                handle.content = boxes[n]
-        with self._lock:
-            lqg_values, pid_values = _values_text(self.weights), _gains_text(self.gains)
-        if self.lqg_values.content != lqg_values:
-            self.lqg_values.content = lqg_values
-        if self.pid_values.content != pid_values:
-            self.pid_values.content = pid_values
+        self._design_readouts(info, errs, "the robot's design in force: change a weight or "
+                                          "gain to make a design to send", designs=False)
         name = self._analysis_of if self._analysis_of in info else None
         if name is not None:
-            self._show_analysis(name, info.get(name, {}), "the robot's own")
+            self._show_analysis(name, info.get(name, {}), None)
         self.robust.update()
         self.send_panel.update(snap)
 
@@ -1021,7 +1014,7 @@ class Dashboard:
             data = {n: dict(g) for n, g in self.gains.items()}
         self.session.request_design("pid", data, client_id=client_id)
 
-    def _show_analysis(self, name: str, info: dict, running: str) -> None:
+    def _show_analysis(self, name: str, info: dict, running: str | None) -> None:
         a = info.get("analysis")
         key = (name, info.get("rev"), a is None, running)
         if key == self._shown_analysis:
@@ -1172,9 +1165,12 @@ def margin_words(row: dict, Ts: float) -> str:
                                       f"({readable(row['delay_samples'], 2)} camera samples)"))
 
 
-def margins_text(name: str, a: dict | None, running: str) -> str:
-    """The Margins folder's table in markdown (narrow: the panel's width)."""
-    which = f"**{name}**" + (" (running)" if name == running else
+def margins_text(name: str, a: dict | None, running: str | None) -> str:
+    """The Margins folder's table in markdown (narrow: the panel's width) of design ``name``;
+    ``running``: the controller running in simulation (``None``: with the robot, where
+    ``name`` is the design to send)."""
+    which = f"**{name}**" + (" (the design to send; the robot runs its design in force)"
+                             if running is None else " (running)" if name == running else
                              f" (just redesigned; **{running}** runs)")
     if a is None:
         return f"{which}: computing the margins..."

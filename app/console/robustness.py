@@ -419,8 +419,11 @@ class RobustnessPanel:
     """
 
     def __init__(self, gui, params, accept: Callable[[dict, int | None], None],
-                 current_weights: Callable[[], dict], spawn: bool = True):
+                 current_weights: Callable[[], dict], spawn: bool = True,
+                 hardware: bool = False):
         self.params = params
+        self._target = "the design to send" if hardware else "the design in force"
+        """What "Run Monte Carlo" flies: with the robot the candidate, else the running one."""
         self._accept = accept
         self._current = current_weights
         self._lock = threading.Lock()
@@ -476,10 +479,12 @@ class RobustnessPanel:
                                            initial_value=metric_title("reject_accel_s"))
             h["metric"].on_update(lambda e: self._touch())
             h["run"] = gui.add_button("Run Monte Carlo",
-                                      hint="the controller running now, with its design in "
-                                           "force")
+                                      hint=("the design to send: the last one made in the "
+                                            "folders" if self._target == "the design to send"
+                                            else "the controller running now, with its design "
+                                                 "in force"))
             h["run"].on_click(lambda e: e.client and self.request(*self._in_force,
-                                                                  what="the design in force"))
+                                                                  what=self._target))
             h["summary"] = gui.add_markdown("Monte Carlo: starting...")
             empty = np.zeros(2)
             scales = {"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=True)}
@@ -525,7 +530,8 @@ class RobustnessPanel:
         return None
 
     def in_force(self, controller: str, data: dict | None) -> None:
-        """The running controller and its design in force ("Run Monte Carlo" flies it)."""
+        """What "Run Monte Carlo" flies: the running controller and its design in force (with
+        the robot: the design to send)."""
         self._in_force = (controller, data)
 
     def request(self, controller: str, data: dict | None, robots: int | None = None,

@@ -212,7 +212,6 @@ class SendPanel:
     def __init__(self, gui, session, gate):
         self.session, self._gate = session, gate
         self.candidate: tuple[str, int] | None = None
-        self.ok = False
         with gui.add_folder("Send to robot"):
             gui.add_markdown("*A design from the LQG or PID folder, once the nominal closed "
                              "loop is stable and its Monte Carlo reaches the rate below; "
@@ -263,7 +262,6 @@ class SendPanel:
     def update(self, snap) -> None:
         """The gate and the update's line (the GUI thread)."""
         ok, text = self._gate()
-        self.ok = ok
         if self.gate_md.content != text:
             self.gate_md.content = text
         if self.send.disabled == ok:
