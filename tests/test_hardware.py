@@ -393,7 +393,8 @@ def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path
     assert sent >= accepted  # the emulator ran longer than the console listened
     commands = int(re.search(r"(\d+) commands accepted", emu_out).group(1))
     assert commands > 300  # the console sent its heartbeat at 100 Hz
-    # The console records without a footer (app.record.writer, "Memory and the footer").
+    # The console records without a footer (app.record.writer's docstring; app.record.finish
+    # may not have given it one yet).
     v = subprocess.run([RERUN, "rrd", "verify", "--check-footers", "false", str(rrd)],
                        capture_output=True, text=True, timeout=60)
     assert v.returncode == 0, v.stderr

@@ -182,8 +182,8 @@ def test_the_run_logic_by_ticks():
 
 def test_a_script_teleop_stopped_ends_the_run_instead_of_waiting_for_ever():
     """Teleop's safety stops (a stale link's above all) end the script: the run is then over
-    with the reason (it used to wait for a script that would never finish); a script that
-    never starts ends it after SCRIPT_START_S."""
+    with the reason, not waiting for a script that will never finish; a script that never
+    starts ends it after SCRIPT_START_S."""
     core, sent = StubCore(), []
     run = ScriptedRun(core, "step-x", sent.append, start=0.0)
     core.real, core.robot_simulated = _packet(SIM), True

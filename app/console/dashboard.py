@@ -17,7 +17,8 @@ them (``app.numfmt``).
 
 GUI labels are a contract (tests and users rely on them): folders "Run", "Controller",
 "Teleop", "Keyboard and gamepad", "LQG weights", "PID gains", "Margins", "Robustness"
-(``app.console.robustness``), "Disturbances", "Plots", "Step test"; see ``build_gui``.
+(``app.console.robustness``), "Design files", "Send to robot" (with the robot;
+``app.console.tuning``), "Disturbances" (simulation), "Plots", "Step test"; see ``build_gui``.
 """
 
 from __future__ import annotations
@@ -175,13 +176,27 @@ FOLDER_HELP = {
     "Plots": "The last seconds of the run; choose the window, freeze to read them.",
     "Step test": "The thesis's step test: 0 -> 0.35 -> 0 m/s over 20 s, and its figures.",
 }
+FOLDER_HELP_HARDWARE = {
+    "Run": "The session with the robot: reset the shadow simulation beside it; the box says "
+           "what the robot runs and how the link is.",
+    "Controller": "The controller the robot reports in force (the shadow runs the same).",
+    "LQG weights": "The LQG's weights (eq. 6.16-6.20): every change designs a candidate to send "
+                   "(nothing reaches the robot but Send to robot).",
+    "PID gains": "The PID loops' gains (chapter 5): every change designs a candidate to send "
+                 "(nothing reaches the robot but Send to robot).",
+    "Margins": "The margins of the design to send: each plant input's loop broken, the others "
+               "closed; the poles as damping and natural frequency.",
+}
+"""Where a folder is for something else with the robot (``FOLDER_HELP`` elsewhere)."""
 
 
-def help_line(gui, folder: str):
-    """The folder's one line of help, small and dimmed above its controls."""
+def help_line(gui, folder: str, hardware: bool = False):
+    """The folder's one line of help (with the robot: its own where it differs), small and
+    dimmed above its controls."""
+    text = (FOLDER_HELP_HARDWARE if hardware else {}).get(folder, FOLDER_HELP[folder])
     return gui.add_html('<div style="font-size:0.78em;line-height:1.35em;font-style:italic;'
                         'color:var(--mantine-color-dimmed);padding:0 0.9em 0.45em 0.9em">'
-                        f"{html.escape(FOLDER_HELP[folder])}</div>")
+                        f"{html.escape(text)}</div>")
 
 
 def fixed_box(lines: float, content: str = "") -> str:
@@ -339,9 +354,10 @@ class Dashboard:
     def build_gui(self) -> None:
         gui = self.server.gui
         sub = self.session.submit
-        hw = self.hardware  # with the real robot nothing of the simulation's tuning is offered
+        hw = self.hardware  # with the robot: no pause, rate, plant or disturbances; the tuning
+        # folders make designs to send
         with gui.add_folder("Run"):
-            help_line(gui, "Run")
+            help_line(gui, "Run", self.hardware)
             self.pause = gui.add_button("Pause", icon=None, visible=not hw)
             self.pause.on_click(self._on_pause)
             gui.add_button("Reset shadow" if hw else "Reset",
@@ -373,7 +389,7 @@ class Dashboard:
             self.status_lines = STATUS_LINES_HARDWARE if hw else STATUS_LINES
             self.status = gui.add_html(fixed_box(self.status_lines, "starting..."))
         with gui.add_folder("Controller"):
-            help_line(gui, "Controller")
+            help_line(gui, "Controller", self.hardware)
             role = "shadow" if hw else "console"
             labels = [registry.info(n).label for n in registry.names(role)]
             initial = registry.info(self._first.controller).label
@@ -420,7 +436,7 @@ class Dashboard:
 
     def _tuning_folders(self, gui) -> None:
         with gui.add_folder("LQG weights", expand_by_default=False):
-            help_line(gui, "LQG weights")
+            help_line(gui, "LQG weights", self.hardware)
             self.lqg_info = gui.add_html(fixed_box(DESIGN_LINES))
             self.weight_sliders: dict[tuple[str, int], WeightSlider] = {}
             for key in WEIGHT_KEYS:
@@ -437,7 +453,7 @@ class Dashboard:
             self.lqg_values = gui.add_markdown(_values_text(self.weights))
             gui.add_button("Reset to thesis weights").on_click(self._reset_weights)
         with gui.add_folder("PID gains", expand_by_default=False):
-            help_line(gui, "PID gains")
+            help_line(gui, "PID gains", self.hardware)
             self.pid_info = gui.add_html(fixed_box(DESIGN_LINES))
             self.gain_sliders: dict[tuple[str, str], WeightSlider] = {}
             for loop in LOOPS:
@@ -477,7 +493,7 @@ class Dashboard:
     def _margins_folder(self, gui) -> None:
         from viser import uplot
         with gui.add_folder("Margins", expand_by_default=False):
-            help_line(gui, "Margins")
+            help_line(gui, "Margins", self.hardware)
             self.margins_md = gui.add_markdown("")
             empty = np.array([1e-3, 50.0])
             scales = {"x": uplot.Scale(time=False, auto=True, distr=3, log=10),

@@ -14,8 +14,9 @@ Safety, where the robot is real:
   heartbeat timeout zeroes them);
 * stale telemetry (no packet for 100 ms) is shown and disables teleop until packets return:
   zero-velocity commands (heading held) are sent meanwhile;
-* nothing of the simulation's tuning (weights, gains, pushes, noise) reaches the robot: those
-  commands are refused, saying so;
+* nothing of the simulation's own controls (switching, pause, rate, pushes, noise, the plant)
+  reaches the robot: those commands (``commands.SIMULATION_ONLY``) are refused, saying so;
+  weights and gains make candidate designs, which reach it only by "Send to robot" (below);
 * a scripted run (``rada hardware --scenario``, :class:`app.console.commands.RunScenario`, only
   with ``scripted``) goes ahead without the deadman only while every packet reports
   :attr:`app.link.protocol.Flag.SIMULATED` (the emulator); with a real robot it is gated by the

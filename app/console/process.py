@@ -171,7 +171,7 @@ def build_session(spec: SessionSpec):
     if spec.record:
         from app.record.writer import open_recorder
         # No footer: Rerun would keep its manifest in memory for as long as the session runs
-        # (app.record.writer, "Memory and the footer"); each file closed cleanly gets it
+        # (app.record.writer's docstring); each file closed cleanly gets it
         # afterwards (app.record.finish).
         recorder = open_recorder(spec.record, mode=spec.mode, params=spec.params, footer=False,
                                  split=spec.record_split, finish=True)
