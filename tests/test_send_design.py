@@ -55,22 +55,29 @@ def test_a_design_is_a_candidate_until_the_driver_sends_the_checked_revision(rig
     assert "in force" in update_text(snap.update) and "after 0.01 s" in update_text(snap.update)
 
 
-def test_a_lone_client_sends_by_taking_the_driver_role_and_a_watcher_designs_nothing(params):
-    """Nobody drives: a client's send claims the driver role (as its first change does in
-    simulation) and goes out; another client's redesign is then refused, naming who drives,
-    and starts no designer (the candidate to send is the driver's)."""
+def test_a_lone_client_takes_the_driver_role_to_send_and_a_watcher_designs_nothing(params):
+    """Nobody drives: a lone client's redesign makes a candidate without taking the role, its
+    send is refused until it takes the role (Stop); once it drives, another client's redesign
+    is refused, naming who drives, and reaches no designer."""
     r = Rig(params)
     try:
         r.run(5)
+        r.core.post = [].append  # the designer's own result is not this test's
+        r.period([cm.RequestDesign(3, "lqg", THESIS, 1.0)])
+        assert r.core.teleop.driver is None and r.core.designer is not None
         swap, _ = designed(params, THESIS)
         r.period([swap])
-        assert r.core.teleop.driver is None
         snap = r.period([cm.SendDesign(3, "lqg", 1)])
+        assert snap.driver is None and snap.update is None
+        assert r.core.message.startswith("only the driver may change the robot's controller")
+        snap = r.period([cm.Stop(3), cm.SendDesign(3, "lqg", 1)])
         assert snap.driver == 3 and snap.update.state == "pending"
         assert r.run(20).update.state == "in force"
+        asked = []
+        r.core.designer.request = lambda *a: asked.append(a)
         r.period([cm.RequestDesign(4, "lqg", {**THESIS, "Q_u": [2.0] * 5}, 1.0)])
-        assert r.core.message == "client 4 is watching: client 3 is driving"
-        assert r.core.designer is None and r.core.design_info["lqg"]["rev"] == 1
+        assert r.core.message == "client 4 is watching: client 3 is driving" and asked == []
+        assert r.core.design_info["lqg"]["rev"] == 1
     finally:
         r.close()
 

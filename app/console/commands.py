@@ -121,8 +121,9 @@ class SelectController(Command):
 class RequestDesign(Command):
     """Redesign ``name`` (``lqg`` with a weights mapping, ``pid`` with a gains mapping,
     ``lqg-preview`` with its preview) off the loop: the sliders, their reset buttons, a loaded
-    design file, accepted tuned weights. In simulation it changes the run, in hardware mode
-    the candidate to send: either way only the driver's (``DRIVER_ONLY``).
+    design file, accepted tuned weights. In simulation it changes the run (``DRIVER_ONLY``:
+    the driver's, or the first client's, which takes the role); in hardware mode it makes the
+    candidate to send: refused from a watcher while a client drives, claiming no role.
     ``requested_at`` (``time.perf_counter()``) starts the swap latency."""
 
     name: str = "lqg"

@@ -288,8 +288,13 @@ class HardwareCore:
     # ---------------------------------------------------------------- commands
     def apply(self, cmd: cm.Command, now: float) -> None:
         if isinstance(cmd, cm.RequestDesign):
-            if self.teleop.claim(cmd):  # the candidate to send is the driver's (as in sim)
+            # a candidate, not the run: any client while nobody drives (claiming nothing, as
+            # sending needs the role taken), else only the driver
+            driver = self.teleop.driver
+            if cmd.client_id is None or driver is None or cmd.client_id == driver:
                 self.request_design(cmd.name, cmd.data, cmd.requested_at)
+            else:
+                self.teleop.claim(cmd)  # refused: the watcher is told who drives
         elif isinstance(cmd, (cm.SwapDesign, cm.DesignFailed, cm.DesignAnalysis)):
             self._candidate(cmd)
         elif isinstance(cmd, cm.SendDesign):
@@ -322,8 +327,11 @@ class HardwareCore:
 
     # ---------------------------------------------------------------- controller updates
     def _may_send(self, cmd: cm.Command) -> bool:
-        if not self.teleop.claim(cmd):  # a lone client takes the driver role by it, as in sim
-            self.say("only the driver may change the robot's controller")
+        if cmd.client_id is not None and cmd.client_id != self.teleop.driver:
+            # the role is taken first (driving, Stop), even by a lone client: a send is no
+            # claim to it
+            self.say("only the driver may change the robot's controller (drive or press Stop "
+                     "to take the role)")
             return False
         if self.refused:
             self.say(f"refused: {self.refused}")
