@@ -36,8 +36,8 @@ commands' stream until the telemetry reports the outcome (or gives up after 5 s)
 and the robot time of its first period), the shadow simulation swaps to the same controller,
 bumpless in the same way, at that same period (``ClosedLoop.swap``).
 
-Designs to send (the LQG weights and PID gains folders): the driver's
-:class:`app.console.commands.RequestDesign` designs on the thesis's model in a
+Designs to send (the LQG weights and PID gains folders): a
+:class:`app.console.commands.RequestDesign` (not a watcher's) designs on the thesis's model in a
 :class:`app.console.designer.Designer` thread (started with the session, linearizing on its own
 thread); a design that stabilises the nominal closed loop becomes the *candidate* of its
 family (``design_info``, with its blob's id), nothing reaches the robot. The browser flies the
