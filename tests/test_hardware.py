@@ -27,6 +27,7 @@ from app.link.protocol import Flag, PacketType, Telemetry
 from app.link.sockets import CommandReceiver, CommandSender, TelemetryReceiver, TelemetrySender
 from app.snapshot import Health
 from controllers.mixing import Mixing
+from controllers.onboard import blob_for, update_id
 from rada_model.names import Output
 from tests.helpers import free_udp_port, retried, wait_until
 
@@ -61,12 +62,12 @@ class ScriptedRobot:
         self.t = 0.0
 
     def send(self, controller="lqg", y=(0.0,) * 5, refs=(0.0,) * 5, flags=Flag.ARMED,
-             accepted=True):
+             accepted=True, **fields):
         self.t += DT
         before = self.core.receiver.stats
         self.sender.send(Telemetry(y=y, positions=[0.0, 0.0], U=np.zeros(5), motors=np.zeros(8),
                                    refs=refs, batteries=[14.8, 7.4], controller=controller,
-                                   flags=flags, timestamp=self.t))
+                                   flags=flags, timestamp=self.t, **fields))
         if accepted:
             wait(lambda: self.core.receiver.stats.accepted > before.accepted,
                  "telemetry did not arrive")
@@ -158,14 +159,15 @@ def test_without_a_key_a_real_robot_is_refused_unless_the_user_says_so(params, f
         if refused:
             assert snap.refused == core.refused and "--unauthenticated" in snap.refused
             assert "--key-file" in snap.refused and "refused" in core.message
-            time.sleep(0.05)  # nothing more is coming
+            assert core.sender.sent == 1  # the console's own count: nothing more went out
             assert robot.commands_seen() == 1 and robot.commands.stats.received == 1
         else:
             assert snap.refused == ""
             wait(lambda: robot.commands_seen() == 31, "the console's commands did not arrive")
         core.close()  # a refused console does not even send the closing command
-        time.sleep(0.02)
-        assert robot.commands.stats.received == (1 if refused else 32)
+        assert core.sender.sent == (1 if refused else 32)
+        wait(lambda: robot.commands.stats.received == core.sender.sent,
+             "the console's last commands did not arrive")
     finally:
         core.close()
         robot.close()
@@ -178,6 +180,14 @@ def test_the_yaw_sent_is_clamped_to_pi(rig):
     core.teleop.target[2] = 3.6
     c = period(core, robot, clock)
     assert c.psi_ref == pytest.approx(np.pi) and "clamped" in core.message
+    core.say("another line")  # the clamp, still on, is not said again every period...
+    assert period(core, robot, clock).psi_ref == pytest.approx(np.pi)
+    assert core.message == "another line"
+    core.teleop.value[2] = core.teleop.target[2] = 3.0
+    assert period(core, robot, clock).psi_ref == pytest.approx(3.0)
+    core.teleop.value[2] = core.teleop.target[2] = -3.6  # ...but each time it begins
+    assert period(core, robot, clock).psi_ref == pytest.approx(-np.pi)
+    assert core.message == "yaw reference -3.600 rad clamped to -3.142 rad (+-pi)"
 
 
 def test_stale_telemetry_disables_teleop_until_packets_return(rig):
@@ -208,6 +218,31 @@ def test_the_shadow_runs_the_robots_controller_and_restarts_when_it_changes(rig)
     assert core.shadow.controller.name == "lqg-split"
 
 
+def test_a_swap_with_no_shadow_period_to_put_it_on_uses_the_references_in_force(rig, params):
+    """A packet reporting a new controller at its own robot time, which the shadow already ran
+    (no period of it left): the shadow swaps with the references of its latest period, still in
+    force in it, not the packet's new ones; a swap on one of its periods uses that period's."""
+    core, robot, clock = rig
+    for _ in range(4):
+        period(core, robot, clock, controller="pid", refs=(0.0, 0.0, 0.0, 0.1, 0.0))
+    blob = blob_for("pid", params)
+    uid = update_id(blob)
+    core.blobs[uid] = blob  # as if this console had sent it
+    swapped = []
+    real = core.shadow.swap
+    core.shadow.swap = lambda ctrl, refs: (swapped.append(tuple(refs)), real(ctrl, refs))
+    robot.t -= DT  # the next packet repeats the latest one's robot time
+    period(core, robot, clock, controller="pid", refs=(0.0, 0.0, 0.0, 0.3, 0.0),
+           controller_id=uid, swap_time=robot.t + DT)
+    assert swapped == [(0.0, 0.0, 0.0, 0.1, 0.0)] and core.shadow_swaps[-1][1] == uid
+    period(core, robot, clock, controller="pid", refs=(0.0, 0.0, 0.0, 0.4, 0.0),
+           controller_id=1, swap_time=robot.t + DT)  # unknown here: the shadow keeps its own
+    core.blobs[2] = blob
+    period(core, robot, clock, controller="pid", refs=(0.0, 0.0, 0.0, 0.5, 0.0),
+           controller_id=2, swap_time=robot.t + DT)
+    assert swapped[1:] == [(0.0, 0.0, 0.0, 0.5, 0.0)]
+
+
 def test_simulation_only_controls_are_refused_with_the_robot(rig):
     core, robot, clock = rig
     period(core, robot, clock)
@@ -215,9 +250,45 @@ def test_simulation_only_controls_are_refused_with_the_robot(rig):
                 cm.Pause(1, True), cm.RequireDeadman(1, False), cm.SetRate(1, 2.0)):
         core.apply(cmd, clock.now)
         assert "real robot" in core.message, cmd
-    assert core.teleop.deadman_required
-    core.request_design("lqg", {})
-    assert "not available with the real robot" in core.message
+    assert core.teleop.deadman_required and core.designer is None
+
+
+def test_a_redesign_does_not_hold_up_the_commands_behind_it(rig, monkeypatch):
+    """The candidates' designer linearizes the model on its own thread: the driver's redesign,
+    asked while it drives, is queued at once and the release behind it stops the robot within
+    the deadman's bound while the model is still being linearized; the candidate comes once it
+    is."""
+    import app.console.designer as designer
+    core, robot, clock = rig
+    linearizing, go = threading.Event(), threading.Event()
+    real = designer.linearize
+
+    def held_linearize(params):
+        linearizing.set()
+        assert go.wait(60.0), "the test never let the linearization finish"
+        return real(params)
+
+    monkeypatch.setattr(designer, "linearize", held_linearize)
+    posted = []
+    core.post = posted.append
+    try:
+        period(core, robot, clock, [cm.SetReference(1, "x", 0.3)])
+        for k in range(40):
+            c = period(core, robot, clock, [cm.Hold(1)] if k % 5 == 0 else [])
+        assert c.xdot_ref == pytest.approx(0.3)
+        c = period(core, robot, clock, [cm.RequestDesign(1, "lqg", None, 1.0),
+                                        cm.HoldReleased(1)])
+        assert not core.teleop.held and core.teleop.gate == "deadman released"
+        wait(linearizing.is_set, "the designer did not start linearizing")
+        t0 = clock.now
+        while c.xdot_ref != 0.0:
+            c = period(core, robot, clock)
+            assert clock.now - t0 < 1.0
+        assert clock.now - t0 <= 0.3 and not core.designer.ready and posted == []
+    finally:
+        go.set()
+    wait(lambda: posted, "no candidate came from the designer", timeout=60.0)
+    assert isinstance(posted[0], cm.SwapDesign) and posted[0].name == "lqg"
 
 
 def test_the_step_test_waits_for_the_robot_to_settle_and_needs_the_deadman(rig):
@@ -322,7 +393,8 @@ def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path
     assert sent >= accepted  # the emulator ran longer than the console listened
     commands = int(re.search(r"(\d+) commands accepted", emu_out).group(1))
     assert commands > 300  # the console sent its heartbeat at 100 Hz
-    # The console records without a footer (app.record.writer, "Memory and the footer").
+    # The console records without a footer (app.record.writer's docstring; app.record.finish
+    # may not have given it one yet).
     v = subprocess.run([RERUN, "rrd", "verify", "--check-footers", "false", str(rrd)],
                        capture_output=True, text=True, timeout=60)
     assert v.returncode == 0, v.stderr
@@ -539,7 +611,7 @@ def test_a_held_deadman_drives_the_robot_with_ten_other_browsers(params, artifac
         (artifacts / "deadman-hardware.txt").write_text(
             f"largest heartbeat gap {gap * 1e3:.0f} ms, pointer up to the robot's reference at "
             f"zero {(zero - released) * 1e3:.0f} ms, with 10 other clients"
-            + (f"; a first hold stopped by stale telemetry: {retried}" if retried else "")
+            + (f"; a first hold stopped by stale telemetry: {before}" if before else "")
             + "\n")
     finally:
         console.close()

@@ -16,9 +16,11 @@ from app.console.tuning import design_toml, read_design, send_gate, update_text
 from controllers.onboard import encode_blob, id_hex, update_id
 from controllers.weights import preset_data
 from rada_model.linearize import linearize
-from tests.test_hardware_update import rig  # noqa: F401 - the fixture
+from tests.test_hardware_update import Rig, rig  # noqa: F401 - the fixture
 
 THESIS = {k: [float(x) for x in v] for k, v in preset_data("lqg").items() if k != "controller"}
+THESIS_TOML = design_toml("lqg", THESIS).encode()
+"""A good design file: its comment, its controller line, then the weights."""
 
 
 def designed(params, data, name="lqg"):
@@ -51,6 +53,33 @@ def test_a_design_is_a_candidate_until_the_driver_sends_the_checked_revision(rig
     assert rig.core.shadow_swaps[-1] == (pytest.approx(snap.controller_since),
                                          snap.controller_id)
     assert "in force" in update_text(snap.update) and "after 0.01 s" in update_text(snap.update)
+
+
+def test_a_lone_client_takes_the_driver_role_to_send_and_a_watcher_designs_nothing(params):
+    """Nobody drives: a lone client's redesign makes a candidate without taking the role, its
+    send is refused until it takes the role (Stop); once it drives, another client's redesign
+    is refused, naming who drives, and reaches no designer."""
+    r = Rig(params)
+    try:
+        r.run(5)
+        r.core.post = [].append  # the designer's own result is not this test's
+        r.period([cm.RequestDesign(3, "lqg", THESIS, 1.0)])
+        assert r.core.teleop.driver is None and r.core.designer is not None
+        swap, _ = designed(params, THESIS)
+        r.period([swap])
+        snap = r.period([cm.SendDesign(3, "lqg", 1)])
+        assert snap.driver is None and snap.update is None
+        assert r.core.message.startswith("only the driver may change the robot's controller")
+        snap = r.period([cm.Stop(3), cm.SendDesign(3, "lqg", 1)])
+        assert snap.driver == 3 and snap.update.state == "pending"
+        assert r.run(20).update.state == "in force"
+        asked = []
+        r.core.designer.request = lambda *a: asked.append(a)
+        r.period([cm.RequestDesign(4, "lqg", {**THESIS, "Q_u": [2.0] * 5}, 1.0)])
+        assert r.core.message == "client 4 is watching: client 3 is driving" and asked == []
+        assert r.core.design_info["lqg"]["rev"] == 1
+    finally:
+        r.close()
 
 
 def test_a_refused_redesign_blocks_the_send_of_the_older_candidate(rig, params):  # noqa: F811
@@ -119,6 +148,15 @@ def test_a_design_file_round_trips_in_the_format_of_static_weights(name, params)
     (b'Q_x = [1,1,1,1,1,1,1,1]\nQ_u = [1,1,1,1,0]\nQ_I = [1,1,1,1,1]\nQ_w = [1,1,1,1,1,1,1,1]'
      b'\nQ_v = [1,1,1,1,1]\n', "Q_u must be positive definite"),
     (b'controller = "pid"\n[roll]\nP = 1.0\n', "missing"),
+    # the checks of a file on the command line (controllers.weights.check_data)
+    (THESIS_TOML.replace(b"Q_x = [", b"Q_x = [true, "), "Q_x: true is not a number"),
+    (THESIS_TOML.replace(b"Q_u = [", b"Q_u = [1e308, "), "Q_u: 1e+308 is beyond 1e+12"),
+    (b"controller = 5\n" + THESIS_TOML.split(b"\n", 2)[2], "controller = 5 must be"),
+    (b"[roll]\nP = true\n", "roll.P: true is not a number"),
+    (b'controller = "pid"\n' + THESIS_TOML.split(b"\n", 2)[2],
+     'controller = "pid" but the file holds LQG weights'),
+    (b'controller = "lqg-bot"\n' + THESIS_TOML.split(b"\n", 2)[2],
+     'controller = "lqg-bot" but the file holds LQG weights'),
 ])
 def test_a_bad_design_file_is_one_line_naming_the_file(content, why):
     with pytest.raises(ValueError) as e:

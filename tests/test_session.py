@@ -233,20 +233,22 @@ def test_pause_holds_the_simulation_and_reset_restarts_it(ticker):
 
 def test_only_the_driver_changes_the_run_in_simulation(ticker):
     """A second browser (client 2) while client 1 drives: its Pause, Reset, pushes, deadman
-    choice, rate, switches, plant and controller are refused with a line saying who drives;
-    the driver's own go through; once nobody drives, the first to change the run drives."""
+    choice, rate, switches, camera loss, plant and controller are refused with a line saying
+    who drives; the driver's own go through; once nobody drives, the first to change the run
+    drives."""
     ticker.submit(cm.SetReference(1, "x", 0.2))
     ticker.run(100)
     before = ticker.run()
     for cmd in (cm.Pause(2, True), cm.Reset(2), cm.PushMast(2, "pitch"),
                 cm.RequireDeadman(2, True), cm.SetRate(2, 2.0), cm.SetOvality(2, True),
-                cm.SetNoise(2, True), cm.SelectController(2, "pid")):
+                cm.SetNoise(2, True), cm.SelectController(2, "pid"), cm.SetCameraLoss(2, 0.4)):
         ticker.submit(cmd)
         snap = ticker.run()
         assert snap.message == "client 2 is watching: client 1 is driving", (cmd, snap.message)
     snap = ticker.run(20)
     assert not snap.paused and snap.resets == before.resets and snap.rate == 1.0
     assert not snap.ovality and not snap.noise and not snap.deadman_required
+    assert snap.camera_loss == before.camera_loss == 0.0
     assert snap.controller == before.controller and snap.targets[0] == pytest.approx(0.2)
     ticker.submit(cm.Pause(1, True))  # the driver's own
     assert ticker.run(2).paused
@@ -257,6 +259,35 @@ def test_only_the_driver_changes_the_run_in_simulation(ticker):
     ticker.submit(cm.Pause(2, True))  # nobody drives: client 2 may, and now drives
     snap = ticker.run()
     assert snap.paused and snap.driver == 2
+
+
+def test_only_the_driver_redesigns_the_running_controller(ticker):
+    """A watcher's redesign (a slider, a reset button, a design file, accepted weights: each a
+    ``request_design`` with its client) is refused with the line saying who drives and never
+    reaches the designer; the driver's is designed and swapped in; with nobody driving, the
+    first to redesign drives."""
+    ticker.submit(cm.SetReference(1, "x", 0.2))
+    ticker.run(5)
+    w = {k: v for k, v in preset_data("lqg").items() if k != "controller"}
+    w["Q_x"] = [1200.0] + w["Q_x"][1:]
+    asked = []
+    designer = ticker.s.core.designer
+    real = designer.request
+    designer.request = lambda *a: (asked.append(a[0]), real(*a))
+    ticker.s.request_design("lqg", w, client_id=2)
+    snap = ticker.run()
+    assert snap.message == "client 2 is watching: client 1 is driving" and asked == []
+    assert snap.design_info["lqg"]["rev"] == 0
+    ticker.s.request_design("lqg-preview", {"preview": 3}, client_id=2)
+    assert ticker.run().message == "client 2 is watching: client 1 is driving" and asked == []
+    ticker.s.request_design("lqg", w, client_id=1)
+    snap = ticker.until(lambda sn: sn.design_info["lqg"]["rev"] == 1)
+    assert asked == ["lqg"] and snap.design_info["lqg"]["data"]["Q_x"][0] == 1200.0
+    ticker.submit(cm.ReleaseDriver(1))
+    ticker.run()
+    ticker.s.request_design("pid", None, client_id=2)
+    snap = ticker.until(lambda sn: sn.design_info["pid"]["rev"] == 1)
+    assert asked == ["lqg", "pid"] and snap.driver == 2
 
 
 def test_thesis_step_after_driving_starts_from_rest_and_equals_the_scenario(params, ticker):

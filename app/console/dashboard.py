@@ -17,7 +17,8 @@ them (``app.numfmt``).
 
 GUI labels are a contract (tests and users rely on them): folders "Run", "Controller",
 "Teleop", "Keyboard and gamepad", "LQG weights", "PID gains", "Margins", "Robustness"
-(``app.console.robustness``), "Disturbances", "Plots", "Step test"; see ``build_gui``.
+(``app.console.robustness``), "Design files", "Send to robot" (with the robot;
+``app.console.tuning``), "Disturbances" (simulation), "Plots", "Step test"; see ``build_gui``.
 """
 
 from __future__ import annotations
@@ -175,13 +176,27 @@ FOLDER_HELP = {
     "Plots": "The last seconds of the run; choose the window, freeze to read them.",
     "Step test": "The thesis's step test: 0 -> 0.35 -> 0 m/s over 20 s, and its figures.",
 }
+FOLDER_HELP_HARDWARE = {
+    "Run": "The session with the robot: reset the shadow simulation beside it; the box says "
+           "what the robot runs and how the link is.",
+    "Controller": "The controller the robot reports in force (the shadow runs the same).",
+    "LQG weights": "The LQG's weights (eq. 6.16-6.20): every change designs a candidate to send "
+                   "(nothing reaches the robot but Send to robot).",
+    "PID gains": "The PID loops' gains (chapter 5): every change designs a candidate to send "
+                 "(nothing reaches the robot but Send to robot).",
+    "Margins": "The margins of the design to send: each plant input's loop broken, the others "
+               "closed; the poles as damping and natural frequency.",
+}
+"""Where a folder is for something else with the robot (``FOLDER_HELP`` elsewhere)."""
 
 
-def help_line(gui, folder: str):
-    """The folder's one line of help, small and dimmed above its controls."""
+def help_line(gui, folder: str, hardware: bool = False):
+    """The folder's one line of help (with the robot: its own where it differs), small and
+    dimmed above its controls."""
+    text = (FOLDER_HELP_HARDWARE if hardware else {}).get(folder, FOLDER_HELP[folder])
     return gui.add_html('<div style="font-size:0.78em;line-height:1.35em;font-style:italic;'
                         'color:var(--mantine-color-dimmed);padding:0 0.9em 0.45em 0.9em">'
-                        f"{html.escape(FOLDER_HELP[folder])}</div>")
+                        f"{html.escape(text)}</div>")
 
 
 def fixed_box(lines: float, content: str = "") -> str:
@@ -339,9 +354,10 @@ class Dashboard:
     def build_gui(self) -> None:
         gui = self.server.gui
         sub = self.session.submit
-        hw = self.hardware  # with the real robot nothing of the simulation's tuning is offered
+        hw = self.hardware  # with the robot: no pause, rate, plant or disturbances; the tuning
+        # folders make designs to send
         with gui.add_folder("Run"):
-            help_line(gui, "Run")
+            help_line(gui, "Run", self.hardware)
             self.pause = gui.add_button("Pause", icon=None, visible=not hw)
             self.pause.on_click(self._on_pause)
             gui.add_button("Reset shadow" if hw else "Reset",
@@ -373,7 +389,7 @@ class Dashboard:
             self.status_lines = STATUS_LINES_HARDWARE if hw else STATUS_LINES
             self.status = gui.add_html(fixed_box(self.status_lines, "starting..."))
         with gui.add_folder("Controller"):
-            help_line(gui, "Controller")
+            help_line(gui, "Controller", self.hardware)
             role = "shadow" if hw else "console"
             labels = [registry.info(n).label for n in registry.names(role)]
             initial = registry.info(self._first.controller).label
@@ -394,7 +410,7 @@ class Dashboard:
                     hint=f"lqg-preview: the cart's command is delayed N periods and told to "
                          f"the pendulum's LQG ahead (0..{MAX_PREVIEW} on the command line)")
                 self.preview.on_update(lambda e: e.client and self.session.request_design(
-                    "lqg-preview", {"preview": int(e.target.value)}))
+                    "lqg-preview", {"preview": int(e.target.value)}, client_id=e.client_id))
         self._teleop_folder(gui, sub)
         self._tuning_folders(gui)
         if not hw:
@@ -420,7 +436,7 @@ class Dashboard:
 
     def _tuning_folders(self, gui) -> None:
         with gui.add_folder("LQG weights", expand_by_default=False):
-            help_line(gui, "LQG weights")
+            help_line(gui, "LQG weights", self.hardware)
             self.lqg_info = gui.add_html(fixed_box(DESIGN_LINES))
             self.weight_sliders: dict[tuple[str, int], WeightSlider] = {}
             for key in WEIGHT_KEYS:
@@ -437,7 +453,7 @@ class Dashboard:
             self.lqg_values = gui.add_markdown(_values_text(self.weights))
             gui.add_button("Reset to thesis weights").on_click(self._reset_weights)
         with gui.add_folder("PID gains", expand_by_default=False):
-            help_line(gui, "PID gains")
+            help_line(gui, "PID gains", self.hardware)
             self.pid_info = gui.add_html(fixed_box(DESIGN_LINES))
             self.gain_sliders: dict[tuple[str, str], WeightSlider] = {}
             for loop in LOOPS:
@@ -453,7 +469,8 @@ class Dashboard:
         # "Robustness": a Monte Carlo after each redesign and the Tune action, each in a child
         # process of its own (app/console/robustness.py)
         from app.console.robustness import RobustnessPanel
-        self.robust = RobustnessPanel(gui, self.params, self._accept_weights, self.weights_now)
+        self.robust = RobustnessPanel(gui, self.params, self._accept_weights, self.weights_now,
+                                      hardware=self.hardware)
         info = (self._first.design_info or {}).get(self._first.controller, {})
         self._seen_rev = {k: v.get("rev", 0) for k, v in (self._first.design_info or {}).items()}
         # designs as files, both modes; with the robot, its candidates go through the gate
@@ -476,7 +493,7 @@ class Dashboard:
     def _margins_folder(self, gui) -> None:
         from viser import uplot
         with gui.add_folder("Margins", expand_by_default=False):
-            help_line(gui, "Margins")
+            help_line(gui, "Margins", self.hardware)
             self.margins_md = gui.add_markdown("")
             empty = np.array([1e-3, 50.0])
             scales = {"x": uplot.Scale(time=False, auto=True, distr=3, log=10),
@@ -504,14 +521,15 @@ class Dashboard:
         with self._lock:
             return {k: list(v) for k, v in self.weights.items()}
 
-    def _accept_weights(self, weights: dict) -> None:
-        """Tuned weights into the sliders, then a redesign (the user accepted them)."""
+    def _accept_weights(self, weights: dict, client_id: int | None = None) -> None:
+        """Tuned weights into the sliders, then client ``client_id``'s redesign (the user
+        accepted them)."""
         with self._lock:
             self.weights = {k: [float(v) for v in weights[k]] for k in WEIGHT_KEYS}
             for (key, i), sl in self.weight_sliders.items():
                 sl.set(self.weights[key][i])
             data = {k: list(v) for k, v in self.weights.items()}
-        self.session.request_design("lqg", data)
+        self.session.request_design("lqg", data, client_id=client_id)
 
     def _teleop_folder(self, gui, sub) -> None:
         hw = self.hardware
@@ -724,7 +742,7 @@ class Dashboard:
             with self._lock:
                 self.weights[key][i] = slider.follow()
                 data = {k: list(v) for k, v in self.weights.items()}
-            self.session.request_design("lqg", data)
+            self.session.request_design("lqg", data, client_id=e.client_id)
         return cb
 
     def _gain_cb(self, loop: str, k: str, slider: WeightSlider):
@@ -734,7 +752,7 @@ class Dashboard:
             with self._lock:
                 self.gains[loop][k] = slider.follow()
                 data = {n: dict(g) for n, g in self.gains.items()}
-            self.session.request_design("pid", data)
+            self.session.request_design("pid", data, client_id=e.client_id)
         return cb
 
     def _reset_weights(self, e) -> None:
@@ -745,7 +763,8 @@ class Dashboard:
             self.weights = thesis
             for (key, i), sl in self.weight_sliders.items():
                 sl.set(thesis[key][i])
-        self.session.request_design("lqg", {k: list(v) for k, v in thesis.items()})
+        self.session.request_design("lqg", {k: list(v) for k, v in thesis.items()},
+                                    client_id=e.client_id)
 
     def _reset_gains(self, e) -> None:
         if e.client is None:
@@ -755,7 +774,8 @@ class Dashboard:
             self.gains = thesis
             for (loop, k), sl in self.gain_sliders.items():
                 sl.set(thesis[loop][k])
-        self.session.request_design("pid", {n: dict(g) for n, g in thesis.items()})
+        self.session.request_design("pid", {n: dict(g) for n, g in thesis.items()},
+                                    client_id=e.client_id)
 
     def _on_connect(self, client) -> None:
         self.session.submit(cm.ClientsChanged(count=len(self.server.get_clients())))
@@ -938,21 +958,23 @@ class Dashboard:
             if handle is not None and value != "" and handle.value != value:
                 handle.value = value
 
-    def _tuning_readouts(self, snap, info, errs) -> None:
-        lqg_box, pid_box = (fixed_box(DESIGN_LINES, _design_html(n, info, errs))
-                            for n in ("lqg", "pid"))
-        if self.lqg_info.content != lqg_box:
-            self.lqg_info.content = lqg_box
-        if self.pid_info.content != pid_box:
-            self.pid_info.content = pid_box
+    def _design_readouts(self, info, errs, empty: str = "", designs: bool = True) -> None:
+        """The LQG and PID folders' boxes and values (``empty``: a box with no design yet;
+        ``designs``: each design's text under its values)."""
+        boxes = {n: fixed_box(DESIGN_LINES, _design_html(n, info, errs) or empty)
+                 for n in ("lqg", "pid")}
         with self._lock:
-            lqg_values, pid_values = _values_text(self.weights), _gains_text(self.gains)
-        lqg_values += "\n\n" + _design_text("lqg", info, errs)
-        pid_values += "\n\n" + _design_text("pid", info, errs)
-        if self.lqg_values.content != lqg_values:
-            self.lqg_values.content = lqg_values
-        if self.pid_values.content != pid_values:
-            self.pid_values.content = pid_values
+            values = {"lqg": _values_text(self.weights), "pid": _gains_text(self.gains)}
+        for n, box, md in (("lqg", self.lqg_info, self.lqg_values),
+                           ("pid", self.pid_info, self.pid_values)):
+            text = values[n] + ("\n\n" + _design_text(n, info, errs) if designs else "")
+            if box.content != boxes[n]:
+                box.content = boxes[n]
+            if md.content != text:
+                md.content = text
+
+    def _tuning_readouts(self, snap, info, errs) -> None:
+        self._design_readouts(info, errs)
         running = info.get(snap.controller, {})
         self.robust.in_force(snap.controller, running.get("data"))
         if self._analysis_of is None or self._analysis_of not in info:
@@ -964,21 +986,11 @@ class Dashboard:
     def _hardware_readouts(self, snap, info, errs) -> None:
         """The tuning folders with the robot: the candidates' readouts, their margins, the
         Monte Carlo and the gate (nothing of it reaches the robot but "Send to robot")."""
-        boxes = {n: fixed_box(DESIGN_LINES, _design_html(n, info, errs) or
-                              "the robot's design in force: change a weight or gain to make "
-                              "a design to send") for n in ("lqg", "pid")}
-        for n, handle in (("lqg", self.lqg_info), ("pid", self.pid_info)):
-            if handle.content != boxes[n]:
-                handle.content = boxes[n]
-        with self._lock:
-            lqg_values, pid_values = _values_text(self.weights), _gains_text(self.gains)
-        if self.lqg_values.content != lqg_values:
-            self.lqg_values.content = lqg_values
-        if self.pid_values.content != pid_values:
-            self.pid_values.content = pid_values
+        self._design_readouts(info, errs, "the robot's design in force: change a weight or "
+                                          "gain to make a design to send", designs=False)
         name = self._analysis_of if self._analysis_of in info else None
         if name is not None:
-            self._show_analysis(name, info.get(name, {}), "the robot's own")
+            self._show_analysis(name, info.get(name, {}), None)
         self.robust.update()
         self.send_panel.update(snap)
 
@@ -1005,19 +1017,20 @@ class Dashboard:
             return seen
         return snap.controller, None
 
-    def load_design(self, name: str, data: dict) -> None:
-        """A design file's weights or gains into the sliders, then a redesign."""
+    def load_design(self, name: str, data: dict, client_id: int | None = None) -> None:
+        """A design file's weights or gains into the sliders, then client ``client_id``'s
+        redesign."""
         if name == "lqg":
-            self._accept_weights(data)
+            self._accept_weights(data, client_id)
             return
         with self._lock:
             self.gains = {n: dict(g) for n, g in data.items()}
             for (loop, k), sl in self.gain_sliders.items():
                 sl.set(self.gains[loop][k])
             data = {n: dict(g) for n, g in self.gains.items()}
-        self.session.request_design("pid", data)
+        self.session.request_design("pid", data, client_id=client_id)
 
-    def _show_analysis(self, name: str, info: dict, running: str) -> None:
+    def _show_analysis(self, name: str, info: dict, running: str | None) -> None:
         a = info.get("analysis")
         key = (name, info.get("rev"), a is None, running)
         if key == self._shown_analysis:
@@ -1168,9 +1181,12 @@ def margin_words(row: dict, Ts: float) -> str:
                                       f"({readable(row['delay_samples'], 2)} camera samples)"))
 
 
-def margins_text(name: str, a: dict | None, running: str) -> str:
-    """The Margins folder's table in markdown (narrow: the panel's width)."""
-    which = f"**{name}**" + (" (running)" if name == running else
+def margins_text(name: str, a: dict | None, running: str | None) -> str:
+    """The Margins folder's table in markdown (narrow: the panel's width) of design ``name``;
+    ``running``: the controller running in simulation (``None``: with the robot, where
+    ``name`` is the design to send)."""
+    which = f"**{name}**" + (" (the design to send; the robot runs its design in force)"
+                             if running is None else " (running)" if name == running else
                              f" (just redesigned; **{running}** runs)")
     if a is None:
         return f"{which}: computing the margins..."

@@ -14,8 +14,9 @@ Safety, where the robot is real:
   heartbeat timeout zeroes them);
 * stale telemetry (no packet for 100 ms) is shown and disables teleop until packets return:
   zero-velocity commands (heading held) are sent meanwhile;
-* nothing of the simulation's tuning (weights, gains, pushes, noise) reaches the robot: those
-  commands are refused, saying so;
+* nothing of the simulation's own controls (switching, pause, rate, pushes, noise, the plant)
+  reaches the robot: those commands (``commands.SIMULATION_ONLY``) are refused, saying so;
+  weights and gains make candidate designs, which reach it only by "Send to robot" (below);
 * a scripted run (``rada hardware --scenario``, :class:`app.console.commands.RunScenario`, only
   with ``scripted``) goes ahead without the deadman only while every packet reports
   :attr:`app.link.protocol.Flag.SIMULATED` (the emulator); with a real robot it is gated by the
@@ -35,9 +36,10 @@ commands' stream until the telemetry reports the outcome (or gives up after 5 s)
 and the robot time of its first period), the shadow simulation swaps to the same controller,
 bumpless in the same way, at that same period (``ClosedLoop.swap``).
 
-Designs to send (the LQG weights and PID gains folders): ``request_design`` designs on the
-thesis's model in a :class:`app.console.designer.Designer` thread (started at the first
-request); a design that stabilises the nominal closed loop becomes the *candidate* of its
+Designs to send (the LQG weights and PID gains folders): a
+:class:`app.console.commands.RequestDesign` (not a watcher's) designs on the thesis's model in a
+:class:`app.console.designer.Designer` thread (started with the session, linearizing on its own
+thread); a design that stabilises the nominal closed loop becomes the *candidate* of its
 family (``design_info``, with its blob's id), nothing reaches the robot. The browser flies the
 candidate through the Robustness folder's Monte Carlo and only then offers
 :class:`app.console.commands.SendDesign`, which sends that candidate (by its revision: a design
@@ -69,7 +71,7 @@ from controllers.onboard import (
     decode_blob,
     encode_blob,
     id_hex,
-    runtime_controller,
+    load_blob,
     update_id,
 )
 from controllers.steptest import StepScript
@@ -178,8 +180,12 @@ class HardwareCore:
         self.shadow_swaps: list[tuple[float, int]] = []
         """(robot time of the shadow's period, id) of every swap the shadow made."""
         self._update_state = ""
+        self._yaw_clamped = False  # the yaw reference sent was clamped last period
+        self._shadow_refs = np.zeros(5)
+        """The references of the shadow's latest period (in force in it until its next)."""
         self.designer = None
-        """The designer of candidate designs (started by the first :meth:`request_design`)."""
+        """The designer of candidate designs (:meth:`start_designer`: at the session's start,
+        or by the first :meth:`request_design`)."""
         self.design_info: dict[str, dict] = {}
         """The candidate design of each family (``lqg``, ``pid``): ``max_pole``, ``design_ms``,
         ``analysis``, ``data``, ``rev``, ``id_hex`` (and ``error`` after a refused redesign)."""
@@ -263,10 +269,16 @@ class HardwareCore:
         if name not in ("lqg", "pid"):
             self.say(f"no {name} designs to send to the robot: lqg or pid")
             return
+        self.start_designer()
+        self.designer.request(name, data, requested_at)
+
+    def start_designer(self) -> None:
+        """Start the designer of candidates (once): it linearizes the model on its own thread,
+        so neither the session's start nor the command it is asked by waits for it."""
         if self.designer is None:
             from app.console.designer import Designer
-            self.designer = Designer(self.params, lambda command: self.post(command))
-        self.designer.request(name, data, requested_at)
+            self.designer = Designer(self.params, lambda command: self.post(command),
+                                     background=True)
 
     def _on_packet(self, telemetry: Telemetry, recv_time: float, counts: LinkCounts) -> None:
         """Receiver thread: hand the packet, its arrival time and the link's totals after it to
@@ -275,7 +287,15 @@ class HardwareCore:
 
     # ---------------------------------------------------------------- commands
     def apply(self, cmd: cm.Command, now: float) -> None:
-        if isinstance(cmd, (cm.SwapDesign, cm.DesignFailed, cm.DesignAnalysis)):
+        if isinstance(cmd, cm.RequestDesign):
+            # a candidate, not the run: any client while nobody drives (claiming nothing, as
+            # sending needs the role taken), else only the driver
+            driver = self.teleop.driver
+            if cmd.client_id is None or driver is None or cmd.client_id == driver:
+                self.request_design(cmd.name, cmd.data, cmd.requested_at)
+            else:
+                self.teleop.claim(cmd)  # refused: the watcher is told who drives
+        elif isinstance(cmd, (cm.SwapDesign, cm.DesignFailed, cm.DesignAnalysis)):
             self._candidate(cmd)
         elif isinstance(cmd, cm.SendDesign):
             self._send_design(cmd, now)
@@ -308,7 +328,10 @@ class HardwareCore:
     # ---------------------------------------------------------------- controller updates
     def _may_send(self, cmd: cm.Command) -> bool:
         if cmd.client_id is not None and cmd.client_id != self.teleop.driver:
-            self.say("only the driver may change the robot's controller")
+            # the role is taken first (driving, Stop), even by a lone client: a send is no
+            # claim to it
+            self.say("only the driver may change the robot's controller (drive or press Stop "
+                     "to take the role)")
             return False
         if self.refused:
             self.say(f"refused: {self.refused}")
@@ -410,7 +433,7 @@ class HardwareCore:
             return (registry.build(name, self.params, role="shadow")
                     if name in registry.names("shadow") else None)
         blob = self.blobs.get(controller_id)
-        return runtime_controller(decode_blob(blob)) if blob is not None else None
+        return load_blob(blob) if blob is not None else None
 
     def _run_scenario(self, name: str) -> None:
         from controllers.scripts import scenario_script
@@ -446,8 +469,9 @@ class HardwareCore:
             return  # commands stopped: the robot's deadman takes over
         psi = float(refs[Output.PSI])
         clamped = min(max(psi, -YAW_REF_LIMIT), YAW_REF_LIMIT)
-        if clamped != psi:
+        if clamped != psi and not self._yaw_clamped:  # said once while it lasts
             self.say(f"yaw reference {psi:.3f} rad clamped to {clamped:.3f} rad (+-pi)")
+        self._yaw_clamped = clamped != psi
         try:  # gated: zero velocity, heading held (never stop=1, which zeroes the yaw too)
             self.sender.send(clamped, refs[Output.XDOT], refs[Output.YDOT])
         except ValueError as e:
@@ -468,20 +492,22 @@ class HardwareCore:
         if ctrl is None:  # an update this console did not send: its family's design
             ctrl = registry.build(self.controller_name, self.params, role="shadow")
         self.shadow = ClosedLoop(ctrl, Simulator(true, self.sim_config, camera, state0=state0))
+        self._shadow_refs = pkt.refs  # what its first period runs with
         self._activation = (pkt.controller_id, pkt.swap_time)
         self._log_design("shadow", pkt.controller_id, pkt.controller, pkt.timestamp)
         self.say(why)
 
-    def _swap_shadow(self, pkt: Telemetry, robot_time: float) -> None:
+    def _swap_shadow(self, pkt: Telemetry, robot_time: float, refs) -> None:
         """The robot reports another controller in force: the shadow takes it, bumpless as the
-        robot does, before its period at ``robot_time``."""
+        robot does, before its period at ``robot_time``, with ``refs``, the references in force
+        in the shadow at that period (as the robot swaps with its own)."""
         self._activation = (pkt.controller_id, pkt.swap_time)
         ctrl = self._shadow_controller(pkt.controller_id, pkt.controller)
         if ctrl is None:
             self.say(f"the robot runs controller {id_hex(pkt.controller_id)}, which this console "
                      f"did not send: the shadow keeps its own")
             return
-        self.shadow.swap(ctrl, pkt.refs)
+        self.shadow.swap(ctrl, refs)
         if pkt.controller in registry.names("shadow"):
             self.controller_name = pkt.controller
         self.shadow_swaps.append((robot_time, pkt.controller_id))
@@ -555,11 +581,13 @@ class HardwareCore:
         for i in range(n):
             robot_time = pkt.timestamp - (n - 1 - i) * self.dt  # this shadow period's
             if swap_at is not None and robot_time >= swap_at - self.dt / 2:
-                self._swap_shadow(pkt, robot_time)
+                self._swap_shadow(pkt, robot_time, pkt.refs)  # this period's
                 swap_at = None
             shadow = self.shadow.step(pkt.refs, pkt.batteries)
-        if swap_at is not None:  # (no period of the shadow to put it on: swap now)
-            self._swap_shadow(pkt, pkt.timestamp)
+            self._shadow_refs = pkt.refs
+        if swap_at is not None:  # (no period of the shadow to put it on: swap now, with the
+            # references of its last period, still in force: not this packet's if it ran none)
+            self._swap_shadow(pkt, pkt.timestamp, self._shadow_refs)
         y = pkt.y
         self._speeds.append((y[Output.XDOT], y[Output.YDOT]))
         speed = np.abs(np.mean(self._speeds, axis=0))

@@ -409,7 +409,8 @@ class RobustnessPanel:
     params : Params
         The design model (the console's).
     accept : callable
-        ``accept(weights)`` loads tuned weights into the sliders (and redesigns).
+        ``accept(weights, client_id)`` loads tuned weights into the sliders (and redesigns as
+        that client).
     current_weights : callable
         The sliders' LQG weights now (the tuning's start).
     spawn : bool
@@ -417,9 +418,12 @@ class RobustnessPanel:
         drive :meth:`receive` themselves).
     """
 
-    def __init__(self, gui, params, accept: Callable[[dict], None],
-                 current_weights: Callable[[], dict], spawn: bool = True):
+    def __init__(self, gui, params, accept: Callable[[dict, int | None], None],
+                 current_weights: Callable[[], dict], spawn: bool = True,
+                 hardware: bool = False):
         self.params = params
+        self._target = "the design to send" if hardware else "the design in force"
+        """What "Run Monte Carlo" flies: with the robot the candidate, else the running one."""
         self._accept = accept
         self._current = current_weights
         self._lock = threading.Lock()
@@ -475,10 +479,12 @@ class RobustnessPanel:
                                            initial_value=metric_title("reject_accel_s"))
             h["metric"].on_update(lambda e: self._touch())
             h["run"] = gui.add_button("Run Monte Carlo",
-                                      hint="the controller running now, with its design in "
-                                           "force")
+                                      hint=("the design to send: the last one made in the "
+                                            "folders" if self._target == "the design to send"
+                                            else "the controller running now, with its design "
+                                                 "in force"))
             h["run"].on_click(lambda e: e.client and self.request(*self._in_force,
-                                                                  what="the design in force"))
+                                                                  what=self._target))
             h["summary"] = gui.add_markdown("Monte Carlo: starting...")
             empty = np.zeros(2)
             scales = {"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=True)}
@@ -503,7 +509,7 @@ class RobustnessPanel:
                 h["tune_md"] = gui.add_markdown("Type a spec and press **Start tuning**.")
                 h["accept"] = gui.add_button("Accept tuned weights", disabled=True,
                                              color="green")
-                h["accept"].on_click(lambda e: e.client and self.accept())
+                h["accept"].on_click(lambda e: e.client and self.accept(e.client_id))
                 h["discard"] = gui.add_button("Discard", disabled=True)
                 h["discard"].on_click(lambda e: e.client and self.discard())
         return h
@@ -524,7 +530,8 @@ class RobustnessPanel:
         return None
 
     def in_force(self, controller: str, data: dict | None) -> None:
-        """The running controller and its design in force ("Run Monte Carlo" flies it)."""
+        """What "Run Monte Carlo" flies: the running controller and its design in force (with
+        the robot: the design to send)."""
         self._in_force = (controller, data)
 
     def request(self, controller: str, data: dict | None, robots: int | None = None,
@@ -635,14 +642,16 @@ class RobustnessPanel:
             self._dirty = True
         self.tune_proc.send(("cancel",))
 
-    def accept(self) -> bool:
-        """Load the tuned weights into the sliders (only on the user's word)."""
+    def accept(self, client_id: int | None = None) -> bool:
+        """Load the tuned weights into the sliders (only on the user's word: client
+        ``client_id``'s, whose redesign it is)."""
         with self._lock:
             result, self.tune_result = self.tune_result, None
             self._dirty = True
         if result is None:
             return False
-        self._accept({k: v for k, v in result["weights"].items() if k != "controller"})
+        self._accept({k: v for k, v in result["weights"].items() if k != "controller"},
+                     client_id)
         with self._lock:
             self.accepted_note = (f"Accepted at {time.strftime('%H:%M:%S')}: the tuned "
                                   "weights are in the LQG sliders, and the LQG is redesigned "

@@ -27,11 +27,13 @@ import numpy as np
 
 from app.console import commands as cm
 from controllers.pid import GAIN_KEYS, LOOPS, PIDGains
-from controllers.weights import WEIGHT_KEYS, LQGWeights, preset_data
+from controllers.weights import PID_LOOPS, WEIGHT_KEYS, LQGWeights, check_data, kind_of, preset_data
+from rada_model.names import INPUT_NAMES, LIN_STATE_NAMES, OUTPUT_NAMES
 
 DEFAULT_THRESHOLD_PCT = 100.0
 """The success rate the Monte Carlo must reach by default: every robot."""
-SEND_LINES = 4.0
+SIZES = (len(LIN_STATE_NAMES), len(INPUT_NAMES), len(OUTPUT_NAMES))
+"""The design model's states, inputs and outputs: the sizes of the LQG weights."""
 
 
 # ---------------------------------------------------------------------------- files
@@ -42,7 +44,7 @@ def design_toml(name: str, data: dict | None) -> str:
         raise ValueError(f"no design file for {name}: lqg or pid")
     data = preset_data(name) if data is None else data
     if name == "lqg":
-        w = LQGWeights.from_mapping({k: data[k] for k in WEIGHT_KEYS}, 8, 5, 5)
+        w = LQGWeights.from_mapping({k: data[k] for k in WEIGHT_KEYS}, *SIZES)
         return "# LQG weights saved by the RADA console (eq. 6.16-6.20)\n" + w.to_toml("lqg")
     gains = PIDGains.from_mapping(data).as_mapping()
     lines = ["# PID gains saved by the RADA console (chapter 5)", 'controller = "pid"']
@@ -61,16 +63,23 @@ def read_design(filename: str, content: bytes) -> tuple[str, dict]:
         raise ValueError(f"{filename}: not a text file") from None
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{filename}: not valid TOML ({' '.join(str(e).split())})") from None
-    name = data.get("controller")
-    if name is None:
-        name = "lqg" if "Q_x" in data else "pid" if "roll" in data else None
-    if name not in ("lqg", "pid"):
+    try:  # the checks of a file given on the command line (argtypes.read_toml)
+        check_data(data)
+    except ValueError as e:
+        raise ValueError(f"{filename}: {e}") from None
+    named = data.get("controller")
+    if not any(k in data for k in (*WEIGHT_KEYS, *PID_LOOPS)):
         raise ValueError(f"{filename}: neither LQG weights (Q_x, ...) nor PID gains "
                          "([roll], ...)")
+    name = kind_of(data)
+    if named is not None and named != name:
+        held = "LQG weights (Q_x, ...)" if name == "lqg" else "PID gains ([roll], ...)"
+        raise ValueError(f"{filename}: controller = \"{named}\" but the file holds {held}: "
+                         "a design file is lqg weights or pid gains")
     try:
         if name == "lqg":
             body = {k: v for k, v in data.items() if k != "controller"}
-            w = LQGWeights.from_mapping(body, 8, 5, 5)
+            w = LQGWeights.from_mapping(body, *SIZES)
             out = {k: [float(x) for x in v] for k, v in w.diagonals().items()}
             if any((getattr(w, k) != np.diag(out[k])).any()
                    for k in WEIGHT_KEYS):
@@ -149,8 +158,9 @@ def update_text(u) -> str:
 class DesignFiles:
     """The "Design files" folder: save the design in force, load one into the sliders.
 
-    ``in_force()`` gives (family, data) of the design in force; ``load(name, data)`` puts a
-    loaded design into the sliders (a redesign follows). A refusal is one line in the folder.
+    ``in_force()`` gives (family, data) of the design in force; ``load(name, data,
+    client_id)`` puts a loaded design into the sliders (that client's redesign follows). A
+    refusal is one line in the folder.
     """
 
     def __init__(self, gui, in_force, load):
@@ -189,7 +199,7 @@ class DesignFiles:
         except ValueError as err:
             self.line.content = f"not loaded: {html.escape(str(err))}"
             return
-        self._load(name, data)
+        self._load(name, data, e.client_id)
         self.line.content = f"loaded {html.escape(f.name)} ({name}): designing it"
 
 
@@ -202,7 +212,6 @@ class SendPanel:
     def __init__(self, gui, session, gate):
         self.session, self._gate = session, gate
         self.candidate: tuple[str, int] | None = None
-        self.ok = False
         with gui.add_folder("Send to robot"):
             gui.add_markdown("*A design from the LQG or PID folder, once the nominal closed "
                              "loop is stable and its Monte Carlo reaches the rate below; "
@@ -253,7 +262,6 @@ class SendPanel:
     def update(self, snap) -> None:
         """The gate and the update's line (the GUI thread)."""
         ok, text = self._gate()
-        self.ok = ok
         if self.gate_md.content != text:
             self.gate_md.content = text
         if self.send.disabled == ok:
@@ -264,29 +272,26 @@ class SendPanel:
 
 
 # ---------------------------------------------------------------------------- headless
-GATE_ROBOTS = 200
-"""The command line's gate: this many robots of the uncertainty file, every one must hold."""
-
-
-def monte_carlo_gate(params, name: str, data: dict | None, robots: int = GATE_ROBOTS,
+def monte_carlo_gate(params, name: str, data: dict | None, robots: int | None = None,
                      uncertainty=None) -> tuple[bool, str]:
     """The Robustness folder's Monte Carlo for the command line (``rada hardware --weights``):
     design ``name`` with ``data`` flown through the step test of both axes on ``robots`` robots
-    of the uncertainty file (the folder's robots: seed 0, its integrator); (every one held, one
-    line saying so)."""
-    from app.console.robustness import MC_SEED
+    (default: the folder's, ``MC_ROBOTS``) of the uncertainty file, as the folder flies them
+    (``robustness.mc_spec``, ``monte_carlo``, ``mc_summary``: its robots of seed ``MC_SEED``,
+    its integrator); (every one held, one line saying so)."""
+    from app.console.robustness import MC_ROBOTS, MC_SEED, mc_spec, mc_summary, monte_carlo
     from controllers import registry
-    from controllers.montecarlo import SweepSpec, measure, simulate_robots
     from controllers.uncertainty import Uncertainty
-    from rada_model.simulator import SimConfig
     unc = uncertainty if uncertainty is not None else Uncertainty.load(None, params)
-    spec = SweepSpec(unc, config=SimConfig(integrator="ssprk43", substeps=1))
+    n = MC_ROBOTS if robots is None else int(robots)
+    spec = mc_spec(unc)
     ctrl = registry.build(name, params, data, role="scenario")
-    rows = measure(spec, simulate_robots(
-        spec, [unc.robot(params, MC_SEED, k) for k in range(int(robots))], ctrl))
-    held = sum(not r["fallen"] for r in rows)
-    if held < len(rows):
-        return False, (f"the Monte Carlo gate refused the design: {held} of {len(rows)} robots "
+    rows = [r for part in monte_carlo(spec, [unc.robot(params, MC_SEED, k) for k in range(n)],
+                                      ctrl) for r in part]
+    summary = mc_summary(rows, n, 0.0, spec.axes)
+    held = round(summary["success_rate"] * n) if n else 0
+    if held < n:
+        return False, (f"the Monte Carlo gate refused the design: {held} of {n} robots "
                        f"of the uncertainty file held the step test (every one must; --no-gate "
                        f"sends it anyway)")
-    return True, f"the Monte Carlo gate passed: all {len(rows)} robots held the step test"
+    return True, f"the Monte Carlo gate passed: all {n} robots held the step test"
