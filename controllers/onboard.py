@@ -42,8 +42,8 @@ KIND_STATE_SPACE, KIND_PID = 1, 2
 KINDS = {KIND_STATE_SPACE: "state-space", KIND_PID: "pid"}
 CODES = {c.code: c.name for c in registry.CONTROLLERS if "onboard" in c.roles}
 """The controller codes a blob may carry (``controllers.registry``'s of the ``onboard`` role,
-1-3: what the robot's C library accepts; the telemetry reports it) and the kind each must be:
-``pid`` the PID set, the LQGs state-space."""
+1-3 and 5: what the robot's C library accepts; the telemetry reports it) and the kind each
+must be: ``pid`` the PID set, the LQGs state-space."""
 DISCRETIZATION_CODES = tuple(DISCRETIZATIONS)  # forward-euler, backward-euler, tustin
 ANTI_WINDUP_CODES = ANTI_WINDUP  # none, clamp
 N_INPUTS, N_OUTPUTS = 10, 5
@@ -186,6 +186,11 @@ def encode_blob(controller) -> bytes:
     if B.shape != (n, N_INPUTS) or C.shape != (N_OUTPUTS, n) or D.shape != (N_OUTPUTS,
                                                                           N_INPUTS):
         raise ValueError("the controller is not on the [Y_ref; Y] -> U interface")
+    if getattr(controller, "preview", 0):  # its delay line: the robot starts it with a bump
+        raise ValueError(f"{name} with a preview of {controller.preview} periods is not an "
+                         "onboard controller: the robot's bumpless start solves its integrators "
+                         "from the command running now, which a delayed command does not "
+                         "depend on; the robot takes --preview 0")
     roles = bytes(_roles_of(controller))
     head = _HEADER.pack(MAGIC, FORMAT, KIND_STATE_SPACE, int(mixer.mode), code, 0, 0, n,
                         N_INPUTS, N_OUTPUTS, Ts, mixer.u_nom, mixer.sign_offset)

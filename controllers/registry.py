@@ -11,8 +11,8 @@ name                     label                 code thesis                      
 ``lqg-split``            LQG (subsystems)      3    pendulum + ground-robot LQGs, ch. 7.4 all
 ``lqg-pendulum-openloop`` LQG pendulum, open-  4    pendulum LQG, open-loop cart, 7.2.1   scenario,
                          loop cart                                                        shadow
-``lqg-preview``          LQG (subsystems,      5    ch. 7.4 with the cart's command told  console,
-                         preview)                   N periods ahead, 8.1                  scenario
+``lqg-preview``          LQG (subsystems,      5    ch. 7.4 with the cart's command told  all
+                         preview)                   N periods ahead, 8.1 (onboard: N = 0)
 ======================== ===================== ==== ===================================== =====
 
 Roles: ``console`` (the simulator console's dropdown), ``scenario`` (``rada scenario``, sweeps),
@@ -70,7 +70,7 @@ CONTROLLERS = (
     ControllerInfo("lqg-preview", "LQG (subsystems, preview)", 5,
                    "the subsystem LQGs with the cart's velocity command delayed N periods and "
                    "told to the pendulum's LQG ahead (the co-operative control of 8.1)",
-                   ("console", "scenario")),
+                   ROLES),
 )
 NO_CONTROLLER = "none"
 """The name of code 0 (the robot runs no controller)."""

@@ -37,7 +37,7 @@ def harness(tmp_path_factory) -> dict:
 # ---------------------------------------------------------------------------- the checks
 def blob_corpus(params) -> list[tuple[str, bytes, int | None]]:
     """(name, blob, id to check or None): good ones and one of every refusal."""
-    good = {n: blob_for(n, params) for n in ("lqg", "lqg-split", "pid")}
+    good = {n: blob_for(n, params) for n in ("lqg", "lqg-split", "lqg-preview", "pid")}
     lqg, pid = good["lqg"], good["pid"]
 
     def at(b, off, fmt, v):
@@ -48,6 +48,7 @@ def blob_corpus(params) -> list[tuple[str, bytes, int | None]]:
     out += [("id", lqg, update_id(lqg) ^ 1), ("magic", b"X" + lqg[1:], None),
             ("short", lqg[:-8], None), ("header", lqg[:30], None),
             ("kind", at(lqg, 5, "B", 9), None), ("code", at(lqg, 7, "B", 1), None),
+            ("code_openloop", at(lqg, 7, "B", 4), None), ("code_6", at(lqg, 7, "B", 6), None),
             ("role", at(lqg, 40, "B", 99), None), ("n_in", at(lqg, 12, "H", 11), None),
             ("n", at(lqg, 10, "H", 33), None), ("pid_n", at(pid, 10, "H", 9), None),
             ("period", at(lqg, 16, "d", 0.02), None), ("nan", at(lqg, a, "d", math.nan), None),

@@ -193,6 +193,22 @@ def test_ideal_profile_is_noise_free_and_reality_is_not():
     assert max(abs(p.y[Output.PHI]) + abs(p.y[Output.THETA]) for p in pr) < math.radians(2)
 
 
+def test_the_emulator_flies_lqg_preview_from_its_blob():
+    """``--controller lqg-preview`` (its preview N = 0, what the robot takes): the onboard
+    controller is the blob's, reported as lqg-preview, and a 0.35 m/s step on the ideal plant
+    reaches its speed with a smaller peak pitch than lqg-split's (as the study found, docs/
+    experiments.md)."""
+    peaks = {}
+    for name in ("lqg-preview", "lqg-split"):
+        robot = EmulatedRobot("ideal", name, 0)
+        ref = np.array([0.0, 0.0, 0.0, 0.35, 0.0])
+        ys = np.array([robot.loop.step(ref).y for _ in range(500)])
+        assert robot.period(None, None, 5.0).controller == name
+        assert abs(ys[-100:, Output.XDOT].mean() - 0.35) < 1e-3
+        peaks[name] = math.degrees(np.abs(ys[:, Output.THETA]).max())
+    assert 1.0 < peaks["lqg-preview"] < peaks["lqg-split"] - 0.1, peaks
+
+
 def test_reference_rules_without_sockets():
     robot = EmulatedRobot("ideal")
     refs, flags = robot.references(None, None, 0.5)  # at start-up: no command yet

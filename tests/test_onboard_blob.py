@@ -35,7 +35,7 @@ from controllers.pid import PIDSet
 
 pytestmark = pytest.mark.pure
 
-NAMES = ("lqg", "lqg-split", "pid")
+NAMES = ("lqg", "lqg-split", "lqg-preview", "pid")
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +88,7 @@ def test_sizes_ids_and_the_header(blobs):
     assert head[7:10] == (10, 10, 5) and head[10] == 0.01
     head = struct.unpack_from("<4sBBBBBBHHHddd", blobs["lqg-split"])
     assert head[2:5] == (1, int(Mixing.YAW), 3) and head[7] == 13
-    assert len({update_id(b) for b in blobs.values()}) == 3
+    assert len({update_id(b) for b in blobs.values()}) == len(NAMES)
 
 
 def test_weights_change_the_content_and_the_id(params):
@@ -106,6 +106,9 @@ def test_controllers_the_robot_cannot_run_from_a_blob_are_not_encoded(params):
         encode_blob(replace(pid, Ts=0.02))
     with pytest.raises(ValueError, match="cannot send controller"):
         encode_blob(replace(pid, name="other"))
+    with pytest.raises(ValueError, match="with a preview of 5 periods is not an onboard "
+                                         "controller.*the robot takes --preview 0"):
+        encode_blob(registry.build("lqg-preview", params, preview=5))
 
 
 def test_every_check_reason_has_a_wire_code():

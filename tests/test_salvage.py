@@ -101,7 +101,7 @@ def test_a_file_cut_at_any_byte_reads_to_the_cut(whole, tmp_path, fraction):
     r = rada("export", str(f), "--out", str(tmp_path / "all.csv"), "--what", "all")
     assert "damaged recording: cut.rrd: cut at byte" in r.stderr
     table = pd.read_csv(tmp_path / "all.csv", comment="#")
-    assert table["sim_time"].max() == pytest.approx(read_to, abs=1e-9)
+    assert table["sim_time"].max() == pytest.approx(read_to, abs=1e-8)  # the timeline: whole ns
     assert np.allclose(table["real_theta"].to_numpy()[:n], full.y[:n, 1], rtol=1e-6, atol=1e-9)
     assert np.diff(table["robot_time"].to_numpy()).min() > 0  # no repeated (stale) row
     v = verify(str(f))

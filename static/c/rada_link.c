@@ -808,7 +808,7 @@ int rada_controller_parse(const uint8_t *buf, size_t len, int check_id, uint64_t
     disc = buf[8];
     aw = buf[9];
     if ((kind != RADA_KIND_STATE_SPACE && kind != RADA_KIND_PID) || mixing > 1 || code < 1 ||
-        code > 3)
+        code > 5 || code == 4) /* 1 pid, 2 lqg, 3 lqg-split, 5 lqg-preview (controllers.registry) */
         return RADA_REASON_FORMAT;
     if ((code == 1) != (kind == RADA_KIND_PID)) return RADA_REASON_FORMAT;
     if (disc > 2 || aw > 1 || (kind == RADA_KIND_STATE_SPACE && (disc || aw)))
