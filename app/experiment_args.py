@@ -1,5 +1,6 @@
-"""``--preview N``: the preview of ``lqg-preview`` (``controllers.preview``) on every command
-whose ``--controller`` can choose it (``rada scenario``, ``rada sim``, ``rada sweep``)."""
+"""``--preview N``: the preview of ``lqg-preview`` (``controllers.preview``) on the commands
+whose ``--controller`` can choose it and that simulate it (``rada scenario``, ``rada sim``,
+``rada sweep``, ``rada compare``); the robot and its emulator fly N = 0 only."""
 
 from __future__ import annotations
 

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from tests.clirun import rada
+from tests.helpers import readline_within
 
 ROOT = Path(__file__).resolve().parent.parent
 WEIGHTS = (ROOT / "static/weights/thesis-lqg.toml").read_text()
@@ -564,7 +565,7 @@ def test_a_stop_that_hangs_is_cut_short(second):
     proc = subprocess.Popen([sys.executable, "-c", WEDGED, "1.5"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert proc.stdout.readline().strip() == "ready"
+        assert readline_within(proc.stdout).strip() == "ready"
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         if second:

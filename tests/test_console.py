@@ -24,7 +24,7 @@ from controllers import lqg
 from rada_model.names import INPUT_NAMES
 from rada_model.parameter_sets import parameter_set
 from tests import browser as br
-from tests.helpers import free_port
+from tests.helpers import free_port, readline_within
 
 ROOT = Path(__file__).resolve().parent.parent
 RADA = [sys.executable, "-m", "app.cli"]
@@ -68,7 +68,7 @@ def test_ctrl_c_stops_the_console_cleanly_and_frees_the_port():
         line = ""
         end = time.monotonic() + 60
         while "RADA console" not in line and time.monotonic() < end:
-            line = proc.stdout.readline()
+            line = readline_within(proc.stdout, max(0.1, end - time.monotonic()))
         # the port the console serves (a port taken meanwhile is refused: one line, exit 2)
         port = int(re.search(r"http://127\.0\.0\.1:(\d+)", line).group(1))
         kids = children(proc.pid)
@@ -454,7 +454,7 @@ def test_a_stopped_client_is_lost_within_half_a_second_and_back_when_it_resumes(
     proc = subprocess.Popen([sys.executable, "-c", CLIENT, c.url.replace("http", "ws")],
                             stdout=subprocess.PIPE, text=True)
     try:
-        assert proc.stdout.readline().startswith("connected")
+        assert readline_within(proc.stdout).startswith("connected")
         lv = c.dashboard.liveness
         br.wait_until(lambda: len(lv.last_pong) == 1, timeout=10)
         (cid,) = lv.last_pong
@@ -485,7 +485,7 @@ def test_a_killed_session_process_stops_the_console_and_says_so():
         line = ""
         end = time.monotonic() + 60
         while "RADA console" not in line and time.monotonic() < end:
-            line = proc.stdout.readline()
+            line = readline_within(proc.stdout, max(0.1, end - time.monotonic()))
         kids = [k for k in children(proc.pid)
                 if b"app.console.process" in Path(f"/proc/{k}/cmdline").read_bytes()]
         assert len(kids) == 1, kids  # the session process

@@ -39,7 +39,7 @@ from app.robot.emulator import (
 )
 from app.robot.emulator import run as run_command
 from rada_model.names import Output, State
-from tests.helpers import wait_until
+from tests.helpers import readline_within, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 READY = re.compile(r"^RADA robot emulator \((ideal|reality), (lqg|pid|lqg-split)\): "
@@ -433,7 +433,7 @@ def test_subprocess_signal_exits_zero_quickly(sig):
         try:
             watchdog = threading.Timer(30.0, proc.kill)
             watchdog.start()
-            ready = proc.stdout.readline().rstrip("\n")
+            ready = readline_within(proc.stdout).rstrip("\n")
             watchdog.cancel()
             assert READY.match(ready), ready
             time.sleep(0.3)

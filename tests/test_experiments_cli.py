@@ -53,7 +53,7 @@ def test_a_bad_profile_link_is_one_line(tmp_path):
     assert "camera loss" in r.stderr
 
 
-@pytest.mark.parametrize("command", ["scenario", "sweep", "sim"])
+@pytest.mark.parametrize("command", ["scenario", "sweep", "sim", "compare"])
 @pytest.mark.parametrize("value", ["-1", "101", "2.5", "x"])
 def test_bad_previews_are_one_line_and_exit_2(command, value):
     r = rada(command, "--controller", "lqg-preview", "--preview", value, check=False)

@@ -29,7 +29,7 @@ from app.snapshot import Health
 from controllers.mixing import Mixing
 from controllers.onboard import blob_for, update_id
 from rada_model.names import Output
-from tests.helpers import free_udp_port, retried, wait_until
+from tests.helpers import free_udp_port, readline_within, retried, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 RADA = [sys.executable, "-m", "app.cli"]
@@ -416,7 +416,7 @@ def start_emulator(telemetry_port: int, listen_port: int, duration: float,
                           "--controller", controller, *extra], cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    line = p.stdout.readline()
+    line = readline_within(p.stdout)
     assert "RADA robot emulator" in line, p.stderr.read() if p.poll() is not None else line
     return p
 
@@ -970,7 +970,7 @@ def test_a_killed_session_process_gives_the_counts_of_its_last_snapshot(tmp_path
         line = ""
         end = time.monotonic() + 60
         while "RADA console" not in line and time.monotonic() < end:
-            line = con.stdout.readline()
+            line = readline_within(con.stdout, max(0.1, end - time.monotonic()))
         time.sleep(WINDOW_S)
         kids = [k for k in children(con.pid)
                 if b"app.console.process" in Path(f"/proc/{k}/cmdline").read_bytes()]

@@ -38,6 +38,7 @@ from rada_model.kinematics import (
 from rada_model.names import INPUT_NAMES, MOTOR_NAMES, N_STATE, OUTPUT_NAMES, REF_NAMES, STATE_NAMES
 from rada_model.parameter_sets import parameter_set
 from rada_model.parameters import Params
+from tests.helpers import readline_within
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = str(Path(sys.executable).parent / "rerun")
@@ -344,7 +345,7 @@ def test_signal_mid_run_leaves_a_verified_complete_file(tmp_path, signum):
     script.write_text(SIGNAL_CHILD)
     proc = subprocess.Popen([sys.executable, str(script), str(path)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=child_env(), cwd=ROOT)
-    assert proc.stdout.readline().strip() == "ready"
+    assert readline_within(proc.stdout).strip() == "ready"
     time.sleep(0.3)  # mid-run, with rows buffered and not yet flushed
     proc.send_signal(signum)
     out, err = proc.communicate(timeout=30)

@@ -15,7 +15,7 @@ from rerun.chunk import RrdReader
 from app.console import commands as cm
 from app.console.process import SessionProcess, SessionSpec
 from controllers.weights import preset_data
-from tests.helpers import wait_until
+from tests.helpers import readline_within, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.realtime  # a child process running its loop on the wall clock
@@ -97,7 +97,7 @@ def test_the_child_stops_when_its_parent_is_killed():
     parent = subprocess.Popen([sys.executable, "-c", PARENT], cwd=ROOT, stdout=subprocess.PIPE,
                               text=True)
     try:
-        child = int(parent.stdout.readline())
+        child = int(readline_within(parent.stdout))
         assert Path(f"/proc/{child}").exists()
         parent.kill()  # SIGKILL: no clean-up in the parent at all
         parent.wait(timeout=10)
@@ -128,7 +128,7 @@ def test_rada_sim_records_every_period_and_closes_the_file_on_ctrl_c(tmp_path):
         line = ""
         end = time.monotonic() + 90
         while "recording to" not in line and time.monotonic() < end:
-            line = proc.stdout.readline()
+            line = readline_within(proc.stdout, max(0.1, end - time.monotonic()))
         time.sleep(2.0)
         os.killpg(proc.pid, 2)  # SIGINT to the group, as Ctrl-C in a terminal
         out, err = proc.communicate(timeout=30)

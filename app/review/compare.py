@@ -120,7 +120,8 @@ class CompareResult:
 
 
 def compare(log: RobotLog, params, controller: str | None = None,
-            out_rrd: str | os.PathLike | None = None, plant=None) -> CompareResult:
+            out_rrd: str | os.PathLike | None = None, plant=None,
+            preview: int | None = None) -> CompareResult:
     """Run the shadow simulation on ``log``'s references and batteries and compare.
 
     One shadow period (:class:`controllers.closed_loop.ClosedLoop`) per row. If ``out_rrd`` is
@@ -141,6 +142,9 @@ def compare(log: RobotLog, params, controller: str | None = None,
     plant : rada_model.profiles.Profile, optional
         The simulated plant (its parameters and camera); default ``params`` itself. The
         controller is designed on ``params`` either way.
+    preview : int, optional
+        ``lqg-preview``'s N (default ``controllers.registry.DEFAULT_PREVIEW``, what the robot
+        flies); the other controllers ignore it.
 
     Returns
     -------
@@ -170,8 +174,8 @@ def compare(log: RobotLog, params, controller: str | None = None,
     registry.info(ctrl, "shadow")
     true = plant.params if plant is not None else params
     camera = plant.camera if plant is not None else CameraConfig()
-    shadow = ClosedLoop(registry.build(ctrl, params, role="shadow"), Simulator(true,
-                                                                               camera=camera))
+    shadow = ClosedLoop(registry.build(ctrl, params, role="shadow", preview=preview),
+                        Simulator(true, camera=camera))
     n = log.n
     st = log.sim_time
     sy, sp, su, sm = np.empty((n, 5)), np.empty((n, 2)), np.empty((n, 5)), np.empty((n, 8))
@@ -246,8 +250,9 @@ def compare(log: RobotLog, params, controller: str | None = None,
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``rada compare`` arguments to ``parser``.
 
-    ``LOG...``, ``--label``, ``--out FILE.rrd``, ``--controller``, ``--params``, ``--profile``,
-    ``--positions``, ``--plot FILE.png|FILE.svg``, ``--plot-size``, ``--plot-dpi``, ``--json``.
+    ``LOG...``, ``--label``, ``--out FILE.rrd``, ``--controller``, ``--preview``, ``--params``,
+    ``--profile``, ``--positions``, ``--plot FILE.png|FILE.svg``, ``--plot-size``,
+    ``--plot-dpi``, ``--json``.
     """
     from app import argtypes
     from app.plants import add_profile_argument
@@ -268,6 +273,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "their order; none is written without it")
     parser.add_argument("--controller", choices=registry.names("shadow"), default=None,
                         help="controller to simulate (default: the log's, else lqg)")
+    from app.experiment_args import add_preview_argument
+    add_preview_argument(parser)  # a simulated lqg-preview run's N (the robot flies N = 0)
     parser.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
                         help="the model to simulate (default table-4.5, the thesis's)")
     parser.add_argument("--positions", choices=("real", "mocap"), default="real",
@@ -426,7 +433,7 @@ def run(args: argparse.Namespace) -> int:
                           for label, s in zip(labels, steps, strict=False))
         raise ValueError(f"the runs have no common signal: their step tests are on different "
                          f"axes ({which})")
-    results = [compare(log, params, args.controller, out, plant=plant)
+    results = [compare(log, params, args.controller, out, plant=plant, preview=args.preview)
                for log, out in zip(loaded, outs, strict=False)]
     if plot is not None:
         from app.review.plot import DEFAULT_DPI, DEFAULT_SIZE_IN
