@@ -485,6 +485,17 @@ def _lagged(u, f0, e, c):
     return u + (f0 - u) * c, u + (f0 - u) * e
 
 
+@njit(cache=True, inline="always")
+def _lag4(held, aux, first, lag, tau, dt):
+    """Four commands ``held[first:first + 4]`` through :func:`_lagged` of time constant
+    ``tau`` (0: none), their lag state ``aux[lag:lag + 4]``."""
+    if tau > 0.0:
+        e = np.exp(-dt / tau)
+        c = tau / dt * (1.0 - e)
+        for i in range(4):
+            held[first + i], aux[lag + i] = _lagged(held[first + i], aux[lag + i], e, c)
+
+
 @njit(cache=True)
 def _flex_top(x, xd, b0, b1, bd0, bd1, w, z, dt):
     """The mast top's angle and rate after ``dt``: ``x'' = w^2 (b - x) + 2 z w (b' - x')``, the
@@ -543,20 +554,8 @@ def plant_period(s, aux, a, pk, t, dt, nsub, method, work, held):
             u += aux[Aux.WHEEL_CMD + i]
             aux[Aux.WHEEL_CMD + i] = u
             held[Actuator.UW1 + i] = u
-    tau = pk[Packed.WHEEL_LAG]
-    if tau > 0.0:
-        e = np.exp(-dt / tau)
-        c = tau / dt * (1.0 - e)
-        for i in range(4):
-            held[Actuator.UW1 + i], aux[Aux.WHEEL_LAG + i] = _lagged(
-                held[Actuator.UW1 + i], aux[Aux.WHEEL_LAG + i], e, c)
-    tau = pk[Packed.PROP_LAG]
-    if tau > 0.0:
-        e = np.exp(-dt / tau)
-        c = tau / dt * (1.0 - e)
-        for i in range(4):
-            held[Actuator.U1 + i], aux[Aux.PROP_LAG + i] = _lagged(
-                held[Actuator.U1 + i], aux[Aux.PROP_LAG + i], e, c)
+    _lag4(held, aux, Actuator.UW1, Aux.WHEEL_LAG, pk[Packed.WHEEL_LAG], dt)
+    _lag4(held, aux, Actuator.U1, Aux.PROP_LAG, pk[Packed.PROP_LAG], dt)
     phi0, th0 = s[State.PHI], s[State.THETA]
     phid0, thd0 = s[State.PHIDOT], s[State.THETADOT]
     advance(s, held, pk, t, dt, nsub, method, work)
