@@ -14,7 +14,7 @@ over its values on the fitted controller's figures, as the camera delay is.
     python bench/mechanisms.py [--only NAME,...] [--axes x|xy] [--quick] [--json]
 
 ``--quick`` fits from the start only with few evaluations (a smoke test of the script, not
-figures to quote). Each candidate costs two targets fits (minutes on a shared 2-core machine).
+figures to quote). Each candidate costs two targets fits.
 """
 
 from __future__ import annotations

@@ -253,7 +253,7 @@ def rms(x, parts, k0, k1):
 # ---------------------------------------------------------------------------- the method's
 @njit(cache=True)
 def band_time(t, err, lo, hi, tol, margin, t0):
-    """``controllers.metrics.band_time`` on ``[lo, hi)`` before its rounding: the first sample
+    """The settling time on ``[lo, hi)`` before its rounding: the first sample
     with ``err <= tol`` after the last one with ``err > tol + margin``, minus ``t0``; NaN if
     none."""
     limit = tol + margin

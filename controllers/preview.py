@@ -23,8 +23,9 @@ the wheels get ``c_{k-N}``. Both LQGs are designed for that, from the linearised
 
 The controller is linear: its ``state_space()`` on ``[Y_ref; Y] -> U`` (states: pendulum
 estimates and integrators, ground-robot estimates and integrators, the N buffered commands) is
-what the compiled loop and the Python loop both run. The robot cannot fly it (its C library
-takes controller codes 1..3; 13 + 2N states exceed its 32 for N > 9).
+what the compiled loop and the Python loop both run. The robot flies it at N = 0 (code 5, a
+state-space blob like ``lqg-split``'s); ``controllers.onboard.encode_blob`` refuses a preview
+(the robot's bumpless start cannot fill its delay line).
 """
 
 from __future__ import annotations

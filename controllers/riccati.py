@@ -30,11 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rada_model.parameter_sets import CACHE_ENV, cache_root
-
-CACHE_ENV = CACHE_ENV
-"""The environment variable naming the cache's folder (``off`` or empty: no cache; the same
-as ``rada_model.parameter_sets``'s)."""
+from rada_model.parameter_sets import CACHE_ENV, cache_root  # noqa: F401 - CACHE_ENV re-exported
 
 _lock = threading.Lock()
 _cached_solve = None  # the memorised function, made on first use

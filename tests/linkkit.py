@@ -188,7 +188,7 @@ telemetry_st = st.builds(
     y=st.tuples(angle, angle, angle, finite, finite), positions=vec(finite, 2),
     U=vec(finite, 5), motors=vec(f32, 8), refs=st.tuples(angle, angle, angle, finite, finite),
     batteries=vec(volt, 2),
-    controller=st.sampled_from((registry.NO_CONTROLLER,) + registry.names("shadow")),  # on the wire
+    controller=st.sampled_from((registry.NO_CONTROLLER,) + registry.names("onboard")),  # wire
     flags=st.integers(0, 0xFFFF), last_command_seq=uint32, seq=uint32, timestamp=finite)
 command_st = st.builds(CommandPacket, psi_ref=angle, xdot_ref=finite, ydot_ref=finite,
                        stop=st.booleans(), heartbeat=uint32, seq=uint32, timestamp=finite)

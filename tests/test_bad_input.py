@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controllers.preview import MAX_PREVIEW
 from tests.clirun import rada
 from tests.helpers import readline_within
 
@@ -259,8 +260,9 @@ def _usage_cases() -> list:
         ("study", "unknown-study", lambda f: ["study", "wind"], "invalid choice: 'wind'"),
         ("study", "negative-preview", lambda f: ["study", "preview", "--max", "-1"],
          "--max: must be a whole number >= 0"),
-        ("study", "preview-beyond-the-step", lambda f: ["study", "preview", "--max", "101"],
-         "the preview must be in 0..100"),
+        ("study", "preview-beyond-the-step",
+         lambda f: ["study", "preview", "--max", str(MAX_PREVIEW + 1)],
+         f"the preview must be in 0..{MAX_PREVIEW}"),
         ("study", "loss-of-one", lambda f: ["study", "camera-loss", "--losses", "0,1.0"],
          "loss must be a probability in [0, 1)"),
         ("study", "burst-below-one", lambda f: ["study", "camera-loss", "--bursts", "0.5"],
@@ -269,7 +271,7 @@ def _usage_cases() -> list:
          "--out /proc/x", "cannot be written"),
         ("scenario", "negative-preview",
          lambda f: ["scenario", "--controller", "lqg-preview", "--preview", "-1"],
-         "--preview: must be a whole number of periods in 0..100"),
+         f"--preview: must be a whole number of periods in 0..{MAX_PREVIEW}"),
         ("scenario", "camera-loss-above-one", lambda f: ["scenario", "--camera-loss", "1.2"],
          "loss must be a probability in [0, 1)"),
         ("scenario", "camera-burst-below-one",

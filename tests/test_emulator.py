@@ -29,6 +29,7 @@ from app.link.protocol import (
 )
 from app.link.sockets import CommandSender, TelemetryReceiver
 from app.robot.emulator import (
+    EMULATOR_CONTROLLERS,
     VELOCITY_LIMIT,
     EmulatedRobot,
     EmulatorConfig,
@@ -42,8 +43,8 @@ from rada_model.names import Output, State
 from tests.helpers import readline_within, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
-READY = re.compile(r"^RADA robot emulator \((ideal|reality), (lqg|pid|lqg-split)\): "
-                   r"telemetry to 127\.0\.0\.1:(\d+), commands on 127\.0\.0\.1:(\d+)$")
+READY = re.compile(rf"^RADA robot emulator \((ideal|reality), ({'|'.join(EMULATOR_CONTROLLERS)})"
+                   r"\): telemetry to 127\.0\.0\.1:(\d+), commands on 127\.0\.0\.1:(\d+)$")
 BASE_FLAGS = Flag.ARMED | Flag.SIMULATED
 
 

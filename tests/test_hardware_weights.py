@@ -115,7 +115,7 @@ def test_rada_hardware_weights_sends_the_design_then_flies_the_step_test(tmp_pat
 @pytest.mark.parametrize("body, why", [
     (toml_of({**THESIS, "Q_v": [1e5] * 5}), "198 of 200 robots"),
     ("Q_x = [1, 2", "not valid TOML"),
-    (toml_of({**THESIS, "Q_I": [800.0, 800.0, 0.0, 60000.0, 60000.0]}), "good.toml: "),
+    (toml_of({**THESIS, "Q_I": [800.0, 800.0, 0.0, 60000.0, 60000.0]}), "not detectable"),
 ])
 def test_a_design_the_gate_or_the_model_refuses_is_one_line_exit_2(tmp_path, body, why):
     f = tmp_path / "good.toml"

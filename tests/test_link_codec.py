@@ -398,6 +398,7 @@ def test_nonfinite_command_fields(name, key):
     ("phi", TAU * (1 + 1e-12), TAU), ("theta", -13.0, -TAU), ("psi", 100.0, -12.0),
     ("phi_ref", 13.0, 0.0), ("theta_ref", -20.0, 1.0), ("psi_ref", 1e9, TAU),
     ("V_quad", -0.5, 0.0), ("V_bat", 60.5, 60.0), ("V_quad", 1e6, 59.0),
+    ("controller", registry.code_of("lqg-pendulum-openloop"), 0),  # a scenario's alone
     ("controller", max(c.code for c in registry.CONTROLLERS) + 1,
      max(c.code for c in registry.CONTROLLERS)), ("controller", 255, 0),
 ])

@@ -142,7 +142,6 @@ def test_the_mast_top_rings_at_its_bending_mode(params):
     """A push on the pitch axis: the camera reads the top of a mast bending at 4 Hz (damping
     0.02), which differs from the rigid mast's angle and rings at 4 Hz; rigid, the camera
     reads the rigid angle."""
-    ctrl = registry.build("lqg", params, role="scenario")
     bent = params.replace(mast_flex_hz=4.0, mast_flex_damping=0.02)
     for p, flex in ((params, False), (bent, True)):
         sim = Simulator(p)
@@ -161,7 +160,6 @@ def test_the_mast_top_rings_at_its_bending_mode(params):
         spec = np.abs(np.fft.rfft(d - d.mean()))
         f = np.fft.rfftfreq(d.size, 0.01)
         assert f[np.argmax(spec[1:]) + 1] == pytest.approx(4.0, abs=0.35)
-    del ctrl
 
 
 def test_the_velocity_span(params):

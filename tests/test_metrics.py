@@ -24,10 +24,10 @@ from rada_model.simulator import CAMERA_NOISE_TYPICAL, CameraConfig, SimConfig
 SCENARIO = tuple(n for n in registry.names("scenario") if n != "lqg-preview")
 """The controllers whose noisy step tests are held to the noiseless ones. Not lqg-preview: its
 slow tail after the stop runs along the 1 % band of the rejection time (docs/experiments.md),
-so that at the default N = 0, where the noiseless run meets it (8.7 s on x), camera noise
-leaves it unmet in some seeds (no figure, no uncertainty to compare), and its accelerating
-rejection moves by more than the tolerance (with it, 38 of the 50 noisy accelerating rejection
-times were within 0.3 s, below the 90 % the four others meet). Its metrics' batch and reference
+so that at the default N = 0, where the noiseless run meets it, camera noise leaves it unmet
+in some seeds (no figure, no uncertainty to compare), and its accelerating rejection moves by
+more than the tolerance in more runs than the 10 % the four others stay within. Its metrics'
+batch and reference
 forms are still checked (``tests/test_metrics_batch.py``)."""
 
 # Computes only (the `pure` marker, pyproject.toml). One worker computes the module's noisy runs

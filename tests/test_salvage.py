@@ -93,6 +93,10 @@ def test_a_file_cut_at_any_byte_reads_to_the_cut(whole, tmp_path, fraction):
     ends = {round(r[1] / DT) + 1 for r in (_time_range(c) for c in read_file(str(whole))[0]
                                             if c.entity_path == "/real/theta") if r}
     assert n in ends, (n, sorted(ends))
+    # and no batch short of it: the rows end at most one batch before the longest series read
+    read = [round(r[1] / DT) + 1 for r in (_time_range(c) for c in read_file(str(f))[0]
+                                           if c.entity_path.startswith("/real/")) if r]
+    assert n >= max([e for e in ends if e < max(read)], default=0), (n, max(read))
     read_to = float(re.search(r"read to sim_time ([0-9.]+) s", log.notes[0]).group(1))
     # every signal up to there (the last batch may have been written in part: the series it
     # cut short end the rows)

@@ -183,3 +183,16 @@ def test_a_metric_bounded_both_ways_prints_both_bounds():
     assert row.endswith("<= 0.7 >= 0.1")
     text = tune_text(obj, spec, None, "nominal")
     assert "Q_I = diag(800, 800, 500, 60 000, 60 000)" in text and "e+" not in text, text
+
+
+def test_robust_robots_of_a_profile_keep_its_camera_spread_around_it():
+    """``rada tune --profile F --robust N``: each drawn robot's camera is the profile's with the
+    draw's delay added and its noise added in quadrature (the profile's link kept)."""
+    from app.studies.tune import camera_around
+    from rada_model.simulator import CameraConfig
+    profile = CameraConfig(noise_std=(3e-4, 4e-4, 0.0, 0.0, 0.0), delay=1, loss=0.1)
+    drawn = CameraConfig(noise_std=(4e-4, 3e-4, 1e-3, 0.0, 0.0), delay=2)
+    cam = camera_around(profile, drawn)
+    assert cam.delay == 3 and cam.loss == 0.1
+    assert cam.noise_std == pytest.approx((5e-4, 5e-4, 1e-3, 0.0, 0.0), rel=1e-12)
+    assert camera_around(profile, CameraConfig()) == profile

@@ -3,8 +3,8 @@ robot emulator (its own process) flies tests/data/unseen-robot.toml, which nothi
 ``rada hardware --scenario excite`` logs it, ``rada calibrate`` fits a profile to the log,
 ``rada tune --profile`` tunes on the fitted profile (a small budget), ``rada hardware
 --scenario step-x --weights`` sends the tuned design through the Monte Carlo gate and flies the
-step test, and ``rada compare`` reads the flight, which holds both designs. About four minutes
-on a loaded machine, most of it the 60 s excitation and the 20 s step test in real time."""
+step test, and ``rada compare`` reads the flight, which holds both designs. Most of its time is
+the 60 s excitation and the 20 s step test, flown in real time."""
 
 from __future__ import annotations
 

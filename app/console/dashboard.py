@@ -403,12 +403,12 @@ class Dashboard:
             if not hw and "lqg-preview" in registry.names("console"):
                 from controllers.preview import MAX_PREVIEW
                 self.preview = gui.add_slider(
-                    "preview N [periods]", min=0, max=20, step=1,
-                    initial_value=min(20, int(((self._first.design_info or {}).get(
+                    "preview N [periods]", min=0, max=MAX_PREVIEW, step=1,
+                    initial_value=int(((self._first.design_info or {}).get(
                         "lqg-preview", {}).get("data") or {}).get(
-                        "preview", registry.DEFAULT_PREVIEW))),
-                    hint=f"lqg-preview: the cart's command is delayed N periods and told to "
-                         f"the pendulum's LQG ahead (0..{MAX_PREVIEW} on the command line)")
+                        "preview", registry.DEFAULT_PREVIEW)),
+                    hint="lqg-preview: the cart's command is delayed N periods and told to "
+                         "the pendulum's LQG ahead")
                 self.preview.on_update(lambda e: e.client and self.session.request_design(
                     "lqg-preview", {"preview": int(e.target.value)}, client_id=e.client_id))
         self._teleop_folder(gui, sub)

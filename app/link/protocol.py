@@ -123,8 +123,9 @@ DROP_HINTS = {
 
 COMMAND_REF_NAMES = (REF_NAMES[Output.PSI], REF_NAMES[Output.XDOT], REF_NAMES[Output.YDOT])
 """The references a command carries; they are also the :class:`CommandPacket` attribute names."""
-_WIRE_CONTROLLERS = tuple(c for c in registry.CONTROLLERS if "shadow" in c.roles)
-"""The controllers the robot can report running (a console-only design never flies it)."""
+_WIRE_CONTROLLERS = tuple(c for c in registry.CONTROLLERS if "onboard" in c.roles)
+"""The controllers the robot can report running (its onboard ones: the open-loop cart, a
+scenario's alone, never flies on it)."""
 _CONTROLLER_CODES = "0 none, " + ", ".join(f"{c.code} {c.name}" for c in _WIRE_CONTROLLERS)
 
 

@@ -59,18 +59,25 @@ class Finisher:
         code = self.proc.poll()
         if code is None:
             return f"indexing in the background (pid {self.proc.pid})"
+        self._reap()
         if code == 0:
             return "indexed"
-        if self._why is None:  # the child's one line (it ended: its pipe is at its end)
-            with contextlib.suppress(OSError, ValueError):
-                self._why = " ".join(self.proc.stderr.read().split()).removeprefix("rada: ")
         return (f"left without its index: {self._why or f'exit code {code}'} (the file is "
                 "readable as it is)")
 
     @property
     def failed(self) -> bool:
         """It ended without giving the file its footer."""
+        if self.proc is not None and self.proc.poll() is not None:
+            self._reap()
         return self.proc is None or self.proc.poll() not in (None, 0)
+
+    def _reap(self) -> None:
+        """The ended child's one line, read once, and its pipe closed."""
+        if self._why is None and self.proc.stderr is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self._why = " ".join(self.proc.stderr.read().split()).removeprefix("rada: ")
+                self.proc.stderr.close()
 
 
 def start(path: str) -> Finisher:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from importlib import resources
@@ -23,17 +24,16 @@ from pathlib import Path
 
 import numpy as np
 
+from app.review.logs import DT
 from rada_model.names import Output
 
 MIN_DURATION_S = 5.0
 """Shortest log (after cutting) that is calibrated on [s]."""
 MOVING = 1e-6
 """A reference beyond this counts as excitation (m/s, rad)."""
-STILL_M, STILL_RAD = 0.02, 0.0175
+STILL_M, STILL_RAD = 0.02, math.radians(1.0)
 """A robot that moved less than this (m, along x or y) and turned less than this (rad, 1 deg)
 over the log stood still: nothing to identify, whatever its references did."""
-GRID_S = 0.01
-"""The logs' grid (``app.review.logs`` resamples onto it) [s]."""
 DELAY_SEARCH_S = 2.0
 """The least of a log after its first reference change [s]: the camera delay (0-3 samples)
 and everything else show in the response to that change, and the replay's start needs the
@@ -129,7 +129,7 @@ def prepare_run(log, controller: str | None = None):
                          "excite)")
     y = np.asarray(log.y[:end])
     k_move = int(np.argmax(moves.any(axis=1) | turns))
-    path = np.cumsum(y[:, [Output.XDOT, Output.YDOT]], axis=0) * GRID_S
+    path = np.cumsum(y[:, [Output.XDOT, Output.YDOT]], axis=0) * DT
     travel = float(np.max(np.ptp(path, axis=0)))  # how far the cart went [m]
     yawed = float(np.ptp(y[:, Output.PSI]))
     if travel < STILL_M and yawed < STILL_RAD:

@@ -74,9 +74,10 @@ def _max_preview(text: str) -> int:
 
 
 def _fractions(text: str) -> tuple[float, ...]:
-    """``--losses``: loss rates, each as ``--camera-loss`` takes it."""
+    """``--losses``: loss rates, each as ``--camera-loss`` takes it, in increasing order (the
+    first that fells a robot is the one reported)."""
     from app.plants import loss_arg
-    return tuple(loss_arg(t) for t in text.split(","))
+    return tuple(sorted(loss_arg(t) for t in text.split(",")))
 
 
 def _bursts(text: str) -> tuple[float, ...]:
@@ -280,6 +281,13 @@ def run(args) -> int:
         while not base.exists() and base != base.parent:
             base = base.parent  # the folder --out will be made in
         check_output(str(base / ".rada-study"), f"--out {out}:")
+    if args.study == "camera-loss":  # every burst with the burst loss, before any work
+        from rada_model.camera_link import check_link
+        for b in args.bursts:
+            try:
+                check_link(args.burst_loss, b)
+            except ValueError as e:
+                raise ValueError(f"--burst-loss {args.burst_loss:g} --bursts {b:g}: {e}") from None
     engine = eng.engine_for(args.scheduler)
     try:
         rows = (preview_study if args.study == "preview" else camera_loss_study)(args, engine)

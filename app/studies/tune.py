@@ -8,11 +8,12 @@ the spec and the verdict as comments: ``rada design --weights``, ``rada scenario
 ``--profile NAME|FILE.toml`` tunes for the robot a plant profile describes (e.g. one ``rada
 calibrate`` fitted): the controller is still designed on ``--params``, as the robot's is, and
 flown on the profile's plant and camera; with ``--robust N`` on N robots of the uncertainty
-file's spread around that robot (``docs/workflow.md``).
+file's spread around that robot, its camera too (:func:`camera_around`; ``docs/workflow.md``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import tomllib
 from pathlib import Path
@@ -72,6 +73,17 @@ MAX_BUDGET_S = 7 * 86400.0
 """The longest ``--budget`` [s]."""
 
 
+
+def camera_around(robot, drawn):
+    """The camera of a robot the uncertainty file draws around a profile's: the profile's
+    (``robot``: its link, its velocity span) with the draw's delay added to its own and the
+    draw's noise added to its own as independent noises (standard deviations in quadrature)."""
+    import numpy as np
+    noise = np.hypot(np.asarray(robot.noise_std, float), np.asarray(drawn.noise_std, float))
+    return dataclasses.replace(robot, delay=int(robot.delay) + int(drawn.delay),
+                               noise_std=tuple(float(v) for v in noise)).validate()
+
+
 def run(args) -> int:
     """``rada tune``."""
     from app import runtime
@@ -92,6 +104,9 @@ def run(args) -> int:
     if args.robust:
         unc = Uncertainty.load(args.uncertainty, plant)
         robots = [unc.robot(plant, args.seed, k) for k in range(args.robust)]
+        if profile is not None:  # the drawn cameras spread around the profile's own
+            robots = [dataclasses.replace(r, camera=camera_around(profile.camera, r.camera))
+                      for r in robots]
     elif args.uncertainty:
         raise ValueError("--uncertainty is for --robust N")
     elif profile is not None:
