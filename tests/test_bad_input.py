@@ -267,6 +267,9 @@ def _usage_cases() -> list:
          "loss must be a probability in [0, 1)"),
         ("study", "burst-below-one", lambda f: ["study", "camera-loss", "--bursts", "0.5"],
          "burst must be a mean burst length >= 1"),
+        ("study", "bursts-too-short-for-the-loss",  # refused before the first point is flown
+         lambda f: ["study", "camera-loss", "--burst-loss", "0.95", "--bursts", "2"],
+         "--burst-loss 0.95 --bursts 2:", "cannot have bursts as short"),
         ("study", "out-not-writable", lambda f: ["study", "preview", "--out", "/proc/x"],
          "--out /proc/x", "cannot be written"),
         ("scenario", "negative-preview",
