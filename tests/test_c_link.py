@@ -258,6 +258,10 @@ def test_hmac_sha256_matches_rfc_4231(c_robot, case):
 
 
 # ---------------------------------------------------------------------------- packets
+WIRE_CODES = (0,) + tuple(registry.code_of(n) for n in registry.names("onboard"))
+"""The controller codes a robot may report (0: none; its onboard controllers)."""
+
+
 def random_telemetry(rng: random.Random, k: int) -> Telemetry:
     def f32(x):
         return float(np.float32(x))
@@ -268,7 +272,7 @@ def random_telemetry(rng: random.Random, k: int) -> Telemetry:
         positions=[rng.gauss(0, 1e6), -0.0], U=[rng.gauss(0, 1e4) for _ in range(5)],
         motors=[f32(rng.uniform(-65535, 65535)) for _ in range(8)],
         refs=[rng.uniform(-12, 12) for _ in range(3)] + [rng.gauss(0, 1), 5e-324],
-        batteries=[f32(rng.uniform(0, 60)), 60.0], controller=rng.randrange(5),
+        batteries=[f32(rng.uniform(0, 60)), 60.0], controller=rng.choice(WIRE_CODES),
         flags=rng.randrange(1 << 16), last_command_seq=rng.randrange(SEQ_MOD),
         timestamp=rng.uniform(0, 1e9) + k, controller_id=rng.getrandbits(64),
         swap_time=rng.uniform(-1e6, 1e9), update_id=rng.getrandbits(64),
