@@ -724,9 +724,19 @@ def test_rada_sim_deadman_locks_require_deadman(deadman_console, chromium):
 @pytest.mark.browser
 def test_hold_to_drive_never_moves_when_the_status_changes(page, console):
     """Messages of one line and of many, a push, the step test's progress: the button stays
-    where it was, to the pixel."""
+    where it was, to the pixel. Where it was is where it came to rest after the page loaded (a
+    folder opening on the first draw slides it, and a loaded machine draws that slowly)."""
     button = page.get_by_role("button", name="Hold to drive")
-    y0 = button.bounding_box()["y"]
+    last = [button.bounding_box()["y"]]
+
+    def at_rest():
+        time.sleep(0.3)
+        y = button.bounding_box()["y"]
+        still, last[0] = y == last[0], y
+        return still
+
+    br.wait_until(at_rest, what="the page's layout to come to rest")
+    y0 = last[0]
     ys = []
     for cmd in (cm.PushMast(None, "pitch"), cm.SelectPlant(None, "no such plant " * 30),
                 cm.SetReference(None, "x", 0.1), cm.ThesisStep(None, "x"),
@@ -734,8 +744,9 @@ def test_hold_to_drive_never_moves_when_the_status_changes(page, console):
         console.session.submit(cmd)
         for _ in range(4):
             time.sleep(0.15)
-            ys.append(button.bounding_box()["y"])
-    assert max(abs(y - y0) for y in ys) < 0.5, ys
+            ys.append((type(cmd).__name__, button.bounding_box()["y"]))
+    moved = [(name, y) for name, y in ys if abs(y - y0) >= 0.5]
+    assert not moved, f"at rest at {y0}, then {moved}"
 
 
 PLOTS = """() => Object.values(window.__viserTestpoints.uplots).map(u => ({
