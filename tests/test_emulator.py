@@ -418,8 +418,13 @@ def test_subprocess_duration_exits_zero_by_itself():
     m = READY.match(lines[0])
     assert m and m.group(1, 2, 3) == ("ideal", "lqg", str(rx.port)), lines[0]
     assert int(m.group(4)) > 0  # the picked command port is named
-    assert lines[-1].startswith("RADA robot emulator stopped after 1.5 s")
-    assert 1.5 < elapsed < 20
+    # the time it reports is its own clock's at the end: the duration at least, and no more
+    # than this process saw pass from before its start to after its exit (a loaded machine
+    # ends the last period late)
+    stopped = re.match(r"RADA robot emulator stopped after (\d+\.\d) s: ", lines[-1])
+    assert stopped, lines[-1]
+    assert 1.5 <= float(stopped.group(1)) <= round(elapsed, 1), (lines[-1], elapsed)
+    assert elapsed < 20
     assert 130 <= stats.accepted <= 160, stats.accepted
     assert lines[1] == ("RADA robot emulator link: NOT authenticated (no --key-file); "
                         "no impairment")
