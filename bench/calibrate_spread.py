@@ -1,0 +1,105 @@
+"""A log fit's real spread against its bootstrap's, for one hidden robot of ``bench/calibrate.py``.
+
+    python bench/calibrate_spread.py [--robot 3] [--logs 12] [--json]
+
+Three figures per parameter, each a relative error to the truth [%] (mean and standard
+deviation over the fits):
+
+* ``logs``: ``--logs`` logs of the hidden robot ``--robot`` (``bench/calibrate.py``'s
+  ``truth``) flown with other noise seeds (201, 202, ...), each fitted as ``rada calibrate LOG``
+  fits it, from the start profile: the estimator's real sampling spread and bias;
+* ``replicates``: as many replicate logs that the bootstrap's generator
+  (``_RunProblem.replicate_logs``) makes of the *true* robot, each fitted the same way: the
+  spread and bias the bootstrap can see;
+* ``bootstrap``: the bootstrap's standard error and bias (mean of its refits less the fit) at
+  the fit of the robot's own log (seed = ``--robot``), as ``rada calibrate`` reports them.
+
+Where ``logs`` is wider or further off than ``replicates``, the bootstrap's intervals are too
+narrow for this robot: what ``bench/calibrate.py``'s coverage counts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from app import runtime
+
+runtime.setup()  # this benchmark's process set-up, before numpy loads
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--robot", type=int, default=3, help="the hidden robot's seed (default 3)")
+    ap.add_argument("--logs", type=int, default=12, help="fits of each kind (default 12)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    args = ap.parse_args()
+    if args.logs < 2:
+        ap.error("--logs must be at least 2 (a spread needs two fits)")
+
+    import numpy as np
+
+    from app.review.calibrate import prepare_run
+    from app.review.logs import log_of_run
+    from bench.calibrate import truth
+    from controllers import calibrate as cc
+    from controllers.scripts import ExciteScript
+    from rada_model.parameter_sets import parameter_set
+    from rada_model.profiles import load_profile
+    design, start = parameter_set("table-4.5"), load_profile("ideal")
+    refs = ExciteScript().references()
+    profile, values, delay = truth(args.robot)
+    names = list(values)
+    true = np.array([values[n] for n in names])
+
+    def problem(runs):
+        free, _ = cc.resolve_free(cc.DEFAULT_FREE, start.params)
+        return cc._RunProblem(runs, design, start, free)
+
+    def fitted(runs) -> np.ndarray:  # relative errors [%] of one fit from the start
+        prob = problem(runs)
+        z, _, _ = prob.solve(prob.z0.copy(), delay, 0.01, 40)
+        v = prob.params_of(z)
+        return (np.array([v[n] for n in names]) - true) / true * 100.0
+
+    def log_at(seed: int):
+        run, U = cc.simulate_run(profile, design, "lqg", refs, seed=seed)
+        return prepare_run(log_of_run(run, U, controller="lqg"))[0]
+
+    own = log_at(args.robot)
+    logs = np.array([fitted([log_at(200 + k + 1)]) for k in range(args.logs)])
+    prob = problem([own])
+    zt = prob.z0.copy()
+    for i, f in enumerate(prob.free):
+        zt[i] = f.z(values[f.name]) if f.name in values else 0.5  # rates: none
+    reps = np.array([fitted(lg) for lg in prob.replicate_logs(zt, delay, args.logs, 7)])
+    cal = cc.fit_runs([own], design, start)
+    out = {"robot": args.robot, "fits": args.logs, "parameters": {}}
+    for i, n in enumerate(names):
+        out["parameters"][n] = {
+            "logs": {"mean": float(logs[:, i].mean()), "sd": float(logs[:, i].std(ddof=1))},
+            "replicates": {"mean": float(reps[:, i].mean()), "sd": float(reps[:, i].std(ddof=1))},
+            "bootstrap": {"sd": 100.0 * cal.stderr[n] / abs(values[n]),
+                          "bias": 100.0 * cal.bias[n] / abs(values[n]),
+                          "fit": 100.0 * (cal.values[n] - values[n]) / abs(values[n])}}
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"hidden robot {args.robot}, {args.logs} fits of each kind, relative errors [%]:")
+    print(f"  {'parameter':<10}{'logs: mean sd':>16}{'replicates: mean sd':>22}"
+          f"{'bootstrap: sd bias':>21}{'own fit':>10}")
+    for n, p in out["parameters"].items():
+        lg, rp, bs = p["logs"], p["replicates"], p["bootstrap"]
+        print(f"  {n:<10}{lg['mean']:>+9.2f}{lg['sd']:>7.2f}{rp['mean']:>+15.2f}{rp['sd']:>7.2f}"
+              f"{bs['sd']:>12.2f}{bs['bias']:>+9.2f}{bs['fit']:>+10.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    from bench.provenance import announce
+    announce()
+    sys.exit(main())
