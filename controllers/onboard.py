@@ -50,13 +50,20 @@ N_INPUTS, N_OUTPUTS = 10, 5
 """The robot's controller interface: [Y_ref (5); Y (5)] -> U (5)."""
 MAX_STATES = 32
 """The most controller states the robot takes (its static buffers, ``RADA_MAX_STATES``)."""
+MAX_ONBOARD_PREVIEW = (MAX_STATES - 13) // 2
+"""The longest ``lqg-preview`` the robot holds [periods]: 13 + 2 N states (its LQGs' 13 and the
+two wheel commands' delay lines) within :data:`MAX_STATES`."""
 PID_STATES = 2 * len(LOOPS)
 TS = 0.01
 """The robot's control period [s]: a blob's ``Ts`` must be this one."""
 TS_TOLERANCE = 1e-12
 ROLE_INTEGRATOR = 16
 """A state's role byte: 0..7 estimates that model state (eq. 6.1's order, ``LinState``),
-16 + j integrates output j's tracking error (eq. 6.21), 255 anything else."""
+16 + j integrates output j's tracking error (eq. 6.21), 32 + j (:data:`ROLE_HELD`) holds a past
+command of input j of U, 255 anything else."""
+ROLE_HELD = 32
+"""32 + j: the state holds a past command of input j of U, a state of a delay line
+(``lqg-preview``'s wheel commands; :func:`delay_lines` says what one must be)."""
 ROLE_OTHER = 255
 INTEGRATOR_TOLERANCE = 1e-9
 """How far an integrator's rows of A and B may be from eq. 6.21's exact ones."""
@@ -68,7 +75,8 @@ BOUNDS = {"A": 1e4, "B": 1e4, "C": 1e9, "D": 1e9, "u_nom": (0.0, 30000.0),
           "sign_offset": (0.0, 65535.0), "gain": (0.0, 1e7), "N": (0.0, 1e4),
           "limit": (0.0, 65535.0)}
 """The bounds an entry must keep (``docs/telemetry.md`` says why each): |A|, |B| entries (per
-unit of state and of input), |C|, |D| entries (PWM per unit), u_nom and the sign offset [PWM],
+unit of state and of input; a held state's rows, which compute a command, C's bound), |C|, |D|
+entries (PWM per unit), u_nom and the sign offset [PWM],
 the PID gains P, I, D, the filter coefficient N [1/s], the anti-windup limits (> 0) [PWM]."""
 CHECK_REASONS = ("id", "format", "size", "period", "nonfinite", "bounds", "form", "unstable")
 """Why a blob is refused, in the order the checks are made (the telemetry's ``update_reason``
@@ -142,6 +150,8 @@ def _roles_of(controller) -> tuple[int, ...]:
         roles[zi] = int(xi)
     for zi, yi in getattr(controller, "integrator_index", ()):
         roles[zi] = ROLE_INTEGRATOR + int(yi)
+    for zi, j in getattr(controller, "held_index", ()):
+        roles[zi] = ROLE_HELD + int(j)
     return tuple(roles)
 
 
@@ -181,20 +191,29 @@ def encode_blob(controller) -> bytes:
         return head + _f64(gains) + _f64(np.asarray(controller.limits, dtype=float))
     A, B, C, D = (np.asarray(m, dtype=float) for m in controller.state_space())
     n = A.shape[0]
+    if getattr(controller, "preview", 0):  # its delay lines: 2 states a period
+        check_onboard_preview(controller.preview)
     if not 1 <= n <= MAX_STATES:
         raise ValueError(f"the controller has {n} states; the robot takes 1 .. {MAX_STATES}")
     if B.shape != (n, N_INPUTS) or C.shape != (N_OUTPUTS, n) or D.shape != (N_OUTPUTS,
                                                                           N_INPUTS):
         raise ValueError("the controller is not on the [Y_ref; Y] -> U interface")
-    if getattr(controller, "preview", 0):  # its delay line: the robot starts it with a bump
-        raise ValueError(f"{name} with a preview of {controller.preview} periods is not an "
-                         "onboard controller: the robot's bumpless start solves its integrators "
-                         "from the command running now, which a delayed command does not "
-                         "depend on; the robot takes --preview 0")
     roles = bytes(_roles_of(controller))
     head = _HEADER.pack(MAGIC, FORMAT, KIND_STATE_SPACE, int(mixer.mode), code, 0, 0, n,
                         N_INPUTS, N_OUTPUTS, Ts, mixer.u_nom, mixer.sign_offset)
     return head + roles + bytes(-len(roles) % 8) + _f64(A) + _f64(B) + _f64(C) + _f64(D)
+
+
+def check_onboard_preview(preview: int) -> int:
+    """``preview`` if the robot holds ``lqg-preview`` with it (13 + 2 N states: its two LQGs'
+    13 and its delay lines, within :data:`MAX_STATES`), else ``ValueError`` in one line naming
+    the robot's limit."""
+    n = 13 + 2 * int(preview)
+    if n > MAX_STATES:
+        raise ValueError(f"lqg-preview with a preview of {preview} periods has {n} states; the "
+                         f"robot holds at most {MAX_STATES} (RADA_MAX_STATES): --preview "
+                         f"0..{MAX_ONBOARD_PREVIEW} on the robot")
+    return int(preview)
 
 
 def blob_for(name: str, params, data: dict | None = None) -> bytes:
@@ -318,6 +337,7 @@ def _decode_state_space(data: bytes, head: dict, n: int) -> ControllerBlob:
     if any(data[HEADER_SIZE + n:off]):
         raise BlobError("format", "nonzero padding after the roles")
     valid = set(range(N_LIN_STATE)) | set(range(ROLE_INTEGRATOR, ROLE_INTEGRATOR + N_OUTPUTS))
+    valid |= set(range(ROLE_HELD, ROLE_HELD + N_OUTPUTS))
     if any(r not in valid and r != ROLE_OTHER for r in roles):
         raise BlobError("format", f"an unknown state role in {list(roles)}")
     A, off = _matrix(data, off, n, n)
@@ -325,9 +345,13 @@ def _decode_state_space(data: bytes, head: dict, n: int) -> ControllerBlob:
     C, off = _matrix(data, off, N_OUTPUTS, n)
     D, off = _matrix(data, off, N_OUTPUTS, N_INPUTS)
     _scalars_checked(head["u_nom"], head["sign_offset"], {"A": A, "B": B, "C": C, "D": D})
-    for name, m in (("A", A), ("B", B), ("C", C), ("D", D)):
+    held = np.array([ROLE_HELD <= r < ROLE_HELD + N_OUTPUTS for r in roles], dtype=bool)
+    for name, m in (("A", A), ("B", B)):  # a held state's row computes a command: C's units
+        _check_bound(f"an entry of {name}", np.abs(m[~held]), 0.0, BOUNDS[name])
+        _check_bound(f"an entry of {name} on a held state", np.abs(m[held]), 0.0, BOUNDS["C"])
+    for name, m in (("C", C), ("D", D)):
         _check_bound(f"an entry of {name}", np.abs(m), 0.0, BOUNDS[name])
-    integ = [i for i, r in enumerate(roles) if r >= ROLE_INTEGRATOR and r != ROLE_OTHER]
+    integ = [i for i, r in enumerate(roles) if ROLE_INTEGRATOR <= r < ROLE_INTEGRATOR + N_OUTPUTS]
     outputs = sorted(roles[i] - ROLE_INTEGRATOR for i in integ)
     if outputs != list(range(N_OUTPUTS)):
         raise BlobError("form", f"eq. 6.21 integrates each of the {N_OUTPUTS} outputs once; "
@@ -342,7 +366,11 @@ def _decode_state_space(data: bytes, head: dict, n: int) -> ControllerBlob:
         if np.max(np.abs(A[i] - a_row)) > tol or np.max(np.abs(B[i] - b_row)) > tol * Ts:
             raise BlobError("form", f"state {i} is not eq. 6.21's integrator of output {j}: "
                                     f"x_i+ = x_i + Ts (r - y)")
-    if pivots_singular(C[:, integ]):
+    lines = delay_lines(roles, A, B, C, D)
+    if pivots_singular(solve_matrix(A, C, integ, lines)):
+        if lines:
+            raise BlobError("form", "the bumpless start's solve on the integrators (C's rows, "
+                                    "the delay lines' newest rows of A) is singular")
         raise BlobError("form", "C on the integrators is singular: no state gives a bumpless "
                                 "start")
     rest = [i for i in range(n) if i not in integ]
@@ -351,6 +379,75 @@ def _decode_state_space(data: bytes, head: dict, n: int) -> ControllerBlob:
                                     f"integrators, {len(rest)} states) do not decay: "
                                     f"||A^{2 ** STABILITY_SQUARINGS}|| >= 1")
     return ControllerBlob(**head, roles=roles, A=A, B=B, C=C, D=D)
+
+
+def _copied(A: np.ndarray, B: np.ndarray, i: int, roles) -> int | None:
+    """The state whose value state ``i`` takes each period (its row of A a unit row on another
+    state of its own role, its row of B zero, within :data:`INTEGRATOR_TOLERANCE`), or None."""
+    tol = INTEGRATOR_TOLERANCE
+    hit = np.flatnonzero(np.abs(A[i] - 1.0) <= tol)
+    if not hit.size:
+        return None
+    k = int(hit[0])
+    others = np.abs(np.delete(A[i], k))
+    if k == i or roles[k] != roles[i] or (others.size and others.max() > tol) or np.max(
+            np.abs(B[i])) > tol:
+        return None
+    return k
+
+
+def delay_lines(roles, A: np.ndarray, B: np.ndarray, C: np.ndarray,
+                D: np.ndarray) -> dict[int, tuple[int, ...]]:
+    """The delay lines of a state-space controller: for each input j of U with held states
+    (role ``ROLE_HELD + j``), their states from the newest to the oldest.
+
+    What the robot can tell from the blob alone: every held state of input j but one copies
+    another held state of input j each period (its row of A a unit row, its row of B zero:
+    :func:`_copied`); the one that does not is the **newest** (the command entering the line,
+    computed from the whole state); following the copies from it visits every held state of
+    input j once, and the last is the **oldest**, which is what U_j is (C's row j the oldest's
+    unit row, D's row j zero). A line of length 1 is its newest state alone.
+
+    Raises
+    ------
+    BlobError
+        ``form``, naming what is not a delay line.
+    """
+    tol = INTEGRATOR_TOLERANCE
+    lines = {}
+    for j in range(N_OUTPUTS):
+        held = [i for i, r in enumerate(roles) if r == ROLE_HELD + j]
+        if not held:
+            continue
+        source = {i: _copied(A, B, i, roles) for i in held}
+        newest = [i for i in held if source[i] is None]
+        if len(newest) != 1:
+            raise BlobError("form", f"input {j}'s held states {held} are not a delay line: "
+                                    f"{len(newest)} of them are not a copy of another")
+        chain = [newest[0]]
+        while len(chain) < len(held):
+            nxt = [i for i in held if source[i] == chain[-1]]
+            if len(nxt) != 1:
+                raise BlobError("form", f"input {j}'s held states {held} are not a delay "
+                                        f"line: {len(nxt)} copy state {chain[-1]}")
+            chain.append(nxt[0])
+        unit = np.zeros(A.shape[0])
+        unit[chain[-1]] = 1.0
+        if np.max(np.abs(C[j] - unit)) > tol or np.max(np.abs(D[j])) > tol:
+            raise BlobError("form", f"U_{j} is not its delay line's oldest state "
+                                    f"{chain[-1]}")
+        lines[j] = tuple(chain)
+    return lines
+
+
+def solve_matrix(A: np.ndarray, C: np.ndarray, integ, lines) -> np.ndarray:
+    """The 5 x 5 matrix of the bumpless start's solve for the integrators (columns: the
+    integrators in state order): row j is C's row j, or for an input with a delay line the row
+    of A of the line's newest state (:meth:`StateSpaceRuntime.bumpless_state`)."""
+    M = C[:, integ].copy()
+    for j, chain in lines.items():
+        M[j] = A[chain[0], integ]
+    return M
 
 
 def power_norm_below_one(M: np.ndarray, squarings: int = STABILITY_SQUARINGS) -> bool:
@@ -419,6 +516,12 @@ class StateSpaceRuntime:
         return tuple((i, r - ROLE_INTEGRATOR) for i, r in enumerate(self.roles)
                      if ROLE_INTEGRATOR <= r < ROLE_INTEGRATOR + N_OUTPUTS)
 
+    @property
+    def held_index(self) -> tuple[tuple[int, int], ...]:
+        """(state, input of U) of every held state (a delay line's)."""
+        return tuple((i, r - ROLE_HELD) for i, r in enumerate(self.roles)
+                     if ROLE_HELD <= r < ROLE_HELD + N_OUTPUTS)
+
     def state_space(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         return self.A, self.B, self.C, self.D
 
@@ -431,21 +534,45 @@ class StateSpaceRuntime:
 
     def bumpless_state(self, x_hat: np.ndarray, u_now: np.ndarray, y_ref=None,
                        y=None) -> np.ndarray:
-        """The start state whose first command is ``u_now``: the estimates copied from the
-        state estimate ``x_hat`` (eq. 6.1's 8 states), other non-integrator states zero, and
-        the integrators solved from ``C_i x_i = u_now - C_e x_e - D [y_ref; y]`` (C on the
-        integrators is square and nonsingular: :func:`decode_blob` checks it)."""
+        r"""The start state whose first command is ``u_now``, and, with a delay line, whose
+        delayed commands continue ``u_now`` (``docs/telemetry.md``, "The swap").
+
+        The estimates are copied from the state estimate ``x_hat`` (eq. 6.1's 8 states), each
+        held state of input j is set to ``u_now[j]`` (the line holds the running command),
+        other non-integrator states are zero, and the five integrators ``x_i`` are the
+        solution of ``M x_i = b`` with v = [y_ref; y] and ``x_o`` the states set so far:
+
+        * for an input j without a delay line, row j is its first command:
+          ``C_j,i x_i = u_now[j] - C_j,o x_o - D_j v``;
+        * for an input j with one, U_j is the line's oldest state (:func:`delay_lines`), so
+          its first command is ``u_now[j]`` whatever x_i is, and row j is instead the command
+          that enters the line this period, the next value of its newest state h_j:
+          ``A_hj,i x_i = u_now[j] - A_hj,o x_o - B_hj v``. Every state of the line is then
+          ``u_now[j]`` after this period too, so the delayed command is ``u_now[j]`` for the
+          line's length plus one period: no bump at the swap nor when the first command
+          computed after it arrives (the delayed command does not depend on x_i; the entering
+          one does, through the regulator).
+
+        ``M`` (:func:`solve_matrix`) is nonsingular (:func:`decode_blob` checks it); without a
+        delay line it is C on the integrators."""
         z = np.zeros(self.n_states)
         for zi, xi in self.estimate_index:
             z[zi] = x_hat[xi]
+        u_now = np.asarray(u_now, dtype=float)
+        for zi, j in self.held_index:
+            z[zi] = u_now[j]
         ii = [zi for zi, _ in self.integrator_index]
         v = np.zeros(N_INPUTS)
         if y_ref is not None:
             v[:N_OUTPUTS] = y_ref
         if y is not None:
             v[N_OUTPUTS:] = y
-        rhs = np.asarray(u_now, dtype=float) - self.C @ z - self.D @ v
-        z[ii] = np.linalg.solve(self.C[:, ii], rhs)
+        rhs = u_now - self.C @ z - self.D @ v
+        lines = delay_lines(self.roles, self.A, self.B, self.C, self.D) if self.held_index \
+            else {}
+        for j, chain in lines.items():
+            rhs[j] = u_now[j] - self.A[chain[0]] @ z - self.B[chain[0]] @ v
+        z[ii] = np.linalg.solve(solve_matrix(self.A, self.C, ii, lines), rhs)
         return z
 
 
@@ -473,6 +600,7 @@ def load_blob(blob: bytes, expected_id: int | None = None):
     return runtime_controller(decode_blob(blob, expected_id))
 
 
-__all__ = ["BOUNDS", "CHECK_REASONS", "BlobError", "ControllerBlob", "StateSpaceRuntime",
-           "blob_for", "decode_blob", "encode_blob", "id_hex", "load_blob",
-           "power_norm_below_one", "runtime_controller", "update_id"]
+__all__ = ["BOUNDS", "CHECK_REASONS", "MAX_ONBOARD_PREVIEW", "ROLE_HELD", "BlobError",
+           "ControllerBlob", "StateSpaceRuntime", "blob_for", "check_onboard_preview",
+           "decode_blob", "delay_lines", "encode_blob", "id_hex", "load_blob",
+           "power_norm_below_one", "runtime_controller", "solve_matrix", "update_id"]

@@ -23,9 +23,10 @@ the wheels get ``c_{k-N}``. Both LQGs are designed for that, from the linearised
 
 The controller is linear: its ``state_space()`` on ``[Y_ref; Y] -> U`` (states: pendulum
 estimates and integrators, ground-robot estimates and integrators, the N buffered commands) is
-what the compiled loop and the Python loop both run. The robot flies it at N = 0 (code 5, a
-state-space blob like ``lqg-split``'s); ``controllers.onboard.encode_blob`` refuses a preview
-(the robot's bumpless start cannot fill its delay line).
+what the compiled loop and the Python loop both run. The robot flies it too, up to N = 9
+(13 + 2 N states within its 32): a state-space blob of code 5 whose buffer states have the
+blob's "held" role, so the robot's bumpless start fills the delay line and continues the
+command across it (``PreviewRuntime.bumpless_state``).
 """
 
 from __future__ import annotations
@@ -101,20 +102,50 @@ class PreviewRuntime:
         """``(H, hold)`` of ``controllers.camera_loss``: every output predicted by an LQG."""
         return self.H, np.full(5, PREDICT_BOTH, dtype=np.uint8)
 
+    @property
+    def held_index(self) -> tuple[tuple[int, int], ...]:
+        """(state, input of U) of the buffer's states: slot k's u_x, then its u_y."""
+        return tuple((zi, int(Input.X if k % 2 == 0 else Input.Y))
+                     for k, zi in enumerate(self.buffer_index))
+
     def bumpless_state(self, x_hat, u_now, y_ref=None, y=None) -> np.ndarray:
-        """A start state from eq. 6.1's estimates whose first command is ``u_now``: the buffer
-        holds the running velocity commands, the integrators take up the rest (least squares)."""
+        r"""A start state from eq. 6.1's estimates ``x_hat`` whose commands continue ``u_now``,
+        at the swap and when the wheels get the first command computed after it.
+
+        The estimates are copied from ``x_hat``, every buffer slot of u_x (u_y) is set to
+        ``u_now``'s u_x (u_y), and the five integrators ``x_i`` solve, with v = [y_ref; y] and
+        ``x_o`` the states set so far:
+
+        * u_phi, u_theta, u_psi (rows 0..2): the first command,
+          ``C_j,i x_i = u_now[j] - C_j,o x_o - D_j v``;
+        * u_x, u_y (rows 3, 4): the applied command is the oldest slot (``u_now`` already,
+          whatever x_i), so the row is the command entering the buffer this period, the next
+          value of the newest slot h_j (the ground robot's regulator on its N-step prediction,
+          which depends on its integrators): ``A_hj,i x_i = u_now[j] - A_hj,o x_o - B_hj v``.
+
+        The buffer then holds ``u_now`` for one more period, so the wheels get ``u_now`` for
+        N + 1 periods: no bump at the swap nor N periods later. Without a preview the rows
+        3, 4 are C's too. The same derivation as ``controllers.onboard.StateSpaceRuntime``'s
+        (the robot's), on the same matrices."""
         z = np.zeros(self.n_states)
         for zi, xi in self.estimate_index:
             z[zi] = x_hat[xi]
         u_now = np.asarray(u_now, dtype=float)
-        for j, zi in enumerate(self.buffer_index):
-            z[zi] = u_now[Input.X if j % 2 == 0 else Input.Y]
+        for zi, j in self.held_index:
+            z[zi] = u_now[j]
+        v = np.zeros(10)
+        if y_ref is not None:
+            v[:5] = y_ref
+        if y is not None:
+            v[5:] = y
         ii = [zi for zi, _ in self.integrator_index]
-        rhs = u_now - self.C @ z
-        if y_ref is not None and y is not None:
-            rhs = rhs - self.D @ np.concatenate([np.asarray(y_ref, float), np.asarray(y, float)])
-        z[ii] = np.linalg.lstsq(self.C[:, ii], rhs, rcond=None)[0]
+        rhs = u_now - self.C @ z - self.D @ v
+        M = self.C[:, ii].copy()
+        if self.preview:
+            for j, h in ((Input.X, self.buffer_index[0]), (Input.Y, self.buffer_index[1])):
+                M[j] = self.A[h, ii]
+                rhs[j] = u_now[j] - self.A[h] @ z - self.B[h] @ v
+        z[ii] = np.linalg.solve(M, rhs)
         return z
 
 

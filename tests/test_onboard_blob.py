@@ -19,11 +19,13 @@ from controllers.onboard import (
     CHECK_REASONS,
     HEADER_SIZE,
     MAX_STATES,
+    ROLE_HELD,
     BlobError,
     StateSpaceRuntime,
     blob_for,
     blob_length,
     decode_blob,
+    delay_lines,
     encode_blob,
     id_hex,
     load_blob,
@@ -32,6 +34,7 @@ from controllers.onboard import (
     update_id,
 )
 from controllers.pid import PIDSet
+from rada_model.names import Input
 
 pytestmark = pytest.mark.pure
 
@@ -106,9 +109,115 @@ def test_controllers_the_robot_cannot_run_from_a_blob_are_not_encoded(params):
         encode_blob(replace(pid, Ts=0.02))
     with pytest.raises(ValueError, match="cannot send controller"):
         encode_blob(replace(pid, name="other"))
-    with pytest.raises(ValueError, match="with a preview of 5 periods is not an onboard "
-                                         "controller.*the robot takes --preview 0"):
-        encode_blob(registry.build("lqg-preview", params, preview=5))
+    with pytest.raises(ValueError, match=r"^lqg-preview with a preview of 10 periods has 33 "
+                                         r"states; the robot holds at most 32 "
+                                         r"\(RADA_MAX_STATES\): --preview 0..9 on the robot$"):
+        encode_blob(registry.build("lqg-preview", params, preview=10))
+
+
+# ---------------------------------------------------------------------------- delay lines
+@pytest.fixture(scope="module")
+def previews(params) -> dict[int, tuple]:
+    """N -> (the design, its blob) for the previews the robot holds at both ends and between."""
+    out = {}
+    for n in (1, 5, 9):
+        rt = registry.build("lqg-preview", params, preview=n)
+        out[n] = (rt, encode_blob(rt))
+    return out
+
+
+@pytest.mark.parametrize("n", [1, 5, 9])
+def test_a_preview_blob_round_trips_with_its_delay_lines(previews, n):
+    """The blob of ``lqg-preview --preview N`` decodes to the same matrices and roles (the
+    buffer's states held commands of u_x and u_y, role 32 + j), its lines found from the blob
+    alone (newest first: slot 0 .. slot N-1), and runs the design's numbers bit for bit."""
+    rt, blob = previews[n]
+    d = decode_blob(blob, update_id(blob))
+    assert d.n_states == 13 + 2 * n and len(blob) == blob_length(1, 13 + 2 * n)
+    for a, b in zip((d.A, d.B, d.C, d.D), rt.state_space(), strict=True):
+        assert np.array_equal(a, b)
+    roles = list(d.roles)
+    assert roles[13:] == [ROLE_HELD + int(Input.X), ROLE_HELD + int(Input.Y)] * n
+    assert [r for r in roles[:13] if r < ROLE_HELD] == roles[:13]
+    lines = delay_lines(d.roles, d.A, d.B, d.C, d.D)
+    assert lines == {int(Input.X): tuple(rt.buffer_index[0::2]),
+                     int(Input.Y): tuple(rt.buffer_index[1::2])}
+    onboard = load_blob(blob)
+    assert onboard.held_index == rt.held_index and encode_blob(onboard) == blob
+    rng = np.random.default_rng(n)
+    z1, z2 = rt.initial_state(), onboard.initial_state()
+    for _ in range(100):
+        r, y = rng.normal(0, 0.2, 5), rng.normal(0, 0.2, 5)
+        (z1, u1), (z2, u2) = rt.step(z1, r, y), onboard.step(z2, r, y)
+        assert np.array_equal(u1, u2) and np.array_equal(z1, z2)
+
+
+def _forge_rows(blob: bytes, n: int, rows: dict) -> bytes:
+    """The blob with whole rows replaced: {("A" | "B" | "C" | "D", i): row}."""
+    for (matrix, i), row in rows.items():
+        for j, value in enumerate(row):
+            blob = set_entry(blob, matrix, i, j, float(value), n)
+    return blob
+
+
+@pytest.mark.parametrize("case", ["two-newest", "cycle", "branch", "leaky", "fed", "output",
+                                  "output-d", "other-input"])
+def test_held_states_that_are_not_a_delay_line_are_form(previews, case):
+    """Forged from the N = 5 blob (states 13..22: slot k's u_x at 13 + 2 k, u_y at 14 + 2 k):
+    each is refused as ``form`` naming its delay line."""
+    rt, blob = previews[5]
+    n = 23
+    A, B, C = rt.A, rt.B, rt.C
+    x = list(rt.buffer_index[0::2])  # u_x's line, newest first
+
+    def unit(k):
+        e = np.zeros(n)
+        e[k] = 1.0
+        return e
+    forged = {
+        "two-newest": {("A", x[2]): A[x[0]]},  # a second state computed, not copied
+        "cycle": {("A", x[1]): unit(x[2])},  # x1 <- x2 <- x1: a loop beside the line
+        "branch": {("A", x[2]): unit(x[0])},  # two states copy the newest
+        "leaky": {("A", x[3]): 0.999 * unit(x[2])},  # not a copy: a second newest
+        "fed": {("B", x[3]): np.eye(10)[7] * 1e-3},  # a copy fed by a measurement
+        "output": {("C", int(Input.X)): unit(x[3])},  # U_x is not the oldest state
+        "output-d": {("D", int(Input.X)): np.eye(10)[0]},  # U_x has a direct term
+        "other-input": {("A", x[1]): unit(rt.buffer_index[1])},  # copies u_y's newest
+    }[case]
+    with pytest.raises(BlobError, match=r"^form: (input 3's held states .* are not a delay "
+                                        r"line|U_3 is not its delay line's oldest state)") as ei:
+        decode_blob(_forge_rows(blob, n, forged))
+    assert ei.value.reason == "form"
+
+
+def test_a_singular_bumpless_solve_with_delay_lines_is_form(previews):
+    """With a delay line the solve's rows of u_x, u_y are the newest states' rows of A: with
+    the integrators taken out of u_x's newest row (the entering command no longer depends on
+    them) no start continues u_x, refused; C's rows alone were singular all along."""
+    rt, blob = previews[5]
+    ii = [zi for zi, _ in rt.integrator_index]
+    assert pivots_singular(rt.C[:, ii])  # why the solve is not C's alone
+    h = rt.buffer_index[0]
+    forged = blob
+    for i in ii:
+        forged = set_entry(forged, "A", h, i, 0.0, 23)
+    with pytest.raises(BlobError, match="^form: the bumpless start's solve on the integrators "
+                                        r"\(C's rows, the delay lines' newest rows of A\) is "
+                                        "singular$"):
+        decode_blob(forged)
+    assert decode_blob(blob).n_states == 23
+
+
+def test_a_held_states_rows_are_bounded_as_commands(previews):
+    """A held state's rows of A and B compute a command [PWM]: bounded as C is (1e9), the
+    others as A is (1e4)."""
+    rt, blob = previews[1]
+    h = rt.buffer_index[0]
+    assert np.abs(rt.A[h]).max() > BOUNDS["A"]  # the design's own regulator row
+    assert decode_blob(set_entry(blob, "A", h, 0, 0.9 * BOUNDS["C"], 15)).n_states == 15
+    assert reason(set_entry(blob, "A", h, 0, 1.1 * BOUNDS["C"], 15)) == "bounds"
+    assert reason(set_entry(blob, "B", h, 0, 1.1 * BOUNDS["C"], 15)) == "bounds"
+    assert reason(set_entry(blob, "A", 0, 0, 1.1 * BOUNDS["A"], 15)) == "bounds"
 
 
 def test_every_check_reason_has_a_wire_code():

@@ -81,11 +81,79 @@ def test_compiled_equals_python_with_loss(params):
     assert np.array_equal(b.y[0], r.y)
 
 
-def test_bumpless_state_continues_the_command(params):
-    rt = registry.build("lqg-preview", params, preview=5)
-    u = np.array([100.0, -200.0, 50.0, 3000.0, -1000.0])
-    z = rt.bumpless_state(np.zeros(8), u, np.zeros(5), np.zeros(5))
-    np.testing.assert_allclose(rt.step(z, np.zeros(5), np.zeros(5))[1], u, atol=1e-6)
+def _running_split(params, seed=3):
+    """A running ``lqg-split``'s state estimate (eq. 6.1 order), its command now, r and y."""
+    split = registry.build("lqg-split", params)
+    rng = np.random.default_rng(seed)
+    z = split.initial_state()
+    for _ in range(200):
+        r, y = rng.normal(0, 0.2, 5), rng.normal(0, 0.2, 5)
+        z, _ = split.step(z, r, y)
+    x_hat = np.zeros(8)
+    for zi, xi in split.estimate_index:
+        x_hat[xi] = z[zi]
+    _, u_now = split.step(z, r, y)
+    assert np.abs(u_now[[Input.X, Input.Y]]).min() > 100.0  # a command worth continuing
+    return x_hat, u_now, r, y
+
+
+def _commands(rt, z, r, y, periods):
+    out = []
+    for _ in range(periods):
+        z, u = rt.step(z, r, y)
+        out.append(u)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("n", [1, 5, 9])
+def test_bumpless_state_continues_a_running_split_across_the_delay(params, n):
+    """From a running lqg-split's estimates and command: the first command is that command
+    (1e-9 relative), and the wheels get it for N + 1 periods, the first command computed after
+    the swap included (a start that filled the buffer but solved the integrators from C's rows
+    would bump them at period N)."""
+    x_hat, u_now, r, y = _running_split(params)
+    rt = registry.build("lqg-preview", params, preview=n)
+    us = _commands(rt, rt.bumpless_state(x_hat, u_now, r, y), r, y, n + 2)
+    tol = 1e-9 * np.abs(u_now).max()
+    np.testing.assert_allclose(us[0], u_now, rtol=0, atol=tol)
+    np.testing.assert_allclose(us[:n + 1, [Input.X, Input.Y]],
+                               np.broadcast_to(u_now[[Input.X, Input.Y]], (n + 1, 2)), rtol=0,
+                               atol=tol)
+
+
+def _steady_point(rt, seed=5):
+    """A point where the preview's state, its inputs (r = y) and its command stay put: chosen
+    integrators (a trim of the order the robot's hold) and measurements, the other states
+    at their fixed point (the non-integrator block decays, so I - A_rr is invertible)."""
+    rng = np.random.default_rng(seed)
+    ii = [zi for zi, _ in rt.integrator_index]
+    rest = [i for i in range(rt.n_states) if i not in ii]
+    y = rng.normal(0, 0.05, 5)
+    v = np.concatenate([y, y])
+    z = np.zeros(rt.n_states)
+    z[ii] = rng.normal(0, 1e-3, 5)
+    A, B = rt.A, rt.B
+    z[rest] = np.linalg.solve(np.eye(len(rest)) - A[np.ix_(rest, rest)],
+                              A[np.ix_(rest, ii)] @ z[ii] + B[rest] @ v)
+    x_hat = np.zeros(8)
+    for zi, xi in rt.estimate_index:
+        x_hat[xi] = z[zi]
+    u_now = rt.C @ z + rt.D @ v
+    return z, x_hat, u_now, y
+
+
+@pytest.mark.parametrize("n", [1, 5, 9])
+def test_at_a_steady_point_the_command_stays_put_for_n_plus_5_periods(params, n):
+    """Inputs held at a steady point: the bumpless start is that point itself, so every
+    command stays u_now for N + 5 periods (1e-9 relative), no bump at the swap nor at N."""
+    rt = registry.build("lqg-preview", params, preview=n)
+    z_star, x_hat, u_now, y = _steady_point(rt)
+    assert np.abs(u_now).min() > 10.0, u_now
+    z0 = rt.bumpless_state(x_hat, u_now, y, y)
+    np.testing.assert_allclose(z0, z_star, rtol=1e-9, atol=1e-9 * np.abs(z_star).max())
+    us = _commands(rt, z0, y, y, n + 5)
+    np.testing.assert_allclose(us, np.broadcast_to(u_now, us.shape), rtol=0,
+                               atol=1e-9 * np.abs(u_now).max())
 
 
 @pytest.mark.parametrize("bad", [-1, MAX_PREVIEW + 1, 2.5, True, "3"])
