@@ -20,7 +20,15 @@ from app.link.protocol import UPDATE_REASON_CODES, RollbackRequest, UpdateChunk
 from app.link.update import split
 from app.robot.onboard import Onboard
 from controllers.closed_loop import ClosedLoop
-from controllers.onboard import BlobError, blob_for, decode_blob, load_blob, update_id
+from controllers import registry
+from controllers.onboard import (
+    BlobError,
+    blob_for,
+    decode_blob,
+    encode_blob,
+    load_blob,
+    update_id,
+)
 from tests.test_c_link import BUILDS, CC, HARNESS, LIB, compile_c, run_batch
 from tests.test_onboard_swap import weak_pid
 
@@ -61,7 +69,50 @@ def blob_corpus(params) -> list[tuple[str, bytes, int | None]]:
             ("pid_no_n", at(pid, 40 + 8 * 7, "d", 0.0), None),
             ("pid_limit", at(pid, 40 + 160, "d", 0.0), None),
             ("pid_nan", at(pid, 32, "d", math.nan), None)]
+    out += preview_corpus(params)
     return out
+
+
+def preview_corpus(params) -> list[tuple[str, bytes, None]]:
+    """The N = 5 preview (23 states, its delay lines at 13..22) and forgeries of it: held
+    states that are not a delay line, a singular bumpless solve, a held row out of bounds,
+    an unknown held role."""
+    rt = registry.build("lqg-preview", params, preview=5)
+    good = encode_blob(rt)
+    n, x = 23, list(rt.buffer_index[0::2])
+    ii = [zi for zi, _ in rt.integrator_index]
+
+    def entry(b, matrix, i, j, v):
+        sizes = {"A": (n, n), "B": (n, 10), "C": (5, n), "D": (5, 10)}
+        off = 40 + n + (-n % 8)
+        for name in "ABCD":
+            if name == matrix:
+                off += 8 * (i * sizes[name][1] + j)
+                return b[:off] + struct.pack("<d", v) + b[off + 8:]
+            off += 8 * sizes[name][0] * sizes[name][1]
+        raise AssertionError(matrix)
+
+    def row(b, matrix, i, values):
+        for j, v in enumerate(values):
+            b = entry(b, matrix, i, j, float(v))
+        return b
+
+    unit = np.eye(n)
+    singular = good
+    for i in ii:
+        singular = entry(singular, "A", x[0], i, 0.0)
+    return [("preview5", good, None),
+            ("held_two_newest", row(good, "A", x[2], rt.A[x[0]]), None),
+            ("held_cycle", row(good, "A", x[1], unit[x[2]]), None),
+            ("held_branch", row(good, "A", x[2], unit[x[0]]), None),
+            ("held_fed", entry(good, "B", x[3], 7, 1e-3), None),
+            ("held_output", row(good, "C", 3, unit[x[3]]), None),
+            ("held_output_d", entry(good, "D", 3, 0, 1.0), None),
+            ("held_other_input", row(good, "A", x[1], unit[rt.buffer_index[1]]), None),
+            ("held_singular", singular, None),
+            ("held_bound_ok", entry(good, "A", x[0], 0, 9e8), None),
+            ("held_bound", entry(good, "B", x[0], 0, 2e9), None),
+            ("held_role", good[:40 + 13] + bytes([37]) + good[40 + 14:], None)]
 
 
 def python_verdict(blob: bytes, uid) -> int:
@@ -82,6 +133,11 @@ def test_the_c_checks_agree_with_python_on_every_blob(params, harness, build):
     reasons = {UPDATE_REASON_CODES[r] for r in ("id", "format", "size", "period", "nonfinite",
                                                 "bounds", "form", "unstable")}
     assert set(verdicts.values()) == reasons | {0}  # every check exercised, both ways
+    assert verdicts["preview5"] == verdicts["held_bound_ok"] == 0
+    for name, v in verdicts.items():
+        if name.startswith("held_") and name != "held_bound_ok":
+            want = {"held_bound": "bounds", "held_role": "format"}.get(name, "form")
+            assert v == UPDATE_REASON_CODES[want], (name, v)
 
 
 # ---------------------------------------------------------------------------- period by period
@@ -137,11 +193,10 @@ def scenario(params) -> dict[int, list]:
     return ev
 
 
-def python_run(params, ys, events, fallen) -> list[tuple]:
-    builtin = load_blob(blob_for("lqg", params))
+def python_run(params, ys, events, fallen, builtin="lqg") -> list[tuple]:
     plant = ReplayPlant(params, ys[0])
-    loop = ClosedLoop(builtin, plant)
-    ob = Onboard(loop, "lqg")
+    loop = ClosedLoop(load_blob(blob_for(builtin, params)), plant)
+    ob = Onboard(loop, builtin)
     rows = []
     for k, y in enumerate(ys):
         plant.y = np.array(y)
@@ -196,6 +251,37 @@ def test_the_c_robot_runs_the_same_controllers_period_by_period(params, harness,
     seen = {(s, r) for s, r in states}
     for want in ((3, 0), (4, 16), (2, 4), (4, 17), (1, 0), (2, 10), (2, 9), (2, 19), (2, 18)):
         assert want in seen, want  # every turn of the scenario was reached
+
+
+@pytest.mark.parametrize("build", list(BUILDS))
+def test_the_c_robot_swaps_to_a_preview_as_python_does(params, harness, build):
+    """From the split LQG (built in) to ``lqg-preview --preview 5`` sent as an update at period
+    150: the C robot's bumpless start and its steps give Python's commands and motor commands
+    period by period (1e-9 relative), and its wheel command u_x, u_y is the split LQG's of the
+    swap period for the N + 1 periods the delay line holds it."""
+    N = 5
+    ys = measurements(400)
+    split_b = blob_for("lqg-split", params)
+    prev_b = encode_blob(registry.build("lqg-preview", params, preview=N))
+    events = {150: split(prev_b, 3)}
+    lines = [f"obinit {split_b.hex()} 6 10"]
+    for k, y in enumerate(ys):
+        for p in events.get(k, []):
+            lines.append(f"obchunk {p.update_id} {p.transfer} {p.index} {p.count} "
+                         f"{p.total} {p.data.hex()}")
+        lines.append(f"obperiod {0.01 * k!r} 0 0 0 0.3 0.1 -0.05 "
+                     + " ".join(map(repr, map(float, y))))
+    out = [a for a in run_batch(harness[build], lines) if a.startswith("period")]
+    py = python_run(params, ys, events, lambda k: False, builtin="lqg-split")
+    c = np.array([list(map(float, a.split()[1:14])) for a in out])
+    p = np.array([row[:13] for row in py], dtype=float)
+    np.testing.assert_allclose(c, p, rtol=1e-9, atol=1e-6)
+    assert [a.split()[14] for a in out[149:152]] == ["3", "5", "5"]  # the swap at 150
+    ref = python_run(params, ys, {}, lambda k: False, builtin="lqg-split")
+    u_split = np.array(ref[150][3:5], dtype=float)  # what lqg-split would have commanded
+    np.testing.assert_allclose(c[150:151 + N, 3:5], np.broadcast_to(u_split, (N + 1, 2)),
+                               rtol=1e-9, atol=1e-6)
+    assert np.abs(c[151 + N:160, 3:5] - u_split).max() > 1.0  # then its own commands
 
 
 # ---------------------------------------------------------------------------- the onboard example

@@ -731,6 +731,69 @@ static int parse_pid(const uint8_t *buf, rada_controller *c) {
     return 0;
 }
 
+static int is_integrator(int r) {
+    return r >= RADA_ROLE_INTEGRATOR && r < RADA_ROLE_INTEGRATOR + 5;
+}
+
+static int is_held(int r) { return r >= RADA_ROLE_HELD && r < RADA_ROLE_HELD + 5; }
+
+/* The state whose value state i takes each period (its row of A a unit row on another state of
+ * its own role, its row of B zero, within the tolerance), or -1 (controllers/onboard.py
+ * _copied). */
+static int copied(const rada_controller *c, int i) {
+    int n = c->n, k = -1, l;
+    for (l = 0; l < n && k < 0; ++l)
+        if (fabs(c->A[i * n + l] - 1.0) <= RADA_INTEGRATOR_TOLERANCE) k = l;
+    if (k < 0 || k == i || c->roles[k] != c->roles[i]) return -1;
+    for (l = 0; l < n; ++l)
+        if (l != k && fabs(c->A[i * n + l]) > RADA_INTEGRATOR_TOLERANCE) return -1;
+    for (l = 0; l < 10; ++l)
+        if (fabs(c->B[i * 10 + l]) > RADA_INTEGRATOR_TOLERANCE) return -1;
+    return k;
+}
+
+/* The delay lines (controllers/onboard.py delay_lines): for each input j with held states, one
+ * newest state (not a copy), every other a copy, the copies a single chain from the newest
+ * through all of them, U_j the oldest (C's row j its unit row, D's row j zero). Fills
+ * c->newest; 0 or RADA_REASON_FORM. */
+static int find_delay_lines(rada_controller *c) {
+    int n = c->n, i, j, l, src[RADA_MAX_STATES];
+    for (i = 0; i < n; ++i) src[i] = is_held(c->roles[i]) ? copied(c, i) : -1;
+    for (j = 0; j < 5; ++j) {
+        int held = 0, newest = -1, fresh = 0, cur, len = 1;
+        c->newest[j] = -1;
+        for (i = 0; i < n; ++i) {
+            if (c->roles[i] != RADA_ROLE_HELD + j) continue;
+            held += 1;
+            if (src[i] < 0) {
+                fresh += 1;
+                newest = i;
+            }
+        }
+        if (held == 0) continue;
+        if (fresh != 1) return RADA_REASON_FORM;
+        cur = newest;
+        while (len < held) {
+            int next = -1, copies = 0;
+            for (i = 0; i < n; ++i)
+                if (c->roles[i] == RADA_ROLE_HELD + j && src[i] == cur) {
+                    copies += 1;
+                    next = i;
+                }
+            if (copies != 1) return RADA_REASON_FORM;
+            cur = next;
+            len += 1;
+        }
+        for (l = 0; l < n; ++l)
+            if (fabs(c->C[j * n + l] - (l == cur ? 1.0 : 0.0)) > RADA_INTEGRATOR_TOLERANCE)
+                return RADA_REASON_FORM;
+        for (l = 0; l < 10; ++l)
+            if (fabs(c->D[j * 10 + l]) > RADA_INTEGRATOR_TOLERANCE) return RADA_REASON_FORM;
+        c->newest[j] = newest;
+    }
+    return 0;
+}
+
 static int parse_state_space(const uint8_t *buf, rada_controller *c, rada_scratch *s) {
     int n = c->n, i, j, seen[5] = {0, 0, 0, 0, 0}, integ[RADA_MAX_STATES], ni = 0;
     int rest[RADA_MAX_STATES], nr = 0;
@@ -740,8 +803,7 @@ static int parse_state_space(const uint8_t *buf, rada_controller *c, rada_scratc
         if (buf[i] != 0) return RADA_REASON_FORMAT;
     for (i = 0; i < n; ++i) {
         int r = c->roles[i];
-        if (!(r < 8 || (r >= RADA_ROLE_INTEGRATOR && r < RADA_ROLE_INTEGRATOR + 5) ||
-              r == RADA_ROLE_OTHER))
+        if (!(r < 8 || is_integrator(r) || is_held(r) || r == RADA_ROLE_OTHER))
             return RADA_REASON_FORMAT;
     }
     read_f64s(buf + off, c->A, (size_t)(n * n));
@@ -758,13 +820,16 @@ static int parse_state_space(const uint8_t *buf, rada_controller *c, rada_scratc
     if (c->u_nom < 0.0 || c->u_nom > RADA_BOUND_U_NOM || c->sign_offset < 0.0 ||
         c->sign_offset > RADA_BOUND_OFFSET)
         return RADA_REASON_BOUNDS;
-    if (!abs_within(c->A, (size_t)(n * n), RADA_BOUND_AB) ||
-        !abs_within(c->B, (size_t)(n * 10), RADA_BOUND_AB) ||
-        !abs_within(c->C, (size_t)(5 * n), RADA_BOUND_CD) || !abs_within(c->D, 50, RADA_BOUND_CD))
+    for (i = 0; i < n; ++i) { /* a held state's rows compute a command: C's bound */
+        double bound = is_held(c->roles[i]) ? RADA_BOUND_CD : RADA_BOUND_AB;
+        if (!abs_within(c->A + i * n, (size_t)n, bound) || !abs_within(c->B + i * 10, 10, bound))
+            return RADA_REASON_BOUNDS;
+    }
+    if (!abs_within(c->C, (size_t)(5 * n), RADA_BOUND_CD) || !abs_within(c->D, 50, RADA_BOUND_CD))
         return RADA_REASON_BOUNDS;
     for (i = 0; i < n; ++i) {
         int r = c->roles[i];
-        if (r >= RADA_ROLE_INTEGRATOR && r != RADA_ROLE_OTHER) {
+        if (is_integrator(r)) {
             seen[r - RADA_ROLE_INTEGRATOR] += 1;
             integ[ni++] = i;
         } else {
@@ -784,8 +849,13 @@ static int parse_state_space(const uint8_t *buf, rada_controller *c, rada_scratc
                 return RADA_REASON_FORM;
         }
     }
-    for (i = 0; i < 5; ++i) /* C on the integrators, 5 x 5, columns in state order */
-        for (j = 0; j < 5; ++j) s->m[0][i * 5 + j] = c->C[i * n + integ[j]];
+    if (find_delay_lines(c) != 0) return RADA_REASON_FORM;
+    /* the bumpless start's solve, 5 x 5, columns the integrators in state order: C's row i, or
+     * the row of A of input i's delay line's newest state */
+    for (i = 0; i < 5; ++i)
+        for (j = 0; j < 5; ++j)
+            s->m[0][i * 5 + j] = c->newest[i] >= 0 ? c->A[c->newest[i] * n + integ[j]]
+                                                   : c->C[i * n + integ[j]];
     if (pivots_singular(s->m[0], 5)) return RADA_REASON_FORM;
     if (nr > 0) {
         for (i = 0; i < nr; ++i)
@@ -906,8 +976,8 @@ void rada_controller_bumpless(const rada_controller *c, const double x_hat[8],
     }
     for (i = 0; i < n; ++i) {
         int r = c->roles[i];
-        x[i] = r < 8 ? x_hat[r] : 0.0;
-        if (r >= RADA_ROLE_INTEGRATOR && r != RADA_ROLE_OTHER && ni < 5) integ[ni++] = i;
+        x[i] = r < 8 ? x_hat[r] : is_held(r) ? u_now[r - RADA_ROLE_HELD] : 0.0;
+        if (is_integrator(r) && ni < 5) integ[ni++] = i;
     }
     for (i = 0; i < 5; ++i) {
         v[i] = refs[i];
@@ -919,6 +989,15 @@ void rada_controller_bumpless(const rada_controller *c, const double x_hat[8],
         for (j = 0; j < 10; ++j) acc -= c->D[i * 10 + j] * v[j];
         rhs[i] = acc;
         for (j = 0; j < 5; ++j) m[i * 5 + j] = c->C[i * n + integ[j]];
+    }
+    for (i = 0; i < 5; ++i) { /* a delay line: the command entering it is u_now[i] */
+        int h = c->newest[i];
+        double acc = u_now[i];
+        if (h < 0) continue;
+        for (j = 0; j < n; ++j) acc -= c->A[h * n + j] * x[j];
+        for (j = 0; j < 10; ++j) acc -= c->B[h * 10 + j] * v[j];
+        rhs[i] = acc;
+        for (j = 0; j < 5; ++j) m[i * 5 + j] = c->A[h * n + integ[j]];
     }
     solve(m, rhs, 5);
     for (j = 0; j < 5; ++j) x[integ[j]] = rhs[j];

@@ -292,8 +292,9 @@ int rada_commanded_refs(const rada_command *cmd, double received_at, double now,
 #define RADA_KIND_PID 2
 #define RADA_MIXING_YAW 0         /* eq. 3.37 at the measured yaw (the LQGs) */
 #define RADA_MIXING_ROBOT_FRAME 1 /* eq. 5.1 (the PID set) */
-#define RADA_ROLE_INTEGRATOR 16   /* a state's role: 0..7 estimate, 16 + j integrator, 255 other */
-#define RADA_ROLE_OTHER 255
+#define RADA_ROLE_INTEGRATOR 16   /* a state's role: 0..7 estimate, 16 + j integrator, */
+#define RADA_ROLE_HELD 32         /* 32 + j a past command of input j (a delay line), */
+#define RADA_ROLE_OTHER 255       /* 255 other */
 #define RADA_WATCHDOG_DEG 6.0     /* the watchdog's defaults (app/robot/onboard.py) */
 #define RADA_WATCHDOG_S 10.0
 #define RADA_STALL_S 5.0          /* a reassembly with no new chunk this long: incomplete */
@@ -307,6 +308,8 @@ typedef struct {
     int n;           /* states */
     double Ts, u_nom, sign_offset;
     uint8_t roles[RADA_MAX_STATES];
+    int newest[RADA_N_OUTPUTS]; /* the newest state of input j's delay line, -1 without one
+                                   (rada_controller_parse finds them) */
     double A[RADA_MAX_STATES * RADA_MAX_STATES]; /* row-major, n x n */
     double B[RADA_MAX_STATES * RADA_N_INPUTS];   /* n x 10 */
     double C[RADA_N_OUTPUTS * RADA_MAX_STATES];  /* 5 x n */
@@ -332,7 +335,9 @@ void rada_controller_step(const rada_controller *c, double x[RADA_MAX_STATES],
                           const double refs[5], const double y[5], double U[5]);
 /* The state from which c's first command is u_now (controllers/onboard.py bumpless_state for a
  * state-space controller, controllers/pid.py PIDSet.bumpless_state for the PID set); x_hat is
- * eq. 6.1's state estimate (phi, theta, psi, xdot, ydot, phidot, thetadot, psidot). */
+ * eq. 6.1's state estimate (phi, theta, psi, xdot, ydot, phidot, thetadot, psidot). With a
+ * delay line on input j its states hold u_now[j] and the integrators are solved so that the
+ * command entering the line this period is u_now[j] too (docs/telemetry.md, "The swap"). */
 void rada_controller_bumpless(const rada_controller *c, const double x_hat[8],
                               const double u_now[5], const double refs[5], const double y[5],
                               double x[RADA_MAX_STATES]);
