@@ -1,6 +1,8 @@
-"""``--preview N``: the preview of ``lqg-preview`` (``controllers.preview``) on the commands
-whose ``--controller`` can choose it and that simulate it (``rada scenario``, ``rada sim``,
-``rada sweep``, ``rada compare``); the robot and its emulator fly N = 0 only."""
+"""``--preview N``: the preview of ``lqg-preview`` (``controllers.preview``) on every command
+whose ``--controller`` can choose it (``rada scenario``, ``rada sim``, ``rada sweep``, ``rada
+compare``, ``rada design``, ``rada robot-emulator``); one validation and one error for all. The
+robot holds N up to ``controllers.onboard.MAX_ONBOARD_PREVIEW`` (its 32 states): the commands
+that make or fly the robot's controller refuse a longer one themselves."""
 
 from __future__ import annotations
 
@@ -20,8 +22,11 @@ def _preview(text: str) -> int:
 
 def add_preview_argument(parser: argparse.ArgumentParser) -> None:
     """Add ``--preview N`` (default ``controllers.registry.DEFAULT_PREVIEW``)."""
+    from controllers.onboard import MAX_ONBOARD_PREVIEW
+    from controllers.preview import MAX_PREVIEW
     from controllers.registry import DEFAULT_PREVIEW
     parser.add_argument("--preview", type=_preview, default=DEFAULT_PREVIEW, metavar="N",
                         help=f"lqg-preview: the cart's velocity command is delayed N periods "
                              f"and told to the pendulum's LQG ahead (default "
-                             f"{DEFAULT_PREVIEW}; the other controllers ignore it)")
+                             f"{DEFAULT_PREVIEW}, 0..{MAX_PREVIEW}; the robot holds "
+                             f"0..{MAX_ONBOARD_PREVIEW}; the other controllers ignore it)")

@@ -14,10 +14,10 @@ controllers for the robot in C.
 The layout (little-endian, packed; ``docs/telemetry.md`` has the tables): a 40-byte header
 (magic ``b"RCTL"``, format 1, kind, mixing, the controller's registry code, the PID set's
 discretisation and anti-windup, the sizes, ``Ts``, the mixer's ``u_nom`` and sign offset), then
-for a state-space controller one role byte per state (which model state it estimates, or which
-output it integrates), zero-padded to 8 bytes, and ``A``, ``B``, ``C``, ``D`` as row-major
-float64 (``x+ = A x + B [Y_ref; Y]``, ``U = C x + D [Y_ref; Y]``); for the PID set the 20 gains
-(roll, pitch, yaw, x, y; each P, I, D, N) and the 5 command limits of its anti-windup.
+for a state-space controller one role byte per state (the model state it estimates, the output
+it integrates, or the input whose past command it holds: :func:`delay_lines`), zero-padded to 8
+bytes, and ``A``, ``B``, ``C``, ``D`` as row-major float64 (``x+ = A x + B [Y_ref; Y]``,
+``U = C x + D [Y_ref; Y]``); for the PID set its 20 gains and 5 anti-windup limits.
 """
 
 from __future__ import annotations
@@ -143,7 +143,9 @@ class ControllerBlob:
 
 
 # ---------------------------------------------------------------------------- encoding
-def _roles_of(controller) -> tuple[int, ...]:
+def roles_of(controller) -> tuple[int, ...]:
+    """The role byte of each state of a linear runtime controller (:data:`ROLE_INTEGRATOR`,
+    :data:`ROLE_HELD`): from its ``estimate_index``, ``integrator_index``, ``held_index``."""
     n = controller.n_states
     roles = [ROLE_OTHER] * n
     for zi, xi in getattr(controller, "estimate_index", ()):
@@ -198,7 +200,7 @@ def encode_blob(controller) -> bytes:
     if B.shape != (n, N_INPUTS) or C.shape != (N_OUTPUTS, n) or D.shape != (N_OUTPUTS,
                                                                           N_INPUTS):
         raise ValueError("the controller is not on the [Y_ref; Y] -> U interface")
-    roles = bytes(_roles_of(controller))
+    roles = bytes(roles_of(controller))
     head = _HEADER.pack(MAGIC, FORMAT, KIND_STATE_SPACE, int(mixer.mode), code, 0, 0, n,
                         N_INPUTS, N_OUTPUTS, Ts, mixer.u_nom, mixer.sign_offset)
     return head + roles + bytes(-len(roles) % 8) + _f64(A) + _f64(B) + _f64(C) + _f64(D)
@@ -603,4 +605,5 @@ def load_blob(blob: bytes, expected_id: int | None = None):
 __all__ = ["BOUNDS", "CHECK_REASONS", "MAX_ONBOARD_PREVIEW", "ROLE_HELD", "BlobError",
            "ControllerBlob", "StateSpaceRuntime", "blob_for", "check_onboard_preview",
            "decode_blob", "delay_lines", "encode_blob", "id_hex", "load_blob",
-           "power_norm_below_one", "runtime_controller", "solve_matrix", "update_id"]
+           "power_norm_below_one", "roles_of", "runtime_controller", "solve_matrix",
+           "update_id"]

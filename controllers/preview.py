@@ -21,12 +21,10 @@ the wheels get ``c_{k-N}``. Both LQGs are designed for that, from the linearised
   applied command as known inputs. The certainty-equivalence (separation) principle makes the
   pair optimal for the quadratic cost of the augmented model.
 
-The controller is linear: its ``state_space()`` on ``[Y_ref; Y] -> U`` (states: pendulum
-estimates and integrators, ground-robot estimates and integrators, the N buffered commands) is
-what the compiled loop and the Python loop both run. The robot flies it too, up to N = 9
-(13 + 2 N states within its 32): a state-space blob of code 5 whose buffer states have the
-blob's "held" role, so the robot's bumpless start fills the delay line and continues the
-command across it (``PreviewRuntime.bumpless_state``).
+It is linear: its ``state_space()`` on ``[Y_ref; Y] -> U`` (pendulum and ground-robot estimates
+and integrators, the N buffered commands) is what both loops run, and what the robot flies up
+to N = 9 (13 + 2 N states within its 32), the buffer marked as delay lines in the blob so its
+bumpless start continues the command across them (``PreviewRuntime.bumpless_state``).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ name                     label                 code thesis                      
 ``lqg-pendulum-openloop`` LQG pendulum, open-  4    pendulum LQG, open-loop cart, 7.2.1   scenario,
                          loop cart                                                        shadow
 ``lqg-preview``          LQG (subsystems,      5    ch. 7.4 with the cart's command told  all
-                         preview)                   N periods ahead, 8.1 (onboard: N = 0)
+                         preview)                   N periods ahead, 8.1 (onboard: N <= 9)
 ======================== ===================== ==== ===================================== =====
 
 Roles: ``console`` (the simulator console's dropdown), ``scenario`` (``rada scenario``, sweeps),
@@ -74,8 +74,9 @@ CONTROLLERS = (
 )
 NO_CONTROLLER = "none"
 """The name of code 0 (the robot runs no controller)."""
-DESIGNS = ("pid", "lqg", "lqg-pendulum", "lqg-bot")
-"""What ``rada design`` designs: the PID set, the full LQG and the two subsystem LQGs."""
+DESIGNS = ("pid", "lqg", "lqg-pendulum", "lqg-bot", "lqg-preview")
+"""What ``rada design`` designs: the PID set, the full LQG, the two subsystem LQGs and the
+preview controller (with ``--preview N``)."""
 
 DEFAULT_PREVIEW = 0
 """``lqg-preview``'s preview without ``--preview`` [periods]: the N of ``rada study preview``

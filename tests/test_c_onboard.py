@@ -19,8 +19,8 @@ import pytest
 from app.link.protocol import UPDATE_REASON_CODES, RollbackRequest, UpdateChunk
 from app.link.update import split
 from app.robot.onboard import Onboard
-from controllers.closed_loop import ClosedLoop
 from controllers import registry
+from controllers.closed_loop import ClosedLoop
 from controllers.onboard import (
     BlobError,
     blob_for,

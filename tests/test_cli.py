@@ -32,7 +32,8 @@ def test_linearize_is_readable_by_default():
 
 
 @pytest.mark.parametrize("controller,n_states,n_in,n_out", [
-    ("lqg", 13, 10, 5), ("lqg-pendulum", 6, 4, 2), ("lqg-bot", 7, 6, 3), ("pid", 10, 10, 5)])
+    ("lqg", 13, 10, 5), ("lqg-pendulum", 6, 4, 2), ("lqg-bot", 7, 6, 3), ("pid", 10, 10, 5),
+    ("lqg-preview", 13, 10, 5)])
 def test_design_json_has_the_contract_keys(controller, n_states, n_in, n_out):
     obj = json.loads(rada("design", "--controller", controller, "--json").stdout)
     for k in ("Ts", "G_B", "A", "B", "C", "D", "states", "inputs", "outputs", "poles"):
@@ -47,6 +48,37 @@ def test_design_json_has_the_contract_keys(controller, n_states, n_in, n_out):
         assert obj["states"][8:] == ["int_phi", "int_theta", "int_psi", "int_xdot", "int_ydot"]
         assert obj["inputs"][:5] == ["phi_ref", "theta_ref", "psi_ref", "xdot_ref", "ydot_ref"]
         assert obj["outputs"] == ["u_phi", "u_theta", "u_psi", "u_x", "u_y"]
+
+
+def test_design_designs_the_preview_with_its_delay_lines():
+    """``rada design --controller lqg-preview --preview 5``: the preview design (23 states, the
+    last ten the held commands with the blob's roles), its header for the robot; a preview
+    the robot cannot hold has no header (one line, exit 2) but is still designed."""
+    from controllers import registry
+    from controllers.onboard import encode_blob, roles_of
+    from rada_model.parameter_sets import parameter_set
+    obj = json.loads(rada("design", "--controller", "lqg-preview", "--preview", "5",
+                          "--json").stdout)
+    rt = registry.build("lqg-preview", parameter_set("table-4.5"), preview=5)
+    assert obj["preview"] == 5 and len(obj["A"]) == 23 and obj["A"] == rt.A.tolist()
+    assert obj["roles"] == list(roles_of(rt)) and obj["roles"][13:] == [35, 36] * 5
+    assert obj["states"][13:15] == ["u_x[k-1]", "u_y[k-1]"] and obj["states"][-1] == "u_y[k-5]"
+    assert max(abs(complex(*z)) for z in obj["poles"]) < 1.0
+    assert encode_blob(rt)  # what the robot takes
+    cpp = rada("design", "--controller", "lqg-preview", "--preview", "5", "--format",
+               "cpp").stdout
+    assert "namespace rada::lqg_preview" in cpp and "n_states = 23, n_inputs = 10" in cpp
+    text = rada("design", "--controller", "lqg-preview", "--preview", "3").stdout
+    assert "delayed 3 periods" in text and "19 states (6 held commands)" in text
+    r = rada("design", "--controller", "lqg-preview", "--preview", "10", "--format", "cpp",
+             check=False)
+    assert r.returncode == 2 and r.stdout == "" and len(r.stderr.strip().splitlines()) == 1
+    assert "33 states; the robot holds at most 32" in r.stderr
+    assert len(json.loads(rada("design", "--controller", "lqg-preview", "--preview", "10",
+                               "--json").stdout)["A"]) == 33
+    r = rada("design", "--controller", "lqg-preview", "--weights", "/nonexistent.toml",
+             check=False)
+    assert r.returncode == 2 and "cannot read weights file" in r.stderr
 
 
 def test_design_writes_a_cpp_header():

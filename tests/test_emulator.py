@@ -210,6 +210,47 @@ def test_the_emulator_flies_lqg_preview_from_its_blob():
     assert 1.0 < peaks["lqg-preview"] < peaks["lqg-split"] - 0.1, peaks
 
 
+def _step_peaks(robot, axis: int) -> tuple[float, float]:
+    """(accelerating, stopping) peak angle [deg] of a 0.35 m/s step on ``axis`` held 5 s,
+    then back to 0 for 5 s, run by ticks."""
+    angle = Output.THETA if axis == Output.XDOT else Output.PHI
+    ref = np.zeros(5)
+    ref[axis] = 0.35
+    go = np.array([robot.loop.step(ref).y for _ in range(500)])
+    assert abs(go[-100:, axis].mean() - 0.35) < 1e-3
+    stop = np.array([robot.loop.step(np.zeros(5)).y for _ in range(500)])
+    assert abs(stop[-100:, axis]).max() < 0.01  # stopped (the preview's slow tail: mm/s)
+    return (math.degrees(np.abs(go[:, angle]).max()),
+            math.degrees(np.abs(stop[:, angle]).max()))
+
+
+def test_the_emulator_flies_lqg_preview_with_a_preview():
+    """``--controller lqg-preview --preview 5``: its delay line on board (23 states), and the
+    0.35 m/s step on the ideal plant peaks below lqg-split's accelerating on y and stopping on
+    both axes; accelerating on x it peaks above (the trade a longer preview makes, docs/
+    experiments.md: the mast leans into the coming acceleration)."""
+    split = {a: _step_peaks(EmulatedRobot("ideal", "lqg-split", 0), a)
+             for a in (Output.XDOT, Output.YDOT)}
+    robot = EmulatedRobot("ideal", "lqg-preview", 0, preview=5)
+    assert robot.loop.controller.n_states == 23 and robot.loop.controller.preview == 5
+    prev = {a: _step_peaks(EmulatedRobot("ideal", "lqg-preview", 0, preview=5), a)
+            for a in (Output.XDOT, Output.YDOT)}
+    assert prev[Output.YDOT][0] < split[Output.YDOT][0] - 0.3, (prev, split)
+    for a in (Output.XDOT, Output.YDOT):
+        assert prev[a][1] < split[a][1] - 0.3, (a, prev, split)
+    assert prev[Output.XDOT][0] > split[Output.XDOT][0], (prev, split)
+
+
+@pytest.mark.parametrize("preview, words", [(10, "has 33 states; the robot holds at most 32"),
+                                            (-1, "0..100"), (101, "0..100")])
+def test_a_preview_the_robot_cannot_hold_is_refused(preview, words):
+    with pytest.raises(ValueError, match=words):
+        EmulatedRobot("ideal", "lqg-preview", 0, preview=preview)
+    with pytest.raises(ValueError, match=words):
+        EmulatorConfig(("127.0.0.1", 9), 0, controller="lqg-preview", preview=preview).validate()
+    EmulatedRobot("ideal", "lqg", 0, preview=10)  # the other controllers ignore it
+
+
 def test_reference_rules_without_sockets():
     robot = EmulatedRobot("ideal")
     refs, flags = robot.references(None, None, 0.5)  # at start-up: no command yet
@@ -324,6 +365,48 @@ def test_velocity_tracking_then_heartbeat_loss_holds_heading():
         np.testing.assert_array_equal(p.refs, [0, 0, 0.2, 0, 0])  # heading held at 0.2
     # the robot keeps its heading: no further from it than its overshoot while moving
     assert abs(lost[-1].y[Output.PSI] - 0.2) < abs(moving - 0.2) + 0.03
+
+
+def quiet_reality_file(tmp_path) -> str:
+    """The reality profile's file without its camera noise (``tests/test_onboard_swap.py``'s
+    ``quiet_reality``, as a file the emulator's ``--profile`` takes)."""
+    text = (ROOT / "static" / "profiles" / "reality.toml").read_text()
+    quiet, n = re.subn(r"(?m)^(angle_noise_deg|position_noise_mm) = [0-9.]+", r"\1 = 0.0", text)
+    assert n == 2
+    path = tmp_path / "quiet.toml"
+    path.write_text(quiet)
+    return str(path)
+
+
+@pytest.mark.realtime
+def test_a_preview_sent_over_the_link_is_swapped_in_without_a_bump(params, tmp_path):
+    """Standing under lqg-split, the robot is sent ``lqg-preview --preview 5`` over the UDP
+    link: from the telemetry, its wheels' motor commands change from one period to the next
+    no more at the swap nor N + 1 periods on (when the first command computed after it reaches
+    them) than lqg-split's did by themselves in the second before it (2x), and its u_x, u_y
+    stay the swap period's for those N + 1 periods."""
+    from app.link.update import split
+    from controllers import registry
+    from controllers.onboard import encode_blob, update_id
+    n = 5
+    blob = encode_blob(registry.build("lqg-preview", params, preview=n))
+    with emulator_rig(profile=quiet_reality_file(tmp_path), controller="lqg-split") as rig:
+        rig.wait_for(lambda p: p.timestamp > 3.0, timeout=10.0)  # standing, settled
+        for chunk in split(blob, 7):
+            assert rig.sender.send_packet(chunk) is not None, rig.sender.last_error
+        swap = rig.wait_for(lambda p: p.controller_id == update_id(blob), timeout=3.0)
+        rig.wait_for(lambda p: p.seq > swap.seq + n + 20, timeout=3.0)
+        pk = {p.seq: p for p, _ in rig.packets()}
+    assert swap.controller == "lqg-preview" and swap.timestamp == swap.swap_time
+    seqs = range(swap.seq - 100, swap.seq + n + 12)
+    assert all(s in pk for s in seqs)  # loopback: every period's telemetry, in order
+    wheels = np.array([pk[s].motors[4:] for s in seqs])
+    steps = np.abs(np.diff(wheels, axis=0)).max(axis=1)  # steps[i]: into seqs[i + 1]
+    before, around = steps[:98], steps[98:]  # into swap - 1 and on
+    assert pk[swap.seq - 1].controller == "lqg-split" and before.max() < 2.0
+    assert around.max() < max(2.0 * before.max(), 1e-3), (around, before.max())
+    held = np.array([pk[s].U[3:5] for s in range(swap.seq, swap.seq + n + 1)])
+    np.testing.assert_allclose(held, np.broadcast_to(held[0], held.shape), rtol=0, atol=1e-9)
 
 
 @pytest.mark.realtime

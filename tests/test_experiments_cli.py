@@ -53,12 +53,22 @@ def test_a_bad_profile_link_is_one_line(tmp_path):
     assert "camera loss" in r.stderr
 
 
-@pytest.mark.parametrize("command", ["scenario", "sweep", "sim", "compare"])
+@pytest.mark.parametrize("command", ["scenario", "sweep", "sim", "compare", "design",
+                                     "robot-emulator"])
 @pytest.mark.parametrize("value", ["-1", "101", "2.5", "x"])
 def test_bad_previews_are_one_line_and_exit_2(command, value):
     r = rada(command, "--controller", "lqg-preview", "--preview", value, check=False)
     assert r.returncode == 2, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "0..100" in r.stderr, r.stderr
+
+
+def test_the_robot_emulator_refuses_a_preview_it_cannot_hold_in_one_line():
+    r = rada("robot-emulator", "--telemetry-to", "127.0.0.1:9", "--listen", "0",
+             "--controller", "lqg-preview", "--preview", "10", "--duration", "0.1", check=False)
+    assert r.returncode == 2 and r.stdout == "", r.stdout
+    assert r.stderr.strip() == ("rada: error: lqg-preview with a preview of 10 periods has 33 "
+                                "states; the robot holds at most 32 (RADA_MAX_STATES): "
+                                "--preview 0..9 on the robot"), r.stderr
 
 
 def test_scenario_runs_lqg_preview_with_its_preview():

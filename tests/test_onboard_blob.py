@@ -167,7 +167,7 @@ def test_held_states_that_are_not_a_delay_line_are_form(previews, case):
     each is refused as ``form`` naming its delay line."""
     rt, blob = previews[5]
     n = 23
-    A, B, C = rt.A, rt.B, rt.C
+    A = rt.A
     x = list(rt.buffer_index[0::2])  # u_x's line, newest first
 
     def unit(k):

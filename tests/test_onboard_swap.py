@@ -277,3 +277,47 @@ def test_watchdog_settings_are_checked(params):
         with pytest.raises(ValueError, match=re.escape(what)):
             Onboard(loop, "lqg", deg, s)
     Onboard(loop, "lqg", 90.0, 0.0)  # the largest limit; no watchdog
+
+
+# ---------------------------------------------------------------------------- a delay line
+STAND = CommandPacket(0.0, 0.0, 0.0)
+
+
+def quiet_reality():
+    """The reality profile without camera noise: standing, its integrators hold a trim (the
+    centre of mass off the axis, the dead zone) and the commands creep smoothly, so a bump of
+    the swap stands out of what the controller does by itself."""
+    from rada_model.profiles import load_profile
+    p = load_profile("reality")
+    return dataclasses.replace(p, camera=dataclasses.replace(p.camera, noise_std=(0.0,) * 5))
+
+
+def wheel_steps(blob: bytes, k0: int, periods: int) -> tuple[np.ndarray, list]:
+    """The largest change of a wheel's motor command from each period to the next [PWM] of
+    a robot standing on :func:`quiet_reality` under lqg-split, ``blob`` sent at period
+    ``k0``; and the telemetry."""
+    rob = Robot(quiet_reality(), "lqg-split")
+    rob.run(k0, STAND)
+    rob.run(periods, STAND, packets=rob.send(blob))
+    wheels = np.array([t.motors[4:] for t in rob.tel])
+    return np.abs(np.diff(wheels, axis=0)).max(axis=1), rob.tel
+
+
+def test_a_swap_to_a_preview_bumps_the_wheels_neither_at_once_nor_n_periods_later(params):
+    """Standing, from lqg-split to ``lqg-preview --preview 5`` (its blob, the robot's
+    bumpless start with the delay line): at the swap and when the first command computed
+    after it reaches the wheels (N + 1 periods on) the wheels' commands change no more from
+    one period to the next than under lqg-split swapped to lqg-split (whose commands only
+    creep); the wheels get the swap period's u_x, u_y for those N + 1 periods."""
+    n, k0 = 5, 300
+    ref, _ = wheel_steps(blob_for("lqg-split", params), k0, 40)
+    got, tel = wheel_steps(encode_blob(registry.build("lqg-preview", params, preview=n)), k0,
+                           40)
+    assert (tel[k0 - 1].controller, tel[k0].controller) == ("lqg-split", "lqg-preview")
+    window = slice(k0 - 2, k0 + n + 10)  # steps into k0 - 1 .. k0 + n + 10
+    bound = max(2.0 * ref[window].max(), STEP_TOL)
+    assert ref[window].max() < 2.0  # the creep: the bound is tight
+    assert got[window].max() < bound, (got[window], bound)
+    held = np.array([t.U[3:5] for t in tel[k0:k0 + n + 1]])
+    np.testing.assert_allclose(held, np.broadcast_to(held[0], held.shape), rtol=0, atol=1e-9)
+    assert np.abs(held[0]).max() > 1.0  # a command worth holding (the trim)

@@ -9,10 +9,12 @@ from app import argtypes
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--params``, ``--controller``, ``--weights``, ``--json``, ``--format``."""
+    """``--params``, ``--controller``, ``--preview``, ``--weights``, ``--json``, ``--format``."""
+    from app.experiment_args import add_preview_argument
     from controllers import registry
     argtypes.add_params_arguments(parser, rod=False)
     parser.add_argument("--controller", choices=registry.DESIGNS, default="lqg")
+    add_preview_argument(parser)
     parser.add_argument("--weights", metavar="FILE.toml",
                         type=argtypes.input_file("weights file"),
                         help="weights (or PID gains) file")
@@ -26,8 +28,17 @@ def run(args: argparse.Namespace) -> int:
     from app.commands.reports import design_report
     from rada_model.parameter_sets import parameter_set
     p = parameter_set(args.params)
-    obj, text, exp = design_report(args.controller, p, argtypes.read_toml(args.weights,
-                                                                           args.controller))
+    if args.controller == "lqg-preview":
+        if args.weights is not None:
+            raise ValueError("--weights: lqg-preview takes no weights (the thesis's subsystem "
+                             "weights); its one setting is --preview N")
+        if args.format == "cpp":  # the header is the robot's: it must hold the delay lines
+            from controllers.onboard import check_onboard_preview
+            check_onboard_preview(args.preview)
+        data = {"preview": args.preview}
+    else:
+        data = argtypes.read_toml(args.weights, args.controller)
+    obj, text, exp = design_report(args.controller, p, data)
     if args.format == "cpp":
         from controllers.export import cpp_header
         print(cpp_header(args.controller, note=f"parameters {p.name}", **exp), end="")

@@ -70,6 +70,8 @@ def design_report(controller: str, params: Params, data: dict | None = None
                          f"{', '.join(registry.DESIGNS)}")
     if controller == "pid":
         return _pid_report(params, data)
+    if controller == "lqg-preview":
+        return _preview_report(params, data)
     d = lqg.design(params, controller, data)
     obj = d.to_json()
     s, i, o = list(d.states), list(d.inputs), list(d.outputs)
@@ -83,6 +85,41 @@ def design_report(controller: str, params: Params, data: dict | None = None
         f"closed loop: largest |z| = {d.max_pole:.5f}"])
     return obj, text, dict(A=d.A_lqg, B=d.B_lqg, C=d.C_lqg, D=d.D_lqg, Ts=d.Ts, states=s,
                            inputs=i, outputs=o)
+
+
+def _preview_report(params: Params, data: dict | None) -> tuple[dict, str, dict]:
+    """``lqg-preview`` (``data``: ``{"preview": N}``): its state space on [Y_ref; Y] -> U with
+    the robot's state roles (the blob's: estimates, integrators, the delay lines' held
+    commands) and the closed loop's poles on the full linear model."""
+    from controllers.onboard import roles_of
+    from rada_model.names import LIN_STATE_NAMES
+    rt = registry.build("lqg-preview", params, data)
+    A, B, C, D = rt.state_space()
+    states = [""] * rt.n_states
+    for zi, xi in rt.estimate_index:
+        states[zi] = f"{LIN_STATE_NAMES[xi]}_hat"
+    for zi, yi in rt.integrator_index:
+        states[zi] = f"int_{OUTPUT_NAMES[yi]}"
+    for k, (zi, j) in enumerate(rt.held_index):  # slot k // 2 holds the command of k - 1 - slot
+        states[zi] = f"{INPUT_NAMES[j]}[k-{k // 2 + 1}]"
+    inputs = REF_NAMES + OUTPUT_NAMES
+    poles = lqg.plant_loop_poles(linearize(params, "full"), A, B, C, D, rt.Ts)
+    roles = list(roles_of(rt))
+    obj = {"controller": "lqg-preview", "preview": rt.preview, "Ts": rt.Ts, "G_B": None,
+           "A": A.tolist(), "B": B.tolist(), "C": C.tolist(), "D": D.tolist(),
+           "states": states, "inputs": list(inputs), "outputs": list(INPUT_NAMES),
+           "roles": roles, "poles": lqg.pole_list(poles)}
+    text = "\n".join([
+        f"RADA lqg-preview design (ch. 7.4 with the wheels' command delayed {rt.preview} "
+        f"periods and told to the pendulum's LQG ahead, 8.1), Ts = {rt.Ts:g} s, "
+        f"{rt.n_states} states ({len(rt.held_index)} held commands)", "",
+        format_matrix("A", A, states, states), "", format_matrix("B", B, states, list(inputs)),
+        "", format_matrix("C", C, list(INPUT_NAMES), states), "",
+        format_matrix("D", D, list(INPUT_NAMES), list(inputs)), "",
+        f"closed loop (full linear model): largest |z| = {max(abs(poles)):.5f}",
+        "  " + poles_text(poles)])
+    return obj, text, dict(A=A, B=B, C=C, D=D, Ts=rt.Ts, states=states, inputs=inputs,
+                           outputs=INPUT_NAMES)
 
 
 def _pid_report(params: Params, data: dict | None) -> tuple[dict, str, dict]:

@@ -143,8 +143,8 @@ def compare(log: RobotLog, params, controller: str | None = None,
         The simulated plant (its parameters and camera); default ``params`` itself. The
         controller is designed on ``params`` either way.
     preview : int, optional
-        ``lqg-preview``'s N (default ``controllers.registry.DEFAULT_PREVIEW``, what the robot
-        flies); the other controllers ignore it.
+        ``lqg-preview``'s N (default ``controllers.registry.DEFAULT_PREVIEW``; the telemetry
+        names the controller, not its N); the other controllers ignore it.
 
     Returns
     -------
@@ -274,7 +274,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--controller", choices=registry.names("shadow"), default=None,
                         help="controller to simulate (default: the log's, else lqg)")
     from app.experiment_args import add_preview_argument
-    add_preview_argument(parser)  # a simulated lqg-preview run's N (the robot flies N = 0)
+    add_preview_argument(parser)  # the N the log's lqg-preview flew (the telemetry: code 5)
     parser.add_argument("--params", choices=PARAM_SETS, default="table-4.5",
                         help="the model to simulate (default table-4.5, the thesis's)")
     parser.add_argument("--positions", choices=("real", "mocap"), default="real",

@@ -67,6 +67,28 @@ RESYNC_AFTER_S = 0.25
 """A loop further behind than this stops catching up and resynchronises [s]."""
 
 
+def onboard_controller(name: str, params, preview: int = registry.DEFAULT_PREVIEW):
+    """The built-in controller ``name`` designed on ``params`` (``lqg-preview`` with its
+    ``preview``), refused with ``ValueError`` (one line) if the robot could not hold it: its
+    blob is encoded (``controllers.onboard.encode_blob``), as the robot's would be.
+
+    Raises
+    ------
+    ValueError
+        An unknown name, a preview outside 0..100, or one longer than the robot holds.
+    """
+    from controllers.onboard import check_onboard_preview, encode_blob
+    from controllers.preview import check_preview
+    if name not in EMULATOR_CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; choose one of "
+                         f"{', '.join(EMULATOR_CONTROLLERS)}")
+    if name == "lqg-preview":
+        check_onboard_preview(check_preview(preview))
+    controller = registry.build(name, params, role="onboard", preview=preview)
+    encode_blob(controller)
+    return controller
+
+
 # ---------------------------------------------------------------------------- profiles
 def make_profile(name: str | Profile) -> Profile:
     """The profile ``name``: one of :data:`PROFILES` or a profile file (``.toml``).
@@ -115,6 +137,9 @@ class EmulatedRobot:
         ``'reality'`` or ``'ideal'`` (see :func:`make_profile`).
     controller
         The onboard controller, one of :data:`EMULATOR_CONTROLLERS`, designed on Table 4.5.
+    preview
+        ``lqg-preview``'s preview N [periods] (0 .. ``controllers.onboard.MAX_ONBOARD_PREVIEW``:
+        what the robot holds); the other controllers ignore it.
     seed
         Seeds the camera noise and the battery readings.
     initial_state
@@ -126,7 +151,8 @@ class EmulatedRobot:
 
     def __init__(self, profile: str = "reality", controller: str = "lqg", seed: int = 0,
                  initial_state=None, heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S,
-                 watchdog_deg: float = WATCHDOG_DEG, watchdog_s: float = WATCHDOG_S) -> None:
+                 watchdog_deg: float = WATCHDOG_DEG, watchdog_s: float = WATCHDOG_S,
+                 preview: int = registry.DEFAULT_PREVIEW) -> None:
         from controllers.closed_loop import ClosedLoop
         from rada_model.parameter_sets import parameter_set
         from rada_model.simulator import SimConfig, Simulator
@@ -134,13 +160,14 @@ class EmulatedRobot:
         if controller not in EMULATOR_CONTROLLERS:
             raise ValueError(f"unknown controller {controller!r}; choose one of "
                              f"{', '.join(EMULATOR_CONTROLLERS)}")
+        self.preview = int(preview)
         self.profile = make_profile(profile)
         nominal = parameter_set("table-4.5")  # the robot's code was designed on the thesis model
         self.config = SimConfig(dt=PERIOD_S)
         self.seed = int(seed)
         plant = Simulator(self.profile.params, self.config, self.profile.camera, self.seed,
                           state0=initial_state)
-        self.loop = ClosedLoop(registry.build(controller, nominal, role="onboard"), plant)
+        self.loop = ClosedLoop(onboard_controller(controller, nominal, preview), plant)
         self.onboard = Onboard(self.loop, controller, watchdog_deg, watchdog_s)
         """Its controllers: the built-in one, updates, rollbacks, the watchdog."""
         self.sim = plant
@@ -323,6 +350,9 @@ class EmulatorConfig:
         The watchdog after a controller update (``--watchdog-deg``, ``--watchdog-s``): a
         |roll| or |pitch| beyond ``watchdog_deg`` within ``watchdog_s`` of the swap rolls back
         to the previous controller (``app.robot.onboard``; 0 s: off).
+    preview
+        ``lqg-preview``'s preview N (``--preview``; 0 .. 9, what the robot holds); the other
+        controllers ignore it.
     """
 
     telemetry_to: tuple[str, int]
@@ -339,6 +369,7 @@ class EmulatorConfig:
     stats_json: str | None = None
     watchdog_deg: float = WATCHDOG_DEG
     watchdog_s: float = WATCHDOG_S
+    preview: int = registry.DEFAULT_PREVIEW
 
     @property
     def impaired(self) -> bool:
@@ -377,6 +408,10 @@ class EmulatorConfig:
         if self.controller not in EMULATOR_CONTROLLERS:
             raise ValueError(f"unknown controller {self.controller!r}; choose one of "
                              f"{', '.join(EMULATOR_CONTROLLERS)}")
+        if self.controller == "lqg-preview":
+            from controllers.onboard import check_onboard_preview
+            from controllers.preview import check_preview
+            check_onboard_preview(check_preview(self.preview))
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         d = self.duration
@@ -424,7 +459,7 @@ class RobotEmulator:
         self.config = config.validate()
         self.robot = EmulatedRobot(config.profile, config.controller, config.seed,
                                    initial_state, watchdog_deg=config.watchdog_deg,
-                                   watchdog_s=config.watchdog_s)
+                                   watchdog_s=config.watchdog_s, preview=config.preview)
         compile_kernels(self.robot.sim.params)  # before the clock starts, not in period one
         self._t0 = time.monotonic()
         self.periods = 0
@@ -562,7 +597,7 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
                  initial_state=None, quiet: bool = False, *, key: bytes | None = None,
                  loss: float = 0.0, latency_s: float = 0.0, jitter_s: float = 0.0,
                  stats_json: str | None = None, watchdog_deg: float = WATCHDOG_DEG,
-                 watchdog_s: float = WATCHDOG_S) -> int:
+                 watchdog_s: float = WATCHDOG_S, preview: int = registry.DEFAULT_PREVIEW) -> int:
     """Run the robot emulator until ``duration`` is over, ``stop_event`` is set, or SIGTERM /
     SIGINT arrives (handlers are installed only when called from the main thread).
 
@@ -596,7 +631,7 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
         Test-only: the plant's initial 18-state, e.g. a mast started tilted far.
     quiet
         Do not print the ready, link and summary lines (nor the unkeyed warning).
-    key, loss, latency_s, jitter_s, stats_json, watchdog_deg, watchdog_s
+    key, loss, latency_s, jitter_s, stats_json, watchdog_deg, watchdog_s, preview
         See :class:`EmulatorConfig`.
 
     Returns
@@ -613,7 +648,7 @@ def run_emulator(telemetry_to: tuple[str, int], listen_port: int, profile: str =
                             profile=profile, seed=seed, duration=duration,
                             listen_host=listen_host, controller=controller, key=key, loss=loss,
                             latency_s=latency_s, jitter_s=jitter_s, stats_json=stats_json,
-                            watchdog_deg=watchdog_deg, watchdog_s=watchdog_s)
+                            watchdog_deg=watchdog_deg, watchdog_s=watchdog_s, preview=preview)
     return run_config(config, stop_event, on_ready, initial_state, quiet)
 
 
@@ -652,9 +687,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``rada robot-emulator`` flags to ``parser`` (returns it).
 
     ``--telemetry-to HOST:PORT`` (required), ``--listen PORT`` (required), ``--profile``
-    ideal|reality, ``--seed N``, ``--duration S``, ``--controller`` lqg|pid|lqg-split,
-    ``--key-file FILE``, ``--loss P``, ``--latency MS``, ``--jitter MS``, ``--stats-json FILE``,
-    ``--watchdog-deg D``, ``--watchdog-s S``.
+    ideal|reality, ``--seed N``, ``--duration S``, ``--controller`` (the onboard ones),
+    ``--preview N``, ``--key-file FILE``, ``--loss P``, ``--latency MS``, ``--jitter MS``,
+    ``--stats-json FILE``, ``--watchdog-deg D``, ``--watchdog-s S``.
     The addresses, numbers and files are checked by :func:`run` (``ValueError``), not
     by argparse.
     """
@@ -678,6 +713,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         help="run S seconds, then exit 0 (default: until SIGTERM / Ctrl-C)")
     parser.add_argument("--controller", choices=EMULATOR_CONTROLLERS, default="lqg",
                         help="the onboard controller, designed on Table 4.5 (default lqg)")
+    from app.experiment_args import add_preview_argument
+    add_preview_argument(parser)  # lqg-preview's N: the robot holds 0..9
     parser.add_argument("--key-file", metavar="FILE", default=None,
                         type=argtypes.input_file("key file", "key"),
                         help="the link's shared key (`rada keygen FILE`): accept only "
@@ -773,7 +810,7 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
                             listen_host=listen_host, controller=args.controller, key=key,
                             loss=loss, latency_s=latency_s, jitter_s=jitter_s,
                             stats_json=stats_json, watchdog_deg=watchdog_deg,
-                            watchdog_s=watchdog_s)
+                            watchdog_s=watchdog_s, preview=args.preview)
     return config.validate()
 
 

@@ -301,7 +301,7 @@ int rada_commanded_refs(const rada_command *cmd, double received_at, double now,
 
 typedef struct {
     int kind;        /* RADA_KIND_* */
-    int code;        /* the telemetry's controller code: 1 pid, 2 lqg, 3 lqg-split */
+    int code;        /* the telemetry's controller code: 1 pid, 2 lqg, 3 lqg-split, 5 lqg-preview */
     int mixing;      /* RADA_MIXING_* */
     int discretization; /* PID: 0 forward Euler, 1 backward Euler, 2 Tustin */
     int anti_windup;    /* PID: 0 none, 1 clamp */
