@@ -206,6 +206,9 @@ class Run:
     settled : bool
         The log starts with the robot standing settled (as a scripted run starts: its
         integrators already hold what the mast needs); ``False``: from a cold start.
+    preview : int
+        ``lqg-preview``'s preview N [periods] (``rada calibrate --preview``); the other
+        controllers ignore it.
     """
 
     refs: np.ndarray
@@ -217,6 +220,7 @@ class Run:
     dt: float = 0.01
     U: np.ndarray | None = None
     settled: bool = True
+    preview: int = 0
 
     @property
     def n(self) -> int:
@@ -226,6 +230,11 @@ class Run:
     def has_commands(self) -> bool:
         """Every command of every row logged."""
         return self.U is not None and bool(np.all(np.isfinite(self.U)))
+
+
+def _ctrl_key(run: Run) -> tuple[str, int]:
+    """The controller a run's replay flies: its name, and its preview where it has one."""
+    return run.controller, (run.preview if run.controller == "lqg-preview" else 0)
 
 
 def battery_line(t: np.ndarray, v: np.ndarray) -> tuple[float, float, float] | None:
@@ -309,7 +318,8 @@ def initial_state(p: Params, ctrl: LinearController, run: Run) -> np.ndarray:
 
 
 def simulate_run(profile: Profile, design: Params, controller: str, refs: np.ndarray,
-                 seed: int = 0, dt: float = 0.01, settled: bool = True) -> tuple[Run, np.ndarray]:
+                 seed: int = 0, dt: float = 0.01, settled: bool = True,
+                 preview: int = 0) -> tuple[Run, np.ndarray]:
     """A run of the robot ``profile`` describes, as the emulator would log it: the controller
     designed on ``design`` flying the profile's plant with its camera noise and delay, the true
     (sagging) batteries driving it and reported with the profile's noise; ``settled``: the
@@ -326,7 +336,8 @@ def simulate_run(profile: Profile, design: Params, controller: str, refs: np.nda
     refs = np.ascontiguousarray(refs, dtype=float)
     n = refs.shape[0]
     true = profile.battery_series(n, dt)
-    ctrl = LinearController.of(registry.build(controller, design, role="shadow"))
+    ctrl = LinearController.of(registry.build(controller, design, role="shadow",
+                                              preview=preview))
     p = profile.params
     s0 = dyn.equilibrium_state(p)[None, :]
     xc0 = None
@@ -343,7 +354,8 @@ def simulate_run(profile: Profile, design: Params, controller: str, refs: np.nda
     pos = np.zeros((k, 2))
     pos[1:] = np.cumsum(y[1:, [Output.XDOT, Output.YDOT]], axis=0) * dt
     run = Run(refs=refs[:k], batteries=reported[:k], y=y, controller=controller,
-              positions=pos, source=f"simulated {profile.name}", dt=dt, U=U, settled=settled)
+              positions=pos, source=f"simulated {profile.name}", dt=dt, U=U, settled=settled,
+              preview=preview if controller == "lqg-preview" else 0)
     return run, U
 
 
@@ -617,8 +629,9 @@ class _RunProblem(_Problem):
         self.runs = runs
         self.commands = [r.has_commands for r in runs]
         self.series = [(r.n, 10 if c else 5) for r, c in zip(runs, self.commands, strict=False)]
-        self.ctrl = {c: LinearController.of(registry.build(c, design, role="shadow"))
-                     for c in sorted({r.controller for r in runs})}
+        self.ctrl = {c: LinearController.of(registry.build(c[0], design, role="shadow",
+                                                           preview=c[1]))
+                     for c in sorted({_ctrl_key(r) for r in runs})}
         y = np.concatenate([r.y for r in runs])
         self.scale = np.maximum(np.std(y, axis=0), [1e-5, 1e-5, 1e-5, 1e-4, 1e-4])
         u = [r.U for r, c in zip(runs, self.commands, strict=False) if c]
@@ -636,7 +649,7 @@ class _RunProblem(_Problem):
         for i, f in enumerate(self.free):
             if f.name in ("V_quad", "V_bat"):
                 self.z0[i] = f.z(self.ref_v0[0 if f.name == "V_quad" else 1])
-        self.xc0 = [controller_state(self.ctrl[r.controller], r.refs, r.y, r.U)
+        self.xc0 = [controller_state(self.ctrl[_ctrl_key(r)], r.refs, r.y, r.U)
                     if c else None for r, c in zip(runs, self.commands, strict=False)]
         """Per run, its controller's state at the start, from the logged commands (``None``:
         not logged; the replay assumes ``Run.settled``)."""
@@ -719,7 +732,7 @@ class _RunProblem(_Problem):
         cams = [self.camera(delay)] * Z.shape[0]
         for j, r in enumerate(self.runs):
             plist, B = self.plants(Z, j)
-            ctrl = self.ctrl[r.controller]
+            ctrl = self.ctrl[_ctrl_key(r)]
             S0, xc0 = self._start(plist, ctrl, r, self.xc0[j], B, r.dt)
             S0 = self._with_rates(S0, Z, j)
             out.append(self._fly(plist, ctrl, r.refs, S0, xc0, B, cams, 0, None))
@@ -750,7 +763,7 @@ class _RunProblem(_Problem):
         out: list[list[Run]] = [[] for _ in range(K)]
         for j, (r, c) in enumerate(zip(self.runs, self.commands, strict=False)):
             plist, B = self.plants(Zr, j)
-            ctrl = self.ctrl[r.controller]
+            ctrl = self.ctrl[_ctrl_key(r)]
             t = np.arange(r.n) * r.dt
             true, reported = B.copy(), np.repeat(np.asarray(r.batteries, float)[None], K, 0)
             for jj in range(2):  # the truth a straight line, reported with the readings' noise
@@ -783,7 +796,7 @@ class _RunProblem(_Problem):
         nominal = np.array(self.start.battery_start)
         parts = []
         for j, r in enumerate(self.runs):
-            ctrl = self.ctrl[r.controller]
+            ctrl = self.ctrl[_ctrl_key(r)]
             plist, B, S0, X0 = [], np.empty((N, r.n, 2)), [], []
             for i, z in enumerate(Z):
                 log = logs[i][j]

@@ -17,6 +17,7 @@ from controllers.calibrate import (
     BOUNDS,
     DEFAULT_FREE,
     Free,
+    _RunProblem,
     battery_line,
     noise_estimate,
     resolve_free,
@@ -343,6 +344,37 @@ def test_free_sets_and_bounds():
     for bad in ("u_dead=3000", "u_dead=a:b", ","):
         with pytest.raises(ValueError, match="--free"):
             parse_free(bad, ())
+
+
+def test_a_preview_log_is_replayed_at_its_preview(tmp_path):
+    """``rada calibrate --controller lqg-preview --preview N``: the replay flies the preview the
+    robot flew. On a noise-free log of N = 5 the replay of the true robot at N = 5 follows it
+    (its residuals a few thousandths of the signals' spread); at N = 0 (what a replay without
+    ``--preview`` flies) it does not."""
+    ideal = load_profile("ideal")
+    truth = ideal.replace(name="truth", params=ideal.params.replace(**TRUTH))
+    design = parameter_set("table-4.5")
+    refs = ExciteScript().references()[:1500]
+    run, U = simulate_run(truth, design, "lqg-preview", refs, seed=0, preview=5)
+    assert run.preview == 5
+    path = tmp_path / "preview.csv"
+    write_csv(path, log_of_run(run, U, controller="lqg-preview"))
+    cost = {}
+    for n in (5, 0):
+        fit_run, _ = prepare_run(load_log(str(path)), "lqg-preview", preview=n)
+        assert fit_run.preview == n
+        free, _ = resolve_free(DEFAULT_FREE, ideal.params)
+        prob = _RunProblem([fit_run], design, ideal, free)
+        z = prob.z0.copy()
+        for i, f in enumerate(prob.free):
+            z[i] = f.z(TRUTH[f.name]) if f.name in TRUTH else 0.5  # the rates: none
+        r = prob.residuals(z[None, :], 0)[0].reshape(fit_run.n, -1)
+        # after the first second: the replay's start (the plant's state as the first samples
+        # show it) settles within it, for every controller
+        cost[n] = float(np.sqrt(np.mean(r[100:] ** 2)))
+    assert cost[5] < 5e-3 and cost[0] > 30 * cost[5], cost
+    prepared, _ = prepare_run(load_log(str(path)), "lqg", preview=5)
+    assert prepared.preview == 0  # the other controllers ignore it
 
 
 def test_battery_and_noise_estimates():

@@ -64,11 +64,12 @@ def parse_free(text: str | None, default) -> list:
     return out
 
 
-def prepare_run(log, controller: str | None = None):
+def prepare_run(log, controller: str | None = None, preview: int = 0):
     """The part of ``log`` (an ``app.review.logs.RobotLog``) a fit can use, and notes.
 
     Cut at the first gap and at a change of controller; refused if too short or without
-    excitation.
+    excitation. ``preview``: ``lqg-preview``'s N, which the log does not hold (the telemetry
+    names the controller, not its preview; ``rada calibrate --preview``).
 
     Returns
     -------
@@ -149,7 +150,8 @@ def prepare_run(log, controller: str | None = None):
     run = Run(refs=refs, batteries=np.asarray(log.batteries[:end]),
               y=np.asarray(log.y[:end]), controller=ctrl,
               positions=np.asarray(log.positions[:end]), source=name,
-              U=U if np.all(np.isfinite(U)) else None)
+              U=U if np.all(np.isfinite(U)) else None,
+              preview=int(preview) if ctrl == "lqg-preview" else 0)
     return run, notes
 
 
@@ -270,7 +272,7 @@ def header(cal, command: str, what: str, cross: dict | None = None) -> str:
 # ---------------------------------------------------------------------------- command line
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``LOG...``, ``--targets``, ``--free``, ``--profile``, ``--params``, ``--controller``,
-    ``--out``, ``--json``."""
+    ``--preview``, ``--out``, ``--json``."""
     from app import argtypes
     from app.plants import add_profile_argument
     from controllers import registry
@@ -294,6 +296,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "table-4.5)")
     parser.add_argument("--controller", choices=registry.names("shadow"), default=None,
                         help="the robot's controller (default: the log's, else lqg)")
+    from app.experiment_args import add_preview_argument
+    add_preview_argument(parser)
     parser.add_argument("--out", metavar="FILE.toml", type=argtypes.output_file("profile"),
                         help="write the fitted profile")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -334,11 +338,12 @@ def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
         from app.review.logs import load_log
         runs, notes = [], []
         for path in args.logs:
-            run, n = prepare_run(load_log(path), args.controller)
+            run, n = prepare_run(load_log(path), args.controller, args.preview)
             runs.append(run)
             notes += n
         rows = sum(r.n for r in runs)
-        ctrls = ", ".join(sorted({r.controller for r in runs}))
+        ctrls = ", ".join(sorted({r.controller + (f" --preview {r.preview}" if r.preview else "")
+                                  for r in runs}))
         what = (f"{len(runs)} log{'s' if len(runs) > 1 else ''} ({', '.join(args.logs)}; "
                 f"{rows} rows, {rows * 0.01:.2f} s; controller {ctrls})")
         cal = fit_runs(runs, design, start, free)
