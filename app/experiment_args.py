@@ -20,13 +20,15 @@ def _preview(text: str) -> int:
             f"before its step), got {text!r}") from None
 
 
-def add_preview_argument(parser: argparse.ArgumentParser) -> None:
-    """Add ``--preview N`` (default ``controllers.registry.DEFAULT_PREVIEW``)."""
+def add_preview_argument(parser: argparse.ArgumentParser, help: str | None = None) -> None:
+    """Add ``--preview N`` (default ``controllers.registry.DEFAULT_PREVIEW``); ``help``: a
+    command's own words for it."""
     from controllers.onboard import MAX_ONBOARD_PREVIEW
     from controllers.preview import MAX_PREVIEW
     from controllers.registry import DEFAULT_PREVIEW
     parser.add_argument("--preview", type=_preview, default=DEFAULT_PREVIEW, metavar="N",
-                        help=f"lqg-preview: the cart's velocity command is delayed N periods "
-                             f"and told to the pendulum's LQG ahead (default "
-                             f"{DEFAULT_PREVIEW}, 0..{MAX_PREVIEW}; the robot holds "
-                             f"0..{MAX_ONBOARD_PREVIEW}; the other controllers ignore it)")
+                        help=help or (f"lqg-preview: the cart's velocity command is delayed N "
+                                      f"periods and told to the pendulum's LQG ahead (default "
+                                      f"{DEFAULT_PREVIEW}, 0..{MAX_PREVIEW}; the robot holds "
+                                      f"0..{MAX_ONBOARD_PREVIEW}; the other controllers "
+                                      f"ignore it)"))

@@ -9,7 +9,7 @@ deviation over the fits):
   ``truth``) flown with other noise seeds (201, 202, ...), each fitted as ``rada calibrate LOG``
   fits it, from the start profile: the estimator's real sampling spread and bias;
 * ``replicates``: as many replicate logs that the bootstrap's generator
-  (``_RunProblem.replicate_logs``) makes of the *true* robot, each fitted the same way: the
+  (``RunProblem.replicate_logs``) makes of the *true* robot, each fitted the same way: the
   spread and bias the bootstrap can see;
 * ``bootstrap``: the bootstrap's standard error and bias (mean of its refits less the fit) at
   the fit of the robot's own log (seed = ``--robot``), as ``rada calibrate`` reports them.
@@ -58,7 +58,7 @@ def main() -> int:
 
     def problem(runs):
         free, _ = cc.resolve_free(cc.DEFAULT_FREE, start.params)
-        return cc._RunProblem(runs, design, start, free)
+        return cc.RunProblem(runs, design, start, free)
 
     def fitted(runs) -> np.ndarray:  # relative errors [%] of one fit from the start
         prob = problem(runs)

@@ -50,7 +50,7 @@ BOOTSTRAP = 20
 BOOTSTRAP_STEPS = 4
 """Levenberg-Marquardt steps of each replicate's refit (from the fit's optimum)."""
 RATE_PREFIX = "start rate "
-"""The names of a run's fitted start rates (``_RunProblem.rates``): ``start rate 0.psidot``."""
+"""The names of a run's fitted start rates (``RunProblem.rates``): ``start rate 0.psidot``."""
 RATE_BOUND = 0.05
 """The largest start rate fitted [rad/s] (a standing robot's creep is a few mrad/s)."""
 SETTLE_S = 10.0
@@ -620,9 +620,11 @@ def _profile_with(start: Profile, values: dict, delay: int) -> Profile:
                          camera=dataclasses.replace(start.camera, delay=int(delay)))
 
 
-class _RunProblem(_Problem):
+class RunProblem(_Problem):
     """Residuals of logs: measured minus replayed outputs, and commands where logged, each
-    column scaled by its measured spread."""
+    column scaled by its measured spread. What :func:`fit_runs` solves; its ``solve``,
+    ``residuals`` and ``replicate_logs`` are also what ``bench/calibrate_spread.py`` uses to
+    compare a fit's spread with its bootstrap's."""
 
     def __init__(self, runs: list[Run], design: Params, start: Profile, free: list[Free]):
         super().__init__(start, free)
@@ -849,10 +851,10 @@ def _readings(run: Run, nominal) -> tuple[np.ndarray, np.ndarray]:
     return b, np.array(v0)
 
 
-def bootstrap(prob: _RunProblem, z: np.ndarray, delay: int, replicates: int, seed: int,
+def bootstrap(prob: RunProblem, z: np.ndarray, delay: int, replicates: int, seed: int,
               step: float, iterations: int = BOOTSTRAP_STEPS) -> np.ndarray:
     """The parametric bootstrap of a log fit over noise seeds: ``replicates`` logs of the
-    fitted robot ``z`` (:meth:`_RunProblem.replicate_logs`), each refitted from ``z`` by
+    fitted robot ``z`` (:meth:`RunProblem.replicate_logs`), each refitted from ``z`` by
     ``iterations`` Levenberg-Marquardt steps within the bounds, every replicate's residuals
     and forward-difference Jacobian (``step``) simulated as one batch. Returns the refits
     (replicates, parameters) in physical units."""
@@ -931,7 +933,7 @@ def fit_runs(runs: list[Run], design: Params, start: Profile, free=DEFAULT_FREE,
     """
     t0 = time.perf_counter()
     cont, search = resolve_free(free, start.params)
-    prob = _RunProblem(runs, design, start, cont)
+    prob = RunProblem(runs, design, start, cont)
     notes: list[str] = []
     if not all(prob.commands):
         missing = [r.source or "a log" for r, c in zip(runs, prob.commands, strict=False) if not c]
@@ -984,7 +986,7 @@ def fit_runs(runs: list[Run], design: Params, start: Profile, free=DEFAULT_FREE,
                        replicates=replicates, interval="parametric bootstrap")
 
 
-def _intervals(prob: _RunProblem, z, r, J, delay: int, profile: Profile, replicates: int,
+def _intervals(prob: RunProblem, z, r, J, delay: int, profile: Profile, replicates: int,
                seed: int, notes: list, step: float):
     """Standard errors, 95 % intervals, biases, correlated pairs, parameters at a bound and
     parameters the logs do not identify (module docstring, "Uncertainty")."""
@@ -1030,7 +1032,7 @@ def _intervals(prob: _RunProblem, z, r, J, delay: int, profile: Profile, replica
     return se, ci, bias, correlated, at_bound, weak
 
 
-def _log_profile(profile: Profile, runs: list[Run], prob: _RunProblem, values: dict) -> Profile:
+def _log_profile(profile: Profile, runs: list[Run], prob: RunProblem, values: dict) -> Profile:
     """The fitted profile with the camera noise and the batteries the logs show."""
     ang, pos = noise_estimate(runs)
     std = list(profile.camera.noise_std)
@@ -1266,6 +1268,6 @@ def cross_predict(targets, design: Params, start: Profile, reference: Profile,
 
 
 __all__ = ["BOUNDS", "CORRELATED", "Calibration", "DEFAULT_FREE", "DELAYS", "ERROR_MEASURE",
-           "Free", "Run", "cross_predict", "figure_errors",
+           "Free", "Run", "RunProblem", "cross_predict", "figure_errors",
            "TARGET_FREE", "battery_line", "fit_runs", "fit_targets", "noise_estimate",
            "numeric_params", "resolve_free", "simulate_run"]

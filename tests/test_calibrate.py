@@ -17,7 +17,7 @@ from controllers.calibrate import (
     BOUNDS,
     DEFAULT_FREE,
     Free,
-    _RunProblem,
+    RunProblem,
     battery_line,
     noise_estimate,
     resolve_free,
@@ -364,7 +364,7 @@ def test_a_preview_log_is_replayed_at_its_preview(tmp_path):
         fit_run, _ = prepare_run(load_log(str(path)), "lqg-preview", preview=n)
         assert fit_run.preview == n
         free, _ = resolve_free(DEFAULT_FREE, ideal.params)
-        prob = _RunProblem([fit_run], design, ideal, free)
+        prob = RunProblem([fit_run], design, ideal, free)
         z = prob.z0.copy()
         for i, f in enumerate(prob.free):
             z[i] = f.z(TRUTH[f.name]) if f.name in TRUTH else 0.5  # the rates: none

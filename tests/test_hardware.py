@@ -218,6 +218,25 @@ def test_the_shadow_runs_the_robots_controller_and_restarts_when_it_changes(rig)
     assert core.shadow.controller.name == "lqg-split"
 
 
+def test_the_shadow_flies_the_built_in_preview_it_is_told(params):
+    """``rada hardware --preview 5``: a robot whose built-in controller is lqg-preview (the
+    telemetry's code names no N) is shadowed at N = 5, its 23 states; without it, at N = 0."""
+    for preview, states in ((5, 23), (0, 13)):
+        clock = FakeClock()
+        robot_port = free_udp_port()
+        core = HardwareCore(params, 0, ("127.0.0.1", robot_port), clock=clock,
+                            unauthenticated=True, preview=preview)
+        robot = ScriptedRobot(core, robot_port)
+        try:
+            period(core, robot, clock, controller="lqg-preview")
+            shadow = core.shadow.controller
+            assert shadow.name == "lqg-preview" and shadow.preview == preview
+            assert shadow.n_states == states
+        finally:
+            core.close()
+            robot.close()
+
+
 def test_a_swap_with_no_shadow_period_to_put_it_on_uses_the_references_in_force(rig, params):
     """A packet reporting a new controller at its own robot time, which the shadow already ran
     (no period of it left): the shadow swaps with the references of its latest period, still in

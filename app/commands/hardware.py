@@ -13,7 +13,8 @@ from app import argtypes
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``--params``, ``--telemetry-port``, ``--robot``, ``--host``, ``--port``, ``--record``,
     ``--record-split``, ``--light``, ``--duration``, ``--key-file``, ``--mocap``,
-    ``--mocap-body``, ``--teleop``, ``--profile``, ``--scenario``, ``--weights``, ``--no-gate``."""
+    ``--mocap-body``, ``--teleop``, ``--profile``, ``--scenario``, ``--weights``, ``--no-gate``,
+    ``--preview``."""
     from app.plants import add_profile_argument
     from controllers.scripts import SCENARIOS
     argtypes.add_params_arguments(parser, rod=False)
@@ -58,6 +59,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-gate", action="store_true",
                         help="with --weights: send the design without the Monte Carlo gate "
                              "(the robot's own checks and watchdog still apply)")
+    from app.experiment_args import add_preview_argument
+    from controllers.onboard import MAX_ONBOARD_PREVIEW
+    add_preview_argument(parser, help="the preview N of the robot's built-in lqg-preview "
+                                      "(rada robot-emulator --preview N): what the shadow "
+                                      "flies for it, as the telemetry names the controller "
+                                      f"but not its N (default 0; the robot holds "
+                                      f"0..{MAX_ONBOARD_PREVIEW})")
 
 
 def check_ports(robot: tuple[str, int], telemetry_port: int) -> None:
@@ -162,6 +170,8 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "unauthenticated", False) and args.key_file is not None:
         raise ValueError("--unauthenticated and --key-file contradict each other: a key "
                          "authenticates the link")
+    from controllers.onboard import check_onboard_preview
+    check_onboard_preview(args.preview)  # a built-in preview the robot cannot hold: one line
     check_ports(robot, args.telemetry_port)
     check_link(robot, args.telemetry_port)
     if not getattr(args, "scenario", None):
@@ -173,7 +183,8 @@ def run(args: argparse.Namespace) -> int:
                        robot=robot, key=key, mocap=args.mocap, mocap_body=args.mocap_body,
                        plants={shadow.name: shadow} if shadow else None,
                        unauthenticated=bool(getattr(args, "unauthenticated", False)),
-                       teleop=argtypes.teleop_settings(args)).validate()
+                       teleop=argtypes.teleop_settings(args),
+                       preview=args.preview).validate()
     if key is None:
         print(unkeyed_warning(args.telemetry_port), file=sys.stderr, flush=True)
     weights = getattr(args, "weights", None)

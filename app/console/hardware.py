@@ -160,8 +160,12 @@ class HardwareCore:
                  telemetry_host: str = "127.0.0.1", recorder=None,
                  clock: Callable[[], float] = time.monotonic, key: bytes | None = None,
                  mocap=None, mocap_body: str = "rada", plant=None, scripted: bool = False,
-                 unauthenticated: bool = False, first_transfer: int | None = None):
+                 unauthenticated: bool = False, first_transfer: int | None = None,
+                 preview: int = 0):
         self.params = params.validate()
+        self.preview = int(preview)
+        """The preview N of the robot's built-in ``lqg-preview`` (``rada hardware --preview``;
+        the telemetry names the controller, not its N): what the shadow flies for it."""
         self.plant = plant
         self.scripted = bool(scripted)
         self.unauthenticated = bool(unauthenticated)
@@ -430,7 +434,7 @@ class HardwareCore:
     def _shadow_controller(self, controller_id: int, name: str):
         """The runtime controller the robot reports in force (``None``: unknown here)."""
         if controller_id == 0:
-            return (registry.build(name, self.params, role="shadow")
+            return (registry.build(name, self.params, role="shadow", preview=self.preview)
                     if name in registry.names("shadow") else None)
         blob = self.blobs.get(controller_id)
         return load_blob(blob) if blob is not None else None
@@ -490,7 +494,8 @@ class HardwareCore:
         state0[State.X], state0[State.Y] = pkt.positions
         ctrl = self._shadow_controller(pkt.controller_id, pkt.controller)
         if ctrl is None:  # an update this console did not send: its family's design
-            ctrl = registry.build(self.controller_name, self.params, role="shadow")
+            ctrl = registry.build(self.controller_name, self.params, role="shadow",
+                                  preview=self.preview)
         self.shadow = ClosedLoop(ctrl, Simulator(true, self.sim_config, camera, state0=state0))
         self._shadow_refs = pkt.refs  # what its first period runs with
         self._activation = (pkt.controller_id, pkt.swap_time)

@@ -87,6 +87,9 @@ class SessionSpec:
     teleop : app.console.drive.DriveConfig, optional
         The keyboard's and gamepad's settings (``--teleop FILE.toml``); default
         ``DriveConfig()``.
+    preview : int
+        Hardware mode: the preview N of the robot's built-in ``lqg-preview`` (``--preview``),
+        what the shadow flies for it.
     """
 
     mode: str
@@ -106,6 +109,7 @@ class SessionSpec:
     scripted: bool = False
     unauthenticated: bool = False
     teleop: object | None = None
+    preview: int = 0
 
     def validate(self) -> SessionSpec:
         if self.mode not in MODES:
@@ -190,7 +194,8 @@ def build_session(spec: SessionSpec):
                                     spec.telemetry_host, recorder, key=spec.key,
                                     mocap=spec.mocap, mocap_body=spec.mocap_body,
                                     plant=spec.plant_profile, scripted=spec.scripted,
-                                    unauthenticated=spec.unauthenticated)
+                                    unauthenticated=spec.unauthenticated,
+                                    preview=spec.preview)
             except OSError as e:
                 raise ValueError(f"cannot listen for telemetry on {spec.telemetry_host}:"
                                  f"{spec.telemetry_port}: {e.strerror or e}") from None
