@@ -11,6 +11,9 @@ deviation over the fits):
 * ``replicates``: as many replicate logs that the bootstrap's generator
   (``RunProblem.replicate_logs``) makes of the *true* robot, each fitted the same way: the
   spread and bias the bootstrap can see;
+* ``refits``: the same replicate logs refitted by the bootstrap's own procedure
+  (``controllers.calibrate.bootstrap`` at the truth, its Levenberg-Marquardt steps from there):
+  equal to ``replicates`` when the refits go as far as full fits do;
 * ``bootstrap``: the bootstrap's standard error and bias (mean of its refits less the fit) at
   the fit of the robot's own log (seed = ``--robot``), as ``rada calibrate`` reports them.
 
@@ -77,12 +80,17 @@ def main() -> int:
     for i, f in enumerate(prob.free):
         zt[i] = f.z(values[f.name]) if f.name in values else 0.5  # rates: none
     reps = np.array([fitted(lg) for lg in prob.replicate_logs(zt, delay, args.logs, 7)])
+    phys = [i for i, f in enumerate(prob.free) if f.name in values]
+    refit = cc.bootstrap(prob, zt, delay, args.logs, 7, 0.01)[:, phys]  # the same logs
+    refits = (refit - true[None, :]) / true[None, :] * 100.0
     cal = cc.fit_runs([own], design, start)
     out = {"robot": args.robot, "fits": args.logs, "parameters": {}}
     for i, n in enumerate(names):
         out["parameters"][n] = {
             "logs": {"mean": float(logs[:, i].mean()), "sd": float(logs[:, i].std(ddof=1))},
             "replicates": {"mean": float(reps[:, i].mean()), "sd": float(reps[:, i].std(ddof=1))},
+            "refits": {"mean": float(refits[:, i].mean()),
+                       "sd": float(refits[:, i].std(ddof=1))},
             "bootstrap": {"sd": 100.0 * cal.stderr[n] / abs(values[n]),
                           "bias": 100.0 * cal.bias[n] / abs(values[n]),
                           "fit": 100.0 * (cal.values[n] - values[n]) / abs(values[n])}}
@@ -91,11 +99,12 @@ def main() -> int:
         return 0
     print(f"hidden robot {args.robot}, {args.logs} fits of each kind, relative errors [%]:")
     print(f"  {'parameter':<10}{'logs: mean sd':>16}{'replicates: mean sd':>22}"
-          f"{'bootstrap: sd bias':>21}{'own fit':>10}")
+          f"{'refits: mean sd':>18}{'bootstrap: sd bias':>21}{'own fit':>10}")
     for n, p in out["parameters"].items():
-        lg, rp, bs = p["logs"], p["replicates"], p["bootstrap"]
+        lg, rp, rf, bs = p["logs"], p["replicates"], p["refits"], p["bootstrap"]
         print(f"  {n:<10}{lg['mean']:>+9.2f}{lg['sd']:>7.2f}{rp['mean']:>+15.2f}{rp['sd']:>7.2f}"
-              f"{bs['sd']:>12.2f}{bs['bias']:>+9.2f}{bs['fit']:>+10.2f}")
+              f"{rf['mean']:>+11.2f}{rf['sd']:>7.2f}{bs['sd']:>12.2f}{bs['bias']:>+9.2f}"
+              f"{bs['fit']:>+10.2f}")
     return 0
 
 
