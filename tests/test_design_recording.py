@@ -14,7 +14,7 @@ from app.console import commands as cm
 from app.console.designer import design_runtime
 from app.console.process import design_logger
 from app.record.writer import open_recorder
-from app.review.designs import designs_text, read_designs
+from app.review.designs import designs_blocks, designs_text, read_designs
 from controllers.onboard import encode_blob, id_hex, update_id
 from controllers.weights import preset_data
 from rada_model.linearize import linearize
@@ -99,3 +99,29 @@ def test_compare_gives_the_step_metrics_of_each_design(params):
     assert "built-in), sim_time 0.00 to 14.99 s: no step test" in text
     assert "(tuned.toml), sim_time 15.00 to 39.99 s: step test on x" in text
     assert steps_per_design(log, rows[:2]) == []  # one design: nothing per design
+
+
+def test_review_lists_each_runs_designs_under_its_label(params, tmp_path):
+    """``rada review a.rrd b.rrd``: each run's designs in a block under its label, in its own
+    time order; one run: one block "in the recording"; a run without designs: none."""
+    paths = {}
+    for name, at in (("pid", (0.0, 3.0)), ("lqg", (1.0,))):
+        path = paths[name] = tmp_path / f"{name}.rrd"
+        rec = open_recorder(str(path), mode="sim", params=params)
+        sink = design_logger(rec)
+        for rev, t in enumerate(at):
+            sink(SimpleNamespace(t=t, controller=name, design_info={
+                name: {"rev": rev, "data": None, "id_hex": f"{rev + 1:02x}" * 8}}))
+        rec.close()
+    bare = tmp_path / "bare.rrd"
+    open_recorder(str(bare), mode="sim", params=params).close()
+    blocks = designs_blocks([("pid", [str(paths["pid"])]), ("bare", [str(bare)]),
+                             ("lqg", [str(paths["lqg"])])])
+    assert len(blocks) == 2
+    assert blocks[0].startswith("designs of /pid:\n") and blocks[1].startswith(
+        "designs of /lqg:\n")
+    assert blocks[0].count("\n") == 2 and " pid 01010101" in blocks[0]
+    assert " pid 02020202" in blocks[0] and "lqg" not in blocks[0]
+    assert blocks[1].count("\n") == 1 and " lqg 01010101" in blocks[1]
+    one = designs_blocks([(None, [str(paths["lqg"])])])
+    assert len(one) == 1 and one[0].startswith("designs in the recording:\n")

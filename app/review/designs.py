@@ -62,6 +62,20 @@ def designs_text(rows: list[DesignRow]) -> str:
         for r in rows)
 
 
+def designs_blocks(parts: list[tuple[str | None, list[str]]]) -> list[str]:
+    """What ``rada review`` prints of the designs (``[]`` without any): ``parts`` is one
+    ``(label, files)`` per run (a label ``None`` for a single run); with several runs a block
+    per run under its label (``designs of /pid:``), never mixed in one time order, as each
+    run's clock is its own."""
+    blocks = []
+    for label, files in parts:
+        shown = designs_text(read_designs(files))
+        if shown:
+            where = f" of /{label}" if label is not None else " in the recording"
+            blocks.append(f"designs{where}:\n{shown}")
+    return blocks
+
+
 def steps_per_design(log, rows: list[DesignRow]) -> list[dict]:
     """The robot's step metrics under each design of a recording that holds several: the log
     (``app.review.logs.RobotLog``, timed by the robot's clock) cut at each ``robot`` row's

@@ -324,10 +324,10 @@ def _review(files: list[str], tmp: str, web: bool, port, grpc_port, open_browser
         for flag, value, default in (("--port", port, 9090), ("--grpc-port", grpc_port, 9876)):
             check_listen("127.0.0.1", default if value is None else int(value),
                          port_flag=flag)
-    from app.review.designs import designs_text, read_designs
-    shown = designs_text(read_designs(files))
-    if shown:  # which design ran when (the /design rows; also in the viewer's events)
-        print(f"rada review: designs in the recording:\n{shown}", file=sys.stderr, flush=True)
+    from app.review.designs import designs_blocks
+    for shown in designs_blocks([(r.label, list(r.files)) for r in runs] if runs is not None
+                                else [(None, files)]):  # which design ran when (/design rows)
+        print(f"rada review: {shown}", file=sys.stderr, flush=True)
     if gaps:
         print(f"rada review: note: parts {', '.join(map(str, gaps))} of the set are missing",
               file=sys.stderr, flush=True)
