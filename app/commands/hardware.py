@@ -55,7 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "e.g. of rada tune --out) first, designed on --params, and wait "
                              "until the robot reports it in force (exit 2 with the robot's "
                              "reason if it refuses it); it must pass the Monte Carlo gate "
-                             "first (every one of 200 robots of the uncertainty file)")
+                             "first (every robot of the Robustness folder's, drawn from the "
+                             "uncertainty file, holds the step test)")
     parser.add_argument("--no-gate", action="store_true",
                         help="with --weights: send the design without the Monte Carlo gate "
                              "(the robot's own checks and watchdog still apply)")

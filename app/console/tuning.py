@@ -272,18 +272,17 @@ class SendPanel:
 
 
 # ---------------------------------------------------------------------------- headless
-def monte_carlo_gate(params, name: str, data: dict | None, robots: int | None = None,
-                     uncertainty=None) -> tuple[bool, str]:
+def monte_carlo_gate(params, name: str, data: dict | None) -> tuple[bool, str]:
     """The Robustness folder's Monte Carlo for the command line (``rada hardware --weights``):
-    design ``name`` with ``data`` flown through the step test of both axes on ``robots`` robots
-    (default: the folder's, ``MC_ROBOTS``) of the uncertainty file, as the folder flies them
+    design ``name`` with ``data`` flown through the step test of both axes on the folder's
+    ``MC_ROBOTS`` robots of the default uncertainty file, as the folder flies them
     (``robustness.mc_spec``, ``monte_carlo``, ``mc_summary``: its robots of seed ``MC_SEED``,
-    its integrator); (every one held, one line saying so)."""
+    its integrator). Returns (every one held, one line saying so)."""
     from app.console.robustness import MC_ROBOTS, MC_SEED, mc_spec, mc_summary, monte_carlo
     from controllers import registry
     from controllers.uncertainty import Uncertainty
-    unc = uncertainty if uncertainty is not None else Uncertainty.load(None, params)
-    n = MC_ROBOTS if robots is None else int(robots)
+    unc = Uncertainty.load(None, params)
+    n = MC_ROBOTS
     spec = mc_spec(unc)
     ctrl = registry.build(name, params, data, role="scenario")
     rows = [r for part in monte_carlo(spec, [unc.robot(params, MC_SEED, k) for k in range(n)],
