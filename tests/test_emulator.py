@@ -325,6 +325,18 @@ def _profile_yaw(profile: str) -> float:
     return float(np.mean(ys[250:]))
 
 
+def _profile_yaw_after_stop(profile: str, n_move: int, n_stop: int) -> float:
+    """The mean yaw of the last 10 periods of ``n_move`` periods at (yaw 0.2 rad, 0.3 m/s along
+    x) and then ``n_stop`` stopped with the heading held, flown in-process as
+    :func:`_profile_yaw` flies them."""
+    robot = EmulatedRobot(profile, "lqg", 0)
+    for _ in range(n_move):
+        robot.loop.step(np.array([0.0, 0.0, 0.2, 0.3, 0.0]))
+    ys = [robot.loop.step(np.array([0.0, 0.0, 0.2, 0.0, 0.0])).y[Output.PSI]
+          for _ in range(n_stop)]
+    return float(np.mean(ys[-10:]))
+
+
 def test_the_profiles_yaw_overshoot_while_moving():
     """What the tracking test below compares the emulator with: the yaw loop overshoots the
     0.2 rad reference while the cart moves, on the ideal plant and more on the reality one."""
@@ -363,8 +375,14 @@ def test_velocity_tracking_then_heartbeat_loss_holds_heading():
     for p in lost:
         assert Flag.HEARTBEAT_LOST in p.flags
         np.testing.assert_array_equal(p.refs, [0, 0, 0.2, 0, 0])  # heading held at 0.2
-    # the robot keeps its heading: no further from it than its overshoot while moving
-    assert abs(lost[-1].y[Output.PSI] - 0.2) < abs(moving - 0.2) + 0.03
+    # the robot keeps its heading: its yaw over the last tenth of a second (still on its way
+    # back from the overshoot of the move) is the profile's own closed loop's, run in-process
+    # through the same references for as long (moving until the loss, then stopped with the
+    # heading held); a robot that turned anywhere else would be off by more than the bound
+    n_move = lost[0].seq - pk[i0].seq  # the robot's periods (a packet each), not wall time
+    n_stop = lost[-1].seq - lost[0].seq + 1
+    held = _profile_yaw_after_stop("reality", n_move, n_stop)
+    assert abs(np.mean([p.y[Output.PSI] for p in lost[-10:]]) - held) < 0.01, held
 
 
 def quiet_reality_file(tmp_path) -> str:
