@@ -1,8 +1,9 @@
 """``--preview N``: the preview of ``lqg-preview`` (``controllers.preview``) on every command
 whose ``--controller`` can choose it (``rada scenario``, ``rada sim``, ``rada sweep``, ``rada
-compare``, ``rada design``, ``rada robot-emulator``); one validation and one error for all. The
-robot holds N up to ``controllers.onboard.MAX_ONBOARD_PREVIEW`` (its 32 states): the commands
-that make or fly the robot's controller refuse a longer one themselves."""
+compare``, ``rada design``, ``rada robot-emulator``, ``rada calibrate``) and on ``rada hardware``
+(its robot names its controller, not its N); one validation and one error for all. The robot
+holds N up to ``controllers.onboard.MAX_ONBOARD_PREVIEW`` (its 32 states): the commands that
+make or fly the robot's controller refuse a longer one themselves."""
 
 from __future__ import annotations
 
