@@ -220,6 +220,7 @@ class Relay:
         self.seen: list[tuple[float, bytes]] = []
         self.released: list[tuple[float, bytes]] = []
         self._delay: float | None = None
+        self._delayed = 0  # datagrams put on the delay line so far
         self._line: list[tuple[float, bytes]] = []
         self._lock = threading.Lock()
         self._stop = False
@@ -239,6 +240,7 @@ class Relay:
                 self.seen.append((now, data))
                 if self._delay is not None:
                     self._line.append((now + self._delay, data))
+                    self._delayed += 1
                     continue
             self._forward(data)
 
@@ -254,11 +256,21 @@ class Relay:
                     self.released.append((time.monotonic(), d))
             time.sleep(0.001)
 
-    def delay(self, seconds: float | None) -> None:
+    def delay(self, seconds: float | None) -> int:
         """Send every datagram arriving from now on ``seconds`` after it arrived (``None``:
-        straight on again; the ones on the line still go when due)."""
+        straight on again; the ones on the line still go when due). Returns how many datagrams
+        were put on the delay line before this switch, counted under the same lock as the
+        switch: two calls' difference is exactly what was delayed between them, whatever
+        arrived while the caller was looking."""
         with self._lock:
             self._delay = seconds
+            return self._delayed
+
+    @property
+    def delayed(self) -> int:
+        """How many datagrams have been put on the delay line so far."""
+        with self._lock:
+            return self._delayed
 
     @property
     def pending(self) -> int:

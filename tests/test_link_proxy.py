@@ -86,10 +86,11 @@ def test_commands_delayed_8_s_are_stale_and_the_robot_stops_and_stays(link):
     assert link.rx.stats.accepted > 200
     moving = link.telemetry()[-1][1]
     assert moving.refs[3] == 0.3 and abs(moving.y[3]) > 0.2
-    link.cmd_relay.delay(DELAY_S)  # from now on every command arrives 8 s late
-    through = len(link.cmd_relay.seen)
+    start = link.cmd_relay.delay(DELAY_S)  # from now on every command arrives 8 s late
     drive(link.tx, 3.0, 0.35)  # a 0.35 m/s step for 3 s: 300 commands, all delayed
-    delayed = len(link.cmd_relay.seen) - through
+    time.sleep(0.2)  # the last ones through the relay's socket
+    delayed = link.cmd_relay.delayed - start
+    through = len(link.cmd_relay.seen) - delayed  # the commands that went straight on
     assert 200 < delayed < 320
     deadline = time.monotonic() + DELAY_S + 2.0  # the console is gone; the relay lets go
     while (link.cmd_relay.pending or len(link.cmd_relay.released) < delayed) and \
@@ -127,11 +128,9 @@ def test_telemetry_delayed_8_s_is_stale_at_the_console(link):
     drive(link.tx, 1.5, 0.0)
     before = link.rx.stats
     assert before.accepted > 100
-    link.tel_relay.delay(DELAY_S)  # from now on every telemetry packet arrives 8 s late
-    start = len(link.tel_relay.seen)
+    start = link.tel_relay.delay(DELAY_S)  # from now on every telemetry packet arrives 8 s late
     drive(link.tx, 2.0, 0.0)  # the console keeps commanding (zero velocity, heading held)
-    delayed = len(link.tel_relay.seen) - start
-    link.tel_relay.delay(None)
+    delayed = link.tel_relay.delay(None) - start  # exactly those put on the line meanwhile
     deadline = time.monotonic() + DELAY_S + 3.0
     while len(link.tel_relay.released) < delayed and time.monotonic() < deadline:
         drive(link.tx, 0.1, 0.0)
