@@ -87,10 +87,8 @@ def main() -> int:
     out = {"robot": args.robot, "fits": args.logs, "parameters": {}}
     for i, n in enumerate(names):
         out["parameters"][n] = {
-            "logs": {"mean": float(logs[:, i].mean()), "sd": float(logs[:, i].std(ddof=1))},
-            "replicates": {"mean": float(reps[:, i].mean()), "sd": float(reps[:, i].std(ddof=1))},
-            "refits": {"mean": float(refits[:, i].mean()),
-                       "sd": float(refits[:, i].std(ddof=1))},
+            **{kind: {"mean": float(errs[:, i].mean()), "sd": float(errs[:, i].std(ddof=1))}
+               for kind, errs in (("logs", logs), ("replicates", reps), ("refits", refits))},
             "bootstrap": {"sd": 100.0 * cal.stderr[n] / abs(values[n]),
                           "bias": 100.0 * cal.bias[n] / abs(values[n]),
                           "fit": 100.0 * (cal.values[n] - values[n]) / abs(values[n])}}

@@ -166,7 +166,7 @@ def test_held_states_that_are_not_a_delay_line_are_form(previews, case):
     """Forged from the N = 5 blob (states 13..22: slot k's u_x at 13 + 2 k, u_y at 14 + 2 k):
     each is refused as ``form`` naming its delay line."""
     rt, blob = previews[5]
-    n = 23
+    n = rt.n_states
     A = rt.A
     x = list(rt.buffer_index[0::2])  # u_x's line, newest first
 
