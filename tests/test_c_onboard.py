@@ -77,20 +77,15 @@ def preview_corpus(params) -> list[tuple[str, bytes, None]]:
     """The N = 5 preview (23 states, its delay lines at 13..22) and forgeries of it: held
     states that are not a delay line, a singular bumpless solve, a held row out of bounds,
     an unknown held role."""
+    from controllers.onboard import HEADER_SIZE
+    from tests.test_onboard_blob import set_entry
     rt = registry.build("lqg-preview", params, preview=5)
     good = encode_blob(rt)
-    n, x = 23, list(rt.buffer_index[0::2])
+    n, x = rt.n_states, list(rt.buffer_index[0::2])
     ii = [zi for zi, _ in rt.integrator_index]
 
     def entry(b, matrix, i, j, v):
-        sizes = {"A": (n, n), "B": (n, 10), "C": (5, n), "D": (5, 10)}
-        off = 40 + n + (-n % 8)
-        for name in "ABCD":
-            if name == matrix:
-                off += 8 * (i * sizes[name][1] + j)
-                return b[:off] + struct.pack("<d", v) + b[off + 8:]
-            off += 8 * sizes[name][0] * sizes[name][1]
-        raise AssertionError(matrix)
+        return set_entry(b, matrix, i, j, v, n)
 
     def row(b, matrix, i, values):
         for j, v in enumerate(values):
@@ -112,7 +107,8 @@ def preview_corpus(params) -> list[tuple[str, bytes, None]]:
             ("held_singular", singular, None),
             ("held_bound_ok", entry(good, "A", x[0], 0, 9e8), None),
             ("held_bound", entry(good, "B", x[0], 0, 2e9), None),
-            ("held_role", good[:40 + 13] + bytes([37]) + good[40 + 14:], None)]
+            ("held_role", good[:HEADER_SIZE + x[0]] + bytes([37]) + good[HEADER_SIZE + x[0] + 1:],
+             None)]
 
 
 def python_verdict(blob: bytes, uid) -> int:
