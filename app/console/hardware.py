@@ -209,6 +209,9 @@ class HardwareCore:
         self.recorder = recorder
         self.message = "waiting for telemetry"
         self.controller_name = "lqg"  # until the robot says which it runs
+        # its design once before any telemetry (python-control's import with it): made in the
+        # first period instead, it held the first command past the link's age bound
+        registry.build(self.controller_name, self.params, role="shadow")
         self.shadow: ClosedLoop | None = None
         self.real: Telemetry | None = None
         self.t0_robot: float | None = None
