@@ -30,7 +30,10 @@ def rada(*args: str, check: bool = True, timeout: float = 300,
     In this process, ``RADA_REALTIME=0`` holds for the call, so that nothing it runs can give
     the test's own thread real-time priority, and ``sys.argv`` is ``["rada", *args]``; an
     argparse error (``SystemExit``) gives its code.
-    With ``check``, a non-zero exit fails the test, showing standard error. ``timeout`` [s]
+    A command run in this process that leaves its environment changed fails the test (the
+    tests after it share that environment, and so do the processes they start).
+    With ``check``, a non-zero exit fails the test, showing the exit code, standard output
+    and standard error. ``timeout`` [s]
     bounds a process of its own (in this process the command runs to its end): one still
     running then fails the test with the stack of each of its threads; both run with
     the same working directory only when the suite runs from the project folder, as
@@ -43,6 +46,7 @@ def rada(*args: str, check: bool = True, timeout: float = 300,
         from app import cli
         out, err = io.StringIO(), io.StringIO()
         saved, saved_argv = os.environ.get("RADA_REALTIME"), sys.argv
+        environ = dict(os.environ)
         os.environ["RADA_REALTIME"] = "0"
         sys.argv = ["rada", *argv]  # as the entry point sees it (a report names its command)
         try:
@@ -58,8 +62,14 @@ def rada(*args: str, check: bool = True, timeout: float = 300,
             else:
                 os.environ["RADA_REALTIME"] = saved
         r = subprocess.CompletedProcess(["rada", *argv], code, out.getvalue(), err.getvalue())
+        # a command leaves this process's environment as it found it (the tests after it, and
+        # the processes they start, share it)
+        changed = sorted(k for k in set(environ) | set(os.environ)
+                         if environ.get(k) != os.environ.get(k))
+        assert not changed, f"rada {' '.join(argv)} changed the environment: {changed}"
     if check:
-        assert r.returncode == 0, r.stderr
+        assert r.returncode == 0, (f"exit {r.returncode}\nstdout:\n{r.stdout}\n"
+                                   f"stderr:\n{r.stderr}")
     return r
 
 
@@ -169,3 +179,53 @@ class OnATerminal:
             os.close(self._master)
         return subprocess.CompletedProcess(self.proc.args, self.proc.returncode, out,
                                            self.stderr)
+
+
+def start_emulator(telemetry_port: int, listen_port: int, duration: float,
+                   profile: str = "reality", controller: str = "lqg",
+                   *extra: str) -> subprocess.Popen:
+    """``rada robot-emulator`` as a process of its own, streaming to ``telemetry_port`` and
+    listening on ``listen_port`` for ``duration`` seconds, once it has said that it runs."""
+    from tests.helpers import readline_within
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", "robot-emulator", "--telemetry-to",
+                          f"127.0.0.1:{telemetry_port}", "--listen", str(listen_port),
+                          "--profile", profile, "--duration", str(duration),
+                          "--controller", controller, *extra], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    line = readline_within(p.stdout)
+    assert "RADA robot emulator" in line, p.stderr.read() if p.poll() is not None else line
+    return p
+
+
+STALE_STOP = "stopped before its end (telemetry stale"
+"""What a scripted run says when teleop's stale-link stop ended its script."""
+
+
+def scripted_against_emulator(args, emulator: dict, tries: int = 3,
+                              timeout: float = 300) -> subprocess.CompletedProcess:
+    """``rada hardware --telemetry-port T --robot 127.0.0.1:C ARGS`` as a process of its own
+    (its loop at real-time priority, as a user runs it) against a fresh emulator
+    (:func:`start_emulator` with ``emulator``'s keyword arguments), its answer unchecked.
+
+    Tried again, up to ``tries`` in all, when teleop's stale-link stop ended the script (a
+    machine too loaded to run the 100 Hz loops: the run says so and exits 1, as it must; once,
+    in a slow hour of the shared host, two tries in a row met it); any other answer is
+    returned at once. ``args`` may hold ``{try}``, replaced by the try's number (0, 1, ...)."""
+    from tests.helpers import free_udp_port, retried
+    r = None
+    for attempt in range(tries):
+        tport, cport = free_udp_port(), free_udp_port()
+        emu = start_emulator(tport, cport, **emulator)
+        try:
+            r = rada("hardware", "--telemetry-port", str(tport), "--robot",
+                     f"127.0.0.1:{cport}", *(str(a).replace("{try}", str(attempt))
+                                              for a in args),
+                     check=False, timeout=timeout, process=True)
+        finally:
+            emu.terminate()
+            emu.wait(timeout=20)
+        if not (r.returncode == 1 and STALE_STOP in r.stdout and attempt < tries - 1):
+            break
+        retried(attempt + 1, tries - 1, "teleop's stale-link stop ended the script")
+    return r

@@ -200,8 +200,8 @@ def test_a_failing_compilation_of_the_kernels_still_runs_the_four(tmp_path):
 # and may wait for the CPU for tens of seconds, so nothing in it may wait on the wall clock (a
 # process it runs to its end, a compiler say, is allowed: without a timeout nothing can expire).
 NOT_PURE_NAMES = {"Popen", "Thread", "Timer", "socket", "sleep", "monotonic", "perf_counter",
-                  "open_recorder", "start_console", "start_emulator", "sync_playwright",
-                  "SessionProcess", "DaskEngine"}
+                  "open_recorder", "start_console", "start_emulator", "scripted_against_emulator",
+                  "sync_playwright", "SessionProcess", "DaskEngine"}
 NOT_PURE_KEYWORDS = {"timeout", "timeout_s", "process"}
 NOT_PURE_FLAGS = {"--record", "--port"}  # a command's recording or server, run in-process
 NOT_PURE_MARKS = {"realtime", "browser"}

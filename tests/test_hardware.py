@@ -29,6 +29,7 @@ from app.snapshot import Health
 from controllers.mixing import Mixing
 from controllers.onboard import blob_for, update_id
 from rada_model.names import Output
+from tests.clirun import start_emulator
 from tests.helpers import free_udp_port, readline_within, retried, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -425,19 +426,6 @@ def test_console_and_emulator_as_separate_processes_record_every_packet(tmp_path
 WINDOW_S = 5.0
 """How long ``rada hardware --duration`` runs against the emulator in the link tests: at 100 Hz
 their "more than 300 packets" leaves room for a loaded machine's stalls (4 s once did not)."""
-
-
-def start_emulator(telemetry_port: int, listen_port: int, duration: float,
-                   profile: str = "reality", controller: str = "lqg", *extra: str):
-    p = subprocess.Popen([*RADA, "robot-emulator", "--telemetry-to",
-                          f"127.0.0.1:{telemetry_port}", "--listen", str(listen_port),
-                          "--profile", profile, "--duration", str(duration),
-                          "--controller", controller, *extra], cwd=ROOT,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    line = readline_within(p.stdout)
-    assert "RADA robot emulator" in line, p.stderr.read() if p.poll() is not None else line
-    return p
 
 
 def rows(path: Path, entity: str, index: str = "sim_time") -> int:

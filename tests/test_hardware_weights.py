@@ -11,9 +11,8 @@ import pytest
 from app.console.scripted import REFUSED, ScriptedRun
 from controllers.onboard import blob_for, update_id
 from controllers.weights import preset_data
-from tests.clirun import ROOT, rada
-from tests.helpers import toml_of
-from tests.test_hardware import free_udp_port, start_emulator
+from tests.clirun import ROOT, rada, scripted_against_emulator
+from tests.helpers import free_udp_port, toml_of
 from tests.test_hardware_update import Rig
 
 THESIS = {k: [float(x) for x in v] for k, v in preset_data("lqg").items() if k != "controller"}
@@ -97,15 +96,9 @@ def test_a_controller_the_console_refuses_to_send_ends_the_run_at_once(params):
 def test_rada_hardware_weights_sends_the_design_then_flies_the_step_test(tmp_path):
     good = tmp_path / "good.toml"
     good.write_text(toml_of({**THESIS, "Q_u": [2.0] * 5}))
-    tport, cport = free_udp_port(), free_udp_port()
-    emu = start_emulator(tport, cport, 200.0, "ideal", "lqg")
-    try:
-        r = rada("hardware", "--telemetry-port", str(tport), "--robot", f"127.0.0.1:{cport}",
-                 "--scenario", "step-x", "--weights", str(good), timeout=300)
-    finally:
-        emu.terminate()
-        emu.wait(timeout=20)
-    assert r.returncode == 0, r.stderr
+    r = scripted_against_emulator(["--scenario", "step-x", "--weights", good],
+                                  dict(duration=200.0, profile="ideal", controller="lqg"))
+    assert r.returncode == 0, r.stdout + r.stderr
     assert "the Monte Carlo gate passed: all 200 robots held" in r.stdout
     assert "controller good.toml" in r.stdout and "in force on the robot" in r.stdout
     assert r.stdout.index("in force on the robot") < r.stdout.index("scripted run step-x done")

@@ -17,8 +17,9 @@ from app.link.auth import Endpoint
 from app.link.keys import write_key_file
 from app.link.protocol import HOLD_S, Flag, PacketType, decode_frame
 from app.link.sockets import CommandSender, TelemetryReceiver
+from tests.clirun import start_emulator
+from tests.helpers import free_udp_port
 from tests.linkkit import Relay
-from tests.test_hardware import free_udp_port, start_emulator
 
 pytestmark = pytest.mark.realtime
 

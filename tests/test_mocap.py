@@ -28,7 +28,7 @@ from app.mocap.source import (
 )
 from app.snapshot import Health
 from rada_model.kinematics import rot_ep
-from tests.clirun import rada
+from tests.clirun import rada, start_emulator
 from tests.helpers import free_udp_port, wait_until
 from tests.test_hardware import FakeClock, ScriptedRobot, period, rows
 
@@ -287,7 +287,6 @@ def real_times(rrd: Path, entity: str = "/real/x") -> np.ndarray:
 
 @pytest.mark.realtime
 def test_rada_hardware_with_a_replayed_mocap_and_rada_compare_takes_its_positions(tmp_path):
-    from tests.test_hardware import start_emulator
     tport, cport = free_udp_port(), free_udp_port()
     poses = write_csv(tmp_path / "poses.csv", 2000)  # 20 s of poses, x growing 1 m/s
     rrd = tmp_path / "run.rrd"
@@ -335,7 +334,6 @@ def test_the_console_draws_the_mocap_outline_and_says_its_status(params, artifac
     from app.console.process import SessionSpec
     from app.console.server import start_console
     from tests import browser as br
-    from tests.test_hardware import start_emulator
     poses = tmp_path / "poses.csv"
     lines = ["t,body,x,y,z,qw,qx,qy,qz"]
     for k in range(3000):  # beside the robot, toward the ghost, the mast tilted 10 degrees

@@ -276,9 +276,12 @@ def test_runs_with_no_common_signal_are_refused(tmp_path, two_runs, monkeypatch)
 @pytest.mark.realtime
 def test_review_without_a_display_serves_the_web_viewer_and_sigterm_ends_it(two_runs):
     """``rada review A B`` with no display: the web viewer on 127.0.0.1, one line with its URL;
-    SIGTERM ends it, its process group, its ports and the combined temporary recording."""
+    SIGTERM ends it, its process group, its ports and the combined temporary recording.
+    The user's ``RUST_LOG`` here keeps only rerun's warnings: the URL, an ``INFO`` line of
+    rerun's, is printed all the same (the other web-viewer test runs with no ``RUST_LOG``)."""
     env = {k: v for k, v in child_env().items()
            if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET", "BROWSER")}
+    env["RUST_LOG"] = "warn"
     earlier = set(Path(tempfile.gettempdir()).glob("rada-review-*"))
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "review", *map(str, two_runs),
                              "--label", "pid", "--label", "lqg", "--port", "0",
@@ -326,7 +329,7 @@ def test_the_web_viewer_serves_the_whole_recording_and_idles_with_nobody_watchin
     ``bench/review_idle.py``, figures in docs/measurements.md)."""
     from app.review.viewer import rerun_executable
     env = {k: v for k, v in child_env().items()
-           if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")}
+           if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET", "RUST_LOG")}
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "review", str(two_runs[0]),
                              "--web", "--port", "0", "--grpc-port", "0"], cwd=ROOT, env=env,
                             text=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)

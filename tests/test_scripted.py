@@ -25,15 +25,14 @@ from app.link.sockets import TelemetrySender
 from controllers.scripts import EXCITE_END_S, SCENARIOS, ExciteScript, scenario_script
 from controllers.steptest import StepScript
 from rada_model.names import Output
-from tests.clirun import rada
-from tests.helpers import free_udp_port, retried
+from tests.clirun import rada, scripted_against_emulator
+from tests.helpers import free_udp_port
 from tests.test_hardware import (
     FakeClock,
     ScriptedRobot,
     period,
     rig,  # noqa: F401 - the fixture
     rows,
-    start_emulator,
 )
 
 SIM = Flag.ARMED | Flag.SIMULATED
@@ -249,27 +248,12 @@ def test_the_scripted_loop_runs_as_a_real_time_loop(monkeypatch, params, capsys)
 @pytest.mark.realtime
 def test_scenario_against_the_emulator_process_exits_by_itself(tmp_path):
     """``rada hardware --scenario step-x`` against the emulator process exits 0 by itself with
-    the step test's metrics and a recording of the run. Tried again, up to twice, if teleop's
-    stale-link stop ended the script (a machine too loaded to run the 100 Hz loops: the run then
-    says so and exits 1, as it must; once, in a slow hour of the shared host, the first two
-    tries both met it); any other failure fails at once."""
+    the step test's metrics and a recording of the run (tried again on teleop's stale-link
+    stop only: :func:`tests.clirun.scripted_against_emulator`)."""
     from app.review.logs import load_log
-    tries = 3
-    for attempt in range(tries):
-        tport, cport = free_udp_port(), free_udp_port()
-        emu = start_emulator(tport, cport, duration=120.0, profile="reality")
-        out = tmp_path / f"step-{attempt}.rrd"
-        try:
-            r = rada("hardware", "--telemetry-port", tport, "--robot", f"127.0.0.1:{cport}",
-                     "--scenario", "step-x", "--record", out, check=False, timeout=120,
-                     process=True)
-        finally:
-            emu.terminate()
-            emu.wait(timeout=20)
-        stale = r.returncode == 1 and "stopped before its end (telemetry stale" in r.stdout
-        if not (stale and attempt < tries - 1):
-            break
-        retried(attempt + 1, tries - 1, "teleop's stale-link stop ended the script")
+    r = scripted_against_emulator(["--scenario", "step-x", "--record", tmp_path / "step-{try}.rrd"],
+                                  dict(duration=120.0, profile="reality"), timeout=120)
+    out = sorted(tmp_path.glob("step-*.rrd"))[-1]
     assert r.returncode == 0, r.stdout + r.stderr
     assert "scripted run step-x done" in r.stdout and "rise_s" in r.stdout
     assert rows(out, "/real/xdot") > 2000

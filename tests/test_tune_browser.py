@@ -17,8 +17,8 @@ from app.console.process import SessionSpec
 from app.console.server import start_console
 from controllers.onboard import id_hex
 from controllers.weights import preset_data
-from tests.helpers import toml_of
-from tests.test_hardware import free_udp_port, start_emulator
+from tests.clirun import start_emulator
+from tests.helpers import free_udp_port, toml_of
 
 pytestmark = pytest.mark.browser
 

@@ -16,8 +16,8 @@ from app.link.keys import write_key_file
 from app.link.protocol import STALE_AFTER_S
 from app.robot.onboard import WATCHDOG_S
 from controllers.onboard import blob_for, update_id
+from tests.clirun import start_emulator
 from tests.helpers import free_udp_port, wait_until
-from tests.test_hardware import start_emulator
 from tests.test_onboard_swap import weak_pid
 
 pytestmark = pytest.mark.realtime

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from app.review.designs import read_designs
-from tests.clirun import rada
-from tests.test_hardware import free_udp_port, start_emulator
+from tests.clirun import rada, start_emulator
+from tests.helpers import free_udp_port
 
 pytestmark = pytest.mark.realtime
 

@@ -190,7 +190,22 @@ def run_scripted(spec, scenario: str, blob: bytes | None = None, label: str = ""
     import os
 
     from app.console.process import QUIET_RERUN
-    os.environ.setdefault("RUST_LOG", QUIET_RERUN)  # its footer comes at close, as the console's
+    # Rerun reads RUST_LOG when it starts: the quiet filter (the recorder's footer comes at
+    # close, as the console's) holds for this run only; what this process starts afterwards
+    # (a viewer, whose URL line is an INFO line) sees the user's environment again.
+    user_filter = os.environ.get("RUST_LOG")
+    if user_filter is None:
+        os.environ["RUST_LOG"] = QUIET_RERUN
+    try:
+        return _run_scripted(spec, scenario, blob, label, data)
+    finally:
+        if user_filter is None:
+            os.environ.pop("RUST_LOG", None)
+
+
+def _run_scripted(spec, scenario: str, blob: bytes | None, label: str,
+                  data: dict | None) -> int:
+    """:func:`run_scripted` under its ``RUST_LOG``."""
     from dataclasses import replace
 
     from app import runtime

@@ -166,6 +166,18 @@ def viewer_log_line(line: str) -> str | None:
     return f"rerun: {level.lower()}: {message}"
 
 
+HOSTING_TARGET = "re_sdk::web_viewer"
+"""The module of rerun's log whose ``INFO`` line names the web viewer's URL (``_HOSTING``)."""
+
+
+def viewer_log_filter(user: str) -> str:
+    """The web viewer's ``RUST_LOG`` when the user sets one: the user's filter with
+    :data:`HOSTING_TARGET` at ``info`` after it (a later directive for a module wins), so that
+    a filter such as ``warn`` does not hide the URL line ``rada review`` waits for. (Unset,
+    rerun's own default shows ``INFO``.)"""
+    return f"{user.strip().rstrip(',')},{HOSTING_TARGET}=info"
+
+
 def _forward(stream, hosted: list | None = None, ready: threading.Event | None = None) -> None:
     """The viewer's stderr: print the URL line once rerun names it (and put the URL in
     ``hosted``, setting ``ready``), and its warnings and errors (:func:`viewer_log_line`)."""
@@ -384,6 +396,8 @@ def _run_viewer(cmd: list[str], web: bool, open_browser: bool,
     env = dict(os.environ)
     if web and not open_browser:
         env["BROWSER"] = "true"
+    if web and env.get("RUST_LOG", "").strip():  # its URL line is an INFO line: shown
+        env["RUST_LOG"] = viewer_log_filter(env["RUST_LOG"])  # whatever the user's filter
     on_main = threading.current_thread() is threading.main_thread()
     prev = signal.getsignal(signal.SIGTERM) if on_main else None
 
