@@ -112,8 +112,23 @@ CROWD_CANVAS_SCALE = 0.25
 sends a client does not depend on it, and the pages load faster (``docs/measurements.md``)."""
 
 
+LOADED_JS = """() => [...document.querySelectorAll('canvas')].some(c => c.width * c.height > 0)
+    && [...document.querySelectorAll('body *')].some(e => e.textContent.trim() === 'Teleop')"""
+"""What ``bench.browser.wait_loaded`` waits for (the 3D canvas and the "Teleop" folder), as
+one check a test can make of a page without waiting."""
+
+
+def _loaded(page) -> bool:
+    """:data:`LOADED_JS` on ``page``; False while its document is still being replaced."""
+    from playwright.sync_api import Error
+    try:
+        return bool(page.evaluate(LOADED_JS))
+    except Error:
+        return False
+
+
 def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360,
-               timeout_s: float = 120.0):
+               timeout_s: float = 300.0):
     """``n`` small pages of the console in ``browser`` (:func:`launch_crowd`), each frozen (as
     Chrome freezes a background tab) once it has loaded: the other clients of a load test. Each
     stays connected and costs the console what any client costs (its scene and GUI updates are
@@ -124,16 +139,30 @@ def open_crowd(browser, url: str, n: int, width: int = 480, height: int = 360,
     GUI and takes its scene as any page does), and each is frozen as soon as it has loaded. The
     pages are tabs of one browser profile (one context): each is a client of its own, and they
     share the profile's HTTP cache, as a user's tabs do. Their 3D view is drawn at
-    :data:`CROWD_CANVAS_SCALE`. Returns the pages."""
+    :data:`CROWD_CANVAS_SCALE`. Every page is looked at in turn (:data:`LOADED_JS`) and frozen
+    as soon as it has loaded, whichever comes first, so that those still loading get what it
+    took; all must have loaded within ``timeout_s`` in all (on a loaded two-core machine the
+    last took over 120 s after the one before it). Returns the pages."""
     tabs = browser.new_context(viewport={"width": width, "height": height})
     tabs.add_init_script(frame_rate_cap(1.0 / CROWD_FRAME_S))  # for every page of the context
     pages = [tabs.new_page() for _ in range(n)]
     for p in pages:
         p.goto(f"{url}?fixedDpr={CROWD_CANVAS_SCALE}", wait_until="commit",
                timeout=timeout_s * 1000)
-    for p in pages:
-        wait_loaded(p, timeout_s)
-        p.context.new_cdp_session(p).send("Page.setWebLifecycleState", {"state": "frozen"})
+    loading = list(range(n))
+    end = time.monotonic() + timeout_s
+    while True:
+        for i in list(loading):
+            if _loaded(pages[i]):
+                pages[i].context.new_cdp_session(pages[i]).send(
+                    "Page.setWebLifecycleState", {"state": "frozen"})
+                loading.remove(i)
+        if not loading:
+            break
+        if time.monotonic() > end:
+            raise AssertionError(f"{len(loading)} of the {n} crowd pages not loaded within "
+                                 f"{timeout_s:g} s")
+        time.sleep(0.5)
     no_raised_priority()
     return pages
 

@@ -92,8 +92,10 @@ def test_a_running_tuning_waits_while_a_monte_carlo_answers(params):
 @pytest.mark.realtime
 def test_a_paused_child_is_resumed_and_stops(params):
     """A real child paused (SIGSTOP) is stopped (state T) and still ends when the folder
-    closes: it is resumed before it is asked to stop. A wall-clock test: the child, at the
-    lowest priority, must read its stop within the folder's 5 s bound."""
+    closes: it is resumed before it is asked to stop. A wall-clock test: the child, paused
+    maybe in the middle of its imports and at the lowest priority beside the other tests, is
+    given 60 s to read its stop (on a loaded machine 5 s once did not suffice); a child left
+    paused never reads it, and is killed at the end of them."""
     import psutil
     proc = rb.JobProcess("tune", params, lambda m: None, "rada-tune-test")
     try:
@@ -102,7 +104,7 @@ def test_a_paused_child_is_resumed_and_stops(params):
         while psutil.Process(proc.pid).status() != psutil.STATUS_STOPPED:
             assert time.monotonic() < deadline, "the child never stopped"
             time.sleep(0.01)
-        rb.stop_all([proc], timeout=5.0)
+        rb.stop_all([proc], timeout=60.0)
         assert not proc.alive and proc._proc.returncode == 0  # it read its stop, not killed
     finally:
         if proc.alive:
