@@ -29,7 +29,7 @@ median is printed too. On a single machine the cluster adds scheduling and the t
 it pays off when the workers are on other machines.
 
     python bench/sweep.py [--json] [--samples 1000] [--workers 2] [--repeat 3] [--no-dask]
-                          [--no-command] [--console-robots 200]
+                          [--no-command] [--console-robots 200] [--integrator ssprk43|rk4]
 """
 
 from __future__ import annotations
@@ -97,12 +97,14 @@ def parts(spec, chunk_list, ctrl) -> tuple[float, float, list]:
     return t1 - t0, t2 - t1, rows
 
 
-def command(n: int) -> tuple[float, float]:
-    """``rada sweep --samples n --json``: (wall seconds of the process, the sweep's seconds)."""
+def command(n: int, integrator: str) -> tuple[float, float]:
+    """``rada sweep --samples n --integrator I --json``: (wall seconds of the process, the
+    sweep's seconds)."""
     rada = str(Path(sys.executable).parent / "rada")
     t0 = time.perf_counter()
-    out = subprocess.run([rada, "sweep", "--samples", str(n), "--json"], capture_output=True,
-                         text=True, check=True, cwd=ROOT).stdout
+    out = subprocess.run([rada, "sweep", "--samples", str(n), "--integrator", integrator,
+                          "--json"], capture_output=True, text=True, check=True,
+                         cwd=ROOT).stdout
     return time.perf_counter() - t0, float(json.loads(out)["seconds"])
 
 
@@ -147,6 +149,8 @@ def main() -> int:
     ap.add_argument("--no-dask", action="store_true")
     ap.add_argument("--no-command", action="store_true")
     ap.add_argument("--console-robots", type=int, default=200, help="0: no console row")
+    ap.add_argument("--integrator", default="ssprk43", choices=("ssprk43", "rk4"),
+                    help="the sweep's integration, as rada sweep --integrator (default its)")
     args = ap.parse_args()
 
     import pickle
@@ -157,7 +161,10 @@ def main() -> int:
     from controllers.montecarlo import SweepSpec, chunks
     from controllers.uncertainty import Uncertainty
     from rada_model.parameter_sets import parameter_set
-    spec = SweepSpec(Uncertainty.load(nominal=parameter_set())).validate()
+    from rada_model.simulator import INTEGRATION
+    # the sweep `rada sweep` runs by default (its --integrator), or --integrator rk4's
+    spec = SweepSpec(Uncertainty.load(nominal=parameter_set()),
+                     config=INTEGRATION[args.integrator]).validate()
     ctrl = spec.build()
     eng.run_chunks(eng.LocalEngine(), spec, chunks(6, 3), progress=False)  # warm
     n = args.samples
@@ -175,12 +182,13 @@ def main() -> int:
         rows_local = sorted((r for p in local.results for r in p), key=lambda r: r["sample"])
         assert rows_local == sorted(rows_parts, key=lambda r: r["sample"])
         if not args.no_command:
-            c_s, s_s = command(n)
+            c_s, s_s = command(n, args.integrator)
             runs["command"].append(c_s)
             runs["sweep"].append(s_s)
     best = {k: min(v) for k, v in runs.items() if v}
     med = {k: statistics.median(v) for k, v in runs.items() if v}
-    out = {"samples": n, "cores": os.cpu_count(), "repeat": args.repeat, "runs_s": runs}
+    out = {"samples": n, "cores": os.cpu_count(), "repeat": args.repeat, "runs_s": runs,
+           "integrator": args.integrator}
     for k in best:
         out[f"{k}_s"] = best[k]
         out[f"{k}_rtf"] = sim_s / best[k]
@@ -221,7 +229,8 @@ def main() -> int:
         print(f"{label:<22}: {out[key + '_s']:7.2f} s  ({out[key + '_rtf']:7.0f} x real time, "
               f"median {out[key + '_median_s']:.2f} s){extra}")
 
-    print(f"{n} robots x 2 axes of 20 s, {os.cpu_count()} cores, best of {args.repeat}")
+    print(f"{n} robots x 2 axes of 20 s ({spec.config.describe()}), {os.cpu_count()} cores, "
+          f"best of {args.repeat}")
     line("rollouts alone", "rollouts", "  [anchor]")
     line("metrics alone", "metrics",
          f"  {100 * out['metrics_share_of_local']:.0f} % of in process (goal < 25 %)")

@@ -52,7 +52,8 @@ class SweepSpec:
     axes : tuple of str
         The step test's axes.
     config : SimConfig
-        The plant's integration (that of ``rada scenario``).
+        The plant's integration: by default ``rada scenario``'s; ``rada sweep`` and the
+        console's Monte Carlo take ``rada_model.simulator.BATCH_CONFIG``.
     camera_loss, camera_burst : float, float or None
         Every robot's camera link (``rada_model.camera_link``): loss rate and mean burst
         length (``None``: independent losses); the losses are the robot's seed's, stream 0.

@@ -47,6 +47,12 @@ class SimConfig:
     fall_limit: float = math.radians(30.0)
     """|roll| or |pitch| beyond which the mast has fallen [rad]."""
 
+    def describe(self) -> str:
+        """The integration in words: ``SSPRK(4,3) at 1 x 10 ms``, ``RK4 at 2 x 5 ms``."""
+        name = {"rk4": "RK4", "ssprk43": "SSPRK(4,3)", "rk2": "RK2", "euler": "Euler"}.get(
+            self.integrator, self.integrator)
+        return f"{name} at {self.substeps} x {1000.0 * self.dt / self.substeps:g} ms"
+
     def validate(self) -> "SimConfig":
         if not (math.isfinite(self.dt) and self.dt > 0.0):
             raise ValueError(f"dt must be a positive number of seconds, got {self.dt!r}")
@@ -56,6 +62,16 @@ class SimConfig:
         if not (0.0 < self.fall_limit <= math.pi / 2):
             raise ValueError(f"fall_limit must be in (0, pi/2] rad, got {self.fall_limit!r}")
         return self
+
+
+BATCH_CONFIG = SimConfig(integrator="ssprk43", substeps=1)
+"""The batch setting: SSPRK(4,3) at one 10 ms step, half the derivatives of RK4 at 2 x 5 ms and
+within 1e-4 rad of a DOP853 reference over the step test (``tests/test_closed_loop.py``); the
+console's Monte Carlo and ``rada sweep`` (unless ``--integrator rk4``) integrate with it."""
+
+INTEGRATION = {"ssprk43": BATCH_CONFIG, "rk4": SimConfig()}
+"""The integrations a study can ask for by name: the batch's (:data:`BATCH_CONFIG`) and
+``rada scenario``'s (RK4 at 2 x 5 ms)."""
 
 
 @dataclass(frozen=True)

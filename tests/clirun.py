@@ -23,6 +23,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
+IMPORTS_SET = {"KMP_INIT_AT_FORK"}
+"""What a library sets in the environment when it is first imported, not a command: joblib's
+``KMP_INIT_AT_FORK`` (a workaround of Intel's OpenMP runtime)."""
+
+
 def rada(*args: str, check: bool = True, timeout: float = 300,
          process: bool = False) -> subprocess.CompletedProcess:
     """``rada ARGS``: its exit code, standard output and standard error.
@@ -65,7 +70,7 @@ def rada(*args: str, check: bool = True, timeout: float = 300,
         # a command leaves this process's environment as it found it (the tests after it, and
         # the processes they start, share it)
         changed = sorted(k for k in set(environ) | set(os.environ)
-                         if environ.get(k) != os.environ.get(k))
+                         if environ.get(k) != os.environ.get(k) and k not in IMPORTS_SET)
         assert not changed, f"rada {' '.join(argv)} changed the environment: {changed}"
     if check:
         assert r.returncode == 0, (f"exit {r.returncode}\nstdout:\n{r.stdout}\n"

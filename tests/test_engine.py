@@ -19,6 +19,7 @@ from app.studies import engine as eng
 from app.studies.sweep import read_results
 from controllers.montecarlo import SweepSpec, chunks, run_samples
 from controllers.uncertainty import Uncertainty
+from rada_model.simulator import BATCH_CONFIG
 
 ROOT = Path(__file__).resolve().parent.parent
 DASK = str(Path(sys.executable).parent / "dask")
@@ -92,7 +93,8 @@ def cluster(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def spec(params):
-    return SweepSpec(Uncertainty.load(nominal=params), seed=21).validate()
+    # the sweep `rada sweep --seed 21` runs (its default integration)
+    return SweepSpec(Uncertainty.load(nominal=params), seed=21, config=BATCH_CONFIG).validate()
 
 
 @pytest.mark.realtime

@@ -158,12 +158,44 @@ def test_results_files_keep_rows_and_sweep_and_replay_exactly(tmp_path, thesis_s
     assert again == row  # bit for bit
 
 
+def test_the_batch_integration_gives_rk4s_metrics_within_a_period(params):
+    """``rada sweep``'s default integration (``BATCH_CONFIG``: SSPRK(4,3) at one 10 ms step)
+    against ``rada scenario``'s (RK4 at 2 x 5 ms) on 40 robots of the thesis's uncertainty, both
+    axes: the same runs fall (none), the peaks agree within 0.001 deg and the overshoot within
+    1e-4 m/s, the times within two periods (over 200 robots the largest gaps were 3e-4 deg, 1e-5
+    m/s, one period for the stop, 0.017 s for a fitted rejection time)."""
+    from controllers.metrics import METRIC_UNITS
+    from rada_model.simulator import BATCH_CONFIG, INTEGRATION
+    assert INTEGRATION["ssprk43"] == BATCH_CONFIG and INTEGRATION["rk4"] == SweepSpec(
+        Uncertainty.load(nominal=params)).config  # the scenario's
+    unc = Uncertainty.load(nominal=params)
+    fast = SweepSpec(unc, config=BATCH_CONFIG).validate()
+    slow = SweepSpec(unc).validate()
+    robots = [fast.robot(k) for k in range(40)]
+    a = measure_chunk(fast, simulate_robots(fast, robots, fast.build()))
+    b = measure_chunk(slow, simulate_robots(slow, robots, slow.build()))
+    tol = {"deg": 1e-3, "m/s": 1e-4, "s": 0.02}
+    differs = 0
+    for ra, rb in zip(a, b, strict=True):
+        for axis in fast.axes:
+            assert ra[f"{axis}.status"] == rb[f"{axis}.status"] == "ok"
+            for m in METRIC_KEYS:
+                va, vb = ra[f"{axis}.{m}"], rb[f"{axis}.{m}"]
+                assert (va is None) == (vb is None), (ra["sample"], axis, m)
+                if va is not None:
+                    assert abs(va - vb) <= tol[METRIC_UNITS[m]], (ra["sample"], axis, m, va, vb)
+                    differs += va != vb
+    assert differs > 0  # two integrations, not one twice
+
+
 def test_sweep_on_the_command_line_p50_equals_scenario_and_replay(tmp_path):
     zero = tmp_path / "zero.toml"
     zero.write_text(ZERO)
     out, worst = tmp_path / "z.parquet", tmp_path / "worst.rrd"
     s = json.loads(rada("sweep", "--uncertainty", str(zero), "--samples", "3", "--out",
-                        str(out), "--record", str(worst), "--json").stdout)
+                        str(out), "--record", str(worst), "--integrator", "rk4",
+                        "--json").stdout)
+    assert s["integrator"] == "rk4"  # rada scenario's integration, so its figures to the bit
     assert worst.stat().st_size > 10_000 and len(s["worst"]) == 5  # 3 robots x 2 axes
     for k in ("samples", "success_rate", "percentiles", "sensitivity", "worst", "seconds"):
         assert k in s, k
@@ -186,6 +218,19 @@ def test_sweep_on_the_command_line_p50_equals_scenario_and_replay(tmp_path):
     bad = rada("scenario", "--replay", f"{out}:7", check=False)
     assert bad.returncode == 2 and "robot 7 is not in" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_a_default_sweep_keeps_its_integration_and_the_replay_follows_it(tmp_path):
+    out = tmp_path / "d.csv"
+    s = json.loads(rada("sweep", "--samples", "2", "--out", str(out), "--json").stdout)
+    assert s["integrator"] == "ssprk43"
+    spec, _, _ = read_results(str(out))
+    assert (spec.config.integrator, spec.config.substeps) == ("ssprk43", 1)
+    r = rada("scenario", "--replay", f"{out}:1")
+    assert "SSPRK(4,3) at 1 x 10 ms" in r.stdout.splitlines()[0]
+    assert "identical to the sweep's row, bit for bit" in r.stdout
+    text = rada("sweep", "--samples", "1", "--integrator", "rk4").stdout
+    assert "(RK4 at 2 x 5 ms)" in text.splitlines()[0]
 
 
 @pytest.mark.realtime

@@ -100,8 +100,8 @@ def mc_spec(uncertainty):
     """The console's Monte Carlo: the step test of both axes on robots of ``uncertainty``,
     integrated with SSPRK(4,3) at one 10 ms step (module docstring)."""
     from controllers.montecarlo import SweepSpec
-    from rada_model.simulator import SimConfig
-    return SweepSpec(uncertainty, config=SimConfig(integrator="ssprk43", substeps=1))
+    from rada_model.simulator import BATCH_CONFIG
+    return SweepSpec(uncertainty, config=BATCH_CONFIG)
 
 
 def monte_carlo(spec, robots: list, controller, chunk: int = MC_CHUNK, pool=None):
@@ -140,9 +140,8 @@ def mc_main(conn, params, uncertainty_text: str | None = None, chunk: int = MC_C
     -----
     It flies N robots of ``static/uncertainty/thesis.toml`` (:data:`MC_ROBOTS` by default)
     through the step test of both axes in chunks of :data:`MC_CHUNK` robots and reports after each
-    chunk. It integrates with SSPRK(4,3) at one 10 ms step (the batch setting of
-    ``bench/sim_speed.py``), so that 200 robots answer within the folder's 2 s goal; ``rada sweep``
-    uses the scenario's RK4.
+    chunk. It integrates with SSPRK(4,3) at one 10 ms step (``rada_model.simulator.BATCH_CONFIG``,
+    as ``rada sweep`` does by default), so that 200 robots answer within the folder's 2 s goal.
     """
     lowest_priority()
     from controllers import registry

@@ -22,6 +22,7 @@ from controllers.metrics import METRIC_KEYS, METRIC_UNITS
 from controllers.montecarlo import SweepSpec, chunks, robot_of_row, simulate_robots, summarize
 from controllers.montecarlo import measure as measure_chunk
 from controllers.steptest import AXES
+from rada_model.simulator import INTEGRATION
 
 META_KEY = "rada.sweep"
 RECORD_GAP_S = 25.0
@@ -162,6 +163,11 @@ def add_arguments(sp) -> None:
                     type=argtypes.output_file("results file"), help="write every robot's row")
     sp.add_argument("--record", metavar="FILE.rrd", type=argtypes.RecordArg(),
                     help="record the worst five runs")
+    sp.add_argument("--integrator", choices=tuple(INTEGRATION), default="ssprk43",
+                    help="the plant's integration: ssprk43, SSPRK(4,3) at one 10 ms step "
+                         "(default, as the console's Monte Carlo; half the work of rk4), or "
+                         "rk4, RK4 at 2 x 5 ms as rada scenario (a results file keeps it, and "
+                         "rada scenario --replay follows it)")
     sp.add_argument("--json", action="store_true")
     from app.experiment_args import add_preview_argument
     from app.plants import add_camera_link_arguments
@@ -208,6 +214,7 @@ def spec_from_args(args) -> SweepSpec:
     axes = AXES if args.axis == "both" else (args.axis,)
     return SweepSpec(uncertainty=unc, controller=args.controller, weights=weights,
                      params=args.params, seed=args.seed, axes=axes,
+                     config=INTEGRATION[args.integrator],
                      camera_loss=getattr(args, "camera_loss", None) or 0.0,
                      camera_burst=getattr(args, "camera_burst", None),
                      preview=args.preview).validate()
@@ -239,6 +246,7 @@ def run(args) -> int:
     summary["seconds"] = run.seconds
     summary["engine"] = engine.name
     summary["complete"] = run.complete
+    summary["integrator"] = spec.config.integrator
     if args.out:
         write_results(args.out, spec, rows, {"samples_requested": args.samples,
                                              "complete": run.complete,
@@ -270,7 +278,8 @@ def sweep_text(spec: SweepSpec, s: dict, args=None) -> str:
     """The readable summary of ``rada sweep``."""
     axes_txt = " and ".join(spec.axes)
     head = (f"RADA sweep: {spec.controller} (designed on {spec.params}) on {s['samples']} robots "
-            f"of {spec.uncertainty.source}, seed {spec.seed}, step test on {axes_txt}; "
+            f"of {spec.uncertainty.source}, seed {spec.seed}, step test on {axes_txt} "
+            f"({spec.config.describe()}); "
             f"{s['engine']}, {s['seconds']:.1f} s"
             + ("" if s["complete"] else " (interrupted: the robots finished so far)"))
     if not s["samples"]:
@@ -327,6 +336,7 @@ def replay(args) -> int:
     if getattr(args, "record", None):
         record_runs(args.record, spec, [(row, a, f"robot {k} {a}") for a in spec.axes])
     obj = {"sample": k, "seed": robot.seed, "file": path, "controller": spec.controller,
+           "integrator": spec.config.integrator,
            "values": robot.values, "identical": identical,
            "axes": {a: {"status": again[f"{a}.status"],
                         "metrics": {m: again[f"{a}.{m}"] for m in METRIC_KEYS}}
@@ -350,7 +360,8 @@ def _same(a, b) -> bool:
 def replay_text(obj: dict, row: dict, spec: SweepSpec) -> str:
     vals = ", ".join(f"{n} = {v:.6g}" for n, v in obj["values"].items())
     lines = [f"RADA replay: robot {obj['sample']} of {obj['file']} (seed {obj['seed']}), "
-             f"{spec.controller} designed on {spec.params}", f"  {vals}"]
+             f"{spec.controller} designed on {spec.params}, {spec.config.describe()}",
+             f"  {vals}"]
     for a, res in obj["axes"].items():
         lines += ["", f"  axis {a}: run {res['status']}",
                   f"  {'metric':<18}{'replayed':>11}{'in the file':>13}  unit"]
