@@ -14,7 +14,8 @@ import pytest
 
 from app.link.protocol import Flag, Telemetry
 from app.link.sockets import CommandReceiver, TelemetrySender
-from tests.test_hardware import RADA, ROOT, free_udp_port
+from tests.helpers import free_udp_port
+from tests.test_hardware import RADA, ROOT
 
 pytestmark = pytest.mark.realtime
 

@@ -21,7 +21,8 @@ from app.link.update import split
 from app.robot.emulator import EmulatedRobot
 from app.snapshot import Health
 from controllers.onboard import blob_for, update_id
-from tests.test_hardware import DT, FakeClock, free_udp_port, wait
+from tests.helpers import free_udp_port
+from tests.test_hardware import DT, FakeClock, wait
 from tests.test_onboard_swap import weak_pid
 
 KEY = bytes(range(32))
