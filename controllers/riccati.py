@@ -21,6 +21,7 @@ cost only the time.
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import warnings
@@ -95,7 +96,10 @@ def _solve(A_aug, B_aug, Q_aug, Q_u, A_d, C, Q_w, Q_v, versions=None):
     return tuple(np.asarray(x) for x in (K, P_reg, poles_reg, L, P_est, poles_est))
 
 
+@functools.cache
 def _control_version() -> str:
+    """python-control's version, part of every cache key (read once: the installed package
+    does not change under a running process, and reading its metadata costs 1.5 ms)."""
     from importlib.metadata import version
     return version("control")
 
