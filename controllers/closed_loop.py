@@ -707,7 +707,8 @@ def compile_all_kernels(params: Params | None = None) -> None:
     """Compile every kernel of the plant and the loop now (or load them from numba's cache):
     the plant's (:func:`rada_model.simulator.compile_kernels`), then a rollout and a batch of
     two periods on ``params`` (default: the parameter set of Table 4.5) with a controller of
-    zeros, and the step metrics' (``controllers.metrics.compile_kernels``). Each process that
+    zeros, the camera link's bursts (``rada_model.camera_link.loss_mask``) and the step
+    metrics' (``controllers.metrics.compile_kernels``). Each process that
     needs a kernel that no other process has cached yet compiles it itself
     (``docs/measurements.md``: seconds of a core): a program that starts several at once (the
     test suite) calls this first, once."""
@@ -720,6 +721,8 @@ def compile_all_kernels(params: Params | None = None) -> None:
     refs = np.zeros((2, 5))
     rollout(params, lc, refs)
     rollout_batch(params, lc, refs, n=2)
+    from rada_model.camera_link import loss_mask
+    loss_mask(0.5, 2.0, 0, 0, 2)  # the camera link's bursts
     from controllers.metrics import compile_kernels as compile_metric_kernels
     compile_metric_kernels()
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 BLOCK = 1024
 """Uniform draws per block (the sequence does not depend on how many periods are asked for)."""
@@ -100,13 +101,32 @@ class LossChannel:
 
 def loss_mask(loss: float, burst: float | None, seed: int, stream: int, periods: int) -> np.ndarray:
     """(periods,) uint8, 1 where the period's packet is lost (the :class:`LossChannel` of the
-    same arguments, period by period)."""
-    ch = LossChannel(loss, burst, seed, stream)
+    same arguments, period by period): the same blocks of draws, compared at once (independent
+    losses) or run through the channel's two states in one compiled pass (:func:`_gilbert`)."""
+    loss, burst = check_link(loss, burst)
     out = np.zeros(periods, dtype=np.uint8)
-    if ch.loss > 0:
-        for k in range(periods):
-            out[k] = ch.lost()
+    if loss <= 0 or periods <= 0:
+        return out
+    rng = _generator(seed, stream)
+    u = np.concatenate([rng.random(BLOCK) for _ in range(-(-periods // BLOCK))])[:periods]
+    if burst is None:
+        out[:] = u < loss
+    else:
+        r = 1.0 / burst
+        _gilbert(u, loss, r, loss * r / (1.0 - loss), out)  # q as LossChannel.lost has it
     return out
+
+
+@njit(cache=True)
+def _gilbert(u, p, r, q, out):
+    """The Gilbert-Elliott channel on the draws ``u``: the first period bad if ``u < p``, then
+    a bad one stays bad if ``u >= r``, a good one turns bad if ``u < q`` (as
+    :meth:`LossChannel.lost`, comparison for comparison)."""
+    bad = u[0] < p
+    out[0] = bad
+    for k in range(1, u.shape[0]):
+        bad = (u[k] >= r) if bad else (u[k] < q)
+        out[k] = bad
 
 
 __all__ = ["BLOCK", "LossChannel", "check_link", "loss_mask"]

@@ -40,11 +40,19 @@ def test_gilbert_elliott_has_the_rate_and_the_mean_burst(loss, burst):
         assert lengths.max() == 1  # a burst of exactly one: never two losses in a row
 
 
-def test_the_channel_is_seeded_and_the_stepped_form_equals_the_mask():
+@pytest.mark.parametrize("loss, burst", [(0.25, 3.0), (0.25, None), (0.5, 1.0)])
+@pytest.mark.parametrize("periods", [1, BLOCK, 3 * BLOCK + 17])
+def test_the_stepped_form_equals_the_mask(loss, burst, periods):
+    """The whole-run mask (blocks compared at once, the two states in one compiled pass)
+    against the channel stepped a period at a time: the same periods lost."""
+    a = loss_mask(loss, burst, seed=7, stream=4, periods=periods)
+    ch = LossChannel(loss, burst, seed=7, stream=4)
+    b = np.array([ch.lost() for _ in range(periods)], dtype=np.uint8)
+    assert a.dtype == np.uint8 and np.array_equal(a, b) and ch.lost_count == int(a.sum())
+
+
+def test_the_channel_is_seeded_and_a_prefix_is_the_same():
     a = loss_mask(0.25, 3.0, seed=7, stream=4, periods=3 * BLOCK + 17)
-    ch = LossChannel(0.25, 3.0, seed=7, stream=4)
-    b = np.array([ch.lost() for _ in range(a.shape[0])], dtype=np.uint8)
-    assert np.array_equal(a, b) and ch.lost_count == int(a.sum())
     assert np.array_equal(a[:100], loss_mask(0.25, 3.0, 7, 4, 100))  # a prefix is the same
     assert not np.array_equal(a, loss_mask(0.25, 3.0, 8, 4, a.shape[0]))
     assert not np.array_equal(a, loss_mask(0.25, 3.0, 7, 5, a.shape[0]))
