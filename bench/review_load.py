@@ -2,12 +2,14 @@
 
     .venv/bin/python bench/review_load.py RUN.rrd [OTHER.rrd ...] [--timeout S]
 
-For each file: ``rerun FILE --web-viewer`` on free ports (as ``rada review --web`` runs it), a
-headless Chromium page on its URL, and the bytes the viewer's gRPC server has sent that the page has
-acknowledged (``ss -tin``'s ``bytes_acked`` of the server's connections), polled every 0.5 s from
-the page's navigation until they have not grown for QUIET_S (30 s) (or ``--timeout``). The figure is
-the time to 99 % of the final count: the recording is then in the page (its wasm ingests as it
-reads, the socket's window holds back what it has not taken). What the page draws meanwhile is not
+For each file: ``rerun FILE --web-viewer`` on free ports (the viewer reading the file itself;
+``rada review --web`` instead starts the viewer empty and sends it the file over its gRPC server,
+``app.review.viewer._push``, which this does not measure), a headless Chromium page on its URL, and
+the bytes the viewer's gRPC server has sent that the page has acknowledged (``ss -tin``'s
+``bytes_acked`` of the server's connections), polled every 0.5 s from the page's navigation until
+they have not grown for QUIET_S (30 s) (or ``--timeout``). The figure is the time to 99 % of the
+final count: the recording is then in the page (its wasm ingests as it reads, the socket's window
+holds back what it has not taken). What the page draws meanwhile is not
 measured (its software rendering of the viewer takes 5-40 s a frame here). Each file is measured
 after the previous, in one process; a ratio of two files (say one optimised with ``rerun rrd
 optimize``, fewer and larger chunks) is the comparison this is for.
