@@ -203,8 +203,13 @@ def start_emulator(telemetry_port: int, listen_port: int, duration: float,
     return p
 
 
-STALE_STOP = "stopped before its end (telemetry stale"
-"""What a scripted run says when teleop's stale-link stop ended its script."""
+def stale_stop(stdout: str) -> bool:
+    """Whether a scripted run says that teleop's stale-link stop ended its script: stopped
+    before its end, by teleop's stop ("telemetry stale: teleop disabled ...") or by the step
+    test's gate ("... aborted after T of 20 s: the telemetry went stale")."""
+    from app.console.teleop import GATE_STALE, GATE_WHY
+    return "stopped before its end (" in stdout and (
+        "(telemetry stale" in stdout or GATE_WHY[GATE_STALE] in stdout)
 
 
 def scripted_against_emulator(args, emulator: dict, tries: int = 3,
@@ -213,10 +218,11 @@ def scripted_against_emulator(args, emulator: dict, tries: int = 3,
     (its loop at real-time priority, as a user runs it) against a fresh emulator
     (:func:`start_emulator` with ``emulator``'s keyword arguments), its answer unchecked.
 
-    Tried again, up to ``tries`` in all, when teleop's stale-link stop ended the script (a
-    machine too loaded to run the 100 Hz loops: the run says so and exits 1, as it must; once,
-    in a slow hour of the shared host, two tries in a row met it); any other answer is
-    returned at once. ``args`` may hold ``{try}``, replaced by the try's number (0, 1, ...)."""
+    Tried again, up to ``tries`` in all, when teleop's stale-link stop ended the script
+    (:func:`stale_stop`: a machine too loaded to run the 100 Hz loops, or the shared host's
+    stalls, which no priority here prevents; the run says so and exits 1, as it must; once,
+    in a slow hour, two tries in a row met it); any other answer is returned at once.
+    ``args`` may hold ``{try}``, replaced by the try's number (0, 1, ...)."""
     from tests.helpers import free_udp_port, retried
     r = None
     for attempt in range(tries):
@@ -230,7 +236,7 @@ def scripted_against_emulator(args, emulator: dict, tries: int = 3,
         finally:
             emu.terminate()
             emu.wait(timeout=20)
-        if not (r.returncode == 1 and STALE_STOP in r.stdout and attempt < tries - 1):
+        if not (r.returncode == 1 and stale_stop(r.stdout) and attempt < tries - 1):
             break
         retried(attempt + 1, tries - 1, "teleop's stale-link stop ended the script")
     return r

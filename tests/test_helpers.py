@@ -32,3 +32,18 @@ def test_a_free_port_can_be_bound(kind):
 def test_a_retry_is_a_warning_naming_its_reason():
     with pytest.warns(Retry, match=r"^retry 1 of 2: the link went stale$"):
         retried(1, 2, "the link went stale")
+
+
+def test_a_scripted_runs_stale_stop_is_told_from_its_other_ends():
+    """``tests.clirun.stale_stop``, which decides whether a scripted run is tried again: the
+    stale-link stop in both of teleop's wordings, and no other end."""
+    from app.console.teleop import GATE_NOT_HELD, GATE_STALE, GATE_WHY
+    from tests.clirun import stale_stop
+    head = "RADA scripted run step-x: scripted run step-x stopped before its end ("
+    assert stale_stop(head + "thesis step test on x aborted after 11.2 of 20 s: "
+                      + GATE_WHY[GATE_STALE] + " (no figures))")
+    assert stale_stop(head + "telemetry stale: teleop disabled until packets return)")
+    assert not stale_stop(head + "thesis step test on x aborted after 3.0 of 20 s: "
+                          + GATE_WHY[GATE_NOT_HELD] + " (no figures))")
+    assert not stale_stop("RADA scripted run step-x: the robot reports the mast fell")
+    assert not stale_stop("RADA scripted run step-x: " + GATE_WHY[GATE_STALE])  # not a stop
