@@ -66,7 +66,12 @@ def test_an_update_reaches_the_emulator_and_is_rolled_back(params, tmp_path, los
         snap = live.wait_for(lambda s: s.controller_id == update_id(blob), 1.0, "not in force")
         core = live.session.core
         assert core.shadow_swaps and core.shadow_swaps[-1][1] == update_id(blob)
-        assert core.shadow_swaps[-1][0] == pytest.approx(snap.controller_since, abs=1e-9)
+        # the shadow swapped on the robot's period of the swap: exactly its time when that
+        # period's packet arrived; when it was lost, on the period the next packet counts back
+        # to in steps of 10 ms, which the robot's own timing jitter (tens of microseconds on a
+        # loaded machine) moves off the reported time; a period early or late is 10 ms off
+        assert core.shadow_swaps[-1][0] == pytest.approx(snap.controller_since,
+                                                         abs=1e-9 if not loss else 0.003)
         time.sleep(1.0)
         assert live.session.latest.main.status == "ok"
         live.session.submit(cm.RollbackController(None))
