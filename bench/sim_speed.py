@@ -142,7 +142,7 @@ def split(n: int, repeat: int) -> dict:
     S0 = np.stack([dyn.equilibrium_state(p)] * n)
     RNG = np.array([nz.stream_state(0, r) for r in range(n)], dtype=np.uint64)
     out = {}
-    for cfg in (sim.SimConfig(), sim.SimConfig(integrator="ssprk43", substeps=1)):
+    for cfg in (sim.SimConfig(), sim.BATCH_CONFIG):
         pk, res = dyn.pack(p), np.zeros(n)
         bat = np.array([p.V_quad, p.V_bat])
         code = dyn.method_code(cfg.integrator)
@@ -224,7 +224,7 @@ def main() -> int:
     refs[300:, Output.PSI] = 0.3
     cam = sim.CameraConfig(noise_std=sim.CAMERA_NOISE_TYPICAL)
     cfg = sim.SimConfig()
-    batch_cfg = sim.SimConfig(integrator="ssprk43", substeps=1)
+    batch_cfg = sim.BATCH_CONFIG
     t_sim = refs.shape[0] * cfg.dt
 
     t0 = time.perf_counter()

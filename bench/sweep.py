@@ -149,7 +149,8 @@ def main() -> int:
     ap.add_argument("--no-dask", action="store_true")
     ap.add_argument("--no-command", action="store_true")
     ap.add_argument("--console-robots", type=int, default=200, help="0: no console row")
-    ap.add_argument("--integrator", default="ssprk43", choices=("ssprk43", "rk4"),
+    from rada_model.simulator import INTEGRATION
+    ap.add_argument("--integrator", default="ssprk43", choices=tuple(INTEGRATION),
                     help="the sweep's integration, as rada sweep --integrator (default its)")
     args = ap.parse_args()
 
@@ -161,7 +162,6 @@ def main() -> int:
     from controllers.montecarlo import SweepSpec, chunks
     from controllers.uncertainty import Uncertainty
     from rada_model.parameter_sets import parameter_set
-    from rada_model.simulator import INTEGRATION
     # the sweep `rada sweep` runs by default (its --integrator), or --integrator rk4's
     spec = SweepSpec(Uncertainty.load(nominal=parameter_set()),
                      config=INTEGRATION[args.integrator]).validate()

@@ -99,7 +99,7 @@ def _solve(A_aug, B_aug, Q_aug, Q_u, A_d, C, Q_w, Q_v, versions=None):
 @functools.cache
 def _control_version() -> str:
     """python-control's version, part of every cache key (read once: the installed package
-    does not change under a running process, and reading its metadata costs 1.5 ms)."""
+    does not change under a running process, and each design would read its metadata again)."""
     from importlib.metadata import version
     return version("control")
 

@@ -123,7 +123,7 @@ def test_fixed_step_is_within_1e_4_rad_of_a_tight_reference(params, lqg_runtime)
     # SSPRK(4,3) with one 10 ms step: as many derivatives per period as RK4 at one step, but
     # stable on the stiff friction, and still within the bound (the batch benchmark's setting)
     r3 = rollout(params, c, refs, camera=cam, seed=1,
-                     config=sim.SimConfig(integrator="ssprk43", substeps=1))
+                     config=sim.BATCH_CONFIG)
     err3 = np.abs(r3.states[:, [State.PHI, State.THETA, State.PSI]]
                   - ref.states[:, [State.PHI, State.THETA, State.PSI]]).max()
     assert err3 < 1e-4 < err1

@@ -21,13 +21,13 @@ from controllers import registry
 from controllers.montecarlo import SweepSpec, measure, simulate_robots
 from controllers.uncertainty import Uncertainty
 from controllers.weights import WEIGHT_KEYS, preset_data
-from rada_model.simulator import SimConfig
+from rada_model.simulator import BATCH_CONFIG
 
 
 def rows_of(params, n, controller="lqg", data=None):
     """What the Monte Carlo child computes, computed here."""
     unc = Uncertainty.load(None, params)
-    spec = SweepSpec(unc, config=SimConfig(integrator="ssprk43", substeps=1))
+    spec = SweepSpec(unc, config=BATCH_CONFIG)
     robots = [unc.robot(params, rb.MC_SEED, k) for k in range(n)]
     ctrl = registry.build(controller, params, data)
     return spec, measure(spec, simulate_robots(spec, robots, ctrl))
