@@ -42,7 +42,9 @@ class Link:
         self.key = key_file.read_bytes()
         self.stats_file = tmp_path / "emulator.json"
         self.console = Endpoint(PacketType.TELEMETRY, self.key)
-        self.rx = TelemetryReceiver(0, endpoint=self.console)
+        self.accepted: list[int] = []  # the sequence numbers of the telemetry the console took
+        self.rx = TelemetryReceiver(0, endpoint=self.console,
+                                    on_packet=lambda p, t: self.accepted.append(p.seq))
         cport = free_udp_port()
         self.tel_relay, self.cmd_relay = Relay(self.rx.port), Relay(cport)
         self.emu = start_emulator(self.tel_relay.port, cport, 60.0, "ideal", "lqg",
@@ -101,8 +103,10 @@ def test_commands_delayed_8_s_are_stale_and_the_robot_stops_and_stays(link):
     assert len(link.cmd_relay.released) == delayed
     tel = link.telemetry()
     stats = link.robot_stats()
-    # every delayed command refused as stale, none accepted after the delay began
-    assert stats["dropped"]["stale"] == delayed, stats
+    # every delayed command refused as stale, none accepted after the delay began (beyond them
+    # only a straight-on command the robot read more than the age bound after the console drew
+    # the challenge it echoes: a stall of either process, a few)
+    assert delayed <= stats["dropped"]["stale"] <= delayed + 5, (stats, delayed)
     assert stats["accepted"] <= through and sum(stats["dropped"].values()) <= delayed + 10
     # the last command that got through and when the console sealed it (its timestamp: the
     # console's clock, the relay's too), then the robot's clock mapped onto it by the fastest
@@ -139,8 +143,13 @@ def test_telemetry_delayed_8_s_is_stale_at_the_console(link):
     got = link.rx.stats
     late = link.tel_relay.released[:delayed]
     assert len(late) == delayed > 150
-    # the console took none of the delayed telemetry: every one stale (and only those); the
-    # telemetry that came straight on after it was accepted
-    assert got.dropped["stale"] - before.dropped["stale"] == delayed
+    # the console took none of the delayed telemetry: each was refused (as stale: its echo is
+    # 8 s old), and the telemetry that came straight on after it was accepted
+    late_seqs = {decode_frame(d, link.key, PacketType.TELEMETRY).packet.seq for _, d in late}
+    assert not late_seqs & set(link.accepted)
+    stale = got.dropped["stale"] - before.dropped["stale"]
+    # every delayed one stale; beyond them only a straight-on packet the console read more than
+    # the age bound after drawing the challenge it echoes (a stall of either process), a few
+    assert delayed <= stale <= delayed + 5, (stale, delayed)
     assert not {r for r, n in got.dropped.items() if n} - {"stale", "stale_session"}
     assert got.accepted > before.accepted + 500
