@@ -237,9 +237,13 @@ def percentiles(rows: list[dict], axes) -> dict:
     return out
 
 
-def _ranks(x: np.ndarray) -> np.ndarray:
-    from scipy.stats import rankdata
-    return rankdata(x)
+def ranks(x: np.ndarray) -> np.ndarray:
+    """The average ranks of ``x`` (1 to n, a tie sharing the mean of its ranks), as
+    ``scipy.stats.rankdata(x)`` gives them for finite values (tested equal): the summary's only
+    use of scipy.stats, whose import costs a fresh ``rada sweep`` about 1.5 s."""
+    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    ends = np.cumsum(counts)
+    return ((ends - counts + 1 + ends) / 2.0)[inverse]
 
 
 def _column(rows: list[dict], key: str) -> np.ndarray:
@@ -261,9 +265,9 @@ def sensitivity(rows: list[dict], axes, names) -> dict:
             have = np.array([r[key] is not None for r in rows], dtype=bool)
             ranking = []
             if int(have.sum()) >= 3:
-                y = _ranks(_column(rows, key)[have])
+                y = ranks(_column(rows, key)[have])
                 for n in names:
-                    x = _ranks(cols[n][have])
+                    x = ranks(cols[n][have])
                     if np.ptp(x) > 0 and np.ptp(y) > 0:
                         rho = float(np.corrcoef(x, y)[0, 1])
                         ranking.append([n, rho])

@@ -11,7 +11,14 @@ import pytest
 from app.studies import engine as eng
 from app.studies.sweep import read_results, write_results
 from controllers.metrics import METRIC_KEYS
-from controllers.montecarlo import SweepSpec, robot_of_row, run_samples, simulate_robots, summarize
+from controllers.montecarlo import (
+    SweepSpec,
+    ranks,
+    robot_of_row,
+    run_samples,
+    simulate_robots,
+    summarize,
+)
 from controllers.montecarlo import measure as measure_chunk
 from controllers.uncertainty import Uncertainty
 from tests import clirun
@@ -47,6 +54,17 @@ def test_chunks_give_the_rows_of_the_whole_bit_for_bit(thesis_spec):
     assert run.complete and [r for part in run.results for r in part] == whole
     assert len({r["seed"] for r in whole}) == 9  # every robot its own seed
     assert len({r["x.reject_accel_s"] for r in whole}) == 9  # and its own run
+
+
+def test_the_summary_ranks_as_scipy_ranks_with_ties():
+    import numpy as np
+    from scipy.stats import rankdata
+    rng = np.random.default_rng(3)
+    cases = [rng.normal(size=200), rng.integers(0, 7, size=300).astype(float),
+             np.round(rng.uniform(0, 2, size=500), 2), np.array([4.0]), np.array([1.0, 1.0]),
+             np.array([3.0, -1.0, 3.0, 2.0, -1.0, 3.0])]
+    for x in cases:
+        assert np.array_equal(ranks(x), rankdata(x)), x  # exactly: halves and integers
 
 
 def test_the_summary_ranks_the_parameter_that_matters(params):
