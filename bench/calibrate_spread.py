@@ -1,6 +1,6 @@
 """A log fit's real spread against its bootstrap's, for one hidden robot of ``bench/calibrate.py``.
 
-    python bench/calibrate_spread.py [--robot 3] [--logs 12] [--json]
+    python bench/calibrate_spread.py [--robot 3] [--logs 12] [--starts] [--json]
 
 Three figures per parameter, each a relative error to the truth [%] (mean and standard
 deviation over the fits):
@@ -19,6 +19,12 @@ deviation over the fits):
 
 Where ``logs`` is wider or further off than ``replicates``, the bootstrap's intervals are too
 narrow for this robot: what ``bench/calibrate.py``'s coverage counts.
+
+``--starts`` adds whether the fit finds the truth at all: the robot's log made **without noise**
+(neither the camera's nor the batteries'), fitted from several starts (the start profile, the
+middle of every range, and a quarter, half and three quarters of the way from the truth to the
+first fit), each fit's relative errors and cost beside the cost at the truth (where the
+noise-free log's cost is nearly 0), and by when half of the first fit's cost has accrued.
 """
 
 from __future__ import annotations
@@ -39,6 +45,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robot", type=int, default=3, help="the hidden robot's seed (default 3)")
     ap.add_argument("--logs", type=int, default=12, help="fits of each kind (default 12)")
+    ap.add_argument("--starts", action="store_true",
+                    help="also fit the robot's noise-free log from several starts")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args()
     if args.logs < 2:
@@ -92,6 +100,8 @@ def main() -> int:
             "bootstrap": {"sd": 100.0 * cal.stderr[n] / abs(values[n]),
                           "bias": 100.0 * cal.bias[n] / abs(values[n]),
                           "fit": 100.0 * (cal.values[n] - values[n]) / abs(values[n])}}
+    if args.starts:
+        out["starts"] = starts(problem, profile, design, refs, values, delay)
     if args.json:
         print(json.dumps(out))
         return 0
@@ -103,7 +113,52 @@ def main() -> int:
         print(f"  {n:<10}{lg['mean']:>+9.2f}{lg['sd']:>7.2f}{rp['mean']:>+15.2f}{rp['sd']:>7.2f}"
               f"{rf['mean']:>+11.2f}{rf['sd']:>7.2f}{bs['sd']:>12.2f}{bs['bias']:>+9.2f}"
               f"{bs['fit']:>+10.2f}")
+    if args.starts:
+        st = out["starts"]
+        print(f"the noise-free log: cost {st['truth_cost']:.4g} at the truth; half of the first "
+              f"fit's cost accrued by {st['half_cost_s']:.1f} s")
+        for f in st["fits"]:
+            errs = " ".join(f"{n} {e:+.2f}" for n, e in f["errors"].items())
+            print(f"  from {f['start']:<22} cost {f['cost']:9.4g}   {errs}")
     return 0
+
+
+def starts(problem, profile, design, refs, values: dict, delay: int) -> dict:
+    """``--starts``: the noise-free log of ``profile`` fitted from several starts."""
+    import dataclasses
+
+    import numpy as np
+
+    from controllers import calibrate as cc
+    clean = profile.replace(battery_noise_std=0.0, camera=dataclasses.replace(
+        profile.camera, noise_std=(0.0,) * 5))
+    run, _ = cc.simulate_run(clean, design, "lqg", refs, seed=0)
+    prob = problem([run])
+    names = list(values)
+    zt = prob.z0.copy()
+    for i, f in enumerate(prob.free):
+        zt[i] = f.z(values[f.name]) if f.name in values else f.z(0.0)  # rates: none
+
+    def cost(z) -> float:
+        return float((prob.residuals(z[None, :], delay)[0] ** 2).sum())
+
+    def fit(label: str, z0) -> tuple[dict, np.ndarray]:
+        z, r, _ = prob.solve(np.array(z0, dtype=float), delay, 0.01, 40)
+        v = prob.params_of(z)
+        return {"start": label, "cost": float((r ** 2).sum()),
+                "errors": {n: 100.0 * (v[n] - values[n]) / abs(values[n]) for n in names}}, z
+    first, zf = fit("the start profile", prob.z0.copy())
+    middle = prob.z0.copy()
+    for i, f in enumerate(prob.free):
+        if f.name in values and f.name != "V_bat":  # V_bat starts at the readings
+            middle[i] = 0.5
+    fits = [first, fit("the middle of the ranges", middle)[0]]
+    for frac in (0.25, 0.5, 0.75):
+        fits.append(fit(f"{frac:g} of the way", zt + frac * (zf - zt))[0])
+    fits.append(fit("the truth", zt)[0])
+    per = (prob.residuals(zf[None, :], delay)[0].reshape(run.n, -1) ** 2).sum(axis=1)
+    half = float(np.searchsorted(np.cumsum(per) / per.sum(), 0.5) * run.dt)
+    return {"truth_cost": cost(zt), "half_cost_s": half, "fits": fits}
 
 
 if __name__ == "__main__":

@@ -754,10 +754,11 @@ class RunProblem(_Problem):
 
     def replicate_logs(self, z: np.ndarray, delay: int, replicates: int,
                        seed: int) -> list[list[Run]]:
-        """Per replicate, logs of the robot ``z`` made as the logs were: the robot stands
-        :data:`SETTLE_S` (a settled log) and flies each run's references with the logs' camera
-        noise (its own seed each), driven by the readings' straight line and reporting it with
-        the readings' noise (a parametric bootstrap over noise seeds)."""
+        """Per replicate, logs of the robot ``z`` made as the logs were: from where the fit's
+        replay of each run starts (:meth:`simulate`), the robot flies the run's references with
+        the logs' camera noise (its own seed each), driven by the readings' straight line and
+        reporting it with the readings' noise (a parametric bootstrap over noise seeds). Without
+        noise a replicate is the fit's replay itself."""
         K = replicates
         Zr = np.repeat(z[None, :], K, axis=0)
         cams = [self.camera(delay, self.noise)] * K
@@ -775,14 +776,13 @@ class RunProblem(_Problem):
                     true[:, :, jj] = (line[0] + line[1] * t)[None, :] * gain
                     reported[:, :, jj] = np.maximum(
                         line[0] + line[1] * t + rng.standard_normal((K, r.n)) * line[2], 0.0)
-            psi0 = float(np.median(r.y[:10, Output.PSI]))
-            S0 = np.stack([dyn.equilibrium_state(p, psi=psi0) for p in plist])
-            xc0 = None
+            # each replicate starts where the fit's replay of the log starts (its angles, its
+            # fitted rates, the controller's state its commands give): a settle of its own
+            # would stand it longer than the logged robot stood, and its yaw, creeping in the
+            # wheels' dead zone, and the integrators would start elsewhere than the log's
+            S0, xc0 = self._start(plist, ctrl, r, self.xc0[j], true, r.dt)
+            S0 = self._with_rates(S0, Zr, j)
             streams = [2 * (j * K + i) for i in range(K)]
-            if r.settled:
-                S0, xc0 = settle(plist, ctrl, r.refs[0], true[:, 0], S0, cams, seed=seed,
-                                 streams=[s + 1 for s in streams], dt=r.dt)
-                self.simulations += K
             y, u = self._fly(plist, ctrl, r.refs, S0, xc0, true, cams, seed, streams)
             for i in range(K):
                 out[i].append(dataclasses.replace(r, y=y[i], U=u[i] if c else None,

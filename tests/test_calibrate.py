@@ -391,6 +391,26 @@ def test_battery_and_noise_estimates():
                                                                                       rel=0.1)
 
 
+def test_a_noise_free_replicate_log_is_the_fits_replay_of_the_log():
+    """The bootstrap's replicate logs start where the fit's replay of the log starts (the
+    log's angles, the fitted rates, the controller's state from the commands): without noise a
+    replicate is that replay. (They once stood anew from the log's yaw, so that the yaw began
+    as far again as it had crept while the robot stood, and its integrator elsewhere.)"""
+    quiet = truth_profile().replace(battery_noise_std=0.0)
+    design, start = parameter_set("table-4.5"), load_profile("ideal")
+    run, _ = simulate_run(quiet, design, "lqg", ExciteScript().references()[:1500], seed=2)
+    free, _ = resolve_free(DEFAULT_FREE, start.params)
+    prob = RunProblem([run], design, start, free)
+    prob.noise = (0.0,) * 5
+    z = prob.z0.copy()
+    z[-3:] = [0.45, 0.55, 0.52]  # some start rates: the replicate starts with them too
+    (log,), = prob.replicate_logs(z, TRUE_DELAY, 1, seed=7)
+    (y, u), = prob.simulate(z[None, :], TRUE_DELAY)
+    assert np.max(np.abs(log.y - y[0])) < 1e-9
+    assert np.max(np.abs(log.U - u[0])) < 1e-6  # PWM
+    assert np.max(np.abs(log.y - run.y)) > 1e-4  # the start profile is not the truth
+
+
 def test_the_reality_profile_predicts_what_its_comments_say(params):
     """static/profiles/reality.toml's error on the twenty figures it was fitted to, and the
     ideal model's on the same figures, are those its comments and docs/reality.md give
