@@ -45,7 +45,12 @@ def test_the_scripts():
     assert isinstance(e, ExciteScript) and e.periods == round(EXCITE_END_S / 0.01) == 6000
     refs = e.references()
     for col in (Output.XDOT, Output.YDOT):  # steps of both signs on x and y
-        assert refs[:, col].max() == pytest.approx(0.35) and refs[:, col].min() < -0.1
+        assert refs[:, col].max() == pytest.approx(0.25) and refs[:, col].min() < -0.1
+    # along the diagonals: the thesis's 0.35 m/s, every wheel turning
+    speed = np.hypot(refs[:, Output.XDOT], refs[:, Output.YDOT])
+    assert speed.max() == pytest.approx(0.25 * math.sqrt(2.0))
+    both = (refs[:, Output.XDOT] != 0) & (refs[:, Output.YDOT] != 0)
+    assert both.sum() == 4 * 400
     assert refs[:, Output.PSI].max() == pytest.approx(math.radians(30))
     assert refs[:, Output.PSI].min() == pytest.approx(-math.radians(30))
     moving = np.abs(refs[:, [Output.XDOT, Output.YDOT]]).max(axis=1) > 0
