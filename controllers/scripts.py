@@ -25,15 +25,16 @@ EXCITE_SEGMENTS = (
     (16.0, 0.25, -0.25, 0.0), (20.0, 0.0, 0.0, 0.0), (23.0, -0.25, 0.25, 0.0),
     (27.0, 0.0, 0.0, 0.0),
     (30.0, 0.0, 0.0, 30.0), (34.0, 0.0, 0.0, 0.0), (38.0, 0.0, 0.0, -30.0), (42.0, 0.0, 0.0, 0.0),
-    (46.0, 0.15, 0.0, 0.0), (49.0, 0.0, 0.0, 0.0), (51.0, 0.0, -0.15, 0.0), (54.0, 0.0, 0.0, 0.0),
+    (46.0, 0.15, 0.15, 0.0), (49.0, 0.0, 0.0, 0.0), (51.0, 0.15, -0.15, 0.0),
+    (54.0, 0.0, 0.0, 0.0),
 )
 """The identification sequence: 2 s at rest; steps along the four diagonals at 0.25 m/s on each
 axis (0.35 m/s, the thesis's step speed, along the diagonal; 4 s moving, 3 s to settle), so that
-all four wheels turn at once; yaw steps of +-30 deg (4 s each way); smaller steps of 0.15 m/s in
-x and -y (a second amplitude separates the friction and dead zone, which do not grow with the
-command, from the wheel gain, which does); rest to the end (60 s). Velocities are zero whenever
-the heading is off its start, so that the robot-frame PID set's compiled replay (exact at yaw 0)
-stays exact.
+all four wheels turn at once; yaw steps of +-30 deg (4 s each way); smaller diagonal steps of
+0.15 m/s on each axis (a second amplitude separates the friction and dead zone, which do not
+grow with the command, from the wheel gain, which does); rest to the end (60 s). Velocities are
+zero whenever the heading is off its start, so that the robot-frame PID set's compiled replay
+(exact at yaw 0) stays exact.
 
 Why diagonals: driven along one axis, the other axis's two wheels stand with their commands at
 the dead zone's edge, where whether a wheel breaks free in a given period depends on the wheel

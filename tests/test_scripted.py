@@ -50,7 +50,7 @@ def test_the_scripts():
     speed = np.hypot(refs[:, Output.XDOT], refs[:, Output.YDOT])
     assert speed.max() == pytest.approx(0.25 * math.sqrt(2.0))
     both = (refs[:, Output.XDOT] != 0) & (refs[:, Output.YDOT] != 0)
-    assert both.sum() == 4 * 400
+    assert both.sum() == 4 * 400 + 2 * 300  # the four 0.35 m/s steps and the two smaller
     assert refs[:, Output.PSI].max() == pytest.approx(math.radians(30))
     assert refs[:, Output.PSI].min() == pytest.approx(-math.radians(30))
     moving = np.abs(refs[:, [Output.XDOT, Output.YDOT]]).max(axis=1) > 0
