@@ -194,8 +194,13 @@ def test_a_cut_file_through_export_and_compare_exits_0_with_one_line(whole, tmp_
             else whole.stat().st_size // 2)
     r = rada("export", str(f), "--out", str(tmp_path / "cut.csv"))
     assert r.returncode == 0
-    lines = [ln for ln in r.stderr.splitlines() if "damaged" in ln]
-    assert len(lines) == 1 and "anything recorded after it is lost" in lines[0]
+    notes = [ln for ln in r.stderr.splitlines() if "note:" in ln]
+    damage = [ln for ln in notes if "damaged recording" in ln]
+    assert len(damage) == 1 and "anything recorded after it is lost" in damage[0], notes
+    # beside it at most the rows the cut part held some signals of: whether the cut lands inside
+    # such a part depends on when the writer flushed its chunks (a CI run: 266 rows)
+    assert all(ln in damage or "rows left out: a damaged part held some of their signals" in ln
+               for ln in notes), notes
     r = rada("compare", str(f), "--out", str(tmp_path / "cut.compare.rrd"), "--json")
     assert r.returncode == 0, r.stderr
 
