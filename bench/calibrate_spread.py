@@ -2,7 +2,7 @@
 
     python bench/calibrate_spread.py [--robot 3] [--logs 12] [--starts] [--json]
 
-Three figures per parameter, each a relative error to the truth [%] (mean and standard
+Four figures per parameter, each a relative error to the truth [%] (mean and standard
 deviation over the fits):
 
 * ``logs``: ``--logs`` logs of the hidden robot ``--robot`` (``bench/calibrate.py``'s
@@ -84,9 +84,7 @@ def main() -> int:
     own = log_at(args.robot)
     logs = np.array([fitted([log_at(200 + k + 1)]) for k in range(args.logs)])
     prob = problem([own])
-    zt = prob.z0.copy()
-    for i, f in enumerate(prob.free):
-        zt[i] = f.z(values[f.name]) if f.name in values else 0.5  # rates: none
+    zt = at_truth(prob, values)
     reps = np.array([fitted(lg) for lg in prob.replicate_logs(zt, delay, args.logs, 7)])
     phys = [i for i, f in enumerate(prob.free) if f.name in values]
     refit = cc.bootstrap(prob, zt, delay, args.logs, 7, 0.01)[:, phys]  # the same logs
@@ -123,6 +121,14 @@ def main() -> int:
     return 0
 
 
+def at_truth(prob, values: dict):
+    """``prob``'s scaled coordinates of the true ``values``, the start rates at zero."""
+    z = prob.z0.copy()
+    for i, f in enumerate(prob.free):
+        z[i] = f.z(values.get(f.name, 0.0))  # a rate: none
+    return z
+
+
 def starts(problem, profile, design, refs, values: dict, delay: int) -> dict:
     """``--starts``: the noise-free log of ``profile`` fitted from several starts."""
     import dataclasses
@@ -135,9 +141,7 @@ def starts(problem, profile, design, refs, values: dict, delay: int) -> dict:
     run, _ = cc.simulate_run(clean, design, "lqg", refs, seed=0)
     prob = problem([run])
     names = list(values)
-    zt = prob.z0.copy()
-    for i, f in enumerate(prob.free):
-        zt[i] = f.z(values[f.name]) if f.name in values else f.z(0.0)  # rates: none
+    zt = at_truth(prob, values)
 
     def cost(z) -> float:
         return float((prob.residuals(z[None, :], delay)[0] ** 2).sum())

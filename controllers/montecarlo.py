@@ -240,7 +240,8 @@ def percentiles(rows: list[dict], axes) -> dict:
 def ranks(x: np.ndarray) -> np.ndarray:
     """The average ranks of ``x`` (1 to n, a tie sharing the mean of its ranks), as
     ``scipy.stats.rankdata(x)`` gives them for finite values (tested equal): the summary's only
-    use of scipy.stats, whose import costs a fresh ``rada sweep`` about 1.5 s."""
+    use of scipy.stats, whose import is a large share of a fresh ``rada sweep``
+    (``docs/measurements.md``)."""
     _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
     ends = np.cumsum(counts)
     return ((ends - counts + 1 + ends) / 2.0)[inverse]

@@ -38,9 +38,9 @@ zero whenever the heading is off its start, so that the robot-frame PID set's co
 
 Why diagonals: driven along one axis, the other axis's two wheels stand with their commands at
 the dead zone's edge, where whether a wheel breaks free in a given period depends on the wheel
-parameters exactly; a log fit then has the truth in a narrow pit of its cost and lands a few
-percent off it along the wheel parameters' shared valley (``docs/reality.md``, "Calibration
-from logs"). Along a diagonal every wheel turns and none stands at that edge."""
+parameters exactly; a log fit then has the truth in a narrow pit of its cost and lands off it
+along the wheel parameters' shared valley (``docs/reality.md``, "Calibration from logs"). Along
+a diagonal every wheel turns and none stands at that edge."""
 EXCITE_END_S = 60.0
 
 

@@ -394,8 +394,7 @@ def test_battery_and_noise_estimates():
 def test_a_noise_free_replicate_log_is_the_fits_replay_of_the_log():
     """The bootstrap's replicate logs start where the fit's replay of the log starts (the
     log's angles, the fitted rates, the controller's state from the commands): without noise a
-    replicate is that replay. (They once stood anew from the log's yaw, so that the yaw began
-    as far again as it had crept while the robot stood, and its integrator elsewhere.)"""
+    replicate is that replay."""
     quiet = truth_profile().replace(battery_noise_std=0.0)
     design, start = parameter_set("table-4.5"), load_profile("ideal")
     run, _ = simulate_run(quiet, design, "lqg", ExciteScript().references()[:1500], seed=2)

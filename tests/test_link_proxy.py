@@ -103,9 +103,12 @@ def test_commands_delayed_8_s_are_stale_and_the_robot_stops_and_stays(link):
     assert len(link.cmd_relay.released) == delayed
     tel = link.telemetry()
     stats = link.robot_stats()
-    # every delayed command refused as stale, none accepted after the delay began (beyond them
-    # only a straight-on command the robot read more than the age bound after the console drew
-    # the challenge it echoes: a stall of either process, a few)
+    # none of the delayed commands accepted: no telemetry reports one as its last command
+    late_seqs = {decode_frame(d, link.key, PacketType.COMMAND).packet.seq
+                 for _, d in link.cmd_relay.seen[through:]}
+    assert not late_seqs & {p.last_command_seq for _, p in tel}
+    # each refused as stale; beyond them only a straight-on command the robot read more than
+    # the age bound after the console drew the challenge it echoes (a stall of either process)
     assert delayed <= stats["dropped"]["stale"] <= delayed + 5, (stats, delayed)
     assert stats["accepted"] <= through and sum(stats["dropped"].values()) <= delayed + 10
     # the last command that got through and when the console sealed it (its timestamp: the

@@ -189,7 +189,7 @@ def test_many_damaged_parts_give_up_with_one_span_each(whole, tmp_path):
     assert starts == sorted(starts), line
 
 
-def test_a_cut_file_through_export_and_compare_exits_0_with_one_line(whole, tmp_path):
+def test_a_cut_file_through_export_and_compare_exits_0_and_says_what_was_lost(whole, tmp_path):
     f = cut(whole, tmp_path / "cut.rrd", 2_000_000 if whole.stat().st_size > 2_500_000
             else whole.stat().st_size // 2)
     r = rada("export", str(f), "--out", str(tmp_path / "cut.csv"))
