@@ -497,7 +497,8 @@ def _start(argv: list[str]):
     return subprocess.Popen([sys.executable, "-m", "app.cli", *argv], cwd=ROOT,
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            env={**os.environ, "PYTHONUNBUFFERED": "1",
+                                 "PYTHONFAULTHANDLER": "1"})
 
 
 def _wait_for(proc, words: str, timeout: float = 120.0) -> str:
@@ -551,8 +552,12 @@ def test_every_long_command_ends_soon_on_a_signal(tmp_path, recording, case, arg
         try:
             proc.wait(STOP_BOUND_S)
         except subprocess.TimeoutExpired:
+            # where it hangs: faulthandler (PYTHONFAULTHANDLER) prints every thread's stack on
+            # SIGABRT; the output is ours to read unless a reader thread took it (``running``)
+            proc.send_signal(signal.SIGABRT)
+            out = "" if running else proc.communicate(timeout=30)[0][-6000:]
             raise AssertionError(f"rada {case} still running {STOP_BOUND_S:g} s after "
-                                 f"{signum}") from None
+                                 f"{signum}:\n{out}") from None
         assert time.monotonic() - t0 < STOP_BOUND_S
     finally:
         if proc.poll() is None:
