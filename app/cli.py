@@ -77,6 +77,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run ``rada`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
     runtime.setup()  # before any command imports numpy
+    if argv is None:  # the process's own command: its Ctrl-C ends it within the grace
+        runtime.bound_interrupts()
     argv = sys.argv[1:] if argv is None else argv
     try:
         if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):

@@ -10,9 +10,10 @@ folder (:func:`numba_cache_dir`). The rest is for the processes and threads of a
 collector's sight), :func:`realtime_thread` (real-time scheduling where allowed, so a browser on
 the same cores cannot make the robot's telemetry stale), and for how a process stops
 :func:`stop_on_signals` (SIGINT and SIGTERM as an event; the stop bounded: a process still
-running :data:`STOP_GRACE_S` after the signal, or given a second one, exits at once, saying so)
-and :func:`ignore_interrupts`. This module imports nothing heavy, so an entry point can import
-it first.
+running :data:`STOP_GRACE_S` after the signal, or given a second one, exits at once, saying so),
+:func:`bound_interrupts` (a whole command's Ctrl-C, bounded the same way) and
+:func:`ignore_interrupts`. This module imports nothing heavy, so an entry point can import it
+first.
 """
 
 from __future__ import annotations
@@ -225,6 +226,31 @@ def stop_on_signals(event: threading.Event | None = None,
         done.set()
         for sig, h in previous.items():
             signal.signal(sig, h)
+
+
+def bound_interrupts(grace: float = STOP_GRACE_S) -> None:
+    """Ctrl-C as Python's default answers it (``KeyboardInterrupt`` in the main thread), and
+    bounded: the first SIGINT also starts a timer, and a process still running ``grace``
+    seconds later exits with 130, saying so in one line. For a command's whole process (the
+    ``rada`` entry point): whatever the interrupt meets (an import, a cluster starting, a
+    library's thread that the interpreter waits for at exit), the command ends within
+    ``grace`` seconds; a command that keeps its partial results writes them well within it. A
+    block under :func:`stop_on_signals` answers the signals its own way, and this one again
+    after it. Nothing is installed outside the main thread or where SIGINT is not Python's
+    default (a child that ignores interrupts keeps ignoring them)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        return
+    started = []
+
+    def handler(signum, frame):
+        if not started:
+            started.append(signum)
+            _thread.start_new_thread(_exit_after, (signum, grace, threading.Event()))
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, handler)
 
 
 def ignore_interrupts() -> None:

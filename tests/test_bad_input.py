@@ -569,6 +569,52 @@ def test_every_long_command_ends_soon_on_a_signal(tmp_path, recording, case, arg
                 os.killpg(proc.pid, signal.SIGKILL)
 
 
+INTERRUPTED = """
+import sys, time
+from app import runtime
+runtime.bound_interrupts(grace=float(sys.argv[1]))
+print("ready", flush=True)
+try:
+    while True:
+        time.sleep(0.02)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    if sys.argv[2] == "hangs":
+        while True:  # what follows the interrupt never ends
+            time.sleep(0.02)
+"""
+
+
+@pytest.mark.realtime
+@pytest.mark.parametrize("after", ["hangs", "ends"])
+def test_ctrl_c_of_a_whole_command_is_bounded(after):
+    """``app.runtime.bound_interrupts`` (the ``rada`` entry point's): Ctrl-C raises
+    ``KeyboardInterrupt`` as Python's default does, and a process still running ``grace`` s
+    after it (here its handling never ends) exits 130 saying so in one line; one that ends
+    by itself says nothing more."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    proc = subprocess.Popen([sys.executable, "-c", INTERRUPTED, "1.5", after], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert readline_within(proc.stdout).strip() == "ready"
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert out.strip() == "interrupted"
+    if after == "hangs":
+        assert proc.returncode == 130 and 1.4 < took < 6.0, (proc.returncode, took)
+        assert err.strip() == "rada: still running 1.5 s after SIGINT: exiting now"
+    else:
+        assert proc.returncode == 0 and took < 1.4 and err == "", (proc.returncode, took, err)
+
+
 WEDGED = """
 import sys, threading, time
 from app import runtime

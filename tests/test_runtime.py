@@ -204,3 +204,25 @@ def test_numbas_cache_folder_follows_the_compiled_sources(tmp_path, monkeypatch)
 def importlib_spec(name: str) -> str:
     from importlib.util import find_spec
     return next(iter(find_spec(name).submodule_search_locations))
+
+
+def test_bound_interrupts_installs_only_over_pythons_default_in_the_main_thread():
+    """A child that ignores Ctrl-C keeps ignoring it; on another thread nothing is installed;
+    over Python's default the bounded handler goes in (what it does:
+    ``tests/test_bad_input.py::test_ctrl_c_of_a_whole_command_is_bounded``)."""
+    import signal
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers are the main thread's")
+    saved = signal.getsignal(signal.SIGINT)
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        runtime.bound_interrupts()
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        on_thread(runtime.bound_interrupts)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        runtime.bound_interrupts()  # not called here: its timer would end this process
+        handler = signal.getsignal(signal.SIGINT)
+        assert handler not in (signal.default_int_handler, signal.SIG_IGN, signal.SIG_DFL)
+    finally:
+        signal.signal(signal.SIGINT, saved)

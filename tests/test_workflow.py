@@ -14,8 +14,7 @@ from pathlib import Path
 import pytest
 
 from app.review.designs import read_designs
-from tests.clirun import rada, start_emulator
-from tests.helpers import free_udp_port
+from tests.clirun import rada, scripted_against_emulator
 
 pytestmark = pytest.mark.realtime
 
@@ -24,31 +23,29 @@ SPEC = "[max]\nrise_s = 0.9\npeak_accel_deg = 1.0\n"
 
 
 def test_tune_fly_compare_on_a_robot_never_seen(tmp_path):
-    tport, cport = free_udp_port(), free_udp_port()
-    emu = start_emulator(tport, cport, 600.0, str(UNSEEN), "lqg")
-    hw = ["hardware", "--telemetry-port", str(tport), "--robot", f"127.0.0.1:{cport}"]
-    try:
-        excite, fitted = tmp_path / "excite.rrd", tmp_path / "fitted.toml"
-        r = rada(*hw, "--scenario", "excite", "--record", str(excite), timeout=240,
-                 check=False)
-        assert r.returncode == 0 and "scripted run excite done" in r.stdout, (r.stdout,
-                                                                             r.stderr)
-        r = rada("calibrate", str(excite), "--out", str(fitted), timeout=300)
-        profile = tomllib.loads(fitted.read_text())
-        assert "params" in profile
-        spec, tuned = tmp_path / "spec.toml", tmp_path / "tuned.toml"
-        spec.write_text(SPEC)
-        r = rada("tune", "--spec", str(spec), "--profile", str(fitted), "--budget", "8",
-                 "--out", str(tuned), timeout=300)
-        assert "profile" in tuned.read_text()
-        step = tmp_path / "step.rrd"
-        r = rada(*hw, "--scenario", "step-x", "--weights", str(tuned), "--record", str(step),
-                 timeout=300)
-        assert "the Monte Carlo gate passed" in r.stdout and "in force on the robot" in r.stdout
-        assert "scripted run step-x done" in r.stdout
-    finally:
-        emu.terminate()
-        emu.wait(timeout=20)
+    # each flight a process of its own against a fresh emulator of the unseen robot, tried
+    # again only when teleop's stale-link stop ended it (a loaded machine's stall: the run
+    # says so and exits 1, as it must): tests.clirun.scripted_against_emulator
+    robot = dict(duration=600.0, profile=str(UNSEEN), controller="lqg")
+    fitted = tmp_path / "fitted.toml"
+    r = scripted_against_emulator(["--scenario", "excite", "--record",
+                                   tmp_path / "excite-{try}.rrd"], robot, timeout=240)
+    assert r.returncode == 0 and "scripted run excite done" in r.stdout, _tail(r)
+    excite = sorted(tmp_path.glob("excite-*.rrd"))[-1]
+    r = rada("calibrate", str(excite), "--out", str(fitted), timeout=300)
+    profile = tomllib.loads(fitted.read_text())
+    assert "params" in profile
+    spec, tuned = tmp_path / "spec.toml", tmp_path / "tuned.toml"
+    spec.write_text(SPEC)
+    r = rada("tune", "--spec", str(spec), "--profile", str(fitted), "--budget", "8",
+             "--out", str(tuned), timeout=300)
+    assert "profile" in tuned.read_text()
+    r = scripted_against_emulator(["--scenario", "step-x", "--weights", tuned, "--record",
+                                   tmp_path / "step-{try}.rrd"], robot, timeout=300)
+    assert r.returncode == 0, _tail(r)
+    assert "the Monte Carlo gate passed" in r.stdout and "in force on the robot" in r.stdout
+    assert "scripted run step-x done" in r.stdout
+    step = sorted(tmp_path.glob("step-*.rrd"))[-1]
     rows = read_designs([str(step)])
     assert [x.where for x in rows][:2] == ["robot", "shadow"] and rows[0].label == "built-in"
     assert any(x.where == "robot" and x.label == "tuned.toml" for x in rows)
@@ -63,3 +60,8 @@ def test_tune_fly_compare_on_a_robot_never_seen(tmp_path):
     assert "step metrics of the robot per design" in r.stdout
     assert "(built-in)" in r.stdout and "no step test" in r.stdout
     assert "(tuned.toml), " in r.stdout and ": step test on x" in r.stdout
+
+
+def _tail(r) -> str:
+    """A run's exit code and the ends of its output, where a scripted run says why it ended."""
+    return f"exit {r.returncode}\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
