@@ -97,10 +97,18 @@ def test_a_file_cut_at_any_byte_reads_to_the_cut(whole, tmp_path, fraction):
     read = [round(r[1] / DT) + 1 for r in (_time_range(c) for c in read_file(str(f))[0]
                                            if c.entity_path.startswith("/real/")) if r]
     assert n >= max([e for e in ends if e < max(read)], default=0), (n, max(read))
-    read_to = float(re.search(r"read to sim_time ([0-9.]+) s", log.notes[0]).group(1))
-    # every signal up to there (the last batch may have been written in part: the series it
-    # cut short end the rows)
-    assert read_to == pytest.approx((n - 1) * DT, abs=1e-9)
+    said = re.search(r"read to sim_time ([0-9.]+) s(?: \(some series to ([0-9.]+) s\))?",
+                     log.notes[0])
+    read_to = float(said.group(1))
+    some_to = float(said.group(2) or read_to)
+    # every series up to read_to, and the rows (the signals load_log reads) up to there or
+    # beyond, never past the longest series: the batches' chunks are written in an order that
+    # varies with the machine's load, so the series the cut leaves shortest may be one the rows
+    # do not read (a CI run's: every series to 6.02 s, the rows to 12.07 s); without such a
+    # series, the rows end where every series does
+    assert read_to - 1e-9 <= (n - 1) * DT <= some_to + 1e-9, (read_to, (n - 1) * DT, some_to)
+    if said.group(2) is None:
+        assert read_to == pytest.approx((n - 1) * DT, abs=1e-9)
     # --what all: the same rows, none after the first series ends (no value held stale)
     r = rada("export", str(f), "--out", str(tmp_path / "all.csv"), "--what", "all")
     assert "damaged recording: cut.rrd: cut at byte" in r.stderr
