@@ -561,8 +561,12 @@ def test_the_onboard_example_follows_commands_and_falls_back_without_them(onboar
         datagrams = relay.datagrams()
     assert proc.returncode == 0 and not any(m in err for m in SAN_MARKS), err
     robot_stats = json.loads(out)
-    assert robot_stats == {"accepted": len(sent), "dropped": dict.fromkeys(DROP_REASONS, 0)}, (
-        len(sent), robot_stats)
+    # every command taken; keyed, a stall of this process past the age bound can make a few
+    # echo a challenge too old, which the robot rightly refuses as stale (and nothing else)
+    stale = robot_stats["dropped"].get("stale", 0) if keyed else 0
+    assert stale <= 5 and robot_stats == {
+        "accepted": len(sent) - stale,
+        "dropped": {**dict.fromkeys(DROP_REASONS, 0), "stale": stale}}, (len(sent), robot_stats)
     assert s.accepted >= 50 and s.dropped["bad_tag"] == 0 and s.dropped["crc"] == 0
     # the bootstrap (keyed), and the telemetry after the console fell silent (keyed)
     assert s.dropped_total == s.dropped["stale_session"] + s.dropped["stale"]

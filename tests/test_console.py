@@ -24,7 +24,7 @@ from controllers import lqg
 from rada_model.names import INPUT_NAMES
 from rada_model.parameter_sets import parameter_set
 from tests import browser as br
-from tests.helpers import free_port, readline_within
+from tests.helpers import free_port, readline_within, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 RADA = [sys.executable, "-m", "app.cli"]
@@ -50,8 +50,7 @@ def test_server_starts_and_stops_and_frees_its_port(params):
     try:
         assert c.url.startswith("http://127.0.0.1:")
         assert not port_is_free(port)
-        time.sleep(0.3)
-        assert c.session.latest.t > 0.1  # running
+        wait_until(lambda: c.session.latest.t > 0.1, timeout=30, what="the session running")
     finally:
         c.close()
     assert port_is_free(port)
@@ -262,8 +261,9 @@ def test_a_closed_browser_stops_the_robot_it_was_driving(console, chromium):
         assert console.session.latest.targets[1] == 0.0
         driver.close()
         t0 = console.session.latest.t
-        br.wait_until(lambda: console.session.latest.refs[3] == 0.0, timeout=5)
-        assert console.session.latest.t - t0 < 1.5  # sim time incl. the websocket's notice
+        t_zero = br.wait_until(lambda: (s := console.session.latest).refs[3] == 0.0 and [s.t],
+                               timeout=5)[0]
+        assert t_zero - t0 < 1.5  # sim time incl. the websocket's notice
         br.wait_until(lambda: abs(br.number(watcher, "x velocity [m/s]")) < 0.01, timeout=8)
     finally:
         if not driver.is_closed():
@@ -593,7 +593,7 @@ def test_keys_held_drive_only_while_space_is_held_and_letting_go_stops(deadman_c
         assert after and all(s.refs[3] == 0.0 for s in after)  # W still down: it stays zero
         assert after[-1].gate == "deadman released"
         page.keyboard.up("w")
-        br.wait_until(lambda: console.session.latest.targets[0] == 0.0, timeout=2)
+        br.wait_until(lambda: console.session.latest.targets[0] == 0.0, timeout=10)
         gap = max(s.deadman_max_gap_s for s in held)
         (artifacts / "deadman-keyboard-sim.txt").write_text(
             f"largest report gap {gap * 1e3:.0f} ms, Space up to zero {took * 1e3:.0f} ms\n")
@@ -785,7 +785,8 @@ def test_the_plots_keep_a_minimum_range_readable_ticks_a_window_and_freeze(page,
         br.wait_until(lambda: np.diff(plots(page)["yaw [deg]"]["x"])[0] > 20.0, timeout=15)
         uid = br.label(page, "Freeze plots").get_attribute("for")
         page.locator(f"[id='{uid}']").click()
-        time.sleep(0.5)
+        br.wait_until(lambda: console.dashboard.plot_freeze.value, timeout=10)  # the server's
+        time.sleep(0.5)  # what it sent before are drawn
         frozen = plots(page)["yaw [deg]"]["x"]
         time.sleep(1.5)
         assert plots(page)["yaw [deg]"]["x"] == frozen

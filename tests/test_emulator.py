@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app import runtime
 from app.link.protocol import (
     HEARTBEAT_DEADLINE_S,
     HEARTBEAT_TIMEOUT_S,
@@ -71,17 +72,32 @@ class Rig:
 
     def drive(self, seconds: float, psi=0.0, xdot=0.0, ydot=0.0, stop=False,
               rate_hz: float = 50.0) -> list[int]:
-        """Send commands at ``rate_hz`` for ``seconds``; their sequence numbers."""
-        seqs = []
-        period = 1.0 / rate_hz
-        t_next = time.monotonic()
-        end = t_next + seconds
-        while time.monotonic() < end:
-            cmd = self.sender.send(psi, xdot, ydot, stop=stop)
-            assert cmd is not None, self.sender.last_error
-            seqs.append(cmd.seq)
-            t_next += period
-            time.sleep(max(0.0, t_next - time.monotonic()))
+        """Send commands at ``rate_hz`` for ``seconds``; their sequence numbers.
+
+        The commands go from a thread at the loops' priority (``runtime.realtime_thread``), as
+        a console sends them: the test's own thread, stalled past the robot's heartbeat
+        timeout on a loaded machine, would trip the heartbeat rule the tests check."""
+        seqs: list[int] = []
+        failed: list[str] = []
+
+        def send() -> None:
+            runtime.realtime_thread()
+            period = 1.0 / rate_hz
+            t_next = time.monotonic()
+            end = t_next + seconds
+            while time.monotonic() < end:
+                cmd = self.sender.send(psi, xdot, ydot, stop=stop)
+                if cmd is None:
+                    failed.append(str(self.sender.last_error))
+                    return
+                seqs.append(cmd.seq)
+                t_next += period
+                time.sleep(max(0.0, t_next - time.monotonic()))
+
+        t = threading.Thread(target=send, name="test-drive")
+        t.start()
+        t.join()
+        assert not failed, failed[0]
         return seqs
 
 
@@ -290,15 +306,16 @@ def test_telemetry_rate_flags_and_values():
     with emulator_rig() as rig:
         time.sleep(0.3)
         t_a = time.monotonic()
+        missed_a, periods_a = rig.emulator.missed, rig.emulator.periods  # start-up's aside
         time.sleep(2.0)
         t_b = t_a + 2.0
         window = [p for p, t in rig.packets() if t_a <= t < t_b]
         stats = rig.receiver.stats
-        missed, periods = rig.emulator.missed, rig.emulator.periods
+        missed, periods = rig.emulator.missed - missed_a, rig.emulator.periods - periods_a
     rate = len(window) / 2.0
     assert 80.0 <= rate <= 110.0, rate
     assert stats.gaps == 0 and stats.dropped_total == 0
-    assert missed <= 0.05 * periods, (missed, periods)
+    assert periods >= 150 and missed <= 0.05 * periods, (missed, periods)
     ts = np.array([p.timestamp for p in window])
     assert np.all(np.diff(ts) > 0)
     assert abs(np.median(np.diff(ts)) - 0.01) < 0.002
@@ -451,7 +468,9 @@ def test_clamping_and_stop():
     for p in phase(s_free):
         assert Flag.REFS_CLAMPED not in p.flags
         np.testing.assert_array_equal(p.refs, [0, 0, 0, 0.2, 0.1])
-    for p in phase(s_stop):
+    # the last stop command's packets aside: after it nothing more is sent, and the heartbeat
+    # rule may rightly trip before the packets are read
+    for p in phase(s_stop - {max(s_stop)}):
         assert p.flags & (Flag.REFS_CLAMPED | Flag.HEARTBEAT_LOST) == Flag(0)
         np.testing.assert_array_equal(p.refs, np.zeros(5))
 

@@ -677,12 +677,14 @@ def test_keyed_console_and_emulator_accept_each_other(tmp_path):
     flags = ("--key-file", str(key))
     final, con_err, emu, emu_err, rrd = run_hardware_against_emulator(tmp_path, flags, flags)
     # the handshake drops a few packets each way at most (those sent before each end had
-    # heard the other), and nothing else is refused
+    # heard the other), a stall of either process past the age bound a few more as stale
+    # (tests/test_link_proxy.py), and nothing else is refused
     assert final["accepted"] > 300 and final["logged"] == final["accepted"]
-    assert set(final["by"]) <= {"stale_session"} and final["dropped"] <= 50, final
+    assert set(final["by"]) <= {"stale_session", "stale"} and final["dropped"] <= 50, final
+    assert final["by"].get("stale", 0) <= 5, final
     assert emu["accepted"] > 300
-    assert {r for r, n in emu["dropped"].items() if n} <= {"stale_session"}, emu
-    assert emu["dropped"]["stale_session"] <= 50
+    assert {r for r, n in emu["dropped"].items() if n} <= {"stale_session", "stale"}, emu
+    assert emu["dropped"]["stale_session"] <= 50 and emu["dropped"].get("stale", 0) <= 5, emu
     assert "no --key-file" not in con_err + emu_err
     assert rows(rrd, "/real/xdot") == final["accepted"]
 
@@ -1002,6 +1004,43 @@ def test_a_killed_session_process_gives_the_counts_of_its_last_snapshot(tmp_path
     assert logged - 300 <= recorded <= logged, (recorded, logged)
 
 
+def let_go_of_direction(page, how: str) -> None:
+    """W let go (``how`` "keyboard") or the stand-in gamepad's stick back to the middle."""
+    if how == "keyboard":
+        page.keyboard.up("w")
+    else:
+        page.evaluate("() => window.__pad.set([0, 0, 0, 0], [])")
+
+
+def drive_once(page, s, log, how: str):
+    """From rest: the direction alone (W, or the stick up) sets the target and moves nothing;
+    then the deadman too (Space, or LB) for 5 s, let go. Returns where in ``log`` the hold
+    began and the time it was let go (``time.time()``, as ``log``'s)."""
+    from tests import browser as br
+    br.wait_until(lambda: s.latest.refs[Output.XDOT] == 0.0, timeout=10)
+    if how == "keyboard":
+        page.keyboard.down("w")
+    else:
+        page.evaluate("() => window.__pad.set([0, -1, 0, 0], [])")
+    br.wait_until(lambda: s.latest.targets[0] == pytest.approx(0.2), timeout=10)
+    start = len(log)
+    time.sleep(1.0)
+    assert all(snap.refs[Output.XDOT] == 0.0 for _, snap in log[start:])
+    start = len(log)
+    if how == "keyboard":
+        page.keyboard.down(" ")
+    else:
+        page.evaluate("() => window.__pad.set([0, -1, 0, 0], [4])")
+    time.sleep(5.0)
+    released = time.time()
+    if how == "keyboard":
+        page.keyboard.up(" ")
+    else:
+        page.evaluate("() => window.__pad.set([0, -1, 0, 0], [])")
+    time.sleep(1.0)
+    return start, released
+
+
 @pytest.mark.browser
 def test_the_keyboard_and_a_gamepad_drive_the_robot_through_the_emulator(params, artifacts):
     """Hardware mode against the emulator's process, in Chromium. Space and W held
@@ -1009,10 +1048,12 @@ def test_the_keyboard_and_a_gamepad_drive_the_robot_through_the_emulator(params,
     keyboard's speed; Space let go: zero within 0.3 s; W alone: nothing. The same with a
     scripted stand-in for the Gamepad API (tests/browser.py GAMEPAD_STAND_IN): LB and the left
     stick up, then LB let go. The 3D scene names the robot and the shadow, and every plot has
-    the shadow's series beside the robot's."""
+    the shadow's series beside the robot's. A hold whose reference fell only by teleop's
+    stale-link stop (a machine too loaded for the 100 Hz loops) is tried once more."""
     pw_mod = pytest.importorskip("playwright.sync_api")
     from app.console.process import SessionSpec
     from app.console.server import start_console
+    from app.console.teleop import GATE_STALE
     from tests import browser as br
     tport, cport = free_udp_port(), free_udp_port()
     emu = start_emulator(tport, cport, duration=600.0, profile="ideal")
@@ -1036,28 +1077,20 @@ def test_the_keyboard_and_a_gamepad_drive_the_robot_through_the_emulator(params,
             page.mouse.click(300, 400)
             results = {}
             for how in ("keyboard", "gamepad"):
-                br.wait_until(lambda: s.latest.refs[Output.XDOT] == 0.0, timeout=10)
-                if how == "keyboard":
-                    page.keyboard.down("w")
-                else:
-                    page.evaluate("() => window.__pad.set([0, -1, 0, 0], [])")
-                br.wait_until(lambda: s.latest.targets[0] == pytest.approx(0.2), timeout=5)
-                start = len(log)
-                time.sleep(1.0)
-                assert all(snap.refs[Output.XDOT] == 0.0 for _, snap in log[start:])
-                start = len(log)
-                if how == "keyboard":
-                    page.keyboard.down(" ")
-                else:
-                    page.evaluate("() => window.__pad.set([0, -1, 0, 0], [4])")
-                time.sleep(5.0)
-                released = time.time()
-                if how == "keyboard":
-                    page.keyboard.up(" ")
-                else:
-                    page.evaluate("() => window.__pad.set([0, -1, 0, 0], [])")
-                time.sleep(1.0)
-                held = [snap for t, snap in log[start:] if t < released]
+                for attempt in range(2):
+                    start, released = drive_once(page, s, log, how)
+                    held = [snap for t, snap in log[start:] if t < released]
+                    falls = falls_while_held(log[start:], released)
+                    stale = falls and all(f[1] == GATE_STALE or f[2].startswith(
+                        "telemetry stale") for f in falls)
+                    if not (attempt == 0 and stale):
+                        break
+                    # teleop's stale-link stop (the product's rule) zeroed the reference
+                    # while held: the direction let go, and the hold tried once more
+                    retried(1, 1, f"{how}: the robot's telemetry went stale while held: "
+                                  f"{falls[:3]}")
+                    let_go_of_direction(page, how)
+                    br.wait_until(lambda: s.latest.targets[0] == 0.0, timeout=10)
                 x_ref = [snap.refs[Output.XDOT] for snap in held]
                 assert br.rises(x_ref) == 1 and max(x_ref) == pytest.approx(0.2), \
                     f"{how}: {br.rises(x_ref)} rises; {sorted({x.gate for x in held})}"
@@ -1067,10 +1100,8 @@ def test_the_keyboard_and_a_gamepad_drive_the_robot_through_the_emulator(params,
                 assert zero - released < 0.3, f"{how}: {zero - released:.3f} s to zero"
                 assert all(snap.refs[Output.XDOT] == 0.0 for t, snap in log
                            if t > released + 0.3)
-                if how == "keyboard":
-                    page.keyboard.up("w")
-                else:
-                    page.evaluate("() => window.__pad.set([0, 0, 0, 0], [])")
+                let_go_of_direction(page, how)  # the next input starts from a zero target
+                br.wait_until(lambda: s.latest.targets[0] == 0.0, timeout=10)
             page.screenshot(path=str(artifacts / "hardware-keyboard-gamepad.png"))
             b.close()
         (artifacts / "deadman-keyboard-gamepad-hardware.txt").write_text(

@@ -256,10 +256,15 @@ def test_receiver_goes_stale_100_ms_after_the_sender_stops(udp):
             got.arrived.clear()
             udp.sendto(wire(make_telemetry(k)), ("127.0.0.1", rx.port))
             assert got.arrived.wait(2.0)
-            time.sleep(0.02)
+            if k < 4:
+                time.sleep(0.02)
         s = rx.stats
+        t_read = time.monotonic()
         t_last = got.packets[-1][1]
-        assert not s.stale and s.age_s < 0.1 and s.rate_hz == 5.0
+        assert s.rate_hz == 5.0 and s.stale == (s.age_s > 0.1)
+        assert 0.0 <= s.age_s <= t_read - t_last + 0.005  # the age since the last packet
+        if t_read - t_last < 0.1:  # read before the threshold (a stall of this thread aside)
+            assert not s.stale
         assert wait_until(lambda: rx.stats.stale, timeout=2.0, interval=0.001)
         became = time.monotonic() - t_last
         assert 0.1 <= became < 0.35

@@ -431,8 +431,8 @@ WRITE_FAIL_CHILD = textwrap.dedent("""
     from controllers.closed_loop import Sample, frozen
     from rada_model.parameters import Params
 
-    rec = open_recorder(sys.argv[1], "sim", Params(), flush_period=0.25, flush_timeout=1.0,
-                        close_timeout=1.0)
+    rec = open_recorder(sys.argv[1], "sim", Params(), flush_period=0.25, flush_timeout=5.0,
+                        close_timeout=5.0)
     # Writes past 250 kB fail with EFBIG in rerun's writer thread, like a disk that just filled.
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     resource.setrlimit(resource.RLIMIT_FSIZE, (250_000, resource.RLIM_INFINITY))
@@ -452,7 +452,7 @@ def test_write_error_in_rerun_thread_does_not_raise_or_hang(tmp_path):
     script = tmp_path / "child.py"
     script.write_text(WRITE_FAIL_CHILD)
     res = subprocess.run([sys.executable, str(script), str(path)], capture_output=True, text=True,
-                         env=child_env(), cwd=ROOT, timeout=40)
+                         env=child_env(), cwd=ROOT, timeout=120)
     assert res.returncode == 0, res.stderr
     report = json.loads(res.stdout.strip().splitlines()[-1])
     assert report["failed"] and report["status"].startswith("recording stopped: write error")

@@ -22,6 +22,7 @@ from controllers.montecarlo import SweepSpec, measure, simulate_robots
 from controllers.uncertainty import Uncertainty
 from controllers.weights import WEIGHT_KEYS, preset_data
 from rada_model.simulator import BATCH_CONFIG
+from tests.helpers import wait_until
 
 
 def rows_of(params, n, controller="lqg", data=None):
@@ -295,8 +296,8 @@ def test_the_console_runs_a_monte_carlo_after_a_slider_change(params):
             time.sleep(0.05)
         assert panel.mc["total"] == rb.MC_ROBOTS == panel.mc["done"]
         assert panel.mc["values"] != first["values"]  # the new design flew the same robots
-        time.sleep(0.5)  # the GUI's 10 Hz update
-        assert f"{rb.MC_ROBOTS} robots in" in panel.handles["summary"].content
+        wait_until(lambda: f"{rb.MC_ROBOTS} robots in" in panel.handles["summary"].content,
+                   timeout=10, what="the summary (the GUI's 10 Hz update)")
         print(f"Monte Carlo of {rb.MC_ROBOTS} robots: {panel.mc_latency_s:.2f} s after the "
               f"change (first chunk {panel.mc_first_s:.2f} s)")
     finally:

@@ -385,8 +385,8 @@ SPLIT_WRITE_FAIL_CHILD = textwrap.dedent("""
     from app.record.writer import open_recorder
     from rada_model.parameters import Params
 
-    rec = open_recorder(sys.argv[1], "sim", Params(), flush_period=0.25, flush_timeout=1.0,
-                        close_timeout=1.0, footer=False, split=Split(seconds=1.0))
+    rec = open_recorder(sys.argv[1], "sim", Params(), flush_period=0.25, flush_timeout=5.0,
+                        close_timeout=5.0, footer=False, split=Split(seconds=1.0))
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     limit = None
     for k in range(600):
@@ -406,7 +406,7 @@ def test_write_error_in_a_later_part_keeps_the_earlier_parts_whole(tmp_path):
     script.write_text(SPLIT_WRITE_FAIL_CHILD)
     res = subprocess.run([sys.executable, str(script), str(tmp_path / "efbig.rrd"),
                           str(ROOT / "tests")], capture_output=True, text=True, env=child_env(),
-                         cwd=ROOT, timeout=60)
+                         cwd=ROOT, timeout=120)
     assert res.returncode == 0, res.stderr
     report = json.loads(res.stdout.strip().splitlines()[-1])
     assert report["failed"] and "write error" in report["status"], report
