@@ -573,8 +573,8 @@ INTERRUPTED = """
 import sys, time
 from app import runtime
 runtime.bound_interrupts(grace=float(sys.argv[1]))
-print("ready", flush=True)
-try:
+try:  # the signal can come while "ready" is still being printed
+    print("ready", flush=True)
     while True:
         time.sleep(0.02)
 except KeyboardInterrupt:
