@@ -356,27 +356,27 @@ def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, n
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF, yaw_mixing, u_nom, offset, BAT, dt, nsub,
-                       method, NOISE, RNG0, DELAY, SPAN, fall_limit, out_y, out_u, done, status,
-                       LOST, LH, hold):
+def _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF, RIDX, yaw_mixing, u_nom, offset, BAT, dt,
+                       nsub, method, NOISE, RNG0, DELAY, SPAN, fall_limit, out_y, out_u, done,
+                       status, LOST, LH, hold):
     """Rollout ``r`` runs plant ``PK[r]`` from ``S0[r]`` with batteries ``BAT[r]``, camera
     noise ``NOISE[r]`` drawn from the stream state ``RNG0[r]``, camera delay ``DELAY[r]`` and
     velocity span ``SPAN[r]``.
-    ``MT``, ``REFS`` and ``UFF`` hold one controller, reference and feedforward sequence for
-    all rollouts (first axis 1) or one per rollout. ``S0`` and ``XC0`` come back holding the
-    final plant and controller states. Releases the GIL (a caller's thread can compute metrics
-    of the previous batch meanwhile). ``LOST`` (N, periods or 0): each rollout's lost camera
-    packets (``_closed_loop``)."""
+    ``MT`` holds one controller for all rollouts (first axis 1) or one per rollout; rollout
+    ``r`` flies the reference and feedforward sequence ``REFS[RIDX[r]]``, ``UFF[RIDX[r]]`` (a
+    few sequences shared by many rollouts: the axes of a step test). ``S0`` and ``XC0`` come
+    back holding the final plant and controller states. Releases the GIL (a caller's thread can
+    compute metrics of the previous batch meanwhile). ``LOST`` (N, periods or 0): each rollout's
+    lost camera packets (``_closed_loop``)."""
     n = S0.shape[0]
     dummy = np.zeros((0, S0.shape[1]))
     per_ctrl = MT.shape[0] > 1
-    per_ref = REFS.shape[0] > 1
     for r in prange(n):
         xc = XC0[r].copy()
         s = S0[r].copy()
         mt = MT[r] if per_ctrl else MT[0]
-        refs = REFS[r] if per_ref else REFS[0]
-        uff = UFF[r] if per_ref else UFF[0]
+        refs = REFS[RIDX[r]]
+        uff = UFF[RIDX[r]]
         k, code = _closed_loop(s, PK[r], mt, xc, refs, uff, yaw_mixing, u_nom, offset, BAT[r],
                                dt, nsub, method, NOISE[r], RNG0[r], DELAY[r], SPAN[r],
                                fall_limit, out_y[r], out_u[r], dummy, LOST[r], LH, hold)
@@ -519,16 +519,28 @@ def _batch_controllers(controller, N: int) -> tuple[LinearController, np.ndarray
     return lc, lc.stacked_T()[None]
 
 
-def _batch_refs(lc: LinearController, refs, N: int) -> tuple[np.ndarray, np.ndarray]:
-    """(1 or N, periods, 5) references and their feedforward."""
+def _batch_refs(lc: LinearController, refs, N: int, ref_index=None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(M, periods, 5) references, their feedforward, and the (N,) index of each rollout's:
+    one sequence for all (M = 1), one per rollout (M = N), or M sequences and ``ref_index``."""
     arr = np.asarray(refs, dtype=float)
     if arr.ndim == 3:
-        if arr.shape[0] != N:
+        if ref_index is None and arr.shape[0] != N:
             raise ValueError(f"got references for {arr.shape[0]} rollouts, not {N}")
         R = np.ascontiguousarray(np.stack([_check_refs(a) for a in arr]))
     else:
         R = _check_refs(arr)[None]
-    return R, np.ascontiguousarray(np.stack([lc.feedforward_of(a) for a in R]))
+    if ref_index is not None:
+        idx = np.asarray(ref_index)
+        idx = idx.astype(np.int64) if idx.size == 0 else idx
+        if (idx.shape != (N,) or not np.issubdtype(idx.dtype, np.integer)
+                or not np.all((idx >= 0) & (idx < R.shape[0]))):
+            raise ValueError(f"ref_index must hold {N} indices into the {R.shape[0]} reference "
+                             "sequences")
+        idx = idx.astype(np.int64)
+    else:
+        idx = np.arange(N, dtype=np.int64) if R.shape[0] > 1 else np.zeros(N, dtype=np.int64)
+    return R, np.ascontiguousarray(np.stack([lc.feedforward_of(a) for a in R])), idx
 
 
 def _batch_seeds(seed, streams, N: int) -> tuple[list, list]:
@@ -563,8 +575,8 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
                   states0: np.ndarray | None = None, n: int | None = None,
                   config: SimConfig = SimConfig(),
                   camera: CameraConfig | list[CameraConfig] = CameraConfig(), seed=0,
-                  batteries=None, streams=None, xc0: np.ndarray | None = None
-                  ) -> BatchRollout:
+                  batteries=None, streams=None, xc0: np.ndarray | None = None,
+                  ref_index=None) -> BatchRollout:
     """N compiled closed-loop runs at once, in parallel over the machine's cores.
 
     Parameters
@@ -575,8 +587,9 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
         The same controller (designed on the nominal model) flies every plant, or one per
         rollout (a tuning generation); a list must share the state dimension, the mixing and
         the feedforward.
-    refs : ndarray, shape (periods, 5) or (N, periods, 5)
-        The references of every rollout, or of each (both axes of a step test in one batch).
+    refs : ndarray, shape (periods, 5), (N, periods, 5) or (M, periods, 5)
+        The references of every rollout, or of each (both axes of a step test in one batch),
+        or M sequences that ``ref_index`` gives the rollouts.
     states0 : ndarray, shape (N, 18), optional
         Initial states (default each plant upright at rest).
     n : int, optional
@@ -596,6 +609,10 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
     xc0 : ndarray, shape (N, controller states), optional
         Initial controller states (default 0): with ``states0`` and a previous batch's
         ``final_states`` and ``final_xc``, a run continues where that one ended.
+    ref_index : sequence of int, optional
+        Rollout ``r`` flies ``refs[ref_index[r]]``: a few sequences for many rollouts (a sweep's
+        axes) are checked and given their feedforward once, and not copied per rollout; the
+        results are those of the same references given one per rollout, to the bit.
     """
     plist = [params] * (n or 1) if isinstance(params, Params) else list(params)
     if n is not None and len(plist) != n:
@@ -606,7 +623,8 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
             plist = plist * states0.shape[0]
     N = len(plist)
     if isinstance(params, Params) and n is None:
-        for many in (controller, refs):  # one plant, N controllers or references: N rollouts
+        for many in (controller, refs if ref_index is None else list(ref_index)):
+            # one plant, N controllers or references (or reference indices): N rollouts
             size = (len(many) if isinstance(many, (list, tuple))
                     else many.shape[0] if np.ndim(many) == 3 else 1)
             if size > 1:
@@ -614,7 +632,7 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
                 break
     lc, MT = _batch_controllers(controller, N)
     config = config.validate()
-    REFS, UFF = _batch_refs(lc, refs, N)
+    REFS, UFF, RIDX = _batch_refs(lc, refs, N, ref_index)
     n_steps = REFS.shape[1]
     PK = np.stack([dyn.pack(p.validate()) for p in plist])
     S0 = (np.stack([dyn.equilibrium_state(p, pk=pk) for p, pk in zip(plist, PK, strict=False)])
@@ -636,7 +654,7 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
         if xc0.shape != XC0.shape or not np.all(np.isfinite(xc0)):
             raise ValueError(f"initial controller states must be a finite {XC0.shape} array")
         XC0[:] = xc0
-    _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF,
+    _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF, RIDX,
                        lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset, bat,
                        config.dt, config.substeps, dyn.method_code(config.integrator), noise,
                        rng0, delay, span, config.fall_limit, out_y, out_u, done, status, lost,

@@ -157,15 +157,15 @@ def simulate_robots(spec: SweepSpec, robots: list[Robot], controller, indices=No
     """:func:`simulate` for robots given (a replay, the console's own draws)."""
     scripts = [StepScript(a, spec.config.dt) for a in spec.axes]
     refs = [s.references() for s in scripts]
-    plants, cams, seeds, R = [], [], [], []
+    plants, cams, seeds, which = [], [], [], []
     for rb in robots:
-        for r in refs:
+        for j in range(len(refs)):
             plants.append(rb.params)
             cams.append(spec.camera_of(rb))
             seeds.append(rb.seed)
-            R.append(r)
-    batch = rollout_batch(plants, controller, np.stack(R), config=spec.config, camera=cams,
-                          seed=seeds, streams=[0] * len(plants))
+            which.append(j)
+    batch = rollout_batch(plants, controller, np.stack(refs), config=spec.config, camera=cams,
+                          seed=seeds, streams=[0] * len(plants), ref_index=which)
     return SimChunk(list(indices if indices is not None else [rb.index for rb in robots]),
                     robots, batch)
 

@@ -253,6 +253,7 @@ class Generation:
     cams: list = field(default_factory=list)
     seeds: list = field(default_factory=list)
     refs: list = field(default_factory=list)
+    """Each rollout's reference sequence: its index into the evaluator's ``refs`` (an axis)."""
     owner: list = field(default_factory=list)
 
 
@@ -314,14 +315,15 @@ class Evaluator:
                     gen.plants.append(rb.params)
                     gen.cams.append(rb.camera)
                     gen.seeds.append(rb.seed)
-                    gen.refs.append(self.refs[j])
+                    gen.refs.append(j)
                     gen.owner.append((c, rb.index, j))
         return gen
 
     def simulate(self, gen: Generation) -> BatchRollout:
         """The generation's step tests, one compiled batch."""
-        return rollout_batch(gen.plants, gen.ctrls, np.stack(gen.refs), config=self.config,
-                             camera=gen.cams, seed=gen.seeds, streams=[0] * len(gen.ctrls))
+        return rollout_batch(gen.plants, gen.ctrls, np.stack(self.refs), config=self.config,
+                             camera=gen.cams, seed=gen.seeds, streams=[0] * len(gen.ctrls),
+                             ref_index=gen.refs)
 
     def judge(self, gen: Generation, b: BatchRollout) -> None:
         """Each designed candidate's verdict from the batch: the metrics of each axis's runs

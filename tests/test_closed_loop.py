@@ -103,6 +103,27 @@ def test_batch_rollout_r_draws_noise_stream_r(params, lqg_runtime):
     assert np.array_equal(b.y[0], rollout(params, c, refs, camera=NOISY, seed=5).y)
 
 
+def test_indexed_references_fly_as_references_given_per_rollout(params):
+    """``ref_index``: a few sequences (the two axes, one with a feedforward controller) flown
+    by many rollouts equal, to the bit, the same sequences stacked one per rollout; an index
+    out of range or of the wrong length is refused."""
+    axes = np.stack([thesis_references("x")[:300], thesis_references("y")[:300]])
+    plants = [params.replace(x_cm=0.002 * i) for i in range(4)]
+    which = [1, 0, 0, 1]
+    for ctrl in (registry.build("lqg", params), registry.build("lqg-pendulum-openloop", params)):
+        got = rollout_batch(plants, ctrl, axes, camera=NOISY, seed=[3, 4, 5, 6],
+                            ref_index=which)
+        want = rollout_batch(plants, ctrl, axes[which], camera=NOISY, seed=[3, 4, 5, 6])
+        assert np.array_equal(got.y, want.y) and np.array_equal(got.u, want.u)
+        assert np.array_equal(got.final_states, want.final_states)
+    assert not np.array_equal(got.y[0], got.y[1])  # the two axes did differ
+    one = rollout_batch(params, ctrl, axes, ref_index=which)  # one plant: a rollout per index
+    assert one.y.shape[0] == 4
+    for bad in ([0, 1, 2, 0], [0, 1, 0], [0.0, 1.0, 0.0, 1.0]):
+        with pytest.raises(ValueError, match="ref_index must hold 4 indices into the 2"):
+            rollout_batch(plants, ctrl, axes, ref_index=bad)
+
+
 def test_fixed_step_is_within_1e_4_rad_of_a_tight_reference(params, lqg_runtime):
     """RK4 at 2 x 5 ms against DOP853 at rtol 1e-10 over the 20 s step test with camera noise
     (which keeps the stiff yaw friction busy) and a yaw step."""
