@@ -59,12 +59,20 @@ GAMEPAD_STAND_IN = """
 """The gamepad stand-in a test injects before the page loads (``open_console(gamepad=True)``)."""
 
 
+KEY_UP_RECORDER = """window.__keyUpAt = {};
+window.addEventListener('keyup',
+    e => { window.__keyUpAt[e.key] = performance.timeOrigin + e.timeStamp; }, true);"""
+"""Each key's last key-up time on the page's epoch clock [ms], recorded before the console's own
+listener (which stops the event) sees it: :func:`key_up` reads it."""
+
+
 def open_console(browser, url: str, width: int = 1400, height: int = 900,
                  timeout_s: float = 30.0, gamepad: bool = False):
-    """``bench.browser.open_console``; with ``gamepad``, the scripted pad of
-    :data:`GAMEPAD_STAND_IN` plugged in before the page loads."""
+    """``bench.browser.open_console``, with :data:`KEY_UP_RECORDER` in the page before it
+    loads; with ``gamepad``, the scripted pad of :data:`GAMEPAD_STAND_IN` plugged in too."""
+    scripts = (KEY_UP_RECORDER, GAMEPAD_STAND_IN) if gamepad else (KEY_UP_RECORDER,)
     return _bench_browser.open_console(browser, url, width, height, timeout_s,
-                                       init_scripts=(GAMEPAD_STAND_IN,) if gamepad else ())
+                                       init_scripts=scripts)
 
 
 def label(page, text: str):
@@ -199,6 +207,31 @@ def hold_button(page, label: str, seconds: float) -> float:
     after = time.time()
     up = page.evaluate("() => window.__pointer_up") / 1e3 - offset
     return min(max(up, before), after)
+
+
+def key_up(page, key: str) -> float:
+    """Let go of ``key`` (a one-character key name, as ``e.key`` has it) and return the time the
+    page took the key up on this process's clock (``time.time()``), as :func:`hold_button` does
+    for the pointer: a release measured from there leaves out the way the key took to reach
+    the page, which is the test's, not the console's."""
+    offset = page_clock_offset(page)
+    before = time.time()
+    page.keyboard.up(key)
+    after = time.time()
+    up = page.evaluate("(k) => (window.__keyUpAt || {})[k] ?? null", key)
+    assert up is not None, f"the page recorded no key-up of {key!r} (open it with open_console)"
+    return min(max(up / 1e3 - offset, before), after)
+
+
+def page_call(page, js: str, arg=None) -> float:
+    """Call the page's function ``js`` with ``arg`` and return when it ran on this process's
+    clock (the page's own time, moved by its clock offset and kept within the call)."""
+    offset = page_clock_offset(page)
+    before = time.time()
+    at = page.evaluate(f"(a) => {{ ({js})(a); "
+                       "return performance.timeOrigin + performance.now(); }", arg)
+    after = time.time()
+    return min(max(at / 1e3 - offset, before), after)
 
 
 def aim_at_button(page, label: str, tries: int = 20) -> None:

@@ -381,8 +381,7 @@ def test_focus_lost_or_page_hidden_while_held_releases_at_once(deadman_console, 
         br.wait_until(lambda: console.session.latest.refs[3] > 0.15, timeout=10)
         seen = []
         console.session.add_sink(lambda s: seen.append((time.time(), s)))
-        let_go = page.evaluate(f"() => {{ {LET_GO[how]}; "
-                               "return performance.timeOrigin + performance.now(); }") / 1e3
+        let_go = br.page_call(page, f"() => {{ {LET_GO[how]}; }}")  # on this process's clock
         time.sleep(1.5)  # the pointer is still down
         page.mouse.up()
         zero = next(t for t, s in seen if t >= let_go and s.refs[3] == 0.0)
@@ -542,14 +541,6 @@ def at_rest(console) -> None:
                   and console.session.latest.targets[0] == 0.0, timeout=10)
 
 
-def let_go(page, what: str) -> float:
-    """Run ``what`` (a Playwright action that lets go) and return this process's time just
-    before it: a release measured from then is measured strictly."""
-    before = time.time()
-    what()
-    return before
-
-
 def check_one_rise_and_zero(seen, start: int, released: float, level: float, column: int = 3):
     """While held (from ``start`` to ``released``): the reference in force rose exactly once to
     ``level`` and never fell back; after the release it is zero within 0.3 s."""
@@ -585,7 +576,7 @@ def test_keys_held_drive_only_while_space_is_held_and_letting_go_stops(deadman_c
         start = len(seen)
         page.keyboard.down(" ")
         time.sleep(6.0)
-        released = let_go(page, lambda: page.keyboard.up(" "))
+        released = br.key_up(page, " ")
         time.sleep(1.0)
         held, took = check_one_rise_and_zero(seen, start, released, 0.2)
         assert np.mean([s.main.y[3] for s in held[-100:]]) == pytest.approx(0.2, abs=0.02)
@@ -655,11 +646,9 @@ def test_keys_repeat_two_at_once_a_release_without_focus_and_the_camera(page, co
 
 
 def pad(page, axes, pressed=()) -> float:
-    """Set the stand-in pad's axes and the buttons pressed; returns this process's time just
-    before."""
-    before = time.time()
-    page.evaluate("([a, b]) => window.__pad.set(a, b)", [list(axes), list(pressed)])
-    return before
+    """Set the stand-in pad's axes and the buttons pressed; returns when the page did, on this
+    process's clock (``tests.browser.page_call``)."""
+    return br.page_call(page, "([a, b]) => window.__pad.set(a, b)", [list(axes), list(pressed)])
 
 
 @pytest.mark.browser
@@ -694,7 +683,7 @@ def test_a_gamepad_drives_while_its_enable_button_is_held(deadman_console, chrom
         start = len(seen)
         pad(page, (0.0, -1.0, 0.0, 0.0), [enable])
         time.sleep(3.0)
-        unplugged = let_go(page, lambda: page.evaluate("() => window.__pad.unplug()"))
+        unplugged = br.page_call(page, "() => window.__pad.unplug()")
         time.sleep(1.0)
         check_one_rise_and_zero(seen, start, unplugged, 0.2)
         page.screenshot(path=str(artifacts / "console-gamepad.png"))

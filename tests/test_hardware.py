@@ -1032,11 +1032,10 @@ def drive_once(page, s, log, how: str):
     else:
         page.evaluate("() => window.__pad.set([0, -1, 0, 0], [4])")
     time.sleep(5.0)
-    released = time.time()
-    if how == "keyboard":
-        page.keyboard.up(" ")
+    if how == "keyboard":  # the page's own time of the release (tests/browser.py)
+        released = br.key_up(page, " ")
     else:
-        page.evaluate("() => window.__pad.set([0, -1, 0, 0], [])")
+        released = br.page_call(page, "() => window.__pad.set([0, -1, 0, 0], [])")
     time.sleep(1.0)
     return start, released
 
