@@ -532,9 +532,8 @@ def _batch_refs(lc: LinearController, refs, N: int, ref_index=None
         R = _check_refs(arr)[None]
     if ref_index is not None:
         idx = np.asarray(ref_index)
-        idx = idx.astype(np.int64) if idx.size == 0 else idx
-        if (idx.shape != (N,) or not np.issubdtype(idx.dtype, np.integer)
-                or not np.all((idx >= 0) & (idx < R.shape[0]))):
+        if idx.shape != (N,) or idx.size and not (np.issubdtype(idx.dtype, np.integer)
+                                                  and np.all((idx >= 0) & (idx < R.shape[0]))):
             raise ValueError(f"ref_index must hold {N} indices into the {R.shape[0]} reference "
                              "sequences")
         idx = idx.astype(np.int64)

@@ -190,48 +190,49 @@ def page_clock_offset(page, tries: int = 7) -> float:
     return best[1]
 
 
+def on_this_clock(page, act, page_time) -> float:
+    """Run ``act()`` (a Playwright action) and return the page's time of it, ``page_time()``
+    (its epoch clock [ms], read afterwards), on this process's clock (``time.time()``): moved by
+    the page's clock offset and kept within the call (a page clock a little off cannot put it
+    before the action began, or after it returned)."""
+    offset = page_clock_offset(page)
+    before = time.time()
+    act()
+    after = time.time()
+    at = page_time()
+    assert at is not None, "the page recorded no time for the action"
+    return min(max(at / 1e3 - offset, before), after)
+
+
 def hold_button(page, label: str, seconds: float) -> float:
     """Press the button ``label`` with a real pointer for ``seconds`` and let go; returns the
-    time the page took the pointer up on this process's clock (``time.time()``): the event's own
-    timestamp, moved by the page's clock offset, and kept within the call that let go (a page
-    clock a little off cannot put the release before the pointer went up, or after)."""
+    time the page took the pointer up (the event's own timestamp) on this process's clock
+    (:func:`on_this_clock`)."""
     page.evaluate("""() => window.addEventListener('pointerup',
         e => { window.__pointer_up = performance.timeOrigin + e.timeStamp; }, true)""")
     no_raised_priority()
     aim_at_button(page, label)
     page.mouse.down()
     time.sleep(seconds)
-    offset = page_clock_offset(page)
-    before = time.time()
-    page.mouse.up()
-    after = time.time()
-    up = page.evaluate("() => window.__pointer_up") / 1e3 - offset
-    return min(max(up, before), after)
+    return on_this_clock(page, page.mouse.up, lambda: page.evaluate("() => window.__pointer_up"))
 
 
 def key_up(page, key: str) -> float:
     """Let go of ``key`` (a one-character key name, as ``e.key`` has it) and return the time the
-    page took the key up on this process's clock (``time.time()``), as :func:`hold_button` does
-    for the pointer: a release measured from there leaves out the way the key took to reach
-    the page, which is the test's, not the console's."""
-    offset = page_clock_offset(page)
-    before = time.time()
-    page.keyboard.up(key)
-    after = time.time()
-    up = page.evaluate("(k) => (window.__keyUpAt || {})[k] ?? null", key)
-    assert up is not None, f"the page recorded no key-up of {key!r} (open it with open_console)"
-    return min(max(up / 1e3 - offset, before), after)
+    page took the key up (:data:`KEY_UP_RECORDER`, so ``page`` is one of :func:`open_console`'s)
+    on this process's clock: a release measured from there leaves out the way the key took to
+    reach the page, which is the test's, not the console's."""
+    return on_this_clock(page, lambda: page.keyboard.up(key), lambda: page.evaluate(
+        "(k) => (window.__keyUpAt || {})[k] ?? null", key))
 
 
 def page_call(page, js: str, arg=None) -> float:
     """Call the page's function ``js`` with ``arg`` and return when it ran on this process's
-    clock (the page's own time, moved by its clock offset and kept within the call)."""
-    offset = page_clock_offset(page)
-    before = time.time()
-    at = page.evaluate(f"(a) => {{ ({js})(a); "
-                       "return performance.timeOrigin + performance.now(); }", arg)
-    after = time.time()
-    return min(max(at / 1e3 - offset, before), after)
+    clock (:func:`on_this_clock`)."""
+    ran = []
+    return on_this_clock(page, lambda: ran.append(page.evaluate(
+        f"(a) => {{ ({js})(a); return performance.timeOrigin + performance.now(); }}", arg)),
+        lambda: ran[0])
 
 
 def aim_at_button(page, label: str, tries: int = 20) -> None:

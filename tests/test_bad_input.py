@@ -569,6 +569,30 @@ def test_every_long_command_ends_soon_on_a_signal(tmp_path, recording, case, arg
                 os.killpg(proc.pid, signal.SIGKILL)
 
 
+def _signalled(script: str, args: list[str], signals: list[int]):
+    """``script`` (grace 1.5 s, then ``args``) as a child; once it prints "ready", ``signals``
+    0.2 s apart. Returns its exit code, the rest of its output and its error output, and the
+    seconds from the first signal to its exit (a child still running 20 s on fails)."""
+    import subprocess
+    import sys
+    import time
+    proc = subprocess.Popen([sys.executable, "-c", script, "1.5", *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert readline_within(proc.stdout).strip() == "ready"
+        t0 = time.monotonic()
+        for i, sig in enumerate(signals):
+            if i:
+                time.sleep(0.2)
+            proc.send_signal(sig)
+        out, err = proc.communicate(timeout=20)
+        return proc.returncode, out, err, time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 INTERRUPTED = """
 import sys, time
 from app import runtime
@@ -593,26 +617,13 @@ def test_ctrl_c_of_a_whole_command_is_bounded(after):
     after it (here its handling never ends) exits 130 saying so in one line; one that ends
     by itself says nothing more."""
     import signal
-    import subprocess
-    import sys
-    import time
-    proc = subprocess.Popen([sys.executable, "-c", INTERRUPTED, "1.5", after], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert readline_within(proc.stdout).strip() == "ready"
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=20)
-        took = time.monotonic() - t0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    code, out, err, took = _signalled(INTERRUPTED, [after], [signal.SIGINT])
     assert out.strip() == "interrupted"
     if after == "hangs":
-        assert proc.returncode == 130 and 1.4 < took < 6.0, (proc.returncode, took)
+        assert code == 130 and 1.4 < took < 6.0, (code, took)
         assert err.strip() == "rada: still running 1.5 s after SIGINT: exiting now"
     else:
-        assert proc.returncode == 0 and took < 1.4 and err == "", (proc.returncode, took, err)
+        assert code == 0 and took < 1.4 and err == "", (code, took, err)
 
 
 WEDGED = """
@@ -631,26 +642,11 @@ def test_a_stop_that_hangs_is_cut_short(second):
     """``app.runtime.stop_on_signals`` bounds the stop: a process whose close hangs exits
     ``grace`` s after the signal, or at a second signal at once, saying so in one line."""
     import signal
-    import subprocess
-    import sys
-    import time
-    proc = subprocess.Popen([sys.executable, "-c", WEDGED, "1.5"], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert readline_within(proc.stdout).strip() == "ready"
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        if second:
-            time.sleep(0.2)
-            proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=20)
-        took = time.monotonic() - t0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    code, _, err, took = _signalled(WEDGED, [], [signal.SIGTERM, signal.SIGINT] if second
+                                    else [signal.SIGTERM])
     if second:
-        assert proc.returncode == 128 + signal.SIGINT and took < 1.4, (proc.returncode, took)
+        assert code == 128 + signal.SIGINT and took < 1.4, (code, took)
         assert err.strip() == "rada: a second SIGINT: exiting now"
     else:
-        assert proc.returncode == 128 + signal.SIGTERM and 1.4 < took < 6.0, took
+        assert code == 128 + signal.SIGTERM and 1.4 < took < 6.0, took
         assert err.strip() == "rada: still running 1.5 s after SIGTERM: exiting now"

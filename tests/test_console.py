@@ -775,7 +775,7 @@ def test_the_plots_keep_a_minimum_range_readable_ticks_a_window_and_freeze(page,
         uid = br.label(page, "Freeze plots").get_attribute("for")
         page.locator(f"[id='{uid}']").click()
         br.wait_until(lambda: console.dashboard.plot_freeze.value, timeout=10)  # the server's
-        time.sleep(0.5)  # what it sent before are drawn
+        time.sleep(0.5)  # what it sent before is drawn
         frozen = plots(page)["yaw [deg]"]["x"]
         time.sleep(1.5)
         assert plots(page)["yaw [deg]"]["x"] == frozen

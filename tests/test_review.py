@@ -69,13 +69,6 @@ def hardware_run(path: Path, params, shift: int = 0, n: int = 200, controller: s
     return path
 
 
-def _read_or_none(read):
-    """``read()``, or None if it raises (a file another process is writing)."""
-    with contextlib.suppress(Exception):
-        return read()
-    return None
-
-
 def group_alive(pgid: int) -> list[int]:
     """Processes of group ``pgid`` still running; zombies (the ``BROWSER=true`` child that
     rerun never reaps, re-parented to this test process as the subreaper) are reaped here."""
@@ -356,15 +349,17 @@ def test_the_web_viewer_serves_the_whole_recording_and_idles_with_nobody_watchin
         write_companion([str(two_runs[0])], str(companion))
         want = sum(1 for f in (two_runs[0], companion) for _ in RrdReader(str(f)).stream())
 
-        def count():  # a read meeting the saver mid-write raises: None then, as for nothing
-            return _read_or_none(lambda: sum(1 for _ in RrdReader(str(got)).stream()))
+        def served():
+            """(chunks, blueprints) saved so far; None while a read meets the saver mid-write
+            (it raises then: not yet, never a count)."""
+            with contextlib.suppress(Exception):
+                return (sum(1 for _ in RrdReader(str(got)).stream()),
+                        len(RrdReader(str(got)).blueprints()))
+            return None
 
-        n = wait_until(lambda: (c := count()) is not None and c >= want and [c], timeout=30,
-                       interval=0.5, what="every chunk served")[0]
+        n, blueprints = wait_until(lambda: (c := served()) is not None and c[0] >= want and c,
+                                   timeout=30, interval=0.5, what="every chunk served")
         assert n == want
-        blueprints = wait_until(lambda: [c] if (c := _read_or_none(
-            lambda: len(RrdReader(str(got)).blueprints()))) is not None else None,
-            timeout=30, interval=0.5, what="the saved file readable")[0]
         assert blueprints == 2  # the file's, and the degrees one
         saver.terminate()
         saver.wait(10)

@@ -104,8 +104,7 @@ def test_a_file_cut_at_any_byte_reads_to_the_cut(whole, tmp_path, fraction):
     # every series up to read_to, and the rows (the signals load_log reads) up to there or
     # beyond, never past the longest series: the batches' chunks are written in an order that
     # varies with the machine's load, so the series the cut leaves shortest may be one the rows
-    # do not read (a CI run's: every series to 6.02 s, the rows to 12.07 s); without such a
-    # series, the rows end where every series does
+    # do not read; without such a series, the rows end where every series does
     assert read_to - 1e-9 <= (n - 1) * DT <= some_to + 1e-9, (read_to, (n - 1) * DT, some_to)
     if said.group(2) is None:
         assert read_to == pytest.approx((n - 1) * DT, abs=1e-9)
@@ -123,19 +122,22 @@ def test_a_file_cut_at_any_byte_reads_to_the_cut(whole, tmp_path, fraction):
 def test_64_bytes_overwritten_mid_file_lose_only_their_part(whole, tmp_path):
     f = damaged(whole, tmp_path / "bad.rrd", 0.5)
     chunks, loss = read_file(str(f))
-    assert loss.damaged and loss.cut_at is None and len(loss.skipped) >= 1
-    (t0, t1), = [r for r in loss.lost if None not in r]
-    assert 0 < t0 < t1 < N * DT and t1 - t0 <= 4.1  # about a batch on either side
+    assert loss.damaged and loss.cut_at is None and len(loss.skipped) >= 1, loss
+    spans = [r for r in loss.lost if None not in r]
+    assert len(spans) == 1, loss
+    (t0, t1), = spans
+    assert 0 < t0 < t1 < N * DT and t1 - t0 <= 4.1, loss  # about a batch on either side
     r = rada("export", str(f), "--out", str(tmp_path / "bad.csv"), "--what", "all")
     notes = [ln for ln in r.stderr.splitlines() if "damaged recording" in ln]
     assert len(notes) == 1 and "bad.rrd: damaged at byte" in notes[0], r.stderr
-    assert f"{t0:.2f}-{t1:.2f} s" in notes[0] and "the rest was read" in notes[0]
+    assert f"{t0:.2f}-{t1:.2f} s" in notes[0] and "the rest was read" in notes[0], notes
     table = pd.read_csv(tmp_path / "bad.csv", comment="#")
     t = table["sim_time"].to_numpy()
     assert not ((t >= t0) & (t <= t1)).any()  # nothing half-read from the lost range
-    assert t.min() == 0.0 and t.max() == pytest.approx((N - 1) * DT)  # both sides kept
+    assert t.min() == 0.0 and t.max() == pytest.approx((N - 1) * DT), (t.min(), t.max())
     r = rada("compare", str(f), "--out", str(tmp_path / "bad.compare.rrd"))
-    assert r.returncode == 0 and "damaged recording: bad.rrd: damaged at byte" in r.stdout
+    assert r.returncode == 0 and "damaged recording: bad.rrd: damaged at byte" in r.stdout, (
+        r.stdout, r.stderr)
     assert not verify(str(f)).complete
 
 
@@ -206,7 +208,7 @@ def test_a_cut_file_through_export_and_compare_exits_0_and_says_what_was_lost(wh
     damage = [ln for ln in notes if "damaged recording" in ln]
     assert len(damage) == 1 and "anything recorded after it is lost" in damage[0], notes
     # beside it at most the rows the cut part held some signals of: whether the cut lands inside
-    # such a part depends on when the writer flushed its chunks (a CI run: 266 rows)
+    # such a part depends on when the writer flushed its chunks
     assert all(ln in damage or "rows left out: a damaged part held some of their signals" in ln
                for ln in notes), notes
     r = rada("compare", str(f), "--out", str(tmp_path / "cut.compare.rrd"), "--json")
