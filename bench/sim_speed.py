@@ -31,8 +31,9 @@ Accuracy: each fixed-step setting's trajectory against a DOP853 integration at r
 period of a batch of ``--batch`` step tests (default 200; the LQG, camera noise and a delay of
 one period), for the sweep's RK4 at 2 x 5 ms and the batch's SSPRK(4,3) at one 10 ms step: the
 loop itself (``rollout_batch``), its plant alone (the loop's mixing and
-``dynamics.plant_period`` replaying the commands the loop gave) and its camera alone (the
-noise draws and ``simulator.camera_sample``); the controller's update and the rest are the
+``dynamics.plant_period_lanes``, blocks of rollouts side by side as the loop flies them,
+replaying the commands the loop gave) and its camera alone (the noise draws and
+``simulator.camera_sample``); the controller's update and the rest are the
 difference. Each part is the loop's own functions, so the split follows the loop as it
 changes. Against them: the floating-point work of a period (``FLOPS``, counted from the code:
 ``docs/measurements.md``) and the time of its sines, cosines and exponentials alone (a
@@ -101,16 +102,28 @@ def split(n: int, repeat: int) -> dict:
 
     @njit(parallel=True)
     def plant(S0, pk, U, Y, refs, yaw, u_nom, offset, bat, dt, nsub, method, out):
-        # the loop's mixing and plant period on the loop's own commands and measured yaw
-        for r in prange(S0.shape[0]):
-            s, aux, held = S0[r].copy(), np.zeros(dyn.N_AUX), np.zeros(N_ACT)
-            work, a = np.zeros((5, s.shape[0])), np.zeros(N_ACT)
+        # the loop's mixing and plant (blocks of LANES side by side) on the loop's own commands
+        # and measured yaw
+        L, n = dyn.LANES, S0.shape[0]
+        for b in prange((n + L - 1) // L):
+            B, aux = np.zeros(dyn.BLOCK_SIZE), np.zeros((L, dyn.N_AUX))
+            sc, a = np.zeros((L, dyn.LANE_SCRATCH)), np.zeros(N_ACT)
+            for lane in range(L):
+                r = min(b * L + lane, n - 1)
+                for i in range(S0.shape[1]):
+                    B[(dyn.Row.S + i) * L + lane] = S0[r, i]
+                for i in range(pk.shape[0]):
+                    B[(dyn.Row.P + i) * L + lane] = pk[i]
             a[Actuator.V_QUAD], a[Actuator.V_BAT] = bat[0], bat[1]
             for k in range(U.shape[1]):
-                cl.mix_into(U[r, k], Y[r, k, Output.PSI], yaw, u_nom, offset,
-                            refs[k, Output.XDOT], refs[k, Output.YDOT], a)
-                dyn.plant_period(s, aux, a, pk, k * dt, dt, nsub, method, work, held)
-            out[r] = s[0]
+                for lane in range(L):
+                    r = min(b * L + lane, n - 1)
+                    cl.mix_into(U[r, k], Y[r, k, Output.PSI], yaw, u_nom, offset,
+                                refs[k, Output.XDOT], refs[k, Output.YDOT], a)
+                    for i in range(N_ACT):
+                        B[(dyn.Row.A + i) * L + lane] = a[i]
+                dyn.plant_period_lanes(B, aux, dt, nsub, method, sc)
+            out[b * L] = B[dyn.Row.S * L]
 
     @njit(parallel=True)
     def camera(S0, pk, std, RNG, delay, dt, periods, out):

@@ -18,6 +18,12 @@ the same loop (``tests/test_closed_loop.py`` holds them equal to 1e-11): :class:
 stepped from Python for any controller, and :func:`rollout` / :func:`rollout_batch`, compiled
 with numba for linear state-space controllers, N rollouts at once over all cores, each with its
 own plant, camera, noise, batteries, controller and references. A fall stops the motors.
+
+The compiled form flies its rollouts in blocks of ``rada_model.dynamics.LANES`` side by side,
+period by period: each rollout's controller, noise and camera on its own, their plants in one
+block whose arithmetic the compiler vectorises across them (``dynamics.plant_period_lanes``).
+A single :func:`rollout` is a batch of one; a rollout's result is the same to the bit
+whatever block and lane it lands in, and whatever its neighbours.
 """
 
 from __future__ import annotations
@@ -257,133 +263,178 @@ def mix_into(Uc, psi, yaw_mixing, u_nom, offset, rx, ry, a):
 
 
 @njit(cache=True)
-def _closed_loop(s, pk, MT, xc, refs, uff, yaw_mixing, u_nom, offset, bat, dt, nsub, method,
-                 noise_std, rng, delay, span, fall_limit, out_y, out_u, out_s, lost, LH,
-                 hold):
-    """Run ``refs.shape[0]`` periods in place; returns (periods done, status code).
+def _closed_loop_lanes(r0, nl, S0, PK, MT, XC0, REFS, UFF, RIDX, yaw_mixing, u_nom, offset, BAT,
+                       dt, nsub, method, NOISE, RNG0, DELAY, SPAN, fall_limit, out_y, out_u,
+                       out_s, done, status, LOST, LH, hold):
+    """Rollouts ``r0 .. r0 + nl - 1`` of a batch (``nl <= LANES``) side by side, period by
+    period: each one's controller, mixing, noise and camera on its own, then their plants in
+    one block (``rada_model.dynamics.plant_period_lanes``, which vectorises across them; a
+    block of one rollout integrates it alone, ``plant_period``). Every rollout's result is what
+    it would be alone, to the bit: lanes do not mix, the two plants give the same bits, and a
+    block's unused lanes fly a copy of its first.
 
-    ``MT`` is the controller ``[[A, B], [C, D]]`` transposed (``LinearController.stacked_T``):
-    one pass over its rows, each a contiguous vector of x_c+ and U coefficients, does the whole
-    update (and vectorises); four rows at a time, so that each output is loaded and stored once
-    per four terms, which it still adds one after the other, in the order of the rows (the
-    same sums to the bit). ``bat`` is (1 or periods, 2): the batteries of every period. The
-    camera noise (standard deviations ``noise_std``) is drawn from the stream state ``rng``
-    (``rada_model.noise``) as the periods go; the camera's velocities span ``span`` samples.
-    The plant's period is ``rada_model.dynamics.plant_period`` (its mechanisms' state starts
-    afresh with each call). After a fall the motors stop (zero commands).
-    ``lost`` is (periods,) uint8, 1 where the camera's packet is lost, or empty (none lost): a
-    lost period's controller input is ``LH x_c`` (``hold`` 0; 2: the reference too) or the last
-    received measurement (``hold`` 1), ``controllers.camera_loss``; the recorded ``out_y``
-    stays the camera's sample."""
-    n_steps = refs.shape[0]
-    nc = xc.shape[0]
-    nz_ = MT.shape[0]  # nc + 10 inputs (r, y)
-    no = MT.shape[1]  # nc + 5 outputs (x_c+, U)
+    Per rollout ``r``: plant ``PK[r]`` from ``S0[r]``, controller ``MT[r]`` (or ``MT[0]`` for
+    all) from ``XC0[r]``, references and feedforward ``REFS[RIDX[r]]``, ``UFF[RIDX[r]]``,
+    batteries ``BAT[r]`` (1 or periods, 2), camera noise ``NOISE[r]`` from the stream state
+    ``RNG0[r]`` (``rada_model.noise``), camera delay ``DELAY[r]`` and velocity span ``SPAN[r]``,
+    lost camera packets ``LOST[r]`` (periods, or empty: none lost). ``S0[r]`` and ``XC0[r]``
+    come back holding its final plant and controller states, ``done[r]`` its periods,
+    ``status[r]`` how it ended (after a fall it stops). ``out_s[r]`` records its states when it
+    has a row per period.
+
+    The controller ``[x_c+; U] = [[A, B], [C, D]] [x_c; r; y]`` (eq. 6.21) plus the
+    feedforward on ``U``: ``MT`` is the matrix transposed (``LinearController.stacked_T``), one
+    pass over its rows, each a contiguous vector of x_c+ and U coefficients, four rows at a time,
+    so that each output is loaded and stored once per four terms, which it still adds one after
+    the other, in the order of the rows. A lost period's controller input is ``LH x_c`` (``hold``
+    0; 2: the reference too) or the last received measurement (``hold`` 1),
+    ``controllers.camera_loss``; the recorded ``out_y`` stays the camera's sample.
+    """
+    L = dyn.LANES
+    n_steps = REFS.shape[1]
+    nc = XC0.shape[1]
+    per_ctrl = MT.shape[0] > 1
+    nz_ = MT.shape[1]  # nc + 10 inputs (r, y)
+    no = MT.shape[2]  # nc + 5 outputs (x_c+, U)
     nz4 = nz_ - nz_ % 4
-    z = np.zeros(nz_)
-    acc = np.zeros(no)
-    work = np.zeros((5, s.shape[0]))
-    a = np.zeros(N_ACT)
-    held = np.zeros(N_ACT)
-    aux = np.zeros(dyn.N_AUX)
-    sv = np.zeros(s.shape[0])
-    cam = new_camera_state(dt, span)
-    buf = np.zeros((delay + 1, N_CAM))
-    y = np.zeros(N_MEAS)
-    Uc = np.zeros(5)
-    rec_s = out_s.shape[0] == n_steps
-    per_period_bat = bat.shape[0] > 1
-    noise = np.zeros(N_CAM)
-    n_lost = lost.shape[0]
-    y_last = np.zeros(5)
-    rng = nz.scaled_normals(rng, noise_std, noise)
-    camera_sample(dyn.seen(s, aux, pk, sv), noise, cam, buf, y)
+    B = np.zeros(dyn.BLOCK_SIZE)
+    AUX = np.zeros((L, dyn.N_AUX))
+    SC = np.zeros((L, dyn.LANE_SCRATCH))
+    WORK, HELD = np.zeros((5, N_STATE)), np.zeros(N_ACT)
+    XC = np.zeros((L, nc))
+    Z = np.zeros((L, nz_))
+    ACC = np.zeros((L, no))
+    A = np.zeros((L, N_ACT))
+    S = np.zeros((L, N_STATE))
+    SV = np.zeros((L, N_STATE))
+    Y = np.zeros((L, N_MEAS))
+    UC = np.zeros((L, 5))
+    NS = np.zeros((L, N_CAM))
+    YL = np.zeros((L, 5))
+    RNG = np.zeros(L, dtype=np.uint64)
+    dmax = 0
+    for lane in range(nl):
+        dmax = max(dmax, DELAY[r0 + lane])
+    BUF = np.zeros((L, dmax + 1, N_CAM))
+    CAM = np.zeros((L, new_camera_state(dt, 1).shape[0]))
+    active = np.zeros(L, dtype=np.bool_)
+    for lane in range(L):
+        r = r0 + lane if lane < nl else r0  # unused lanes: a copy of the first
+        for i in range(N_STATE):
+            B[(dyn.Row.S + i) * L + lane] = S0[r, i]
+        for i in range(dyn.N_PACKED):
+            B[(dyn.Row.P + i) * L + lane] = PK[r, i]
+    for lane in range(nl):
+        r = r0 + lane
+        active[lane] = True
+        for i in range(nc):
+            XC[lane, i] = XC0[r, i]
+        CAM[lane] = new_camera_state(dt, SPAN[r])
+        RNG[lane] = nz.scaled_normals(RNG0[r], NOISE[r], NS[lane])
+        for i in range(N_STATE):
+            S[lane, i] = S0[r, i]
+        camera_sample(dyn.seen(S[lane], AUX[lane], PK[r], SV[lane]), NS[lane], CAM[lane],
+                      BUF[lane, :DELAY[r] + 1], Y[lane])
+    left = nl
     for k in range(n_steps):
-        # [x_c+; U] = [[A, B], [C, D]] [x_c; r; y] (eq. 6.21), plus the feedforward on U
-        for i in range(nc):
-            z[i] = xc[i]
-        for i in range(5):
-            z[nc + i] = refs[k, i]
-            z[nc + 5 + i] = y[i]
-        if n_lost > 0:
-            if lost[k]:
-                for i in range(5):
-                    if hold[i] == 1:
-                        z[nc + 5 + i] = y_last[i]
-                    else:
-                        v = 0.0
-                        for j in range(nc):
-                            v += LH[i, j] * xc[j]
-                        z[nc + 5 + i] = v
-                        if hold[i] == 2:  # the integrator of e = r - y stands still
-                            z[nc + i] = v
-            else:
-                for i in range(5):
-                    y_last[i] = y[i]
-        for i in range(no):
-            acc[i] = 0.0
-        for j in range(0, nz4, 4):
-            z0, z1, z2, z3 = z[j], z[j + 1], z[j + 2], z[j + 3]
-            m0, m1, m2, m3 = MT[j], MT[j + 1], MT[j + 2], MT[j + 3]
+        for lane in range(nl):
+            if not active[lane]:
+                continue
+            r = r0 + lane
+            q = RIDX[r]  # the rollout's references and feedforward
+            c = r if per_ctrl else 0  # its controller
+            for i in range(nc):
+                Z[lane, i] = XC[lane, i]
+            for i in range(5):
+                Z[lane, nc + i] = REFS[q, k, i]
+                Z[lane, nc + 5 + i] = Y[lane, i]
+            if LOST.shape[1] > 0:
+                if LOST[r, k]:
+                    for i in range(5):
+                        if hold[i] == 1:
+                            Z[lane, nc + 5 + i] = YL[lane, i]
+                        else:
+                            v = 0.0
+                            for j in range(nc):
+                                v += LH[i, j] * XC[lane, j]
+                            Z[lane, nc + 5 + i] = v
+                            if hold[i] == 2:  # the integrator of e = r - y stands still
+                                Z[lane, nc + i] = v
+                else:
+                    for i in range(5):
+                        YL[lane, i] = Y[lane, i]
             for i in range(no):
-                acc[i] = (((acc[i] + m0[i] * z0) + m1[i] * z1) + m2[i] * z2) + m3[i] * z3
-        for j in range(nz4, nz_):
-            zj = z[j]
-            m = MT[j]
-            for i in range(no):
-                acc[i] += m[i] * zj
+                ACC[lane, i] = 0.0
+            for j in range(0, nz4, 4):
+                z0, z1, z2, z3 = Z[lane, j], Z[lane, j + 1], Z[lane, j + 2], Z[lane, j + 3]
+                for i in range(no):
+                    ACC[lane, i] = ((((ACC[lane, i] + MT[c, j, i] * z0) + MT[c, j + 1, i] * z1)
+                                  + MT[c, j + 2, i] * z2) + MT[c, j + 3, i] * z3)
+            for j in range(nz4, nz_):
+                zj = Z[lane, j]
+                for i in range(no):
+                    ACC[lane, i] += MT[c, j, i] * zj
+            for i in range(nc):
+                XC[lane, i] = ACC[lane, i]
+            for i in range(5):
+                UC[lane, i] = ACC[lane, nc + i] + UFF[q, k, i]
+                out_y[r, k, i] = Y[lane, i]
+                out_u[r, k, i] = UC[lane, i]
+            if out_s.shape[1] == n_steps:
+                for i in range(N_STATE):
+                    out_s[r, k, i] = S[lane, i]
+            kb = k if BAT.shape[1] > 1 else 0
+            A[lane, Actuator.V_QUAD] = BAT[r, kb, 0]
+            A[lane, Actuator.V_BAT] = BAT[r, kb, 1]
+            mix_into(UC[lane], Z[lane, nc + 5 + Output.PSI], yaw_mixing, u_nom, offset,
+                     REFS[q, k, Output.XDOT], REFS[q, k, Output.YDOT], A[lane])
+            for i in range(N_ACT):
+                B[(dyn.Row.A + i) * L + lane] = A[lane, i]
+        if nl == 1:  # one rollout: the plant alone costs a quarter of a block (the same bits)
+            dyn.plant_period(S[0], AUX[0], A[0], PK[r0], k * dt, dt, nsub, method, WORK, HELD)
+        else:
+            dyn.plant_period_lanes(B, AUX, dt, nsub, method, SC)
+        for lane in range(nl):
+            if not active[lane]:
+                continue
+            r = r0 + lane
+            if nl > 1:
+                for i in range(N_STATE):
+                    S[lane, i] = B[(dyn.Row.S + i) * L + lane]
+            code = plant_status(S[lane], fall_limit)
+            if code != OK:
+                active[lane] = False
+                done[r], status[r] = k + 1, code
+                left -= 1
+                continue
+            RNG[lane] = nz.scaled_normals(RNG[lane], NOISE[r], NS[lane])
+            camera_sample(dyn.seen(S[lane], AUX[lane], PK[r], SV[lane]), NS[lane], CAM[lane],
+                          BUF[lane, :DELAY[r] + 1], Y[lane])
+        if left == 0:
+            break
+    for lane in range(nl):
+        r = r0 + lane
+        if active[lane]:
+            done[r], status[r] = n_steps, OK
+        for i in range(N_STATE):
+            S0[r, i] = S[lane, i]
         for i in range(nc):
-            xc[i] = acc[i]
-        for i in range(5):
-            Uc[i] = acc[nc + i] + uff[k, i]
-            out_y[k, i] = y[i]
-            out_u[k, i] = Uc[i]
-        if rec_s:
-            for i in range(s.shape[0]):
-                out_s[k, i] = s[i]
-        kb = k if per_period_bat else 0
-        a[Actuator.V_QUAD] = bat[kb, 0]
-        a[Actuator.V_BAT] = bat[kb, 1]
-        mix_into(Uc, z[nc + 5 + Output.PSI], yaw_mixing, u_nom, offset, refs[k, Output.XDOT],
-                 refs[k, Output.YDOT], a)
-        dyn.plant_period(s, aux, a, pk, k * dt, dt, nsub, method, work, held)
-        code = plant_status(s, fall_limit)
-        if code != OK:
-            return k + 1, code
-        rng = nz.scaled_normals(rng, noise_std, noise)
-        camera_sample(dyn.seen(s, aux, pk, sv), noise, cam, buf, y)
-    return n_steps, OK
+            XC0[r, i] = XC[lane, i]
 
 
 @njit(cache=True, parallel=True, nogil=True)
 def _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF, RIDX, yaw_mixing, u_nom, offset, BAT, dt,
-                       nsub, method, NOISE, RNG0, DELAY, SPAN, fall_limit, out_y, out_u, done,
-                       status, LOST, LH, hold):
-    """Rollout ``r`` runs plant ``PK[r]`` from ``S0[r]`` with batteries ``BAT[r]``, camera
-    noise ``NOISE[r]`` drawn from the stream state ``RNG0[r]``, camera delay ``DELAY[r]`` and
-    velocity span ``SPAN[r]``.
-    ``MT`` holds one controller for all rollouts (first axis 1) or one per rollout; rollout
-    ``r`` flies the reference and feedforward sequence ``REFS[RIDX[r]]``, ``UFF[RIDX[r]]`` (a
-    few sequences shared by many rollouts: the axes of a step test). ``S0`` and ``XC0`` come
-    back holding the final plant and controller states. Releases the GIL (a caller's thread can
-    compute metrics of the previous batch meanwhile). ``LOST`` (N, periods or 0): each rollout's
-    lost camera packets (``_closed_loop``)."""
+                       nsub, method, NOISE, RNG0, DELAY, SPAN, fall_limit, out_y, out_u, out_s,
+                       done, status, LOST, LH, hold):
+    """The batch's rollouts (``_closed_loop_lanes``' arrays, one row per rollout) in blocks of
+    ``LANES``, the blocks over all cores. Releases the GIL (a caller's thread can compute
+    metrics of the previous batch meanwhile)."""
     n = S0.shape[0]
-    dummy = np.zeros((0, S0.shape[1]))
-    per_ctrl = MT.shape[0] > 1
-    for r in prange(n):
-        xc = XC0[r].copy()
-        s = S0[r].copy()
-        mt = MT[r] if per_ctrl else MT[0]
-        refs = REFS[RIDX[r]]
-        uff = UFF[RIDX[r]]
-        k, code = _closed_loop(s, PK[r], mt, xc, refs, uff, yaw_mixing, u_nom, offset, BAT[r],
-                               dt, nsub, method, NOISE[r], RNG0[r], DELAY[r], SPAN[r],
-                               fall_limit, out_y[r], out_u[r], dummy, LOST[r], LH, hold)
-        S0[r, :] = s
-        XC0[r, :] = xc
-        done[r] = k
-        status[r] = code
+    L = dyn.LANES
+    for b in prange((n + L - 1) // L):
+        _closed_loop_lanes(b * L, min(L, n - b * L), S0, PK, MT, XC0, REFS, UFF, RIDX,
+                           yaw_mixing, u_nom, offset, BAT, dt, nsub, method, NOISE, RNG0, DELAY,
+                           SPAN, fall_limit, out_y, out_u, out_s, done, status, LOST, LH, hold)
 
 
 @dataclass
@@ -490,13 +541,17 @@ def rollout(params: Params, controller, refs: np.ndarray, state0: np.ndarray | N
     out_y, out_u = np.zeros((n, 5)), np.zeros((n, 5))
     out_s = np.zeros((n if record_states else 0, N_STATE))
     bat = _batteries(batteries, [params], n)[0]
-    rng = nz.stream_state(seed, stream)
-    k, code = _closed_loop(s, dyn.pack(params), lc.stacked_T(), xc, refs, lc.feedforward_of(refs),
-                           lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset,
-                           bat, config.dt, config.substeps, dyn.method_code(config.integrator),
-                           np.asarray(camera.noise_std, dtype=float), rng, camera.delay,
-                           camera.velocity_span, config.fall_limit, out_y, out_u, out_s,
-                           _loss_masks([camera], [seed], [stream], n)[0], *lc.loss_arrays())
+    noise, delay, span = _per_rollout_cameras(camera, 1)
+    done, status = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)
+    S0, XC0 = s[None].copy(), xc[None].copy()
+    _closed_loop_batch(S0, dyn.pack(params)[None], lc.stacked_T()[None], XC0, refs[None],
+                       lc.feedforward_of(refs)[None], np.zeros(1, dtype=np.int64),
+                       lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset,
+                       bat[None], config.dt, config.substeps, dyn.method_code(config.integrator),
+                       noise, np.array([nz.stream_state(seed, stream)], dtype=np.uint64), delay,
+                       span, config.fall_limit, out_y[None], out_u[None], out_s[None], done,
+                       status, _loss_masks([camera], [seed], [stream], n), *lc.loss_arrays())
+    k, code = int(done[0]), int(status[0])
     return Rollout(t=np.arange(k) * config.dt, y=out_y[:k], u=out_u[:k],
                    states=out_s[:k] if record_states else None, status=STATUS[code], periods=k)
 
@@ -656,8 +711,8 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
     _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF, RIDX,
                        lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset, bat,
                        config.dt, config.substeps, dyn.method_code(config.integrator), noise,
-                       rng0, delay, span, config.fall_limit, out_y, out_u, done, status, lost,
-                       *lc.loss_arrays())
+                       rng0, delay, span, config.fall_limit, out_y, out_u,
+                       np.zeros((N, 0, N_STATE)), done, status, lost, *lc.loss_arrays())
     return BatchRollout(t=np.arange(n_steps) * config.dt, y=out_y, u=out_u, final_states=S0,
                         periods=done, status=[STATUS[c] for c in status], final_xc=XC0)
 

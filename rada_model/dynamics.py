@@ -11,6 +11,14 @@ The kernels are compiled with numba, so that a closed loop runs far faster than 
 a batch of rollouts runs on every core (``prange``; the figures: ``docs/measurements.md``),
 while the physics stays in this one readable Python file; ``tests/test_dynamics.py`` holds it
 against an independent Lagrangian built from the energies of eq. 3.14 and 3.16.
+
+Each physics function reads its state, inputs and parameters through a lane address
+(:func:`_at`), so that the same code serves one plain vector (:func:`deriv`,
+:func:`plant_period`: the console's simulator) and a block of ``LANES`` rollouts laid out
+lanes innermost (:func:`deriv_lanes`, :func:`advance_lanes`, :func:`plant_period_lanes`: the
+compiled batch), where the compiler turns the arithmetic into one vector instruction for four
+rollouts; the sines, cosines and exponentials (no vector library here) are taken lane by lane
+beforehand. Both give the same bits.
 """
 
 from __future__ import annotations
@@ -104,9 +112,35 @@ N_AUX = max(Aux) + 1
 
 N_PACKED = len(Packed)
 
-# Floating-point licence for the hot kernels: fused multiply-add and friends, but never the
-# no-NaN/no-inf assumptions (a diverging state must stay visible to the simulator's check).
-FAST = {"contract", "arcp", "nsz", "afn"}
+# Floating-point licence for the hot kernels: division by a constant as multiplication by its
+# reciprocal, zeros of either sign alike, the library's own sine and cosine pair; never the
+# no-NaN/no-inf assumptions (a diverging state must stay visible to the simulator's check) and
+# never contraction into fused multiply-adds: which products the compiler fuses depends on the
+# code around a kernel (a kernel optimised again inside its caller's module fused other pairs
+# than the same kernel alone, so one source gave two results, 1e-14 apart, by whether numba's
+# cache held it), and each rollout's result must be one number wherever it runs. Without
+# contraction every result is the arithmetic as written, and no slower (docs/measurements.md).
+FAST = {"arcp", "nsz", "afn"}
+
+# Lane addresses. A kernel reads a state, an input or a parameter set either from a plain vector
+# or from one lane of a block of rollouts integrated side by side (``advance_lanes``), whose rows
+# are ``LANES`` wide with the lanes innermost, so that the same arithmetic on four rollouts is one
+# AVX2 instruction. ``(row, stride, lane)`` names the vector: entry ``i`` is at
+# ``(row + i) * stride + lane``; a plain vector is ``PLAIN``.
+LANES = 4
+PLAIN = (0, 1, 0)
+
+
+@njit(cache=True, inline="always")
+def _at(x, ln, i):
+    """Entry ``i`` of the vector at lane address ``ln`` in ``x``."""
+    return x[(ln[0] + i) * ln[1] + ln[2]]
+
+
+@njit(cache=True, inline="always")
+def _put(x, ln, i, v):
+    """Set entry ``i`` of the vector at lane address ``ln`` in ``x`` to ``v``."""
+    x[(ln[0] + i) * ln[1] + ln[2]] = v
 
 
 def pack(p: Params) -> np.ndarray:
@@ -212,20 +246,31 @@ def body_accel(s, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi, tau_phi, 
     ``w1..w4`` are the propeller speeds, ``fw1..fw4`` the wheel forces of eq. 3.25, ``s_x, s_y,
     s_psi`` the (smooth or disturbance-input) signs of the rolling-resistance velocities.
     """
-    phi, th, psi = s[State.PHI], s[State.THETA], s[State.PSI]
-    _body_accel(s, np.cos(phi), np.sin(phi), np.cos(th), np.sin(th), np.cos(psi), np.sin(psi),
-                w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi, tau_phi, tau_theta, pk, out)
+    cf, sf, ct, st, cp, sp = _trig(s, PLAIN)
+    out[0], out[1], out[2], out[3], out[4] = _body_accel(
+        s, PLAIN, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi,
+        tau_phi, tau_theta, pk, PLAIN)
+
+
+@njit(cache=True, inline="always")
+def _trig(s, sl):
+    """Cosine and sine of roll, pitch and yaw of the state at ``sl``: (cf, sf, ct, st, cp, sp)."""
+    phi, th, psi = _at(s, sl, State.PHI), _at(s, sl, State.THETA), _at(s, sl, State.PSI)
+    return np.cos(phi), np.sin(phi), np.cos(th), np.sin(th), np.cos(psi), np.sin(psi)
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y, s_psi,
-                tau_phi, tau_theta, pk, out):
-    """``body_accel`` with the sines and cosines of phi, theta, psi given."""
-    phd, thd, psd = s[State.PHIDOT], s[State.THETADOT], s[State.PSIDOT]
-    xd, yd = s[State.XDOT], s[State.YDOT]
-    mp, jxx, jyy, jzz = pk[Packed.M_P], pk[Packed.J_XX], pk[Packed.J_YY], pk[Packed.J_ZZ]
-    cx, cy, cz = pk[Packed.X_CM], pk[Packed.Y_CM], -pk[Packed.L_P]
-    h = pk[Packed.H_TOP]
+def _body_accel(s, sl, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s_x, s_y,
+                s_psi, tau_phi, tau_theta, pk, pl):
+    """``body_accel`` of the state at lane address ``sl`` and the parameters at ``pl``, the
+    sines and cosines of phi, theta, psi given; returns the five accelerations."""
+    phd, thd = _at(s, sl, State.PHIDOT), _at(s, sl, State.THETADOT)
+    psd = _at(s, sl, State.PSIDOT)
+    xd, yd = _at(s, sl, State.XDOT), _at(s, sl, State.YDOT)
+    mp, jxx = _at(pk, pl, Packed.M_P), _at(pk, pl, Packed.J_XX)
+    jyy, jzz = _at(pk, pl, Packed.J_YY), _at(pk, pl, Packed.J_ZZ)
+    cx, cy, cz = _at(pk, pl, Packed.X_CM), _at(pk, pl, Packed.Y_CM), -_at(pk, pl, Packed.L_P)
+    h = _at(pk, pl, Packed.H_TOP)
 
     # Rows 0 and 1 of L_EP (eq. 2.1): earth x and y axes seen in the body frame.
     ex0, ex1, ex2 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
@@ -264,7 +309,7 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     m11 = mp * (ut0 * ut0 + ut1 * ut1 + ut2 * ut2) + jyy * a_th1 * a_th1 + jzz * a_th2 * a_th2
     m12 = mp * (ut0 * up0 + ut1 * up1 + ut2 * up2) + jyy * a_th1 * ap1 + jzz * a_th2 * ap2
     m22 = (mp * (up0 * up0 + up1 * up1 + up2 * up2) + jxx * ap0 * ap0 + jyy * ap1 * ap1
-           + jzz * ap2 * ap2 + pk[Packed.J_ZZ_R])
+           + jzz * ap2 * ap2 + _at(pk, pl, Packed.J_ZZ_R))
     c0x = mp * (uf0 * ex0 + uf1 * ex1 + uf2 * ex2)
     c1x = mp * (ut0 * ex0 + ut1 * ex1 + ut2 * ex2)
     c2x = mp * (up0 * ex0 + up1 * ex1 + up2 * ex2)
@@ -273,7 +318,7 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     c2y = mp * (up0 * ey0 + up1 * ey1 + up2 * ey2)
 
     # Right-hand side: gravity - bias + generalised forces.
-    mpg = mp * pk[Packed.G]
+    mpg = mp * _at(pk, pl, Packed.G)
     f0 = mpg * (uf0 * ap0 + uf1 * ap1 + uf2 * ap2) - mp * (uf0 * be0 + uf1 * be1 + uf2 * be2) - rh0
     f1 = (mpg * (ut0 * ap0 + ut1 * ap1 + ut2 * ap2) - mp * (ut0 * be0 + ut1 * be1 + ut2 * be2)
           - (a_th1 * rh1 + a_th2 * rh2))
@@ -285,9 +330,9 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     # Propeller forces (eq. 3.32-3.33), body frame, at h = l + l_mot along body -z.
     rxd = cp * xd + sp * yd  # robot-frame velocity, L_RE X_dot
     ryd = -sp * xd + cp * yd
-    kt, dt_ = pk[Packed.K_T], pk[Packed.DELTA_T]
+    kt, dt_ = _at(pk, pl, Packed.K_T), _at(pk, pl, Packed.DELTA_T)
     w1s, w2s, w3s, w4s = w1 * abs(w1), w2 * abs(w2), w3 * abs(w3), w4 * abs(w4)
-    kdh = pk[Packed.KD_H]
+    kdh = _at(pk, pl, Packed.KD_H)
     fpx = kt * (w3s - w1s) + dt_ * (h * q - rxd) * (w3 - w1) + kdh * (w4s - w2s)
     fpy = kt * (w4s - w2s) + dt_ * (h * p + ryd) * (w4 - w2) - kdh * (w3s - w1s)
     # Q = Jtop^T (L_EP f): torque e_top x f = (h f_y, -h f_x, 0) projected on A_PE's columns.
@@ -300,16 +345,16 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     fy += ey0 * fpx + ey1 * fpy
 
     # Wheels and rolling resistance (eq. 3.18 second row, eq. 3.25-3.26), robot frame.
-    g_tot = pk[Packed.G_TOT]
-    frx = -fw1 + fw3 - pk[Packed.MU_RX] * g_tot * s_x
-    fry = fw2 - fw4 - pk[Packed.MU_RY] * g_tot * s_y
+    g_tot = _at(pk, pl, Packed.G_TOT)
+    frx = -fw1 + fw3 - _at(pk, pl, Packed.MU_RX) * g_tot * s_x
+    fry = fw2 - fw4 - _at(pk, pl, Packed.MU_RY) * g_tot * s_y
     fx += cp * frx - sp * fry
     fy += sp * frx + cp * fry
-    f2 += (-pk[Packed.R_R] * (fw1 + fw2 + fw3 + fw4)
-           - pk[Packed.MU_RPSI] * pk[Packed.R_R] * g_tot / 4.0 * s_psi)
+    f2 += (-_at(pk, pl, Packed.R_R) * (fw1 + fw2 + fw3 + fw4)
+           - _at(pk, pl, Packed.MU_RPSI) * _at(pk, pl, Packed.R_R) * g_tot / 4.0 * s_psi)
 
     # Solve [[Mtt, C], [C^T, mt I]] qdd = f by the Schur complement on the 3x3 angle block.
-    ix = pk[Packed.INV_MT]
+    ix = _at(pk, pl, Packed.INV_MT)
     s00 = m00 - (c0x * c0x + c0y * c0y) * ix
     s01 = m01 - (c0x * c1x + c0y * c1y) * ix
     s02 = m02 - (c0x * c2x + c0y * c2y) * ix
@@ -331,79 +376,164 @@ def _body_accel(s, cf, sf, ct, st, cp, sp, w1, w2, w3, w4, fw1, fw2, fw3, fw4, s
     a0 = (k00 * g0 + k01 * g1 + k02 * g2) * idet
     a1 = (k01 * g0 + k11 * g1 + k12 * g2) * idet
     a2 = (k02 * g0 + k12 * g1 + k22 * g2) * idet
-    out[0] = a0
-    out[1] = a1
-    out[2] = a2
-    out[3] = (fx - c0x * a0 - c1x * a1 - c2x * a2) * ix
-    out[4] = (fy - c0y * a0 - c1y * a1 - c2y * a2) * ix
+    return (a0, a1, a2, (fx - c0x * a0 - c1x * a1 - c2x * a2) * ix,
+            (fy - c0y * a0 - c1y * a1 - c2y * a2) * ix)
 
 
 @njit(cache=True, inline="always")
-def rim_speeds(rxd, ryd, psidot, pk):
+def rim_speeds(rxd, ryd, psidot, pk, pl):
     """Rim speeds of the four wheels (eq. 3.25, docs/model-notes.md 1.4) from the robot-frame
-    velocity and yaw rate."""
-    rp = pk[Packed.R_R] * psidot
+    velocity and yaw rate (``pl``: the parameters' lane address, ``PLAIN`` for a vector)."""
+    rp = _at(pk, pl, Packed.R_R) * psidot
     return -rxd - rp, ryd - rp, rxd - rp, -ryd - rp
 
 
 @njit(cache=True, inline="always")
-def wheel_force(u_out, v, v_bat, pk):
+def wheel_force(u_out, v, v_bat, pk, pl):
     """Eq. 3.25 (docs/model-notes.md 1.4): force of one wheel from its effective command and rim
-    speed."""
-    return pk[Packed.C_WU] * v_bat * u_out - pk[Packed.C_WV] * v
+    speed (``pl`` as for :func:`rim_speeds`)."""
+    return _at(pk, pl, Packed.C_WU) * v_bat * u_out - _at(pk, pl, Packed.C_WV) * v
 
 
-@njit(cache=True, fastmath=FAST)
-def deriv(t, s, a, pk, ds):
-    """Full-model state derivative into ``ds`` (see module docstring)."""
-    c_t = pk[Packed.C_T]
-    u_max = pk[Packed.U_MAX]
-    uwm, udz = pk[Packed.U_W_MAX], pk[Packed.U_DEAD]
-    v_bat = a[Actuator.V_BAT]
-    phi, th, psi = s[State.PHI], s[State.THETA], s[State.PSI]
-    cp, sp = np.cos(psi), np.sin(psi)
-    rxd = cp * s[State.XDOT] + sp * s[State.YDOT]  # robot-frame velocity, L_RE X_dot
-    ryd = -sp * s[State.XDOT] + cp * s[State.YDOT]
-    v1, v2, v3, v4 = rim_speeds(rxd, ryd, s[State.PSIDOT], pk)
-    ov = pk[Packed.OVALITY]
-    half_pi = 0.5 * np.pi
-    fw1 = wheel_force(dead_zone(saturate(a[Actuator.UW1], -uwm, uwm), udz), v1, v_bat, pk)
-    fw2 = wheel_force(dead_zone(saturate(a[Actuator.UW2], -uwm, uwm), udz), v2, v_bat, pk)
-    fw3 = wheel_force(dead_zone(saturate(a[Actuator.UW3], -uwm, uwm), udz), v3, v_bat, pk)
-    fw4 = wheel_force(dead_zone(saturate(a[Actuator.UW4], -uwm, uwm), udz), v4, v_bat, pk)
+@njit(cache=True, inline="always")
+def _signs(s, sl, pk, pl, cp, sp):
+    """The derivative's other library calls, apart so that a block's lanes can make them one
+    by one (``deriv_lanes``): the smooth signs of eq. 3.27 of the robot-frame velocity, the yaw
+    rate and the four propeller speeds, and the wheel-ovality sines at twice each wheel's angle
+    (0 where the ovality is off)."""
+    c_t = _at(pk, pl, Packed.C_T)
+    xd, yd = _at(s, sl, State.XDOT), _at(s, sl, State.YDOT)
+    rxd = cp * xd + sp * yd  # robot-frame velocity, L_RE X_dot
+    ryd = -sp * xd + cp * yd
+    n1 = n2 = n3 = n4 = 0.0
+    if _at(pk, pl, Packed.OVALITY) != 0.0:
+        half_pi = 0.5 * np.pi
+        n1 = np.sin(2.0 * _at(s, sl, State.ALPHA1))
+        n2 = np.sin(2.0 * _at(s, sl, State.ALPHA2) + half_pi)
+        n3 = np.sin(2.0 * _at(s, sl, State.ALPHA3) + 2.0 * half_pi)
+        n4 = np.sin(2.0 * _at(s, sl, State.ALPHA4) + 3.0 * half_pi)
+    return (smooth_sign(rxd, c_t), smooth_sign(ryd, c_t),
+            smooth_sign(_at(s, sl, State.PSIDOT), c_t),
+            smooth_sign(_at(s, sl, State.OMEGA1), c_t), smooth_sign(_at(s, sl, State.OMEGA2), c_t),
+            smooth_sign(_at(s, sl, State.OMEGA3), c_t), smooth_sign(_at(s, sl, State.OMEGA4), c_t),
+            n1, n2, n3, n4)
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def _deriv_rest(s, sl, a, al, pk, pl, ds, dl, tr, g):
+    """The derivative of the state at ``sl`` under the input at ``al`` into ``ds`` at ``dl``,
+    from its sines and cosines ``tr`` (:func:`_trig`) and its signs and ovality sines ``g``
+    (:func:`_signs`): arithmetic and comparisons only, so that it vectorises across lanes."""
+    cf, sf, ct, st, cp, sp = tr
+    u_max = _at(pk, pl, Packed.U_MAX)
+    uwm, udz = _at(pk, pl, Packed.U_W_MAX), _at(pk, pl, Packed.U_DEAD)
+    v_bat = _at(a, al, Actuator.V_BAT)
+    xd, yd = _at(s, sl, State.XDOT), _at(s, sl, State.YDOT)
+    rxd = cp * xd + sp * yd  # robot-frame velocity, L_RE X_dot
+    ryd = -sp * xd + cp * yd
+    v1, v2, v3, v4 = rim_speeds(rxd, ryd, _at(s, sl, State.PSIDOT), pk, pl)
+    fw1 = wheel_force(dead_zone(saturate(_at(a, al, Actuator.UW1), -uwm, uwm), udz), v1, v_bat,
+                      pk, pl)
+    fw2 = wheel_force(dead_zone(saturate(_at(a, al, Actuator.UW2), -uwm, uwm), udz), v2, v_bat,
+                      pk, pl)
+    fw3 = wheel_force(dead_zone(saturate(_at(a, al, Actuator.UW3), -uwm, uwm), udz), v3, v_bat,
+                      pk, pl)
+    fw4 = wheel_force(dead_zone(saturate(_at(a, al, Actuator.UW4), -uwm, uwm), udz), v4, v_bat,
+                      pk, pl)
+    ov = _at(pk, pl, Packed.OVALITY)
     if ov != 0.0:
-        fw1 += ov * np.sin(2.0 * s[State.ALPHA1])
-        fw2 += ov * np.sin(2.0 * s[State.ALPHA2] + half_pi)
-        fw3 += ov * np.sin(2.0 * s[State.ALPHA3] + 2.0 * half_pi)
-        fw4 += ov * np.sin(2.0 * s[State.ALPHA4] + 3.0 * half_pi)
-    grip = pk[Packed.WHEEL_TRACTION]
+        fw1 += ov * g[7]
+        fw2 += ov * g[8]
+        fw3 += ov * g[9]
+        fw4 += ov * g[10]
+    grip = _at(pk, pl, Packed.WHEEL_TRACTION)
     if grip > 0.0:  # mechanism: a wheel slips beyond its traction
         fw1 = saturate(fw1, -grip, grip)
         fw2 = saturate(fw2, -grip, grip)
         fw3 = saturate(fw3, -grip, grip)
         fw4 = saturate(fw4, -grip, grip)
-    _body_accel(s, np.cos(phi), np.sin(phi), np.cos(th), np.sin(th), cp, sp,
-                s[State.OMEGA1], s[State.OMEGA2], s[State.OMEGA3], s[State.OMEGA4],
-                fw1, fw2, fw3, fw4,
-                smooth_sign(rxd, c_t), smooth_sign(ryd, c_t), smooth_sign(s[State.PSIDOT], c_t),
-                a[Actuator.TAU_PHI], a[Actuator.TAU_THETA], pk, ds[5:10])
+    q = _body_accel(s, sl, cf, sf, ct, st, cp, sp,
+                    _at(s, sl, State.OMEGA1), _at(s, sl, State.OMEGA2),
+                    _at(s, sl, State.OMEGA3), _at(s, sl, State.OMEGA4),
+                    fw1, fw2, fw3, fw4, g[0], g[1], g[2],
+                    _at(a, al, Actuator.TAU_PHI), _at(a, al, Actuator.TAU_THETA), pk, pl)
     for i in range(5):
-        ds[i] = s[5 + i]
+        _put(ds, dl, i, _at(s, sl, 5 + i))
+        _put(ds, dl, 5 + i, q[i])
     # Propeller motors, eq. 3.28 with J_r = tau / (K_V K_Q R_m) (eq. 4.7).
-    k_fric = pk[Packed.C_FRIC]
-    k_drag = pk[Packed.C_DRAG]
-    k_in = a[Actuator.V_QUAD] * pk[Packed.C_IN]
-    inv_tau = pk[Packed.INV_TAU]
+    k_fric = _at(pk, pl, Packed.C_FRIC)
+    k_drag = _at(pk, pl, Packed.C_DRAG)
+    k_in = _at(a, al, Actuator.V_QUAD) * _at(pk, pl, Packed.C_IN)
+    inv_tau = _at(pk, pl, Packed.INV_TAU)
     for i in range(4):
-        w = s[State.OMEGA1 + i]
-        u = saturate(a[Actuator.U1 + i], 0.0, u_max)
-        ds[State.OMEGA1 + i] = (-inv_tau * w - k_drag * w * abs(w) - k_fric * smooth_sign(w, c_t)
-                            + k_in * u)
-    inv_rw = pk[Packed.INV_RW]
-    ds[State.ALPHA1] = v1 * inv_rw
-    ds[State.ALPHA2] = v2 * inv_rw
-    ds[State.ALPHA3] = v3 * inv_rw
-    ds[State.ALPHA4] = v4 * inv_rw
+        w = _at(s, sl, State.OMEGA1 + i)
+        u = saturate(_at(a, al, Actuator.U1 + i), 0.0, u_max)
+        _put(ds, dl, State.OMEGA1 + i,
+             -inv_tau * w - k_drag * w * abs(w) - k_fric * g[3 + i] + k_in * u)
+    inv_rw = _at(pk, pl, Packed.INV_RW)
+    _put(ds, dl, State.ALPHA1, v1 * inv_rw)
+    _put(ds, dl, State.ALPHA2, v2 * inv_rw)
+    _put(ds, dl, State.ALPHA3, v3 * inv_rw)
+    _put(ds, dl, State.ALPHA4, v4 * inv_rw)
+
+
+@njit(cache=True, fastmath=FAST)
+def deriv(t, s, a, pk, ds):
+    """Full-model state derivative into ``ds`` (see module docstring)."""
+    tr = _trig(s, PLAIN)
+    _deriv_rest(s, PLAIN, a, PLAIN, pk, PLAIN, ds, PLAIN, tr,
+                _signs(s, PLAIN, pk, PLAIN, tr[4], tr[5]))
+
+
+class Row(IntEnum):
+    """Rows of a block (``advance_lanes``; internal): ``LANES`` values each, one per rollout,
+    in one flat array so that every offset is a constant and the compiler sees the rows apart."""
+
+    X = 0  # the state a derivative is taken of
+    D = X + N_STATE  # its derivative
+    A = D + N_STATE  # the inputs held over the period
+    P = A + N_ACT  # the packed parameters
+    T = P + N_PACKED  # cf, sf, ct, st, cp, sp
+    G = T + 6  # the smooth signs and the ovality sines (_signs)
+    S = G + 11  # the state being integrated
+    K1 = S + N_STATE  # RK4's and RK2's earlier stages
+    K2 = K1 + N_STATE
+    K3 = K2 + N_STATE
+    END = K3 + N_STATE
+
+
+BLOCK_SIZE = int(Row.END) * LANES
+"""Length of a block's flat array."""
+LANE_SCRATCH = N_STATE + 2 * N_ACT + N_PACKED + 4
+"""Length of a lane's scratch row for :func:`plant_period_lanes`."""
+
+
+@njit(cache=True, fastmath=FAST, error_model="numpy")
+def deriv_lanes(B):
+    """:func:`deriv` of the ``LANES`` states in block ``B``'s rows ``X`` under its inputs ``A``
+    and parameters ``P``, into its rows ``D``: the library calls lane by lane (rows ``T`` and
+    ``G``), then the arithmetic of :func:`_deriv_rest` on all lanes at once, which the
+    compiler vectorises (each lane's result is the same to the bit as :func:`deriv`'s)."""
+    for lane in range(LANES):
+        xl = (Row.X, LANES, lane)
+        tr = _trig(B, xl)
+        for i in range(6):
+            B[(Row.T + i) * LANES + lane] = tr[i]
+    for lane in range(LANES):
+        xl, pl = (Row.X, LANES, lane), (Row.P, LANES, lane)
+        g = _signs(B, xl, B, pl, B[(Row.T + 4) * LANES + lane], B[(Row.T + 5) * LANES + lane])
+        for i in range(11):
+            B[(Row.G + i) * LANES + lane] = g[i]
+    for lane in range(LANES):
+        t0 = Row.T * LANES + lane
+        g0 = Row.G * LANES + lane
+        tr = (B[t0], B[t0 + LANES], B[t0 + 2 * LANES], B[t0 + 3 * LANES], B[t0 + 4 * LANES],
+              B[t0 + 5 * LANES])
+        g = (B[g0], B[g0 + LANES], B[g0 + 2 * LANES], B[g0 + 3 * LANES], B[g0 + 4 * LANES],
+             B[g0 + 5 * LANES], B[g0 + 6 * LANES], B[g0 + 7 * LANES], B[g0 + 8 * LANES],
+             B[g0 + 9 * LANES], B[g0 + 10 * LANES])
+        _deriv_rest(B, (Row.X, LANES, lane), B, (Row.A, LANES, lane), B, (Row.P, LANES, lane),
+                    B, (Row.D, LANES, lane), tr, g)
 
 
 # ---------------------------------------------------------------------------- integrators
@@ -477,6 +607,59 @@ def advance(s, a, pk, t, dt, nsub, method, work):
             s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
+@njit(cache=True, fastmath=FAST, inline="always")
+def _keep_and_step(B, keep, c):
+    """An RK stage of a block: its derivative kept in rows from ``keep``, and the next stage's
+    state ``S + c D`` into rows ``X``."""
+    x, d, s = Row.X * LANES, Row.D * LANES, Row.S * LANES
+    for i in range(N_STATE * LANES):
+        B[keep + i] = B[d + i]
+        B[x + i] = B[s + i] + c * B[d + i]
+
+
+@njit(cache=True, fastmath=FAST, error_model="numpy")
+def advance_lanes(B, dt, nsub, method):
+    """:func:`advance` of the ``LANES`` states in block ``B``'s rows ``S``, inputs ``A`` held:
+    the same stages in the same order, each on all lanes at once (each lane's result is
+    :func:`advance`'s to the bit)."""
+    n = N_STATE * LANES
+    x, d, s = Row.X * LANES, Row.D * LANES, Row.S * LANES
+    k1, k2, k3 = Row.K1 * LANES, Row.K2 * LANES, Row.K3 * LANES
+    h = dt / nsub
+    for _ in range(nsub):
+        for i in range(n):
+            B[x + i] = B[s + i]
+        deriv_lanes(B)
+        if method == Integrator.SSPRK43:
+            for i in range(n):
+                B[x + i] = B[s + i] + 0.5 * h * B[d + i]
+            deriv_lanes(B)
+            for i in range(n):
+                B[x + i] += 0.5 * h * B[d + i]
+            deriv_lanes(B)
+            for i in range(n):
+                B[x + i] = (2.0 * B[s + i] + B[x + i] + 0.5 * h * B[d + i]) / 3.0
+            deriv_lanes(B)
+            for i in range(n):
+                B[s + i] = B[x + i] + 0.5 * h * B[d + i]
+            continue
+        if method == Integrator.EULER or method == Integrator.RK2:
+            if method == Integrator.RK2:  # the derivative at the midpoint
+                _keep_and_step(B, k1, 0.5 * h)
+                deriv_lanes(B)
+            for i in range(n):
+                B[s + i] += h * B[d + i]
+            continue
+        _keep_and_step(B, k1, 0.5 * h)
+        deriv_lanes(B)
+        _keep_and_step(B, k2, 0.5 * h)
+        deriv_lanes(B)
+        _keep_and_step(B, k3, h)
+        deriv_lanes(B)
+        for i in range(n):
+            B[s + i] += h / 6.0 * (B[k1 + i] + 2.0 * B[k2 + i] + 2.0 * B[k3 + i] + B[d + i])
+
+
 @njit(cache=True, inline="always")
 def _lagged(u, f0, e, c):
     """A first-order lag of time constant ``tau`` behind a command ``u`` held over a period
@@ -537,6 +720,15 @@ def plant_period(s, aux, a, pk, t, dt, nsub, method, work, held):
     if pk[Packed.PERIOD_MECH] == 0.0:
         advance(s, a, pk, t, dt, nsub, method, work)
         return
+    rigid = _mechanisms_before(s, aux, a, pk, dt, held)
+    advance(s, held, pk, t, dt, nsub, method, work)
+    _mechanisms_after(s, aux, pk, dt, rigid)
+
+
+@njit(cache=True)
+def _mechanisms_before(s, aux, a, pk, dt, held):
+    """:func:`plant_period`'s mechanisms before the integration: ``held`` the commands the
+    plant gets; returns the rigid mast's roll, pitch and their rates at the period's start."""
     if aux[Aux.INIT] == 0.0:
         for i in range(4):
             aux[Aux.WHEEL_CMD + i] = a[Actuator.UW1 + i]
@@ -556,11 +748,16 @@ def plant_period(s, aux, a, pk, t, dt, nsub, method, work, held):
             held[Actuator.UW1 + i] = u
     _lag4(held, aux, Actuator.UW1, Aux.WHEEL_LAG, pk[Packed.WHEEL_LAG], dt)
     _lag4(held, aux, Actuator.U1, Aux.PROP_LAG, pk[Packed.PROP_LAG], dt)
-    phi0, th0 = s[State.PHI], s[State.THETA]
-    phid0, thd0 = s[State.PHIDOT], s[State.THETADOT]
-    advance(s, held, pk, t, dt, nsub, method, work)
+    return s[State.PHI], s[State.THETA], s[State.PHIDOT], s[State.THETADOT]
+
+
+@njit(cache=True)
+def _mechanisms_after(s, aux, pk, dt, rigid):
+    """:func:`plant_period`'s mechanisms after the integration (the mast's bending mode),
+    ``rigid`` what :func:`_mechanisms_before` returned."""
     w = pk[Packed.FLEX_W]
     if w > 0.0:
+        phi0, th0, phid0, thd0 = rigid
         z = pk[Packed.FLEX_Z]
         aux[Aux.TOP_PHI], aux[Aux.TOP_PHIDOT] = _flex_top(
             aux[Aux.TOP_PHI], aux[Aux.TOP_PHIDOT], phi0, s[State.PHI], phid0,
@@ -568,6 +765,52 @@ def plant_period(s, aux, a, pk, t, dt, nsub, method, work, held):
         aux[Aux.TOP_THETA], aux[Aux.TOP_THETADOT] = _flex_top(
             aux[Aux.TOP_THETA], aux[Aux.TOP_THETADOT], th0, s[State.THETA], thd0,
             s[State.THETADOT], w, z, dt)
+
+
+@njit(cache=True)
+def plant_period_lanes(B, AUX, dt, nsub, method, SC):
+    """:func:`plant_period` of the ``LANES`` rollouts of block ``B`` (rows ``S``, ``A``, ``P``;
+    ``AUX`` (LANES, N_AUX) their mechanisms' state): a lane whose parameters turn on a
+    per-period mechanism gets it as :func:`plant_period` gives it, through the scratch ``SC``
+    (LANES, LANE_SCRATCH); each lane's result is :func:`plant_period`'s to the bit, and the
+    rows ``A`` hold the commands given again afterwards."""
+    mech = False
+    for lane in range(LANES):
+        if B[(Row.P + Packed.PERIOD_MECH) * LANES + lane] != 0.0:
+            mech = True
+    if mech:
+        for lane in range(LANES):
+            if B[(Row.P + Packed.PERIOD_MECH) * LANES + lane] != 0.0:
+                s, a, held, pk = _lane_scratch(B, SC[lane], lane)
+                r = _mechanisms_before(s, AUX[lane], a, pk, dt, held)
+                for i in range(N_ACT):
+                    B[(Row.A + i) * LANES + lane] = held[i]
+                SC[lane, -4], SC[lane, -3], SC[lane, -2], SC[lane, -1] = r
+    advance_lanes(B, dt, nsub, method)
+    if mech:
+        for lane in range(LANES):
+            if B[(Row.P + Packed.PERIOD_MECH) * LANES + lane] != 0.0:
+                for i in range(N_ACT):  # the lane's own commands again
+                    B[(Row.A + i) * LANES + lane] = SC[lane, N_STATE + i]
+                s, a, held, pk = _lane_scratch(B, SC[lane], lane)
+                _mechanisms_after(s, AUX[lane], pk, dt,
+                                  (SC[lane, -4], SC[lane, -3], SC[lane, -2], SC[lane, -1]))
+
+
+@njit(cache=True)
+def _lane_scratch(B, sc, lane):
+    """Lane ``lane`` of block ``B`` copied into ``sc``: (its state, inputs, a row for the held
+    inputs, parameters) as plain vectors."""
+    s, a = sc[:N_STATE], sc[N_STATE:N_STATE + N_ACT]
+    held = sc[N_STATE + N_ACT:N_STATE + 2 * N_ACT]
+    pk = sc[N_STATE + 2 * N_ACT:N_STATE + 2 * N_ACT + N_PACKED]
+    for i in range(N_STATE):
+        s[i] = B[(Row.S + i) * LANES + lane]
+    for i in range(N_ACT):
+        a[i] = B[(Row.A + i) * LANES + lane]
+    for i in range(N_PACKED):
+        pk[i] = B[(Row.P + i) * LANES + lane]
+    return s, a, held, pk
 
 
 @njit(cache=True)

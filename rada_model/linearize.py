@@ -65,8 +65,9 @@ def design_derivative(lam, u, w, params: Params, pk: np.ndarray | None = None) -
     om = [dyn.omega_steady(m, params.V_quad, pk) for m in motors[:4]]
     cp, sp = np.cos(s[State.PSI]), np.sin(s[State.PSI])
     v = dyn.rim_speeds(cp * s[State.XDOT] + sp * s[State.YDOT],
-                       -sp * s[State.XDOT] + cp * s[State.YDOT], s[State.PSIDOT], pk)
-    fw = [dyn.wheel_force(motors[4 + i], v[i], params.V_bat, pk) for i in range(4)]
+                       -sp * s[State.XDOT] + cp * s[State.YDOT], s[State.PSIDOT], pk,
+                       dyn.PLAIN)
+    fw = [dyn.wheel_force(motors[4 + i], v[i], params.V_bat, pk, dyn.PLAIN) for i in range(4)]
     qdd = np.empty(5)
     dyn.body_accel(s, om[0], om[1], om[2], om[3], fw[0], fw[1], fw[2], fw[3],
                    float(w[Disturbance.X]), float(w[Disturbance.Y]), float(w[Disturbance.PSI]),

@@ -65,7 +65,6 @@ def test_read_only_inputs_run_the_kernels_compiled_for_writable_ones(params, lqg
     n = rollout_batch(params, c, frozen, n=1, batteries=np.array([params.V_quad, params.V_bat]))
     assert np.array_equal(a.y, b.y) and np.array_equal(m.y[0], n.y[0])
     assert np.allclose(a.y, m.y[0], rtol=0, atol=1e-12)
-    assert len(cl._closed_loop.signatures) == 1, cl._closed_loop.signatures
     assert len(cl._closed_loop_batch.signatures) == 1, cl._closed_loop_batch.signatures
 
 
@@ -90,6 +89,39 @@ def test_batch_equals_single_rollouts(params, lqg_runtime):
         assert np.array_equal(b.y[i], r.y)
         assert np.array_equal(b.u[i], r.u)
     assert not np.array_equal(b.y[0], b.y[4])  # the offsets did change the runs
+
+
+def test_a_rollout_flies_the_same_in_any_block_of_lanes(params, lqg_runtime):
+    """A batch flies its rollouts side by side in blocks of ``dyn.LANES``: each one's result
+    is what it gives alone, to the bit, whatever block and lane it lands in and whoever its
+    neighbours are: here robots, cameras (delays, noise, lost packets) and batteries apart,
+    one that falls at its third period beside them, and a last block left partly empty."""
+    refs = thesis_references("x")[:400]
+    c = LinearController.of(lqg_runtime)
+    n = 2 * dyn.LANES - 1
+    robots = [params.replace(V_bat=7.0 + 0.1 * i, x_cm=0.002 * (i - 3)) for i in range(n)]
+    cams = [sim.CameraConfig(noise_std=sim.CAMERA_NOISE_TYPICAL, delay=i % 3,
+                             loss=0.2 if i % 2 else 0.0, burst=3.0) for i in range(n)]
+    s0 = np.stack([dyn.equilibrium_state(p) for p in robots])
+    s0[2, State.PHI], s0[2, State.PHIDOT] = math.radians(29.0), 2.0  # past 30 deg at once
+    sag = np.linspace(1.0, 0.97, refs.shape[0])[:, None]
+    bat = np.stack([np.array([p.V_quad, p.V_bat]) * sag for p in robots])  # (n, periods, 2)
+    whole = rollout_batch(robots, c, refs, states0=s0, camera=cams, seed=11, batteries=bat)
+    assert whole.status[2] == "fallen" and whole.periods[2] <= 3, whole.periods[2]
+    assert [st for i, st in enumerate(whole.status) if i != 2] == ["ok"] * (n - 1)
+    backwards = rollout_batch(robots[::-1], c, refs, states0=s0[::-1], camera=cams[::-1],
+                              seed=11, streams=list(range(n))[::-1], batteries=bat[::-1])
+    for r in range(n):
+        alone = rollout_batch([robots[r]], c, refs, states0=s0[r:r + 1], camera=[cams[r]],
+                              seed=11, streams=[r], batteries=bat[r:r + 1])
+        k = whole.periods[r]
+        for other, i in ((alone, 0), (backwards, n - 1 - r)):
+            assert other.periods[i] == k and other.status[i] == whole.status[r], r
+            assert np.array_equal(other.y[i, :k], whole.y[r, :k]), r
+            assert np.array_equal(other.u[i, :k], whole.u[r, :k]), r
+            assert np.array_equal(other.final_states[i], whole.final_states[r]), r
+            assert np.array_equal(other.final_xc[i], whole.final_xc[r]), r
+    assert not np.array_equal(whole.y[0], whole.y[1])
 
 
 def test_batch_rollout_r_draws_noise_stream_r(params, lqg_runtime):

@@ -349,3 +349,46 @@ def test_each_integrator_converges_at_its_order(params, method, order):
 
     ratio = err(0.01) / err(0.005)
     assert 2 ** order * 0.8 < ratio < 2 ** order * 1.25
+
+
+@pytest.mark.parametrize("method", list(dyn.Integrator))
+def test_a_block_of_lanes_integrates_each_lane_as_the_plant_alone_to_the_bit(params, method):
+    """``plant_period_lanes`` on a block whose lanes hold different robots (ovality, traction,
+    slew, lags and a bending mast among them, each lane a different mix), three periods of new
+    commands: every
+    lane's state and mechanisms' state equal ``plant_period``'s on that lane alone, bit for
+    bit, whatever its neighbours."""
+    robots = [params, params.replace(wheel_ovality=0.3), params.replace(wheel_traction=3.0),
+              params.replace(wheel_slew=50.0, mast_flex_hz=8.0, propeller_lag=0.02,
+                             wheel_lag=0.03)]
+    rng = np.random.default_rng(int(method))
+    L = dyn.LANES
+    block = np.zeros(dyn.BLOCK_SIZE)
+    rows = block.reshape(-1, L)  # a view: row i, lane lane
+    aux = np.zeros((L, dyn.N_AUX))
+    scratch = np.zeros((L, dyn.LANE_SCRATCH))
+    for trial in range(len(robots)):
+        lanes = [robots[(trial + lane) % len(robots)] for lane in range(L)]
+        s0 = [dyn.equilibrium_state(p) + 0.05 * rng.standard_normal(N_STATE) for p in lanes]
+        a0 = [dyn.nominal_input(p) + 0.05 * rng.standard_normal(N_ACT) for p in lanes]
+        rows[dyn.Row.S:dyn.Row.S + N_STATE] = np.array(s0).T
+        rows[dyn.Row.A:dyn.Row.A + N_ACT] = np.array(a0).T
+        rows[dyn.Row.P:dyn.Row.P + dyn.N_PACKED] = np.array([dyn.pack(p) for p in lanes]).T
+        steps = np.zeros((3, L, N_ACT))  # new motor commands every period, past the dead zone
+        steps[:, :, :Actuator.UW1] = rng.uniform(-3000.0, 3000.0, (3, L, 4))
+        steps[:, :, Actuator.UW1:Actuator.V_QUAD] = rng.uniform(-20000.0, 20000.0, (3, L, 4))
+        aux[:] = 0.0
+        for k in range(3):
+            given = np.array(a0).T + steps[k].T
+            rows[dyn.Row.A:dyn.Row.A + N_ACT] = given
+            dyn.plant_period_lanes(block, aux, 0.01, 2, method, scratch)
+            assert np.array_equal(rows[dyn.Row.A:dyn.Row.A + N_ACT], given)  # left as given
+        for lane, p in enumerate(lanes):
+            s, a_aux = s0[lane].copy(), np.zeros(dyn.N_AUX)
+            work, held = np.zeros((5, N_STATE)), np.zeros(N_ACT)
+            for k in range(3):
+                dyn.plant_period(s, a_aux, a0[lane] + steps[k, lane], dyn.pack(p), 0.0, 0.01, 2,
+                                 method, work, held)
+            got = rows[dyn.Row.S:dyn.Row.S + N_STATE, lane]
+            assert np.array_equal(s, got), (trial, lane, np.abs(s - got).max())
+            assert np.array_equal(a_aux, aux[lane]), (trial, lane)

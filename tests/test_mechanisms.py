@@ -37,7 +37,8 @@ DEVIATIONS = {"base": "table-4.6",
 def plant_digests(params) -> dict:
     """SHA-256 of the float64 bytes of short runs of four controllers on the ideal and the
     deviating robot: compiled, batched and stepped (``tests/data/plant_digests.json`` holds
-    them as the code before the mechanisms computed them, at commit e3d725f)."""
+    them as the plant without mechanisms computes them, its arithmetic as the kernels compute
+    it since they stopped contracting multiply-adds)."""
     out = {}
     for name in ("ideal", "deviations"):
         pr = (load_profile("ideal") if name == "ideal"
@@ -65,9 +66,9 @@ def plant_digests(params) -> dict:
 
 
 def test_with_every_mechanism_off_the_plant_is_todays_to_the_bit(params):
-    """The runs of today's plant, before the mechanisms existed, to the last bit (the digests
-    are of float64 bytes computed on the project's machine: another floating-point unit, one
-    without fused multiply-add for one, computes other last bits, and would record its own)."""
+    """The runs of the plant without its mechanisms, to the last bit (the digests
+    are of float64 bytes computed on the project's machine with its C library's sine, cosine and
+    exponential: another library can compute other last bits, and would record its own)."""
     expected = json.loads(DIGESTS.read_text())
     got = plant_digests(params)
     assert set(got) == set(expected)

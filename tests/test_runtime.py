@@ -206,6 +206,37 @@ def importlib_spec(name: str) -> str:
     return next(iter(find_spec(name).submodule_search_locations))
 
 
+def test_a_run_is_one_number_whether_numba_compiled_it_or_loaded_it(tmp_path):
+    """The loop's kernels give the same bits compiled afresh in a process and loaded from
+    numba's cache in the next (the cache holds each kernel optimised again inside its caller:
+    a licence to fuse multiply-adds let the two differ in the last bits), and as with the
+    project's own cache: a batch with noise, delay, lost packets and every mechanism on."""
+    code = (
+        "import hashlib, numpy as np\n"
+        "from controllers import registry\n"
+        "from controllers.closed_loop import rollout_batch\n"
+        "from controllers.steptest import thesis_references\n"
+        "from rada_model import simulator as sim\n"
+        "from rada_model.parameter_sets import parameter_set\n"
+        "p = parameter_set()\n"
+        "robots = [p, p.replace(wheel_ovality=0.3, wheel_slew=40.0, mast_flex_hz=6.0,\n"
+        "                       propeller_lag=0.02, wheel_traction=4.0, x_cm=0.003)]\n"
+        "cam = sim.CameraConfig(noise_std=sim.CAMERA_NOISE_TYPICAL, delay=1, loss=0.2)\n"
+        "b = rollout_batch(robots * 3, registry.build('lqg', p), thesis_references('x')[:300],\n"
+        "                  camera=cam, seed=2, config=sim.BATCH_CONFIG)\n"
+        "print(hashlib.sha256(b.y.tobytes() + b.u.tobytes()"
+        " + b.final_states.tobytes()).hexdigest())\n")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    runs = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                           text=True, timeout=600) for _ in range(2)]
+    for run in runs:
+        assert run.returncode == 0, run.stderr[-2000:]
+    assert any((tmp_path / "numba").rglob("*closed_loop_batch*.nbc"))  # the second loaded it
+    here = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=600)
+    assert runs[0].stdout == runs[1].stdout == here.stdout, [r.stdout for r in runs + [here]]
+
+
 def test_bound_interrupts_installs_only_over_pythons_default_in_the_main_thread():
     """A child that ignores Ctrl-C keeps ignoring it; on another thread nothing is installed;
     over Python's default the bounded handler goes in (what it does:
