@@ -262,7 +262,7 @@ def mix_into(Uc, psi, yaw_mixing, u_nom, offset, rx, ry, a):
     a[Actuator.UW4] = -Uc[Input.PSI] + s * ux - c * uy
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _closed_loop_lanes(r0, nl, S0, PK, MT, XC0, REFS, UFF, RIDX, yaw_mixing, u_nom, offset, BAT,
                        dt, nsub, method, NOISE, RNG0, DELAY, SPAN, fall_limit, out_y, out_u,
                        out_s, done, status, LOST, LH, hold):
@@ -544,7 +544,7 @@ def rollout(params: Params, controller, refs: np.ndarray, state0: np.ndarray | N
     noise, delay, span = _per_rollout_cameras(camera, 1)
     done, status = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)
     S0, XC0 = s[None].copy(), xc[None].copy()
-    _closed_loop_batch(S0, dyn.pack(params)[None], lc.stacked_T()[None], XC0, refs[None],
+    _closed_loop_lanes(0, 1, S0, dyn.pack(params)[None], lc.stacked_T()[None], XC0, refs[None],
                        lc.feedforward_of(refs)[None], np.zeros(1, dtype=np.int64),
                        lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset,
                        bat[None], config.dt, config.substeps, dyn.method_code(config.integrator),
@@ -708,11 +708,14 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
         if xc0.shape != XC0.shape or not np.all(np.isfinite(xc0)):
             raise ValueError(f"initial controller states must be a finite {XC0.shape} array")
         XC0[:] = xc0
-    _closed_loop_batch(S0, PK, MT, XC0, REFS, UFF, RIDX,
-                       lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset, bat,
-                       config.dt, config.substeps, dyn.method_code(config.integrator), noise,
-                       rng0, delay, span, config.fall_limit, out_y, out_u,
-                       np.zeros((N, 0, N_STATE)), done, status, lost, *lc.loss_arrays())
+    args = (S0, PK, MT, XC0, REFS, UFF, RIDX, lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom,
+            lc.mixer.sign_offset, bat, config.dt, config.substeps,
+            dyn.method_code(config.integrator), noise, rng0, delay, span, config.fall_limit,
+            out_y, out_u, np.zeros((N, 0, N_STATE)), done, status, lost, *lc.loss_arrays())
+    if N <= dyn.LANES:  # one block: no threads to start and wait for
+        _closed_loop_lanes(0, N, *args)
+    else:
+        _closed_loop_batch(*args)
     return BatchRollout(t=np.arange(n_steps) * config.dt, y=out_y, u=out_u, final_states=S0,
                         periods=done, status=[STATUS[c] for c in status], final_xc=XC0)
 
@@ -792,7 +795,7 @@ def compile_all_kernels(params: Params | None = None) -> None:
                           np.zeros((5, 10)), Mixer.for_params(params))
     refs = np.zeros((2, 5))
     rollout(params, lc, refs)
-    rollout_batch(params, lc, refs, n=2)
+    rollout_batch(params, lc, refs, n=dyn.LANES + 1)  # a block alone, and blocks over the cores
     from rada_model.camera_link import loss_mask
     loss_mask(0.5, 2.0, 0, 0, 2)  # the camera link's bursts
     from controllers.metrics import compile_kernels as compile_metric_kernels

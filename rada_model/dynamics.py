@@ -112,14 +112,15 @@ N_AUX = max(Aux) + 1
 
 N_PACKED = len(Packed)
 
-# Floating-point licence for the hot kernels: division by a constant as multiplication by its
-# reciprocal, zeros of either sign alike, the library's own sine and cosine pair; never the
-# no-NaN/no-inf assumptions (a diverging state must stay visible to the simulator's check) and
-# never contraction into fused multiply-adds: which products the compiler fuses depends on the
-# code around a kernel (a kernel optimised again inside its caller's module fused other pairs
-# than the same kernel alone, so one source gave two results, 1e-14 apart, by whether numba's
-# cache held it), and each rollout's result must be one number wherever it runs. Without
-# contraction every result is the arithmetic as written, and no slower (docs/measurements.md).
+# Floating-point licence for the hot kernels: reciprocals for divisions (``arcp``: a division by
+# a constant becomes a multiplication), zeros of either sign alike (``nsz``), approximate library
+# functions allowed (``afn``). Never the no-NaN/no-inf assumptions (a diverging state must stay
+# visible to the simulator's check), and never contraction into fused multiply-adds: which
+# products the compiler fuses depends on the code around a kernel (a kernel optimised again
+# inside its caller's module fused other pairs than the same kernel alone, so one source gave two
+# results, 1e-14 apart, by whether numba's cache held it), and each rollout's result must be one
+# number wherever it runs. Without contraction every result is the arithmetic as written, and no
+# slower (docs/measurements.md).
 FAST = {"arcp", "nsz", "afn"}
 
 # Lane addresses. A kernel reads a state, an input or a parameter set either from a plain vector

@@ -65,6 +65,9 @@ def test_read_only_inputs_run_the_kernels_compiled_for_writable_ones(params, lqg
     n = rollout_batch(params, c, frozen, n=1, batteries=np.array([params.V_quad, params.V_bat]))
     assert np.array_equal(a.y, b.y) and np.array_equal(m.y[0], n.y[0])
     assert np.allclose(a.y, m.y[0], rtol=0, atol=1e-12)
+    many = rollout_batch(params, c, frozen, n=dyn.LANES + 1, batteries=volts[0])  # the threads'
+    assert np.array_equal(many.y[dyn.LANES], a.y)
+    assert len(cl._closed_loop_lanes.signatures) == 1, cl._closed_loop_lanes.signatures
     assert len(cl._closed_loop_batch.signatures) == 1, cl._closed_loop_batch.signatures
 
 
