@@ -109,19 +109,15 @@ def split(n: int, repeat: int) -> dict:
             B, aux = np.zeros(dyn.BLOCK_SIZE), np.zeros((L, dyn.N_AUX))
             sc, a = np.zeros((L, dyn.LANE_SCRATCH)), np.zeros(N_ACT)
             for lane in range(L):
-                r = min(b * L + lane, n - 1)
-                for i in range(S0.shape[1]):
-                    B[(dyn.Row.S + i) * L + lane] = S0[r, i]
-                for i in range(pk.shape[0]):
-                    B[(dyn.Row.P + i) * L + lane] = pk[i]
+                dyn.lane_set(B, dyn.Row.S, lane, S0[min(b * L + lane, n - 1)])
+                dyn.lane_set(B, dyn.Row.P, lane, pk)
             a[Actuator.V_QUAD], a[Actuator.V_BAT] = bat[0], bat[1]
             for k in range(U.shape[1]):
                 for lane in range(L):
                     r = min(b * L + lane, n - 1)
                     cl.mix_into(U[r, k], Y[r, k, Output.PSI], yaw, u_nom, offset,
                                 refs[k, Output.XDOT], refs[k, Output.YDOT], a)
-                    for i in range(N_ACT):
-                        B[(dyn.Row.A + i) * L + lane] = a[i]
+                    dyn.lane_set(B, dyn.Row.A, lane, a)
                 dyn.plant_period_lanes(B, aux, dt, nsub, method, sc)
             out[b * L] = B[dyn.Row.S * L]
 

@@ -320,10 +320,8 @@ def _closed_loop_lanes(r0, nl, S0, PK, MT, XC0, REFS, UFF, RIDX, yaw_mixing, u_n
     active = np.zeros(L, dtype=np.bool_)
     for lane in range(L):
         r = r0 + lane if lane < nl else r0  # unused lanes: a copy of the first
-        for i in range(N_STATE):
-            B[(dyn.Row.S + i) * L + lane] = S0[r, i]
-        for i in range(dyn.N_PACKED):
-            B[(dyn.Row.P + i) * L + lane] = PK[r, i]
+        dyn.lane_set(B, dyn.Row.S, lane, S0[r])
+        dyn.lane_set(B, dyn.Row.P, lane, PK[r])
     for lane in range(nl):
         r = r0 + lane
         active[lane] = True
@@ -388,9 +386,8 @@ def _closed_loop_lanes(r0, nl, S0, PK, MT, XC0, REFS, UFF, RIDX, yaw_mixing, u_n
             A[lane, Actuator.V_BAT] = BAT[r, kb, 1]
             mix_into(UC[lane], Z[lane, nc + 5 + Output.PSI], yaw_mixing, u_nom, offset,
                      REFS[q, k, Output.XDOT], REFS[q, k, Output.YDOT], A[lane])
-            for i in range(N_ACT):
-                B[(dyn.Row.A + i) * L + lane] = A[lane, i]
-        if nl == 1:  # one rollout: the plant alone costs a quarter of a block (the same bits)
+            dyn.lane_set(B, dyn.Row.A, lane, A[lane])
+        if nl == 1:  # one rollout: the plant alone, not a block of four lanes (the same bits)
             dyn.plant_period(S[0], AUX[0], A[0], PK[r0], k * dt, dt, nsub, method, WORK, HELD)
         else:
             dyn.plant_period_lanes(B, AUX, dt, nsub, method, SC)
@@ -399,8 +396,7 @@ def _closed_loop_lanes(r0, nl, S0, PK, MT, XC0, REFS, UFF, RIDX, yaw_mixing, u_n
                 continue
             r = r0 + lane
             if nl > 1:
-                for i in range(N_STATE):
-                    S[lane, i] = B[(dyn.Row.S + i) * L + lane]
+                dyn.lane_get(B, dyn.Row.S, lane, S[lane])
             code = plant_status(S[lane], fall_limit)
             if code != OK:
                 active[lane] = False
@@ -451,8 +447,8 @@ class Rollout:
 
 @dataclass
 class BatchRollout:
-    """N closed-loop runs: measurements (N, periods, 5), commands, final states, status, and
-    the controllers' final states (where a run can continue from)."""
+    """N closed-loop runs: measurements (N, periods, 5), commands, final states, status, the
+    controllers' final states (where a run can continue from) and, if recorded, every state."""
 
     t: np.ndarray
     y: np.ndarray
@@ -461,6 +457,7 @@ class BatchRollout:
     periods: np.ndarray
     status: list[str]
     final_xc: np.ndarray | None = None
+    states: np.ndarray | None = None  # (N, periods, 18) with ``record_states``
 
 
 def _writable(a) -> np.ndarray:
@@ -532,28 +529,15 @@ def rollout(params: Params, controller, refs: np.ndarray, state0: np.ndarray | N
     batteries : array_like, optional
         (V_quad, V_bat), constant (2,) or per period (periods, 2); default the plant's nominal.
     """
-    lc = LinearController.of(controller)
-    params, config, camera = params.validate(), config.validate(), camera.validate()
-    refs = _check_refs(refs)
-    n = refs.shape[0]
-    s = (dyn.equilibrium_state(params) if state0 is None else dyn.check_state(state0)).copy()
-    xc = np.zeros(lc.A.shape[0]) if xc0 is None else np.array(xc0, dtype=float)
-    out_y, out_u = np.zeros((n, 5)), np.zeros((n, 5))
-    out_s = np.zeros((n if record_states else 0, N_STATE))
-    bat = _batteries(batteries, [params], n)[0]
-    noise, delay, span = _per_rollout_cameras(camera, 1)
-    done, status = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)
-    S0, XC0 = s[None].copy(), xc[None].copy()
-    _closed_loop_lanes(0, 1, S0, dyn.pack(params)[None], lc.stacked_T()[None], XC0, refs[None],
-                       lc.feedforward_of(refs)[None], np.zeros(1, dtype=np.int64),
-                       lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom, lc.mixer.sign_offset,
-                       bat[None], config.dt, config.substeps, dyn.method_code(config.integrator),
-                       noise, np.array([nz.stream_state(seed, stream)], dtype=np.uint64), delay,
-                       span, config.fall_limit, out_y[None], out_u[None], out_s[None], done,
-                       status, _loss_masks([camera], [seed], [stream], n), *lc.loss_arrays())
-    k, code = int(done[0]), int(status[0])
-    return Rollout(t=np.arange(k) * config.dt, y=out_y[:k], u=out_u[:k],
-                   states=out_s[:k] if record_states else None, status=STATUS[code], periods=k)
+    b = rollout_batch(params, controller, _check_refs(refs),  # one sequence: one rollout
+                      states0=None if state0 is None else dyn.check_state(state0)[None],
+                      config=config, camera=camera, seed=seed, batteries=batteries,
+                      streams=[stream], xc0=None if xc0 is None else np.asarray(xc0)[None],
+                      record_states=record_states)
+    k = int(b.periods[0])
+    return Rollout(t=b.t[:k], y=b.y[0, :k], u=b.u[0, :k],
+                   states=b.states[0, :k] if record_states else None, status=b.status[0],
+                   periods=k)
 
 
 def _batch_controllers(controller, N: int) -> tuple[LinearController, np.ndarray]:
@@ -630,7 +614,7 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
                   config: SimConfig = SimConfig(),
                   camera: CameraConfig | list[CameraConfig] = CameraConfig(), seed=0,
                   batteries=None, streams=None, xc0: np.ndarray | None = None,
-                  ref_index=None) -> BatchRollout:
+                  ref_index=None, record_states: bool = False) -> BatchRollout:
     """N compiled closed-loop runs at once, in parallel over the machine's cores.
 
     Parameters
@@ -667,6 +651,8 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
         Rollout ``r`` flies ``refs[ref_index[r]]``: a few sequences for many rollouts (a sweep's
         axes) are checked and given their feedforward once, and not copied per rollout; the
         results are those of the same references given one per rollout, to the bit.
+    record_states : bool
+        Keep every rollout's plant state of every period (``states``).
     """
     plist = [params] * (n or 1) if isinstance(params, Params) else list(params)
     if n is not None and len(plist) != n:
@@ -708,16 +694,18 @@ def rollout_batch(params: list[Params] | Params, controller, refs: np.ndarray,
         if xc0.shape != XC0.shape or not np.all(np.isfinite(xc0)):
             raise ValueError(f"initial controller states must be a finite {XC0.shape} array")
         XC0[:] = xc0
+    states = np.zeros((N, n_steps if record_states else 0, N_STATE))
     args = (S0, PK, MT, XC0, REFS, UFF, RIDX, lc.mixer.mode == Mixing.YAW, lc.mixer.u_nom,
             lc.mixer.sign_offset, bat, config.dt, config.substeps,
             dyn.method_code(config.integrator), noise, rng0, delay, span, config.fall_limit,
-            out_y, out_u, np.zeros((N, 0, N_STATE)), done, status, lost, *lc.loss_arrays())
+            out_y, out_u, states, done, status, lost, *lc.loss_arrays())
     if N <= dyn.LANES:  # one block: no threads to start and wait for
         _closed_loop_lanes(0, N, *args)
     else:
         _closed_loop_batch(*args)
     return BatchRollout(t=np.arange(n_steps) * config.dt, y=out_y, u=out_u, final_states=S0,
-                        periods=done, status=[STATUS[c] for c in status], final_xc=XC0)
+                        periods=done, status=[STATUS[c] for c in status], final_xc=XC0,
+                        states=states if record_states else None)
 
 
 def reference_rollout(params: Params, controller, refs: np.ndarray,

@@ -116,11 +116,10 @@ N_PACKED = len(Packed)
 # a constant becomes a multiplication), zeros of either sign alike (``nsz``), approximate library
 # functions allowed (``afn``). Never the no-NaN/no-inf assumptions (a diverging state must stay
 # visible to the simulator's check), and never contraction into fused multiply-adds: which
-# products the compiler fuses depends on the code around a kernel (a kernel optimised again
-# inside its caller's module fused other pairs than the same kernel alone, so one source gave two
-# results, 1e-14 apart, by whether numba's cache held it), and each rollout's result must be one
-# number wherever it runs. Without contraction every result is the arithmetic as written, and no
-# slower (docs/measurements.md).
+# products the compiler fuses depends on the code around a kernel, and numba's cache holds each
+# kernel optimised again inside its caller, so a run compiled afresh and the same run loaded
+# from the cache could differ in the last bits; each rollout's result must be one number
+# wherever and however it runs (docs/measurements.md).
 FAST = {"arcp", "nsz", "afn"}
 
 # Lane addresses. A kernel reads a state, an input or a parameter set either from a plain vector
@@ -404,7 +403,7 @@ def _signs(s, sl, pk, pl, cp, sp):
     (0 where the ovality is off)."""
     c_t = _at(pk, pl, Packed.C_T)
     xd, yd = _at(s, sl, State.XDOT), _at(s, sl, State.YDOT)
-    rxd = cp * xd + sp * yd  # robot-frame velocity, L_RE X_dot
+    rxd = cp * xd + sp * yd  # robot-frame velocity, as _deriv_rest has it (the same bits)
     ryd = -sp * xd + cp * yd
     n1 = n2 = n3 = n4 = 0.0
     if _at(pk, pl, Packed.OVALITY) != 0.0:
@@ -486,6 +485,12 @@ def deriv(t, s, a, pk, ds):
                 _signs(s, PLAIN, pk, PLAIN, tr[4], tr[5]))
 
 
+N_TRIG = 6
+"""Values :func:`_trig` returns."""
+N_SIGNS = 11
+"""Values :func:`_signs` returns."""
+
+
 class Row(IntEnum):
     """Rows of a block (``advance_lanes``; internal): ``LANES`` values each, one per rollout,
     in one flat array so that every offset is a constant and the compiler sees the rows apart."""
@@ -494,10 +499,10 @@ class Row(IntEnum):
     D = X + N_STATE  # its derivative
     A = D + N_STATE  # the inputs held over the period
     P = A + N_ACT  # the packed parameters
-    T = P + N_PACKED  # cf, sf, ct, st, cp, sp
-    G = T + 6  # the smooth signs and the ovality sines (_signs)
-    S = G + 11  # the state being integrated
-    K1 = S + N_STATE  # RK4's and RK2's earlier stages
+    T = P + N_PACKED  # cf, sf, ct, st, cp, sp (_trig)
+    G = T + N_TRIG  # the smooth signs and the ovality sines (_signs)
+    S = G + N_SIGNS  # the state being integrated
+    K1 = S + N_STATE  # RK4's earlier stages' derivatives (RK2 keeps its first too)
     K2 = K1 + N_STATE
     K3 = K2 + N_STATE
     END = K3 + N_STATE
@@ -509,6 +514,21 @@ LANE_SCRATCH = N_STATE + 2 * N_ACT + N_PACKED + 4
 """Length of a lane's scratch row for :func:`plant_period_lanes`."""
 
 
+@njit(cache=True, inline="always")
+def lane_set(B, row, lane, v):
+    """Lane ``lane`` of block ``B``'s rows from ``row`` on set to the vector ``v``."""
+    for i in range(v.shape[0]):
+        B[(row + i) * LANES + lane] = v[i]
+
+
+@njit(cache=True, inline="always")
+def lane_get(B, row, lane, out):
+    """Lane ``lane`` of block ``B``'s rows from ``row`` on into the vector ``out``; returns it."""
+    for i in range(out.shape[0]):
+        out[i] = B[(row + i) * LANES + lane]
+    return out
+
+
 @njit(cache=True, fastmath=FAST, error_model="numpy")
 def deriv_lanes(B):
     """:func:`deriv` of the ``LANES`` states in block ``B``'s rows ``X`` under its inputs ``A``
@@ -518,12 +538,12 @@ def deriv_lanes(B):
     for lane in range(LANES):
         xl = (Row.X, LANES, lane)
         tr = _trig(B, xl)
-        for i in range(6):
+        for i in range(N_TRIG):
             B[(Row.T + i) * LANES + lane] = tr[i]
     for lane in range(LANES):
         xl, pl = (Row.X, LANES, lane), (Row.P, LANES, lane)
         g = _signs(B, xl, B, pl, B[(Row.T + 4) * LANES + lane], B[(Row.T + 5) * LANES + lane])
-        for i in range(11):
+        for i in range(N_SIGNS):
             B[(Row.G + i) * LANES + lane] = g[i]
     for lane in range(LANES):
         t0 = Row.T * LANES + lane
@@ -772,46 +792,39 @@ def _mechanisms_after(s, aux, pk, dt, rigid):
 def plant_period_lanes(B, AUX, dt, nsub, method, SC):
     """:func:`plant_period` of the ``LANES`` rollouts of block ``B`` (rows ``S``, ``A``, ``P``;
     ``AUX`` (LANES, N_AUX) their mechanisms' state): a lane whose parameters turn on a
-    per-period mechanism gets it as :func:`plant_period` gives it, through the scratch ``SC``
-    (LANES, LANE_SCRATCH); each lane's result is :func:`plant_period`'s to the bit, and the
-    rows ``A`` hold the commands given again afterwards."""
-    mech = False
+    per-period mechanism gets it as :func:`plant_period` gives it, through its scratch row
+    ``SC[lane]`` (LANE_SCRATCH: its state, commands, held commands, parameters and the rigid
+    mast at the period's start); each lane's result is :func:`plant_period`'s to the bit, and
+    the rows ``A`` hold the commands given again afterwards."""
     for lane in range(LANES):
-        if B[(Row.P + Packed.PERIOD_MECH) * LANES + lane] != 0.0:
-            mech = True
-    if mech:
-        for lane in range(LANES):
-            if B[(Row.P + Packed.PERIOD_MECH) * LANES + lane] != 0.0:
-                s, a, held, pk = _lane_scratch(B, SC[lane], lane)
-                r = _mechanisms_before(s, AUX[lane], a, pk, dt, held)
-                for i in range(N_ACT):
-                    B[(Row.A + i) * LANES + lane] = held[i]
-                SC[lane, -4], SC[lane, -3], SC[lane, -2], SC[lane, -1] = r
+        if _mechanisms_on(B, lane):
+            s, a, held, pk = _lane_scratch(B, SC[lane], lane)
+            SC[lane, -4], SC[lane, -3], SC[lane, -2], SC[lane, -1] = _mechanisms_before(
+                s, AUX[lane], a, pk, dt, held)
+            lane_set(B, Row.A, lane, held)
     advance_lanes(B, dt, nsub, method)
-    if mech:
-        for lane in range(LANES):
-            if B[(Row.P + Packed.PERIOD_MECH) * LANES + lane] != 0.0:
-                for i in range(N_ACT):  # the lane's own commands again
-                    B[(Row.A + i) * LANES + lane] = SC[lane, N_STATE + i]
-                s, a, held, pk = _lane_scratch(B, SC[lane], lane)
-                _mechanisms_after(s, AUX[lane], pk, dt,
-                                  (SC[lane, -4], SC[lane, -3], SC[lane, -2], SC[lane, -1]))
+    for lane in range(LANES):
+        if _mechanisms_on(B, lane):
+            lane_set(B, Row.A, lane, SC[lane, N_STATE:N_STATE + N_ACT])  # its own commands
+            s, a, held, pk = _lane_scratch(B, SC[lane], lane)
+            _mechanisms_after(s, AUX[lane], pk, dt,
+                              (SC[lane, -4], SC[lane, -3], SC[lane, -2], SC[lane, -1]))
+
+
+@njit(cache=True, inline="always")
+def _mechanisms_on(B, lane):
+    """Whether lane ``lane``'s parameters turn on a per-period mechanism."""
+    return B[(Row.P + Packed.PERIOD_MECH) * LANES + lane] != 0.0
 
 
 @njit(cache=True)
 def _lane_scratch(B, sc, lane):
     """Lane ``lane`` of block ``B`` copied into ``sc``: (its state, inputs, a row for the held
     inputs, parameters) as plain vectors."""
-    s, a = sc[:N_STATE], sc[N_STATE:N_STATE + N_ACT]
     held = sc[N_STATE + N_ACT:N_STATE + 2 * N_ACT]
-    pk = sc[N_STATE + 2 * N_ACT:N_STATE + 2 * N_ACT + N_PACKED]
-    for i in range(N_STATE):
-        s[i] = B[(Row.S + i) * LANES + lane]
-    for i in range(N_ACT):
-        a[i] = B[(Row.A + i) * LANES + lane]
-    for i in range(N_PACKED):
-        pk[i] = B[(Row.P + i) * LANES + lane]
-    return s, a, held, pk
+    return (lane_get(B, Row.S, lane, sc[:N_STATE]),
+            lane_get(B, Row.A, lane, sc[N_STATE:N_STATE + N_ACT]), held,
+            lane_get(B, Row.P, lane, sc[N_STATE + 2 * N_ACT:N_STATE + 2 * N_ACT + N_PACKED]))
 
 
 @njit(cache=True)

@@ -147,8 +147,8 @@ def _digest(*arrays) -> str:
     ("lqg-split", "6798c33990684e39", "760888069a00897b")])
 def test_loss_zero_is_bit_for_bit_the_loop_before_the_link(params, name, stepped, compiled):
     """The digests are of the runs of the loop without a camera link (the code before the link,
-    its arithmetic as the kernels compute it since they stopped contracting multiply-adds),
-    noisy and delayed camera, seed 7, the y axis: an explicit loss 0 gives them bit for bit."""
+    its arithmetic as the kernels compute it, no multiply-adds fused), noisy and delayed camera,
+    seed 7, the y axis: an explicit loss 0 gives them bit for bit."""
     cam = dataclasses.replace(NOISY, loss=0.0)
     s = run_step_test(name, "y", params, sim.SimConfig(), cam, 7)
     r = rollout(params, registry.build(name, params), thesis_references("y"), camera=cam,

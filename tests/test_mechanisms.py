@@ -38,7 +38,7 @@ def plant_digests(params) -> dict:
     """SHA-256 of the float64 bytes of short runs of four controllers on the ideal and the
     deviating robot: compiled, batched and stepped (``tests/data/plant_digests.json`` holds
     them as the plant without mechanisms computes them, its arithmetic as the kernels compute
-    it since they stopped contracting multiply-adds)."""
+    it, no multiply-adds fused)."""
     out = {}
     for name in ("ideal", "deviations"):
         pr = (load_profile("ideal") if name == "ideal"

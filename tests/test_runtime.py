@@ -209,7 +209,7 @@ def importlib_spec(name: str) -> str:
 def test_a_run_is_one_number_whether_numba_compiled_it_or_loaded_it(tmp_path):
     """The loop's kernels give the same bits compiled afresh in a process and loaded from
     numba's cache in the next (the cache holds each kernel optimised again inside its caller:
-    a licence to fuse multiply-adds let the two differ in the last bits), and as with the
+    with a licence to fuse multiply-adds the two can differ in the last bits), and as with the
     project's own cache: a batch with noise, delay, lost packets and every mechanism on."""
     code = (
         "import hashlib, numpy as np\n"

@@ -120,21 +120,27 @@ def test_a_file_cut_at_any_byte_reads_to_the_cut(whole, tmp_path, fraction):
 
 
 def test_64_bytes_overwritten_mid_file_lose_only_their_part(whole, tmp_path):
+    """The damaged message's span is lost and said, and exactly its rows are missing: every row
+    of the whole file outside the span is read, and those inside it are not (the span itself
+    depends on how the recorder's chunks fell, which varies with the machine's load)."""
     f = damaged(whole, tmp_path / "bad.rrd", 0.5)
     chunks, loss = read_file(str(f))
     assert loss.damaged and loss.cut_at is None and len(loss.skipped) >= 1, loss
     spans = [r for r in loss.lost if None not in r]
     assert len(spans) == 1, loss
     (t0, t1), = spans
-    assert 0 < t0 < t1 < N * DT and t1 - t0 <= 4.1, loss  # about a batch on either side
+    assert 0 < t0 < t1 < N * DT, loss
     r = rada("export", str(f), "--out", str(tmp_path / "bad.csv"), "--what", "all")
     notes = [ln for ln in r.stderr.splitlines() if "damaged recording" in ln]
     assert len(notes) == 1 and "bad.rrd: damaged at byte" in notes[0], r.stderr
     assert f"{t0:.2f}-{t1:.2f} s" in notes[0] and "the rest was read" in notes[0], notes
-    table = pd.read_csv(tmp_path / "bad.csv", comment="#")
-    t = table["sim_time"].to_numpy()
-    assert not ((t >= t0) & (t <= t1)).any()  # nothing half-read from the lost range
-    assert t.min() == 0.0 and t.max() == pytest.approx((N - 1) * DT), (t.min(), t.max())
+    assert rada("export", str(whole), "--out", str(tmp_path / "whole.csv"),
+                "--what", "all").returncode == 0
+    t = pd.read_csv(tmp_path / "bad.csv", comment="#")["sim_time"].to_numpy()
+    every = pd.read_csv(tmp_path / "whole.csv", comment="#")["sim_time"].to_numpy()
+    inside = (every >= t0) & (every <= t1)
+    assert inside.any() and not inside.all(), (t0, t1)
+    assert np.array_equal(t, every[~inside]), (t0, t1, len(t), len(every))  # only their part
     r = rada("compare", str(f), "--out", str(tmp_path / "bad.compare.rrd"))
     assert r.returncode == 0 and "damaged recording: bad.rrd: damaged at byte" in r.stdout, (
         r.stdout, r.stderr)
